@@ -30,6 +30,13 @@ training, drawn by a seeded permutation. Then
   hand, coloured by the length of each limit-surface vertex's offset |A V_k| (A: the limit
   mesh operator, so the colour is the offset of the surface itself, not of the cage).
 
+Real recordings (`real=`, `handstudio eval --real FOLDER`). Real captures of hands given
+besides the dataset are extra test subjects: never trained on, initialised and fitted with
+every model (ours at each K, the baseline at each K and at its 90 % K) exactly like the test
+split, and reported apart (report["real"], fig3_error_vs_k_real.png, a claim of their own),
+since their error has no ground truth behind it: it is each point's distance to its fitted
+surface, which is also what the synthetic test error measures.
+
 Initialisation. Every frame's starting pose is found once, from the data and the template
 (engine.auto_init.search_initial_pose, "auto"; or the much faster rigid-only
 auto_initialize, "rigid"), and reused by every training run and every test fit, so all
@@ -67,7 +74,8 @@ PAPER_TRAIN_FRACTION = 30 / 50
 SATURATION_GAIN = 0.05          # "saturated" once K -> K + 1 improves RMSE by < 5 %
 FIGURES = {"error_vs_k": "fig3_error_vs_k.png", "threshold": "fig4_threshold.png",
            "noise": "fig4_noise.png", "beta_scatter": "fig6_beta_scatter.png",
-           "offsets": "fig7_offsets.png"}
+           "offsets": "fig7_offsets.png",
+           "error_vs_k_real": "fig3_error_vs_k_real.png"}
 
 
 @dataclass(frozen=True)
@@ -115,7 +123,8 @@ class Evaluation:
 
     report   : JSON-ready dict (numbers, claims, timings; see docs/evaluation.md)
     errors_mm: {model name: (N,) per-point absolute test errors in mm} for "ours K=k",
-               "baseline K=k" and "ours K=k noise=x mm"
+               "baseline K=k" and "ours K=k noise=x mm"; with real recordings also
+               "real ours K=k" and "real baseline K=k"
     betas    : (S_train, K) training subjects' beta of the Fig. 6 model
     groups   : (S_train,) their group labels
     model    : the Fig. 6/7 model (ours, K = 3 or the largest K)
@@ -441,19 +450,14 @@ def _stages(options: EvalOptions):
     return tuple(Stage(options.repeats, options.iterations, s.kernel, s.free) for s in ALGORITHM_1)
 
 
-def load_subjects(dataset_path, options: EvalOptions, seed: int = 0) -> tuple:
-    """(names, groups, frames per subject) of a dataset folder, subsampled to the options."""
+def _read_subjects(subs, options: EvalOptions, rng) -> tuple:
+    """(names, groups, frames per subject) of recording.Subject objects, subsampled to the
+    options; subjects left with no points are dropped."""
     from engine.depth import DepthOptions
-    from engine.recording import read_dataset
 
-    path = Path(dataset_path)
-    if not path.exists():
-        raise HandStudioError(f"{path}: dataset folder does not exist")
-    ds = read_dataset(path)
     dopts = options.depth or DepthOptions(max_points=options.points)
     names, groups, subjects = [], [], []
-    rng = np.random.default_rng(seed)
-    for sub in ds:
+    for sub in subs:
         frames = list(sub.frames(dopts))
         if options.max_frames:
             frames = frames[:options.max_frames]
@@ -468,9 +472,47 @@ def load_subjects(dataset_path, options: EvalOptions, seed: int = 0) -> tuple:
     return names, groups, subjects
 
 
+def load_subjects(dataset_path, options: EvalOptions, seed: int = 0) -> tuple:
+    """(names, groups, frames per subject) of a dataset folder, subsampled to the options."""
+    from engine.recording import read_dataset
+
+    path = Path(dataset_path)
+    if not path.exists():
+        raise HandStudioError(f"{path}: dataset folder does not exist")
+    return _read_subjects(read_dataset(path), options, np.random.default_rng(seed))
+
+
+def load_real(paths, options: EvalOptions, seed: int = 0) -> tuple:
+    """(names, frames per subject) of real recordings given to the evaluation as extra test
+    subjects. Each path is a recording folder (camera.json) or a subject folder
+    (subject.json, or recordings in its sub-folders: one subject), else a dataset folder (every
+    sub-folder a subject). Names are made unique by their folder when they clash."""
+    from engine.recording import SUBJECT_NAME, is_recording, read_dataset, read_subject
+
+    subs = []
+    for p in paths:
+        p = Path(p)
+        if not p.is_dir():
+            raise HandStudioError(f"{p}: real recording folder does not exist")
+        if is_recording(p) or (p / SUBJECT_NAME).is_file():
+            subs.append(read_subject(p))
+        else:
+            subs.extend(read_dataset(p))
+    names, _, frames = _read_subjects(subs, options, np.random.default_rng(seed + 7919))
+    if len(frames) < len(subs):
+        raise HandStudioError("a real recording has no hand points after segmentation: "
+                              + ", ".join(s.name for s in subs if s.name not in names))
+    seen = {}
+    out = []
+    for sub, n in zip(subs, names):
+        seen[n] = seen.get(n, 0) + 1
+        out.append(n if seen[n] == 1 else f"{n} ({sub.path})")
+    return out, frames
+
+
 def evaluate(dataset_path, components=(1, 2, 3, 4, 5), train_fraction: float = PAPER_TRAIN_FRACTION,
              seed: int = 0, options: EvalOptions = EvalOptions(), scheduler=None,
-             progress=None, cancel=None, subjects=None) -> Evaluation:
+             progress=None, cancel=None, subjects=None, real=(), real_subjects=None) -> Evaluation:
     """Run the protocol on a dataset folder (or on `subjects` = (names, groups, frames)).
 
     components     : K values (mean counted), e.g. (1, 2, 3, 4, 5) or parse_components("1..5")
@@ -478,6 +520,11 @@ def evaluate(dataset_path, components=(1, 2, 3, 4, 5), train_fraction: float = P
     seed           : the split's seed (and the point subsampling's)
     scheduler      : None (LocalCluster, options.n_workers processes x 1 thread), a
                      scheduler address "tcp://host:8786", or a distributed.Client
+    real           : folders of real recordings (see load_real), or `real_subjects` =
+                     (names, frames): extra test subjects, never trained on, fitted with every
+                     model like the test split; reported apart (report["real"]) since they
+                     come from another source than the dataset (no ground truth needed: the
+                     error is each point's distance to its fitted surface)
     Returns an Evaluation (report dict + per-point errors + the Fig. 6/7 model).
     Raises HandStudioError for bad input or a failed task, Cancelled when cancelled.
     """
@@ -502,7 +549,12 @@ def evaluate(dataset_path, components=(1, 2, 3, 4, 5), train_fraction: float = P
         names, groups, frames = load_subjects(dataset_path, options, seed)
     else:
         names, groups, frames = subjects
+    if real_subjects is None:
+        real_names, real_frames = load_real(real, options, seed) if real else ([], [])
+    else:
+        real_names, real_frames = real_subjects
     train_idx, test_idx = split_subjects(len(frames), train_fraction, seed)
+    real_idx = tuple(range(len(frames), len(frames) + len(real_frames)))
     template = load_template()
     fit_opts = default_options(template)
     sched = _stages(options)
@@ -512,7 +564,8 @@ def evaluate(dataset_path, components=(1, 2, 3, 4, 5), train_fraction: float = P
         return TrainOptions(K=K, fit=train_fit, schedule=sched, pcg_iterations=options.pcg_iterations,
                             seed=seed, **weights)
 
-    wires = [_frames_to_wire(f) for f in frames]
+    all_names = list(names) + list(real_names)
+    wires = [_frames_to_wire(f) for f in list(frames) + list(real_frames)]
     tr_groups = [groups[i] for i in train_idx]
     event_name = f"handstudio-eval-cancel-{uuid.uuid4().hex}"
     n_base = len(train_idx)
@@ -526,21 +579,22 @@ def evaluate(dataset_path, components=(1, 2, 3, 4, 5), train_fraction: float = P
         # 1. initial poses of every frame, from the template (shared by every model)
         for s, w in enumerate(t_wire):
             fut[("init", s)] = (client.submit(task_initial_poses, template, w, options.init, fit_opts,
-                                              key=f"init-{names[s]}-{uuid.uuid4().hex[:8]}", pure=False),
-                                {"stage": "initial poses", "task": f"initial poses of {names[s]}",
-                                 "subject": names[s], "K": None})
+                                              key=f"init-{s}-{uuid.uuid4().hex[:8]}", pure=False),
+                                {"stage": "initial poses", "task": f"initial poses of {all_names[s]}",
+                                 "subject": all_names[s], "K": None})
         init = {s: fut[("init", s)][0] for s in range(len(wires))}
         th_f = {s: client.submit(_first, init[s], pure=False) for s in init}
         sz_f = {s: client.submit(_median_size, init[s], pure=False) for s in init}
 
-        def fits(model_future, label, K):
-            for s in test_idx:
+        def fits(model_future, label, K, with_real=True):
+            for s in test_idx + (real_idx if with_real else ()):
+                kind = "real recording fit" if s in real_idx else "test fit"
                 fut[("fit", label, s)] = (
                     client.submit(task_fit, model_future, t_wire[s], th_f[s], sz_f[s], fit_opts,
-                                  event_name, key=f"fit-{label}-{names[s]}-{uuid.uuid4().hex[:8]}",
+                                  event_name, key=f"fit-{label}-{s}-{uuid.uuid4().hex[:8]}",
                                   pure=False),
-                    {"stage": "test fit", "task": f"test fit of {names[s]} with {label}",
-                     "subject": names[s], "K": K})
+                    {"stage": kind, "task": f"{kind} of {all_names[s]} with {label}",
+                     "subject": all_names[s], "K": K})
 
         # 2. ours at every K, then the test fits with the model fixed
         for K in components:
@@ -575,15 +629,19 @@ def evaluate(dataset_path, components=(1, 2, 3, 4, 5), train_fraction: float = P
                               key=f"train-noise{j}-{uuid.uuid4().hex[:8]}", pure=False, priority=10)
             fut[("noise", j)] = (f, {"stage": "noise sweep", "task": f"training K={options.noise_K} "
                                      f"with {sd:g} mm noise", "subject": None, "K": options.noise_K})
-            fits(f, f"ours K={options.noise_K} noise={sd:g}mm", options.noise_K)
+            fits(f, f"ours K={options.noise_K} noise={sd:g}mm", options.noise_K, with_real=False)
 
         done = _wait_all(client, fut, progress, cancel, event, t_start)
         results = {k: f.result() for k, f in done.items()}
         del event
 
-    return _assemble(results, components, base_Ks, noise, options, names, groups, frames,
-                     train_idx, test_idx, train_fraction, seed, template, time.perf_counter() - t_start,
-                     dataset_path)
+    ev = _assemble(results, components, base_Ks, noise, options, names, groups, frames,
+                   train_idx, test_idx, train_fraction, seed, template, time.perf_counter() - t_start,
+                   dataset_path)
+    if real_idx:
+        _add_real(ev, results, components, base_Ks, real_names, real_frames, real_idx,
+                  [str(p) for p in real])
+    return ev
 
 
 # ---- the report ------------------------------------------------------------------------------
@@ -705,6 +763,37 @@ def _assemble(results, components, base_Ks, noise, options, names, groups, frame
                       groups=tuple(groups[i] for i in train_idx), model=fig_train["model"])
 
 
+def _add_real(ev: Evaluation, results, components, base_Ks, names, frames, real_idx, paths):
+    """Put the real recordings' fits into the Evaluation: report["real"], its claim, and
+    the per-point errors as "real ours K=k" / "real baseline K=k"."""
+    ours, base = {}, {}
+    for K in components:
+        ev.errors_mm[f"real ours K={K}"] = e = _errors(results, f"ours K={K}", real_idx)
+        ours[str(K)] = _stats(e)
+    for K in base_Ks + [None]:
+        lab = f"baseline K={K}" if K else "baseline K=90%"
+        e = _errors(results, lab, real_idx)
+        Kb = results[("pca", K)]["info"]["K"]
+        ev.errors_mm[f"real baseline K={Kb}"] = e
+        base[str(K) if K else "90%"] = dict(_stats(e), K=Kb)
+    rep = ev.report
+    rep["real"] = {
+        "subjects": list(names), "paths": paths, "frames": int(sum(len(f) for f in frames)),
+        "points": int(sum(fr.n_points for f in frames for fr in f)),
+        "error": "each point's distance to its fitted surface, mm (no ground truth needed)",
+        "ours": ours, "baseline": base,
+        "fit_seconds": float(sum(r["seconds"] for k, r in results.items()
+                                 if k[0] == "fit" and k[2] in real_idx))}
+    Kc = 3 if 3 in components else max(components)
+    o, b = ours[str(Kc)], base["90%"]
+    rep["claims"].append({
+        "claim": f"on the real recordings too, ours at K={Kc} fits closer than the baseline at "
+                 f"its 90%-variance K (K={b['K']}) (RMSE of point-to-surface distance)",
+        "ours_rmse_mm": o["rmse_mm"], "baseline_rmse_mm": b["rmse_mm"],
+        "ours_mae_mm": o["mae_mm"], "baseline_mae_mm": b["mae_mm"],
+        "holds": bool(o["rmse_mm"] < b["rmse_mm"])})
+
+
 def _timing(results, frames, train_idx, test_idx, components, seconds) -> dict:
     """Task seconds (summed over workers) per kind of work, and the wall clock."""
     init = sum(results[("init", s)][2] for s in range(len(frames)))
@@ -713,11 +802,12 @@ def _timing(results, frames, train_idx, test_idx, components, seconds) -> dict:
              "training_ours": sum(results[("train", K)]["seconds"] for K in components),
              "baseline_personalisation": sum(results[("pers", s)]["seconds"] for s in train_idx),
              "noise_sweep_training": sum(r["seconds"] for k, r in results.items() if k[0] == "noise"),
-             "test_fits": sum(r["seconds"] for k, r in results.items() if k[0] == "fit")}
+             "test_fits": sum(r["seconds"] for k, r in results.items()
+                              if k[0] == "fit" and k[2] < len(frames))}     # real ones apart
     return {"wall_seconds": float(seconds), "task_seconds": {k: float(v) for k, v in kinds.items()},
             "initial_pose_seconds_per_frame": float(init / max(n_frames, 1)),
             "test_fit_seconds_per_frame": float(kinds["test_fits"] / max(
-                sum(len(frames[k[2]]) for k in results if k[0] == "fit"), 1)),
+                sum(len(frames[k[2]]) for k in results if k[0] == "fit" and k[2] < len(frames)), 1)),
             "training_seconds_per_K": {str(K): float(results[("train", K)]["seconds"])
                                        for K in components}}
 
@@ -846,6 +936,17 @@ def save_evaluation(ev: Evaluation, out, surface_level: int = 2) -> dict:
     figs["beta_scatter"] = fg.plot_beta_scatter(ev.betas, list(ev.groups), out / FIGURES["beta_scatter"],
                                                 title=f"Fig. 6: training subjects' beta "
                                                       f"(ours, K={rep['fig6']['K']})")
+    real = rep.get("real")
+    if real:
+        rc = {"ours/RMSE": (Ks, [real["ours"][str(K)]["rmse_mm"] for K in Ks]),
+              "ours/MAE": (Ks, [real["ours"][str(K)]["mae_mm"] for K in Ks])}
+        if bK:
+            rc["baseline/RMSE"] = (bK, [real["baseline"][str(K)]["rmse_mm"] for K in bK])
+            rc["baseline/MAE"] = (bK, [real["baseline"][str(K)]["mae_mm"] for K in bK])
+        figs["error_vs_k_real"] = fg.plot_error_vs_k(
+            rc, "point-to-surface error (mm)", out / FIGURES["error_vs_k_real"],
+            title=f"Fig. 3 on real recordings ({len(real['subjects'])} subjects, "
+                  f"{real['frames']} frames)")
     if ev.model is not None and ev.model.K >= 2:
         items, titles = _offset_items(ev.model, surface_level)
         figs["offsets"] = fg.plot_offset_components(items, titles, out / FIGURES["offsets"])

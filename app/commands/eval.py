@@ -3,11 +3,11 @@
     handstudio eval DATASET --components 1..5 --out REPORT [--train-fraction 0.6]
                     [--scheduler ADDRESS] [--workers 2] [--noise-sweep 0,1,2,4]
                     [--points N] [--max-frames F] [--iterations N --repeats R]
-                    [--init auto|rigid] [--seed S] [--quiet]
+                    [--init auto|rigid] [--seed S] [--real FOLDER ...] [--quiet]
 
 REPORT is a folder: report.json, errors.npz and the figures fig3_error_vs_k.png,
 fig4_threshold.png, fig4_noise.png (with --noise-sweep), fig6_beta_scatter.png,
-fig7_offsets.png (K >= 2). See docs/evaluation.md; engine.evaluate does the work.
+fig7_offsets.png (K >= 2), fig3_error_vs_k_real.png (with --real). See docs/evaluation.md; engine.evaluate does the work.
 """
 from __future__ import annotations
 
@@ -60,6 +60,10 @@ def add_parser(subparsers) -> None:
     p.add_argument("--l-arap", type=float, default=None, metavar="W",
                    help="training weight of the mean-hand ARAP terms (13)+(15) (default: "
                         "handstudio train's)")
+    p.add_argument("--real", action="append", default=[], metavar="FOLDER",
+                   help="real recordings to test on as well (a recording, subject or dataset "
+                        "folder; repeat for more): fitted with every model, never trained on, "
+                        "reported apart (point-to-surface error; no ground truth needed)")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     p.set_defaults(run=run)
 
@@ -104,7 +108,7 @@ def run(args) -> int:
     try:
         ev = evaluate(args.dataset, components, args.train_fraction, args.seed, options,
                       scheduler=args.scheduler, progress=progress,
-                      cancel=lambda: cancel["flag"])
+                      cancel=lambda: cancel["flag"], real=tuple(args.real))
     except Cancelled:
         print("evaluation cancelled: nothing written", file=sys.stderr)
         return 130
@@ -122,6 +126,17 @@ def run(args) -> int:
         print(f"  {K}   {o['rmse_mm']:6.2f} / {o['mae_mm']:5.2f}         {bs}")
     b90 = rep["baseline"]["90%"]
     print(f"  baseline at its 90%-variance K={b90['K']}: {b90['rmse_mm']:.2f} / {b90['mae_mm']:.2f}")
+    real = rep.get("real")
+    if real:
+        print(f"  real recordings ({', '.join(real['subjects'])}; {real['frames']} frames, "
+              f"{real['points']} points), point-to-surface RMSE / MAE (mm):")
+        for K in rep["components"]:
+            o = real["ours"][str(K)]
+            b = real["baseline"].get(str(K))
+            bs = f"{b['rmse_mm']:6.2f} / {b['mae_mm']:5.2f}" if b else "   n/a"
+            print(f"  {K}   {o['rmse_mm']:6.2f} / {o['mae_mm']:5.2f}         {bs}")
+        b = real["baseline"]["90%"]
+        print(f"  baseline at its 90%-variance K={b['K']}: {b['rmse_mm']:.2f} / {b['mae_mm']:.2f}")
     for p in rep["noise_sweep"]:
         print(f"  noise {p['noise_mm']:g} mm (K={p['K']}): {p['rmse_mm']:.2f} / {p['mae_mm']:.2f}")
     for line in claims_text(rep):

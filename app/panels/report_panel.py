@@ -14,7 +14,9 @@ FIGURE_FILES = (("error_vs_k", "fig3_error_vs_k.png", "Fig. 3: test error vs K")
                 ("threshold", "fig4_threshold.png", "Fig. 4: points under the error threshold"),
                 ("noise", "fig4_noise.png", "Fig. 4 right: training noise"),
                 ("beta_scatter", "fig6_beta_scatter.png", "Fig. 6: training subjects' beta"),
-                ("offsets", "fig7_offsets.png", "Fig. 7: basis offsets"))
+                ("offsets", "fig7_offsets.png", "Fig. 7: basis offsets"),
+                ("error_vs_k_real", "fig3_error_vs_k_real.png",
+                 "Fig. 3 on the real recordings: point-to-surface error vs K"))
 
 
 def is_report_folder(path) -> bool:
@@ -103,6 +105,11 @@ class ReportPanel(QtWidgets.QWidget):
                             f"{len(split.get('train', []) or [])} training / "
                             f"{len(split.get('test', []) or [])} test subjects"
                             if isinstance(split, dict) else f"<b>{self.folder.name}</b>")
+        real = rep.get("real")
+        if isinstance(real, dict) and isinstance(real.get("subjects"), list):
+            self.header.setText(self.header.text() + f"; {len(real['subjects'])} real "
+                                f"recording subject(s) also tested (see the claims and the "
+                                f"real-data figure)")
         rows = table_rows(rep)
         self.table.setRowCount(len(rows))
         for r, row in enumerate(rows):

@@ -1,5 +1,6 @@
 """The evaluation protocol (engine.evaluate, `handstudio eval`): split, report, figures, Dask."""
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,6 +13,7 @@ from engine.personalize import Cancelled
 
 distributed = pytest.importorskip("distributed")
 
+REAL = Path(__file__).resolve().parents[2] / "examples" / "sr305-right-open-hand"
 TINY = EvalOptions(points=120, iterations=2, repeats=1, init="rigid", noise_sweep=(0.0, 3.0),
                    noise_K=2, pcg_iterations=10)
 
@@ -35,7 +37,8 @@ def client():
 def evaluation(dataset, client):
     steps = []
     ev = evaluate(dataset, components=(1, 2), train_fraction=0.6, seed=3, options=TINY,
-                  scheduler=client, progress=lambda i, n, info: steps.append((i, n, info)))
+                  scheduler=client, progress=lambda i, n, info: steps.append((i, n, info)),
+                  real=(REAL,))
     return ev, steps
 
 
@@ -151,6 +154,38 @@ def test_report_has_both_methods_for_every_k(evaluation):
                                                "baseline personalisation", "baseline PCA"}
 
 
+def test_real_recordings_are_extra_test_subjects_reported_apart(evaluation):
+    ev, steps = evaluation
+    rep = ev.report
+    real = rep["real"]
+    assert real["subjects"] == [REAL.name] and real["frames"] == 4
+    assert REAL.name not in rep["split"]["train"] + rep["split"]["test"]   # never trained on
+    assert real["points"] == 4 * 120
+    for K in (1, 2):
+        for method in ("ours", "baseline"):
+            r = real[method][str(K)]
+            assert 0 < r["mae_mm"] <= r["rmse_mm"] < 50 and r["n_points"] == 480
+        e = ev.errors_mm[f"real ours K={K}"]
+        assert np.sqrt(np.mean(e ** 2)) == pytest.approx(real["ours"][str(K)]["rmse_mm"])
+        # the synthetic test errors do not include the real points
+        assert ev.errors_mm[f"ours K={K}"].size == 2 * 2 * 120
+    b = real["baseline"]["90%"]
+    assert ev.errors_mm[f"real baseline K={b['K']}"].size == 480
+    claim = [c for c in rep["claims"] if c["claim"].startswith("on the real recordings")]
+    assert len(claim) == 1 and claim[0]["holds"] == (claim[0]["ours_rmse_mm"] <
+                                                     claim[0]["baseline_rmse_mm"])
+    assert "real recording fit" in {s[2]["stage"] for s in steps}
+
+
+def test_real_recording_that_does_not_exist_is_a_clear_error(tmp_path):
+    from engine.evaluate import load_real
+    with pytest.raises(HandStudioError, match="does not exist"):
+        load_real([tmp_path / "nope"], TINY)
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(HandStudioError, match="no subjects"):
+        load_real([tmp_path / "empty"], TINY)
+
+
 def test_split_in_report_is_deterministic(dataset, evaluation):
     from engine.evaluate import load_subjects
     names, _, _ = load_subjects(dataset, TINY, 3)
@@ -163,7 +198,8 @@ def test_figures_exist_and_are_not_blank(evaluation, tmp_path):
     from PIL import Image
     ev, _ = evaluation
     figs = save_evaluation(ev, tmp_path / "report", surface_level=1)
-    assert set(figs) == {"error_vs_k", "threshold", "noise", "beta_scatter", "offsets"}
+    assert set(figs) == {"error_vs_k", "threshold", "noise", "beta_scatter", "offsets",
+                         "error_vs_k_real"}
     for key, path in figs.items():
         assert path.endswith(FIGURES[key])
         img = np.asarray(Image.open(path).convert("L"), float)
