@@ -32,8 +32,7 @@ Pipeline of `depth_to_frame(depth_m, camera, options)`:
 """
 from __future__ import annotations
 
-import os
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np

@@ -52,7 +52,7 @@ from engine.fit_result import FitResult, error_stats
 from engine.hand_model import HandModel, save_model
 from engine.kinematics import forward_kinematics, pose_vertices, rest_transforms, shape_mesh
 from engine.loop_surface import surface_for
-from engine.project import atomic_write_bytes
+from engine.atomic_file import atomic_write_bytes
 
 __all__ = [
     "DEFAULT_LEVEL", "MAX_LEVEL", "N_INFLUENCES", "GLTF_FROM_ENGINE", "FORMATS",

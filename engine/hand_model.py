@@ -29,8 +29,6 @@ from __future__ import annotations
 
 import io
 import json
-import os
-import tempfile
 import zipfile
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -154,35 +152,30 @@ def save_model(model: HandModel, path) -> None:
 
 
 def write_npz_atomic(path, arrays: dict) -> None:
-    """A compressed .npz (what np.load reads) written to a temp file beside `path`, fsynced,
-    then renamed over it. Members are sorted and carry a fixed timestamp, so the same
-    arrays give the same bytes; object arrays are refused (files stay pickle-free)."""
+    """A compressed .npz (what np.load reads) written atomically (engine.atomic_file;
+    missing parent folders are created). Members are sorted and carry a fixed timestamp, so
+    the same arrays give the same bytes; object arrays are refused (files stay pickle-free)."""
+    from engine.atomic_file import atomic_write
+
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the file the usual mode
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            with zipfile.ZipFile(fh, "w", compression=zipfile.ZIP_DEFLATED) as zf:
-                for name in sorted(arrays):
-                    a = np.asarray(arrays[name])
-                    if a.dtype == object:
-                        raise HandStudioError(f"{path}: array {name!r} has dtype object")
-                    buf = io.BytesIO()
-                    np.save(buf, a, allow_pickle=False)
-                    info = zipfile.ZipInfo(name + ".npy", date_time=(1980, 1, 1, 0, 0, 0))
-                    info.compress_type = zipfile.ZIP_DEFLATED
-                    info.external_attr = 0o644 << 16
-                    zf.writestr(info, buf.getvalue())
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    members = []
+    for name in sorted(arrays):
+        a = np.asarray(arrays[name])
+        if a.dtype == object:
+            raise HandStudioError(f"{path}: array {name!r} has dtype object")
+        members.append((name, a))
+
+    def write(fh):
+        with zipfile.ZipFile(fh, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+            for name, a in members:
+                buf = io.BytesIO()
+                np.save(buf, a, allow_pickle=False)
+                info = zipfile.ZipInfo(name + ".npy", date_time=(1980, 1, 1, 0, 0, 0))
+                info.compress_type = zipfile.ZIP_DEFLATED
+                info.external_attr = 0o644 << 16
+                zf.writestr(info, buf.getvalue())
+
+    atomic_write(path, write, make_parents=True)
 
 
 def load_model(path) -> HandModel:

@@ -12,13 +12,12 @@ MAX_PLAUSIBLE_M are rejected as "probably millimetres".
 """
 from __future__ import annotations
 
-import os
 import struct
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from engine.atomic_file import atomic_write_bytes
 from engine.errors import HandStudioError
 from engine.frame import Frame
 
@@ -481,22 +480,4 @@ def save_points(path, points, normals=None) -> None:
         payload = "\n".join(" ".join(f"{x:.9g}" for x in row) for row in arr).encode() + b"\n"
     else:
         raise HandStudioError(f"{path}: can save .ply, .npy or .xyz, not {suffix!r}")
-    write_bytes_atomic(path, payload)
-
-
-def write_bytes_atomic(path, payload: bytes) -> None:
-    """Write bytes to path via a temporary file in the same folder, fsync and rename."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=str(path.parent))
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(payload)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+    atomic_write_bytes(path, payload)

@@ -25,7 +25,6 @@ import io
 import json
 import os
 import re
-import tempfile
 import time
 import zipfile
 import zlib
@@ -34,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from engine.atomic_file import atomic_write, atomic_write_bytes
 from engine.camera import Camera
 from engine.errors import HandStudioError
 from engine.fit_result import FitResult
@@ -140,58 +140,6 @@ def project_from_result(result: FitResult, name: str = "subject") -> Project:
     sub = SubjectEntry(name=name, frames=frames, init_thetas=result.init_thetas,
                        thetas=result.thetas, beta=result.beta, result=result)
     return Project(model=result.model, subjects=(sub,))
-
-
-# ---------------------------------------------------------------------------------------
-# atomic writes
-# ---------------------------------------------------------------------------------------
-def atomic_write(path, write) -> Path:
-    """Call write(fh) on a temp file beside `path`, fsync, then os.replace it over `path`.
-
-    A failure at any point removes the temp file and leaves `path` as it was. The parent
-    folder must exist; `path` must not be a folder. OS errors become HandStudioError.
-    """
-    path = Path(path)
-    if path.is_dir():
-        raise HandStudioError(f"{path}: is a folder; give a file name")
-    parent = path.parent if str(path.parent) else Path(".")
-    if not parent.is_dir():
-        raise HandStudioError(f"{path}: the folder {parent} does not exist")
-    try:
-        fd, tmp = tempfile.mkstemp(prefix="." + path.name + ".", suffix=".tmp", dir=parent)
-    except OSError as exc:
-        raise HandStudioError(f"{path}: cannot write here ({exc.strerror or exc})") from None
-    try:
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        with os.fdopen(fd, "wb") as fh:
-            write(fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException as exc:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        if isinstance(exc, OSError):
-            raise HandStudioError(f"{path}: cannot write ({exc.strerror or exc})") from None
-        raise
-    try:                                   # make the rename durable (POSIX)
-        dfd = os.open(parent, os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
-    except OSError:
-        pass
-    return path
-
-
-def atomic_write_bytes(path, data: bytes) -> Path:
-    """Write bytes to `path` atomically (see atomic_write)."""
-    return atomic_write(path, lambda fh: fh.write(data))
 
 
 # ---------------------------------------------------------------------------------------

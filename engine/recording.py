@@ -23,7 +23,6 @@ optional `subject.json` {"group": "woman", ...}. Other files (e.g. the ground tr
 from __future__ import annotations
 
 import json
-import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,7 +34,8 @@ from engine.depth import (DepthOptions, depth_to_frame, load_depth_image, save_d
 from engine.errors import HandStudioError
 from engine.frame import Frame
 from engine.pointcloud_io import SUFFIXES as CLOUD_SUFFIXES
-from engine.pointcloud_io import load_points, save_points, write_bytes_atomic
+from engine.atomic_file import atomic_write_bytes
+from engine.pointcloud_io import load_points, save_points
 
 META_NAME = "camera.json"
 SUBJECT_NAME = "subject.json"
@@ -180,7 +180,7 @@ def write_recording_meta(folder, kind: str, camera: Camera | None, frame_rate: f
     if extra:
         meta.update(extra)
     path = folder / META_NAME
-    write_bytes_atomic(path, (json.dumps(meta, indent=2) + "\n").encode())
+    atomic_write_bytes(path, (json.dumps(meta, indent=2) + "\n").encode())
     return path
 
 
@@ -227,7 +227,7 @@ class RecordingWriter:
             counts = np.where(np.isfinite(depth_m) & (depth_m > 0), depth_m, 0) / self.camera.depth_unit_m
             buf = io.BytesIO()
             np.save(buf, counts.astype(np.float32), allow_pickle=False)
-            write_bytes_atomic(path, buf.getvalue())
+            atomic_write_bytes(path, buf.getvalue())
         return self._added(name, timestamp)
 
     def add_points(self, frame: Frame, timestamp: float | None = None) -> Path:
@@ -345,7 +345,7 @@ def write_subject_meta(folder, group: str | None = None, **extra) -> Path:
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / SUBJECT_NAME
-    write_bytes_atomic(path, (json.dumps({"group": group, **extra}, indent=2) + "\n").encode())
+    atomic_write_bytes(path, (json.dumps({"group": group, **extra}, indent=2) + "\n").encode())
     return path
 
 

@@ -559,8 +559,8 @@ write_npz_deterministic = write_npz_atomic
 
 
 def _write_json(path, obj) -> None:
-    from engine.pointcloud_io import write_bytes_atomic
-    write_bytes_atomic(Path(path), (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
+    from engine.atomic_file import atomic_write_bytes
+    atomic_write_bytes(Path(path), (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
 
 
 
@@ -714,7 +714,7 @@ def generate_dataset(out, n_subjects: int, n_frames: int, kind: str = "3d", nois
 
 def _save_depth(path: Path, depth_m: np.ndarray, cam: Camera, depth_format: str) -> None:
     from engine.depth import save_depth_png
-    from engine.pointcloud_io import write_bytes_atomic
+    from engine.atomic_file import atomic_write_bytes
     if depth_format == "png":
         save_depth_png(path, depth_m, cam.depth_unit_m)
         return
@@ -722,7 +722,7 @@ def _save_depth(path: Path, depth_m: np.ndarray, cam: Camera, depth_format: str)
     counts = np.where(np.isfinite(depth_m) & (depth_m > 0), depth_m, 0.0) / cam.depth_unit_m
     buf = io.BytesIO()
     np.save(buf, counts.astype(np.float32), allow_pickle=False)
-    write_bytes_atomic(path, buf.getvalue())
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def load_truth_frame(path) -> dict:

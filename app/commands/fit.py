@@ -104,6 +104,6 @@ def run(args) -> int:
         print(f"ground truth ({gt['frames_scored']} frame(s)): surface rmse {gt['surface_rmse_mm']:.2f} mm, "
               f"whole-hand mesh rmse {gt['mesh_rmse_mm']:.2f} mm, joint error {gt['joint_mae_deg']:.1f} deg")
     if args.report:
-        from engine.pointcloud_io import write_bytes_atomic
-        write_bytes_atomic(args.report, json.dumps(r, indent=1, sort_keys=True).encode())
+        from engine.atomic_file import atomic_write_bytes
+        atomic_write_bytes(args.report, json.dumps(r, indent=1, sort_keys=True).encode())
     return 0
