@@ -223,7 +223,7 @@ class LoopSurface:
         for _ in range(level):
             sd = subdivide(F, M)
             F, M = sd.faces, sd.S.shape[0]
-        corners = self._fine_corners(level)
+        corners = self.fine_corners(level)
         nf = len(F)
         face0 = np.repeat(np.arange(T), nf // T)
         first = np.full(M, -1, dtype=np.int64)
@@ -275,7 +275,7 @@ class LoopSurface:
         nsub = len(F) // len(self.faces)
         dom_area = 0.5 / nsub          # every fine triangle covers 1/nsub of its face's domain
         prop_density = tri_area / dom_area   # proposal's area element per unit domain area
-        corners = self._fine_corners(level)
+        corners = self.fine_corners(level)
         out_f, out_b = [], []
         have = 0
         while have < n:
@@ -296,8 +296,10 @@ class LoopSurface:
         return np.concatenate(out_f)[:n], np.concatenate(out_b)[:n]
 
     @lru_cache(maxsize=4)
-    def _fine_corners(self, level: int) -> np.ndarray:
-        """Domain barycentrics (F, 3, 2) of the corners of the level-`level` faces."""
+    def fine_corners(self, level: int) -> np.ndarray:
+        """Domain barycentrics (F_level, 3, 2) of the corners of the level-`level` faces
+        (limit_mesh's faces): fine face f lies in control face f // 4**level, and its corner
+        c has the surface coordinate u = (f // 4**level, fine_corners(level)[f, c])."""
         T = len(self.faces)
         corners = np.zeros((T, 3, 2))
         corners[:, 1] = (1.0, 0.0)

@@ -489,7 +489,7 @@ def render_depth(model: HandModel, theta, camera: Camera, noise_mm: float = 0.0,
     vv, uu = np.nonzero(fb >= 0)
     f = fb[vv, uu]
     b = bb[vv, uu]
-    C = surf._fine_corners(level)[f]            # (n, 3, 2) domain bary of the fine corners
+    C = surf.fine_corners(level)[f]            # (n, 3, 2) domain bary of the fine corners
     dom = ((1.0 - b[:, 0] - b[:, 1])[:, None] * C[:, 0] + b[:, 0, None] * C[:, 1]
            + b[:, 1, None] * C[:, 2])
     face = f // (4 ** level)

@@ -405,13 +405,13 @@ def test_synthetic_live_source_moves_and_finishes(template):
 
 def test_fine_face_corners_match_the_limit_mesh(template):
     """render_depth's assumption: fine face f of limit_mesh_operator(3) lies in control face
-    f // 64 and its corners have the domain coordinates _fine_corners(3)[f]."""
+    f // 64 and its corners have the domain coordinates fine_corners(3)[f]."""
     surf = surface_for(template.faces, template.n_vertices)
     A, F, _, _ = surf.limit_mesh_operator(synth.LIMIT_LEVEL)
     X = np.asarray(A @ template.V[0])
     rng = np.random.default_rng(0)
     f = rng.choice(len(F), 500, replace=False)
-    C = surf._fine_corners(synth.LIMIT_LEVEL)[f]
+    C = surf.fine_corners(synth.LIMIT_LEVEL)[f]
     for k in range(3):
         ev = surf.evaluate(f // 4 ** synth.LIMIT_LEVEL, C[:, k], template.V[0])
         np.testing.assert_allclose(ev.points, X[F[f, k]], atol=1e-12)
