@@ -1,4 +1,5 @@
-"""Turning a drag of the alignment handle into the hand's global pose.
+"""Turning a drag of the alignment handle into the hand's global pose, and a drag of a
+fingertip or joint handle into its finger's joint angles (`FingerHandles`, engine.ik).
 
 The handle reports a rigid world transform M (4 x 4) since the drag began; the posed hand
 is p = R(r) q + t (engine.kinematics: theta[0:3] = r, theta[3:6] = t), so after the drag
@@ -6,6 +7,8 @@ p' = M_R p + M_t = (M_R R(r)) q + (M_R t + M_t): the new rotation vector is that
 M_R R(r) and the new translation M_R t + M_t. Joint angles are untouched.
 """
 from __future__ import annotations
+
+import time
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -25,3 +28,124 @@ def apply_rigid(theta, M) -> np.ndarray:
     theta[0:3] = Rotation.from_matrix(R_d @ rodrigues(theta[0:3])).as_rotvec()
     theta[3:6] = R_d @ theta[3:6] + M[:3, 3]
     return theta
+
+
+# ---------------------------------------------------------------------------------------
+# dragging a fingertip or a joint (inverse kinematics of its finger, engine.ik)
+# ---------------------------------------------------------------------------------------
+TIP_RADIUS = 0.0055          # m: handle sphere at a fingertip
+JOINT_RADIUS = 0.004         # m: handle sphere at an inner finger joint
+TIP_COLOR = (1.0, 0.3, 0.7)
+JOINT_COLOR = (0.3, 0.85, 1.0)
+HANDLES_SURFACE_OPACITY = 0.45   # the surface is translucent so the joint handles show
+
+
+class FingerHandles:
+    """The align mode's "drag a fingertip or a joint": one sphere handle per joint a finger
+    chain can move (engine.ik.draggable_joints: the five tips and the inner finger joints).
+
+    Dragging handle i moves its joint towards the handle's centre by engine.ik.solve_ik on
+    the GUI thread (warm-started from the current pose, so the finger follows continuously;
+    only that finger's DOFs change, inside their limits), then updates the sliders and the
+    hand through window.edit_pose. All the moves of one drag merge into one undo step: the
+    edit key carries a per-drag serial and window.dragging(key) is true while it lasts.
+    When the drag ends every handle snaps back onto its joint (an unreachable target leaves
+    the joint at the nearest reachable point). `ik_ms` records each solve's time.
+    """
+
+    def __init__(self, window):
+        self.window = window
+        self.enabled = False
+        self.joints = np.zeros(0, np.int64)
+        self._model = None
+        self._drag = None            # dict(i, joint, key, name) while a drag lasts
+        self._serial = 0
+        self.ik_ms: list = []
+        self.last_result = None
+
+    # ---- showing -----------------------------------------------------------------
+    def set_enabled(self, on: bool) -> None:
+        self.enabled = bool(on)
+        view = self.window.view
+        if self.enabled:
+            view.set_hand_opacity(HANDLES_SURFACE_OPACITY)
+            self._build()
+        else:
+            self._drag = None
+            view.hide_point_handles()
+            skeleton = self.window.act_skeleton.isChecked()
+            from app.main_window import SKELETON_SURFACE_OPACITY
+            view.set_hand_opacity(SKELETON_SURFACE_OPACITY if skeleton else 1.0)
+
+    def _build(self) -> None:
+        from engine.ik import draggable_joints, fingertips
+        from engine.kinematics import posed_joints
+
+        w = self.window
+        model = w.model
+        self._model = model
+        self.joints = draggable_joints(model)
+        tips = set(fingertips(model).tolist())
+        radii = [TIP_RADIUS if b in tips else JOINT_RADIUS for b in self.joints]
+        colors = [TIP_COLOR if b in tips else JOINT_COLOR for b in self.joints]
+        theta, beta = getattr(w, "shown_theta", None), getattr(w, "shown_beta", None)
+        if theta is None:
+            theta, beta = w.panel.theta(), w.panel.beta()
+        J = posed_joints(model, theta, beta)[self.joints]
+        w.view.show_point_handles(J, radii, colors, on_start=self._start, on_move=self._move,
+                                  on_end=self._end)
+
+    def refresh(self, theta, beta) -> None:
+        """Put the handles on the joints of the hand drawn in pose (theta, beta) (called by
+        the window's update_now; the dragged handle stays under the cursor)."""
+        if not self.enabled:
+            return
+        if self._model is not self.window.model:
+            self._build()
+            return
+        from engine.kinematics import posed_joints
+
+        J = posed_joints(self._model, theta, beta)[self.joints]
+        self.window.view.move_point_handles(J, skip=None if self._drag is None
+                                            else self._drag["i"])
+
+    def handle_of(self, bone_name: str) -> int:
+        """Index of the handle on the bone named `bone_name` (KeyError if none)."""
+        b = self.window.model.bone_names.index(bone_name)
+        hits = np.nonzero(self.joints == b)[0]
+        if not len(hits):
+            raise KeyError(bone_name)
+        return int(hits[0])
+
+    # ---- dragging ----------------------------------------------------------------
+    def is_dragging(self, key: str) -> bool:
+        return self._drag is not None and self._drag["key"] == key
+
+    def _start(self, i: int) -> None:
+        self._serial += 1
+        joint = int(self.joints[i])
+        name = self.window.model.bone_names[joint]
+        self._drag = dict(i=i, joint=joint, name=name, key=f"drag {name} {self._serial}")
+
+    def _move(self, i: int, centre) -> None:
+        from engine.ik import solve_ik
+
+        d = self._drag
+        w = self.window
+        if d is None or d["i"] != i or getattr(w, "_override", None) is not None:
+            return                   # not our drag, or a fit / tracking owns the view
+        theta, beta = w.panel.theta(), w.panel.beta()
+        t0 = time.perf_counter()
+        res = solve_ik(w.model, theta, d["joint"], centre, beta)
+        self.ik_ms.append(1000.0 * (time.perf_counter() - t0))
+        self.last_result = res
+        w.edit_pose(res.theta, beta, d["key"], text=f"Drag {d['name']}")
+        w.fit_panel.use_pose_check.setChecked(True)
+        w.update_now()
+
+    def _end(self, i: int, centre) -> None:
+        self._move(i, centre)
+        self._drag = None
+        w = self.window
+        self.refresh(w.panel.theta(), w.panel.beta())     # snap onto the joints
+        w.view.render()

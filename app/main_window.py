@@ -25,6 +25,7 @@ from PySide6 import QtCore, QtGui, QtWidgets
 
 from app import session as sess
 from app import workers
+from app.align import FingerHandles
 from app.panels.basis_panel import BasisPanel
 from app.panels.dataset_panel import DatasetPanel
 from app.panels.fit_panel import EnergyPlot, FitPanel
@@ -130,8 +131,8 @@ class PoseEdit(QtGui.QUndoCommand):
 
     MERGE_SECONDS = 0.8
 
-    def __init__(self, window: "MainWindow", old, new, key: str):
-        super().__init__(f"Change {key}" if key != "reset" else "Reset pose and shape")
+    def __init__(self, window: "MainWindow", old, new, key: str, text: str | None = None):
+        super().__init__(text or (f"Change {key}" if key != "reset" else "Reset pose and shape"))
         self.window, self.old, self.new, self.key = window, old, new, key
         self.time = time.monotonic()
         self._first = True
@@ -202,6 +203,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self._closing = False
 
         self.panel = PosePanel(model)
+        self.finger_handles = FingerHandles(self)   # fingertip / joint drags (app.align)
         self.dock = self._dock("Pose and shape", "pose_dock", self.panel, scroll=True,
                                area=QtCore.Qt.RightDockWidgetArea)
         self.dataset_panel = DatasetPanel(self.session)
@@ -233,6 +235,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self._build_actions()
         self.panel.control_mesh_check.toggled.connect(self.act_control_mesh.setChecked)
         self.panel.skeleton_check.toggled.connect(self.act_skeleton.setChecked)
+        self.panel.handles_check.toggled.connect(self.finger_handles.set_enabled)
         self.dataset_panel.frame_selected.connect(self.select_frame)
         self.dataset_panel.subject_selected.connect(self.select_subject)
         fp = self.fit_panel
@@ -462,16 +465,19 @@ class MainWindow(QtWidgets.QMainWindow):
         self._state = new
         self.undo_stack.push(PoseEdit(self, old, new, key))
 
-    def edit_pose(self, theta, beta, key: str) -> None:
-        """Set (theta, beta) as one undoable edit named `key` (handle drags merge)."""
+    def edit_pose(self, theta, beta, key: str, text: str | None = None) -> None:
+        """Set (theta, beta) as one undoable edit named `key` (handle drags merge); `text`
+        is the undo menu's label (default "Change <key>")."""
         old = self._state
         self.apply_pose(theta, beta)
-        self.undo_stack.push(PoseEdit(self, old, self._state, key))
+        self.undo_stack.push(PoseEdit(self, old, self._state, key, text))
 
     def dragging(self, key: str) -> bool:
         """Is the edit `key` being dragged right now (a slider, or the align handle)?"""
         if key == "handle":
             return self._gizmo_drag is not None
+        if self.finger_handles.is_dragging(key):     # a fingertip / joint handle (app.align)
+            return True
         return self.panel_row_down(key)
 
     def panel_row_down(self, key: str) -> bool:
@@ -555,6 +561,7 @@ class MainWindow(QtWidgets.QMainWindow):
         else:
             self.view.show_skeleton(None, None, False, render=False)
         self._show_data_layers(P)
+        self.finger_handles.refresh(theta, beta)                 # drag handles on the joints
         self.last_compute_ms = 1000.0 * (time.perf_counter() - t0)
         self.view.render()
         self.last_update_ms = 1000.0 * (time.perf_counter() - t0)

@@ -17,7 +17,8 @@ import pyvista as pv  # noqa: E402
 from pyvistaqt import QtInteractor  # noqa: E402
 from PySide6 import QtWidgets  # noqa: E402
 from vtkmodules.vtkCommonTransforms import vtkTransform  # noqa: E402
-from vtkmodules.vtkInteractionWidgets import vtkBoxRepresentation, vtkBoxWidget2  # noqa: E402
+from vtkmodules.vtkInteractionWidgets import (  # noqa: E402
+    vtkBoxRepresentation, vtkBoxWidget2, vtkSphereWidget)
 
 SKIN = (0.93, 0.74, 0.63)
 CONTROL_MESH_COLOR = (0.15, 0.25, 0.55)
@@ -73,6 +74,7 @@ class HandView(QtWidgets.QWidget):
         self._cloud_mode = None
         self._bars: dict[str, str] = {}
         self._gizmo = None
+        self._handles: list = []            # draggable point handles (vtkSphereWidget)
         self._camera_set = False
 
     # ---- helpers -------------------------------------------------------------------
@@ -372,6 +374,59 @@ class HandView(QtWidgets.QWidget):
             self._gizmo = None
             self.render()
 
+    # ---- draggable point handles (fingertips / joints) -------------------------------
+    def show_point_handles(self, points, radii, colors, on_start=None, on_move=None,
+                           on_end=None) -> None:
+        """Small spheres at points (N, 3) (radii (N,) m, colors (N, 3) in 0..1) that the
+        user drags with the left button in the view plane (vtkSphereWidget, translation
+        only). Callbacks: on_start(i), on_move(i, centre (3,)), on_end(i, centre)."""
+        self.hide_point_handles(render=False)
+        pts = np.asarray(points, float)
+        for i, (p, r, c) in enumerate(zip(pts, np.asarray(radii, float), colors)):
+            w = vtkSphereWidget()
+            w.SetInteractor(self.plotter.iren.interactor)
+            w.SetCurrentRenderer(self.plotter.renderer)
+            w.SetRepresentationToSurface()
+            w.SetThetaResolution(16)
+            w.SetPhiResolution(12)
+            w.TranslationOn()
+            w.ScaleOff()
+            w.GetSphereProperty().SetColor(*map(float, c))
+            w.GetSelectedSphereProperty().SetColor(1.0, 1.0, 1.0)
+            w.SetRadius(float(r))
+            w.SetCenter(*map(float, p))
+            if on_start is not None:
+                w.AddObserver("StartInteractionEvent", lambda _o, _e, i=i: on_start(i))
+            if on_move is not None:
+                w.AddObserver("InteractionEvent",
+                              lambda o, _e, i=i: on_move(i, np.array(o.GetCenter())))
+            if on_end is not None:
+                w.AddObserver("EndInteractionEvent",
+                              lambda o, _e, i=i: on_end(i, np.array(o.GetCenter())))
+            w.On()
+            self._handles.append(w)
+        self.render()
+
+    def move_point_handles(self, points, skip: int | None = None) -> None:
+        """Re-centre the shown handles at points (N, 3), except handle `skip` (the one being
+        dragged). Does not render."""
+        for i, (w, p) in enumerate(zip(self._handles, np.asarray(points, float))):
+            if i != skip:
+                w.SetCenter(*map(float, p))
+
+    def point_handles(self) -> list:
+        """The shown vtkSphereWidgets (tests drive them)."""
+        return list(self._handles)
+
+    def hide_point_handles(self, render: bool = True) -> None:
+        for w in self._handles:
+            w.Off()
+            w.SetInteractor(None)
+        had = bool(self._handles)
+        self._handles = []
+        if render and had:
+            self.render()
+
     def display_position(self, point) -> tuple:
         """Display (pixel) coordinates (x, y from the bottom left) of a world point."""
         ren = self.plotter.renderer
@@ -429,4 +484,5 @@ class HandView(QtWidgets.QWidget):
         if not getattr(self, "_closed", False):
             self._closed = True
             self.hide_gizmo()
+            self.hide_point_handles(render=False)
             self.plotter.close()

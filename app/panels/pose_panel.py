@@ -93,8 +93,14 @@ class PosePanel(QtWidgets.QWidget):
         dl = QtWidgets.QVBoxLayout(self.display_box)
         self.control_mesh_check = QtWidgets.QCheckBox("Control mesh")
         self.skeleton_check = QtWidgets.QCheckBox("Skeleton")
+        self.handles_check = QtWidgets.QCheckBox("Finger handles: drag a tip or joint")
+        self.handles_check.setToolTip(
+            "Spheres on the fingertips (pink) and finger joints (blue): drag one and its "
+            "finger bends to follow (inverse kinematics within the joint limits; the wrist "
+            "and the global pose stay). One drag is one undo step.")
         dl.addWidget(self.control_mesh_check)
         dl.addWidget(self.skeleton_check)
+        dl.addWidget(self.handles_check)
         self._layout.addWidget(self.display_box)
         self.reset_button = QtWidgets.QPushButton("Reset pose and shape")
         self.reset_button.clicked.connect(self._user_reset)
