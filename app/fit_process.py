@@ -3,38 +3,130 @@
 Why a process: the engine's numerics hold Python's GIL in places (NumPy/SciPy calls, the
 automatic initialisation), and a fit on a thread of the GUI's process then stalls the
 event loop for up to seconds on a busy machine. In a child process the GUI keeps its GIL.
+The child also lowers its own scheduling priority (nice CHILD_NICE): on a machine with
+few cores the GUI thread, the X server and the software-OpenGL rasteriser threads then get
+a CPU before the fit does (the fit uses what they leave).
 
 Protocol (all plain data): the parent sends a job dict (model, frames, init, beta, options)
-as the process argument; the child puts progress dicts on `queue` (what the engine's
-progress callback gets, plus "step"/"total"), checks `cancel` (a multiprocessing Event)
-every LM iteration through the engine's cancel token, writes the FitResult with
-engine.fit_result.save_result to `result_path` and finally puts {"done": True} or
-{"error": message}. The parent reads the result back with load_result (no pickled
-results, the same file format as `handstudio fit --out`).
+as the process argument; the child puts progress dicts on `queue`: first
+{"stage": "initialising"}, then {"initial": True, "theta" (F, D), "beta" (K,)} once the
+initial poses are known (after the automatic initialisation, if any), then what the
+engine's progress callback gets (plus "step"/"total"; with "theta", "beta", "energy",
+"kernel" of every accepted LM iterate). It checks `cancel` (a multiprocessing Event)
+through the engine's cancel token, writes the FitResult with engine.fit_result.save_result
+to `result_path` and finally puts {"done": True} or {"error": message}. The parent reads
+the result back with load_result (no pickled results, the same file format as
+`handstudio fit --out`).
+
+Cancel keeps the best state: the engine returns the state at the start of the LocalOpt it
+was cancelled in; when LM iterates were accepted after that, the child takes the latest
+(lowest energy) one instead (result_from_iterate) if its energy is lower. A cancelled fit
+skips the ground-truth scoring of synthetic frames (it took 0.6 s) so the answer comes
+within one LM iteration.
 """
 from __future__ import annotations
 
+import os
+import time
 import traceback
+from dataclasses import replace
+
+CHILD_NICE = 10
+
+
+def child_setup() -> None:
+    """First thing in a child: lower its priority (nice CHILD_NICE) and turn SIGTERM (the
+    parent stopping it after a cancel) into SystemExit, so finally blocks run and atomic
+    writes remove their temporary files."""
+    import signal
+
+    try:
+        os.nice(CHILD_NICE)
+    except (AttributeError, OSError):
+        pass
+
+    def on_term(_signum, _frame):
+        raise SystemExit(143)
+
+    try:
+        signal.signal(signal.SIGTERM, on_term)
+    except (ValueError, OSError):        # not the main thread (tests call child_main directly)
+        pass
+
+
+def result_from_iterate(model, frames, thetas, beta, options, kernel: str, init_thetas,
+                        init_method: str, iterations: int, seconds: float):
+    """A FitResult at a given iterate (thetas (F, D), beta (K,)): correspondences by the
+    discrete update (24) over the surface samples, distances and report as fit_subject's,
+    report["stopped"] = "cancelled". For a fit stopped between the engine's checkpoints
+    (a cancel in the parent or child) from the last iterate it streamed."""
+    import numpy as np
+
+    from engine.fit_subject import default_options, fit_subject
+    from engine.personalize import Stage
+
+    opts = options or default_options(model)
+    zero = replace(opts, schedule=(Stage(repeats=1, iterations=0, kernel=kernel),))
+    res = fit_subject(model, frames, init=np.asarray(thetas, float), beta=np.asarray(beta, float),
+                      options=zero, init_label=init_method, score_truth=False)
+    report = dict(res.report)
+    report.update({"stopped": "cancelled", "converged": False, "iterations": int(iterations),
+                   "seconds": float(seconds)})
+    return replace(res, init_thetas=np.asarray(init_thetas, float), report=report)
 
 
 def child_main(job: dict, queue, cancel, result_path: str) -> None:
     """Entry point of the child process."""
     try:
+        child_setup()
         from engine.errors import HandStudioError
         from engine.fit_result import save_result
-        from engine.fit_subject import fit_subject
+        from engine.fit_subject import default_options, fit_subject, initial_poses
+
+        model, frames = job["model"], job["frames"]
+        opts = job["options"] or default_options(model)
+        latest = {}
 
         def progress(step, total, info):
             d = dict(info)
             d["step"], d["total"] = int(step), int(total)
+            if "theta" in d and "energy" in d:
+                latest.update(d)
             queue.put(d)
 
         queue.put({"step": 0, "total": 0, "stage": "initialising", "iteration": 0})
-        res = fit_subject(job["model"], job["frames"], init=job["init"], beta=job["beta"],
-                          options=job["options"], progress=progress, cancel=cancel.is_set)
+        t0 = time.perf_counter()
+        thetas0, beta0, method = initial_poses(model, frames, job["init"], job["beta"], opts,
+                                               cancel.is_set)
+        t_init = time.perf_counter() - t0
+        queue.put({"step": 0, "total": 0, "stage": "initial pose", "iteration": 0,
+                   "initial": True, "theta": thetas0, "beta": beta0})
+        res = fit_subject(model, frames, init=thetas0, beta=beta0, options=opts,
+                          progress=progress, cancel=cancel.is_set, init_label=method,
+                          score_truth=False)
+        report = dict(res.report)
+        report.update({"seconds": float(time.perf_counter() - t0), "init_seconds": float(t_init)})
+        res = replace(res, report=report)
+        if report.get("stopped") == "cancelled":
+            if latest and int(latest.get("iteration", 0)) > int(report.get("iterations", 0)):
+                alt = result_from_iterate(model, frames, latest["theta"], latest["beta"], opts,
+                                          latest.get("kernel", "cauchy"), thetas0, method,
+                                          int(latest["iteration"]), report["seconds"])
+                if alt.report["energy"] < report["energy"]:
+                    alt.report["init_seconds"] = float(t_init)
+                    res = alt
+        else:
+            from engine.fit_truth import score_result
+
+            gt = score_result(res)
+            if gt is not None:
+                res.report["ground_truth"] = gt
         save_result(res, result_path)
         queue.put({"done": True})
     except HandStudioError as exc:       # noqa: F821 - bound above when the import worked
         queue.put({"error": str(exc)})
+    except SystemExit:                   # terminated by the parent: it reads no more
+        queue.cancel_join_thread()
+        raise
     except BaseException as exc:  # noqa: BLE001 - the parent shows it
         queue.put({"error": f"{type(exc).__name__}: {exc}\n\n{traceback.format_exc(limit=6)}"})

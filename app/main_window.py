@@ -933,6 +933,7 @@ class MainWindow(QtWidgets.QMainWindow):
         w.progress.connect(self._on_fit_progress)
         w.finished.connect(self._on_fit_result)
         w.failed.connect(self._on_fit_failed)
+        w.cancelled.connect(self._on_fit_cancelled)
         w.done.connect(self._on_fit_done)
         self.fit_worker = w
         self.fit_subject_index = si
@@ -941,7 +942,8 @@ class MainWindow(QtWidgets.QMainWindow):
         self.fit_panel.set_running(True)
         self.act_fit.setEnabled(False)
         self.act_cancel.setEnabled(True)
-        self.progress_bar.setRange(0, 0)
+        self.progress_bar.setRange(0, 1)         # not the busy animation: each of its frames
+        self.progress_bar.setValue(0)            # recomposes the window in software GL
         self.progress_bar.setVisible(True)
         self.status_cancel.setVisible(True)
         self.progress_label.setText(f"Fitting {entry.name}: starting...")
@@ -1096,22 +1098,34 @@ class MainWindow(QtWidgets.QMainWindow):
         self.progress_label.setText("")
 
     def _on_fit_progress(self, info: dict) -> None:
+        """A progress message: recorded here, shown by _draw_live (every LIVE_MS) so the
+        progress bar, label, energy curve and hand repaint together, once per tick."""
         self.fit_progress_count += 1
-        total, step = info.get("total", 0), info.get("step", 0)
-        if total:
-            self.progress_bar.setRange(0, total)
-            self.progress_bar.setValue(min(step, total))
-        self.progress_label.setText(f"{info.get('stage', '')}  iteration {info.get('iteration', 0)}")
+        self._fit_info = info
         if "energy" in info:
-            self.energy_plot.add_point(info.get("iteration", step), info["energy"])
+            self.energy_plot.add_point(info.get("iteration", info.get("step", 0)),
+                                       info["energy"], draw=False)
         th, beta = info.get("theta"), info.get("beta")
         if th is not None and beta is not None:
             th = np.asarray(th, float)
             f = min(self.fit_frame_index, len(th) - 1) if th.ndim == 2 else 0
             self._live_pending = (th[f] if th.ndim == 2 else th, np.asarray(beta, float))
 
+    def _show_fit_info(self) -> None:
+        info, self._fit_info = getattr(self, "_fit_info", None), None
+        if info is not None:
+            total, step = info.get("total", 0), info.get("step", 0)
+            if total:
+                self.progress_bar.setRange(0, total)
+                self.progress_bar.setValue(min(step, total))
+            self.progress_label.setText(f"{info.get('stage', '')}  iteration "
+                                        f"{info.get('iteration', 0)}")
+        self.energy_plot.flush()
+
     def _draw_live(self) -> None:
-        """Timer (every LIVE_MS): draw the newest fit iterate, if a new one came."""
+        """Timer (every LIVE_MS): show the newest progress and draw the newest fit iterate,
+        if a new one came."""
+        self._show_fit_info()
         if self._live_pending is None:
             return
         theta, beta = self._live_pending
@@ -1152,8 +1166,15 @@ class MainWindow(QtWidgets.QMainWindow):
         self._override = None
         self._warn("Fit failed", message)
 
+    def _on_fit_cancelled(self) -> None:
+        """Cancelled before the fit had a pose (during the automatic initialisation)."""
+        self._override = None
+        self.statusBar().showMessage("Fit cancelled", 10000)
+
     def _on_fit_done(self) -> None:
         self.live_timer.stop()
+        self._fit_info = None
+        self.energy_plot.flush()
         self.fit_worker = None
         self.fit_panel.set_running(False)
         self.act_fit.setEnabled(True)

@@ -7,6 +7,8 @@ puts progress dicts on `queue` (the engine's progress info plus "step"/"total"),
 model with engine.hand_model.save_model to `result_path` (its meta holds the subjects'
 betas, TrainState.betas) and finally puts {"done": True}, {"cancelled": True} or
 {"error": message}. The parent reads the model back with load_model (no pickled results).
+Like the fit's child it runs at a lower priority (app.fit_process.child_setup); a parent
+that stops it after a cancel (SIGTERM) leaves the last atomic checkpoint.
 """
 from __future__ import annotations
 
@@ -16,6 +18,9 @@ import traceback
 def child_main(job: dict, queue, cancel, result_path: str) -> None:
     """Entry point of the child process."""
     try:
+        from app.fit_process import child_setup
+
+        child_setup()
         from engine.errors import HandStudioError
         from engine.hand_model import save_model
         from engine.personalize import Cancelled
@@ -40,5 +45,8 @@ def child_main(job: dict, queue, cancel, result_path: str) -> None:
         queue.put({"done": True})
     except HandStudioError as exc:       # noqa: F821 - bound above when the import worked
         queue.put({"error": str(exc)})
+    except SystemExit:                   # terminated by the parent: it reads no more
+        queue.cancel_join_thread()
+        raise
     except BaseException as exc:  # noqa: BLE001 - the parent shows it
         queue.put({"error": f"{type(exc).__name__}: {exc}\n\n{traceback.format_exc(limit=6)}"})

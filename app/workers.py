@@ -56,22 +56,39 @@ class _ProcessWorker(_Worker):
     load) starts target(job, queue, cancel_event, result_path) and relays its progress
     messages until it sends {"done": True} (returns load(result_path)), {"cancelled": True}
     (returns None) or {"error": msg} (raises HandStudioError).
+
+    Cancel within GRACE_S: cancel() sets the child's cancel event; a child that has not
+    answered GRACE_S seconds later is terminated and _run_in_process returns
+    self.fallback() instead (the best state the child streamed: subclasses override it;
+    fallback() may return NOT_YET to wait longer, up to HARD_S, when there is nothing to
+    show yet). The child's exit is waited for after the answer has been handed on (reap()),
+    not before.
     """
 
     progress = QtCore.Signal(object)
     finished = QtCore.Signal(object)
     POLL_S = 0.02
+    GRACE_S = 0.25
+    HARD_S = 5.0
     KIND = "job"
+    NOT_YET = object()
 
     def __init__(self):
         super().__init__()
         self.token = CancelToken()
         self._cancel_event = None
+        self._proc = None
+        self._path = None
+        self.terminated = False          # the child was stopped after GRACE_S (fallback used)
 
     def cancel(self) -> None:
         self.token.cancel()
         if self._cancel_event is not None:
             self._cancel_event.set()
+
+    def fallback(self):
+        """What to return when the child is terminated after a cancel (None: cancelled)."""
+        return None
 
     def _run_in_process(self, target, job, load):
         import multiprocessing as mp
@@ -86,11 +103,23 @@ class _ProcessWorker(_Worker):
             self._cancel_event.set()
         fd, path = tempfile.mkstemp(prefix=f"handstudio-{self.KIND}-", suffix=".npz")
         os.close(fd)
+        self._path = path
         proc = ctx.Process(target=target, args=(job, q, self._cancel_event, path),
                            name=f"handstudio-{self.KIND}", daemon=True)
+        self._proc = proc
         proc.start()
+        answered = False
         try:
             while True:
+                if self.token.cancelled and self.token.time is not None:
+                    waited = time.perf_counter() - self.token.time
+                    if waited > self.GRACE_S:
+                        alt = self.fallback() if waited < self.HARD_S else None
+                        if alt is not self.NOT_YET:
+                            self.terminated = True
+                            proc.terminate()
+                            self.finished_time = time.perf_counter()
+                            return alt
                 try:
                     msg = q.get(timeout=self.POLL_S)
                 except queue_mod.Empty:
@@ -99,18 +128,39 @@ class _ProcessWorker(_Worker):
                                               f"(exit code {proc.exitcode})")
                     continue
                 if "error" in msg:
+                    answered = True
                     raise HandStudioError(msg["error"])
                 if msg.get("cancelled"):
+                    answered = True
+                    self.finished_time = time.perf_counter()
                     return None
                 if msg.get("done"):
+                    answered = True
+                    res = load(path)
                     self.finished_time = time.perf_counter()
-                    return load(path)
+                    return res
+                self._seen(msg)
                 self.progress.emit(msg)
         finally:
+            if not answered and proc.is_alive():
+                proc.terminate()
+
+    def _seen(self, msg: dict) -> None:
+        """Every relayed progress message (subclasses keep the best state)."""
+
+    def reap(self) -> None:
+        """Wait for the child's exit and delete the result file (after done was emitted)."""
+        proc, self._proc = self._proc, None
+        if proc is not None:
             proc.join(timeout=5.0)
             if proc.is_alive():
-                proc.terminate()
+                proc.kill()
+                proc.join(timeout=1.0)
+        path, self._path = self._path, None
+        if path is not None:
             try:
+                import os
+
                 os.unlink(path)
             except OSError:
                 pass
@@ -120,15 +170,23 @@ class FitWorker(_ProcessWorker):
     """Personalise one subject (engine.fit_subject.fit_subject) off the GUI thread.
 
     progress(dict): step, total, stage, iteration, energy, terms and, when the engine
-    passes them, theta (F, D) and beta (K,) of the current iterate.
-    finished(FitResult): the result (report["stopped"] == "cancelled" after cancel()).
+    passes them, theta (F, D) and beta (K,) of the current iterate; once, with
+    "initial": True, the initial poses theta (F, D) and beta (K,).
+    finished(FitResult): the result (report["stopped"] == "cancelled" after cancel(): the
+    best state so far, see below).
+    cancelled(): cancel() stopped it before it had any pose to show (during the automatic
+    initialisation).
 
     process=True (the default) runs the fit in a spawned child process (app.fit_process)
     and this worker's thread only relays its messages, so engine code holding the GIL
     cannot stall the GUI; process=False runs fit_subject on the worker thread itself.
+    After cancel() the child answers within one LM iteration with its best state; if it
+    has not answered within GRACE_S it is terminated and the result is made here from the
+    last iterate it streamed (app.fit_process.result_from_iterate).
     """
 
     KIND = "fit"
+    cancelled = QtCore.Signal()
 
     def __init__(self, model, frame_refs, init="auto", beta=None, options=None,
                  process: bool = True):
@@ -136,18 +194,43 @@ class FitWorker(_ProcessWorker):
         self.model, self.refs = model, list(frame_refs)
         self.init, self.beta, self.options = init, beta, options
         self.process = process
+        self.frames = None
+        self.initial = None              # (thetas (F, D), beta (K,)) streamed by the child
+        self.latest = None               # the newest accepted iterate's progress message
+        self.started_time = None
 
     def _progress(self, step, total, info) -> None:
         d = dict(info)
         d["step"], d["total"] = int(step), int(total)
         self.progress.emit(d)
 
+    def _seen(self, msg: dict) -> None:
+        if msg.get("initial"):
+            self.initial = (msg["theta"], msg["beta"])
+        elif "theta" in msg and "energy" in msg:
+            self.latest = msg
+
+    def fallback(self):
+        from app.fit_process import result_from_iterate
+
+        if self.latest is None and self.initial is None:
+            return self.NOT_YET
+        init_th, init_b = self.initial if self.initial is not None else (
+            self.latest["theta"], self.latest["beta"])
+        it = self.latest if self.latest is not None else {"theta": init_th, "beta": init_b}
+        method = "auto" if isinstance(self.init, str) else "user"
+        seconds = time.perf_counter() - (self.started_time or time.perf_counter())
+        return result_from_iterate(self.model, self.frames, it["theta"], it["beta"],
+                                   self.options, it.get("kernel", "cauchy"), init_th, method,
+                                   int(it.get("iteration", 0)), seconds)
+
     @QtCore.Slot()
     def run(self) -> None:
         from engine.fit_subject import fit_subject
 
+        self.started_time = time.perf_counter()
         try:
-            frames = [r.load() for r in self.refs]
+            self.frames = frames = [r.load() for r in self.refs]
             if self.process:
                 from app.fit_process import child_main
                 from engine.fit_result import load_result
@@ -162,11 +245,15 @@ class FitWorker(_ProcessWorker):
                                   options=self.options, progress=self._progress,
                                   cancel=self.token)
                 self.finished_time = time.perf_counter()
-            self.finished.emit(res)
+            if res is None:
+                self.cancelled.emit()
+            else:
+                self.finished.emit(res)
         except Exception as exc:  # noqa: BLE001 - reported to the user, never swallowed
             self.failed.emit(_message(exc))
         finally:
             self.done.emit()
+            self.reap()
 
 
 class TrainWorker(_ProcessWorker):
@@ -176,7 +263,9 @@ class TrainWorker(_ProcessWorker):
 
     progress(dict): step, total, stage, iteration, energy.
     finished(HandModel): the learned model (meta["betas"] (S, K) = TrainState.betas).
-    cancelled(): cancel() stopped it (the checkpoint keeps the finished LocalOpts).
+    cancelled(): cancel() stopped it (the checkpoint keeps the finished LocalOpts: the
+    best state; a child that has not answered within GRACE_S is terminated, its atomic
+    checkpoint writes leave the last good file).
     """
 
     cancelled = QtCore.Signal()
@@ -208,6 +297,7 @@ class TrainWorker(_ProcessWorker):
             self.failed.emit(_message(exc))
         finally:
             self.done.emit()
+            self.reap()
 
 
 class CallWorker(_Worker):

@@ -77,7 +77,13 @@ class FitPanel(QtWidgets.QWidget):
 
 
 class EnergyPlot(pg.PlotWidget):
-    """Energy per accepted LM iteration (log scale), one curve per fit."""
+    """Energy per accepted LM iteration (log scale), one curve per fit.
+
+    add_point(..., draw=False) only records the point; flush() then draws every recorded
+    point at once. The main window flushes on its live-draw timer, so the plot repaints
+    with the 3D view (one window composition per tick: with a QOpenGLWidget in the window
+    every repaint of any widget recomposes the whole window, 20+ ms in software OpenGL).
+    """
 
     def __init__(self, parent=None):
         super().__init__(parent, background=(40, 42, 50))
@@ -89,14 +95,27 @@ class EnergyPlot(pg.PlotWidget):
                                symbolSize=4, symbolBrush=(120, 200, 255))
         self.iterations: list = []
         self.energies: list = []
+        self._drawn = 0
 
     def clear_curve(self) -> None:
         self.iterations, self.energies = [], []
+        self._drawn = 0
         self.curve.setData([], [])
 
-    def add_point(self, iteration: int, energy: float) -> None:
+    def add_point(self, iteration: int, energy: float, draw: bool = True) -> None:
         if not np.isfinite(energy) or energy <= 0:
             return
         self.iterations.append(int(iteration))
         self.energies.append(float(energy))
-        self.curve.setData(np.array(self.iterations, float), np.array(self.energies))
+        if draw:
+            self.flush()
+
+    def pending(self) -> bool:
+        """Are there recorded points not drawn yet?"""
+        return self._drawn != len(self.energies)
+
+    def flush(self) -> None:
+        """Draw the recorded points (if any are new)."""
+        if self.pending():
+            self._drawn = len(self.energies)
+            self.curve.setData(np.array(self.iterations, float), np.array(self.energies))

@@ -1,0 +1,298 @@
+"""App responsiveness during a fit: event-loop stalls and Cancel latency (issue 6).
+
+    xvfb-run -a -s "-screen 0 1920x1080x24" python -m benchmarks.app_responsiveness \
+        [--fits 3] [--cancels 3] [--points 400] [--iterations 8] [--stacks]
+
+Runs the real MainWindow under the current QT platform (xcb under Xvfb: software OpenGL)
+with a synthetic dataset (app.demo.demo_dataset, 3 subjects x 2 frames). A 10 ms QTimer
+"heartbeat" on the GUI thread records its ticks; a gap between two ticks is how long the
+event loop could not run.
+
+  baseline  the idle window for 2 s (same process): largest and 95th percentile gap;
+  fits      --fits fits as the Fit button runs them (automatic initialisation, a child
+            process, the live hand redrawn at level 1 ~10 times a second, the energy
+            curve), from start_fit to the result shown: largest gap ("max_stall_ms") and
+            the 95th percentile gap over all fits; the first fit separately (first-time
+            imports and first renders of new actors land in it);
+  cancels   --cancels fits of 300 LM iterations from a pose near the points; Cancel is
+            clicked after the first reported iteration: seconds from the click until the
+            window shows the (cancelled, best-so-far) result; median and worst.
+
+--stacks adds a watchdog thread that, whenever the heartbeat is late by more than 50 ms,
+samples the GUI thread's Python stack (sys._current_frames) every 10 ms and prints, per
+stall, the innermost frames seen: a diagnostic for finding what blocks the loop. (A stall
+inside C code that holds the GIL shows only once the GIL is released; py-spy dump --native
+on the process is the tool for those.)
+
+Timings depend on the machine's load (the load average is in the output); the idle
+baseline is measured in the same run. Prints one JSON line at the end.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import threading
+import time
+import traceback
+from pathlib import Path
+
+os.environ.setdefault("QT_QPA_PLATFORM", "xcb")
+os.environ.setdefault("QT_API", "pyside6")
+
+import numpy as np  # noqa: E402
+from PySide6 import QtCore, QtWidgets  # noqa: E402
+
+HEARTBEAT_MS = 10
+STALL_S = 0.05
+
+
+class Heartbeat:
+    """A HEARTBEAT_MS precise QTimer on the GUI thread; `ticks` are its perf_counter times."""
+
+    def __init__(self, sched: bool = False):
+        self.ticks: list = []
+        self.sched: list = []           # (cpu ns, runqueue wait ns) of the GUI thread per tick
+        self._sched_file = "/proc/thread-self/schedstat" if sched and \
+            os.path.exists("/proc/thread-self/schedstat") else None
+        self.last = time.perf_counter()
+        self.timer = QtCore.QTimer(interval=HEARTBEAT_MS)
+        self.timer.setTimerType(QtCore.Qt.PreciseTimer)
+        self.timer.timeout.connect(self._tick)
+        self.timer.start()
+
+    def _tick(self) -> None:
+        self.last = time.perf_counter()
+        self.ticks.append(self.last)
+        if self._sched_file is not None:
+            with open(self._sched_file) as f:
+                cpu, wait = f.read().split()[:2]
+            self.sched.append((int(cpu), int(wait)))
+
+    def gaps_between(self, t0: float, t1: float) -> np.ndarray:
+        """Gaps (ms) between consecutive ticks in [t0, t1] (with t0/t1 as the ends)."""
+        t = np.array([x for x in self.ticks if t0 <= x <= t1])
+        t = np.concatenate([[t0], t, [t1]])
+        return 1000.0 * np.diff(t)
+
+
+class Watchdog(threading.Thread):
+    """Samples the GUI thread's stack while the heartbeat is late (> STALL_S)."""
+
+    def __init__(self, beat: Heartbeat, native: bool = False):
+        super().__init__(daemon=True, name="stall-watchdog")
+        self.beat = beat
+        self.native = native            # also `py-spy dump --native` the process once per stall
+        self.main = threading.main_thread().ident
+        self.stalls: list = []          # (start, [stack summaries])
+        self.running = True
+
+    def run(self) -> None:
+        current = None
+        while self.running:
+            time.sleep(0.005)
+            late = time.perf_counter() - self.beat.last
+            if late > STALL_S:
+                frame = sys._current_frames().get(self.main)
+                stack = traceback.extract_stack(frame) if frame is not None else []
+                text = " <- ".join(f"{Path(f.filename).name}:{f.lineno} {f.name}"
+                                   for f in reversed(stack[-8:]))
+                if current is None or current[0] != self.beat.last:
+                    current = (self.beat.last, [])
+                    self.stalls.append(current)
+                current[1].append((round(1000 * late), text))
+                if self.native and late > 0.08 and not any(x[0] < 0 for x in current[1]):
+                    current[1].append((-1, self._native_dump()))
+                time.sleep(0.005)
+
+    def _native_dump(self) -> str:
+        import subprocess
+
+        exe = Path(sys.executable).with_name("py-spy")
+        try:
+            out = subprocess.run([str(exe), "dump", "--native", "--pid", str(os.getpid())],
+                                 capture_output=True, text=True, timeout=20).stdout
+        except (OSError, subprocess.SubprocessError) as exc:
+            return f"py-spy failed: {exc}"
+        lines = []
+        for block in out.split("\nThread ")[1:]:
+            if "MainThread" in block.splitlines()[0] or "(idle)" not in block.splitlines()[0]:
+                lines.append("Thread " + "\n".join(block.splitlines()[:14]))
+        return "\n".join(lines)
+
+    def report(self, min_ms: float = 60.0) -> None:
+        ticks = self.beat.ticks
+        for last, samples in self.stalls:
+            i = ticks.index(last) if last in ticks else None
+            after = [t for t in ticks if t > last]
+            dur = 1000 * ((after[0] if after else time.perf_counter()) - last)
+            if dur < min_ms:
+                continue
+            how = ""
+            if i is not None and i + 1 < len(self.beat.sched):
+                (c0, w0), (c1, w1) = self.beat.sched[i], self.beat.sched[i + 1]
+                cpu, wait = (c1 - c0) / 1e6, (w1 - w0) / 1e6
+                how = (f" (GUI thread: {cpu:.0f} ms on a CPU, {wait:.0f} ms waiting for one, "
+                       f"{dur - cpu - wait:.0f} ms blocked)")
+            print(f"-- stall {dur:.0f} ms at t={last:.3f}{how}:")
+            seen = []
+            for late, text in samples:
+                if late < 0:
+                    print("   py-spy --native:\n" + text)
+                elif text not in seen:
+                    seen.append(text)
+                    print(f"   +{late} ms  {text}")
+
+
+def wait_until(condition, timeout_s: float) -> bool:
+    """Run the Qt event loop (as app.exec does) until condition() or the timeout."""
+    loop = QtCore.QEventLoop()
+    end = time.perf_counter() + timeout_s
+    timer = QtCore.QTimer(interval=5)
+
+    def check():
+        if condition() or time.perf_counter() > end:
+            loop.quit()
+
+    timer.timeout.connect(check)
+    timer.start()
+    if not condition():
+        loop.exec()
+    timer.stop()
+    return bool(condition())
+
+
+def settle(seconds: float) -> None:
+    wait_until(lambda: False, seconds)
+
+
+def quick_options(model, iterations: int):
+    from engine.fit_subject import default_options
+    from engine.personalize import Stage
+
+    return default_options(model, schedule=(Stage(repeats=1, iterations=iterations),))
+
+
+def start_near_points(window) -> None:
+    theta = window.panel.theta()
+    theta[3:6] += window.frame.points.mean(0) - window.surface_vertices.mean(0)
+    window.edit_pose(theta, window.panel.beta(), "benchmark")
+    window.fit_panel.use_pose_check.setChecked(True)
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--fits", type=int, default=3)
+    ap.add_argument("--cancels", type=int, default=3)
+    ap.add_argument("--points", type=int, default=400)
+    ap.add_argument("--iterations", type=int, default=8)
+    ap.add_argument("--stacks", action="store_true", help="sample the GUI stack on stalls")
+    ap.add_argument("--native", action="store_true",
+                    help="with --stacks: also py-spy dump --native the process once per stall")
+    args = ap.parse_args(argv)
+
+    from app.demo import demo_dataset
+    from app.main_window import MainWindow
+
+    app = QtWidgets.QApplication.instance() or QtWidgets.QApplication(sys.argv[:1])
+    print("== benchmark app_responsiveness ==")
+    print(f"load average (1/5/15 min): {[round(x, 2) for x in os.getloadavg()]} on "
+          f"{os.cpu_count()} CPUs; QT_QPA_PLATFORM={os.environ.get('QT_QPA_PLATFORM')}")
+    tmp = tempfile.TemporaryDirectory(prefix="handstudio-bench-")
+    folder = Path(tmp.name) / "dataset"
+    demo_dataset(folder, n_subjects=3, n_frames=2, n_points=args.points, seed=3)
+    window = MainWindow()
+    window.resize(1200, 800)
+    window.show()
+    window.fit_panel.residuals_check.setChecked(True)
+    beat = Heartbeat(sched=args.stacks)
+    dog = Watchdog(beat, args.native) if args.stacks else None
+    if dog is not None:
+        dog.start()
+    settle(1.0)
+    assert window.open_folder(folder)
+    window.dataset_panel.select(0, 0)
+    settle(1.0)
+    t0 = time.perf_counter()
+    settle(2.0)
+    idle = beat.gaps_between(t0, time.perf_counter())
+
+    fit_gaps, fit_max, fit_s = [], [], []
+    for i in range(args.fits):
+        window.dataset_panel.select(i % len(window.session.subjects), 0)
+        window.fit_panel.use_pose_check.setChecked(False)      # automatic initialisation
+        window.fit_options_override = quick_options(window.model, args.iterations)
+        settle(0.3)
+        t0 = time.perf_counter()
+        assert window.start_fit()
+        assert wait_until(lambda: window.fit_worker is None, 300.0), "fit did not end"
+        t1 = time.perf_counter()
+        res = window.session.subjects[window.fit_subject_index].result
+        assert res is not None and res.report["stopped"] != "cancelled"
+        g = beat.gaps_between(t0, t1)
+        fit_gaps.append(g)
+        fit_max.append(float(g.max()))
+        fit_s.append(t1 - t0)
+        print(f"fit {i + 1}: {t1 - t0:.1f} s, {window.fit_progress_count} progress reports, "
+              f"{window.live_draws} live draws so far, max gap {g.max():.0f} ms, "
+              f"p95 {np.percentile(g, 95):.1f} ms")
+
+    latencies, engine_ms = [], []
+    for i in range(args.cancels):
+        window.dataset_panel.select(i % len(window.session.subjects), 0)
+        window.fit_options_override = quick_options(window.model, 300)
+        start_near_points(window)
+        settle(0.3)
+        assert window.start_fit()
+        w = window.fit_worker
+        seen = []
+        w.progress.connect(lambda d: seen.append("energy" in d))
+        assert wait_until(lambda: any(seen) or window.fit_worker is None, 120.0)
+        settle(0.25)
+        window.fit_panel.cancel_button.click()
+        tc = time.perf_counter()
+        assert wait_until(lambda: window.fit_worker is None, 60.0), "cancel did not end the fit"
+        lat = time.perf_counter() - tc
+        res = window.session.subjects[window.fit_subject_index].result
+        assert res is not None and res.report["stopped"] == "cancelled", res and res.report
+        latencies.append(lat)
+        if getattr(w, "finished_time", None) and w.token.time:
+            engine_ms.append(1000 * (w.finished_time - w.token.time))
+        print(f"cancel {i + 1}: result shown {1000 * lat:.0f} ms after the click "
+              f"({res.report['iterations']} iterations kept)")
+
+    if dog is not None:
+        dog.running = False
+        dog.report()
+    window.fit_panel.residuals_check.setChecked(True)
+    window.undo_stack.setClean()
+    window._session_dirty = False
+    window.close()
+    allg = np.concatenate(fit_gaps) if fit_gaps else np.array([np.nan])
+    warm = fit_max[1:] if len(fit_max) > 1 else fit_max
+    out = {
+        "benchmark": "app_responsiveness",
+        "points": args.points, "fits": args.fits, "iterations": args.iterations,
+        "max_stall_ms": round(max(fit_max), 1) if fit_max else None,
+        "first_fit_max_stall_ms": round(fit_max[0], 1) if fit_max else None,
+        "warm_fits_max_stall_ms": round(max(warm), 1) if warm else None,
+        "p95_gap_ms": round(float(np.percentile(allg, 95)), 1),
+        "fit_seconds": [round(x, 2) for x in fit_s],
+        "cancel_latency_ms_median": round(1000 * float(np.median(latencies)), 0) if latencies else None,
+        "cancel_latency_ms_max": round(1000 * max(latencies), 0) if latencies else None,
+        "cancel_engine_ms": [round(x) for x in engine_ms],
+        "baseline_idle_max_gap_ms": round(float(idle.max()), 1),
+        "baseline_idle_p95_gap_ms": round(float(np.percentile(idle, 95)), 1),
+        "max_stall_vs_idle": round(max(fit_max) / float(idle.max()), 2) if fit_max else None,
+        "goal_ms": {"stall": 100, "cancel": 500},
+        "loadavg": [round(x, 2) for x in os.getloadavg()],
+    }
+    print(json.dumps(out), flush=True)
+    tmp.cleanup()
+    return out
+
+
+if __name__ == "__main__":
+    main()
