@@ -22,10 +22,16 @@ with w_j the world axis of DOF j and o_j a point on it (engine.kinematics.Pose.d
 dof_origins; the same derivative as PoseJacobians.dJ_dtheta). Each iteration fixes the DOFs
 that sit on a limit with the gradient pointing out of the box, takes a damped step on the
 others, clips the result into the box and keeps it only if the distance went down (else
-the damping grows). An unreachable target therefore ends at a local minimiser of the
-distance inside the limits - the reachable point of the chain nearest to the target.
-Cost on the template: a few hundredths of a millisecond per iteration (one compiled FK
-pass); see `IKResult.iterations`.
+the damping grows). When the target is out of reach the residual stays large and
+Gauss-Newton converges only linearly, so the last steps use the full Hessian
+J^T J + sum_k r_k d2 g_k, with the exact second derivatives
+    d2 g_b / d theta_u d theta_d = w_u x (w_d x (g_b - o_d))    (u nearer the root than d)
+(`chain_hessian`). The result is a point where the residual is normal to every direction
+the chain can still move in: the reachable point nearest to the target. The joint limits
+give the thumb corner minima, so a solve stuck on a limit short of the target is retried
+once from the middle of the limit box (`solve_ik`, `restart`).
+Cost on the template: one compiled FK pass (~0.03-0.05 ms) per trial step; a drag step
+(warm start, target a few mm away) takes ~5 of them, an out-of-reach target ~20-30.
 """
 from __future__ import annotations
 
@@ -39,9 +45,14 @@ from engine.hand_model import N_GLOBAL, HandModel
 from engine.kinematics import forward_kinematics
 
 RESTART_GAIN = 1e-4      # m: a restart's result replaces the warm one if this much closer
+RESTART_ITERATIONS = 12  # the restart's iteration budget (it only has to find the basin)
+NEWTON_ITERATIONS = 8    # full-Newton polishing steps for an out-of-reach target
+GN_STALL = 1e-5          # m: a Gauss-Newton step less than this much closer ends GN
+STALL = 1e-9             # m: a step that brings the joint less than this much closer ends it
+GRAD_TOL = 1e-4          # ...as does |J^T r| <= GRAD_TOL |J| |r| (r within 0.006 deg of normal)
 
 __all__ = ["IKResult", "chain_dofs", "fingertips", "draggable_joints", "joint_position",
-           "chain_jacobian", "solve_ik"]
+           "chain_jacobian", "chain_hessian", "solve_ik"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -123,6 +134,45 @@ def _jacobian(pose, joint: int, dofs: np.ndarray, dof_pos: np.ndarray) -> np.nda
     return np.cross(w, d).T                          # (3, n)
 
 
+def _second(pose, joint: int, dofs: np.ndarray, dof_pos: np.ndarray, rank: np.ndarray
+            ) -> np.ndarray:
+    # d2 g_b / dtheta_a dtheta_c = w_u x (w_d x (g_b - o_d)), u / d = the upstream /
+    # downstream one of a, c (rotating about w_u turns w_d, o_d and g_b rigidly; Jacobi)
+    w = pose.dof_axes[dof_pos]                                   # (n, 3)
+    wv = np.cross(w, pose.joints[joint][None, :] - pose.dof_origins[dof_pos])   # (n, 3)
+    n = len(dofs)
+    a, c = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    up = np.where(rank[a] <= rank[c], a, c)
+    dn = np.where(rank[a] <= rank[c], c, a)
+    return np.cross(w[up], wv[dn])                               # (n, n, 3)
+
+
+def _upstream_rank(model: HandModel, dofs: np.ndarray) -> np.ndarray:
+    """Order of the chain DOFs from the root outwards: by bone depth, then table order
+    (a bone's earlier DOF turns the axes of its later ones, eq. 4)."""
+    parents = np.asarray(model.parents)
+    depth = np.zeros(model.n_bones, np.int64)
+    for b in range(model.n_bones):
+        depth[b] = 0 if parents[b] < 0 else depth[parents[b]] + 1
+    key = depth[np.asarray(model.dof_bone)[dofs]] * (model.n_dofs + 1) + dofs
+    return np.argsort(np.argsort(key, kind="stable"), kind="stable")
+
+
+def chain_hessian(model: HandModel, theta, joint: int, beta=None) -> tuple:
+    """Joint position, Jacobian and second derivatives w.r.t. its chain DOFs.
+
+    Returns (g (3,), J (3, n), T (n, n, 3)) for dofs = chain_dofs(joint):
+    T[a, c] = d2 g_b / dtheta_a dtheta_c = w_u x (w_d x (g_b - o_d)), where u is whichever
+    of the two DOFs is nearer the root (its rotation turns the other's axis) and d the other.
+    """
+    j = _check_joint(model, joint)
+    dofs = chain_dofs(model, j)
+    pose = forward_kinematics(model, theta, beta)
+    pos = _dof_positions(model, dofs)
+    return (pose.joints[j].copy(), _jacobian(pose, j, dofs, pos),
+            _second(pose, j, dofs, pos, _upstream_rank(model, dofs)))
+
+
 def _dof_positions(model: HandModel, dofs: np.ndarray) -> np.ndarray:
     """Rows of Pose.dof_axes (ordered like the joint DOFs of theta[6:]) for theta indices."""
     joint_dofs = np.nonzero((np.asarray(model.dof_bone) >= 0)
@@ -163,9 +213,10 @@ def solve_ik(model: HandModel, theta, joint: int, target, beta=None, *,
     first clipped into [theta_min, theta_max] and stay there. Projected Levenberg-Marquardt
     (see the module docstring) stops when the distance is below `tolerance` (m), when no
     step lowers it any more, or after `max_iterations`. `damping` is the initial LM lambda
-    relative to the largest diagonal entry of J^T J. With `restart`, a solve that stops
-    short of the target is repeated from the middle of the chain's limit box (the limits
-    make the thumb's distance landscape have corner minima) and the closer result is kept
+    relative to the largest diagonal entry of J^T J. A target out of reach is finished by
+    a few full-Newton steps (`chain_hessian`). With `restart`, a solve that stops short of
+    the target with a DOF on a limit is repeated from the middle of the chain's limit box
+    (the limits give the thumb's distance corner minima) and the closer result is kept
     (the warm one unless the other is RESTART_GAIN closer, so a drag does not flicker).
     Returns an IKResult; a joint without a chain (the wrist) comes back unchanged.
     """
@@ -181,22 +232,42 @@ def solve_ik(model: HandModel, theta, joint: int, target, beta=None, *,
     lo = np.asarray(model.theta_min, float)[dofs]
     hi = np.asarray(model.theta_max, float)[dofs]
     theta[dofs] = np.clip(theta[dofs], lo, hi)
-    args = (model, j, x, beta, dofs, lo, hi, max_iterations, tolerance, damping)
-    best = _lm(theta, *args)
-    if restart and not best.reached and len(dofs):
+    args = (model, j, x, beta, dofs, lo, hi)
+    opts = (tolerance, damping)
+
+    def polish(res):
+        # out of reach: a few full-Newton steps from the Gauss-Newton point (GN converges
+        # only linearly when the residual stays large)
+        if res.reached or not len(dofs):
+            return res
+        more = _lm(res.theta, *args, NEWTON_ITERATIONS, *opts, newton=True)
+        return IKResult(more.theta, more.position, more.distance,
+                        res.iterations + more.iterations, more.reached, dofs)
+
+    best = polish(_lm(theta, *args, max_iterations, *opts))
+    t = best.theta[dofs]
+    if restart and not best.reached and np.any((t <= lo) | (t >= hi)):
+        # stuck on a limit (an interior stationary point is the nearest reachable one)
         mid = theta.copy()
         mid[dofs] = 0.5 * (lo + hi)
-        other = _lm(mid, *args)
+        other = _lm(mid, *args, min(max_iterations, RESTART_ITERATIONS), *opts)
         if other.distance < best.distance - RESTART_GAIN:
+            if not other.reached:                     # finish in the better basin
+                more = polish(_lm(other.theta, *args, max_iterations, *opts))
+                other = IKResult(more.theta, more.position, more.distance,
+                                 other.iterations + more.iterations, more.reached, dofs)
             best = IKResult(other.theta, other.position, other.distance,
                             best.iterations + other.iterations, other.reached, dofs)
     return best
 
 
-def _lm(theta, model, j, x, beta, dofs, lo, hi, max_iterations, tolerance, damping
-        ) -> IKResult:
-    """Projected LM from `theta` (chain DOFs inside the box), see `solve_ik`."""
+def _lm(theta, model, j, x, beta, dofs, lo, hi, max_iterations, tolerance, damping,
+        newton: bool = False) -> IKResult:
+    """Projected Levenberg-Marquardt from `theta` (chain DOFs inside the box), see
+    `solve_ik`: Gauss-Newton (J^T J), or with `newton` the full Hessian of the distance
+    (falling back to J^T J where it is indefinite)."""
     pos = _dof_positions(model, dofs)
+    rank = _upstream_rank(model, dofs) if newton else None
     pose = forward_kinematics(model, theta, beta)
     r = pose.joints[j] - x
     cost = float(r @ r)
@@ -206,7 +277,6 @@ def _lm(theta, model, j, x, beta, dofs, lo, hi, max_iterations, tolerance, dampi
                         bool(np.sqrt(cost) <= tolerance), dofs)
     lam = None
     tol2 = tolerance * tolerance
-    eye = np.eye(len(dofs))
     while it < max_iterations and cost > tol2:
         it += 1
         J = _jacobian(pose, j, dofs, pos)            # (3, n)
@@ -217,15 +287,29 @@ def _lm(theta, model, j, x, beta, dofs, lo, hi, max_iterations, tolerance, dampi
         free = ~active
         if not np.any(free):
             break
-        Jf = J[:, free]
-        A = Jf.T @ Jf
+        # converged: the residual is (almost) normal to the chain's reachable directions
+        if np.abs(g[free]).max() <= GRAD_TOL * np.abs(J).max() * np.sqrt(cost):
+            break
+        # 2. Hessian of cost / 2: J^T J (+ sum_k r_k d2 g_k with `newton`: the second term
+        #    matters when the target is out of reach and r stays large)
+        H = J.T @ J
+        if newton:
+            H = H + _second(pose, j, dofs, pos, rank) @ r
+        Hf = H[np.ix_(free, free)]
         if lam is None:
-            lam = damping * max(float(np.max(np.diag(A))), 1e-12)
+            lam = damping * max(float(np.max(np.diag(J.T @ J))), 1e-12)
         gf = g[free]
+        eye = np.eye(len(gf))
         improved = False
-        for _ in range(12):
-            # 2. damped Gauss-Newton step on the free DOFs, clipped into the box
-            step = np.linalg.solve(A + lam * eye[:len(gf), :len(gf)], -gf)
+        for _ in range(16):
+            # 3. damped Newton step on the free DOFs (lambda grows until the system is
+            #    positive definite and the step lowers the distance), clipped into the box
+            try:
+                Lc = np.linalg.cholesky(Hf + lam * eye)
+            except np.linalg.LinAlgError:          # indefinite: the Gauss-Newton part
+                Jf = J[:, free]
+                Lc = np.linalg.cholesky(Jf.T @ Jf + lam * eye)
+            step = -np.linalg.solve(Lc.T, np.linalg.solve(Lc, gf))
             t_new = t.copy()
             t_new[free] += step
             t_new = np.clip(t_new, lo, hi)
@@ -236,10 +320,11 @@ def _lm(theta, model, j, x, beta, dofs, lo, hi, max_iterations, tolerance, dampi
             c_new = float(r_new @ r_new)
             if c_new < cost:
                 theta, pose, r = th_new, pose_new, r_new
-                small = cost - c_new <= 1e-12 * max(cost, 1e-30) or \
-                    float(np.max(np.abs(t_new - t))) < 1e-10
+                # ...or the distance fell by less than STALL (m) in this step
+                small = np.sqrt(cost) - np.sqrt(c_new) < (STALL if newton else GN_STALL) or \
+                    float(np.max(np.abs(t_new - t))) < 1e-12
                 cost = c_new
-                lam = max(lam * 0.3, 1e-15)
+                lam = max(lam * 0.2, 1e-15)
                 improved = not small
                 break
             lam *= 10.0

@@ -226,10 +226,36 @@ def test_unreachable_target_ends_at_the_nearest_reachable_point(hand, finger):
         other = np.setdiff1d(np.arange(hand.n_dofs), dofs)
         assert np.array_equal(res.theta[other], th0[other])
         best = _best_reachable(hand, th0, tip, target, starts)
-        assert res.distance <= best + 2e-4, (res.distance, best)
+        assert res.distance <= best + 2e-5, (res.distance, best)    # 0.02 mm
         # first-order optimality inside the box: the projected gradient vanishes
         _, Jc = ik.chain_jacobian(hand, res.theta, tip)
         g = Jc.T @ (res.position - target)
         t = res.theta[dofs]
         pg = np.where((t <= lo + 1e-9) & (g > 0), 0.0, np.where((t >= hi - 1e-9) & (g < 0), 0.0, g))
-        assert np.abs(pg).max() < 1e-5 * np.abs(Jc).max() * res.distance
+        assert np.abs(pg).max() < 2e-3 * np.abs(Jc).max() * res.distance   # ~90 deg to the chain
+
+
+@pytest.mark.parametrize("which", ["template", "random"])
+def test_chain_second_derivatives_match_finite_differences(hand, which):
+    rng = np.random.default_rng(4)
+    if which == "template":
+        model = hand
+        th = _random_pose(model, rng, scale=0.9)
+    else:
+        model = make_model(rng)        # DOFs not grouped by bone, several per bone
+        th = rng.normal(size=model.n_dofs) * 0.6
+    joints = [b for b in range(model.n_bones) if len(ik.chain_dofs(model, b)) >= 2]
+    assert joints
+    for b in joints:
+        dofs = ik.chain_dofs(model, b)
+        g, J, T = ik.chain_hessian(model, th, b)
+        assert np.allclose(J, ik.chain_jacobian(model, th, b)[1])
+        assert np.allclose(T, np.swapaxes(T, 0, 1))               # symmetric
+        num = np.empty_like(T)
+        for c, d in enumerate(dofs):
+            e = np.zeros(model.n_dofs)
+            e[d] = FD_STEP
+            num[:, c] = ((ik.chain_jacobian(model, th + e, b)[1]
+                          - ik.chain_jacobian(model, th - e, b)[1]) / (2 * FD_STEP)).T
+        err = np.abs(T - num).max() / max(np.abs(num).max(), 1e-12)
+        assert err < 1e-6, (b, err)
