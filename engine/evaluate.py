@@ -892,6 +892,10 @@ def _offset_items(model, level: int = 2):
     return items, titles
 
 
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}" + ("" if n == 1 else "s")
+
+
 def save_evaluation(ev: Evaluation, out, surface_level: int = 2) -> dict:
     """Write folder `out`: report.json, errors.npz (per-point test errors in mm per model,
     plain arrays) and the figures FIGURES (Fig. 7 on the limit mesh of `surface_level`).
@@ -945,8 +949,8 @@ def save_evaluation(ev: Evaluation, out, surface_level: int = 2) -> dict:
             rc["baseline/MAE"] = (bK, [real["baseline"][str(K)]["mae_mm"] for K in bK])
         figs["error_vs_k_real"] = fg.plot_error_vs_k(
             rc, "point-to-surface error (mm)", out / FIGURES["error_vs_k_real"],
-            title=f"Fig. 3 on real recordings ({len(real['subjects'])} subjects, "
-                  f"{real['frames']} frames)")
+            title=f"Fig. 3 on real recordings ({_count(len(real['subjects']), 'subject')}, "
+                  f"{_count(real['frames'], 'frame')})")
     if ev.model is not None and ev.model.K >= 2:
         items, titles = _offset_items(ev.model, surface_level)
         figs["offsets"] = fg.plot_offset_components(items, titles, out / FIGURES["offsets"])
