@@ -62,11 +62,15 @@ class FingerHandles:
         self._serial = 0
         self.ik_ms: list = []
         self.last_result = None
+        self._connected = False
 
     # ---- showing -----------------------------------------------------------------
     def set_enabled(self, on: bool) -> None:
         self.enabled = bool(on)
         view = self.window.view
+        if not self._connected:              # the skeleton toggle resets the opacity
+            self.window.act_skeleton.toggled.connect(self._keep_translucent)
+            self._connected = True
         if self.enabled:
             view.set_hand_opacity(HANDLES_SURFACE_OPACITY)
             self._build()
@@ -76,6 +80,10 @@ class FingerHandles:
             skeleton = self.window.act_skeleton.isChecked()
             from app.main_window import SKELETON_SURFACE_OPACITY
             view.set_hand_opacity(SKELETON_SURFACE_OPACITY if skeleton else 1.0)
+
+    def _keep_translucent(self, _on=None) -> None:
+        if self.enabled:
+            self.window.view.set_hand_opacity(HANDLES_SURFACE_OPACITY)
 
     def _build(self) -> None:
         from engine.ik import draggable_joints, fingertips

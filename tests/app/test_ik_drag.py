@@ -24,7 +24,7 @@ def handles(window):
     return window.finger_handles
 
 
-def test_handles_sit_on_the_draggable_joints_and_toggle(window, handles):
+def test_handles_sit_on_the_draggable_joints_and_toggle(window, handles, tmp_path):
     from engine.ik import draggable_joints
 
     widgets = window.view.point_handles()
@@ -39,6 +39,17 @@ def test_handles_sit_on_the_draggable_joints_and_toggle(window, handles):
     window.update_now()
     centres = np.array([w.GetCenter() for w in window.view.point_handles()])
     assert np.allclose(centres, _joints(window)[handles.joints], atol=1e-9)
+    # the screenshot of align mode shows the pink fingertip handles
+    img = window.view.screenshot()
+    pink = (img[..., 0] > 200) & (img[..., 1] < 130) & (img[..., 2] > 130)
+    assert pink.sum() > 30
+    path = tmp_path / "ik.png"
+    assert window.grab().save(str(path))
+    assert path.stat().st_size > 10_000
+    # the skeleton toggled off keeps the surface translucent while the handles show
+    window.act_skeleton.setChecked(True)
+    window.act_skeleton.setChecked(False)
+    assert window.view.hand_opacity() < 1.0
     window.panel.handles_check.setChecked(False)
     assert window.view.point_handles() == []
     assert window.view.hand_opacity() == 1.0
@@ -101,23 +112,28 @@ def test_drag_a_fingertip_bends_its_finger_as_one_undo_step(window, handles):
     assert np.array_equal(window.panel.theta(), theta)
     assert window.is_modified()
 
-
-def test_two_drags_are_two_undo_steps_and_joints_drag_too(window, handles):
-    m = window.model
+    # an inner joint drags too (only the joints above it move), and two drags of the same
+    # handle in quick succession are two undo steps
+    theta1 = window.panel.theta()
     n_undo = window.undo_stack.count()
     J0 = _joints(window)
     pip = m.bone_names.index("ring-finger-phalanx-intermediate")     # the PIP joint
     w = window.view.point_handles()[handles.handle_of("ring-finger-phalanx-intermediate")]
-    palm = np.cross(J0[pip] - J0[m.parents[pip]], [0.0, 0.0, 1.0])
-    _drag_programmatically(w, [J0[pip] + 0.005 * palm / np.linalg.norm(palm)])
-    _drag_programmatically(w, [J0[pip] + 0.010 * palm / np.linalg.norm(palm)])
+    half, full = theta1.copy(), theta1.copy()
+    mcp = [m.dof_names.index("ring-mcp-abd"), m.dof_names.index("ring-mcp-flex")]
+    half[mcp] += [0.05, 0.3]
+    full[mcp] += [0.1, 0.6]
+    beta = window.panel.beta()
+    _drag_programmatically(w, [posed_joints(m, half, beta)[pip]])
+    _drag_programmatically(w, [posed_joints(m, full, beta)[pip]])
     assert window.undo_stack.count() == n_undo + 2        # not merged with each other
-    theta = window.panel.theta()
-    changed = np.nonzero(theta != window.model.zero_pose())[0]
+    assert np.linalg.norm(_joints(window)[pip] - posed_joints(m, full, beta)[pip]) < 1e-3
+    changed = np.nonzero(window.panel.theta() != theta1)[0]
     assert set(changed) <= {m.dof_names.index("ring-mcp-abd"), m.dof_names.index("ring-mcp-flex")}
+    assert len(changed) >= 1
     window.act_undo.trigger()
     window.act_undo.trigger()
-    assert np.array_equal(window.panel.theta(), window.model.zero_pose())
+    assert np.array_equal(window.panel.theta(), theta1)
 
 
 def _mouse_drag(view, p0, p1, steps=8):
@@ -162,12 +178,3 @@ def test_a_real_mouse_drag_on_the_thumb_tip(window, handles):
     assert np.array_equal(window.panel.theta(), theta0)
 
 
-def test_align_mode_screenshot_with_handles_is_not_blank(window, handles, tmp_path):
-    window.update_now()
-    img = window.view.screenshot()
-    # pink fingertip handles are on screen
-    pink = (img[..., 0] > 200) & (img[..., 1] < 130) & (img[..., 2] > 130)
-    assert pink.sum() > 30
-    path = tmp_path / "ik.png"
-    assert window.grab().save(str(path))
-    assert path.stat().st_size > 10_000
