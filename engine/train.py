@@ -1,10 +1,29 @@
 """Learning the model from many subjects: PAPER.md sections 3-4 and Algorithm 1.
 
 The lifted energy (9)-(20) over every subject's shape beta_s, every frame's pose theta_sf,
-every point's surface coordinate u_sfn and the model Upsilon = (V_k, L_k) (K basis meshes
-and skeletons; the skin weights stay those of the template: learning them, the paper's
-last stage, is not implemented yet), with the ARAP terms (12)-(16) (rotations lifted and
-updated exactly, engine.arap), the shape prior (17) per subject and the pose prior (18).
+every point's surface coordinate u_sfn and the model Upsilon = (V_k, L_k, alpha) (K basis
+meshes and skeletons, and the skin weights), with the ARAP terms (12)-(16) (rotations lifted
+and updated exactly, engine.arap), the shape prior (17) per subject, the pose prior (18)
+and the skin prior of eq. (9) / PAPER.md 3.1.5.
+
+Skin weights (the paper's last stage frees them): alpha_bm = exp(a_bm) on a fixed support,
+the template's nonzero weights (TrainOptions.skin_dilate = 1 adds, for every vertex, the
+bones of its one-ring neighbours, started at skin_init and the rows renormalised); outside
+the support alpha_bm = 0. The log-parameterisation keeps them positive; the prior
+    E_skin = w_skin sum_m (sum_b alpha_bm - 1)^2,  w_skin = l_skin (N_points / M) (1 m)^2
+(l_skin = 1 prices a row-sum error of 0.001 like a 1 mm error of that vertex's share of the
+points; a row sum off by 0.001 moves a vertex 0.5 mm at 0.5 m from the camera, as the
+global translation is inside every A_b) keeps the rows near sum 1. Their Jacobian in the joint LM is
+dp_m/da_bm = alpha_bm A_b [v_m(beta); 1] (engine.kinematics, wrt "logw"), gathered on the
+support, applied matrix-free like the rest of the model block. Two things make the
+log-weights well behaved in LM: (i) every dp_m/da_bm is nearly alpha_bm p_m (the row sum
+scales the vertex's world position, |p_m| ~ 0.5 m), so their per-vertex normal-equation
+blocks are nearly rank one: the preconditioner uses exact per-vertex blocks, and the
+damping the curvature left after removing that direction (with a Levenberg floor);
+(ii) an accepted exp step changes the row sums at second order, which moves a vertex by
+centimetres, so each row is rescaled to the row sum the linear model predicted (a
+retraction: the same step to first order). Their damping has its own factor that grows
+until no log-weight changes by more than skin_max_step in one step.
 
 Stages with the model fixed decouple into one personalisation per subject (the same
 lifted problem; its blocks are independent) and use engine.personalize. Stages with the
@@ -16,11 +35,14 @@ formed: d r = G . (C dP), dP_m = R_m sum_k beta_k dV_km + sum_c W_mc (N_pi(c) - 
 sum_k beta_k dL_kc + dP/dtheta dtheta + dP/dbeta dbeta, where C are the limit-surface
 stencils over the control vertices, G = d r / d(S, S_v, S_w) per point (engine.fit_kernels)
 and R_m, W, N from engine.kinematics. The preconditioner is block Jacobi (exact per-frame
-pose blocks, per-subject shape blocks, a diagonal for the model).
+pose blocks, per-subject shape blocks, a diagonal for V and L, per-vertex blocks for the
+log skin weights).
 
 Algorithm 1 is data (`ALGORITHM_1`): LocalOpt(4) with the model fixed (Cauchy), switch to
-Geman-McClure, LocalOpt(4) model fixed, LocalOpt(4) model free (twice: the paper's last
-stage also frees the skin weights).
+Geman-McClure, LocalOpt(4) model fixed, LocalOpt(4) with V, L free, LocalOpt(4) with V, L
+and the skin weights free. A Stage's free set names the groups that move: "theta",
+"beta", "model" (V_k, L_k), "skin" (log skin weights); a stage freeing "model" or "skin"
+is a joint LM stage, any other a per-subject personalisation.
 """
 from __future__ import annotations
 
@@ -40,7 +62,13 @@ from engine.personalize import (MM2, Cancelled, FitOptions, FitState, Personaliz
 
 ALGORITHM_1 = (Stage(4, 25, "cauchy", ("theta", "beta")), Stage(4, 25, "gm", ("theta", "beta")),
                Stage(4, 25, "gm", ("theta", "beta", "model")),
-               Stage(4, 25, "gm", ("theta", "beta", "model")))
+               Stage(4, 25, "gm", ("theta", "beta", "model", "skin")))
+
+SKIN_LENGTH2 = 1.0   # (1 m)^2: turns the skin prior's row sums into m^2 (module docstring)
+# Levenberg floor of the log-weights' damping, in units of their mean curvature (tuned on
+# tests/engine/test_train_skin.py's subject: 1 -> 0.18 mm, 30 -> 0.14 mm train RMSE after
+# the same 12 LM iterations)
+SKIN_FLOOR = 30.0
 
 
 @dataclass(frozen=True)
@@ -56,12 +84,17 @@ class TrainOptions:
     pcg_tol: float = 1e-3
     beta_spread: float = 0.1      # initial spread of beta_k, k >= 2 (breaks the saddle)
     seed: int = 0
+    l_skin: float = 1.0          # skin prior, eq. (9) / 3.1.5 (see the module docstring)
+    skin_dilate: int = 0         # 0: support = the template's nonzero weights; 1: + one ring
+    skin_init: float = 1e-3      # starting weight of entries the dilation adds
+    skin_max_step: float = 0.5   # largest change of a log skin weight in one LM step
 
 
 @dataclass
 class TrainState:
     """All lifted variables. thetas[s] (F_s, D); betas (S, K); faces[s][f], barys[s][f];
-    V (K, M, 3), L (K, B, 3); ARAP rotations Rv (M, 3, 3), Rb (B, 3, 3); progress marks."""
+    V (K, M, 3), L (K, B, 3); ARAP rotations Rv (M, 3, 3), Rb (B, 3, 3); progress marks;
+    weights (M, B) the skin weights (None: the template's)."""
 
     thetas: list
     betas: np.ndarray
@@ -73,13 +106,15 @@ class TrainState:
     Rb: np.ndarray
     stage: int = 0          # index of the next LocalOpt to run (flattened schedule)
     history: list = field(default_factory=list)
+    weights: np.ndarray | None = None
 
     def copy(self) -> "TrainState":
         return TrainState([t.copy() for t in self.thetas], self.betas.copy(),
                           [[f.copy() for f in fs] for fs in self.faces],
                           [[b.copy() for b in bs] for bs in self.barys],
                           self.V.copy(), self.L.copy(), self.Rv.copy(), self.Rb.copy(),
-                          self.stage, list(self.history))
+                          self.stage, list(self.history),
+                          None if self.weights is None else self.weights.copy())
 
 
 def initial_model(template: HandModel, K: int) -> HandModel:
@@ -117,10 +152,48 @@ class Trainer:
         free = np.ones(D, bool)
         free[list(options.fit.fixed_dofs)] = False
         self.free = free
+        self._skin_setup()
+
+    # ---- skin weights: support, start, prior --------------------------------------------
+    def _skin_setup(self) -> None:
+        """Support (sup_m, sup_b) of the learnable weights (sorted by vertex), their start
+        w0 (M, B), the (M, n_w) row-sum indicator and the prior's weight."""
+        w = np.asarray(self.template.weights, float)
+        M, B = w.shape
+        mask = w > 0
+        if self.opt.skin_dilate not in (0, 1):
+            raise HandStudioError(f"skin_dilate must be 0 or 1, got {self.opt.skin_dilate}")
+        w0 = w.copy()
+        if self.opt.skin_dilate:
+            e = self.arap.edges
+            grown = mask.copy()
+            np.logical_or.at(grown, e[:, 0], mask[e[:, 1]])
+            np.logical_or.at(grown, e[:, 1], mask[e[:, 0]])
+            w0[grown & ~mask] = self.opt.skin_init
+            w0 /= w0.sum(axis=1, keepdims=True)
+            mask = grown
+        self.sup_m, self.sup_b = np.nonzero(mask)            # row-major: sorted by vertex
+        self.n_w = len(self.sup_m)
+        self.w0 = w0
+        self.skin_rows = sp.csr_matrix((np.ones(self.n_w), (self.sup_m, np.arange(self.n_w))),
+                                       shape=(M, self.n_w))
+        self.w_skin = self.opt.l_skin * self.n_points / M * SKIN_LENGTH2
+        # slot of each support entry within its vertex's row (for per-vertex blocks)
+        start = np.searchsorted(self.sup_m, np.arange(M))
+        self.skin_slot = np.arange(self.n_w) - start[self.sup_m]
+        self.skin_nb = int(self.skin_slot.max()) + 1 if self.n_w else 0
+
+    def weights_of(self, state: TrainState) -> np.ndarray:
+        """The state's skin weights (M, B) (the starting ones when it has none)."""
+        return self.w0 if state.weights is None else state.weights
+
+    def skin_energy(self, state: TrainState) -> float:
+        """w_skin sum_m (sum_b alpha_bm - 1)^2, the skin prior (PAPER.md 3.1.5)."""
+        return float(self.w_skin * np.sum((self.weights_of(state).sum(axis=1) - 1.0) ** 2))
 
     # ---- model and energy -------------------------------------------------------------
     def model_of(self, state: TrainState) -> HandModel:
-        return self.template.with_basis(state.V, state.L)
+        return self.template.with_basis(state.V, state.L, weights=self.weights_of(state))
 
     def arap_energy(self, state: TrainState) -> float:
         from engine.arap import arap_energy
@@ -138,6 +211,7 @@ class Trainer:
                 terms[k] += t[k]
             dists.append(ds)
         terms["arap"] = self.arap_energy(state)
+        terms["skin"] = self.skin_energy(state)
         total = sum(terms.values())
         return total, terms, dists
 
@@ -148,6 +222,8 @@ class Trainer:
         other betas 0, V_1/L_1 = template, ARAP rotations identity, U by a discrete update."""
         from engine.auto_init import auto_initialize, search_initial_pose
 
+        if thetas is None and not isinstance(init, str):
+            thetas = init
         model = initial_model(self.template, self.K)
         S = len(self.data)
         th_all = []
@@ -177,7 +253,7 @@ class Trainer:
         state = TrainState(th_all, betas, [[None] * len(d.points) for d in self.data],
                            [[None] * len(d.points) for d in self.data], model.V.copy(),
                            model.L.copy(), np.tile(np.eye(3), (M, 1, 1)),
-                           np.tile(np.eye(3), (B, 1, 1)))
+                           np.tile(np.eye(3), (B, 1, 1)), weights=self.w0.copy())
         self._discrete(state, "cauchy", only_samples=True)
         return state
 
@@ -203,10 +279,13 @@ class Trainer:
             if _is_cancelled(cancel):
                 raise Cancelled()
             si, stage = flat[state.stage]
-            name = f"stage {si + 1}/{len(self.opt.schedule)} ({stage.kernel}, " \
-                   f"{'model free' if 'model' in stage.free else 'model fixed'})"
-            if "model" in stage.free:
-                if self.K > 1 and not np.any(state.V[1:]):
+            joint = "model" in stage.free or "skin" in stage.free
+            what = {(True, True): "model and skin weights free", (True, False): "model free",
+                    (False, True): "skin weights free"}.get(
+                ("model" in stage.free, "skin" in stage.free), "model fixed")
+            name = f"stage {si + 1}/{len(self.opt.schedule)} ({stage.kernel}, {what})"
+            if joint:
+                if "model" in stage.free and self.K > 1 and not np.any(state.V[1:]):
                     # still at the saddle beta_k V_k = 0 (the model-fixed stages' shape prior
                     # drove every beta_k, k >= 2, to 0): spread them again before learning
                     rng = np.random.default_rng(self.opt.seed + 1)
@@ -239,8 +318,10 @@ class Trainer:
                                        "subject": s, "energy": E})
         return state
 
-    # ---- joint LM over everything (model free) ------------------------------------------
-    def _layout(self):
+    # ---- joint LM over everything (model and/or skin weights free) ----------------------
+    def _layout(self, model: bool = True, skin: bool = False):
+        """Offsets of the reduced variables: all theta (free DOFs), all beta, then V, L when
+        the model is free, then the log skin weights on the support when they are free."""
         Df, K = int(self.free.sum()), self.K
         M, B = self.template.n_vertices, self.template.n_bones
         offs, at = [], 0
@@ -249,17 +330,21 @@ class Trainer:
             at += Df * len(d.points)
         nth = at
         nb = len(self.data) * K
-        return dict(Df=Df, K=K, M=M, B=B, th_off=offs, nth=nth, nb=nb, nV=K * M * 3,
-                    nL=K * B * 3, n=nth + nb + K * M * 3 + K * B * 3)
+        nV, nL = (K * M * 3, K * B * 3) if model else (0, 0)
+        nw = self.n_w if skin else 0
+        o_model = nth + nb
+        return dict(Df=Df, K=K, M=M, B=B, th_off=offs, nth=nth, nb=nb, nV=nV, nL=nL, nw=nw,
+                    o_model=o_model, o_w=o_model + nV + nL, n=o_model + nV + nL + nw)
 
-    def _linearize(self, state, kernel):
+    def _linearize(self, state, kernel, lay=None):
+        lay = self._layout() if lay is None else lay
         model = self.model_of(state)
-        lay = self._layout()
+        wrt = ("theta", "beta") + (("L",) if lay["nV"] else ()) + (("logw",) if lay["nw"] else ())
         frames = []
         for s, d in enumerate(self.data):
             beta = state.betas[s]
             for f in range(len(d.points)):
-                jac = pose_jacobians(model, state.thetas[s][f], beta, wrt=("theta", "beta", "L"))
+                jac = pose_jacobians(model, state.thetas[s][f], beta, wrt=wrt)
                 dPx = np.concatenate([jac.dP_dtheta[:, :, self.free], jac.dP_dbeta], axis=2)
                 tw = replace(self.opt.fit.terms, kernel=kernel,
                              zeta=self.opt.fit.zeta_camera if d.has_camera[f] else 1.0)
@@ -270,69 +355,112 @@ class Trainer:
                 C3 = sp.vstack([self.surf.stencil_matrix(stc, "w"),
                                 self.surf.stencil_matrix(stc, "dw", 0),
                                 self.surf.stencil_matrix(stc, "dw", 1)]).tocsr()
+                # dp_m/da_i for the support entries i = (m_i, b_i): (n_w, 3)
+                Xw = jac.dP_dlogw[self.sup_m, self.sup_b] if lay["nw"] else None
                 frames.append(dict(s=s, f=f, beta=beta, r=t.r, Ju=t.Ju, G=t.G, C3=C3,
                                    CT=C3.T.tocsr(), blend=jac.blend, W=jac.dP_dL_w,
-                                   Rd=jac.dP_dL_R, dPx=dPx, blocks=point_blocks(t.Ju, t.Jx, t.r),
+                                   Rd=jac.dP_dL_R, dPx=dPx, Xw=Xw,
+                                   blocks=point_blocks(t.Ju, t.Jx, t.r),
                                    th_slice=slice(lay["th_off"][s] + f * lay["Df"],
                                                   lay["th_off"][s] + (f + 1) * lay["Df"]),
                                    b_slice=slice(lay["nth"] + s * lay["K"],
                                                  lay["nth"] + (s + 1) * lay["K"])))
         return frames, lay
 
-    @staticmethod
-    def _fwd(fr, pV, pL, px):
-        """J_x p for one frame's residuals (N, R)."""
-        beta = fr["beta"]
-        dV = np.tensordot(beta, pV, axes=1)                       # (M, 3)
-        dL = np.tensordot(beta, pL, axes=1)                       # (B, 3)
-        dP = np.einsum("mij,mj->mi", fr["blend"], dV)
-        dP += fr["W"] @ np.einsum("cij,cj->ci", fr["Rd"], dL)
-        dP += np.tensordot(fr["dPx"], px, axes=([2], [0]))
+    def _fwd(self, fr, pV, pL, px, pw=None):
+        """J_x p for one frame's residuals (N, R); pV, pL (K, M/B, 3) or None (model fixed),
+        px (Df + K,) pose and shape, pw (n_w,) log skin weights or None."""
+        dP = np.tensordot(fr["dPx"], px, axes=([2], [0]))            # (M, 3)
+        if pV is not None:
+            beta = fr["beta"]
+            dV = np.tensordot(beta, pV, axes=1)                       # (M, 3)
+            dL = np.tensordot(beta, pL, axes=1)                       # (B, 3)
+            dP += np.einsum("mij,mj->mi", fr["blend"], dV)
+            dP += fr["W"] @ np.einsum("cij,cj->ci", fr["Rd"], dL)
+        if pw is not None:
+            # dP_m += sum_{i: m_i = m} alpha_i A_{b_i} [v_m; 1] pw_i
+            dP += self.skin_rows @ (fr["Xw"] * pw[:, None])
         N = fr["r"].shape[0]
         S3 = (fr["C3"] @ dP).reshape(3, N, 3)
         return np.einsum("nrtj,tnj->nr", fr["G"], S3)
 
-    @staticmethod
-    def _adj(fr, z):
-        """J_x^T z for one frame -> (gV (K, M, 3), gL (K, B, 3), gx (X,))."""
+    def _adj_all(self, fr, z, model=True, skin=False):
+        """J_x^T z for one frame -> (gV (K, M, 3) | None, gL (K, B, 3) | None, gx (X,),
+        gw (n_w,) | None)."""
         N = z.shape[0]
         S3a = np.einsum("nrtj,nr->tnj", fr["G"], z).reshape(3 * N, 3)
         dPa = fr["CT"] @ S3a                                        # (M, 3)
         gx = np.einsum("mix,mi->x", fr["dPx"], dPa)
-        gVm = np.einsum("mij,mi->mj", fr["blend"], dPa)
-        gLc = np.einsum("cij,ci->cj", fr["Rd"], fr["W"].T @ dPa)
-        beta = fr["beta"]
-        return beta[:, None, None] * gVm[None], beta[:, None, None] * gLc[None], gx
+        gV = gL = gw = None
+        if model:
+            gVm = np.einsum("mij,mi->mj", fr["blend"], dPa)
+            gLc = np.einsum("cij,ci->cj", fr["Rd"], fr["W"].T @ dPa)
+            beta = fr["beta"]
+            gV, gL = beta[:, None, None] * gVm[None], beta[:, None, None] * gLc[None]
+        if skin:
+            gw = np.einsum("ij,ij->i", fr["Xw"], dPa[self.sup_m])
+        return gV, gL, gx, gw
+
+    def _adj(self, fr, z):
+        """J_x^T z for one frame -> (gV (K, M, 3), gL (K, B, 3), gx (X,)) (model part)."""
+        gV, gL, gx, _ = self._adj_all(fr, z, model=True, skin=False)
+        return gV, gL, gx
 
     def _split(self, p, lay):
+        """p -> (pV (K, M, 3) | None, pL (K, B, 3) | None, pw (n_w,) | None)."""
         K, M, B = lay["K"], lay["M"], lay["B"]
-        o = lay["nth"] + lay["nb"]
-        pV = p[o:o + lay["nV"]].reshape(K, M, 3)
-        pL = p[o + lay["nV"]:].reshape(K, B, 3)
-        return pV, pL
+        o = lay["o_model"]
+        pV = p[o:o + lay["nV"]].reshape(K, M, 3) if lay["nV"] else None
+        pL = p[o + lay["nV"]:lay["o_w"]].reshape(K, B, 3) if lay["nV"] else None
+        pw = p[lay["o_w"]:lay["o_w"] + lay["nw"]] if lay["nw"] else None
+        return pV, pL, pw
 
     def _frame_px(self, fr, p):
         return np.concatenate([p[fr["th_slice"]], p[fr["b_slice"]]])
+
+    def _add_frame(self, out, fr, lay, gV, gL, gx, gw):
+        """Scatter one frame's J^T z pieces into the reduced vector `out`."""
+        Df, o = lay["Df"], lay["o_model"]
+        out[fr["th_slice"]] += gx[:Df]
+        out[fr["b_slice"]] += gx[Df:]
+        if gV is not None:
+            out[o:o + lay["nV"]] += gV.ravel()
+            out[o + lay["nV"]:lay["o_w"]] += gL.ravel()
+        if gw is not None:
+            out[lay["o_w"]:] += gw
+
+    def _skin_jacobian(self, state):
+        """Skin prior as residuals rs (M,) = sqrt(w_skin) (sum_b alpha_bm - 1) and their
+        Jacobian w.r.t. the support's log-weights, Js (M, n_w) CSR (d alpha / d a = alpha)."""
+        sw = np.sqrt(self.w_skin)
+        alpha = self.weights_of(state)[self.sup_m, self.sup_b]
+        rs = sw * (self.skin_rows @ alpha - 1.0)
+        Js = self.skin_rows.multiply(sw * alpha[None, :]).tocsr()
+        return rs, Js
 
     def _joint_stage(self, state, stage, progress, cancel, it0, total, name):
         """NonLinear(N) over everything: LM, u by Schur, PCG on the reduced system."""
         from engine.arap import arap_residual_jacobian, arap_rotations
 
+        model_free, skin_free = "model" in stage.free, "skin" in stage.free
+        lay0 = self._layout(model=model_free, skin=skin_free)
         E, terms, _ = self.energy(state, stage.kernel)
         mu, nu = self.opt.fit.mu0, 2.0
         it = 0
         lin = None
         ls = self.opt.fit.l_shape * self.n_points * MM2
+        skin_damp = [1.0]
         while it < stage.iterations:
             if _is_cancelled(cancel):
                 raise Cancelled()
             if lin is None:
-                frames, lay = self._linearize(state, stage.kernel)
-                ra, A = arap_residual_jacobian(self.arap, state.V, state.L, state.Rv,
-                                               state.Rb)
-                lin = (frames, lay, ra, A)
-            frames, lay, ra, A = lin
-            step = self._solve(state, frames, lay, ra, A, mu, ls)
+                frames, lay = self._linearize(state, stage.kernel, lay0)
+                ra, A = (arap_residual_jacobian(self.arap, state.V, state.L, state.Rv, state.Rb)
+                         if model_free else (None, None))
+                rs, Js = self._skin_jacobian(state) if skin_free else (None, None)
+                lin = (frames, lay, ra, A, rs, Js)
+            frames, lay, ra, A, rs, Js = lin
+            step = self._solve(state, frames, lay, ra, A, mu, ls, rs, Js, skin_damp)
             if step is None:
                 mu *= nu; nu *= 2
                 it += 1
@@ -345,9 +473,10 @@ class Trainer:
                 gain = (E - Et) / max(pred, 1e-300)
                 rel = (E - Et) / max(E, 1e-300)
                 state, E, terms = trial, Et, tterms
-                # exact ARAP rotations for the new V_1, L_1 (never increases E_arap)
-                state.Rv, state.Rb = arap_rotations(self.arap, state.V[0], state.L[0])
-                E, terms, _ = self.energy(state, stage.kernel)
+                if model_free:
+                    # exact ARAP rotations for the new V_1, L_1 (never increases E_arap)
+                    state.Rv, state.Rb = arap_rotations(self.arap, state.V[0], state.L[0])
+                    E, terms, _ = self.energy(state, stage.kernel)
                 lin = None
                 mu = max(mu * max(1 / 3, 1 - (2 * min(gain, 1.0) - 1) ** 3), 1e-9)
                 nu = 2.0
@@ -362,11 +491,18 @@ class Trainer:
                     break
         return state
 
-    def _solve(self, state, frames, lay, ra, A, mu, ls):
-        """Damped reduced system by PCG -> (delta (n,), u steps per frame, predicted decrease)."""
+    def _solve(self, state, frames, lay, ra, A, mu, ls, rs=None, Js=None, skin_damp=None):
+        """Damped reduced system by PCG -> (delta (n,), u steps per frame, predicted decrease).
+
+        ra, A: the ARAP residuals and their (constant) Jacobian w.r.t. [V, L] (model free);
+        rs, Js: the skin prior's residuals and Jacobian w.r.t. the log-weights (skin free);
+        skin_damp: a one-element list, the log-weights' extra damping factor (adapted here
+        and kept by the caller across iterations)."""
+        skin_damp = [1.0] if skin_damp is None else skin_damp
         n = lay["n"]
         Df, K = lay["Df"], lay["K"]
-        o_model = lay["nth"] + lay["nb"]
+        o_model, o_w = lay["o_model"], lay["o_w"]
+        model, skin = lay["nV"] > 0, lay["nw"] > 0
         lp_unit = self.opt.fit.l_pose * MM2
         # u elimination per frame: damped inverse of the 2x2 blocks
         invs = []
@@ -374,15 +510,16 @@ class Trainer:
         diag = np.zeros(n)
         pre_th = {}
         pre_b = np.zeros((len(self.data), K, K))
+        if skin:
+            wts = self.weights_of(state)
+            alpha_w = wts[self.sup_m, self.sup_b]
+            rsum = wts.sum(axis=1)
+            pre_w = np.zeros((lay["M"], self.skin_nb, self.skin_nb))
         for fr in frames:
             inv, _, _, _ = _damped_inverse(fr["blocks"]["Huu"], mu)
             invs.append(inv)
             z = self._proj(fr, fr["r"], inv)
-            gV, gL, gx = self._adj(fr, z)
-            g[fr["th_slice"]] += gx[:Df]
-            g[fr["b_slice"]] += gx[Df:]
-            g[o_model:o_model + lay["nV"]] += gV.ravel()
-            g[o_model + lay["nV"]:] += gL.ravel()
+            self._add_frame(g, fr, lay, *self._adj_all(fr, z, model, skin))
             # exact per-frame pose/shape Schur blocks for the preconditioner and damping
             blk = fr["blocks"]
             Hux = blk["Hux"]
@@ -393,22 +530,40 @@ class Trainer:
             pre_b[fr["s"]] += S[Df:, Df:]
             diag[fr["th_slice"]] += np.diag(S)[:Df]
             diag[fr["b_slice"]] += np.diag(S)[Df:]
-            # model diagonal estimate: sum_t sum_n C_t[n, m]^2 |G[n, :, t, :]|^2 / 3
+            # model diagonal estimate: sum_t sum_n C_t[n, m]^2 |G[n, :, t, :]|^2 / 3 per
+            # vertex coordinate, times |dp_m / d(variable)|^2
             N = fr["r"].shape[0]
             gn = (fr["G"] ** 2).sum(axis=(1, 3)) / 3.0                 # (N, 3)
             C2 = fr["C3"].multiply(fr["C3"]).tocsr()
             dm = np.zeros(lay["M"])
             for t in range(3):
                 dm += C2[t * N:(t + 1) * N].T @ gn[:, t]
-            beta = fr["beta"]
-            dV = (beta[:, None] ** 2) * dm[None]                          # (K, M)
-            diag[o_model:o_model + lay["nV"]] += np.repeat(dV.ravel(), 3)
-            dLc = (fr["W"] ** 2).T @ dm                                   # (B,)
-            diag[o_model + lay["nV"]:] += np.repeat(((beta[:, None] ** 2) * dLc[None]).ravel(), 3)
-        # ARAP (linear in the model given the rotations): r = A x - c
-        g[o_model:] += A.T @ ra
-        AtA_diag = np.asarray(A.multiply(A).sum(axis=0)).ravel()
-        diag[o_model:] += AtA_diag
+            if model:
+                beta = fr["beta"]
+                dV = (beta[:, None] ** 2) * dm[None]                      # (K, M)
+                diag[o_model:o_model + lay["nV"]] += np.repeat(dV.ravel(), 3)
+                dLc = (fr["W"] ** 2).T @ dm                               # (B,)
+                diag[o_model + lay["nV"]:o_w] += np.repeat(
+                    ((beta[:, None] ** 2) * dLc[None]).ravel(), 3)
+            if skin:
+                # per-vertex blocks dm_m X_m X_m^T of the log-weights (X_m: the rows of Xw of
+                # vertex m): nearly rank one, since every dp_m/da_bm ~ alpha_bm p_m (the row-sum
+                # direction moves the vertex along its world position); the damping uses the
+                # curvature left after removing that direction (redistribution within the row)
+                Xp = np.zeros((lay["M"], self.skin_nb, 3))
+                Xp[self.sup_m, self.skin_slot] = fr["Xw"]
+                pre_w += dm[:, None, None] * np.einsum("mid,mjd->mij", Xp, Xp)
+                Xc = fr["Xw"] - (alpha_w / rsum[self.sup_m])[:, None] * Xp.sum(axis=1)[self.sup_m]
+                diag[o_w:] += dm[self.sup_m] * np.einsum("ij,ij->i", Xc, Xc)
+        if model:
+            # ARAP (linear in the model given the rotations): r = A x - c
+            g[o_model:o_w] += A.T @ ra
+            diag[o_model:o_w] += np.asarray(A.multiply(A).sum(axis=0)).ravel()
+        if skin:
+            g[o_w:] += Js.T @ rs
+            ap = np.zeros((lay["M"], self.skin_nb))
+            ap[self.sup_m, self.skin_slot] = np.sqrt(self.w_skin) * alpha_w
+            pre_w += ap[:, :, None] * ap[:, None, :]                  # the prior's J^T J
         # priors: shape per subject, pose barrier per frame
         res = state.betas.copy(); res[:, 0] -= 1.0
         g[lay["nth"]:lay["nth"] + lay["nb"]] += ls * res.ravel()
@@ -427,86 +582,133 @@ class Trainer:
                 pose_J[sl] = Jp
                 g[sl] += Jp * w * viol ** 2
         diag[:lay["nth"]] += pose_J ** 2
-        floor = 1e-4 * max(diag.max(), 1e-30)
+        floor = 1e-4 * max(diag[:o_w].max(), 1e-30)
         damp = mu * np.maximum(diag, floor) + 1e-12
+        if skin:
+            dw = diag[o_w:]
+            damp[o_w:] = mu * np.maximum(dw, SKIN_FLOOR * max(dw.mean(), 1e-30)) + 1e-12
 
         def H(p):
             out = np.zeros(n)
-            pV, pL = self._split(p, lay)
+            pV, pL, pw = self._split(p, lay)
             for fr, inv in zip(frames, invs):
-                y = self._fwd(fr, pV, pL, self._frame_px(fr, p))
+                y = self._fwd(fr, pV, pL, self._frame_px(fr, p), pw)
                 y = self._proj(fr, y, inv)
-                gV, gL, gx = self._adj(fr, y)
-                out[fr["th_slice"]] += gx[:Df]
-                out[fr["b_slice"]] += gx[Df:]
-                out[o_model:o_model + lay["nV"]] += gV.ravel()
-                out[o_model + lay["nV"]:] += gL.ravel()
-            out[o_model:] += A.T @ (A @ p[o_model:])
+                self._add_frame(out, fr, lay, *self._adj_all(fr, y, model, skin))
+            if model:
+                out[o_model:o_w] += A.T @ (A @ p[o_model:o_w])
+            if skin:
+                out[o_w:] += Js.T @ (Js @ p[o_w:])
             out[lay["nth"]:lay["nth"] + lay["nb"]] += ls * p[lay["nth"]:lay["nth"] + lay["nb"]]
             out[:lay["nth"]] += pose_J ** 2 * p[:lay["nth"]]
             return out
 
-        # block-Jacobi preconditioner
-        pre_inv_th = {k: np.linalg.inv(v + np.diag(damp[k:k + Df]) + 1e-12 * np.eye(Df))
-                      for k, v in pre_th.items()}
-        pre_inv_b = [np.linalg.inv(pre_b[s] + ls * np.eye(K)
-                                   + np.diag(damp[lay["nth"] + s * K:lay["nth"] + (s + 1) * K]))
-                     for s in range(len(self.data))]
-        dmod = diag[o_model:] + damp[o_model:]
+        def pcg(damp):
+            """The damped reduced system by PCG with a block-Jacobi preconditioner: exact
+            per-frame pose blocks, per-subject shape blocks, the model's diagonal, per-vertex
+            blocks of the log skin weights. Returns x (n,) or None."""
+            pre_inv_th = {k: np.linalg.inv(v + np.diag(damp[k:k + Df]) + 1e-12 * np.eye(Df))
+                          for k, v in pre_th.items()}
+            pre_inv_b = [np.linalg.inv(pre_b[s] + ls * np.eye(K)
+                                       + np.diag(damp[lay["nth"] + s * K:lay["nth"] + (s + 1) * K]))
+                         for s in range(len(self.data))]
+            dmod = diag[o_model:o_w] + damp[o_model:o_w]
+            if skin:
+                dpad = np.ones((lay["M"], self.skin_nb))       # padding slots: identity
+                dpad[self.sup_m, self.skin_slot] = damp[o_w:]
+                pw_blk = pre_w.copy()
+                pw_blk[:, np.arange(self.skin_nb), np.arange(self.skin_nb)] += dpad
+                pre_inv_w = np.linalg.inv(pw_blk)
 
-        def Minv(v):
-            out = np.empty_like(v)
-            for k, Pi in pre_inv_th.items():
-                out[k:k + Df] = Pi @ v[k:k + Df]
-            for s, Pi in enumerate(pre_inv_b):
-                sl = slice(lay["nth"] + s * K, lay["nth"] + (s + 1) * K)
-                out[sl] = Pi @ v[sl]
-            out[o_model:] = v[o_model:] / np.maximum(dmod, 1e-30)
-            return out
+            def Minv(v):
+                out = np.empty_like(v)
+                for k, Pi in pre_inv_th.items():
+                    out[k:k + Df] = Pi @ v[k:k + Df]
+                for s, Pi in enumerate(pre_inv_b):
+                    sl = slice(lay["nth"] + s * K, lay["nth"] + (s + 1) * K)
+                    out[sl] = Pi @ v[sl]
+                out[o_model:o_w] = v[o_model:o_w] / np.maximum(dmod, 1e-30)
+                if skin:
+                    vp = np.zeros((lay["M"], self.skin_nb))
+                    vp[self.sup_m, self.skin_slot] = v[o_w:]
+                    out[o_w:] = np.einsum("mij,mj->mi", pre_inv_w, vp)[self.sup_m, self.skin_slot]
+                return out
 
-        def Hd(p):
-            return H(p) + damp * p
+            def Hd(p):
+                return H(p) + damp * p
 
-        x = np.zeros(n)
-        rvec = -g - Hd(x)
-        zvec = Minv(rvec)
-        pvec = zvec.copy()
-        rz = rvec @ zvec
-        r0 = np.sqrt(rvec @ rvec)
-        if not np.isfinite(r0):
-            return None
-        for _ in range(self.opt.pcg_iterations):
-            Ap = Hd(pvec)
-            denom = pvec @ Ap
-            if denom <= 0 or not np.isfinite(denom):
-                break
-            alpha = rz / denom
-            x += alpha * pvec
-            rvec -= alpha * Ap
-            if np.sqrt(rvec @ rvec) < self.opt.pcg_tol * r0:
-                break
+            x = np.zeros(n)
+            rvec = -g - Hd(x)
             zvec = Minv(rvec)
-            rz_new = rvec @ zvec
-            pvec = zvec + (rz_new / rz) * pvec
-            rz = rz_new
-        if not np.all(np.isfinite(x)):
-            return None
-        # u steps and the predicted decrease of the Gauss-Newton model
-        dus = []
-        pV, pL = self._split(x, lay)
-        quad = 0.0
-        for fr, inv in zip(frames, invs):
-            y = self._fwd(fr, pV, pL, self._frame_px(fr, x))
-            h = fr["blocks"]["gu"] + np.einsum("nra,nr->na", fr["Ju"], y)
-            du = -np.stack([inv[0] * h[:, 0] + inv[1] * h[:, 1],
-                            inv[1] * h[:, 0] + inv[2] * h[:, 1]], axis=1)
-            dus.append(du)
-            quad += float(np.sum((y + np.einsum("nra,na->nr", fr["Ju"], du)) ** 2))
-        quad += float(np.sum((A @ x[o_model:]) ** 2))
-        quad += ls * float(np.sum(x[lay["nth"]:lay["nth"] + lay["nb"]] ** 2))
-        quad += float(np.sum((pose_J * x[:lay["nth"]]) ** 2))
-        lin_u = sum(float(np.sum(fr["blocks"]["gu"] * du)) for fr, du in zip(frames, dus))
-        pred = -(2.0 * (g @ x + lin_u) + quad)
+            pvec = zvec.copy()
+            rz = rvec @ zvec
+            r0 = np.sqrt(rvec @ rvec)
+            if not np.isfinite(r0):
+                return None
+            for _ in range(self.opt.pcg_iterations):
+                Ap = Hd(pvec)
+                denom = pvec @ Ap
+                if denom <= 0 or not np.isfinite(denom):
+                    break
+                alpha = rz / denom
+                x += alpha * pvec
+                rvec -= alpha * Ap
+                if np.sqrt(rvec @ rvec) < self.opt.pcg_tol * r0:
+                    break
+                zvec = Minv(rvec)
+                rz_new = rvec @ zvec
+                pvec = zvec + (rz_new / rz) * pvec
+                rz = rz_new
+            return x if np.all(np.isfinite(x)) else None
+
+        cap = self.opt.skin_max_step
+        if skin:
+            # the log-weights have their own damping multiplier (a trust region of radius
+            # skin_max_step per entry): directions the data barely see (bones that hardly
+            # move relative to each other at a vertex) would take steps that the linear model
+            # of exp() cannot follow. Grow it until the step fits, shrink it when far inside.
+            base_w = damp[o_w:].copy()
+            for _ in range(4):
+                damp[o_w:] = base_w * skin_damp[0]
+                x = pcg(damp)
+                if x is None:
+                    return None
+                big = float(np.abs(x[o_w:]).max())
+                if big <= cap:
+                    if big < 0.25 * cap:
+                        skin_damp[0] = max(skin_damp[0] / 2.0, 1.0)
+                    break
+                skin_damp[0] *= min((big / cap) ** 2, 1e3)
+            if big > cap:
+                x *= cap / big          # shortening the whole step lowers the convex model
+        else:
+            x = pcg(damp)
+            if x is None:
+                return None
+        pV, pL, pw = self._split(x, lay)
+
+        def finish(x):
+            """u steps for the reduced step x and the predicted decrease of the GN model."""
+            dus = []
+            pV, pL, pw = self._split(x, lay)
+            quad = 0.0
+            for fr, inv in zip(frames, invs):
+                y = self._fwd(fr, pV, pL, self._frame_px(fr, x), pw)
+                h = fr["blocks"]["gu"] + np.einsum("nra,nr->na", fr["Ju"], y)
+                du = -np.stack([inv[0] * h[:, 0] + inv[1] * h[:, 1],
+                                inv[1] * h[:, 0] + inv[2] * h[:, 1]], axis=1)
+                dus.append(du)
+                quad += float(np.sum((y + np.einsum("nra,na->nr", fr["Ju"], du)) ** 2))
+            if model:
+                quad += float(np.sum((A @ x[o_model:o_w]) ** 2))
+            if skin:
+                quad += float(np.sum((Js @ x[o_w:]) ** 2))
+            quad += ls * float(np.sum(x[lay["nth"]:lay["nth"] + lay["nb"]] ** 2))
+            quad += float(np.sum((pose_J * x[:lay["nth"]]) ** 2))
+            lin_u = sum(float(np.sum(fr["blocks"]["gu"] * du)) for fr, du in zip(frames, dus))
+            return dus, -(2.0 * (g @ x + lin_u) + quad)
+
+        dus, pred = finish(x)
         return x, dus, pred
 
     @staticmethod
@@ -526,9 +728,27 @@ class Trainer:
             new.faces[s][f], new.barys[s][f] = self.surf.walk(state.faces[s][f],
                                                               state.barys[s][f], du)
         new.betas += x[lay["nth"]:lay["nth"] + lay["nb"]].reshape(-1, K)
-        pV, pL = self._split(x, lay)
-        new.V = state.V + pV
-        new.L = state.L + pL
+        pV, pL, pw = self._split(x, lay)
+        if pV is not None:
+            new.V = state.V + pV
+            new.L = state.L + pL
+        if pw is not None:
+            # a <- a + da on the support, alpha = exp(a) (positive by construction; capped at
+            # e^2 so that a wild trial step stays finite and is simply rejected), then each
+            # row rescaled to the row sum the linear model predicted, sum_b alpha_bm (1 + da_bm).
+            # The rescaling is 1 + O(da^2), so this is the same step to first order (a
+            # retraction), but it removes exp's second-order change of the row sums, which
+            # would move each vertex along its world position (|p_m| ~ 0.5 m): the dominant
+            # nonlinearity of eq. (7) in the log-weights
+            w = self.weights_of(state)
+            alpha = w[self.sup_m, self.sup_b]
+            new_alpha = np.exp(np.minimum(np.log(alpha) + pw, 2.0))
+            s_lin = self.skin_rows @ (alpha * (1.0 + pw))
+            s_new = self.skin_rows @ new_alpha
+            ok = (s_lin > 0) & (s_new > 0)
+            fac = np.where(ok, s_lin / np.where(ok, s_new, 1.0), 1.0)
+            new.weights = np.zeros_like(w)
+            new.weights[self.sup_m, self.sup_b] = new_alpha * fac[self.sup_m]
         return new
 
 
@@ -543,6 +763,8 @@ def save_checkpoint(state: TrainState, path, fingerprint: str) -> None:
               "betas": state.betas, "V": state.V, "L": state.L, "Rv": state.Rv, "Rb": state.Rb,
               "stage": np.array(state.stage), "history_json": np.array(json.dumps(state.history, default=float)),
               "n_subjects": np.array(len(state.thetas))}
+    if state.weights is not None:
+        arrays["weights"] = state.weights
     for s in range(len(state.thetas)):
         arrays[f"thetas_{s}"] = state.thetas[s]
         arrays[f"faces_{s}"] = np.concatenate(state.faces[s])
@@ -576,9 +798,13 @@ def load_checkpoint(path, fingerprint: str) -> TrainState | None:
         thetas.append(d[f"thetas_{s}"].astype(float))
         faces.append([a.astype(np.int64) for a in np.split(d[f"faces_{s}"], cut)])
         barys.append([a.astype(float) for a in np.split(d[f"barys_{s}"], cut)])
+    weights = d["weights"].astype(float) if "weights" in d else None
+    if weights is not None and (weights.shape != (d["V"].shape[1], d["L"].shape[1])
+                                or not np.all(np.isfinite(weights)) or np.any(weights < 0)):
+        raise HandStudioError(f"{path}: training checkpoint has malformed skin weights")
     return TrainState(thetas, d["betas"].astype(float), faces, barys, d["V"].astype(float),
                       d["L"].astype(float), d["Rv"].astype(float), d["Rb"].astype(float),
-                      int(d["stage"]), json.loads(str(d["history_json"])))
+                      int(d["stage"]), json.loads(str(d["history_json"])), weights)
 
 
 def fingerprint(subjects, options: TrainOptions) -> str:
@@ -614,6 +840,8 @@ def train_model(template: HandModel, subjects, options: TrainOptions = TrainOpti
     state = trainer.run(state, progress, cancel, cb)
     E, terms, dists = trainer.energy(state, options.schedule[-1].kernel)
     from engine.fit_result import error_stats
+    skin_learned = any("skin" in s.free for s in options.schedule)
+    weights = trainer.weights_of(state)
     meta = dict(template.meta)
     meta.update({"trained": True, "K": options.K, "subjects": len(subjects),
                  "frames": sum(len(f) for f in subjects), "points": trainer.n_points,
@@ -623,6 +851,15 @@ def train_model(template: HandModel, subjects, options: TrainOptions = TrainOpti
                  "subject_names": list(names or []), "resumed": resumed,
                  "seconds": time.perf_counter() - t0,
                  "options": {"K": options.K, "l_arap": options.l_arap, "l_offset": options.l_offset,
+                             "l_skin": options.l_skin, "skin_dilate": options.skin_dilate,
                              "schedule": [vars(s) for s in options.schedule]},
+                 "skin_learned": skin_learned,
+                 "skin_training": {        # (meta["skin_weights"] keeps the template's source)
+                     "support": ("template nonzeros" if options.skin_dilate == 0
+                                 else "template nonzeros dilated by one vertex ring"),
+                     "n_free": trainer.n_w if skin_learned else 0,
+                     "row_sum_min": float(weights.sum(axis=1).min()),
+                     "row_sum_max": float(weights.sum(axis=1).max()),
+                     "max_change": float(np.abs(weights - template.weights).max())},
                  "history": state.history})
-    return trainer.model_of(state).with_basis(state.V, state.L, meta=meta), state
+    return trainer.model_of(state).with_basis(state.V, state.L, weights, meta=meta), state

@@ -22,6 +22,13 @@ def add_parser(subparsers) -> None:
                         "full multi-hypothesis search")
     p.add_argument("--iterations", type=int, default=25, help="LM iterations per NonLinear (25)")
     p.add_argument("--repeats", type=int, default=4, help="LocalOpt repeats per stage (4)")
+    p.add_argument("--l-skin", type=float, default=1.0,
+                   help="weight of the skin prior sum_m (sum_b alpha_bm - 1)^2 (default 1)")
+    p.add_argument("--fixed-skin", action="store_true",
+                   help="keep the template's skin weights (Algorithm 1's last stage learns them)")
+    p.add_argument("--skin-dilate", type=int, choices=(0, 1), default=0,
+                   help="learnable skin weights: 0 = the template's nonzero ones (default), "
+                        "1 = also the bones of each vertex's one-ring neighbours")
     p.add_argument("--checkpoint", help="checkpoint file (default: MODEL.checkpoint.npz)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(run=run)
@@ -56,9 +63,12 @@ def run(args) -> int:
     if not subjects:
         raise HandStudioError(f"{args.dataset}: no subject has frames")
     template = load_template()
-    sched = tuple(Stage(args.repeats, args.iterations, s.kernel, s.free) for s in ALGORITHM_1)
+    sched = tuple(Stage(args.repeats, args.iterations, s.kernel,
+                        tuple(g for g in s.free if not (args.fixed_skin and g == "skin")))
+                  for s in ALGORITHM_1)
     fit = replace(default_options(template), schedule=sched)
-    options = TrainOptions(K=args.components, fit=fit, schedule=sched)
+    options = TrainOptions(K=args.components, fit=fit, schedule=sched, l_skin=args.l_skin,
+                           skin_dilate=args.skin_dilate)
     cancel = {"flag": False}
 
     def on_sigint(signum, frame):
@@ -91,6 +101,10 @@ def run(args) -> int:
     print(f"trained K={args.components} on {len(subjects)} subjects, "
           f"{model.meta['frames']} frames: train rmse {te['rmse_mm']:.2f} mm, "
           f"mae {te['mae_mm']:.2f} mm, {model.meta['seconds']:.0f} s -> {args.out}")
+    sk = model.meta["skin_training"]
+    print(f"  skin weights {'learned' if model.meta['skin_learned'] else 'kept (template)'}: "
+          f"row sums {sk['row_sum_min']:.4f}..{sk['row_sum_max']:.4f}, largest change "
+          f"{sk['max_change']:.3f}")
     for st in state.history:
         print(f"  {st['name']}: E={st['energy']:.4e}")
     return 0
