@@ -247,7 +247,7 @@ def solve_ik(model: HandModel, theta, joint: int, target, beta=None, *,
     best = polish(_lm(theta, *args, max_iterations, *opts))
     t = best.theta[dofs]
     if restart and not best.reached and np.any((t <= lo) | (t >= hi)):
-        # stuck on a limit (an interior stationary point is the nearest reachable one)
+        # stuck on a limit short of the target (where the corner minima are): try again
         mid = theta.copy()
         mid[dofs] = 0.5 * (lo + hi)
         other = _lm(mid, *args, min(max_iterations, RESTART_ITERATIONS), *opts)
