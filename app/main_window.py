@@ -547,6 +547,7 @@ class MainWindow(QtWidgets.QMainWindow):
         S = operator @ P                                         # (N, 3) limit mesh
         self.posed_vertices, self.surface_vertices = P, S
         self.shown_theta, self.shown_beta, self.shown_level = theta, beta, level
+        self.view.set_fast(self._override is not None and scalars is None)   # live frames
         if scalars is None:
             self.view.show_hand(S, faces, render=False)
         else:

@@ -102,6 +102,17 @@ class HandView(QtWidgets.QWidget):
     def render(self) -> None:  # noqa: D102 (QWidget.render is shadowed on purpose)
         self.plotter.render()
 
+    def set_fast(self, fast: bool) -> None:
+        """fast=True: render without multisampling (for frames redrawn ~10 times a second
+        while a fit or tracking runs). In software OpenGL (llvmpipe under Xvfb) 4x MSAA
+        makes a frame ~3x dearer (measured 59 vs 17 ms of CPU); still views keep it."""
+        rw = self.plotter.ren_win
+        if not hasattr(self, "_samples"):
+            self._samples = rw.GetMultiSamples()
+        want = 0 if fast else self._samples
+        if rw.GetMultiSamples() != want:
+            rw.SetMultiSamples(want)
+
     # ---- layers --------------------------------------------------------------------
     def show_hand(self, vertices, faces, scalars=None, clim=None, cmap="viridis",
                   render: bool = True, scalar_title: str | None = None) -> None:
@@ -290,8 +301,11 @@ class HandView(QtWidgets.QWidget):
 
     # ---- colour bars -----------------------------------------------------------------
     def _bar_args(self, title: str, slot: int) -> dict:
+        # render=False: pyvista's Plotter.add_scalar_bar renders a shown plotter by default
+        # (a whole extra frame, 60+ ms in software GL, each time a colour bar appears)
         return dict(title=title, vertical=True, position_x=0.88, position_y=0.08 + 0.45 * slot,
-                    height=0.38, width=0.06, n_labels=5, fmt="%.1f", color="white")
+                    height=0.38, width=0.06, n_labels=5, fmt="%.1f", color="white",
+                    render=False)
 
     def _remove_bar(self, layer: str) -> None:
         title = self._bars.pop(layer, None)
