@@ -18,7 +18,7 @@ phalanx. `fingertips(model)` lists them.
 
 Solver: projected Levenberg-Marquardt (damped Gauss-Newton) on the analytic Jacobian
     d g_b / d theta_j = w_j x (g_b - o_j)       (j in C)
-with w_j the world axis of DOF j and o_j a point on it (engine.kinematics.Pose.dof_axes,
+with w_j the world axis of DOF j and o_j a point on it (as engine.kinematics.Pose.dof_axes,
 dof_origins; the same derivative as PoseJacobians.dJ_dtheta). Each iteration fixes the DOFs
 that sit on a limit with the gradient pointing out of the box, takes a damped step on the
 others, clips the result into the box and keeps it only if the distance went down (else
@@ -30,15 +30,20 @@ J^T J + sum_k r_k d2 g_k, with the exact second derivatives
 the chain can still move in: the reachable point nearest to the target. The joint limits
 give the thumb corner minima, so a solve stuck on a limit short of the target is retried
 once from the middle of the limit box (`solve_ik`, `restart`).
-Cost on the template: one compiled FK pass (~0.03-0.05 ms) per trial step; a drag step
-(warm start, target a few mm away) takes ~5 of them, an out-of-reach target ~20-30.
+Speed: one full FK pass per solve fixes everything above the chain; each trial step then
+walks only the chain's few bones in a compiled kernel (`_chain_kernel`: position,
+Jacobian and second derivatives together). Measured on the template (2 shared cores,
+load ~4): a drag step (warm start, target a few mm on) 0.2 ms median, 0.6 ms p95; a
+target out of reach 0.9 ms median, 1.6 ms p95.
 """
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from engine.errors import HandStudioError
 from engine.hand_model import N_GLOBAL, HandModel
@@ -134,43 +139,164 @@ def _jacobian(pose, joint: int, dofs: np.ndarray, dof_pos: np.ndarray) -> np.nda
     return np.cross(w, d).T                          # (3, n)
 
 
-def _second(pose, joint: int, dofs: np.ndarray, dof_pos: np.ndarray, rank: np.ndarray
-            ) -> np.ndarray:
-    # d2 g_b / dtheta_a dtheta_c = w_u x (w_d x (g_b - o_d)), u / d = the upstream /
-    # downstream one of a, c (rotating about w_u turns w_d, o_d and g_b rigidly; Jacobi)
-    w = pose.dof_axes[dof_pos]                                   # (n, 3)
-    wv = np.cross(w, pose.joints[joint][None, :] - pose.dof_origins[dof_pos])   # (n, 3)
-    n = len(dofs)
-    a, c = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
-    up = np.where(rank[a] <= rank[c], a, c)
-    dn = np.where(rank[a] <= rank[c], c, a)
-    return np.cross(w[up], wv[dn])                               # (n, n, 3)
+@dataclass(frozen=True, eq=False)
+class _Path:
+    """A joint's finger chain as the kernel walks it (root outwards).
+
+    start : bone whose posed transform G is fixed during the solve (the parent of the
+            first bone with chain DOFs; the metacarpal for a finger)
+    path  : (k,) bones from that first bone down to the joint itself
+    ptr   : (k,) path bone q owns chain DOFs dofs[ptr[q]:ptr[q+1]] (the joint's own none)
+    dofs  : (n,) theta indices in path order (bone by bone, table order within a bone,
+            so a DOF's rotation turns the axes of every later one, eq. 4)
+    axis  : (n,) their local axes
+    """
+
+    start: int
+    path: np.ndarray
+    ptr: np.ndarray
+    dofs: np.ndarray
+    axis: np.ndarray
 
 
-def _upstream_rank(model: HandModel, dofs: np.ndarray) -> np.ndarray:
-    """Order of the chain DOFs from the root outwards: by bone depth, then table order
-    (a bone's earlier DOF turns the axes of its later ones, eq. 4)."""
-    parents = np.asarray(model.parents)
-    depth = np.zeros(model.n_bones, np.int64)
-    for b in range(model.n_bones):
-        depth[b] = 0 if parents[b] < 0 else depth[parents[b]] + 1
-    key = depth[np.asarray(model.dof_bone)[dofs]] * (model.n_dofs + 1) + dofs
-    return np.argsort(np.argsort(key, kind="stable"), kind="stable")
+@functools.lru_cache(maxsize=64)
+def _path_cached(parents_b: bytes, dof_bone_b: bytes, dof_axis_b: bytes, joint: int) -> _Path:
+    parents = np.frombuffer(parents_b, np.int64)
+    dof_bone = np.frombuffer(dof_bone_b, np.int64)
+    dof_axis = np.frombuffer(dof_axis_b, np.int64)
+    chain = set(_chain_cached(parents_b, dof_bone_b, joint))
+    up = []                                   # the joint and its ancestors, joint first
+    a = joint
+    while a >= 0:
+        up.append(a)
+        a = int(parents[a])
+    down = up[::-1]                           # root ... joint
+    owns = [[d for d in range(len(dof_bone)) if d in chain and dof_bone[d] == c] for c in down]
+    first = next((q for q, o in enumerate(owns) if o), len(down) - 1)
+    path = down[first:]
+    dofs = [d for o in owns[first:] for d in o]
+    ptr = np.cumsum([0] + [len(o) for o in owns[first:]])
+    return _Path(start=int(parents[path[0]]), path=np.array(path, np.int64),
+                 ptr=ptr.astype(np.int64), dofs=np.array(dofs, np.int64),
+                 axis=dof_axis[np.array(dofs, np.int64)].astype(np.int64)
+                 if dofs else np.zeros(0, np.int64))
+
+
+def _path(model: HandModel, joint: int) -> _Path:
+    return _path_cached(np.ascontiguousarray(model.parents, np.int64).tobytes(),
+                        np.ascontiguousarray(model.dof_bone, np.int64).tobytes(),
+                        np.ascontiguousarray(model.dof_axis, np.int64).tobytes(), joint)
+
+
+@njit(cache=True, nogil=True)
+def _chain_kernel(G0, Tp, ptr, axis, t, second, g, J, S):  # pragma: no cover - compiled
+    """Position, Jacobian and (if `second`) second derivatives of the joint at the end of a
+    path, eq. (5)-(6) restricted to the chain.
+
+    G0 (4,4): posed transform of the path's fixed parent; Tp (k,4,4): parent-relative rest
+    transforms T of the path bones (the last is the joint's bone, whose own rotation does
+    not move it); t (n,) the chain angles in path order. Fills g (3,), J (3,n) with
+    J[:, s] = w_s x (g - o_s), and S (n,n,3) with S[a, c] = w_a x J[:, c] for a <= c (a nearer
+    the root: rotating about w_a turns w_c, o_c and g rigidly), symmetric.
+    """
+    n = t.shape[0]
+    k = Tp.shape[0]
+    R = np.empty((3, 3))
+    p = np.empty(3)
+    Rn = np.empty((3, 3))
+    pn = np.empty(3)
+    w = np.empty((n, 3))
+    o = np.empty((n, 3))
+    for i in range(3):
+        for c in range(3):
+            R[i, c] = G0[i, c]
+        p[i] = G0[i, 3]
+    for q in range(k):
+        for i in range(3):             # [R | p] <- [R | p] T_q
+            for c in range(3):
+                Rn[i, c] = R[i, 0] * Tp[q, 0, c] + R[i, 1] * Tp[q, 1, c] + R[i, 2] * Tp[q, 2, c]
+            pn[i] = R[i, 0] * Tp[q, 0, 3] + R[i, 1] * Tp[q, 1, 3] + R[i, 2] * Tp[q, 2, 3] + p[i]
+        for i in range(3):
+            for c in range(3):
+                R[i, c] = Rn[i, c]
+            p[i] = pn[i]
+        if q == k - 1:
+            break
+        for s in range(ptr[q], ptr[q + 1]):
+            a = axis[s]
+            for i in range(3):
+                w[s, i] = R[i, a]      # world axis: this bone's earlier DOFs already applied
+                o[s, i] = p[i]
+            cs = math.cos(t[s])
+            sn = math.sin(t[s])
+            j1 = (a + 1) % 3
+            k1 = (a + 2) % 3
+            for i in range(3):         # R <- R R_a(t_s)
+                cj = R[i, j1]
+                ck = R[i, k1]
+                R[i, j1] = cs * cj + sn * ck
+                R[i, k1] = -sn * cj + cs * ck
+    for i in range(3):
+        g[i] = p[i]
+    for s in range(n):
+        v0 = p[0] - o[s, 0]
+        v1 = p[1] - o[s, 1]
+        v2 = p[2] - o[s, 2]
+        J[0, s] = w[s, 1] * v2 - w[s, 2] * v1
+        J[1, s] = w[s, 2] * v0 - w[s, 0] * v2
+        J[2, s] = w[s, 0] * v1 - w[s, 1] * v0
+    if second:
+        for a in range(n):
+            for c in range(a, n):
+                x0 = w[a, 1] * J[2, c] - w[a, 2] * J[1, c]
+                x1 = w[a, 2] * J[0, c] - w[a, 0] * J[2, c]
+                x2 = w[a, 0] * J[1, c] - w[a, 1] * J[0, c]
+                S[a, c, 0] = x0
+                S[a, c, 1] = x1
+                S[a, c, 2] = x2
+                S[c, a, 0] = x0
+                S[c, a, 1] = x1
+                S[c, a, 2] = x2
+
+
+class _ChainEval:
+    """Evaluates one joint's chain for trial angles t (path order), the rest of the pose
+    fixed: G of the path's parent and the rest transforms come from one full FK pass."""
+
+    def __init__(self, model: HandModel, theta: np.ndarray, joint: int, beta):
+        self.path = _path(model, joint)
+        pose = forward_kinematics(model, theta, beta)
+        pth = self.path
+        self.G0 = np.ascontiguousarray(pose.G[pth.start])
+        self.Tp = np.ascontiguousarray(pose.T[pth.path])
+        n = len(pth.dofs)
+        self.g = np.empty(3)
+        self.J = np.empty((3, n))
+        self.S = np.empty((n, n, 3))
+
+    def __call__(self, t: np.ndarray, second: bool = False):
+        """(g (3,), J (3, n), S (n, n, 3) or None); arrays are reused, copy to keep."""
+        pth = self.path
+        _chain_kernel(self.G0, self.Tp, pth.ptr, pth.axis, np.ascontiguousarray(t, float),
+                      second, self.g, self.J, self.S)
+        return self.g, self.J, (self.S if second else None)
 
 
 def chain_hessian(model: HandModel, theta, joint: int, beta=None) -> tuple:
     """Joint position, Jacobian and second derivatives w.r.t. its chain DOFs.
 
-    Returns (g (3,), J (3, n), T (n, n, 3)) for dofs = chain_dofs(joint):
+    Returns (g (3,), J (3, n), T (n, n, 3)) for dofs = chain_dofs(joint) (ascending):
     T[a, c] = d2 g_b / dtheta_a dtheta_c = w_u x (w_d x (g_b - o_d)), where u is whichever
     of the two DOFs is nearer the root (its rotation turns the other's axis) and d the other.
     """
     j = _check_joint(model, joint)
-    dofs = chain_dofs(model, j)
-    pose = forward_kinematics(model, theta, beta)
-    pos = _dof_positions(model, dofs)
-    return (pose.joints[j].copy(), _jacobian(pose, j, dofs, pos),
-            _second(pose, j, dofs, pos, _upstream_rank(model, dofs)))
+    theta = np.asarray(theta, float).reshape(-1)
+    if not len(_path(model, j).dofs):
+        return joint_position(model, theta, j, beta), np.zeros((3, 0)), np.zeros((0, 0, 3))
+    ev = _ChainEval(model, theta, j, beta)
+    g, J, S = ev(theta[ev.path.dofs], second=True)
+    order = np.argsort(ev.path.dofs)              # path order -> ascending theta index
+    return g.copy(), J[:, order].copy(), S[np.ix_(order, order)].copy()
 
 
 def _dof_positions(model: HandModel, dofs: np.ndarray) -> np.ndarray:
@@ -228,102 +354,94 @@ def solve_ik(model: HandModel, theta, joint: int, target, beta=None, *,
     x = np.asarray(target, float).reshape(-1)
     if x.shape != (3,) or not np.all(np.isfinite(x)):
         raise HandStudioError(f"ik: the target must be a finite 3D point, got {target!r}")
-    dofs = chain_dofs(model, j)
+    pth = _path(model, j)
+    dofs = pth.dofs                                   # path order (root outwards)
+    if len(dofs) == 0:
+        g = joint_position(model, theta, j, beta)
+        d = float(np.linalg.norm(g - x))
+        return IKResult(theta, g, d, 0, bool(d <= tolerance), chain_dofs(model, j))
     lo = np.asarray(model.theta_min, float)[dofs]
     hi = np.asarray(model.theta_max, float)[dofs]
-    theta[dofs] = np.clip(theta[dofs], lo, hi)
-    args = (model, j, x, beta, dofs, lo, hi)
+    t0 = np.clip(theta[dofs], lo, hi)
+    ev = _ChainEval(model, theta, j, beta)
+    args = (ev, x, lo, hi)
     opts = (tolerance, damping)
 
     def polish(res):
         # out of reach: a few full-Newton steps from the Gauss-Newton point (GN converges
         # only linearly when the residual stays large)
-        if res.reached or not len(dofs):
+        if res[2] <= tolerance:
             return res
-        more = _lm(res.theta, *args, NEWTON_ITERATIONS, *opts, newton=True)
-        return IKResult(more.theta, more.position, more.distance,
-                        res.iterations + more.iterations, more.reached, dofs)
+        t, g, d, it = _lm(res[0], *args, NEWTON_ITERATIONS, *opts, newton=True)
+        return t, g, d, res[3] + it
 
-    best = polish(_lm(theta, *args, max_iterations, *opts))
-    t = best.theta[dofs]
-    if restart and not best.reached and np.any((t <= lo) | (t >= hi)):
+    best = polish(_lm(t0, *args, max_iterations, *opts))
+    t = best[0]
+    if restart and best[2] > tolerance and np.any((t <= lo) | (t >= hi)):
         # stuck on a limit short of the target (where the corner minima are): try again
-        mid = theta.copy()
-        mid[dofs] = 0.5 * (lo + hi)
-        other = _lm(mid, *args, min(max_iterations, RESTART_ITERATIONS), *opts)
-        if other.distance < best.distance - RESTART_GAIN:
-            if not other.reached:                     # finish in the better basin
-                more = polish(_lm(other.theta, *args, max_iterations, *opts))
-                other = IKResult(more.theta, more.position, more.distance,
-                                 other.iterations + more.iterations, more.reached, dofs)
-            best = IKResult(other.theta, other.position, other.distance,
-                            best.iterations + other.iterations, other.reached, dofs)
-    return best
+        other = _lm(0.5 * (lo + hi), *args, min(max_iterations, RESTART_ITERATIONS), *opts)
+        if other[2] < best[2] - RESTART_GAIN:
+            if other[2] > tolerance:                  # finish in the better basin
+                more = polish(_lm(other[0], *args, max_iterations, *opts))
+                other = (more[0], more[1], more[2], other[3] + more[3])
+            best = (other[0], other[1], other[2], best[3] + other[3])
+    t, g, d, it = best
+    theta[dofs] = t
+    return IKResult(theta, g, d, it, bool(d <= tolerance), chain_dofs(model, j))
 
 
-def _lm(theta, model, j, x, beta, dofs, lo, hi, max_iterations, tolerance, damping,
-        newton: bool = False) -> IKResult:
-    """Projected Levenberg-Marquardt from `theta` (chain DOFs inside the box), see
-    `solve_ik`: Gauss-Newton (J^T J), or with `newton` the full Hessian of the distance
-    (falling back to J^T J where it is indefinite)."""
-    pos = _dof_positions(model, dofs)
-    rank = _upstream_rank(model, dofs) if newton else None
-    pose = forward_kinematics(model, theta, beta)
-    r = pose.joints[j] - x
+def _lm(t, ev, x, lo, hi, max_iterations, tolerance, damping, newton: bool = False):
+    """Projected Levenberg-Marquardt over the chain angles t (n,) (path order, inside the
+    box [lo, hi]), see `solve_ik`: Gauss-Newton (J^T J), or with `newton` the full Hessian
+    of the distance (falling back to J^T J where it is indefinite).
+    Returns (t, g (3,), distance, iterations)."""
+    t = np.array(t, float)
+    g, J, S = ev(t, second=newton)
+    r = g - x
     cost = float(r @ r)
     it = 0
-    if len(dofs) == 0:
-        return IKResult(theta, pose.joints[j].copy(), float(np.sqrt(cost)), 0,
-                        bool(np.sqrt(cost) <= tolerance), dofs)
     lam = None
     tol2 = tolerance * tolerance
     while it < max_iterations and cost > tol2:
         it += 1
-        J = _jacobian(pose, j, dofs, pos)            # (3, n)
-        g = J.T @ r                                  # gradient of cost / 2
-        t = theta[dofs]
-        # 1. active set: at a limit with the descent direction -g pointing outwards
-        active = ((t <= lo) & (g > 0)) | ((t >= hi) & (g < 0))
+        grad = J.T @ r                               # gradient of cost / 2
+        # 1. active set: at a limit with the descent direction -grad pointing outwards
+        active = ((t <= lo) & (grad > 0)) | ((t >= hi) & (grad < 0))
         free = ~active
         if not np.any(free):
             break
         # converged: the residual is (almost) normal to the chain's reachable directions
-        if np.abs(g[free]).max() <= GRAD_TOL * np.abs(J).max() * np.sqrt(cost):
+        if np.abs(grad[free]).max() <= GRAD_TOL * np.abs(J).max() * np.sqrt(cost):
             break
         # 2. Hessian of cost / 2: J^T J (+ sum_k r_k d2 g_k with `newton`: the second term
         #    matters when the target is out of reach and r stays large)
-        H = J.T @ J
-        if newton:
-            H = H + _second(pose, j, dofs, pos, rank) @ r
+        JtJ = J.T @ J
+        H = JtJ + S @ r if newton else JtJ
         Hf = H[np.ix_(free, free)]
         if lam is None:
-            lam = damping * max(float(np.max(np.diag(J.T @ J))), 1e-12)
-        gf = g[free]
+            lam = damping * max(float(np.max(np.diag(JtJ))), 1e-12)
+        gf = grad[free]
         eye = np.eye(len(gf))
         improved = False
         for _ in range(16):
-            # 3. damped Newton step on the free DOFs (lambda grows until the system is
-            #    positive definite and the step lowers the distance), clipped into the box
+            # 3. damped step on the free DOFs, clipped into the box
             try:
                 Lc = np.linalg.cholesky(Hf + lam * eye)
             except np.linalg.LinAlgError:          # indefinite: the Gauss-Newton part
-                Jf = J[:, free]
-                Lc = np.linalg.cholesky(Jf.T @ Jf + lam * eye)
+                Lc = np.linalg.cholesky(JtJ[np.ix_(free, free)] + lam * eye)
             step = -np.linalg.solve(Lc.T, np.linalg.solve(Lc, gf))
             t_new = t.copy()
             t_new[free] += step
             t_new = np.clip(t_new, lo, hi)
-            th_new = theta.copy()
-            th_new[dofs] = t_new
-            pose_new = forward_kinematics(model, th_new, beta)
-            r_new = pose_new.joints[j] - x
+            g_new, J_new, S_new = ev(t_new, second=newton)
+            r_new = g_new - x
             c_new = float(r_new @ r_new)
             if c_new < cost:
-                theta, pose, r = th_new, pose_new, r_new
                 # ...or the distance fell by less than STALL (m) in this step
                 small = np.sqrt(cost) - np.sqrt(c_new) < (STALL if newton else GN_STALL) or \
                     float(np.max(np.abs(t_new - t))) < 1e-12
-                cost = c_new
+                t, r, cost = t_new, r_new, c_new
+                J, S = J_new.copy(), (S_new.copy() if newton else None)
                 lam = max(lam * 0.2, 1e-15)
                 improved = not small
                 break
@@ -331,4 +449,4 @@ def _lm(theta, model, j, x, beta, dofs, lo, hi, max_iterations, tolerance, dampi
         if not improved:
             break
     d = float(np.sqrt(cost))
-    return IKResult(theta, pose.joints[j].copy(), d, it, bool(d <= tolerance), dofs)
+    return t, r + x, d, it
