@@ -1,0 +1,372 @@
+"""One LM iteration of the training problem (model free): ours vs scipy least_squares (issue 5).
+
+    python -m benchmarks.train_speed [--scales 2x2x300,4x3x500] [--K 5] [--iterations 3]
+                                     [--paper | --no-paper] [--scipy-budget 600]
+
+The problem (identical for both solvers; engine.train.Trainer's joint stage with the model
+free, Stage(1, n, "l2", ("theta", "beta", "model"))): S synthetic subjects (engine.synth:
+make_subject, each with its own hidden shape) x F 2.5D Kinect v2 frames (make_frame) x N
+points, the template as the initial model with K components (V_1, L_1 = template, the
+others zero, a seeded spread of beta_k, k >= 2, as Trainer.initial_state), the frames'
+poses from their true values, U by a discrete update. Unknowns: every frame's free pose
+DOFs theta_sf (27), every subject's beta_s (K), the model V (K, M, 3) and L (K, B, 3), and
+every point's u (2). Residuals, plain l2 kernel (so the IRLS residuals and Jacobians of
+engine.fit_energy.frame_terms are exact for both solvers):
+    4 per point  (engine.fit_energy.frame_terms: M_n (x_n - S(u_n)) and the normal term)
+    ARAP         (12)-(16) as engine.arap's linear residuals A x - c(R), rotations held at
+                 the state's (ours updates them exactly after an accepted step)
+    shape prior  sqrt(l_shape') (beta_s - e_1), pose prior sqrt(l_pose') viol^2 per DOF.
+
+Solvers, one iteration each (the linearisation, the linear solve, the trial evaluation):
+  ours   Trainer._joint_stage: u eliminated by 2x2 Schur complements, the reduced system
+         over (theta, beta, V, L) by matrix-free PCG (Ceres' ITERATIVE_SCHUR); seconds per LM
+         iteration = wall time of `--iterations` iterations / their number (rejected steps
+         count as iterations, as in the solver's own loop).
+  scipy  scipy.optimize.least_squares(method="trf", tr_solver="lsmr", x_scale="jac") with
+         jac = the analytic sparse Jacobian (CSR; the same residuals, the same sparsity),
+         each u kept in its starting face (scipy cannot walk across triangle edges; frame_terms
+         clamps the barycentrics into the face). Seconds per iteration = median interval
+         between consecutive Jacobian evaluations (trf evaluates J once per accepted step;
+         the interval holds the lsmr solve and the trial residual evaluations).
+  Ratio = scipy / ours at each scale where scipy was run.
+
+At the paper's scale (30 subjects x 15 frames x 1,000 points, K = 5; --paper, the default)
+ours runs in a child process (so its peak RSS is its own) and scipy is not run: its
+Jacobian alone is counted (nnz of one frame's rows x frames + the ARAP rows; bytes of CSR
+values + column indices, 12 bytes per entry) and reported as the reason.
+
+One core (pinned), one thread per pool. Prints one JSON line at the end.
+"""
+from benchmarks._common import emit, header, load_report, pin_one_core  # first: thread env
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import resource  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from dataclasses import replace  # noqa: E402
+
+import numpy as np  # noqa: E402
+import scipy.sparse as sp  # noqa: E402
+from scipy.optimize import least_squares  # noqa: E402
+
+from engine import synth  # noqa: E402
+from engine.arap import arap_residual_jacobian  # noqa: E402
+from engine.camera import camera_preset  # noqa: E402
+from engine.fit_energy import frame_terms  # noqa: E402
+from engine.fit_subject import default_options  # noqa: E402
+from engine.frame import Frame  # noqa: E402
+from engine.kinematics import pose_jacobians, pose_vertices  # noqa: E402
+from engine.personalize import MM2, Stage  # noqa: E402
+from engine.template import load_template  # noqa: E402
+from engine.train import TrainOptions, Trainer  # noqa: E402
+
+STAGE_FREE = ("theta", "beta", "model")
+
+
+def peak_rss_mib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+# ---- the problem --------------------------------------------------------------------------
+def build(S: int, F: int, N: int, K: int, seed: int = 5):
+    """(trainer, state): S subjects x F 2.5D frames x N points, initial state as documented."""
+    template = load_template()
+    cam = camera_preset("kinect2")
+    groups = synth.group_assignment(S)
+    subjects, thetas = [], []
+    for s in range(S):
+        _, model = synth.make_subject(template, seed, s, groups[s])
+        frames, th = [], []
+        for f in range(F):
+            d = synth.make_frame(model, "2.5d", seed, s, f, cam, n_points=N)
+            frames.append(Frame(d["points"], d["normals"], camera=cam))
+            th.append(d["theta"])
+        subjects.append(frames)
+        thetas.append(np.array(th))
+    sched = (Stage(1, 1, "l2", STAGE_FREE),)
+    opts = TrainOptions(K=K, fit=replace(default_options(template), schedule=sched),
+                        schedule=sched)
+    tr = Trainer(template, subjects, opts, groups)
+    st = tr.initial_state(thetas=thetas)
+    return tr, st
+
+
+def time_ours(tr: Trainer, st, iterations: int) -> dict:
+    """Seconds per LM iteration of the joint stage (and the energies before/after)."""
+    stage = Stage(1, iterations, "l2", STAGE_FREE)
+    E0 = tr.energy(st, "l2")[0]
+    t = time.perf_counter()
+    out = tr._joint_stage(st.copy(), stage, None, None, 0, iterations, "bench")
+    dt = time.perf_counter() - t
+    return {"s_per_iter": dt / iterations, "E0": E0, "E": tr.energy(out, "l2")[0],
+            "iterations": iterations}
+
+
+class ScipyProblem:
+    """The same residuals as ours (l2), x = [theta_free, beta, V, L, u], each u in its face."""
+
+    def __init__(self, tr: Trainer, st):
+        self.tr, self.st = tr, st
+        self.lay = tr._layout(model=True, skin=False)
+        self.n_pts = [len(b) for bs in st.barys for b in bs]
+        self.n_u = 2 * sum(self.n_pts)
+        self.ls = tr.opt.fit.l_shape * tr.n_points * MM2
+        self.lp = tr.opt.fit.l_pose * MM2
+        tpl = tr.template
+        self.lo = np.where(tpl.dof_bone >= 0, tpl.theta_min, -np.inf)[tr.free]
+        self.hi = np.where(tpl.dof_bone >= 0, tpl.theta_max, np.inf)[tr.free]
+        self.tw = replace(tr.opt.fit.terms, kernel="l2")
+
+    def x0(self):
+        lay, st, tr = self.lay, self.st, self.tr
+        th = np.concatenate([t[:, tr.free].ravel() for t in st.thetas])
+        u = np.concatenate([b.ravel() for bs in st.barys for b in bs])
+        return np.concatenate([th, st.betas.ravel(), st.V.ravel(), st.L.ravel(), u])
+
+    def unpack(self, x):
+        lay, st, tr = self.lay, self.st, self.tr
+        K, M, B, Df = lay["K"], lay["M"], lay["B"], lay["Df"]
+        thetas = []
+        for s, t in enumerate(st.thetas):
+            t = t.copy()
+            o = lay["th_off"][s]
+            t[:, tr.free] = x[o:o + Df * len(t)].reshape(len(t), Df)
+            thetas.append(t)
+        betas = x[lay["nth"]:lay["nth"] + lay["nb"]].reshape(-1, K)
+        o = lay["o_model"]
+        V = x[o:o + lay["nV"]].reshape(K, M, 3)
+        L = x[o + lay["nV"]:lay["o_w"]].reshape(K, B, 3)
+        u = x[lay["n"]:].reshape(-1, 2)
+        return thetas, betas, V, L, u
+
+    def _frames(self, x, jac: bool):
+        thetas, betas, V, L, u = self.unpack(x)
+        tr, st = self.tr, self.st
+        model = tr.template.with_basis(V, L)
+        at = 0
+        for s, d in enumerate(tr.data):
+            for f in range(len(d.points)):
+                n = len(d.points[f])
+                bary = u[at:at + n]
+                yield s, f, model, thetas[s][f], betas[s], st.faces[s][f], bary, d, at
+                at += n
+
+    def _priors(self, x, jac: bool):
+        thetas, betas, V, L, _ = self.unpack(x)
+        tr, lay = self.tr, self.lay
+        ra, A = arap_residual_jacobian(tr.arap, V, L, self.st.Rv, self.st.Rb)
+        res = betas.copy(); res[:, 0] -= 1.0
+        rp, jp = [], []
+        for s, d in enumerate(tr.data):
+            for f in range(len(d.points)):
+                th = thetas[s][f][tr.free]
+                viol = np.where(th < self.lo, th - self.lo, 0.0) + np.where(th > self.hi, th - self.hi, 0.0)
+                w = np.sqrt(self.lp * len(d.points[f]))
+                rp.append(w * viol ** 2)
+                jp.append(2 * w * viol)
+        r = np.concatenate([ra, np.sqrt(self.ls) * res.ravel(), np.concatenate(rp)])
+        if not jac:
+            return r, None
+        n = lay["n"] + self.n_u
+        o = lay["o_model"]
+        JA = sp.hstack([sp.csr_matrix((A.shape[0], o)), A,
+                        sp.csr_matrix((A.shape[0], n - lay["o_w"]))]).tocsr()
+        nb = lay["nb"]
+        Jb = sp.csr_matrix((np.full(nb, np.sqrt(self.ls)), (np.arange(nb), lay["nth"] + np.arange(nb))),
+                           shape=(nb, n))
+        jp = np.concatenate(jp)
+        Jp = sp.csr_matrix((jp, (np.arange(lay["nth"]), np.arange(lay["nth"]))), shape=(lay["nth"], n))
+        return r, sp.vstack([JA, Jb, Jp]).tocsr()
+
+    def residuals(self, x):
+        out = []
+        for s, f, model, th, beta, face, bary, d, at in self._frames(x, False):
+            P = pose_vertices(model, th, beta)
+            # the residual path of frame_terms (a one-column zero dP/dx: no real Jacobian work)
+            t = frame_terms(self.tr.surf, P, face, bary, d.points[f], d.normals[f], d.rays[f],
+                            self._tw(d, f), dP_dx=np.zeros((P.shape[0], 3, 1)),
+                            use_normals=self.tr.opt.fit.use_normals)
+            out.append(t.r.ravel())
+        out.append(self._priors(x, False)[0])
+        return np.concatenate(out)
+
+    def _tw(self, d, f):
+        return replace(self.tw, zeta=self.tr.opt.fit.zeta_camera if d.has_camera[f] else 1.0)
+
+    def frame_jacobian(self, s, f, model, th, beta, face, bary, d, at):
+        """(r (N R,), J (N R, n) CSR) of one frame: u, theta_sf, beta_s, V, L columns."""
+        tr, lay = self.tr, self.lay
+        K, M, B, Df = lay["K"], lay["M"], lay["B"], lay["Df"]
+        n = lay["n"] + self.n_u
+        jac = pose_jacobians(model, th, beta, wrt=("theta", "beta", "L"))
+        dPx = np.concatenate([jac.dP_dtheta[:, :, tr.free], jac.dP_dbeta], axis=2)
+        t = frame_terms(tr.surf, jac.P, face, bary, d.points[f], d.normals[f], d.rays[f],
+                        self._tw(d, f), dP_dx=dPx, use_normals=tr.opt.fit.use_normals,
+                        want_local=True)
+        N, R = t.r.shape
+        rows = np.arange(N * R)
+        # u: (N R, 2) dense per point
+        cu = lay["n"] + 2 * at + np.arange(2 * N).reshape(N, 2)
+        Ju = sp.csr_matrix((t.Ju.reshape(-1), (np.repeat(rows, 2), np.repeat(cu, R, axis=0).ravel())),
+                           shape=(N * R, n))
+        # theta_sf and beta_s
+        cx = np.concatenate([lay["th_off"][s] + f * Df + np.arange(Df),
+                             lay["nth"] + s * K + np.arange(K)])
+        X = Df + K
+        Jx = sp.csr_matrix((t.Jx.reshape(-1), (np.repeat(rows, X), np.tile(cx, N * R))),
+                           shape=(N * R, n))
+        # model: r = G . (C3 dP); dP/dV_k = beta_k blend, dP/dL_k = beta_k W (x) Rd
+        stc = tr.surf.stencils(face, bary)
+        C3 = sp.vstack([tr.surf.stencil_matrix(stc, "w"), tr.surf.stencil_matrix(stc, "dw", 0),
+                        tr.surf.stencil_matrix(stc, "dw", 1)]).tocsr()
+        # Gblk (N R, 3 N 3): row (n, r), column (t, n, j) -> G[n, r, t, j]
+        gr = np.repeat(rows, 9)
+        tt, jj = np.meshgrid(np.arange(3), np.arange(3), indexing="ij")
+        nn = np.repeat(np.arange(N), R)
+        gc = ((tt.ravel()[None, :] * N + nn[:, None]) * 3 + jj.ravel()[None, :]).ravel()
+        Gblk = sp.csr_matrix((t.G.reshape(-1), (gr, gc)), shape=(N * R, 9 * N))
+        JP = Gblk @ sp.kron(C3, sp.identity(3, format="csr"), format="csr")   # (N R, 3 M)
+        Bl = sp.block_diag(list(jac.blend), format="csr")                      # (3M, 3M)
+        Wl = sp.kron(sp.csr_matrix(jac.dP_dL_w), np.ones((3, 3)), format="csr")
+        Wl = Wl.multiply(np.tile(jac.dP_dL_R.transpose(1, 0, 2).reshape(3, 3 * B), (M, 1))).tocsr()
+        JPV, JPL = (JP @ Bl).tocsr(), (JP @ Wl).tocsr()
+        o = lay["o_model"]
+        blocks = [Ju, Jx]
+        for k in range(K):
+            for Jm, off, width in ((JPV, o + k * M * 3, 3 * M), (JPL, o + lay["nV"] + k * B * 3, 3 * B)):
+                Jk = (beta[k] * Jm).tocoo()
+                blocks.append(sp.csr_matrix((Jk.data, (Jk.row, Jk.col + off)), shape=(N * R, n)))
+        J = blocks[0]
+        for b in blocks[1:]:
+            J = J + b
+        return t.r.ravel(), J.tocsr()
+
+    def jacobian(self, x):
+        Js = [self.frame_jacobian(*a)[1] for a in self._frames(x, True)]
+        Js.append(self._priors(x, True)[1])
+        return sp.vstack(Js).tocsr()
+
+    def energy(self, x):
+        return float(np.sum(self.residuals(x) ** 2))
+
+
+def time_scipy(prob: ScipyProblem, iterations: int, budget_s: float) -> dict:
+    """Seconds per trf iteration (median interval between Jacobian evaluations)."""
+    stamps = []
+
+    def jac(x):
+        J = prob.jacobian(x)
+        stamps.append(time.perf_counter())
+        return J
+
+    x0 = prob.x0()
+    E0 = prob.energy(x0)
+    t = time.perf_counter()
+    res = least_squares(prob.residuals, x0, jac=jac, method="trf", tr_solver="lsmr",
+                        x_scale="jac", max_nfev=iterations + 1, verbose=0)
+    total = time.perf_counter() - t
+    gaps = np.diff(stamps)
+    return {"s_per_iter": float(np.median(gaps)) if len(gaps) else float("nan"),
+            "first_jacobian_s": stamps[0] - t if stamps else float("nan"),
+            "total_s": total, "nfev": int(res.nfev), "njev": int(res.njev),
+            "E0": E0, "E": 2.0 * float(res.cost)}
+
+
+def jacobian_size(prob: ScipyProblem, S: int, F: int, N: int, K: int) -> dict:
+    """nnz and CSR bytes of the full Jacobian at S x F x N from one frame of `prob`
+    (rows scale with points, nnz per row with K)."""
+    x = prob.x0()
+    a = next(iter(prob._frames(x, True)))
+    _, Jf = prob.frame_jacobian(*a)
+    n_pts = len(prob.tr.data[0].points[0])
+    per_point = Jf.nnz / n_pts
+    Kp = prob.lay["K"]
+    # model columns scale with K; u, theta, beta columns: 4 (2 + 27 + K) per point
+    fixed = 4 * (2 + prob.lay["Df"])
+    model_part = (per_point - fixed - 4 * Kp) / Kp
+    nnz_point = fixed + 4 * K + K * model_part
+    arap_nnz = prob._priors(x, True)[1].nnz / Kp * K
+    nnz = nnz_point * S * F * N + arap_nnz
+    rows = 4 * S * F * N
+    cols = S * F * (prob.lay["Df"] + 2 * N) + S * K + 3 * K * (prob.lay["M"] + prob.lay["B"])
+    return {"nnz": int(nnz), "rows": rows, "cols": cols, "nnz_per_point": round(nnz_point, 1),
+            "csr_bytes": int(12 * nnz + 8 * (rows + 1))}
+
+
+def child_paper(args) -> dict:
+    """Ours at the paper's scale in this (child) process: build, iterate, peak RSS."""
+    t = time.perf_counter()
+    tr, st = build(30, 15, 1000, 5)
+    build_s = time.perf_counter() - t
+    rss_build = peak_rss_mib()
+    r = time_ours(tr, st, args.paper_iterations)
+    r.update({"build_s": build_s, "peak_rss_mib_after_build": rss_build,
+              "peak_rss_mib": peak_rss_mib(), "points": tr.n_points})
+    prob = ScipyProblem(tr, st)
+    r["scipy_jacobian"] = jacobian_size(prob, 30, 15, 1000, 5)
+    return r
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.train_speed")
+    ap.add_argument("--scales", default="2x2x300,3x3x500",
+                    help="SxFxN scales at which both solvers run (default 2x2x300,3x3x500)")
+    ap.add_argument("--K", type=int, default=5)
+    ap.add_argument("--iterations", type=int, default=3, help="LM iterations timed per solver")
+    ap.add_argument("--paper", dest="paper", action="store_true", default=True)
+    ap.add_argument("--no-paper", dest="paper", action="store_false")
+    ap.add_argument("--paper-iterations", type=int, default=2)
+    ap.add_argument("--child-paper", action="store_true", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    pin = pin_one_core()
+    if args.child_paper:
+        print(json.dumps(child_paper(args)), flush=True)
+        return 0
+    header("train_speed", pin)
+    out = {"benchmark": "train_speed", "K": args.K, "load": load_report(), "scales": []}
+    for sc in args.scales.split(","):
+        S, F, N = (int(v) for v in sc.lower().split("x"))
+        tr, st = build(S, F, N, args.K)
+        ours = time_ours(tr, st, args.iterations)
+        prob = ScipyProblem(tr, st)
+        J = prob.jacobian(prob.x0())
+        sci = time_scipy(prob, args.iterations, 600)
+        row = {"scale": f"{S}x{F}x{N}", "points": tr.n_points, "unknowns": J.shape[1],
+               "jacobian_nnz": int(J.nnz), "jacobian_mib": round((12 * J.nnz) / 2 ** 20, 1),
+               "ours_s_per_iter": round(ours["s_per_iter"], 3),
+               "scipy_s_per_iter": round(sci["s_per_iter"], 3),
+               "ratio": round(sci["s_per_iter"] / ours["s_per_iter"], 2),
+               "ours_E": [ours["E0"], ours["E"]], "scipy_E": [sci["E0"], sci["E"]],
+               "scipy_first_jacobian_s": round(sci["first_jacobian_s"], 3),
+               "peak_rss_mib_so_far": round(peak_rss_mib(), 1)}
+        print(f"{row['scale']}: {row['points']} points, {row['unknowns']} unknowns, J nnz "
+              f"{row['jacobian_nnz']} ({row['jacobian_mib']} MiB): ours {row['ours_s_per_iter']} s/it, "
+              f"scipy {row['scipy_s_per_iter']} s/it -> {row['ratio']}x", flush=True)
+        out["scales"].append(row)
+    if out["scales"]:
+        out["ratio_min"] = min(r["ratio"] for r in out["scales"])
+        out["goal_10x_met"] = bool(out["ratio_min"] >= 10)
+    if args.paper:
+        print("paper scale (30 x 15 x 1000, K = 5), ours in a child process...", flush=True)
+        cp = subprocess.run([sys.executable, "-m", "benchmarks.train_speed", "--child-paper",
+                             "--paper-iterations", str(args.paper_iterations)],
+                            capture_output=True, text=True)
+        if cp.returncode != 0:
+            out["paper"] = {"error": cp.stderr[-2000:]}
+        else:
+            p = json.loads(cp.stdout.strip().splitlines()[-1])
+            js = p["scipy_jacobian"]
+            p["scipy_not_run"] = (f"its Jacobian alone has {js['nnz']:,} nonzeros "
+                                  f"({js['csr_bytes'] / 2 ** 30:.1f} GiB as CSR) before lsmr's and "
+                                  "trf's work arrays")
+            out["paper"] = p
+            print(f"paper scale: ours {p['s_per_iter']:.1f} s per LM iteration, peak RSS "
+                  f"{p['peak_rss_mib']:.0f} MiB; scipy not run: {p['scipy_not_run']}", flush=True)
+    emit(out)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
