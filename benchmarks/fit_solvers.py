@@ -94,6 +94,8 @@ GOAL_CERES = 1.0     # and no slower than pyceres
 class FixedFacePersonalizer(Personalizer):
     """Our solver with every u held in its face (no walking): the external solvers' problem."""
 
+    _walk_u = False  # the per-point u refinement is clamped into the face too
+
     def _apply_step(self, state, dthetas, dbeta, du):
         new = state.copy()
         new.thetas = state.thetas + dthetas

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from engine.fit_kernels import KERNEL_ID, terms_kernel
+from engine.fit_kernels import KERNEL_ID, linearize_kernel, refine_u_kernel, terms_kernel
 from engine.loop_surface import LoopSurface
 
 
@@ -122,3 +122,58 @@ def frame_terms(surf: LoopSurface, P: np.ndarray, face: np.ndarray, bary: np.nda
     if not want_jac:
         return FrameTerms(energy, dist, r)
     return FrameTerms(energy, dist, r, Ju, Jx, G if want_g else None)
+
+
+def refine_correspondences(surf: LoopSurface, P1: np.ndarray, face: np.ndarray,
+                           bary: np.ndarray, points: np.ndarray, normals: np.ndarray | None,
+                           Mn: np.ndarray, tw: TermWeights, steps: int = 2,
+                           walk: bool = True, use_normals: bool = True):
+    """Move every correspondence u_n downhill in its own energy with the pose held fixed.
+
+    P1 (M1, 3): level-1 control points (surf.refine(P)); face (N,), bary (N, 2): the
+    current u_n; the other arguments as `frame_terms`. Each point takes up to `steps`
+    damped Gauss-Newton steps in its 2 surface coordinates, each kept only if the point's
+    energy (eq. 11, robust kernel of tw) decreases; steps walk across triangle edges
+    (walk=True) or are clamped into the face. Returns (face (N,), bary (N, 2), energy (N,)),
+    new arrays; with steps = 0 it is just the energies of the clamped u.
+    """
+    with_n = bool(use_normals and normals is not None and tw.l_normal > 0)
+    face, bary = surf._check_u(face, bary)
+    face, bary = face.copy(), bary.copy()
+    energy = np.empty(len(face))
+    nrm = np.ascontiguousarray(normals, float) if with_n else np.zeros((1, 3))
+    refine_u_kernel(surf.faces, surf.topology.face_adj, bool(walk), face, bary,
+                    *surf._kernel_args(), np.ascontiguousarray(P1, float),
+                    np.ascontiguousarray(points, float), nrm, np.ascontiguousarray(Mn, float),
+                    KERNEL_ID[tw.kernel], float(tw.sigma), float(tw.sigma_n),
+                    float(tw.l_normal), with_n, int(steps), energy)
+    return face, bary, energy
+
+
+def frame_blocks(surf: LoopSurface, P: np.ndarray, face: np.ndarray, bary: np.ndarray,
+                 points: np.ndarray, normals: np.ndarray | None, Mn: np.ndarray,
+                 tw: TermWeights, dP_dx: np.ndarray, use_normals: bool = True):
+    """One frame's linearisation straight to its normal-equation blocks.
+
+    The same residuals and Jacobians as `frame_terms(..., dP_dx=dP_dx)` followed by
+    engine.personalize.point_blocks, the per point products in the compiled kernel (the
+    array code spent more time than the kernel). Returns (energy (N,), blocks) with blocks a dict of
+    Huu (N, 3) as (uu00, uu01, uu11), Hux (N, 2, X), gu (N, 2), Hxx (X, X), gx (X,).
+    """
+    with_n = bool(use_normals and normals is not None and tw.l_normal > 0)
+    face, bary = surf._check_u(face, bary)
+    N = len(face)
+    X = dP_dx.shape[2]
+    P1 = np.ascontiguousarray(surf.refine(P))
+    dP1 = np.ascontiguousarray(level1_derivatives(surf, dP_dx))
+    R = 4 if with_n else 3
+    energy, dist, r = np.empty(N), np.empty(N), np.zeros((N, R))
+    Ju, Jx = np.zeros((N, R, 2)), np.zeros((N, R, X))
+    Huu, Hux, gu = np.empty((N, 3)), np.empty((N, 2, X)), np.empty((N, 2))
+    nrm = np.ascontiguousarray(normals, float) if with_n else np.zeros((1, 3))
+    linearize_kernel(face, bary, *surf._kernel_args(), P1, dP1,
+                     np.ascontiguousarray(points, float), nrm, np.ascontiguousarray(Mn, float),
+                     KERNEL_ID[tw.kernel], float(tw.sigma), float(tw.sigma_n),
+                     float(tw.l_normal), with_n, energy, dist, r, Ju, Jx, Huu, Hux, gu)
+    Jf = Jx.reshape(-1, X)
+    return energy, dict(Huu=Huu, Hux=Hux, gu=gu, Hxx=Jf.T @ Jf, gx=Jf.T @ r.ravel())

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from engine.loop_kernels import _point_weights
+from engine.loop_kernels import _point_weights, walk_kernel
 
 KERNEL_ID = {"l2": 0, "cauchy": 1, "gm": 2}
 
@@ -150,3 +150,161 @@ def terms_kernel(face, bary, patch_idx, patch_val, patch_rot, C, exps, tabs, tab
                     t2 = (a0 * Sw[1] - a1 * Sw[0]) + (Sv[0] * b1 - Sv[1] * b0)
                     Jx[q, 3, x] = wn * (g[0] * t0 + g[1] * t1 + g[2] * t2)
         energy[q] = e
+
+
+@njit(cache=True, nogil=True)
+def _u_terms(f, v, w, patch_idx, patch_val, patch_rot, C, exps, tabs, tab_off, max_level,
+             P1, q, pts, nrm, Mn, kid, sigma, sigma_n, l_normal, use_n, want_ju, r, Ju,
+             oi, ow, odw, od2, b, bs, bt, bss, bst, btt, m, ms, mt, mss, mst, mtt):
+    """Energy of data point q at surface coordinate (f, v, w) (data and normal terms, as
+    terms_kernel); with want_ju also the IRLS data residual r (3,) and its u-Jacobian Ju
+    (3, 2) (the normal term, ~1 % of a point's energy, is left out of the Gauss-Newton model
+    so that first derivatives of the stencil suffice; it still counts in the energy)."""
+    n = _point_weights(f, v, w, patch_idx, patch_val, patch_rot, C, exps, tabs, tab_off,
+                       max_level, 1, oi, ow, odw, od2, b, bs, bt, bss, bst, btt,
+                       m, ms, mt, mss, mst, mtt)
+    S0 = 0.0; S1_ = 0.0; S2 = 0.0
+    v0 = 0.0; v1 = 0.0; v2 = 0.0
+    w0_ = 0.0; w1 = 0.0; w2 = 0.0
+    for i in range(n):
+        j = oi[i]
+        p0, p1, p2 = P1[j, 0], P1[j, 1], P1[j, 2]
+        wi, wv, ww = ow[i], odw[i, 0], odw[i, 1]
+        S0 += wi * p0; S1_ += wi * p1; S2 += wi * p2
+        v0 += wv * p0; v1 += wv * p1; v2 += wv * p2
+        w0_ += ww * p0; w1 += ww * p1; w2 += ww * p2
+    dx0 = pts[q, 0] - S0; dx1 = pts[q, 1] - S1_; dx2 = pts[q, 2] - S2
+    rd0 = Mn[q, 0, 0] * dx0 + Mn[q, 0, 1] * dx1 + Mn[q, 0, 2] * dx2
+    rd1 = Mn[q, 1, 0] * dx0 + Mn[q, 1, 1] * dx1 + Mn[q, 1, 2] * dx2
+    rd2 = Mn[q, 2, 0] * dx0 + Mn[q, 2, 1] * dx1 + Mn[q, 2, 2] * dx2
+    e, wprime = _rho(rd0 * rd0 + rd1 * rd1 + rd2 * rd2, kid, sigma)
+    if want_ju:
+        wd = wprime ** 0.5
+        r[0] = wd * rd0; r[1] = wd * rd1; r[2] = wd * rd2
+        for k in range(3):
+            Ju[k, 0] = -wd * (Mn[q, k, 0] * v0 + Mn[q, k, 1] * v1 + Mn[q, k, 2] * v2)
+            Ju[k, 1] = -wd * (Mn[q, k, 0] * w0_ + Mn[q, k, 1] * w1 + Mn[q, k, 2] * w2)
+    if use_n:
+        x0 = v1 * w2 - v2 * w1
+        x1 = v2 * w0_ - v0 * w2
+        x2 = v0 * w1 - v1 * w0_
+        cn = (x0 * x0 + x1 * x1 + x2 * x2) ** 0.5
+        if cn < 1e-300:
+            cn = 1e-300
+        en = 1.0 - (nrm[q, 0] * x0 + nrm[q, 1] * x1 + nrm[q, 2] * x2) / cn
+        e2_, _ = _rho(en * en, kid, sigma_n)
+        e += l_normal * e2_
+    return e
+
+
+@njit(cache=True, nogil=True)
+def refine_u_kernel(faces, face_adj, walk, face, bary, patch_idx, patch_val, patch_rot, C,
+                    exps, tabs, tab_off, max_level, P1, pts, nrm, Mn, kid, sigma, sigma_n,
+                    l_normal, use_n, n_iter, energy):
+    """Per-point damped Gauss-Newton on the correspondences u with the pose held fixed.
+
+    For every point q: up to n_iter steps du = -(H + lam diag H)^-1 Ju^T r in u alone (H =
+    Ju^T Ju of the data residual), each kept only if the point's energy decreases (lam / 10 then, else lam x 10),
+    so no point's energy ever increases. The step walks across edges (walk) or is clamped
+    into the face (barycentrics clipped to the triangle, as LoopSurface._check_u). face (N,)
+    and bary (N, 2) are updated in place; energy (N,) receives every point's final energy.
+    """
+    width = patch_idx.shape[1]
+    R = 3
+    oi = np.empty(width, np.int64); ow = np.empty(width)
+    odw = np.empty((width, 2)); od2 = np.empty((width, 3))
+    b = np.empty(12); bs = np.empty(12); bt = np.empty(12)
+    bss = np.empty(12); bst = np.empty(12); btt = np.empty(12)
+    m = np.empty(15); ms = np.empty(15); mt = np.empty(15)
+    mss = np.empty(15); mst = np.empty(15); mtt = np.empty(15)
+    r = np.zeros(3); Ju = np.zeros((3, 2))
+    r2 = np.zeros(3); Ju2 = np.zeros((3, 2))
+    f1 = np.empty(1, np.int64); lam3 = np.empty((1, 3)); dl3 = np.empty((1, 3))
+    for q in range(face.shape[0]):
+        f = face[q]
+        v = bary[q, 0]
+        w = bary[q, 1]
+        e = _u_terms(f, v, w, patch_idx, patch_val, patch_rot, C, exps, tabs, tab_off,
+                     max_level, P1, q, pts, nrm, Mn, kid, sigma, sigma_n, l_normal, use_n,
+                     n_iter > 0, r, Ju, oi, ow, odw, od2, b, bs, bt, bss, bst, btt,
+                     m, ms, mt, mss, mst, mtt)
+        lam = 1e-3
+        for it in range(n_iter):
+            h00 = 0.0; h01 = 0.0; h11 = 0.0; g0 = 0.0; g1 = 0.0
+            for k in range(R):
+                h00 += Ju[k, 0] * Ju[k, 0]
+                h01 += Ju[k, 0] * Ju[k, 1]
+                h11 += Ju[k, 1] * Ju[k, 1]
+                g0 += Ju[k, 0] * r[k]
+                g1 += Ju[k, 1] * r[k]
+            a = h00 * (1.0 + lam) + 1e-30
+            c = h11 * (1.0 + lam) + 1e-30
+            det = a * c - h01 * h01
+            if not (det > 0.0):
+                break
+            du0 = -(c * g0 - h01 * g1) / det
+            du1 = -(a * g1 - h01 * g0) / det
+            if walk:
+                f1[0] = f
+                lam3[0, 0] = 1.0 - v - w; lam3[0, 1] = v; lam3[0, 2] = w
+                dl3[0, 0] = -du0 - du1; dl3[0, 1] = du0; dl3[0, 2] = du1
+                walk_kernel(faces, face_adj, f1, lam3, dl3, 16)
+                fn = f1[0]; vn = lam3[0, 1]; wn = lam3[0, 2]
+            else:
+                fn = f
+                vn = min(max(v + du0, 0.0), 1.0)
+                wn = min(max(w + du1, 0.0), 1.0)
+                sv = vn + wn
+                if sv > 1.0:
+                    vn /= sv
+                    wn /= sv
+            last = it == n_iter - 1
+            en = _u_terms(fn, vn, wn, patch_idx, patch_val, patch_rot, C, exps, tabs,
+                          tab_off, max_level, P1, q, pts, nrm, Mn, kid, sigma, sigma_n,
+                          l_normal, use_n, not last, r2, Ju2, oi, ow, odw, od2, b, bs, bt,
+                          bss, bst, btt, m, ms, mt, mss, mst, mtt)
+            if en < e:
+                f, v, w, e = fn, vn, wn, en
+                for k in range(R):
+                    r[k] = r2[k]
+                    Ju[k, 0] = Ju2[k, 0]
+                    Ju[k, 1] = Ju2[k, 1]
+                lam *= 0.1
+            else:
+                lam *= 10.0
+        face[q] = f
+        bary[q, 0] = v
+        bary[q, 1] = w
+        energy[q] = e
+
+
+@njit(cache=True, nogil=True)
+def linearize_kernel(face, bary, patch_idx, patch_val, patch_rot, C, exps, tabs, tab_off,
+                     max_level, P1, dP1, pts, nrm, Mn, kid, sigma, sigma_n, l_normal, use_n,
+                     energy, dist, r, Ju, Jx, Huu, Hux, gu):
+    """terms_kernel with want_jac (the same energy, dist, r, Ju, Jx) fused with the point
+    blocks of the normal equations (engine.personalize.point_blocks): Huu (N, 3) =
+    (Ju^T Ju)_{00,01,11}, Hux (N, 2, X) = Ju^T Jx, gu (N, 2) = Ju^T r."""
+    G = np.zeros((1, 4, 3, 3))
+    terms_kernel(face, bary, patch_idx, patch_val, patch_rot, C, exps, tabs, tab_off,
+                 max_level, P1, dP1, pts, nrm, Mn, kid, sigma, sigma_n, l_normal, use_n,
+                 True, energy, dist, r, Ju, Jx, False, G)
+    R = r.shape[1]
+    X = Jx.shape[2]
+    for q in range(face.shape[0]):
+        h00 = 0.0; h01 = 0.0; h11 = 0.0; g0 = 0.0; g1 = 0.0
+        for k in range(R):
+            a_, b_ = Ju[q, k, 0], Ju[q, k, 1]
+            h00 += a_ * a_; h01 += a_ * b_; h11 += b_ * b_
+            g0 += a_ * r[q, k]; g1 += b_ * r[q, k]
+        Huu[q, 0] = h00; Huu[q, 1] = h01; Huu[q, 2] = h11
+        gu[q, 0] = g0; gu[q, 1] = g1
+        for x in range(X):
+            Hux[q, 0, x] = 0.0
+            Hux[q, 1, x] = 0.0
+        for k in range(R):
+            a_, b_ = Ju[q, k, 0], Ju[q, k, 1]
+            for x in range(X):
+                j_ = Jx[q, k, x]
+                Hux[q, 0, x] += a_ * j_
+                Hux[q, 1, x] += b_ * j_

@@ -15,7 +15,14 @@ residuals only) with a vectorised 2 x 2 Schur complement, and solves the reduced
 (theta_1 .. theta_F, beta), which is block-arrow shaped: each frame's pose block couples
 only to beta. That is solved by a second block elimination (per-frame D x D Cholesky, then
 a K x K system), so the cost grows linearly with the number of frames. u steps are applied
-by walking across triangle edges. Between non-linear stages a discrete update (24) moves
+by walking across triangle edges; then, before the trial energy is compared, every u takes
+`FitOptions.u_steps` damped Gauss-Newton steps in its own energy with the trial's pose
+(a point's u touches only its own terms, so this can only lower E): it supplies the
+tangential slide of the correspondences that the joint linearisation misses (the surface
+curves), and on the benchmark (benchmarks.fit_solvers) it reaches a given energy in about a
+third of the LM iterations. The linearisation goes straight from the compiled kernel to the
+normal-equation blocks (engine.fit_energy.frame_blocks), and the first one gives the
+starting energy. Between non-linear stages a discrete update (24) moves
 every u to the best of its current value and a fixed coarse sample U_samp of the surface.
 
 The schedule is data (`Stage` list); the default is Algorithm 1 with the model fixed:
@@ -31,7 +38,8 @@ import scipy.linalg as sla
 from scipy.spatial import cKDTree
 
 from engine.errors import HandStudioError
-from engine.fit_energy import TermWeights, frame_terms, ray_matrices
+from engine.fit_energy import (TermWeights, frame_blocks, frame_terms, ray_matrices,
+                               refine_correspondences)
 from engine.hand_model import HandModel
 from engine.kinematics import pose_jacobians, pose_vertices
 from engine.loop_surface import LoopSurface, surface_for
@@ -77,9 +85,10 @@ class FitOptions:
     schedule: tuple = DEFAULT_SCHEDULE
     fixed_dofs: tuple = ()        # indices of theta held fixed (e.g. the wrist)
     tol: float = 1e-6             # relative energy decrease that ends a NonLinear stage
-    mu0: float = 1e-3             # initial LM damping (Marquardt, relative to the diagonal)
+    mu0: float = 0.1              # initial LM damping (Marquardt, relative to the diagonal)
     sample_level: int = 1         # U_samp: the limit-mesh vertices of this level
     use_normals: bool = True
+    u_steps: int = 1              # per-point Gauss-Newton steps on u after each LM step
 
 
 @dataclass
@@ -241,7 +250,6 @@ class Personalizer:
 
     def energy(self, state: FitState, data: FitFrames, kernel: str):
         """Total energy and its terms; also per-frame distances."""
-        ls, lp = self._prior_weights(data)
         e_data, dists = 0.0, []
         for f in range(len(data.points)):
             P = pose_vertices(self.model, state.thetas[f], state.beta)
@@ -250,12 +258,17 @@ class Personalizer:
                             use_normals=self.opt.use_normals)
             e_data += float(t.energy.sum())
             dists.append(t.dist)
+        total, terms = self._with_priors(state, data, e_data)
+        return total, terms, dists
+
+    def _with_priors(self, state: FitState, data: FitFrames, e_data: float):
+        """(total energy, terms) from the data energy: adds the shape (17) and pose (18) priors."""
+        ls, lp = self._prior_weights(data)
         b = state.beta
         e_shape = ls * float((1 - b[0]) ** 2 + np.sum(b[1:] ** 2))
         e_pose = sum(lp[f] * float(np.sum(self._pose_violation(state.thetas[f]) ** 4))
                      for f in range(len(data.points)))
-        total = e_data + e_shape + e_pose
-        return total, {"data": e_data, "shape": e_shape, "pose": e_pose}, dists
+        return e_data + e_shape + e_pose, {"data": e_data, "shape": e_shape, "pose": e_pose}
 
     # ---- discrete update (24) ------------------------------------------------------------
     def discrete_update(self, state: FitState, data: FitFrames, kernel: str,
@@ -311,7 +324,10 @@ class Personalizer:
         return X, Nn
 
     # ---- one linearisation -----------------------------------------------------------------
-    def _linearize(self, state: FitState, data: FitFrames, kernel: str, free_beta: bool):
+    def _linearize(self, state: FitState, data: FitFrames, kernel: str, free_beta: bool,
+                   energies: list | None = None):
+        """Per frame normal-equation blocks (see `point_blocks`) at `state`; with `energies`
+        (a list) also appends each frame's data energy (the kernel has it for free)."""
         blocks = []
         for f in range(len(data.points)):
             jac = pose_jacobians(self.model, state.thetas[f], state.beta,
@@ -319,10 +335,13 @@ class Personalizer:
             dP = jac.dP_dtheta[:, :, self._free_theta]
             if free_beta:
                 dP = np.concatenate([dP, jac.dP_dbeta], axis=2)
-            t = frame_terms(self.surf, jac.P, state.faces[f], state.barys[f], data.points[f],
-                            data.normals[f], data.rays[f], self._tw(kernel, data.has_camera[f]),
-                            dP_dx=dP, use_normals=self.opt.use_normals)
-            blocks.append(point_blocks(t.Ju, t.Jx, t.r))
+            e, blk = frame_blocks(self.surf, jac.P, state.faces[f], state.barys[f],
+                                  data.points[f], data.normals[f], data.rays[f],
+                                  self._tw(kernel, data.has_camera[f]), dP,
+                                  use_normals=self.opt.use_normals)
+            blocks.append(blk)
+            if energies is not None:
+                energies.append(float(e.sum()))
         return blocks
 
     def _solve(self, state, data, blocks, mu, free_beta):
@@ -418,6 +437,26 @@ class Personalizer:
         self._predicted = -(2.0 * lin + quad)
         return dthetas, dbeta, du
 
+    def _trial_energy(self, state: FitState, data: FitFrames, kernel: str):
+        """Energy and terms of a trial state, after moving every u downhill in its own
+        energy with the trial's pose and shape (`u_steps` damped Gauss-Newton steps per point,
+        engine.fit_energy.refine_correspondences; in place on state.faces/barys). With the
+        pose held, each u_n touches only its own point's terms, so this never raises E; it
+        takes the tangential slide of the correspondences that the linearised joint step
+        cannot model (the surface's curvature), at the cost of about two energy evaluations.
+        """
+        e_data = 0.0
+        for f in range(len(data.points)):
+            P1 = self.surf.refine(pose_vertices(self.model, state.thetas[f], state.beta))
+            state.faces[f], state.barys[f], e = refine_correspondences(
+                self.surf, P1, state.faces[f], state.barys[f], data.points[f],
+                data.normals[f], data.rays[f], self._tw(kernel, data.has_camera[f]),
+                steps=self.opt.u_steps, walk=self._walk_u, use_normals=self.opt.use_normals)
+            e_data += float(e.sum())
+        return self._with_priors(state, data, e_data)
+
+    _walk_u = True  # u steps walk across triangle edges (False: each u stays in its face)
+
     def _apply_step(self, state: FitState, dthetas, dbeta, du) -> FitState:
         new = state.copy()
         new.thetas = state.thetas + dthetas
@@ -432,14 +471,19 @@ class Personalizer:
                   stage_name: str = ""):
         """Up to stage.iterations LM iterations. Returns (state, energy, iterations, reason)."""
         free_beta = "beta" in stage.free
-        E, terms, _ = self.energy(state, data, stage.kernel)
+        blocks = None
+        if stage.iterations > 0:   # the first linearisation gives the starting energy too
+            e_frames: list = []
+            blocks = self._linearize(state, data, stage.kernel, free_beta, e_frames)
+            E, terms = self._with_priors(state, data, sum(e_frames))
+        else:
+            E, terms, _ = self.energy(state, data, stage.kernel)
         if not np.isfinite(E):
             raise HandStudioError("the starting state has a non-finite energy")
         mu = self.opt.mu0
         nu = 2.0
         it = 0
         reason = "iterations"
-        blocks = None
         while it < stage.iterations:
             if _is_cancelled(cancel):
                 raise Cancelled()
@@ -454,7 +498,7 @@ class Personalizer:
                     break
                 continue
             trial = self._apply_step(state, dth, db, du)
-            Et, tterms, _ = self.energy(trial, data, stage.kernel)
+            Et, tterms = self._trial_energy(trial, data, stage.kernel)
             it += 1
             if np.isfinite(Et) and Et < E:
                 rel = (E - Et) / max(E, 1e-300)
