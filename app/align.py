@@ -86,7 +86,7 @@ class FingerHandles:
             self.window.view.set_hand_opacity(HANDLES_SURFACE_OPACITY)
 
     def _build(self) -> None:
-        from engine.ik import draggable_joints, fingertips
+        from engine.ik import draggable_joints, fingertips, solve_ik
         from engine.kinematics import posed_joints
 
         w = self.window
@@ -100,6 +100,9 @@ class FingerHandles:
         if theta is None:
             theta, beta = w.panel.theta(), w.panel.beta()
         J = posed_joints(model, theta, beta)[self.joints]
+        for off in (0.01, 0.2):              # load the compiled IK paths before a drag
+            if len(self.joints):
+                solve_ik(model, theta, int(self.joints[-1]), J[-1] + off, beta)
         w.view.show_point_handles(J, radii, colors, on_start=self._start, on_move=self._move,
                                   on_end=self._end)
 
