@@ -17,6 +17,7 @@ window): a plain function or lambda would run in the worker's thread.
 """
 from __future__ import annotations
 
+import atexit
 import time
 import traceback
 
@@ -151,11 +152,13 @@ class _ProcessWorker(_Worker):
     def reap(self) -> None:
         """Wait for the child's exit and delete the result file (after done was emitted)."""
         proc, self._proc = self._proc, None
+        t0 = time.perf_counter()
         if proc is not None:
-            proc.join(timeout=5.0)
+            proc.join(timeout=1.0 if self.terminated else 5.0)
             if proc.is_alive():
                 proc.kill()
                 proc.join(timeout=1.0)
+        self.reap_seconds = time.perf_counter() - t0
         path, self._path = self._path, None
         if path is not None:
             try:
@@ -270,6 +273,17 @@ class TrainWorker(_ProcessWorker):
 
     cancelled = QtCore.Signal()
     KIND = "training"
+    HARD_S = 60.0
+
+    def fallback(self):
+        """Terminate after GRACE_S only when a checkpoint (the best state: the finished
+        LocalOpts) is on disk; before the first one (the initialisation) wait for the
+        child, which writes it and then stops."""
+        from pathlib import Path
+
+        if self.checkpoint_path is not None and Path(self.checkpoint_path).is_file():
+            return None
+        return self.NOT_YET
 
     def __init__(self, template, subject_refs, options, groups, names, init="rigid",
                  checkpoint_path=None):
@@ -356,6 +370,17 @@ class TrackWorker(_Worker):
 
 
 _alive: set = set()      # (thread, worker) pairs kept referenced while they run
+
+
+def _wait_for_threads() -> None:
+    """At interpreter exit: let running worker threads end (a relay thread may still be
+    reaping its child) so no QThread is destroyed while it runs."""
+    for thread, _worker in list(_alive):
+        if thread.isRunning():
+            thread.wait(3000)
+
+
+atexit.register(_wait_for_threads)
 
 
 def start(worker: _Worker, run: bool = True) -> QtCore.QThread:

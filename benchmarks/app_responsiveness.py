@@ -71,6 +71,23 @@ class Heartbeat:
                 cpu, wait = f.read().split()[:2]
             self.sched.append((int(cpu), int(wait)))
 
+    def worst_gap(self, t0: float, t1: float) -> dict:
+        """The largest gap between ticks in [t0, t1] and how the GUI thread spent it (from
+        /proc/thread-self/schedstat): on a CPU, waiting in the run queue for one (the
+        machine was busy), or neither (blocked: on a lock, the X server, GL threads)."""
+        idx = [i for i, t in enumerate(self.ticks) if t0 <= t <= t1]
+        best = {"gap_ms": 0.0}
+        for i in idx[1:]:
+            g = 1000 * (self.ticks[i] - self.ticks[i - 1])
+            if g > best["gap_ms"]:
+                best = {"gap_ms": round(g, 1)}
+                if i < len(self.sched):
+                    cpu = (self.sched[i][0] - self.sched[i - 1][0]) / 1e6
+                    wait = (self.sched[i][1] - self.sched[i - 1][1]) / 1e6
+                    best.update({"on_cpu_ms": round(cpu, 1), "runqueue_wait_ms": round(wait, 1),
+                                 "blocked_ms": round(g - cpu - wait, 1)})
+        return best
+
     def gaps_between(self, t0: float, t1: float) -> np.ndarray:
         """Gaps (ms) between consecutive ticks in [t0, t1] (with t0/t1 as the ends)."""
         t = np.array([x for x in self.ticks if t0 <= x <= t1])
@@ -207,7 +224,7 @@ def main(argv=None) -> dict:
     window.resize(1200, 800)
     window.show()
     window.fit_panel.residuals_check.setChecked(True)
-    beat = Heartbeat(sched=args.stacks)
+    beat = Heartbeat(sched=True)
     dog = Watchdog(beat, args.native) if args.stacks else None
     if dog is not None:
         dog.start()
@@ -219,7 +236,7 @@ def main(argv=None) -> dict:
     settle(2.0)
     idle = beat.gaps_between(t0, time.perf_counter())
 
-    fit_gaps, fit_max, fit_s = [], [], []
+    fit_gaps, fit_max, fit_s, worst = [], [], [], []
     for i in range(args.fits):
         window.dataset_panel.select(i % len(window.session.subjects), 0)
         window.fit_panel.use_pose_check.setChecked(False)      # automatic initialisation
@@ -235,11 +252,12 @@ def main(argv=None) -> dict:
         fit_gaps.append(g)
         fit_max.append(float(g.max()))
         fit_s.append(t1 - t0)
+        worst.append(beat.worst_gap(t0, t1))
         print(f"fit {i + 1}: {t1 - t0:.1f} s, {window.fit_progress_count} progress reports, "
               f"{window.live_draws} live draws so far, max gap {g.max():.0f} ms, "
               f"p95 {np.percentile(g, 95):.1f} ms")
 
-    latencies, engine_ms = [], []
+    latencies, engine_ms, terminated = [], [], 0
     for i in range(args.cancels):
         window.dataset_panel.select(i % len(window.session.subjects), 0)
         window.fit_options_override = quick_options(window.model, 300)
@@ -258,6 +276,7 @@ def main(argv=None) -> dict:
         res = window.session.subjects[window.fit_subject_index].result
         assert res is not None and res.report["stopped"] == "cancelled", res and res.report
         latencies.append(lat)
+        terminated += bool(getattr(w, "terminated", False))
         if getattr(w, "finished_time", None) and w.token.time:
             engine_ms.append(1000 * (w.finished_time - w.token.time))
         print(f"cancel {i + 1}: result shown {1000 * lat:.0f} ms after the click "
@@ -283,6 +302,8 @@ def main(argv=None) -> dict:
         "cancel_latency_ms_median": round(1000 * float(np.median(latencies)), 0) if latencies else None,
         "cancel_latency_ms_max": round(1000 * max(latencies), 0) if latencies else None,
         "cancel_engine_ms": [round(x) for x in engine_ms],
+        "cancel_child_terminated": terminated,
+        "worst_gap_per_fit": worst,
         "baseline_idle_max_gap_ms": round(float(idle.max()), 1),
         "baseline_idle_p95_gap_ms": round(float(np.percentile(idle, 95)), 1),
         "max_stall_vs_idle": round(max(fit_max) / float(idle.max()), 2) if fit_max else None,

@@ -178,27 +178,62 @@ def test_drop_a_folder_and_a_cloud(window, dataset, tmp_path, warnings):
     assert len(window.view.layer_points("cloud")) == 300
 
 
-def test_cancel_stops_soon_and_keeps_the_best_state(window, qtbot, dataset, warnings):
-    entry = open_subject(window, dataset)
+def _cancel_after_iterates(window, qtbot, dataset, n_iterates=2, grace=None):
+    """Start a long fit (300 LM iterations) near the points, click Cancel once the child has
+    streamed n_iterates accepted iterates; returns (worker, reports, latency s)."""
+    open_subject(window, dataset)
     window.fit_options_override = quick_options(window.model, iterations=300)
     start_near_points(window)                            # no auto init: straight to LM
     assert window.start_fit()
     w = window.fit_worker
+    if grace is not None:
+        w.GRACE_S = grace
     reports = []
     w.progress.connect(lambda d: reports.append(d))
-    qtbot.waitUntil(lambda: any("energy" in d for d in reports), timeout=60000)
+    qtbot.waitUntil(lambda: sum("energy" in d for d in reports) >= n_iterates, timeout=60000)
     window.fit_panel.cancel_button.click()
     t_cancel = time.perf_counter()
     qtbot.waitUntil(lambda: window.fit_worker is None, timeout=30000)
-    latency = time.perf_counter() - t_cancel
+    return w, reports, time.perf_counter() - t_cancel
+
+
+def test_cancel_stops_soon_and_keeps_the_best_state(window, qtbot, dataset, warnings):
+    w, reports, latency = _cancel_after_iterates(window, qtbot, dataset)
     engine_ms = 1000 * (w.finished_time - w.token.time)
     print(f"\ncancel -> fit returned {engine_ms:.0f} ms; -> window shows the result "
-          f"{1000 * latency:.0f} ms")
-    res = entry.result
+          f"{1000 * latency:.0f} ms ({'child terminated, streamed state' if w.terminated else 'child answered'})")
+    res = window.session.subjects[0].result
     assert res is not None and res.report["stopped"] == "cancelled"
     assert res.report["iterations"] < 300
-    assert np.all(np.isfinite(res.thetas)) and window.fit_worker is None
+    assert np.all(np.isfinite(res.thetas)) and window.fit_worker is None and not warnings
+    # the best state so far: no worse than the first iterate the window showed (the engine
+    # alone returned its LocalOpt's starting state, before any of them)
+    first = next(d["energy"] for d in reports if "energy" in d)
+    assert res.report["energy"] <= first * (1 + 1e-9)
+    assert res.report["iterations"] >= 1
+    # residuals of that state are shown
+    assert np.allclose(window.view.layer_scalars("cloud"), 1000.0 * res.distances[0])
     assert latency < 5.0
+
+
+def test_cancel_child_that_does_not_answer_shows_the_streamed_state(window, qtbot, dataset,
+                                                                    warnings):
+    """GRACE_S = 0: the child is terminated at once and the window shows the last iterate
+    the child streamed (correspondences by the discrete update), reported as cancelled."""
+    w, reports, latency = _cancel_after_iterates(window, qtbot, dataset, grace=0.0)
+    assert w.terminated and not warnings
+    qtbot.waitUntil(lambda: hasattr(w, "reap_seconds"), timeout=10000)
+    print(f"\nchild reaped {1000 * w.reap_seconds:.0f} ms after termination")
+    res = window.session.subjects[0].result
+    assert res is not None and res.report["stopped"] == "cancelled"
+    last = [d for d in reports if "energy" in d][-1]
+    assert np.allclose(res.thetas, last["theta"]) and np.allclose(res.beta, last["beta"])
+    assert res.report["iterations"] == last["iteration"]
+    assert np.allclose(res.init_thetas, next(d for d in reports if d.get("initial"))["theta"])
+    assert all(len(f) == len(p) for f, p in zip(res.faces, res.points))
+    assert np.all(np.isfinite(res.report["rmse_mm"]))
+    assert np.allclose(window.panel.theta(), res.thetas[0], atol=2e-3)
+    print(f"\ncancel with the child terminated -> window shows the result {1000 * latency:.0f} ms")
 
 
 def test_correspondences_and_result_file(window, qtbot, dataset, tmp_path, warnings):
