@@ -127,15 +127,18 @@ def frame_terms(surf: LoopSurface, P: np.ndarray, face: np.ndarray, bary: np.nda
 def refine_correspondences(surf: LoopSurface, P1: np.ndarray, face: np.ndarray,
                            bary: np.ndarray, points: np.ndarray, normals: np.ndarray | None,
                            Mn: np.ndarray, tw: TermWeights, steps: int = 2,
-                           walk: bool = True, use_normals: bool = True):
+                           walk: bool = True, use_normals: bool = True,
+                           min_gain: float = 0.1):
     """Move every correspondence u_n downhill in its own energy with the pose held fixed.
 
     P1 (M1, 3): level-1 control points (surf.refine(P)); face (N,), bary (N, 2): the
     current u_n; the other arguments as `frame_terms`. Each point takes up to `steps`
     damped Gauss-Newton steps in its 2 surface coordinates, each kept only if the point's
     energy (eq. 11, robust kernel of tw) decreases; steps walk across triangle edges
-    (walk=True) or are clamped into the face. Returns (face (N,), bary (N, 2), energy (N,)),
-    new arrays; with steps = 0 it is just the energies of the clamped u.
+    (walk=True) or are clamped into the face; a point whose Gauss-Newton model promises less
+    than min_gain x its energy (it sits at its closest point already) is left where it is.
+    Returns (face (N,), bary (N, 2), energy (N,)), new arrays; with steps = 0 just the
+    energies of the clamped u.
     """
     with_n = bool(use_normals and normals is not None and tw.l_normal > 0)
     face, bary = surf._check_u(face, bary)
@@ -146,7 +149,7 @@ def refine_correspondences(surf: LoopSurface, P1: np.ndarray, face: np.ndarray,
                     *surf._kernel_args(), np.ascontiguousarray(P1, float),
                     np.ascontiguousarray(points, float), nrm, np.ascontiguousarray(Mn, float),
                     KERNEL_ID[tw.kernel], float(tw.sigma), float(tw.sigma_n),
-                    float(tw.l_normal), with_n, int(steps), energy)
+                    float(tw.l_normal), with_n, int(steps), float(min_gain), energy)
     return face, bary, energy
 
 

@@ -200,13 +200,15 @@ def _u_terms(f, v, w, patch_idx, patch_val, patch_rot, C, exps, tabs, tab_off, m
 @njit(cache=True, nogil=True)
 def refine_u_kernel(faces, face_adj, walk, face, bary, patch_idx, patch_val, patch_rot, C,
                     exps, tabs, tab_off, max_level, P1, pts, nrm, Mn, kid, sigma, sigma_n,
-                    l_normal, use_n, n_iter, energy):
+                    l_normal, use_n, n_iter, min_gain, energy):
     """Per-point damped Gauss-Newton on the correspondences u with the pose held fixed.
 
-    For every point q: up to n_iter steps du = -(H + lam diag H)^-1 Ju^T r in u alone (H =
-    Ju^T Ju of the data residual), each kept only if the point's energy decreases (lam / 10 then, else lam x 10),
-    so no point's energy ever increases. The step walks across edges (walk) or is clamped
-    into the face (barycentrics clipped to the triangle, as LoopSurface._check_u). face (N,)
+    For every point q: up to n_iter steps du = -(H + lam diag H)^-1 Ju^T r in u alone
+    (H = Ju^T Ju of the data residual), each kept only if the point's energy decreases
+    (lam / 10 then, else lam x 10), so no point's energy ever increases. A point whose
+    Gauss-Newton model predicts a decrease below min_gain x its energy stops there (no
+    second evaluation). The step walks across edges (walk) or is clamped into the face
+    (barycentrics clipped to the triangle, as LoopSurface._check_u). face (N,)
     and bary (N, 2) are updated in place; energy (N,) receives every point's final energy.
     """
     width = patch_idx.shape[1]
@@ -244,6 +246,8 @@ def refine_u_kernel(faces, face_adj, walk, face, bary, patch_idx, patch_val, pat
                 break
             du0 = -(c * g0 - h01 * g1) / det
             du1 = -(a * g1 - h01 * g0) / det
+            if -(du0 * g0 + du1 * g1) <= min_gain * e:
+                break
             if walk:
                 f1[0] = f
                 lam3[0, 0] = 1.0 - v - w; lam3[0, 1] = v; lam3[0, 2] = w

@@ -69,8 +69,9 @@ def test_frame_blocks_gradient_matches_finite_differences(model):
         h = 1e-6
         e = np.zeros(model.n_dofs)
         e[j] = h
-        Ep = frame_terms(surf, pose_vertices(model, th + e, beta), f, b, pts, nrm, Mn, tw).energy.sum()
-        Em = frame_terms(surf, pose_vertices(model, th - e, beta), f, b, pts, nrm, Mn, tw).energy.sum()
+        Ep = frame_terms(surf, pose_vertices(model, th + e, beta), f, b, pts, nrm, Mn, tw).energy
+        Em = frame_terms(surf, pose_vertices(model, th - e, beta), f, b, pts, nrm, Mn, tw).energy
+        Ep, Em = Ep.sum(), Em.sum()
         fd = (Ep - Em) / (2 * h)
         assert abs(2 * blk["gx"][j] - fd) <= 1e-5 * max(abs(fd), 1e-6), (j, 2 * blk["gx"][j], fd)
 
