@@ -97,11 +97,11 @@ def time_ours(tr: Trainer, st, iterations: int) -> dict:
     """Seconds per LM iteration of the joint stage (and the energies before/after)."""
     stage = Stage(1, iterations, "l2", STAGE_FREE)
     E0 = tr.energy(st, "l2")[0]
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     out = tr._joint_stage(st.copy(), stage, None, None, 0, iterations, "bench")
-    dt = time.perf_counter() - t
-    return {"s_per_iter": dt / iterations, "E0": E0, "E": tr.energy(out, "l2")[0],
-            "iterations": iterations}
+    dt, dc = time.perf_counter() - t, time.process_time() - c
+    return {"s_per_iter": dt / iterations, "cpu_s_per_iter": dc / iterations, "E0": E0,
+            "E": tr.energy(out, "l2")[0], "iterations": iterations}
 
 
 class ScipyProblem:
@@ -252,26 +252,48 @@ class ScipyProblem:
         return float(np.sum(self.residuals(x) ** 2))
 
 
+class _Enough(Exception):
+    pass
+
+
 def time_scipy(prob: ScipyProblem, iterations: int, budget_s: float) -> dict:
-    """Seconds per trf iteration (median interval between Jacobian evaluations)."""
-    stamps = []
+    """Seconds per trf iteration, counted like ours (an iteration = one trust-region
+    subproblem solved by lsmr and its trial residuals; accepted ones also relinearise): the
+    time from the first to the last of `iterations` + 1 Jacobian evaluations divided by the
+    residual evaluations in between. The run is stopped from inside jac() (or after
+    budget_s)."""
+    stamps, cpu, best, nfun = [], [], [np.inf], []
+
+    def fun(x):
+        r = prob.residuals(x)
+        best[0] = min(best[0], float(r @ r))
+        nfun.append(len(stamps))      # how many Jacobians existed when this trial ran
+        return r
 
     def jac(x):
+        if len(stamps) > iterations or (stamps and time.perf_counter() - stamps[0] > budget_s):
+            raise _Enough()
         J = prob.jacobian(x)
         stamps.append(time.perf_counter())
+        cpu.append(time.process_time())
         return J
 
     x0 = prob.x0()
     E0 = prob.energy(x0)
     t = time.perf_counter()
-    res = least_squares(prob.residuals, x0, jac=jac, method="trf", tr_solver="lsmr",
-                        x_scale="jac", max_nfev=iterations + 1, verbose=0)
+    try:
+        least_squares(fun, x0, jac=jac, method="trf", tr_solver="lsmr", x_scale="jac",
+                      verbose=0)
+    except _Enough:
+        pass
     total = time.perf_counter() - t
-    gaps = np.diff(stamps)
-    return {"s_per_iter": float(np.median(gaps)) if len(gaps) else float("nan"),
+    n_trials = sum(1 for k in nfun if 1 <= k < len(stamps))   # between first and last J
+    span = stamps[-1] - stamps[0] if len(stamps) > 1 else float("nan")
+    cspan = cpu[-1] - cpu[0] if len(cpu) > 1 else float("nan")
+    return {"s_per_iter": span / max(n_trials, 1), "cpu_s_per_iter": cspan / max(n_trials, 1),
+            "trials": n_trials, "accepted": len(stamps) - 1,
             "first_jacobian_s": stamps[0] - t if stamps else float("nan"),
-            "total_s": total, "nfev": int(res.nfev), "njev": int(res.njev),
-            "E0": E0, "E": 2.0 * float(res.cost)}
+            "total_s": total, "njev": len(stamps), "E0": E0, "E": best[0]}
 
 
 def jacobian_size(prob: ScipyProblem, S: int, F: int, N: int, K: int) -> dict:
@@ -338,12 +360,17 @@ def main(argv=None):
                "ours_s_per_iter": round(ours["s_per_iter"], 3),
                "scipy_s_per_iter": round(sci["s_per_iter"], 3),
                "ratio": round(sci["s_per_iter"] / ours["s_per_iter"], 2),
+               "ours_cpu_s_per_iter": round(ours["cpu_s_per_iter"], 3),
+               "scipy_cpu_s_per_iter": round(sci["cpu_s_per_iter"], 3),
+               "ratio_cpu": round(sci["cpu_s_per_iter"] / ours["cpu_s_per_iter"], 2),
                "ours_E": [ours["E0"], ours["E"]], "scipy_E": [sci["E0"], sci["E"]],
                "scipy_first_jacobian_s": round(sci["first_jacobian_s"], 3),
                "peak_rss_mib_so_far": round(peak_rss_mib(), 1)}
         print(f"{row['scale']}: {row['points']} points, {row['unknowns']} unknowns, J nnz "
               f"{row['jacobian_nnz']} ({row['jacobian_mib']} MiB): ours {row['ours_s_per_iter']} s/it, "
-              f"scipy {row['scipy_s_per_iter']} s/it -> {row['ratio']}x", flush=True)
+              f"scipy {row['scipy_s_per_iter']} s/it -> {row['ratio']}x (CPU time: "
+              f"{row['ours_cpu_s_per_iter']} vs {row['scipy_cpu_s_per_iter']} s/it, "
+              f"{row['ratio_cpu']}x)", flush=True)
         out["scales"].append(row)
     if out["scales"]:
         out["ratio_min"] = min(r["ratio"] for r in out["scales"])
@@ -362,7 +389,8 @@ def main(argv=None):
                                   f"({js['csr_bytes'] / 2 ** 30:.1f} GiB as CSR) before lsmr's and "
                                   "trf's work arrays")
             out["paper"] = p
-            print(f"paper scale: ours {p['s_per_iter']:.1f} s per LM iteration, peak RSS "
+            print(f"paper scale: ours {p['s_per_iter']:.1f} s per LM iteration (CPU "
+                  f"{p['cpu_s_per_iter']:.1f} s), peak RSS "
                   f"{p['peak_rss_mib']:.0f} MiB; scipy not run: {p['scipy_not_run']}", flush=True)
     emit(out)
     return 0

@@ -59,6 +59,10 @@ from engine.kinematics import pose_jacobians
 from engine.loop_surface import surface_for
 from engine.personalize import (MM2, Cancelled, FitOptions, FitState, Personalizer,
                                 Stage, _damped_inverse, _is_cancelled, make_frames, point_blocks)
+from engine.train_kernels import frame_adjoint, frame_arrays, frame_forward, schur_project
+
+_NONE3 = np.zeros((1, 1, 3))     # placeholders for the kernels' unused arguments
+_NONE1 = np.zeros(1)
 
 ALGORITHM_1 = (Stage(4, 25, "cauchy", ("theta", "beta")), Stage(4, 25, "gm", ("theta", "beta")),
                Stage(4, 25, "gm", ("theta", "beta", "model")),
@@ -351,50 +355,95 @@ class Trainer:
                 t = frame_terms(self.surf, jac.P, state.faces[s][f], state.barys[s][f],
                                 d.points[f], d.normals[f], d.rays[f], tw, dP_dx=dPx,
                                 use_normals=self.opt.fit.use_normals, want_local=True)
+                N, R = t.r.shape
                 stc = self.surf.stencils(state.faces[s][f], state.barys[s][f])
-                C3 = sp.vstack([self.surf.stencil_matrix(stc, "w"),
-                                self.surf.stencil_matrix(stc, "dw", 0),
-                                self.surf.stencil_matrix(stc, "dw", 1)]).tocsr()
+                # C9 (3N, M): row 3 n + t is point n's stencil for S (t = 0), dS/dv, dS/dw over
+                # the level-0 control vertices (as LoopSurface.stencil_matrix, in one product)
+                width = stc.idx.shape[1]
+                vals = np.stack([stc.w, stc.dw[:, :, 0], stc.dw[:, :, 1]], axis=1)  # (N,3,S)
+                W1 = sp.csr_matrix((vals.ravel(), np.repeat(stc.idx, 3, axis=0).ravel(),
+                                    np.arange(0, 3 * N * width + 1, width)),
+                                   shape=(3 * N, self.surf.S1.shape[0]))
+                C9 = (W1 @ self.surf.S1).tocsr()
                 # dp_m/da_i for the support entries i = (m_i, b_i): (n_w, 3)
                 Xw = jac.dP_dlogw[self.sup_m, self.sup_b] if lay["nw"] else None
-                frames.append(dict(s=s, f=f, beta=beta, r=t.r, Ju=t.Ju, G=t.G, C3=C3,
-                                   CT=C3.T.tocsr(), blend=jac.blend, W=jac.dP_dL_w,
-                                   Rd=jac.dP_dL_R, dPx=dPx, Xw=Xw,
+                W = sp.csr_matrix(jac.dP_dL_w) if lay["nV"] else None
+                frames.append(dict(s=s, f=f, beta=beta, r=t.r, Ju=t.Ju,
+                                   G9=np.ascontiguousarray(t.G.reshape(N, R, 9)),
+                                   Jx2=np.ascontiguousarray(t.Jx.reshape(N * R, -1)),
+                                   C9=C9, C9T=C9.T.tocsr(), blend=jac.blend, W=W,
+                                   WT=None if W is None else W.T.tocsr(),
+                                   Rd=jac.dP_dL_R, Xw=Xw,
                                    blocks=point_blocks(t.Ju, t.Jx, t.r),
                                    th_slice=slice(lay["th_off"][s] + f * lay["Df"],
                                                   lay["th_off"][s] + (f + 1) * lay["Df"]),
                                    b_slice=slice(lay["nth"] + s * lay["K"],
                                                  lay["nth"] + (s + 1) * lay["K"])))
+                frames[-1]["k"] = frame_arrays(frames[-1])
+                frames[-1]["Ju"] = np.ascontiguousarray(t.Ju)
         return frames, lay
 
     def _fwd(self, fr, pV, pL, px, pw=None):
         """J_x p for one frame's residuals (N, R); pV, pL (K, M/B, 3) or None (model fixed),
-        px (Df + K,) pose and shape, pw (n_w,) log skin weights or None."""
-        dP = np.tensordot(fr["dPx"], px, axes=([2], [0]))            # (M, 3)
+        px (Df + K,) pose and shape, pw (n_w,) log skin weights or None (compiled kernel,
+        engine.train_kernels.frame_forward; `_fwd_numpy` is the array-code reference)."""
+        N, R = fr["r"].shape
+        y = np.empty((N, R))
+        frame_forward(np.ascontiguousarray(px, float), _NONE3 if pV is None else pV,
+                      _NONE3 if pL is None else pL, _NONE1 if pw is None else pw, fr["beta"],
+                      *fr["k"], self.sup_m, pV is not None, pw is not None,
+                      np.empty((fr["blend"].shape[0], 3)), y)
+        return y
+
+    def _adj_into(self, fr, z, gV, gL, gw, model, skin):
+        """Accumulate the model/skin part of J_x^T z into gV, gL, gw (arrays, written in
+        place; placeholders when not free) and return the pose/shape part gx (X,)."""
+        gx = np.zeros(fr["Jx2"].shape[1])
+        frame_adjoint(z, fr["beta"], *fr["k"], self.sup_m, model, skin,
+                      np.empty((fr["blend"].shape[0], 3)), gx, gV, gL, gw)
+        return gx
+
+    def _fwd_numpy(self, fr, pV, pL, px, pw=None):
+        """Array-code version of `_fwd` (the kernel's reference)."""
+        N, R = fr["r"].shape
+        y = (fr["Jx2"] @ px).reshape(N, R)          # pose and shape: frame_terms' own J_x
+        if pV is None and pw is None:
+            return y
+        dP = np.zeros((fr["blend"].shape[0], 3))
         if pV is not None:
             beta = fr["beta"]
             dV = np.tensordot(beta, pV, axes=1)                       # (M, 3)
             dL = np.tensordot(beta, pL, axes=1)                       # (B, 3)
-            dP += np.einsum("mij,mj->mi", fr["blend"], dV)
-            dP += fr["W"] @ np.einsum("cij,cj->ci", fr["Rd"], dL)
+            dP += np.matmul(fr["blend"], dV[:, :, None])[:, :, 0]
+            dP += fr["W"] @ np.matmul(fr["Rd"], dL[:, :, None])[:, :, 0]
         if pw is not None:
             # dP_m += sum_{i: m_i = m} alpha_i A_{b_i} [v_m; 1] pw_i
             dP += self.skin_rows @ (fr["Xw"] * pw[:, None])
-        N = fr["r"].shape[0]
-        S3 = (fr["C3"] @ dP).reshape(3, N, 3)
-        return np.einsum("nrtj,tnj->nr", fr["G"], S3)
+        S9 = (fr["C9"] @ dP).reshape(N, 9, 1)       # [n, 3 t + j]: S, S_v, S_w moved
+        return y + np.matmul(fr["G9"], S9)[:, :, 0]
 
     def _adj_all(self, fr, z, model=True, skin=False):
         """J_x^T z for one frame -> (gV (K, M, 3) | None, gL (K, B, 3) | None, gx (X,),
-        gw (n_w,) | None)."""
+        gw (n_w,) | None) (compiled kernel; `_adj_numpy` is the array-code reference)."""
+        K, M, B = len(fr["beta"]), fr["blend"].shape[0], self.template.n_bones
+        gV = np.zeros((K, M, 3)) if model else _NONE3
+        gL = np.zeros((K, B, 3)) if model else _NONE3
+        gw = np.zeros(self.n_w) if skin else _NONE1
+        gx = self._adj_into(fr, np.ascontiguousarray(z, float), gV, gL, gw, model, skin)
+        return (gV if model else None), (gL if model else None), gx, (gw if skin else None)
+
+    def _adj_numpy(self, fr, z, model=True, skin=False):
+        """Array-code version of `_adj_all` (the kernel's reference)."""
         N = z.shape[0]
-        S3a = np.einsum("nrtj,nr->tnj", fr["G"], z).reshape(3 * N, 3)
-        dPa = fr["CT"] @ S3a                                        # (M, 3)
-        gx = np.einsum("mix,mi->x", fr["dPx"], dPa)
+        gx = fr["Jx2"].T @ z.ravel()
         gV = gL = gw = None
+        if not (model or skin):
+            return gV, gL, gx, gw
+        S9a = np.matmul(z[:, None, :], fr["G9"])[:, 0, :]           # (N, 9)
+        dPa = fr["C9T"] @ S9a.reshape(3 * N, 3)                     # (M, 3)
         if model:
-            gVm = np.einsum("mij,mi->mj", fr["blend"], dPa)
-            gLc = np.einsum("cij,ci->cj", fr["Rd"], fr["W"].T @ dPa)
+            gVm = np.matmul(dPa[:, None, :], fr["blend"])[:, 0, :]
+            gLc = np.matmul((fr["WT"] @ dPa)[:, None, :], fr["Rd"])[:, 0, :]
             beta = fr["beta"]
             gV, gL = beta[:, None, None] * gVm[None], beta[:, None, None] * gLc[None]
         if skin:
@@ -517,6 +566,7 @@ class Trainer:
             pre_w = np.zeros((lay["M"], self.skin_nb, self.skin_nb))
         for fr in frames:
             inv, _, _, _ = _damped_inverse(fr["blocks"]["Huu"], mu)
+            inv = np.ascontiguousarray(inv)
             invs.append(inv)
             z = self._proj(fr, fr["r"], inv)
             self._add_frame(g, fr, lay, *self._adj_all(fr, z, model, skin))
@@ -533,16 +583,13 @@ class Trainer:
             # model diagonal estimate: sum_t sum_n C_t[n, m]^2 |G[n, :, t, :]|^2 / 3 per
             # vertex coordinate, times |dp_m / d(variable)|^2
             N = fr["r"].shape[0]
-            gn = (fr["G"] ** 2).sum(axis=(1, 3)) / 3.0                 # (N, 3)
-            C2 = fr["C3"].multiply(fr["C3"]).tocsr()
-            dm = np.zeros(lay["M"])
-            for t in range(3):
-                dm += C2[t * N:(t + 1) * N].T @ gn[:, t]
+            gn = (fr["G9"].reshape(N, -1, 3, 3) ** 2).sum(axis=(1, 3)) / 3.0   # (N, 3)
+            dm = fr["C9"].multiply(fr["C9"]).T @ gn.ravel()             # (M,)
             if model:
                 beta = fr["beta"]
                 dV = (beta[:, None] ** 2) * dm[None]                      # (K, M)
                 diag[o_model:o_model + lay["nV"]] += np.repeat(dV.ravel(), 3)
-                dLc = (fr["W"] ** 2).T @ dm                               # (B,)
+                dLc = fr["WT"].multiply(fr["WT"]) @ dm                    # (B,)
                 diag[o_model + lay["nV"]:o_w] += np.repeat(
                     ((beta[:, None] ** 2) * dLc[None]).ravel(), 3)
             if skin:
@@ -591,10 +638,16 @@ class Trainer:
         def H(p):
             out = np.zeros(n)
             pV, pL, pw = self._split(p, lay)
+            # the model and skin parts of J^T z accumulate straight into views of `out`
+            gV = out[o_model:o_model + lay["nV"]].reshape(K, lay["M"], 3) if model else _NONE3
+            gL = out[o_model + lay["nV"]:o_w].reshape(K, lay["B"], 3) if model else _NONE3
+            gw = out[o_w:] if skin else _NONE1
             for fr, inv in zip(frames, invs):
                 y = self._fwd(fr, pV, pL, self._frame_px(fr, p), pw)
-                y = self._proj(fr, y, inv)
-                self._add_frame(out, fr, lay, *self._adj_all(fr, y, model, skin))
+                schur_project(y, fr["Ju"], inv)
+                gx = self._adj_into(fr, y, gV, gL, gw, model, skin)
+                out[fr["th_slice"]] += gx[:Df]
+                out[fr["b_slice"]] += gx[Df:]
             if model:
                 out[o_model:o_w] += A.T @ (A @ p[o_model:o_w])
             if skin:

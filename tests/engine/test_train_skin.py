@@ -100,6 +100,22 @@ def test_skin_jacobian_matches_finite_differences(template):
     gV, gL, gx, gw = tr._adj_all(fr, z, model=True, skin=True)
     assert np.isclose(np.sum(z * Jall), np.sum(gV * pV) + np.sum(gL * pL) + np.sum(gw * pw),
                       rtol=1e-9)
+    # the pose and shape columns (frame_terms' own J_x) against finite differences
+    px = rng.normal(size=lay["Df"] + lay["K"])
+    Jx = tr._fwd(fr, None, None, px, None)
+
+    def resid_x(q):
+        th = st.thetas[0][0].copy()
+        th[tr.free] += q[:lay["Df"]]
+        m = template.with_basis(st.V, st.L, weights=st.weights)
+        d = tr.data[0]
+        P = pose_vertices(m, th, st.betas[0] + q[lay["Df"]:])
+        return frame_terms(tr.surf, P, st.faces[0][0], st.barys[0][0], d.points[0],
+                           d.normals[0], d.rays[0], replace(opts.fit.terms, kernel="l2"),
+                           use_normals=True).r
+
+    fd = (resid_x(h * px) - resid_x(-h * px)) / (2 * h)
+    assert np.abs(fd - Jx).max() <= 1e-5 * np.abs(Jx).max()
     # the skin prior's residuals and Jacobian: r_m = sqrt(w) (sum_b exp(a_bm) - 1)
     rs, Js = tr._skin_jacobian(st)
     assert np.isclose(np.sum(rs ** 2), tr.skin_energy(st), rtol=1e-12)
@@ -220,3 +236,35 @@ def test_interrupted_skin_training_resumes_to_the_same_weights(template, tmp_pat
     assert resumed.meta["resumed"] is True
     assert np.abs(straight.weights - template.weights).max() > 1e-4
     assert np.allclose(resumed.weights, straight.weights, atol=1e-9)
+
+
+def test_compiled_frame_products_match_the_array_code(template):
+    """engine.train_kernels (forward, adjoint, Schur projection) against the numpy version."""
+    subjects, thetas = _dataset(template, S=1, F=1, n=120, seed=2)
+    sched = (Stage(1, 2, "gm", ("theta", "beta", "model", "skin")),)
+    tr = Trainer(template, subjects, _options(template, sched, K=3))
+    st = tr.initial_state(thetas=thetas)
+    st.betas[0] = [1.01, 0.3, -0.2]
+    st.weights = _perturbed_weights(template, 0.3, 1)
+    rng = np.random.default_rng(4)
+    for model, skin in ((True, True), (True, False), (False, True), (False, False)):
+        lay = tr._layout(model=model, skin=skin)
+        fr = tr._linearize(st, "gm", lay)[0][0]
+        pV = rng.normal(size=st.V.shape) if model else None
+        pL = rng.normal(size=st.L.shape) if model else None
+        pw = rng.normal(size=tr.n_w) if skin else None
+        px = rng.normal(size=lay["Df"] + lay["K"])
+        y, y0 = tr._fwd(fr, pV, pL, px, pw), tr._fwd_numpy(fr, pV, pL, px, pw)
+        assert np.allclose(y, y0, rtol=1e-10, atol=1e-12 * np.abs(y0).max())
+        z = rng.normal(size=y.shape)
+        for a, b in zip(tr._adj_all(fr, z, model, skin), tr._adj_numpy(fr, z, model, skin)):
+            assert (a is None) == (b is None)
+            if a is not None:
+                assert np.allclose(a, b, rtol=1e-10, atol=1e-12 * np.abs(b).max())
+    from engine.personalize import _damped_inverse
+    from engine.train_kernels import schur_project
+
+    inv = np.ascontiguousarray(_damped_inverse(fr["blocks"]["Huu"], 1e-2)[0])
+    ref = tr._proj(fr, z, inv)
+    schur_project(z, fr["Ju"], inv)
+    assert np.allclose(z, ref, rtol=1e-12, atol=1e-14)
