@@ -170,8 +170,8 @@ def frame_blocks(surf: LoopSurface, P: np.ndarray, face: np.ndarray, bary: np.nd
     P1 = np.ascontiguousarray(surf.refine(P))
     dP1 = np.ascontiguousarray(level1_derivatives(surf, dP_dx))
     R = 4 if with_n else 3
-    energy, dist, r = np.empty(N), np.empty(N), np.zeros((N, R))
-    Ju, Jx = np.zeros((N, R, 2)), np.zeros((N, R, X))
+    energy, dist, r = np.empty(N), np.empty(N), np.empty((N, R))
+    Ju, Jx = np.empty((N, R, 2)), np.empty((N, R, X))  # all written
     Huu, Hux, gu = np.empty((N, 3)), np.empty((N, 2, X)), np.empty((N, 2))
     nrm = np.ascontiguousarray(normals, float) if with_n else np.zeros((1, 3))
     linearize_kernel(face, bary, *surf._kernel_args(), P1, dP1,
