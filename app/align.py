@@ -152,6 +152,11 @@ class FingerHandles:
         self.last_result = res
         w.edit_pose(res.theta, beta, d["key"], text=f"Drag {d['name']}")
         w.fit_panel.use_pose_check.setChecked(True)
+        short = 1000.0 * res.distance
+        w.statusBar().showMessage(
+            f"{d['name']}: " + (f"out of reach, {short:.0f} mm short (the nearest pose the "
+                                f"joint limits allow)" if short >= 1.0 else "on the handle")
+            + f"; IK {self.ik_ms[-1]:.1f} ms", 3000)
         w.update_now()
 
     def _end(self, i: int, centre) -> None:

@@ -151,7 +151,7 @@ def _mouse_drag(view, p0, p1, steps=8):
     iren.LeftButtonReleaseEvent()
 
 
-def test_a_real_mouse_drag_on_the_thumb_tip(window, handles):
+def test_a_real_mouse_drag_and_a_drag_out_of_reach(window, handles):
     m = window.model
     tip = m.bone_names.index("thumb-tip")
     J0 = _joints(window)
@@ -177,4 +177,15 @@ def test_a_real_mouse_drag_on_the_thumb_tip(window, handles):
     window.act_undo.trigger()
     assert np.array_equal(window.panel.theta(), theta0)
 
-
+    # dragged far out of reach: the finger stops at the nearest pose its limits allow
+    tip = m.bone_names.index("middle-finger-tip")
+    w = window.view.point_handles()[handles.handle_of("middle-finger-tip")]
+    J0 = _joints(window)
+    far = J0[tip] + 3.0 * (J0[tip] - J0[m.bone_names.index("middle-finger-metacarpal")])
+    _drag_programmatically(w, [J0[tip] + 0.2 * (far - J0[tip]), far])
+    theta = window.panel.theta()
+    assert np.all(theta >= m.theta_min - 1e-12) and np.all(theta <= m.theta_max + 1e-12)
+    assert handles.last_result.distance > 0.05 and not handles.last_result.reached
+    assert "out of reach" in window.statusBar().currentMessage()
+    # the handle snapped back onto the tip, which ended at the nearest reachable point
+    assert np.allclose(w.GetCenter(), _joints(window)[tip], atol=1e-9)
