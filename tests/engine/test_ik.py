@@ -259,3 +259,21 @@ def test_chain_second_derivatives_match_finite_differences(hand, which):
                           - ik.chain_jacobian(model, th - e, b)[1]) / (2 * FD_STEP)).T
         err = np.abs(T - num).max() / max(np.abs(num).max(), 1e-12)
         assert err < 1e-6, (b, err)
+
+
+def test_left_hand_mirror_image_of_the_right_solution(hand):
+    """The left template is the mirror of the right: the mirrored target gives the same
+    joint angles (engine.template: identical DOF table, mirrored global pose)."""
+    from engine.template import mirror_pose
+
+    left = load_template("left")
+    tip = hand.bone_names.index("ring-finger-tip")
+    th = _random_pose(hand, np.random.default_rng(8))
+    goal = th.copy()
+    d = ik.chain_dofs(hand, tip)
+    goal[d] = [0.1, 0.8, 0.9, 0.4]
+    x = posed_joints(hand, goal)[tip]
+    right = ik.solve_ik(hand, th, tip, x)
+    mirrored = ik.solve_ik(left, mirror_pose(th), tip, x * [-1.0, 1.0, 1.0])
+    assert right.reached and mirrored.reached
+    assert np.allclose(mirrored.theta[d], right.theta[d], atol=1e-4)
