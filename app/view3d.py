@@ -102,16 +102,38 @@ class HandView(QtWidgets.QWidget):
     def render(self) -> None:  # noqa: D102 (QWidget.render is shadowed on purpose)
         self.plotter.render()
 
+    def software_gl(self) -> bool:
+        """Is the view drawn by a software OpenGL rasteriser (Mesa llvmpipe/softpipe, e.g.
+        under Xvfb)? Decided once, from the render window's renderer string."""
+        if getattr(self, "_software", None) is None:
+            if not self.isVisible():             # no GL context yet
+                return False
+            try:
+                caps = self.plotter.ren_win.ReportCapabilities() or ""
+            except Exception:  # noqa: BLE001 - no context yet: ask again next time
+                return False
+            line = next((x for x in caps.splitlines() if "renderer string" in x), "")
+            if not line:
+                return False
+            self._software = any(k in line.lower() for k in
+                                 ("llvmpipe", "softpipe", "software rasterizer", "swr"))
+        return self._software
+
     def set_fast(self, fast: bool) -> None:
-        """fast=True: render without multisampling (for frames redrawn ~10 times a second
-        while a fit or tracking runs). In software OpenGL (llvmpipe under Xvfb) 4x MSAA
-        makes a frame ~3x dearer (measured 59 vs 17 ms of CPU); still views keep it."""
-        rw = self.plotter.ren_win
+        """Anti-aliasing for the next frames. fast=True (frames redrawn ~10 times a second
+        while a fit or tracking runs): none. Still frames: the window's 4x MSAA, or, in
+        software OpenGL, FXAA instead (one screen pass). Measured under Xvfb (llvmpipe), a
+        level-2 frame costs 60 ms of CPU with 4x MSAA, 27 ms with FXAA, 17 ms with none."""
+        rw, ren = self.plotter.ren_win, self.plotter.renderer
         if not hasattr(self, "_samples"):
             self._samples = rw.GetMultiSamples()
-        want = 0 if fast else self._samples
-        if rw.GetMultiSamples() != want:
-            rw.SetMultiSamples(want)
+        software = self.software_gl()
+        samples = 0 if (fast or software) else self._samples
+        fxaa = bool(software and not fast)
+        if rw.GetMultiSamples() != samples:
+            rw.SetMultiSamples(samples)
+        if bool(ren.GetUseFXAA()) != fxaa:
+            ren.SetUseFXAA(fxaa)
 
     # ---- layers --------------------------------------------------------------------
     def show_hand(self, vertices, faces, scalars=None, clim=None, cmap="viridis",

@@ -107,8 +107,8 @@ class _ProcessWorker(_Worker):
         self._path = path
         proc = ctx.Process(target=target, args=(job, q, self._cancel_event, path),
                            name=f"handstudio-{self.KIND}", daemon=True)
-        self._proc = proc
         proc.start()
+        self._proc = proc
         answered = False
         try:
             while True:
