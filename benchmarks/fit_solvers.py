@@ -24,11 +24,15 @@ Start: the true poses perturbed (benchmarks._fitdata.perturbed_init: joints N(0,
 
 Solvers:
   ours        Personalizer.nonlinear on Stage(repeats=1, iterations=50, kernel="l2"), tol 1e-9:
-              LM with u eliminated by 2 x 2 Schur complements, block-arrow reduced solve; u
-              walks across triangle edges (the real solver).
-  ours-fixed  the same with each u kept in its starting face (steps add to the barycentrics;
-              frame_terms clamps them into the face): exactly the problem the external
-              solvers see (a subclass in this file; the engine solver always walks).
+              LM (Marquardt damping from mu0 = 0.1 of the diagonal, Nielsen's update) with u
+              eliminated by 2 x 2 Schur complements, block-arrow reduced solve; u walks across
+              triangle edges, then every u takes FitOptions.u_steps = 1 damped Gauss-Newton
+              step in its own energy before the trial energy is compared (the real solver,
+              default options).
+  ours-fixed  the same with each u kept in its starting face (steps add to the barycentrics,
+              the u refinement is clamped into the face; frame_terms clamps them): exactly
+              the problem the external solvers see (a subclass in this file; the engine
+              solver always walks).
   scipy-jac   scipy.optimize.least_squares(method="trf", x_scale="jac") with jac= a callable
               returning the analytic sparse Jacobian (CSR, per-point blocks), tr_solver="lsmr";
               scipy-jac-x1 the same with x_scale=1 (scipy's default; slower, lower final E).

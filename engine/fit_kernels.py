@@ -312,3 +312,34 @@ def linearize_kernel(face, bary, patch_idx, patch_val, patch_rot, C, exps, tabs,
                 j_ = Jx[q, k, x]
                 Hux[q, 0, x] += a_ * j_
                 Hux[q, 1, x] += b_ * j_
+
+
+@njit(cache=True, nogil=True)
+def schur_point_kernel(Huu, Hux, gu, mu, med_floor, diag_floor, inv, Y, z):
+    """The per point part of the u elimination (engine.personalize._damped_inverse and the
+    Schur factors) in one pass: each point's Marquardt-damped 2 x 2 block (damping floor
+    max(diag_floor max(diag), med_floor)), its inverse inv[:, n] = (00, 01, 11) and, with
+    inv = L L^T, the rows Y[2n:2n+2] = L^T Hux[n] (2, X) and z[2n:2n+2] = L^T gu[n], so that
+    Hux^T inv Hux = Y^T Y and Hux^T inv gu = Y^T z."""
+    N = Huu.shape[0]
+    X = Hux.shape[2]
+    for n in range(N):
+        h0, h1, h2 = Huu[n, 0], Huu[n, 1], Huu[n, 2]
+        fl = diag_floor * max(h0, h2)
+        if med_floor > fl:
+            fl = med_floor
+        a = h0 + mu * max(h0, fl) + 1e-12
+        c = h2 + mu * max(h2, fl) + 1e-12
+        det = a * c - h1 * h1
+        i00, i01, i11 = c / det, -h1 / det, a / det
+        inv[0, n] = i00
+        inv[1, n] = i01
+        inv[2, n] = i11
+        L00 = i00 ** 0.5
+        L10 = i01 / L00
+        L11 = max(i11 - L10 * L10, 0.0) ** 0.5
+        for x in range(X):
+            Y[2 * n, x] = L00 * Hux[n, 0, x] + L10 * Hux[n, 1, x]
+            Y[2 * n + 1, x] = L11 * Hux[n, 1, x]
+        z[2 * n] = L00 * gu[n, 0] + L10 * gu[n, 1]
+        z[2 * n + 1] = L11 * gu[n, 1]

@@ -40,6 +40,7 @@ from scipy.spatial import cKDTree
 from engine.errors import HandStudioError
 from engine.fit_energy import (TermWeights, frame_blocks, frame_terms, ray_matrices,
                                refine_correspondences)
+from engine.fit_kernels import schur_point_kernel
 from engine.hand_model import HandModel
 from engine.kinematics import pose_jacobians, pose_vertices
 from engine.loop_surface import LoopSurface, surface_for
@@ -361,13 +362,16 @@ class Personalizer:
             res[0] -= 1.0
             bb += ls * res
         for f, blk in enumerate(blocks):
-            inv, L00, L10, L11 = _damped_inverse(blk["Huu"], mu)
+            Huu, Hux, gu = blk["Huu"], blk["Hux"], blk["gu"]
+            # Schur complement with inv = L L^T: Hux^T inv Hux = Y^T Y, Y = L^T Hux (the
+            # damping as _damped_inverse, compiled: schur_point_kernel)
+            n_pts = len(Huu)
+            med = 0.05 * float(np.median(Huu[:, 0] + Huu[:, 2])) if n_pts else 0.0
+            inv = np.empty((3, n_pts))
+            Y = np.empty((2 * n_pts, Hux.shape[2]))
+            z = np.empty(2 * n_pts)
+            schur_point_kernel(Huu, Hux, gu, float(mu), med, DIAG_FLOOR, inv, Y, z)
             inv_uu.append(inv)
-            Hux, gu = blk["Hux"], blk["gu"]
-            # Schur complement with inv = L L^T: Hux^T inv Hux = Y^T Y, Y = L^T Hux
-            Y = np.stack([L00[:, None] * Hux[:, 0] + L10[:, None] * Hux[:, 1],
-                          L11[:, None] * Hux[:, 1]], axis=1).reshape(-1, Hux.shape[2])
-            z = np.stack([L00 * gu[:, 0] + L10 * gu[:, 1], L11 * gu[:, 1]], axis=1).ravel()
             S = blk["Hxx"] - Y.T @ Y
             g = blk["gx"] - Y.T @ z
             # pose prior (18) on this frame's free joint DOFs

@@ -175,3 +175,31 @@ def test_nonlinear_energy_decreases_monotonically_and_reaches_the_pose(model):
     assert np.sqrt(np.mean(np.concatenate(dists) ** 2)) < 4e-4       # 0.4 mm
     assert abs(st.beta[0] - 1.04) < 1e-3
     assert np.abs(st.thetas - np.array(th)).max() < 0.02
+
+
+def test_schur_point_kernel_matches_damped_inverse():
+    from engine.fit_kernels import schur_point_kernel
+    from engine.personalize import DIAG_FLOOR, _damped_inverse
+    rng = np.random.default_rng(4)
+    N, X = 50, 7
+    J = rng.normal(size=(N, 4, 2))
+    J[:5, :, 1] *= 1e-5                                 # nearly flat in w: the floor acts
+    Huu = np.stack([np.einsum("nk,nk->n", J[:, :, 0], J[:, :, 0]),
+                    np.einsum("nk,nk->n", J[:, :, 0], J[:, :, 1]),
+                    np.einsum("nk,nk->n", J[:, :, 1], J[:, :, 1])], axis=1)
+    Hux, gu = rng.normal(size=(N, 2, X)), rng.normal(size=(N, 2))
+    for mu in (0.0, 1e-3, 0.5):
+        inv, L00, L10, L11 = _damped_inverse(Huu, mu)
+        Y0 = np.stack([L00[:, None] * Hux[:, 0] + L10[:, None] * Hux[:, 1],
+                       L11[:, None] * Hux[:, 1]], axis=1).reshape(-1, X)
+        z0 = np.stack([L00 * gu[:, 0] + L10 * gu[:, 1], L11 * gu[:, 1]], axis=1).ravel()
+        inv1, Y1, z1 = np.empty((3, N)), np.empty((2 * N, X)), np.empty(2 * N)
+        schur_point_kernel(Huu, Hux, gu, mu, 0.05 * np.median(Huu[:, 0] + Huu[:, 2]),
+                           DIAG_FLOOR, inv1, Y1, z1)
+        assert np.allclose(inv1, inv, rtol=1e-13) and np.allclose(Y1, Y0, rtol=1e-12)
+        assert np.allclose(z1, z0, rtol=1e-12)
+        # and the Schur identity it exists for: Hux^T inv Hux = Y^T Y
+        Hinv = np.zeros((N, 2, 2))
+        Hinv[:, 0, 0], Hinv[:, 1, 1] = inv1[0], inv1[2]
+        Hinv[:, 0, 1] = Hinv[:, 1, 0] = inv1[1]
+        assert np.allclose(np.einsum("nix,nij,njy->xy", Hux, Hinv, Hux), Y1.T @ Y1, rtol=1e-10)
