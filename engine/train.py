@@ -372,9 +372,7 @@ class Trainer:
                 frames.append(dict(s=s, f=f, beta=beta, r=t.r, Ju=t.Ju,
                                    G9=np.ascontiguousarray(t.G.reshape(N, R, 9)),
                                    Jx2=np.ascontiguousarray(t.Jx.reshape(N * R, -1)),
-                                   C9=C9, C9T=C9.T.tocsr(), blend=jac.blend, W=W,
-                                   WT=None if W is None else W.T.tocsr(),
-                                   Rd=jac.dP_dL_R, Xw=Xw,
+                                   C9=C9, blend=jac.blend, W=W, Rd=jac.dP_dL_R, Xw=Xw,
                                    blocks=point_blocks(t.Ju, t.Jx, t.r),
                                    th_slice=slice(lay["th_off"][s] + f * lay["Df"],
                                                   lay["th_off"][s] + (f + 1) * lay["Df"]),
@@ -441,10 +439,10 @@ class Trainer:
         if not (model or skin):
             return gV, gL, gx, gw
         S9a = np.matmul(z[:, None, :], fr["G9"])[:, 0, :]           # (N, 9)
-        dPa = fr["C9T"] @ S9a.reshape(3 * N, 3)                     # (M, 3)
+        dPa = fr["C9"].T @ S9a.reshape(3 * N, 3)                    # (M, 3)
         if model:
             gVm = np.matmul(dPa[:, None, :], fr["blend"])[:, 0, :]
-            gLc = np.matmul((fr["WT"] @ dPa)[:, None, :], fr["Rd"])[:, 0, :]
+            gLc = np.matmul((fr["W"].T @ dPa)[:, None, :], fr["Rd"])[:, 0, :]
             beta = fr["beta"]
             gV, gL = beta[:, None, None] * gVm[None], beta[:, None, None] * gLc[None]
         if skin:
@@ -587,12 +585,14 @@ class Trainer:
             # vertex coordinate, times |dp_m / d(variable)|^2
             N = fr["r"].shape[0]
             gn = (fr["G9"].reshape(N, -1, 3, 3) ** 2).sum(axis=(1, 3)) / 3.0   # (N, 3)
-            dm = fr["C9"].multiply(fr["C9"]).T @ gn.ravel()             # (M,)
+            C9 = fr["C9"]
+            dm = sp.csr_matrix((C9.data ** 2, C9.indices, C9.indptr), shape=C9.shape).T @ gn.ravel()
             if model:
                 beta = fr["beta"]
                 dV = (beta[:, None] ** 2) * dm[None]                      # (K, M)
                 diag[o_model:o_model + lay["nV"]] += np.repeat(dV.ravel(), 3)
-                dLc = fr["WT"].multiply(fr["WT"]) @ dm                    # (B,)
+                W = fr["W"]
+                dLc = sp.csr_matrix((W.data ** 2, W.indices, W.indptr), shape=W.shape).T @ dm
                 diag[o_model + lay["nV"]:o_w] += np.repeat(
                     ((beta[:, None] ** 2) * dLc[None]).ravel(), 3)
             if skin:
