@@ -169,6 +169,9 @@ class _ProcessWorker(_Worker):
                 pass
 
 
+_fallback_warm = [False]     # the fit kernels are loaded in this process (FitWorker)
+
+
 class FitWorker(_ProcessWorker):
     """Personalise one subject (engine.fit_subject.fit_subject) off the GUI thread.
 
@@ -212,11 +215,35 @@ class FitWorker(_ProcessWorker):
             self.initial = (msg["theta"], msg["beta"])
         elif "theta" in msg and "energy" in msg:
             self.latest = msg
+            if not _fallback_warm[0] and not self.token.cancelled:
+                self._warm_fallback()
+
+    def _warm_fallback(self) -> None:
+        """Once per process, after the child's first LM iterate (so it has compiled the fit
+        kernels and written numba's on-disk cache): run result_from_iterate on a few points
+        here, loading the kernels from that cache (~70 ms on this thread; the GUI thread
+        measured no stall). Until then fallback() waits for the child instead: compiling
+        the kernels in this process would hold the GIL for seconds."""
+        from dataclasses import replace as dc_replace
+
+        from app.fit_process import result_from_iterate
+
+        try:
+            fr = self.frames[0]
+            cut = {k: getattr(fr, k)[:50] for k in ("points", "normals", "pixels")
+                   if getattr(fr, k, None) is not None}
+            small = dc_replace(fr, **cut)
+            th = self.latest["theta"][:1]
+            result_from_iterate(self.model, [small], th, self.latest["beta"], self.options,
+                                self.latest.get("kernel", "cauchy"), th, "warm-up", 0, 0.0)
+            _fallback_warm[0] = True
+        except Exception:  # noqa: BLE001 - then the fallback just waits for the child
+            pass
 
     def fallback(self):
         from app.fit_process import result_from_iterate
 
-        if self.latest is None and self.initial is None:
+        if (self.latest is None and self.initial is None) or not _fallback_warm[0]:
             return self.NOT_YET
         init_th, init_b = self.initial if self.initial is not None else (
             self.latest["theta"], self.latest["beta"])
@@ -383,9 +410,31 @@ def _wait_for_threads() -> None:
 atexit.register(_wait_for_threads)
 
 
+_frozen = [0]            # process workers running with the GC's old objects frozen
+
+
+def _gc_freeze() -> None:
+    """While a fit or training runs: move every object that exists now to the collector's
+    permanent generation (gc.freeze), so a full collection during the run does not scan
+    the window's ~300k objects (measured 100-250 ms per full collection, a stall)."""
+    import gc
+
+    _frozen[0] += 1
+    gc.freeze()
+
+
+def _gc_unfreeze() -> None:
+    import gc
+
+    _frozen[0] = max(0, _frozen[0] - 1)
+    if _frozen[0] == 0:
+        gc.unfreeze()
+
+
 def start(worker: _Worker, run: bool = True) -> QtCore.QThread:
     """Move `worker` to a new QThread, start it (calling worker.run() there if `run`),
-    and quit/delete the thread once the worker emits done."""
+    and quit/delete the thread once the worker emits done. While a process worker (fit,
+    training) runs, the GC's existing objects are frozen (_gc_freeze)."""
     for pair in [p for p in _alive if p[0].isFinished()]:
         _alive.discard(pair)                 # threads that ended: free them (GUI thread)
     thread = QtCore.QThread()
@@ -394,6 +443,9 @@ def start(worker: _Worker, run: bool = True) -> QtCore.QThread:
         thread.started.connect(worker.run)
     _alive.add((thread, worker))
     worker.done.connect(thread.quit)
+    if isinstance(worker, _ProcessWorker):
+        _gc_freeze()
+        worker.done.connect(_gc_unfreeze)     # (runs in the worker's thread: fine for gc)
     thread.start()
     worker.thread_ = thread
     return thread

@@ -30,6 +30,7 @@ baseline is measured in the same run. Prints one JSON line at the end.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import os
 import sys
@@ -163,6 +164,25 @@ class Watchdog(threading.Thread):
                     print(f"   +{late} ms  {text}")
 
 
+class GcLog:
+    """Durations of the garbage collector's runs (gc.callbacks), by generation."""
+
+    def __init__(self):
+        self.runs: list = []            # (perf_counter at the end, generation, ms)
+        self._t = None
+        gc.callbacks.append(self._cb)
+
+    def _cb(self, phase, info):
+        if phase == "start":
+            self._t = time.perf_counter()
+        elif self._t is not None:
+            now = time.perf_counter()
+            self.runs.append((now, info["generation"], 1000 * (now - self._t)))
+
+    def full_between(self, t0: float, t1: float) -> list:
+        return [ms for t, g, ms in self.runs if g == 2 and t0 <= t <= t1]
+
+
 def wait_until(condition, timeout_s: float) -> bool:
     """Run the Qt event loop (as app.exec does) until condition() or the timeout."""
     loop = QtCore.QEventLoop()
@@ -225,6 +245,7 @@ def main(argv=None) -> dict:
     window.show()
     window.fit_panel.residuals_check.setChecked(True)
     beat = Heartbeat(sched=True)
+    gclog = GcLog()
     dog = Watchdog(beat, args.native) if args.stacks else None
     if dog is not None:
         dog.start()
@@ -236,7 +257,7 @@ def main(argv=None) -> dict:
     settle(2.0)
     idle = beat.gaps_between(t0, time.perf_counter())
 
-    fit_gaps, fit_max, fit_s, worst = [], [], [], []
+    fit_gaps, fit_max, fit_s, worst, gc_full = [], [], [], [], []
     for i in range(args.fits):
         window.dataset_panel.select(i % len(window.session.subjects), 0)
         window.fit_panel.use_pose_check.setChecked(False)      # automatic initialisation
@@ -253,6 +274,7 @@ def main(argv=None) -> dict:
         fit_max.append(float(g.max()))
         fit_s.append(t1 - t0)
         worst.append(beat.worst_gap(t0, t1))
+        gc_full.extend(gclog.full_between(t0, t1))
         print(f"fit {i + 1}: {t1 - t0:.1f} s, {window.fit_progress_count} progress reports, "
               f"{window.live_draws} live draws so far, max gap {g.max():.0f} ms, "
               f"p95 {np.percentile(g, 95):.1f} ms")
@@ -304,6 +326,8 @@ def main(argv=None) -> dict:
         "cancel_engine_ms": [round(x) for x in engine_ms],
         "cancel_child_terminated": terminated,
         "worst_gap_per_fit": worst,
+        "gc_full_collections_during_fits": len(gc_full),
+        "gc_full_max_ms": round(max(gc_full), 1) if gc_full else 0.0,
         "baseline_idle_max_gap_ms": round(float(idle.max()), 1),
         "baseline_idle_p95_gap_ms": round(float(np.percentile(idle, 95)), 1),
         "max_stall_vs_idle": round(max(fit_max) / float(idle.max()), 2) if fit_max else None,

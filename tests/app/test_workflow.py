@@ -233,7 +233,8 @@ def test_cancel_child_that_does_not_answer_shows_the_streamed_state(window, qtbo
     assert all(len(f) == len(p) for f, p in zip(res.faces, res.points))
     assert np.all(np.isfinite(res.report["rmse_mm"]))
     assert np.allclose(window.panel.theta(), res.thetas[0], atol=2e-3)
-    print(f"\ncancel with the child terminated -> window shows the result {1000 * latency:.0f} ms")
+    print(f"\ncancel with the child terminated -> window shows the result {1000 * latency:.0f} ms"
+          f" (energy {res.report['energy']:.5g}, streamed {[round(d['energy'], 5) for d in reports if 'energy' in d]})")
 
 
 def test_correspondences_and_result_file(window, qtbot, dataset, tmp_path, warnings):
