@@ -1,7 +1,7 @@
 """One LM iteration of the training problem (model free): ours vs scipy least_squares (issue 5).
 
-    python -m benchmarks.train_speed [--scales 2x2x300,4x3x500] [--K 5] [--iterations 3]
-                                     [--paper | --no-paper] [--scipy-budget 600]
+    python -m benchmarks.train_speed [--scales 2x2x300,3x3x500] [--K 5] [--iterations 3]
+                                     [--paper | --no-paper] [--algorithm1 SxFxN]
 
 The problem (identical for both solvers; engine.train.Trainer's joint stage with the model
 free, Stage(1, n, "l2", ("theta", "beta", "model"))): S synthetic subjects (engine.synth:
@@ -34,6 +34,11 @@ At the paper's scale (30 subjects x 15 frames x 1,000 points, K = 5; --paper, th
 ours runs in a child process (so its peak RSS is its own) and scipy is not run: its
 Jacobian alone is counted (nnz of one frame's rows x frames + the ARAP rows; bytes of CSR
 values + column indices, 12 bytes per entry) and reported as the reason.
+
+--algorithm1 SxFxN (e.g. 30x15x1000) also runs the whole Algorithm 1 (engine.train.ALGORITHM_1,
+K = 5, from the same initial state) in a child process and reports the time and energy
+after every LocalOpt, total wall and CPU seconds and peak RSS (goal at the paper's scale:
+20 minutes, 8 GiB; the data synthesis and the initial discrete update are timed apart).
 
 One core (pinned), one thread per pool. Prints one JSON line at the end.
 """
@@ -331,6 +336,34 @@ def child_paper(args) -> dict:
     return r
 
 
+def child_algorithm1(scale: str) -> dict:
+    """The whole Algorithm 1 (engine.train.ALGORITHM_1, K = 5) at scale SxFxN in this (child)
+    process: time and energy after every LocalOpt, total CPU and wall time, peak RSS."""
+    from engine.train import ALGORITHM_1
+
+    S, F, N = (int(v) for v in scale.lower().split("x"))
+    t = time.perf_counter()
+    tr, st = build(S, F, N, 5)
+    build_s = time.perf_counter() - t
+    tr.opt = replace(tr.opt, schedule=ALGORITHM_1, fit=replace(tr.opt.fit, schedule=ALGORITHM_1))
+    marks, calls = [], [0]
+    c0, t0 = time.process_time(), time.perf_counter()
+
+    def progress(step, total, info):
+        calls[0] += 1
+
+    def checkpoint(state):
+        h = state.history[-1]
+        marks.append({"name": h["name"], "energy": h["energy"],
+                      "cpu_s": round(time.process_time() - c0, 2),
+                      "wall_s": round(time.perf_counter() - t0, 2), "progress_calls": calls[0]})
+
+    tr.run(st, progress, None, checkpoint)
+    return {"scale": scale, "build_s": build_s, "total_cpu_s": time.process_time() - c0,
+            "total_wall_s": time.perf_counter() - t0, "peak_rss_mib": peak_rss_mib(),
+            "localopts": marks}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m benchmarks.train_speed")
     ap.add_argument("--scales", default="2x2x300,3x3x500",
@@ -340,15 +373,22 @@ def main(argv=None):
     ap.add_argument("--paper", dest="paper", action="store_true", default=True)
     ap.add_argument("--no-paper", dest="paper", action="store_false")
     ap.add_argument("--paper-iterations", type=int, default=2)
+    ap.add_argument("--algorithm1", metavar="SxFxN", default=None,
+                    help="also run the whole Algorithm 1 (K = 5) at this scale in a child process "
+                         "(30x15x1000 is the paper's; minutes to tens of minutes)")
     ap.add_argument("--child-paper", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--child-algorithm1", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     pin = pin_one_core()
     if args.child_paper:
         print(json.dumps(child_paper(args)), flush=True)
         return 0
+    if args.child_algorithm1:
+        print(json.dumps(child_algorithm1(args.child_algorithm1)), flush=True)
+        return 0
     header("train_speed", pin)
     out = {"benchmark": "train_speed", "K": args.K, "load": load_report(), "scales": []}
-    for sc in args.scales.split(","):
+    for sc in [v for v in args.scales.split(",") if v.strip()]:
         S, F, N = (int(v) for v in sc.lower().split("x"))
         tr, st = build(S, F, N, args.K)
         ours = time_ours(tr, st, args.iterations)
@@ -392,6 +432,19 @@ def main(argv=None):
             print(f"paper scale: ours {p['s_per_iter']:.1f} s per LM iteration (CPU "
                   f"{p['cpu_s_per_iter']:.1f} s), peak RSS "
                   f"{p['peak_rss_mib']:.0f} MiB; scipy not run: {p['scipy_not_run']}", flush=True)
+    if args.algorithm1:
+        print(f"Algorithm 1 at {args.algorithm1} (K = 5) in a child process...", flush=True)
+        cp = subprocess.run([sys.executable, "-m", "benchmarks.train_speed",
+                             "--child-algorithm1", args.algorithm1], capture_output=True, text=True)
+        if cp.returncode != 0:
+            out["algorithm1"] = {"error": cp.stderr[-2000:]}
+        else:
+            a = json.loads(cp.stdout.strip().splitlines()[-1])
+            out["algorithm1"] = a
+            out["algorithm1_goal_20min_8gib"] = bool(a["total_wall_s"] <= 1200
+                                                     and a["peak_rss_mib"] <= 8192)
+            print(f"Algorithm 1 at {a['scale']}: {a['total_wall_s']:.0f} s wall, "
+                  f"{a['total_cpu_s']:.0f} s CPU, peak RSS {a['peak_rss_mib']:.0f} MiB", flush=True)
     emit(out)
     return 0
 
