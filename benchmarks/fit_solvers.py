@@ -24,7 +24,8 @@ Start: the true poses perturbed (benchmarks._fitdata.perturbed_init: joints N(0,
 
 Solvers:
   ours        Personalizer.nonlinear on Stage(repeats=1, iterations=50, kernel="l2"), tol 1e-9:
-              LM (Marquardt damping from mu0 = 0.1 of the diagonal, Nielsen's update) with u
+              LM (Marquardt damping from mu0 = FIT_MU0 = 0.1 of the diagonal, the initial
+              damping of the personalisation schedules' stages; Nielsen's update) with u
               eliminated by 2 x 2 Schur complements, block-arrow reduced solve; u walks across
               triangle edges, then every u takes FitOptions.u_steps = 1 damped Gauss-Newton
               step in its own energy before the trial energy is compared (the real solver,
@@ -87,7 +88,7 @@ from engine.fit_kernels import KERNEL_ID, terms_kernel  # noqa: E402
 from engine.fit_subject import default_options  # noqa: E402
 from engine.kinematics import pose_jacobians, pose_vertices  # noqa: E402
 from engine.template import load_template  # noqa: E402  (the template, K = 1: what these measure is the solver)
-from engine.personalize import FitState, Personalizer, Stage, make_frames  # noqa: E402
+from engine.personalize import FIT_MU0, FitState, Personalizer, Stage, make_frames  # noqa: E402
 
 GESTURES = ("open", "relaxed", "pinch", "point", "peace", "fist")
 REL = 1e-3           # "the same energy": within 0.1 %
@@ -242,7 +243,8 @@ def run_ours(pz, data, state0, iterations=50):
     def progress(step, total, info):
         trace.append((time.perf_counter() - t0, float(info["energy"])))
 
-    stage = Stage(repeats=1, iterations=iterations, kernel="l2", free=("theta", "beta"))
+    stage = Stage(repeats=1, iterations=iterations, kernel="l2", free=("theta", "beta"),
+                  mu0=FIT_MU0)
     st, E, it, reason = pz.nonlinear(st, data, stage, 0, [], progress=progress)
     dt = time.perf_counter() - t0
     return {"trace": [(0.0, E0)] + trace, "energy": float(E), "seconds": dt, "iterations": it,

@@ -55,21 +55,31 @@ class Stage:
     """One step of the schedule: `repeats` x {NonLinear(iterations); DiscreteUpdate()}.
 
     kernel: robust kernel for this stage ("cauchy", "gm", "l2"); free: which parameter
-    groups move ("theta", "beta").
+    groups move ("theta", "beta"); mu0: initial LM damping of each NonLinear (relative to
+    the diagonal; None: FitOptions.mu0).
     """
 
     repeats: int = 4
     iterations: int = 25
     kernel: str = "cauchy"
     free: tuple = ("theta", "beta")
+    mu0: float | None = None
 
 
+# Initial damping of the personalisation schedules' stages. Their starts are rough (a
+# discrete update after a pose the user set or the automatic initialisation found): the
+# Gauss-Newton step overshoots, a strongly damped first step is accepted and takes most of
+# the decrease (benchmarks.fit_solvers: 0.152 -> 0.059 in one iteration, where 1e-3 needs
+# two linearisations and four trials to get there). Other stages (the tracker's warm-started
+# per-frame steps) use FitOptions.mu0 (1e-2): with 0.1 the tracker's six iterations per
+# frame lag behind the hand and lose it.
+FIT_MU0 = 0.1
 # Algorithm 1's test-time part as printed: LocalOpt(4) x NonLinear(25), Cauchy then GM
-PAPER_SCHEDULE = (Stage(4, 25, "cauchy"), Stage(4, 25, "gm"))
+PAPER_SCHEDULE = (Stage(4, 25, "cauchy", mu0=FIT_MU0), Stage(4, 25, "gm", mu0=FIT_MU0))
 # The same shape with short non-linear stages: on the real and synthetic test frames it
 # reaches the same errors (within 0.05 mm) in an eighth of the iterations (measured by
 # benchmarks.fit_speed), so it is what `handstudio fit` uses unless told otherwise.
-FAST_SCHEDULE = (Stage(3, 5, "cauchy"), Stage(2, 5, "gm"))
+FAST_SCHEDULE = (Stage(3, 5, "cauchy", mu0=FIT_MU0), Stage(2, 5, "gm", mu0=FIT_MU0))
 DEFAULT_SCHEDULE = PAPER_SCHEDULE
 SCHEDULES = {"paper": PAPER_SCHEDULE, "fast": FAST_SCHEDULE}
 
@@ -86,7 +96,7 @@ class FitOptions:
     schedule: tuple = DEFAULT_SCHEDULE
     fixed_dofs: tuple = ()        # indices of theta held fixed (e.g. the wrist)
     tol: float = 1e-6             # relative energy decrease that ends a NonLinear stage
-    mu0: float = 0.1              # initial LM damping (Marquardt, relative to the diagonal)
+    mu0: float = 1e-2             # initial LM damping (Marquardt, relative to the diagonal)
     sample_level: int = 1         # U_samp: the limit-mesh vertices of this level
     use_normals: bool = True
     u_steps: int = 1              # per-point Gauss-Newton steps on u after each LM step
@@ -484,7 +494,7 @@ class Personalizer:
             E, terms, _ = self.energy(state, data, stage.kernel)
         if not np.isfinite(E):
             raise HandStudioError("the starting state has a non-finite energy")
-        mu = self.opt.mu0
+        mu = self.opt.mu0 if stage.mu0 is None else float(stage.mu0)
         nu = 2.0
         it = 0
         reason = "iterations"
