@@ -14,6 +14,13 @@ GUI thread alone touches the view. Signals cross threads queued.
 `start(worker)` makes the thread, starts it and keeps both alive until the worker is done.
 Connect worker signals only to bound methods of QObjects living in the GUI thread (the
 window): a plain function or lambda would run in the worker's thread.
+
+Responsiveness (issue 6; benchmarks/app_responsiveness measures it): the fit and training
+run in child processes at a lower priority, so the GUI keeps its GIL and gets a CPU first;
+while one runs the GC's existing objects are frozen (no 100+ ms full collections). Cancel:
+the child stops within one LM iteration and answers with its best state; one that has not
+answered within _ProcessWorker.GRACE_S (0.25 s) is terminated and the fit's result is made
+from the last iterate it streamed (FitWorker.fallback), the training's is its checkpoint.
 """
 from __future__ import annotations
 

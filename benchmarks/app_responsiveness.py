@@ -24,8 +24,15 @@ stall, the innermost frames seen: a diagnostic for finding what blocks the loop.
 inside C code that holds the GIL shows only once the GIL is released; py-spy dump --native
 on the process is the tool for those.)
 
-Timings depend on the machine's load (the load average is in the output); the idle
-baseline is measured in the same run. Prints one JSON line at the end.
+Output (one JSON line at the end): max_stall_ms (largest heartbeat gap over the fits),
+first_fit_max_stall_ms / warm_fits_max_stall_ms, p95_gap_ms, cancel_latency_ms_median /
+_max, cancel_engine_ms (click -> the worker has the result), cancel_child_terminated (how
+many cancels used the streamed state after the grace), worst_gap_per_fit (each fit's worst
+gap split by the GUI thread's /proc schedstat into on_cpu_ms, runqueue_wait_ms - the
+machine was busy - and blocked_ms - waiting on a lock, the X server or the GL rasteriser's
+threads), gc_full_collections_during_fits / gc_full_max_ms, the idle baseline and the
+ratio max_stall_vs_idle. Timings depend on the machine's load (the load average is in the
+output); the idle baseline is measured in the same run.
 """
 from __future__ import annotations
 
@@ -336,6 +343,7 @@ def main(argv=None) -> dict:
     }
     print(json.dumps(out), flush=True)
     tmp.cleanup()
+    del app
     return out
 
 

@@ -71,7 +71,6 @@ def run_fit(window, qtbot, timeout=90000):
     window.fit_in_process = False
     start_near_points(window)
     assert window.start_fit()
-    w = window.fit_worker
     qtbot.waitUntil(lambda: window.fit_worker is None, timeout=timeout)
 
 
@@ -103,6 +102,7 @@ def test_fit_on_worker_live_curve_and_hand_responsive(window, qtbot, dataset, wa
     assert len(E) >= 2 and E[-1] < E[0] and np.all(np.diff(E) <= 1e-12 * E[0])
     its = [d for d in seen if "energy" in d]
     assert len(its) == len(E)
+    assert len(window.energy_plot.curve.yData) == len(E)      # all drawn by the end
     assert all(d["stage"] for d in its)
     # the hand moved on screen while fitting (state in the progress info)
     assert window.live_draws >= 1
@@ -114,11 +114,10 @@ def test_fit_on_worker_live_curve_and_hand_responsive(window, qtbot, dataset, wa
     assert window.dataset_panel.tree.topLevelItem(0).text(3).endswith("mm")
     assert "RMSE" in window.fit_panel.report_label.text()
     assert not window.progress_bar.isVisible()
-    # The issue asks for < 100 ms. Measured here (2 loaded cores, software OpenGL under Xvfb):
-    # a few hundred ms to ~2 s, from engine sections that hold the GIL (automatic
-    # initialisation, the discrete update) and first renders of new actors (shader
-    # compilation). The bound below still fails if the fit ran on the GUI thread (it
-    # blocks for the whole fit, tens of seconds here); the figure is printed above.
+    # The issue asks for < 100 ms; the figure is printed above (no timing assertion: it
+    # depends on the machine's load). benchmarks/app_responsiveness measures it over several
+    # fits with the idle baseline and says how the worst gap was spent. The bound below
+    # still fails if the fit ran on the GUI thread (it blocks for the whole fit).
     assert gap < 5000.0, f"event loop blocked for {gap:.0f} ms"
 
 
