@@ -28,7 +28,10 @@ Solvers, one iteration each (the linearisation, the linear solve, the trial eval
          clamps the barycentrics into the face). Seconds per iteration = median interval
          between consecutive Jacobian evaluations (trf evaluates J once per accepted step;
          the interval holds the lsmr solve and the trial residual evaluations).
-  Ratio = scipy / ours at each scale where scipy was run.
+  Ratio = scipy / ours at each scale where scipy was run. Also: the time scipy takes to
+  reach the energy ours has after --iterations (or not within --target-budget seconds);
+  scipy solves the slightly more constrained fixed-face problem, so part of that gap is
+  the correspondences that cannot walk, not the solver.
 
 At the paper's scale (30 subjects x 15 frames x 1,000 points, K = 5; --paper, the default)
 ours runs in a child process (so its peak RSS is its own) and scipy is not run: its
@@ -261,6 +264,32 @@ class _Enough(Exception):
     pass
 
 
+def scipy_time_to(prob: ScipyProblem, target: float, budget_s: float) -> dict:
+    """Wall and CPU seconds scipy (same settings) takes to reach energy <= target (1 + 0.1 %),
+    or None after budget_s."""
+    best = [np.inf]
+    hit = {}
+    t, c = time.perf_counter(), time.process_time()
+
+    def fun(x):
+        r = prob.residuals(x)
+        best[0] = min(best[0], float(r @ r))
+        if best[0] <= target * (1 + 1e-3):
+            hit.update(wall=time.perf_counter() - t, cpu=time.process_time() - c)
+            raise _Enough()
+        if time.perf_counter() - t > budget_s:
+            raise _Enough()
+        return r
+
+    try:
+        least_squares(fun, prob.x0(), jac=prob.jacobian, method="trf", tr_solver="lsmr",
+                      x_scale="jac", verbose=0)
+    except _Enough:
+        pass
+    return {"wall_s": hit.get("wall"), "cpu_s": hit.get("cpu"), "best_E": best[0],
+            "budget_s": budget_s}
+
+
 def time_scipy(prob: ScipyProblem, iterations: int, budget_s: float) -> dict:
     """Seconds per trf iteration, counted like ours (an iteration = one trust-region
     subproblem solved by lsmr and its trial residuals; accepted ones also relinearise): the
@@ -373,6 +402,8 @@ def main(argv=None):
     ap.add_argument("--paper", dest="paper", action="store_true", default=True)
     ap.add_argument("--no-paper", dest="paper", action="store_false")
     ap.add_argument("--paper-iterations", type=int, default=2)
+    ap.add_argument("--target-budget", type=float, default=120.0,
+                    help="seconds scipy may take to reach ours' energy after --iterations (120)")
     ap.add_argument("--algorithm1", metavar="SxFxN", default=None,
                     help="also run the whole Algorithm 1 (K = 5) at this scale in a child process "
                          "(30x15x1000 is the paper's; minutes to tens of minutes)")
@@ -411,6 +442,18 @@ def main(argv=None):
               f"scipy {row['scipy_s_per_iter']} s/it -> {row['ratio']}x (CPU time: "
               f"{row['ours_cpu_s_per_iter']} vs {row['scipy_cpu_s_per_iter']} s/it, "
               f"{row['ratio_cpu']}x)", flush=True)
+        tt = scipy_time_to(prob, ours["E"], args.target_budget)
+        ours_total = ours["s_per_iter"] * ours["iterations"]
+        row["scipy_to_ours_E"] = tt
+        row["ours_s_to_its_E"] = round(ours_total, 3)
+        row["ratio_to_same_E"] = (round(tt["wall_s"] / ours_total, 1) if tt["wall_s"] is not None
+                                  else f"> {round(args.target_budget / ours_total, 1)}")
+        if tt["wall_s"] is not None:
+            sci_txt = f"{tt['wall_s']:.2f} s"
+        else:
+            sci_txt = f"not within {args.target_budget:.0f} s (its best E {tt['best_E']:.4e})"
+        print(f"  to ours' energy after {ours['iterations']} iterations ({ours['E']:.4e}): ours "
+              f"{ours_total:.2f} s, scipy {sci_txt} -> {row['ratio_to_same_E']}x", flush=True)
         out["scales"].append(row)
     if out["scales"]:
         out["ratio_min"] = min(r["ratio"] for r in out["scales"])
