@@ -94,9 +94,10 @@ class HandView(QtWidgets.QWidget):
         self._meshes.pop(name, None)
 
     def _first_camera(self) -> None:
-        if not self._camera_set:
-            self.plotter.view_vector((0.0, 0.0, -1.0), viewup=(0.0, -1.0, 0.0))
-            self.plotter.reset_camera()
+        if not self._camera_set:           # (the renderer's methods: no render of their own)
+            ren = self.plotter.renderer
+            ren.view_vector((0.0, 0.0, -1.0), viewup=(0.0, -1.0, 0.0), render=False)
+            ren.reset_camera(render=False)
             self._camera_set = True
 
     def render(self) -> None:  # noqa: D102 (QWidget.render is shadowed on purpose)
@@ -499,15 +500,18 @@ class HandView(QtWidgets.QWidget):
         return None if mesh is None else np.array(mesh.points)
 
     def view_from(self, direction, viewup=(0.0, -1.0, 0.0)) -> None:
-        """Look at everything shown from `direction` (camera = focus + t * direction)."""
-        self.plotter.view_vector(tuple(float(x) for x in direction),
-                                 viewup=tuple(float(x) for x in viewup))
-        self.plotter.reset_camera()
+        """Look at everything shown from `direction` (camera = focus + t * direction).
+        One render (pyvista's Plotter.view_vector and reset_camera render on their own:
+        four frames in all, ~0.2 s in software GL)."""
+        ren = self.plotter.renderer
+        ren.view_vector(tuple(float(x) for x in direction),
+                        viewup=tuple(float(x) for x in viewup), render=False)
+        ren.reset_camera(render=False)
         self._camera_set = True
         self.render()
 
     def reset_camera(self) -> None:
-        self.plotter.reset_camera()
+        self.plotter.renderer.reset_camera(render=False)
         self.render()
 
     def screenshot(self) -> np.ndarray:
