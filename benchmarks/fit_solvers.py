@@ -1,7 +1,7 @@
 """One personalisation problem, three solvers: ours vs scipy least_squares vs pyceres (issue 4).
 
     python -m benchmarks.fit_solvers [--frames 3] [--points 700] [--scipy-budget 120]
-                                     [--no-scipy-fd] [--no-ceres]
+                                     [--no-scipy-fd] [--no-ceres] [--repeat 5]
 
 The problem (identical for every solver): F 2.5D synthetic frames (engine.synth, a 'man'
 subject seen by a Kinect v2, gestures open/relaxed/pinch/..., --points points each) fitted
@@ -67,8 +67,8 @@ kernel); Ceres' CauchyLoss(a) is rho(s) = a^2 log(1 + s / a^2) on a residual *bl
 squared norm (cost 0.5 rho), so CauchyLoss(sigma) on a point's 3-residual data block and
 CauchyLoss(sqrt(l_normal) sigma_n) on its normal block reproduce E/2 exactly.
 
-Timing: ours, ours-fixed and scipy-jac are best of 3 runs (the traces are deterministic; the
-least disturbed run is kept), the slower ones run once. One core (pinned), one thread per
+Timing: ours, ours-fixed and scipy-jac are best of --repeat (5) runs (the traces are
+deterministic; the least disturbed run is kept), the slower ones run once. One core (pinned), one thread per
 pool, Ceres num_threads = 1. Prints one JSON line at the end.
 """
 from benchmarks._common import emit, header, load_report, pin_one_core  # first: thread env
@@ -503,6 +503,8 @@ def main(argv=None):
     ap.add_argument("--points", type=int, default=700)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--iterations", type=int, default=50)
+    ap.add_argument("--repeat", type=int, default=5,
+                    help="runs of ours, ours-fixed and scipy-jac (the least disturbed is kept)")
     ap.add_argument("--scipy-budget", type=float, default=120.0, help="seconds per scipy run")
     ap.add_argument("--no-scipy-fd", action="store_true")
     ap.add_argument("--no-ceres", action="store_true")
@@ -525,7 +527,7 @@ def main(argv=None):
     prob.jacobian(prob.x0())
     results = {}
     for name, p in (("ours", pz), ("ours-fixed", pzf)):
-        runs = [run_ours(p, data, st0, args.iterations) for _ in range(3)]
+        runs = [run_ours(p, data, st0, args.iterations) for _ in range(args.repeat)]
         best = min(runs, key=lambda r: r["seconds"])
         best["seconds_all"] = [round(r["seconds"], 4) for r in runs]
         results[name] = best
@@ -533,7 +535,7 @@ def main(argv=None):
               f"{best['seconds']:.3f} s (runs: {best['seconds_all']})")
     E_ref = results["ours"]["energy"]
     print(f"E_ref = ours' final energy {E_ref:.6e}; target within 0.1 %: {E_ref * (1 + REL):.6e}")
-    for name, xs, rep in (("scipy-jac", "jac", 3), ("scipy-jac-x1", 1.0, 1)):
+    for name, xs, rep in (("scipy-jac", "jac", args.repeat), ("scipy-jac-x1", 1.0, 1)):
         runs = [run_scipy(prob, args.scipy_budget, fd=False, x_scale=xs) for _ in range(rep)]
         r = min(runs, key=lambda q: q["seconds"])
         r["seconds_all"] = [round(q["seconds"], 4) for q in runs]
