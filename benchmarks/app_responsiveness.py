@@ -311,6 +311,7 @@ def main(argv=None) -> dict:
         print(f"cancel {i + 1}: result shown {1000 * lat:.0f} ms after the click "
               f"({res.report['iterations']} iterations kept)")
 
+    beat.timer.stop()                   # (stopped here, on the GUI thread)
     if dog is not None:
         dog.running = False
         dog.report()

@@ -82,6 +82,7 @@ def test_fit_on_worker_live_curve_and_hand_responsive(window, qtbot, dataset, wa
     window.fit_in_process = mode == "process"
     window.fit_options_override = quick_options(window.model, iterations=8)
     seen = []
+    qtbot.wait(300)                     # the opened frame's first paints: before the fit
     meter = GapMeter()
     meter.start()
     assert window.start_fit()
