@@ -19,7 +19,7 @@ Responsiveness (issue 6; benchmarks/app_responsiveness measures it): the fit and
 run in child processes at a lower priority, so the GUI keeps its GIL and gets a CPU first;
 while one runs the GC's existing objects are frozen (no 100+ ms full collections). Cancel:
 the child stops within one LM iteration and answers with its best state; one that has not
-answered within _ProcessWorker.GRACE_S (0.25 s) is terminated and the fit's result is made
+answered within _ProcessWorker.GRACE_S (0.2 s) is terminated and the fit's result is made
 from the last iterate it streamed (FitWorker.fallback), the training's is its checkpoint.
 """
 from __future__ import annotations
@@ -76,7 +76,7 @@ class _ProcessWorker(_Worker):
     progress = QtCore.Signal(object)
     finished = QtCore.Signal(object)
     POLL_S = 0.02
-    GRACE_S = 0.25
+    GRACE_S = 0.2        # the child usually answers in 0.1-0.25 s; the fallback takes ~0.1 s
     HARD_S = 5.0
     KIND = "job"
     NOT_YET = object()
