@@ -18,9 +18,10 @@ to `result_path` and finally puts {"done": True} or {"error": message}. The pare
 the result back with load_result (no pickled results, the same file format as
 `handstudio fit --out`).
 
-Cancel keeps the best state: the engine returns the state at the start of the LocalOpt it
-was cancelled in; when LM iterates were accepted after that, the child takes the latest
-(lowest energy) one instead (result_from_iterate) if its energy is lower. A cancelled fit
+Cancel keeps the best state: the engine returns the newest accepted LM iterate of the
+LocalOpt it was cancelled in (engine.personalize.Cancelled carries it); should the streamed
+iterates be newer than what the engine returned, the child rebuilds the latest one
+(result_from_iterate) and keeps it if its energy is lower. A cancelled fit
 skips the ground-truth scoring of synthetic frames (it took 0.6 s) so the answer comes
 within one LM iteration.
 """

@@ -146,7 +146,14 @@ class FitReport:
 
 
 class Cancelled(Exception):
-    pass
+    """Raised when a cancel token fires. `state` (if given) is the newest accepted state of
+    the LM loop that was running and `iterations` the LM iterations it had done, so the
+    caller can keep the work done so far."""
+
+    def __init__(self, *args, state=None, iterations: int = 0):
+        super().__init__(*args)
+        self.state = state
+        self.iterations = iterations
 
 
 def _is_cancelled(cancel) -> bool:
@@ -500,7 +507,7 @@ class Personalizer:
         reason = "iterations"
         while it < stage.iterations:
             if _is_cancelled(cancel):
-                raise Cancelled()
+                raise Cancelled(state=state, iterations=it)
             if blocks is None:
                 blocks = self._linearize(state, data, stage.kernel, free_beta)
             dth, db, du = self._solve(state, data, blocks, mu, free_beta)
@@ -594,8 +601,12 @@ class Personalizer:
                     reason, converged = why, why.startswith("converged")
                     if converged and changed == 0:
                         break  # the remaining LocalOpt repeats of this stage would be no-ops
-        except Cancelled:
-            state, reason, converged = best, "cancelled", False
+        except Cancelled as exc:
+            # the running LocalOpt's newest accepted iterate: LM only accepts decreases and
+            # the discrete updates never increase E, so it is the best state under its kernel
+            state = exc.state if exc.state is not None else best
+            it_total += exc.iterations
+            reason, converged = "cancelled", False
         except StopIteration:
             state = best
         E, terms, dists = self.energy(state, data, kernel)

@@ -125,9 +125,16 @@ def test_fit_can_be_cancelled_and_returns_a_state(model):
         calls.append(1)
         return len(calls) > 3
 
-    rep = pz.fit([(pts, nrm, False)], np.zeros(model.n_dofs) + np.r_[np.zeros(5), 0.5, np.zeros(model.n_dofs - 6)], cancel=cancel)
+    seen = []
+    rep = pz.fit([(pts, nrm, False)], np.zeros(model.n_dofs) + np.r_[np.zeros(5), 0.5, np.zeros(model.n_dofs - 6)],
+                 cancel=cancel, progress=lambda i, n, info: seen.append(info["energy"]))
     assert rep.reason == "cancelled"
     assert np.all(np.isfinite(rep.state.thetas))
+    # cancelled inside the first LocalOpt: the fit keeps its newest accepted iterate, not
+    # the LocalOpt's start
+    assert seen and rep.iterations >= len(seen)
+    assert rep.energy == pytest.approx(seen[-1], rel=1e-9)
+    assert rep.energy < rep.history[0][1]
 
 
 def test_bad_frames_are_refused(model):
