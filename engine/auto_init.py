@@ -218,20 +218,34 @@ def preset_pose(model: HandModel, base: np.ndarray, preset: str) -> np.ndarray:
     return th
 
 
-def free_space_fraction(model: HandModel, theta, beta, frame, dilate_px: int = 4,
-                        level: int = 1) -> float:
-    """Fraction of the posed model's camera-facing surface samples that project onto
-    pixels where the frame has no hand points (model where the sensor saw nothing).
-
-    Needs frame.camera and frame.pixels; returns 0.0 without them.
-    """
+def free_space_mask(frame, dilate_px: int = 4):
+    """(height, width) bool: the frame's hand pixels dilated by dilate_px (None without a
+    camera or pixels). free_space_fraction's per-frame part, reusable across hypotheses."""
     from scipy.ndimage import binary_dilation
-
-    from engine.kinematics import pose_vertices
 
     cam, pix = frame.camera, frame.pixels
     if cam is None or pix is None or len(pix) == 0:
+        return None
+    mask = np.zeros((cam.height, cam.width), bool)
+    mask[pix[:, 1], pix[:, 0]] = True
+    return binary_dilation(mask, iterations=dilate_px)
+
+
+def free_space_fraction(model: HandModel, theta, beta, frame, dilate_px: int = 4,
+                        level: int = 1, mask=None) -> float:
+    """Fraction of the posed model's camera-facing surface samples that project onto
+    pixels where the frame has no hand points (model where the sensor saw nothing).
+
+    Needs frame.camera and frame.pixels; returns 0.0 without them. mask: a precomputed
+    free_space_mask(frame, dilate_px) (the same for every pose of one frame).
+    """
+    from engine.kinematics import pose_vertices
+
+    if mask is None:
+        mask = free_space_mask(frame, dilate_px)
+    if mask is None:
         return 0.0
+    cam = frame.camera
     surf = surface_for(model.faces, model.n_vertices)
     A, F, _, _ = surf.limit_mesh_operator(level)
     X = np.asarray(A @ pose_vertices(model, theta, beta))
@@ -244,13 +258,87 @@ def free_space_fraction(model: HandModel, theta, beta, frame, dilate_px: int = 4
     ok = c[:, 2] > 1e-3
     u = np.round(cam.fx * c[ok, 0] / c[ok, 2] + cam.cx).astype(int)
     v = np.round(cam.fy * c[ok, 1] / c[ok, 2] + cam.cy).astype(int)
-    mask = np.zeros((cam.height, cam.width), bool)
-    mask[pix[:, 1], pix[:, 0]] = True
-    mask = binary_dilation(mask, iterations=dilate_px)
     inside = (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
     hit = np.zeros(len(u), bool)
     hit[inside] = mask[v[inside], u[inside]]
     return float(1.0 - hit.mean())
+
+
+# the short pose-only fit every hypothesis gets (model and beta fixed)
+SHORT_FIT = (("theta",), 2, 5)
+FINGERS = ("thumb", "index", "middle", "ring", "pinky")
+FINGER_DELTAS = (-0.8, 0.8, -0.35, 0.35)
+# articulation_search's default wall-time budget per frame: with the fit that follows
+# (~0.2 s for 1,000 points) the whole fit from a rough start stays near issue 4's 0.5 s
+ARTICULATION_BUDGET_S = 0.3
+
+
+class _Scorer:
+    """Short pose-only fits of hypotheses on one frame, scored as search_initial_pose does:
+    mean robust point error (units of sigma^2) of the fitted frame plus the free-space
+    fraction on `score_frame` (the full frame: its pixels give the free-space mask)."""
+
+    def __init__(self, model, frame, beta, options, score_frame=None, stage=None):
+        from engine.personalize import FitOptions, Personalizer, Stage
+
+        opts = options or FitOptions()
+        self.model, self.frame, self.beta = model, frame, beta
+        self.pz = Personalizer(model, opts)
+        free, reps, its = SHORT_FIT
+        self.sched = (stage or Stage(reps, its, "cauchy", free),)
+        self.sigma2 = opts.terms.sigma ** 2
+        sf = frame if score_frame is None else score_frame
+        self.score_frame = sf
+        self.mask = free_space_mask(sf)
+        self.tried = 0
+
+    def __call__(self, th0):
+        """(score, fitted theta (D,)) of the hypothesis th0 (D,)."""
+        rep = self.pz.fit([self.frame], th0, self.beta, schedule=self.sched)
+        self.tried += 1
+        th = rep.state.thetas[0].copy()
+        e = rep.terms["data"] / max(self.frame.n_points if hasattr(self.frame, "n_points")
+                                     else len(self.frame.points), 1) / self.sigma2
+        fs = (0.0 if self.mask is None else
+              free_space_fraction(self.model, th, self.beta, self.score_frame, mask=self.mask))
+        return e + fs, th
+
+
+def finger_moves(model: HandModel, deltas=FINGER_DELTAS, finger_major: bool = True):
+    """[(finger, flexion DOF indices, delta)]: the per-finger refinement's trials, finger by
+    finger (each finger with every delta), or with finger_major=False delta-pair by
+    delta-pair (every finger +-0.8, then every finger +-0.35: the big moves first)."""
+    idx = {f: [i for i, n in enumerate(model.dof_names)
+               if n.startswith(f + "-") and n.endswith("-flex")] for f in FINGERS}
+    if finger_major:
+        return [(f, idx[f], d) for f in FINGERS for d in deltas]
+    pairs = [deltas[i:i + 2] for i in range(0, len(deltas), 2)]
+    return [(f, idx[f], d) for pair in pairs for f in FINGERS for d in pair]
+
+
+def _refine_fingers(model, scorer, score, theta, moves, cancel=None, deadline=None,
+                    accepted=None, skip_noop: bool = True):
+    """Greedy per-finger refinement: each move (finger, its flexion DOFs, delta in rad)
+    curls / straightens that finger from the current best (a short fit each), kept where
+    the score improves. Stops at a cancel or at `deadline` (a time.perf_counter() value).
+    Returns (score, theta, finished: every move tried)."""
+    import time
+
+    from engine.personalize import _is_cancelled
+
+    for finger, idx, delta in moves:
+        if _is_cancelled(cancel) or (deadline is not None and time.perf_counter() > deadline):
+            return score, theta, False
+        th0 = theta.copy()
+        th0[idx] = np.clip(th0[idx] + delta, model.theta_min[idx], model.theta_max[idx])
+        if skip_noop and np.allclose(th0[idx], theta[idx]):
+            continue  # at the joint limits already: nothing to try
+        sc, th = scorer(th0)
+        if sc < score:
+            score, theta = sc, th
+            if accepted is not None:
+                accepted.append((finger, float(delta)))
+    return score, theta, True
 
 
 def search_initial_pose(model: HandModel, frame, beta=None, n_rigid: int = 3,
@@ -268,17 +356,11 @@ def search_initial_pose(model: HandModel, frame, beta=None, n_rigid: int = 3,
     where the score improves. A `cancel` token (checked between hypotheses) ends the search
     early with the best hypothesis so far. Returns (theta (D,), beta (K,), info dict).
     """
-    from engine.personalize import FitOptions, Personalizer, Stage
-
-    opts = options or FitOptions()
-    pz = Personalizer(model, opts)
-    sched = (Stage(2, 5, "cauchy", ("theta",)),)
-    sigma2 = opts.terms.sigma ** 2
-    best = None
-    tried = 0
-    n_rigid_total = 0
     from engine.personalize import _is_cancelled
 
+    best = None
+    n_rigid_total = 0
+    scorer = None
     for preset in presets:
         if best is not None and _is_cancelled(cancel):
             break  # keep the best hypothesis so far
@@ -286,31 +368,87 @@ def search_initial_pose(model: HandModel, frame, beta=None, n_rigid: int = 3,
         r = auto_initialize(model, frame.points, frame.normals, beta, articulation=art,
                             has_camera=frame.camera is not None, cancel=cancel)
         n_rigid_total += r.candidates
+        if scorer is None:
+            scorer = _Scorer(model, frame, r.beta, options)
         for th0 in r.alternatives[:n_rigid]:
             if best is not None and _is_cancelled(cancel):
                 break
-            rep = pz.fit([frame], th0, r.beta, schedule=sched)
-            tried += 1
-            e = rep.terms["data"] / max(len(frame.points), 1) / sigma2
-            score = e + free_space_fraction(model, rep.state.thetas[0], r.beta, frame)
+            score, th = scorer(th0)
             if best is None or score < best[0]:
-                best = (score, rep.state.thetas[0].copy(), preset)
+                best = (score, th, preset)
     # greedy per-finger refinement: curl or straighten each finger from the winner
-    score, theta, _ = best
-    for finger in ("thumb", "index", "middle", "ring", "pinky"):
-        idx = [i for i, n in enumerate(model.dof_names)
-               if n.startswith(finger + "-") and n.endswith("-flex")]
-        if _is_cancelled(cancel):
-            break
-        for delta in (-0.8, 0.8, -0.35, 0.35):
-            th0 = theta.copy()
-            th0[idx] = np.clip(th0[idx] + delta, model.theta_min[idx], model.theta_max[idx])
-            rep = pz.fit([frame], th0, r.beta, schedule=sched)
-            tried += 1
-            e = rep.terms["data"] / max(len(frame.points), 1) / sigma2
-            sc = e + free_space_fraction(model, rep.state.thetas[0], r.beta, frame)
-            if sc < score:
-                score, theta = sc, rep.state.thetas[0].copy()
-    info = {"hypotheses": tried, "score": float(score), "preset": best[2],
+    score, theta, _ = _refine_fingers(model, scorer, best[0], best[1], finger_moves(model),
+                                      cancel=cancel, skip_noop=False)
+    info = {"hypotheses": scorer.tried, "score": float(score), "preset": best[2],
             "rigid_candidates": n_rigid_total}
     return theta, r.beta, info
+
+
+def articulation_search(model: HandModel, frame, theta0, beta=None, options=None,
+                        presets=("start", "open", "relaxed", "fist", "point"),
+                        max_points: int = 150, refine: bool = True,
+                        deltas=FINGER_DELTAS, budget_s: float | None = ARTICULATION_BUDGET_S,
+                        short_fit: tuple = (1, 4), seed: int = 0, cancel=None):
+    """The finger articulation for a rough start whose global pose is about right (a pose
+    the user set, a tracker's last pose): a cheap relative of search_initial_pose that keeps
+    the start's global pose instead of searching orientations.
+
+    frame: engine.frame.Frame; theta0 (D,) the start; beta (K,) held fixed (default: the
+    model's mean shape). Hypotheses: the start itself ("start") and the start's global
+    pose (and wrist) with each articulation preset (preset_pose). Each gets a short
+    pose-only LM fit (global pose included: a small rigid re-alignment) on a random subset
+    of `max_points` points, scored as search_initial_pose does (mean robust point error in
+    units of sigma^2 + the free-space fraction on the full frame, so a finger hidden in the
+    palm loses); the winner is refined finger by finger (flexion +- deltas, rad; the big
+    moves of every finger first) while time is left. short_fit: (LocalOpt repeats,
+    NonLinear iterations) of each hypothesis' fit. budget_s: wall-time budget (None: none) after which the search stops with the
+    best so far (always at least the start's hypothesis); a `cancel` token does the same.
+    Returns (theta (D,), info dict: hypotheses, score, preset, seconds, stopped).
+    """
+    import time
+
+    from engine.personalize import _is_cancelled
+
+    t0 = time.perf_counter()
+    deadline = None if budget_s is None else t0 + float(budget_s)
+    th_start = np.array(theta0, float).reshape(model.n_dofs)
+    if not np.all(np.isfinite(th_start)):
+        raise HandStudioError("articulation_search: the start pose contains NaN or infinite values")
+    if frame.n_points < 10:
+        raise HandStudioError(f"articulation_search needs at least 10 points, got {frame.n_points}")
+    beta = model.default_beta() if beta is None else np.array(beta, float)
+    sub = frame
+    if max_points and frame.n_points > max_points:
+        rng = np.random.default_rng(seed)
+        sub = frame.subset(np.sort(rng.choice(frame.n_points, int(max_points), replace=False)))
+    from engine.personalize import Stage
+
+    scorer = _Scorer(model, sub, beta, options, score_frame=frame,
+                     stage=Stage(int(short_fit[0]), int(short_fit[1]), "cauchy", ("theta",)))
+    best, stopped = None, "finished"
+    seen, accepted = [], []
+    for preset in presets:
+        th0 = th_start.copy() if preset == "start" else preset_pose(model, th_start, preset)
+        if any(np.allclose(th0, s) for s in seen):
+            continue  # e.g. "open" from a start with the joints at zero
+        seen.append(th0)
+        if best is not None:
+            if _is_cancelled(cancel):
+                stopped = "cancelled"
+                break
+            if deadline is not None and time.perf_counter() > deadline:
+                stopped = "budget"
+                break
+        score, th = scorer(th0)
+        if best is None or score < best[0]:
+            best = (score, th, preset)
+    score, theta = best[0], best[1]
+    if refine and stopped == "finished":
+        score, theta, done = _refine_fingers(model, scorer, score, theta,
+                                             finger_moves(model, deltas, finger_major=False),
+                                             cancel, deadline, accepted)
+        if not done:
+            stopped = "cancelled" if _is_cancelled(cancel) else "budget"
+    info = {"hypotheses": scorer.tried, "score": float(score), "preset": best[2],
+            "seconds": time.perf_counter() - t0, "stopped": stopped, "refined": accepted}
+    return theta, info

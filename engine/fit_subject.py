@@ -2,9 +2,11 @@
 
     result = fit_subject(model, frames, init="auto")          # or init=thetas (F, D)/(D,)
 
-Initialisation is per frame: "auto" runs engine.auto_init.auto_initialize on each frame
-(global rotation/translation; joints at rest; beta_1 from the rough size, median over the
-frames); an array gives the poses the user set (the app's drag, or a pose file). The
+Initialisation is per frame: "auto" runs engine.auto_init.search_initial_pose on each frame
+(orientation search x articulation presets, short fits, per-finger refinement); an array
+gives the poses the user set (the app's drag, or a pose file), used as they are or, with
+search_articulation=True, with their finger articulation searched first
+(engine.auto_init.articulation_search: the global pose kept, ~0.3 s per frame). The
 result says which was used (`init_method`). Then engine.personalize.Personalizer runs the
 schedule and the per-point residuals give the report (rmse, mae, fraction within 2/5/10 mm).
 """
@@ -14,7 +16,7 @@ import time
 
 import numpy as np
 
-from engine.auto_init import search_initial_pose
+from engine.auto_init import ARTICULATION_BUDGET_S, articulation_search, search_initial_pose
 from engine.errors import HandStudioError
 from engine.fit_result import FitResult, error_stats
 from engine.hand_model import HandModel
@@ -33,8 +35,18 @@ def default_options(model: HandModel, **changes) -> FitOptions:
     return replace(base, **changes)
 
 
-def initial_poses(model: HandModel, frames, init="auto", beta=None, options=None, cancel=None):
+def initial_poses(model: HandModel, frames, init="auto", beta=None, options=None, cancel=None,
+                  search_articulation: bool = False,
+                  search_budget_s: float | None = ARTICULATION_BUDGET_S):
     """(thetas (F, D), beta (K,), method) for the frames.
+
+    init: "auto" (search_initial_pose per frame, method "auto") or the poses the user set
+    ((F, D) or (D,), method "user"). search_articulation: with user poses, keep each pose's
+    global placement and search its finger articulation (engine.auto_init.
+    articulation_search, search_budget_s per frame; method "user+search"): for a rough
+    start (a pose set by hand with the fingers not matched). Off by default: the other
+    callers pass poses that are already fitted or searched (evaluation, the app's cancel
+    path) and must be used as they are.
 
     With a cancel token set, the search stops early: frames not yet searched start from the
     last pose found (the fit that follows then returns at once, "cancelled").
@@ -62,13 +74,25 @@ def initial_poses(model: HandModel, frames, init="auto", beta=None, options=None
         raise HandStudioError(f"initial poses must be ({F}, {model.n_dofs}) or ({model.n_dofs},), "
                               f"got {th.shape}")
     b = model.default_beta() if beta is None else np.array(beta, float)
-    return th, b, "user"
+    if not search_articulation:
+        return th, b, "user"
+    th = th.copy()
+    for f, fr in enumerate(frames):
+        if _is_cancelled(cancel):
+            break  # the remaining frames start from the poses given
+        th[f], _ = articulation_search(model, fr, th[f], b, options, budget_s=search_budget_s,
+                                       cancel=cancel)
+    return th, b, "user+search"
 
 
 def fit_subject(model: HandModel, frames, init="auto", beta=None, options: FitOptions | None = None,
                 progress=None, cancel=None, init_label: str | None = None,
-                score_truth: bool = True) -> FitResult:
+                score_truth: bool = True, search_articulation: bool = False,
+                search_budget_s: float | None = ARTICULATION_BUDGET_S) -> FitResult:
     """Personalise `model` to a subject's frames (list of engine.frame.Frame).
+
+    init / search_articulation / search_budget_s: as initial_poses ("auto", or user poses,
+    optionally with their finger articulation searched first: report["init"] says which).
 
     When the frames come from `handstudio synth` (ground truth beside them) the report also
     holds report["ground_truth"] (engine.fit_truth.score_result).
@@ -77,7 +101,8 @@ def fit_subject(model: HandModel, frames, init="auto", beta=None, options: FitOp
         raise HandStudioError("no frames to fit")
     t0 = time.perf_counter()
     opts = options or default_options(model)
-    thetas0, beta0, method = initial_poses(model, frames, init, beta, opts, cancel)
+    thetas0, beta0, method = initial_poses(model, frames, init, beta, opts, cancel,
+                                           search_articulation, search_budget_s)
     if init_label:
         method = init_label
     t_init = time.perf_counter() - t0
