@@ -13,14 +13,20 @@ then LocalOpt(4) Geman-McClure with NonLinear(25) next. Per schedule:
              by 1.5 cm; beta default. Wall time of fit() (includes its first discrete
              update), iterations, final RMSE, mean joint-position error vs the truth.
   perturbed  the same with the joint angles kept, each off by N(0, 10 deg) (a hand-set pose).
+  rough+search, perturbed+search
+             the same starts through fit_subject(init=start, search_articulation=True):
+             engine.auto_init.articulation_search (the start's global pose kept, articulation
+             presets and per-finger flexion moves, short fits on a subsample, its default
+             time budget) then the fit; wall time includes the search (search and fit).
   auto       fit_subject(init="auto"): automatic initialisation + the fit; init and total.
   real       the SR305 frames of examples/ (depth pipeline, auto segmentation,
              DepthOptions(max_points=--points)) with fit_subject(init="auto").
 Goal: "rough" with the default schedule converged in under 0.5 s (median over poses of the
 best of --repeat runs) - goal_met_time - and every such fit found the pose (final RMSE
 under 2 mm; a fast fit into a wrong local minimum is not a fit) - goal_met.
-goal_met_perturbed / goal_met_with_auto_init: the same from the other starts (auto: the
-automatic initialisation counted in the time).
+goal_met_perturbed / goal_met_with_auto_init / goal_met_rough_search /
+goal_met_perturbed_search: the same from the other starts (auto, +search: the
+initialisation counted in the time).
 
 One core (pinned) and one thread per pool; the load average is printed before and after.
 Prints one JSON line at the end.
@@ -95,6 +101,41 @@ def run_init(model, opts, frames, thetas, true_model, init, repeat, label):
     return rows
 
 
+def _start(model, init, th_true, i):
+    if init == "rough":
+        return rough_init(model, th_true, 10.0, 0.015, seed=100 + i)
+    return perturbed_init(model, th_true, 10.0, 10.0, 0.015, seed=100 + i)
+
+
+def run_search(model, opts, frames, thetas, true_model, init, repeat, label):
+    """fit_subject(init=start, search_articulation=True): the articulation search from the
+    "rough" / "perturbed" start, then the fit; timed together."""
+    rows = []
+    for i, (fr, th_true) in enumerate(zip(frames, thetas)):
+        th0 = _start(model, init, th_true, i)
+        tot, ini, res = [], [], None
+        for _ in range(repeat):
+            t = time.perf_counter()
+            res = fit_subject(model, [fr], init=th0, options=opts, search_articulation=True,
+                              score_truth=False)
+            tot.append(time.perf_counter() - t)
+            ini.append(res.report["init_seconds"])
+        r = res.report
+        j = int(np.argmin(tot))
+        row = {"gesture": GESTURES[i % len(GESTURES)], "points": fr.n_points,
+               "best_s": round(tot[j], 3), "median_s": round(statistics.median(tot), 3),
+               "search_s": round(ini[j], 3), "fit_s": round(tot[j] - ini[j], 3),
+               "iterations": r["iterations"], "reason": r["stopped"], "converged": r["converged"],
+               "rmse_mm": round(r["rmse_mm"], 3), "mae_mm": round(r["mae_mm"], 3),
+               "joint_err_mm": round(joint_error_mm(model, res.thetas[0], res.beta,
+                                                    true_model, th_true), 2)}
+        rows.append(row)
+        print(f"  [{label}] {init}+search, {row['gesture']} ({fr.n_points} pts): best {tot[j]:.3f} s "
+              f"= search {ini[j]:.3f} s + fit {tot[j] - ini[j]:.3f} s, {r['iterations']} it, "
+              f"{r['stopped']}; RMSE {row['rmse_mm']} mm, joints {row['joint_err_mm']} mm")
+    return rows
+
+
 def run_auto(model, opts, frames, label, repeat, thetas=None, true_model=None):
     """fit_subject(init="auto"): automatic initialisation + the fit."""
     rows = []
@@ -156,6 +197,8 @@ def main(argv=None):
     # warm up (numba compilation, limit-mesh and sample operators)
     Personalizer(model, base).fit([frames[0]], rough_init(model, thetas[0]), None)
     fit_subject(model, [frames[0]], init="auto", options=base)
+    fit_subject(model, [frames[0]], init=rough_init(model, thetas[0]), options=base,
+                search_articulation=True, score_truth=False)
     out_sched = {}
     for name in order:
         opts = replace(base, schedule=schedules[name])
@@ -165,6 +208,9 @@ def main(argv=None):
         print(" synthetic 2.5D frames (Kinect v2, subject 'man', fitted with the default model):")
         rough = run_init(model, opts, frames, thetas, true_model, "rough", args.repeat, name)
         pert = run_init(model, opts, frames, thetas, true_model, "perturbed", args.repeat, name)
+        rsearch = run_search(model, opts, frames, thetas, true_model, "rough", args.repeat, name)
+        psearch = run_search(model, opts, frames, thetas, true_model, "perturbed", args.repeat,
+                             name)
         auto = run_auto(model, opts, frames, name + " auto", max(1, args.repeat - 1), thetas,
                         true_model)
         real = []
@@ -179,6 +225,14 @@ def main(argv=None):
             "rough_converged": sum(bool(r["converged"]) for r in rough),
             "perturbed_found_pose": sum(r["rmse_mm"] < ACC_MM for r in pert),
             "auto_found_pose": sum(r["rmse_mm"] < ACC_MM for r in auto),
+            "rough_search_median_s": _med(rsearch, "best_s"),
+            "rough_search_median_search_s": _med(rsearch, "search_s"),
+            "rough_search_median_rmse_mm": _med(rsearch, "rmse_mm"),
+            "rough_search_found_pose": sum(r["rmse_mm"] < ACC_MM for r in rsearch),
+            "rough_search_converged": sum(bool(r["converged"]) for r in rsearch),
+            "perturbed_search_median_s": _med(psearch, "best_s"),
+            "perturbed_search_median_rmse_mm": _med(psearch, "rmse_mm"),
+            "perturbed_search_found_pose": sum(r["rmse_mm"] < ACC_MM for r in psearch),
             "perturbed_median_s": _med(pert, "best_s"),
             "perturbed_median_rmse_mm": _med(pert, "rmse_mm"),
             "perturbed_median_joint_err_mm": _med(pert, "joint_err_mm"),
@@ -188,11 +242,14 @@ def main(argv=None):
             "real_median_total_s": _med(real, "best_total_s"), "real_median_fit_s": _med(real, "fit_s"),
             "real_mae_mm": [r["mae_mm"] for r in real], "real_within_5mm": [r["within_5mm"] for r in real],
             "rough": rough, "perturbed": pert, "auto": auto, "real": real,
+            "rough+search": rsearch, "perturbed+search": psearch,
         }
         o = out_sched[name]
         print(f" [{label}] median over poses: rough init {o['rough_median_s']} s (RMSE "
               f"{o['rough_median_rmse_mm']} mm), perturbed {o['perturbed_median_s']} s (RMSE "
-              f"{o['perturbed_median_rmse_mm']} mm), auto total {o['auto_median_total_s']} s"
+              f"{o['perturbed_median_rmse_mm']} mm), rough+search {o['rough_search_median_s']} s "
+              f"(RMSE {o['rough_search_median_rmse_mm']} mm), perturbed+search "
+              f"{o['perturbed_search_median_s']} s (RMSE {o['perturbed_search_median_rmse_mm']} mm), auto total {o['auto_median_total_s']} s"
               + (f", real total {o['real_median_total_s']} s" if real else ""))
     d = out_sched[default_name]
     n = len(frames)
@@ -200,7 +257,9 @@ def main(argv=None):
     met = met_time and d["rough_found_pose"] == n
     for name, o in out_sched.items():
         print(f"[{name}] found the pose (RMSE < {ACC_MM} mm): rough {o['rough_found_pose']}/{n}, "
-              f"perturbed {o['perturbed_found_pose']}/{n}, auto {o['auto_found_pose']}/{n}; rough "
+              f"perturbed {o['perturbed_found_pose']}/{n}, auto {o['auto_found_pose']}/{n}, "
+              f"rough+search {o['rough_search_found_pose']}/{n}, perturbed+search "
+              f"{o['perturbed_search_found_pose']}/{n}; rough "
               f"fits that stopped converged (not at the iteration cap): {o['rough_converged']}/{n}")
     print(f"goal (default schedule '{default_name}', rough init, median of best-of-{args.repeat}): "
           f"{d['rough_median_s']} s vs < {GOAL_S} s: {'met' if met_time else 'NOT met'} on time; "
@@ -208,7 +267,8 @@ def main(argv=None):
           f"joints {d['rough_median_joint_err_mm']} mm): goal {'met' if met else 'NOT met'}")
     load1 = load_report()
     print(f"load average after: {load1['loadavg']}")
-    summary = {k: {kk: vv for kk, vv in v.items() if kk not in ("rough", "perturbed", "auto", "real")}
+    rows_keys = ("rough", "perturbed", "auto", "real", "rough+search", "perturbed+search")
+    summary = {k: {kk: vv for kk, vv in v.items() if kk not in rows_keys}
                for k, v in out_sched.items()}
     emit({
         "benchmark": "fit_speed", "points": args.points, "model_K": model.K,
@@ -221,6 +281,13 @@ def main(argv=None):
         "goal_met_time": bool(met_time), "goal_met": bool(met),
         "goal_met_perturbed": bool(d["perturbed_median_s"] < GOAL_S and d["perturbed_found_pose"] == n),
         "goal_met_with_auto_init": bool(d["auto_median_total_s"] < GOAL_S and d["auto_found_pose"] == n),
+        "rough_search_median_s": d["rough_search_median_s"],
+        "rough_search_found_pose": d["rough_search_found_pose"],
+        "ratio_goal_over_rough_search": round(GOAL_S / d["rough_search_median_s"], 2),
+        "goal_met_rough_search": bool(d["rough_search_median_s"] < GOAL_S
+                                      and d["rough_search_found_pose"] == n),
+        "goal_met_perturbed_search": bool(d["perturbed_search_median_s"] < GOAL_S
+                                          and d["perturbed_search_found_pose"] == n),
         "schedules": summary,
     })
 

@@ -386,7 +386,7 @@ def search_initial_pose(model: HandModel, frame, beta=None, n_rigid: int = 3,
 
 def articulation_search(model: HandModel, frame, theta0, beta=None, options=None,
                         presets=("start", "open", "relaxed", "fist", "point"),
-                        max_points: int = 150, refine: bool = True,
+                        max_points: int = 100, refine: bool = True,
                         deltas=FINGER_DELTAS, budget_s: float | None = ARTICULATION_BUDGET_S,
                         short_fit: tuple = (1, 4), seed: int = 0, cancel=None):
     """The finger articulation for a rough start whose global pose is about right (a pose
