@@ -239,16 +239,24 @@ def free_space_fraction(model: HandModel, theta, beta, frame, dilate_px: int = 4
     Needs frame.camera and frame.pixels; returns 0.0 without them. mask: a precomputed
     free_space_mask(frame, dilate_px) (the same for every pose of one frame).
     """
-    from engine.kinematics import pose_vertices
-
     if mask is None:
         mask = free_space_mask(frame, dilate_px)
     if mask is None:
         return 0.0
-    cam = frame.camera
+    X, F = _posed_limit_mesh(model, theta, beta, level)
+    return _free_space_of(X, F, frame.camera, mask)
+
+
+def _posed_limit_mesh(model, theta, beta, level=1):
+    """(vertices (V, 3), faces (T, 3)) of the posed limit mesh at `level`."""
+    from engine.kinematics import pose_vertices
+
     surf = surface_for(model.faces, model.n_vertices)
     A, F, _, _ = surf.limit_mesh_operator(level)
-    X = np.asarray(A @ pose_vertices(model, theta, beta))
+    return np.asarray(A @ pose_vertices(model, theta, beta)), F
+
+
+def _free_space_of(X, F, cam, mask) -> float:
     fn = np.cross(X[F[:, 1]] - X[F[:, 0]], X[F[:, 2]] - X[F[:, 0]])
     c = X[F].mean(1)
     facing = np.einsum("ni,ni->n", fn, c) < 0
@@ -276,9 +284,12 @@ ARTICULATION_BUDGET_S = 0.3
 class _Scorer:
     """Short pose-only fits of hypotheses on one frame, scored as search_initial_pose does:
     mean robust point error (units of sigma^2) of the fitted frame plus the free-space
-    fraction on `score_frame` (the full frame: its pixels give the free-space mask)."""
+    fraction on `score_frame` (the full frame: its pixels give the free-space mask); with
+    cloud_score also the mean Cauchy distance log(1 + d^2 / sigma^2) of every point of
+    score_frame to the posed level-1 limit-mesh vertices."""
 
-    def __init__(self, model, frame, beta, options, score_frame=None, stage=None):
+    def __init__(self, model, frame, beta, options, score_frame=None, stage=None,
+                 cloud_score: bool = False):
         from engine.personalize import FitOptions, Personalizer, Stage
 
         opts = options or FitOptions()
@@ -290,6 +301,7 @@ class _Scorer:
         sf = frame if score_frame is None else score_frame
         self.score_frame = sf
         self.mask = free_space_mask(sf)
+        self.cloud = np.asarray(sf.points) if cloud_score else None
         self.tried = 0
 
     def __call__(self, th0):
@@ -297,10 +309,18 @@ class _Scorer:
         rep = self.pz.fit([self.frame], th0, self.beta, schedule=self.sched)
         self.tried += 1
         th = rep.state.thetas[0].copy()
-        e = rep.terms["data"] / max(self.frame.n_points if hasattr(self.frame, "n_points")
-                                     else len(self.frame.points), 1) / self.sigma2
-        fs = (0.0 if self.mask is None else
-              free_space_fraction(self.model, th, self.beta, self.score_frame, mask=self.mask))
+        e = rep.terms["data"] / max(len(self.frame.points), 1) / self.sigma2
+        if self.cloud is None:
+            fs = (0.0 if self.mask is None else
+                  free_space_fraction(self.model, th, self.beta, self.score_frame, mask=self.mask))
+            return e + fs, th
+        # plus every point of score_frame: its robust distance to the posed limit-mesh
+        # vertices (a finger missing where the sensor saw one costs, however few of the
+        # fitted subset's points it had)
+        X, F = _posed_limit_mesh(self.model, th, self.beta)
+        d, _ = cKDTree(X).query(self.cloud)
+        e += float(np.log1p(d ** 2 / self.sigma2).mean())
+        fs = 0.0 if self.mask is None else _free_space_of(X, F, self.score_frame.camera, self.mask)
         return e + fs, th
 
 
@@ -388,7 +408,8 @@ def articulation_search(model: HandModel, frame, theta0, beta=None, options=None
                         presets=("start", "open", "relaxed", "fist", "point"),
                         max_points: int = 100, refine: bool = True,
                         deltas=FINGER_DELTAS, budget_s: float | None = ARTICULATION_BUDGET_S,
-                        short_fit: tuple = (1, 4), seed: int = 0, cancel=None):
+                        short_fit: tuple = (1, 4), cloud_score: bool = True, seed: int = 0,
+                        cancel=None):
     """The finger articulation for a rough start whose global pose is about right (a pose
     the user set, a tracker's last pose): a cheap relative of search_initial_pose that keeps
     the start's global pose instead of searching orientations.
@@ -399,7 +420,8 @@ def articulation_search(model: HandModel, frame, theta0, beta=None, options=None
     pose-only LM fit (global pose included: a small rigid re-alignment) on a random subset
     of `max_points` points, scored as search_initial_pose does (mean robust point error in
     units of sigma^2 + the free-space fraction on the full frame, so a finger hidden in the
-    palm loses); the winner is refined finger by finger (flexion +- deltas, rad; the big
+    palm loses; with cloud_score also every frame point's robust distance to the posed
+    model, so a finger curled away from points the subset barely sampled loses too); the winner is refined finger by finger (flexion +- deltas, rad; the big
     moves of every finger first) while time is left. short_fit: (LocalOpt repeats,
     NonLinear iterations) of each hypothesis' fit. budget_s: wall-time budget (None: none) after which the search stops with the
     best so far (always at least the start's hypothesis); a `cancel` token does the same.
@@ -424,7 +446,8 @@ def articulation_search(model: HandModel, frame, theta0, beta=None, options=None
     from engine.personalize import Stage
 
     scorer = _Scorer(model, sub, beta, options, score_frame=frame,
-                     stage=Stage(int(short_fit[0]), int(short_fit[1]), "cauchy", ("theta",)))
+                     stage=Stage(int(short_fit[0]), int(short_fit[1]), "cauchy", ("theta",)),
+                     cloud_score=cloud_score)
     best, stopped = None, "finished"
     seen, accepted = [], []
     for preset in presets:

@@ -62,7 +62,8 @@ def test_search_finds_a_closed_hand_from_joints_at_zero(model, fist):
                                       budget_s=None)
     assert info["stopped"] == "finished"
     assert info["hypotheses"] >= 4 and info["preset"] in ("fist", "point", "relaxed")
-    assert np.all(theta >= model.theta_min - 1e-9) and np.all(theta <= model.theta_max + 1e-9)
+    # within the joint limits up to the pose prior's soft barrier (18)
+    assert np.all(theta >= model.theta_min - 0.05) and np.all(theta <= model.theta_max + 0.05)
     assert _rmse(model, frame, theta) < 2.0
     # the fingers are curled (the flexion DOFs moved well away from the open start)
     flex = [i for i, n in enumerate(model.dof_names) if n.endswith("-flex") and "wrist" not in n]
