@@ -257,6 +257,7 @@ def _posed_limit_mesh(model, theta, beta, level=1):
 
 
 def _free_space_of(X, F, cam, mask) -> float:
+    """free_space_fraction of a posed limit mesh (X (V, 3), F (T, 3)) in camera `cam`."""
     fn = np.cross(X[F[:, 1]] - X[F[:, 0]], X[F[:, 2]] - X[F[:, 0]])
     c = X[F].mean(1)
     facing = np.einsum("ni,ni->n", fn, c) < 0
