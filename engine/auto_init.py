@@ -390,14 +390,7 @@ def search_initial_pose(model: HandModel, frame, beta=None, n_rigid: int = 3,
                             has_camera=frame.camera is not None, cancel=cancel)
         n_rigid_total += r.candidates
         if scorer is None:
-            # the hypotheses' short fits without the per-point correspondence refinement
-            # (u_steps = 0): with it, the 2 x 5 iteration fits slide hypotheses into other
-            # basins and the search lost the right one on a real SR305 frame (70.png at
-            # 400 points: 4.3 mm MAE after the fit instead of 2.3 mm)
-            from dataclasses import replace as _replace
-
-            from engine.personalize import FitOptions
-            scorer = _Scorer(model, frame, r.beta, _replace(options or FitOptions(), u_steps=0))
+            scorer = _Scorer(model, frame, r.beta, options)
         for th0 in r.alternatives[:n_rigid]:
             if best is not None and _is_cancelled(cancel):
                 break
