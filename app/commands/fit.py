@@ -18,6 +18,10 @@ def add_parser(subparsers) -> None:
     p.add_argument("--init", default="auto",
                    help="'auto' (global alignment search, default) or a pose file (.json with "
                         "'theta': list of D or F x D numbers, or .npy)")
+    p.add_argument("--search", action="store_true",
+                   help="with a pose file: first search each frame's finger articulation around "
+                        "the given global pose (presets and per-finger flexion, ~0.3 s a frame; "
+                        "for rough, hand-set starts)")
     p.add_argument("--camera", help="camera preset for depth images (kinect2, sr305, ...)")
     p.add_argument("--intrinsics", help="fx,fy,cx,cy for depth images (with --depth-unit)")
     p.add_argument("--depth-unit", type=float, help="millimetres per depth count (1 for Kinect v2)")
@@ -69,6 +73,7 @@ def load_pose_file(path, model):
 
 def run(args) -> int:
     from engine.depth import DepthOptions
+    from engine.errors import HandStudioError
     from engine.fit_result import save_result
     from engine.fit_subject import fit_subject
     from engine.frame_inputs import load_frames
@@ -81,7 +86,7 @@ def run(args) -> int:
     cam = _camera(args)
     frames = load_frames(args.frames, cam, DepthOptions(max_points=args.points))
     init = "auto" if args.init == "auto" else load_pose_file(args.init, model)
-    label = None if args.init == "auto" else f"file:{args.init}"
+    label = None if args.init == "auto" else f"file:{args.init}" + ("+search" if args.search else "")
 
     def progress(step, total, info):
         if not args.quiet:
@@ -90,7 +95,11 @@ def run(args) -> int:
             print(f"\r[{bar:<30}] it {step:4d}  E={info['energy']:.4e}  {info['stage']}",
                   end="", file=sys.stderr, flush=True)
 
-    res = fit_subject(model, frames, init=init, progress=progress, init_label=label)
+    if args.search and args.init == "auto":
+        raise HandStudioError("--search refines a pose file's articulation: give --init POSE_FILE "
+                              "(the automatic initialisation already searches)")
+    res = fit_subject(model, frames, init=init, progress=progress, init_label=label,
+                      search_articulation=args.search)
     if not args.quiet:
         print(file=sys.stderr)
     save_result(res, args.out)

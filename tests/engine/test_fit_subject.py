@@ -82,6 +82,29 @@ def test_synthetic_fit_is_scored_against_ground_truth(tmp_path):
         assert np.isfinite(gt[k]) and gt[k] >= 0
 
 
+def test_fit_command_searches_a_rough_pose_files_articulation(tmp_path, capsys):
+    """--init POSE_FILE --search: the finger articulation is searched around the file's
+    global pose (engine.auto_init.articulation_search) before the fit; the report says so."""
+    data = tmp_path / "syn"
+    assert main(["synth", str(data), "--subjects", "1", "--frames", "1", "--kind", "2.5d",
+                 "--noise", "0", "--seed", "5", "--write-true-models", "--quiet"]) == 0
+    with np.load(data / "subject-000" / "truth" / "000000.npz", allow_pickle=False) as z:
+        theta = np.array(z["theta"], float)
+    theta[6:] = 0.0                                   # every joint at rest: a rough start
+    pose = tmp_path / "pose.json"
+    pose.write_text(json.dumps({"theta": theta.tolist()}))
+    rec = data / "subject-000" / "recording"
+    out, rep = tmp_path / "fit.npz", tmp_path / "fit.json"
+    assert main(["fit", str(rec), "--init", str(pose), "--search", "--out", str(out),
+                 "--report", str(rep), "--quiet"]) == 0
+    report = json.loads(rep.read_text())
+    assert report["init"] == f"file:{pose}+search"
+    assert np.isfinite(report["rmse_mm"])
+    # --search without a pose file is refused before anything is written
+    assert main(["fit", str(rec), "--search", "--out", str(tmp_path / "x.npz")]) == 2
+    assert "--search" in capsys.readouterr().err and not (tmp_path / "x.npz").exists()
+
+
 def _synthetic_frame(model, theta, beta=1.0, n=800, seed=0, camera=None):
     surf = surface_for(model.faces, model.n_vertices)
     P = pose_vertices(model, theta, np.array([beta]))
