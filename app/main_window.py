@@ -1156,6 +1156,12 @@ class MainWindow(QtWidgets.QMainWindow):
         self._refresh_scatter()
         f = self.fit_frame_index if self.current and self.current[0] == si else 0
         self.edit_pose(res.thetas[min(f, res.n_frames - 1)], res.beta, "fit")
+        # the result's draw in the next event-loop pass: the bookkeeping above repaints the
+        # panels, and in software GL the two back to back held the loop > 100 ms
+        self._update_pending = False          # the edit's scheduled redraw: this draw is it
+        QtCore.QTimer.singleShot(0, lambda: self._draw_fit_result(si, r))
+
+    def _draw_fit_result(self, si: int, r: dict) -> None:
         if self.current is not None and self.current[0] == si:
             self.select_frame(si, max(self.current[1], 0))      # draws (once)
         else:
@@ -1175,6 +1181,10 @@ class MainWindow(QtWidgets.QMainWindow):
     def _on_fit_done(self) -> None:
         self.live_timer.stop()
         self._fit_info = None
+        # after the result's draw (queued by _on_fit_finished), in a pass of its own
+        QtCore.QTimer.singleShot(1, self._fit_done_ui)
+
+    def _fit_done_ui(self) -> None:
         self.energy_plot.flush()
         self.fit_worker = None
         self.fit_panel.set_running(False)
