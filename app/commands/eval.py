@@ -68,6 +68,16 @@ def add_parser(subparsers) -> None:
     p.set_defaults(run=run)
 
 
+def _print_table(components, ours: dict, base: dict) -> None:
+    """Rows K: ours' and the baseline's RMSE / MAE, then the baseline at its 90 % K."""
+    for K in components:
+        o, b = ours[str(K)], base.get(str(K))
+        bs = f"{b['rmse_mm']:6.2f} / {b['mae_mm']:5.2f}" if b else "   n/a (too few subjects)"
+        print(f"  {K}   {o['rmse_mm']:6.2f} / {o['mae_mm']:5.2f}         {bs}")
+    b = base["90%"]
+    print(f"  baseline at its 90%-variance K={b['K']}: {b['rmse_mm']:.2f} / {b['mae_mm']:.2f}")
+
+
 def run(args) -> int:
     import signal
 
@@ -119,24 +129,12 @@ def run(args) -> int:
     print(f"evaluated {rep['dataset']['subjects']} subjects ({len(rep['split']['train'])} train, "
           f"{len(rep['split']['test'])} test) in {rep['seconds']:.0f} s -> {args.out}/report.json")
     print("  K   ours RMSE / MAE (mm)   baseline RMSE / MAE (mm)")
-    for K in rep["components"]:
-        o = rep["ours"][str(K)]
-        b = rep["baseline"].get(str(K))
-        bs = f"{b['rmse_mm']:6.2f} / {b['mae_mm']:5.2f}" if b else "   n/a (too few subjects)"
-        print(f"  {K}   {o['rmse_mm']:6.2f} / {o['mae_mm']:5.2f}         {bs}")
-    b90 = rep["baseline"]["90%"]
-    print(f"  baseline at its 90%-variance K={b90['K']}: {b90['rmse_mm']:.2f} / {b90['mae_mm']:.2f}")
+    _print_table(rep["components"], rep["ours"], rep["baseline"])
     real = rep.get("real")
     if real:
         print(f"  real recordings ({', '.join(real['subjects'])}; {real['frames']} frames, "
               f"{real['points']} points), point-to-surface RMSE / MAE (mm):")
-        for K in rep["components"]:
-            o = real["ours"][str(K)]
-            b = real["baseline"].get(str(K))
-            bs = f"{b['rmse_mm']:6.2f} / {b['mae_mm']:5.2f}" if b else "   n/a"
-            print(f"  {K}   {o['rmse_mm']:6.2f} / {o['mae_mm']:5.2f}         {bs}")
-        b = real["baseline"]["90%"]
-        print(f"  baseline at its 90%-variance K={b['K']}: {b['rmse_mm']:.2f} / {b['mae_mm']:.2f}")
+        _print_table(rep["components"], real["ours"], real["baseline"])
     for p in rep["noise_sweep"]:
         print(f"  noise {p['noise_mm']:g} mm (K={p['K']}): {p['rmse_mm']:.2f} / {p['mae_mm']:.2f}")
     for line in claims_text(rep):

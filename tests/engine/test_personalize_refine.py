@@ -9,20 +9,7 @@ from engine.fit_kernels import KERNEL_ID, _u_terms
 from engine.kinematics import pose_jacobians, pose_vertices
 from engine.loop_surface import surface_for
 from engine.personalize import FitOptions, FitState, Personalizer, Stage, make_frames, point_blocks
-from engine.template import load_template
-
-
-@pytest.fixture(scope="module")
-def model():
-    return load_template()
-
-
-def _pose(model):
-    th = np.zeros(model.n_dofs)
-    th[0:3] = [0.3, -0.2, 0.1]
-    th[3:6] = [0.01, -0.02, 0.5]
-    th[[14, 15, 18, 22, 23, 9]] = [0.6, 0.5, 0.3, 0.8, 0.9, 0.3]
-    return th
+from tests.engine.test_fitting import _pose, model  # noqa: F401  (the same template and pose)
 
 
 def _noisy_frame(model, th, beta, n, seed=1, noise=0.002):
