@@ -76,58 +76,70 @@ def result_from_iterate(model, frames, thetas, beta, options, kernel: str, init_
     return replace(res, init_thetas=np.asarray(init_thetas, float), report=report)
 
 
-def child_main(job: dict, queue, cancel, result_path: str) -> None:
-    """Entry point of the child process."""
+def run_child(queue, work) -> None:
+    """Run work() in a spawned child (fit or training): child_setup first; a HandStudioError
+    or any other exception goes to the parent as {"error": message}; a SIGTERM from the
+    parent (SystemExit) ends the child without flushing the queue, which nobody reads."""
+    from engine.errors import HandStudioError
+
     try:
         child_setup()
-        from engine.errors import HandStudioError
-        from engine.fit_result import save_result
-        from engine.fit_subject import default_options, fit_subject, initial_poses
-
-        model, frames = job["model"], job["frames"]
-        opts = job["options"] or default_options(model)
-        latest = {}
-
-        def progress(step, total, info):
-            d = dict(info)
-            d["step"], d["total"] = int(step), int(total)
-            if "theta" in d and "energy" in d:
-                latest.update(d)
-            queue.put(d)
-
-        queue.put({"step": 0, "total": 0, "stage": "initialising", "iteration": 0})
-        t0 = time.perf_counter()
-        thetas0, beta0, method = initial_poses(model, frames, job["init"], job["beta"], opts,
-                                               cancel.is_set)
-        t_init = time.perf_counter() - t0
-        queue.put({"step": 0, "total": 0, "stage": "initial pose", "iteration": 0,
-                   "initial": True, "theta": thetas0, "beta": beta0})
-        res = fit_subject(model, frames, init=thetas0, beta=beta0, options=opts,
-                          progress=progress, cancel=cancel.is_set, init_label=method,
-                          score_truth=False)
-        report = dict(res.report)
-        report.update({"seconds": float(time.perf_counter() - t0), "init_seconds": float(t_init)})
-        res = replace(res, report=report)
-        if report.get("stopped") == "cancelled":
-            if latest and int(latest.get("iteration", 0)) > int(report.get("iterations", 0)):
-                alt = result_from_iterate(model, frames, latest["theta"], latest["beta"], opts,
-                                          latest.get("kernel", "cauchy"), thetas0, method,
-                                          int(latest["iteration"]), report["seconds"])
-                if alt.report["energy"] < report["energy"]:
-                    alt.report["init_seconds"] = float(t_init)
-                    res = alt
-        else:
-            from engine.fit_truth import score_result
-
-            gt = score_result(res)
-            if gt is not None:
-                res.report["ground_truth"] = gt
-        save_result(res, result_path)
-        queue.put({"done": True})
-    except HandStudioError as exc:       # noqa: F821 - bound above when the import worked
+        work()
+    except HandStudioError as exc:
         queue.put({"error": str(exc)})
     except SystemExit:                   # terminated by the parent: it reads no more
         queue.cancel_join_thread()
         raise
     except BaseException as exc:  # noqa: BLE001 - the parent shows it
         queue.put({"error": f"{type(exc).__name__}: {exc}\n\n{traceback.format_exc(limit=6)}"})
+
+
+def child_main(job: dict, queue, cancel, result_path: str) -> None:
+    """Entry point of the child process."""
+    run_child(queue, lambda: _fit(job, queue, cancel, result_path))
+
+
+def _fit(job: dict, queue, cancel, result_path: str) -> None:
+    from engine.fit_result import save_result
+    from engine.fit_subject import default_options, fit_subject, initial_poses
+
+    model, frames = job["model"], job["frames"]
+    opts = job["options"] or default_options(model)
+    latest = {}
+
+    def progress(step, total, info):
+        d = dict(info)
+        d["step"], d["total"] = int(step), int(total)
+        if "theta" in d and "energy" in d:
+            latest.update(d)
+        queue.put(d)
+
+    queue.put({"step": 0, "total": 0, "stage": "initialising", "iteration": 0})
+    t0 = time.perf_counter()
+    thetas0, beta0, method = initial_poses(model, frames, job["init"], job["beta"], opts,
+                                           cancel.is_set)
+    t_init = time.perf_counter() - t0
+    queue.put({"step": 0, "total": 0, "stage": "initial pose", "iteration": 0,
+               "initial": True, "theta": thetas0, "beta": beta0})
+    res = fit_subject(model, frames, init=thetas0, beta=beta0, options=opts,
+                      progress=progress, cancel=cancel.is_set, init_label=method,
+                      score_truth=False)
+    report = dict(res.report)
+    report.update({"seconds": float(time.perf_counter() - t0), "init_seconds": float(t_init)})
+    res = replace(res, report=report)
+    if report.get("stopped") == "cancelled":
+        if latest and int(latest.get("iteration", 0)) > int(report.get("iterations", 0)):
+            alt = result_from_iterate(model, frames, latest["theta"], latest["beta"], opts,
+                                      latest.get("kernel", "cauchy"), thetas0, method,
+                                      int(latest["iteration"]), report["seconds"])
+            if alt.report["energy"] < report["energy"]:
+                alt.report["init_seconds"] = float(t_init)
+                res = alt
+    else:
+        from engine.fit_truth import score_result
+
+        gt = score_result(res)
+        if gt is not None:
+            res.report["ground_truth"] = gt
+    save_result(res, result_path)
+    queue.put({"done": True})

@@ -12,41 +12,33 @@ that stops it after a cancel (SIGTERM) leaves the last atomic checkpoint.
 """
 from __future__ import annotations
 
-import traceback
-
 
 def child_main(job: dict, queue, cancel, result_path: str) -> None:
     """Entry point of the child process."""
+    from app.fit_process import run_child
+
+    run_child(queue, lambda: _train(job, queue, cancel, result_path))
+
+
+def _train(job: dict, queue, cancel, result_path: str) -> None:
+    from engine.hand_model import save_model
+    from engine.personalize import Cancelled
+    from engine.train import train_model
+
+    def progress(step, total, info):
+        d = {k: v for k, v in dict(info).items() if k in ("stage", "iteration", "energy")}
+        d["step"], d["total"] = int(step), int(total)
+        queue.put(d)
+
+    queue.put({"step": 0, "total": 0, "stage": "initialising", "iteration": 0})
     try:
-        from app.fit_process import child_setup
-
-        child_setup()
-        from engine.errors import HandStudioError
-        from engine.hand_model import save_model
-        from engine.personalize import Cancelled
-        from engine.train import train_model
-
-        def progress(step, total, info):
-            d = {k: v for k, v in dict(info).items() if k in ("stage", "iteration", "energy")}
-            d["step"], d["total"] = int(step), int(total)
-            queue.put(d)
-
-        queue.put({"step": 0, "total": 0, "stage": "initialising", "iteration": 0})
-        try:
-            model, state = train_model(job["template"], job["subjects"], job["options"],
-                                       job["groups"], init=job["init"], progress=progress,
-                                       cancel=cancel.is_set,
-                                       checkpoint_path=job["checkpoint_path"],
-                                       names=job["names"])
-        except Cancelled:
-            queue.put({"cancelled": True})
-            return
-        save_model(model, result_path)
-        queue.put({"done": True})
-    except HandStudioError as exc:       # noqa: F821 - bound above when the import worked
-        queue.put({"error": str(exc)})
-    except SystemExit:                   # terminated by the parent: it reads no more
-        queue.cancel_join_thread()
-        raise
-    except BaseException as exc:  # noqa: BLE001 - the parent shows it
-        queue.put({"error": f"{type(exc).__name__}: {exc}\n\n{traceback.format_exc(limit=6)}"})
+        model, state = train_model(job["template"], job["subjects"], job["options"],
+                                   job["groups"], init=job["init"], progress=progress,
+                                   cancel=cancel.is_set,
+                                   checkpoint_path=job["checkpoint_path"],
+                                   names=job["names"])
+    except Cancelled:
+        queue.put({"cancelled": True})
+        return
+    save_model(model, result_path)
+    queue.put({"done": True})

@@ -75,6 +75,7 @@ class _ProcessWorker(_Worker):
 
     progress = QtCore.Signal(object)
     finished = QtCore.Signal(object)
+    cancelled = QtCore.Signal()      # cancel() stopped it with nothing to show
     POLL_S = 0.02
     GRACE_S = 0.2        # the child usually answers in 0.1-0.25 s; the fallback takes ~0.1 s
     HARD_S = 5.0
@@ -97,6 +98,21 @@ class _ProcessWorker(_Worker):
     def fallback(self):
         """What to return when the child is terminated after a cancel (None: cancelled)."""
         return None
+
+    def _relay(self, compute) -> None:
+        """Emit finished(result), or cancelled() when compute() returns None, or
+        failed(message); then done(), and reap the child."""
+        try:
+            res = compute()
+            if res is None:
+                self.cancelled.emit()
+            else:
+                self.finished.emit(res)
+        except Exception as exc:  # noqa: BLE001 - reported to the user, never swallowed
+            self.failed.emit(_message(exc))
+        finally:
+            self.done.emit()
+            self.reap()
 
     def _run_in_process(self, target, job, load):
         import multiprocessing as mp
@@ -199,7 +215,6 @@ class FitWorker(_ProcessWorker):
     """
 
     KIND = "fit"
-    cancelled = QtCore.Signal()
 
     def __init__(self, model, frame_refs, init="auto", beta=None, options=None,
                  process: bool = True):
@@ -263,34 +278,25 @@ class FitWorker(_ProcessWorker):
 
     @QtCore.Slot()
     def run(self) -> None:
+        self.started_time = time.perf_counter()
+        self._relay(self._fit)
+
+    def _fit(self):
         from engine.fit_subject import fit_subject
 
-        self.started_time = time.perf_counter()
-        try:
-            self.frames = frames = [r.load() for r in self.refs]
-            if self.process:
-                from app.fit_process import child_main
-                from engine.fit_result import load_result
+        self.frames = frames = [r.load() for r in self.refs]
+        if self.process:
+            from app.fit_process import child_main
+            from engine.fit_result import load_result
 
-                job = {"model": self.model, "frames": frames, "init": self.init,
-                       "beta": self.beta, "options": self.options}
-                res = self._run_in_process(child_main, job, load_result)
-            else:
-                self.progress.emit({"step": 0, "total": 0, "stage": "initialising",
-                                    "iteration": 0})
-                res = fit_subject(self.model, frames, init=self.init, beta=self.beta,
-                                  options=self.options, progress=self._progress,
-                                  cancel=self.token)
-                self.finished_time = time.perf_counter()
-            if res is None:
-                self.cancelled.emit()
-            else:
-                self.finished.emit(res)
-        except Exception as exc:  # noqa: BLE001 - reported to the user, never swallowed
-            self.failed.emit(_message(exc))
-        finally:
-            self.done.emit()
-            self.reap()
+            job = {"model": self.model, "frames": frames, "init": self.init,
+                   "beta": self.beta, "options": self.options}
+            return self._run_in_process(child_main, job, load_result)
+        self.progress.emit({"step": 0, "total": 0, "stage": "initialising", "iteration": 0})
+        res = fit_subject(self.model, frames, init=self.init, beta=self.beta,
+                          options=self.options, progress=self._progress, cancel=self.token)
+        self.finished_time = time.perf_counter()
+        return res
 
 
 class TrainWorker(_ProcessWorker):
@@ -305,7 +311,6 @@ class TrainWorker(_ProcessWorker):
     checkpoint writes leave the last good file).
     """
 
-    cancelled = QtCore.Signal()
     KIND = "training"
     HARD_S = 60.0
 
@@ -328,24 +333,17 @@ class TrainWorker(_ProcessWorker):
 
     @QtCore.Slot()
     def run(self) -> None:
-        try:
-            from app.train_process import child_main
-            from engine.hand_model import load_model
+        self._relay(self._train)
 
-            subjects = [[r.load() for r in refs] for refs in self.refs]
-            job = {"template": self.template, "subjects": subjects, "options": self.options,
-                   "groups": self.groups, "names": self.names, "init": self.init,
-                   "checkpoint_path": self.checkpoint_path}
-            model = self._run_in_process(child_main, job, load_model)
-            if model is None:
-                self.cancelled.emit()
-            else:
-                self.finished.emit(model)
-        except Exception as exc:  # noqa: BLE001 - reported to the user, never swallowed
-            self.failed.emit(_message(exc))
-        finally:
-            self.done.emit()
-            self.reap()
+    def _train(self):
+        from app.train_process import child_main
+        from engine.hand_model import load_model
+
+        subjects = [[r.load() for r in refs] for refs in self.refs]
+        job = {"template": self.template, "subjects": subjects, "options": self.options,
+               "groups": self.groups, "names": self.names, "init": self.init,
+               "checkpoint_path": self.checkpoint_path}
+        return self._run_in_process(child_main, job, load_model)
 
 
 class CallWorker(_Worker):
