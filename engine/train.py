@@ -46,7 +46,10 @@ is a joint LM stage, any other a per-subject personalisation.
 """
 from __future__ import annotations
 
+import os
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -93,6 +96,11 @@ class TrainOptions:
     skin_dilate: int = 0         # 0: support = the template's nonzero weights; 1: + one ring
     skin_init: float = 1e-3      # starting weight of entries the dilation adds
     skin_max_step: float = 0.5   # largest change of a log skin weight in one LM step
+    # worker threads for the per-frame and per-subject loops (0: every CPU this process may
+    # use, 1: serial). Not part of the run's identity (repr/compare=False: checkpoints resume
+    # across thread counts); results are deterministic for a given count and equal the serial
+    # ones to rounding (sums over frames are split into `threads` fixed chunks)
+    threads: int = field(default=0, repr=False, compare=False)
 
 
 @dataclass
@@ -158,6 +166,61 @@ class Trainer:
         free[list(options.fit.fixed_dofs)] = False
         self.free = free
         self._skin_setup()
+        self._pool, self._pool_n = None, 0
+        self._pool_lock = threading.Lock()
+
+    # ---- worker threads (the compiled kernels release the GIL) ---------------------------
+    @property
+    def n_threads(self) -> int:
+        """Worker threads: TrainOptions.threads, or (0) the CPUs this process may use."""
+        t = int(self.opt.threads)
+        if t <= 0:
+            try:
+                t = len(os.sched_getaffinity(0))
+            except AttributeError:       # pragma: no cover - platforms without affinity
+                t = os.cpu_count() or 1
+        return max(t, 1)
+
+    def _executor(self):
+        """The trainer's thread pool (None when serial), made on first use."""
+        T = self.n_threads
+        if T == 1:
+            return None
+        with self._pool_lock:
+            if self._pool is None or self._pool_n != T:
+                if self._pool is not None:
+                    self._pool.shutdown(wait=False)
+                self._pool = ThreadPoolExecutor(T, thread_name_prefix="handstudio-train")
+                self._pool_n = T
+                import weakref
+                weakref.finalize(self, self._pool.shutdown, wait=False)
+            return self._pool
+
+    def _pmap(self, fn, items) -> list:
+        """[fn(x) for x in items] on the worker threads, results in order (independent
+        items: the same results for any thread count)."""
+        items = list(items)
+        ex = self._executor()
+        if ex is None or len(items) < 2:
+            return [fn(x) for x in items]
+        return list(ex.map(fn, items))
+
+    def _chunks(self, n: int) -> list:
+        """Fixed split of range(n) into min(threads, n) contiguous (lo, hi) chunks."""
+        T = max(min(self.n_threads, n), 1)
+        return [(n * c // T, n * (c + 1) // T) for c in range(T)]
+
+    def _pchunks(self, fn, n: int) -> list:
+        """[fn(c, lo, hi) for the fixed chunks of range(n)]: chunk 0 on this thread, the
+        others on the pool. Callers sum the chunks' partial results in chunk order, so a
+        given thread count always gives the same rounding."""
+        chunks = self._chunks(n)
+        ex = self._executor() if len(chunks) > 1 else None
+        if ex is None:
+            return [fn(c, lo, hi) for c, (lo, hi) in enumerate(chunks)]
+        futs = [ex.submit(fn, c, lo, hi) for c, (lo, hi) in enumerate(chunks) if c > 0]
+        first = fn(0, *chunks[0])
+        return [first] + [f.result() for f in futs]
 
     # ---- skin weights: support, start, prior --------------------------------------------
     def _skin_setup(self) -> None:
@@ -209,9 +272,12 @@ class Trainer:
         model = self.model_of(state)
         pz = Personalizer(model, self.opt.fit)
         total, terms, dists = 0.0, {"data": 0.0, "shape": 0.0, "pose": 0.0}, []
-        for s, d in enumerate(self.data):
+
+        def one(s):
             st = FitState(state.thetas[s], state.betas[s], state.faces[s], state.barys[s])
-            E, t, ds = pz.energy(st, d, kernel)
+            return pz.energy(st, self.data[s], kernel)
+
+        for E, t, ds in self._pmap(one, range(len(self.data))):    # summed in subject order
             for k in terms:
                 terms[k] += t[k]
             dists.append(ds)
@@ -264,11 +330,16 @@ class Trainer:
 
     def _discrete(self, state: TrainState, kernel: str, only_samples=False) -> int:
         pz = Personalizer(self.model_of(state), self.opt.fit)
-        changed = 0
-        for s, d in enumerate(self.data):
+
+        def one(s):
             st = FitState(state.thetas[s], state.betas[s], state.faces[s], state.barys[s])
-            changed += pz.discrete_update(st, d, kernel, only_samples=only_samples)
-            state.faces[s], state.barys[s] = st.faces, st.barys
+            n = pz.discrete_update(st, self.data[s], kernel, only_samples=only_samples)
+            return n, st.faces, st.barys
+
+        changed = 0
+        for s, (n, faces, barys) in enumerate(self._pmap(one, range(len(self.data)))):
+            changed += n
+            state.faces[s], state.barys[s] = faces, barys
         return changed
 
     # ---- the schedule -----------------------------------------------------------------
@@ -311,10 +382,21 @@ class Trainer:
 
     def _subject_stage(self, state, stage, progress, cancel, it0, total, name):
         """NonLinear(N) with the model fixed: one personalisation per subject."""
-        pz = Personalizer(self.model_of(state), self.opt.fit)
-        for s, d in enumerate(self.data):
+        model = self.model_of(state)
+
+        def one(s):
+            # one Personalizer per subject: its LM keeps per-solve state on the instance
+            pz = Personalizer(model, self.opt.fit)
             st = FitState(state.thetas[s], state.betas[s], state.faces[s], state.barys[s])
-            st, E, _, _ = pz.nonlinear(st, d, stage, it0, [], None, cancel, total, name)
+            st, E, _, _ = pz.nonlinear(st, self.data[s], stage, it0, [], None, cancel, total,
+                                       name)
+            return st, E
+
+        ex = self._executor()
+        S = len(self.data)
+        futs = [ex.submit(one, s) for s in range(S)] if ex is not None and S > 1 else None
+        for s in range(S):
+            st, E = futs[s].result() if futs is not None else one(s)   # progress in order
             state.thetas[s], state.betas[s] = st.thetas, st.beta
             state.faces[s], state.barys[s] = st.faces, st.barys
             if progress is not None:
@@ -342,45 +424,52 @@ class Trainer:
                     o_model=o_model, o_w=o_model + nV + nL, n=o_model + nV + nL + nw)
 
     def _linearize(self, state, kernel, lay=None):
+        """Every frame's linearisation (a list of frame dicts, in (subject, frame) order; on
+        the worker threads) and the layout."""
         lay = self._layout() if lay is None else lay
         model = self.model_of(state)
         wrt = ("theta", "beta") + (("L",) if lay["nV"] else ()) + (("logw",) if lay["nw"] else ())
-        frames = []
-        for s, d in enumerate(self.data):
-            beta = state.betas[s]
-            for f in range(len(d.points)):
-                jac = pose_jacobians(model, state.thetas[s][f], beta, wrt=wrt)
-                dPx = np.concatenate([jac.dP_dtheta[:, :, self.free], jac.dP_dbeta], axis=2)
-                tw = replace(self.opt.fit.terms, kernel=kernel,
-                             zeta=self.opt.fit.zeta_camera if d.has_camera[f] else 1.0)
-                t = frame_terms(self.surf, jac.P, state.faces[s][f], state.barys[s][f],
-                                d.points[f], d.normals[f], d.rays[f], tw, dP_dx=dPx,
-                                use_normals=self.opt.fit.use_normals, want_local=True)
-                N, R = t.r.shape
-                stc = self.surf.stencils(state.faces[s][f], state.barys[s][f])
-                # C9 (3N, M): row 3 n + t is point n's stencil for S (t = 0), dS/dv, dS/dw over
-                # the level-0 control vertices (as LoopSurface.stencil_matrix, in one product)
-                width = stc.idx.shape[1]
-                vals = np.stack([stc.w, stc.dw[:, :, 0], stc.dw[:, :, 1]], axis=1)  # (N,3,S)
-                W1 = sp.csr_matrix((vals.ravel(), np.repeat(stc.idx, 3, axis=0).ravel(),
-                                    np.arange(0, 3 * N * width + 1, width)),
-                                   shape=(3 * N, self.surf.S1.shape[0]))
-                C9 = (W1 @ self.surf.S1).tocsr()
-                # dp_m/da_i for the support entries i = (m_i, b_i): (n_w, 3)
-                Xw = jac.dP_dlogw[self.sup_m, self.sup_b] if lay["nw"] else None
-                W = sp.csr_matrix(jac.dP_dL_w) if lay["nV"] else None
-                frames.append(dict(s=s, f=f, beta=beta, r=t.r, Ju=t.Ju,
-                                   G9=np.ascontiguousarray(t.G.reshape(N, R, 9)),
-                                   Jx2=np.ascontiguousarray(t.Jx.reshape(N * R, -1)),
-                                   C9=C9, blend=jac.blend, W=W, Rd=jac.dP_dL_R, Xw=Xw,
-                                   blocks=point_blocks(t.Ju, t.Jx, t.r),
-                                   th_slice=slice(lay["th_off"][s] + f * lay["Df"],
-                                                  lay["th_off"][s] + (f + 1) * lay["Df"]),
-                                   b_slice=slice(lay["nth"] + s * lay["K"],
-                                                 lay["nth"] + (s + 1) * lay["K"])))
-                frames[-1]["k"] = frame_arrays(frames[-1])
-                frames[-1]["Ju"] = np.ascontiguousarray(t.Ju)
+        items = [(s, f) for s, d in enumerate(self.data) for f in range(len(d.points))]
+        frames = self._pmap(lambda sf: self._linearize_frame(state, model, kernel, lay, wrt,
+                                                              *sf), items)
         return frames, lay
+
+    def _linearize_frame(self, state, model, kernel, lay, wrt, s, f) -> dict:
+        """One frame's residuals, Jacobian pieces and kernel arguments (see _solve)."""
+        d = self.data[s]
+        beta = state.betas[s]
+        jac = pose_jacobians(model, state.thetas[s][f], beta, wrt=wrt)
+        dPx = np.concatenate([jac.dP_dtheta[:, :, self.free], jac.dP_dbeta], axis=2)
+        tw = replace(self.opt.fit.terms, kernel=kernel,
+                     zeta=self.opt.fit.zeta_camera if d.has_camera[f] else 1.0)
+        t = frame_terms(self.surf, jac.P, state.faces[s][f], state.barys[s][f],
+                        d.points[f], d.normals[f], d.rays[f], tw, dP_dx=dPx,
+                        use_normals=self.opt.fit.use_normals, want_local=True)
+        N, R = t.r.shape
+        stc = self.surf.stencils(state.faces[s][f], state.barys[s][f])
+        # C9 (3N, M): row 3 n + t is point n's stencil for S (t = 0), dS/dv, dS/dw over
+        # the level-0 control vertices (as LoopSurface.stencil_matrix, in one product)
+        width = stc.idx.shape[1]
+        vals = np.stack([stc.w, stc.dw[:, :, 0], stc.dw[:, :, 1]], axis=1)  # (N,3,S)
+        W1 = sp.csr_matrix((vals.ravel(), np.repeat(stc.idx, 3, axis=0).ravel(),
+                            np.arange(0, 3 * N * width + 1, width)),
+                           shape=(3 * N, self.surf.S1.shape[0]))
+        C9 = (W1 @ self.surf.S1).tocsr()
+        # dp_m/da_i for the support entries i = (m_i, b_i): (n_w, 3)
+        Xw = jac.dP_dlogw[self.sup_m, self.sup_b] if lay["nw"] else None
+        W = sp.csr_matrix(jac.dP_dL_w) if lay["nV"] else None
+        fr = dict(s=s, f=f, beta=beta, r=t.r, Ju=t.Ju,
+                  G9=np.ascontiguousarray(t.G.reshape(N, R, 9)),
+                  Jx2=np.ascontiguousarray(t.Jx.reshape(N * R, -1)),
+                  C9=C9, blend=jac.blend, W=W, Rd=jac.dP_dL_R, Xw=Xw,
+                  blocks=point_blocks(t.Ju, t.Jx, t.r),
+                  th_slice=slice(lay["th_off"][s] + f * lay["Df"],
+                                 lay["th_off"][s] + (f + 1) * lay["Df"]),
+                  b_slice=slice(lay["nth"] + s * lay["K"],
+                                lay["nth"] + (s + 1) * lay["K"]))
+        fr["k"] = frame_arrays(fr)
+        fr["Ju"] = np.ascontiguousarray(t.Ju)
+        return fr
 
     def _fwd(self, fr, pV, pL, px, pw=None):
         """J_x p for one frame's residuals (N, R); pV, pL (K, M/B, 3) or None (model fixed),
@@ -555,56 +644,81 @@ class Trainer:
         model, skin = lay["nV"] > 0, lay["nw"] > 0
         lp_unit = self.opt.fit.l_pose * MM2
         # u elimination per frame: damped inverse of the 2x2 blocks
-        invs = []
+        nF = len(frames)
+        invs = [None] * nF
         g = np.zeros(n)
         diag = np.zeros(n)
-        pre_th = {}
+        pre_th_l = [None] * nF
         pre_b = np.zeros((len(self.data), K, K))
         if skin:
             wts = self.weights_of(state)
             alpha_w = wts[self.sup_m, self.sup_b]
             rsum = wts.sum(axis=1)
             pre_w = np.zeros((lay["M"], self.skin_nb, self.skin_nb))
-        for fr in frames:
-            inv, _, _, _ = _damped_inverse(fr["blocks"]["Huu"], mu)
-            inv = np.ascontiguousarray(inv)
-            invs.append(inv)
-            z = self._proj(fr, fr["r"], inv)
-            self._add_frame(g, fr, lay, *self._adj_all(fr, z, model, skin))
-            # exact per-frame pose/shape Schur blocks for the preconditioner and damping
-            blk = fr["blocks"]
-            Hux = blk["Hux"]
-            t0 = inv[0][:, None] * Hux[:, 0] + inv[1][:, None] * Hux[:, 1]
-            t1 = inv[1][:, None] * Hux[:, 0] + inv[2][:, None] * Hux[:, 1]
-            S = blk["Hxx"] - Hux[:, 0].T @ t0 - Hux[:, 1].T @ t1
-            pre_th[fr["th_slice"].start] = S[:Df, :Df]
-            pre_b[fr["s"]] += S[Df:, Df:]
-            diag[fr["th_slice"]] += np.diag(S)[:Df]
-            diag[fr["b_slice"]] += np.diag(S)[Df:]
-            # model diagonal estimate: sum_t sum_n C_t[n, m]^2 |G[n, :, t, :]|^2 / 3 per
-            # vertex coordinate, times |dp_m / d(variable)|^2
-            N = fr["r"].shape[0]
-            gn = (fr["G9"].reshape(N, -1, 3, 3) ** 2).sum(axis=(1, 3)) / 3.0   # (N, 3)
-            C9 = fr["C9"]
-            dm = sp.csr_matrix((C9.data ** 2, C9.indices, C9.indptr), shape=C9.shape).T @ gn.ravel()
-            if model:
-                beta = fr["beta"]
-                dV = (beta[:, None] ** 2) * dm[None]                      # (K, M)
-                diag[o_model:o_model + lay["nV"]] += np.repeat(dV.ravel(), 3)
-                W = fr["W"]
-                dLc = sp.csr_matrix((W.data ** 2, W.indices, W.indptr), shape=W.shape).T @ dm
-                diag[o_model + lay["nV"]:o_w] += np.repeat(
-                    ((beta[:, None] ** 2) * dLc[None]).ravel(), 3)
+
+        def setup(c, lo, hi):
+            """Frames lo..hi-1: u inverses, gradient, Schur blocks, diagonal; chunk 0 adds
+            into g, diag, pre_b, pre_w, the others into their own arrays (summed after)."""
+            if c == 0:
+                gc, dc, pbc, pwc = g, diag, pre_b, (pre_w if skin else None)
+            else:
+                gc, dc, pbc = np.zeros(n), np.zeros(n), np.zeros_like(pre_b)
+                pwc = np.zeros_like(pre_w) if skin else None
+            gV = gc[o_model:o_model + lay["nV"]].reshape(K, lay["M"], 3) if model else _NONE3
+            gL = gc[o_model + lay["nV"]:o_w].reshape(K, lay["B"], 3) if model else _NONE3
+            gw = gc[o_w:] if skin else _NONE1
+            for i in range(lo, hi):
+                fr = frames[i]
+                inv, _, _, _ = _damped_inverse(fr["blocks"]["Huu"], mu)
+                inv = np.ascontiguousarray(inv)
+                invs[i] = inv
+                z = np.ascontiguousarray(self._proj(fr, fr["r"], inv))
+                gx = self._adj_into(fr, z, gV, gL, gw, model, skin)
+                gc[fr["th_slice"]] += gx[:Df]
+                gc[fr["b_slice"]] += gx[Df:]
+                # exact per-frame pose/shape Schur blocks for the preconditioner and damping
+                blk = fr["blocks"]
+                Hux = blk["Hux"]
+                t0 = inv[0][:, None] * Hux[:, 0] + inv[1][:, None] * Hux[:, 1]
+                t1 = inv[1][:, None] * Hux[:, 0] + inv[2][:, None] * Hux[:, 1]
+                S = blk["Hxx"] - Hux[:, 0].T @ t0 - Hux[:, 1].T @ t1
+                pre_th_l[i] = S[:Df, :Df]
+                pbc[fr["s"]] += S[Df:, Df:]
+                dc[fr["th_slice"]] += np.diag(S)[:Df]
+                dc[fr["b_slice"]] += np.diag(S)[Df:]
+                # model diagonal estimate: sum_t sum_n C_t[n, m]^2 |G[n, :, t, :]|^2 / 3 per
+                # vertex coordinate, times |dp_m / d(variable)|^2
+                N = fr["r"].shape[0]
+                gn = (fr["G9"].reshape(N, -1, 3, 3) ** 2).sum(axis=(1, 3)) / 3.0   # (N, 3)
+                C9 = fr["C9"]
+                dm = sp.csr_matrix((C9.data ** 2, C9.indices, C9.indptr), shape=C9.shape).T @ gn.ravel()
+                if model:
+                    beta = fr["beta"]
+                    dV = (beta[:, None] ** 2) * dm[None]                      # (K, M)
+                    dc[o_model:o_model + lay["nV"]] += np.repeat(dV.ravel(), 3)
+                    W = fr["W"]
+                    dLc = sp.csr_matrix((W.data ** 2, W.indices, W.indptr), shape=W.shape).T @ dm
+                    dc[o_model + lay["nV"]:o_w] += np.repeat(
+                        ((beta[:, None] ** 2) * dLc[None]).ravel(), 3)
+                if skin:
+                    # per-vertex blocks dm_m X_m X_m^T of the log-weights (X_m: the rows of Xw of
+                    # vertex m): nearly rank one, since every dp_m/da_bm ~ alpha_bm p_m (the row-sum
+                    # direction moves the vertex along its world position); the damping uses the
+                    # curvature left after removing that direction (redistribution within the row)
+                    Xp = np.zeros((lay["M"], self.skin_nb, 3))
+                    Xp[self.sup_m, self.skin_slot] = fr["Xw"]
+                    pwc += dm[:, None, None] * np.einsum("mid,mjd->mij", Xp, Xp)
+                    Xc = fr["Xw"] - (alpha_w / rsum[self.sup_m])[:, None] * Xp.sum(axis=1)[self.sup_m]
+                    dc[o_w:] += dm[self.sup_m] * np.einsum("ij,ij->i", Xc, Xc)
+            return gc, dc, pbc, pwc
+
+        for gc, dc, pbc, pwc in self._pchunks(setup, nF)[1:]:
+            g += gc
+            diag += dc
+            pre_b += pbc
             if skin:
-                # per-vertex blocks dm_m X_m X_m^T of the log-weights (X_m: the rows of Xw of
-                # vertex m): nearly rank one, since every dp_m/da_bm ~ alpha_bm p_m (the row-sum
-                # direction moves the vertex along its world position); the damping uses the
-                # curvature left after removing that direction (redistribution within the row)
-                Xp = np.zeros((lay["M"], self.skin_nb, 3))
-                Xp[self.sup_m, self.skin_slot] = fr["Xw"]
-                pre_w += dm[:, None, None] * np.einsum("mid,mjd->mij", Xp, Xp)
-                Xc = fr["Xw"] - (alpha_w / rsum[self.sup_m])[:, None] * Xp.sum(axis=1)[self.sup_m]
-                diag[o_w:] += dm[self.sup_m] * np.einsum("ij,ij->i", Xc, Xc)
+                pre_w += pwc
+        pre_th = {fr["th_slice"].start: pre_th_l[i] for i, fr in enumerate(frames)}
         if model:
             # ARAP (linear in the model given the rotations): r = A x - c
             g[o_model:o_w] += A.T @ ra
@@ -641,16 +755,26 @@ class Trainer:
         def H(p):
             out = np.zeros(n)
             pV, pL, pw = self._split(p, lay)
-            # the model and skin parts of J^T z accumulate straight into views of `out`
-            gV = out[o_model:o_model + lay["nV"]].reshape(K, lay["M"], 3) if model else _NONE3
-            gL = out[o_model + lay["nV"]:o_w].reshape(K, lay["B"], 3) if model else _NONE3
-            gw = out[o_w:] if skin else _NONE1
-            for fr, inv in zip(frames, invs):
-                y = self._fwd(fr, pV, pL, self._frame_px(fr, p), pw)
-                schur_project(y, fr["Ju"], inv)
-                gx = self._adj_into(fr, y, gV, gL, gw, model, skin)
-                out[fr["th_slice"]] += gx[:Df]
-                out[fr["b_slice"]] += gx[Df:]
+
+            def part(c, lo, hi):
+                # frames lo..hi-1; chunk 0 accumulates into `out`, the others into their own
+                # vectors, added in chunk order below (fixed rounding for a thread count).
+                # The model and skin parts of J^T z go straight into views of the vector
+                o = out if c == 0 else np.zeros(n)
+                gV = o[o_model:o_model + lay["nV"]].reshape(K, lay["M"], 3) if model else _NONE3
+                gL = o[o_model + lay["nV"]:o_w].reshape(K, lay["B"], 3) if model else _NONE3
+                gw = o[o_w:] if skin else _NONE1
+                for i in range(lo, hi):
+                    fr = frames[i]
+                    y = self._fwd(fr, pV, pL, self._frame_px(fr, p), pw)
+                    schur_project(y, fr["Ju"], invs[i])
+                    gx = self._adj_into(fr, y, gV, gL, gw, model, skin)
+                    o[fr["th_slice"]] += gx[:Df]
+                    o[fr["b_slice"]] += gx[Df:]
+                return o
+
+            for o in self._pchunks(part, nF)[1:]:
+                out += o
             if model:
                 out[o_model:o_w] += A.T @ (A @ p[o_model:o_w])
             if skin:
@@ -745,16 +869,21 @@ class Trainer:
 
         def finish(x):
             """u steps for the reduced step x and the predicted decrease of the GN model."""
-            dus = []
             pV, pL, pw = self._split(x, lay)
-            quad = 0.0
-            for fr, inv in zip(frames, invs):
+
+            def one(i):
+                fr, inv = frames[i], invs[i]
                 y = self._fwd(fr, pV, pL, self._frame_px(fr, x), pw)
                 h = fr["blocks"]["gu"] + np.einsum("nra,nr->na", fr["Ju"], y)
                 du = -np.stack([inv[0] * h[:, 0] + inv[1] * h[:, 1],
                                 inv[1] * h[:, 0] + inv[2] * h[:, 1]], axis=1)
-                dus.append(du)
-                quad += float(np.sum((y + np.einsum("nra,na->nr", fr["Ju"], du)) ** 2))
+                return du, float(np.sum((y + np.einsum("nra,na->nr", fr["Ju"], du)) ** 2))
+
+            per = self._pmap(one, range(nF))
+            dus = [du for du, _ in per]
+            quad = 0.0
+            for _, q in per:                  # summed in frame order (as the serial loop)
+                quad += q
             if model:
                 quad += float(np.sum((A @ x[o_model:o_w]) ** 2))
             if skin:
