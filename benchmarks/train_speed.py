@@ -2,6 +2,7 @@
 
     python -m benchmarks.train_speed [--scales 2x2x300,3x3x500] [--K 5] [--iterations 3]
                                      [--paper | --no-paper] [--algorithm1 SxFxN]
+                                     [--threads 2] [--scipy-max-gib 14]
 
 The problem (identical for both solvers; engine.train.Trainer's joint stage with the model
 free, Stage(1, n, "l2", ("theta", "beta", "model"))): S synthetic subjects (engine.synth:
@@ -43,12 +44,24 @@ K = 5, from the same initial state) in a child process and reports the time and 
 after every LocalOpt, total wall and CPU seconds and peak RSS (goal at the paper's scale:
 20 minutes, 8 GiB; the data synthesis and the initial discrete update are timed apart).
 
-One core (pinned), one thread per pool. Prints one JSON line at the end.
+Threads: the goal is "on this 2-core machine", so --threads (default 2) is what ours may use
+(engine.train.TrainOptions.threads: the per-frame loops on a thread pool; the compiled
+kernels release the GIL). The process is pinned to that many of the least busy CPUs and
+the BLAS/OpenMP/numba pools stay at one thread (benchmarks._common). At each --scales scale
+ours is timed with 1 thread and with --threads threads, and scipy runs in the same process
+with the same CPUs: its trf + lsmr work is scipy.sparse matrix-vector products and numpy
+vector operations, which are single-threaded whatever the BLAS setting, so both ratios are
+reported (ratio_1thread: ours on one thread, ratio: ours on --threads). scipy is skipped at
+a scale whose Jacobian would exceed --scipy-max-gib as CSR (its peak is ~2-3x that: the
+per-frame blocks and the stacked matrix coexist, and trf's x_scale="jac" squares a copy).
+At the paper scale ours is timed with 1 and with --threads threads in the child. Prints
+one JSON line at the end.
 """
-from benchmarks._common import emit, header, load_report, pin_one_core  # first: thread env
+from benchmarks._common import _cpu_busy, emit, header, load_report, pin_one_core  # first: thread env
 
 import argparse  # noqa: E402
 import json  # noqa: E402
+import os  # noqa: E402
 import resource  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
@@ -77,9 +90,22 @@ def peak_rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+def pin_cores(n: int) -> dict:
+    """Pin this process to n CPUs (the least busy allowed ones; n = 1: pin_one_core)."""
+    if n <= 1 or not hasattr(os, "sched_setaffinity"):
+        return pin_one_core()
+    allowed = sorted(os.sched_getaffinity(0))
+    busy = {c: v for c, v in _cpu_busy().items() if c in allowed}
+    cpus = sorted(allowed, key=lambda c: busy.get(c, 0.0))[:n]
+    os.sched_setaffinity(0, set(cpus))
+    return {"threads_env": 1, "pinned_cpu": cpus, "threads": len(cpus),
+            "cpu_busy_before": {str(c): round(v, 2) for c, v in sorted(busy.items())}}
+
+
 # ---- the problem --------------------------------------------------------------------------
-def build(S: int, F: int, N: int, K: int, seed: int = 5):
-    """(trainer, state): S subjects x F 2.5D frames x N points, initial state as documented."""
+def build(S: int, F: int, N: int, K: int, seed: int = 5, threads: int = 1):
+    """(trainer, state): S subjects x F 2.5D frames x N points, initial state as documented
+    (`threads`: TrainOptions.threads of the trainer)."""
     template = load_template()
     cam = camera_preset("kinect2")
     groups = synth.group_assignment(S)
@@ -95,21 +121,31 @@ def build(S: int, F: int, N: int, K: int, seed: int = 5):
         thetas.append(np.array(th))
     sched = (Stage(1, 1, "l2", STAGE_FREE),)
     opts = TrainOptions(K=K, fit=replace(default_options(template), schedule=sched),
-                        schedule=sched)
+                        schedule=sched, threads=threads)
     tr = Trainer(template, subjects, opts, groups)
     st = tr.initial_state(thetas=thetas)
     return tr, st
 
 
-def time_ours(tr: Trainer, st, iterations: int) -> dict:
-    """Seconds per LM iteration of the joint stage (and the energies before/after)."""
+def time_ours(tr: Trainer, st, iterations: int, threads: int | None = None) -> dict:
+    """Seconds per LM iteration of the joint stage (and the energies before/after), with
+    `threads` worker threads (None: the trainer's setting)."""
+    if threads is not None:
+        tr.opt = replace(tr.opt, threads=threads)
     stage = Stage(1, iterations, "l2", STAGE_FREE)
     E0 = tr.energy(st, "l2")[0]
     t, c = time.perf_counter(), time.process_time()
     out = tr._joint_stage(st.copy(), stage, None, None, 0, iterations, "bench")
     dt, dc = time.perf_counter() - t, time.process_time() - c
     return {"s_per_iter": dt / iterations, "cpu_s_per_iter": dc / iterations, "E0": E0,
-            "E": tr.energy(out, "l2")[0], "iterations": iterations}
+            "E": tr.energy(out, "l2")[0], "iterations": iterations, "threads": tr.n_threads}
+
+
+def warm_up(threads: int) -> None:
+    """One joint LM iteration on a tiny problem: loads the compiled kernels and the
+    surface/kinematics caches, so the first timed scale does not pay for them."""
+    tr, st = build(1, 2, 200, 2, threads=threads)
+    tr._joint_stage(st, Stage(1, 1, "l2", STAGE_FREE), None, None, 0, 1, "warm-up")
 
 
 class ScipyProblem:
@@ -353,11 +389,15 @@ def jacobian_size(prob: ScipyProblem, S: int, F: int, N: int, K: int) -> dict:
 
 def child_paper(args) -> dict:
     """Ours at the paper's scale in this (child) process: build, iterate, peak RSS."""
+    warm_up(args.threads)
     t = time.perf_counter()
-    tr, st = build(30, 15, 1000, 5)
+    tr, st = build(30, 15, 1000, 5, threads=args.threads)
     build_s = time.perf_counter() - t
     rss_build = peak_rss_mib()
-    r = time_ours(tr, st, args.paper_iterations)
+    r = time_ours(tr, st, args.paper_iterations, args.threads)
+    if args.threads > 1:
+        one = time_ours(tr, st, args.paper_iterations, 1)
+        r["one_thread"] = {k: one[k] for k in ("s_per_iter", "cpu_s_per_iter", "E")}
     r.update({"build_s": build_s, "peak_rss_mib_after_build": rss_build,
               "peak_rss_mib": peak_rss_mib(), "points": tr.n_points})
     prob = ScipyProblem(tr, st)
@@ -365,14 +405,14 @@ def child_paper(args) -> dict:
     return r
 
 
-def child_algorithm1(scale: str) -> dict:
+def child_algorithm1(scale: str, threads: int = 1) -> dict:
     """The whole Algorithm 1 (engine.train.ALGORITHM_1, K = 5) at scale SxFxN in this (child)
     process: time and energy after every LocalOpt, total CPU and wall time, peak RSS."""
     from engine.train import ALGORITHM_1
 
     S, F, N = (int(v) for v in scale.lower().split("x"))
     t = time.perf_counter()
-    tr, st = build(S, F, N, 5)
+    tr, st = build(S, F, N, 5, threads=threads)
     build_s = time.perf_counter() - t
     tr.opt = replace(tr.opt, schedule=ALGORITHM_1, fit=replace(tr.opt.fit, schedule=ALGORITHM_1))
     marks, calls = [], [0]
@@ -388,7 +428,8 @@ def child_algorithm1(scale: str) -> dict:
                       "wall_s": round(time.perf_counter() - t0, 2), "progress_calls": calls[0]})
 
     tr.run(st, progress, None, checkpoint)
-    return {"scale": scale, "build_s": build_s, "total_cpu_s": time.process_time() - c0,
+    return {"scale": scale, "threads": tr.n_threads, "build_s": build_s,
+            "total_cpu_s": time.process_time() - c0,
             "total_wall_s": time.perf_counter() - t0, "peak_rss_mib": peak_rss_mib(),
             "localopts": marks}
 
@@ -407,41 +448,65 @@ def main(argv=None):
     ap.add_argument("--algorithm1", metavar="SxFxN", default=None,
                     help="also run the whole Algorithm 1 (K = 5) at this scale in a child process "
                          "(30x15x1000 is the paper's; minutes to tens of minutes)")
+    ap.add_argument("--threads", type=int, default=2,
+                    help="worker threads (and pinned CPUs) for ours (default 2: the goal's "
+                         "2-core machine); ours is also timed with 1 thread at every scale")
+    ap.add_argument("--scipy-max-gib", type=float, default=14.0,
+                    help="skip scipy at a scale whose Jacobian would exceed this as CSR (14)")
     ap.add_argument("--child-paper", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--child-algorithm1", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
-    pin = pin_one_core()
+    pin = pin_cores(args.threads)
     if args.child_paper:
         print(json.dumps(child_paper(args)), flush=True)
         return 0
     if args.child_algorithm1:
-        print(json.dumps(child_algorithm1(args.child_algorithm1)), flush=True)
+        print(json.dumps(child_algorithm1(args.child_algorithm1, args.threads)), flush=True)
         return 0
     header("train_speed", pin)
-    out = {"benchmark": "train_speed", "K": args.K, "load": load_report(), "scales": []}
+    print(f"ours: {args.threads} worker thread(s) on CPUs {pin['pinned_cpu']} (and 1 thread "
+          "for comparison); scipy on the same CPUs", flush=True)
+    out = {"benchmark": "train_speed", "K": args.K, "threads": args.threads,
+           "pinned_cpus": pin["pinned_cpu"], "load": load_report(), "scales": []}
+    warm_up(args.threads)
     for sc in [v for v in args.scales.split(",") if v.strip()]:
         S, F, N = (int(v) for v in sc.lower().split("x"))
-        tr, st = build(S, F, N, args.K)
-        ours = time_ours(tr, st, args.iterations)
+        tr, st = build(S, F, N, args.K, threads=args.threads)
+        ours = time_ours(tr, st, args.iterations, args.threads)
+        ours1 = time_ours(tr, st, args.iterations, 1) if args.threads > 1 else ours
         prob = ScipyProblem(tr, st)
-        J = prob.jacobian(prob.x0())
-        sci = time_scipy(prob, args.iterations, 600)
-        row = {"scale": f"{S}x{F}x{N}", "points": tr.n_points, "unknowns": J.shape[1],
-               "jacobian_nnz": int(J.nnz), "jacobian_mib": round((12 * J.nnz) / 2 ** 20, 1),
+        size = jacobian_size(prob, S, F, N, args.K)
+        row = {"scale": f"{S}x{F}x{N}", "points": tr.n_points, "unknowns": size["cols"],
+               "jacobian_nnz": size["nnz"], "jacobian_mib": round(size["csr_bytes"] / 2 ** 20, 1),
                "ours_s_per_iter": round(ours["s_per_iter"], 3),
-               "scipy_s_per_iter": round(sci["s_per_iter"], 3),
-               "ratio": round(sci["s_per_iter"] / ours["s_per_iter"], 2),
                "ours_cpu_s_per_iter": round(ours["cpu_s_per_iter"], 3),
-               "scipy_cpu_s_per_iter": round(sci["cpu_s_per_iter"], 3),
-               "ratio_cpu": round(sci["cpu_s_per_iter"] / ours["cpu_s_per_iter"], 2),
-               "ours_E": [ours["E0"], ours["E"]], "scipy_E": [sci["E0"], sci["E"]],
-               "scipy_first_jacobian_s": round(sci["first_jacobian_s"], 3),
-               "peak_rss_mib_so_far": round(peak_rss_mib(), 1)}
+               "ours_1thread_s_per_iter": round(ours1["s_per_iter"], 3),
+               "ours_E": [ours["E0"], ours["E"]], "ours_1thread_E": ours1["E"]}
+        if size["csr_bytes"] > args.scipy_max_gib * 2 ** 30:
+            row["scipy_not_run"] = (f"its Jacobian would have {size['nnz']:,} nonzeros "
+                                    f"({size['csr_bytes'] / 2 ** 30:.1f} GiB as CSR) > "
+                                    f"--scipy-max-gib {args.scipy_max_gib}")
+            print(f"{row['scale']}: ours {row['ours_s_per_iter']} s/it ({args.threads} threads), "
+                  f"{row['ours_1thread_s_per_iter']} s/it (1 thread); scipy not run: "
+                  f"{row['scipy_not_run']}", flush=True)
+            out["scales"].append(row)
+            continue
+        sci = time_scipy(prob, args.iterations, 600)
+        row.update({"scipy_s_per_iter": round(sci["s_per_iter"], 3),
+                    "ratio": round(sci["s_per_iter"] / ours["s_per_iter"], 2),
+                    "ratio_1thread": round(sci["s_per_iter"] / ours1["s_per_iter"], 2),
+                    "scipy_cpu_s_per_iter": round(sci["cpu_s_per_iter"], 3),
+                    "ratio_cpu": round(sci["cpu_s_per_iter"] / ours["cpu_s_per_iter"], 2),
+                    "scipy_E": [sci["E0"], sci["E"]],
+                    "scipy_first_jacobian_s": round(sci["first_jacobian_s"], 3),
+                    "peak_rss_mib_so_far": round(peak_rss_mib(), 1)})
         print(f"{row['scale']}: {row['points']} points, {row['unknowns']} unknowns, J nnz "
-              f"{row['jacobian_nnz']} ({row['jacobian_mib']} MiB): ours {row['ours_s_per_iter']} s/it, "
-              f"scipy {row['scipy_s_per_iter']} s/it -> {row['ratio']}x (CPU time: "
-              f"{row['ours_cpu_s_per_iter']} vs {row['scipy_cpu_s_per_iter']} s/it, "
-              f"{row['ratio_cpu']}x)", flush=True)
+              f"{row['jacobian_nnz']} ({row['jacobian_mib']} MiB): ours {row['ours_s_per_iter']} s/it "
+              f"({args.threads} threads; {row['ours_1thread_s_per_iter']} s/it on 1), "
+              f"scipy {row['scipy_s_per_iter']} s/it -> {row['ratio']}x ({row['ratio_1thread']}x "
+              f"vs 1 thread; CPU time: {row['ours_cpu_s_per_iter']} vs "
+              f"{row['scipy_cpu_s_per_iter']} s/it, {row['ratio_cpu']}x); peak RSS so far "
+              f"{row['peak_rss_mib_so_far']:.0f} MiB", flush=True)
         tt = scipy_time_to(prob, ours["E"], args.target_budget)
         ours_total = ours["s_per_iter"] * ours["iterations"]
         row["scipy_to_ours_E"] = tt
@@ -455,13 +520,16 @@ def main(argv=None):
         print(f"  to ours' energy after {ours['iterations']} iterations ({ours['E']:.4e}): ours "
               f"{ours_total:.2f} s, scipy {sci_txt} -> {row['ratio_to_same_E']}x", flush=True)
         out["scales"].append(row)
-    if out["scales"]:
-        out["ratio_min"] = min(r["ratio"] for r in out["scales"])
+    ran = [r for r in out["scales"] if "ratio" in r]
+    if ran:
+        out["ratio_min"] = min(r["ratio"] for r in ran)
+        out["ratio_1thread_min"] = min(r["ratio_1thread"] for r in ran)
         out["goal_10x_met"] = bool(out["ratio_min"] >= 10)
     if args.paper:
         print("paper scale (30 x 15 x 1000, K = 5), ours in a child process...", flush=True)
         cp = subprocess.run([sys.executable, "-m", "benchmarks.train_speed", "--child-paper",
-                             "--paper-iterations", str(args.paper_iterations)],
+                             "--paper-iterations", str(args.paper_iterations),
+                             "--threads", str(args.threads)],
                             capture_output=True, text=True)
         if cp.returncode != 0:
             out["paper"] = {"error": cp.stderr[-2000:]}
@@ -472,13 +540,16 @@ def main(argv=None):
                                   f"({js['csr_bytes'] / 2 ** 30:.1f} GiB as CSR) before lsmr's and "
                                   "trf's work arrays")
             out["paper"] = p
-            print(f"paper scale: ours {p['s_per_iter']:.1f} s per LM iteration (CPU "
-                  f"{p['cpu_s_per_iter']:.1f} s), peak RSS "
+            one = (f", {p['one_thread']['s_per_iter']:.1f} s on 1 thread" if "one_thread" in p
+                   else "")
+            print(f"paper scale: ours {p['s_per_iter']:.1f} s per LM iteration with "
+                  f"{p['threads']} thread(s) (CPU {p['cpu_s_per_iter']:.1f} s){one}, peak RSS "
                   f"{p['peak_rss_mib']:.0f} MiB; scipy not run: {p['scipy_not_run']}", flush=True)
     if args.algorithm1:
         print(f"Algorithm 1 at {args.algorithm1} (K = 5) in a child process...", flush=True)
         cp = subprocess.run([sys.executable, "-m", "benchmarks.train_speed",
-                             "--child-algorithm1", args.algorithm1], capture_output=True, text=True)
+                             "--child-algorithm1", args.algorithm1, "--threads", str(args.threads)],
+                            capture_output=True, text=True)
         if cp.returncode != 0:
             out["algorithm1"] = {"error": cp.stderr[-2000:]}
         else:
@@ -486,7 +557,7 @@ def main(argv=None):
             out["algorithm1"] = a
             out["algorithm1_goal_20min_8gib"] = bool(a["total_wall_s"] <= 1200
                                                      and a["peak_rss_mib"] <= 8192)
-            print(f"Algorithm 1 at {a['scale']}: {a['total_wall_s']:.0f} s wall, "
+            print(f"Algorithm 1 at {a['scale']} ({a['threads']} threads): {a['total_wall_s']:.0f} s wall, "
                   f"{a['total_cpu_s']:.0f} s CPU, peak RSS {a['peak_rss_mib']:.0f} MiB", flush=True)
     emit(out)
     return 0
