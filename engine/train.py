@@ -46,6 +46,7 @@ is a joint LM stage, any other a per-subject personalisation.
 """
 from __future__ import annotations
 
+import collections
 import os
 import threading
 import time
@@ -62,7 +63,8 @@ from engine.kinematics import pose_jacobians
 from engine.loop_surface import surface_for
 from engine.personalize import (MM2, Cancelled, FitOptions, FitState, Personalizer,
                                 Stage, _damped_inverse, _is_cancelled, make_frames, point_blocks)
-from engine.train_kernels import frame_adjoint, frame_arrays, frame_forward, schur_project
+from engine.train_kernels import (frame_adjoint, frame_arrays, frame_forward, frame_hvp,
+                                  stencil_rows)
 
 _NONE3 = np.zeros((1, 1, 3))     # placeholders for the kernels' unused arguments
 _NONE1 = np.zeros(1)
@@ -167,6 +169,11 @@ class Trainer:
         self.free = free
         self._skin_setup()
         self._pool, self._pool_n = None, 0
+        # (products, final relative residual) of the latest PCG solves (diagnostics)
+        self.pcg_log = collections.deque(maxlen=4096)
+        S1 = self.surf.S1.tocsr()        # the subdivision matrix as int64 CSR arrays
+        self._s1 = (S1.indptr.astype(np.int64), S1.indices.astype(np.int64),
+                    np.asarray(S1.data, float))
         self._pool_lock = threading.Lock()
 
     # ---- worker threads (the compiled kernels release the GIL) ---------------------------
@@ -449,12 +456,11 @@ class Trainer:
         stc = self.surf.stencils(state.faces[s][f], state.barys[s][f])
         # C9 (3N, M): row 3 n + t is point n's stencil for S (t = 0), dS/dv, dS/dw over
         # the level-0 control vertices (as LoopSurface.stencil_matrix, in one product)
-        width = stc.idx.shape[1]
-        vals = np.stack([stc.w, stc.dw[:, :, 0], stc.dw[:, :, 1]], axis=1)  # (N,3,S)
-        W1 = sp.csr_matrix((vals.ravel(), np.repeat(stc.idx, 3, axis=0).ravel(),
-                            np.arange(0, 3 * N * width + 1, width)),
-                           shape=(3 * N, self.surf.S1.shape[0]))
-        C9 = (W1 @ self.surf.S1).tocsr()
+        # (compiled: engine.train_kernels.stencil_rows; _stencil_matrix_numpy is the reference)
+        ptr, cols, vals = stencil_rows(stc.idx, np.ascontiguousarray(stc.w),
+                                       np.ascontiguousarray(stc.dw), *self._s1,
+                                       self.template.n_vertices)
+        C9 = sp.csr_matrix((vals, cols, ptr), shape=(3 * N, self.template.n_vertices))
         # dp_m/da_i for the support entries i = (m_i, b_i): (n_w, 3)
         Xw = jac.dP_dlogw[self.sup_m, self.sup_b] if lay["nw"] else None
         W = sp.csr_matrix(jac.dP_dL_w) if lay["nV"] else None
@@ -470,6 +476,15 @@ class Trainer:
         fr["k"] = frame_arrays(fr)
         fr["Ju"] = np.ascontiguousarray(t.Ju)
         return fr
+
+    def _stencil_matrix_numpy(self, stc):
+        """C9 (3N, M) by scipy.sparse (the reference of stencil_rows): W1 @ S1."""
+        N, width = stc.idx.shape
+        vals = np.stack([stc.w, stc.dw[:, :, 0], stc.dw[:, :, 1]], axis=1)  # (N, 3, S)
+        W1 = sp.csr_matrix((vals.ravel(), np.repeat(stc.idx, 3, axis=0).ravel(),
+                            np.arange(0, 3 * N * width + 1, width)),
+                           shape=(3 * N, self.surf.S1.shape[0]))
+        return (W1 @ self.surf.S1).tocsr()
 
     def _fwd(self, fr, pV, pL, px, pw=None):
         """J_x p for one frame's residuals (N, R); pV, pL (K, M/B, 3) or None (model fixed),
@@ -489,6 +504,19 @@ class Trainer:
         gx = np.zeros(fr["Jx2"].shape[1])
         frame_adjoint(z, fr["beta"], *fr["k"], self.sup_m, model, skin,
                       np.empty((fr["blend"].shape[0], 3)), gx, gV, gL, gw)
+        return gx
+
+    def _hvp_into(self, fr, inv, px, pV, pL, pw, gV, gL, gw):
+        """One frame's J^T P J p (P: the Schur projection with the u inverses `inv` (3, N)):
+        the model/skin parts accumulate into gV, gL, gw (arrays or placeholders), the
+        pose/shape part is returned (X,). The fused kernel engine.train_kernels.frame_hvp;
+        the same numbers as _fwd, schur_project and _adj_into in sequence."""
+        M = fr["blend"].shape[0]
+        gx = np.zeros(fr["Jx2"].shape[1])
+        frame_hvp(np.ascontiguousarray(px, float), _NONE3 if pV is None else pV,
+                  _NONE3 if pL is None else pL, _NONE1 if pw is None else pw, fr["beta"],
+                  *fr["k"], self.sup_m, pV is not None, pw is not None, fr["Ju"], inv,
+                  np.empty((M, 3)), np.empty((M, 3)), gx, gV, gL, gw)
         return gx
 
     def _fwd_numpy(self, fr, pV, pL, px, pw=None):
@@ -630,13 +658,15 @@ class Trainer:
                     break
         return state
 
-    def _solve(self, state, frames, lay, ra, A, mu, ls, rs=None, Js=None, skin_damp=None):
+    def _solve(self, state, frames, lay, ra, A, mu, ls, rs=None, Js=None, skin_damp=None,
+               system=None):
         """Damped reduced system by PCG -> (delta (n,), u steps per frame, predicted decrease).
 
         ra, A: the ARAP residuals and their (constant) Jacobian w.r.t. [V, L] (model free);
         rs, Js: the skin prior's residuals and Jacobian w.r.t. the log-weights (skin free);
         skin_damp: a one-element list, the log-weights' extra damping factor (adapted here
-        and kept by the caller across iterations)."""
+        and kept by the caller across iterations); system: a dict that receives the reduced
+        gradient "g" and the undamped product "H" (a function), for tests."""
         skin_damp = [1.0] if skin_damp is None else skin_damp
         n = lay["n"]
         Df, K = lay["Df"], lay["K"]
@@ -766,9 +796,8 @@ class Trainer:
                 gw = o[o_w:] if skin else _NONE1
                 for i in range(lo, hi):
                     fr = frames[i]
-                    y = self._fwd(fr, pV, pL, self._frame_px(fr, p), pw)
-                    schur_project(y, fr["Ju"], invs[i])
-                    gx = self._adj_into(fr, y, gV, gL, gw, model, skin)
+                    gx = self._hvp_into(fr, invs[i], self._frame_px(fr, p), pV, pL, pw, gV, gL,
+                                        gw)
                     o[fr["th_slice"]] += gx[:Df]
                     o[fr["b_slice"]] += gx[Df:]
                 return o
@@ -782,6 +811,9 @@ class Trainer:
             out[lay["nth"]:lay["nth"] + lay["nb"]] += ls * p[lay["nth"]:lay["nth"] + lay["nb"]]
             out[:lay["nth"]] += pose_J ** 2 * p[:lay["nth"]]
             return out
+
+        if system is not None:
+            system.update(g=g, H=H, diag=diag)
 
         def pcg(damp):
             """The damped reduced system by PCG with a block-Jacobi preconditioner: exact
@@ -825,8 +857,10 @@ class Trainer:
             r0 = np.sqrt(rvec @ rvec)
             if not np.isfinite(r0):
                 return None
+            used = 0
             for _ in range(self.opt.pcg_iterations):
                 Ap = Hd(pvec)
+                used += 1
                 denom = pvec @ Ap
                 if denom <= 0 or not np.isfinite(denom):
                     break
@@ -839,6 +873,7 @@ class Trainer:
                 rz_new = rvec @ zvec
                 pvec = zvec + (rz_new / rz) * pvec
                 rz = rz_new
+            self.pcg_log.append((used, float(np.sqrt(rvec @ rvec) / r0) if r0 > 0 else 0.0))
             return x if np.all(np.isfinite(x)) else None
 
         cap = self.opt.skin_max_step

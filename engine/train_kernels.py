@@ -16,7 +16,8 @@ with Jx2 (N R, X) the frame's pose/shape Jacobian (frame_terms), G9 (N, R, 9) d 
 S_v, S_w), C9 (3N, M) CSR the stencils (row 3 n + t), R_m the skinning blend (M, 3, 3), W
 (M, B) CSR the subtree weights and Rd (B, 3, 3) the joint terms of engine.kinematics, Xw
 (n_w, 3) = dp_{m_i} / da_i. The numpy version of the same products is Trainer._fwd /
-Trainer._adj_all; tests compare the two.
+Trainer._adj_all; tests compare the two. frame_hvp fuses the three steps for PCG's
+products (each point's rows read once; the per-frame arrays dominate the memory traffic).
 """
 from __future__ import annotations
 
@@ -166,6 +167,152 @@ def frame_adjoint(z, beta, Jx2, G9, c_ptr, c_idx, c_val, blend, w_ptr, w_idx, w_
 
 
 @njit(cache=True, nogil=True)
+def frame_hvp(px, pV, pL, pw, beta, Jx2, G9, c_ptr, c_idx, c_val, blend, w_ptr, w_idx,
+              w_val, Rd, Xw, sup_m, do_model, do_skin, Ju, inv, dP, dPa, gx, gV, gL,
+              gw):  # pragma: no cover - compiled
+    """One frame's term of the reduced Hessian product, fused: J^T P J p accumulated into
+    gx (X,), gV, gL, gw (as frame_forward, schur_project and frame_adjoint in sequence, but
+    each point's rows of Jx2, G9 and C9 are read once: y_n, its projection and its adjoint
+    are formed point by point). dP, dPa (M, 3) are scratch."""
+    N, R = Ju.shape[0], Ju.shape[1]
+    X = Jx2.shape[1]
+    M = dP.shape[0]
+    K = beta.shape[0]
+    mod = do_model or do_skin
+    if mod:
+        for m in range(M):
+            dP[m, 0] = 0.0
+            dP[m, 1] = 0.0
+            dP[m, 2] = 0.0
+            dPa[m, 0] = 0.0
+            dPa[m, 1] = 0.0
+            dPa[m, 2] = 0.0
+    if do_model:
+        B = Rd.shape[0]
+        q = np.zeros((B, 3))
+        for c in range(B):
+            d0 = 0.0
+            d1 = 0.0
+            d2 = 0.0
+            for k in range(K):
+                d0 += beta[k] * pL[k, c, 0]
+                d1 += beta[k] * pL[k, c, 1]
+                d2 += beta[k] * pL[k, c, 2]
+            for i in range(3):
+                q[c, i] = Rd[c, i, 0] * d0 + Rd[c, i, 1] * d1 + Rd[c, i, 2] * d2
+        for m in range(M):
+            d0 = 0.0
+            d1 = 0.0
+            d2 = 0.0
+            for k in range(K):
+                d0 += beta[k] * pV[k, m, 0]
+                d1 += beta[k] * pV[k, m, 1]
+                d2 += beta[k] * pV[k, m, 2]
+            for i in range(3):
+                dP[m, i] += blend[m, i, 0] * d0 + blend[m, i, 1] * d1 + blend[m, i, 2] * d2
+            for e in range(w_ptr[m], w_ptr[m + 1]):
+                c = w_idx[e]
+                wv = w_val[e]
+                dP[m, 0] += wv * q[c, 0]
+                dP[m, 1] += wv * q[c, 1]
+                dP[m, 2] += wv * q[c, 2]
+    if do_skin:
+        for i in range(sup_m.shape[0]):
+            m = sup_m[i]
+            dP[m, 0] += Xw[i, 0] * pw[i]
+            dP[m, 1] += Xw[i, 1] * pw[i]
+            dP[m, 2] += Xw[i, 2] * pw[i]
+    s9 = np.zeros(9)
+    yn = np.zeros(R)
+    for n in range(N):
+        # forward: y_n = Jx2_n px + G9_n (C9_n dP)
+        for r in range(R):
+            acc = 0.0
+            row = n * R + r
+            for x in range(X):
+                acc += Jx2[row, x] * px[x]
+            yn[r] = acc
+        if mod:
+            for t in range(3):
+                a0 = 0.0
+                a1 = 0.0
+                a2 = 0.0
+                row = 3 * n + t
+                for e in range(c_ptr[row], c_ptr[row + 1]):
+                    m = c_idx[e]
+                    cv = c_val[e]
+                    a0 += cv * dP[m, 0]
+                    a1 += cv * dP[m, 1]
+                    a2 += cv * dP[m, 2]
+                s9[3 * t] = a0
+                s9[3 * t + 1] = a1
+                s9[3 * t + 2] = a2
+            for r in range(R):
+                acc = 0.0
+                for k in range(9):
+                    acc += G9[n, r, k] * s9[k]
+                yn[r] += acc
+        # the point's Schur projection
+        a0 = 0.0
+        a1 = 0.0
+        for r in range(R):
+            a0 += Ju[n, r, 0] * yn[r]
+            a1 += Ju[n, r, 1] * yn[r]
+        b0 = inv[0, n] * a0 + inv[1, n] * a1
+        b1 = inv[1, n] * a0 + inv[2, n] * a1
+        for r in range(R):
+            yn[r] -= Ju[n, r, 0] * b0 + Ju[n, r, 1] * b1
+        # adjoint: gx += Jx2_n^T z_n, dPa += C9_n^T (G9_n^T z_n)
+        for r in range(R):
+            zi = yn[r]
+            if zi != 0.0:
+                row = n * R + r
+                for x in range(X):
+                    gx[x] += Jx2[row, x] * zi
+        if mod:
+            for k in range(9):
+                acc = 0.0
+                for r in range(R):
+                    acc += G9[n, r, k] * yn[r]
+                s9[k] = acc
+            for t in range(3):
+                row = 3 * n + t
+                a0 = s9[3 * t]
+                a1 = s9[3 * t + 1]
+                a2 = s9[3 * t + 2]
+                for e in range(c_ptr[row], c_ptr[row + 1]):
+                    m = c_idx[e]
+                    cv = c_val[e]
+                    dPa[m, 0] += cv * a0
+                    dPa[m, 1] += cv * a1
+                    dPa[m, 2] += cv * a2
+    if do_model:
+        B = Rd.shape[0]
+        wa = np.zeros((B, 3))
+        for m in range(M):
+            a0, a1, a2 = dPa[m, 0], dPa[m, 1], dPa[m, 2]
+            for j in range(3):
+                v = blend[m, 0, j] * a0 + blend[m, 1, j] * a1 + blend[m, 2, j] * a2
+                for k in range(K):
+                    gV[k, m, j] += beta[k] * v
+            for e in range(w_ptr[m], w_ptr[m + 1]):
+                c = w_idx[e]
+                wv = w_val[e]
+                wa[c, 0] += wv * a0
+                wa[c, 1] += wv * a1
+                wa[c, 2] += wv * a2
+        for c in range(B):
+            for j in range(3):
+                v = Rd[c, 0, j] * wa[c, 0] + Rd[c, 1, j] * wa[c, 1] + Rd[c, 2, j] * wa[c, 2]
+                for k in range(K):
+                    gL[k, c, j] += beta[k] * v
+    if do_skin:
+        for i in range(sup_m.shape[0]):
+            m = sup_m[i]
+            gw[i] += Xw[i, 0] * dPa[m, 0] + Xw[i, 1] * dPa[m, 1] + Xw[i, 2] * dPa[m, 2]
+
+
+@njit(cache=True, nogil=True)
 def schur_project(y, Ju, inv):  # pragma: no cover - compiled
     """In place: y <- y - Ju (Ju^T Ju + D)^-1 Ju^T y per point; inv (3, N) = (00, 01, 11)."""
     N, R = y.shape[0], y.shape[1]
@@ -179,6 +326,57 @@ def schur_project(y, Ju, inv):  # pragma: no cover - compiled
         b1 = inv[1, n] * a0 + inv[2, n] * a1
         for r in range(R):
             y[n, r] -= Ju[n, r, 0] * b0 + Ju[n, r, 1] * b1
+
+
+@njit(cache=True, nogil=True)
+def stencil_rows(idx, w, dw, s_ptr, s_idx, s_val, M):  # pragma: no cover - compiled
+    """C9 = W1 @ S1 as CSR arrays (ptr (3N + 1,), cols, vals): row 3 n + t is point n's
+    limit-surface stencil for S (t = 0), dS/dv (t = 1), dS/dw (t = 2) over the level-0
+    control vertices. idx (N, S) level-1 vertices with weights w (N, S), dw (N, S, 2);
+    S1 (level-1 x M) the subdivision matrix as CSR arrays. The three rows of a point share
+    one column pattern (the level-0 vertices behind the point's level-1 stencil, in order
+    of first appearance)."""
+    N, S = idx.shape
+    where = np.full(M, -1, np.int64)          # slot of vertex m in the current point's row
+    cnt = np.zeros(N, np.int64)
+    for n in range(N):
+        c = 0
+        for j in range(S):
+            v = idx[n, j]
+            for e in range(s_ptr[v], s_ptr[v + 1]):
+                m = s_idx[e]
+                if where[m] != n:
+                    where[m] = n
+                    c += 1
+        cnt[n] = c
+    ptr = np.zeros(3 * N + 1, np.int64)
+    for n in range(N):
+        for t in range(3):
+            ptr[3 * n + t + 1] = ptr[3 * n + t] + cnt[n]
+    cols = np.empty(ptr[3 * N], np.int64)
+    vals = np.zeros(ptr[3 * N])
+    where[:] = -1
+    for n in range(N):
+        b0, c = ptr[3 * n], 0
+        w_ = cnt[n]
+        for j in range(S):
+            v = idx[n, j]
+            a0, a1, a2 = w[n, j], dw[n, j, 0], dw[n, j, 1]
+            for e in range(s_ptr[v], s_ptr[v + 1]):
+                m = s_idx[e]
+                sv = s_val[e]
+                k = where[m]
+                if k < b0:                    # first time in this point's row
+                    k = b0 + c
+                    where[m] = k
+                    cols[k] = m
+                    cols[k + w_] = m
+                    cols[k + 2 * w_] = m
+                    c += 1
+                vals[k] += a0 * sv
+                vals[k + w_] += a1 * sv
+                vals[k + 2 * w_] += a2 * sv
+    return ptr, cols, vals
 
 
 def frame_arrays(fr: dict) -> tuple:

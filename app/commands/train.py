@@ -29,6 +29,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--skin-dilate", type=int, choices=(0, 1), default=0,
                    help="learnable skin weights: 0 = the template's nonzero ones (default), "
                         "1 = also the bones of each vertex's one-ring neighbours")
+    p.add_argument("--threads", type=int, default=0,
+                   help="worker threads for training (default 0: every CPU this process may "
+                        "use; 1: serial)")
     p.add_argument("--checkpoint", help="checkpoint file (default: MODEL.checkpoint.npz)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(run=run)
@@ -49,6 +52,8 @@ def run(args) -> int:
 
     if args.components < 1:
         raise HandStudioError("--components must be at least 1")
+    if args.threads < 0:
+        raise HandStudioError("--threads must be 0 (all CPUs) or a positive count")
     ds = read_dataset(args.dataset)
     opts = DepthOptions(max_points=args.points)
     subjects, groups, names = [], [], []
@@ -68,7 +73,7 @@ def run(args) -> int:
                   for s in ALGORITHM_1)
     fit = replace(default_options(template), schedule=sched)
     options = TrainOptions(K=args.components, fit=fit, schedule=sched, l_skin=args.l_skin,
-                           skin_dilate=args.skin_dilate)
+                           skin_dilate=args.skin_dilate, threads=args.threads)
     cancel = {"flag": False}
 
     def on_sigint(signum, frame):

@@ -1,0 +1,190 @@
+"""Training on worker threads (TrainOptions.threads): the fused Hessian-product kernel, and
+threaded results against serial ones (reduced gradient, H products, a joint stage, the
+per-subject stages), deterministic for a given thread count."""
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from engine import synth
+from engine.arap import arap_residual_jacobian
+from engine.fit_subject import default_options
+from engine.frame import Frame
+from engine.personalize import MM2, Stage, _damped_inverse
+from engine.template import load_template
+from engine.train import TrainOptions, Trainer, fingerprint
+
+FREE = ("theta", "beta", "model", "skin")
+
+
+@pytest.fixture(scope="module")
+def template():
+    return load_template()
+
+
+@pytest.fixture(scope="module")
+def problem(template):
+    """3 subjects x 3 frames of full 3D samples, K = 3, a perturbed start."""
+    rng = np.random.default_rng(7)
+    subjects, thetas = [], []
+    for s in range(3):
+        frames, th = [], []
+        for f in range(3):
+            t = synth.sample_pose(template, rng, gesture=("relaxed", "point", "pinch")[f])
+            d = synth.sample_3d(template, t, 150, rng)
+            frames.append(Frame(d["points"], d["normals"]))
+            th.append(t)
+        subjects.append(frames)
+        thetas.append(np.array(th))
+    sched = (Stage(1, 3, "gm", ("theta", "beta")), Stage(1, 3, "gm", FREE))
+    opts = TrainOptions(K=3, fit=replace(default_options(template), schedule=sched),
+                        schedule=sched, pcg_iterations=10, threads=1)
+    tr = Trainer(template, subjects, opts)
+    st = tr.initial_state(thetas=thetas)
+    st.V[1] = rng.normal(scale=1e-3, size=st.V[1].shape)
+    st.L[1] = rng.normal(scale=1e-3, size=st.L[1].shape)
+    w = template.weights * np.exp(rng.normal(scale=0.2, size=template.weights.shape))
+    st.weights = w / w.sum(axis=1, keepdims=True)
+    return tr, st
+
+
+def _with_threads(tr, n):
+    tr.opt = replace(tr.opt, threads=n)
+    return tr
+
+
+def _system(tr, st, model=True, skin=True):
+    lay = tr._layout(model=model, skin=skin)
+    frames, lay = tr._linearize(st, "gm", lay)
+    ra, A = arap_residual_jacobian(tr.arap, st.V, st.L, st.Rv, st.Rb)
+    rs, Js = tr._skin_jacobian(st)
+    sysd = {}
+    ls = tr.opt.fit.l_shape * tr.n_points * MM2
+    step = tr._solve(st, frames, lay, ra, A, 1e-3, ls, rs if skin else None,
+                     Js if skin else None, [1.0], system=sysd)
+    return frames, lay, sysd, step
+
+
+def test_fused_hessian_product_equals_forward_projection_adjoint(problem):
+    tr, st = problem
+    rng = np.random.default_rng(3)
+    for model, skin in ((True, True), (True, False), (False, True), (False, False)):
+        lay = tr._layout(model=model, skin=skin)
+        fr = tr._linearize(st, "gm", lay)[0][4]
+        inv = np.ascontiguousarray(_damped_inverse(fr["blocks"]["Huu"], 1e-2)[0])
+        pV = rng.normal(size=st.V.shape) if model else None
+        pL = rng.normal(size=st.L.shape) if model else None
+        pw = rng.normal(size=tr.n_w) if skin else None
+        px = rng.normal(size=lay["Df"] + lay["K"])
+        # reference: the array code, step by step
+        z = tr._proj(fr, tr._fwd_numpy(fr, pV, pL, px, pw), inv)
+        rV, rL, rx, rw = tr._adj_numpy(fr, z, model, skin)
+        gV = np.zeros(st.V.shape) if model else np.zeros((1, 1, 3))
+        gL = np.zeros(st.L.shape) if model else np.zeros((1, 1, 3))
+        gw = np.zeros(tr.n_w) if skin else np.zeros(1)
+        gx = tr._hvp_into(fr, inv, px, pV, pL, pw, gV, gL, gw)
+        scale = np.abs(rx).max()
+        assert scale > 0
+        assert np.allclose(gx, rx, rtol=1e-10, atol=1e-12 * scale)
+        if model:
+            assert np.abs(rV).max() > 0
+            assert np.allclose(gV, rV, rtol=1e-10, atol=1e-12 * np.abs(rV).max())
+            assert np.allclose(gL, rL, rtol=1e-10, atol=1e-12 * np.abs(rL).max())
+        if skin:
+            assert np.allclose(gw, rw, rtol=1e-10, atol=1e-12 * np.abs(rw).max())
+        # and exactly the compiled kernels in sequence
+        y = tr._fwd(fr, pV, pL, px, pw)
+        from engine.train_kernels import schur_project
+        schur_project(y, fr["Ju"], inv)
+        kV = np.zeros_like(gV); kL = np.zeros_like(gL); kw = np.zeros_like(gw)
+        kx = tr._adj_into(fr, y, kV, kL, kw, model, skin)
+        assert np.array_equal(kx, gx) and np.array_equal(kV, gV) and np.array_equal(kw, gw)
+
+
+def test_threaded_gradient_and_hessian_products_equal_the_serial_ones(problem):
+    tr, st = problem
+    rng = np.random.default_rng(5)
+    _, lay, s1, step1 = _system(_with_threads(tr, 1), st)
+    _, _, s2, step2 = _system(_with_threads(tr, 2), st)
+    _, _, s2b, step2b = _system(_with_threads(tr, 2), st)
+    g1, g2 = s1["g"], s2["g"]
+    assert np.abs(g1).max() > 0
+    assert np.abs(g2 - g1).max() <= 1e-12 * np.abs(g1).max()
+    assert np.abs(s2["diag"] - s1["diag"]).max() <= 1e-12 * np.abs(s1["diag"]).max()
+    assert np.array_equal(g2, s2b["g"])                          # deterministic
+    for _ in range(3):
+        p = rng.normal(size=lay["n"])
+        h1, h2 = s1["H"](p), s2["H"](p)
+        assert np.abs(h1).max() > 0
+        assert np.abs(h2 - h1).max() <= 1e-12 * np.abs(h1).max()
+        assert np.array_equal(h2, s2b["H"](p))
+    # the PCG step itself: deterministic per thread count, equal to the serial one to rounding
+    x1, x2 = step1[0], step2[0]
+    assert np.array_equal(x2, step2b[0])
+    assert np.abs(x2 - x1).max() <= 1e-8 * np.abs(x1).max()
+    assert abs(step2[2] - step1[2]) <= 1e-8 * abs(step1[2])
+
+
+def test_threaded_joint_stage_matches_the_serial_one(problem):
+    tr, st = problem
+    stage = Stage(1, 3, "gm", FREE)
+    E = {}
+    for n in (1, 2, 2):
+        out = _with_threads(tr, n)._joint_stage(st.copy(), stage, None, None, 0, 3, "t")
+        E.setdefault(n, []).append((tr.energy(out, "gm")[0], out.V.copy(), out.weights.copy()))
+    E0 = tr.energy(st, "gm")[0]
+    (e1, V1, w1), (e2, V2, w2), (e2b, V2b, w2b) = E[1][0], E[2][0], E[2][1]
+    assert e1 < 0.9 * E0                          # the stage did work
+    assert e2 == e2b and np.array_equal(V2, V2b) and np.array_equal(w2, w2b)
+    assert abs(e2 - e1) <= 1e-8 * e1
+    assert np.abs(V2 - V1).max() <= 1e-7 * np.abs(V1).max()
+
+
+def test_threaded_subject_stage_energy_and_discrete_update_equal_the_serial_ones(problem):
+    tr, st = problem
+    stage = Stage(1, 3, "gm", ("theta", "beta"))
+    outs = []
+    for n in (1, 2):
+        _with_threads(tr, n)
+        s = st.copy()
+        s = tr._subject_stage(s, stage, None, None, 0, 3, "t")
+        changed = tr._discrete(s, "gm")
+        outs.append((tr.energy(s, "gm"), s, changed))
+    (E1, t1, d1), s1, c1 = outs[0]
+    (E2, t2, d2), s2, c2 = outs[1]
+    # independent subjects: the same numbers whatever the thread count
+    assert E1 == E2 and t1 == t2 and c1 == c2
+    assert all(np.array_equal(a, b) for a, b in zip(s1.thetas, s2.thetas))
+    assert np.array_equal(s1.betas, s2.betas)
+    assert all(np.array_equal(a, b) for fa, fb in zip(s1.faces, s2.faces) for a, b in zip(fa, fb))
+    assert E1 < tr.energy(st, "gm")[0]
+
+
+def test_thread_count_is_not_part_of_the_run_identity(problem, template):
+    tr, st = problem
+    a = replace(tr.opt, threads=1)
+    b = replace(tr.opt, threads=2)
+    assert repr(a) == repr(b) and a == b
+    subjects = [[Frame(np.zeros((3, 3)) + s, np.tile([0.0, 0.0, -1.0], (3, 1)))] for s in range(2)]
+    assert fingerprint(subjects, a) == fingerprint(subjects, b)
+    assert _with_threads(tr, 3).n_threads == 3
+    assert _with_threads(tr, 0).n_threads >= 1
+    chunks = _with_threads(tr, 3)._chunks(10)
+    assert chunks == [(0, 3), (3, 6), (6, 10)]
+    assert _with_threads(tr, 4)._chunks(2) == [(0, 1), (1, 2)]
+
+
+def test_compiled_stencil_rows_equal_the_sparse_product(problem):
+    tr, st = problem
+    stc = tr.surf.stencils(st.faces[1][2], st.barys[1][2])
+    fr = tr._linearize(st, "gm", tr._layout())[0][5]
+    ref = tr._stencil_matrix_numpy(stc).toarray()
+    got = fr["C9"].toarray()
+    assert got.shape == ref.shape and np.abs(ref).max() > 0
+    assert np.allclose(got, ref, rtol=1e-12, atol=1e-14)
+    # each point's three rows share one column pattern without duplicates
+    C9 = fr["C9"]
+    for r in range(0, C9.shape[0], 3):
+        cols = [C9.indices[C9.indptr[r + t]:C9.indptr[r + t + 1]] for t in range(3)]
+        assert len(set(cols[0])) == len(cols[0])
+        assert np.array_equal(cols[0], cols[1]) and np.array_equal(cols[0], cols[2])
