@@ -63,7 +63,7 @@ from engine.kinematics import pose_jacobians
 from engine.loop_surface import surface_for
 from engine.personalize import (MM2, Cancelled, FitOptions, FitState, Personalizer,
                                 Stage, _damped_inverse, _is_cancelled, make_frames, point_blocks)
-from engine.train_kernels import (frame_adjoint, frame_arrays, frame_forward, frame_hvp,
+from engine.train_kernels import (frame_adjoint, frame_arrays, frame_forward, schur_project,
                                   stencil_rows)
 
 _NONE3 = np.zeros((1, 1, 3))     # placeholders for the kernels' unused arguments
@@ -506,19 +506,6 @@ class Trainer:
                       np.empty((fr["blend"].shape[0], 3)), gx, gV, gL, gw)
         return gx
 
-    def _hvp_into(self, fr, inv, px, pV, pL, pw, gV, gL, gw):
-        """One frame's J^T P J p (P: the Schur projection with the u inverses `inv` (3, N)):
-        the model/skin parts accumulate into gV, gL, gw (arrays or placeholders), the
-        pose/shape part is returned (X,). The fused kernel engine.train_kernels.frame_hvp;
-        the same numbers as _fwd, schur_project and _adj_into in sequence."""
-        M = fr["blend"].shape[0]
-        gx = np.zeros(fr["Jx2"].shape[1])
-        frame_hvp(np.ascontiguousarray(px, float), _NONE3 if pV is None else pV,
-                  _NONE3 if pL is None else pL, _NONE1 if pw is None else pw, fr["beta"],
-                  *fr["k"], self.sup_m, pV is not None, pw is not None, fr["Ju"], inv,
-                  np.empty((M, 3)), np.empty((M, 3)), gx, gV, gL, gw)
-        return gx
-
     def _fwd_numpy(self, fr, pV, pL, px, pw=None):
         """Array-code version of `_fwd` (the kernel's reference)."""
         N, R = fr["r"].shape
@@ -796,8 +783,9 @@ class Trainer:
                 gw = o[o_w:] if skin else _NONE1
                 for i in range(lo, hi):
                     fr = frames[i]
-                    gx = self._hvp_into(fr, invs[i], self._frame_px(fr, p), pV, pL, pw, gV, gL,
-                                        gw)
+                    y = self._fwd(fr, pV, pL, self._frame_px(fr, p), pw)
+                    schur_project(y, fr["Ju"], invs[i])
+                    gx = self._adj_into(fr, y, gV, gL, gw, model, skin)
                     o[fr["th_slice"]] += gx[:Df]
                     o[fr["b_slice"]] += gx[Df:]
                 return o

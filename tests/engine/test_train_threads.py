@@ -1,6 +1,6 @@
-"""Training on worker threads (TrainOptions.threads): the fused Hessian-product kernel, and
-threaded results against serial ones (reduced gradient, H products, a joint stage, the
-per-subject stages), deterministic for a given thread count."""
+"""Training on worker threads (TrainOptions.threads): threaded results against serial ones
+(reduced gradient, H products, a joint stage, the per-subject stages), deterministic for a
+given thread count; the compiled stencil matrix against the sparse product."""
 from dataclasses import replace
 
 import numpy as np
@@ -10,7 +10,7 @@ from engine import synth
 from engine.arap import arap_residual_jacobian
 from engine.fit_subject import default_options
 from engine.frame import Frame
-from engine.personalize import MM2, Stage, _damped_inverse
+from engine.personalize import MM2, Stage
 from engine.template import load_template
 from engine.train import TrainOptions, Trainer, fingerprint
 
@@ -63,42 +63,6 @@ def _system(tr, st, model=True, skin=True):
     step = tr._solve(st, frames, lay, ra, A, 1e-3, ls, rs if skin else None,
                      Js if skin else None, [1.0], system=sysd)
     return frames, lay, sysd, step
-
-
-def test_fused_hessian_product_equals_forward_projection_adjoint(problem):
-    tr, st = problem
-    rng = np.random.default_rng(3)
-    for model, skin in ((True, True), (True, False), (False, True), (False, False)):
-        lay = tr._layout(model=model, skin=skin)
-        fr = tr._linearize(st, "gm", lay)[0][4]
-        inv = np.ascontiguousarray(_damped_inverse(fr["blocks"]["Huu"], 1e-2)[0])
-        pV = rng.normal(size=st.V.shape) if model else None
-        pL = rng.normal(size=st.L.shape) if model else None
-        pw = rng.normal(size=tr.n_w) if skin else None
-        px = rng.normal(size=lay["Df"] + lay["K"])
-        # reference: the array code, step by step
-        z = tr._proj(fr, tr._fwd_numpy(fr, pV, pL, px, pw), inv)
-        rV, rL, rx, rw = tr._adj_numpy(fr, z, model, skin)
-        gV = np.zeros(st.V.shape) if model else np.zeros((1, 1, 3))
-        gL = np.zeros(st.L.shape) if model else np.zeros((1, 1, 3))
-        gw = np.zeros(tr.n_w) if skin else np.zeros(1)
-        gx = tr._hvp_into(fr, inv, px, pV, pL, pw, gV, gL, gw)
-        scale = np.abs(rx).max()
-        assert scale > 0
-        assert np.allclose(gx, rx, rtol=1e-10, atol=1e-12 * scale)
-        if model:
-            assert np.abs(rV).max() > 0
-            assert np.allclose(gV, rV, rtol=1e-10, atol=1e-12 * np.abs(rV).max())
-            assert np.allclose(gL, rL, rtol=1e-10, atol=1e-12 * np.abs(rL).max())
-        if skin:
-            assert np.allclose(gw, rw, rtol=1e-10, atol=1e-12 * np.abs(rw).max())
-        # and exactly the compiled kernels in sequence
-        y = tr._fwd(fr, pV, pL, px, pw)
-        from engine.train_kernels import schur_project
-        schur_project(y, fr["Ju"], inv)
-        kV = np.zeros_like(gV); kL = np.zeros_like(gL); kw = np.zeros_like(gw)
-        kx = tr._adj_into(fr, y, kV, kL, kw, model, skin)
-        assert np.array_equal(kx, gx) and np.array_equal(kV, gV) and np.array_equal(kw, gw)
 
 
 def test_threaded_gradient_and_hessian_products_equal_the_serial_ones(problem):
