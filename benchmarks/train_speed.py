@@ -87,6 +87,16 @@ STAGE_FREE = ("theta", "beta", "model")
 
 
 def peak_rss_mib() -> float:
+    """This process's peak RSS: VmHWM (its own address space; getrusage's ru_maxrss keeps
+    the parent's peak across fork + exec, so a child started after scipy ran would report
+    scipy's), else ru_maxrss."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 

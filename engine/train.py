@@ -38,6 +38,14 @@ and R_m, W, N from engine.kinematics. The preconditioner is block Jacobi (exact 
 pose blocks, per-subject shape blocks, a diagonal for V and L, per-vertex blocks for the
 log skin weights).
 
+Threads (TrainOptions.threads; 0 = every CPU the process may use): the per-frame loops of
+the joint LM (linearisation, gradient and preconditioner setup, the H products inside PCG,
+the u solve of a step) and the per-subject loops (energy, discrete update, the model-fixed
+stages) run on a thread pool; the compiled kernels (engine.train_kernels) and most numpy work
+release the GIL. Sums over frames are split into `threads` fixed contiguous chunks, each with
+its own accumulators, added in chunk order: results are deterministic for a given thread
+count, and differ from the serial ones by rounding only (tests/engine/test_train_threads.py).
+
 Algorithm 1 is data (`ALGORITHM_1`): LocalOpt(4) with the model fixed (Cauchy), switch to
 Geman-McClure, LocalOpt(4) model fixed, LocalOpt(4) with V, L free, LocalOpt(4) with V, L
 and the skin weights free. A Stage's free set names the groups that move: "theta",
