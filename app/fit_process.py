@@ -117,7 +117,8 @@ def _fit(job: dict, queue, cancel, result_path: str) -> None:
     queue.put({"step": 0, "total": 0, "stage": "initialising", "iteration": 0})
     t0 = time.perf_counter()
     thetas0, beta0, method = initial_poses(model, frames, job["init"], job["beta"], opts,
-                                           cancel.is_set)
+                                           cancel.is_set,
+                                           search_articulation=bool(job.get("search")))
     t_init = time.perf_counter() - t0
     queue.put({"step": 0, "total": 0, "stage": "initial pose", "iteration": 0,
                "initial": True, "theta": thetas0, "beta": beta0})

@@ -791,7 +791,8 @@ class MainWindow(QtWidgets.QMainWindow):
                 beta=s.fitted_beta, result=res))
         settings_ = {"pose": self.panel.theta().tolist(), "beta": self.panel.beta().tolist(),
                      "schedule": self.fit_panel.schedule(),
-                     "start_from_pose": self.fit_panel.use_pose_check.isChecked()}
+                     "start_from_pose": self.fit_panel.use_pose_check.isChecked(),
+                     "search_fingers": self.fit_panel.search_check.isChecked()}
         return Project(model=self.model, subjects=tuple(subjects), settings=settings_)
 
     def set_project(self, project, path=None) -> None:
@@ -827,6 +828,8 @@ class MainWindow(QtWidgets.QMainWindow):
             self.apply_pose(np.array(pose, float), np.array(beta, float))
         if st.get("start_from_pose") is not None:
             self.fit_panel.use_pose_check.setChecked(bool(st["start_from_pose"]))
+        if st.get("search_fingers") is not None:
+            self.fit_panel.search_check.setChecked(bool(st["search_fingers"]))
         self.project_path = Path(path) if path else None
         self.undo_stack.setClean()
         self._session_dirty = False
@@ -930,7 +933,8 @@ class MainWindow(QtWidgets.QMainWindow):
         else:
             init, beta = "auto", None
         w = workers.FitWorker(self.model, entry.frames, init, beta, self.fit_options(self.model),
-                              process=self.fit_in_process)
+                              process=self.fit_in_process,
+                              search=self.fit_panel.search_fingers())
         w.progress.connect(self._on_fit_progress)
         w.finished.connect(self._on_fit_result)
         w.failed.connect(self._on_fit_failed)

@@ -217,10 +217,13 @@ class FitWorker(_ProcessWorker):
     KIND = "fit"
 
     def __init__(self, model, frame_refs, init="auto", beta=None, options=None,
-                 process: bool = True):
+                 process: bool = True, search: bool = False):
         super().__init__()
         self.model, self.refs = model, list(frame_refs)
         self.init, self.beta, self.options = init, beta, options
+        # with poses given: search their finger articulation first (fit_subject's
+        # search_articulation; ignored with init="auto")
+        self.search = bool(search) and not isinstance(init, str)
         self.process = process
         self.frames = None
         self.initial = None              # (thetas (F, D), beta (K,)) streamed by the child
@@ -270,7 +273,8 @@ class FitWorker(_ProcessWorker):
         init_th, init_b = self.initial if self.initial is not None else (
             self.latest["theta"], self.latest["beta"])
         it = self.latest if self.latest is not None else {"theta": init_th, "beta": init_b}
-        method = "auto" if isinstance(self.init, str) else "user"
+        method = "auto" if isinstance(self.init, str) else (
+            "user+search" if self.search else "user")
         seconds = time.perf_counter() - (self.started_time or time.perf_counter())
         return result_from_iterate(self.model, self.frames, it["theta"], it["beta"],
                                    self.options, it.get("kernel", "cauchy"), init_th, method,
@@ -290,11 +294,12 @@ class FitWorker(_ProcessWorker):
             from engine.fit_result import load_result
 
             job = {"model": self.model, "frames": frames, "init": self.init,
-                   "beta": self.beta, "options": self.options}
+                   "beta": self.beta, "options": self.options, "search": self.search}
             return self._run_in_process(child_main, job, load_result)
         self.progress.emit({"step": 0, "total": 0, "stage": "initialising", "iteration": 0})
         res = fit_subject(self.model, frames, init=self.init, beta=self.beta,
-                          options=self.options, progress=self._progress, cancel=self.token)
+                          options=self.options, progress=self._progress, cancel=self.token,
+                          search_articulation=self.search)
         self.finished_time = time.perf_counter()
         return res
 

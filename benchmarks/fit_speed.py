@@ -15,16 +15,20 @@ then LocalOpt(4) Geman-McClure with NonLinear(25) next. Per schedule:
   perturbed  the same with the joint angles kept, each off by N(0, 10 deg) (a hand-set pose).
   rough+search, perturbed+search
              the same starts through fit_subject(init=start, search_articulation=True):
-             engine.auto_init.articulation_search (the start's global pose kept, articulation
-             presets and per-finger flexion moves, short fits on a subsample, its default
-             time budget) then the fit; wall time includes the search (search and fit).
+             engine.auto_init.articulation_search (from the start's global pose:
+             articulation presets, each rigidly re-aligned by ICP, and per-finger flexion
+             moves, short fits on a subsample, its default time budget) then the fit; wall
+             time includes the search (search and fit).
   auto       fit_subject(init="auto"): automatic initialisation + the fit; init and total.
   real       the SR305 frames of examples/ (depth pipeline, auto segmentation,
              DepthOptions(max_points=--points)) with fit_subject(init="auto").
-Goal: "rough" with the default schedule converged in under 0.5 s (median over poses of the
-best of --repeat runs) - goal_met_time - and every such fit found the pose (final RMSE
-under 2 mm; a fast fit into a wrong local minimum is not a fit) - goal_met.
-goal_met_perturbed / goal_met_with_auto_init / goal_met_rough_search /
+Goal (issue 4: "one frame ... beta and theta from a rough initialisation: converged in
+under 0.5 s"): from the "rough" start, what the tool runs for one (rough+search: the
+articulation search, then the fit, timed together) with the default schedule, converged in
+under 0.5 s (median over poses of the best of --repeat runs) and every fit found the pose
+(final RMSE under 2 mm; a fast fit into a wrong local minimum is not a fit) - goal_met
+(goal_met_time: the time alone). The plain fit from the same start (no search: "rough")
+is goal_met_plain_rough; goal_met_perturbed / goal_met_with_auto_init /
 goal_met_perturbed_search: the same from the other starts (auto, +search: the
 initialisation counted in the time).
 
@@ -253,18 +257,21 @@ def main(argv=None):
               + (f", real total {o['real_median_total_s']} s" if real else ""))
     d = out_sched[default_name]
     n = len(frames)
-    met_time = d["rough_median_s"] < GOAL_S
-    met = met_time and d["rough_found_pose"] == n
+    plain_met = d["rough_median_s"] < GOAL_S and d["rough_found_pose"] == n
+    met_time = d["rough_search_median_s"] < GOAL_S
+    met = met_time and d["rough_search_found_pose"] == n
     for name, o in out_sched.items():
         print(f"[{name}] found the pose (RMSE < {ACC_MM} mm): rough {o['rough_found_pose']}/{n}, "
               f"perturbed {o['perturbed_found_pose']}/{n}, auto {o['auto_found_pose']}/{n}, "
               f"rough+search {o['rough_search_found_pose']}/{n}, perturbed+search "
               f"{o['perturbed_search_found_pose']}/{n}; rough "
               f"fits that stopped converged (not at the iteration cap): {o['rough_converged']}/{n}")
-    print(f"goal (default schedule '{default_name}', rough init, median of best-of-{args.repeat}): "
-          f"{d['rough_median_s']} s vs < {GOAL_S} s: {'met' if met_time else 'NOT met'} on time; "
-          f"found the pose in {d['rough_found_pose']}/{n} (median RMSE {d['rough_median_rmse_mm']} mm, "
-          f"joints {d['rough_median_joint_err_mm']} mm): goal {'met' if met else 'NOT met'}")
+    print(f"goal (default schedule '{default_name}', rough start, search + fit, median of "
+          f"best-of-{args.repeat}): {d['rough_search_median_s']} s vs < {GOAL_S} s: "
+          f"{'met' if met_time else 'NOT met'} on time; found the pose in "
+          f"{d['rough_search_found_pose']}/{n} (median RMSE {d['rough_search_median_rmse_mm']} mm): "
+          f"goal {'met' if met else 'NOT met'}. The plain fit from the rough start (no search): "
+          f"{d['rough_median_s']} s, pose found in {d['rough_found_pose']}/{n}")
     load1 = load_report()
     print(f"load average after: {load1['loadavg']}")
     rows_keys = ("rough", "perturbed", "auto", "real", "rough+search", "perturbed+search")
@@ -279,13 +286,12 @@ def main(argv=None):
         "ratio_goal_over_rough": round(GOAL_S / d["rough_median_s"], 2),
         "accuracy_mm": ACC_MM, "rough_found_pose": d["rough_found_pose"], "cases": n,
         "goal_met_time": bool(met_time), "goal_met": bool(met),
+        "goal_met_plain_rough": bool(plain_met),
         "goal_met_perturbed": bool(d["perturbed_median_s"] < GOAL_S and d["perturbed_found_pose"] == n),
         "goal_met_with_auto_init": bool(d["auto_median_total_s"] < GOAL_S and d["auto_found_pose"] == n),
         "rough_search_median_s": d["rough_search_median_s"],
         "rough_search_found_pose": d["rough_search_found_pose"],
         "ratio_goal_over_rough_search": round(GOAL_S / d["rough_search_median_s"], 2),
-        "goal_met_rough_search": bool(d["rough_search_median_s"] < GOAL_S
-                                      and d["rough_search_found_pose"] == n),
         "goal_met_perturbed_search": bool(d["perturbed_search_median_s"] < GOAL_S
                                           and d["perturbed_search_found_pose"] == n),
         "schedules": summary,

@@ -25,6 +25,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
@@ -49,6 +50,32 @@ def _pca(X):
     c = X.mean(0)
     U, s, Vt = np.linalg.svd(X - c, full_matrices=False)
     return c, Vt, s / np.sqrt(len(X))
+
+
+def _icp(tree, Ym, Nm, X, Nx, R, t, iters: int, sigma2: float):
+    """Robust point-to-plane ICP of a cloud X (N, 3) (normals Nx (N, 3) or None) onto model
+    points Ym (V, 3) with outward normals Nm (V, 3), `tree` = cKDTree(Ym). The pose is
+    cloud = R Ym + t; returns the refined (R (3, 3), t (3,)) after `iters` Gauss-Newton
+    steps with Cauchy weights 1 / (1 + d^2 / sigma2) (points whose normal disagrees with the
+    model's get weight 0)."""
+    for _ in range(iters):
+        Xm = (X - t) @ R                       # cloud in model coordinates
+        d, j = tree.query(Xm)
+        n_m = Nm[j]
+        w = 1.0 / (1.0 + d ** 2 / sigma2)
+        if Nx is not None:
+            agree = np.einsum("ni,ni->n", Nx @ R, n_m)
+            w = w * (agree > -0.2)
+        # point-to-plane in model coordinates: minimise sum w (n.(Xm + w x Xm + dt - y))^2
+        r = np.einsum("ni,ni->n", n_m, Xm - Ym[j])
+        Jm = np.hstack([np.cross(Xm, n_m), n_m])
+        H = (Jm * w[:, None]).T @ Jm + 1e-9 * np.eye(6)
+        dx = -np.linalg.solve(H, (Jm * w[:, None]).T @ r)
+        dR = Rotation.from_rotvec(dx[:3]).as_matrix()
+        # Xm' = dR Xm + dt  =>  cloud = R Xm + t with R' = R dR^T, t' = t - R' dt
+        R = R @ dR.T
+        t = t - R @ dx[3:]
+    return R, t
 
 
 def _candidates(Rd, Rm, n_random: int, seed: int):
@@ -150,26 +177,7 @@ def auto_initialize(model: HandModel, points: np.ndarray, normals: np.ndarray | 
     for _, i in coarse[:n_icp]:
         if found and _is_cancelled(cancel):
             break
-        R = cands[i]
-        t = centre(R)
-        for _ in range(icp_iters):
-            Xm = (X - t) @ R                       # cloud in model (centred) coordinates
-            d, j = tree.query(Xm)
-            n_m = Nm[j]
-            w = 1.0 / (1.0 + d ** 2 / sigma2)
-            if Nx is not None:
-                agree = np.einsum("ni,ni->n", Nx @ R, n_m)
-                w = w * (agree > -0.2)
-            # point-to-plane in model coordinates: minimise sum w (n.(Xm + w x Xm + dt - y))^2
-            r = np.einsum("ni,ni->n", n_m, Xm - Ym_s[j])
-            Jr = np.cross(Xm, n_m)
-            Jm = np.hstack([Jr, n_m])
-            H = (Jm * w[:, None]).T @ Jm + 1e-9 * np.eye(6)
-            dx = -np.linalg.solve(H, (Jm * w[:, None]).T @ r)
-            dR = Rotation.from_rotvec(dx[:3]).as_matrix()
-            # Xm' = dR Xm + dt  =>  cloud = R Xm + t with R' = R dR^T, t' = t - R' dt
-            R = R @ dR.T
-            t = t - R @ dx[3:]
+        R, t = _icp(tree, Ym_s, Nm, X, Nx, cands[i], centre(cands[i]), icp_iters, sigma2)
         found.append((score_of(R, t), R, t))
     if not found:
         raise HandStudioError("automatic initialisation found no alignment")
@@ -280,6 +288,12 @@ FINGER_DELTAS = (-0.8, 0.8, -0.35, 0.35)
 # articulation_search's default wall-time budget per frame: with the fit that follows
 # (~0.2 s for 1,000 points) the whole fit from a rough start stays near issue 4's 0.5 s
 ARTICULATION_BUDGET_S = 0.3
+# the scorer's cloud term counts a point at most as far as CLOUD_CAP_M from the model (a
+# finger missing entirely costs the same however far its points are: and the capped
+# nearest-neighbour query is twice as fast)
+CLOUD_CAP_M = 0.03
+# articulation_search's rigid re-alignment of every preset: ICP iterations
+REALIGN_ICP_ITERS = 5
 
 
 class _Scorer:
@@ -304,6 +318,32 @@ class _Scorer:
         self.mask = free_space_mask(sf)
         self.cloud = np.asarray(sf.points) if cloud_score else None
         self.tried = 0
+        self._vertex_normals = None
+
+    def realign(self, th0, iters: int = REALIGN_ICP_ITERS, max_points: int = 200,
+                sigma: float = 0.01):
+        """th0 (D,) with its global pose refined by a rigid ICP (_icp) of up to max_points
+        points of score_frame onto the model posed at th0 (its level-1 limit-mesh vertices
+        and normals), the articulation held: theta with R_g <- R R_g, t_g <- R t_g + t."""
+        X, F = _posed_limit_mesh(self.model, th0, self.beta)
+        if self._vertex_normals is None:   # (V, T) incidence: area-weighted vertex normals
+            T = len(F)
+            self._vertex_normals = sp.csr_matrix(
+                (np.ones(3 * T), (F.ravel(), np.repeat(np.arange(T), 3))), shape=(len(X), T))
+        fn = np.cross(X[F[:, 1]] - X[F[:, 0]], X[F[:, 2]] - X[F[:, 0]])
+        Nm = self._vertex_normals @ fn
+        Nm /= np.maximum(np.linalg.norm(Nm, axis=1, keepdims=True), 1e-30)
+        sf = self.score_frame
+        pts, nrm = np.asarray(sf.points), sf.normals
+        if len(pts) > max_points:
+            keep = np.linspace(0, len(pts) - 1, max_points).astype(int)
+            pts, nrm = pts[keep], None if nrm is None else np.asarray(nrm)[keep]
+        R, t = _icp(cKDTree(X, balanced_tree=False, compact_nodes=False), X, Nm, pts, nrm,
+                    np.eye(3), np.zeros(3), iters, sigma ** 2)
+        th = np.array(th0, float)
+        th[:3] = Rotation.from_matrix(R @ Rotation.from_rotvec(th[:3]).as_matrix()).as_rotvec()
+        th[3:6] = R @ th[3:6] + t
+        return th
 
     def __call__(self, th0):
         """(score, fitted theta (D,)) of the hypothesis th0 (D,)."""
@@ -319,8 +359,9 @@ class _Scorer:
         # vertices (a finger missing where the sensor saw one costs, however few of the
         # fitted subset's points it had)
         X, F = _posed_limit_mesh(self.model, th, self.beta)
-        d, _ = cKDTree(X).query(self.cloud)
-        e += float(np.log1p(d ** 2 / self.sigma2).mean())
+        d, _ = cKDTree(X, balanced_tree=False, compact_nodes=False).query(
+            self.cloud, distance_upper_bound=CLOUD_CAP_M)
+        e += float(np.log1p(np.minimum(d, CLOUD_CAP_M) ** 2 / self.sigma2).mean())
         fs = 0.0 if self.mask is None else _free_space_of(X, F, self.score_frame.camera, self.mask)
         return e + fs, th
 
@@ -338,18 +379,23 @@ def finger_moves(model: HandModel, deltas=FINGER_DELTAS, finger_major: bool = Tr
 
 
 def _refine_fingers(model, scorer, score, theta, moves, cancel=None, deadline=None,
-                    accepted=None, skip_noop: bool = True):
+                    accepted=None, skip_noop: bool = True, skip_reverse: bool = False):
     """Greedy per-finger refinement: each move (finger, its flexion DOFs, delta in rad)
     curls / straightens that finger from the current best (a short fit each), kept where
-    the score improves. Stops at a cancel or at `deadline` (a time.perf_counter() value).
-    Returns (score, theta, finished: every move tried)."""
+    the score improves. skip_reverse: after a move (finger, d) is kept, (finger, -d) is not
+    tried (it would go back to about where the finger was). Stops at a cancel or at
+    `deadline` (a time.perf_counter() value). Returns (score, theta, finished: every move
+    tried)."""
     import time
 
     from engine.personalize import _is_cancelled
 
+    kept = set()
     for finger, idx, delta in moves:
         if _is_cancelled(cancel) or (deadline is not None and time.perf_counter() > deadline):
             return score, theta, False
+        if skip_reverse and (finger, -delta) in kept:
+            continue
         th0 = theta.copy()
         th0[idx] = np.clip(th0[idx] + delta, model.theta_min[idx], model.theta_max[idx])
         if skip_noop and np.allclose(th0[idx], theta[idx]):
@@ -357,6 +403,7 @@ def _refine_fingers(model, scorer, score, theta, moves, cancel=None, deadline=No
         sc, th = scorer(th0)
         if sc < score:
             score, theta = sc, th
+            kept.add((finger, delta))
             if accepted is not None:
                 accepted.append((finger, float(delta)))
     return score, theta, True
@@ -410,22 +457,26 @@ def articulation_search(model: HandModel, frame, theta0, beta=None, options=None
                         max_points: int = 100, refine: bool = True,
                         deltas=FINGER_DELTAS, budget_s: float | None = ARTICULATION_BUDGET_S,
                         short_fit: tuple = (1, 4), cloud_score: bool = True, seed: int = 0,
-                        cancel=None):
+                        cancel=None, realign: bool = True, skip_reverse: bool = True):
     """The finger articulation for a rough start whose global pose is about right (a pose
     the user set, a tracker's last pose): a cheap relative of search_initial_pose that keeps
     the start's global pose instead of searching orientations.
 
     frame: engine.frame.Frame; theta0 (D,) the start; beta (K,) held fixed (default: the
     model's mean shape). Hypotheses: the start itself ("start") and the start's global
-    pose (and wrist) with each articulation preset (preset_pose). Each gets a short
-    pose-only LM fit (global pose included: a small rigid re-alignment) on a random subset
-    of `max_points` points, scored as search_initial_pose does (mean robust point error in
-    units of sigma^2 + the free-space fraction on the full frame, so a finger hidden in the
-    palm loses; with cloud_score also every frame point's robust distance to the posed
-    model, so a finger curled away from points the subset barely sampled loses too); the winner is refined finger by finger (flexion +- deltas, rad; the big
-    moves of every finger first) while time is left. short_fit: (LocalOpt repeats,
-    NonLinear iterations) of each hypothesis' fit. budget_s: wall-time budget (None: none) after which the search stops with the
-    best so far (always at least the start's hypothesis); a `cancel` token does the same.
+    pose (and wrist) with each articulation preset (preset_pose). With realign, each is
+    first rigidly aligned to the frame (_Scorer.realign: ICP with the articulation held; a
+    start 10 degrees / 1.5 cm off would put fingers on their neighbours' points). Each then
+    gets a short pose-only LM fit on a random subset of `max_points` points, scored as
+    search_initial_pose does (mean robust point error in units of sigma^2 + the free-space
+    fraction on the full frame, so a finger hidden in the palm loses; with cloud_score also
+    every frame point's robust distance to the posed model, so a finger curled away from
+    points the subset barely sampled loses too). The winner is refined finger by finger
+    (flexion +- deltas, rad; the big moves of every finger first; skip_reverse: a finger
+    whose move was kept is not tried back the other way) while time is left. short_fit:
+    (LocalOpt repeats, NonLinear iterations) of each hypothesis' fit. budget_s: wall-time
+    budget (None: none) after which the search stops with the best so far (always at least
+    the start's hypothesis); a `cancel` token does the same.
     Returns (theta (D,), info dict: hypotheses, score, preset, seconds, stopped).
     """
     import time
@@ -463,6 +514,11 @@ def articulation_search(model: HandModel, frame, theta0, beta=None, options=None
             if deadline is not None and time.perf_counter() > deadline:
                 stopped = "budget"
                 break
+        if realign:
+            # the model held in this articulation, rigidly aligned (ICP) first: a start
+            # 10 degrees / 1.5 cm off puts a finger on its neighbour's points, and the short
+            # fit below is too short to undo that
+            th0 = scorer.realign(th0)
         score, th = scorer(th0)
         if best is None or score < best[0]:
             best = (score, th, preset)
@@ -470,7 +526,8 @@ def articulation_search(model: HandModel, frame, theta0, beta=None, options=None
     if refine and stopped == "finished":
         score, theta, done = _refine_fingers(model, scorer, score, theta,
                                              finger_moves(model, deltas, finger_major=False),
-                                             cancel, deadline, accepted)
+                                             cancel, deadline, accepted,
+                                             skip_reverse=skip_reverse)
         if not done:
             stopped = "cancelled" if _is_cancelled(cancel) else "budget"
     info = {"hypotheses": scorer.tried, "score": float(score), "preset": best[2],

@@ -302,7 +302,7 @@ class Personalizer:
             tw = self._tw(kernel, data.has_camera[f])
             pts, nrm, Mn = data.points[f], data.normals[f], data.rays[f]
             kk = min(k, len(X))
-            _, cand = cKDTree(X).query(pts, k=kk)
+            _, cand = cKDTree(X, balanced_tree=False, compact_nodes=False).query(pts, k=kk)
             cand = cand.reshape(len(pts), kk)
             diff = pts[:, None, :] - X[cand]
             rd = np.einsum("nij,nkj->nki", Mn, diff)

@@ -31,9 +31,19 @@ class FitPanel(QtWidgets.QWidget):
         self.use_pose_check = QtWidgets.QCheckBox("Start the fit from this pose")
         self.use_pose_check.setToolTip("Use the pose and shape set here as the fit's initial "
                                        "pose for every frame (else: automatic alignment)")
+        self.search_check = QtWidgets.QCheckBox("Search the fingers from this pose")
+        self.search_check.setToolTip(
+            "Before the fit, keep this pose's placement and try finger articulations "
+            "(presets, each finger curled and straightened) with short fits, ~0.3 s per "
+            "frame; the pose set here is one of them. Use it when the fingers were not "
+            "matched by hand.")
+        self.search_check.setChecked(True)
+        self.search_check.setEnabled(False)
+        self.use_pose_check.toggled.connect(self.search_check.setEnabled)
         al.addWidget(self.gizmo_check)
         al.addWidget(self.auto_button)
         al.addWidget(self.use_pose_check)
+        al.addWidget(self.search_check)
         layout.addWidget(align)
 
         fit = QtWidgets.QGroupBox("Fit the selected subject")
@@ -69,6 +79,10 @@ class FitPanel(QtWidgets.QWidget):
 
     def schedule(self) -> str:
         return self.schedule_combo.currentData()
+
+    def search_fingers(self) -> bool:
+        """Whether a fit from the pose set here searches the finger articulation first."""
+        return self.use_pose_check.isChecked() and self.search_check.isChecked()
 
     def set_running(self, running: bool) -> None:
         self.fit_button.setEnabled(not running)

@@ -56,13 +56,14 @@ def open_subject(window, dataset, subject=0):
     return window.session.subjects[subject]
 
 
-def start_near_points(window):
+def start_near_points(window, search=False):
     """Start the fit from the template moved onto the frame's centroid (no automatic
-    initialisation: keeps the plumbing tests fast)."""
+    initialisation and, unless asked, no finger search: keeps the plumbing tests fast)."""
     theta = window.panel.theta()
     theta[3:6] += window.frame.points.mean(0) - window.surface_vertices.mean(0)
     window.edit_pose(theta, window.panel.beta(), "test")
     window.fit_panel.use_pose_check.setChecked(True)
+    window.fit_panel.search_check.setChecked(search)
 
 
 def run_fit(window, qtbot, timeout=90000):
@@ -235,6 +236,29 @@ def test_cancel_child_that_does_not_answer_shows_the_streamed_state(window, qtbo
     assert np.allclose(window.panel.theta(), res.thetas[0], atol=2e-3)
     print(f"\ncancel with the child terminated -> window shows the result {1000 * latency:.0f} ms"
           f" (energy {res.report['energy']:.5g}, streamed {[round(d['energy'], 5) for d in reports if 'energy' in d]})")
+
+
+def test_fit_from_the_pose_searches_the_fingers_first(window, qtbot, dataset, warnings):
+    """'Search the fingers from this pose' (on by default, only with 'Start the fit from
+    this pose'): the child runs engine.auto_init.articulation_search before the fit and the
+    result says so."""
+    panel = window.fit_panel
+    panel.use_pose_check.setChecked(False)
+    assert not panel.search_check.isEnabled() and not panel.search_fingers()
+    entry = open_subject(window, dataset)
+    window.fit_options_override = quick_options(window.model, iterations=3)
+    start_near_points(window, search=True)
+    assert panel.search_check.isEnabled() and panel.search_fingers()
+    assert window.start_fit()
+    assert window.fit_worker.search
+    qtbot.waitUntil(lambda: window.fit_worker is None, timeout=90000)
+    res = entry.result
+    assert res is not None and not warnings
+    assert res.init_method == "user+search" and res.report["init"] == "user+search"
+    assert res.report["init_seconds"] > 0.05          # the search ran (~0.3 s per frame)
+    # the project keeps the choice
+    panel.search_check.setChecked(False)
+    assert window.to_project().settings["search_fingers"] is False
 
 
 def test_correspondences_and_result_file(window, qtbot, dataset, tmp_path, warnings):

@@ -134,3 +134,28 @@ def test_finger_moves_orders_and_free_space_mask(model, fist):
     assert a == b and a < 0.1
     # the open hand where the fist was seen shows surface where the sensor saw none
     assert free_space_fraction(model, _rough(th_true), model.default_beta(), frame, mask=mask) > a + 0.05
+
+
+def test_realign_undoes_a_rigid_offset_with_the_articulation_held(model, fist):
+    """_Scorer.realign: the start's global pose refined by a rigid ICP onto the frame (the
+    step articulation_search takes before each preset's short fit)."""
+    from scipy.spatial.transform import Rotation
+
+    from engine.auto_init import _Scorer
+    from engine.kinematics import pose_vertices
+
+    frame, th_true = fist
+    beta = model.default_beta()
+    true_v = pose_vertices(model, th_true, beta)
+    c = true_v.mean(axis=0)
+    dR = Rotation.from_rotvec(np.deg2rad(8.0) * np.array([0.6, -0.8, 0.0])).as_matrix()
+    off = np.array(th_true, float)
+    off[:3] = Rotation.from_matrix(dR @ Rotation.from_rotvec(th_true[:3]).as_matrix()).as_rotvec()
+    off[3:6] = dR @ (th_true[3:6] - c) + c + np.array([0.008, -0.006, 0.005])
+    err = lambda th: 1e3 * np.linalg.norm(pose_vertices(model, th, beta) - true_v, axis=1).mean()
+    assert err(off) > 10.0
+    scorer = _Scorer(model, frame, beta, default_options(model), cloud_score=True)
+    th = scorer.realign(off)
+    assert err(th) < 1.5
+    # the articulation is untouched: only the six global DOFs move
+    np.testing.assert_array_equal(th[N_GLOBAL:], off[N_GLOBAL:])
