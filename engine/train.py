@@ -614,6 +614,7 @@ class Trainer:
             if _is_cancelled(cancel):
                 raise Cancelled()
             if lin is None:
+                frames = None        # the previous linearisation goes before the next is built
                 frames, lay = self._linearize(state, stage.kernel, lay0)
                 ra, A = (arap_residual_jacobian(self.arap, state.V, state.L, state.Rv, state.Rb)
                          if model_free else (None, None))
