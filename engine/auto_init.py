@@ -287,7 +287,7 @@ FINGERS = ("thumb", "index", "middle", "ring", "pinky")
 FINGER_DELTAS = (-0.8, 0.8, -0.35, 0.35)
 # articulation_search's default wall-time budget per frame: with the fit that follows
 # (~0.2 s for 1,000 points) the whole fit from a rough start stays near issue 4's 0.5 s
-ARTICULATION_BUDGET_S = 0.3
+ARTICULATION_BUDGET_S = 0.25
 # the scorer's cloud term counts a point at most as far as CLOUD_CAP_M from the model (a
 # finger missing entirely costs the same however far its points are: and the capped
 # nearest-neighbour query is twice as fast)
@@ -457,7 +457,8 @@ def articulation_search(model: HandModel, frame, theta0, beta=None, options=None
                         max_points: int = 100, refine: bool = True,
                         deltas=FINGER_DELTAS, budget_s: float | None = ARTICULATION_BUDGET_S,
                         short_fit: tuple = (1, 4), cloud_score: bool = True, seed: int = 0,
-                        cancel=None, realign: bool = True, skip_reverse: bool = True):
+                        cancel=None, realign: bool = True, skip_reverse: bool = True,
+                        fit_size: bool = True):
     """The finger articulation for a rough start whose global pose is about right (a pose
     the user set, a tracker's last pose): a cheap relative of search_initial_pose that keeps
     the start's global pose instead of searching orientations.
@@ -476,8 +477,10 @@ def articulation_search(model: HandModel, frame, theta0, beta=None, options=None
     whose move was kept is not tried back the other way) while time is left. short_fit:
     (LocalOpt repeats, NonLinear iterations) of each hypothesis' fit. budget_s: wall-time
     budget (None: none) after which the search stops with the best so far (always at least
-    the start's hypothesis); a `cancel` token does the same.
-    Returns (theta (D,), info dict: hypotheses, score, preset, seconds, stopped).
+    the start's hypothesis); a `cancel` token does the same. fit_size: after the presets,
+    a short fit of the winner with beta free gives the hand's size for the refinement
+    (info["beta"]; `beta` itself when not run).
+    Returns (theta (D,), info dict: hypotheses, score, preset, seconds, stopped, beta (K,)).
     """
     import time
 
@@ -523,6 +526,14 @@ def articulation_search(model: HandModel, frame, theta0, beta=None, options=None
         if best is None or score < best[0]:
             best = (score, th, preset)
     score, theta = best[0], best[1]
+    if fit_size and stopped == "finished":
+        # the hand's size (beta, held at the model's mean so far) from the winner: a short
+        # fit with beta free; the refinement and the fit that follows use it (a hand 10 %
+        # smaller than the model's mean, fitted at the mean size, curls its fingers to fit)
+        rep = scorer.pz.fit([sub], theta, scorer.beta, schedule=(
+            Stage(int(short_fit[0]), int(short_fit[1]), "cauchy", ("theta", "beta")),))
+        scorer.beta = rep.state.beta.copy()
+        score, theta = scorer(rep.state.thetas[0])
     if refine and stopped == "finished":
         score, theta, done = _refine_fingers(model, scorer, score, theta,
                                              finger_moves(model, deltas, finger_major=False),
@@ -531,5 +542,6 @@ def articulation_search(model: HandModel, frame, theta0, beta=None, options=None
         if not done:
             stopped = "cancelled" if _is_cancelled(cancel) else "budget"
     info = {"hypotheses": scorer.tried, "score": float(score), "preset": best[2],
-            "seconds": time.perf_counter() - t0, "stopped": stopped, "refined": accepted}
+            "seconds": time.perf_counter() - t0, "stopped": stopped, "refined": accepted,
+            "beta": scorer.beta.copy()}
     return theta, info

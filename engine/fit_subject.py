@@ -43,7 +43,8 @@ def initial_poses(model: HandModel, frames, init="auto", beta=None, options=None
     init: "auto" (search_initial_pose per frame, method "auto") or the poses the user set
     ((F, D) or (D,), method "user"). search_articulation: with user poses, keep each pose's
     global placement and search its finger articulation (engine.auto_init.
-    articulation_search, search_budget_s per frame; method "user+search"): for a rough
+    articulation_search, search_budget_s per frame; method "user+search"; the searches'
+    median shape estimate becomes the returned beta): for a rough
     start (a pose set by hand with the fingers not matched). Off by default: the other
     callers pass poses that are already fitted or searched (evaluation, the app's cancel
     path) and must be used as they are.
@@ -77,11 +78,15 @@ def initial_poses(model: HandModel, frames, init="auto", beta=None, options=None
     if not search_articulation:
         return th, b, "user"
     th = th.copy()
+    sizes = []
     for f, fr in enumerate(frames):
         if _is_cancelled(cancel):
             break  # the remaining frames start from the poses given
-        th[f], _ = articulation_search(model, fr, th[f], b, options, budget_s=search_budget_s,
-                                       cancel=cancel)
+        th[f], info = articulation_search(model, fr, th[f], b, options,
+                                          budget_s=search_budget_s, cancel=cancel)
+        sizes.append(info["beta"])
+    if sizes:   # the searches' shape estimates (median over frames) start the fit
+        b = np.median(np.array(sizes), axis=0)
     return th, b, "user+search"
 
 

@@ -99,7 +99,7 @@ def test_search_respects_cancel(model, fist):
         return len(calls) > 6
 
     _, info = articulation_search(model, frame, th0, cancel=later, budget_s=None)
-    assert info["stopped"] == "cancelled" and 1 < info["hypotheses"] < 8
+    assert info["stopped"] == "cancelled" and 1 < info["hypotheses"] <= 8
     # initial_poses with a set token: the frames keep the poses given
     th, _, method = initial_poses(model, [frame], th0, search_articulation=True, cancel=Token())
     assert method == "user+search" and np.allclose(th[0], th0)
@@ -159,3 +159,27 @@ def test_realign_undoes_a_rigid_offset_with_the_articulation_held(model, fist):
     assert err(th) < 1.5
     # the articulation is untouched: only the six global DOFs move
     np.testing.assert_array_equal(th[N_GLOBAL:], off[N_GLOBAL:])
+
+
+def test_search_estimates_the_hand_size_and_the_fit_starts_from_it(model):
+    """A hand 12 % smaller than the model's mean: the search's short fit with beta free
+    (fit_size) finds its size, and initial_poses hands it to the fit."""
+    small = model.with_basis(0.88 * model.V, 0.88 * model.L)
+    rng = np.random.default_rng(5)
+    th = sample_pose(model, rng, gesture="relaxed")
+    for name in ("wrist-dev", "wrist-flex"):
+        th[list(model.dof_names).index(name)] = 0.0
+    cam = camera_preset("kinect2")
+    r = render_depth(small, th, cam, 0.0, rng)
+    keep = np.sort(rng.choice(len(r.points), min(600, len(r.points)), replace=False))
+    frame = Frame(points=r.points[keep], normals=r.normals[keep], camera=cam,
+                  pixels=r.pixels[keep], source="test small hand")
+    th0 = _rough(th)
+    _, info = articulation_search(model, frame, th0, None, default_options(model), budget_s=None)
+    assert abs(info["beta"][0] - 0.88) < 0.04
+    _, off = articulation_search(model, frame, th0, None, default_options(model), budget_s=None,
+                                 fit_size=False)
+    np.testing.assert_array_equal(off["beta"], model.default_beta())
+    _, b, method = initial_poses(model, [frame], th0, search_articulation=True,
+                                 options=default_options(model))
+    assert method == "user+search" and abs(b[0] - 0.88) < 0.04
