@@ -6,7 +6,7 @@ Initialisation is per frame: "auto" runs engine.auto_init.search_initial_pose on
 (orientation search x articulation presets, short fits, per-finger refinement); an array
 gives the poses the user set (the app's drag, or a pose file), used as they are or, with
 search_articulation=True, with their finger articulation searched first
-(engine.auto_init.articulation_search: the global pose kept, ~0.3 s per frame). The
+(engine.auto_init.articulation_search: the global pose kept, ~0.25 s per frame). The
 result says which was used (`init_method`). Then engine.personalize.Personalizer runs the
 schedule and the per-point residuals give the report (rmse, mae, fraction within 2/5/10 mm).
 """

@@ -34,7 +34,7 @@ class FitPanel(QtWidgets.QWidget):
         self.search_check = QtWidgets.QCheckBox("Search the fingers from this pose")
         self.search_check.setToolTip(
             "Before the fit, keep this pose's placement and try finger articulations "
-            "(presets, each finger curled and straightened) with short fits, ~0.3 s per "
+            "(presets, each finger curled and straightened) with short fits, ~0.25 s per "
             "frame; the pose set here is one of them. Use it when the fingers were not "
             "matched by hand.")
         self.search_check.setChecked(True)

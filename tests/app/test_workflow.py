@@ -255,7 +255,7 @@ def test_fit_from_the_pose_searches_the_fingers_first(window, qtbot, dataset, wa
     res = entry.result
     assert res is not None and not warnings
     assert res.init_method == "user+search" and res.report["init"] == "user+search"
-    assert res.report["init_seconds"] > 0.05          # the search ran (~0.3 s per frame)
+    assert res.report["init_seconds"] > 0.05          # the search ran (~0.25 s per frame)
     # the project keeps the choice
     panel.search_check.setChecked(False)
     assert window.to_project().settings["search_fingers"] is False
