@@ -25,14 +25,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.sparse as sp
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from engine.errors import HandStudioError
 from engine.hand_model import HandModel
 from engine.kinematics import shape_mesh
-from engine.loop_surface import surface_for
+from engine.loop_surface import surface_for, vertex_normals
 
 
 @dataclass(frozen=True)
@@ -318,7 +317,6 @@ class _Scorer:
         self.mask = free_space_mask(sf)
         self.cloud = np.asarray(sf.points) if cloud_score else None
         self.tried = 0
-        self._vertex_normals = None
 
     def realign(self, th0, iters: int = REALIGN_ICP_ITERS, max_points: int = 200,
                 sigma: float = 0.01):
@@ -326,13 +324,7 @@ class _Scorer:
         points of score_frame onto the model posed at th0 (its level-1 limit-mesh vertices
         and normals), the articulation held: theta with R_g <- R R_g, t_g <- R t_g + t."""
         X, F = _posed_limit_mesh(self.model, th0, self.beta)
-        if self._vertex_normals is None:   # (V, T) incidence: area-weighted vertex normals
-            T = len(F)
-            self._vertex_normals = sp.csr_matrix(
-                (np.ones(3 * T), (F.ravel(), np.repeat(np.arange(T), 3))), shape=(len(X), T))
-        fn = np.cross(X[F[:, 1]] - X[F[:, 0]], X[F[:, 2]] - X[F[:, 0]])
-        Nm = self._vertex_normals @ fn
-        Nm /= np.maximum(np.linalg.norm(Nm, axis=1, keepdims=True), 1e-30)
+        Nm = vertex_normals(X, F)
         sf = self.score_frame
         pts, nrm = np.asarray(sf.points), sf.normals
         if len(pts) > max_points:
@@ -463,8 +455,8 @@ def articulation_search(model: HandModel, frame, theta0, beta=None, options=None
     the user set, a tracker's last pose): a cheap relative of search_initial_pose that keeps
     the start's global pose instead of searching orientations.
 
-    frame: engine.frame.Frame; theta0 (D,) the start; beta (K,) held fixed (default: the
-    model's mean shape). Hypotheses: the start itself ("start") and the start's global
+    frame: engine.frame.Frame; theta0 (D,) the start; beta (K,) the shape the presets are
+    tried with (default: the model's mean shape; see fit_size). Hypotheses: the start itself ("start") and the start's global
     pose (and wrist) with each articulation preset (preset_pose). With realign, each is
     first rigidly aligned to the frame (_Scorer.realign: ICP with the articulation held; a
     start 10 degrees / 1.5 cm off would put fingers on their neighbours' points). Each then

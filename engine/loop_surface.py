@@ -340,6 +340,17 @@ def _surface_cached(key: bytes, n_vertices: int, shape) -> LoopSurface:
     return LoopSurface.build(faces, n_vertices)
 
 
+def vertex_normals(X: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Unit area-weighted vertex normals (V, 3) of a triangle mesh X (V, 3), F (T, 3)
+    (libigl's per_vertex_normals); a vertex whose faces are all degenerate gets 0."""
+    import igl
+
+    N = igl.per_vertex_normals(np.ascontiguousarray(X, float),
+                               np.ascontiguousarray(F, np.int64),
+                               igl.PER_VERTEX_NORMALS_WEIGHTING_TYPE_AREA)
+    return np.nan_to_num(N, nan=0.0)
+
+
 def surface_for(faces, n_vertices: int) -> LoopSurface:
     """The (cached) LoopSurface of a control-mesh topology."""
     f = np.ascontiguousarray(np.asarray(faces, dtype=np.int64))

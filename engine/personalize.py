@@ -43,7 +43,7 @@ from engine.fit_energy import (TermWeights, frame_blocks, frame_terms, ray_matri
 from engine.fit_kernels import schur_point_kernel
 from engine.hand_model import HandModel
 from engine.kinematics import pose_jacobians, pose_vertices
-from engine.loop_surface import LoopSurface, surface_for
+from engine.loop_surface import LoopSurface, surface_for, vertex_normals
 from engine.robust import rho
 
 MM2 = 1e-6  # (1 mm)^2 in m^2: the unit of the priors' weights
@@ -333,13 +333,7 @@ class Personalizer:
         only rank candidates; the chosen u is then evaluated exactly.
         """
         X = np.asarray(self._samp_A @ P)
-        F = self._samp_F
-        fn = np.cross(X[F[:, 1]] - X[F[:, 0]], X[F[:, 2]] - X[F[:, 0]])
-        idx = F.ravel()
-        Nn = np.stack([np.bincount(idx, np.repeat(fn[:, c], 3), minlength=len(X))
-                       for c in range(3)], axis=1)
-        Nn /= np.maximum(np.linalg.norm(Nn, axis=1, keepdims=True), 1e-300)
-        return X, Nn
+        return X, vertex_normals(X, self._samp_F)
 
     # ---- one linearisation -----------------------------------------------------------------
     def _linearize(self, state: FitState, data: FitFrames, kernel: str, free_beta: bool,

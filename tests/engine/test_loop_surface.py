@@ -249,3 +249,18 @@ def test_open_mesh_is_refused():
     F = np.array([[0, 1, 2]])
     with pytest.raises(HandStudioError):
         surface_for(F, 3)
+
+
+def test_vertex_normals_of_a_sphere_point_outwards():
+    import trimesh
+
+    from engine.loop_surface import vertex_normals
+
+    s = trimesh.creation.icosphere(subdivisions=3, radius=0.05)
+    N = vertex_normals(np.asarray(s.vertices) + [0.1, 0.0, 0.5], np.asarray(s.faces))
+    radial = s.vertices / np.linalg.norm(s.vertices, axis=1, keepdims=True)
+    assert np.allclose(np.linalg.norm(N, axis=1), 1.0)
+    assert np.min(np.einsum("ni,ni->n", N, radial)) > 0.999
+    # a vertex whose only face is degenerate gets a zero normal, not NaN
+    X = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0.0]])
+    assert np.array_equal(vertex_normals(X, np.array([[0, 1, 2]])), np.zeros((3, 3)))
