@@ -20,8 +20,8 @@ def add_parser(subparsers) -> None:
                         "'theta': list of D or F x D numbers, or .npy)")
     p.add_argument("--search", action="store_true",
                    help="with a pose file: first search each frame's finger articulation around "
-                        "the given global pose (presets and per-finger flexion, ~0.3 s a frame; "
-                        "for rough, hand-set starts)")
+                        "the given global pose (presets, each rigidly re-aligned, and per-finger "
+                        "flexion, ~0.25 s a frame; for rough, hand-set starts)")
     p.add_argument("--camera", help="camera preset for depth images (kinect2, sr305, ...)")
     p.add_argument("--intrinsics", help="fx,fy,cx,cy for depth images (with --depth-unit)")
     p.add_argument("--depth-unit", type=float, help="millimetres per depth count (1 for Kinect v2)")
@@ -83,6 +83,9 @@ def run(args) -> int:
     model = load_any_model(args.model) if args.model else default_model()
     if args.left and model.side == "right":
         model = mirror_model(model)
+    if args.search and args.init == "auto":
+        raise HandStudioError("--search refines a pose file's articulation: give --init POSE_FILE "
+                              "(the automatic initialisation already searches)")
     cam = _camera(args)
     frames = load_frames(args.frames, cam, DepthOptions(max_points=args.points))
     init = "auto" if args.init == "auto" else load_pose_file(args.init, model)
@@ -95,9 +98,6 @@ def run(args) -> int:
             print(f"\r[{bar:<30}] it {step:4d}  E={info['energy']:.4e}  {info['stage']}",
                   end="", file=sys.stderr, flush=True)
 
-    if args.search and args.init == "auto":
-        raise HandStudioError("--search refines a pose file's articulation: give --init POSE_FILE "
-                              "(the automatic initialisation already searches)")
     res = fit_subject(model, frames, init=init, progress=progress, init_label=label,
                       search_articulation=args.search)
     if not args.quiet:
