@@ -341,14 +341,20 @@ def _surface_cached(key: bytes, n_vertices: int, shape) -> LoopSurface:
 
 
 def vertex_normals(X: np.ndarray, F: np.ndarray) -> np.ndarray:
-    """Unit area-weighted vertex normals (V, 3) of a triangle mesh X (V, 3), F (T, 3)
-    (libigl's per_vertex_normals); a vertex whose faces are all degenerate gets 0."""
-    import igl
+    """Unit area-weighted vertex normals (V, 3) of a triangle mesh X (V, 3), F (T, 3) (the
+    sum of the adjacent faces' cross products, normalised); a vertex whose faces are all
+    degenerate gets 0.
 
-    N = igl.per_vertex_normals(np.ascontiguousarray(X, float),
-                               np.ascontiguousarray(F, np.int64),
-                               igl.PER_VERTEX_NORMALS_WEIGHTING_TYPE_AREA)
-    return np.nan_to_num(N, nan=0.0)
+    numpy, not libigl's per_vertex_normals: called from worker threads (training, the
+    evaluation's Dask threads), libigl's internal thread pool was seen to hang."""
+    X = np.asarray(X, float)
+    F = np.asarray(F)
+    fn = np.cross(X[F[:, 1]] - X[F[:, 0]], X[F[:, 2]] - X[F[:, 0]])
+    idx = F.ravel()
+    N = np.stack([np.bincount(idx, np.repeat(fn[:, c], 3), minlength=len(X))
+                  for c in range(3)], axis=1)
+    n = np.linalg.norm(N, axis=1, keepdims=True)
+    return np.divide(N, n, out=np.zeros_like(N), where=n > 0)
 
 
 def surface_for(faces, n_vertices: int) -> LoopSurface:
