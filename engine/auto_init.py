@@ -271,12 +271,14 @@ def _free_space_of(X, F, cam, mask) -> float:
     if not facing.any():
         return 1.0
     c = c[facing]
-    ok = c[:, 2] > 1e-3
+    # faces behind the camera count as free space too (so the fraction is never 0 / 0, a
+    # NaN score no other hypothesis could beat)
+    ok = np.flatnonzero(c[:, 2] > 1e-3)
     u = np.round(cam.fx * c[ok, 0] / c[ok, 2] + cam.cx).astype(int)
     v = np.round(cam.fy * c[ok, 1] / c[ok, 2] + cam.cy).astype(int)
     inside = (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
-    hit = np.zeros(len(u), bool)
-    hit[inside] = mask[v[inside], u[inside]]
+    hit = np.zeros(len(c), bool)
+    hit[ok[inside]] = mask[v[inside], u[inside]]
     return float(1.0 - hit.mean())
 
 

@@ -183,3 +183,14 @@ def test_search_estimates_the_hand_size_and_the_fit_starts_from_it(model):
     _, b, method = initial_poses(model, [frame], th0, search_articulation=True,
                                  options=default_options(model))
     assert method == "user+search" and abs(b[0] - 0.88) < 0.04
+
+
+def test_free_space_of_a_hand_behind_the_camera_is_all_free(model, fist):
+    """A pose with the whole hand behind the camera: every camera-facing face is in free
+    space (1.0), not a 0 / 0 NaN that would make the hypothesis unbeatable."""
+    frame, th_true = fist
+    th = np.array(th_true, float)
+    th[5] = -abs(th[5]) - 0.5
+    f = free_space_fraction(model, th, model.default_beta(), frame)
+    assert f == 1.0
+    assert free_space_fraction(model, th_true, model.default_beta(), frame) < 0.2
