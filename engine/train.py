@@ -598,6 +598,13 @@ class Trainer:
         Js = self.skin_rows.multiply(sw * alpha[None, :]).tocsr()
         return rs, Js
 
+    def shape_weights(self) -> np.ndarray:
+        """(S K,) the shape prior's weight per beta entry, subject by subject: l_shape' =
+        l_shape x (that subject's points) / mm^2, as Personalizer.energy weighs E_shape (17),
+        so the joint LM's model of the prior is the prior the energy evaluates."""
+        return np.repeat([self.opt.fit.l_shape * max(d.n_points, 1) * MM2 for d in self.data],
+                         self.K)
+
     def _joint_stage(self, state, stage, progress, cancel, it0, total, name):
         """NonLinear(N) over everything: LM, u by Schur, PCG on the reduced system."""
         from engine.arap import arap_residual_jacobian, arap_rotations
@@ -608,7 +615,7 @@ class Trainer:
         mu, nu = self.opt.fit.mu0, 2.0
         it = 0
         lin = None
-        ls = self.opt.fit.l_shape * self.n_points * MM2
+        ls = self.shape_weights()
         skin_damp = [1.0]
         while it < stage.iterations:
             if _is_cancelled(cancel):
@@ -658,6 +665,7 @@ class Trainer:
                system=None):
         """Damped reduced system by PCG -> (delta (n,), u steps per frame, predicted decrease).
 
+        ls: (S K,) the shape prior's weights (shape_weights);
         ra, A: the ARAP residuals and their (constant) Jacobian w.r.t. [V, L] (model free);
         rs, Js: the skin prior's residuals and Jacobian w.r.t. the log-weights (skin free);
         skin_damp: a one-element list, the log-weights' extra damping factor (adapted here
@@ -818,7 +826,7 @@ class Trainer:
             blocks of the log skin weights. Returns x (n,) or None."""
             pre_inv_th = {k: np.linalg.inv(v + np.diag(damp[k:k + Df]) + 1e-12 * np.eye(Df))
                           for k, v in pre_th.items()}
-            pre_inv_b = [np.linalg.inv(pre_b[s] + ls * np.eye(K)
+            pre_inv_b = [np.linalg.inv(pre_b[s] + np.diag(ls[s * K:(s + 1) * K])
                                        + np.diag(damp[lay["nth"] + s * K:lay["nth"] + (s + 1) * K]))
                          for s in range(len(self.data))]
             dmod = diag[o_model:o_w] + damp[o_model:o_w]
@@ -920,7 +928,7 @@ class Trainer:
                 quad += float(np.sum((A @ x[o_model:o_w]) ** 2))
             if skin:
                 quad += float(np.sum((Js @ x[o_w:]) ** 2))
-            quad += ls * float(np.sum(x[lay["nth"]:lay["nth"] + lay["nb"]] ** 2))
+            quad += float(np.sum(ls * x[lay["nth"]:lay["nth"] + lay["nb"]] ** 2))
             quad += float(np.sum((pose_J * x[:lay["nth"]]) ** 2))
             lin_u = sum(float(np.sum(fr["blocks"]["gu"] * du)) for fr, du in zip(frames, dus))
             return dus, -(2.0 * (g @ x + lin_u) + quad)

@@ -122,3 +122,20 @@ def test_checkpoint_round_trip(template, tmp_path):
     assert np.array_equal(back.betas, st.betas) and np.array_equal(back.faces[1][0], st.faces[1][0])
     assert load_checkpoint(tmp_path / "c.npz", "other") is None
     assert initial_model(template, 3).V[1:].any() == False  # noqa: E712
+
+
+def test_joint_lm_weighs_the_shape_prior_as_the_energy_does(template):
+    """The joint LM's shape prior weights (Trainer.shape_weights, used by _joint_stage for
+    the reduced system's gradient and curvature) are the prior the energy evaluates, subject
+    by subject (a weight from the total point count was S times too stiff)."""
+    subjects = _subjects(template, S=2, F=1, n=120)
+    subjects[1] = [Frame(f.points[:60], f.normals[:60]) for f in subjects[1]]   # unequal
+    tr = Trainer(template, subjects, _options(template, K=2))
+    st = tr.initial_state(init="rigid")
+    st.betas = st.betas + np.array([[0.03, 0.02], [-0.04, 0.01]])
+    ls = tr.shape_weights()
+    assert ls.shape == (4,) and ls[0] == pytest.approx(2 * ls[2])
+    _, terms, _ = tr.energy(st, "l2")
+    res = st.betas.copy()
+    res[:, 0] -= 1.0
+    assert float(np.sum(ls * res.ravel() ** 2)) == pytest.approx(terms["shape"], rel=1e-12)

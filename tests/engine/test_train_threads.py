@@ -10,7 +10,7 @@ from engine import synth
 from engine.arap import arap_residual_jacobian
 from engine.fit_subject import default_options
 from engine.frame import Frame
-from engine.personalize import MM2, Stage
+from engine.personalize import Stage
 from engine.template import load_template
 from engine.train import TrainOptions, Trainer, fingerprint
 
@@ -59,7 +59,7 @@ def _system(tr, st, model=True, skin=True):
     ra, A = arap_residual_jacobian(tr.arap, st.V, st.L, st.Rv, st.Rb)
     rs, Js = tr._skin_jacobian(st)
     sysd = {}
-    ls = tr.opt.fit.l_shape * tr.n_points * MM2
+    ls = tr.shape_weights()
     step = tr._solve(st, frames, lay, ra, A, 1e-3, ls, rs if skin else None,
                      Js if skin else None, [1.0], system=sysd)
     return frames, lay, sysd, step
