@@ -1,7 +1,8 @@
 """One LM iteration of the training problem (model free): ours vs scipy least_squares (issue 5).
 
     python -m benchmarks.train_speed [--scales 2x2x300,3x3x500] [--K 5] [--iterations 3]
-                                     [--paper | --no-paper] [--algorithm1 SxFxN]
+                                     [--paper | --no-paper] [--no-paper-scipy]
+                                     [--algorithm1 SxFxN]
                                      [--threads 2] [--scipy-max-gib 14]
 
 The problem (identical for both solvers; engine.train.Trainer's joint stage with the model
@@ -18,26 +19,42 @@ engine.fit_energy.frame_terms are exact for both solvers):
                  the state's (ours updates them exactly after an accepted step)
     shape prior  sqrt(l_shape') (beta_s - e_1), pose prior sqrt(l_pose') viol^2 per DOF.
 
-Solvers, one iteration each (the linearisation, the linear solve, the trial evaluation):
+Solvers, one iteration each: the same unit of work on both sides, a linearisation, its
+linear solve(s) and the trial evaluations until a step is accepted.
   ours   Trainer._joint_stage: u eliminated by 2x2 Schur complements, the reduced system
-         over (theta, beta, V, L) by matrix-free PCG (Ceres' ITERATIVE_SCHUR); seconds per LM
-         iteration = wall time of `--iterations` iterations / their number (rejected steps
-         count as iterations, as in the solver's own loop).
+         over (theta, beta, V, L) by matrix-free PCG (Ceres' ITERATIVE_SCHUR); seconds per
+         accepted step = wall time of `--iterations` attempts / the accepted ones (a rejected
+         attempt reuses the linearisation with more damping; seconds per attempt are
+         reported too).
   scipy  scipy.optimize.least_squares(method="trf", tr_solver="lsmr", x_scale="jac") with
          jac = the analytic sparse Jacobian (CSR; the same residuals, the same sparsity),
          each u kept in its starting face (scipy cannot walk across triangle edges; frame_terms
-         clamps the barycentrics into the face). Seconds per iteration = median interval
-         between consecutive Jacobian evaluations (trf evaluates J once per accepted step;
-         the interval holds the lsmr solve and the trial residual evaluations).
-  Ratio = scipy / ours at each scale where scipy was run. Also: the time scipy takes to
+         clamps the barycentrics into the face). Seconds per iteration as trf counts them
+         (one line per Jacobian in its verbose output): the time from the first to the last
+         Jacobian evaluation over their number minus one; each holds a Jacobian, one lsmr
+         solve and the trials until a step is accepted (trf retries a rejected step in its
+         2-D subspace with a smaller radius, without a new lsmr solve). The Jacobian, trial
+         and lsmr + trf parts are reported, and seconds per trial (the figure versions
+         before 2026-12-13 reported as scipy's iteration, against ours per attempt; kept as
+         ratio_per_trial).
+  Ratio = scipy per iteration / ours per accepted step at each scale where scipy was run
+  (goal_10x_met: at the paper's scale). Also: the time scipy takes to
   reach the energy ours has after --iterations (or not within --target-budget seconds);
   scipy solves the slightly more constrained fixed-face problem, so part of that gap is
   the correspondences that cannot walk, not the solver.
 
 At the paper's scale (30 subjects x 15 frames x 1,000 points, K = 5; --paper, the default)
-ours runs in a child process (so its peak RSS is its own) and scipy is not run: its
-Jacobian alone is counted (nnz of one frame's rows x frames + the ARAP rows; bytes of CSR
-values + column indices, 12 bytes per entry) and reported as the reason.
+ours runs in a child process (so its peak RSS is its own), then scipy in another child
+(--paper-scipy, the default) when its estimated peak fits in 90 % of MemAvailable; else the
+reason is reported. Its Jacobian is 476 M nonzeros (5.3 GiB as CSR), stacked frame by frame
+into one CSR matrix (stack_rows) so that one copy is held while it is built; trf as
+configured above would still hold ~5.5 of them (~30 GiB), so at that scale it gets the
+same matrix as a LinearOperator (time_scipy's `lean`: ~2.7 Jacobians, measured ~12 GiB).
+
+--lsmr-maxiter N caps scipy's lsmr at N iterations (each one J and one J^T product, as one
+of ours' PCG products; ours uses at most 20) instead of scipy's default (to atol = btol =
+1e-6, several hundred products here): a cheaper, less exact scipy iteration, the
+sensitivity of the ratio to that setting.
 
 --algorithm1 SxFxN (e.g. 30x15x1000) also runs the whole Algorithm 1 (engine.train.ALGORITHM_1,
 K = 5, from the same initial state) in a child process and reports the time and energy
@@ -52,14 +69,15 @@ ours is timed with 1 thread and with --threads threads, and scipy runs in the sa
 with the same CPUs: its trf + lsmr work is scipy.sparse matrix-vector products and numpy
 vector operations, which are single-threaded whatever the BLAS setting, so both ratios are
 reported (ratio_1thread: ours on one thread, ratio: ours on --threads). scipy is skipped at
-a scale whose Jacobian would exceed --scipy-max-gib as CSR (its peak is ~2-3x that: the
-per-frame blocks and the stacked matrix coexist, and trf's x_scale="jac" squares a copy).
+a --scales scale whose Jacobian would exceed --scipy-max-gib as CSR (its peak is ~5.5x that,
+see time_scipy).
 At the paper scale ours is timed with 1 and with --threads threads in the child. Prints
 one JSON line at the end.
 """
 from benchmarks._common import _cpu_busy, emit, header, load_report, pin_one_core  # first: thread env
 
 import argparse  # noqa: E402
+import ctypes  # noqa: E402
 import json  # noqa: E402
 import os  # noqa: E402
 import resource  # noqa: E402
@@ -71,6 +89,7 @@ from dataclasses import replace  # noqa: E402
 import numpy as np  # noqa: E402
 import scipy.sparse as sp  # noqa: E402
 from scipy.optimize import least_squares  # noqa: E402
+from scipy.sparse.linalg import LinearOperator  # noqa: E402
 
 from engine import synth  # noqa: E402
 from engine.arap import arap_residual_jacobian  # noqa: E402
@@ -139,16 +158,32 @@ def build(S: int, F: int, N: int, K: int, seed: int = 5, threads: int = 1):
 
 def time_ours(tr: Trainer, st, iterations: int, threads: int | None = None) -> dict:
     """Seconds per LM iteration of the joint stage (and the energies before/after), with
-    `threads` worker threads (None: the trainer's setting)."""
+    `threads` worker threads (None: the trainer's setting). Two counts: per step attempt
+    (s_per_iter: the solver's own loop, rejected attempts included; they reuse the
+    linearisation) and per accepted step (s_per_step: one linearisation, its linear
+    solve(s) and trial evaluations; the unit scipy's trf counts as an iteration)."""
     if threads is not None:
         tr.opt = replace(tr.opt, threads=threads)
     stage = Stage(1, iterations, "l2", STAGE_FREE)
     E0 = tr.energy(st, "l2")[0]
+    accepted = [0]
+
+    def progress(step, total, info):       # called once per accepted step
+        accepted[0] += 1
+
+    n_pcg = len(tr.pcg_log)
     t, c = time.perf_counter(), time.process_time()
-    out = tr._joint_stage(st.copy(), stage, None, None, 0, iterations, "bench")
+    out = tr._joint_stage(st.copy(), stage, progress, None, 0, iterations, "bench")
     dt, dc = time.perf_counter() - t, time.process_time() - c
-    return {"s_per_iter": dt / iterations, "cpu_s_per_iter": dc / iterations, "E0": E0,
-            "E": tr.energy(out, "l2")[0], "iterations": iterations, "threads": tr.n_threads}
+    # attempts made: one PCG solve each (model free, skin weights fixed); the stage may stop
+    # early (its tolerance, or damping beyond 1e8)
+    attempts = max(len(tr.pcg_log) - n_pcg, 1)
+    acc = accepted[0]
+    return {"s_per_iter": dt / attempts, "cpu_s_per_iter": dc / attempts,
+            "s_per_step": dt / acc if acc else float("nan"),
+            "cpu_s_per_step": dc / acc if acc else float("nan"), "accepted": acc,
+            "attempts": attempts, "E0": E0, "E": tr.energy(out, "l2")[0],
+            "iterations": iterations, "threads": tr.n_threads}
 
 
 def warm_up(threads: int) -> None:
@@ -166,7 +201,7 @@ class ScipyProblem:
         self.lay = tr._layout(model=True, skin=False)
         self.n_pts = [len(b) for bs in st.barys for b in bs]
         self.n_u = 2 * sum(self.n_pts)
-        self.ls = tr.opt.fit.l_shape * tr.n_points * MM2
+        self.ls = tr.shape_weights()                  # (S K,) per subject, as the energy
         self.lp = tr.opt.fit.l_pose * MM2
         tpl = tr.template
         self.lo = np.where(tpl.dof_bone >= 0, tpl.theta_min, -np.inf)[tr.free]
@@ -228,7 +263,7 @@ class ScipyProblem:
         JA = sp.hstack([sp.csr_matrix((A.shape[0], o)), A,
                         sp.csr_matrix((A.shape[0], n - lay["o_w"]))]).tocsr()
         nb = lay["nb"]
-        Jb = sp.csr_matrix((np.full(nb, np.sqrt(self.ls)), (np.arange(nb), lay["nth"] + np.arange(nb))),
+        Jb = sp.csr_matrix((np.sqrt(self.ls), (np.arange(nb), lay["nth"] + np.arange(nb))),
                            shape=(nb, n))
         jp = np.concatenate(jp)
         Jp = sp.csr_matrix((jp, (np.arange(lay["nth"]), np.arange(lay["nth"]))), shape=(lay["nth"], n))
@@ -300,10 +335,50 @@ class ScipyProblem:
     def jacobian(self, x):
         Js = [self.frame_jacobian(*a)[1] for a in self._frames(x, True)]
         Js.append(self._priors(x, True)[1])
-        return sp.vstack(Js).tocsr()
+        return stack_rows(Js)
 
     def energy(self, x):
         return float(np.sum(self.residuals(x) ** 2))
+
+
+def _malloc_trim() -> None:
+    """Return free heap pages to the system (glibc malloc_trim(0)); no-op where absent."""
+    try:
+        ctypes.CDLL(None).malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
+
+
+def stack_rows(blocks: list) -> sp.csr_matrix:
+    """Row-stack CSR blocks (same column count) into one CSR matrix, emptying `blocks` as
+    it goes: the result's arrays are filled block by block while each block is freed, so the
+    peak is about one copy of the Jacobian (sp.vstack holds the blocks and the result
+    together: two copies, 11 GiB at the paper's scale). The freed blocks' heap pages are
+    handed back to the system every 16 blocks (glibc's malloc_trim; elsewhere a no-op):
+    without that they stay in the process, and the peak is two copies again."""
+    n = blocks[0].shape[1]
+    nnz = sum(b.nnz for b in blocks)
+    rows = sum(b.shape[0] for b in blocks)
+    itype = np.int32 if max(nnz, n) < 2 ** 31 - 1 else np.int64
+    data = np.empty(nnz)
+    indices = np.empty(nnz, dtype=itype)
+    indptr = np.empty(rows + 1, dtype=itype)
+    indptr[0] = 0
+    at = r = 0
+    for i in range(len(blocks)):
+        b = blocks[i]
+        blocks[i] = None
+        b.sort_indices()
+        data[at:at + b.nnz] = b.data
+        indices[at:at + b.nnz] = b.indices
+        indptr[r + 1:r + 1 + b.shape[0]] = b.indptr[1:].astype(itype) + at
+        at += b.nnz
+        r += b.shape[0]
+        del b
+        if i % 16 == 15:
+            _malloc_trim()
+    blocks.clear()
+    return sp.csr_matrix((data, indices, indptr), shape=(rows, n))
 
 
 class _Enough(Exception):
@@ -336,44 +411,122 @@ def scipy_time_to(prob: ScipyProblem, target: float, budget_s: float) -> dict:
             "budget_s": budget_s}
 
 
-def time_scipy(prob: ScipyProblem, iterations: int, budget_s: float) -> dict:
-    """Seconds per trf iteration, counted like ours (an iteration = one trust-region
-    subproblem solved by lsmr and its trial residuals; accepted ones also relinearise): the
-    time from the first to the last of `iterations` + 1 Jacobian evaluations divided by the
-    residual evaluations in between. The run is stopped from inside jac() (or after
-    budget_s)."""
+def sparse_operator(J: sp.csr_matrix, count: list | None = None) -> LinearOperator:
+    """J as a LinearOperator whose adjoint products use J's transpose view (CSC, no copy;
+    scipy's aslinearoperator(J) caches J.T.conj() for its adjoint: a second copy of J).
+    count[0] += 1 per J^T product (lsmr does one J and one J^T product per iteration)."""
+    count = [0] if count is None else count
+
+    def rmatvec(v):
+        count[0] += 1
+        return J.T @ v
+
+    return LinearOperator(J.shape, dtype=J.dtype, matvec=lambda v: J @ v, rmatvec=rmatvec,
+                          matmat=lambda X: J @ X, rmatmat=lambda X: J.T @ X)
+
+
+def time_scipy(prob: ScipyProblem, iterations: int, budget_s: float, lean: bool = False,
+               lsmr_maxiter: int | None = None) -> dict:
+    """Seconds per trf iteration, as scipy counts them (its verbose output prints one line
+    per Jacobian): one iteration = one Jacobian, one lsmr solve of the 2-D trust-region
+    subspace, and the trial residual evaluations until a step is accepted (trf retries a
+    rejected step inside that subspace with a smaller radius, without a new lsmr solve).
+    Measured as the time from the first to the last of `iterations` + 1 Jacobian
+    evaluations over their number minus one; the run is stopped right after the last of
+    them (or once budget_s has passed since the first; trf may also stop by itself, e.g.
+    its ftol test). Also per trial (s_per_trial: the same span over the residual
+    evaluations in it), where the time goes (jac_s, fun_s, and the rest: lsmr and trf's own
+    work), each iteration's seconds and trials ("intervals"), and (lean) lsmr's products.
+
+    lsmr_maxiter: tr_options={"maxiter": n} (None: scipy's default, min(m, n) iterations to
+    atol = btol = 1e-6); one lsmr iteration is one J and one J^T product, as one of ours'
+    PCG products.
+
+    lean: the same Jacobian (CSR) handed to trf wrapped as a LinearOperator
+    (sparse_operator), with x_scale the column norms of the first Jacobian: what
+    x_scale="jac" computes from it (up to rounding: 1 / (1 / c)), so the first iteration is
+    the same arithmetic. It copies less: with a sparse matrix, scipy 1.17's least_squares
+    keeps its own copy besides the one it returns to trf, the adjoint operator caches a
+    conjugate-transpose copy every iteration, and x_scale="jac" squares another: ~4.5-5.5
+    Jacobians at once (measured at 3x15x1000), ~30 GiB at the paper's scale; the operator
+    form holds ~2 (the held one and the next being built), and per iteration it is, if
+    anything, a little faster (no copies)."""
     stamps, cpu, best, nfun = [], [], [np.inf], []
+    jac_s, fun_s, last, E_at_jac = [], [], [np.nan], []
+    products = [0]
+    budget_hit = [False]
 
     def fun(x):
+        t = time.perf_counter()
         r = prob.residuals(x)
-        best[0] = min(best[0], float(r @ r))
+        last[0] = float(r @ r)
+        best[0] = min(best[0], last[0])
         nfun.append(len(stamps))      # how many Jacobians existed when this trial ran
+        fun_s.append((len(stamps), time.perf_counter() - t))
         return r
 
-    def jac(x):
-        if len(stamps) > iterations or (stamps and time.perf_counter() - stamps[0] > budget_s):
-            raise _Enough()
-        J = prob.jacobian(x)
-        stamps.append(time.perf_counter())
-        cpu.append(time.process_time())
-        return J
-
+    t0 = time.perf_counter()
     x0 = prob.x0()
     E0 = prob.energy(x0)
-    t = time.perf_counter()
+    first = []
+    x_scale = "jac"
+    if lean:
+        t = time.perf_counter()
+        J0 = prob.jacobian(x0)
+        col = np.sqrt(np.asarray(J0.power(2).sum(axis=0)).ravel())
+        col[col == 0] = 1.0
+        x_scale = 1.0 / col
+        first.append((J0, time.perf_counter() - t))
+        del J0, col
+
+    def jac(x):
+        if stamps and time.perf_counter() - stamps[0] > budget_s and len(stamps) > 1:
+            budget_hit[0] = True
+            raise _Enough()
+        if first:                      # lean: the first Jacobian was built above
+            J, dt = first.pop()
+        else:
+            t = time.perf_counter()
+            J = prob.jacobian(x)
+            dt = time.perf_counter() - t
+        stamps.append(time.perf_counter())
+        E_at_jac.append(last[0])     # trf relinearises right after the accepted trial
+        jac_s.append(dt)
+        cpu.append(time.process_time())
+        if len(stamps) > iterations:
+            raise _Enough()          # the last interval is complete
+        return sparse_operator(J, products) if lean else J
+
     try:
-        least_squares(fun, x0, jac=jac, method="trf", tr_solver="lsmr", x_scale="jac",
-                      verbose=0)
+        least_squares(fun, x0, jac=jac, method="trf", tr_solver="lsmr", x_scale=x_scale,
+                      verbose=0, tr_options={} if lsmr_maxiter is None
+                      else {"maxiter": int(lsmr_maxiter)})
     except _Enough:
         pass
-    total = time.perf_counter() - t
+    total = time.perf_counter() - t0
     n_trials = sum(1 for k in nfun if 1 <= k < len(stamps))   # between first and last J
-    span = stamps[-1] - stamps[0] if len(stamps) > 1 else float("nan")
-    cspan = cpu[-1] - cpu[0] if len(cpu) > 1 else float("nan")
-    return {"s_per_iter": span / max(n_trials, 1), "cpu_s_per_iter": cspan / max(n_trials, 1),
-            "trials": n_trials, "accepted": len(stamps) - 1,
-            "first_jacobian_s": stamps[0] - t if stamps else float("nan"),
-            "total_s": total, "njev": len(stamps), "E0": E0, "E": best[0]}
+    n_it = len(stamps) - 1
+    span = stamps[-1] - stamps[0] if n_it >= 1 else float("nan")
+    cspan = cpu[-1] - cpu[0] if n_it >= 1 else float("nan")
+    in_jac = float(sum(jac_s[1:]))
+    in_fun = float(sum(dt for k, dt in fun_s if 1 <= k < len(stamps)))
+    intervals = [{"s": round(stamps[i + 1] - stamps[i], 3),
+                  "trials": sum(1 for k in nfun if k == i + 1),
+                  "E_after": E_at_jac[i + 1]} for i in range(n_it)]
+    per = max(n_it, 1) if n_it >= 1 else float("nan")
+    return {"s_per_iter": span / per, "cpu_s_per_iter": cspan / per,
+            "s_per_trial": span / max(n_trials, 1), "trials": n_trials, "accepted": n_it,
+            "intervals": intervals,
+            "jac_s_per_iter": in_jac / per, "fun_s_per_trial": in_fun / max(n_trials, 1),
+            "lsmr_and_trf_s_per_iter": (span - in_jac - in_fun) / per,
+            "lsmr_products": products[0] if lean else None,      # J^T products (lean only)
+            "lsmr_maxiter": lsmr_maxiter,
+            "first_jacobian_s": stamps[0] - t0 if stamps else float("nan"),
+            "total_s": total, "njev": len(stamps), "E0": E0, "E": best[0],
+            "E_at_jac": E_at_jac, "lean": lean,
+            # trf ended before the Jacobians asked for (its own termination tests: with a
+            # step that barely lowers the energy, ftol)
+            "stopped_itself": len(stamps) <= iterations and not budget_hit[0]}
 
 
 def jacobian_size(prob: ScipyProblem, S: int, F: int, N: int, K: int) -> dict:
@@ -407,12 +560,44 @@ def child_paper(args) -> dict:
     r = time_ours(tr, st, args.paper_iterations, args.threads)
     if args.threads > 1:
         one = time_ours(tr, st, args.paper_iterations, 1)
-        r["one_thread"] = {k: one[k] for k in ("s_per_iter", "cpu_s_per_iter", "E")}
+        r["one_thread"] = {k: one[k] for k in ("s_per_iter", "cpu_s_per_iter", "s_per_step",
+                                                "accepted", "E")}
     r.update({"build_s": build_s, "peak_rss_mib_after_build": rss_build,
               "peak_rss_mib": peak_rss_mib(), "points": tr.n_points})
     prob = ScipyProblem(tr, st)
     r["scipy_jacobian"] = jacobian_size(prob, 30, 15, 1000, 5)
     return r
+
+
+def mem_available_mib() -> float:
+    """MemAvailable from /proc/meminfo (MiB), or inf where there is none."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return float("inf")
+
+
+def child_scipy(scale: str, iterations: int, budget_s: float, lean: bool,
+                lsmr_maxiter: int | None = None) -> dict:
+    """scipy's trf iterations (time_scipy) at scale SxFxN, K = 5, in this (child) process,
+    with its peak RSS (the parent picks `lean` and runs it only when the estimate fits)."""
+    S, F, N = (int(v) for v in scale.lower().split("x"))
+    tr, st = build(S, F, N, 5, threads=1)
+    prob = ScipyProblem(tr, st)
+    r = time_scipy(prob, iterations, budget_s, lean=lean, lsmr_maxiter=lsmr_maxiter)
+    r["peak_rss_mib"] = peak_rss_mib()
+    return r
+
+
+def scipy_peak_estimate_mib(csr_bytes: int, lean: bool) -> float:
+    """scipy's peak RSS in its child: ~5.5 Jacobians with a sparse matrix, ~2.7 with the
+    lean operator (time_scipy; both measured at 3x15x1000), plus the problem and the
+    interpreter (~1 GiB)."""
+    return (2.7 if lean else 5.5) * csr_bytes / 2 ** 20 + 1024.0
 
 
 def child_algorithm1(scale: str, threads: int = 1) -> dict:
@@ -444,6 +629,42 @@ def child_algorithm1(scale: str, threads: int = 1) -> dict:
             "localopts": marks}
 
 
+def scipy_figures(sci: dict, ours: dict, ours1: dict) -> dict:
+    """The comparison figures of one scale from time_scipy's and time_ours' results.
+
+    ratio: scipy's seconds per iteration (trf's own count: a Jacobian, an lsmr solve and the
+    trials until a step is accepted) over ours' seconds per accepted step (a linearisation,
+    PCG solve(s) and trials until a step is accepted): the same unit of work on both sides.
+    ratio_per_trial: scipy's seconds per trial (its retries inside the 2-D subspace count as
+    iterations; the figure earlier versions reported) over ours' seconds per attempt."""
+    return {"scipy_s_per_iter": round(sci["s_per_iter"], 3),
+            "scipy_s_per_trial": round(sci["s_per_trial"], 3),
+            "scipy_trials": sci["trials"], "scipy_accepted": sci["accepted"],
+            "scipy_jac_s_per_iter": round(sci["jac_s_per_iter"], 3),
+            "scipy_fun_s_per_trial": round(sci["fun_s_per_trial"], 3),
+            "scipy_lsmr_and_trf_s_per_iter": round(sci["lsmr_and_trf_s_per_iter"], 3),
+            "scipy_lsmr_products": sci["lsmr_products"], "scipy_lsmr_maxiter": sci["lsmr_maxiter"],
+            "scipy_intervals": sci["intervals"], "scipy_lean": sci["lean"],
+            "scipy_stopped_itself": sci["stopped_itself"],
+            "scipy_cpu_s_per_iter": round(sci["cpu_s_per_iter"], 3),
+            "ratio": round(sci["s_per_iter"] / ours["s_per_step"], 2),
+            "ratio_1thread": round(sci["s_per_iter"] / ours1["s_per_step"], 2),
+            "ratio_cpu": round(sci["cpu_s_per_iter"] / ours["cpu_s_per_step"], 2),
+            "ratio_per_trial": round(sci["s_per_trial"] / ours["s_per_iter"], 2),
+            "scipy_E": [sci["E0"], sci["E"]],
+            "scipy_first_jacobian_s": round(sci["first_jacobian_s"], 3)}
+
+
+def print_ratio(row: dict, threads: int) -> None:
+    print(f"{row['scale']}: ours {row.get('ours_s_per_step', row.get('s_per_step')):.3f} s per "
+          f"accepted step ({threads} threads); scipy {row['scipy_s_per_iter']:.3f} s per trf "
+          f"iteration (Jacobian {row['scipy_jac_s_per_iter']:.3f} s, lsmr + trf "
+          f"{row['scipy_lsmr_and_trf_s_per_iter']:.3f} s, {row['scipy_trials']} trials of "
+          f"{row['scipy_fun_s_per_trial']:.3f} s in {row['scipy_accepted']} iterations) -> "
+          f"{row['ratio']}x ({row['ratio_1thread']}x vs 1 thread; CPU {row['ratio_cpu']}x; per "
+          f"trial vs per attempt {row['ratio_per_trial']}x)", flush=True)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m benchmarks.train_speed")
     ap.add_argument("--scales", default="2x2x300,3x3x500",
@@ -463,7 +684,18 @@ def main(argv=None):
                          "2-core machine); ours is also timed with 1 thread at every scale")
     ap.add_argument("--scipy-max-gib", type=float, default=14.0,
                     help="skip scipy at a scale whose Jacobian would exceed this as CSR (14)")
+    ap.add_argument("--paper-scipy", dest="paper_scipy", action="store_true", default=True,
+                    help="also run scipy at the paper's scale in a child process when its "
+                         "estimated peak fits in 90%% of MemAvailable (the default; ~5-10 min, "
+                         "~12-15 GiB)")
+    ap.add_argument("--no-paper-scipy", dest="paper_scipy", action="store_false")
+    ap.add_argument("--paper-scipy-iterations", type=int, default=1,
+                    help="trf iterations timed at the paper's scale (1; each takes minutes)")
+    ap.add_argument("--lsmr-maxiter", type=int, default=None,
+                    help="cap scipy's lsmr iterations (default: scipy's own, to 1e-6)")
     ap.add_argument("--child-paper", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--child-scipy", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--lean-scipy", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--child-algorithm1", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     pin = pin_cores(args.threads)
@@ -472,6 +704,10 @@ def main(argv=None):
         return 0
     if args.child_algorithm1:
         print(json.dumps(child_algorithm1(args.child_algorithm1, args.threads)), flush=True)
+        return 0
+    if args.child_scipy:
+        print(json.dumps(child_scipy(args.child_scipy, args.paper_iterations, 3600.0,
+                                     args.lean_scipy, args.lsmr_maxiter)), flush=True)
         return 0
     header("train_speed", pin)
     print(f"ours: {args.threads} worker thread(s) on CPUs {pin['pinned_cpu']} (and 1 thread "
@@ -489,34 +725,27 @@ def main(argv=None):
         row = {"scale": f"{S}x{F}x{N}", "points": tr.n_points, "unknowns": size["cols"],
                "jacobian_nnz": size["nnz"], "jacobian_mib": round(size["csr_bytes"] / 2 ** 20, 1),
                "ours_s_per_iter": round(ours["s_per_iter"], 3),
-               "ours_cpu_s_per_iter": round(ours["cpu_s_per_iter"], 3),
+               "ours_s_per_step": round(ours["s_per_step"], 3),
+               "ours_accepted": ours["accepted"],
+               "ours_cpu_s_per_step": round(ours["cpu_s_per_step"], 3),
                "ours_1thread_s_per_iter": round(ours1["s_per_iter"], 3),
+               "ours_1thread_s_per_step": round(ours1["s_per_step"], 3),
                "ours_E": [ours["E0"], ours["E"]], "ours_1thread_E": ours1["E"]}
         if size["csr_bytes"] > args.scipy_max_gib * 2 ** 30:
             row["scipy_not_run"] = (f"its Jacobian would have {size['nnz']:,} nonzeros "
                                     f"({size['csr_bytes'] / 2 ** 30:.1f} GiB as CSR) > "
                                     f"--scipy-max-gib {args.scipy_max_gib}")
-            print(f"{row['scale']}: ours {row['ours_s_per_iter']} s/it ({args.threads} threads), "
-                  f"{row['ours_1thread_s_per_iter']} s/it (1 thread); scipy not run: "
+            print(f"{row['scale']}: ours {row['ours_s_per_step']} s per step ({args.threads} "
+                  f"threads), {row['ours_1thread_s_per_step']} s (1 thread); scipy not run: "
                   f"{row['scipy_not_run']}", flush=True)
             out["scales"].append(row)
             continue
-        sci = time_scipy(prob, args.iterations, 600)
-        row.update({"scipy_s_per_iter": round(sci["s_per_iter"], 3),
-                    "ratio": round(sci["s_per_iter"] / ours["s_per_iter"], 2),
-                    "ratio_1thread": round(sci["s_per_iter"] / ours1["s_per_iter"], 2),
-                    "scipy_cpu_s_per_iter": round(sci["cpu_s_per_iter"], 3),
-                    "ratio_cpu": round(sci["cpu_s_per_iter"] / ours["cpu_s_per_iter"], 2),
-                    "scipy_E": [sci["E0"], sci["E"]],
-                    "scipy_first_jacobian_s": round(sci["first_jacobian_s"], 3),
-                    "peak_rss_mib_so_far": round(peak_rss_mib(), 1)})
+        sci = time_scipy(prob, args.iterations, 600, lsmr_maxiter=args.lsmr_maxiter)
+        row.update(scipy_figures(sci, ours, ours1))
+        row["peak_rss_mib_so_far"] = round(peak_rss_mib(), 1)
         print(f"{row['scale']}: {row['points']} points, {row['unknowns']} unknowns, J nnz "
-              f"{row['jacobian_nnz']} ({row['jacobian_mib']} MiB): ours {row['ours_s_per_iter']} s/it "
-              f"({args.threads} threads; {row['ours_1thread_s_per_iter']} s/it on 1), "
-              f"scipy {row['scipy_s_per_iter']} s/it -> {row['ratio']}x ({row['ratio_1thread']}x "
-              f"vs 1 thread; CPU time: {row['ours_cpu_s_per_iter']} vs "
-              f"{row['scipy_cpu_s_per_iter']} s/it, {row['ratio_cpu']}x); peak RSS so far "
-              f"{row['peak_rss_mib_so_far']:.0f} MiB", flush=True)
+              f"{row['jacobian_nnz']} ({row['jacobian_mib']} MiB)", flush=True)
+        print_ratio(row, args.threads)
         tt = scipy_time_to(prob, ours["E"], args.target_budget)
         ours_total = ours["s_per_iter"] * ours["iterations"]
         row["scipy_to_ours_E"] = tt
@@ -530,11 +759,6 @@ def main(argv=None):
         print(f"  to ours' energy after {ours['iterations']} iterations ({ours['E']:.4e}): ours "
               f"{ours_total:.2f} s, scipy {sci_txt} -> {row['ratio_to_same_E']}x", flush=True)
         out["scales"].append(row)
-    ran = [r for r in out["scales"] if "ratio" in r]
-    if ran:
-        out["ratio_min"] = min(r["ratio"] for r in ran)
-        out["ratio_1thread_min"] = min(r["ratio_1thread"] for r in ran)
-        out["goal_10x_met"] = bool(out["ratio_min"] >= 10)
     if args.paper:
         print("paper scale (30 x 15 x 1000, K = 5), ours in a child process...", flush=True)
         cp = subprocess.run([sys.executable, "-m", "benchmarks.train_speed", "--child-paper",
@@ -546,15 +770,51 @@ def main(argv=None):
         else:
             p = json.loads(cp.stdout.strip().splitlines()[-1])
             js = p["scipy_jacobian"]
-            p["scipy_not_run"] = (f"its Jacobian alone has {js['nnz']:,} nonzeros "
-                                  f"({js['csr_bytes'] / 2 ** 30:.1f} GiB as CSR) before lsmr's and "
-                                  "trf's work arrays")
             out["paper"] = p
-            one = (f", {p['one_thread']['s_per_iter']:.1f} s on 1 thread" if "one_thread" in p
+            one = (f", {p['one_thread']['s_per_step']:.1f} s on 1 thread" if "one_thread" in p
                    else "")
-            print(f"paper scale: ours {p['s_per_iter']:.1f} s per LM iteration with "
-                  f"{p['threads']} thread(s) (CPU {p['cpu_s_per_iter']:.1f} s){one}, peak RSS "
-                  f"{p['peak_rss_mib']:.0f} MiB; scipy not run: {p['scipy_not_run']}", flush=True)
+            print(f"paper scale: ours {p['s_per_step']:.1f} s per accepted LM step with "
+                  f"{p['threads']} thread(s) ({p['s_per_iter']:.1f} s per attempt){one}, peak "
+                  f"RSS {p['peak_rss_mib']:.0f} MiB", flush=True)
+            have = mem_available_mib()
+            need = scipy_peak_estimate_mib(js["csr_bytes"], lean=False)
+            lean = need > 0.9 * have
+            if lean:
+                need = scipy_peak_estimate_mib(js["csr_bytes"], lean=True)
+            if not args.paper_scipy:
+                p["scipy_not_run"] = "--no-paper-scipy"
+            elif need > 0.9 * have:
+                p["scipy_not_run"] = (f"its Jacobian has {js['nnz']:,} nonzeros "
+                                      f"({js['csr_bytes'] / 2 ** 30:.1f} GiB as CSR); estimated "
+                                      f"peak {need / 1024:.1f} GiB (as an operator) > 90 % of "
+                                      f"the {have / 1024:.1f} GiB available")
+            else:
+                how = ("the Jacobian as a LinearOperator: the sparse-matrix form would need "
+                       f"~{scipy_peak_estimate_mib(js['csr_bytes'], False) / 1024:.0f} GiB"
+                       if lean else "the sparse Jacobian, as at the smaller scales")
+                print(f"paper scale: scipy in a child process (J {js['nnz']:,} nonzeros, "
+                      f"{js['csr_bytes'] / 2 ** 30:.1f} GiB as CSR; {how}; estimated peak "
+                      f"{need / 1024:.1f} GiB)...", flush=True)
+                cs = subprocess.run([sys.executable, "-m", "benchmarks.train_speed",
+                                     "--child-scipy", "30x15x1000", "--paper-iterations",
+                                     str(args.paper_scipy_iterations), "--threads", "1"]
+                                    + (["--lean-scipy"] if lean else [])
+                                    + ([] if args.lsmr_maxiter is None
+                                       else ["--lsmr-maxiter", str(args.lsmr_maxiter)]),
+                                    capture_output=True, text=True)
+                p["scipy_config"] = how
+                if cs.returncode != 0:
+                    p["scipy_not_run"] = (f"the scipy child failed (exit {cs.returncode}; "
+                                          f"-9: killed, out of memory): {cs.stderr[-1500:]}")
+                else:
+                    sci = json.loads(cs.stdout.strip().splitlines()[-1])
+                    ours1 = p.get("one_thread", p)
+                    p.update(scipy_figures(sci, p, ours1))
+                    p["scipy_peak_rss_mib"] = round(sci["peak_rss_mib"], 1)
+                    p["scale"] = "30x15x1000"
+                    print_ratio(p, args.threads)
+            if "scipy_not_run" in p:
+                print(f"paper scale: scipy not run: {p['scipy_not_run']}", flush=True)
     if args.algorithm1:
         print(f"Algorithm 1 at {args.algorithm1} (K = 5) in a child process...", flush=True)
         cp = subprocess.run([sys.executable, "-m", "benchmarks.train_speed",
@@ -569,6 +829,15 @@ def main(argv=None):
                                                      and a["peak_rss_mib"] <= 8192)
             print(f"Algorithm 1 at {a['scale']} ({a['threads']} threads): {a['total_wall_s']:.0f} s wall, "
                   f"{a['total_cpu_s']:.0f} s CPU, peak RSS {a['peak_rss_mib']:.0f} MiB", flush=True)
+    ran = [r for r in out["scales"] + [out.get("paper", {})] if "ratio" in r]
+    if ran:
+        out["ratio_min"] = min(r["ratio"] for r in ran)
+        out["ratio_1thread_min"] = min(r["ratio_1thread"] for r in ran)
+        out["ratio_per_trial_min"] = min(r["ratio_per_trial"] for r in ran)
+    if np.isfinite(out.get("paper", {}).get("ratio", np.nan)):
+        out["goal_10x_met"] = bool(out["paper"]["ratio"] >= 10)
+    else:
+        out["goal_10x_met"] = None        # not measured at the paper's scale
     emit(out)
     return 0
 
