@@ -62,6 +62,26 @@ def atomic_write(path, write, make_parents: bool = False) -> Path:
     return path
 
 
+def check_writable(path, make_parents: bool = False) -> Path:
+    """Refuse, before any work, an output path atomic_write(path, ..., make_parents) would
+    fail on: `path` is a folder, its folder is missing (unless make_parents), or a file
+    stands where a folder should be. Creates nothing; returns `path` as a Path."""
+    path = Path(path)
+    if path.is_dir():
+        raise HandStudioError(f"{path}: is a folder; give a file name")
+    parent = path.parent if str(path.parent) else Path(".")
+    existing = parent
+    while not existing.exists():
+        if not make_parents:
+            raise HandStudioError(f"{path}: the folder {parent} does not exist")
+        if existing.parent == existing:
+            break
+        existing = existing.parent
+    if existing.exists() and not existing.is_dir():
+        raise HandStudioError(f"{path}: {existing} is not a folder")
+    return path
+
+
 def atomic_write_bytes(path, data: bytes, make_parents: bool = False) -> Path:
     """Write bytes to `path` atomically (see atomic_write)."""
     return atomic_write(path, lambda fh: fh.write(data), make_parents)

@@ -71,6 +71,24 @@ def load_pose_file(path, model):
     return th
 
 
+def _check_outputs(args) -> None:
+    """--out (a .npz; missing folders are made) and --report, before any frame is loaded."""
+    from pathlib import Path
+
+    from engine.atomic_file import check_writable
+    from engine.errors import HandStudioError
+
+    out = check_writable(args.out, make_parents=True)
+    if out.suffix.lower() != ".npz":
+        raise HandStudioError(f"{out}: a fit result is a .npz file (for a mesh or a glTF hand, "
+                              f"fit to RESULT.npz, then: handstudio export RESULT.npz --out "
+                              f"{out.name})")
+    if args.report:
+        if Path(args.report).resolve() == out.resolve():
+            raise HandStudioError(f"{args.report}: --report and --out name the same file")
+        check_writable(args.report)
+
+
 def run(args) -> int:
     from engine.depth import DepthOptions
     from engine.errors import HandStudioError
@@ -86,6 +104,7 @@ def run(args) -> int:
     if args.search and args.init == "auto":
         raise HandStudioError("--search refines a pose file's articulation: give --init POSE_FILE "
                               "(the automatic initialisation already searches)")
+    _check_outputs(args)
     cam = _camera(args)
     frames = load_frames(args.frames, cam, DepthOptions(max_points=args.points))
     init = "auto" if args.init == "auto" else load_pose_file(args.init, model)

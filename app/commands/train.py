@@ -54,6 +54,12 @@ def run(args) -> int:
         raise HandStudioError("--components must be at least 1")
     if args.threads < 0:
         raise HandStudioError("--threads must be 0 (all CPUs) or a positive count")
+    from engine.atomic_file import check_writable
+
+    out = check_writable(args.out, make_parents=True)
+    if out.suffix.lower() != ".npz":
+        raise HandStudioError(f"{out}: a model file is a .npz file")
+    check_writable(args.checkpoint or (args.out + ".checkpoint.npz"), make_parents=True)
     ds = read_dataset(args.dataset)
     opts = DepthOptions(max_points=args.points)
     subjects, groups, names = [], [], []
