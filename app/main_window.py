@@ -106,7 +106,9 @@ def _open_npz(window: "MainWindow", path: Path) -> None:
         with np.load(path, allow_pickle=False) as z:
             kind = str(z["kind"]) if "kind" in z.files else ""
     except Exception as exc:  # noqa: BLE001 - any unreadable file is the file's fault
-        raise HandStudioError(f"{path}: not a readable .npz file ({exc})") from None
+        from engine.hand_model import npz_problem
+
+        raise HandStudioError(f"{path}: not a readable .npz file ({npz_problem(path, exc)})") from None
     opener = {"handstudio-model": _open_model, "handstudio-fit": _open_result}.get(kind, _open_cloud)
     opener(window, path)
 

@@ -19,7 +19,8 @@ from pathlib import Path
 import numpy as np
 
 from engine.errors import HandStudioError
-from engine.hand_model import HandModel, model_arrays, model_from_arrays, write_npz_atomic
+from engine.hand_model import (HandModel, kind_problem, model_arrays, model_from_arrays, npz_problem,
+                               write_npz_atomic)
 
 KIND = "handstudio-fit"
 FORMAT_VERSION = 1
@@ -92,9 +93,10 @@ def load_result(path) -> FitResult:
     except FileNotFoundError:
         raise HandStudioError(f"{path}: no such file") from None
     except Exception as exc:
-        raise HandStudioError(f"{path}: not a readable fit result ({exc})") from None
-    if str(d.get("kind", "")) != KIND:
-        raise HandStudioError(f"{path}: not a HandStudio fit result")
+        raise HandStudioError(f"{path}: not a readable fit result ({npz_problem(path, exc)})") from None
+    problem = kind_problem(d, KIND)
+    if problem is not None:
+        raise HandStudioError(f"{path}: {problem}")
     if int(d.get("format_version", -1)) != FORMAT_VERSION:
         raise HandStudioError(f"{path}: fit result version {d.get('format_version')} is not supported")
     try:

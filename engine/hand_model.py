@@ -178,6 +178,41 @@ def write_npz_atomic(path, arrays: dict) -> None:
     atomic_write(path, write, make_parents=True)
 
 
+KIND_WORDS = {"handstudio-model": "a model file", "handstudio-fit": "a fit result",
+              "handstudio-train-checkpoint": "a training checkpoint"}
+
+
+def npz_problem(path, exc: BaseException) -> str:
+    """Why np.load(path, allow_pickle=False) could not read `path` as an .npz archive, in
+    words (NumPy's own message for a file that is not NumPy data advises loading pickles)."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(6)
+    except OSError as e:
+        return e.strerror or str(e)
+    if not head:
+        return "the file is empty"
+    if head == b"\x93NUMPY":
+        return "a single NumPy array (.npy), not an .npz archive"
+    if head[:2] != b"PK":
+        return "not a NumPy .npz archive"
+    if "allow_pickle" in str(exc) or "Object arrays" in str(exc):
+        return "it holds object arrays (pickled Python objects), which HandStudio never loads"
+    return str(exc) or type(exc).__name__
+
+
+def kind_problem(data: dict, want: str) -> str | None:
+    """None if data["kind"] is `want`, else what the file is instead, in words."""
+    kind = str(data.get("kind", ""))
+    if kind == want:
+        return None
+    if not kind:
+        return f"not {KIND_WORDS[want]} (no kind tag)"
+    if kind in KIND_WORDS:
+        return f"is {KIND_WORDS[kind]}, not {KIND_WORDS[want]}"
+    return f"not {KIND_WORDS[want]} (kind {kind!r})"
+
+
 def load_model(path) -> HandModel:
     """Read and validate a model file; a bad file raises HandStudioError naming it."""
     path = Path(path)
@@ -187,9 +222,13 @@ def load_model(path) -> HandModel:
     except FileNotFoundError:
         raise HandStudioError(f"{path}: no such model file") from None
     except Exception as exc:  # zip errors, bad headers, object arrays
-        raise HandStudioError(f"{path}: not a readable HandStudio model file ({exc})") from None
-    if str(data.get("kind", "")) != "handstudio-model":
-        raise HandStudioError(f"{path}: not a HandStudio model file (missing kind tag)")
+        raise HandStudioError(f"{path}: not a readable HandStudio model file "
+                              f"({npz_problem(path, exc)})") from None
+    problem = kind_problem(data, "handstudio-model")
+    if problem is not None:
+        hint = ("; `handstudio export RESULT --format model --out MODEL.npz` writes its model"
+                if str(data.get("kind", "")) == "handstudio-fit" else "")
+        raise HandStudioError(f"{path}: {problem}{hint}")
     version = int(data.get("format_version", -1))
     if version != FORMAT_VERSION:
         raise HandStudioError(f"{path}: model format version {version} is not supported "
