@@ -634,6 +634,7 @@ class MainWindow(QtWidgets.QMainWindow):
             return False
         self.current = (subject, frame)
         self.dataset_panel.select(subject, frame, emit=False)
+        self._show_fit_report(subject)
         res = entry.result
         if res is not None and frame < res.n_frames and self._override is None:
             self.apply_pose(res.thetas[frame], res.beta)
@@ -646,6 +647,7 @@ class MainWindow(QtWidgets.QMainWindow):
             self.select_frame(subject, 0)
         else:
             self.current = (subject, -1)
+            self._show_fit_report(subject)
 
     def current_subject(self):
         """Index of the subject that Fit/Capture act on, or None."""
@@ -839,6 +841,8 @@ class MainWindow(QtWidgets.QMainWindow):
         self._refresh_scatter()
         if entries and entries[0].frames:
             self.select_frame(0, 0)
+        else:
+            self._show_fit_report(0 if entries else None)
         self.update_now()
 
     def save_project(self) -> bool:
@@ -1153,11 +1157,8 @@ class MainWindow(QtWidgets.QMainWindow):
         entry.beta = res.beta
         r = res.report
         self.last_fit_seconds = time.perf_counter() - self.fit_started
-        self.fit_panel.report_label.setText(
-            f"{entry.name}: {r.get('frames', 0)} frame(s), {r.get('n_points', 0)} points: "
-            f"RMSE {r.get('rmse_mm', float('nan')):.2f} mm, MAE {r.get('mae_mm', float('nan')):.2f} mm, "
-            f"{100 * r.get('within_5mm', 0):.0f}% within 5 mm; {r.get('iterations', 0)} iterations, "
-            f"{r.get('seconds', 0):.1f} s ({r.get('stopped', '')}, init {r.get('init', '')})")
+        if self.current_subject() == si:
+            self._show_fit_report(si)
         self.dataset_panel.refresh()
         self._refresh_scatter()
         f = self.fit_frame_index if self.current and self.current[0] == si else 0
@@ -1166,6 +1167,20 @@ class MainWindow(QtWidgets.QMainWindow):
         # panels, and in software GL the two back to back held the loop > 100 ms
         self._update_pending = False          # the edit's scheduled redraw: this draw is it
         QtCore.QTimer.singleShot(0, lambda: self._draw_fit_result(si, r))
+
+    def _show_fit_report(self, si) -> None:
+        """The fit panel's report line: the fit of subject `si` (the selected one)."""
+        entry = self.session.subjects[si] if si is not None and 0 <= si < len(self.session.subjects) else None
+        if entry is None or entry.result is None:
+            self.fit_panel.report_label.setText("No fit yet." if entry is None else
+                                                f"{entry.name}: no fit yet.")
+            return
+        r = entry.result.report
+        self.fit_panel.report_label.setText(
+            f"{entry.name}: {r.get('frames', 0)} frame(s), {r.get('n_points', 0)} points: "
+            f"RMSE {r.get('rmse_mm', float('nan')):.2f} mm, MAE {r.get('mae_mm', float('nan')):.2f} mm, "
+            f"{100 * r.get('within_5mm', 0):.0f}% within 5 mm; {r.get('iterations', 0)} iterations, "
+            f"{r.get('seconds', 0):.1f} s ({r.get('stopped', '')}, init {r.get('init', '')})")
 
     def _draw_fit_result(self, si: int, r: dict) -> None:
         if self.current is not None and self.current[0] == si:
@@ -1453,6 +1468,7 @@ class MainWindow(QtWidgets.QMainWindow):
         else:
             self.current = (subject, -1)
             self.dataset_panel.select(subject, -1, emit=False)
+            self._show_fit_report(subject)
         if beta is not None:
             theta = entry.result.thetas[0] if entry.result is not None else self.panel.theta()
             self.edit_pose(theta, beta, "select")

@@ -22,7 +22,14 @@ class DatasetPanel(QtWidgets.QWidget):
         layout.setContentsMargins(4, 4, 4, 4)
         self.tree = QtWidgets.QTreeWidget()
         self.tree.setHeaderLabels(["Subject / frame", "Group", "Frames", "Fit RMSE"])
-        self.tree.setColumnWidth(0, 190)
+        # the name takes what the other columns leave (elided; the path is its tooltip), so
+        # the fit RMSE shows at the dock's width (a fixed 190 px pushed it out of view)
+        header = self.tree.header()
+        header.setStretchLastSection(False)
+        header.setMinimumSectionSize(40)
+        header.setSectionResizeMode(0, QtWidgets.QHeaderView.Stretch)
+        for col in (1, 2, 3):
+            header.setSectionResizeMode(col, QtWidgets.QHeaderView.ResizeToContents)
         self.tree.setSelectionMode(QtWidgets.QAbstractItemView.SingleSelection)
         self.tree.currentItemChanged.connect(self._on_current)
         layout.addWidget(self.tree)

@@ -57,14 +57,19 @@ class FitPanel(QtWidgets.QWidget):
                                    "point's correspondence (on a worker thread)")
         self.cancel_button = QtWidgets.QPushButton("Cancel")
         self.cancel_button.setEnabled(False)
-        fl.addWidget(QtWidgets.QLabel("Schedule"), 0, 0)
-        fl.addWidget(self.schedule_combo, 0, 1, 1, 2)
-        fl.addWidget(self.fit_button, 1, 1)
-        fl.addWidget(self.cancel_button, 1, 2)
+        # the combo on a row of its own, not sized by its longest item: with the label
+        # beside it the panel was wider than its dock (Cancel and the report cut off)
+        self.schedule_combo.setSizeAdjustPolicy(
+            QtWidgets.QComboBox.AdjustToMinimumContentsLengthWithIcon)
+        self.schedule_combo.setMinimumContentsLength(16)
+        fl.addWidget(QtWidgets.QLabel("Schedule"), 0, 0, 1, 3)
+        fl.addWidget(self.schedule_combo, 1, 0, 1, 3)
+        fl.addWidget(self.fit_button, 2, 1)
+        fl.addWidget(self.cancel_button, 2, 2)
         self.report_label = QtWidgets.QLabel("No fit yet.")
         self.report_label.setWordWrap(True)
         self.report_label.setTextInteractionFlags(QtCore.Qt.TextSelectableByMouse)
-        fl.addWidget(self.report_label, 2, 0, 1, 3)
+        fl.addWidget(self.report_label, 3, 0, 1, 3)
         layout.addWidget(fit)
 
         show = QtWidgets.QGroupBox("Inspect")
@@ -104,6 +109,8 @@ class EnergyPlot(pg.PlotWidget):
         self.setLabel("bottom", "iteration")
         self.setLabel("left", "energy")
         self.setLogMode(x=False, y=True)
+        for side in ("bottom", "left"):     # the energy's own values, no "(x0.001)"
+            self.getAxis(side).enableAutoSIPrefix(False)
         self.showGrid(x=True, y=True, alpha=0.25)
         self.curve = self.plot([], [], pen=pg.mkPen((120, 200, 255), width=2), symbol="o",
                                symbolSize=4, symbolBrush=(120, 200, 255))

@@ -47,6 +47,8 @@ class ScatterPanel(QtWidgets.QWidget):
         layout.addLayout(row)
         self.plot = pg.PlotWidget(background=(40, 42, 50))
         self.plot.showGrid(x=True, y=True, alpha=0.25)
+        for side in ("bottom", "left"):     # beta is unitless: no "(x0.001)" rescaling
+            self.plot.getAxis(side).enableAutoSIPrefix(False)
         self.plot.addLegend(offset=(10, 10))
         layout.addWidget(self.plot, 1)
         self.mode_combo.currentIndexChanged.connect(self._redraw)

@@ -1,0 +1,108 @@
+"""What a new user sees at the window's default size: no control or column cut off in the
+left docks, the fit report of the subject that is selected (also after reopening a project
+or a result file), and plot axes in the values' own units (no "(x0.001)" prefixes)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from PySide6 import QtWidgets
+
+from engine.personalize import Stage
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    from app.demo import demo_dataset
+
+    folder = tmp_path_factory.mktemp("ds") / "dataset"
+    demo_dataset(folder, n_subjects=2, n_frames=1, n_points=300, seed=5)
+    return folder
+
+
+def _quick_fit(window, qtbot, subject):
+    from engine.fit_subject import default_options
+
+    window.fit_in_process = False
+    window.fit_options_override = default_options(window.model, schedule=(Stage(1, 3),))
+    window.dataset_panel.select(subject, 0)
+    theta = window.panel.theta()
+    theta[3:6] += window.frame.points.mean(0) - window.surface_vertices.mean(0)
+    window.edit_pose(theta, window.panel.beta(), "test")
+    window.fit_panel.use_pose_check.setChecked(True)
+    window.fit_panel.search_check.setChecked(False)
+    assert window.start_fit()
+    qtbot.waitUntil(lambda: window.fit_worker is None, timeout=60000)
+    return window.session.subjects[subject].result
+
+
+def _inside(widget, viewport) -> bool:
+    """Is widget's whole rectangle inside viewport (both on screen)?"""
+    tl = widget.mapTo(viewport, widget.rect().topLeft())
+    br = widget.mapTo(viewport, widget.rect().bottomRight())
+    return 0 <= tl.x() and br.x() < viewport.width()
+
+
+def test_left_docks_show_their_controls_and_columns(window, qtbot, dataset, warnings):
+    window.update_now()
+    sc = window.fit_dock.widget()
+    assert isinstance(sc, QtWidgets.QScrollArea)
+    qtbot.wait(50)
+    assert not sc.horizontalScrollBar().isVisible()
+    fp = window.fit_panel
+    for w in (fp.fit_button, fp.cancel_button, fp.schedule_combo, fp.search_check):
+        assert _inside(w, sc.viewport()), w
+    assert window.open_folder(dataset) and not warnings
+    _quick_fit(window, qtbot, 0)
+    tree = window.dataset_panel.tree
+    qtbot.wait(50)
+    last = tree.header().sectionViewportPosition(3) + tree.columnWidth(3)
+    assert last <= tree.viewport().width(), (last, tree.viewport().width())
+    assert tree.topLevelItem(0).text(3).endswith("mm")
+
+
+def test_fit_report_follows_the_selected_subject(window, qtbot, dataset, tmp_path, warnings):
+    from app.main_window import MainWindow
+
+    assert window.open_folder(dataset)
+    label = window.fit_panel.report_label
+    res = _quick_fit(window, qtbot, 0)
+    text0 = label.text()
+    assert text0.startswith("subject-000") and f"{res.report['rmse_mm']:.2f}" in text0
+    window.dataset_panel.select(1, 0, emit=True)           # a click on the other subject
+    assert window.current == (1, 0)
+    assert "subject-000" not in label.text() and "no fit yet" in label.text().lower()
+    window.dataset_panel.select(0, 0, emit=True)
+    assert label.text() == text0
+    # a saved project, reopened in a new window: the selected subject's report is shown
+    path = tmp_path / "p.hsproj"
+    assert window.save_project_to(path)
+    w2 = MainWindow()
+    qtbot.addWidget(w2)
+    w2.show()
+    assert w2.open_path(path) and not warnings
+    assert w2.current[0] == 0 and w2.fit_panel.report_label.text() == text0
+    w2.close()
+
+
+def test_plot_axes_have_no_si_prefix_scaling(window, qtbot):
+    from app import session as sess
+    from app.demo import demo_basis_model
+
+    window.set_model(demo_basis_model(window.model), source="demo basis")
+    rng = np.random.default_rng(2)
+    window.session.add([sess.SubjectEntry(f"s{i}", [], "man",
+                                          beta=np.array([1.0, *rng.normal(0, 0.2, 2)]))
+                        for i in range(4)])
+    window._refresh_scatter()
+    sp = window.scatter_panel
+    sp.mode_combo.setCurrentIndex(1)
+    for energy in (0.02, 0.015, 0.011, 0.009):
+        window.energy_plot.add_point(len(window.energy_plot.energies) + 1, energy)
+    window.scatter_dock.raise_()
+    qtbot.wait(100)
+    for plot in (sp.plot, window.energy_plot):
+        for side in ("bottom", "left"):
+            ax = plot.getAxis(side)
+            ax.resizeEvent()                       # as a repaint does: updates the label
+            assert "(x0.001)" not in ax.labelString() and "x0." not in ax.labelString(), \
+                (side, ax.labelString())
