@@ -95,6 +95,21 @@ class FitPanel(QtWidgets.QWidget):
         self.cancel_button.setEnabled(running)
 
 
+class _LogAxis(pg.AxisItem):
+    """A log axis that labels only the 1, 2 and 5 multiples of each decade (the rest keep
+    their grid line): all nine labels of a decade overlap in the Energy dock's height. A
+    narrow range with fewer than two of those keeps every label."""
+
+    def logTickStrings(self, values, scale, spacing):
+        strings = super().logTickStrings(values, scale, spacing)
+        out = []
+        for v, text in zip(values, strings):
+            mantissa = 10.0 ** (float(v) - np.floor(float(v) + 1e-9))
+            keep = min(abs(mantissa - m) for m in (1.0, 2.0, 5.0, 10.0)) < 1e-3
+            out.append(text if keep else "")
+        return out if sum(bool(t) for t in out) >= 2 else strings
+
+
 class EnergyPlot(pg.PlotWidget):
     """Energy per accepted LM iteration (log scale), one curve per fit.
 
@@ -105,7 +120,7 @@ class EnergyPlot(pg.PlotWidget):
     """
 
     def __init__(self, parent=None):
-        super().__init__(parent, background=(40, 42, 50))
+        super().__init__(parent, background=(40, 42, 50), axisItems={"left": _LogAxis("left")})
         self.setLabel("bottom", "iteration")
         self.setLabel("left", "energy")
         self.setLogMode(x=False, y=True)

@@ -106,3 +106,20 @@ def test_plot_axes_have_no_si_prefix_scaling(window, qtbot):
             ax.resizeEvent()                       # as a repaint does: updates the label
             assert "(x0.001)" not in ax.labelString() and "x0." not in ax.labelString(), \
                 (side, ax.labelString())
+
+
+def test_energy_axis_labels_only_1_2_5_per_decade(qtbot):
+    """A log axis labels every 1..9 multiple; in the Energy dock's height the labels between
+    0.03 and 0.09 were drawn over each other. Only 1, 2 and 5 per decade keep a label."""
+    from app.panels.fit_panel import EnergyPlot
+
+    plot = EnergyPlot()
+    qtbot.addWidget(plot)
+    ax = plot.getAxis("left")
+    values = np.log10([0.02, 0.03, 0.04, 0.05, 0.06, 0.07, 0.08, 0.09, 0.1, 0.2, 0.3, 1.0, 5.0])
+    labels = dict(zip([0.02, 0.03, 0.04, 0.05, 0.06, 0.07, 0.08, 0.09, 0.1, 0.2, 0.3, 1.0, 5.0],
+                      ax.tickStrings(list(values), 1.0, 1.0)))
+    assert [k for k, s in labels.items() if s] == [0.02, 0.05, 0.1, 0.2, 1.0, 5.0], labels
+    assert labels[0.02] == "0.02" and labels[0.1] == "0.1"
+    # a range inside one decade with no 1/2/5 multiple: its own labels stay
+    assert ax.tickStrings(list(np.log10([0.008, 0.009])), 1.0, 1.0) == ["0.008", "0.009"]
