@@ -12,7 +12,9 @@ def add_parser(subparsers) -> None:
                     "correspondence to FRAMES (point clouds, depth images or recording "
                     "folders), with the model held fixed. Writes RESULT (open it with "
                     "`handstudio RESULT`, export it with `handstudio export`).")
-    p.add_argument("frames", nargs="+", help="point clouds, depth images or recording folders")
+    p.add_argument("frames", nargs="+",
+                   help="point clouds, depth images, recording folders or a subject folder "
+                        "(a depth image in a recording folder uses its camera.json)")
     p.add_argument("--model", help="model file (default: the shipped model, else the template)")
     p.add_argument("--left", action="store_true", help="the data is of a left hand (mirror the model)")
     p.add_argument("--init", default="auto",

@@ -63,7 +63,11 @@ def test_fit_command_writes_a_result_and_report(tmp_path, capsys):
 
 
 def test_fit_command_refuses_depth_without_camera(tmp_path, capsys):
-    assert main(["fit", str(REAL / "30.png"), "--out", str(tmp_path / "r.npz")]) == 2
+    import shutil
+
+    lone = tmp_path / "30.png"               # no camera.json beside it (in examples/ it has one)
+    shutil.copy(REAL / "30.png", lone)
+    assert main(["fit", str(lone), "--out", str(tmp_path / "r.npz")]) == 2
     assert "camera" in capsys.readouterr().err
     assert not (tmp_path / "r.npz").exists()
 
