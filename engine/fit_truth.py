@@ -6,8 +6,9 @@ SUBJECT/true_model.npz (or SUBJECT/truth/shape.npz: rest vertices and joints in 
 template's topology). See docs/synthetic-data.md.
 
 Scores (millimetres, degrees):
-    surface_rmse_mm / surface_mae_mm : the true visible surface points' distances to the
-                                       fitted posed limit surface
+    surface_rmse_mm / surface_mae_mm : the true visible surface points (S(u) of the true
+                                       posed model at each hand point's u; noise and flying
+                                       pixels left out) to the fitted posed limit surface
     mesh_rmse_mm / mesh_max_mm       : fitted vs true posed limit mesh, vertex by vertex
                                        (same topology: the whole hand, hidden parts too)
     joint_mae_deg                    : mean |theta_fit - theta_true| over the joint DOFs
@@ -67,12 +68,20 @@ def score_result(result, level: int = 3) -> dict | None:
         tframe, tmodel = tp
         with np.load(tframe, allow_pickle=False) as z:
             theta_t = z["theta"].astype(float)
-            pts_t = z["points"].astype(float)
+            face_t = z["face"].astype(np.int64)
+            bary_t = z["bary"].astype(float)
         true = _true_model(tmodel, model)
         if true.n_vertices != model.n_vertices or theta_t.shape != (model.n_dofs,):
             continue
         Xf = np.asarray(A @ pose_vertices(model, result.thetas[f], result.beta))
-        Xt = np.asarray(A @ pose_vertices(true, theta_t, true.default_beta()))
+        Pt = pose_vertices(true, theta_t, true.default_beta())
+        Xt = np.asarray(A @ Pt)
+        # the true surface points S(u) of the hand's points: with --noise the stored points
+        # are the noisy observations and include flying pixels off the hand (face -1)
+        hand = face_t >= 0
+        if not hand.any():
+            continue
+        pts_t = surface_for(true.faces, true.n_vertices).evaluate(face_t[hand], bary_t[hand], Pt).points
         d2, _, _ = igl.point_mesh_squared_distance(pts_t, Xf, F)
         ds = np.sqrt(d2) * 1000.0
         dv = np.linalg.norm(Xf - Xt, axis=1) * 1000.0
