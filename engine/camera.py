@@ -244,7 +244,7 @@ def parse_intrinsics(text: str, width: int | None = None, height: int | None = N
         if len(nums) not in (4, 6, 11):
             raise HandStudioError(
                 f"camera intrinsics {text!r}: expected 4, 6 or 11 numbers "
-                "'fx,fy,cx,cy[,width,height[,k1,k2,p1,p2,k3]]', got {len(nums)}")
+                f"'fx,fy,cx,cy[,width,height[,k1,k2,p1,p2,k3]]', got {len(nums)}")
         cam = base_cam
         changes = dict(fx=nums[0], fy=nums[1], cx=nums[2], cy=nums[3], distortion=None, name="custom")
         if len(nums) >= 6:
