@@ -726,6 +726,9 @@ class MainWindow(QtWidgets.QMainWindow):
             self.report_dock = self._dock("Evaluation report", "report_dock", self.report_panel,
                                           area=QtCore.Qt.RightDockWidgetArea)
             self.report_dock.setFloating(False)
+            # a tab of the right column, its whole height (below the Pose dock it got a
+            # strip: the table 1.5 rows high, the figures hidden)
+            self.tabifyDockWidget(self.dock, self.report_dock)
             self.view_menu.addAction(self.report_dock.toggleViewAction())
         self.report_panel.set_report(path, rep)
         self.report_dock.show()

@@ -59,6 +59,29 @@ def table_rows(rep: dict) -> list:
     return rows
 
 
+class FitWidthImage(QtWidgets.QLabel):
+    """A figure scaled down to the label's width (never up), keeping its aspect ratio; the
+    panel's width decides, not the PNG's (full-size figures hid behind scroll bars)."""
+
+    def __init__(self, pixmap: QtGui.QPixmap, parent=None):
+        super().__init__(parent)
+        self.full = pixmap
+        self.setSizePolicy(QtWidgets.QSizePolicy.Ignored, QtWidgets.QSizePolicy.Fixed)
+        self.setMinimumWidth(120)
+        self._fit(max(self.width(), 120))
+
+    def _fit(self, width: int) -> None:
+        w = max(1, min(int(width), self.full.width()))
+        if self.pixmap().isNull() or self.pixmap().width() != w:
+            scaled = self.full.scaledToWidth(w, QtCore.Qt.SmoothTransformation)
+            self.setPixmap(scaled)
+            self.setFixedHeight(scaled.height())
+
+    def resizeEvent(self, event) -> None:
+        super().resizeEvent(event)
+        self._fit(event.size().width())
+
+
 class ReportPanel(QtWidgets.QWidget):
     """The shown report: a header, the error table, the claims and the figures."""
 
@@ -121,7 +144,8 @@ class ReportPanel(QtWidgets.QWidget):
         self.table.resizeRowsToContents()
         h = self.table.horizontalHeader().height() + 2 * self.table.frameWidth() + \
             sum(self.table.rowHeight(r) for r in range(len(rows)))
-        self.table.setMaximumHeight(h + 2)
+        h += self.table.horizontalScrollBar().sizeHint().height()   # columns wider than a dock
+        self.table.setFixedHeight(h + 2)               # every row shows (not 1.5 of them)
         b90 = (rep.get("baseline") or {}).get("90%")
         try:
             lines = claims_text(rep) if rep.get("claims") else []
@@ -144,8 +168,8 @@ class ReportPanel(QtWidgets.QWidget):
             if pix.isNull():
                 continue
             cap = QtWidgets.QLabel(f"<b>{title}</b> ({f.name})")
-            img = QtWidgets.QLabel()
-            img.setPixmap(pix)
+            cap.setWordWrap(True)
+            img = FitWidthImage(pix)
             self.figures_layout.addWidget(cap)
             self.figures_layout.addWidget(img)
             self.figure_labels[key] = img

@@ -8,6 +8,7 @@ import pytest
 from PySide6 import QtWidgets
 
 from engine.personalize import Stage
+from tests.app.test_report_app import report  # noqa: F401 (the module-scoped fixture)
 
 
 @pytest.fixture(scope="module")
@@ -123,3 +124,24 @@ def test_energy_axis_labels_only_1_2_5_per_decade(qtbot):
     assert labels[0.02] == "0.02" and labels[0.1] == "0.1"
     # a range inside one decade with no 1/2/5 multiple: its own labels stay
     assert ax.tickStrings(list(np.log10([0.008, 0.009])), 1.0, 1.0) == ["0.008", "0.009"]
+
+
+def test_evaluation_report_gets_the_right_column_and_figures_fit_it(window, qtbot, warnings,
+                                                                   report):
+    """The report dock opened squeezed under the Pose dock (its table 1.5 rows high, the
+    figures a strip at full size behind scroll bars); now it is a tab of the right column
+    and each figure is scaled to the panel's width."""
+    assert window.open_report(report) and not warnings
+    qtbot.wait(100)
+    dock = window.report_dock
+    assert dock in window.tabifiedDockWidgets(window.dock)
+    assert dock.height() > 0.7 * window.centralWidget().height()
+    panel = window.report_panel
+    view = panel.scroll.viewport()
+    assert panel.figure_labels
+    for key, label in panel.figure_labels.items():
+        pix = label.pixmap()
+        assert not pix.isNull() and 100 < pix.width() <= view.width(), (key, pix.width(), view.width())
+    assert not panel.scroll.horizontalScrollBar().isVisible()
+    t = panel.table                                   # every row of the table shows
+    assert t.viewport().height() >= sum(t.rowHeight(r) for r in range(t.rowCount()))
