@@ -1383,6 +1383,12 @@ class MainWindow(QtWidgets.QMainWindow):
         self.current = None
         self.view.show_cloud(fr.points, render=False)
         self.view.show_segments("correspondences", None, None, render=False)
+        if self.live_frames_shown == 1 and len(fr.points):
+            # the source's first frame: look at it from the camera (the view was on the
+            # template at the origin; the live cloud, 0.5 m or more away, was out of it)
+            lo, hi = fr.points.min(0) - 0.05, fr.points.max(0) + 0.05
+            self.view.view_from((0.0, 0.0, -1.0), (0.0, -1.0, 0.0),
+                                bounds=(lo[0], hi[0], lo[1], hi[1], lo[2], hi[2]))
         if self.track_worker is not None and not self._track_busy and len(fr.points) >= 10:
             self._track_busy = True
             self.track_worker.request.emit(fr)

@@ -145,3 +145,17 @@ def test_evaluation_report_gets_the_right_column_and_figures_fit_it(window, qtbo
     assert not panel.scroll.horizontalScrollBar().isVisible()
     t = panel.table                                   # every row of the table shows
     assert t.viewport().height() >= sum(t.rowHeight(r) for r in range(t.rowCount()))
+
+
+def test_live_source_is_in_view_when_it_starts(window, qtbot, warnings):
+    """Starting the synthetic live hand in a fresh window showed an empty view: the camera
+    stayed on the template at the origin and the live cloud (0.5-0.7 m away) was out of it."""
+    assert window.start_live("synthetic")
+    qtbot.waitUntil(lambda: window.live_frames_shown >= 2, timeout=30000)
+    pts = window.frame.points
+    shown = [window.view.display_position(p) for p in (pts.mean(0), pts.min(0), pts.max(0))]
+    size = window.view.plotter.render_window.GetSize()
+    window.stop_live()
+    assert not warnings
+    for x, y in shown:
+        assert 0 <= x < size[0] and 0 <= y < size[1], (shown, size)
