@@ -60,10 +60,24 @@ def run(args) -> int:
 
         model = load_model(args.model)
     window = MainWindow(model)
+    if args.view_only:        # the view is the picture: WxH, not what the docks leave of it
+        for dock in window.findChildren(QtWidgets.QDockWidget):
+            dock.hide()
+        window.menuBar().hide()
+        window.statusBar().hide()
     window.resize(w, h)
     window.show()
-    for _ in range(5):
+    from PySide6 import QtTest
+
+    QtTest.QTest.qWaitForWindowExposed(window, 5000)
+    app.processEvents()
+    window.resize(w, h)                         # again: the hidden docks' minimum is gone now
+    target = window.view if args.view_only else window
+    for _ in range(200):                        # the window manager's resize, ~2 s at most
         app.processEvents()
+        if (target.width(), target.height()) == (w, h):
+            break
+        QtTest.QTest.qWait(10)
     for name, value in settings:
         try:
             row = window.panel.row(name)

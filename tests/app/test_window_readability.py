@@ -159,3 +159,18 @@ def test_live_source_is_in_view_when_it_starts(window, qtbot, warnings):
     assert not warnings
     for x, y in shown:
         assert 0 <= x < size[0] and 0 <= y < size[1], (shown, size)
+
+
+def test_screenshot_view_only_is_the_size_asked_for(tmp_path, monkeypatch):
+    """`handstudio screenshot OUT --view-only --size 800x600` wrote a 108 x 328 image: the
+    size was the window's, and the docks took all but a sliver of it."""
+    from PIL import Image
+
+    from app import cli
+
+    out = tmp_path / "v.png"
+    assert cli.main(["screenshot", str(out), "--view-only", "--size", "640x480"]) == 0
+    img = Image.open(out)
+    assert img.size == (640, 480), img.size
+    arr = np.asarray(img.convert("RGB")).astype(int)
+    assert (np.abs(arr - np.median(arr, axis=(0, 1))).sum(-1) > 40).mean() > 0.05   # a hand
