@@ -106,10 +106,15 @@ def run(args) -> int:
     if args.search and args.init == "auto":
         raise HandStudioError("--search refines a pose file's articulation: give --init POSE_FILE "
                               "(the automatic initialisation already searches)")
+    if args.points < 10:
+        raise HandStudioError(f"--points must be at least 10, got {args.points}")
     _check_outputs(args)
     cam = _camera(args)
     frames = load_frames(args.frames, cam, DepthOptions(max_points=args.points))
     init = "auto" if args.init == "auto" else load_pose_file(args.init, model)
+    if not isinstance(init, str) and init.ndim == 2 and len(init) != len(frames):
+        raise HandStudioError(f"{args.init}: has {len(init)} poses for {len(frames)} frames "
+                              f"(give one pose, or one per frame)")
     label = None if args.init == "auto" else f"file:{args.init}" + ("+search" if args.search else "")
 
     def progress(step, total, info):

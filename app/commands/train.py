@@ -54,6 +54,10 @@ def run(args) -> int:
         raise HandStudioError("--components must be at least 1")
     if args.threads < 0:
         raise HandStudioError("--threads must be 0 (all CPUs) or a positive count")
+    for name, v, lo in (("--points", args.points, 10), ("--iterations", args.iterations, 1),
+                        ("--repeats", args.repeats, 1), ("--max-frames", args.max_frames, 1)):
+        if v is not None and v < lo:
+            raise HandStudioError(f"{name} must be at least {lo}, got {v}")
     from engine.atomic_file import check_writable
 
     out = check_writable(args.out, make_parents=True)

@@ -95,3 +95,35 @@ def test_check_writable(tmp_path):
         check_writable(tmp_path / "f" / "deeper" / "x.npz", make_parents=True)
     with pytest.raises(HandStudioError, match="is a folder"):
         check_writable(tmp_path)
+
+
+def test_counts_are_checked_before_the_work(tmp_path, capsys, never_fit):
+    """fit --points -5 was a NumPy traceback, --points 0 an unrelated normals error; train
+    took --points 0, --iterations 0 (a run that changes nothing) and --max-frames 0 (read
+    as 'all frames') without a word, where eval refuses them."""
+    from engine.synth import generate_dataset
+
+    ds = tmp_path / "ds"
+    generate_dataset(ds, 2, 1, n_points=100, seed=0)
+    out = str(tmp_path / "m.npz")
+    for args, word in (
+            (["fit", str(REAL / "30.png"), "--points", "-5", "--out", out], "--points"),
+            (["fit", str(REAL / "30.png"), "--points", "0", "--out", out], "--points"),
+            (["train", str(ds), "--points", "0", "--out", out], "--points"),
+            (["train", str(ds), "--iterations", "0", "--out", out], "--iterations"),
+            (["train", str(ds), "--repeats", "0", "--out", out], "--repeats"),
+            (["train", str(ds), "--max-frames", "0", "--out", out], "--max-frames")):
+        assert cli.main(args + ["--quiet"]) == 2, args
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("handstudio: error: ") and word in err[0], err
+
+
+def test_a_pose_file_with_the_wrong_number_of_poses_names_itself(tmp_path, capsys, never_fit):
+    import json
+
+    pose = tmp_path / "pose.json"
+    pose.write_text(json.dumps({"theta": [[0.0] * 29] * 3}))
+    assert cli.main(["fit", str(REAL), "--init", str(pose), "--out", str(tmp_path / "r.npz"),
+                     "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"handstudio: error: {pose}: ") and "3 poses" in err and "4 frames" in err, err
