@@ -105,18 +105,24 @@ from engine.train import TrainOptions, Trainer  # noqa: E402
 STAGE_FREE = ("theta", "beta", "model")
 
 
+def _proc_mib(path: str, key: str) -> float | None:
+    """A 'Key:   N kB' field of a /proc file in MiB, or None where there is none."""
+    try:
+        with open(path) as f:
+            for line in f:
+                if line.startswith(key + ":"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return None
+
+
 def peak_rss_mib() -> float:
     """This process's peak RSS: VmHWM (its own address space; getrusage's ru_maxrss keeps
     the parent's peak across fork + exec, so a child started after scipy ran would report
     scipy's), else ru_maxrss."""
-    try:
-        with open("/proc/self/status") as f:
-            for line in f:
-                if line.startswith("VmHWM:"):
-                    return int(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    v = _proc_mib("/proc/self/status", "VmHWM")
+    return v if v is not None else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def pin_cores(n: int) -> dict:
@@ -209,7 +215,7 @@ class ScipyProblem:
         self.tw = replace(tr.opt.fit.terms, kernel="l2")
 
     def x0(self):
-        lay, st, tr = self.lay, self.st, self.tr
+        st, tr = self.st, self.tr
         th = np.concatenate([t[:, tr.free].ravel() for t in st.thetas])
         u = np.concatenate([b.ravel() for bs in st.barys for b in bs])
         return np.concatenate([th, st.betas.ravel(), st.V.ravel(), st.L.ravel(), u])
@@ -571,14 +577,8 @@ def child_paper(args) -> dict:
 
 def mem_available_mib() -> float:
     """MemAvailable from /proc/meminfo (MiB), or inf where there is none."""
-    try:
-        with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    return float("inf")
+    v = _proc_mib("/proc/meminfo", "MemAvailable")
+    return float("inf") if v is None else v
 
 
 def child_scipy(scale: str, iterations: int, budget_s: float, lean: bool,
