@@ -51,7 +51,7 @@ class ScatterPanel(QtWidgets.QWidget):
             self.plot.getAxis(side).enableAutoSIPrefix(False)
         self.plot.addLegend(offset=(10, 10))
         layout.addWidget(self.plot, 1)
-        self.mode_combo.currentIndexChanged.connect(self._redraw)
+        self.mode_combo.currentIndexChanged.connect(self._mode_changed)
         self.x_spin.valueChanged.connect(self._redraw)
         self.y_spin.valueChanged.connect(self._redraw)
         self.items: list = []
@@ -60,6 +60,14 @@ class ScatterPanel(QtWidgets.QWidget):
         self.groups: list = []
         self.coords = np.zeros((0, 2))
         self.selected = None
+        self._mode_changed()
+
+    def _mode_changed(self, *_a) -> None:
+        """The component spins apply only to "two components" (greyed out otherwise)."""
+        on = self.mode_combo.currentText() != PCA
+        self.x_spin.setEnabled(on)
+        self.y_spin.setEnabled(on)
+        self._redraw()
 
     def set_data(self, subjects, betas, groups) -> None:
         """subjects: their indices in the session; betas (n, K); groups: labels or None."""

@@ -174,3 +174,11 @@ def test_screenshot_view_only_is_the_size_asked_for(tmp_path, monkeypatch):
     assert img.size == (640, 480), img.size
     arr = np.asarray(img.convert("RGB")).astype(int)
     assert (np.abs(arr - np.median(arr, axis=(0, 1))).sum(-1) > 40).mean() > 0.05   # a hand
+
+
+def test_scatter_component_spins_only_in_two_component_mode(window):
+    sp = window.scatter_panel
+    sp.mode_combo.setCurrentIndex(0)              # principal directions: the spins do nothing
+    assert not sp.x_spin.isEnabled() and not sp.y_spin.isEnabled()
+    sp.mode_combo.setCurrentIndex(1)
+    assert sp.x_spin.isEnabled() and sp.y_spin.isEnabled()
