@@ -203,6 +203,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self.live_frames_shown = 0
         self.tracked_count = 0
         self._closing = False
+        self.save_settings_on_close = True  # False: a throwaway window (handstudio screenshot)
 
         self.panel = PosePanel(model)
         self.finger_handles = FingerHandles(self)   # fingertip / joint drags (app.align)
@@ -1554,10 +1555,11 @@ class MainWindow(QtWidgets.QMainWindow):
                     answer == QtWidgets.QMessageBox.Save and not self.save_project()):
                 event.ignore()
                 return
-        s = settings()
-        s.setValue("window/geometry", self.saveGeometry())
-        s.setValue("window/state", self.saveState())
-        s.sync()
+        if self.save_settings_on_close:
+            s = settings()
+            s.setValue("window/geometry", self.saveGeometry())
+            s.setValue("window/state", self.saveState())
+            s.sync()
         self._closing = True
         self.live_timer.stop()
         self.stop_live()

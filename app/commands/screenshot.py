@@ -60,6 +60,7 @@ def run(args) -> int:
 
         model = load_model(args.model)
     window = MainWindow(model)
+    window.save_settings_on_close = False     # its size and hidden docks are not the user's
     if args.view_only:        # the view is the picture: WxH, not what the docks leave of it
         for dock in window.findChildren(QtWidgets.QDockWidget):
             dock.hide()

@@ -168,8 +168,14 @@ def test_screenshot_view_only_is_the_size_asked_for(tmp_path, monkeypatch):
 
     from app import cli
 
+    from app.settings import settings
+
+    before = (settings().value("window/geometry"), settings().value("window/state"))
     out = tmp_path / "v.png"
     assert cli.main(["screenshot", str(out), "--view-only", "--size", "640x480"]) == 0
+    # the screenshot's window (docks hidden, 640 x 480) is not the user's next window
+    after = (settings().value("window/geometry"), settings().value("window/state"))
+    assert after == before
     img = Image.open(out)
     assert img.size == (640, 480), img.size
     arr = np.asarray(img.convert("RGB")).astype(int)
