@@ -800,7 +800,8 @@ class MainWindow(QtWidgets.QMainWindow):
         settings_ = {"pose": self.panel.theta().tolist(), "beta": self.panel.beta().tolist(),
                      "schedule": self.fit_panel.schedule(),
                      "start_from_pose": self.fit_panel.use_pose_check.isChecked(),
-                     "search_fingers": self.fit_panel.search_check.isChecked()}
+                     "search_fingers": self.fit_panel.search_check.isChecked(),
+                     "pose_every_frame": self.fit_panel.every_frame_check.isChecked()}
         return Project(model=self.model, subjects=tuple(subjects), settings=settings_)
 
     def set_project(self, project, path=None) -> None:
@@ -838,6 +839,8 @@ class MainWindow(QtWidgets.QMainWindow):
             self.fit_panel.use_pose_check.setChecked(bool(st["start_from_pose"]))
         if st.get("search_fingers") is not None:
             self.fit_panel.search_check.setChecked(bool(st["search_fingers"]))
+        if st.get("pose_every_frame") is not None:
+            self.fit_panel.every_frame_check.setChecked(bool(st["pose_every_frame"]))
         self.project_path = Path(path) if path else None
         self.undo_stack.setClean()
         self._session_dirty = False
@@ -938,10 +941,9 @@ class MainWindow(QtWidgets.QMainWindow):
                                          "or point clouds / depth images).")
             return False
         entry = self.session.subjects[si]
-        if self.fit_panel.use_pose_check.isChecked():
-            init, beta = self.panel.theta(), self.panel.beta()
-        else:
-            init, beta = "auto", None
+        posed = self.current[1] if self.current and self.current[0] == si else 0
+        init = self.fit_panel.initial_poses(self.panel.theta(), len(entry.frames), posed)
+        beta = None if isinstance(init, str) else self.panel.beta()
         w = workers.FitWorker(self.model, entry.frames, init, beta, self.fit_options(self.model),
                               process=self.fit_in_process,
                               search=self.fit_panel.search_fingers())

@@ -40,8 +40,11 @@ def initial_poses(model: HandModel, frames, init="auto", beta=None, options=None
                   search_budget_s: float | None = ARTICULATION_BUDGET_S):
     """(thetas (F, D), beta (K,), method) for the frames.
 
-    init: "auto" (search_initial_pose per frame, method "auto") or the poses the user set
-    ((F, D) or (D,), method "user"). search_articulation: with user poses, keep each pose's
+    init: "auto" (search_initial_pose per frame, method "auto"), the poses the user set
+    ((F, D) or (D,), method "user"), or a list of F entries, each a pose (D,) or None: the
+    frames with None start from search_initial_pose, the others as user poses (method
+    "user+auto" / "user+search+auto"; the app's "Start the fit from this pose" sets the
+    pose of the frame it was set on). search_articulation: with user poses, keep each pose's
     global placement and search its finger articulation (engine.auto_init.
     articulation_search, search_budget_s per frame; method "user+search"; the searches'
     median shape estimate becomes the returned beta): for a rough
@@ -55,6 +58,9 @@ def initial_poses(model: HandModel, frames, init="auto", beta=None, options=None
     from engine.personalize import _is_cancelled
 
     F = len(frames)
+    if isinstance(init, (list, tuple)) and len(init) == F and any(t is None for t in init):
+        return _mixed_initial_poses(model, frames, init, beta, options, cancel,
+                                    search_articulation, search_budget_s)
     if isinstance(init, str) and init == "auto":
         th, sizes = [], []
         for fr in frames:
@@ -88,6 +94,42 @@ def initial_poses(model: HandModel, frames, init="auto", beta=None, options=None
     if sizes:   # the searches' shape estimates (median over frames) start the fit
         b = np.median(np.array(sizes), axis=0)
     return th, b, "user+search"
+
+
+def _mixed_initial_poses(model, frames, init, beta, options, cancel, search_articulation,
+                         search_budget_s):
+    """initial_poses for a list of poses with gaps (None: automatic initialisation)."""
+    from engine.personalize import _is_cancelled
+
+    D = model.n_dofs
+    given = [f for f, t in enumerate(init) if t is not None]
+    th = np.zeros((len(frames), D))
+    for f in given:
+        t = np.asarray(init[f], float)
+        if t.shape != (D,):
+            raise HandStudioError(f"initial pose of frame {f} must have {D} values, got {t.shape}")
+        th[f] = t
+    b = model.default_beta() if beta is None else np.array(beta, float)
+    sizes = []
+    if search_articulation:
+        for f in given:
+            if _is_cancelled(cancel):
+                break
+            th[f], info = articulation_search(model, frames[f], th[f], b, options,
+                                              budget_s=search_budget_s, cancel=cancel)
+            sizes.append(info["beta"])
+        if sizes:
+            b = np.median(np.array(sizes), axis=0)
+    last = th[given[0]].copy()
+    for f, t in enumerate(init):
+        if t is not None:
+            continue
+        if _is_cancelled(cancel):
+            th[f] = last           # the fit that follows returns at once, "cancelled"
+            continue
+        th[f], _, _ = search_initial_pose(model, frames[f], b, options=options, cancel=cancel)
+        last = th[f].copy()
+    return th, b, "user+search+auto" if search_articulation else "user+auto"
 
 
 def fit_subject(model: HandModel, frames, init="auto", beta=None, options: FitOptions | None = None,

@@ -30,7 +30,16 @@ class FitPanel(QtWidgets.QWidget):
         self.auto_button = QtWidgets.QPushButton("Auto align on this frame")
         self.use_pose_check = QtWidgets.QCheckBox("Start the fit from this pose")
         self.use_pose_check.setToolTip("Use the pose and shape set here as the fit's initial "
-                                       "pose for every frame (else: automatic alignment)")
+                                       "pose on the frame shown; the subject's other frames "
+                                       "start from automatic alignment unless 'for every "
+                                       "frame' is ticked (without this: automatic alignment "
+                                       "on every frame)")
+        self.every_frame_check = QtWidgets.QCheckBox("Use this pose for every frame")
+        self.every_frame_check.setToolTip(
+            "Start every frame of the subject from this pose (a hand that hardly moves "
+            "between frames; faster than aligning each frame)")
+        self.every_frame_check.setEnabled(False)
+        self.use_pose_check.toggled.connect(self.every_frame_check.setEnabled)
         self.search_check = QtWidgets.QCheckBox("Search the fingers from this pose")
         self.search_check.setToolTip(
             "Before the fit, keep this pose's placement and try finger articulations "
@@ -43,6 +52,7 @@ class FitPanel(QtWidgets.QWidget):
         al.addWidget(self.gizmo_check)
         al.addWidget(self.auto_button)
         al.addWidget(self.use_pose_check)
+        al.addWidget(self.every_frame_check)
         al.addWidget(self.search_check)
         layout.addWidget(align)
 
@@ -88,6 +98,17 @@ class FitPanel(QtWidgets.QWidget):
     def search_fingers(self) -> bool:
         """Whether a fit from the pose set here searches the finger articulation first."""
         return self.use_pose_check.isChecked() and self.search_check.isChecked()
+
+    def initial_poses(self, theta, n_frames: int, posed_frame: int):
+        """The fit's `init` for a subject of n_frames: "auto" (the pose not used), the pose
+        theta (D,) for every frame, or a list with theta on posed_frame and None elsewhere
+        (those frames aligned automatically; engine.fit_subject.initial_poses)."""
+        if not self.use_pose_check.isChecked():
+            return "auto"
+        if self.every_frame_check.isChecked() or n_frames <= 1:
+            return theta
+        posed = min(max(int(posed_frame), 0), n_frames - 1)
+        return [theta if i == posed else None for i in range(n_frames)]
 
     def set_running(self, running: bool) -> None:
         self.fit_button.setEnabled(not running)

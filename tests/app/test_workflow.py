@@ -63,7 +63,36 @@ def start_near_points(window, search=False):
     theta[3:6] += window.frame.points.mean(0) - window.surface_vertices.mean(0)
     window.edit_pose(theta, window.panel.beta(), "test")
     window.fit_panel.use_pose_check.setChecked(True)
+    window.fit_panel.every_frame_check.setChecked(True)     # no automatic alignment either
     window.fit_panel.search_check.setChecked(search)
+
+
+def test_the_pose_starts_the_frame_it_was_set_on(window, qtbot, dataset):
+    """'Start the fit from this pose' gives the pose to the frame shown and leaves the
+    subject's other frames to automatic alignment, unless 'for every frame' is ticked."""
+    entry = open_subject(window, dataset)
+    assert len(entry.frames) == 2
+    window.dataset_panel.select(0, 1)                      # pose set on the second frame
+    panel = window.fit_panel
+    assert not panel.every_frame_check.isEnabled()
+    theta = window.panel.theta()
+    theta[3:6] += window.frame.points.mean(0) - window.surface_vertices.mean(0)
+    window.edit_pose(theta, window.panel.beta(), "test")
+    panel.use_pose_check.setChecked(True)
+    assert panel.every_frame_check.isEnabled() and not panel.every_frame_check.isChecked()
+    window.fit_in_process = False
+    assert window.start_fit()
+    init = window.fit_worker.init
+    assert isinstance(init, list) and init[0] is None and np.allclose(init[1], theta)
+    window.cancel_fit()
+    qtbot.waitUntil(lambda: window.fit_worker is None, timeout=60000)
+    panel.every_frame_check.setChecked(True)
+    assert np.allclose(panel.initial_poses(theta, 2, 1), theta)
+    panel.use_pose_check.setChecked(False)
+    assert panel.initial_poses(theta, 2, 1) == "auto"
+    # saved with the project
+    panel.use_pose_check.setChecked(True)
+    assert window.to_project().settings["pose_every_frame"] is True
 
 
 def run_fit(window, qtbot, timeout=90000):

@@ -192,3 +192,28 @@ def test_cancel_during_automatic_initialisation_returns_a_state(model):
     res = fit_subject(model, frames, cancel=cancel)
     assert res.report["stopped"] == "cancelled"
     assert np.all(np.isfinite(res.thetas)) and res.thetas.shape == (2, model.n_dofs)
+
+
+def test_a_pose_given_for_one_frame_leaves_the_others_to_automatic_alignment(model):
+    """initial_poses with gaps: the posed frame keeps its pose, a frame with None is aligned
+    on its own (here it is turned 120 degrees away from the posed one)."""
+    from engine.fit_subject import initial_poses
+    th0 = model.zero_pose()
+    th0[0:3] = [np.pi, 0.0, 0.0]
+    th0[3:6] = [0.0, 0.0, 0.5]
+    th1 = th0.copy()
+    th1[0:3] = (Rotation.from_rotvec([0.0, 0.0, np.radians(120)])
+                * Rotation.from_rotvec(th0[0:3])).as_rotvec()
+    th1[3:6] = [0.03, -0.02, 0.55]
+    frames = [_synthetic_frame(model, th0, n=400, seed=1), _synthetic_frame(model, th1, n=400, seed=2)]
+    thetas, beta, method = initial_poses(model, frames, [th0, None])
+    assert method == "user+auto"
+    np.testing.assert_array_equal(thetas[0], th0)
+    err = Rotation.from_rotvec(thetas[1][:3]).inv() * Rotation.from_rotvec(th1[:3])
+    assert np.degrees(err.magnitude()) < 20
+    assert np.linalg.norm(thetas[1][3:6] - th1[3:6]) < 0.03
+    # the one pose for every frame, as before, keeps frame 1 turned away
+    thetas, _, method = initial_poses(model, frames, th0)
+    assert method == "user" and np.array_equal(thetas[1], th0)
+    with pytest.raises(HandStudioError):
+        initial_poses(model, frames, [th0[:5], None])
