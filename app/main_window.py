@@ -633,12 +633,20 @@ class MainWindow(QtWidgets.QMainWindow):
         except HandStudioError as exc:
             self._warn("Could not load frame", str(exc))
             return False
+        other_subject = self.current is not None and self.current[0] != subject
         self.current = (subject, frame)
         self.dataset_panel.select(subject, frame, emit=False)
         self._show_fit_report(subject)
         res = entry.result
-        if res is not None and frame < res.n_frames and self._override is None:
+        fitted = res is not None and frame < res.n_frames
+        if fitted and self._override is None:
             self.apply_pose(res.thetas[frame], res.beta)
+        if other_subject and self.frame is not None and len(fr.points):
+            # another subject's points may be elsewhere: frame them (with the hand, unless
+            # it is fitted to them), set before show_frame's one draw
+            pts = fr.points if fitted or self.surface_vertices is None else np.vstack(
+                [fr.points, self.surface_vertices])
+            self.frame_on_points(render=False, points=pts)
         self.show_frame(fr)
         return True
 
@@ -1188,8 +1196,22 @@ class MainWindow(QtWidgets.QMainWindow):
             f"{100 * r.get('within_5mm', 0):.0f}% within 5 mm; {r.get('iterations', 0)} iterations, "
             f"{r.get('seconds', 0):.1f} s ({r.get('stopped', '')}, init {r.get('init', '')})")
 
+    def frame_on_points(self, render: bool = True, points=None) -> None:
+        """Look from the depth camera at the shown frame's points (or `points` (N, 3); their
+        bounds, a quarter wider each side): the fitted hand fills the view instead of the
+        first view's, which also held the template wherever it started."""
+        pts = self.frame.points if points is None and self.frame is not None else points
+        if pts is None or not len(pts):
+            return
+        lo, hi = pts.min(0), pts.max(0)
+        pad = np.maximum(0.25 * (hi - lo), 0.01)
+        lo, hi = lo - pad, hi + pad
+        self.view.view_from((0.0, 0.0, -1.0), (0.0, -1.0, 0.0),
+                            bounds=(lo[0], hi[0], lo[1], hi[1], lo[2], hi[2]), render=render)
+
     def _draw_fit_result(self, si: int, r: dict) -> None:
         if self.current is not None and self.current[0] == si:
+            self.frame_on_points(render=False)                   # the draw below renders it
             self.select_frame(si, max(self.current[1], 0))      # draws (once)
         else:
             self.update_now()

@@ -499,18 +499,20 @@ class HandView(QtWidgets.QWidget):
         mesh = self._meshes.get(name)
         return None if mesh is None else np.array(mesh.points)
 
-    def view_from(self, direction, viewup=(0.0, -1.0, 0.0), bounds=None) -> None:
+    def view_from(self, direction, viewup=(0.0, -1.0, 0.0), bounds=None,
+                  render: bool = True) -> None:
         """Look at everything shown (or at `bounds`, (xmin, xmax, ymin, ymax, zmin, zmax))
-        from `direction` (camera = focus + t * direction). One render (pyvista's
-        Plotter.view_vector and reset_camera render on their own: four frames in all,
-        ~0.2 s in software GL)."""
+        from `direction` (camera = focus + t * direction). One render, or none with
+        render=False (pyvista's Plotter.view_vector and reset_camera render on their own:
+        four frames in all, ~0.2 s in software GL)."""
         ren = self.plotter.renderer
         ren.view_vector(tuple(float(x) for x in direction),
                         viewup=tuple(float(x) for x in viewup), render=False)
         ren.reset_camera(render=False, bounds=None if bounds is None else
                          tuple(float(b) for b in bounds))
         self._camera_set = True
-        self.render()
+        if render:
+            self.render()
 
     def reset_camera(self) -> None:
         self.plotter.renderer.reset_camera(render=False)

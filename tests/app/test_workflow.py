@@ -297,8 +297,17 @@ def test_correspondences_and_result_file(window, qtbot, dataset, tmp_path, warni
 
     entry = open_subject(window, dataset)
     window.fit_options_override = quick_options(window.model, iterations=5)
+    # a view that holds the points and, far to the side, the template where it started
+    window.view.view_from((0.0, 0.0, -1.0), (0.0, -1.0, 0.0),
+                          bounds=(-1.0, 1.0, -1.0, 1.0, 0.0, 1.5))
     run_fit(window, qtbot)
     res = entry.result
+    # after the fit the view looks from the camera at the frame's points, framing them
+    cam = window.view.plotter.camera
+    lo, hi = window.frame.points.min(0), window.frame.points.max(0)
+    assert np.linalg.norm(np.array(cam.focal_point) - 0.5 * (lo + hi)) < 0.01
+    dist = np.linalg.norm(np.array(cam.position) - np.array(cam.focal_point))
+    assert dist < 6 * np.linalg.norm(hi - lo)
     window.act_correspondences.setChecked(True)      # the View menu toggle
     seg = window.view.layer_points("correspondences")
     pts = res.points[0]
@@ -632,3 +641,18 @@ def test_unsaved_changes_prompt_autosave_and_recovery(window, qtbot, dataset, tm
     assert w2.is_modified()
     w2.close()                                            # default answer: Discard
     assert not w2.isVisible()
+
+
+def test_another_subject_is_framed_in_the_view(window, qtbot, dataset):
+    """Selecting another subject looks from the camera at its points (and the hand)."""
+    open_subject(window, dataset, 0)
+    window.view.view_from((0.0, 0.0, -1.0), (0.0, -1.0, 0.0),
+                          bounds=(-1.0, 1.0, -1.0, 1.0, 0.0, 1.5))     # zoomed far out
+    window.dataset_panel.select(1, 0, emit=True)
+    assert window.current == (1, 0)
+    cam = window.view.plotter.camera
+    pts = np.vstack([window.frame.points, window.surface_vertices])
+    lo, hi = pts.min(0), pts.max(0)
+    assert np.linalg.norm(np.array(cam.focal_point) - 0.5 * (lo + hi)) < 0.02
+    dist = np.linalg.norm(np.array(cam.position) - np.array(cam.focal_point))
+    assert dist < 6 * np.linalg.norm(hi - lo)
