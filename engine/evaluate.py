@@ -571,6 +571,10 @@ def evaluate(dataset_path, components=(1, 2, 3, 4, 5), train_fraction: float = P
     n_base = len(train_idx)
     base_Ks = [K for K in components if K <= n_base]
 
+    # the kernels' first calls here, in one thread: in-process (thread) workers would make
+    # them at once (engine.warmup); worker processes then load them from the disk cache
+    from engine.warmup import compile_kernels
+    compile_kernels()
     with _Cluster(scheduler, options.n_workers, options.processes) as client:
         from distributed import Event
         event = Event(event_name, client=client)

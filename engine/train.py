@@ -363,6 +363,9 @@ class Trainer:
 
         checkpoint(state) is called after every LocalOpt (save it to resume later).
         """
+        if self.n_threads > 1:
+            from engine.warmup import compile_kernels
+            compile_kernels()     # first calls of the kernels in this thread, not the pool's
         flat = [(si, st) for si, st in enumerate(self.opt.schedule) for _ in range(st.repeats)]
         total = sum(st.iterations for _, st in flat)
         done_iters = sum(st.iterations for _, st in flat[:state.stage])

@@ -1,0 +1,25 @@
+"""engine.warmup: the kernels' first calls in one thread, once per process."""
+import threading
+
+from engine import warmup
+
+
+def test_compile_kernels_once_and_from_threads():
+    errors = []
+
+    def call():
+        try:
+            warmup.compile_kernels()
+        except Exception as exc:  # noqa: BLE001 - reported below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=call) for _ in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=300)
+    assert not any(t.is_alive() for t in threads)
+    assert not errors, errors
+    assert warmup._STATE == {"done": True, "running": False}
+    warmup.compile_kernels()                 # a no-op now
+    assert warmup._STATE["done"]
