@@ -1049,16 +1049,22 @@ def fingerprint(subjects, options: TrainOptions) -> str:
 
 def train_model(template: HandModel, subjects, options: TrainOptions = TrainOptions(),
                 groups=None, init="rigid", progress=None, cancel=None,
-                checkpoint_path=None, names=None):
+                checkpoint_path=None, names=None, notice=None):
     """Learn a model (Algorithm 1). Returns (HandModel, TrainState).
 
     With checkpoint_path the state is saved after every LocalOpt and an existing
-    checkpoint of the same data and options is resumed.
+    checkpoint of the same data and options is resumed; notice(text), if given, is told
+    so (which file, how many LocalOpts it already holds, its energy).
     """
     trainer = Trainer(template, subjects, options, groups)
     fp = fingerprint(subjects, options)
     state = load_checkpoint(checkpoint_path, fp) if checkpoint_path else None
     resumed = state is not None
+    if resumed and notice is not None:
+        n_all = sum(st.repeats for st in options.schedule)
+        done = len(state.history)
+        last = f", E={state.history[-1]['energy']:.4e}" if state.history else ""
+        notice(f"resuming from {checkpoint_path}: {done} of {n_all} LocalOpts done{last}")
     if state is None:
         state = trainer.initial_state(init)
         if checkpoint_path:

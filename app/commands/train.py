@@ -103,7 +103,8 @@ def run(args) -> int:
     try:
         model, state = train_model(template, subjects, options, groups, init=args.init,
                                    progress=progress, cancel=lambda: cancel["flag"],
-                                   checkpoint_path=ckpt, names=names)
+                                   checkpoint_path=ckpt, names=names,
+                                   notice=lambda text: print(text, file=sys.stderr, flush=True))
     except Cancelled:
         print(f"\ninterrupted: run the same command again to resume from {ckpt}", file=sys.stderr)
         return 130

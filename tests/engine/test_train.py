@@ -107,8 +107,11 @@ def test_interrupted_training_resumes_from_its_checkpoint(template, tmp_path):
         train_model(template, subjects, opts, init="rigid", checkpoint_path=ck,
                     progress=progress, cancel=cancel_after_first)
     assert ck.is_file()
-    resumed, st = train_model(template, subjects, opts, init="rigid", checkpoint_path=ck)
+    told = []
+    resumed, st = train_model(template, subjects, opts, init="rigid", checkpoint_path=ck,
+                              notice=told.append)
     assert resumed.meta["resumed"] is True
+    assert len(told) == 1 and told[0].startswith(f"resuming from {ck}: 1 of 3 LocalOpts done")
     straight, _ = train_model(template, subjects, opts, init="rigid")
     assert np.allclose(resumed.V, straight.V, atol=1e-9)
 
