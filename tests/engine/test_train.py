@@ -1,4 +1,5 @@
 """Training (Algorithm 1): the matrix-free model Jacobian, the joint LM, checkpoints."""
+import re
 from dataclasses import replace
 
 import numpy as np
@@ -111,7 +112,9 @@ def test_interrupted_training_resumes_from_its_checkpoint(template, tmp_path):
     resumed, st = train_model(template, subjects, opts, init="rigid", checkpoint_path=ck,
                               notice=told.append)
     assert resumed.meta["resumed"] is True
-    assert len(told) == 1 and told[0].startswith(f"resuming from {ck}: 1 of 3 LocalOpts done")
+    # how many LocalOpts the checkpoint holds depends on where the cancel landed
+    assert len(told) == 1 and re.match(rf"resuming from {re.escape(str(ck))}: [0-2] of 3 "
+                                       r"LocalOpts done", told[0]), told
     straight, _ = train_model(template, subjects, opts, init="rigid")
     assert np.allclose(resumed.V, straight.V, atol=1e-9)
 
