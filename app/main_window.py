@@ -40,6 +40,7 @@ from engine.errors import HandStudioError
 # the front and above; image up is -y (OpenCV camera frame: y down).
 HAND_VIEW_DIRECTION = (-1.0, -0.35, -0.75)
 HAND_VIEW_UP = (0.0, -1.0, 0.0)
+CAMERA_VIEW = ((0.0, 0.0, -1.0), (0.0, -1.0, 0.0))   # from the depth camera: direction, up
 SKELETON_SURFACE_OPACITY = 0.45   # the surface is translucent while the skeleton shows
 MAX_RECENT = 10
 SURFACE_LEVEL = 2          # subdivision level of the displayed limit mesh (16x the triangles)
@@ -367,8 +368,7 @@ class MainWindow(QtWidgets.QMainWindow):
             "Reset &camera", self, shortcut="Ctrl+R",
             triggered=lambda: self.view.view_from(HAND_VIEW_DIRECTION, HAND_VIEW_UP))
         self.act_camera_view = A("View from the &depth camera", self, shortcut="Ctrl+D",
-                                 triggered=lambda: self.view.view_from((0.0, 0.0, -1.0),
-                                                                       (0.0, -1.0, 0.0)))
+                                 triggered=lambda: self.view.view_from(*CAMERA_VIEW))
         self.act_reset_pose = A("Reset &pose and shape", self,
                                 triggered=lambda: self.panel._user_reset())
         for a in (self.act_control_mesh, self.act_skeleton, self.act_correspondences):
@@ -622,7 +622,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self.frame = frame
         self.update_now()
         if first:
-            self.view.view_from((0.0, 0.0, -1.0), (0.0, -1.0, 0.0))
+            self.view.view_from(*CAMERA_VIEW)
         self.statusBar().showMessage(f"{len(frame.points)} points from {frame.source}", 10000)
 
     def select_frame(self, subject: int, frame: int) -> bool:
@@ -705,7 +705,7 @@ class MainWindow(QtWidgets.QMainWindow):
         idx = self.session.add([entry])
         self.current = None
         self._added(idx)
-        self.view.view_from((0.0, 0.0, -1.0), (0.0, -1.0, 0.0))
+        self.view.view_from(*CAMERA_VIEW)
 
     def open_folder(self, path) -> bool:
         """Open a recording folder (one subject) or a dataset folder (its subjects)."""
@@ -1206,8 +1206,8 @@ class MainWindow(QtWidgets.QMainWindow):
         lo, hi = pts.min(0), pts.max(0)
         pad = np.maximum(0.25 * (hi - lo), 0.01)
         lo, hi = lo - pad, hi + pad
-        self.view.view_from((0.0, 0.0, -1.0), (0.0, -1.0, 0.0),
-                            bounds=(lo[0], hi[0], lo[1], hi[1], lo[2], hi[2]), render=render)
+        self.view.view_from(*CAMERA_VIEW, bounds=(lo[0], hi[0], lo[1], hi[1], lo[2], hi[2]),
+                            render=render)
 
     def _draw_fit_result(self, si: int, r: dict) -> None:
         if self.current is not None and self.current[0] == si:
@@ -1408,12 +1408,10 @@ class MainWindow(QtWidgets.QMainWindow):
         self.current = None
         self.view.show_cloud(fr.points, render=False)
         self.view.show_segments("correspondences", None, None, render=False)
-        if self.live_frames_shown == 1 and len(fr.points):
+        if self.live_frames_shown == 1:
             # the source's first frame: look at it from the camera (the view was on the
             # template at the origin; the live cloud, 0.5 m or more away, was out of it)
-            lo, hi = fr.points.min(0) - 0.05, fr.points.max(0) + 0.05
-            self.view.view_from((0.0, 0.0, -1.0), (0.0, -1.0, 0.0),
-                                bounds=(lo[0], hi[0], lo[1], hi[1], lo[2], hi[2]))
+            self.frame_on_points(points=fr.points)
         if self.track_worker is not None and not self._track_busy and len(fr.points) >= 10:
             self._track_busy = True
             self.track_worker.request.emit(fr)

@@ -273,9 +273,8 @@ class FitWorker(_ProcessWorker):
         init_th, init_b = self.initial if self.initial is not None else (
             self.latest["theta"], self.latest["beta"])
         it = self.latest if self.latest is not None else {"theta": init_th, "beta": init_b}
-        mixed = isinstance(self.init, list) and any(t is None for t in self.init)
-        method = "auto" if isinstance(self.init, str) else (
-            ("user+search" if self.search else "user") + ("+auto" if mixed else ""))
+        from engine.fit_subject import init_method
+        method = init_method(self.init, self.search)
         seconds = time.perf_counter() - (self.started_time or time.perf_counter())
         return result_from_iterate(self.model, self.frames, it["theta"], it["beta"],
                                    self.options, it.get("kernel", "cauchy"), init_th, method,

@@ -62,14 +62,21 @@ def atomic_write(path, write, make_parents: bool = False) -> Path:
     return path
 
 
-def check_writable(path, make_parents: bool = False) -> Path:
+def check_writable(path, make_parents: bool = False, folder: bool = False) -> Path:
     """Refuse, before any work, an output path atomic_write(path, ..., make_parents) would
     fail on: `path` is a folder, its folder is missing (unless make_parents), or a file
-    stands where a folder should be. Creates nothing; returns `path` as a Path."""
+    stands where a folder should be. folder=True: `path` is an output folder (made with its
+    parents), refused where a file stands at it or above it. Creates nothing; returns `path`
+    as a Path."""
     path = Path(path)
-    if path.is_dir():
+    if folder:
+        if path.exists() and not path.is_dir():
+            raise HandStudioError(f"{path}: exists and is not a folder (the output is a folder)")
+        parent, make_parents = path, True
+    elif path.is_dir():
         raise HandStudioError(f"{path}: is a folder; give a file name")
-    parent = path.parent if str(path.parent) else Path(".")
+    else:
+        parent = path.parent if str(path.parent) else Path(".")
     existing = parent
     while not existing.exists():
         if not make_parents:

@@ -57,79 +57,70 @@ def initial_poses(model: HandModel, frames, init="auto", beta=None, options=None
     """
     from engine.personalize import _is_cancelled
 
-    F = len(frames)
-    if isinstance(init, (list, tuple)) and len(init) == F and any(t is None for t in init):
-        return _mixed_initial_poses(model, frames, init, beta, options, cancel,
-                                    search_articulation, search_budget_s)
-    if isinstance(init, str) and init == "auto":
-        th, sizes = [], []
-        for fr in frames:
-            if th and _is_cancelled(cancel):
-                th.append(th[-1].copy())
-                sizes.append(sizes[-1])
-                continue
-            theta, b, _ = search_initial_pose(model, fr, beta, options=options, cancel=cancel)
-            th.append(theta)
-            sizes.append(b[0])
-        b = model.default_beta() if beta is None else np.array(beta, float)
+    F, D = len(frames), model.n_dofs
+    poses = _per_frame_poses(init, F, D)                  # (D,) arrays, None: automatic
+    given = [f for f in range(F) if poses[f] is not None]
+    th = np.zeros((F, D))
+    for f in given:
+        th[f] = poses[f]
+    b = model.default_beta() if beta is None else np.array(beta, float)
+    if search_articulation and given:
+        found = []
+        for f in given:
+            if _is_cancelled(cancel):
+                break  # the remaining frames start from the poses given
+            th[f], info = articulation_search(model, frames[f], th[f], b, options,
+                                              budget_s=search_budget_s, cancel=cancel)
+            found.append(info["beta"])
+        if found:   # the searches' shape estimates (median over frames) start the fit
+            b = np.median(np.array(found), axis=0)
+    last = th[given[0]].copy() if given else None
+    sizes = []
+    for f in range(F):
+        if poses[f] is not None:
+            continue
+        if last is not None and _is_cancelled(cancel):
+            th[f] = last           # the fit that follows returns at once, "cancelled"
+            continue
+        th[f], bf, _ = search_initial_pose(model, frames[f], beta if not given else b,
+                                           options=options, cancel=cancel)
+        sizes.append(bf[0])
+        last = th[f].copy()
+    if not given:                  # every frame automatic: the size from their searches
         b[0] = float(np.median(sizes))
-        return np.array(th), b, "auto"
+    return th, b, init_method(init, search_articulation)
+
+
+def _per_frame_poses(init, F: int, D: int) -> list:
+    """initial_poses' init as F entries: a pose (D,) each, or None (automatic)."""
+    if isinstance(init, str):
+        if init != "auto":
+            raise HandStudioError(f"initial poses: 'auto' or poses, got {init!r}")
+        return [None] * F
+    if isinstance(init, (list, tuple)) and any(t is None for t in init):
+        if len(init) != F:
+            raise HandStudioError(f"initial poses: {len(init)} entries for {F} frames")
+        out = [None if t is None else np.asarray(t, float) for t in init]
+        for f, t in enumerate(out):
+            if t is not None and t.shape != (D,):
+                raise HandStudioError(f"initial pose of frame {f} must have {D} values, "
+                                      f"got {t.shape}")
+        return out
     th = np.array(init, float)
     if th.ndim == 1:
         th = np.tile(th, (F, 1))
-    if th.shape != (F, model.n_dofs):
-        raise HandStudioError(f"initial poses must be ({F}, {model.n_dofs}) or ({model.n_dofs},), "
-                              f"got {th.shape}")
-    b = model.default_beta() if beta is None else np.array(beta, float)
-    if not search_articulation:
-        return th, b, "user"
-    th = th.copy()
-    sizes = []
-    for f, fr in enumerate(frames):
-        if _is_cancelled(cancel):
-            break  # the remaining frames start from the poses given
-        th[f], info = articulation_search(model, fr, th[f], b, options,
-                                          budget_s=search_budget_s, cancel=cancel)
-        sizes.append(info["beta"])
-    if sizes:   # the searches' shape estimates (median over frames) start the fit
-        b = np.median(np.array(sizes), axis=0)
-    return th, b, "user+search"
+    if th.shape != (F, D):
+        raise HandStudioError(f"initial poses must be ({F}, {D}) or ({D},), got {th.shape}")
+    return list(th)
 
 
-def _mixed_initial_poses(model, frames, init, beta, options, cancel, search_articulation,
-                         search_budget_s):
-    """initial_poses for a list of poses with gaps (None: automatic initialisation)."""
-    from engine.personalize import _is_cancelled
-
-    D = model.n_dofs
-    given = [f for f, t in enumerate(init) if t is not None]
-    th = np.zeros((len(frames), D))
-    for f in given:
-        t = np.asarray(init[f], float)
-        if t.shape != (D,):
-            raise HandStudioError(f"initial pose of frame {f} must have {D} values, got {t.shape}")
-        th[f] = t
-    b = model.default_beta() if beta is None else np.array(beta, float)
-    sizes = []
-    if search_articulation:
-        for f in given:
-            if _is_cancelled(cancel):
-                break
-            th[f], info = articulation_search(model, frames[f], th[f], b, options,
-                                              budget_s=search_budget_s, cancel=cancel)
-            sizes.append(info["beta"])
-        if sizes:
-            b = np.median(np.array(sizes), axis=0)
-    last = th[given[0]].copy()
-    for f, t in enumerate(init):
-        if t is not None:
-            continue
-        if _is_cancelled(cancel):
-            th[f] = last           # the fit that follows returns at once, "cancelled"
-            continue
-        th[f], _, _ = search_initial_pose(model, frames[f], b, options=options, cancel=cancel)
-        last = th[f].copy()
-    return th, b, "user+search+auto" if search_articulation else "user+auto"
+def init_method(init, search_articulation: bool = False) -> str:
+    """The label initial_poses gives its result (report["init"]): "auto", "user",
+    "user+search", "user+auto" or "user+search+auto"."""
+    if isinstance(init, str):
+        return "auto"
+    partly = isinstance(init, (list, tuple)) and any(t is None for t in init)
+    return "user" + ("+search" if search_articulation else "") + ("+auto" if partly else "")
 
 
 def fit_subject(model: HandModel, frames, init="auto", beta=None, options: FitOptions | None = None,

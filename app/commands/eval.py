@@ -78,22 +78,6 @@ def _print_table(components, ours: dict, base: dict) -> None:
     print(f"  baseline at its 90%-variance K={b['K']}: {b['rmse_mm']:.2f} / {b['mae_mm']:.2f}")
 
 
-def _check_report_folder(out) -> None:
-    """REPORT must be a folder or creatable as one: checked before the evaluation runs."""
-    from pathlib import Path
-
-    from engine.errors import HandStudioError
-
-    out = Path(out)
-    p = out
-    while not p.exists() and p.parent != p:
-        p = p.parent
-    if p.exists() and not p.is_dir():
-        what = "exists and is not a folder (the report is a folder)" if p == out else \
-            f"cannot be a report folder: {p} is not a folder"
-        raise HandStudioError(f"{out}: {what}")
-
-
 def run(args) -> int:
     import signal
 
@@ -111,7 +95,9 @@ def run(args) -> int:
             raise HandStudioError(f"{name} must be at least {lo}, got {v}")
     if args.max_frames is not None and args.max_frames < 1:
         raise HandStudioError(f"--max-frames must be at least 1, got {args.max_frames}")
-    _check_report_folder(args.out)
+    from engine.atomic_file import check_writable
+
+    check_writable(args.out, folder=True)       # before the evaluation runs
     options = EvalOptions(points=args.points, max_frames=args.max_frames,
                           iterations=args.iterations, repeats=args.repeats, init=args.init,
                           noise_sweep=noise, noise_K=args.noise_K, n_workers=args.workers,

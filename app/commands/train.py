@@ -63,7 +63,7 @@ def run(args) -> int:
     out = check_writable(args.out, make_parents=True)
     if out.suffix.lower() != ".npz":
         raise HandStudioError(f"{out}: a model file is a .npz file")
-    check_writable(args.checkpoint or (args.out + ".checkpoint.npz"), make_parents=True)
+    ckpt = check_writable(args.checkpoint or (args.out + ".checkpoint.npz"), make_parents=True)
     ds = read_dataset(args.dataset)
     opts = DepthOptions(max_points=args.points)
     subjects, groups, names = [], [], []
@@ -99,7 +99,6 @@ def run(args) -> int:
             print(f"\r[{bar:<30}] {100 * frac:5.1f}%  E={info['energy']:.4e}  {info['stage']}   ",
                   end="", file=sys.stderr, flush=True)
 
-    ckpt = args.checkpoint or (args.out + ".checkpoint.npz")
     try:
         model, state = train_model(template, subjects, options, groups, init=args.init,
                                    progress=progress, cancel=lambda: cancel["flag"],
