@@ -84,6 +84,9 @@ def write_screenshots(out_dir, work_dir=None, n_points: int = 1000) -> list:
     work = Path(work_dir or tempfile.mkdtemp(prefix="handstudio-shots-"))
     os.environ["HANDSTUDIO_SETTINGS"] = str(work / "settings.ini")   # default layout
     app = QtWidgets.QApplication.instance() or QtWidgets.QApplication(["handstudio"])
+    from app import main_thread_gc
+
+    main_thread_gc.install()
     ds = work / "dataset"
     if not ds.exists():
         demo_dataset(ds, n_subjects=2, n_frames=2, n_points=n_points, seed=5)

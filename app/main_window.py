@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 from PySide6 import QtCore, QtGui, QtWidgets
 
+from app import main_thread_gc
 from app import session as sess
 from app import workers
 from app.align import FingerHandles
@@ -1601,6 +1602,7 @@ def run_app(path=None, argv=None) -> int:
         list(argv) if argv is not None else sys.argv[:1])
     app.setOrganizationName("HandStudio")
     app.setApplicationName("HandStudio")
+    main_thread_gc.install()             # Qt garbage freed in the GUI thread only
     window = MainWindow()
     window.show()
     if path is not None:

@@ -10,6 +10,26 @@ os.environ.setdefault("QT_API", "pyside6")
 import pytest  # noqa: E402
 
 
+@pytest.fixture(scope="package", autouse=True)
+def gui_thread_gc(qapp):
+    """As in the app (app.main_thread_gc): the cyclic collector runs only in the GUI
+    thread, so no test's Qt garbage is freed by a worker or Dask thread (a deadlock)."""
+    from app import main_thread_gc
+
+    collector = main_thread_gc.install()
+    yield collector
+    main_thread_gc.uninstall()
+
+
+@pytest.fixture(autouse=True)
+def collect_after_test():
+    """Each test's cyclic garbage (closed windows) freed here, in the GUI thread."""
+    yield
+    import gc
+
+    gc.collect()
+
+
 @pytest.fixture
 def window(qtbot):
     """The main window with the right-hand template, shown and exposed."""
