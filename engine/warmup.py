@@ -3,13 +3,16 @@
 The kernels (engine.fit_kernels, loop_kernels, train_kernels, kinematics) are compiled on
 their first call and cached on disk (`cache=True`). When several threads of one process
 make that first call at once (the worker threads of an in-process Dask cluster in the
-evaluation, the training's thread pool), the fresh-install test run has twice hung for good
-in that compilation: one thread inside numba's compiler waiting for the GIL, the other
-waiting for the compiler lock, no Python thread holding the GIL. compile_kernels() runs a
-tiny training (every stage kind of Algorithm 1, one LM iteration each) and a tiny fit in the
-calling thread, under a process-wide lock, so the threads that follow find every kernel
-compiled. With the disk cache warm it takes about a second; cold, the compilation itself
-(~20 s), which the first fit or training would pay anyway.
+evaluation, the training's thread pool), they queue on numba's compiler lock, and the
+fresh-install test run hung twice there with the GIL held by no Python thread. The third
+such hang showed the holder: the main thread inside a Qt destructor, deadlocked with a Dask
+thread whose automatic garbage collection was freeing Qt widgets (fixed in the app by
+app.main_thread_gc). The warm-up stays: it keeps the compilation out of the threads.
+
+compile_kernels() runs a tiny training (every stage kind of Algorithm 1, one LM iteration
+each) and a tiny fit in the calling thread, under a process-wide lock, so the threads that
+follow find every kernel compiled. With the disk cache warm it takes about a second; cold,
+the compilation itself (~20 s), which the first fit or training would pay anyway.
 """
 from __future__ import annotations
 

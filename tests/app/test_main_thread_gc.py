@@ -23,16 +23,17 @@ def test_worker_thread_garbage_is_collected_in_the_gui_thread(qtbot):
         if phase == "start":
             collecting.append(threading.get_ident())
 
-    refs = []
+    refs, kept = [], []
 
     def work():
-        for _ in range(20):                      # cycles, past generation 0's threshold
+        for _ in range(20):                      # garbage cycles
             a, b = _Node(), _Node()
             a.other, b.other = b, a
             refs.append(weakref.ref(a))
             del a, b
-        junk = [[_Node()] for _ in range(5 * gc.get_threshold()[0])]   # allocations
-        del junk
+        # live allocations past generation 0's threshold (the count is allocations minus
+        # deallocations, so they stay referenced until the collection)
+        kept.extend([_Node()] for _ in range(5 * gc.get_threshold()[0]))
 
     gc.callbacks.append(seen)
     try:
@@ -44,6 +45,7 @@ def test_worker_thread_garbage_is_collected_in_the_gui_thread(qtbot):
         qtbot.waitUntil(lambda: all(r() is None for r in refs), timeout=5000)
     finally:
         gc.callbacks.remove(seen)
+        kept.clear()
     assert collecting and set(collecting) == {main}
     assert sum(collector.collections) >= 1
 
