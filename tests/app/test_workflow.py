@@ -360,6 +360,26 @@ def _drag(view, start, end, steps=6):
     iren.LeftButtonReleaseEvent()
 
 
+def test_the_fit_ends_only_after_its_result_is_drawn(window, qtbot, dataset):
+    """The fit's end (fit_worker None, buttons back) waits for the queued result draw,
+    whichever of the two the event loop reaches first."""
+    open_subject(window, dataset)
+    window.fit_options_override = quick_options(window.model, iterations=2)
+    run_fit(window, qtbot)
+    si, r = window.current[0], window.session.subjects[window.current[0]].result.report
+    window.fit_worker = "running"
+    window._result_draw_pending = True               # as _on_fit_finished leaves it
+    window._on_fit_done()
+    qtbot.wait(100)
+    assert window.fit_worker == "running"            # not ended: the draw has not run
+    window.view.view_from((0.0, 0.0, -1.0), bounds=(-1.0, 1.0, -1.0, 1.0, 0.0, 1.5))
+    window._draw_fit_result(si, r)
+    qtbot.waitUntil(lambda: window.fit_worker is None, timeout=2000)
+    lo, hi = window.frame.points.min(0), window.frame.points.max(0)
+    assert np.allclose(window.view.plotter.camera.focal_point, 0.5 * (lo + hi), atol=0.01)
+    assert not window._done_ui_waiting and not window._result_draw_pending
+
+
 def test_align_handle_drag_moves_the_hand_as_one_undo_step(window, qtbot):
     window.act_gizmo.setChecked(True)
     assert window.view.gizmo() is not None and window.fit_panel.gizmo_check.isChecked()
