@@ -206,6 +206,7 @@ _PRESETS = {"open": {}, "relaxed": {"mcp-flex": 0.5, "pip-flex": 0.7, "dip-flex"
                                     "thumb-mcp-flex": 0.3, "thumb-ip-flex": 0.4},
             "fist": {"mcp-flex": 1.3, "pip-flex": 1.5, "dip-flex": 0.9,
                      "thumb-cmc-flex": 0.5, "thumb-mcp-flex": 0.6, "thumb-ip-flex": 0.9},
+            "fist-thumb-out": {"mcp-flex": 1.3, "pip-flex": 1.5, "dip-flex": 0.9},
             "point": {"mcp-flex": 1.3, "pip-flex": 1.5, "dip-flex": 0.9,
                       "thumb-cmc-flex": 0.5, "thumb-mcp-flex": 0.6, "thumb-ip-flex": 0.9,
                       "index-mcp-flex": 0.0, "index-pip-flex": 0.0, "index-dip-flex": 0.0}}
@@ -404,7 +405,7 @@ def _refine_fingers(model, scorer, score, theta, moves, cancel=None, deadline=No
 
 
 def search_initial_pose(model: HandModel, frame, beta=None, n_rigid: int = 3,
-                        presets=("open", "relaxed", "fist", "point"), options=None,
+                        presets=("open", "relaxed", "fist", "fist-thumb-out", "point"), options=None,
                         cancel=None):
     """Multi-hypothesis automatic initialisation of one frame (engine.frame.Frame).
 
