@@ -201,7 +201,8 @@ def auto_initialize(model: HandModel, points: np.ndarray, normals: np.ndarray | 
                       alternative_scores=tuple(sc for sc, _, _ in picked))
 
 
-# finger articulation presets tried from every rigid candidate: open, relaxed, fist
+# finger articulation presets tried from every rigid candidate: open, relaxed, fist (thumb
+# tucked), fist with the thumb out (along the fingers or up), pointing
 _PRESETS = {"open": {}, "relaxed": {"mcp-flex": 0.5, "pip-flex": 0.7, "dip-flex": 0.4,
                                     "thumb-mcp-flex": 0.3, "thumb-ip-flex": 0.4},
             "fist": {"mcp-flex": 1.3, "pip-flex": 1.5, "dip-flex": 0.9,
@@ -409,8 +410,8 @@ def search_initial_pose(model: HandModel, frame, beta=None, n_rigid: int = 3,
                         cancel=None):
     """Multi-hypothesis automatic initialisation of one frame (engine.frame.Frame).
 
-    For each finger articulation preset (open, relaxed, fist, pointing) the model, held in
-    that articulation, is rigidly aligned (auto_initialize) and its best `n_rigid` distinct
+    For each finger articulation preset (open, relaxed, fist, fist-thumb-out, pointing) the
+    model, held in that articulation, is rigidly aligned (auto_initialize) and its best `n_rigid` distinct
     alignments become hypotheses; every hypothesis gets a short pose-only LM fit (model and
     beta fixed), and the one with the lowest score wins: mean robust point error (in units
     of sigma^2) plus the free-space fraction (model surface where the sensor saw nothing,
