@@ -411,8 +411,8 @@ def search_initial_pose(model: HandModel, frame, beta=None, n_rigid: int = 3,
     """Multi-hypothesis automatic initialisation of one frame (engine.frame.Frame).
 
     For each finger articulation preset (open, relaxed, fist, fist-thumb-out, pointing) the
-    model, held in that articulation, is rigidly aligned (auto_initialize) and its best `n_rigid` distinct
-    alignments become hypotheses; every hypothesis gets a short pose-only LM fit (model and
+    model, held in that articulation, is rigidly aligned (auto_initialize) and its best
+    `n_rigid` distinct alignments become hypotheses; every hypothesis gets a short pose-only LM fit (model and
     beta fixed), and the one with the lowest score wins: mean robust point error (in units
     of sigma^2) plus the free-space fraction (model surface where the sensor saw nothing,
     for frames from a depth camera). The winner is then refined finger by finger: each
