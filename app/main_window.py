@@ -188,8 +188,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self.current = None                 # (subject, frame) shown, or None
         self.frame = None                   # the engine Frame shown
         self.fit_worker = None
-        self._result_draw_pending = False   # a fit result's draw is queued ...
-        self._done_ui_waiting = False       # ... and the fit's end waits for it
+        self._result_draw_pending = False   # a fit result's draw is queued (the end waits)
         self.fit_options_override = None    # tests / scripts: FitOptions to use for Fit
         self.fit_in_process = True          # fit in a child process (app.fit_process)
         self.train_worker = None
@@ -1215,18 +1214,13 @@ class MainWindow(QtWidgets.QMainWindow):
 
     def _draw_fit_result(self, si: int, r: dict) -> None:
         self._result_draw_pending = False
-        try:
-            if self.current is not None and self.current[0] == si:
-                self.frame_on_points(render=False)               # the draw below renders it
-                self.select_frame(si, max(self.current[1], 0))  # draws (once)
-            else:
-                self.update_now()
-            self.statusBar().showMessage(f"Fit {r.get('stopped', '')}: RMSE "
-                                         f"{r.get('rmse_mm', float('nan')):.2f} mm", 10000)
-        finally:
-            if self._done_ui_waiting:
-                self._done_ui_waiting = False
-                QtCore.QTimer.singleShot(1, self._fit_done_ui)
+        if self.current is not None and self.current[0] == si:
+            self.frame_on_points(render=False)                   # the draw below renders it
+            self.select_frame(si, max(self.current[1], 0))      # draws (once)
+        else:
+            self.update_now()
+        self.statusBar().showMessage(f"Fit {r.get('stopped', '')}: RMSE "
+                                     f"{r.get('rmse_mm', float('nan')):.2f} mm", 10000)
 
     def _on_fit_failed(self, message: str) -> None:
         self._override = None
@@ -1240,14 +1234,13 @@ class MainWindow(QtWidgets.QMainWindow):
     def _on_fit_done(self) -> None:
         self.live_timer.stop()
         self._fit_info = None
-        # after the result's draw (queued by _on_fit_finished), in a pass of its own: the
-        # timers alone did not order them (a fresh-clone run saw the fit end undrawn)
-        if self._result_draw_pending:
-            self._done_ui_waiting = True
-        else:
-            QtCore.QTimer.singleShot(1, self._fit_done_ui)
+        # after the result's draw (queued by _on_fit_finished), in a pass of its own
+        QtCore.QTimer.singleShot(1, self._fit_done_ui)
 
     def _fit_done_ui(self) -> None:
+        if self._result_draw_pending:   # the timers alone did not order the two (a
+            QtCore.QTimer.singleShot(1, self._fit_done_ui)   # fresh-clone run ended undrawn)
+            return
         self.energy_plot.flush()
         self.fit_worker = None
         self.fit_panel.set_running(False)

@@ -203,13 +203,13 @@ def auto_initialize(model: HandModel, points: np.ndarray, normals: np.ndarray | 
 
 # finger articulation presets tried from every rigid candidate: open, relaxed, fist (thumb
 # tucked), fist with the thumb out (along the fingers or up), pointing
+_CURLED = {"mcp-flex": 1.3, "pip-flex": 1.5, "dip-flex": 0.9}
+_THUMB_TUCKED = {"thumb-cmc-flex": 0.5, "thumb-mcp-flex": 0.6, "thumb-ip-flex": 0.9}
 _PRESETS = {"open": {}, "relaxed": {"mcp-flex": 0.5, "pip-flex": 0.7, "dip-flex": 0.4,
                                     "thumb-mcp-flex": 0.3, "thumb-ip-flex": 0.4},
-            "fist": {"mcp-flex": 1.3, "pip-flex": 1.5, "dip-flex": 0.9,
-                     "thumb-cmc-flex": 0.5, "thumb-mcp-flex": 0.6, "thumb-ip-flex": 0.9},
-            "fist-thumb-out": {"mcp-flex": 1.3, "pip-flex": 1.5, "dip-flex": 0.9},
-            "point": {"mcp-flex": 1.3, "pip-flex": 1.5, "dip-flex": 0.9,
-                      "thumb-cmc-flex": 0.5, "thumb-mcp-flex": 0.6, "thumb-ip-flex": 0.9,
+            "fist": {**_CURLED, **_THUMB_TUCKED},
+            "fist-thumb-out": dict(_CURLED),
+            "point": {**_CURLED, **_THUMB_TUCKED,
                       "index-mcp-flex": 0.0, "index-pip-flex": 0.0, "index-dip-flex": 0.0}}
 
 
@@ -406,14 +406,14 @@ def _refine_fingers(model, scorer, score, theta, moves, cancel=None, deadline=No
 
 
 def search_initial_pose(model: HandModel, frame, beta=None, n_rigid: int = 3,
-                        presets=("open", "relaxed", "fist", "fist-thumb-out", "point"), options=None,
-                        cancel=None):
+                        presets=("open", "relaxed", "fist", "fist-thumb-out", "point"),
+                        options=None, cancel=None):
     """Multi-hypothesis automatic initialisation of one frame (engine.frame.Frame).
 
     For each finger articulation preset (open, relaxed, fist, fist-thumb-out, pointing) the
     model, held in that articulation, is rigidly aligned (auto_initialize) and its best
-    `n_rigid` distinct alignments become hypotheses; every hypothesis gets a short pose-only LM fit (model and
-    beta fixed), and the one with the lowest score wins: mean robust point error (in units
+    `n_rigid` distinct alignments become hypotheses; every hypothesis gets a short
+    pose-only LM fit (model and beta fixed), and the one with the lowest score wins: mean robust point error (in units
     of sigma^2) plus the free-space fraction (model surface where the sensor saw nothing,
     for frames from a depth camera). The winner is then refined finger by finger: each
     finger's flexion is tried 0.8 and 0.35 rad more curled and straighter (short fits), kept

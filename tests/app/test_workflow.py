@@ -377,7 +377,7 @@ def test_the_fit_ends_only_after_its_result_is_drawn(window, qtbot, dataset):
     qtbot.waitUntil(lambda: window.fit_worker is None, timeout=2000)
     lo, hi = window.frame.points.min(0), window.frame.points.max(0)
     assert np.allclose(window.view.plotter.camera.focal_point, 0.5 * (lo + hi), atol=0.01)
-    assert not window._done_ui_waiting and not window._result_draw_pending
+    assert not window._result_draw_pending
 
 
 def test_align_handle_drag_moves_the_hand_as_one_undo_step(window, qtbot):
