@@ -1,8 +1,8 @@
 """Turning a drag of the alignment handle into the hand's global pose, and a drag of a
-fingertip or joint handle into its finger's joint angles (`FingerHandles`, engine.ik).
+fingertip or joint handle into its finger's joint angles (`FingerHandles`, engine.fit.ik).
 
 The handle reports a rigid world transform M (4 x 4) since the drag began; the posed hand
-is p = R(r) q + t (engine.kinematics: theta[0:3] = r, theta[3:6] = t), so after the drag
+is p = R(r) q + t (engine.model.kinematics: theta[0:3] = r, theta[3:6] = t), so after the drag
 p' = M_R p + M_t = (M_R R(r)) q + (M_R t + M_t): the new rotation vector is that of
 M_R R(r) and the new translation M_R t + M_t. Joint angles are untouched.
 """
@@ -13,7 +13,7 @@ import time
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from engine.kinematics import rodrigues
+from handstudio.engine.model.kinematics import rodrigues
 
 
 def apply_rigid(theta, M) -> np.ndarray:
@@ -31,7 +31,7 @@ def apply_rigid(theta, M) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------------------
-# dragging a fingertip or a joint (inverse kinematics of its finger, engine.ik)
+# dragging a fingertip or a joint (inverse kinematics of its finger, engine.fit.ik)
 # ---------------------------------------------------------------------------------------
 TIP_RADIUS = 0.0055          # m: handle sphere at a fingertip
 JOINT_RADIUS = 0.004         # m: handle sphere at an inner finger joint
@@ -42,9 +42,9 @@ HANDLES_SURFACE_OPACITY = 0.45   # the surface is translucent so the joint handl
 
 class FingerHandles:
     """The align mode's "drag a fingertip or a joint": one sphere handle per joint a finger
-    chain can move (engine.ik.draggable_joints: the five tips and the inner finger joints).
+    chain can move (engine.fit.ik.draggable_joints: the five tips and the inner finger joints).
 
-    Dragging handle i moves its joint towards the handle's centre by engine.ik.solve_ik on
+    Dragging handle i moves its joint towards the handle's centre by engine.fit.ik.solve_ik on
     the GUI thread (warm-started from the current pose, so the finger follows continuously;
     only that finger's DOFs change, inside their limits), then updates the sliders and the
     hand through window.edit_pose. All the moves of one drag merge into one undo step: the
@@ -78,7 +78,7 @@ class FingerHandles:
             self._drag = None
             view.hide_point_handles()
             skeleton = self.window.act_skeleton.isChecked()
-            from app.main_window import SKELETON_SURFACE_OPACITY
+            from handstudio.app.view3d import SKELETON_SURFACE_OPACITY
             view.set_hand_opacity(SKELETON_SURFACE_OPACITY if skeleton else 1.0)
 
     def _keep_translucent(self, _on=None) -> None:
@@ -86,8 +86,8 @@ class FingerHandles:
             self.window.view.set_hand_opacity(HANDLES_SURFACE_OPACITY)
 
     def _build(self) -> None:
-        from engine.ik import draggable_joints, fingertips, solve_ik
-        from engine.kinematics import posed_joints
+        from handstudio.engine.fit.ik import draggable_joints, fingertips, solve_ik
+        from handstudio.engine.model.kinematics import posed_joints
 
         w = self.window
         model = w.model
@@ -114,7 +114,7 @@ class FingerHandles:
         if self._model is not self.window.model:
             self._build()
             return
-        from engine.kinematics import posed_joints
+        from handstudio.engine.model.kinematics import posed_joints
 
         J = posed_joints(self._model, theta, beta)[self.joints]
         self.window.view.move_point_handles(J, skip=None if self._drag is None
@@ -139,7 +139,7 @@ class FingerHandles:
         self._drag = dict(i=i, joint=joint, name=name, key=f"drag {name} {self._serial}")
 
     def _move(self, i: int, centre) -> None:
-        from engine.ik import solve_ik
+        from handstudio.engine.fit.ik import solve_ik
 
         d = self._drag
         w = self.window

@@ -7,7 +7,7 @@
 Each subcommand is a module app/commands/<name>.py with `add_parser(subparsers)` and
 `run(args) -> int`, listed once in COMMANDS below. Command modules must be cheap to import:
 headless commands never import Qt, VTK or pyvista (the window lives behind `gui`, which
-imports them inside its run()). An engine.errors.HandStudioError raised by a command is
+imports them inside its run()). An engine.core.errors.HandStudioError raised by a command is
 printed as one line on stderr and the exit status is 2.
 """
 from __future__ import annotations
@@ -16,18 +16,18 @@ import argparse
 import importlib
 import sys
 
-from engine.errors import HandStudioError
+from handstudio.engine.core.errors import HandStudioError
 
 # The one list of subcommands: module paths, in the order `--help` shows them.
 COMMANDS = [
-    "app.commands.gui",
-    "app.commands.info",
-    "app.commands.screenshot",
-    "app.commands.synth",
-    "app.commands.fit",
-    "app.commands.train",
-    "app.commands.eval",
-    "app.commands.export",
+    "handstudio.app.commands.gui",
+    "handstudio.app.commands.info",
+    "handstudio.app.commands.screenshot",
+    "handstudio.app.commands.synth",
+    "handstudio.app.commands.fit",
+    "handstudio.app.commands.train",
+    "handstudio.app.commands.eval",
+    "handstudio.app.commands.export",
 ]
 
 PROG = "handstudio"

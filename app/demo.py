@@ -8,7 +8,7 @@ something to show before a model has been trained:
 Every point p (control vertex or joint) moves by the same function of its rest position, so
 the skeleton stays consistent with the surface. The model's meta says "synthetic demo".
 
-`demo_dataset` writes a small synthetic dataset (engine.synth.generate_dataset, 3-D clouds).
+`demo_dataset` writes a small synthetic dataset (engine.data.synth.generate_dataset, 3-D clouds).
 """
 from __future__ import annotations
 
@@ -27,7 +27,7 @@ def _length_axis(model):
 def demo_basis_model(model=None):
     """A K = 3 model: the template's V_1, L_1 plus two smooth synthetic components."""
     if model is None:
-        from engine.template import load_template
+        from handstudio.engine.model.template import load_template
 
         model = load_template()
     origin, e, length = _length_axis(model)
@@ -55,7 +55,7 @@ def demo_basis_model(model=None):
 def demo_dataset(folder, n_subjects: int = 3, n_frames: int = 2, n_points: int = 400,
                  seed: int = 0, groups=None) -> dict:
     """Write a small synthetic 3-D dataset to `folder`; returns the generator's summary."""
-    from engine.synth import generate_dataset
+    from handstudio.engine.data.synth import generate_dataset
 
     return generate_dataset(folder, n_subjects, n_frames, kind="3d", n_points=n_points,
                             seed=seed, groups=groups)
@@ -66,25 +66,24 @@ def write_screenshots(out_dir, work_dir=None, n_points: int = 1000) -> list:
     screenshot-fit.png (a fitted synthetic subject: residuals on the points, correspondences),
     screenshot-basis.png (V_1 + t V_2 of the demo basis, coloured by |V_2|),
     screenshot-scatter.png (the beta scatter of demo subjects). Needs a display."""
+    import os
     import tempfile
     import time
     from pathlib import Path
 
     from PySide6 import QtWidgets
 
-    from app import session as sess
-    from app.main_window import MainWindow
-    from engine.fit_subject import default_options
-    from engine.personalize import Stage
-
-    import os
+    from handstudio.app import session as sess
+    from handstudio.app.main_window import MainWindow
+    from handstudio.engine.fit.schedules import fit_schedule
+    from handstudio.engine.fit.subject import default_options
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     work = Path(work_dir or tempfile.mkdtemp(prefix="handstudio-shots-"))
     os.environ["HANDSTUDIO_SETTINGS"] = str(work / "settings.ini")   # default layout
     app = QtWidgets.QApplication.instance() or QtWidgets.QApplication(["handstudio"])
-    from app import main_thread_gc
+    from handstudio.app import main_thread_gc
 
     main_thread_gc.install()
     ds = work / "dataset"
@@ -109,8 +108,7 @@ def write_screenshots(out_dir, work_dir=None, n_points: int = 1000) -> list:
     settle(w)
     w.open_folder(ds)
     w.dataset_panel.select(0, 0)
-    w.fit_options_override = default_options(
-        w.model, schedule=(Stage(2, 15, "cauchy"), Stage(2, 15, "gm")))
+    w.fit_options_override = default_options(w.model, schedule=fit_schedule("standard"))
     w.start_fit()
     while w.fit_worker is not None:
         app.processEvents()

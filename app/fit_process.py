@@ -1,4 +1,4 @@
-"""Run engine.fit_subject.fit_subject in a child process (spawned, not forked).
+"""Run engine.fit.subject.fit_subject in a child process (spawned, not forked).
 
 Why a process: the engine's numerics hold Python's GIL in places (NumPy/SciPy calls, the
 automatic initialisation), and a fit on a thread of the GUI's process then stalls the
@@ -13,13 +13,13 @@ as the process argument; the child puts progress dicts on `queue`: first
 initial poses are known (after the automatic initialisation, if any), then what the
 engine's progress callback gets (plus "step"/"total"; with "theta", "beta", "energy",
 "kernel" of every accepted LM iterate). It checks `cancel` (a multiprocessing Event)
-through the engine's cancel token, writes the FitResult with engine.fit_result.save_result
+through the engine's cancel token, writes the FitResult with engine.fit.result.save_result
 to `result_path` and finally puts {"done": True} or {"error": message}. The parent reads
 the result back with load_result (no pickled results, the same file format as
 `handstudio fit --out`).
 
 Cancel keeps the best state: the engine returns the newest accepted LM iterate of the
-LocalOpt it was cancelled in (engine.personalize.Cancelled carries it); should the streamed
+LocalOpt it was cancelled in (engine.core.cancel.Cancelled carries it); should the streamed
 iterates be newer than what the engine returned, the child rebuilds the latest one
 (result_from_iterate) and keeps it if its energy is lower. A cancelled fit
 skips the ground-truth scoring of synthetic frames (it took 0.6 s) so the answer comes
@@ -63,8 +63,8 @@ def result_from_iterate(model, frames, thetas, beta, options, kernel: str, init_
     (a cancel in the parent or child) from the last iterate it streamed."""
     import numpy as np
 
-    from engine.fit_subject import default_options, fit_subject
-    from engine.personalize import Stage
+    from handstudio.engine.fit.schedules import Stage
+    from handstudio.engine.fit.subject import default_options, fit_subject
 
     opts = options or default_options(model)
     zero = replace(opts, schedule=(Stage(repeats=1, iterations=0, kernel=kernel),))
@@ -80,7 +80,7 @@ def run_child(queue, work) -> None:
     """Run work() in a spawned child (fit or training): child_setup first; a HandStudioError
     or any other exception goes to the parent as {"error": message}; a SIGTERM from the
     parent (SystemExit) ends the child without flushing the queue, which nobody reads."""
-    from engine.errors import HandStudioError
+    from handstudio.engine.core.errors import HandStudioError
 
     try:
         child_setup()
@@ -100,8 +100,8 @@ def child_main(job: dict, queue, cancel, result_path: str) -> None:
 
 
 def _fit(job: dict, queue, cancel, result_path: str) -> None:
-    from engine.fit_result import save_result
-    from engine.fit_subject import default_options, fit_subject, initial_poses
+    from handstudio.engine.fit.result import save_result
+    from handstudio.engine.fit.subject import default_options, fit_subject, initial_poses
 
     model, frames = job["model"], job["frames"]
     opts = job["options"] or default_options(model)
@@ -137,7 +137,7 @@ def _fit(job: dict, queue, cancel, result_path: str) -> None:
                 alt.report["init_seconds"] = float(t_init)
                 res = alt
     else:
-        from engine.fit_truth import score_result
+        from handstudio.engine.fit.truth import score_result
 
         gt = score_result(res)
         if gt is not None:

@@ -1,8 +1,8 @@
 """The HandStudio main window: the 3D view, docks (dataset, pose and shape, fit, energy,
 live, basis, shape scatter), menus and status bar.
 
-Thin by design: posing is engine.kinematics.pose_vertices / posed_joints, the smooth surface
-is the engine's limit-mesh operator (engine.loop_surface) applied to the posed control
+Thin by design: posing is engine.model.kinematics.pose_vertices / posed_joints, the smooth surface
+is the engine's limit-mesh operator (engine.surface.loop) applied to the posed control
 vertices (one sparse product), fitting/tracking/auto alignment are engine calls on worker
 threads (app.workers), and everything shown goes through app.view3d.HandView.
 
@@ -23,26 +23,24 @@ from pathlib import Path
 import numpy as np
 from PySide6 import QtCore, QtGui, QtWidgets
 
-from app import main_thread_gc
-from app import session as sess
-from app import workers
-from app.align import FingerHandles
-from app.panels.basis_panel import BasisPanel
-from app.panels.dataset_panel import DatasetPanel
-from app.panels.fit_panel import EnergyPlot, FitPanel
-from app.panels.live_panel import LivePanel
-from app.panels.pose_panel import PosePanel
-from app.panels.scatter_panel import ScatterPanel
-from app.settings import settings
-from app.view3d import HandView
-from engine.errors import HandStudioError
+from handstudio.app import main_thread_gc, workers
+from handstudio.app import session as sess
+from handstudio.app.align import FingerHandles
+from handstudio.app.panels.basis_panel import BasisPanel
+from handstudio.app.panels.dataset_panel import DatasetPanel
+from handstudio.app.panels.fit_panel import EnergyPlot, FitPanel
+from handstudio.app.panels.live_panel import LivePanel
+from handstudio.app.panels.pose_panel import PosePanel
+from handstudio.app.panels.scatter_panel import ScatterPanel
+from handstudio.app.settings import settings
+from handstudio.app.view3d import SKELETON_SURFACE_OPACITY, HandView
+from handstudio.engine.core.errors import HandStudioError
 
 # The first view of a hand: from the palm side (the template's palm faces -x), a little from
 # the front and above; image up is -y (OpenCV camera frame: y down).
 HAND_VIEW_DIRECTION = (-1.0, -0.35, -0.75)
 HAND_VIEW_UP = (0.0, -1.0, 0.0)
 CAMERA_VIEW = ((0.0, 0.0, -1.0), (0.0, -1.0, 0.0))   # from the depth camera: direction, up
-SKELETON_SURFACE_OPACITY = 0.45   # the surface is translucent while the skeleton shows
 MAX_RECENT = 10
 SURFACE_LEVEL = 2          # subdivision level of the displayed limit mesh (16x the triangles)
 LIVE_MS = 100              # a running fit's hand is redrawn at most this often (10 per second)
@@ -55,7 +53,7 @@ AUTOSAVE_MS = 60_000       # a saved project with unsaved changes is autosaved t
 
 
 def _open_model(window: "MainWindow", path: Path) -> None:
-    from engine.hand_model import load_model
+    from handstudio.engine.model.hand_model import load_model
 
     window.set_model(load_model(path), source=str(path))
 
@@ -63,7 +61,7 @@ def _open_model(window: "MainWindow", path: Path) -> None:
 @functools.lru_cache(maxsize=4)
 def _limit_operator(faces_bytes: bytes, n_vertices: int, level: int):
     """The engine's limit-mesh operator (N, M) csr and faces (F, 3), cached per topology."""
-    from engine.loop_surface import surface_for
+    from handstudio.engine.surface.loop import surface_for
 
     faces = np.frombuffer(faces_bytes, np.int64).reshape(-1, 3)
     operator, fine_faces = surface_for(faces, n_vertices).limit_mesh_operator(level)[:2]
@@ -82,7 +80,7 @@ def _open_result(window: "MainWindow", path: Path) -> None:
 
 def _open_project(window: "MainWindow", path: Path) -> None:
     """A project; if a newer autosave exists (a crash), offer to recover it."""
-    from engine.project import discard_autosave, find_autosave, load_project
+    from handstudio.engine.files.project import discard_autosave, find_autosave, load_project
 
     project = load_project(path)
     auto = find_autosave(path)
@@ -108,7 +106,7 @@ def _open_npz(window: "MainWindow", path: Path) -> None:
         with np.load(path, allow_pickle=False) as z:
             kind = str(z["kind"]) if "kind" in z.files else ""
     except Exception as exc:  # noqa: BLE001 - any unreadable file is the file's fault
-        from engine.hand_model import npz_problem
+        from handstudio.engine.core.npz import npz_problem
 
         raise HandStudioError(f"{path}: not a readable .npz file ({npz_problem(path, exc)})") from None
     opener = {"handstudio-model": _open_model, "handstudio-fit": _open_result}.get(kind, _open_cloud)
@@ -174,7 +172,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self.setAcceptDrops(True)
         self.level = level
         if model is None:
-            from engine.model_store import default_model, shipped_model_path
+            from handstudio.engine.model.store import default_model, shipped_model_path
 
             model = default_model()
             source = "model" if shipped_model_path() is not None else "template (right)"
@@ -195,7 +193,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self.train_options_override = None  # tests / scripts: TrainOptions (K replaced)
         self.train_checkpoint_override = None
         self.track_worker = None
-        self.live_source = None             # a running engine.sources source
+        self.live_source = None             # a running engine.data.sources source
         self._aux_workers: list = []
         self._override = None               # ("fit"|"track", theta (D,), beta (K,))
         self._live_pending = None
@@ -540,7 +538,7 @@ class MainWindow(QtWidgets.QMainWindow):
 
     def update_now(self) -> None:
         """Pose the model and refresh every shown layer (hand, points, correspondences)."""
-        from engine.kinematics import pose_vertices, posed_joints
+        from handstudio.engine.model.kinematics import pose_vertices, posed_joints
 
         self._update_pending = False
         if self._closing:
@@ -609,7 +607,7 @@ class MainWindow(QtWidgets.QMainWindow):
             self.view.show_cloud(pts, render=False)
         if res is not None and self.act_correspondences.isChecked() and \
                 len(res.points[fi]) == len(pts):
-            from engine.loop_surface import surface_for
+            from handstudio.engine.surface.loop import surface_for
 
             surf = surface_for(self.model.faces, self.model.n_vertices)
             on_surface = surf.evaluate(res.faces[fi], res.barys[fi], P).points
@@ -671,9 +669,9 @@ class MainWindow(QtWidgets.QMainWindow):
         return self._session_dirty or not self.undo_stack.isClean()
 
     def autosave(self) -> bool:
-        """Write the project's autosave (engine.project.save_autosave) if it has a file and
+        """Write the project's autosave (engine.files.project.save_autosave) if it has a file and
         unsaved changes; a crash then leaves them for recovery on the next open."""
-        from engine.project import save_autosave
+        from handstudio.engine.files.project import save_autosave
 
         if self.project_path is None or not self.is_modified() or self.fit_worker is not None:
             return False
@@ -724,7 +722,7 @@ class MainWindow(QtWidgets.QMainWindow):
     def open_report(self, path) -> bool:
         """Show an evaluation report folder (`handstudio eval --out`) in the "Evaluation
         report" dock; a bad folder shows a message naming it."""
-        from app.panels.report_panel import ReportPanel, load_report
+        from handstudio.app.panels.report_panel import ReportPanel, load_report
 
         path = Path(path)
         try:
@@ -769,7 +767,7 @@ class MainWindow(QtWidgets.QMainWindow):
         message naming it and keep the state."""
         path = Path(path)
         if path.is_dir():
-            from app.panels.report_panel import is_report_folder
+            from handstudio.app.panels.report_panel import is_report_folder
 
             if is_report_folder(path):
                 return self.open_report(path)
@@ -788,10 +786,10 @@ class MainWindow(QtWidgets.QMainWindow):
         self._add_recent(path)
         return True
 
-    # ---- projects and export (engine.project, engine.export) ------------------------
+    # ---- projects and export (engine.files.project, engine.files.export) ------------------------
     def to_project(self):
-        """The session as an engine.project.Project (model embedded)."""
-        from engine.project import FrameEntry, Project, SubjectEntry
+        """The session as an engine.files.project.Project (model embedded)."""
+        from handstudio.engine.files.project import FrameEntry, Project, SubjectEntry
 
         subjects = []
         for s in self.session.subjects:
@@ -816,7 +814,7 @@ class MainWindow(QtWidgets.QMainWindow):
 
     def set_project(self, project, path=None) -> None:
         """Replace the session by a loaded project (its model, subjects, pose)."""
-        from engine.project import project_model
+        from handstudio.engine.files.project import project_model
 
         model = project_model(project) or self.model
         entries = []
@@ -824,7 +822,7 @@ class MainWindow(QtWidgets.QMainWindow):
             refs = []
             for fe in s.frames:
                 if fe.path is not None:
-                    from engine.recording import load_frame
+                    from handstudio.engine.data.recording import load_frame
 
                     ref = sess.FrameRef(Path(fe.path).name,
                                         loader=(lambda p=fe.path: load_frame(
@@ -878,7 +876,7 @@ class MainWindow(QtWidgets.QMainWindow):
         return self.save_project_to(path)
 
     def save_project_to(self, path) -> bool:
-        from engine.project import discard_autosave, save_project
+        from handstudio.engine.files.project import discard_autosave, save_project
 
         try:
             save_project(path, self.to_project())
@@ -894,8 +892,8 @@ class MainWindow(QtWidgets.QMainWindow):
         return True
 
     def export_source(self):
-        """engine.export.ExportSource of the current subject's fit, else the shown hand."""
-        from engine.export import ExportSource, source_from_result
+        """engine.files.export.ExportSource of the current subject's fit, else the shown hand."""
+        from handstudio.engine.files.source import ExportSource, source_from_result
 
         si = self.current_subject()
         if si is not None and self.session.subjects[si].result is not None:
@@ -905,7 +903,7 @@ class MainWindow(QtWidgets.QMainWindow):
                             thetas=self.panel.theta()[None], name="shown hand")
 
     def export_to(self, path, fmt=None, frame: int | None = None) -> bool:
-        from engine.export import export
+        from handstudio.engine.files.export import export
 
         path = Path(path)
         fmt = fmt or {".glb": "glb", ".obj": "obj", ".ply": "ply", ".json": "json",
@@ -933,13 +931,10 @@ class MainWindow(QtWidgets.QMainWindow):
     def fit_options(self, model):
         if self.fit_options_override is not None:
             return self.fit_options_override
-        from engine.fit_subject import default_options
-        from engine.personalize import DEFAULT_SCHEDULE, Stage
+        from handstudio.engine.fit.schedules import fit_schedule
+        from handstudio.engine.fit.subject import default_options
 
-        schedules = {"quick": (Stage(1, 10, "cauchy"),),
-                     "standard": (Stage(2, 15, "cauchy"), Stage(2, 15, "gm")),
-                     "paper": DEFAULT_SCHEDULE}
-        return default_options(model, schedule=schedules[self.fit_panel.schedule()])
+        return default_options(model, schedule=fit_schedule(self.fit_panel.schedule()))
 
     def start_fit(self) -> bool:
         """Fit the current subject's frames on a worker thread."""
@@ -987,25 +982,18 @@ class MainWindow(QtWidgets.QMainWindow):
                 w.cancel()
                 self.progress_label.setText("Cancelling...")
 
-    # ---- training over the dataset (engine.train, on a worker) ---------------------
-    TRAIN_SCHEDULES = ("small", "standard")
+    # ---- training over the dataset (engine.learn.trainer, on a worker) ---------------------
 
     def train_options(self, template, K: int, schedule: str):
         """TrainOptions for K and a schedule name: "small" (Algorithm 1 with one LocalOpt
         of 8 iterations per stage, minutes) or "standard" (Algorithm 1, 4 x 25)."""
         if self.train_options_override is not None:
             return replace(self.train_options_override, K=int(K))
-        from engine.fit_subject import default_options
-        from engine.personalize import Stage
-        from engine.train import ALGORITHM_1, TrainOptions
+        from handstudio.engine.fit.schedules import train_schedule
+        from handstudio.engine.fit.subject import default_options
+        from handstudio.engine.learn.trainer import TrainOptions
 
-        if schedule == "small":
-            sched = tuple(Stage(1, 8, s.kernel, s.free) for s in ALGORITHM_1)
-        elif schedule == "standard":
-            sched = ALGORITHM_1
-        else:
-            raise HandStudioError(f"unknown training schedule {schedule!r} "
-                                  f"(choose one of {', '.join(self.TRAIN_SCHEDULES)})")
+        sched = train_schedule(schedule)
         fit = replace(default_options(template), schedule=sched)
         return TrainOptions(K=int(K), fit=fit, schedule=sched)
 
@@ -1036,14 +1024,14 @@ class MainWindow(QtWidgets.QMainWindow):
 
     def start_training(self, K: int = 3, schedule: str = "small") -> bool:
         """Learn a model with K components over every subject with frames in the dataset
-        panel (engine.train.train_model, init "rigid") in a child process."""
+        panel (engine.learn.trainer.train_model, init "rigid") in a child process."""
         if self.fit_worker is not None or self.train_worker is not None:
             return False
         idx = [i for i, s in enumerate(self.session.subjects) if s.frames]
         if not idx:
             self._warn("Nothing to train on", "Open a dataset first (File > Open Folder).")
             return False
-        from engine.template import load_template
+        from handstudio.engine.model.template import load_template
 
         template = load_template()
         try:
@@ -1257,11 +1245,11 @@ class MainWindow(QtWidgets.QMainWindow):
 
     # ---- alignment -------------------------------------------------------------------
     def auto_align(self) -> bool:
-        """engine.auto_init.auto_initialize on the shown frame (on a worker); undoable."""
+        """engine.fit.auto_init.auto_initialize on the shown frame (on a worker); undoable."""
         if self.frame is None:
             self._warn("Nothing to align to", "Select a frame first.")
             return False
-        from engine.auto_init import auto_initialize
+        from handstudio.engine.fit.auto_init import auto_initialize
 
         frame, model, beta = self.frame, self.model, self.panel.beta()
         w = workers.CallWorker(lambda: auto_initialize(model, frame.points, frame.normals, beta))
@@ -1319,7 +1307,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self._gizmo_drag = (self.panel.theta(), self.panel.beta())
 
     def _gizmo_move(self, M) -> None:
-        from app.align import apply_rigid
+        from handstudio.app.align import apply_rigid
 
         if self._gizmo_drag is None:
             return
@@ -1335,28 +1323,28 @@ class MainWindow(QtWidgets.QMainWindow):
     # ---- live sources and tracking ---------------------------------------------------
     def make_source(self, key: str, path=None):
         """An engine source for `key` ("synthetic", "replay" with a folder, "kinect2")."""
-        from engine.depth import DepthOptions
+        from handstudio.engine.data.depth import DepthOptions
 
         options = DepthOptions(max_points=1000)
         if key == "kinect2":
-            from engine.sources import Kinect2Source, kinect_available
+            from handstudio.engine.data.sources import Kinect2Source, kinect_available
 
             missing = kinect_available()
             if missing is not None:
                 raise HandStudioError(missing)
             return Kinect2Source(options=options)
         if key == "replay":
-            from engine.sources import ReplaySource
+            from handstudio.engine.data.sources import ReplaySource
 
             if path is None:
                 path = QtWidgets.QFileDialog.getExistingDirectory(self, "Recording to replay")
                 if not path:
                     return None
-            from engine.recording import read_recording
+            from handstudio.engine.data.recording import read_recording
 
             return ReplaySource(read_recording(path), options=options, loop=True)
         if key == "synthetic":
-            from engine.synth import SyntheticLiveSource
+            from handstudio.engine.data.synth import SyntheticLiveSource
 
             return SyntheticLiveSource(frame_rate=15.0, options=options)
         raise HandStudioError(f"unknown live source {key!r}")

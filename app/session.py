@@ -4,8 +4,8 @@ A `SubjectEntry` is one subject: a name, a group, its frames (`FrameRef`s that l
 first use and then keep the engine Frame) and, once fitted, its engine FitResult. The
 dataset panel lists a `Session`'s subjects; the fit worker takes a subject's frames.
 
-Loading goes through engine.recording (recording folders, dataset folders, any single
-frame file) and engine.fit_result (fit result files); every reader raises
+Loading goes through engine.data.recording (recording folders, dataset folders, any single
+frame file) and engine.fit.result (fit result files); every reader raises
 HandStudioError naming the file, and a failed load leaves the session unchanged (each
 `load_*` builds its entries first and only then adds them).
 """
@@ -15,8 +15,8 @@ import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from engine.depth import DepthOptions
-from engine.errors import HandStudioError
+from handstudio.engine.core.errors import HandStudioError
+from handstudio.engine.data.depth import DepthOptions
 
 # Points per depth frame: enough for a fit, small enough for a responsive view.
 DEFAULT_DEPTH_OPTIONS = DepthOptions(max_points=1000)
@@ -56,7 +56,7 @@ class SubjectEntry:
     frames: list
     group: str | None = None
     path: str | None = None
-    result: object = None            # engine.fit_result.FitResult
+    result: object = None            # engine.fit.result.FitResult
     beta: object = None              # (K,) shape from a result or a project, else None
 
     @property
@@ -101,7 +101,8 @@ def _recording_refs(rec, options):
 def entries_for_folder(path, options: DepthOptions | None = None) -> list:
     """SubjectEntries for a recording folder (one subject) or a dataset folder (one per
     subject). HandStudioError (naming the folder) if it is neither."""
-    from engine.recording import is_recording, read_dataset, read_recording, read_subject
+    from handstudio.engine.data.recording import (is_recording, read_dataset, read_recording,
+                                                  read_subject)
 
     options = options or DEFAULT_DEPTH_OPTIONS
     path = Path(path)
@@ -129,7 +130,7 @@ def entries_for_folder(path, options: DepthOptions | None = None) -> list:
 
 def frame_ref_for_file(path, options: DepthOptions | None = None) -> FrameRef:
     """A FrameRef for one cloud or depth-image file, loaded now (so errors show now)."""
-    from engine.recording import load_frame
+    from handstudio.engine.data.recording import load_frame
 
     path = Path(path)
     frame = load_frame(path, options=options or DEFAULT_DEPTH_OPTIONS)
@@ -137,9 +138,9 @@ def frame_ref_for_file(path, options: DepthOptions | None = None) -> FrameRef:
 
 
 def entry_for_result(path) -> tuple:
-    """(SubjectEntry, FitResult) for a fit result file (engine.fit_result.load_result)."""
-    from engine.fit_result import load_result
-    from engine.frame import Frame
+    """(SubjectEntry, FitResult) for a fit result file (engine.fit.result.load_result)."""
+    from handstudio.engine.data.frame import Frame
+    from handstudio.engine.fit.result import load_result
 
     path = Path(path)
     res = load_result(path)

@@ -1,10 +1,10 @@
-"""Run engine.train.train_model in a child process (spawned), like app.fit_process.
+"""Run engine.learn.trainer.train_model in a child process (spawned), like app.fit_process.
 
 Protocol (plain data): the job dict (template, subjects (lists of Frames), options
 (TrainOptions), groups, names, init, checkpoint_path) is the process argument; the child
 puts progress dicts on `queue` (the engine's progress info plus "step"/"total"), checks
 `cancel` (a multiprocessing Event) through the engine's cancel token, writes the learned
-model with engine.hand_model.save_model to `result_path` (its meta holds the subjects'
+model with engine.model.hand_model.save_model to `result_path` (its meta holds the subjects'
 betas, TrainState.betas) and finally puts {"done": True}, {"cancelled": True} or
 {"error": message}. The parent reads the model back with load_model (no pickled results).
 Like the fit's child it runs at a lower priority (app.fit_process.child_setup); a parent
@@ -15,15 +15,15 @@ from __future__ import annotations
 
 def child_main(job: dict, queue, cancel, result_path: str) -> None:
     """Entry point of the child process."""
-    from app.fit_process import run_child
+    from handstudio.app.fit_process import run_child
 
     run_child(queue, lambda: _train(job, queue, cancel, result_path))
 
 
 def _train(job: dict, queue, cancel, result_path: str) -> None:
-    from engine.hand_model import save_model
-    from engine.personalize import Cancelled
-    from engine.train import train_model
+    from handstudio.engine.core.cancel import Cancelled
+    from handstudio.engine.learn.trainer import train_model
+    from handstudio.engine.model.hand_model import save_model
 
     def progress(step, total, info):
         d = {k: v for k, v in dict(info).items() if k in ("stage", "iteration", "energy")}

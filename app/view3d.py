@@ -12,13 +12,12 @@ import os
 os.environ.setdefault("QT_API", "pyside6")
 
 import numpy as np  # noqa: E402
-import scipy.sparse as sp  # noqa: E402
 import pyvista as pv  # noqa: E402
-from pyvistaqt import QtInteractor  # noqa: E402
+import scipy.sparse as sp  # noqa: E402
 from PySide6 import QtWidgets  # noqa: E402
+from pyvistaqt import QtInteractor  # noqa: E402
 from vtkmodules.vtkCommonTransforms import vtkTransform  # noqa: E402
-from vtkmodules.vtkInteractionWidgets import (  # noqa: E402
-    vtkBoxRepresentation, vtkBoxWidget2, vtkSphereWidget)
+from vtkmodules.vtkInteractionWidgets import vtkBoxRepresentation, vtkBoxWidget2, vtkSphereWidget  # noqa: E402
 
 SKIN = (0.93, 0.74, 0.63)
 CONTROL_MESH_COLOR = (0.15, 0.25, 0.55)
@@ -29,6 +28,7 @@ BACKGROUND_TOP = (0.34, 0.36, 0.42)
 CLOUD_COLOR = (0.25, 0.8, 0.35)           # data points: green (the paper's Fig. 5)
 CORRESPONDENCE_COLOR = (0.2, 0.45, 1.0)   # correspondences: blue
 GIZMO_COLOR = (1.0, 0.75, 0.1)
+SKELETON_SURFACE_OPACITY = 0.45   # the surface is translucent while the skeleton shows
 
 
 def _vtk_faces(faces: np.ndarray) -> np.ndarray:

@@ -4,12 +4,12 @@ Every worker is a QObject moved to its own QThread; it calls engine functions on
 emits numpy arrays, dicts and engine dataclasses (never Qt widgets or VTK objects), so the
 GUI thread alone touches the view. Signals cross threads queued.
 
-    FitWorker(model, frame_refs, init, beta, options)   engine.fit_subject.fit_subject (in a
+    FitWorker(model, frame_refs, init, beta, options)   engine.fit.subject.fit_subject (in a
                                                          child process, app.fit_process)
-    TrainWorker(template, subject_refs, options, ...)    engine.train.train_model (in a child
+    TrainWorker(template, subject_refs, options, ...)    engine.learn.trainer.train_model (in a child
                                                          process, app.train_process)
     CallWorker(function)                                 any one engine call (auto align)
-    TrackWorker(model, beta)                             engine.tracking.Tracker.step per frame
+    TrackWorker(model, beta)                             engine.fit.tracking.Tracker.step per frame
 
 `start(worker)` makes the thread, starts it and keeps both alive until the worker is done.
 Connect worker signals only to bound methods of QObjects living in the GUI thread (the
@@ -30,20 +30,8 @@ import traceback
 
 from PySide6 import QtCore
 
-from engine.errors import HandStudioError
-
-
-class CancelToken:
-    """The engine's cancel token: an object with a `cancelled` flag (set from the GUI)."""
-
-    def __init__(self):
-        self.cancelled = False
-        self.time = None
-
-    def cancel(self) -> None:
-        if not self.cancelled:
-            self.time = time.perf_counter()
-        self.cancelled = True
+from handstudio.engine.core.cancel import CancelToken
+from handstudio.engine.core.errors import HandStudioError
 
 
 def _message(exc: BaseException) -> str:
@@ -196,7 +184,7 @@ _fallback_warm = [False]     # the fit kernels are loaded in this process (FitWo
 
 
 class FitWorker(_ProcessWorker):
-    """Personalise one subject (engine.fit_subject.fit_subject) off the GUI thread.
+    """Personalise one subject (engine.fit.subject.fit_subject) off the GUI thread.
 
     progress(dict): step, total, stage, iteration, energy, terms and, when the engine
     passes them, theta (F, D) and beta (K,) of the current iterate; once, with
@@ -251,7 +239,7 @@ class FitWorker(_ProcessWorker):
         the kernels in this process would hold the GIL for seconds."""
         from dataclasses import replace as dc_replace
 
-        from app.fit_process import result_from_iterate
+        from handstudio.app.fit_process import result_from_iterate
 
         try:
             fr = self.frames[0]
@@ -266,14 +254,14 @@ class FitWorker(_ProcessWorker):
             pass
 
     def fallback(self):
-        from app.fit_process import result_from_iterate
+        from handstudio.app.fit_process import result_from_iterate
 
         if (self.latest is None and self.initial is None) or not _fallback_warm[0]:
             return self.NOT_YET
         init_th, init_b = self.initial if self.initial is not None else (
             self.latest["theta"], self.latest["beta"])
         it = self.latest if self.latest is not None else {"theta": init_th, "beta": init_b}
-        from engine.fit_subject import init_method
+        from handstudio.engine.fit.subject import init_method
         method = init_method(self.init, self.search)
         seconds = time.perf_counter() - (self.started_time or time.perf_counter())
         return result_from_iterate(self.model, self.frames, it["theta"], it["beta"],
@@ -286,12 +274,12 @@ class FitWorker(_ProcessWorker):
         self._relay(self._fit)
 
     def _fit(self):
-        from engine.fit_subject import fit_subject
+        from handstudio.engine.fit.subject import fit_subject
 
         self.frames = frames = [r.load() for r in self.refs]
         if self.process:
-            from app.fit_process import child_main
-            from engine.fit_result import load_result
+            from handstudio.app.fit_process import child_main
+            from handstudio.engine.fit.result import load_result
 
             job = {"model": self.model, "frames": frames, "init": self.init,
                    "beta": self.beta, "options": self.options, "search": self.search}
@@ -305,7 +293,7 @@ class FitWorker(_ProcessWorker):
 
 
 class TrainWorker(_ProcessWorker):
-    """Learn a model over the dataset (engine.train.train_model) in a spawned child process
+    """Learn a model over the dataset (engine.learn.trainer.train_model) in a spawned child process
     (app.train_process); this worker's thread only relays its messages, so the GUI keeps its
     GIL. subjects: one list of FrameRefs per subject (loaded on this thread).
 
@@ -341,8 +329,8 @@ class TrainWorker(_ProcessWorker):
         self._relay(self._train)
 
     def _train(self):
-        from app.train_process import child_main
-        from engine.hand_model import load_model
+        from handstudio.app.train_process import child_main
+        from handstudio.engine.model.hand_model import load_model
 
         subjects = [[r.load() for r in refs] for refs in self.refs]
         job = {"template": self.template, "subjects": subjects, "options": self.options,
@@ -371,7 +359,7 @@ class CallWorker(_Worker):
 
 
 class TrackWorker(_Worker):
-    """engine.tracking.Tracker on its own thread: send frames with `request`, get
+    """engine.fit.tracking.Tracker on its own thread: send frames with `request`, get
     tracked(dict with theta, beta, rmse_mm, mae_mm, iterations, seconds, reinitialised,
     frame) back. The GUI sends a new frame only when the previous answer arrived (so a
     slow tracker drops frames instead of queueing them)."""
@@ -387,7 +375,7 @@ class TrackWorker(_Worker):
 
     @QtCore.Slot()
     def run(self) -> None:
-        from engine.tracking import Tracker
+        from handstudio.engine.fit.tracking import Tracker
 
         self.tracker = Tracker(self.model, beta=self.beta, refine_beta=self.refine_beta)
 

@@ -3,9 +3,9 @@
 Import benchmarks._common first (it sets the thread environment before numpy loads).
 
 Data:
-- `synthetic_subject`: a synthetic subject (engine.synth: hidden nonlinear shape, its true
+- `synthetic_subject`: a synthetic subject (engine.data.synth: hidden nonlinear shape, its true
   K = 1 model) seen by a virtual Kinect v2;
-- `synthetic_frame`: one 2.5D frame of it (engine.synth.render_depth: the visible limit
+- `synthetic_frame`: one 2.5D frame of it (engine.data.synth.render_depth: the visible limit
   surface z-buffered through the camera's pixels, exact S(u) per pixel, normals towards the
   camera), randomly subsampled to n points;
 - `rough_init`: the true pose with every joint angle reset to 0, the global rotation turned
@@ -22,11 +22,11 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from engine import synth
-from engine.camera import camera_preset
-from engine.frame import Frame
-from engine.hand_model import N_GLOBAL
-from engine.kinematics import pose_vertices, posed_joints
+from handstudio.engine.data import synth
+from handstudio.engine.data.camera import camera_preset
+from handstudio.engine.data.frame import Frame
+from handstudio.engine.model.hand_model import N_GLOBAL
+from handstudio.engine.model.kinematics import pose_vertices, posed_joints
 
 REPO = Path(__file__).resolve().parents[1]
 REAL_DIR = REPO / "examples" / "sr305-right-open-hand"
@@ -34,7 +34,7 @@ REAL_DIR = REPO / "examples" / "sr305-right-open-hand"
 
 def synthetic_subject(seed: int = 0, group: str = "man"):
     """(template, subject's true model, ShapeParams) for subject 0 of `seed`."""
-    from engine.template import load_template
+    from handstudio.engine.model.template import load_template
 
     tpl = load_template("right")
     params, true_model = synth.make_subject(tpl, seed, 0, group)
@@ -42,7 +42,7 @@ def synthetic_subject(seed: int = 0, group: str = "man"):
 
 
 def frame_from_render(r, camera, n_points: int | None, rng, source: str = "synthetic") -> Frame:
-    """engine.frame.Frame of a synth.DepthRender, subsampled to n_points (random)."""
+    """engine.data.frame.Frame of a synth.DepthRender, subsampled to n_points (random)."""
     keep = np.arange(len(r.points))
     if n_points and n_points < len(keep):
         keep = np.sort(rng.choice(len(keep), size=int(n_points), replace=False))
@@ -125,8 +125,8 @@ def joint_error_mm(model, theta, beta, true_model, true_theta) -> float:
 
 def real_frames(max_points: int = 1000):
     """The SR305 example frames (16-bit PNGs) through the depth pipeline, auto segmentation."""
-    from engine.depth import DepthOptions
-    from engine.frame_inputs import load_frames
+    from handstudio.engine.data.depth import DepthOptions
+    from handstudio.engine.data.inputs import load_frames
 
     pngs = sorted(REAL_DIR.glob("*.png"), key=lambda p: int(p.stem))
     return load_frames(pngs, camera_preset("sr305"), DepthOptions(max_points=max_points))
@@ -135,7 +135,7 @@ def real_frames(max_points: int = 1000):
 def smooth_motion(true_model, n_frames: int, seed: int = 0, fps: float = 30.0,
                   key_seconds: float = 1.5) -> list:
     """Poses (n_frames, D) of a smoothly moving hand at `fps`: smoothstep between random key
-    poses one every key_seconds, global rotation by slerp (engine.synth)."""
+    poses one every key_seconds, global rotation by slerp (engine.data.synth)."""
     keys = {}
 
     def key(k):

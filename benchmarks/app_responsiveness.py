@@ -213,8 +213,8 @@ def settle(seconds: float) -> None:
 
 
 def quick_options(model, iterations: int):
-    from engine.fit_subject import default_options
-    from engine.personalize import Stage
+    from handstudio.engine.fit.schedules import Stage
+    from handstudio.engine.fit.subject import default_options
 
     return default_options(model, schedule=(Stage(repeats=1, iterations=iterations),))
 
@@ -237,8 +237,8 @@ def main(argv=None) -> dict:
                     help="with --stacks: also py-spy dump --native the process once per stall")
     args = ap.parse_args(argv)
 
-    from app.demo import demo_dataset
-    from app.main_window import MainWindow
+    from handstudio.app.demo import demo_dataset
+    from handstudio.app.main_window import MainWindow
 
     app = QtWidgets.QApplication.instance() or QtWidgets.QApplication(sys.argv[:1])
     print("== benchmark app_responsiveness ==")

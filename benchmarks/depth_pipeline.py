@@ -6,7 +6,7 @@ Input: the four real SR305 frames of examples/sr305-right-open-hand, (a) at thei
 640 x 480, and (b) re-rendered into a Kinect v2 depth image (512 x 424, mm, the kinect2
 preset with its lens distortion) by projecting their back-projected points with a
 z-buffer - the geometry a Kinect v2 at the same place would see (hand, forearm, body).
-The measured pipeline is engine.depth.depth_to_frame with default options (automatic
+The measured pipeline is engine.data.depth.depth_to_frame with default options (automatic
 segmentation, 2000 points, normals). Baseline in the same run: the same pipeline with
 backend="numpy" (plain numpy edge detection and component statistics, scipy Dijkstra).
 Prints one JSON line at the end.
@@ -20,8 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
-from engine.camera import camera_preset
-from engine.depth import DepthOptions, depth_to_frame, depth_to_points, load_depth_image
+from handstudio.engine.data.camera import camera_preset
+from handstudio.engine.data.depth import (DepthOptions, depth_to_frame, depth_to_points,
+                                          load_depth_image)
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "sr305-right-open-hand"
 NAMES = ["30", "70", "110", "150"]

@@ -1,6 +1,6 @@
 """Accuracy of fitting a subject (issue 4, "Accuracy"), measured in one run.
 
-1. Noise-free synthetic 2.5D frames (engine.synth, a virtual Kinect v2), each fitted with
+1. Noise-free synthetic 2.5D frames (engine.data.synth, a virtual Kinect v2), each fitted with
    its subject's TRUE shape as a K = 1 model, from the automatic initialisation: the
    pooled RMSE of the data points to the fitted surface (goal < 0.5 mm: the solver finds
    the pose), per-frame figures and the ground-truth scores.
@@ -27,11 +27,11 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def synthetic(n_subjects: int, n_frames: int, seed: int) -> dict:
-    from engine.depth import DepthOptions
-    from engine.fit_subject import fit_subject
-    from engine.hand_model import load_model
-    from engine.recording import read_recording
-    from engine.synth import generate_dataset
+    from handstudio.engine.data.depth import DepthOptions
+    from handstudio.engine.data.recording import read_recording
+    from handstudio.engine.data.synth import generate_dataset
+    from handstudio.engine.fit.subject import fit_subject
+    from handstudio.engine.model.hand_model import load_model
 
     rows, dists = [], []
     with tempfile.TemporaryDirectory() as tmp:
@@ -70,11 +70,11 @@ def synthetic(n_subjects: int, n_frames: int, seed: int) -> dict:
 
 
 def real(pictures: str | None) -> dict:
-    from engine.camera import camera_preset
-    from engine.depth import DepthOptions
-    from engine.fit_subject import fit_subject
-    from engine.frame_inputs import load_frames
-    from engine.model_store import default_model
+    from handstudio.engine.data.camera import camera_preset
+    from handstudio.engine.data.depth import DepthOptions
+    from handstudio.engine.data.inputs import load_frames
+    from handstudio.engine.fit.subject import fit_subject
+    from handstudio.engine.model.store import default_model
 
     model = default_model()
     rows = []
@@ -100,8 +100,8 @@ def picture(res, out: Path) -> None:
     """Fig. 5: data points (green), their correspondences (blue), the fitted surface."""
     import pyvista as pv
 
-    from engine.kinematics import pose_vertices
-    from engine.loop_surface import surface_for
+    from handstudio.engine.model.kinematics import pose_vertices
+    from handstudio.engine.surface.loop import surface_for
 
     m = res.model
     surf = surface_for(m.faces, m.n_vertices)

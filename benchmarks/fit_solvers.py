@@ -3,17 +3,17 @@
     python -m benchmarks.fit_solvers [--frames 3] [--points 700] [--scipy-budget 120]
                                      [--no-scipy-fd] [--no-ceres] [--repeat 5]
 
-The problem (identical for every solver): F 2.5D synthetic frames (engine.synth, a 'man'
+The problem (identical for every solver): F 2.5D synthetic frames (engine.data.synth, a 'man'
 subject seen by a Kinect v2, gestures open/relaxed/pinch/..., --points points each) fitted
-with the default model (the template, K = 1), options engine.fit_subject.default_options
+with the default model (the template, K = 1), options engine.fit.subject.default_options
 (wrist DOFs fixed; zeta = 0.5 along the rays; normal term l_normal = 1e-6). Unknowns: per
 frame the free pose DOFs theta_f (27), the shape beta (K), and every point's surface
-coordinate u = (v, w). Energy (engine.personalize.Personalizer.energy with kernel "l2"):
+coordinate u = (v, w). Energy (engine.fit.personalize.Personalizer.energy with kernel "l2"):
 
     E = sum_f sum_n |M_n (x_n - S(u_n))|^2 + l_n (1 - n_n . S_perp(u_n))^2
         + l_shape' E_shape(beta) + sum_f l_pose' E_pose(theta_f)
 
-i.e. the plain l2 kernel, so the residuals and Jacobians of engine.fit_energy.frame_terms
+i.e. the plain l2 kernel, so the residuals and Jacobians of engine.fit.energy.frame_terms
 are exact for every solver (scipy's and Ceres' cost is E / 2; all energies printed are E).
 The pose prior enters the external solvers as residuals sqrt(l_pose') viol^2 (Jacobian
 2 sqrt(l_pose') viol), the shape prior as sqrt(l_shape') (beta - e_1).
@@ -40,12 +40,12 @@ Solvers:
   scipy-fd    x_scale="jac" with finite differences ("2-point") and jac_sparsity= the pattern
               (scipy groups the columns: one residual evaluation per group).
               Note: scipy's residuals and Jacobians are our compiled kernels
-              (engine.fit_energy.frame_terms), so this compares the solvers, not the models.
+              (engine.fit.energy.frame_terms), so this compares the solvers, not the models.
   ceres       pyceres, one Python CostFunction per point (parameter blocks theta_f, beta,
               u_n; 4 residuals), one per frame for the pose prior, one for the shape prior;
               Levenberg-Marquardt with SPARSE_NORMAL_CHOLESKY; also SPARSE_SCHUR and
               DENSE_SCHUR (the u blocks eliminated first). The per-point Evaluate calls the
-              same compiled kernel (engine.fit_kernels.terms_kernel) on its one point with
+              same compiled kernel (engine.fit.kernels.terms_kernel) on its one point with
               the frame's level-1 control points and their derivatives cached per pose.
 External solvers keep each u's face fixed (they cannot walk across edges), so they solve a
 slightly more constrained problem than "ours"; "ours-fixed" is the like-for-like row.
@@ -75,8 +75,6 @@ its total time mismeasures the short times). The ratios with only the run of lea
 time kept (the rule before) are printed and emitted too (kept_run_*). One core (pinned),
 one thread per pool, Ceres num_threads = 1. Prints one JSON line at the end.
 """
-from benchmarks._common import emit, header, load_report, pin_one_core  # first: thread env
-
 import argparse  # noqa: E402
 import time  # noqa: E402
 
@@ -84,14 +82,15 @@ import numpy as np  # noqa: E402
 import scipy.sparse as sp  # noqa: E402
 from scipy.optimize import least_squares  # noqa: E402
 
-from benchmarks._fitdata import (perturbed_init, synthetic_frame, synthetic_subject,  # noqa: E402
-                                 true_pose)
-from engine.fit_energy import frame_terms  # noqa: E402
-from engine.fit_kernels import KERNEL_ID, terms_kernel  # noqa: E402
-from engine.fit_subject import default_options  # noqa: E402
-from engine.kinematics import pose_jacobians, pose_vertices  # noqa: E402
-from engine.template import load_template  # noqa: E402  (the template, K = 1: what these measure is the solver)
-from engine.personalize import FIT_MU0, FitState, Personalizer, Stage, make_frames  # noqa: E402
+from benchmarks._common import emit, header, load_report, pin_one_core  # first: thread env
+from benchmarks._fitdata import perturbed_init, synthetic_frame, synthetic_subject, true_pose  # noqa: E402
+from handstudio.engine.fit.energy import frame_terms  # noqa: E402
+from handstudio.engine.fit.kernels import KERNEL_ID, terms_kernel  # noqa: E402
+from handstudio.engine.fit.personalize import FitState, Personalizer, make_frames  # noqa: E402
+from handstudio.engine.fit.schedules import FIT_MU0, Stage
+from handstudio.engine.fit.subject import default_options  # noqa: E402
+from handstudio.engine.model.kinematics import pose_jacobians, pose_vertices  # noqa: E402
+from handstudio.engine.model.template import load_template  # noqa: E402  (the template, K = 1: what these measure is the solver)
 
 GESTURES = ("open", "relaxed", "pinch", "point", "peace", "fist")
 REL = 1e-3           # "the same energy": within 0.1 %

@@ -3,10 +3,10 @@
     python -m benchmarks.fit_speed [--points 1000] [--poses 5] [--repeat 3] [--seed 0] [--no-real]
 
 Model: the template (K = 1; the solver is what is measured);
-options: engine.fit_subject.default_options (wrist DOFs fixed) with each schedule of
-engine.personalize.SCHEDULES, the default one ("fast") first, the paper's LocalOpt(4) Cauchy
+options: engine.fit.subject.default_options (wrist DOFs fixed) with each schedule of
+engine.fit.schedules.FIT_SCHEDULES "fast" and "paper", the default one ("fast") first, the paper's LocalOpt(4) Cauchy
 then LocalOpt(4) Geman-McClure with NonLinear(25) next. Per schedule:
-  rough      2.5D synthetic frames (engine.synth.render_depth of a synthetic 'man' subject,
+  rough      2.5D synthetic frames (engine.data.synth.render_depth of a synthetic 'man' subject,
              Kinect v2, --poses gestures, subsampled to --points): Personalizer.fit from the
              true pose with the wrist folded into the global pose, every joint angle reset to
              0, the hand turned by 10 deg about a random axis through its centroid and moved
@@ -15,7 +15,7 @@ then LocalOpt(4) Geman-McClure with NonLinear(25) next. Per schedule:
   perturbed  the same with the joint angles kept, each off by N(0, 10 deg) (a hand-set pose).
   rough+search, perturbed+search
              the same starts through fit_subject(init=start, search_articulation=True):
-             engine.auto_init.articulation_search (from the start's global pose:
+             engine.fit.auto_init.articulation_search (from the start's global pose:
              articulation presets, each rigidly re-aligned by ICP, and per-finger flexion
              moves, short fits on a subsample, its default time budget) then the fit; wall
              time includes the search (search and fit).
@@ -35,8 +35,6 @@ initialisation counted in the time).
 One core (pinned) and one thread per pool; the load average is printed before and after.
 Prints one JSON line at the end.
 """
-from benchmarks._common import emit, header, load_report, pin_one_core  # first: thread env
-
 import argparse  # noqa: E402
 import statistics  # noqa: E402
 import time  # noqa: E402
@@ -44,12 +42,20 @@ from dataclasses import replace  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from benchmarks._fitdata import (joint_error_mm, perturbed_init, real_frames,  # noqa: E402
-                                 rough_init, synthetic_frame, synthetic_subject, true_pose)
-from engine.fit_result import error_stats  # noqa: E402
-from engine.fit_subject import default_options, fit_subject  # noqa: E402
-from engine.template import load_template  # noqa: E402  (the template, K = 1: what these measure is the solver)
-from engine.personalize import Personalizer  # noqa: E402
+from benchmarks._common import emit, header, load_report, pin_one_core  # first: thread env
+from benchmarks._fitdata import (  # noqa: E402
+    joint_error_mm,
+    perturbed_init,
+    real_frames,
+    rough_init,
+    synthetic_frame,
+    synthetic_subject,
+    true_pose,
+)
+from handstudio.engine.fit.personalize import Personalizer  # noqa: E402
+from handstudio.engine.fit.result import error_stats  # noqa: E402
+from handstudio.engine.fit.subject import default_options, fit_subject  # noqa: E402
+from handstudio.engine.model.template import load_template  # noqa: E402  (the template, K = 1: what these measure is the solver)
 
 GOAL_S = 0.5
 ACC_MM = 2.0     # a fit "found the pose" when its RMSE is under this (noise-free frames; the
@@ -58,12 +64,8 @@ GESTURES = ("open", "relaxed", "pinch", "point", "fist")
 
 
 def _schedules():
-    try:
-        from engine.personalize import SCHEDULES
-        return dict(SCHEDULES)
-    except ImportError:
-        from engine.personalize import DEFAULT_SCHEDULE
-        return {"paper": DEFAULT_SCHEDULE}
+    from handstudio.engine.fit.schedules import FIT_SCHEDULES
+    return {name: FIT_SCHEDULES[name] for name in ("paper", "fast")}
 
 
 def _name_of(schedule, schedules):

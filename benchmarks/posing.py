@@ -3,7 +3,7 @@
     python -m benchmarks.posing [--poses 50] [--repeat 5] [--seed 0]
 
 For seeded random poses theta within the joint limits (template hand, beta default):
-  pose      engine.kinematics.pose_vertices (forward kinematics + LBS, eq. 3-7) alone;
+  pose      engine.model.kinematics.pose_vertices (forward kinematics + LBS, eq. 3-7) alone;
   limit Lk  pose + A_k @ P, A_k = LoopSurface.limit_mesh_operator(k) precomputed: the
             level-k mesh with every vertex exactly on the limit surface, k = 2 and 3;
   normals   pose + LoopSurface.evaluate(face0, bary0, P) at the level-k limit mesh's
@@ -22,8 +22,6 @@ app and the synthetic renderer use; level 2 reported too).
 Timings: best and median over --repeat rounds of --poses calls, per call; process pinned to
 one CPU with all thread pools at one thread. Prints one JSON line at the end.
 """
-from benchmarks._common import emit, header, load_report, pin_one_core, timings  # first: thread env
-
 import argparse  # noqa: E402
 import time  # noqa: E402
 
@@ -32,9 +30,10 @@ import numpy as np  # noqa: E402
 import scipy.sparse as sp  # noqa: E402
 from scipy.spatial import cKDTree  # noqa: E402
 
-from engine.kinematics import pose_vertices  # noqa: E402
-from engine.loop_surface import surface_for  # noqa: E402
-from engine.template import load_template  # noqa: E402
+from benchmarks._common import emit, header, load_report, pin_one_core, timings  # first: thread env
+from handstudio.engine.model.kinematics import pose_vertices  # noqa: E402
+from handstudio.engine.model.template import load_template  # noqa: E402
+from handstudio.engine.surface.loop import surface_for  # noqa: E402
 
 GOAL_MS = 5.0
 GOAL_LEVEL = 3

@@ -2,7 +2,7 @@
 
     python -m benchmarks.surface [--points 1000000] [--repeat 5] [--seed 0]
 
-The template's control mesh V (engine.template), Q random surface coordinates u (seeded;
+The template's control mesh V (engine.model.template), Q random surface coordinates u (seeded;
 uniform faces, uniform barycentrics on the triangle). After a warm-up call (numba compile or
 cache load), points + dS/du (+ unit normals) per second through
   (a) LoopSurface.fixed_evaluator(V)(face, bary): regular patches in polynomial form
@@ -17,13 +17,11 @@ and as one precomputed product matrix; the faster of the two is the baseline.
 
 Agreement check: at the dyadic surface coordinates of the level-4 and level-5 vertices, (a),
 (b) and the stencils equal igl's refined vertices pushed to the limit with
-engine.mesh_topology.limit_matrix (max abs difference, metres; passes under 1e-12).
+engine.surface.topology.limit_matrix (max abs difference, metres; passes under 1e-12).
 
 Timings: best and median of --repeat rounds, process pinned to one CPU with all thread
 pools at one thread. Prints one JSON line at the end.
 """
-from benchmarks._common import emit, header, load_report, pin_one_core, timings  # first: thread env
-
 import argparse  # noqa: E402
 import time  # noqa: E402
 
@@ -32,9 +30,10 @@ import numpy as np  # noqa: E402
 import scipy.sparse as sp  # noqa: E402
 from scipy.spatial import cKDTree  # noqa: E402
 
-from engine.loop_surface import surface_for  # noqa: E402
-from engine.mesh_topology import limit_matrix, subdivide  # noqa: E402
-from engine.template import load_template  # noqa: E402
+from benchmarks._common import emit, header, load_report, pin_one_core, timings  # first: thread env
+from handstudio.engine.model.template import load_template  # noqa: E402
+from handstudio.engine.surface.loop import surface_for  # noqa: E402
+from handstudio.engine.surface.topology import limit_matrix, subdivide  # noqa: E402
 
 GOAL_POINTS_PER_S = 2e6
 TOL = 1e-12
@@ -72,7 +71,7 @@ def agreement(surf, fixed, V, level: int, mats, F_igl) -> dict:
     """Max |S(u) - limit_matrix(F_L) @ V_L^igl| at the level-`level` vertices' dyadic u."""
     V_igl = apply_levels(mats, V)
     X_igl = limit_matrix(F_igl, V_igl.shape[0]) @ V_igl
-    # our level-`level` control points (engine.mesh_topology.subdivide, same vertex order as
+    # our level-`level` control points (engine.surface.topology.subdivide, same vertex order as
     # limit_mesh_operator) matched to igl's by position, then their surface coordinates
     _, _, f0, b0 = surf.limit_mesh_operator(level)
     Fe, Me, Ve = surf.faces, surf.n_vertices, V

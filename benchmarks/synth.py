@@ -1,4 +1,4 @@
-"""Synthetic data generation speed (engine.synth).
+"""Synthetic data generation speed (engine.data.synth).
 
     python -m benchmarks.synth [--frames 40]
 
@@ -18,11 +18,11 @@ import time
 
 import numpy as np
 
-from engine import synth
-from engine.camera import camera_preset
-from engine.kinematics import pose_vertices
-from engine.loop_surface import surface_for
-from engine.template import load_template
+from handstudio.engine.data import synth
+from handstudio.engine.data.camera import camera_preset
+from handstudio.engine.model.kinematics import pose_vertices
+from handstudio.engine.model.template import load_template
+from handstudio.engine.surface.loop import surface_for
 
 
 def splat_baseline(model, theta, cam, level=4):

@@ -3,14 +3,14 @@
     python -m benchmarks.tracking [--frames 100] [--points 500] [--fps 30] [--seed 0]
                                   [--noise-mm 0] [--baseline-frames 15]
 
-A synthetic 'man' subject (engine.synth) moves smoothly (smoothstep between random key poses
+A synthetic 'man' subject (engine.data.synth) moves smoothly (smoothstep between random key poses
 every 1.5 s, global rotation by slerp: benchmarks._fitdata.smooth_motion) in front of a
-virtual Kinect v2 at --fps; every frame is rendered 2.5D (engine.synth.render_depth: exact
+virtual Kinect v2 at --fps; every frame is rendered 2.5D (engine.data.synth.render_depth: exact
 visible limit-surface points through the pixels, normals towards the camera; with
 --noise-mm, Kinect-like depth noise and flying pixels, the wall dropped) and subsampled to
 --points. All frames are rendered before the timing starts.
 
-engine.tracking.Tracker (default model, i.e. the template while no trained model ships;
+engine.fit.tracking.Tracker (default model, i.e. the template while no trained model ships;
 beta starts at the default) steps through the frames; per frame: wall time of step(),
 the tracker's own RMSE/MAE to the data, the mean joint-position error against the true pose
 (includes the template-vs-subject shape difference), re-initialisations. Runs:
@@ -27,8 +27,6 @@ on --baseline-frames frames.
 
 Prints one JSON line at the end.
 """
-from benchmarks._common import emit, header, load_report, pin_one_core  # first: thread env
-
 import argparse  # noqa: E402
 import os  # noqa: E402
 import statistics  # noqa: E402
@@ -36,13 +34,13 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from benchmarks._fitdata import (joint_error_mm, smooth_motion, synthetic_frame,  # noqa: E402
-                                 synthetic_subject)
-from engine.fit_result import error_stats  # noqa: E402
-from engine.fit_subject import default_options  # noqa: E402
-from engine.template import load_template  # noqa: E402  (the template, K = 1: what these measure is the solver)
-from engine.personalize import Personalizer  # noqa: E402
-from engine.tracking import Tracker  # noqa: E402
+from benchmarks._common import emit, header, load_report, pin_one_core  # first: thread env
+from benchmarks._fitdata import joint_error_mm, smooth_motion, synthetic_frame, synthetic_subject  # noqa: E402
+from handstudio.engine.fit.personalize import Personalizer  # noqa: E402
+from handstudio.engine.fit.result import error_stats  # noqa: E402
+from handstudio.engine.fit.subject import default_options  # noqa: E402
+from handstudio.engine.fit.tracking import Tracker  # noqa: E402
+from handstudio.engine.model.template import load_template  # noqa: E402  (the template, K = 1: what these measure is the solver)
 
 GOAL_FPS = 30.0
 

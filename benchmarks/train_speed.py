@@ -5,17 +5,17 @@
                                      [--algorithm1 SxFxN]
                                      [--threads 2] [--scipy-max-gib 14]
 
-The problem (identical for both solvers; engine.train.Trainer's joint stage with the model
-free, Stage(1, n, "l2", ("theta", "beta", "model"))): S synthetic subjects (engine.synth:
+The problem (identical for both solvers; engine.learn.trainer.Trainer's joint stage with the model
+free, Stage(1, n, "l2", ("theta", "beta", "model"))): S synthetic subjects (engine.data.synth:
 make_subject, each with its own hidden shape) x F 2.5D Kinect v2 frames (make_frame) x N
 points, the template as the initial model with K components (V_1, L_1 = template, the
 others zero, a seeded spread of beta_k, k >= 2, as Trainer.initial_state), the frames'
 poses from their true values, U by a discrete update. Unknowns: every frame's free pose
 DOFs theta_sf (27), every subject's beta_s (K), the model V (K, M, 3) and L (K, B, 3), and
 every point's u (2). Residuals, plain l2 kernel (so the IRLS residuals and Jacobians of
-engine.fit_energy.frame_terms are exact for both solvers):
-    4 per point  (engine.fit_energy.frame_terms: M_n (x_n - S(u_n)) and the normal term)
-    ARAP         (12)-(16) as engine.arap's linear residuals A x - c(R), rotations held at
+engine.fit.energy.frame_terms are exact for both solvers):
+    4 per point  (engine.fit.energy.frame_terms: M_n (x_n - S(u_n)) and the normal term)
+    ARAP         (12)-(16) as engine.learn.arap's linear residuals A x - c(R), rotations held at
                  the state's (ours updates them exactly after an accepted step)
     shape prior  sqrt(l_shape') (beta_s - e_1), pose prior sqrt(l_pose') viol^2 per DOF.
 
@@ -56,13 +56,13 @@ of ours' PCG products; ours uses at most 20) instead of scipy's default (to atol
 1e-6, several hundred products here): a cheaper, less exact scipy iteration, the
 sensitivity of the ratio to that setting.
 
---algorithm1 SxFxN (e.g. 30x15x1000) also runs the whole Algorithm 1 (engine.train.ALGORITHM_1,
+--algorithm1 SxFxN (e.g. 30x15x1000) also runs the whole Algorithm 1 (engine.fit.schedules.ALGORITHM_1,
 K = 5, from the same initial state) in a child process and reports the time and energy
 after every LocalOpt, total wall and CPU seconds and peak RSS (goal at the paper's scale:
 20 minutes, 8 GiB; the data synthesis and the initial discrete update are timed apart).
 
 Threads: the goal is "on this 2-core machine", so --threads (default 2) is what ours may use
-(engine.train.TrainOptions.threads: the per-frame loops on a thread pool; the compiled
+(engine.learn.trainer.TrainOptions.threads: the per-frame loops on a thread pool; the compiled
 kernels release the GIL). The process is pinned to that many of the least busy CPUs and
 the BLAS/OpenMP/numba pools stay at one thread (benchmarks._common). At each --scales scale
 ours is timed with 1 thread and with --threads threads, and scipy runs in the same process
@@ -74,8 +74,6 @@ see time_scipy).
 At the paper scale ours is timed with 1 and with --threads threads in the child. Prints
 one JSON line at the end.
 """
-from benchmarks._common import _cpu_busy, emit, header, load_report, pin_one_core  # first: thread env
-
 import argparse  # noqa: E402
 import ctypes  # noqa: E402
 import json  # noqa: E402
@@ -91,16 +89,24 @@ import scipy.sparse as sp  # noqa: E402
 from scipy.optimize import least_squares  # noqa: E402
 from scipy.sparse.linalg import LinearOperator  # noqa: E402
 
-from engine import synth  # noqa: E402
-from engine.arap import arap_residual_jacobian  # noqa: E402
-from engine.camera import camera_preset  # noqa: E402
-from engine.fit_energy import frame_terms  # noqa: E402
-from engine.fit_subject import default_options  # noqa: E402
-from engine.frame import Frame  # noqa: E402
-from engine.kinematics import pose_jacobians, pose_vertices  # noqa: E402
-from engine.personalize import MM2, Stage  # noqa: E402
-from engine.template import load_template  # noqa: E402
-from engine.train import TrainOptions, Trainer  # noqa: E402
+from benchmarks._common import (  # first: thread env
+    _cpu_busy,
+    emit,
+    header,
+    load_report,
+    pin_one_core,
+)
+from handstudio.engine.data import synth  # noqa: E402
+from handstudio.engine.data.camera import camera_preset  # noqa: E402
+from handstudio.engine.data.frame import Frame  # noqa: E402
+from handstudio.engine.fit.energy import frame_terms  # noqa: E402
+from handstudio.engine.fit.personalize import MM2  # noqa: E402
+from handstudio.engine.fit.schedules import Stage
+from handstudio.engine.fit.subject import default_options  # noqa: E402
+from handstudio.engine.learn.arap import arap_residual_jacobian  # noqa: E402
+from handstudio.engine.learn.trainer import Trainer, TrainOptions  # noqa: E402
+from handstudio.engine.model.kinematics import pose_jacobians, pose_vertices  # noqa: E402
+from handstudio.engine.model.template import load_template  # noqa: E402
 
 STAGE_FREE = ("theta", "beta", "model")
 
@@ -601,9 +607,9 @@ def scipy_peak_estimate_mib(csr_bytes: int, lean: bool) -> float:
 
 
 def child_algorithm1(scale: str, threads: int = 1) -> dict:
-    """The whole Algorithm 1 (engine.train.ALGORITHM_1, K = 5) at scale SxFxN in this (child)
+    """The whole Algorithm 1 (engine.fit.schedules.ALGORITHM_1, K = 5) at scale SxFxN in this (child)
     process: time and energy after every LocalOpt, total CPU and wall time, peak RSS."""
-    from engine.train import ALGORITHM_1
+    from handstudio.engine.fit.schedules import ALGORITHM_1
 
     S, F, N = (int(v) for v in scale.lower().split("x"))
     t = time.perf_counter()

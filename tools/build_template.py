@@ -22,7 +22,7 @@ build date.  Steps (numbers as in the module's functions):
    verified numerically here and the build fails if they do not hold.
 4. DOF table and limits: engine/joint_limits.py.
 5. rings C_b (eq. 15-16), see `joint_rings`.
-6. control vertices V = A^-1 V_source with A = engine.loop_surface.limit_matrix, so the
+6. control vertices V = A^-1 V_source with A = engine.surface.loop.limit_matrix, so the
    limit surface interpolates the source vertices; the limit surface's distance to the
    source mesh is measured both ways and stored in meta["limit_to_source_mm"].
 """
@@ -38,10 +38,10 @@ import numpy as np
 import scipy.sparse.linalg as spla
 from scipy.spatial.transform import Rotation
 
-from engine.errors import HandStudioError
-from engine.hand_model import HandModel, save_model, validate_model
-from engine.joint_limits import CITATION, LIMIT_SOURCES, dof_table
-from engine.template import mesh_facts
+from handstudio.engine.core.errors import HandStudioError
+from handstudio.engine.model.hand_model import HandModel, save_model, validate_model
+from handstudio.engine.model.joint_limits import CITATION, LIMIT_SOURCES, dof_table
+from handstudio.engine.model.template import mesh_facts
 
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_SOURCE = ROOT / "resources" / "source" / "right.glb"
@@ -367,7 +367,7 @@ def joint_rings(V, L, parents, weights, names, Q, sectors=12, min_size=6, min_we
 # ---------------------------------------------------------------------------------------
 def solve_control_vertices(faces, V_source):
     """Control vertices whose Loop limit positions are the source vertices: A V = V_src."""
-    from engine.loop_surface import limit_matrix
+    from handstudio.engine.surface.loop import limit_matrix
 
     A = limit_matrix(faces, len(V_source)).tocsc()
     V = spla.splu(A).solve(np.ascontiguousarray(V_source))
@@ -385,7 +385,8 @@ def limit_distance_mm(V_ctrl, faces, V_source, weights=None, level=4, n_samples=
     point-mesh distance).
     """
     import igl
-    from engine.loop_surface import surface_for
+
+    from handstudio.engine.surface.loop import surface_for
 
     Aop, LF = surface_for(faces, len(V_ctrl)).limit_mesh_operator(level)[:2]
     LV = Aop @ V_ctrl

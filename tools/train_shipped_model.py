@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 import tempfile
 
-from app.cli import main as handstudio
+from handstudio.app.cli import main as handstudio
 
 
 def main(argv=None) -> int:

@@ -7,7 +7,7 @@
 
 REPORT is a folder: report.json, errors.npz and the figures fig3_error_vs_k.png,
 fig4_threshold.png, fig4_noise.png (with --noise-sweep), fig6_beta_scatter.png,
-fig7_offsets.png (K >= 2), fig3_error_vs_k_real.png (with --real). See docs/evaluation.md; engine.evaluate does the work.
+fig7_offsets.png (K >= 2), fig3_error_vs_k_real.png (with --real). See docs/evaluation.md; engine.evaluate.protocol does the work.
 """
 from __future__ import annotations
 
@@ -81,10 +81,11 @@ def _print_table(components, ours: dict, base: dict) -> None:
 def run(args) -> int:
     import signal
 
-    from engine.errors import HandStudioError
-    from engine.evaluate import (EvalOptions, claims_text, evaluate, parse_components,
-                                 parse_floats, save_evaluation)
-    from engine.personalize import Cancelled
+    from handstudio.engine.core.cancel import Cancelled, CancelToken
+    from handstudio.engine.core.errors import HandStudioError
+    from handstudio.engine.evaluate.protocol import (EvalOptions, claims_text, evaluate,
+                                                     parse_components, parse_floats,
+                                                     save_evaluation)
 
     components = parse_components(args.components)
     noise = parse_floats(args.noise_sweep)
@@ -95,19 +96,19 @@ def run(args) -> int:
             raise HandStudioError(f"{name} must be at least {lo}, got {v}")
     if args.max_frames is not None and args.max_frames < 1:
         raise HandStudioError(f"--max-frames must be at least 1, got {args.max_frames}")
-    from engine.atomic_file import check_writable
+    from handstudio.engine.core.atomic_file import check_writable
 
     check_writable(args.out, folder=True)       # before the evaluation runs
     options = EvalOptions(points=args.points, max_frames=args.max_frames,
                           iterations=args.iterations, repeats=args.repeats, init=args.init,
                           noise_sweep=noise, noise_K=args.noise_K, n_workers=args.workers,
                           l_arap=args.l_arap, l_offset=args.l_offset)
-    cancel = {"flag": False}
+    cancel = CancelToken()
 
     def on_sigint(signum, frame):
-        if cancel["flag"]:
+        if cancel.cancelled:
             raise KeyboardInterrupt
-        cancel["flag"] = True
+        cancel.cancel()
         print("\nstopping the evaluation (Ctrl-C again to abort at once)...", file=sys.stderr)
 
     def progress(step, total, info):
@@ -121,7 +122,7 @@ def run(args) -> int:
     try:
         ev = evaluate(args.dataset, components, args.train_fraction, args.seed, options,
                       scheduler=args.scheduler, progress=progress,
-                      cancel=lambda: cancel["flag"], real=tuple(args.real))
+                      cancel=cancel, real=tuple(args.real))
     except Cancelled:
         print("evaluation cancelled: nothing written", file=sys.stderr)
         return 130

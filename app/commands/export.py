@@ -39,7 +39,7 @@ def add_parser(subparsers) -> None:
 
 
 def _check_out(out: Path, inp: Path, mkdir: bool) -> None:
-    from engine.errors import HandStudioError
+    from handstudio.engine.core.errors import HandStudioError
 
     if out.is_dir() or str(out).endswith(("/", "\\")):
         raise HandStudioError(f"{out}: is a folder; --out must name a file")
@@ -62,8 +62,8 @@ def _check_out(out: Path, inp: Path, mkdir: bool) -> None:
 
 
 def run(args) -> int:
-    from engine.errors import HandStudioError
-    from engine.export import MAX_LEVEL, export, load_export_source
+    from handstudio.engine.core.errors import HandStudioError
+    from handstudio.engine.files.export import MAX_LEVEL, export, load_export_source
 
     out, inp = Path(args.out), Path(args.input)
     if out.is_dir():

@@ -24,6 +24,10 @@ def add_parser(subparsers) -> None:
                    help="with a pose file: first search each frame's finger articulation around "
                         "the given global pose (presets, each rigidly re-aligned, and per-finger "
                         "flexion, ~0.25 s a frame; for rough, hand-set starts)")
+    from handstudio.engine.fit.schedules import DEFAULT_FIT, FIT_SCHEDULES
+    p.add_argument("--schedule", default=DEFAULT_FIT, choices=list(FIT_SCHEDULES),
+                   help=f"fit schedule (engine.fit.schedules; default {DEFAULT_FIT}; the "
+                        f"window's default is 'standard')")
     p.add_argument("--camera", help="camera preset for depth images (kinect2, sr305, ...)")
     p.add_argument("--intrinsics", help="fx,fy,cx,cy for depth images (with --depth-unit)")
     p.add_argument("--depth-unit", type=float, help="millimetres per depth count (1 for Kinect v2)")
@@ -35,8 +39,8 @@ def add_parser(subparsers) -> None:
 
 
 def _camera(args, width=None, height=None):
-    from engine.camera import camera_preset, parse_intrinsics
-    from engine.errors import HandStudioError
+    from handstudio.engine.core.errors import HandStudioError
+    from handstudio.engine.data.camera import camera_preset, parse_intrinsics
 
     if args.camera and args.intrinsics:
         raise HandStudioError("give either --camera or --intrinsics, not both")
@@ -56,7 +60,7 @@ def _camera(args, width=None, height=None):
 def load_pose_file(path, model):
     import numpy as np
 
-    from engine.errors import HandStudioError
+    from handstudio.engine.core.errors import HandStudioError
 
     try:
         if str(path).endswith(".npy"):
@@ -77,8 +81,8 @@ def _check_outputs(args) -> None:
     """--out (a .npz; missing folders are made) and --report, before any frame is loaded."""
     from pathlib import Path
 
-    from engine.atomic_file import check_writable
-    from engine.errors import HandStudioError
+    from handstudio.engine.core.atomic_file import check_writable
+    from handstudio.engine.core.errors import HandStudioError
 
     out = check_writable(args.out, make_parents=True)
     if out.suffix.lower() != ".npz":
@@ -92,13 +96,14 @@ def _check_outputs(args) -> None:
 
 
 def run(args) -> int:
-    from engine.depth import DepthOptions
-    from engine.errors import HandStudioError
-    from engine.fit_result import save_result
-    from engine.fit_subject import fit_subject
-    from engine.frame_inputs import load_frames
-    from engine.model_store import default_model, load_any_model
-    from engine.template import mirror_model
+    from handstudio.engine.core.errors import HandStudioError
+    from handstudio.engine.data.depth import DepthOptions
+    from handstudio.engine.data.inputs import load_frames
+    from handstudio.engine.fit.result import save_result
+    from handstudio.engine.fit.schedules import fit_schedule
+    from handstudio.engine.fit.subject import default_options, fit_subject
+    from handstudio.engine.model.store import default_model, load_any_model
+    from handstudio.engine.model.template import mirror_model
 
     model = load_any_model(args.model) if args.model else default_model()
     if args.left and model.side == "right":
@@ -124,8 +129,9 @@ def run(args) -> int:
             print(f"\r[{bar:<30}] it {step:4d}  E={info['energy']:.4e}  {info['stage']}",
                   end="", file=sys.stderr, flush=True)
 
-    res = fit_subject(model, frames, init=init, progress=progress, init_label=label,
-                      search_articulation=args.search)
+    options = default_options(model, schedule=fit_schedule(args.schedule))
+    res = fit_subject(model, frames, init=init, options=options, progress=progress,
+                      init_label=label, search_articulation=args.search)
     if not args.quiet:
         print(file=sys.stderr)
     save_result(res, args.out)
@@ -139,6 +145,6 @@ def run(args) -> int:
         print(f"ground truth ({gt['frames_scored']} frame(s)): surface rmse {gt['surface_rmse_mm']:.2f} mm, "
               f"whole-hand mesh rmse {gt['mesh_rmse_mm']:.2f} mm, joint error {gt['joint_mae_deg']:.1f} deg")
     if args.report:
-        from engine.atomic_file import atomic_write_bytes
+        from handstudio.engine.core.atomic_file import atomic_write_bytes
         atomic_write_bytes(args.report, json.dumps(r, indent=1, sort_keys=True).encode())
     return 0

@@ -5,7 +5,7 @@ import os
 import sys
 from pathlib import Path
 
-from engine.errors import HandStudioError
+from handstudio.engine.core.errors import HandStudioError
 
 
 def add_parser(subparsers) -> None:
@@ -34,6 +34,6 @@ def run(args) -> int:
     if args.file is not None and not Path(args.file).exists():
         raise HandStudioError(f"{args.file}: no such file")
     require_display()
-    from app.main_window import run_app  # Qt is imported only here
+    from handstudio.app.main_window import run_app  # Qt is imported only here
 
     return run_app(args.file)

@@ -21,7 +21,7 @@ def add_parser(subparsers) -> None:
 
 def model_facts(model) -> dict:
     """A JSON-ready dict of a HandModel's facts."""
-    from engine.template import mesh_facts
+    from handstudio.engine.model.template import mesh_facts
 
     topo = mesh_facts(model.faces, model.n_vertices, model.V[0])
     if topo["closed"]:
@@ -57,10 +57,10 @@ def _limit_to_source(meta: dict):
 
 def _load(args):
     if args.model:
-        from engine.hand_model import load_model
+        from handstudio.engine.model.hand_model import load_model
 
         return load_model(args.model), str(args.model)
-    from engine.template import load_template
+    from handstudio.engine.model.template import load_template
 
     side = "left" if args.left else "right"
     return load_template(side=side), f"template ({side})"

@@ -8,7 +8,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-from engine.errors import HandStudioError
+from handstudio.engine.core.errors import HandStudioError
 
 
 def add_parser(subparsers) -> None:
@@ -46,17 +46,17 @@ def run(args) -> int:
             sep = ""
         if not sep:
             raise HandStudioError(f"--set: expected DOF=DEG, got {item!r}")
-    from app.commands.gui import require_display
+    from handstudio.app.commands.gui import require_display
 
     require_display()
     from PySide6 import QtWidgets
 
-    from app.main_window import MainWindow
+    from handstudio.app.main_window import MainWindow
 
     app = QtWidgets.QApplication.instance() or QtWidgets.QApplication(["handstudio"])
     model = None
     if args.model:
-        from engine.hand_model import load_model
+        from handstudio.engine.model.hand_model import load_model
 
         model = load_model(args.model)
     window = MainWindow(model)

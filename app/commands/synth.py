@@ -4,7 +4,7 @@
                      [--points N] [--camera kinect2] [--groups woman:17,man:31,child:2]
                      [--write-true-models] [--depth-format npy|png] [--quiet] [--json]
 
-Layout and ground truth: docs/synthetic-data.md (engine.synth.generate_dataset).
+Layout and ground truth: docs/synthetic-data.md (engine.data.synth.generate_dataset).
 """
 from __future__ import annotations
 
@@ -51,8 +51,8 @@ def add_parser(subparsers) -> None:
 
 
 def run(args) -> int:
-    from engine.camera import parse_intrinsics
-    from engine.synth import generate_dataset
+    from handstudio.engine.data.camera import parse_intrinsics
+    from handstudio.engine.data.synth import generate_dataset
 
     camera = parse_intrinsics(args.camera)
     last = [0.0]

@@ -41,14 +41,15 @@ def run(args) -> int:
     import signal
     from dataclasses import replace
 
-    from engine.depth import DepthOptions
-    from engine.errors import HandStudioError
-    from engine.hand_model import save_model
-    from engine.personalize import Cancelled, Stage
-    from engine.recording import read_dataset
-    from engine.template import load_template
-    from engine.train import ALGORITHM_1, TrainOptions, train_model
-    from engine.fit_subject import default_options
+    from handstudio.engine.core.cancel import Cancelled, CancelToken
+    from handstudio.engine.core.errors import HandStudioError
+    from handstudio.engine.data.depth import DepthOptions
+    from handstudio.engine.data.recording import read_dataset
+    from handstudio.engine.fit.subject import default_options
+    from handstudio.engine.learn.trainer import TrainOptions, train_model
+    from handstudio.engine.fit.schedules import algorithm1
+    from handstudio.engine.model.hand_model import save_model
+    from handstudio.engine.model.template import load_template
 
     if args.components < 1:
         raise HandStudioError("--components must be at least 1")
@@ -58,7 +59,7 @@ def run(args) -> int:
                         ("--repeats", args.repeats, 1), ("--max-frames", args.max_frames, 1)):
         if v is not None and v < lo:
             raise HandStudioError(f"{name} must be at least {lo}, got {v}")
-    from engine.atomic_file import check_writable
+    from handstudio.engine.core.atomic_file import check_writable
 
     out = check_writable(args.out, make_parents=True)
     if out.suffix.lower() != ".npz":
@@ -78,16 +79,14 @@ def run(args) -> int:
     if not subjects:
         raise HandStudioError(f"{args.dataset}: no subject has frames")
     template = load_template()
-    sched = tuple(Stage(args.repeats, args.iterations, s.kernel,
-                        tuple(g for g in s.free if not (args.fixed_skin and g == "skin")))
-                  for s in ALGORITHM_1)
+    sched = algorithm1(args.repeats, args.iterations, fixed_skin=args.fixed_skin)
     fit = replace(default_options(template), schedule=sched)
     options = TrainOptions(K=args.components, fit=fit, schedule=sched, l_skin=args.l_skin,
                            skin_dilate=args.skin_dilate, threads=args.threads)
-    cancel = {"flag": False}
+    cancel = CancelToken()
 
     def on_sigint(signum, frame):
-        cancel["flag"] = True
+        cancel.cancel()
         print("\nstopping after this iteration (the checkpoint keeps the work)...", file=sys.stderr)
 
     old = signal.signal(signal.SIGINT, on_sigint)
@@ -101,7 +100,7 @@ def run(args) -> int:
 
     try:
         model, state = train_model(template, subjects, options, groups, init=args.init,
-                                   progress=progress, cancel=lambda: cancel["flag"],
+                                   progress=progress, cancel=cancel,
                                    checkpoint_path=ckpt, names=names,
                                    notice=lambda text: print(text, file=sys.stderr, flush=True))
     except Cancelled:

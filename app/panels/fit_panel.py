@@ -9,11 +9,7 @@ import numpy as np
 import pyqtgraph as pg
 from PySide6 import QtCore, QtWidgets
 
-SCHEDULES = {
-    "Quick (1 x 10 iterations)": "quick",
-    "Standard (2 stages x 2 x 15)": "standard",
-    "Paper (Algorithm 1: 2 stages x 4 x 25)": "paper",
-}
+from handstudio.engine.fit.schedules import FIT_LABELS, WINDOW_FIT
 
 
 class FitPanel(QtWidgets.QWidget):
@@ -59,9 +55,9 @@ class FitPanel(QtWidgets.QWidget):
         fit = QtWidgets.QGroupBox("Fit the selected subject")
         fl = QtWidgets.QGridLayout(fit)
         self.schedule_combo = QtWidgets.QComboBox()
-        for label in SCHEDULES:
-            self.schedule_combo.addItem(label, SCHEDULES[label])
-        self.schedule_combo.setCurrentIndex(1)
+        for name in ("quick", "standard", "fast", "paper"):
+            self.schedule_combo.addItem(FIT_LABELS[name], name)
+        self.schedule_combo.setCurrentIndex(self.schedule_combo.findData(WINDOW_FIT))
         self.fit_button = QtWidgets.QPushButton("Fit")
         self.fit_button.setToolTip("Personalise: per-frame poses, the shape beta and every "
                                    "point's correspondence (on a worker thread)")
@@ -102,7 +98,7 @@ class FitPanel(QtWidgets.QWidget):
     def initial_poses(self, theta, n_frames: int, posed_frame: int):
         """The fit's `init` for a subject of n_frames: "auto" (the pose not used), the pose
         theta (D,) for every frame, or a list with theta on posed_frame and None elsewhere
-        (those frames aligned automatically; engine.fit_subject.initial_poses)."""
+        (those frames aligned automatically; engine.fit.subject.initial_poses)."""
         if not self.use_pose_check.isChecked():
             return "auto"
         if self.every_frame_check.isChecked() or n_frames <= 1:

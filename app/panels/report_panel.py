@@ -1,5 +1,5 @@
 """The evaluation report (a folder written by `handstudio eval --out REPORT`, see
-engine.evaluate.save_evaluation and docs/evaluation.md) shown in the app: the table of test
+engine.evaluate.protocol.save_evaluation and docs/evaluation.md) shown in the app: the table of test
 RMSE/MAE vs K for ours and the PCA baseline, the claims, and the figures (Fig. 3, 4, 6, 7)."""
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from pathlib import Path
 
 from PySide6 import QtCore, QtGui, QtWidgets
 
-from engine.errors import HandStudioError
+from handstudio.engine.core.errors import HandStudioError
 
 FIGURE_FILES = (("error_vs_k", "fig3_error_vs_k.png", "Fig. 3: test error vs K"),
                 ("threshold", "fig4_threshold.png", "Fig. 4: points under the error threshold"),
@@ -118,7 +118,7 @@ class ReportPanel(QtWidgets.QWidget):
         self.figure_labels: dict = {}
 
     def set_report(self, folder, rep: dict) -> None:
-        from engine.evaluate import claims_text
+        from handstudio.engine.evaluate.protocol import claims_text
 
         self.folder, self.report = Path(folder), rep
         ds = rep.get("dataset", {})

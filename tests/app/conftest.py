@@ -14,7 +14,7 @@ import pytest  # noqa: E402
 def gui_thread_gc(qapp):
     """As in the app (app.main_thread_gc): the cyclic collector runs only in the GUI
     thread, so no test's Qt garbage is freed by a worker or Dask thread (a deadlock)."""
-    from app import main_thread_gc
+    from handstudio.app import main_thread_gc
 
     collector = main_thread_gc.install()
     yield collector
@@ -33,7 +33,7 @@ def collect_after_test():
 @pytest.fixture
 def window(qtbot):
     """The main window with the right-hand template, shown and exposed."""
-    from app.main_window import MainWindow
+    from handstudio.app.main_window import MainWindow
 
     w = MainWindow()
     qtbot.addWidget(w)

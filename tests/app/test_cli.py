@@ -6,13 +6,13 @@ import subprocess
 import sys
 import textwrap
 
-from app import cli
+from handstudio.app import cli
 
 QT_MODULES = ("PySide6", "vtk", "vtkmodules", "pyvista", "pyvistaqt", "qtpy")
 
 
 def _run(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "app.cli", *args], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "handstudio.app.cli", *args], capture_output=True,
                           text=True, timeout=120, cwd=cwd)
 
 
@@ -34,7 +34,7 @@ def test_every_command_module_has_the_interface():
 
 
 def test_info_json_of_template(capsys):
-    from engine.template import load_template
+    from handstudio.engine.model.template import load_template
 
     assert cli.main(["info", "--json"]) == 0
     facts = json.loads(capsys.readouterr().out)
@@ -57,8 +57,8 @@ def test_info_text_and_left(capsys):
 
 
 def test_info_of_model_file_and_broken_mesh(tmp_path, capsys):
-    from engine.hand_model import save_model
-    from engine.template import load_template
+    from handstudio.engine.model.hand_model import save_model
+    from handstudio.engine.model.template import load_template
 
     m = load_template()
     path = tmp_path / "open.npz"
@@ -85,7 +85,7 @@ def test_errors_are_one_line_exit_2(tmp_path):
 def test_headless_commands_import_no_qt():
     code = textwrap.dedent(f"""
         import sys, io, contextlib
-        from app import cli
+        from handstudio.app import cli
         with contextlib.redirect_stdout(io.StringIO()):
             assert cli.main(["info", "--json"]) == 0
             try:
@@ -106,7 +106,7 @@ def test_window_without_display_is_a_clear_error(tmp_path):
     env = {k: v for k, v in os.environ.items()
            if k not in ("DISPLAY", "WAYLAND_DISPLAY", "QT_QPA_PLATFORM")}
     for args in ([], ["screenshot", str(tmp_path / "x.png")]):
-        r = subprocess.run([sys.executable, "-m", "app.cli", *args], capture_output=True,
+        r = subprocess.run([sys.executable, "-m", "handstudio.app.cli", *args], capture_output=True,
                            text=True, timeout=120, env=env)
         assert r.returncode == 2, (args, r.stderr)
         assert r.stderr.strip().splitlines() == [

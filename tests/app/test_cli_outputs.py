@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from app import cli
+from handstudio.app import cli
 
 REAL = Path(__file__).resolve().parents[2] / "examples" / "sr305-right-open-hand"
 
@@ -24,16 +24,16 @@ def _one_line_error(r):
 def never_fit(monkeypatch):
     """Any fit / evaluation / training started fails the test: the output check must come
     first."""
-    import engine.evaluate
-    import engine.fit_subject
-    import engine.train
+    import handstudio.engine.evaluate.protocol
+    import handstudio.engine.fit.subject
+    import handstudio.engine.learn.trainer
 
     def boom(*_a, **_k):
         raise AssertionError("the work started before the output path was checked")
 
-    monkeypatch.setattr(engine.fit_subject, "fit_subject", boom)
-    monkeypatch.setattr(engine.evaluate, "evaluate", boom)
-    monkeypatch.setattr(engine.train, "train_model", boom)
+    monkeypatch.setattr(handstudio.engine.fit.subject, "fit_subject", boom)
+    monkeypatch.setattr(handstudio.engine.evaluate.protocol, "evaluate", boom)
+    monkeypatch.setattr(handstudio.engine.learn.trainer, "train_model", boom)
 
 
 def test_fit_refuses_bad_outputs_before_fitting(tmp_path, capsys, never_fit):
@@ -55,7 +55,7 @@ def test_fit_refuses_bad_outputs_before_fitting(tmp_path, capsys, never_fit):
 
 
 def test_train_and_eval_refuse_bad_outputs_before_the_work(tmp_path, capsys, never_fit):
-    from engine.synth import generate_dataset
+    from handstudio.engine.data.synth import generate_dataset
 
     ds = tmp_path / "ds"
     generate_dataset(ds, 2, 1, n_points=100, seed=0)
@@ -74,7 +74,7 @@ def test_train_and_eval_refuse_bad_outputs_before_the_work(tmp_path, capsys, nev
 def test_synth_into_a_path_under_a_file_is_one_line(tmp_path):
     a_file = tmp_path / "a_file"
     a_file.write_text("x")
-    r = subprocess.run([sys.executable, "-m", "app.cli", "synth", str(a_file / "ds"),
+    r = subprocess.run([sys.executable, "-m", "handstudio.app.cli", "synth", str(a_file / "ds"),
                         "--subjects", "1", "--frames", "1", "--quiet"],
                        capture_output=True, text=True, timeout=120)
     line = _one_line_error(r)
@@ -82,8 +82,8 @@ def test_synth_into_a_path_under_a_file_is_one_line(tmp_path):
 
 
 def test_check_writable(tmp_path):
-    from engine.atomic_file import check_writable
-    from engine.errors import HandStudioError
+    from handstudio.engine.core.atomic_file import check_writable
+    from handstudio.engine.core.errors import HandStudioError
 
     assert check_writable(tmp_path / "x.npz") == tmp_path / "x.npz"
     assert check_writable(tmp_path / "new" / "deeper" / "x.npz", make_parents=True)
@@ -101,7 +101,7 @@ def test_counts_are_checked_before_the_work(tmp_path, capsys, never_fit):
     """fit --points -5 was a NumPy traceback, --points 0 an unrelated normals error; train
     took --points 0, --iterations 0 (a run that changes nothing) and --max-frames 0 (read
     as 'all frames') without a word, where eval refuses them."""
-    from engine.synth import generate_dataset
+    from handstudio.engine.data.synth import generate_dataset
 
     ds = tmp_path / "ds"
     generate_dataset(ds, 2, 1, n_points=100, seed=0)

@@ -1,5 +1,5 @@
 """Dragging a fingertip or a joint handle in the 3D view (app.align.FingerHandles over
-engine.ik): the handles sit on the joints, a drag bends only that finger so the tip follows
+engine.fit.ik): the handles sit on the joints, a drag bends only that finger so the tip follows
 the handle, the sliders show the new angles, one drag is one undo step (undo / redo), and a
 real mouse drag through the VTK interactor does the same."""
 from __future__ import annotations
@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from engine.kinematics import posed_joints
+from handstudio.engine.model.kinematics import posed_joints
 
 
 def _joints(window):
@@ -25,7 +25,7 @@ def handles(window):
 
 
 def test_handles_sit_on_the_draggable_joints_and_toggle(window, handles, tmp_path):
-    from engine.ik import draggable_joints
+    from handstudio.engine.fit.ik import draggable_joints
 
     widgets = window.view.point_handles()
     assert len(widgets) == len(draggable_joints(window.model)) == 15

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from app.main_window import LIVE_LEVEL, _limit_operator
+from handstudio.app.main_window import LIVE_LEVEL, _limit_operator
 from tests.app.test_workflow import dataset, open_subject, quick_options  # noqa: F401
 
 
@@ -35,7 +35,7 @@ def test_live_fit_draws_level_one_then_full_level(window, qtbot, dataset, warnin
     # after the fit: the full level, on the fitted pose
     assert window.shown_level == window.level
     assert len(window.view.layer_points("hand")) == window.surface_operator.shape[0]
-    from engine.kinematics import pose_vertices
+    from handstudio.engine.model.kinematics import pose_vertices
 
     res = window.session.subjects[0].result
     expect = window.surface_operator @ pose_vertices(m, res.thetas[0], res.beta)

@@ -6,7 +6,7 @@ import gc
 import threading
 import weakref
 
-from app import main_thread_gc
+from handstudio.app import main_thread_gc
 
 
 class _Node:

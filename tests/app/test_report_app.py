@@ -1,5 +1,5 @@
 """File > Open evaluation report: a folder written by `handstudio eval --out` (a real tiny
-evaluation: engine.evaluate.evaluate on 4 synthetic subjects, save_evaluation) shown in a
+evaluation: engine.evaluate.protocol.evaluate on 4 synthetic subjects, save_evaluation) shown in a
 dock with the RMSE/MAE table, the claims and the figures; bad folders name themselves."""
 from __future__ import annotations
 
@@ -14,8 +14,8 @@ pytest.importorskip("distributed")
 
 @pytest.fixture(scope="module")
 def report(tmp_path_factory):
-    from engine.evaluate import EvalOptions, _Cluster, evaluate, save_evaluation
-    from engine.synth import generate_dataset
+    from handstudio.engine.data.synth import generate_dataset
+    from handstudio.engine.evaluate.protocol import EvalOptions, _Cluster, evaluate, save_evaluation
 
     root = tmp_path_factory.mktemp("report")
     generate_dataset(root / "ds", 4, 1, kind="3d", n_points=150, seed=1)
@@ -31,7 +31,7 @@ def report(tmp_path_factory):
 
 
 def test_open_report_shows_table_claims_and_figures(window, report, warnings):
-    from engine.evaluate import claims_text
+    from handstudio.engine.evaluate.protocol import claims_text
 
     rep = json.loads((report / "report.json").read_text())
     assert window.open_report(report)
@@ -66,7 +66,7 @@ def test_open_path_routes_report_folders_and_keeps_datasets(window, report, warn
     assert window.open_path(report)
     assert window.report_panel.folder == report and len(window.session.subjects) == 0
     # a dataset folder still opens as a dataset
-    from app.demo import demo_dataset
+    from handstudio.app.demo import demo_dataset
 
     demo_dataset(tmp_path / "ds", n_subjects=2, n_frames=1, n_points=100, seed=1)
     assert window.open_path(tmp_path / "ds")
@@ -93,8 +93,8 @@ def test_bad_report_folders_name_themselves(window, report, warnings, tmp_path):
 
 
 def test_handstudio_report_folder_opens_it_in_the_window(report, monkeypatch):
-    import app.main_window as mw
-    from app.cli import main
+    import handstudio.app.main_window as mw
+    from handstudio.app.cli import main
 
     opened = []
     monkeypatch.setattr(mw, "run_app", lambda path=None, argv=None: opened.append(path) or 0)

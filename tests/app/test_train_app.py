@@ -1,4 +1,4 @@
-"""Fit > Train model on dataset: engine.train.train_model over the dataset panel's subjects
+"""Fit > Train model on dataset: engine.learn.trainer.train_model over the dataset panel's subjects
 in a child process, with progress, cancel, and the learned model becoming the session's."""
 from __future__ import annotations
 
@@ -7,15 +7,15 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from engine.personalize import Stage
+from handstudio.engine.fit.schedules import Stage
 
 N_POINTS = 150
 
 
 @pytest.fixture(scope="module")
 def tiny_dataset(tmp_path_factory):
-    """3 synthetic subjects x 1 frame x 150 points (engine.synth), in the dataset layout."""
-    from app.demo import demo_dataset
+    """3 synthetic subjects x 1 frame x 150 points (engine.data.synth), in the dataset layout."""
+    from handstudio.app.demo import demo_dataset
 
     folder = tmp_path_factory.mktemp("tds") / "dataset"
     demo_dataset(folder, n_subjects=3, n_frames=1, n_points=N_POINTS, seed=5)
@@ -25,8 +25,8 @@ def tiny_dataset(tmp_path_factory):
 
 
 def tiny_options(template, iterations=4):
-    from engine.fit_subject import default_options
-    from engine.train import TrainOptions
+    from handstudio.engine.fit.subject import default_options
+    from handstudio.engine.learn.trainer import TrainOptions
 
     sched = (Stage(1, iterations, "cauchy", ("theta", "beta")),
              Stage(1, iterations, "gm", ("theta", "beta", "model")))
@@ -36,7 +36,7 @@ def tiny_options(template, iterations=4):
 
 def test_train_on_dataset_makes_the_learned_model_the_sessions(window, qtbot, tiny_dataset,
                                                                 tmp_path, warnings):
-    from engine.template import load_template
+    from handstudio.engine.model.template import load_template
 
     assert window.open_folder(tiny_dataset)
     assert len(window.session.subjects) == 3
@@ -70,7 +70,7 @@ def test_train_on_dataset_makes_the_learned_model_the_sessions(window, qtbot, ti
 
 
 def test_cancel_training_keeps_the_model(window, qtbot, tiny_dataset, tmp_path, warnings):
-    from engine.template import load_template
+    from handstudio.engine.model.template import load_template
 
     assert window.open_folder(tiny_dataset)
     before = window.model

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from engine.kinematics import pose_vertices, posed_joints
+from handstudio.engine.model.kinematics import pose_vertices, posed_joints
 
 
 def _first_joint_row(window):
@@ -137,7 +137,7 @@ def test_screenshot_is_not_blank(window, qtbot, tmp_path):
 def test_open_model_file_and_bad_file(window, qtbot, tmp_path, monkeypatch):
     from PySide6 import QtWidgets
 
-    from engine.hand_model import save_model
+    from handstudio.engine.model.hand_model import save_model
 
     shown = []
     monkeypatch.setattr(QtWidgets.QMessageBox, "warning",
@@ -161,7 +161,7 @@ def test_open_model_file_and_bad_file(window, qtbot, tmp_path, monkeypatch):
 
 
 def test_settings_keep_window_geometry(qtbot, tmp_path, monkeypatch):
-    from app.main_window import MainWindow
+    from handstudio.app.main_window import MainWindow
 
     monkeypatch.setenv("HANDSTUDIO_SETTINGS", str(tmp_path / "s.ini"))
     w = MainWindow()
@@ -179,7 +179,7 @@ def test_settings_keep_window_geometry(qtbot, tmp_path, monkeypatch):
 def test_open_point_cloud(window, tmp_path, monkeypatch):
     from PySide6 import QtWidgets
 
-    from engine.pointcloud_io import save_points
+    from handstudio.engine.data.pointclouds import save_points
 
     monkeypatch.setattr(QtWidgets.QMessageBox, "warning", lambda *a, **k: QtWidgets.QMessageBox.Ok)
     rng = np.random.default_rng(0)
@@ -198,9 +198,9 @@ def test_open_point_cloud(window, tmp_path, monkeypatch):
 def test_cli_without_arguments_opens_the_window(qtbot, tmp_path, monkeypatch):
     from PySide6 import QtWidgets
 
-    from app import cli
-    from app.main_window import MainWindow
-    from engine.pointcloud_io import save_points
+    from handstudio.app import cli
+    from handstudio.app.main_window import MainWindow
+    from handstudio.engine.data.pointclouds import save_points
 
     seen = []
 
@@ -262,7 +262,7 @@ def test_slider_edits_are_undoable_and_a_drag_is_one_step(window, qtbot):
 
 
 def test_recent_files(window, tmp_path, monkeypatch):
-    from engine.pointcloud_io import save_points
+    from handstudio.engine.data.pointclouds import save_points
 
     monkeypatch.setenv("HANDSTUDIO_SETTINGS", str(tmp_path / "recent.ini"))
     window.clear_recent()

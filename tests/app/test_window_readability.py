@@ -7,13 +7,13 @@ import numpy as np
 import pytest
 from PySide6 import QtWidgets
 
-from engine.personalize import Stage
+from handstudio.engine.fit.schedules import Stage
 from tests.app.test_report_app import report  # noqa: F401 (the module-scoped fixture)
 
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-    from app.demo import demo_dataset
+    from handstudio.app.demo import demo_dataset
 
     folder = tmp_path_factory.mktemp("ds") / "dataset"
     demo_dataset(folder, n_subjects=2, n_frames=1, n_points=300, seed=5)
@@ -21,7 +21,7 @@ def dataset(tmp_path_factory):
 
 
 def _quick_fit(window, qtbot, subject):
-    from engine.fit_subject import default_options
+    from handstudio.engine.fit.subject import default_options
 
     window.fit_in_process = False
     window.fit_options_override = default_options(window.model, schedule=(Stage(1, 3),))
@@ -62,7 +62,7 @@ def test_left_docks_show_their_controls_and_columns(window, qtbot, dataset, warn
 
 
 def test_fit_report_follows_the_selected_subject(window, qtbot, dataset, tmp_path, warnings):
-    from app.main_window import MainWindow
+    from handstudio.app.main_window import MainWindow
 
     assert window.open_folder(dataset)
     label = window.fit_panel.report_label
@@ -86,8 +86,8 @@ def test_fit_report_follows_the_selected_subject(window, qtbot, dataset, tmp_pat
 
 
 def test_plot_axes_have_no_si_prefix_scaling(window, qtbot):
-    from app import session as sess
-    from app.demo import demo_basis_model
+    from handstudio.app import session as sess
+    from handstudio.app.demo import demo_basis_model
 
     window.set_model(demo_basis_model(window.model), source="demo basis")
     rng = np.random.default_rng(2)
@@ -112,7 +112,7 @@ def test_plot_axes_have_no_si_prefix_scaling(window, qtbot):
 def test_energy_axis_labels_only_1_2_5_per_decade(qtbot):
     """A log axis labels every 1..9 multiple; in the Energy dock's height the labels between
     0.03 and 0.09 were drawn over each other. Only 1, 2 and 5 per decade keep a label."""
-    from app.panels.fit_panel import EnergyPlot
+    from handstudio.app.panels.fit_panel import EnergyPlot
 
     plot = EnergyPlot()
     qtbot.addWidget(plot)
@@ -166,9 +166,8 @@ def test_screenshot_view_only_is_the_size_asked_for(tmp_path, monkeypatch):
     size was the window's, and the docks took all but a sliver of it."""
     from PIL import Image
 
-    from app import cli
-
-    from app.settings import settings
+    from handstudio.app import cli
+    from handstudio.app.settings import settings
 
     before = (settings().value("window/geometry"), settings().value("window/state"))
     out = tmp_path / "v.png"

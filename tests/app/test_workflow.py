@@ -10,15 +10,15 @@ import numpy as np
 import pytest
 from PySide6 import QtCore, QtWidgets
 
-from engine.personalize import Stage
+from handstudio.engine.fit.schedules import Stage
 
 N_POINTS = 400
 
 
 @pytest.fixture(scope="session")
 def dataset(tmp_path_factory):
-    """3 synthetic subjects x 2 frames of 400 points (engine.synth), in the dataset layout."""
-    from app.demo import demo_dataset
+    """3 synthetic subjects x 2 frames of 400 points (engine.data.synth), in the dataset layout."""
+    from handstudio.app.demo import demo_dataset
 
     folder = tmp_path_factory.mktemp("ds") / "dataset"
     demo_dataset(folder, n_subjects=3, n_frames=2, n_points=N_POINTS, seed=3)
@@ -28,7 +28,7 @@ def dataset(tmp_path_factory):
 
 
 def quick_options(model, iterations=6, repeats=1):
-    from engine.fit_subject import default_options
+    from handstudio.engine.fit.subject import default_options
 
     return default_options(model, schedule=(Stage(repeats=repeats, iterations=iterations),))
 
@@ -192,7 +192,7 @@ def test_bad_folder_and_file_leave_the_session_unchanged(window, tmp_path, datas
 def test_drop_a_folder_and_a_cloud(window, dataset, tmp_path, warnings):
     from PySide6 import QtGui
 
-    from engine.pointcloud_io import save_points
+    from handstudio.engine.data.pointclouds import save_points
 
     cloud = tmp_path / "c.ply"
     save_points(cloud, np.random.default_rng(0).normal([0, 0, 0.5], 0.03, (300, 3)))
@@ -269,7 +269,7 @@ def test_cancel_child_that_does_not_answer_shows_the_streamed_state(window, qtbo
 
 def test_fit_from_the_pose_searches_the_fingers_first(window, qtbot, dataset, warnings):
     """'Search the fingers from this pose' (on by default, only with 'Start the fit from
-    this pose'): the child runs engine.auto_init.articulation_search before the fit and the
+    this pose'): the child runs engine.fit.auto_init.articulation_search before the fit and the
     result says so."""
     panel = window.fit_panel
     panel.use_pose_check.setChecked(False)
@@ -291,9 +291,9 @@ def test_fit_from_the_pose_searches_the_fingers_first(window, qtbot, dataset, wa
 
 
 def test_correspondences_and_result_file(window, qtbot, dataset, tmp_path, warnings):
-    from app import cli
-    from app.main_window import MainWindow
-    from engine.fit_result import save_result
+    from handstudio.app import cli
+    from handstudio.app.main_window import MainWindow
+    from handstudio.engine.fit.result import save_result
 
     entry = open_subject(window, dataset)
     window.fit_options_override = quick_options(window.model, iterations=5)
@@ -411,9 +411,9 @@ def test_align_handle_drag_moves_the_hand_as_one_undo_step(window, qtbot):
 def test_rigid_handle_transform_composes_with_the_pose():
     from scipy.spatial.transform import Rotation
 
-    from app.align import apply_rigid
-    from engine.kinematics import pose_vertices
-    from engine.template import load_template
+    from handstudio.app.align import apply_rigid
+    from handstudio.engine.model.kinematics import pose_vertices
+    from handstudio.engine.model.template import load_template
 
     m = load_template()
     theta = np.zeros(m.n_dofs)
@@ -467,7 +467,7 @@ def test_live_replay_capture_and_tracking(window, qtbot, dataset, warnings):
 
 
 def test_kinect_without_driver_says_what_to_install(window, warnings):
-    from engine.sources import kinect_available
+    from handstudio.engine.data.sources import kinect_available
 
     if kinect_available() is None:
         pytest.skip("pylibfreenect2 is installed here")
@@ -485,8 +485,8 @@ def test_synthetic_live_source(window, qtbot, warnings):
 
 
 def test_basis_view_shows_component_with_colour_bar(window, qtbot):
-    from app.demo import demo_basis_model
-    from engine.kinematics import pose_vertices
+    from handstudio.app.demo import demo_basis_model
+    from handstudio.engine.model.kinematics import pose_vertices
 
     model = demo_basis_model(window.model)
     window.set_model(model, source="demo basis")
@@ -515,8 +515,8 @@ def test_basis_view_shows_component_with_colour_bar(window, qtbot):
 
 
 def _scatter_session(window):
-    from app import session as sess
-    from app.demo import demo_basis_model
+    from handstudio.app import session as sess
+    from handstudio.app.demo import demo_basis_model
 
     model = demo_basis_model(window.model)
     window.set_model(model, source="demo basis")
@@ -532,7 +532,7 @@ def _scatter_session(window):
 
 
 def test_beta_scatter_axes_groups_and_click(window, qtbot):
-    from app.panels.scatter_panel import principal_axes
+    from handstudio.app.panels.scatter_panel import principal_axes
 
     entries = _scatter_session(window)
     sp = window.scatter_panel
@@ -560,7 +560,7 @@ def test_beta_scatter_axes_groups_and_click(window, qtbot):
 
 
 def test_project_save_reopen_and_corrupt_project(window, qtbot, dataset, tmp_path, warnings):
-    from app.main_window import MainWindow
+    from handstudio.app.main_window import MainWindow
 
     entry = open_subject(window, dataset)
     window.fit_options_override = quick_options(window.model, iterations=4)
@@ -587,7 +587,7 @@ def test_project_save_reopen_and_corrupt_project(window, qtbot, dataset, tmp_pat
 
 
 def test_export_glb_of_the_fitted_subject(window, qtbot, dataset, tmp_path, warnings):
-    from engine.export import read_glb_arrays
+    from handstudio.engine.files.export import read_glb_arrays
 
     entry = open_subject(window, dataset)
     window.fit_options_override = quick_options(window.model, iterations=4)
@@ -636,8 +636,8 @@ def test_unsaved_changes_prompt_autosave_and_recovery(window, qtbot, dataset, tm
                                                       answers, warnings):
     from PySide6 import QtWidgets
 
-    from app.main_window import MainWindow
-    from engine.project import autosave_path
+    from handstudio.app.main_window import MainWindow
+    from handstudio.engine.files.project import autosave_path
 
     B = QtWidgets.QMessageBox
     assert window.open_folder(dataset) and window.is_modified()

@@ -1,15 +1,16 @@
-"""engine.arap: the ARAP regulariser, eq. (12)-(16), and its closed-form rotations."""
+"""engine.learn.arap: the ARAP regulariser, eq. (12)-(16), and its closed-form rotations."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from engine.arap import (arap_energy, arap_operator_for_model, arap_residual_jacobian,
-                         arap_rhs, arap_rotations, arap_terms, build_arap_operator,
-                         identity_rotations, pack, unpack)
-from engine.errors import HandStudioError
-from engine.template import load_template
+from handstudio.engine.core.errors import HandStudioError
+from handstudio.engine.learn.arap import (arap_energy, arap_operator_for_model,
+                                          arap_residual_jacobian, arap_rhs, arap_rotations,
+                                          arap_terms, build_arap_operator, identity_rotations,
+                                          pack, unpack)
+from handstudio.engine.model.template import load_template
 
 K = 3
 

@@ -1,19 +1,20 @@
-"""engine.auto_init.articulation_search: the finger articulation for a rough start whose
+"""engine.fit.auto_init.articulation_search: the finger articulation for a rough start whose
 global pose is about right (issue 4, "one frame from a rough initialisation"), and the
 fit_subject option that runs it before the fit."""
 import numpy as np
 import pytest
 
-from engine.auto_init import articulation_search, finger_moves, free_space_fraction, free_space_mask
-from engine.camera import camera_preset
-from engine.errors import HandStudioError
-from engine.fit_result import error_stats
-from engine.fit_subject import default_options, fit_subject, initial_poses
-from engine.frame import Frame
-from engine.hand_model import N_GLOBAL
-from engine.personalize import Personalizer
-from engine.synth import render_depth, sample_pose
-from engine.template import load_template
+from handstudio.engine.core.errors import HandStudioError
+from handstudio.engine.data.camera import camera_preset
+from handstudio.engine.data.frame import Frame
+from handstudio.engine.data.synth import render_depth, sample_pose
+from handstudio.engine.fit.auto_init import (articulation_search, finger_moves,
+                                             free_space_fraction, free_space_mask)
+from handstudio.engine.fit.personalize import Personalizer
+from handstudio.engine.fit.result import error_stats
+from handstudio.engine.fit.subject import default_options, fit_subject, initial_poses
+from handstudio.engine.model.hand_model import N_GLOBAL
+from handstudio.engine.model.template import load_template
 
 
 @pytest.fixture(scope="module")
@@ -141,8 +142,8 @@ def test_realign_undoes_a_rigid_offset_with_the_articulation_held(model, fist):
     step articulation_search takes before each preset's short fit)."""
     from scipy.spatial.transform import Rotation
 
-    from engine.auto_init import _Scorer
-    from engine.kinematics import pose_vertices
+    from handstudio.engine.fit.auto_init import _Scorer
+    from handstudio.engine.model.kinematics import pose_vertices
 
     frame, th_true = fist
     beta = model.default_beta()

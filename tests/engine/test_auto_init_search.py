@@ -1,14 +1,14 @@
-"""engine.auto_init.search_initial_pose on a frame where it once failed: a synthetic 3D
+"""engine.fit.auto_init.search_initial_pose on a frame where it once failed: a synthetic 3D
 closed hand with the thumb along the fingers (the 20-subject evaluation's subject-018,
 frame 1), which the 'fist' preset started with the thumb tucked 40-90 degrees too far; the
 fist-with-the-thumb-out preset finds it."""
 import numpy as np
 
-from engine.auto_init import search_initial_pose
-from engine.evaluate import EvalOptions, load_subjects
-from engine.fit_subject import default_options
-from engine.synth import generate_dataset
-from engine.template import load_template
+from handstudio.engine.data.synth import generate_dataset
+from handstudio.engine.evaluate.protocol import EvalOptions, load_subjects
+from handstudio.engine.fit.auto_init import search_initial_pose
+from handstudio.engine.fit.subject import default_options
+from handstudio.engine.model.template import load_template
 
 
 def test_closed_hand_with_the_thumb_out_is_found(tmp_path):

@@ -1,13 +1,13 @@
-"""engine.baseline: per-subject personalisation + PCA, eq. (25)-(26)."""
+"""engine.learn.baseline: per-subject personalisation + PCA, eq. (25)-(26)."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from engine.baseline import choose_k, pca_model, project_subjects, reconstruct
-from engine.errors import HandStudioError
-from engine.hand_model import validate_model
-from engine.template import load_template
+from handstudio.engine.core.errors import HandStudioError
+from handstudio.engine.learn.baseline import choose_k, pca_model, project_subjects, reconstruct
+from handstudio.engine.model.hand_model import validate_model
+from handstudio.engine.model.template import load_template
 
 SIG = np.array([3.0, 2.0, 1.0, 0.5]) * 1e-3     # known standard deviations (m)
 

@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import pytest
 
-from engine.camera import parse_intrinsics
-from engine.errors import HandStudioError
+from handstudio.engine.core.errors import HandStudioError
+from handstudio.engine.data.camera import parse_intrinsics
 
 
 def test_wrong_count_of_intrinsics_says_how_many():

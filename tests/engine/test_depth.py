@@ -5,10 +5,11 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from engine.camera import PRESETS, Camera, camera_preset, parse_intrinsics
-from engine.depth import (DepthOptions, box_around, depth_to_frame, depth_to_points, load_depth_image,
-                          save_depth_png, segment_mask, surface_mask, surface_mask_reference)
-from engine.errors import HandStudioError
+from handstudio.engine.core.errors import HandStudioError
+from handstudio.engine.data.camera import PRESETS, Camera, camera_preset, parse_intrinsics
+from handstudio.engine.data.depth import (DepthOptions, box_around, depth_to_frame,
+                                          depth_to_points, load_depth_image, save_depth_png,
+                                          segment_mask, surface_mask, surface_mask_reference)
 
 EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "sr305-right-open-hand"
 FRAMES = ["30", "70", "110", "150"]
@@ -274,7 +275,7 @@ def test_auto_segmentation_ignores_nearer_objects(sr305_depths, obstacle):
 
 
 def test_box_at_a_centre(sr305_depths):
-    from engine.depth import box_at
+    from handstudio.engine.data.depth import box_at
     cam, depths = sr305_depths
     z = depths["150"]
     auto = depth_to_frame(z, cam, DepthOptions(max_points=None))

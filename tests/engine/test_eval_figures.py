@@ -1,4 +1,4 @@
-"""engine.eval_figures: the paper's Fig. 3, 4, 6, 7 as PNG files."""
+"""engine.evaluate.figures: the paper's Fig. 3, 4, 6, 7 as PNG files."""
 from __future__ import annotations
 
 import subprocess
@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from engine import eval_figures as ef
-from engine.errors import HandStudioError
-from engine.template import load_template
+from handstudio.engine.core.errors import HandStudioError
+from handstudio.engine.evaluate import figures as ef
+from handstudio.engine.model.template import load_template
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -129,7 +129,7 @@ def test_no_pyplot_state_leaks(tmp_path):
     """The figure functions never import pyplot (no global figures, backend untouched)."""
     # (matplotlib.get_backend() itself imports pyplot, so it is not called here)
     code = ("import sys; "
-            "from engine import eval_figures as ef; "
+            "from handstudio.engine.evaluate import figures as ef; "
             f"ef.plot_noise_sweep([0, 1], {{'a': [1, 2]}}, {str(tmp_path / 'n.png')!r}); "
             "print('matplotlib.pyplot' in sys.modules, 'matplotlib.figure' in sys.modules)")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,

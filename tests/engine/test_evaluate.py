@@ -1,15 +1,16 @@
-"""The evaluation protocol (engine.evaluate, `handstudio eval`): split, report, figures, Dask."""
+"""The evaluation protocol (engine.evaluate.protocol, `handstudio eval`): split, report, figures, Dask."""
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from engine.errors import HandStudioError
-from engine.evaluate import (FIGURES, EvalOptions, _Cluster, _frames_to_wire, _wait_all,
-                             evaluate, parse_components, parse_floats, save_evaluation,
-                             saturation, split_subjects, task_fit)
-from engine.personalize import Cancelled
+from handstudio.engine.core.cancel import Cancelled
+from handstudio.engine.core.errors import HandStudioError
+from handstudio.engine.evaluate.protocol import (FIGURES, EvalOptions, _Cluster, _frames_to_wire,
+                                                 _wait_all, evaluate, parse_components,
+                                                 parse_floats, saturation, save_evaluation,
+                                                 split_subjects, task_fit)
 
 distributed = pytest.importorskip("distributed")
 
@@ -20,7 +21,7 @@ TINY = EvalOptions(points=120, iterations=2, repeats=1, init="rigid", noise_swee
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-    from engine.synth import generate_dataset
+    from handstudio.engine.data.synth import generate_dataset
     out = tmp_path_factory.mktemp("eval") / "synth3d"
     generate_dataset(out, 5, 2, kind="3d", n_points=200, seed=1)
     return out
@@ -83,7 +84,7 @@ def _fake(rmse, auc=0.9):
 
 
 def test_claims_are_judged_honestly():
-    from engine.evaluate import _claims, claims_text
+    from handstudio.engine.evaluate.protocol import _claims, claims_text
     ours = {1: _fake(2.0, 0.8), 2: _fake(1.5), 3: _fake(1.2)}
     base = {1: _fake(2.1), 2: _fake(1.9), 3: _fake(1.3)}
     b90 = dict(_fake(1.3, 0.85), K=3)
@@ -104,7 +105,7 @@ def test_claims_are_judged_honestly():
 def test_bad_input_is_a_clear_error(tmp_path, client):
     with pytest.raises(HandStudioError, match="does not exist"):
         evaluate(tmp_path / "nope", options=TINY, scheduler=client)
-    from engine.synth import generate_dataset
+    from handstudio.engine.data.synth import generate_dataset
     generate_dataset(tmp_path / "one", 1, 1, kind="3d", n_points=50, seed=0)
     with pytest.raises(HandStudioError, match="at least 2 subjects"):
         evaluate(tmp_path / "one", options=TINY, scheduler=client)
@@ -116,7 +117,7 @@ def test_bad_input_is_a_clear_error(tmp_path, client):
 
 
 def test_cli_rejects_bad_components(tmp_path, capsys):
-    from app.cli import main
+    from handstudio.app.cli import main
     assert main(["eval", str(tmp_path), "--components", "3..1", "--out", str(tmp_path / "r")]) == 2
     assert "components" in capsys.readouterr().err
     assert main(["eval", str(tmp_path / "missing"), "--components", "1", "--out",
@@ -178,7 +179,7 @@ def test_real_recordings_are_extra_test_subjects_reported_apart(evaluation):
 
 
 def test_real_recording_that_does_not_exist_is_a_clear_error(tmp_path):
-    from engine.evaluate import load_real
+    from handstudio.engine.evaluate.protocol import load_real
     with pytest.raises(HandStudioError, match="does not exist"):
         load_real([tmp_path / "nope"], TINY)
     (tmp_path / "empty").mkdir()
@@ -187,7 +188,7 @@ def test_real_recording_that_does_not_exist_is_a_clear_error(tmp_path):
 
 
 def test_split_in_report_is_deterministic(dataset, evaluation):
-    from engine.evaluate import load_subjects
+    from handstudio.engine.evaluate.protocol import load_subjects
     names, _, _ = load_subjects(dataset, TINY, 3)
     tr, te = split_subjects(len(names), 0.6, 3)
     assert evaluation[0].report["split"]["train"] == [names[i] for i in tr]
@@ -207,7 +208,7 @@ def test_figures_exist_and_are_not_blank(evaluation, tmp_path):
         assert img.std() > 5, key                          # not a blank canvas
     rep = json.loads((tmp_path / "report" / "report.json").read_text())
     assert rep["figures"]["threshold"] == FIGURES["threshold"]
-    from engine.hand_model import load_model
+    from handstudio.engine.model.hand_model import load_model
     m = load_model(tmp_path / "report" / rep["model"])
     assert m.K == 2 and np.allclose(m.V, ev.model.V)
     with np.load(tmp_path / "report" / "errors.npz", allow_pickle=False) as z:
@@ -218,8 +219,8 @@ def test_figures_exist_and_are_not_blank(evaluation, tmp_path):
 
 
 def test_cli_prints_the_table(evaluation, tmp_path, monkeypatch, capsys):
-    import engine.evaluate as E
-    from app.cli import main
+    import handstudio.engine.evaluate.protocol as E
+    from handstudio.app.cli import main
     monkeypatch.setattr(E, "evaluate", lambda *a, **k: evaluation[0])
     assert main(["eval", "anything", "--components", "1,2", "--out", str(tmp_path / "r"),
                  "--quiet"]) == 0
@@ -234,14 +235,14 @@ def test_cancel_stops_the_evaluation(dataset, client):
 
 
 def _subject_wire(dataset, n=80):
-    from engine.evaluate import load_subjects
+    from handstudio.engine.evaluate.protocol import load_subjects
     _, _, frames = load_subjects(dataset, EvalOptions(points=n, max_frames=1), 0)
     return _frames_to_wire(frames[0])
 
 
 def test_worker_failure_is_a_clear_error(dataset, client):
-    from engine.fit_subject import default_options
-    from engine.template import load_template
+    from handstudio.engine.fit.subject import default_options
+    from handstudio.engine.model.template import load_template
     T = load_template()
     wire = _subject_wire(dataset)
     bad = client.submit(task_fit, T, wire, np.zeros((1, 3)), 1.0, default_options(T), pure=False)
@@ -255,8 +256,8 @@ def test_worker_failure_is_a_clear_error(dataset, client):
 
 def test_fit_on_worker_processes(dataset):
     """Model and frames travel to worker processes (dask's serialisation) and back."""
-    from engine.fit_subject import default_options, fit_subject
-    from engine.template import load_template
+    from handstudio.engine.fit.subject import default_options, fit_subject
+    from handstudio.engine.model.template import load_template
     T = load_template()
     wire = _subject_wire(dataset)
     opts = default_options(T)
@@ -264,7 +265,7 @@ def test_fit_on_worker_processes(dataset):
     with _Cluster(None, 1, True) as c:
         f = c.submit(task_fit, T, wire, th, 1.0, opts, pure=False)
         r = _wait_all(c, {"fit": (f, {"task": "fit"})}, None, None, None, 0.0)["fit"].result()
-    from engine.evaluate import _frames_from_wire
+    from handstudio.engine.evaluate.protocol import _frames_from_wire
     local = fit_subject(T, _frames_from_wire(wire), init=th, beta=np.ones(1), options=opts,
                         score_truth=False)
     assert r["rmse_mm"] == pytest.approx(local.report["rmse_mm"], rel=1e-6)

@@ -16,16 +16,16 @@ import pygltflib
 import pytest
 import trimesh
 
-from engine.errors import HandStudioError
-from engine.export import (GLTF_FROM_ENGINE, bake_hand, baked_skin_weights, export, glb_bytes,
-                           load_export_source, parameters_csv, parameters_dict, posed_limit_mesh,
-                           read_glb_arrays, rigid_groups, skin_glb_vertices,
-                           source_from_result)
-from engine.fit_result import FitResult, save_result
-from engine.hand_model import load_model
-from engine.kinematics import forward_kinematics, pose_vertices, shape_mesh
-from engine.loop_surface import surface_for
-from engine.template import load_template, mirror_model, mirror_pose
+from handstudio.engine.core.errors import HandStudioError
+from handstudio.engine.files.export import (GLTF_FROM_ENGINE, bake_hand, baked_skin_weights,
+                                            export, glb_bytes, load_export_source, parameters_csv,
+                                            parameters_dict, posed_limit_mesh, read_glb_arrays,
+                                            rigid_groups, skin_glb_vertices, source_from_result)
+from handstudio.engine.fit.result import FitResult, save_result
+from handstudio.engine.model.hand_model import load_model
+from handstudio.engine.model.kinematics import forward_kinematics, pose_vertices, shape_mesh
+from handstudio.engine.model.template import load_template, mirror_model, mirror_pose
+from handstudio.engine.surface.loop import surface_for
 
 BETA = [1.04]
 
@@ -145,7 +145,7 @@ def test_glb_reads_back_with_pygltflib(glb, result, model):
     par = arr["node_parent"]
     for b, p in enumerate(model.parents):
         assert par[jn[b]] == (jn[p] if p >= 0 else doc.skins[0].skeleton)
-    from engine.export import _world
+    from handstudio.engine.files.export import _world
     W = _world(par, arr["node_local"])
     prod = W[jn] @ arr["inverse_bind"]
     assert np.abs(prod - np.eye(4)).max() < 1e-5
@@ -395,7 +395,7 @@ def result_file(tmp_path, result):
 
 
 def _cli(*argv):
-    from app.cli import main
+    from handstudio.app.cli import main
     return main(["export", *map(str, argv)])
 
 
@@ -440,7 +440,7 @@ def test_cli_errors_are_one_line_and_write_nothing(tmp_path, result_file, capsys
 def test_cli_keeps_existing_output_when_export_fails(tmp_path, result_file, monkeypatch):
     out = tmp_path / "hand.glb"
     out.write_bytes(b"old")
-    import engine.export as ex
+    import handstudio.engine.files.export as ex
 
     def boom(*a, **k):
         raise HandStudioError("simulated failure")
@@ -451,7 +451,7 @@ def test_cli_keeps_existing_output_when_export_fails(tmp_path, result_file, monk
 
 
 def test_export_source_from_model_file(tmp_path, model):
-    from engine.hand_model import save_model
+    from handstudio.engine.model.hand_model import save_model
     save_model(model, tmp_path / "m.npz")
     src = load_export_source(tmp_path / "m.npz")
     assert src.n_frames == 0
@@ -462,8 +462,8 @@ def test_export_source_from_model_file(tmp_path, model):
 
 def test_fit_then_export(tmp_path, model):
     """A real (small, fast) fit of a synthetic cloud, saved, exported from the command line."""
-    from engine.fit_subject import fit_subject
-    from engine.frame import Frame
+    from handstudio.engine.data.frame import Frame
+    from handstudio.engine.fit.subject import fit_subject
 
     surf = surface_for(model.faces, model.n_vertices)
     th = _pose(model, 0, 0.3)

@@ -8,19 +8,19 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from app.cli import main
-from engine.auto_init import auto_initialize
-from engine.camera import camera_preset
-from engine.depth import DepthOptions
-from engine.errors import HandStudioError
-from engine.fit_result import load_result, save_result
-from engine.fit_subject import fit_subject
-from engine.frame import Frame
-from engine.frame_inputs import load_frames
-from engine.kinematics import pose_vertices
-from engine.loop_surface import surface_for
-from engine.template import load_template
-from engine.tracking import Tracker
+from handstudio.app.cli import main
+from handstudio.engine.core.errors import HandStudioError
+from handstudio.engine.data.camera import camera_preset
+from handstudio.engine.data.depth import DepthOptions
+from handstudio.engine.data.frame import Frame
+from handstudio.engine.data.inputs import load_frames
+from handstudio.engine.fit.auto_init import auto_initialize
+from handstudio.engine.fit.result import load_result, save_result
+from handstudio.engine.fit.subject import fit_subject
+from handstudio.engine.fit.tracking import Tracker
+from handstudio.engine.model.kinematics import pose_vertices
+from handstudio.engine.model.template import load_template
+from handstudio.engine.surface.loop import surface_for
 
 ROOT = Path(__file__).resolve().parents[2]
 REAL = ROOT / "examples" / "sr305-right-open-hand"
@@ -88,7 +88,7 @@ def test_synthetic_fit_is_scored_against_ground_truth(tmp_path):
 
 def test_fit_command_searches_a_rough_pose_files_articulation(tmp_path, capsys):
     """--init POSE_FILE --search: the finger articulation is searched around the file's
-    global pose (engine.auto_init.articulation_search) before the fit; the report says so."""
+    global pose (engine.fit.auto_init.articulation_search) before the fit; the report says so."""
     data = tmp_path / "syn"
     assert main(["synth", str(data), "--subjects", "1", "--frames", "1", "--kind", "2.5d",
                  "--noise", "0", "--seed", "5", "--write-true-models", "--quiet"]) == 0
@@ -197,7 +197,7 @@ def test_cancel_during_automatic_initialisation_returns_a_state(model):
 def test_a_pose_given_for_one_frame_leaves_the_others_to_automatic_alignment(model):
     """initial_poses with gaps: the posed frame keeps its pose, a frame with None is aligned
     on its own (here it is turned 120 degrees away from the posed one)."""
-    from engine.fit_subject import initial_poses
+    from handstudio.engine.fit.subject import initial_poses
     th0 = model.zero_pose()
     th0[0:3] = [np.pi, 0.0, 0.0]
     th0[3:6] = [0.0, 0.0, 0.5]

@@ -5,13 +5,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from engine.fit_result import FitResult
-from engine.fit_truth import score_result
-from engine.hand_model import load_model
+from handstudio.engine.fit.result import FitResult
+from handstudio.engine.fit.truth import score_result
+from handstudio.engine.model.hand_model import load_model
 
 
 def test_surface_score_of_the_true_state_is_zero_on_noisy_frames(tmp_path):
-    from engine.synth import generate_dataset
+    from handstudio.engine.data.synth import generate_dataset
 
     out = tmp_path / "ds"
     generate_dataset(out, 1, 1, kind="2.5d", noise_mm=2.0, seed=3, write_true_models=True)

@@ -2,13 +2,14 @@
 import numpy as np
 import pytest
 
-from engine.errors import HandStudioError
-from engine.fit_energy import TermWeights, frame_terms, ray_matrices
-from engine.kinematics import pose_jacobians, pose_vertices
-from engine.loop_surface import surface_for
-from engine.personalize import FitOptions, Personalizer, Stage
-from engine.robust import rho, rho_prime
-from engine.template import load_template
+from handstudio.engine.core.errors import HandStudioError
+from handstudio.engine.fit.energy import TermWeights, frame_terms, ray_matrices
+from handstudio.engine.fit.personalize import FitOptions, Personalizer
+from handstudio.engine.fit.schedules import Stage
+from handstudio.engine.fit.robust import rho, rho_prime
+from handstudio.engine.model.kinematics import pose_jacobians, pose_vertices
+from handstudio.engine.model.template import load_template
+from handstudio.engine.surface.loop import surface_for
 
 
 @pytest.fixture(scope="module")

@@ -9,15 +9,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from engine.errors import HandStudioError
-from engine.frame_inputs import load_frames
+from handstudio.engine.core.errors import HandStudioError
+from handstudio.engine.data.inputs import load_frames
 
 REAL = Path(__file__).resolve().parents[2] / "examples" / "sr305-right-open-hand"
 
 
 @pytest.fixture(scope="module")
 def ds(tmp_path_factory):
-    from engine.synth import generate_dataset
+    from handstudio.engine.data.synth import generate_dataset
 
     out = tmp_path_factory.mktemp("fi") / "ds"
     generate_dataset(out, 2, 2, n_points=120, seed=4)

@@ -11,11 +11,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from PIL import Image
 
-from engine.camera import Camera
-from engine.depth import load_depth_image
-from engine.errors import HandStudioError
-from engine.pointcloud_io import load_points, save_points
-from engine.recording import read_recording
+from handstudio.engine.core.errors import HandStudioError
+from handstudio.engine.data.camera import Camera
+from handstudio.engine.data.depth import load_depth_image
+from handstudio.engine.data.pointclouds import load_points, save_points
+from handstudio.engine.data.recording import read_recording
 from tests.engine.pcd_helpers import write_pcd, write_ply_variant
 
 SETTINGS = settings(max_examples=int(os.environ.get("HANDSTUDIO_FUZZ_EXAMPLES", 60)), deadline=None,

@@ -1,4 +1,4 @@
-"""Tests of engine.ik: the finger chains, the joint Jacobian against finite differences,
+"""Tests of engine.fit.ik: the finger chains, the joint Jacobian against finite differences,
 reachable targets reached, unreachable ones ending at the nearest reachable point within
 the limits, and nothing outside the finger's chain moving."""
 from __future__ import annotations
@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 from scipy.optimize import least_squares
 
-from engine import ik
-from engine.errors import HandStudioError
-from engine.kinematics import pose_jacobians, posed_joints
-from engine.template import load_template
+from handstudio.engine.core.errors import HandStudioError
+from handstudio.engine.fit import ik
+from handstudio.engine.model.kinematics import pose_jacobians, posed_joints
+from handstudio.engine.model.template import load_template
 from tests.engine.test_kinematics import make_model
 
 FD_STEP = 1e-6
@@ -263,8 +263,8 @@ def test_chain_second_derivatives_match_finite_differences(hand, which):
 
 def test_left_hand_mirror_image_of_the_right_solution(hand):
     """The left template is the mirror of the right: the mirrored target gives the same
-    joint angles (engine.template: identical DOF table, mirrored global pose)."""
-    from engine.template import mirror_pose
+    joint angles (engine.model.template: identical DOF table, mirrored global pose)."""
+    from handstudio.engine.model.template import mirror_pose
 
     left = load_template("left")
     tip = hand.bone_names.index("ring-finger-tip")

@@ -1,13 +1,13 @@
-"""Tests of engine.kinematics: eq. (1)-(7) and every analytic derivative against central
+"""Tests of engine.model.kinematics: eq. (1)-(7) and every analytic derivative against central
 finite differences, on a small random skeleton and (when committed) the real template."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from engine import kinematics as kin
-from engine.errors import HandStudioError
-from engine.hand_model import HandModel
+from handstudio.engine.core.errors import HandStudioError
+from handstudio.engine.model import kinematics as kin
+from handstudio.engine.model.hand_model import HandModel
 
 FD_STEP = 1e-6
 FD_TOL = 1e-6       # relative error (max abs difference / max abs value of the FD block)
@@ -65,7 +65,7 @@ def model(request):
 
 
 def _template():
-    tm = pytest.importorskip("engine.template")
+    tm = pytest.importorskip("handstudio.engine.model.template")
     try:
         return tm.load_template()
     except (FileNotFoundError, OSError, HandStudioError) as exc:
@@ -468,7 +468,7 @@ def test_jacobian_values_consistent(model):
 
 
 # ---------------------------------------------------------------------------------------
-# the real template (skipped until engine.template and its resource exist)
+# the real template (skipped until engine.model.template and its resource exist)
 # ---------------------------------------------------------------------------------------
 def test_template_zero_pose_and_jacobian():
     mdl = _template()

@@ -7,10 +7,10 @@ import pytest
 import scipy.sparse as sp
 import trimesh
 
-from engine.errors import HandStudioError
-from engine.loop_patches import box_spline_coefficients, extraordinary_tables
-from engine.loop_surface import surface_for
-from engine.mesh_topology import limit_matrix
+from handstudio.engine.core.errors import HandStudioError
+from handstudio.engine.surface.loop import surface_for
+from handstudio.engine.surface.patches import box_spline_coefficients, extraordinary_tables
+from handstudio.engine.surface.topology import limit_matrix
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -254,7 +254,7 @@ def test_open_mesh_is_refused():
 def test_vertex_normals_of_a_sphere_point_outwards():
     import trimesh
 
-    from engine.loop_surface import vertex_normals
+    from handstudio.engine.surface.loop import vertex_normals
 
     s = trimesh.creation.icosphere(subdivisions=3, radius=0.05)
     N = vertex_normals(np.asarray(s.vertices) + [0.1, 0.0, 0.5], np.asarray(s.faces))

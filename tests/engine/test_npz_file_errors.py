@@ -6,9 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from engine.errors import HandStudioError
-from engine.fit_result import load_result
-from engine.hand_model import load_model, save_model
+from handstudio.engine.core.errors import HandStudioError
+from handstudio.engine.fit.result import load_result
+from handstudio.engine.model.hand_model import load_model, save_model
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +38,7 @@ def test_unreadable_files_say_what_they_are(files, loader, name, words):
 
 
 def test_a_fit_result_given_as_a_model_says_so(tmp_path):
-    from engine.template import load_template
+    from handstudio.engine.model.template import load_template
 
     m = load_template()
     fake_fit = tmp_path / "fit.npz"

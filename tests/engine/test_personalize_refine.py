@@ -3,12 +3,13 @@ derivatives (finite differences), and the LM loop built on them (issue 4, speed)
 import numpy as np
 import pytest
 
-from engine.fit_energy import (TermWeights, frame_blocks, frame_terms, ray_matrices,
-                               refine_correspondences)
-from engine.fit_kernels import KERNEL_ID, _u_terms
-from engine.kinematics import pose_jacobians, pose_vertices
-from engine.loop_surface import surface_for
-from engine.personalize import FitOptions, FitState, Personalizer, Stage, make_frames, point_blocks
+from handstudio.engine.fit.energy import (TermWeights, frame_blocks, frame_terms, ray_matrices,
+                                          refine_correspondences)
+from handstudio.engine.fit.kernels import KERNEL_ID, _u_terms
+from handstudio.engine.fit.personalize import FitOptions, FitState, Personalizer, make_frames, point_blocks
+from handstudio.engine.fit.schedules import Stage
+from handstudio.engine.model.kinematics import pose_jacobians, pose_vertices
+from handstudio.engine.surface.loop import surface_for
 from tests.engine.test_fitting import _pose, model  # noqa: F401  (the same template and pose)
 
 
@@ -165,8 +166,8 @@ def test_nonlinear_energy_decreases_monotonically_and_reaches_the_pose(model):
 
 
 def test_schur_point_kernel_matches_damped_inverse():
-    from engine.fit_kernels import schur_point_kernel
-    from engine.personalize import DIAG_FLOOR, _damped_inverse
+    from handstudio.engine.fit.kernels import schur_point_kernel
+    from handstudio.engine.fit.personalize import DIAG_FLOOR, damped_inverse
     rng = np.random.default_rng(4)
     N, X = 50, 7
     J = rng.normal(size=(N, 4, 2))
@@ -176,7 +177,7 @@ def test_schur_point_kernel_matches_damped_inverse():
                     np.einsum("nk,nk->n", J[:, :, 1], J[:, :, 1])], axis=1)
     Hux, gu = rng.normal(size=(N, 2, X)), rng.normal(size=(N, 2))
     for mu in (0.0, 1e-3, 0.5):
-        inv, L00, L10, L11 = _damped_inverse(Huu, mu)
+        inv, L00, L10, L11 = damped_inverse(Huu, mu)
         Y0 = np.stack([L00[:, None] * Hux[:, 0] + L10[:, None] * Hux[:, 1],
                        L11[:, None] * Hux[:, 1]], axis=1).reshape(-1, X)
         z0 = np.stack([L00 * gu[:, 0] + L10 * gu[:, 1], L11 * gu[:, 1]], axis=1).ravel()

@@ -3,9 +3,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from engine.errors import HandStudioError
-from engine.frame import Frame
-from engine.pointcloud_io import lzf_decompress, load_points, save_points
+from handstudio.engine.core.errors import HandStudioError
+from handstudio.engine.data.frame import Frame
+from handstudio.engine.data.pointclouds import load_points, lzf_decompress, save_points
 from tests.engine.pcd_helpers import lzf_compress, write_pcd, write_ply_variant
 
 

@@ -12,16 +12,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import engine.project as pj
-from engine.camera import camera_preset
-from engine.errors import HandStudioError
-from engine.export import load_export_source
-from engine.frame import Frame
-from engine.hand_model import save_model
-from engine.project import (FrameEntry, Project, SubjectEntry, autosave_path, discard_autosave,
-                            find_autosave, load_project, project_from_result, recover_project,
-                            save_autosave, save_project, subject_frames)
-from engine.template import load_template, mirror_model
+import handstudio.engine.files.project as pj
+from handstudio.engine.core.errors import HandStudioError
+from handstudio.engine.data.camera import camera_preset
+from handstudio.engine.data.frame import Frame
+from handstudio.engine.files.export import load_export_source
+from handstudio.engine.files.project import (FrameEntry, Project, SubjectEntry, autosave_path,
+                                             discard_autosave, find_autosave, load_project,
+                                             project_from_result, recover_project, save_autosave,
+                                             save_project, subject_frames)
+from handstudio.engine.model.hand_model import save_model
+from handstudio.engine.model.template import load_template, mirror_model
 from tests.engine.test_export import make_result
 
 ARRAY_FIELDS = ("faces", "V", "L", "weights", "parents", "Q", "dof_bone", "dof_axis",
@@ -163,7 +164,7 @@ def test_project_from_result_exports(tmp_path, results):
     save_project(p, project_from_result(results[0], "alice"))
     src = load_export_source(p)
     assert src.n_frames == 2 and np.array_equal(src.thetas, results[0].thetas)
-    from app.cli import main
+    from handstudio.app.cli import main
     assert main(["export", str(p), "--out", str(tmp_path / "a.glb"), "--frame", "1"]) == 0
 
 
@@ -334,7 +335,7 @@ def test_duplicate_members_are_refused(tmp_path, saved):
 
 
 def test_file_kind(tmp_path, saved, model, results):
-    from engine.fit_result import save_result
+    from handstudio.engine.fit.result import save_result
     save_model(model, tmp_path / "m.npz")
     save_result(results[0], tmp_path / "r.npz")
     (tmp_path / "junk.bin").write_bytes(b"junk")
@@ -426,7 +427,8 @@ def test_autosave_and_recovery(tmp_path, proj):
 def test_fuzz_mutated_projects_load_or_raise_handstudio_error(tmp_path_factory):
     """Random byte edits and truncations of a small project: load_project either returns a
     Project or raises HandStudioError, never another exception."""
-    from hypothesis import HealthCheck, given, settings, strategies as st
+    from hypothesis import HealthCheck, given, settings
+    from hypothesis import strategies as st
 
     root = tmp_path_factory.mktemp("fuzz")
     small = Project(subjects=(SubjectEntry(
@@ -458,7 +460,8 @@ def test_fuzz_mutated_projects_load_or_raise_handstudio_error(tmp_path_factory):
 def test_fuzz_manifest_values(tmp_path_factory, model):
     """Any JSON value put anywhere in a valid manifest (CRCs intact): a Project or a
     HandStudioError, never another exception."""
-    from hypothesis import HealthCheck, given, settings, strategies as st
+    from hypothesis import HealthCheck, given, settings
+    from hypothesis import strategies as st
 
     root = tmp_path_factory.mktemp("fuzzjson")
     res = make_result(model, n_frames=1, n_points=10, seed=3)

@@ -9,11 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from engine.camera import camera_preset
-from engine.depth import DepthOptions
-from engine.errors import HandStudioError
-from engine.recording import RecordingWriter, read_recording
-from engine.sources import Kinect2Source, Recorder, ReplaySource, Sample, ThreadedSource, kinect_available
+from handstudio.engine.core.errors import HandStudioError
+from handstudio.engine.data.camera import camera_preset
+from handstudio.engine.data.depth import DepthOptions
+from handstudio.engine.data.recording import RecordingWriter, read_recording
+from handstudio.engine.data.sources import (Kinect2Source, Recorder, ReplaySource, Sample,
+                                            ThreadedSource, kinect_available)
 
 EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "sr305-right-open-hand"
 FAST = DepthOptions(max_points=200)
@@ -102,7 +103,7 @@ class _Counting(ThreadedSource):
             return None
         if self._stop.wait(0.001):
             return None
-        from engine.frame import Frame
+        from handstudio.engine.data.frame import Frame
         return Sample(None, Frame(np.full((3, 3), float(self.i))), float(self.i))
 
     def _close(self):
@@ -247,7 +248,7 @@ def test_kinect_without_device_or_dying_midstream():
 
 def test_callback_source_generates_paced_frames_and_records(tmp_path):
     """The pattern of the synthetic live source: a render function, paced at a frame rate."""
-    from engine.sources import CallbackSource
+    from handstudio.engine.data.sources import CallbackSource
     cam = camera_preset("kinect2")
     v, u = np.mgrid[0:cam.height, 0:cam.width]
 

@@ -1,4 +1,4 @@
-"""engine.synth / engine.rasterize / `handstudio synth`: synthetic hands with ground truth."""
+"""engine.data.synth / engine.data.rasterize / `handstudio synth`: synthetic hands with ground truth."""
 from __future__ import annotations
 
 import json
@@ -7,15 +7,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from engine import synth
-from engine.camera import Camera, camera_preset
-from engine.errors import HandStudioError
-from engine.hand_model import load_model
-from engine.kinematics import pose_vertices
-from engine.loop_surface import surface_for
-from engine.rasterize import zbuffer
-from engine.recording import read_dataset
-from engine.template import load_template
+from handstudio.engine.core.errors import HandStudioError
+from handstudio.engine.data import synth
+from handstudio.engine.data.camera import Camera, camera_preset
+from handstudio.engine.data.rasterize import zbuffer
+from handstudio.engine.data.recording import read_dataset
+from handstudio.engine.model.hand_model import load_model
+from handstudio.engine.model.kinematics import pose_vertices
+from handstudio.engine.model.template import load_template
+from handstudio.engine.surface.loop import surface_for
 
 DOC = Path(__file__).resolve().parents[2] / "docs" / "synthetic-data.md"
 GROUPS3 = ["child", "woman", "man"]
@@ -370,7 +370,7 @@ def test_cancel_and_progress(tmp_path):
 
 
 def test_cli_synth(tmp_path):
-    from app.cli import main
+    from handstudio.app.cli import main
     out = tmp_path / "cli"
     rc = main(["synth", str(out), "--subjects", "2", "--frames", "1", "--kind", "2.5d",
                "--points", "400", "--groups", "child:1,man:1", "--quiet", "--depth-format", "png"])

@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from engine.errors import HandStudioError
-from engine.hand_model import load_model
-from engine.template import (load_template, mesh_facts, mirror_model, mirror_pose,
-                             signed_volume, template_path)
+from handstudio.engine.core.errors import HandStudioError
+from handstudio.engine.model.hand_model import load_model
+from handstudio.engine.model.template import (load_template, mesh_facts, mirror_model, mirror_pose,
+                                              signed_volume, template_path)
 
 ROOT = Path(__file__).resolve().parents[2]
 SOURCE = ROOT / "resources" / "source" / "right.glb"
@@ -73,7 +73,7 @@ def test_mesh_facts_detects_defects():
 
 # ---- control vertices and the limit surface ---------------------------------------------
 def test_limit_positions_reproduce_source_vertices(right, source_mesh):
-    from engine.loop_surface import limit_matrix
+    from handstudio.engine.surface.loop import limit_matrix
     Vs, Fs = source_mesh
     assert np.array_equal(Fs, right.faces)
     A = limit_matrix(right.faces, right.n_vertices)
@@ -176,7 +176,7 @@ def test_dof_table(right):
 
 
 def test_positive_flexion_curls_towards_palm_and_abduction_is_ulnar(right):
-    kin = pytest.importorskip("engine.kinematics")
+    kin = pytest.importorskip("handstudio.engine.model.kinematics")
     L = right.L[0]
     names = right.bone_names
     idx = names.index
@@ -210,7 +210,7 @@ def test_positive_flexion_curls_towards_palm_and_abduction_is_ulnar(right):
 def test_rings_surround_their_joints(right):
     assert right.ring_offsets[0] == 0 and right.ring_offsets[-1] == len(right.ring_index)
     L, V = right.L[0], right.V[0]
-    from engine.loop_surface import limit_matrix
+    from handstudio.engine.surface.loop import limit_matrix
     X = limit_matrix(right.faces, right.n_vertices) @ V       # the surface at the vertices
     for b in range(25):
         ring = right.ring(b)
@@ -247,13 +247,13 @@ def test_left_hand_is_the_mirror_image(right, left):
     assert np.array_equal(left.theta_min, right.theta_min)
     assert np.array_equal(left.theta_max, right.theta_max)
     # the mirrored limit surface also has outward normals
-    from engine.loop_surface import surface_for
+    from handstudio.engine.surface.loop import surface_for
     LV, LF = surface_for(left.faces, left.n_vertices).limit_mesh(left.V[0], level=1)
     assert signed_volume(LV, LF) > 0
 
 
 def test_mirrored_posed_geometry(right, left):
-    kin = pytest.importorskip("engine.kinematics")
+    kin = pytest.importorskip("handstudio.engine.model.kinematics")
     rng = np.random.default_rng(7)
     theta = np.zeros(right.n_dofs)
     theta[6:] = rng.uniform(right.theta_min[6:], right.theta_max[6:])    # a flexed hand

@@ -5,15 +5,16 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from engine.fit_energy import TermWeights, frame_terms
-from engine.fit_subject import default_options
-from engine.frame import Frame
-from engine.kinematics import pose_vertices
-from engine.loop_surface import surface_for
-from engine.personalize import Cancelled, Stage
-from engine.template import load_template
-from engine.train import (TrainOptions, Trainer, initial_model, load_checkpoint,
-                          save_checkpoint, train_model)
+from handstudio.engine.core.cancel import Cancelled
+from handstudio.engine.data.frame import Frame
+from handstudio.engine.fit.energy import TermWeights, frame_terms
+from handstudio.engine.fit.schedules import Stage
+from handstudio.engine.fit.subject import default_options
+from handstudio.engine.learn.trainer import (Trainer, TrainOptions, initial_model, load_checkpoint,
+                                             save_checkpoint, train_model)
+from handstudio.engine.model.kinematics import pose_vertices
+from handstudio.engine.model.template import load_template
+from handstudio.engine.surface.loop import surface_for
 
 
 @pytest.fixture(scope="module")

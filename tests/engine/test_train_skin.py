@@ -6,15 +6,15 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from engine import synth
-from engine.fit_energy import TermWeights, frame_terms
-from engine.fit_subject import default_options
-from engine.frame import Frame
-from engine.kinematics import pose_vertices
-from engine.personalize import Stage
-from engine.template import load_template
-from engine.train import (ALGORITHM_1, TrainOptions, Trainer, load_checkpoint, save_checkpoint,
-                          train_model)
+from handstudio.engine.data import synth
+from handstudio.engine.data.frame import Frame
+from handstudio.engine.fit.energy import TermWeights, frame_terms
+from handstudio.engine.fit.schedules import Stage
+from handstudio.engine.fit.subject import default_options
+from handstudio.engine.learn.trainer import Trainer, TrainOptions, load_checkpoint, save_checkpoint, train_model
+from handstudio.engine.fit.schedules import ALGORITHM_1
+from handstudio.engine.model.kinematics import pose_vertices
+from handstudio.engine.model.template import load_template
 
 
 @pytest.fixture(scope="module")
@@ -30,7 +30,7 @@ def _perturbed_weights(template, scale=0.6, seed=3):
 
 
 def _dataset(model, S=2, F=3, n=300, seed=0):
-    """Full 3D samples (engine.synth.sample_3d) of `model` in random plausible poses;
+    """Full 3D samples (engine.data.synth.sample_3d) of `model` in random plausible poses;
     returns (subjects, true thetas)."""
     rng = np.random.default_rng(seed)
     subjects, thetas = [], []
@@ -187,7 +187,7 @@ def thetas_init(thetas):
 
 
 def test_skin_weights_survive_checkpoint_and_model_file(template, tmp_path):
-    from engine.hand_model import load_model, save_model
+    from handstudio.engine.model.hand_model import load_model, save_model
 
     subjects, thetas = _dataset(template, S=1, F=1, n=100)
     sched = (Stage(1, 2, "gm", ("theta", "beta", "skin")),)
@@ -213,7 +213,7 @@ def test_dilated_support_adds_the_neighbours_bones(template):
 
 
 def test_interrupted_skin_training_resumes_to_the_same_weights(template, tmp_path):
-    from engine.personalize import Cancelled
+    from handstudio.engine.core.cancel import Cancelled
 
     subjects, thetas = _dataset(template.with_basis(template.V, template.L,
                                                     weights=_perturbed_weights(template)),
@@ -239,7 +239,7 @@ def test_interrupted_skin_training_resumes_to_the_same_weights(template, tmp_pat
 
 
 def test_compiled_frame_products_match_the_array_code(template):
-    """engine.train_kernels (forward, adjoint, Schur projection) against the numpy version."""
+    """engine.learn.kernels (forward, adjoint, Schur projection) against the numpy version."""
     subjects, thetas = _dataset(template, S=1, F=1, n=120, seed=2)
     sched = (Stage(1, 2, "gm", ("theta", "beta", "model", "skin")),)
     tr = Trainer(template, subjects, _options(template, sched, K=3))
@@ -261,10 +261,10 @@ def test_compiled_frame_products_match_the_array_code(template):
             assert (a is None) == (b is None)
             if a is not None:
                 assert np.allclose(a, b, rtol=1e-10, atol=1e-12 * np.abs(b).max())
-    from engine.personalize import _damped_inverse
-    from engine.train_kernels import schur_project
+    from handstudio.engine.fit.personalize import damped_inverse
+    from handstudio.engine.learn.kernels import schur_project
 
-    inv = np.ascontiguousarray(_damped_inverse(fr["blocks"]["Huu"], 1e-2)[0])
+    inv = np.ascontiguousarray(damped_inverse(fr["blocks"]["Huu"], 1e-2)[0])
     ref = tr._proj(fr, z, inv)
     schur_project(z, fr["Ju"], inv)
     assert np.allclose(z, ref, rtol=1e-12, atol=1e-14)

@@ -6,13 +6,13 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from engine import synth
-from engine.arap import arap_residual_jacobian
-from engine.fit_subject import default_options
-from engine.frame import Frame
-from engine.personalize import Stage
-from engine.template import load_template
-from engine.train import TrainOptions, Trainer, fingerprint
+from handstudio.engine.data import synth
+from handstudio.engine.data.frame import Frame
+from handstudio.engine.fit.schedules import Stage
+from handstudio.engine.fit.subject import default_options
+from handstudio.engine.learn.arap import arap_residual_jacobian
+from handstudio.engine.learn.trainer import Trainer, TrainOptions, fingerprint
+from handstudio.engine.model.template import load_template
 
 FREE = ("theta", "beta", "model", "skin")
 

@@ -1,7 +1,8 @@
-"""engine.warmup: the kernels' first calls in one thread, once per process."""
+"""engine.fit.warmup / engine.core.warmup: the kernels' first calls in one thread, once per process."""
 import threading
 
-from engine import warmup
+from handstudio.engine.core import warmup as core_warmup
+from handstudio.engine.fit import warmup
 
 
 def test_compile_kernels_once_and_from_threads():
@@ -20,6 +21,6 @@ def test_compile_kernels_once_and_from_threads():
         t.join(timeout=300)
     assert not any(t.is_alive() for t in threads)
     assert not errors, errors
-    assert warmup._STATE == {"done": True, "running": False}
+    assert core_warmup.state("fit") == "done"
     warmup.compile_kernels()                 # a no-op now
-    assert warmup._STATE["done"]
+    assert core_warmup.state("fit") == "done"

@@ -1,0 +1,262 @@
+"""Depth-camera intrinsics, named presets, and back-projection of depth pixels to 3D.
+
+Camera frame as OpenCV / the Kinect SDKs: x right, y down, z forward (metres).
+A pixel (u, v) = (column, row) with depth z (metres along the optical axis) is
+
+    x = xn(u, v) * z,   y = yn(u, v) * z
+
+where (xn, yn) are the *undistorted* normalised image coordinates of that pixel. Without
+distortion xn = (u - cx) / fx, yn = (v - cy) / fy. With Brown-Conrady distortion
+(k1, k2, p1, p2, k3) - the model libfreenect2 reports for the Kinect v2 IR camera and
+OpenCV uses - the pixel is first undistorted by fixed-point iteration. The per-pixel
+(xn, yn) grid is computed once per camera and cached (`Camera.rays()`), so a depth frame
+back-projects with two multiplications per pixel.
+
+Presets (`PRESETS`, `camera_preset(name)`):
+    "kinect2"        512 x 424, mm. fx = fy = 365.456, c = (254.878, 205.395),
+                     k1 = 0.0905474, k2 = -0.26819, k3 = 0.0950862: the factory IR
+                     intrinsics of one Kinect v2 as libfreenect2's getIrCameraParams()
+                     reports them, the values widely used when no device is attached.
+                     Each device's own values differ slightly; the live source reads them.
+    "kinect2-pinhole" the same without distortion (e.g. for frames libfreenect2's
+                     Registration.undistortDepth already undistorted).
+    "sr305"          Intel RealSense SR305, 640 x 480, 0.125 mm units,
+                     f = 476.007, c = (313.683, 242.755) (examples/sr305-right-open-hand).
+    "realsense-d435" Intel RealSense D435 depth stream at 640 x 480, 1 mm units; typical
+                     factory values fx = fy = 383.0, c = (320.0, 240.0) (approximate:
+                     each unit's calibration differs by a few pixels).
+"""
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from handstudio.engine.core.errors import HandStudioError
+
+
+@dataclass(frozen=True)
+class Camera:
+    """Pinhole depth camera with optional Brown-Conrady distortion.
+
+    width, height : int           image size in pixels
+    fx, fy        : float         focal lengths in pixels
+    cx, cy        : float         principal point in pixels (0-based, pixel centres)
+    distortion    : (k1, k2, p1, p2, k3) or None
+    depth_unit_m  : float         metres per stored depth count (1e-3 for mm)
+    name          : str           a label (preset name or "custom")
+    """
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    distortion: tuple | None = None
+    depth_unit_m: float = 1e-3
+    name: str = "custom"
+
+    def __post_init__(self):
+        for key in ("width", "height"):
+            value = getattr(self, key)
+            if not isinstance(value, (int, np.integer)) or isinstance(value, bool) \
+                    or not 1 <= int(value) <= 16384:
+                raise HandStudioError(f"camera: {key} must be an integer in 1..16384, got {value!r}")
+            object.__setattr__(self, key, int(value))
+        for key in ("fx", "fy", "cx", "cy", "depth_unit_m"):
+            value = getattr(self, key)
+            try:
+                value = float(value)
+            except (TypeError, ValueError):
+                raise HandStudioError(f"camera: {key} must be a number, got {value!r}") from None
+            if not math.isfinite(value):
+                raise HandStudioError(f"camera: {key} must be finite, got {value!r}")
+            object.__setattr__(self, key, value)
+        if self.fx <= 0 or self.fy <= 0:
+            raise HandStudioError(f"camera: focal lengths must be positive, got fx={self.fx}, fy={self.fy}")
+        if not 0 < self.depth_unit_m <= 1.0:
+            raise HandStudioError(f"camera: depth_unit_m must be in (0, 1] metres, got {self.depth_unit_m}")
+        if self.distortion is not None:
+            try:
+                d = tuple(float(x) for x in self.distortion)
+            except (TypeError, ValueError):
+                raise HandStudioError(
+                    f"camera: distortion must be 5 numbers (k1, k2, p1, p2, k3), got {self.distortion!r}") from None
+            if len(d) != 5 or not all(math.isfinite(x) for x in d):
+                raise HandStudioError(
+                    f"camera: distortion must be 5 finite numbers (k1, k2, p1, p2, k3), got {self.distortion!r}")
+            object.__setattr__(self, "distortion", None if not any(d) else d)
+
+    # -- geometry -----------------------------------------------------------------------
+    @property
+    def shape(self) -> tuple:
+        """(height, width): the shape of this camera's depth images."""
+        return (self.height, self.width)
+
+    def rays(self) -> np.ndarray:
+        """(H, W, 2) float64 undistorted normalised coordinates (xn, yn) of every pixel (cached)."""
+        return _rays(self.width, self.height, self.fx, self.fy, self.cx, self.cy, self.distortion)
+
+    def undistort_pixels(self, uv: np.ndarray) -> np.ndarray:
+        """(N, 2) pixel coordinates (u, v) -> (N, 2) undistorted normalised (xn, yn)."""
+        uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+        xd = (uv[:, 0] - self.cx) / self.fx
+        yd = (uv[:, 1] - self.cy) / self.fy
+        if self.distortion is None:
+            return np.stack([xd, yd], axis=1)
+        return np.stack(_undistort(xd, yd, self.distortion), axis=1)
+
+    def back_project(self, depth_m: np.ndarray) -> np.ndarray:
+        """(H, W) depth in metres -> (H, W, 3) camera-frame points (x = xn z, y = yn z, z)."""
+        depth_m = np.asarray(depth_m)
+        if depth_m.shape != self.shape:
+            raise HandStudioError(f"depth image has shape {depth_m.shape}, camera {self.name} expects {self.shape}")
+        r = self.rays()
+        out = np.empty(self.shape + (3,), dtype=np.float64)
+        np.multiply(r[..., 0], depth_m, out=out[..., 0])
+        np.multiply(r[..., 1], depth_m, out=out[..., 1])
+        out[..., 2] = depth_m
+        return out
+
+    def back_project_pixels(self, u: np.ndarray, v: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """Integer pixels u (N,), v (N,) with depths z (N,) metres -> (N, 3) points."""
+        r = self.rays()
+        return np.stack([r[v, u, 0] * z, r[v, u, 1] * z, np.asarray(z, dtype=np.float64)], axis=1)
+
+    def project(self, points: np.ndarray) -> np.ndarray:
+        """(N, 3) camera-frame points -> (N, 2) pixel coordinates (u, v), distortion applied."""
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x = p[:, 0] / p[:, 2]
+            y = p[:, 1] / p[:, 2]
+        if self.distortion is not None:
+            x, y = _distort(x, y, self.distortion)
+        return np.stack([self.fx * x + self.cx, self.fy * y + self.cy], axis=1)
+
+    # -- (de)serialisation ---------------------------------------------------------------
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["distortion"] = list(self.distortion) if self.distortion is not None else None
+        return d
+
+    @staticmethod
+    def from_dict(d, where="camera") -> "Camera":
+        """Inverse of to_dict; `where` names the file for error messages."""
+        if not isinstance(d, dict):
+            raise HandStudioError(f"{where}: camera must be a JSON object, got {type(d).__name__}")
+        known = {"width", "height", "fx", "fy", "cx", "cy", "distortion", "depth_unit_m", "name"}
+        missing = {"width", "height", "fx", "fy", "cx", "cy"} - set(d)
+        if missing:
+            raise HandStudioError(f"{where}: camera is missing {', '.join(sorted(missing))}")
+        kwargs = {k: d[k] for k in known if k in d}
+        try:
+            return Camera(**kwargs)
+        except HandStudioError as e:
+            raise HandStudioError(f"{where}: {e}") from None
+
+    def with_(self, **changes) -> "Camera":
+        """A copy with some fields changed (validated again)."""
+        d = self.to_dict()
+        d.update(changes)
+        return Camera(**d)
+
+
+def _distort(x, y, dist):
+    """Brown-Conrady forward model on normalised coordinates."""
+    k1, k2, p1, p2, k3 = dist
+    r2 = x * x + y * y
+    radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+    return xd, yd
+
+
+def _undistort(xd, yd, dist, iterations=20):
+    """Invert _distort by fixed-point iteration (as OpenCV's undistortPoints)."""
+    k1, k2, p1, p2, k3 = dist
+    x, y = xd.copy(), yd.copy()
+    for _ in range(iterations):
+        r2 = x * x + y * y
+        radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        dx = 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+        dy = p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+        x = (xd - dx) / radial
+        y = (yd - dy) / radial
+    return x, y
+
+
+@functools.lru_cache(maxsize=16)
+def _rays(width, height, fx, fy, cx, cy, distortion):
+    u = np.arange(width, dtype=np.float64)
+    v = np.arange(height, dtype=np.float64)
+    xd = np.broadcast_to((u - cx) / fx, (height, width))
+    yd = np.broadcast_to(((v - cy) / fy)[:, None], (height, width))
+    if distortion is not None:
+        x, y = _undistort(np.array(xd), np.array(yd), distortion)
+    else:
+        x, y = xd, yd
+    out = np.ascontiguousarray(np.stack([x, y], axis=-1))
+    out.setflags(write=False)
+    return out
+
+
+PRESETS = {
+    "kinect2": Camera(512, 424, 365.456, 365.456, 254.878, 205.395,
+                      (0.0905474, -0.26819, 0.0, 0.0, 0.0950862), 1e-3, "kinect2"),
+    "kinect2-pinhole": Camera(512, 424, 365.456, 365.456, 254.878, 205.395, None, 1e-3, "kinect2-pinhole"),
+    "sr305": Camera(640, 480, 476.007, 476.007, 313.683, 242.755, None, 1.25e-4, "sr305"),
+    "realsense-d435": Camera(640, 480, 383.0, 383.0, 320.0, 240.0, None, 1e-3, "realsense-d435"),
+}
+
+
+def camera_preset(name: str) -> Camera:
+    """The named preset (see module docstring); HandStudioError lists the names otherwise."""
+    try:
+        return PRESETS[str(name).strip().lower()]
+    except KeyError:
+        raise HandStudioError(f"unknown camera preset {name!r}; known: {', '.join(sorted(PRESETS))}") from None
+
+
+def parse_intrinsics(text: str, width: int | None = None, height: int | None = None,
+                     depth_unit_m: float | None = None, base: str | Camera = "kinect2") -> Camera:
+    """A camera from a string: a preset name, or "fx,fy,cx,cy" (optionally followed by
+    ",width,height" and then ",k1,k2,p1,p2,k3").
+
+    Unspecified fields (size, depth unit) come from `base` (a preset name or Camera);
+    a custom "fx,fy,cx,cy" string drops the base's distortion unless it lists its own.
+    """
+    text = str(text).strip()
+    base_cam = base if isinstance(base, Camera) else camera_preset(base)
+    if text.lower() in PRESETS:
+        cam = camera_preset(text)
+        changes = {}
+    else:
+        parts = [p for p in text.replace(";", ",").replace(" ", ",").split(",") if p]
+        try:
+            nums = [float(p) for p in parts]
+        except ValueError:
+            raise HandStudioError(
+                f"camera intrinsics {text!r}: expected a preset ({', '.join(sorted(PRESETS))}) "
+                "or numbers 'fx,fy,cx,cy[,width,height[,k1,k2,p1,p2,k3]]'") from None
+        if len(nums) not in (4, 6, 11):
+            raise HandStudioError(
+                f"camera intrinsics {text!r}: expected 4, 6 or 11 numbers "
+                f"'fx,fy,cx,cy[,width,height[,k1,k2,p1,p2,k3]]', got {len(nums)}")
+        cam = base_cam
+        changes = dict(fx=nums[0], fy=nums[1], cx=nums[2], cy=nums[3], distortion=None, name="custom")
+        if len(nums) >= 6:
+            if nums[4] != int(nums[4]) or nums[5] != int(nums[5]):
+                raise HandStudioError(f"camera intrinsics {text!r}: width and height must be integers")
+            changes.update(width=int(nums[4]), height=int(nums[5]))
+        if len(nums) == 11:
+            changes["distortion"] = tuple(nums[6:11])
+    if width is not None:
+        changes["width"] = width
+    if height is not None:
+        changes["height"] = height
+    if depth_unit_m is not None:
+        changes["depth_unit_m"] = depth_unit_m
+    return cam.with_(**changes) if changes else cam

@@ -1,0 +1,145 @@
+"""Numba kernels of engine.data.depth (single passes over the depth image).
+
+Each has a plain numpy/scipy counterpart in engine.data.depth (`*_reference`) that the tests
+compare against and the benchmark uses as its baseline.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, nogil=True)
+def surface_mask_nb(z, min_depth, max_depth, flying_abs, flying_rel):
+    """(valid, keep) of engine.data.depth.surface_mask in one pass over the image."""
+    H, W = z.shape
+    valid = np.zeros((H, W), dtype=np.bool_)
+    for i in range(H):
+        for j in range(W):
+            d = z[i, j]
+            valid[i, j] = d > min_depth and d < max_depth
+    keep = valid.copy()
+    for i in range(H):
+        for j in range(W):
+            if not valid[i, j]:
+                continue
+            d = z[i, j]
+            td = flying_abs + flying_rel * d
+            if j + 1 < W and valid[i, j + 1]:
+                e = z[i, j + 1]
+                t = min(td, flying_abs + flying_rel * e)
+                if abs(e - d) > t:
+                    keep[i, j] = False
+                    keep[i, j + 1] = False
+            if i + 1 < H and valid[i + 1, j]:
+                e = z[i + 1, j]
+                t = min(td, flying_abs + flying_rel * e)
+                if abs(e - d) > t:
+                    keep[i, j] = False
+                    keep[i + 1, j] = False
+    return valid, keep
+
+
+@njit(cache=True, nogil=True)
+def component_stats_nb(labels, z, n):
+    """Per label 0..n: pixel count, sum of z, sum of z^2 (float64)."""
+    count = np.zeros(n + 1, dtype=np.int64)
+    sz = np.zeros(n + 1)
+    szz = np.zeros(n + 1)
+    H, W = labels.shape
+    for i in range(H):
+        for j in range(W):
+            k = labels[i, j]
+            if k > 0:
+                d = np.float64(z[i, j])
+                count[k] += 1
+                sz[k] += d
+                szz[k] += d * d
+    return count, sz, szz
+
+
+@njit(cache=True, nogil=True)
+def grid_dijkstra_nb(node_id, gi, gj, pts, zs, sources, thr_abs, thr_rel, stride, limit):
+    """Geodesic distances on the 8-connected node grid.
+
+    node_id : (h, w) int64, -1 where there is no node
+    gi, gj  : (n,) int64 grid row and column of each node
+    pts     : (n, 3) node positions; zs (n,) their depths
+    sources : (S,) node indices with distance 0
+    Two neighbouring nodes are linked (3-D distance) if their depths differ by at most
+    (thr_abs + thr_rel * min z) * stride. Distances beyond `limit` are left at inf.
+    """
+    h, w = node_id.shape
+    n = pts.shape[0]
+    dist = np.full(n, np.inf)
+    # binary min-heap of (key, node) in two arrays, lazy deletion
+    cap = 8 * n + sources.shape[0] + 1
+    hk = np.empty(cap)
+    hv = np.empty(cap, dtype=np.int64)
+    size = 0
+    for s in sources:
+        dist[s] = 0.0
+        size = _push(hk, hv, size, 0.0, s)
+    di = (-1, -1, -1, 0, 0, 1, 1, 1)
+    dj = (-1, 0, 1, -1, 1, -1, 0, 1)
+    while size > 0:
+        d = hk[0]
+        k = hv[0]
+        size = _pop(hk, hv, size)
+        if d > dist[k]:
+            continue
+        i0 = gi[k]
+        j0 = gj[k]
+        for t in range(8):
+            i = i0 + di[t]
+            j = j0 + dj[t]
+            if i < 0 or j < 0 or i >= h or j >= w:
+                continue
+            m = node_id[i, j]
+            if m < 0:
+                continue
+            if abs(zs[m] - zs[k]) > (thr_abs + thr_rel * min(zs[m], zs[k])) * stride:
+                continue
+            dx = pts[m, 0] - pts[k, 0]
+            dy = pts[m, 1] - pts[k, 1]
+            dz = pts[m, 2] - pts[k, 2]
+            nd = d + np.sqrt(dx * dx + dy * dy + dz * dz)
+            if nd < dist[m] and nd <= limit:
+                dist[m] = nd
+                size = _push(hk, hv, size, nd, m)
+    return dist
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _push(hk, hv, size, key, val):
+    i = size
+    hk[i] = key
+    hv[i] = val
+    while i > 0:
+        parent = (i - 1) >> 1
+        if hk[parent] <= hk[i]:
+            break
+        hk[parent], hk[i] = hk[i], hk[parent]
+        hv[parent], hv[i] = hv[i], hv[parent]
+        i = parent
+    return size + 1
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _pop(hk, hv, size):
+    size -= 1
+    hk[0] = hk[size]
+    hv[0] = hv[size]
+    i = 0
+    while True:
+        a = 2 * i + 1
+        if a >= size:
+            break
+        b = a + 1
+        c = b if b < size and hk[b] < hk[a] else a
+        if hk[i] <= hk[c]:
+            break
+        hk[c], hk[i] = hk[i], hk[c]
+        hv[c], hv[i] = hv[i], hv[c]
+        i = c
+    return size

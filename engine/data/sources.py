@@ -1,0 +1,518 @@
+"""Live frame sources: a small interface, a threaded base class, replay of a recorded
+folder, a recorder, and the Kinect v2 through pylibfreenect2.
+
+    src = ReplaySource("examples/sr305-right-open-hand", loop=True)
+    src.start()
+    frame = src.wait_for_frame(timeout=2.0)      # or poll src.latest() from a GUI timer
+    ...
+    src.stop()
+    if src.error: print(src.error)               # a source that died says why; start() again
+
+Threads are plain `threading` threads (the engine never imports Qt); a GUI polls
+`latest()` or registers a listener and forwards to its own thread. A new source is one
+subclass of `ThreadedSource` implementing `_open()`, `_grab()` and `_close()`; `_grab()`
+returns a `Sample` (depth image and/or Frame) or None at the end of the stream. Simpler
+still, `CallbackSource(render, camera, frame_rate)` paces any render(i, t) -> depth
+function: the synthetic live source (a moving synthetic hand) is one such function.
+"""
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from handstudio.engine.core.errors import HandStudioError
+from handstudio.engine.data.camera import Camera
+from handstudio.engine.data.depth import DepthOptions, depth_to_frame
+from handstudio.engine.data.frame import Frame
+from handstudio.engine.data.recording import Recording, RecordingWriter, read_recording
+
+KINECT_INSTALL_HINT = (
+    "Kinect v2 support needs the libfreenect2 driver and its Python binding pylibfreenect2: "
+    "build and install libfreenect2 (https://github.com/OpenKinect/libfreenect2, then set "
+    "LIBFREENECT2_INSTALL_PREFIX), then `pip install handstudio[kinect]` (or `pip install "
+    "pylibfreenect2`)")
+
+
+@dataclass(frozen=True)
+class Sample:
+    """One grabbed observation: depth (H, W) float32 metres (or None), the Frame made from
+    it (or None if processing failed or there is no depth), a timestamp in seconds, and
+    the processing error message if any."""
+
+    depth: np.ndarray | None
+    frame: Frame | None
+    timestamp: float
+    frame_error: str | None = None
+
+
+class FrameSource:
+    """The interface every source offers (see ThreadedSource for the implementation)."""
+
+    name: str = "source"
+
+    def start(self) -> None: ...
+    def stop(self) -> None: ...
+    def latest(self) -> Frame | None: ...
+    def latest_depth(self) -> np.ndarray | None: ...
+
+    @property
+    def error(self) -> str | None: ...
+
+    @property
+    def is_running(self) -> bool: ...
+
+
+class ThreadedSource(FrameSource):
+    """A source that grabs on a background thread.
+
+    options : DepthOptions for depth -> Frame (replace live with set_options(), e.g. a box
+              around the template's current pose)
+    Subclasses implement _open() (may raise HandStudioError), _grab() -> Sample | None
+    (None: the stream ended normally; raising: the stream failed) and _close().
+    """
+
+    def __init__(self, name: str = "source", options: DepthOptions | None = None):
+        self.name = name
+        self.options = options or DepthOptions()
+        self.camera: Camera | None = None
+        self._lock = threading.Lock()
+        self._cond = threading.Condition(self._lock)
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._error: str | None = None
+        self._sample: Sample | None = None
+        self._frame: Frame | None = None
+        self._count = 0
+        self._finished = False
+        self._listeners = []
+
+    # -- public -------------------------------------------------------------------------
+    def start(self) -> None:
+        """Start (or restart after an error or the end of the stream) the grabbing thread."""
+        if self.is_running:
+            return
+        self._stop.clear()
+        with self._lock:
+            self._error = None
+            self._finished = False
+        self._thread = threading.Thread(target=self._run, name=f"handstudio-{self.name}", daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """Ask the thread to stop and wait for it (at most `timeout` seconds)."""
+        self._stop.set()
+        t = self._thread
+        if t is not None and t is not threading.current_thread():
+            t.join(timeout)
+        with self._cond:
+            self._cond.notify_all()
+
+    def latest(self) -> Frame | None:
+        """The most recent successfully processed Frame, or None."""
+        with self._lock:
+            return self._frame
+
+    def latest_sample(self) -> Sample | None:
+        with self._lock:
+            return self._sample
+
+    def latest_depth(self) -> np.ndarray | None:
+        with self._lock:
+            return None if self._sample is None else self._sample.depth
+
+    @property
+    def error(self) -> str | None:
+        """Why the source stopped (None while it runs fine or after a normal end)."""
+        with self._lock:
+            return self._error
+
+    @property
+    def frame_error(self) -> str | None:
+        """Why the latest depth image gave no Frame (e.g. no hand found), else None."""
+        with self._lock:
+            return None if self._sample is None else self._sample.frame_error
+
+    @property
+    def is_running(self) -> bool:
+        t = self._thread
+        return t is not None and t.is_alive()
+
+    @property
+    def finished(self) -> bool:
+        """True once a finite stream (a replay without loop) has delivered every frame."""
+        with self._lock:
+            return self._finished
+
+    @property
+    def frame_count(self) -> int:
+        with self._lock:
+            return self._count
+
+    def set_options(self, options: DepthOptions) -> None:
+        self.options = options
+
+    def add_listener(self, callback) -> None:
+        """callback(sample: Sample), called on the source's thread after every grab."""
+        self._listeners.append(callback)
+
+    def remove_listener(self, callback) -> None:
+        if callback in self._listeners:
+            self._listeners.remove(callback)
+
+    def wait_for_frame(self, timeout: float = 5.0, after: int | None = None) -> Frame | None:
+        """Block until a sample newer than number `after` (default: the current count)
+        arrives, the source stops, or `timeout` passes; returns latest() (may be None)."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            target = (self._count if after is None else after) + 1
+            while self._count < target and (self._thread is not None and self._thread.is_alive()):
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                self._cond.wait(min(left, 0.05))
+            return self._frame
+
+    # -- for subclasses -----------------------------------------------------------------
+    def _open(self) -> None:
+        pass
+
+    def _grab(self) -> Sample | None:
+        raise NotImplementedError
+
+    def _close(self) -> None:
+        pass
+
+    def _stopping(self) -> bool:
+        return self._stop.is_set()
+
+    def _wait_until(self, t0: float, t_rel: float, speed: float = 1.0) -> bool:
+        """Sleep until monotonic time t0 + t_rel / speed (no wait for speed 0 or inf);
+        False if stop() was called meanwhile."""
+        if speed > 0 and np.isfinite(speed):
+            wait = t0 + t_rel / speed - time.monotonic()
+            if wait > 0 and self._stop.wait(wait):
+                return False
+        return not self._stop.is_set()
+
+    def _process(self, depth: np.ndarray, timestamp: float, source: str) -> Sample:
+        """Depth (H, W) metres -> Sample with the Frame from depth_to_frame(self.options)."""
+        try:
+            frame = depth_to_frame(depth, self.camera, self.options, timestamp=timestamp, source=source)
+            return Sample(depth, frame, timestamp)
+        except HandStudioError as e:
+            return Sample(depth, None, timestamp, str(e))
+
+    # -- the thread -----------------------------------------------------------------------
+    def _run(self):
+        try:
+            self._open()
+            while not self._stop.is_set():
+                sample = self._grab()
+                if sample is None:
+                    if not self._stop.is_set():
+                        with self._lock:
+                            self._finished = True
+                    break
+                with self._cond:
+                    self._sample = sample
+                    if sample.frame is not None:
+                        self._frame = sample.frame
+                    self._count += 1
+                    self._cond.notify_all()
+                for cb in list(self._listeners):
+                    try:
+                        cb(sample)
+                    except Exception as e:  # noqa: BLE001 - a listener must not kill the source
+                        with self._lock:
+                            self._error = f"{self.name}: listener failed: {type(e).__name__}: {e}"
+                        self._stop.set()
+        except HandStudioError as e:
+            with self._lock:
+                self._error = str(e)
+        except Exception as e:  # noqa: BLE001 - report, never crash the host
+            with self._lock:
+                self._error = f"{self.name} stopped: {type(e).__name__}: {e}"
+        finally:
+            try:
+                self._close()
+            except Exception as e:  # noqa: BLE001
+                with self._lock:
+                    if self._error is None:
+                        self._error = f"{self.name}: closing failed: {type(e).__name__}: {e}"
+            with self._cond:
+                self._cond.notify_all()
+
+
+class ReplaySource(ThreadedSource):
+    """Replays a recording folder at its own frame rate (timestamps), optionally looping.
+
+    recording : folder path or Recording
+    speed     : 2.0 plays twice as fast; 0 or inf plays as fast as frames load
+    loop      : start over at the end (else the source finishes: finished == True)
+    """
+
+    def __init__(self, recording, options: DepthOptions | None = None, loop: bool = False,
+                 speed: float = 1.0):
+        self._recording_arg = recording
+        name = Path(recording.path if isinstance(recording, Recording) else recording).name
+        super().__init__(f"replay {name}", options)
+        self.loop, self.speed = loop, float(speed)
+        self.recording: Recording | None = None
+
+    def _open(self):
+        r = self._recording_arg
+        self.recording = r if isinstance(r, Recording) else read_recording(r)
+        self.camera = self.recording.camera
+        self._i = 0
+        self._t0 = time.monotonic()
+        self._offset = 0.0
+
+    def _grab(self):
+        rec = self.recording
+        if self._i >= len(rec):
+            if not self.loop:
+                return None
+            ts = rec.timestamps
+            period = (ts[-1] - ts[0]) + (1.0 / rec.frame_rate)
+            self._offset += period
+            self._i = 0
+        i = self._i
+        t_rel = float(rec.timestamps[i] - rec.timestamps[0]) + self._offset
+        if not self._wait_until(self._t0, t_rel, self.speed):
+            return None
+        self._i += 1
+        ts = t_rel
+        if rec.kind == "depth":
+            return self._process(rec.depth(i), ts, str(rec.files[i]))
+        return Sample(None, rec.frame(i).with_(timestamp=ts), ts)
+
+
+class CallbackSource(ThreadedSource):
+    """Frames made by a function, paced at frame_rate: the base of generated sources
+    (e.g. the synthetic live hand: render(i, t) returns its virtual Kinect's depth).
+
+    render     : callable(i: int, t: float seconds) -> (H, W) depth in metres (processed
+                 with depth_to_frame(options) through `camera`), a Frame, or None (= end)
+    camera     : Camera of the depth images (may be None if render returns Frames)
+    n_frames   : stop after this many (None: until stop())
+    """
+
+    def __init__(self, render, camera: Camera | None, frame_rate: float = 30.0,
+                 options: DepthOptions | None = None, n_frames: int | None = None,
+                 name: str = "generated", speed: float = 1.0):
+        super().__init__(name, options)
+        if not frame_rate > 0:
+            raise HandStudioError(f"frame_rate must be positive, got {frame_rate}")
+        self.render, self.frame_rate, self.n_frames, self.speed = render, float(frame_rate), n_frames, speed
+        self.camera = camera
+
+    def _open(self):
+        self._i = 0
+        self._t0 = time.monotonic()
+
+    def _grab(self):
+        if self.n_frames is not None and self._i >= self.n_frames:
+            return None
+        t = self._i / self.frame_rate
+        if not self._wait_until(self._t0, t, self.speed):
+            return None
+        out = self.render(self._i, t)
+        self._i += 1
+        if out is None:
+            return None
+        if isinstance(out, Frame):
+            return Sample(None, out.with_(timestamp=t), t)
+        return self._process(np.asarray(out, dtype=np.float32), t, f"{self.name} #{self._i - 1}")
+
+
+class Recorder:
+    """Writes the samples of a running source to a recording folder.
+
+        rec = Recorder(folder, source)   # attaches as a listener; depth if the source has it
+        ...
+        rec.close()                      # detaches and writes camera.json
+    """
+
+    def __init__(self, folder, source: ThreadedSource | None = None, kind: str = "auto",
+                 frame_rate: float = 30.0, side: str = "right", group: str | None = None):
+        self.folder = Path(folder)
+        self.kind, self.frame_rate, self.side, self.group = kind, frame_rate, side, group
+        self.writer: RecordingWriter | None = None
+        self.source = None
+        self.error: str | None = None
+        self._lock = threading.Lock()
+        if source is not None:
+            self.attach(source)
+
+    def attach(self, source: ThreadedSource) -> None:
+        self.source = source
+        source.add_listener(self.write)
+
+    def write(self, sample: Sample) -> None:
+        """Store one sample (called on the source's thread)."""
+        with self._lock:
+            if self.writer is None:
+                kind = self.kind
+                if kind == "auto":
+                    kind = "depth" if sample.depth is not None else "points"
+                cam = self.source.camera if self.source is not None else None
+                if cam is None and sample.frame is not None:
+                    cam = sample.frame.camera
+                self.writer = RecordingWriter(self.folder, kind, cam, self.frame_rate, self.side, self.group)
+            w = self.writer
+            if w.kind == "depth":
+                if sample.depth is None:
+                    raise HandStudioError(f"{self.folder}: depth recording got a sample without depth")
+                w.add_depth(sample.depth, sample.timestamp)
+            elif sample.frame is not None:
+                w.add_points(sample.frame, sample.timestamp)
+
+    def __len__(self):
+        return 0 if self.writer is None else len(self.writer)
+
+    def close(self) -> None:
+        if self.source is not None:
+            self.source.remove_listener(self.write)
+        with self._lock:
+            if self.writer is not None:
+                self.writer.close()
+
+
+# ---------------------------------------------------------------------------------------
+# Kinect v2
+# ---------------------------------------------------------------------------------------
+def _import_pylibfreenect2():
+    try:
+        import pylibfreenect2  # noqa: F401
+    except ImportError as e:
+        raise HandStudioError(f"{KINECT_INSTALL_HINT} (import failed: {e})") from None
+    except Exception as e:  # noqa: BLE001 - e.g. the binding is there but libfreenect2.so is not
+        raise HandStudioError(f"{KINECT_INSTALL_HINT} (pylibfreenect2 failed to load: {type(e).__name__}: {e})") from None
+    return pylibfreenect2
+
+
+def kinect_available() -> str | None:
+    """None if pylibfreenect2 imports, else the message saying what to install."""
+    try:
+        _import_pylibfreenect2()
+        return None
+    except HandStudioError as e:
+        return str(e)
+
+
+class Kinect2Source(ThreadedSource):
+    """Kinect v2 depth through pylibfreenect2 (a thin adapter; import is lazy).
+
+    serial     : device serial, or None for the first device
+    pipeline   : "auto" (OpenGL, then OpenCL, then CPU), "cpu", "opengl", "opencl", "cuda"
+    undistort  : use libfreenect2's Registration.undistortDepth and a pinhole camera;
+                 else the raw depth with the device's distortion coefficients
+    timeout_s  : no frame for this long = the device stopped (reported via .error)
+    module     : the pylibfreenect2 module to use (tests inject a stand-in)
+
+    Depth arrives as float32 millimetres (0 = no reading) and is converted to metres.
+    """
+
+    PIPELINES = {"cpu": "CpuPacketPipeline", "opengl": "OpenGLPacketPipeline",
+                 "opencl": "OpenCLPacketPipeline", "cuda": "CudaPacketPipeline"}
+
+    def __init__(self, serial: str | None = None, pipeline: str = "auto",
+                 options: DepthOptions | None = None, undistort: bool = True,
+                 timeout_s: float = 2.0, module=None):
+        super().__init__("kinect2", options)
+        if pipeline != "auto" and pipeline not in self.PIPELINES:
+            raise HandStudioError(f"unknown Kinect v2 pipeline {pipeline!r} (auto, {', '.join(self.PIPELINES)})")
+        self.serial, self.pipeline_name = serial, pipeline
+        self.undistort, self.timeout_s = undistort, float(timeout_s)
+        self._module = module
+        self._device = None
+        self._listener = None
+        self._t0 = None
+
+    def _make_pipeline(self, lib):
+        names = (["opengl", "opencl", "cpu"] if self.pipeline_name == "auto" else [self.pipeline_name])
+        errors = []
+        for n in names:
+            cls = getattr(lib, self.PIPELINES[n], None)
+            if cls is None:
+                errors.append(f"{n}: not built into pylibfreenect2")
+                continue
+            try:
+                return cls()
+            except Exception as e:  # noqa: BLE001
+                errors.append(f"{n}: {e}")
+        raise HandStudioError("Kinect v2: no usable packet pipeline (" + "; ".join(errors) + ")")
+
+    def _open(self):
+        lib = self._module if self._module is not None else _import_pylibfreenect2()
+        fn = lib.Freenect2()
+        if fn.enumerateDevices() == 0:
+            raise HandStudioError("no Kinect v2 found: is it plugged into a USB 3 port and powered, "
+                                  "and does libfreenect2's Protonect see it?")
+        serial = self.serial if self.serial is not None else fn.getDeviceSerialNumber(0)
+        shown = serial.decode(errors="replace") if isinstance(serial, bytes) else str(serial)
+        pipeline = self._make_pipeline(lib)
+        device = fn.openDevice(serial, pipeline=pipeline)
+        if device is None:
+            raise HandStudioError(f"Kinect v2 {shown}: could not open the device (in use by another program?)")
+        self._fn, self._device = fn, device
+        listener = lib.SyncMultiFrameListener(lib.FrameType.Ir | lib.FrameType.Depth)
+        device.setIrAndDepthFrameListener(listener)
+        self._listener = listener
+        if hasattr(device, "startStreams"):
+            ok = device.startStreams(rgb=False, depth=True)
+        else:
+            ok = device.start()
+        if ok is False:
+            raise HandStudioError(f"Kinect v2 {shown}: the device did not start streaming")
+        ir = device.getIrCameraParams()      # valid after start()
+        dist = tuple(float(getattr(ir, k, 0.0)) for k in ("k1", "k2", "p1", "p2", "k3"))
+        raw_cam = Camera(512, 424, ir.fx, ir.fy, ir.cx, ir.cy, dist, 1e-3, f"kinect2 {shown}")
+        self._registration = None
+        if self.undistort:
+            self._registration = lib.Registration(ir, device.getColorCameraParams())
+            self._undistorted = lib.Frame(512, 424, 4)
+            self.camera = raw_cam.with_(distortion=None)
+        else:
+            self.camera = raw_cam
+        self._serial = shown
+        self._t0 = time.monotonic()
+
+    def _grab(self):
+        listener = self._listener
+        has_new = getattr(listener, "hasNewFrame", None)
+        if has_new is not None:
+            deadline = time.monotonic() + self.timeout_s
+            while not has_new():
+                if self._stop.wait(0.002):
+                    return None
+                if time.monotonic() > deadline:
+                    raise HandStudioError(f"Kinect v2 {self._serial} stopped sending depth frames "
+                                          f"(none for {self.timeout_s:g} s): unplugged or the USB link dropped? "
+                                          "Start the source again to reconnect.")
+        frames = listener.waitForNewFrame()
+        try:
+            depth = frames["depth"]
+            if self._registration is not None:
+                self._registration.undistortDepth(depth, self._undistorted)
+                mm = self._undistorted.asarray(np.float32)
+            else:
+                mm = depth.asarray()
+            z = np.array(mm, dtype=np.float32, copy=True).reshape(424, 512) * np.float32(1e-3)
+        finally:
+            listener.release(frames)
+        z[~np.isfinite(z)] = 0
+        ts = time.monotonic() - self._t0
+        return self._process(z, ts, f"kinect2 {self._serial}")
+
+    def _close(self):
+        dev, self._device = self._device, None
+        if dev is not None:
+            try:
+                dev.stop()
+            finally:
+                dev.close()

@@ -1,0 +1,964 @@
+"""The paper's evaluation protocol, PAPER.md section 5 (Fig. 3, 4, 6, 7), on Dask.
+
+    ev = evaluate("data/synth3d", components=(1, 2, 3), train_fraction=0.6, seed=0)
+    save_evaluation(ev, "report")          # report/report.json + the PNG figures
+
+Protocol (5.3). The dataset's subjects are split by subject (never by frame) into a
+training and a test set: `train_fraction` of them (the paper's 30 of 50 = 0.6) for
+training, drawn by a seeded permutation. Then
+
+* ours, for every K in `components`: Algorithm 1 (engine.learn.trainer) learns Upsilon = (V_k, L_k)
+  with every training subject's beta and poses; every test subject is then fitted with the
+  model fixed (engine.fit.subject: poses and beta free) and every test point's residual to
+  the fitted surface is kept.
+* baseline (5.2, eq. 25-26): every training subject is personalised on its own, as Taylor
+  et al. 2014 do, with a free subject-specific mesh and skeleton. In this code base that is
+  exactly Algorithm 1 on ONE subject with K = 1: V_1, L_1 are then that subject's mesh V^s
+  and skeleton L^s (free, ARAP-regularised to the template, eq. 13/15) and beta_1 its scale
+  beta_0^s. engine.learn.baseline.pca_model turns the S personalised hands into a PCA model with
+  K components (the mean counted, as the paper counts it) for every K in `components` it can
+  have (at most the number of training subjects), and with the K that explains 90 % of the
+  training variance; the test subjects are fitted with it exactly as with ours.
+* errors: RMSE and MAE (mm) over all test points per model (Fig. 3); the fraction of test
+  points under an error threshold vs the threshold (Fig. 4 left) for ours at each K and the
+  baseline at its 90 % K; optionally the training-noise sweep (Fig. 4 right): Gaussian noise
+  of each listed std added to the training points, ours retrained at K = `noise_K`, tested
+  on the clean test subjects.
+* Fig. 6: the training subjects' beta of our K = 3 model (or the largest K evaluated)
+  projected on their first two principal directions, marker size beta_1, colour by group.
+* Fig. 7: offset components k = 2, 3 of that model drawn on the limit surface of its mean
+  hand, coloured by the length of each limit-surface vertex's offset |A V_k| (A: the limit
+  mesh operator, so the colour is the offset of the surface itself, not of the cage).
+
+Real recordings (`real=`, `handstudio eval --real FOLDER`). Real captures of hands given
+besides the dataset are extra test subjects: never trained on, initialised and fitted with
+every model (ours at each K, the baseline at each K and at its 90 % K) exactly like the test
+split, and reported apart (report["real"], fig3_error_vs_k_real.png, a claim of their own),
+since their error has no ground truth behind it: it is each point's distance to its fitted
+surface, which is also what the synthetic test error measures.
+
+Initialisation. Every frame's starting pose is found once, from the data and the template
+(engine.fit.auto_init.search_initial_pose, "auto"; or the much faster rigid-only
+auto_initialize, "rigid"), and reused by every training run and every test fit, so all
+models start from the same poses (the paper set them by hand once per recording). Test fits
+also start beta_1 at the frame sizes' median the search measured. No ground truth is used.
+
+Distribution. Every piece of work (one frame's initial pose search, one training run, one
+subject's personalisation, one test fit, the PCA) is a task on a Dask distributed cluster:
+by default a LocalCluster of 2 worker processes with one thread each; `scheduler=ADDRESS`
+connects to a cluster a lab already runs (its workers need HandStudio installed), and a
+distributed.Client may be passed for reuse. The whole task graph is submitted at once (a
+test fit waits only for its own model), so the two workers stay busy. Tasks receive models
+(HandModel: a frozen dataclass of numpy arrays and tuples) and frames as plain arrays;
+dask moves them with its own serialisation (in memory, between our own processes; nothing
+on disk is pickled). A failing task surfaces as a HandStudioError naming the task.
+Cancellation sets a distributed Event that the running tasks poll once per LM iteration.
+
+Progress: progress(step, total, info) after every finished task, info = {"stage", "task",
+"subject", "K", "seconds"}. Cancel: an object with .cancelled or a callable; evaluate then
+raises engine.fit.personalize.Cancelled after stopping the cluster's work.
+"""
+from __future__ import annotations
+
+import math
+import time
+import uuid
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from handstudio.engine.core.cancel import PolledToken
+from handstudio.engine.core.errors import HandStudioError
+
+PAPER_TRAIN_FRACTION = 30 / 50
+SATURATION_GAIN = 0.05          # "saturated" once K -> K + 1 improves RMSE by < 5 %
+FIGURES = {"error_vs_k": "fig3_error_vs_k.png", "threshold": "fig4_threshold.png",
+           "noise": "fig4_noise.png", "beta_scatter": "fig6_beta_scatter.png",
+           "offsets": "fig7_offsets.png",
+           "error_vs_k_real": "fig3_error_vs_k_real.png"}
+
+
+@dataclass(frozen=True)
+class EvalOptions:
+    """Sizes and schedules of an evaluation (the defaults are the paper's protocol with the
+    project's fast test-time fit schedule; shrink them for quick runs).
+
+    points        : at most this many points per frame (a seeded random subset), None: all
+    max_frames    : at most this many frames per subject, None: all
+    iterations, repeats : every Algorithm 1 stage becomes Stage(repeats, iterations) (the
+                    paper: 4 x 25); used for ours, the baseline's personalisation and the
+                    noise sweep alike
+    init          : "auto" (multi-hypothesis pose search per frame) or "rigid" (rigid
+                    alignment only, ~10x faster, worse starts)
+    noise_sweep   : training noise std values in mm for Fig. 4 right; () skips it
+    noise_K       : K of the noise sweep (the paper's 4)
+    variance      : the baseline's variance rule (0.9)
+    pcg_iterations: PCG iterations per joint LM step of training
+    l_arap, l_offset : ARAP weights of training, eq. (13)+(15) and (14)+(16); None: the
+                    engine.learn.trainer.TrainOptions defaults
+    n_workers, processes : the default LocalCluster (ignored with a scheduler address)
+    depth         : engine.data.depth.DepthOptions for depth-image recordings, None: defaults
+                    with max_points = points
+    """
+
+    points: int | None = 1000
+    max_frames: int | None = None
+    iterations: int = 25
+    repeats: int = 4
+    init: str = "auto"
+    noise_sweep: tuple = ()
+    noise_K: int = 4
+    variance: float = 0.9
+    pcg_iterations: int = 40
+    l_arap: float | None = None
+    l_offset: float | None = None
+    n_workers: int = 2
+    processes: bool = True
+    depth: object = None
+
+
+@dataclass(frozen=True, eq=False)
+class Evaluation:
+    """What evaluate() returns.
+
+    report   : JSON-ready dict (numbers, claims, timings; see docs/evaluation.md)
+    errors_mm: {model name: (N,) per-point absolute test errors in mm} for "ours K=k",
+               "baseline K=k" and "ours K=k noise=x mm"; with real recordings also
+               "real ours K=k" and "real baseline K=k"
+    betas    : (S_train, K) training subjects' beta of the Fig. 6 model
+    groups   : (S_train,) their group labels
+    model    : the Fig. 6/7 model (ours, K = 3 or the largest K)
+    """
+
+    report: dict
+    errors_mm: dict
+    betas: np.ndarray
+    groups: tuple
+    model: object = field(repr=False, default=None)
+
+
+# ---- parsing helpers (shared with the CLI) ---------------------------------------------------
+def parse_components(text) -> tuple:
+    """"1..5" -> (1, 2, 3, 4, 5); "1,2,3" -> (1, 2, 3); an int or a sequence of ints too."""
+    if isinstance(text, (int, np.integer)):
+        ks = [int(text)]
+    elif isinstance(text, str):
+        t = text.strip()
+        try:
+            if ".." in t:
+                a, b = t.split("..", 1)
+                a, b = int(a), int(b)
+                if b < a:
+                    raise ValueError
+                ks = list(range(a, b + 1))
+            else:
+                ks = [int(x) for x in t.split(",") if x.strip()]
+        except ValueError:
+            raise HandStudioError(f"--components: expected a range like 1..5 or a list like "
+                                  f"1,2,3, got {text!r}") from None
+    else:
+        try:
+            ks = [int(k) for k in text]
+        except (TypeError, ValueError):
+            raise HandStudioError(f"components: expected integers, got {text!r}") from None
+    if not ks or any(k < 1 for k in ks) or any(k > 20 for k in ks):
+        raise HandStudioError(f"components must be integers from 1 to 20, got {text!r}")
+    return tuple(sorted(set(ks)))
+
+
+def parse_floats(text, what: str = "--noise-sweep") -> tuple:
+    """"0,1,2,4" -> (0.0, 1.0, 2.0, 4.0) (finite, >= 0)."""
+    if text is None or (isinstance(text, str) and not text.strip()):
+        return ()
+    try:
+        vals = [float(x) for x in (text.split(",") if isinstance(text, str) else text)]
+    except (TypeError, ValueError):
+        raise HandStudioError(f"{what}: expected numbers separated by commas, got {text!r}") from None
+    if any(not math.isfinite(v) or v < 0 for v in vals):
+        raise HandStudioError(f"{what}: values must be finite and >= 0, got {text!r}")
+    return tuple(vals)
+
+
+def split_subjects(n_subjects: int, train_fraction: float = PAPER_TRAIN_FRACTION,
+                   seed: int = 0) -> tuple:
+    """(train indices, test indices), sorted, disjoint, by subject; deterministic for a seed.
+
+    round(train_fraction * S) subjects train (at least 1), the rest test (at least 1).
+    """
+    if n_subjects < 2:
+        raise HandStudioError(f"evaluation needs at least 2 subjects (one to train, one to "
+                              f"test), the dataset has {n_subjects}")
+    if not (0.0 < train_fraction < 1.0):
+        raise HandStudioError(f"train fraction must be between 0 and 1 (exclusive), got "
+                              f"{train_fraction}")
+    n_train = int(min(max(round(train_fraction * n_subjects), 1), n_subjects - 1))
+    order = np.random.default_rng(seed).permutation(n_subjects)
+    return tuple(sorted(int(i) for i in order[:n_train])), tuple(sorted(int(i) for i in order[n_train:]))
+
+
+# ---- wire format: frames as plain arrays ---------------------------------------------------
+def _frames_to_wire(frames) -> list:
+    return [(np.ascontiguousarray(f.points), None if f.normals is None else np.ascontiguousarray(f.normals),
+             f.camera, f.source) for f in frames]
+
+
+def _frames_from_wire(wire) -> list:
+    from handstudio.engine.data.frame import Frame
+    return [Frame(p, n, camera=c, source=s) for p, n, c, s in wire]
+
+
+def _event_token(event_name):
+    """The cancel token inside a task: a distributed Event, polled at most every 0.5 s
+    (None: a task that cannot be cancelled)."""
+    if event_name is None:
+        return None
+    holder = {}
+
+    def poll() -> bool:
+        if "event" not in holder:
+            from distributed import Event
+            holder["event"] = Event(event_name)
+        return holder["event"].is_set()
+
+    return PolledToken(poll, 0.5)
+
+
+# ---- tasks (module level, so workers import them by name) ------------------------------------
+def task_initial_poses(template, wire, mode: str, fit_options) -> tuple:
+    """(thetas (F, D), sizes (F,), seconds) of one subject's frames from the template alone."""
+    from handstudio.engine.fit.auto_init import auto_initialize, search_initial_pose
+
+    t0 = time.perf_counter()
+    th, sizes = [], []
+    for fr in _frames_from_wire(wire):
+        if mode == "rigid":
+            r = auto_initialize(template, fr.points, fr.normals, has_camera=fr.camera is not None)
+            th.append(r.theta)
+            sizes.append(float(r.beta[0]))
+        else:
+            theta, b, _ = search_initial_pose(template, fr, options=fit_options)
+            th.append(theta)
+            sizes.append(float(b[0]))
+    return np.array(th), np.array(sizes), time.perf_counter() - t0
+
+
+def task_train(template, wires, options, thetas, groups, noise_mm: float = 0.0,
+               noise_seed: int = 0, event=None) -> dict:
+    """Algorithm 1 (engine.learn.trainer.Trainer) over the subjects `wires` from the poses `thetas`
+    (one (F_s, D) array per subject). noise_mm > 0 adds isotropic Gaussian noise of that
+    std to every training point first (the normals are kept). Returns {"model", "betas",
+    "thetas", "train_error", "seconds", "history"}."""
+    from handstudio.engine.fit.result import error_stats
+    from handstudio.engine.learn.trainer import Trainer
+
+    t0 = time.perf_counter()
+    subjects = [_frames_from_wire(w) for w in wires]
+    if noise_mm > 0:
+        rng = np.random.default_rng(noise_seed)
+        subjects = [[f.with_(points=f.points + rng.normal(scale=noise_mm * 1e-3, size=f.points.shape))
+                     for f in frs] for frs in subjects]
+    tr = Trainer(template, subjects, options, groups)
+    state = tr.initial_state(thetas=[np.asarray(t, float) for t in thetas])
+    state = tr.run(state, None, _event_token(event))
+    _, terms, dists = tr.energy(state, options.schedule[-1].kernel)
+    err = error_stats([d for ds in dists for d in ds])
+    meta = dict(template.meta)
+    meta.update({"trained": True, "K": options.K, "subjects": len(subjects),
+                 "train_error": err, "betas": state.betas.tolist(), "groups": list(groups),
+                 "training_noise_mm": float(noise_mm)})
+    model = tr.model_of(state).with_basis(state.V, state.L, meta=meta)
+    return {"model": model, "betas": state.betas.copy(), "thetas": [t.copy() for t in state.thetas],
+            "train_error": err, "seconds": time.perf_counter() - t0,
+            "history": [{"name": h["name"], "energy": float(h["energy"])} for h in state.history]}
+
+
+def task_pca(template, personalised: list, K, variance: float) -> dict:
+    """The baseline model (eq. 25-26) from per-subject K = 1 results: {"model", "info"}."""
+    from handstudio.engine.learn.baseline import pca_model
+
+    Vs = np.stack([r["model"].V[0] for r in personalised])
+    Ls = np.stack([r["model"].L[0] for r in personalised])
+    scales = np.array([r["betas"][0, 0] for r in personalised])
+    model, info = pca_model(template, Vs, Ls, scales, K=K, variance=variance)
+    return {"model": model, "info": info.as_dict()}
+
+
+def task_fit(model, wire, thetas, size: float, fit_options, event=None) -> dict:
+    """Fit one test subject with the model fixed (engine.fit.subject). Returns the numbers
+    the report needs: per-frame distances (m), beta, rmse/mae, seconds."""
+    from handstudio.engine.fit.subject import fit_subject
+
+    if isinstance(model, dict):        # a task_train / task_pca result
+        model = model["model"]
+    frames = _frames_from_wire(wire)
+    beta = model.default_beta()
+    beta[0] = size
+    t0 = time.perf_counter()
+    res = fit_subject(model, frames, init=np.asarray(thetas, float), beta=beta,
+                      options=fit_options, cancel=_event_token(event), init_label="eval",
+                      score_truth=False)
+    return {"distances": [np.asarray(d, float) for d in res.distances],
+            "beta": np.asarray(res.beta, float), "rmse_mm": res.report["rmse_mm"],
+            "mae_mm": res.report["mae_mm"], "seconds": time.perf_counter() - t0,
+            "converged": bool(res.report["converged"])}
+
+
+# ---- the cluster ---------------------------------------------------------------------------
+class _sigint_ignored:
+    """Ignore SIGINT while worker processes are spawned (main thread only; else no-op)."""
+
+    def __init__(self, active: bool):
+        self.active, self.old = active, None
+
+    def __enter__(self):
+        import signal
+        import threading
+        if self.active and threading.current_thread() is threading.main_thread():
+            self.old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        return self
+
+    def __exit__(self, *exc):
+        import signal
+        if self.old is not None:
+            signal.signal(signal.SIGINT, self.old)
+
+
+class _Cluster:
+    """Context manager: a Client for `scheduler` (None: a LocalCluster; a str: an address;
+    a distributed.Client: used as is and left open)."""
+
+    def __init__(self, scheduler, n_workers: int, processes: bool):
+        self.scheduler, self.n_workers, self.processes = scheduler, n_workers, processes
+        self.client = self.cluster = None
+        self.owned = True
+
+    def __enter__(self):
+        try:
+            from distributed import Client, LocalCluster
+        except ImportError:
+            raise HandStudioError("evaluation needs Dask distributed: pip install "
+                                  "'dask[distributed]'") from None
+        if self.scheduler is None:
+            try:
+                # worker processes inherit an ignored SIGINT (CPython installs its
+                # KeyboardInterrupt handler only where SIGINT is at its default), so a Ctrl-C
+                # in the terminal reaches only this process, which cancels cleanly
+                import warnings
+                with _sigint_ignored(self.processes), warnings.catch_warnings():
+                    # the scheduler's HTTP endpoint moves to a free port: harmless
+                    warnings.filterwarnings("ignore", message="Port .* is already in use")
+                    self.cluster = LocalCluster(n_workers=self.n_workers, threads_per_worker=1,
+                                                processes=self.processes, dashboard_address=None,
+                                                worker_dashboard_address=None)
+                self.client = Client(self.cluster)
+            except Exception as exc:   # noqa: BLE001
+                if self.cluster is not None:
+                    self.cluster.close()
+                raise HandStudioError(f"cannot start a local Dask cluster ({self.n_workers} "
+                                      f"workers): {type(exc).__name__}: {exc} (scripts using "
+                                      f"worker processes need an `if __name__ == "
+                                      f"'__main__':` guard)") from None
+        elif isinstance(self.scheduler, str):
+            try:
+                self.client = Client(self.scheduler, timeout=20)
+            except Exception as exc:   # noqa: BLE001 - OSError, TimeoutError, ...
+                raise HandStudioError(f"cannot connect to the Dask scheduler at "
+                                      f"{self.scheduler!r}: {exc}") from None
+        else:
+            self.client = self.scheduler
+            self.owned = False
+        return self.client
+
+    def __exit__(self, *exc):
+        if self.owned:
+            try:
+                self.client.close()
+            finally:
+                if self.cluster is not None:
+                    self.cluster.close()
+
+
+def _wait_all(client, futures: dict, progress, cancel, event, t0) -> dict:
+    """Wait for every future {key: (future, info)}; progress after each; raise on failure."""
+    from distributed import wait
+
+    from handstudio.engine.core.cancel import Cancelled, is_cancelled
+
+    pending = {f: key for key, (f, _) in futures.items()}
+    results, total, done = {}, len(futures), 0
+    while pending:
+        if is_cancelled(cancel):
+            if event is not None:
+                event.set()
+            client.cancel(list(pending))
+            raise Cancelled()
+        try:
+            finished, _ = wait(list(pending), timeout=0.5, return_when="FIRST_COMPLETED")
+        except TimeoutError:
+            continue
+        except Exception as exc:   # noqa: BLE001 - lost workers, futures cancelled elsewhere
+            if is_cancelled(cancel):
+                raise Cancelled() from None
+            raise HandStudioError(f"the Dask cluster lost the evaluation's work "
+                                  f"({type(exc).__name__}: {exc})") from None
+        for f in finished:
+            key = pending.pop(f)
+            info = futures[key][1]
+            if f.status != "finished":
+                try:
+                    exc = f.exception()
+                except Exception as e:   # noqa: BLE001 - cancelled futures raise here
+                    exc = e
+                if event is not None:
+                    event.set()
+                client.cancel(list(pending))
+                if isinstance(exc, Cancelled) or is_cancelled(cancel):
+                    raise Cancelled()   # (Ctrl-C also reaches local worker processes)
+                if isinstance(exc, HandStudioError):
+                    raise HandStudioError(f"evaluation task {info['task']}: {exc}") from None
+                raise HandStudioError(f"evaluation task {info['task']} failed on a Dask worker: "
+                                      f"{type(exc).__name__}: {exc}") from None
+            results[key] = f
+            done += 1
+            if progress is not None:
+                progress(done, total, dict(info, seconds=time.perf_counter() - t0))
+    return results
+
+
+def _first(r):
+    return r[0]
+
+
+def _median_size(r):
+    return float(np.median(r[1]))
+
+
+# ---- the protocol ----------------------------------------------------------------------------
+def _stages(options: EvalOptions):
+    from handstudio.engine.fit.schedules import algorithm1
+    return algorithm1(options.repeats, options.iterations)
+
+
+def _read_subjects(subs, options: EvalOptions, rng) -> tuple:
+    """(names, groups, frames per subject) of recording.Subject objects, subsampled to the
+    options; subjects left with no points are dropped."""
+    from handstudio.engine.data.depth import DepthOptions
+
+    dopts = options.depth or DepthOptions(max_points=options.points)
+    names, groups, subjects = [], [], []
+    for sub in subs:
+        frames = list(sub.frames(dopts))
+        if options.max_frames:
+            frames = frames[:options.max_frames]
+        if options.points:
+            frames = [f.subset(np.sort(rng.choice(f.n_points, options.points, replace=False)))
+                      if f.n_points > options.points else f for f in frames]
+        frames = [f for f in frames if f.n_points > 0]
+        if frames:
+            names.append(sub.name)
+            groups.append(sub.group or "")
+            subjects.append(frames)
+    return names, groups, subjects
+
+
+def load_subjects(dataset_path, options: EvalOptions, seed: int = 0) -> tuple:
+    """(names, groups, frames per subject) of a dataset folder, subsampled to the options."""
+    from handstudio.engine.data.recording import read_dataset
+
+    path = Path(dataset_path)
+    if not path.exists():
+        raise HandStudioError(f"{path}: dataset folder does not exist")
+    return _read_subjects(read_dataset(path), options, np.random.default_rng(seed))
+
+
+def load_real(paths, options: EvalOptions, seed: int = 0) -> tuple:
+    """(names, frames per subject) of real recordings given to the evaluation as extra test
+    subjects. Each path is a recording folder (camera.json) or a subject folder
+    (subject.json, or recordings in its sub-folders: one subject), else a dataset folder (every
+    sub-folder a subject). Names are made unique by their folder when they clash."""
+    from handstudio.engine.data.recording import (SUBJECT_NAME, is_recording, read_dataset,
+                                                  read_subject)
+
+    subs = []
+    for p in paths:
+        p = Path(p)
+        if not p.is_dir():
+            raise HandStudioError(f"{p}: real recording folder does not exist")
+        if is_recording(p) or (p / SUBJECT_NAME).is_file():
+            subs.append(read_subject(p))
+        else:
+            subs.extend(read_dataset(p))
+    names, _, frames = _read_subjects(subs, options, np.random.default_rng(seed + 7919))
+    if len(frames) < len(subs):
+        raise HandStudioError("a real recording has no hand points after segmentation: "
+                              + ", ".join(s.name for s in subs if s.name not in names))
+    seen = {}
+    out = []
+    for sub, n in zip(subs, names):
+        seen[n] = seen.get(n, 0) + 1
+        out.append(n if seen[n] == 1 else f"{n} ({sub.path})")
+    return out, frames
+
+
+def evaluate(dataset_path, components=(1, 2, 3, 4, 5), train_fraction: float = PAPER_TRAIN_FRACTION,
+             seed: int = 0, options: EvalOptions = EvalOptions(), scheduler=None,
+             progress=None, cancel=None, subjects=None, real=(), real_subjects=None) -> Evaluation:
+    """Run the protocol on a dataset folder (or on `subjects` = (names, groups, frames)).
+
+    components     : K values (mean counted), e.g. (1, 2, 3, 4, 5) or parse_components("1..5")
+    train_fraction : share of subjects used for training (0.6 = the paper's 30 of 50)
+    seed           : the split's seed (and the point subsampling's)
+    scheduler      : None (LocalCluster, options.n_workers processes x 1 thread), a
+                     scheduler address "tcp://host:8786", or a distributed.Client
+    real           : folders of real recordings (see load_real), or `real_subjects` =
+                     (names, frames): extra test subjects, never trained on, fitted with every
+                     model like the test split; reported apart (report["real"]) since they
+                     come from another source than the dataset (no ground truth needed: the
+                     error is each point's distance to its fitted surface)
+    Returns an Evaluation (report dict + per-point errors + the Fig. 6/7 model).
+    Raises HandStudioError for bad input or a failed task, Cancelled when cancelled.
+    """
+    from handstudio.engine.fit.subject import default_options
+    from handstudio.engine.learn.trainer import TrainOptions
+    from handstudio.engine.model.template import load_template
+
+    t_start = time.perf_counter()
+    components = parse_components(components)
+    if options.init not in ("auto", "rigid"):
+        raise HandStudioError(f"init must be 'auto' or 'rigid', got {options.init!r}")
+    if options.iterations < 1 or options.repeats < 1:
+        raise HandStudioError("iterations and repeats must be at least 1")
+    if options.points is not None and options.points < 10:
+        raise HandStudioError(f"points per frame must be at least 10, got {options.points}")
+    weights = {k: float(getattr(options, k)) for k in ("l_arap", "l_offset")
+               if getattr(options, k) is not None}
+    if any(not (math.isfinite(v) and v >= 0) for v in weights.values()):
+        raise HandStudioError(f"ARAP weights must be finite and >= 0, got {weights}")
+    noise = parse_floats(options.noise_sweep)
+    if subjects is None:
+        names, groups, frames = load_subjects(dataset_path, options, seed)
+    else:
+        names, groups, frames = subjects
+    if real_subjects is None:
+        real_names, real_frames = load_real(real, options, seed) if real else ([], [])
+    else:
+        real_names, real_frames = real_subjects
+    train_idx, test_idx = split_subjects(len(frames), train_fraction, seed)
+    real_idx = tuple(range(len(frames), len(frames) + len(real_frames)))
+    template = load_template()
+    fit_opts = default_options(template)
+    sched = _stages(options)
+    train_fit = replace(fit_opts, schedule=sched)
+
+    def topts(K):
+        return TrainOptions(K=K, fit=train_fit, schedule=sched, pcg_iterations=options.pcg_iterations,
+                            seed=seed, **weights)
+
+    all_names = list(names) + list(real_names)
+    wires = [_frames_to_wire(f) for f in list(frames) + list(real_frames)]
+    tr_groups = [groups[i] for i in train_idx]
+    event_name = f"handstudio-eval-cancel-{uuid.uuid4().hex}"
+    n_base = len(train_idx)
+    base_Ks = [K for K in components if K <= n_base]
+
+    # the kernels' first calls here, in one thread: in-process (thread) workers would make
+    # them at once (engine.fit.warmup); worker processes then load them from the disk cache
+    from handstudio.engine.learn.trainer import compile_training_kernels
+    compile_training_kernels()
+    with _Cluster(scheduler, options.n_workers, options.processes) as client:
+        from distributed import Event
+        event = Event(event_name, client=client)
+        fut = {}
+        t_wire = [client.scatter(w) for w in wires]
+        # 1. initial poses of every frame, from the template (shared by every model)
+        for s, w in enumerate(t_wire):
+            fut[("init", s)] = (client.submit(task_initial_poses, template, w, options.init, fit_opts,
+                                              key=f"init-{s}-{uuid.uuid4().hex[:8]}", pure=False),
+                                {"stage": "initial poses", "task": f"initial poses of {all_names[s]}",
+                                 "subject": all_names[s], "K": None})
+        init = {s: fut[("init", s)][0] for s in range(len(wires))}
+        th_f = {s: client.submit(_first, init[s], pure=False) for s in init}
+        sz_f = {s: client.submit(_median_size, init[s], pure=False) for s in init}
+
+        def fits(model_future, label, K, with_real=True):
+            for s in test_idx + (real_idx if with_real else ()):
+                kind = "real recording fit" if s in real_idx else "test fit"
+                fut[("fit", label, s)] = (
+                    client.submit(task_fit, model_future, t_wire[s], th_f[s], sz_f[s], fit_opts,
+                                  event_name, key=f"fit-{label}-{s}-{uuid.uuid4().hex[:8]}",
+                                  pure=False),
+                    {"stage": kind, "task": f"{kind} of {all_names[s]} with {label}",
+                     "subject": all_names[s], "K": K})
+
+        # 2. ours at every K, then the test fits with the model fixed
+        for K in components:
+            f = client.submit(task_train, template, [t_wire[s] for s in train_idx], topts(K),
+                              [th_f[s] for s in train_idx], tr_groups, 0.0, 0, event_name,
+                              key=f"train-ours-K{K}-{uuid.uuid4().hex[:8]}", pure=False, priority=10)
+            fut[("train", K)] = (f, {"stage": "training", "task": f"training ours K={K}",
+                                     "subject": None, "K": K})
+            fits(f, f"ours K={K}", K)
+        # 3. baseline: every training subject personalised alone (K = 1), PCA, test fits
+        pers = []
+        for s in train_idx:
+            f = client.submit(task_train, template, [t_wire[s]], topts(1), [th_f[s]], [groups[s]],
+                              0.0, 0, event_name, key=f"personalise-{names[s]}-{uuid.uuid4().hex[:8]}",
+                              pure=False, priority=10)
+            fut[("pers", s)] = (f, {"stage": "baseline personalisation",
+                                    "task": f"personalising {names[s]} (baseline)",
+                                    "subject": names[s], "K": 1})
+            pers.append(f)
+        for K in base_Ks + [None]:
+            f = client.submit(task_pca, template, pers, K, options.variance,
+                              key=f"pca-K{K}-{uuid.uuid4().hex[:8]}", pure=False, priority=5)
+            fut[("pca", K)] = (f, {"stage": "baseline PCA", "task": f"baseline PCA K={K or '90%'}",
+                                   "subject": None, "K": K})
+            fits(f, f"baseline K={K}" if K else "baseline K=90%", K)
+        # 4. the training-noise sweep (Fig. 4 right)
+        for j, sd in enumerate(noise):
+            if sd == 0 and options.noise_K in components:
+                continue        # the same run as ours at that K (deterministic): reused
+            f = client.submit(task_train, template, [t_wire[s] for s in train_idx], topts(options.noise_K),
+                              [th_f[s] for s in train_idx], tr_groups, sd, seed * 1000 + j, event_name,
+                              key=f"train-noise{j}-{uuid.uuid4().hex[:8]}", pure=False, priority=10)
+            fut[("noise", j)] = (f, {"stage": "noise sweep", "task": f"training K={options.noise_K} "
+                                     f"with {sd:g} mm noise", "subject": None, "K": options.noise_K})
+            fits(f, f"ours K={options.noise_K} noise={sd:g}mm", options.noise_K, with_real=False)
+
+        done = _wait_all(client, fut, progress, cancel, event, t_start)
+        results = {k: f.result() for k, f in done.items()}
+        del event
+
+    ev = _assemble(results, components, base_Ks, noise, options, names, groups, frames,
+                   train_idx, test_idx, train_fraction, seed, template, time.perf_counter() - t_start,
+                   dataset_path)
+    if real_idx:
+        _add_real(ev, results, components, base_Ks, real_names, real_frames, real_idx,
+                  [str(p) for p in real])
+    return ev
+
+
+# ---- the report ------------------------------------------------------------------------------
+def _errors(results, label, test_idx):
+    d = [np.concatenate([np.asarray(x, float).ravel() for x in results[("fit", label, s)]["distances"]])
+         for s in test_idx]
+    return np.abs(np.concatenate(d)) * 1000.0
+
+
+AUC_MAX_MM = 10.0
+
+
+def _stats(e_mm) -> dict:
+    t = np.linspace(0.0, AUC_MAX_MM, 201)
+    auc = float(np.mean(np.searchsorted(np.sort(e_mm), t, side="right") / max(e_mm.size, 1)))
+    return {"auc_10mm": auc, "rmse_mm": float(np.sqrt(np.mean(e_mm ** 2))), "mae_mm": float(np.mean(e_mm)),
+            "median_mm": float(np.median(e_mm)), "within_2mm": float(np.mean(e_mm <= 2)),
+            "within_5mm": float(np.mean(e_mm <= 5)), "within_10mm": float(np.mean(e_mm <= 10)),
+            "n_points": int(e_mm.size)}
+
+
+def saturation(Ks, rmse, gain: float = SATURATION_GAIN) -> dict:
+    """Relative RMSE improvement from each K to the next and the first K after which it
+    falls below `gain` (None: it never does in the range)."""
+    Ks = list(Ks)
+    steps = []
+    for a, b, ea, eb in zip(Ks[:-1], Ks[1:], rmse[:-1], rmse[1:]):
+        steps.append({"from_K": int(a), "to_K": int(b), "relative_gain": float((ea - eb) / ea)})
+    sat = next((s["from_K"] for s in steps if s["relative_gain"] < gain), None)
+    return {"steps": steps, "saturates_at_K": sat, "gain_threshold": gain}
+
+
+def _synthetic_summary(dataset_path):
+    """{"kind", "noise_mm"} from a `handstudio synth` dataset's synth.json, else None."""
+    import json
+    if dataset_path is None:
+        return None
+    p = Path(dataset_path) / "synth.json"
+    try:
+        d = json.loads(p.read_text()) if p.is_file() and p.stat().st_size < 1 << 20 else None
+    except (OSError, ValueError):
+        return None
+    if not isinstance(d, dict) or d.get("format") != "handstudio-synthetic":
+        return None
+    kind, noise = d.get("kind"), d.get("noise_mm")
+    return {"kind": kind if isinstance(kind, str) else None,
+            "noise_mm": float(noise) if isinstance(noise, (int, float)) else None}
+
+
+def _assemble(results, components, base_Ks, noise, options, names, groups, frames,
+              train_idx, test_idx, train_fraction, seed, template, seconds,
+              dataset_path=None) -> Evaluation:
+    errors, ours, base = {}, {}, {}
+    for K in components:
+        lab = f"ours K={K}"
+        errors[lab] = e = _errors(results, lab, test_idx)
+        tr = results[("train", K)]
+        ours[K] = dict(_stats(e), train_rmse_mm=tr["train_error"]["rmse_mm"],
+                       train_seconds=tr["seconds"],
+                       fit_seconds=float(sum(results[("fit", lab, s)]["seconds"] for s in test_idx)))
+    for K in base_Ks + [None]:
+        lab = f"baseline K={K}" if K else "baseline K=90%"
+        info = results[("pca", K)]["info"]
+        e = _errors(results, lab, test_idx)
+        name = f"baseline K={info['K']}"
+        errors[name] = e
+        base[K or "90%"] = dict(_stats(e), K=info["K"], explained_variance=info["explained"],
+                                fit_seconds=float(sum(results[("fit", lab, s)]["seconds"]
+                                                      for s in test_idx)))
+    b90 = base["90%"]
+    pers = [results[("pers", s)] for s in train_idx]
+    sweep = []
+    for j, sd in enumerate(noise):
+        reused = ("noise", j) not in results
+        lab = f"ours K={options.noise_K}" if reused else f"ours K={options.noise_K} noise={sd:g}mm"
+        e = _errors(results, lab, test_idx)
+        errors[f"ours K={options.noise_K} noise={sd:g} mm"] = e
+        tr = results[("train", options.noise_K) if reused else ("noise", j)]
+        sweep.append(dict(_stats(e), noise_mm=float(sd), K=options.noise_K,
+                          train_rmse_mm=tr["train_error"]["rmse_mm"], reused_clean_run=reused))
+    figK = 3 if 3 in components else max(components)
+    fig_train = results[("train", figK)]
+    Ks = list(components)
+    o_rmse = [ours[K]["rmse_mm"] for K in Ks]
+    synthetic = _synthetic_summary(dataset_path)
+    claims = _claims(ours, base, b90, Ks, sweep, synthetic)
+    report = {
+        "kind": "handstudio-eval", "version": 1,
+        "paper": "Khamis et al. CVPR 2015, section 5 (Fig. 3, 4, 6, 7)",
+        "dataset": {"subjects": len(frames), "frames": int(sum(len(f) for f in frames)),
+                    "points": int(sum(fr.n_points for f in frames for fr in f)),
+                    "names": list(names), "groups": list(groups),
+                    "path": None if dataset_path is None else str(dataset_path),
+                    "synthetic": synthetic},
+        "split": {"seed": int(seed), "train_fraction": float(train_fraction),
+                  "train": [names[i] for i in train_idx], "test": [names[i] for i in test_idx]},
+        "options": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(options).items()
+                    if k != "depth"},
+        "components": Ks,
+        "ours": {str(K): v for K, v in ours.items()},
+        "baseline": {str(K): v for K, v in base.items()},
+        "baseline_personalisation": {
+            "method": "Algorithm 1 on one subject with K = 1 (free mesh V^s and skeleton L^s, "
+                      "ARAP to the template; scale beta_0^s = beta_1), as Taylor et al. 2014",
+            "train_rmse_mm": [float(r["train_error"]["rmse_mm"]) for r in pers],
+            "scales": [float(r["betas"][0, 0]) for r in pers],
+            "seconds": [float(r["seconds"]) for r in pers]},
+        "noise_sweep": sweep,
+        "saturation": saturation(Ks, o_rmse),
+        "baseline_saturation": saturation(base_Ks, [base[K]["rmse_mm"] for K in base_Ks]),
+        "fig6": {"K": figK, "subjects": [names[i] for i in train_idx],
+                 "groups": [groups[i] for i in train_idx],
+                 "betas": np.asarray(fig_train["betas"]).tolist()},
+        "claims": claims,
+        "seconds": float(seconds),
+        "timing": _timing(results, frames, train_idx, test_idx, components, seconds),
+    }
+    return Evaluation(report=report, errors_mm=errors, betas=np.asarray(fig_train["betas"]),
+                      groups=tuple(groups[i] for i in train_idx), model=fig_train["model"])
+
+
+def _add_real(ev: Evaluation, results, components, base_Ks, names, frames, real_idx, paths):
+    """Put the real recordings' fits into the Evaluation: report["real"], its claim, and
+    the per-point errors as "real ours K=k" / "real baseline K=k"."""
+    ours, base = {}, {}
+    for K in components:
+        ev.errors_mm[f"real ours K={K}"] = e = _errors(results, f"ours K={K}", real_idx)
+        ours[str(K)] = _stats(e)
+    for K in base_Ks + [None]:
+        lab = f"baseline K={K}" if K else "baseline K=90%"
+        e = _errors(results, lab, real_idx)
+        Kb = results[("pca", K)]["info"]["K"]
+        ev.errors_mm[f"real baseline K={Kb}"] = e
+        base[str(K) if K else "90%"] = dict(_stats(e), K=Kb)
+    rep = ev.report
+    rep["real"] = {
+        "subjects": list(names), "paths": paths, "frames": int(sum(len(f) for f in frames)),
+        "points": int(sum(fr.n_points for f in frames for fr in f)),
+        "error": "each point's distance to its fitted surface, mm (no ground truth needed)",
+        "ours": ours, "baseline": base,
+        "fit_seconds": float(sum(r["seconds"] for k, r in results.items()
+                                 if k[0] == "fit" and k[2] in real_idx))}
+    Kc = 3 if 3 in components else max(components)
+    o, b = ours[str(Kc)], base["90%"]
+    rep["claims"].append({
+        "claim": f"on the real recordings too, ours at K={Kc} fits closer than the baseline at "
+                 f"its 90%-variance K (K={b['K']}) (RMSE of point-to-surface distance)",
+        "ours_rmse_mm": o["rmse_mm"], "baseline_rmse_mm": b["rmse_mm"],
+        "ours_mae_mm": o["mae_mm"], "baseline_mae_mm": b["mae_mm"],
+        "holds": bool(o["rmse_mm"] < b["rmse_mm"])})
+
+
+def _timing(results, frames, train_idx, test_idx, components, seconds) -> dict:
+    """Task seconds (summed over workers) per kind of work, and the wall clock."""
+    init = sum(results[("init", s)][2] for s in range(len(frames)))
+    n_frames = sum(len(f) for f in frames)
+    kinds = {"initial_poses": init,
+             "training_ours": sum(results[("train", K)]["seconds"] for K in components),
+             "baseline_personalisation": sum(results[("pers", s)]["seconds"] for s in train_idx),
+             "noise_sweep_training": sum(r["seconds"] for k, r in results.items() if k[0] == "noise"),
+             "test_fits": sum(r["seconds"] for k, r in results.items()
+                              if k[0] == "fit" and k[2] < len(frames))}     # real ones apart
+    return {"wall_seconds": float(seconds), "task_seconds": {k: float(v) for k, v in kinds.items()},
+            "initial_pose_seconds_per_frame": float(init / max(n_frames, 1)),
+            "test_fit_seconds_per_frame": float(kinds["test_fits"] / max(
+                sum(len(frames[k[2]]) for k in results if k[0] == "fit" and k[2] < len(frames)), 1)),
+            "training_seconds_per_K": {str(K): float(results[("train", K)]["seconds"])
+                                       for K in components}}
+
+
+def _claims(ours, base, b90, Ks, sweep, synthetic=None) -> list:
+    """The paper's claims, each with what this run measured and whether it holds."""
+    out = []
+    Kc = 3 if 3 in ours else max(ours)
+    o = ours[Kc]["rmse_mm"]
+    out.append({"claim": f"ours at K={Kc} beats the baseline at its 90%-variance K "
+                         f"(K={b90['K']}) on test RMSE",
+                "ours_rmse_mm": o, "baseline_rmse_mm": b90["rmse_mm"],
+                "holds": bool(o < b90["rmse_mm"]),
+                "relative_difference": float((b90["rmse_mm"] - o) / b90["rmse_mm"])})
+    for K in Ks:
+        if K in base:
+            out.append({"claim": f"ours beats the baseline at the same K={K} (RMSE)",
+                        "ours_rmse_mm": ours[K]["rmse_mm"], "baseline_rmse_mm": base[K]["rmse_mm"],
+                        "holds": bool(ours[K]["rmse_mm"] < base[K]["rmse_mm"])})
+    if 1 in ours:
+        out.append({"claim": f"ours with K=1 already beats the baseline at its 90% K "
+                             f"(K={b90['K']}) on the Fig. 4 curve (area under the fraction-"
+                             f"within-threshold curve over 0..{AUC_MAX_MM:g} mm)",
+                    "ours_auc": ours[1]["auc_10mm"], "baseline_auc": b90["auc_10mm"],
+                    "ours_within_2mm": ours[1]["within_2mm"],
+                    "baseline_within_2mm": b90["within_2mm"],
+                    "holds": bool(ours[1]["auc_10mm"] > b90["auc_10mm"])})
+    sat = saturation(Ks, [ours[K]["rmse_mm"] for K in Ks])
+    s = sat["saturates_at_K"]
+    if len(Ks) < 2:
+        verdict = None
+    elif s is not None:
+        verdict = bool(2 <= s <= 3)
+    else:       # no small gain in range: fails only if the range reaches past K = 3
+        verdict = False if max(Ks) >= 4 else None
+    out.append({"claim": "ours saturates near K = 2..3 (K -> K+1 improves test RMSE by < 5 % "
+                         "from there on)",
+                "saturates_at_K": s, "steps": sat["steps"], "holds": verdict})
+    if Kc == 3:
+        clean3d = bool(synthetic and synthetic.get("kind") == "3d"
+                       and not synthetic.get("noise_mm"))
+        out.append({"claim": "noise-free 3D test RMSE under 1.5 mm at K = 3 (issue 5 goal; "
+                             "judged on noise-free synthetic 3D data only)",
+                    "ours_rmse_mm": o, "holds": bool(o < 1.5) if clean3d else None})
+    if len(sweep) >= 2:
+        r = [p["rmse_mm"] for p in sweep]
+        out.append({"claim": "test error grows gracefully with training noise (Fig. 4 right)",
+                    "rmse_mm": r, "noise_mm": [p["noise_mm"] for p in sweep],
+                    "holds": None})
+    return out
+
+
+def claims_text(report: dict) -> list:
+    """One line per claim: 'HOLDS' / 'FAILS' / 'n/a' and the numbers."""
+    lines = []
+    for c in report["claims"]:
+        verdict = {True: "HOLDS", False: "FAILS", None: "n/a"}[c["holds"]]
+        def fmt(v):
+            if isinstance(v, float):
+                return f"{v:.3g}"
+            if isinstance(v, list):
+                return "[" + ", ".join(fmt(x) for x in v) + "]"
+            return str(v)
+        nums = ", ".join(f"{k}={fmt(v)}" for k, v in c.items()
+                         if k not in ("claim", "holds", "steps"))
+        lines.append(f"[{verdict}] {c['claim']}: {nums}")
+    return lines
+
+
+# ---- writing the report ----------------------------------------------------------------------
+def _offset_items(model, level: int = 2):
+    from handstudio.engine.surface.loop import surface_for
+    surf = surface_for(model.faces, model.n_vertices)
+    A, F, _, _ = surf.limit_mesh_operator(level)
+    mean = np.asarray(A @ model.V[0])
+    items, titles = [], []
+    for k in (1, 2):
+        if k < model.K:
+            mag = np.linalg.norm(np.asarray(A @ model.V[k]), axis=1) * 1000.0
+            items.append((mean, F, mag))
+            titles.append(f"k = {k + 1}")
+    return items, titles
+
+
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}" + ("" if n == 1 else "s")
+
+
+def save_evaluation(ev: Evaluation, out, surface_level: int = 2) -> dict:
+    """Write folder `out`: report.json, errors.npz (per-point test errors in mm per model,
+    plain arrays) and the figures FIGURES (Fig. 7 on the limit mesh of `surface_level`).
+    Returns {figure: path} (also in report.json, by file name)."""
+    import json
+
+    from handstudio.engine.core.npz import write_npz_atomic
+    from handstudio.engine.evaluate import figures as fg
+
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise HandStudioError(f"{out}: exists and is not a folder (the report is a folder)")
+    out.mkdir(parents=True, exist_ok=True)
+    rep = ev.report
+    Ks = rep["components"]
+    figs = {}
+    curves = {"ours": (Ks, [rep["ours"][str(K)]["rmse_mm"] for K in Ks])}
+    bK = [int(k) for k in rep["baseline"] if k != "90%"]
+    if bK:
+        curves["baseline"] = (bK, [rep["baseline"][str(K)]["rmse_mm"] for K in bK])
+    mae = {"ours": (Ks, [rep["ours"][str(K)]["mae_mm"] for K in Ks])}
+    if bK:
+        mae["baseline"] = (bK, [rep["baseline"][str(K)]["mae_mm"] for K in bK])
+    figs["error_vs_k"] = fg.plot_error_vs_k({f"{m}/RMSE": c for m, c in curves.items()} |
+                                            {f"{m}/MAE": c for m, c in mae.items()},
+                                            "test error (mm)", out / FIGURES["error_vs_k"],
+                                            title="Fig. 3: test error vs K")
+    b90 = rep["baseline"]["90%"]["K"]
+    thr = {f"ours K={K}": ev.errors_mm[f"ours K={K}"] for K in Ks}
+    thr[f"baseline K={b90} (90%)"] = ev.errors_mm[f"baseline K={b90}"]
+    top = float(np.percentile(np.concatenate(list(thr.values())), 99.5))
+    max_mm = float(min(20.0, max(2.0, np.ceil(1.5 * top))))
+    figs["threshold"] = fg.plot_threshold_curves(thr, out / FIGURES["threshold"], max_mm=max_mm,
+                                                 title="Fig. 4: points under the error threshold")
+    if rep["noise_sweep"]:
+        sw = rep["noise_sweep"]
+        figs["noise"] = fg.plot_noise_sweep(
+            [p["noise_mm"] for p in sw], {f"ours K={sw[0]['K']} RMSE": [p["rmse_mm"] for p in sw],
+                                          f"ours K={sw[0]['K']} MAE": [p["mae_mm"] for p in sw]},
+            out / FIGURES["noise"], ylabel="test error (mm)",
+            title="Fig. 4 right: training noise")
+    figs["beta_scatter"] = fg.plot_beta_scatter(ev.betas, list(ev.groups), out / FIGURES["beta_scatter"],
+                                                title=f"Fig. 6: training subjects' beta "
+                                                      f"(ours, K={rep['fig6']['K']})")
+    real = rep.get("real")
+    if real:
+        rc = {"ours/RMSE": (Ks, [real["ours"][str(K)]["rmse_mm"] for K in Ks]),
+              "ours/MAE": (Ks, [real["ours"][str(K)]["mae_mm"] for K in Ks])}
+        if bK:
+            rc["baseline/RMSE"] = (bK, [real["baseline"][str(K)]["rmse_mm"] for K in bK])
+            rc["baseline/MAE"] = (bK, [real["baseline"][str(K)]["mae_mm"] for K in bK])
+        figs["error_vs_k_real"] = fg.plot_error_vs_k(
+            rc, "point-to-surface error (mm)", out / FIGURES["error_vs_k_real"],
+            title=f"Fig. 3 on real recordings ({_count(len(real['subjects']), 'subject')}, "
+                  f"{_count(real['frames'], 'frame')})")
+    if ev.model is not None and ev.model.K >= 2:
+        items, titles = _offset_items(ev.model, surface_level)
+        figs["offsets"] = fg.plot_offset_components(items, titles, out / FIGURES["offsets"])
+    figs = {k: str(Path(v)) for k, v in figs.items()}
+    rep = dict(rep, figures={k: Path(v).name for k, v in figs.items()})
+    if ev.model is not None:
+        from handstudio.engine.model.hand_model import save_model
+        name = f"model_ours_K{ev.model.K}.npz"
+        save_model(ev.model, out / name)
+        rep["model"] = name
+    write_npz_atomic(out / "errors.npz", {k.replace(" ", "_"): np.asarray(v, float)
+                                          for k, v in ev.errors_mm.items()})
+    tmp = out / "report.json.tmp"
+    tmp.write_text(json.dumps(rep, indent=2, default=float))
+    tmp.replace(out / "report.json")
+    return figs

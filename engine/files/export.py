@@ -1,0 +1,734 @@
+"""Exporters: a fitted hand as rigged glTF 2.0 (.glb), posed meshes (OBJ / PLY), fitted
+parameters (JSON / CSV) and the model file.
+
+The rigged hand is the paper's "baked" model (PAPER.md Discussion: the model can be baked
+into a plain LBS mesh, the control mesh subdivided a few times):
+
+    vertices  X = A V(beta)            A = limit_mesh_operator(level) (N, M): the control
+                                       mesh subdivided `level` times, every vertex on the
+                                       exact Loop limit surface, eq. (8); rest pose
+    normals   exact limit-surface normals at those vertices
+    weights   alpha~ = A alpha         (rows of A are convex combinations, so rows of
+                                       alpha~ sum to 1); the 4 largest kept, renormalised
+    skeleton  one glTF node per bone, hierarchy = model.parents; local rest transform
+              T_b = H_{pi_b}^{-1} H_b, H_b = [[Q_b, L(beta)_b], [0, 1]], eq. (3)
+    skin      inverse bind matrices = inverse of each joint's world rest transform
+
+Axes (glTF is metres, +Y up, right-handed, a viewer looks along -Z): the engine works in the
+OpenCV camera frame (x right, y down, z forward). The glTF file holds everything in glTF
+axes: vertex positions and normals are F x with F = diag(1, -1, -1), a rotation of 180 deg
+about x, and the skeleton hangs below a node "camera_to_gltf" whose rotation is that same
+F. So a hand the camera saw with its fingers up stands upright in Blender / three.js, seen
+from the camera's side; an importer that applies the skin reproduces the fitted pose.
+
+Node tree:  "hand" (mesh + skin, no transform, a scene root)
+            "camera_to_gltf" (rotation 180 deg about x)
+              "global" (theta's global rotation and translation; identity at rest)
+                bone 0 (root) ... bones, parents as in the model
+The nodes' TRS are the rest (bind) pose. A fitted pose of one frame is written as a
+one-keyframe animation (STEP) of the bones' rotations and the global node's rotation and
+translation (pose_as="animation", the default), or set directly as the nodes' TRS
+(pose_as="nodes"); either way the inverse bind matrices stay those of the rest pose.
+
+OBJ / PLY posed meshes stay in the engine's camera frame (metres, OpenCV axes) so they
+overlay the frames' point clouds: the posed limit mesh A P(theta, beta) with P the posed
+control vertices of eq. (7), and the exact limit normals of the posed surface.
+
+All writers are atomic: a temp file beside the target, fsync, os.replace.
+"""
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from handstudio.engine.core.atomic_file import atomic_write_bytes
+from handstudio.engine.core.errors import HandStudioError
+from handstudio.engine.files.source import ExportSource, source_from_result
+from handstudio.engine.fit.result import error_stats
+from handstudio.engine.model.hand_model import HandModel, save_model
+from handstudio.engine.model.kinematics import (forward_kinematics, pose_vertices, rest_transforms,
+                                                shape_mesh)
+from handstudio.engine.surface.loop import surface_for
+
+__all__ = [
+    "DEFAULT_LEVEL", "MAX_LEVEL", "N_INFLUENCES", "GLTF_FROM_ENGINE", "FORMATS",
+    "BakedHand", "bake_hand", "baked_skin_weights", "rigid_groups", "posed_limit_mesh",
+    "ExportSource", "source_from_result", "load_export_source",
+    "glb_bytes", "write_glb", "read_glb_arrays", "skin_glb_vertices",
+    "obj_text", "ply_bytes", "write_posed_mesh", "parameters_dict", "parameters_csv",
+    "write_parameters_json", "write_parameters_csv", "export",
+]
+
+DEFAULT_LEVEL = 2
+MAX_LEVEL = 5
+N_INFLUENCES = 4
+GLTF_FROM_ENGINE = np.diag([1.0, -1.0, -1.0])     # 180 deg about x: OpenCV camera -> glTF
+FORMATS = ("glb", "obj", "ply", "json", "csv", "model")
+
+_ARRAY_BUFFER = 34962
+_ELEMENT_ARRAY_BUFFER = 34963
+_FLOAT, _USHORT, _UINT = 5126, 5123, 5125
+
+
+# ---------------------------------------------------------------------------------------
+# baking the limit surface
+# ---------------------------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class BakedHand:
+    """The limit surface of V(beta) baked to a subdivided LBS mesh (rest pose, engine axes).
+
+    vertices : (N, 3) float   A V(beta), on the limit surface
+    normals  : (N, 3) float   unit limit-surface normals, outward
+    faces    : (F, 3) int64   counter-clockwise seen from outside
+    joints   : (N, 4) int64   bone indices of the 4 largest baked weights (0 where unused)
+    weights  : (N, 4) float   their weights, descending, rows sum to 1
+    operator : (N, M) scipy.sparse   A
+    level    : int            subdivision level
+    """
+
+    vertices: np.ndarray
+    normals: np.ndarray
+    faces: np.ndarray
+    joints: np.ndarray
+    weights: np.ndarray
+    operator: object
+    level: int
+
+
+def _check_level(level) -> int:
+    try:
+        level = int(level)
+    except (TypeError, ValueError):
+        raise HandStudioError(f"subdivision level must be an integer, got {level!r}") from None
+    if not 0 <= level <= MAX_LEVEL:
+        raise HandStudioError(f"subdivision level must be in 0..{MAX_LEVEL}, got {level}")
+    return level
+
+
+def _limit_operator(model: HandModel, level: int):
+    surf = surface_for(model.faces, model.n_vertices)
+    A, F, f0, b0 = surf.limit_mesh_operator(_check_level(level))
+    return surf, A, F, f0, b0
+
+
+def rigid_groups(model: HandModel) -> np.ndarray:
+    """(B,) for each bone the nearest ancestor-or-self that has a joint DOF (or is a root).
+
+    A bone without DOFs has R_b = I, so its skinning transform A_b = G_b H_b^{-1} equals
+    its parent's for every pose (eq. 6): its skin weight can move to that ancestor without
+    changing eq. (7). (The template's finger metacarpals and tips are such bones.)
+    """
+    has_dof = np.zeros(model.n_bones, bool)
+    db = np.asarray(model.dof_bone)
+    has_dof[db[db >= 0]] = True
+    g = np.arange(model.n_bones)
+    for b, p in enumerate(model.parents):          # parents precede children
+        if p >= 0 and not has_dof[b]:
+            g[b] = g[p]
+    return g
+
+
+def baked_skin_weights(A, weights: np.ndarray, n: int = N_INFLUENCES, parents=None,
+                       groups=None):
+    """Skin weights of the baked vertices: alpha~ = A alpha reduced to n influences.
+
+    A (N, M) sparse with convex rows, weights (M, B). 1. alpha~ = A alpha. 2. With
+    `groups` (B,) (rigid_groups), weights of bones that move rigidly with an ancestor are
+    summed onto it (exact). 3. The n largest are kept; 4. each dropped weight goes to its
+    nearest kept ancestor when `parents` is given and one is kept (a bone's motion is its
+    parent's plus its own joint), the rest is spread by renormalising.
+    Returns (joints (N, n) int64, w (N, n) float), decreasing weight, rows sum to 1;
+    unused slots have joint 0 and weight 0.
+    """
+    Wb = np.clip(np.asarray(A @ np.asarray(weights, float)), 0.0, None)
+    N, B = Wb.shape
+    if groups is not None:
+        G = np.zeros((B, B))
+        G[np.arange(B), np.asarray(groups)] = 1.0
+        Wb = Wb @ G
+    n_keep = min(n, B)
+    top = np.argsort(-Wb, axis=1, kind="stable")[:, :n_keep]
+    w = np.take_along_axis(Wb, top, axis=1)
+    if parents is not None and n_keep < B:
+        parents = np.asarray(parents)
+        kept = np.zeros((N, B), bool)
+        np.put_along_axis(kept, top, w > 0, axis=1)
+        dropped = Wb * ~kept
+        # walk each dropped weight up the chain (children have larger indices than parents)
+        for b in range(B - 1, -1, -1):
+            p = parents[b]
+            if p < 0:
+                continue
+            move = dropped[:, b] > 0
+            if not move.any():
+                continue
+            to_kept = move & kept[:, p]
+            slot = np.argmax(top == p, axis=1)
+            w[to_kept, slot[to_kept]] += dropped[to_kept, b]
+            up = move & ~kept[:, p]
+            dropped[up, p] += dropped[up, b]
+            dropped[move, b] = 0.0
+        order = np.argsort(-w, axis=1, kind="stable")
+        top = np.take_along_axis(top, order, axis=1)
+        w = np.take_along_axis(w, order, axis=1)
+    s = w.sum(1, keepdims=True)
+    if np.any(s <= 0):
+        raise HandStudioError("a baked vertex has no skin weight (the model's weights are empty)")
+    w = w / s
+    joints = np.where(w > 0, top, 0).astype(np.int64)
+    if n_keep < n:
+        pad = n - n_keep
+        joints = np.pad(joints, ((0, 0), (0, pad)))
+        w = np.pad(w, ((0, 0), (0, pad)))
+    return joints, w
+
+
+def bake_hand(model: HandModel, beta=None, level: int = DEFAULT_LEVEL) -> BakedHand:
+    """Bake the limit surface of V(beta) (rest pose) to a level-`level` LBS mesh."""
+    surf, A, F, f0, b0 = _limit_operator(model, level)
+    V = shape_mesh(model, beta)
+    X = np.asarray(A @ V)
+    normals = surf.evaluate(f0, b0, V).normals
+    joints, w = baked_skin_weights(A, model.weights, parents=model.parents,
+                                   groups=rigid_groups(model))
+    return BakedHand(vertices=X, normals=normals, faces=np.asarray(F, np.int64), joints=joints,
+                     weights=w, operator=A, level=int(level))
+
+
+def posed_limit_mesh(model: HandModel, theta, beta=None, level: int = DEFAULT_LEVEL):
+    """The limit surface of the posed control mesh, eq. (7)-(8), as a level-`level` mesh.
+
+    theta (D,) (None = rest pose), beta (K,) -> (vertices (N, 3), normals (N, 3) unit,
+    faces (F, 3)), camera frame, metres.
+    """
+    surf, A, F, f0, b0 = _limit_operator(model, level)
+    theta = model.zero_pose() if theta is None else theta
+    P = pose_vertices(model, theta, beta)
+    X = np.asarray(A @ P)
+    normals = surf.evaluate(f0, b0, P).normals
+    return X, normals, np.asarray(F, np.int64)
+
+
+# ---------------------------------------------------------------------------------------
+# what an export reads: a fit result, a project subject, or a bare model
+# ---------------------------------------------------------------------------------------
+def load_export_source(path, subject: str | None = None) -> ExportSource:
+    """Open a fit result (.npz from `handstudio fit`), a project (.hsproj) or a model file.
+
+    For a project, `subject` names the subject (default: the only one with a shape, or the
+    only subject). A bare model exports its mean shape in the rest pose.
+    """
+    import zipfile
+
+    from handstudio.engine.fit.result import load_result
+    from handstudio.engine.model.hand_model import load_model
+
+    path = Path(path)
+    if not path.exists():
+        raise HandStudioError(f"{path}: no such file")
+    if path.is_dir():
+        raise HandStudioError(f"{path}: is a folder, not a fit result or project file")
+    try:
+        is_zip = zipfile.is_zipfile(path)
+        names = zipfile.ZipFile(path).namelist() if is_zip else []
+    except (OSError, zipfile.BadZipFile) as exc:
+        raise HandStudioError(f"{path}: cannot be read ({exc})") from None
+    from handstudio.engine.files.project import MANIFEST, load_project, project_subject_source
+    if MANIFEST in names:
+        return project_subject_source(load_project(path), subject, name=str(path))
+    if subject is not None:
+        raise HandStudioError(f"{path}: is not a project; a subject can only be chosen in a project")
+    if not is_zip:
+        raise HandStudioError(f"{path}: not a HandStudio fit result, project or model file")
+    kind = ""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            kind = str(z["kind"]) if "kind" in z.files else ""
+    except Exception as exc:  # noqa: BLE001 - any unreadable npz
+        raise HandStudioError(f"{path}: not a readable HandStudio file ({exc})") from None
+    if kind == "handstudio-fit":
+        return source_from_result(load_result(path), name=str(path))
+    if kind == "handstudio-model":
+        m = load_model(path)
+        return ExportSource(model=m, beta=m.default_beta(), name=str(path))
+    raise HandStudioError(f"{path}: not a HandStudio fit result, project or model file "
+                          f"(kind {kind!r})")
+
+
+# ---------------------------------------------------------------------------------------
+# glTF 2.0
+# ---------------------------------------------------------------------------------------
+def _quat(R: np.ndarray) -> list:
+    """Unit quaternion [x, y, z, w] (glTF order, w >= 0) of a rotation matrix (3, 3)."""
+    from scipy.spatial.transform import Rotation
+
+    q = Rotation.from_matrix(np.asarray(R, float)).as_quat()
+    if q[3] < 0:
+        q = -q
+    q = q / np.linalg.norm(q)
+    return [float(x) for x in q]
+
+
+def _global_matrix(theta) -> np.ndarray:
+    """[[R(theta[0:3]), theta[3:6]], [0, 1]], the root's virtual parent of eq. (5)."""
+    from handstudio.engine.model.kinematics import rodrigues
+
+    M = np.eye(4)
+    if theta is not None:
+        M[:3, :3] = rodrigues(theta[0:3])
+        M[:3, 3] = theta[3:6]
+    return M
+
+
+def _local_transforms(model: HandModel, theta, beta):
+    """(global (4, 4), local (B, 4, 4)): each bone's transform relative to its parent node
+    (the root's parent is the global node) for pose theta (None = rest: local = T_b)."""
+    if theta is None:
+        _, T = rest_transforms(model, beta)
+        return np.eye(4), T
+    pose = forward_kinematics(model, theta, beta)
+    Mg = _global_matrix(theta)
+    G = pose.G
+    par = np.where(model.parents >= 0, model.parents, 0)
+    Gp = np.where((model.parents >= 0)[:, None, None], G[par], Mg[None])
+    local = np.linalg.solve(Gp, G)              # Gp^{-1} G_b, (B, 4, 4)
+    return Mg, local
+
+
+class _Blob:
+    """The GLB binary chunk: buffer views appended with 4-byte alignment."""
+
+    def __init__(self):
+        self.parts, self.size, self.views, self.accessors = [], 0, [], []
+
+    def add(self, arr: np.ndarray, ctype: int, atype: str, target=None, minmax=False) -> int:
+        import pygltflib as g
+
+        arr = np.ascontiguousarray(arr)
+        data = arr.tobytes()
+        pad = (-self.size) % 4
+        if pad:
+            self.parts.append(b"\0" * pad)
+            self.size += pad
+        self.views.append(g.BufferView(buffer=0, byteOffset=self.size, byteLength=len(data),
+                                       target=target))
+        self.parts.append(data)
+        self.size += len(data)
+        count = arr.shape[0]
+        acc = g.Accessor(bufferView=len(self.views) - 1, byteOffset=0, componentType=ctype,
+                         count=int(count), type=atype)
+        if minmax:
+            flat = arr.reshape(count, -1)
+            acc.min = [float(x) for x in flat.min(0)]
+            acc.max = [float(x) for x in flat.max(0)]
+        self.accessors.append(acc)
+        return len(self.accessors) - 1
+
+    def bytes(self) -> bytes:
+        pad = (-self.size) % 4
+        return b"".join(self.parts) + b"\0" * pad
+
+
+def _gltf_document(model: HandModel, beta=None, theta=None, level: int = DEFAULT_LEVEL,
+                   pose_as: str = "animation", name: str = "hand", extras: dict | None = None):
+    import pygltflib as g
+
+    if pose_as not in ("animation", "nodes"):
+        raise HandStudioError(f"pose_as must be 'animation' or 'nodes', got {pose_as!r}")
+    beta = model.default_beta() if beta is None else np.asarray(beta, float)
+    baked = bake_hand(model, beta, level)
+    B = model.n_bones
+    if B > 65535:
+        raise HandStudioError(f"the model has {B} bones; glTF JOINTS_0 holds at most 65535")
+    Fm = GLTF_FROM_ENGINE
+    pos = (baked.vertices @ Fm.T).astype(np.float32)
+    nrm = baked.normals @ Fm.T
+    nrm = (nrm / np.linalg.norm(nrm, axis=1, keepdims=True)).astype(np.float32)
+    w32 = baked.weights.astype(np.float32)
+    w32[:, 0] += np.float32(1.0) - w32.sum(1, dtype=np.float32)   # exact float32 sums
+    jnt = baked.joints.astype(np.uint16)
+    idx_dtype, idx_ctype = ((np.uint16, _USHORT) if len(pos) < 65535 else (np.uint32, _UINT))
+    tri = baked.faces.astype(idx_dtype).reshape(-1)
+
+    # rest transforms: world of bone b in glTF = F H_b; inverse bind = (F H_b)^{-1}
+    H, T = rest_transforms(model, beta)
+    F4 = np.eye(4)
+    F4[:3, :3] = Fm
+    ibm = np.linalg.inv(F4[None] @ H)
+    ibm_cm = np.ascontiguousarray(np.transpose(ibm, (0, 2, 1))).astype(np.float32)  # column-major
+
+    blob = _Blob()
+    a_pos = blob.add(pos, _FLOAT, "VEC3", _ARRAY_BUFFER, minmax=True)
+    a_nrm = blob.add(nrm, _FLOAT, "VEC3", _ARRAY_BUFFER)
+    a_jnt = blob.add(jnt, _USHORT, "VEC4", _ARRAY_BUFFER)
+    a_wgt = blob.add(w32, _FLOAT, "VEC4", _ARRAY_BUFFER)
+    a_idx = blob.add(tri, idx_ctype, "SCALAR", _ELEMENT_ARRAY_BUFFER)
+    a_ibm = blob.add(ibm_cm.reshape(B, 16), _FLOAT, "MAT4")
+
+    MESH, AXES, GLOBAL, BONE0 = 0, 1, 2, 3
+    rest_local = T
+    Mg, posed_local = _local_transforms(model, theta, beta) if theta is not None else (None, None)
+    use_nodes = theta is not None and pose_as == "nodes"
+    loc = posed_local if use_nodes else rest_local
+    children = [[] for _ in range(B)]
+    roots = []
+    for b, p in enumerate(model.parents):
+        (children[p] if p >= 0 else roots).append(BONE0 + b)
+    nodes = [g.Node(name=name, mesh=0, skin=0),
+             g.Node(name="camera_to_gltf", rotation=[1.0, 0.0, 0.0, 0.0], children=[GLOBAL]),
+             g.Node(name="global", children=roots)]
+    if use_nodes:
+        nodes[GLOBAL].rotation = _quat(Mg[:3, :3])
+        nodes[GLOBAL].translation = [float(x) for x in Mg[:3, 3]]
+    for b in range(B):
+        nodes.append(g.Node(name=model.bone_names[b], translation=[float(x) for x in loc[b, :3, 3]],
+                            rotation=_quat(loc[b, :3, :3]), children=children[b] or None))
+    for n in nodes:
+        if n.children == []:
+            n.children = None
+
+    animations = []
+    if theta is not None and pose_as == "animation":
+        a_time = blob.add(np.zeros(1, np.float32), _FLOAT, "SCALAR", minmax=True)
+        samplers, channels = [], []
+
+        def channel(node, path, values, atype):
+            acc = blob.add(np.asarray(values, np.float32).reshape(1, -1), _FLOAT, atype)
+            samplers.append(g.AnimationSampler(input=a_time, output=acc, interpolation="STEP"))
+            channels.append(g.AnimationChannel(
+                sampler=len(samplers) - 1, target=g.AnimationChannelTarget(node=node, path=path)))
+
+        channel(GLOBAL, "translation", Mg[:3, 3], "VEC3")
+        channel(GLOBAL, "rotation", _quat(Mg[:3, :3]), "VEC4")
+        for b in range(B):
+            channel(BONE0 + b, "rotation", _quat(posed_local[b, :3, :3]), "VEC4")
+        animations.append(g.Animation(name="fitted pose", samplers=samplers, channels=channels))
+
+    material = g.Material(name="skin", doubleSided=False,
+                          pbrMetallicRoughness=g.PbrMetallicRoughness(
+                              baseColorFactor=[0.85, 0.64, 0.54, 1.0], metallicFactor=0.0,
+                              roughnessFactor=0.6))
+    prim = g.Primitive(attributes=g.Attributes(POSITION=a_pos, NORMAL=a_nrm, JOINTS_0=a_jnt,
+                                               WEIGHTS_0=a_wgt),
+                       indices=a_idx, material=0, mode=4)
+    data = blob.bytes()
+    info = {"generator": "HandStudio", "units": "m",
+            "axes": "glTF +Y up; engine camera frame (OpenCV x right, y down, z forward) "
+                    "rotated 180 deg about x (node camera_to_gltf)",
+            "subdivision_level": int(level), "beta": [float(x) for x in beta],
+            "bone_names": list(model.bone_names), "dof_names": list(model.dof_names),
+            "pose": None if theta is None else [float(x) for x in theta],
+            "pose_as": None if theta is None else pose_as}
+    info.update(extras or {})
+    doc = g.GLTF2(
+        asset=g.Asset(version="2.0", generator="HandStudio (Khamis et al. 2015 hand model)"),
+        scene=0, scenes=[g.Scene(name=name, nodes=[MESH, AXES])], nodes=nodes,
+        meshes=[g.Mesh(name=name, primitives=[prim])],
+        skins=[g.Skin(name="skeleton", inverseBindMatrices=a_ibm,
+                      joints=[BONE0 + b for b in range(B)], skeleton=GLOBAL)],
+        materials=[material], accessors=blob.accessors, bufferViews=blob.views,
+        buffers=[g.Buffer(byteLength=len(data))], animations=animations or [],
+        extras={"handstudio": info})
+    doc.set_binary_blob(data)
+    return doc
+
+
+def glb_bytes(model: HandModel, beta=None, theta=None, level: int = DEFAULT_LEVEL,
+              pose_as: str = "animation", name: str = "hand", extras: dict | None = None) -> bytes:
+    """The rigged, baked hand as a GLB file's bytes (see the module docstring).
+
+    beta (K,) (default the mean shape); theta (D,) a pose to include (None: rest only);
+    level: subdivision level of the baked mesh; pose_as "animation" | "nodes".
+    """
+    doc = _gltf_document(model, beta, theta, level, pose_as, name, extras)
+    return b"".join(doc.save_to_bytes())
+
+
+def write_glb(path, model: HandModel, beta=None, theta=None, level: int = DEFAULT_LEVEL,
+              pose_as: str = "animation", extras: dict | None = None) -> Path:
+    """Write the rigged hand as .glb atomically. Returns the path."""
+    data = glb_bytes(model, beta, theta, level, pose_as, Path(path).stem or "hand", extras)
+    atomic_write_bytes(path, data)
+    return Path(path)
+
+
+def _accessor_array(doc, data: bytes, i: int) -> np.ndarray:
+    acc = doc.accessors[i]
+    view = doc.bufferViews[acc.bufferView]
+    dt = {_FLOAT: np.float32, _USHORT: np.uint16, _UINT: np.uint32, 5121: np.uint8}[acc.componentType]
+    ncomp = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT4": 16}[acc.type]
+    start = (view.byteOffset or 0) + (acc.byteOffset or 0)
+    a = np.frombuffer(data, dt, count=acc.count * ncomp, offset=start)
+    return a.reshape(acc.count, ncomp) if ncomp > 1 else a
+
+
+def read_glb_arrays(data: bytes) -> dict:
+    """Read back what write_glb wrote (for checks and the app): plain numpy arrays.
+
+    Returns positions (N, 3), normals (N, 3), joints (N, 4), weights (N, 4), indices
+    (F, 3), inverse_bind (J, 4, 4) (row-major), joint_nodes (J,), node_parent (n_nodes,)
+    (-1 for roots), node_local (n_nodes, 4, 4) rest TRS, animation {node: {path: values}}
+    (first keyframe of the first animation), extras.
+    """
+    import pygltflib as g
+
+    try:
+        doc = g.GLTF2.load_from_bytes(data)
+        blob = doc.binary_blob()
+        prim = doc.meshes[0].primitives[0]
+        skin = doc.skins[0]
+    except Exception as exc:  # noqa: BLE001
+        raise HandStudioError(f"not a readable GLB ({exc})") from None
+    out = {
+        "positions": _accessor_array(doc, blob, prim.attributes.POSITION).astype(float),
+        "normals": _accessor_array(doc, blob, prim.attributes.NORMAL).astype(float),
+        "joints": _accessor_array(doc, blob, prim.attributes.JOINTS_0).astype(np.int64),
+        "weights": _accessor_array(doc, blob, prim.attributes.WEIGHTS_0).astype(float),
+        "indices": _accessor_array(doc, blob, prim.indices).astype(np.int64).reshape(-1, 3),
+        "inverse_bind": np.transpose(
+            _accessor_array(doc, blob, skin.inverseBindMatrices).astype(float).reshape(-1, 4, 4),
+            (0, 2, 1)),
+        "joint_nodes": np.array(skin.joints, np.int64),
+        "extras": doc.extras or {},
+    }
+    n = len(doc.nodes)
+    parent = -np.ones(n, np.int64)
+    local = np.tile(np.eye(4), (n, 1, 1))
+    for i, node in enumerate(doc.nodes):
+        for c in node.children or []:
+            parent[c] = i
+        local[i] = _trs_matrix(node.translation, node.rotation, node.scale, node.matrix)
+    out["node_parent"], out["node_local"] = parent, local
+    anim = {}
+    if doc.animations:
+        a = doc.animations[0]
+        for ch in a.channels:
+            vals = _accessor_array(doc, blob, a.samplers[ch.sampler].output).astype(float)
+            anim.setdefault(ch.target.node, {})[ch.target.path] = vals.reshape(-1)[:4 if ch.target.path == "rotation" else 3]
+    out["animation"] = anim
+    return out
+
+
+def _trs_matrix(t=None, r=None, s=None, matrix=None) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    if matrix is not None:
+        return np.array(matrix, float).reshape(4, 4).T
+    M = np.eye(4)
+    if r is not None:
+        M[:3, :3] = Rotation.from_quat(np.asarray(r, float)).as_matrix()
+    if s is not None:
+        M[:3, :3] = M[:3, :3] * np.asarray(s, float)[None]
+    if t is not None:
+        M[:3, 3] = t
+    return M
+
+
+def _world(parent: np.ndarray, local: np.ndarray) -> np.ndarray:
+    n = len(parent)
+    W = np.zeros_like(local)
+    done = np.zeros(n, bool)
+
+    def get(i):
+        if not done[i]:
+            W[i] = local[i] if parent[i] < 0 else get(parent[i]) @ local[i]
+            done[i] = True
+        return W[i]
+
+    for i in range(n):
+        get(i)
+    return W
+
+
+def skin_glb_vertices(arrays: dict, animated: bool = True) -> np.ndarray:
+    """Linear blend skinning computed from a GLB's own arrays (read_glb_arrays):
+    p = sum_j w_j W_j IBM_j x with W_j the joints' world matrices (after the first keyframe
+    of the animation when `animated`). Returns (N, 3) in glTF axes."""
+    local = arrays["node_local"].copy()
+    if animated:
+        for node, ch in arrays["animation"].items():
+            local[node] = _trs_matrix(ch.get("translation", local[node][:3, 3]),
+                                      ch.get("rotation", _quat(local[node][:3, :3])))
+    W = _world(arrays["node_parent"], local)
+    Jm = W[arrays["joint_nodes"]] @ arrays["inverse_bind"]          # (J, 4, 4)
+    X = np.c_[arrays["positions"], np.ones(len(arrays["positions"]))]
+    out = np.zeros((len(X), 3))
+    for k in range(arrays["joints"].shape[1]):
+        Mk = Jm[arrays["joints"][:, k]]                              # (N, 4, 4)
+        out += arrays["weights"][:, k, None] * np.einsum("nij,nj->ni", Mk[:, :3, :], X)
+    return out
+
+
+# ---------------------------------------------------------------------------------------
+# OBJ / PLY
+# ---------------------------------------------------------------------------------------
+def obj_text(vertices, faces, normals=None, comment: str = "") -> str:
+    """Wavefront OBJ text: v, vn (if normals), f (1-based, v//vn)."""
+    V = np.asarray(vertices, float)
+    F = np.asarray(faces, np.int64) + 1
+    buf = io.StringIO()
+    for line in (comment or "").splitlines():
+        buf.write(f"# {line}\n")
+    np.savetxt(buf, V, fmt="v %.9g %.9g %.9g")
+    if normals is not None:
+        np.savetxt(buf, np.asarray(normals, float), fmt="vn %.7g %.7g %.7g")
+        np.savetxt(buf, np.repeat(F, 2, axis=1), fmt="f %d//%d %d//%d %d//%d")
+    else:
+        np.savetxt(buf, F, fmt="f %d %d %d")
+    return buf.getvalue()
+
+
+def ply_bytes(vertices, faces, normals=None, comment: str = "") -> bytes:
+    """Binary little-endian PLY: float x y z [nx ny nz], faces as uchar-count int lists."""
+    V = np.asarray(vertices, np.float32)
+    F = np.asarray(faces, np.int32)
+    props = ["x", "y", "z"] + (["nx", "ny", "nz"] if normals is not None else [])
+    head = ["ply", "format binary_little_endian 1.0"]
+    head += [f"comment {c}" for c in (comment or "").splitlines()]
+    head += [f"element vertex {len(V)}"] + [f"property float {p}" for p in props]
+    head += [f"element face {len(F)}", "property list uchar int vertex_indices", "end_header"]
+    vt = np.dtype([(p, "<f4") for p in props])
+    va = np.empty(len(V), vt)
+    cols = np.c_[V, np.asarray(normals, np.float32)] if normals is not None else V
+    for i, p in enumerate(props):
+        va[p] = cols[:, i]
+    ft = np.dtype([("n", "u1"), ("i", "<i4", (3,))])
+    fa = np.empty(len(F), ft)
+    fa["n"] = 3
+    fa["i"] = F
+    return ("\n".join(head) + "\n").encode("ascii") + va.tobytes() + fa.tobytes()
+
+
+def write_posed_mesh(path, model: HandModel, beta=None, theta=None, level: int = DEFAULT_LEVEL,
+                     fmt: str | None = None, comment: str = "") -> Path:
+    """Write the posed limit mesh (theta None = rest pose) as OBJ or PLY, atomically."""
+    path = Path(path)
+    fmt = (fmt or path.suffix.lstrip(".")).lower()
+    if fmt not in ("obj", "ply"):
+        raise HandStudioError(f"{path}: posed meshes are written as obj or ply, not {fmt!r}")
+    X, N, F = posed_limit_mesh(model, theta, beta, level)
+    data = obj_text(X, F, N, comment).encode("utf-8") if fmt == "obj" else ply_bytes(X, F, N, comment)
+    atomic_write_bytes(path, data)
+    return path
+
+
+# ---------------------------------------------------------------------------------------
+# parameters
+# ---------------------------------------------------------------------------------------
+def _frame_stats(src: ExportSource, i: int) -> dict:
+    if src.distances is None or i >= len(src.distances):
+        return {}
+    s = error_stats([src.distances[i]])
+    return {k: s[k] for k in ("rmse_mm", "mae_mm", "n_points") if k in s}
+
+
+def parameters_dict(src: ExportSource) -> dict:
+    """Fitted parameters as plain JSON data: beta, per-frame theta by DOF name, errors."""
+    m = src.model
+    names = list(m.dof_names)
+    frames = []
+    for i in range(src.n_frames):
+        fr = {"frame": i, "source": src.sources[i] if i < len(src.sources) else "",
+              "theta": {n: float(v) for n, v in zip(names, src.thetas[i])}}
+        if src.init_thetas is not None and i < len(src.init_thetas):
+            fr["init_theta"] = {n: float(v) for n, v in zip(names, src.init_thetas[i])}
+        fr.update(_frame_stats(src, i))
+        frames.append(fr)
+    out = {"kind": "handstudio-parameters", "format_version": 1,
+           "units": {"translation": "m", "angles": "rad", "errors": "mm"},
+           "axes": "camera frame, OpenCV: x right, y down, z forward",
+           "side": m.side, "K": m.K, "beta": [float(x) for x in src.beta],
+           "dof_names": names, "theta_min": [float(x) for x in m.theta_min],
+           "theta_max": [float(x) for x in m.theta_max], "frames": frames}
+    if src.distances is not None:
+        out["errors"] = error_stats(src.distances)
+    if src.report:
+        keep = ("iterations", "seconds", "init", "energy", "stopped", "converged", "terms")
+        out["fit"] = {k: src.report[k] for k in keep if k in src.report}
+    return _finite_json(out)
+
+
+def _finite_json(x):
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _finite_json(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_finite_json(v) for v in x]
+    return x
+
+
+def parameters_csv(src: ExportSource) -> str:
+    """One row per frame: frame, source, the DOFs by name, beta_1..beta_K, rmse_mm, mae_mm,
+    n_points (empty when the input has no residuals)."""
+    m = src.model
+    buf = io.StringIO()
+    wr = csv.writer(buf, lineterminator="\n")
+    betas = [f"beta_{k + 1}" for k in range(m.K)]
+    wr.writerow(["frame", "source", *m.dof_names, *betas, "rmse_mm", "mae_mm", "n_points"])
+    for i in range(src.n_frames):
+        st = _frame_stats(src, i)
+        wr.writerow([i, src.sources[i] if i < len(src.sources) else "",
+                     *[repr(float(v)) for v in src.thetas[i]], *[repr(float(b)) for b in src.beta],
+                     *(repr(st[k]) if k in st else "" for k in ("rmse_mm", "mae_mm")),
+                     st.get("n_points", "")])
+    return buf.getvalue()
+
+
+def write_parameters_json(path, src: ExportSource) -> Path:
+    atomic_write_bytes(path, (json.dumps(parameters_dict(src), indent=1, allow_nan=False) + "\n")
+                       .encode("utf-8"))
+    return Path(path)
+
+
+def write_parameters_csv(path, src: ExportSource) -> Path:
+    if src.n_frames == 0:
+        raise HandStudioError(f"{src.name or 'input'}: has no fitted poses to write as CSV")
+    atomic_write_bytes(path, parameters_csv(src).encode("utf-8"))
+    return Path(path)
+
+
+# ---------------------------------------------------------------------------------------
+# one entry point
+# ---------------------------------------------------------------------------------------
+def export(src: ExportSource, fmt: str, out, frame: int | None = 0, level: int = DEFAULT_LEVEL,
+           rest: bool = False, pose_as: str = "animation") -> Path:
+    """Write `src` as `fmt` (one of FORMATS) to `out`.
+
+    glb: the baked rigged hand; with rest=False and fitted poses, frame `frame`'s pose as a
+    one-keyframe animation. obj/ply: the posed limit mesh of frame `frame` (rest pose if
+    rest or no poses). json/csv: all frames' parameters. model: the model file.
+    """
+    fmt = str(fmt).lower()
+    if fmt not in FORMATS:
+        raise HandStudioError(f"unknown export format {fmt!r}; choose from {', '.join(FORMATS)}")
+    level = _check_level(level)
+    theta = None
+    if fmt in ("glb", "obj", "ply") and not rest and src.n_frames > 0:
+        theta = src.theta(0 if frame is None else frame)
+    elif fmt in ("glb", "obj", "ply") and not rest and frame not in (None, 0):
+        src.theta(frame)                       # raises: no poses
+    if fmt == "glb":
+        extras = {"frame": None if theta is None else int(frame or 0),
+                  "frame_source": (src.sources[int(frame or 0)]
+                                   if theta is not None and int(frame or 0) < len(src.sources) else None)}
+        return write_glb(out, src.model, src.beta, theta, level, pose_as, extras)
+    if fmt in ("obj", "ply"):
+        note = (f"HandStudio posed limit mesh, level {level}, metres, camera frame (OpenCV: "
+                f"x right, y down, z forward); "
+                + ("rest pose" if theta is None else f"frame {int(frame or 0)}"))
+        return write_posed_mesh(out, src.model, src.beta, theta, level, fmt, note)
+    if fmt == "json":
+        return write_parameters_json(out, src)
+    if fmt == "csv":
+        return write_parameters_csv(out, src)
+    out = Path(out)
+    save_model(src.model, out)
+    return out
+

@@ -1,0 +1,697 @@
+"""HandStudio project files (.hsproj): the whole state of a session, UI-free.
+
+A project holds the model (embedded, or a reference to a model file), dataset references,
+and per subject: its frames (references to files, or embedded point clouds), initial and
+current/fitted poses, the shape beta, and the subject's FitResult if it was fitted; plus
+the fit settings (a JSON dict) and free metadata.
+
+File: a zip archive (docs/project-format.md) with one JSON manifest `project.json` (kind
+"handstudio-project", `schema_version`) and numeric arrays as .npy members, loaded with
+np.load(allow_pickle=False). Member names are checked (no absolute names, no "..", no
+backslashes, no duplicates) and sizes are capped (zip bombs) before anything is read;
+a file that fails any check raises HandStudioError naming the file and the reason, and
+loading never writes anything. Paths are stored relative to the project's folder where
+possible (and absolute as a fallback); in memory they are absolute.
+
+Saving is atomic (temp file in the same folder, fsync, os.replace): a crash mid-save
+leaves the last good file. Autosave: `autosave_path(p)` is a hidden sibling
+".NAME.autosave" in the same folder (so relative paths resolve the same); `find_autosave`
+returns it when it is newer than the project (or the project is gone), `recover_project`
+loads it.
+"""
+from __future__ import annotations
+
+import io
+import json
+import os
+import re
+import time
+import zipfile
+import zlib
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from handstudio.engine.core.atomic_file import atomic_write, atomic_write_bytes
+from handstudio.engine.core.errors import HandStudioError
+from handstudio.engine.data.camera import Camera
+from handstudio.engine.data.frame import Frame
+from handstudio.engine.files.source import ExportSource, source_from_result
+from handstudio.engine.fit.result import FitResult
+from handstudio.engine.model.hand_model import ARRAY_FIELDS, HandModel, validate_model
+
+__all__ = [
+    "SCHEMA_VERSION", "KIND", "SUFFIX", "MANIFEST", "FrameEntry", "SubjectEntry", "Project",
+    "save_project", "load_project", "file_kind", "project_from_result", "project_model", "subject_frames",
+    "project_subject_source", "autosave_path", "save_autosave", "find_autosave",
+    "recover_project", "discard_autosave", "atomic_write", "atomic_write_bytes",
+]
+
+SCHEMA_VERSION = 1
+KIND = "handstudio-project"
+SUFFIX = ".hsproj"
+MANIFEST = "project.json"
+
+# Limits against hostile or broken archives (bytes after decompression).
+MAX_MEMBERS = 100_000
+MAX_MANIFEST_BYTES = 64 << 20
+MAX_MEMBER_BYTES = 2 << 30
+MAX_TOTAL_BYTES = 8 << 30
+
+_SAFE_NAME = re.compile(r"[A-Za-z0-9_.\-]+(/[A-Za-z0-9_.\-]+)*")
+_ARRAY_KINDS = "biufU"
+
+
+# ---------------------------------------------------------------------------------------
+# data
+# ---------------------------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class FrameEntry:
+    """One frame of a subject: a file reference (`path`, absolute in memory) or an
+    embedded engine.data.frame.Frame (`frame`). Exactly one of the two is set."""
+
+    path: str | None = None
+    frame: Frame | None = None
+
+    def __post_init__(self):
+        if (self.path is None) == (self.frame is None):
+            raise HandStudioError("a project frame is either a file reference or an embedded frame")
+        if self.path is not None:
+            object.__setattr__(self, "path", str(self.path))
+
+    @property
+    def label(self) -> str:
+        return self.path if self.path is not None else (self.frame.source or "embedded frame")
+
+
+@dataclass(frozen=True, eq=False)
+class SubjectEntry:
+    """A subject: frames, poses (F, D) (initial and current/fitted), shape beta (K,),
+    the fit result if fitted, a group label and free metadata (JSON)."""
+
+    name: str
+    frames: tuple = ()
+    group: str = ""
+    init_thetas: np.ndarray | None = None
+    thetas: np.ndarray | None = None
+    beta: np.ndarray | None = None
+    result: FitResult | None = None
+    meta: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        object.__setattr__(self, "frames", tuple(self.frames))
+        for k in ("init_thetas", "thetas", "beta"):
+            v = getattr(self, k)
+            if v is not None:
+                object.__setattr__(self, k, np.asarray(v, float))
+
+
+@dataclass(frozen=True, eq=False)
+class Project:
+    """The model (embedded `model` or `model_path`), dataset folders, subjects, fit
+    settings (a JSON dict, e.g. FitOptions fields) and metadata."""
+
+    model: HandModel | None = None
+    model_path: str | None = None
+    datasets: tuple = ()
+    subjects: tuple = ()
+    settings: dict = field(default_factory=dict)
+    meta: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        object.__setattr__(self, "datasets", tuple(str(d) for d in self.datasets))
+        object.__setattr__(self, "subjects", tuple(self.subjects))
+        if self.model_path is not None:
+            object.__setattr__(self, "model_path", str(self.model_path))
+
+    def subject(self, name: str) -> SubjectEntry:
+        for s in self.subjects:
+            if s.name == name:
+                return s
+        raise HandStudioError(f"project has no subject {name!r} "
+                              f"(subjects: {', '.join(s.name for s in self.subjects) or 'none'})")
+
+
+def project_from_result(result: FitResult, name: str = "subject") -> Project:
+    """A project holding one fitted subject (frames embedded from the result's points)."""
+    frames = tuple(
+        FrameEntry(frame=Frame(points=p, normals=n, source=result.sources[i] if i < len(result.sources) else ""))
+        for i, (p, n) in enumerate(zip(result.points, result.normals)))
+    sub = SubjectEntry(name=name, frames=frames, init_thetas=result.init_thetas,
+                       thetas=result.thetas, beta=result.beta, result=result)
+    return Project(model=result.model, subjects=(sub,))
+
+
+# ---------------------------------------------------------------------------------------
+# saving
+# ---------------------------------------------------------------------------------------
+def _npy_bytes(a) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, np.asarray(a), allow_pickle=False)
+    return buf.getvalue()
+
+
+def _put(zf: zipfile.ZipFile, name: str, data: bytes) -> None:
+    """Write one member (the single place bytes go into the archive)."""
+    zf.writestr(name, data, compress_type=zipfile.ZIP_DEFLATED, compresslevel=1)
+
+
+def _ref(p, base: Path) -> dict:
+    ab = os.path.abspath(str(p))
+    try:
+        rel = Path(os.path.relpath(ab, base)).as_posix()
+    except ValueError:          # another drive (Windows)
+        rel = None
+    return {"relative": rel, "absolute": Path(ab).as_posix()}
+
+
+class _Writer:
+    def __init__(self, zf):
+        self.zf = zf
+
+    def array(self, name: str, a) -> str:
+        _put(self.zf, name, _npy_bytes(a))
+        return name
+
+    def model(self, prefix: str, m: HandModel) -> dict:
+        for k in ARRAY_FIELDS:
+            self.array(f"{prefix}{k}.npy", getattr(m, k))
+        return {"arrays": prefix, "bone_names": list(m.bone_names),
+                "dof_names": list(m.dof_names), "side": m.side, "meta": m.meta}
+
+    def result(self, prefix: str, r: FitResult, shared_model: HandModel | None) -> dict:
+        offs = np.cumsum([0] + [len(p) for p in r.points]).astype(np.int64)
+        cat = lambda xs, w, dt=float: (np.concatenate([np.asarray(x, dt).reshape((-1,) + w) for x in xs])
+                                       if xs else np.zeros((0,) + w, dt))
+        normals = [n if n is not None else np.zeros((len(p), 3)) for n, p in zip(r.normals, r.points)]
+        arrays = {"beta": r.beta, "thetas": r.thetas, "init_thetas": r.init_thetas,
+                  "frame_offsets": offs, "points": cat(r.points, (3,)), "normals": cat(normals, (3,)),
+                  "has_normals": np.array([n is not None for n in r.normals], bool),
+                  "faces": cat(r.faces, (), np.int64), "barys": cat(r.barys, (2,)),
+                  "distances": cat(r.distances, ())}
+        for k, v in arrays.items():
+            self.array(f"{prefix}{k}.npy", v)
+        doc = {"arrays": prefix, "init_method": r.init_method, "sources": list(r.sources),
+               "report": r.report}
+        if shared_model is not None and _models_equal(r.model, shared_model):
+            doc["model"] = "project"
+        else:
+            doc["model"] = self.model(prefix + "model/", r.model)
+        return doc
+
+
+def _models_equal(a: HandModel, b: HandModel) -> bool:
+    if a is b:
+        return True
+    return (all(np.array_equal(getattr(a, k), getattr(b, k)) for k in ARRAY_FIELDS)
+            and a.bone_names == b.bone_names and a.dof_names == b.dof_names
+            and a.side == b.side and a.meta == b.meta)
+
+
+def _manifest_and_members(project: Project, base: Path, zf) -> dict:
+    w = _Writer(zf)
+    doc = {"kind": KIND, "schema_version": SCHEMA_VERSION,
+           "saved_by": "HandStudio", "saved_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+           "meta": project.meta, "settings": project.settings,
+           "datasets": [_ref(d, base) for d in project.datasets], "subjects": []}
+    if project.model is not None:
+        doc["model"] = {"embedded": w.model("model/", project.model)}
+    elif project.model_path is not None:
+        doc["model"] = {"path": _ref(project.model_path, base)}
+    else:
+        doc["model"] = None
+    for i, s in enumerate(project.subjects):
+        pre = f"subjects/{i}/"
+        sd = {"name": s.name, "group": s.group, "meta": s.meta, "frames": []}
+        for j, fe in enumerate(s.frames):
+            if fe.path is not None:
+                sd["frames"].append({"path": _ref(fe.path, base)})
+                continue
+            fr = fe.frame
+            fp = f"{pre}frames/{j}/"
+            fd = {"embedded": fp, "source": fr.source, "timestamp": fr.timestamp,
+                  "camera": None if fr.camera is None else asdict(fr.camera),
+                  "normals": fr.normals is not None, "pixels": fr.pixels is not None}
+            w.array(fp + "points.npy", fr.points)
+            if fr.normals is not None:
+                w.array(fp + "normals.npy", fr.normals)
+            if fr.pixels is not None:
+                w.array(fp + "pixels.npy", fr.pixels)
+            sd["frames"].append(fd)
+        for k in ("init_thetas", "thetas", "beta"):
+            v = getattr(s, k)
+            sd[k] = None if v is None else w.array(f"{pre}{k}.npy", v)
+        sd["result"] = None if s.result is None else w.result(pre + "result/", s.result, project.model)
+        doc["subjects"].append(sd)
+    return doc
+
+
+def save_project(path, project: Project, *, base=None) -> Path:
+    """Write `project` to `path` atomically (temp file beside it, fsync, os.replace).
+
+    base: the folder references are made relative to (default: the project's folder).
+    Any failure leaves an existing file at `path` untouched.
+    """
+    path = Path(path)
+    base = Path(os.path.abspath(base if base is not None else (path.parent if str(path.parent) else ".")))
+    _check_project(project, str(path))
+
+    def write(fh):
+        with zipfile.ZipFile(fh, "w", allowZip64=True) as zf:
+            doc = _manifest_and_members(project, base, zf)
+            text = json.dumps(doc, indent=1, sort_keys=True, default=_json_default)
+            _put(zf, MANIFEST, text.encode("utf-8"))
+
+    return atomic_write(path, write)
+
+
+def _json_default(x):
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, (Path, tuple)):
+        return str(x) if isinstance(x, Path) else list(x)
+    raise TypeError(f"{type(x).__name__} is not JSON data")
+
+
+def _check_project(p: Project, where: str) -> None:
+    """Consistency checks shared by save and load."""
+    names = [s.name for s in p.subjects]
+    if len(set(names)) != len(names):
+        raise HandStudioError(f"{where}: subject names must be unique, got {names}")
+    D = p.model.n_dofs if p.model is not None else None
+    K = p.model.K if p.model is not None else None
+    for s in p.subjects:
+        if not isinstance(s.name, str) or not s.name:
+            raise HandStudioError(f"{where}: a subject has no name")
+        for fe in s.frames:
+            if not isinstance(fe, FrameEntry):
+                raise HandStudioError(f"{where}: subject {s.name!r}: frames must be FrameEntry")
+        for k in ("init_thetas", "thetas"):
+            v = getattr(s, k)
+            if v is None:
+                continue
+            if v.ndim != 2 or (D is not None and v.shape[1] != D) \
+                    or (s.frames and v.shape[0] != len(s.frames)):
+                raise HandStudioError(
+                    f"{where}: subject {s.name!r}: {k} has shape {v.shape}, expected "
+                    f"({len(s.frames) or 'F'}, {D or 'D'})")
+            if not np.all(np.isfinite(v)):
+                raise HandStudioError(f"{where}: subject {s.name!r}: {k} has NaN or infinite values")
+        if s.beta is not None:
+            if s.beta.ndim != 1 or (K is not None and s.beta.shape[0] != K) \
+                    or not np.all(np.isfinite(s.beta)):
+                raise HandStudioError(f"{where}: subject {s.name!r}: beta must be {K or 'K'} finite numbers")
+        if s.result is not None and not isinstance(s.result, FitResult):
+            raise HandStudioError(f"{where}: subject {s.name!r}: result must be a FitResult")
+
+
+# ---------------------------------------------------------------------------------------
+# loading
+# ---------------------------------------------------------------------------------------
+class _Reader:
+    def __init__(self, zf: zipfile.ZipFile, where: str):
+        self.zf, self.where, self.total = zf, where, 0
+        self.infos = {}
+        infos = zf.infolist()
+        if len(infos) > MAX_MEMBERS:
+            raise HandStudioError(f"{where}: the archive has {len(infos)} members (limit {MAX_MEMBERS})")
+        for info in infos:
+            n = info.filename
+            if (n.startswith("/") or "\\" in n or ":" in n or not _SAFE_NAME.fullmatch(n)
+                    or any(part in (".", "..") for part in n.split("/"))):
+                raise HandStudioError(f"{where}: unsafe member name {n!r} in the archive "
+                                      "(absolute or leaving the archive); refusing the file")
+            if n in self.infos:
+                raise HandStudioError(f"{where}: duplicate member {n!r} in the archive")
+            if info.flag_bits & 0x1:
+                raise HandStudioError(f"{where}: member {n!r} is encrypted")
+            if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
+                # deflate inflates at most ~1032x; other methods are not written by HandStudio
+                raise HandStudioError(f"{where}: member {n!r} uses an unsupported compression "
+                                      f"method ({info.compress_type})")
+            self.infos[n] = info
+        claimed = sum(i.file_size for i in infos)
+        if claimed > MAX_TOTAL_BYTES:
+            raise HandStudioError(f"{where}: the archive would unpack to {claimed} bytes "
+                                  f"(limit {MAX_TOTAL_BYTES})")
+
+    def raw(self, name: str, limit: int | None = None) -> bytes:
+        limit = MAX_MEMBER_BYTES if limit is None else limit
+        info = self.infos.get(name)
+        if info is None:
+            raise HandStudioError(f"{self.where}: member {name!r} is missing from the archive")
+        if info.file_size > limit:
+            raise HandStudioError(f"{self.where}: member {name!r} is {info.file_size} bytes (limit {limit})")
+        try:
+            with self.zf.open(info) as fh:
+                data = fh.read(min(limit, MAX_TOTAL_BYTES - self.total) + 1)
+        except (zipfile.BadZipFile, EOFError, OSError, RuntimeError, ValueError) as exc:
+            raise HandStudioError(f"{self.where}: member {name!r} is damaged ({exc})") from None
+        if len(data) > limit or self.total + len(data) > MAX_TOTAL_BYTES:
+            raise HandStudioError(f"{self.where}: member {name!r} unpacks beyond the size limit")
+        self.total += len(data)
+        return data
+
+    def array(self, name, shape=None, kinds=_ARRAY_KINDS, what=None, finite=True) -> np.ndarray:
+        if not isinstance(name, str):
+            raise HandStudioError(f"{self.where}: {what or 'an array'} reference is not a member name")
+        data = self.raw(name)
+        try:
+            a = np.load(io.BytesIO(data), allow_pickle=False)
+        except Exception as exc:  # noqa: BLE001 - object arrays, bad headers, truncation
+            raise HandStudioError(f"{self.where}: member {name!r} is not a numeric .npy array ({exc})") from None
+        if not isinstance(a, np.ndarray) or a.dtype.kind not in kinds:
+            raise HandStudioError(f"{self.where}: member {name!r} has an unsupported type")
+        if shape is not None:
+            if len(shape) != a.ndim or any(s is not None and s != t for s, t in zip(shape, a.shape)):
+                want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
+                raise HandStudioError(f"{self.where}: {what or name} has shape {a.shape}, expected {want}")
+        if a.dtype.kind == "f" and (np.any(np.isnan(a)) or (finite and not np.all(np.isfinite(a)))):
+            raise HandStudioError(f"{self.where}: {what or name} has NaN or infinite values")
+        return a
+
+
+def _need(cond, where, msg):
+    if not cond:
+        raise HandStudioError(f"{where}: {msg}")
+
+
+def _str(x, where, what, optional=False) -> str | None:
+    if x is None and optional:
+        return None
+    _need(isinstance(x, str), where, f"{what} must be a string")
+    return x
+
+
+def _dict(x, where, what) -> dict:
+    _need(isinstance(x, dict), where, f"{what} must be a JSON object")
+    return x
+
+
+def _resolve(ref, base: Path, where: str, what: str) -> str:
+    _dict(ref, where, what)
+    rel, ab = ref.get("relative"), ref.get("absolute")
+    _need(rel is None or isinstance(rel, str), where, f"{what}: relative must be a string")
+    _need(ab is None or isinstance(ab, str), where, f"{what}: absolute must be a string")
+    _need(rel or ab, where, f"{what} has no path")
+    if rel:
+        cand = os.path.normpath(os.path.join(base, rel))
+        if os.path.exists(cand) or not ab or not os.path.exists(ab):
+            return cand
+    return os.path.normpath(ab)
+
+
+def _read_model(rd: _Reader, doc, where: str) -> HandModel:
+    doc = _dict(doc, where, "model")
+    pre = _str(doc.get("arrays"), where, "model arrays")
+    # joint limits may be infinite (translations); validate_model checks V, L, weights, Q
+    a = {k: rd.array(pre + f"{k}.npy", what=f"model {k}", finite=False) for k in ARRAY_FIELDS}
+    names = doc.get("bone_names"), doc.get("dof_names")
+    _need(all(isinstance(n, list) and all(isinstance(s, str) for s in n) for n in names),
+          where, "model bone_names/dof_names must be lists of strings")
+    meta = doc.get("meta", {})
+    _need(isinstance(meta, dict), where, "model meta must be a JSON object")
+    try:
+        m = HandModel(faces=a["faces"].astype(np.int64), V=a["V"].astype(float),
+                      L=a["L"].astype(float), weights=a["weights"].astype(float),
+                      bone_names=tuple(names[0]), parents=a["parents"].astype(np.int64),
+                      Q=a["Q"].astype(float), dof_names=tuple(names[1]),
+                      dof_bone=a["dof_bone"].astype(np.int64), dof_axis=a["dof_axis"].astype(np.int64),
+                      theta_min=a["theta_min"].astype(float), theta_max=a["theta_max"].astype(float),
+                      ring_index=a["ring_index"].astype(np.int64),
+                      ring_offsets=a["ring_offsets"].astype(np.int64),
+                      side=_str(doc.get("side", "right"), where, "model side"), meta=meta)
+    except (TypeError, ValueError) as exc:
+        raise HandStudioError(f"{where}: model arrays are malformed ({exc})") from None
+    validate_model(m, where)
+    return m
+
+
+def _read_result(rd: _Reader, doc, shared: HandModel | None, where: str) -> FitResult:
+    doc = _dict(doc, where, "result")
+    pre = _str(doc.get("arrays"), where, "result arrays")
+    if doc.get("model") == "project":
+        _need(shared is not None, where, "the result uses the project's model, which is not embedded")
+        model = shared
+    else:
+        model = _read_model(rd, doc.get("model"), where)
+    D, K = model.n_dofs, model.K
+    offs = rd.array(pre + "frame_offsets.npy", (None,), "iu", "result frame_offsets").astype(np.int64)
+    F = len(offs) - 1
+    _need(F >= 1 and offs[0] == 0 and np.all(np.diff(offs) >= 0), where, "result frame offsets are invalid")
+    N = int(offs[-1])
+    g = lambda k, shape, kinds="biuf": rd.array(pre + f"{k}.npy", shape, kinds, f"result {k}")
+    beta = g("beta", (K,)).astype(float)
+    thetas = g("thetas", (F, D)).astype(float)
+    init = g("init_thetas", (F, D)).astype(float)
+    pts = g("points", (N, 3)).astype(float)
+    nrm = g("normals", (N, 3)).astype(float)
+    hn = g("has_normals", (F,), "bui").astype(bool)
+    faces = g("faces", (N,), "iu").astype(np.int64)
+    barys = g("barys", (N, 2)).astype(float)
+    dist = g("distances", (N,)).astype(float)
+    _need(N == 0 or (faces.min() >= 0 and faces.max() < len(model.faces)), where,
+          "result correspondences name faces outside the model")
+    sources = doc.get("sources", [])
+    _need(isinstance(sources, list) and all(isinstance(s, str) for s in sources), where,
+          "result sources must be a list of strings")
+    report = doc.get("report", {})
+    _need(isinstance(report, dict), where, "result report must be a JSON object")
+    sl = [slice(offs[i], offs[i + 1]) for i in range(F)]
+    return FitResult(model=model, beta=beta, thetas=thetas, init_thetas=init,
+                     init_method=_str(doc.get("init_method", ""), where, "result init_method"),
+                     points=[pts[s] for s in sl],
+                     normals=[nrm[s] if hn[i] else None for i, s in enumerate(sl)],
+                     faces=[faces[s] for s in sl], barys=[barys[s] for s in sl],
+                     distances=[dist[s] for s in sl], sources=tuple(sources), report=report)
+
+
+def _read_frame(rd: _Reader, fd, base: Path, where: str) -> FrameEntry:
+    fd = _dict(fd, where, "frame")
+    if "path" in fd:
+        return FrameEntry(path=_resolve(fd["path"], base, where, "frame path"))
+    pre = _str(fd.get("embedded"), where, "embedded frame")
+    pts = rd.array(pre + "points.npy", (None, 3), "iuf", "frame points")
+    nrm = rd.array(pre + "normals.npy", pts.shape, "iuf", "frame normals") if fd.get("normals") else None
+    pix = rd.array(pre + "pixels.npy", (len(pts), 2), "iu", "frame pixels") if fd.get("pixels") else None
+    cam = fd.get("camera")
+    if cam is not None:
+        cam = dict(_dict(cam, where, "frame camera"))
+        try:
+            if cam.get("distortion") is not None:
+                cam["distortion"] = tuple(cam["distortion"])
+            cam = Camera(**cam)
+        except TypeError as exc:
+            raise HandStudioError(f"{where}: frame camera is malformed ({exc})") from None
+    ts = fd.get("timestamp", 0.0)
+    _need(isinstance(ts, (int, float)), where, "frame timestamp must be a number")
+    fr = Frame(points=pts, normals=nrm, camera=cam, pixels=pix, timestamp=float(ts),
+               source=_str(fd.get("source", ""), where, "frame source"))
+    return FrameEntry(frame=fr)
+
+
+def load_project(path) -> Project:
+    """Read and validate a project file; any problem raises HandStudioError naming the file
+    and the reason. Never writes anything; never unpickles."""
+    path = Path(path)
+    where = str(path)
+    if not path.exists():
+        raise HandStudioError(f"{where}: no such project file")
+    if path.is_dir():
+        raise HandStudioError(f"{where}: is a folder, not a project file")
+    base = Path(os.path.abspath(path.parent))
+    try:
+        zf = zipfile.ZipFile(path, "r")
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as exc:
+        raise HandStudioError(f"{where}: not a HandStudio project (not a readable zip archive: {exc})") from None
+    try:
+        with zf:
+            rd = _Reader(zf, where)
+            if MANIFEST not in rd.infos:
+                raise HandStudioError(f"{where}: not a HandStudio project (no {MANIFEST})")
+            try:
+                doc = json.loads(rd.raw(MANIFEST, MAX_MANIFEST_BYTES).decode("utf-8"))
+            except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+                raise HandStudioError(f"{where}: {MANIFEST} is not valid JSON ({exc})") from None
+            return _project_from_doc(rd, doc, base, where)
+    except HandStudioError:
+        raise
+    except (KeyError, TypeError, ValueError, AttributeError, IndexError, RecursionError,
+            zipfile.BadZipFile, OSError, EOFError, zlib.error) as exc:
+        raise HandStudioError(f"{where}: project file is malformed ({type(exc).__name__}: {exc})") from None
+
+
+def _project_from_doc(rd: _Reader, doc, base: Path, where: str) -> Project:
+    _dict(doc, where, MANIFEST)
+    _need(doc.get("kind") == KIND, where, f"not a HandStudio project (kind {doc.get('kind')!r})")
+    ver = doc.get("schema_version")
+    _need(isinstance(ver, int) and not isinstance(ver, bool), where, "schema_version is missing")
+    if ver > SCHEMA_VERSION:
+        raise HandStudioError(f"{where}: project schema version {ver} was written by a newer "
+                              f"HandStudio; this one reads up to version {SCHEMA_VERSION}")
+    _need(ver >= 1, where, f"project schema version {ver} is not valid")
+    settings = _dict(doc.get("settings", {}), where, "settings")
+    meta = _dict(doc.get("meta", {}), where, "meta")
+    ds = doc.get("datasets", [])
+    _need(isinstance(ds, list), where, "datasets must be a list")
+    datasets = tuple(_resolve(d, base, where, "dataset path") for d in ds)
+    model, model_path = None, None
+    md = doc.get("model")
+    if md is not None:
+        md = _dict(md, where, "model")
+        if "embedded" in md:
+            model = _read_model(rd, md["embedded"], where)
+        elif "path" in md:
+            model_path = _resolve(md["path"], base, where, "model path")
+        else:
+            raise HandStudioError(f"{where}: model entry is neither embedded nor a path")
+    subs = doc.get("subjects", [])
+    _need(isinstance(subs, list), where, "subjects must be a list")
+    subjects = []
+    D = model.n_dofs if model is not None else None
+    for sd in subs:
+        sd = _dict(sd, where, "subject")
+        name = _str(sd.get("name"), where, "subject name")
+        w = f"{where}: subject {name!r}"
+        frames = sd.get("frames", [])
+        _need(isinstance(frames, list), w, "frames must be a list")
+        fes = tuple(_read_frame(rd, f, base, w) for f in frames)
+        arr = {}
+        for k, shape in (("init_thetas", (None, D)), ("thetas", (None, D)), ("beta", (None,))):
+            ref = sd.get(k)
+            arr[k] = None if ref is None else rd.array(ref, shape, "iuf", f"subject {name!r} {k}").astype(float)
+        res = sd.get("result")
+        result = None if res is None else _read_result(rd, res, model, w)
+        subjects.append(SubjectEntry(name=name, frames=fes,
+                                     group=_str(sd.get("group", ""), w, "group"),
+                                     meta=_dict(sd.get("meta", {}), w, "meta"), result=result, **arr))
+    p = Project(model=model, model_path=model_path, datasets=datasets, subjects=tuple(subjects),
+                settings=settings, meta=meta)
+    _check_project(p, where)
+    return p
+
+
+# ---------------------------------------------------------------------------------------
+# using a project
+# ---------------------------------------------------------------------------------------
+def file_kind(path) -> str | None:
+    """What a HandStudio file is, from a cheap look inside: "project" (a zip with
+    project.json), "result" (a fit result .npz), "model" (a model file), or None.
+    Never raises for unreadable files (None); reads no array data."""
+    path = Path(path)
+    try:
+        if not path.is_file() or not zipfile.is_zipfile(path):
+            return None
+        with zipfile.ZipFile(path) as zf:
+            names = set(zf.namelist())
+            if MANIFEST in names:
+                return "project"
+            if "kind.npy" not in names:
+                return None
+            info = zf.getinfo("kind.npy")
+            if info.file_size > 4096:
+                return None
+            kind = np.load(io.BytesIO(zf.read(info)), allow_pickle=False)
+        kind = str(kind)
+    except Exception:  # noqa: BLE001 - "not a HandStudio file" is the answer
+        return None
+    return {"handstudio-fit": "result", "handstudio-model": "model"}.get(kind)
+
+
+def project_model(project: Project) -> HandModel | None:
+    """The project's model: embedded, else loaded from its model_path, else None."""
+    if project.model is not None:
+        return project.model
+    if project.model_path is not None:
+        from handstudio.engine.model.hand_model import load_model
+        return load_model(project.model_path)
+    return None
+
+
+def subject_frames(subject: SubjectEntry, camera=None, options=None) -> list:
+    """The subject's frames as engine Frames (references loaded with
+    engine.data.recording.load_frame; a missing file raises HandStudioError naming it)."""
+    from handstudio.engine.data.recording import load_frame
+
+    return [fe.frame if fe.frame is not None else load_frame(fe.path, camera, options)
+            for fe in subject.frames]
+
+
+def project_subject_source(project: Project, subject: str | None = None, name: str = ""):
+    """An engine.files.source.ExportSource for one subject: its fit result if it has one, else
+    its shape and poses with the project's model. subject=None picks the only subject
+    (or the only one with a result)."""
+    where = name or "project"
+    if subject is not None:
+        s = project.subject(subject)
+    else:
+        subs = list(project.subjects)
+        fitted = [x for x in subs if x.result is not None]
+        if len(subs) == 1:
+            s = subs[0]
+        elif len(fitted) == 1:
+            s = fitted[0]
+        elif not subs:
+            model = project_model(project)
+            if model is None:
+                raise HandStudioError(f"{where}: the project has no subjects and no model")
+            return ExportSource(model=model, beta=model.default_beta(), name=where)
+        else:
+            raise HandStudioError(f"{where}: the project has several subjects; choose one with "
+                                  f"--subject ({', '.join(x.name for x in subs)})")
+    label = f"{where} [{s.name}]"
+    if s.result is not None:
+        return source_from_result(s.result, name=label)
+    model = project_model(project)
+    if model is None:
+        raise HandStudioError(f"{label}: the subject has no result and the project no model")
+    return ExportSource(model=model, beta=model.default_beta() if s.beta is None else s.beta,
+                        thetas=s.thetas if s.thetas is not None else s.init_thetas,
+                        init_thetas=s.init_thetas,
+                        sources=tuple(fe.label for fe in s.frames), name=label)
+
+
+# ---------------------------------------------------------------------------------------
+# autosave and recovery
+# ---------------------------------------------------------------------------------------
+def autosave_path(project_path) -> Path:
+    """The autosave file of a project: ".NAME.autosave" in the same folder."""
+    p = Path(project_path)
+    return p.with_name(f".{p.name}.autosave")
+
+
+def save_autosave(project: Project, project_path) -> Path:
+    """Write the autosave of `project_path` (atomically; references relative to the
+    project's folder, like the project itself)."""
+    p = Path(project_path)
+    return save_project(autosave_path(p), project, base=p.parent if str(p.parent) else ".")
+
+
+def find_autosave(project_path) -> Path | None:
+    """The autosave if it is newer than the project file (or the project is missing)."""
+    p = Path(project_path)
+    a = autosave_path(p)
+    if not a.is_file():
+        return None
+    if not p.exists() or a.stat().st_mtime_ns > p.stat().st_mtime_ns:
+        return a
+    return None
+
+
+def recover_project(project_path) -> Project | None:
+    """Load the newer autosave of `project_path`, or None if there is none. A damaged
+    autosave raises HandStudioError (naming the autosave)."""
+    a = find_autosave(project_path)
+    return None if a is None else load_project(a)
+
+
+def discard_autosave(project_path) -> None:
+    """Remove the autosave (after a successful save, or when the user declines recovery)."""
+    try:
+        autosave_path(project_path).unlink()
+    except FileNotFoundError:
+        pass
+

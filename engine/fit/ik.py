@@ -1,0 +1,452 @@
+"""Inverse kinematics of one finger: move a joint or a fingertip towards a 3D point.
+
+The app's "drag a fingertip or a joint" (issue 6, Align) is a small bound-constrained
+least-squares problem over the pose theta of PAPER.md eq. (4)-(6):
+
+    min_{theta_C}  1/2 || g_b(theta) - x ||^2    s.t.  theta_min_i <= theta_i <= theta_max_i,
+
+where g_b is the posed position of joint b (the translation of G_b, eq. 5-6; engine.
+kinematics.posed_joints), x the target (3,) in the same world (camera) frame, and C the
+*finger chain* of b: the joint DOFs of b's strict ancestors that lie below the root bone
+(`chain_dofs`). The root (wrist) DOFs and the six global DOFs are never changed, so the
+other fingers and the hand as a whole stay where they are; the DOFs of b's own bone and of
+its descendants do not move g_b and are left as they are.
+
+A fingertip is the joint of a bone without children: in the template (the WebXR hand
+skeleton, engine/template.py) the "*-tip" bones, whose joint is the end of the distal
+phalanx. `fingertips(model)` lists them.
+
+Solver: projected Levenberg-Marquardt (damped Gauss-Newton) on the analytic Jacobian
+    d g_b / d theta_j = w_j x (g_b - o_j)       (j in C)
+with w_j the world axis of DOF j and o_j a point on it (as engine.model.kinematics.Pose.dof_axes,
+dof_origins; the same derivative as PoseJacobians.dJ_dtheta). Each iteration fixes the DOFs
+that sit on a limit with the gradient pointing out of the box, takes a damped step on the
+others, clips the result into the box and keeps it only if the distance went down (else
+the damping grows). When the target is out of reach the residual stays large and
+Gauss-Newton converges only linearly, so the last steps use the full Hessian
+J^T J + sum_k r_k d2 g_k, with the exact second derivatives
+    d2 g_b / d theta_u d theta_d = w_u x (w_d x (g_b - o_d))    (u nearer the root than d)
+(`chain_hessian`). The result is a point where the residual is normal to every direction
+the chain can still move in: the reachable point nearest to the target. The joint limits
+give the thumb corner minima, so a solve stuck on a limit short of the target is retried
+once from the middle of the limit box (`solve_ik`, `restart`).
+Speed: one full FK pass per solve fixes everything above the chain; each trial step then
+walks only the chain's few bones in a compiled kernel (`_chain_kernel`: position,
+Jacobian and second derivatives together). Measured on the template (2 shared cores,
+load ~4): a drag step (warm start, target a few mm on) 0.2 ms median, 0.6 ms p95; a
+target out of reach 0.9 ms median, 1.6 ms p95.
+"""
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from handstudio.engine.core.errors import HandStudioError
+from handstudio.engine.model.hand_model import N_GLOBAL, HandModel
+from handstudio.engine.model.kinematics import forward_kinematics
+
+RESTART_GAIN = 1e-4      # m: a restart's result replaces the warm one if this much closer
+RESTART_ITERATIONS = 12  # the restart's iteration budget (it only has to find the basin)
+NEWTON_ITERATIONS = 8    # full-Newton polishing steps for an out-of-reach target
+GN_STALL = 1e-5          # m: a Gauss-Newton step less than this much closer ends GN
+STALL = 1e-9             # m: a step that brings the joint less than this much closer ends it
+GRAD_TOL = 1e-4          # ...as does |J^T r| <= GRAD_TOL |J| |r| (r within 0.006 deg of normal)
+
+__all__ = ["IKResult", "chain_dofs", "fingertips", "draggable_joints", "joint_position",
+           "chain_jacobian", "chain_hessian", "solve_ik"]
+
+
+@dataclass(frozen=True, eq=False)
+class IKResult:
+    """Outcome of `solve_ik`.
+
+    theta      : (D,) the new pose (only the entries `dofs` differ from the input's, and
+                 those lie within [theta_min, theta_max])
+    position   : (3,) the joint's posed position in the new pose (m)
+    distance   : |position - target| (m)
+    iterations : LM iterations taken
+    reached    : distance <= the tolerance asked for
+    dofs       : (n,) int, the chain DOFs that were free to move (indices into theta)
+    """
+
+    theta: np.ndarray
+    position: np.ndarray
+    distance: float
+    iterations: int
+    reached: bool
+    dofs: np.ndarray
+
+
+@functools.lru_cache(maxsize=64)
+def _chain_cached(parents_b: bytes, dof_bone_b: bytes, joint: int) -> tuple:
+    parents = np.frombuffer(parents_b, np.int64)
+    dof_bone = np.frombuffer(dof_bone_b, np.int64)
+    bones = []
+    a = int(parents[joint])
+    while a >= 0 and parents[a] >= 0:        # strict ancestors below the root
+        bones.append(a)
+        a = int(parents[a])
+    sel = np.isin(dof_bone, bones) & (np.arange(len(dof_bone)) >= N_GLOBAL)
+    return tuple(int(i) for i in np.nonzero(sel)[0])
+
+
+def _check_joint(model: HandModel, joint) -> int:
+    j = int(joint)
+    if not 0 <= j < model.n_bones:
+        raise HandStudioError(f"ik: joint index {joint!r} is out of range (the model has "
+                              f"{model.n_bones} bones)")
+    return j
+
+
+def chain_dofs(model: HandModel, joint: int) -> np.ndarray:
+    """Indices into theta (ascending) of the DOFs that move joint `joint` within its finger:
+    the joint DOFs of its strict ancestors except the root bone's. (n,) int64, maybe empty
+    (the wrist, the metacarpal joints)."""
+    j = _check_joint(model, joint)
+    return np.array(_chain_cached(np.ascontiguousarray(model.parents, np.int64).tobytes(),
+                                  np.ascontiguousarray(model.dof_bone, np.int64).tobytes(), j),
+                    np.int64)
+
+
+def fingertips(model: HandModel) -> np.ndarray:
+    """Bones without children whose finger chain can move them (the five "*-tip" bones of
+    the template), ascending. (F,) int64."""
+    parents = np.asarray(model.parents)
+    has_child = np.zeros(model.n_bones, bool)
+    has_child[parents[parents >= 0]] = True
+    return np.array([b for b in range(model.n_bones)
+                     if not has_child[b] and len(chain_dofs(model, b))], np.int64)
+
+
+def draggable_joints(model: HandModel) -> np.ndarray:
+    """Every joint a finger chain can move (tips and the inner finger joints), ascending."""
+    return np.array([b for b in range(model.n_bones) if len(chain_dofs(model, b))], np.int64)
+
+
+def joint_position(model: HandModel, theta, joint: int, beta=None) -> np.ndarray:
+    """Posed position g_b (3,) of joint `joint`, eq. (5)-(6)."""
+    return forward_kinematics(model, theta, beta).joints[_check_joint(model, joint)].copy()
+
+
+def _jacobian(pose, joint: int, dofs: np.ndarray, dof_pos: np.ndarray) -> np.ndarray:
+    # column j: w_j x (g_b - o_j), w_j / o_j = world axis / origin of DOF dofs[j]
+    w = pose.dof_axes[dof_pos]                       # (n, 3)
+    d = pose.joints[joint][None, :] - pose.dof_origins[dof_pos]
+    return np.cross(w, d).T                          # (3, n)
+
+
+@dataclass(frozen=True, eq=False)
+class _Path:
+    """A joint's finger chain as the kernel walks it (root outwards).
+
+    start : bone whose posed transform G is fixed during the solve (the parent of the
+            first bone with chain DOFs; the metacarpal for a finger)
+    path  : (k,) bones from that first bone down to the joint itself
+    ptr   : (k,) path bone q owns chain DOFs dofs[ptr[q]:ptr[q+1]] (the joint's own none)
+    dofs  : (n,) theta indices in path order (bone by bone, table order within a bone,
+            so a DOF's rotation turns the axes of every later one, eq. 4)
+    axis  : (n,) their local axes
+    """
+
+    start: int
+    path: np.ndarray
+    ptr: np.ndarray
+    dofs: np.ndarray
+    axis: np.ndarray
+
+
+@functools.lru_cache(maxsize=64)
+def _path_cached(parents_b: bytes, dof_bone_b: bytes, dof_axis_b: bytes, joint: int) -> _Path:
+    parents = np.frombuffer(parents_b, np.int64)
+    dof_bone = np.frombuffer(dof_bone_b, np.int64)
+    dof_axis = np.frombuffer(dof_axis_b, np.int64)
+    chain = set(_chain_cached(parents_b, dof_bone_b, joint))
+    up = []                                   # the joint and its ancestors, joint first
+    a = joint
+    while a >= 0:
+        up.append(a)
+        a = int(parents[a])
+    down = up[::-1]                           # root ... joint
+    owns = [[d for d in range(len(dof_bone)) if d in chain and dof_bone[d] == c] for c in down]
+    first = next((q for q, o in enumerate(owns) if o), len(down) - 1)
+    path = down[first:]
+    dofs = [d for o in owns[first:] for d in o]
+    ptr = np.cumsum([0] + [len(o) for o in owns[first:]])
+    return _Path(start=int(parents[path[0]]), path=np.array(path, np.int64),
+                 ptr=ptr.astype(np.int64), dofs=np.array(dofs, np.int64),
+                 axis=dof_axis[np.array(dofs, np.int64)].astype(np.int64)
+                 if dofs else np.zeros(0, np.int64))
+
+
+def _path(model: HandModel, joint: int) -> _Path:
+    return _path_cached(np.ascontiguousarray(model.parents, np.int64).tobytes(),
+                        np.ascontiguousarray(model.dof_bone, np.int64).tobytes(),
+                        np.ascontiguousarray(model.dof_axis, np.int64).tobytes(), joint)
+
+
+@njit(cache=True, nogil=True)
+def _chain_kernel(G0, Tp, ptr, axis, t, second, g, J, S):  # pragma: no cover - compiled
+    """Position, Jacobian and (if `second`) second derivatives of the joint at the end of a
+    path, eq. (5)-(6) restricted to the chain.
+
+    G0 (4,4): posed transform of the path's fixed parent; Tp (k,4,4): parent-relative rest
+    transforms T of the path bones (the last is the joint's bone, whose own rotation does
+    not move it); t (n,) the chain angles in path order. Fills g (3,), J (3,n) with
+    J[:, s] = w_s x (g - o_s), and S (n,n,3) with S[a, c] = w_a x J[:, c] for a <= c (a nearer
+    the root: rotating about w_a turns w_c, o_c and g rigidly), symmetric.
+    """
+    n = t.shape[0]
+    k = Tp.shape[0]
+    R = np.empty((3, 3))
+    p = np.empty(3)
+    Rn = np.empty((3, 3))
+    pn = np.empty(3)
+    w = np.empty((n, 3))
+    o = np.empty((n, 3))
+    for i in range(3):
+        for c in range(3):
+            R[i, c] = G0[i, c]
+        p[i] = G0[i, 3]
+    for q in range(k):
+        for i in range(3):             # [R | p] <- [R | p] T_q
+            for c in range(3):
+                Rn[i, c] = R[i, 0] * Tp[q, 0, c] + R[i, 1] * Tp[q, 1, c] + R[i, 2] * Tp[q, 2, c]
+            pn[i] = R[i, 0] * Tp[q, 0, 3] + R[i, 1] * Tp[q, 1, 3] + R[i, 2] * Tp[q, 2, 3] + p[i]
+        for i in range(3):
+            for c in range(3):
+                R[i, c] = Rn[i, c]
+            p[i] = pn[i]
+        if q == k - 1:
+            break
+        for s in range(ptr[q], ptr[q + 1]):
+            a = axis[s]
+            for i in range(3):
+                w[s, i] = R[i, a]      # world axis: this bone's earlier DOFs already applied
+                o[s, i] = p[i]
+            cs = math.cos(t[s])
+            sn = math.sin(t[s])
+            j1 = (a + 1) % 3
+            k1 = (a + 2) % 3
+            for i in range(3):         # R <- R R_a(t_s)
+                cj = R[i, j1]
+                ck = R[i, k1]
+                R[i, j1] = cs * cj + sn * ck
+                R[i, k1] = -sn * cj + cs * ck
+    for i in range(3):
+        g[i] = p[i]
+    for s in range(n):
+        v0 = p[0] - o[s, 0]
+        v1 = p[1] - o[s, 1]
+        v2 = p[2] - o[s, 2]
+        J[0, s] = w[s, 1] * v2 - w[s, 2] * v1
+        J[1, s] = w[s, 2] * v0 - w[s, 0] * v2
+        J[2, s] = w[s, 0] * v1 - w[s, 1] * v0
+    if second:
+        for a in range(n):
+            for c in range(a, n):
+                x0 = w[a, 1] * J[2, c] - w[a, 2] * J[1, c]
+                x1 = w[a, 2] * J[0, c] - w[a, 0] * J[2, c]
+                x2 = w[a, 0] * J[1, c] - w[a, 1] * J[0, c]
+                S[a, c, 0] = x0
+                S[a, c, 1] = x1
+                S[a, c, 2] = x2
+                S[c, a, 0] = x0
+                S[c, a, 1] = x1
+                S[c, a, 2] = x2
+
+
+class _ChainEval:
+    """Evaluates one joint's chain for trial angles t (path order), the rest of the pose
+    fixed: G of the path's parent and the rest transforms come from one full FK pass."""
+
+    def __init__(self, model: HandModel, theta: np.ndarray, joint: int, beta):
+        self.path = _path(model, joint)
+        pose = forward_kinematics(model, theta, beta)
+        pth = self.path
+        self.G0 = np.ascontiguousarray(pose.G[pth.start])
+        self.Tp = np.ascontiguousarray(pose.T[pth.path])
+        n = len(pth.dofs)
+        self.g = np.empty(3)
+        self.J = np.empty((3, n))
+        self.S = np.empty((n, n, 3))
+
+    def __call__(self, t: np.ndarray, second: bool = False):
+        """(g (3,), J (3, n), S (n, n, 3) or None); arrays are reused, copy to keep."""
+        pth = self.path
+        _chain_kernel(self.G0, self.Tp, pth.ptr, pth.axis, np.ascontiguousarray(t, float),
+                      second, self.g, self.J, self.S)
+        return self.g, self.J, (self.S if second else None)
+
+
+def chain_hessian(model: HandModel, theta, joint: int, beta=None) -> tuple:
+    """Joint position, Jacobian and second derivatives w.r.t. its chain DOFs.
+
+    Returns (g (3,), J (3, n), T (n, n, 3)) for dofs = chain_dofs(joint) (ascending):
+    T[a, c] = d2 g_b / dtheta_a dtheta_c = w_u x (w_d x (g_b - o_d)), where u is whichever
+    of the two DOFs is nearer the root (its rotation turns the other's axis) and d the other.
+    """
+    j = _check_joint(model, joint)
+    theta = np.asarray(theta, float).reshape(-1)
+    if not len(_path(model, j).dofs):
+        return joint_position(model, theta, j, beta), np.zeros((3, 0)), np.zeros((0, 0, 3))
+    ev = _ChainEval(model, theta, j, beta)
+    g, J, S = ev(theta[ev.path.dofs], second=True)
+    order = np.argsort(ev.path.dofs)              # path order -> ascending theta index
+    return g.copy(), J[:, order].copy(), S[np.ix_(order, order)].copy()
+
+
+def _dof_positions(model: HandModel, dofs: np.ndarray) -> np.ndarray:
+    """Rows of Pose.dof_axes (ordered like the joint DOFs of theta[6:]) for theta indices."""
+    joint_dofs = np.nonzero((np.asarray(model.dof_bone) >= 0)
+                            & (np.arange(model.n_dofs) >= N_GLOBAL))[0]
+    where = {int(d): i for i, d in enumerate(joint_dofs)}
+    return np.array([where[int(d)] for d in dofs], np.int64)
+
+
+def chain_jacobian(model: HandModel, theta, joint: int, beta=None, dofs=None) -> tuple:
+    """Joint position and its analytic derivative w.r.t. the chain DOFs.
+
+    theta (D,), beta (K,); dofs (n,) indices into theta (default `chain_dofs(joint)`; any
+    joint DOFs may be given). Returns (g (3,), J (3, n)) with J[:, j] = d g_b / d theta_dofs[j]
+    = w_j x (g_b - o_j) (zero for DOFs that do not move the joint).
+    """
+    j = _check_joint(model, joint)
+    dofs = chain_dofs(model, j) if dofs is None else np.asarray(dofs, np.int64).reshape(-1)
+    if np.any(dofs < N_GLOBAL) or np.any(np.asarray(model.dof_bone)[dofs] < 0):
+        raise HandStudioError("ik: chain_jacobian takes joint DOFs only (not the global six)")
+    pose = forward_kinematics(model, theta, beta)
+    J = _jacobian(pose, j, dofs, _dof_positions(model, dofs))
+    anc = np.zeros(model.n_bones, bool)              # DOFs of non-ancestors do not move g_b
+    a = int(model.parents[j])
+    while a >= 0:
+        anc[a] = True
+        a = int(model.parents[a])
+    J[:, ~anc[np.asarray(model.dof_bone)[dofs]]] = 0.0
+    return pose.joints[j].copy(), J
+
+
+def solve_ik(model: HandModel, theta, joint: int, target, beta=None, *,
+             max_iterations: int = 40, tolerance: float = 1e-5, damping: float = 1e-4,
+             restart: bool = True) -> IKResult:
+    """Move joint `joint` (a bone index; a fingertip for a "*-tip" bone) towards `target`.
+
+    theta (D,) the current pose, target (3,) world point (m), beta (K,) the shape (default
+    (1, 0, ...)). Only the finger chain `chain_dofs(model, joint)` changes; those DOFs are
+    first clipped into [theta_min, theta_max] and stay there. Projected Levenberg-Marquardt
+    (see the module docstring) stops when the distance is below `tolerance` (m), when no
+    step lowers it any more, or after `max_iterations`. `damping` is the initial LM lambda
+    relative to the largest diagonal entry of J^T J. A target out of reach is finished by
+    a few full-Newton steps (`chain_hessian`). With `restart`, a solve that stops short of
+    the target with a DOF on a limit is repeated from the middle of the chain's limit box
+    (the limits give the thumb's distance corner minima) and the closer result is kept
+    (the warm one unless the other is RESTART_GAIN closer, so a drag does not flicker).
+    Returns an IKResult; a joint without a chain (the wrist) comes back unchanged.
+    """
+    j = _check_joint(model, joint)
+    theta = np.array(theta, float).reshape(-1)
+    if theta.shape[0] != model.n_dofs:
+        raise HandStudioError(f"ik: theta has {theta.shape[0]} entries, the model has "
+                              f"D = {model.n_dofs}")
+    x = np.asarray(target, float).reshape(-1)
+    if x.shape != (3,) or not np.all(np.isfinite(x)):
+        raise HandStudioError(f"ik: the target must be a finite 3D point, got {target!r}")
+    pth = _path(model, j)
+    dofs = pth.dofs                                   # path order (root outwards)
+    if len(dofs) == 0:
+        g = joint_position(model, theta, j, beta)
+        d = float(np.linalg.norm(g - x))
+        return IKResult(theta, g, d, 0, bool(d <= tolerance), chain_dofs(model, j))
+    lo = np.asarray(model.theta_min, float)[dofs]
+    hi = np.asarray(model.theta_max, float)[dofs]
+    t0 = np.clip(theta[dofs], lo, hi)
+    ev = _ChainEval(model, theta, j, beta)
+    args = (ev, x, lo, hi)
+    opts = (tolerance, damping)
+
+    def polish(res):
+        # out of reach: a few full-Newton steps from the Gauss-Newton point (GN converges
+        # only linearly when the residual stays large)
+        if res[2] <= tolerance:
+            return res
+        t, g, d, it = _lm(res[0], *args, NEWTON_ITERATIONS, *opts, newton=True)
+        return t, g, d, res[3] + it
+
+    best = polish(_lm(t0, *args, max_iterations, *opts))
+    t = best[0]
+    if restart and best[2] > tolerance and np.any((t <= lo) | (t >= hi)):
+        # stuck on a limit short of the target (where the corner minima are): try again
+        other = _lm(0.5 * (lo + hi), *args, min(max_iterations, RESTART_ITERATIONS), *opts)
+        if other[2] < best[2] - RESTART_GAIN:
+            if other[2] > tolerance:                  # finish in the better basin
+                more = polish(_lm(other[0], *args, max_iterations, *opts))
+                other = (more[0], more[1], more[2], other[3] + more[3])
+            best = (other[0], other[1], other[2], best[3] + other[3])
+    t, g, d, it = best
+    theta[dofs] = t
+    return IKResult(theta, g, d, it, bool(d <= tolerance), chain_dofs(model, j))
+
+
+def _lm(t, ev, x, lo, hi, max_iterations, tolerance, damping, newton: bool = False):
+    """Projected Levenberg-Marquardt over the chain angles t (n,) (path order, inside the
+    box [lo, hi]), see `solve_ik`: Gauss-Newton (J^T J), or with `newton` the full Hessian
+    of the distance (falling back to J^T J where it is indefinite).
+    Returns (t, g (3,), distance, iterations)."""
+    t = np.array(t, float)
+    g, J, S = ev(t, second=newton)
+    r = g - x
+    cost = float(r @ r)
+    it = 0
+    lam = None
+    tol2 = tolerance * tolerance
+    while it < max_iterations and cost > tol2:
+        it += 1
+        grad = J.T @ r                               # gradient of cost / 2
+        # 1. active set: at a limit with the descent direction -grad pointing outwards
+        active = ((t <= lo) & (grad > 0)) | ((t >= hi) & (grad < 0))
+        free = ~active
+        if not np.any(free):
+            break
+        # converged: the residual is (almost) normal to the chain's reachable directions
+        if np.abs(grad[free]).max() <= GRAD_TOL * np.abs(J).max() * np.sqrt(cost):
+            break
+        # 2. Hessian of cost / 2: J^T J (+ sum_k r_k d2 g_k with `newton`: the second term
+        #    matters when the target is out of reach and r stays large)
+        JtJ = J.T @ J
+        H = JtJ + S @ r if newton else JtJ
+        Hf = H[np.ix_(free, free)]
+        if lam is None:
+            lam = damping * max(float(np.max(np.diag(JtJ))), 1e-12)
+        gf = grad[free]
+        eye = np.eye(len(gf))
+        improved = False
+        for _ in range(16):
+            # 3. damped step on the free DOFs, clipped into the box
+            try:
+                Lc = np.linalg.cholesky(Hf + lam * eye)
+            except np.linalg.LinAlgError:          # indefinite: the Gauss-Newton part
+                Lc = np.linalg.cholesky(JtJ[np.ix_(free, free)] + lam * eye)
+            step = -np.linalg.solve(Lc.T, np.linalg.solve(Lc, gf))
+            t_new = t.copy()
+            t_new[free] += step
+            t_new = np.clip(t_new, lo, hi)
+            g_new, J_new, S_new = ev(t_new, second=newton)
+            r_new = g_new - x
+            c_new = float(r_new @ r_new)
+            if c_new < cost:
+                # ...or the distance fell by less than STALL (m) in this step
+                small = np.sqrt(cost) - np.sqrt(c_new) < (STALL if newton else GN_STALL) or \
+                    float(np.max(np.abs(t_new - t))) < 1e-12
+                t, r, cost = t_new, r_new, c_new
+                J, S = J_new.copy(), (S_new.copy() if newton else None)
+                lam = max(lam * 0.2, 1e-15)
+                improved = not small
+                break
+            lam *= 10.0
+        if not improved:
+            break
+    d = float(np.sqrt(cost))
+    return t, r + x, d, it

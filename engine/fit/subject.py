@@ -1,0 +1,174 @@
+"""Fit one subject end to end: initialise every frame, personalise, and package the result.
+
+    result = fit_subject(model, frames, init="auto")          # or init=thetas (F, D)/(D,)
+
+Initialisation is per frame: "auto" runs engine.fit.auto_init.search_initial_pose on each frame
+(orientation search x articulation presets, short fits, per-finger refinement); an array
+gives the poses the user set (the app's drag, or a pose file), used as they are or, with
+search_articulation=True, with their finger articulation searched first
+(engine.fit.auto_init.articulation_search: the global pose kept, ~0.25 s per frame). The
+result says which was used (`init_method`). Then engine.fit.personalize.Personalizer runs the
+schedule and the per-point residuals give the report (rmse, mae, fraction within 2/5/10 mm).
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from handstudio.engine.core.errors import HandStudioError
+from handstudio.engine.fit.auto_init import (ARTICULATION_BUDGET_S, articulation_search,
+                                             search_initial_pose)
+from handstudio.engine.fit.personalize import FitOptions, Personalizer
+from handstudio.engine.fit.schedules import DEFAULT_FIT, fit_schedule
+from handstudio.engine.fit.result import FitResult, error_stats
+from handstudio.engine.model.hand_model import HandModel
+
+WRIST_DOFS = ("wrist-dev", "wrist-flex")
+
+
+def default_options(model: HandModel, **changes) -> FitOptions:
+    """FitOptions for fitting a subject: the fast test-time schedule, and the wrist DOFs
+    held fixed (the template has no forearm, so the two wrist rotations act on the same
+    rigid palm as the global rotation: a null space)."""
+    fixed = tuple(i for i, n in enumerate(model.dof_names) if n in WRIST_DOFS)
+    base = FitOptions(fixed_dofs=fixed, schedule=fit_schedule(DEFAULT_FIT), tol=1e-4)
+    from dataclasses import replace
+    return replace(base, **changes)
+
+
+def initial_poses(model: HandModel, frames, init="auto", beta=None, options=None, cancel=None,
+                  search_articulation: bool = False,
+                  search_budget_s: float | None = ARTICULATION_BUDGET_S):
+    """(thetas (F, D), beta (K,), method) for the frames.
+
+    init: "auto" (search_initial_pose per frame, method "auto"), the poses the user set
+    ((F, D) or (D,), method "user"), or a list of F entries, each a pose (D,) or None: the
+    frames with None start from search_initial_pose, the others as user poses (method
+    "user+auto" / "user+search+auto"; the app's "Start the fit from this pose" sets the
+    pose of the frame it was set on). search_articulation: with user poses, keep each pose's
+    global placement and search its finger articulation (engine.fit.auto_init.
+    articulation_search, search_budget_s per frame; method "user+search"; the searches'
+    median shape estimate becomes the returned beta): for a rough
+    start (a pose set by hand with the fingers not matched). Off by default: the other
+    callers pass poses that are already fitted or searched (evaluation, the app's cancel
+    path) and must be used as they are.
+
+    With a cancel token set, the search stops early: frames not yet searched start from the
+    last pose found (the fit that follows then returns at once, "cancelled").
+    """
+    from handstudio.engine.core.cancel import is_cancelled
+
+    F, D = len(frames), model.n_dofs
+    poses = _per_frame_poses(init, F, D)                  # (D,) arrays, None: automatic
+    given = [f for f in range(F) if poses[f] is not None]
+    th = np.zeros((F, D))
+    for f in given:
+        th[f] = poses[f]
+    b = model.default_beta() if beta is None else np.array(beta, float)
+    if search_articulation and given:
+        found = []
+        for f in given:
+            if is_cancelled(cancel):
+                break  # the remaining frames start from the poses given
+            th[f], info = articulation_search(model, frames[f], th[f], b, options,
+                                              budget_s=search_budget_s, cancel=cancel)
+            found.append(info["beta"])
+        if found:   # the searches' shape estimates (median over frames) start the fit
+            b = np.median(np.array(found), axis=0)
+    last = th[given[0]].copy() if given else None
+    sizes = []
+    for f in range(F):
+        if poses[f] is not None:
+            continue
+        if last is not None and is_cancelled(cancel):
+            th[f] = last           # the fit that follows returns at once, "cancelled"
+            continue
+        th[f], bf, _ = search_initial_pose(model, frames[f], beta if not given else b,
+                                           options=options, cancel=cancel)
+        sizes.append(bf[0])
+        last = th[f].copy()
+    if not given:                  # every frame automatic: the size from their searches
+        b[0] = float(np.median(sizes))
+    return th, b, init_method(init, search_articulation)
+
+
+def _per_frame_poses(init, F: int, D: int) -> list:
+    """initial_poses' init as F entries: a pose (D,) each, or None (automatic)."""
+    if isinstance(init, str):
+        if init != "auto":
+            raise HandStudioError(f"initial poses: 'auto' or poses, got {init!r}")
+        return [None] * F
+    if isinstance(init, (list, tuple)) and any(t is None for t in init):
+        if len(init) != F:
+            raise HandStudioError(f"initial poses: {len(init)} entries for {F} frames")
+        out = [None if t is None else np.asarray(t, float) for t in init]
+        for f, t in enumerate(out):
+            if t is not None and t.shape != (D,):
+                raise HandStudioError(f"initial pose of frame {f} must have {D} values, "
+                                      f"got {t.shape}")
+        return out
+    th = np.array(init, float)
+    if th.ndim == 1:
+        th = np.tile(th, (F, 1))
+    if th.shape != (F, D):
+        raise HandStudioError(f"initial poses must be ({F}, {D}) or ({D},), got {th.shape}")
+    return list(th)
+
+
+def init_method(init, search_articulation: bool = False) -> str:
+    """The label initial_poses gives its result (report["init"]): "auto", "user",
+    "user+search", "user+auto" or "user+search+auto"."""
+    if isinstance(init, str):
+        return "auto"
+    partly = isinstance(init, (list, tuple)) and any(t is None for t in init)
+    return "user" + ("+search" if search_articulation else "") + ("+auto" if partly else "")
+
+
+def fit_subject(model: HandModel, frames, init="auto", beta=None, options: FitOptions | None = None,
+                progress=None, cancel=None, init_label: str | None = None,
+                score_truth: bool = True, search_articulation: bool = False,
+                search_budget_s: float | None = ARTICULATION_BUDGET_S) -> FitResult:
+    """Personalise `model` to a subject's frames (list of engine.data.frame.Frame).
+
+    init / search_articulation / search_budget_s: as initial_poses ("auto", or user poses,
+    optionally with their finger articulation searched first: report["init"] says which).
+
+    When the frames come from `handstudio synth` (ground truth beside them) the report also
+    holds report["ground_truth"] (engine.fit.truth.score_result).
+    """
+    if not frames:
+        raise HandStudioError("no frames to fit")
+    t0 = time.perf_counter()
+    opts = options or default_options(model)
+    thetas0, beta0, method = initial_poses(model, frames, init, beta, opts, cancel,
+                                           search_articulation, search_budget_s)
+    if init_label:
+        method = init_label
+    t_init = time.perf_counter() - t0
+    pz = Personalizer(model, opts)
+    rep = pz.fit(frames, thetas0, beta0, progress=progress, cancel=cancel)
+    st = rep.state
+    report = error_stats(rep.distances)
+    report.update({
+        "beta": [float(x) for x in st.beta], "theta": st.thetas.tolist(),
+        "dof_names": list(model.dof_names), "iterations": int(rep.iterations),
+        "seconds": float(time.perf_counter() - t0), "init_seconds": float(t_init),
+        "init": method, "energy": float(rep.energy),
+        "terms": {k: float(v) for k, v in rep.terms.items()},
+        "stopped": rep.reason, "converged": bool(rep.converged), "frames": len(frames),
+        "per_frame": [error_stats([d]) for d in rep.distances],
+    })
+    res = FitResult(model=model, beta=st.beta.copy(), thetas=st.thetas.copy(),
+                     init_thetas=thetas0, init_method=method,
+                     points=[np.asarray(f.points) for f in frames],
+                     normals=[None if f.normals is None else np.asarray(f.normals) for f in frames],
+                     faces=[np.asarray(x) for x in st.faces], barys=[np.asarray(x) for x in st.barys],
+                     distances=list(rep.distances), sources=tuple(f.source for f in frames),
+                     report=report)
+    if score_truth:
+        from handstudio.engine.fit.truth import score_result
+        gt = score_result(res)
+        if gt is not None:
+            report["ground_truth"] = gt
+    return res

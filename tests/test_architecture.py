@@ -1,0 +1,44 @@
+"""The house: the engine's layers import downward only and the engine imports no app, Qt,
+VTK or pyvista (import-linter contracts in pyproject.toml; function-level imports count)."""
+from __future__ import annotations
+
+import importlib.util
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+# lint-imports, run by this interpreter (so it analyses the handstudio this run imports)
+LINT = ("import sys; sys.argv = ['lint-imports', *sys.argv[1:]]; "
+        "import importlinter.cli as c; sys.exit(c.lint_imports_command())")
+
+
+def _lint(config: Path, cwd: Path, path_first: Path | None = None):
+    if importlib.util.find_spec("importlinter") is None:
+        pytest.skip("import-linter is not installed (pip install '.[dev]')")
+    code = LINT if path_first is None else f"import sys; sys.path.insert(0, {str(path_first)!r}); " + LINT
+    return subprocess.run([sys.executable, "-c", code, str(config)], capture_output=True,
+                          text=True, timeout=300, cwd=cwd)
+
+
+def test_import_contracts_are_kept():
+    r = _lint(ROOT / "pyproject.toml", ROOT)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-2000:]
+    assert "0 broken" in r.stdout
+
+
+def test_contracts_catch_an_upward_import(tmp_path):
+    """The layered contract is not vacuous: a copy of the engine with one upward import
+    (model -> fit, inside a function) is reported broken."""
+    pkg = tmp_path / "handstudio"
+    for part in ("engine", "app"):
+        shutil.copytree(ROOT / part, pkg / part, ignore=shutil.ignore_patterns("__pycache__"))
+    with open(pkg / "engine" / "model" / "joint_limits.py", "a") as fh:
+        fh.write("\n\ndef _upward():\n    from handstudio.engine.fit import personalize  # noqa\n")
+    shutil.copy(ROOT / "pyproject.toml", tmp_path / "pyproject.toml")
+    r = _lint(tmp_path / "pyproject.toml", tmp_path, path_first=tmp_path)
+    assert r.returncode != 0, r.stdout[-2000:]
+    assert "handstudio.engine.model is not allowed to import handstudio.engine.fit" in r.stdout
