@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib.util
 import os
 import re
+import shutil
 import subprocess
 import sys
 import textwrap
@@ -85,8 +86,14 @@ def test_wheel_contents(tmp_path):
     """Build the wheel (no dependencies, no network) and check what it ships."""
     if importlib.util.find_spec("setuptools") is None or importlib.util.find_spec("wheel") is None:
         pytest.skip("setuptools and wheel are needed to build the wheel offline")
+    src = tmp_path / "src"       # a copy: a build in the tree would leave build/ there
+    src.mkdir()
+    for name in ("pyproject.toml", "README.md", "LICENSE"):
+        shutil.copy(ROOT / name, src / name)
+    for part in ("app", "engine", "resources"):
+        shutil.copytree(ROOT / part, src / part, ignore=shutil.ignore_patterns("__pycache__"))
     r = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps",
-                        "--no-build-isolation", "-q", "-w", str(tmp_path), str(ROOT)],
+                        "--no-build-isolation", "-q", "-w", str(tmp_path), str(src)],
                        capture_output=True, text=True, timeout=300, cwd=tmp_path)
     assert r.returncode == 0, r.stderr + r.stdout
     wheels = list(tmp_path.glob("handstudio-*.whl"))

@@ -9,7 +9,7 @@ def add_parser(subparsers) -> None:
         "train", help="learn a hand shape model from a dataset of subjects (Algorithm 1)",
         description="Learn the model (K basis meshes and skeletons) jointly with every "
                     "subject's shape, every frame's pose and every point's correspondence "
-                    "(PAPER.md Algorithm 1). DATASET is a folder of subjects (see README, "
+                    "(docs/method.md Algorithm 1). DATASET is a folder of subjects (see README, "
                     "Data layout). Progress on stderr; interrupted runs resume from the "
                     "checkpoint beside MODEL.")
     p.add_argument("dataset", help="dataset folder (subjects with recordings)")

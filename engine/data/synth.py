@@ -1,5 +1,5 @@
 """Synthetic hands: the paper's datasets (i) synthetic 3D and (ii) synthetic 2.5D
-(PAPER.md section 5), written in the dataset layout of engine.data.recording plus ground truth.
+(docs/method.md section 5), written in the dataset layout of engine.data.recording plus ground truth.
 
 1. Hidden ground-truth shape space (NOT the model's linear basis)
 -----------------------------------------------------------------

@@ -1,4 +1,4 @@
-"""The paper's evaluation figures (PAPER.md section 5: Fig. 3, 4, 6, 7) as PNG files.
+"""The paper's evaluation figures (docs/method.md section 5: Fig. 3, 4, 6, 7) as PNG files.
 
 Every function takes plain arrays, writes one PNG (parent folders created) and returns its
 path. matplotlib is imported inside the functions and used through its object API

@@ -1,4 +1,4 @@
-"""The paper's evaluation protocol, PAPER.md section 5 (Fig. 3, 4, 6, 7), on Dask.
+"""The paper's evaluation protocol, docs/method.md section 5 (Fig. 3, 4, 6, 7), on Dask.
 
     ev = evaluate("data/synth3d", components=(1, 2, 3), train_fraction=0.6, seed=0)
     save_evaluation(ev, "report")          # report/report.json + the PNG figures

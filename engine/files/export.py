@@ -1,7 +1,7 @@
 """Exporters: a fitted hand as rigged glTF 2.0 (.glb), posed meshes (OBJ / PLY), fitted
 parameters (JSON / CSV) and the model file.
 
-The rigged hand is the paper's "baked" model (PAPER.md Discussion: the model can be baked
+The rigged hand is the paper's "baked" model (docs/method.md Discussion: the model can be baked
 into a plain LBS mesh, the control mesh subdivided a few times):
 
     vertices  X = A V(beta)            A = limit_mesh_operator(level) (N, M): the control

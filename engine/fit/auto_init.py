@@ -1,6 +1,6 @@
 """Automatic initialisation of a fit: global alignment of the model to a segmented cloud.
 
-PAPER.md 4.4 sets the poses by hand; for batch fitting we also offer this automatic one:
+docs/method.md 4.4 sets the poses by hand; for batch fitting we also offer this automatic one:
 
 1. the model at rest (theta = 0, open hand) is sampled on its limit surface, with normals;
 2. a set of candidate orientations is scored: the rotations that align the model's
@@ -15,7 +15,7 @@ PAPER.md 4.4 sets the poses by hand; for batch fitting we also offer this automa
    scored again;
 4. the candidate with the lowest robust residual (point distance + normal disagreement)
    wins. beta_1 stays at the model's mean size unless `estimate_size` sets it from the
-   cloud's extent (the subject's rough size, PAPER.md 4.4; unreliable for a closed hand,
+   cloud's extent (the subject's rough size, docs/method.md 4.4; unreliable for a closed hand,
    so off by default: the fit itself frees beta).
 
 It returns a full pose vector (global rotation vector and translation set; joints zero).

@@ -1,4 +1,4 @@
-"""Residual blocks of the fitting energy, PAPER.md section 3, with analytic Jacobians.
+"""Residual blocks of the fitting energy, docs/method.md section 3, with analytic Jacobians.
 
 Per data point n of a frame (eq. 11), with S = S(u_n; P(theta, Phi(beta))):
 

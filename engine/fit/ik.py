@@ -1,7 +1,7 @@
 """Inverse kinematics of one finger: move a joint or a fingertip towards a 3D point.
 
 The app's "drag a fingertip or a joint" (issue 6, Align) is a small bound-constrained
-least-squares problem over the pose theta of PAPER.md eq. (4)-(6):
+least-squares problem over the pose theta of docs/method.md eq. (4)-(6):
 
     min_{theta_C}  1/2 || g_b(theta) - x ||^2    s.t.  theta_min_i <= theta_i <= theta_max_i,
 

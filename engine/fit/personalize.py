@@ -1,5 +1,5 @@
 """Fitting a subject with the model held fixed: the lifted Levenberg-Marquardt problem of
-PAPER.md section 4 (eq. 19-24, Algorithm 1's test-time part).
+docs/method.md section 4 (eq. 19-24, Algorithm 1's test-time part).
 
 Unknowns: one pose theta_f per frame, the subject's shape beta, and one surface
 coordinate u_fn per data point (lifted, eq. 20). Energy:

@@ -1,4 +1,4 @@
-"""Robust kernels of PAPER.md section 5, as functions of the squared error s = e^2.
+"""Robust kernels of docs/method.md section 5, as functions of the squared error s = e^2.
 
 Cauchy:        rho(s) = sigma^2 log(1 + s / sigma^2)
 Geman-McClure: rho(s) = sigma^2 s / (s + sigma^2)

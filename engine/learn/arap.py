@@ -1,4 +1,4 @@
-"""The ARAP regulariser E_arap of PAPER.md section 3.1.2, eq. (12)-(16), as linear residuals.
+"""The ARAP regulariser E_arap of docs/method.md section 3.1.2, eq. (12)-(16), as linear residuals.
 
 With the lifted rotations (PAPER 4.1) held fixed, every term of (12) is a linear function
 of the model parameters, so the whole regulariser is one constant sparse matrix A and a

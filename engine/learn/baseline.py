@@ -1,4 +1,4 @@
-"""The paper's baseline model, PAPER.md section 5.2, eq. (25)-(26): personalise every subject
+"""The paper's baseline model, docs/method.md section 5.2, eq. (25)-(26): personalise every subject
 separately, divide by its scale, PCA.
 
 Per subject s a personalised mesh V^s (M, 3), skeleton L^s (B, 3) and scale beta_0^s (a

@@ -1,10 +1,10 @@
-"""Learning the model from many subjects: PAPER.md sections 3-4 and Algorithm 1.
+"""Learning the model from many subjects: docs/method.md sections 3-4 and Algorithm 1.
 
 The lifted energy (9)-(20) over every subject's shape beta_s, every frame's pose theta_sf,
 every point's surface coordinate u_sfn and the model Upsilon = (V_k, L_k, alpha) (K basis
 meshes and skeletons, and the skin weights), with the ARAP terms (12)-(16) (rotations lifted
 and updated exactly, engine.learn.arap), the shape prior (17) per subject, the pose prior (18)
-and the skin prior of eq. (9) / PAPER.md 3.1.5.
+and the skin prior of eq. (9) / docs/method.md 3.1.5.
 
 Skin weights (the paper's last stage frees them): alpha_bm = exp(a_bm) on a fixed support,
 the template's nonzero weights (TrainOptions.skin_dilate = 1 adds, for every vertex, the
@@ -90,7 +90,7 @@ SKIN_FLOOR = 30.0
 
 @dataclass(frozen=True)
 class TrainOptions:
-    """Weights and schedule of training (PAPER.md 3-4)."""
+    """Weights and schedule of training (docs/method.md 3-4)."""
 
     K: int = 3
     fit: FitOptions = FitOptions()
@@ -141,7 +141,7 @@ class TrainState:
 
 
 def initial_model(template: HandModel, K: int) -> HandModel:
-    """V_1, L_1 = the template, the other components zero (PAPER.md 4.4)."""
+    """V_1, L_1 = the template, the other components zero (docs/method.md 4.4)."""
     M, B = template.n_vertices, template.n_bones
     V = np.zeros((K, M, 3)); V[0] = template.V[0]
     L = np.zeros((K, B, 3)); L[0] = template.L[0]
@@ -271,7 +271,7 @@ class Trainer:
         return self.w0 if state.weights is None else state.weights
 
     def skin_energy(self, state: TrainState) -> float:
-        """w_skin sum_m (sum_b alpha_bm - 1)^2, the skin prior (PAPER.md 3.1.5)."""
+        """w_skin sum_m (sum_b alpha_bm - 1)^2, the skin prior (docs/method.md 3.1.5)."""
         return float(self.w_skin * np.sum((self.weights_of(state).sum(axis=1) - 1.0) ** 2))
 
     # ---- model and energy -------------------------------------------------------------
@@ -301,7 +301,7 @@ class Trainer:
         total = sum(terms.values())
         return total, terms, dists
 
-    # ---- initialisation (PAPER.md 4.4) ----------------------------------------------------
+    # ---- initialisation (docs/method.md 4.4) ----------------------------------------------------
     def initial_state(self, init="auto", thetas=None) -> TrainState:
         """Poses by `init` ("auto": engine.fit.auto_init.search_initial_pose per frame; "rigid":
         the faster rigid search with an open hand; or a list of (F_s, D) arrays), beta_1 = 1,

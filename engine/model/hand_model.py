@@ -1,4 +1,4 @@
-"""The parametric hand of PAPER.md section 2 as one frozen dataclass, and its file format.
+"""The parametric hand of docs/method.md section 2 as one frozen dataclass, and its file format.
 
 A `HandModel` holds everything pose-invariant: the control-mesh topology, the skeleton
 (hierarchy, fixed joint frames Q_b), the degrees-of-freedom table with joint limits, and

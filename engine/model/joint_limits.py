@@ -1,4 +1,4 @@
-"""The template's degrees-of-freedom table and anatomical joint limits (PAPER.md Fig. 2, eq. 18).
+"""The template's degrees-of-freedom table and anatomical joint limits (docs/method.md Fig. 2, eq. 18).
 
 Joint-frame convention of the template (see engine/template.py and tools/build_template.py):
 every bone b has a fixed frame Q_b whose columns are its local axes in world coordinates,

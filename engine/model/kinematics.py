@@ -1,4 +1,4 @@
-"""Shape, forward kinematics and linear blend skinning of PAPER.md section 2, eq. (1)-(7),
+"""Shape, forward kinematics and linear blend skinning of docs/method.md section 2, eq. (1)-(7),
 with analytic Jacobians.
 
 Conventions (see engine/hand_model.py): row-major point lists, metres; bone 0 is the root
@@ -14,7 +14,7 @@ The chain of the paper, as built here (4x4 homogeneous, column vectors):
     G_b    = G_{pi_b} T_b R_b(theta)                                                eq. (6)
     A_b    = I_{3x4} G_b H_b^{-1}               skinning transform (B, 3, 4)
     p_m    = sum_b alpha_bm A_b [v_m; 1]                                            eq. (7)
-(eq. 7 exactly as PAPER.md writes it: R(theta) is inside G_root and so inside every G_b and
+(eq. 7 exactly as docs/method.md writes it: R(theta) is inside G_root and so inside every G_b and
 is not applied a second time.)  Weights are used as given, not renormalised.
 
 Derivatives used below (all exact, no finite differences):

@@ -1,4 +1,4 @@
-"""The template hand (K = 1) and its mirror image, PAPER.md section 5 "Template".
+"""The template hand (K = 1) and its mirror image, docs/method.md section 5 "Template".
 
 `load_template("right")` reads resources/template_right.npz, which `python -m
 tools.build_template` derives from resources/source/right.glb (the W3C webxr-input-profiles

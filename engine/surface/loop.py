@@ -1,4 +1,4 @@
-"""The Loop subdivision limit surface S(u; V), PAPER.md eq. (8).
+"""The Loop subdivision limit surface S(u; V), docs/method.md eq. (8).
 
 A surface coordinate u = (face, bary) names a point of the control mesh's 2D domain:
 `face` a control-mesh triangle (a, b, c) and `bary = (v, w)` the barycentric weights of b

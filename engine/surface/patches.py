@@ -1,4 +1,4 @@
-"""Exact evaluation machinery for Loop limit-surface patches (PAPER.md eq. (8)).
+"""Exact evaluation machinery for Loop limit-surface patches (docs/method.md eq. (8)).
 
 Two kinds of patch, after one global subdivision has isolated every extraordinary vertex:
 

@@ -1,5 +1,5 @@
 """Learning the skin weights (the paper's last stage, Algorithm 1's LocalOpt(4, {})):
-log-parameterised weights on the template's support, the skin prior (PAPER.md 3.1.5), their
+log-parameterised weights on the template's support, the skin prior (docs/method.md 3.1.5), their
 Jacobian in the joint LM, checkpoints, and a subject made with perturbed weights."""
 from dataclasses import replace
 
