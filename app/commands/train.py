@@ -9,8 +9,8 @@ def add_parser(subparsers) -> None:
         "train", help="learn a hand shape model from a dataset of subjects (Algorithm 1)",
         description="Learn the model (K basis meshes and skeletons) jointly with every "
                     "subject's shape, every frame's pose and every point's correspondence "
-                    "(docs/method.md Algorithm 1). DATASET is a folder of subjects (see README, "
-                    "Data layout). Progress on stderr; interrupted runs resume from the "
+                    "(docs/method.md Algorithm 1). DATASET is a folder of subjects (see "
+                    "docs/data-layout.md). Progress on stderr; interrupted runs resume from the "
                     "checkpoint beside MODEL.")
     p.add_argument("dataset", help="dataset folder (subjects with recordings)")
     p.add_argument("--components", "-K", type=int, default=3, help="K (default 3)")

@@ -23,7 +23,7 @@ Pose vector theta, (D,) float, D = 6 + number of joint DOFs:
 
 The file format (.npz, numeric arrays only, loaded with allow_pickle=False) is versioned by
 `format_version`; strings are stored as fixed-width unicode arrays, metadata as a JSON
-string. See README "Model file format".
+string. See docs/project-format.md, "The model file".
 """
 from __future__ import annotations
 
