@@ -20,7 +20,7 @@ build date.  Steps (numbers as in the module's functions):
    rotations turned by pi about local Z (WebXR +Y is out of the back of the hand; ours is
    out of the palm so that positive rotation about X is flexion); the conventions are
    verified numerically here and the build fails if they do not hold.
-4. DOF table and limits: engine/joint_limits.py.
+4. DOF table and limits: engine/model/joint_limits.py.
 5. rings C_b (eq. 15-16), see `joint_rings`.
 6. control vertices V = A^-1 V_source with A = engine.surface.loop.limit_matrix, so the
    limit surface interpolates the source vertices; the limit surface's distance to the

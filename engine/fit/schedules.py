@@ -3,7 +3,7 @@ the training's (Algorithm 1 of the paper, the whole model free).
 
 A schedule is data: a tuple of `Stage`s, each `repeats` x {NonLinear(iterations);
 DiscreteUpdate()} with one robust kernel and a set of free parameter groups (the paper's
-Algorithm 1 has exactly this shape, section 4.4). The command line, the window, the
+Algorithm 1 has exactly this shape, docs/method.md 4.5). The command line, the window, the
 evaluation, the benchmarks and docs/method.md all name schedules from this table.
 
 Fit schedules (engine.fit.personalize.Personalizer, model fixed):
@@ -75,7 +75,7 @@ FIT_LABELS = {
 DEFAULT_FIT = "fast"        # `handstudio fit`, `handstudio eval`, engine.fit.subject
 WINDOW_FIT = "standard"     # the window's Fit dock (module docstring: why they differ)
 
-# Algorithm 1 (section 4.4): shape and pose first, then the model, then the skin weights
+# Algorithm 1 (docs/method.md 4.5): shape and pose first, then the model, then the skin weights
 ALGORITHM_1 = (Stage(4, 25, "cauchy", ("theta", "beta")), Stage(4, 25, "gm", ("theta", "beta")),
                Stage(4, 25, "gm", ("theta", "beta", "model")),
                Stage(4, 25, "gm", ("theta", "beta", "model", "skin")))

@@ -1,6 +1,6 @@
 """The ARAP regulariser E_arap of docs/method.md section 3.1.2, eq. (12)-(16), as linear residuals.
 
-With the lifted rotations (PAPER 4.1) held fixed, every term of (12) is a linear function
+With the lifted rotations (docs/method.md 4.1) held fixed, every term of (12) is a linear function
 of the model parameters, so the whole regulariser is one constant sparse matrix A and a
 rotation-dependent right-hand side c(R):
 
@@ -269,7 +269,7 @@ def arap_rotations(op: ArapOperator, V1, L1) -> tuple:
 
 
 def identity_rotations(op: ArapOperator) -> tuple:
-    """R_m = R_b = I, the initialisation of PAPER 4.4: ((M, 3, 3), (B, 3, 3))."""
+    """R_m = R_b = I, the initialisation of docs/method.md 4.4: ((M, 3, 3), (B, 3, 3))."""
     return np.tile(np.eye(3), (op.M, 1, 1)), np.tile(np.eye(3), (op.B, 1, 1))
 
 

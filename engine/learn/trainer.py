@@ -328,7 +328,7 @@ class Trainer:
                         th.append(search_initial_pose(model, fr, options=self.opt.fit)[0])
                 th = np.array(th)
             th_all.append(th)
-        # beta_1 = 1 (rough size: the fit frees it), beta_k = 0 for k >= 2 as PAPER 4.4 says,
+        # beta_1 = 1 (rough size: the fit frees it), beta_k = 0 for k >= 2 (docs/method.md 4.4),
         # except for a small seeded spread: with V_k = 0 and every beta_k = 0 the bilinear
         # term beta_k V_k sits on a saddle where both gradients vanish, and LM never leaves it
         rng = np.random.default_rng(self.opt.seed)
