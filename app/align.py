@@ -47,8 +47,8 @@ class FingerHandles:
     Dragging handle i moves its joint towards the handle's centre by engine.fit.ik.solve_ik on
     the GUI thread (warm-started from the current pose, so the finger follows continuously;
     only that finger's DOFs change, inside their limits), then updates the sliders and the
-    hand through window.edit_pose. All the moves of one drag merge into one undo step: the
-    edit key carries a per-drag serial and window.dragging(key) is true while it lasts.
+    hand through window.edits.edit. All the moves of one drag merge into one undo step: the
+    edit key carries a per-drag serial and is_dragging(key) is true while it lasts.
     When the drag ends every handle snaps back onto its joint (an unreachable target leaves
     the joint at the nearest reachable point). `ik_ms` records each solve's time.
     """
@@ -62,28 +62,17 @@ class FingerHandles:
         self._serial = 0
         self.ik_ms: list = []
         self.last_result = None
-        self._connected = False
 
     # ---- showing -----------------------------------------------------------------
     def set_enabled(self, on: bool) -> None:
         self.enabled = bool(on)
         view = self.window.view
-        if not self._connected:              # the skeleton toggle resets the opacity
-            self.window.act_skeleton.toggled.connect(self._keep_translucent)
-            self._connected = True
         if self.enabled:
-            view.set_hand_opacity(HANDLES_SURFACE_OPACITY)
             self._build()
         else:
             self._drag = None
             view.hide_point_handles()
-            skeleton = self.window.act_skeleton.isChecked()
-            from handstudio.app.view3d import SKELETON_SURFACE_OPACITY
-            view.set_hand_opacity(SKELETON_SURFACE_OPACITY if skeleton else 1.0)
-
-    def _keep_translucent(self, _on=None) -> None:
-        if self.enabled:
-            self.window.view.set_hand_opacity(HANDLES_SURFACE_OPACITY)
+        view.set_hand_opacity(self.window.scene.hand_opacity())   # translucent while shown
 
     def _build(self) -> None:
         from handstudio.engine.fit.ik import draggable_joints, fingertips, solve_ik
@@ -96,7 +85,7 @@ class FingerHandles:
         tips = set(fingertips(model).tolist())
         radii = [TIP_RADIUS if b in tips else JOINT_RADIUS for b in self.joints]
         colors = [TIP_COLOR if b in tips else JOINT_COLOR for b in self.joints]
-        theta, beta = getattr(w, "shown_theta", None), getattr(w, "shown_beta", None)
+        theta, beta = w.scene.shown_theta, w.scene.shown_beta
         if theta is None:
             theta, beta = w.panel.theta(), w.panel.beta()
         J = posed_joints(model, theta, beta)[self.joints]
@@ -108,7 +97,7 @@ class FingerHandles:
 
     def refresh(self, theta, beta) -> None:
         """Put the handles on the joints of the hand drawn in pose (theta, beta) (called by
-        the window's update_now; the dragged handle stays under the cursor)."""
+        the window's scene.update_now; the dragged handle stays under the cursor)."""
         if not self.enabled:
             return
         if self._model is not self.window.model:
@@ -143,21 +132,21 @@ class FingerHandles:
 
         d = self._drag
         w = self.window
-        if d is None or d["i"] != i or getattr(w, "_override", None) is not None:
+        if d is None or d["i"] != i or w.scene.override is not None:
             return                   # not our drag, or a fit / tracking owns the view
         theta, beta = w.panel.theta(), w.panel.beta()
         t0 = time.perf_counter()
         res = solve_ik(w.model, theta, d["joint"], centre, beta)
         self.ik_ms.append(1000.0 * (time.perf_counter() - t0))
         self.last_result = res
-        w.edit_pose(res.theta, beta, d["key"], text=f"Drag {d['name']}")
-        w.fit_panel.use_pose_check.setChecked(True)
+        w.edits.edit(res.theta, beta, d["key"], text=f"Drag {d['name']}")
+        w.fit_panel.use_this_pose()
         short = 1000.0 * res.distance
         w.statusBar().showMessage(
             f"{d['name']}: " + (f"out of reach, {short:.0f} mm short (the nearest pose the "
                                 f"joint limits allow)" if short >= 1.0 else "on the handle")
             + f"; IK {self.ik_ms[-1]:.1f} ms", 3000)
-        w.update_now()
+        w.scene.update_now()
 
     def _end(self, i: int, centre) -> None:
         self._move(i, centre)

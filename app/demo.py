@@ -106,11 +106,11 @@ def write_screenshots(out_dir, work_dir=None, n_points: int = 1000) -> list:
 
     w.energy_dock.raise_()
     settle(w)
-    w.open_folder(ds)
+    w.files.open_folder(ds)
     w.dataset_panel.select(0, 0)
-    w.fit_options_override = default_options(w.model, schedule=fit_schedule("standard"))
-    w.start_fit()
-    while w.fit_worker is not None:
+    w.fit.options_override = default_options(w.model, schedule=fit_schedule("standard"))
+    w.fit.start()
+    while w.fit.worker is not None:
         app.processEvents()
         time.sleep(0.01)
     w.act_correspondences.setChecked(True)
@@ -129,7 +129,7 @@ def write_screenshots(out_dir, work_dir=None, n_points: int = 1000) -> list:
     w.basis_panel.k_spin.setValue(2)
     w.basis_panel.set_t(1.5)
     w.basis_dock.raise_()
-    w.update_now()
+    w.scene.update_now()
     w.view.view_from(HAND_VIEW, (0.0, -1.0, 0.0))
     settle(w)
     files.append(out / "screenshot-basis.png")
@@ -147,14 +147,14 @@ def write_screenshots(out_dir, work_dir=None, n_points: int = 1000) -> list:
                                          beta=mu + rng.normal(0, [0.03, 0.35, 0.35])))
     w.session.add(entries)
     w.dataset_panel.refresh()
-    w._refresh_scatter()
+    w.dataset.refresh_scatter()
     w.scatter_dock.raise_()
     w.resizeDocks([w.scatter_dock], [380], QtCore.Qt.Vertical)
     settle(w)
     files.append(out / "screenshot-scatter.png")
     w.grab().save(str(files[-1]))
     w.undo_stack.setClean()
-    w._session_dirty = False              # demo data: nothing to save
+    w.session.modified = False              # demo data: nothing to save
     w.close()
     return files
 

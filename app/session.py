@@ -7,7 +7,12 @@ dataset panel lists a `Session`'s subjects; the fit worker takes a subject's fra
 Loading goes through engine.data.recording (recording folders, dataset folders, any single
 frame file) and engine.fit.result (fit result files); every reader raises
 HandStudioError naming the file, and a failed load leaves the session unchanged (each
-`load_*` builds its entries first and only then adds them).
+reader builds its entries first and only then are they added). `read_file(path)` says what
+a file is (by suffix, and an .npz by its kind tag) and reads it.
+
+Projects (engine.files.project): `session_to_project` makes a Project of a session, the
+model, the pose shown and the fit panel's `FitChoices`; `session_from_project` gives back
+what the window needs to show a loaded one (`ProjectState`).
 """
 from __future__ import annotations
 
@@ -15,13 +20,20 @@ import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data.depth import DepthOptions
+from handstudio.engine.fit.schedules import WINDOW_FIT
 
 # Points per depth frame: enough for a fit, small enough for a responsive view.
 DEFAULT_DEPTH_OPTIONS = DepthOptions(max_points=1000)
 LOOSE_SUBJECT = "Opened files"
 LIVE_SUBJECT = "Live capture"
+CLOUD_SUFFIXES = (".ply", ".xyz", ".txt", ".csv", ".pts", ".npy", ".obj", ".pcd")
+DEPTH_SUFFIXES = (".png",)
+PROJECT_SUFFIX = ".hsproj"
+OPENED_SUFFIXES = (".npz", PROJECT_SUFFIX) + CLOUD_SUFFIXES + DEPTH_SUFFIXES
 
 
 class FrameRef:
@@ -68,9 +80,11 @@ class SubjectEntry:
 
 @dataclass(eq=False)
 class Session:
-    """The subjects the window shows, in order."""
+    """The subjects the window shows, in order. `modified`: subjects, frames or results
+    changed since the last save or open (pose edits are the undo stack's)."""
 
     subjects: list = field(default_factory=list)
+    modified: bool = False
 
     def add(self, entries) -> list:
         """Append entries; returns their indices."""
@@ -150,3 +164,127 @@ def entry_for_result(path) -> tuple:
         refs.append(FrameRef(Path(src).name or f"frame {i}",
                              frame=Frame(p, n, source=src)))
     return SubjectEntry(path.stem, refs, None, str(path), result=res), res
+
+
+def read_file(path) -> tuple:
+    """(kind, what) for a file the window opens, by its suffix (an .npz by its kind tag):
+    ("model", HandModel), ("result", SubjectEntry), ("project", Project) or ("frame",
+    FrameRef) for a point cloud or depth image. HandStudioError naming the file when it
+    is missing, of a suffix HandStudio does not open, or unreadable."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in OPENED_SUFFIXES:
+        raise HandStudioError(f"{path}: HandStudio cannot open '{path.suffix}' files "
+                              f"(it opens: {', '.join(sorted(set(OPENED_SUFFIXES)))} and folders)")
+    if not path.exists():
+        raise HandStudioError(f"{path}: no such file")
+    if suffix == PROJECT_SUFFIX:
+        from handstudio.engine.files.project import load_project
+
+        return "project", load_project(path)
+    if suffix == ".npz":
+        kind = _npz_kind(path)
+        if kind == "handstudio-model":
+            from handstudio.engine.model.hand_model import load_model
+
+            return "model", load_model(path)
+        if kind == "handstudio-fit":
+            return "result", entry_for_result(path)[0]
+    return "frame", frame_ref_for_file(path)
+
+
+def _npz_kind(path: Path) -> str:
+    """The kind tag of an .npz ("" when it has none: a point cloud)."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return str(z["kind"]) if "kind" in z.files else ""
+    except Exception as exc:  # noqa: BLE001 - any unreadable file is the file's fault
+        from handstudio.engine.core.npz import npz_problem
+
+        raise HandStudioError(f"{path}: not a readable .npz file ({npz_problem(path, exc)})") from None
+
+
+# ---------------------------------------------------------------------------------------
+# session <-> project (engine.files.project)
+# ---------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class FitChoices:
+    """The fit panel's choices: the schedule's name (engine.fit.schedules), whether the fit
+    starts from the pose set by hand (on the frame shown, or on every frame) and whether it
+    first searches the fingers from that pose. Saved in a project's settings."""
+
+    schedule: str = WINDOW_FIT
+    start_from_pose: bool = False
+    search_fingers: bool = True
+    pose_every_frame: bool = False
+
+
+# what a project's settings hold of FitChoices, by settings key (the schedule is saved but,
+# as before, not restored: a project opens with the window's default schedule)
+RESTORED_CHOICES = ("start_from_pose", "search_fingers", "pose_every_frame")
+
+
+@dataclass(eq=False)
+class ProjectState:
+    """What the window shows of a loaded project: its model, subjects, the saved pose
+    (theta (D,), beta (K,); None when absent or not of this model) and the saved fit
+    choices (a dict of the RESTORED_CHOICES it holds)."""
+
+    model: object
+    subjects: list
+    theta: np.ndarray | None = None
+    beta: np.ndarray | None = None
+    choices: dict = field(default_factory=dict)
+
+
+def session_to_project(session: Session, model, theta, beta, choices: FitChoices):
+    """An engine.files.project.Project of the session: the model embedded, every subject
+    with its frames (file references, else embedded frames), poses, beta and fit result,
+    and in its settings the pose shown (theta (D,), beta (K,)) and the fit choices."""
+    from handstudio.engine.files.project import FrameEntry, Project
+    from handstudio.engine.files.project import SubjectEntry as ProjectSubject
+
+    subjects = []
+    for s in session.subjects:
+        frames = [FrameEntry(path=ref.path) if getattr(ref, "path", None)
+                  else FrameEntry(frame=ref.load()) for ref in s.frames]
+        res = s.result
+        subjects.append(ProjectSubject(
+            name=s.name, frames=frames, group=s.group or "",
+            init_thetas=None if res is None else res.init_thetas,
+            thetas=None if res is None else res.thetas, beta=s.fitted_beta, result=res))
+    settings = {"pose": np.asarray(theta, float).tolist(),
+                "beta": np.asarray(beta, float).tolist(), "schedule": choices.schedule,
+                "start_from_pose": bool(choices.start_from_pose),
+                "search_fingers": bool(choices.search_fingers),
+                "pose_every_frame": bool(choices.pose_every_frame)}
+    return Project(model=model, subjects=tuple(subjects), settings=settings)
+
+
+def _project_frame_ref(fe) -> FrameRef:
+    if fe.path is not None:
+        from handstudio.engine.data.recording import load_frame
+
+        return FrameRef(Path(fe.path).name, path=fe.path,
+                        loader=lambda p=fe.path: load_frame(p, options=DEFAULT_DEPTH_OPTIONS))
+    return FrameRef(Path(fe.frame.source).name or "embedded frame", frame=fe.frame)
+
+
+def session_from_project(project, model) -> ProjectState:
+    """The subjects (frames referenced load on first use), model (the project's, else
+    `model`: the window's) and saved pose and choices of a loaded Project."""
+    from handstudio.engine.files.project import project_model
+
+    model = project_model(project) or model
+    subjects = [SubjectEntry(s.name, [_project_frame_ref(fe) for fe in s.frames],
+                             s.group or None, result=s.result, beta=s.beta)
+                for s in project.subjects]
+    st = project.settings or {}
+    state = ProjectState(model, subjects,
+                         choices={k: bool(st[k]) for k in RESTORED_CHOICES
+                                  if st.get(k) is not None})
+    pose, beta = st.get("pose"), st.get("beta")
+    if pose is not None and len(pose) == model.n_dofs and beta is not None \
+            and len(beta) == model.K:
+        state.theta, state.beta = np.array(pose, float), np.array(beta, float)
+    return state

@@ -4,22 +4,37 @@ Every worker is a QObject moved to its own QThread; it calls engine functions on
 emits numpy arrays, dicts and engine dataclasses (never Qt widgets or VTK objects), so the
 GUI thread alone touches the view. Signals cross threads queued.
 
+One life cycle for all of them (after napari's thread_worker), `Worker`:
+
+    started()                      the work began (on the worker's thread)
+    progress(dict)                 zero or more times: what the engine reported
+    returned(result) | errored(message) | aborted()
+                                   exactly one: the result, a one-line message (a
+                                   HandStudioError's text, else the traceback), or cancel()
+                                   stopped it with nothing to show
+    finished()                     last, always: the thread may quit
+
+Subclasses implement work() (return the result, or None when cancelled with nothing to
+show); cancel() sets `token` (engine.core.cancel.CancelToken) that work() hands the engine.
+
     FitWorker(model, frame_refs, init, beta, options)   engine.fit.subject.fit_subject (in a
                                                          child process, app.fit_process)
     TrainWorker(template, subject_refs, options, ...)    engine.learn.trainer.train_model (in a child
                                                          process, app.train_process)
     CallWorker(function)                                 any one engine call (auto align)
-    TrackWorker(model, beta)                             engine.fit.tracking.Tracker.step per frame
+    TrackWorker(model, beta)                             engine.fit.tracking.Tracker.step per
+                                                         frame sent (a service: see its doc)
 
-`start(worker)` makes the thread, starts it and keeps both alive until the worker is done.
-Connect worker signals only to bound methods of QObjects living in the GUI thread (the
-window): a plain function or lambda would run in the worker's thread.
+`start(worker)` makes the thread, starts it and keeps both alive until the worker is done;
+`stop(worker)` cancels and waits. Connect worker signals only to bound methods of QObjects
+living in the GUI thread (app.controllers): a plain function or lambda would run in the
+worker's thread.
 
 Responsiveness (issue 6; benchmarks/app_responsiveness measures it): the fit and training
 run in child processes at a lower priority, so the GUI keeps its GIL and gets a CPU first;
 while one runs the GC's existing objects are frozen (no 100+ ms full collections). Cancel:
 the child stops within one LM iteration and answers with its best state; one that has not
-answered within _ProcessWorker.GRACE_S (0.2 s) is terminated and the fit's result is made
+answered within ProcessWorker.GRACE_S (0.2 s) is terminated and the fit's result is made
 from the last iterate it streamed (FitWorker.fallback), the training's is its checkpoint.
 """
 from __future__ import annotations
@@ -40,15 +55,50 @@ def _message(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {exc}\n\n{traceback.format_exc(limit=6)}"
 
 
-class _Worker(QtCore.QObject):
-    failed = QtCore.Signal(str)
-    done = QtCore.Signal()          # after finished/failed: the thread may quit
+class Worker(QtCore.QObject):
+    """The one life cycle (module docstring): run() calls work() and emits started,
+    then returned / aborted / errored, then finished; cleanup() runs after finished."""
+
+    started = QtCore.Signal()
+    progress = QtCore.Signal(object)
+    returned = QtCore.Signal(object)
+    errored = QtCore.Signal(str)
+    aborted = QtCore.Signal()
+    finished = QtCore.Signal()
+
+    def __init__(self):
+        super().__init__()
+        self.token = CancelToken()
+
+    def cancel(self) -> None:
+        self.token.cancel()
+
+    def work(self):
+        raise NotImplementedError
+
+    def cleanup(self) -> None:
+        """After finished was emitted (ProcessWorker: reap the child)."""
+
+    @QtCore.Slot()
+    def run(self) -> None:
+        self.started.emit()
+        try:
+            res = self.work()
+            if res is None:
+                self.aborted.emit()
+            else:
+                self.returned.emit(res)
+        except Exception as exc:  # noqa: BLE001 - reported to the user, never swallowed
+            self.errored.emit(_message(exc))
+        finally:
+            self.finished.emit()
+            self.cleanup()
 
 
-class _ProcessWorker(_Worker):
+class ProcessWorker(Worker):
     """A worker whose job runs in a spawned child process; its thread only relays messages.
 
-    Subclasses set KIND ("fit", "training") and implement run(); _run_in_process(target, job,
+    Subclasses set KIND ("fit", "training") and implement work(); _run_in_process(target, job,
     load) starts target(job, queue, cancel_event, result_path) and relays its progress
     messages until it sends {"done": True} (returns load(result_path)), {"cancelled": True}
     (returns None) or {"error": msg} (raises HandStudioError).
@@ -57,13 +107,10 @@ class _ProcessWorker(_Worker):
     answered GRACE_S seconds later is terminated and _run_in_process returns
     self.fallback() instead (the best state the child streamed: subclasses override it;
     fallback() may return NOT_YET to wait longer, up to HARD_S, when there is nothing to
-    show yet). The child's exit is waited for after the answer has been handed on (reap()),
+    show yet). The child's exit is waited for after the answer has been handed on (cleanup()),
     not before.
     """
 
-    progress = QtCore.Signal(object)
-    finished = QtCore.Signal(object)
-    cancelled = QtCore.Signal()      # cancel() stopped it with nothing to show
     POLL_S = 0.02
     GRACE_S = 0.2        # the child usually answers in 0.1-0.25 s; the fallback takes ~0.1 s
     HARD_S = 5.0
@@ -72,35 +119,19 @@ class _ProcessWorker(_Worker):
 
     def __init__(self):
         super().__init__()
-        self.token = CancelToken()
         self._cancel_event = None
         self._proc = None
         self._path = None
         self.terminated = False          # the child was stopped after GRACE_S (fallback used)
 
     def cancel(self) -> None:
-        self.token.cancel()
+        super().cancel()
         if self._cancel_event is not None:
             self._cancel_event.set()
 
     def fallback(self):
         """What to return when the child is terminated after a cancel (None: cancelled)."""
         return None
-
-    def _relay(self, compute) -> None:
-        """Emit finished(result), or cancelled() when compute() returns None, or
-        failed(message); then done(), and reap the child."""
-        try:
-            res = compute()
-            if res is None:
-                self.cancelled.emit()
-            else:
-                self.finished.emit(res)
-        except Exception as exc:  # noqa: BLE001 - reported to the user, never swallowed
-            self.failed.emit(_message(exc))
-        finally:
-            self.done.emit()
-            self.reap()
 
     def _run_in_process(self, target, job, load):
         import multiprocessing as mp
@@ -160,8 +191,8 @@ class _ProcessWorker(_Worker):
     def _seen(self, msg: dict) -> None:
         """Every relayed progress message (subclasses keep the best state)."""
 
-    def reap(self) -> None:
-        """Wait for the child's exit and delete the result file (after done was emitted)."""
+    def cleanup(self) -> None:
+        """Wait for the child's exit and delete the result file (after finished)."""
         proc, self._proc = self._proc, None
         t0 = time.perf_counter()
         if proc is not None:
@@ -183,15 +214,15 @@ class _ProcessWorker(_Worker):
 _fallback_warm = [False]     # the fit kernels are loaded in this process (FitWorker)
 
 
-class FitWorker(_ProcessWorker):
+class FitWorker(ProcessWorker):
     """Personalise one subject (engine.fit.subject.fit_subject) off the GUI thread.
 
     progress(dict): step, total, stage, iteration, energy, terms and, when the engine
     passes them, theta (F, D) and beta (K,) of the current iterate; once, with
     "initial": True, the initial poses theta (F, D) and beta (K,).
-    finished(FitResult): the result (report["stopped"] == "cancelled" after cancel(): the
+    returned(FitResult): the result (report["stopped"] == "cancelled" after cancel(): the
     best state so far, see below).
-    cancelled(): cancel() stopped it before it had any pose to show (during the automatic
+    aborted(): cancel() stopped it before it had any pose to show (during the automatic
     initialisation).
 
     process=True (the default) runs the fit in a spawned child process (app.fit_process)
@@ -268,14 +299,10 @@ class FitWorker(_ProcessWorker):
                                    self.options, it.get("kernel", "cauchy"), init_th, method,
                                    int(it.get("iteration", 0)), seconds)
 
-    @QtCore.Slot()
-    def run(self) -> None:
-        self.started_time = time.perf_counter()
-        self._relay(self._fit)
-
-    def _fit(self):
+    def work(self):
         from handstudio.engine.fit.subject import fit_subject
 
+        self.started_time = time.perf_counter()
         self.frames = frames = [r.load() for r in self.refs]
         if self.process:
             from handstudio.app.fit_process import child_main
@@ -292,14 +319,14 @@ class FitWorker(_ProcessWorker):
         return res
 
 
-class TrainWorker(_ProcessWorker):
+class TrainWorker(ProcessWorker):
     """Learn a model over the dataset (engine.learn.trainer.train_model) in a spawned child process
     (app.train_process); this worker's thread only relays its messages, so the GUI keeps its
     GIL. subjects: one list of FrameRefs per subject (loaded on this thread).
 
     progress(dict): step, total, stage, iteration, energy.
-    finished(HandModel): the learned model (meta["betas"] (S, K) = TrainState.betas).
-    cancelled(): cancel() stopped it (the checkpoint keeps the finished LocalOpts: the
+    returned(HandModel): the learned model (meta["betas"] (S, K) = TrainState.betas).
+    aborted(): cancel() stopped it (the checkpoint keeps the finished LocalOpts: the
     best state; a child that has not answered within GRACE_S is terminated, its atomic
     checkpoint writes leave the last good file).
     """
@@ -324,11 +351,7 @@ class TrainWorker(_ProcessWorker):
         self.groups, self.names, self.init = list(groups), list(names), init
         self.checkpoint_path = None if checkpoint_path is None else str(checkpoint_path)
 
-    @QtCore.Slot()
-    def run(self) -> None:
-        self._relay(self._train)
-
-    def _train(self):
+    def work(self):
         from handstudio.app.train_process import child_main
         from handstudio.engine.model.hand_model import load_model
 
@@ -339,33 +362,27 @@ class TrainWorker(_ProcessWorker):
         return self._run_in_process(child_main, job, load_model)
 
 
-class CallWorker(_Worker):
-    """Run function() on a worker thread; finished(result) or failed(message)."""
-
-    finished = QtCore.Signal(object)
+class CallWorker(Worker):
+    """Run function() on a worker thread: returned(its result) or errored(message)."""
 
     def __init__(self, function):
         super().__init__()
         self.function = function
 
-    @QtCore.Slot()
-    def run(self) -> None:
-        try:
-            self.finished.emit(self.function())
-        except Exception as exc:  # noqa: BLE001
-            self.failed.emit(_message(exc))
-        finally:
-            self.done.emit()
+    def work(self):
+        return self.function()
 
 
-class TrackWorker(_Worker):
-    """engine.fit.tracking.Tracker on its own thread: send frames with `request`, get
-    tracked(dict with theta, beta, rmse_mm, mae_mm, iterations, seconds, reinitialised,
-    frame) back. The GUI sends a new frame only when the previous answer arrived (so a
-    slow tracker drops frames instead of queueing them)."""
+class TrackWorker(Worker):
+    """engine.fit.tracking.Tracker on its own thread, a service rather than one job: start
+    it with start(worker, run=False), send frames with `request`, get progress(dict with
+    theta, beta, rmse_mm, mae_mm, iterations, seconds, reinitialised, frame) back per frame,
+    or frame_failed(message) (tracking goes on with the next frame). The GUI sends a new
+    frame only when the previous answer arrived (so a slow tracker drops frames instead of
+    queueing them). stop(worker) ends it."""
 
     request = QtCore.Signal(object)
-    tracked = QtCore.Signal(object)
+    frame_failed = QtCore.Signal(str)
 
     def __init__(self, model, beta=None, refine_beta=False):
         super().__init__()
@@ -373,25 +390,24 @@ class TrackWorker(_Worker):
         self.tracker = None
         self.request.connect(self.step, QtCore.Qt.QueuedConnection)
 
-    @QtCore.Slot()
-    def run(self) -> None:
-        from handstudio.engine.fit.tracking import Tracker
-
-        self.tracker = Tracker(self.model, beta=self.beta, refine_beta=self.refine_beta)
-
     @QtCore.Slot(object)
     def step(self, frame) -> None:
         try:
             if self.tracker is None:
-                self.run()
-            st = self.tracker.step(frame)
-            self.tracked.emit({"theta": st.theta, "beta": st.beta, "rmse_mm": st.rmse_mm,
-                               "mae_mm": st.mae_mm, "iterations": st.iterations,
-                               "seconds": st.seconds, "reinitialised": st.reinitialised,
-                               "beta_version": st.beta_version, "frame": frame})
-        except Exception as exc:  # noqa: BLE001
-            self.failed.emit(_message(exc))
+                from handstudio.engine.fit.tracking import Tracker
 
+                self.tracker = Tracker(self.model, beta=self.beta, refine_beta=self.refine_beta)
+            st = self.tracker.step(frame)
+            self.progress.emit({"theta": st.theta, "beta": st.beta, "rmse_mm": st.rmse_mm,
+                                "mae_mm": st.mae_mm, "iterations": st.iterations,
+                                "seconds": st.seconds, "reinitialised": st.reinitialised,
+                                "beta_version": st.beta_version, "frame": frame})
+        except Exception as exc:  # noqa: BLE001
+            self.frame_failed.emit(_message(exc))
+
+    def cleanup(self) -> None:
+        if self.tracker is not None:
+            self.tracker.close()            # the background beta refinement, if any
 
 
 _alive: set = set()      # (thread, worker) pairs kept referenced while they run
@@ -429,9 +445,9 @@ def _gc_unfreeze() -> None:
         gc.unfreeze()
 
 
-def start(worker: _Worker, run: bool = True) -> QtCore.QThread:
+def start(worker: Worker, run: bool = True) -> QtCore.QThread:
     """Move `worker` to a new QThread, start it (calling worker.run() there if `run`),
-    and quit/delete the thread once the worker emits done. While a process worker (fit,
+    and quit/delete the thread once the worker emits finished. While a process worker (fit,
     training) runs, the GC's existing objects are frozen (_gc_freeze)."""
     for pair in [p for p in _alive if p[0].isFinished()]:
         _alive.discard(pair)                 # threads that ended: free them (GUI thread)
@@ -440,22 +456,22 @@ def start(worker: _Worker, run: bool = True) -> QtCore.QThread:
     if run:
         thread.started.connect(worker.run)
     _alive.add((thread, worker))
-    worker.done.connect(thread.quit)
-    if isinstance(worker, _ProcessWorker):
+    worker.finished.connect(thread.quit)
+    if isinstance(worker, ProcessWorker):
         _gc_freeze()
-        worker.done.connect(_gc_unfreeze)     # (runs in the worker's thread: fine for gc)
+        worker.finished.connect(_gc_unfreeze)     # (runs in the worker's thread: fine for gc)
     thread.start()
     worker.thread_ = thread
     return thread
 
 
-def stop(worker: _Worker, timeout_ms: int = 5000) -> None:
-    """Cancel (if it can be) and wait for a worker's thread to end."""
-    if hasattr(worker, "cancel"):
-        worker.cancel()
+def stop(worker: Worker, timeout_ms: int = 5000) -> None:
+    """Cancel and wait for a worker's thread to end (a service worker, TrackWorker, is
+    cleaned up here: it never finishes by itself)."""
+    worker.cancel()
     thread = getattr(worker, "thread_", None)
     if thread is not None and thread.isRunning():
         thread.quit()
         thread.wait(timeout_ms)
-    if isinstance(worker, TrackWorker) and worker.tracker is not None:
-        worker.tracker.close()            # the background beta refinement, if any
+    if isinstance(worker, TrackWorker):
+        worker.cleanup()

@@ -221,8 +221,8 @@ def quick_options(model, iterations: int):
 
 def start_near_points(window) -> None:
     theta = window.panel.theta()
-    theta[3:6] += window.frame.points.mean(0) - window.surface_vertices.mean(0)
-    window.edit_pose(theta, window.panel.beta(), "benchmark")
+    theta[3:6] += window.frame.points.mean(0) - window.scene.surface_vertices.mean(0)
+    window.edits.edit(theta, window.panel.beta(), "benchmark")
     window.fit_panel.use_pose_check.setChecked(True)
 
 
@@ -257,7 +257,7 @@ def main(argv=None) -> dict:
     if dog is not None:
         dog.start()
     settle(1.0)
-    assert window.open_folder(folder)
+    assert window.files.open_folder(folder)
     window.dataset_panel.select(0, 0)
     settle(1.0)
     t0 = time.perf_counter()
@@ -268,13 +268,13 @@ def main(argv=None) -> dict:
     for i in range(args.fits):
         window.dataset_panel.select(i % len(window.session.subjects), 0)
         window.fit_panel.use_pose_check.setChecked(False)      # automatic initialisation
-        window.fit_options_override = quick_options(window.model, args.iterations)
+        window.fit.options_override = quick_options(window.model, args.iterations)
         settle(0.3)
         t0 = time.perf_counter()
-        assert window.start_fit()
-        assert wait_until(lambda: window.fit_worker is None, 300.0), "fit did not end"
+        assert window.fit.start()
+        assert wait_until(lambda: window.fit.worker is None, 300.0), "fit did not end"
         t1 = time.perf_counter()
-        res = window.session.subjects[window.fit_subject_index].result
+        res = window.session.subjects[window.fit.subject_index].result
         assert res is not None and res.report["stopped"] != "cancelled"
         g = beat.gaps_between(t0, t1)
         fit_gaps.append(g)
@@ -282,27 +282,27 @@ def main(argv=None) -> dict:
         fit_s.append(t1 - t0)
         worst.append(beat.worst_gap(t0, t1))
         gc_full.extend(gclog.full_between(t0, t1))
-        print(f"fit {i + 1}: {t1 - t0:.1f} s, {window.fit_progress_count} progress reports, "
-              f"{window.live_draws} live draws so far, max gap {g.max():.0f} ms, "
+        print(f"fit {i + 1}: {t1 - t0:.1f} s, {window.fit.progress_count} progress reports, "
+              f"{window.fit.live_draws} live draws so far, max gap {g.max():.0f} ms, "
               f"p95 {np.percentile(g, 95):.1f} ms")
 
     latencies, engine_ms, terminated = [], [], 0
     for i in range(args.cancels):
         window.dataset_panel.select(i % len(window.session.subjects), 0)
-        window.fit_options_override = quick_options(window.model, 300)
+        window.fit.options_override = quick_options(window.model, 300)
         start_near_points(window)
         settle(0.3)
-        assert window.start_fit()
-        w = window.fit_worker
+        assert window.fit.start()
+        w = window.fit.worker
         seen = []
         w.progress.connect(lambda d: seen.append("energy" in d))
-        assert wait_until(lambda: any(seen) or window.fit_worker is None, 120.0)
+        assert wait_until(lambda: any(seen) or window.fit.worker is None, 120.0)
         settle(0.25)
         window.fit_panel.cancel_button.click()
         tc = time.perf_counter()
-        assert wait_until(lambda: window.fit_worker is None, 60.0), "cancel did not end the fit"
+        assert wait_until(lambda: window.fit.worker is None, 60.0), "cancel did not end the fit"
         lat = time.perf_counter() - tc
-        res = window.session.subjects[window.fit_subject_index].result
+        res = window.session.subjects[window.fit.subject_index].result
         assert res is not None and res.report["stopped"] == "cancelled", res and res.report
         latencies.append(lat)
         terminated += bool(getattr(w, "terminated", False))
@@ -317,7 +317,7 @@ def main(argv=None) -> dict:
         dog.report()
     window.fit_panel.residuals_check.setChecked(True)
     window.undo_stack.setClean()
-    window._session_dirty = False
+    window.session.modified = False
     window.close()
     allg = np.concatenate(fit_gaps) if fit_gaps else np.array([np.nan])
     warm = fit_max[1:] if len(fit_max) > 1 else fit_max

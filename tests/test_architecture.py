@@ -1,5 +1,7 @@
 """The house: the engine's layers import downward only and the engine imports no app, Qt,
-VTK or pyvista (import-linter contracts in pyproject.toml; function-level imports count)."""
+VTK or pyvista; the app's parts import downward only (panels know no controllers, the
+controllers no window) and what runs headless imports no Qt (import-linter contracts in
+pyproject.toml; function-level imports count)."""
 from __future__ import annotations
 
 import importlib.util
@@ -30,15 +32,25 @@ def test_import_contracts_are_kept():
     assert "0 broken" in r.stdout
 
 
-def test_contracts_catch_an_upward_import(tmp_path):
-    """The layered contract is not vacuous: a copy of the engine with one upward import
-    (model -> fit, inside a function) is reported broken."""
+@pytest.mark.parametrize("where, line, says", [
+    ("engine/model/joint_limits.py", "from handstudio.engine.fit import personalize",
+     "handstudio.engine.model is not allowed to import handstudio.engine.fit"),
+    ("app/panels/live_panel.py", "from handstudio.app.controllers import live",
+     "handstudio.app.panels is not allowed to import handstudio.app.controllers"),
+    ("app/controllers/pose.py", "from handstudio.app import main_window",
+     "handstudio.app.controllers is not allowed to import handstudio.app.main_window"),
+    ("app/session.py", "from PySide6 import QtCore",
+     "handstudio.app.session is not allowed to import PySide6"),
+])
+def test_contracts_catch_an_upward_import(tmp_path, where, line, says):
+    """The contracts are not vacuous: a copy of the tree with one upward import (inside a
+    function) is reported broken."""
     pkg = tmp_path / "handstudio"
     for part in ("engine", "app"):
         shutil.copytree(ROOT / part, pkg / part, ignore=shutil.ignore_patterns("__pycache__"))
-    with open(pkg / "engine" / "model" / "joint_limits.py", "a") as fh:
-        fh.write("\n\ndef _upward():\n    from handstudio.engine.fit import personalize  # noqa\n")
+    with open(pkg / where, "a") as fh:
+        fh.write(f"\n\ndef _upward():\n    {line}  # noqa\n")
     shutil.copy(ROOT / "pyproject.toml", tmp_path / "pyproject.toml")
     r = _lint(tmp_path / "pyproject.toml", tmp_path, path_first=tmp_path)
     assert r.returncode != 0, r.stdout[-2000:]
-    assert "handstudio.engine.model is not allowed to import handstudio.engine.fit" in r.stdout
+    assert says in r.stdout

@@ -88,7 +88,7 @@ def run(args) -> int:
         row.set_value(value if name.startswith("beta_") else math.radians(value))
     window.act_control_mesh.setChecked(args.control_mesh)
     window.act_skeleton.setChecked(args.skeleton)
-    window.update_now()
+    window.scene.update_now()
     for _ in range(5):
         app.processEvents()
     out = Path(args.out)

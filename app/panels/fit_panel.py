@@ -1,6 +1,8 @@
 """Fit controls (align, fit, cancel, what to show) and the live energy curve.
 
-`FitPanel` holds buttons and check boxes only; the main window runs the work.
+`FitPanel` holds buttons and check boxes only and says what was asked for by its signals;
+the fit and align controllers run the work and read the choices (`choices()`,
+`initial_poses`, `search_fingers`).
 `EnergyPlot` is a pyqtgraph PlotWidget whose curve grows as the fit reports iterations.
 """
 from __future__ import annotations
@@ -9,10 +11,22 @@ import numpy as np
 import pyqtgraph as pg
 from PySide6 import QtCore, QtWidgets
 
+from handstudio.app.panels import set_checked_quietly
+from handstudio.app.session import RESTORED_CHOICES, FitChoices
 from handstudio.engine.fit.schedules import FIT_LABELS, WINDOW_FIT
 
 
 class FitPanel(QtWidgets.QWidget):
+    """Signals: fit_requested, cancel_requested, auto_align_requested (the buttons);
+    handle_toggled, residuals_toggled, correspondences_toggled (bool; the check boxes)."""
+
+    fit_requested = QtCore.Signal()
+    cancel_requested = QtCore.Signal()
+    auto_align_requested = QtCore.Signal()
+    handle_toggled = QtCore.Signal(bool)
+    residuals_toggled = QtCore.Signal(bool)
+    correspondences_toggled = QtCore.Signal(bool)
+
     def __init__(self, parent=None):
         super().__init__(parent)
         layout = QtWidgets.QVBoxLayout(self)
@@ -87,9 +101,46 @@ class FitPanel(QtWidgets.QWidget):
         sl.addWidget(self.correspondences_check)
         layout.addWidget(show)
         layout.addStretch(1)
+        self.fit_button.clicked.connect(self.fit_requested)
+        self.cancel_button.clicked.connect(self.cancel_requested)
+        self.auto_button.clicked.connect(self.auto_align_requested)
+        self.gizmo_check.toggled.connect(self.handle_toggled)
+        self.residuals_check.toggled.connect(self.residuals_toggled)
+        self.correspondences_check.toggled.connect(self.correspondences_toggled)
+        self._choice_boxes = {"start_from_pose": self.use_pose_check,
+                              "search_fingers": self.search_check,
+                              "pose_every_frame": self.every_frame_check}
 
     def schedule(self) -> str:
         return self.schedule_combo.currentData()
+
+    def choices(self) -> FitChoices:
+        """What is chosen here (saved with a project)."""
+        return FitChoices(self.schedule(), **{k: b.isChecked()
+                                              for k, b in self._choice_boxes.items()})
+
+    def restore_choices(self, choices: dict) -> None:
+        """Set the choices a project saved (a dict of app.session.RESTORED_CHOICES)."""
+        for key in RESTORED_CHOICES:
+            if key in choices:
+                self._choice_boxes[key].setChecked(bool(choices[key]))
+
+    def use_this_pose(self) -> None:
+        """The pose was set by hand (a handle, auto align): the fit starts from it."""
+        self.use_pose_check.setChecked(True)
+
+    def set_handle(self, on: bool) -> None:
+        set_checked_quietly(self.gizmo_check, on)
+
+    def set_correspondences(self, on: bool) -> None:
+        set_checked_quietly(self.correspondences_check, on)
+
+    def set_report(self, text: str) -> None:
+        """The report line of the selected subject's fit."""
+        self.report_label.setText(text)
+
+    def set_align_enabled(self, on: bool) -> None:
+        self.auto_button.setEnabled(on)
 
     def search_fingers(self) -> bool:
         """Whether a fit from the pose set here searches the finger articulation first."""

@@ -8,9 +8,13 @@ SOURCES = {"synthetic": "Synthetic live hand", "replay": "Recorded folder (repla
 
 
 class LivePanel(QtWidgets.QWidget):
+    """Signals: start_requested(source key), stop_requested, capture_requested,
+    track_toggled(bool)."""
+
     start_requested = QtCore.Signal(str)
     stop_requested = QtCore.Signal()
     capture_requested = QtCore.Signal()
+    track_toggled = QtCore.Signal(bool)
 
     def __init__(self, parent=None):
         super().__init__(parent)
@@ -36,7 +40,15 @@ class LivePanel(QtWidgets.QWidget):
             lambda: self.start_requested.emit(self.source_combo.currentData()))
         self.stop_button.clicked.connect(self.stop_requested.emit)
         self.capture_button.clicked.connect(self.capture_requested.emit)
+        self.track_check.toggled.connect(self.track_toggled)
         self.set_running(False)
+
+    def tracking(self) -> bool:
+        """Is "Track the hand" on?"""
+        return self.track_check.isChecked()
+
+    def set_status(self, text: str) -> None:
+        self.status.setText(text)
 
     def select_source(self, key: str) -> None:
         self.source_combo.setCurrentIndex(self.source_combo.findData(key))

@@ -3,8 +3,9 @@ the model's theta_min..theta_max), and K shape coefficients beta.
 
 The panel only holds numbers; it emits `changed` whenever theta or beta moved (by the user
 or by set_theta/set_beta/reset) and `edited(name)` only for a user's edit (a slider row's
-name, or "reset"), which the main window turns into undoable commands. Posing is left to
-the main window.
+name, or "reset"), which the window turns into undoable commands (app.controllers.pose).
+Posing is left to the window (app.scene). Its display check boxes emit
+control_mesh_toggled, skeleton_toggled and handles_toggled (bool).
 """
 from __future__ import annotations
 
@@ -12,6 +13,8 @@ import math
 
 import numpy as np
 from PySide6 import QtCore, QtWidgets
+
+from handstudio.app.panels import set_checked_quietly
 
 ROTATION_LIMIT_DEG = 180.0
 TRANSLATION_LIMIT_M = 2.0          # depth cameras see hands up to a few metres away
@@ -84,6 +87,9 @@ class PosePanel(QtWidgets.QWidget):
 
     changed = QtCore.Signal()
     edited = QtCore.Signal(str)
+    control_mesh_toggled = QtCore.Signal(bool)
+    skeleton_toggled = QtCore.Signal(bool)
+    handles_toggled = QtCore.Signal(bool)
 
     def __init__(self, model, parent=None):
         super().__init__(parent)
@@ -103,8 +109,11 @@ class PosePanel(QtWidgets.QWidget):
         dl.addWidget(self.handles_check)
         self._layout.addWidget(self.display_box)
         self.reset_button = QtWidgets.QPushButton("Reset pose and shape")
-        self.reset_button.clicked.connect(self._user_reset)
+        self.reset_button.clicked.connect(self.user_reset)
         self._layout.addWidget(self.reset_button)
+        self.control_mesh_check.toggled.connect(self.control_mesh_toggled)
+        self.skeleton_check.toggled.connect(self.skeleton_toggled)
+        self.handles_check.toggled.connect(self.handles_toggled)
         self._boxes: list = []
         self.set_model(model)
 
@@ -186,9 +195,16 @@ class PosePanel(QtWidgets.QWidget):
             r.set_value(v)
         self.changed.emit()
 
-    def _user_reset(self) -> None:
+    def user_reset(self) -> None:
+        """Reset as the user's edit (undoable: `edited("reset")`)."""
         self.reset()
         self.edited.emit("reset")
+
+    def set_control_mesh(self, on: bool) -> None:
+        set_checked_quietly(self.control_mesh_check, on)
+
+    def set_skeleton(self, on: bool) -> None:
+        set_checked_quietly(self.skeleton_check, on)
 
     def reset(self) -> None:
         """Zero pose (joints clipped into their range) and beta = (1, 0, ..., 0)."""
@@ -204,3 +220,10 @@ class PosePanel(QtWidgets.QWidget):
             if r.name == name:
                 return r
         raise KeyError(name)
+
+    def is_dragging(self, name: str) -> bool:
+        """Is the slider of `name` (a DOF or beta_k) being dragged right now?"""
+        try:
+            return self.row(name).slider.isSliderDown()
+        except KeyError:
+            return False

@@ -40,7 +40,7 @@ def window(qtbot):
     w.resize(1200, 800)
     w.show()
     qtbot.waitExposed(w)
-    w.update_now()
+    w.scene.update_now()
     yield w
     w.close()
 

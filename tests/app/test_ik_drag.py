@@ -21,7 +21,7 @@ def _finger_dofs(window, finger):
 @pytest.fixture
 def handles(window):
     window.panel.handles_check.setChecked(True)
-    return window.finger_handles
+    return window.align.handles
 
 
 def test_handles_sit_on_the_draggable_joints_and_toggle(window, handles, tmp_path):
@@ -36,7 +36,7 @@ def test_handles_sit_on_the_draggable_joints_and_toggle(window, handles, tmp_pat
     # a slider edit moves the handles with the hand
     window.panel.row("middle-pip-flex").slider.setValue(
         window.panel.row("middle-pip-flex").slider.maximum())
-    window.update_now()
+    window.scene.update_now()
     centres = np.array([w.GetCenter() for w in window.view.point_handles()])
     assert np.allclose(centres, _joints(window)[handles.joints], atol=1e-9)
     # the screenshot of align mode shows the pink fingertip handles
@@ -103,14 +103,14 @@ def test_drag_a_fingertip_bends_its_finger_as_one_undo_step(window, handles):
     assert window.undo_stack.count() == n_undo + 1
     assert window.undo_stack.undoText() == "Drag index-finger-tip"
     window.act_undo.trigger()
-    window.update_now()
+    window.scene.update_now()
     assert np.array_equal(window.panel.theta(), theta0)
     assert np.allclose(window.view.layer_points("hand"), hand0, atol=1e-12)
     assert np.allclose(window.view.point_handles()[i].GetCenter(), J0[tip], atol=1e-9)
     window.act_redo.trigger()
-    window.update_now()
+    window.scene.update_now()
     assert np.array_equal(window.panel.theta(), theta)
-    assert window.is_modified()
+    assert window.files.is_modified()
 
     # an inner joint drags too (only the joints above it move), and two drags of the same
     # handle in quick succession are two undo steps
@@ -163,7 +163,7 @@ def test_a_real_mouse_drag_and_a_drag_out_of_reach(window, handles):
     d = np.array([xi - x, yi - y])
     d = 25.0 * d / np.linalg.norm(d)
     _mouse_drag(window.view, (x, y), (x + d[0], y + d[1]))
-    window.update_now()
+    window.scene.update_now()
     assert handles.last_result is not None            # the widget was picked and dragged
     theta = window.panel.theta()
     thumb = _finger_dofs(window, "thumb")

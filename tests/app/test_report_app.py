@@ -34,7 +34,7 @@ def test_open_report_shows_table_claims_and_figures(window, report, warnings):
     from handstudio.engine.evaluate.protocol import claims_text
 
     rep = json.loads((report / "report.json").read_text())
-    assert window.open_report(report)
+    assert window.files.open_report(report)
     assert not warnings
     panel = window.report_panel
     assert window.report_dock.isVisible()
@@ -63,13 +63,13 @@ def test_open_report_shows_table_claims_and_figures(window, report, warnings):
 
 
 def test_open_path_routes_report_folders_and_keeps_datasets(window, report, warnings, tmp_path):
-    assert window.open_path(report)
+    assert window.files.open_path(report)
     assert window.report_panel.folder == report and len(window.session.subjects) == 0
     # a dataset folder still opens as a dataset
     from handstudio.app.demo import demo_dataset
 
     demo_dataset(tmp_path / "ds", n_subjects=2, n_frames=1, n_points=100, seed=1)
-    assert window.open_path(tmp_path / "ds")
+    assert window.files.open_path(tmp_path / "ds")
     assert len(window.session.subjects) == 2
     assert not warnings
 
@@ -77,18 +77,18 @@ def test_open_path_routes_report_folders_and_keeps_datasets(window, report, warn
 def test_bad_report_folders_name_themselves(window, report, warnings, tmp_path):
     empty = tmp_path / "not-a-report"
     empty.mkdir()
-    assert not window.open_report(empty)
+    assert not window.files.open_report(empty)
     assert len(warnings) == 1 and str(empty) in warnings[0][1]
     assert getattr(window, "report_dock", None) is None
     broken = tmp_path / "broken"
     shutil.copytree(report, broken)
     (broken / "report.json").write_text("{not json")
-    assert not window.open_path(broken)           # has report.json: routed to the report
+    assert not window.files.open_path(broken)           # has report.json: routed to the report
     assert str(broken / "report.json") in warnings[1][1]
     rep = json.loads((report / "report.json").read_text())
     del rep["ours"]["2"]
     (broken / "report.json").write_text(json.dumps(rep))
-    assert not window.open_report(broken)
+    assert not window.files.open_report(broken)
     assert "K=" in warnings[2][1] and str(broken) in warnings[2][1]
 
 

@@ -38,16 +38,16 @@ def test_train_on_dataset_makes_the_learned_model_the_sessions(window, qtbot, ti
                                                                 tmp_path, warnings):
     from handstudio.engine.model.template import load_template
 
-    assert window.open_folder(tiny_dataset)
+    assert window.files.open_folder(tiny_dataset)
     assert len(window.session.subjects) == 3
-    window.train_options_override = tiny_options(load_template())
-    window.train_checkpoint_override = tmp_path / "ck.npz"
+    window.train.options_override = tiny_options(load_template())
+    window.train.checkpoint_override = tmp_path / "ck.npz"
     seen = []
-    assert window.start_training(K=2)
-    window.train_worker.progress.connect(lambda d: seen.append(d))
-    assert window.progress_bar.isVisible() and window.status_cancel.isVisible()
-    assert not window.act_train.isEnabled() and not window.start_fit()
-    qtbot.waitUntil(lambda: window.train_worker is None, timeout=120000)
+    assert window.train.start(K=2)
+    window.train.worker.progress.connect(lambda d: seen.append(d))
+    assert window.jobs.progress_bar.isVisible() and window.jobs.cancel_button.isVisible()
+    assert not window.act_train.isEnabled() and not window.fit.start()
+    qtbot.waitUntil(lambda: window.train.worker is None, timeout=120000)
     assert not warnings, warnings
     m = window.model
     assert m.K == 2 and m.meta.get("trained") and m.meta["subjects"] == 3
@@ -65,23 +65,42 @@ def test_train_on_dataset_makes_the_learned_model_the_sessions(window, qtbot, ti
     assert window.basis_panel.k_spin.maximum() == 2          # the basis dock shows V_1, V_2
     assert len(seen) >= 2 and all("stage" in d for d in seen)
     assert len(window.energy_plot.energies) >= 1
-    assert not window.progress_bar.isVisible() and window.act_train.isEnabled()
+    assert not window.jobs.progress_bar.isVisible() and window.act_train.isEnabled()
     assert "Trained K=2" in window.statusBar().currentMessage()
 
 
 def test_cancel_training_keeps_the_model(window, qtbot, tiny_dataset, tmp_path, warnings):
     from handstudio.engine.model.template import load_template
 
-    assert window.open_folder(tiny_dataset)
+    assert window.files.open_folder(tiny_dataset)
     before = window.model
-    window.train_options_override = tiny_options(load_template(), iterations=40)
-    window.train_checkpoint_override = tmp_path / "ck.npz"
-    assert window.start_training(K=2)
-    qtbot.waitUntil(lambda: window.train_worker is None or window.train_progress_count >= 1,
+    window.train.options_override = tiny_options(load_template(), iterations=40)
+    window.train.checkpoint_override = tmp_path / "ck.npz"
+    assert window.train.start(K=2)
+    qtbot.waitUntil(lambda: window.train.worker is None or window.train.progress_count >= 1,
                     timeout=60000)
-    window.status_cancel.click()
-    qtbot.waitUntil(lambda: window.train_worker is None, timeout=60000)
+    window.jobs.cancel_button.click()
+    qtbot.waitUntil(lambda: window.train.worker is None, timeout=60000)
     assert not warnings, warnings
     assert window.model is before
     assert "cancelled" in window.statusBar().currentMessage()
     assert (tmp_path / "ck.npz").exists()          # the checkpoint to resume from
+
+
+def test_train_dialog_offers_the_registry_schedules(window, monkeypatch):
+    """Fit > Train model on dataset...: K, then a schedule of engine.fit.schedules'
+    TRAIN_SCHEDULES; the choice starts the training with them."""
+    from PySide6 import QtWidgets
+
+    from handstudio.engine.fit.schedules import TRAIN_SCHEDULES
+
+    offered, started = [], []
+    monkeypatch.setattr(QtWidgets.QInputDialog, "getInt", lambda *a, **k: (4, True))
+    monkeypatch.setattr(QtWidgets.QInputDialog, "getItem",
+                        lambda _p, _t, _l, items, *a, **k: offered.extend(items)
+                        or (items[-1], True))
+    monkeypatch.setattr(window.train, "start", lambda K, schedule: started.append((K, schedule))
+                        or True)
+    window.act_train.trigger()
+    assert [o.split()[0] for o in offered] == list(TRAIN_SCHEDULES)
+    assert started == [(4, list(TRAIN_SCHEDULES)[-1])]

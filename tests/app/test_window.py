@@ -23,11 +23,11 @@ def test_window_shows_template_limit_surface(window):
     model = window.model
     assert "hand" in window.view.layers()
     pts = window.view.layer_points("hand")
-    N = window.surface_operator.shape[0]
+    N = window.scene.surface_operator.shape[0]
     assert pts.shape == (N, 3) and N > 4 * model.n_vertices   # a subdivided mesh
     assert np.all(np.isfinite(pts))
     # The shown surface is the limit mesh of the rest pose: operator @ V_1.
-    assert np.allclose(pts, window.surface_operator @ model.V[0], atol=1e-9)
+    assert np.allclose(pts, window.scene.surface_operator @ model.V[0], atol=1e-9)
     extent = pts.max(0) - pts.min(0)
     assert 0.05 < extent.max() < 0.4          # a hand-sized object, in metres
     # One slider per DOF, limited to the DOF table; K beta sliders.
@@ -53,7 +53,7 @@ def test_joint_slider_changes_surface(window, qtbot):
     assert np.median(moved) < moved.max()               # ... not the whole hand rigidly
     theta = window.panel.theta()
     assert theta[window.panel.theta_rows.index(row)] == pytest.approx(row.value())
-    expect = window.surface_operator @ pose_vertices(window.model, theta, window.panel.beta())
+    expect = window.scene.surface_operator @ pose_vertices(window.model, theta, window.panel.beta())
     assert np.allclose(after, expect, atol=1e-9)
     # the slider cannot leave the joint's anatomical range
     row.slider.setValue(row.slider.maximum() + 1000)
@@ -91,7 +91,7 @@ def test_toggle_control_mesh_and_skeleton(window, qtbot):
     window.panel.control_mesh_check.setChecked(True)    # the dock's check box
     assert window.act_control_mesh.isChecked()
     assert "control_mesh" in view.plotter.actors
-    assert np.allclose(view.layer_points("control_mesh"), window.posed_vertices)
+    assert np.allclose(view.layer_points("control_mesh"), window.scene.posed_vertices)
     window.act_skeleton.setChecked(True)                # the View menu action
     assert window.panel.skeleton_check.isChecked()
     assert {"skeleton_bones", "skeleton_joints"} <= set(view.plotter.actors)
@@ -101,8 +101,8 @@ def test_toggle_control_mesh_and_skeleton(window, qtbot):
     # re-posing with both shown updates them in place
     row, _ = _first_joint_row(window)
     row.slider.setValue(row.slider.maximum())
-    window.update_now()
-    assert np.allclose(view.layer_points("control_mesh"), window.posed_vertices)
+    window.scene.update_now()
+    assert np.allclose(view.layer_points("control_mesh"), window.scene.posed_vertices)
     assert len(view.plotter.actors) == n_actors + 3
     window.act_control_mesh.setChecked(False)
     window.panel.skeleton_check.setChecked(False)
@@ -145,18 +145,18 @@ def test_open_model_file_and_bad_file(window, qtbot, tmp_path, monkeypatch):
     old = window.model
     bad = tmp_path / "broken.npz"
     bad.write_bytes(b"not a zip file")
-    assert window.open_path(bad) is False
+    assert window.files.open_path(bad) is False
     assert shown and "broken.npz" in shown[-1]
     assert window.model is old                          # unchanged
-    assert window.open_path(tmp_path / "scan.abc") is False
+    assert window.files.open_path(tmp_path / "scan.abc") is False
     assert "scan.abc" in shown[-1]
     # a real model file: the template scaled by 1.1
     path = tmp_path / "bigger.npz"
     save_model(old.with_basis(old.V * 1.1, old.L * 1.1), path)
-    assert window.open_path(path) is True
+    assert window.files.open_path(path) is True
     assert window.model is not old
     pts = window.view.layer_points("hand")
-    assert np.allclose(pts, window.surface_operator @ (old.V[0] * 1.1), atol=1e-9)
+    assert np.allclose(pts, window.scene.surface_operator @ (old.V[0] * 1.1), atol=1e-9)
     assert "bigger.npz" in window.source
 
 
@@ -186,12 +186,12 @@ def test_open_point_cloud(window, tmp_path, monkeypatch):
     pts = rng.normal([0.0, 0.0, 0.5], 0.03, size=(500, 3))
     for name in ("cloud.ply", "cloud.npy", "cloud.xyz"):
         save_points(tmp_path / name, pts)
-        assert window.open_path(tmp_path / name) is True, name
+        assert window.files.open_path(tmp_path / name) is True, name
         assert "cloud" in window.view.layers()
         assert np.allclose(window.view.layer_points("cloud"), pts, atol=1e-6)
     assert "hand" in window.view.layers()                # the hand stays
     (tmp_path / "bad.ply").write_bytes(b"ply\nformat nonsense\n")
-    assert window.open_path(tmp_path / "bad.ply") is False
+    assert window.files.open_path(tmp_path / "bad.ply") is False
     assert np.allclose(window.view.layer_points("cloud"), pts, atol=1e-6)   # unchanged
 
 
@@ -231,33 +231,33 @@ def test_slider_edits_are_undoable_and_a_drag_is_one_step(window, qtbot):
     for frac in (0.2, 0.4, 0.6, 0.8):
         row.slider.setValue(row._to_int(row.lo + frac * (row.hi - row.lo)))
     row.slider.setSliderDown(False)
-    window.update_now()
+    window.scene.update_now()
     dragged = view.layer_points("hand")
     assert not np.allclose(dragged, rest)
     assert stack.count() == 1
     # a different slider is a second step
     beta = window.panel.beta_rows[0]
     beta.slider.setValue(beta._to_int(1.1))
-    window.update_now()
+    window.scene.update_now()
     assert stack.count() == 2
     window.act_undo.trigger()
-    window.update_now()
+    window.scene.update_now()
     assert np.allclose(view.layer_points("hand"), dragged)
     window.act_undo.trigger()
-    window.update_now()
+    window.scene.update_now()
     assert np.allclose(view.layer_points("hand"), rest)
     start = min(max(0.0, row.lo), row.hi)                # the slider's rest value
     assert window.panel.theta()[window.panel.theta_rows.index(row)] == pytest.approx(start)
     window.act_redo.trigger()
-    window.update_now()
+    window.scene.update_now()
     assert np.allclose(view.layer_points("hand"), dragged)
     assert stack.count() == 2 and stack.index() == 1   # undo/redo recorded nothing new
     # reset is undoable too
     window.panel.reset_button.click()
-    window.update_now()
+    window.scene.update_now()
     assert np.allclose(view.layer_points("hand"), rest)
     window.act_undo.trigger()
-    window.update_now()
+    window.scene.update_now()
     assert np.allclose(view.layer_points("hand"), dragged)
 
 
@@ -265,17 +265,17 @@ def test_recent_files(window, tmp_path, monkeypatch):
     from handstudio.engine.data.pointclouds import save_points
 
     monkeypatch.setenv("HANDSTUDIO_SETTINGS", str(tmp_path / "recent.ini"))
-    window.clear_recent()
+    window.files.clear_recent()
     a, b = tmp_path / "a.ply", tmp_path / "b.xyz"
     save_points(a, np.zeros((10, 3)) + [0, 0, 0.5])
     save_points(b, np.ones((20, 3)) * 0.1)
-    assert window.open_path(a) and window.open_path(b)
-    assert window.recent_files() == [str(b.resolve()), str(a.resolve())]
-    window._fill_recent_menu()
-    entries = [act for act in window.recent_menu.actions() if act.data()]
-    assert [act.data() for act in entries] == window.recent_files()
+    assert window.files.open_path(a) and window.files.open_path(b)
+    assert window.files.recent_files() == [str(b.resolve()), str(a.resolve())]
+    window.files.fill_recent_menu()
+    entries = [act for act in window.files.recent_menu.actions() if act.data()]
+    assert [act.data() for act in entries] == window.files.recent_files()
     entries[1].trigger()                                  # reopen a.ply from the menu
     assert len(window.view.layer_points("cloud")) == 10
-    assert window.recent_files()[0] == str(a.resolve())
-    window.clear_recent()
-    assert window.recent_files() == []
+    assert window.files.recent_files()[0] == str(a.resolve())
+    window.files.clear_recent()
+    assert window.files.recent_files() == []

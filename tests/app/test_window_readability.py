@@ -23,16 +23,16 @@ def dataset(tmp_path_factory):
 def _quick_fit(window, qtbot, subject):
     from handstudio.engine.fit.subject import default_options
 
-    window.fit_in_process = False
-    window.fit_options_override = default_options(window.model, schedule=(Stage(1, 3),))
+    window.fit.in_process = False
+    window.fit.options_override = default_options(window.model, schedule=(Stage(1, 3),))
     window.dataset_panel.select(subject, 0)
     theta = window.panel.theta()
-    theta[3:6] += window.frame.points.mean(0) - window.surface_vertices.mean(0)
-    window.edit_pose(theta, window.panel.beta(), "test")
+    theta[3:6] += window.frame.points.mean(0) - window.scene.surface_vertices.mean(0)
+    window.edits.edit(theta, window.panel.beta(), "test")
     window.fit_panel.use_pose_check.setChecked(True)
     window.fit_panel.search_check.setChecked(False)
-    assert window.start_fit()
-    qtbot.waitUntil(lambda: window.fit_worker is None, timeout=60000)
+    assert window.fit.start()
+    qtbot.waitUntil(lambda: window.fit.worker is None, timeout=60000)
     return window.session.subjects[subject].result
 
 
@@ -44,7 +44,7 @@ def _inside(widget, viewport) -> bool:
 
 
 def test_left_docks_show_their_controls_and_columns(window, qtbot, dataset, warnings):
-    window.update_now()
+    window.scene.update_now()
     sc = window.fit_dock.widget()
     assert isinstance(sc, QtWidgets.QScrollArea)
     qtbot.wait(50)
@@ -52,7 +52,7 @@ def test_left_docks_show_their_controls_and_columns(window, qtbot, dataset, warn
     fp = window.fit_panel
     for w in (fp.fit_button, fp.cancel_button, fp.schedule_combo, fp.search_check):
         assert _inside(w, sc.viewport()), w
-    assert window.open_folder(dataset) and not warnings
+    assert window.files.open_folder(dataset) and not warnings
     _quick_fit(window, qtbot, 0)
     tree = window.dataset_panel.tree
     qtbot.wait(50)
@@ -64,7 +64,7 @@ def test_left_docks_show_their_controls_and_columns(window, qtbot, dataset, warn
 def test_fit_report_follows_the_selected_subject(window, qtbot, dataset, tmp_path, warnings):
     from handstudio.app.main_window import MainWindow
 
-    assert window.open_folder(dataset)
+    assert window.files.open_folder(dataset)
     label = window.fit_panel.report_label
     res = _quick_fit(window, qtbot, 0)
     text0 = label.text()
@@ -76,11 +76,11 @@ def test_fit_report_follows_the_selected_subject(window, qtbot, dataset, tmp_pat
     assert label.text() == text0
     # a saved project, reopened in a new window: the selected subject's report is shown
     path = tmp_path / "p.hsproj"
-    assert window.save_project_to(path)
+    assert window.files.save_to(path)
     w2 = MainWindow()
     qtbot.addWidget(w2)
     w2.show()
-    assert w2.open_path(path) and not warnings
+    assert w2.files.open_path(path) and not warnings
     assert w2.current[0] == 0 and w2.fit_panel.report_label.text() == text0
     w2.close()
 
@@ -94,7 +94,7 @@ def test_plot_axes_have_no_si_prefix_scaling(window, qtbot):
     window.session.add([sess.SubjectEntry(f"s{i}", [], "man",
                                           beta=np.array([1.0, *rng.normal(0, 0.2, 2)]))
                         for i in range(4)])
-    window._refresh_scatter()
+    window.dataset.refresh_scatter()
     sp = window.scatter_panel
     sp.mode_combo.setCurrentIndex(1)
     for energy in (0.02, 0.015, 0.011, 0.009):
@@ -131,7 +131,7 @@ def test_evaluation_report_gets_the_right_column_and_figures_fit_it(window, qtbo
     """The report dock opened squeezed under the Pose dock (its table 1.5 rows high, the
     figures a strip at full size behind scroll bars); now it is a tab of the right column
     and each figure is scaled to the panel's width."""
-    assert window.open_report(report) and not warnings
+    assert window.files.open_report(report) and not warnings
     qtbot.wait(100)
     dock = window.report_dock
     assert dock in window.tabifiedDockWidgets(window.dock)
@@ -150,12 +150,12 @@ def test_evaluation_report_gets_the_right_column_and_figures_fit_it(window, qtbo
 def test_live_source_is_in_view_when_it_starts(window, qtbot, warnings):
     """Starting the synthetic live hand in a fresh window showed an empty view: the camera
     stayed on the template at the origin and the live cloud (0.5-0.7 m away) was out of it."""
-    assert window.start_live("synthetic")
-    qtbot.waitUntil(lambda: window.live_frames_shown >= 2, timeout=30000)
+    assert window.live.start("synthetic")
+    qtbot.waitUntil(lambda: window.live.frames_shown >= 2, timeout=30000)
     pts = window.frame.points
     shown = [window.view.display_position(p) for p in (pts.mean(0), pts.min(0), pts.max(0))]
     size = window.view.plotter.render_window.GetSize()
-    window.stop_live()
+    window.live.stop()
     assert not warnings
     for x, y in shown:
         assert 0 <= x < size[0] and 0 <= y < size[1], (shown, size)

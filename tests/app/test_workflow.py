@@ -51,7 +51,7 @@ class GapMeter:
 
 
 def open_subject(window, dataset, subject=0):
-    assert window.open_folder(dataset)
+    assert window.files.open_folder(dataset)
     window.dataset_panel.select(subject, 0)
     return window.session.subjects[subject]
 
@@ -60,8 +60,8 @@ def start_near_points(window, search=False):
     """Start the fit from the template moved onto the frame's centroid (no automatic
     initialisation and, unless asked, no finger search: keeps the plumbing tests fast)."""
     theta = window.panel.theta()
-    theta[3:6] += window.frame.points.mean(0) - window.surface_vertices.mean(0)
-    window.edit_pose(theta, window.panel.beta(), "test")
+    theta[3:6] += window.frame.points.mean(0) - window.scene.surface_vertices.mean(0)
+    window.edits.edit(theta, window.panel.beta(), "test")
     window.fit_panel.use_pose_check.setChecked(True)
     window.fit_panel.every_frame_check.setChecked(True)     # no automatic alignment either
     window.fit_panel.search_check.setChecked(search)
@@ -76,32 +76,32 @@ def test_the_pose_starts_the_frame_it_was_set_on(window, qtbot, dataset):
     panel = window.fit_panel
     assert not panel.every_frame_check.isEnabled()
     theta = window.panel.theta()
-    theta[3:6] += window.frame.points.mean(0) - window.surface_vertices.mean(0)
-    window.edit_pose(theta, window.panel.beta(), "test")
+    theta[3:6] += window.frame.points.mean(0) - window.scene.surface_vertices.mean(0)
+    window.edits.edit(theta, window.panel.beta(), "test")
     panel.use_pose_check.setChecked(True)
     assert panel.every_frame_check.isEnabled() and not panel.every_frame_check.isChecked()
-    window.fit_in_process = False
-    assert window.start_fit()
-    init = window.fit_worker.init
+    window.fit.in_process = False
+    assert window.fit.start()
+    init = window.fit.worker.init
     assert isinstance(init, list) and init[0] is None and np.allclose(init[1], theta)
-    window.cancel_fit()
-    qtbot.waitUntil(lambda: window.fit_worker is None, timeout=60000)
+    window.fit.cancel()
+    qtbot.waitUntil(lambda: window.fit.worker is None, timeout=60000)
     panel.every_frame_check.setChecked(True)
     assert np.allclose(panel.initial_poses(theta, 2, 1), theta)
     panel.use_pose_check.setChecked(False)
     assert panel.initial_poses(theta, 2, 1) == "auto"
     # saved with the project
     panel.use_pose_check.setChecked(True)
-    assert window.to_project().settings["pose_every_frame"] is True
+    assert window.files.to_project().settings["pose_every_frame"] is True
 
 
 def run_fit(window, qtbot, timeout=90000):
     """A short fit for the tests that need a result: on a worker thread of this process
     (the app's default, a child process, is what the fit and cancel tests use)."""
-    window.fit_in_process = False
+    window.fit.in_process = False
     start_near_points(window)
-    assert window.start_fit()
-    qtbot.waitUntil(lambda: window.fit_worker is None, timeout=timeout)
+    assert window.fit.start()
+    qtbot.waitUntil(lambda: window.fit.worker is None, timeout=timeout)
 
 
 # "thread" (fit_in_process=False) is measured the same way by hand; kept out of the suite
@@ -109,21 +109,22 @@ def run_fit(window, qtbot, timeout=90000):
 @pytest.mark.parametrize("mode", ["process"])
 def test_fit_on_worker_live_curve_and_hand_responsive(window, qtbot, dataset, warnings, mode):
     entry = open_subject(window, dataset)
-    window.fit_in_process = mode == "process"
-    window.fit_options_override = quick_options(window.model, iterations=8)
+    window.fit.in_process = mode == "process"
+    window.fit.options_override = quick_options(window.model, iterations=8)
     seen = []
     qtbot.wait(300)                     # the opened frame's first paints: before the fit
     meter = GapMeter()
     meter.start()
-    assert window.start_fit()
-    w = window.fit_worker
+    assert window.fit.start()
+    w = window.fit.worker
     w.progress.connect(lambda d: seen.append(d))
-    assert window.progress_bar.isVisible() and window.fit_panel.cancel_button.isEnabled()
-    qtbot.waitUntil(lambda: window.fit_worker is None, timeout=90000)
+    assert window.jobs.progress_bar.isVisible() and window.fit_panel.cancel_button.isEnabled()
+    # automatic initialisation in a child at nice 10: minutes on a busy 2-core machine
+    qtbot.waitUntil(lambda: window.fit.worker is None, timeout=400_000)
     gap = meter.stop()
     print(f"\nevent-loop max gap during a fit ({mode}; auto init, 2 frames x "
           f"{N_POINTS} points, {len(seen)} progress reports): {gap:.1f} ms")
-    qtbot.waitUntil(lambda: window.fit_worker is None, timeout=5000)
+    qtbot.waitUntil(lambda: window.fit.worker is None, timeout=5000)
     assert not warnings
     res = entry.result
     assert res is not None and res.n_frames == 2
@@ -136,7 +137,7 @@ def test_fit_on_worker_live_curve_and_hand_responsive(window, qtbot, dataset, wa
     assert len(window.energy_plot.curve.yData) == len(E)      # all drawn by the end
     assert all(d["stage"] for d in its)
     # the hand moved on screen while fitting (state in the progress info)
-    assert window.live_draws >= 1
+    assert window.fit.live_draws >= 1
     # after the fit: the panel holds the fitted pose; residuals coloured on the points
     assert np.allclose(window.panel.theta(), res.thetas[0], atol=2e-3)
     scal = window.view.layer_scalars("cloud")
@@ -144,7 +145,7 @@ def test_fit_on_worker_live_curve_and_hand_responsive(window, qtbot, dataset, wa
     assert "residual (mm)" in window.view.scalar_bars()
     assert window.dataset_panel.tree.topLevelItem(0).text(3).endswith("mm")
     assert "RMSE" in window.fit_panel.report_label.text()
-    assert not window.progress_bar.isVisible()
+    assert not window.jobs.progress_bar.isVisible()
     # The issue asks for < 100 ms; the figure is printed above (no timing assertion: it
     # depends on the machine's load). benchmarks/app_responsiveness measures it over several
     # fits with the idle baseline and says how the worst gap was spent. The bound below
@@ -153,7 +154,7 @@ def test_fit_on_worker_live_curve_and_hand_responsive(window, qtbot, dataset, wa
 
 
 def test_dataset_panel_lists_subjects_and_frames(window, dataset, warnings):
-    assert window.open_folder(dataset)
+    assert window.files.open_folder(dataset)
     s = window.session.subjects
     assert [x.name for x in s] == ["subject-000", "subject-001", "subject-002"]
     assert all(len(x.frames) == 2 for x in s) and all(x.group for x in s)
@@ -167,25 +168,25 @@ def test_dataset_panel_lists_subjects_and_frames(window, dataset, warnings):
     assert np.allclose(window.view.layer_points("cloud"), fr.points)
     # a single recording folder is one subject; it goes into the recent list
     rec = dataset / "subject-002" / "recording"
-    assert window.open_folder(rec)
+    assert window.files.open_folder(rec)
     assert len(s) == 4 and s[3].name == "recording" and len(s[3].frames) == 2
-    assert str(rec.resolve()) in window.recent_files()
+    assert str(rec.resolve()) in window.files.recent_files()
 
 
 def test_bad_folder_and_file_leave_the_session_unchanged(window, tmp_path, dataset, warnings):
-    assert window.open_folder(dataset)
+    assert window.files.open_folder(dataset)
     before = [(x.name, len(x.frames)) for x in window.session.subjects]
     empty = tmp_path / "empty"
     empty.mkdir()
-    assert window.open_folder(empty) is False
+    assert window.files.open_folder(empty) is False
     assert warnings and "empty" in warnings[-1][1]
     bad = tmp_path / "broken.ply"
     bad.write_bytes(b"ply\nformat nonsense\n")
-    assert window.open_path(bad) is False and "broken.ply" in warnings[-1][1]
+    assert window.files.open_path(bad) is False and "broken.ply" in warnings[-1][1]
     bad_rec = tmp_path / "rec"
     bad_rec.mkdir()
     (bad_rec / "camera.json").write_text("{not json")
-    assert window.open_path(bad_rec) is False and "camera.json" in warnings[-1][1]
+    assert window.files.open_path(bad_rec) is False and "camera.json" in warnings[-1][1]
     assert [(x.name, len(x.frames)) for x in window.session.subjects] == before
 
 
@@ -212,10 +213,10 @@ def _cancel_after_iterates(window, qtbot, dataset, n_iterates=2, grace=None):
     """Start a long fit (300 LM iterations) near the points, click Cancel once the child has
     streamed n_iterates accepted iterates; returns (worker, reports, latency s)."""
     open_subject(window, dataset)
-    window.fit_options_override = quick_options(window.model, iterations=300)
+    window.fit.options_override = quick_options(window.model, iterations=300)
     start_near_points(window)                            # no auto init: straight to LM
-    assert window.start_fit()
-    w = window.fit_worker
+    assert window.fit.start()
+    w = window.fit.worker
     if grace is not None:
         w.GRACE_S = grace
     reports = []
@@ -223,7 +224,7 @@ def _cancel_after_iterates(window, qtbot, dataset, n_iterates=2, grace=None):
     qtbot.waitUntil(lambda: sum("energy" in d for d in reports) >= n_iterates, timeout=60000)
     window.fit_panel.cancel_button.click()
     t_cancel = time.perf_counter()
-    qtbot.waitUntil(lambda: window.fit_worker is None, timeout=30000)
+    qtbot.waitUntil(lambda: window.fit.worker is None, timeout=30000)
     return w, reports, time.perf_counter() - t_cancel
 
 
@@ -235,7 +236,7 @@ def test_cancel_stops_soon_and_keeps_the_best_state(window, qtbot, dataset, warn
     res = window.session.subjects[0].result
     assert res is not None and res.report["stopped"] == "cancelled"
     assert res.report["iterations"] < 300
-    assert np.all(np.isfinite(res.thetas)) and window.fit_worker is None and not warnings
+    assert np.all(np.isfinite(res.thetas)) and window.fit.worker is None and not warnings
     # the best state so far: no worse than the first iterate the window showed (the engine
     # alone returned its LocalOpt's starting state, before any of them)
     first = next(d["energy"] for d in reports if "energy" in d)
@@ -275,19 +276,19 @@ def test_fit_from_the_pose_searches_the_fingers_first(window, qtbot, dataset, wa
     panel.use_pose_check.setChecked(False)
     assert not panel.search_check.isEnabled() and not panel.search_fingers()
     entry = open_subject(window, dataset)
-    window.fit_options_override = quick_options(window.model, iterations=3)
+    window.fit.options_override = quick_options(window.model, iterations=3)
     start_near_points(window, search=True)
     assert panel.search_check.isEnabled() and panel.search_fingers()
-    assert window.start_fit()
-    assert window.fit_worker.search
-    qtbot.waitUntil(lambda: window.fit_worker is None, timeout=90000)
+    assert window.fit.start()
+    assert window.fit.worker.search
+    qtbot.waitUntil(lambda: window.fit.worker is None, timeout=90000)
     res = entry.result
     assert res is not None and not warnings
     assert res.init_method == "user+search" and res.report["init"] == "user+search"
     assert res.report["init_seconds"] > 0.05          # the search ran (~0.25 s per frame)
     # the project keeps the choice
     panel.search_check.setChecked(False)
-    assert window.to_project().settings["search_fingers"] is False
+    assert window.files.to_project().settings["search_fingers"] is False
 
 
 def test_correspondences_and_result_file(window, qtbot, dataset, tmp_path, warnings):
@@ -296,7 +297,7 @@ def test_correspondences_and_result_file(window, qtbot, dataset, tmp_path, warni
     from handstudio.engine.fit.result import save_result
 
     entry = open_subject(window, dataset)
-    window.fit_options_override = quick_options(window.model, iterations=5)
+    window.fit.options_override = quick_options(window.model, iterations=5)
     # a view that holds the points and, far to the side, the template where it started
     window.view.view_from((0.0, 0.0, -1.0), (0.0, -1.0, 0.0),
                           bounds=(-1.0, 1.0, -1.0, 1.0, 0.0, 1.5))
@@ -360,24 +361,38 @@ def _drag(view, start, end, steps=6):
     iren.LeftButtonReleaseEvent()
 
 
-def test_the_fit_ends_only_after_its_result_is_drawn(window, qtbot, dataset):
-    """The fit's end (fit_worker None, buttons back) waits for the queued result draw,
-    whichever of the two the event loop reaches first."""
+@pytest.mark.parametrize("draw_first", [False, True])
+def test_the_fit_ends_only_after_its_result_is_drawn(window, qtbot, dataset, draw_first):
+    """The fit's end (worker None, buttons back) comes after the result's draw, each in an
+    event-loop pass of its own, whether the worker's `finished` arrives before the draw has
+    run or after it."""
+    from handstudio.engine.model.kinematics import pose_vertices
+
     open_subject(window, dataset)
-    window.fit_options_override = quick_options(window.model, iterations=2)
+    window.fit.options_override = quick_options(window.model, iterations=2)
     run_fit(window, qtbot)
-    si, r = window.current[0], window.session.subjects[window.current[0]].result.report
-    window.fit_worker = "running"
-    window._result_draw_pending = True               # as _on_fit_finished leaves it
-    window._on_fit_done()
-    qtbot.wait(100)
-    assert window.fit_worker == "running"            # not ended: the draw has not run
+    fit, si = window.fit, window.current[0]
+    res = window.session.subjects[si].result
+    events = []
+    real_draw = fit._draw_result
+    fit._draw_result = lambda *a: (events.append(("draw", fit.running)), real_draw(*a))
+    window.jobs.running_changed.connect(lambda on: events.append(("running", on)))
+    fit.worker = "running"                            # as start() leaves it
+    window.jobs.begin(fit, "Fitting", True)
     window.view.view_from((0.0, 0.0, -1.0), bounds=(-1.0, 1.0, -1.0, 1.0, 0.0, 1.5))
-    window._draw_fit_result(si, r)
-    qtbot.waitUntil(lambda: window.fit_worker is None, timeout=2000)
+    fit.on_returned(res)                              # the worker's returned, then finished
+    assert events == [("running", True)]              # the draw is in a pass of its own
+    if draw_first:
+        qtbot.waitUntil(lambda: len(events) == 2, timeout=5000)
+    fit.on_finished()
+    assert fit.running                                # not ended in the same pass
+    qtbot.waitUntil(lambda: not fit.running, timeout=5000)
+    assert events == [("running", True), ("draw", True), ("running", False)]
     lo, hi = window.frame.points.min(0), window.frame.points.max(0)
     assert np.allclose(window.view.plotter.camera.focal_point, 0.5 * (lo + hi), atol=0.01)
-    assert not window._result_draw_pending
+    expect = window.scene.surface_operator @ pose_vertices(window.model, res.thetas[0], res.beta)
+    assert np.allclose(window.view.layer_points("hand"), expect, atol=1e-9)
+    assert window.act_fit.isEnabled() and not window.act_cancel.isEnabled()
 
 
 def test_align_handle_drag_moves_the_hand_as_one_undo_step(window, qtbot):
@@ -392,7 +407,7 @@ def test_align_handle_drag_moves_the_hand_as_one_undo_step(window, qtbot):
     c = 0.5 * (lo + hi)
     x, y = window.view.display_position(c)
     _drag(window.view, (x, y), (x + 60, y + 25))
-    window.update_now()
+    window.scene.update_now()
     after_theta = window.panel.theta()
     moved = window.view.layer_points("hand") - before
     assert np.linalg.norm(after_theta[3:6] - before_theta[3:6]) > 0.005    # translated
@@ -402,7 +417,7 @@ def test_align_handle_drag_moves_the_hand_as_one_undo_step(window, qtbot):
     assert window.undo_stack.count() == n_undo + 1                         # one drag, one step
     assert window.fit_panel.use_pose_check.isChecked()                      # used as init
     window.act_undo.trigger()
-    window.update_now()
+    window.scene.update_now()
     assert np.allclose(window.panel.theta(), before_theta)
     assert np.allclose(window.view.layer_points("hand"), before, atol=1e-9)
     del centre
@@ -434,10 +449,10 @@ def test_auto_align_on_the_frame_is_undoable(window, qtbot, dataset):
     open_subject(window, dataset)
     fr = window.frame
     n_undo = window.undo_stack.count()
-    assert window.auto_align()
-    qtbot.waitUntil(lambda: getattr(window, "aligned_count", 0) == 1, timeout=60000)
-    window.update_now()
-    d, _ = cKDTree(window.surface_vertices).query(fr.points)
+    assert window.align.start()
+    qtbot.waitUntil(lambda: window.align.aligned_count == 1, timeout=60000)
+    window.scene.update_now()
+    d, _ = cKDTree(window.scene.surface_vertices).query(fr.points)
     assert np.median(d) < 0.012, np.median(d)         # the template sits on the points
     assert window.undo_stack.count() == n_undo + 1
     assert window.fit_panel.use_pose_check.isChecked()
@@ -447,21 +462,21 @@ def test_auto_align_on_the_frame_is_undoable(window, qtbot, dataset):
 
 def test_live_replay_capture_and_tracking(window, qtbot, dataset, warnings):
     rec = dataset / "subject-000" / "recording"
-    assert window.start_live("replay", path=rec)
-    qtbot.waitUntil(lambda: window.live_frames_shown >= 2, timeout=20000)
+    assert window.live.start("replay", path=rec)
+    qtbot.waitUntil(lambda: window.live.frames_shown >= 2, timeout=20000)
     assert "cloud" in window.view.layers() and window.live_panel.stop_button.isEnabled()
-    assert window.capture_frame()
+    assert window.live.capture()
     live = window.session.subjects[window.session.find("Live capture")]
     assert len(live.frames) == 1 and len(live.frames[0].load().points) == N_POINTS
     before = window.view.layer_points("hand")
     window.live_panel.track_check.setChecked(True)
-    qtbot.waitUntil(lambda: window.tracked_count >= 2, timeout=60000)
-    assert np.isfinite(window.last_track["rmse_mm"])
+    qtbot.waitUntil(lambda: window.live.tracked_count >= 2, timeout=60000)
+    assert np.isfinite(window.live.last_track["rmse_mm"])
     after = window.view.layer_points("hand")        # the tracked hand, on the live level
-    assert window.shown_level == 1 and len(after) < len(before)
+    assert window.scene.shown_level == 1 and len(after) < len(before)
     assert len(after) != len(before) or not np.allclose(after, before)
     window.live_panel.stop_button.click()
-    assert window.live_source is None and window.track_worker is None
+    assert window.live.source is None and window.live.tracker is None
     assert len(window.view.layer_points("hand")) == len(before)     # the full level again
     assert not warnings
 
@@ -471,16 +486,16 @@ def test_kinect_without_driver_says_what_to_install(window, warnings):
 
     if kinect_available() is None:
         pytest.skip("pylibfreenect2 is installed here")
-    assert window.start_live("kinect2") is False
+    assert window.live.start("kinect2") is False
     assert "libfreenect2" in warnings[-1][1]
-    assert window.live_source is None and "libfreenect2" in window.live_panel.status.text()
+    assert window.live.source is None and "libfreenect2" in window.live_panel.status.text()
 
 
 def test_synthetic_live_source(window, qtbot, warnings):
-    assert window.start_live("synthetic")
-    qtbot.waitUntil(lambda: window.live_frames_shown >= 2, timeout=30000)
+    assert window.live.start("synthetic")
+    qtbot.waitUntil(lambda: window.live.frames_shown >= 2, timeout=30000)
     assert len(window.view.layer_points("cloud")) > 50
-    window.stop_live()
+    window.live.stop()
     assert not warnings
 
 
@@ -495,8 +510,8 @@ def test_basis_view_shows_component_with_colour_bar(window, qtbot):
     bp.show_check.setChecked(True)
     bp.k_spin.setValue(2)
     bp.set_t(0.8)
-    window.update_now()
-    A = window.surface_operator
+    window.scene.update_now()
+    A = window.scene.surface_operator
     beta = np.array([1.0, bp.t(), 0.0])
     assert bp.t() == pytest.approx(0.8)
     expect = A @ pose_vertices(model, window.panel.theta(), beta)
@@ -505,11 +520,11 @@ def test_basis_view_shows_component_with_colour_bar(window, qtbot):
     assert np.allclose(window.view.layer_scalars("hand"), mag)
     assert "|V_k| (mm)" in window.view.scalar_bars()
     bp.k_spin.setValue(3)
-    window.update_now()
+    window.scene.update_now()
     mag3 = A @ (1000 * np.linalg.norm(model.V[2], axis=1))
     assert np.allclose(window.view.layer_scalars("hand"), mag3)
     bp.show_check.setChecked(False)
-    window.update_now()
+    window.scene.update_now()
     assert window.view.layer_scalars("hand") is None
     assert "|V_k| (mm)" not in window.view.scalar_bars()
 
@@ -527,7 +542,7 @@ def _scatter_session(window):
         entries.append(sess.SubjectEntry(f"s{i}", [], g, beta=beta))
     window.session.add(entries)
     window.dataset_panel.refresh()
-    window._refresh_scatter()
+    window.dataset.refresh_scatter()
     return entries
 
 
@@ -563,14 +578,14 @@ def test_project_save_reopen_and_corrupt_project(window, qtbot, dataset, tmp_pat
     from handstudio.app.main_window import MainWindow
 
     entry = open_subject(window, dataset)
-    window.fit_options_override = quick_options(window.model, iterations=4)
+    window.fit.options_override = quick_options(window.model, iterations=4)
     run_fit(window, qtbot)
     path = tmp_path / "p.hsproj"
-    assert window.save_project_to(path) and window.undo_stack.isClean()
+    assert window.files.save_to(path) and window.undo_stack.isClean()
     w2 = MainWindow()
     qtbot.addWidget(w2)
     w2.show()
-    assert w2.open_path(path)
+    assert w2.files.open_path(path)
     s2 = w2.session.subjects
     assert [x.name for x in s2] == [x.name for x in window.session.subjects]
     assert np.allclose(s2[0].result.beta, entry.result.beta)
@@ -580,7 +595,7 @@ def test_project_save_reopen_and_corrupt_project(window, qtbot, dataset, tmp_pat
     bad = tmp_path / "bad.hsproj"
     bad.write_bytes(b"PK\x03\x04 not really a zip")
     names = [x.name for x in w2.session.subjects]
-    assert w2.open_path(bad) is False
+    assert w2.files.open_path(bad) is False
     assert "bad.hsproj" in warnings[-1][1]
     assert [x.name for x in w2.session.subjects] == names
     w2.close()
@@ -590,13 +605,13 @@ def test_export_glb_of_the_fitted_subject(window, qtbot, dataset, tmp_path, warn
     from handstudio.engine.files.export import read_glb_arrays
 
     entry = open_subject(window, dataset)
-    window.fit_options_override = quick_options(window.model, iterations=4)
+    window.fit.options_override = quick_options(window.model, iterations=4)
     run_fit(window, qtbot)
     out = tmp_path / "hand.glb"
-    assert window.export_to(out)
+    assert window.files.export_to(out)
     arrays = read_glb_arrays(out.read_bytes())
     assert len(arrays) > 0 and not warnings
-    assert window.export_to(tmp_path / "params.json")
+    assert window.files.export_to(tmp_path / "params.json")
     import json
 
     doc = json.loads((tmp_path / "params.json").read_text())
@@ -612,7 +627,7 @@ def test_main_views_render_non_blank(window, qtbot, dataset, tmp_path):
     from PIL import Image
 
     open_subject(window, dataset)
-    window.fit_options_override = quick_options(window.model, iterations=4)
+    window.fit.options_override = quick_options(window.model, iterations=4)
     run_fit(window, qtbot)
     window.act_correspondences.setChecked(True)
     fit_img = window.view.screenshot()
@@ -622,7 +637,7 @@ def test_main_views_render_non_blank(window, qtbot, dataset, tmp_path):
     assert (sat > 80).mean() > 0.002
     _scatter_session(window)
     window.basis_panel.show_check.setChecked(True)
-    window.update_now()
+    window.scene.update_now()
     basis_img = window.view.screenshot()
     assert _not_blank(basis_img) > 0.02
     grab = window.scatter_panel.plot.grab()
@@ -640,13 +655,13 @@ def test_unsaved_changes_prompt_autosave_and_recovery(window, qtbot, dataset, tm
     from handstudio.engine.files.project import autosave_path
 
     B = QtWidgets.QMessageBox
-    assert window.open_folder(dataset) and window.is_modified()
+    assert window.files.open_folder(dataset) and window.files.is_modified()
     path = tmp_path / "w.hsproj"
-    assert window.save_project_to(path) and not window.is_modified()
+    assert window.files.save_to(path) and not window.files.is_modified()
     row = window.panel.beta_rows[0]
     row.slider.setValue(row._to_int(1.1))                 # an edit after saving
-    assert window.is_modified()
-    assert window.autosave() and autosave_path(path).is_file()
+    assert window.files.is_modified()
+    assert window.files.autosave() and autosave_path(path).is_file()
     # closing asks; Cancel keeps the window open
     answers.append(B.Cancel)
     window.close()
@@ -655,10 +670,10 @@ def test_unsaved_changes_prompt_autosave_and_recovery(window, qtbot, dataset, tm
     w2 = MainWindow()
     qtbot.addWidget(w2)
     answers.append(B.Yes)
-    assert w2.open_path(path)
+    assert w2.files.open_path(path)
     assert "Recover" in answers.asked[-1][0]
     assert w2.panel.beta()[0] == pytest.approx(window.panel.beta()[0])
-    assert w2.is_modified()
+    assert w2.files.is_modified()
     w2.close()                                            # default answer: Discard
     assert not w2.isVisible()
 
@@ -671,7 +686,7 @@ def test_another_subject_is_framed_in_the_view(window, qtbot, dataset):
     window.dataset_panel.select(1, 0, emit=True)
     assert window.current == (1, 0)
     cam = window.view.plotter.camera
-    pts = np.vstack([window.frame.points, window.surface_vertices])
+    pts = np.vstack([window.frame.points, window.scene.surface_vertices])
     lo, hi = pts.min(0), pts.max(0)
     assert np.linalg.norm(np.array(cam.focal_point) - 0.5 * (lo + hi)) < 0.02
     dist = np.linalg.norm(np.array(cam.position) - np.array(cam.focal_point))

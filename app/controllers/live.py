@@ -1,0 +1,182 @@
+"""Live sources (engine.data.sources; the synthetic hand, a replayed recording, a Kinect v2)
+shown as they come, captured into subjects, and tracked (engine.fit.tracking on
+app.workers.TrackWorker)."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from PySide6 import QtCore, QtWidgets
+
+from handstudio.app import session as sess
+from handstudio.app import workers
+from handstudio.engine.core.errors import HandStudioError
+
+POLL_MS = 30               # live sources are polled this often (they run at up to ~30 Hz)
+
+
+def make_source(key: str, path=None, parent=None):
+    """An engine source for `key` ("synthetic", "replay" with a folder - asked for when
+    None - or "kinect2"); None when the folder dialog was cancelled."""
+    options = sess.DEFAULT_DEPTH_OPTIONS
+    if key == "kinect2":
+        from handstudio.engine.data.sources import Kinect2Source, kinect_available
+
+        missing = kinect_available()
+        if missing is not None:
+            raise HandStudioError(missing)
+        return Kinect2Source(options=options)
+    if key == "replay":
+        from handstudio.engine.data.recording import read_recording
+        from handstudio.engine.data.sources import ReplaySource
+
+        if path is None:
+            path = QtWidgets.QFileDialog.getExistingDirectory(parent, "Recording to replay")
+            if not path:
+                return None
+        return ReplaySource(read_recording(path), options=options, loop=True)
+    if key == "synthetic":
+        from handstudio.engine.data.synth import SyntheticLiveSource
+
+        return SyntheticLiveSource(frame_rate=15.0, options=options)
+    raise HandStudioError(f"unknown live source {key!r}")
+
+
+class LiveController(QtCore.QObject):
+    """The running source (`source`), its newest frame shown every POLL_MS, and the
+    tracker (`tracker`, a TrackWorker) while the Live panel's "Track" is on."""
+
+    def __init__(self, window):
+        super().__init__(window)
+        self.window = window
+        self.panel = window.live_panel
+        self.source = None
+        self.tracker = None
+        self.last_frame = None
+        self.last_track = None
+        self.frames_shown = self.tracked_count = 0
+        self.started_time = None
+        self._track_busy = False
+        self.poll_timer = QtCore.QTimer(self, interval=POLL_MS, timeout=self._poll)
+        self.panel.start_requested.connect(self.start)
+        self.panel.stop_requested.connect(self.stop)
+        self.panel.capture_requested.connect(self.capture)
+        self.panel.track_toggled.connect(self._on_track_toggled)
+
+    def start(self, key: str, path=None) -> bool:
+        """Start a live source and show its segmented cloud as it comes."""
+        self.stop()
+        try:
+            src = make_source(key, path, self.window)
+            if src is None:
+                return False
+            src.start()
+        except HandStudioError as exc:
+            self.window.warn("Could not start the live source", str(exc))
+            self.panel.set_status(str(exc))
+            return False
+        self.source, self.last_frame = src, None
+        self.frames_shown = 0
+        self.started_time = time.perf_counter()
+        self.panel.select_source(key)
+        self.panel.set_running(True)
+        self.panel.set_status(f"{src.name}: starting...")
+        self.poll_timer.start()
+        if self.panel.tracking():
+            self._start_tracker()
+        return True
+
+    def stop(self) -> None:
+        self.poll_timer.stop()
+        self._stop_tracker()
+        if self.source is not None:
+            self.source.stop()
+            self.source = None
+        self.panel.set_running(False)
+        self.window.scene.clear_override("track")
+
+    def _poll(self) -> None:
+        src, w = self.source, self.window
+        if src is None:
+            return
+        if src.error:
+            msg = src.error
+            self.stop()
+            self.panel.set_status(f"Stopped: {msg}")
+            w.warn("Live source stopped", msg)
+            return
+        fr = src.latest()
+        if fr is None or fr is self.last_frame:
+            return
+        self.last_frame = fr
+        self.frames_shown += 1
+        w.frame, w.current = fr, None
+        w.view.show_cloud(fr.points, render=False)
+        w.view.show_segments("correspondences", None, None, render=False)
+        if self.frames_shown == 1:
+            # the source's first frame: look at it from the camera (the view was on the
+            # template at the origin; the live cloud, 0.5 m or more away, was out of it)
+            w.scene.frame_on_points(points=fr.points)
+        if self.tracker is not None and not self._track_busy and len(fr.points) >= 10:
+            self._track_busy = True
+            self.tracker.request.emit(fr)
+        w.view.render()
+        rate = self.frames_shown / max(time.perf_counter() - self.started_time, 1e-6)
+        self.panel.set_status(f"{src.name}: {len(fr.points)} points, {rate:.1f} fps shown"
+                              + (f", tracked {self.tracked_count}" if self.tracker else ""))
+
+    def capture(self) -> bool:
+        """Add the newest live frame to the current subject (or "Live capture")."""
+        w = self.window
+        if self.source is None or self.last_frame is None:
+            return False
+        si = w.dataset.current_subject()
+        if si is None:
+            si = w.session.subject_named(sess.LIVE_SUBJECT)
+        entry = w.session.subjects[si]
+        entry.frames.append(sess.FrameRef(f"capture {len(entry.frames) + 1}",
+                                          frame=self.last_frame))
+        w.session.modified = True
+        w.dataset_panel.refresh()
+        w.dataset_panel.select(si, len(entry.frames) - 1, emit=False)
+        w.statusBar().showMessage(f"Captured a frame into {entry.name} "
+                                  f"({len(entry.frames)} frames)", 5000)
+        return True
+
+    # ---- tracking ------------------------------------------------------------------
+    def _on_track_toggled(self, on: bool) -> None:
+        if on and self.source is not None:
+            self._start_tracker()
+        elif not on:
+            self._stop_tracker()
+
+    def _start_tracker(self) -> None:
+        if self.tracker is not None:
+            return
+        w = self.window
+        si = w.dataset.current_subject()
+        beta = None if si is None else w.session.subjects[si].fitted_beta
+        t = workers.TrackWorker(w.model, beta)
+        t.progress.connect(self._on_tracked)
+        t.frame_failed.connect(self._on_track_failed)
+        self.tracker, self._track_busy, self.tracked_count = t, False, 0
+        workers.start(t, run=False)
+
+    def _stop_tracker(self) -> None:
+        if self.tracker is not None:
+            workers.stop(self.tracker)
+            self.tracker = None
+        self._track_busy = False
+        self.window.scene.clear_override("track")          # the full level again
+
+    def _on_tracked(self, d: dict) -> None:
+        self._track_busy = False
+        if self.tracker is None:
+            return
+        self.tracked_count += 1
+        self.last_track = d
+        self.window.scene.set_override("track", np.asarray(d["theta"]), np.asarray(d["beta"]))
+
+    def _on_track_failed(self, message: str) -> None:
+        self._track_busy = False
+        self.panel.set_status(f"Tracking: {message.splitlines()[0]}")
