@@ -13,5 +13,5 @@ contracts in pyproject.toml); none imports Qt, VTK or pyvista.
     model/     section 2, eq. (1)-(7): the hand model, kinematics, joint limits, template
     core/      errors, atomic files, npz files, cancellation and progress
 
-docs/method.md has the table of which module and function implement each equation.
+Which module and function implement each equation: the first table of docs/method.md.
 """
