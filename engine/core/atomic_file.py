@@ -1,10 +1,23 @@
 """Atomic file writes: every file HandStudio writes (models, projects, results, recordings,
 exports, reports) goes through atomic_write, so a crash or a full disk mid-write leaves the
-previous file intact, never a truncated one."""
+previous file intact, never a truncated one.
+
+Temp files are named ".NAME.PID.XXXX.tmp" beside the target. A process killed mid-write
+(SIGKILL, power loss) leaves its temp file behind; the next atomic_write of the same target
+removes every such file whose process is gone (stale_temps), so kills never pile up files.
+
+check_outputs(outputs, inputs) is what a command calls before any work: each output is
+writable (a temp file is made and removed in its folder) and is none of the command's
+inputs (compared by resolved path and by inode, so links and other spellings count).
+"""
 from __future__ import annotations
 
+import glob
 import os
+import re
+import stat
 import tempfile
+import threading
 from pathlib import Path
 
 from handstudio.engine.core.errors import HandStudioError
@@ -30,10 +43,13 @@ def atomic_write(path, write, make_parents: bool = False) -> Path:
                                   f"({exc.strerror or exc})") from None
     if not parent.is_dir():
         raise HandStudioError(f"{path}: the folder {parent} does not exist")
+    remove_stale_temps(path)
     try:
-        fd, tmp = tempfile.mkstemp(prefix="." + path.name + ".", suffix=".tmp", dir=parent)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp", dir=parent)
     except OSError as exc:
         raise HandStudioError(f"{path}: cannot write here ({exc.strerror or exc})") from None
+    with _LOCK:
+        _ACTIVE.add(os.path.abspath(tmp))
     try:
         umask = os.umask(0)
         os.umask(umask)
@@ -51,6 +67,9 @@ def atomic_write(path, write, make_parents: bool = False) -> Path:
         if isinstance(exc, OSError):
             raise HandStudioError(f"{path}: cannot write ({exc.strerror or exc})") from None
         raise
+    finally:
+        with _LOCK:
+            _ACTIVE.discard(os.path.abspath(tmp))
     try:                                   # make the rename durable (POSIX)
         dfd = os.open(parent, os.O_RDONLY)
         try:
@@ -60,6 +79,60 @@ def atomic_write(path, write, make_parents: bool = False) -> Path:
     except OSError:
         pass
     return path
+
+
+_LOCK = threading.Lock()
+_ACTIVE: set = set()          # this process's temp files being written (absolute paths)
+
+
+def _pid_alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OSError):
+        return True               # someone else's live process
+    return True
+
+
+def stale_temps(path) -> list:
+    """Temp files of atomic_write(path) left by processes that no longer run (and by this
+    process's earlier, failed writes that could not remove theirs)."""
+    path = Path(path)
+    parent = path.parent if str(path.parent) else Path(".")
+    pattern = os.path.join(glob.escape(str(parent)), glob.escape("." + path.name) + ".*.tmp")
+    rx = re.compile(re.escape("." + path.name) + r"\.(\d+)\.[^/]*\.tmp$")
+    out = []
+    for cand in glob.glob(pattern):
+        m = rx.match(os.path.basename(cand))
+        if not m:
+            continue
+        pid = int(m.group(1))
+        with _LOCK:
+            busy = os.path.abspath(cand) in _ACTIVE
+        if busy or (pid != os.getpid() and _pid_alive(pid)):
+            continue
+        try:
+            if not stat.S_ISREG(os.lstat(cand).st_mode):
+                continue
+        except OSError:
+            continue
+        out.append(Path(cand))
+    return out
+
+
+def remove_stale_temps(path) -> int:
+    """Remove stale_temps(path); returns how many were removed (errors ignored)."""
+    n = 0
+    for cand in stale_temps(path):
+        try:
+            os.unlink(cand)
+            n += 1
+        except OSError:
+            pass
+    return n
 
 
 def check_writable(path, make_parents: bool = False, folder: bool = False) -> Path:
@@ -86,7 +159,93 @@ def check_writable(path, make_parents: bool = False, folder: bool = False) -> Pa
         existing = existing.parent
     if existing.exists() and not existing.is_dir():
         raise HandStudioError(f"{path}: {existing} is not a folder")
+    if existing.is_dir():
+        _probe(existing, path)
+    if not folder and path.exists() and not path.is_file():
+        raise HandStudioError(f"{path}: is not a regular file; refusing to write over it")
     return path
+
+
+def _probe(folder: Path, path: Path) -> None:
+    """Make and remove a temp file in `folder` (the only honest writability test: it also
+    catches read-only mounts and ACLs that os.access misses)."""
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".handstudio-probe.", suffix=".tmp", dir=folder)
+    except OSError as exc:
+        raise HandStudioError(f"{path}: cannot write in {folder} ({exc.strerror or exc})") from None
+    os.close(fd)
+    try:
+        os.unlink(tmp)
+    except OSError:
+        pass
+
+
+def _identity(p: Path):
+    """(resolved path, (st_dev, st_ino) or None)."""
+    try:
+        real = Path(os.path.realpath(p))
+    except (OSError, ValueError):
+        real = Path(os.path.abspath(p))
+    try:
+        st = os.stat(p)
+        ino = (st.st_dev, st.st_ino)
+    except OSError:
+        ino = None
+    return real, ino
+
+
+def check_outputs(outputs, inputs=(), make_parents: bool = False) -> list:
+    """Check, before any work, the files a command will write.
+
+    outputs : iterable of paths, or of (path, {"make_parents": bool, "folder": bool,
+              "label": str}) pairs
+    inputs  : paths the command reads (files or folders); an output may not be one of
+              them (same resolved path or same inode), may not be an existing file inside
+              an input folder, and two outputs may not be the same file.
+    Each output must be writable (check_writable). Returns the outputs as Paths.
+    """
+    ins = []
+    for p in inputs:
+        if p is None:
+            continue
+        p = Path(p)
+        real, ino = _identity(p)
+        ins.append((p, real, ino, p.is_dir()))
+    done, out = [], []
+    for item in outputs:
+        opts = {}
+        if isinstance(item, tuple):
+            item, opts = item
+        if item is None:
+            continue
+        path = Path(item)
+        label = opts.get("label", "")
+        folder = bool(opts.get("folder", False))
+        check_writable(path, make_parents=opts.get("make_parents", make_parents), folder=folder)
+        real, ino = _identity(path)
+        what = f"{label} {path}".strip()
+        for p, preal, pino, pdir in ins:
+            same = real == preal or (ino is not None and ino == pino)
+            if same:
+                raise HandStudioError(f"{path}: is one of this command's inputs ({p}); "
+                                      f"choose another {label or 'output'}")
+            if pdir and not folder and ino is not None and _inside(real, preal):
+                raise HandStudioError(f"{path}: is a file inside the input folder {p}; "
+                                      f"choose another {label or 'output'}")
+        for q, qreal, qino in done:
+            if real == qreal or (ino is not None and ino == qino):
+                raise HandStudioError(f"{what}: names the same file as {q}")
+        done.append((path, real, ino))
+        out.append(path)
+    return out
+
+
+def _inside(child: Path, parent: Path) -> bool:
+    try:
+        child.relative_to(parent)
+        return child != parent
+    except ValueError:
+        return False
 
 
 def atomic_write_bytes(path, data: bytes, make_parents: bool = False) -> Path:
