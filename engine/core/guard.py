@@ -131,7 +131,7 @@ def regular_file(path, what: str = "file") -> os.stat_result:
     try:
         st = os.stat(path)
     except FileNotFoundError:
-        raise HandStudioError(f"{path}: no such {what}") from None
+        raise HandStudioError(f"{path}: no such file" + (f" ({what})" if what != "file" else "")) from None
     except OSError as exc:
         raise HandStudioError(f"{path}: cannot read ({exc.strerror or exc})") from None
     if not stat.S_ISREG(st.st_mode):
@@ -147,7 +147,7 @@ def open_regular(path, what: str = "file", max_bytes: int | None = None):
     try:
         fd = os.open(path, _OPEN_FLAGS)
     except FileNotFoundError:
-        raise HandStudioError(f"{path}: no such {what}") from None
+        raise HandStudioError(f"{path}: no such file" + (f" ({what})" if what != "file" else "")) from None
     except IsADirectoryError:
         raise HandStudioError(f"{path}: is a folder, not a {what}") from None
     except OSError as exc:
@@ -283,11 +283,11 @@ def npy_header(fh, where, max_bytes: int | None = None):
     try:
         magic = fh.read(6)
         if magic != b"\x93NUMPY":
-            raise HandStudioError(f"{where}: not a NumPy .npy array (bad magic "
+            raise HandStudioError(f"{where}: not a readable NumPy .npy array (bad magic "
                                   f"{magic[:6]!r})")
         version = fh.read(2)
         if len(version) != 2:
-            raise HandStudioError(f"{where}: the .npy header is truncated")
+            raise HandStudioError(f"{where}: not a readable NumPy .npy array (the header is truncated)")
         major = version[0]
         if major == 1:
             shape, fortran, dtype = fmt.read_array_header_1_0(fh, max_header_size=10_000)
@@ -298,7 +298,8 @@ def npy_header(fh, where, max_bytes: int | None = None):
     except HandStudioError:
         raise
     except Exception as exc:  # noqa: BLE001 - numpy raises ValueError/SyntaxError/... on junk
-        raise HandStudioError(f"{where}: the .npy header is malformed ({exc})") from None
+        raise HandStudioError(f"{where}: not a readable NumPy .npy array (the header is "
+                              f"malformed: {exc})") from None
     if dtype.hasobject or dtype.fields is not None or dtype.subdtype is not None \
             or dtype.kind not in "biufcUS" or dtype.itemsize == 0:
         raise HandStudioError(f"{where}: unsupported .npy data type {dtype} (plain numbers "

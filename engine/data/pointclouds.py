@@ -1,10 +1,13 @@
 """Point-cloud files: PLY (ascii / binary, with or without normals), XYZ/TXT/CSV, NPY/NPZ,
 OBJ (vertices and per-vertex normals) and PCD (ascii, binary, binary_compressed).
 
-All readers are small, bounded and written for untrusted input: sizes in headers are
-checked against the file's length before anything is allocated, NPY is read with
-allow_pickle=False, and every failure surfaces as HandStudioError naming the file and
-what is wrong. Coordinates are metres; `units="mm"` converts, and coordinates beyond
+All readers are small, bounded and written for untrusted input. Files come in through
+engine.core.guard (regular files only, at most guard.MAX_CLOUD_BYTES, MemoryError turned
+into HandStudioError); counts in headers are checked against the file's length before
+anything is allocated (at most guard.MAX_POINTS points); NPY/NPZ headers are checked before
+their data is read and never unpickled; the loops that cannot be vectorised (PLY list
+elements, LZF) are compiled (engine.data.cloud_kernels); text is parsed by NumPy's C
+parsers. Every failure surfaces as HandStudioError naming the file and what is wrong. Coordinates are metres; `units="mm"` converts, and coordinates beyond
 MAX_PLAUSIBLE_M are rejected as "probably millimetres".
 
     load_points(path, units="m") -> Frame (camera None, source = the file name)
@@ -12,13 +15,18 @@ MAX_PLAUSIBLE_M are rejected as "probably millimetres".
 """
 from __future__ import annotations
 
+import io
+import re
 import struct
+import warnings
 from pathlib import Path
 
 import numpy as np
 
+from handstudio.engine.core import guard
 from handstudio.engine.core.atomic_file import atomic_write_bytes
 from handstudio.engine.core.errors import HandStudioError
+from handstudio.engine.data import cloud_kernels as ck
 from handstudio.engine.data.frame import Frame
 
 MAX_PLAUSIBLE_M = 50.0
@@ -37,47 +45,55 @@ def load_points(path, units: str = "m") -> Frame:
     path = Path(path)
     if units not in UNITS and units != "auto":
         raise HandStudioError(f"unknown units {units!r} (m, mm, cm, auto)")
-    if not path.is_file():
-        raise HandStudioError(f"{path}: no such file")
     suffix = path.suffix.lower()
     readers = {".ply": _read_ply, ".xyz": _read_xyz, ".txt": _read_xyz, ".csv": _read_xyz,
-               ".pts": _read_xyz, ".npy": _read_npy, ".npz": _read_npy, ".obj": _read_obj,
-               ".pcd": _read_pcd}
-    if suffix not in readers:
+               ".pts": _read_xyz, ".obj": _read_obj, ".pcd": _read_pcd}
+    if suffix not in readers and suffix not in (".npy", ".npz"):
         raise HandStudioError(f"{path}: unsupported point-cloud type {suffix!r} "
                               f"(supported: {', '.join(SUFFIXES)})")
-    try:
-        data = path.read_bytes()
-    except OSError as e:
-        raise HandStudioError(f"{path}: cannot read ({e.strerror or e})") from None
-    if not data:
-        raise HandStudioError(f"{path}: file is empty")
-    try:
-        pts, nrm = readers[suffix](data, path)
-    except HandStudioError:
-        raise
-    except Exception as e:  # noqa: BLE001 - malformed input of any kind is the file's fault
-        raise HandStudioError(f"{path}: malformed {suffix[1:].upper()} file ({type(e).__name__}: {e})") from None
-    return _finish(pts, nrm, path, units, drop_nan=(suffix == ".pcd"))
+    with guard.memory_guard(path):
+        if suffix in (".npy", ".npz"):
+            st = guard.regular_file(path, "point-cloud file")
+            if st.st_size == 0:
+                raise HandStudioError(f"{path}: file is empty")
+            pts, nrm = _read_npy(path)
+        else:
+            data = guard.read_bytes(path, guard.MAX_CLOUD_BYTES, "point-cloud file")
+            if not data:
+                raise HandStudioError(f"{path}: file is empty")
+            try:
+                pts, nrm = readers[suffix](data, path)
+            except (HandStudioError, MemoryError):
+                raise
+            except Exception as e:  # noqa: BLE001 - malformed input of any kind is the file's fault
+                raise HandStudioError(f"{path}: malformed {suffix[1:].upper()} file "
+                                      f"({type(e).__name__}: {e})") from None
+            del data
+        return _finish(pts, nrm, path, units, drop_nan=(suffix == ".pcd"))
 
 
 def _finish(pts, nrm, path, units, drop_nan=False):
     pts = np.asarray(pts, dtype=np.float64).reshape(-1, 3)
     if nrm is not None:
         nrm = np.asarray(nrm, dtype=np.float64).reshape(-1, 3)
-    if drop_nan:
-        ok = np.isfinite(pts).all(axis=1)
+    ok = np.isfinite(pts).all(axis=1)
+    if drop_nan and not ok.all():
         pts = pts[ok]
         nrm = None if nrm is None else nrm[ok]
+        ok = None
     if pts.shape[0] == 0:
         raise HandStudioError(f"{path}: no points")
-    bad = ~np.isfinite(pts).all(axis=1)
-    if bad.any():
-        raise HandStudioError(f"{path}: {int(bad.sum())} of {pts.shape[0]} points have NaN or infinite coordinates")
+    if ok is not None and not ok.all():
+        bad = int((~ok).sum())
+        raise HandStudioError(f"{path}: {bad} of {pts.shape[0]} points have NaN or infinite coordinates")
+    del ok
+    if pts.shape[0] > guard.MAX_POINTS:
+        raise HandStudioError(f"{path}: holds {pts.shape[0]} points; at most {guard.MAX_POINTS} are read")
     big = float(np.abs(pts).max())
     scale = 1e-3 if (units == "auto" and big > MAX_PLAUSIBLE_M) else UNITS.get(units, 1.0)
-    pts = pts * scale
-    if float(np.abs(pts).max()) > MAX_PLAUSIBLE_M:
+    if scale != 1.0:
+        pts = pts * scale
+    if big * scale > MAX_PLAUSIBLE_M:
         raise HandStudioError(
             f"{path}: coordinates reach {big:.4g} {units if units != 'auto' else 'units'}, implausible for "
             "metres; the file is probably in millimetres (load it with units='mm')")
@@ -156,28 +172,55 @@ def _vertex_columns(props, path):
 
 
 def _ply_ascii(body: bytes, elements, path):
-    lines = body.decode("ascii").splitlines()
-    pos = 0
+    """ASCII PLY: one item per line. Line ends are found with NumPy; the vertex rows are
+    parsed by NumPy's C parser (no Python object per value)."""
+    ends = np.flatnonzero(np.frombuffer(body, np.uint8) == 10)
+    if not len(body) or body[-1:] != b"\n":
+        ends = np.append(ends, len(body))           # a last line without a newline
+    line = 0
     for name, count, props in elements:
         if name != "vertex":
-            if pos + count > len(lines):
+            if line + count > len(ends):
                 raise HandStudioError(f"{path}: PLY data ends inside element {name!r}")
-            pos += count
+            line += count
             continue
         if any(p[2] is not None for p in props):
             raise HandStudioError(f"{path}: list properties in the PLY vertex element are not supported")
-        if pos + count > len(lines):
+        guard.check_count(count, 2 * len(props), len(body), path, "PLY vertices", guard.MAX_POINTS)
+        if line + count > len(ends):
             raise HandStudioError(f"{path}: PLY declares {count} vertices, the file holds fewer")
         pnames, has_n = _vertex_columns(props, path)
-        rows = lines[pos:pos + count]
-        values = " ".join(rows).split()
-        if len(values) != count * len(props):
+        start = 0 if line == 0 else int(ends[line - 1]) + 1
+        stop = int(ends[line + count - 1]) if count else start
+        del ends
+        a = _parse_numbers(body[start:stop], count * len(props), path, "PLY vertex rows")
+        if a is None:
             raise HandStudioError(f"{path}: PLY vertex rows do not have {len(props)} values each")
-        a = np.array(values, dtype=np.float64).reshape(count, len(props))
+        a = a.reshape(count, len(props))
         pts = a[:, [pnames.index(c) for c in ("x", "y", "z")]]
         nrm = a[:, [pnames.index(c) for c in ("nx", "ny", "nz")]] if has_n else None
         return pts, nrm
     raise AssertionError("unreachable")
+
+
+def _parse_numbers(text: bytes, expected: int, path, what):
+    """Whitespace-separated numbers of `text` as a float64 array of exactly `expected`
+    values, or None if there are more, fewer or non-numbers (NumPy's C parser)."""
+    if expected == 0:
+        return np.zeros(0) if not text.strip() else None
+    try:
+        s = text.decode("ascii")
+    except UnicodeDecodeError:
+        raise HandStudioError(f"{path}: {what} are not ASCII text") from None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")             # "could not be read to its end": checked below
+        try:
+            a = np.fromstring(s, dtype=np.float64, sep=" ")
+        except ValueError:
+            return None
+    if a.size != expected:
+        return None
+    return a
 
 
 def _ply_binary(data: bytes, pos: int, elements, endian, path):
@@ -188,15 +231,23 @@ def _ply_binary(data: bytes, pos: int, elements, endian, path):
             if has_list:
                 raise HandStudioError(f"{path}: list properties in the PLY vertex element are not supported")
             dt = np.dtype([(f"{p[0]}_{i}", endian + p[1]) for i, p in enumerate(props)])
+            if count > guard.MAX_POINTS:
+                raise HandStudioError(f"{path}: declares {count} PLY vertices; at most "
+                                      f"{guard.MAX_POINTS} are read")
             if pos + count * dt.itemsize > n:
                 raise HandStudioError(f"{path}: PLY declares {count} vertices of {dt.itemsize} bytes, "
                                       f"the file holds only {n - pos} bytes of data")
             rec = np.frombuffer(data, dtype=dt, count=count, offset=pos)
             pnames, has_n = _vertex_columns(props, path)
             cols = dt.names
-            pts = np.stack([rec[cols[pnames.index(c)]].astype(np.float64) for c in ("x", "y", "z")], axis=1)
-            nrm = (np.stack([rec[cols[pnames.index(c)]].astype(np.float64) for c in ("nx", "ny", "nz")], axis=1)
-                   if has_n else None)
+            pts = np.empty((count, 3))
+            for j, c in enumerate(("x", "y", "z")):
+                pts[:, j] = rec[cols[pnames.index(c)]]
+            nrm = None
+            if has_n:
+                nrm = np.empty((count, 3))
+                for j, c in enumerate(("nx", "ny", "nz")):
+                    nrm[:, j] = rec[cols[pnames.index(c)]]
             return pts, nrm
         if not has_list:
             size = sum(np.dtype(p[1]).itemsize for p in props) * count
@@ -206,54 +257,70 @@ def _ply_binary(data: bytes, pos: int, elements, endian, path):
             continue
         if count > n - pos:  # every item takes at least one byte
             raise HandStudioError(f"{path}: PLY element {name!r} declares more items than the file holds")
-        for _ in range(count):
-            for _pname, dtype, ldtype in props:
-                if ldtype is None:
-                    pos += np.dtype(dtype).itemsize
-                else:
-                    lsize = np.dtype(ldtype).itemsize
-                    if pos + lsize > n:
-                        raise HandStudioError(f"{path}: PLY data ends inside element {name!r}")
-                    k = int(np.frombuffer(data, dtype=endian + ldtype, count=1, offset=pos)[0])
-                    if k < 0:
-                        raise HandStudioError(f"{path}: negative list length in PLY element {name!r}")
-                    pos += lsize + k * np.dtype(dtype).itemsize
-            if pos > n:
-                raise HandStudioError(f"{path}: PLY data ends inside element {name!r}")
+        sizes = np.array([np.dtype(p[1]).itemsize for p in props], np.int64)
+        csizes = np.array([0 if p[2] is None else np.dtype(p[2]).itemsize for p in props], np.int64)
+        signed = np.array([p[2] is not None and np.dtype(p[2]).kind == "i" for p in props], bool)
+        pos = int(ck.skip_list_element(np.frombuffer(data, np.uint8), pos, count, sizes, csizes,
+                                       signed, endian == ">"))
+        if pos == -2:
+            raise HandStudioError(f"{path}: negative list length in PLY element {name!r}")
+        if pos < 0:
+            raise HandStudioError(f"{path}: PLY data ends inside element {name!r}")
     raise AssertionError("unreachable")
 
 
 # ---------------------------------------------------------------------------------------
 # XYZ / TXT / CSV
 # ---------------------------------------------------------------------------------------
+_SEPARATORS = bytes.maketrans(b",;\t", b"   ")
+_COMMENT = re.compile(rb"#[^\n]*")
+
+
 def _read_xyz(data: bytes, path):
+    """Rows of 3 or more numbers (separated by spaces, tabs, commas or semicolons; '#'
+    starts a comment; one header line allowed); columns 4-6 are normals if they are unit
+    vectors. Parsed by numpy.loadtxt (C), so memory stays a few times the file's size."""
     try:
         text = data.decode("utf-8-sig")
     except UnicodeDecodeError:
         raise HandStudioError(f"{path}: not a text file (not UTF-8)") from None
-    rows, ncol, first_line = [], None, None
-    for lineno, line in enumerate(text.splitlines(), 1):
-        line = line.split("#", 1)[0].strip()
-        if not line:
-            continue
-        tok = line.replace(",", " ").replace(";", " ").replace("\t", " ").split()
-        try:
-            vals = [float(t) for t in tok]
-        except ValueError:
-            if not rows and first_line is None:   # one header line ("x y z nx ny nz") is fine
-                first_line = lineno
-                continue
-            raise HandStudioError(f"{path}: line {lineno} is not numbers: {line[:60]!r}") from None
-        if ncol is None:
-            ncol = len(vals)
-            if ncol < 3:
-                raise HandStudioError(f"{path}: line {lineno} has {ncol} values, need at least x y z")
-        elif len(vals) != ncol:
-            raise HandStudioError(f"{path}: line {lineno} has {len(vals)} values, earlier lines {ncol}")
-        rows.append(vals)
-    if not rows:
+    del data
+    raw = text.encode("utf-8").translate(_SEPARATORS)
+    del text
+    if b"#" in raw:
+        raw = _COMMENT.sub(b"", raw)
+    # the first non-blank line: a header ("x y z nx ny nz") is skipped
+    skip, pos = 0, 0
+    while pos < len(raw):
+        end = raw.find(b"\n", pos)
+        end = len(raw) if end < 0 else end
+        first = raw[pos:end].split()
+        if first:
+            break
+        skip += 1
+        pos = end + 1
+    else:
         raise HandStudioError(f"{path}: no numeric rows")
-    a = np.array(rows, dtype=np.float64)
+    try:
+        [float(t) for t in first]
+    except ValueError:
+        skip += 1
+    else:
+        if len(first) < 3:
+            raise HandStudioError(f"{path}: line {skip + 1} has {len(first)} values, need at least x y z")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")         # "empty input file"
+            a = np.loadtxt(io.BytesIO(raw), dtype=np.float64, skiprows=skip, ndmin=2,
+                           comments=None, encoding="ascii")
+    except (ValueError, UnicodeDecodeError):
+        raise HandStudioError(f"{path}: {_first_bad_row(raw, skip)}") from None
+    del raw
+    if a.size == 0:
+        raise HandStudioError(f"{path}: no numeric rows")
+    ncol = a.shape[1]
+    if ncol < 3:
+        raise HandStudioError(f"{path}: rows have {ncol} values, need at least x y z")
     pts = a[:, :3]
     nrm = None
     if ncol >= 6:
@@ -264,57 +331,104 @@ def _read_xyz(data: bytes, path):
     return pts, nrm
 
 
+def _first_bad_row(raw: bytes, skip: int) -> str:
+    """What is wrong with the first malformed row (only called once loadtxt has failed)."""
+    ncol = None
+    for lineno, line in enumerate(io.BytesIO(raw), 1):
+        tok = line.split()
+        if lineno <= skip or not tok:
+            continue
+        try:
+            [float(t) for t in tok]
+        except ValueError:
+            text = line.strip()[:60].decode("utf-8", "replace")
+            return f"line {lineno} is not numbers: {text!r}"
+        if ncol is None:
+            ncol = len(tok)
+        elif len(tok) != ncol:
+            return f"line {lineno} has {len(tok)} values, earlier lines {ncol}"
+    return "not rows of numbers"
+
+
 # ---------------------------------------------------------------------------------------
 # NPY / NPZ
 # ---------------------------------------------------------------------------------------
-def _read_npy(data: bytes, path):
-    import io
-    try:
-        obj = np.load(io.BytesIO(data), allow_pickle=False)
-    except Exception as e:  # noqa: BLE001
-        raise HandStudioError(f"{path}: not a readable NumPy file ({type(e).__name__}: {e})") from None
-    if isinstance(obj, np.ndarray):
-        a, nrm = obj, None
+def _read_npy(path):
+    """(N, 3) / (N, 6) .npy, or an .npz with 'points' (and 'normals'); headers checked
+    before any data is read, other members never read."""
+    path = Path(path)
+    limit = guard.MAX_POINTS * 6 * 8
+    if path.suffix.lower() == ".npy":
+        fh, _ = guard.open_regular(path, "point-cloud file", guard.MAX_CLOUD_BYTES)
+        with fh:
+            head = fh.read(6)
+        if head[:2] == b"PK":
+            raise HandStudioError(f"{path}: an .npz archive named .npy (rename it to .npz)")
+        shape, dtype = guard.npy_info(path, limit)
+        _check_cloud_header(shape, dtype, path, "points")
+        a, nrm = guard.read_npy(path, limit, "point-cloud file"), None
     else:
-        with obj:
-            if "points" not in obj.files:
-                raise HandStudioError(f"{path}: NPZ has no 'points' array (has: {', '.join(obj.files) or 'none'})")
-            a = obj["points"]
-            nrm = obj["normals"] if "normals" in obj.files else None
-    if a.dtype.kind not in "fiu":
-        raise HandStudioError(f"{path}: points must be numeric, got dtype {a.dtype}")
-    if a.ndim != 2 or a.shape[1] not in (3, 6):
-        raise HandStudioError(f"{path}: expected an (N, 3) or (N, 6) array (xyz or xyz + normals), got shape {a.shape}")
+        with guard.NpzArchive(path, guard.CLOUD_LIMITS, "point-cloud .npz") as z:
+            if "points" not in z:
+                raise HandStudioError(f"{path}: NPZ has no 'points' array (has: {', '.join(z.files) or 'none'})")
+            shape, dtype = z.header("points")
+            _check_cloud_header(shape, dtype, path, "points")
+            if "normals" in z:
+                nshape, ndtype = z.header("normals")
+                if ndtype.kind not in "fiu" or nshape != (shape[0], 3) or shape[1] != 3:
+                    raise HandStudioError(f"{path}: normals have shape {nshape} (dtype {ndtype}), "
+                                          f"points {shape}")
+            a = z.array("points", limit)
+            nrm = z.array("normals", limit) if "normals" in z else None
     if a.shape[1] == 6:
         a, nrm = a[:, :3], a[:, 3:]
-    if nrm is not None:
-        if nrm.dtype.kind not in "fiu" or nrm.shape != a.shape:
-            raise HandStudioError(f"{path}: normals have shape {nrm.shape} (dtype {nrm.dtype}), points {a.shape}")
     return a, nrm
+
+
+def _check_cloud_header(shape, dtype, path, what):
+    if dtype.kind not in "fiu":
+        raise HandStudioError(f"{path}: {what} must be numeric, got dtype {dtype}")
+    if len(shape) != 2 or shape[1] not in (3, 6):
+        raise HandStudioError(f"{path}: expected an (N, 3) or (N, 6) array (xyz or xyz + normals), got shape {shape}")
+    if shape[0] > guard.MAX_POINTS:
+        raise HandStudioError(f"{path}: holds {shape[0]} points; at most {guard.MAX_POINTS} are read")
 
 
 # ---------------------------------------------------------------------------------------
 # OBJ
 # ---------------------------------------------------------------------------------------
+_OBJ_LINE = re.compile(rb"^[ \t]*(vn?)[ \t]+([^\r\n]*)$", re.M)
+
+
 def _read_obj(data: bytes, path):
-    text = data.decode("utf-8", errors="replace")
-    v, vn = [], []
-    for lineno, line in enumerate(text.splitlines(), 1):
-        tok = line.split()
-        if not tok:
-            continue
-        if tok[0] == "v" or tok[0] == "vn":
-            if len(tok) < 4:
-                raise HandStudioError(f"{path}: line {lineno}: {tok[0]!r} needs three coordinates")
-            try:
-                xyz = [float(t) for t in tok[1:4]]
-            except ValueError:
-                raise HandStudioError(f"{path}: line {lineno}: coordinates are not numbers: {line[:60]!r}") from None
-            (v if tok[0] == "v" else vn).append(xyz)
+    """'v x y z [w]' and 'vn x y z' lines (everything else ignored); normals only if there
+    is one per vertex. Lines are found with a compiled regular expression and their numbers
+    parsed by NumPy."""
+    v, vn, nv, nvn = [], [], 0, 0
+    for m in _OBJ_LINE.finditer(data):
+        kind = m.group(1)
+        tok = m.group(2).split()
+        if len(tok) < 3:
+            lineno = data.count(b"\n", 0, m.start()) + 1
+            raise HandStudioError(f"{path}: line {lineno}: {kind.decode()!r} needs three coordinates")
+        (v if kind == b"v" else vn).append(b" ".join(tok[:3]))
+        if kind == b"v":
+            nv += 1
+        else:
+            nvn += 1
     if not v:
         raise HandStudioError(f"{path}: OBJ has no vertices ('v' lines)")
-    nrm = np.array(vn) if len(vn) == len(v) else None   # per-vertex normals only
-    return np.array(v), nrm
+
+    def parse(rows, what):
+        a = _parse_numbers(b" ".join(rows), 3 * len(rows), path, what)
+        if a is None:
+            raise HandStudioError(f"{path}: OBJ {what} coordinates are not numbers")
+        return a.reshape(-1, 3)
+
+    pts = parse(v, "vertex")
+    del v
+    nrm = parse(vn, "normal") if nvn == nv else None   # per-vertex normals only
+    return pts, nrm
 
 
 # ---------------------------------------------------------------------------------------
@@ -322,6 +436,7 @@ def _read_obj(data: bytes, path):
 # ---------------------------------------------------------------------------------------
 _PCD_TYPES = {("F", 4): "f4", ("F", 8): "f8", ("I", 1): "i1", ("I", 2): "i2", ("I", 4): "i4",
               ("I", 8): "i8", ("U", 1): "u1", ("U", 2): "u2", ("U", 4): "u4", ("U", 8): "u8"}
+LZF_INFLATE_RATIO, LZF_INFLATE_SLACK = 32, 4 << 20   # real clouds inflate 1-20x (NaN holes)
 
 
 def _read_pcd(data: bytes, path):
@@ -360,21 +475,31 @@ def _read_pcd(data: bytes, path):
         npts = int(header.get("WIDTH", ["0"])[0]) * int(header.get("HEIGHT", ["1"])[0])
     if npts < 0:
         raise HandStudioError(f"{path}: negative PCD point count")
+    if npts > guard.MAX_POINTS:
+        raise HandStudioError(f"{path}: declares {npts} PCD points; at most {guard.MAX_POINTS} are read")
     for c in ("x", "y", "z"):
         if c not in fields:
             raise HandStudioError(f"{path}: PCD has no {c!r} field")
     mode = header["DATA"][0].lower() if header["DATA"] else ""
     width = sum(c for c in counts)
     row_bytes = sum(d.itemsize * c for d, c in zip(dtypes, counts))
+    want = [f for f in ("x", "y", "z", "normal_x", "normal_y", "normal_z") if f in fields]
     cols = {}
     if mode == "ascii":
-        values = data[pos:].decode("ascii").split()
-        if len(values) < npts * width:
-            raise HandStudioError(f"{path}: PCD declares {npts} points of {width} values, the data holds {len(values)} values")
-        a = np.array(values[:npts * width], dtype=np.float64).reshape(npts, width)
+        guard.check_count(npts, 2 * width, n - pos, path, "PCD points")
+        body = data[pos:]
+        ends = np.flatnonzero(np.frombuffer(body, np.uint8) == 10)
+        stop = int(ends[npts - 1]) if npts and len(ends) >= npts else len(body)
+        del ends
+        a = _parse_numbers(body[:stop], npts * width, path, "PCD values")
+        if a is None:
+            raise HandStudioError(f"{path}: PCD declares {npts} points of {width} values, the data "
+                                  "holds a different number of values")
+        a = a.reshape(npts, width)
         off = 0
         for f, c in zip(fields, counts):
-            cols[f] = a[:, off]
+            if f in want:
+                cols[f] = a[:, off]
             off += c
     elif mode == "binary":
         if pos + npts * row_bytes > n:
@@ -382,7 +507,8 @@ def _read_pcd(data: bytes, path):
         dt = np.dtype([(f"f{i}", d, (c,)) for i, (d, c) in enumerate(zip(dtypes, counts))])
         rec = np.frombuffer(data, dtype=dt, count=npts, offset=pos)
         for i, f in enumerate(fields):
-            cols[f] = rec[f"f{i}"][:, 0].astype(np.float64)
+            if f in want:
+                cols[f] = rec[f"f{i}"][:, 0].astype(np.float64)
     elif mode == "binary_compressed":
         if pos + 8 > n:
             raise HandStudioError(f"{path}: PCD compressed data is missing its size words")
@@ -391,59 +517,43 @@ def _read_pcd(data: bytes, path):
             raise HandStudioError(f"{path}: PCD uncompressed size {usize} does not match {npts} points of {row_bytes} bytes")
         if pos + 8 + csize > n:
             raise HandStudioError(f"{path}: PCD compressed block ({csize} bytes) runs past the end of the file")
+        if usize > LZF_INFLATE_RATIO * csize + LZF_INFLATE_SLACK:
+            raise HandStudioError(f"{path}: PCD compressed block of {csize} bytes declares {usize} "
+                                  f"bytes of data (more than {LZF_INFLATE_RATIO}x); refusing it")
         raw = lzf_decompress(data[pos + 8:pos + 8 + csize], usize, path)
         off = 0
         for f, d, c in zip(fields, dtypes, counts):
-            block = np.frombuffer(raw, dtype=d, count=npts * c, offset=off).reshape(npts, c)
-            cols[f] = block[:, 0].astype(np.float64)
+            if f in want:
+                block = np.frombuffer(raw, dtype=d, count=npts * c, offset=off).reshape(npts, c)
+                cols[f] = block[:, 0].astype(np.float64)
             off += npts * c * d.itemsize
+        del raw
     else:
         raise HandStudioError(f"{path}: unsupported PCD DATA mode {mode!r} (ascii, binary, binary_compressed)")
-    pts = np.stack([cols["x"], cols["y"], cols["z"]], axis=1)
+    pts = np.stack([cols.pop("x"), cols.pop("y"), cols.pop("z")], axis=1)
     nrm = None
     if all(c in cols for c in ("normal_x", "normal_y", "normal_z")):
         nrm = np.stack([cols["normal_x"], cols["normal_y"], cols["normal_z"]], axis=1)
     return pts, nrm
 
 
+_LZF_ERRORS = {ck.LZF_LITERAL_PAST_END: "LZF literal runs past the end of the data",
+               ck.LZF_TRUNCATED: "LZF data truncated",
+               ck.LZF_BAD_REFERENCE: "LZF back reference before the start of the data"}
+
+
 def lzf_decompress(src: bytes, expected: int, path="data") -> bytes:
-    """LZF (liblzf) decompression, as used by PCD's binary_compressed mode; bounded by `expected`."""
-    out = bytearray()
-    ip, n = 0, len(src)
-    while ip < n:
-        ctrl = src[ip]
-        ip += 1
-        if ctrl < 32:                                  # literal run of ctrl + 1 bytes
-            length = ctrl + 1
-            if ip + length > n:
-                raise HandStudioError(f"{path}: LZF literal runs past the end of the data")
-            out += src[ip:ip + length]
-            ip += length
-        else:                                          # back reference
-            length = ctrl >> 5
-            if length == 7:
-                if ip >= n:
-                    raise HandStudioError(f"{path}: LZF data truncated")
-                length += src[ip]
-                ip += 1
-            if ip >= n:
-                raise HandStudioError(f"{path}: LZF data truncated")
-            ref = len(out) - ((ctrl & 0x1F) << 8) - 1 - src[ip]
-            ip += 1
-            length += 2
-            if ref < 0:
-                raise HandStudioError(f"{path}: LZF back reference before the start of the data")
-            if ref + length <= len(out):
-                out += out[ref:ref + length]
-            else:                                      # overlapping copy
-                for _ in range(length):
-                    out.append(out[ref])
-                    ref += 1
-        if len(out) > expected:
-            raise HandStudioError(f"{path}: LZF data decompresses to more than the declared {expected} bytes")
-    if len(out) != expected:
-        raise HandStudioError(f"{path}: LZF data decompresses to {len(out)} bytes, header says {expected}")
-    return bytes(out)
+    """LZF (liblzf) decompression, as used by PCD's binary_compressed mode, into exactly
+    `expected` bytes (compiled: engine.data.cloud_kernels.lzf_kernel)."""
+    out = np.empty(int(expected), np.uint8)
+    status, written = ck.lzf_kernel(np.frombuffer(src, np.uint8), out)
+    if status == ck.LZF_OUTPUT_OVERFLOW:
+        raise HandStudioError(f"{path}: LZF data decompresses to more than the declared {expected} bytes")
+    if status != ck.LZF_OK:
+        raise HandStudioError(f"{path}: {_LZF_ERRORS[status]}")
+    if written != expected:
+        raise HandStudioError(f"{path}: LZF data decompresses to {written} bytes, header says {expected}")
+    return out.data
 
 
 # ---------------------------------------------------------------------------------------
