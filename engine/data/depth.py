@@ -38,6 +38,7 @@ from pathlib import Path
 import numpy as np
 from scipy import ndimage
 
+from handstudio.engine.core import guard
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data.camera import PRESETS, Camera
 from handstudio.engine.data.frame import Frame
@@ -62,7 +63,12 @@ def load_depth_image(path, camera: Camera | None = None, depth_unit_m: float | N
     wrong-size or implausibly scaled images.
     """
     path = Path(path)
-    raw = _read_raw_depth(path)
+    with guard.memory_guard(path):
+        raw = _read_raw_depth(path, None if camera is None else camera.shape)
+        return _depth_from_raw(raw, path, camera, depth_unit_m)
+
+
+def _depth_from_raw(raw, path, camera, depth_unit_m):
     if raw.ndim != 2 or raw.size == 0:
         raise HandStudioError(f"{path}: a depth image must be a non-empty 2-D array, got shape {raw.shape}")
     if camera is None:
@@ -110,33 +116,69 @@ def depth_counts_to_metres(raw: np.ndarray, unit_m: float, where: str = "depth i
     return z
 
 
-def _read_raw_depth(path: Path) -> np.ndarray:
-    if not path.is_file():
-        raise HandStudioError(f"{path}: no such file")
-    if path.stat().st_size == 0:
+MAX_DEPTH_SIDE = 16384          # as Camera: width and height in 1..16384
+
+
+def _read_raw_depth(path: Path, shape=None) -> np.ndarray:
+    """The stored counts of a depth image; `shape` (H, W), if known, is checked from the
+    file's header before its pixels are read."""
+    st = guard.regular_file(path, "depth image")
+    if st.st_size == 0:
         raise HandStudioError(f"{path}: file is empty")
+    if st.st_size > guard.MAX_DEPTH_BYTES:
+        raise HandStudioError(f"{path}: is {st.st_size >> 20} MiB; a depth image over "
+                              f"{guard.MAX_DEPTH_BYTES >> 20} MiB is not read")
     suffix = path.suffix.lower()
     if suffix == ".npy":
-        try:
-            a = np.load(path, allow_pickle=False)
-        except Exception as e:  # noqa: BLE001 - any parse failure is the file's fault
-            raise HandStudioError(f"{path}: not a readable NPY array ({type(e).__name__}: {e})") from None
-        if not isinstance(a, np.ndarray):
-            raise HandStudioError(f"{path}: expected one array, found an archive")
-        return a
+        hshape, dtype = guard.npy_info(path, guard.MAX_DEPTH_BYTES)
+        if len(hshape) != 2 or 0 in hshape:
+            raise HandStudioError(f"{path}: a depth image must be a non-empty 2-D array, got shape {hshape}")
+        _check_depth_shape(hshape, shape, path)
+        if dtype.kind not in "iuf":
+            raise HandStudioError(f"{path}: depth must be integer or float, got dtype {dtype}")
+        return guard.read_npy(path, guard.MAX_DEPTH_BYTES, "depth image")
     if suffix == ".png":
-        return read_png16(path)
+        return read_png16(path, shape)
     raise HandStudioError(f"{path}: unsupported depth image type {suffix!r} (use a 16-bit .png or .npy)")
 
 
-def read_png16(path) -> np.ndarray:
-    """A single-channel 16-bit PNG as an (H, W) uint16 array (Pillow)."""
+def _check_depth_shape(hshape, shape, path):
+    h, w = hshape
+    if not (1 <= h <= MAX_DEPTH_SIDE and 1 <= w <= MAX_DEPTH_SIDE):
+        raise HandStudioError(f"{path}: image is {w} x {h} pixels; a depth image is at most "
+                              f"{MAX_DEPTH_SIDE} pixels a side")
+    if shape is not None and tuple(hshape) != tuple(shape):
+        raise HandStudioError(f"{path}: image is {w} x {h} pixels but the camera is "
+                              f"{shape[1]} x {shape[0]}")
+
+
+def png_size(path):
+    """(H, W) of a PNG from its header (reads no pixels)."""
     from PIL import Image
     path = Path(path)
+    fh, _ = guard.open_regular(path, "depth image", guard.MAX_DEPTH_BYTES)
     try:
-        with Image.open(path) as im:
+        with fh, Image.open(fh) as im:
             if im.format != "PNG":
                 raise HandStudioError(f"{path}: not a PNG file (format {im.format})")
+            return (im.size[1], im.size[0])
+    except HandStudioError:
+        raise
+    except Exception as e:  # noqa: BLE001 - Pillow raises many types on corrupt files
+        raise HandStudioError(f"{path}: not a readable PNG image ({type(e).__name__}: {e})") from None
+
+
+def read_png16(path, shape=None) -> np.ndarray:
+    """A single-channel 16-bit PNG as an (H, W) uint16 array (Pillow). Its size, from the
+    header, is checked (against `shape` (H, W) if given) before the pixels are decoded."""
+    from PIL import Image
+    path = Path(path)
+    fh, _ = guard.open_regular(path, "depth image", guard.MAX_DEPTH_BYTES)
+    try:
+        with fh, guard.memory_guard(path), Image.open(fh) as im:
+            if im.format != "PNG":
+                raise HandStudioError(f"{path}: not a PNG file (format {im.format})")
+            _check_depth_shape((im.size[1], im.size[0]), shape, path)
             mode = im.mode
             if mode in ("I;16", "I;16B", "I;16L", "I"):
                 im.load()
@@ -165,7 +207,9 @@ def save_depth_png(path, depth_m: np.ndarray, depth_unit_m: float) -> None:
     counts = np.rint(z / depth_unit_m)
     if counts.max(initial=0) > 65535:
         raise HandStudioError(f"{path}: depth {float(z.max()):.3f} m does not fit 16 bits at {depth_unit_m} m per count")
-    Image.fromarray(counts.astype(np.uint16)).save(str(path), format="PNG")
+    from handstudio.engine.core.atomic_file import atomic_write
+    im = Image.fromarray(counts.astype(np.uint16))
+    atomic_write(Path(path), lambda fh: im.save(fh, format="PNG"))
 
 
 # ---------------------------------------------------------------------------------------

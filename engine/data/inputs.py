@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from handstudio.engine.core import guard
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data.camera import Camera
 from handstudio.engine.data.depth import DepthOptions, depth_to_frame, load_depth_image
@@ -28,10 +29,10 @@ def _is_depth_file(path: Path) -> bool:
         return True
     if path.suffix.lower() == ".npy":
         try:
-            arr = np.load(path, mmap_mode="r", allow_pickle=False)
-        except Exception:
+            shape, _ = guard.npy_info(path)
+        except HandStudioError:
             return False  # let the cloud loader report what is wrong
-        return arr.ndim == 2 and arr.shape[1] not in (3, 6)
+        return len(shape) == 2 and shape[1] not in (3, 6)
     return False
 
 
@@ -106,9 +107,8 @@ def load_frames(paths, camera: Camera | None = None,
                                       "(e.g. kinect2, sr305) or --intrinsics and --depth-unit")
             cam = camera
             if cam.name == "custom":   # --intrinsics: the image itself says its size
-                from handstudio.engine.data.depth import read_png16
-                shape = (read_png16(p) if p.suffix.lower() == ".png"
-                         else np.load(p, mmap_mode="r", allow_pickle=False)).shape
+                from handstudio.engine.data.depth import png_size
+                shape = (png_size(p) if p.suffix.lower() == ".png" else guard.npy_info(p)[0])
                 cam = replace(cam, width=int(shape[1]), height=int(shape[0]))
             depth = load_depth_image(p, cam)
             frames.append(depth_to_frame(depth, cam, options, source=str(p)))

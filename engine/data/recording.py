@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from handstudio.engine.core.atomic_file import atomic_write_bytes
+from handstudio.engine.core import guard
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data.camera import PRESETS, Camera
 from handstudio.engine.data.depth import (DepthOptions, depth_to_frame, load_depth_image,
@@ -144,8 +145,9 @@ def read_recording(folder) -> Recording:
             p = (folder / name)
             if Path(name).is_absolute() or ".." in Path(name).parts:
                 raise HandStudioError(f"{meta_path}: frame {name!r} points outside the recording folder")
-            if not p.is_file():
+            if not p.exists():
                 raise HandStudioError(f"{meta_path}: frame file {name!r} is missing")
+            guard.regular_file(p, "frame file")
             files.append(p)
     else:
         files = sorted((p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in suffixes
@@ -351,23 +353,10 @@ def write_subject_meta(folder, group: str | None = None, **extra) -> Path:
 
 
 def _read_json(path: Path) -> dict:
-    try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as e:
-        raise HandStudioError(f"{path}: cannot read ({e})") from None
-    if not text.strip():
-        raise HandStudioError(f"{path}: file is empty")
-    try:
-        meta = json.loads(text, parse_constant=_reject_constant)
-    except (json.JSONDecodeError, RecursionError, ValueError) as e:
-        raise HandStudioError(f"{path}: not valid JSON ({e})") from None
+    meta = guard.read_json(path, "JSON file", max_bytes=guard.MAX_JSON_BYTES)
     if not isinstance(meta, dict):
         raise HandStudioError(f"{path}: expected a JSON object, got {type(meta).__name__}")
     return meta
-
-
-def _reject_constant(name):
-    raise ValueError(f"{name} is not allowed")
 
 
 def load_frame(path, camera: Camera | None = None, options: DepthOptions | None = None,
@@ -384,10 +373,9 @@ def load_frame(path, camera: Camera | None = None, options: DepthOptions | None 
     is_depth = suffix == ".png"
     if suffix == ".npy" and path.is_file():
         try:
-            head = np.load(path, mmap_mode="r", allow_pickle=False)
-            is_depth = isinstance(head, np.ndarray) and head.ndim == 2 and head.shape[1] not in (3, 6)
-            del head
-        except Exception:  # noqa: BLE001 - let the real loader produce the message
+            shape, _ = guard.npy_info(path)
+            is_depth = len(shape) == 2 and shape[1] not in (3, 6)
+        except HandStudioError:  # let the real loader produce the message
             is_depth = False
     if not is_depth:
         return load_points(path, units=units)
