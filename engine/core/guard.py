@@ -537,6 +537,22 @@ class NpzArchive:
                 raise HandStudioError(f"{self.path}: {what or name} is not UTF-8 text") from None
         return v
 
+    def pickled_members(self) -> list:
+        """Names of .npy members whose header declares Python objects (headers only)."""
+        out = []
+        for name, info in self.infos.items():
+            if not name.endswith(".npy"):
+                continue
+            try:
+                with self._open(info) as fh:
+                    npy_header(fh, self.path)
+            except HandStudioError as exc:
+                if "pickled" in str(exc):
+                    out.append(name)
+            except _ZIP_ERRORS:
+                pass
+        return out
+
     # -- life cycle ------------------------------------------------------------------
     def close(self) -> None:
         try:

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from handstudio.engine.core import guard
 from handstudio.engine.core.atomic_file import atomic_write
 from handstudio.engine.core.errors import HandStudioError
 
@@ -74,3 +75,44 @@ def kind_problem(data: dict, want: str) -> str | None:
     if kind in KIND_WORDS:
         return f"is {KIND_WORDS[kind]}, not {KIND_WORDS[want]}"
     return f"not {KIND_WORDS[want]} (kind {kind!r})"
+
+
+def open_npz(path, limits: "guard.Limits", what: str, missing: str = "no such file"):
+    """guard.NpzArchive(path, limits) with the messages of npz_problem: what the file is
+    when it is not an archive (empty, a lone .npy, text)."""
+    try:
+        return guard.NpzArchive(path, limits, what)
+    except HandStudioError as exc:
+        text = str(exc)
+        if "no such file" in text:
+            raise HandStudioError(f"{path}: {missing}") from None
+        if f"not a readable {what}" in text:
+            try:
+                fh, _ = guard.open_regular(path)
+                with fh:
+                    head = fh.read(6)
+            except HandStudioError:
+                raise exc from None
+            problem = guard.npz_bytes_problem(head) or text.split(": ", 1)[-1]
+            raise HandStudioError(f"{path}: not a readable {what} ({problem})") from None
+        raise
+
+
+def check_kind(z, want: str, where) -> int:
+    """Check an open archive's kind tag is `want` (raising HandStudioError with what the
+    file is instead) and return its integer format_version (-1 if absent)."""
+    kind = z.string("kind", 4096, "kind tag") if "kind" in z else ""
+    problem = kind_problem({"kind": kind}, want)
+    if problem is not None:
+        if not kind and z.pickled_members():
+            problem = "it holds object arrays (pickled Python objects), which HandStudio never loads"
+        elif kind == "handstudio-fit" and want == "handstudio-model":
+            problem += "; `handstudio export RESULT --format model --out MODEL.npz` writes its model"
+        raise HandStudioError(f"{where}: {problem}")
+    version = -1
+    if "format_version" in z:
+        v = z.scalar("format_version", "format_version")
+        if not isinstance(v, int) or isinstance(v, bool):
+            raise HandStudioError(f"{where}: format_version must be an integer, got {v!r}")
+        version = v
+    return version

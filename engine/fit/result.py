@@ -18,9 +18,12 @@ from pathlib import Path
 
 import numpy as np
 
+from handstudio.engine.core import guard
 from handstudio.engine.core.errors import HandStudioError
-from handstudio.engine.model.hand_model import (HandModel, kind_problem, model_arrays,
-                                                model_from_arrays, npz_problem, write_npz_atomic)
+from handstudio.engine.core.guard import parse_json
+from handstudio.engine.core.npz import check_kind, open_npz, write_npz_atomic
+from handstudio.engine.model.hand_model import (HandModel, model_arrays, model_from_arrays,
+                                                read_model_arrays)
 
 KIND = "handstudio-fit"
 FORMAT_VERSION = 1
@@ -85,51 +88,73 @@ def save_result(res: FitResult, path) -> None:
 
 
 def load_result(path) -> FitResult:
-    """Read and validate a fit result; a bad file raises HandStudioError naming it."""
+    """Read and validate a fit result; a bad file raises HandStudioError naming it.
+
+    Read through engine.core.guard (RESULT_LIMITS): only a result's own members are read,
+    each header checked (dtype, shape against the frame offsets) before its data; every
+    array must be finite and agree with the others and with the model."""
     path = Path(path)
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            d = {k: z[k] for k in z.files}
-    except FileNotFoundError:
-        raise HandStudioError(f"{path}: no such file") from None
-    except Exception as exc:
-        raise HandStudioError(f"{path}: not a readable fit result ({npz_problem(path, exc)})") from None
-    problem = kind_problem(d, KIND)
-    if problem is not None:
-        raise HandStudioError(f"{path}: {problem}")
-    if int(d.get("format_version", -1)) != FORMAT_VERSION:
-        raise HandStudioError(f"{path}: fit result version {d.get('format_version')} is not supported")
-    try:
-        model = model_from_arrays(d, path, "model.")
-        offs = d["frame_offsets"].astype(np.int64)
-        F = len(offs) - 1
-        thetas = d["thetas"].astype(float)
-        total = int(offs[-1]) if F >= 0 else 0
-        ok = (F >= 1 and np.all(np.diff(offs) >= 0) and offs[0] == 0
-              and thetas.shape == (F, model.n_dofs) and d["points"].shape == (total, 3)
-              and d["faces"].shape == (total,) and d["barys"].shape == (total, 2)
-              and d["beta"].shape == (model.K,))
-        if not ok:
-            raise HandStudioError(f"{path}: fit result arrays do not agree in size")
-        if total and (d["faces"].min() < 0 or d["faces"].max() >= len(model.faces)):
-            raise HandStudioError(f"{path}: correspondences name faces outside the model")
-        sl = [slice(offs[i], offs[i + 1]) for i in range(F)]
-        hn = d["has_normals"].astype(bool)
-        res = FitResult(
-            model=model, beta=d["beta"].astype(float), thetas=thetas,
-            init_thetas=d["init_thetas"].astype(float), init_method=str(d["init_method"]),
-            points=[d["points"][s] for s in sl],
-            normals=[d["normals"][s] if hn[i] else None for i, s in enumerate(sl)],
-            faces=[d["faces"][s].astype(np.int64) for s in sl],
-            barys=[d["barys"][s].astype(float) for s in sl],
-            distances=[d["distances"][s].astype(float) for s in sl],
-            sources=tuple(str(s) for s in d["sources"]),
-            report=json.loads(str(d["report_json"])))
-    except HandStudioError:
-        raise
-    except (KeyError, ValueError, TypeError) as exc:
-        raise HandStudioError(f"{path}: fit result is incomplete or malformed ({exc})") from None
-    for name in ("beta", "thetas"):
-        if not np.all(np.isfinite(getattr(res, name))):
-            raise HandStudioError(f"{path}: {name} contains NaN or infinite values")
-    return res
+    with guard.memory_guard(path):
+        with open_npz(path, guard.RESULT_LIMITS, "fit result") as z:
+            version = check_kind(z, KIND, path)
+            if version != FORMAT_VERSION:
+                raise HandStudioError(f"{path}: fit result version {version} is not supported")
+            model = model_from_arrays(read_model_arrays(z, path, "model."), path)
+            return _result_from_archive(z, model, path)
+
+
+def _result_from_archive(z, model, path) -> FitResult:
+    D, K, T = model.n_dofs, model.K, len(model.faces)
+    for k in ("beta", "thetas", "init_thetas", "frame_offsets", "points", "normals",
+              "has_normals", "faces", "barys", "distances"):
+        if k not in z:
+            raise HandStudioError(f"{path}: fit result is incomplete (no {k!r})")
+    offs = z.array("frame_offsets", 64 << 20, (None,), "iu", "frame offsets").astype(np.int64)
+    F = len(offs) - 1
+    if F < 1 or offs[0] != 0 or np.any(np.diff(offs) < 0):
+        raise HandStudioError(f"{path}: fit result frame offsets are invalid")
+    N = int(offs[-1])
+
+    def get(k, shape, kinds="fiu", finite=True):
+        try:
+            a = z.array(k, None, shape, kinds, f"result {k}")
+        except HandStudioError as exc:
+            if ", expected (" not in str(exc):
+                raise
+            detail = str(exc).split(": ", 1)[-1]
+            raise HandStudioError(f"{path}: fit result arrays do not agree in size ({detail})") from None
+        if finite and a.dtype.kind == "f" and not np.all(np.isfinite(a)):
+            raise HandStudioError(f"{path}: result {k} contains NaN or infinite values")
+        return a
+
+    beta = get("beta", (K,)).astype(float)
+    thetas = get("thetas", (F, D)).astype(float)
+    init = get("init_thetas", (F, D)).astype(float)
+    pts = get("points", (N, 3)).astype(float)
+    nrm = get("normals", (N, 3)).astype(float)
+    hn = get("has_normals", (F,), "biu").astype(bool)
+    faces = get("faces", (N,), "iu").astype(np.int64)
+    barys = get("barys", (N, 2)).astype(float)
+    dist = get("distances", (N,)).astype(float)
+    if N and (faces.min() < 0 or faces.max() >= T):
+        raise HandStudioError(f"{path}: correspondences name faces outside the model")
+    if N and (barys.min() < -1e-6 or (barys.sum(axis=1) > 1 + 1e-6).any()):
+        raise HandStudioError(f"{path}: correspondence barycentric coordinates are outside their triangle")
+    sources = ()
+    if "sources" in z:
+        sa = z.array("sources", 64 << 20, (None,), "U", "result sources")
+        sources = tuple(str(x) for x in sa)
+        if len(sources) != F:
+            raise HandStudioError(f"{path}: result sources name {len(sources)} frames, the result has {F}")
+    method = z.string("init_method", 64 << 10, "init_method") if "init_method" in z else ""
+    report = {}
+    if "report_json" in z:
+        report = parse_json(z.string("report_json", 64 << 20, "report"), path, "report")
+        if not isinstance(report, dict):
+            raise HandStudioError(f"{path}: the result's report must be a JSON object")
+    sl = [slice(offs[i], offs[i + 1]) for i in range(F)]
+    return FitResult(
+        model=model, beta=beta, thetas=thetas, init_thetas=init, init_method=method,
+        points=[pts[s] for s in sl], normals=[nrm[s] if hn[i] else None for i, s in enumerate(sl)],
+        faces=[faces[s] for s in sl], barys=[barys[s] for s in sl],
+        distances=[dist[s] for s in sl], sources=sources, report=report)

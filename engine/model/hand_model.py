@@ -33,8 +33,10 @@ from pathlib import Path
 
 import numpy as np
 
+from handstudio.engine.core import guard
 from handstudio.engine.core.errors import HandStudioError
-from handstudio.engine.core.npz import kind_problem, npz_problem, write_npz_atomic
+from handstudio.engine.core.npz import (check_kind, kind_problem, npz_problem, open_npz,
+                                        write_npz_atomic)
 
 FORMAT_VERSION = 1
 N_GLOBAL = 6
@@ -114,16 +116,52 @@ def model_arrays(model: HandModel, prefix: str = "") -> dict:
     return arrays
 
 
+# what each stored array may be: (dtype kinds, number of dimensions)
+_ARRAY_SPECS = {"faces": ("iu", 2), "V": ("fiu", 3), "L": ("fiu", 3), "weights": ("fiu", 2),
+                "parents": ("iu", 1), "Q": ("fiu", 3), "dof_bone": ("iu", 1),
+                "dof_axis": ("iu", 1), "theta_min": ("fiu", 1), "theta_max": ("fiu", 1),
+                "ring_index": ("iu", 1), "ring_offsets": ("iu", 1),
+                "bone_names": ("U", 1), "dof_names": ("U", 1)}
+MODEL_MEMBERS = tuple(_ARRAY_SPECS) + ("side", "meta_json")
+
+
+def read_model_arrays(z, where, prefix: str = "") -> dict:
+    """The model's members of an open guard.NpzArchive `z` (only those; each header's
+    dtype kind and number of dimensions checked before its data is read)."""
+    missing = [k for k in _ARRAY_SPECS if prefix + k not in z]
+    if missing:
+        raise HandStudioError(f"{where}: model arrays lack {', '.join(missing)}")
+    out = {}
+    for k, (kinds, ndim) in _ARRAY_SPECS.items():
+        shape, dtype = z.header(prefix + k)
+        if dtype.kind not in kinds:
+            want = {"iu": "integers", "fiu": "numbers", "U": "strings"}[kinds]
+            raise HandStudioError(f"{where}: model {k} must be {want}, got dtype {dtype}")
+        if len(shape) != ndim:
+            raise HandStudioError(f"{where}: model {k} must have {ndim} dimension(s), got shape {shape}")
+        out[k] = z.array(prefix + k, what=f"model {k}")
+    out["side"] = z.string(prefix + "side", 64, "model side") if prefix + "side" in z else "right"
+    out["meta_json"] = (z.string(prefix + "meta_json", 16 << 20, "model metadata")
+                        if prefix + "meta_json" in z else "{}")
+    return out
+
+
 def model_from_arrays(data: dict, where, prefix: str = "") -> HandModel:
     """Inverse of `model_arrays`, validated; HandStudioError names `where` and the problem."""
     missing = [k for k in ARRAY_FIELDS + ("bone_names", "dof_names") if prefix + k not in data]
     if missing:
         raise HandStudioError(f"{where}: model arrays lack {', '.join(missing)}")
-    try:
-        meta = json.loads(str(data.get(prefix + "meta_json", "{}")))
-    except json.JSONDecodeError as exc:
-        raise HandStudioError(f"{where}: model metadata is not valid JSON ({exc})") from None
+    meta = guard.parse_json(str(data.get(prefix + "meta_json", "{}")), where, "model metadata")
+    if not isinstance(meta, dict):
+        raise HandStudioError(f"{where}: model metadata must be a JSON object")
+    for k, (kinds, ndim) in _ARRAY_SPECS.items():
+        a = np.asarray(data[prefix + k])
+        if a.dtype.kind not in kinds or a.ndim != ndim:
+            raise HandStudioError(f"{where}: model {k} has dtype {a.dtype} and shape {a.shape}; "
+                                  f"expected {ndim}-D {'integers' if kinds == 'iu' else 'numbers' if kinds == 'fiu' else 'strings'}")
     g = lambda k, t: np.asarray(data[prefix + k]).astype(t)  # noqa: E731
+    side = data.get(prefix + "side", "right")
+    side = str(side.reshape(()).item() if isinstance(side, np.ndarray) and side.size == 1 else side)
     try:
         model = HandModel(
             faces=g("faces", np.int64), V=g("V", float), L=g("L", float),
@@ -134,8 +172,7 @@ def model_from_arrays(data: dict, where, prefix: str = "") -> HandModel:
             dof_bone=g("dof_bone", np.int64), dof_axis=g("dof_axis", np.int64),
             theta_min=g("theta_min", float), theta_max=g("theta_max", float),
             ring_index=g("ring_index", np.int64), ring_offsets=g("ring_offsets", np.int64),
-            side=str(data.get(prefix + "side", "right")),
-            meta=meta if isinstance(meta, dict) else {})
+            side=side, meta=meta)
     except (ValueError, TypeError) as exc:
         raise HandStudioError(f"{where}: model arrays are malformed ({exc})") from None
     validate_model(model, where)
@@ -151,37 +188,38 @@ def save_model(model: HandModel, path) -> None:
 
 
 def load_model(path) -> HandModel:
-    """Read and validate a model file; a bad file raises HandStudioError naming it."""
+    """Read and validate a model file; a bad file raises HandStudioError naming it.
+
+    Read through engine.core.guard (MODEL_LIMITS): only the model's own members are read,
+    each header checked before its data."""
     path = Path(path)
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
-    except FileNotFoundError:
-        raise HandStudioError(f"{path}: no such model file") from None
-    except Exception as exc:  # zip errors, bad headers, object arrays
-        raise HandStudioError(f"{path}: not a readable HandStudio model file "
-                              f"({npz_problem(path, exc)})") from None
-    problem = kind_problem(data, "handstudio-model")
-    if problem is not None:
-        hint = ("; `handstudio export RESULT --format model --out MODEL.npz` writes its model"
-                if str(data.get("kind", "")) == "handstudio-fit" else "")
-        raise HandStudioError(f"{path}: {problem}{hint}")
-    version = int(data.get("format_version", -1))
-    if version != FORMAT_VERSION:
-        raise HandStudioError(f"{path}: model format version {version} is not supported "
-                              f"(this HandStudio reads version {FORMAT_VERSION})")
-    model = model_from_arrays(data, path)
-    return model
+    with guard.memory_guard(path):
+        with open_npz(path, guard.MODEL_LIMITS, "HandStudio model file", "no such model file") as z:
+            version = check_kind(z, "handstudio-model", path)
+            if version != FORMAT_VERSION:
+                raise HandStudioError(f"{path}: model format version {version} is not supported "
+                                      f"(this HandStudio reads version {FORMAT_VERSION})")
+            data = read_model_arrays(z, path)
+        return model_from_arrays(data, path)
 
 
 def validate_model(model: HandModel, path="model") -> None:
-    """Check shapes, indices and finiteness; raise HandStudioError with what is wrong."""
+    """Check the model as a whole: shapes, index ranges, finite values, the DOF table (six
+    global DOFs first, then joint DOFs of existing bones about x, y or z), joint limits
+    (no NaN, min <= max, finite for joints), joint frames Q_b (rotations), skin weights
+    (non-negative, rows summing to about 1). Raises HandStudioError with what is wrong."""
     K, M, _ = model.V.shape if model.V.ndim == 3 else (None, None, None)
-    if K is None or model.V.shape[2] != 3 or K < 1:
+    if K is None or model.V.shape[2] != 3 or K < 1 or M < 3:
         raise HandStudioError(f"{path}: V must have shape (K, M, 3), got {model.V.shape}")
     B = model.L.shape[1] if model.L.ndim == 3 else -1
+    dof = [np.asarray(getattr(model, k)) for k in ("dof_bone", "dof_axis", "theta_min", "theta_max")]
+    if any(a.ndim != 1 for a in dof):
+        raise HandStudioError(f"{path}: the DOF table's columns must be 1-D arrays")
+    for k in ("faces", "parents", "dof_bone", "dof_axis", "ring_index", "ring_offsets"):
+        if not np.issubdtype(np.asarray(getattr(model, k)).dtype, np.integer):
+            raise HandStudioError(f"{path}: {k} must be integers")
     checks = [
-        (model.L.shape == (K, B, 3), f"L must have shape (K={K}, B, 3), got {model.L.shape}"),
+        (model.L.shape == (K, B, 3) and B >= 1, f"L must have shape (K={K}, B, 3), got {model.L.shape}"),
         (model.faces.ndim == 2 and model.faces.shape[1] == 3, "faces must be (T, 3)"),
         (model.faces.size > 0 and model.faces.min() >= 0 and model.faces.max() < M,
          "faces index vertices out of range"),
@@ -189,13 +227,21 @@ def validate_model(model: HandModel, path="model") -> None:
         (model.parents.shape == (B,), "parents must have one entry per bone"),
         (model.Q.shape == (B, 3, 3), "Q must be (B, 3, 3)"),
         (len(model.bone_names) == B, "bone_names must have one name per bone"),
-        (all(-1 <= p < i for i, p in enumerate(model.parents)),
+        (all(-1 <= p < i for i, p in enumerate(model.parents)) and model.parents[0] == -1,
          "parents must precede their children (parents[b] < b, root -1)"),
         (len(model.dof_names) == len(model.dof_bone) == len(model.dof_axis)
          == len(model.theta_min) == len(model.theta_max), "DOF table columns differ in length"),
-        (np.all((model.dof_bone >= -1) & (model.dof_bone < B)), "dof_bone out of range"),
-        (np.all((model.dof_axis >= 0) & (model.dof_axis < 6)), "dof_axis out of range"),
+        (len(model.dof_bone) >= N_GLOBAL and np.array_equal(model.dof_bone[:N_GLOBAL], [-1] * N_GLOBAL)
+         and np.array_equal(model.dof_axis[:N_GLOBAL], np.arange(N_GLOBAL)),
+         "the DOF table must start with the six global DOFs (bone -1, axes 0..5)"),
+        (np.all((model.dof_bone[N_GLOBAL:] >= 0) & (model.dof_bone[N_GLOBAL:] < B)), "dof_bone out of range"),
+        (np.all((model.dof_axis[N_GLOBAL:] >= 0) & (model.dof_axis[N_GLOBAL:] < 3)),
+         "dof_axis out of range (a joint DOF turns about x, y or z: 0, 1 or 2)"),
         (model.ring_offsets.shape == (B + 1,), "ring_offsets must be (B + 1,)"),
+        (model.ring_offsets.size == 0 or (model.ring_offsets[0] == 0
+                                          and np.all(np.diff(model.ring_offsets) >= 0)
+                                          and model.ring_offsets[-1] == model.ring_index.size),
+         "ring_offsets must rise from 0 to the length of ring_index"),
         (model.ring_index.size == 0 or (model.ring_index.min() >= 0
                                         and model.ring_index.max() < M), "ring_index out of range"),
         (model.side in ("right", "left"), f"side must be right or left, got {model.side!r}"),
@@ -206,3 +252,27 @@ def validate_model(model: HandModel, path="model") -> None:
     for name in ("V", "L", "weights", "Q"):
         if not np.all(np.isfinite(getattr(model, name))):
             raise HandStudioError(f"{path}: {name} contains NaN or infinite values")
+    lo, hi = np.asarray(model.theta_min, float), np.asarray(model.theta_max, float)
+    if np.isnan(lo).any() or np.isnan(hi).any():
+        raise HandStudioError(f"{path}: joint limits contain NaN")
+    if np.any(lo > hi):
+        i = int(np.flatnonzero(lo > hi)[0])
+        raise HandStudioError(f"{path}: joint limits of {model.dof_names[i]!r} are swapped "
+                              f"(min {lo[i]:g} > max {hi[i]:g})")
+    rot = np.r_[0:3, N_GLOBAL:len(lo)]
+    if not (np.all(np.isfinite(lo[rot])) and np.all(np.isfinite(hi[rot]))
+            and np.all(np.abs(lo[rot]) <= 2 * np.pi + 1e-9) and np.all(np.abs(hi[rot]) <= 2 * np.pi + 1e-9)):
+        raise HandStudioError(f"{path}: rotation limits must be finite angles within +-2 pi rad")
+    QtQ = np.einsum("bji,bjk->bik", model.Q, model.Q)
+    if np.abs(QtQ - np.eye(3)).max() > 1e-4 or np.linalg.det(model.Q).min() < 0.999:
+        bad = int(np.argmax(np.abs(QtQ - np.eye(3)).reshape(B, -1).max(axis=1)
+                            + (np.linalg.det(model.Q) < 0.999)))
+        raise HandStudioError(f"{path}: joint frame Q of bone {model.bone_names[bad]!r} is not a "
+                              "rotation (columns must be orthonormal, right-handed)")
+    if model.weights.min() < -1e-9:
+        raise HandStudioError(f"{path}: skin weights must not be negative "
+                              f"(min {float(model.weights.min()):g})")
+    rows = model.weights.sum(axis=1)
+    if rows.min() < 0.5 or rows.max() > 2.0:
+        raise HandStudioError(f"{path}: skin weights of each vertex must sum to about 1 "
+                              f"(row sums {float(rows.min()):.3g}..{float(rows.max()):.3g})")
