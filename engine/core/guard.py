@@ -211,16 +211,18 @@ def json_depth(obj) -> int:
     return depth
 
 
-def parse_json(text, where, what: str = "JSON", max_depth: int = MAX_JSON_DEPTH):
-    """json.loads with NaN/Infinity refused and nesting bounded; HandStudioError naming
-    `where` otherwise."""
+def parse_json(text, where, what: str = "JSON", max_depth: int = MAX_JSON_DEPTH,
+               constants: bool = False):
+    """json.loads with nesting bounded and NaN/Infinity refused (unless constants, for
+    documents HandStudio itself writes with NaN in reports); HandStudioError naming `where`
+    otherwise."""
     if isinstance(text, (bytes, bytearray)):
         try:
             text = bytes(text).decode("utf-8-sig")
         except UnicodeDecodeError:
             raise HandStudioError(f"{where}: {what} is not UTF-8 text") from None
     try:
-        doc = json.loads(text, parse_constant=_reject_constant)
+        doc = json.loads(text, parse_constant=None if constants else _reject_constant)
     except RecursionError:
         raise HandStudioError(f"{where}: {what} is nested too deeply") from None
     except ValueError as exc:              # JSONDecodeError is a ValueError

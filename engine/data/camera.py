@@ -37,6 +37,9 @@ import numpy as np
 from handstudio.engine.core.errors import HandStudioError
 
 
+FOCAL_RANGE_PX = (1.0, 1e6)       # a depth camera's focal length in pixels
+
+
 @dataclass(frozen=True)
 class Camera:
     """Pinhole depth camera with optional Brown-Conrady distortion.
@@ -77,6 +80,13 @@ class Camera:
             object.__setattr__(self, key, value)
         if self.fx <= 0 or self.fy <= 0:
             raise HandStudioError(f"camera: focal lengths must be positive, got fx={self.fx}, fy={self.fy}")
+        lo, hi = FOCAL_RANGE_PX
+        if not (lo <= self.fx <= hi and lo <= self.fy <= hi):
+            raise HandStudioError(f"camera: focal lengths must be {lo:g}..{hi:g} pixels, got "
+                                  f"fx={self.fx:g}, fy={self.fy:g}")
+        if not (abs(self.cx) <= 10 * self.width and abs(self.cy) <= 10 * self.height):
+            raise HandStudioError(f"camera: principal point ({self.cx:g}, {self.cy:g}) is far "
+                                  f"outside the {self.width} x {self.height} image")
         if not 0 < self.depth_unit_m <= 1.0:
             raise HandStudioError(f"camera: depth_unit_m must be in (0, 1] metres, got {self.depth_unit_m}")
         if self.distortion is not None:

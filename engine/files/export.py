@@ -218,47 +218,34 @@ def posed_limit_mesh(model: HandModel, theta, beta=None, level: int = DEFAULT_LE
 # ---------------------------------------------------------------------------------------
 # what an export reads: a fit result, a project subject, or a bare model
 # ---------------------------------------------------------------------------------------
-def load_export_source(path, subject: str | None = None) -> ExportSource:
+def load_export_source(path, subject: str | None = None, allow_outside: bool = False) -> ExportSource:
     """Open a fit result (.npz from `handstudio fit`), a project (.hsproj) or a model file.
 
     For a project, `subject` names the subject (default: the only one with a shape, or the
-    only subject). A bare model exports its mean shape in the rest pose.
+    only subject); allow_outside as engine.files.project.load_project. A bare model exports
+    its mean shape in the rest pose. The file is looked at through engine.core.guard (a
+    FIFO or device is refused, not read).
     """
-    import zipfile
-
+    from handstudio.engine.core import guard
+    from handstudio.engine.files.project import file_kind, load_project, project_subject_source
     from handstudio.engine.fit.result import load_result
     from handstudio.engine.model.hand_model import load_model
 
     path = Path(path)
-    if not path.exists():
-        raise HandStudioError(f"{path}: no such file")
     if path.is_dir():
         raise HandStudioError(f"{path}: is a folder, not a fit result or project file")
-    try:
-        is_zip = zipfile.is_zipfile(path)
-        names = zipfile.ZipFile(path).namelist() if is_zip else []
-    except (OSError, zipfile.BadZipFile) as exc:
-        raise HandStudioError(f"{path}: cannot be read ({exc})") from None
-    from handstudio.engine.files.project import MANIFEST, load_project, project_subject_source
-    if MANIFEST in names:
-        return project_subject_source(load_project(path), subject, name=str(path))
+    guard.regular_file(path, "fit result, project or model file")
+    kind = file_kind(path, strict=True)
+    if kind == "project":
+        return project_subject_source(load_project(path, allow_outside), subject, name=str(path))
     if subject is not None:
         raise HandStudioError(f"{path}: is not a project; a subject can only be chosen in a project")
-    if not is_zip:
-        raise HandStudioError(f"{path}: not a HandStudio fit result, project or model file")
-    kind = ""
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            kind = str(z["kind"]) if "kind" in z.files else ""
-    except Exception as exc:  # noqa: BLE001 - any unreadable npz
-        raise HandStudioError(f"{path}: not a readable HandStudio file ({exc})") from None
-    if kind == "handstudio-fit":
+    if kind == "result":
         return source_from_result(load_result(path), name=str(path))
-    if kind == "handstudio-model":
+    if kind == "model":
         m = load_model(path)
         return ExportSource(model=m, beta=m.default_beta(), name=str(path))
-    raise HandStudioError(f"{path}: not a HandStudio fit result, project or model file "
-                          f"(kind {kind!r})")
+    raise HandStudioError(f"{path}: not a HandStudio fit result, project or model file")
 
 
 # ---------------------------------------------------------------------------------------

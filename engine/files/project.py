@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import os
 import re
 import time
@@ -33,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from handstudio.engine.core import guard
 from handstudio.engine.core.atomic_file import atomic_write, atomic_write_bytes
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data.camera import Camera
@@ -54,10 +56,10 @@ SUFFIX = ".hsproj"
 MANIFEST = "project.json"
 
 # Limits against hostile or broken archives (bytes after decompression).
-MAX_MEMBERS = 100_000
+MAX_MEMBERS = guard.PROJECT_LIMITS.max_members
 MAX_MANIFEST_BYTES = 64 << 20
-MAX_MEMBER_BYTES = 2 << 30
-MAX_TOTAL_BYTES = 8 << 30
+MAX_MEMBER_BYTES = guard.PROJECT_LIMITS.max_member
+MAX_TOTAL_BYTES = guard.PROJECT_LIMITS.max_total
 
 _SAFE_NAME = re.compile(r"[A-Za-z0-9_.\-]+(/[A-Za-z0-9_.\-]+)*")
 _ARRAY_KINDS = "biufU"
@@ -312,63 +314,29 @@ def _check_project(p: Project, where: str) -> None:
 # loading
 # ---------------------------------------------------------------------------------------
 class _Reader:
-    def __init__(self, zf: zipfile.ZipFile, where: str):
-        self.zf, self.where, self.total = zf, where, 0
-        self.infos = {}
-        infos = zf.infolist()
-        if len(infos) > MAX_MEMBERS:
-            raise HandStudioError(f"{where}: the archive has {len(infos)} members (limit {MAX_MEMBERS})")
-        for info in infos:
-            n = info.filename
-            if (n.startswith("/") or "\\" in n or ":" in n or not _SAFE_NAME.fullmatch(n)
-                    or any(part in (".", "..") for part in n.split("/"))):
-                raise HandStudioError(f"{where}: unsafe member name {n!r} in the archive "
-                                      "(absolute or leaving the archive); refusing the file")
-            if n in self.infos:
-                raise HandStudioError(f"{where}: duplicate member {n!r} in the archive")
-            if info.flag_bits & 0x1:
-                raise HandStudioError(f"{where}: member {n!r} is encrypted")
-            if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
-                # deflate inflates at most ~1032x; other methods are not written by HandStudio
-                raise HandStudioError(f"{where}: member {n!r} uses an unsupported compression "
-                                      f"method ({info.compress_type})")
-            self.infos[n] = info
-        claimed = sum(i.file_size for i in infos)
-        if claimed > MAX_TOTAL_BYTES:
-            raise HandStudioError(f"{where}: the archive would unpack to {claimed} bytes "
-                                  f"(limit {MAX_TOTAL_BYTES})")
+    """The archive through engine.core.guard.NpzArchive (PROJECT_LIMITS): names, methods,
+    declared sizes and the inflation ratio checked on open; each .npy member's header
+    (dtype, shape) checked before its data is read."""
+
+    def __init__(self, z, where: str):
+        self.z, self.where = z, where
+        self.infos = z.infos
 
     def raw(self, name: str, limit: int | None = None) -> bytes:
-        limit = MAX_MEMBER_BYTES if limit is None else limit
-        info = self.infos.get(name)
-        if info is None:
-            raise HandStudioError(f"{self.where}: member {name!r} is missing from the archive")
-        if info.file_size > limit:
-            raise HandStudioError(f"{self.where}: member {name!r} is {info.file_size} bytes (limit {limit})")
-        try:
-            with self.zf.open(info) as fh:
-                data = fh.read(min(limit, MAX_TOTAL_BYTES - self.total) + 1)
-        except (zipfile.BadZipFile, EOFError, OSError, RuntimeError, ValueError) as exc:
-            raise HandStudioError(f"{self.where}: member {name!r} is damaged ({exc})") from None
-        if len(data) > limit or self.total + len(data) > MAX_TOTAL_BYTES:
-            raise HandStudioError(f"{self.where}: member {name!r} unpacks beyond the size limit")
-        self.total += len(data)
-        return data
+        return self.z.raw(name, limit)
 
     def array(self, name, shape=None, kinds=_ARRAY_KINDS, what=None, finite=True) -> np.ndarray:
         if not isinstance(name, str):
             raise HandStudioError(f"{self.where}: {what or 'an array'} reference is not a member name")
-        data = self.raw(name)
+        if name not in self.infos:
+            raise HandStudioError(f"{self.where}: member {name!r} is missing from the archive")
         try:
-            a = np.load(io.BytesIO(data), allow_pickle=False)
-        except Exception as exc:  # noqa: BLE001 - object arrays, bad headers, truncation
-            raise HandStudioError(f"{self.where}: member {name!r} is not a numeric .npy array ({exc})") from None
-        if not isinstance(a, np.ndarray) or a.dtype.kind not in kinds:
-            raise HandStudioError(f"{self.where}: member {name!r} has an unsupported type")
-        if shape is not None:
-            if len(shape) != a.ndim or any(s is not None and s != t for s, t in zip(shape, a.shape)):
-                want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
-                raise HandStudioError(f"{self.where}: {what or name} has shape {a.shape}, expected {want}")
+            a = self.z.array(name, MAX_MEMBER_BYTES, shape, kinds, what)
+        except HandStudioError as exc:
+            if "pickled" in str(exc) or "not a readable NumPy" in str(exc):
+                raise HandStudioError(f"{self.where}: member {name!r} is not a numeric .npy "
+                                      "array (HandStudio reads plain numbers only)") from None
+            raise
         if a.dtype.kind == "f" and (np.any(np.isnan(a)) or (finite and not np.all(np.isfinite(a)))):
             raise HandStudioError(f"{self.where}: {what or name} has NaN or infinite values")
         return a
@@ -391,17 +359,36 @@ def _dict(x, where, what) -> dict:
     return x
 
 
-def _resolve(ref, base: Path, where: str, what: str) -> str:
+def _resolve(ref, base: Path, where: str, what: str, allow_outside: bool = False) -> str:
     _dict(ref, where, what)
     rel, ab = ref.get("relative"), ref.get("absolute")
     _need(rel is None or isinstance(rel, str), where, f"{what}: relative must be a string")
     _need(ab is None or isinstance(ab, str), where, f"{what}: absolute must be a string")
     _need(rel or ab, where, f"{what} has no path")
+    _need(all("\0" not in x for x in (rel or "", ab or "")), where, f"{what} contains a NUL byte")
+    out = None
     if rel:
         cand = os.path.normpath(os.path.join(base, rel))
         if os.path.exists(cand) or not ab or not os.path.exists(ab):
-            return cand
-    return os.path.normpath(ab)
+            out = cand
+    if out is None:
+        out = os.path.normpath(ab)
+    if not allow_outside and not _inside_folder(out, base):
+        raise HandStudioError(
+            f"{where}: the {what} {out} is outside the project's folder {base}; HandStudio "
+            "reads references outside it only when you allow it (the window asks; the "
+            "command line takes --allow-outside)")
+    return out
+
+
+def _inside_folder(p: str, base: Path) -> bool:
+    """True if `p`, with symlinks resolved, lies inside the folder `base`."""
+    try:
+        real = Path(os.path.realpath(p))
+        root = Path(os.path.realpath(base))
+    except (OSError, ValueError):
+        return False
+    return real == root or root in real.parents
 
 
 def _read_model(rd: _Reader, doc, where: str) -> HandModel:
@@ -469,10 +456,10 @@ def _read_result(rd: _Reader, doc, shared: HandModel | None, where: str) -> FitR
                      distances=[dist[s] for s in sl], sources=tuple(sources), report=report)
 
 
-def _read_frame(rd: _Reader, fd, base: Path, where: str) -> FrameEntry:
+def _read_frame(rd: _Reader, fd, base: Path, where: str, allow_outside=False) -> FrameEntry:
     fd = _dict(fd, where, "frame")
     if "path" in fd:
-        return FrameEntry(path=_resolve(fd["path"], base, where, "frame path"))
+        return FrameEntry(path=_resolve(fd["path"], base, where, "frame path", allow_outside))
     pre = _str(fd.get("embedded"), where, "embedded frame")
     pts = rd.array(pre + "points.npy", (None, 3), "iuf", "frame points")
     nrm = rd.array(pre + "normals.npy", pts.shape, "iuf", "frame normals") if fd.get("normals") else None
@@ -481,50 +468,68 @@ def _read_frame(rd: _Reader, fd, base: Path, where: str) -> FrameEntry:
     if cam is not None:
         cam = dict(_dict(cam, where, "frame camera"))
         try:
-            if cam.get("distortion") is not None:
+            if isinstance(cam.get("distortion"), list):
                 cam["distortion"] = tuple(cam["distortion"])
-            cam = Camera(**cam)
+            unknown = set(cam) - {"width", "height", "fx", "fy", "cx", "cy", "distortion",
+                                  "depth_unit_m", "name"}
+            _need(not unknown, where, f"frame camera has unknown fields {sorted(unknown)}")
+            cam = Camera.from_dict(cam, where=f"{where}: frame camera")
         except TypeError as exc:
             raise HandStudioError(f"{where}: frame camera is malformed ({exc})") from None
     ts = fd.get("timestamp", 0.0)
-    _need(isinstance(ts, (int, float)), where, "frame timestamp must be a number")
+    _need(isinstance(ts, (int, float)) and not isinstance(ts, bool) and math.isfinite(ts), where,
+          f"frame timestamp must be a finite number, got {ts!r}")
     fr = Frame(points=pts, normals=nrm, camera=cam, pixels=pix, timestamp=float(ts),
                source=_str(fd.get("source", ""), where, "frame source"))
     return FrameEntry(frame=fr)
 
 
-def load_project(path) -> Project:
+def load_project(path, allow_outside: bool = False) -> Project:
     """Read and validate a project file; any problem raises HandStudioError naming the file
-    and the reason. Never writes anything; never unpickles."""
+    and the reason. Never writes anything; never unpickles.
+
+    References (frames, the model file, dataset folders) must stay inside the project's
+    folder unless allow_outside (the user has said so: the window asks, the CLI has
+    --allow-outside); a hostile project cannot make HandStudio read /etc/passwd."""
     path = Path(path)
     where = str(path)
-    if not path.exists():
+    if not path.exists() and not path.is_symlink():
         raise HandStudioError(f"{where}: no such project file")
-    if path.is_dir():
-        raise HandStudioError(f"{where}: is a folder, not a project file")
     base = Path(os.path.abspath(path.parent))
-    try:
-        zf = zipfile.ZipFile(path, "r")
-    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as exc:
-        raise HandStudioError(f"{where}: not a HandStudio project (not a readable zip archive: {exc})") from None
-    try:
-        with zf:
-            rd = _Reader(zf, where)
-            if MANIFEST not in rd.infos:
-                raise HandStudioError(f"{where}: not a HandStudio project (no {MANIFEST})")
-            try:
-                doc = json.loads(rd.raw(MANIFEST, MAX_MANIFEST_BYTES).decode("utf-8"))
-            except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-                raise HandStudioError(f"{where}: {MANIFEST} is not valid JSON ({exc})") from None
-            return _project_from_doc(rd, doc, base, where)
-    except HandStudioError:
-        raise
-    except (KeyError, TypeError, ValueError, AttributeError, IndexError, RecursionError,
-            zipfile.BadZipFile, OSError, EOFError, zlib.error) as exc:
-        raise HandStudioError(f"{where}: project file is malformed ({type(exc).__name__}: {exc})") from None
+    with guard.memory_guard(where):
+        try:
+            z = guard.NpzArchive(path, _limits(), "HandStudio project")
+        except HandStudioError as exc:
+            text = str(exc)
+            if "not a readable HandStudio project" in text:
+                detail = text.split("(", 1)[-1].rstrip(")")
+                raise HandStudioError(f"{where}: not a HandStudio project (not a readable zip "
+                                      f"archive: {detail})") from None
+            raise
+        try:
+            with z:
+                rd = _Reader(z, where)
+                if MANIFEST not in rd.infos:
+                    raise HandStudioError(f"{where}: not a HandStudio project (no {MANIFEST})")
+                doc = guard.parse_json(rd.raw(MANIFEST, MAX_MANIFEST_BYTES), where, MANIFEST,
+                                       constants=True)
+                return _project_from_doc(rd, doc, base, where, allow_outside)
+        except HandStudioError:
+            raise
+        except (KeyError, TypeError, ValueError, AttributeError, IndexError, RecursionError,
+                zipfile.BadZipFile, OSError, EOFError, zlib.error) as exc:
+            raise HandStudioError(f"{where}: project file is malformed ({type(exc).__name__}: {exc})") from None
 
 
-def _project_from_doc(rd: _Reader, doc, base: Path, where: str) -> Project:
+def _limits() -> guard.Limits:
+    """guard.PROJECT_LIMITS with this module's MAX_* (read at call time)."""
+    from dataclasses import replace
+
+    return replace(guard.PROJECT_LIMITS, max_members=MAX_MEMBERS, max_member=MAX_MEMBER_BYTES,
+                   max_total=MAX_TOTAL_BYTES)
+
+
+def _project_from_doc(rd: _Reader, doc, base: Path, where: str, allow_outside=False) -> Project:
     _dict(doc, where, MANIFEST)
     _need(doc.get("kind") == KIND, where, f"not a HandStudio project (kind {doc.get('kind')!r})")
     ver = doc.get("schema_version")
@@ -537,7 +542,8 @@ def _project_from_doc(rd: _Reader, doc, base: Path, where: str) -> Project:
     meta = _dict(doc.get("meta", {}), where, "meta")
     ds = doc.get("datasets", [])
     _need(isinstance(ds, list), where, "datasets must be a list")
-    datasets = tuple(_resolve(d, base, where, "dataset path") for d in ds)
+    res = lambda ref, what: _resolve(ref, base, where, what, allow_outside)  # noqa: E731
+    datasets = tuple(res(d, "dataset path") for d in ds)
     model, model_path = None, None
     md = doc.get("model")
     if md is not None:
@@ -545,7 +551,7 @@ def _project_from_doc(rd: _Reader, doc, base: Path, where: str) -> Project:
         if "embedded" in md:
             model = _read_model(rd, md["embedded"], where)
         elif "path" in md:
-            model_path = _resolve(md["path"], base, where, "model path")
+            model_path = res(md["path"], "model path")
         else:
             raise HandStudioError(f"{where}: model entry is neither embedded nor a path")
     subs = doc.get("subjects", [])
@@ -558,7 +564,7 @@ def _project_from_doc(rd: _Reader, doc, base: Path, where: str) -> Project:
         w = f"{where}: subject {name!r}"
         frames = sd.get("frames", [])
         _need(isinstance(frames, list), w, "frames must be a list")
-        fes = tuple(_read_frame(rd, f, base, w) for f in frames)
+        fes = tuple(_read_frame(rd, f, base, w, allow_outside) for f in frames)
         arr = {}
         for k, shape in (("init_thetas", (None, D)), ("thetas", (None, D)), ("beta", (None,))):
             ref = sd.get(k)
@@ -577,26 +583,26 @@ def _project_from_doc(rd: _Reader, doc, base: Path, where: str) -> Project:
 # ---------------------------------------------------------------------------------------
 # using a project
 # ---------------------------------------------------------------------------------------
-def file_kind(path) -> str | None:
+def file_kind(path, strict: bool = False) -> str | None:
     """What a HandStudio file is, from a cheap look inside: "project" (a zip with
     project.json), "result" (a fit result .npz), "model" (a model file), or None.
-    Never raises for unreadable files (None); reads no array data."""
-    path = Path(path)
+    Reads no array data but the kind tag, through engine.core.guard (a FIFO or device is
+    never opened for reading). strict=False: never raises (None for anything unreadable);
+    strict=True: a damaged archive or a bad kind tag raises HandStudioError naming it."""
     try:
-        if not path.is_file() or not zipfile.is_zipfile(path):
+        if not guard.is_zip(path):
             return None
-        with zipfile.ZipFile(path) as zf:
-            names = set(zf.namelist())
-            if MANIFEST in names:
+        with guard.NpzArchive(path, guard.Limits(guard.PROJECT_LIMITS.max_file, 1 << 20,
+                                                 1 << 40, 1 << 42), "HandStudio file",
+                              strict_names=False) as z:
+            if MANIFEST in z.infos:
                 return "project"
-            if "kind.npy" not in names:
+            if "kind.npy" not in z.infos:
                 return None
-            info = zf.getinfo("kind.npy")
-            if info.file_size > 4096:
-                return None
-            kind = np.load(io.BytesIO(zf.read(info)), allow_pickle=False)
-        kind = str(kind)
-    except Exception:  # noqa: BLE001 - "not a HandStudio file" is the answer
+            kind = z.string("kind", 4096, "kind tag")
+    except HandStudioError:
+        if strict:
+            raise
         return None
     return {"handstudio-fit": "result", "handstudio-model": "model"}.get(kind)
 

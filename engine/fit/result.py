@@ -149,7 +149,8 @@ def _result_from_archive(z, model, path) -> FitResult:
     method = z.string("init_method", 64 << 10, "init_method") if "init_method" in z else ""
     report = {}
     if "report_json" in z:
-        report = parse_json(z.string("report_json", 64 << 20, "report"), path, "report")
+        report = parse_json(z.string("report_json", 64 << 20, "report"), path, "report",
+                            constants=True)
         if not isinstance(report, dict):
             raise HandStudioError(f"{path}: the result's report must be a JSON object")
     sl = [slice(offs[i], offs[i + 1]) for i in range(F)]

@@ -307,7 +307,7 @@ def test_size_limits_against_zip_bombs(tmp_path, saved, monkeypatch):
     monkeypatch.setattr(pj, "MAX_MEMBER_BYTES", 1 << 20)
     load_project(saved)                        # real members are small: still fine
     with pytest.raises(HandStudioError, match="limit"):
-        pj._Reader(zipfile.ZipFile(bomb), str(bomb)).raw("junk.bin")
+        load_project(bomb)                     # checked from the entry, before reading
     monkeypatch.setattr(pj, "MAX_TOTAL_BYTES", 1 << 20)
     with pytest.raises(HandStudioError, match="unpack"):
         load_project(bomb)
