@@ -89,16 +89,17 @@ def run(args) -> int:
 
     components = parse_components(args.components)
     noise = parse_floats(args.noise_sweep)
-    for name, v, lo in (("--points", args.points, 10), ("--iterations", args.iterations, 1),
-                        ("--repeats", args.repeats, 1), ("--workers", args.workers, 1),
-                        ("--noise-K", args.noise_K, 1)):
-        if v is not None and v < lo:
-            raise HandStudioError(f"{name} must be at least {lo}, got {v}")
-    if args.max_frames is not None and args.max_frames < 1:
-        raise HandStudioError(f"--max-frames must be at least 1, got {args.max_frames}")
-    from handstudio.engine.core.atomic_file import check_writable
+    for name, v, lo, hi in (("--points", args.points, 10, 200_000),
+                            ("--iterations", args.iterations, 1, 10_000),
+                            ("--repeats", args.repeats, 1, 1000), ("--workers", args.workers, 1, 256),
+                            ("--noise-K", args.noise_K, 1, 64),
+                            ("--max-frames", args.max_frames, 1, 100_000)):
+        if v is not None and not lo <= v <= hi:
+            raise HandStudioError(f"{name} must be {lo}..{hi}, got {v}")
+    from handstudio.engine.core.atomic_file import check_outputs
 
-    check_writable(args.out, folder=True)       # before the evaluation runs
+    check_outputs([(args.out, {"folder": True, "label": "--out"})],      # before the evaluation runs
+                  [args.dataset, *args.real])
     options = EvalOptions(points=args.points, max_frames=args.max_frames,
                           iterations=args.iterations, repeats=args.repeats, init=args.init,
                           noise_sweep=noise, noise_K=args.noise_K, n_workers=args.workers,

@@ -35,20 +35,24 @@ def add_parser(subparsers) -> None:
                         "the nodes' transforms; the bind pose is the rest pose either way")
     p.add_argument("--subject", help="project: the subject to export (needed when it has several)")
     p.add_argument("--mkdir", action="store_true", help="create the folder of FILE if it is missing")
+    p.add_argument("--allow-outside", action="store_true",
+                   help="a project may refer to files outside its own folder (refused otherwise)")
     p.set_defaults(run=run)
 
 
 def _check_out(out: Path, inp: Path, mkdir: bool) -> None:
+    from handstudio.engine.core.atomic_file import check_outputs
     from handstudio.engine.core.errors import HandStudioError
 
     if out.is_dir() or str(out).endswith(("/", "\\")):
         raise HandStudioError(f"{out}: is a folder; --out must name a file")
     try:
-        same = out.exists() and inp.exists() and out.resolve() == inp.resolve()
-    except OSError:
-        same = False
-    if same:
-        raise HandStudioError(f"{out}: is the input file; choose another --out")
+        check_outputs([(out, {"make_parents": True, "label": "--out"})], [inp])
+    except HandStudioError as exc:
+        if "is one of this command's inputs" in str(exc):
+            raise HandStudioError(f"{out}: is the input file; choose another --out") from None
+        if "cannot write" in str(exc):
+            raise
     parent = out.parent if str(out.parent) else Path(".")
     if not parent.exists():
         if not mkdir:
@@ -74,7 +78,7 @@ def run(args) -> int:
                               f"give --format ({', '.join(FORMATS)})")
     if not 0 <= args.level <= MAX_LEVEL:
         raise HandStudioError(f"--level must be in 0..{MAX_LEVEL}, got {args.level}")
-    src = load_export_source(inp, subject=args.subject)
+    src = load_export_source(inp, subject=args.subject, allow_outside=args.allow_outside)
     if fmt in ("glb", "obj", "ply") and not args.rest and src.n_frames == 0:
         if args.frame != 0:
             raise HandStudioError(f"{inp}: has no fitted poses; --frame needs a fit result")

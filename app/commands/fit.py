@@ -4,6 +4,9 @@ from __future__ import annotations
 import json
 import sys
 
+MIN_POINTS, MAX_POINTS = 10, 200_000
+CLOUD_BUDGET = 5000
+
 
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser(
@@ -31,7 +34,15 @@ def add_parser(subparsers) -> None:
     p.add_argument("--camera", help="camera preset for depth images (kinect2, sr305, ...)")
     p.add_argument("--intrinsics", help="fx,fy,cx,cy for depth images (with --depth-unit)")
     p.add_argument("--depth-unit", type=float, help="millimetres per depth count (1 for Kinect v2)")
-    p.add_argument("--points", type=int, default=1000, help="points per depth frame (default 1000)")
+    p.add_argument("--points", type=int, default=1000,
+                   help=f"points per depth frame (default 1000, {MIN_POINTS}..{MAX_POINTS})")
+    p.add_argument("--cloud-points", type=int, default=CLOUD_BUDGET, metavar="N",
+                   help=f"point clouds with more points are subsampled to N (default "
+                        f"{CLOUD_BUDGET}; said on stderr and in the report)")
+    p.add_argument("--no-side-check", action="store_true",
+                   help="skip the left/right check (a quick fit of the mirrored hand to one "
+                        "frame, a few seconds)")
+
     p.add_argument("--out", required=True, help="result file to write (.npz)")
     p.add_argument("--report", help="also write a JSON report here")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
@@ -58,47 +69,38 @@ def _camera(args, width=None, height=None):
 
 
 def load_pose_file(path, model):
-    import numpy as np
+    """The --init pose file's poses for `model` (engine.fit.pose_file)."""
+    from handstudio.engine.fit.pose_file import load_pose_file as load
 
-    from handstudio.engine.core.errors import HandStudioError
-
-    try:
-        if str(path).endswith(".npy"):
-            th = np.load(path, allow_pickle=False)
-        else:
-            with open(path, encoding="utf-8") as fh:
-                doc = json.load(fh)
-            th = np.array(doc["theta"] if isinstance(doc, dict) else doc, float)
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise HandStudioError(f"{path}: not a pose file ({exc})") from None
-    th = np.asarray(th, float)
-    if th.shape[-1] != model.n_dofs:
-        raise HandStudioError(f"{path}: a pose has {th.shape[-1]} numbers, the model {model.n_dofs}")
-    return th
+    return load(path, model.n_dofs)
 
 
 def _check_outputs(args) -> None:
-    """--out (a .npz; missing folders are made) and --report, before any frame is loaded."""
+    """--out (a .npz; missing folders are made) and --report, before any frame is loaded:
+    writable, and none of the command's inputs (frames, --model, --init)."""
     from pathlib import Path
 
-    from handstudio.engine.core.atomic_file import check_writable
+    from handstudio.engine.core.atomic_file import check_outputs
     from handstudio.engine.core.errors import HandStudioError
 
-    out = check_writable(args.out, make_parents=True)
+    out = Path(args.out)
     if out.suffix.lower() != ".npz":
         raise HandStudioError(f"{out}: a fit result is a .npz file (for a mesh or a glTF hand, "
                               f"fit to RESULT.npz, then: handstudio export RESULT.npz --out "
                               f"{out.name})")
-    if args.report:
-        if Path(args.report).resolve() == out.resolve():
-            raise HandStudioError(f"{args.report}: --report and --out name the same file")
-        check_writable(args.report)
+    if args.report and Path(args.report).resolve() == out.resolve():
+        raise HandStudioError(f"{args.report}: --report and --out name the same file")
+    inputs = list(args.frames) + [args.model, None if args.init == "auto" else args.init]
+    check_outputs([(args.out, {"make_parents": True, "label": "--out"}),
+                   (args.report, {"label": "--report"})], inputs)
 
 
 def run(args) -> int:
     from handstudio.engine.core.errors import HandStudioError
     from handstudio.engine.data.depth import DepthOptions
+    from handstudio.engine.data.frame import limit_points
     from handstudio.engine.data.inputs import load_frames
+    from handstudio.engine.fit.plausibility import check_fit, side_check
     from handstudio.engine.fit.result import save_result
     from handstudio.engine.fit.schedules import fit_schedule
     from handstudio.engine.fit.subject import default_options, fit_subject
@@ -111,11 +113,16 @@ def run(args) -> int:
     if args.search and args.init == "auto":
         raise HandStudioError("--search refines a pose file's articulation: give --init POSE_FILE "
                               "(the automatic initialisation already searches)")
-    if args.points < 10:
-        raise HandStudioError(f"--points must be at least 10, got {args.points}")
+    if not MIN_POINTS <= args.points <= MAX_POINTS:
+        raise HandStudioError(f"--points must be {MIN_POINTS}..{MAX_POINTS}, got {args.points}")
+    if not MIN_POINTS <= args.cloud_points <= MAX_POINTS:
+        raise HandStudioError(f"--cloud-points must be {MIN_POINTS}..{MAX_POINTS}, got {args.cloud_points}")
     _check_outputs(args)
     cam = _camera(args)
     frames = load_frames(args.frames, cam, DepthOptions(max_points=args.points))
+    frames, notes = limit_points(frames, args.cloud_points)
+    for note in notes:
+        print(f"note: {note}", file=sys.stderr)
     init = "auto" if args.init == "auto" else load_pose_file(args.init, model)
     if not isinstance(init, str) and init.ndim == 2 and len(init) != len(frames):
         raise HandStudioError(f"{args.init}: has {len(init)} poses for {len(frames)} frames "
@@ -134,8 +141,17 @@ def run(args) -> int:
                       init_label=label, search_articulation=args.search)
     if not args.quiet:
         print(file=sys.stderr)
-    save_result(res, args.out)
     r = res.report
+    warnings = check_fit(res, frames)
+    if not args.no_side_check:
+        warn, facts = side_check(model, frames, res, options)
+        r["side_check"] = facts
+        if warn is not None:
+            warnings.append(warn)
+    r["warnings"] = warnings
+    if notes:
+        r["notes"] = notes
+    save_result(res, args.out)
     print(f"fitted {len(frames)} frame(s), {r['n_points']} points: rmse {r['rmse_mm']:.2f} mm, "
           f"mae {r['mae_mm']:.2f} mm, within 5 mm {100 * r['within_5mm']:.1f}%, "
           f"beta {['%.3f' % b for b in r['beta']]}, {r['iterations']} iterations, "
@@ -144,7 +160,9 @@ def run(args) -> int:
     if gt:
         print(f"ground truth ({gt['frames_scored']} frame(s)): surface rmse {gt['surface_rmse_mm']:.2f} mm, "
               f"whole-hand mesh rmse {gt['mesh_rmse_mm']:.2f} mm, joint error {gt['joint_mae_deg']:.1f} deg")
+    for w in warnings:
+        print(f"warning: {w['message']}; likely cause: {w['cause']}", file=sys.stderr)
     if args.report:
         from handstudio.engine.core.atomic_file import atomic_write_bytes
-        atomic_write_bytes(args.report, json.dumps(r, indent=1, sort_keys=True).encode())
+        atomic_write_bytes(args.report, json.dumps(r, indent=1, sort_keys=True, default=float).encode())
     return 0

@@ -36,7 +36,10 @@ def _parse_size(text: str):
 
 
 def run(args) -> int:
+    from handstudio.engine.core.atomic_file import check_outputs
+
     w, h = _parse_size(args.size)
+    check_outputs([(args.out, {"make_parents": True, "label": "screenshot"})], [args.model])
     settings = []
     for item in args.set:
         name, sep, value = item.partition("=")
@@ -93,14 +96,23 @@ def run(args) -> int:
         app.processEvents()
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
+    from handstudio.engine.core.atomic_file import atomic_write
+
     if args.view_only:
         from PIL import Image
 
-        Image.fromarray(window.view.screenshot()).save(out)
+        image = Image.fromarray(window.view.screenshot())
+        atomic_write(out, lambda fh: image.save(fh, format="PNG"))
     else:
         window.view.render()
-        if not window.grab().save(str(out)):
-            raise HandStudioError(f"{out}: could not write the screenshot")
+        from PySide6 import QtCore
+
+        buf = QtCore.QBuffer()
+        buf.open(QtCore.QIODevice.WriteOnly)
+        if not window.grab().save(buf, "PNG"):
+            raise HandStudioError(f"{out}: could not render the screenshot")
+        data = bytes(buf.data())
+        atomic_write(out, lambda fh: fh.write(data))
     window.close()
     print(f"wrote {out}")
     return 0

@@ -50,11 +50,27 @@ def add_parser(subparsers) -> None:
     p.set_defaults(run=run)
 
 
+LIMITS = {"--subjects": ("subjects", 1, 10_000), "--frames": ("frames", 1, 10_000),
+          "--points": ("points", 10, 200_000)}
+
+
 def run(args) -> int:
+    from handstudio.engine.core.atomic_file import check_outputs
+    from handstudio.engine.core.errors import HandStudioError
     from handstudio.engine.data.camera import parse_intrinsics
     from handstudio.engine.data.synth import generate_dataset
 
+    for flag, (attr, lo, hi) in LIMITS.items():
+        v = getattr(args, attr)
+        if v is not None and not lo <= v <= hi:
+            raise HandStudioError(f"{flag} must be {lo}..{hi}, got {v}")
+    if not (0 <= args.noise <= 100):
+        raise HandStudioError(f"--noise must be 0..100 mm, got {args.noise:g}")
+    if args.subjects * args.frames > 1_000_000:
+        raise HandStudioError(f"--subjects x --frames is {args.subjects * args.frames} frames; "
+                              "at most 1000000 are written")
     camera = parse_intrinsics(args.camera)
+    check_outputs([(args.out, {"folder": True, "label": "output folder"})])
     last = [0.0]
 
     def progress(step, total, info):

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import sys
 
+MAX_COMPONENTS = 64     # K: the paper uses up to 5; each adds a mesh and a skeleton
+
 
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser(
@@ -44,6 +46,8 @@ def run(args) -> int:
     from handstudio.engine.core.cancel import Cancelled, CancelToken
     from handstudio.engine.core.errors import HandStudioError
     from handstudio.engine.data.depth import DepthOptions
+    from handstudio.app.commands.fit import CLOUD_BUDGET
+    from handstudio.engine.data.frame import limit_points
     from handstudio.engine.data.recording import read_dataset
     from handstudio.engine.fit.subject import default_options
     from handstudio.engine.learn.trainer import TrainOptions, train_model
@@ -51,20 +55,27 @@ def run(args) -> int:
     from handstudio.engine.model.hand_model import save_model
     from handstudio.engine.model.template import load_template
 
-    if args.components < 1:
-        raise HandStudioError("--components must be at least 1")
-    if args.threads < 0:
-        raise HandStudioError("--threads must be 0 (all CPUs) or a positive count")
-    for name, v, lo in (("--points", args.points, 10), ("--iterations", args.iterations, 1),
-                        ("--repeats", args.repeats, 1), ("--max-frames", args.max_frames, 1)):
-        if v is not None and v < lo:
-            raise HandStudioError(f"{name} must be at least {lo}, got {v}")
-    from handstudio.engine.core.atomic_file import check_writable
+    if not 1 <= args.components <= MAX_COMPONENTS:
+        raise HandStudioError(f"--components must be 1..{MAX_COMPONENTS}, got {args.components}")
+    if not 0 <= args.threads <= 1024:
+        raise HandStudioError("--threads must be 0 (all CPUs) or a positive count up to 1024")
+    for name, v, lo, hi in (("--points", args.points, 10, 200_000),
+                            ("--iterations", args.iterations, 1, 10_000),
+                            ("--repeats", args.repeats, 1, 1000),
+                            ("--max-frames", args.max_frames, 1, 100_000)):
+        if v is not None and not lo <= v <= hi:
+            raise HandStudioError(f"{name} must be {lo}..{hi}, got {v}")
+    from pathlib import Path
 
-    out = check_writable(args.out, make_parents=True)
+    from handstudio.engine.core.atomic_file import check_outputs
+
+    out = Path(args.out)
     if out.suffix.lower() != ".npz":
         raise HandStudioError(f"{out}: a model file is a .npz file")
-    ckpt = check_writable(args.checkpoint or (args.out + ".checkpoint.npz"), make_parents=True)
+    out, ckpt = check_outputs(
+        [(args.out, {"make_parents": True, "label": "--out"}),
+         (args.checkpoint or (args.out + ".checkpoint.npz"), {"make_parents": True, "label": "--checkpoint"})],
+        [args.dataset])
     ds = read_dataset(args.dataset)
     opts = DepthOptions(max_points=args.points)
     subjects, groups, names = [], [], []
@@ -73,6 +84,9 @@ def run(args) -> int:
         if args.max_frames:
             frames = frames[:args.max_frames]
         if frames:
+            frames, notes = limit_points(frames, max(args.points, CLOUD_BUDGET))
+            for note in notes:
+                print(f"note: {note}", file=sys.stderr)
             subjects.append(frames)
             groups.append(sub.group or "")
             names.append(sub.name)

@@ -569,6 +569,18 @@ class NpzArchive:
         self.close()
 
 
+def load_npz(path, limits: Limits, what: str = "archive", names=None) -> dict:
+    """{name: array} of an .npz's .npy members (all, or only `names` that are present),
+    through NpzArchive(limits): each header checked before its data."""
+    with memory_guard(path), NpzArchive(path, limits, what) as z:
+        want = z.files if names is None else [n for n in names if n in z]
+        return {n: z.array(n) for n in want if n + ".npy" in z.infos or n in z.infos}
+
+
+TRUTH_LIMITS = Limits(max_file=256 * MiB, max_members=64, max_member=256 * MiB,
+                      max_total=512 * MiB)
+
+
 def is_zip(path) -> bool:
     """True if `path` is a regular file starting with a zip signature (never blocks)."""
     try:
@@ -593,7 +605,7 @@ def npz_bytes_problem(head: bytes) -> str | None:
 __all__ = [
     "KiB", "MiB", "GiB", "MAX_CLOUD_BYTES", "MAX_DEPTH_BYTES", "MAX_JSON_BYTES",
     "MAX_JSON_DEPTH", "MAX_POINTS", "Limits", "MODEL_LIMITS", "RESULT_LIMITS",
-    "PROJECT_LIMITS", "CLOUD_LIMITS", "CHECKPOINT_LIMITS", "regular_file", "open_regular",
+    "PROJECT_LIMITS", "CLOUD_LIMITS", "CHECKPOINT_LIMITS", "TRUTH_LIMITS", "load_npz", "regular_file", "open_regular",
     "read_bytes", "read_text", "json_depth", "parse_json", "read_json", "check_count",
     "memory_guard", "npy_header", "read_npy", "npy_info", "NpzArchive", "is_zip",
     "npz_bytes_problem",

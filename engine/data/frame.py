@@ -91,3 +91,20 @@ def _frozen(a):
         a = np.array(a, order="C")  # own copy: never freeze the caller's array
         a.setflags(write=False)
     return a
+
+
+def limit_points(frames, max_points: int, seed: int = 0) -> tuple:
+    """Frames with more than max_points points subsampled to max_points (uniformly without
+    replacement, deterministic for `seed`; the order of the kept points is preserved).
+    Returns (frames, notes): one note per subsampled frame, in words."""
+    if max_points < 1:
+        raise HandStudioError(f"max_points must be positive, got {max_points}")
+    out, notes = [], []
+    for i, fr in enumerate(frames):
+        n = fr.n_points
+        if n > max_points:
+            idx = np.sort(np.random.default_rng(seed + i).choice(n, max_points, replace=False))
+            fr = fr.subset(idx)
+            notes.append(f"{fr.source or f'frame {i}'}: {n} points subsampled to {max_points}")
+        out.append(fr)
+    return out, notes

@@ -608,6 +608,10 @@ def make_frame(model: HandModel, kind: str, seed: int, s: int, f: int, camera: C
             "outlier": r.outlier[keep], "depth": r.depth}
 
 
+MAX_SYNTH_POINTS = 1_000_000      # points per synthetic frame
+MAX_SYNTH_FRAMES = 1_000_000      # subjects x frames of one synthetic dataset
+
+
 def generate_dataset(out, n_subjects: int, n_frames: int, kind: str = "3d", noise_mm: float = 0.0,
                      seed: int = 0, n_points: int | None = None, camera="kinect2", groups=None,
                      write_true_models: bool = False, depth_format: str = "npy",
@@ -633,8 +637,12 @@ def generate_dataset(out, n_subjects: int, n_frames: int, kind: str = "3d", nois
         raise HandStudioError(f"need at least one subject and one frame, got {n_subjects} x {n_frames}")
     if not (noise_mm >= 0 and math.isfinite(noise_mm)):
         raise HandStudioError(f"noise must be a finite number >= 0 mm, got {noise_mm}")
-    if n_points is not None and n_points < 1:
-        raise HandStudioError(f"points per frame must be positive, got {n_points}")
+    if n_points is not None and not 1 <= n_points <= MAX_SYNTH_POINTS:
+        raise HandStudioError(f"points per frame must be 1..{MAX_SYNTH_POINTS}, got {n_points}")
+    if n_subjects > MAX_SYNTH_FRAMES or n_frames > MAX_SYNTH_FRAMES \
+            or n_subjects * n_frames > MAX_SYNTH_FRAMES:
+        raise HandStudioError(f"{n_subjects} subjects x {n_frames} frames: at most "
+                              f"{MAX_SYNTH_FRAMES} frames are written")
     if depth_format not in ("npy", "png"):
         raise HandStudioError(f"depth format must be 'npy' or 'png', got {depth_format!r}")
     cam = camera if isinstance(camera, Camera) else camera_preset(camera)
@@ -729,11 +737,9 @@ def _save_depth(path: Path, depth_m: np.ndarray, cam: Camera, depth_format: str)
 def load_truth_frame(path) -> dict:
     """Read one ground-truth frame file (truth/NNNNNN.npz) -> dict of arrays."""
     path = Path(path)
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            return {k: z[k] for k in z.files}
-    except (OSError, ValueError) as e:
-        raise HandStudioError(f"{path}: not a readable ground-truth file ({e})") from None
+    from handstudio.engine.core import guard
+
+    return guard.load_npz(path, guard.TRUTH_LIMITS, "ground-truth file")
 
 
 # ---------------------------------------------------------------------------------------

@@ -20,6 +20,7 @@ from pathlib import Path
 import igl
 import numpy as np
 
+from handstudio.engine.core import guard
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.model.hand_model import load_model
 from handstudio.engine.model.kinematics import pose_vertices
@@ -45,8 +46,10 @@ def _true_model(path, template_like):
     path = Path(path)
     if path.name == "true_model.npz":
         return load_model(path)
-    with np.load(path, allow_pickle=False) as z:
-        V, L = z["rest_vertices"].astype(float), z["rest_joints"].astype(float)
+    z = guard.load_npz(path, guard.TRUTH_LIMITS, "ground-truth file", ("rest_vertices", "rest_joints"))
+    if "rest_vertices" not in z or "rest_joints" not in z:
+        raise HandStudioError(f"{path}: ground-truth shape file lacks rest_vertices/rest_joints")
+    V, L = z["rest_vertices"].astype(float), z["rest_joints"].astype(float)
     if V.shape != template_like.V.shape[1:] or L.shape != template_like.L.shape[1:]:
         raise HandStudioError(f"{path}: true shape does not match the model's topology")
     return template_like.with_basis(V[None], L[None])
@@ -66,10 +69,12 @@ def score_result(result, level: int = 3) -> dict | None:
         if tp is None:
             continue
         tframe, tmodel = tp
-        with np.load(tframe, allow_pickle=False) as z:
-            theta_t = z["theta"].astype(float)
-            face_t = z["face"].astype(np.int64)
-            bary_t = z["bary"].astype(float)
+        z = guard.load_npz(tframe, guard.TRUTH_LIMITS, "ground-truth file", ("theta", "face", "bary"))
+        if len(z) != 3:
+            raise HandStudioError(f"{tframe}: ground-truth frame lacks theta/face/bary")
+        theta_t = z["theta"].astype(float)
+        face_t = z["face"].astype(np.int64)
+        bary_t = z["bary"].astype(float)
         true = _true_model(tmodel, model)
         if true.n_vertices != model.n_vertices or theta_t.shape != (model.n_dofs,):
             continue

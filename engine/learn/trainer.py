@@ -88,6 +88,9 @@ SKIN_LENGTH2 = 1.0   # (1 m)^2: turns the skin prior's row sums into m^2 (module
 SKIN_FLOOR = 30.0
 
 
+MAX_K = 64          # basis meshes: the paper uses up to 5; each adds M x 3 + B x 3 unknowns
+
+
 @dataclass(frozen=True)
 class TrainOptions:
     """Weights and schedule of training (docs/method.md 3-4)."""
@@ -163,7 +166,9 @@ class Trainer:
         self.groups = list(groups) if groups is not None else [""] * len(subjects)
         self.data = [make_frames(fr, options.fit.zeta_camera) for fr in subjects]
         self.surf = surface_for(template.faces, template.n_vertices)
-        self.K = options.K
+        if not isinstance(options.K, (int, np.integer)) or not 1 <= options.K <= MAX_K:
+            raise HandStudioError(f"K must be an integer 1..{MAX_K}, got {options.K!r}")
+        self.K = int(options.K)
         self.n_points = sum(d.n_points for d in self.data)
         # ARAP weights per pair, scaled by points / pairs so that l_arap = 1 weighs the
         # regulariser like the data term whatever the numbers of points and vertices
@@ -1030,11 +1035,13 @@ def load_checkpoint(path, fingerprint: str) -> TrainState | None:
     path = Path(path)
     if not path.is_file():
         return None
+    from handstudio.engine.core import guard
+
     try:
-        with np.load(path, allow_pickle=False) as z:
-            d = {k: z[k] for k in z.files}
-    except Exception as exc:
-        raise HandStudioError(f"{path}: unreadable training checkpoint ({exc})") from None
+        d = guard.load_npz(path, guard.CHECKPOINT_LIMITS, "training checkpoint")
+    except HandStudioError as exc:
+        raise HandStudioError(f"{path}: unreadable training checkpoint "
+                              f"({str(exc).split(': ', 1)[-1]})") from None
     if str(d.get("kind", "")) != "handstudio-train-checkpoint":
         raise HandStudioError(f"{path}: not a training checkpoint")
     if str(d.get("fingerprint", "")) != fingerprint:
