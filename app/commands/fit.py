@@ -84,15 +84,15 @@ def _check_outputs(args) -> None:
     from handstudio.engine.core.errors import HandStudioError
 
     out = Path(args.out)
-    if out.suffix.lower() != ".npz":
-        raise HandStudioError(f"{out}: a fit result is a .npz file (for a mesh or a glTF hand, "
-                              f"fit to RESULT.npz, then: handstudio export RESULT.npz --out "
-                              f"{out.name})")
     if args.report and Path(args.report).resolve() == out.resolve():
         raise HandStudioError(f"{args.report}: --report and --out name the same file")
     inputs = list(args.frames) + [args.model, None if args.init == "auto" else args.init]
     check_outputs([(args.out, {"make_parents": True, "label": "--out"}),
                    (args.report, {"label": "--report"})], inputs)
+    if out.suffix.lower() != ".npz":
+        raise HandStudioError(f"{out}: a fit result is a .npz file (for a mesh or a glTF hand, "
+                              f"fit to RESULT.npz, then: handstudio export RESULT.npz --out "
+                              f"{out.name})")
 
 
 def run(args) -> int:

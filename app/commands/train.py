@@ -65,17 +65,14 @@ def run(args) -> int:
                             ("--max-frames", args.max_frames, 1, 100_000)):
         if v is not None and not lo <= v <= hi:
             raise HandStudioError(f"{name} must be {lo}..{hi}, got {v}")
-    from pathlib import Path
-
     from handstudio.engine.core.atomic_file import check_outputs
 
-    out = Path(args.out)
-    if out.suffix.lower() != ".npz":
-        raise HandStudioError(f"{out}: a model file is a .npz file")
     out, ckpt = check_outputs(
         [(args.out, {"make_parents": True, "label": "--out"}),
          (args.checkpoint or (args.out + ".checkpoint.npz"), {"make_parents": True, "label": "--checkpoint"})],
         [args.dataset])
+    if out.suffix.lower() != ".npz":
+        raise HandStudioError(f"{out}: a model file is a .npz file")
     ds = read_dataset(args.dataset)
     opts = DepthOptions(max_points=args.points)
     subjects, groups, names = [], [], []

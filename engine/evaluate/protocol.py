@@ -151,9 +151,8 @@ def parse_components(text) -> tuple:
                 a, b = int(a), int(b)
                 if b < a:
                     raise ValueError
-                if a < 1 or b > 20:              # before a range of b - a numbers is made
-                    raise HandStudioError(f"components must be integers from 1 to 20, got {text!r}")
-                ks = list(range(a, b + 1))
+                # bounded before a range of b - a numbers is made
+                ks = list(range(a, b + 1)) if a >= 1 and b <= 20 else [0]
             else:
                 ks = [int(x) for x in t.split(",") if x.strip()]
         except ValueError:

@@ -25,6 +25,7 @@ from handstudio.engine.fit.result import FitResult, error_stats
 from handstudio.engine.model.hand_model import HandModel
 
 WRIST_DOFS = ("wrist-dev", "wrist-flex")
+MIN_FRAME_POINTS = 10
 
 
 def default_options(model: HandModel, **changes) -> FitOptions:
@@ -139,6 +140,10 @@ def fit_subject(model: HandModel, frames, init="auto", beta=None, options: FitOp
     """
     if not frames:
         raise HandStudioError("no frames to fit")
+    for i, f in enumerate(frames):
+        if f.n_points < MIN_FRAME_POINTS:
+            raise HandStudioError(f"{f.source or f'frame {i}'}: a fit needs at least "
+                                  f"{MIN_FRAME_POINTS} points per frame, this one has {f.n_points}")
     t0 = time.perf_counter()
     opts = options or default_options(model)
     thetas0, beta0, method = initial_poses(model, frames, init, beta, opts, cancel,
