@@ -41,7 +41,7 @@ def add_parser(subparsers) -> None:
                         f"{CLOUD_BUDGET}; said on stderr and in the report)")
     p.add_argument("--no-side-check", action="store_true",
                    help="skip the left/right check (a quick fit of the mirrored hand to one "
-                        "frame, a few seconds)")
+                        "frame, 5-25 s; made when the fit's RMSE is above 1.5 mm)")
 
     p.add_argument("--out", required=True, help="result file to write (.npz)")
     p.add_argument("--report", help="also write a JSON report here")
@@ -100,7 +100,7 @@ def run(args) -> int:
     from handstudio.engine.data.depth import DepthOptions
     from handstudio.engine.data.frame import limit_points
     from handstudio.engine.data.inputs import load_frames
-    from handstudio.engine.fit.plausibility import check_fit, side_check
+    from handstudio.engine.fit.plausibility import SIDE_CHECK_ABOVE_MM, check_fit, side_check
     from handstudio.engine.fit.result import save_result
     from handstudio.engine.fit.schedules import fit_schedule
     from handstudio.engine.fit.subject import default_options, fit_subject
@@ -143,7 +143,9 @@ def run(args) -> int:
         print(file=sys.stderr)
     r = res.report
     warnings = check_fit(res, frames)
-    if not args.no_side_check:
+    if not args.no_side_check and r["rmse_mm"] > SIDE_CHECK_ABOVE_MM:
+        if not args.quiet:
+            print("checking the other side (a quick fit of the mirrored hand)...", file=sys.stderr)
         warn, facts = side_check(model, frames, res, options)
         r["side_check"] = facts
         if warn is not None:

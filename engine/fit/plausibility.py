@@ -35,8 +35,12 @@ POOR_WITHIN_10MM = 0.8
 EXTENT_RANGE = (0.35, 2.2)     # data extent / fitted hand extent
 SIZE_RANGE = (0.6, 1.6)        # fitted hand size / mean hand size
 HAND_DEPTH_M = (0.12, 2.5)     # where hands are held in front of a depth camera
+HAND_DEPTH_BY_CAMERA = {       # the presets' working ranges (engine.data.camera)
+    "sr305": (0.1, 1.5), "kinect2": (0.4, 4.5), "kinect2-pinhole": (0.4, 4.5),
+    "realsense-d435": (0.1, 3.0)}
 MIRROR_GAIN = 0.75             # mirrored RMSE below this fraction of the fit's: wrong side
 MIRROR_MIN_MM = 0.4            # ... and better by at least this much
+SIDE_CHECK_ABOVE_MM = 1.5      # fits this good need no left/right check (synthetic: 0.3-1 mm)
 
 
 def _warning(code: str, message: str, cause: str) -> dict:
@@ -82,7 +86,9 @@ def check_fit(result, frames=None) -> list:
     depth_frames = [f for f in (frames or []) if getattr(f, "camera", None) is not None]
     median_z = (float(np.median(np.concatenate([np.asarray(f.points)[:, 2] for f in depth_frames])))
                 if depth_frames else None)
-    odd_depth = median_z is not None and not (HAND_DEPTH_M[0] <= median_z <= HAND_DEPTH_M[1])
+    lo, hi = (HAND_DEPTH_BY_CAMERA.get(depth_frames[0].camera.name, HAND_DEPTH_M)
+              if depth_frames else HAND_DEPTH_M)
+    odd_depth = median_z is not None and not (lo <= median_z <= hi)
 
     if poor:
         causes = []
@@ -96,7 +102,8 @@ def check_fit(result, frames=None) -> list:
             causes.append("a wrong depth unit (the hand then looks too large or too small)"
                           + (f"; the points lie at {median_z:.2f} m, where no hand is held"
                              if odd_depth else ""))
-        causes.append("a left hand fitted as a right one (or the reverse)")
+        if not causes or depth_frames:
+            causes.append("a left hand fitted as a right one (or the reverse)")
         out.append(_warning(
             "not-a-hand",
             f"this does not look like a hand: RMSE {rmse:.1f} mm, {100 * within10:.0f}% of the "

@@ -142,8 +142,14 @@ def fit_subject(model: HandModel, frames, init="auto", beta=None, options: FitOp
         raise HandStudioError("no frames to fit")
     for i, f in enumerate(frames):
         if f.n_points < MIN_FRAME_POINTS:
+            hint = ""
+            if f.camera is not None:
+                z = float(np.median(f.points[:, 2])) if f.n_points else float("nan")
+                hint = (f"; the depth image left almost nothing after segmentation (points at "
+                        f"{z:.2f} m): a wrong depth unit is the likely cause (check --depth-unit; "
+                        f"the camera says {f.camera.depth_unit_m * 1000:g} mm per count)")
             raise HandStudioError(f"{f.source or f'frame {i}'}: a fit needs at least "
-                                  f"{MIN_FRAME_POINTS} points per frame, this one has {f.n_points}")
+                                  f"{MIN_FRAME_POINTS} points per frame, this one has {f.n_points}{hint}")
     t0 = time.perf_counter()
     opts = options or default_options(model)
     thetas0, beta0, method = initial_poses(model, frames, init, beta, opts, cancel,
