@@ -173,11 +173,11 @@ def read_bytes(path, max_bytes: int, what: str = "file") -> bytes:
     fh, size = open_regular(path, what, max_bytes)
     with fh, memory_guard(path):
         try:
-            data = fh.read(max_bytes + 1)
+            data = fh.read(min(size, max_bytes) + 1)     # read(n) allocates n bytes first
         except OSError as exc:
             raise HandStudioError(f"{path}: cannot read ({exc.strerror or exc})") from None
-    if len(data) > max_bytes:          # it grew while being read
-        raise HandStudioError(f"{path}: a {what} larger than {_size_words(max_bytes)} is not read")
+    if len(data) > min(size, max_bytes):           # it grew while being read
+        raise HandStudioError(f"{path}: changed while being read")
     return data
 
 
@@ -324,12 +324,11 @@ def _read_array(fh, shape, dtype, fortran, where, available: int | None):
         out = np.empty(shape, dtype=dtype, order="F" if fortran else "C")
         view = memoryview(out.reshape(-1, order="A").view(np.uint8)) if nbytes else None
         got = 0
-        while got < nbytes:
-            chunk = fh.read(min(nbytes - got, 16 * MiB))
-            if not chunk:
+        while got < nbytes:                  # into the array: no second copy of the data
+            n = fh.readinto(view[got:got + min(nbytes - got, MiB)])
+            if not n:
                 break
-            view[got:got + len(chunk)] = chunk
-            got += len(chunk)
+            got += n
     if got != nbytes:
         raise HandStudioError(f"{where}: the .npy data is truncated ({got} of {nbytes} bytes)")
     return out

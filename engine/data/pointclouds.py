@@ -51,7 +51,7 @@ def load_points(path, units: str = "m") -> Frame:
     if suffix not in readers and suffix not in (".npy", ".npz"):
         raise HandStudioError(f"{path}: unsupported point-cloud type {suffix!r} "
                               f"(supported: {', '.join(SUFFIXES)})")
-    with guard.memory_guard(path):
+    with guard.memory_guard(path), np.errstate(invalid="ignore", over="ignore"):
         if suffix in (".npy", ".npz"):
             st = guard.regular_file(path, "point-cloud file")
             if st.st_size == 0:

@@ -44,6 +44,7 @@ SUBJECT_NAME = "subject.json"
 FORMAT = "handstudio-recording"
 VERSION = 1
 DEPTH_SUFFIXES = (".png", ".npy")
+MAX_FRAMES = 100_000          # frames of one recording (an hour at 30 fps is 108,000)
 
 
 def natural_key(name: str):
@@ -140,15 +141,23 @@ def read_recording(folder) -> Recording:
         names = meta["frames"]
         if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
             raise HandStudioError(f"{meta_path}: frames must be a list of file names")
-        files = []
-        for name in names:
-            p = (folder / name)
-            if Path(name).is_absolute() or ".." in Path(name).parts:
+        if len(names) > MAX_FRAMES:
+            raise HandStudioError(f"{meta_path}: lists {len(names)} frames; a recording holds at "
+                                  f"most {MAX_FRAMES}")
+        checked = {}
+        for name in dict.fromkeys(names):            # each distinct name checked once
+            pn = Path(name)
+            if not name or pn.is_absolute() or ".." in pn.parts or "\0" in name:
                 raise HandStudioError(f"{meta_path}: frame {name!r} points outside the recording folder")
-            if not p.exists():
-                raise HandStudioError(f"{meta_path}: frame file {name!r} is missing")
-            guard.regular_file(p, "frame file")
-            files.append(p)
+            p = folder / pn
+            try:
+                guard.regular_file(p, "frame file")
+            except HandStudioError as exc:
+                if "no such file" in str(exc):
+                    raise HandStudioError(f"{meta_path}: frame file {name!r} is missing") from None
+                raise
+            checked[name] = p
+        files = [checked[n] for n in names]
     else:
         files = sorted((p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in suffixes
                         and p.name != META_NAME), key=lambda p: natural_key(p.name))
