@@ -23,7 +23,9 @@ LocalOpt it was cancelled in (engine.core.cancel.Cancelled carries it); should t
 iterates be newer than what the engine returned, the child rebuilds the latest one
 (result_from_iterate) and keeps it if its energy is lower. A cancelled fit
 skips the ground-truth scoring of synthetic frames (it took 0.6 s) so the answer comes
-within one LM iteration.
+within one LM iteration. A finished fit is assessed (engine.fit.plausibility.assess_fit:
+not a hand, wrong depth unit, left/right by a quick mirrored fit when the RMSE is above
+1.5 mm); the warnings travel in the result's report["warnings"].
 """
 from __future__ import annotations
 
@@ -137,10 +139,15 @@ def _fit(job: dict, queue, cancel, result_path: str) -> None:
                 alt.report["init_seconds"] = float(t_init)
                 res = alt
     else:
+        from handstudio.engine.fit.plausibility import assess_fit
         from handstudio.engine.fit.truth import score_result
 
         gt = score_result(res)
         if gt is not None:
             res.report["ground_truth"] = gt
+        if job.get("plausibility", True):          # warnings for the window (report)
+            queue.put({"step": 0, "total": 0, "stage": "checking the fit", "iteration": 0})
+            assess_fit(model, frames, res, opts, side=bool(job.get("side_check", True)),
+                       cancel=cancel.is_set)
     save_result(res, result_path)
     queue.put({"done": True})

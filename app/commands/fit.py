@@ -100,7 +100,7 @@ def run(args) -> int:
     from handstudio.engine.data.depth import DepthOptions
     from handstudio.engine.data.frame import limit_points
     from handstudio.engine.data.inputs import load_frames
-    from handstudio.engine.fit.plausibility import SIDE_CHECK_ABOVE_MM, check_fit, side_check
+    from handstudio.engine.fit.plausibility import SIDE_CHECK_ABOVE_MM, assess_fit
     from handstudio.engine.fit.result import save_result
     from handstudio.engine.fit.schedules import fit_schedule
     from handstudio.engine.fit.subject import default_options, fit_subject
@@ -142,15 +142,9 @@ def run(args) -> int:
     if not args.quiet:
         print(file=sys.stderr)
     r = res.report
-    warnings = check_fit(res, frames)
-    if not args.no_side_check and r["rmse_mm"] > SIDE_CHECK_ABOVE_MM:
-        if not args.quiet:
-            print("checking the other side (a quick fit of the mirrored hand)...", file=sys.stderr)
-        warn, facts = side_check(model, frames, res, options)
-        r["side_check"] = facts
-        if warn is not None:
-            warnings.append(warn)
-    r["warnings"] = warnings
+    if not args.quiet and not args.no_side_check and r["rmse_mm"] > SIDE_CHECK_ABOVE_MM:
+        print("checking the other side (a quick fit of the mirrored hand)...", file=sys.stderr)
+    warnings = assess_fit(model, frames, res, options, side=not args.no_side_check)
     if notes:
         r["notes"] = notes
     save_result(res, args.out)

@@ -158,3 +158,21 @@ def side_check(model, frames, result, options=None, max_points: int = 400, cance
             f"{mirror_rmse:.2f} mm against {fit_rmse:.2f} mm on frame {i}",
             f"this is probably a {mirrored.side} hand: fit again with {flag}"), facts
     return None, facts
+
+
+def assess_fit(model, frames, result, options=None, side: bool = True, cancel=None) -> list:
+    """check_fit plus, when `side` and the fit's RMSE is above SIDE_CHECK_ABOVE_MM,
+    side_check; the warnings (and the side check's facts) are also stored in
+    result.report["warnings"] / ["side_check"]. A cancel during the side check drops it."""
+    from handstudio.engine.core.cancel import is_cancelled
+
+    warnings = check_fit(result, frames)
+    rep = result.report
+    if side and float(rep.get("rmse_mm", 0.0)) > SIDE_CHECK_ABOVE_MM and not is_cancelled(cancel):
+        warn, facts = side_check(model, frames, result, options, cancel=cancel)
+        if not is_cancelled(cancel):
+            rep["side_check"] = facts
+            if warn is not None:
+                warnings.append(warn)
+    rep["warnings"] = warnings
+    return warnings
