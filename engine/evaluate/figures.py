@@ -34,9 +34,10 @@ def _figure(width: float, height: float):
 
 
 def _save(fig, out) -> Path:
+    from handstudio.engine.core.atomic_file import atomic_write
+
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, format="png", dpi=DPI)
+    atomic_write(out, lambda fh: fig.savefig(fh, format="png", dpi=DPI), make_parents=True)
     return out
 
 

@@ -959,7 +959,7 @@ def save_evaluation(ev: Evaluation, out, surface_level: int = 2) -> dict:
         rep["model"] = name
     write_npz_atomic(out / "errors.npz", {k.replace(" ", "_"): np.asarray(v, float)
                                           for k, v in ev.errors_mm.items()})
-    tmp = out / "report.json.tmp"
-    tmp.write_text(json.dumps(rep, indent=2, default=float))
-    tmp.replace(out / "report.json")
+    from handstudio.engine.core.atomic_file import atomic_write_bytes
+
+    atomic_write_bytes(out / "report.json", json.dumps(rep, indent=2, default=float).encode())
     return figs
