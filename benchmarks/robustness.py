@@ -11,7 +11,9 @@ list elements before the vertices, deep JSON), and reads each in a worker proces
 HandStudioError), hangs (over 10 s), the peak traced memory of one read (tracemalloc: the
 arrays and Python objects a reader allocates) and the largest ratio of that peak to the
 file's size, the size counted as at least 1 MiB (a reader's fixed overhead is not
-amplification). Goal: ratio under 20 for every format, no input over 10 s.
+amplification), and the wall-clock and CPU seconds of the slowest read (a shared, busy
+machine stretches wall-clock time; CPU time is what the reader itself spent). Goal: ratio
+under 20 for every format, no input over 10 s.
 
 Baselines in the same process: the pure-Python references of the two compiled loops
 (engine.data.cloud_kernels: PLY list skipping, LZF) on the issue's slow files, and trimesh
@@ -94,7 +96,7 @@ def worker() -> None:
             funcs[key] = getattr(importlib.import_module(mod), fn)
         tracemalloc.reset_peak()
         base = tracemalloc.get_traced_memory()[0]
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         try:
             obj = funcs[key](req["path"])
             kind = "ok"
@@ -103,9 +105,9 @@ def worker() -> None:
             kind = "error"
         except Exception as e:  # noqa: BLE001 - an escape
             kind = "escape:" + type(e).__name__ + ": " + str(e)[:200]
-        dt = time.perf_counter() - t
+        dt, cpu = time.perf_counter() - t, time.process_time() - c
         peak = tracemalloc.get_traced_memory()[1] - base
-        print(json.dumps({"kind": kind, "seconds": dt, "peak": peak}), flush=True)
+        print(json.dumps({"kind": kind, "seconds": dt, "cpu": cpu, "peak": peak}), flush=True)
 
 
 class Worker:
@@ -130,11 +132,11 @@ class Worker:
             self.proc.kill()
             self.proc.wait()
             self.proc = None
-            return {"kind": "hang", "seconds": limit + 20.0, "peak": 0}
+            return {"kind": "hang", "seconds": limit + 20.0, "cpu": 0.0, "peak": 0}
         line = self.proc.stdout.readline()
         if not line:
             self.proc = None
-            return {"kind": "escape:worker died", "seconds": 0.0, "peak": 0}
+            return {"kind": "escape:worker died", "seconds": 0.0, "cpu": 0.0, "peak": 0}
         return json.loads(line)
 
     def close(self):
@@ -443,7 +445,7 @@ def main() -> None:
         stats = {}
         for fmt, (reader, files) in valid.items():
             s = stats.setdefault(fmt, {"tried": 0, "escapes": 0, "hangs": 0, "over_10s": 0,
-                                       "max_seconds": 0.0, "peak_mb": 0.0, "max_ratio": 0.0,
+                                       "max_seconds": 0.0, "max_cpu_seconds": 0.0, "peak_mb": 0.0, "max_ratio": 0.0,
                                        "loaded": 0, "refused": 0, "examples": []})
             inputs = []
             for name, data in files:
@@ -476,6 +478,7 @@ def main() -> None:
                     keep.mkdir(parents=True, exist_ok=True)
                     (keep / f"{fmt}-{s['tried']}-{Path(name).name}").write_bytes(data)
                 s["max_seconds"] = max(s["max_seconds"], round(r["seconds"], 3))
+                s["max_cpu_seconds"] = max(s["max_cpu_seconds"], round(r["cpu"], 3))
                 s["peak_mb"] = max(s["peak_mb"], round(r["peak"] / MiB, 2))
                 s["max_ratio"] = max(s["max_ratio"], round(r["peak"] / max(len(data), MiB), 2))
         w.close()
@@ -483,7 +486,8 @@ def main() -> None:
         if not s["examples"]:
             del s["examples"]
         print(f"{fmt:24s} tried {s['tried']:4d}  loaded {s['loaded']:4d}  refused {s['refused']:4d}  "
-              f"escapes {s['escapes']}  hangs {s['hangs']}  max {s['max_seconds']:6.2f} s  "
+              f"escapes {s['escapes']}  hangs {s['hangs']}  max {s['max_seconds']:6.2f} s "
+              f"({s['max_cpu_seconds']:5.2f} s CPU)  "
               f"peak {s['peak_mb']:8.1f} MB  max ratio {s['max_ratio']:6.2f}")
     own = {k: v for k, v in stats.items() if not k.startswith("trimesh")}
     base = slow_loop_baselines()
@@ -500,6 +504,7 @@ def main() -> None:
           "hangs": sum(s["hangs"] for s in own.values()),
           "over_10s": sum(s["over_10s"] for s in own.values()),
           "max_seconds": max(s["max_seconds"] for s in own.values()),
+          "max_cpu_seconds": max(s["max_cpu_seconds"] for s in own.values()),
           "peak_mb": max(s["peak_mb"] for s in own.values()),
           "max_ratio": max(s["max_ratio"] for s in own.values()),
           "goal_ratio_under_20": all(s["max_ratio"] < 20 for s in own.values()),
