@@ -294,7 +294,8 @@ def hostile_files() -> dict:
                                         "subjects": [{"name": "s", "frames": [{"embedded": "f/"}]}]}).encode()}
     h["project"] = [("project-bomb.hsproj", _zip(proj, {"f/points.npy": (20_000_000, 3)})),
                     ("deep.hsproj", _zip({"project.json": b"[" * 500_000 + b"]" * 500_000}))]
-    h["pose-json"] = [("deep-pose.json", b"[" * 1_000_000 + b"]" * 1_000_000)]
+    h["pose-json"] = [("deep-pose.json", b"[" * 1_000_000 + b"]" * 1_000_000),
+                      ("empty-lists.json", b"[" + b"[]," * 2_000_000 + b"[]]")]
     h["camera-json"] = [("cam/camera.json", b'{"kind": "points", "frames": [' + b'"0.xyz",' * 400_000 + b'"0.xyz"]}')]
     h["trimesh-ply-binary"] = [("t-huge-count.ply", big), ("t-faces-first.ply", first)]
     return h

@@ -221,6 +221,11 @@ def parse_json(text, where, what: str = "JSON", max_depth: int = MAX_JSON_DEPTH,
             text = bytes(text).decode("utf-8-sig")
         except UnicodeDecodeError:
             raise HandStudioError(f"{where}: {what} is not UTF-8 text") from None
+    # each JSON array/object costs ~60 bytes of memory: "[[],[],...]" would inflate 20x
+    containers = text.count("[") + text.count("{")
+    if containers > len(text) // 16 + 1000:
+        raise HandStudioError(f"{where}: {what} holds {containers} arrays/objects in "
+                              f"{len(text)} characters; refusing it (memory)")
     try:
         doc = json.loads(text, parse_constant=None if constants else _reject_constant)
     except RecursionError:

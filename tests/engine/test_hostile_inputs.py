@@ -427,6 +427,7 @@ def test_bad_fit_results_give_one_line_and_export_refuses_them(tmp_path, result_
     ('{"theta": [[1, 2], [3]]}', "lengths"), ('{"theta": [1, NaN]}', "not valid JSON"),
     ('{"theta": ["a", 1]}', "numbers only"), ("NPZ", "not a readable NumPy"),
     ('{"theta": [1, 2, 3]}', "numbers, the model"),
+    ("[" + "[]," * 20000 + "[]]", "arrays/objects"),
 ])
 def test_pose_files_are_parsed_with_care(tmp_path, template, content, words):
     from handstudio.engine.fit.pose_file import load_pose_file
