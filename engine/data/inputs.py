@@ -13,7 +13,6 @@ from __future__ import annotations
 from dataclasses import replace
 from pathlib import Path
 
-import numpy as np
 
 from handstudio.engine.core import guard
 from handstudio.engine.core.errors import HandStudioError

@@ -35,8 +35,7 @@ import numpy as np
 
 from handstudio.engine.core import guard
 from handstudio.engine.core.errors import HandStudioError
-from handstudio.engine.core.npz import (check_kind, kind_problem, npz_problem, open_npz,
-                                        write_npz_atomic)
+from handstudio.engine.core.npz import check_kind, open_npz, write_npz_atomic
 
 FORMAT_VERSION = 1
 N_GLOBAL = 6

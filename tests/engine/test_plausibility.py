@@ -7,7 +7,6 @@ import json
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from handstudio.app.cli import main
 from handstudio.engine.data.frame import Frame
