@@ -36,7 +36,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--subject", help="project: the subject to export (needed when it has several)")
     p.add_argument("--mkdir", action="store_true", help="create the folder of FILE if it is missing")
     p.add_argument("--allow-outside", action="store_true",
-                   help="a project may refer to files outside its own folder (refused otherwise)")
+                   help="a project may refer to any file outside its own folder (without it, only "
+                        "to point clouds, depth images, models and dataset folders)")
     p.set_defaults(run=run)
 
 
@@ -78,7 +79,7 @@ def run(args) -> int:
                               f"give --format ({', '.join(FORMATS)})")
     if not 0 <= args.level <= MAX_LEVEL:
         raise HandStudioError(f"--level must be in 0..{MAX_LEVEL}, got {args.level}")
-    src = load_export_source(inp, subject=args.subject, allow_outside=args.allow_outside)
+    src = load_export_source(inp, subject=args.subject, allow_outside=True if args.allow_outside else None)
     if fmt in ("glb", "obj", "ply") and not args.rest and src.n_frames == 0:
         if args.frame != 0:
             raise HandStudioError(f"{inp}: has no fitted poses; --frame needs a fit result")

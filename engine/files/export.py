@@ -218,7 +218,7 @@ def posed_limit_mesh(model: HandModel, theta, beta=None, level: int = DEFAULT_LE
 # ---------------------------------------------------------------------------------------
 # what an export reads: a fit result, a project subject, or a bare model
 # ---------------------------------------------------------------------------------------
-def load_export_source(path, subject: str | None = None, allow_outside: bool = False) -> ExportSource:
+def load_export_source(path, subject: str | None = None, allow_outside: bool | None = None) -> ExportSource:
     """Open a fit result (.npz from `handstudio fit`), a project (.hsproj) or a model file.
 
     For a project, `subject` names the subject (default: the only one with a shape, or the

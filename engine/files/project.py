@@ -359,7 +359,7 @@ def _dict(x, where, what) -> dict:
     return x
 
 
-def _resolve(ref, base: Path, where: str, what: str, allow_outside: bool = False) -> str:
+def _resolve(ref, base: Path, where: str, what: str, allow_outside=None) -> str:
     _dict(ref, where, what)
     rel, ab = ref.get("relative"), ref.get("absolute")
     _need(rel is None or isinstance(rel, str), where, f"{what}: relative must be a string")
@@ -373,12 +373,33 @@ def _resolve(ref, base: Path, where: str, what: str, allow_outside: bool = False
             out = cand
     if out is None:
         out = os.path.normpath(ab)
-    if not allow_outside and not _inside_folder(out, base):
+    if allow_outside is not True and not _inside_folder(out, base) \
+            and (allow_outside is False or not _data_reference(out, what)):
         raise HandStudioError(
-            f"{where}: the {what} {out} is outside the project's folder {base}; HandStudio "
-            "reads references outside it only when you allow it (the window asks; the "
-            "command line takes --allow-outside)")
+            f"{where}: the {what} {out} is outside the project's folder {base}"
+            + ("" if allow_outside is False else " and is not a HandStudio data file")
+            + "; HandStudio reads such references only when you allow it "
+            "(load_project(allow_outside=True); the command line takes --allow-outside)")
     return out
+
+
+# what a reference outside the project's folder may name (allow_outside=None)
+_FRAME_SUFFIXES = (".ply", ".xyz", ".txt", ".csv", ".pts", ".npy", ".npz", ".obj", ".pcd", ".png")
+
+
+def _data_reference(p: str, what: str) -> bool:
+    """True if `p` (symlinks resolved) is what a reference of kind `what` names: a frame
+    file (a point-cloud or depth suffix), a model (.npz) or a dataset folder."""
+    try:
+        real = Path(os.path.realpath(p))
+    except (OSError, ValueError):
+        return False
+    if what == "dataset path":
+        return real.is_dir() or not real.exists()
+    if real.exists() and not real.is_file():
+        return False
+    suffix = real.suffix.lower()
+    return suffix == ".npz" if what == "model path" else suffix in _FRAME_SUFFIXES
 
 
 def _inside_folder(p: str, base: Path) -> bool:
@@ -456,7 +477,7 @@ def _read_result(rd: _Reader, doc, shared: HandModel | None, where: str) -> FitR
                      distances=[dist[s] for s in sl], sources=tuple(sources), report=report)
 
 
-def _read_frame(rd: _Reader, fd, base: Path, where: str, allow_outside=False) -> FrameEntry:
+def _read_frame(rd: _Reader, fd, base: Path, where: str, allow_outside=None) -> FrameEntry:
     fd = _dict(fd, where, "frame")
     if "path" in fd:
         return FrameEntry(path=_resolve(fd["path"], base, where, "frame path", allow_outside))
@@ -484,13 +505,17 @@ def _read_frame(rd: _Reader, fd, base: Path, where: str, allow_outside=False) ->
     return FrameEntry(frame=fr)
 
 
-def load_project(path, allow_outside: bool = False) -> Project:
+def load_project(path, allow_outside: bool | None = None) -> Project:
     """Read and validate a project file; any problem raises HandStudioError naming the file
     and the reason. Never writes anything; never unpickles.
 
-    References (frames, the model file, dataset folders) must stay inside the project's
-    folder unless allow_outside (the user has said so: the window asks, the CLI has
-    --allow-outside); a hostile project cannot make HandStudio read /etc/passwd."""
+    References (frames, the model file, dataset folders), symlinks resolved, that leave the
+    project's folder: allow_outside=None (default) accepts them only when they name
+    HandStudio data (a frame file by its point-cloud or depth suffix, a model .npz, a
+    dataset folder), so a hostile project cannot make HandStudio read /etc/passwd or
+    ../../.ssh/id_rsa while a project saved beside its dataset still opens; False refuses
+    every one; True accepts all (the user has said so: --allow-outside). Whatever they
+    name is read later through engine.core.guard (regular files only, bounded)."""
     path = Path(path)
     where = str(path)
     if not path.exists() and not path.is_symlink():
@@ -529,7 +554,7 @@ def _limits() -> guard.Limits:
                    max_total=MAX_TOTAL_BYTES)
 
 
-def _project_from_doc(rd: _Reader, doc, base: Path, where: str, allow_outside=False) -> Project:
+def _project_from_doc(rd: _Reader, doc, base: Path, where: str, allow_outside=None) -> Project:
     _dict(doc, where, MANIFEST)
     _need(doc.get("kind") == KIND, where, f"not a HandStudio project (kind {doc.get('kind')!r})")
     ver = doc.get("schema_version")

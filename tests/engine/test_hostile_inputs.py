@@ -471,10 +471,24 @@ def test_project_references_outside_its_folder_are_refused(tmp_path, ref):
         ref = "frame.ply"
     doc = [{"path": {"relative": ref, "absolute": ref if ref.startswith("/") else None}}]
     f = _project_with(tmp_path / "proj", doc)
-    with pytest.raises(HandStudioError, match="outside the project") as e:
+    with pytest.raises(HandStudioError, match="outside the project.*not a HandStudio data file") as e:
         load_project(f)
     assert str(f) in str(e.value)
     assert len(load_project(f, allow_outside=True).subjects[0].frames) == 1
+
+
+def test_project_beside_its_dataset_opens_strict_mode_refuses(tmp_path):
+    """A project saved beside its data (../data/0.ply) opens by default; allow_outside=False
+    refuses every outside reference."""
+    from handstudio.engine.files.project import load_project
+
+    (tmp_path / "proj").mkdir()
+    (tmp_path / "data").mkdir()
+    (tmp_path / "data" / "0.ply").write_bytes(b"")
+    f = _project_with(tmp_path / "proj", [{"path": {"relative": "../data/0.ply", "absolute": None}}])
+    assert load_project(f).subjects[0].frames[0].path == str(tmp_path / "data" / "0.ply")
+    with pytest.raises(HandStudioError, match="outside the project"):
+        load_project(f, allow_outside=False)
 
 
 def test_project_inside_references_still_load(tmp_path):
