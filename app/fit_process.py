@@ -24,8 +24,8 @@ iterates be newer than what the engine returned, the child rebuilds the latest o
 (result_from_iterate) and keeps it if its energy is lower. A cancelled fit
 skips the ground-truth scoring of synthetic frames (it took 0.6 s) so the answer comes
 within one LM iteration. A finished fit is assessed (engine.fit.plausibility.assess_fit:
-not a hand, wrong depth unit, left/right by a quick mirrored fit when the RMSE is above
-1.5 mm); the warnings travel in the result's report["warnings"].
+not a hand, extent, size, depth unit; the left/right fit only with job["side_check"]);
+the warnings travel in the result's report["warnings"].
 """
 from __future__ import annotations
 
@@ -147,7 +147,8 @@ def _fit(job: dict, queue, cancel, result_path: str) -> None:
             res.report["ground_truth"] = gt
         if job.get("plausibility", True):          # warnings for the window (report)
             queue.put({"step": 0, "total": 0, "stage": "checking the fit", "iteration": 0})
-            assess_fit(model, frames, res, opts, side=bool(job.get("side_check", True)),
+            # the left/right fit (5-25 s) only when asked: it would hold the fit's end
+            assess_fit(model, frames, res, opts, side=bool(job.get("side_check", False)),
                        cancel=cancel.is_set)
     save_result(res, result_path)
     queue.put({"done": True})
