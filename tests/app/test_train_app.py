@@ -77,10 +77,15 @@ def test_cancel_training_keeps_the_model(window, qtbot, tiny_dataset, tmp_path, 
     window.train.options_override = tiny_options(load_template(), iterations=40)
     window.train.checkpoint_override = tmp_path / "ck.npz"
     assert window.train.start(K=2)
-    qtbot.waitUntil(lambda: window.train.worker is None or window.train.progress_count >= 1,
-                    timeout=60000)
+    # cancel once an LM iteration has been reported: the initial state's checkpoint is
+    # written before the first iteration, so it exists however slow the machine is (the
+    # first progress message, "initialising", comes before it: a cancel then raced the
+    # initialisation, and on a busy machine the child was stopped before writing it)
+    qtbot.waitUntil(lambda: window.train.worker is None or len(window.energy_plot.energies) >= 1,
+                    timeout=600000)
+    assert window.train.worker is not None, "training ended before it could be cancelled"
     window.jobs.cancel_button.click()
-    qtbot.waitUntil(lambda: window.train.worker is None, timeout=60000)
+    qtbot.waitUntil(lambda: window.train.worker is None, timeout=600000)
     assert not warnings, warnings
     assert window.model is before
     assert "cancelled" in window.statusBar().currentMessage()
