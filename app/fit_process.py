@@ -149,6 +149,6 @@ def _fit(job: dict, queue, cancel, result_path: str) -> None:
             queue.put({"step": 0, "total": 0, "stage": "checking the fit", "iteration": 0})
             # the left/right fit (5-25 s) only when asked: it would hold the fit's end
             assess_fit(model, frames, res, opts, side=bool(job.get("side_check", False)),
-                       cancel=cancel.is_set)
+                       cancel=cancel.is_set, side_above_mm=job.get("side_check_above_mm"))
     save_result(res, result_path)
     queue.put({"done": True})

@@ -178,6 +178,9 @@ def read_file(path) -> tuple:
                               f"(it opens: {', '.join(sorted(set(OPENED_SUFFIXES)))} and folders)")
     if not path.exists():
         raise HandStudioError(f"{path}: no such file")
+    from handstudio.engine.core import guard
+
+    guard.regular_file(path, "file HandStudio opens")
     if suffix == PROJECT_SUFFIX:
         from handstudio.engine.files.project import load_project
 
@@ -194,14 +197,13 @@ def read_file(path) -> tuple:
 
 
 def _npz_kind(path: Path) -> str:
-    """The kind tag of an .npz ("" when it has none: a point cloud)."""
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            return str(z["kind"]) if "kind" in z.files else ""
-    except Exception as exc:  # noqa: BLE001 - any unreadable file is the file's fault
-        from handstudio.engine.core.npz import npz_problem
+    """The kind tag of an .npz ("" when it has none: a point cloud), read through
+    engine.core.guard (a FIFO or device is refused; only the tag is read)."""
+    from handstudio.engine.core import guard
+    from handstudio.engine.core.npz import open_npz
 
-        raise HandStudioError(f"{path}: not a readable .npz file ({npz_problem(path, exc)})") from None
+    with open_npz(path, guard.PROJECT_LIMITS, ".npz file") as z:
+        return z.string("kind", 4096, "kind tag") if "kind" in z else ""
 
 
 # ---------------------------------------------------------------------------------------

@@ -214,6 +214,11 @@ class ProcessWorker(Worker):
 _fallback_warm = [False]     # the fit kernels are loaded in this process (FitWorker)
 
 
+# the window's left/right check: fits above this RMSE (real depth frames: 2.5-3.3 mm) also
+# fit the mirrored hand to one frame (engine.fit.plausibility.side_check, 5-25 s)
+SIDE_CHECK_ABOVE_MM = 2.5
+
+
 class FitWorker(ProcessWorker):
     """Personalise one subject (engine.fit.subject.fit_subject) off the GUI thread.
 
@@ -309,7 +314,8 @@ class FitWorker(ProcessWorker):
             from handstudio.engine.fit.result import load_result
 
             job = {"model": self.model, "frames": frames, "init": self.init,
-                   "beta": self.beta, "options": self.options, "search": self.search}
+                   "beta": self.beta, "options": self.options, "search": self.search,
+                   "side_check": True, "side_check_above_mm": SIDE_CHECK_ABOVE_MM}
             return self._run_in_process(child_main, job, load_result)
         self.progress.emit({"step": 0, "total": 0, "stage": "initialising", "iteration": 0})
         res = fit_subject(self.model, frames, init=self.init, beta=self.beta,
@@ -332,7 +338,11 @@ class TrainWorker(ProcessWorker):
     """
 
     KIND = "training"
-    HARD_S = 60.0
+    # Before the first checkpoint (the initialisation, which includes compiling the
+    # kernels in a fresh install) the child is never stopped: it writes the checkpoint and
+    # stops at its next cancel check. A 60 s cap here stopped it first on a busy machine,
+    # and the cancel left nothing to resume from.
+    HARD_S = float("inf")
 
     def fallback(self):
         """Terminate after GRACE_S only when a checkpoint (the best state: the finished

@@ -129,7 +129,9 @@ class DatasetController(QtCore.QObject):
             f"MAE {r.get('mae_mm', float('nan')):.2f} mm, "
             f"{100 * r.get('within_5mm', 0):.0f}% within 5 mm; {r.get('iterations', 0)} "
             f"iterations, {r.get('seconds', 0):.1f} s ({r.get('stopped', '')}, "
-            f"init {r.get('init', '')})")
+            f"init {r.get('init', '')})" + "".join(
+                f"\nWarning: {x.get('message', '')}; likely cause: {x.get('cause', '')}"
+                for x in r.get("warnings") or []))
 
     def refresh(self) -> None:
         """The subjects changed: the tree and the scatter again."""

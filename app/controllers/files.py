@@ -78,9 +78,33 @@ class FilesController(QtCore.QObject):
             else:
                 w.dataset.add_file_frame(what)
         except HandStudioError as exc:
-            w.warn("Could not open file", str(exc))
-            return False
+            if not (path.suffix.lower() == sess.PROJECT_SUFFIX and self._recover(path, exc)):
+                w.warn("Could not open file", str(exc))
+                return False
         self.add_recent(path)
+        return True
+
+    def _recover(self, path: Path, exc: HandStudioError) -> bool:
+        """The project's main file did not load: offer its newer autosave (if there is one
+        and it loads). True if the autosave was opened."""
+        from handstudio.engine.files.project import find_autosave, load_project
+
+        auto = find_autosave(path)
+        if auto is None:
+            return False
+        try:
+            project = load_project(auto)
+        except HandStudioError:
+            return False
+        B = QtWidgets.QMessageBox
+        answer = B.question(
+            self.window, "Open the autosave?",
+            f"{exc}\n\nIts autosave ({auto.name}, newer than the file) loads. Open it? "
+            "(Saving then writes the project file again.)", B.Yes | B.No, B.Yes)
+        if answer != B.Yes:
+            return False
+        self.set_project(project, path)
+        self.window.session.modified = True          # the file on disk is still the broken one
         return True
 
     def open_folder(self, path) -> bool:

@@ -124,8 +124,10 @@ class FitController(JobController):
             w.dataset.select_frame(si, max(w.current[1], 0))    # draws (once)
         else:
             w.scene.update_now()
+        warn = (r.get("warnings") or [None])[0]
         w.statusBar().showMessage(f"Fit {r.get('stopped', '')}: RMSE "
-                                  f"{r.get('rmse_mm', float('nan')):.2f} mm", 10000)
+                                  f"{r.get('rmse_mm', float('nan')):.2f} mm"
+                                  + (f"; warning: {warn['message']}" if warn else ""), 10000)
 
     def on_errored(self, message: str) -> None:
         self.window.scene.clear_override("fit", draw=False)

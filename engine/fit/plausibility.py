@@ -160,15 +160,18 @@ def side_check(model, frames, result, options=None, max_points: int = 400, cance
     return None, facts
 
 
-def assess_fit(model, frames, result, options=None, side: bool = True, cancel=None) -> list:
-    """check_fit plus, when `side` and the fit's RMSE is above SIDE_CHECK_ABOVE_MM,
-    side_check; the warnings (and the side check's facts) are also stored in
-    result.report["warnings"] / ["side_check"]. A cancel during the side check drops it."""
+def assess_fit(model, frames, result, options=None, side: bool = True, cancel=None,
+               side_above_mm: float | None = None) -> list:
+    """check_fit plus, when `side` and the fit's RMSE is above side_above_mm (default
+    SIDE_CHECK_ABOVE_MM), side_check; the warnings (and the side check's facts) are also
+    stored in result.report["warnings"] / ["side_check"]. A cancel during the side check
+    drops it."""
     from handstudio.engine.core.cancel import is_cancelled
 
     warnings = check_fit(result, frames)
     rep = result.report
-    if side and float(rep.get("rmse_mm", 0.0)) > SIDE_CHECK_ABOVE_MM and not is_cancelled(cancel):
+    above = SIDE_CHECK_ABOVE_MM if side_above_mm is None else float(side_above_mm)
+    if side and float(rep.get("rmse_mm", 0.0)) > above and not is_cancelled(cancel):
         warn, facts = side_check(model, frames, result, options, cancel=cancel)
         if not is_cancelled(cancel):
             rep["side_check"] = facts

@@ -38,6 +38,21 @@ def default_options(model: HandModel, **changes) -> FitOptions:
     return replace(base, **changes)
 
 
+def check_frame_sizes(frames) -> None:
+    """Every frame has at least MIN_FRAME_POINTS points; else HandStudioError naming the
+    frame (and, for a depth frame, the likely cause: a wrong depth unit)."""
+    for i, f in enumerate(frames):
+        if f.n_points < MIN_FRAME_POINTS:
+            hint = ""
+            if f.camera is not None:
+                z = float(np.median(f.points[:, 2])) if f.n_points else float("nan")
+                hint = (f"; the depth image left almost nothing after segmentation (points at "
+                        f"{z:.2f} m): a wrong depth unit is the likely cause (check --depth-unit; "
+                        f"the camera says {f.camera.depth_unit_m * 1000:g} mm per count)")
+            raise HandStudioError(f"{f.source or f'frame {i}'}: a fit needs at least "
+                                  f"{MIN_FRAME_POINTS} points per frame, this one has {f.n_points}{hint}")
+
+
 def initial_poses(model: HandModel, frames, init="auto", beta=None, options=None, cancel=None,
                   search_articulation: bool = False,
                   search_budget_s: float | None = ARTICULATION_BUDGET_S):
@@ -59,6 +74,8 @@ def initial_poses(model: HandModel, frames, init="auto", beta=None, options=None
     last pose found (the fit that follows then returns at once, "cancelled").
     """
     from handstudio.engine.core.cancel import is_cancelled
+
+    check_frame_sizes(frames)
 
     F, D = len(frames), model.n_dofs
     poses = _per_frame_poses(init, F, D)                  # (D,) arrays, None: automatic
@@ -140,16 +157,7 @@ def fit_subject(model: HandModel, frames, init="auto", beta=None, options: FitOp
     """
     if not frames:
         raise HandStudioError("no frames to fit")
-    for i, f in enumerate(frames):
-        if f.n_points < MIN_FRAME_POINTS:
-            hint = ""
-            if f.camera is not None:
-                z = float(np.median(f.points[:, 2])) if f.n_points else float("nan")
-                hint = (f"; the depth image left almost nothing after segmentation (points at "
-                        f"{z:.2f} m): a wrong depth unit is the likely cause (check --depth-unit; "
-                        f"the camera says {f.camera.depth_unit_m * 1000:g} mm per count)")
-            raise HandStudioError(f"{f.source or f'frame {i}'}: a fit needs at least "
-                                  f"{MIN_FRAME_POINTS} points per frame, this one has {f.n_points}{hint}")
+    check_frame_sizes(frames)
     t0 = time.perf_counter()
     opts = options or default_options(model)
     thetas0, beta0, method = initial_poses(model, frames, init, beta, opts, cancel,
