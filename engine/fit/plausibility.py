@@ -156,7 +156,8 @@ def side_check(model, frames, result, options=None, max_points: int = 400, cance
         return _warning(
             "side", f"the mirrored ({mirrored.side}) hand fits much better: RMSE "
             f"{mirror_rmse:.2f} mm against {fit_rmse:.2f} mm on frame {i}",
-            f"this is probably a {mirrored.side} hand: fit again with {flag}"), facts
+            f"this is probably a {mirrored.side} hand: fit the {mirrored.side} model "
+            f"(handstudio fit {flag})"), facts
     return None, facts
 
 

@@ -89,3 +89,23 @@ def test_a_broken_project_offers_its_newer_autosave(window, qtbot, tmp_path, ans
     assert warnings and str(path) in warnings[-1][1]
     w2.close()
     w3.close()
+
+
+def test_a_left_hand_fitted_in_the_window_names_the_side(window, qtbot, tmp_path, warnings):
+    from handstudio.engine.data.pointclouds import save_points
+    from handstudio.engine.data.synth import sample_3d, sample_pose
+    from handstudio.engine.model.template import mirror_model
+
+    left = mirror_model(window.model)
+    rng = np.random.default_rng(0)
+    d = sample_3d(left, sample_pose(left, rng), 500, rng)
+    cloud = tmp_path / "left.ply"
+    save_points(cloud, d["points"], d["normals"])
+    assert window.files.open_path(cloud)
+    window.dataset_panel.select(0, 0)
+    window.fit.options_override = _quick(window.model)
+    assert window.fit.start()
+    qtbot.waitUntil(lambda: window.fit.worker is None, timeout=600000)
+    text = window.fit_panel.report_label.text()
+    assert "probably a left hand" in text and "--left" in text, text
+    assert not warnings
