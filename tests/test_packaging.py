@@ -82,6 +82,21 @@ def test_installed_package_is_one_namespace(tmp_path):
     assert r.returncode == 0 and "info" in r.stdout
 
 
+def test_every_package_folder_is_installed():
+    """pyproject.toml lists the packages explicitly (the package-dir mapping needs it): a new
+    folder with an __init__.py that is not listed works in an editable install and is
+    missing from a real one."""
+    import tomllib
+
+    listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+                 ["packages"])
+    found = {"handstudio." + ".".join(p.parent.relative_to(ROOT).parts)
+             for part in ("app", "engine", "resources")
+             for p in (ROOT / part).rglob("__init__.py") if "__pycache__" not in p.parts}
+    assert found == listed, {"not listed": sorted(found - listed),
+                             "listed, no folder": sorted(listed - found)}
+
+
 def test_wheel_contents(tmp_path):
     """Build the wheel (no dependencies, no network) and check what it ships."""
     if importlib.util.find_spec("setuptools") is None or importlib.util.find_spec("wheel") is None:
@@ -107,6 +122,11 @@ def test_wheel_contents(tmp_path):
                    "handstudio/resources/__init__.py", "handstudio/resources/template_right.npz"):
         assert needed in names, needed
     assert any(re.match(r"handstudio/resources/LICENSE", n) for n in names)
+    for part in ("app", "engine"):              # every module of the tree is in the wheel
+        for py in (ROOT / part).rglob("*.py"):
+            if "__pycache__" not in py.parts:
+                rel = "handstudio/" + py.relative_to(ROOT).as_posix()
+                assert rel in names, rel
     assert not any(n.startswith(("handstudio/examples/", "handstudio/tests/", "examples/",
                                  "tests/", "benchmarks/", "tools/")) for n in names)
     entry = [n for n in names if n.endswith("entry_points.txt")]
