@@ -6,11 +6,26 @@ A pixel (u, v) = (column, row) with depth z (metres along the optical axis) is
     x = xn(u, v) * z,   y = yn(u, v) * z
 
 where (xn, yn) are the *undistorted* normalised image coordinates of that pixel. Without
-distortion xn = (u - cx) / fx, yn = (v - cy) / fy. With Brown-Conrady distortion
-(k1, k2, p1, p2, k3) - the model libfreenect2 reports for the Kinect v2 IR camera and
-OpenCV uses - the pixel is first undistorted by fixed-point iteration. The per-pixel
-(xn, yn) grid is computed once per camera and cached (`Camera.rays()`), so a depth frame
-back-projects with two multiplications per pixel.
+distortion xn = (u - cx) / fx, yn = (v - cy) / fy. With distortion coefficients
+(k1, k2, p1, p2, k3) the pixel is first undistorted by fixed-point iteration of the
+camera's forward model (`distortion_model`), with r2 = x^2 + y^2 and
+f = 1 + k1 r2 + k2 r2^2 + k3 r2^3:
+
+    "brown_conrady"   xd = x f + 2 p1 x y + p2 (r2 + 2 x^2)
+                      yd = y f + p1 (r2 + 2 y^2) + 2 p2 x y
+                      (OpenCV's model; libfreenect2's Kinect v2 IR camera; RealSense
+                      "Brown Conrady", e.g. D400 depth)
+    "modified_brown_conrady", "inverse_brown_conrady"
+                      x' = x f, y' = y f, then
+                      xd = x' + 2 p1 x' y' + p2 (r2 + 2 x'^2)
+                      yd = y' + 2 p2 x' y' + p1 (r2 + 2 y'^2)
+                      (RealSense's two other models, e.g. SR300/SR305 depth: librealsense
+                      2.59's rs2_project_point_to_pixel applies this forward map to both,
+                      and its rs2_deproject_pixel_to_point inverts it for "Inverse Brown
+                      Conrady" by the same fixed-point iteration)
+
+The per-pixel (xn, yn) grid is computed once per camera and cached (`Camera.rays()`), so a
+depth frame back-projects with two multiplications per pixel.
 
 Presets (`PRESETS`, `camera_preset(name)`):
     "kinect2"        512 x 424, mm. fx = fy = 365.456, c = (254.878, 205.395),
@@ -36,13 +51,16 @@ import numpy as np
 
 from handstudio.engine.core.errors import HandStudioError
 
+# how distortion coefficients apply (module docstring); the RealSense names map onto these
+DISTORTION_MODELS = ("brown_conrady", "modified_brown_conrady", "inverse_brown_conrady")
+
 
 FOCAL_RANGE_PX = (1.0, 1e6)       # a depth camera's focal length in pixels
 
 
 @dataclass(frozen=True)
 class Camera:
-    """Pinhole depth camera with optional Brown-Conrady distortion.
+    """Pinhole depth camera with optional lens distortion.
 
     width, height : int           image size in pixels
     fx, fy        : float         focal lengths in pixels
@@ -50,6 +68,8 @@ class Camera:
     distortion    : (k1, k2, p1, p2, k3) or None
     depth_unit_m  : float         metres per stored depth count (1e-3 for mm)
     name          : str           a label (preset name or "custom")
+    distortion_model : str        how `distortion` applies (DISTORTION_MODELS; module
+                                  docstring); ignored without distortion
     """
 
     width: int
@@ -61,8 +81,12 @@ class Camera:
     distortion: tuple | None = None
     depth_unit_m: float = 1e-3
     name: str = "custom"
+    distortion_model: str = "brown_conrady"
 
     def __post_init__(self):
+        if self.distortion_model not in DISTORTION_MODELS:
+            raise HandStudioError(f"camera: distortion_model must be one of "
+                                  f"{', '.join(DISTORTION_MODELS)}, got {self.distortion_model!r}")
         for key in ("width", "height"):
             value = getattr(self, key)
             if not isinstance(value, (int, np.integer)) or isinstance(value, bool) \
@@ -108,7 +132,12 @@ class Camera:
 
     def rays(self) -> np.ndarray:
         """(H, W, 2) float64 undistorted normalised coordinates (xn, yn) of every pixel (cached)."""
-        return _rays(self.width, self.height, self.fx, self.fy, self.cx, self.cy, self.distortion)
+        return _rays(self.width, self.height, self.fx, self.fy, self.cx, self.cy, self.distortion,
+                     self._model())
+
+    def _model(self) -> str:
+        """The forward model's family: "brown_conrady" or "modified"."""
+        return "brown_conrady" if self.distortion_model == "brown_conrady" else "modified"
 
     def undistort_pixels(self, uv: np.ndarray) -> np.ndarray:
         """(N, 2) pixel coordinates (u, v) -> (N, 2) undistorted normalised (xn, yn)."""
@@ -117,7 +146,7 @@ class Camera:
         yd = (uv[:, 1] - self.cy) / self.fy
         if self.distortion is None:
             return np.stack([xd, yd], axis=1)
-        return np.stack(_undistort(xd, yd, self.distortion), axis=1)
+        return np.stack(_undistort(xd, yd, self.distortion, self._model()), axis=1)
 
     def back_project(self, depth_m: np.ndarray) -> np.ndarray:
         """(H, W) depth in metres -> (H, W, 3) camera-frame points (x = xn z, y = yn z, z)."""
@@ -143,13 +172,15 @@ class Camera:
             x = p[:, 0] / p[:, 2]
             y = p[:, 1] / p[:, 2]
         if self.distortion is not None:
-            x, y = _distort(x, y, self.distortion)
+            x, y = _distort(x, y, self.distortion, self._model())
         return np.stack([self.fx * x + self.cx, self.fy * y + self.cy], axis=1)
 
     # -- (de)serialisation ---------------------------------------------------------------
     def to_dict(self) -> dict:
         d = asdict(self)
         d["distortion"] = list(self.distortion) if self.distortion is not None else None
+        if self.distortion_model == "brown_conrady":
+            del d["distortion_model"]   # the default: files stay as they were before the field
         return d
 
     @staticmethod
@@ -157,7 +188,8 @@ class Camera:
         """Inverse of to_dict; `where` names the file for error messages."""
         if not isinstance(d, dict):
             raise HandStudioError(f"{where}: camera must be a JSON object, got {type(d).__name__}")
-        known = {"width", "height", "fx", "fy", "cx", "cy", "distortion", "depth_unit_m", "name"}
+        known = {"width", "height", "fx", "fy", "cx", "cy", "distortion", "depth_unit_m", "name",
+                 "distortion_model"}
         missing = {"width", "height", "fx", "fy", "cx", "cy"} - set(d)
         if missing:
             raise HandStudioError(f"{where}: camera is missing {', '.join(sorted(missing))}")
@@ -174,38 +206,48 @@ class Camera:
         return Camera(**d)
 
 
-def _distort(x, y, dist):
-    """Brown-Conrady forward model on normalised coordinates."""
+def _distort(x, y, dist, model="brown_conrady"):
+    """Forward distortion of undistorted normalised coordinates (module docstring)."""
     k1, k2, p1, p2, k3 = dist
     r2 = x * x + y * y
     radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
-    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
-    return xd, yd
+    if model == "brown_conrady":
+        xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+        yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+        return xd, yd
+    xq, yq = x * radial, y * radial
+    return (xq + 2 * p1 * xq * yq + p2 * (r2 + 2 * xq * xq),
+            yq + 2 * p2 * xq * yq + p1 * (r2 + 2 * yq * yq))
 
 
-def _undistort(xd, yd, dist, iterations=20):
-    """Invert _distort by fixed-point iteration (as OpenCV's undistortPoints)."""
+def _undistort(xd, yd, dist, model="brown_conrady", iterations=20):
+    """Invert _distort by fixed-point iteration (as OpenCV's undistortPoints and
+    librealsense's rs2_deproject_pixel_to_point)."""
     k1, k2, p1, p2, k3 = dist
     x, y = xd.copy(), yd.copy()
     for _ in range(iterations):
         r2 = x * x + y * y
         radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        dx = 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
-        dy = p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+        if model == "brown_conrady":
+            dx = 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+            dy = p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+        else:
+            xq, yq = x * radial, y * radial
+            dx = 2 * p1 * xq * yq + p2 * (r2 + 2 * xq * xq)
+            dy = 2 * p2 * xq * yq + p1 * (r2 + 2 * yq * yq)
         x = (xd - dx) / radial
         y = (yd - dy) / radial
     return x, y
 
 
 @functools.lru_cache(maxsize=16)
-def _rays(width, height, fx, fy, cx, cy, distortion):
+def _rays(width, height, fx, fy, cx, cy, distortion, model="brown_conrady"):
     u = np.arange(width, dtype=np.float64)
     v = np.arange(height, dtype=np.float64)
     xd = np.broadcast_to((u - cx) / fx, (height, width))
     yd = np.broadcast_to(((v - cy) / fy)[:, None], (height, width))
     if distortion is not None:
-        x, y = _undistort(np.array(xd), np.array(yd), distortion)
+        x, y = _undistort(np.array(xd), np.array(yd), distortion, model)
     else:
         x, y = xd, yd
     out = np.ascontiguousarray(np.stack([x, y], axis=-1))
