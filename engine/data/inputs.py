@@ -1,7 +1,10 @@
 """Turn what a user names on the command line into engine Frames.
 
-A path may be a recording folder (camera.json), a depth image (16-bit PNG, or a 2-D NPY),
-or a point cloud (any format engine.data.pointclouds reads; an NPY of shape (N, 3) or (N, 6)).
+A path may be a recording folder (camera.json), a RealSense recording (.bag, .db3), a
+public dataset's file or folder (NYU, ICVL, MSRA15, HANDS2017; engine.data.datasets), a
+depth image (16-bit PNG, or a 2-D NPY), or a point cloud (any format
+engine.data.pointclouds reads; an NPY of shape (N, 3) or (N, 6)). `--frames` picks frames
+of each recording (parse_frame_selection: START:STOP:STEP or indices).
 Depth images need a camera: `--camera PRESET` or `--intrinsics fx,fy,cx,cy` with
 `--depth-unit MM_PER_UNIT`; a recording folder carries its own, and so does a frame file
 named inside one (unless a camera is given). A subject folder (subject.json and/or
@@ -20,7 +23,7 @@ from handstudio.engine.data.camera import Camera
 from handstudio.engine.data.depth import DepthOptions, depth_to_frame, load_depth_image
 from handstudio.engine.data.pointclouds import load_points
 from handstudio.engine.data.recording import (SUBJECT_NAME, is_recording, natural_key,
-                                              read_recording, read_subject)
+                                              open_recording, read_recording, read_subject)
 
 
 def _is_depth_file(path: Path) -> bool:
@@ -73,24 +76,105 @@ def _in_recording(path: Path):
     return None, -1
 
 
-def load_frames(paths, camera: Camera | None = None,
-                options: DepthOptions | None = None) -> list:
-    """Frames from files and recording folders, in the order given (folders: natural order)."""
+def parse_frame_selection(text) -> object:
+    """`--frames` text -> a slice or a list of indices: "0:300:10", "::5", "7", "1,4,9".
+    None/"" -> None (every frame)."""
+    if text is None or (isinstance(text, str) and not text.strip()):
+        return None
+    t = str(text).strip()
+    try:
+        if ":" in t:
+            parts = t.split(":")
+            if len(parts) > 3:
+                raise ValueError
+            nums = [int(x) if x.strip() else None for x in parts] + [None] * (3 - len(parts))
+            if nums[2] is not None and nums[2] <= 0:
+                raise HandStudioError(f"--frames {text!r}: the step must be positive")
+            if any(n is not None and n < 0 for n in nums[:2]):
+                raise HandStudioError(f"--frames {text!r}: start and stop count from 0")
+            return slice(*nums)
+        out = [int(x) for x in t.split(",") if x.strip()]
+    except ValueError:
+        raise HandStudioError(f"--frames {text!r}: expected START:STOP:STEP (e.g. 0:300:10, ::5) or "
+                              f"indices 1,4,9") from None
+    if not out or min(out) < 0:
+        raise HandStudioError(f"--frames {text!r}: indices count from 0")
+    return out
+
+
+def select_indices(n: int, select, where: str = "recording") -> list:
+    """The frame indices of `select` (None, a slice or a list) among n frames."""
+    if select is None:
+        return list(range(n))
+    if isinstance(select, slice):
+        idx = list(range(n))[select]
+    else:
+        idx = [int(i) for i in select]
+        bad = [i for i in idx if not 0 <= i < n]
+        if bad:
+            raise HandStudioError(f"{where}: has {n} frames, no frame {bad[0]}")
+    if not idx:
+        raise HandStudioError(f"{where}: the frame selection picks none of its {n} frames")
+    return idx
+
+
+def _select(rec, select):
+    return rec if select is None else rec.subset(select_indices(len(rec), select, str(rec.path)))
+
+
+def _dataset_frames(p: Path, fmt, options, select) -> list:
+    """Frames of a public dataset file or folder (one subject only: a fit is of one)."""
+    from handstudio.engine.data.datasets import group_by_subject, open_dataset
+    seqs = open_dataset(p, fmt)
+    subjects = group_by_subject(seqs)
+    if len(subjects) > 1 and any(s.subject for s in seqs):
+        raise HandStudioError(f"{p}: {len(subjects)} subjects ({', '.join(n for n, _ in subjects[:3])}"
+                              f"{', ...' if len(subjects) > 3 else ''}); a fit is of one subject: "
+                              f"name one subject's folder")
+    out = []
+    for s in seqs:
+        out.extend(_select(s, select).frames(options))
+    return out
+
+
+def load_frames(paths, camera: Camera | None = None, options: DepthOptions | None = None,
+                select=None, format: str | None = None) -> list:
+    """Frames from files, recordings and datasets, in the order given (folders: natural
+    order).
+
+    paths  : point clouds, depth images, recording folders, RealSense .bag/.db3 files,
+             subject folders, public dataset files or folders (engine.data.datasets)
+    select : None, a slice or indices (parse_frame_selection): which frames of each
+             recording or dataset sequence (and of each folder of loose files) to use
+    format : a public dataset format to read the paths as (None: recognised from their
+             layout)
+    """
+    from handstudio.engine.data.datasets import detect_format, format_name
+    from handstudio.engine.data.rsbag import is_realsense_file
+    fmt = format_name(format) if format else None
     frames = []
     for p in paths:
         p = Path(p)
+        if is_realsense_file(p):
+            frames.extend(_select(open_recording(p), select).frames(options))
+            continue
+        if fmt is not None or (p.is_dir() and not is_recording(p) and detect_format(p)) \
+                or (p.is_file() and p.suffix.lower() in (".mat", ".txt") and detect_format(p)):
+            frames.extend(_dataset_frames(p, fmt, options, select))
+            continue
         if p.is_dir():
             if is_recording(p):
-                frames.extend(read_recording(p).frames(options))
+                frames.extend(_select(read_recording(p), select).frames(options))
                 continue
             subject = _subject_recordings(p)
             if subject:                       # a subject folder: its recordings
                 for rec in subject:
-                    frames.extend(rec.frames(options))
+                    frames.extend(_select(rec, select).frames(options))
                 continue
             files = sorted((q for q in p.iterdir() if q.is_file()), key=lambda q: natural_key(q.name))
             if not files:
                 raise HandStudioError(f"{p}: an empty folder (and no camera.json)")
+            files = [files[i] for i in select_indices(len(files), select, str(p))]
             frames.extend(load_frames(files, camera, options))
             continue
         if not p.exists():
@@ -99,6 +183,11 @@ def load_frames(paths, camera: Camera | None = None,
             rec, i = _in_recording(p)
             if rec is not None:               # a frame of a recording: its camera.json
                 frames.append(rec.frame(i, options))
+                continue
+            from handstudio.engine.data.datasets import load_dataset_frame
+            fr = load_dataset_frame(p, options)
+            if fr is not None:                # a frame of a public dataset: its camera
+                frames.append(fr)
                 continue
         if _is_depth_file(p):
             if camera is None:

@@ -15,16 +15,26 @@ A *recording* is a folder of frames plus `camera.json`:
         000000.png ...  depth frames: 16-bit PNG or 2-D NPY in camera depth units
         000000.ply ...  or point clouds: any format engine.data.pointclouds reads
 
+A RealSense recording file (`.bag`, `.db3`; engine.data.rsbag) is a recording too: wherever
+a recording folder opens (`open_recording`, subjects, datasets, `load_frame` with
+"FILE.db3#i" for its frame i), so does it.
+
 A *dataset* is a folder of subjects; a subject is a folder holding recordings (sub-folders
-with camera.json) or frames directly (the subject folder is itself a recording), and an
-optional `subject.json` {"group": "woman", ...}. Other files (e.g. the ground truth that
-`handstudio synth` writes beside its frames) are left alone by these readers.
+with camera.json, RealSense files) or frames directly (the subject folder is itself a
+recording), and an optional `subject.json` {"group": "woman", ...}; a RealSense file
+directly in the dataset folder is a subject of its own (named by the file's stem). Other
+files (e.g. the ground truth that `handstudio synth` writes beside its frames) are left
+alone by these readers.
+
+Every recording offers len(), depth(i), frame(i, options), frames(options), subset(indices),
+frame_ref(i) (the file a project names frame i by), frame_label(i), camera, frame_rate,
+timestamps (seconds), side, group, kind ("depth" or "points").
 """
 from __future__ import annotations
 
 import json
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -100,9 +110,41 @@ class Recording:
         for i in range(len(self)):
             yield self.frame(i, options)
 
+    def frame_ref(self, i: int) -> str:
+        """The file of frame i (what projects and results name it by)."""
+        return str(self.files[i])
+
+    def frame_label(self, i: int) -> str:
+        return Path(self.files[i]).name
+
+    def subset(self, indices) -> "Recording":
+        """The frames `indices` (in that order), e.g. every 10th: subset(range(0, len(r), 10))."""
+        idx = np.asarray(indices, dtype=np.int64).reshape(-1)
+        if idx.size and (idx.min() < -len(self) or idx.max() >= len(self)):
+            raise HandStudioError(f"{self.path}: frame selection outside 0..{len(self) - 1}")
+        return replace(self, files=tuple(self.files[int(i)] for i in idx),
+                       timestamps=np.asarray(self.timestamps)[idx])
+
 
 def is_recording(folder) -> bool:
+    """True for a recording folder (camera.json inside)."""
     return (Path(folder) / META_NAME).is_file()
+
+
+def is_recording_path(path) -> bool:
+    """True for a recording folder or a RealSense recording file (.bag, .db3)."""
+    from handstudio.engine.data.rsbag import is_realsense_file
+    return is_recording(path) or is_realsense_file(path)
+
+
+def open_recording(path):
+    """A recording folder (read_recording) or a RealSense .bag/.db3 file
+    (engine.data.rsbag.read_realsense); HandStudioError if `path` is neither."""
+    from handstudio.engine.data.rsbag import SUFFIXES, read_realsense
+    path = Path(path)
+    if path.suffix.lower() in SUFFIXES and not path.is_dir():
+        return read_realsense(path)
+    return read_recording(path)
 
 
 def read_recording(folder) -> Recording:
@@ -316,18 +358,32 @@ class Dataset:
         return out
 
 
+def _recording_entries(folder: Path) -> list:
+    """The recordings in a folder: sub-folders with camera.json and RealSense files, in
+    natural order."""
+    from handstudio.engine.data.rsbag import is_realsense_file
+    return [p for p in sorted(folder.iterdir(), key=lambda p: natural_key(p.name))
+            if not p.name.startswith(".") and ((p.is_dir() and is_recording(p)) or is_realsense_file(p))]
+
+
 def read_subject(folder) -> Subject:
+    """A subject: a recording folder, a folder of recordings (sub-folders, RealSense files),
+    or one RealSense file (a subject named by its stem)."""
+    from handstudio.engine.data.rsbag import is_realsense_file
     folder = Path(folder)
+    if is_realsense_file(folder):
+        rec = open_recording(folder)
+        return Subject(folder.stem, folder, None, (rec,), {})
     meta = {}
     if (folder / SUBJECT_NAME).is_file():
         meta = _read_json(folder / SUBJECT_NAME)
     if is_recording(folder):
         recs = [read_recording(folder)]
     else:
-        recs = [read_recording(p) for p in sorted(folder.iterdir(), key=lambda p: natural_key(p.name))
-                if p.is_dir() and is_recording(p)]
+        recs = [open_recording(p) for p in _recording_entries(folder)]
     if not recs:
-        raise HandStudioError(f"{folder}: subject has no recordings (no {META_NAME} in it or its sub-folders)")
+        raise HandStudioError(f"{folder}: subject has no recordings (no {META_NAME} or .bag/.db3 "
+                              f"file in it or its sub-folders)")
     group = meta.get("group")
     if group is None:
         groups = {r.group for r in recs if r.group is not None}
@@ -342,11 +398,14 @@ def read_dataset(folder) -> Dataset:
     folder = Path(folder)
     if not folder.is_dir():
         raise HandStudioError(f"{folder}: not a folder")
+    from handstudio.engine.data.rsbag import is_realsense_file
     subs = []
     for p in sorted(folder.iterdir(), key=lambda p: natural_key(p.name)):
-        if not p.is_dir() or p.name.startswith("."):
+        if p.name.startswith("."):
             continue
-        if is_recording(p) or (p / SUBJECT_NAME).is_file() or any(is_recording(q) for q in p.iterdir() if q.is_dir()):
+        if is_realsense_file(p):
+            subs.append(read_subject(p))
+        elif p.is_dir() and (is_recording(p) or (p / SUBJECT_NAME).is_file() or _recording_entries(p)):
             subs.append(read_subject(p))
     if not subs:
         raise HandStudioError(f"{folder}: dataset has no subjects (sub-folders with recordings)")
@@ -368,15 +427,42 @@ def _read_json(path: Path) -> dict:
     return meta
 
 
+def frame_in_recording(ref) -> tuple:
+    """(recording, index) for a frame reference "FILE.bag#i" / "FILE.db3#i" of a RealSense
+    recording, else (None, -1)."""
+    from handstudio.engine.data.rsbag import FRAME_SEP, SUFFIXES, read_realsense_cached
+    text = str(ref)
+    head, sep, tail = text.rpartition(FRAME_SEP)
+    if sep and Path(head).suffix.lower() in SUFFIXES and tail.isdigit():
+        rec = read_realsense_cached(head)
+        i = int(tail)
+        if i >= len(rec):
+            raise HandStudioError(f"{head}: has {len(rec)} frames, no frame {i}")
+        return rec, i
+    return None, -1
+
+
 def load_frame(path, camera: Camera | None = None, options: DepthOptions | None = None,
                units: str = "m") -> Frame:
     """Any single input file -> Frame.
+
+    A frame of a RealSense recording ("FILE.db3#i") or of a public dataset (an NYU, ICVL,
+    MSRA15 or BigHand frame file, recognised by its layout) loads with that recording's
+    camera and encoding.
 
     Depth images (.png, 2-D .npy) go through depth_to_frame(options) with `camera`, or
     when it is None the camera of a camera.json beside the file (so a frame of a recording
     loads with its own parameters), else the Kinect v2 preset for 512 x 424 images.
     Point clouds (any engine.data.pointclouds format, incl. (N, 3)/(N, 6) .npy) load as stored.
     """
+    rec, i = frame_in_recording(path)
+    if rec is not None:
+        return rec.frame(i, options)
+    if camera is None:
+        from handstudio.engine.data.datasets import load_dataset_frame
+        fr = load_dataset_frame(path, options)
+        if fr is not None:
+            return fr
     path = Path(path)
     suffix = path.suffix.lower()
     is_depth = suffix == ".png"

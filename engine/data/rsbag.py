@@ -198,6 +198,30 @@ def read_realsense(path) -> RealSenseRecording:
                           f"'#ROSBAG V2.0' or SQLite header)")
 
 
+_CACHE: dict = {}
+_CACHE_LOCK = threading.Lock()
+
+
+def read_realsense_cached(path) -> RealSenseRecording:
+    """read_realsense, reusing the last few opened files while they are unchanged (a
+    project names each frame "FILE#i": its frames open the file once)."""
+    p = Path(path).resolve()
+    try:
+        st = p.stat()
+    except OSError:
+        return read_realsense(path)
+    key = (str(p), st.st_size, st.st_mtime_ns)
+    with _CACHE_LOCK:
+        rec = _CACHE.get(key)
+    if rec is None:
+        rec = read_realsense(p)
+        with _CACHE_LOCK:
+            if len(_CACHE) >= 4:
+                _CACHE.pop(next(iter(_CACHE)))
+            _CACHE[key] = rec
+    return rec
+
+
 def _typestore(ros1: bool):
     try:
         from rosbags.typesys import Stores, get_types_from_msg, get_typestore

@@ -28,7 +28,7 @@ from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data.camera import Camera
 from handstudio.engine.data.depth import DepthOptions, depth_to_frame
 from handstudio.engine.data.frame import Frame
-from handstudio.engine.data.recording import Recording, RecordingWriter, read_recording
+from handstudio.engine.data.recording import Recording, RecordingWriter, open_recording
 
 KINECT_INSTALL_HINT = (
     "Kinect v2 support needs the libfreenect2 driver and its Python binding pylibfreenect2: "
@@ -248,9 +248,10 @@ class ThreadedSource(FrameSource):
 
 
 class ReplaySource(ThreadedSource):
-    """Replays a recording folder at its own frame rate (timestamps), optionally looping.
+    """Replays a recording at its own timestamps, optionally looping.
 
-    recording : folder path or Recording
+    recording : a recording folder or RealSense .bag/.db3 path, or any recording object
+                (engine.data.recording: Recording, RealSenseRecording, a dataset sequence)
     speed     : 2.0 plays twice as fast; 0 or inf plays as fast as frames load
     loop      : start over at the end (else the source finishes: finished == True)
     """
@@ -258,14 +259,16 @@ class ReplaySource(ThreadedSource):
     def __init__(self, recording, options: DepthOptions | None = None, loop: bool = False,
                  speed: float = 1.0):
         self._recording_arg = recording
-        name = Path(recording.path if isinstance(recording, Recording) else recording).name
+        name = Path(recording if isinstance(recording, (str, Path)) else recording.path).name
         super().__init__(f"replay {name}", options)
         self.loop, self.speed = loop, float(speed)
         self.recording: Recording | None = None
 
     def _open(self):
         r = self._recording_arg
-        self.recording = r if isinstance(r, Recording) else read_recording(r)
+        self.recording = open_recording(r) if isinstance(r, (str, Path)) else r
+        if len(self.recording) == 0:
+            raise HandStudioError(f"{self.recording.path}: the recording has no frames")
         self.camera = self.recording.camera
         self._i = 0
         self._t0 = time.monotonic()
@@ -287,7 +290,7 @@ class ReplaySource(ThreadedSource):
         self._i += 1
         ts = t_rel
         if rec.kind == "depth":
-            return self._process(rec.depth(i), ts, str(rec.files[i]))
+            return self._process(rec.depth(i), ts, rec.frame_ref(i))
         return Sample(None, rec.frame(i).with_(timestamp=ts), ts)
 
 

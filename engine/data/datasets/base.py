@@ -1,0 +1,210 @@
+"""What every public-dataset reader returns: an annotated depth sequence with the interface
+of a recording (engine.data.recording) plus its joint annotations.
+
+Joints are metres in the camera frame (OpenCV axes: x right, y down, z forward), whatever
+the dataset's own convention; `joints21(i)` gives them in the 21-point layout of
+engine.model.joint_layout (NaN rows for points the dataset does not annotate).
+"""
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from handstudio.engine.core.errors import HandStudioError
+from handstudio.engine.data.camera import Camera
+from handstudio.engine.data.depth import DepthOptions, depth_counts_to_metres, depth_to_frame
+from handstudio.engine.data.frame import Frame
+from handstudio.engine.model.joint_layout import JOINT_NAMES, N_JOINTS
+
+MAX_TEXT_BYTES = 512 << 20          # an annotation text file larger than this is refused
+MAX_MAT_BYTES = 2 << 30             # joint_data.mat
+
+
+def natural_key(name: str):
+    """Sort key: "2.png" < "10.png"."""
+    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", str(name))]
+
+
+def layout_from_names(names, mapping: dict) -> tuple:
+    """(21,) index into `names` for each layout joint ({layout name: dataset name}), -1 if
+    unmapped."""
+    idx = {n: i for i, n in enumerate(names)}
+    return tuple(idx[mapping[j]] if j in mapping else -1 for j in JOINT_NAMES)
+
+
+@dataclass(frozen=True, eq=False)
+class AnnotatedSequence:
+    """A dataset's depth sequence.
+
+    path        : the sequence's folder
+    name        : its name (e.g. "P3/TIP", "depth_1", a sequence folder)
+    subject     : the subject it belongs to ("" if the dataset does not say)
+    format      : "nyu", "icvl", "msra", "bighand"
+    camera      : the dataset's Camera
+    files       : (F,) depth files, in order
+    joint_names : the dataset's own joint names
+    layout      : (21,) index into joint_names per layout joint, -1 = not annotated
+    decode      : callable(path, camera) -> (H, W) depth counts (the format's encoding)
+    """
+
+    path: Path
+    name: str
+    subject: str
+    format: str
+    camera: Camera
+    files: tuple
+    joint_names: tuple
+    layout: tuple
+    decode: object = field(repr=False)
+    joints_m: np.ndarray | None = field(default=None, repr=False)   # (F, J, 3) metres
+    frame_rate: float = 30.0
+    side: str = "right"
+    group: str | None = None
+    kind: str = "depth"
+    meta: dict = field(default_factory=dict, repr=False)
+
+    def __post_init__(self):
+        if self.joints_m is not None:
+            j = np.asarray(self.joints_m, dtype=np.float64)
+            if j.shape != (len(self.files), len(self.joint_names), 3):
+                raise HandStudioError(f"{self.path}: joints {j.shape} do not match "
+                                      f"{len(self.files)} frames x {len(self.joint_names)} joints")
+            j.setflags(write=False)
+            object.__setattr__(self, "joints_m", j)
+        if len(self.layout) != N_JOINTS:
+            raise HandStudioError(f"{self.format}: a layout needs {N_JOINTS} entries")
+
+    @property
+    def timestamps(self) -> np.ndarray:
+        return np.arange(len(self.files)) / float(self.frame_rate)
+
+    def __len__(self) -> int:
+        return len(self.files)
+
+    def depth(self, i: int) -> np.ndarray:
+        """(H, W) float32 metres of frame i."""
+        f = self.files[i]
+        return depth_counts_to_metres(self.decode(f, self.camera), self.camera.depth_unit_m, where=str(f))
+
+    def frame(self, i: int, options: DepthOptions | None = None) -> Frame:
+        return depth_to_frame(self.depth(i), self.camera, options, timestamp=float(self.timestamps[i]),
+                              source=str(self.files[i]))
+
+    def frames(self, options: DepthOptions | None = None):
+        for i in range(len(self)):
+            yield self.frame(i, options)
+
+    def frame_ref(self, i: int) -> str:
+        return str(self.files[i])
+
+    def frame_label(self, i: int) -> str:
+        return Path(self.files[i]).name
+
+    def joints(self, i: int) -> np.ndarray:
+        """(J, 3) metres: frame i's annotation in the dataset's own joints."""
+        if self.joints_m is None:
+            raise HandStudioError(f"{self.path}: has no joint annotations")
+        return self.joints_m[i]
+
+    def joints21(self, i: int) -> np.ndarray:
+        """(21, 3) metres in the common layout; NaN rows where the dataset has no such joint."""
+        out = np.full((N_JOINTS, 3), np.nan)
+        j = self.joints(i)
+        for k, src in enumerate(self.layout):
+            if src >= 0:
+                out[k] = j[src]
+        return out
+
+    def subset(self, indices) -> "AnnotatedSequence":
+        idx = np.asarray(indices, dtype=np.int64).reshape(-1)
+        if idx.size and (idx.min() < -len(self) or idx.max() >= len(self)):
+            raise HandStudioError(f"{self.path}: frame selection outside 0..{len(self) - 1}")
+        return replace(self, files=tuple(self.files[int(k)] for k in idx),
+                       joints_m=None if self.joints_m is None else self.joints_m[idx])
+
+
+def check_file(path: Path, limit: int, what: str) -> int:
+    """The size of a regular file (HandStudioError naming it if it is missing, not a regular
+    file, empty or over `limit` bytes)."""
+    path = Path(path)
+    if not path.exists():
+        raise HandStudioError(f"{path}: no such file")
+    if not path.is_file():
+        raise HandStudioError(f"{path}: not a regular file")
+    size = path.stat().st_size
+    if size == 0:
+        raise HandStudioError(f"{path}: file is empty")
+    if size > limit:
+        raise HandStudioError(f"{path}: {what} is {size} bytes, more than the {limit} this reader takes")
+    return size
+
+
+def read_text(path: Path, what: str) -> str:
+    check_file(path, MAX_TEXT_BYTES, what)
+    try:
+        return Path(path).read_text(encoding="utf-8", errors="strict")
+    except (OSError, UnicodeDecodeError) as e:
+        raise HandStudioError(f"{path}: cannot read the {what} ({e})") from None
+
+
+def numbers(tokens, where: str, count: int) -> np.ndarray:
+    """`count` finite floats from text tokens; HandStudioError naming `where` otherwise."""
+    if len(tokens) != count:
+        raise HandStudioError(f"{where}: expected {count} numbers, got {len(tokens)}")
+    try:
+        a = np.array([float(t) for t in tokens], dtype=np.float64)
+    except ValueError:
+        raise HandStudioError(f"{where}: not a number among the values") from None
+    if not np.isfinite(a).all():
+        raise HandStudioError(f"{where}: values must be finite")
+    return a
+
+
+def read_png(path: Path, expect_shape: tuple, modes: tuple, what: str):
+    """A PNG's pixels as an array, after checking (before decoding) that it is a PNG of
+    `expect_shape` (H, W) in one of `modes` (Pillow mode names)."""
+    from PIL import Image
+    check_file(path, 256 << 20, what)
+    try:
+        with Image.open(path) as im:
+            if im.format != "PNG":
+                raise HandStudioError(f"{path}: not a PNG file (format {im.format})")
+            if (im.height, im.width) != tuple(expect_shape):
+                raise HandStudioError(f"{path}: image is {im.width} x {im.height}, a {what} is "
+                                      f"{expect_shape[1]} x {expect_shape[0]}")
+            if im.mode not in modes:
+                raise HandStudioError(f"{path}: PNG mode {im.mode!r} is not a {what} "
+                                      f"({' or '.join(modes)})")
+            im.load()
+            return np.array(im)
+    except HandStudioError:
+        raise
+    except Exception as e:  # noqa: BLE001 - Pillow raises many types on corrupt files
+        raise HandStudioError(f"{path}: not a readable PNG image ({type(e).__name__}: {e})") from None
+
+
+def decode_png16(path, camera: Camera) -> np.ndarray:
+    """A 16-bit single-channel PNG of depth counts (ICVL, BigHand)."""
+    a = read_png(Path(path), camera.shape, ("I;16", "I;16B", "I;16L", "I"), "16-bit depth image")
+    if a.dtype != np.uint16:
+        if a.size and (a.min() < 0 or a.max() > 65535):
+            raise HandStudioError(f"{path}: pixel values outside the 16-bit range")
+        a = a.astype(np.uint16)
+    return a
+
+
+def save_png16(path, counts: np.ndarray) -> None:
+    from PIL import Image
+    Image.fromarray(np.asarray(counts, dtype=np.uint16)).save(str(path), format="PNG")
+
+
+def counts_of(depth_m: np.ndarray, unit_m: float, where: str) -> np.ndarray:
+    """(H, W) metres -> integer counts (0 = no reading), refusing what 16 bits cannot hold."""
+    z = np.asarray(depth_m, dtype=np.float64)
+    c = np.rint(np.where(np.isfinite(z) & (z > 0), z, 0.0) / unit_m)
+    if c.max(initial=0) > 65535:
+        raise HandStudioError(f"{where}: depth does not fit 16 bits")
+    return c.astype(np.uint16)

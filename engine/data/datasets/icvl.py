@@ -1,0 +1,155 @@
+"""ICVL Hand Posture Dataset (Tang et al., CVPR 2014), as it ships.
+
+    Training/labels.txt                 one line per frame: RELPATH u1 v1 d1 ... u16 v16 d16
+    Training/Depth/SEQUENCE/image_NNNN.png
+    Testing/test_seq_1.txt, test_seq_2.txt   (the same line format)
+    Testing/Depth/test_seq_1/image_NNNN.png
+
+Depth: 16-bit single-channel PNG, 320 x 240, millimetres. Camera: f = 241.42,
+c = (160, 120) (the values every ICVL loader uses). Labels are image coordinates: u, v in
+pixels, d in millimetres; they become camera-frame points x = (u - cx) d / fx,
+y = (v - cy) d / fy, z = d. RELPATH is relative to the Depth folder beside the labels file
+(or to the labels file's own folder).
+
+The 16 joints: Palm, then Thumb, Index, Middle, Ring, Pinky each root, mid, tip. In the
+21-point layout (a positional mapping; ICVL does not define its joints further): a finger's
+root, mid, tip are its MCP, PIP, tip, the thumb's its MCP, IP, tip; the palm centre is not
+the wrist, so ICVL scores 15 joints (no wrist, no DIPs, no thumb CMC).
+"""
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+
+from handstudio.engine.core.errors import HandStudioError
+from handstudio.engine.data.camera import Camera
+from handstudio.engine.data.datasets.base import (AnnotatedSequence, counts_of, decode_png16,
+                                                  layout_from_names, natural_key, numbers,
+                                                  read_text, save_png16)
+
+CAMERA = Camera(320, 240, 241.42, 241.42, 160.0, 120.0, None, 1e-3, "icvl")
+FINGERS = ("Thumb", "Index", "Middle", "Ring", "Pinky")
+JOINT_NAMES = ("Palm",) + tuple(f"{f}_{p}" for f in FINGERS for p in ("root", "mid", "tip"))
+_MAP = {"thumb_mcp": "Thumb_root", "thumb_ip": "Thumb_mid", "thumb_tip": "Thumb_tip"}
+for _f in FINGERS[1:]:
+    _MAP.update({f"{_f.lower()}_mcp": f"{_f}_root", f"{_f.lower()}_pip": f"{_f}_mid",
+                 f"{_f.lower()}_tip": f"{_f}_tip"})
+LAYOUT = layout_from_names(JOINT_NAMES, _MAP)
+LABEL_FILE = re.compile(r"^(labels|test_seq_\d+)\.txt$")
+decode = decode_png16
+
+
+def is_labels_file(path) -> bool:
+    p = Path(path)
+    if not p.is_file() or p.suffix.lower() != ".txt":
+        return False
+    try:
+        with open(p, encoding="utf-8", errors="replace") as fh:
+            line = fh.readline(1 << 16)
+    except OSError:
+        return False
+    return len(line.split()) == 1 + 3 * len(JOINT_NAMES)
+
+
+def labels_files(folder: Path) -> list:
+    return sorted((p for p in Path(folder).iterdir() if LABEL_FILE.match(p.name) and p.is_file()),
+                  key=lambda p: natural_key(p.name))
+
+
+def is_frame_file(path) -> bool:
+    """A PNG under a "Depth" folder whose parent holds an ICVL labels file."""
+    p = Path(path)
+    if p.suffix.lower() != ".png":
+        return False
+    for parent in p.parents:
+        if parent.name == "Depth":
+            return any(LABEL_FILE.match(q.name) for q in parent.parent.glob("*.txt"))
+    return False
+
+
+def read_icvl(path) -> list:
+    """[AnnotatedSequence], one per sequence folder named in the labels (a labels file, or a
+    folder holding labels.txt / test_seq_N.txt)."""
+    path = Path(path)
+    files = [path] if path.is_file() else labels_files(path)
+    if not files:
+        raise HandStudioError(f"{path}: not an ICVL folder (no labels.txt or test_seq_N.txt)")
+    out = []
+    for lf in files:
+        out.extend(_read_labels(lf))
+    return out
+
+
+def _read_labels(lf: Path) -> list:
+    text = read_text(lf, "ICVL labels file")
+    base = lf.parent / "Depth"
+    if not base.is_dir():
+        base = lf.parent
+    n = 3 * len(JOINT_NAMES)
+    groups = {}
+    for k, line in enumerate(text.splitlines(), 1):
+        tok = line.split()
+        if not tok:
+            continue
+        if len(tok) != 1 + n:
+            raise HandStudioError(f"{lf}: line {k}: expected a file name and {n} numbers, "
+                                  f"got {len(tok)} fields")
+        rel = Path(tok[0])
+        if rel.is_absolute() or ".." in rel.parts:
+            raise HandStudioError(f"{lf}: line {k}: {tok[0]!r} points outside the dataset")
+        uvd = numbers(tok[1:], f"{lf}: line {k}", n).reshape(-1, 3)
+        seq = rel.parts[0] if len(rel.parts) > 1 else lf.stem
+        groups.setdefault(seq, []).append((base / rel, uvd))
+    if not groups:
+        raise HandStudioError(f"{lf}: has no labelled frames")
+    out = []
+    for seq in sorted(groups, key=natural_key):
+        items = groups[seq]
+        missing = [str(f) for f, _ in items if not f.is_file()]
+        if missing:
+            raise HandStudioError(f"{lf}: {len(missing)} labelled frame(s) of {seq} are missing, "
+                                  f"e.g. {missing[0]}")
+        uvd = np.stack([u for _, u in items])
+        out.append(AnnotatedSequence(base / seq if (base / seq).is_dir() else lf.parent, seq, "",
+                                     "icvl", CAMERA, tuple(f for f, _ in items), JOINT_NAMES, LAYOUT,
+                                     decode, uvd_to_xyz(uvd, CAMERA), meta={"labels": str(lf)}))
+    return out
+
+
+def uvd_to_xyz(uvd: np.ndarray, camera: Camera) -> np.ndarray:
+    """(..., 3) pixels + millimetres -> metres in the camera frame."""
+    z = uvd[..., 2] * 1e-3
+    return np.stack([(uvd[..., 0] - camera.cx) / camera.fx * z, (uvd[..., 1] - camera.cy) / camera.fy * z,
+                     z], axis=-1)
+
+
+def xyz_to_uvd(xyz: np.ndarray, camera: Camera) -> np.ndarray:
+    z = xyz[..., 2]
+    return np.stack([xyz[..., 0] / z * camera.fx + camera.cx, xyz[..., 1] / z * camera.fy + camera.cy,
+                     z * 1e3], axis=-1)
+
+
+def write_icvl(folder, depths_m, joints21_m, sequence: str = "seq01", labels: str = "labels.txt") -> Path:
+    """Write frames in the ICVL layout (FOLDER/labels.txt, FOLDER/Depth/SEQUENCE/image_NNNN.png)
+    from (F, 21, 3) metres; the palm is written as the mean of the wrist and the middle MCP.
+    Appends to an existing labels file. For tests and for converting data."""
+    from handstudio.engine.model.joint_layout import JOINT_NAMES as L
+    folder = Path(folder)
+    d = folder / "Depth" / sequence
+    d.mkdir(parents=True, exist_ok=True)
+    j21 = np.asarray(joints21_m, dtype=np.float64)
+    lines = []
+    for i, z in enumerate(depths_m):
+        save_png16(d / f"image_{i:04d}.png", counts_of(z, CAMERA.depth_unit_m, f"ICVL frame {i}"))
+        j = np.empty((len(JOINT_NAMES), 3))
+        j[0] = 0.5 * (j21[i, L.index("wrist")] + j21[i, L.index("middle_mcp")])
+        for k, src in enumerate(LAYOUT):
+            if src >= 0:
+                j[src] = j21[i, k]
+        uvd = xyz_to_uvd(j, CAMERA)
+        lines.append(f"{sequence}/image_{i:04d}.png " + " ".join(f"{x:.6f}" for x in uvd.ravel()))
+    with open(folder / labels, "a", encoding="utf-8") as fh:
+        fh.write("\n".join(lines) + "\n")
+    return folder
