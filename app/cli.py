@@ -27,7 +27,10 @@ COMMANDS = [
     "handstudio.app.commands.fit",
     "handstudio.app.commands.train",
     "handstudio.app.commands.eval",
+    "handstudio.app.commands.eval_joints",
     "handstudio.app.commands.export",
+    "handstudio.app.commands.devices",
+    "handstudio.app.commands.record",
 ]
 
 PROG = "handstudio"

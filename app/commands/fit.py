@@ -16,8 +16,16 @@ def add_parser(subparsers) -> None:
                     "folders), with the model held fixed. Writes RESULT (open it with "
                     "`handstudio RESULT`, export it with `handstudio export`).")
     p.add_argument("frames", nargs="+",
-                   help="point clouds, depth images, recording folders or a subject folder "
-                        "(a depth image in a recording folder uses its camera.json)")
+                   help="point clouds, depth images, recording folders, RealSense recordings "
+                        "(.bag, .db3), a subject folder, or a public dataset's sequence (NYU, "
+                        "ICVL, MSRA15, HANDS2017; a depth image in a recording folder uses its "
+                        "camera.json)")
+    p.add_argument("--frames", dest="select", metavar="SEL",
+                   help="which frames of each recording: START:STOP:STEP (e.g. 0:300:10, ::10) "
+                        "or indices 1,5,9 (default: all)")
+    p.add_argument("--every", type=int, metavar="N", help="every Nth frame of each recording (= --frames ::N)")
+    p.add_argument("--format", help="read FRAMES as this public dataset format (nyu, icvl, msra, "
+                                    "bighand); default: recognised from the files")
     p.add_argument("--model", help="model file (default: the shipped model, else the template)")
     p.add_argument("--left", action="store_true", help="the data is of a left hand (mirror the model)")
     p.add_argument("--init", default="auto",
@@ -119,7 +127,14 @@ def run(args) -> int:
         raise HandStudioError(f"--cloud-points must be {MIN_POINTS}..{MAX_POINTS}, got {args.cloud_points}")
     _check_outputs(args)
     cam = _camera(args)
-    frames = load_frames(args.frames, cam, DepthOptions(max_points=args.points))
+    from handstudio.engine.data.inputs import parse_frame_selection
+    if args.every is not None and args.select:
+        raise HandStudioError("give either --frames or --every, not both")
+    if args.every is not None and args.every < 1:
+        raise HandStudioError(f"--every must be at least 1, got {args.every}")
+    select = slice(None, None, args.every) if args.every else parse_frame_selection(args.select)
+    frames = load_frames(args.frames, cam, DepthOptions(max_points=args.points), select=select,
+                         format=args.format)
     frames, notes = limit_points(frames, args.cloud_points)
     for note in notes:
         print(f"note: {note}", file=sys.stderr)

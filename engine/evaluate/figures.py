@@ -466,3 +466,68 @@ def offset_items(model, ks=(1, 2), levels: int = 1) -> tuple:
     items = [(verts, faces, m) for m in mags]
     titles = [f"k = {k + 1}" for k in ks]
     return items, titles
+
+
+FINGER_COLOURS = {"wrist": "tab:gray", "thumb": "tab:red", "index": "tab:orange",
+                  "middle": "tab:green", "ring": "tab:blue", "pinky": "tab:purple"}
+
+
+def plot_joint_errors(per_joint_mm: dict, thresholds_mm, fraction, out, title: str | None = None,
+                      mean_mm: float | None = None) -> Path:
+    """Joint error against annotations (engine.evaluate.joints), two panels:
+
+    left  : fraction of frames whose worst joint is within X mm, vs X (the curve hand
+            tracking papers report), with the 20 mm and 40 mm points labelled
+    right : mean error per joint of the 21-point layout (mm), coloured by finger; joints
+            the dataset does not annotate are marked "n/a"; a dashed line at the overall
+            mean
+    per_joint_mm : {joint name: mm or None}, in layout order
+    """
+    names = list(per_joint_mm)
+    if not names:
+        raise HandStudioError("plot_joint_errors: no joints")
+    t = _vector(thresholds_mm, "plot_joint_errors: thresholds")
+    f = _vector(fraction, "plot_joint_errors: fraction")
+    if t.shape != f.shape or (f < 0).any() or (f > 1).any():
+        raise HandStudioError("plot_joint_errors: fraction must be in [0, 1], one per threshold")
+    vals = [per_joint_mm[n] for n in names]
+    if any(v is not None and not np.isfinite(v) for v in vals):
+        raise HandStudioError("plot_joint_errors: per-joint errors must be finite or None")
+    fig = _figure(11.0, 4.2)
+    ax1, ax2 = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1, 1.6]})
+    ax1.plot(t, 100.0 * f, color="tab:blue", lw=2)
+    for x in (20.0, 40.0):
+        if t.min() <= x <= t.max():
+            y = 100.0 * float(np.interp(x, t, f))
+            ax1.plot([x], [y], "o", color="tab:blue")
+            ax1.annotate(f"{y:.0f}% within {x:.0f} mm", (x, y), textcoords="offset points",
+                         xytext=(6, -12), fontsize=8)
+    ax1.set_xlim(t.min(), t.max())
+    ax1.set_ylim(0, 100)
+    ax1.set_xlabel("max joint error threshold X (mm)")
+    ax1.set_ylabel("frames with every joint within X (%)")
+    ax1.grid(True, alpha=0.3)
+    ax1.set_title("worst joint per frame")
+    x = np.arange(len(names))
+    colours = [FINGER_COLOURS.get(n.split("_")[0], "tab:gray") for n in names]
+    heights = [0.0 if v is None else float(v) for v in vals]
+    ax2.bar(x, heights, color=colours)
+    top = max(heights + [mean_mm or 0.0, 1.0])
+    for i, v in enumerate(vals):
+        if v is None:
+            ax2.text(i, 0.02 * top, "n/a", ha="center", va="bottom", fontsize=7, rotation=90,
+                     color="0.4")
+    if mean_mm is not None:
+        ax2.axhline(mean_mm, ls="--", color="k", lw=1)
+        ax2.text(len(names) - 0.5, mean_mm, f" mean {mean_mm:.1f} mm", va="bottom", ha="right",
+                 fontsize=8)
+    ax2.set_xticks(x)
+    ax2.set_xticklabels(names, rotation=60, ha="right", fontsize=7)
+    ax2.set_ylabel("mean joint error (mm)")
+    ax2.set_ylim(0, 1.15 * top)
+    ax2.grid(True, axis="y", alpha=0.3)
+    ax2.set_title("per joint")
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    return _save(fig, out)

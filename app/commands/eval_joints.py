@@ -1,0 +1,109 @@
+"""`handstudio eval-joints DATASET --format F --out REPORT`: joint error against a dataset's
+annotations (engine.evaluate.joints).
+
+    handstudio eval-joints DATASET [--format nyu|icvl|msra|bighand] --out REPORT
+                           [--model MODEL] [--shape free|fixed] [--frames 0:300:10]
+                           [--points N] [--chunk C] [--schedule fast] [--left]
+                           [--scheduler ADDRESS] [--workers N] [--quiet]
+
+REPORT is a folder: report.json (mean error per joint and overall, the fraction of frames
+whose worst joint is within X mm for X = 0..80), joint_errors.npz and joint_errors.png.
+"""
+from __future__ import annotations
+
+import sys
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser(
+        "eval-joints", help="joint error of the fitted hand against a dataset's annotations",
+        description="Fit the model to the frames of a public dataset (NYU, ICVL, MSRA15, "
+                    "HANDS2017/BigHand; recognised from its layout or given by --format), place "
+                    "the fitted hand's joints in the datasets' common 21-point layout (fingertips "
+                    "on the skin) and report the mean 3D joint error per joint and overall, and "
+                    "the fraction of frames whose worst joint is within X mm (X = 0..80), as "
+                    "JSON and a PNG. Chunks of frames are fitted on the Dask cluster `handstudio "
+                    "eval` uses (a local one by default).")
+    p.add_argument("dataset", help="dataset file or folder (e.g. MSRA's P3, NYU's test/)")
+    p.add_argument("--format", help="nyu, icvl, msra (msra15) or bighand (hands2017); default: "
+                                    "recognised from the files")
+    p.add_argument("--out", required=True, metavar="REPORT", help="report folder to write")
+    p.add_argument("--model", help="model file (default: the shipped model, else the template)")
+    p.add_argument("--shape", choices=("free", "fixed"), default="free",
+                   help="free: fit a shape per chunk (default); fixed: keep the model's own shape "
+                        "(e.g. a subject's true model)")
+    p.add_argument("--left", action="store_true", help="the data is of a left hand (mirror the model)")
+    p.add_argument("--frames", metavar="SEL",
+                   help="frames of each sequence: START:STOP:STEP (e.g. 0:300:10, ::10) or 1,5,9")
+    p.add_argument("--points", type=int, default=1000, help="points per depth frame (default 1000)")
+    p.add_argument("--chunk", type=int, default=8, help="consecutive frames fitted together (default 8)")
+    from handstudio.engine.fit.schedules import DEFAULT_FIT, FIT_SCHEDULES
+    p.add_argument("--schedule", default=DEFAULT_FIT, choices=list(FIT_SCHEDULES),
+                   help=f"fit schedule (default {DEFAULT_FIT})")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="Dask scheduler (e.g. tcp://host:8786); default: a local cluster")
+    p.add_argument("--workers", type=int, default=2, help="local worker processes (default 2)")
+    p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    p.set_defaults(run=run)
+
+
+def run(args) -> int:
+    import signal
+
+    from handstudio.engine.core.atomic_file import check_writable
+    from handstudio.engine.core.cancel import Cancelled, CancelToken
+    from handstudio.engine.core.errors import HandStudioError
+    from handstudio.engine.data.datasets import open_dataset
+    from handstudio.engine.data.inputs import parse_frame_selection, select_indices
+    from handstudio.engine.evaluate.joints import (JointEvalOptions, evaluate_joints,
+                                                   save_joint_evaluation)
+    from handstudio.engine.model.store import default_model, load_any_model
+    from handstudio.engine.model.template import mirror_model
+
+    for name, v, lo in (("--points", args.points, 10), ("--chunk", args.chunk, 1),
+                        ("--workers", args.workers, 1)):
+        if v < lo:
+            raise HandStudioError(f"{name} must be at least {lo}, got {v}")
+    check_writable(args.out, folder=True)
+    select = parse_frame_selection(args.frames)
+    seqs = open_dataset(args.dataset, args.format)
+    if select is not None:
+        seqs = [s.subset(select_indices(len(s), select, s.name)) for s in seqs]
+    model = load_any_model(args.model) if args.model else default_model()
+    if args.left and model.side == "right":
+        model = mirror_model(model)
+    options = JointEvalOptions(points=args.points, schedule=args.schedule, shape=args.shape,
+                               chunk=args.chunk, n_workers=args.workers)
+    cancel = CancelToken()
+
+    def on_sigint(signum, frame):
+        if cancel.cancelled:
+            raise KeyboardInterrupt
+        cancel.cancel()
+        print("\nstopping (Ctrl-C again to abort at once)...", file=sys.stderr)
+
+    def progress(step, total, info):
+        if not args.quiet:
+            print(f"[{step:>4}/{total}] {info['seconds']:7.1f} s  {info['task']}", file=sys.stderr,
+                  flush=True)
+
+    old = signal.signal(signal.SIGINT, on_sigint)
+    try:
+        ev = evaluate_joints(seqs, model, options, scheduler=args.scheduler, progress=progress,
+                             cancel=cancel, dataset=str(args.dataset))
+    except Cancelled:
+        print("evaluation cancelled: nothing written", file=sys.stderr)
+        return 130
+    finally:
+        signal.signal(signal.SIGINT, old)
+    paths = save_joint_evaluation(ev, args.out)
+    r = ev.report
+    curve = dict(zip(r["frames_within"]["thresholds_mm"], r["frames_within"]["fraction"]))
+    print(f"{r['frames']} frames ({r['format']}, {len(r['joints_scored'])} joints scored): mean joint "
+          f"error {r['mean_mm']:.2f} mm (median {r['median_mm']:.2f}), worst joint per frame "
+          f"{r['worst_joint_mean_mm']:.2f} mm; frames with every joint within 20/40/80 mm: "
+          + "/".join(f"{100 * curve[t]:.0f}%" for t in (20.0, 40.0, 80.0)) + f" -> {paths['report']}")
+    fingers = ", ".join(f"{k} {v:.2f}" for k, v in r["per_finger_mm"].items() if v is not None)
+    print(f"  per finger (mm): {fingers}")
+    print(f"  figure: {paths['figure']}")
+    return 0

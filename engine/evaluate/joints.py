@@ -1,0 +1,229 @@
+"""Joint error against annotations: fit the model to a dataset's frames and compare the
+fitted hand's joints (engine.fit.joints, the 21-point layout) with the dataset's.
+
+    ev = evaluate_joints(open_dataset("P3"), model, JointEvalOptions(shape="free"))
+    save_joint_evaluation(ev, "report")      # report.json, joint_errors.npz, joint_errors.png
+
+Protocol. The frames are cut into chunks of consecutive frames of one sequence
+(`chunk`, default 8); each chunk is one fit (engine.fit.subject.fit_subject: every frame's
+pose found automatically, then the schedule's LM over the chunk's poses and, with
+shape="free", one shape beta for the chunk; shape="fixed" holds beta at the model's own
+(1, 0, ...), e.g. a subject's true model). Each chunk is a task on the Dask cluster
+`handstudio eval` uses (engine.evaluate.protocol: a LocalCluster of worker processes by
+default, or a scheduler address; cancel reaches the tasks once per LM iteration).
+
+Errors (millimetres): for every frame and annotated joint, the 3D distance between the
+fitted and the annotated joint; the report gives the mean per joint and overall (over every
+annotated joint of every frame), and the fraction of frames whose worst annotated joint is
+within X mm for X = 0, 1, ..., 80 (the curve hand-tracking papers report, e.g. Taylor et al.
+2016, Sun et al. 2015).
+"""
+from __future__ import annotations
+
+import time
+import uuid
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from handstudio.engine.core.errors import HandStudioError
+from handstudio.engine.model.joint_layout import FINGERS, JOINT_NAMES, N_JOINTS
+
+THRESHOLDS_MM = np.arange(0, 81, 1.0)
+REPORT = "report.json"
+FIGURE = "joint_errors.png"
+
+
+@dataclass(frozen=True)
+class JointEvalOptions:
+    """points   : points per frame (depth_to_frame's max_points)
+    schedule : fit schedule name (engine.fit.schedules)
+    shape    : "free" (a shape per chunk) or "fixed" (the model's own, beta = (1, 0, ...))
+    chunk    : frames per fit (consecutive frames of one sequence)
+    n_workers, processes : the default LocalCluster (ignored with a scheduler address)"""
+
+    points: int = 1000
+    schedule: str = "fast"
+    shape: str = "free"
+    chunk: int = 8
+    n_workers: int = 2
+    processes: bool = True
+
+
+@dataclass(frozen=True, eq=False)
+class JointEvaluation:
+    """report      : JSON-ready dict (see save_joint_evaluation)
+    errors_mm   : (F, 21) per frame and joint, NaN where the dataset has no such joint
+    predicted   : (F, 21, 3) fitted joints, metres
+    truth       : (F, 21, 3) annotated joints, metres (NaN rows: not annotated)
+    frames      : (F,) the frames' references (files)"""
+
+    report: dict
+    errors_mm: np.ndarray
+    predicted: np.ndarray
+    truth: np.ndarray
+    frames: tuple
+
+
+def task_fit_joints(model, wire, schedule_name: str, shape: str, event=None) -> dict:
+    """Fit one chunk of frames (a wire of engine.evaluate.protocol) and return the fitted
+    joints (F, 21, 3) m, beta, the fit's rmse/mae (mm) and seconds."""
+    from handstudio.engine.evaluate.protocol import _event_token, _frames_from_wire
+    from handstudio.engine.fit.joints import joints_of_frames
+    from handstudio.engine.fit.schedules import fit_schedule
+    from handstudio.engine.fit.subject import default_options, fit_subject
+
+    t0 = time.perf_counter()
+    frames = _frames_from_wire(wire)
+    sched = fit_schedule(schedule_name)
+    beta = None
+    if shape == "fixed":
+        sched = tuple(replace(s, free=tuple(g for g in s.free if g != "beta")) for s in sched)
+        beta = model.default_beta()
+    opts = default_options(model, schedule=sched)
+    res = fit_subject(model, frames, init="auto", beta=beta, options=opts,
+                      cancel=_event_token(event), score_truth=False)
+    return {"joints": joints_of_frames(model, res.thetas, res.beta), "beta": np.asarray(res.beta),
+            "rmse_mm": float(res.report["rmse_mm"]), "mae_mm": float(res.report["mae_mm"]),
+            "seconds": time.perf_counter() - t0, "init_seconds": float(res.report["init_seconds"])}
+
+
+def _chunks(seqs, size: int) -> list:
+    """[(sequence index, [frame indices])] of at most `size` consecutive frames each."""
+    out = []
+    for k, s in enumerate(seqs):
+        for a in range(0, len(s), size):
+            out.append((k, list(range(a, min(a + size, len(s))))))
+    return out
+
+
+def joint_errors(predicted: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """(F, 21) mm distances; NaN where the truth is NaN (not annotated)."""
+    return np.linalg.norm(np.asarray(predicted) - np.asarray(truth), axis=-1) * 1000.0
+
+
+def summarise(errors_mm: np.ndarray, thresholds=THRESHOLDS_MM) -> dict:
+    """Mean error per joint and overall, and the worst-joint curve (module docstring)."""
+    e = np.asarray(errors_mm, dtype=float)
+    if e.ndim != 2 or e.shape[1] != N_JOINTS or len(e) == 0:
+        raise HandStudioError(f"joint errors must be (frames, {N_JOINTS}), got {e.shape}")
+    annotated = ~np.isnan(e)
+    if not annotated.any():
+        raise HandStudioError("no annotated joint to compare with")
+    per = {}
+    for j, name in enumerate(JOINT_NAMES):
+        col = e[annotated[:, j], j]
+        per[name] = None if col.size == 0 else float(col.mean())
+    fingers = {}
+    for f in ("wrist",) + FINGERS:
+        cols = [j for j, n in enumerate(JOINT_NAMES) if n.split("_")[0] == f]
+        vals = e[:, cols][annotated[:, cols]]
+        fingers[f] = None if vals.size == 0 else float(vals.mean())
+    worst = np.nanmax(np.where(annotated, e, np.nan), axis=1)
+    frac = [float(np.mean(worst <= t)) for t in thresholds]
+    return {"mean_mm": float(e[annotated].mean()), "median_mm": float(np.median(e[annotated])),
+            "per_joint_mm": per, "per_finger_mm": fingers,
+            "joints_scored": [n for n in JOINT_NAMES if per[n] is not None],
+            "worst_joint_mean_mm": float(worst.mean()),
+            "frames_within": {"thresholds_mm": [float(t) for t in thresholds], "fraction": frac},
+            "frames": int(len(e))}
+
+
+def evaluate_joints(seqs, model, options: JointEvalOptions = JointEvalOptions(), scheduler=None,
+                    progress=None, cancel=None, dataset: str = "") -> JointEvaluation:
+    """Fit every frame of `seqs` (annotated sequences, engine.data.datasets) with `model` and
+    score the joints (module docstring). progress(step, total, info) after each chunk;
+    raises Cancelled when cancelled, HandStudioError for bad input or a failed task."""
+    from handstudio.engine.data.depth import DepthOptions
+    from handstudio.engine.evaluate.protocol import _Cluster, _frames_to_wire, _wait_all
+    from handstudio.engine.fit.schedules import fit_schedule
+
+    t_start = time.perf_counter()
+    seqs = list(seqs)
+    if not seqs or not any(len(s) for s in seqs):
+        raise HandStudioError(f"{dataset or 'dataset'}: no frames to evaluate")
+    if options.shape not in ("free", "fixed"):
+        raise HandStudioError(f"shape must be 'free' or 'fixed', got {options.shape!r}")
+    if options.chunk < 1 or options.points < 10:
+        raise HandStudioError("chunk must be >= 1 and points >= 10")
+    fit_schedule(options.schedule)                      # a bad name fails here, not on a worker
+    dopts = DepthOptions(max_points=options.points)
+    truth, refs = [], []
+    for s in seqs:
+        for i in range(len(s)):
+            truth.append(s.joints21(i))
+            refs.append(s.frame_ref(i))
+    chunks = _chunks(seqs, options.chunk)
+    with _Cluster(scheduler, options.n_workers, options.processes) as client:
+        from distributed import Event
+        event_name = f"handstudio-joints-cancel-{uuid.uuid4().hex}"
+        event = Event(event_name, client=client)
+        fut = {}
+        for c, (k, idx) in enumerate(chunks):
+            seq = seqs[k]
+            frames = [seq.frame(i, dopts) for i in idx]          # read here: workers need no files
+            w = client.scatter(_frames_to_wire(frames))
+            label = f"{seq.name} frames {idx[0]}..{idx[-1]}"
+            fut[("chunk", c)] = (client.submit(task_fit_joints, model, w, options.schedule, options.shape,
+                                               event_name, key=f"joints-{c}-{uuid.uuid4().hex[:8]}",
+                                               pure=False),
+                                 {"stage": "fit", "task": f"fitting {label}", "subject": seq.subject,
+                                  "K": model.K})
+        done = _wait_all(client, fut, progress, cancel, event, t_start)
+        results = [done[("chunk", c)].result() for c in range(len(chunks))]
+        del event
+    predicted = np.concatenate([r["joints"] for r in results])
+    truth = np.stack(truth)
+    errors = joint_errors(predicted, truth)
+    summary = summarise(errors)
+    per_seq = []
+    pos = 0
+    for s in seqs:
+        e = errors[pos:pos + len(s)]
+        pos += len(s)
+        ok = ~np.isnan(e)
+        per_seq.append({"name": s.name, "subject": s.subject, "frames": len(s),
+                        "mean_mm": float(e[ok].mean()) if ok.any() else None})
+    report = {
+        "kind": "handstudio-eval-joints", "version": 1, "dataset": dataset,
+        "format": seqs[0].format, "layout": list(JOINT_NAMES),
+        "model": {"K": int(model.K), "side": model.side, "name": str(model.meta.get("name", ""))},
+        "options": asdict(options), **summary,
+        "sequences": per_seq,
+        "fits": {"chunks": len(chunks), "rmse_mm": [r["rmse_mm"] for r in results],
+                 "mae_mm": [r["mae_mm"] for r in results],
+                 "seconds": [r["seconds"] for r in results]},
+        "tips": "fingertips on the limit surface where the distal bone's ray leaves the "
+                "template's skin (engine.fit.joints)",
+        "seconds": float(time.perf_counter() - t_start),
+    }
+    return JointEvaluation(report, errors, predicted, truth, tuple(refs))
+
+
+def save_joint_evaluation(ev: JointEvaluation, out) -> dict:
+    """Write folder `out`: report.json, joint_errors.npz (errors_mm, predicted, truth) and
+    joint_errors.png. Returns {"report", "figure", "arrays"} paths."""
+    import json
+
+    from handstudio.engine.core.npz import write_npz_atomic
+    from handstudio.engine.evaluate.figures import plot_joint_errors
+
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise HandStudioError(f"{out}: exists and is not a folder (the report is a folder)")
+    out.mkdir(parents=True, exist_ok=True)
+    rep = ev.report
+    title = (f"{rep['format'].upper()} {rep['dataset'] or ''}: {rep['frames']} frames, mean joint "
+             f"error {rep['mean_mm']:.1f} mm").replace("  ", " ")
+    fig = plot_joint_errors(rep["per_joint_mm"], rep["frames_within"]["thresholds_mm"],
+                            rep["frames_within"]["fraction"], out / FIGURE, title=title,
+                            mean_mm=rep["mean_mm"])
+    write_npz_atomic(out / "joint_errors.npz", {"errors_mm": ev.errors_mm, "predicted": ev.predicted,
+                                                "truth": ev.truth,
+                                                "layout": np.array(JOINT_NAMES, dtype="U16")})
+    doc = dict(rep, figure=FIGURE, arrays="joint_errors.npz", frame_refs=list(ev.frames))
+    tmp = out / (REPORT + ".tmp")
+    tmp.write_text(json.dumps(doc, indent=2, allow_nan=False, default=float))
+    tmp.replace(out / REPORT)
+    return {"report": str(out / REPORT), "figure": str(fig), "arrays": str(out / "joint_errors.npz")}
