@@ -3,9 +3,14 @@
     python -m benchmarks.depth_pipeline [--seconds 3] [--points 2000]
 
 Input: the four real SR305 frames of examples/sr305-right-open-hand, (a) at their own
-640 x 480, and (b) re-rendered into a Kinect v2 depth image (512 x 424, mm, the kinect2
+640 x 480, (b) re-rendered into a Kinect v2 depth image (512 x 424, mm, the kinect2
 preset with its lens distortion) by projecting their back-projected points with a
-z-buffer - the geometry a Kinect v2 at the same place would see (hand, forearm, body).
+z-buffer - the geometry a Kinect v2 at the same place would see (hand, forearm, body) -
+and (c) re-rendered the same way into a RealSense D435's 848 x 480 depth stream (1 mm
+units) and written to a RealSense recording: a .db3 by the SDK's own recorder (through a
+software_device) when pyrealsense2 is installed, else a RealSense-Viewer-layout .bag; (c)
+is timed from the recording - reading and decoding each frame (engine.data.rsbag) through
+to the segmented cloud.
 The measured pipeline is engine.data.depth.depth_to_frame with default options (automatic
 segmentation, 2000 points, normals). Baseline in the same run: the same pipeline with
 backend="numpy" (plain numpy edge detection and component statistics, scipy Dijkstra).
@@ -20,12 +25,54 @@ from pathlib import Path
 
 import numpy as np
 
-from handstudio.engine.data.camera import camera_preset
+from handstudio.engine.data.camera import Camera, camera_preset
 from handstudio.engine.data.depth import (DepthOptions, depth_to_frame, depth_to_points,
                                           load_depth_image)
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "sr305-right-open-hand"
 NAMES = ["30", "70", "110", "150"]
+# a D435's depth stream at 848 x 480 (typical factory intrinsics; 1 mm units)
+D435_848 = Camera(848, 480, 424.7, 424.7, 423.6, 239.4, None, 1e-3, "realsense-d435-848x480")
+
+
+def realsense_recording(depths, cam, folder):
+    """The frames as a RealSense recording: (path, how it was written)."""
+    from handstudio.engine.data.realsense import SDKRecorder, realsense_available
+    from handstudio.engine.data.sources import CallbackSource
+    if realsense_available() is None:
+        path = Path(folder) / "d435.db3"
+        src = CallbackSource(lambda i, t: depths[i] if i < len(depths) else None, cam, 30.0,
+                             speed=0, name="benchmark")
+        rec = SDKRecorder(path, src)
+        src.start()
+        src._thread.join(120)
+        rec.close()
+        return path, "db3 (pyrealsense2 SDK recorder)"
+    from handstudio.engine.data.rsbag import write_bag
+    return write_bag(Path(folder) / "d435.bag", cam, depths), "bag (rosbags, RealSense Viewer layout)"
+
+
+def rate_from_recording(rec, options, seconds):
+    """(frames per wall second, frames per CPU second of this process, ms per frame
+    reading + decoding, ms per frame of each frame) reading, decoding and segmenting
+    frames from a recording. The CPU-time rate is the one to read on a shared machine."""
+    n = len(rec)
+    for i in range(n):                              # warm-up
+        depth_to_frame(rec.depth(i), rec.camera, options)
+    count, t0, c0 = 0, time.perf_counter(), time.process_time()
+    t_read = 0.0
+    per = np.zeros(n)
+    while time.perf_counter() - t0 < seconds or count < 2 * n:
+        i = count % n
+        t = time.perf_counter()
+        z = rec.depth(i)
+        t_read += time.perf_counter() - t
+        depth_to_frame(z, rec.camera, options)
+        per[i] += time.perf_counter() - t
+        count += 1
+    elapsed, cpu = time.perf_counter() - t0, time.process_time() - c0
+    counts = np.array([(count + n - 1 - i) // n for i in range(n)])
+    return count / elapsed, count / cpu, 1000.0 * t_read / count, (per / counts * 1000).round(2).tolist()
 
 
 def rerender(z_src, cam_src, cam_dst):
@@ -87,6 +134,16 @@ def main(argv=None):
     fps_kb, per_kb = rate(kinect, k2, base, args.seconds)
     fps_n, per_n = rate(native, sr, opts, args.seconds)
     fps_nb, _ = rate(native, sr, base, args.seconds)
+    import tempfile
+
+    from handstudio.engine.data.rsbag import read_realsense
+    d435 = [rerender(z, sr, D435_848) for z in native]
+    with tempfile.TemporaryDirectory() as tmp:
+        rec_path, written = realsense_recording(d435, D435_848, tmp)
+        rec = read_realsense(rec_path)
+        fps_rs, cpu_rs, read_ms, per_rs = rate_from_recording(rec, opts, args.seconds)
+        fps_rsb, cpu_rsb, _, _ = rate_from_recording(rec, base, args.seconds)
+        seg_rs = {n: depth_to_frame(rec.depth(i), rec.camera, opts).n_points for i, n in enumerate(NAMES)}
     result = {
         "benchmark": "depth_pipeline",
         "input": "4 real SR305 frames; re-rendered to Kinect v2 512x424 and native 640x480",
@@ -100,8 +157,19 @@ def main(argv=None):
         "ms_per_frame_640x480": per_n,
         "baseline_fps_640x480": round(fps_nb, 1),
         "speedup_640x480": round(fps_n / fps_nb, 2),
+        "fps_realsense_848x480_from_recording": round(fps_rs, 1),
+        "cpu_fps_realsense_848x480_from_recording": round(cpu_rs, 1),
+        "ms_per_frame_realsense_848x480": per_rs,
+        "realsense_read_decode_ms_per_frame": round(read_ms, 2),
+        "baseline_fps_realsense_848x480_from_recording": round(fps_rsb, 1),
+        "baseline_cpu_fps_realsense_848x480": round(cpu_rsb, 1),
+        "speedup_realsense_848x480": round(cpu_rs / cpu_rsb, 2),
+        "realsense_recording": written,
+        "realsense_points": seg_rs,
         "goal_fps": 60,
         "meets_goal_512x424": bool(fps_k >= 60),
+        "meets_goal_realsense_848x480": bool(fps_rs >= 60),
+        "meets_goal_realsense_848x480_cpu_time": bool(cpu_rs >= 60),
         "segmentation_512x424": seg,
     }
     print(json.dumps(result))

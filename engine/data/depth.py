@@ -94,16 +94,22 @@ def depth_counts_to_metres(raw: np.ndarray, unit_m: float, where: str = "depth i
     if not (np.isfinite(unit_m) and 0 < unit_m <= 1):
         raise HandStudioError(f"{where}: depth unit must be in (0, 1] metres, got {unit_m}")
     z = raw.astype(np.float32, copy=True)
-    bad = ~np.isfinite(z)
-    if bad.any():
-        z[bad] = 0
-    if (z < 0).any():
-        raise HandStudioError(f"{where}: depth image has negative values (min {float(z.min()):g})")
+    if not np.issubdtype(raw.dtype, np.unsignedinteger):     # (counts from 16-bit files are >= 0)
+        bad = ~np.isfinite(z)
+        if bad.any():
+            z[bad] = 0
+        if (z < 0).any():
+            raise HandStudioError(f"{where}: depth image has negative values (min {float(z.min()):g})")
     z *= np.float32(unit_m)
-    valid = z > 0
-    if not valid.any():
-        raise HandStudioError(f"{where}: depth image has no valid pixels (all zero or NaN)")
-    med = float(np.median(z[valid]))
+    # the plausibility check needs a median, not an exact one: every 4th row and column
+    # (a 16th of the pixels; all of them if that sample has no reading)
+    sample = z[::4, ::4] if z.ndim == 2 else z
+    vals = sample[sample > 0]
+    if vals.size == 0:
+        vals = z[z > 0]
+        if vals.size == 0:
+            raise HandStudioError(f"{where}: depth image has no valid pixels (all zero or NaN)")
+    med = float(np.median(vals))
     lo, hi = PLAUSIBLE_DEPTH_M
     if med < lo:
         raise HandStudioError(

@@ -292,6 +292,9 @@ def _decode_compressed(msg, camera: Camera, where: str) -> np.ndarray:
     if size != (camera.width, camera.height):
         raise HandStudioError(f"{where}: PNG is {size[0]} x {size[1]}, the stream "
                               f"{camera.width} x {camera.height}")
+    fast = _png16_unfiltered(data, camera)
+    if fast is not None:
+        return fast
     import io
 
     from PIL import Image
@@ -304,6 +307,37 @@ def _decode_compressed(msg, camera: Camera, where: str) -> np.ndarray:
     if a.shape != camera.shape:
         raise HandStudioError(f"{where}: depth PNG has shape {a.shape}, expected {camera.shape}")
     return a.astype(np.uint16, copy=False)
+
+
+def _png16_unfiltered(data: bytes, camera: Camera):
+    """The SDK's own depth PNGs (16-bit grey, not interlaced, every row filter 0: the SDK
+    writes them so) decoded with zlib alone, about a third faster than Pillow; None for any
+    other PNG (Pillow decodes those)."""
+    import zlib
+    h, w = camera.height, camera.width
+    if data[24:29] != bytes([16, 0, 0, 0, 0]):           # bit depth, colour, comp., filter, interlace
+        return None
+    idat, pos = [], 8
+    while pos + 8 <= len(data):
+        n = int.from_bytes(data[pos:pos + 4], "big")
+        kind = data[pos + 4:pos + 8]
+        if kind == b"IDAT":
+            idat.append(data[pos + 8:pos + 8 + n])
+        elif kind == b"IEND":
+            break
+        pos += 12 + n
+    need = h * (1 + 2 * w)
+    try:
+        d = zlib.decompressobj()
+        raw = d.decompress(b"".join(idat), need + 1)
+    except zlib.error:
+        return None
+    if len(raw) != need:
+        return None
+    rows = np.frombuffer(raw, np.uint8).reshape(h, 1 + 2 * w)
+    if rows[:, 0].any():                                  # a filtered row: leave it to Pillow
+        return None
+    return np.ascontiguousarray(rows[:, 1:]).view(">u2").astype(np.uint16)
 
 
 class _Ros2:
