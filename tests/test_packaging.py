@@ -119,7 +119,8 @@ def test_wheel_contents(tmp_path):
     assert tops == {"handstudio"}, tops
     for needed in ("handstudio/app/cli.py", "handstudio/app/view3d.py",
                    "handstudio/engine/model/hand_model.py", "handstudio/engine/surface/loop.py",
-                   "handstudio/resources/__init__.py", "handstudio/resources/template_right.npz"):
+                   "handstudio/resources/__init__.py", "handstudio/resources/template_right.npz",
+                   "handstudio/engine/data/datasets/nyu.py", "handstudio/engine/data/rsbag.py"):
         assert needed in names, needed
     assert any(re.match(r"handstudio/resources/LICENSE", n) for n in names)
     for part in ("app", "engine"):              # every module of the tree is in the wheel
@@ -143,3 +144,15 @@ def test_readme_test_command_is_what_ci_runs():
     assert m, ".ci/run must define TEST_COMMAND=..."
     cmd = m.group(1).strip().strip("'")
     assert cmd in readme, f"README does not show the CI test command: {cmd}"
+
+
+def test_every_source_package_is_listed_in_pyproject():
+    """A new subpackage not in [tool.setuptools] packages would be left out of the wheel."""
+    import tomllib
+    listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    found = set()
+    for part in ("app", "engine", "resources"):
+        for init in (ROOT / part).rglob("__init__.py"):
+            rel = init.parent.relative_to(ROOT).parts
+            found.add(".".join(("handstudio",) + rel))
+    assert found - listed == set(), f"packages missing from pyproject.toml: {sorted(found - listed)}"
