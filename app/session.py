@@ -106,22 +106,56 @@ class Session:
         return i
 
 
+def _absolute_ref(ref: str) -> str:
+    """A frame reference with its file made absolute ("FILE.db3#i" keeps its "#i")."""
+    from handstudio.engine.data.rsbag import FRAME_SEP, SUFFIXES
+    head, sep, tail = str(ref).rpartition(FRAME_SEP)
+    if sep and Path(head).suffix.lower() in SUFFIXES and tail.isdigit():
+        return f"{Path(head).resolve()}{FRAME_SEP}{tail}"
+    return str(Path(ref).resolve())
+
+
 def _recording_refs(rec, options):
-    return [FrameRef(Path(f).name, loader=(lambda i=i: rec.frame(i, options)),
-                     path=str(Path(f).resolve()))
-            for i, f in enumerate(rec.files)]
+    """One FrameRef per frame of any recording (folder, RealSense file, dataset sequence)."""
+    return [FrameRef(rec.frame_label(i), loader=(lambda i=i: rec.frame(i, options)),
+                     path=_absolute_ref(rec.frame_ref(i)))
+            for i in range(len(rec))]
+
+
+def is_recording_file(path) -> bool:
+    """A RealSense recording (.bag, .db3): opens as a subject, like a recording folder."""
+    from handstudio.engine.data.rsbag import is_realsense_file
+    return is_realsense_file(path)
 
 
 def entries_for_folder(path, options: DepthOptions | None = None) -> list:
-    """SubjectEntries for a recording folder (one subject) or a dataset folder (one per
-    subject). HandStudioError (naming the folder) if it is neither."""
-    from handstudio.engine.data.recording import (is_recording, read_dataset, read_recording,
-                                                  read_subject)
+    """SubjectEntries for a recording (a folder, or a RealSense .bag/.db3 file: one
+    subject), a dataset folder (one per subject), or a public dataset's file or folder
+    (NYU, ICVL, MSRA15, HANDS2017: one per subject it names). HandStudioError (naming the
+    path) if it is none of these."""
+    from handstudio.engine.data.datasets import detect_format, group_by_subject, open_dataset
+    from handstudio.engine.data.recording import (is_recording, open_recording, read_dataset,
+                                                  read_recording, read_subject)
 
     options = options or DEFAULT_DEPTH_OPTIONS
     path = Path(path)
-    if not path.is_dir():
+    if is_recording_file(path):
+        rec = open_recording(path)
+        return [SubjectEntry(path.stem, _recording_refs(rec, options), rec.group, str(path))]
+    if not path.is_dir() and detect_format(path) is None:
         raise HandStudioError(f"{path}: not a folder")
+    if not path.is_dir() or (not is_recording(path) and not (path / "subject.json").is_file()
+                             and detect_format(path)):
+        out = []
+        for name, seqs in group_by_subject(open_dataset(path)):
+            refs = []
+            for seq in seqs:
+                for r in _recording_refs(seq, options):
+                    if len(seqs) > 1:
+                        r.label = f"{seq.name.split('/')[-1]}/{r.label}"
+                    refs.append(r)
+            out.append(SubjectEntry(name, refs, None, str(seqs[0].path)))
+        return out
     if is_recording(path):
         rec = read_recording(path)
         return [SubjectEntry(path.name, _recording_refs(rec, options), rec.group, str(path))]
@@ -135,7 +169,7 @@ def entries_for_folder(path, options: DepthOptions | None = None) -> list:
         for rec in s.recordings:
             many = len(s.recordings) > 1
             for r in _recording_refs(rec, options):
-                if many:
+                if many and not r.label.startswith(rec.path.name):
                     r.label = f"{rec.path.name}/{r.label}"
                 refs.append(r)
         out.append(SubjectEntry(s.name, refs, s.group, str(s.path)))
