@@ -154,3 +154,31 @@ def test_record_a_replay_to_the_sdk_format_and_to_a_folder(synth_recording, tmp_
         np.testing.assert_array_equal(b.depth(i), src.depth(i))
     assert cli.main(["record", "--source", str(folder), "--out", str(tmp_path / "copy.db3")]) == 2
     assert "exists" in capsys.readouterr().err
+
+
+def test_train_and_eval_read_datasets_whose_subjects_are_recordings(tmp_path, capsys):
+    """The same synthetic subjects as recording folders and as .bag files give the same
+    frames to `train` and `eval` (engine.evaluate.protocol.load_subjects); `train` runs."""
+    from handstudio.engine.data.depth import DepthOptions
+    from handstudio.engine.data.recording import read_dataset, read_recording
+    from handstudio.engine.data.rsbag import write_bag
+    from handstudio.engine.data.synth import generate_dataset
+    from handstudio.engine.evaluate.protocol import EvalOptions, load_subjects
+    generate_dataset(tmp_path / "folders", 2, 2, kind="2.5d", seed=1, camera="sr305", depth_format="png")
+    bags = tmp_path / "bags"
+    bags.mkdir()
+    for s in ("subject-000", "subject-001"):
+        rec = read_recording(tmp_path / "folders" / s / "recording")
+        write_bag(bags / f"{s}.bag", rec.camera, [rec.depth(i) for i in range(len(rec))])
+    opts = DepthOptions(max_points=300)
+    for a, b in zip(read_dataset(tmp_path / "folders"), read_dataset(bags)):
+        assert a.name == b.name
+        for fa, fb in zip(a.frames(opts), b.frames(opts)):
+            np.testing.assert_array_equal(fa.points, fb.points)
+    na, _, fa = load_subjects(tmp_path / "folders", EvalOptions(points=200))
+    nb, _, fb = load_subjects(bags, EvalOptions(points=200))
+    assert na == nb and all(np.array_equal(x.points, y.points) for p, q in zip(fa, fb) for x, y in zip(p, q))
+    assert cli.main(["train", str(bags), "--components", "1", "--iterations", "1", "--repeats", "1",
+                     "--points", "100", "--max-frames", "1", "--out", str(tmp_path / "m.npz"),
+                     "--quiet"]) == 0
+    assert "trained K=1 on 2 subjects, 2 frames" in capsys.readouterr().out
