@@ -19,7 +19,8 @@ from handstudio.engine.data.depth import DepthOptions, depth_counts_to_metres, d
 from handstudio.engine.data.frame import Frame
 from handstudio.engine.model.joint_layout import JOINT_NAMES, N_JOINTS
 
-MAX_TEXT_BYTES = 512 << 20          # an annotation text file larger than this is refused
+MAX_TEXT_BYTES = 4 << 30            # an annotation text file larger than this is refused
+                                    # (BigHand's training annotation is about 0.7 GB)
 MAX_MAT_BYTES = 2 << 30             # joint_data.mat
 
 
@@ -143,9 +144,20 @@ def check_file(path: Path, limit: int, what: str) -> int:
 
 
 def read_text(path: Path, what: str) -> str:
+    """A small text file (joint.txt) whole."""
+    return "".join(text_lines(path, what))
+
+
+def text_lines(path: Path, what: str):
+    """The lines of an annotation text file, read as they come (a large file is never held
+    whole); HandStudioError naming the file if it is not readable UTF-8 text."""
     check_file(path, MAX_TEXT_BYTES, what)
     try:
-        return Path(path).read_text(encoding="utf-8", errors="strict")
+        with open(path, encoding="utf-8", errors="strict") as fh:
+            for line in fh:
+                if len(line) > 1 << 20:
+                    raise HandStudioError(f"{path}: a line of more than 1 MiB: not a {what}")
+                yield line
     except (OSError, UnicodeDecodeError) as e:
         raise HandStudioError(f"{path}: cannot read the {what} ({e})") from None
 
@@ -155,7 +167,7 @@ def numbers(tokens, where: str, count: int) -> np.ndarray:
     if len(tokens) != count:
         raise HandStudioError(f"{where}: expected {count} numbers, got {len(tokens)}")
     try:
-        a = np.array([float(t) for t in tokens], dtype=np.float64)
+        a = np.array(tokens, dtype=np.float64)
     except ValueError:
         raise HandStudioError(f"{where}: not a number among the values") from None
     if not np.isfinite(a).all():

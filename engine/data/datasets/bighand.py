@@ -22,7 +22,7 @@ import numpy as np
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data.camera import Camera
 from handstudio.engine.data.datasets.base import (AnnotatedSequence, counts_of, decode_png16,
-                                                  layout_from_names, numbers, read_text, save_png16)
+                                                  layout_from_names, numbers, save_png16, text_lines)
 
 CAMERA = Camera(640, 480, 475.065948, 475.065857, 315.944855, 245.287079, None, 1e-3, "sr300-hands2017")
 JOINT_NAMES = ("Wrist", "TMCP", "IMCP", "MMCP", "RMCP", "PMCP", "TPIP", "TDIP", "TTIP", "IPIP", "IDIP",
@@ -72,12 +72,11 @@ def read_bighand(path) -> list:
 
 
 def _read(af: Path) -> AnnotatedSequence:
-    text = read_text(af, "BigHand annotation file")
     images = af.parent / "images"
     base = images if images.is_dir() else af.parent
     n = 3 * len(JOINT_NAMES)
     names, joints = [], []
-    for k, line in enumerate(text.splitlines(), 1):
+    for k, line in enumerate(text_lines(af, "BigHand annotation file"), 1):
         tok = line.split()
         if not tok:
             continue

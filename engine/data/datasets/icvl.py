@@ -27,7 +27,7 @@ from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data.camera import Camera
 from handstudio.engine.data.datasets.base import (AnnotatedSequence, counts_of, decode_png16,
                                                   layout_from_names, natural_key, numbers,
-                                                  read_text, save_png16)
+                                                  save_png16, text_lines)
 
 CAMERA = Camera(320, 240, 241.42, 241.42, 160.0, 120.0, None, 1e-3, "icvl")
 FINGERS = ("Thumb", "Index", "Middle", "Ring", "Pinky")
@@ -83,13 +83,12 @@ def read_icvl(path) -> list:
 
 
 def _read_labels(lf: Path) -> list:
-    text = read_text(lf, "ICVL labels file")
     base = lf.parent / "Depth"
     if not base.is_dir():
         base = lf.parent
     n = 3 * len(JOINT_NAMES)
     groups = {}
-    for k, line in enumerate(text.splitlines(), 1):
+    for k, line in enumerate(text_lines(lf, "ICVL labels file"), 1):
         tok = line.split()
         if not tok:
             continue
