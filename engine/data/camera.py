@@ -162,8 +162,13 @@ class Camera:
 
     def back_project_pixels(self, u: np.ndarray, v: np.ndarray, z: np.ndarray) -> np.ndarray:
         """Integer pixels u (N,), v (N,) with depths z (N,) metres -> (N, 3) points."""
-        r = self.rays()
-        return np.stack([r[v, u, 0] * z, r[v, u, 1] * z, np.asarray(z, dtype=np.float64)], axis=1)
+        r = self.rays().reshape(-1, 2)[np.asarray(v) * self.width + np.asarray(u)]   # (N, 2)
+        z = np.asarray(z, dtype=np.float64)
+        out = np.empty((z.shape[0], 3))
+        np.multiply(r[:, 0], z, out=out[:, 0])
+        np.multiply(r[:, 1], z, out=out[:, 1])
+        out[:, 2] = z
+        return out
 
     def project(self, points: np.ndarray) -> np.ndarray:
         """(N, 3) camera-frame points -> (N, 2) pixel coordinates (u, v), distortion applied."""

@@ -2,7 +2,8 @@
 segmentation, subsampling to a point budget, and normals from the depth image.
 
 Everything is vectorised over pixels; the only full-image work is a handful of
-elementwise operations and one connected-component labelling (scipy.ndimage.label).
+elementwise operations and one connected-component labelling (scipy.ndimage.label; the
+numba backend's label_stats_nb numbers components the same way).
 Normals are computed only at the points that survive subsampling, by central
 differences of the back-projected neighbours in the depth grid.
 
@@ -93,14 +94,16 @@ def depth_counts_to_metres(raw: np.ndarray, unit_m: float, where: str = "depth i
         raise HandStudioError(f"{where}: depth must be integer or float, got dtype {raw.dtype}")
     if not (np.isfinite(unit_m) and 0 < unit_m <= 1):
         raise HandStudioError(f"{where}: depth unit must be in (0, 1] metres, got {unit_m}")
-    z = raw.astype(np.float32, copy=True)
-    if not np.issubdtype(raw.dtype, np.unsignedinteger):     # (counts from 16-bit files are >= 0)
+    if np.issubdtype(raw.dtype, np.unsignedinteger):         # counts from 16-bit files: >= 0
+        z = np.multiply(raw, np.float32(unit_m), dtype=np.float32)
+    else:
+        z = raw.astype(np.float32, copy=True)
         bad = ~np.isfinite(z)
         if bad.any():
             z[bad] = 0
         if (z < 0).any():
             raise HandStudioError(f"{where}: depth image has negative values (min {float(z.min()):g})")
-    z *= np.float32(unit_m)
+        z *= np.float32(unit_m)
     # the plausibility check needs a median, not an exact one: every 4th row and column
     # (a 16th of the pixels; all of them if that sample has no reading)
     sample = z[::4, ::4] if z.ndim == 2 else z
@@ -354,13 +357,20 @@ def segment_mask(z: np.ndarray, camera: Camera, o: DepthOptions, valid=None, kee
         return keep
     if mode == "box":
         return _segment_box(z, camera, o, keep, where)
-    labels, n = ndimage.label(keep, structure=_FOUR)
+    stats = None
+    if o.backend == "numba":        # labels and the components' statistics in one pass
+        from handstudio.engine.data.depth_kernels import label_stats_nb
+        labels, n, count, sz, szz = label_stats_nb(np.ascontiguousarray(keep),
+                                                   np.ascontiguousarray(z, dtype=np.float32))
+        stats = (count, sz, szz)
+    else:
+        labels, n = ndimage.label(keep, structure=_FOUR)
     if n == 0:
         raise HandStudioError(f"{where}: no depth readings between {o.min_depth_m} and {o.max_depth_m} m")
     if mode == "seed":
         return _segment_seed(z, camera, o, labels, where)
     if mode == "auto":
-        return _segment_auto(z, camera, o, labels, n, where)
+        return _segment_auto(z, camera, o, labels, n, where, stats)
     raise HandStudioError(f"unknown segmentation mode {mode!r} (auto, seed, box, none)")
 
 
@@ -420,11 +430,13 @@ def _segment_seed(z, camera, o, labels, where):
     return out
 
 
-def _segment_auto(z, camera, o, labels, n, where):
+def _segment_auto(z, camera, o, labels, n, where, stats=None):
     # physical (one-sided) area and mean depth of every component
     lab = labels.ravel()
     zf = z.ravel()
-    if o.backend == "numba":
+    if stats is not None:
+        count, sz, szz = stats
+    elif o.backend == "numba":
         from handstudio.engine.data.depth_kernels import component_stats_nb
         count, sz, szz = component_stats_nb(labels, z, n)
     else:
@@ -469,7 +481,8 @@ def _extents(p):
     q = p - p.mean(axis=0)
     _, vecs = np.linalg.eigh(q.T @ q)
     t = q @ vecs[:, ::-1]
-    return np.percentile(t, 99, axis=0) - np.percentile(t, 1, axis=0)
+    lo, hi = np.percentile(t, [1, 99], axis=0)
+    return hi - lo
 
 
 def _plausible_hand(p, u, v, camera, border_px=2, pixel_stride=1):
@@ -544,10 +557,22 @@ def _hand_by_geodesic(z, camera, o, comp, u, v, p):
     # step of it does (3 x 3 dilation on the node grid, nearest-node upsampling)
     grid = np.zeros(sub.shape, dtype=bool)
     grid[vv[best], uu[best]] = True
-    grid = ndimage.binary_dilation(grid, structure=np.ones((3, 3), dtype=bool))
+    grid = _dilate3(grid)
     gv = np.minimum((v + s // 2) // s, hs - 1)
     gu = np.minimum((u + s // 2) // s, ws - 1)
     return grid[gv, gu]
+
+
+def _dilate3(m: np.ndarray) -> np.ndarray:
+    """3 x 3 binary dilation (outside the grid counts as False): as
+    ndimage.binary_dilation(m, np.ones((3, 3))), by shifted ORs (faster on small grids)."""
+    rows = m.copy()
+    rows[1:] |= m[:-1]
+    rows[:-1] |= m[1:]
+    out = rows.copy()
+    out[:, 1:] |= rows[:, :-1]
+    out[:, :-1] |= rows[:, 1:]
+    return out
 
 
 def _scipy_geodesic(node_id, vv, uu, pts, zs, o, s):

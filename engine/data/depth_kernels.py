@@ -143,3 +143,67 @@ def _pop(hk, hv, size):
         hv[c], hv[i] = hv[i], hv[c]
         i = c
     return size
+
+
+@njit(cache=True, nogil=True)
+def _root(parent, a):
+    while parent[a] != a:
+        parent[a] = parent[parent[a]]
+        a = parent[a]
+    return a
+
+
+@njit(cache=True, nogil=True)
+def label_stats_nb(keep, z):
+    """4-connected components of `keep` numbered 1..n in raster order of their first pixel
+    (scipy.ndimage.label's numbering), and per label 0..n the pixel count, sum of z and
+    sum of z^2: (labels (H, W) int32, n, count, sz, szz). Two passes, union-find."""
+    H, W = keep.shape
+    lab = np.zeros((H, W), dtype=np.int32)
+    parent = np.zeros(H * W // 2 + W + 2, dtype=np.int32)
+    nxt = 1
+    for i in range(H):
+        for j in range(W):
+            if not keep[i, j]:
+                continue
+            a = lab[i, j - 1] if j > 0 else 0
+            b = lab[i - 1, j] if i > 0 else 0
+            if a == 0 and b == 0:
+                if nxt >= parent.size:                 # (more runs than a checkerboard has)
+                    bigger = np.zeros(parent.size * 2, dtype=np.int32)
+                    bigger[:parent.size] = parent
+                    parent = bigger
+                parent[nxt] = nxt
+                lab[i, j] = nxt
+                nxt += 1
+            elif a == 0 or b == 0 or a == b:
+                lab[i, j] = a if a != 0 else b
+            else:
+                ra, rb = _root(parent, a), _root(parent, b)
+                if ra < rb:
+                    parent[rb] = ra
+                elif rb < ra:
+                    parent[ra] = rb
+                lab[i, j] = a
+    final = np.zeros(nxt, dtype=np.int32)
+    n = 0
+    count = np.zeros(nxt, dtype=np.int64)
+    sz = np.zeros(nxt)
+    szz = np.zeros(nxt)
+    for i in range(H):
+        for j in range(W):
+            k = lab[i, j]
+            if k == 0:
+                continue
+            r = _root(parent, k)
+            f = final[r]
+            if f == 0:
+                n += 1
+                f = n
+                final[r] = f
+            lab[i, j] = f
+            d = np.float64(z[i, j])
+            count[f] += 1
+            sz[f] += d
+            szz[f] += d * d
+    return lab, n, count[:n + 1], sz[:n + 1], szz[:n + 1]

@@ -262,15 +262,15 @@ def _decode_image(msg, camera: Camera, where: str) -> np.ndarray:
 
 
 def _png_size(data: bytes):
-    if len(data) < 24 or data[:8] != b"\x89PNG\r\n\x1a\n" or data[12:16] != b"IHDR":
+    if len(data) < 24 or bytes(data[:8]) != b"\x89PNG\r\n\x1a\n" or bytes(data[12:16]) != b"IHDR":
         return None
-    return struct.unpack(">II", data[16:24])
+    return struct.unpack(">II", bytes(data[16:24]))
 
 
 def _decode_compressed(msg, camera: Camera, where: str) -> np.ndarray:
     """sensor_msgs CompressedImage (compressedDepth PNG, PNG or zstd raw) -> (H, W) uint16."""
     fmt = str(msg.format)
-    data = bytes(np.asarray(msg.data, dtype=np.uint8))
+    data = memoryview(np.ascontiguousarray(msg.data, dtype=np.uint8)).cast("B")
     n = camera.width * camera.height
     if "; zstd" in fmt:
         try:
@@ -278,7 +278,7 @@ def _decode_compressed(msg, camera: Camera, where: str) -> np.ndarray:
         except ImportError:                   # pragma: no cover - Python 3.14
             from compression import zstd
         try:
-            raw = zstd.ZstdDecompressor().decompress(data, max_length=2 * n + 1)
+            raw = zstd.ZstdDecompressor().decompress(bytes(data), max_length=2 * n + 1)
         except Exception as e:  # noqa: BLE001 - any corrupt payload
             raise HandStudioError(f"{where}: zstd depth payload does not decode ({e})") from None
         if len(raw) != 2 * n:
@@ -299,7 +299,7 @@ def _decode_compressed(msg, camera: Camera, where: str) -> np.ndarray:
 
     from PIL import Image
     try:
-        with Image.open(io.BytesIO(data)) as im:
+        with Image.open(io.BytesIO(bytes(data))) as im:
             im.load()
             a = np.array(im)
     except Exception as e:  # noqa: BLE001 - Pillow raises many types on corrupt data
@@ -311,16 +311,20 @@ def _decode_compressed(msg, camera: Camera, where: str) -> np.ndarray:
 
 def _png16_unfiltered(data: bytes, camera: Camera):
     """The SDK's own depth PNGs (16-bit grey, not interlaced, every row filter 0: the SDK
-    writes them so) decoded with zlib alone, about a third faster than Pillow; None for any
-    other PNG (Pillow decodes those)."""
-    import zlib
+    writes them so) decoded by inflating alone (ISA-L's inflate when the isal package is
+    installed: about 3x zlib's speed on these frames, the larger part of reading one); None
+    for any other PNG (Pillow decodes those)."""
+    try:
+        from isal import isal_zlib as zlib
+    except ImportError:                                   # pragma: no cover - isal is a dependency
+        import zlib
     h, w = camera.height, camera.width
-    if data[24:29] != bytes([16, 0, 0, 0, 0]):           # bit depth, colour, comp., filter, interlace
+    if bytes(data[24:29]) != bytes([16, 0, 0, 0, 0]):    # bit depth, colour, comp., filter, interlace
         return None
     idat, pos = [], 8
     while pos + 8 <= len(data):
         n = int.from_bytes(data[pos:pos + 4], "big")
-        kind = data[pos + 4:pos + 8]
+        kind = bytes(data[pos + 4:pos + 8])
         if kind == b"IDAT":
             idat.append(data[pos + 8:pos + 8 + n])
         elif kind == b"IEND":
@@ -329,15 +333,15 @@ def _png16_unfiltered(data: bytes, camera: Camera):
     need = h * (1 + 2 * w)
     try:
         d = zlib.decompressobj()
-        raw = d.decompress(b"".join(idat), need + 1)
+        raw = d.decompress(idat[0] if len(idat) == 1 else b"".join(idat), need + 1)
     except zlib.error:
         return None
     if len(raw) != need:
         return None
-    rows = np.frombuffer(raw, np.uint8).reshape(h, 1 + 2 * w)
-    if rows[:, 0].any():                                  # a filtered row: leave it to Pillow
+    if np.frombuffer(raw, np.uint8)[::1 + 2 * w].any():  # a filtered row: leave it to Pillow
         return None
-    return np.ascontiguousarray(rows[:, 1:]).view(">u2").astype(np.uint16)
+    # big-endian samples after each row's filter byte, byte-swapped in one pass
+    return np.ndarray((h, w), dtype=">u2", buffer=raw, offset=1, strides=(1 + 2 * w, 2)).astype(np.uint16)
 
 
 class _Ros2:

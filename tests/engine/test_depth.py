@@ -284,3 +284,37 @@ def test_box_at_a_centre(sr305_depths):
     fr = depth_to_frame(z, cam, DepthOptions(segmentation="box", box_min=lo, box_max=hi, max_points=None))
     inside = np.all((fr.points >= lo) & (fr.points <= hi), axis=1)
     assert inside.all() and fr.n_points > 0.8 * auto.n_points
+
+
+def test_numba_labelling_numbers_components_as_scipy(sr305_depths):
+    """label_stats_nb: the same labels as scipy.ndimage.label (4-connected, raster order)
+    and the statistics of component_stats_nb, on real masks and random ones."""
+    from scipy import ndimage
+
+    from handstudio.engine.data.depth import surface_mask
+    from handstudio.engine.data.depth_kernels import component_stats_nb, label_stats_nb
+    four = ndimage.generate_binary_structure(2, 1)
+    rng = np.random.default_rng(3)
+    masks = [surface_mask(z, DepthOptions())[1] for z in sr305_depths[1].values()]
+    masks += [rng.random((61, 97)) < p for p in (0.3, 0.55, 0.7, 0.95)]
+    masks.append(np.indices((40, 40)).sum(0) % 2 == 0)            # a checkerboard
+    for m in masks:
+        z = rng.random(m.shape).astype(np.float32)
+        ref, n = ndimage.label(m, structure=four)
+        lab, n2, count, sz, szz = label_stats_nb(np.ascontiguousarray(m), z)
+        assert n2 == n
+        np.testing.assert_array_equal(lab, ref)
+        c2, s2, ss2 = component_stats_nb(ref, z, n)
+        np.testing.assert_array_equal(count, c2)
+        np.testing.assert_allclose(sz, s2, rtol=1e-12)
+        np.testing.assert_allclose(szz, ss2, rtol=1e-12)
+
+
+def test_dilate3_is_a_3x3_binary_dilation():
+    from scipy import ndimage
+
+    from handstudio.engine.data.depth import _dilate3
+    rng = np.random.default_rng(5)
+    for shape, p in (((7, 9), 0.1), ((30, 41), 0.02), ((1, 5), 0.3), ((12, 12), 0.5)):
+        m = rng.random(shape) < p
+        np.testing.assert_array_equal(_dilate3(m), ndimage.binary_dilation(m, np.ones((3, 3), bool)))

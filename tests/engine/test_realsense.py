@@ -328,3 +328,26 @@ def test_threads_share_one_open_recording(tmp_path):
     for t in ts:
         t.join(60)
     assert not errs and out[0] == out[1] == out[2]
+
+
+def test_compressed_depth_png_from_another_encoder_decodes_the_same():
+    """PNGs the SDK did not write (row filters, other chunking) go through Pillow and give
+    the same pixels; a PNG of the wrong size is refused before decoding."""
+    import io
+    from types import SimpleNamespace
+
+    from PIL import Image
+
+    from handstudio.engine.data.rsbag import _decode_compressed
+    cam = CAM
+    counts16 = counts(depth_frames(1)[0], cam.depth_unit_m)
+    buf = io.BytesIO()
+    Image.fromarray(counts16).save(buf, format="PNG", optimize=True)
+    msg = SimpleNamespace(format="16UC1; compressedDepth png",
+                          data=np.frombuffer(b"\0" * 12 + buf.getvalue(), np.uint8))
+    np.testing.assert_array_equal(_decode_compressed(msg, cam, "x"), counts16)
+    small = io.BytesIO()
+    Image.fromarray(counts16[:20, :30]).save(small, format="PNG")
+    msg.data = np.frombuffer(b"\0" * 12 + small.getvalue(), np.uint8)
+    with pytest.raises(HandStudioError, match="PNG is 30 x 20"):
+        _decode_compressed(msg, cam, "x")
