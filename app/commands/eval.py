@@ -61,8 +61,8 @@ def add_parser(subparsers) -> None:
                    help="training weight of the mean-hand ARAP terms (13)+(15) (default: "
                         "handstudio train's)")
     p.add_argument("--real", action="append", default=[], metavar="FOLDER",
-                   help="real recordings to test on as well (a recording, subject or dataset "
-                        "folder; repeat for more): fitted with every model, never trained on, "
+                   help="real recordings to test on as well (a recording folder or .bag/.db3 "
+                        "file, a subject or dataset folder; repeat for more): fitted with every model, never trained on, "
                         "reported apart (point-to-surface error; no ground truth needed)")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     p.set_defaults(run=run)

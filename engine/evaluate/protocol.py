@@ -475,15 +475,20 @@ def load_subjects(dataset_path, options: EvalOptions, seed: int = 0) -> tuple:
 
 def load_real(paths, options: EvalOptions, seed: int = 0) -> tuple:
     """(names, frames per subject) of real recordings given to the evaluation as extra test
-    subjects. Each path is a recording folder (camera.json) or a subject folder
+    subjects. Each path is a recording folder (camera.json) or file (.bag, .db3) or a subject folder
     (subject.json, or recordings in its sub-folders: one subject), else a dataset folder (every
     sub-folder a subject). Names are made unique by their folder when they clash."""
     from handstudio.engine.data.recording import (SUBJECT_NAME, is_recording, read_dataset,
                                                   read_subject)
 
+    from handstudio.engine.data.rsbag import is_realsense_file
+
     subs = []
     for p in paths:
         p = Path(p)
+        if is_realsense_file(p):                 # a RealSense .bag / .db3: one subject
+            subs.append(read_subject(p))
+            continue
         if not p.is_dir():
             raise HandStudioError(f"{p}: real recording folder does not exist")
         if is_recording(p) or (p / SUBJECT_NAME).is_file():

@@ -178,6 +178,9 @@ def test_train_and_eval_read_datasets_whose_subjects_are_recordings(tmp_path, ca
     na, _, fa = load_subjects(tmp_path / "folders", EvalOptions(points=200))
     nb, _, fb = load_subjects(bags, EvalOptions(points=200))
     assert na == nb and all(np.array_equal(x.points, y.points) for p, q in zip(fa, fb) for x, y in zip(p, q))
+    from handstudio.engine.evaluate.protocol import load_real
+    names, frames = load_real([bags / "subject-001.bag"], EvalOptions(points=200))   # eval --real
+    assert names == ["subject-001"] and len(frames[0]) == 2
     assert cli.main(["train", str(bags), "--components", "1", "--iterations", "1", "--repeats", "1",
                      "--points", "100", "--max-frames", "1", "--out", str(tmp_path / "m.npz"),
                      "--quiet"]) == 0
