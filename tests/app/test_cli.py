@@ -20,7 +20,7 @@ def test_help_lists_commands():
     r = _run("--help")
     assert r.returncode == 0
     for mod in cli.COMMANDS:
-        name = mod.rsplit(".", 1)[1]
+        name = mod.rsplit(".", 1)[1].replace("_", "-")     # eval_joints.py: `eval-joints`
         assert f"\n    {name}" in r.stdout, r.stdout
 
 
