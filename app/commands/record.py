@@ -86,7 +86,7 @@ def run(args) -> int:
     def count(sample):
         done["n"] += 1
         if limit is not None and done["n"] >= limit:
-            src._stop.set()          # the source ends after this frame
+            src.stop()               # (on the source's thread: it ends after this frame)
 
     rec.attach(src)
     src.add_listener(count)
