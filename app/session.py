@@ -128,6 +128,17 @@ def is_recording_file(path) -> bool:
     return is_realsense_file(path)
 
 
+def opens_as_subjects(path) -> bool:
+    """Files that open like folders (entries_for_folder): RealSense recordings and public
+    datasets' annotation files (NYU joint_data.mat, MSRA joint.txt, ICVL labels, HANDS2017
+    annotations). A dataset's single frame file opens as one frame."""
+    from handstudio.engine.data.datasets import detect_format
+    p = Path(path)
+    if is_recording_file(p):
+        return True
+    return p.is_file() and p.suffix.lower() in (".mat", ".txt") and detect_format(p) is not None
+
+
 def entries_for_folder(path, options: DepthOptions | None = None) -> list:
     """SubjectEntries for a recording (a folder, or a RealSense .bag/.db3 file: one
     subject), a dataset folder (one per subject), or a public dataset's file or folder

@@ -15,8 +15,11 @@ from handstudio.engine.core.errors import HandStudioError
 
 MAX_RECENT = 10
 AUTOSAVE_MS = 60_000       # a saved project with unsaved changes is autosaved this often
-OPEN_FILTER = ("HandStudio files (*.hsproj *.npz *.png "
+OPEN_FILTER = ("HandStudio files (*.hsproj *.npz *.png *.bag *.db3 "
                + " ".join(f"*{s}" for s in sess.CLOUD_SUFFIXES) + ");;"
+               "RealSense recordings (*.bag *.db3);;"
+               "Dataset annotations (joint_data.mat joint.txt labels.txt test_seq_*.txt "
+               "*Annotation*.txt);;"
                "HandStudio project (*.hsproj);;"
                "HandStudio model or fit result (*.npz);;"
                "Point clouds (" + " ".join(f"*{s}" for s in sess.CLOUD_SUFFIXES + (".npz",))
@@ -66,6 +69,8 @@ class FilesController(QtCore.QObject):
             from handstudio.app.panels.report_panel import is_report_folder
 
             return self.open_report(path) if is_report_folder(path) else self.open_folder(path)
+        if sess.opens_as_subjects(path):          # a .bag/.db3, a dataset's annotations
+            return self.open_folder(path)
         w = self.window
         try:
             kind, what = sess.read_file(path)
@@ -108,7 +113,8 @@ class FilesController(QtCore.QObject):
         return True
 
     def open_folder(self, path) -> bool:
-        """Open a recording folder (one subject) or a dataset folder (its subjects)."""
+        """Open a recording (a folder or a .bag/.db3: one subject), a dataset folder (its
+        subjects) or a public dataset (its subjects)."""
         path = Path(path)
         try:
             entries = sess.entries_for_folder(path)

@@ -1,6 +1,7 @@
-"""Live sources (engine.data.sources; the synthetic hand, a replayed recording, a Kinect v2)
-shown as they come, captured into subjects, and tracked (engine.fit.tracking on
-app.workers.TrackWorker)."""
+"""Live sources (engine.data.sources, engine.data.realsense: the synthetic hand, a replayed
+recording, a RealSense camera, a Kinect v2) shown as they come, recorded (to the RealSense
+SDK's .db3 or a recording folder), captured into subjects, and tracked (engine.fit.tracking
+on app.workers.TrackWorker)."""
 from __future__ import annotations
 
 import time
@@ -15,9 +16,14 @@ from handstudio.engine.core.errors import HandStudioError
 POLL_MS = 30               # live sources are polled this often (they run at up to ~30 Hz)
 
 
-def make_source(key: str, path=None, parent=None):
-    """An engine source for `key` ("synthetic", "replay" with a folder - asked for when
-    None - or "kinect2"); None when the folder dialog was cancelled."""
+REPLAY_FILTER = "Recordings (*.bag *.db3 camera.json);;RealSense recordings (*.bag *.db3)"
+
+
+def make_source(key: str, path=None, parent=None, serial=None):
+    """An engine source for `key`: "synthetic", "realsense" (the camera with `serial`, or
+    the first), "replay" of a recording (a folder, a .bag or .db3; asked for when `path`
+    is None: a RealSense file or a folder's camera.json) or "kinect2"; None when the file
+    dialog was cancelled."""
     options = sess.DEFAULT_DEPTH_OPTIONS
     if key == "kinect2":
         from handstudio.engine.data.sources import Kinect2Source, kinect_available
@@ -26,20 +32,50 @@ def make_source(key: str, path=None, parent=None):
         if missing is not None:
             raise HandStudioError(missing)
         return Kinect2Source(options=options)
+    if key == "realsense":
+        from handstudio.engine.data.realsense import RealSenseSource, realsense_available
+
+        missing = realsense_available()
+        if missing is not None:
+            raise HandStudioError(missing)
+        return RealSenseSource(serial=serial, options=options)
     if key == "replay":
-        from handstudio.engine.data.recording import read_recording
+        from pathlib import Path
+
+        from handstudio.engine.data.recording import open_recording
         from handstudio.engine.data.sources import ReplaySource
 
         if path is None:
-            path = QtWidgets.QFileDialog.getExistingDirectory(parent, "Recording to replay")
+            path, _ = QtWidgets.QFileDialog.getOpenFileName(parent, "Recording to replay", "",
+                                                            REPLAY_FILTER)
             if not path:
                 return None
-        return ReplaySource(read_recording(path), options=options, loop=True)
+        p = Path(path)
+        if p.name == "camera.json":
+            p = p.parent
+        return ReplaySource(open_recording(p), options=options, loop=True)
     if key == "synthetic":
         from handstudio.engine.data.synth import SyntheticLiveSource
 
         return SyntheticLiveSource(frame_rate=15.0, options=options)
     raise HandStudioError(f"unknown live source {key!r}")
+
+
+def make_recorder(path, source):
+    """A recorder attached to `source`: the RealSense SDK's (engine.data.realsense.
+    SDKRecorder) for a .db3 file, else a recording folder (engine.data.sources.Recorder)."""
+    from pathlib import Path
+
+    p = Path(path)
+    if p.suffix.lower() == ".db3":
+        from handstudio.engine.data.realsense import SDKRecorder
+
+        return SDKRecorder(p, source)
+    if p.exists() and (not p.is_dir() or any(p.iterdir())):
+        raise HandStudioError(f"{p}: exists; record to a new (or empty) folder or a new .db3")
+    from handstudio.engine.data.sources import Recorder
+
+    return Recorder(p, source, kind="depth")
 
 
 class LiveController(QtCore.QObject):
@@ -51,6 +87,7 @@ class LiveController(QtCore.QObject):
         self.window = window
         self.panel = window.live_panel
         self.source = None
+        self.recorder = None
         self.tracker = None
         self.last_frame = None
         self.last_track = None
@@ -62,16 +99,30 @@ class LiveController(QtCore.QObject):
         self.panel.stop_requested.connect(self.stop)
         self.panel.capture_requested.connect(self.capture)
         self.panel.track_toggled.connect(self._on_track_toggled)
+        self.panel.refresh_requested.connect(self.refresh_devices)
+
+    def refresh_devices(self) -> list:
+        """List the RealSense cameras in the panel (or say what to install)."""
+        from handstudio.engine.data.realsense import list_devices, realsense_available
+
+        missing = realsense_available()
+        devices = [] if missing else list_devices()
+        self.panel.set_devices(devices, "pyrealsense2 is not installed" if missing else None)
+        return devices
 
     def start(self, key: str, path=None) -> bool:
-        """Start a live source and show its segmented cloud as it comes."""
+        """Start a live source and show its segmented cloud as it comes; with the panel's
+        "Record to" set, record it there while it runs."""
         self.stop()
         try:
-            src = make_source(key, path, self.window)
+            src = make_source(key, path, self.window, serial=self.panel.selected_serial())
             if src is None:
                 return False
+            target = self.panel.record_path()
+            self.recorder = make_recorder(target, src) if target else None
             src.start()
         except HandStudioError as exc:
+            self.recorder = None
             self.window.warn("Could not start the live source", str(exc))
             self.panel.set_status(str(exc))
             return False
@@ -92,6 +143,11 @@ class LiveController(QtCore.QObject):
         if self.source is not None:
             self.source.stop()
             self.source = None
+        rec, self.recorder = self.recorder, None
+        if rec is not None:
+            rec.close()                  # what was recorded is kept, whatever stopped it
+            where = getattr(rec, "path", None) or getattr(rec, "folder", "")
+            self.window.statusBar().showMessage(f"Recorded {len(rec)} frames to {where}", 8000)
         self.panel.set_running(False)
         self.window.scene.clear_override("track")
 

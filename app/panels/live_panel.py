@@ -3,18 +3,19 @@ from __future__ import annotations
 
 from PySide6 import QtCore, QtWidgets
 
-SOURCES = {"synthetic": "Synthetic live hand", "replay": "Recorded folder (replay)...",
-           "kinect2": "Kinect v2"}
+SOURCES = {"synthetic": "Synthetic live hand", "realsense": "RealSense camera",
+           "replay": "Recording (folder, .bag, .db3; replay)...", "kinect2": "Kinect v2"}
 
 
 class LivePanel(QtWidgets.QWidget):
     """Signals: start_requested(source key), stop_requested, capture_requested,
-    track_toggled(bool)."""
+    track_toggled(bool), refresh_requested (list the RealSense cameras again)."""
 
     start_requested = QtCore.Signal(str)
     stop_requested = QtCore.Signal()
     capture_requested = QtCore.Signal()
     track_toggled = QtCore.Signal(bool)
+    refresh_requested = QtCore.Signal()
 
     def __init__(self, parent=None):
         super().__init__(parent)
@@ -29,10 +30,23 @@ class LivePanel(QtWidgets.QWidget):
         self.track_check = QtWidgets.QCheckBox("Track the hand (pose per frame)")
         self.status = QtWidgets.QLabel("Stopped.")
         self.status.setWordWrap(True)
+        self.device_combo = QtWidgets.QComboBox()
+        self.device_combo.setToolTip("RealSense cameras the SDK sees (pyrealsense2)")
+        self.refresh_button = QtWidgets.QPushButton("Refresh")
+        self.refresh_button.setToolTip("List the connected RealSense cameras again")
+        devices = QtWidgets.QHBoxLayout()
+        devices.addWidget(self.device_combo, 1)
+        devices.addWidget(self.refresh_button)
+        self.record_edit = QtWidgets.QLineEdit()
+        self.record_edit.setPlaceholderText("optional: a new .db3 (RealSense SDK) or folder")
+        self.record_edit.setToolTip("Record the source while it runs: to a .db3 file in the "
+                                    "RealSense SDK's format, or to a recording folder")
         buttons = QtWidgets.QHBoxLayout()
         for b in (self.start_button, self.stop_button, self.capture_button):
             buttons.addWidget(b)
         layout.addRow("Source", self.source_combo)
+        layout.addRow("RealSense", devices)
+        layout.addRow("Record to", self.record_edit)
         layout.addRow(buttons)
         layout.addRow(self.track_check)
         layout.addRow(self.status)
@@ -41,7 +55,26 @@ class LivePanel(QtWidgets.QWidget):
         self.stop_button.clicked.connect(self.stop_requested.emit)
         self.capture_button.clicked.connect(self.capture_requested.emit)
         self.track_check.toggled.connect(self.track_toggled)
+        self.refresh_button.clicked.connect(self.refresh_requested.emit)
+        self.set_devices([], "press Refresh to list cameras")
         self.set_running(False)
+
+    def set_devices(self, devices: list, message: str | None = None) -> None:
+        """RealSense cameras as list_devices() gives them; `message` when there are none."""
+        self.device_combo.clear()
+        for d in devices:
+            self.device_combo.addItem(f"{d['name']}  {d['serial']}", d["serial"])
+        if not devices:
+            self.device_combo.addItem(message or "no RealSense camera connected", None)
+
+    def selected_serial(self) -> str | None:
+        """The serial of the RealSense camera picked (None: the first one)."""
+        return self.device_combo.currentData()
+
+    def record_path(self) -> str | None:
+        """Where to record the source to ("Record to"), or None."""
+        text = self.record_edit.text().strip()
+        return text or None
 
     def tracking(self) -> bool:
         """Is "Track the hand" on?"""
@@ -56,5 +89,7 @@ class LivePanel(QtWidgets.QWidget):
     def set_running(self, running: bool) -> None:
         self.start_button.setEnabled(not running)
         self.source_combo.setEnabled(not running)
+        self.device_combo.setEnabled(not running)
+        self.record_edit.setEnabled(not running)
         self.stop_button.setEnabled(running)
         self.capture_button.setEnabled(running)
