@@ -180,19 +180,18 @@ class RealSenseRecording:
 def read_realsense(path) -> RealSenseRecording:
     """Open a RealSense .bag or .db3 recording (module docstring); HandStudioError if the
     file is not one or holds no depth stream."""
+    from handstudio.engine.core import guard
     path = Path(path)
-    if not path.exists():
-        raise HandStudioError(f"{path}: no such file")
-    if not path.is_file():
-        raise HandStudioError(f"{path}: not a regular file")
-    if path.stat().st_size == 0:
-        raise HandStudioError(f"{path}: file is empty")
-    with open(path, "rb") as fh:
+    fh, size = guard.open_regular(path, "RealSense recording")   # regular files only
+    with fh:
         head = fh.read(16)
-    if head.startswith(b"#ROSBAG V2.0"):
-        return _Ros1(path).open()
-    if head.startswith(b"SQLite format 3\x00"):
-        return _Ros2(path).open()
+    if size == 0:
+        raise HandStudioError(f"{path}: file is empty")
+    with guard.memory_guard(path):
+        if head.startswith(b"#ROSBAG V2.0"):
+            return _Ros1(path).open()
+        if head.startswith(b"SQLite format 3\x00"):
+            return _Ros2(path).open()
     kind = "ROS1 .bag" if path.suffix.lower() == ".bag" else "ROS2 .db3"
     raise HandStudioError(f"{path}: not a RealSense recording (expected a {kind} file: "
                           f"'#ROSBAG V2.0' or SQLite header)")

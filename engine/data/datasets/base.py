@@ -128,14 +128,11 @@ class AnnotatedSequence:
 
 
 def check_file(path: Path, limit: int, what: str) -> int:
-    """The size of a regular file (HandStudioError naming it if it is missing, not a regular
-    file, empty or over `limit` bytes)."""
+    """The size of a regular file (engine.core.guard: HandStudioError naming it if it is
+    missing, a folder, FIFO, device or socket, empty or over `limit` bytes)."""
+    from handstudio.engine.core import guard
     path = Path(path)
-    if not path.exists():
-        raise HandStudioError(f"{path}: no such file")
-    if not path.is_file():
-        raise HandStudioError(f"{path}: not a regular file")
-    size = path.stat().st_size
+    size = guard.regular_file(path, what).st_size
     if size == 0:
         raise HandStudioError(f"{path}: file is empty")
     if size > limit:
@@ -151,9 +148,13 @@ def read_text(path: Path, what: str) -> str:
 def text_lines(path: Path, what: str):
     """The lines of an annotation text file, read as they come (a large file is never held
     whole); HandStudioError naming the file if it is not readable UTF-8 text."""
+    import io
+
+    from handstudio.engine.core import guard
     check_file(path, MAX_TEXT_BYTES, what)
+    raw, _ = guard.open_regular(path, what, MAX_TEXT_BYTES)
     try:
-        with open(path, encoding="utf-8", errors="strict") as fh:
+        with io.TextIOWrapper(raw, encoding="utf-8", errors="strict") as fh, guard.memory_guard(path):
             for line in fh:
                 if len(line) > 1 << 20:
                     raise HandStudioError(f"{path}: a line of more than 1 MiB: not a {what}")

@@ -51,7 +51,9 @@ def decode(path, camera: Camera = CAMERA) -> np.ndarray:
     size = check_file(path, 64 << 20, "MSRA depth file")
     if size < HEADER.size:
         raise HandStudioError(f"{path}: truncated: {size} bytes, the header alone is {HEADER.size}")
-    with open(path, "rb") as fh:
+    from handstudio.engine.core import guard
+    raw, _ = guard.open_regular(path, "MSRA depth file", 64 << 20)
+    with raw as fh, guard.memory_guard(path):
         w, h, left, top, right, bottom = HEADER.unpack(fh.read(HEADER.size))
         if (h, w) != camera.shape:
             raise HandStudioError(f"{path}: header says a {w} x {h} image, MSRA15 frames are "
