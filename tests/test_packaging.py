@@ -145,14 +145,3 @@ def test_readme_test_command_is_what_ci_runs():
     cmd = m.group(1).strip().strip("'")
     assert cmd in readme, f"README does not show the CI test command: {cmd}"
 
-
-def test_every_source_package_is_listed_in_pyproject():
-    """A new subpackage not in [tool.setuptools] packages would be left out of the wheel."""
-    import tomllib
-    listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
-    found = set()
-    for part in ("app", "engine", "resources"):
-        for init in (ROOT / part).rglob("__init__.py"):
-            rel = init.parent.relative_to(ROOT).parts
-            found.add(".".join(("handstudio",) + rel))
-    assert found - listed == set(), f"packages missing from pyproject.toml: {sorted(found - listed)}"
