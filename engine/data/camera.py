@@ -195,6 +195,9 @@ class Camera:
             raise HandStudioError(f"{where}: camera must be a JSON object, got {type(d).__name__}")
         known = {"width", "height", "fx", "fy", "cx", "cy", "distortion", "depth_unit_m", "name",
                  "distortion_model"}
+        unknown = set(d) - known
+        if unknown:
+            raise HandStudioError(f"{where}: camera has unknown fields {sorted(unknown)}")
         missing = {"width", "height", "fx", "fy", "cx", "cy"} - set(d)
         if missing:
             raise HandStudioError(f"{where}: camera is missing {', '.join(sorted(missing))}")

@@ -29,7 +29,7 @@ import re
 import time
 import zipfile
 import zlib
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -233,7 +233,7 @@ def _manifest_and_members(project: Project, base: Path, zf) -> dict:
             fr = fe.frame
             fp = f"{pre}frames/{j}/"
             fd = {"embedded": fp, "source": fr.source, "timestamp": fr.timestamp,
-                  "camera": None if fr.camera is None else asdict(fr.camera),
+                  "camera": None if fr.camera is None else fr.camera.to_dict(),
                   "normals": fr.normals is not None, "pixels": fr.pixels is not None}
             w.array(fp + "points.npy", fr.points)
             if fr.normals is not None:
@@ -491,9 +491,6 @@ def _read_frame(rd: _Reader, fd, base: Path, where: str, allow_outside=None) -> 
         try:
             if isinstance(cam.get("distortion"), list):
                 cam["distortion"] = tuple(cam["distortion"])
-            unknown = set(cam) - {"width", "height", "fx", "fy", "cx", "cy", "distortion",
-                                  "depth_unit_m", "name"}
-            _need(not unknown, where, f"frame camera has unknown fields {sorted(unknown)}")
             cam = Camera.from_dict(cam, where=f"{where}: frame camera")
         except TypeError as exc:
             raise HandStudioError(f"{where}: frame camera is malformed ({exc})") from None

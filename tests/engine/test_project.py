@@ -50,7 +50,9 @@ def build_project(root: Path, model, results) -> Project:
         p = data / "subject-a" / f"{i:06d}.npy"
         np.save(p, rng.normal(size=(30, 3)) * 0.05 + [0, 0, 0.5])
         refs.append(FrameEntry(path=str(p)))
-    cam = camera_preset("kinect2")
+    # a RealSense-style model, not the default: the field must survive the round trip
+    cam = camera_preset("kinect2").with_(distortion=(0.1, -0.05, 0.0, 0.0, 0.01),
+                                         distortion_model="inverse_brown_conrady")
     emb = FrameEntry(frame=Frame(points=rng.normal(size=(40, 3)), normals=rng.normal(size=(40, 3)),
                                  camera=cam, pixels=rng.integers(0, 400, size=(40, 2)),
                                  timestamp=1.25, source="live #3"))
@@ -245,6 +247,14 @@ def test_truncated_and_corrupt_files_are_refused(tmp_path, saved):
     (lambda d: {**d, "model": {"embedded": {**d["model"]["embedded"], "bone_names": ["a"]}}},
      "bone_names"),
     (lambda d: {**d, "subjects": [{**d["subjects"][0], "name": 5}]}, "subject name"),
+    (lambda d: {**d, "subjects": [d["subjects"][0], {**d["subjects"][1], "frames": [
+        {**d["subjects"][1]["frames"][0],
+         "camera": {**d["subjects"][1]["frames"][0]["camera"], "lens": 1}}]}]},
+     r"camera has unknown fields \['lens'\]"),
+    (lambda d: {**d, "subjects": [d["subjects"][0], {**d["subjects"][1], "frames": [
+        {**d["subjects"][1]["frames"][0],
+         "camera": {**d["subjects"][1]["frames"][0]["camera"], "distortion_model": "fisheye9"}}]}]},
+     "distortion_model must be one of"),
 ])
 def test_bad_manifests_are_refused(tmp_path, saved, edit, msg):
     bad = tmp_path / "bad.hsproj"
