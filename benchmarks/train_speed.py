@@ -228,18 +228,18 @@ class ScipyProblem:
 
     def unpack(self, x):
         lay, st, tr = self.lay, self.st, self.tr
-        K, M, B, Df = lay["K"], lay["M"], lay["B"], lay["Df"]
+        K, M, B, Df = lay.K, lay.M, lay.B, lay.Df
         thetas = []
         for s, t in enumerate(st.thetas):
             t = t.copy()
-            o = lay["th_off"][s]
+            o = lay.th_off[s]
             t[:, tr.free] = x[o:o + Df * len(t)].reshape(len(t), Df)
             thetas.append(t)
-        betas = x[lay["nth"]:lay["nth"] + lay["nb"]].reshape(-1, K)
-        o = lay["o_model"]
-        V = x[o:o + lay["nV"]].reshape(K, M, 3)
-        L = x[o + lay["nV"]:lay["o_w"]].reshape(K, B, 3)
-        u = x[lay["n"]:].reshape(-1, 2)
+        betas = x[lay.nth:lay.nth + lay.nb].reshape(-1, K)
+        o = lay.o_model
+        V = x[o:o + lay.nV].reshape(K, M, 3)
+        L = x[o + lay.nV:lay.o_w].reshape(K, B, 3)
+        u = x[lay.n:].reshape(-1, 2)
         return thetas, betas, V, L, u
 
     def _frames(self, x, jac: bool):
@@ -270,15 +270,15 @@ class ScipyProblem:
         r = np.concatenate([ra, np.sqrt(self.ls) * res.ravel(), np.concatenate(rp)])
         if not jac:
             return r, None
-        n = lay["n"] + self.n_u
-        o = lay["o_model"]
+        n = lay.n + self.n_u
+        o = lay.o_model
         JA = sp.hstack([sp.csr_matrix((A.shape[0], o)), A,
-                        sp.csr_matrix((A.shape[0], n - lay["o_w"]))]).tocsr()
-        nb = lay["nb"]
-        Jb = sp.csr_matrix((np.sqrt(self.ls), (np.arange(nb), lay["nth"] + np.arange(nb))),
+                        sp.csr_matrix((A.shape[0], n - lay.o_w))]).tocsr()
+        nb = lay.nb
+        Jb = sp.csr_matrix((np.sqrt(self.ls), (np.arange(nb), lay.nth + np.arange(nb))),
                            shape=(nb, n))
         jp = np.concatenate(jp)
-        Jp = sp.csr_matrix((jp, (np.arange(lay["nth"]), np.arange(lay["nth"]))), shape=(lay["nth"], n))
+        Jp = sp.csr_matrix((jp, (np.arange(lay.nth), np.arange(lay.nth))), shape=(lay.nth, n))
         return r, sp.vstack([JA, Jb, Jp]).tocsr()
 
     def residuals(self, x):
@@ -299,8 +299,8 @@ class ScipyProblem:
     def frame_jacobian(self, s, f, model, th, beta, face, bary, d, at):
         """(r (N R,), J (N R, n) CSR) of one frame: u, theta_sf, beta_s, V, L columns."""
         tr, lay = self.tr, self.lay
-        K, M, B, Df = lay["K"], lay["M"], lay["B"], lay["Df"]
-        n = lay["n"] + self.n_u
+        K, M, B, Df = lay.K, lay.M, lay.B, lay.Df
+        n = lay.n + self.n_u
         jac = pose_jacobians(model, th, beta, wrt=("theta", "beta", "L"))
         dPx = np.concatenate([jac.dP_dtheta[:, :, tr.free], jac.dP_dbeta], axis=2)
         t = frame_terms(tr.surf, jac.P, face, bary, d.points[f], d.normals[f], d.rays[f],
@@ -309,12 +309,12 @@ class ScipyProblem:
         N, R = t.r.shape
         rows = np.arange(N * R)
         # u: (N R, 2) dense per point
-        cu = lay["n"] + 2 * at + np.arange(2 * N).reshape(N, 2)
+        cu = lay.n + 2 * at + np.arange(2 * N).reshape(N, 2)
         Ju = sp.csr_matrix((t.Ju.reshape(-1), (np.repeat(rows, 2), np.repeat(cu, R, axis=0).ravel())),
                            shape=(N * R, n))
         # theta_sf and beta_s
-        cx = np.concatenate([lay["th_off"][s] + f * Df + np.arange(Df),
-                             lay["nth"] + s * K + np.arange(K)])
+        cx = np.concatenate([lay.th_off[s] + f * Df + np.arange(Df),
+                             lay.nth + s * K + np.arange(K)])
         X = Df + K
         Jx = sp.csr_matrix((t.Jx.reshape(-1), (np.repeat(rows, X), np.tile(cx, N * R))),
                            shape=(N * R, n))
@@ -333,10 +333,10 @@ class ScipyProblem:
         Wl = sp.kron(sp.csr_matrix(jac.dP_dL_w), np.ones((3, 3)), format="csr")
         Wl = Wl.multiply(np.tile(jac.dP_dL_R.transpose(1, 0, 2).reshape(3, 3 * B), (M, 1))).tocsr()
         JPV, JPL = (JP @ Bl).tocsr(), (JP @ Wl).tocsr()
-        o = lay["o_model"]
+        o = lay.o_model
         blocks = [Ju, Jx]
         for k in range(K):
-            for Jm, off, width in ((JPV, o + k * M * 3, 3 * M), (JPL, o + lay["nV"] + k * B * 3, 3 * B)):
+            for Jm, off, width in ((JPV, o + k * M * 3, 3 * M), (JPL, o + lay.nV + k * B * 3, 3 * B)):
                 Jk = (beta[k] * Jm).tocoo()
                 blocks.append(sp.csr_matrix((Jk.data, (Jk.row, Jk.col + off)), shape=(N * R, n)))
         J = blocks[0]
@@ -549,15 +549,15 @@ def jacobian_size(prob: ScipyProblem, S: int, F: int, N: int, K: int) -> dict:
     _, Jf = prob.frame_jacobian(*a)
     n_pts = len(prob.tr.data[0].points[0])
     per_point = Jf.nnz / n_pts
-    Kp = prob.lay["K"]
+    Kp = prob.lay.K
     # model columns scale with K; u, theta, beta columns: 4 (2 + 27 + K) per point
-    fixed = 4 * (2 + prob.lay["Df"])
+    fixed = 4 * (2 + prob.lay.Df)
     model_part = (per_point - fixed - 4 * Kp) / Kp
     nnz_point = fixed + 4 * K + K * model_part
     arap_nnz = prob._priors(x, True)[1].nnz / Kp * K
     nnz = nnz_point * S * F * N + arap_nnz
     rows = 4 * S * F * N
-    cols = S * F * (prob.lay["Df"] + 2 * N) + S * K + 3 * K * (prob.lay["M"] + prob.lay["B"])
+    cols = S * F * (prob.lay.Df + 2 * N) + S * K + 3 * K * (prob.lay.M + prob.lay.B)
     return {"nnz": int(nnz), "rows": rows, "cols": cols, "nnz_per_point": round(nnz_point, 1),
             "csr_bytes": int(12 * nnz + 8 * (rows + 1))}
 

@@ -27,11 +27,11 @@ def test_jacobian_matches_finite_differences(problem):
     lay = prob.lay
     rng = np.random.default_rng(0)
     # columns of every kind: pose, shape, model V and L, and the correspondences u
-    groups = {"theta": np.arange(0, lay["nth"]),
-              "beta": lay["nth"] + np.arange(lay["nb"]),
-              "V": lay["o_model"] + np.arange(lay["nV"]),
-              "L": lay["o_model"] + lay["nV"] + np.arange(lay["nL"]),
-              "u": lay["n"] + np.arange(prob.n_u)}
+    groups = {"theta": np.arange(0, lay.nth),
+              "beta": lay.nth + np.arange(lay.nb),
+              "V": lay.o_model + np.arange(lay.nV),
+              "L": lay.o_model + lay.nV + np.arange(lay.nL),
+              "u": lay.n + np.arange(prob.n_u)}
     for name, cols in groups.items():
         # columns the residuals actually depend on (the model has untouched vertices)
         live = [c for c in cols if J[:, c].nnz > 0]

@@ -37,6 +37,10 @@ stencils over the control vertices, G = d r / d(S, S_v, S_w) per point (engine.f
 and R_m, W, N from engine.model.kinematics. The preconditioner is block Jacobi (exact per-frame
 pose blocks, per-subject shape blocks, a diagonal for V and L, per-vertex blocks for the
 log skin weights).
+One LM step (Trainer._solve) is named steps over engine.learn.joint's data: the frames'
+Schur-reduced sums (_frame_sums), the priors (_reduced_system), the damping (_damping), the
+PCG solve with the log-weights' step limited (_damped_step; products _product, the
+preconditioner _preconditioner), the u back-substitution (_u_steps).
 
 Threads (TrainOptions.threads; 0 = every CPU the process may use): the per-frame loops of
 the joint LM (linearisation, gradient and preconditioner setup, the H products inside PCG,
@@ -72,14 +76,13 @@ from handstudio.engine.fit.energy import frame_terms
 from handstudio.engine.fit.personalize import MM2, FitOptions, FitState, Personalizer, damped_inverse, make_frames, point_blocks
 from handstudio.engine.fit.schedules import Stage
 from handstudio.engine.fit.warmup import compile_kernels, tiny_frame, warm_pose
+from handstudio.engine.learn.joint import (NONE1, NONE3, FrameSums, Layout,
+                                           Linearization, ReducedSystem, pcg)
 from handstudio.engine.learn.kernels import (frame_adjoint, frame_arrays, frame_forward,
                                              schur_project, stencil_rows)
 from handstudio.engine.model.hand_model import HandModel
 from handstudio.engine.model.kinematics import pose_jacobians
 from handstudio.engine.surface.loop import surface_for
-
-_NONE3 = np.zeros((1, 1, 3))     # placeholders for the kernels' unused arguments
-_NONE1 = np.zeros(1)
 
 SKIN_LENGTH2 = 1.0   # (1 m)^2: turns the skin prior's row sums into m^2 (module docstring)
 # Levenberg floor of the log-weights' damping, in units of their mean curvature (tuned on
@@ -428,36 +431,41 @@ class Trainer:
         return state
 
     # ---- joint LM over everything (model and/or skin weights free) ----------------------
-    def _layout(self, model: bool = True, skin: bool = False):
-        """Offsets of the reduced variables: all theta (free DOFs), all beta, then V, L when
-        the model is free, then the log skin weights on the support when they are free."""
+    def _layout(self, model: bool = True, skin: bool = False) -> Layout:
+        """The reduced vector's Layout: all theta (free DOFs), all beta, then V, L when the
+        model is free, then the log skin weights on the support when they are free."""
         Df, K = int(self.free.sum()), self.K
         M, B = self.template.n_vertices, self.template.n_bones
         offs, at = [], 0
         for d in self.data:
             offs.append(at)
             at += Df * len(d.points)
-        nth = at
-        nb = len(self.data) * K
         nV, nL = (K * M * 3, K * B * 3) if model else (0, 0)
-        nw = self.n_w if skin else 0
-        o_model = nth + nb
-        return dict(Df=Df, K=K, M=M, B=B, th_off=offs, nth=nth, nb=nb, nV=nV, nL=nL, nw=nw,
-                    o_model=o_model, o_w=o_model + nV + nL, n=o_model + nV + nL + nw)
+        return Layout(Df=Df, K=K, M=M, B=B, th_off=tuple(offs), nth=at, nb=len(self.data) * K,
+                      nV=nV, nL=nL, nw=self.n_w if skin else 0)
 
-    def _linearize(self, state, kernel, lay=None):
-        """Every frame's linearisation (a list of frame dicts, in (subject, frame) order; on
-        the worker threads) and the layout."""
+    def _linearize(self, state, kernel, lay=None) -> Linearization:
+        """The joint LM's Linearization at `state`: every frame's (on the worker threads, in
+        (subject, frame) order), the ARAP residuals and Jacobian when the model is free, the
+        skin prior's when the skin weights are."""
+        from handstudio.engine.learn.arap import arap_residual_jacobian
+
         lay = self._layout() if lay is None else lay
         model = self.model_of(state)
-        wrt = ("theta", "beta") + (("L",) if lay["nV"] else ()) + (("logw",) if lay["nw"] else ())
+        wrt = ("theta", "beta") + (("L",) if lay.nV else ()) + (("logw",) if lay.nw else ())
         items = [(s, f) for s, d in enumerate(self.data) for f in range(len(d.points))]
         frames = self._pmap(lambda sf: self._linearize_frame(state, model, kernel, lay, wrt,
                                                               *sf), items)
-        return frames, lay
+        lin = Linearization(frames, lay, self.weights_of(state))
+        if lay.model_free:
+            lin.ra, lin.A = arap_residual_jacobian(self.arap, state.V, state.L, state.Rv,
+                                                   state.Rb)
+        if lay.skin_free:
+            lin.rs, lin.Js = self._skin_jacobian(state)
+        return lin
 
     def _linearize_frame(self, state, model, kernel, lay, wrt, s, f) -> dict:
-        """One frame's residuals, Jacobian pieces and kernel arguments (see _solve)."""
+        """One frame's residuals, Jacobian pieces and kernel arguments (see _frame_sums)."""
         d = self.data[s]
         beta = state.betas[s]
         jac = pose_jacobians(model, state.thetas[s][f], beta, wrt=wrt)
@@ -477,17 +485,14 @@ class Trainer:
                                        self.template.n_vertices)
         C9 = sp.csr_matrix((vals, cols, ptr), shape=(3 * N, self.template.n_vertices))
         # dp_m/da_i for the support entries i = (m_i, b_i): (n_w, 3)
-        Xw = jac.dP_dlogw[self.sup_m, self.sup_b] if lay["nw"] else None
-        W = sp.csr_matrix(jac.dP_dL_w) if lay["nV"] else None
+        Xw = jac.dP_dlogw[self.sup_m, self.sup_b] if lay.nw else None
+        W = sp.csr_matrix(jac.dP_dL_w) if lay.nV else None
         fr = dict(s=s, f=f, beta=beta, r=t.r, Ju=t.Ju,
                   G9=np.ascontiguousarray(t.G.reshape(N, R, 9)),
                   Jx2=np.ascontiguousarray(t.Jx.reshape(N * R, -1)),
                   C9=C9, blend=jac.blend, W=W, Rd=jac.dP_dL_R, Xw=Xw,
                   blocks=point_blocks(t.Ju, t.Jx, t.r),
-                  th_slice=slice(lay["th_off"][s] + f * lay["Df"],
-                                 lay["th_off"][s] + (f + 1) * lay["Df"]),
-                  b_slice=slice(lay["nth"] + s * lay["K"],
-                                lay["nth"] + (s + 1) * lay["K"]))
+                  th_slice=lay.theta(s, f), b_slice=lay.beta(s))
         fr["k"] = frame_arrays(fr)
         fr["Ju"] = np.ascontiguousarray(t.Ju)
         return fr
@@ -507,8 +512,8 @@ class Trainer:
         engine.learn.kernels.frame_forward; `_fwd_numpy` is the array-code reference)."""
         N, R = fr["r"].shape
         y = np.empty((N, R))
-        frame_forward(np.ascontiguousarray(px, float), _NONE3 if pV is None else pV,
-                      _NONE3 if pL is None else pL, _NONE1 if pw is None else pw, fr["beta"],
+        frame_forward(np.ascontiguousarray(px, float), NONE3 if pV is None else pV,
+                      NONE3 if pL is None else pL, NONE1 if pw is None else pw, fr["beta"],
                       *fr["k"], self.sup_m, pV is not None, pw is not None,
                       np.empty((fr["blend"].shape[0], 3)), y)
         return y
@@ -544,9 +549,9 @@ class Trainer:
         """J_x^T z for one frame -> (gV (K, M, 3) | None, gL (K, B, 3) | None, gx (X,),
         gw (n_w,) | None) (compiled kernel; `_adj_numpy` is the array-code reference)."""
         K, M, B = len(fr["beta"]), fr["blend"].shape[0], self.template.n_bones
-        gV = np.zeros((K, M, 3)) if model else _NONE3
-        gL = np.zeros((K, B, 3)) if model else _NONE3
-        gw = np.zeros(self.n_w) if skin else _NONE1
+        gV = np.zeros((K, M, 3)) if model else NONE3
+        gL = np.zeros((K, B, 3)) if model else NONE3
+        gw = np.zeros(self.n_w) if skin else NONE1
         gx = self._adj_into(fr, np.ascontiguousarray(z, float), gV, gL, gw, model, skin)
         return (gV if model else None), (gL if model else None), gx, (gw if skin else None)
 
@@ -573,28 +578,8 @@ class Trainer:
         gV, gL, gx, _ = self._adj_all(fr, z, model=True, skin=False)
         return gV, gL, gx
 
-    def _split(self, p, lay):
-        """p -> (pV (K, M, 3) | None, pL (K, B, 3) | None, pw (n_w,) | None)."""
-        K, M, B = lay["K"], lay["M"], lay["B"]
-        o = lay["o_model"]
-        pV = p[o:o + lay["nV"]].reshape(K, M, 3) if lay["nV"] else None
-        pL = p[o + lay["nV"]:lay["o_w"]].reshape(K, B, 3) if lay["nV"] else None
-        pw = p[lay["o_w"]:lay["o_w"] + lay["nw"]] if lay["nw"] else None
-        return pV, pL, pw
-
     def _frame_px(self, fr, p):
         return np.concatenate([p[fr["th_slice"]], p[fr["b_slice"]]])
-
-    def _add_frame(self, out, fr, lay, gV, gL, gx, gw):
-        """Scatter one frame's J^T z pieces into the reduced vector `out`."""
-        Df, o = lay["Df"], lay["o_model"]
-        out[fr["th_slice"]] += gx[:Df]
-        out[fr["b_slice"]] += gx[Df:]
-        if gV is not None:
-            out[o:o + lay["nV"]] += gV.ravel()
-            out[o + lay["nV"]:lay["o_w"]] += gL.ravel()
-        if gw is not None:
-            out[lay["o_w"]:] += gw
 
     def _skin_jacobian(self, state):
         """Skin prior as residuals rs (M,) = sqrt(w_skin) (sum_b alpha_bm - 1) and their
@@ -614,7 +599,7 @@ class Trainer:
 
     def _joint_stage(self, state, stage, progress, cancel, it0, total, name):
         """NonLinear(N) over everything: LM, u by Schur, PCG on the reduced system."""
-        from handstudio.engine.learn.arap import arap_residual_jacobian, arap_rotations
+        from handstudio.engine.learn.arap import arap_rotations
 
         model_free, skin_free = "model" in stage.free, "skin" in stage.free
         lay0 = self._layout(model=model_free, skin=skin_free)
@@ -628,20 +613,14 @@ class Trainer:
             if is_cancelled(cancel):
                 raise Cancelled()
             if lin is None:
-                frames = None        # the previous linearisation goes before the next is built
-                frames, lay = self._linearize(state, stage.kernel, lay0)
-                ra, A = (arap_residual_jacobian(self.arap, state.V, state.L, state.Rv, state.Rb)
-                         if model_free else (None, None))
-                rs, Js = self._skin_jacobian(state) if skin_free else (None, None)
-                lin = (frames, lay, ra, A, rs, Js)
-            frames, lay, ra, A, rs, Js = lin
-            step = self._solve(state, frames, lay, ra, A, mu, ls, rs, Js, skin_damp)
+                lin = self._linearize(state, stage.kernel, lay0)
+            step = self._solve(state, lin, mu, ls, skin_damp)
             if step is None:
                 mu *= nu; nu *= 2
                 it += 1
                 continue
             delta, dus, pred = step
-            trial = self._apply(state, delta, dus, frames, lay)
+            trial = self._apply(state, delta, dus, lin.frames, lin.layout)
             Et, tterms, _ = self.energy(trial, stage.kernel)
             it += 1
             if np.isfinite(Et) and Et < E:
@@ -654,7 +633,7 @@ class Trainer:
                     state.Rv, state.Rb = arap_rotations(self.arap, state.V[0], state.L[0])
                     terms = dict(terms, arap=self.arap_energy(state))
                     E = sum(terms.values())
-                lin = None
+                lin = None       # the previous linearisation goes before the next is built
                 mu = max(mu * max(1 / 3, 1 - (2 * min(gain, 1.0) - 1) ** 3), 1e-9)
                 nu = 2.0
                 if progress is not None:
@@ -668,53 +647,59 @@ class Trainer:
                     break
         return state
 
-    def _solve(self, state, frames, lay, ra, A, mu, ls, rs=None, Js=None, skin_damp=None,
-               system=None):
-        """Damped reduced system by PCG -> (delta (n,), u steps per frame, predicted decrease).
+    def _solve(self, state, lin: Linearization, mu, ls, skin_damp=None):
+        """One damped Gauss-Newton step of the joint LM -> (delta (n,), u steps per frame,
+        predicted decrease) or None (no finite step).
 
-        ls: (S K,) the shape prior's weights (shape_weights);
-        ra, A: the ARAP residuals and their (constant) Jacobian w.r.t. [V, L] (model free);
-        rs, Js: the skin prior's residuals and Jacobian w.r.t. the log-weights (skin free);
-        skin_damp: a one-element list, the log-weights' extra damping factor (adapted here
-        and kept by the caller across iterations); system: a dict that receives the reduced
-        gradient "g" and the undamped product "H" (a function), for tests."""
+        ls: (S K,) the shape prior's weights (shape_weights); skin_damp: a one-element
+        list, the log-weights' extra damping factor (adapted here, kept by the caller
+        across iterations). The steps: the frames' Schur-reduced sums, the priors, the
+        damping, the PCG solve (the log-weights' step limited), the u back-substitution."""
         skin_damp = [1.0] if skin_damp is None else skin_damp
-        n = lay["n"]
-        Df, K = lay["Df"], lay["K"]
-        o_model, o_w = lay["o_model"], lay["o_w"]
-        model, skin = lay["nV"] > 0, lay["nw"] > 0
-        lp_unit = self.opt.fit.l_pose * MM2
-        # u elimination per frame: damped inverse of the 2x2 blocks
+        sums = self._frame_sums(lin, mu)
+        system = self._reduced_system(state, lin, sums, ls)
+        damp = self._damping(system.diag, mu, lin.layout)
+        x = self._damped_step(lin, system, damp, skin_damp)
+        if x is None:
+            return None
+        dus, pred = self._u_steps(lin, system, x)
+        return x, dus, pred
+
+    def _frame_sums(self, lin: Linearization, mu) -> FrameSums:
+        """The frames' share of the reduced system at damping mu (see FrameSums), summed
+        over fixed chunks of frames on the worker threads (chunk order: a fixed rounding
+        per thread count); sets lin.invs, the damped u-block inverses the products use."""
+        lay, frames = lin.layout, lin.frames
+        n, Df, K, M = lay.n, lay.Df, lay.K, lay.M
         nF = len(frames)
         invs = [None] * nF
-        g = np.zeros(n)
-        diag = np.zeros(n)
-        pre_th_l = [None] * nF
-        pre_b = np.zeros((len(self.data), K, K))
-        if skin:
-            wts = self.weights_of(state)
+        pose = [None] * nF
+        g, diag = np.zeros(n), np.zeros(n)
+        shape = np.zeros((len(self.data), K, K))
+        skin = np.zeros((M, self.skin_nb, self.skin_nb)) if lay.skin_free else None
+        if lay.skin_free:
+            wts = lin.weights
             alpha_w = wts[self.sup_m, self.sup_b]
             rsum = wts.sum(axis=1)
-            pre_w = np.zeros((lay["M"], self.skin_nb, self.skin_nb))
 
-        def setup(c, lo, hi):
-            """Frames lo..hi-1: u inverses, gradient, Schur blocks, diagonal; chunk 0 adds
-            into g, diag, pre_b, pre_w, the others into their own arrays (summed after)."""
+        def chunk(c, lo, hi):
+            """Frames lo..hi-1: chunk 0 adds into g, diag, shape, skin, the others into
+            their own arrays (summed after)."""
             if c == 0:
-                gc, dc, pbc, pwc = g, diag, pre_b, (pre_w if skin else None)
+                gc, dc, pbc, pwc = g, diag, shape, skin
             else:
-                gc, dc, pbc = np.zeros(n), np.zeros(n), np.zeros_like(pre_b)
-                pwc = np.zeros_like(pre_w) if skin else None
-            gV = gc[o_model:o_model + lay["nV"]].reshape(K, lay["M"], 3) if model else _NONE3
-            gL = gc[o_model + lay["nV"]:o_w].reshape(K, lay["B"], 3) if model else _NONE3
-            gw = gc[o_w:] if skin else _NONE1
+                gc, dc, pbc = np.zeros(n), np.zeros(n), np.zeros_like(shape)
+                pwc = None if skin is None else np.zeros_like(skin)
+            gV, gL, gw = lay.model_views(gc)
             for i in range(lo, hi):
                 fr = frames[i]
+                # u elimination: damped inverse of the point's 2x2 block, gradient of the
+                # projected residuals
                 inv, _, _, _ = damped_inverse(fr["blocks"]["Huu"], mu)
                 inv = np.ascontiguousarray(inv)
                 invs[i] = inv
                 z = np.ascontiguousarray(self._proj(fr, fr["r"], inv))
-                gx = self._adj_into(fr, z, gV, gL, gw, model, skin)
+                gx = self._adj_into(fr, z, gV, gL, gw, lay.model_free, lay.skin_free)
                 gc[fr["th_slice"]] += gx[:Df]
                 gc[fr["b_slice"]] += gx[Df:]
                 # exact per-frame pose/shape Schur blocks for the preconditioner and damping
@@ -723,7 +708,7 @@ class Trainer:
                 t0 = inv[0][:, None] * Hux[:, 0] + inv[1][:, None] * Hux[:, 1]
                 t1 = inv[1][:, None] * Hux[:, 0] + inv[2][:, None] * Hux[:, 1]
                 S = blk["Hxx"] - Hux[:, 0].T @ t0 - Hux[:, 1].T @ t1
-                pre_th_l[i] = S[:Df, :Df]
+                pose[i] = S[:Df, :Df]
                 pbc[fr["s"]] += S[Df:, Df:]
                 dc[fr["th_slice"]] += np.diag(S)[:Df]
                 dc[fr["b_slice"]] += np.diag(S)[Df:]
@@ -733,49 +718,64 @@ class Trainer:
                 gn = (fr["G9"].reshape(N, -1, 3, 3) ** 2).sum(axis=(1, 3)) / 3.0   # (N, 3)
                 C9 = fr["C9"]
                 dm = sp.csr_matrix((C9.data ** 2, C9.indices, C9.indptr), shape=C9.shape).T @ gn.ravel()
-                if model:
+                if lay.model_free:
                     beta = fr["beta"]
-                    dV = (beta[:, None] ** 2) * dm[None]                      # (K, M)
-                    dc[o_model:o_model + lay["nV"]] += np.repeat(dV.ravel(), 3)
+                    dc[lay.o_model:lay.o_model + lay.nV] += np.repeat(
+                        ((beta[:, None] ** 2) * dm[None]).ravel(), 3)            # (K, M)
                     W = fr["W"]
                     dLc = sp.csr_matrix((W.data ** 2, W.indices, W.indptr), shape=W.shape).T @ dm
-                    dc[o_model + lay["nV"]:o_w] += np.repeat(
+                    dc[lay.o_model + lay.nV:lay.o_w] += np.repeat(
                         ((beta[:, None] ** 2) * dLc[None]).ravel(), 3)
-                if skin:
+                if lay.skin_free:
                     # per-vertex blocks dm_m X_m X_m^T of the log-weights (X_m: the rows of Xw of
                     # vertex m): nearly rank one, since every dp_m/da_bm ~ alpha_bm p_m (the row-sum
                     # direction moves the vertex along its world position); the damping uses the
                     # curvature left after removing that direction (redistribution within the row)
-                    Xp = np.zeros((lay["M"], self.skin_nb, 3))
+                    Xp = np.zeros((M, self.skin_nb, 3))
                     Xp[self.sup_m, self.skin_slot] = fr["Xw"]
                     pwc += dm[:, None, None] * np.einsum("mid,mjd->mij", Xp, Xp)
                     Xc = fr["Xw"] - (alpha_w / rsum[self.sup_m])[:, None] * Xp.sum(axis=1)[self.sup_m]
-                    dc[o_w:] += dm[self.sup_m] * np.einsum("ij,ij->i", Xc, Xc)
+                    dc[lay.o_w:] += dm[self.sup_m] * np.einsum("ij,ij->i", Xc, Xc)
             return gc, dc, pbc, pwc
 
-        for gc, dc, pbc, pwc in self._pchunks(setup, nF)[1:]:
+        for gc, dc, pbc, pwc in self._pchunks(chunk, nF)[1:]:
             g += gc
             diag += dc
-            pre_b += pbc
-            if skin:
-                pre_w += pwc
-        pre_th = {fr["th_slice"].start: pre_th_l[i] for i, fr in enumerate(frames)}
-        if model:
-            # ARAP (linear in the model given the rotations): r = A x - c
-            g[o_model:o_w] += A.T @ ra
-            diag[o_model:o_w] += np.asarray(A.multiply(A).sum(axis=0)).ravel()
-        if skin:
-            g[o_w:] += Js.T @ rs
-            ap = np.zeros((lay["M"], self.skin_nb))
+            shape += pbc
+            if skin is not None:
+                skin += pwc
+        lin.invs = invs
+        return FrameSums(g, diag, pose, shape, skin)
+
+    def _reduced_system(self, state, lin: Linearization, sums: FrameSums, ls) -> ReducedSystem:
+        """Add the priors to the frames' sums (in place): ARAP (linear in the model given
+        the rotations, r = A x - c) and the skin prior to g, diag and the skin blocks, the
+        shape prior (17) with weights ls, the pose barrier (18) linearised per frame."""
+        lay = lin.layout
+        g, diag = sums.g, sums.diag
+        if lay.model_free:
+            g[lay.model] += lin.A.T @ lin.ra
+            diag[lay.model] += np.asarray(lin.A.multiply(lin.A).sum(axis=0)).ravel()
+        if lay.skin_free:
+            alpha_w = lin.weights[self.sup_m, self.sup_b]
+            g[lay.skin] += lin.Js.T @ lin.rs
+            ap = np.zeros((lay.M, self.skin_nb))
             ap[self.sup_m, self.skin_slot] = np.sqrt(self.w_skin) * alpha_w
-            pre_w += ap[:, :, None] * ap[:, None, :]                  # the prior's J^T J
-        # priors: shape per subject, pose barrier per frame
+            sums.skin += ap[:, :, None] * ap[:, None, :]                  # the prior's J^T J
         res = state.betas.copy(); res[:, 0] -= 1.0
-        g[lay["nth"]:lay["nth"] + lay["nb"]] += ls * res.ravel()
-        diag[lay["nth"]:lay["nth"] + lay["nb"]] += ls
+        g[lay.betas] += ls * res.ravel()
+        diag[lay.betas] += ls
+        pose_J = self._pose_barrier(state, lay, g)
+        diag[lay.thetas] += pose_J ** 2
+        return ReducedSystem(sums, ls, pose_J)
+
+    def _pose_barrier(self, state, lay: Layout, g) -> np.ndarray:
+        """The pose barrier (18) as residuals w viol^2 per free DOF, w = sqrt(l_pose'
+        N_f): adds its gradient to g (in place), returns its Jacobian diagonal (nth,)."""
+        lp_unit = self.opt.fit.l_pose * MM2
         lo = np.where(self.template.dof_bone >= 0, self.template.theta_min, -np.inf)
         hi = np.where(self.template.dof_bone >= 0, self.template.theta_max, np.inf)
-        pose_J = np.zeros(lay["nth"])
+        pose_J = np.zeros(lay.nth)
         for s, d in enumerate(self.data):
             for f in range(len(d.points)):
                 th = state.thetas[s][f]
@@ -783,165 +783,166 @@ class Trainer:
                 viol = viol[self.free]
                 w = np.sqrt(lp_unit * len(d.points[f]))
                 Jp = 2 * w * viol
-                sl = slice(lay["th_off"][s] + f * Df, lay["th_off"][s] + (f + 1) * Df)
+                sl = lay.theta(s, f)
                 pose_J[sl] = Jp
                 g[sl] += Jp * w * viol ** 2
-        diag[:lay["nth"]] += pose_J ** 2
-        floor = 1e-4 * max(diag[:o_w].max(), 1e-30)
+        return pose_J
+
+    @staticmethod
+    def _damping(diag, mu, lay: Layout) -> np.ndarray:
+        """LM damping (n,): mu times the curvature diagonal, floored at 1e-4 of its largest
+        entry; the log-weights' floor is SKIN_FLOOR times their mean curvature."""
+        floor = 1e-4 * max(diag[:lay.o_w].max(), 1e-30)
         damp = mu * np.maximum(diag, floor) + 1e-12
-        if skin:
-            dw = diag[o_w:]
-            damp[o_w:] = mu * np.maximum(dw, SKIN_FLOOR * max(dw.mean(), 1e-30)) + 1e-12
+        if lay.skin_free:
+            dw = diag[lay.skin]
+            damp[lay.skin] = mu * np.maximum(dw, SKIN_FLOOR * max(dw.mean(), 1e-30)) + 1e-12
+        return damp
 
-        def H(p):
-            out = np.zeros(n)
-            pV, pL, pw = self._split(p, lay)
+    def _frames_product(self, lin: Linearization, p) -> np.ndarray:
+        """sum over frames of J_f^T (I - Schur projection) J_f p (n,): the frames' part of
+        the undamped reduced product, on fixed chunks of frames (chunk 0 into `out`, the
+        others into their own vectors, added in chunk order)."""
+        lay, frames, invs = lin.layout, lin.frames, lin.invs
+        out = np.zeros(lay.n)
+        pV, pL, pw = lay.split(p)
 
-            def part(c, lo, hi):
-                # frames lo..hi-1; chunk 0 accumulates into `out`, the others into their own
-                # vectors, added in chunk order below (fixed rounding for a thread count).
-                # The model and skin parts of J^T z go straight into views of the vector
-                o = out if c == 0 else np.zeros(n)
-                gV = o[o_model:o_model + lay["nV"]].reshape(K, lay["M"], 3) if model else _NONE3
-                gL = o[o_model + lay["nV"]:o_w].reshape(K, lay["B"], 3) if model else _NONE3
-                gw = o[o_w:] if skin else _NONE1
-                for i in range(lo, hi):
-                    fr = frames[i]
-                    y = self._fwd(fr, pV, pL, self._frame_px(fr, p), pw)
-                    schur_project(y, fr["Ju"], invs[i])
-                    gx = self._adj_into(fr, y, gV, gL, gw, model, skin)
-                    o[fr["th_slice"]] += gx[:Df]
-                    o[fr["b_slice"]] += gx[Df:]
-                return o
+        def chunk(c, lo, hi):
+            o = out if c == 0 else np.zeros(lay.n)
+            gV, gL, gw = lay.model_views(o)      # J^T z's model and skin parts, in place
+            for i in range(lo, hi):
+                fr = frames[i]
+                y = self._fwd(fr, pV, pL, self._frame_px(fr, p), pw)
+                schur_project(y, fr["Ju"], invs[i])
+                gx = self._adj_into(fr, y, gV, gL, gw, lay.model_free, lay.skin_free)
+                o[fr["th_slice"]] += gx[:lay.Df]
+                o[fr["b_slice"]] += gx[lay.Df:]
+            return o
 
-            for o in self._pchunks(part, nF)[1:]:
-                out += o
-            if model:
-                out[o_model:o_w] += A.T @ (A @ p[o_model:o_w])
-            if skin:
-                out[o_w:] += Js.T @ (Js @ p[o_w:])
-            out[lay["nth"]:lay["nth"] + lay["nb"]] += ls * p[lay["nth"]:lay["nth"] + lay["nb"]]
-            out[:lay["nth"]] += pose_J ** 2 * p[:lay["nth"]]
+        for o in self._pchunks(chunk, len(frames))[1:]:
+            out += o
+        return out
+
+    def _product(self, lin: Linearization, system: ReducedSystem, p) -> np.ndarray:
+        """The undamped reduced product H p (n,): the frames' part, then the priors'."""
+        lay = lin.layout
+        out = self._frames_product(lin, p)
+        if lay.model_free:
+            out[lay.model] += lin.A.T @ (lin.A @ p[lay.model])
+        if lay.skin_free:
+            out[lay.skin] += lin.Js.T @ (lin.Js @ p[lay.skin])
+        out[lay.betas] += system.ls * p[lay.betas]
+        out[lay.thetas] += system.pose_J ** 2 * p[lay.thetas]
+        return out
+
+    def _preconditioner(self, lay: Layout, system: ReducedSystem, damp):
+        """Block Jacobi M^-1 of the damped system, as a function v -> M^-1 v: exact
+        per-frame pose blocks, per-subject shape blocks (with the prior), the model's
+        diagonal, per-vertex blocks of the log skin weights."""
+        sums, Df, K = system.sums, lay.Df, lay.K
+        # frame i's pose DOFs are at i Df (frames in (subject, frame) order)
+        pose_inv = [np.linalg.inv(v + np.diag(damp[i * Df:(i + 1) * Df]) + 1e-12 * np.eye(Df))
+                    for i, v in enumerate(sums.pose)]
+        ls = system.ls
+        shape_inv = [np.linalg.inv(sums.shape[s] + np.diag(ls[s * K:(s + 1) * K])
+                                   + np.diag(damp[lay.beta(s)]))
+                     for s in range(len(sums.shape))]
+        dmod = sums.diag[lay.model] + damp[lay.model]
+        if lay.skin_free:
+            dpad = np.ones((lay.M, self.skin_nb))       # padding slots: identity
+            dpad[self.sup_m, self.skin_slot] = damp[lay.skin]
+            pw_blk = sums.skin.copy()
+            pw_blk[:, np.arange(self.skin_nb), np.arange(self.skin_nb)] += dpad
+            skin_inv = np.linalg.inv(pw_blk)
+
+        def Minv(v):
+            out = np.empty_like(v)
+            for i, Pi in enumerate(pose_inv):
+                out[i * Df:(i + 1) * Df] = Pi @ v[i * Df:(i + 1) * Df]
+            for s, Pi in enumerate(shape_inv):
+                sl = lay.beta(s)
+                out[sl] = Pi @ v[sl]
+            out[lay.model] = v[lay.model] / np.maximum(dmod, 1e-30)
+            if lay.skin_free:
+                vp = np.zeros((lay.M, self.skin_nb))
+                vp[self.sup_m, self.skin_slot] = v[lay.skin]
+                out[lay.skin] = np.einsum("mij,mj->mi", skin_inv, vp)[self.sup_m, self.skin_slot]
             return out
 
-        if system is not None:
-            system.update(g=g, H=H, diag=diag)
+        return Minv
 
-        def pcg(damp):
-            """The damped reduced system by PCG with a block-Jacobi preconditioner: exact
-            per-frame pose blocks, per-subject shape blocks, the model's diagonal, per-vertex
-            blocks of the log skin weights. Returns x (n,) or None."""
-            pre_inv_th = {k: np.linalg.inv(v + np.diag(damp[k:k + Df]) + 1e-12 * np.eye(Df))
-                          for k, v in pre_th.items()}
-            pre_inv_b = [np.linalg.inv(pre_b[s] + np.diag(ls[s * K:(s + 1) * K])
-                                       + np.diag(damp[lay["nth"] + s * K:lay["nth"] + (s + 1) * K]))
-                         for s in range(len(self.data))]
-            dmod = diag[o_model:o_w] + damp[o_model:o_w]
-            if skin:
-                dpad = np.ones((lay["M"], self.skin_nb))       # padding slots: identity
-                dpad[self.sup_m, self.skin_slot] = damp[o_w:]
-                pw_blk = pre_w.copy()
-                pw_blk[:, np.arange(self.skin_nb), np.arange(self.skin_nb)] += dpad
-                pre_inv_w = np.linalg.inv(pw_blk)
+    def _pcg(self, lin: Linearization, system: ReducedSystem, damp):
+        """The damped reduced system by PCG (block-Jacobi preconditioned): x (n,) or None;
+        the products used and the final relative residual go to pcg_log."""
+        Minv = self._preconditioner(lin.layout, system, damp)
+        out = pcg(lambda p: self._product(lin, system, p) + damp * p, Minv, system.g,
+                  self.opt.pcg_iterations, self.opt.pcg_tol)
+        if out is None:
+            return None
+        x, used, rel = out
+        self.pcg_log.append((used, rel))
+        return x
 
-            def Minv(v):
-                out = np.empty_like(v)
-                for k, Pi in pre_inv_th.items():
-                    out[k:k + Df] = Pi @ v[k:k + Df]
-                for s, Pi in enumerate(pre_inv_b):
-                    sl = slice(lay["nth"] + s * K, lay["nth"] + (s + 1) * K)
-                    out[sl] = Pi @ v[sl]
-                out[o_model:o_w] = v[o_model:o_w] / np.maximum(dmod, 1e-30)
-                if skin:
-                    vp = np.zeros((lay["M"], self.skin_nb))
-                    vp[self.sup_m, self.skin_slot] = v[o_w:]
-                    out[o_w:] = np.einsum("mij,mj->mi", pre_inv_w, vp)[self.sup_m, self.skin_slot]
-                return out
-
-            def Hd(p):
-                return H(p) + damp * p
-
-            x = np.zeros(n)
-            rvec = -g - Hd(x)
-            zvec = Minv(rvec)
-            pvec = zvec.copy()
-            rz = rvec @ zvec
-            r0 = np.sqrt(rvec @ rvec)
-            if not np.isfinite(r0):
-                return None
-            used = 0
-            for _ in range(self.opt.pcg_iterations):
-                Ap = Hd(pvec)
-                used += 1
-                denom = pvec @ Ap
-                if denom <= 0 or not np.isfinite(denom):
-                    break
-                alpha = rz / denom
-                x += alpha * pvec
-                rvec -= alpha * Ap
-                if np.sqrt(rvec @ rvec) < self.opt.pcg_tol * r0:
-                    break
-                zvec = Minv(rvec)
-                rz_new = rvec @ zvec
-                pvec = zvec + (rz_new / rz) * pvec
-                rz = rz_new
-            self.pcg_log.append((used, float(np.sqrt(rvec @ rvec) / r0) if r0 > 0 else 0.0))
-            return x if np.all(np.isfinite(x)) else None
-
+    def _damped_step(self, lin: Linearization, system: ReducedSystem, damp, skin_damp):
+        """The step x (n,) (None: not finite). While the skin weights are free, their
+        damping has its own factor skin_damp[0] (a trust region of radius skin_max_step per
+        log-weight): directions the data barely see (bones that hardly move relative to
+        each other at a vertex) would take steps the linear model of exp() cannot follow.
+        It grows until the step fits and shrinks when the step is far inside."""
+        lay = lin.layout
+        if not lay.skin_free:
+            return self._pcg(lin, system, damp)
         cap = self.opt.skin_max_step
-        if skin:
-            # the log-weights have their own damping multiplier (a trust region of radius
-            # skin_max_step per entry): directions the data barely see (bones that hardly
-            # move relative to each other at a vertex) would take steps that the linear model
-            # of exp() cannot follow. Grow it until the step fits, shrink it when far inside.
-            base_w = damp[o_w:].copy()
-            for _ in range(4):
-                damp[o_w:] = base_w * skin_damp[0]
-                x = pcg(damp)
-                if x is None:
-                    return None
-                big = float(np.abs(x[o_w:]).max())
-                if big <= cap:
-                    if big < 0.25 * cap:
-                        skin_damp[0] = max(skin_damp[0] / 2.0, 1.0)
-                    break
-                skin_damp[0] *= min((big / cap) ** 2, 1e3)
-            if big > cap:
-                x *= cap / big          # shortening the whole step lowers the convex model
-        else:
-            x = pcg(damp)
+        base_w = damp[lay.skin].copy()
+        for _ in range(4):
+            damp[lay.skin] = base_w * skin_damp[0]
+            x = self._pcg(lin, system, damp)
             if x is None:
                 return None
-        pV, pL, pw = self._split(x, lay)
+            big = float(np.abs(x[lay.skin]).max())
+            if big <= cap:
+                if big < 0.25 * cap:
+                    skin_damp[0] = max(skin_damp[0] / 2.0, 1.0)
+                break
+            skin_damp[0] *= min((big / cap) ** 2, 1e3)
+        if big > cap:
+            x *= cap / big          # shortening the whole step lowers the convex model
+        return x
 
-        def finish(x):
-            """u steps for the reduced step x and the predicted decrease of the GN model."""
-            pV, pL, pw = self._split(x, lay)
+    def _frames_u_steps(self, lin: Linearization, x) -> tuple:
+        """Each frame's u step for the reduced step x (back-substitution through its 2x2
+        blocks) -> (du per frame (N, 2), the frames' GN model quadratic sum_f |J_f dx +
+        J_u du|^2, their linear term sum_f gu . du), summed in frame order."""
+        lay, frames, invs = lin.layout, lin.frames, lin.invs
+        pV, pL, pw = lay.split(x)
 
-            def one(i):
-                fr, inv = frames[i], invs[i]
-                y = self._fwd(fr, pV, pL, self._frame_px(fr, x), pw)
-                h = fr["blocks"]["gu"] + np.einsum("nra,nr->na", fr["Ju"], y)
-                du = -np.stack([inv[0] * h[:, 0] + inv[1] * h[:, 1],
-                                inv[1] * h[:, 0] + inv[2] * h[:, 1]], axis=1)
-                return du, float(np.sum((y + np.einsum("nra,na->nr", fr["Ju"], du)) ** 2))
+        def one(i):
+            fr, inv = frames[i], invs[i]
+            y = self._fwd(fr, pV, pL, self._frame_px(fr, x), pw)
+            h = fr["blocks"]["gu"] + np.einsum("nra,nr->na", fr["Ju"], y)
+            du = -np.stack([inv[0] * h[:, 0] + inv[1] * h[:, 1],
+                            inv[1] * h[:, 0] + inv[2] * h[:, 1]], axis=1)
+            return du, float(np.sum((y + np.einsum("nra,na->nr", fr["Ju"], du)) ** 2))
 
-            per = self._pmap(one, range(nF))
-            dus = [du for du, _ in per]
-            quad = 0.0
-            for _, q in per:                  # summed in frame order (as the serial loop)
-                quad += q
-            if model:
-                quad += float(np.sum((A @ x[o_model:o_w]) ** 2))
-            if skin:
-                quad += float(np.sum((Js @ x[o_w:]) ** 2))
-            quad += float(np.sum(ls * x[lay["nth"]:lay["nth"] + lay["nb"]] ** 2))
-            quad += float(np.sum((pose_J * x[:lay["nth"]]) ** 2))
-            lin_u = sum(float(np.sum(fr["blocks"]["gu"] * du)) for fr, du in zip(frames, dus))
-            return dus, -(2.0 * (g @ x + lin_u) + quad)
+        per = self._pmap(one, range(len(frames)))
+        dus = [du for du, _ in per]
+        quad = 0.0
+        for _, q in per:                  # summed in frame order (as the serial loop)
+            quad += q
+        lin_u = sum(float(np.sum(fr["blocks"]["gu"] * du)) for fr, du in zip(frames, dus))
+        return dus, quad, lin_u
 
-        dus, pred = finish(x)
-        return x, dus, pred
+    def _u_steps(self, lin: Linearization, system: ReducedSystem, x) -> tuple:
+        """(u steps per frame, predicted decrease of the GN model, priors included)."""
+        lay = lin.layout
+        dus, quad, lin_u = self._frames_u_steps(lin, x)
+        if lay.model_free:
+            quad += float(np.sum((lin.A @ x[lay.model]) ** 2))
+        if lay.skin_free:
+            quad += float(np.sum((lin.Js @ x[lay.skin]) ** 2))
+        quad += float(np.sum(system.ls * x[lay.betas] ** 2))
+        quad += float(np.sum((system.pose_J * x[lay.thetas]) ** 2))
+        return dus, -(2.0 * (system.g @ x + lin_u) + quad)
 
     @staticmethod
     def _proj(fr, y, inv):
@@ -951,16 +952,17 @@ class Trainer:
         b = np.stack([inv[0] * a[:, 0] + inv[1] * a[:, 1], inv[1] * a[:, 0] + inv[2] * a[:, 1]], 1)
         return y - np.einsum("nra,na->nr", Ju, b)
 
-    def _apply(self, state, x, dus, frames, lay):
+    def _apply(self, state, x, dus, frames, lay: Layout):
+        """The trial state of step x (n,) with u steps dus: poses, shapes, model and skin
+        weights moved, each point's u walked across the mesh (engine.surface.loop)."""
         new = state.copy()
-        K = lay["K"]
         for fr, du in zip(frames, dus):
             s, f = fr["s"], fr["f"]
             new.thetas[s][f, self.free] += x[fr["th_slice"]]
             new.faces[s][f], new.barys[s][f] = self.surf.walk(state.faces[s][f],
                                                               state.barys[s][f], du)
-        new.betas += x[lay["nth"]:lay["nth"] + lay["nb"]].reshape(-1, K)
-        pV, pL, pw = self._split(x, lay)
+        new.betas += x[lay.betas].reshape(-1, lay.K)
+        pV, pL, pw = lay.split(x)
         if pV is not None:
             new.V = state.V + pV
             new.L = state.L + pL

@@ -59,11 +59,12 @@ def test_model_jacobian_operator_matches_finite_differences(template):
     st.V[1] = rng.normal(scale=1e-3, size=st.V[1].shape)
     st.L[1] = rng.normal(scale=1e-3, size=st.L[1].shape)
     st.betas[0] = [1.02, 0.7]
-    frames, lay = tr._linearize(st, "l2")
+    lin = tr._linearize(st, "l2")
+    frames, lay = lin.frames, lin.layout
     fr = frames[0]
     pV = rng.normal(size=st.V.shape)
     pL = rng.normal(size=st.L.shape)
-    px = np.zeros(lay["Df"] + lay["K"])
+    px = np.zeros(lay.Df + lay.K)
     J = tr._fwd(fr, pV, pL, px)
 
     def resid(V, L):

@@ -69,11 +69,11 @@ def test_skin_jacobian_matches_finite_differences(template):
     st.betas[0] = [1.02, 0.7]
     st.weights = _perturbed_weights(template, 0.3, 5)
     lay = tr._layout(model=True, skin=True)
-    assert lay["nw"] == int((template.weights > 0).sum()) and lay["n"] == lay["o_w"] + lay["nw"]
-    frames, lay = tr._linearize(st, "l2", lay)
+    assert lay.nw == int((template.weights > 0).sum()) and lay.n == lay.o_w + lay.nw
+    frames = tr._linearize(st, "l2", lay).frames
     fr = frames[0]
-    pw = rng.normal(size=lay["nw"])
-    px = np.zeros(lay["Df"] + lay["K"])
+    pw = rng.normal(size=lay.nw)
+    px = np.zeros(lay.Df + lay.K)
     J = tr._fwd(fr, None, None, px, pw)
     sm, sb = tr.sup_m, tr.sup_b
     a0 = np.log(st.weights[sm, sb])
@@ -101,15 +101,15 @@ def test_skin_jacobian_matches_finite_differences(template):
     assert np.isclose(np.sum(z * Jall), np.sum(gV * pV) + np.sum(gL * pL) + np.sum(gw * pw),
                       rtol=1e-9)
     # the pose and shape columns (frame_terms' own J_x) against finite differences
-    px = rng.normal(size=lay["Df"] + lay["K"])
+    px = rng.normal(size=lay.Df + lay.K)
     Jx = tr._fwd(fr, None, None, px, None)
 
     def resid_x(q):
         th = st.thetas[0][0].copy()
-        th[tr.free] += q[:lay["Df"]]
+        th[tr.free] += q[:lay.Df]
         m = template.with_basis(st.V, st.L, weights=st.weights)
         d = tr.data[0]
-        P = pose_vertices(m, th, st.betas[0] + q[lay["Df"]:])
+        P = pose_vertices(m, th, st.betas[0] + q[lay.Df:])
         return frame_terms(tr.surf, P, st.faces[0][0], st.barys[0][0], d.points[0],
                            d.normals[0], d.rays[0], replace(opts.fit.terms, kernel="l2"),
                            use_normals=True).r
@@ -249,11 +249,11 @@ def test_compiled_frame_products_match_the_array_code(template):
     rng = np.random.default_rng(4)
     for model, skin in ((True, True), (True, False), (False, True), (False, False)):
         lay = tr._layout(model=model, skin=skin)
-        fr = tr._linearize(st, "gm", lay)[0][0]
+        fr = tr._linearize(st, "gm", lay).frames[0]
         pV = rng.normal(size=st.V.shape) if model else None
         pL = rng.normal(size=st.L.shape) if model else None
         pw = rng.normal(size=tr.n_w) if skin else None
-        px = rng.normal(size=lay["Df"] + lay["K"])
+        px = rng.normal(size=lay.Df + lay.K)
         y, y0 = tr._fwd(fr, pV, pL, px, pw), tr._fwd_numpy(fr, pV, pL, px, pw)
         assert np.allclose(y, y0, rtol=1e-10, atol=1e-12 * np.abs(y0).max())
         z = rng.normal(size=y.shape)

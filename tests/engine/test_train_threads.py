@@ -54,34 +54,35 @@ def _with_threads(tr, n):
 
 
 def _system(tr, st, model=True, skin=True):
-    lay = tr._layout(model=model, skin=skin)
-    frames, lay = tr._linearize(st, "gm", lay)
-    ra, A = arap_residual_jacobian(tr.arap, st.V, st.L, st.Rv, st.Rb)
-    rs, Js = tr._skin_jacobian(st)
-    sysd = {}
+    """The joint LM's steps at mu = 1e-3: (linearisation, reduced system, the step)."""
+    lin = tr._linearize(st, "gm", tr._layout(model=model, skin=skin))
     ls = tr.shape_weights()
-    step = tr._solve(st, frames, lay, ra, A, 1e-3, ls, rs if skin else None,
-                     Js if skin else None, [1.0], system=sysd)
-    return frames, lay, sysd, step
+    system = tr._reduced_system(st, lin, tr._frame_sums(lin, 1e-3), ls)
+    step = tr._solve(st, lin, 1e-3, ls, [1.0])
+    return lin, system, step
 
 
 def test_threaded_gradient_and_hessian_products_equal_the_serial_ones(problem):
     tr, st = problem
     rng = np.random.default_rng(5)
-    _, lay, s1, step1 = _system(_with_threads(tr, 1), st)
-    _, _, s2, step2 = _system(_with_threads(tr, 2), st)
-    _, _, s2b, step2b = _system(_with_threads(tr, 2), st)
-    g1, g2 = s1["g"], s2["g"]
+    lin1, s1, step1 = _system(_with_threads(tr, 1), st)
+    lin2, s2, step2 = _system(_with_threads(tr, 2), st)
+    lin2b, s2b, step2b = _system(_with_threads(tr, 2), st)
+    lay = lin1.layout
+    g1, g2 = s1.g, s2.g
     assert np.abs(g1).max() > 0
     assert np.abs(g2 - g1).max() <= 1e-12 * np.abs(g1).max()
-    assert np.abs(s2["diag"] - s1["diag"]).max() <= 1e-12 * np.abs(s1["diag"]).max()
-    assert np.array_equal(g2, s2b["g"])                          # deterministic
+    assert np.abs(s2.diag - s1.diag).max() <= 1e-12 * np.abs(s1.diag).max()
+    assert np.array_equal(g2, s2b.g)                             # deterministic
     for _ in range(3):
-        p = rng.normal(size=lay["n"])
-        h1, h2 = s1["H"](p), s2["H"](p)
+        p = rng.normal(size=lay.n)
+        _with_threads(tr, 1)
+        h1 = tr._product(lin1, s1, p)
+        _with_threads(tr, 2)
+        h2, h2b = tr._product(lin2, s2, p), tr._product(lin2b, s2b, p)
         assert np.abs(h1).max() > 0
         assert np.abs(h2 - h1).max() <= 1e-12 * np.abs(h1).max()
-        assert np.array_equal(h2, s2b["H"](p))
+        assert np.array_equal(h2, h2b)
     # the PCG step itself: deterministic per thread count, equal to the serial one to rounding
     x1, x2 = step1[0], step2[0]
     assert np.array_equal(x2, step2b[0])
@@ -141,7 +142,7 @@ def test_thread_count_is_not_part_of_the_run_identity(problem, template):
 def test_compiled_stencil_rows_equal_the_sparse_product(problem):
     tr, st = problem
     stc = tr.surf.stencils(st.faces[1][2], st.barys[1][2])
-    fr = tr._linearize(st, "gm", tr._layout())[0][5]
+    fr = tr._linearize(st, "gm", tr._layout()).frames[5]
     ref = tr._stencil_matrix_numpy(stc).toarray()
     got = fr["C9"].toarray()
     assert got.shape == ref.shape and np.abs(ref).max() > 0
