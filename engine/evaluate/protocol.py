@@ -68,7 +68,7 @@ from pathlib import Path
 
 import numpy as np
 
-from handstudio.engine.core.cancel import PolledToken
+from handstudio.engine.core.cluster import Cluster, as_finished, event_token, task_error
 from handstudio.engine.core.errors import HandStudioError
 
 PAPER_TRAIN_FRACTION = 30 / 50
@@ -209,22 +209,6 @@ def _frames_from_wire(wire) -> list:
     return [Frame(p, n, camera=c, source=s) for p, n, c, s in wire]
 
 
-def _event_token(event_name):
-    """The cancel token inside a task: a distributed Event, polled at most every 0.5 s
-    (None: a task that cannot be cancelled)."""
-    if event_name is None:
-        return None
-    holder = {}
-
-    def poll() -> bool:
-        if "event" not in holder:
-            from distributed import Event
-            holder["event"] = Event(event_name)
-        return holder["event"].is_set()
-
-    return PolledToken(poll, 0.5)
-
-
 # ---- tasks (module level, so workers import them by name) ------------------------------------
 def task_initial_poses(template, wire, mode: str, fit_options) -> tuple:
     """(thetas (F, D), sizes (F,), seconds) of one subject's frames from the template alone."""
@@ -261,7 +245,7 @@ def task_train(template, wires, options, thetas, groups, noise_mm: float = 0.0,
                      for f in frs] for frs in subjects]
     tr = Trainer(template, subjects, options, groups)
     state = tr.initial_state(thetas=[np.asarray(t, float) for t in thetas])
-    state = tr.run(state, None, _event_token(event))
+    state = tr.run(state, None, event_token(event))
     _, terms, dists = tr.energy(state, options.schedule[-1].kernel)
     err = error_stats([d for ds in dists for d in ds])
     meta = dict(template.meta)
@@ -297,7 +281,7 @@ def task_fit(model, wire, thetas, size: float, fit_options, event=None) -> dict:
     beta[0] = size
     t0 = time.perf_counter()
     res = fit_subject(model, frames, init=np.asarray(thetas, float), beta=beta,
-                      options=fit_options, cancel=_event_token(event), init_label="eval",
+                      options=fit_options, cancel=event_token(event), init_label="eval",
                       score_truth=False)
     return {"distances": [np.asarray(d, float) for d in res.distances],
             "beta": np.asarray(res.beta, float), "rmse_mm": res.report["rmse_mm"],
@@ -305,125 +289,30 @@ def task_fit(model, wire, thetas, size: float, fit_options, event=None) -> dict:
             "converged": bool(res.report["converged"])}
 
 
-# ---- the cluster ---------------------------------------------------------------------------
-class _sigint_ignored:
-    """Ignore SIGINT while worker processes are spawned (main thread only; else no-op)."""
-
-    def __init__(self, active: bool):
-        self.active, self.old = active, None
-
-    def __enter__(self):
-        import signal
-        import threading
-        if self.active and threading.current_thread() is threading.main_thread():
-            self.old = signal.signal(signal.SIGINT, signal.SIG_IGN)
-        return self
-
-    def __exit__(self, *exc):
-        import signal
-        if self.old is not None:
-            signal.signal(signal.SIGINT, self.old)
-
-
-class _Cluster:
-    """Context manager: a Client for `scheduler` (None: a LocalCluster; a str: an address;
-    a distributed.Client: used as is and left open)."""
-
-    def __init__(self, scheduler, n_workers: int, processes: bool):
-        self.scheduler, self.n_workers, self.processes = scheduler, n_workers, processes
-        self.client = self.cluster = None
-        self.owned = True
-
-    def __enter__(self):
-        try:
-            from distributed import Client, LocalCluster
-        except ImportError:
-            raise HandStudioError("evaluation needs Dask distributed: pip install "
-                                  "'dask[distributed]'") from None
-        if self.scheduler is None:
-            try:
-                # worker processes inherit an ignored SIGINT (CPython installs its
-                # KeyboardInterrupt handler only where SIGINT is at its default), so a Ctrl-C
-                # in the terminal reaches only this process, which cancels cleanly
-                import warnings
-                with _sigint_ignored(self.processes), warnings.catch_warnings():
-                    # the scheduler's HTTP endpoint moves to a free port: harmless
-                    warnings.filterwarnings("ignore", message="Port .* is already in use")
-                    self.cluster = LocalCluster(n_workers=self.n_workers, threads_per_worker=1,
-                                                processes=self.processes, dashboard_address=None,
-                                                worker_dashboard_address=None)
-                self.client = Client(self.cluster)
-            except Exception as exc:   # noqa: BLE001
-                if self.cluster is not None:
-                    self.cluster.close()
-                raise HandStudioError(f"cannot start a local Dask cluster ({self.n_workers} "
-                                      f"workers): {type(exc).__name__}: {exc} (scripts using "
-                                      f"worker processes need an `if __name__ == "
-                                      f"'__main__':` guard)") from None
-        elif isinstance(self.scheduler, str):
-            try:
-                self.client = Client(self.scheduler, timeout=20)
-            except Exception as exc:   # noqa: BLE001 - OSError, TimeoutError, ...
-                raise HandStudioError(f"cannot connect to the Dask scheduler at "
-                                      f"{self.scheduler!r}: {exc}") from None
-        else:
-            self.client = self.scheduler
-            self.owned = False
-        return self.client
-
-    def __exit__(self, *exc):
-        if self.owned:
-            try:
-                self.client.close()
-            finally:
-                if self.cluster is not None:
-                    self.cluster.close()
-
-
+# ---- the cluster (engine.core.cluster) -----------------------------------------------------
 def _wait_all(client, futures: dict, progress, cancel, event, t0) -> dict:
     """Wait for every future {key: (future, info)}; progress after each; raise on failure."""
-    from distributed import wait
-
     from handstudio.engine.core.cancel import Cancelled, is_cancelled
 
-    pending = {f: key for key, (f, _) in futures.items()}
-    results, total, done = {}, len(futures), 0
-    while pending:
-        if is_cancelled(cancel):
+    key_of = {f: key for key, (f, _) in futures.items()}
+    results, total = {}, len(futures)
+    for f in as_finished(client, list(key_of), cancel, event):
+        key = key_of[f]
+        info = futures[key][1]
+        if f.status != "finished":
+            exc = task_error(f)
             if event is not None:
                 event.set()
-            client.cancel(list(pending))
-            raise Cancelled()
-        try:
-            finished, _ = wait(list(pending), timeout=0.5, return_when="FIRST_COMPLETED")
-        except TimeoutError:
-            continue
-        except Exception as exc:   # noqa: BLE001 - lost workers, futures cancelled elsewhere
-            if is_cancelled(cancel):
-                raise Cancelled() from None
-            raise HandStudioError(f"the Dask cluster lost the evaluation's work "
-                                  f"({type(exc).__name__}: {exc})") from None
-        for f in finished:
-            key = pending.pop(f)
-            info = futures[key][1]
-            if f.status != "finished":
-                try:
-                    exc = f.exception()
-                except Exception as e:   # noqa: BLE001 - cancelled futures raise here
-                    exc = e
-                if event is not None:
-                    event.set()
-                client.cancel(list(pending))
-                if isinstance(exc, Cancelled) or is_cancelled(cancel):
-                    raise Cancelled()   # (Ctrl-C also reaches local worker processes)
-                if isinstance(exc, HandStudioError):
-                    raise HandStudioError(f"evaluation task {info['task']}: {exc}") from None
-                raise HandStudioError(f"evaluation task {info['task']} failed on a Dask worker: "
-                                      f"{type(exc).__name__}: {exc}") from None
-            results[key] = f
-            done += 1
-            if progress is not None:
-                progress(done, total, dict(info, seconds=time.perf_counter() - t0))
+            client.cancel([g for g, k in key_of.items() if k not in results and g is not f])
+            if isinstance(exc, Cancelled) or is_cancelled(cancel):
+                raise Cancelled()   # (Ctrl-C also reaches local worker processes)
+            if isinstance(exc, HandStudioError):
+                raise HandStudioError(f"evaluation task {info['task']}: {exc}") from None
+            raise HandStudioError(f"evaluation task {info['task']} failed on a Dask worker: "
+                                  f"{type(exc).__name__}: {exc}") from None
+        results[key] = f
+        if progress is not None:
+            progress(len(results), total, dict(info, seconds=time.perf_counter() - t0))
     return results
 
 
@@ -572,7 +461,7 @@ def evaluate(dataset_path, components=(1, 2, 3, 4, 5), train_fraction: float = P
     # them at once (engine.fit.warmup); worker processes then load them from the disk cache
     from handstudio.engine.learn.trainer import compile_training_kernels
     compile_training_kernels()
-    with _Cluster(scheduler, options.n_workers, options.processes) as client:
+    with Cluster(scheduler, options.n_workers, options.processes, "the evaluation") as client:
         from distributed import Event
         event = Event(event_name, client=client)
         fut = {}

@@ -160,19 +160,25 @@ class Trainer:
     def __init__(self, template: HandModel, subjects, options: TrainOptions = TrainOptions(),
                  groups=None):
         """subjects: list (S) of lists of engine.data.frame.Frame."""
-        from handstudio.engine.learn.arap import arap_operator_for_model
-
         if not subjects or any(len(f) == 0 for f in subjects):
             raise HandStudioError("training needs at least one frame for every subject")
+        self.data = [make_frames(fr, options.fit.zeta_camera) for fr in subjects]
+        self._setup(template, [[len(p) for p in d.points] for d in self.data], options, groups)
+
+    def _setup(self, template: HandModel, counts, options: TrainOptions, groups) -> None:
+        """Everything but the frames: counts[s][f] is the number of points of subject s's
+        frame f (the layout, the priors' weights and the ARAP scale need only these)."""
+        from handstudio.engine.learn.arap import arap_operator_for_model
+
         self.template = template
         self.opt = options
-        self.groups = list(groups) if groups is not None else [""] * len(subjects)
-        self.data = [make_frames(fr, options.fit.zeta_camera) for fr in subjects]
+        self.counts = [list(map(int, c)) for c in counts]
+        self.groups = list(groups) if groups is not None else [""] * len(self.counts)
         self.surf = surface_for(template.faces, template.n_vertices)
         if not isinstance(options.K, (int, np.integer)) or not 1 <= options.K <= MAX_K:
             raise HandStudioError(f"K must be an integer 1..{MAX_K}, got {options.K!r}")
         self.K = int(options.K)
-        self.n_points = sum(d.n_points for d in self.data)
+        self.n_points = sum(map(sum, self.counts))
         # ARAP weights per pair, scaled by points / pairs so that l_arap = 1 weighs the
         # regulariser like the data term whatever the numbers of points and vertices
         probe = arap_operator_for_model(template, self.K)
@@ -290,11 +296,21 @@ class Trainer:
         from handstudio.engine.learn.arap import arap_energy
         return float(arap_energy(self.arap, state.V, state.L, state.Rv, state.Rb))
 
-    def energy(self, state: TrainState, kernel: str) -> tuple:
-        """(total, terms dict, per-subject per-frame distances)."""
+    def energy(self, state: TrainState, kernel: str, dists: bool = True) -> tuple:
+        """(total, terms dict, per-subject per-frame distances; None with dists=False
+        where they would have to be fetched)."""
+        terms, ds = self._subject_terms(state, kernel, dists)
+        terms["arap"] = self.arap_energy(state)
+        terms["skin"] = self.skin_energy(state)
+        total = sum(terms.values())
+        return total, terms, ds
+
+    def _subject_terms(self, state: TrainState, kernel: str, dists: bool = True) -> tuple:
+        """The subjects' data, shape and pose terms summed in subject order, and their
+        per-frame distances."""
         model = self.model_of(state)
         pz = Personalizer(model, self.opt.fit)
-        total, terms, dists = 0.0, {"data": 0.0, "shape": 0.0, "pose": 0.0}, []
+        terms, out = {"data": 0.0, "shape": 0.0, "pose": 0.0}, []
 
         def one(s):
             st = FitState(state.thetas[s], state.betas[s], state.faces[s], state.barys[s])
@@ -303,39 +319,49 @@ class Trainer:
         for E, t, ds in self._pmap(one, range(len(self.data))):    # summed in subject order
             for k in terms:
                 terms[k] += t[k]
-            dists.append(ds)
-        terms["arap"] = self.arap_energy(state)
-        terms["skin"] = self.skin_energy(state)
-        total = sum(terms.values())
-        return total, terms, dists
+            out.append(ds)
+        return terms, out
 
     # ---- initialisation (docs/method.md 4.4) ----------------------------------------------------
     def initial_state(self, init="auto", thetas=None) -> TrainState:
         """Poses by `init` ("auto": engine.fit.auto_init.search_initial_pose per frame; "rigid":
         the faster rigid search with an open hand; or a list of (F_s, D) arrays), beta_1 = 1,
         other betas 0, V_1/L_1 = template, ARAP rotations identity, U by a discrete update."""
-        from handstudio.engine.fit.auto_init import auto_initialize, search_initial_pose
-
         if thetas is None and not isinstance(init, str):
             thetas = init
+        if thetas is not None:
+            th_all = [np.array(t, float) for t in thetas]
+        else:
+            th_all = self._initial_thetas(init)
+        state = self._start_state(th_all)
+        self._discrete(state, "cauchy", only_samples=True)
+        return state
+
+    def _initial_thetas(self, init: str) -> list:
+        """Every frame's starting pose from the template (initial_state's "auto" / "rigid"):
+        a list (S) of (F_s, D) arrays."""
+        from handstudio.engine.data.frame import Frame
+        from handstudio.engine.fit.auto_init import auto_initialize, search_initial_pose
+
         model = initial_model(self.template, self.K)
-        S = len(self.data)
         th_all = []
-        for s, d in enumerate(self.data):
-            if thetas is not None:
-                th = np.array(thetas[s], float)
-            else:
-                th = []
-                for f in range(len(d.points)):
-                    from handstudio.engine.data.frame import Frame
+        for d in self.data:
+            th = []
+            for f in range(len(d.points)):
+                if init == "rigid":
+                    th.append(auto_initialize(model, d.points[f], d.normals[f],
+                                              has_camera=d.has_camera[f]).theta)
+                else:
                     fr = Frame(d.points[f], d.normals[f])
-                    if init == "rigid":
-                        th.append(auto_initialize(model, d.points[f], d.normals[f],
-                                                  has_camera=d.has_camera[f]).theta)
-                    else:
-                        th.append(search_initial_pose(model, fr, options=self.opt.fit)[0])
-                th = np.array(th)
-            th_all.append(th)
+                    th.append(search_initial_pose(model, fr, options=self.opt.fit)[0])
+            th_all.append(np.array(th))
+        return th_all
+
+    def _start_state(self, th_all) -> TrainState:
+        """The state before the first discrete update: poses th_all, the betas and model
+        of docs/method.md 4.4, identity ARAP rotations, no correspondences yet."""
+        model = initial_model(self.template, self.K)
+        S = len(self.counts)
         # beta_1 = 1 (rough size: the fit frees it), beta_k = 0 for k >= 2 (docs/method.md 4.4),
         # except for a small seeded spread: with V_k = 0 and every beta_k = 0 the bilinear
         # term beta_k V_k sits on a saddle where both gradients vanish, and LM never leaves it
@@ -344,12 +370,10 @@ class Trainer:
         if self.K > 1:
             betas[:, 1:] = rng.normal(scale=self.opt.beta_spread, size=(S, self.K - 1))
         M, B = self.template.n_vertices, self.template.n_bones
-        state = TrainState(th_all, betas, [[None] * len(d.points) for d in self.data],
-                           [[None] * len(d.points) for d in self.data], model.V.copy(),
-                           model.L.copy(), np.tile(np.eye(3), (M, 1, 1)),
-                           np.tile(np.eye(3), (B, 1, 1)), weights=self.w0.copy())
-        self._discrete(state, "cauchy", only_samples=True)
-        return state
+        return TrainState(th_all, betas, [[None] * len(c) for c in self.counts],
+                          [[None] * len(c) for c in self.counts], model.V.copy(),
+                          model.L.copy(), np.tile(np.eye(3), (M, 1, 1)),
+                          np.tile(np.eye(3), (B, 1, 1)), weights=self.w0.copy())
 
     def _discrete(self, state: TrainState, kernel: str, only_samples=False) -> int:
         pz = Personalizer(self.model_of(state), self.opt.fit)
@@ -380,29 +404,35 @@ class Trainer:
             if is_cancelled(cancel):
                 raise Cancelled()
             si, stage = flat[state.stage]
-            joint = "model" in stage.free or "skin" in stage.free
-            what = {(True, True): "model and skin weights free", (True, False): "model free",
-                    (False, True): "skin weights free"}.get(
-                ("model" in stage.free, "skin" in stage.free), "model fixed")
-            name = f"stage {si + 1}/{len(self.opt.schedule)} ({stage.kernel}, {what})"
-            if joint:
-                if "model" in stage.free and self.K > 1 and not np.any(state.V[1:]):
-                    # still at the saddle beta_k V_k = 0 (the model-fixed stages' shape prior
-                    # drove every beta_k, k >= 2, to 0): spread them again before learning
-                    rng = np.random.default_rng(self.opt.seed + 1)
-                    state.betas[:, 1:] = rng.normal(scale=self.opt.beta_spread,
-                                                    size=state.betas[:, 1:].shape)
-                state = self._joint_stage(state, stage, progress, cancel, done_iters, total, name)
-            else:
-                state = self._subject_stage(state, stage, progress, cancel, done_iters, total, name)
-            self._discrete(state, stage.kernel)
-            E, terms, _ = self.energy(state, stage.kernel)
-            state.history.append({"stage": state.stage, "name": name, "energy": E,
-                                  "terms": terms})
+            state = self._local_opt(state, si, stage, progress, cancel, done_iters, total)
             done_iters += stage.iterations
-            state.stage += 1
             if checkpoint is not None:
                 checkpoint(state)
+        return state
+
+    def _local_opt(self, state, si, stage, progress, cancel, it0, total) -> TrainState:
+        """One LocalOpt: NonLinear(N) (joint or per subject), the discrete update, the
+        energy into the history; state.stage moves on."""
+        joint = "model" in stage.free or "skin" in stage.free
+        what = {(True, True): "model and skin weights free", (True, False): "model free",
+                (False, True): "skin weights free"}.get(
+            ("model" in stage.free, "skin" in stage.free), "model fixed")
+        name = f"stage {si + 1}/{len(self.opt.schedule)} ({stage.kernel}, {what})"
+        if joint:
+            if "model" in stage.free and self.K > 1 and not np.any(state.V[1:]):
+                # still at the saddle beta_k V_k = 0 (the model-fixed stages' shape prior
+                # drove every beta_k, k >= 2, to 0): spread them again before learning
+                rng = np.random.default_rng(self.opt.seed + 1)
+                state.betas[:, 1:] = rng.normal(scale=self.opt.beta_spread,
+                                                size=state.betas[:, 1:].shape)
+            state = self._joint_stage(state, stage, progress, cancel, it0, total, name)
+        else:
+            state = self._subject_stage(state, stage, progress, cancel, it0, total, name)
+        self._discrete(state, stage.kernel)
+        E, terms, _ = self.energy(state, stage.kernel, dists=False)
+        state.history.append({"stage": state.stage, "name": name, "energy": E,
+                              "terms": terms})
+        state.stage += 1
         return state
 
     def _subject_stage(self, state, stage, progress, cancel, it0, total, name):
@@ -410,12 +440,7 @@ class Trainer:
         model = self.model_of(state)
 
         def one(s):
-            # one Personalizer per subject: its LM keeps per-solve state on the instance
-            pz = Personalizer(model, self.opt.fit)
-            st = FitState(state.thetas[s], state.betas[s], state.faces[s], state.barys[s])
-            st, E, _, _ = pz.nonlinear(st, self.data[s], stage, it0, [], None, cancel, total,
-                                       name)
-            return st, E
+            return self._personalize(model, state, s, stage, it0, total, name, cancel)
 
         ex = self._executor()
         S = len(self.data)
@@ -424,11 +449,24 @@ class Trainer:
             st, E = futs[s].result() if futs is not None else one(s)   # progress in order
             state.thetas[s], state.betas[s] = st.thetas, st.beta
             state.faces[s], state.barys[s] = st.faces, st.barys
-            if progress is not None:
-                step = it0 + int(round((s + 1) / len(self.data) * stage.iterations))
-                progress(step, total, {"stage": f"{name} subject {s + 1}/{len(self.data)}",
-                                       "subject": s, "energy": E})
+            self._subject_progress(progress, s, S, E, stage, it0, total, name)
         return state
+
+    def _personalize(self, model, state, s, stage, it0, total, name, cancel) -> tuple:
+        """Subject s's NonLinear(N) with the model fixed -> (FitState, energy)."""
+        # one Personalizer per subject: its LM keeps per-solve state on the instance
+        pz = Personalizer(model, self.opt.fit)
+        st = FitState(state.thetas[s], state.betas[s], state.faces[s], state.barys[s])
+        st, E, _, _ = pz.nonlinear(st, self.data[s], stage, it0, [], None, cancel, total, name)
+        return st, E
+
+    @staticmethod
+    def _subject_progress(progress, s, S, E, stage, it0, total, name) -> None:
+        """progress() after the s-th (0-based) finished subject of S in a subject stage."""
+        if progress is not None:
+            step = it0 + int(round((s + 1) / S * stage.iterations))
+            progress(step, total, {"stage": f"{name} subject {s + 1}/{S}", "subject": s,
+                                   "energy": E})
 
     # ---- joint LM over everything (model and/or skin weights free) ----------------------
     def _layout(self, model: bool = True, skin: bool = False) -> Layout:
@@ -437,11 +475,11 @@ class Trainer:
         Df, K = int(self.free.sum()), self.K
         M, B = self.template.n_vertices, self.template.n_bones
         offs, at = [], 0
-        for d in self.data:
+        for c in self.counts:
             offs.append(at)
-            at += Df * len(d.points)
+            at += Df * len(c)
         nV, nL = (K * M * 3, K * B * 3) if model else (0, 0)
-        return Layout(Df=Df, K=K, M=M, B=B, th_off=tuple(offs), nth=at, nb=len(self.data) * K,
+        return Layout(Df=Df, K=K, M=M, B=B, th_off=tuple(offs), nth=at, nb=len(self.counts) * K,
                       nV=nV, nL=nL, nw=self.n_w if skin else 0)
 
     def _linearize(self, state, kernel, lay=None) -> Linearization:
@@ -451,18 +489,22 @@ class Trainer:
         from handstudio.engine.learn.arap import arap_residual_jacobian
 
         lay = self._layout() if lay is None else lay
-        model = self.model_of(state)
-        wrt = ("theta", "beta") + (("L",) if lay.nV else ()) + (("logw",) if lay.nw else ())
-        items = [(s, f) for s, d in enumerate(self.data) for f in range(len(d.points))]
-        frames = self._pmap(lambda sf: self._linearize_frame(state, model, kernel, lay, wrt,
-                                                              *sf), items)
-        lin = Linearization(frames, lay, self.weights_of(state))
+        lin = Linearization(self._linearize_frames(state, kernel, lay), lay,
+                            self.weights_of(state))
         if lay.model_free:
             lin.ra, lin.A = arap_residual_jacobian(self.arap, state.V, state.L, state.Rv,
                                                    state.Rb)
         if lay.skin_free:
             lin.rs, lin.Js = self._skin_jacobian(state)
         return lin
+
+    def _linearize_frames(self, state, kernel, lay: Layout) -> list:
+        """Every frame's linearisation (_linearize_frame), on the worker threads."""
+        model = self.model_of(state)
+        wrt = ("theta", "beta") + (("L",) if lay.nV else ()) + (("logw",) if lay.nw else ())
+        items = [(s, f) for s, d in enumerate(self.data) for f in range(len(d.points))]
+        return self._pmap(lambda sf: self._linearize_frame(state, model, kernel, lay, wrt, *sf),
+                          items)
 
     def _linearize_frame(self, state, model, kernel, lay, wrt, s, f) -> dict:
         """One frame's residuals, Jacobian pieces and kernel arguments (see _frame_sums)."""
@@ -594,7 +636,7 @@ class Trainer:
         """(S K,) the shape prior's weight per beta entry, subject by subject: l_shape' =
         l_shape x (that subject's points) / mm^2, as Personalizer.energy weighs E_shape (17),
         so the joint LM's model of the prior is the prior the energy evaluates."""
-        return np.repeat([self.opt.fit.l_shape * max(d.n_points, 1) * MM2 for d in self.data],
+        return np.repeat([self.opt.fit.l_shape * max(sum(c), 1) * MM2 for c in self.counts],
                          self.K)
 
     def _joint_stage(self, state, stage, progress, cancel, it0, total, name):
@@ -603,7 +645,7 @@ class Trainer:
 
         model_free, skin_free = "model" in stage.free, "skin" in stage.free
         lay0 = self._layout(model=model_free, skin=skin_free)
-        E, terms, _ = self.energy(state, stage.kernel)
+        E, terms, _ = self.energy(state, stage.kernel, dists=False)
         mu, nu = self.opt.fit.mu0, 2.0
         it = 0
         lin = None
@@ -620,12 +662,13 @@ class Trainer:
                 it += 1
                 continue
             delta, dus, pred = step
-            trial = self._apply(state, delta, dus, lin.frames, lin.layout)
-            Et, tterms, _ = self.energy(trial, stage.kernel)
+            trial = self._trial(state, delta, dus, lin)
+            Et, tterms, _ = self.energy(trial, stage.kernel, dists=False)
             it += 1
             if np.isfinite(Et) and Et < E:
                 gain = (E - Et) / max(pred, 1e-300)
                 rel = (E - Et) / max(E, 1e-300)
+                self._accept(trial)
                 state, E, terms = trial, Et, tterms
                 if model_free:
                     # exact ARAP rotations for the new V_1, L_1 (never increases E_arap; the
@@ -675,7 +718,7 @@ class Trainer:
         invs = [None] * nF
         pose = [None] * nF
         g, diag = np.zeros(n), np.zeros(n)
-        shape = np.zeros((len(self.data), K, K))
+        shape = np.zeros((len(self.counts), K, K))
         skin = np.zeros((M, self.skin_nb, self.skin_nb)) if lay.skin_free else None
         if lay.skin_free:
             wts = lin.weights
@@ -776,12 +819,12 @@ class Trainer:
         lo = np.where(self.template.dof_bone >= 0, self.template.theta_min, -np.inf)
         hi = np.where(self.template.dof_bone >= 0, self.template.theta_max, np.inf)
         pose_J = np.zeros(lay.nth)
-        for s, d in enumerate(self.data):
-            for f in range(len(d.points)):
+        for s, c in enumerate(self.counts):
+            for f in range(len(c)):
                 th = state.thetas[s][f]
                 viol = np.where(th < lo, th - lo, 0.0) + np.where(th > hi, th - hi, 0.0)
                 viol = viol[self.free]
-                w = np.sqrt(lp_unit * len(d.points[f]))
+                w = np.sqrt(lp_unit * c[f])
                 Jp = 2 * w * viol
                 sl = lay.theta(s, f)
                 pose_J[sl] = Jp
@@ -952,15 +995,29 @@ class Trainer:
         b = np.stack([inv[0] * a[:, 0] + inv[1] * a[:, 1], inv[1] * a[:, 0] + inv[2] * a[:, 1]], 1)
         return y - np.einsum("nra,na->nr", Ju, b)
 
+    def _trial(self, state, x, dus, lin: Linearization) -> TrainState:
+        """The trial state of the joint LM's step (x, dus) (_apply)."""
+        return self._apply(state, x, dus, lin.frames, lin.layout)
+
+    def _accept(self, trial: TrainState) -> None:
+        """The joint LM accepted `trial` (a hook: here the state is all in `trial`)."""
+
     def _apply(self, state, x, dus, frames, lay: Layout):
         """The trial state of step x (n,) with u steps dus: poses, shapes, model and skin
-        weights moved, each point's u walked across the mesh (engine.surface.loop)."""
-        new = state.copy()
+        weights moved (_moved), each point's u walked across the mesh (engine.surface.loop)."""
+        new = self._moved(state, x, lay)
         for fr, du in zip(frames, dus):
             s, f = fr["s"], fr["f"]
-            new.thetas[s][f, self.free] += x[fr["th_slice"]]
             new.faces[s][f], new.barys[s][f] = self.surf.walk(state.faces[s][f],
                                                               state.barys[s][f], du)
+        return new
+
+    def _moved(self, state, x, lay: Layout) -> TrainState:
+        """A copy of state with the poses, shapes, model and skin weights moved by x (n,)."""
+        new = state.copy()
+        for s, c in enumerate(self.counts):
+            for f in range(len(c)):
+                new.thetas[s][f, self.free] += x[lay.theta(s, f)]
         new.betas += x[lay.betas].reshape(-1, lay.K)
         pV, pL, pw = lay.split(x)
         if pV is not None:
@@ -1079,14 +1136,42 @@ def fingerprint(subjects, options: TrainOptions) -> str:
 
 def train_model(template: HandModel, subjects, options: TrainOptions = TrainOptions(),
                 groups=None, init="rigid", progress=None, cancel=None,
-                checkpoint_path=None, names=None, notice=None):
+                checkpoint_path=None, names=None, notice=None, scheduler=None, workers=None):
     """Learn a model (Algorithm 1). Returns (HandModel, TrainState).
 
     With checkpoint_path the state is saved after every LocalOpt and an existing
     checkpoint of the same data and options is resumed; notice(text), if given, is told
     so (which file, how many LocalOpts it already holds, its energy).
+
+    On threads of this process by default (TrainOptions.threads). With `scheduler` (a
+    Dask scheduler address or a distributed.Client) or `workers` (a local cluster of that
+    many processes) on Dask instead (engine.learn.distributed: every worker holds a block
+    of the subjects; the same result up to rounding, the same checkpoints).
     """
-    trainer = Trainer(template, subjects, options, groups)
+    if scheduler is None and workers is None:
+        return _train(Trainer(template, subjects, options, groups), template, subjects,
+                      options, init, progress, cancel, checkpoint_path, names, notice)
+    from handstudio.engine.core.cluster import Cluster
+    from handstudio.engine.learn.distributed import DaskTrainer
+
+    # the kernels' first calls here: the worker processes load them from numba's disk cache
+    compile_training_kernels()
+    with Cluster(scheduler, 2 if workers is None else workers, what="training") as client:
+        trainer = DaskTrainer(template, subjects, options, groups, client=client)
+        try:
+            model, state = _train(trainer, template, subjects, options, init, progress, cancel,
+                                  checkpoint_path, names, notice)
+        finally:
+            trainer.close()
+    model.meta["dask"] = {"shards": len(trainer.ranges), "recoveries": trainer.recoveries,
+                          "blocks": [list(r) for r in trainer.ranges],
+                          "bytes_per_pcg_iteration": trainer.traffic_summary()["per_pcg_iteration"]}
+    return model, state
+
+
+def _train(trainer, template, subjects, options, init, progress, cancel, checkpoint_path,
+           names, notice):
+    """train_model's work with a Trainer (threads) or a DaskTrainer."""
     fp = fingerprint(subjects, options)
     state = load_checkpoint(checkpoint_path, fp) if checkpoint_path else None
     resumed = state is not None

@@ -15,13 +15,14 @@ pytest.importorskip("distributed")
 @pytest.fixture(scope="module")
 def report(tmp_path_factory):
     from handstudio.engine.data.synth import generate_dataset
-    from handstudio.engine.evaluate.protocol import EvalOptions, _Cluster, evaluate, save_evaluation
+    from handstudio.engine.core.cluster import Cluster
+    from handstudio.engine.evaluate.protocol import EvalOptions, evaluate, save_evaluation
 
     root = tmp_path_factory.mktemp("report")
     generate_dataset(root / "ds", 4, 1, kind="3d", n_points=150, seed=1)
     tiny = EvalOptions(points=120, iterations=2, repeats=1, init="rigid",
                        noise_sweep=(0.0, 3.0), noise_K=2, pcg_iterations=10)
-    with _Cluster(None, 2, False) as c:          # threads only: fast to start
+    with Cluster(None, 2, False) as c:          # threads only: fast to start
         ev = evaluate(root / "ds", components=(1, 2), train_fraction=0.5, seed=3,
                       options=tiny, scheduler=c)
     save_evaluation(ev, root / "REPORT", surface_level=1)

@@ -7,7 +7,8 @@ import pytest
 
 from handstudio.engine.core.cancel import Cancelled
 from handstudio.engine.core.errors import HandStudioError
-from handstudio.engine.evaluate.protocol import (FIGURES, EvalOptions, _Cluster, _frames_to_wire,
+from handstudio.engine.core.cluster import Cluster
+from handstudio.engine.evaluate.protocol import (FIGURES, EvalOptions, _frames_to_wire,
                                                  _wait_all, evaluate, parse_components,
                                                  parse_floats, saturation, save_evaluation,
                                                  split_subjects, task_fit)
@@ -30,7 +31,7 @@ def dataset(tmp_path_factory):
 @pytest.fixture(scope="module")
 def client():
     """Threads-only local cluster (fast to start; the numerical kernels release the GIL)."""
-    with _Cluster(None, 2, False) as c:
+    with Cluster(None, 2, False) as c:
         yield c
 
 
@@ -262,7 +263,7 @@ def test_fit_on_worker_processes(dataset):
     wire = _subject_wire(dataset)
     opts = default_options(T)
     th = np.tile(T.zero_pose(), (1, 1))
-    with _Cluster(None, 1, True) as c:
+    with Cluster(None, 1, True) as c:
         f = c.submit(task_fit, T, wire, th, 1.0, opts, pure=False)
         r = _wait_all(c, {"fit": (f, {"task": "fit"})}, None, None, None, 0.0)["fit"].result()
     from handstudio.engine.evaluate.protocol import _frames_from_wire

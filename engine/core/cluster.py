@@ -1,0 +1,148 @@
+"""The one way HandStudio reaches a Dask cluster (evaluation, dataset fits, training).
+
+    with Cluster(scheduler, n_workers=2, what="the dataset fit") as client:
+        ...
+
+`scheduler` is None (a LocalCluster of `n_workers` processes, one thread each, started
+here and closed on exit), a scheduler address ("tcp://host:8786": a lab's cluster, whose
+workers need HandStudio installed) or a distributed.Client (used as it is and left open).
+Work polls a distributed Event through `event_token` to stop early; `as_finished` waits
+for futures, polling the caller's cancel token. Dask is imported only when a cluster is
+used.
+"""
+from __future__ import annotations
+
+from handstudio.engine.core.cancel import Cancelled, PolledToken, is_cancelled
+from handstudio.engine.core.errors import HandStudioError
+
+
+class sigint_ignored:
+    """Ignore SIGINT while worker processes are spawned (main thread only; else no-op)."""
+
+    def __init__(self, active: bool):
+        self.active, self.old = active, None
+
+    def __enter__(self):
+        import signal
+        import threading
+        if self.active and threading.current_thread() is threading.main_thread():
+            self.old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        return self
+
+    def __exit__(self, *exc):
+        import signal
+        if self.old is not None:
+            signal.signal(signal.SIGINT, self.old)
+
+
+class Cluster:
+    """Context manager giving a distributed.Client for `scheduler` (module docstring).
+    `what` names the work in error messages ("the evaluation")."""
+
+    def __init__(self, scheduler=None, n_workers: int = 2, processes: bool = True,
+                 what: str = "this work"):
+        self.scheduler, self.n_workers, self.processes = scheduler, int(n_workers), processes
+        self.what = what
+        self.client = self.cluster = None
+        self.owned = True
+
+    def __enter__(self):
+        try:
+            from distributed import Client, LocalCluster
+        except ImportError:
+            raise HandStudioError(f"{self.what} on Dask needs Dask distributed: pip install "
+                                  "'dask[distributed]'") from None
+        if self.scheduler is None:
+            if self.n_workers < 1:
+                raise HandStudioError(f"a local Dask cluster needs at least 1 worker, got "
+                                      f"{self.n_workers}")
+            try:
+                # worker processes inherit an ignored SIGINT (CPython installs its
+                # KeyboardInterrupt handler only where SIGINT is at its default), so a Ctrl-C
+                # in the terminal reaches only this process, which cancels cleanly
+                import warnings
+                with sigint_ignored(self.processes), warnings.catch_warnings():
+                    # the scheduler's HTTP endpoint moves to a free port: harmless
+                    warnings.filterwarnings("ignore", message="Port .* is already in use")
+                    self.cluster = LocalCluster(n_workers=self.n_workers, threads_per_worker=1,
+                                                processes=self.processes, dashboard_address=None,
+                                                worker_dashboard_address=None)
+                self.client = Client(self.cluster)
+            except Exception as exc:   # noqa: BLE001
+                if self.cluster is not None:
+                    self.cluster.close()
+                raise HandStudioError(f"cannot start a local Dask cluster ({self.n_workers} "
+                                      f"workers): {type(exc).__name__}: {exc} (scripts using "
+                                      f"worker processes need an `if __name__ == "
+                                      f"'__main__':` guard)") from None
+        elif isinstance(self.scheduler, str):
+            try:
+                self.client = Client(self.scheduler, timeout=20)
+            except Exception as exc:   # noqa: BLE001 - OSError, TimeoutError, ...
+                raise HandStudioError(f"cannot connect to the Dask scheduler at "
+                                      f"{self.scheduler!r}: {exc}") from None
+        else:
+            self.client = self.scheduler
+            self.owned = False
+        return self.client
+
+    def __exit__(self, *exc):
+        if self.owned:
+            try:
+                self.client.close()
+            finally:
+                if self.cluster is not None:
+                    self.cluster.close()
+
+
+def event_token(event_name, interval: float = 0.5):
+    """The cancel token inside a task: the distributed Event `event_name`, polled at most
+    every `interval` seconds (None: a task that cannot be cancelled)."""
+    if event_name is None:
+        return None
+    holder = {}
+
+    def poll() -> bool:
+        if "event" not in holder:
+            from distributed import Event
+            holder["event"] = Event(event_name)
+        return holder["event"].is_set()
+
+    return PolledToken(poll, interval)
+
+
+def as_finished(client, futures, cancel=None, event=None, poll: float = 0.5):
+    """Yield each of `futures` (an iterable of distributed Futures) as it finishes
+    (finished, erred or cancelled; the caller looks at .status), checking `cancel` every
+    `poll` seconds. When it fires: the Event `event` is set (running tasks that poll it
+    stop), the pending futures are cancelled, and Cancelled is raised. A cluster that
+    loses the work raises HandStudioError."""
+    from distributed import wait
+
+    pending = set(futures)
+    while pending:
+        if is_cancelled(cancel):
+            if event is not None:
+                event.set()
+            client.cancel(list(pending))
+            raise Cancelled()
+        try:
+            done, _ = wait(list(pending), timeout=poll, return_when="FIRST_COMPLETED")
+        except TimeoutError:
+            continue
+        except Exception as exc:   # noqa: BLE001 - lost workers, futures cancelled elsewhere
+            if is_cancelled(cancel):
+                raise Cancelled() from None
+            raise HandStudioError(f"the Dask cluster lost the work ({type(exc).__name__}: "
+                                  f"{exc})") from None
+        for f in done:
+            pending.discard(f)
+            yield f
+
+
+def task_error(future):
+    """The exception of a future that did not finish (a cancelled one's too)."""
+    try:
+        return future.exception()
+    except Exception as exc:   # noqa: BLE001 - cancelled futures raise here
+        return exc
