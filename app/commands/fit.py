@@ -1,4 +1,10 @@
-"""`handstudio fit FRAMES... --out RESULT`: personalise a hand model to one subject's frames."""
+"""`handstudio fit FRAMES... --out RESULT`: personalise a hand model to one subject's frames.
+
+`handstudio fit DATASET --out RESULTS_DIR [--workers N | --scheduler ADDRESS]`: every
+subject of a dataset folder, each as a Dask task (engine.fit.dataset): a result file per
+subject as it finishes, summary.json and summary.csv; Ctrl-C keeps what finished and the
+same command fits the rest.
+"""
 from __future__ import annotations
 
 import json
@@ -14,12 +20,15 @@ def add_parser(subparsers) -> None:
         description="Fit per-frame poses, the subject's shape beta and every point's surface "
                     "correspondence to FRAMES (point clouds, depth images or recording "
                     "folders), with the model held fixed. Writes RESULT (open it with "
-                    "`handstudio RESULT`, export it with `handstudio export`).")
+                    "`handstudio RESULT`, export it with `handstudio export`). Given a "
+                    "dataset folder, fits every subject, each as a task on a Dask cluster, "
+                    "into the folder RESULTS_DIR (a result per subject, summary.json, "
+                    "summary.csv); run again after an interruption, it fits the rest.")
     p.add_argument("frames", nargs="+",
                    help="point clouds, depth images, recording folders, RealSense recordings "
                         "(.bag, .db3), a subject folder, or a public dataset's sequence (NYU, "
                         "ICVL, MSRA15, HANDS2017; a depth image in a recording folder uses its "
-                        "camera.json)")
+                        "camera.json); or one dataset folder (every subject)")
     p.add_argument("--frames", dest="select", metavar="SEL",
                    help="which frames of each recording: START:STOP:STEP (e.g. 0:300:10, ::10) "
                         "or indices 1,5,9 (default: all)")
@@ -51,7 +60,14 @@ def add_parser(subparsers) -> None:
                    help="skip the left/right check (a quick fit of the mirrored hand to one "
                         "frame, 5-25 s; made when the fit's RMSE is above 1.5 mm)")
 
-    p.add_argument("--out", required=True, help="result file to write (.npz)")
+    p.add_argument("--out", required=True,
+                   help="result file to write (.npz); for a dataset, the results folder")
+    p.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="dataset: worker processes of the local Dask cluster (default 2, one "
+                        "thread each)")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="dataset: a Dask scheduler to use instead (e.g. tcp://host:8786; its "
+                        "workers need HandStudio installed, not the data)")
     p.add_argument("--report", help="also write a JSON report here")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     p.set_defaults(run=run)
@@ -107,8 +123,14 @@ def run(args) -> int:
     from handstudio.engine.core.errors import HandStudioError
     from handstudio.engine.data.depth import DepthOptions
     from handstudio.engine.data.frame import limit_points
-    from handstudio.engine.data.inputs import load_frames
+    from handstudio.engine.data.inputs import is_dataset_folder, load_frames
     from handstudio.engine.fit.plausibility import SIDE_CHECK_ABOVE_MM, assess_fit
+
+    if len(args.frames) == 1 and is_dataset_folder(args.frames[0]):
+        return run_dataset(args)
+    if args.workers is not None or args.scheduler is not None:
+        raise HandStudioError("--workers and --scheduler are for a dataset folder (every "
+                              "subject on a Dask cluster); one subject is fitted here")
     from handstudio.engine.fit.result import save_result
     from handstudio.engine.fit.schedules import fit_schedule
     from handstudio.engine.fit.subject import default_options, fit_subject
@@ -176,4 +198,88 @@ def run(args) -> int:
     if args.report:
         from handstudio.engine.core.atomic_file import atomic_write_bytes
         atomic_write_bytes(args.report, json.dumps(r, indent=1, sort_keys=True, default=float).encode())
+    return 0
+
+
+def run_dataset(args) -> int:
+    """`handstudio fit DATASET --out RESULTS_DIR`: every subject on Dask (engine.fit.dataset)."""
+    import signal
+
+    from handstudio.engine.core.atomic_file import check_writable
+    from handstudio.engine.core.cancel import Cancelled, CancelToken
+    from handstudio.engine.core.errors import HandStudioError
+    from handstudio.engine.fit.dataset import SUMMARY_JSON, fit_dataset
+    from handstudio.engine.model.store import default_model, load_any_model
+    from handstudio.engine.model.template import mirror_model
+
+    dataset = args.frames[0]
+    for flag, given in (("--init", args.init != "auto"), ("--search", args.search),
+                        ("--camera", args.camera), ("--intrinsics", args.intrinsics),
+                        ("--depth-unit", args.depth_unit), ("--report", args.report)):
+        if given:
+            why = ("the summary is RESULTS_DIR/summary.json" if flag == "--report" else
+                   "every recording carries its camera.json" if flag in
+                   ("--camera", "--intrinsics", "--depth-unit") else
+                   "every subject starts from the automatic alignment")
+            raise HandStudioError(f"{flag} is not for a dataset folder ({why})")
+    if args.workers is not None and args.scheduler is not None:
+        raise HandStudioError("give either --workers (a local cluster) or --scheduler, not both")
+    if args.workers is not None and args.workers < 1:
+        raise HandStudioError(f"--workers must be at least 1, got {args.workers}")
+    if not MIN_POINTS <= args.points <= MAX_POINTS:
+        raise HandStudioError(f"--points must be {MIN_POINTS}..{MAX_POINTS}, got {args.points}")
+    out = check_writable(args.out, folder=True)
+    if out.suffix.lower() == ".npz":
+        raise HandStudioError(f"{out}: a dataset's results are a folder (one result file per "
+                              f"subject and a summary); give a folder name")
+    model = load_any_model(args.model) if args.model else default_model()
+    if args.left and model.side == "right":
+        model = mirror_model(model)
+    cancel = CancelToken()
+
+    def on_sigint(signum, frame):
+        if cancel.cancelled:
+            raise KeyboardInterrupt
+        cancel.cancel()
+        print("\nstopping: the subjects that finished are kept (Ctrl-C again to abort at "
+              "once)...", file=sys.stderr)
+
+    def progress(step, total, info):
+        if args.quiet:
+            return
+        bar = "#" * int(30 * step / max(total, 1))
+        what = (f"rmse {info['rmse_mm']:.2f} mm, {info['seconds']:.0f} s"
+                if info["status"] == "done" else
+                "done before" if info["status"] == "resumed" else f"FAILED: {info.get('error')}")
+        print(f"\r[{bar:<30}] {step}/{total} subjects  {info['subject']}: {what:<40}",
+              end="\n" if info["status"] == "failed" or step == total else "",
+              file=sys.stderr, flush=True)
+
+    old = signal.signal(signal.SIGINT, on_sigint)
+    try:
+        summary = fit_dataset(dataset, out, model=model, schedule=args.schedule,
+                              points=args.points, scheduler=args.scheduler,
+                              workers=args.workers or 2, progress=progress, cancel=cancel)
+    except Cancelled:
+        from handstudio.engine.fit.dataset import read_summary
+        done = (read_summary(out) or {}).get("done", 0)
+        print(f"\ninterrupted: {done} subject(s) done, kept in {out}; run the same command "
+              f"again to fit the rest", file=sys.stderr)
+        return 130
+    finally:
+        signal.signal(signal.SIGINT, old)
+    resumed = sum(bool(r.get("resumed")) for r in summary["subjects"])
+    pooled = summary["pooled"]["rmse_mm"]
+    print(f"fitted {summary['done']} of {summary['total']} subjects"
+          + (f" ({resumed} from an earlier run)" if resumed else "")
+          + (f", pooled rmse {pooled:.2f} mm" if pooled is not None else "")
+          + f", {summary['seconds']:.0f} s -> {out / SUMMARY_JSON}")
+    for r in summary["subjects"]:
+        for w in r.get("warnings") or []:
+            print(f"  {r['subject']}: {w}")
+    failed = [r for r in summary["subjects"] if r["status"] == "failed"]
+    if failed:
+        raise HandStudioError(f"{len(failed)} of {summary['total']} subjects failed (see "
+                              f"{out / SUMMARY_JSON}); {failed[0]['subject']}: "
+                              f"{failed[0]['error']}")
     return 0

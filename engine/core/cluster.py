@@ -88,11 +88,21 @@ class Cluster:
 
     def __exit__(self, *exc):
         if self.owned:
+            import logging
+            # a worker process on a busy machine can take longer than the nanny's 4 s to
+            # exit once told to; the nanny then kills it, which is what closing asks for,
+            # and warns on stderr: not worth a user's attention here
+            nanny = logging.getLogger("distributed.nanny")
+            level = nanny.level
+            nanny.setLevel(logging.ERROR)
             try:
                 self.client.close()
             finally:
-                if self.cluster is not None:
-                    self.cluster.close()
+                try:
+                    if self.cluster is not None:
+                        self.cluster.close()
+                finally:
+                    nanny.setLevel(level)
 
 
 def event_token(event_name, interval: float = 0.5):

@@ -8,8 +8,9 @@ of each recording (parse_frame_selection: START:STOP:STEP or indices).
 Depth images need a camera: `--camera PRESET` or `--intrinsics fx,fy,cx,cy` with
 `--depth-unit MM_PER_UNIT`; a recording folder carries its own, and so does a frame file
 named inside one (unless a camera is given). A subject folder (subject.json and/or
-recording sub-folders) gives its recordings' frames; a dataset folder is refused (a fit is
-of one subject).
+recording sub-folders) gives its recordings' frames; a dataset folder is refused here (a
+fit is of one subject; engine.fit.dataset fits a dataset subject by subject, and
+is_dataset_folder tells the command line which it was given).
 """
 from __future__ import annotations
 
@@ -43,6 +44,18 @@ def _is_subject(folder: Path) -> bool:
         q.is_dir() and is_recording(q) for q in folder.iterdir())
 
 
+def is_dataset_folder(path) -> bool:
+    """True for a dataset folder: not a recording or a subject itself, with sub-folders
+    that are subjects or recordings (what `handstudio fit DATASET` fits subject by subject)."""
+    folder = Path(path)
+    if not folder.is_dir() or is_recording(folder) or (folder / SUBJECT_NAME).is_file():
+        return False
+    subs = [q for q in folder.iterdir() if q.is_dir() and not q.name.startswith(".")]
+    if any(is_recording(q) for q in subs):
+        return False                      # a subject folder (its recordings)
+    return any(_is_subject(q) for q in subs)
+
+
 def _subject_recordings(folder: Path) -> list:
     """The recordings of a subject folder (subject.json and/or recording sub-folders), []
     if it is not one; a dataset folder (sub-folders that are subjects) is refused."""
@@ -53,8 +66,9 @@ def _subject_recordings(folder: Path) -> list:
     subjects = [q.name for q in subs if _is_subject(q) or is_recording(q)]
     if subjects:
         raise HandStudioError(
-            f"{folder}: a dataset folder ({len(subjects)} subjects); a fit is of one subject: "
-            f"name its folder, e.g. {folder / subjects[0]}")
+            f"{folder}: a dataset folder ({len(subjects)} subjects): fit it on its own "
+            f"(handstudio fit DATASET --out RESULTS_DIR fits every subject), or name one "
+            f"subject's folder, e.g. {folder / subjects[0]}")
     return []
 
 
