@@ -1,4 +1,9 @@
-"""`handstudio train DATASET --components K --out MODEL`: learn a shape model (Algorithm 1)."""
+"""`handstudio train DATASET --components K --out MODEL`: learn a shape model (Algorithm 1).
+
+On the threads of this process by default; with --workers N (a local Dask cluster) or
+--scheduler ADDRESS on Dask, every worker holding a block of the subjects
+(engine.learn.distributed): the same model up to rounding, the same checkpoints.
+"""
 from __future__ import annotations
 
 import sys
@@ -34,6 +39,12 @@ def add_parser(subparsers) -> None:
     p.add_argument("--threads", type=int, default=0,
                    help="worker threads for training (default 0: every CPU this process may "
                         "use; 1: serial)")
+    p.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="train on a local Dask cluster of N worker processes (one thread "
+                        "each), every worker holding a block of the subjects")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="train on this Dask scheduler's workers (e.g. tcp://host:8786; they "
+                        "need HandStudio installed, not the data)")
     p.add_argument("--checkpoint", help="checkpoint file (default: MODEL.checkpoint.npz)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(run=run)
@@ -59,6 +70,10 @@ def run(args) -> int:
         raise HandStudioError(f"--components must be 1..{MAX_COMPONENTS}, got {args.components}")
     if not 0 <= args.threads <= 1024:
         raise HandStudioError("--threads must be 0 (all CPUs) or a positive count up to 1024")
+    if args.workers is not None and args.scheduler is not None:
+        raise HandStudioError("give either --workers (a local cluster) or --scheduler, not both")
+    if args.workers is not None and not 1 <= args.workers <= 1024:
+        raise HandStudioError(f"--workers must be 1..1024, got {args.workers}")
     for name, v, lo, hi in (("--points", args.points, 10, 200_000),
                             ("--iterations", args.iterations, 1, 10_000),
                             ("--repeats", args.repeats, 1, 1000),
@@ -113,7 +128,8 @@ def run(args) -> int:
         model, state = train_model(template, subjects, options, groups, init=args.init,
                                    progress=progress, cancel=cancel,
                                    checkpoint_path=ckpt, names=names,
-                                   notice=lambda text: print(text, file=sys.stderr, flush=True))
+                                   notice=lambda text: print(text, file=sys.stderr, flush=True),
+                                   scheduler=args.scheduler, workers=args.workers)
     except Cancelled:
         print(f"\ninterrupted: run the same command again to resume from {ckpt}", file=sys.stderr)
         return 130
@@ -130,6 +146,10 @@ def run(args) -> int:
     print(f"  skin weights {'learned' if model.meta['skin_learned'] else 'kept (template)'}: "
           f"row sums {sk['row_sum_min']:.4f}..{sk['row_sum_max']:.4f}, largest change "
           f"{sk['max_change']:.3f}")
+    dk = model.meta.get("dask")
+    if dk:
+        print(f"  on Dask: {dk['shards']} blocks of subjects"
+              + (f", {dk['recoveries']} lost worker(s) survived" if dk["recoveries"] else ""))
     for st in state.history:
         print(f"  {st['name']}: E={st['energy']:.4e}")
     return 0

@@ -153,3 +153,22 @@ def test_a_killed_worker_does_not_lose_the_run(template, data, options, client, 
     e1 = _energies(threaded[1])
     assert np.all(np.abs(_energies(st) - e1) <= 1e-6 * e1)
     client.wait_for_workers(2, timeout=120)      # the nanny restarts it (for later tests)
+
+
+def test_command_line_trains_on_a_scheduler(client, tmp_path, capsys):
+    from handstudio.app import cli
+    from handstudio.engine.data.synth import generate_dataset
+    from handstudio.engine.model.hand_model import load_model
+
+    ds = tmp_path / "ds"
+    generate_dataset(ds, 2, 1, kind="3d", n_points=100, seed=2)
+    out = tmp_path / "m.npz"
+    args = ["train", str(ds), "-K", "2", "--points", "80", "--iterations", "2", "--repeats", "1",
+            "--fixed-skin", "--out", str(out), "--quiet"]
+    assert cli.main(args + ["--scheduler", client.scheduler.address]) == 0
+    cap = capsys.readouterr()
+    assert "on Dask: 2 blocks of subjects" in cap.out
+    m = load_model(out)
+    assert m.meta["dask"]["shards"] == 2 and m.K == 2
+    assert cli.main(args + ["--workers", "2", "--scheduler", "tcp://x:1"]) == 2
+    assert "either --workers" in capsys.readouterr().err
