@@ -16,6 +16,22 @@ from handstudio.engine.core.cancel import Cancelled, PolledToken, is_cancelled
 from handstudio.engine.core.errors import HandStudioError
 
 
+ENVIRON = "distributed.nanny.pre-spawn-environ"
+
+
+def worker_environ() -> dict:
+    """The environment Dask's nannies give new worker processes, less its
+    MALLOC_TRIM_THRESHOLD_: any value of it turns off glibc's adaptive mmap threshold, so
+    every large numpy temporary is mapped and unmapped again; a subject's fit then made
+    ~900,000 page faults instead of ~100 and took 1.3-1.5x the CPU time it takes in this
+    process (measured on a 1-frame fit, issue 16). The thread-count variables (one BLAS/
+    OpenMP thread per worker) are kept."""
+    import dask
+    env = dict(dask.config.get(ENVIRON, {}) or {})
+    env.pop("MALLOC_TRIM_THRESHOLD_", None)
+    return env
+
+
 class sigint_ignored:
     """Ignore SIGINT while worker processes are spawned (main thread only; else no-op)."""
 
@@ -61,7 +77,10 @@ class Cluster:
                 # KeyboardInterrupt handler only where SIGINT is at its default), so a Ctrl-C
                 # in the terminal reaches only this process, which cancels cleanly
                 import warnings
-                with sigint_ignored(self.processes), warnings.catch_warnings():
+
+                import dask
+                with sigint_ignored(self.processes), warnings.catch_warnings(), \
+                        dask.config.set({ENVIRON: worker_environ()}):
                     # the scheduler's HTTP endpoint moves to a free port: harmless
                     warnings.filterwarnings("ignore", message="Port .* is already in use")
                     self.cluster = LocalCluster(n_workers=self.n_workers, threads_per_worker=1,

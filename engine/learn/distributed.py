@@ -38,6 +38,8 @@ stops the run within one LM iteration (per-subject stages poll a distributed Eve
 """
 from __future__ import annotations
 
+import functools
+import time
 import uuid
 from dataclasses import replace
 
@@ -94,6 +96,19 @@ def _memory() -> dict:
     return out
 
 
+def _timed(method):
+    """A TrainShard method that adds its seconds to self.busy[name] (benchmarks)."""
+    @functools.wraps(method)
+    def wrapper(self, *args, **kwargs):
+        t = time.perf_counter()
+        try:
+            return method(self, *args, **kwargs)
+        finally:
+            self.busy[method.__name__] = self.busy.get(method.__name__, 0.0) + \
+                time.perf_counter() - t
+    return wrapper
+
+
 class TrainShard:
     """A block of a training's subjects on one Dask worker (an actor; module docstring).
 
@@ -103,6 +118,7 @@ class TrainShard:
     def __init__(self, template, subjects, options: TrainOptions, threads: int = 1):
         self.tr = Trainer(template, subjects, replace(options, threads=int(threads)))
         self.state = self.trial = self.lin = self.dus = None
+        self.busy = {}          # seconds spent in each method (benchmarks.train_scale)
 
     def set_state(self, thetas, betas, V, L, weights, faces=None, barys=None) -> None:
         """The block's poses (list of (F_s, D)) and shapes (S_b, K), the model, and (when
@@ -121,17 +137,21 @@ class TrainShard:
                                 weights=None if weights is None else np.array(weights, float))
         self.trial = self.lin = self.dus = None
 
+    @_timed
     def initial_thetas(self, init: str) -> list:
         return self.tr._initial_thetas(init)
 
+    @_timed
     def discrete(self, kernel: str, only_samples: bool = False) -> int:
         return self.tr._discrete(self.state, kernel, only_samples)
 
+    @_timed
     def terms(self, kernel: str, trial: bool = False, dists: bool = False) -> tuple:
         """(data/shape/pose terms of the block, per-frame distances or None)."""
         terms, ds = self.tr._subject_terms(self.trial if trial else self.state, kernel)
         return terms, (ds if dists else None)
 
+    @_timed
     def personalize(self, s: int, stage, it0: int, total: int, name: str, event=None) -> tuple:
         """The block's subject s personalised with the model fixed -> (thetas, beta, E)."""
         from handstudio.engine.core.cluster import event_token
@@ -143,6 +163,7 @@ class TrainShard:
         st.faces[s], st.barys[s] = fit.faces, fit.barys
         return fit.thetas, np.array(fit.beta), E
 
+    @_timed
     def linearize(self, kernel: str, model_free: bool, skin_free: bool) -> int:
         self.lin = None          # the previous linearisation goes before the next is built
         lay = self.tr._layout(model=model_free, skin=skin_free)
@@ -150,20 +171,24 @@ class TrainShard:
                                  self.tr.weights_of(self.state))
         return len(self.lin.frames)
 
+    @_timed
     def sums(self, mu: float) -> tuple:
         """The block's FrameSums at damping mu as arrays (g, diag, pose (F_b, Df, Df),
         shape (S_b, K, K), skin)."""
         s = self.tr._frame_sums(self.lin, mu)
         return s.g, s.diag, np.array(s.pose), s.shape, s.skin
 
+    @_timed
     def product(self, p) -> np.ndarray:
         return self.tr._frames_product(self.lin, p)
 
+    @_timed
     def u_steps(self, x) -> tuple:
         """The block's u steps for x (kept here) -> (quadratic, linear term)."""
         self.dus, quad, lin_u = self.tr._frames_u_steps(self.lin, x)
         return quad, lin_u
 
+    @_timed
     def make_trial(self, x) -> None:
         self.trial = self.tr._apply(self.state, x, self.dus, self.lin.frames, self.lin.layout)
 
@@ -175,6 +200,10 @@ class TrainShard:
 
     def memory(self) -> dict:
         return _memory()
+
+    def timings(self) -> dict:
+        """{method: seconds} spent so far, and the block's frames."""
+        return {"busy": dict(self.busy), "frames": sum(len(c) for c in self.tr.counts)}
 
 
 class _WorkerLost(Exception):
@@ -208,7 +237,7 @@ class DaskTrainer(Trainer):
         self._pending = None        # the joint LM's trial state (its u lives on the shards)
         self._stale = True          # the shards do not hold the state of the run yet
         self.recoveries = 0
-        # bytes of arrays sent and received per shard call kind: {method: [calls, out, in]}
+        # per shard call kind: {method: [calls, bytes sent, bytes received, wall seconds]}
         self.traffic = {}
         self._start_shards(range(len(self.ranges)), workers)
 
@@ -276,6 +305,7 @@ class DaskTrainer(Trainer):
         worker raises _WorkerLost; an engine error is raised as it is."""
         futs = []
         sent = 0
+        t0 = time.perf_counter()
         for k, sh in enumerate(self.shards):
             a = args[k] if isinstance(args, list) else args
             sent += _nbytes(a)
@@ -286,10 +316,11 @@ class DaskTrainer(Trainer):
                     raise _WorkerLost(k) from None
                 raise
         out = [self._result(k, f) for k, f in enumerate(futs)]
-        t = self.traffic.setdefault(method, [0, 0, 0])
+        t = self.traffic.setdefault(method, [0, 0, 0, 0.0])
         t[0] += 1
         t[1] += sent
         t[2] += _nbytes(out)
+        t[3] += time.perf_counter() - t0
         return out
 
     def _result(self, k: int, fut, cancel=None):
@@ -320,7 +351,6 @@ class DaskTrainer(Trainer):
         bad = {k for k in range(len(self.shards)) if k == lost or self._futures[k] is None
                or self._futures[k].status != "finished" or self.hosts[k] == self.hosts[lost]}
         gone = {self.hosts[k] for k in bad}
-        import time
         t0 = time.monotonic()
         while True:           # the lost worker may still be listed, or be restarting
             workers = self._workers()
@@ -506,9 +536,15 @@ class DaskTrainer(Trainer):
         self._pending = None
 
     def traffic_summary(self) -> dict:
-        """Bytes moved per call kind ({method: {"calls", "sent", "received"}}) and per PCG
-        iteration (one product round: p's slices out, H p's back)."""
-        out = {m: {"calls": c, "sent": s, "received": r} for m, (c, s, r) in self.traffic.items()}
-        c, s, r = self.traffic.get("product", [0, 0, 0])
+        """Bytes moved and wall seconds per call kind ({method: {"calls", "sent",
+        "received", "seconds"}}) and bytes per PCG iteration (one product round: p's slices
+        out, H p's back)."""
+        out = {m: {"calls": c, "sent": s, "received": r, "seconds": w}
+               for m, (c, s, r, w) in self.traffic.items()}
+        c, s, r, _ = self.traffic.get("product", [0, 0, 0, 0.0])
         out["per_pcg_iteration"] = (s + r) / c if c else None
         return out
+
+    def shard_timings(self) -> list:
+        """Each shard's {"busy": {method: seconds}, "frames"} (TrainShard.timings)."""
+        return self._call("timings", ())
