@@ -206,6 +206,14 @@ class TrainShard:
         return {"busy": dict(self.busy), "frames": sum(len(c) for c in self.tr.counts)}
 
 
+def _without_correspondences(state: TrainState) -> TrainState:
+    """A copy of state with empty faces and barys (the shards hold them)."""
+    return TrainState([t.copy() for t in state.thetas], state.betas.copy(), [], [],
+                      state.V.copy(), state.L.copy(), state.Rv.copy(), state.Rb.copy(),
+                      state.stage, list(state.history),
+                      None if state.weights is None else state.weights.copy())
+
+
 class _WorkerLost(Exception):
     """A shard's worker went away (the driver makes it again)."""
 
@@ -236,6 +244,7 @@ class DaskTrainer(Trainer):
         self._futures = [None] * len(self.ranges)
         self._pending = None        # the joint LM's trial state (its u lives on the shards)
         self._stale = True          # the shards do not hold the state of the run yet
+        self._inside = 0            # nesting depth of _recovering
         self.recoveries = 0
         # per shard call kind: {method: [calls, bytes sent, bytes received, wall seconds]}
         self.traffic = {}
@@ -386,11 +395,15 @@ class DaskTrainer(Trainer):
 
     def _recovering(self, fn):
         """fn() again after making lost shards anew (at most MAX_RECOVERIES times)."""
-        for _ in range(MAX_RECOVERIES + 1):
-            try:
-                return fn()
-            except _WorkerLost as lost:
-                self._recover(lost.args[0])
+        self._inside += 1
+        try:
+            for _ in range(MAX_RECOVERIES + 1):
+                try:
+                    return fn()
+                except _WorkerLost as lost:
+                    self._recover(lost.args[0])
+        finally:
+            self._inside -= 1
         raise HandStudioError(f"training on Dask: workers were lost {MAX_RECOVERIES + 1} "
                               f"times in one LocalOpt; giving up")
 
@@ -419,17 +432,35 @@ class DaskTrainer(Trainer):
         start = state
 
         def go():
-            if self._stale:
-                self._push(start, full=True)
-                self._stale = False
-            work = start.copy()
-            work.faces, work.barys = [], []          # on the shards while it runs
+            self._ensure(start)
+            work = _without_correspondences(start)     # they are on the shards meanwhile
             out = super(DaskTrainer, self)._local_opt(work, si, stage, progress, cancel, it0,
                                                       total)
             out.faces, out.barys = self._gather()
             return out
 
         return self._recovering(go)
+
+    def run(self, state, progress=None, cancel=None, checkpoint=None) -> TrainState:
+        """Trainer.run with the shards holding `state` first (a resumed checkpoint's)."""
+        self._recovering(lambda: self._ensure(state))
+        return super().run(state, progress, cancel, checkpoint)
+
+    def energy(self, state, kernel, dists=True) -> tuple:
+        if self._inside:            # within a LocalOpt: its recovery handles lost workers
+            return super().energy(state, kernel, dists)
+
+        def go():
+            self._ensure(state)
+            return super(DaskTrainer, self).energy(state, kernel, dists)
+
+        return self._recovering(go)
+
+    def _ensure(self, state) -> None:
+        """The shards hold the complete `state` (pushed after a recovery or a resume)."""
+        if self._stale:
+            self._push(state, full=True)
+            self._stale = False
 
     def _subject_terms(self, state, kernel, dists=True) -> tuple:
         trial = state is self._pending and state is not None

@@ -134,6 +134,11 @@ def test_dask_training_resumes_from_its_checkpoint(template, data, options, clie
     assert m.meta["resumed"] is True and len(told) == 1
     e1 = _energies(threaded[1])
     assert np.all(np.abs(_energies(st) - e1) <= 1e-6 * e1)
+    # a checkpoint with every LocalOpt done: nothing to run, the result as before
+    again, st2 = train_model(template, subjects, options, init=thetas, checkpoint_path=ck,
+                             scheduler=client)
+    assert again.meta["energy"] == pytest.approx(m.meta["energy"], rel=1e-12)
+    assert np.array_equal(again.V, m.V)
 
 
 def test_a_killed_worker_does_not_lose_the_run(template, data, options, client, threaded):
