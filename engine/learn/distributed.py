@@ -310,7 +310,8 @@ class DaskTrainer(Trainer):
                                             and "was lost" in str(exc))
 
     def _call(self, method: str, args) -> list:
-        """shard.method(*args[k]) on every shard at once; results in shard order. A lost
+        """shard.method(*a) on every shard at once, a = args (a tuple: the same for every
+        shard) or args[k] (a list: one tuple per shard); results in shard order. A lost
         worker raises _WorkerLost; an engine error is raised as it is."""
         futs = []
         sent = 0

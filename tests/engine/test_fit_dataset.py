@@ -166,3 +166,17 @@ def test_command_line_refuses_options_that_do_not_apply(dataset, tmp_path, capsy
     assert "--workers and --scheduler are for a dataset folder" in capsys.readouterr().err
     assert cli.main(["fit", str(dataset), "--out", str(tmp_path / "x.npz")]) == 2
     assert "a dataset's results are a folder" in capsys.readouterr().err
+
+
+def test_warnings_name_what_needs_a_look():
+    from handstudio.engine.fit.dataset import subject_warnings
+    good = {"converged": True, "within_5mm": 0.99,
+            "per_frame": [{"rmse_mm": 1.0}, {"rmse_mm": 1.2}, {"rmse_mm": 1.1}]}
+    assert subject_warnings(good) == []
+    bad = {"converged": False, "stopped": "iterations", "within_5mm": 0.5,
+           "per_frame": [{"rmse_mm": 1.0}, {"rmse_mm": 9.0}, {"rmse_mm": 1.2}]}
+    w = subject_warnings(bad)
+    assert w == ["did not converge (stopped: iterations)", "only 50% of points within 5 mm",
+                 "frame 1: rmse 9.0 mm (median 1.2; check its pose)"]
+    # a frame twice as bad but within 5 mm is not flagged
+    assert subject_warnings({"per_frame": [{"rmse_mm": 1.0}, {"rmse_mm": 4.0}]}) == []
