@@ -119,7 +119,16 @@ def load_data(S: int, F: int, N: int, cache: Path) -> tuple:
 
 # ---- measurements --------------------------------------------------------------------------
 def reset_peak() -> None:
-    """Reset this process's VmHWM (Linux: /proc/self/clear_refs, 5)."""
+    """Reset this process's VmHWM (Linux: /proc/self/clear_refs, 5) to what it holds now,
+    after the garbage is collected and glibc handed freed heap back (malloc_trim), so an
+    earlier run's freed memory does not count."""
+    import ctypes
+    import gc
+    gc.collect()
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
     try:
         with open("/proc/self/clear_refs", "w") as fh:
             fh.write("5")
