@@ -188,8 +188,10 @@ def _finished(out: Path, name: str, fp: str) -> dict | None:
 
 def fit_dataset(dataset, out, model=None, schedule: str | None = None, points: int = 1000,
                 scheduler=None, workers: int = 2, progress=None, cancel=None) -> dict:
-    """Fit every subject of `dataset` (a folder) into results folder `out` (module docstring).
+    """Fit every subject of `dataset` into results folder `out` (module docstring).
 
+    dataset   : a dataset folder, or an engine.data.recording.Dataset (e.g. the subjects a
+                window has open, each read with read_subject)
     model     : the HandModel to fit (default: the shipped model, engine.model.store)
     schedule  : a name of engine.fit.schedules.FIT_SCHEDULES (default DEFAULT_FIT)
     points    : points per depth frame (as `handstudio fit --points`)
@@ -204,7 +206,7 @@ def fit_dataset(dataset, out, model=None, schedule: str | None = None, points: i
     from handstudio.engine.core.atomic_file import check_writable
     from handstudio.engine.core.cluster import Cluster, as_finished, task_error
     from handstudio.engine.data.depth import DepthOptions
-    from handstudio.engine.data.recording import read_dataset
+    from handstudio.engine.data.recording import Dataset, read_dataset
     from handstudio.engine.fit.result import save_result
     from handstudio.engine.fit.schedules import DEFAULT_FIT, fit_schedule
     from handstudio.engine.fit.subject import default_options
@@ -219,7 +221,12 @@ def fit_dataset(dataset, out, model=None, schedule: str | None = None, points: i
         from handstudio.engine.model.store import default_model
         model = default_model()
     options = default_options(model, schedule=fit_schedule(schedule))
-    ds = read_dataset(dataset)
+    ds = dataset if isinstance(dataset, Dataset) else read_dataset(dataset)
+    if not ds.subjects:
+        raise HandStudioError(f"{ds.path}: no subjects to fit")
+    if len({s.name for s in ds.subjects}) < len(ds.subjects):
+        raise HandStudioError(f"{ds.path}: two subjects have the same name (each result file "
+                              f"is named after its subject)")
     out = check_writable(out, folder=True)
     _check_out(ds, out)
     settings, fp = settings_fingerprint(model, schedule, points)
