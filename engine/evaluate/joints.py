@@ -69,7 +69,8 @@ class JointEvaluation:
 def task_fit_joints(model, wire, schedule_name: str, shape: str, event=None) -> dict:
     """Fit one chunk of frames (a wire of engine.evaluate.protocol) and return the fitted
     joints (F, 21, 3) m, beta, the fit's rmse/mae (mm) and seconds."""
-    from handstudio.engine.evaluate.protocol import _event_token, _frames_from_wire
+    from handstudio.engine.core.cluster import event_token
+    from handstudio.engine.evaluate.protocol import _frames_from_wire
     from handstudio.engine.fit.joints import joints_of_frames
     from handstudio.engine.fit.schedules import fit_schedule
     from handstudio.engine.fit.subject import default_options, fit_subject
@@ -83,7 +84,7 @@ def task_fit_joints(model, wire, schedule_name: str, shape: str, event=None) -> 
         beta = model.default_beta()
     opts = default_options(model, schedule=sched)
     res = fit_subject(model, frames, init="auto", beta=beta, options=opts,
-                      cancel=_event_token(event), score_truth=False)
+                      cancel=event_token(event), score_truth=False)
     return {"joints": joints_of_frames(model, res.thetas, res.beta), "beta": np.asarray(res.beta),
             "rmse_mm": float(res.report["rmse_mm"]), "mae_mm": float(res.report["mae_mm"]),
             "seconds": time.perf_counter() - t0, "init_seconds": float(res.report["init_seconds"])}
@@ -136,7 +137,8 @@ def evaluate_joints(seqs, model, options: JointEvalOptions = JointEvalOptions(),
     score the joints (module docstring). progress(step, total, info) after each chunk;
     raises Cancelled when cancelled, HandStudioError for bad input or a failed task."""
     from handstudio.engine.data.depth import DepthOptions
-    from handstudio.engine.evaluate.protocol import _Cluster, _frames_to_wire, _wait_all
+    from handstudio.engine.core.cluster import Cluster
+    from handstudio.engine.evaluate.protocol import _frames_to_wire, _wait_all
     from handstudio.engine.fit.schedules import fit_schedule
 
     t_start = time.perf_counter()
@@ -155,7 +157,8 @@ def evaluate_joints(seqs, model, options: JointEvalOptions = JointEvalOptions(),
             truth.append(s.joints21(i))
             refs.append(s.frame_ref(i))
     chunks = _chunks(seqs, options.chunk)
-    with _Cluster(scheduler, options.n_workers, options.processes) as client:
+    with Cluster(scheduler, options.n_workers, options.processes,
+                 what="the joint evaluation") as client:
         from distributed import Event
         event_name = f"handstudio-joints-cancel-{uuid.uuid4().hex}"
         event = Event(event_name, client=client)
