@@ -1,0 +1,337 @@
+"""Compiled scoring and rigid alignment of pose hypotheses for the automatic initialisation
+(engine.fit.fast_init), each paired with a plain numpy reference the tests compare.
+
+A hypothesis is a set of posed model samples: points Y (S, 3) with outward normals NY
+(S, 3) on the model's limit surface, placed in the camera frame by a rotation R (3, 3) and
+a translation t (3,): y_world = R y + t. Its score against a cloud X (N, 3) (normals NX)
+is, with the Cauchy-like cost c(d) = log(1 + min(d, cap)^2 / sigma^2):
+
+    cloud term   mean over x of  c(min_y |x - y_world|) + w_normal (1 - nx . R ny*)/2 * 2
+                 (ny* the normal of the nearest sample; w_normal = 0 without normals)
+    model term   mean over the samples that face the camera (R ny . y_world < 0, a camera
+                 at the origin; every sample when the cloud has no camera) of
+                 c(min_x |y_world - x|): model surface where the sensor saw none costs
+    free space   w_free times the fraction of those facing samples that project onto
+                 pixels outside `mask` (the frame's dilated hand pixels), off the image or
+                 behind the camera
+
+score = cloud term + model term + free space. Nearest neighbours are found by brute force:
+the clouds and sample sets here are small (tens to a few hundred points), so one pass over
+all pairs in compiled code beats building a tree per hypothesis.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, nogil=True)
+def _score_one(R, t, Y, NY, X, NX, use_nx, rays, sigma2, cap2, w_normal, fx, fy, cx, cy,
+               depth, u0, v0, tol, use_depth, w_free, Yw, Nw):
+    S = Y.shape[0]
+    N = X.shape[0]
+    for s in range(S):
+        for i in range(3):
+            Yw[s, i] = R[i, 0] * Y[s, 0] + R[i, 1] * Y[s, 1] + R[i, 2] * Y[s, 2] + t[i]
+            Nw[s, i] = R[i, 0] * NY[s, 0] + R[i, 1] * NY[s, 1] + R[i, 2] * NY[s, 2]
+    # cloud -> model
+    e1 = 0.0
+    for n in range(N):
+        best = 1e300
+        arg = 0
+        for s in range(S):
+            d0 = X[n, 0] - Yw[s, 0]
+            d1 = X[n, 1] - Yw[s, 1]
+            d2 = X[n, 2] - Yw[s, 2]
+            d = d0 * d0 + d1 * d1 + d2 * d2
+            if d < best:
+                best = d
+                arg = s
+        e1 += np.log1p(min(best, cap2) / sigma2)
+        if use_nx:
+            e1 += w_normal * (1.0 - (NX[n, 0] * Nw[arg, 0] + NX[n, 1] * Nw[arg, 1]
+                                     + NX[n, 2] * Nw[arg, 2]))
+    e1 /= max(N, 1)
+    # the model's camera-facing samples -> cloud, and free space
+    e2 = 0.0
+    nvis = 0
+    free = 0
+    for s in range(S):
+        if rays and (Nw[s, 0] * Yw[s, 0] + Nw[s, 1] * Yw[s, 1] + Nw[s, 2] * Yw[s, 2]) >= 0.0:
+            continue
+        if use_depth:
+            z = Yw[s, 2]
+            seen = 0.0
+            if z > 1e-3:
+                u = int(np.floor(fx * Yw[s, 0] / z + cx + 0.5)) - u0
+                v = int(np.floor(fy * Yw[s, 1] / z + cy + 0.5)) - v0
+                if u >= 0 and v >= 0 and u < depth.shape[1] and v < depth.shape[0]:
+                    seen = depth[v, u]
+            if seen > 0.0 and z > seen + tol:
+                continue                 # behind the observed surface: occluded
+            if seen == 0.0 or z < seen - tol:
+                free += 1                # where the sensor saw no hand, or in front of it
+        nvis += 1
+        best = 1e300
+        for n in range(N):
+            d0 = X[n, 0] - Yw[s, 0]
+            d1 = X[n, 1] - Yw[s, 1]
+            d2 = X[n, 2] - Yw[s, 2]
+            d = d0 * d0 + d1 * d1 + d2 * d2
+            if d < best:
+                best = d
+        e2 += np.log1p(min(best, cap2) / sigma2)
+    if nvis == 0:
+        # a hypothesis showing the camera no surface at all cannot be right
+        return e1 + np.log1p(cap2 / sigma2) + w_free
+    e2 /= nvis
+    fs = free / nvis if use_depth else 0.0
+    return e1 + e2 + w_free * fs
+
+
+@njit(cache=True, nogil=True)
+def scores_kernel(R, t, group, Y, NY, X, NX, use_nx, rays, sigma2, cap2, w_normal,
+                  fx, fy, cx, cy, depth, u0, v0, tol, use_depth, w_free, out):
+    """out[c] = the score of hypothesis c: samples Y[group[c]], NY[group[c]] (G, S, 3)
+    placed by R[c] (C, 3, 3), t[c] (C, 3) against the cloud X (N, 3), NX (N, 3)."""
+    S = Y.shape[1]
+    Yw = np.empty((S, 3))
+    Nw = np.empty((S, 3))
+    for c in range(R.shape[0]):
+        g = group[c]
+        out[c] = _score_one(R[c], t[c], Y[g], NY[g], X, NX, use_nx, rays, sigma2, cap2,
+                            w_normal, fx, fy, cx, cy, depth, u0, v0, tol, use_depth,
+                            w_free, Yw, Nw)
+
+
+def scores_reference(R, t, group, Y, NY, X, NX, rays, sigma, cap, w_normal, camera=None,
+                     mask=None, w_free=0.0):
+    """numpy reference of scores_kernel (the same score, one hypothesis at a time)."""
+    out = np.empty(len(R))
+    for c in range(len(R)):
+        Yw = Y[group[c]] @ R[c].T + t[c]
+        Nw = NY[group[c]] @ R[c].T
+        d = np.linalg.norm(X[:, None, :] - Yw[None], axis=2)            # (N, S)
+        j = np.argmin(d, axis=1)
+        cost = lambda dd: np.log1p(np.minimum(dd, cap) ** 2 / sigma ** 2)  # noqa: E731
+        e1 = cost(d[np.arange(len(X)), j])
+        if NX is not None:
+            e1 = e1 + w_normal * (1.0 - np.einsum("ni,ni->n", NX, Nw[j]))
+        vis = np.einsum("si,si->s", Nw, Yw) < 0 if rays else np.ones(len(Yw), bool)
+        if not vis.any():
+            out[c] = e1.mean() + np.log1p(cap ** 2 / sigma ** 2) + w_free
+            continue
+        e2 = cost(d[:, vis].min(axis=0))
+        fs = 0.0
+        if mask is not None:
+            P = Yw[vis]
+            hit = np.zeros(len(P), bool)
+            ok = P[:, 2] > 1e-3
+            u = np.floor(camera.fx * P[ok, 0] / P[ok, 2] + camera.cx + 0.5).astype(int)
+            v = np.floor(camera.fy * P[ok, 1] / P[ok, 2] + camera.cy + 0.5).astype(int)
+            inside = (u >= 0) & (v >= 0) & (u < mask.shape[1]) & (v < mask.shape[0])
+            idx = np.flatnonzero(ok)[inside]
+            hit[idx] = mask[v[inside], u[inside]]
+            fs = 1.0 - hit.mean()
+        out[c] = e1.mean() + e2.mean() + w_free * fs
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _rotvec_matrix(w):
+    a = np.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
+    K = np.zeros((3, 3))
+    K[0, 1] = -w[2]
+    K[0, 2] = w[1]
+    K[1, 0] = w[2]
+    K[1, 2] = -w[0]
+    K[2, 0] = -w[1]
+    K[2, 1] = w[0]
+    if a < 1e-12:
+        return np.eye(3) + K
+    s = np.sin(a) / a
+    c = (1.0 - np.cos(a)) / (a * a)
+    return np.eye(3) + s * K + c * (K @ K)
+
+
+@njit(cache=True, nogil=True)
+def icp_kernel(R, t, Y, NY, X, NX, use_nx, iters, sigma2, Rout, tout):
+    """Robust point-to-plane rigid ICP of the cloud X (N, 3) onto the samples Y (S, 3)
+    (outward normals NY), from y_world = R y + t: each iteration matches every cloud point
+    to its nearest sample (in the samples' frame), weights it 1 / (1 + d^2 / sigma2) (0
+    when its normal and the sample's disagree by more than ~100 degrees), and takes one
+    Gauss-Newton step of the weighted point-to-plane distances. Writes Rout, tout."""
+    N = X.shape[0]
+    S = Y.shape[0]
+    Rc = R.copy()
+    tc = t.copy()
+    xm = np.empty(3)
+    nx = np.empty(3)
+    H = np.empty((6, 6))
+    g = np.empty(6)
+    J = np.empty(6)
+    for _ in range(iters):
+        H[:, :] = 0.0
+        g[:] = 0.0
+        for n in range(N):
+            # the cloud point in the samples' frame: R^T (x - t)
+            for i in range(3):
+                xm[i] = (Rc[0, i] * (X[n, 0] - tc[0]) + Rc[1, i] * (X[n, 1] - tc[1])
+                         + Rc[2, i] * (X[n, 2] - tc[2]))
+            best = 1e300
+            j = 0
+            for s in range(S):
+                d0 = xm[0] - Y[s, 0]
+                d1 = xm[1] - Y[s, 1]
+                d2 = xm[2] - Y[s, 2]
+                d = d0 * d0 + d1 * d1 + d2 * d2
+                if d < best:
+                    best = d
+                    j = s
+            w = 1.0 / (1.0 + best / sigma2)
+            if use_nx:
+                for i in range(3):
+                    nx[i] = Rc[0, i] * NX[n, 0] + Rc[1, i] * NX[n, 1] + Rc[2, i] * NX[n, 2]
+                if nx[0] * NY[j, 0] + nx[1] * NY[j, 1] + nx[2] * NY[j, 2] <= -0.2:
+                    continue
+            nm = NY[j]
+            r = nm[0] * (xm[0] - Y[j, 0]) + nm[1] * (xm[1] - Y[j, 1]) + nm[2] * (xm[2] - Y[j, 2])
+            # d/d(omega, dt) of n . (xm + omega x xm + dt - y) = [xm x n, n]
+            J[0] = xm[1] * nm[2] - xm[2] * nm[1]
+            J[1] = xm[2] * nm[0] - xm[0] * nm[2]
+            J[2] = xm[0] * nm[1] - xm[1] * nm[0]
+            J[3] = nm[0]
+            J[4] = nm[1]
+            J[5] = nm[2]
+            for a in range(6):
+                g[a] += w * J[a] * r
+                for b in range(6):
+                    H[a, b] += w * J[a] * J[b]
+        for a in range(6):
+            H[a, a] += 1e-9
+        dx = -np.linalg.solve(H, g)
+        dR = _rotvec_matrix(dx[:3])
+        # xm' = dR xm + dt  =>  world = R' xm' + t' with R' = R dR^T, t' = t - R' dt
+        Rc = Rc @ dR.T
+        tc = tc - Rc @ dx[3:]
+    Rout[:, :] = Rc
+    tout[:] = tc
+
+
+@njit(cache=True, nogil=True)
+def posed_samples_kernel(ptr, bone, Z, Zu, Zv, A, parents, joint_dofs, joint_bone, w_ax, o,
+                         Om, tg, want_jac, Y, N, dY):
+    """Posed surface samples, their unit normals and (want_jac) dY/dtheta, eq. (7)-(8).
+
+    A sample is a fixed linear combination of control vertices (its limit-surface stencil
+    W_sm), so with skinning weights alpha_mb its posed position is sum_b A_b Z_sb with
+    Z_sb = sum_m W_sm alpha_mb [v_m; 1], precomputed; the tangents likewise from the
+    stencil's u-derivatives (Zu, Zv). Stored sparsely: sample s has the bones
+    bone[ptr[s]:ptr[s+1]] with rows Z, Zu, Zv (nnz, 4) there. A (B, 3, 4) skinning
+    transforms; the rest as engine.model.kinematics._dtheta_kernel (whose chain
+    accumulation this mirrors): for joint DOF j on bone c with world axis w_j through o_j,
+    dY_s/dtheta_j = w_j x (sum_{b in subtree(c)} A_b Z_sb - o_j sum_{b in subtree(c)} Z_sb[3]).
+    Writes Y (S, 3), N (S, 3) and, with want_jac, dY (S, 3, D) (zero on entry).
+    """
+    S = ptr.shape[0] - 1
+    B = A.shape[0]
+    Dj = joint_dofs.shape[0]
+    Zc = np.zeros((B, 3))
+    Wc = np.zeros(B)
+    for s in range(S):
+        p0 = 0.0
+        p1 = 0.0
+        p2 = 0.0
+        u0 = 0.0
+        u1 = 0.0
+        u2 = 0.0
+        v0 = 0.0
+        v1 = 0.0
+        v2 = 0.0
+        ws = 0.0
+        for q in range(ptr[s], ptr[s + 1]):
+            b = bone[q]
+            u0 += A[b, 0, 0] * Zu[q, 0] + A[b, 0, 1] * Zu[q, 1] + A[b, 0, 2] * Zu[q, 2] + A[b, 0, 3] * Zu[q, 3]
+            u1 += A[b, 1, 0] * Zu[q, 0] + A[b, 1, 1] * Zu[q, 1] + A[b, 1, 2] * Zu[q, 2] + A[b, 1, 3] * Zu[q, 3]
+            u2 += A[b, 2, 0] * Zu[q, 0] + A[b, 2, 1] * Zu[q, 1] + A[b, 2, 2] * Zu[q, 2] + A[b, 2, 3] * Zu[q, 3]
+            v0 += A[b, 0, 0] * Zv[q, 0] + A[b, 0, 1] * Zv[q, 1] + A[b, 0, 2] * Zv[q, 2] + A[b, 0, 3] * Zv[q, 3]
+            v1 += A[b, 1, 0] * Zv[q, 0] + A[b, 1, 1] * Zv[q, 1] + A[b, 1, 2] * Zv[q, 2] + A[b, 1, 3] * Zv[q, 3]
+            v2 += A[b, 2, 0] * Zv[q, 0] + A[b, 2, 1] * Zv[q, 1] + A[b, 2, 2] * Zv[q, 2] + A[b, 2, 3] * Zv[q, 3]
+            c = Z[q, 3]
+            if c == 0.0:
+                continue
+            x0 = A[b, 0, 0] * Z[q, 0] + A[b, 0, 1] * Z[q, 1] + A[b, 0, 2] * Z[q, 2] + A[b, 0, 3] * c
+            x1 = A[b, 1, 0] * Z[q, 0] + A[b, 1, 1] * Z[q, 1] + A[b, 1, 2] * Z[q, 2] + A[b, 1, 3] * c
+            x2 = A[b, 2, 0] * Z[q, 0] + A[b, 2, 1] * Z[q, 1] + A[b, 2, 2] * Z[q, 2] + A[b, 2, 3] * c
+            p0 += x0
+            p1 += x1
+            p2 += x2
+            ws += c
+            if want_jac:
+                k = b
+                while k >= 0:
+                    Zc[k, 0] += x0
+                    Zc[k, 1] += x1
+                    Zc[k, 2] += x2
+                    Wc[k] += c
+                    k = parents[k]
+        Y[s, 0] = p0
+        Y[s, 1] = p1
+        Y[s, 2] = p2
+        n0 = u1 * v2 - u2 * v1
+        n1 = u2 * v0 - u0 * v2
+        n2 = u0 * v1 - u1 * v0
+        nn = np.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+        if nn > 0.0:
+            N[s, 0] = n0 / nn
+            N[s, 1] = n1 / nn
+            N[s, 2] = n2 / nn
+        else:
+            N[s, 0] = 0.0
+            N[s, 1] = 0.0
+            N[s, 2] = 0.0
+        if not want_jac:
+            continue
+        q0 = p0 - ws * tg[0]
+        q1 = p1 - ws * tg[1]
+        q2 = p2 - ws * tg[2]
+        for r in range(3):
+            for i in range(3):
+                dY[s, i, r] = Om[r, i, 0] * q0 + Om[r, i, 1] * q1 + Om[r, i, 2] * q2
+            dY[s, r, 3 + r] = ws
+        for j in range(Dj):
+            c = joint_bone[j]
+            wc = Wc[c]
+            if wc == 0.0:
+                continue
+            d0 = Zc[c, 0] - wc * o[j, 0]
+            d1 = Zc[c, 1] - wc * o[j, 1]
+            d2 = Zc[c, 2] - wc * o[j, 2]
+            col = joint_dofs[j]
+            dY[s, 0, col] = w_ax[j, 1] * d2 - w_ax[j, 2] * d1
+            dY[s, 1, col] = w_ax[j, 2] * d0 - w_ax[j, 0] * d2
+            dY[s, 2, col] = w_ax[j, 0] * d1 - w_ax[j, 1] * d0
+        for k in range(B):
+            Zc[k, 0] = 0.0
+            Zc[k, 1] = 0.0
+            Zc[k, 2] = 0.0
+            Wc[k] = 0.0
+
+
+@njit(cache=True, nogil=True)
+def nearest_kernel(X, Y, j_out, d2_out):
+    """For every x in X (N, 3) the index of its nearest y in Y (S, 3) and the squared
+    distance (brute force: the sets are small)."""
+    for n in range(X.shape[0]):
+        best = 1e300
+        arg = 0
+        for s in range(Y.shape[0]):
+            d0 = X[n, 0] - Y[s, 0]
+            d1 = X[n, 1] - Y[s, 1]
+            d2 = X[n, 2] - Y[s, 2]
+            d = d0 * d0 + d1 * d1 + d2 * d2
+            if d < best:
+                best = d
+                arg = s
+        j_out[n] = arg
+        d2_out[n] = best
