@@ -38,11 +38,12 @@ from scipy.spatial.transform import Rotation
 
 from handstudio.engine.core.cancel import is_cancelled, report
 from handstudio.engine.core.errors import HandStudioError
-from handstudio.engine.fit.auto_init import FINGERS, preset_pose
+from handstudio.engine.fit.auto_init import (FINGERS, free_space_fraction, free_space_mask,
+                                             preset_pose)
 from handstudio.engine.fit.init_kernels import (icp_kernel, nearest_kernel,
                                                 posed_samples_kernel, scores_kernel)
 from handstudio.engine.model.hand_model import N_GLOBAL, HandModel
-from handstudio.engine.model.kinematics import _chain, forward_kinematics, shape_mesh
+from handstudio.engine.model.kinematics import _chain, _forward, shape_mesh, shape_skeleton
 from handstudio.engine.surface.loop import surface_for
 
 PRESETS = ("open", "relaxed", "fist", "fist-thumb-out", "point")
@@ -63,6 +64,7 @@ class FastInitOptions:
     icp_iters: int = 6
     articulate: int = 6          # distinct hypotheses refined by articulated ICP
     articulate_iters: int = 10
+    icp_w_model: float = 1.0     # weight of the samples -> points side in articulated ICP
     finger_moves: int = 1        # best hypotheses whose single fingers are also tried
     flex_deltas: tuple = (0.8,)  # finger flexion moves, whole chain (rad)
     abd_deltas: tuple = (0.3,)   # finger abduction moves (rad)
@@ -70,6 +72,7 @@ class FastInitOptions:
     refine: int = 2              # hypotheses that get the short LM fit
     fit_points: int = 200        # points of the short LM fit
     fit_stage: tuple = (2, 5)    # (LocalOpt repeats, NonLinear iterations) of that fit
+    refine_score: str = "samples"
     sigma: float = 0.01          # the scores' distance scale
     cap: float = 0.03            # a distance counts at most this much
     w_normal: float = 0.5
@@ -142,11 +145,12 @@ class PosedSamples:
         self._bone = b_idx.astype(np.int64)
         self.Z, self.Zu, self.Zv = (np.ascontiguousarray(z[s_idx, b_idx]) for z in Zd)
         ch = _chain(model)
+        self._Ls = shape_skeleton(model, self.beta)
         self._parents = np.ascontiguousarray(model.parents, np.int64)
         self._jd, self._jb = ch.joint_dofs, ch.joint_bone
 
     def __call__(self, theta, jac: bool = False):
-        pose = forward_kinematics(self.model, theta, self.beta)
+        pose = _forward(self.model, np.asarray(theta, float), self._Ls)
         Om = pose.dR_global @ pose.R_global.T
         Y, N = np.empty((self.n, 3)), np.empty((self.n, 3))
         dY = np.zeros((self.n, 3, self.model.n_dofs)) if jac else np.zeros((1, 3, 1))
@@ -261,6 +265,24 @@ class _Data:
         return float(self.scores(np.eye(3)[None], np.zeros((1, 3)), np.zeros(1), Y[None],
                                  NY[None])[0])
 
+    def visible(self, Y, NY) -> np.ndarray:
+        """(S,) bool: samples (camera frame) the camera would see: facing it and not more
+        than depth_tol behind the observed depth (every sample without a camera)."""
+        if not self.rays:
+            return np.ones(len(Y), bool)
+        ok = np.einsum("si,si->s", NY, Y) < 0
+        if not self.use_depth:
+            return ok
+        fx, fy, cx, cy = self.K
+        z = np.maximum(Y[:, 2], 1e-3)
+        u = np.floor(fx * Y[:, 0] / z + cx + 0.5).astype(np.int64) - self.u0
+        v = np.floor(fy * Y[:, 1] / z + cy + 0.5).astype(np.int64) - self.v0
+        h, w = self.depth.shape
+        inside = (u >= 0) & (v >= 0) & (u < w) & (v < h) & (Y[:, 2] > 1e-3)
+        seen = np.zeros(len(Y))
+        seen[inside] = self.depth[v[inside], u[inside]]
+        return ok & ~((seen > 0) & (Y[:, 2] > seen + self.opts.depth_tol))
+
     def icp(self, R, t, Y, NY) -> tuple:
         """Rigid ICP (init_kernels.icp_kernel) of the fine subset onto samples Y, NY."""
         o = self.opts
@@ -272,16 +294,22 @@ class _Data:
         return Ro, to
 
 
-def articulated_icp(samples: PosedSamples, X, NX, theta, free, iters: int = 10,
-                    sigma: float = 0.01, mu: float = 1e-2):
-    """Articulated ICP: theta (D,) refined so the cloud X (N, 3) (normals NX or None) lies
-    on the posed samples' tangent planes. Each iteration matches every point to its
-    nearest sample (weight 1 / (1 + d^2 / sigma^2), 0 when the normals disagree by more
-    than ~100 degrees), then takes a Levenberg-Marquardt step of the weighted
-    point-to-plane distances n_j . (x - y_j(theta)) over the DOFs in `free` (D,) bool,
-    joint angles clipped to the model's limits; a step that does not lower the sum (with
-    the same matches) is retried with 4x the damping. Returns theta (D,)."""
+def articulated_icp(samples: PosedSamples, data: "_Data", theta, free, iters: int = 10,
+                    sigma: float = 0.01, mu: float = 1e-2, w_model: float = 1.0):
+    """Articulated two-sided ICP: theta (D,) refined so that the frame's fine point subset
+    lies on the posed samples' tangent planes and the samples the camera sees lie on the
+    points' (the score's two distance terms, as least squares). Each iteration matches
+    every point to its nearest sample (weight 1 / (1 + d^2 / sigma^2), 0 when the normals
+    disagree by more than ~100 degrees) and every visible sample (facing the camera and
+    not behind the observed depth: _Data.visible; all samples without a camera) to its
+    nearest point, then takes a Levenberg-Marquardt step of the weighted point-to-plane
+    distances over the DOFs in `free` (D,) bool, joint angles clipped to the model's
+    limits; each side is averaged over its matches. A step is kept only if it lowers the
+    score (_Data.score_posed), else retried with 4x the damping. Returns (theta (D,),
+    its score)."""
     model = samples.model
+    X, NX = data.fine
+    use_nx = data.use_nx
     th = np.array(theta, float)
     jmask = model.dof_bone >= 0
     lo = np.where(jmask, model.theta_min, -np.inf)
@@ -291,47 +319,70 @@ def articulated_icp(samples: PosedSamples, X, NX, theta, free, iters: int = 10,
     N = len(X)
     j = np.empty(N, np.int64)
     d2 = np.empty(N)
+    s2 = sigma ** 2
+
+    score = None
+
+    def residuals(Y, NY, j, vis, k):
+        r1 = np.einsum("ni,ni->n", NY[j], X - Y[j])
+        Yv = Y[vis]
+        if use_nx:
+            r2 = np.einsum("ni,ni->n", NX[k], Yv - X[k])
+        else:
+            r2 = np.linalg.norm(Yv - X[k], axis=1)
+        return r1, r2
+
     for _ in range(int(iters)):
         Y, NY, dY = samples(th, jac=True)
         nearest_kernel(X, Y, j, d2)
-        w = 1.0 / (1.0 + d2 / sigma ** 2)
-        n = NY[j]
-        if NX is not None:
-            w = w * (np.einsum("ni,ni->n", NX, n) > -0.2)
-        r = np.einsum("ni,ni->n", n, X - Y[j])
-        Jf = -np.einsum("ni,nid->nd", n, dY[j][:, :, fi])
-        H = Jf.T @ (w[:, None] * Jf)
-        g = Jf.T @ (w * r)
-        e0 = float(np.sum(w * r * r))
+        w1 = 1.0 / (1.0 + d2 / s2)
+        if use_nx:
+            w1 = w1 * (np.einsum("ni,ni->n", NX, NY[j]) > -0.2)
+        w1 /= max(N, 1)
+        vis = np.flatnonzero(data.visible(Y, NY))
+        k = np.empty(len(vis), np.int64)
+        e2 = np.empty(len(vis))
+        nearest_kernel(np.ascontiguousarray(Y[vis]), X, k, e2)
+        w2 = w_model / (1.0 + e2 / s2) / max(len(vis), 1)
+        r1, r2 = residuals(Y, NY, j, vis, k)
+        J1 = -np.einsum("ni,nid->nd", NY[j], dY[j][:, :, fi])
+        if use_nx:
+            J2 = np.einsum("ni,nid->nd", NX[k], dY[vis][:, :, fi])
+        else:
+            u = (Y[vis] - X[k]) / np.maximum(r2, 1e-12)[:, None]
+            J2 = np.einsum("ni,nid->nd", u, dY[vis][:, :, fi])
+        H = J1.T @ (w1[:, None] * J1) + J2.T @ (w2[:, None] * J2)
+        g = J1.T @ (w1 * r1) + J2.T @ (w2 * r2)
+        if score is None:
+            score = data.score_posed(Y, NY)
         dg = np.maximum(np.diag(H), 1e-6 * max(float(np.max(np.diag(H))), 1e-30))
         for _try in range(4):
             step = -np.linalg.solve(H + mu * np.diag(dg) + 1e-12 * np.eye(len(fi)), g)
             t1 = th.copy()
             t1[fi] += step
             t1 = np.clip(t1, lo, hi)
-            Y1, NY1, _ = samples(t1)
-            r1 = np.einsum("ni,ni->n", NY1[j], X - Y1[j])
-            if float(np.sum(w * r1 * r1)) < e0:
-                th = t1
+            s1 = data.score_posed(*samples(t1)[:2])
+            if s1 < score:
+                th, score = t1, s1
                 mu = max(mu / 3.0, 1e-7)
                 break
             mu *= 4.0
         else:
             break
-    return th
+    return th, (data.score_posed(*samples(th)[:2]) if score is None else score)
 
 
 def _centre(R, Y, NY, target, rays: bool):
     """(C, 3) translations putting each rotated sample set's camera-facing centroid
     (all samples without a camera) on `target`."""
-    Yr = np.einsum("cij,sj->csi", R, Y)
+    Yr = Y @ R.transpose(0, 2, 1)                         # (C, S, 3)
     if not rays:
         return target - Yr.mean(1)
     view = target / max(np.linalg.norm(target), 1e-9)
-    facing = np.einsum("cij,sj,i->cs", R, NY, view) < 0
+    facing = (NY @ (R.transpose(0, 2, 1) @ view)[:, :, None])[:, :, 0] < 0     # (C, S)
     cnt = facing.sum(1)
     mean = np.where(cnt[:, None] > 0,
-                    np.einsum("cs,csi->ci", facing, Yr) / np.maximum(cnt, 1)[:, None],
+                    (facing[:, None, :] @ Yr)[:, 0] / np.maximum(cnt, 1)[:, None],
                     Yr.mean(1))
     return target - mean
 
@@ -376,8 +427,6 @@ def fast_initial_pose(model: HandModel, frame, beta=None, options=None,
     samples = PosedSamples(model, beta, o.samples)
     free = np.ones(model.n_dofs, bool)
     free[list(fit_opts.fixed_dofs)] = False
-    X, NX = data.fine
-    NXo = NX if data.use_nx else None
     seconds, cpu = {}, {}
     tried = 0
     n_steps = len(o.presets) + o.articulate + o.finger_moves + o.refine
@@ -439,8 +488,9 @@ def fast_initial_pose(model: HandModel, frame, beta=None, options=None,
     for _, preset, theta in picked:
         if arts and stop():
             break
-        th = articulated_icp(samples, X, NXo, theta, free, o.articulate_iters, o.sigma)
-        arts.append((data.score_posed(*samples(th)[:2]), preset, th))
+        th, s = articulated_icp(samples, data, theta, free, o.articulate_iters, o.sigma,
+                               w_model=o.icp_w_model)
+        arts.append((s, preset, th))
         tried += 1
         tick("articulating", preset=preset)
     arts.sort(key=lambda a: a[0])
@@ -459,8 +509,8 @@ def fast_initial_pose(model: HandModel, frame, beta=None, options=None,
             th[idx] = np.clip(th[idx] + delta, model.theta_min[idx], model.theta_max[idx])
             if np.allclose(th[idx], theta[idx]):
                 continue
-            th = articulated_icp(samples, X, NXo, th, free, o.move_iters, o.sigma)
-            s = data.score_posed(*samples(th)[:2])
+            th, s = articulated_icp(samples, data, th, free, o.move_iters, o.sigma,
+                                   w_model=o.icp_w_model)
             tried += 1
             if s < score:
                 score, theta = s, th
@@ -482,12 +532,22 @@ def fast_initial_pose(model: HandModel, frame, beta=None, options=None,
         if frame.n_points > o.fit_points:
             sub = frame.subset(np.sort(farthest_points(frame.points, o.fit_points)))
         sched = (Stage(int(o.fit_stage[0]), int(o.fit_stage[1]), "cauchy", ("theta",)),)
+        mask = free_space_mask(frame) if o.refine_score == "fit" else None
+        if o.refine_score == "fit":
+            best = (np.inf,) + tuple(best[1:])
         for score, preset, theta in arts[:o.refine]:
             if stop():
                 break
             rep = pz.fit([sub], theta, beta, schedule=sched, cancel=cancel)
             th = rep.state.thetas[0].copy()
-            s = data.score_posed(*samples(th)[:2])
+            if o.refine_score == "fit":
+                # as engine.fit.auto_init._Scorer: the fit's robust data energy (units of
+                # sigma^2 per point) plus the free-space fraction
+                s = rep.terms["data"] / max(sub.n_points, 1) / fit_opts.terms.sigma ** 2
+                if mask is not None:
+                    s += free_space_fraction(model, th, beta, frame, mask=mask)
+            else:
+                s = data.score_posed(*samples(th)[:2])
             tried += 1
             if s < best[0]:
                 best = (s, preset, th)

@@ -1,23 +1,26 @@
-"""Compiled scoring and rigid alignment of pose hypotheses for the automatic initialisation
-(engine.fit.fast_init), each paired with a plain numpy reference the tests compare.
+"""Compiled scoring, rigid alignment and posing of pose hypotheses for the automatic
+initialisation (engine.fit.fast_init), each with a plain numpy reference or a test against
+the model's own functions.
 
 A hypothesis is a set of posed model samples: points Y (S, 3) with outward normals NY
 (S, 3) on the model's limit surface, placed in the camera frame by a rotation R (3, 3) and
-a translation t (3,): y_world = R y + t. Its score against a cloud X (N, 3) (normals NX)
-is, with the Cauchy-like cost c(d) = log(1 + min(d, cap)^2 / sigma^2):
+a translation t (3,): y = R y_s + t. Its score against a cloud X (N, 3) (normals NX),
+with the Cauchy-like cost c(d) = log(1 + min(d, cap)^2 / sigma^2), is the sum of
 
-    cloud term   mean over x of  c(min_y |x - y_world|) + w_normal (1 - nx . R ny*)/2 * 2
-                 (ny* the normal of the nearest sample; w_normal = 0 without normals)
-    model term   mean over the samples that face the camera (R ny . y_world < 0, a camera
-                 at the origin; every sample when the cloud has no camera) of
-                 c(min_x |y_world - x|): model surface where the sensor saw none costs
-    free space   w_free times the fraction of those facing samples that project onto
-                 pixels outside `mask` (the frame's dilated hand pixels), off the image or
-                 behind the camera
+    cloud term   mean over x of c(min_y |x - y|) + w_normal (1 - nx . n_y*), n_y* the
+                 normal of the nearest sample (w_normal = 0 without normals);
+    model term   mean over the samples the camera sees of c(min_x |y - x|): model surface
+                 where the sensor saw none costs. "Sees": facing the camera (n_y . y < 0,
+                 a camera at the origin) and not more than `tol` behind the observed depth
+                 at its pixel (behind it, the sample is occluded: no evidence either way);
+                 every sample when the cloud has no camera;
+    free space   w_free times the fraction of those samples that are where the sensor saw
+                 no hand (off the hand's pixels, off the image, behind the camera) or more
+                 than `tol` in front of the observed depth.
 
-score = cloud term + model term + free space. Nearest neighbours are found by brute force:
-the clouds and sample sets here are small (tens to a few hundred points), so one pass over
-all pairs in compiled code beats building a tree per hypothesis.
+Nearest neighbours are found by brute force: the clouds and sample sets here are small
+(tens to a few hundred points), and one pass over all pairs in compiled code beats
+building a tree per hypothesis.
 """
 from __future__ import annotations
 
@@ -105,34 +108,37 @@ def scores_kernel(R, t, group, Y, NY, X, NX, use_nx, rays, sigma2, cap2, w_norma
 
 
 def scores_reference(R, t, group, Y, NY, X, NX, rays, sigma, cap, w_normal, camera=None,
-                     mask=None, w_free=0.0):
-    """numpy reference of scores_kernel (the same score, one hypothesis at a time)."""
+                     depth=None, u0=0, v0=0, tol=0.015, w_free=0.0):
+    """numpy reference of scores_kernel (the same score, one hypothesis at a time).
+    NX None: no normals; depth None: no free-space / occlusion test."""
     out = np.empty(len(R))
+    cost = lambda dd: np.log1p(np.minimum(dd, cap) ** 2 / sigma ** 2)  # noqa: E731
     for c in range(len(R)):
         Yw = Y[group[c]] @ R[c].T + t[c]
         Nw = NY[group[c]] @ R[c].T
         d = np.linalg.norm(X[:, None, :] - Yw[None], axis=2)            # (N, S)
         j = np.argmin(d, axis=1)
-        cost = lambda dd: np.log1p(np.minimum(dd, cap) ** 2 / sigma ** 2)  # noqa: E731
         e1 = cost(d[np.arange(len(X)), j])
         if NX is not None:
             e1 = e1 + w_normal * (1.0 - np.einsum("ni,ni->n", NX, Nw[j]))
-        vis = np.einsum("si,si->s", Nw, Yw) < 0 if rays else np.ones(len(Yw), bool)
-        if not vis.any():
+        use = np.einsum("si,si->s", Nw, Yw) < 0 if rays else np.ones(len(Yw), bool)
+        free = np.zeros(len(Yw), bool)
+        if depth is not None:
+            seen = np.zeros(len(Yw))
+            z = Yw[:, 2]
+            ok = z > 1e-3
+            zs = np.where(ok, z, 1.0)
+            u = np.floor(camera.fx * Yw[:, 0] / zs + camera.cx + 0.5).astype(int) - u0
+            v = np.floor(camera.fy * Yw[:, 1] / zs + camera.cy + 0.5).astype(int) - v0
+            inside = ok & (u >= 0) & (v >= 0) & (u < depth.shape[1]) & (v < depth.shape[0])
+            seen[inside] = depth[v[inside], u[inside]]
+            use &= ~((seen > 0) & (z > seen + tol))
+            free = (seen == 0) | (z < seen - tol)
+        if not use.any():
             out[c] = e1.mean() + np.log1p(cap ** 2 / sigma ** 2) + w_free
             continue
-        e2 = cost(d[:, vis].min(axis=0))
-        fs = 0.0
-        if mask is not None:
-            P = Yw[vis]
-            hit = np.zeros(len(P), bool)
-            ok = P[:, 2] > 1e-3
-            u = np.floor(camera.fx * P[ok, 0] / P[ok, 2] + camera.cx + 0.5).astype(int)
-            v = np.floor(camera.fy * P[ok, 1] / P[ok, 2] + camera.cy + 0.5).astype(int)
-            inside = (u >= 0) & (v >= 0) & (u < mask.shape[1]) & (v < mask.shape[0])
-            idx = np.flatnonzero(ok)[inside]
-            hit[idx] = mask[v[inside], u[inside]]
-            fs = 1.0 - hit.mean()
+        e2 = cost(d[:, use].min(axis=0))
+        fs = free[use].mean() if depth is not None else 0.0
         out[c] = e1.mean() + e2.mean() + w_free * fs
     return out
 

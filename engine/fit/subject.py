@@ -2,13 +2,21 @@
 
     result = fit_subject(model, frames, init="auto")          # or init=thetas (F, D)/(D,)
 
-Initialisation is per frame: "auto" runs engine.fit.auto_init.search_initial_pose on each frame
-(orientation search x articulation presets, short fits, per-finger refinement); an array
-gives the poses the user set (the app's drag, or a pose file), used as they are or, with
-search_articulation=True, with their finger articulation searched first
-(engine.fit.auto_init.articulation_search: the global pose kept, ~0.25 s per frame). The
-result says which was used (`init_method`). Then engine.fit.personalize.Personalizer runs the
-schedule and the per-point residuals give the report (rmse, mae, fraction within 2/5/10 mm).
+Initialisation is per frame: "auto" runs engine.fit.fast_init.fast_initial_pose on each
+frame (coarse to fine: orientations x articulation presets scored on posed surface samples,
+articulated ICP, a short LM fit; a fraction of a second per frame), or with
+auto_search="thorough" the older engine.fit.auto_init.search_initial_pose (every hypothesis
+with its own LM fit, per-finger refinement; ~30x slower); an array gives the poses the user
+set (the app's drag, or a pose file), used as they are or, with search_articulation=True,
+with their finger articulation searched first (engine.fit.auto_init.articulation_search:
+the global pose kept, ~0.25 s per frame). The result says which was used (`init_method`).
+Then engine.fit.personalize.Personalizer runs the schedule and the per-point residuals give
+the report (rmse, mae, fraction within 2/5/10 mm).
+
+Progress: fit_subject's and initial_poses' `progress(step, total, info)` first reports the
+initialisation, with info {"phase": "initialising", "stage": "orienting" | "articulating"
+| "refining" | "searching", "frame": i (1-based), "frames": F}, then the LM's iterations
+(info with "energy", "stage", "iteration", ...).
 """
 from __future__ import annotations
 
@@ -19,6 +27,7 @@ import numpy as np
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.fit.auto_init import (ARTICULATION_BUDGET_S, articulation_search,
                                              search_initial_pose)
+from handstudio.engine.fit.fast_init import fast_initial_pose
 from handstudio.engine.fit.personalize import FitOptions, Personalizer
 from handstudio.engine.fit.schedules import DEFAULT_FIT, fit_schedule
 from handstudio.engine.fit.result import FitResult, error_stats
@@ -26,6 +35,8 @@ from handstudio.engine.model.hand_model import HandModel
 
 WRIST_DOFS = ("wrist-dev", "wrist-flex")
 MIN_FRAME_POINTS = 10
+AUTO_SEARCHES = ("fast", "thorough")    # initial_poses' auto_search: fast_init / auto_init
+INIT_STEPS = 100                        # progress steps per initialised frame
 
 
 def default_options(model: HandModel, **changes) -> FitOptions:
@@ -55,14 +66,17 @@ def check_frame_sizes(frames) -> None:
 
 def initial_poses(model: HandModel, frames, init="auto", beta=None, options=None, cancel=None,
                   search_articulation: bool = False,
-                  search_budget_s: float | None = ARTICULATION_BUDGET_S):
+                  search_budget_s: float | None = ARTICULATION_BUDGET_S, progress=None,
+                  auto_search: str = "fast"):
     """(thetas (F, D), beta (K,), method) for the frames.
 
-    init: "auto" (search_initial_pose per frame, method "auto"), the poses the user set
+    init: "auto" (an automatic search per frame, method "auto"), the poses the user set
     ((F, D) or (D,), method "user"), or a list of F entries, each a pose (D,) or None: the
-    frames with None start from search_initial_pose, the others as user poses (method
+    frames with None start from the automatic search, the others as user poses (method
     "user+auto" / "user+search+auto"; the app's "Start the fit from this pose" sets the
-    pose of the frame it was set on). search_articulation: with user poses, keep each pose's
+    pose of the frame it was set on). auto_search: "fast" (engine.fit.fast_init.
+    fast_initial_pose, default) or "thorough" (engine.fit.auto_init.search_initial_pose,
+    the older search, ~30x slower). search_articulation: with user poses, keep each pose's
     global placement and search its finger articulation (engine.fit.auto_init.
     articulation_search, search_budget_s per frame; method "user+search"; the searches'
     median shape estimate becomes the returned beta): for a rough
@@ -70,13 +84,18 @@ def initial_poses(model: HandModel, frames, init="auto", beta=None, options=None
     callers pass poses that are already fitted or searched (evaluation, the app's cancel
     path) and must be used as they are.
 
-    With a cancel token set, the search stops early: frames not yet searched start from the
-    last pose found (the fit that follows then returns at once, "cancelled").
+    progress(step, total, info): INIT_STEPS steps per frame searched, info {"phase":
+    "initialising", "stage", "frame" (1-based), "frames"}. With a cancel token set, the
+    search stops early: frames not yet searched start from the last pose found (the fit
+    that follows then returns at once, "cancelled").
     """
     from handstudio.engine.core.cancel import is_cancelled
 
     check_frame_sizes(frames)
 
+    if auto_search not in AUTO_SEARCHES:
+        raise HandStudioError(f"initial poses: auto_search must be one of {AUTO_SEARCHES}, "
+                              f"got {auto_search!r}")
     F, D = len(frames), model.n_dofs
     poses = _per_frame_poses(init, F, D)                  # (D,) arrays, None: automatic
     given = [f for f in range(F) if poses[f] is not None]
@@ -84,11 +103,26 @@ def initial_poses(model: HandModel, frames, init="auto", beta=None, options=None
     for f in given:
         th[f] = poses[f]
     b = model.default_beta() if beta is None else np.array(beta, float)
+    searched = (given if search_articulation else []) + [f for f in range(F) if poses[f] is None]
+    total = INIT_STEPS * len(searched)
+
+    def frame_progress(k, f, stage):
+        """progress for the k-th searched frame (frame f): its steps scaled into the whole."""
+        def relay(step, n, info):
+            if progress is not None:
+                done = INIT_STEPS * k + int(INIT_STEPS * min(step / max(n, 1), 1.0))
+                progress(done, total, {**info, "phase": "initialising",
+                                       "stage": info.get("stage", stage),
+                                       "frame": f + 1, "frames": F})
+        relay(0, 1, {"stage": stage})
+        return relay
+
     if search_articulation and given:
         found = []
-        for f in given:
+        for k, f in enumerate(given):
             if is_cancelled(cancel):
                 break  # the remaining frames start from the poses given
+            frame_progress(k, f, "articulating")
             th[f], info = articulation_search(model, frames[f], th[f], b, options,
                                               budget_s=search_budget_s, cancel=cancel)
             found.append(info["beta"])
@@ -96,17 +130,23 @@ def initial_poses(model: HandModel, frames, init="auto", beta=None, options=None
             b = np.median(np.array(found), axis=0)
     last = th[given[0]].copy() if given else None
     sizes = []
-    for f in range(F):
-        if poses[f] is not None:
-            continue
+    k0 = len(given) if search_articulation else 0
+    for k, f in enumerate(f for f in range(F) if poses[f] is None):
         if last is not None and is_cancelled(cancel):
             th[f] = last           # the fit that follows returns at once, "cancelled"
             continue
-        th[f], bf, _ = search_initial_pose(model, frames[f], beta if not given else b,
-                                           options=options, cancel=cancel)
+        bf_start = beta if not given else b
+        if auto_search == "fast":
+            th[f], bf, _ = fast_initial_pose(model, frames[f], bf_start, options=options,
+                                             progress=frame_progress(k0 + k, f, "orienting"),
+                                             cancel=cancel)
+        else:
+            frame_progress(k0 + k, f, "searching")
+            th[f], bf, _ = search_initial_pose(model, frames[f], bf_start, options=options,
+                                               cancel=cancel)
         sizes.append(bf[0])
         last = th[f].copy()
-    if not given:                  # every frame automatic: the size from their searches
+    if not given and sizes:        # every frame automatic: the size from their searches
         b[0] = float(np.median(sizes))
     return th, b, init_method(init, search_articulation)
 
@@ -146,11 +186,15 @@ def init_method(init, search_articulation: bool = False) -> str:
 def fit_subject(model: HandModel, frames, init="auto", beta=None, options: FitOptions | None = None,
                 progress=None, cancel=None, init_label: str | None = None,
                 score_truth: bool = True, search_articulation: bool = False,
-                search_budget_s: float | None = ARTICULATION_BUDGET_S) -> FitResult:
+                search_budget_s: float | None = ARTICULATION_BUDGET_S,
+                auto_search: str = "fast") -> FitResult:
     """Personalise `model` to a subject's frames (list of engine.data.frame.Frame).
 
-    init / search_articulation / search_budget_s: as initial_poses ("auto", or user poses,
-    optionally with their finger articulation searched first: report["init"] says which).
+    init / search_articulation / search_budget_s / auto_search: as initial_poses ("auto",
+    or user poses, optionally with their finger articulation searched first:
+    report["init"] says which). progress gets the initialisation's steps first (module
+    docstring), then the LM's; report["init_seconds"] is the initialisation's share of
+    report["seconds"].
 
     When the frames come from `handstudio synth` (ground truth beside them) the report also
     holds report["ground_truth"] (engine.fit.truth.score_result).
@@ -161,7 +205,8 @@ def fit_subject(model: HandModel, frames, init="auto", beta=None, options: FitOp
     t0 = time.perf_counter()
     opts = options or default_options(model)
     thetas0, beta0, method = initial_poses(model, frames, init, beta, opts, cancel,
-                                           search_articulation, search_budget_s)
+                                           search_articulation, search_budget_s, progress,
+                                           auto_search)
     if init_label:
         method = init_label
     t_init = time.perf_counter() - t0

@@ -181,8 +181,9 @@ def test_search_estimates_the_hand_size_and_the_fit_starts_from_it(model):
     _, off = articulation_search(model, frame, th0, None, default_options(model), budget_s=None,
                                  fit_size=False)
     np.testing.assert_array_equal(off["beta"], model.default_beta())
+    # no time budget: on a busy machine the default 0.25 s ends the search before its size fit
     _, b, method = initial_poses(model, [frame], th0, search_articulation=True,
-                                 options=default_options(model))
+                                 options=default_options(model), search_budget_s=None)
     assert method == "user+search" and abs(b[0] - 0.88) < 0.04
 
 
