@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import sys
+import time
 
 MIN_POINTS, MAX_POINTS = 10, 200_000
 CLOUD_BUDGET = 5000
@@ -38,8 +39,10 @@ def add_parser(subparsers) -> None:
     p.add_argument("--model", help="model file (default: the shipped model, else the template)")
     p.add_argument("--left", action="store_true", help="the data is of a left hand (mirror the model)")
     p.add_argument("--init", default="auto",
-                   help="'auto' (global alignment search, default) or a pose file (.json with "
-                        "'theta': list of D or F x D numbers, or .npy)")
+                   help="'auto' (automatic initialisation, coarse to fine; default), 'thorough' "
+                        "(the older multi-hypothesis search, every hypothesis with its own "
+                        "short fit: ~30x slower) or a pose file (.json with 'theta': list of D "
+                        "or F x D numbers, or .npy)")
     p.add_argument("--search", action="store_true",
                    help="with a pose file: first search each frame's finger articulation around "
                         "the given global pose (presets, each rigidly re-aligned, and per-finger "
@@ -119,6 +122,49 @@ def _check_outputs(args) -> None:
                               f"{out.name})")
 
 
+class ProgressBar:
+    """`progress(step, total, info)` drawn as one rewritten line on a terminal stream: a
+    bar over the current phase (the initialisation, then the fit) and
+    app.progress_text.describe(info); each phase ends its own line."""
+
+    def __init__(self, stream, enabled: bool = True, width: int = 30):
+        self.stream, self.enabled, self.width = stream, enabled, width
+        self.phase = None
+        self.last = 0
+
+    def __call__(self, step, total, info) -> None:
+        if not self.enabled:
+            return
+        from handstudio.app.progress_text import describe
+
+        phase = info.get("phase", "fitting")
+        if self.phase is not None and phase != self.phase:
+            print(file=self.stream)
+        self.phase = phase
+        frac = min(step / max(total, 1), 1.0) if total else 0.0
+        text = f"[{'#' * int(self.width * frac):<{self.width}}] {describe(info)}"
+        print("\r" + text.ljust(self.last), end="", file=self.stream, flush=True)
+        self.last = len(text)
+
+    def close(self) -> None:
+        if self.enabled and self.phase is not None:
+            print(file=self.stream, flush=True)
+        self.phase = None
+
+
+def _announce_compilation(say):
+    """When numba's cache lacks the fit's kernels (a fresh install), say that they are
+    compiled now and return the start time (the caller compiles them and reports the
+    time); else None."""
+    from handstudio.engine.fit.warmup import kernels_cached
+
+    if kernels_cached() is not False:
+        return None
+    say("handstudio: compiling the numerical kernels (the first run after an install; "
+        "they are cached for the next ones)...")
+    return time.perf_counter()
+
+
 def run(args) -> int:
     from handstudio.engine.core.errors import HandStudioError
     from handstudio.engine.data.depth import DepthOptions
@@ -140,7 +186,8 @@ def run(args) -> int:
     model = load_any_model(args.model) if args.model else default_model()
     if args.left and model.side == "right":
         model = mirror_model(model)
-    if args.search and args.init == "auto":
+    automatic = args.init in ("auto", "thorough")
+    if args.search and automatic:
         raise HandStudioError("--search refines a pose file's articulation: give --init POSE_FILE "
                               "(the automatic initialisation already searches)")
     if not MIN_POINTS <= args.points <= MAX_POINTS:
@@ -149,6 +196,9 @@ def run(args) -> int:
         raise HandStudioError(f"--cloud-points must be {MIN_POINTS}..{MAX_POINTS}, got {args.cloud_points}")
     _check_outputs(args)
     cam = _camera(args)
+    say = (lambda text: None) if args.quiet else (lambda text: print(text, file=sys.stderr,
+                                                                      flush=True))
+    cold = _announce_compilation(say)
     from handstudio.engine.data.inputs import parse_frame_selection
     if args.every is not None and args.select:
         raise HandStudioError("give either --frames or --every, not both")
@@ -160,24 +210,22 @@ def run(args) -> int:
     frames, notes = limit_points(frames, args.cloud_points)
     for note in notes:
         print(f"note: {note}", file=sys.stderr)
-    init = "auto" if args.init == "auto" else load_pose_file(args.init, model)
+    if cold is not None:
+        from handstudio.engine.fit.warmup import compile_kernels
+        compile_kernels()
+        say(f"handstudio: kernels compiled in {time.perf_counter() - cold:.0f} s")
+    init = "auto" if automatic else load_pose_file(args.init, model)
     if not isinstance(init, str) and init.ndim == 2 and len(init) != len(frames):
         raise HandStudioError(f"{args.init}: has {len(init)} poses for {len(frames)} frames "
                               f"(give one pose, or one per frame)")
-    label = None if args.init == "auto" else f"file:{args.init}" + ("+search" if args.search else "")
-
-    def progress(step, total, info):
-        if not args.quiet:
-            frac = min(step / max(total, 1), 1.0)
-            bar = "#" * int(30 * frac)
-            print(f"\r[{bar:<30}] it {step:4d}  E={info['energy']:.4e}  {info['stage']}",
-                  end="", file=sys.stderr, flush=True)
-
+    label = (None if args.init == "auto" else "auto (thorough)" if args.init == "thorough"
+             else f"file:{args.init}" + ("+search" if args.search else ""))
+    bar = ProgressBar(sys.stderr, enabled=not args.quiet)
     options = default_options(model, schedule=fit_schedule(args.schedule))
-    res = fit_subject(model, frames, init=init, options=options, progress=progress,
-                      init_label=label, search_articulation=args.search)
-    if not args.quiet:
-        print(file=sys.stderr)
+    res = fit_subject(model, frames, init=init, options=options, progress=bar,
+                      init_label=label, search_articulation=args.search,
+                      auto_search="thorough" if args.init == "thorough" else "fast")
+    bar.close()
     r = res.report
     if not args.quiet and not args.no_side_check and r["rmse_mm"] > SIDE_CHECK_ABOVE_MM:
         print("checking the other side (a quick fit of the mirrored hand)...", file=sys.stderr)

@@ -1,14 +1,33 @@
 """Compile the fitting's numba kernels once per process, in one thread (engine.core.warmup
-says why). engine.learn.trainer.compile_training_kernels does the same for the training.
+says why), and tell whether numba's on-disk cache already holds them.
+engine.learn.trainer.compile_training_kernels does the same for the training.
 
-With the disk cache warm this takes about a second; cold, the compilation itself (~20 s),
-which the first fit would pay anyway.
+With the disk cache warm this takes about a second; cold, the compilation itself (tens of
+seconds on two cores), which the first fit would pay anyway. `kernels_cached()` lets a
+caller say so before it happens (the CLI prints a line, the window a status message).
 """
 from __future__ import annotations
+
+import importlib
 
 import numpy as np
 
 from handstudio.engine.core.warmup import once
+
+# the compiled kernels an automatic fit of depth frames calls (their first calls compile;
+# tests/engine/test_warmup.py checks that the warm-up compiles exactly these)
+FIT_KERNELS = {
+    "handstudio.engine.model.kinematics": ("_dtheta_kernel", "_fk_kernel"),
+    "handstudio.engine.surface.kernels": ("_point_weights", "stencil_kernel", "evaluate_kernel",
+                                          "walk_kernel"),
+    "handstudio.engine.fit.kernels": ("terms_kernel", "_u_terms", "refine_u_kernel",
+                                      "linearize_kernel", "schur_point_kernel"),
+    "handstudio.engine.fit.init_kernels": ("_score_one", "scores_kernel", "_rotvec_matrix",
+                                           "icp_kernel", "posed_samples_kernel",
+                                           "nearest_kernel"),
+    "handstudio.engine.data.depth_kernels": ("surface_mask_nb", "component_stats_nb",
+                                             "grid_dijkstra_nb"),
+}
 
 
 def tiny_frame(model, theta):
@@ -33,15 +52,59 @@ def warm_pose(model):
     return theta
 
 
+def _dispatchers():
+    """The numba dispatchers of FIT_KERNELS."""
+    out = []
+    for name, kernels in FIT_KERNELS.items():
+        mod = importlib.import_module(name)
+        out += [getattr(mod, k) for k in kernels]
+    return out
+
+
+def kernels_cached() -> bool | None:
+    """True when numba's on-disk cache holds a compiled version of every kernel of
+    FIT_KERNELS for their current source (the first fit then loads them in about a
+    second), False when one is missing (a fresh install: the first fit compiles them), None
+    when it cannot tell (numba's cache layout is its own; this reads its index files)."""
+    try:
+        found = _dispatchers()
+        if not found:
+            return None
+        return all(bool(d._cache._cache_file._load_index()) for d in found)
+    except Exception:   # noqa: BLE001 - numba internals changed: unknown, not an error
+        return None
+
+
 def compile_kernels() -> None:
-    """Run a tiny fit once (idempotent, thread-safe; engine.core.warmup.once)."""
+    """Run a tiny automatic initialisation and fit once (idempotent, thread-safe;
+    engine.core.warmup.once)."""
     once("fit", _exercise)
 
 
 def _exercise() -> None:
+    from handstudio.engine.fit.fast_init import fast_initial_pose
     from handstudio.engine.fit.subject import fit_subject
     from handstudio.engine.model.template import load_template
 
     model = load_template()
     theta = warm_pose(model)
-    fit_subject(model, [tiny_frame(model, theta)], init=theta[None, :], score_truth=False)
+    frame = tiny_frame(model, theta)
+    fast_initial_pose(model, frame)
+    fit_subject(model, [frame], init=theta[None, :], score_truth=False)
+    _exercise_depth()
+
+
+def _exercise_depth() -> None:
+    """The depth pipeline's kernels (segmentation, normals) on a small synthetic image: a
+    hand-sized slab 0.5 m away in front of a wall."""
+    from handstudio.engine.core.errors import HandStudioError
+    from handstudio.engine.data.camera import Camera
+    from handstudio.engine.data.depth import DepthOptions, depth_to_frame
+
+    cam = Camera(width=96, height=96, fx=120.0, fy=120.0, cx=48.0, cy=48.0, name="warm-up")
+    z = np.full((96, 96), 1.2, np.float32)
+    z[20:80, 35:60] = 0.5
+    try:
+        depth_to_frame(z, cam, DepthOptions(max_points=200), source="warm-up")
+    except HandStudioError:
+        pass        # the slab need not pass as a hand: the kernels ran
