@@ -20,6 +20,14 @@ the tracker's own RMSE/MAE to the data, the mean joint-position error against th
   refine-2core  refine_beta=True, allowed both cores
   true-shape    refine_beta=False with the subject's true K = 1 model: the joint error is
                 then the pose error alone
+  lost hand    (issue 14) --lost-frames frames of one motion, then --lost-frames of another
+               (other key poses, the hand moved 8 cm and turned 90 degrees about the camera
+               axis at the cut): the warm start fails at the cut and the tracker
+               re-initialises (engine.fit.fast_init); frames until it is back (its MAE and
+               joint error within 2x their medians before the cut; 0 = on the cut frame),
+               the re-initialising frame's time, fps over the sequence. Beside it in the same
+               run, the same sequence with today's re-initialisation (Tracker(reinit=
+               "rigid"): the rigid alignment of the open hand, engine.fit.auto_init).
 fps = 1 / (median and mean per-frame time after the first frame; the first one is the
 automatic initialisation). Baseline in the same run: per frame a full Personalizer.fit with
 the default schedule warm-started from the previous frame's pose (pose and shape free),
@@ -89,6 +97,63 @@ def run_tracker(model, frames, thetas, true_model, refine_beta: bool, label: str
     return out
 
 
+def lost_sequence(true_model, n: int, points: int, seed: int, fps: float, noise_mm: float):
+    """(frames, thetas, cut): n frames of one smooth motion, then n of another whose hand is
+    moved by 8 cm and turned 90 degrees about the camera's z axis (a cut: the hand lost)."""
+    from scipy.spatial.transform import Rotation
+
+    a = smooth_motion(true_model, n, seed + 101, fps)
+    b = []
+    turn = Rotation.from_rotvec([0.0, 0.0, np.pi / 2])
+    for th in smooth_motion(true_model, n, seed + 202, fps):
+        th = np.array(th, float)
+        th[:3] = (turn * Rotation.from_rotvec(th[:3])).as_rotvec()
+        th[3:6] = turn.apply(th[3:6] - [0, 0, th[5]]) + [0.08, 0.0, th[5]]
+        b.append(th)
+    thetas = list(a) + b
+    frames = [synthetic_frame(true_model, th, points, seed=1000 + i, noise_mm=noise_mm)
+              for i, th in enumerate(thetas)]
+    return frames, thetas, n
+
+
+def run_lost(model, frames, thetas, true_model, cut: int, reinit: str, label: str):
+    """Track the lost-hand sequence; frames from the cut until recovered."""
+    tr = Tracker(model, reinit=reinit)
+    times, mae, jerr, flags = [], [], [], []
+    try:
+        for i, fr in enumerate(frames):
+            t = time.perf_counter()
+            st = tr.step(fr)
+            times.append(time.perf_counter() - t)
+            mae.append(st.mae_mm)
+            jerr.append(joint_error_mm(model, st.theta, st.beta, true_model, thetas[i]))
+            flags.append(st.reinitialised)
+    finally:
+        tr.close()
+    mae_ok = 2.0 * statistics.median(mae[1:cut])
+    j_ok = 2.0 * statistics.median(jerr[1:cut])
+    back = next((k for k in range(cut, len(frames)) if mae[k] <= mae_ok and jerr[k] <= j_ok),
+                None)
+    after = times[1:]
+    out = {"reinit": reinit, "cut_frame": cut,
+           "frames_to_recover": None if back is None else back - cut,
+           "recovered": back is not None,
+           "reinitialised_frames": [i for i, f in enumerate(flags) if f and i > 0],
+           "cut_frame_ms": round(1e3 * times[cut], 1),
+           "mae_mm_at_cut": round(mae[cut], 2), "joint_err_mm_at_cut": round(jerr[cut], 2),
+           "mae_mm_ok": round(mae_ok, 2), "joint_err_mm_ok": round(j_ok, 2),
+           "joint_err_mm_after_cut_median": round(statistics.median(jerr[cut:]), 2),
+           "fps_median": round(1.0 / statistics.median(after), 1),
+           "fps_mean": round(1.0 / statistics.mean(after), 1)}
+    print(f"  {label}: cut at frame {cut}: recovered after {out['frames_to_recover']} frame(s) "
+          f"(re-initialised at {out['reinitialised_frames']}), cut frame {out['cut_frame_ms']} "
+          f"ms, MAE there {out['mae_mm_at_cut']} mm, joints {out['joint_err_mm_at_cut']} mm "
+          f"(back: <= {out['mae_mm_ok']} / {out['joint_err_mm_ok']} mm); joints after the cut "
+          f"median {out['joint_err_mm_after_cut_median']} mm; {out['fps_median']} fps median, "
+          f"{out['fps_mean']} mean")
+    return out
+
+
 def run_baseline(model, frames, thetas, true_model, n):
     """Full default-schedule personalisation per frame, warm-started from the last pose."""
     pz = Personalizer(model, default_options(model))
@@ -123,6 +188,8 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--noise-mm", type=float, default=0.0)
     ap.add_argument("--baseline-frames", type=int, default=15)
+    ap.add_argument("--lost-frames", type=int, default=40,
+                    help="frames per motion of the lost-hand sequence (0: skip it)")
     args = ap.parse_args(argv)
     allowed = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
     pin = pin_one_core()
@@ -159,12 +226,29 @@ def main(argv=None):
                               for th in thetas)
     print(f"  (joint error of the default model at the true pose, beta_1 = {s_fit:.3f}: {floor:.2f} mm "
           "- the shape part of the joint error)")
+    lost = {}
+    if args.lost_frames > 0:
+        lf, lt, cut = lost_sequence(true_model, args.lost_frames, args.points, args.seed,
+                                    args.fps, args.noise_mm)
+        print(f" lost hand: {len(lf)} frames, the motion cut at frame {cut}:")
+        lost["fast"] = run_lost(model, lf, lt, true_model, cut, "fast",
+                                "re-initialisation by engine.fit.fast_init")
+        lost["rigid"] = run_lost(model, lf, lt, true_model, cut, "rigid",
+                                 "today's re-initialisation (rigid, open hand)")
     base = run_baseline(model, frames, thetas, true_model, args.baseline_frames)
     best = max(runs["pose-only"]["fps_median"], runs["pose-only-repeat"]["fps_median"])
     met = best >= GOAL_FPS
     print(f"goal: pose-only tracking >= {GOAL_FPS} fps at {args.points} points: median-based "
           f"{best} fps -> {'met' if met else 'NOT met'} (mean-based "
           f"{max(runs['pose-only']['fps_mean'], runs['pose-only-repeat']['fps_mean'])} fps)")
+    if lost:
+        lf_ = lost["fast"]
+        met_lost = bool(lf_["recovered"] and lf_["frames_to_recover"] <= 2
+                        and lf_["fps_median"] >= GOAL_FPS)
+        print(f"goal: after a lost hand, back within 2 frames at >= {GOAL_FPS} fps: "
+              f"{lf_['frames_to_recover']} frame(s), {lf_['fps_median']} fps -> "
+              f"{'met' if met_lost else 'NOT met'} (today's: "
+              f"{lost['rigid']['frames_to_recover']} frame(s))")
     load1 = load_report()
     print(f"load average after: {load1['loadavg']}")
     emit({"benchmark": "tracking", "frames": args.frames, "points": args.points,
@@ -180,7 +264,13 @@ def main(argv=None):
           "joint_err_mm_shape_floor": round(floor, 2),
           "baseline_fps_median": base["fps_median"],
           "ratio_over_baseline": round(best / base["fps_median"], 2),
-          "goal_fps": GOAL_FPS, "goal_met": bool(met), "runs": runs, "baseline": base})
+          "goal_fps": GOAL_FPS, "goal_met": bool(met),
+          "lost_frames_to_recover": lost.get("fast", {}).get("frames_to_recover"),
+          "lost_frames_to_recover_today": lost.get("rigid", {}).get("frames_to_recover"),
+          "lost_cut_frame_ms": lost.get("fast", {}).get("cut_frame_ms"),
+          "lost_fps_median": lost.get("fast", {}).get("fps_median"),
+          "goal_lost_met": bool(lost and met_lost) if lost else None,
+          "lost": lost, "runs": runs, "baseline": base})
 
 
 if __name__ == "__main__":

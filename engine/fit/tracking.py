@@ -8,8 +8,10 @@ Beyond the paper (its stated future work: "personalising interactively while tra
 
 Each step: correspondences by a discrete update (24) against the previous pose, then a few
 LM iterations over theta only (beta held fixed, Geman-McClure kernel), warm-started from the
-previous frame's pose. The first frame, and any frame whose fit is poor (the hand was lost),
-is initialised automatically (engine.fit.auto_init). Every `keyframe_every`-th well-fitted frame
+previous frame's pose. The first frame, and any frame whose fit is poor (the hand was lost:
+MAE over `lost_mm`), is initialised automatically on that same frame
+(engine.fit.fast_init.fast_initial_pose, coarse to fine, with the tracker's beta; its
+short LM stage left to the tracker's own re-initialising solve). Every `keyframe_every`-th well-fitted frame
 is kept (at most `max_keyframes`); with `refine_beta=True` a background thread periodically
 personalises beta on those keyframes (engine.fit.personalize with the tracked poses as start)
 and the tracker adopts the new beta at its next step.
@@ -23,7 +25,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from handstudio.engine.core.errors import HandStudioError
-from handstudio.engine.fit.auto_init import auto_initialize
+from handstudio.engine.fit.fast_init import FastInitOptions, fast_initial_pose
 from handstudio.engine.fit.personalize import FitState, Personalizer, make_frames
 from handstudio.engine.fit.schedules import Stage
 from handstudio.engine.fit.result import error_stats
@@ -54,7 +56,8 @@ class Tracker:
 
     def __init__(self, model: HandModel, beta=None, iterations: int = 6, lost_mm: float = 12.0,
                  refine_beta: bool = False, keyframe_every: int = 10, max_keyframes: int = 8,
-                 options=None):
+                 options=None, init_options: FastInitOptions | None = None,
+                 reinit: str = "fast"):
         from handstudio.engine.fit.subject import default_options
 
         self.model = model
@@ -63,6 +66,12 @@ class Tracker:
         self._pz = Personalizer(model, self._opts)
         self._stage = Stage(repeats=1, iterations=iterations, kernel="gm", free=("theta",))
         self.lost_mm = lost_mm
+        # the re-initialisation: no LM stage of its own (the full solve below is one)
+        self._init_opts = init_options or FastInitOptions(refine=0)
+        if reinit not in ("fast", "rigid"):
+            raise HandStudioError(f"Tracker: reinit must be 'fast' or 'rigid', got {reinit!r}")
+        self.reinit = reinit
+        self.reinit_count = 0
         self.theta = None
         self.frame_count = 0
         self.beta_version = 0
@@ -110,7 +119,14 @@ class Tracker:
                           it, time.perf_counter() - t0, reinit, self.beta_version)
 
     def _auto(self, frame):
-        return auto_initialize(self.model, frame.points, frame.normals, self.beta).theta
+        """An automatic pose for the frame: fast_initial_pose, or with reinit="rigid" the
+        older rigid alignment of the open hand (engine.fit.auto_init.auto_initialize)."""
+        self.reinit_count += 1
+        if self.reinit == "rigid":
+            from handstudio.engine.fit.auto_init import auto_initialize
+            return auto_initialize(self.model, frame.points, frame.normals, self.beta).theta
+        return fast_initial_pose(self.model, frame, self.beta, options=self._opts,
+                                 config=self._init_opts)[0]
 
     def _solve(self, theta, data, full: bool = False):
         """Pose-only LM from theta; `full` (first frame, re-initialisation) runs a short

@@ -177,3 +177,28 @@ def test_initial_poses_reports_every_frame(model, relaxed):
     assert all(i["phase"] == "initialising" and i["frames"] == 2 for _, _, i in seen)
     steps = [s for s, _, _ in seen]
     assert steps == sorted(steps) and steps[-1] == seen[-1][1]
+
+
+def test_the_tracker_finds_the_hand_again_on_the_frame_it_lost_it(model):
+    """A cut in the motion (the hand turned and moved): the warm-started fit fails, the
+    tracker re-initialises on that frame (engine.fit.fast_init) and is back on the hand;
+    today's rigid open-hand re-initialisation stays off it on this frame."""
+    from handstudio.engine.fit.tracking import Tracker
+
+    a, _ = _frame(model, "relaxed", 11)
+    b, _ = _frame(model, "point", 12, rot=[0.0, 0.0, np.pi / 2])
+    b = Frame(points=b.points + [0.06, 0.0, 0.0], normals=b.normals, camera=b.camera,
+              pixels=None, source="moved")
+    out = {}
+    for reinit in ("fast", "rigid"):
+        tr = Tracker(model, reinit=reinit)
+        try:
+            first = tr.step(a)
+            lost = tr.step(b)
+        finally:
+            tr.close()
+        out[reinit] = (first, lost)
+        assert first.reinitialised and lost.reinitialised
+    first, lost = out["fast"]
+    assert first.mae_mm < 2.5 and lost.mae_mm < 2.5, (first.mae_mm, lost.mae_mm)
+    assert out["rigid"][1].mae_mm > lost.mae_mm, (out["rigid"][1].mae_mm, lost.mae_mm)
