@@ -11,7 +11,8 @@ Data:
 - `rough_init`: the true pose with every joint angle reset to 0, the global rotation turned
   by `rot_deg` about a random axis and the translation moved by `trans_m` in a random
   direction (the "rough initialisation" of issue 4);
-- `real_frames`: the SR305 frames of examples/ through the depth pipeline;
+- `real_frames`: the SR305 frames of examples/ (and, with unseen=True, the four held-out
+  ones of benchmarks/data/sr305-unseen) through the depth pipeline;
 - `smooth_motion`: a smoothly moving hand (synth.interpolate_pose between random key poses
   with smoothstep timing, as SyntheticLiveSource does).
 """
@@ -30,6 +31,7 @@ from handstudio.engine.model.kinematics import pose_vertices, posed_joints
 
 REPO = Path(__file__).resolve().parents[1]
 REAL_DIR = REPO / "examples" / "sr305-right-open-hand"
+UNSEEN_DIR = REPO / "benchmarks" / "data" / "sr305-unseen"      # held out: never for tuning
 
 
 def synthetic_subject(seed: int = 0, group: str = "man"):
@@ -123,12 +125,14 @@ def joint_error_mm(model, theta, beta, true_model, true_theta) -> float:
     return float(1e3 * np.mean(np.linalg.norm(J - Jt, axis=1)))
 
 
-def real_frames(max_points: int = 1000):
-    """The SR305 example frames (16-bit PNGs) through the depth pipeline, auto segmentation."""
+def real_frames(max_points: int = 1000, unseen: bool = False):
+    """The SR305 example frames (16-bit PNGs) through the depth pipeline, auto segmentation;
+    with unseen, the held-out frames too (all in frame-number order)."""
     from handstudio.engine.data.depth import DepthOptions
     from handstudio.engine.data.inputs import load_frames
 
-    pngs = sorted(REAL_DIR.glob("*.png"), key=lambda p: int(p.stem))
+    pngs = list(REAL_DIR.glob("*.png")) + (list(UNSEEN_DIR.glob("*.png")) if unseen else [])
+    pngs = sorted(pngs, key=lambda p: int(p.stem))
     return load_frames(pngs, camera_preset("sr305"), DepthOptions(max_points=max_points))
 
 

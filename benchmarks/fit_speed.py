@@ -19,9 +19,13 @@ then LocalOpt(4) Geman-McClure with NonLinear(25) next. Per schedule:
              articulation presets, each rigidly re-aligned by ICP, and per-finger flexion
              moves, short fits on a subsample, its default time budget) then the fit; wall
              time includes the search (search and fit).
-  auto       fit_subject(init="auto"): automatic initialisation + the fit; init and total.
-  real       the SR305 frames of examples/ (depth pipeline, auto segmentation,
-             DepthOptions(max_points=--points)) with fit_subject(init="auto").
+  auto       fit_subject(init="auto"): automatic initialisation (engine.fit.fast_init) + the
+             fit; init and total. With the default schedule also today's initialisation
+             beside it in the same run (auto_search="thorough":
+             engine.fit.auto_init.search_initial_pose; one repeat).
+  real       the eight SR305 frames (examples/ and the held-out benchmarks/data/
+             sr305-unseen; depth pipeline, auto segmentation, DepthOptions(max_points=
+             --points)) with fit_subject(init="auto"), and today's beside it as for auto.
 Goal (issue 4: "one frame ... beta and theta from a rough initialisation: converged in
 under 0.5 s"): from the "rough" start, what the tool runs for one (rough+search: the
 articulation search, then the fit, timed together) with the default schedule, converged in
@@ -142,19 +146,22 @@ def run_search(model, opts, frames, thetas, true_model, init, repeat, label):
     return rows
 
 
-def run_auto(model, opts, frames, label, repeat, thetas=None, true_model=None):
-    """fit_subject(init="auto"): automatic initialisation + the fit."""
+def run_auto(model, opts, frames, label, repeat, thetas=None, true_model=None,
+             search: str = "fast"):
+    """fit_subject(init="auto", auto_search=search): automatic initialisation + the fit."""
     rows = []
     for i, fr in enumerate(frames):
         tot, init, res = [], [], None
         for _ in range(repeat):
             t = time.perf_counter()
-            res = fit_subject(model, [fr], init="auto", options=opts)
+            res = fit_subject(model, [fr], init="auto", options=opts, auto_search=search,
+                              score_truth=False)
             tot.append(time.perf_counter() - t)
             init.append(res.report["init_seconds"])
         r = res.report
         j = int(np.argmin(tot))
-        row = {"points": fr.n_points, "best_total_s": round(tot[j], 3),
+        row = {"points": fr.n_points, "source": fr.source.split("/")[-1],
+               "best_total_s": round(tot[j], 3),
                "median_total_s": round(statistics.median(tot), 3),
                "init_s": round(init[j], 3), "fit_s": round(tot[j] - init[j], 3),
                "iterations": r["iterations"], "reason": r["stopped"], "converged": r["converged"],
@@ -185,6 +192,8 @@ def main(argv=None):
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-real", action="store_true")
+    ap.add_argument("--no-today", action="store_true",
+                    help="skip today's initialisation (auto_search='thorough') beside the new")
     args = ap.parse_args(argv)
     pin = pin_one_core()
     header("fit_speed", pin)
@@ -195,7 +204,7 @@ def main(argv=None):
     thetas = [true_pose(true_model, 1000 * args.seed + i, GESTURES[i % len(GESTURES)])
               for i in range(args.poses)]
     frames = [synthetic_frame(true_model, th, args.points, seed=i) for i, th in enumerate(thetas)]
-    rf = [] if args.no_real else real_frames(args.points)
+    rf = [] if args.no_real else real_frames(args.points, unseen=True)
     base = default_options(model)
     schedules = _schedules()
     default_name = _name_of(base.schedule, schedules)
@@ -219,10 +228,17 @@ def main(argv=None):
                              name)
         auto = run_auto(model, opts, frames, name + " auto", max(1, args.repeat - 1), thetas,
                         true_model)
+        auto_today, real_today = [], []
+        if name == default_name and not args.no_today:
+            auto_today = run_auto(model, opts, frames, name + " auto, today's", 1, thetas,
+                                  true_model, search="thorough")
         real = []
         if rf:
             print(f" real SR305 frames ({len(rf)}, auto segmentation, max_points={args.points}):")
             real = run_auto(model, opts, rf, name + " real", max(1, args.repeat - 1))
+            if name == default_name and not args.no_today:
+                real_today = run_auto(model, opts, rf, name + " real, today's", 1,
+                                      search="thorough")
         out_sched[name] = {
             "rough_median_s": _med(rough, "best_s"), "rough_median_rmse_mm": _med(rough, "rmse_mm"),
             "rough_median_joint_err_mm": _med(rough, "joint_err_mm"),
@@ -247,7 +263,16 @@ def main(argv=None):
             "auto_median_joint_err_mm": _med(auto, "joint_err_mm"),
             "real_median_total_s": _med(real, "best_total_s"), "real_median_fit_s": _med(real, "fit_s"),
             "real_mae_mm": [r["mae_mm"] for r in real], "real_within_5mm": [r["within_5mm"] for r in real],
+            "real_median_init_s": _med(real, "init_s"),
+            "real_init_over_fit": [round(r["init_s"] / max(r["fit_s"], 1e-9), 2) for r in real],
+            "auto_today_found_pose": sum(r["rmse_mm"] < ACC_MM for r in auto_today),
+            "auto_today_median_total_s": _med(auto_today, "best_total_s"),
+            "auto_today_median_init_s": _med(auto_today, "init_s"),
+            "real_today_median_total_s": _med(real_today, "best_total_s"),
+            "real_today_median_init_s": _med(real_today, "init_s"),
+            "real_today_mae_mm": [r["mae_mm"] for r in real_today],
             "rough": rough, "perturbed": pert, "auto": auto, "real": real,
+            "auto_today": auto_today, "real_today": real_today,
             "rough+search": rsearch, "perturbed+search": psearch,
         }
         o = out_sched[name]
@@ -276,7 +301,29 @@ def main(argv=None):
           f"{d['rough_median_s']} s, pose found in {d['rough_found_pose']}/{n}")
     load1 = load_report()
     print(f"load average after: {load1['loadavg']}")
-    rows_keys = ("rough", "perturbed", "auto", "real", "rough+search", "perturbed+search")
+    rows_keys = ("rough", "perturbed", "auto", "real", "rough+search", "perturbed+search",
+                 "auto_today", "real_today")
+    init_goal = {}
+    if d["real"]:
+        tot_med = d["real_median_total_s"]
+        ratio_med = statistics.median(d["real_init_over_fit"])
+        init_goal = {"real_median_total_s": tot_med, "real_median_init_over_fit": ratio_med,
+                     "goal_real_total_met": bool(tot_med < 1.0),
+                     "goal_init_le_fit_met": bool(ratio_med <= 1.0)}
+        msg = (f"issue 14 (default schedule, real frames): init + fit median {tot_med} s "
+               f"(goal < 1 s, aim 0.3 s), init / fit median {ratio_med}")
+        if d["real_today"]:
+            diff = [round(a["mae_mm"] - b["mae_mm"], 3) for a, b in zip(d["real"], d["real_today"])]
+            init_goal.update({"real_mae_minus_today_mm": diff,
+                              "goal_real_mae_met": bool(max(diff) <= 0.1),
+                              "real_speedup_total": round(d["real_today_median_total_s"]
+                                                          / max(tot_med, 1e-9), 1)})
+            msg += (f"; today's {d['real_today_median_total_s']} s "
+                    f"({init_goal['real_speedup_total']}x), MAE new - today's per frame {diff}")
+        if d["auto_today"]:
+            msg += (f"; synthetic pose found {d['auto_found_pose']}/{n} (today's "
+                    f"{d['auto_today_found_pose']}/{n})")
+        print(msg)
     summary = {k: {kk: vv for kk, vv in v.items() if kk not in rows_keys}
                for k, v in out_sched.items()}
     emit({
@@ -296,7 +343,7 @@ def main(argv=None):
         "ratio_goal_over_rough_search": round(GOAL_S / d["rough_search_median_s"], 2),
         "goal_met_perturbed_search": bool(d["perturbed_search_median_s"] < GOAL_S
                                           and d["perturbed_search_found_pose"] == n),
-        "schedules": summary,
+        **init_goal, "schedules": summary,
     })
 
 

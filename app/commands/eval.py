@@ -3,7 +3,7 @@
     handstudio eval DATASET --components 1..5 --out REPORT [--train-fraction 0.6]
                     [--scheduler ADDRESS] [--workers 2] [--noise-sweep 0,1,2,4]
                     [--points N] [--max-frames F] [--iterations N --repeats R]
-                    [--init auto|rigid] [--seed S] [--real FOLDER ...] [--quiet]
+                    [--init auto|thorough|rigid] [--seed S] [--real FOLDER ...] [--quiet]
 
 REPORT is a folder: report.json, errors.npz and the figures fig3_error_vs_k.png,
 fig4_threshold.png, fig4_noise.png (with --noise-sweep), fig6_beta_scatter.png,
@@ -51,9 +51,11 @@ def add_parser(subparsers) -> None:
                    help="LM iterations per NonLinear step of training (paper: 25)")
     p.add_argument("--repeats", type=int, default=4, metavar="R",
                    help="LocalOpt repeats per stage of training (paper: 4)")
-    p.add_argument("--init", choices=("auto", "rigid"), default="auto",
-                   help="initial poses: auto = multi-hypothesis search per frame (default, "
-                        "several seconds a frame), rigid = rigid alignment only (fast, worse)")
+    p.add_argument("--init", choices=("auto", "thorough", "rigid"), default="auto",
+                   help="initial poses: auto = coarse-to-fine search per frame (default, a "
+                        "fraction of a second a frame), thorough = the older multi-hypothesis "
+                        "search (several seconds a frame), rigid = rigid alignment of the open "
+                        "hand only (fast, worse)")
     p.add_argument("--l-offset", type=float, default=None, metavar="W",
                    help="training weight of the offset smoothness terms (14)+(16) "
                         "(default: handstudio train's)")

@@ -24,9 +24,11 @@ def add_parser(subparsers) -> None:
     p.add_argument("--out", required=True, help="model file to write (.npz)")
     p.add_argument("--points", type=int, default=600, help="points per frame (default 600)")
     p.add_argument("--max-frames", type=int, default=None, help="at most this many frames per subject")
-    p.add_argument("--init", choices=("rigid", "auto"), default="rigid",
-                   help="pose initialisation: rigid alignment search (default, fast) or the "
-                        "full multi-hypothesis search")
+    p.add_argument("--init", choices=("rigid", "auto", "thorough"), default="rigid",
+                   help="pose initialisation: rigid alignment of the open hand (default), "
+                        "auto (the coarse-to-fine search of handstudio fit: articulations too, "
+                        "a fraction of a second a frame) or thorough (the older "
+                        "multi-hypothesis search, several seconds a frame)")
     p.add_argument("--iterations", type=int, default=25, help="LM iterations per NonLinear (25)")
     p.add_argument("--repeats", type=int, default=4, help="LocalOpt repeats per stage (4)")
     p.add_argument("--l-skin", type=float, default=1.0,

@@ -38,8 +38,9 @@ since their error has no ground truth behind it: it is each point's distance to 
 surface, which is also what the synthetic test error measures.
 
 Initialisation. Every frame's starting pose is found once, from the data and the template
-(engine.fit.auto_init.search_initial_pose, "auto"; or the much faster rigid-only
-auto_initialize, "rigid"), and reused by every training run and every test fit, so all
+(engine.fit.fast_init.fast_initial_pose, "auto"; the older engine.fit.auto_init.
+search_initial_pose, "thorough", ~30x slower; or the rigid-only auto_initialize, "rigid",
+which starts every hand open), and reused by every training run and every test fit, so all
 models start from the same poses (the paper set them by hand once per recording). Test fits
 also start beta_1 at the frame sizes' median the search measured. No ground truth is used.
 
@@ -89,8 +90,9 @@ class EvalOptions:
     iterations, repeats : every Algorithm 1 stage becomes Stage(repeats, iterations) (the
                     paper: 4 x 25); used for ours, the baseline's personalisation and the
                     noise sweep alike
-    init          : "auto" (multi-hypothesis pose search per frame) or "rigid" (rigid
-                    alignment only, ~10x faster, worse starts)
+    init          : "auto" (engine.fit.fast_init per frame), "thorough" (the older
+                    multi-hypothesis search, ~30x slower) or "rigid" (rigid alignment of
+                    the open hand only: worse starts)
     noise_sweep   : training noise std values in mm for Fig. 4 right; () skips it
     noise_K       : K of the noise sweep (the paper's 4)
     variance      : the baseline's variance rule (0.9)
@@ -201,18 +203,20 @@ def split_subjects(n_subjects: int, train_fraction: float = PAPER_TRAIN_FRACTION
 # ---- wire format: frames as plain arrays ---------------------------------------------------
 def _frames_to_wire(frames) -> list:
     return [(np.ascontiguousarray(f.points), None if f.normals is None else np.ascontiguousarray(f.normals),
-             f.camera, f.source) for f in frames]
+             f.camera, f.source, None if f.pixels is None else np.ascontiguousarray(f.pixels))
+            for f in frames]
 
 
 def _frames_from_wire(wire) -> list:
     from handstudio.engine.data.frame import Frame
-    return [Frame(p, n, camera=c, source=s) for p, n, c, s in wire]
+    return [Frame(p, n, camera=c, source=s, pixels=x) for p, n, c, s, x in wire]
 
 
 # ---- tasks (module level, so workers import them by name) ------------------------------------
 def task_initial_poses(template, wire, mode: str, fit_options) -> tuple:
     """(thetas (F, D), sizes (F,), seconds) of one subject's frames from the template alone."""
     from handstudio.engine.fit.auto_init import auto_initialize, search_initial_pose
+    from handstudio.engine.fit.fast_init import fast_initial_pose
 
     t0 = time.perf_counter()
     th, sizes = [], []
@@ -222,7 +226,8 @@ def task_initial_poses(template, wire, mode: str, fit_options) -> tuple:
             th.append(r.theta)
             sizes.append(float(r.beta[0]))
         else:
-            theta, b, _ = search_initial_pose(template, fr, options=fit_options)
+            search = search_initial_pose if mode == "thorough" else fast_initial_pose
+            theta, b, _ = search(template, fr, options=fit_options)
             th.append(theta)
             sizes.append(float(b[0]))
     return np.array(th), np.array(sizes), time.perf_counter() - t0
@@ -420,8 +425,8 @@ def evaluate(dataset_path, components=(1, 2, 3, 4, 5), train_fraction: float = P
 
     t_start = time.perf_counter()
     components = parse_components(components)
-    if options.init not in ("auto", "rigid"):
-        raise HandStudioError(f"init must be 'auto' or 'rigid', got {options.init!r}")
+    if options.init not in ("auto", "thorough", "rigid"):
+        raise HandStudioError(f"init must be 'auto', 'thorough' or 'rigid', got {options.init!r}")
     if options.iterations < 1 or options.repeats < 1:
         raise HandStudioError("iterations and repeats must be at least 1")
     if options.points is not None and options.points < 10:

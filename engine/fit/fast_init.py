@@ -38,12 +38,12 @@ from scipy.spatial.transform import Rotation
 
 from handstudio.engine.core.cancel import is_cancelled, report
 from handstudio.engine.core.errors import HandStudioError
-from handstudio.engine.fit.auto_init import (FINGERS, free_space_fraction, free_space_mask,
-                                             preset_pose)
+from handstudio.engine.fit.auto_init import FINGERS, preset_pose
 from handstudio.engine.fit.init_kernels import (icp_kernel, nearest_kernel,
                                                 posed_samples_kernel, scores_kernel)
 from handstudio.engine.model.hand_model import N_GLOBAL, HandModel
-from handstudio.engine.model.kinematics import _chain, _forward, shape_mesh, shape_skeleton
+from handstudio.engine.model.kinematics import (_chain, _fk_kernel, rodrigues,
+                                               rodrigues_derivative, shape_mesh, shape_skeleton)
 from handstudio.engine.surface.loop import surface_for
 
 PRESETS = ("open", "relaxed", "fist", "fist-thumb-out", "point")
@@ -69,10 +69,9 @@ class FastInitOptions:
     flex_deltas: tuple = (0.8,)  # finger flexion moves, whole chain (rad)
     abd_deltas: tuple = (0.3,)   # finger abduction moves (rad)
     move_iters: int = 3          # articulated ICP iterations after each finger move
-    refine: int = 2              # hypotheses that get the short LM fit
+    refine: int = 1              # hypotheses that get the short LM fit
     fit_points: int = 200        # points of the short LM fit
     fit_stage: tuple = (2, 5)    # (LocalOpt repeats, NonLinear iterations) of that fit
-    refine_score: str = "samples"
     sigma: float = 0.01          # the scores' distance scale
     cap: float = 0.03            # a distance counts at most this much
     w_normal: float = 0.5
@@ -145,18 +144,36 @@ class PosedSamples:
         self._bone = b_idx.astype(np.int64)
         self.Z, self.Zu, self.Zv = (np.ascontiguousarray(z[s_idx, b_idx]) for z in Zd)
         ch = _chain(model)
-        self._Ls = shape_skeleton(model, self.beta)
+        # the forward kinematics' fixed inputs and buffers (engine.model.kinematics._forward,
+        # without its per-call set-up: the chain lookup, the rotation's derivative unless
+        # dY/dtheta is asked for)
+        self._Q = np.ascontiguousarray(model.Q, float)
+        self._Ls = np.ascontiguousarray(shape_skeleton(model, self.beta), float)
         self._parents = np.ascontiguousarray(model.parents, np.int64)
+        self._axis = np.ascontiguousarray(model.dof_axis, np.int64)
         self._jd, self._jb = ch.joint_dofs, ch.joint_bone
+        self._bptr, self._bpos = ch.bone_ptr, ch.bone_pos
+        B, Dj = self._Ls.shape[0], len(ch.joint_dofs)
+        self._H, self._T, self._G = (np.zeros((B, 4, 4)) for _ in range(3))
+        self._A = np.empty((B, 3, 4))
+        self._axes, self._origins = np.empty((Dj, 3)), np.empty((Dj, 3))
 
     def __call__(self, theta, jac: bool = False):
-        pose = _forward(self.model, np.asarray(theta, float), self._Ls)
-        Om = pose.dR_global @ pose.R_global.T
+        theta = np.ascontiguousarray(theta, float)
+        if jac:
+            Rg, dRg = rodrigues_derivative(theta[0:3])
+            Om = dRg @ Rg.T
+        else:
+            Rg, Om = rodrigues(theta[0:3]), np.zeros((3, 3, 3))
+        tg = theta[3:6].copy()
+        _fk_kernel(self._Q, self._Ls, self._parents, theta, self._axis, self._jd, self._bptr,
+                   self._bpos, Rg, tg, self._H, self._T, self._G, self._A, self._axes,
+                   self._origins)
         Y, N = np.empty((self.n, 3)), np.empty((self.n, 3))
         dY = np.zeros((self.n, 3, self.model.n_dofs)) if jac else np.zeros((1, 3, 1))
-        posed_samples_kernel(self._ptr, self._bone, self.Z, self.Zu, self.Zv, pose.A, self._parents, self._jd,
-                             self._jb, pose.dof_axes, pose.dof_origins, Om, pose.t_global,
-                             jac, Y, N, dY)
+        posed_samples_kernel(self._ptr, self._bone, self.Z, self.Zu, self.Zv, self._A,
+                             self._parents, self._jd, self._jb, self._axes, self._origins, Om,
+                             tg, jac, Y, N, dY)
         return Y, N, (dY if jac else None)
 
 
@@ -172,13 +189,11 @@ def candidate_rotations(data_axes, model_axes, random: np.ndarray):
     """(C, 3, 3) rotations R with R model_axes^T ~ data_axes^T: the four sign choices of the
     first two axes, each spun about the data's third axis in 30 degree steps, then
     `random` (C', 3, 3)."""
-    out = []
-    for sx in (1, -1):
-        for sy in (1, -1):
-            base = data_axes.T @ np.diag([sx, sy, sx * sy]) @ model_axes
-            for ang in np.deg2rad(np.arange(0, 360, 30)):
-                out.append(Rotation.from_rotvec(data_axes[2] * ang).as_matrix() @ base)
-    return np.concatenate([np.array(out), random], axis=0)
+    spins = Rotation.from_rotvec(np.deg2rad(np.arange(0, 360, 30))[:, None]
+                                 * data_axes[2][None]).as_matrix()          # (12, 3, 3)
+    out = [spins @ (data_axes.T @ np.diag([sx, sy, sx * sy]) @ model_axes)
+           for sx in (1, -1) for sy in (1, -1)]
+    return np.concatenate(out + [random], axis=0)
 
 
 def single_finger_moves(model: HandModel, flex=(0.8,), abd=(0.3,)):
@@ -223,15 +238,15 @@ def observed_depth(frame, dilate_px: int = 4):
 class _Data:
     """One frame's side of the scores: farthest-point subsets and the free-space mask."""
 
-    def __init__(self, frame, opts: FastInitOptions):
+    def __init__(self, frame, opts: FastInitOptions, has_camera: bool | None = None):
         pts = np.asarray(frame.points, float)
         nrm = None if frame.normals is None else np.asarray(frame.normals, float)
         order = farthest_points(pts, max(opts.fine_points, opts.coarse_points))
-        self.rays = frame.camera is not None
         cam = frame.camera
+        self.rays = cam is not None if has_camera is None else bool(has_camera)
         self.K = ((float(cam.fx), float(cam.fy), float(cam.cx), float(cam.cy))
                   if cam is not None else (1.0, 1.0, 0.0, 0.0))
-        dm = observed_depth(frame, opts.dilate_px) if self.rays else None
+        dm = observed_depth(frame, opts.dilate_px) if cam is not None else None
         self.use_depth = dm is not None
         self.depth, self.u0, self.v0 = dm if dm is not None else (np.zeros((1, 1)), 0, 0)
         self.use_nx = nrm is not None
@@ -389,9 +404,20 @@ def _centre(R, Y, NY, target, rays: bool):
 
 def _with_global(theta, R, t):
     th = np.array(theta, float)
-    th[0:3] = Rotation.from_matrix(R).as_rotvec()
+    th[0:3] = _rotvec(R)
     th[3:6] = t
     return th
+
+
+def _rotvec(R) -> np.ndarray:
+    """Rotation vector (3,) of a rotation matrix (3, 3) (scipy's, without its per-call cost
+    away from a half turn)."""
+    c = (np.trace(R) - 1.0) / 2.0
+    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    if c > -0.99:
+        a = np.arccos(min(c, 1.0))
+        return w * (0.5 if a < 1e-8 else a / (2.0 * np.sin(a)))
+    return Rotation.from_matrix(R).as_rotvec()
 
 
 def _rotation(theta):
@@ -403,13 +429,16 @@ def _apart(R1, R2, deg: float = 30.0) -> bool:
 
 
 def fast_initial_pose(model: HandModel, frame, beta=None, options=None,
-                      config: FastInitOptions | None = None, progress=None, cancel=None):
+                      config: FastInitOptions | None = None, progress=None, cancel=None,
+                      has_camera: bool | None = None):
     """Automatic initial pose of one frame (engine.data.frame.Frame), coarse to fine (the
     module docstring). beta (K,): the shape the search holds (default: the model's mean).
     options: FitOptions of the short LM fits and the DOFs held fixed (default
     engine.fit.subject.default_options: the wrist). progress(step, total, info) with
     info["stage"] in STAGES; `cancel` is checked between steps (milliseconds apart): a
-    cancelled search returns the best pose so far.
+    cancelled search returns the best pose so far. has_camera: whether a depth camera at the
+    origin saw the points (default: frame.camera is not None; True without intrinsics
+    still tells which side of the model faces the sensor).
 
     Returns (theta (D,), beta (K,), info: preset, score, hypotheses, seconds, stage_seconds,
     stage_cpu_seconds, stopped).
@@ -423,7 +452,7 @@ def fast_initial_pose(model: HandModel, frame, beta=None, options=None,
                               f"{frame.n_points}")
     fit_opts = options or default_options(model)
     beta = model.default_beta() if beta is None else np.array(beta, float)
-    data = _Data(frame, o)
+    data = _Data(frame, o, has_camera)
     samples = PosedSamples(model, beta, o.samples)
     free = np.ones(model.n_dofs, bool)
     free[list(fit_opts.fixed_dofs)] = False
@@ -532,22 +561,12 @@ def fast_initial_pose(model: HandModel, frame, beta=None, options=None,
         if frame.n_points > o.fit_points:
             sub = frame.subset(np.sort(farthest_points(frame.points, o.fit_points)))
         sched = (Stage(int(o.fit_stage[0]), int(o.fit_stage[1]), "cauchy", ("theta",)),)
-        mask = free_space_mask(frame) if o.refine_score == "fit" else None
-        if o.refine_score == "fit":
-            best = (np.inf,) + tuple(best[1:])
         for score, preset, theta in arts[:o.refine]:
             if stop():
                 break
             rep = pz.fit([sub], theta, beta, schedule=sched, cancel=cancel)
             th = rep.state.thetas[0].copy()
-            if o.refine_score == "fit":
-                # as engine.fit.auto_init._Scorer: the fit's robust data energy (units of
-                # sigma^2 per point) plus the free-space fraction
-                s = rep.terms["data"] / max(sub.n_points, 1) / fit_opts.terms.sigma ** 2
-                if mask is not None:
-                    s += free_space_fraction(model, th, beta, frame, mask=mask)
-            else:
-                s = data.score_posed(*samples(th)[:2])
+            s = data.score_posed(*samples(th)[:2])
             tried += 1
             if s < best[0]:
                 best = (s, preset, th)

@@ -95,15 +95,16 @@ def _exercise() -> None:
 
 
 def _exercise_depth() -> None:
-    """The depth pipeline's kernels (segmentation, normals) on a small synthetic image: a
-    hand-sized slab 0.5 m away in front of a wall."""
+    """The depth pipeline's kernels (segmentation, normals) on a small synthetic image: an
+    arm-sized slab 0.5 m away in front of a wall, cut by the image border (so the automatic
+    segmentation searches its end geodesically, as for a hand with its forearm)."""
     from handstudio.engine.core.errors import HandStudioError
     from handstudio.engine.data.camera import Camera
     from handstudio.engine.data.depth import DepthOptions, depth_to_frame
 
     cam = Camera(width=96, height=96, fx=120.0, fy=120.0, cx=48.0, cy=48.0, name="warm-up")
     z = np.full((96, 96), 1.2, np.float32)
-    z[20:80, 35:60] = 0.5
+    z[36:60, 0:84] = 0.5
     try:
         depth_to_frame(z, cam, DepthOptions(max_points=200), source="warm-up")
     except HandStudioError:

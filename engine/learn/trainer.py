@@ -324,9 +324,10 @@ class Trainer:
 
     # ---- initialisation (docs/method.md 4.4) ----------------------------------------------------
     def initial_state(self, init="auto", thetas=None) -> TrainState:
-        """Poses by `init` ("auto": engine.fit.auto_init.search_initial_pose per frame; "rigid":
-        the faster rigid search with an open hand; or a list of (F_s, D) arrays), beta_1 = 1,
-        other betas 0, V_1/L_1 = template, ARAP rotations identity, U by a discrete update."""
+        """Poses by `init` ("auto": engine.fit.fast_init.fast_initial_pose per frame;
+        "thorough": the older engine.fit.auto_init.search_initial_pose; "rigid": the rigid
+        search with an open hand; or a list of (F_s, D) arrays), beta_1 = 1, other betas 0,
+        V_1/L_1 = template, ARAP rotations identity, U by a discrete update."""
         if thetas is None and not isinstance(init, str):
             thetas = init
         if thetas is not None:
@@ -338,10 +339,11 @@ class Trainer:
         return state
 
     def _initial_thetas(self, init: str) -> list:
-        """Every frame's starting pose from the template (initial_state's "auto" / "rigid"):
-        a list (S) of (F_s, D) arrays."""
+        """Every frame's starting pose from the template (initial_state's "auto" / "thorough"
+        / "rigid"): a list (S) of (F_s, D) arrays."""
         from handstudio.engine.data.frame import Frame
         from handstudio.engine.fit.auto_init import auto_initialize, search_initial_pose
+        from handstudio.engine.fit.fast_init import fast_initial_pose
 
         model = initial_model(self.template, self.K)
         th_all = []
@@ -353,7 +355,11 @@ class Trainer:
                                               has_camera=d.has_camera[f]).theta)
                 else:
                     fr = Frame(d.points[f], d.normals[f])
-                    th.append(search_initial_pose(model, fr, options=self.opt.fit)[0])
+                    if init == "thorough":
+                        th.append(search_initial_pose(model, fr, options=self.opt.fit)[0])
+                    else:   # the frames here keep no intrinsics: say whether a camera saw it
+                        th.append(fast_initial_pose(model, fr, options=self.opt.fit,
+                                                    has_camera=bool(d.has_camera[f]))[0])
             th_all.append(np.array(th))
         return th_all
 
