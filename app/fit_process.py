@@ -9,10 +9,13 @@ a CPU before the fit does (the fit uses what they leave).
 
 Protocol (all plain data): the parent sends a job dict (model, frames, init, beta, options)
 as the process argument; the child puts progress dicts on `queue`: first
-{"stage": "initialising"}, then {"initial": True, "theta" (F, D), "beta" (K,)} once the
-initial poses are known (after the automatic initialisation, if any), then what the
-engine's progress callback gets (plus "step"/"total"; with "theta", "beta", "energy",
-"kernel" of every accepted LM iterate). It checks `cancel` (a multiprocessing Event)
+{"phase": "initialising", "stage": "starting", "frame": 1, "frames": F} (and
+{"phase": "compiling"} while it compiles the kernels, on a fresh install), then the
+initialisation's steps ({"phase": "initialising", "stage": "orienting" | "articulating" |
+"refining" | ..., "frame", "frames", "step", "total"}: engine.fit.subject.initial_poses),
+then {"initial": True, "theta" (F, D), "beta" (K,)} once the initial poses are known, then
+what the engine's progress callback gets (plus "step"/"total"; with "theta", "beta",
+"energy", "kernel" of every accepted LM iterate). It checks `cancel` (a multiprocessing Event)
 through the engine's cancel token, writes the FitResult with engine.fit.result.save_result
 to `result_path` and finally puts {"done": True} or {"error": message}. The parent reads
 the result back with load_result (no pickled results, the same file format as
@@ -116,14 +119,29 @@ def _fit(job: dict, queue, cancel, result_path: str) -> None:
             latest.update(d)
         queue.put(d)
 
-    queue.put({"step": 0, "total": 0, "stage": "initialising", "iteration": 0})
+    F = len(frames)
+    queue.put({"step": 0, "total": 0, "phase": "initialising", "stage": "starting",
+               "frame": 1, "frames": F, "iteration": 0})
+    from handstudio.engine.fit.warmup import compile_kernels, kernels_cached
+
+    if kernels_cached() is False:
+        queue.put({"step": 0, "total": 0, "phase": "compiling", "stage": "compiling the "
+                   "fitting kernels (the first fit after an install)", "iteration": 0})
+        compile_kernels()
     t0 = time.perf_counter()
+
+    def init_progress(step, total, info):
+        d = dict(info)
+        d["step"], d["total"] = int(step), int(total)
+        queue.put(d)
+
     thetas0, beta0, method = initial_poses(model, frames, job["init"], job["beta"], opts,
                                            cancel.is_set,
-                                           search_articulation=bool(job.get("search")))
+                                           search_articulation=bool(job.get("search")),
+                                           progress=init_progress)
     t_init = time.perf_counter() - t0
     queue.put({"step": 0, "total": 0, "stage": "initial pose", "iteration": 0,
-               "initial": True, "theta": thetas0, "beta": beta0})
+               "initial": True, "theta": thetas0, "beta": beta0, "frames": F})
     res = fit_subject(model, frames, init=thetas0, beta=beta0, options=opts,
                       progress=progress, cancel=cancel.is_set, init_label=method,
                       score_truth=False)

@@ -4,11 +4,16 @@
    its subject's TRUE shape as a K = 1 model, from the automatic initialisation: the
    pooled RMSE of the data points to the fitted surface (goal < 0.5 mm: the solver finds
    the pose), per-frame figures and the ground-truth scores.
-2. The real SR305 frames in examples/ fitted with the shipped model: MAE (goal <= 4 mm) and
+2. The eight real SR305 frames (examples/sr305-right-open-hand and the held-out
+   benchmarks/data/sr305-unseen) fitted with the shipped model: MAE (goal <= 4 mm) and
    the fraction of segmented hand points within 5 mm (goal >= 75 %); a Fig. 5-style
    picture of each fit is written when --pictures DIR is given (needs a display or Xvfb).
 
+--init thorough runs both with the older automatic initialisation (auto_init.
+search_initial_pose) instead of the default (fast_init).
+
     python -m benchmarks.fit_accuracy [--subjects 5] [--frames 3] [--seed 1] [--pictures DIR]
+                                      [--init auto|thorough]
 
 Prints one line per frame and, last, one JSON object.
 """
@@ -26,7 +31,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def synthetic(n_subjects: int, n_frames: int, seed: int) -> dict:
+def synthetic(n_subjects: int, n_frames: int, seed: int, search: str = "fast") -> dict:
     from handstudio.engine.data.depth import DepthOptions
     from handstudio.engine.data.recording import read_recording
     from handstudio.engine.data.synth import generate_dataset
@@ -44,7 +49,7 @@ def synthetic(n_subjects: int, n_frames: int, seed: int) -> dict:
             for i in range(len(rec)):
                 fr = rec.frame(i, DepthOptions(max_points=1000))
                 t0 = time.perf_counter()
-                res = fit_subject(model, [fr])
+                res = fit_subject(model, [fr], auto_search=search)
                 r = res.report
                 gt = r.get("ground_truth", {})
                 rows.append({"subject": s, "frame": i, "rmse_mm": r["rmse_mm"],
@@ -69,7 +74,7 @@ def synthetic(n_subjects: int, n_frames: int, seed: int) -> dict:
             "per_frame": rows}
 
 
-def real(pictures: str | None) -> dict:
+def real(pictures: str | None, search: str = "fast") -> dict:
     from handstudio.engine.data.camera import camera_preset
     from handstudio.engine.data.depth import DepthOptions
     from handstudio.engine.data.inputs import load_frames
@@ -78,19 +83,26 @@ def real(pictures: str | None) -> dict:
 
     model = default_model()
     rows = []
-    for png in sorted((ROOT / "examples" / "sr305-right-open-hand").glob("*.png")):
+    sets = (("example", ROOT / "examples" / "sr305-right-open-hand"),
+            ("unseen", ROOT / "benchmarks" / "data" / "sr305-unseen"))
+    pngs = sorted(((label, p) for label, d in sets for p in d.glob("*.png")),
+                  key=lambda x: int(x[1].stem))
+    for label, png in pngs:
         fr = load_frames([png], camera_preset("sr305"), DepthOptions(max_points=1000))
-        res = fit_subject(model, fr)
+        res = fit_subject(model, fr, auto_search=search)
         r = res.report
-        rows.append({"frame": png.name, "mae_mm": r["mae_mm"], "rmse_mm": r["rmse_mm"],
-                     "within_5mm": r["within_5mm"], "seconds": r["seconds"]})
-        print(f"real {png.name}: mae {r['mae_mm']:.2f} mm, within 5 mm "
-              f"{100 * r['within_5mm']:.1f} %, {r['seconds']:.1f} s", flush=True)
+        rows.append({"frame": png.name, "set": label, "mae_mm": r["mae_mm"],
+                     "rmse_mm": r["rmse_mm"], "within_5mm": r["within_5mm"],
+                     "seconds": r["seconds"], "init_seconds": r["init_seconds"]})
+        print(f"real {label} {png.name}: mae {r['mae_mm']:.2f} mm, within 5 mm "
+              f"{100 * r['within_5mm']:.1f} %, {r['seconds']:.1f} s (init "
+              f"{r['init_seconds']:.1f} s)", flush=True)
         if pictures:
             picture(res, Path(pictures) / f"fit-{png.stem}.png")
     mae = max(r["mae_mm"] for r in rows)
     w5 = min(r["within_5mm"] for r in rows)
     return {"frames": len(rows), "worst_mae_mm": mae, "worst_within_5mm": w5,
+            "mean_mae_mm": float(np.mean([r["mae_mm"] for r in rows])),
             "goal_mae_mm": 4.0, "goal_within_5mm": 0.75,
             "goal_met": bool(mae <= 4.0 and w5 >= 0.75), "per_frame": rows,
             "model_K": model.K}
@@ -133,12 +145,16 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=3)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--pictures", help="write Fig. 5-style PNGs of the real fits here")
+    ap.add_argument("--init", choices=("auto", "thorough"), default="auto",
+                    help="the automatic initialisation: fast_init (auto) or the older search")
     args = ap.parse_args(argv)
+    search = "thorough" if args.init == "thorough" else "fast"
     t0 = time.perf_counter()
-    out = {"benchmark": "fit_accuracy", "loadavg": os.getloadavg()}
-    out["synthetic_2_5d_true_shape"] = synthetic(args.subjects, args.frames, args.seed)
-    out["real_sr305"] = real(args.pictures)
+    out = {"benchmark": "fit_accuracy", "init": args.init, "loadavg": os.getloadavg()}
+    out["synthetic_2_5d_true_shape"] = synthetic(args.subjects, args.frames, args.seed, search)
+    out["real_sr305"] = real(args.pictures, search)
     out["seconds"] = time.perf_counter() - t0
+    out["loadavg_after"] = os.getloadavg()
     out["goal_met"] = bool(out["synthetic_2_5d_true_shape"]["goal_met"]
                            and out["real_sr305"]["goal_met"])
     print(json.dumps(out))

@@ -112,3 +112,29 @@ def test_window_without_display_is_a_clear_error(tmp_path):
         assert r.stderr.strip().splitlines() == [
             "handstudio: error: no display: DISPLAY is not set; the window needs a desktop "
             "session (or a virtual screen: xvfb-run -a handstudio ...)"]
+
+
+def test_fit_progress_shows_the_initialisation_per_frame_then_the_fit(tmp_path, capsys):
+    """handstudio fit's progress line: 'initialising frame i of n: <stage>' in stage order
+    for each frame, then the LM's iterations; each phase ends its own line."""
+    from pathlib import Path
+
+    real = Path(__file__).resolve().parents[2] / "examples" / "sr305-right-open-hand"
+    out = tmp_path / "r.npz"
+    code = cli.main(["fit", str(real / "30.png"), str(real / "70.png"), "--camera", "sr305",
+                     "--points", "300", "--out", str(out)])
+    assert code == 0 and out.exists()
+    err = capsys.readouterr().err
+    updates = [u.strip() for u in err.replace("\n", "\r").split("\r") if u.strip()]
+    init = [u for u in updates if "initialising" in u]
+    fit = [u for u in updates if "iteration" in u]
+    assert init and fit
+    assert updates.index(init[-1]) < updates.index(fit[0])
+    for f in (1, 2):
+        stages = [u.split(": ")[-1] for u in init if f"frame {f} of 2" in u]
+        assert stages[0] == "orienting" and "articulating" in stages, stages
+        assert stages == sorted(stages, key=("orienting", "articulating", "refining").index)
+    assert all("frame 1 of 2" in u for u in init[:init.index(next(u for u in init
+                                                                      if "frame 2" in u))])
+    # the initialisation's line is ended before the fit's starts
+    assert "\n" in err[err.rindex("initialising"):err.index("iteration")]
