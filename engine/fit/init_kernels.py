@@ -144,20 +144,47 @@ def scores_reference(R, t, group, Y, NY, X, NX, rays, sigma, cap, w_normal, came
 
 
 @njit(cache=True, nogil=True)
-def _rotvec_matrix(w):
+def _rotvec_matrix(w, out):
+    """out (3, 3) = the rotation of rotation vector w (3,) (Rodrigues), in plain loops (no
+    matrix products: they would pull numba's BLAS bindings into the compilation)."""
     a = np.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
-    K = np.zeros((3, 3))
-    K[0, 1] = -w[2]
-    K[0, 2] = w[1]
-    K[1, 0] = w[2]
-    K[1, 2] = -w[0]
-    K[2, 0] = -w[1]
-    K[2, 1] = w[0]
     if a < 1e-12:
-        return np.eye(3) + K
-    s = np.sin(a) / a
-    c = (1.0 - np.cos(a)) / (a * a)
-    return np.eye(3) + s * K + c * (K @ K)
+        s, c = 1.0, 0.5
+    else:
+        s, c = np.sin(a) / a, (1.0 - np.cos(a)) / (a * a)
+    K = ((0.0, -w[2], w[1]), (w[2], 0.0, -w[0]), (-w[1], w[0], 0.0))
+    for i in range(3):
+        for j in range(3):
+            kk = K[i][0] * K[0][j] + K[i][1] * K[1][j] + K[i][2] * K[2][j]
+            out[i, j] = (1.0 if i == j else 0.0) + s * K[i][j] + c * kk
+
+
+@njit(cache=True, nogil=True)
+def _solve_spd(H, g, x):
+    """x = H^-1 g for a symmetric positive definite H (n, n), by Cholesky in plain loops (a
+    6 x 6 system here: numba's np.linalg.solve costs more to compile than the whole ICP)."""
+    n = H.shape[0]
+    L = np.zeros((n, n))
+    for i in range(n):
+        for j in range(i + 1):
+            v = H[i, j]
+            for k in range(j):
+                v -= L[i, k] * L[j, k]
+            if i == j:
+                L[i, i] = np.sqrt(max(v, 1e-300))
+            else:
+                L[i, j] = v / L[j, j]
+    y = np.empty(n)
+    for i in range(n):
+        v = g[i]
+        for k in range(i):
+            v -= L[i, k] * y[k]
+        y[i] = v / L[i, i]
+    for i in range(n - 1, -1, -1):
+        v = y[i]
+        for k in range(i + 1, n):
+            v -= L[k, i] * x[k]
+        x[i] = v / L[i, i]
 
 
 @njit(cache=True, nogil=True)
@@ -176,6 +203,9 @@ def icp_kernel(R, t, Y, NY, X, NX, use_nx, iters, sigma2, Rout, tout):
     H = np.empty((6, 6))
     g = np.empty(6)
     J = np.empty(6)
+    dx = np.empty(6)
+    dR = np.empty((3, 3))
+    Rn = np.empty((3, 3))
     for _ in range(iters):
         H[:, :] = 0.0
         g[:] = 0.0
@@ -200,26 +230,31 @@ def icp_kernel(R, t, Y, NY, X, NX, use_nx, iters, sigma2, Rout, tout):
                     nx[i] = Rc[0, i] * NX[n, 0] + Rc[1, i] * NX[n, 1] + Rc[2, i] * NX[n, 2]
                 if nx[0] * NY[j, 0] + nx[1] * NY[j, 1] + nx[2] * NY[j, 2] <= -0.2:
                     continue
-            nm = NY[j]
-            r = nm[0] * (xm[0] - Y[j, 0]) + nm[1] * (xm[1] - Y[j, 1]) + nm[2] * (xm[2] - Y[j, 2])
+            r = (NY[j, 0] * (xm[0] - Y[j, 0]) + NY[j, 1] * (xm[1] - Y[j, 1])
+                 + NY[j, 2] * (xm[2] - Y[j, 2]))
             # d/d(omega, dt) of n . (xm + omega x xm + dt - y) = [xm x n, n]
-            J[0] = xm[1] * nm[2] - xm[2] * nm[1]
-            J[1] = xm[2] * nm[0] - xm[0] * nm[2]
-            J[2] = xm[0] * nm[1] - xm[1] * nm[0]
-            J[3] = nm[0]
-            J[4] = nm[1]
-            J[5] = nm[2]
+            J[0] = xm[1] * NY[j, 2] - xm[2] * NY[j, 1]
+            J[1] = xm[2] * NY[j, 0] - xm[0] * NY[j, 2]
+            J[2] = xm[0] * NY[j, 1] - xm[1] * NY[j, 0]
+            J[3] = NY[j, 0]
+            J[4] = NY[j, 1]
+            J[5] = NY[j, 2]
             for a in range(6):
-                g[a] += w * J[a] * r
+                g[a] -= w * J[a] * r
                 for b in range(6):
                     H[a, b] += w * J[a] * J[b]
         for a in range(6):
             H[a, a] += 1e-9
-        dx = -np.linalg.solve(H, g)
-        dR = _rotvec_matrix(dx[:3])
+        _solve_spd(H, g, dx)
+        _rotvec_matrix(dx[:3], dR)
         # xm' = dR xm + dt  =>  world = R' xm' + t' with R' = R dR^T, t' = t - R' dt
-        Rc = Rc @ dR.T
-        tc = tc - Rc @ dx[3:]
+        for i in range(3):
+            for k in range(3):
+                Rn[i, k] = Rc[i, 0] * dR[k, 0] + Rc[i, 1] * dR[k, 1] + Rc[i, 2] * dR[k, 2]
+        for i in range(3):
+            tc[i] -= Rn[i, 0] * dx[3] + Rn[i, 1] * dx[4] + Rn[i, 2] * dx[5]
+            for k in range(3):
+                Rc[i, k] = Rn[i, k]
     Rout[:, :] = Rc
     tout[:] = tc
 

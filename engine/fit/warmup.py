@@ -23,7 +23,7 @@ FIT_KERNELS = {
     "handstudio.engine.fit.kernels": ("terms_kernel", "_u_terms", "refine_u_kernel",
                                       "linearize_kernel", "schur_point_kernel"),
     "handstudio.engine.fit.init_kernels": ("_score_one", "scores_kernel", "_rotvec_matrix",
-                                           "icp_kernel", "posed_samples_kernel",
+                                           "_solve_spd", "icp_kernel", "posed_samples_kernel",
                                            "nearest_kernel"),
     "handstudio.engine.data.depth_kernels": ("surface_mask_nb", "component_stats_nb",
                                              "grid_dijkstra_nb"),
