@@ -104,6 +104,22 @@ def child_main(job: dict, queue, cancel, result_path: str) -> None:
     run_child(queue, lambda: _fit(job, queue, cancel, result_path))
 
 
+def warmup_main(job: dict, queue, cancel, result_path: str) -> None:
+    """Entry point of the kernel warm-up child (app.controllers.warmup): compile the fit's
+    kernels into numba's on-disk cache (engine.fit.warmup.compile_kernels_in_parallel),
+    then send
+    {"compiled": True, "seconds": s} and {"done": True}."""
+    def work():
+        from handstudio.engine.fit.warmup import compile_kernels_in_parallel
+
+        t0 = time.perf_counter()
+        compile_kernels_in_parallel()
+        queue.put({"compiled": True, "seconds": time.perf_counter() - t0})
+        queue.put({"done": True})
+
+    run_child(queue, work)
+
+
 def _fit(job: dict, queue, cancel, result_path: str) -> None:
     from handstudio.engine.fit.result import save_result
     from handstudio.engine.fit.subject import default_options, fit_subject, initial_poses
@@ -122,12 +138,12 @@ def _fit(job: dict, queue, cancel, result_path: str) -> None:
     F = len(frames)
     queue.put({"step": 0, "total": 0, "phase": "initialising", "stage": "starting",
                "frame": 1, "frames": F, "iteration": 0})
-    from handstudio.engine.fit.warmup import compile_kernels, kernels_cached
+    from handstudio.engine.fit.warmup import compile_kernels_in_parallel, kernels_cached
 
     if kernels_cached() is False:
         queue.put({"step": 0, "total": 0, "phase": "compiling", "stage": "compiling the "
                    "fitting kernels (the first fit after an install)", "iteration": 0})
-        compile_kernels()
+        compile_kernels_in_parallel()
     t0 = time.perf_counter()
 
     def init_progress(step, total, info):

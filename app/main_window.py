@@ -11,6 +11,7 @@ status bar, and wires them to the parts that do the work:
     align     app.controllers.align.AlignController    auto align (a job), handles
     live      app.controllers.live.LiveController      live sources and tracking
     jobs      app.controllers.jobs.JobStatus           the status bar's progress and Cancel
+    warmup    app.controllers.warmup.KernelWarmup      compiling the fit's kernels ahead
 
 The window holds what they share: the model shown (`model`, `source`), the session
 (app.session.Session), the subject and frame shown (`current`, `frame`).
@@ -32,6 +33,7 @@ from handstudio.app.controllers.jobs import JobStatus
 from handstudio.app.controllers.live import LiveController
 from handstudio.app.controllers.pose import PoseEdits
 from handstudio.app.controllers.train import TrainController
+from handstudio.app.controllers.warmup import KernelWarmup
 from handstudio.app.panels.basis_panel import BasisPanel
 from handstudio.app.panels.dataset_panel import DatasetPanel
 from handstudio.app.panels.fit_panel import EnergyPlot, FitPanel
@@ -85,6 +87,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self.fit = FitController(self)
         self.train = TrainController(self)
         self.live = LiveController(self)
+        self.warmup = KernelWarmup(self)
         self._build_actions()
         self._wire()
         self.set_model(model, source=source)
@@ -316,7 +319,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self.scene.closing = True
         self.fit.live_timer.stop()
         self.live.stop()
-        for job in (self.fit, self.train, self.align):
+        for job in (self.fit, self.train, self.align, self.warmup):
             job.stop()
         self.view.close_view()
         super().closeEvent(event)
@@ -331,6 +334,8 @@ def run_app(path=None, argv=None) -> int:
     main_thread_gc.install()             # Qt garbage freed in the GUI thread only
     window = MainWindow()
     window.show()
+    # a fresh install: the fit's kernels compiled in the background from the start
+    QtCore.QTimer.singleShot(0, window.warmup.start_if_needed)
     if path is not None:
         window.files.open_path(path)
     return app.exec()

@@ -7,6 +7,8 @@ from __future__ import annotations
 def describe(info: dict) -> str:
     """"initialising frame 2 of 4: orienting", or "iteration 12  E=1.2345e-03  stage 1/2
     (cauchy) LocalOpt 1/4" for an LM iteration."""
+    if info.get("phase") == "compiling":
+        return info.get("stage") or "compiling the fitting kernels"
     if info.get("phase") == "initialising":
         where = (f" frame {info['frame']} of {info['frames']}" if "frame" in info
                  and "frames" in info else "")

@@ -115,6 +115,7 @@ class ProcessWorker(Worker):
     GRACE_S = 0.2        # the child usually answers in 0.1-0.25 s; the fallback takes ~0.1 s
     HARD_S = 5.0
     KIND = "job"
+    DAEMON = True        # the child dies with this process (a daemon cannot start children)
     NOT_YET = object()
 
     def __init__(self):
@@ -148,7 +149,7 @@ class ProcessWorker(Worker):
         os.close(fd)
         self._path = path
         proc = ctx.Process(target=target, args=(job, q, self._cancel_event, path),
-                           name=f"handstudio-{self.KIND}", daemon=True)
+                           name=f"handstudio-{self.KIND}", daemon=self.DAEMON)
         proc.start()
         self._proc = proc
         answered = False
@@ -222,13 +223,14 @@ SIDE_CHECK_ABOVE_MM = 2.5
 class FitWorker(ProcessWorker):
     """Personalise one subject (engine.fit.subject.fit_subject) off the GUI thread.
 
-    progress(dict): step, total, stage, iteration, energy, terms and, when the engine
-    passes them, theta (F, D) and beta (K,) of the current iterate; once, with
-    "initial": True, the initial poses theta (F, D) and beta (K,).
+    progress(dict): first the initialisation's steps ("phase": "initialising", "stage",
+    "frame" of "frames"; app.fit_process), then step, total, stage, iteration, energy,
+    terms and, when the engine passes them, theta (F, D) and beta (K,) of the current
+    iterate; once, with "initial": True, the initial poses theta (F, D) and beta (K,).
     returned(FitResult): the result (report["stopped"] == "cancelled" after cancel(): the
     best state so far, see below).
     aborted(): cancel() stopped it before it had any pose to show (during the automatic
-    initialisation).
+    initialisation: the child is stopped after GRACE_S if it has not answered by then).
 
     process=True (the default) runs the fit in a spawned child process (app.fit_process)
     and this worker's thread only relays its messages, so engine code holding the GIL
@@ -292,7 +294,9 @@ class FitWorker(ProcessWorker):
     def fallback(self):
         from handstudio.app.fit_process import result_from_iterate
 
-        if (self.latest is None and self.initial is None) or not _fallback_warm[0]:
+        if self.latest is None and self.initial is None:
+            return None          # still initialising: nothing to show, stop now (aborted)
+        if not _fallback_warm[0]:
             return self.NOT_YET
         init_th, init_b = self.initial if self.initial is not None else (
             self.latest["theta"], self.latest["beta"])
@@ -317,7 +321,8 @@ class FitWorker(ProcessWorker):
                    "beta": self.beta, "options": self.options, "search": self.search,
                    "side_check": True, "side_check_above_mm": SIDE_CHECK_ABOVE_MM}
             return self._run_in_process(child_main, job, load_result)
-        self.progress.emit({"step": 0, "total": 0, "stage": "initialising", "iteration": 0})
+        self.progress.emit({"step": 0, "total": 0, "phase": "initialising", "stage": "starting",
+                            "frame": 1, "frames": len(frames), "iteration": 0})
         res = fit_subject(self.model, frames, init=self.init, beta=self.beta,
                           options=self.options, progress=self._progress, cancel=self.token,
                           search_articulation=self.search)
@@ -370,6 +375,26 @@ class TrainWorker(ProcessWorker):
                "groups": self.groups, "names": self.names, "init": self.init,
                "checkpoint_path": self.checkpoint_path}
         return self._run_in_process(child_main, job, load_model)
+
+
+class WarmupWorker(ProcessWorker):
+    """Compile the fit's numba kernels into the on-disk cache in a child process at low
+    priority (app.fit_process.warmup_main), so a fresh install's first fit does not pay for
+    it. returned(seconds) when done; cancel() stops the child (the window closing)."""
+
+    KIND = "warm-up"
+    DAEMON = False       # it compiles in two grandchildren (compile_kernels_in_parallel);
+                         # cancel() (the window closing) still stops it
+
+    def work(self):
+        from handstudio.app.fit_process import warmup_main
+
+        self.seconds = None
+        return self._run_in_process(warmup_main, {}, lambda _path: self.seconds)
+
+    def _seen(self, msg: dict) -> None:
+        if msg.get("compiled"):
+            self.seconds = float(msg["seconds"])
 
 
 class CallWorker(Worker):

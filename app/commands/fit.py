@@ -211,8 +211,8 @@ def run(args) -> int:
     for note in notes:
         print(f"note: {note}", file=sys.stderr)
     if cold is not None:
-        from handstudio.engine.fit.warmup import compile_kernels
-        compile_kernels()
+        from handstudio.engine.fit.warmup import compile_kernels_in_parallel
+        compile_kernels_in_parallel()
         say(f"handstudio: kernels compiled in {time.perf_counter() - cold:.0f} s")
     init = "auto" if automatic else load_pose_file(args.init, model)
     if not isinstance(init, str) and init.ndim == 2 and len(init) != len(frames):

@@ -10,6 +10,7 @@ sets) and the engine (on workers, app.workers):
     train.py    training a model over the dataset (a JobController)
     align.py    auto alignment (a JobController), the move/rotate handle, finger handles
     live.py     live sources and tracking
+    warmup.py   compiling the fit's kernels ahead on a fresh install
 
 Controllers are QObjects of the GUI thread; they reach the window's panels through the
 panels' methods and signals, and draw through app.scene.Scene.

@@ -17,6 +17,7 @@ from PySide6 import QtCore
 
 from handstudio.app import workers
 from handstudio.app.controllers.jobs import JobController
+from handstudio.app.progress_text import describe
 
 LIVE_MS = 100              # a running fit's hand is redrawn at most this often (10 per second)
 
@@ -39,6 +40,7 @@ class FitController(JobController):
         self._info = None                # the newest progress not shown yet
         self._live_pending = None        # the newest iterate (theta (D,), beta (K,)) not drawn
         self._steps: list = []           # the end's passes still to run, in order
+        self.shown_texts: list = []      # every progress text the status bar showed
 
     def options(self, model):
         if self.options_override is not None:
@@ -63,11 +65,26 @@ class FitController(JobController):
                                  process=self.in_process, search=w.fit_panel.search_fingers())
 
     def status_text(self) -> tuple:
-        return f"Fitting {self.window.session.subjects[self.subject_index].name}: starting...", True
+        """At once on Fit: the first frame the initialisation works on (the child's own
+        messages, stage by stage, follow as it runs)."""
+        name = self.window.session.subjects[self.subject_index].name
+        w = self.worker
+        n = len(w.refs)
+        init = w.init
+        if isinstance(init, str):
+            first = 1
+        elif isinstance(init, (list, tuple)) and any(t is None for t in init):
+            first = 1 + next(i for i, t in enumerate(init) if t is None)
+        else:
+            first = 1 if w.search else None
+        if first is None:
+            return f"Fitting {name}: starting...", True
+        return f"Fitting {name}: {describe({'phase': 'initialising', 'frame': first, 'frames': n, 'stage': 'starting'})}", True
 
     def on_started(self) -> None:
         self.window.energy_plot.clear_curve()
         self.progress_count = 0
+        self.shown_texts = [self.window.jobs.label.text()]
         self.started_time = time.perf_counter()
         self.live_timer.start()
 
@@ -89,9 +106,9 @@ class FitController(JobController):
         if a new one came."""
         info, self._info = self._info, None
         if info is not None:
-            self.window.jobs.show(f"{info.get('stage', '')}  iteration "
-                                  f"{info.get('iteration', 0)}",
-                                  info.get("step", 0), info.get("total", 0))
+            self.shown_texts.append(describe(info))
+            self.window.jobs.show(self.shown_texts[-1], info.get("step", 0),
+                                  info.get("total", 0))
         self.window.energy_plot.flush()
         if self._live_pending is None:
             return

@@ -196,8 +196,12 @@ def icp_kernel(R, t, Y, NY, X, NX, use_nx, iters, sigma2, Rout, tout):
     Gauss-Newton step of the weighted point-to-plane distances. Writes Rout, tout."""
     N = X.shape[0]
     S = Y.shape[0]
-    Rc = R.copy()
-    tc = t.copy()
+    Rc = np.empty((3, 3))
+    tc = np.empty(3)
+    for i in range(3):
+        tc[i] = t[i]
+        for k in range(3):
+            Rc[i, k] = R[i, k]
     xm = np.empty(3)
     nx = np.empty(3)
     H = np.empty((6, 6))
@@ -255,8 +259,10 @@ def icp_kernel(R, t, Y, NY, X, NX, use_nx, iters, sigma2, Rout, tout):
             tc[i] -= Rn[i, 0] * dx[3] + Rn[i, 1] * dx[4] + Rn[i, 2] * dx[5]
             for k in range(3):
                 Rc[i, k] = Rn[i, k]
-    Rout[:, :] = Rc
-    tout[:] = tc
+    for i in range(3):
+        tout[i] = tc[i]
+        for k in range(3):
+            Rout[i, k] = Rc[i, k]
 
 
 @njit(cache=True, nogil=True)

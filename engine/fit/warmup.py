@@ -81,17 +81,54 @@ def compile_kernels() -> None:
     once("fit", _exercise)
 
 
-def _exercise() -> None:
-    from handstudio.engine.fit.fast_init import fast_initial_pose
+PARTS = ("fit", "init")     # compile_kernels' work in two halves of about equal cost
+
+
+def compile_kernels_in_parallel() -> None:
+    """compile_kernels with its compilation split over two spawned child processes (the
+    fit's kernels; the initialisation's and the depth pipeline's), which fill numba's
+    on-disk cache side by side on two cores; then compile_kernels here loads them from it
+    (about a second). For a fresh install's first run, where compiling is most of the wait.
+    A child that fails leaves its kernels to this process; in a daemonic process (which may
+    not start children) it is compile_kernels."""
+    import multiprocessing as mp
+
+    if mp.current_process().daemon:     # a daemonic process may not have children
+        compile_kernels()
+        return
+    ctx = mp.get_context("spawn")
+    procs = [ctx.Process(target=_exercise, args=(part,), name=f"handstudio-compile-{part}",
+                         daemon=True) for part in PARTS]
+    for p in procs:
+        p.start()
+    try:
+        for p in procs:
+            p.join()
+    finally:
+        for p in procs:
+            if p.is_alive():
+                p.terminate()
+    compile_kernels()
+
+
+def _exercise(part: str | None = None) -> None:
+    """The warm-up's calls: the fit's (part "fit"), the initialisation's and the depth
+    pipeline's (part "init"), or all (None)."""
+    from handstudio.engine.fit.fast_init import FastInitOptions, fast_initial_pose
     from handstudio.engine.fit.subject import fit_subject
     from handstudio.engine.model.template import load_template
 
     model = load_template()
     theta = warm_pose(model)
     frame = tiny_frame(model, theta)
-    fast_initial_pose(model, frame)
-    fit_subject(model, [frame], init=theta[None, :], score_truth=False)
-    _exercise_depth()
+    if part in (None, "init"):
+        # without its short LM fit (the fit's kernels): the other part compiles those
+        fast_initial_pose(model, frame, config=FastInitOptions(refine=0))
+        _exercise_depth()
+    if part in (None, "fit"):
+        fit_subject(model, [frame], init=theta[None, :], score_truth=False)
+    if part is None:
+        fast_initial_pose(model, frame)
 
 
 def _exercise_depth() -> None:
