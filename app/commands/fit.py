@@ -198,7 +198,6 @@ def run(args) -> int:
     cam = _camera(args)
     say = (lambda text: None) if args.quiet else (lambda text: print(text, file=sys.stderr,
                                                                       flush=True))
-    cold = _announce_compilation(say)
     from handstudio.engine.data.inputs import parse_frame_selection
     if args.every is not None and args.select:
         raise HandStudioError("give either --frames or --every, not both")
@@ -210,6 +209,7 @@ def run(args) -> int:
     frames, notes = limit_points(frames, args.cloud_points)
     for note in notes:
         print(f"note: {note}", file=sys.stderr)
+    cold = _announce_compilation(say)     # after the input is read: bad input fails first
     if cold is not None:
         from handstudio.engine.fit.warmup import compile_kernels_in_parallel
         compile_kernels_in_parallel()
