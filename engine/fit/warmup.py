@@ -25,7 +25,7 @@ FIT_KERNELS = {
     "handstudio.engine.fit.init_kernels": ("_score_one", "scores_kernel", "_rotvec_matrix",
                                            "_solve_spd", "icp_kernel", "posed_samples_kernel",
                                            "nearest_kernel"),
-    "handstudio.engine.data.depth_kernels": ("surface_mask_nb", "component_stats_nb",
+    "handstudio.engine.data.depth_kernels": ("surface_mask_nb", "label_stats_nb", "_root",
                                              "grid_dijkstra_nb"),
 }
 
