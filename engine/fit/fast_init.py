@@ -62,10 +62,10 @@ class FastInitOptions:
     fine_points: int = 200       # cloud points of the ICPs and the finer scores
     icp_per_preset: int = 8      # orientations per preset refined by rigid ICP
     icp_iters: int = 6
-    articulate: int = 6          # distinct hypotheses refined by articulated ICP
+    articulate: int = 8          # distinct hypotheses refined by articulated ICP
     articulate_iters: int = 10
     icp_w_model: float = 1.0     # weight of the samples -> points side in articulated ICP
-    finger_moves: int = 1        # best hypotheses whose single fingers are also tried
+    finger_moves: int = 2        # best hypotheses whose single fingers are also tried
     flex_deltas: tuple = (0.8,)  # finger flexion moves, whole chain (rad)
     abd_deltas: tuple = (0.3,)   # finger abduction moves (rad)
     move_iters: int = 3          # articulated ICP iterations after each finger move
