@@ -181,8 +181,8 @@ def _fit(job: dict, queue, cancel, result_path: str) -> None:
             res.report["ground_truth"] = gt
         if job.get("plausibility", True):          # warnings for the window (report)
             queue.put({"step": 0, "total": 0, "stage": "checking the fit", "iteration": 0})
-            # the left/right fit (5-25 s) only when asked: it would hold the fit's end
+            # the left/right fit (about a second) only when asked: it holds the fit's end
             assess_fit(model, frames, res, opts, side=bool(job.get("side_check", False)),
-                       cancel=cancel.is_set, side_above_mm=job.get("side_check_above_mm"))
+                       cancel=cancel.is_set)
     save_result(res, result_path)
     queue.put({"done": True})

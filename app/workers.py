@@ -215,11 +215,6 @@ class ProcessWorker(Worker):
 _fallback_warm = [False]     # the fit kernels are loaded in this process (FitWorker)
 
 
-# the window's left/right check: fits above this RMSE (real depth frames: 2.5-3.3 mm) also
-# fit the mirrored hand to one frame (engine.fit.plausibility.side_check, 5-25 s)
-SIDE_CHECK_ABOVE_MM = 2.5
-
-
 class FitWorker(ProcessWorker):
     """Personalise one subject (engine.fit.subject.fit_subject) off the GUI thread.
 
@@ -319,7 +314,7 @@ class FitWorker(ProcessWorker):
 
             job = {"model": self.model, "frames": frames, "init": self.init,
                    "beta": self.beta, "options": self.options, "search": self.search,
-                   "side_check": True, "side_check_above_mm": SIDE_CHECK_ABOVE_MM}
+                   "side_check": True}   # above plausibility.SIDE_CHECK_ABOVE_MM, as the CLI
             return self._run_in_process(child_main, job, load_result)
         self.progress.emit({"step": 0, "total": 0, "phase": "initialising", "stage": "starting",
                             "frame": 1, "frames": len(frames), "iteration": 0})

@@ -61,7 +61,7 @@ def add_parser(subparsers) -> None:
                         f"{CLOUD_BUDGET}; said on stderr and in the report)")
     p.add_argument("--no-side-check", action="store_true",
                    help="skip the left/right check (a quick fit of the mirrored hand to one "
-                        "frame, 5-25 s; made when the fit's RMSE is above 1.5 mm)")
+                        "frame, about a second; made when the fit's RMSE is above 1.5 mm)")
 
     p.add_argument("--out", required=True,
                    help="result file to write (.npz); for a dataset, the results folder")
