@@ -80,6 +80,13 @@ def subject_warnings(report: dict) -> list:
     return out
 
 
+def plain_name(name: str) -> bool:
+    """Whether a subject's name can name its result file RESULTS_DIR/<name>.npz: not
+    empty, no path separator or NUL, not starting with '.' (no "..", no hidden file)."""
+    return (isinstance(name, str) and bool(name.strip()) and not name.startswith(".")
+            and not any(c in name for c in "/\\\0"))
+
+
 def task_fit_subject(model, frames, options, event=None) -> object:
     """One subject's fit on a worker (engine.fit.subject.fit_subject, automatic start; the
     ground truth is scored where the data is, by fit_dataset)."""
@@ -159,11 +166,14 @@ def read_summary(out: Path) -> dict | None:
 
 
 def _check_out(dataset, out: Path) -> None:
-    """The results folder must not be the dataset's folder or inside a subject's."""
+    """The results folder must not be the dataset's folder or inside a subject's (a
+    dataset or subject whose path is None, frames held in memory, has no folder)."""
     out_r = out.resolve()
-    if out_r == Path(dataset.path).resolve():
+    if dataset.path is not None and out_r == Path(dataset.path).resolve():
         raise HandStudioError(f"{out}: is the dataset folder; give a results folder of its own")
     for sub in dataset.subjects:
+        if sub.path is None:
+            continue
         p = Path(sub.path).resolve()
         if out_r == p or p in out_r.parents:
             raise HandStudioError(f"{out}: is inside the subject folder {sub.path}; give a "
@@ -190,8 +200,10 @@ def fit_dataset(dataset, out, model=None, schedule: str | None = None, points: i
                 scheduler=None, workers: int = 2, progress=None, cancel=None) -> dict:
     """Fit every subject of `dataset` into results folder `out` (module docstring).
 
-    dataset   : a dataset folder, or an engine.data.recording.Dataset (e.g. the subjects a
-                window has open, each read with read_subject)
+    dataset   : a dataset folder, or an engine.data.recording.Dataset; of its subjects
+                only `name` (the result file's name: plain_name), `path` (a folder, or
+                None) and `frames(options)` are used, so the window passes the frames it
+                holds (its path None when the subjects have no common folder)
     model     : the HandModel to fit (default: the shipped model, engine.model.store)
     schedule  : a name of engine.fit.schedules.FIT_SCHEDULES (default DEFAULT_FIT)
     points    : points per depth frame (as `handstudio fit --points`)
@@ -223,10 +235,15 @@ def fit_dataset(dataset, out, model=None, schedule: str | None = None, points: i
     options = default_options(model, schedule=fit_schedule(schedule))
     ds = dataset if isinstance(dataset, Dataset) else read_dataset(dataset)
     if not ds.subjects:
-        raise HandStudioError(f"{ds.path}: no subjects to fit")
+        raise HandStudioError(f"{ds.path or 'the dataset'}: no subjects to fit")
+    where = ds.path if ds.path is not None else "the dataset"
     if len({s.name for s in ds.subjects}) < len(ds.subjects):
-        raise HandStudioError(f"{ds.path}: two subjects have the same name (each result file "
+        raise HandStudioError(f"{where}: two subjects have the same name (each result file "
                               f"is named after its subject)")
+    for s in ds.subjects:
+        if not plain_name(s.name):
+            raise HandStudioError(f"{where}: subject {s.name!r} cannot name a result file "
+                                  f"(a name without '/', '\\' or a leading '.')")
     out = check_writable(out, folder=True)
     _check_out(ds, out)
     settings, fp = settings_fingerprint(model, schedule, points)
@@ -237,7 +254,8 @@ def fit_dataset(dataset, out, model=None, schedule: str | None = None, points: i
     out.mkdir(parents=True, exist_ok=True)
     names = [s.name for s in ds.subjects]
     rows = {n: _row(n, "pending") for n in names}
-    summary = {"kind": KIND, "version": VERSION, "dataset": str(ds.path), "settings": settings,
+    summary = {"kind": KIND, "version": VERSION,
+               "dataset": None if ds.path is None else str(ds.path), "settings": settings,
                "fingerprint": fp, "total": len(names)}
     counts = {"done": 0, "failed": 0}
 
@@ -318,7 +336,8 @@ def fit_dataset(dataset, out, model=None, schedule: str | None = None, points: i
                 if gt is not None:
                     res.report["ground_truth"] = gt
                 res.report["dataset_fit"] = {"fingerprint": fp, "subject": sub.name,
-                                             "dataset": str(ds.path), "settings": settings}
+                                             "dataset": summary["dataset"],
+                                             "settings": settings}
                 save_result(res, out / f"{sub.name}.npz")
                 rows[sub.name] = _row(sub.name, "done", res.report, resumed=False)
                 tell(sub.name, "done", rmse_mm=res.report["rmse_mm"],

@@ -180,3 +180,41 @@ def test_warnings_name_what_needs_a_look():
                  "frame 1: rmse 9.0 mm (median 1.2; check its pose)"]
     # a frame twice as bad but within 5 mm is not flagged
     assert subject_warnings({"per_frame": [{"rmse_mm": 1.0}, {"rmse_mm": 4.0}]}) == []
+
+
+class _HeldSubject:
+    """A subject whose frames are held in memory (as the window's are): no folder."""
+
+    def __init__(self, name, frames):
+        self.name, self.path, self._frames = name, None, list(frames)
+
+    def frames(self, options=None):
+        return iter(self._frames)
+
+
+def test_subjects_held_in_memory_are_fitted_as_from_their_folder(dataset, fitted, client,
+                                                                  tmp_path):
+    """A Dataset without a folder, its subject's frames in memory (the window's "Fit all
+    subjects"): the same result as the folder's subject."""
+    from handstudio.engine.data.depth import DepthOptions
+    from handstudio.engine.data.recording import Dataset, read_subject
+
+    frames = list(read_subject(dataset / "subject-001").frames(DepthOptions(max_points=POINTS)))
+    ds = Dataset(None, (_HeldSubject("subject-001", frames),))
+    summary = fit_dataset(ds, tmp_path / "held", schedule="quick", points=POINTS,
+                          scheduler=client)
+    assert summary["done"] == 1 and summary["dataset"] is None
+    a = load_result(tmp_path / "held" / "subject-001.npz")
+    b = load_result(fitted[0] / "subject-001.npz")
+    assert np.allclose(a.thetas, b.thetas, rtol=0, atol=1e-7)
+    assert a.report["dataset_fit"]["dataset"] is None
+
+
+@pytest.mark.parametrize("name", ["../up", "a/b", "a\\b", ".hidden", "", " "])
+def test_a_subject_name_that_cannot_name_a_file_is_refused(name, tmp_path):
+    from handstudio.engine.data.recording import Dataset
+
+    ds = Dataset(None, (_HeldSubject(name, []),))
+    with pytest.raises(HandStudioError, match="cannot name a result file"):
+        fit_dataset(ds, tmp_path / "out", schedule="quick")
+    assert not (tmp_path / "out").exists()
