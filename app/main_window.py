@@ -7,6 +7,7 @@ status bar, and wires them to the parts that do the work:
     files     app.controllers.files.FilesController    open, save, autosave, recent, export
     dataset   app.controllers.dataset.DatasetController the subject and frame shown
     fit       app.controllers.fit.FitController        Fit (a job)
+    fit_all   app.controllers.fit_all.FitAllController Fit all subjects on Dask (a job)
     train     app.controllers.train.TrainController    Train model on dataset (a job)
     align     app.controllers.align.AlignController    auto align (a job), handles
     live      app.controllers.live.LiveController      live sources and tracking
@@ -29,6 +30,7 @@ from handstudio.app.controllers.align import AlignController
 from handstudio.app.controllers.dataset import DatasetController
 from handstudio.app.controllers.files import FilesController
 from handstudio.app.controllers.fit import FitController
+from handstudio.app.controllers.fit_all import FitAllController
 from handstudio.app.controllers.jobs import JobStatus
 from handstudio.app.controllers.live import LiveController
 from handstudio.app.controllers.pose import PoseEdits
@@ -85,6 +87,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self.dataset = DatasetController(self)
         self.files = FilesController(self, QtWidgets.QMenu("Open &Recent", self))
         self.fit = FitController(self)
+        self.fit_all = FitAllController(self)
         self.train = TrainController(self)
         self.live = LiveController(self)
         self.warmup = KernelWarmup(self)
@@ -222,6 +225,9 @@ class MainWindow(QtWidgets.QMainWindow):
         self.act_cancel = A(m, "&Cancel fit", self.jobs.cancel, "Esc")
         self.act_cancel.setEnabled(False)
         m.addSeparator()
+        self.act_fit_all = A(m, "Fit &all subjects...", self.fit_all.dialog,
+                             tip="Personalise every subject in the dataset panel, each as a "
+                                 "task on a Dask cluster, into a results folder")
         self.act_train = A(m, "&Train model on dataset...", self.train.dialog,
                            tip="Learn a shape model (K basis meshes) from every subject in "
                                "the dataset panel (Algorithm 1), in the background")
@@ -246,6 +252,7 @@ class MainWindow(QtWidgets.QMainWindow):
         fp.fit_requested.connect(self.fit.start)
         fp.cancel_requested.connect(self.jobs.cancel)
         fp.auto_align_requested.connect(self.align.start)
+        self.dataset_panel.fit_all_requested.connect(self.fit_all.dialog)
         for act, layer, mirror in ((self.act_control_mesh, "control_mesh", p.set_control_mesh),
                                    (self.act_skeleton, "skeleton", p.set_skeleton),
                                    (self.act_correspondences, "correspondences",
@@ -258,7 +265,8 @@ class MainWindow(QtWidgets.QMainWindow):
     def _set_busy(self, running: bool) -> None:
         """A fit or a training started (or ended): one at a time."""
         self.fit_panel.set_running(running)
-        for act in (self.act_fit, self.act_train):
+        self.dataset_panel.set_running(running)
+        for act in (self.act_fit, self.act_fit_all, self.act_train):
             act.setEnabled(not running)
         self.act_cancel.setEnabled(running)
 
@@ -319,7 +327,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self.scene.closing = True
         self.fit.live_timer.stop()
         self.live.stop()
-        for job in (self.fit, self.train, self.align, self.warmup):
+        for job in (self.fit, self.fit_all, self.train, self.align, self.warmup):
             job.stop()
         self.view.close_view()
         super().closeEvent(event)

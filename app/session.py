@@ -335,3 +335,90 @@ def session_from_project(project, model) -> ProjectState:
             and len(beta) == model.K:
         state.theta, state.beta = np.array(pose, float), np.array(beta, float)
     return state
+
+
+# ---------------------------------------------------------------------------------------
+# Fit all subjects and training on Dask: the session's subjects as an engine Dataset, and
+# where the job runs
+# ---------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ClusterChoice:
+    """Where a dataset fit or a training runs (engine.core.cluster): "threads" (training
+    only: the threads of one process, as before), "local" (a Dask LocalCluster of
+    `workers` processes on this machine) or "scheduler" (the workers of the Dask scheduler
+    at `address`, e.g. tcp://host:8786)."""
+
+    mode: str = "local"
+    workers: int = 2
+    address: str = ""
+
+    MODES = ("threads", "local", "scheduler")
+
+    def __post_init__(self):
+        if self.mode not in self.MODES:
+            raise HandStudioError(f"unknown place to run {self.mode!r} (one of "
+                                  f"{', '.join(self.MODES)})")
+        if self.mode == "local" and not 1 <= int(self.workers) <= 1024:
+            raise HandStudioError(f"a local Dask cluster needs 1..1024 workers, got "
+                                  f"{self.workers}")
+        if self.mode == "scheduler" and not self.address.strip():
+            raise HandStudioError("give the Dask scheduler's address (e.g. tcp://host:8786)")
+
+    def kwargs(self) -> dict:
+        """The `scheduler=` / `workers=` of fit_dataset and train_model."""
+        if self.mode == "scheduler":
+            return {"scheduler": self.address.strip(), "workers": None}
+        if self.mode == "local":
+            return {"scheduler": None, "workers": int(self.workers)}
+        return {"scheduler": None, "workers": None}
+
+    @property
+    def dask(self) -> bool:
+        return self.mode != "threads"
+
+    def describe(self) -> str:
+        if self.mode == "scheduler":
+            return f"on the Dask scheduler {self.address.strip()}"
+        if self.mode == "local":
+            return f"on {self.workers} local Dask worker{'s' if self.workers != 1 else ''}"
+        return "on this process's threads"
+
+
+@dataclass(frozen=True)
+class HeldSubject:
+    """A subject as the window holds it, for engine.fit.dataset.fit_dataset: its name, its
+    folder (or None) and its frames, already loaded (engine Frames, read with
+    DEFAULT_DEPTH_OPTIONS): what Fit subject would fit."""
+
+    name: str
+    path: str | None
+    held: tuple
+
+    def frames(self, options=None):
+        """The frames as held (`options` is not applied: they were read with
+        DEFAULT_DEPTH_OPTIONS, whose max_points the dataset fit is told)."""
+        return iter(self.held)
+
+
+def common_folder(paths):
+    """The folder holding every path of `paths` (a subject's folder or file), e.g. the
+    dataset folder they were opened from; None when there are none."""
+    import os
+
+    parents = [str(Path(p).resolve().parent) for p in paths if p]
+    if not parents:
+        return None
+    try:
+        return Path(os.path.commonpath(parents))
+    except ValueError:                      # different drives (Windows)
+        return None
+
+
+def held_dataset(entries):
+    """An engine.data.recording.Dataset of SubjectEntries (each one's frames loaded here:
+    HandStudioError from a frame that does not load), its path their common folder."""
+    from handstudio.engine.data.recording import Dataset
+
+    subjects = tuple(HeldSubject(e.name, e.path, tuple(r.load() for r in e.frames))
+                     for e in entries)
+    return Dataset(common_folder(e.path for e in entries), subjects)

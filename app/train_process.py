@@ -1,7 +1,9 @@
 """Run engine.learn.trainer.train_model in a child process (spawned), like app.fit_process.
 
 Protocol (plain data): the job dict (template, subjects (lists of Frames), options
-(TrainOptions), groups, names, init, checkpoint_path) is the process argument; the child
+(TrainOptions), groups, names, init, checkpoint_path, and on Dask scheduler (an address)
+or workers (a local cluster of that many processes: the child is then not daemonic,
+app.workers.TrainWorker)) is the process argument; the child
 puts progress dicts on `queue` (the engine's progress info plus "step"/"total"), checks
 `cancel` (a multiprocessing Event) through the engine's cancel token, writes the learned
 model with engine.model.hand_model.save_model to `result_path` (its meta holds the subjects'
@@ -36,7 +38,8 @@ def _train(job: dict, queue, cancel, result_path: str) -> None:
                                    job["groups"], init=job["init"], progress=progress,
                                    cancel=cancel.is_set,
                                    checkpoint_path=job["checkpoint_path"],
-                                   names=job["names"])
+                                   names=job["names"], scheduler=job.get("scheduler"),
+                                   workers=job.get("workers"))
     except Cancelled:
         queue.put({"cancelled": True})
         return

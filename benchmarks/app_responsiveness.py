@@ -2,6 +2,7 @@
 
     xvfb-run -a -s "-screen 0 1920x1080x24" python -m benchmarks.app_responsiveness \
         [--fits 3] [--cancels 3] [--points 400] [--iterations 8] [--stacks]
+        [--fit-all N --fit-all-mode process|thread --workers 2]
 
 Runs the real MainWindow under the current QT platform (xcb under Xvfb: software OpenGL)
 with a synthetic dataset (app.demo.demo_dataset, 3 subjects x 2 frames). A 10 ms QTimer
@@ -17,6 +18,14 @@ event loop could not run.
   cancels   --cancels fits of 300 LM iterations from a pose near the points; Cancel is
             clicked after the first reported iteration: seconds from the click until the
             window shows the (cancelled, best-so-far) result; median and worst.
+  fit all   --fit-all runs of Fit all subjects (app.controllers.fit_all, the "quick"
+            schedule) on a local Dask cluster of --workers processes, fit_dataset driven
+            from a child process (--fit-all-mode process, the window's way) or from the
+            worker's thread in this process (thread: the cluster's scheduler, the kernels'
+            warm-up, the ground-truth scoring and the result writes then run here):
+            largest and 95th percentile gap and seconds per run ("fit_all"). Run each mode
+            in a process of its own (--fits 0 --cancels 0), so neither inherits the
+            other's imports.
 
 --stacks adds a watchdog thread that, whenever the heartbeat is late by more than 50 ms,
 samples the GUI thread's Python stack (sys._current_frames) every 10 ms and prints, per
@@ -233,6 +242,10 @@ def main(argv=None) -> dict:
     ap.add_argument("--points", type=int, default=400)
     ap.add_argument("--iterations", type=int, default=8)
     ap.add_argument("--stacks", action="store_true", help="sample the GUI stack on stalls")
+    ap.add_argument("--fit-all", type=int, default=0, metavar="N",
+                    help="N runs of Fit all subjects (see the docstring)")
+    ap.add_argument("--fit-all-mode", choices=("process", "thread"), default="process")
+    ap.add_argument("--workers", type=int, default=2, help="--fit-all: local Dask workers")
     ap.add_argument("--native", action="store_true",
                     help="with --stacks: also py-spy dump --native the process once per stall")
     args = ap.parse_args(argv)
@@ -311,6 +324,30 @@ def main(argv=None) -> dict:
         print(f"cancel {i + 1}: result shown {1000 * lat:.0f} ms after the click "
               f"({res.report['iterations']} iterations kept)")
 
+    fit_all = []
+    if args.fit_all:
+        from handstudio.app.session import ClusterChoice
+
+        combo = window.fit_panel.schedule_combo
+        combo.setCurrentIndex(combo.findData("quick"))
+        window.fit_all.in_process = args.fit_all_mode == "process"
+    for i in range(args.fit_all):
+        settle(0.3)
+        t0 = time.perf_counter()
+        assert window.fit_all.start(Path(tmp.name) / f"fit-all-{i}",
+                                    ClusterChoice("local", args.workers))
+        assert wait_until(lambda: window.fit_all.worker is None, 1800.0), "fit all did not end"
+        t1 = time.perf_counter()
+        assert len(window.fit_all.attached) == len(window.session.subjects), \
+            window.fit_all.attached
+        g = beat.gaps_between(t0, t1)
+        fit_all.append({"seconds": round(t1 - t0, 1), "max_gap_ms": round(float(g.max()), 1),
+                        "p95_gap_ms": round(float(np.percentile(g, 95)), 1),
+                        "gaps_over_100ms": int((g > 100).sum()),
+                        "worst_gap": beat.worst_gap(t0, t1)})
+        print(f"fit all {i + 1} ({args.fit_all_mode}): {t1 - t0:.1f} s, max gap "
+              f"{g.max():.0f} ms, p95 {np.percentile(g, 95):.1f} ms")
+
     beat.timer.stop()                   # (stopped here, on the GUI thread)
     if dog is not None:
         dog.running = False
@@ -339,6 +376,11 @@ def main(argv=None) -> dict:
         "baseline_idle_max_gap_ms": round(float(idle.max()), 1),
         "baseline_idle_p95_gap_ms": round(float(np.percentile(idle, 95)), 1),
         "max_stall_vs_idle": round(max(fit_max) / float(idle.max()), 2) if fit_max else None,
+        "fit_all_mode": args.fit_all_mode if args.fit_all else None,
+        "fit_all_workers": args.workers if args.fit_all else None,
+        "fit_all": fit_all,
+        "fit_all_max_gap_vs_idle": round(max(r["max_gap_ms"] for r in fit_all)
+                                         / float(idle.max()), 2) if fit_all else None,
         "goal_ms": {"stall": 100, "cancel": 500},
         "loadavg": [round(x, 2) for x in os.getloadavg()],
     }

@@ -61,10 +61,15 @@ class JobStatus(QtCore.QObject):
             self.progress_bar.setValue(min(step, total))
         self.label.setText(text)
 
+    def set_bar_format(self, text: str) -> None:
+        """The bar's text while this job runs (QProgressBar.setFormat: %v of %m)."""
+        self.progress_bar.setFormat(text)
+
     def end(self, job) -> None:
         if self.job is not job:
             return
         self.job = None
+        self.progress_bar.setFormat("%p%")
         self.progress_bar.setVisible(False)
         self.cancel_button.setVisible(False)
         self.label.setText("")

@@ -1,6 +1,10 @@
 """Fit > Train model on dataset: engine.learn.trainer.train_model over every subject with
 frames (app.workers.TrainWorker, a child process); the learned model becomes the session's.
-A cancelled training resumes from its checkpoint when run again."""
+A cancelled training resumes from its checkpoint when run again. The dialog also asks where
+it runs (app.session.ClusterChoice, kept by app.settings.cluster_choice): the threads of
+one process, as before, or Dask (a local cluster of N worker processes, or a scheduler's
+address), as `handstudio train --workers N | --scheduler ADDRESS`; the same result up to
+rounding, and the same checkpoint."""
 from __future__ import annotations
 
 import time
@@ -8,16 +12,19 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-from PySide6 import QtWidgets
 
 from handstudio.app import workers
 from handstudio.app.controllers.jobs import JobController
+from handstudio.app.panels.job_dialogs import TrainDialog, dialog_accepted
+from handstudio.app.session import ClusterChoice
+from handstudio.app.settings import cluster_choice, save_cluster_choice
 from handstudio.engine.core.errors import HandStudioError
 
 
 class TrainController(JobController):
     """`options_override` (tests, scripts): TrainOptions to use (K replaced);
-    `checkpoint_override`: where to checkpoint instead of beside the project."""
+    `checkpoint_override`: where to checkpoint instead of beside the project; `choice`:
+    where the running (or last) training runs."""
 
     title = "Training"
 
@@ -26,6 +33,7 @@ class TrainController(JobController):
         self.options_override = None
         self.checkpoint_override = None
         self.K, self.schedule = 3, "small"
+        self.choice = ClusterChoice("threads")
         self.subjects: list = []                 # indices of the subjects trained on
         self.progress_count = 0
         self.started_time = self.last_seconds = None
@@ -55,24 +63,25 @@ class TrainController(JobController):
         return Path(tempfile.gettempdir()) / "handstudio-train-checkpoint.npz"
 
     def dialog(self) -> bool:
-        """Fit > Train model on dataset...: ask K and the schedule, then start."""
-        title = "Train model on dataset"
-        K, ok = QtWidgets.QInputDialog.getInt(self.window, title,
-                                              "Number of basis components K:", 3, 1, 12)
-        if not ok:
-            return False
+        """Fit > Train model on dataset...: ask K, the schedule (TRAIN_SCHEDULES) and where
+        to run, then start."""
         from handstudio.engine.fit.schedules import TRAIN_SCHEDULES
 
-        choices = [f"{name} (Algorithm 1, {r} x {i} iterations per stage)"
-                   for name, (r, i) in TRAIN_SCHEDULES.items()]
-        sched, ok = QtWidgets.QInputDialog.getItem(self.window, title, "Schedule:", choices,
-                                                   0, False)
-        return ok and self.start(K, sched.split()[0])
+        labels = {name: f"{name} (Algorithm 1, {r} x {i} iterations per stage)"
+                  for name, (r, i) in TRAIN_SCHEDULES.items()}
+        dlg = TrainDialog(cluster_choice("train", "threads"), labels, K=self.K,
+                          parent=self.window)
+        if not dialog_accepted(dlg):
+            return False
+        v = dlg.values()
+        save_cluster_choice("train", v["choice"])
+        return self.start(v["K"], v["schedule"], v["choice"])
 
-    def start(self, K: int = 3, schedule: str = "small") -> bool:
+    def start(self, K: int = 3, schedule: str = "small", choice: ClusterChoice | None = None) -> bool:
         """Learn a model with K components over every subject with frames in the dataset
-        panel (init "rigid")."""
+        panel (init "rigid"), where `choice` says (default: this process's threads)."""
         self.K, self.schedule = int(K), schedule
+        self.choice = choice or ClusterChoice("threads")
         return super().start()
 
     def make_worker(self):
@@ -93,10 +102,12 @@ class TrainController(JobController):
         subs = [w.session.subjects[i] for i in idx]
         return workers.TrainWorker(template, [s.frames for s in subs], options,
                                    [s.group or "" for s in subs], [s.name for s in subs],
-                                   init="rigid", checkpoint_path=self.checkpoint())
+                                   init="rigid", checkpoint_path=self.checkpoint(),
+                                   **self.choice.kwargs())
 
     def status_text(self) -> tuple:
-        return f"Training K={self.K} on {len(self.subjects)} subjects: starting...", False
+        return (f"Training K={self.K} on {len(self.subjects)} subjects "
+                f"{self.choice.describe()}: starting...", False)
 
     def on_started(self) -> None:
         self.progress_count = 0
@@ -129,7 +140,8 @@ class TrainController(JobController):
         w.statusBar().showMessage(
             f"Trained K={model.K} on {len(betas)} subjects: train RMSE "
             f"{te.get('rmse_mm', float('nan')):.2f} mm, MAE {te.get('mae_mm', float('nan')):.2f} mm"
-            f" ({self.last_seconds:.0f} s)", 15000)
+            f" ({self.last_seconds:.0f} s"
+            + (f", {self.choice.describe()}" if self.choice.dask else "") + ")", 15000)
 
     def on_aborted(self) -> None:
         self.window.statusBar().showMessage(f"Training cancelled; run it again to resume from "

@@ -1,7 +1,8 @@
 """The dataset panel: subjects (name, group, frames, fit error) and their frames as a tree.
 
 It shows an app.session.Session and emits `frame_selected(subject, frame)` /
-`subject_selected(subject)` (indices); the main window loads and shows the frame.
+`subject_selected(subject)` (indices); the main window loads and shows the frame. Its
+"Fit all subjects..." button emits `fit_all_requested` (app.controllers.fit_all).
 """
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ FRAME_ROLE = QtCore.Qt.UserRole + 1
 class DatasetPanel(QtWidgets.QWidget):
     frame_selected = QtCore.Signal(int, int)
     subject_selected = QtCore.Signal(int)
+    fit_all_requested = QtCore.Signal()
 
     def __init__(self, session, parent=None):
         super().__init__(parent)
@@ -37,6 +39,13 @@ class DatasetPanel(QtWidgets.QWidget):
                                      "point clouds or depth images (Ctrl+O), or drop them here.")
         self.hint.setWordWrap(True)
         layout.addWidget(self.hint)
+        self.fit_all_button = QtWidgets.QPushButton("Fit all subjects...")
+        self.fit_all_button.setToolTip(
+            "Personalise every subject with frames, each as a task on a Dask cluster (local "
+            "worker processes or a scheduler), into a results folder; Cancel keeps what "
+            "finished, and the same folder resumes the rest")
+        self.fit_all_button.clicked.connect(self.fit_all_requested)
+        layout.addWidget(self.fit_all_button)
         self._quiet = False
         self.refresh()
 
@@ -63,10 +72,15 @@ class DatasetPanel(QtWidgets.QWidget):
                     item.addChild(child)
                 self.tree.addTopLevelItem(item)
             self.hint.setVisible(not self.session.subjects)
+            self.fit_all_button.setVisible(bool(self.session.subjects))
         finally:
             self._quiet = False
         if cur is not None and cur[0] is not None:
             self.select(*cur, emit=select is not None)
+
+    def set_running(self, running: bool) -> None:
+        """A fit or a training runs: no second job from here."""
+        self.fit_all_button.setEnabled(not running)
 
     def _item(self, subject: int, frame: int = -1):
         if not 0 <= subject < self.tree.topLevelItemCount():
