@@ -92,20 +92,59 @@ def test_cancel_training_keeps_the_model(window, qtbot, tiny_dataset, tmp_path, 
     assert (tmp_path / "ck.npz").exists()          # the checkpoint to resume from
 
 
-def test_train_dialog_offers_the_registry_schedules(window, monkeypatch):
-    """Fit > Train model on dataset...: K, then a schedule of engine.fit.schedules'
-    TRAIN_SCHEDULES; the choice starts the training with them."""
-    from PySide6 import QtWidgets
-
+def test_train_dialog_offers_the_registry_schedules_and_where_to_run(window, monkeypatch,
+                                                                     tmp_path):
+    """Fit > Train model on dataset...: K, a schedule of engine.fit.schedules'
+    TRAIN_SCHEDULES and where to run (threads by default; a local Dask cluster or a
+    scheduler); the choice starts the training with them and is the next default."""
+    from handstudio.app.controllers import train
+    from handstudio.app.session import ClusterChoice
     from handstudio.engine.fit.schedules import TRAIN_SCHEDULES
 
+    monkeypatch.setenv("HANDSTUDIO_SETTINGS", str(tmp_path / "settings.ini"))
     offered, started = [], []
-    monkeypatch.setattr(QtWidgets.QInputDialog, "getInt", lambda *a, **k: (4, True))
-    monkeypatch.setattr(QtWidgets.QInputDialog, "getItem",
-                        lambda _p, _t, _l, items, *a, **k: offered.extend(items)
-                        or (items[-1], True))
-    monkeypatch.setattr(window.train, "start", lambda K, schedule: started.append((K, schedule))
-                        or True)
+
+    def accept(dlg):
+        offered.append((dlg.schedules(), dlg.values()))
+        dlg.set_values(K=4, schedule=list(TRAIN_SCHEDULES)[-1],
+                       choice=ClusterChoice("local", 3))
+        return True
+
+    monkeypatch.setattr(train, "dialog_accepted", accept)
+    monkeypatch.setattr(window.train, "start", lambda K, schedule, choice:
+                        started.append((K, schedule, choice)) or True)
     window.act_train.trigger()
-    assert [o.split()[0] for o in offered] == list(TRAIN_SCHEDULES)
-    assert started == [(4, list(TRAIN_SCHEDULES)[-1])]
+    schedules, first = offered[0]
+    assert schedules == list(TRAIN_SCHEDULES)
+    assert first["choice"] == ClusterChoice("threads", 2)          # as before: threads
+    assert started == [(4, list(TRAIN_SCHEDULES)[-1], ClusterChoice("local", 3))]
+    window.act_train.trigger()
+    assert offered[1][1]["choice"] == ClusterChoice("local", 3)    # kept
+
+
+def test_training_on_dask_from_the_window_equals_the_threaded(window, qtbot, tiny_dataset,
+                                                              tmp_path, warnings):
+    """The Train dialog's Dask choice reaches train_model in the child (a local cluster of
+    2 worker processes, started by the child): the model learned equals the one-thread
+    trainer's up to rounding. (One thread: with two, the sums' rounding differs and on this
+    tiny problem the LM took another path, an extra accepted step, 3 % lower energy.)"""
+    from handstudio.app.session import ClusterChoice
+    from handstudio.engine.model.template import load_template
+
+    assert window.files.open_folder(tiny_dataset)
+    window.train.options_override = replace(tiny_options(load_template()), threads=1)
+    models = {}
+    for mode in ("threads", "local"):
+        window.train.checkpoint_override = tmp_path / f"ck-{mode}.npz"
+        assert window.train.start(K=2, choice=ClusterChoice(mode, 2))
+        if mode == "local":
+            assert "on 2 local Dask workers" in window.jobs.label.text()
+            assert not window.train.worker.DAEMON         # it starts the cluster's processes
+        qtbot.waitUntil(lambda: window.train.worker is None, timeout=600000)
+        assert not warnings, warnings
+        models[mode] = window.model
+    threads, dask = models["threads"], models["local"]
+    assert "dask" not in threads.meta and dask.meta["dask"]["shards"] == 2
+    assert dask.meta["energy"] == pytest.approx(threads.meta["energy"], rel=1e-6)
+    assert np.allclose(dask.V, threads.V, rtol=0, atol=1e-6)
+    assert "on 2 local Dask workers" in window.statusBar().currentMessage()
