@@ -13,6 +13,12 @@ a file is (by suffix, and an .npz by its kind tag) and reads it.
 Projects (engine.files.project): `session_to_project` makes a Project of a session, the
 model, the pose shown and the fit panel's `FitChoices`; `session_from_project` gives back
 what the window needs to show a loaded one (`ProjectState`).
+
+Dataset jobs: `held_dataset(entries)` is the subjects as an engine Dataset of
+`HeldSubject`s (the frames the window holds) for engine.fit.dataset.fit_dataset (Fit all
+subjects); `ClusterChoice` is where that fit or a training runs (threads, a local Dask
+cluster of N workers, a scheduler's address) as fit_dataset's and train_model's
+`scheduler=` / `workers=`.
 """
 from __future__ import annotations
 
