@@ -111,9 +111,11 @@ def test_fit_all_subjects_attaches_each_result_and_writes_the_folder(window, qtb
     si, fi = window.current
     assert np.allclose(window.panel.theta(), window.session.subjects[si].result.thetas[fi])
 
-    # the same folder again: every subject found done, nothing fitted (no cluster)
+    # the same folder again: every subject found done, nothing fitted (no cluster); here
+    # with fit_dataset on the worker's thread (in_process False) instead of a child
     for s in window.session.subjects:
         s.result = None
+    window.fit_all.in_process = False
     rec = start(window, out)
     qtbot.waitUntil(lambda: window.fit_all.worker is None, timeout=LONG_MS)
     assert [i["status"] for i, *_ in rec.seen] == ["resumed"] * 4
