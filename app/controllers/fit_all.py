@@ -10,8 +10,9 @@ app.session.DEFAULT_DEPTH_OPTIONS, whose max_points the fit is told, so a result
 of `handstudio fit DATASET --points 1000 --schedule S` resumes here and the other way
 round). As each subject ends, the status bar says "subject i of n: NAME (rmse ...)", and
 its result is attached to the session's subject: the Dataset dock shows its RMSE, the
-shape scatter its beta. Cancel stops the running fits within an LM iteration and keeps
-what finished (in the session and in the folder); the same folder resumes the rest.
+shape scatter its beta, and the view its fitted hand if it is the subject shown. Cancel
+stops the running fits within an LM iteration and keeps what finished (in the session and
+in the folder); the same folder resumes the rest.
 """
 from __future__ import annotations
 
@@ -98,11 +99,11 @@ class FitAllController(JobController):
         twice = sorted({n for n in names if names.count(n) > 1})
         bad = [n for n in names if not plain_name(n)]
         if twice or bad:
-            w.warn("Cannot fit all subjects",
-                   f"Each result file is named after its subject: "
-                   + (f"two subjects are named {twice[0]!r}" if twice else
-                      f"the name {bad[0]!r} cannot name a file")
-                   + ". Open the subjects under names of their own.")
+            why = (f"two subjects are named {twice[0]!r}" if twice else
+                   f"the name {bad[0]!r} cannot name a file")
+            w.warn("Cannot fit all subjects", f"Each result file is named after its subject: "
+                                              f"{why}. Open the subjects under names of "
+                                              f"their own.")
             return None
         self.entries = dict(zip(names, subjects))
         self.attached, self.failed, self.summary = [], [], None
@@ -111,8 +112,8 @@ class FitAllController(JobController):
                                     process=self.in_process)
 
     def status_text(self) -> tuple:
-        return (f"Fitting {len(self.entries)} subjects {self.choice.describe()}: "
-                f"starting...", True)
+        text = f"Fitting {len(self.entries)} subjects {self.choice.describe()}: starting..."
+        return text, True
 
     def on_started(self) -> None:
         self.window.jobs.show(self.status_text()[0], 0, len(self.entries))
@@ -143,9 +144,13 @@ class FitAllController(JobController):
         w = self.window
         w.session.modified = True
         w.dataset.refresh()
-        si = w.dataset.current_subject()
-        if si is not None and w.session.subjects[si] is entry:
-            w.dataset.show_fit_report(si)
+        cur = w.current
+        if cur is not None and 0 <= cur[0] < len(w.session.subjects) and \
+                w.session.subjects[cur[0]] is entry:
+            if cur[1] >= 0:
+                w.dataset.select_frame(cur[0], cur[1])     # the shown frame's fitted hand
+            else:
+                w.dataset.show_fit_report(cur[0])
 
     def on_returned(self, summary: dict) -> None:
         self.summary = summary
@@ -161,12 +166,6 @@ class FitAllController(JobController):
                     + (f" ({resumed} from an earlier run)" if resumed else "")
                     + (f", pooled RMSE {pooled:.2f} mm" if pooled is not None else "")
                     + f" -> {out / 'summary.json'}")
-        cur = w.current
-        shown = w.session.subjects[cur[0]] if cur is not None and \
-            0 <= cur[0] < len(w.session.subjects) else None
-        if shown is not None and shown.name in self.attached and \
-                self.entries.get(shown.name) is shown and shown.frames:
-            w.dataset.select_frame(cur[0], max(cur[1], 0))     # its fitted hand, drawn
         w.statusBar().showMessage(text, 30000)
         if self.failed:
             w.warn("Some subjects failed", f"{len(self.failed)} of {total} subjects failed "

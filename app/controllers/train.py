@@ -106,8 +106,9 @@ class TrainController(JobController):
                                    **self.choice.kwargs())
 
     def status_text(self) -> tuple:
-        return (f"Training K={self.K} on {len(self.subjects)} subjects "
-                f"{self.choice.describe()}: starting...", False)
+        text = (f"Training K={self.K} on {len(self.subjects)} subjects "
+                f"{self.choice.describe()}: starting...")
+        return text, False
 
     def on_started(self) -> None:
         self.progress_count = 0

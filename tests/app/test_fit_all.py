@@ -50,9 +50,9 @@ def open_quick(window, folder):
     combo.setCurrentIndex(combo.findData("quick"))
 
 
-def start(window, out, choice=ClusterChoice("local", 2)) -> Recorder:
+def start(window, out, choice=None) -> Recorder:
     rec = Recorder(window)
-    assert window.fit_all.start(out, choice)
+    assert window.fit_all.start(out, choice or ClusterChoice("local", 2))
     window.fit_all.worker.progress.connect(rec.record)
     return rec
 
