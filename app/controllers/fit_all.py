@@ -48,12 +48,13 @@ class FitAllController(JobController):
         return [s for s in self.window.session.subjects if s.frames]
 
     def default_folder(self) -> str:
-        """The folder used last, else DATASET-results beside the subjects' folder."""
-        last = settings().value("fit_all/folder", "")
-        if last:
-            return str(last)
+        """DATASET-results beside the subjects' folder, else the folder used last. (Not
+        the last one for every dataset: a results folder resumes by subject name and
+        settings, so another dataset's subjects of the same names would take its results.)"""
         where = sess.common_folder(s.path for s in self.candidates())
-        return str(where.parent / f"{where.name}-results") if where is not None else ""
+        if where is not None:
+            return str(where.parent / f"{where.name}-results")
+        return str(settings().value("fit_all/folder", "") or "")
 
     def dialog(self) -> bool:
         """Fit > Fit all subjects... (and the Dataset dock's button): ask, then start."""

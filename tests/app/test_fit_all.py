@@ -197,7 +197,10 @@ def test_fit_all_dialog_picks_the_folder_and_keeps_the_cluster_choice(window, da
                         ClusterChoice("local", 2))
     assert started == [(picked, ClusterChoice("scheduler", 3, "tcp://lab:8786"))]
     window.dataset_panel.fit_all_button.click()       # the dock's button: the same dialog
-    assert shown[1] == (picked, ClusterChoice("scheduler", 3, "tcp://lab:8786"))
+    # the cluster choice is kept; the folder is again the dataset's (not the last one: a
+    # folder resumes by subject name, another dataset's subjects would take its results)
+    assert shown[1] == (str(dataset.resolve().parent / "dataset-results"),
+                        ClusterChoice("scheduler", 3, "tcp://lab:8786"))
 
 
 def test_a_scheduler_without_an_address_keeps_the_dialog_open(qtbot):
