@@ -251,11 +251,17 @@ def fit_dataset(dataset, out, model=None, schedule: str | None = None, points: i
     if old is not None and old.get("fingerprint") != fp:
         raise HandStudioError(f"{out / SUMMARY_JSON}: the results of a fit with another model or "
                               f"other settings; give another results folder, or remove it")
+    here = None if ds.path is None else str(Path(ds.path).resolve())
+    there = None if old is None or not old.get("dataset") else str(Path(old["dataset"]).resolve())
+    if here is not None and there is not None and here != there:
+        raise HandStudioError(f"{out / SUMMARY_JSON}: the results of another dataset ({there}); "
+                              f"its subjects' names would match these; give another results "
+                              f"folder")
     out.mkdir(parents=True, exist_ok=True)
     names = [s.name for s in ds.subjects]
     rows = {n: _row(n, "pending") for n in names}
     summary = {"kind": KIND, "version": VERSION,
-               "dataset": None if ds.path is None else str(ds.path), "settings": settings,
+               "dataset": here, "settings": settings,
                "fingerprint": fp, "total": len(names)}
     counts = {"done": 0, "failed": 0}
 

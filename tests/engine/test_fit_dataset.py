@@ -132,6 +132,18 @@ def test_results_of_other_settings_are_refused(dataset, fitted, tmp_path):
         fit_dataset(dataset, dataset / "subject-001" / "res", schedule="quick")
 
 
+def test_results_of_another_dataset_are_refused(dataset, fitted, tmp_path):
+    """A results folder resumes by subject name: another dataset's same-named subjects
+    must not take its results."""
+    other = tmp_path / "other"
+    shutil.copytree(dataset, other)
+    out = tmp_path / "copy"
+    shutil.copytree(fitted[0], out)
+    with pytest.raises(HandStudioError, match=r"summary\.json: the results of another dataset"):
+        fit_dataset(other, out, schedule="quick", points=POINTS)
+    assert sorted(p.name for p in out.iterdir()) == sorted(p.name for p in fitted[0].iterdir())
+
+
 def test_summary_of_another_kind_is_refused(dataset, tmp_path):
     out = tmp_path / "r"
     out.mkdir()
