@@ -55,7 +55,7 @@ class FastInitOptions:
     """Sizes and weights of the coarse-to-fine search (lengths in metres, angles in rad)."""
 
     presets: tuple = PRESETS
-    n_random: int = 300          # seeded random rotations per preset, besides the 48 PCA ones
+    n_random: int = 150          # seeded random rotations per preset, besides the 48 PCA ones
     samples: int = 256           # posed surface samples (farthest-point spread at rest)
     coarse_samples: int = 96     # ... of which the first this many score the orientations
     coarse_points: int = 64      # cloud points scoring the orientations
@@ -68,7 +68,7 @@ class FastInitOptions:
     finger_moves: int = 2        # best hypotheses whose single fingers are also tried
     flex_deltas: tuple = (0.8,)  # finger flexion moves, whole chain (rad)
     abd_deltas: tuple = (0.3,)   # finger abduction moves (rad)
-    move_iters: int = 3          # articulated ICP iterations after each finger move
+    move_iters: int = 2          # articulated ICP iterations after each finger move
     refine: int = 1              # hypotheses that get the short LM fit
     fit_points: int = 200        # points of the short LM fit
     fit_stage: tuple = (2, 5)    # (LocalOpt repeats, NonLinear iterations) of that fit
