@@ -54,3 +54,14 @@ def test_contracts_catch_an_upward_import(tmp_path, where, line, says):
     r = _lint(tmp_path / "pyproject.toml", tmp_path, path_first=tmp_path)
     assert r.returncode != 0, r.stdout[-2000:]
     assert says in r.stdout
+
+
+def test_the_house_stays_small_where_it_was_big():
+    """Issue 12's sizes: the shell window under 500 lines, no app module over 600, and the
+    engine's modules inside its parts (only engine/__init__.py directly in engine/)."""
+    lines = {p.relative_to(ROOT).as_posix(): len(p.read_text(encoding="utf-8").splitlines())
+             for p in (ROOT / "app").rglob("*.py")}
+    assert lines["app/main_window.py"] < 500, lines["app/main_window.py"]
+    big = {k: n for k, n in lines.items() if n > 600}
+    assert not big, big
+    assert sorted(p.name for p in (ROOT / "engine").glob("*.py")) == ["__init__.py"]

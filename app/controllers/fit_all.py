@@ -1,6 +1,6 @@
 """Dataset > Fit all subjects: every subject with frames personalised by
 engine.fit.dataset.fit_dataset, each subject a Dask task (`handstudio fit DATASET` in the
-window), on app.workers.FitAllWorker.
+window), on app.dataset_worker.FitAllWorker.
 
 The dialog asks for a results folder and where to run (a local Dask cluster of N worker
 processes, or a scheduler's address: app.settings.cluster_choice keeps the choice); tests
@@ -21,6 +21,7 @@ from pathlib import Path
 from handstudio.app import session as sess
 from handstudio.app import workers
 from handstudio.app.controllers.jobs import JobController
+from handstudio.app.dataset_worker import FitAllWorker
 from handstudio.app.panels.job_dialogs import FitAllDialog, dialog_accepted
 from handstudio.app.settings import cluster_choice, save_cluster_choice, settings
 
@@ -108,7 +109,7 @@ class FitAllController(JobController):
             return None
         self.entries = dict(zip(names, subjects))
         self.attached, self.failed, self.summary = [], [], None
-        return workers.FitAllWorker(w.model, subjects, self.out, w.fit_panel.schedule(),
+        return FitAllWorker(w.model, subjects, self.out, w.fit_panel.schedule(),
                                     sess.DEFAULT_DEPTH_OPTIONS.max_points, self.choice,
                                     process=self.in_process)
 
