@@ -87,14 +87,21 @@ def plain_name(name: str) -> bool:
             and not any(c in name for c in "/\\\0"))
 
 
-def task_fit_subject(model, frames, options, event=None) -> object:
-    """One subject's fit on a worker (engine.fit.subject.fit_subject, automatic start; the
-    ground truth is scored where the data is, by fit_dataset)."""
+def task_fit_subject(model, frames, options, event=None, truths=None) -> object:
+    """One subject's fit on a worker (engine.fit.subject.fit_subject, automatic start) and,
+    given its frames' ground truth (engine.fit.truth.load_truths: read by fit_dataset, where
+    the data is), its scores in the report's "ground_truth"."""
     from handstudio.engine.core.cluster import event_token
     from handstudio.engine.fit.subject import fit_subject
+    from handstudio.engine.fit.truth import score_result
 
-    return fit_subject(model, frames, init="auto", options=options,
-                       cancel=event_token(event), score_truth=False)
+    res = fit_subject(model, frames, init="auto", options=options,
+                      cancel=event_token(event), score_truth=False)
+    if truths is not None and res.report.get("stopped") != "cancelled":
+        gt = score_result(res, truths=truths)
+        if gt is not None:
+            res.report["ground_truth"] = gt
+    return res
 
 
 def _row(name: str, status: str, report: dict | None = None, **extra) -> dict:
@@ -222,7 +229,7 @@ def fit_dataset(dataset, out, model=None, schedule: str | None = None, points: i
     from handstudio.engine.fit.result import save_result
     from handstudio.engine.fit.schedules import DEFAULT_FIT, fit_schedule
     from handstudio.engine.fit.subject import default_options
-    from handstudio.engine.fit.truth import score_result
+    from handstudio.engine.fit.truth import load_truths
     from handstudio.engine.fit.warmup import compile_kernels
 
     t0 = time.perf_counter()
@@ -312,12 +319,14 @@ def fit_dataset(dataset, out, model=None, schedule: str | None = None, points: i
                 frames = list(sub.frames(depth))
                 if not frames:
                     raise HandStudioError(f"{sub.path}: no frames")
+                truths = load_truths([fr.source for fr in frames], model)
             except (HandStudioError, OSError) as exc:
                 rows[sub.name] = _row(sub.name, "failed", error=str(exc))
                 tell(sub.name, "failed", error=str(exc))
                 save_summary()
                 continue
             f = client.submit(task_fit_subject, m_fut, frames, options, event_name,
+                              truths if any(t is not None for t in truths) else None,
                               key=f"fit-{sub.name}-{uuid.uuid4().hex[:8]}", pure=False)
             subject_of[f] = sub
         try:
@@ -338,9 +347,6 @@ def fit_dataset(dataset, out, model=None, schedule: str | None = None, points: i
                     save_summary()
                     continue
                 res = f.result()
-                gt = score_result(res)        # the ground truth lies beside the data, here
-                if gt is not None:
-                    res.report["ground_truth"] = gt
                 res.report["dataset_fit"] = {"fingerprint": fp, "subject": sub.name,
                                              "dataset": summary["dataset"],
                                              "settings": settings}

@@ -55,27 +55,47 @@ def _true_model(path, template_like):
     return template_like.with_basis(V[None], L[None])
 
 
-def score_result(result, level: int = 3) -> dict | None:
-    """Ground-truth scores of a FitResult whose frames come from `handstudio synth`.
-
-    Returns None when no frame has ground truth beside it.
-    """
-    model = result.model
-    surf = surface_for(model.faces, model.n_vertices)
-    A, F, _, _ = surf.limit_mesh_operator(level)
-    per = []
-    for f, src in enumerate(result.sources):
+def load_truths(sources, model) -> list:
+    """The ground truth of each frame source (`handstudio synth` files beside it): a list of
+    (theta (D,), face (N,), bary (N, 2), true HandModel) or None where a frame has none.
+    Reads files; score_result does the arithmetic (so a worker can score what the reader
+    loaded)."""
+    out, models = [], {}
+    for src in sources:
         tp = truth_paths(src)
         if tp is None:
+            out.append(None)
             continue
         tframe, tmodel = tp
         z = guard.load_npz(tframe, guard.TRUTH_LIMITS, "ground-truth file", ("theta", "face", "bary"))
         if len(z) != 3:
             raise HandStudioError(f"{tframe}: ground-truth frame lacks theta/face/bary")
-        theta_t = z["theta"].astype(float)
-        face_t = z["face"].astype(np.int64)
-        bary_t = z["bary"].astype(float)
-        true = _true_model(tmodel, model)
+        if tmodel not in models:
+            models[tmodel] = _true_model(tmodel, model)
+        out.append((z["theta"].astype(float), z["face"].astype(np.int64),
+                    z["bary"].astype(float), models[tmodel]))
+    return out
+
+
+def score_result(result, level: int = 3, truths=None) -> dict | None:
+    """Ground-truth scores of a FitResult whose frames come from `handstudio synth`.
+    truths: load_truths(result.sources, result.model) when already read (default: read
+    here).
+
+    Returns None when no frame has ground truth beside it.
+    """
+    model = result.model
+    if truths is None:
+        truths = load_truths(result.sources, model)
+    if not any(t is not None for t in truths):
+        return None
+    surf = surface_for(model.faces, model.n_vertices)
+    A, F, _, _ = surf.limit_mesh_operator(level)
+    per = []
+    for f, tr in enumerate(truths):
+        if tr is None:
+            continue
+        theta_t, face_t, bary_t, true = tr
         if true.n_vertices != model.n_vertices or theta_t.shape != (model.n_dofs,):
             continue
         Xf = np.asarray(A @ pose_vertices(model, result.thetas[f], result.beta))
