@@ -111,10 +111,11 @@ def test_eval_joints_on_synthetic_data_from_the_true_shape(tmp_path, capsys):
     text = capsys.readouterr().out
     rep = json.loads((out / "report.json").read_text())
     assert rep["frames"] == 3 and rep["format"] == "bighand" and len(rep["joints_scored"]) == 21
-    # the joints are scored right where the fit found the pose: the median frame is under
-    # 2 mm (one of the three starts with its thumb in a wrong basin: ~6-11 mm on that
-    # frame from either automatic initialisation; a wrong joint layout or a wrong scoring
-    # gives tens of mm on every frame)
+    # the joints are scored right where the depth shows them: the median frame is under
+    # 2 mm. In the third frame the thumb is not determined by the depth: fits with the
+    # thumb 6-11 mm off (from either automatic initialisation) reach the same 0.24 mm RMSE
+    # as a fit from the true pose. A wrong joint layout or scoring gives tens of mm on
+    # every frame.
     per_frame = np.nanmean(np.load(out / "joint_errors.npz")["errors_mm"], axis=1)
     assert len(per_frame) == 3 and np.median(per_frame) < 2.0, per_frame
     assert rep["mean_mm"] == pytest.approx(float(np.mean(per_frame)), rel=1e-6)
