@@ -81,13 +81,17 @@ def _print_table(components, ours: dict, base: dict) -> None:
 
 
 def run(args) -> int:
-    import signal
-
+    from handstudio.app.commands import cancel_on_sigint
     from handstudio.engine.core.cancel import Cancelled, CancelToken
     from handstudio.engine.core.errors import HandStudioError
-    from handstudio.engine.evaluate.protocol import (EvalOptions, claims_text, evaluate,
-                                                     parse_components, parse_floats,
-                                                     save_evaluation)
+    from handstudio.engine.evaluate.protocol import (
+        EvalOptions,
+        claims_text,
+        evaluate,
+        parse_components,
+        parse_floats,
+        save_evaluation,
+    )
 
     components = parse_components(args.components)
     noise = parse_floats(args.noise_sweep)
@@ -108,12 +112,6 @@ def run(args) -> int:
                           l_arap=args.l_arap, l_offset=args.l_offset)
     cancel = CancelToken()
 
-    def on_sigint(signum, frame):
-        if cancel.cancelled:
-            raise KeyboardInterrupt
-        cancel.cancel()
-        print("\nstopping the evaluation (Ctrl-C again to abort at once)...", file=sys.stderr)
-
     def progress(step, total, info):
         if args.quiet:
             return
@@ -121,16 +119,14 @@ def run(args) -> int:
         print(f"[{step:>4}/{total}] {info['seconds']:7.1f} s  {info['stage']}: {info['task']}",
               file=sys.stderr, flush=True)
 
-    old = signal.signal(signal.SIGINT, on_sigint)
     try:
-        ev = evaluate(args.dataset, components, args.train_fraction, args.seed, options,
-                      scheduler=args.scheduler, progress=progress,
-                      cancel=cancel, real=tuple(args.real))
+        with cancel_on_sigint(cancel, "stopping the evaluation"):
+            ev = evaluate(args.dataset, components, args.train_fraction, args.seed, options,
+                          scheduler=args.scheduler, progress=progress,
+                          cancel=cancel, real=tuple(args.real))
     except Cancelled:
         print("evaluation cancelled: nothing written", file=sys.stderr)
         return 130
-    finally:
-        signal.signal(signal.SIGINT, old)
     figs = save_evaluation(ev, args.out)
     rep = ev.report
     print(f"evaluated {rep['dataset']['subjects']} subjects ({len(rep['split']['train'])} train, "

@@ -48,15 +48,17 @@ def add_parser(subparsers) -> None:
 
 
 def run(args) -> int:
-    import signal
-
+    from handstudio.app.commands import cancel_on_sigint
     from handstudio.engine.core.atomic_file import check_writable
     from handstudio.engine.core.cancel import Cancelled, CancelToken
     from handstudio.engine.core.errors import HandStudioError
     from handstudio.engine.data.datasets import open_dataset
     from handstudio.engine.data.inputs import parse_frame_selection, select_indices
-    from handstudio.engine.evaluate.joints import (JointEvalOptions, evaluate_joints,
-                                                   save_joint_evaluation)
+    from handstudio.engine.evaluate.joints import (
+        JointEvalOptions,
+        evaluate_joints,
+        save_joint_evaluation,
+    )
     from handstudio.engine.model.store import default_model, load_any_model
     from handstudio.engine.model.template import mirror_model
 
@@ -76,26 +78,18 @@ def run(args) -> int:
                                chunk=args.chunk, n_workers=args.workers)
     cancel = CancelToken()
 
-    def on_sigint(signum, frame):
-        if cancel.cancelled:
-            raise KeyboardInterrupt
-        cancel.cancel()
-        print("\nstopping (Ctrl-C again to abort at once)...", file=sys.stderr)
-
     def progress(step, total, info):
         if not args.quiet:
             print(f"[{step:>4}/{total}] {info['seconds']:7.1f} s  {info['task']}", file=sys.stderr,
                   flush=True)
 
-    old = signal.signal(signal.SIGINT, on_sigint)
     try:
-        ev = evaluate_joints(seqs, model, options, scheduler=args.scheduler, progress=progress,
-                             cancel=cancel, dataset=str(args.dataset))
+        with cancel_on_sigint(cancel, "stopping"):
+            ev = evaluate_joints(seqs, model, options, scheduler=args.scheduler, progress=progress,
+                                 cancel=cancel, dataset=str(args.dataset))
     except Cancelled:
         print("evaluation cancelled: nothing written", file=sys.stderr)
         return 130
-    finally:
-        signal.signal(signal.SIGINT, old)
     paths = save_joint_evaluation(ev, args.out)
     r = ev.report
     curve = dict(zip(r["frames_within"]["thresholds_mm"], r["frames_within"]["fraction"]))

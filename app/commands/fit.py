@@ -251,8 +251,7 @@ def run(args) -> int:
 
 def run_dataset(args) -> int:
     """`handstudio fit DATASET --out RESULTS_DIR`: every subject on Dask (engine.fit.dataset)."""
-    import signal
-
+    from handstudio.app.commands import cancel_on_sigint
     from handstudio.engine.core.atomic_file import check_writable
     from handstudio.engine.core.cancel import Cancelled, CancelToken
     from handstudio.engine.core.errors import HandStudioError
@@ -285,13 +284,6 @@ def run_dataset(args) -> int:
         model = mirror_model(model)
     cancel = CancelToken()
 
-    def on_sigint(signum, frame):
-        if cancel.cancelled:
-            raise KeyboardInterrupt
-        cancel.cancel()
-        print("\nstopping: the subjects that finished are kept (Ctrl-C again to abort at "
-              "once)...", file=sys.stderr)
-
     def progress(step, total, info):
         if args.quiet:
             return
@@ -303,19 +295,17 @@ def run_dataset(args) -> int:
               end="\n" if info["status"] == "failed" or step == total else "",
               file=sys.stderr, flush=True)
 
-    old = signal.signal(signal.SIGINT, on_sigint)
     try:
-        summary = fit_dataset(dataset, out, model=model, schedule=args.schedule,
-                              points=args.points, scheduler=args.scheduler,
-                              workers=args.workers or 2, progress=progress, cancel=cancel)
+        with cancel_on_sigint(cancel, "stopping: the subjects that finished are kept"):
+            summary = fit_dataset(dataset, out, model=model, schedule=args.schedule,
+                                  points=args.points, scheduler=args.scheduler,
+                                  workers=args.workers or 2, progress=progress, cancel=cancel)
     except Cancelled:
         from handstudio.engine.fit.dataset import read_summary
         done = (read_summary(out) or {}).get("done", 0)
         print(f"\ninterrupted: {done} subject(s) done, kept in {out}; run the same command "
               f"again to fit the rest", file=sys.stderr)
         return 130
-    finally:
-        signal.signal(signal.SIGINT, old)
     resumed = sum(bool(r.get("resumed")) for r in summary["subjects"])
     pooled = summary["pooled"]["rmse_mm"]
     print(f"fitted {summary['done']} of {summary['total']} subjects"

@@ -53,18 +53,18 @@ def add_parser(subparsers) -> None:
 
 
 def run(args) -> int:
-    import signal
     from dataclasses import replace
 
+    from handstudio.app.commands import cancel_on_sigint
+    from handstudio.app.commands.fit import CLOUD_BUDGET
     from handstudio.engine.core.cancel import Cancelled, CancelToken
     from handstudio.engine.core.errors import HandStudioError
     from handstudio.engine.data.depth import DepthOptions
-    from handstudio.app.commands.fit import CLOUD_BUDGET
     from handstudio.engine.data.frame import limit_points
     from handstudio.engine.data.recording import read_dataset
+    from handstudio.engine.fit.schedules import algorithm1
     from handstudio.engine.fit.subject import default_options
     from handstudio.engine.learn.trainer import TrainOptions, train_model
-    from handstudio.engine.fit.schedules import algorithm1
     from handstudio.engine.model.hand_model import save_model
     from handstudio.engine.model.template import load_template
 
@@ -113,12 +113,6 @@ def run(args) -> int:
                            skin_dilate=args.skin_dilate, threads=args.threads)
     cancel = CancelToken()
 
-    def on_sigint(signum, frame):
-        cancel.cancel()
-        print("\nstopping after this iteration (the checkpoint keeps the work)...", file=sys.stderr)
-
-    old = signal.signal(signal.SIGINT, on_sigint)
-
     def progress(step, total, info):
         if not args.quiet:
             frac = min(step / max(total, 1), 1.0)
@@ -127,16 +121,17 @@ def run(args) -> int:
                   end="", file=sys.stderr, flush=True)
 
     try:
-        model, state = train_model(template, subjects, options, groups, init=args.init,
-                                   progress=progress, cancel=cancel,
-                                   checkpoint_path=ckpt, names=names,
-                                   notice=lambda text: print(text, file=sys.stderr, flush=True),
-                                   scheduler=args.scheduler, workers=args.workers)
+        with cancel_on_sigint(cancel, "stopping after this iteration (the checkpoint keeps "
+                                      "the work)"):
+            model, state = train_model(template, subjects, options, groups, init=args.init,
+                                       progress=progress, cancel=cancel,
+                                       checkpoint_path=ckpt, names=names,
+                                       notice=lambda text: print(text, file=sys.stderr,
+                                                                 flush=True),
+                                       scheduler=args.scheduler, workers=args.workers)
     except Cancelled:
         print(f"\ninterrupted: run the same command again to resume from {ckpt}", file=sys.stderr)
         return 130
-    finally:
-        signal.signal(signal.SIGINT, old)
     if not args.quiet:
         print(file=sys.stderr)
     save_model(model, args.out)
