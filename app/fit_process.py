@@ -122,7 +122,8 @@ def warmup_main(job: dict, queue, cancel, result_path: str) -> None:
 
 def _fit(job: dict, queue, cancel, result_path: str) -> None:
     from handstudio.engine.fit.result import save_result
-    from handstudio.engine.fit.subject import default_options, fit_subject, initial_poses
+    from handstudio.engine.fit.subject import (default_options, fit_subject, init_threads,
+                                               initial_poses)
 
     model, frames = job["model"], job["frames"]
     opts = job["options"] or default_options(model)
@@ -154,7 +155,7 @@ def _fit(job: dict, queue, cancel, result_path: str) -> None:
     thetas0, beta0, method = initial_poses(model, frames, job["init"], job["beta"], opts,
                                            cancel.is_set,
                                            search_articulation=bool(job.get("search")),
-                                           progress=init_progress)
+                                           progress=init_progress, threads=init_threads())
     t_init = time.perf_counter() - t0
     queue.put({"step": 0, "total": 0, "stage": "initial pose", "iteration": 0,
                "initial": True, "theta": thetas0, "beta": beta0, "frames": F})

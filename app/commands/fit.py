@@ -179,7 +179,7 @@ def run(args) -> int:
                               "subject on a Dask cluster); one subject is fitted here")
     from handstudio.engine.fit.result import save_result
     from handstudio.engine.fit.schedules import fit_schedule
-    from handstudio.engine.fit.subject import default_options, fit_subject
+    from handstudio.engine.fit.subject import default_options, fit_subject, init_threads
     from handstudio.engine.model.store import default_model, load_any_model
     from handstudio.engine.model.template import mirror_model
 
@@ -224,7 +224,8 @@ def run(args) -> int:
     options = default_options(model, schedule=fit_schedule(args.schedule))
     res = fit_subject(model, frames, init=init, options=options, progress=bar,
                       init_label=label, search_articulation=args.search,
-                      auto_search="thorough" if args.init == "thorough" else "fast")
+                      auto_search="thorough" if args.init == "thorough" else "fast",
+                      init_threads=init_threads())
     bar.close()
     r = res.report
     if not args.quiet and not args.no_side_check and r["rmse_mm"] > SIDE_CHECK_ABOVE_MM:

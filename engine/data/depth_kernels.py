@@ -166,12 +166,13 @@ def label_stats_nb(keep, z):
         for j in range(W):
             if not keep[i, j]:
                 continue
-            a = lab[i, j - 1] if j > 0 else 0
-            b = lab[i - 1, j] if i > 0 else 0
+            a = np.int64(lab[i, j - 1]) if j > 0 else 0
+            b = np.int64(lab[i - 1, j]) if i > 0 else 0
             if a == 0 and b == 0:
                 if nxt >= parent.size:                 # (more runs than a checkerboard has)
                     bigger = np.zeros(parent.size * 2, dtype=np.int32)
-                    bigger[:parent.size] = parent
+                    for t in range(parent.size):     # (a loop: a slice assignment's
+                        bigger[t] = parent[t]        # shape check costs seconds to compile)
                     parent = bigger
                 parent[nxt] = nxt
                 lab[i, j] = nxt
@@ -192,7 +193,7 @@ def label_stats_nb(keep, z):
     szz = np.zeros(nxt)
     for i in range(H):
         for j in range(W):
-            k = lab[i, j]
+            k = np.int64(lab[i, j])
             if k == 0:
                 continue
             r = _root(parent, k)

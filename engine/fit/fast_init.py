@@ -39,7 +39,7 @@ from scipy.spatial.transform import Rotation
 from handstudio.engine.core.cancel import is_cancelled, report
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.fit.auto_init import FINGERS, preset_pose
-from handstudio.engine.fit.init_kernels import (icp_kernel, nearest_kernel,
+from handstudio.engine.fit.init_kernels import (icp_kernel, icp_system_kernel, nearest_kernel,
                                                 posed_samples_kernel, scores_kernel)
 from handstudio.engine.model.hand_model import N_GLOBAL, HandModel
 from handstudio.engine.model.kinematics import (_chain, _fk_kernel, rodrigues,
@@ -260,6 +260,7 @@ class _Data:
         self.fine = take(opts.fine_points)
         self.centroid = pts.mean(0)
         self.points = pts
+        self.order = order           # farthest-point order of the points (its first k: k of them)
         self.opts = opts
 
     def scores(self, R, t, group, Y, NY, fine: bool = True) -> np.ndarray:
@@ -330,44 +331,16 @@ def articulated_icp(samples: PosedSamples, data: "_Data", theta, free, iters: in
     lo = np.where(jmask, model.theta_min, -np.inf)
     hi = np.where(jmask, model.theta_max, np.inf)
     th = np.clip(th, lo, hi)
-    fi = np.flatnonzero(free)
-    N = len(X)
-    j = np.empty(N, np.int64)
-    d2 = np.empty(N)
-    s2 = sigma ** 2
+    fi = np.flatnonzero(free).astype(np.int64)
+    s2 = float(sigma) ** 2
 
     score = None
-
-    def residuals(Y, NY, j, vis, k):
-        r1 = np.einsum("ni,ni->n", NY[j], X - Y[j])
-        Yv = Y[vis]
-        if use_nx:
-            r2 = np.einsum("ni,ni->n", NX[k], Yv - X[k])
-        else:
-            r2 = np.linalg.norm(Yv - X[k], axis=1)
-        return r1, r2
-
+    Df = len(fi)
+    H, g = np.empty((Df, Df)), np.empty(Df)
     for _ in range(int(iters)):
         Y, NY, dY = samples(th, jac=True)
-        nearest_kernel(X, Y, j, d2)
-        w1 = 1.0 / (1.0 + d2 / s2)
-        if use_nx:
-            w1 = w1 * (np.einsum("ni,ni->n", NX, NY[j]) > -0.2)
-        w1 /= max(N, 1)
-        vis = np.flatnonzero(data.visible(Y, NY))
-        k = np.empty(len(vis), np.int64)
-        e2 = np.empty(len(vis))
-        nearest_kernel(np.ascontiguousarray(Y[vis]), X, k, e2)
-        w2 = w_model / (1.0 + e2 / s2) / max(len(vis), 1)
-        r1, r2 = residuals(Y, NY, j, vis, k)
-        J1 = -np.einsum("ni,nid->nd", NY[j], dY[j][:, :, fi])
-        if use_nx:
-            J2 = np.einsum("ni,nid->nd", NX[k], dY[vis][:, :, fi])
-        else:
-            u = (Y[vis] - X[k]) / np.maximum(r2, 1e-12)[:, None]
-            J2 = np.einsum("ni,nid->nd", u, dY[vis][:, :, fi])
-        H = J1.T @ (w1[:, None] * J1) + J2.T @ (w2[:, None] * J2)
-        g = J1.T @ (w1 * r1) + J2.T @ (w2 * r2)
+        vis = data.visible(Y, NY)
+        icp_system_kernel(X, NX, use_nx, Y, NY, dY, fi, vis, s2, float(w_model), H, g)
         if score is None:
             score = data.score_posed(Y, NY)
         dg = np.maximum(np.diag(H), 1e-6 * max(float(np.max(np.diag(H))), 1e-30))
@@ -385,6 +358,33 @@ def articulated_icp(samples: PosedSamples, data: "_Data", theta, free, iters: in
         else:
             break
     return th, (data.score_posed(*samples(th)[:2]) if score is None else score)
+
+
+def _icp_system_reference(X, NX, use_nx, Y, NY, dY, fi, vis, s2, w_model):
+    """numpy reference of init_kernels.icp_system_kernel: (H (Df, Df), g (Df,))."""
+    N = len(X)
+    j, d2 = np.empty(N, np.int64), np.empty(N)
+    nearest_kernel(X, Y, j, d2)
+    w1 = 1.0 / (1.0 + d2 / s2)
+    if use_nx:
+        w1 = w1 * (np.einsum("ni,ni->n", NX, NY[j]) > -0.2)
+    w1 /= max(N, 1)
+    vis = np.flatnonzero(vis)
+    k, e2 = np.empty(len(vis), np.int64), np.empty(len(vis))
+    nearest_kernel(np.ascontiguousarray(Y[vis]), X, k, e2)
+    w2 = w_model / (1.0 + e2 / s2) / max(len(vis), 1)
+    r1 = np.einsum("ni,ni->n", NY[j], X - Y[j])
+    J1 = -np.einsum("ni,nid->nd", NY[j], dY[j][:, :, fi])
+    if use_nx:
+        r2 = np.einsum("ni,ni->n", NX[k], Y[vis] - X[k])
+        J2 = np.einsum("ni,nid->nd", NX[k], dY[vis][:, :, fi])
+    else:
+        r2 = np.linalg.norm(Y[vis] - X[k], axis=1)
+        u = (Y[vis] - X[k]) / np.maximum(r2, 1e-12)[:, None]
+        J2 = np.einsum("ni,nid->nd", u, dY[vis][:, :, fi])
+    H = J1.T @ (w1[:, None] * J1) + J2.T @ (w2[:, None] * J2)
+    g = J1.T @ (w1 * r1) + J2.T @ (w2 * r2)
+    return H, g
 
 
 def _centre(R, Y, NY, target, rays: bool):
@@ -559,7 +559,10 @@ def fast_initial_pose(model: HandModel, frame, beta=None, options=None,
         pz = Personalizer(model, fit_opts)
         sub = frame
         if frame.n_points > o.fit_points:
-            sub = frame.subset(np.sort(farthest_points(frame.points, o.fit_points)))
+            # every prefix of a farthest-point order is that many farthest points
+            pick = (data.order[:o.fit_points] if len(data.order) >= o.fit_points
+                    else farthest_points(frame.points, o.fit_points))
+            sub = frame.subset(np.sort(pick))
         sched = (Stage(int(o.fit_stage[0]), int(o.fit_stage[1]), "cauchy", ("theta",)),)
         for score, preset, theta in arts[:o.refine]:
             if stop():

@@ -382,3 +382,89 @@ def nearest_kernel(X, Y, j_out, d2_out):
                 arg = s
         j_out[n] = arg
         d2_out[n] = best
+
+
+@njit(cache=True, nogil=True)
+def icp_system_kernel(X, NX, use_nx, Y, NY, dY, fi, vis, s2, w_model, H, g):
+    """The normal equations H (Df, Df), g (Df,) of one articulated-ICP iteration
+    (engine.fit.fast_init.articulated_icp, whose docstring states the two sides; its
+    `_icp_system_reference` is the numpy original): cloud X (N, 3), NX (N, 3) (use_nx:
+    whether NX holds normals); posed samples Y (S, 3), NY (S, 3) with dY/dtheta dY (S, 3, D);
+    fi (Df,) the free DOFs; vis (S,) bool the samples the camera sees; s2 = sigma^2."""
+    N = X.shape[0]
+    S = Y.shape[0]
+    Df = fi.shape[0]
+    for a in range(Df):
+        g[a] = 0.0
+        for b in range(Df):
+            H[a, b] = 0.0
+    J = np.empty(Df)
+    wn = 1.0 / max(N, 1)
+    for n in range(N):                              # cloud -> model (point to plane)
+        best = 1e300
+        j = 0
+        for s in range(S):
+            d0 = X[n, 0] - Y[s, 0]
+            d1 = X[n, 1] - Y[s, 1]
+            d2 = X[n, 2] - Y[s, 2]
+            d = d0 * d0 + d1 * d1 + d2 * d2
+            if d < best:
+                best = d
+                j = s
+        w = 1.0 / (1.0 + best / s2)
+        if use_nx and (NX[n, 0] * NY[j, 0] + NX[n, 1] * NY[j, 1] + NX[n, 2] * NY[j, 2]) <= -0.2:
+            w = 0.0
+        w *= wn
+        r = (NY[j, 0] * (X[n, 0] - Y[j, 0]) + NY[j, 1] * (X[n, 1] - Y[j, 1])
+             + NY[j, 2] * (X[n, 2] - Y[j, 2]))
+        for a in range(Df):
+            c = fi[a]
+            J[a] = -(NY[j, 0] * dY[j, 0, c] + NY[j, 1] * dY[j, 1, c] + NY[j, 2] * dY[j, 2, c])
+        _accumulate(H, g, J, w, r)
+    nvis = 0
+    for s in range(S):
+        if vis[s]:
+            nvis += 1
+    wv = w_model / max(nvis, 1)
+    for s in range(S):                              # visible model -> cloud
+        if not vis[s]:
+            continue
+        best = 1e300
+        k = 0
+        for n in range(N):
+            d0 = Y[s, 0] - X[n, 0]
+            d1 = Y[s, 1] - X[n, 1]
+            d2 = Y[s, 2] - X[n, 2]
+            d = d0 * d0 + d1 * d1 + d2 * d2
+            if d < best:
+                best = d
+                k = n
+        w = wv / (1.0 + best / s2)
+        e0 = Y[s, 0] - X[k, 0]
+        e1 = Y[s, 1] - X[k, 1]
+        e2 = Y[s, 2] - X[k, 2]
+        if use_nx:
+            m0, m1, m2 = NX[k, 0], NX[k, 1], NX[k, 2]
+            r = m0 * e0 + m1 * e1 + m2 * e2
+        else:
+            r = np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+            rr = max(r, 1e-12)
+            m0, m1, m2 = e0 / rr, e1 / rr, e2 / rr
+        for a in range(Df):
+            c = fi[a]
+            J[a] = m0 * dY[s, 0, c] + m1 * dY[s, 1, c] + m2 * dY[s, 2, c]
+        _accumulate(H, g, J, w, r)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _accumulate(H, g, J, w, r):
+    """H += w J J^T (upper triangle mirrored), g += w r J."""
+    Df = J.shape[0]
+    for a in range(Df):
+        wa = w * J[a]
+        g[a] += wa * r
+        for b in range(a, Df):
+            v = wa * J[b]
+            H[a, b] += v
+            if b != a:
+                H[b, a] += v

@@ -161,7 +161,7 @@ def _u_terms(f, v, w, patch_idx, patch_val, patch_rot, C, exps, tabs, tab_off, m
     (3, 2) (the normal term, ~1 % of a point's energy, is left out of the Gauss-Newton model
     so that first derivatives of the stencil suffice; it still counts in the energy)."""
     n = _point_weights(f, v, w, patch_idx, patch_val, patch_rot, C, exps, tabs, tab_off,
-                       max_level, 1, oi, ow, odw, od2, b, bs, bt, bss, bst, btt,
+                       max_level, np.int64(1), oi, ow, odw, od2, b, bs, bt, bss, bst, btt,
                        m, ms, mt, mss, mst, mtt)
     S0 = 0.0; S1_ = 0.0; S2 = 0.0
     v0 = 0.0; v1 = 0.0; v2 = 0.0
@@ -252,7 +252,7 @@ def refine_u_kernel(faces, face_adj, walk, face, bary, patch_idx, patch_val, pat
                 f1[0] = f
                 lam3[0, 0] = 1.0 - v - w; lam3[0, 1] = v; lam3[0, 2] = w
                 dl3[0, 0] = -du0 - du1; dl3[0, 1] = du0; dl3[0, 2] = du1
-                walk_kernel(faces, face_adj, f1, lam3, dl3, 16)
+                walk_kernel(faces, face_adj, f1, lam3, dl3, np.int64(16))
                 fn = f1[0]; vn = lam3[0, 1]; wn = lam3[0, 2]
             else:
                 fn = f
@@ -292,7 +292,7 @@ def linearize_kernel(face, bary, patch_idx, patch_val, patch_rot, C, exps, tabs,
     G = np.zeros((1, 4, 3, 3))
     terms_kernel(face, bary, patch_idx, patch_val, patch_rot, C, exps, tabs, tab_off,
                  max_level, P1, dP1, pts, nrm, Mn, kid, sigma, sigma_n, l_normal, use_n,
-                 True, energy, dist, r, Ju, Jx, False, G)
+                 np.bool_(True), energy, dist, r, Ju, Jx, np.bool_(False), G)
     R = r.shape[1]
     X = Jx.shape[2]
     for q in range(face.shape[0]):

@@ -20,6 +20,8 @@ initialisation, with info {"phase": "initialising", "stage": "orienting" | "arti
 """
 from __future__ import annotations
 
+import os
+import threading
 import time
 
 import numpy as np
@@ -37,6 +39,18 @@ WRIST_DOFS = ("wrist-dev", "wrist-flex")
 MIN_FRAME_POINTS = 10
 AUTO_SEARCHES = ("fast", "thorough")    # initial_poses' auto_search: fast_init / auto_init
 INIT_STEPS = 100                        # progress steps per initialised frame
+MAX_INIT_THREADS = 4                    # init_threads' cap
+
+
+def init_threads() -> int:
+    """Threads for initial_poses in a process that has the machine to itself: the cores it
+    may use, at most MAX_INIT_THREADS (the search's Python parts hold the GIL: more threads
+    gain little)."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):       # not on Linux
+        cores = os.cpu_count() or 1
+    return max(1, min(cores, MAX_INIT_THREADS))
 
 
 def default_options(model: HandModel, **changes) -> FitOptions:
@@ -67,7 +81,7 @@ def check_frame_sizes(frames) -> None:
 def initial_poses(model: HandModel, frames, init="auto", beta=None, options=None, cancel=None,
                   search_articulation: bool = False,
                   search_budget_s: float | None = ARTICULATION_BUDGET_S, progress=None,
-                  auto_search: str = "fast"):
+                  auto_search: str = "fast", threads: int = 1):
     """(thetas (F, D), beta (K,), method) for the frames.
 
     init: "auto" (an automatic search per frame, method "auto"), the poses the user set
@@ -88,6 +102,11 @@ def initial_poses(model: HandModel, frames, init="auto", beta=None, options=None
     "initialising", "stage", "frame" (1-based), "frames"}. With a cancel token set, the
     search stops early: frames not yet searched start from the last pose found (the fit
     that follows then returns at once, "cancelled").
+
+    threads: frames searched side by side (default 1; `init_threads()` for a process that
+    fits one subject with the machine to itself, e.g. the CLI and the window's fit; the
+    dataset and evaluation runs keep 1, their workers already fill the cores). The poses
+    found do not depend on it.
     """
     from handstudio.engine.core.cancel import is_cancelled
 
@@ -106,14 +125,20 @@ def initial_poses(model: HandModel, frames, init="auto", beta=None, options=None
     searched = (given if search_articulation else []) + [f for f in range(F) if poses[f] is None]
     total = INIT_STEPS * len(searched)
 
-    def frame_progress(k, f, stage):
-        """progress for the k-th searched frame (frame f): its steps scaled into the whole."""
+    lock = threading.Lock()
+    done_steps = {}               # searched index -> its steps done (the bar shows the sum)
+
+    def frame_relay(k, f, stage):
+        """progress for the k-th searched frame (frame f): its steps added to the others'
+        (the bar moves forward also when frames are searched side by side on threads)."""
         def relay(step, n, info):
-            if progress is not None:
-                done = INIT_STEPS * k + int(INIT_STEPS * min(step / max(n, 1), 1.0))
-                progress(done, total, {**info, "phase": "initialising",
-                                       "stage": info.get("stage", stage),
-                                       "frame": f + 1, "frames": F})
+            if progress is None:
+                return
+            with lock:
+                done_steps[k] = int(INIT_STEPS * min(step / max(n, 1), 1.0))
+                progress(min(sum(done_steps.values()), total), total,
+                         {**info, "phase": "initialising", "stage": info.get("stage", stage),
+                          "frame": f + 1, "frames": F})
         relay(0, 1, {"stage": stage})
         return relay
 
@@ -122,30 +147,59 @@ def initial_poses(model: HandModel, frames, init="auto", beta=None, options=None
         for k, f in enumerate(given):
             if is_cancelled(cancel):
                 break  # the remaining frames start from the poses given
-            frame_progress(k, f, "articulating")
+            frame_relay(k, f, "articulating")
             th[f], info = articulation_search(model, frames[f], th[f], b, options,
                                               budget_s=search_budget_s, cancel=cancel)
+            done_steps[k] = INIT_STEPS
             found.append(info["beta"])
         if found:   # the searches' shape estimates (median over frames) start the fit
             b = np.median(np.array(found), axis=0)
-    last = th[given[0]].copy() if given else None
-    sizes = []
+    auto = [f for f in range(F) if poses[f] is None]
     k0 = len(given) if search_articulation else 0
-    for k, f in enumerate(f for f in range(F) if poses[f] is None):
-        if last is not None and is_cancelled(cancel):
-            th[f] = last           # the fit that follows returns at once, "cancelled"
-            continue
-        bf_start = beta if not given else b
+    bf_start = beta if not given else b
+    poses_found = {}              # frame -> pose found
+    sizes = {}
+
+    def search(k, f):
+        """The automatic pose of frame f (None when cancelled before it started and
+        another frame's pose can stand in for it)."""
+        if is_cancelled(cancel) and (poses_found or given):
+            return None
+        relay = frame_relay(k0 + k, f, "orienting" if auto_search == "fast" else "searching")
         if auto_search == "fast":
-            th[f], bf, _ = fast_initial_pose(model, frames[f], bf_start, options=options,
-                                             progress=frame_progress(k0 + k, f, "orienting"),
-                                             cancel=cancel)
+            pose, bf, _ = fast_initial_pose(model, frames[f], bf_start, options=options,
+                                            progress=relay, cancel=cancel)
         else:
-            frame_progress(k0 + k, f, "searching")
-            th[f], bf, _ = search_initial_pose(model, frames[f], bf_start, options=options,
-                                               cancel=cancel)
-        sizes.append(bf[0])
-        last = th[f].copy()
+            pose, bf, _ = search_initial_pose(model, frames[f], bf_start, options=options,
+                                              cancel=cancel)
+        with lock:
+            poses_found[f] = pose
+            sizes[f] = bf[0]
+            done_steps[k0 + k] = INIT_STEPS
+        return pose
+
+    n_threads = max(1, min(int(threads), len(auto)))
+    if n_threads == 1:
+        for k, f in enumerate(auto):
+            search(k, f)
+    else:
+        # frames are independent: searched side by side (the compiled kernels release the
+        # GIL); the results do not depend on the number of threads
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(n_threads, thread_name_prefix="handstudio-init") as pool:
+            list(pool.map(search, range(len(auto)), auto))
+    # a frame not searched (cancelled) starts from the pose found before it; frames
+    # before the first one found, from that one
+    last = (th[given[0]].copy() if given else
+            next((poses_found[f] for f in auto if f in poses_found), None))
+    for f in auto:
+        if f in poses_found:
+            th[f] = poses_found[f]
+            last = th[f].copy()
+        elif last is not None:
+            th[f] = last
+    sizes = [sizes[f] for f in auto if f in sizes]
     if not given and sizes:        # every frame automatic: the size from their searches
         b[0] = float(np.median(sizes))
     return th, b, init_method(init, search_articulation)
@@ -187,10 +241,11 @@ def fit_subject(model: HandModel, frames, init="auto", beta=None, options: FitOp
                 progress=None, cancel=None, init_label: str | None = None,
                 score_truth: bool = True, search_articulation: bool = False,
                 search_budget_s: float | None = ARTICULATION_BUDGET_S,
-                auto_search: str = "fast") -> FitResult:
+                auto_search: str = "fast", init_threads: int = 1) -> FitResult:
     """Personalise `model` to a subject's frames (list of engine.data.frame.Frame).
 
-    init / search_articulation / search_budget_s / auto_search: as initial_poses ("auto",
+    init / search_articulation / search_budget_s / auto_search / init_threads: as
+    initial_poses (its `threads`; "auto",
     or user poses, optionally with their finger articulation searched first:
     report["init"] says which). progress gets the initialisation's steps first (module
     docstring), then the LM's; report["init_seconds"] is the initialisation's share of
@@ -206,7 +261,7 @@ def fit_subject(model: HandModel, frames, init="auto", beta=None, options: FitOp
     opts = options or default_options(model)
     thetas0, beta0, method = initial_poses(model, frames, init, beta, opts, cancel,
                                            search_articulation, search_budget_s, progress,
-                                           auto_search)
+                                           auto_search, threads=init_threads)
     if init_label:
         method = init_label
     t_init = time.perf_counter() - t0

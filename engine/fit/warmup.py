@@ -24,7 +24,7 @@ FIT_KERNELS = {
                                       "linearize_kernel", "schur_point_kernel"),
     "handstudio.engine.fit.init_kernels": ("_score_one", "scores_kernel", "_rotvec_matrix",
                                            "_solve_spd", "icp_kernel", "posed_samples_kernel",
-                                           "nearest_kernel"),
+                                           "icp_system_kernel"),
     "handstudio.engine.data.depth_kernels": ("surface_mask_nb", "label_stats_nb", "_root",
                                              "grid_dijkstra_nb"),
 }
@@ -86,19 +86,23 @@ PARTS = ("fit", "init")     # compile_kernels' work in two halves of about equal
 
 def compile_kernels_in_parallel() -> None:
     """compile_kernels with its compilation split over two spawned child processes (the
-    fit's kernels; the initialisation's and the depth pipeline's), which fill numba's
-    on-disk cache side by side on two cores; then compile_kernels here loads them from it
-    (about a second). For a fresh install's first run, where compiling is most of the wait.
-    A child that fails leaves its kernels to this process; in a daemonic process (which may
-    not start children) it is compile_kernels."""
+    fit's kernels; the initialisation's, the correspondence update's and the depth
+    pipeline's), which fill numba's on-disk cache side by side on two cores; then
+    compile_kernels here loads them from it (about a second). For a fresh install's first
+    run, where compiling is most of the wait. The kernels both halves need (posing and the
+    limit surface) are compiled by the first while the second compiles the depth kernels;
+    it then loads them from the cache instead of compiling them a second time. A child
+    that fails leaves its kernels to this process; in a daemonic process (which may not
+    start children) it is compile_kernels."""
     import multiprocessing as mp
 
     if mp.current_process().daemon:     # a daemonic process may not have children
         compile_kernels()
         return
     ctx = mp.get_context("spawn")
-    procs = [ctx.Process(target=_exercise, args=(part,), name=f"handstudio-compile-{part}",
-                         daemon=True) for part in PARTS]
+    shared_ready = ctx.Event()
+    procs = [ctx.Process(target=_exercise, args=(part, shared_ready),
+                         name=f"handstudio-compile-{part}", daemon=True) for part in PARTS]
     for p in procs:
         p.start()
     try:
@@ -111,24 +115,54 @@ def compile_kernels_in_parallel() -> None:
     compile_kernels()
 
 
-def _exercise(part: str | None = None) -> None:
-    """The warm-up's calls: the fit's (part "fit"), the initialisation's and the depth
-    pipeline's (part "init"), or all (None)."""
+SHARED_WAIT_S = 300.0     # how long the "init" half waits for the shared kernels at most
+
+
+def _exercise(part: str | None = None, shared_ready=None) -> None:
+    """The warm-up's calls: the fit's (part "fit"), the initialisation's, the
+    correspondence update's and the depth pipeline's (part "init"), or all (None).
+    shared_ready (a multiprocessing Event, or None): part "fit" sets it once the shared
+    kernels (posing, the limit surface) are compiled and cached; part "init" waits for it
+    (at most SHARED_WAIT_S) after the depth kernels, which need none of them."""
     from handstudio.engine.fit.fast_init import FastInitOptions, fast_initial_pose
     from handstudio.engine.fit.subject import fit_subject
     from handstudio.engine.model.template import load_template
 
     model = load_template()
     theta = warm_pose(model)
-    frame = tiny_frame(model, theta)
-    if part in (None, "init"):
+    if part == "init":
+        _exercise_depth()
+        if shared_ready is not None:
+            shared_ready.wait(SHARED_WAIT_S)
+    try:
+        frame = tiny_frame(model, theta)
+    finally:
+        if part == "fit" and shared_ready is not None:
+            shared_ready.set()
+    if part == "init":
+        _exercise_refinement(model, theta, frame)
         # without its short LM fit (the fit's kernels): the other part compiles those
         fast_initial_pose(model, frame, config=FastInitOptions(refine=0))
-        _exercise_depth()
     if part in (None, "fit"):
         fit_subject(model, [frame], init=theta[None, :], score_truth=False)
     if part is None:
         fast_initial_pose(model, frame)
+        _exercise_depth()
+
+
+def _exercise_refinement(model, theta, frame) -> None:
+    """The correspondence update's kernels (a fit calls them after its first iterations:
+    compiled here, the other half loads them from the cache)."""
+    from handstudio.engine.fit.energy import TermWeights, refine_correspondences
+    from handstudio.engine.model.kinematics import pose_vertices
+    from handstudio.engine.surface.loop import surface_for
+
+    surf = surface_for(model.faces, model.n_vertices)
+    P = pose_vertices(model, theta, model.default_beta())
+    face, bary = surf.sample(P, len(frame.points), 1)
+    Mn = np.tile(np.eye(3), (len(frame.points), 1, 1))     # (N, 3, 3) ray metrics
+    refine_correspondences(surf, surf.refine(P), face, bary, frame.points, frame.normals, Mn,
+                           TermWeights())
 
 
 def _exercise_depth() -> None:

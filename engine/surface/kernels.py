@@ -233,7 +233,7 @@ def evaluate_kernel(face, bary, patch_idx, patch_val, patch_rot, C, exps, tabs, 
     mss = np.empty(15); mst = np.empty(15); mtt = np.empty(15)
     for q in range(face.shape[0]):
         n = _point_weights(face[q], bary[q, 0], bary[q, 1], patch_idx, patch_val, patch_rot,
-                           C, exps, tabs, tab_off, max_level, 1, oi, ow, odw, od2,
+                           C, exps, tabs, tab_off, max_level, np.int64(1), oi, ow, odw, od2,
                            b, bs, bt, bss, bst, btt, m, ms, mt, mss, mst, mtt)
         px, py, pz, ux, uy, uz, vx, vy, vz = _gather(n, oi, ow, odw, V1)
         _store(q, px, py, pz, ux, uy, uz, vx, vy, vz, P, dS, Nrm)
@@ -274,7 +274,7 @@ def evaluate_poly_kernel(face, bary, coef, exps, patch_idx, patch_val, patch_rot
         g = 4 * face[q] + c
         if patch_val[g] != 0:
             n = _point_weights(face[q], bary[q, 0], bary[q, 1], patch_idx, patch_val,
-                               patch_rot, C, exps2, tabs, tab_off, max_level, 1, oi, ow, odw,
+                               patch_rot, C, exps2, tabs, tab_off, max_level, np.int64(1), oi, ow, odw,
                                od2, b, bs, bt, b, bs, bt, m, ms, mt, d, d, d)
             px, py, pz, ux, uy, uz, vx, vy, vz = _gather(n, oi, ow, odw, V1)
         else:

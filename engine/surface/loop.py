@@ -95,16 +95,17 @@ class LoopSurface:
         patch_val = np.zeros(nf, dtype=np.int64)
         patch_rot = np.zeros(nf, dtype=np.int64)
         irregular = val[F1] != 6
+        ring_lists = [r.tolist() for r in rings]
         if np.any(irregular.sum(1) > 1):
             raise HandStudioError("internal: a level-1 face has two extraordinary vertices")
         for g in range(nf):
             f = F1[g]
             if not irregular[g].any():
-                patch_idx[g, :12] = regular_patch(rings, f)
+                patch_idx[g, :12] = regular_patch(ring_lists, f)
             else:
                 r = int(np.flatnonzero(irregular[g])[0])
                 rf = np.roll(f, -r)
-                p = extraordinary_patch(rings, rf)
+                p = extraordinary_patch(ring_lists, rf)
                 patch_idx[g, :len(p)] = p
                 patch_val[g] = val[f[r]]
                 patch_rot[g] = r

@@ -10,7 +10,7 @@ from handstudio.engine.data.camera import camera_preset
 from handstudio.engine.data.frame import Frame
 from handstudio.engine.data.synth import render_depth, sample_pose
 from handstudio.engine.fit import fast_init as fi
-from handstudio.engine.fit.init_kernels import icp_kernel, scores_reference
+from handstudio.engine.fit.init_kernels import icp_kernel, icp_system_kernel, scores_reference
 from handstudio.engine.fit.personalize import Personalizer
 from handstudio.engine.fit.result import error_stats
 from handstudio.engine.fit.subject import default_options, initial_poses
@@ -107,6 +107,31 @@ def test_icp_kernel_recovers_a_rigid_motion(model):
     np.testing.assert_allclose(to, t, atol=1e-6)
 
 
+@pytest.mark.parametrize("normals", [True, False])
+def test_icp_system_kernel_matches_the_numpy_reference(model, relaxed, normals):
+    """The articulated ICP's normal equations, compiled, against the numpy original, with
+    and without the cloud's normals, some samples hidden and some DOFs held."""
+    frame, th = relaxed
+    data = fi._Data(frame, fi.FastInitOptions(fine_points=90))
+    X, NX = data.fine
+    if not normals:
+        NX = np.zeros_like(NX)
+    ps = fi.PosedSamples(model, model.default_beta(), 120)
+    start = th.copy()
+    start[6:] += 0.1                          # off the true articulation: real residuals
+    Y, NY, dY = ps(start, jac=True)
+    vis = data.visible(Y, NY)
+    assert 0 < vis.sum() < len(vis)
+    fi_ = np.flatnonzero(np.arange(model.n_dofs) % 5 != 4).astype(np.int64)
+    H, g = np.empty((len(fi_), len(fi_))), np.empty(len(fi_))
+    icp_system_kernel(X, NX, normals, Y, NY, dY, fi_, vis, 0.01 ** 2, 0.7, H, g)
+    H_ref, g_ref = fi._icp_system_reference(X, NX, normals, Y, NY, dY, fi_, vis, 0.01 ** 2, 0.7)
+    scale = np.abs(H_ref).max()
+    np.testing.assert_allclose(H, H_ref, rtol=1e-10, atol=1e-13 * scale)
+    np.testing.assert_allclose(g, g_ref, rtol=1e-10, atol=1e-13 * np.abs(g_ref).max())
+    assert np.abs(g).max() > 0
+
+
 def test_farthest_points_spread():
     X = np.random.default_rng(1).random((500, 3))
     idx = fi.farthest_points(X, 50)
@@ -177,6 +202,23 @@ def test_initial_poses_reports_every_frame(model, relaxed):
     assert all(i["phase"] == "initialising" and i["frames"] == 2 for _, _, i in seen)
     steps = [s for s, _, _ in seen]
     assert steps == sorted(steps) and steps[-1] == seen[-1][1]
+
+
+def test_frames_searched_on_threads_give_the_same_poses(model, relaxed):
+    """initial_poses(threads=2) searches frames side by side: the same poses and shape as
+    one after another, and a progress bar that only moves forward over every frame."""
+    a, _ = relaxed
+    b, _ = _frame(model, "point", 5)
+    frames = [a, b, a]
+    th1, b1, _ = initial_poses(model, frames, "auto", threads=1)
+    seen = []
+    th2, b2, _ = initial_poses(model, frames, "auto", threads=2,
+                               progress=lambda s, n, i: seen.append((s, n, i["frame"])))
+    np.testing.assert_array_equal(th2, th1)
+    np.testing.assert_array_equal(b2, b1)
+    steps = [s for s, _, _ in seen]
+    assert steps == sorted(steps) and steps[-1] == seen[-1][1]
+    assert {f for _, _, f in seen} == {1, 2, 3}
 
 
 def test_the_tracker_finds_the_hand_again_on_the_frame_it_lost_it(model):
