@@ -1,7 +1,8 @@
 """`handstudio fit DATASET` on Dask vs fitting the subjects one after another (issue 16).
 
     python -m benchmarks.fit_dataset [--subjects 20] [--frames 5] [--workers 2]
-                                     [--schedule fast] [--points 1000] [--cache DIR]
+                                     [--schedule fast] [--points 1000] [--repeat 2]
+                                     [--cache DIR]
 
 Data: a `handstudio synth` dataset (engine.data.synth.generate_dataset, 3D, seed 0,
 --subjects x --frames, the default points per frame), made once into --cache.
@@ -14,6 +15,9 @@ write the result file.
   dask               engine.fit.dataset.fit_dataset with a LocalCluster of --workers
                      processes, timed from the call (the cluster's start included) and,
                      apart, the part after the cluster started
+Each side runs --repeat times, in the order dask, one after another, one after another,
+dask, ... (so that a machine whose speed drifts during the run, as a shared virtual machine's
+does by 10-15 % here, favours neither side); the times are the sums over the repeats.
 Ratio = one after another / dask (goal at 20 subjects, 2 workers: >= 1.7). Also the CPU
 seconds of each side (this process; the workers' from their rusage) and the largest
 difference of the subjects' RMSE between the two (the same fits). On a machine shared with
@@ -97,6 +101,7 @@ def main(argv=None):
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--schedule", default="fast")
     ap.add_argument("--points", type=int, default=1000)
+    ap.add_argument("--repeat", type=int, default=2)
     ap.add_argument("--cache", default=str(Path.home() / ".cache" / "handstudio-bench"))
     a = ap.parse_args(argv)
     cache = Path(a.cache)
@@ -108,22 +113,40 @@ def main(argv=None):
     print(f"== benchmark fit_dataset: {a.subjects} subjects x {a.frames} frames, {a.workers} "
           f"workers, schedule {a.schedule}; load {load0['loadavg']} on {load0['cpus']} CPUs ==",
           flush=True)
+    runs = {"dask": [], "seq": []}
     with tempfile.TemporaryDirectory() as tmp:
-        dk = on_dask(ds_path, Path(tmp) / "dask", model, a.schedule, a.points, a.workers)
-        print(f"dask ({a.workers} workers): {dk['wall_s']:.0f} s ({dk['cluster_start_s']:.0f} s "
-              f"cluster start), load {load_report()['loadavg']}", flush=True)
-        seq = one_after_another(ds_path, Path(tmp) / "seq", model, a.schedule, a.points)
-        print(f"one after another: {seq['wall_s']:.0f} s, load {load_report()['loadavg']}",
-              flush=True)
-    diff = max(abs(dk["rmse"][n] - seq["rmse"][n]) / seq["rmse"][n] for n in seq["rmse"])
-    ratio = seq["wall_s"] / dk["wall_s"]
-    print(f"{ratio:.2f}x faster on Dask (goal >= 1.7); {seq['wall_s'] / dk['wall_after_cluster_start_s']:.2f}x "
-          f"after the cluster started; RMSE differ by at most {diff:.1e} relative")
+        order = [("dask", "seq"), ("seq", "dask")]
+        for r in range(a.repeat):
+            for side in order[r % 2]:
+                where = Path(tmp) / f"{side}{r}"
+                if side == "dask":
+                    dk = on_dask(ds_path, where, model, a.schedule, a.points, a.workers)
+                    runs["dask"].append(dk)
+                    print(f"dask ({a.workers} workers): {dk['wall_s']:.1f} s "
+                          f"({dk['cluster_start_s']:.1f} s cluster start), load "
+                          f"{load_report()['loadavg']}", flush=True)
+                else:
+                    sq = one_after_another(ds_path, where, model, a.schedule, a.points)
+                    runs["seq"].append(sq)
+                    print(f"one after another: {sq['wall_s']:.1f} s, load "
+                          f"{load_report()['loadavg']}", flush=True)
+                shutil.rmtree(where, ignore_errors=True)
+    dk, seq = runs["dask"][-1], runs["seq"][-1]
+    diff = max(abs(d["rmse"][n] - s_["rmse"][n]) / s_["rmse"][n]
+               for d in runs["dask"] for s_ in runs["seq"] for n in s_["rmse"])
+    total = lambda side, key: sum(x[key] for x in runs[side])     # noqa: E731
+    ratio = total("seq", "wall_s") / total("dask", "wall_s")
+    ratio_started = total("seq", "wall_s") / total("dask", "wall_after_cluster_start_s")
+    per_run = [round(s_["wall_s"] / d["wall_s"], 3) for s_, d in zip(runs["seq"], runs["dask"])]
+    print(f"{ratio:.2f}x faster on Dask over {a.repeat} run(s) of each (goal >= 1.7; per run "
+          f"{per_run}); {ratio_started:.2f}x after the cluster started; RMSE differ by at "
+          f"most {diff:.1e} relative")
     emit({"benchmark": "fit_dataset", "subjects": a.subjects, "frames": a.frames,
           "workers": a.workers, "schedule": a.schedule, "load_start": load0,
-          "load_end": load_report(), "one_after_another": {k: v for k, v in seq.items() if k != "rmse"},
-          "dask": {k: v for k, v in dk.items() if k != "rmse"}, "ratio": ratio,
-          "ratio_after_cluster_start": seq["wall_s"] / dk["wall_after_cluster_start_s"],
+          "load_end": load_report(), "repeat": a.repeat,
+          "one_after_another": [{k: v for k, v in x.items() if k != "rmse"} for x in runs["seq"]],
+          "dask": [{k: v for k, v in x.items() if k != "rmse"} for x in runs["dask"]],
+          "ratio": ratio, "ratio_per_run": per_run, "ratio_after_cluster_start": ratio_started,
           "goal_met": bool(ratio >= 1.7), "rmse_max_rel_diff": diff})
 
 

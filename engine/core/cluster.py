@@ -17,6 +17,9 @@ from handstudio.engine.core.errors import HandStudioError
 
 
 ENVIRON = "distributed.nanny.pre-spawn-environ"
+# a worker samples its threads' stacks every 10 ms for the dashboard's profile (none is
+# shown here): off in the local cluster, where it cost the fits CPU time (issue 16)
+PROFILE = "distributed.worker.profile.enabled"
 
 
 def worker_environ() -> dict:
@@ -80,7 +83,7 @@ class Cluster:
 
                 import dask
                 with sigint_ignored(self.processes), warnings.catch_warnings(), \
-                        dask.config.set({ENVIRON: worker_environ()}):
+                        dask.config.set({ENVIRON: worker_environ(), PROFILE: False}):
                     # the scheduler's HTTP endpoint moves to a free port: harmless
                     warnings.filterwarnings("ignore", message="Port .* is already in use")
                     self.cluster = LocalCluster(n_workers=self.n_workers, threads_per_worker=1,

@@ -166,7 +166,7 @@ def evaluate_joints(seqs, model, options: JointEvalOptions = JointEvalOptions(),
         for c, (k, idx) in enumerate(chunks):
             seq = seqs[k]
             frames = [seq.frame(i, dopts) for i in idx]          # read here: workers need no files
-            w = client.scatter(_frames_to_wire(frames))
+            w = client.scatter(_frames_to_wire(frames), hash=False)
             label = f"{seq.name} frames {idx[0]}..{idx[-1]}"
             fut[("chunk", c)] = (client.submit(task_fit_joints, model, w, options.schedule, options.shape,
                                                event_name, key=f"joints-{c}-{uuid.uuid4().hex[:8]}",

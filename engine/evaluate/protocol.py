@@ -470,7 +470,7 @@ def evaluate(dataset_path, components=(1, 2, 3, 4, 5), train_fraction: float = P
         from distributed import Event
         event = Event(event_name, client=client)
         fut = {}
-        t_wire = [client.scatter(w) for w in wires]
+        t_wire = [client.scatter(w, hash=False) for w in wires]
         # 1. initial poses of every frame, from the template (shared by every model)
         for s, w in enumerate(t_wire):
             fut[("init", s)] = (client.submit(task_initial_poses, template, w, options.init, fit_opts,

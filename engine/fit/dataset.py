@@ -310,7 +310,11 @@ def fit_dataset(dataset, out, model=None, schedule: str | None = None, points: i
         from distributed import Event
         event = Event(event_name, client=client)
         summary["workers"] = len(client.scheduler_info()["workers"])
-        m_fut = client.scatter(model, broadcast=True)
+        # a key of its own (hash=False): a hashed key repeats between runs on one client, and
+        # scattering a key the scheduler is still releasing can hang (dask/distributed
+        # #8576); no broadcast (its replication hung a resumed run here, as in #4907): the
+        # second worker fetches the model (0.4 MB) with its first task
+        m_fut = client.scatter(model, hash=False)
         subject_of = {}
         for sub in todo:                 # each subject goes as soon as its frames are read
             if is_cancelled(cancel):
