@@ -30,14 +30,37 @@ from numba import njit
 
 @njit(cache=True, nogil=True)
 def _score_one(R, t, Y, NY, X, NX, use_nx, rays, sigma2, cap2, w_normal, fx, fy, cx, cy,
-               depth, u0, v0, tol, use_depth, w_free, Yw, Nw):
+               depth, u0, v0, tol, use_depth, w_free, Yw, Nw, seen, best_s):
     S = Y.shape[0]
     N = X.shape[0]
     for s in range(S):
         for i in range(3):
             Yw[s, i] = R[i, 0] * Y[s, 0] + R[i, 1] * Y[s, 1] + R[i, 2] * Y[s, 2] + t[i]
             Nw[s, i] = R[i, 0] * NY[s, 0] + R[i, 1] * NY[s, 1] + R[i, 2] * NY[s, 2]
-    # cloud -> model
+    # which samples the camera sees (seen[s]), and how many of those lie in free space
+    nvis = 0
+    free = 0
+    for s in range(S):
+        seen[s] = False
+        best_s[s] = 1e300
+        if rays and (Nw[s, 0] * Yw[s, 0] + Nw[s, 1] * Yw[s, 1] + Nw[s, 2] * Yw[s, 2]) >= 0.0:
+            continue
+        if use_depth:
+            z = Yw[s, 2]
+            obs = 0.0
+            if z > 1e-3:
+                u = int(np.floor(fx * Yw[s, 0] / z + cx + 0.5)) - u0
+                v = int(np.floor(fy * Yw[s, 1] / z + cy + 0.5)) - v0
+                if u >= 0 and v >= 0 and u < depth.shape[1] and v < depth.shape[0]:
+                    obs = depth[v, u]
+            if obs > 0.0 and z > obs + tol:
+                continue                 # behind the observed surface: occluded
+            if obs == 0.0 or z < obs - tol:
+                free += 1                # where the sensor saw no hand, or in front of it
+        seen[s] = True
+        nvis += 1
+    # one pass over all pairs: every point's nearest sample (cloud -> model) and every
+    # seen sample's nearest point (model -> cloud)
     e1 = 0.0
     for n in range(N):
         best = 1e300
@@ -50,43 +73,20 @@ def _score_one(R, t, Y, NY, X, NX, use_nx, rays, sigma2, cap2, w_normal, fx, fy,
             if d < best:
                 best = d
                 arg = s
+            if d < best_s[s]:
+                best_s[s] = d
         e1 += np.log1p(min(best, cap2) / sigma2)
         if use_nx:
             e1 += w_normal * (1.0 - (NX[n, 0] * Nw[arg, 0] + NX[n, 1] * Nw[arg, 1]
                                      + NX[n, 2] * Nw[arg, 2]))
     e1 /= max(N, 1)
-    # the model's camera-facing samples -> cloud, and free space
-    e2 = 0.0
-    nvis = 0
-    free = 0
-    for s in range(S):
-        if rays and (Nw[s, 0] * Yw[s, 0] + Nw[s, 1] * Yw[s, 1] + Nw[s, 2] * Yw[s, 2]) >= 0.0:
-            continue
-        if use_depth:
-            z = Yw[s, 2]
-            seen = 0.0
-            if z > 1e-3:
-                u = int(np.floor(fx * Yw[s, 0] / z + cx + 0.5)) - u0
-                v = int(np.floor(fy * Yw[s, 1] / z + cy + 0.5)) - v0
-                if u >= 0 and v >= 0 and u < depth.shape[1] and v < depth.shape[0]:
-                    seen = depth[v, u]
-            if seen > 0.0 and z > seen + tol:
-                continue                 # behind the observed surface: occluded
-            if seen == 0.0 or z < seen - tol:
-                free += 1                # where the sensor saw no hand, or in front of it
-        nvis += 1
-        best = 1e300
-        for n in range(N):
-            d0 = X[n, 0] - Yw[s, 0]
-            d1 = X[n, 1] - Yw[s, 1]
-            d2 = X[n, 2] - Yw[s, 2]
-            d = d0 * d0 + d1 * d1 + d2 * d2
-            if d < best:
-                best = d
-        e2 += np.log1p(min(best, cap2) / sigma2)
     if nvis == 0:
         # a hypothesis showing the camera no surface at all cannot be right
         return e1 + np.log1p(cap2 / sigma2) + w_free
+    e2 = 0.0
+    for s in range(S):
+        if seen[s]:
+            e2 += np.log1p(min(best_s[s], cap2) / sigma2)
     e2 /= nvis
     fs = free / nvis if use_depth else 0.0
     return e1 + e2 + w_free * fs
@@ -100,11 +100,13 @@ def scores_kernel(R, t, group, Y, NY, X, NX, use_nx, rays, sigma2, cap2, w_norma
     S = Y.shape[1]
     Yw = np.empty((S, 3))
     Nw = np.empty((S, 3))
+    seen = np.empty(S, np.bool_)
+    best_s = np.empty(S)
     for c in range(R.shape[0]):
         g = group[c]
         out[c] = _score_one(R[c], t[c], Y[g], NY[g], X, NX, use_nx, rays, sigma2, cap2,
                             w_normal, fx, fy, cx, cy, depth, u0, v0, tol, use_depth,
-                            w_free, Yw, Nw)
+                            w_free, Yw, Nw, seen, best_s)
 
 
 def scores_reference(R, t, group, Y, NY, X, NX, rays, sigma, cap, w_normal, camera=None,
