@@ -372,18 +372,24 @@ def nearest_kernel(X, Y, j_out, d2_out):
     """For every x in X (N, 3) the index of its nearest y in Y (S, 3) and the squared
     distance (brute force: the sets are small)."""
     for n in range(X.shape[0]):
-        best = 1e300
-        arg = 0
-        for s in range(Y.shape[0]):
-            d0 = X[n, 0] - Y[s, 0]
-            d1 = X[n, 1] - Y[s, 1]
-            d2 = X[n, 2] - Y[s, 2]
-            d = d0 * d0 + d1 * d1 + d2 * d2
-            if d < best:
-                best = d
-                arg = s
-        j_out[n] = arg
-        d2_out[n] = best
+        d2_out[n], j_out[n] = _nearest_to(X, n, Y)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _nearest_to(P, i, Q):
+    """(squared distance, index) of the point of Q (S, 3) nearest to P[i] (the first of
+    equals)."""
+    best = 1e300
+    arg = 0
+    for s in range(Q.shape[0]):
+        d0 = P[i, 0] - Q[s, 0]
+        d1 = P[i, 1] - Q[s, 1]
+        d2 = P[i, 2] - Q[s, 2]
+        d = d0 * d0 + d1 * d1 + d2 * d2
+        if d < best:
+            best = d
+            arg = s
+    return best, arg
 
 
 @njit(cache=True, nogil=True)
@@ -403,16 +409,7 @@ def icp_system_kernel(X, NX, use_nx, Y, NY, dY, fi, vis, s2, w_model, H, g):
     J = np.empty(Df)
     wn = 1.0 / max(N, 1)
     for n in range(N):                              # cloud -> model (point to plane)
-        best = 1e300
-        j = 0
-        for s in range(S):
-            d0 = X[n, 0] - Y[s, 0]
-            d1 = X[n, 1] - Y[s, 1]
-            d2 = X[n, 2] - Y[s, 2]
-            d = d0 * d0 + d1 * d1 + d2 * d2
-            if d < best:
-                best = d
-                j = s
+        best, j = _nearest_to(X, n, Y)
         w = 1.0 / (1.0 + best / s2)
         if use_nx and (NX[n, 0] * NY[j, 0] + NX[n, 1] * NY[j, 1] + NX[n, 2] * NY[j, 2]) <= -0.2:
             w = 0.0
@@ -431,16 +428,7 @@ def icp_system_kernel(X, NX, use_nx, Y, NY, dY, fi, vis, s2, w_model, H, g):
     for s in range(S):                              # visible model -> cloud
         if not vis[s]:
             continue
-        best = 1e300
-        k = 0
-        for n in range(N):
-            d0 = Y[s, 0] - X[n, 0]
-            d1 = Y[s, 1] - X[n, 1]
-            d2 = Y[s, 2] - X[n, 2]
-            d = d0 * d0 + d1 * d1 + d2 * d2
-            if d < best:
-                best = d
-                k = n
+        best, k = _nearest_to(Y, s, X)
         w = wv / (1.0 + best / s2)
         e0 = Y[s, 0] - X[k, 0]
         e1 = Y[s, 1] - X[k, 1]
