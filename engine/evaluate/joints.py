@@ -70,13 +70,13 @@ def task_fit_joints(model, wire, schedule_name: str, shape: str, event=None) -> 
     """Fit one chunk of frames (a wire of engine.evaluate.protocol) and return the fitted
     joints (F, 21, 3) m, beta, the fit's rmse/mae (mm) and seconds."""
     from handstudio.engine.core.cluster import event_token
-    from handstudio.engine.evaluate.protocol import _frames_from_wire
+    from handstudio.engine.evaluate.protocol import frames_from_wire
     from handstudio.engine.fit.joints import joints_of_frames
     from handstudio.engine.fit.schedules import fit_schedule
     from handstudio.engine.fit.subject import default_options, fit_subject
 
     t0 = time.perf_counter()
-    frames = _frames_from_wire(wire)
+    frames = frames_from_wire(wire)
     sched = fit_schedule(schedule_name)
     beta = None
     if shape == "fixed":
@@ -138,7 +138,7 @@ def evaluate_joints(seqs, model, options: JointEvalOptions = JointEvalOptions(),
     raises Cancelled when cancelled, HandStudioError for bad input or a failed task."""
     from handstudio.engine.data.depth import DepthOptions
     from handstudio.engine.core.cluster import Cluster
-    from handstudio.engine.evaluate.protocol import _frames_to_wire, _wait_all
+    from handstudio.engine.evaluate.protocol import frames_to_wire, wait_all
     from handstudio.engine.fit.schedules import fit_schedule
 
     t_start = time.perf_counter()
@@ -166,14 +166,14 @@ def evaluate_joints(seqs, model, options: JointEvalOptions = JointEvalOptions(),
         for c, (k, idx) in enumerate(chunks):
             seq = seqs[k]
             frames = [seq.frame(i, dopts) for i in idx]          # read here: workers need no files
-            w = client.scatter(_frames_to_wire(frames), hash=False)
+            w = client.scatter(frames_to_wire(frames), hash=False)
             label = f"{seq.name} frames {idx[0]}..{idx[-1]}"
             fut[("chunk", c)] = (client.submit(task_fit_joints, model, w, options.schedule, options.shape,
                                                event_name, key=f"joints-{c}-{uuid.uuid4().hex[:8]}",
                                                pure=False),
                                  {"stage": "fit", "task": f"fitting {label}", "subject": seq.subject,
                                   "K": model.K})
-        done = _wait_all(client, fut, progress, cancel, event, t_start)
+        done = wait_all(client, fut, progress, cancel, event, t_start)
         results = [done[("chunk", c)].result() for c in range(len(chunks))]
         del event
     predicted = np.concatenate([r["joints"] for r in results])

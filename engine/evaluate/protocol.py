@@ -201,13 +201,16 @@ def split_subjects(n_subjects: int, train_fraction: float = PAPER_TRAIN_FRACTION
 
 
 # ---- wire format: frames as plain arrays ---------------------------------------------------
-def _frames_to_wire(frames) -> list:
+def frames_to_wire(frames) -> list:
+    """Frames as plain tuples (points, normals, camera, source, pixels) for Dask tasks (also
+    engine.evaluate.joints')."""
     return [(np.ascontiguousarray(f.points), None if f.normals is None else np.ascontiguousarray(f.normals),
              f.camera, f.source, None if f.pixels is None else np.ascontiguousarray(f.pixels))
             for f in frames]
 
 
-def _frames_from_wire(wire) -> list:
+def frames_from_wire(wire) -> list:
+    """The frames of frames_to_wire's tuples."""
     from handstudio.engine.data.frame import Frame
     return [Frame(p, n, camera=c, source=s, pixels=x) for p, n, c, s, x in wire]
 
@@ -220,7 +223,7 @@ def task_initial_poses(template, wire, mode: str, fit_options) -> tuple:
 
     t0 = time.perf_counter()
     th, sizes = [], []
-    for fr in _frames_from_wire(wire):
+    for fr in frames_from_wire(wire):
         if mode == "rigid":
             r = auto_initialize(template, fr.points, fr.normals, has_camera=fr.camera is not None)
             th.append(r.theta)
@@ -243,7 +246,7 @@ def task_train(template, wires, options, thetas, groups, noise_mm: float = 0.0,
     from handstudio.engine.learn.trainer import Trainer
 
     t0 = time.perf_counter()
-    subjects = [_frames_from_wire(w) for w in wires]
+    subjects = [frames_from_wire(w) for w in wires]
     if noise_mm > 0:
         rng = np.random.default_rng(noise_seed)
         subjects = [[f.with_(points=f.points + rng.normal(scale=noise_mm * 1e-3, size=f.points.shape))
@@ -281,7 +284,7 @@ def task_fit(model, wire, thetas, size: float, fit_options, event=None) -> dict:
 
     if isinstance(model, dict):        # a task_train / task_pca result
         model = model["model"]
-    frames = _frames_from_wire(wire)
+    frames = frames_from_wire(wire)
     beta = model.default_beta()
     beta[0] = size
     t0 = time.perf_counter()
@@ -295,7 +298,7 @@ def task_fit(model, wire, thetas, size: float, fit_options, event=None) -> dict:
 
 
 # ---- the cluster (engine.core.cluster) -----------------------------------------------------
-def _wait_all(client, futures: dict, progress, cancel, event, t0) -> dict:
+def wait_all(client, futures: dict, progress, cancel, event, t0) -> dict:
     """Wait for every future {key: (future, info)}; progress after each; raise on failure."""
     from handstudio.engine.core.cancel import Cancelled, is_cancelled
 
@@ -456,7 +459,7 @@ def evaluate(dataset_path, components=(1, 2, 3, 4, 5), train_fraction: float = P
                             seed=seed, **weights)
 
     all_names = list(names) + list(real_names)
-    wires = [_frames_to_wire(f) for f in list(frames) + list(real_frames)]
+    wires = [frames_to_wire(f) for f in list(frames) + list(real_frames)]
     tr_groups = [groups[i] for i in train_idx]
     event_name = f"handstudio-eval-cancel-{uuid.uuid4().hex}"
     n_base = len(train_idx)
@@ -526,7 +529,7 @@ def evaluate(dataset_path, components=(1, 2, 3, 4, 5), train_fraction: float = P
                                      f"with {sd:g} mm noise", "subject": None, "K": options.noise_K})
             fits(f, f"ours K={options.noise_K} noise={sd:g}mm", options.noise_K, with_real=False)
 
-        done = _wait_all(client, fut, progress, cancel, event, t_start)
+        done = wait_all(client, fut, progress, cancel, event, t_start)
         results = {k: f.result() for k, f in done.items()}
         del event
 

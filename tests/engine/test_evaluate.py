@@ -8,8 +8,8 @@ import pytest
 from handstudio.engine.core.cancel import Cancelled
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.core.cluster import Cluster
-from handstudio.engine.evaluate.protocol import (FIGURES, EvalOptions, _frames_to_wire,
-                                                 _wait_all, evaluate, parse_components,
+from handstudio.engine.evaluate.protocol import (FIGURES, EvalOptions, frames_to_wire,
+                                                 wait_all, evaluate, parse_components,
                                                  parse_floats, saturation, save_evaluation,
                                                  split_subjects, task_fit)
 
@@ -238,7 +238,7 @@ def test_cancel_stops_the_evaluation(dataset, client):
 def _subject_wire(dataset, n=80):
     from handstudio.engine.evaluate.protocol import load_subjects
     _, _, frames = load_subjects(dataset, EvalOptions(points=n, max_frames=1), 0)
-    return _frames_to_wire(frames[0])
+    return frames_to_wire(frames[0])
 
 
 def test_worker_failure_is_a_clear_error(dataset, client):
@@ -248,11 +248,11 @@ def test_worker_failure_is_a_clear_error(dataset, client):
     wire = _subject_wire(dataset)
     bad = client.submit(task_fit, T, wire, np.zeros((1, 3)), 1.0, default_options(T), pure=False)
     with pytest.raises(HandStudioError, match="test fit of X.*initial poses must be"):
-        _wait_all(client, {"a": (bad, {"task": "test fit of X"})}, None, None, None, 0.0)
+        wait_all(client, {"a": (bad, {"task": "test fit of X"})}, None, None, None, 0.0)
     boom = client.submit(task_fit, T, [(1, 2)], np.zeros((1, 3)), 1.0,
                          default_options(T), pure=False)
     with pytest.raises(HandStudioError, match="failed on a Dask worker"):
-        _wait_all(client, {"b": (boom, {"task": "Y"})}, None, None, None, 0.0)
+        wait_all(client, {"b": (boom, {"task": "Y"})}, None, None, None, 0.0)
 
 
 def test_fit_on_worker_processes(dataset):
@@ -265,9 +265,9 @@ def test_fit_on_worker_processes(dataset):
     th = np.tile(T.zero_pose(), (1, 1))
     with Cluster(None, 1, True) as c:
         f = c.submit(task_fit, T, wire, th, 1.0, opts, pure=False)
-        r = _wait_all(c, {"fit": (f, {"task": "fit"})}, None, None, None, 0.0)["fit"].result()
-    from handstudio.engine.evaluate.protocol import _frames_from_wire
-    local = fit_subject(T, _frames_from_wire(wire), init=th, beta=np.ones(1), options=opts,
+        r = wait_all(c, {"fit": (f, {"task": "fit"})}, None, None, None, 0.0)["fit"].result()
+    from handstudio.engine.evaluate.protocol import frames_from_wire
+    local = fit_subject(T, frames_from_wire(wire), init=th, beta=np.ones(1), options=opts,
                         score_truth=False)
     assert r["rmse_mm"] == pytest.approx(local.report["rmse_mm"], rel=1e-6)
     assert len(r["distances"]) == 1 and r["distances"][0].shape == (80,)
