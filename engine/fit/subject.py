@@ -99,7 +99,9 @@ def initial_poses(model: HandModel, frames, init="auto", beta=None, options=None
     path) and must be used as they are.
 
     progress(step, total, info): INIT_STEPS steps per frame searched, info {"phase":
-    "initialising", "stage", "frame" (1-based), "frames"}. With a cancel token set, the
+    "initialising", "stage", "frame" (1-based: the frame reporting), "frames", "running"
+    ([(frame, stage)] of the frames being searched now, sorted: more than one with
+    threads)}; step is the sum over the frames, so it only grows. With a cancel token set, the
     search stops early: frames not yet searched start from the last pose found (the fit
     that follows then returns at once, "cancelled").
 
@@ -127,6 +129,7 @@ def initial_poses(model: HandModel, frames, init="auto", beta=None, options=None
 
     lock = threading.Lock()
     done_steps = {}               # searched index -> its steps done (the bar shows the sum)
+    running = {}                  # frame (1-based) -> its stage, for the frames searched now
 
     def frame_relay(k, f, stage):
         """progress for the k-th searched frame (frame f): its steps added to the others'
@@ -136,9 +139,12 @@ def initial_poses(model: HandModel, frames, init="auto", beta=None, options=None
                 return
             with lock:
                 done_steps[k] = int(INIT_STEPS * min(step / max(n, 1), 1.0))
+                now = info.get("stage", stage)
+                if f + 1 in running:
+                    running[f + 1] = now
                 progress(min(sum(done_steps.values()), total), total,
-                         {**info, "phase": "initialising", "stage": info.get("stage", stage),
-                          "frame": f + 1, "frames": F})
+                         {**info, "phase": "initialising", "stage": now, "frame": f + 1,
+                          "frames": F, "running": sorted(running.items()) or [(f + 1, now)]})
         relay(0, 1, {"stage": stage})
         return relay
 
@@ -165,13 +171,20 @@ def initial_poses(model: HandModel, frames, init="auto", beta=None, options=None
         another frame's pose can stand in for it)."""
         if is_cancelled(cancel) and (poses_found or given):
             return None
-        relay = frame_relay(k0 + k, f, "orienting" if auto_search == "fast" else "searching")
-        if auto_search == "fast":
-            pose, bf, _ = fast_initial_pose(model, frames[f], bf_start, options=options,
-                                            progress=relay, cancel=cancel)
-        else:
-            pose, bf, _ = search_initial_pose(model, frames[f], bf_start, options=options,
-                                              cancel=cancel)
+        with lock:
+            running[f + 1] = "orienting" if auto_search == "fast" else "searching"
+        try:
+            relay = frame_relay(k0 + k, f, "orienting" if auto_search == "fast"
+                                else "searching")
+            if auto_search == "fast":
+                pose, bf, _ = fast_initial_pose(model, frames[f], bf_start, options=options,
+                                                progress=relay, cancel=cancel)
+            else:
+                pose, bf, _ = search_initial_pose(model, frames[f], bf_start,
+                                                  options=options, cancel=cancel)
+        finally:
+            with lock:
+                running.pop(f + 1, None)
         with lock:
             poses_found[f] = pose
             sizes[f] = bf[0]

@@ -115,8 +115,10 @@ def test_window_without_display_is_a_clear_error(tmp_path):
 
 
 def test_fit_progress_shows_the_initialisation_per_frame_then_the_fit(tmp_path, capsys):
-    """handstudio fit's progress line: 'initialising frame i of n: <stage>' in stage order
-    for each frame, then the LM's iterations; each phase ends its own line."""
+    """handstudio fit's progress line: 'initialising frame i of n: <stage>' (or, while
+    frames are searched side by side, 'initialising frames 1 (<stage>), 2 (<stage>) of n')
+    in stage order for each frame, then the LM's iterations; each phase ends its own
+    line."""
     from pathlib import Path
 
     real = Path(__file__).resolve().parents[2] / "examples" / "sr305-right-open-hand"
@@ -130,11 +132,13 @@ def test_fit_progress_shows_the_initialisation_per_frame_then_the_fit(tmp_path, 
     fit = [u for u in updates if "iteration" in u]
     assert init and fit
     assert updates.index(init[-1]) < updates.index(fit[0])
-    for f in (1, 2):
-        stages = [u.split(": ")[-1] for u in init if f"frame {f} of 2" in u]
+    from tests.app.test_fit_progress import _frame_stages
+
+    pairs = [_frame_stages(u) for u in init]
+    assert all(pairs), init            # each names its frame(s) and stage(s)
+    for f in (1, 2):                   # (searched side by side: their texts interleave)
+        stages = [st for p in pairs for g, st in p if g == f]
         assert stages[0] == "orienting" and "articulating" in stages, stages
         assert stages == sorted(stages, key=("orienting", "articulating", "refining").index)
-    assert all("frame 1 of 2" in u for u in init[:init.index(next(u for u in init
-                                                                      if "frame 2" in u))])
     # the initialisation's line is ended before the fit's starts
     assert "\n" in err[err.rindex("initialising"):err.index("iteration")]

@@ -17,6 +17,15 @@ def _init_texts(texts):
     return [t for t in texts if "initialising frame" in t]
 
 
+def _frame_stages(text):
+    """[(frame, stage)] of a status text: "initialising frame 2 of 2: orienting", or
+    "initialising frames 1 (articulating), 2 (orienting) of 2"."""
+    m = re.search(r"initialising frame (\d+) of \d+: (\w+)", text)
+    if m:
+        return [(int(m.group(1)), m.group(2))]
+    return [(int(f), st) for f, st in re.findall(r"(\d+) \((\w+)\)", text)]
+
+
 def test_status_bar_shows_the_initialisation_frame_by_frame(window, qtbot, dataset,  # noqa: F811
                                                             warnings):
     open_subject(window, dataset)
@@ -32,15 +41,13 @@ def test_status_bar_shows_the_initialisation_frame_by_frame(window, qtbot, datas
     texts = window.fit.shown_texts
     init = _init_texts(texts)
     # each frame's stages appear in stage order (the frames are initialised side by side on
-    # threads, so the status bar shows whichever reported last: their texts may alternate)
-    shown = set()
+    # threads: a text names one frame and its stage, or each frame running and its stage)
+    pairs = [_frame_stages(t) for t in init]
+    assert all(pairs), init
     for f in (1, 2):
-        stages = [t.rsplit(": ", 1)[-1] for t in init if f"frame {f} of 2" in t]
-        seen = [s for s in stages if s in STAGES]
-        shown |= {f} if seen else set()
+        seen = [st for p in pairs for g, st in p if g == f and st in STAGES]
         assert seen == sorted(seen, key=STAGES.index), (f, init)
-    assert shown, init
-    assert all(re.search(r"frame [12] of 2", t) for t in init), init
+    assert any(st in STAGES for p in pairs for _, st in p), init
     # the initialisation's texts all come before the fit's iterations
     its = [i for i, t in enumerate(texts) if t.startswith("iteration")]
     assert its and max(i for i, t in enumerate(texts) if "initialising" in t) < its[0]
