@@ -29,6 +29,7 @@ is engine.fit.auto_init.search_initial_pose ("thorough").
 """
 from __future__ import annotations
 
+import threading
 import time
 from dataclasses import dataclass
 from functools import lru_cache
@@ -98,6 +99,9 @@ def farthest_points(X: np.ndarray, n: int, start: int = 0) -> np.ndarray:
     return out
 
 
+_STENCIL_LOCK = threading.Lock()
+
+
 @lru_cache(maxsize=8)
 def _stencils(faces: bytes, n_vertices: int, mean: bytes, n: int):
     """(W, Wu, Wv) sparse (n, M): limit-surface stencils of n samples (and of their two
@@ -129,9 +133,10 @@ class PosedSamples:
         self.model = model
         self.beta = np.array(beta, float)
         V = shape_mesh(model, self.beta)
-        W, Wu, Wv = _stencils(np.ascontiguousarray(model.faces, np.int64).tobytes(),
-                              model.n_vertices,
-                              np.ascontiguousarray(model.V[0], float).tobytes(), int(n))
+        with _STENCIL_LOCK:     # frames searched on threads: one computes, the others wait
+            W, Wu, Wv = _stencils(np.ascontiguousarray(model.faces, np.int64).tobytes(),
+                                  model.n_vertices,
+                                  np.ascontiguousarray(model.V[0], float).tobytes(), int(n))
         M, B = model.weights.shape
         Vh = np.concatenate([V, np.ones((M, 1))], axis=1)
         AV = (model.weights[:, :, None] * Vh[:, None, :]).reshape(M, B * 4)

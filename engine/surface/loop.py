@@ -20,6 +20,7 @@ Quick use:
 """
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -336,6 +337,9 @@ class FixedSurface:
         return SurfacePoints(P, dS, N)
 
 
+_BUILD_LOCK = threading.Lock()
+
+
 @lru_cache(maxsize=8)
 def _surface_cached(key: bytes, n_vertices: int, shape) -> LoopSurface:
     faces = np.frombuffer(key, dtype=np.int64).reshape(shape)
@@ -360,6 +364,9 @@ def vertex_normals(X: np.ndarray, F: np.ndarray) -> np.ndarray:
 
 
 def surface_for(faces, n_vertices: int) -> LoopSurface:
-    """The (cached) LoopSurface of a control-mesh topology."""
+    """The (cached) LoopSurface of a control-mesh topology. Thread-safe: threads asking at
+    once for one not built yet wait for one build (lru_cache alone would let each build it,
+    each holding the GIL)."""
     f = np.ascontiguousarray(np.asarray(faces, dtype=np.int64))
-    return _surface_cached(f.tobytes(), int(n_vertices), f.shape)
+    with _BUILD_LOCK:
+        return _surface_cached(f.tobytes(), int(n_vertices), f.shape)
