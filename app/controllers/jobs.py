@@ -36,8 +36,9 @@ class JobStatus(QtCore.QObject):
         self.cancel_button = QtWidgets.QPushButton("Cancel")
         self.cancel_button.setVisible(False)
         self.cancel_button.clicked.connect(self.cancel)
+        self._status_bar = window.statusBar()
         for w in (self.label, self.progress_bar, self.cancel_button):
-            window.statusBar().addPermanentWidget(w)
+            self._status_bar.addPermanentWidget(w)
 
     @property
     def busy(self) -> bool:
@@ -46,8 +47,10 @@ class JobStatus(QtCore.QObject):
     def begin(self, job, text: str, steps: bool) -> None:
         """Show `text` and the bar: at 0 of 1 when the job reports steps, else Qt's busy
         animation (each of its frames recomposes the window in software GL: fits report
-        steps)."""
+        steps). A passing message ("995 points from ...") is cleared: it would run into the
+        job's text, which grows into its space."""
         self.job = job
+        self._status_bar.clearMessage()
         self.progress_bar.setRange(0, 1 if steps else 0)
         self.progress_bar.setValue(0)
         self.progress_bar.setVisible(True)
