@@ -131,7 +131,6 @@ def main(argv=None):
                     print(f"one after another: {sq['wall_s']:.1f} s, load "
                           f"{load_report()['loadavg']}", flush=True)
                 shutil.rmtree(where, ignore_errors=True)
-    dk, seq = runs["dask"][-1], runs["seq"][-1]
     diff = max(abs(d["rmse"][n] - s_["rmse"][n]) / s_["rmse"][n]
                for d in runs["dask"] for s_ in runs["seq"] for n in s_["rmse"])
     total = lambda side, key: sum(x[key] for x in runs[side])     # noqa: E731

@@ -257,10 +257,9 @@ def fit_subject(model: HandModel, frames, init="auto", beta=None, options: FitOp
                 auto_search: str = "fast", init_threads: int = 1) -> FitResult:
     """Personalise `model` to a subject's frames (list of engine.data.frame.Frame).
 
-    init / search_articulation / search_budget_s / auto_search / init_threads: as
-    initial_poses (its `threads`; "auto",
+    init / search_articulation / search_budget_s / auto_search: as initial_poses ("auto",
     or user poses, optionally with their finger articulation searched first:
-    report["init"] says which). progress gets the initialisation's steps first (module
+    report["init"] says which); init_threads: its `threads`. progress gets the initialisation's steps first (module
     docstring), then the LM's; report["init_seconds"] is the initialisation's share of
     report["seconds"].
 

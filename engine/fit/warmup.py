@@ -151,8 +151,9 @@ def _exercise(part: str | None = None, shared_ready=None) -> None:
 
 
 def _exercise_refinement(model, theta, frame) -> None:
-    """The correspondence update's kernels (a fit calls them after its first iterations:
-    compiled here, the other half loads them from the cache)."""
+    """The correspondence update's kernels. A fit first calls them after its first
+    iterations, so this half usually compiles them before the "fit" half gets there, which
+    then loads them from the cache (if not, both compile them: slower, still correct)."""
     from handstudio.engine.fit.energy import TermWeights, refine_correspondences
     from handstudio.engine.model.kinematics import pose_vertices
     from handstudio.engine.surface.loop import surface_for
