@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+PKG = ROOT / "src" / "handstudio"
 # lint-imports, run by this interpreter (so it analyses the handstudio this run imports)
 LINT = ("import sys; sys.argv = ['lint-imports', *sys.argv[1:]]; "
         "import importlinter.cli as c; sys.exit(c.lint_imports_command())")
@@ -46,8 +47,7 @@ def test_contracts_catch_an_upward_import(tmp_path, where, line, says):
     """The contracts are not vacuous: a copy of the tree with one upward import (inside a
     function) is reported broken."""
     pkg = tmp_path / "handstudio"
-    for part in ("engine", "app"):
-        shutil.copytree(ROOT / part, pkg / part, ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copytree(PKG, pkg, ignore=shutil.ignore_patterns("__pycache__", "resources"))
     with open(pkg / where, "a") as fh:
         fh.write(f"\n\ndef _upward():\n    {line}  # noqa\n")
     shutil.copy(ROOT / "pyproject.toml", tmp_path / "pyproject.toml")
@@ -59,9 +59,9 @@ def test_contracts_catch_an_upward_import(tmp_path, where, line, says):
 def test_the_house_stays_small_where_it_was_big():
     """Issue 12's sizes: the shell window under 500 lines, no app module over 600, and the
     engine's modules inside its parts (only engine/__init__.py directly in engine/)."""
-    lines = {p.relative_to(ROOT).as_posix(): len(p.read_text(encoding="utf-8").splitlines())
-             for p in (ROOT / "app").rglob("*.py")}
+    lines = {p.relative_to(PKG).as_posix(): len(p.read_text(encoding="utf-8").splitlines())
+             for p in (PKG / "app").rglob("*.py")}
     assert lines["app/main_window.py"] < 500, lines["app/main_window.py"]
     big = {k: n for k, n in lines.items() if n > 600}
     assert not big, big
-    assert sorted(p.name for p in (ROOT / "engine").glob("*.py")) == ["__init__.py"]
+    assert sorted(p.name for p in (PKG / "engine").glob("*.py")) == ["__init__.py"]

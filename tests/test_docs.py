@@ -18,7 +18,7 @@ ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 METHOD = ROOT / "docs" / "method.md"
 DOCS = [README, *sorted((ROOT / "docs").glob("*.md"))]
-CODE_DIRS = ("engine", "app", "tools", "benchmarks", "tests")
+CODE_DIRS = ("src", "tools", "benchmarks", "tests")
 INSTALL = "python3 -m venv .venv && .venv/bin/pip install '.[dev]' && .venv/bin/handstudio"
 N_EQUATIONS = 26
 
@@ -126,7 +126,7 @@ def test_every_doc_is_reachable_from_the_readme():
 
 # ---- paths and module names named in the docs ---------------------------------------------
 
-PATH_RE = re.compile(r"(?<![\w./-])((?:engine|app|tests|benchmarks|tools|resources|examples|docs)"
+PATH_RE = re.compile(r"(?<![\w./-])((?:src|engine|app|tests|benchmarks|tools|resources|examples|docs)"
                      r"/[A-Za-z0-9_./-]*[A-Za-z0-9_])")
 
 
@@ -141,10 +141,10 @@ def test_repository_paths_in_docs_exist(doc):
 
 
 def test_repository_paths_in_code_comments_exist():
-    """Docstrings and comments name modules by their path (engine/fit/energy.py): those
+    """Docstrings and comments name modules by their path (src/handstudio/engine/fit/energy.py): those
     paths must survive moves. (tests/ is left out: it quotes other projects' paths.)"""
     bad = []
-    for f in _code_files(("engine", "app", "tools", "benchmarks")):
+    for f in _code_files(("src", "tools", "benchmarks")):
         for m in PATH_RE.finditer(_text(f)):
             if not _path_exists(m.group(1)):
                 bad.append(f"{_rel(f)}: {m.group(1)}")
@@ -184,10 +184,11 @@ def _module_file(parts: list):
 
 
 def _resolve_dotted(dotted: str) -> bool:
-    """handstudio.engine.fit.energy.frame_terms -> engine/fit/energy.py has frame_terms."""
+    """handstudio.engine.fit.energy.frame_terms -> src/handstudio/engine/fit/energy.py has
+    frame_terms."""
     parts = dotted.split(".")
     if parts[0] == "handstudio":
-        parts = parts[1:]
+        parts = ["src", *parts]
     for i in range(len(parts), 0, -1):
         f = _module_file(parts[:i])
         if f is not None:
@@ -302,7 +303,7 @@ def test_every_equation_cited_in_the_engine_is_in_method():
     eqs = _method_equations()
     spec = re.compile(r"\beqs?\.\s*((?:\(?\d+\)?(?:\s*(?:-|/|\+|,|and)\s*)?)+)", re.I)
     bad, n = [], 0
-    for f in _code_files(("engine",)):
+    for f in _code_files(("src/handstudio/engine",)):
         for m in spec.finditer(_text(f)):
             for eq in _numbers(m.group(1)):
                 n += 1
@@ -335,7 +336,7 @@ def test_equation_table_covers_every_equation_and_names_real_functions():
     for label, cell in rows:
         # "`engine/x.py`: `f`, `C.m`; `engine/y.py`: `g`" -> per module, its names
         for part in cell.split(";"):
-            mods = re.findall(r"`((?:engine|app)/[\w/]+\.py)`", part)
+            mods = re.findall(r"`(src/handstudio/(?:engine|app)/[\w/]+\.py)`", part)
             if not mods:
                 bad.append(f"{label}: no module in {part!r}")
                 continue

@@ -83,18 +83,18 @@ def test_installed_package_is_one_namespace(tmp_path):
 
 
 def test_every_package_folder_is_installed():
-    """pyproject.toml lists the packages explicitly (the package-dir mapping needs it): a new
-    folder with an __init__.py that is not listed works in an editable install and is
-    missing from a real one."""
+    """The src layout finds packages by their __init__.py: a folder of modules without one
+    imports in the tree (as a namespace package) and is missing from a real install."""
     import tomllib
 
-    listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
-                 ["packages"])
-    found = {"handstudio." + ".".join(p.parent.relative_to(ROOT).parts)
-             for part in ("app", "engine", "resources")
-             for p in (ROOT / part).rglob("__init__.py") if "__pycache__" not in p.parts}
-    assert found == listed, {"not listed": sorted(found - listed),
-                             "listed, no folder": sorted(listed - found)}
+    find = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    assert find["packages"]["find"]["where"] == ["src"]
+    pkg = ROOT / "src" / "handstudio"
+    folders = {p.parent for p in pkg.rglob("*.py") if "__pycache__" not in p.parts}
+    missing = sorted(str(f.relative_to(ROOT)) for f in folders if not (f / "__init__.py").is_file())
+    assert not missing, f"folders with modules but no __init__.py: {missing}"
+    assert sorted(p.name for p in (ROOT / "src").iterdir() if p.name != "__pycache__"
+                  and not p.name.endswith(".egg-info")) == ["handstudio"]
 
 
 def test_wheel_contents(tmp_path):
@@ -105,8 +105,8 @@ def test_wheel_contents(tmp_path):
     src.mkdir()
     for name in ("pyproject.toml", "README.md", "LICENSE"):
         shutil.copy(ROOT / name, src / name)
-    for part in ("app", "engine", "resources"):
-        shutil.copytree(ROOT / part, src / part, ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copytree(ROOT / "src", src / "src", ignore=shutil.ignore_patterns("__pycache__",
+                                                                          "*.egg-info"))
     r = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps",
                         "--no-build-isolation", "-q", "-w", str(tmp_path), str(src)],
                        capture_output=True, text=True, timeout=300, cwd=tmp_path)
@@ -123,11 +123,10 @@ def test_wheel_contents(tmp_path):
                    "handstudio/engine/data/datasets/nyu.py", "handstudio/engine/data/rsbag.py"):
         assert needed in names, needed
     assert any(re.match(r"handstudio/resources/LICENSE", n) for n in names)
-    for part in ("app", "engine"):              # every module of the tree is in the wheel
-        for py in (ROOT / part).rglob("*.py"):
-            if "__pycache__" not in py.parts:
-                rel = "handstudio/" + py.relative_to(ROOT).as_posix()
-                assert rel in names, rel
+    for py in (ROOT / "src").rglob("*.py"):      # every module of the tree is in the wheel
+        if "__pycache__" not in py.parts:
+            rel = py.relative_to(ROOT / "src").as_posix()
+            assert rel in names, rel
     assert not any(n.startswith(("handstudio/examples/", "handstudio/tests/", "examples/",
                                  "tests/", "benchmarks/", "tools/")) for n in names)
     entry = [n for n in names if n.endswith("entry_points.txt")]

@@ -1,7 +1,7 @@
-"""Build resources/template_right.npz from resources/source/right.glb (reproducible).
+"""Build src/handstudio/resources/template_right.npz from src/handstudio/resources/source/right.glb (reproducible).
 
-    python -m tools.build_template [--source resources/source/right.glb]
-                                   [--out resources/template_right.npz] [--quiet]
+    python -m tools.build_template [--source src/handstudio/resources/source/right.glb]
+                                   [--out src/handstudio/resources/template_right.npz] [--quiet]
 
 Run from the repository root.  Same source -> same arrays every run (no dates, no
 randomness without a fixed seed); the metadata records the source's sha256 instead of a
@@ -20,7 +20,7 @@ build date.  Steps (numbers as in the module's functions):
    rotations turned by pi about local Z (WebXR +Y is out of the back of the hand; ours is
    out of the palm so that positive rotation about X is flexion); the conventions are
    verified numerically here and the build fails if they do not hold.
-4. DOF table and limits: engine/model/joint_limits.py.
+4. DOF table and limits: src/handstudio/engine/model/joint_limits.py.
 5. rings C_b (eq. 15-16), see `joint_rings`.
 6. control vertices V = A^-1 V_source with A = engine.surface.loop.limit_matrix, so the
    limit surface interpolates the source vertices; the limit surface's distance to the
@@ -44,8 +44,8 @@ from handstudio.engine.model.joint_limits import CITATION, LIMIT_SOURCES, dof_ta
 from handstudio.engine.model.template import mesh_facts
 
 ROOT = Path(__file__).resolve().parent.parent
-DEFAULT_SOURCE = ROOT / "resources" / "source" / "right.glb"
-DEFAULT_OUT = ROOT / "resources" / "template_right.npz"
+DEFAULT_SOURCE = ROOT / "src" / "handstudio" / "resources" / "source" / "right.glb"
+DEFAULT_OUT = ROOT / "src" / "handstudio" / "resources" / "template_right.npz"
 
 FINGERS = ("index", "middle", "ring", "pinky")
 BONE_NAMES = (("wrist",)
@@ -466,7 +466,7 @@ def build(source=DEFAULT_SOURCE, measure=True) -> tuple:
         "name": "HandStudio template (right hand)",
         "source": {"file": source.name, "sha256": sha,
                    "origin": "W3C immersive-web webxr-input-profiles, generic-hand right.glb",
-                   "licence": "MIT, Copyright (c) 2019 Amazon (resources/LICENSE-template.md)"},
+                   "licence": "MIT, Copyright (c) 2019 Amazon (handstudio/resources/LICENSE-template.md)"},
         "builder": "python -m tools.build_template",
         "units": "m",
         "source_vertices": int(len(data["positions"])),

@@ -1,12 +1,12 @@
-"""Rebuild resources/model_synthetic.npz, the model HandStudio ships (K = 3).
+"""Rebuild src/handstudio/resources/model_synthetic.npz, the model HandStudio ships (K = 3).
 
-    python -m tools.train_shipped_model [--out resources/model_synthetic.npz]
+    python -m tools.train_shipped_model [--out src/handstudio/resources/model_synthetic.npz]
 
 It is trained by `handstudio train` on a synthetic dataset written by `handstudio synth`
 (16 subjects x 4 frames, full 3D point clouds, 500 points each, seed 2026), with a
 shortened Algorithm 1 (2 LocalOpts of 10 LM iterations per stage; a few minutes on a
-2-core machine). It is derived from the template (resources/template_right.npz, MIT; see
-resources/LICENSE-template.md) and our own synthetic data, nothing else.
+2-core machine). It is derived from the template (src/handstudio/resources/template_right.npz, MIT; see
+src/handstudio/resources/LICENSE-template.md) and our own synthetic data, nothing else.
 """
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ from handstudio.app.cli import main as handstudio
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m tools.train_shipped_model")
-    ap.add_argument("--out", default="resources/model_synthetic.npz")
+    ap.add_argument("--out", default="src/handstudio/resources/model_synthetic.npz")
     args = ap.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         code = handstudio(["synth", f"{tmp}/data", "--subjects", "16", "--frames", "4",

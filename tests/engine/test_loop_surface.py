@@ -18,7 +18,7 @@ ROOT = Path(__file__).resolve().parents[2]
 @pytest.fixture(scope="module")
 def hand():
     """The welded source hand as a control mesh: closed, valences 4..9."""
-    m = trimesh.load(ROOT / "resources/source/right.glb", force="mesh", process=False)
+    m = trimesh.load(ROOT / "src/handstudio/resources/source/right.glb", force="mesh", process=False)
     m.merge_vertices(merge_tex=True, merge_norm=True)
     V, F = np.asarray(m.vertices, float), np.asarray(m.faces, np.int64)
     return V, F, surface_for(F, len(V))

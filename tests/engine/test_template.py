@@ -14,7 +14,7 @@ from handstudio.engine.model.template import (load_template, mesh_facts, mirror_
                                               signed_volume, template_path)
 
 ROOT = Path(__file__).resolve().parents[2]
-SOURCE = ROOT / "resources" / "source" / "right.glb"
+SOURCE = ROOT / "src" / "handstudio" / "resources" / "source" / "right.glb"
 S = np.array([-1.0, 1.0, 1.0])
 
 

@@ -1,7 +1,7 @@
 """Shape, forward kinematics and linear blend skinning of docs/method.md section 2, eq. (1)-(7),
 with analytic Jacobians.
 
-Conventions (see engine/model/hand_model.py): row-major point lists, metres; bone 0 is the root
+Conventions (see src/handstudio/engine/model/hand_model.py): row-major point lists, metres; bone 0 is the root
 (parents[b] < b, -1 for a root); Q[b] has bone b's axes as columns; the pose vector is
     theta[0:3] global rotation vector, theta[3:6] global translation,
     theta[6:]  joint angles about bone-local axes, one per DOF-table row, composed per bone

@@ -5,7 +5,7 @@ SDK wrote until 2.55) and `.db3` (ROS2 SQLite, what SDK 2.56+ writes).
     rec.camera                                # the depth stream's intrinsics, model, unit
     frames = [rec.frame(i) for i in range(0, len(rec), 10)]
 
-Layout (librealsense src/media/readme.md, file version 3/4; checked against files that
+Layout (librealsense/src/media/readme.md, file version 3/4; checked against files that
 pyrealsense2 2.59 writes and plays back). Every topic starts /device_0/sensor_S/...; the
 depth stream is Depth_0:
 

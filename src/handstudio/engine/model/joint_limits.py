@@ -1,6 +1,6 @@
 """The template's degrees-of-freedom table and anatomical joint limits (docs/method.md Fig. 2, eq. 18).
 
-Joint-frame convention of the template (see engine/model/template.py and tools/build_template.py):
+Joint-frame convention of the template (see src/handstudio/engine/model/template.py and tools/build_template.py):
 every bone b has a fixed frame Q_b whose columns are its local axes in world coordinates,
 
     local -Z : along the bone, from the joint towards its child (towards the finger tip)

@@ -13,7 +13,7 @@ other fingers and the hand as a whole stay where they are; the DOFs of b's own b
 its descendants do not move g_b and are left as they are.
 
 A fingertip is the joint of a bone without children: in the template (the WebXR hand
-skeleton, engine/model/template.py) the "*-tip" bones, whose joint is the end of the distal
+skeleton, src/handstudio/engine/model/template.py) the "*-tip" bones, whose joint is the end of the distal
 phalanx. `fingertips(model)` lists them.
 
 Solver: projected Levenberg-Marquardt (damped Gauss-Newton) on the analytic Jacobian

@@ -4,7 +4,7 @@ One pass per point: limit-surface stencil (engine.surface.kernels._point_weights
 point, its tangents (and their u-derivatives for the normal term), the derivative of the
 surface point and tangents w.r.t. the frame's global parameters x from the level-1 control
 point derivatives dP1 (M1, 3, X), the ray-weighted residual, the robust IRLS weights, and
-the normal residual. See engine/fit/energy.py for the formulas.
+the normal residual. See src/handstudio/engine/fit/energy.py for the formulas.
 """
 from __future__ import annotations
 

@@ -4,7 +4,7 @@
     handstudio FILE            open the window with FILE (a model file for now)
     handstudio COMMAND ...     run a subcommand (`handstudio --help` lists them)
 
-Each subcommand is a module app/commands/<name>.py with `add_parser(subparsers)` and
+Each subcommand is a module src/handstudio/app/commands/<name>.py with `add_parser(subparsers)` and
 `run(args) -> int`, listed once in COMMANDS below. Command modules must be cheap to import:
 headless commands never import Qt, VTK or pyvista (the window lives behind `gui`, which
 imports them inside its run()). An engine.core.errors.HandStudioError raised by a command is

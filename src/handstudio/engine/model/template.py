@@ -1,8 +1,8 @@
 """The template hand (K = 1) and its mirror image, docs/method.md section 5 "Template".
 
-`load_template("right")` reads resources/template_right.npz, which `python -m
-tools.build_template` derives from resources/source/right.glb (the W3C webxr-input-profiles
-"generic-hand", MIT; notice in resources/LICENSE-template.md).  `load_template("left")` is
+`load_template("right")` reads src/handstudio/resources/template_right.npz, which `python -m
+tools.build_template` derives from src/handstudio/resources/source/right.glb (the W3C webxr-input-profiles
+"generic-hand", MIT; notice in src/handstudio/resources/LICENSE-template.md).  `load_template("left")` is
 `mirror_model` of the right hand.
 
 What the template holds (see the build script for how each piece is made):
@@ -11,9 +11,9 @@ What the template holds (see the build script for how each piece is made):
                   that the Loop *limit surface* passes through the source mesh's vertices.
     L[0]          rest joint positions = the glTF joint nodes' world translations (m).
     Q             joint frames: local -Z along the bone towards the tip, local +Y out of the
-                  palm side, X = Y x Z (engine/model/joint_limits.py gives the DOF meanings).
+                  palm side, X = Y x Z (src/handstudio/engine/model/joint_limits.py gives the DOF meanings).
     weights       JOINTS_0 / WEIGHTS_0 of the source, averaged over welded vertices.
-    DOF table     engine/model/joint_limits.py, with anatomical limits and their sources.
+    DOF table     src/handstudio/engine/model/joint_limits.py, with anatomical limits and their sources.
     rings C_b     eq. (15)-(16), vertex rings around each joint.
 
 Mirroring (right <-> left), S = diag(-1, 1, 1), a reflection of world x:

@@ -10,7 +10,7 @@ SHIPPED_MODEL = "model_synthetic.npz"
 
 
 def shipped_model_path():
-    """Path of the pre-trained model in resources/, or None if this install has none."""
+    """Path of the pre-trained model in src/handstudio/resources/, or None if this install has none."""
     p = resources.files("handstudio.resources") / SHIPPED_MODEL
     return p if p.is_file() else None
 
