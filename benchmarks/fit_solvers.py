@@ -90,6 +90,7 @@ from handstudio.engine.fit.personalize import FitState, Personalizer, make_frame
 from handstudio.engine.fit.schedules import FIT_MU0, Stage
 from handstudio.engine.fit.subject import default_options  # noqa: E402
 from handstudio.engine.model.kinematics import pose_jacobians, pose_vertices  # noqa: E402
+from handstudio.engine.solve.priors import limit_violation  # noqa: E402
 from handstudio.engine.model.template import load_template  # noqa: E402  (the template, K = 1: what these measure is the solver)
 
 GESTURES = ("open", "relaxed", "pinch", "point", "peace", "fist")
@@ -101,15 +102,7 @@ GOAL_CERES = 1.0     # and no slower than pyceres
 class FixedFacePersonalizer(Personalizer):
     """Our solver with every u held in its face (no walking): the external solvers' problem."""
 
-    _walk_u = False  # the per-point u refinement is clamped into the face too
-
-    def _apply_step(self, state, dthetas, dbeta, du):
-        new = state.copy()
-        new.thetas = state.thetas + dthetas
-        new.beta = state.beta + dbeta
-        for f in range(len(du)):
-            new.barys[f] = state.barys[f] + du[f]
-        return new
+    walk_u = False  # u steps add to the barycentrics; the u refinement is clamped into the face
 
 
 # ---------------------------------------------------------------------------------------
@@ -122,15 +115,15 @@ class Problem:
     def __init__(self, pz: Personalizer, data, state0: FitState):
         self.pz, self.data, self.model = pz, data, pz.model
         self.state0 = state0.copy()
-        self.free = pz._free_theta
+        self.free = pz.free_theta
         self.F = len(data.points)
         self.Df = int(self.free.sum())
         self.K = self.model.K
         self.Ns = [len(p) for p in data.points]
         self.N = sum(self.Ns)
         self.faces = [f.copy() for f in state0.faces]
-        self.tw = [pz._tw("l2", c) for c in data.has_camera]
-        self.ls, self.lp = pz._prior_weights(data)
+        self.tw = [pz.term_weights("l2", c) for c in data.has_camera]
+        self.ls, self.lp = pz.prior_weights(data)
         self.R = 4 if (pz.opt.use_normals and all(n is not None for n in data.normals)) else 3
         self.n_x = self.F * self.Df + self.K + 2 * self.N
         self.n_r = self.R * self.N + self.F * self.Df + self.K
@@ -161,7 +154,7 @@ class Problem:
     def _prior_rows(self, st):
         rows, jac = [], []
         for f in range(self.F):
-            viol = self.pz._pose_violation(st.thetas[f])[self.free]
+            viol = limit_violation(st.thetas[f], self.pz.lo, self.pz.hi)[self.free]
             s = np.sqrt(self.lp[f])
             rows.append(s * viol ** 2)
             jac.append(2.0 * s * viol)
@@ -401,7 +394,7 @@ def run_ceres(prob: Problem, solver_type: str, max_iterations=200):
         def Evaluate(self, params, residuals, jacobians):
             th = st0.thetas[self.f].copy()
             th[free] = params[0]
-            viol = pz._pose_violation(th)[free]
+            viol = limit_violation(th, pz.lo, pz.hi)[free]
             residuals[:] = self.s * viol ** 2
             if jacobians is not None and jacobians[0] is not None:
                 jacobians[0][:] = np.diag(2.0 * self.s * viol).ravel()

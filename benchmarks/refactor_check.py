@@ -95,7 +95,7 @@ def run_train(tmp: Path, dask: bool) -> dict:
 
 
 def run_ik() -> dict:
-    from handstudio.engine.fit.ik import fingertips, solve_ik
+    from handstudio.engine.fit.ik import chain_dofs, fingertips, solve_ik
     from handstudio.engine.model.kinematics import posed_joints
     from handstudio.engine.model.template import load_template
 
@@ -105,14 +105,14 @@ def run_ik() -> dict:
     bent = model.zero_pose() + 0.0
     bent[6:] = (lo + 0.3 * (hi - lo))[6:]
     bent[5] = 0.5
-    other = bent.copy()
-    other[6:] = (lo + 0.6 * (hi - lo))[6:]
     joints = list(fingertips(model))
-    tips = posed_joints(model, other)
     thetas, dists, iters = [], [], []
     for j in joints + [int(model.parents[joints[1]]), int(model.parents[joints[3]])]:
+        chain = chain_dofs(model, j)
+        goal = bent.copy()
+        goal[chain] = (lo + 0.7 * (hi - lo))[chain]        # the chain alone moved: reachable
         centre = posed_joints(model, bent)[j]
-        for target in (tips[j], centre + np.array([0.3, 0.2, -0.1])):
+        for target in (posed_joints(model, goal)[j], centre + np.array([0.3, 0.2, -0.1])):
             for restart in (True, False):
                 r = solve_ik(model, bent, j, target, restart=restart)
                 thetas.append(r.theta)
@@ -145,11 +145,13 @@ def run_pose_fit() -> dict:
 
 
 def compare(base: dict, new: dict) -> dict:
+    """Per group: the largest absolute and relative difference, which array has it, and
+    each array's own largest absolute difference."""
     groups = {}
     for k in sorted(set(base) | set(new)):
         g = k.split(".")[0]
         row = groups.setdefault(g, {"max_abs_diff": 0.0, "max_rel_diff": 0.0, "worst": None,
-                                    "shapes_match": True, "missing": []})
+                                    "shapes_match": True, "missing": [], "per_array": {}})
         if k not in base or k not in new:
             row["missing"].append(k)
             continue
@@ -162,11 +164,10 @@ def compare(base: dict, new: dict) -> dict:
             continue
         d = float(np.max(np.abs(a - b)))
         rel = float(np.max(np.abs(a - b) / np.maximum(np.abs(a), 1e-300)))
+        row["per_array"][k] = d
         if d > row["max_abs_diff"]:
             row["max_abs_diff"], row["worst"] = d, k
         row["max_rel_diff"] = max(row["max_rel_diff"], rel if d > 0 else 0.0)
-        if k.endswith("iterations") and d > 0:
-            row.setdefault("iteration_changes", []).append(k)
     return groups
 
 

@@ -167,7 +167,8 @@ def test_nonlinear_energy_decreases_monotonically_and_reaches_the_pose(model):
 
 def test_schur_point_kernel_matches_damped_inverse():
     from handstudio.engine.fit.kernels import schur_point_kernel
-    from handstudio.engine.fit.personalize import DIAG_FLOOR, damped_inverse
+    from handstudio.engine.fit.personalize import damped_inverse
+    from handstudio.engine.solve.lm import DAMPING_FLOOR
     rng = np.random.default_rng(4)
     N, X = 50, 7
     J = rng.normal(size=(N, 4, 2))
@@ -183,7 +184,7 @@ def test_schur_point_kernel_matches_damped_inverse():
         z0 = np.stack([L00 * gu[:, 0] + L10 * gu[:, 1], L11 * gu[:, 1]], axis=1).ravel()
         inv1, Y1, z1 = np.empty((3, N)), np.empty((2 * N, X)), np.empty(2 * N)
         schur_point_kernel(Huu, Hux, gu, mu, 0.05 * np.median(Huu[:, 0] + Huu[:, 2]),
-                           DIAG_FLOOR, inv1, Y1, z1)
+                           DAMPING_FLOOR, inv1, Y1, z1)
         assert np.allclose(inv1, inv, rtol=1e-13) and np.allclose(Y1, Y0, rtol=1e-12)
         assert np.allclose(z1, z0, rtol=1e-12)
         # and the Schur identity it exists for: Hux^T inv Hux = Y^T Y

@@ -48,6 +48,7 @@ from numba import njit
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.model.hand_model import N_GLOBAL, HandModel
 from handstudio.engine.model.kinematics import forward_kinematics
+from handstudio.engine.solve.lm import LMProblem, LMStage, levenberg_marquardt
 
 RESTART_GAIN = 1e-4      # m: a restart's result replaces the warm one if this much closer
 RESTART_ITERATIONS = 12  # the restart's iteration budget (it only has to find the basin)
@@ -390,63 +391,108 @@ def solve_ik(model: HandModel, theta, joint: int, target, beta=None, *,
     return IKResult(theta, g, d, it, bool(d <= tolerance), chain_dofs(model, j))
 
 
+@dataclass(frozen=True, eq=False)
+class _ChainPoint:
+    """The IK's LM state: chain angles t (n,) (path order, inside the box) and what the
+    kernel gives there: the joint g (3,), J (3, n), S (n, n, 3) (None unless Newton) and the
+    cost |g - x|^2."""
+
+    t: np.ndarray
+    g: np.ndarray
+    J: np.ndarray
+    S: np.ndarray | None
+    cost: float
+
+
+@dataclass(frozen=True, eq=False)
+class _ChainSystem:
+    """The linearisation at a point: its free DOFs (not held by an active limit), the
+    gradient of cost / 2 on them, the Hessian used (Gauss-Newton J^T J or, with Newton,
+    J^T J + sum_k r_k d2 g_k) and J^T J itself (the fallback where that is indefinite)."""
+
+    point: _ChainPoint
+    free: np.ndarray
+    grad: np.ndarray
+    H: np.ndarray
+    JtJ: np.ndarray
+
+
+class _ChainProblem(LMProblem):
+    """min |g_b(t) - x|^2 over the chain angles t in [lo, hi] as an engine.solve.lm problem
+    (projected LM, module docstring). Damping is Levenberg's, lam = mu * scale * I with
+    scale the largest diagonal entry of J^T J at the start (mu0 = solve_ik's `damping`).
+    A point within `tolerance` of the target, one with no free DOF, or one whose residual is
+    (almost) normal to every direction the chain can still move in is stationary; an
+    accepted step that brings the joint less than GN_STALL (Newton: STALL) closer ends it."""
+
+    def __init__(self, ev: _ChainEval, x, lo, hi, tolerance: float, newton: bool, t0):
+        self.ev, self.x, self.lo, self.hi = ev, x, lo, hi
+        self.tol2 = tolerance * tolerance
+        self.newton = bool(newton)
+        self.stall = STALL if newton else GN_STALL
+        self.start = self.point(np.array(t0, float))
+        J = self.start.J
+        self.scale = max(float(np.max(np.diag(J.T @ J))), 1e-12)
+
+    def point(self, t) -> _ChainPoint:
+        g, J, S = self.ev(t, second=self.newton)
+        r = g - self.x
+        return _ChainPoint(t, g.copy(), J.copy(), None if S is None else S.copy(), float(r @ r))
+
+    def energy(self, p: _ChainPoint) -> float:
+        return p.cost
+
+    def linearise(self, p: _ChainPoint):
+        if p.cost <= self.tol2:
+            return None
+        r = p.g - self.x
+        grad = p.J.T @ r                               # gradient of cost / 2
+        # active set: at a limit with the descent direction -grad pointing outwards
+        free = ~(((p.t <= self.lo) & (grad > 0)) | ((p.t >= self.hi) & (grad < 0)))
+        if not np.any(free):
+            return None
+        # stationary: the residual is (almost) normal to the chain's reachable directions
+        if np.abs(grad[free]).max() <= GRAD_TOL * np.abs(p.J).max() * np.sqrt(p.cost):
+            return None
+        JtJ = p.J.T @ p.J
+        # the second term matters when the target is out of reach and r stays large
+        H = JtJ + p.S @ r if self.newton else JtJ
+        return _ChainSystem(p, free, grad, H, JtJ)
+
+    def solve(self, sys: _ChainSystem, mu: float):
+        free = sys.free
+        Hf = sys.H[np.ix_(free, free)]
+        lam = mu * self.scale * np.eye(int(free.sum()))
+        try:
+            Lc = np.linalg.cholesky(Hf + lam)
+        except np.linalg.LinAlgError:                  # indefinite: the Gauss-Newton part
+            Hf = sys.JtJ[np.ix_(free, free)]
+            Lc = np.linalg.cholesky(Hf + lam)
+        gf = sys.grad[free]
+        step = -np.linalg.solve(Lc.T, np.linalg.solve(Lc, gf))
+        if not np.all(np.isfinite(step)):
+            return None
+        return (sys.point.t, free, step), -(2.0 * float(gf @ step) + float(step @ Hf @ step))
+
+    def apply(self, p: _ChainPoint, step) -> _ChainPoint:
+        t, free, dt = step
+        t_new = t.copy()
+        t_new[free] += dt
+        return self.point(np.clip(t_new, self.lo, self.hi))
+
+    def accept(self, p: _ChainPoint, trial: _ChainPoint) -> tuple:
+        small = (np.sqrt(p.cost) - np.sqrt(trial.cost) < self.stall
+                 or float(np.max(np.abs(trial.t - p.t))) < 1e-12)
+        return trial, small
+
+
 def _lm(t, ev, x, lo, hi, max_iterations, tolerance, damping, newton: bool = False):
     """Projected Levenberg-Marquardt over the chain angles t (n,) (path order, inside the
     box [lo, hi]), see `solve_ik`: Gauss-Newton (J^T J), or with `newton` the full Hessian
-    of the distance (falling back to J^T J where it is indefinite).
-    Returns (t, g (3,), distance, iterations)."""
-    t = np.array(t, float)
-    g, J, S = ev(t, second=newton)
-    r = g - x
-    cost = float(r @ r)
-    it = 0
-    lam = None
-    tol2 = tolerance * tolerance
-    while it < max_iterations and cost > tol2:
-        it += 1
-        grad = J.T @ r                               # gradient of cost / 2
-        # 1. active set: at a limit with the descent direction -grad pointing outwards
-        active = ((t <= lo) & (grad > 0)) | ((t >= hi) & (grad < 0))
-        free = ~active
-        if not np.any(free):
-            break
-        # converged: the residual is (almost) normal to the chain's reachable directions
-        if np.abs(grad[free]).max() <= GRAD_TOL * np.abs(J).max() * np.sqrt(cost):
-            break
-        # 2. Hessian of cost / 2: J^T J (+ sum_k r_k d2 g_k with `newton`: the second term
-        #    matters when the target is out of reach and r stays large)
-        JtJ = J.T @ J
-        H = JtJ + S @ r if newton else JtJ
-        Hf = H[np.ix_(free, free)]
-        if lam is None:
-            lam = damping * max(float(np.max(np.diag(JtJ))), 1e-12)
-        gf = grad[free]
-        eye = np.eye(len(gf))
-        improved = False
-        for _ in range(16):
-            # 3. damped step on the free DOFs, clipped into the box
-            try:
-                Lc = np.linalg.cholesky(Hf + lam * eye)
-            except np.linalg.LinAlgError:          # indefinite: the Gauss-Newton part
-                Lc = np.linalg.cholesky(JtJ[np.ix_(free, free)] + lam * eye)
-            step = -np.linalg.solve(Lc.T, np.linalg.solve(Lc, gf))
-            t_new = t.copy()
-            t_new[free] += step
-            t_new = np.clip(t_new, lo, hi)
-            g_new, J_new, S_new = ev(t_new, second=newton)
-            r_new = g_new - x
-            c_new = float(r_new @ r_new)
-            if c_new < cost:
-                # ...or the distance fell by less than STALL (m) in this step
-                small = np.sqrt(cost) - np.sqrt(c_new) < (STALL if newton else GN_STALL) or \
-                    float(np.max(np.abs(t_new - t))) < 1e-12
-                t, r, cost = t_new, r_new, c_new
-                J, S = J_new.copy(), (S_new.copy() if newton else None)
-                lam = max(lam * 0.2, 1e-15)
-                improved = not small
-                break
-            lam *= 10.0
-        if not improved:
-            break
-    d = float(np.sqrt(cost))
-    return t, r + x, d, it
+    of the distance (falling back to J^T J where it is indefinite); the one LM loop of
+    engine.solve.lm over a _ChainProblem. Returns (t, g (3,), distance, trial steps)."""
+    problem = _ChainProblem(ev, x, lo, hi, tolerance, newton, t)
+    res = levenberg_marquardt(problem, problem.start,
+                              LMStage(max_iterations, mu0=damping, tol=0.0))
+    p = res.state
+    return p.t, p.g, float(np.sqrt(p.cost)), res.iterations

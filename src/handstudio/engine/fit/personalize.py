@@ -37,7 +37,7 @@ import numpy as np
 import scipy.linalg as sla
 from scipy.spatial import cKDTree
 
-from handstudio.engine.core.cancel import Cancelled, is_cancelled
+from handstudio.engine.core.cancel import Cancelled
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.fit.energy import (TermWeights, frame_blocks, frame_terms, ray_matrices,
                                           refine_correspondences)
@@ -46,10 +46,15 @@ from handstudio.engine.fit.robust import rho
 from handstudio.engine.fit.schedules import PAPER_SCHEDULE, Stage
 from handstudio.engine.model.hand_model import HandModel
 from handstudio.engine.model.kinematics import pose_jacobians, pose_vertices
+from handstudio.engine.solve.lm import (DAMPING_FLOOR, LMProblem, LMStage, levenberg_marquardt,
+                                        marquardt_damping)
+from handstudio.engine.solve.priors import (MM2, joint_limits, pose_prior, prior_weight,
+                                            shape_prior)
 from handstudio.engine.surface.loop import LoopSurface, surface_for, vertex_normals
 
-MM2 = 1e-6  # (1 mm)^2 in m^2: the unit of the priors' weights
-DIAG_FLOOR = 1e-4  # LM damping uses max(diag, DIAG_FLOOR * max(diag)) per block
+__all__ = ["MM2", "DEFAULT_SCHEDULE", "FitOptions", "FitState", "FitFrames", "FitReport",
+           "FitIterate", "FitStep", "make_frames", "point_blocks", "damped_inverse",
+           "Personalizer", "PersonalizationProblem"]
 
 
 DEFAULT_SCHEDULE = PAPER_SCHEDULE   # a bare FitOptions: Algorithm 1's test-time part
@@ -171,7 +176,7 @@ def damped_inverse(Huu: np.ndarray, mu: float):
     # Marquardt damping plus a Levenberg floor shared by all points (a tenth of the median
     # curvature): a point whose surface is flat in u must not take a huge step in u
     tr = Huu[:, 0] + Huu[:, 2]
-    floor = np.maximum(DIAG_FLOOR * np.maximum(Huu[:, 0], Huu[:, 2]),
+    floor = np.maximum(DAMPING_FLOOR * np.maximum(Huu[:, 0], Huu[:, 2]),
                        0.05 * np.median(tr) if len(tr) else 0.0)
     a = Huu[:, 0] + mu * np.maximum(Huu[:, 0], floor) + 1e-12
     b = Huu[:, 1]
@@ -184,8 +189,36 @@ def damped_inverse(Huu: np.ndarray, mu: float):
     return np.stack([i00, i01, i11]), L00, L10, L11
 
 
+@dataclass
+class FitIterate:
+    """The personalisation LM's state (engine.solve.lm): the lifted variables and what was
+    evaluated at them, the energy and its terms ({"data", "shape", "pose"}; None until
+    evaluated)."""
+
+    fit: FitState
+    energy: float | None = None
+    terms: dict | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class FitStep:
+    """One LM step of the personalisation: dthetas (F, D) (zero on fixed DOFs), dbeta (K,)
+    (zero while beta is fixed), du per frame (N_f, 2) in barycentric coordinates."""
+
+    dthetas: np.ndarray
+    dbeta: np.ndarray
+    du: list
+
+
 class Personalizer:
-    """LM solver for one subject (model fixed). Build once per model; call `fit`."""
+    """One subject's fit with the model fixed (module docstring). Build once per model and
+    options; it holds only what they fix (the limit surface, U_samp, the joint limits), so
+    one Personalizer may run several fits at once. `fit` runs a schedule, `nonlinear` one
+    NonLinear(N) (engine.solve.lm over a PersonalizationProblem)."""
+
+    # u steps walk across triangle edges (engine.surface.loop.LoopSurface.walk); False keeps
+    # every u in its face (benchmarks.fit_solvers' like-for-like row with external solvers)
+    walk_u = True
 
     def __init__(self, model: HandModel, options: FitOptions = FitOptions()):
         self.model = model
@@ -196,27 +229,23 @@ class Personalizer:
         # U_samp: limit-mesh vertices, nudged 1e-3 into their faces so that none sits
         # exactly on a control vertex (where u-derivatives degenerate)
         self._samp_f, self._samp_b = f0, b0 * (1.0 - 3e-3) + 1e-3
-        D = model.n_dofs
-        jmask = model.dof_bone >= 0
-        self._lo = np.where(jmask, model.theta_min, -np.inf)
-        self._hi = np.where(jmask, model.theta_max, np.inf)
-        free = np.ones(D, bool)
+        self.lo, self.hi = joint_limits(model)
+        free = np.ones(model.n_dofs, bool)
         free[list(options.fixed_dofs)] = False
-        self._free_theta = free
+        self.free_theta = free
 
     # ---- energy ------------------------------------------------------------------------
-    def _tw(self, kernel: str, has_camera: bool) -> TermWeights:
+    def term_weights(self, kernel: str, has_camera: bool) -> TermWeights:
+        """The data and normal terms' weights for a frame under `kernel` (zeta: the option's
+        along the rays of a camera frame, 1 otherwise)."""
         return replace(self.opt.terms, kernel=kernel,
                        zeta=self.opt.zeta_camera if has_camera else 1.0)
 
-    def _prior_weights(self, data: FitFrames):
-        n = max(data.n_points, 1)
-        return self.opt.l_shape * n * MM2, [self.opt.l_pose * len(p) * MM2 for p in data.points]
-
-    def _pose_violation(self, theta):
-        below = np.minimum(theta - self._lo, 0.0)
-        above = np.maximum(theta - self._hi, 0.0)
-        return np.where(np.isfinite(below), below, 0.0) + np.where(np.isfinite(above), above, 0.0)
+    def prior_weights(self, data: FitFrames) -> tuple:
+        """(l_shape', [l_pose'_f per frame]): the shape prior (17) weighed by all the
+        subject's points, the pose barrier (18) by each frame's (engine.solve.priors)."""
+        return (prior_weight(self.opt.l_shape, max(data.n_points, 1)),
+                [prior_weight(self.opt.l_pose, len(p)) for p in data.points])
 
     def energy(self, state: FitState, data: FitFrames, kernel: str):
         """Total energy and its terms; also per-frame distances."""
@@ -224,7 +253,7 @@ class Personalizer:
         for f in range(len(data.points)):
             P = pose_vertices(self.model, state.thetas[f], state.beta)
             t = frame_terms(self.surf, P, state.faces[f], state.barys[f], data.points[f],
-                            data.normals[f], data.rays[f], self._tw(kernel, data.has_camera[f]),
+                            data.normals[f], data.rays[f], self.term_weights(kernel, data.has_camera[f]),
                             use_normals=self.opt.use_normals)
             e_data += float(t.energy.sum())
             dists.append(t.dist)
@@ -233,16 +262,15 @@ class Personalizer:
 
     def _with_priors(self, state: FitState, data: FitFrames, e_data: float):
         """(total energy, terms) from the data energy: adds the shape (17) and pose (18) priors."""
-        ls, lp = self._prior_weights(data)
-        b = state.beta
-        e_shape = ls * float((1 - b[0]) ** 2 + np.sum(b[1:] ** 2))
-        e_pose = sum(lp[f] * float(np.sum(self._pose_violation(state.thetas[f]) ** 4))
+        ls, lp = self.prior_weights(data)
+        e_shape = shape_prior(state.beta, ls).energy
+        e_pose = sum(pose_prior(state.thetas[f], self.lo, self.hi, lp[f]).energy
                      for f in range(len(data.points)))
         return e_data + e_shape + e_pose, {"data": e_data, "shape": e_shape, "pose": e_pose}
 
     # ---- discrete update (24) ------------------------------------------------------------
     def discrete_update(self, state: FitState, data: FitFrames, kernel: str,
-                        k: int = 8, only_samples: bool = False) -> None:
+                        k: int = 8, only_samples: bool = False) -> int:
         """u <- argmin over {u} u U_samp of each point's data energy, eq. (24). In place.
 
         Returns how many correspondences changed.
@@ -251,7 +279,7 @@ class Personalizer:
         for f in range(len(data.points)):
             P = pose_vertices(self.model, state.thetas[f], state.beta)
             X, Nn = self._samples(P)
-            tw = self._tw(kernel, data.has_camera[f])
+            tw = self.term_weights(kernel, data.has_camera[f])
             pts, nrm, Mn = data.points[f], data.normals[f], data.rays[f]
             kk = min(k, len(X))
             _, cand = cKDTree(X, balanced_tree=False, compact_nodes=False).query(pts, k=kk)
@@ -287,211 +315,30 @@ class Personalizer:
         X = np.asarray(self._samp_A @ P)
         return X, vertex_normals(X, self._samp_F)
 
-    # ---- one linearisation -----------------------------------------------------------------
-    def _linearize(self, state: FitState, data: FitFrames, kernel: str, free_beta: bool,
-                   energies: list | None = None):
-        """Per frame normal-equation blocks (see `point_blocks`) at `state`; with `energies`
-        (a list) also appends each frame's data energy (the kernel has it for free)."""
-        blocks = []
-        for f in range(len(data.points)):
-            jac = pose_jacobians(self.model, state.thetas[f], state.beta,
-                                 wrt=("theta", "beta") if free_beta else ("theta",))
-            dP = jac.dP_dtheta[:, :, self._free_theta]
-            if free_beta:
-                dP = np.concatenate([dP, jac.dP_dbeta], axis=2)
-            e, blk = frame_blocks(self.surf, jac.P, state.faces[f], state.barys[f],
-                                  data.points[f], data.normals[f], data.rays[f],
-                                  self._tw(kernel, data.has_camera[f]), dP,
-                                  use_normals=self.opt.use_normals)
-            blocks.append(blk)
-            if energies is not None:
-                energies.append(float(e.sum()))
-        return blocks
-
-    def _solve(self, state, data, blocks, mu, free_beta):
-        """Damped reduced system -> (dthetas (F, D), dbeta (K,), du list)."""
-        F = len(blocks)
-        D = self.model.n_dofs
-        Df = int(self._free_theta.sum())
-        K = self.model.K if free_beta else 0
-        ls, lp = self._prior_weights(data)
-        Ainv_list, C_list, b_list, inv_uu = [], [], [], []
-        Bbb = np.zeros((K, K))
-        bb = np.zeros(K)
-        if free_beta:
-            b = state.beta
-            Bbb += ls * np.eye(K)
-            res = b.copy()
-            res[0] -= 1.0
-            bb += ls * res
-        for f, blk in enumerate(blocks):
-            Huu, Hux, gu = blk["Huu"], blk["Hux"], blk["gu"]
-            # Schur complement with inv = L L^T: Hux^T inv Hux = Y^T Y, Y = L^T Hux (the
-            # damping as damped_inverse, compiled: schur_point_kernel)
-            n_pts = len(Huu)
-            med = 0.05 * float(np.median(Huu[:, 0] + Huu[:, 2])) if n_pts else 0.0
-            inv = np.empty((3, n_pts))
-            Y = np.empty((2 * n_pts, Hux.shape[2]))
-            z = np.empty(2 * n_pts)
-            schur_point_kernel(Huu, Hux, gu, float(mu), med, DIAG_FLOOR, inv, Y, z)
-            inv_uu.append(inv)
-            S = blk["Hxx"] - Y.T @ Y
-            g = blk["gx"] - Y.T @ z
-            # pose prior (18) on this frame's free joint DOFs
-            th = state.thetas[f][self._free_theta]
-            viol = self._pose_violation(state.thetas[f])[self._free_theta]
-            Jp = 2.0 * np.sqrt(lp[f]) * viol
-            rp = np.sqrt(lp[f]) * viol ** 2
-            S[:Df, :Df] += np.diag(Jp * Jp)
-            g[:Df] += Jp * rp
-            A = S[:Df, :Df].copy()
-            # Marquardt damping with a floor: a DOF the data barely sees (a hidden finger)
-            # must not take a huge step from a tiny gradient
-            dA = np.diag(A)
-            A[np.diag_indices(Df)] += mu * np.maximum(dA, DIAG_FLOOR * max(dA.max(), 1e-30)) + 1e-12
-            C = S[:Df, Df:]
-            Bbb += S[Df:, Df:]
-            bb += g[Df:]
-            try:
-                cf = sla.cho_factor(A, check_finite=True)
-                Ainv = lambda rhs, cf=cf: sla.cho_solve(cf, rhs)
-            except (np.linalg.LinAlgError, ValueError):
-                Ap = np.linalg.pinv(A)
-                Ainv = lambda rhs, Ap=Ap: Ap @ rhs
-            Ainv_list.append(Ainv)
-            C_list.append(C)
-            b_list.append(g[:Df])
-            del th
-        dbeta = np.zeros(self.model.K)
-        if K:
-            Bred = Bbb.copy()
-            dB = np.diag(Bbb)
-            Bred[np.diag_indices(K)] += mu * np.maximum(dB, DIAG_FLOOR * max(dB.max(), 1e-30)) + 1e-12
-            rhs = bb.copy()
-            for Ainv, C, g in zip(Ainv_list, C_list, b_list):
-                Bred -= C.T @ Ainv(C)
-                rhs -= C.T @ Ainv(g)
-            dbeta = -np.linalg.solve(Bred, rhs)
-        dthetas = np.zeros((F, D))
-        du = []
-        # predicted decrease of the Gauss-Newton model: -(2 g.delta + delta^T H delta)
-        lin, quad = 0.0, 0.0
-        if K:
-            res = state.beta.copy()
-            res[0] -= 1.0
-            lin += ls * float(res @ dbeta)
-            quad += ls * float(dbeta @ dbeta)
-        for f, (Ainv, C, g) in enumerate(zip(Ainv_list, C_list, b_list)):
-            dth = -Ainv(g + (C @ dbeta if K else 0.0))
-            dthetas[f, self._free_theta] = dth
-            dx = np.concatenate([dth, dbeta]) if K else dth
-            blk = blocks[f]
-            Hd = blk["Hux"] @ dx                                  # (N, 2)
-            h = blk["gu"] + Hd
-            inv = inv_uu[f]
-            d = -np.stack([inv[0] * h[:, 0] + inv[1] * h[:, 1],
-                           inv[1] * h[:, 0] + inv[2] * h[:, 1]], axis=1)
-            du.append(d)
-            Huu = blk["Huu"]
-            quad += float(dx @ blk["Hxx"] @ dx + np.sum(
-                Huu[:, 0] * d[:, 0] ** 2 + 2 * Huu[:, 1] * d[:, 0] * d[:, 1]
-                + Huu[:, 2] * d[:, 1] ** 2) + 2 * np.sum(d * Hd))
-            lin += float(blk["gx"] @ dx + np.sum(blk["gu"] * d))
-            viol = self._pose_violation(state.thetas[f])[self._free_theta]
-            Jp = 2.0 * np.sqrt(lp[f]) * viol
-            lin += float((Jp * np.sqrt(lp[f]) * viol ** 2) @ dth)
-            quad += float(np.sum((Jp * dth) ** 2))
-        self._predicted = -(2.0 * lin + quad)
-        return dthetas, dbeta, du
-
-    def _trial_energy(self, state: FitState, data: FitFrames, kernel: str):
-        """Energy and terms of a trial state, after moving every u downhill in its own
-        energy with the trial's pose and shape (`u_steps` damped Gauss-Newton steps per point,
-        engine.fit.energy.refine_correspondences; in place on state.faces/barys). With the
-        pose held, each u_n touches only its own point's terms, so this never raises E; it
-        takes the tangential slide of the correspondences that the linearised joint step
-        cannot model (the surface's curvature), at the cost of about two energy evaluations.
-        """
-        e_data = 0.0
-        for f in range(len(data.points)):
-            P1 = self.surf.refine(pose_vertices(self.model, state.thetas[f], state.beta))
-            state.faces[f], state.barys[f], e = refine_correspondences(
-                self.surf, P1, state.faces[f], state.barys[f], data.points[f],
-                data.normals[f], data.rays[f], self._tw(kernel, data.has_camera[f]),
-                steps=self.opt.u_steps, walk=self._walk_u, use_normals=self.opt.use_normals)
-            e_data += float(e.sum())
-        return self._with_priors(state, data, e_data)
-
-    _walk_u = True  # u steps walk across triangle edges (False: each u stays in its face)
-
-    def _apply_step(self, state: FitState, dthetas, dbeta, du) -> FitState:
-        new = state.copy()
-        new.thetas = state.thetas + dthetas
-        new.beta = state.beta + dbeta
-        for f in range(len(du)):
-            new.faces[f], new.barys[f] = self.surf.walk(state.faces[f], state.barys[f], du[f])
-        return new
-
     # ---- NonLinear(N) --------------------------------------------------------------------
     def nonlinear(self, state: FitState, data: FitFrames, stage: Stage, it0: int,
                   history: list, progress=None, cancel=None, total_iters: int = 0,
                   stage_name: str = ""):
-        """Up to stage.iterations LM iterations. Returns (state, energy, iterations, reason)."""
-        free_beta = "beta" in stage.free
-        blocks = None
-        if stage.iterations > 0:   # the first linearisation gives the starting energy too
-            e_frames: list = []
-            blocks = self._linearize(state, data, stage.kernel, free_beta, e_frames)
-            E, terms = self._with_priors(state, data, sum(e_frames))
-        else:
-            E, terms, _ = self.energy(state, data, stage.kernel)
-        if not np.isfinite(E):
-            raise HandStudioError("the starting state has a non-finite energy")
-        mu = self.opt.mu0 if stage.mu0 is None else float(stage.mu0)
-        nu = 2.0
-        it = 0
-        reason = "iterations"
-        while it < stage.iterations:
-            if is_cancelled(cancel):
-                raise Cancelled(state=state, iterations=it)
-            if blocks is None:
-                blocks = self._linearize(state, data, stage.kernel, free_beta)
-            dth, db, du = self._solve(state, data, blocks, mu, free_beta)
-            if not (np.all(np.isfinite(dth)) and np.all(np.isfinite(db))
-                    and all(np.all(np.isfinite(d)) for d in du)):
-                mu *= 10.0
-                if mu > 1e10:
-                    reason = "diverged (non-finite step)"
-                    break
-                continue
-            trial = self._apply_step(state, dth, db, du)
-            Et, tterms = self._trial_energy(trial, data, stage.kernel)
-            it += 1
-            if np.isfinite(Et) and Et < E:
-                rel = (E - Et) / max(E, 1e-300)
-                gain = (E - Et) / max(self._predicted, 1e-300)
-                state, E, terms = trial, Et, tterms
-                blocks = None
-                # Nielsen's damping update from the gain ratio
-                mu = max(mu * max(1.0 / 3.0, 1.0 - (2.0 * min(gain, 1.0) - 1.0) ** 3), 1e-9)
-                nu = 2.0
-                history.append((it0 + it, E))
-                if progress is not None:
-                    progress(it0 + it, total_iters, {"stage": stage_name, "iteration": it0 + it,
-                                                     "energy": E, "terms": dict(terms),
-                                                     "kernel": stage.kernel,
-                                                     "theta": state.thetas.copy(),
-                                                     "beta": state.beta.copy()})
-                if rel < self.opt.tol:
-                    reason = "converged"
-                    break
-            else:
-                mu *= nu
-                nu *= 2.0
-                if mu > 1e8:
-                    reason = "converged (no further decrease)"
-                    break
-        return state, E, it, reason
+        """Up to stage.iterations LM iterations (engine.solve.lm.levenberg_marquardt over a
+        PersonalizationProblem). Appends (iteration, energy) to `history` after every
+        accepted step and calls progress(it0 + iteration, total_iters, info) with info
+        {"stage", "iteration", "energy", "terms", "kernel", "theta", "beta"}; `cancel`
+        raises Cancelled(state=the newest accepted FitState, iterations=...).
+        Returns (state, energy, iterations, reason)."""
+        problem = PersonalizationProblem(self, data, stage.kernel, "beta" in stage.free)
+        lm_stage = LMStage(stage.iterations,
+                           self.opt.mu0 if stage.mu0 is None else float(stage.mu0), self.opt.tol)
+
+        def accepted(it, _total, info):
+            history.append((it0 + it, info["energy"]))
+            if progress is not None:
+                progress(it0 + it, total_iters, {"stage": stage_name, **info})
+
+        try:
+            res = levenberg_marquardt(problem, FitIterate(state), lm_stage, cancel, accepted)
+        except Cancelled as exc:
+            raise Cancelled(state=exc.state.fit, iterations=exc.iterations) from None
+        return res.state.fit, res.energy, res.iterations, res.reason
 
     # ---- the schedule --------------------------------------------------------------------
     def fit(self, frames, thetas0, beta0=None, state0: FitState | None = None,
@@ -558,3 +405,190 @@ class Personalizer:
         E, terms, dists = self.energy(state, data, kernel)
         return FitReport(state, E, terms, history, dists, it_total,
                          time.perf_counter() - t0, reason, converged)
+
+
+class PersonalizationProblem(LMProblem):
+    """NonLinear(N) of one subject with the model fixed as an engine.solve.lm problem: the
+    unknowns are every frame's free pose DOFs, beta (when `free_beta`) and every point's u
+    (module docstring). States are FitIterates; the linearisation is every frame's
+    normal-equation blocks (`point_blocks`); a step is a FitStep.
+
+    pz: the Personalizer (model, options, surface); data: the subject's FitFrames; kernel:
+    the robust kernel of this stage."""
+
+    def __init__(self, pz: Personalizer, data: FitFrames, kernel: str, free_beta: bool):
+        self.pz, self.data, self.kernel, self.free_beta = pz, data, kernel, bool(free_beta)
+        self.ls, self.lp = pz.prior_weights(data)
+        self.tw = [pz.term_weights(kernel, c) for c in data.has_camera]
+
+    # ---- energy ------------------------------------------------------------------------
+    def energy(self, it: FitIterate) -> float:
+        if it.energy is None:
+            it.energy, it.terms, _ = self.pz.energy(it.fit, self.data, self.kernel)
+        return it.energy
+
+    def report(self, it: FitIterate) -> dict:
+        return {"terms": dict(it.terms), "kernel": self.kernel,
+                "theta": it.fit.thetas.copy(), "beta": it.fit.beta.copy()}
+
+    # ---- one linearisation -------------------------------------------------------------
+    def linearise(self, it: FitIterate) -> FitSystem:
+        """Per frame normal-equation blocks (see `point_blocks`) and the priors at the
+        iterate; an iterate not yet evaluated gets its energy from the same pass (the kernel
+        has each frame's data energy for free)."""
+        pz, data, state = self.pz, self.data, it.fit
+        energies = [] if it.energy is None else None
+        blocks = []
+        for f in range(len(data.points)):
+            jac = pose_jacobians(pz.model, state.thetas[f], state.beta,
+                                 wrt=("theta", "beta") if self.free_beta else ("theta",))
+            dP = jac.dP_dtheta[:, :, pz.free_theta]
+            if self.free_beta:
+                dP = np.concatenate([dP, jac.dP_dbeta], axis=2)
+            e, blk = frame_blocks(pz.surf, jac.P, state.faces[f], state.barys[f],
+                                  data.points[f], data.normals[f], data.rays[f], self.tw[f],
+                                  dP, use_normals=pz.opt.use_normals)
+            blocks.append(blk)
+            if energies is not None:
+                energies.append(float(e.sum()))
+        if energies is not None:
+            it.energy, it.terms = pz._with_priors(state, data, sum(energies))
+        poses = [pose_prior(state.thetas[f], pz.lo, pz.hi, self.lp[f])
+                 for f in range(len(blocks))]
+        shape = shape_prior(state.beta, self.ls) if self.free_beta else None
+        return FitSystem(blocks, poses, shape)
+
+    # ---- the damped step -----------------------------------------------------------------
+    def solve(self, system: FitSystem, mu: float):
+        """The damped reduced system -> (FitStep, predicted decrease) or None (not finite).
+
+        Each point's u is eliminated by its damped 2 x 2 block (schur_point_kernel, the
+        damping of `damped_inverse`); what is left is block-arrow shaped, each frame's pose
+        block coupled to beta only: per frame a Cholesky of the damped pose block, then the
+        K x K system for beta, then the poses and the u by back-substitution. The pose
+        barrier (18) enters every frame's block, the shape prior (17) beta's, both
+        Marquardt-damped with the rest (engine.solve.lm.marquardt_damping)."""
+        pz = self.pz
+        free = pz.free_theta
+        Df = int(free.sum())
+        K = pz.model.K if self.free_beta else 0
+        Bbb, bb = np.zeros((K, K)), np.zeros(K)
+        if K:
+            Bbb += np.diag(system.shape.h)
+            bb += system.shape.g
+        reduced = []            # per frame (A^-1 as a function, C, g_pose, u-block inverses)
+        for blk, pose in zip(system.blocks, system.poses):
+            Ainv, C, g, inv, Sbb, gb = self._reduce_frame(blk, pose, mu, free, Df)
+            reduced.append((Ainv, C, g, inv))
+            Bbb += Sbb
+            bb += gb
+        dbeta = np.zeros(pz.model.K)
+        if K:
+            Bred = Bbb.copy()
+            Bred[np.diag_indices(K)] += marquardt_damping(np.diag(Bbb), mu)
+            rhs = bb.copy()
+            for Ainv, C, g, _ in reduced:
+                Bred -= C.T @ Ainv(C)
+                rhs -= C.T @ Ainv(g)
+            dbeta = -np.linalg.solve(Bred, rhs)
+        dthetas = np.zeros((len(reduced), pz.model.n_dofs))
+        du = []
+        # predicted decrease of the Gauss-Newton model: -(2 g.delta + delta^T H delta)
+        lin, quad = 0.0, 0.0
+        if K:
+            lin += float(system.shape.g @ dbeta)
+            quad += float(np.sum(system.shape.h * dbeta ** 2))
+        for f, (Ainv, C, g, inv) in enumerate(reduced):
+            dth = -Ainv(g + (C @ dbeta if K else 0.0))
+            dthetas[f, free] = dth
+            dx = np.concatenate([dth, dbeta]) if K else dth
+            blk = system.blocks[f]
+            Hd = blk["Hux"] @ dx                                  # (N, 2)
+            h = blk["gu"] + Hd
+            d = -np.stack([inv[0] * h[:, 0] + inv[1] * h[:, 1],
+                           inv[1] * h[:, 0] + inv[2] * h[:, 1]], axis=1)
+            du.append(d)
+            Huu = blk["Huu"]
+            quad += float(dx @ blk["Hxx"] @ dx + np.sum(
+                Huu[:, 0] * d[:, 0] ** 2 + 2 * Huu[:, 1] * d[:, 0] * d[:, 1]
+                + Huu[:, 2] * d[:, 1] ** 2) + 2 * np.sum(d * Hd))
+            lin += float(blk["gx"] @ dx + np.sum(blk["gu"] * d))
+            Jp = system.poses[f].J[free]
+            lin += float(system.poses[f].g[free] @ dth)
+            quad += float(np.sum((Jp * dth) ** 2))
+        if not (np.all(np.isfinite(dthetas)) and np.all(np.isfinite(dbeta))
+                and all(np.all(np.isfinite(d)) for d in du)):
+            return None
+        return FitStep(dthetas, dbeta, du), -(2.0 * lin + quad)
+
+    @staticmethod
+    def _reduce_frame(blk: dict, pose, mu: float, free, Df: int) -> tuple:
+        """One frame's share of the reduced system at damping mu: u eliminated (Schur
+        complement with inv = L L^T: Hux^T inv Hux = Y^T Y, Y = L^T Hux; the damping as
+        damped_inverse, compiled: schur_point_kernel), the pose barrier added, the pose
+        block damped and factored. Returns (A^-1 as a function, C (Df, K) the pose-shape
+        coupling, the pose gradient (Df,), the u-block inverses (3, N), the frame's shape
+        block (K, K) and shape gradient (K,))."""
+        Huu, Hux, gu = blk["Huu"], blk["Hux"], blk["gu"]
+        n_pts = len(Huu)
+        med = 0.05 * float(np.median(Huu[:, 0] + Huu[:, 2])) if n_pts else 0.0
+        inv = np.empty((3, n_pts))
+        Y = np.empty((2 * n_pts, Hux.shape[2]))
+        z = np.empty(2 * n_pts)
+        schur_point_kernel(Huu, Hux, gu, float(mu), med, DAMPING_FLOOR, inv, Y, z)
+        S = blk["Hxx"] - Y.T @ Y
+        g = blk["gx"] - Y.T @ z
+        # pose prior (18) on this frame's free joint DOFs
+        S[:Df, :Df] += np.diag(pose.h[free])
+        g[:Df] += pose.g[free]
+        A = S[:Df, :Df].copy()
+        A[np.diag_indices(Df)] += marquardt_damping(np.diag(A), mu)
+        try:
+            cf = sla.cho_factor(A, check_finite=True)
+            Ainv = lambda rhs, cf=cf: sla.cho_solve(cf, rhs)      # noqa: E731
+        except (np.linalg.LinAlgError, ValueError):
+            Ap = np.linalg.pinv(A)
+            Ainv = lambda rhs, Ap=Ap: Ap @ rhs                   # noqa: E731
+        return Ainv, S[:Df, Df:], g[:Df], inv, S[Df:, Df:], g[Df:]
+
+    # ---- the trial step ------------------------------------------------------------------
+    def apply(self, it: FitIterate, step: FitStep) -> FitIterate:
+        """The trial iterate of `step`, evaluated: poses and shape moved, each u moved by its
+        step (walking across triangle edges, or kept in its face when pz.walk_u is False),
+        then every u moved downhill in its own energy with the trial's pose and shape
+        (`u_steps` damped Gauss-Newton steps per point, engine.fit.energy.
+        refine_correspondences). With the pose held, each u_n touches only its own point's
+        terms, so this never raises E; it takes the tangential slide of the correspondences
+        that the linearised joint step cannot model (the surface's curvature), at the cost of
+        about two energy evaluations."""
+        pz, data, state = self.pz, self.data, it.fit
+        new = state.copy()
+        new.thetas = state.thetas + step.dthetas
+        new.beta = state.beta + step.dbeta
+        for f in range(len(step.du)):
+            if pz.walk_u:
+                new.faces[f], new.barys[f] = pz.surf.walk(state.faces[f], state.barys[f],
+                                                          step.du[f])
+            else:
+                new.barys[f] = state.barys[f] + step.du[f]
+        e_data = 0.0
+        for f in range(len(data.points)):
+            P1 = pz.surf.refine(pose_vertices(pz.model, new.thetas[f], new.beta))
+            new.faces[f], new.barys[f], e = refine_correspondences(
+                pz.surf, P1, new.faces[f], new.barys[f], data.points[f], data.normals[f],
+                data.rays[f], self.tw[f], steps=pz.opt.u_steps, walk=pz.walk_u,
+                use_normals=pz.opt.use_normals)
+            e_data += float(e.sum())
+        E, terms = pz._with_priors(new, data, e_data)
+        return FitIterate(new, E, terms)
+
+
+@dataclass(frozen=True, eq=False)
+class FitSystem:
+    """The personalisation LM's linearisation at one iterate: every frame's normal-equation
+    blocks (`point_blocks`), every frame's pose barrier (18) and the shape prior (17)
+    (engine.solve.priors; None while beta is fixed)."""
+
+    blocks: list
+    poses: list
+    shape: object = None
