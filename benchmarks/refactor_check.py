@@ -50,12 +50,10 @@ def run_fit(tmp: Path) -> dict:
     d = np.load(res, allow_pickle=False)
     r = json.loads(rep.read_text())
     out = {"fit.thetas": d["thetas"], "fit.beta": d["beta"]}
-    text = json.dumps(r)
     for key in ("rmse_mm", "mae_mm"):
         vals = _find(r, key)
         if vals:
             out[f"fit.{key[:-3]}"] = np.array(vals, float)
-    out["fit.report_keys"] = np.array(len(text))
     return out
 
 

@@ -155,7 +155,7 @@ def measure(tr, state, iterations: int, subject_iterations: int, between=None) -
     (between(): called after the joint stage, untimed)."""
     n_pcg = len(tr.pcg_log)
     t = time.perf_counter()
-    out = tr._joint_stage(state.copy(), Stage(1, iterations, "l2", JOINT), None, None, 0,
+    out = tr.nonlinear(state.copy(), Stage(1, iterations, "l2", JOINT), None, None, 0,
                           iterations, "bench")
     joint = time.perf_counter() - t
     attempts = max(len(tr.pcg_log) - n_pcg, 1)
@@ -166,7 +166,7 @@ def measure(tr, state, iterations: int, subject_iterations: int, between=None) -
         between()
     if subject_iterations:
         t = time.perf_counter()
-        tr._subject_stage(out, Stage(1, subject_iterations, "l2", SUBJECT), None, None, 0,
+        tr.nonlinear(out, Stage(1, subject_iterations, "l2", SUBJECT), None, None, 0,
                           subject_iterations, "bench")
         res["subject_s_per_iter"] = (time.perf_counter() - t) / subject_iterations
     return res

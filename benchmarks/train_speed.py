@@ -21,7 +21,7 @@ engine.fit.energy.frame_terms are exact for both solvers):
 
 Solvers, one iteration each: the same unit of work on both sides, a linearisation, its
 linear solve(s) and the trial evaluations until a step is accepted.
-  ours   Trainer._joint_stage: u eliminated by 2x2 Schur complements, the reduced system
+  ours   Trainer.nonlinear (joint stage): u eliminated by 2x2 Schur complements, the reduced system
          over (theta, beta, V, L) by matrix-free PCG (Ceres' ITERATIVE_SCHUR); seconds per
          accepted step = wall time of `--iterations` attempts / the accepted ones (a rejected
          attempt reuses the linearisation with more damping; seconds per attempt are
@@ -185,7 +185,7 @@ def time_ours(tr: Trainer, st, iterations: int, threads: int | None = None) -> d
 
     n_pcg = len(tr.pcg_log)
     t, c = time.perf_counter(), time.process_time()
-    out = tr._joint_stage(st.copy(), stage, progress, None, 0, iterations, "bench")
+    out = tr.nonlinear(st.copy(), stage, progress, None, 0, iterations, "bench")
     dt, dc = time.perf_counter() - t, time.process_time() - c
     # attempts made: one PCG solve each (model free, skin weights fixed); the stage may stop
     # early (its tolerance, or damping beyond 1e8)
@@ -202,7 +202,7 @@ def warm_up(threads: int) -> None:
     """One joint LM iteration on a tiny problem: loads the compiled kernels and the
     surface/kinematics caches, so the first timed scale does not pay for them."""
     tr, st = build(1, 2, 200, 2, threads=threads)
-    tr._joint_stage(st, Stage(1, 1, "l2", STAGE_FREE), None, None, 0, 1, "warm-up")
+    tr.nonlinear(st, Stage(1, 1, "l2", STAGE_FREE), None, None, 0, 1, "warm-up")
 
 
 class ScipyProblem:
@@ -210,7 +210,7 @@ class ScipyProblem:
 
     def __init__(self, tr: Trainer, st):
         self.tr, self.st = tr, st
-        self.lay = tr._layout(model=True, skin=False)
+        self.lay = tr.layout(model=True, skin=False)
         self.n_pts = [len(b) for bs in st.barys for b in bs]
         self.n_u = 2 * sum(self.n_pts)
         self.ls = tr.shape_weights()                  # (S K,) per subject, as the energy

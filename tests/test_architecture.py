@@ -36,6 +36,10 @@ def test_import_contracts_are_kept():
 @pytest.mark.parametrize("where, line, says", [
     ("engine/model/joint_limits.py", "from handstudio.engine.fit import personalize",
      "handstudio.engine.model is not allowed to import handstudio.engine.fit"),
+    ("engine/solve/lm.py", "from handstudio.engine.fit import personalize",
+     "handstudio.engine.solve is not allowed to import handstudio.engine.fit"),
+    ("engine/learn/trainer.py", "from handstudio.engine.learn import distributed",
+     "handstudio.engine.learn.trainer -> handstudio.engine.learn.distributed"),
     ("app/panels/live_panel.py", "from handstudio.app.controllers import live",
      "handstudio.app.panels is not allowed to import handstudio.app.controllers"),
     ("app/controllers/pose.py", "from handstudio.app import main_window",

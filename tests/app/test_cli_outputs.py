@@ -26,14 +26,14 @@ def never_fit(monkeypatch):
     first."""
     import handstudio.engine.evaluate.protocol
     import handstudio.engine.fit.subject
-    import handstudio.engine.learn.trainer
+    import handstudio.engine.learn.training
 
     def boom(*_a, **_k):
         raise AssertionError("the work started before the output path was checked")
 
     monkeypatch.setattr(handstudio.engine.fit.subject, "fit_subject", boom)
     monkeypatch.setattr(handstudio.engine.evaluate.protocol, "evaluate", boom)
-    monkeypatch.setattr(handstudio.engine.learn.trainer, "train_model", boom)
+    monkeypatch.setattr(handstudio.engine.learn.training, "train_model", boom)
 
 
 def test_fit_refuses_bad_outputs_before_fitting(tmp_path, capsys, never_fit):

@@ -1,4 +1,4 @@
-"""Fit > Train model on dataset: engine.learn.trainer.train_model over the dataset panel's subjects
+"""Fit > Train model on dataset: engine.learn.training.train_model over the dataset panel's subjects
 in a child process, with progress, cancel, and the learned model becoming the session's."""
 from __future__ import annotations
 

@@ -10,8 +10,10 @@ from handstudio.engine.data.frame import Frame
 from handstudio.engine.fit.energy import TermWeights, frame_terms
 from handstudio.engine.fit.schedules import Stage
 from handstudio.engine.fit.subject import default_options
+from handstudio.engine.learn.reduced_system import adjoint_product, forward_product
 from handstudio.engine.learn.trainer import (Trainer, TrainOptions, initial_model, load_checkpoint,
-                                             save_checkpoint, train_model)
+                                             save_checkpoint)
+from handstudio.engine.learn.training import train_model
 from handstudio.engine.model.kinematics import pose_vertices
 from handstudio.engine.model.template import load_template
 from handstudio.engine.surface.loop import surface_for
@@ -59,13 +61,13 @@ def test_model_jacobian_operator_matches_finite_differences(template):
     st.V[1] = rng.normal(scale=1e-3, size=st.V[1].shape)
     st.L[1] = rng.normal(scale=1e-3, size=st.L[1].shape)
     st.betas[0] = [1.02, 0.7]
-    lin = tr._linearize(st, "l2")
+    lin = tr.linearize(st, "l2")
     frames, lay = lin.frames, lin.layout
     fr = frames[0]
     pV = rng.normal(size=st.V.shape)
     pL = rng.normal(size=st.L.shape)
     px = np.zeros(lay.Df + lay.K)
-    J = tr._fwd(fr, pV, pL, px)
+    J = forward_product(fr, pV, pL, px, None, tr.skin)
 
     def resid(V, L):
         m = template.with_basis(V, L)
@@ -80,7 +82,7 @@ def test_model_jacobian_operator_matches_finite_differences(template):
     assert np.abs(fd - J).max() <= 1e-5 * np.abs(J).max()
     # the adjoint is the transpose: <z, J p> = <J^T z, p>
     z = rng.normal(size=J.shape)
-    gV, gL, gx = tr._adj(fr, z)
+    gV, gL, gx, _ = adjoint_product(fr, z, template.n_bones, tr.skin)
     assert np.isclose(np.sum(z * J), np.sum(gV * pV) + np.sum(gL * pL), rtol=1e-9)
 
 
@@ -133,7 +135,7 @@ def test_checkpoint_round_trip(template, tmp_path):
 
 
 def test_joint_lm_weighs_the_shape_prior_as_the_energy_does(template):
-    """The joint LM's shape prior weights (Trainer.shape_weights, used by _joint_stage for
+    """The joint LM's shape prior weights (Trainer.shape_weights, used by Trainer.priors for
     the reduced system's gradient and curvature) are the prior the energy evaluates, subject
     by subject (a weight from the total point count was S times too stiff)."""
     subjects = _subjects(template, S=2, F=1, n=120)

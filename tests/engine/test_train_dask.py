@@ -14,8 +14,9 @@ from handstudio.engine.data import synth
 from handstudio.engine.data.frame import Frame
 from handstudio.engine.fit.schedules import Stage
 from handstudio.engine.fit.subject import default_options
-from handstudio.engine.learn.distributed import DaskTrainer, shard_ranges
-from handstudio.engine.learn.trainer import TrainOptions, Trainer, train_model
+from handstudio.engine.learn.distributed import DaskTrainer, block_parts, block_sum, shard_ranges
+from handstudio.engine.learn.trainer import TrainOptions, Trainer
+from handstudio.engine.learn.training import train_model
 from handstudio.engine.model.template import load_template
 
 SCHED = (Stage(1, 2, "cauchy", ("theta", "beta")),
@@ -96,19 +97,19 @@ def test_dask_training_reaches_the_threaded_energy(template, data, options, clie
         return 2 * 8 * (lay.nth + lay.nb + 2 * (lay.n - lay.o_model))   # the model per block
 
     per_iter = m2.meta["dask"]["bytes_per_pcg_iteration"]
-    assert moved(tr._layout(model=True)) < per_iter < moved(tr._layout(model=True, skin=True))
+    assert moved(tr.layout(model=True)) < per_iter < moved(tr.layout(model=True, skin=True))
 
 
 def test_reduced_vector_slices_round_trip(template, data, options, client):
     subjects, thetas = data
     tr = DaskTrainer(template, subjects, options, client=client)
     try:
-        lay = tr._layout(model=True, skin=True)
+        lay = tr.layout(model=True, skin=True)
         v = np.random.default_rng(0).normal(size=lay.n)
-        parts = tr._parts(lay, v)
+        parts = block_parts(lay, tr.ranges, v)
         assert len(parts) == 2 and sum(len(p) for p in parts) == lay.o_model + 2 * (lay.n - lay.o_model)
         # the model part is summed over blocks: two copies of it come back doubled
-        back = tr._assemble(lay, parts)
+        back = block_sum(lay, tr.ranges, parts)
         assert np.array_equal(back[:lay.o_model], v[:lay.o_model])
         assert np.allclose(back[lay.o_model:], 2 * v[lay.o_model:])
     finally:

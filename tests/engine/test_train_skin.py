@@ -11,7 +11,10 @@ from handstudio.engine.data.frame import Frame
 from handstudio.engine.fit.energy import TermWeights, frame_terms
 from handstudio.engine.fit.schedules import Stage
 from handstudio.engine.fit.subject import default_options
-from handstudio.engine.learn.trainer import Trainer, TrainOptions, load_checkpoint, save_checkpoint, train_model
+from handstudio.engine.learn.reduced_system import adjoint_product, forward_product, project_out_u
+from handstudio.engine.learn.trainer import Trainer, TrainOptions, load_checkpoint, save_checkpoint
+from handstudio.engine.learn.training import train_model
+from tests.engine.train_reference import adjoint_numpy, forward_numpy
 from handstudio.engine.fit.schedules import ALGORITHM_1
 from handstudio.engine.model.kinematics import pose_vertices
 from handstudio.engine.model.template import load_template
@@ -68,14 +71,14 @@ def test_skin_jacobian_matches_finite_differences(template):
     st.V[1] = rng.normal(scale=1e-3, size=st.V[1].shape)
     st.betas[0] = [1.02, 0.7]
     st.weights = _perturbed_weights(template, 0.3, 5)
-    lay = tr._layout(model=True, skin=True)
+    lay = tr.layout(model=True, skin=True)
     assert lay.nw == int((template.weights > 0).sum()) and lay.n == lay.o_w + lay.nw
-    frames = tr._linearize(st, "l2", lay).frames
+    frames = tr.linearize(st, "l2", lay).frames
     fr = frames[0]
     pw = rng.normal(size=lay.nw)
     px = np.zeros(lay.Df + lay.K)
-    J = tr._fwd(fr, None, None, px, pw)
-    sm, sb = tr.sup_m, tr.sup_b
+    J = forward_product(fr, None, None, px, pw, tr.skin)
+    sm, sb = tr.skin.m, tr.skin.b
     a0 = np.log(st.weights[sm, sb])
 
     def resid(a):
@@ -96,13 +99,13 @@ def test_skin_jacobian_matches_finite_differences(template):
     z = rng.normal(size=J.shape)
     pV = rng.normal(size=st.V.shape)
     pL = rng.normal(size=st.L.shape)
-    Jall = tr._fwd(fr, pV, pL, px, pw)
-    gV, gL, gx, gw = tr._adj_all(fr, z, model=True, skin=True)
+    Jall = forward_product(fr, pV, pL, px, pw, tr.skin)
+    gV, gL, gx, gw = adjoint_product(fr, z, template.n_bones, tr.skin, model=True, skin_free=True)
     assert np.isclose(np.sum(z * Jall), np.sum(gV * pV) + np.sum(gL * pL) + np.sum(gw * pw),
                       rtol=1e-9)
     # the pose and shape columns (frame_terms' own J_x) against finite differences
     px = rng.normal(size=lay.Df + lay.K)
-    Jx = tr._fwd(fr, None, None, px, None)
+    Jx = forward_product(fr, None, None, px, None, tr.skin)
 
     def resid_x(q):
         th = st.thetas[0][0].copy()
@@ -117,11 +120,11 @@ def test_skin_jacobian_matches_finite_differences(template):
     fd = (resid_x(h * px) - resid_x(-h * px)) / (2 * h)
     assert np.abs(fd - Jx).max() <= 1e-5 * np.abs(Jx).max()
     # the skin prior's residuals and Jacobian: r_m = sqrt(w) (sum_b exp(a_bm) - 1)
-    rs, Js = tr._skin_jacobian(st)
+    rs, Js = tr.skin_jacobian(st)
     assert np.isclose(np.sum(rs ** 2), tr.skin_energy(st), rtol=1e-12)
 
     def prior(a):
-        return np.sqrt(tr.w_skin) * (tr.skin_rows @ np.exp(a) - 1.0)
+        return np.sqrt(tr.skin.weight) * (tr.skin.rows @ np.exp(a) - 1.0)
 
     fd = (prior(a0 + h * pw) - prior(a0 - h * pw)) / (2 * h)
     assert np.allclose(Js @ pw, fd, rtol=1e-7, atol=1e-9 * np.abs(fd).max())
@@ -207,9 +210,9 @@ def test_dilated_support_adds_the_neighbours_bones(template):
     sched = (Stage(1, 2, "gm", ("theta", "beta", "skin")),)
     t0 = Trainer(template, subjects, _options(template, sched))
     t1 = Trainer(template, subjects, _options(template, sched, skin_dilate=1))
-    assert t1.n_w > t0.n_w
-    assert np.allclose(t1.w0.sum(axis=1), 1.0)
-    assert np.all(t1.w0[t1.sup_m, t1.sup_b] > 0)
+    assert t1.skin.n > t0.skin.n
+    assert np.allclose(t1.skin.w0.sum(axis=1), 1.0)
+    assert np.all(t1.skin.alpha(t1.skin.w0) > 0)
 
 
 def test_interrupted_skin_training_resumes_to_the_same_weights(template, tmp_path):
@@ -248,16 +251,18 @@ def test_compiled_frame_products_match_the_array_code(template):
     st.weights = _perturbed_weights(template, 0.3, 1)
     rng = np.random.default_rng(4)
     for model, skin in ((True, True), (True, False), (False, True), (False, False)):
-        lay = tr._layout(model=model, skin=skin)
-        fr = tr._linearize(st, "gm", lay).frames[0]
+        lay = tr.layout(model=model, skin=skin)
+        fr = tr.linearize(st, "gm", lay).frames[0]
         pV = rng.normal(size=st.V.shape) if model else None
         pL = rng.normal(size=st.L.shape) if model else None
-        pw = rng.normal(size=tr.n_w) if skin else None
+        pw = rng.normal(size=tr.skin.n) if skin else None
         px = rng.normal(size=lay.Df + lay.K)
-        y, y0 = tr._fwd(fr, pV, pL, px, pw), tr._fwd_numpy(fr, pV, pL, px, pw)
+        y = forward_product(fr, pV, pL, px, pw, tr.skin)
+        y0 = forward_numpy(fr, pV, pL, px, pw, tr.skin)
         assert np.allclose(y, y0, rtol=1e-10, atol=1e-12 * np.abs(y0).max())
         z = rng.normal(size=y.shape)
-        for a, b in zip(tr._adj_all(fr, z, model, skin), tr._adj_numpy(fr, z, model, skin)):
+        for a, b in zip(adjoint_product(fr, z, template.n_bones, tr.skin, model, skin),
+                        adjoint_numpy(fr, z, tr.skin, model, skin)):
             assert (a is None) == (b is None)
             if a is not None:
                 assert np.allclose(a, b, rtol=1e-10, atol=1e-12 * np.abs(b).max())
@@ -265,6 +270,6 @@ def test_compiled_frame_products_match_the_array_code(template):
     from handstudio.engine.learn.kernels import schur_project
 
     inv = np.ascontiguousarray(damped_inverse(fr["blocks"]["Huu"], 1e-2)[0])
-    ref = tr._proj(fr, z, inv)
+    ref = project_out_u(fr, z, inv)
     schur_project(z, fr["Ju"], inv)
     assert np.allclose(z, ref, rtol=1e-12, atol=1e-14)

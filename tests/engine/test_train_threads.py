@@ -11,7 +11,10 @@ from handstudio.engine.data.frame import Frame
 from handstudio.engine.fit.schedules import Stage
 from handstudio.engine.fit.subject import default_options
 from handstudio.engine.learn.arap import arap_residual_jacobian
+from handstudio.engine.learn.executor import chunks
+from handstudio.engine.learn.reduced_system import product, reduced_system
 from handstudio.engine.learn.trainer import Trainer, TrainOptions, fingerprint
+from tests.engine.train_reference import stencil_matrix_numpy
 from handstudio.engine.model.template import load_template
 
 FREE = ("theta", "beta", "model", "skin")
@@ -55,10 +58,10 @@ def _with_threads(tr, n):
 
 def _system(tr, st, model=True, skin=True):
     """The joint LM's steps at mu = 1e-3: (linearisation, reduced system, the step)."""
-    lin = tr._linearize(st, "gm", tr._layout(model=model, skin=skin))
-    ls = tr.shape_weights()
-    system = tr._reduced_system(st, lin, tr._frame_sums(lin, 1e-3), ls)
-    step = tr._solve(st, lin, 1e-3, ls, [1.0])
+    lin = tr.linearize(st, "gm", tr.layout(model=model, skin=skin))
+    priors = tr.priors(st, lin.layout)
+    system = reduced_system(lin, tr.frame_sums(lin, 1e-3), *priors, tr.skin)
+    step = tr.joint_step(lin, 1e-3, priors, [1.0])
     return lin, system, step
 
 
@@ -77,9 +80,9 @@ def test_threaded_gradient_and_hessian_products_equal_the_serial_ones(problem):
     for _ in range(3):
         p = rng.normal(size=lay.n)
         _with_threads(tr, 1)
-        h1 = tr._product(lin1, s1, p)
+        h1 = product(lin1, s1, p, tr)
         _with_threads(tr, 2)
-        h2, h2b = tr._product(lin2, s2, p), tr._product(lin2b, s2b, p)
+        h2, h2b = product(lin2, s2, p, tr), product(lin2b, s2b, p, tr)
         assert np.abs(h1).max() > 0
         assert np.abs(h2 - h1).max() <= 1e-12 * np.abs(h1).max()
         assert np.array_equal(h2, h2b)
@@ -95,7 +98,7 @@ def test_threaded_joint_stage_matches_the_serial_one(problem):
     stage = Stage(1, 3, "gm", FREE)
     E = {}
     for n in (1, 2, 2):
-        out = _with_threads(tr, n)._joint_stage(st.copy(), stage, None, None, 0, 3, "t")
+        out = _with_threads(tr, n).nonlinear(st.copy(), stage, None, None, 0, 3, "t")
         E.setdefault(n, []).append((tr.energy(out, "gm")[0], out.V.copy(), out.weights.copy()))
     E0 = tr.energy(st, "gm")[0]
     (e1, V1, w1), (e2, V2, w2), (e2b, V2b, w2b) = E[1][0], E[2][0], E[2][1]
@@ -112,8 +115,8 @@ def test_threaded_subject_stage_energy_and_discrete_update_equal_the_serial_ones
     for n in (1, 2):
         _with_threads(tr, n)
         s = st.copy()
-        s = tr._subject_stage(s, stage, None, None, 0, 3, "t")
-        changed = tr._discrete(s, "gm")
+        s = tr.nonlinear(s, stage, None, None, 0, 3, "t")
+        changed = tr.discrete_update(s, "gm")
         outs.append((tr.energy(s, "gm"), s, changed))
     (E1, t1, d1), s1, c1 = outs[0]
     (E2, t2, d2), s2, c2 = outs[1]
@@ -134,16 +137,16 @@ def test_thread_count_is_not_part_of_the_run_identity(problem, template):
     assert fingerprint(subjects, a) == fingerprint(subjects, b)
     assert _with_threads(tr, 3).n_threads == 3
     assert _with_threads(tr, 0).n_threads >= 1
-    chunks = _with_threads(tr, 3)._chunks(10)
-    assert chunks == [(0, 3), (3, 6), (6, 10)]
-    assert _with_threads(tr, 4)._chunks(2) == [(0, 1), (1, 2)]
+    assert _with_threads(tr, 3).pool.chunks(10) == [(0, 3), (3, 6), (6, 10)]
+    assert _with_threads(tr, 4).pool.chunks(2) == [(0, 1), (1, 2)]
+    assert chunks(5, 1) == [(0, 5)] and chunks(0, 3) == [(0, 0)]
 
 
 def test_compiled_stencil_rows_equal_the_sparse_product(problem):
     tr, st = problem
     stc = tr.surf.stencils(st.faces[1][2], st.barys[1][2])
-    fr = tr._linearize(st, "gm", tr._layout()).frames[5]
-    ref = tr._stencil_matrix_numpy(stc).toarray()
+    fr = tr.linearize(st, "gm", tr.layout()).frames[5]
+    ref = stencil_matrix_numpy(tr.surf, stc).toarray()
     got = fr["C9"].toarray()
     assert got.shape == ref.shape and np.abs(ref).max() > 0
     assert np.allclose(got, ref, rtol=1e-12, atol=1e-14)

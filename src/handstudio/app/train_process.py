@@ -1,4 +1,4 @@
-"""Run engine.learn.trainer.train_model in a child process (spawned), like app.fit_process.
+"""Run engine.learn.training.train_model in a child process (spawned), like app.fit_process.
 
 Protocol (plain data): the job dict (template, subjects (lists of Frames), options
 (TrainOptions), groups, names, init, checkpoint_path, and on Dask scheduler (an address)
@@ -24,7 +24,7 @@ def child_main(job: dict, queue, cancel, result_path: str) -> None:
 
 def _train(job: dict, queue, cancel, result_path: str) -> None:
     from handstudio.engine.core.cancel import Cancelled
-    from handstudio.engine.learn.trainer import train_model
+    from handstudio.engine.learn.training import train_model
     from handstudio.engine.model.hand_model import save_model
 
     def progress(step, total, info):

@@ -19,7 +19,7 @@ show); cancel() sets `token` (engine.core.cancel.CancelToken) that work() hands 
 
     FitWorker(model, frame_refs, init, beta, options)   engine.fit.subject.fit_subject (in a
                                                          child process, app.fit_process)
-    TrainWorker(template, subject_refs, options, ...)    engine.learn.trainer.train_model (in a child
+    TrainWorker(template, subject_refs, options, ...)    engine.learn.training.train_model (in a child
                                                          process, app.train_process; threads
                                                          or Dask)
     app.dataset_worker.FitAllWorker                      engine.fit.dataset.fit_dataset (Fit all
@@ -330,7 +330,7 @@ class FitWorker(ProcessWorker):
 
 
 class TrainWorker(ProcessWorker):
-    """Learn a model over the dataset (engine.learn.trainer.train_model) in a spawned child process
+    """Learn a model over the dataset (engine.learn.training.train_model) in a spawned child process
     (app.train_process); this worker's thread only relays its messages, so the GUI keeps its
     GIL. subjects: one list of FrameRefs per subject (loaded on this thread).
 

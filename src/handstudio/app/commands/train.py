@@ -64,7 +64,8 @@ def run(args) -> int:
     from handstudio.engine.data.recording import read_dataset
     from handstudio.engine.fit.schedules import algorithm1
     from handstudio.engine.fit.subject import default_options
-    from handstudio.engine.learn.trainer import TrainOptions, train_model
+    from handstudio.engine.learn.trainer import TrainOptions
+    from handstudio.engine.learn.training import train_model
     from handstudio.engine.model.hand_model import save_model
     from handstudio.engine.model.template import load_template
 

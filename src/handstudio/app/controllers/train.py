@@ -1,4 +1,4 @@
-"""Fit > Train model on dataset: engine.learn.trainer.train_model over every subject with
+"""Fit > Train model on dataset: engine.learn.training.train_model over every subject with
 frames (app.workers.TrainWorker, a child process); the learned model becomes the session's.
 A cancelled training resumes from its checkpoint when run again. The dialog also asks where
 it runs (app.session.ClusterChoice, kept by app.settings.cluster_choice): the threads of

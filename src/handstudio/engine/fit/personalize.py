@@ -332,7 +332,8 @@ class Personalizer:
         def accepted(it, _total, info):
             history.append((it0 + it, info["energy"]))
             if progress is not None:
-                progress(it0 + it, total_iters, {"stage": stage_name, **info})
+                progress(it0 + it, total_iters, {"stage": stage_name, **info,
+                                                 "iteration": it0 + it})
 
         try:
             res = levenberg_marquardt(problem, FitIterate(state), lm_stage, cancel, accepted)

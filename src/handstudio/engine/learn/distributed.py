@@ -5,7 +5,7 @@
         state = trainer.run(trainer.initial_state("rigid"))
         trainer.close()
 
-(engine.learn.trainer.train_model(..., scheduler=, workers=) does this, with checkpoints.)
+(engine.learn.training.train_model(..., scheduler=, workers=) does this, with checkpoints.)
 
 The subjects are cut into contiguous blocks, balanced by points, one per worker. Each
 block is a TrainShard, a Dask actor living on its worker: it holds the block's frames, their
@@ -47,8 +47,8 @@ import numpy as np
 
 from handstudio.engine.core.cancel import Cancelled, is_cancelled
 from handstudio.engine.core.errors import HandStudioError
-from handstudio.engine.fit.personalize import make_frames
-from handstudio.engine.learn.joint import FrameSums, Layout, Linearization
+from handstudio.engine.fit.personalize import Personalizer, make_frames
+from handstudio.engine.learn.reduced_system import FrameSums, Layout, Linearization
 from handstudio.engine.learn.trainer import Trainer, TrainOptions, TrainState
 
 MAX_RECOVERIES = 3       # lost workers survived per LocalOpt before giving up
@@ -67,6 +67,33 @@ def shard_ranges(counts, n: int) -> list:
         cuts.append(min(max(c, cuts[-1] + 1), S - (n - k)))
     cuts.append(S)
     return [(cuts[k], cuts[k + 1]) for k in range(n)]
+
+
+def block_parts(lay: Layout, ranges, v: np.ndarray) -> list:
+    """A reduced vector v (n,) cut for the shards: per block (s0, s1) of `ranges` its slice
+    [the block's frames' poses | its subjects' shapes | the model and skin part]."""
+    S = len(lay.th_off)
+    out = []
+    for s0, s1 in ranges:
+        th = slice(lay.th_off[s0], lay.th_off[s1] if s1 < S else lay.nth)
+        out.append(np.concatenate([v[th], v[lay.nth + s0 * lay.K:lay.nth + s1 * lay.K],
+                                   v[lay.o_model:]]))
+    return out
+
+
+def block_sum(lay: Layout, ranges, parts) -> np.ndarray:
+    """The inverse of `block_parts` for sums (n,): each block's pose and shape slices put in
+    place, the model and skin parts added in block order."""
+    S = len(lay.th_off)
+    v = np.zeros(lay.n)
+    for (s0, s1), p in zip(ranges, parts):
+        a = lay.th_off[s0]
+        b = lay.th_off[s1] if s1 < S else lay.nth
+        nb = (s1 - s0) * lay.K
+        v[a:b] = p[:b - a]
+        v[lay.nth + s0 * lay.K:lay.nth + s1 * lay.K] = p[b - a:b - a + nb]
+        v[lay.o_model:] += p[b - a + nb:]
+    return v
 
 
 def _nbytes(obj) -> int:
@@ -143,7 +170,7 @@ class TrainShard:
 
     @_timed
     def discrete(self, kernel: str, only_samples: bool = False) -> int:
-        return self.tr._discrete(self.state, kernel, only_samples)
+        return self.tr.discrete_update(self.state, kernel, only_samples)
 
     @_timed
     def terms(self, kernel: str, trial: bool = False, dists: bool = False) -> tuple:
@@ -157,8 +184,8 @@ class TrainShard:
         from handstudio.engine.core.cluster import event_token
 
         st = self.state
-        fit, E = self.tr._personalize(self.tr.model_of(st), st, s, stage, it0, total, name,
-                                      event_token(event))
+        pz = Personalizer(self.tr.model_of(st), self.tr.opt.fit)
+        fit, E = self.tr._personalize(pz, st, s, stage, it0, total, name, event_token(event))
         st.thetas[s], st.betas[s] = fit.thetas, fit.beta
         st.faces[s], st.barys[s] = fit.faces, fit.barys
         return fit.thetas, np.array(fit.beta), E
@@ -166,7 +193,7 @@ class TrainShard:
     @_timed
     def linearize(self, kernel: str, model_free: bool, skin_free: bool) -> int:
         self.lin = None          # the previous linearisation goes before the next is built
-        lay = self.tr._layout(model=model_free, skin=skin_free)
+        lay = self.tr.layout(model=model_free, skin=skin_free)
         self.lin = Linearization(self.tr._linearize_frames(self.state, kernel, lay), lay,
                                  self.tr.weights_of(self.state))
         return len(self.lin.frames)
@@ -175,17 +202,17 @@ class TrainShard:
     def sums(self, mu: float) -> tuple:
         """The block's FrameSums at damping mu as arrays (g, diag, pose (F_b, Df, Df),
         shape (S_b, K, K), skin)."""
-        s = self.tr._frame_sums(self.lin, mu)
+        s = self.tr.frame_sums(self.lin, mu)
         return s.g, s.diag, np.array(s.pose), s.shape, s.skin
 
     @_timed
     def product(self, p) -> np.ndarray:
-        return self.tr._frames_product(self.lin, p)
+        return self.tr.frames_product(self.lin, p)
 
     @_timed
     def u_steps(self, x) -> tuple:
         """The block's u steps for x (kept here) -> (quadratic, linear term)."""
-        self.dus, quad, lin_u = self.tr._frames_u_steps(self.lin, x)
+        self.dus, quad, lin_u = self.tr.frames_u_steps(self.lin, x)
         return quad, lin_u
 
     @_timed
@@ -473,7 +500,7 @@ class DaskTrainer(Trainer):
                 out.extend(ds)
         return terms, (out if dists else None)
 
-    def _discrete(self, state, kernel, only_samples=False) -> int:
+    def discrete_update(self, state, kernel, only_samples=False) -> int:
         return int(sum(self._call("discrete", (kernel, only_samples))))
 
     def _subject_stage(self, state, stage, progress, cancel, it0, total, name):
@@ -507,37 +534,15 @@ class DaskTrainer(Trainer):
         return super()._joint_stage(state, stage, progress, cancel, it0, total, name)
 
     # ---- the joint LM's frame work on the shards ------------------------------------------
-    def _parts(self, lay: Layout, v) -> list:
-        """v (n,) -> per shard its slice [block poses | block shapes | model and skin]."""
-        out = []
-        for s0, s1 in self.ranges:
-            th = slice(lay.th_off[s0], lay.th_off[s1] if s1 < len(self.counts) else lay.nth)
-            out.append(np.concatenate([v[th], v[lay.nth + s0 * lay.K:lay.nth + s1 * lay.K],
-                                       v[lay.o_model:]]))
-        return out
-
-    def _assemble(self, lay: Layout, parts) -> np.ndarray:
-        """The inverse of _parts for sums: pose and shape slices placed, the model and
-        skin parts added in block order."""
-        v = np.zeros(lay.n)
-        for (s0, s1), p in zip(self.ranges, parts):
-            a = lay.th_off[s0]
-            b = lay.th_off[s1] if s1 < len(self.counts) else lay.nth
-            nb = (s1 - s0) * lay.K
-            v[a:b] = p[:b - a]
-            v[lay.nth + s0 * lay.K:lay.nth + s1 * lay.K] = p[b - a:b - a + nb]
-            v[lay.o_model:] += p[b - a + nb:]
-        return v
-
     def _linearize_frames(self, state, kernel, lay: Layout):
         self._call("linearize", (kernel, lay.model_free, lay.skin_free))
         return None
 
-    def _frame_sums(self, lin: Linearization, mu) -> FrameSums:
+    def frame_sums(self, lin: Linearization, mu) -> FrameSums:
         lay = lin.layout
         res = self._call("sums", (float(mu),))
-        g = self._assemble(lay, [r[0] for r in res])
-        diag = self._assemble(lay, [r[1] for r in res])
+        g = block_sum(lay, self.ranges, [r[0] for r in res])
+        diag = block_sum(lay, self.ranges, [r[1] for r in res])
         pose = [blk for r in res for blk in r[2]]
         shape = np.zeros((len(self.counts), lay.K, lay.K))
         skin = None
@@ -547,19 +552,19 @@ class DaskTrainer(Trainer):
                 skin = r[4].copy() if skin is None else skin + r[4]
         return FrameSums(g, diag, pose, shape, skin)
 
-    def _frames_product(self, lin: Linearization, p) -> np.ndarray:
-        parts = self._parts(lin.layout, p)
-        return self._assemble(lin.layout, self._call("product", [(q,) for q in parts]))
+    def frames_product(self, lin: Linearization, p) -> np.ndarray:
+        parts = block_parts(lin.layout, self.ranges, p)
+        return block_sum(lin.layout, self.ranges, self._call("product", [(q,) for q in parts]))
 
-    def _frames_u_steps(self, lin: Linearization, x) -> tuple:
+    def frames_u_steps(self, lin: Linearization, x) -> tuple:
         quad, lin_u = 0.0, 0.0
-        for q, lu in self._call("u_steps", [(q,) for q in self._parts(lin.layout, x)]):
+        for q, lu in self._call("u_steps", [(q,) for q in block_parts(lin.layout, self.ranges, x)]):
             quad += q
             lin_u += lu
         return None, quad, lin_u
 
     def _trial(self, state, x, dus, lin: Linearization) -> TrainState:
-        self._call("make_trial", [(q,) for q in self._parts(lin.layout, x)])
+        self._call("make_trial", [(q,) for q in block_parts(lin.layout, self.ranges, x)])
         self._pending = self._moved(state, x, lin.layout)
         return self._pending
 

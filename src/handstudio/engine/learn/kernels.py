@@ -1,4 +1,4 @@
-"""Compiled per-frame products of the training LM's reduced system (engine.learn.trainer).
+"""Compiled per-frame products of the training LM's reduced system (engine.learn.reduced_system).
 
 The joint LM of engine.learn.trainer solves the reduced normal equations (J^T P J + D) p = -g by
 matrix-free PCG, where per frame J maps the reduced step p = (px: the frame's pose and
@@ -15,8 +15,9 @@ projection that eliminates each u (2x2). One product per frame and PCG iteration
 with Jx2 (N R, X) the frame's pose/shape Jacobian (frame_terms), G9 (N, R, 9) d r / d(S,
 S_v, S_w), C9 (3N, M) CSR the stencils (row 3 n + t), R_m the skinning blend (M, 3, 3), W
 (M, B) CSR the subtree weights and Rd (B, 3, 3) the joint terms of engine.model.kinematics, Xw
-(n_w, 3) = dp_{m_i} / da_i. The numpy version of the same products is Trainer._fwd /
-Trainer._adj_all; tests compare the two. stencil_rows builds the frames' C9 (the sparse
+(n_w, 3) = dp_{m_i} / da_i. engine.learn.reduced_system.forward_product and adjoint_product
+call these; tests compare them with array code (tests/engine/train_reference.py).
+stencil_rows builds the frames' C9 (the sparse
 product W1 @ S1 without scipy's per-frame overhead).
 """
 from __future__ import annotations
@@ -234,7 +235,8 @@ def stencil_rows(idx, w, dw, s_ptr, s_idx, s_val, M):  # pragma: no cover - comp
 
 
 def frame_arrays(fr: dict) -> tuple:
-    """The kernel arguments of one linearised frame (engine.learn.trainer's frame dict)."""
+    """The kernel arguments of one linearised frame (engine.learn.trainer.Trainer.linearize's
+    frame dict)."""
     C9, W = fr["C9"], fr["W"]
     M = fr["blend"].shape[0]
     if W is None:
