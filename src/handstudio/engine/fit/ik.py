@@ -19,10 +19,12 @@ phalanx. `fingertips(model)` lists them.
 Solver: projected Levenberg-Marquardt (damped Gauss-Newton) on the analytic Jacobian
     d g_b / d theta_j = w_j x (g_b - o_j)       (j in C)
 with w_j the world axis of DOF j and o_j a point on it (as engine.model.kinematics.Pose.dof_axes,
-dof_origins; the same derivative as PoseJacobians.dJ_dtheta). Each iteration fixes the DOFs
-that sit on a limit with the gradient pointing out of the box, takes a damped step on the
-others, clips the result into the box and keeps it only if the distance went down (else
-the damping grows). When the target is out of reach the residual stays large and
+dof_origins; the same derivative as PoseJacobians.dJ_dtheta), run by the engine's one LM
+loop (engine.solve.lm over a `_ChainProblem`). Each linearisation fixes the DOFs that sit
+on a limit with the gradient pointing out of the box; each trial takes a step on the others,
+damped by Levenberg's lam I (lam = mu x the largest diagonal entry of J^T J at the start,
+mu from `damping` on, by Nielsen's update), clips the result into the box and keeps it only
+if the distance went down (else the damping grows). When the target is out of reach the residual stays large and
 Gauss-Newton converges only linearly, so the last steps use the full Hessian
 J^T J + sum_k r_k d2 g_k, with the exact second derivatives
     d2 g_b / d theta_u d theta_d = w_u x (w_d x (g_b - o_d))    (u nearer the root than d)
@@ -32,9 +34,10 @@ give the thumb corner minima, so a solve stuck on a limit short of the target is
 once from the middle of the limit box (`solve_ik`, `restart`).
 Speed: one full FK pass per solve fixes everything above the chain; each trial step then
 walks only the chain's few bones in a compiled kernel (`_chain_kernel`: position,
-Jacobian and second derivatives together). Measured on the template (2 shared cores,
-load ~4): a drag step (warm start, target a few mm on) 0.2 ms median, 0.6 ms p95; a
-target out of reach 0.9 ms median, 1.6 ms p95.
+Jacobian and second derivatives together). Measured on the template (one pinned core of 2
+shared ones, load ~7): a drag step (warm start, target a few mm on) 0.14 ms median, 0.2 ms
+p95; a target out of reach 0.95 ms median, 1.6 ms p95 (the one LM loop's bookkeeping costs
+about 10 % and 20 % of that over the loop the IK had of its own).
 """
 from __future__ import annotations
 
@@ -391,7 +394,7 @@ def solve_ik(model: HandModel, theta, joint: int, target, beta=None, *,
     return IKResult(theta, g, d, it, bool(d <= tolerance), chain_dofs(model, j))
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(eq=False, slots=True)
 class _ChainPoint:
     """The IK's LM state: chain angles t (n,) (path order, inside the box) and what the
     kernel gives there: the joint g (3,), J (3, n), S (n, n, 3) (None unless Newton) and the
@@ -404,17 +407,20 @@ class _ChainPoint:
     cost: float
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(eq=False, slots=True)
 class _ChainSystem:
-    """The linearisation at a point: its free DOFs (not held by an active limit), the
-    gradient of cost / 2 on them, the Hessian used (Gauss-Newton J^T J or, with Newton,
-    J^T J + sum_k r_k d2 g_k) and J^T J itself (the fallback where that is indefinite)."""
+    """The linearisation at a point, on its free DOFs (not held by an active limit): the
+    gradient of cost / 2, the Hessian used (Gauss-Newton J^T J or, with Newton,
+    J^T J + sum_k r_k d2 g_k), J^T J itself (the fallback where that is indefinite; on all
+    DOFs, `sel` picks the free ones) and the identity of their size."""
 
     point: _ChainPoint
     free: np.ndarray
     grad: np.ndarray
     H: np.ndarray
     JtJ: np.ndarray
+    sel: tuple
+    eye: np.ndarray
 
 
 class _ChainProblem(LMProblem):
@@ -457,22 +463,24 @@ class _ChainProblem(LMProblem):
         JtJ = p.J.T @ p.J
         # the second term matters when the target is out of reach and r stays large
         H = JtJ + p.S @ r if self.newton else JtJ
-        return _ChainSystem(p, free, grad, H, JtJ)
+        sel = np.ix_(free, free)
+        return _ChainSystem(p, free, grad[free], H[sel], JtJ, sel, np.eye(int(free.sum())))
 
     def solve(self, sys: _ChainSystem, mu: float):
-        free = sys.free
-        Hf = sys.H[np.ix_(free, free)]
-        lam = mu * self.scale * np.eye(int(free.sum()))
+        lam = mu * self.scale
+        Hf = sys.H
         try:
-            Lc = np.linalg.cholesky(Hf + lam)
+            Lc = np.linalg.cholesky(Hf + lam * sys.eye)
         except np.linalg.LinAlgError:                  # indefinite: the Gauss-Newton part
-            Hf = sys.JtJ[np.ix_(free, free)]
-            Lc = np.linalg.cholesky(Hf + lam)
-        gf = sys.grad[free]
+            Hf = sys.JtJ[sys.sel]
+            Lc = np.linalg.cholesky(Hf + lam * sys.eye)
+        gf = sys.grad
         step = -np.linalg.solve(Lc.T, np.linalg.solve(Lc, gf))
-        if not np.all(np.isfinite(step)):
+        # the model's decrease -(2 g.s + s^T Hf s), with (Hf + lam I) s = -g
+        predicted = float(lam * (step @ step) - gf @ step)
+        if not math.isfinite(predicted):
             return None
-        return (sys.point.t, free, step), -(2.0 * float(gf @ step) + float(step @ Hf @ step))
+        return (sys.point.t, sys.free, step), predicted
 
     def apply(self, p: _ChainPoint, step) -> _ChainPoint:
         t, free, dt = step
@@ -481,7 +489,7 @@ class _ChainProblem(LMProblem):
         return self.point(np.clip(t_new, self.lo, self.hi))
 
     def accept(self, p: _ChainPoint, trial: _ChainPoint) -> tuple:
-        small = (np.sqrt(p.cost) - np.sqrt(trial.cost) < self.stall
+        small = (math.sqrt(p.cost) - math.sqrt(trial.cost) < self.stall
                  or float(np.max(np.abs(trial.t - p.t))) < 1e-12)
         return trial, small
 

@@ -8,7 +8,14 @@ coordinate u_fn per data point (lifted, eq. 20). Energy:
         + l_shape' E_shape(beta)  (17)  + l_pose' sum_f E_pose(theta_f)  (18)
 
 where the priors' weights are given per point and per (1 mm)^2 (l' = l * points * 1e-6) so
-the same option value means the same thing for any number of points.
+the same option value means the same thing for any number of points (the priors are
+engine.solve.priors').
+
+Each NonLinear(N) is engine.solve.lm's Levenberg-Marquardt loop over a
+PersonalizationProblem: the problem describes one subject's linearisation, damped step and
+trial (its states are FitIterates: the lifted variables and their energy), the loop does the
+damping, acceptance, cancellation and progress. A Personalizer holds only what the model and
+the options fix, so the loop's state is never on it.
 
 Each LM iteration linearises every residual, eliminates each point's u (2 numbers, its own
 residuals only) with a vectorised 2 x 2 Schur complement, and solves the reduced system over

@@ -45,6 +45,7 @@ progress(iteration, stage.iterations, info) is called after every accepted step 
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -133,7 +134,7 @@ def levenberg_marquardt(problem: LMProblem, state, stage: LMStage, cancel=None,
     stale = object()                 # "the system is not built for this state yet"
     system = problem.linearise(state) if n_iter > 0 else stale
     E = float(problem.energy(state))
-    if not np.isfinite(E):
+    if not math.isfinite(E):
         raise HandStudioError("the starting state has a non-finite energy")
     mu, nu = float(stage.mu0), 2.0
     it = 0
@@ -158,7 +159,7 @@ def levenberg_marquardt(problem: LMProblem, state, stage: LMStage, cancel=None,
         step, predicted = out
         trial = problem.apply(state, step)
         Et = float(problem.energy(trial))
-        if np.isfinite(Et) and Et < E:
+        if Et < E and math.isfinite(Et):
             gain = (E - Et) / max(predicted, 1e-300)
             rel = (E - Et) / max(E, 1e-300)
             # the old linearisation and step go before the next linearisation is built
