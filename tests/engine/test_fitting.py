@@ -107,13 +107,25 @@ def test_fit_recovers_pose_and_shape_from_a_rough_start(model):
     th0[0:3] += 0.1
     th0[3:6] += 0.01
     pz = Personalizer(model, FitOptions(fixed_dofs=(6, 7)))
-    seen = []
-    rep = pz.fit([(pts, nrm, False)], th0, progress=lambda i, n, info: seen.append(info["energy"]))
+    seen, steps = [], []
+
+    def progress(i, n, info):
+        seen.append(info["energy"])
+        steps.append((i, n, info["iteration"], info["stage"]))
+
+    rep = pz.fit([(pts, nrm, False)], th0, progress=progress)
     d = rep.distances[0]
     assert np.sqrt(np.mean(d ** 2)) < 1e-5          # < 0.01 mm
     assert abs(rep.state.beta[0] - 1.05) < 1e-3
     assert np.abs(rep.state.thetas[0] - th).max() < 1e-2
     assert seen and all(np.diff(seen) <= 1e-18)    # energy never increases within a stage
+    # the steps count over the whole schedule (each LocalOpt goes on from the last), and the
+    # info's iteration is the step; the history holds every accepted step
+    total = sum(s.repeats * s.iterations for s in pz.opt.schedule)
+    assert [i for i, _, _, _ in steps] == sorted({i for i, _, _, _ in steps})
+    assert all(i == it and n == total for i, n, it, _ in steps)
+    assert len({stage for *_, stage in steps}) > 1 and steps[-1][0] <= rep.iterations
+    assert [h[0] for h in rep.history[1:]] == [i for i, _, _, _ in steps]
 
 
 def test_fit_can_be_cancelled_and_returns_a_state(model):

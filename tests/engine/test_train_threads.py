@@ -10,7 +10,6 @@ from handstudio.engine.data import synth
 from handstudio.engine.data.frame import Frame
 from handstudio.engine.fit.schedules import Stage
 from handstudio.engine.fit.subject import default_options
-from handstudio.engine.learn.arap import arap_residual_jacobian
 from handstudio.engine.learn.executor import chunks
 from handstudio.engine.learn.reduced_system import product, reduced_system
 from handstudio.engine.learn.trainer import Trainer, TrainOptions, fingerprint

@@ -260,7 +260,8 @@ class Personalizer:
         for f in range(len(data.points)):
             P = pose_vertices(self.model, state.thetas[f], state.beta)
             t = frame_terms(self.surf, P, state.faces[f], state.barys[f], data.points[f],
-                            data.normals[f], data.rays[f], self.term_weights(kernel, data.has_camera[f]),
+                            data.normals[f], data.rays[f],
+                            self.term_weights(kernel, data.has_camera[f]),
                             use_normals=self.opt.use_normals)
             e_data += float(t.energy.sum())
             dists.append(t.dist)

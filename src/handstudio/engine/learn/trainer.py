@@ -73,7 +73,8 @@ from handstudio.engine.core.cancel import Cancelled, is_cancelled
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.core.warmup import once
 from handstudio.engine.fit.energy import frame_terms
-from handstudio.engine.fit.personalize import FitOptions, FitState, Personalizer, make_frames, point_blocks
+from handstudio.engine.fit.personalize import (FitOptions, FitState, Personalizer, make_frames,
+                                                point_blocks)
 from handstudio.engine.fit.schedules import ALGORITHM_1, Stage
 from handstudio.engine.fit.warmup import compile_kernels, tiny_frame, warm_pose
 from handstudio.engine.learn.executor import ThreadPool, thread_count
