@@ -156,7 +156,7 @@ def measure(tr, state, iterations: int, subject_iterations: int, between=None) -
     n_pcg = len(tr.pcg_log)
     t = time.perf_counter()
     out = tr.nonlinear(state.copy(), Stage(1, iterations, "l2", JOINT), None, None, 0,
-                          iterations, "bench")
+                       iterations, "bench")
     joint = time.perf_counter() - t
     attempts = max(len(tr.pcg_log) - n_pcg, 1)
     E = tr.energy(out, "l2", dists=False)[0]
@@ -167,7 +167,7 @@ def measure(tr, state, iterations: int, subject_iterations: int, between=None) -
     if subject_iterations:
         t = time.perf_counter()
         tr.nonlinear(out, Stage(1, subject_iterations, "l2", SUBJECT), None, None, 0,
-                          subject_iterations, "bench")
+                     subject_iterations, "bench")
         res["subject_s_per_iter"] = (time.perf_counter() - t) / subject_iterations
     return res
 
