@@ -29,3 +29,25 @@ class cancel_on_sigint:
 
     def __exit__(self, *exc):
         signal.signal(signal.SIGINT, self.old)
+
+
+def check_finite(args, names, positive=(), nonnegative=()) -> None:
+    """Refuse a NaN or infinite value of the float options `names` (attribute names of
+    `args`, e.g. "l_skin" for --l-skin; None = not given), and a value <= 0 of those in
+    `positive` or < 0 of those in `nonnegative`: argparse's float() takes "nan" and "inf",
+    which would otherwise run (a training with --l-skin nan trained)."""
+    import math
+
+    from handstudio.engine.core.errors import HandStudioError
+
+    for name in names:
+        v = getattr(args, name, None)
+        if v is None:
+            continue
+        flag = "--" + name.replace("_", "-")
+        if not math.isfinite(v):
+            raise HandStudioError(f"{flag} must be a finite number, got {v}")
+        if name in positive and not v > 0:
+            raise HandStudioError(f"{flag} must be positive, got {v:g}")
+        if name in nonnegative and v < 0:
+            raise HandStudioError(f"{flag} must be at least 0, got {v:g}")

@@ -7,7 +7,9 @@
 
 REPORT is a folder: report.json, errors.npz and the figures fig3_error_vs_k.png,
 fig4_threshold.png, fig4_noise.png (with --noise-sweep), fig6_beta_scatter.png,
-fig7_offsets.png (K >= 2), fig3_error_vs_k_real.png (with --real). See docs/evaluation.md; engine.evaluate.protocol does the work.
+fig7_offsets.png (K >= 2), fig3_error_vs_k_real.png (with --real), and units/: every unit
+of the work as it finishes, so an interrupted run continues when the same command is run
+again. See docs/evaluation.md; engine.evaluate.protocol does the work.
 """
 from __future__ import annotations
 
@@ -81,7 +83,7 @@ def _print_table(components, ours: dict, base: dict) -> None:
 
 
 def run(args) -> int:
-    from handstudio.app.commands import cancel_on_sigint
+    from handstudio.app.commands import cancel_on_sigint, check_finite
     from handstudio.engine.core.cancel import Cancelled, CancelToken
     from handstudio.engine.core.errors import HandStudioError
     from handstudio.engine.evaluate.protocol import (
@@ -97,15 +99,22 @@ def run(args) -> int:
     noise = parse_floats(args.noise_sweep)
     for name, v, lo, hi in (("--points", args.points, 10, 200_000),
                             ("--iterations", args.iterations, 1, 10_000),
-                            ("--repeats", args.repeats, 1, 1000), ("--workers", args.workers, 1, 256),
+                            ("--repeats", args.repeats, 1, 1000),
+                            ("--workers", args.workers, 1, None),      # capped by the cores
                             ("--noise-K", args.noise_K, 1, 64),
                             ("--max-frames", args.max_frames, 1, 100_000)):
-        if v is not None and not lo <= v <= hi:
-            raise HandStudioError(f"{name} must be {lo}..{hi}, got {v}")
+        if v is not None and (v < lo or (hi is not None and v > hi)):
+            raise HandStudioError(f"{name} must be {lo}..{hi}, got {v}" if hi is not None else
+                                  f"{name} must be at least {lo}, got {v}")
+    check_finite(args, ("train_fraction", "l_offset", "l_arap"),
+                 nonnegative=("l_offset", "l_arap"))
     from handstudio.engine.core.atomic_file import check_outputs
+    from handstudio.engine.core.folder_lock import folder_lock
+    from handstudio.engine.evaluate.protocol import UNITS, check_report_folder
 
     check_outputs([(args.out, {"folder": True, "label": "--out"})],      # before the evaluation runs
                   [args.dataset, *args.real])
+    check_report_folder(args.out)
     options = EvalOptions(points=args.points, max_frames=args.max_frames,
                           iterations=args.iterations, repeats=args.repeats, init=args.init,
                           noise_sweep=noise, noise_K=args.noise_K, n_workers=args.workers,
@@ -119,15 +128,23 @@ def run(args) -> int:
         print(f"[{step:>4}/{total}] {info['seconds']:7.1f} s  {info['stage']}: {info['task']}",
               file=sys.stderr, flush=True)
 
+    def notice(text):
+        print(f"note: {text}", file=sys.stderr, flush=True)
+
     try:
-        with cancel_on_sigint(cancel, "stopping the evaluation"):
+        with folder_lock(args.out, "handstudio eval") as lock, \
+                cancel_on_sigint(cancel, "stopping the evaluation"):
+            if lock.note:
+                notice(lock.note)
             ev = evaluate(args.dataset, components, args.train_fraction, args.seed, options,
                           scheduler=args.scheduler, progress=progress,
-                          cancel=cancel, real=tuple(args.real))
+                          cancel=cancel, real=tuple(args.real), out=args.out, notice=notice)
+            figs = save_evaluation(ev, args.out)
     except Cancelled:
-        print("evaluation cancelled: nothing written", file=sys.stderr)
+        from pathlib import Path
+        print(f"evaluation cancelled: its finished work is kept in {Path(args.out) / UNITS}; "
+              f"run the same command again to continue", file=sys.stderr)
         return 130
-    figs = save_evaluation(ev, args.out)
     rep = ev.report
     print(f"evaluated {rep['dataset']['subjects']} subjects ({len(rep['split']['train'])} train, "
           f"{len(rep['split']['test'])} test) in {rep['seconds']:.0f} s -> {args.out}/report.json")

@@ -4,10 +4,13 @@ annotations (engine.evaluate.joints).
     handstudio eval-joints DATASET [--format nyu|icvl|msra|bighand] --out REPORT
                            [--model MODEL] [--shape free|fixed] [--frames 0:300:10]
                            [--points N] [--chunk C] [--schedule fast] [--left]
-                           [--scheduler ADDRESS] [--workers N] [--quiet]
+                           [--scheduler ADDRESS] [--workers N] [--nyu-center matlab|python]
+                           [--quiet]
 
 REPORT is a folder: report.json (mean error per joint and overall, the fraction of frames
-whose worst joint is within X mm for X = 0..80), joint_errors.npz and joint_errors.png.
+whose worst joint is within X mm for X = 0..80), joint_errors.npz, joint_errors.png, and
+units/: every chunk's fit as it finishes, so an interrupted run continues when the same
+command is run again.
 """
 from __future__ import annotations
 
@@ -42,23 +45,35 @@ def add_parser(subparsers) -> None:
                    help=f"fit schedule (default {DEFAULT_FIT})")
     p.add_argument("--scheduler", default=None, metavar="ADDRESS",
                    help="Dask scheduler (e.g. tcp://host:8786); default: a local cluster")
-    p.add_argument("--workers", type=int, default=2, help="local worker processes (default 2)")
+    p.add_argument("--workers", type=int, default=2,
+                   help="local worker processes (default 2; at most one per core)")
+    p.add_argument("--nyu-center", choices=("matlab", "python"), default="matlab",
+                   help="NYU's principal point: matlab = (319, 239), the dataset's own scripts "
+                        "(default); python = (320, 240), as deep-prior-pp, V2V-PoseNet and A2J "
+                        "read it (joint errors comparable with their published numbers)")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     p.set_defaults(run=run)
 
 
 def run(args) -> int:
+    from pathlib import Path
+
     from handstudio.app.commands import cancel_on_sigint
-    from handstudio.engine.core.atomic_file import check_writable
+    from handstudio.engine.core.atomic_file import check_outputs
     from handstudio.engine.core.cancel import Cancelled, CancelToken
     from handstudio.engine.core.errors import HandStudioError
+    from handstudio.engine.core.folder_lock import folder_lock
     from handstudio.engine.data.datasets import open_dataset
-    from handstudio.engine.data.inputs import parse_frame_selection, select_indices
+    from handstudio.engine.data.inputs import parse_frame_selection
     from handstudio.engine.evaluate.joints import (
+        ARRAYS,
+        FIGURE,
+        KIND,
         JointEvalOptions,
         evaluate_joints,
         save_joint_evaluation,
     )
+    from handstudio.engine.evaluate.protocol import UNITS, check_report_folder
     from handstudio.engine.model.store import default_model, load_any_model
     from handstudio.engine.model.template import mirror_model
 
@@ -66,11 +81,11 @@ def run(args) -> int:
                         ("--workers", args.workers, 1)):
         if v < lo:
             raise HandStudioError(f"{name} must be at least {lo}, got {v}")
-    check_writable(args.out, folder=True)
+    check_outputs([(args.out, {"folder": True, "label": "--out"})],
+                  [args.dataset, args.model])                  # before any frame is read
+    check_report_folder(args.out, KIND, names=[FIGURE, ARRAYS])
     select = parse_frame_selection(args.frames)
-    seqs = open_dataset(args.dataset, args.format)
-    if select is not None:
-        seqs = [s.subset(select_indices(len(s), select, s.name)) for s in seqs]
+    seqs = open_dataset(args.dataset, args.format, select=select, nyu_center=args.nyu_center)
     model = load_any_model(args.model) if args.model else default_model()
     if args.left and model.side == "right":
         model = mirror_model(model)
@@ -83,14 +98,22 @@ def run(args) -> int:
             print(f"[{step:>4}/{total}] {info['seconds']:7.1f} s  {info['task']}", file=sys.stderr,
                   flush=True)
 
+    def notice(text):
+        print(f"note: {text}", file=sys.stderr, flush=True)
+
     try:
-        with cancel_on_sigint(cancel, "stopping"):
+        with folder_lock(args.out, "handstudio eval-joints") as lock, \
+                cancel_on_sigint(cancel, "stopping"):
+            if lock.note:
+                notice(lock.note)
             ev = evaluate_joints(seqs, model, options, scheduler=args.scheduler, progress=progress,
-                                 cancel=cancel, dataset=str(args.dataset))
+                                 cancel=cancel, dataset=str(args.dataset), out=args.out,
+                                 notice=notice)
+            paths = save_joint_evaluation(ev, args.out)
     except Cancelled:
-        print("evaluation cancelled: nothing written", file=sys.stderr)
+        print(f"evaluation cancelled: the chunks fitted are kept in {Path(args.out) / UNITS}; "
+              f"run the same command again to continue", file=sys.stderr)
         return 130
-    paths = save_joint_evaluation(ev, args.out)
     r = ev.report
     curve = dict(zip(r["frames_within"]["thresholds_mm"], r["frames_within"]["fraction"]))
     print(f"{r['frames']} frames ({r['format']}, {len(r['joints_scored'])} joints scored): mean joint "

@@ -54,6 +54,13 @@ def add_parser(subparsers) -> None:
     p.add_argument("--camera", help="camera preset for depth images (kinect2, sr305, ...)")
     p.add_argument("--intrinsics", help="fx,fy,cx,cy for depth images (with --depth-unit)")
     p.add_argument("--depth-unit", type=float, help="millimetres per depth count (1 for Kinect v2)")
+    p.add_argument("--cloud-units", choices=("m", "mm", "cm", "auto"), default="m",
+                   help="the unit of point-cloud files' coordinates (default m; auto: mm when "
+                        "they reach beyond 5 m)")
+    p.add_argument("--nyu-center", choices=("matlab", "python"), default="matlab",
+                   help="NYU's principal point: matlab = (319, 239), the dataset's own scripts "
+                        "(default); python = (320, 240), as deep-prior-pp, V2V-PoseNet and A2J "
+                        "read it (for joint errors comparable with theirs)")
     p.add_argument("--points", type=int, default=1000,
                    help=f"points per depth frame (default 1000, {MIN_POINTS}..{MAX_POINTS})")
     p.add_argument("--cloud-points", type=int, default=CLOUD_BUDGET, metavar="N",
@@ -166,12 +173,14 @@ def _announce_compilation(say):
 
 
 def run(args) -> int:
+    from handstudio.app.commands import check_finite
     from handstudio.engine.core.errors import HandStudioError
     from handstudio.engine.data.depth import DepthOptions
     from handstudio.engine.data.frame import limit_points
     from handstudio.engine.data.inputs import is_dataset_folder, load_frames
     from handstudio.engine.fit.plausibility import SIDE_CHECK_ABOVE_MM, assess_fit
 
+    check_finite(args, ("depth_unit",), positive=("depth_unit",))
     if len(args.frames) == 1 and is_dataset_folder(args.frames[0]):
         return run_dataset(args)
     if args.workers is not None or args.scheduler is not None:
@@ -205,7 +214,7 @@ def run(args) -> int:
         raise HandStudioError(f"--every must be at least 1, got {args.every}")
     select = slice(None, None, args.every) if args.every else parse_frame_selection(args.select)
     frames = load_frames(args.frames, cam, DepthOptions(max_points=args.points), select=select,
-                         format=args.format)
+                         format=args.format, units=args.cloud_units, nyu_center=args.nyu_center)
     frames, notes = limit_points(frames, args.cloud_points)
     for note in notes:
         print(f"note: {note}", file=sys.stderr)
@@ -263,11 +272,14 @@ def run_dataset(args) -> int:
     dataset = args.frames[0]
     for flag, given in (("--init", args.init != "auto"), ("--search", args.search),
                         ("--camera", args.camera), ("--intrinsics", args.intrinsics),
-                        ("--depth-unit", args.depth_unit), ("--report", args.report)):
+                        ("--depth-unit", args.depth_unit), ("--report", args.report),
+                        ("--cloud-units", args.cloud_units != "m"),
+                        ("--nyu-center", args.nyu_center != "matlab")):
         if given:
             why = ("the summary is RESULTS_DIR/summary.json" if flag == "--report" else
                    "every recording carries its camera.json" if flag in
-                   ("--camera", "--intrinsics", "--depth-unit") else
+                   ("--camera", "--intrinsics", "--depth-unit", "--cloud-units",
+                    "--nyu-center") else
                    "every subject starts from the automatic alignment")
             raise HandStudioError(f"{flag} is not for a dataset folder ({why})")
     if args.workers is not None and args.scheduler is not None:
@@ -300,7 +312,9 @@ def run_dataset(args) -> int:
         with cancel_on_sigint(cancel, "stopping: the subjects that finished are kept"):
             summary = fit_dataset(dataset, out, model=model, schedule=args.schedule,
                                   points=args.points, scheduler=args.scheduler,
-                                  workers=args.workers or 2, progress=progress, cancel=cancel)
+                                  workers=args.workers or 2, progress=progress, cancel=cancel,
+                                  notice=lambda text: print(f"note: {text}", file=sys.stderr,
+                                                            flush=True))
     except Cancelled:
         from handstudio.engine.fit.dataset import read_summary
         done = (read_summary(out) or {}).get("done", 0)

@@ -67,6 +67,9 @@ def run(args) -> int:
     from handstudio.engine.data.realsense import SDKRecorder
     from handstudio.engine.data.sources import Recorder
 
+    from handstudio.app.commands import check_finite
+
+    check_finite(args, ("seconds",), positive=("seconds",))
     out = Path(args.out)
     if args.seconds is not None and args.seconds <= 0:
         raise HandStudioError(f"--seconds must be positive, got {args.seconds}")

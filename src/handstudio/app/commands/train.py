@@ -55,7 +55,7 @@ def add_parser(subparsers) -> None:
 def run(args) -> int:
     from dataclasses import replace
 
-    from handstudio.app.commands import cancel_on_sigint
+    from handstudio.app.commands import cancel_on_sigint, check_finite
     from handstudio.app.commands.fit import CLOUD_BUDGET
     from handstudio.engine.core.cancel import Cancelled, CancelToken
     from handstudio.engine.core.errors import HandStudioError
@@ -68,14 +68,15 @@ def run(args) -> int:
     from handstudio.engine.model.hand_model import save_model
     from handstudio.engine.model.template import load_template
 
+    check_finite(args, ("l_skin",), nonnegative=("l_skin",))
     if not 1 <= args.components <= MAX_COMPONENTS:
         raise HandStudioError(f"--components must be 1..{MAX_COMPONENTS}, got {args.components}")
     if not 0 <= args.threads <= 1024:
         raise HandStudioError("--threads must be 0 (all CPUs) or a positive count up to 1024")
     if args.workers is not None and args.scheduler is not None:
         raise HandStudioError("give either --workers (a local cluster) or --scheduler, not both")
-    if args.workers is not None and not 1 <= args.workers <= 1024:
-        raise HandStudioError(f"--workers must be 1..1024, got {args.workers}")
+    if args.workers is not None and args.workers < 1:       # capped by the cores
+        raise HandStudioError(f"--workers must be at least 1, got {args.workers}")
     for name, v, lo, hi in (("--points", args.points, 10, 200_000),
                             ("--iterations", args.iterations, 1, 10_000),
                             ("--repeats", args.repeats, 1, 1000),

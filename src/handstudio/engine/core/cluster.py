@@ -9,6 +9,14 @@ workers need HandStudio installed) or a distributed.Client (used as it is and le
 Work polls a distributed Event through `event_token` to stop early; `as_finished` waits
 for futures, polling the caller's cancel token. Dask is imported only when a cluster is
 used.
+
+A lost worker (its process killed, its machine gone) loses what it held. Input sent with
+`hold` (a task that returns the value, so the scheduler can make it again elsewhere) and
+tasks whose inputs are held or computed survive it: Dask runs the lost tasks again on the
+living workers (a nanny restarts a local worker), and their results equal the first run's.
+Data sent with `client.scatter` has no such recipe: its loss cancels every task that needs
+it, so HandStudio's fits and evaluations never scatter their inputs. A local cluster has at
+most as many workers as this process may use cores (`local_workers`).
 """
 from __future__ import annotations
 
@@ -35,6 +43,42 @@ def worker_environ() -> dict:
     return env
 
 
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity, else os.cpu_count())."""
+    import os
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def local_workers(n: int) -> tuple:
+    """(workers, note) for a local cluster asked for `n` worker processes: at most one per
+    usable core (more only compete for the cores, and each costs a process's start and
+    memory: 1000 of them on 2 cores were still starting after a minute); note is the one
+    line saying so when n was capped, else None. A remote scheduler's size is its own."""
+    n = int(n)
+    cores = usable_cores()
+    if n <= cores:
+        return n, None
+    return cores, (f"--workers {n} capped to {cores}: this machine has {cores} usable "
+                   f"core{'s' if cores != 1 else ''} (one worker process each)")
+
+
+def _value(x):
+    """A held value's task (module level, so workers import it by name)."""
+    return x
+
+
+def hold(client, value, name: str = "input"):
+    """`value` on the cluster as a future that survives the loss of the worker holding it:
+    a task returning it (pure=False, a key of its own), so the scheduler runs it again on
+    another worker when needed, which `client.scatter` cannot (module docstring). The
+    value travels in the task, so the scheduler keeps a copy as long as the future lives."""
+    import uuid
+    return client.submit(_value, value, key=f"{name}-{uuid.uuid4().hex}", pure=False)
+
+
 class sigint_ignored:
     """Ignore SIGINT while worker processes are spawned (main thread only; else no-op)."""
 
@@ -56,12 +100,16 @@ class sigint_ignored:
 
 class Cluster:
     """Context manager giving a distributed.Client for `scheduler` (module docstring).
-    `what` names the work in error messages ("the evaluation")."""
+    `what` names the work in error messages ("the evaluation"). A local cluster's
+    n_workers is capped by local_workers (self.note then says so)."""
 
     def __init__(self, scheduler=None, n_workers: int = 2, processes: bool = True,
                  what: str = "this work"):
         self.scheduler, self.n_workers, self.processes = scheduler, int(n_workers), processes
         self.what = what
+        self.note = None
+        if scheduler is None and self.n_workers >= 1:
+            self.n_workers, self.note = local_workers(self.n_workers)
         self.client = self.cluster = None
         self.owned = True
 
@@ -152,7 +200,8 @@ def as_finished(client, futures, cancel=None, event=None, poll: float = 0.5):
     from distributed import wait
 
     pending = set(futures)
-    while pending:
+    del futures              # a finished future is the caller's to keep or let go (a held
+    while pending:           # one whose worker is lost is computed again while it lives)
         if is_cancelled(cancel):
             if event is not None:
                 event.set()

@@ -136,10 +136,11 @@ def _select(rec, select):
     return rec if select is None else rec.subset(select_indices(len(rec), select, str(rec.path)))
 
 
-def _dataset_frames(p: Path, fmt, options, select) -> list:
-    """Frames of a public dataset file or folder (one subject only: a fit is of one)."""
+def _dataset_frames(p: Path, fmt, options, select, nyu_center="matlab") -> list:
+    """Frames of a public dataset file or folder (one subject only: a fit is of one); only
+    the selected frames are read (engine.data.datasets.open_dataset)."""
     from handstudio.engine.data.datasets import group_by_subject, open_dataset
-    seqs = open_dataset(p, fmt)
+    seqs = open_dataset(p, fmt, select=select, nyu_center=nyu_center)
     subjects = group_by_subject(seqs)
     if len(subjects) > 1 and any(s.subject for s in seqs):
         raise HandStudioError(f"{p}: {len(subjects)} subjects ({', '.join(n for n, _ in subjects[:3])}"
@@ -147,12 +148,13 @@ def _dataset_frames(p: Path, fmt, options, select) -> list:
                               f"name one subject's folder")
     out = []
     for s in seqs:
-        out.extend(_select(s, select).frames(options))
+        out.extend(s.frames(options))
     return out
 
 
 def load_frames(paths, camera: Camera | None = None, options: DepthOptions | None = None,
-                select=None, format: str | None = None) -> list:
+                select=None, format: str | None = None, units: str = "m",
+                nyu_center: str = "matlab") -> list:
     """Frames from files, recordings and datasets, in the order given (folders: natural
     order).
 
@@ -162,6 +164,9 @@ def load_frames(paths, camera: Camera | None = None, options: DepthOptions | Non
              recording or dataset sequence (and of each folder of loose files) to use
     format : a public dataset format to read the paths as (None: recognised from their
              layout)
+    units  : the unit of point-cloud files' coordinates ("m", "mm", "cm", "auto";
+             engine.data.pointclouds.load_points)
+    nyu_center : NYU's principal-point convention (engine.data.datasets.nyu.camera_for)
     """
     from handstudio.engine.data.datasets import detect_format, format_name
     from handstudio.engine.data.rsbag import is_realsense_file
@@ -174,7 +179,7 @@ def load_frames(paths, camera: Camera | None = None, options: DepthOptions | Non
             continue
         if fmt is not None or (p.is_dir() and not is_recording(p) and detect_format(p)) \
                 or (p.is_file() and p.suffix.lower() in (".mat", ".txt") and detect_format(p)):
-            frames.extend(_dataset_frames(p, fmt, options, select))
+            frames.extend(_dataset_frames(p, fmt, options, select, nyu_center))
             continue
         if p.is_dir():
             if is_recording(p):
@@ -189,7 +194,7 @@ def load_frames(paths, camera: Camera | None = None, options: DepthOptions | Non
             if not files:
                 raise HandStudioError(f"{p}: an empty folder (and no camera.json)")
             files = [files[i] for i in select_indices(len(files), select, str(p))]
-            frames.extend(load_frames(files, camera, options))
+            frames.extend(load_frames(files, camera, options, units=units))
             continue
         if not p.exists():
             raise HandStudioError(f"{p}: no such file or folder")
@@ -215,7 +220,7 @@ def load_frames(paths, camera: Camera | None = None, options: DepthOptions | Non
             depth = load_depth_image(p, cam)
             frames.append(depth_to_frame(depth, cam, options, source=str(p)))
         else:
-            fr = load_points(p)
+            fr = load_points(p, units=units)
             frames.append(fr if fr.camera is not None or camera is None else fr.with_(camera=camera))
     if not frames:
         raise HandStudioError("no frames given")

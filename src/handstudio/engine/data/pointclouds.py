@@ -96,7 +96,8 @@ def _finish(pts, nrm, path, units, drop_nan=False):
     if big * scale > MAX_PLAUSIBLE_M:
         raise HandStudioError(
             f"{path}: coordinates reach {big:.4g} {units if units != 'auto' else 'units'}, implausible for "
-            "metres; the file is probably in millimetres (load it with units='mm')")
+            "metres; the file is probably in millimetres (give --cloud-units mm; in Python, "
+            "load_points(path, units='mm'))")
     if nrm is not None:
         length = np.linalg.norm(nrm, axis=1)
         if not (np.isfinite(length).all() and (length > 1e-6).all()):

@@ -393,20 +393,33 @@ def read_subject(folder) -> Subject:
     return Subject(folder.name, folder, group, tuple(recs), meta)
 
 
-def read_dataset(folder) -> Dataset:
-    """All subjects (sub-folders holding recordings) of a dataset folder, in natural order."""
+def read_dataset(folder, unreadable=None) -> Dataset:
+    """All subjects (sub-folders holding recordings) of a dataset folder, in natural order.
+
+    unreadable: None (a subject that cannot be read raises), or unreadable(path, error)
+    returning what stands in the subject's place (engine.fit.dataset: a subject whose
+    frames() raises that error, so it becomes a failed row and the others are fitted)."""
     folder = Path(folder)
     if not folder.is_dir():
         raise HandStudioError(f"{folder}: not a folder")
     from handstudio.engine.data.rsbag import is_realsense_file
+
+    def read(p):
+        if unreadable is None:
+            return read_subject(p)
+        try:
+            return read_subject(p)
+        except HandStudioError as exc:
+            return unreadable(p, exc)
+
     subs = []
     for p in sorted(folder.iterdir(), key=lambda p: natural_key(p.name)):
         if p.name.startswith("."):
             continue
         if is_realsense_file(p):
-            subs.append(read_subject(p))
+            subs.append(read(p))
         elif p.is_dir() and (is_recording(p) or (p / SUBJECT_NAME).is_file() or _recording_entries(p)):
-            subs.append(read_subject(p))
+            subs.append(read(p))
     if not subs:
         raise HandStudioError(f"{folder}: dataset has no subjects (sub-folders with recordings)")
     return Dataset(folder, tuple(subs))

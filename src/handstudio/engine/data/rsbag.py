@@ -357,18 +357,35 @@ class _Ros2:
             self.conn = sqlite3.connect(uri, uri=True, check_same_thread=False)
         return self.conn
 
-    def _query(self, sql, args=()):
+    _WORDS = {int: "an integer", str: "text", bytes: "a blob"}
+
+    def _query(self, sql, args=(), types=()):
+        """The rows of `sql`; `types` (one Python type per column: int, str, bytes) are
+        checked, since SQLite stores any value in any column (a NULL or text id of a
+        damaged file would otherwise fail later without naming the file)."""
         try:
-            return self._connect().execute(sql, args).fetchall()
+            rows = self._connect().execute(sql, args).fetchall()
         except sqlite3.Error as e:
             raise HandStudioError(f"{self.path}: not a readable ROS2 recording ({e})") from None
+        if types:
+            cols = [c.strip().split()[-1] for c in
+                    re.match(r"\s*SELECT\s+(.*?)\s+FROM", sql, re.S | re.I).group(1).split(",")]
+            table = re.search(r"FROM\s+(\w+)", sql, re.I).group(1)
+            for row in rows:
+                for v, t, c in zip(row, types, cols):
+                    if not isinstance(v, t) or (t is int and isinstance(v, bool)):
+                        got = "NULL" if v is None else self._WORDS.get(type(v), type(v).__name__)
+                        raise HandStudioError(f"{self.path}: not a readable ROS2 recording (a "
+                                              f"{table} row's {c} is {got}, not "
+                                              f"{self._WORDS[t]})")
+        return rows
 
     def open(self) -> RealSenseRecording:
         where = str(self.path)
         ts = _typestore(ros1=False)
         with self.lock:
             topics = {int(i): (str(n), str(t)) for i, n, t in
-                      self._query("SELECT id, name, type FROM topics")}
+                      self._query("SELECT id, name, type FROM topics", (), (int, str, str))}
         by_name = {n: (i, t) for i, (n, t) in topics.items()}
         image_topic, sensor, stream = _pick_depth_topic(by_name, where)
 
@@ -376,7 +393,8 @@ class _Ros2:
             if name not in by_name:
                 return None
             tid, typ = by_name[name]
-            rows = self._locked("SELECT data FROM messages WHERE topic_id = ? ORDER BY id LIMIT 1", (tid,))
+            rows = self._locked("SELECT data FROM messages WHERE topic_id = ? ORDER BY id LIMIT 1",
+                                (tid,), (bytes,))
             if not rows:
                 return None
             return self._des(ts, rows[0][0], typ, name)
@@ -406,14 +424,14 @@ class _Ros2:
         unit = _float(units, where, "depth units") if units is not None else None
         tid, typ = by_name[image_topic]
         rows = self._locked("SELECT id, timestamp FROM messages WHERE topic_id = ? ORDER BY timestamp, id",
-                            (tid,))
+                            (tid,), (int, int))
         if not rows:
             raise HandStudioError(f"{where}: the depth stream has no frames")
         if unit is None:                       # fall back to the first frame's metadata
             md = by_name.get(stream + "/image/metadata")
             if md is not None:
                 r = self._locked("SELECT data FROM messages WHERE topic_id = ? ORDER BY id LIMIT 1",
-                                 (md[0],))
+                                 (md[0],), (bytes,))
                 if r:
                     u = _kv(self._des(ts, r[0][0], md[1], stream).data).get("depth_units")
                     unit = _float(u, where, "depth units") if u else None
@@ -439,7 +457,7 @@ class _Ros2:
             return t_msg, "message times"
         found = {}
         for stamp, data in self._locked("SELECT timestamp, data FROM messages WHERE topic_id = ?",
-                                        (md[0],)):
+                                        (md[0],), (int, bytes)):
             try:
                 v = float(_kv(ts.deserialize_cdr(bytes(data), md[1]).data).get("timestamp", "nan"))
             except Exception:  # noqa: BLE001 - a bad metadata message: use message times
@@ -450,9 +468,9 @@ class _Ros2:
             return t_msg, "message times"
         return t, "frame timestamps"
 
-    def _locked(self, sql, args=()):
+    def _locked(self, sql, args=(), types=()):
         with self.lock:
-            return self._query(sql, args)
+            return self._query(sql, args, types)
 
     def _des(self, ts, data, typ, where):
         try:
@@ -463,7 +481,7 @@ class _Ros2:
 
     def read_depth(self, ref, camera: Camera, where: str) -> np.ndarray:
         mid, typ = ref
-        rows = self._locked("SELECT data FROM messages WHERE id = ?", (mid,))
+        rows = self._locked("SELECT data FROM messages WHERE id = ?", (mid,), (bytes,))
         if not rows:
             raise HandStudioError(f"{where}: message {mid} is missing")
         msg = self._des(self.ts, rows[0][0], typ, where)

@@ -20,6 +20,7 @@ within X mm for X = 0, 1, ..., 80 (the curve hand-tracking papers report, e.g. T
 """
 from __future__ import annotations
 
+import hashlib
 import time
 import uuid
 from dataclasses import asdict, dataclass, replace
@@ -33,6 +34,8 @@ from handstudio.engine.model.joint_layout import FINGERS, JOINT_NAMES, N_JOINTS
 THRESHOLDS_MM = np.arange(0, 81, 1.0)
 REPORT = "report.json"
 FIGURE = "joint_errors.png"
+ARRAYS = "joint_errors.npz"
+KIND = "handstudio-eval-joints"
 
 
 @dataclass(frozen=True)
@@ -132,13 +135,21 @@ def summarise(errors_mm: np.ndarray, thresholds=THRESHOLDS_MM) -> dict:
 
 
 def evaluate_joints(seqs, model, options: JointEvalOptions = JointEvalOptions(), scheduler=None,
-                    progress=None, cancel=None, dataset: str = "") -> JointEvaluation:
+                    progress=None, cancel=None, dataset: str = "", out=None,
+                    notice=None) -> JointEvaluation:
     """Fit every frame of `seqs` (annotated sequences, engine.data.datasets) with `model` and
     score the joints (module docstring). progress(step, total, info) after each chunk;
-    raises Cancelled when cancelled, HandStudioError for bad input or a failed task."""
+    raises Cancelled when cancelled, HandStudioError for bad input or a failed task.
+
+    out: the report folder (or None): every chunk's fit is kept in out/units/ as it
+    finishes (engine.evaluate.units) and the same call continues from them; the folder is
+    locked meanwhile. notice(text): a line worth telling (work resumed, a stale lock taken
+    over, local workers capped by the cores). A lost worker is survived: each chunk's
+    frames go to the cluster with engine.core.cluster.hold, and Dask fits the lost chunks
+    again, with the same results."""
     from handstudio.engine.data.depth import DepthOptions
-    from handstudio.engine.core.cluster import Cluster
-    from handstudio.engine.evaluate.protocol import frames_to_wire, wait_all
+    from handstudio.engine.evaluate.protocol import frames_to_wire
+    from handstudio.engine.evaluate.units import Data, Unit
     from handstudio.engine.fit.schedules import fit_schedule
 
     t_start = time.perf_counter()
@@ -157,25 +168,27 @@ def evaluate_joints(seqs, model, options: JointEvalOptions = JointEvalOptions(),
             truth.append(s.joints21(i))
             refs.append(s.frame_ref(i))
     chunks = _chunks(seqs, options.chunk)
-    with Cluster(scheduler, options.n_workers, options.processes,
-                 what="the joint evaluation") as client:
-        from distributed import Event
-        event_name = f"handstudio-joints-cancel-{uuid.uuid4().hex}"
-        event = Event(event_name, client=client)
-        fut = {}
-        for c, (k, idx) in enumerate(chunks):
-            seq = seqs[k]
-            frames = [seq.frame(i, dopts) for i in idx]          # read here: workers need no files
-            w = client.scatter(frames_to_wire(frames), hash=False)
-            label = f"{seq.name} frames {idx[0]}..{idx[-1]}"
-            fut[("chunk", c)] = (client.submit(task_fit_joints, model, w, options.schedule, options.shape,
-                                               event_name, key=f"joints-{c}-{uuid.uuid4().hex[:8]}",
-                                               pure=False),
-                                 {"stage": "fit", "task": f"fitting {label}", "subject": seq.subject,
-                                  "K": model.K})
-        done = wait_all(client, fut, progress, cancel, event, t_start)
-        results = [done[("chunk", c)].result() for c in range(len(chunks))]
-        del event
+    event_name = f"handstudio-joints-cancel-{uuid.uuid4().hex}"
+    settings = {"options": {k: v for k, v in asdict(options).items()
+                            if k not in ("n_workers", "processes")},
+                "dataset": str(dataset),
+                "frames": hashlib.sha256("\n".join(refs).encode()).hexdigest()[:32]}
+    store = None if out is None else _store(out, model, settings)
+    units = {}
+    for c, (k, idx) in enumerate(chunks):
+        seq = seqs[k]
+        label = f"{seq.name} frames {idx[0]}..{idx[-1]}"
+        if store is not None and store.has(("chunk", c)):
+            wire = None                                  # done before: not read again
+        else:
+            wire = Data(frames_to_wire([seq.frame(i, dopts) for i in idx]), f"chunk-{c}")
+        units[("chunk", c)] = Unit(task_fit_joints, (model, wire, options.schedule, options.shape,
+                                                     event_name),
+                                   {"stage": "fit", "task": f"fitting {label}",
+                                    "subject": seq.subject, "K": model.K}, name=f"joints-{c}")
+    done = _run_chunks(units, store, scheduler, options, progress, cancel, event_name,
+                       t_start, notice, out)
+    results = [done[("chunk", c)] for c in range(len(chunks))]
     predicted = np.concatenate([r["joints"] for r in results])
     truth = np.stack(truth)
     errors = joint_errors(predicted, truth)
@@ -189,7 +202,7 @@ def evaluate_joints(seqs, model, options: JointEvalOptions = JointEvalOptions(),
         per_seq.append({"name": s.name, "subject": s.subject, "frames": len(s),
                         "mean_mm": float(e[ok].mean()) if ok.any() else None})
     report = {
-        "kind": "handstudio-eval-joints", "version": 1, "dataset": dataset,
+        "kind": KIND, "version": 1, "dataset": dataset,
         "format": seqs[0].format, "layout": list(JOINT_NAMES),
         "model": {"K": int(model.K), "side": model.side, "name": str(model.meta.get("name", ""))},
         "options": asdict(options), **summary,
@@ -204,17 +217,97 @@ def evaluate_joints(seqs, model, options: JointEvalOptions = JointEvalOptions(),
     return JointEvaluation(report, errors, predicted, truth, tuple(refs))
 
 
+def _fingerprint(model, settings) -> str:
+    import hashlib
+    import json
+
+    from handstudio.engine.model.hand_model import model_arrays
+
+    h = hashlib.sha256()
+    for k, v in sorted(model_arrays(model).items()):
+        h.update(k.encode())
+        h.update(np.ascontiguousarray(v).tobytes())
+    h.update(json.dumps(settings, sort_keys=True, default=str).encode())
+    return h.hexdigest()[:32]
+
+
+def _check_chunk(key, value) -> None:
+    """A finished chunk read back has the form task_fit_joints gives (raises otherwise)."""
+    if np.asarray(value["joints"], float).shape[1:] != (N_JOINTS, 3):
+        raise ValueError("joints of another shape")
+    np.asarray(value["beta"], float)
+    for k in ("rmse_mm", "mae_mm", "seconds", "init_seconds"):
+        float(value[k])
+
+
+def _store(out, model, settings):
+    from handstudio.engine.evaluate.protocol import UNITS, check_report_folder
+    from handstudio.engine.evaluate.units import UnitStore
+
+    check_report_folder(out, KIND, names=[FIGURE, ARRAYS])
+    return UnitStore(Path(out) / UNITS, _fingerprint(model, settings), "the joint evaluation",
+                     _check_chunk, settings)
+
+
+def _run_chunks(units, store, scheduler, options, progress, cancel, event_name, t_start,
+                notice, out):
+    """The chunks' results (engine.evaluate.units.run_units), out locked when given; no
+    cluster at all when the store holds every chunk."""
+    from handstudio.engine.core.cluster import Cluster
+    from handstudio.engine.evaluate.units import run_units
+
+    if store is None:
+        return _on_cluster(units, None, scheduler, options, progress, cancel, event_name,
+                           t_start, notice)
+    from handstudio.engine.core.folder_lock import folder_lock
+
+    with folder_lock(out, "handstudio eval-joints") as lock:
+        if lock.note and notice is not None:
+            notice(lock.note)
+        done = store.count(units)
+        if done and notice is not None:
+            notice(f"resuming: {done} of {len(units)} chunks fitted before ({store.folder})")
+        if done == len(units):
+            return run_units(None, units, store, progress, cancel, None, t_start)
+        return _on_cluster(units, store, scheduler, options, progress, cancel, event_name,
+                           t_start, notice)
+
+
+def _on_cluster(units, store, scheduler, options, progress, cancel, event_name, t_start,
+                notice):
+    from handstudio.engine.core.cluster import Cluster
+    from handstudio.engine.evaluate.units import run_units
+
+    cluster = Cluster(scheduler, options.n_workers, options.processes, "the joint evaluation")
+    if cluster.note and notice is not None:
+        notice(cluster.note)
+    with cluster as client:
+        from distributed import Event
+        event = Event(event_name, client=client)
+        results = run_units(client, units, store, progress, cancel, event, t_start)
+        del event
+    return results
+
+
 def save_joint_evaluation(ev: JointEvaluation, out) -> dict:
     """Write folder `out`: report.json, joint_errors.npz (errors_mm, predicted, truth) and
-    joint_errors.png. Returns {"report", "figure", "arrays"} paths."""
+    joint_errors.png. Returns {"report", "figure", "arrays"} paths. A folder holding files
+    of these names that are not an earlier joint report's is refused
+    (engine.evaluate.protocol.check_report_folder)."""
+    from handstudio.engine.core.folder_lock import folder_lock
+    from handstudio.engine.evaluate.protocol import check_report_folder
+
+    check_report_folder(out, KIND, names=[FIGURE, ARRAYS])
+    with folder_lock(out, "handstudio eval-joints"):
+        return _save(ev, Path(out))
+
+
+def _save(ev: JointEvaluation, out: Path) -> dict:
     import json
 
     from handstudio.engine.core.npz import write_npz_atomic
     from handstudio.engine.evaluate.figures import plot_joint_errors
 
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise HandStudioError(f"{out}: exists and is not a folder (the report is a folder)")
     out.mkdir(parents=True, exist_ok=True)
     rep = ev.report
     title = (f"{rep['format'].upper()} {rep['dataset'] or ''}: {rep['frames']} frames, mean joint "
@@ -222,11 +315,11 @@ def save_joint_evaluation(ev: JointEvaluation, out) -> dict:
     fig = plot_joint_errors(rep["per_joint_mm"], rep["frames_within"]["thresholds_mm"],
                             rep["frames_within"]["fraction"], out / FIGURE, title=title,
                             mean_mm=rep["mean_mm"])
-    write_npz_atomic(out / "joint_errors.npz", {"errors_mm": ev.errors_mm, "predicted": ev.predicted,
+    write_npz_atomic(out / ARRAYS, {"errors_mm": ev.errors_mm, "predicted": ev.predicted,
                                                 "truth": ev.truth,
                                                 "layout": np.array(JOINT_NAMES, dtype="U16")})
-    doc = dict(rep, figure=FIGURE, arrays="joint_errors.npz", frame_refs=list(ev.frames))
+    doc = dict(rep, figure=FIGURE, arrays=ARRAYS, frame_refs=list(ev.frames))
     tmp = out / (REPORT + ".tmp")
     tmp.write_text(json.dumps(doc, indent=2, allow_nan=False, default=float))
     tmp.replace(out / REPORT)
-    return {"report": str(out / REPORT), "figure": str(fig), "arrays": str(out / "joint_errors.npz")}
+    return {"report": str(out / REPORT), "figure": str(fig), "arrays": str(out / ARRAYS)}

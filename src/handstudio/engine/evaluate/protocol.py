@@ -239,7 +239,7 @@ def task_initial_poses(template, wire, mode: str, fit_options) -> tuple:
 def task_train(template, wires, options, thetas, groups, noise_mm: float = 0.0,
                noise_seed: int = 0, event=None) -> dict:
     """Algorithm 1 (engine.learn.trainer.Trainer) over the subjects `wires` from the poses `thetas`
-    (one (F_s, D) array per subject). noise_mm > 0 adds isotropic Gaussian noise of that
+    (one (F_s, D) array per subject, or its task_initial_poses result). noise_mm > 0 adds isotropic Gaussian noise of that
     std to every training point first (the normals are kept). Returns {"model", "betas",
     "thetas", "train_error", "seconds", "history"}."""
     from handstudio.engine.fit.result import error_stats
@@ -252,7 +252,7 @@ def task_train(template, wires, options, thetas, groups, noise_mm: float = 0.0,
         subjects = [[f.with_(points=f.points + rng.normal(scale=noise_mm * 1e-3, size=f.points.shape))
                      for f in frs] for frs in subjects]
     tr = Trainer(template, subjects, options, groups)
-    state = tr.initial_state(thetas=[np.asarray(t, float) for t in thetas])
+    state = tr.initial_state(thetas=[np.asarray(_first(t), float) for t in thetas])
     state = tr.run(state, None, event_token(event))
     _, terms, dists = tr.energy(state, options.schedule[-1].kernel)
     err = error_stats([d for ds in dists for d in ds])
@@ -277,18 +277,20 @@ def task_pca(template, personalised: list, K, variance: float) -> dict:
     return {"model": model, "info": info.as_dict()}
 
 
-def task_fit(model, wire, thetas, size: float, fit_options, event=None) -> dict:
-    """Fit one test subject with the model fixed (engine.fit.subject). Returns the numbers
-    the report needs: per-frame distances (m), beta, rmse/mae, seconds."""
+def task_fit(model, wire, thetas, size, fit_options, event=None) -> dict:
+    """Fit one test subject with the model fixed (engine.fit.subject) from poses `thetas`
+    (F, D) and beta_1 = `size` (or, for either, the subject's task_initial_poses result: its
+    poses, its frames' median size). Returns the numbers the report needs: per-frame
+    distances (m), beta, rmse/mae, seconds."""
     from handstudio.engine.fit.subject import fit_subject
 
     if isinstance(model, dict):        # a task_train / task_pca result
         model = model["model"]
     frames = frames_from_wire(wire)
     beta = model.default_beta()
-    beta[0] = size
+    beta[0] = _median_size(size)
     t0 = time.perf_counter()
-    res = fit_subject(model, frames, init=np.asarray(thetas, float), beta=beta,
+    res = fit_subject(model, frames, init=np.asarray(_first(thetas), float), beta=beta,
                       options=fit_options, cancel=event_token(event), init_label="eval",
                       score_truth=False)
     return {"distances": [np.asarray(d, float) for d in res.distances],
@@ -325,11 +327,13 @@ def wait_all(client, futures: dict, progress, cancel, event, t0) -> dict:
 
 
 def _first(r):
-    return r[0]
+    """The poses of a task_initial_poses result (a tuple), or `r` itself."""
+    return r[0] if isinstance(r, tuple) else r
 
 
-def _median_size(r):
-    return float(np.median(r[1]))
+def _median_size(r) -> float:
+    """The median frame size of a task_initial_poses result (a tuple), or `r` itself."""
+    return float(np.median(r[1])) if isinstance(r, tuple) else float(r)
 
 
 # ---- the protocol ----------------------------------------------------------------------------
@@ -406,7 +410,8 @@ def load_real(paths, options: EvalOptions, seed: int = 0) -> tuple:
 
 def evaluate(dataset_path, components=(1, 2, 3, 4, 5), train_fraction: float = PAPER_TRAIN_FRACTION,
              seed: int = 0, options: EvalOptions = EvalOptions(), scheduler=None,
-             progress=None, cancel=None, subjects=None, real=(), real_subjects=None) -> Evaluation:
+             progress=None, cancel=None, subjects=None, real=(), real_subjects=None,
+             out=None, notice=None) -> Evaluation:
     """Run the protocol on a dataset folder (or on `subjects` = (names, groups, frames)).
 
     components     : K values (mean counted), e.g. (1, 2, 3, 4, 5) or parse_components("1..5")
@@ -419,6 +424,12 @@ def evaluate(dataset_path, components=(1, 2, 3, 4, 5), train_fraction: float = P
                      model like the test split; reported apart (report["real"]) since they
                      come from another source than the dataset (no ground truth needed: the
                      error is each point's distance to its fitted surface)
+    out            : the report folder (or None): every unit of the work is kept in
+                     out/units/ as it finishes (engine.evaluate.units) and the same call
+                     with the same data and settings continues from them; the folder is
+                     locked meanwhile (engine.core.folder_lock)
+    notice         : notice(text) for a line worth telling (work resumed, a stale lock
+                     taken over, local workers capped by the cores)
     Returns an Evaluation (report dict + per-point errors + the Fig. 6/7 model).
     Raises HandStudioError for bad input or a failed task, Cancelled when cancelled.
     """
@@ -465,73 +476,29 @@ def evaluate(dataset_path, components=(1, 2, 3, 4, 5), train_fraction: float = P
     n_base = len(train_idx)
     base_Ks = [K for K in components if K <= n_base]
 
-    # the kernels' first calls here, in one thread: in-process (thread) workers would make
-    # them at once (engine.fit.warmup); worker processes then load them from the disk cache
-    from handstudio.engine.learn.trainer import compile_training_kernels
-    compile_training_kernels()
-    with Cluster(scheduler, options.n_workers, options.processes, "the evaluation") as client:
-        from distributed import Event
-        event = Event(event_name, client=client)
-        fut = {}
-        t_wire = [client.scatter(w, hash=False) for w in wires]
-        # 1. initial poses of every frame, from the template (shared by every model)
-        for s, w in enumerate(t_wire):
-            fut[("init", s)] = (client.submit(task_initial_poses, template, w, options.init, fit_opts,
-                                              key=f"init-{s}-{uuid.uuid4().hex[:8]}", pure=False),
-                                {"stage": "initial poses", "task": f"initial poses of {all_names[s]}",
-                                 "subject": all_names[s], "K": None})
-        init = {s: fut[("init", s)][0] for s in range(len(wires))}
-        th_f = {s: client.submit(_first, init[s], pure=False) for s in init}
-        sz_f = {s: client.submit(_median_size, init[s], pure=False) for s in init}
+    units = _units(template, wires, all_names, names, groups, train_idx, test_idx, real_idx,
+                   components, base_Ks, noise, options, fit_opts, topts, tr_groups, event_name,
+                   seed)
+    settings = {"components": list(components), "train_fraction": float(train_fraction),
+                "seed": int(seed), "real": [str(r) for r in real],
+                "options": {k: (list(v) if isinstance(v, tuple) else v)
+                            for k, v in asdict(options).items()
+                            if k not in ("depth", "n_workers", "processes")}}
+    fp = _fingerprint(template, wires, all_names, groups, settings, options.depth)
+    if out is None:
+        results = _run(units, None, scheduler, options, progress, cancel, event_name, t_start,
+                       notice)
+    else:
+        from handstudio.engine.core.folder_lock import folder_lock
+        from handstudio.engine.evaluate.units import UnitStore
 
-        def fits(model_future, label, K, with_real=True):
-            for s in test_idx + (real_idx if with_real else ()):
-                kind = "real recording fit" if s in real_idx else "test fit"
-                fut[("fit", label, s)] = (
-                    client.submit(task_fit, model_future, t_wire[s], th_f[s], sz_f[s], fit_opts,
-                                  event_name, key=f"fit-{label}-{s}-{uuid.uuid4().hex[:8]}",
-                                  pure=False),
-                    {"stage": kind, "task": f"{kind} of {all_names[s]} with {label}",
-                     "subject": all_names[s], "K": K})
-
-        # 2. ours at every K, then the test fits with the model fixed
-        for K in components:
-            f = client.submit(task_train, template, [t_wire[s] for s in train_idx], topts(K),
-                              [th_f[s] for s in train_idx], tr_groups, 0.0, 0, event_name,
-                              key=f"train-ours-K{K}-{uuid.uuid4().hex[:8]}", pure=False, priority=10)
-            fut[("train", K)] = (f, {"stage": "training", "task": f"training ours K={K}",
-                                     "subject": None, "K": K})
-            fits(f, f"ours K={K}", K)
-        # 3. baseline: every training subject personalised alone (K = 1), PCA, test fits
-        pers = []
-        for s in train_idx:
-            f = client.submit(task_train, template, [t_wire[s]], topts(1), [th_f[s]], [groups[s]],
-                              0.0, 0, event_name, key=f"personalise-{names[s]}-{uuid.uuid4().hex[:8]}",
-                              pure=False, priority=10)
-            fut[("pers", s)] = (f, {"stage": "baseline personalisation",
-                                    "task": f"personalising {names[s]} (baseline)",
-                                    "subject": names[s], "K": 1})
-            pers.append(f)
-        for K in base_Ks + [None]:
-            f = client.submit(task_pca, template, pers, K, options.variance,
-                              key=f"pca-K{K}-{uuid.uuid4().hex[:8]}", pure=False, priority=5)
-            fut[("pca", K)] = (f, {"stage": "baseline PCA", "task": f"baseline PCA K={K or '90%'}",
-                                   "subject": None, "K": K})
-            fits(f, f"baseline K={K}" if K else "baseline K=90%", K)
-        # 4. the training-noise sweep (Fig. 4 right)
-        for j, sd in enumerate(noise):
-            if sd == 0 and options.noise_K in components:
-                continue        # the same run as ours at that K (deterministic): reused
-            f = client.submit(task_train, template, [t_wire[s] for s in train_idx], topts(options.noise_K),
-                              [th_f[s] for s in train_idx], tr_groups, sd, seed * 1000 + j, event_name,
-                              key=f"train-noise{j}-{uuid.uuid4().hex[:8]}", pure=False, priority=10)
-            fut[("noise", j)] = (f, {"stage": "noise sweep", "task": f"training K={options.noise_K} "
-                                     f"with {sd:g} mm noise", "subject": None, "K": options.noise_K})
-            fits(f, f"ours K={options.noise_K} noise={sd:g}mm", options.noise_K, with_real=False)
-
-        done = wait_all(client, fut, progress, cancel, event, t_start)
-        results = {k: f.result() for k, f in done.items()}
-        del event
+        check_report_folder(out)
+        with folder_lock(out, "handstudio eval") as lock:
+            if lock.note and notice is not None:
+                notice(lock.note)
+            store = UnitStore(Path(out) / UNITS, fp, "the evaluation", _check_unit, settings)
+            results = _run(units, store, scheduler, options, progress, cancel, event_name,
+                           t_start, notice)
 
     ev = _assemble(results, components, base_Ks, noise, options, names, groups, frames,
                    train_idx, test_idx, train_fraction, seed, template, time.perf_counter() - t_start,
@@ -540,6 +507,153 @@ def evaluate(dataset_path, components=(1, 2, 3, 4, 5), train_fraction: float = P
         _add_real(ev, results, components, base_Ks, real_names, real_frames, real_idx,
                   [str(p) for p in real])
     return ev
+
+
+UNITS = "units"             # the report folder's sub-folder of finished units
+
+
+def _units(template, wires, all_names, names, groups, train_idx, test_idx, real_idx,
+           components, base_Ks, noise, options, fit_opts, topts, tr_groups, event_name,
+           seed) -> dict:
+    """The evaluation's units {key: Unit} in an order that puts every unit after those it
+    refers to (engine.evaluate.units): the whole graph, so a test fit waits only for its
+    own model and the workers stay busy."""
+    from handstudio.engine.evaluate.units import Data, Ref, Unit
+
+    data = [Data(w, f"frames-{s}") for s, w in enumerate(wires)]
+    units = {}
+    # 1. initial poses of every frame, from the template (shared by every model)
+    for s, w in enumerate(data):
+        units[("init", s)] = Unit(task_initial_poses, (template, w, options.init, fit_opts),
+                                  {"stage": "initial poses",
+                                   "task": f"initial poses of {all_names[s]}",
+                                   "subject": all_names[s], "K": None}, name=f"init-{s}")
+
+    def th(s):
+        return Ref(("init", s))            # its poses (and sizes) for the tasks
+
+    def fits(model_key, label, K, with_real=True):
+        for s in test_idx + (real_idx if with_real else ()):
+            kind = "real recording fit" if s in real_idx else "test fit"
+            units[("fit", label, s)] = Unit(
+                task_fit, (Ref(model_key), data[s], th(s), th(s),
+                           fit_opts, event_name),
+                {"stage": kind, "task": f"{kind} of {all_names[s]} with {label}",
+                 "subject": all_names[s], "K": K}, name=f"fit-{s}")
+
+    # 2. ours at every K, then the test fits with the model fixed
+    for K in components:
+        units[("train", K)] = Unit(
+            task_train, (template, [data[s] for s in train_idx], topts(K),
+                         [th(s) for s in train_idx], tr_groups, 0.0, 0, event_name),
+            {"stage": "training", "task": f"training ours K={K}", "subject": None, "K": K},
+            priority=10, name=f"train-ours-K{K}")
+        fits(("train", K), f"ours K={K}", K)
+    # 3. baseline: every training subject personalised alone (K = 1), PCA, test fits
+    for s in train_idx:
+        units[("pers", s)] = Unit(
+            task_train, (template, [data[s]], topts(1), [th(s)], [groups[s]], 0.0, 0,
+                         event_name),
+            {"stage": "baseline personalisation", "task": f"personalising {names[s]} (baseline)",
+             "subject": names[s], "K": 1}, priority=10, name=f"personalise-{s}")
+    for K in base_Ks + [None]:
+        units[("pca", K)] = Unit(
+            task_pca, (template, [Ref(("pers", s)) for s in train_idx], K, options.variance),
+            {"stage": "baseline PCA", "task": f"baseline PCA K={K or '90%'}", "subject": None,
+             "K": K}, priority=5, name=f"pca-K{K}")
+        fits(("pca", K), f"baseline K={K}" if K else "baseline K=90%", K)
+    # 4. the training-noise sweep (Fig. 4 right)
+    for j, sd in enumerate(noise):
+        if sd == 0 and options.noise_K in components:
+            continue        # the same run as ours at that K (deterministic): reused
+        units[("noise", j)] = Unit(
+            task_train, (template, [data[s] for s in train_idx], topts(options.noise_K),
+                         [th(s) for s in train_idx], tr_groups, sd, seed * 1000 + j,
+                         event_name),
+            {"stage": "noise sweep", "task": f"training K={options.noise_K} with {sd:g} mm noise",
+             "subject": None, "K": options.noise_K}, priority=10, name=f"train-noise{j}")
+        fits(("noise", j), f"ours K={options.noise_K} noise={sd:g}mm", options.noise_K,
+             with_real=False)
+    return units
+
+
+def _run(units, store, scheduler, options, progress, cancel, event_name, t_start, notice):
+    """The units' results on the cluster (engine.evaluate.units.run_units); no cluster at
+    all when the store holds every one."""
+    from handstudio.engine.evaluate.units import run_units
+
+    if store is not None:
+        done = store.count(units)
+        if done and notice is not None:
+            notice(f"resuming: {done} of {len(units)} units of the work finished before "
+                   f"({store.folder})")
+        if done == len(units):
+            return run_units(None, units, store, progress, cancel, None, t_start)
+    # the kernels' first calls here, in one thread: in-process (thread) workers would make
+    # them at once (engine.fit.warmup); worker processes then load them from the disk cache
+    from handstudio.engine.learn.trainer import compile_training_kernels
+    compile_training_kernels()
+    cluster = Cluster(scheduler, options.n_workers, options.processes, "the evaluation")
+    if cluster.note and notice is not None:
+        notice(cluster.note)
+    with cluster as client:
+        from distributed import Event
+        event = Event(event_name, client=client)
+        results = run_units(client, units, store, progress, cancel, event, t_start)
+        del event
+    return results
+
+
+def _fingerprint(template, wires, all_names, groups, settings, depth) -> str:
+    """A hash of what the evaluation's results depend on: the data as read (every frame's
+    points and normals), the subjects' names and groups, the template and the settings."""
+    import hashlib
+    import json
+
+    from handstudio.engine.model.hand_model import model_arrays
+
+    h = hashlib.sha256()
+    for k, v in sorted(model_arrays(template).items()):
+        h.update(k.encode())
+        h.update(np.ascontiguousarray(v).tobytes())
+    for w in wires:
+        h.update(b"subject")
+        for pts, nrm, _cam, _src, _pix in w:
+            h.update(np.ascontiguousarray(pts).tobytes())
+            h.update(b"-" if nrm is None else np.ascontiguousarray(nrm).tobytes())
+    h.update(json.dumps([list(all_names), list(groups), settings, repr(depth)],
+                        sort_keys=True, default=str).encode())
+    return h.hexdigest()[:32]
+
+
+def _check_unit(key, value) -> None:
+    """A finished unit read back has the form its kind gives (raises otherwise)."""
+    from handstudio.engine.model.hand_model import HandModel
+
+    kind = key[0]
+    if kind == "init":
+        th, sizes, sec = value
+        if np.asarray(th).ndim != 2 or np.asarray(sizes).shape != (len(th),):
+            raise ValueError("initial poses of another shape")
+        float(sec)
+    elif kind in ("train", "pers", "noise"):
+        if not isinstance(value["model"], HandModel):
+            raise TypeError("no model")
+        np.asarray(value["betas"], float)
+        [np.asarray(t, float) for t in value["thetas"]]
+        float(value["train_error"]["rmse_mm"]), float(value["seconds"])
+        [(str(h["name"]), float(h["energy"])) for h in value["history"]]
+    elif kind == "pca":
+        if not isinstance(value["model"], HandModel):
+            raise TypeError("no model")
+        int(value["info"]["K"])
+    elif kind == "fit":
+        [np.asarray(d, float) for d in value["distances"]]
+        np.asarray(value["beta"], float)
+        float(value["rmse_mm"]), float(value["mae_mm"]), float(value["seconds"])
+        bool(value["converged"])
+    else:
+        raise ValueError(f"unknown unit {kind!r}")
 
 
 # ---- the report ------------------------------------------------------------------------------
@@ -627,7 +741,7 @@ def _assemble(results, components, base_Ks, noise, options, names, groups, frame
     synthetic = _synthetic_summary(dataset_path)
     claims = _claims(ours, base, b90, Ks, sweep, synthetic)
     report = {
-        "kind": "handstudio-eval", "version": 1,
+        "kind": REPORT_KIND, "version": 1,
         "paper": "Khamis et al. CVPR 2015, section 5 (Fig. 3, 4, 6, 7)",
         "dataset": {"subjects": len(frames), "frames": int(sum(len(f) for f in frames)),
                     "points": int(sum(fr.n_points for f in frames for fr in f)),
@@ -794,18 +908,64 @@ def _count(n: int, noun: str) -> str:
     return f"{n} {noun}" + ("" if n == 1 else "s")
 
 
+REPORT_KIND = "handstudio-eval"
+
+
+def check_report_folder(out, kind: str = REPORT_KIND, names=None) -> None:
+    """A report folder may be written only if the files the report writes there are an
+    earlier report's: its report.json of `kind`, or none of them at all (a figure, a
+    table or a model of someone else's is never replaced). names: the report's other files
+    (default: the evaluation's, errors.npz, the figures, model_ours_K*.npz)."""
+    import json
+
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise HandStudioError(f"{out}: exists and is not a folder (the report is a folder)")
+    if not out.is_dir():
+        return
+    rep = out / "report.json"
+    if rep.exists() or rep.is_symlink():
+        try:
+            if not rep.is_file() or rep.stat().st_size > 256 << 20:
+                raise ValueError("not a regular file of a plausible size")
+            doc = json.loads(rep.read_text(encoding="utf-8"))
+        except (OSError, ValueError) as exc:
+            raise HandStudioError(f"{rep}: exists and is not a HandStudio report ({exc}); give "
+                                  f"another report folder, or remove it") from None
+        if not isinstance(doc, dict) or doc.get("kind") != kind:
+            raise HandStudioError(f"{rep}: exists and is not the report of this command "
+                                  f"(kind {doc.get('kind') if isinstance(doc, dict) else None!r}); "
+                                  f"give another report folder, or remove it")
+        return
+    if names is None:
+        names = ["errors.npz", *FIGURES.values()]
+        names += [q.name for q in out.glob("model_ours_K*.npz")]
+    for n in names:
+        q = out / n
+        if q.exists() or q.is_symlink():
+            raise HandStudioError(f"{q}: exists and is not from a report of this command (no "
+                                  f"report.json beside it); give another report folder, or "
+                                  f"remove it")
+
+
 def save_evaluation(ev: Evaluation, out, surface_level: int = 2) -> dict:
     """Write folder `out`: report.json, errors.npz (per-point test errors in mm per model,
     plain arrays) and the figures FIGURES (Fig. 7 on the limit mesh of `surface_level`).
-    Returns {figure: path} (also in report.json, by file name)."""
+    Returns {figure: path} (also in report.json, by file name). A folder holding files of
+    these names that are not an earlier report's is refused (check_report_folder)."""
+    from handstudio.engine.core.folder_lock import folder_lock
+
+    check_report_folder(out)
+    with folder_lock(out, "handstudio eval"):
+        return _save_evaluation(ev, Path(out), surface_level)
+
+
+def _save_evaluation(ev: Evaluation, out: Path, surface_level: int) -> dict:
     import json
 
     from handstudio.engine.core.npz import write_npz_atomic
     from handstudio.engine.evaluate import figures as fg
 
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise HandStudioError(f"{out}: exists and is not a folder (the report is a folder)")
     out.mkdir(parents=True, exist_ok=True)
     rep = ev.report
     Ks = rep["components"]

@@ -18,9 +18,17 @@ data). All three are written atomically, so an interrupted run leaves complete f
 
 Resume: a subject whose result file is there, from the same model and settings, is not
 fitted again; the same call fits the rest. A results folder of another model or other
-settings is refused (results are never silently replaced). Cancel (a token, e.g. Ctrl-C):
-the running fits stop within an LM iteration, what finished is kept, Cancelled is raised.
-A subject that fails is a row with status "failed" and its error; the others go on.
+settings is refused, and so is one holding a summary.csv without the summary.json of a
+dataset fit (results, and files that are not, are never silently replaced). Cancel (a
+token, e.g. Ctrl-C): the running fits stop within an LM iteration, what finished is kept,
+Cancelled is raised. A subject that fails (its camera.json or frames unreadable, no hand
+found) is a row with status "failed" and its error; the others go on.
+
+One run at a time: the results folder is locked while a run writes it
+(engine.core.folder_lock; a second run is refused, saying who holds it). A lost worker
+(its process killed, its machine gone) is survived: the model goes to the cluster with
+engine.core.cluster.hold and each subject's frames with its task, so Dask runs the lost
+subjects again on the living workers, with the same results.
 """
 from __future__ import annotations
 
@@ -187,6 +195,28 @@ def _check_out(dataset, out: Path) -> None:
                                   f"results folder outside the subjects")
 
 
+def _check_csv(out: Path, old_summary) -> None:
+    """A summary.csv is this command's only beside its summary.json: one alone is someone
+    else's table, never replaced."""
+    p = out / SUMMARY_CSV
+    if old_summary is None and (p.exists() or p.is_symlink()):
+        raise HandStudioError(f"{p}: exists and is not from a dataset fit (no {SUMMARY_JSON} "
+                              f"beside it); give another results folder, or remove it")
+
+
+class UnreadableSubject:
+    """A subject of the dataset folder that could not be read (a corrupt camera.json, a
+    broken recording): its row fails with `error`, the other subjects are fitted."""
+
+    def __init__(self, path, error):
+        path = Path(path)
+        self.name = path.stem if path.is_file() else path.name
+        self.path, self.error, self.group = path, str(error), None
+
+    def frames(self, options=None):
+        raise HandStudioError(self.error)
+
+
 def _finished(out: Path, name: str, fp: str) -> dict | None:
     """The report of subject `name`'s result in `out` if it is from this run's settings,
     None if there is none; a result of other settings raises."""
@@ -204,7 +234,8 @@ def _finished(out: Path, name: str, fp: str) -> dict | None:
 
 
 def fit_dataset(dataset, out, model=None, schedule: str | None = None, points: int = 1000,
-                scheduler=None, workers: int = 2, progress=None, cancel=None) -> dict:
+                scheduler=None, workers: int = 2, progress=None, cancel=None,
+                notice=None) -> dict:
     """Fit every subject of `dataset` into results folder `out` (module docstring).
 
     dataset   : a dataset folder, or an engine.data.recording.Dataset; of its subjects
@@ -219,18 +250,16 @@ def fit_dataset(dataset, out, model=None, schedule: str | None = None, points: i
     progress  : progress(done, total, info) after every subject finished (and once per
                 subject found done by an earlier run), info = {"subject", "status" ("done",
                 "failed", "resumed"), "rmse_mm", "seconds", "done", "failed", "total"}
+    notice    : notice(text) for a line worth telling (a stale lock taken over, local
+                workers capped by the cores)
     Returns the summary (also in out/summary.json). Raises Cancelled when cancelled (the
     finished subjects are written), HandStudioError for a bad dataset or results folder.
     """
     from handstudio.engine.core.atomic_file import check_writable
-    from handstudio.engine.core.cluster import Cluster, as_finished, task_error
-    from handstudio.engine.data.depth import DepthOptions
+    from handstudio.engine.core.folder_lock import folder_lock
     from handstudio.engine.data.recording import Dataset, read_dataset
-    from handstudio.engine.fit.result import save_result
     from handstudio.engine.fit.schedules import DEFAULT_FIT, fit_schedule
     from handstudio.engine.fit.subject import default_options
-    from handstudio.engine.fit.truth import load_truths
-    from handstudio.engine.fit.warmup import compile_kernels
 
     t0 = time.perf_counter()
     schedule = schedule or DEFAULT_FIT
@@ -240,7 +269,7 @@ def fit_dataset(dataset, out, model=None, schedule: str | None = None, points: i
         from handstudio.engine.model.store import default_model
         model = default_model()
     options = default_options(model, schedule=fit_schedule(schedule))
-    ds = dataset if isinstance(dataset, Dataset) else read_dataset(dataset)
+    ds = dataset if isinstance(dataset, Dataset) else read_dataset(dataset, UnreadableSubject)
     if not ds.subjects:
         raise HandStudioError(f"{ds.path or 'the dataset'}: no subjects to fit")
     where = ds.path if ds.path is not None else "the dataset"
@@ -254,6 +283,22 @@ def fit_dataset(dataset, out, model=None, schedule: str | None = None, points: i
     out = check_writable(out, folder=True)
     _check_out(ds, out)
     settings, fp = settings_fingerprint(model, schedule, points)
+    with folder_lock(out, "handstudio fit DATASET") as lock:
+        if lock.note and notice is not None:
+            notice(lock.note)
+        return _fit_locked(ds, out, model, schedule, points, scheduler, workers, progress,
+                           cancel, notice, options, settings, fp, t0)
+
+
+def _fit_locked(ds, out, model, schedule, points, scheduler, workers, progress, cancel,
+                notice, options, settings, fp, t0) -> dict:
+    """fit_dataset's work once the results folder is locked."""
+    from handstudio.engine.core.cluster import Cluster, as_finished, hold, task_error
+    from handstudio.engine.data.depth import DepthOptions
+    from handstudio.engine.fit.result import save_result
+    from handstudio.engine.fit.truth import load_truths
+    from handstudio.engine.fit.warmup import compile_kernels
+
     old = read_summary(out)
     if old is not None and old.get("fingerprint") != fp:
         raise HandStudioError(f"{out / SUMMARY_JSON}: the results of a fit with another model or "
@@ -299,6 +344,7 @@ def fit_dataset(dataset, out, model=None, schedule: str | None = None, points: i
         else:
             rows[sub.name] = _row(sub.name, "done", rep, resumed=True)
             tell(sub.name, "resumed", rmse_mm=rep.get("rmse_mm"), seconds=0.0)
+    _check_csv(out, old)               # before the first summary is written
     save_summary()
     if not todo:
         return summary
@@ -306,15 +352,18 @@ def fit_dataset(dataset, out, model=None, schedule: str | None = None, points: i
     depth = DepthOptions(max_points=points)
     compile_kernels()            # numba's disk cache filled once, before the workers load it
     event_name = f"handstudio-fit-dataset-cancel-{uuid.uuid4().hex}"
-    with Cluster(scheduler, workers, what="the dataset fit") as client:
+    cluster = Cluster(scheduler, workers, what="the dataset fit")
+    if cluster.note and notice is not None:
+        notice(cluster.note)
+    with cluster as client:
         from distributed import Event
         event = Event(event_name, client=client)
         summary["workers"] = len(client.scheduler_info()["workers"])
-        # a key of its own (hash=False): a hashed key repeats between runs on one client, and
-        # scattering a key the scheduler is still releasing can hang (dask/distributed
-        # #8576); no broadcast (its replication hung a resumed run here, as in #4907): the
-        # second worker fetches the model (0.4 MB) with its first task
-        m_fut = client.scatter(model, hash=False)
+        # held, not scattered: a lost worker's copy is made again (engine.core.cluster.hold;
+        # a scattered model's loss cancelled every subject); a key of its own, as a hashed
+        # one repeats between runs on one client (dask/distributed #8576); the second worker
+        # fetches the model (0.4 MB) with its first task
+        m_fut = hold(client, model, "fit-dataset-model")
         subject_of = {}
         for sub in todo:                 # each subject goes as soon as its frames are read
             if is_cancelled(cancel):
@@ -339,7 +388,7 @@ def fit_dataset(dataset, out, model=None, schedule: str | None = None, points: i
                 client.cancel(list(subject_of))
                 raise Cancelled()
             for f in as_finished(client, list(subject_of), cancel, event):
-                sub = subject_of[f]
+                sub = subject_of.pop(f)
                 if f.status != "finished":
                     exc = task_error(f)
                     if isinstance(exc, Cancelled) or is_cancelled(cancel):
@@ -351,6 +400,8 @@ def fit_dataset(dataset, out, model=None, schedule: str | None = None, points: i
                     save_summary()
                     continue
                 res = f.result()
+                f.release()                # let go once read: a lost worker's finished
+                #                            subjects are not fitted again
                 res.report["dataset_fit"] = {"fingerprint": fp, "subject": sub.name,
                                              "dataset": summary["dataset"],
                                              "settings": settings}

@@ -65,9 +65,16 @@ def detect_format(path) -> str | None:
     return None
 
 
-def open_dataset(path, format: str | None = None) -> list:
+def open_dataset(path, format: str | None = None, select=None,
+                 nyu_center: str = "matlab") -> list:
     """[AnnotatedSequence] of a dataset file or folder in `format` (None: recognised from
-    the layout; HandStudioError if it is not one of the formats)."""
+    the layout; HandStudioError if it is not one of the formats).
+
+    select     : None (every frame), or a slice or indices (engine.data.inputs.
+                 parse_frame_selection): the frames of each sequence to read; the readers
+                 stream their annotation files and parse and check only these frames'
+    nyu_center : NYU's principal-point convention, "matlab" (319, 239; default) or
+                 "python" (320, 240; engine.data.datasets.nyu.camera_for)"""
     p = Path(path)
     if not p.exists():
         raise HandStudioError(f"{p}: no such file or folder")
@@ -75,7 +82,10 @@ def open_dataset(path, format: str | None = None) -> list:
     if fmt is None:
         raise HandStudioError(f"{p}: not a dataset HandStudio recognises (NYU, ICVL, MSRA15, "
                               f"HANDS2017/BigHand); give --format if it is one")
-    return _READERS[fmt](p)
+    if fmt == "nyu":
+        return nyu.read_nyu(p, select=select, center=nyu_center)
+    nyu.camera_for(nyu_center)                      # a bad name is said for every format
+    return _READERS[fmt](p, select=select)
 
 
 def group_by_subject(seqs) -> list:

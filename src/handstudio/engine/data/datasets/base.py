@@ -163,17 +163,123 @@ def text_lines(path: Path, what: str):
         raise HandStudioError(f"{path}: cannot read the {what} ({e})") from None
 
 
-def numbers(tokens, where: str, count: int) -> np.ndarray:
-    """`count` finite floats from text tokens; HandStudioError naming `where` otherwise."""
+MAX_ANNOTATION = 1e5        # |millimetres| or |pixels| of an annotated joint (100 m): a
+                            # value beyond it (1e308 from a damaged file) is no annotation
+
+
+def numbers(tokens, where: str, count: int, bound: float = MAX_ANNOTATION) -> np.ndarray:
+    """`count` finite floats of magnitude at most `bound` from text tokens;
+    HandStudioError naming `where` otherwise."""
     if len(tokens) != count:
         raise HandStudioError(f"{where}: expected {count} numbers, got {len(tokens)}")
     try:
         a = np.array(tokens, dtype=np.float64)
     except ValueError:
         raise HandStudioError(f"{where}: not a number among the values") from None
-    if not np.isfinite(a).all():
-        raise HandStudioError(f"{where}: values must be finite")
+    check_values(a, where, bound)
     return a
+
+
+def check_values(a: np.ndarray, where: str, bound: float = MAX_ANNOTATION) -> None:
+    """Annotation values must be finite and within +-bound (HandStudioError naming where)."""
+    ok = np.isfinite(a)
+    if not ok.all():
+        raise HandStudioError(f"{where}: values must be finite, got {a[~ok].flat[0]:g}")
+    big = np.abs(a) > bound
+    if big.any():
+        raise HandStudioError(f"{where}: the value {a[big].flat[0]:.6g} is no annotation "
+                              f"(beyond +-{bound:g} millimetres or pixels)")
+
+
+def annotation_index(path: Path, what: str, n_numbers: int) -> tuple:
+    """The first pass over an annotation text file of lines `NAME v1 ... vN`: ([line
+    numbers], [names]) of its non-empty lines, the numbers not parsed (only the frames asked
+    for are, by annotation_numbers). Each line must have a name and `n_numbers` fields; a
+    name must stay inside the dataset (no absolute path, no ".."), and name one frame only
+    (a duplicated line would score its frame twice). HandStudioError naming the file and
+    line otherwise."""
+    lines, names, first = [], [], {}
+    for k, line in enumerate(text_lines(path, what), 1):
+        tok = line.split()
+        if not tok:
+            continue
+        if len(tok) != 1 + n_numbers:
+            raise HandStudioError(f"{path}: line {k}: expected a frame name and {n_numbers} "
+                                  f"numbers, got {len(tok)} fields")
+        name = plain_frame_name(tok[0])
+        if tok[0].startswith("/") or ".." in name.split("/") or not name:
+            raise HandStudioError(f"{path}: line {k}: {tok[0]!r} points outside the dataset")
+        if name in first:
+            raise HandStudioError(f"{path}: line {k}: frame {name} is annotated again (first "
+                                  f"on line {first[name]}); each frame once")
+        first[name] = k
+        lines.append(k)
+        names.append(name)
+    return lines, names
+
+
+def plain_frame_name(name: str) -> str:
+    """A frame name of an annotation line without empty or "." parts ("./a//b" -> "a/b")."""
+    return "/".join(q for q in name.split("/") if q not in ("", "."))
+
+
+def annotation_numbers(path: Path, what: str, wanted, n_numbers: int,
+                       bound: float = MAX_ANNOTATION, block: int = 4096) -> tuple:
+    """([names], (len(wanted), n_numbers) float64) of the lines `wanted` (ascending line
+    numbers of annotation_index) in that order, read in a second pass, the numbers parsed
+    in blocks, each checked finite and within +-bound (check_values; the message names the
+    line)."""
+    wanted = np.asarray(wanted, dtype=np.int64)
+    out = np.empty((len(wanted), n_numbers))
+    names = []
+    if not len(wanted):
+        return names, out
+    want = set(wanted.tolist())
+    last = int(wanted[-1])
+    rows, toks, pos = [], [], 0
+
+    def flush():
+        nonlocal pos
+        if not rows:
+            return
+        try:
+            a = np.array(toks, dtype=np.float64).reshape(len(rows), n_numbers)
+        except ValueError:
+            for k, t in zip(rows, (toks[i * n_numbers:(i + 1) * n_numbers]
+                                   for i in range(len(rows)))):
+                numbers(t, f"{path}: line {k}", n_numbers, bound)
+            raise HandStudioError(f"{path}: not a number among the values") from None
+        with np.errstate(invalid="ignore"):
+            bad = ~(np.isfinite(a) & (np.abs(a) <= bound)).all(axis=1)
+        if bad.any():
+            i = int(np.argmax(bad))
+            check_values(a[i], f"{path}: line {rows[i]}", bound)
+        out[pos:pos + len(rows)] = a
+        pos += len(rows)
+        rows.clear()
+        toks.clear()
+
+    for k, line in enumerate(text_lines(path, what), 1):
+        if k in want:
+            tok = line.split()
+            rows.append(k)
+            names.append(plain_frame_name(tok[0]))
+            toks.extend(tok[1:])
+            if len(rows) >= block:
+                flush()
+        if k >= last:
+            break
+    flush()
+    if pos != len(wanted):
+        raise HandStudioError(f"{path}: changed while it was read (lines missing)")
+    return names, out
+
+
+def chosen(n: int, select, where: str) -> list:
+    """The indices `select` (None, a slice or a list: engine.data.inputs.
+    parse_frame_selection) picks among n frames (HandStudioError naming `where`)."""
+    from handstudio.engine.data.inputs import select_indices
+    return select_indices(n, select, where)
 
 
 def read_png(path: Path, expect_shape: tuple, modes: tuple, what: str):

@@ -21,8 +21,9 @@ import numpy as np
 
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data.camera import Camera
-from handstudio.engine.data.datasets.base import (AnnotatedSequence, counts_of, decode_png16,
-                                                  layout_from_names, numbers, save_png16, text_lines)
+from handstudio.engine.data.datasets.base import (AnnotatedSequence, annotation_index,
+                                                  annotation_numbers, chosen, counts_of,
+                                                  decode_png16, layout_from_names, save_png16)
 
 CAMERA = Camera(640, 480, 475.065948, 475.065857, 315.944855, 245.287079, None, 1e-3, "sr300-hands2017")
 JOINT_NAMES = ("Wrist", "TMCP", "IMCP", "MMCP", "RMCP", "PMCP", "TPIP", "TDIP", "TTIP", "IPIP", "IDIP",
@@ -62,39 +63,40 @@ def is_frame_file(path) -> bool:
     return False
 
 
-def read_bighand(path) -> list:
-    """[AnnotatedSequence] of an annotation file, or of the annotation files in a folder."""
+def read_bighand(path, select=None) -> list:
+    """[AnnotatedSequence] of an annotation file, or of the annotation files in a folder.
+    select (None, a slice or indices: engine.data.inputs.parse_frame_selection): the frames
+    of each file to read; only their annotations are parsed and checked, only their images
+    must be present."""
     path = Path(path)
     files = [path] if path.is_file() else annotation_files(path)
     if not files:
         raise HandStudioError(f"{path}: not a HANDS2017/BigHand folder (no *Annotation*.txt)")
-    return [_read(f) for f in files]
+    return [_read(f, select) for f in files]
 
 
-def _read(af: Path) -> AnnotatedSequence:
+def _read(af: Path, select=None) -> AnnotatedSequence:
+    """One annotation file, streamed: a first pass lists its lines (each frame once), a
+    second parses the selected frames' joints."""
     images = af.parent / "images"
     base = images if images.is_dir() else af.parent
     n = 3 * len(JOINT_NAMES)
-    names, joints = [], []
-    for k, line in enumerate(text_lines(af, "BigHand annotation file"), 1):
-        tok = line.split()
-        if not tok:
-            continue
-        if len(tok) != 1 + n:
-            raise HandStudioError(f"{af}: line {k}: expected a frame name and {n} numbers, got "
-                                  f"{len(tok)} fields")
-        rel = Path(tok[0])
-        if rel.is_absolute() or ".." in rel.parts:
-            raise HandStudioError(f"{af}: line {k}: {tok[0]!r} points outside the dataset")
-        names.append(base / rel)
-        joints.append(numbers(tok[1:], f"{af}: line {k}", n).reshape(-1, 3) * 1e-3)
-    if not names:
+    lines, _ = annotation_index(af, "BigHand annotation file", n)
+    if not lines:
         raise HandStudioError(f"{af}: has no annotated frames")
-    missing = [str(f) for f in names if not f.is_file()]
-    if missing:
-        raise HandStudioError(f"{af}: {len(missing)} annotated frame(s) are missing, e.g. {missing[0]}")
-    return AnnotatedSequence(base, af.stem, "", "bighand", CAMERA, tuple(names), JOINT_NAMES, LAYOUT,
-                             decode, np.stack(joints), meta={"annotation": str(af)})
+    wanted = [lines[j] for j in chosen(len(lines), select, str(af))]
+    read = sorted(set(wanted))                   # in the file's order, each line once
+    names, joints = annotation_numbers(af, "BigHand annotation file", read, n)
+    at = {k: j for j, k in enumerate(read)}
+    back = [at[k] for k in wanted]               # the selection's order (e.g. 5,1,9)
+    files = [base / names[j] for j in back]
+    for j, (f, k) in enumerate(zip(files, wanted)):
+        if not f.is_file():
+            raise HandStudioError(f"{af}: line {k}: annotated frame {f} is missing (frame {j} "
+                                  f"of the {len(files)} asked for)")
+    return AnnotatedSequence(base, af.stem, "", "bighand", CAMERA, tuple(files), JOINT_NAMES, LAYOUT,
+                             decode, joints[back].reshape(len(files), -1, 3) * 1e-3,
+                             meta={"annotation": str(af), "lines": wanted})
 
 
 def write_bighand(folder, depths_m, joints21_m, annotation: str = "Training_Annotation.txt") -> Path:

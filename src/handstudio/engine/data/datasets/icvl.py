@@ -25,9 +25,10 @@ import numpy as np
 
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data.camera import Camera
-from handstudio.engine.data.datasets.base import (AnnotatedSequence, counts_of, decode_png16,
-                                                  layout_from_names, natural_key, numbers,
-                                                  save_png16, text_lines)
+from handstudio.engine.data.datasets.base import (AnnotatedSequence, annotation_index,
+                                                  annotation_numbers, chosen, counts_of,
+                                                  decode_png16, layout_from_names, natural_key,
+                                                  save_png16)
 
 CAMERA = Camera(320, 240, 241.42, 241.42, 160.0, 120.0, None, 1e-3, "icvl")
 FINGERS = ("Thumb", "Index", "Middle", "Ring", "Pinky")
@@ -69,51 +70,55 @@ def is_frame_file(path) -> bool:
     return False
 
 
-def read_icvl(path) -> list:
+def read_icvl(path, select=None) -> list:
     """[AnnotatedSequence], one per sequence folder named in the labels (a labels file, or a
-    folder holding labels.txt / test_seq_N.txt)."""
+    folder holding labels.txt / test_seq_N.txt). select (None, a slice or indices: engine.
+    data.inputs.parse_frame_selection): the frames of each sequence to read; only their
+    labels are parsed and checked, only their depth files must be present."""
     path = Path(path)
     files = [path] if path.is_file() else labels_files(path)
     if not files:
         raise HandStudioError(f"{path}: not an ICVL folder (no labels.txt or test_seq_N.txt)")
     out = []
     for lf in files:
-        out.extend(_read_labels(lf))
+        out.extend(_read_labels(lf, select))
     return out
 
 
-def _read_labels(lf: Path) -> list:
+def _read_labels(lf: Path, select=None) -> list:
+    """The sequences of one labels file, streamed: a first pass lists the lines and their
+    sequences (annotation_index), a second parses the labels of the selected frames."""
     base = lf.parent / "Depth"
     if not base.is_dir():
         base = lf.parent
     n = 3 * len(JOINT_NAMES)
-    groups = {}
-    for k, line in enumerate(text_lines(lf, "ICVL labels file"), 1):
-        tok = line.split()
-        if not tok:
-            continue
-        if len(tok) != 1 + n:
-            raise HandStudioError(f"{lf}: line {k}: expected a file name and {n} numbers, "
-                                  f"got {len(tok)} fields")
-        rel = Path(tok[0])
-        if rel.is_absolute() or ".." in rel.parts:
-            raise HandStudioError(f"{lf}: line {k}: {tok[0]!r} points outside the dataset")
-        uvd = numbers(tok[1:], f"{lf}: line {k}", n).reshape(-1, 3)
-        seq = rel.parts[0] if len(rel.parts) > 1 else lf.stem
-        groups.setdefault(seq, []).append((base / rel, uvd))
-    if not groups:
+    lines, names = annotation_index(lf, "ICVL labels file", n)
+    if not lines:
         raise HandStudioError(f"{lf}: has no labelled frames")
-    out = []
+    groups = {}
+    for i, name in enumerate(names):
+        seq = name.split("/", 1)[0] if "/" in name else lf.stem
+        groups.setdefault(seq, []).append(i)
+    del names
+    picked = []                                # (sequence, [row indices]) in sequence order
     for seq in sorted(groups, key=natural_key):
-        items = groups[seq]
-        missing = [str(f) for f, _ in items if not f.is_file()]
-        if missing:
-            raise HandStudioError(f"{lf}: {len(missing)} labelled frame(s) of {seq} are missing, "
-                                  f"e.g. {missing[0]}")
-        uvd = np.stack([u for _, u in items])
+        rows = groups[seq]
+        picked.append((seq, [rows[j] for j in chosen(len(rows), select, f"{lf}: {seq}")]))
+    rows = sorted({r for _, sel in picked for r in sel})    # in the file's order, once each
+    names, uvd = annotation_numbers(lf, "ICVL labels file", [lines[r] for r in rows], n)
+    at = {r: j for j, r in enumerate(rows)}
+    out = []
+    for seq, sel in picked:
+        files = [base / names[at[r]] for r in sel]
+        for j, (f, r) in enumerate(zip(files, sel)):
+            if not f.is_file():
+                raise HandStudioError(f"{lf}: line {lines[r]}: labelled frame {f} is missing "
+                                      f"(frame {j} of the {len(sel)} of {seq} asked for)")
+        u = uvd[[at[r] for r in sel]].reshape(len(sel), -1, 3)
         out.append(AnnotatedSequence(base / seq if (base / seq).is_dir() else lf.parent, seq, "",
-                                     "icvl", CAMERA, tuple(f for f, _ in items), JOINT_NAMES, LAYOUT,
-                                     decode, uvd_to_xyz(uvd, CAMERA), meta={"labels": str(lf)}))
+                                     "icvl", CAMERA, tuple(files), JOINT_NAMES, LAYOUT,
+                                     decode, uvd_to_xyz(u, CAMERA),
+                                     meta={"labels": str(lf), "lines": [lines[r] for r in sel]}))
     return out
 
 

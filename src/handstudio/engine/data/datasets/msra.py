@@ -27,8 +27,9 @@ import numpy as np
 
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data.camera import Camera
-from handstudio.engine.data.datasets.base import (AnnotatedSequence, check_file, layout_from_names,
-                                                  natural_key, numbers, read_text)
+from handstudio.engine.data.datasets.base import (AnnotatedSequence, check_file, chosen,
+                                                  layout_from_names, natural_key, numbers,
+                                                  read_text)
 
 CAMERA = Camera(320, 240, 241.42, 241.42, 160.0, 120.0, None, 1e-3, "msra15")
 GESTURES = ("1", "2", "3", "4", "5", "6", "7", "8", "9", "I", "IP", "L", "MP", "RP", "T", "TIP", "Y")
@@ -96,35 +97,39 @@ def read_joint_file(path: Path) -> np.ndarray:
     return j
 
 
-def _gesture(folder: Path, subject: str) -> AnnotatedSequence:
+def _gesture(folder: Path, subject: str, select=None) -> AnnotatedSequence:
     joints = read_joint_file(folder / JOINT_FILE)
+    idx = chosen(len(joints), select, str(folder))
     bins = {int(m.group(1)): p for p in folder.iterdir() if (m := _BIN.match(p.name))}
-    missing = [i for i in range(len(joints)) if i not in bins]
+    missing = [i for i in idx if i not in bins]
     if missing:
-        raise HandStudioError(f"{folder}: {len(missing)} of {len(joints)} annotated frames have no "
-                              f"depth file (e.g. {missing[0]:06d}_depth.bin)")
-    files = tuple(bins[i] for i in range(len(joints)))
+        raise HandStudioError(f"{folder}: {len(missing)} of the {len(idx)} annotated frames asked "
+                              f"for have no depth file (e.g. {missing[0]:06d}_depth.bin)")
+    files = tuple(bins[i] for i in idx)
     return AnnotatedSequence(folder, f"{subject}/{folder.name}" if subject else folder.name, subject,
-                             "msra", CAMERA, files, JOINT_NAMES, LAYOUT, decode, joints)
+                             "msra", CAMERA, files, JOINT_NAMES, LAYOUT, decode, joints[idx])
 
 
-def read_msra(path) -> list:
+def read_msra(path, select=None) -> list:
     """[AnnotatedSequence] of a gesture folder, a subject folder (P0 ... P8: its gestures) or
-    the dataset folder (every subject), in natural order."""
+    the dataset folder (every subject), in natural order. select (None, a slice or indices:
+    engine.data.inputs.parse_frame_selection): the frames of each gesture to read (only
+    their depth files must be present)."""
     path = Path(path)
     if path.is_file():
         path = path.parent
     if is_gesture_folder(path):
-        return [_gesture(path, path.parent.name if re.match(r"^P\d+$", path.parent.name) else "")]
+        return [_gesture(path, path.parent.name if re.match(r"^P\d+$", path.parent.name) else "",
+                         select)]
     subs = sorted((p for p in path.iterdir() if p.is_dir()), key=lambda p: natural_key(p.name)) \
         if path.is_dir() else []
     gestures = [g for g in subs if is_gesture_folder(g)]
     if gestures:
-        return [_gesture(g, path.name) for g in gestures]
+        return [_gesture(g, path.name, select) for g in gestures]
     out = []
     for s in subs:
         gs = sorted((g for g in s.iterdir() if is_gesture_folder(g)), key=lambda p: natural_key(p.name))
-        out.extend(_gesture(g, s.name) for g in gs)
+        out.extend(_gesture(g, s.name, select) for g in gs)
     if not out:
         raise HandStudioError(f"{path}: not an MSRA15 folder (no gesture folder with {JOINT_FILE} "
                               f"and NNNNNN_depth.bin files)")

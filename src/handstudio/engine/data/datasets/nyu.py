@@ -12,6 +12,19 @@ with u, v counted from 1 (convert_depth_to_uvd.m), i.e. fx = 640 / 1.08836710 = 
 fy = 480 / 0.817612648 = 587.0751 and, for 0-based pixel centres, c = (319, 239); y is up,
 so joints are read as (x, -y, z) / 1000 m. joint_xyz is in millimetres.
 
+Principal point. The Python loaders other papers publish NYU joint errors with
+(deep-prior-pp, V2V-PoseNet, A2J) use c = (320, 240) with 0-based pixels instead: a frame's
+points then lie one pixel off ours (0.8 mm at 0.5 m). HandStudio keeps the dataset's own
+MATLAB convention by default (center="matlab", CAMERA) and reads with theirs on request
+(center="python", CAMERA_PYTHON; `--nyu-center python` on the command line), so joint
+errors can be compared with published numbers. Only the depth-to-points step differs;
+joint_xyz is metric either way.
+
+Checks. Every annotated frame asked for must have its depth PNG, and every depth PNG of
+the kinect an annotation (a joint_data.mat of fewer frames than PNGs is another take's);
+an asked-for frame's joints must be finite where given (NaN: not annotated) and within
++-100 m, and at least one of its scored joints annotated.
+
 The 36 joints: F1..F4 (pinky, ring, middle, index) and TH (thumb), each KNU3_A (the tip),
 KNU3_B, KNU2_A, KNU2_B, KNU1_A, KNU1_B (down the finger, two points per phalanx), then
 PALM_1..6. In the 21-point layout: a finger's MCP, PIP, DIP, tip are its KNU1_B, KNU2_B,
@@ -28,10 +41,14 @@ import numpy as np
 
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data.camera import Camera
-from handstudio.engine.data.datasets.base import (MAX_MAT_BYTES, AnnotatedSequence, check_file,
+from handstudio.engine.data.datasets.base import (MAX_ANNOTATION, MAX_MAT_BYTES,
+                                                  AnnotatedSequence, check_file, chosen,
                                                   layout_from_names, read_png)
 
 CAMERA = Camera(640, 480, 640 / 1.08836710, 480 / 0.817612648, 319.0, 239.0, None, 1e-3, "nyu")
+CAMERA_PYTHON = Camera(640, 480, 640 / 1.08836710, 480 / 0.817612648, 320.0, 240.0, None, 1e-3,
+                       "nyu")
+CENTERS = {"matlab": CAMERA, "python": CAMERA_PYTHON}   # module docstring, "Principal point"
 MAT_NAME = "joint_data.mat"
 _FINGER = {"pinky": "F1", "ring": "F2", "middle": "F3", "index": "F4", "thumb": "TH"}
 JOINT_NAMES = tuple(f"{p}_KNU{k}_{s}" for p in ("F1", "F2", "F3", "F4", "TH")
@@ -86,9 +103,20 @@ def _load_joints(mat: Path, kinect: int) -> np.ndarray:
     return j
 
 
-def read_nyu(folder, kinect: int = 1) -> list:
-    """[AnnotatedSequence] of one NYU folder (train/ or test/) for camera `kinect`: the
-    annotated frames whose depth file is present, in order."""
+def camera_for(center: str = "matlab") -> Camera:
+    """The NYU camera of a principal-point convention: "matlab" (319, 239), the dataset's
+    scripts, or "python" (320, 240), the published Python loaders'."""
+    if center not in CENTERS:
+        raise HandStudioError(f"NYU principal point: 'matlab' (319, 239) or 'python' (320, 240), "
+                              f"got {center!r}")
+    return CENTERS[center]
+
+
+def read_nyu(folder, kinect: int = 1, select=None, center: str = "matlab") -> list:
+    """[AnnotatedSequence] of one NYU folder (train/ or test/) for camera `kinect`: its
+    annotated frames, in order (select: which of them, None for all; engine.data.inputs.
+    parse_frame_selection). center: the principal-point convention (camera_for)."""
+    camera = camera_for(center)
     folder = Path(folder)
     if folder.is_file():
         folder = folder.parent
@@ -98,14 +126,43 @@ def read_nyu(folder, kinect: int = 1) -> list:
     joints = _load_joints(mat, kinect)
     present = {int(m.group(2)): p for p in folder.iterdir()
                if (m := _FILE.match(p.name)) and int(m.group(1)) == kinect}
-    keep = [i for i in range(len(joints)) if (i + 1) in present]
-    if not keep:
-        raise HandStudioError(f"{folder}: no depth_{kinect}_NNNNNNN.png frames for the "
-                              f"{len(joints)} annotations")
+    extra = sorted(n for n in present if not 1 <= n <= len(joints))
+    if extra:
+        raise HandStudioError(f"{present[extra[0]]}: has no annotation: {mat} holds "
+                              f"{len(joints)} frames, {len(extra)} depth_{kinect}_*.png "
+                              f"beyond them (another take's annotations?)")
+    keep = chosen(len(joints), select, str(folder))
+    missing = [i for i in keep if (i + 1) not in present]
+    if missing:
+        raise HandStudioError(f"{folder / f'depth_{kinect}_{missing[0] + 1:07d}.png'}: missing: "
+                              f"{len(missing)} of the {len(keep)} annotated frames asked for "
+                              f"have no depth image")
+    picked = joints[keep]
+    _check_joints(picked, mat, keep)
     files = tuple(present[i + 1] for i in keep)
-    return [AnnotatedSequence(folder, f"{folder.name}/kinect{kinect}", "", "nyu", CAMERA, files,
-                              JOINT_NAMES, LAYOUT, decode, joints[keep],
-                              meta={"frame_numbers": [i + 1 for i in keep], "kinect": kinect})]
+    return [AnnotatedSequence(folder, f"{folder.name}/kinect{kinect}", "", "nyu", camera, files,
+                              JOINT_NAMES, LAYOUT, decode, picked,
+                              meta={"frame_numbers": [i + 1 for i in keep], "kinect": kinect,
+                                    "center": center})]
+
+
+def _check_joints(j: np.ndarray, mat: Path, frames) -> None:
+    """(F, 36, 3) metres of the frames asked for: finite where given (NaN = not annotated),
+    within MAX_ANNOTATION mm, and each frame with a scored joint annotated."""
+    with np.errstate(invalid="ignore"):
+        bad = np.isinf(j) | (np.abs(j) > MAX_ANNOTATION * 1e-3)
+    if bad.any():
+        f, jj, _ = np.argwhere(bad)[0]
+        raise HandStudioError(f"{mat}: joint_xyz of frame {frames[f] + 1} ({JOINT_NAMES[jj]}) is "
+                              f"{j[f, jj][bad[f, jj]][0] * 1e3:.6g} mm: no annotation (finite, "
+                              f"within +-{MAX_ANNOTATION:g} mm)")
+    scored = [k for k in LAYOUT if k >= 0]
+    empty = ~np.isfinite(j[:, scored]).all(axis=2).any(axis=1)
+    if empty.any():
+        f = int(np.argmax(empty))
+        raise HandStudioError(f"{mat}: frame {frames[f] + 1} has no annotated joint (joint_xyz "
+                              f"is NaN for all of its scored joints; {int(empty.sum())} of the "
+                              f"{len(j)} frames asked for)")
 
 
 def write_nyu(folder, depths_m, joints21_m, kinect: int = 1, kinects: int = 1) -> Path:
