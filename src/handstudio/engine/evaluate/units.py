@@ -105,7 +105,7 @@ def decode(tree, z, where):
             a = z.array(v, kinds="biuf", what=f"array {v}")
             return a
         if tag == "$m" and isinstance(v, str) and re.fullmatch(r"m\d+/", v):
-            return model_from_arrays(read_model_arrays(z, where, v), where, v)
+            return model_from_arrays(read_model_arrays(z, where, v), where)
         if tag == "$t" and isinstance(v, list):
             return tuple(dec(x, depth + 1) for x in v)
         if tag == "$d" and isinstance(v, dict):
