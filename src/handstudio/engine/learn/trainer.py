@@ -1162,7 +1162,10 @@ def train_model(template: HandModel, subjects, options: TrainOptions = TrainOpti
 
     # the kernels' first calls here: the worker processes load them from numba's disk cache
     compile_training_kernels()
-    with Cluster(scheduler, 2 if workers is None else workers, what="training") as client:
+    cluster = Cluster(scheduler, 2 if workers is None else workers, what="training")
+    if cluster.note and notice is not None:
+        notice(cluster.note)                     # local workers capped by the cores
+    with cluster as client:
         trainer = DaskTrainer(template, subjects, options, groups, client=client)
         try:
             model, state = _train(trainer, template, subjects, options, init, progress, cancel,
