@@ -1092,9 +1092,14 @@ def save_checkpoint(state: TrainState, path, fingerprint: str) -> None:
     write_npz_atomic(path, arrays)
 
 
-def load_checkpoint(path, fingerprint: str) -> TrainState | None:
-    """The checkpoint's state, or None if it is missing or belongs to another run."""
-    import json
+def load_checkpoint(path, fingerprint: str, expect: dict | None = None) -> TrainState | None:
+    """The checkpoint's state, or None if it is missing or belongs to another run.
+
+    expect: the run's sizes (checkpoint_sizes: subjects, points per frame, K, the model's
+    vertices, bones, faces and DOFs, the schedule's LocalOpts); a checkpoint of this run's
+    fingerprint whose arrays disagree with them, or are not finite, or whose stage or
+    history is not one of the run's, raises HandStudioError naming the file (a damaged or
+    edited file never trains on, nor writes a model)."""
     from pathlib import Path
 
     path = Path(path)
@@ -1111,21 +1116,86 @@ def load_checkpoint(path, fingerprint: str) -> TrainState | None:
         raise HandStudioError(f"{path}: not a training checkpoint")
     if str(d.get("fingerprint", "")) != fingerprint:
         return None
-    S = int(d["n_subjects"])
+
+    def bad(what):
+        raise HandStudioError(f"{path}: damaged training checkpoint ({what}); remove it to "
+                              f"train from the start")
+
+    def array(name, ndim, kinds="fiu"):
+        if name not in d:
+            bad(f"no {name}")
+        a = np.asarray(d[name])
+        if a.dtype.kind not in kinds or a.ndim != ndim:
+            bad(f"{name} has dtype {a.dtype} and shape {a.shape}")
+        if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
+            bad(f"{name} holds NaN or infinite values")
+        return a
+
+    def integer(name):
+        a = array(name, 0, "iu")
+        return int(a)
+
+    e = expect or {}
+    S = integer("n_subjects")
+    if S < 1 or S > len(d) or ("subjects" in e and S != e["subjects"]):
+        bad(f"n_subjects is {S}" + (f", the run has {e['subjects']}" if "subjects" in e else ""))
+    stage = integer("stage")
+    if stage < 0 or ("localopts" in e and stage > e["localopts"]):
+        bad(f"stage is {stage}" + (f", the schedule has {e['localopts']} LocalOpts"
+                                   if "localopts" in e else ""))
+    if "history_json" not in d:
+        bad("no history_json")
+    history = guard.parse_json(str(d["history_json"]), path, "training history")
+    if not isinstance(history, list) or len(history) > max(stage, 0) or not all(
+            isinstance(h, dict) and isinstance(h.get("name"), str)
+            and isinstance(h.get("energy"), (int, float)) and not isinstance(h["energy"], bool)
+            for h in history):
+        bad("its history is not a list of the LocalOpts done")
+    V, L = array("V", 3), array("L", 3)
+    K, M, B = V.shape[0], V.shape[1], L.shape[1]
+    for name, want in (("K", K), ("vertices", M), ("bones", B)):
+        if name in e and e[name] != want:
+            bad(f"{name} is {want}, the run's {e[name]}")
+    if V.shape[2] != 3 or L.shape != (K, B, 3):
+        bad(f"V {V.shape} and L {L.shape} do not match")
+    betas = array("betas", 2)
+    if betas.shape != (S, K):
+        bad(f"betas has shape {betas.shape}, expected {(S, K)}")
+    Rv, Rb = array("Rv", 3), array("Rb", 3)
+    if Rv.shape != (M, 3, 3) or Rb.shape != (B, 3, 3):
+        bad(f"Rv {Rv.shape} or Rb {Rb.shape} does not match the model")
     thetas, faces, barys = [], [], []
     for s in range(S):
-        counts = d[f"counts_{s}"]
+        counts = array(f"counts_{s}", 1, "iu").astype(np.int64)
+        if "counts" in e and counts.tolist() != list(e["counts"][s]):
+            bad(f"subject {s}'s frames have other point counts than the run's")
+        th = array(f"thetas_{s}", 2)
+        if th.shape[0] != len(counts) or ("dofs" in e and th.shape[1] != e["dofs"]):
+            bad(f"thetas_{s} has shape {th.shape}")
+        fs, bs = array(f"faces_{s}", 1, "iu"), array(f"barys_{s}", 2)
+        n = int(counts.sum())
+        if np.any(counts < 0) or len(fs) != n or bs.shape != (n, 2):
+            bad(f"subject {s}'s correspondences do not match its {n} points")
+        if n and (fs.min() < 0 or ("faces" in e and fs.max() >= e["faces"])):
+            bad(f"subject {s}'s correspondences name faces outside the model")
         cut = np.cumsum(counts)[:-1]
-        thetas.append(d[f"thetas_{s}"].astype(float))
-        faces.append([a.astype(np.int64) for a in np.split(d[f"faces_{s}"], cut)])
-        barys.append([a.astype(float) for a in np.split(d[f"barys_{s}"], cut)])
-    weights = d["weights"].astype(float) if "weights" in d else None
-    if weights is not None and (weights.shape != (d["V"].shape[1], d["L"].shape[1])
-                                or not np.all(np.isfinite(weights)) or np.any(weights < 0)):
+        thetas.append(th.astype(float))
+        faces.append([a.astype(np.int64) for a in np.split(fs, cut)])
+        barys.append([a.astype(float) for a in np.split(bs, cut)])
+    weights = array("weights", 2).astype(float) if "weights" in d else None
+    if weights is not None and (weights.shape != (M, B) or np.any(weights < 0)):
         raise HandStudioError(f"{path}: training checkpoint has malformed skin weights")
-    return TrainState(thetas, d["betas"].astype(float), faces, barys, d["V"].astype(float),
-                      d["L"].astype(float), d["Rv"].astype(float), d["Rb"].astype(float),
-                      int(d["stage"]), json.loads(str(d["history_json"])), weights)
+    return TrainState(thetas, betas.astype(float), faces, barys, V.astype(float),
+                      L.astype(float), Rv.astype(float), Rb.astype(float), stage, history,
+                      weights)
+
+
+def checkpoint_sizes(trainer, options: TrainOptions) -> dict:
+    """What a checkpoint of this run must agree with (load_checkpoint's `expect`)."""
+    t = trainer.template
+    return {"subjects": len(trainer.counts), "counts": trainer.counts, "K": options.K,
+            "vertices": t.n_vertices, "bones": t.n_bones, "faces": len(t.faces),
+            "dofs": t.n_dofs, "localopts": sum(st.repeats for st in options.schedule)}
 
 
 def fingerprint(subjects, options: TrainOptions) -> str:
@@ -1182,7 +1252,8 @@ def _train(trainer, template, subjects, options, init, progress, cancel, checkpo
            names, notice):
     """train_model's work with a Trainer (threads) or a DaskTrainer."""
     fp = fingerprint(subjects, options)
-    state = load_checkpoint(checkpoint_path, fp) if checkpoint_path else None
+    state = (load_checkpoint(checkpoint_path, fp, checkpoint_sizes(trainer, options))
+             if checkpoint_path else None)
     resumed = state is not None
     if resumed and notice is not None:
         n_all = sum(st.repeats for st in options.schedule)
