@@ -7,8 +7,12 @@
 
 Read through engine.core.guard (a regular file of at most MAX_POSE_BYTES; JSON depth
 bounded, NaN/Infinity refused; the .npy header checked before its data), and checked as a
-whole: numbers only, shape (D,) or (F, D) for the model's D, finite. Every problem is a
-one-line HandStudioError naming the file.
+whole: numbers only, shape (D,) or (F, D) for the model's D, finite, every angle (the
+global rotation vector, theta[0:3], and the joint angles, theta[6:]) within +-MAX_ANGLE_RAD
+and the translation (theta[3:6]) within +-MAX_TRANSLATION_M (1e300 or 1e6 rad is no pose;
+degrees given as radians show here). Every problem is a one-line HandStudioError naming
+the file, the frame and the DOF. clamp_to_limits then brings joint angles beyond the
+model's limits (engine.model.joint_limits) to them, and says how many it moved.
 """
 from __future__ import annotations
 
@@ -21,10 +25,13 @@ from handstudio.engine.core.errors import HandStudioError
 
 MAX_POSE_BYTES = 16 << 20
 MAX_POSE_FRAMES = 100_000
+MAX_ANGLE_RAD = 2 * np.pi          # an angle beyond a full turn is not a pose's
+MAX_TRANSLATION_M = 10.0           # the hand's root this far from the camera: not a pose
 
 
-def load_pose_file(path, n_dofs: int) -> np.ndarray:
-    """The poses of a pose file: (D,) or (F, D) float64, D = n_dofs."""
+def load_pose_file(path, n_dofs: int, names=None) -> np.ndarray:
+    """The poses of a pose file: (D,) or (F, D) float64, D = n_dofs (module docstring);
+    names: the DOFs' names for the messages (HandModel.dof_names)."""
     path = Path(path)
     if path.suffix.lower() == ".npy":
         shape, dtype = guard.npy_info(path, MAX_POSE_BYTES)
@@ -49,7 +56,38 @@ def load_pose_file(path, n_dofs: int) -> np.ndarray:
         raise HandStudioError(f"{path}: holds {th.shape[0]} poses; at most {MAX_POSE_FRAMES}")
     if not np.all(np.isfinite(th)):
         raise HandStudioError(f"{path}: the poses contain NaN or infinite values")
+    _check_range(th, path, names)
     return th
+
+
+def _check_range(th: np.ndarray, path, names=None) -> None:
+    """Angles within +-MAX_ANGLE_RAD, the translation within +-MAX_TRANSLATION_M."""
+    rows = th.reshape(-1, th.shape[-1])
+    bound = np.full(th.shape[-1], MAX_ANGLE_RAD)
+    bound[3:6] = MAX_TRANSLATION_M
+    bad = np.abs(rows) > bound
+    if bad.any():
+        f, k = (int(i) for i in np.argwhere(bad)[0])
+        name = names[k] if names is not None and k < len(names) else f"DOF {k}"
+        frame = f"frame {f}, " if th.ndim == 2 else ""
+        what = (f"{rows[f, k]:.6g} m is no translation of a hand (within +-{MAX_TRANSLATION_M:g} m)"
+                if 3 <= k < 6 else
+                f"{rows[f, k]:.6g} rad is no angle of a pose (within +-2 pi; degrees given as "
+                f"radians?)")
+        raise HandStudioError(f"{path}: {frame}{name}: {what}")
+
+
+def clamp_to_limits(th: np.ndarray, model) -> tuple:
+    """(poses with every joint angle brought within the model's limits theta_min..
+    theta_max, how many values were moved). The six global DOFs are left as they are."""
+    lo = np.asarray(model.theta_min, float)
+    hi = np.asarray(model.theta_max, float)
+    out = np.array(th, dtype=np.float64)
+    joints = out[..., 6:]
+    clipped = np.clip(joints, lo[6:], hi[6:])
+    moved = int(np.count_nonzero(clipped != joints))
+    out[..., 6:] = clipped
+    return out, moved
 
 
 def _numbers(doc, path) -> np.ndarray:
