@@ -7,7 +7,11 @@ checks below read only what the fit produced (FitResult: points, residuals, beta
 and, for the left/right check, one quick extra fit of the mirrored model:
 
     not-a-hand   residuals far above a hand fit's (RMSE > POOR_RMSE_MM or fewer than
-                 POOR_WITHIN_10MM of the points within 10 mm of the surface)
+                 POOR_WITHIN_10MM of the points within 10 mm of the surface); its causes
+                 are named in order of evidence: first whether the points form a surface at
+                 all (surface_score: random points or heavy noise have no hand-like shape,
+                 and then no side is suggested), then what was segmented, the depth unit,
+                 and last the side
     extent       the points cover far more (or far less) than the fitted hand: nothing was
                  segmented (a wall, a table, the body), or only a piece of the hand is seen
     size         the fitted hand is far from human size (beta scaled it outside
@@ -41,6 +45,13 @@ HAND_DEPTH_BY_CAMERA = {       # the presets' working ranges (engine.data.camera
 MIRROR_GAIN = 0.75             # mirrored RMSE below this fraction of the fit's: wrong side
 MIRROR_MIN_MM = 0.4            # ... and better by at least this much
 SIDE_CHECK_ABOVE_MM = 1.5      # fits this good need no left/right check (synthetic: 0.3-1 mm)
+SURFACE_MAX = 0.082            # surface_score above this: the points form no surface
+SURFACE_MIN_POINTS = 150       # fewer points say too little about their shape
+SURFACE_NEIGHBOURS = 8
+#   measured (the median over points of their 8 nearest neighbours' smallest covariance
+#   share; 8 seeds each): SR305 hand frames 0.002-0.004; synthetic hands sampled all round
+#   at most 0.064 (150 points), 0.053 (300), 0.015 (1000), with 2 mm noise at most 0.072;
+#   uniform, Gaussian or flattened noise of a hand's size at least 0.093
 
 
 def _warning(code: str, message: str, cause: str) -> dict:
@@ -58,6 +69,34 @@ def _extent(p: np.ndarray) -> float:
     q = c @ vt.T
     lo, hi = np.percentile(q, [2, 98], axis=0)
     return float((hi - lo).max())
+
+
+def surface_score(points, k: int = SURFACE_NEIGHBOURS, max_points: int = 2000) -> float:
+    """How far `points` (N, 3) are from lying on a surface: the median over the points of
+    the smallest eigenvalue's share of their k nearest neighbours' covariance (0 on a
+    plane or any smooth surface sampled densely; about 0.15 for points scattered in a
+    volume). A seeded subsample of max_points is used."""
+    from scipy.spatial import cKDTree
+
+    p = np.asarray(points, float)
+    if len(p) > max_points:
+        p = p[np.sort(np.random.default_rng(0).choice(len(p), max_points, replace=False))]
+    k = min(k, len(p))
+    if k < 4:
+        return 0.0
+    _, idx = cKDTree(p).query(p, k=k)
+    nb = p[idx] - p[idx].mean(axis=1, keepdims=True)
+    ev = np.linalg.eigvalsh(np.einsum("nki,nkj->nij", nb, nb))
+    return float(np.median(ev[:, 0] / np.maximum(ev.sum(axis=1), 1e-300)))
+
+
+def is_surface_like(result) -> bool | None:
+    """Whether the fitted frames' points form a surface (surface_score <= SURFACE_MAX on
+    the frame with the most points); None when it has too few points to tell."""
+    pts = max(result.points, key=len) if len(result.points) else np.zeros((0, 3))
+    if len(pts) < SURFACE_MIN_POINTS:
+        return None
+    return surface_score(pts) <= SURFACE_MAX
 
 
 def hand_size_ratio(model, beta) -> float:
@@ -92,6 +131,10 @@ def check_fit(result, frames=None) -> list:
 
     if poor:
         causes = []
+        surface = is_surface_like(result)
+        if surface is False:             # the strongest evidence first: no shape at all
+            causes.append("the points form no surface (random points or heavy noise?): "
+                          "nothing hand-like to fit")
         if ratio > EXTENT_RANGE[1]:
             causes.append("nothing was segmented: the points cover an area "
                           f"{ratio:.1f}x the size of the hand (a wall, a table or the body?)")
@@ -102,8 +145,8 @@ def check_fit(result, frames=None) -> list:
             causes.append("a wrong depth unit (the hand then looks too large or too small)"
                           + (f"; the points lie at {median_z:.2f} m, where no hand is held"
                              if odd_depth else ""))
-        if not causes or depth_frames:
-            causes.append("a left hand fitted as a right one (or the reverse)")
+        if surface is not False and (not causes or depth_frames):   # a side only of a
+            causes.append("a left hand fitted as a right one (or the reverse)")  # shape
         out.append(_warning(
             "not-a-hand",
             f"this does not look like a hand: RMSE {rmse:.1f} mm, {100 * within10:.0f}% of the "
@@ -172,7 +215,11 @@ def assess_fit(model, frames, result, options=None, side: bool = True, cancel=No
     warnings = check_fit(result, frames)
     rep = result.report
     above = SIDE_CHECK_ABOVE_MM if side_above_mm is None else float(side_above_mm)
-    if side and float(rep.get("rmse_mm", 0.0)) > above and not is_cancelled(cancel):
+    shapeless = any(w["code"] == "not-a-hand" and w["cause"].startswith("the points form no "
+                                                                        "surface")
+                    for w in warnings)          # no hand-like shape: no side to suggest
+    if side and not shapeless and float(rep.get("rmse_mm", 0.0)) > above \
+            and not is_cancelled(cancel):
         warn, facts = side_check(model, frames, result, options, cancel=cancel)
         if not is_cancelled(cancel):
             rep["side_check"] = facts
