@@ -554,8 +554,10 @@ def _limits() -> guard.Limits:
 def _project_from_doc(rd: _Reader, doc, base: Path, where: str, allow_outside=None) -> Project:
     _dict(doc, where, MANIFEST)
     _need(doc.get("kind") == KIND, where, f"not a HandStudio project (kind {doc.get('kind')!r})")
-    ver = doc.get("schema_version")
-    _need(isinstance(ver, int) and not isinstance(ver, bool), where, "schema_version is missing")
+    _need("schema_version" in doc, where, "schema_version is missing")
+    ver = doc["schema_version"]
+    _need(isinstance(ver, int) and not isinstance(ver, bool), where,
+          f"schema_version must be an integer, got {repr(ver)[:40]} ({type(ver).__name__})")
     if ver > SCHEMA_VERSION:
         raise HandStudioError(f"{where}: project schema version {ver} was written by a newer "
                               f"HandStudio; this one reads up to version {SCHEMA_VERSION}")
