@@ -39,7 +39,8 @@ def add_parser(subparsers) -> None:
                    help="Dask scheduler to use (e.g. tcp://host:8786; its workers need "
                         "HandStudio installed); default: a local cluster")
     p.add_argument("--workers", type=int, default=2, metavar="N",
-                   help="worker processes of the local cluster (default 2, one thread each)")
+                   help="worker processes of the local cluster (default 2, one thread each; "
+                        "at most one per core)")
     p.add_argument("--noise-sweep", default=None, metavar="MM,...",
                    help="training noise std values in mm for Fig. 4 right, e.g. 0,1,2,4 "
                         "(default: skipped); ours is retrained at K = 4 for each")

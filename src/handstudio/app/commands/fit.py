@@ -74,7 +74,7 @@ def add_parser(subparsers) -> None:
                    help="result file to write (.npz); for a dataset, the results folder")
     p.add_argument("--workers", type=int, default=None, metavar="N",
                    help="dataset: worker processes of the local Dask cluster (default 2, one "
-                        "thread each)")
+                        "thread each; at most one per core)")
     p.add_argument("--scheduler", default=None, metavar="ADDRESS",
                    help="dataset: a Dask scheduler to use instead (e.g. tcp://host:8786; its "
                         "workers need HandStudio installed, not the data)")
@@ -219,6 +219,7 @@ def run(args) -> int:
     if args.every is not None and args.every < 1:
         raise HandStudioError(f"--every must be at least 1, got {args.every}")
     select = slice(None, None, args.every) if args.every else parse_frame_selection(args.select)
+    init = "auto" if automatic else load_pose_file(args.init, model)   # a bad one fails first
     frames = load_frames(args.frames, cam, DepthOptions(max_points=args.points), select=select,
                          format=args.format, units=args.cloud_units, nyu_center=args.nyu_center)
     frames, notes = limit_points(frames, args.cloud_points)
@@ -229,7 +230,6 @@ def run(args) -> int:
         from handstudio.engine.fit.warmup import compile_kernels_in_parallel
         compile_kernels_in_parallel()
         say(f"handstudio: kernels compiled in {time.perf_counter() - cold:.0f} s")
-    init = "auto" if automatic else load_pose_file(args.init, model)
     if not isinstance(init, str) and init.ndim == 2 and len(init) != len(frames):
         raise HandStudioError(f"{args.init}: has {len(init)} poses for {len(frames)} frames "
                               f"(give one pose, or one per frame)")

@@ -43,7 +43,8 @@ def add_parser(subparsers) -> None:
                         "use; 1: serial)")
     p.add_argument("--workers", type=int, default=None, metavar="N",
                    help="train on a local Dask cluster of N worker processes (one thread "
-                        "each), every worker holding a block of the subjects")
+                        "each, at most one per core), every worker holding a block of the "
+                        "subjects")
     p.add_argument("--scheduler", default=None, metavar="ADDRESS",
                    help="train on this Dask scheduler's workers (e.g. tcp://host:8786; they "
                         "need HandStudio installed, not the data)")

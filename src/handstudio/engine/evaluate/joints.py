@@ -10,7 +10,10 @@ pose found automatically, then the schedule's LM over the chunk's poses and, wit
 shape="free", one shape beta for the chunk; shape="fixed" holds beta at the model's own
 (1, 0, ...), e.g. a subject's true model). Each chunk is a task on the Dask cluster
 `handstudio eval` uses (engine.evaluate.protocol: a LocalCluster of worker processes by
-default, or a scheduler address; cancel reaches the tasks once per LM iteration).
+default, or a scheduler address; cancel reaches the tasks once per LM iteration), a unit
+of engine.evaluate.units: its frames held on the cluster (a lost worker's chunks are fitted
+again, to the same joints), and with `out` kept in out/units/ as it finishes, so the same
+call continues an interrupted run.
 
 Errors (millimetres): for every frame and annotated joint, the 3D distance between the
 fitted and the annotated joint; the report gives the mean per joint and overall (over every

@@ -54,6 +54,10 @@ test fit waits only for its own model), so the two workers stay busy. Tasks rece
 dask moves them with its own serialisation (in memory, between our own processes; nothing
 on disk is pickled). A failing task surfaces as a HandStudioError naming the task.
 Cancellation sets a distributed Event that the running tasks poll once per LM iteration.
+The pieces are units (engine.evaluate.units): the frames go to the cluster held
+(engine.core.cluster.hold), not scattered, so a lost worker's tasks and data are made again
+on the living workers with the same results; with `out` every unit is written to
+out/units/ as it finishes and the same call continues an interrupted run.
 
 Progress: progress(step, total, info) after every finished task, info = {"stage", "task",
 "subject", "K", "seconds"}. Cancel: an object with .cancelled or a callable; evaluate then
