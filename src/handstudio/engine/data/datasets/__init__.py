@@ -72,7 +72,7 @@ def open_dataset(path, format: str | None = None, select=None,
 
     select     : None (every frame), or a slice or indices (engine.data.inputs.
                  parse_frame_selection): the frames of each sequence to read; the readers
-                 stream their annotation files and parse and check only these frames'
+                 stream their annotation files and parse and check only these frames
     nyu_center : NYU's principal-point convention, "matlab" (319, 239; default) or
                  "python" (320, 240; engine.data.datasets.nyu.camera_for)"""
     p = Path(path)
