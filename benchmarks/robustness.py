@@ -699,7 +699,8 @@ def issue20_cases(d: Path) -> list:
     def two_fitted(err, out=f / "out"):
         from handstudio.engine.fit.dataset import read_summary
         s = read_summary(out) or {}
-        return None if (s.get("done"), s.get("failed")) == (2, 1) else f"summary {s.get('done')} done"
+        done = (s.get("done"), s.get("failed"))
+        return None if done == (2, 1) else f"summary: {done} done, failed"
     cases.append(Case(2, "unreadable-subject", f, ["fit", ds, "--out", f / "out", "--schedule",
                                                    "quick", "--points", "60", "--workers", "2",
                                                    "--quiet"],
@@ -803,7 +804,8 @@ def issue20_cases(d: Path) -> list:
         (f / "pose.json").write_text(json.dumps({"theta": th}))
         cases.append(Case(9, name, f, ["fit", real, "--camera", "sr305", "--init",
                                        f / "pose.json", "--out", f / "r.npz", "--quiet"],
-                          f / "pose.json", "is no " + ("translation" if k in (3, 4, 5) else "angle")))
+                          f / "pose.json",
+                          "is no " + ("translation" if k in (3, 4, 5) else "angle")))
     # 10, 11. annotations: 1e308, all-NaN NYU, a missing PNG, PNGs beyond the annotations,
     # a duplicated BigHand line
     _, subj = make_subject(load_template(), 3, 0, "man")
@@ -1029,11 +1031,13 @@ def nyu_center_shift(d: Path) -> dict:
     _, subj = make_subject(load_template(), 3, 0, "man")
     depth, joints = _annotated(subj, nyu.CAMERA, 1)
     nyu.write_nyu(d / "nyu-center", depth, joints)
-    a = open_dataset(d / "nyu-center")[0].frame(0, DepthOptions(max_points=None))
-    b = open_dataset(d / "nyu-center", nyu_center="python")[0].frame(0, DepthOptions(max_points=None))
+    every = DepthOptions(max_points=None)
+    a = open_dataset(d / "nyu-center")[0].frame(0, every)
+    b = open_dataset(d / "nyu-center", nyu_center="python")[0].frame(0, every)
     dx = (a.points[:, 0] - b.points[:, 0]) / a.points[:, 2] * nyu.CAMERA.fx
+    shift = np.linalg.norm(a.points - b.points, axis=1)
     return {"shift_px": round(float(np.mean(dx)), 4),
-            "shift_mm_at_hand": round(float(np.mean(np.linalg.norm(a.points - b.points, axis=1))) * 1e3, 3),
+            "shift_mm_at_hand": round(float(np.mean(shift)) * 1e3, 3),
             "median_depth_m": round(float(np.median(a.points[:, 2])), 3)}
 
 
@@ -1065,7 +1069,8 @@ def issue20(d: Path, w) -> dict:
     print(f"  NYU principal point (320, 240) against (319, 239): {nyu}")
     refusals = [r for r in rows if not r.get("fits") and "seconds" in r]
     return {"cases": len(rows), "ok": sum(r["ok"] for r in rows),
-            "failures": [{"case": r["case"], "problems": r["problems"]} for r in rows if not r["ok"]],
+            "failures": [{"case": r["case"], "problems": r["problems"]}
+                         for r in rows if not r["ok"]],
             "items": sorted({r["item"] for r in rows} | {3, 12, 15}),
             "max_refusal_seconds": max((r["seconds"] for r in refusals), default=None),
             "max_refusal_ratio": max((r["ratio"] for r in rows if r.get("memory_goal")

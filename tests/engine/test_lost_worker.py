@@ -42,8 +42,8 @@ class KillOnFirst:
     def __call__(self, step, total, info):
         if not self.killed and info.get("status", "done") != "resumed" \
                 and info.get("stage") != "resumed":
-            (addr, pid), = self.client.run(os.getpid).items()
-            os.kill(pid, signal.SIGKILL)
+            for pid in self.client.run(os.getpid).values():
+                os.kill(pid, signal.SIGKILL)
             self.killed.append((step, total))
 
     def after(self):
@@ -100,12 +100,13 @@ def test_an_interrupted_evaluation_continues_where_it_stopped(dataset, client, p
                                                               tmp_path):
     out = tmp_path / "report"
     units = out / UNITS
-    with pytest.raises(Cancelled):          # cancelled once two units are kept
+    seen = []
+    with pytest.raises(Cancelled):          # cancelled once two of the 11 units are kept
         evaluate(dataset, components=(1,), train_fraction=0.6, seed=1, options=EVAL,
-                 scheduler=client, out=out,
-                 cancel=lambda: units.is_dir() and len(list(units.glob("*.npz"))) >= 2)
+                 scheduler=client, out=out, progress=lambda i, n, info: seen.append(i),
+                 cancel=lambda: len(seen) >= 2)
     kept = {p.name: p.stat().st_mtime_ns for p in units.glob("*.npz")}
-    assert len(kept) >= 2
+    assert len(kept) == 2
     told, seen = [], []
     again = evaluate(dataset, components=(1,), train_fraction=0.6, seed=1, options=EVAL,
                      scheduler=client, out=out, notice=told.append,
@@ -124,9 +125,10 @@ def test_units_of_other_settings_are_refused(dataset, client, tmp_path):
     from handstudio.engine.core.errors import HandStudioError
 
     out = tmp_path / "report"
-    with pytest.raises(Cancelled):
+    seen = []
+    with pytest.raises(Cancelled):          # cancelled once a unit is kept
         evaluate(dataset, components=(1,), seed=1, options=EVAL, scheduler=client, out=out,
-                 cancel=lambda: (out / UNITS).is_dir() and any((out / UNITS).glob("*.npz")))
+                 progress=lambda i, n, info: seen.append(i), cancel=lambda: bool(seen))
     with pytest.raises(HandStudioError, match="units: the finished work of the evaluation "
                                               "with other settings"):
         evaluate(dataset, components=(1,), seed=2, options=EVAL, scheduler=client, out=out)

@@ -217,6 +217,8 @@ def as_finished(client, futures, cancel=None, event=None, poll: float = 0.5):
             raise HandStudioError(f"the Dask cluster lost the work ({type(exc).__name__}: "
                                   f"{exc})") from None
         for f in done:
+            if is_cancelled(cancel):        # cancelled while the caller took the last one:
+                break                       # the rest is stopped above
             pending.discard(f)
             yield f
 

@@ -243,8 +243,9 @@ def task_initial_poses(template, wire, mode: str, fit_options) -> tuple:
 def task_train(template, wires, options, thetas, groups, noise_mm: float = 0.0,
                noise_seed: int = 0, event=None) -> dict:
     """Algorithm 1 (engine.learn.trainer.Trainer) over the subjects `wires` from the poses `thetas`
-    (one (F_s, D) array per subject, or its task_initial_poses result). noise_mm > 0 adds isotropic Gaussian noise of that
-    std to every training point first (the normals are kept). Returns {"model", "betas",
+    (one (F_s, D) array per subject, or its task_initial_poses result). noise_mm > 0 adds
+    isotropic Gaussian noise of that std to every training point first (the normals are
+    kept). Returns {"model", "betas",
     "thetas", "train_error", "seconds", "history"}."""
     from handstudio.engine.fit.result import error_stats
     from handstudio.engine.learn.trainer import Trainer

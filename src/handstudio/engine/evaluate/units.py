@@ -9,8 +9,9 @@ unit's key (a tuple) to a Unit (a task function, its arguments, its progress inf
 argument may be a Ref to another unit's result (the task takes the whole result) or Data
 (an input sent once), inside lists or tuples too. run_units submits every unit whose
 result the store does not hold yet, with the results the store holds sent to the cluster
-by engine.core.cluster.hold, so that a lost worker loses nothing Dask cannot make again: lost tasks run again on the living workers and give the same results. Each result
-is written to the store as soon as it arrives (one atomic .npz per unit), so an interrupted
+by engine.core.cluster.hold, so that a lost worker loses nothing Dask cannot make again:
+lost tasks run again on the living workers and give the same results. Each result is
+written to the store as soon as it arrives (one atomic .npz per unit), so an interrupted
 run (Ctrl-C, a crash, a lost cluster) keeps every finished unit and the same call runs
 only the rest.
 

@@ -94,8 +94,8 @@ def _read(af: Path, select=None) -> AnnotatedSequence:
         if not f.is_file():
             raise HandStudioError(f"{af}: line {k}: annotated frame {f} is missing (frame {j} "
                                   f"of the {len(files)} asked for)")
-    return AnnotatedSequence(base, af.stem, "", "bighand", CAMERA, tuple(files), JOINT_NAMES, LAYOUT,
-                             decode, joints[back].reshape(len(files), -1, 3) * 1e-3,
+    return AnnotatedSequence(base, af.stem, "", "bighand", CAMERA, tuple(files), JOINT_NAMES,
+                             LAYOUT, decode, joints[back].reshape(len(files), -1, 3) * 1e-3,
                              meta={"annotation": str(af), "lines": wanted})
 
 
