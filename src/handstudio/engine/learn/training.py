@@ -17,7 +17,8 @@ import numpy as np
 from handstudio.engine.fit.result import error_stats
 from handstudio.engine.learn.distributed import DaskTrainer
 from handstudio.engine.learn.trainer import (Trainer, TrainOptions, compile_training_kernels,
-                                             fingerprint, load_checkpoint, save_checkpoint)
+                                             checkpoint_sizes, fingerprint, load_checkpoint,
+                                             save_checkpoint)
 from handstudio.engine.model.hand_model import HandModel
 
 
@@ -42,7 +43,10 @@ def train_model(template: HandModel, subjects, options: TrainOptions = TrainOpti
 
     # the kernels' first calls here: the worker processes load them from numba's disk cache
     compile_training_kernels()
-    with Cluster(scheduler, 2 if workers is None else workers, what="training") as client:
+    cluster = Cluster(scheduler, 2 if workers is None else workers, what="training")
+    if cluster.note and notice is not None:
+        notice(cluster.note)                     # local workers capped by the cores
+    with cluster as client:
         trainer = DaskTrainer(template, subjects, options, groups, client=client)
         try:
             model, state = _train(trainer, template, subjects, options, init, progress, cancel,
@@ -59,7 +63,8 @@ def _train(trainer, template, subjects, options, init, progress, cancel, checkpo
            names, notice):
     """train_model's work with a Trainer (threads) or a DaskTrainer."""
     fp = fingerprint(subjects, options)
-    state = load_checkpoint(checkpoint_path, fp) if checkpoint_path else None
+    state = (load_checkpoint(checkpoint_path, fp, checkpoint_sizes(trainer, options))
+             if checkpoint_path else None)
     resumed = state is not None
     if resumed and notice is not None:
         n_all = sum(st.repeats for st in options.schedule)
