@@ -14,7 +14,8 @@ from handstudio.engine.data.frame import Frame
 from handstudio.engine.fit.schedules import Stage
 from handstudio.engine.fit.subject import default_options
 from handstudio.engine.learn.trainer import (Trainer, TrainOptions, fingerprint, load_checkpoint,
-                                             save_checkpoint, train_model)
+                                             save_checkpoint)
+from handstudio.engine.learn.training import train_model
 from handstudio.engine.model.template import load_template
 
 SCHED = (Stage(1, 1, "cauchy", ("theta", "beta")), Stage(1, 1, "gm", ("theta", "beta", "model")))
