@@ -26,8 +26,9 @@ show); cancel() sets `token` (engine.core.cancel.CancelToken) that work() hands 
                                                          subjects, in a child process,
                                                          app.dataset_process)
     CallWorker(function)                                 any one engine call (auto align)
-    TrackWorker(model, beta)                             engine.fit.tracking.Tracker.step per
-                                                         frame sent (a service: see its doc)
+    TrackWorker(model, source, beta)                     engine.fit.tracking.LiveTracking: the
+                                                         tracker beside a live source until
+                                                         stop()
 
 `start(worker)` makes the thread, starts it and keeps both alive until the worker is done;
 `stop(worker)` cancels and waits. Connect worker signals only to bound methods of QObjects
@@ -413,40 +414,34 @@ class CallWorker(Worker):
 
 
 class TrackWorker(Worker):
-    """engine.fit.tracking.Tracker on its own thread, a service rather than one job: start
-    it with start(worker, run=False), send frames with `request`, get progress(dict with
-    theta, beta, rmse_mm, mae_mm, iterations, seconds, reinitialised, frame) back per frame,
-    or frame_failed(message) (tracking goes on with the next frame). The GUI sends a new
-    frame only when the previous answer arrived (so a slow tracker drops frames instead of
-    queueing them). stop(worker) ends it."""
+    """engine.fit.tracking.LiveTracking on its own thread: a Tracker beside a running
+    source (engine.data.sources), taking the newest frame whenever it is free (frames it
+    could not keep up with are dropped and counted; nothing queues up). progress(
+    engine.fit.tracking.TrackedFrame) per tracked frame: the frame's points as tracked
+    together with its fit, so the view draws both from one answer. It runs until stop(
+    worker) or the source ends; returned(counts dict: delivered, tracked, dropped,
+    no_hand). `live` is the LiveTracking (its counts() and latest() are thread-safe)."""
 
-    request = QtCore.Signal(object)
-    frame_failed = QtCore.Signal(str)
-
-    def __init__(self, model, beta=None, refine_beta=False):
+    def __init__(self, model, source, beta=None, refine_beta=False, max_points=None):
         super().__init__()
-        self.model, self.beta, self.refine_beta = model, beta, refine_beta
+        from handstudio.engine.fit.tracking import TRACK_POINTS
+
+        self.model, self.source, self.beta, self.refine_beta = model, source, beta, refine_beta
+        self.max_points = TRACK_POINTS if max_points is None else max_points
         self.tracker = None
-        self.request.connect(self.step, QtCore.Qt.QueuedConnection)
+        self.live = None
 
-    @QtCore.Slot(object)
-    def step(self, frame) -> None:
+    def work(self):
+        from handstudio.engine.fit.tracking import LiveTracking, Tracker
+
+        self.tracker = Tracker(self.model, beta=self.beta, refine_beta=self.refine_beta,
+                               max_points=self.max_points)
+        self.live = LiveTracking(self.tracker, self.source, on_result=self.progress.emit)
         try:
-            if self.tracker is None:
-                from handstudio.engine.fit.tracking import Tracker
-
-                self.tracker = Tracker(self.model, beta=self.beta, refine_beta=self.refine_beta)
-            st = self.tracker.step(frame)
-            self.progress.emit({"theta": st.theta, "beta": st.beta, "rmse_mm": st.rmse_mm,
-                                "mae_mm": st.mae_mm, "iterations": st.iterations,
-                                "seconds": st.seconds, "reinitialised": st.reinitialised,
-                                "beta_version": st.beta_version, "frame": frame})
-        except Exception as exc:  # noqa: BLE001
-            self.frame_failed.emit(_message(exc))
-
-    def cleanup(self) -> None:
-        if self.tracker is not None:
+            self.live.run(cancel=self.token)
+        finally:
             self.tracker.close()            # the background beta refinement, if any
+        return self.live.counts()
 
 
 _alive: set = set()      # (thread, worker) pairs kept referenced while they run
@@ -512,5 +507,5 @@ def stop(worker: Worker, timeout_ms: int = 5000) -> None:
     if thread is not None and thread.isRunning():
         thread.quit()
         thread.wait(timeout_ms)
-    if isinstance(worker, TrackWorker):
-        worker.cleanup()
+    if isinstance(worker, TrackWorker) and worker.tracker is not None:
+        worker.tracker.close()

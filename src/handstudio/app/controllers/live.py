@@ -1,10 +1,20 @@
 """Live sources (engine.data.sources, engine.data.realsense: the synthetic hand, a replayed
 recording, a RealSense camera, a Kinect v2) shown as they come, recorded (to the RealSense
 SDK's .db3 or a recording folder), captured into subjects, and tracked (engine.fit.tracking
-on app.workers.TrackWorker)."""
+on app.workers.TrackWorker).
+
+Where the work runs (benchmarks.live_tracking measures it): the source in a child process of
+its own (engine.data.sources.ProcessSource: decoding, segmentation and the synthetic render
+never hold this process's interpreter lock), the tracker on a thread taking the newest frame
+whenever it is free (engine.fit.tracking.LiveTracking), and the window drawing, every
+POLL_MS, the newest tracked answer: its frame's points and its fit together, so the hand
+drawn is always the fit of the points drawn beside it.
+"""
 from __future__ import annotations
 
+import collections
 import time
+from pathlib import Path
 
 import numpy as np
 from PySide6 import QtCore, QtWidgets
@@ -14,36 +24,41 @@ from handstudio.app import workers
 from handstudio.engine.core.errors import HandStudioError
 
 POLL_MS = 30               # live sources are polled this often (they run at up to ~30 Hz)
+SOURCE_IN_PROCESS = True   # live sources run in a child process (False: a thread here)
+SYNTHETIC_FRAME_RATE = 30.0
+RATE_WINDOW_S = 2.0        # the dock's rates are over the last this many seconds
+STATUS_EVERY_S = 0.25      # the dock's text is rewritten at most this often
 
 
 REPLAY_FILTER = "Recordings (*.bag *.db3 camera.json);;RealSense recordings (*.bag *.db3)"
 
 
-def make_source(key: str, path=None, parent=None, serial=None):
+def make_source(key: str, path=None, parent=None, serial=None, in_process=None):
     """An engine source for `key`: "synthetic", "realsense" (the camera with `serial`, or
     the first), "replay" of a recording (a folder, a .bag or .db3; asked for when `path`
     is None: a RealSense file or a folder's camera.json) or "kinect2"; None when the file
-    dialog was cancelled."""
+    dialog was cancelled. in_process (default SOURCE_IN_PROCESS): run it in a child
+    process (engine.data.sources.ProcessSource) rather than on a thread of this one."""
+    from handstudio.engine.data.sources import ProcessSource, SourceSpec, build_source
+
     options = sess.DEFAULT_DEPTH_OPTIONS
+    in_process = SOURCE_IN_PROCESS if in_process is None else in_process
     if key == "kinect2":
-        from handstudio.engine.data.sources import Kinect2Source, kinect_available
+        from handstudio.engine.data.sources import kinect_available
 
         missing = kinect_available()
         if missing is not None:
             raise HandStudioError(missing)
-        return Kinect2Source(options=options)
-    if key == "realsense":
-        from handstudio.engine.data.realsense import RealSenseSource, realsense_available
+        spec, name = SourceSpec("kinect2", {}), "kinect2"
+    elif key == "realsense":
+        from handstudio.engine.data.realsense import realsense_available
 
         missing = realsense_available()
         if missing is not None:
             raise HandStudioError(missing)
-        return RealSenseSource(serial=serial, options=options)
-    if key == "replay":
-        from pathlib import Path
-
+        spec, name = SourceSpec("realsense", {"serial": serial}), "realsense"
+    elif key == "replay":
         from handstudio.engine.data.recording import open_recording
-        from handstudio.engine.data.sources import ReplaySource
 
         if path is None:
             path, _ = QtWidgets.QFileDialog.getOpenFileName(parent, "Recording to replay", "",
@@ -53,20 +68,24 @@ def make_source(key: str, path=None, parent=None, serial=None):
         p = Path(path)
         if p.name == "camera.json":
             p = p.parent
-        return ReplaySource(open_recording(p), options=options, loop=True)
-    if key == "synthetic":
-        from handstudio.engine.data.synth import SyntheticLiveSource
-
-        return SyntheticLiveSource(frame_rate=15.0, options=options)
-    raise HandStudioError(f"unknown live source {key!r}")
+        open_recording(p)                    # a bad recording says so now, not in the child
+        spec, name = SourceSpec("replay", {"path": str(p), "loop": True}), f"replay {p.name}"
+    elif key == "synthetic":
+        spec = SourceSpec("synthetic", {"frame_rate": SYNTHETIC_FRAME_RATE})
+        name = "synthetic man"
+    else:
+        raise HandStudioError(f"unknown live source {key!r}")
+    if in_process:
+        return ProcessSource(spec, options=options, name=name)
+    return build_source(spec, options)
 
 
 def make_recorder(path, source):
     """A recorder attached to `source`: the RealSense SDK's (engine.data.realsense.
     SDKRecorder) for a .db3 file, else a recording folder (engine.data.sources.Recorder)."""
-    from pathlib import Path
-
     p = Path(path)
+    if hasattr(source, "send_depth"):
+        source.send_depth = True            # a ProcessSource passes its depth images on
     if p.suffix.lower() == ".db3":
         from handstudio.engine.data.realsense import SDKRecorder
 
@@ -78,9 +97,29 @@ def make_recorder(path, source):
     return Recorder(p, source, kind="depth")
 
 
+class Rates:
+    """Events per second over the last RATE_WINDOW_S seconds, from running counts."""
+
+    def __init__(self, window_s: float = RATE_WINDOW_S):
+        self.window_s = window_s
+        self.history = collections.deque()
+
+    def add(self, t: float, counts: dict) -> dict:
+        """Record counts at time t; returns {name: per second} over the window."""
+        h = self.history
+        h.append((t, dict(counts)))
+        while len(h) > 2 and t - h[1][0] >= self.window_s:
+            h.popleft()
+        t0, c0 = h[0]
+        dt = t - t0
+        return {k: ((v - c0.get(k, 0)) / dt if dt > 0 else 0.0) for k, v in counts.items()}
+
+
 class LiveController(QtCore.QObject):
     """The running source (`source`), its newest frame shown every POLL_MS, and the
-    tracker (`tracker`, a TrackWorker) while the Live panel's "Track" is on."""
+    tracker (`tracker`, a TrackWorker) while the Live panel's "Track" is on: then the
+    newest tracked answer (`shown_track`, an engine.fit.tracking.TrackedFrame) is what
+    is drawn, its points and its fitted hand together."""
 
     def __init__(self, window):
         super().__init__(window)
@@ -90,10 +129,13 @@ class LiveController(QtCore.QObject):
         self.recorder = None
         self.tracker = None
         self.last_frame = None
-        self.last_track = None
+        self.last_track = None              # the newest answer's numbers (dict)
+        self.newest_track = None            # the newest TrackedFrame received
+        self.shown_track = None             # ...and the one drawn
         self.frames_shown = self.tracked_count = 0
         self.started_time = None
-        self._track_busy = False
+        self.rates = Rates()
+        self._status_time = 0.0
         self.poll_timer = QtCore.QTimer(self, interval=POLL_MS, timeout=self._poll)
         self.panel.start_requested.connect(self.start)
         self.panel.stop_requested.connect(self.stop)
@@ -129,6 +171,7 @@ class LiveController(QtCore.QObject):
         self.source, self.last_frame = src, None
         self.frames_shown = 0
         self.started_time = time.perf_counter()
+        self.rates = Rates()
         self.panel.select_source(key)
         self.panel.set_running(True)
         self.panel.set_status(f"{src.name}: starting...")
@@ -162,24 +205,42 @@ class LiveController(QtCore.QObject):
             w.warn("Live source stopped", msg)
             return
         fr = src.latest()
-        if fr is None or fr is self.last_frame:
-            return
-        self.last_frame = fr
+        fresh = fr is not None and fr is not self.last_frame
+        if fresh:
+            self.last_frame = fr
+        tf = self.newest_track if self.tracker is not None else None
+        if tf is not None:
+            if tf is not self.shown_track:
+                self._draw_tracked(tf)
+        elif fresh:
+            self._draw_frame(fr)
+        self._show_status()
+
+    def _look_first(self, points) -> None:
+        if self.frames_shown == 1:
+            # the source's first frame: look at it from the camera (the view was on the
+            # template at the origin; the live cloud, 0.5 m or more away, was out of it)
+            self.window.scene.frame_on_points(points=points)
+
+    def _draw_frame(self, fr) -> None:
+        """The source's newest frame alone (not tracking, or no answer yet)."""
+        w = self.window
         self.frames_shown += 1
         w.frame, w.current = fr, None
         w.view.show_cloud(fr.points, render=False)
         w.view.show_segments("correspondences", None, None, render=False)
-        if self.frames_shown == 1:
-            # the source's first frame: look at it from the camera (the view was on the
-            # template at the origin; the live cloud, 0.5 m or more away, was out of it)
-            w.scene.frame_on_points(points=fr.points)
-        if self.tracker is not None and not self._track_busy and len(fr.points) >= 10:
-            self._track_busy = True
-            self.tracker.request.emit(fr)
+        self._look_first(fr.points)
         w.view.render()
-        rate = self.frames_shown / max(time.perf_counter() - self.started_time, 1e-6)
-        self.panel.set_status(f"{src.name}: {len(fr.points)} points, {rate:.1f} fps shown"
-                              + (f", tracked {self.tracked_count}" if self.tracker else ""))
+
+    def _draw_tracked(self, tf) -> None:
+        """A tracked answer: its frame's points and its fitted hand, drawn in one update."""
+        w = self.window
+        self.frames_shown += 1
+        self.shown_track = tf
+        w.frame, w.current = tf.frame, None
+        w.view.show_segments("correspondences", None, None, render=False)
+        self._look_first(tf.frame.points)
+        w.scene.set_override("track", np.asarray(tf.state.theta), np.asarray(tf.state.beta))
 
     def capture(self) -> bool:
         """Add the newest live frame to the current subject (or "Live capture")."""
@@ -199,6 +260,34 @@ class LiveController(QtCore.QObject):
                                   f"({len(entry.frames)} frames)", 5000)
         return True
 
+    # ---- the dock's numbers ------------------------------------------------------------
+    def counts(self) -> dict:
+        """shown (frames drawn), source (samples the source delivered) and, while tracking,
+        the tracker's delivered / tracked / dropped / no_hand counts."""
+        out = {"shown": self.frames_shown,
+               "source": self.source.frame_count if self.source is not None else 0}
+        live = None if self.tracker is None else self.tracker.live
+        if live is not None:
+            out.update(live.counts())
+        return out
+
+    def _show_status(self, force: bool = False) -> None:
+        src = self.source
+        now = time.perf_counter()
+        rates = self.rates.add(now, self.counts())
+        if not force and now - self._status_time < STATUS_EVERY_S:
+            return
+        self._status_time = now
+        fr = self.last_frame
+        what = f"{len(fr.points)} points" if fr is not None else "waiting for a frame"
+        self.panel.set_status(f"{src.name}: {what}, {rates['source']:.1f} frames/s from the "
+                              f"source, {rates['shown']:.1f} shown/s"
+                              + (f", tracked {self.tracked_count}" if self.tracker else ""))
+        if self.tracker is None:
+            self.panel.set_track_status("")
+            return
+        self.panel.set_track_status(track_text(rates, self.last_track, self.tracker))
+
     # ---- tracking ------------------------------------------------------------------
     def _on_track_toggled(self, on: bool) -> None:
         if on and self.source is not None:
@@ -212,27 +301,63 @@ class LiveController(QtCore.QObject):
         w = self.window
         si = w.dataset.current_subject()
         beta = None if si is None else w.session.subjects[si].fitted_beta
-        t = workers.TrackWorker(w.model, beta)
+        t = workers.TrackWorker(w.model, self.source, beta)
         t.progress.connect(self._on_tracked)
-        t.frame_failed.connect(self._on_track_failed)
-        self.tracker, self._track_busy, self.tracked_count = t, False, 0
-        workers.start(t, run=False)
+        t.errored.connect(self._on_track_failed)
+        self.tracker, self.tracked_count = t, 0
+        self.newest_track = self.shown_track = self.last_track = None
+        self.panel.set_track_status("Tracking: finding the hand...")
+        workers.start(t)
 
     def _stop_tracker(self) -> None:
         if self.tracker is not None:
             workers.stop(self.tracker)
             self.tracker = None
-        self._track_busy = False
+        self.newest_track = self.shown_track = None
+        self.panel.set_track_status("")
         self.window.scene.clear_override("track")          # the full level again
 
-    def _on_tracked(self, d: dict) -> None:
-        self._track_busy = False
+    def _on_tracked(self, tf) -> None:
+        """A tracked answer (TrackedFrame) from the worker: kept; the poll draws the newest."""
         if self.tracker is None:
             return
         self.tracked_count += 1
-        self.last_track = d
-        self.window.scene.set_override("track", np.asarray(d["theta"]), np.asarray(d["beta"]))
+        self.newest_track = tf
+        st = tf.state
+        self.last_track = {"theta": st.theta, "beta": st.beta, "rmse_mm": st.rmse_mm,
+                           "mae_mm": st.mae_mm, "iterations": st.iterations,
+                           "seconds": st.seconds, "reinitialised": st.reinitialised,
+                           "reinit_cause": st.reinit_cause, "lost": st.lost,
+                           "found_after": st.found_after, "frame_index": tf.index,
+                           "number": tf.number, "beta_version": st.beta_version}
 
     def _on_track_failed(self, message: str) -> None:
-        self._track_busy = False
-        self.panel.set_status(f"Tracking: {message.splitlines()[0]}")
+        self.panel.set_track_status(f"Tracking stopped: {message.splitlines()[0]}")
+
+
+def track_text(rates: dict, last: dict | None, worker) -> str:
+    """The dock's tracking lines: rates (shown, tracked, dropped per second), the current
+    RMSE, and the newest loss of the hand (frame, cause, frames until found again)."""
+    lines = [f"Tracking: {rates.get('tracked', 0.0):.1f} frames/s tracked, "
+             f"{rates.get('dropped', 0.0):.1f} dropped/s, {rates.get('shown', 0.0):.1f} shown/s"]
+    if last is None:
+        lines.append("finding the hand...")
+        return "\n".join(lines)
+    lines[0] += f"; RMSE {last['rmse_mm']:.2f} mm"
+    tracker = worker.tracker
+    events = list(tracker.events) if tracker is not None else []
+    if events:
+        ev = events[-1]
+        kind = "initialised" if ev["cause"] == "first frame" else "re-initialised"
+        head = f"{kind.capitalize()} at frame {ev['frame']} ({ev['cause']})"
+        if ev["found_after"] is None:
+            lost_for = max(int(last["frame_index"]) - ev["frame"], 0)
+            lines.append(f"{head}: hand not found yet ({lost_for} frames)")
+        elif ev["found_after"] == 0:
+            lines.append(f"{head}: found on that frame")
+        else:
+            lines.append(f"{head}: found again after {ev['found_after']} frames")
+        n_re = sum(1 for e in events if e["cause"] != "first frame")
+        if n_re:
+            lines.append(f"{n_re} re-initialisation(s) so far")
+    return "\n".join(lines)

@@ -30,6 +30,13 @@ class LivePanel(QtWidgets.QWidget):
         self.track_check = QtWidgets.QCheckBox("Track the hand (pose per frame)")
         self.status = QtWidgets.QLabel("Stopped.")
         self.status.setWordWrap(True)
+        self.track_status = QtWidgets.QLabel("")
+        self.track_status.setWordWrap(True)
+        self.track_status.setToolTip("Frames shown, tracked and dropped per second (the "
+                                     "tracker takes the newest frame whenever it is free), "
+                                     "the current fit's RMSE, and when the hand was last "
+                                     "(re-)initialised: the frame, why, and the frames "
+                                     "until it was found again")
         self.device_combo = QtWidgets.QComboBox()
         self.device_combo.setToolTip("RealSense cameras the SDK sees (pyrealsense2)")
         self.refresh_button = QtWidgets.QPushButton("Refresh")
@@ -50,6 +57,7 @@ class LivePanel(QtWidgets.QWidget):
         layout.addRow(buttons)
         layout.addRow(self.track_check)
         layout.addRow(self.status)
+        layout.addRow(self.track_status)
         self.start_button.clicked.connect(
             lambda: self.start_requested.emit(self.source_combo.currentData()))
         self.stop_button.clicked.connect(self.stop_requested.emit)
@@ -82,6 +90,11 @@ class LivePanel(QtWidgets.QWidget):
 
     def set_status(self, text: str) -> None:
         self.status.setText(text)
+
+    def set_track_status(self, text: str) -> None:
+        """The tracking lines (rates, RMSE, the last re-initialisation); "" hides them."""
+        self.track_status.setText(text)
+        self.track_status.setVisible(bool(text))
 
     def select_source(self, key: str) -> None:
         self.source_combo.setCurrentIndex(self.source_combo.findData(key))

@@ -14,12 +14,25 @@ subclass of `ThreadedSource` implementing `_open()`, `_grab()` and `_close()`; `
 returns a `Sample` (depth image and/or Frame) or None at the end of the stream. Simpler
 still, `CallbackSource(render, camera, frame_rate)` paces any render(i, t) -> depth
 function: the synthetic live source (a moving synthetic hand) is one such function.
+
+Two ways to consume a source: the newest sample (`latest()`, `wait_for_sample(after)`:
+a consumer slower than the source skips samples, as a live tracker must), or every sample
+in order (`queue_size=N`: `next_sample()`; the source waits while N samples are queued,
+as tracking a recording frame by frame must).
+
+Where the source's work runs: `ProcessSource(SourceSpec(...))` runs any of these sources
+in a child process of its own (spawned) and hands its samples over a pipe, so decoding,
+segmentation (engine.data.depth, NumPy code that holds the interpreter lock) and the
+synthetic render never hold the lock of the process that consumes them (a tracker, the
+window). `SequenceSource` plays samples prepared beforehand (e.g. a synthetic sequence
+rendered once) at their timestamps, looping, at no cost per frame.
 """
 from __future__ import annotations
 
+import queue
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -47,6 +60,7 @@ class Sample:
     frame: Frame | None
     timestamp: float
     frame_error: str | None = None
+    index: int | None = None      # the frame's index in its recording (replays), else None
 
 
 class FrameSource:
@@ -69,13 +83,20 @@ class FrameSource:
 class ThreadedSource(FrameSource):
     """A source that grabs on a background thread.
 
-    options : DepthOptions for depth -> Frame (replace live with set_options(), e.g. a box
-              around the template's current pose)
+    options    : DepthOptions for depth -> Frame (replace live with set_options(), e.g. a
+                 box around the template's current pose)
+    queue_size : 0 (default): consumers take the newest sample (latest(),
+                 wait_for_sample()); N > 0: every sample also goes through a queue of N
+                 that next_sample() reads in order, and the source waits while it is full
+                 (nothing is skipped)
     Subclasses implement _open() (may raise HandStudioError), _grab() -> Sample | None
     (None: the stream ended normally; raising: the stream failed) and _close().
     """
 
-    def __init__(self, name: str = "source", options: DepthOptions | None = None):
+    _END = object()          # queued after the last sample
+
+    def __init__(self, name: str = "source", options: DepthOptions | None = None,
+                 queue_size: int = 0):
         self.name = name
         self.options = options or DepthOptions()
         self.camera: Camera | None = None
@@ -89,6 +110,8 @@ class ThreadedSource(FrameSource):
         self._count = 0
         self._finished = False
         self._listeners = []
+        self.queue_size = int(queue_size)
+        self._queue = queue.Queue(self.queue_size) if self.queue_size > 0 else None
 
     # -- public -------------------------------------------------------------------------
     def start(self) -> None:
@@ -99,6 +122,8 @@ class ThreadedSource(FrameSource):
         with self._lock:
             self._error = None
             self._finished = False
+        if self._queue is not None:
+            self._queue = queue.Queue(self.queue_size)
         self._thread = threading.Thread(target=self._run, name=f"handstudio-{self.name}", daemon=True)
         self._thread.start()
 
@@ -176,6 +201,41 @@ class ThreadedSource(FrameSource):
                 self._cond.wait(min(left, 0.05))
             return self._frame
 
+    def wait_for_sample(self, after: int, timeout: float = 5.0) -> tuple:
+        """(number, Sample) of the newest sample once its number (1, 2, ...: frame_count
+        when it arrived) is above `after`; (number, None) if none came within `timeout` or
+        the source stopped. A consumer that passes the number it last took skips the
+        samples between (number - after - 1 of them) and never takes one twice."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while self._count <= after:
+                if self._thread is None or not self._thread.is_alive():
+                    break
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                self._cond.wait(min(left, 0.05))
+            if self._count > after and self._sample is not None:
+                return self._count, self._sample
+            return self._count, None
+
+    def next_sample(self, timeout: float | None = None) -> Sample | None:
+        """The next sample in order (queue_size > 0 only); None at the end of the stream,
+        after stop() or an error (see .error), or when `timeout` seconds pass first."""
+        if self._queue is None:
+            raise HandStudioError(f"{self.name}: next_sample needs a source made with queue_size > 0")
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            try:
+                item = self._queue.get(timeout=0.05)
+            except queue.Empty:
+                if not self.is_running and self._queue.empty():
+                    return None
+                if deadline is not None and time.monotonic() > deadline:
+                    return None
+                continue
+            return None if item is self._END else item
+
     # -- for subclasses -----------------------------------------------------------------
     def _open(self) -> None:
         pass
@@ -217,6 +277,8 @@ class ThreadedSource(FrameSource):
                         with self._lock:
                             self._finished = True
                     break
+                if self._queue is not None and not self._enqueue(sample):
+                    break
                 with self._cond:
                     self._sample = sample
                     if sample.frame is not None:
@@ -243,8 +305,23 @@ class ThreadedSource(FrameSource):
                 with self._lock:
                     if self._error is None:
                         self._error = f"{self.name}: closing failed: {type(e).__name__}: {e}"
+            if self._queue is not None:
+                try:
+                    self._queue.put_nowait(self._END)
+                except queue.Full:        # the consumer stopped reading: it has stop()ped
+                    pass
             with self._cond:
                 self._cond.notify_all()
+
+    def _enqueue(self, sample) -> bool:
+        """Put `sample` on the queue, waiting while it is full; False if stop() came first."""
+        while not self._stop.is_set():
+            try:
+                self._queue.put(sample, timeout=0.05)
+                return True
+            except queue.Full:
+                continue
+        return False
 
 
 class ReplaySource(ThreadedSource):
@@ -254,14 +331,18 @@ class ReplaySource(ThreadedSource):
                 (engine.data.recording: Recording, RealSenseRecording, a dataset sequence)
     speed     : 2.0 plays twice as fast; 0 or inf plays as fast as frames load
     loop      : start over at the end (else the source finishes: finished == True)
+    indices   : the frames to play (in that order; default all); Sample.index is the frame's
+                index in the recording, Sample.timestamp its time from the first frame played
+    queue_size: see ThreadedSource (e.g. speed=0 and a queue: every frame, prefetched)
     """
 
     def __init__(self, recording, options: DepthOptions | None = None, loop: bool = False,
-                 speed: float = 1.0):
+                 speed: float = 1.0, indices=None, queue_size: int = 0):
         self._recording_arg = recording
         name = Path(recording if isinstance(recording, (str, Path)) else recording.path).name
-        super().__init__(f"replay {name}", options)
+        super().__init__(f"replay {name}", options, queue_size=queue_size)
         self.loop, self.speed = loop, float(speed)
+        self.indices = None if indices is None else [int(i) for i in indices]
         self.recording: Recording | None = None
 
     def _open(self):
@@ -269,29 +350,37 @@ class ReplaySource(ThreadedSource):
         self.recording = open_recording(r) if isinstance(r, (str, Path)) else r
         if len(self.recording) == 0:
             raise HandStudioError(f"{self.recording.path}: the recording has no frames")
+        order = list(range(len(self.recording))) if self.indices is None else self.indices
+        if not order:
+            raise HandStudioError(f"{self.recording.path}: no frames selected to replay")
+        bad = [i for i in order if not 0 <= i < len(self.recording)]
+        if bad:
+            raise HandStudioError(f"{self.recording.path}: frame {bad[0]} does not exist (the "
+                                  f"recording has frames 0..{len(self.recording) - 1})")
+        self._order = order
         self.camera = self.recording.camera
         self._i = 0
         self._t0 = time.monotonic()
         self._offset = 0.0
 
     def _grab(self):
-        rec = self.recording
-        if self._i >= len(rec):
+        rec, order = self.recording, self._order
+        ts = np.asarray(rec.timestamps, float)
+        if self._i >= len(order):
             if not self.loop:
                 return None
-            ts = rec.timestamps
-            period = (ts[-1] - ts[0]) + (1.0 / rec.frame_rate)
+            period = (ts[order[-1]] - ts[order[0]]) + (1.0 / rec.frame_rate)
             self._offset += period
             self._i = 0
-        i = self._i
-        t_rel = float(rec.timestamps[i] - rec.timestamps[0]) + self._offset
+        i = order[self._i]
+        t_rel = float(ts[i] - ts[order[0]]) + self._offset
         if not self._wait_until(self._t0, t_rel, self.speed):
             return None
         self._i += 1
-        ts = t_rel
         if rec.kind == "depth":
-            return self._process(rec.depth(i), ts, rec.frame_ref(i))
-        return Sample(None, rec.frame(i).with_(timestamp=ts), ts)
+            s = self._process(rec.depth(i), t_rel, rec.frame_ref(i))
+            return Sample(s.depth, s.frame, s.timestamp, s.frame_error, i)
+        return Sample(None, rec.frame(i).with_(timestamp=t_rel), t_rel, None, i)
 
 
 class CallbackSource(ThreadedSource):
@@ -383,6 +472,307 @@ class Recorder:
         with self._lock:
             if self.writer is not None:
                 self.writer.close()
+
+
+# ---------------------------------------------------------------------------------------
+# prepared samples; a source in a process of its own
+# ---------------------------------------------------------------------------------------
+class SequenceSource(ThreadedSource):
+    """Samples prepared beforehand (e.g. a synthetic sequence rendered once), played at
+    their timestamps like a replay (speed, loop as ReplaySource) at no cost per frame.
+
+    samples    : list of Sample (their timestamps in seconds, increasing)
+    camera     : the Camera of their depth images / frames (or None)
+    frame_rate : the gap from the last sample back to the first when looping is 1 / it
+    """
+
+    def __init__(self, samples, camera: Camera | None = None, name: str = "sequence",
+                 loop: bool = True, speed: float = 1.0, frame_rate: float = 30.0,
+                 queue_size: int = 0):
+        super().__init__(name, None, queue_size=queue_size)
+        self.samples = list(samples)
+        if not self.samples:
+            raise HandStudioError(f"{name}: no samples to play")
+        self.camera, self.loop, self.speed = camera, bool(loop), float(speed)
+        self.frame_rate = float(frame_rate)
+
+    def _open(self):
+        self._i = 0
+        self._t0 = time.monotonic()
+        self._offset = 0.0
+
+    def _grab(self):
+        seq = self.samples
+        if self._i >= len(seq):
+            if not self.loop:
+                return None
+            self._offset += seq[-1].timestamp - seq[0].timestamp + 1.0 / self.frame_rate
+            self._i = 0
+        s = seq[self._i]
+        t_rel = s.timestamp - seq[0].timestamp + self._offset
+        if not self._wait_until(self._t0, t_rel, self.speed):
+            return None
+        self._i += 1
+        frame = None if s.frame is None else s.frame.with_(timestamp=t_rel)
+        return Sample(s.depth, frame, t_rel, s.frame_error, s.index)
+
+
+SOURCE_KINDS = ("replay", "synthetic", "realsense", "kinect2")
+
+
+@dataclass(frozen=True)
+class SourceSpec:
+    """A source in plain data, for build_source (and a child process) to open.
+
+    kind : "replay"     args: path (a recording folder, .bag or .db3), loop, speed, indices
+           "synthetic"  args: engine.data.synth.SyntheticLiveSource's keyword arguments
+                        (group, seed, camera preset name, frame_rate, noise_mm, n_frames,
+                        key_seconds, loop_keys)
+           "realsense"  args: serial, filters
+           "kinect2"    args: serial, pipeline
+    """
+
+    kind: str
+    args: dict = field(default_factory=dict)
+
+
+def build_source(spec: SourceSpec, options: DepthOptions | None = None,
+                 queue_size: int = 0) -> ThreadedSource:
+    """The source `spec` describes (not started)."""
+    a = dict(spec.args)
+    if spec.kind == "replay":
+        return ReplaySource(a.pop("path"), options, queue_size=queue_size, **a)
+    if spec.kind == "synthetic":
+        from handstudio.engine.data.synth import SyntheticLiveSource
+
+        src = SyntheticLiveSource(options=options, **a)
+    elif spec.kind == "realsense":
+        from handstudio.engine.data.realsense import RealSenseSource
+
+        src = RealSenseSource(options=options, **a)
+    elif spec.kind == "kinect2":
+        src = Kinect2Source(options=options, **a)
+    else:
+        raise HandStudioError(f"unknown source kind {spec.kind!r} (choose from "
+                              f"{', '.join(SOURCE_KINDS)})")
+    if queue_size:
+        src.queue_size = int(queue_size)
+        src._queue = queue.Queue(src.queue_size)
+    return src
+
+
+def source_child_main(spec: SourceSpec, options, data, control, send_depth: bool) -> None:
+    """A ProcessSource's child: open `spec`'s source and send its samples on `data` (a
+    multiprocessing Connection) as ("sample", dict) until the stream ends ("end"), fails
+    ("error", message) or `control` says ("stop",); ("options", DepthOptions) replaces the
+    depth options. The first message is ("ready", camera dict or None, name) or ("error",
+    message). Ctrl-C is ignored here (the parent decides); SIGTERM ends the child."""
+    import signal
+
+    def on_term(_signum, _frame):
+        raise SystemExit(143)
+
+    try:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, on_term)
+    except (ValueError, OSError):     # not the main thread (a test calling this directly)
+        pass
+
+    def fail(exc) -> None:
+        text = str(exc) if isinstance(exc, HandStudioError) else \
+            f"{spec.kind} source: {type(exc).__name__}: {exc}"
+        try:
+            data.send(("error", text))
+        except OSError:
+            pass
+
+    try:
+        src = build_source(spec, options)
+        src._open()
+    except Exception as exc:  # noqa: BLE001 - reported to the parent, never a traceback
+        fail(exc)
+        return
+
+    def listen() -> None:
+        while True:
+            try:
+                msg = control.recv()
+            except (EOFError, OSError):
+                msg = ("stop",)
+            if msg[0] == "options":
+                src.set_options(msg[1])
+                continue
+            src._stop.set()
+            return
+
+    threading.Thread(target=listen, name="source-control", daemon=True).start()
+    camera = src.camera
+    try:
+        data.send(("ready", None if camera is None else camera.to_dict(), src.name))
+        truth = getattr(src, "truth", None)
+        while not src._stop.is_set():
+            sample = src._grab()
+            if sample is None:
+                break
+            fr = sample.frame
+            msg = {"timestamp": float(sample.timestamp), "frame_error": sample.frame_error,
+                   "index": sample.index,
+                   "depth": sample.depth if send_depth else None,
+                   "points": None if fr is None else fr.points,
+                   "normals": None if fr is None else fr.normals,
+                   "pixels": None if fr is None else fr.pixels,
+                   "source": "" if fr is None else fr.source}
+            if src.camera is not camera:          # a RealSense filter changed the image size
+                camera = src.camera
+                msg["camera"] = None if camera is None else camera.to_dict()
+            if truth is not None:
+                msg["truth"] = truth()[0]
+            data.send(("sample", msg))
+        data.send(("end",))
+    except (BrokenPipeError, EOFError):
+        pass                                      # the parent went away
+    except Exception as exc:  # noqa: BLE001
+        fail(exc)
+    finally:
+        try:
+            src._close()
+        except Exception:  # noqa: BLE001 - the child is ending anyway
+            pass
+
+
+class ProcessSource(ThreadedSource):
+    """`spec`'s source (SourceSpec) run in a spawned child process of its own; its samples
+    come over a pipe to this source's thread, which only receives them (a few tens of
+    microseconds of interpreter time a frame). The child decodes, segments or renders with
+    its own interpreter lock, so a tracker or a window in this process never waits for
+    that work.
+
+    send_depth : also pass the depth images (a recorder needs them; 1-2 MB a frame)
+    queue_size : as ThreadedSource (every sample in order; the child waits while it is full)
+    The camera is set once the child has opened the source; set_options() is forwarded
+    to the child; truth() gives the synthetic source's pose behind the latest sample.
+    A child that fails says why in .error, as a thread would.
+    """
+
+    START_TIMEOUT_S = 120.0       # spawning, imports and opening the source in the child
+
+    def __init__(self, spec: SourceSpec, options: DepthOptions | None = None,
+                 send_depth: bool = False, queue_size: int = 0, name: str | None = None):
+        super().__init__(name or spec.kind, options, queue_size=queue_size)
+        self.spec, self.send_depth = spec, bool(send_depth)
+        self._proc = self._data = self._control = None
+        self._truth = None
+
+    def truth(self):
+        """(theta (D,) or None) of the latest sample, for a synthetic source."""
+        with self._lock:
+            return None if self._truth is None else np.array(self._truth)
+
+    def set_options(self, options: DepthOptions) -> None:
+        super().set_options(options)
+        ctl = self._control
+        if ctl is not None:
+            try:
+                ctl.send(("options", options))
+            except OSError:
+                pass
+
+    def _open(self):
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        data_r, data_w = ctx.Pipe(duplex=False)
+        ctl_r, ctl_w = ctx.Pipe(duplex=False)
+        proc = ctx.Process(target=source_child_main,
+                           args=(self.spec, self.options, data_w, ctl_r, self.send_depth),
+                           name=f"handstudio-source-{self.spec.kind}", daemon=True)
+        proc.start()
+        data_w.close()
+        ctl_r.close()
+        self._proc, self._data, self._control = proc, data_r, ctl_w
+        msg = self._receive(self.START_TIMEOUT_S)
+        if msg is None:
+            if self._stop.is_set():
+                return
+            raise HandStudioError(f"{self.name}: the source process did not start "
+                                  f"(exit code {proc.exitcode})")
+        if msg[0] == "error":
+            raise HandStudioError(msg[1])
+        _, cam, name = msg
+        self.camera = None if cam is None else Camera.from_dict(cam)
+        self.name = name
+
+    def _receive(self, timeout: float | None):
+        """The child's next message; None if it ended, stop() was called or `timeout` passed."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        conn, proc = self._data, self._proc
+        while not self._stop.is_set():
+            try:
+                if conn.poll(0.05):
+                    return conn.recv()
+            except (EOFError, OSError):
+                return None
+            if not proc.is_alive():
+                try:
+                    return conn.recv() if conn.poll(0) else None
+                except (EOFError, OSError):
+                    return None
+            if deadline is not None and time.monotonic() > deadline:
+                return None
+        return None
+
+    def _grab(self):
+        if self._data is None:
+            return None
+        msg = self._receive(None)
+        if msg is None:
+            if self._stop.is_set():
+                return None
+            raise HandStudioError(f"{self.name}: the source process ended unexpectedly "
+                                  f"(exit code {self._proc.exitcode})")
+        if msg[0] == "end":
+            return None
+        if msg[0] == "error":
+            raise HandStudioError(msg[1])
+        d = msg[1]
+        if "camera" in d:
+            self.camera = None if d["camera"] is None else Camera.from_dict(d["camera"])
+        if "truth" in d:
+            with self._lock:
+                self._truth = d["truth"]
+        frame = None
+        if d["points"] is not None:
+            frame = Frame(d["points"], d["normals"], self.camera, d["pixels"], d["timestamp"],
+                          d["source"])
+        return Sample(d["depth"], frame, d["timestamp"], d["frame_error"], d["index"])
+
+    def _close(self):
+        proc, ctl, conn = self._proc, self._control, self._data
+        self._proc = self._control = self._data = None
+        if proc is None:
+            return
+        try:
+            ctl.send(("stop",))
+        except OSError:
+            pass
+        deadline = time.monotonic() + 3.0
+        while proc.is_alive() and time.monotonic() < deadline:
+            try:                            # a child blocked on a full pipe must get out
+                while conn.poll(0.02):
+                    conn.recv()
+            except (EOFError, OSError):
+                proc.join(0.05)
+        if proc.is_alive():
+            proc.terminate()
+            proc.join(2.0)
+        if proc.is_alive():
+            proc.kill()
+            proc.join(1.0)
+        for c in (ctl, conn):
+            try:
+                c.close()
+            except OSError:
+                pass
 
 
 # ---------------------------------------------------------------------------------------

@@ -782,14 +782,21 @@ class SyntheticLiveSource(_ThreadedSource):
     frame_rate   : frames per second (the thread sleeps between frames); 0 = as fast as possible
     noise_mm     : Kinect-like noise (render_depth)
     n_frames     : stop after this many frames (None = endless); then `finished` is True
+    loop_keys    : None (default: new key poses forever), or N: the motion repeats after N
+                   key poses (N * key_seconds seconds), seamlessly, so a sequence of that
+                   many frames loops without a jump (engine.data.sources.SequenceSource)
     params       : a ShapeParams to use instead of drawing one
     The pose and shape behind the latest frame: `truth()` -> (theta (D,), ShapeParams).
     """
 
     def __init__(self, group: str = "man", seed: int = 0, camera="kinect2", frame_rate: float = 30.0,
                  noise_mm: float = 0.0, key_seconds: float = 1.5, n_frames: int | None = None,
-                 options=None, params: ShapeParams | None = None, template: HandModel | None = None):
+                 options=None, params: ShapeParams | None = None, template: HandModel | None = None,
+                 loop_keys: int | None = None):
         super().__init__(f"synthetic {group}", options)
+        if loop_keys is not None and int(loop_keys) < 2:
+            raise HandStudioError(f"loop_keys must be at least 2, got {loop_keys}")
+        self.loop_keys = None if loop_keys is None else int(loop_keys)
         self.camera = camera if isinstance(camera, Camera) else camera_preset(camera)
         self.frame_rate, self.noise_mm = float(frame_rate), float(noise_mm)
         self.key_seconds, self.n_frames, self.seed = float(key_seconds), n_frames, int(seed)
@@ -806,7 +813,16 @@ class SyntheticLiveSource(_ThreadedSource):
             return (None if self._theta is None else self._theta.copy()), self.params
 
     def _key(self, k: int) -> np.ndarray:
+        if self.loop_keys is not None:
+            k %= self.loop_keys
         return sample_pose(self.model, np.random.default_rng([self.seed, 999_983, k]))
+
+    @property
+    def loop_frames(self) -> int | None:
+        """Frames in one period of the motion (loop_keys set and frame_rate > 0), else None."""
+        if self.loop_keys is None or not self.frame_rate > 0:
+            return None
+        return int(round(self.loop_keys * self.key_seconds * self.frame_rate))
 
     def _open(self):
         self._i = 0

@@ -15,26 +15,65 @@ short LM stage left to the tracker's own re-initialising solve). Every `keyframe
 is kept (at most `max_keyframes`); with `refine_beta=True` a background thread periodically
 personalises beta on those keyframes (engine.fit.personalize with the tracked poses as start)
 and the tracker adopts the new beta at its next step.
+
+The warm-started solve is the tracker's own pose-only Levenberg-Marquardt loop
+(`Tracker._pose_lm`): the same energy, linearisation (engine.fit.energy.frame_blocks), per
+point u elimination (engine.fit.kernels.schur_point_kernel), u refinement after each step
+(engine.fit.energy.refine_correspondences) and damping rule as
+engine.fit.personalize.Personalizer.nonlinear, written for one frame with beta fixed, which
+leaves out the general path's per-frame bookkeeping (solver="personalizer" runs that path
+instead, for comparison: benchmarks.live_tracking).
+
+Lost and found: a re-initialisation is recorded in `Tracker.events` (frame, cause) and
+counts the frames until the hand is found again (a frame whose MAE is within `lost_mm`);
+every TrackState says whether the frame was re-initialised, why, and whether the hand is
+still lost.
+
+Beside a running source (engine.data.sources), `LiveTracking` takes the newest frame whenever
+the tracker is free (frames it could not keep up with are dropped and counted) and hands out
+each tracked frame together with its fit (`TrackedFrame`), so a view draws both from one
+answer. `track_recording` tracks a recording frame by frame (every frame, or at the
+recording's timestamps with realtime=True) into a `TrackedSequence` (engine.files.animation
+writes it as POSES.npz).
 """
 from __future__ import annotations
 
 import threading
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
+import scipy.linalg as sla
 
+from handstudio.engine.core.cancel import is_cancelled
 from handstudio.engine.core.errors import HandStudioError
+from handstudio.engine.fit.energy import frame_blocks, frame_terms, refine_correspondences
 from handstudio.engine.fit.fast_init import FastInitOptions, fast_initial_pose
-from handstudio.engine.fit.personalize import FitState, Personalizer, make_frames
-from handstudio.engine.fit.schedules import Stage
+from handstudio.engine.fit.kernels import schur_point_kernel
+from handstudio.engine.fit.personalize import (DIAG_FLOOR, FitState, Personalizer,
+                                               make_frames)
 from handstudio.engine.fit.result import error_stats
+from handstudio.engine.fit.schedules import Stage
 from handstudio.engine.model.hand_model import HandModel
+from handstudio.engine.model.kinematics import pose_jacobians, pose_vertices
+
+TRACK_POINTS = 500        # points a tracked frame is subsampled to (live and `handstudio track`)
+BLAS_THREADS = 1          # BLAS threads while tracking (see one_blas_thread)
+MIN_POINTS = 10           # a frame with fewer points is not tracked (no hand in view)
+SOLVERS = ("pose", "personalizer")
 
 
 @dataclass(frozen=True)
 class TrackState:
-    """The tracker's answer for one frame."""
+    """The tracker's answer for one frame.
+
+    reinit_cause : why the frame was (re-)initialised ("first frame", "lost: MAE 15.2 mm
+                   > 12 mm", ...), else None
+    lost         : the fit is still poor (MAE over lost_mm): the hand is not found
+    found_after  : on the frame that ends a lost stretch, the frames since the hand was
+                   lost (0: found again on the frame it was lost), else None
+    index        : the frame's index (in its recording or source)
+    """
 
     theta: np.ndarray
     beta: np.ndarray
@@ -44,6 +83,21 @@ class TrackState:
     seconds: float
     reinitialised: bool
     beta_version: int        # increments whenever background refinement updated beta
+    reinit_cause: str | None = None
+    lost: bool = False
+    found_after: int | None = None
+    index: int = -1
+
+
+def one_blas_thread():
+    """A context in which BLAS (OpenBLAS, MKL) runs on BLAS_THREADS thread(s)
+    (threadpoolctl; process-wide while it lasts). The tracker's products are small (a few
+    thousand rows by the 29 DOFs); with a second BLAS thread each one waits for a core,
+    and on a busy 2-core machine a frame was measured 10-20 times slower (38 ms with one
+    thread, 350-690 ms with two), the re-initialisation ~15 times."""
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(limits=BLAS_THREADS, user_api="blas")
 
 
 def data_frames(data):
@@ -51,17 +105,34 @@ def data_frames(data):
     return [(p, n, c) for p, n, c in zip(data.points, data.normals, data.has_camera)]
 
 
+def subsample(frame, max_points: int | None):
+    """`frame` with at most max_points points, evenly spread over its point order (the
+    same picks for the same count, so consecutive frames are treated alike)."""
+    n = len(frame.points)
+    if max_points is None or n <= max_points:
+        return frame
+    idx = np.unique(np.linspace(0, n - 1, int(max_points)).round().astype(np.int64))
+    return frame.subset(idx)
+
+
 class Tracker:
-    """Frame-by-frame pose tracking with optional background shape refinement."""
+    """Frame-by-frame pose tracking with optional background shape refinement.
+
+    max_points : frames with more points are subsampled to this many (subsample), None: all
+    solver     : "pose" (the tracker's own pose-only LM, default) or "personalizer" (the
+                 general engine.fit.personalize path with one pose-only stage)
+    """
 
     def __init__(self, model: HandModel, beta=None, iterations: int = 6, lost_mm: float = 12.0,
                  refine_beta: bool = False, keyframe_every: int = 10, max_keyframes: int = 8,
                  options=None, init_options: FastInitOptions | None = None,
-                 reinit: str = "fast"):
+                 reinit: str = "fast", max_points: int | None = None, solver: str = "pose"):
         from handstudio.engine.fit.subject import default_options
 
         self.model = model
         self.beta = model.default_beta() if beta is None else np.array(beta, float)
+        if self.beta.shape != (model.K,) or not np.all(np.isfinite(self.beta)):
+            raise HandStudioError(f"Tracker: beta must be {model.K} finite numbers")
         self._opts = options or default_options(model)
         self._pz = Personalizer(model, self._opts)
         self._stage = Stage(repeats=1, iterations=iterations, kernel="gm", free=("theta",))
@@ -70,11 +141,15 @@ class Tracker:
         self._init_opts = init_options or FastInitOptions(refine=0)
         if reinit not in ("fast", "rigid"):
             raise HandStudioError(f"Tracker: reinit must be 'fast' or 'rigid', got {reinit!r}")
-        self.reinit = reinit
+        if solver not in SOLVERS:
+            raise HandStudioError(f"Tracker: solver must be one of {SOLVERS}, got {solver!r}")
+        self.reinit, self.solver, self.max_points = reinit, solver, max_points
         self.reinit_count = 0
         self.theta = None
         self.frame_count = 0
         self.beta_version = 0
+        self.events: list = []               # {"frame", "cause", "found_after"} per loss
+        self._lost_event = None              # the open event while the hand is lost
         self.refine_beta = refine_beta
         self.keyframe_every = keyframe_every
         self.max_keyframes = max_keyframes
@@ -86,37 +161,69 @@ class Tracker:
         self.refine_error: str | None = None
 
     # ---- per frame --------------------------------------------------------------------
-    def step(self, frame, theta0=None) -> TrackState:
-        """Track one frame (engine.data.frame.Frame). theta0 overrides the warm start."""
+    def prepare(self, frame):
+        """The frame as step() tracks it (subsampled to max_points)."""
+        return subsample(frame, self.max_points)
+
+    def step(self, frame, theta0=None, index: int | None = None) -> TrackState:
+        """Track one frame (engine.data.frame.Frame). theta0 overrides the warm start;
+        index names the frame in events and the state (default: the step's number)."""
         t0 = time.perf_counter()
+        frame = self.prepare(frame)
+        index = self.frame_count if index is None else int(index)
         with self._lock:
             if self._pending_beta is not None:
                 self.beta = self._pending_beta
                 self._pending_beta = None
                 self.beta_version += 1
         data = make_frames([frame], self._opts.zeta_camera)
-        reinit = False
+        reinit, cause = False, None
         if theta0 is not None:
             theta = np.array(theta0, float)
         elif self.theta is None:
-            theta, reinit = self._auto(frame), True
+            theta, reinit, cause = self._auto(frame), True, "first frame"
         else:
             theta = self.theta
         state, it = self._solve(theta, data, full=reinit)
         stats = error_stats(self._dists(state, data))
         if stats["mae_mm"] > self.lost_mm and not reinit:
+            cause = f"lost: MAE {stats['mae_mm']:.1f} mm > {self.lost_mm:g} mm"
             s2, it2 = self._solve(self._auto(frame), data, full=True)
             st2 = error_stats(self._dists(s2, data))
+            reinit = True
             if st2["mae_mm"] < stats["mae_mm"]:
-                state, stats, reinit = s2, st2, True
+                state, stats = s2, st2
             it += it2
+        lost = not stats["mae_mm"] <= self.lost_mm
+        found_after = self._note_loss(index, cause, lost)
         self.theta = state.thetas[0].copy()
         self.frame_count += 1
         if (self.refine_beta and stats["mae_mm"] < 0.5 * self.lost_mm
                 and self.frame_count % self.keyframe_every == 0):
             self._add_keyframe(frame, self.theta)
         return TrackState(self.theta.copy(), self.beta.copy(), stats["rmse_mm"], stats["mae_mm"],
-                          it, time.perf_counter() - t0, reinit, self.beta_version)
+                          it, time.perf_counter() - t0, reinit, self.beta_version,
+                          cause, lost, found_after, index)
+
+    def _note_loss(self, index: int, cause: str | None, lost: bool):
+        """Open an event when the hand is (re-)initialised while not already lost; close it
+        on the first well-fitted frame. Returns found_after for the closing frame."""
+        ev = self._lost_event
+        if cause is not None and ev is None:
+            ev = {"frame": int(index), "cause": cause, "found_after": None}
+            self.events.append(ev)
+            self._lost_event = ev
+        if ev is not None and not lost:
+            ev["found_after"] = int(index) - ev["frame"]
+            self._lost_event = None
+            return ev["found_after"]
+        return None
+
+    @property
+    def lost_since(self):
+        """The open loss event {"frame", "cause", "found_after": None} while the hand is
+        lost, else None."""
+        return self._lost_event
 
     def _auto(self, frame):
         """An automatic pose for the frame: fast_initial_pose, or with reinit="rigid" the
@@ -134,14 +241,122 @@ class Tracker:
         st = FitState(theta[None].copy(), self.beta.copy(), [None], [None])
         self._pz.discrete_update(st, data, self._stage.kernel, only_samples=True)
         if not full:
+            if self.solver == "pose":
+                return self._pose_lm(st, data, self._stage)
             st, _, it, _ = self._pz.nonlinear(st, data, self._stage, 0, [])
             return st, it
         sched = (Stage(3, 10, "cauchy", ("theta",)), Stage(1, 10, "gm", ("theta",)))
         rep = self._pz.fit(data_frames(data), st.thetas, st.beta, state0=st, schedule=sched)
         return rep.state, rep.iterations
 
+    def _pose_lm(self, state: FitState, data, stage: Stage):
+        """Up to stage.iterations LM iterations over theta alone for the one frame of `data`
+        (the energy, steps and damping of Personalizer.nonlinear with beta fixed).
+        Returns (state, iterations)."""
+        pz, model, opt = self._pz, self.model, self._opts
+        surf = pz.surf
+        free = pz._free_theta
+        all_free = bool(free.all())
+        beta = state.beta
+        pts, nrm, Mn = data.points[0], data.normals[0], data.rays[0]
+        tw = pz._tw(stage.kernel, data.has_camera[0])
+        use_n = opt.use_normals
+        ls, lps = pz._prior_weights(data)
+        lp = lps[0]
+        e_shape = ls * float((1 - beta[0]) ** 2 + np.sum(beta[1:] ** 2))
+        theta = state.thetas[0].copy()
+        faces, barys = state.faces[0], state.barys[0]
+
+        def prior(th):
+            v = pz._pose_violation(th)
+            return e_shape + lp * float(np.sum(v ** 4)), v
+
+        def linearise(th, fa, ba):
+            jac = pose_jacobians(model, th, beta, wrt=("theta",))
+            dP = jac.dP_dtheta if all_free else jac.dP_dtheta[:, :, free]
+            e, blk = frame_blocks(surf, jac.P, fa, ba, pts, nrm, Mn, tw, dP, use_normals=use_n)
+            return float(e.sum()), blk
+
+        e_data, blk = linearise(theta, faces, barys)
+        e_prior, viol = prior(theta)
+        E = e_data + e_prior
+        if not np.isfinite(E):
+            raise HandStudioError("the starting state has a non-finite energy")
+        mu = opt.mu0 if stage.mu0 is None else float(stage.mu0)
+        nu = 2.0
+        n = len(pts)
+        Df = int(free.sum())
+        inv = np.empty((3, n))
+        Y = np.empty((2 * n, Df))
+        z = np.empty(2 * n)
+        it = 0
+        while it < stage.iterations:
+            if blk is None:
+                _, blk = linearise(theta, faces, barys)
+            Huu, Hux, gu = blk["Huu"], blk["Hux"], blk["gu"]
+            med = 0.05 * float(np.median(Huu[:, 0] + Huu[:, 2])) if n else 0.0
+            schur_point_kernel(Huu, Hux, gu, float(mu), med, DIAG_FLOOR, inv, Y, z)
+            S = blk["Hxx"] - Y.T @ Y
+            g = blk["gx"] - Y.T @ z
+            vf = viol[free]
+            Jp = 2.0 * np.sqrt(lp) * vf
+            rp = np.sqrt(lp) * vf ** 2
+            S[np.diag_indices(Df)] += Jp * Jp
+            g += Jp * rp
+            dA = np.diag(S).copy()
+            S[np.diag_indices(Df)] += mu * np.maximum(dA, DIAG_FLOOR * max(dA.max(), 1e-30)) + 1e-12
+            try:
+                dth = -sla.cho_solve(sla.cho_factor(S, check_finite=True), g)
+            except (np.linalg.LinAlgError, ValueError):
+                dth = -np.linalg.pinv(S) @ g
+            h = gu + Hux @ dth
+            du = -np.stack([inv[0] * h[:, 0] + inv[1] * h[:, 1],
+                            inv[1] * h[:, 0] + inv[2] * h[:, 1]], axis=1)
+            if not (np.all(np.isfinite(dth)) and np.all(np.isfinite(du))):
+                mu *= 10.0
+                if mu > 1e10:
+                    break
+                continue
+            Hd = Hux @ dth
+            quad = float(dth @ blk["Hxx"] @ dth + np.sum(
+                Huu[:, 0] * du[:, 0] ** 2 + 2 * Huu[:, 1] * du[:, 0] * du[:, 1]
+                + Huu[:, 2] * du[:, 1] ** 2) + 2 * np.sum(du * Hd) + np.sum((Jp * dth) ** 2))
+            lin = float(blk["gx"] @ dth + np.sum(gu * du) + (Jp * rp) @ dth)
+            predicted = -(2.0 * lin + quad)
+            th_t = theta.copy()
+            th_t[free] += dth
+            fa_t, ba_t = surf.walk(faces, barys, du)
+            P1 = surf.refine(pose_vertices(model, th_t, beta))
+            fa_t, ba_t, e = refine_correspondences(surf, P1, fa_t, ba_t, pts, nrm, Mn, tw,
+                                                   steps=opt.u_steps, walk=pz._walk_u,
+                                                   use_normals=use_n)
+            ep_t, viol_t = prior(th_t)
+            Et = float(e.sum()) + ep_t
+            it += 1
+            if np.isfinite(Et) and Et < E:
+                rel = (E - Et) / max(E, 1e-300)
+                gain = (E - Et) / max(predicted, 1e-300)
+                theta, faces, barys, E, viol = th_t, fa_t, ba_t, Et, viol_t
+                blk = None
+                mu = max(mu * max(1.0 / 3.0, 1.0 - (2.0 * min(gain, 1.0) - 1.0) ** 3), 1e-9)
+                nu = 2.0
+                if rel < opt.tol:
+                    break
+            else:
+                mu *= nu
+                nu *= 2.0
+                if mu > 1e8:
+                    break
+        return FitState(theta[None], beta, [faces], [barys]), it
+
     def _dists(self, state, data):
-        return self._pz.energy(state, data, self._stage.kernel)[2]
+        """Per-frame point distances |x - S(u)| (m) at `state` (the tracked frame's only)."""
+        P = pose_vertices(self.model, state.thetas[0], state.beta)
+        t = frame_terms(self._pz.surf, P, state.faces[0], state.barys[0], data.points[0],
+                        data.normals[0], data.rays[0],
+                        self._pz._tw(self._stage.kernel, data.has_camera[0]),
+                        use_normals=self._opts.use_normals)
+        return [t.dist]
 
     # ---- background beta refinement ------------------------------------------------------
     def _add_keyframe(self, frame, theta):
@@ -170,8 +385,365 @@ class Tracker:
         except HandStudioError as exc:
             self.refine_error = str(exc)
 
+    def finish_refinement(self, timeout: float = 60.0) -> np.ndarray:
+        """With refine_beta: wait for the running background refinement, refine once more
+        on the latest keyframes (on this thread) and adopt the result; returns the final
+        beta (K,)."""
+        if not self.refine_beta:
+            return self.beta.copy()
+        w = self._worker
+        if w is not None:
+            w.join(timeout)
+        self._refine()
+        with self._lock:
+            if self._pending_beta is not None:
+                self.beta = self._pending_beta
+                self._pending_beta = None
+                self.beta_version += 1
+            return self.beta.copy()
+
     def close(self):
         """Stop background refinement (waits for the worker to notice)."""
         self._stop.set()
         if self._worker is not None:
             self._worker.join(timeout=5.0)
+
+
+# ---------------------------------------------------------------------------------------
+# beside a live source
+# ---------------------------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class TrackedFrame:
+    """One answer of LiveTracking: the frame tracked (the points to draw) and its fit.
+
+    number : the source's sample number (1, 2, ...);  index: the frame's index in its
+    recording (a replay) or the number;  tracked: how many frames were tracked so far.
+    """
+
+    number: int
+    index: int
+    frame: object
+    state: TrackState
+    tracked: int
+
+
+class LiveTracking:
+    """A Tracker beside a running source (engine.data.sources.ThreadedSource): run()
+    takes the newest sample whenever the tracker is free, so a tracker slower than the
+    source drops frames instead of falling behind.
+
+    Counts (`counts()`): delivered = the number of the last sample looked at; tracked;
+    dropped = samples that arrived while the tracker was busy with another; no_hand =
+    samples without a frame or with fewer than MIN_POINTS points. tracked + dropped +
+    no_hand == delivered. `latest()` is the newest TrackedFrame; on_result(TrackedFrame)
+    is called on run()'s thread after each one.
+    """
+
+    def __init__(self, tracker: Tracker, source, on_result=None):
+        self.tracker, self.source, self.on_result = tracker, source, on_result
+        self._lock = threading.Lock()
+        self._latest: TrackedFrame | None = None
+        self.delivered = self.tracked = self.dropped = self.no_hand = 0
+        self.error: str | None = None
+
+    def counts(self) -> dict:
+        with self._lock:
+            return {"delivered": self.delivered, "tracked": self.tracked,
+                    "dropped": self.dropped, "no_hand": self.no_hand}
+
+    def latest(self) -> TrackedFrame | None:
+        with self._lock:
+            return self._latest
+
+    def run(self, cancel=None, poll_s: float = 0.1) -> None:
+        """Track until cancelled (cancel: a CancelToken or callable) or the source stops.
+        A frame the tracker fails on (HandStudioError) is counted in no_hand and `error`
+        holds its message; tracking goes on with the next frame."""
+        with one_blas_thread():
+            self._run(cancel, poll_s)
+
+    def _run(self, cancel, poll_s: float) -> None:
+        src = self.source
+        last = 0
+        while not is_cancelled(cancel):
+            n, sample = src.wait_for_sample(last, timeout=poll_s)
+            if sample is None or n <= last:
+                if not src.is_running:
+                    break
+                continue
+            fr = sample.frame
+            with self._lock:
+                self.dropped += n - last - 1
+                self.delivered = n
+            last = n
+            if fr is None or len(fr.points) < MIN_POINTS:
+                with self._lock:
+                    self.no_hand += 1
+                continue
+            index = n if sample.index is None else int(sample.index)
+            try:
+                fr = self.tracker.prepare(fr)
+                st = self.tracker.step(fr, index=index)
+            except HandStudioError as exc:
+                with self._lock:
+                    self.no_hand += 1
+                    self.error = str(exc)
+                continue
+            with self._lock:
+                self.tracked += 1
+                out = TrackedFrame(n, index, fr, st, self.tracked)
+                self._latest = out
+            if self.on_result is not None:
+                self.on_result(out)
+
+
+# ---------------------------------------------------------------------------------------
+# a recording, frame by frame
+# ---------------------------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class TrackedSequence:
+    """The poses tracked through a recording (engine.files.animation: POSES.npz).
+
+    model; beta (K,) the final shape; per tracked frame f (F of them, in order):
+    thetas (F, D), betas (F, K) the shape used on that frame, indices (F,) the frame's index
+    in the recording, timestamps (F,) seconds (the recording's, from its first frame),
+    rmse_mm / mae_mm (F,), iterations (F,), seconds (F,) tracker time, reinitialised (F,)
+    bool, causes (F,) str ("" where not re-initialised); events: the losses
+    ({"frame", "cause", "found_after"}); report: the summary (Tracker counts, errors,
+    throughput; `sequence_report`); complete: False when it was stopped early.
+    """
+
+    model: HandModel
+    beta: np.ndarray
+    thetas: np.ndarray
+    betas: np.ndarray
+    indices: np.ndarray
+    timestamps: np.ndarray
+    rmse_mm: np.ndarray
+    mae_mm: np.ndarray
+    iterations: np.ndarray
+    seconds: np.ndarray
+    reinitialised: np.ndarray
+    causes: tuple
+    events: list = field(default_factory=list)
+    source: str = ""
+    frame_rate: float = 30.0
+    report: dict = field(default_factory=dict)
+    complete: bool = True
+
+    @property
+    def n_frames(self) -> int:
+        return int(len(self.thetas))
+
+
+def _percentiles(x) -> dict:
+    x = np.asarray(x, float)
+    x = x[np.isfinite(x)]
+    if not len(x):
+        return {"median": None, "p90": None, "mean": None, "max": None}
+    return {"median": float(np.median(x)), "p90": float(np.percentile(x, 90)),
+            "mean": float(np.mean(x)), "max": float(np.max(x))}
+
+
+def sequence_report(seq: TrackedSequence, selected: int, dropped: int, no_hand: int,
+                    wall_s: float, stopped: str) -> dict:
+    """The summary of a tracked recording (what `handstudio track --report` writes)."""
+    F = seq.n_frames
+    re = [int(i) for i, r in zip(seq.indices, seq.reinitialised) if r]
+    return {"source": seq.source, "frames_selected": int(selected), "frames_tracked": F,
+            "frames_dropped": int(dropped), "frames_without_hand": int(no_hand),
+            "frames_reinitialised": len(re), "reinitialised_frames": re,
+            "losses": [dict(e) for e in seq.events],
+            "rmse_mm": _percentiles(seq.rmse_mm), "mae_mm": _percentiles(seq.mae_mm),
+            "per_frame": [{"frame": int(i), "timestamp": float(t), "rmse_mm": float(r),
+                           "mae_mm": float(m), "reinitialised": bool(z)}
+                          for i, t, r, m, z in zip(seq.indices, seq.timestamps, seq.rmse_mm,
+                                                   seq.mae_mm, seq.reinitialised)],
+            "tracker_ms": _percentiles(1e3 * np.asarray(seq.seconds, float)),
+            "wall_seconds": float(wall_s),
+            "throughput_fps": float(F / wall_s) if wall_s > 0 else None,
+            "throughput_after_first_fps": (float((F - 1) / (wall_s - seq.seconds[0]))
+                                           if F > 1 and wall_s > seq.seconds[0] else None),
+            "beta": [float(b) for b in seq.beta], "stopped": stopped,
+            "complete": bool(seq.complete)}
+
+
+def track_recording(model: HandModel, recording, indices=None, options=None,
+                    realtime: bool = False, refine_beta: bool = False, beta=None,
+                    max_points: int | None = TRACK_POINTS, progress=None, cancel=None,
+                    prefetch: str = "process", queue_size: int = 8,
+                    tracker_options: dict | None = None) -> TrackedSequence:
+    """Track a recording frame by frame into a TrackedSequence.
+
+    recording : a recording path (folder, .bag, .db3), decoded by a ReplaySource
+    indices   : the frames to track (default all), in order
+    options   : engine.data.depth.DepthOptions of the frames (default 1000 points, then
+                subsampled to max_points for the tracker)
+    realtime  : False: every frame, as fast as it goes; True: at the recording's timestamps
+                (wall clock from the first frame): a frame whose successor is already due
+                when the tracker is free again is dropped (counted), as a live tracker
+                would drop it
+    prefetch  : "process" (frames decoded and segmented in a child process: the tracker
+                keeps this interpreter), "thread" (a thread here), or "none" (each frame
+                decoded on this thread when its turn comes)
+    progress(step, total, info) after every frame (info: frame, tracked, dropped, rmse_mm,
+    mae_mm, reinitialised, fps); cancel (CancelToken or callable): stop and return what was
+    tracked (complete=False, report "stopped": "cancelled").
+    """
+    with one_blas_thread():
+        return _track_recording(model, recording, indices, options, realtime, refine_beta,
+                                beta, max_points, progress, cancel, prefetch, queue_size,
+                                tracker_options)
+
+
+def _track_recording(model, recording, indices, options, realtime, refine_beta, beta,
+                     max_points, progress, cancel, prefetch, queue_size, tracker_options):
+    from pathlib import Path
+
+    from handstudio.engine.data.depth import DepthOptions
+    from handstudio.engine.data.recording import open_recording
+    from handstudio.engine.data.sources import ProcessSource, ReplaySource, SourceSpec
+
+    rec = open_recording(recording) if isinstance(recording, (str, Path)) else recording
+    n_rec = len(rec)
+    order = list(range(n_rec)) if indices is None else [int(i) for i in indices]
+    bad = [i for i in order if not 0 <= i < n_rec]
+    if bad:
+        raise HandStudioError(f"{rec.path}: frame {bad[0]} does not exist (the recording has "
+                              f"frames 0..{n_rec - 1})")
+    if not order:
+        raise HandStudioError(f"{rec.path}: no frames selected to track")
+    if prefetch not in ("process", "thread", "none"):
+        raise HandStudioError(f"prefetch must be 'process', 'thread' or 'none', got {prefetch!r}")
+    options = options or DepthOptions(max_points=1000)
+    ts_all = np.asarray(rec.timestamps, float)
+    t_first = float(ts_all[order[0]])
+    tracker = Tracker(model, beta=beta, refine_beta=refine_beta, max_points=max_points,
+                      **(tracker_options or {}))
+    src = None
+    if prefetch == "process":
+        src = ProcessSource(SourceSpec("replay", {"path": str(rec.path), "speed": 0.0,
+                                                  "indices": order}),
+                            options=options, queue_size=queue_size)
+    elif prefetch == "thread":
+        src = ReplaySource(rec, options=options, speed=0.0, indices=order, queue_size=queue_size)
+    rows = {k: [] for k in ("theta", "beta", "index", "ts", "rmse", "mae", "it", "sec",
+                            "re", "cause")}
+    dropped = no_hand = 0
+    stopped = "finished"
+    total = len(order)
+    t_wall0 = None
+
+    def samples():
+        if src is None:
+            for i in order:
+                try:
+                    fr = rec.frame(i, options)
+                    yield i, fr, None
+                except HandStudioError as exc:
+                    yield i, None, str(exc)
+            return
+        src.start()
+        try:
+            while True:
+                s = src.next_sample()
+                if s is None:
+                    if src.error:
+                        raise HandStudioError(src.error)
+                    return
+                yield s.index, s.frame, s.frame_error
+        finally:
+            src.stop()
+
+    done = 0
+    t_start = time.perf_counter()
+    stream = samples()
+    try:
+        for k, (i, fr, err) in enumerate(stream):
+            if is_cancelled(cancel):
+                stopped = "cancelled"
+                break
+            if t_wall0 is None:
+                t_wall0 = time.perf_counter()
+            done = k + 1
+            t_i = float(ts_all[i]) - t_first
+            if realtime:
+                now = time.perf_counter() - t_wall0
+                nxt = float(ts_all[order[k + 1]]) - t_first if k + 1 < total else None
+                if nxt is not None and now >= nxt:
+                    dropped += 1                  # its successor is due: too late for it
+                    continue
+                if now < t_i:
+                    if _sleep_cancellable(t_i - now, cancel):
+                        stopped = "cancelled"
+                        break
+            if fr is None or len(fr.points) < MIN_POINTS:
+                no_hand += 1
+                continue
+            try:
+                st = tracker.step(fr, index=i)
+            except HandStudioError:
+                no_hand += 1
+                continue
+            rows["theta"].append(st.theta)
+            rows["beta"].append(st.beta)
+            rows["index"].append(i)
+            rows["ts"].append(t_i)
+            rows["rmse"].append(st.rmse_mm)
+            rows["mae"].append(st.mae_mm)
+            rows["it"].append(st.iterations)
+            rows["sec"].append(st.seconds)
+            rows["re"].append(st.reinitialised)
+            rows["cause"].append(st.reinit_cause or "")
+            if progress is not None:
+                wall = time.perf_counter() - t_wall0
+                progress(k + 1, total, {"phase": "tracking", "frame": i,
+                                        "tracked": len(rows["theta"]), "dropped": dropped,
+                                        "no_hand": no_hand, "rmse_mm": st.rmse_mm,
+                                        "mae_mm": st.mae_mm, "reinitialised": st.reinitialised,
+                                        "reinit_cause": st.reinit_cause, "lost": st.lost,
+                                        "fps": len(rows["theta"]) / wall if wall > 0 else 0.0})
+        else:
+            if done < total:          # the source ended early (it failed on a frame)
+                stopped = "source ended"
+    finally:
+        stream.close()                # stops the prefetching source
+    wall_s = 0.0 if t_wall0 is None else time.perf_counter() - t_wall0
+    try:
+        final_beta = (tracker.finish_refinement() if refine_beta and stopped == "finished"
+                      else tracker.beta.copy())
+    finally:
+        tracker.close()
+    D, K = model.n_dofs, model.K
+    F = len(rows["theta"])
+    seq = TrackedSequence(
+        model=model, beta=np.asarray(final_beta, float),
+        thetas=np.array(rows["theta"], float).reshape(F, D),
+        betas=np.array(rows["beta"], float).reshape(F, K),
+        indices=np.array(rows["index"], np.int64), timestamps=np.array(rows["ts"], float),
+        rmse_mm=np.array(rows["rmse"], float), mae_mm=np.array(rows["mae"], float),
+        iterations=np.array(rows["it"], np.int64), seconds=np.array(rows["sec"], float),
+        reinitialised=np.array(rows["re"], bool), causes=tuple(rows["cause"]),
+        events=[dict(e) for e in tracker.events], source=str(rec.path),
+        frame_rate=float(getattr(rec, "frame_rate", 30.0) or 30.0),
+        complete=stopped == "finished")
+    rep = sequence_report(seq, total, dropped, no_hand, wall_s, stopped)
+    rep["total_seconds"] = float(time.perf_counter() - t_start)
+    rep["realtime"] = bool(realtime)
+    rep["refine_beta"] = bool(refine_beta)
+    rep["prefetch"] = prefetch
+    if tracker.refine_error:
+        rep["refine_error"] = tracker.refine_error
+    return replace(seq, report=rep)
+
+
+def _sleep_cancellable(seconds: float, cancel) -> bool:
+    """Sleep (in short naps); True if `cancel` was set meanwhile."""
+    end = time.perf_counter() + seconds
+    while True:
+        if is_cancelled(cancel):
+            return True
+        left = end - time.perf_counter()
+        if left <= 0:
+            return False
+        time.sleep(min(left, 0.02))
