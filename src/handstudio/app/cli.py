@@ -25,6 +25,7 @@ COMMANDS = [
     "handstudio.app.commands.screenshot",
     "handstudio.app.commands.synth",
     "handstudio.app.commands.fit",
+    "handstudio.app.commands.track",
     "handstudio.app.commands.train",
     "handstudio.app.commands.eval",
     "handstudio.app.commands.eval_joints",

@@ -43,7 +43,8 @@ def write_npz_atomic(path, arrays: dict) -> None:
 
 
 KIND_WORDS = {"handstudio-model": "a model file", "handstudio-fit": "a fit result",
-              "handstudio-train-checkpoint": "a training checkpoint"}
+              "handstudio-train-checkpoint": "a training checkpoint",
+              "handstudio-poses": "a pose sequence"}
 
 
 def npz_problem(path, exc: BaseException) -> str:

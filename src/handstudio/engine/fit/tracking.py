@@ -549,11 +549,13 @@ def sequence_report(seq: TrackedSequence, selected: int, dropped: int, no_hand: 
                     wall_s: float, stopped: str) -> dict:
     """The summary of a tracked recording (what `handstudio track --report` writes)."""
     F = seq.n_frames
-    re = [int(i) for i, r in zip(seq.indices, seq.reinitialised) if r]
+    re = [int(i) for i, r, c in zip(seq.indices, seq.reinitialised, seq.causes)
+          if r and c != "first frame"]
     return {"source": seq.source, "frames_selected": int(selected), "frames_tracked": F,
             "frames_dropped": int(dropped), "frames_without_hand": int(no_hand),
+            "initialised_frame": int(seq.indices[0]) if F else None,
             "frames_reinitialised": len(re), "reinitialised_frames": re,
-            "losses": [dict(e) for e in seq.events],
+            "losses": [dict(e) for e in seq.events if e["cause"] != "first frame"],
             "rmse_mm": _percentiles(seq.rmse_mm), "mae_mm": _percentiles(seq.mae_mm),
             "per_frame": [{"frame": int(i), "timestamp": float(t), "rmse_mm": float(r),
                            "mae_mm": float(m), "reinitialised": bool(z)}
@@ -617,6 +619,15 @@ def _track_recording(model, recording, indices, options, realtime, refine_beta, 
         raise HandStudioError(f"prefetch must be 'process', 'thread' or 'none', got {prefetch!r}")
     options = options or DepthOptions(max_points=1000)
     ts_all = np.asarray(rec.timestamps, float)
+    fps = float(getattr(rec, "frame_rate", 30.0) or 30.0)
+    sel = ts_all[order]
+    notes = []
+    if len(order) > 1 and not (np.all(np.isfinite(sel)) and np.all(np.diff(sel) > 0)):
+        ts_all = np.arange(n_rec, dtype=float) / fps
+        notes.append(f"the recording's timestamps do not increase: frame times are "
+                     f"index / {fps:g} frames/s")
+        if any(np.diff(order) <= 0):
+            raise HandStudioError(f"{rec.path}: frames must be selected in increasing order")
     t_first = float(ts_all[order[0]])
     tracker = Tracker(model, beta=beta, refine_beta=refine_beta, max_points=max_points,
                       **(tracker_options or {}))
@@ -725,13 +736,14 @@ def _track_recording(model, recording, indices, options, realtime, refine_beta, 
         iterations=np.array(rows["it"], np.int64), seconds=np.array(rows["sec"], float),
         reinitialised=np.array(rows["re"], bool), causes=tuple(rows["cause"]),
         events=[dict(e) for e in tracker.events], source=str(rec.path),
-        frame_rate=float(getattr(rec, "frame_rate", 30.0) or 30.0),
-        complete=stopped == "finished")
+        frame_rate=fps, complete=stopped == "finished")
     rep = sequence_report(seq, total, dropped, no_hand, wall_s, stopped)
     rep["total_seconds"] = float(time.perf_counter() - t_start)
     rep["realtime"] = bool(realtime)
     rep["refine_beta"] = bool(refine_beta)
     rep["prefetch"] = prefetch
+    if notes:
+        rep["notes"] = notes
     if tracker.refine_error:
         rep["refine_error"] = tracker.refine_error
     return replace(seq, report=rep)
