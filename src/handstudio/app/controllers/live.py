@@ -27,6 +27,9 @@ POLL_MS = 30               # live sources are polled this often (they run at up 
 SOURCE_IN_PROCESS = True   # live sources run in a child process (False: a thread here)
 SYNTHETIC_FRAME_RATE = 30.0
 RATE_WINDOW_S = 2.0        # the dock's rates are over the last this many seconds
+DRAW_DUTY = 0.5            # while tracking, drawing takes at most this share of the time: a
+                           # draw of d seconds waits d (1 / DRAW_DUTY - 1) before the next,
+                           # so a slow (software OpenGL) view leaves the CPUs to the tracker
 STATUS_EVERY_S = 0.25      # the dock's text is rewritten at most this often
 
 
@@ -136,6 +139,7 @@ class LiveController(QtCore.QObject):
         self.started_time = None
         self.rates = Rates()
         self._status_time = 0.0
+        self._next_draw = 0.0
         self.poll_timer = QtCore.QTimer(self, interval=POLL_MS, timeout=self._poll)
         self.panel.start_requested.connect(self.start)
         self.panel.stop_requested.connect(self.stop)
@@ -210,7 +214,7 @@ class LiveController(QtCore.QObject):
             self.last_frame = fr
         tf = self.newest_track if self.tracker is not None else None
         if tf is not None:
-            if tf is not self.shown_track:
+            if tf is not self.shown_track and time.perf_counter() >= self._next_draw:
                 self._draw_tracked(tf)
         elif fresh:
             self._draw_frame(fr)
@@ -235,12 +239,15 @@ class LiveController(QtCore.QObject):
     def _draw_tracked(self, tf) -> None:
         """A tracked answer: its frame's points and its fitted hand, drawn in one update."""
         w = self.window
+        t0 = time.perf_counter()
         self.frames_shown += 1
         self.shown_track = tf
         w.frame, w.current = tf.frame, None
         w.view.show_segments("correspondences", None, None, render=False)
         self._look_first(tf.frame.points)
         w.scene.set_override("track", np.asarray(tf.state.theta), np.asarray(tf.state.beta))
+        t1 = time.perf_counter()
+        self._next_draw = t1 + (t1 - t0) * (1.0 / DRAW_DUTY - 1.0)
 
     def capture(self) -> bool:
         """Add the newest live frame to the current subject (or "Live capture")."""

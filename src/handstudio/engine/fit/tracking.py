@@ -425,6 +425,20 @@ class TrackedFrame:
     frame: object
     state: TrackState
     tracked: int
+    cpu_s: float | None = None        # the step's CPU time on the tracker's thread
+    runqueue_s: float | None = None   # ...and its time waiting for a CPU (Linux schedstat);
+                                      # the rest of state.seconds it waited for a lock
+
+
+def thread_times():
+    """(CPU seconds, seconds waiting for a CPU) of the calling thread so far, from
+    /proc/thread-self/schedstat (Linux); None where that is not available."""
+    try:
+        with open("/proc/thread-self/schedstat") as fh:
+            cpu_ns, wait_ns = fh.read().split()[:2]
+        return int(cpu_ns) * 1e-9, int(wait_ns) * 1e-9
+    except (OSError, ValueError):
+        return None
 
 
 class LiveTracking:
@@ -481,6 +495,7 @@ class LiveTracking:
                     self.no_hand += 1
                 continue
             index = n if sample.index is None else int(sample.index)
+            t0 = thread_times()
             try:
                 fr = self.tracker.prepare(fr)
                 st = self.tracker.step(fr, index=index)
@@ -489,9 +504,13 @@ class LiveTracking:
                     self.no_hand += 1
                     self.error = str(exc)
                 continue
+            t1 = thread_times()
+            cpu = wait = None
+            if t0 is not None and t1 is not None:
+                cpu, wait = t1[0] - t0[0], t1[1] - t0[1]
             with self._lock:
                 self.tracked += 1
-                out = TrackedFrame(n, index, fr, st, self.tracked)
+                out = TrackedFrame(n, index, fr, st, self.tracked, cpu, wait)
                 self._latest = out
             if self.on_result is not None:
                 self.on_result(out)
