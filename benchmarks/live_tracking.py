@@ -25,7 +25,9 @@ a recording folder when pyrealsense2 is missing), with each frame's true pose.
              dock replaying the recording with "Track the hand" on, as a user starts it
              (app.controllers.live: the source in its own process), --seconds measured
              after the first tracked answer plus 2 s: frames shown / tracked / dropped per
-             second, capacity; the same with the source on a thread of the window's
+             second, capacity (the synthetic hand: its first 6 s rendered in the child,
+             then played from memory, engine.data.sources.LoopingSource); the same with
+             the source on a thread of the window's
              process (make_source(in_process=False)), with every answer drawn
              (DRAW_DUTY = 1: no pause after a draw), and with the synthetic live hand.
   command    `handstudio track RECORDING --out POSES.npz --report R.json --model TEMPLATE`

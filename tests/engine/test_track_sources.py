@@ -145,3 +145,26 @@ def test_live_tracking_stops_when_cancelled(recording):
     assert not th.is_alive() and live.counts()["tracked"] == 1
     assert live.latest().index == live.latest().number     # no recording index: the number
     assert isinstance(live.latest().frame.points, np.ndarray)
+
+
+def test_a_looping_source_plays_one_period_live_then_the_same_frames_from_memory():
+    from handstudio.engine.data.sources import LoopingSource
+
+    inner = build_source(SourceSpec("synthetic", {"frame_rate": 30.0, "key_seconds": 0.2,
+                                                  "loop_keys": 2}), OPTS, queue_size=2)
+    src = LoopingSource(inner, period=inner.loop_frames)
+    got = []
+    src.add_listener(got.append)
+    src.start()
+    while len(got) < 2 * src.period + 3 and src.is_running:
+        src.wait_for_frame(timeout=1.0)
+    src.stop()
+    assert src.error is None and not inner.is_running and len(src.cache) == src.period == 12
+    first, second = got[:12], got[12:24]
+    for a, b in zip(first, second):                 # the same frames, one period later
+        np.testing.assert_array_equal(a.frame.points, b.frame.points)
+        assert b.timestamp == pytest.approx(a.timestamp + 12 / 30.0)
+        assert b.frame.timestamp == b.timestamp
+    ts = [s.timestamp for s in got]
+    assert all(t1 > t0 for t0, t1 in zip(ts, ts[1:]))
+    assert all(s.depth is None for s in got[12:])  # (no recorder: no depth kept)

@@ -129,8 +129,6 @@ def run(args) -> int:
         raise HandStudioError(f"{args.recording}: not a recording (a folder with camera.json, "
                               f"or a RealSense .bag / .db3 file)")
     rec = open_recording(args.recording)
-    if rec.kind != "depth":
-        raise HandStudioError(f"{args.recording}: a {rec.kind} recording; tracking needs depth frames")
     indices = select_indices(len(rec), parse_frame_selection(args.select), str(args.recording))
     if not indices:
         raise HandStudioError(f"{args.recording}: --frames {args.select!r} selects no frames "

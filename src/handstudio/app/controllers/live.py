@@ -5,7 +5,8 @@ on app.workers.TrackWorker).
 
 Where the work runs (benchmarks.live_tracking measures it): the source in a child process of
 its own (engine.data.sources.ProcessSource: decoding, segmentation and the synthetic render
-never hold this process's interpreter lock), the tracker on a thread taking the newest frame
+never hold this process's interpreter lock; the synthetic hand's periodic motion is rendered
+for one period and then played from memory, engine.data.sources.LoopingSource), the tracker on a thread taking the newest frame
 whenever it is free (engine.fit.tracking.LiveTracking), and the window drawing, every
 POLL_MS, the newest tracked answer: its frame's points and its fit together, so the hand
 drawn is always the fit of the points drawn beside it.
@@ -26,6 +27,8 @@ from handstudio.engine.core.errors import HandStudioError
 POLL_MS = 30               # live sources are polled this often (they run at up to ~30 Hz)
 SOURCE_IN_PROCESS = True   # live sources run in a child process (False: a thread here)
 SYNTHETIC_FRAME_RATE = 30.0
+SYNTHETIC_LOOP_KEYS = 4    # the synthetic hand's motion repeats after 4 key poses (6 s): it
+                           # is rendered for that long, then played from memory (LoopingSource)
 RATE_WINDOW_S = 2.0        # the dock's rates are over the last this many seconds
 DRAW_DUTY = 0.5            # while tracking, drawing takes at most this share of the time: a
                            # draw of d seconds waits d (1 / DRAW_DUTY - 1) before the next,
@@ -74,8 +77,15 @@ def make_source(key: str, path=None, parent=None, serial=None, in_process=None):
         open_recording(p)                    # a bad recording says so now, not in the child
         spec, name = SourceSpec("replay", {"path": str(p), "loop": True}), f"replay {p.name}"
     elif key == "synthetic":
-        spec = SourceSpec("synthetic", {"frame_rate": SYNTHETIC_FRAME_RATE})
+        from handstudio.engine.data.sources import LoopingSource
+
+        spec = SourceSpec("synthetic", {"frame_rate": SYNTHETIC_FRAME_RATE,
+                                        "loop_keys": SYNTHETIC_LOOP_KEYS})
         name = "synthetic man"
+        period = int(round(SYNTHETIC_LOOP_KEYS * 1.5 * SYNTHETIC_FRAME_RATE))
+        inner = (ProcessSource(spec, options=options, name=name, queue_size=4) if in_process
+                 else build_source(spec, options, queue_size=4))
+        return LoopingSource(inner, period, SYNTHETIC_FRAME_RATE, name=name)
     else:
         raise HandStudioError(f"unknown live source {key!r}")
     if in_process:

@@ -25,7 +25,8 @@ in a child process of its own (spawned) and hands its samples over a pipe, so de
 segmentation (engine.data.depth, NumPy code that holds the interpreter lock) and the
 synthetic render never hold the lock of the process that consumes them (a tracker, the
 window). `SequenceSource` plays samples prepared beforehand (e.g. a synthetic sequence
-rendered once) at their timestamps, looping, at no cost per frame.
+rendered once) at their timestamps, looping, at no cost per frame; `LoopingSource` plays a
+periodic source live for one period and from memory after that.
 """
 from __future__ import annotations
 
@@ -515,6 +516,77 @@ class SequenceSource(ThreadedSource):
         self._i += 1
         frame = None if s.frame is None else s.frame.with_(timestamp=t_rel)
         return Sample(s.depth, frame, t_rel, s.frame_error, s.index)
+
+
+class LoopingSource(ThreadedSource):
+    """A source whose stream repeats after `period` samples (a periodic synthetic motion:
+    SyntheticLiveSource(loop_keys=...)), played live for its first period and from memory
+    after that: `inner` (made with queue_size > 0, so no sample is skipped) delivers the
+    first `period` samples as they come and is then stopped; the same samples play again,
+    looping, at their timestamps, with no work per frame (no render, no segmentation).
+
+    send_depth: forwarded to `inner` (a ProcessSource) and the depth images kept with the
+    samples (a recorder needs them; without it only the points are kept).
+    """
+
+    def __init__(self, inner: ThreadedSource, period: int, frame_rate: float = 30.0,
+                 name: str | None = None):
+        super().__init__(name or inner.name, inner.options)
+        if inner.queue_size < 1:
+            raise HandStudioError(f"{inner.name}: LoopingSource needs a source with queue_size > 0")
+        if int(period) < 1 or not frame_rate > 0:
+            raise HandStudioError(f"LoopingSource: period must be >= 1 and frame_rate > 0")
+        self.inner, self.period, self.frame_rate = inner, int(period), float(frame_rate)
+        self.cache: list = []
+
+    @property
+    def send_depth(self) -> bool:
+        return bool(getattr(self.inner, "send_depth", False))
+
+    @send_depth.setter
+    def send_depth(self, on: bool) -> None:
+        if hasattr(self.inner, "send_depth"):
+            self.inner.send_depth = bool(on)
+
+    def truth(self):
+        t = getattr(self.inner, "truth", None)
+        return None if t is None else t()
+
+    def _open(self):
+        self.cache = []
+        self._i = 0
+        self._t0 = None
+        self.inner.start()
+
+    def _grab(self):
+        if len(self.cache) < self.period:
+            s = self.inner.next_sample()
+            if s is None:
+                if self._stop.is_set():
+                    return None
+                if self.inner.error:
+                    raise HandStudioError(self.inner.error)
+                return None
+            self.camera = self.inner.camera
+            if self._t0 is None:
+                self._t0 = time.monotonic() - s.timestamp
+            self.cache.append(s if self.send_depth else
+                              Sample(None, s.frame, s.timestamp, s.frame_error, s.index))
+            if len(self.cache) == self.period:
+                self.inner.stop()
+            return s
+        k, i = divmod(self._i, self.period)
+        self._i += 1
+        s = self.cache[i]
+        span = self.period / self.frame_rate
+        t = s.timestamp + (k + 1) * span
+        if not self._wait_until(self._t0, t):
+            return None
+        frame = None if s.frame is None else s.frame.with_(timestamp=t)
+        return Sample(s.depth, frame, t, s.frame_error, s.index)
+
+    def _close(self):
+        self.inner.stop()
 
 
 SOURCE_KINDS = ("replay", "synthetic", "realsense", "kinect2")
