@@ -293,6 +293,23 @@ def test_the_animated_glb_plays_each_frames_tracked_pose(tracked):
         assert np.linalg.norm(X @ GLTF_FROM_ENGINE - P, axis=1).max() < 2e-3, k
 
 
+def test_rotation_keys_turn_the_short_way(model):
+    """A hand turning a full circle about the camera axis: each key's quaternion is the one
+    of its two signs nearest the key before (a glTF player interpolates the 4 numbers), and
+    every key is a unit quaternion of the frame's rotation."""
+    F = 37
+    thetas = np.tile(model.zero_pose(), (F, 1))
+    angles = np.linspace(0.0, 2 * np.pi * 35 / 36, F)
+    thetas[:, :3] = np.outer(angles, [0.0, 0.0, 1.0])
+    tracks = anim.pose_tracks(model, thetas, model.default_beta())
+    q = tracks["rotation"]
+    assert np.all(np.sum(q[1:] * q[:-1], axis=1) > 0.9)
+    np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-12)
+    R = Rotation.from_quat(q).as_matrix()
+    np.testing.assert_allclose(R, Rotation.from_rotvec(thetas[:, :3]).as_matrix(), atol=1e-9)
+    assert np.all(np.sum(tracks["bones"][1:] * tracks["bones"][:-1], axis=-1) > 0.9)
+
+
 def test_the_khronos_validator_accepts_the_animated_glb(tracked, tmp_path):
     from tests.engine.test_export import validate_glb
 

@@ -141,11 +141,8 @@ def _sequence_from_archive(z, model, path) -> TrackedSequence:
     if F > MAX_FRAMES:
         raise HandStudioError(f"{path}: {F} frames (limit {MAX_FRAMES})")
 
-    def get(k, shp, kinds, finite=True):
-        a = z.array(k, None, shp, kinds, f"pose sequence {k}")
-        if finite and a.dtype.kind == "f" and not np.all(np.isfinite(a)):
-            raise HandStudioError(f"{path}: {k} contains NaN or infinite values")
-        return a
+    def get(k, shp, kinds):
+        return z.array(k, None, shp, kinds, f"pose sequence {k}")
 
     def text(k, default=""):
         return z.string(k, 64 << 20, k) if k in z else default
@@ -157,9 +154,9 @@ def _sequence_from_archive(z, model, path) -> TrackedSequence:
         betas=get("betas", (F, K), "fiu").astype(float),
         indices=get("indices", (F,), "iu").astype(np.int64),
         timestamps=get("timestamps", (F,), "fiu").astype(float),
-        rmse_mm=get("rmse_mm", (F,), "fiu", finite=False).astype(float),
-        mae_mm=get("mae_mm", (F,), "fiu", finite=False).astype(float),
-        seconds=get("seconds", (F,), "fiu", finite=False).astype(float),
+        rmse_mm=get("rmse_mm", (F,), "fiu").astype(float),
+        mae_mm=get("mae_mm", (F,), "fiu").astype(float),
+        seconds=get("seconds", (F,), "fiu").astype(float),
         iterations=get("iterations", (F,), "iu").astype(np.int64),
         reinitialised=get("reinitialised", (F,), "biu").astype(bool),
         causes=tuple(str(c) for c in causes),
