@@ -14,7 +14,8 @@ a recording folder when pyrealsense2 is missing), with each frame's true pose.
              memory, the process pinned to one core as benchmarks.tracking is) on the
              recording's frames at --points points: the rate the others are held against
              (fps = 1 / median step, after the first frame), per-frame MAE, joint error;
-             the same with the general Personalizer path (Tracker(solver="personalizer")).
+             the same with the general Personalizer path (Tracker(solver="personalizer"));
+             each twice, interleaved, the best of the two kept.
   placement  the tracker beside a running source in this process (engine.fit.tracking.
              LiveTracking, both cores), for the replay and the synthetic hand, with the
              source's work (i) on a thread of this process, (ii) in a child process
@@ -364,8 +365,11 @@ def main(argv=None):
            "true_beta_1": round(float(params.scale), 4)}
     pin = pin_one_core()
     print(f"headless (benchmarks.tracking.run_tracker, pinned to CPU {pin['pinned_cpu']}):")
-    head = headless(model, frames, thetas, true_model, "pose")
-    head_pz = headless(model, frames, thetas, true_model, "personalizer")
+    runs = {"pose": [], "personalizer": []}
+    for _ in range(2):                    # interleaved, best of two each (the load moves)
+        for solver in runs:
+            runs[solver].append(headless(model, frames, thetas, true_model, solver))
+    head, head_pz = (max(runs[k], key=lambda r: r["fps_median"]) for k in ("pose", "personalizer"))
     if allowed:
         os.sched_setaffinity(0, set(allowed))
     out["headless"], out["headless_personalizer_path"] = head, head_pz

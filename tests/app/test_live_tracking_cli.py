@@ -144,3 +144,20 @@ def test_track_of_something_that_is_not_a_recording(tmp_path, capsys):
     rc = cli.main(["track", str(f), "--out", str(tmp_path / "p.npz"), "--quiet"])
     err = capsys.readouterr().err.strip()
     assert rc == 2 and "not a recording" in err and err.count("\n") == 0
+
+
+def test_a_damaged_frame_ends_the_track_there_keeping_what_came_before(recording, tmp_path,
+                                                                       capsys):
+    import shutil
+
+    take = tmp_path / "take"
+    shutil.copytree(recording, take)
+    (take / "000009.png").write_bytes(b"\x89PNG\r\n\x1a\n broken")
+    out = tmp_path / "p.npz"
+    rc = cli.main(["track", str(take), "--out", str(out), "--model", TEMPLATE, "--points",
+                   "300", "--quiet"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and err.count("\n") == 0 and "000009.png" in err and str(out) in err
+    seq = anim.load_poses(out)
+    assert list(seq.indices) == list(range(9)) and not seq.complete
+    assert seq.report["stopped"].startswith("source failed: ")

@@ -176,6 +176,10 @@ def run(args) -> int:
         print(f"interrupted: the {r['frames_tracked']} frame(s) tracked are kept in {args.out}",
               file=sys.stderr)
         return 130
+    if r["stopped"].startswith("source failed: "):
+        raise HandStudioError(f"{r['stopped'][len('source failed: '):]} (tracking stopped "
+                              f"there; the {r['frames_tracked']} frame(s) tracked before "
+                              f"are in {args.out})")
     if r["stopped"] != "finished":
         print(f"warning: tracking stopped early ({r['stopped']})", file=sys.stderr)
     return 0

@@ -609,7 +609,10 @@ def track_recording(model: HandModel, recording, indices=None, options=None,
                 decoded on this thread when its turn comes)
     progress(step, total, info) after every frame (info: frame, tracked, dropped, rmse_mm,
     mae_mm, reinitialised, fps); cancel (CancelToken or callable): stop and return what was
-    tracked (complete=False, report "stopped": "cancelled").
+    tracked (complete=False, report "stopped": "cancelled"). A frame that cannot be read
+    (a damaged file) ends the sequence there: what was tracked before is returned with
+    complete=False and report "stopped": "source failed: <why>". A frame whose depth
+    image gives no hand is skipped and counted (frames_without_hand).
     """
     with one_blas_thread():
         return _track_recording(model, recording, indices, options, realtime, refine_beta,
@@ -664,14 +667,17 @@ def _track_recording(model, recording, indices, options, realtime, refine_beta, 
     total = len(order)
     t_wall0 = None
 
+    failure = []                  # why the source stopped before the last frame
+
     def samples():
         if src is None:
             for i in order:
                 try:
                     fr = rec.frame(i, options)
-                    yield i, fr, None
                 except HandStudioError as exc:
-                    yield i, None, str(exc)
+                    failure.append(str(exc))
+                    return
+                yield i, fr, None
             return
         src.start()
         try:
@@ -679,7 +685,7 @@ def _track_recording(model, recording, indices, options, realtime, refine_beta, 
                 s = src.next_sample()
                 if s is None:
                     if src.error:
-                        raise HandStudioError(src.error)
+                        failure.append(src.error)
                     return
                 yield s.index, s.frame, s.frame_error
         finally:
@@ -734,7 +740,9 @@ def _track_recording(model, recording, indices, options, realtime, refine_beta, 
                                         "reinit_cause": st.reinit_cause, "lost": st.lost,
                                         "fps": len(rows["theta"]) / wall if wall > 0 else 0.0})
         else:
-            if done < total:          # the source ended early (it failed on a frame)
+            if failure:
+                stopped = f"source failed: {failure[0]}"
+            elif done < total:
                 stopped = "source ended"
     finally:
         stream.close()                # stops the prefetching source
