@@ -112,7 +112,7 @@ class ThreadedSource(FrameSource):
         self._finished = False
         self._listeners = []
         self.queue_size = int(queue_size)
-        self._queue = queue.Queue(self.queue_size) if self.queue_size > 0 else None
+        self._samples_q = queue.Queue(self.queue_size) if self.queue_size > 0 else None
 
     # -- public -------------------------------------------------------------------------
     def start(self) -> None:
@@ -123,8 +123,8 @@ class ThreadedSource(FrameSource):
         with self._lock:
             self._error = None
             self._finished = False
-        if self._queue is not None:
-            self._queue = queue.Queue(self.queue_size)
+        if self._samples_q is not None:
+            self._samples_q = queue.Queue(self.queue_size)
         self._thread = threading.Thread(target=self._run, name=f"handstudio-{self.name}", daemon=True)
         self._thread.start()
 
@@ -223,14 +223,14 @@ class ThreadedSource(FrameSource):
     def next_sample(self, timeout: float | None = None) -> Sample | None:
         """The next sample in order (queue_size > 0 only); None at the end of the stream,
         after stop() or an error (see .error), or when `timeout` seconds pass first."""
-        if self._queue is None:
+        if self._samples_q is None:
             raise HandStudioError(f"{self.name}: next_sample needs a source made with queue_size > 0")
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
             try:
-                item = self._queue.get(timeout=0.05)
+                item = self._samples_q.get(timeout=0.05)
             except queue.Empty:
-                if not self.is_running and self._queue.empty():
+                if not self.is_running and self._samples_q.empty():
                     return None
                 if deadline is not None and time.monotonic() > deadline:
                     return None
@@ -278,7 +278,7 @@ class ThreadedSource(FrameSource):
                         with self._lock:
                             self._finished = True
                     break
-                if self._queue is not None and not self._enqueue(sample):
+                if self._samples_q is not None and not self._enqueue(sample):
                     break
                 with self._cond:
                     self._sample = sample
@@ -306,9 +306,9 @@ class ThreadedSource(FrameSource):
                 with self._lock:
                     if self._error is None:
                         self._error = f"{self.name}: closing failed: {type(e).__name__}: {e}"
-            if self._queue is not None:
+            if self._samples_q is not None:
                 try:
-                    self._queue.put_nowait(self._END)
+                    self._samples_q.put_nowait(self._END)
                 except queue.Full:        # the consumer stopped reading: it has stop()ped
                     pass
             with self._cond:
@@ -318,7 +318,7 @@ class ThreadedSource(FrameSource):
         """Put `sample` on the queue, waiting while it is full; False if stop() came first."""
         while not self._stop.is_set():
             try:
-                self._queue.put(sample, timeout=0.05)
+                self._samples_q.put(sample, timeout=0.05)
                 return True
             except queue.Full:
                 continue
@@ -629,7 +629,7 @@ def build_source(spec: SourceSpec, options: DepthOptions | None = None,
                               f"{', '.join(SOURCE_KINDS)})")
     if queue_size:
         src.queue_size = int(queue_size)
-        src._queue = queue.Queue(src.queue_size)
+        src._samples_q = queue.Queue(src.queue_size)
     return src
 
 
