@@ -14,8 +14,7 @@ a recording folder when pyrealsense2 is missing), with each frame's true pose.
              memory, the process pinned to one core as benchmarks.tracking is) on the
              recording's frames at --points points: the rate the others are held against
              (fps = 1 / median step, after the first frame), per-frame MAE, joint error;
-             the same with the general Personalizer path (Tracker(solver="personalizer"));
-             each twice, interleaved, the best of the two kept.
+             twice, the better of the two kept.
   placement  the tracker beside a running source in this process (engine.fit.tracking.
              LiveTracking, both cores), for the replay and the synthetic hand, with the
              source's work (i) on a thread of this process, (ii) in a child process
@@ -105,18 +104,13 @@ def make_recording(folder: Path, n: int, seed: int):
     return path, np.array(thetas), src.params
 
 
-def headless(model, frames, thetas, true_model, solver: str = "pose"):
-    """benchmarks.tracking's run_tracker (one core), with the given Tracker solver."""
+def headless(model, frames, thetas, true_model):
+    """benchmarks.tracking's run_tracker (one core)."""
     import benchmarks.tracking as bt
     from handstudio.engine.fit import tracking as trk
 
-    real = bt.Tracker
-    bt.Tracker = lambda *a, **k: real(*a, solver=solver, **k)
-    try:
-        with trk.one_blas_thread():
-            return bt.run_tracker(model, frames, thetas, true_model, False, f"headless ({solver})")
-    finally:
-        bt.Tracker = real
+    with trk.one_blas_thread():
+        return bt.run_tracker(model, frames, thetas, true_model, False, "headless")
 
 
 def live_run(tracker, source, seconds: float, warm_s: float = 2.0) -> dict:
@@ -365,14 +359,11 @@ def main(argv=None):
            "true_beta_1": round(float(params.scale), 4)}
     pin = pin_one_core()
     print(f"headless (benchmarks.tracking.run_tracker, pinned to CPU {pin['pinned_cpu']}):")
-    runs = {"pose": [], "personalizer": []}
-    for _ in range(2):                    # interleaved, best of two each (the load moves)
-        for solver in runs:
-            runs[solver].append(headless(model, frames, thetas, true_model, solver))
-    head, head_pz = (max(runs[k], key=lambda r: r["fps_median"]) for k in ("pose", "personalizer"))
+    runs = [headless(model, frames, thetas, true_model) for _ in range(2)]  # the load moves
+    head = max(runs, key=lambda r: r["fps_median"])
     if allowed:
         os.sched_setaffinity(0, set(allowed))
-    out["headless"], out["headless_personalizer_path"] = head, head_pz
+    out["headless"] = head
     base_fps = head["fps_median"]
     if not args.no_placement:
         print("placement (LiveTracking beside a running source, both cores):")

@@ -58,21 +58,6 @@ def tracked(model, recording):
 
 
 # ---- the tracker --------------------------------------------------------------------------
-def test_the_pose_solver_gives_the_personalizer_paths_poses(model, recording):
-    """Tracker's own pose-only LM and the general Personalizer path: the same poses."""
-    rec = open_recording(recording)
-    frames = [rec.frame(i, OPTS) for i in range(5)]
-    out = {}
-    for solver in ("pose", "personalizer"):
-        tr = Tracker(model, solver=solver, max_points=300)
-        out[solver] = [tr.step(f) for f in frames]
-        tr.close()
-    for a, b in zip(out["pose"][1:], out["personalizer"][1:]):
-        assert a.iterations == b.iterations
-        np.testing.assert_allclose(a.theta, b.theta, atol=1e-9)
-        assert a.rmse_mm == pytest.approx(b.rmse_mm, abs=1e-9)
-
-
 def _moved(frame, angle=np.pi / 2, shift=(0.06, 0.0, 0.0)):
     R = Rotation.from_rotvec([0.0, 0.0, angle]).as_matrix()
     c = frame.points.mean(0)

@@ -16,13 +16,8 @@ is kept (at most `max_keyframes`); with `refine_beta=True` a background thread p
 personalises beta on those keyframes (engine.fit.personalize with the tracked poses as start)
 and the tracker adopts the new beta at its next step.
 
-The warm-started solve is the tracker's own pose-only Levenberg-Marquardt loop
-(`Tracker._pose_lm`): the same energy, linearisation (engine.fit.energy.frame_blocks), per
-point u elimination (engine.fit.kernels.schur_point_kernel), u refinement after each step
-(engine.fit.energy.refine_correspondences) and damping rule as
-engine.fit.personalize.Personalizer.nonlinear, written for one frame with beta fixed, which
-leaves out the general path's per-frame bookkeeping (solver="personalizer" runs that path
-instead, for comparison: benchmarks.live_tracking).
+The warm-started solve is engine.fit.personalize.Personalizer.nonlinear over theta alone
+(the engine's one Levenberg-Marquardt, engine.solve.lm), with beta fixed.
 
 Lost and found: a re-initialisation is recorded in `Tracker.events` (frame, cause) and
 counts the frames until the hand is found again (a frame whose MAE is within `lost_mm`);
@@ -43,24 +38,20 @@ import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-import scipy.linalg as sla
 
 from handstudio.engine.core.cancel import is_cancelled
 from handstudio.engine.core.errors import HandStudioError
-from handstudio.engine.fit.energy import frame_blocks, frame_terms, refine_correspondences
+from handstudio.engine.fit.energy import frame_terms
 from handstudio.engine.fit.fast_init import FastInitOptions, fast_initial_pose
-from handstudio.engine.fit.kernels import schur_point_kernel
-from handstudio.engine.fit.personalize import (DIAG_FLOOR, FitState, Personalizer,
-                                               make_frames)
+from handstudio.engine.fit.personalize import FitState, Personalizer, make_frames
 from handstudio.engine.fit.result import error_stats
 from handstudio.engine.fit.schedules import Stage
 from handstudio.engine.model.hand_model import HandModel
-from handstudio.engine.model.kinematics import pose_jacobians, pose_vertices
+from handstudio.engine.model.kinematics import pose_vertices
 
 TRACK_POINTS = 500        # points a tracked frame is subsampled to (live and `handstudio track`)
 BLAS_THREADS = 1          # BLAS threads while tracking (see one_blas_thread)
 MIN_POINTS = 10           # a frame with fewer points is not tracked (no hand in view)
-SOLVERS = ("pose", "personalizer")
 
 
 @dataclass(frozen=True)
@@ -119,14 +110,12 @@ class Tracker:
     """Frame-by-frame pose tracking with optional background shape refinement.
 
     max_points : frames with more points are subsampled to this many (subsample), None: all
-    solver     : "pose" (the tracker's own pose-only LM, default) or "personalizer" (the
-                 general engine.fit.personalize path with one pose-only stage)
     """
 
     def __init__(self, model: HandModel, beta=None, iterations: int = 6, lost_mm: float = 12.0,
                  refine_beta: bool = False, keyframe_every: int = 10, max_keyframes: int = 8,
                  options=None, init_options: FastInitOptions | None = None,
-                 reinit: str = "fast", max_points: int | None = None, solver: str = "pose"):
+                 reinit: str = "fast", max_points: int | None = None):
         from handstudio.engine.fit.subject import default_options
 
         self.model = model
@@ -141,9 +130,7 @@ class Tracker:
         self._init_opts = init_options or FastInitOptions(refine=0)
         if reinit not in ("fast", "rigid"):
             raise HandStudioError(f"Tracker: reinit must be 'fast' or 'rigid', got {reinit!r}")
-        if solver not in SOLVERS:
-            raise HandStudioError(f"Tracker: solver must be one of {SOLVERS}, got {solver!r}")
-        self.reinit, self.solver, self.max_points = reinit, solver, max_points
+        self.reinit, self.max_points = reinit, max_points
         self.reinit_count = 0
         self.theta = None
         self.frame_count = 0
@@ -241,120 +228,18 @@ class Tracker:
         st = FitState(theta[None].copy(), self.beta.copy(), [None], [None])
         self._pz.discrete_update(st, data, self._stage.kernel, only_samples=True)
         if not full:
-            if self.solver == "pose":
-                return self._pose_lm(st, data, self._stage)
             st, _, it, _ = self._pz.nonlinear(st, data, self._stage, 0, [])
             return st, it
         sched = (Stage(3, 10, "cauchy", ("theta",)), Stage(1, 10, "gm", ("theta",)))
         rep = self._pz.fit(data_frames(data), st.thetas, st.beta, state0=st, schedule=sched)
         return rep.state, rep.iterations
 
-    def _pose_lm(self, state: FitState, data, stage: Stage):
-        """Up to stage.iterations LM iterations over theta alone for the one frame of `data`
-        (the energy, steps and damping of Personalizer.nonlinear with beta fixed).
-        Returns (state, iterations)."""
-        pz, model, opt = self._pz, self.model, self._opts
-        surf = pz.surf
-        free = pz._free_theta
-        all_free = bool(free.all())
-        beta = state.beta
-        pts, nrm, Mn = data.points[0], data.normals[0], data.rays[0]
-        tw = pz._tw(stage.kernel, data.has_camera[0])
-        use_n = opt.use_normals
-        ls, lps = pz._prior_weights(data)
-        lp = lps[0]
-        e_shape = ls * float((1 - beta[0]) ** 2 + np.sum(beta[1:] ** 2))
-        theta = state.thetas[0].copy()
-        faces, barys = state.faces[0], state.barys[0]
-
-        def prior(th):
-            v = pz._pose_violation(th)
-            return e_shape + lp * float(np.sum(v ** 4)), v
-
-        def linearise(th, fa, ba):
-            jac = pose_jacobians(model, th, beta, wrt=("theta",))
-            dP = jac.dP_dtheta if all_free else jac.dP_dtheta[:, :, free]
-            e, blk = frame_blocks(surf, jac.P, fa, ba, pts, nrm, Mn, tw, dP, use_normals=use_n)
-            return float(e.sum()), blk
-
-        e_data, blk = linearise(theta, faces, barys)
-        e_prior, viol = prior(theta)
-        E = e_data + e_prior
-        if not np.isfinite(E):
-            raise HandStudioError("the starting state has a non-finite energy")
-        mu = opt.mu0 if stage.mu0 is None else float(stage.mu0)
-        nu = 2.0
-        n = len(pts)
-        Df = int(free.sum())
-        inv = np.empty((3, n))
-        Y = np.empty((2 * n, Df))
-        z = np.empty(2 * n)
-        it = 0
-        while it < stage.iterations:
-            if blk is None:
-                _, blk = linearise(theta, faces, barys)
-            Huu, Hux, gu = blk["Huu"], blk["Hux"], blk["gu"]
-            med = 0.05 * float(np.median(Huu[:, 0] + Huu[:, 2])) if n else 0.0
-            schur_point_kernel(Huu, Hux, gu, float(mu), med, DIAG_FLOOR, inv, Y, z)
-            S = blk["Hxx"] - Y.T @ Y
-            g = blk["gx"] - Y.T @ z
-            vf = viol[free]
-            Jp = 2.0 * np.sqrt(lp) * vf
-            rp = np.sqrt(lp) * vf ** 2
-            S[np.diag_indices(Df)] += Jp * Jp
-            g += Jp * rp
-            dA = np.diag(S).copy()
-            S[np.diag_indices(Df)] += mu * np.maximum(dA, DIAG_FLOOR * max(dA.max(), 1e-30)) + 1e-12
-            try:
-                dth = -sla.cho_solve(sla.cho_factor(S, check_finite=True), g)
-            except (np.linalg.LinAlgError, ValueError):
-                dth = -np.linalg.pinv(S) @ g
-            h = gu + Hux @ dth
-            du = -np.stack([inv[0] * h[:, 0] + inv[1] * h[:, 1],
-                            inv[1] * h[:, 0] + inv[2] * h[:, 1]], axis=1)
-            if not (np.all(np.isfinite(dth)) and np.all(np.isfinite(du))):
-                mu *= 10.0
-                if mu > 1e10:
-                    break
-                continue
-            Hd = Hux @ dth
-            quad = float(dth @ blk["Hxx"] @ dth + np.sum(
-                Huu[:, 0] * du[:, 0] ** 2 + 2 * Huu[:, 1] * du[:, 0] * du[:, 1]
-                + Huu[:, 2] * du[:, 1] ** 2) + 2 * np.sum(du * Hd) + np.sum((Jp * dth) ** 2))
-            lin = float(blk["gx"] @ dth + np.sum(gu * du) + (Jp * rp) @ dth)
-            predicted = -(2.0 * lin + quad)
-            th_t = theta.copy()
-            th_t[free] += dth
-            fa_t, ba_t = surf.walk(faces, barys, du)
-            P1 = surf.refine(pose_vertices(model, th_t, beta))
-            fa_t, ba_t, e = refine_correspondences(surf, P1, fa_t, ba_t, pts, nrm, Mn, tw,
-                                                   steps=opt.u_steps, walk=pz._walk_u,
-                                                   use_normals=use_n)
-            ep_t, viol_t = prior(th_t)
-            Et = float(e.sum()) + ep_t
-            it += 1
-            if np.isfinite(Et) and Et < E:
-                rel = (E - Et) / max(E, 1e-300)
-                gain = (E - Et) / max(predicted, 1e-300)
-                theta, faces, barys, E, viol = th_t, fa_t, ba_t, Et, viol_t
-                blk = None
-                mu = max(mu * max(1.0 / 3.0, 1.0 - (2.0 * min(gain, 1.0) - 1.0) ** 3), 1e-9)
-                nu = 2.0
-                if rel < opt.tol:
-                    break
-            else:
-                mu *= nu
-                nu *= 2.0
-                if mu > 1e8:
-                    break
-        return FitState(theta[None], beta, [faces], [barys]), it
-
     def _dists(self, state, data):
         """Per-frame point distances |x - S(u)| (m) at `state` (the tracked frame's only)."""
         P = pose_vertices(self.model, state.thetas[0], state.beta)
         t = frame_terms(self._pz.surf, P, state.faces[0], state.barys[0], data.points[0],
                         data.normals[0], data.rays[0],
-                        self._pz._tw(self._stage.kernel, data.has_camera[0]),
+                        self._pz.term_weights(self._stage.kernel, data.has_camera[0]),
                         use_normals=self._opts.use_normals)
         return [t.dist]
 
