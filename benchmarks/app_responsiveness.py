@@ -1,8 +1,27 @@
-"""App responsiveness during a fit: event-loop stalls and Cancel latency (issue 6).
+"""App responsiveness during a fit: event-loop stalls and Cancel latency (issue 6), and the
+window's first fit of the example beside the command line's, cold and warm (issue 23).
 
     xvfb-run -a -s "-screen 0 1920x1080x24" python -m benchmarks.app_responsiveness \
         [--fits 3] [--cancels 3] [--points 400] [--iterations 8] [--stacks]
         [--fit-all N --fit-all-mode process|thread --workers 2]
+        [--first-fit [--first-fit-schedule standard] [--first-fit-delay 0]]
+
+--first-fit (with --fits 0 --cancels 0 for it alone) runs, one after another, each in a
+process of its own, with numba's kernel cache in a fresh folder (NUMBA_CACHE_DIR; "cold":
+a fresh install) and then again with that folder filled ("warm"):
+
+  cli       `handstudio fit examples/sr305-right-open-hand --schedule S`: seconds from the
+            command's start to its exit;
+  window    the window as `handstudio` opens it (the background compile started at once on
+            a cold cache), the example opened and Fit clicked --first-fit-delay seconds
+            after the window shows (0: at once, as a user in a hurry; the background
+            compile then has the least head start), seconds from the process's start
+            until the fit's result is drawn, and from the click; the longest event-loop
+            stall during the fit; the progress bar's values (non-decreasing, 100 % at the
+            end) and its phases.
+
+It prints cold/warm seconds for both, the window's minus the command line's (the goal:
+within 10 s cold) and their ratio, in the JSON line's "first_fit".
 
 Runs the real MainWindow under the current QT platform (xcb under Xvfb: software OpenGL)
 with a synthetic dataset (app.demo.demo_dataset, 3 subjects x 2 frames). A 10 ms QTimer
@@ -235,6 +254,105 @@ def start_near_points(window) -> None:
     window.fit_panel.use_pose_check.setChecked(True)
 
 
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "sr305-right-open-hand"
+
+
+def _first_fit_window(schedule: str, delay_s: float) -> None:
+    """The window child of --first-fit: open the window as run_app does, the example, Fit;
+    print one JSON line when the result is drawn."""
+    t_start = float(os.environ.get("HANDSTUDIO_BENCH_T0", time.time()))
+    from handstudio.app import main_thread_gc
+    from handstudio.app.main_window import MainWindow
+
+    app = QtWidgets.QApplication.instance() or QtWidgets.QApplication(sys.argv[:1])
+    main_thread_gc.install()
+    window = MainWindow()
+    window.resize(1400, 900)
+    window.show()
+    QtCore.QTimer.singleShot(0, window.warmup.start_if_needed)     # as run_app
+    beat = Heartbeat()
+    settle(0.2)
+    combo = window.fit_panel.schedule_combo
+    combo.setCurrentIndex(combo.findData(schedule))
+    settle(delay_s)
+    assert window.files.open_folder(EXAMPLE)
+    bars, phases = [], []
+    window.state.status.changed.connect(lambda: (
+        bars.append(window.state.status.job.fraction) if window.state.status.job else None,
+        phases.append(window.state.status.job.phase) if window.state.status.job and
+        (not phases or phases[-1] != window.state.status.job.phase) else None))
+    t_click = time.perf_counter()
+    wall_click = time.time()
+    kernels_at_click = window.state.kernels
+    assert window.fit.start()
+    assert wait_until(lambda: window.fit.worker is None, 1800.0), "fit did not end"
+    t_end = time.perf_counter()
+    res = window.session.subjects[window.fit.subject_index].result
+    gaps = beat.gaps_between(t_click, t_end)
+    fractions = [f for f in window.state.status.fractions if f is not None]
+    out = {"seconds": round(time.time() - t_start, 2),
+           "seconds_after_click": round(t_end - t_click, 2),
+           "click_after_start_s": round(wall_click - t_start, 2),
+           "kernels_at_click": kernels_at_click,
+           "compiled_in_background_s": window.warmup.seconds,
+           "rmse_mm": None if res is None else round(res.report["rmse_mm"], 3),
+           "max_stall_ms": round(float(gaps.max()), 1),
+           "bar_non_decreasing": bool(np.all(np.diff(fractions) >= 0)),
+           "bar_end": fractions[-1] if fractions else None, "phases": phases}
+    print("FIRST_FIT " + json.dumps(out), flush=True)
+    beat.timer.stop()
+    window.undo_stack.setClean()
+    window.state.set_modified(False)
+    window.close()
+
+
+def _first_fit(schedule: str, delay_s: float) -> dict:
+    """--first-fit: the command line and the window, cold then warm (see the docstring)."""
+    import shutil
+    import subprocess
+
+    root = Path(tempfile.mkdtemp(prefix="handstudio-first-fit-"))
+    exe = Path(sys.executable)
+    out = {"schedule": schedule, "click_delay_s": delay_s}
+    try:
+        for which in ("cli", "window"):
+            cache = root / f"numba-{which}"
+            for temp in ("cold", "warm"):
+                env = dict(os.environ, NUMBA_CACHE_DIR=str(cache),
+                           HANDSTUDIO_SETTINGS=str(root / "settings.ini"),
+                           HANDSTUDIO_BENCH_T0=repr(time.time()))
+                for var in ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS",
+                            "MKL_NUM_THREADS"):
+                    env.pop(var, None)
+                t0 = time.perf_counter()
+                if which == "cli":
+                    cmd = [str(exe), "-m", "handstudio.app.cli", "fit", str(EXAMPLE), "--out",
+                           str(root / "cli.npz"), "--schedule", schedule, "--quiet"]
+                    r = subprocess.run(cmd, env=env, capture_output=True, text=True)
+                    assert r.returncode == 0, r.stderr[-2000:]
+                    rec = {"seconds": round(time.perf_counter() - t0, 2)}
+                else:
+                    cmd = [str(exe), "-m", "benchmarks.app_responsiveness", "--first-fit-child",
+                           "--first-fit-schedule", schedule, "--first-fit-delay", str(delay_s)]
+                    r = subprocess.run(cmd, env=env, capture_output=True, text=True,
+                                       cwd=str(Path(__file__).resolve().parents[1]))
+                    line = next((x for x in r.stdout.splitlines() if x.startswith("FIRST_FIT ")),
+                                None)
+                    assert line is not None, r.stdout[-2000:] + r.stderr[-3000:]
+                    rec = json.loads(line[len("FIRST_FIT "):])
+                out[f"{which}_{temp}"] = rec
+                print(f"first fit, {which}, {temp} cache: {rec['seconds']:.1f} s "
+                      f"(load {[round(x, 2) for x in os.getloadavg()]})", flush=True)
+    finally:
+        shutil.rmtree(root, ignore_errors=True)
+    for temp in ("cold", "warm"):
+        c, w = out[f"cli_{temp}"]["seconds"], out[f"window_{temp}"]["seconds"]
+        out[f"window_minus_cli_{temp}_s"] = round(w - c, 2)
+        out[f"window_vs_cli_{temp}"] = round(w / c, 2)
+    out["goal_cold_within_s"] = 10.0
+    return out
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--fits", type=int, default=3)
@@ -248,13 +366,26 @@ def main(argv=None) -> dict:
     ap.add_argument("--workers", type=int, default=2, help="--fit-all: local Dask workers")
     ap.add_argument("--native", action="store_true",
                     help="with --stacks: also py-spy dump --native the process once per stall")
+    ap.add_argument("--first-fit", action="store_true",
+                    help="the first fit of the example, the window beside the command line, "
+                         "cold and warm (see the docstring)")
+    ap.add_argument("--first-fit-schedule", default="standard",
+                    help="--first-fit: the schedule of both (default: the window's)")
+    ap.add_argument("--first-fit-delay", type=float, default=0.0,
+                    help="--first-fit: seconds between the window showing and Fit")
+    ap.add_argument("--first-fit-child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.first_fit_child:
+        _first_fit_window(args.first_fit_schedule, args.first_fit_delay)
+        return {}
 
     from handstudio.app.demo import demo_dataset
     from handstudio.app.main_window import MainWindow
 
     app = QtWidgets.QApplication.instance() or QtWidgets.QApplication(sys.argv[:1])
     print("== benchmark app_responsiveness ==")
+    first_fit = _first_fit(args.first_fit_schedule, args.first_fit_delay) \
+        if args.first_fit else None
     print(f"load average (1/5/15 min): {[round(x, 2) for x in os.getloadavg()]} on "
           f"{os.cpu_count()} CPUs; QT_QPA_PLATFORM={os.environ.get('QT_QPA_PLATFORM')}")
     tmp = tempfile.TemporaryDirectory(prefix="handstudio-bench-")
@@ -381,6 +512,7 @@ def main(argv=None) -> dict:
         "fit_all": fit_all,
         "fit_all_max_gap_vs_idle": round(max(r["max_gap_ms"] for r in fit_all)
                                          / float(idle.max()), 2) if fit_all else None,
+        "first_fit": first_fit,
         "goal_ms": {"stall": 100, "cancel": 500},
         "loadavg": [round(x, 2) for x in os.getloadavg()],
     }

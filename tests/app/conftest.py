@@ -48,7 +48,8 @@ def window(qtbot):
 @pytest.fixture(autouse=True)
 def answers(monkeypatch):
     """QMessageBox.question answered without a dialog: `answers.append(button)` sets the
-    next answers (default Discard/No); the questions asked are in answers.asked."""
+    next answers (default Discard/No); app.panels.job_dialogs.choose likewise (a str
+    answer, default the dialog's default: "Add"); the questions asked are in answers.asked."""
     from PySide6 import QtWidgets
 
     class Answers(list):
@@ -65,6 +66,18 @@ def answers(monkeypatch):
         return B.Discard if buttons is not None and buttons & B.Discard else B.No
 
     monkeypatch.setattr(QtWidgets.QMessageBox, "question", question)
+
+    def choose(parent, title, text, choices, default):
+        """app.panels.job_dialogs.choose (add or replace...): a str queued in answers, else
+        the dialog's default."""
+        a.asked.append((title, text))
+        if a and isinstance(a[0], str):
+            return a.pop(0)
+        return default
+
+    from handstudio.app.panels import job_dialogs
+
+    monkeypatch.setattr(job_dialogs, "choose", choose)
     return a
 
 

@@ -207,7 +207,8 @@ def test_cli_without_arguments_opens_the_window(qtbot, tmp_path, monkeypatch):
     def fake_exec(*_a):
         wins = [w for w in QtWidgets.QApplication.topLevelWidgets()
                 if isinstance(w, MainWindow) and w.isVisible()]
-        seen.append([(sorted(w.view.layers()), w.windowTitle()) for w in wins])
+        seen.append([(sorted(w.view.layers()), w.windowTitle().replace("[*]", ""))
+                     for w in wins])
         for w in wins:
             w.close()
         return 0
@@ -218,7 +219,7 @@ def test_cli_without_arguments_opens_the_window(qtbot, tmp_path, monkeypatch):
     cloud = tmp_path / "c.ply"
     save_points(cloud, np.random.default_rng(1).normal(0, 0.05, (100, 3)))
     assert cli.main([str(cloud)]) == 0                   # `handstudio FILE`
-    assert seen[-1] == [(["cloud", "hand"], "HandStudio")]
+    assert seen[-1] == [(["cloud", "hand"], "Untitled - HandStudio")]   # not saved yet
 
 
 def test_slider_edits_are_undoable_and_a_drag_is_one_step(window, qtbot):

@@ -547,21 +547,29 @@ def _scatter_session(window):
 
 
 def test_beta_scatter_axes_groups_and_click(window, qtbot):
-    from handstudio.app.panels.scatter_panel import principal_axes
+    from handstudio.app.panels.scatter_panel import group_colors, principal_axes
 
     entries = _scatter_session(window)
     sp = window.scatter_panel
-    assert sorted(it.name() for it in sp.items) == ["child", "man", "woman"]
+    # one item per group, coloured in the order the dataset lists the groups
+    colors = group_colors([e.group for e in entries])
+    assert list(colors) == ["woman", "man", "child"] and len(sp.items) == 3
+    for item, rgb in zip(sp.items, colors.values()):
+        assert item.opts["brush"].color().getRgb()[:3] == rgb
     B = np.array([e.beta for e in entries])
+    assert sp.axes() == (2, 3) and np.allclose(sp.coords, B[:, [1, 2]])   # the default
+    sp.mode_combo.setCurrentIndex(sp.mode_combo.findData("pca"))
     assert np.allclose(sp.coords, principal_axes(B))
-    sp.mode_combo.setCurrentIndex(1)           # two chosen components
-    sp.x_spin.setValue(2)
+    sp.mode_combo.setCurrentIndex(sp.mode_combo.findData("pair"))
+    sp.x_spin.setValue(1)
     sp.y_spin.setValue(3)
-    assert np.allclose(sp.coords, B[:, [1, 2]])
+    assert np.allclose(sp.coords, B[:, [0, 2]])
     # marker size grows with beta_1
     sizes = {int(p.data()): p.size() for it in sp.items for p in it.points()}
     order = np.argsort(B[:, 0])
     assert sizes[int(order[0])] < sizes[int(order[-1])]
+    # hovering a marker names the subject
+    assert sp._tip(data=4).startswith("s4 (woman)")
     # a click on subject 4's marker: the scatter item finds the point under the cursor and
     # emits sigClicked as pyqtgraph does for a mouse click there
     target = 4
@@ -640,7 +648,7 @@ def test_main_views_render_non_blank(window, qtbot, dataset, tmp_path):
     window.scene.update_now()
     basis_img = window.view.screenshot()
     assert _not_blank(basis_img) > 0.02
-    grab = window.scatter_panel.plot.grab()
+    grab = window.scatter_panel.graphics.grab()
     Image.fromarray(fit_img).save(tmp_path / "fit.png")
     assert grab.width() > 50 and grab.save(str(tmp_path / "scatter.png"))
     img = np.asarray(Image.open(tmp_path / "scatter.png").convert("RGB"))

@@ -47,14 +47,17 @@ class FingerHandles:
     Dragging handle i moves its joint towards the handle's centre by engine.fit.ik.solve_ik on
     the GUI thread (warm-started from the current pose, so the finger follows continuously;
     only that finger's DOFs change, inside their limits), then updates the sliders and the
-    hand through window.edits.edit. All the moves of one drag merge into one undo step: the
+    hand through the pose edits (app.controllers.pose.PoseEdits.edit). All the moves of one drag merge into one undo step: the
     edit key carries a per-drag serial and is_dragging(key) is true while it lasts.
     When the drag ends every handle snaps back onto its joint (an unreachable target leaves
     the joint at the nearest reachable point). `ik_ms` records each solve's time.
     """
 
-    def __init__(self, window):
-        self.window = window
+    def __init__(self, state, view, scene, pose_panel, edits, on_pose_set=None, say=None):
+        self.state, self.view, self.scene = state, view, scene
+        self.pose_panel, self.edits = pose_panel, edits
+        self.on_pose_set = on_pose_set       # the pose was set by hand (the fit starts from it)
+        self.say = say                       # say(text): a passing note in the status bar
         self.enabled = False
         self.joints = np.zeros(0, np.int64)
         self._model = None
@@ -66,52 +69,51 @@ class FingerHandles:
     # ---- showing -----------------------------------------------------------------
     def set_enabled(self, on: bool) -> None:
         self.enabled = bool(on)
-        view = self.window.view
+        view = self.view
         if self.enabled:
             self._build()
         else:
             self._drag = None
             view.hide_point_handles()
-        view.set_hand_opacity(self.window.scene.hand_opacity())   # translucent while shown
+        view.set_hand_opacity(self.scene.hand_opacity())   # translucent while shown
 
     def _build(self) -> None:
         from handstudio.engine.fit.ik import draggable_joints, fingertips, solve_ik
         from handstudio.engine.model.kinematics import posed_joints
 
-        w = self.window
-        model = w.model
+        model = self.state.model
         self._model = model
         self.joints = draggable_joints(model)
         tips = set(fingertips(model).tolist())
         radii = [TIP_RADIUS if b in tips else JOINT_RADIUS for b in self.joints]
         colors = [TIP_COLOR if b in tips else JOINT_COLOR for b in self.joints]
-        theta, beta = w.scene.shown_theta, w.scene.shown_beta
+        theta, beta = self.scene.shown_theta, self.scene.shown_beta
         if theta is None:
-            theta, beta = w.panel.theta(), w.panel.beta()
+            theta, beta = self.pose_panel.theta(), self.pose_panel.beta()
         J = posed_joints(model, theta, beta)[self.joints]
         for off in (0.01, 0.2):              # load the compiled IK paths before a drag
             if len(self.joints):
                 solve_ik(model, theta, int(self.joints[-1]), J[-1] + off, beta)
-        w.view.show_point_handles(J, radii, colors, on_start=self._start, on_move=self._move,
+        self.view.show_point_handles(J, radii, colors, on_start=self._start, on_move=self._move,
                                   on_end=self._end)
 
     def refresh(self, theta, beta) -> None:
         """Put the handles on the joints of the hand drawn in pose (theta, beta) (called by
-        the window's scene.update_now; the dragged handle stays under the cursor)."""
+        the scene's update_now; the dragged handle stays under the cursor)."""
         if not self.enabled:
             return
-        if self._model is not self.window.model:
+        if self._model is not self.state.model:
             self._build()
             return
         from handstudio.engine.model.kinematics import posed_joints
 
         J = posed_joints(self._model, theta, beta)[self.joints]
-        self.window.view.move_point_handles(J, skip=None if self._drag is None
+        self.view.move_point_handles(J, skip=None if self._drag is None
                                             else self._drag["i"])
 
     def handle_of(self, bone_name: str) -> int:
         """Index of the handle on the bone named `bone_name` (KeyError if none)."""
-        b = self.window.model.bone_names.index(bone_name)
+        b = self.state.model.bone_names.index(bone_name)
         hits = np.nonzero(self.joints == b)[0]
         if not len(hits):
             raise KeyError(bone_name)
@@ -124,33 +126,33 @@ class FingerHandles:
     def _start(self, i: int) -> None:
         self._serial += 1
         joint = int(self.joints[i])
-        name = self.window.model.bone_names[joint]
+        name = self.state.model.bone_names[joint]
         self._drag = dict(i=i, joint=joint, name=name, key=f"drag {name} {self._serial}")
 
     def _move(self, i: int, centre) -> None:
         from handstudio.engine.fit.ik import solve_ik
 
         d = self._drag
-        w = self.window
-        if d is None or d["i"] != i or w.scene.override is not None:
+        if d is None or d["i"] != i or self.scene.override is not None:
             return                   # not our drag, or a fit / tracking owns the view
-        theta, beta = w.panel.theta(), w.panel.beta()
+        theta, beta = self.pose_panel.theta(), self.pose_panel.beta()
         t0 = time.perf_counter()
-        res = solve_ik(w.model, theta, d["joint"], centre, beta)
+        res = solve_ik(self.state.model, theta, d["joint"], centre, beta)
         self.ik_ms.append(1000.0 * (time.perf_counter() - t0))
         self.last_result = res
-        w.edits.edit(res.theta, beta, d["key"], text=f"Drag {d['name']}")
-        w.fit_panel.use_this_pose()
+        self.edits.edit(res.theta, beta, d["key"], text=f"Drag {d['name']}")
+        if self.on_pose_set is not None:
+            self.on_pose_set()
         short = 1000.0 * res.distance
-        w.statusBar().showMessage(
-            f"{d['name']}: " + (f"out of reach, {short:.0f} mm short (the nearest pose the "
-                                f"joint limits allow)" if short >= 1.0 else "on the handle")
-            + f"; IK {self.ik_ms[-1]:.1f} ms", 3000)
-        w.scene.update_now()
+        if self.say is not None:
+            self.say(f"{d['name']}: " + (f"out of reach, {short:.0f} mm short (the nearest "
+                                         f"pose the joint limits allow)" if short >= 1.0
+                                         else "on the handle")
+                     + f"; IK {self.ik_ms[-1]:.1f} ms")
+        self.scene.update_now()
 
     def _end(self, i: int, centre) -> None:
         self._move(i, centre)
         self._drag = None
-        w = self.window
-        self.refresh(w.panel.theta(), w.panel.beta())     # snap onto the joints
-        w.view.render()
+        self.refresh(self.pose_panel.theta(), self.pose_panel.beta())   # snap onto the joints
+        self.view.render()

@@ -122,7 +122,7 @@ def write_screenshots(out_dir, work_dir=None, n_points: int = 1000) -> list:
     model = demo_basis_model(w.model)
     w.act_correspondences.setChecked(False)
     w.set_model(model, source="synthetic demo basis")
-    w.frame = None
+    w.state.show_frame(None)
     w.view.clear("cloud")
     w.view.clear("correspondences")
     w.basis_panel.show_check.setChecked(True)
@@ -145,16 +145,14 @@ def write_screenshots(out_dir, work_dir=None, n_points: int = 1000) -> list:
         mu = np.array(centre[g])
         entries.append(sess.SubjectEntry(f"demo-{i:02d}", [], g,
                                          beta=mu + rng.normal(0, [0.03, 0.35, 0.35])))
-    w.session.add(entries)
-    w.dataset_panel.refresh()
-    w.dataset.refresh_scatter()
+    w.state.add_subjects(entries)
     w.scatter_dock.raise_()
     w.resizeDocks([w.scatter_dock], [380], QtCore.Qt.Vertical)
     settle(w)
     files.append(out / "screenshot-scatter.png")
     w.grab().save(str(files[-1]))
     w.undo_stack.setClean()
-    w.session.modified = False              # demo data: nothing to save
+    w.state.set_modified(False)             # demo data: nothing to save
     w.close()
     return files
 

@@ -21,8 +21,42 @@ def describe(info: dict) -> str:
             where = ""
         stage = info.get("stage")
         return f"initialising{where}" + (f": {stage}" if stage else "")
+    if info.get("stage") == "checking the fit":
+        return "checking the fit (points, size, depth unit, left or right hand)"
+    if info.get("initial"):
+        return "initial poses found: fitting"
     text = f"iteration {info.get('iteration', info.get('step', 0))}"
     if "energy" in info:
         text += f"  E={info['energy']:.4e}"
     stage = info.get("stage")
     return text + (f"  {stage}" if stage else "")
+
+
+# A fit's one bar (app.state.StatusModel): its phases in order and the share of the bar
+# each one fills. Compiling (and waiting for a background compile) has no known length:
+# the bar is busy. The initialisation fills the first INIT_SHARE, the LM iterations up to
+# LM_END, the plausibility check the rest; a finished fit is 100 %.
+FIT_PHASES = ("waiting", "compiling", "initialising", "iterating", "checking")
+INIT_SHARE = 0.30
+LM_END = 0.95
+
+
+def fit_phase(info: dict) -> tuple:
+    """(phase, fraction of the whole fit or None when not known) of a fit's progress
+    message (app.fit_process's protocol): "compiling" (None), "initialising" (0 ..
+    INIT_SHARE by the initialisation's steps), "iterating" (INIT_SHARE .. LM_END by the LM's
+    step of total) or "checking" (LM_END)."""
+    if info.get("phase") == "compiling":
+        return "compiling", None
+    if info.get("phase") == "initialising":
+        step, total = info.get("step", 0), info.get("total", 0)
+        return "initialising", INIT_SHARE * (step / total if total else 0.0)
+    if info.get("stage") == "checking the fit":
+        return "checking", LM_END
+    if info.get("initial"):
+        return "iterating", INIT_SHARE
+    step, total = info.get("step", 0), info.get("total", 0)
+    if "energy" in info or total:
+        return "iterating", INIT_SHARE + (LM_END - INIT_SHARE) * (min(step / total, 1.0)
+                                                                 if total else 0.0)
+    return "iterating", None

@@ -49,13 +49,26 @@ def limit_operator(model, level: int):
                            model.n_vertices, level)
 
 
-class Scene:
-    """The view's content for a window (app.main_window.MainWindow): its model, pose panel,
-    basis panel, shown frame and the current subject's fit result."""
+def basis_scale_mm(model) -> float:
+    """The basis views' one colour scale: the largest offset |V_k| (mm) of k = 2..K."""
+    if model.K < 2:
+        return 1.0
+    mags = 1000.0 * np.linalg.norm(np.asarray(model.V[1:], float), axis=2)   # (K-1, M)
+    return max(float(mags.max()), 1e-6)
 
-    def __init__(self, window, level: int = SURFACE_LEVEL):
-        self.window = window
-        self.view = window.view
+
+class Scene:
+    """The view's content: the model (app.state.AppState), the pose panel's theta/beta, the
+    basis panel's component, the shown frame and the selected subject's fit result.
+    `handles` (app.align.FingerHandles, set by the align controller) follow each draw;
+    `on_info(text)` gets the draw's figures (vertices, triangles, milliseconds)."""
+
+    def __init__(self, state, view, pose_panel, basis_panel, level: int = SURFACE_LEVEL):
+        self.state = state
+        self.view = view
+        self.pose_panel, self.basis_panel = pose_panel, basis_panel
+        self.handles = None
+        self.on_info = None
         self.level = level
         self.layers = {"control_mesh": False, "skeleton": False, "correspondences": False,
                        "residuals": True}
@@ -64,6 +77,12 @@ class Scene:
         self.posed_vertices = self.surface_vertices = None
         self.shown_theta = self.shown_beta = None
         self.shown_level = level
+        self.basis_shown = False
+        self.gallery = False               # every subject's hand side by side (set_gallery)
+        self.gallery_subjects: list = []   # the subjects drawn there, in order
+        self.on_pick = None                # on_pick(subject): a gallery hand was clicked
+        self._picker = None
+        self._gallery_actors: list = []
         self.last_update_ms = self.last_compute_ms = float("nan")
         self.closing = False
         self._update_pending = False
@@ -85,7 +104,7 @@ class Scene:
     def hand_opacity(self) -> float:
         """Translucent while the finger handles show (so the inner joints do) or the
         skeleton does, else opaque."""
-        if self.window.align.handles.enabled:
+        if self.handles is not None and self.handles.enabled:
             return HANDLES_SURFACE_OPACITY
         return SKELETON_SURFACE_OPACITY if self.layers["skeleton"] else 1.0
 
@@ -120,16 +139,16 @@ class Scene:
 
     def _shown_params(self):
         """(theta, beta, surface scalars or None) of the hand to draw now."""
-        w = self.window
-        if w.basis_panel.active():
-            k = w.basis_panel.k() - 1
-            beta = w.model.default_beta()
-            beta[k] = w.basis_panel.t()
-            magnitude = 1000.0 * np.linalg.norm(w.model.V[k], axis=1)     # (M,) mm
-            return w.panel.theta(), beta, self.surface_operator @ magnitude
+        model, bp, pp = self.state.model, self.basis_panel, self.pose_panel
+        if bp.active():
+            k = bp.k() - 1
+            beta = model.default_beta()
+            beta[k] = bp.t()
+            magnitude = 1000.0 * np.linalg.norm(model.V[k], axis=1)     # (M,) mm
+            return pp.theta(), beta, self.surface_operator @ magnitude
         if self.override is not None:
             return self.override[1], self.override[2], None
-        return w.panel.theta(), w.panel.beta(), None
+        return pp.theta(), pp.beta(), None
 
     def _draw_surface(self, scalars):
         """(operator (N, M), faces (F, 3), level) of the limit mesh to draw now: while a fit's
@@ -137,7 +156,7 @@ class Scene:
         level LIVE_LEVEL (9k triangles instead of 37k: a software-OpenGL render of level 2
         takes 50-130 ms and would stall the event loop); otherwise self.level."""
         if self.override is not None and scalars is None and self.level > LIVE_LEVEL:
-            operator, faces = limit_operator(self.window.model, LIVE_LEVEL)
+            operator, faces = limit_operator(self.state.model, LIVE_LEVEL)
             return operator, faces, LIVE_LEVEL
         return self.surface_operator, self.surface_faces, self.level
 
@@ -148,10 +167,13 @@ class Scene:
         self._update_pending = False
         if self.closing:
             return
-        w, view = self.window, self.view
+        if self.gallery:
+            self._draw_gallery()
+            return
+        model, view = self.state.model, self.view
         t0 = time.perf_counter()
         theta, beta, scalars = self._shown_params()
-        P = pose_vertices(w.model, theta, beta)                  # (M, 3)
+        P = pose_vertices(model, theta, beta)                    # (M, 3)
         operator, faces, level = self._draw_surface(scalars)
         S = operator @ P                                         # (N, 3) limit mesh
         self.posed_vertices, self.surface_vertices = P, S
@@ -160,33 +182,37 @@ class Scene:
         if scalars is None:
             view.show_hand(S, faces, render=False)
         else:
-            view.show_hand(S, faces, scalars=scalars,
-                           clim=(0.0, max(float(scalars.max()), 1e-6)), cmap="viridis",
+            view.show_hand(S, faces, scalars=scalars, clim=(0.0, basis_scale_mm(model)),
+                           cmap="viridis",
                            scalar_title=BASIS_TITLE, render=False)
-        view.show_control_mesh(P, w.model.faces, self.layers["control_mesh"], render=False)
+        view.show_control_mesh(P, model.faces, self.layers["control_mesh"], render=False)
         if self.layers["skeleton"]:
-            view.show_skeleton(posed_joints(w.model, theta, beta), w.model.parents, True,
+            view.show_skeleton(posed_joints(model, theta, beta), model.parents, True,
                                render=False)
         else:
             view.show_skeleton(None, None, False, render=False)
+        self.basis_shown = scalars is not None
         self._show_data_layers(P)
-        w.align.handles.refresh(theta, beta)                    # drag handles on the joints
+        if self.handles is not None:
+            self.handles.refresh(theta, beta)                   # drag handles on the joints
         self.last_compute_ms = 1000.0 * (time.perf_counter() - t0)
         view.render()
         self.last_update_ms = 1000.0 * (time.perf_counter() - t0)
-        w.status_label.setText(
-            f"{w.source}: {w.model.n_vertices} control vertices, "
-            f"{len(faces)} surface triangles (level {level}), "
-            f"pose {self.last_compute_ms:.1f} ms + render "
-            f"{self.last_update_ms - self.last_compute_ms:.1f} ms")
+        if self.on_info is not None:
+            self.on_info(f"{self.state.source}: {model.n_vertices} control vertices, "
+                         f"{len(faces)} triangles (level {level}), "
+                         f"pose {self.last_compute_ms:.0f} ms + render "
+                         f"{self.last_update_ms - self.last_compute_ms:.0f} ms")
 
     def _show_data_layers(self, P) -> None:
-        w, view = self.window, self.view
-        if w.frame is None:
+        state, view = self.state, self.view
+        if state.frame is None or self.basis_shown:
+            # (a basis component is V_1 + t V_k of no subject: no points, no residuals)
+            view.show_cloud(np.zeros((0, 3)), render=False)
             view.show_segments("correspondences", None, None, render=False)
             return
-        res, fi = w.dataset.shown_result()
-        pts = w.frame.points
+        res, fi = state.shown_result()
+        pts = state.frame.points
         fitted = res is not None and len(res.points[fi]) == len(pts)
         if fitted and self.layers["residuals"]:
             d = 1000.0 * np.asarray(res.distances[fi], float)
@@ -198,11 +224,85 @@ class Scene:
         if fitted and self.layers["correspondences"]:
             from handstudio.engine.surface.loop import surface_for
 
-            surf = surface_for(w.model.faces, w.model.n_vertices)
+            surf = surface_for(state.model.faces, state.model.n_vertices)
             on_surface = surf.evaluate(res.faces[fi], res.barys[fi], P).points
             view.show_segments("correspondences", pts, on_surface, render=False)
         else:
             view.show_segments("correspondences", None, None, render=False)
+
+    # ---- the gallery: every subject's hand, picked by a click --------------------------
+    def set_gallery(self, on: bool) -> None:
+        """Show every subject with a shape side by side (rest pose, coloured by group, the
+        selected one's name in yellow); a click on a hand calls on_pick(subject)."""
+        from handstudio.app.basis_view import ClickPicker, clear_gallery
+
+        self.gallery = bool(on)
+        if self._picker is None:
+            self._picker = ClickPicker(self.view.plotter, self._clicked)
+        if not self.gallery:
+            clear_gallery(self.view.plotter)
+            self._gallery_actors, self.gallery_subjects = [], []
+            self.update_now()
+            self.view_hand() if self.state.frame is None else self.frame_on_points()
+            return
+        for name in ("hand", "cloud", "control_mesh", "correspondences"):
+            self.view.clear(name)
+        self.view.show_skeleton(None, None, False, render=False)
+        self._draw_gallery(frame=True)
+
+    def _draw_gallery(self, frame: bool = False) -> None:
+        from handstudio.app.basis_view import show_gallery
+        from handstudio.app.panels.scatter_panel import NO_GROUP, group_colors
+        from handstudio.engine.model.kinematics import pose_vertices
+
+        st, model = self.state, self.state.model
+        operator, faces = limit_operator(model, LIVE_LEVEL)
+        idx = [i for i, s in enumerate(st.subjects)
+               if s.fitted_beta is not None and len(s.fitted_beta) == model.K]
+        colors = group_colors([st.subjects[i].group for i in idx])
+        d = np.asarray(HAND_VIEW_DIRECTION, float) / np.linalg.norm(HAND_VIEW_DIRECTION)
+        up = np.asarray(HAND_VIEW_UP, float) - d * (np.asarray(HAND_VIEW_UP) @ d)
+        up /= np.linalg.norm(up)
+        right = np.cross(up, d)
+        cols = max(1, int(np.ceil(np.sqrt(len(idx)))))
+        hands, labels, theta = [], [], model.zero_pose()
+        for n, i in enumerate(idx):
+            S = operator @ pose_vertices(model, theta, np.asarray(st.subjects[i].fitted_beta))
+            w, h = 1.3 * float(np.ptp(S @ right)), 1.3 * float(np.ptp(S @ up))
+            S = S + (n % cols) * w * right - (n // cols) * h * up
+            g = st.subjects[i].group
+            hands.append((S, colors[NO_GROUP if g in (None, "") else str(g)]))
+            labels.append((S[np.argmax(S @ up)] + 0.05 * h * up, st.subjects[i].name))
+        sel = st.selected_subject()
+        self._gallery_actors = show_gallery(self.view.plotter, hands, faces, labels,
+                                            idx.index(sel) if sel in idx else None)
+        self.gallery_subjects = idx
+        if not idx:
+            self.view.plotter.add_text("No subject has a shape yet: fit or train first.",
+                                       name="gallery-empty", font_size=12, color="white")
+        if frame and hands:
+            pts = np.vstack([S for S, _ in hands])
+            lo, hi = pts.min(0), pts.max(0)
+            self.view.view_from(HAND_VIEW_DIRECTION, HAND_VIEW_UP,
+                                bounds=(lo[0], hi[0], lo[1], hi[1], lo[2], hi[2]), render=False)
+        self.view.render()
+
+    def _clicked(self, actor) -> None:
+        if not self.gallery or actor is None:
+            return
+        key = actor.GetAddressAsString("vtkObject")        # (VTK wraps one actor anew)
+        for n, a in enumerate(self._gallery_actors):
+            if a.GetAddressAsString("vtkObject") == key and n < len(self.gallery_subjects) \
+                    and self.on_pick is not None:
+                self.on_pick(self.gallery_subjects[n])
+                return
+
+    def gallery_position(self, subject: int):
+        """The display position (x, y) of subject's hand in the gallery (tests click it)."""
+        n = self.gallery_subjects.index(subject)
+        pts = np.asarray(self._gallery_actors[n].mapper.dataset.points, float)
+        palm = pts[np.argmin(np.linalg.norm(pts - pts.mean(0), axis=1))]   # on the surface
+        return self.view.display_position(palm)
 
     # ---- camera --------------------------------------------------------------------
     def view_hand(self) -> None:
@@ -215,7 +315,7 @@ class Scene:
         """Look from the depth camera at the shown frame's points (or `points` (N, 3); their
         bounds, a quarter wider each side): the fitted hand fills the view instead of the
         first view's, which also held the template wherever it started."""
-        frame = self.window.frame
+        frame = self.state.frame
         pts = frame.points if points is None and frame is not None else points
         if pts is None or not len(pts):
             return

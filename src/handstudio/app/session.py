@@ -76,6 +76,7 @@ class SubjectEntry:
     path: str | None = None
     result: object = None            # engine.fit.result.FitResult
     beta: object = None              # (K,) shape from a result or a project, else None
+    thetas: object = None            # (F, D) poses from a training (no fit result), or None
 
     @property
     def fitted_beta(self):
@@ -288,12 +289,16 @@ class ProjectState:
     theta: np.ndarray | None = None
     beta: np.ndarray | None = None
     choices: dict = field(default_factory=dict)
+    view: dict = field(default_factory=dict)
 
 
-def session_to_project(session: Session, model, theta, beta, choices: FitChoices):
+def session_to_project(session: Session, model, theta, beta, choices: FitChoices,
+                       view: dict | None = None):
     """An engine.files.project.Project of the session: the model embedded, every subject
     with its frames (file references, else embedded frames), poses, beta and fit result,
-    and in its settings the pose shown (theta (D,), beta (K,)) and the fit choices."""
+    and in its settings the pose shown (theta (D,), beta (K,)), the fit choices and
+    `view` (the views' choices: {"scatter": the shape-space axes, "selection": {"subject":
+    name, "frame": index}}; docs/project-format.md)."""
     from handstudio.engine.files.project import FrameEntry, Project
     from handstudio.engine.files.project import SubjectEntry as ProjectSubject
 
@@ -311,6 +316,8 @@ def session_to_project(session: Session, model, theta, beta, choices: FitChoices
                 "start_from_pose": bool(choices.start_from_pose),
                 "search_fingers": bool(choices.search_fingers),
                 "pose_every_frame": bool(choices.pose_every_frame)}
+    if view:
+        settings["view"] = dict(view)
     return Project(model=model, subjects=tuple(subjects), settings=settings)
 
 
@@ -325,7 +332,8 @@ def _project_frame_ref(fe) -> FrameRef:
 
 def session_from_project(project, model) -> ProjectState:
     """The subjects (frames referenced load on first use), model (the project's, else
-    `model`: the window's) and saved pose and choices of a loaded Project."""
+    `model`: the window's) and saved pose, choices and view choices of a loaded Project
+    (a project without them, from an older HandStudio, gives empty ones)."""
     from handstudio.engine.files.project import project_model
 
     model = project_model(project) or model
@@ -333,9 +341,10 @@ def session_from_project(project, model) -> ProjectState:
                              s.group or None, result=s.result, beta=s.beta)
                 for s in project.subjects]
     st = project.settings or {}
+    view = st.get("view") if isinstance(st.get("view"), dict) else {}
     state = ProjectState(model, subjects,
                          choices={k: bool(st[k]) for k in RESTORED_CHOICES
-                                  if st.get(k) is not None})
+                                  if st.get(k) is not None}, view=view)
     pose, beta = st.get("pose"), st.get("beta")
     if pose is not None and len(pose) == model.n_dofs and beta is not None \
             and len(beta) == model.K:

@@ -7,7 +7,8 @@ app.workers.TrainWorker)) is the process argument; the child
 puts progress dicts on `queue` (the engine's progress info plus "step"/"total"), checks
 `cancel` (a multiprocessing Event) through the engine's cancel token, writes the learned
 model with engine.model.hand_model.save_model to `result_path` (its meta holds the subjects'
-betas, TrainState.betas) and finally puts {"done": True}, {"cancelled": True} or
+betas, TrainState.betas) and the subjects' poses (TrainState.thetas, one (F_s, D) array
+per subject) to `thetas_path(result_path)` (an .npz of plain arrays), and finally puts {"done": True}, {"cancelled": True} or
 {"error": message}. The parent reads the model back with load_model (no pickled results).
 Like the fit's child it runs at a lower priority (app.fit_process.child_setup); a parent
 that stops it after a cancel (SIGTERM) leaves the last atomic checkpoint.
@@ -44,4 +45,31 @@ def _train(job: dict, queue, cancel, result_path: str) -> None:
         queue.put({"cancelled": True})
         return
     save_model(model, result_path)
+    import numpy as np
+
+    np.savez(thetas_path(result_path), *[np.asarray(t, float) for t in state.thetas])
     queue.put({"done": True})
+
+
+def thetas_path(result_path: str) -> str:
+    """Where the child writes the subjects' poses beside the model."""
+    return str(result_path) + ".thetas.npz"
+
+
+def load_thetas(result_path: str) -> list:
+    """The subjects' poses the child wrote (no pickles), and the file removed."""
+    import os
+
+    import numpy as np
+
+    path = thetas_path(result_path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return [np.array(z[f"arr_{i}"]) for i in range(len(z.files))]
+    except OSError:
+        return []
+    finally:
+        try:
+            os.unlink(path)
+        except OSError:
+            pass

@@ -335,7 +335,8 @@ class TrainWorker(ProcessWorker):
     GIL. subjects: one list of FrameRefs per subject (loaded on this thread).
 
     progress(dict): step, total, stage, iteration, energy.
-    returned(HandModel): the learned model (meta["betas"] (S, K) = TrainState.betas).
+    returned(HandModel): the learned model (meta["betas"] (S, K) = TrainState.betas);
+    `thetas` then holds each subject's poses (F_s, D) (TrainState.thetas).
     aborted(): cancel() stopped it (the checkpoint keeps the finished LocalOpts: the
     best state; a child that has not answered within GRACE_S is terminated, its atomic
     checkpoint writes leave the last good file).
@@ -370,15 +371,20 @@ class TrainWorker(ProcessWorker):
         self.DAEMON = scheduler is None and workers is None
 
     def work(self):
-        from handstudio.app.train_process import child_main
+        from handstudio.app.train_process import child_main, load_thetas
         from handstudio.engine.model.hand_model import load_model
 
+        def load(path):
+            self.thetas = load_thetas(path)          # the subjects' poses (F_s, D)
+            return load_model(path)
+
+        self.thetas = []
         subjects = [[r.load() for r in refs] for refs in self.refs]
         job = {"template": self.template, "subjects": subjects, "options": self.options,
                "groups": self.groups, "names": self.names, "init": self.init,
                "checkpoint_path": self.checkpoint_path, "scheduler": self.scheduler,
                "workers": self.workers}
-        return self._run_in_process(child_main, job, load_model)
+        return self._run_in_process(child_main, job, load)
 
 
 class WarmupWorker(ProcessWorker):

@@ -10,48 +10,63 @@ from handstudio.app import workers
 from handstudio.app.align import FingerHandles, apply_rigid
 from handstudio.app.controllers.jobs import JobController
 
+ALIGNING = "Aligning the template to the points..."
+
 
 class AlignController(JobController):
     """Auto align (a JobController, not exclusive: it runs beside a fit), the handle
-    (`set_handle`) and the finger handles (`handles`)."""
+    (`set_handle`) and the finger handles (`handles`). It uses the pose panel (`pose`),
+    the fit panel (`fit_panel`: "start from this pose"), the pose edits, the scene and the
+    3D view."""
 
     title = "Auto align"
     exclusive = False
 
-    def __init__(self, window):
-        super().__init__(window)
-        self.handles = FingerHandles(window)
+    def __init__(self, state, jobs, warn, *, pose, fit_panel, edits, scene, view, parent=None):
+        super().__init__(state, jobs, warn, parent)
+        self.pose, self.fit_panel, self.edits = pose, fit_panel, edits
+        self.scene, self.view = scene, view
+        self.handles = FingerHandles(state, view, scene, pose, edits,
+                                     on_pose_set=fit_panel.use_this_pose,
+                                     say=state.status.say)
+        scene.handles = self.handles
+        edits.applied.append(self.pose_applied)
+        edits.drag_checks.append(self.dragging)
         self.handle_on = False
         self._handle_drag = None             # (theta, beta) at the start of a handle drag
         self.aligned_count = 0
 
     # ---- auto align ----------------------------------------------------------------
     def make_worker(self):
-        w = self.window
-        if w.frame is None:
-            w.warn("Nothing to align to", "Select a frame first.")
+        frame = self.state.frame
+        if frame is None:
+            self.warn("Nothing to align to", "Select a frame first.")
             return None
         from handstudio.engine.fit.auto_init import auto_initialize
 
-        frame, model, beta = w.frame, w.model, w.panel.beta()
+        model, beta = self.state.model, self.pose.beta()
         return workers.CallWorker(
             lambda: auto_initialize(model, frame.points, frame.normals, beta))
 
     def on_started(self) -> None:
-        self.window.fit_panel.set_align_enabled(False)
-        self.window.statusBar().showMessage("Aligning the template to the points...")
+        self.fit_panel.set_align_enabled(False)
+        self.status.set_background("align", ALIGNING)
 
     def on_returned(self, r) -> None:
-        w = self.window
-        beta = w.panel.beta()
+        beta = self.pose.beta()
         beta[0] = r.beta[0]
-        w.edits.edit(r.theta, beta, "auto align")
-        w.fit_panel.use_this_pose()
+        self.edits.edit(r.theta, beta, "auto align")
+        self.fit_panel.use_this_pose()
         self.aligned_count += 1
-        w.statusBar().showMessage(f"Auto aligned ({r.candidates} orientations tried)", 5000)
+        self.status.say(f"Auto aligned ({r.candidates} orientations tried)")
+
+    def on_errored(self, message: str) -> None:
+        self.status.say(f"Auto align failed: {message.splitlines()[0] if message else ''}")
+        self.warn("Auto align failed", message)
 
     def on_ended(self) -> None:
-        self.window.fit_panel.set_align_enabled(not self.window.jobs.busy)
+        self.status.set_background("align", None)
+        self.fit_panel.set_align_enabled(not self.jobs.busy)
 
     # ---- the move/rotate handle ----------------------------------------------------
     def set_handle(self, on: bool) -> None:
@@ -59,7 +74,7 @@ class AlignController(JobController):
         if on:
             self.place_handle()
         else:
-            self.window.view.hide_gizmo()
+            self.view.hide_gizmo()
 
     def dragging(self, key: str) -> bool:
         """Is the edit `key` a handle being dragged right now?"""
@@ -73,26 +88,24 @@ class AlignController(JobController):
             QtCore.QTimer.singleShot(0, self.place_handle)
 
     def place_handle(self) -> None:
-        w = self.window
-        if not self.handle_on or w.scene.closing:
+        if not self.handle_on or self.scene.closing:
             return
-        if w.view.gizmo() is None:
-            w.view.show_gizmo(w.scene.hand_bounds(), on_start=self._handle_start,
-                              on_move=self._handle_move, on_end=self._handle_end)
+        if self.view.gizmo() is None:
+            self.view.show_gizmo(self.scene.hand_bounds(), on_start=self._handle_start,
+                                 on_move=self._handle_move, on_end=self._handle_end)
         else:
-            w.view.move_gizmo(w.scene.hand_bounds())
+            self.view.move_gizmo(self.scene.hand_bounds())
 
     def _handle_start(self) -> None:
-        self._handle_drag = (self.window.panel.theta(), self.window.panel.beta())
+        self._handle_drag = (self.pose.theta(), self.pose.beta())
 
     def _handle_move(self, M) -> None:
         if self._handle_drag is None:
             return
         theta0, beta = self._handle_drag
-        w = self.window
-        w.edits.edit(apply_rigid(theta0, M), beta, "handle")
-        w.fit_panel.use_this_pose()
-        w.scene.update_now()
+        self.edits.edit(apply_rigid(theta0, M), beta, "handle")
+        self.fit_panel.use_this_pose()
+        self.scene.update_now()
 
     def _handle_end(self, M) -> None:
         self._handle_move(M)

@@ -1,5 +1,13 @@
-"""Which subject and frame the window shows, and what the session's subjects add up to
-(the dataset panel's tree, the fit report line, the shape scatter)."""
+"""What the window shows: the model, the selected subject and frame, and what the session's
+subjects add up to (the dataset tree, the fit report line, the shape-space plot, the fit
+table).
+
+Linked selection: the dataset tree, the shape-space plot, the fit table and the 3D view's
+subjects all ask select_subject / select_frame here; the app state's one selection
+(app.state.AppState.select) then shows in each of them, and the view shows the subject's
+frame, its fitted hand and its residuals. Changing subject also resets the fit panel's
+per-subject choice ("Start the fit from this pose": the pose was set for another subject).
+"""
 from __future__ import annotations
 
 from pathlib import Path
@@ -11,120 +19,14 @@ from handstudio.app import session as sess
 from handstudio.engine.core.errors import HandStudioError
 
 
-class DatasetController(QtCore.QObject):
-    """Selecting frames and subjects of window.session; adding subjects to it."""
-
-    def __init__(self, window):
-        super().__init__(window)
-        self.window = window
-        window.dataset_panel.frame_selected.connect(self.select_frame)
-        window.dataset_panel.subject_selected.connect(self.select_subject)
-        window.scatter_panel.subject_clicked.connect(self.show_subject_hand)
-
-    @property
-    def subjects(self) -> list:
-        return self.window.session.subjects
-
-    def current_subject(self):
-        """Index of the subject that Fit/Capture act on, or None."""
-        cur = self.window.current
-        if cur is not None and 0 <= cur[0] < len(self.subjects):
-            return cur[0]
-        return self.window.dataset_panel.current_subject()
-
-    def shown_frame_index(self, si: int) -> int:
-        """The frame of subject `si` shown now (0 when another subject's is)."""
-        cur = self.window.current
-        return cur[1] if cur is not None and cur[0] == si else 0
-
-    def shown_result(self):
-        """(FitResult, frame index) when the shown frame's subject was fitted with a model of
-        this topology, else (None, None)."""
-        w = self.window
-        if w.current is None or w.live.source is not None:
-            return None, None
-        si, fi = w.current
-        if not 0 <= si < len(self.subjects):
-            return None, None
-        res = self.subjects[si].result
-        if res is None or fi < 0 or fi >= res.n_frames:
-            return None, None
-        if res.model.n_vertices != w.model.n_vertices or \
-                not np.array_equal(res.model.faces, w.model.faces):
-            return None, None
-        return res, fi
-
-    # ---- showing ---------------------------------------------------------------------
-    def show_frame(self, frame) -> None:
-        """Show an engine Frame's points (camera frame, metres) and look from the camera."""
-        w = self.window
-        first = w.frame is None
-        w.frame = frame
-        w.scene.update_now()
-        if first:
-            w.scene.view_from_camera()
-        w.statusBar().showMessage(f"{len(frame.points)} points from {frame.source}", 10000)
-
-    def select_frame(self, subject: int, frame: int) -> bool:
-        """Show frame `frame` of subject `subject` (and its fitted pose, if fitted)."""
-        w = self.window
-        entry = self.subjects[subject]
-        try:
-            fr = entry.frames[frame].load()
-        except HandStudioError as exc:
-            w.warn("Could not load frame", str(exc))
-            return False
-        other_subject = w.current is not None and w.current[0] != subject
-        w.current = (subject, frame)
-        w.dataset_panel.select(subject, frame, emit=False)
-        self.show_fit_report(subject)
-        res = entry.result
-        fitted = res is not None and frame < res.n_frames
-        if fitted and w.scene.override is None:
-            w.edits.apply(res.thetas[frame], res.beta)
-        if other_subject and w.frame is not None and len(fr.points):
-            # another subject's points may be elsewhere: frame them (with the hand, unless
-            # it is fitted to them), set before show_frame's one draw
-            hand = w.scene.surface_vertices
-            pts = fr.points if fitted or hand is None else np.vstack([fr.points, hand])
-            w.scene.frame_on_points(render=False, points=pts)
-        self.show_frame(fr)
-        return True
-
-    def select_subject(self, subject: int) -> None:
-        if self.subjects[subject].frames:
-            self.select_frame(subject, 0)
-        else:
-            self.window.current = (subject, -1)
-            self.show_fit_report(subject)
-
-    def show_subject_hand(self, subject: int) -> None:
-        """Select a subject (from the scatter) and show its hand: its beta, its pose."""
-        w = self.window
-        entry = self.subjects[subject]
-        beta = entry.fitted_beta
-        if entry.frames:
-            self.select_frame(subject, 0)
-        else:
-            w.current = (subject, -1)
-            w.dataset_panel.select(subject, -1, emit=False)
-            self.show_fit_report(subject)
-        if beta is not None:
-            theta = entry.result.thetas[0] if entry.result is not None else w.panel.theta()
-            w.edits.edit(theta, beta, "select")
-        w.scene.update_now()
-
-    def show_fit_report(self, si) -> None:
-        """The fit panel's report line: the fit of subject `si` (the selected one)."""
-        ok = si is not None and 0 <= si < len(self.subjects)
-        entry = self.subjects[si] if ok else None
-        if entry is None or entry.result is None:
-            self.window.fit_panel.set_report("No fit yet." if entry is None else
-                                             f"{entry.name}: no fit yet.")
-            return
-        r = entry.result.report
-        self.window.fit_panel.set_report(
-            f"{entry.name}: {r.get('frames', 0)} frame(s), {r.get('n_points', 0)} points: "
+def fit_report_text(entry) -> str:
+    """The fit panel's report line of a subject (its fit, or "no fit yet")."""
+    if entry is None:
+        return "No fit yet."
+    if entry.result is None:
+        return f"{entry.name}: no fit yet."
+    r = entry.result.report
+    return (f"{entry.name}: {r.get('frames', 0)} frame(s), {r.get('n_points', 0)} points: "
             f"RMSE {r.get('rmse_mm', float('nan')):.2f} mm, "
             f"MAE {r.get('mae_mm', float('nan')):.2f} mm, "
             f"{100 * r.get('within_5mm', 0):.0f}% within 5 mm; {r.get('iterations', 0)} "
@@ -133,27 +35,170 @@ class DatasetController(QtCore.QObject):
                 f"\nWarning: {x.get('message', '')}; likely cause: {x.get('cause', '')}"
                 for x in r.get("warnings") or []))
 
+
+class DatasetController(QtCore.QObject):
+    """The shown model, subject and frame of `state` (app.state.AppState). It uses the
+    panels that list or plot subjects (`dataset_panel`, `scatter_panel`, `inspect_panel`),
+    the fit panel (report line, per-subject choices), the pose and basis panels (a new
+    model's sliders), the pose edits, the scene and the 3D view."""
+
+    def __init__(self, state, *, dataset_panel, scatter_panel, inspect_panel, fit_panel,
+                 pose, basis_panel, edits, scene, view, warn, parent=None):
+        super().__init__(parent)
+        self.state, self.warn = state, warn
+        self.dataset_panel, self.scatter_panel = dataset_panel, scatter_panel
+        self.inspect_panel, self.fit_panel = inspect_panel, fit_panel
+        self.pose, self.basis_panel, self.edits = pose, basis_panel, edits
+        self.scene, self.view = scene, view
+        dataset_panel.frame_selected.connect(self.select_frame)
+        dataset_panel.subject_selected.connect(self.select_subject)
+        scatter_panel.subject_clicked.connect(self.select_subject)
+        scatter_panel.axes_changed.connect(state.set_scatter)
+        inspect_panel.frame_clicked.connect(self.select_frame)
+        state.subjects_changed.connect(self.refresh)
+        state.result_changed.connect(self._result_changed)
+        state.selection_changed.connect(self._selection_changed)
+        state.model_changed.connect(self._model_changed)
+        state.view_changed.connect(lambda: scatter_panel.set_axes(state.scatter))
+
+    @property
+    def subjects(self) -> list:
+        return self.state.subjects
+
+    def current_subject(self):
+        """Index of the subject that Fit/Capture act on, or None."""
+        si = self.state.selected_subject()
+        if si is not None:
+            return si
+        return self.dataset_panel.current_subject()
+
+    def shown_frame_index(self, si: int) -> int:
+        """The frame of subject `si` shown now (0 when another subject's is)."""
+        sel = self.state.selection
+        return sel[1] if sel is not None and sel[0] == si and sel[1] >= 0 else 0
+
+    def shown_result(self):
+        return self.state.shown_result()
+
+    # ---- selecting (linked: every place that lists subjects asks here) ---------------
+    def select_frame(self, subject: int, frame: int) -> bool:
+        """Show frame `frame` of subject `subject` (and its fitted pose, if fitted); frame
+        -1: the subject (select_subject)."""
+        if frame < 0:
+            return self.select_subject(subject)
+        st = self.state
+        entry = st.subject(subject)
+        if entry is None or not 0 <= frame < len(entry.frames):
+            return False
+        try:
+            fr = entry.frames[frame].load()
+        except HandStudioError as exc:
+            self.warn("Could not load frame", str(exc))
+            return False
+        first = st.frame is None
+        other_subject = st.selection is not None and st.selection[0] != subject
+        if other_subject:
+            self.fit_panel.reset_subject_choices()
+        res = entry.result
+        fitted = res is not None and frame < res.n_frames
+        if fitted and self.scene.override is None:
+            self.edits.apply(res.thetas[frame], res.beta)
+        elif entry.fitted_beta is not None and len(entry.fitted_beta) == st.model.K \
+                and self.scene.override is None:                    # a trained shape
+            th = entry.thetas
+            theta = th[frame] if th is not None and frame < len(th) and \
+                len(th[frame]) == st.model.n_dofs else self.pose.theta()
+            self.edits.apply(theta, entry.fitted_beta)
+        st.select(subject, frame, shown=fr)
+        if (other_subject or first) and len(fr.points):
+            # another subject's points may be elsewhere: frame them (with the hand, unless
+            # it is fitted to them), set before the one draw below
+            hand = self.scene.surface_vertices
+            pts = fr.points if fitted or hand is None else np.vstack([fr.points, hand])
+            self.scene.frame_on_points(render=False, points=pts)
+        self.scene.update_now()
+        st.status.say(f"{len(fr.points)} points from {fr.source}")
+        return True
+
+    def select_subject(self, subject: int) -> bool:
+        """Select a subject (the tree's subject row, a marker in the shape-space plot, a
+        hand in the 3D view): its frame shown (the one shown if it is this subject's, else
+        its first) with its fitted hand."""
+        entry = self.state.subject(subject)
+        if entry is None:
+            return False
+        if entry.frames:
+            return self.select_frame(subject, self.shown_frame_index(subject)
+                                     if self.state.selected_subject() == subject else 0)
+        if self.state.selected_subject() != subject:
+            self.fit_panel.reset_subject_choices()
+        beta = entry.fitted_beta
+        if beta is not None and len(beta) == self.state.model.K:
+            theta = entry.result.thetas[0] if entry.result is not None else self.pose.theta()
+            self.edits.apply(theta, beta)
+        self.state.select(subject, -1)
+        self.scene.update_now()
+        return True
+
+    def _selection_changed(self) -> None:
+        """Every list and plot of subjects shows the one selection."""
+        sel = self.state.selection
+        if sel is None:
+            self.dataset_panel.select(None, emit=False)
+        else:
+            self.dataset_panel.select(sel[0], sel[1], emit=False)
+        si = self.state.selected_subject()
+        self.scatter_panel.set_selected(si)
+        self.inspect_panel.set_selected(sel)
+        self.fit_panel.set_report(fit_report_text(self.state.subject(si)))
+
+    # ---- what the subjects add up to -------------------------------------------------
     def refresh(self) -> None:
-        """The subjects changed: the tree and the scatter again."""
-        self.window.dataset_panel.refresh()
+        """The subjects changed: the tree, the plot and the table again."""
+        self.dataset_panel.refresh()
         self.refresh_scatter()
+        self.inspect_panel.set_subjects(self.subjects)
+        self._selection_changed()
+
+    def _result_changed(self, i: int) -> None:
+        self.refresh()
 
     def refresh_scatter(self) -> None:
-        K = self.window.model.K
-        idx, betas, groups = [], [], []
+        K = self.state.model.K
+        idx, betas, groups, names = [], [], [], []
         for i, s in enumerate(self.subjects):
             b = s.fitted_beta
             if b is not None and len(b) == K:
                 idx.append(i)
                 betas.append(np.asarray(b, float))
                 groups.append(s.group)
-        self.window.scatter_panel.set_data(idx, np.array(betas).reshape(len(idx), K), groups)
+                names.append(s.name)
+        self.scatter_panel.set_data(idx, np.array(betas).reshape(len(idx), K), groups, names)
+        self.scatter_panel.set_selected(self.state.selected_subject())
 
-    # ---- adding ----------------------------------------------------------------------
+    # ---- the model -------------------------------------------------------------------
+    def _model_changed(self) -> None:
+        """A new model: the limit-mesh operator, the sliders, the basis panel, the view."""
+        model = self.state.model
+        self.scene.set_model(model)
+        if self.pose.model is not model:
+            self.pose.set_model(model)
+        self.edits.reset()                       # edits of another model's DOFs
+        std = np.asarray(model.meta.get("beta_std", np.ones(model.K)), float).ravel()
+        self.basis_panel.set_model(model, float(np.max(std[1:])) if model.K > 1 and
+                                   std.shape == (model.K,) else 1.0)
+        self.view.clear("hand")
+        self.scene.update_now()
+        if self.state.frame is None:
+            self.scene.view_hand()
+        else:
+            self.scene.frame_on_points()
+        self.refresh_scatter()
+        self.state.status.say(f"Loaded {self.state.source}")
+
+    # ---- adding and closing ----------------------------------------------------------
     def added(self, indices, select_frame: int = 0) -> None:
-        """Subjects `indices` were added (or grew): list them, show the first one's frame."""
-        self.window.session.modified = True
-        self.refresh()
+        """Subjects `indices` were added (or grew): show the first one's frame."""
         if indices:
             si = indices[0]
             if self.subjects[si].frames:
@@ -161,24 +206,39 @@ class DatasetController(QtCore.QObject):
 
     def add_file_frame(self, ref) -> None:
         """Add a loaded frame to the "Opened files" subject and show it."""
-        si = self.window.session.subject_named(sess.LOOSE_SUBJECT)
-        self.subjects[si].frames.append(ref)
+        st = self.state
+        si = st.session.find(sess.LOOSE_SUBJECT)
+        if si is None:
+            si = st.add_subjects([sess.SubjectEntry(sess.LOOSE_SUBJECT, [ref])])[0]
+        else:
+            st.subjects[si].frames.append(ref)
+            st.frames_added(si)
         self.added([si], len(self.subjects[si].frames) - 1)
 
     def add_result_entry(self, entry) -> None:
         """A fitted subject from a result file: its model, frames, residuals, pose."""
-        w = self.window
+        st = self.state
         res = entry.result
-        if res.model is not w.model:
-            w.set_model(res.model, source=f"model of {Path(entry.path).name}")
-        idx = w.session.add([entry])
-        w.current = None
+        if res.model is not st.model:
+            st.set_model(res.model, source=f"model of {Path(entry.path).name}")
+        idx = st.add_subjects([entry])
         self.added(idx)
-        w.scene.view_from_camera()
+        self.scene.view_from_camera()
+
+    def close_subject(self, si=None) -> bool:
+        """File > Close subject: the selected subject (or `si`) leaves the session."""
+        si = self.current_subject() if si is None else si
+        entry = self.state.subject(si)
+        if entry is None:
+            return False
+        self.state.remove_subject(si)
+        self.view.clear("cloud")
+        self.scene.update_now()
+        self.state.status.say(f"Closed {entry.name}")
+        return True
 
     def replace(self, entries) -> None:
-        """The session is now `entries` (a project opened): nothing shown yet."""
-        w = self.window
-        self.subjects[:] = entries
-        w.current, w.frame = None, None
-        w.view.clear("cloud")
+        """The session is now `entries` (a project opened, or start over): nothing shown."""
+        self.state.replace_subjects(entries)
+        self.fit_panel.reset_subject_choices()
+        self.view.clear("cloud")

@@ -8,9 +8,11 @@ and scripts call start(folder, choice). Every subject starts from the automatic 
 and uses the fit panel's schedule; its frames are the ones the window holds (read with
 app.session.DEFAULT_DEPTH_OPTIONS, whose max_points the fit is told, so a results folder
 of `handstudio fit DATASET --points 1000 --schedule S` resumes here and the other way
-round). As each subject ends, the status bar says "subject i of n: NAME (rmse ...)", and
-its result is attached to the session's subject: the Dataset dock shows its RMSE, the
-shape scatter its beta, and the view its fitted hand if it is the subject shown. Cancel
+round). The bar is busy while the cluster starts and its workers load the kernels; as each
+subject ends, the status line says "subject i of n: NAME (rmse ...)", the bar counts
+subjects, and its result is attached to the session's subject: the Dataset dock shows its
+RMSE, the shape-space plot its beta, the fit table its frames, and the view its fitted
+hand if it is the subject shown (framed on its points when the run ends). Cancel
 stops the running fits within an LM iteration and keeps what finished (in the session and
 in the folder); the same folder resumes the rest.
 """
@@ -35,9 +37,12 @@ class FitAllController(JobController):
     `attached` (the names whose results were attached, in the order they came)."""
 
     title = "Fit all subjects"
+    waits_for_kernels = True
 
-    def __init__(self, window):
-        super().__init__(window)
+    def __init__(self, state, jobs, warn, *, fit_panel, dataset, scene, parent=None):
+        super().__init__(state, jobs, warn, parent)
+        self.fit_panel, self.dataset, self.scene = fit_panel, dataset, scene
+        self.parent_widget = parent
         self.in_process = True
         self.out = self.choice = self.summary = None
         self.entries: dict = {}          # name -> the session's SubjectEntry being fitted
@@ -46,7 +51,7 @@ class FitAllController(JobController):
 
     def candidates(self) -> list:
         """The session's subjects with frames (what Fit all fits), in order."""
-        return [s for s in self.window.session.subjects if s.frames]
+        return [s for s in self.state.subjects if s.frames]
 
     def default_folder(self) -> str:
         """DATASET-results beside the subjects' folder, else the folder used last. (Not
@@ -64,9 +69,9 @@ class FitAllController(JobController):
         n = len(self.candidates())
         if not n:
             return self.start(None)          # (says there is nothing to fit)
+        schedule = self.fit_panel.schedule()
         dlg = FitAllDialog(cluster_choice(SETTINGS_JOB, "local"), self.default_folder(), n,
-                           FIT_LABELS.get(self.window.fit_panel.schedule(),
-                                          self.window.fit_panel.schedule()), self.window)
+                           FIT_LABELS.get(schedule, schedule), self.parent_widget)
         if not dialog_accepted(dlg):
             return False
         choice = dlg.choice()
@@ -84,17 +89,16 @@ class FitAllController(JobController):
     def make_worker(self):
         from handstudio.engine.fit.dataset import plain_name
 
-        w = self.window
         subjects = self.candidates()
         if not subjects:
-            w.warn("Nothing to fit", "Open a dataset first (File > Open Folder): Fit all "
+            self.warn("Nothing to fit", "Open a dataset first (File > Open Folder): Fit all "
                                      "subjects fits every subject that has frames.")
             return None
         if self.out is None:
-            w.warn("No results folder", "Choose a folder for the results.")
+            self.warn("No results folder", "Choose a folder for the results.")
             return None
         if not self.choice.dask:
-            w.warn("Fit all subjects", "Fit all subjects runs on Dask: a local cluster or a "
+            self.warn("Fit all subjects", "Fit all subjects runs on Dask: a local cluster or a "
                                        "scheduler's address.")
             return None
         names = [s.name for s in subjects]
@@ -103,23 +107,22 @@ class FitAllController(JobController):
         if twice or bad:
             why = (f"two subjects are named {twice[0]!r}" if twice else
                    f"the name {bad[0]!r} cannot name a file")
-            w.warn("Cannot fit all subjects", f"Each result file is named after its subject: "
+            self.warn("Cannot fit all subjects", f"Each result file is named after its subject: "
                                               f"{why}. Open the subjects under names of "
                                               f"their own.")
             return None
         self.entries = dict(zip(names, subjects))
         self.attached, self.failed, self.summary = [], [], None
-        return FitAllWorker(w.model, subjects, self.out, w.fit_panel.schedule(),
-                                    sess.DEFAULT_DEPTH_OPTIONS.max_points, self.choice,
-                                    process=self.in_process)
+        return FitAllWorker(self.state.model, subjects, self.out, self.fit_panel.schedule(),
+                            sess.DEFAULT_DEPTH_OPTIONS.max_points, self.choice,
+                            process=self.in_process)
 
     def status_text(self) -> tuple:
-        text = f"Fitting {len(self.entries)} subjects {self.choice.describe()}: starting..."
-        return text, True
-
-    def on_started(self) -> None:
-        self.window.jobs.show(self.status_text()[0], 0, len(self.entries))
-        self.window.jobs.set_bar_format("%v of %m subjects")
+        if not self.ready():
+            return super().status_text()
+        text = (f"Fitting {len(self.entries)} subjects {self.choice.describe()}: starting "
+                f"the cluster...")
+        return text, False
 
     def on_progress(self, info: dict) -> None:
         """One subject ended: say so, and attach its result to the session's subject."""
@@ -131,32 +134,26 @@ class FitAllController(JobController):
             what = str(status)
         else:
             what = f"rmse {rmse:.2f} mm" + (", from an earlier run" if status == "resumed" else "")
-        self.window.jobs.show(f"Fit all: subject {info.get('step', 0)} of "
-                              f"{info.get('total', 0)}: {name} ({what})",
-                              info.get("step", 0), info.get("total", 0))
+        step, total = info.get("step", 0), info.get("total", 0)
+        self.status.progress(f"Fit all: subject {step} of {total} done: {name} ({what})",
+                             step / total if total else None, phase="fitting subjects")
         if status == "failed":
             self.failed.append((name, str(info.get("error", ""))))
         res = info.get("result")
         entry = self.entries.get(name)
-        if res is None or entry is None or not any(s is entry for s in
-                                                   self.window.session.subjects):
+        st = self.state
+        i = next((k for k, s in enumerate(st.subjects) if s is entry), None)
+        if res is None or i is None:
             return                           # (the session was replaced meanwhile)
-        entry.result, entry.beta = res, res.beta
+        st.set_result(i, res)
         self.attached.append(name)
-        w = self.window
-        w.session.modified = True
-        w.dataset.refresh()
-        cur = w.current
-        if cur is not None and 0 <= cur[0] < len(w.session.subjects) and \
-                w.session.subjects[cur[0]] is entry:
-            if cur[1] >= 0:
-                w.dataset.select_frame(cur[0], cur[1])     # the shown frame's fitted hand
-            else:
-                w.dataset.show_fit_report(cur[0])
+        sel = st.selection
+        if sel is not None and sel[0] == i and sel[1] >= 0:
+            self.dataset.select_frame(i, sel[1])          # the shown frame's fitted hand
 
     def on_returned(self, summary: dict) -> None:
         self.summary = summary
-        w, out = self.window, self.out
+        out = self.out
         done, total = summary.get("done", 0), summary.get("total", len(self.entries))
         if summary.get("cancelled"):
             text = (f"Fit all cancelled: {done} of {total} subjects done, kept in {out}; "
@@ -168,14 +165,17 @@ class FitAllController(JobController):
                     + (f" ({resumed} from an earlier run)" if resumed else "")
                     + (f", pooled RMSE {pooled:.2f} mm" if pooled is not None else "")
                     + f" -> {out / 'summary.json'}")
-        w.statusBar().showMessage(text, 30000)
+        self.conclude(text, ok=not summary.get("cancelled"))
         if self.failed:
-            w.warn("Some subjects failed", f"{len(self.failed)} of {total} subjects failed "
+            self.warn("Some subjects failed", f"{len(self.failed)} of {total} subjects failed "
                    f"(see {out / 'summary.json'}):\n" + "\n".join(
                        f"{n}: {e.splitlines()[0] if e else ''}" for n, e in self.failed[:10]))
 
     def on_ended(self) -> None:
         self.entries = {}
+        sel = self.state.selection
+        if sel is not None and self.state.frame is not None and not self.state.live:
+            self.scene.frame_on_points()          # the fitted hand and its points in view
 
     def stop(self) -> None:
         """The window closing: cancel, and wait for the fits to stop and the cluster to

@@ -82,10 +82,11 @@ class LiveController(QtCore.QObject):
     """The running source (`source`), its newest frame shown every POLL_MS, and the
     tracker (`tracker`, a TrackWorker) while the Live panel's "Track" is on."""
 
-    def __init__(self, window):
-        super().__init__(window)
-        self.window = window
-        self.panel = window.live_panel
+    def __init__(self, state, *, panel, scene, view, dataset, warn, parent=None):
+        super().__init__(parent)
+        self.state, self.panel, self.scene, self.view = state, panel, scene, view
+        self.dataset, self.warn = dataset, warn
+        self.parent_widget = parent
         self.source = None
         self.recorder = None
         self.tracker = None
@@ -115,7 +116,7 @@ class LiveController(QtCore.QObject):
         "Record to" set, record it there while it runs."""
         self.stop()
         try:
-            src = make_source(key, path, self.window, serial=self.panel.selected_serial())
+            src = make_source(key, path, self.parent_widget, serial=self.panel.selected_serial())
             if src is None:
                 return False
             target = self.panel.record_path()
@@ -123,7 +124,7 @@ class LiveController(QtCore.QObject):
             src.start()
         except HandStudioError as exc:
             self.recorder = None
-            self.window.warn("Could not start the live source", str(exc))
+            self.warn("Could not start the live source", str(exc))
             self.panel.set_status(str(exc))
             return False
         self.source, self.last_frame = src, None
@@ -140,63 +141,64 @@ class LiveController(QtCore.QObject):
     def stop(self) -> None:
         self.poll_timer.stop()
         self._stop_tracker()
-        if self.source is not None:
-            self.source.stop()
+        src = self.source
+        if src is not None:
+            src.stop()
             self.source = None
+            # the panel said "NAME: N points, R fps shown": not true any more
+            self.panel.set_status(f"Stopped {src.name} ({self.frames_shown} frames shown)")
         rec, self.recorder = self.recorder, None
         if rec is not None:
             rec.close()                  # what was recorded is kept, whatever stopped it
             where = getattr(rec, "path", None) or getattr(rec, "folder", "")
-            self.window.statusBar().showMessage(f"Recorded {len(rec)} frames to {where}", 8000)
+            self.state.status.say(f"Recorded {len(rec)} frames to {where}")
         self.panel.set_running(False)
-        self.window.scene.clear_override("track")
+        self.scene.clear_override("track")
 
     def _poll(self) -> None:
-        src, w = self.source, self.window
+        src, view = self.source, self.view
         if src is None:
             return
         if src.error:
             msg = src.error
             self.stop()
             self.panel.set_status(f"Stopped: {msg}")
-            w.warn("Live source stopped", msg)
+            self.warn("Live source stopped", msg)
             return
         fr = src.latest()
         if fr is None or fr is self.last_frame:
             return
         self.last_frame = fr
         self.frames_shown += 1
-        w.frame, w.current = fr, None
-        w.view.show_cloud(fr.points, render=False)
-        w.view.show_segments("correspondences", None, None, render=False)
+        self.state.show_frame(fr, live=True)
+        view.show_cloud(fr.points, render=False)
+        view.show_segments("correspondences", None, None, render=False)
         if self.frames_shown == 1:
             # the source's first frame: look at it from the camera (the view was on the
             # template at the origin; the live cloud, 0.5 m or more away, was out of it)
-            w.scene.frame_on_points(points=fr.points)
+            self.scene.frame_on_points(points=fr.points)
         if self.tracker is not None and not self._track_busy and len(fr.points) >= 10:
             self._track_busy = True
             self.tracker.request.emit(fr)
-        w.view.render()
+        view.render()
         rate = self.frames_shown / max(time.perf_counter() - self.started_time, 1e-6)
         self.panel.set_status(f"{src.name}: {len(fr.points)} points, {rate:.1f} fps shown"
                               + (f", tracked {self.tracked_count}" if self.tracker else ""))
 
     def capture(self) -> bool:
         """Add the newest live frame to the current subject (or "Live capture")."""
-        w = self.window
+        st = self.state
         if self.source is None or self.last_frame is None:
             return False
-        si = w.dataset.current_subject()
+        si = self.dataset.current_subject()
         if si is None:
-            si = w.session.subject_named(sess.LIVE_SUBJECT)
-        entry = w.session.subjects[si]
+            si = st.add_subjects([sess.SubjectEntry(sess.LIVE_SUBJECT, [])])[0]
+        entry = st.subjects[si]
         entry.frames.append(sess.FrameRef(f"capture {len(entry.frames) + 1}",
                                           frame=self.last_frame))
-        w.session.modified = True
-        w.dataset_panel.refresh()
-        w.dataset_panel.select(si, len(entry.frames) - 1, emit=False)
-        w.statusBar().showMessage(f"Captured a frame into {entry.name} "
-                                  f"({len(entry.frames)} frames)", 5000)
+        st.frames_added(si)
+        st.select(si, len(entry.frames) - 1)           # (the live frame stays shown)
+        st.status.say(f"Captured a frame into {entry.name} ({len(entry.frames)} frames)")
         return True
 
     # ---- tracking ------------------------------------------------------------------
@@ -209,10 +211,9 @@ class LiveController(QtCore.QObject):
     def _start_tracker(self) -> None:
         if self.tracker is not None:
             return
-        w = self.window
-        si = w.dataset.current_subject()
-        beta = None if si is None else w.session.subjects[si].fitted_beta
-        t = workers.TrackWorker(w.model, beta)
+        si = self.dataset.current_subject()
+        beta = None if si is None else self.state.subjects[si].fitted_beta
+        t = workers.TrackWorker(self.state.model, beta)
         t.progress.connect(self._on_tracked)
         t.frame_failed.connect(self._on_track_failed)
         self.tracker, self._track_busy, self.tracked_count = t, False, 0
@@ -223,7 +224,7 @@ class LiveController(QtCore.QObject):
             workers.stop(self.tracker)
             self.tracker = None
         self._track_busy = False
-        self.window.scene.clear_override("track")          # the full level again
+        self.scene.clear_override("track")                 # the full level again
 
     def _on_tracked(self, d: dict) -> None:
         self._track_busy = False
@@ -231,7 +232,7 @@ class LiveController(QtCore.QObject):
             return
         self.tracked_count += 1
         self.last_track = d
-        self.window.scene.set_override("track", np.asarray(d["theta"]), np.asarray(d["beta"]))
+        self.scene.set_override("track", np.asarray(d["theta"]), np.asarray(d["beta"]))
 
     def _on_track_failed(self, message: str) -> None:
         self._track_busy = False

@@ -2,7 +2,7 @@
 
 The pose panel (app.panels.pose_panel) holds theta (D,) and beta (K,); every change a user
 makes there, or a drag of a handle, a fit's result or an auto alignment, is one PoseEdit
-on the window's QUndoStack (consecutive moves of one slider merge while a drag lasts), and
+on the pose edits' QUndoStack (consecutive moves of one slider merge while a drag lasts), and
 isClean() of that stack is half of "unsaved changes" (app.controllers.files).
 """
 from __future__ import annotations
@@ -52,26 +52,30 @@ class PoseEdit(QtGui.QUndoCommand):
 
 
 class PoseEdits(QtCore.QObject):
-    """The window's pose edits: the panel's user edits and edit() become PoseEdits on
-    `undo_stack`; apply() sets a pose without recording one (undo, redo, selection)."""
+    """The pose panel's edits: its user edits and edit() become PoseEdits on `undo_stack`;
+    apply() sets a pose without recording one (undo, redo, selection). `applied` (callbacks
+    without arguments) run after every pose set here; `drag_checks` (callbacks key -> bool)
+    say whether a handle is being dragged (app.controllers.align)."""
 
-    def __init__(self, window):
-        super().__init__(window)
-        self.window = window
-        self.undo_stack = QtGui.QUndoStack(window)
+    def __init__(self, panel, parent=None):
+        super().__init__(parent)
+        self.panel = panel
+        self.undo_stack = QtGui.QUndoStack(self)
+        self.applied: list = []
+        self.drag_checks: list = []
         self._applying = False
         self._state = None
-        window.panel.edited.connect(self._on_edited)
+        panel.edited.connect(self._on_edited)
 
     def reset(self) -> None:
         """A new model: the stack's edits were of another model's DOFs."""
         self.undo_stack.clear()
-        self._state = (self.window.panel.theta(), self.window.panel.beta())
+        self._state = (self.panel.theta(), self.panel.beta())
 
     def _on_edited(self, key: str) -> None:
         if self._applying:
             return
-        panel = self.window.panel
+        panel = self.panel
         new = (panel.theta(), panel.beta())
         old, self._state = self._state, new
         self.undo_stack.push(PoseEdit(self, old, new, key))
@@ -85,7 +89,7 @@ class PoseEdits(QtCore.QObject):
 
     def apply(self, theta, beta) -> None:
         """Set the panel to (theta, beta) without recording an edit (undo/redo)."""
-        panel = self.window.panel
+        panel = self.panel
         self._applying = True
         try:
             panel.set_theta(theta)
@@ -93,8 +97,9 @@ class PoseEdits(QtCore.QObject):
         finally:
             self._applying = False
         self._state = (panel.theta(), panel.beta())
-        self.window.align.pose_applied()
+        for callback in self.applied:
+            callback()
 
     def dragging(self, key: str) -> bool:
         """Is the edit `key` being dragged right now (a slider or a handle)?"""
-        return self.window.align.dragging(key) or self.window.panel.is_dragging(key)
+        return self.panel.is_dragging(key) or any(check(key) for check in self.drag_checks)

@@ -1,8 +1,14 @@
 """Compiling the fit's numba kernels ahead, on a fresh install: when the window opens and
 numba's on-disk cache lacks them (engine.fit.warmup.kernels_cached), a low-priority child
 process compiles them (app.workers.WarmupWorker) while the status bar says so, so the first
-fit does not sit in a silent compilation. A fit started before it is done compiles what it
-still needs itself, and says so too (app.fit_process)."""
+fit does not sit in a silent compilation.
+
+The app state's `kernels` says where it is ("compiling", "ready", "failed"). A fit started
+while it compiles waits for it and says so (app.controllers.fit), instead of compiling the
+same kernels a second time beside it: two compilations of the same kernels at once on a
+2-core machine made the window's cold first fit several times slower than the command
+line's. A fit started after a failed compilation compiles what it needs itself
+(app.fit_process)."""
 from __future__ import annotations
 
 from handstudio.app import workers
@@ -18,9 +24,8 @@ class KernelWarmup(JobController):
     title = "Compiling the fitting kernels"
     exclusive = False
 
-    def __init__(self, window):
-        super().__init__(window)
-        self.state = None          # None, "running", "done", "failed" or "not needed"
+    def __init__(self, state, jobs, warn, parent=None):
+        super().__init__(state, jobs, warn, parent)
         self.seconds = None
 
     def start_if_needed(self) -> bool:
@@ -28,9 +33,10 @@ class KernelWarmup(JobController):
         tell)."""
         from handstudio.engine.fit.warmup import kernels_cached
 
-        if self.running or kernels_cached() is not False:
-            if not self.running:
-                self.state = "not needed"
+        if self.running:
+            return False
+        if kernels_cached() is not False:
+            self.state.set_kernels("cached")
             return False
         return self.start()
 
@@ -38,24 +44,25 @@ class KernelWarmup(JobController):
         return workers.WarmupWorker()
 
     def on_started(self) -> None:
-        self.state = "running"
-        self.window.status_label.setText(COMPILING)
+        self.state.set_kernels("compiling")
+        self.status.set_background("compile", COMPILING)
 
     def on_returned(self, seconds) -> None:
-        self.state, self.seconds = "done", seconds
-        text = "Fitting kernels compiled" + (f" in {seconds:.0f} s" if seconds else "")
-        self.window.statusBar().showMessage(text, 10000)
+        self.seconds = seconds
+        self.status.record("", "Fitting kernels compiled" + (f" in {seconds:.0f} s"
+                                                            if seconds else ""))
+        self.state.set_kernels("ready")
 
     def on_errored(self, message: str) -> None:
         # not fatal: the first fit compiles them itself
-        self.state = "failed"
-        self.window.statusBar().showMessage(
-            f"Compiling the fitting kernels failed ({message.splitlines()[0]}); the first "
-            f"fit compiles them", 10000)
+        self.status.say(f"Compiling the fitting kernels failed "
+                        f"({message.splitlines()[0]}); the first fit compiles them")
+        self.state.set_kernels("failed")
 
     def on_aborted(self) -> None:
-        self.state = None
+        self.state.set_kernels("unknown")
 
     def on_ended(self) -> None:
-        if self.window.status_label.text() == COMPILING:
-            self.window.status_label.setText("")
+        self.status.set_background("compile", None)
+        if self.state.kernels == "compiling":
+            self.state.set_kernels("unknown")

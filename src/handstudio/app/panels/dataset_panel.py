@@ -1,7 +1,8 @@
 """The dataset panel: subjects (name, group, frames, fit error) and their frames as a tree.
 
 It shows an app.session.Session and emits `frame_selected(subject, frame)` /
-`subject_selected(subject)` (indices); the main window loads and shows the frame. Its
+`subject_selected(subject)` (indices): a click here is one of the linked selection's
+places (app.controllers.dataset), which loads and shows the frame. Its
 "Fit all subjects..." button emits `fit_all_requested` (app.controllers.fit_all).
 """
 from __future__ import annotations
@@ -90,10 +91,17 @@ class DatasetPanel(QtWidgets.QWidget):
             return item.child(frame)
         return item
 
-    def select(self, subject: int, frame: int = -1, emit: bool = True) -> None:
-        """Make (subject, frame) current (frame -1: the subject row)."""
-        item = self._item(subject, frame)
+    def select(self, subject, frame: int = -1, emit: bool = True) -> None:
+        """Make (subject, frame) current (frame -1: the subject row; subject None: none)."""
+        item = None if subject is None else self._item(subject, frame)
         if item is None:
+            if subject is None:
+                self._quiet = True
+                try:
+                    self.tree.setCurrentItem(None)
+                    self.tree.clearSelection()
+                finally:
+                    self._quiet = False
             return
         self._quiet = not emit
         try:

@@ -125,6 +125,12 @@ class FitPanel(QtWidgets.QWidget):
             if key in choices:
                 self._choice_boxes[key].setChecked(bool(choices[key]))
 
+    def reset_subject_choices(self) -> None:
+        """Another subject is selected: the pose set by hand was for the one before, so
+        the fit starts from the automatic alignment again."""
+        self.use_pose_check.setChecked(False)
+        self.every_frame_check.setChecked(False)
+
     def use_this_pose(self) -> None:
         """The pose was set by hand (a handle, auto align): the fit starts from it."""
         self.use_pose_check.setChecked(True)

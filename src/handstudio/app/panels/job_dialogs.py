@@ -1,5 +1,7 @@
 """The dialogs that start a dataset job: Fit all subjects (a results folder, where to run)
-and Train model on dataset (K, the schedule, where to run).
+and Train model on dataset (K, the schedule, where to run, the model file and its
+checkpoint); and the window's small dialogs: `choose` (a question with named answers:
+add or replace), the job log (`LogDialog`) and the keyboard shortcuts (`ShortcutsDialog`).
 
 `ClusterBox` is the one "where to run" choice both show (app.session.ClusterChoice): the
 threads of this machine (training only), a local Dask cluster of N worker processes, or a
@@ -154,10 +156,21 @@ class FitAllDialog(_JobDialog):
         self.choice()
 
 
-class TrainDialog(_JobDialog):
-    """Train model on dataset: K, a schedule of `schedules` ({name: label}), where to run."""
+def _file_row(edit: QtWidgets.QLineEdit, browse) -> QtWidgets.QHBoxLayout:
+    button = QtWidgets.QPushButton("Browse...")
+    button.clicked.connect(browse)
+    row = QtWidgets.QHBoxLayout()
+    row.addWidget(edit, 1)
+    row.addWidget(button)
+    return row
 
-    def __init__(self, choice: ClusterChoice, schedules: dict, K: int = 3, parent=None):
+
+class TrainDialog(_JobDialog):
+    """Train model on dataset: K, a schedule of `schedules` ({name: label}), where to run,
+    the file the learned model is saved to (`out`) and the checkpoint it resumes from."""
+
+    def __init__(self, choice: ClusterChoice, schedules: dict, K: int = 3, out: str = "",
+                 checkpoint: str = "", parent=None):
         super().__init__("Train model on dataset", parent)
         self.k_spin = QtWidgets.QSpinBox()
         self.k_spin.setRange(1, 12)
@@ -167,8 +180,42 @@ class TrainDialog(_JobDialog):
         for name, label in schedules.items():
             self.schedule_combo.addItem(label, name)
         self.form.addRow("Schedule:", self.schedule_combo)
+        self.out_edit = QtWidgets.QLineEdit(out)
+        self.out_edit.setPlaceholderText("MODEL.npz (the learned model is also the session's)")
+        self.form.addRow("Save the model to:", _file_row(self.out_edit, self.browse_out))
+        self.checkpoint_edit = QtWidgets.QLineEdit(checkpoint)
+        self.checkpoint_edit.setPlaceholderText("written after every LocalOpt; a cancelled "
+                                                "training resumes from it")
+        self.form.addRow("Checkpoint:", _file_row(self.checkpoint_edit, self.browse_checkpoint))
+        self.out_edit.textEdited.connect(self._out_edited)
+        self._checkpoint_follows = True
+        self.checkpoint_edit.textEdited.connect(self._checkpoint_edited)
         self.cluster = ClusterBox(choice, threads=True)
         self.finish_layout(self.cluster)
+        self.resize(620, self.sizeHint().height())
+
+    def _out_edited(self, text: str) -> None:
+        if self._checkpoint_follows and text.strip():
+            self.checkpoint_edit.setText(text.strip() + ".checkpoint.npz")
+
+    def _checkpoint_edited(self, _text: str) -> None:
+        self._checkpoint_follows = False
+
+    def browse_out(self) -> None:
+        path, _ = QtWidgets.QFileDialog.getSaveFileName(self, "Save the learned model",
+                                                        self.out_edit.text(),
+                                                        "Model file (*.npz)")
+        if path:
+            self.out_edit.setText(path)
+            self._out_edited(path)
+
+    def browse_checkpoint(self) -> None:
+        path, _ = QtWidgets.QFileDialog.getSaveFileName(self, "Checkpoint",
+                                                        self.checkpoint_edit.text(),
+                                                        "Checkpoint (*.npz)")
+        if path:
+            self.checkpoint_edit.setText(path)
+            self._checkpoint_follows = False
 
     def schedules(self) -> list:
         return [self.schedule_combo.itemData(i) for i in range(self.schedule_combo.count())]
@@ -182,15 +229,82 @@ class TrainDialog(_JobDialog):
             self.cluster.set_choice(choice)
 
     def values(self) -> dict:
-        """{"K", "schedule", "choice"} as chosen."""
+        """{"K", "schedule", "choice", "out", "checkpoint"} as chosen ("": none)."""
         return {"K": self.k_spin.value(), "schedule": self.schedule_combo.currentData(),
-                "choice": self.cluster.choice()}
+                "choice": self.cluster.choice(), "out": self.out_edit.text().strip(),
+                "checkpoint": self.checkpoint_edit.text().strip()}
 
     def check(self) -> None:
         self.cluster.choice()
+        out = self.out_edit.text().strip()
+        if out and not out.lower().endswith(".npz"):
+            raise HandStudioError(f"{out}: a model file is a .npz file")
+        if out and Path(out).is_dir():
+            raise HandStudioError(f"{out}: is a folder; name a .npz file")
 
 
 def dialog_accepted(dialog: QtWidgets.QDialog) -> bool:
     """exec() the dialog (modal); True when OK was pressed (tests replace exec)."""
     return dialog.exec() == QtWidgets.QDialog.Accepted
 
+
+
+ADD, REPLACE = "Add", "Replace"
+
+
+def choose(parent, title: str, text: str, answers: list, default: str):
+    """Ask a question whose answers are named (buttons `answers`, plus Cancel); the answer
+    chosen, or None for Cancel. (Tests replace it.)"""
+    box = QtWidgets.QMessageBox(QtWidgets.QMessageBox.Question, title, text,
+                                QtWidgets.QMessageBox.Cancel, parent)
+    buttons = {box.addButton(a, QtWidgets.QMessageBox.AcceptRole): a for a in answers}
+    for b, a in buttons.items():
+        if a == default:
+            box.setDefaultButton(b)
+    box.exec()
+    return buttons.get(box.clickedButton())
+
+
+class LogDialog(QtWidgets.QDialog):
+    """The job log: every job's start, phases and outcome (app.state.StatusModel.log)."""
+
+    def __init__(self, parent=None):
+        super().__init__(parent)
+        self.setWindowTitle("Job log")
+        self.text = QtWidgets.QPlainTextEdit()
+        self.text.setReadOnly(True)
+        self.text.setLineWrapMode(QtWidgets.QPlainTextEdit.NoWrap)
+        box = QtWidgets.QDialogButtonBox(QtWidgets.QDialogButtonBox.Close)
+        box.rejected.connect(self.reject)
+        layout = QtWidgets.QVBoxLayout(self)
+        layout.addWidget(self.text)
+        layout.addWidget(box)
+        self.resize(760, 420)
+
+    def set_text(self, text: str) -> None:
+        self.text.setPlainText(text)
+        self.text.verticalScrollBar().setValue(self.text.verticalScrollBar().maximum())
+
+
+class ShortcutsDialog(QtWidgets.QDialog):
+    """Help > Keyboard shortcuts: [(menu, action text, shortcut)] in a table."""
+
+    def __init__(self, rows, parent=None):
+        super().__init__(parent)
+        self.setWindowTitle("Keyboard shortcuts")
+        table = QtWidgets.QTableWidget(len(rows), 3)
+        table.setHorizontalHeaderLabels(["Menu", "Command", "Shortcut"])
+        table.verticalHeader().setVisible(False)
+        table.setEditTriggers(QtWidgets.QAbstractItemView.NoEditTriggers)
+        for r, row in enumerate(rows):
+            for c, text in enumerate(row):
+                table.setItem(r, c, QtWidgets.QTableWidgetItem(text))
+        table.resizeColumnsToContents()
+        table.horizontalHeader().setStretchLastSection(True)
+        self.table = table
+        box = QtWidgets.QDialogButtonBox(QtWidgets.QDialogButtonBox.Close)
+        box.rejected.connect(self.reject)
+        layout = QtWidgets.QVBoxLayout(self)
+        layout.addWidget(table)
+        layout.addWidget(box)
+        self.resize(520, 560)

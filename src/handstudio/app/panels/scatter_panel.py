@@ -1,18 +1,36 @@
-"""Shape coefficients of every subject as a clickable scatter (the paper's Fig. 6).
+"""The subjects' shape space (the paper's Fig. 6 and beyond): every subject with a shape
+beta as a marker, on the axes chosen (app.state.ScatterAxes):
 
-Points: one per subject with a beta; axes: two chosen beta components or the first two
-principal directions of the betas; marker size grows with beta_1 (the subject's size);
-colour by group. Clicking a point emits `subject_clicked(subject index)`.
+    beta_i against beta_j     two components (1-based, as the paper's beta_1..beta_K)
+    principal directions      the first two principal directions of the subjects' betas
+    scatter matrix            every pair beta_i, beta_j (i < j) in a grid, for K <= 5
+
+Marker size grows with beta_1 (the subject's size), colour by group in the order the
+dataset lists them; the legend is a row of its own under the plot, never on the data.
+Hovering a marker names the subject; clicking one emits `subject_clicked(subject index)`
+(the window's linked selection: app.controllers.dataset), and the selected subject is
+ringed (set_selected). The axes' choice is emitted as `axes_changed(ScatterAxes)` (the app
+state keeps it, and a project saves it); `enlarge_toggled(bool)` asks for the whole window.
 """
 from __future__ import annotations
+
+import html
 
 import numpy as np
 import pyqtgraph as pg
 from PySide6 import QtCore, QtWidgets
 
+from handstudio.app.state import ScatterAxes
+
 GROUP_COLORS = [(230, 90, 90), (90, 160, 240), (120, 210, 120), (240, 190, 70),
                 (190, 120, 230), (90, 210, 210), (240, 140, 190), (180, 180, 180)]
+BACKGROUND = (40, 42, 50)
 PCA = "principal directions"
+PAIR = "beta_i against beta_j"
+MATRIX = "scatter matrix (K <= 5)"
+MODES = {"pair": PAIR, "pca": PCA, "matrix": MATRIX}
+MATRIX_MAX_K = 5
+NO_GROUP = "no group"
 
 
 def principal_axes(B: np.ndarray) -> np.ndarray:
@@ -28,8 +46,22 @@ def principal_axes(B: np.ndarray) -> np.ndarray:
     return out
 
 
+def group_colors(groups) -> dict:
+    """{label: (r, g, b)} for the groups in the order they first appear (as the dataset
+    lists its subjects); subjects without a group are NO_GROUP, grey."""
+    out = {}
+    for g in groups:
+        label = NO_GROUP if g in (None, "") else str(g)
+        if label not in out:
+            out[label] = (150, 150, 150) if label == NO_GROUP else \
+                GROUP_COLORS[sum(k != NO_GROUP for k in out) % len(GROUP_COLORS)]
+    return out
+
+
 class ScatterPanel(QtWidgets.QWidget):
     subject_clicked = QtCore.Signal(int)
+    axes_changed = QtCore.Signal(object)          # app.state.ScatterAxes
+    enlarge_toggled = QtCore.Signal(bool)
 
     def __init__(self, parent=None):
         super().__init__(parent)
@@ -37,90 +69,252 @@ class ScatterPanel(QtWidgets.QWidget):
         layout.setContentsMargins(4, 4, 4, 4)
         row = QtWidgets.QHBoxLayout()
         self.mode_combo = QtWidgets.QComboBox()
-        self.mode_combo.addItems([PCA, "two components"])
+        for key, label in MODES.items():
+            self.mode_combo.addItem(label, key)
         self.x_spin = QtWidgets.QSpinBox()
         self.x_spin.setPrefix("x: beta_")
         self.y_spin = QtWidgets.QSpinBox()
         self.y_spin.setPrefix("y: beta_")
+        self.enlarge_button = QtWidgets.QToolButton()
+        self.enlarge_button.setText("Enlarge")
+        self.enlarge_button.setCheckable(True)
+        self.enlarge_button.setToolTip("Show the plot over the whole window (again: back "
+                                       "into its dock)")
+        row.addWidget(QtWidgets.QLabel("Axes"))
         for w in (self.mode_combo, self.x_spin, self.y_spin):
             row.addWidget(w)
+        row.addStretch(1)
+        row.addWidget(self.enlarge_button)
         layout.addLayout(row)
-        self.plot = pg.PlotWidget(background=(40, 42, 50))
-        self.plot.showGrid(x=True, y=True, alpha=0.25)
-        for side in ("bottom", "left"):     # beta is unitless: no "(x0.001)" rescaling
-            self.plot.getAxis(side).enableAutoSIPrefix(False)
-        self.plot.addLegend(offset=(10, 10))
-        layout.addWidget(self.plot, 1)
-        self.mode_combo.currentIndexChanged.connect(self._mode_changed)
-        self.x_spin.valueChanged.connect(self._redraw)
-        self.y_spin.valueChanged.connect(self._redraw)
-        self.items: list = []
+        self.graphics = pg.GraphicsLayoutWidget()
+        self.graphics.setBackground(BACKGROUND)
+        layout.addWidget(self.graphics, 1)
+        self.legend = QtWidgets.QLabel()
+        self.legend.setTextFormat(QtCore.Qt.RichText)
+        self.legend.setWordWrap(True)
+        layout.addWidget(self.legend)
+        self.note = QtWidgets.QLabel()
+        self.note.setWordWrap(True)
+        self.note.setStyleSheet("color: gray")
+        layout.addWidget(self.note)
+        self.mode_combo.currentIndexChanged.connect(self._controls_changed)
+        self.x_spin.valueChanged.connect(self._controls_changed)
+        self.y_spin.valueChanged.connect(self._controls_changed)
+        self.enlarge_button.toggled.connect(self.enlarge_toggled)
+        self.items: list = []                 # the ScatterPlotItems (one per group and cell)
+        self.plots: list = []                 # the PlotItems (one, or the matrix's cells)
         self.subjects: list = []
+        self.names: list = []
         self.betas = np.zeros((0, 1))
         self.groups: list = []
         self.coords = np.zeros((0, 2))
         self.selected = None
-        self._mode_changed()
-
-    def _mode_changed(self, *_a) -> None:
-        """The component spins apply only to "two components" (greyed out otherwise)."""
-        on = self.mode_combo.currentText() != PCA
-        self.x_spin.setEnabled(on)
-        self.y_spin.setEnabled(on)
+        self._axes = ScatterAxes()
+        self._K = 1
+        self._quiet = False
+        self._sync_controls()
         self._redraw()
 
-    def set_data(self, subjects, betas, groups) -> None:
-        """subjects: their indices in the session; betas (n, K); groups: labels or None."""
+    # ---- data and choices --------------------------------------------------------------
+    @property
+    def plot(self):
+        """The (first) plot: a PlotItem (its axes, labels and items)."""
+        return self.plots[0] if self.plots else None
+
+    def set_data(self, subjects, betas, groups, names=None) -> None:
+        """subjects: their indices in the session; betas (n, K); groups: labels or None;
+        names: the subjects' names (the hover)."""
         self.subjects = [int(s) for s in subjects]
         b = np.asarray(betas, float)
-        self.betas = b.reshape(len(self.subjects), -1) if len(self.subjects) else np.zeros((0, 1))
+        n = len(self.subjects)
+        self.betas = b.reshape(n, -1) if n else np.zeros((0, max(b.shape[-1] if b.ndim else 1, 1)))
         self.groups = list(groups)
-        K = self.betas.shape[1] if len(self.betas) else 1
-        for spin, v in ((self.x_spin, 2), (self.y_spin, 3)):
-            blocked = spin.blockSignals(True)
-            spin.setRange(1, max(1, K))
-            spin.setValue(min(v, K))
-            spin.blockSignals(blocked)
+        self.names = list(names) if names is not None else [f"subject {s + 1}"
+                                                          for s in self.subjects]
+        self._K = self.betas.shape[1] if n else max(self.betas.shape[1], 1)
+        self._sync_controls()
+        self._redraw()
+
+    def set_axes(self, axes: ScatterAxes) -> None:
+        """Show `axes` (a project's, or the state's) without emitting axes_changed."""
+        self._axes = axes
+        self._sync_controls()
         self._redraw()
 
     def axes(self):
-        if self.mode_combo.currentText() == PCA:
+        """(x, y) of the plot: component numbers (1-based), or PCA for both."""
+        if self._axes.mode == "pca":
             return PCA, PCA
         return self.x_spin.value(), self.y_spin.value()
 
-    def _redraw(self, *_a) -> None:
-        self.plot.clear()
-        self.items = []
-        n = len(self.subjects)
+    def set_selected(self, subject) -> None:
+        """Ring the subject (a session index) selected elsewhere (None: none)."""
+        if subject != self.selected:
+            self.selected = subject
+            self._draw_selection()
+
+    def set_enlarged(self, on: bool) -> None:
+        blocked = self.enlarge_button.blockSignals(True)
+        self.enlarge_button.setChecked(bool(on))
+        self.enlarge_button.setText("Back to the dock" if on else "Enlarge")
+        self.enlarge_button.blockSignals(blocked)
+
+    def _sync_controls(self) -> None:
+        """The combo and spins show self._axes, within 1..K."""
+        self._quiet = True
+        try:
+            K = self._K
+            self.mode_combo.setCurrentIndex(self.mode_combo.findData(self._axes.mode))
+            for spin, v in ((self.x_spin, self._axes.x), (self.y_spin, self._axes.y)):
+                spin.setRange(1, max(1, K))
+                spin.setValue(min(max(v, 1), K))
+            pair = self._axes.mode == "pair"
+            self.x_spin.setEnabled(pair and K >= 2)
+            self.y_spin.setEnabled(pair and K >= 2)
+        finally:
+            self._quiet = False
+
+    def _controls_changed(self, *_a) -> None:
+        if self._quiet:
+            return
+        mode = self.mode_combo.currentData()
+        x, y = self.x_spin.value(), self.y_spin.value()
+        if mode == "pair" and self._K >= 2 and x == y:     # the same axis twice: the next one
+            y = x % self._K + 1
+        self._axes = ScatterAxes(mode, x, y)
+        self._sync_controls()
+        self._redraw()
+        self.axes_changed.emit(self._axes)
+
+    # ---- drawing ----------------------------------------------------------------------
+    def _new_plot(self, row: int, col: int, xlabel: str, ylabel: str):
+        p = self.graphics.addPlot(row=row, col=col)
+        p.showGrid(x=True, y=True, alpha=0.25)
+        for side in ("bottom", "left"):     # beta is unitless: no "(x0.001)" rescaling
+            p.getAxis(side).enableAutoSIPrefix(False)
+        p.setLabel("bottom", xlabel)
+        p.setLabel("left", ylabel)
+        p.getAxis("left").setWidth(58)
+        p.setMenuEnabled(False)
+        self.plots.append(p)
+        return p
+
+    def _message(self, text: str) -> None:
+        p = self._new_plot(0, 0, "", "")
+        p.hideAxis("bottom")
+        p.hideAxis("left")
+        p.showGrid(x=False, y=False)
+        t = pg.TextItem(text, color=(210, 210, 210), anchor=(0.5, 0.5))
+        p.addItem(t)
+        t.setPos(0, 0)
+        p.setXRange(-1, 1)
+        p.setYRange(-1, 1)
+
+    def _redraw(self) -> None:
+        self.graphics.clear()
+        self.items, self.plots = [], []
+        self._rings = []
+        n, K, mode = len(self.subjects), self._K, self._axes.mode
+        self.note.setText("")
+        self._legend()
         if n == 0:
             self.coords = np.zeros((0, 2))
+            self._message("No subject has a shape yet.\nFit subjects (Fit all subjects) or "
+                          "train a model:\neach subject's beta shows here.")
             return
-        if self.mode_combo.currentText() == PCA:
+        if K < 2:
+            self.coords = np.zeros((0, 2))
+            self._message("This model has one shape coefficient (K = 1, beta_1: the size)."
+                          "\nOpen or train a model with K >= 2 to compare shapes.")
+            return
+        if mode == "pca":
+            if n < 2:
+                self.coords = np.zeros((0, 2))
+                self._message("Principal directions need two or more subjects.")
+                return
             self.coords = principal_axes(self.betas)
-            self.plot.setLabel("bottom", "principal direction 1")
-            self.plot.setLabel("left", "principal direction 2")
+            p = self._new_plot(0, 0, "principal direction 1 of beta",
+                               "principal direction 2 of beta")
+            self._scatter(p, self.coords)
+            self.note.setText("Principal directions of the subjects' betas (centred).")
+        elif mode == "matrix" and K <= MATRIX_MAX_K:
+            self.coords = self.betas[:, [0, 1]]
+            for j in range(1, K):
+                for i in range(j):
+                    p = self._new_plot(j - 1, i, f"beta_{i + 1}" if j == K - 1 else "",
+                                       f"beta_{j + 1}" if i == 0 else "")
+                    self._scatter(p, self.betas[:, [i, j]])
         else:
+            if mode == "matrix":
+                self.note.setText(f"A scatter matrix shows K <= {MATRIX_MAX_K} components "
+                                  f"(this model has K = {K}): two of them instead.")
             i, j = self.x_spin.value() - 1, self.y_spin.value() - 1
             self.coords = self.betas[:, [i, j]]
-            self.plot.setLabel("bottom", f"beta_{i + 1}")
-            self.plot.setLabel("left", f"beta_{j + 1}")
+            p = self._new_plot(0, 0, f"beta_{i + 1}", f"beta_{j + 1}")
+            self._scatter(p, self.coords)
+        self._draw_selection()
+
+    def _sizes(self) -> np.ndarray:
         b1 = self.betas[:, 0]
-        span = max(float(np.ptp(b1)), 1e-9)
-        sizes = 8.0 + 14.0 * (b1 - b1.min()) / span
-        labels = sorted({str(g) for g in self.groups})
-        for gi, label in enumerate(labels):
-            idx = [k for k, g in enumerate(self.groups) if str(g) == label]
-            color = GROUP_COLORS[gi % len(GROUP_COLORS)]
+        span = float(np.ptp(b1)) if len(b1) else 0.0
+        if span < 1e-9:
+            return np.full(len(b1), 13.0)
+        return 8.0 + 14.0 * (b1 - b1.min()) / span
+
+    def _scatter(self, plot, xy) -> None:
+        sizes = self._sizes()
+        colors = group_colors(self.groups)
+        labels = [NO_GROUP if g in (None, "") else str(g) for g in self.groups]
+        for label, color in colors.items():
+            idx = [k for k, g in enumerate(labels) if g == label]
             item = pg.ScatterPlotItem(
-                x=self.coords[idx, 0], y=self.coords[idx, 1], size=sizes[idx],
+                x=xy[idx, 0], y=xy[idx, 1], size=sizes[idx],
                 brush=pg.mkBrush(*color, 220), pen=pg.mkPen(255, 255, 255, 120),
-                data=[self.subjects[k] for k in idx], name="no group" if label == "None" else label,
-                hoverable=True, tip=None)
+                data=[self.subjects[k] for k in idx], hoverable=True, tip=self._tip,
+                hoverPen=pg.mkPen(255, 255, 255, 255, width=2))
             item.sigClicked.connect(self._on_click)
-            self.plot.addItem(item)
+            plot.addItem(item)
             self.items.append(item)
+        ring = pg.ScatterPlotItem(size=30, symbol="o", pen=pg.mkPen(255, 255, 255, width=2.5),
+                                  brush=None)
+        ring.setZValue(-1)
+        plot.addItem(ring)
+        self._rings.append((ring, xy))
+        pad = np.maximum(0.08 * np.ptp(xy, axis=0), 0.05)
+        lo, hi = xy.min(0) - pad, xy.max(0) + pad
+        plot.setXRange(lo[0], hi[0], padding=0)
+        plot.setYRange(lo[1], hi[1], padding=0)
+
+    def _draw_selection(self) -> None:
+        k = self.subjects.index(self.selected) if self.selected in self.subjects else None
+        for ring, xy in getattr(self, "_rings", []):
+            if k is None:
+                ring.setData([], [])
+            else:
+                ring.setData([xy[k, 0]], [xy[k, 1]])
+
+    def _legend(self) -> None:
+        colors = group_colors(self.groups)
+        if not self.subjects:
+            self.legend.setText("")
+            return
+        parts = [f'<span style="color: rgb{c}">&#9679;</span>&nbsp;{html.escape(label)}'
+                 for label, c in colors.items()]
+        self.legend.setText("Groups: " + " &nbsp;&nbsp; ".join(parts)
+                            + " &nbsp;&nbsp; <span style='color: gray'>marker size: "
+                              "beta_1 (the hand's size); hover a marker for its name</span>")
+
+    def _tip(self, x=0.0, y=0.0, data=None) -> str:
+        try:
+            k = self.subjects.index(int(data))
+        except (TypeError, ValueError):
+            return ""
+        group = self.groups[k] if self.groups[k] not in (None, "") else NO_GROUP
+        betas = ", ".join(f"{v:.3f}" for v in self.betas[k])
+        return f"{self.names[k]} ({group})\nbeta = ({betas})"
 
     def _on_click(self, _item, points, _ev=None) -> None:
         if len(points):
             self.selected = int(points[0].data())
+            self._draw_selection()
             self.subject_clicked.emit(self.selected)

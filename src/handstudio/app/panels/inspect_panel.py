@@ -1,0 +1,242 @@
+"""Fit inspection: every fitted subject's and frame's errors in one sortable table, and the
+residual histogram of the selection.
+
+The table has a row per frame (or, with "Rows: subjects", per subject) of every fitted
+subject: RMSE, MAE and the share of points within 5 mm (engine.fit.result.error_stats over
+the frame's point-to-surface distances, as the fit's report). Clicking a column header
+sorts by it; "Worst frame" selects the frame with the largest RMSE. Clicking a row emits
+`frame_clicked(subject, frame)` (frame -1: the subject's row), the window's linked
+selection; set_selected() marks the row of the selection made elsewhere and shows its
+residuals in the histogram (points per 0.5 mm bin, the 5 mm mark drawn).
+"""
+from __future__ import annotations
+
+import numpy as np
+import pyqtgraph as pg
+from PySide6 import QtCore, QtWidgets
+
+COLUMNS = ("Subject", "Frame", "Points", "RMSE (mm)", "MAE (mm)", "Within 5 mm (%)")
+SUBJECT_ROLE = QtCore.Qt.UserRole
+FRAME_ROLE = QtCore.Qt.UserRole + 1
+BIN_MM = 0.5
+MARK_MM = 5.0
+
+
+def frame_errors(result) -> list:
+    """[(frame, points, rmse_mm, mae_mm, within_5mm)] of a FitResult's frames."""
+    from handstudio.engine.fit.result import error_stats
+
+    out = []
+    for f, d in enumerate(result.distances):
+        st = error_stats([d])
+        out.append((f, st["n_points"], st["rmse_mm"], st["mae_mm"],
+                    st.get("within_5mm", float("nan"))))
+    return out
+
+
+class _Number(QtWidgets.QTableWidgetItem):
+    """A table cell that sorts by its number and shows it rounded."""
+
+    def __init__(self, value, digits: int = 2):
+        super().__init__(f"{value:.{digits}f}" if isinstance(value, float) else str(value))
+        self.value = float(value)
+        self.setTextAlignment(QtCore.Qt.AlignRight | QtCore.Qt.AlignVCenter)
+
+    def __lt__(self, other):
+        if isinstance(other, _Number):
+            return self.value < other.value
+        return super().__lt__(other)
+
+
+class InspectPanel(QtWidgets.QWidget):
+    frame_clicked = QtCore.Signal(int, int)
+    enlarge_toggled = QtCore.Signal(bool)
+
+    def __init__(self, parent=None):
+        super().__init__(parent)
+        layout = QtWidgets.QVBoxLayout(self)
+        layout.setContentsMargins(4, 4, 4, 4)
+        row = QtWidgets.QHBoxLayout()
+        self.rows_combo = QtWidgets.QComboBox()
+        self.rows_combo.addItem("Rows: frames", "frames")
+        self.rows_combo.addItem("Rows: subjects", "subjects")
+        self.worst_button = QtWidgets.QPushButton("Worst frame")
+        self.worst_button.setToolTip("Select the frame with the largest RMSE")
+        self.enlarge_button = QtWidgets.QToolButton()
+        self.enlarge_button.setText("Enlarge")
+        self.enlarge_button.setCheckable(True)
+        self.enlarge_button.setToolTip("Show the table and histogram over the whole window")
+        row.addWidget(self.rows_combo)
+        row.addWidget(self.worst_button)
+        row.addStretch(1)
+        row.addWidget(self.enlarge_button)
+        layout.addLayout(row)
+        split = QtWidgets.QSplitter(QtCore.Qt.Vertical)
+        self.table = QtWidgets.QTableWidget(0, len(COLUMNS))
+        self.table.setHorizontalHeaderLabels(COLUMNS)
+        self.table.verticalHeader().setVisible(False)
+        self.table.setSelectionBehavior(QtWidgets.QAbstractItemView.SelectRows)
+        self.table.setSelectionMode(QtWidgets.QAbstractItemView.SingleSelection)
+        self.table.setEditTriggers(QtWidgets.QAbstractItemView.NoEditTriggers)
+        self.table.setSortingEnabled(True)
+        header = self.table.horizontalHeader()
+        header.setSectionResizeMode(0, QtWidgets.QHeaderView.Stretch)
+        for c in range(1, len(COLUMNS)):
+            header.setSectionResizeMode(c, QtWidgets.QHeaderView.ResizeToContents)
+        split.addWidget(self.table)
+        self.histogram = pg.PlotWidget(background=(40, 42, 50))
+        self.histogram.setLabel("bottom", "residual (mm)")
+        self.histogram.setLabel("left", "points")
+        self.histogram.showGrid(x=True, y=True, alpha=0.25)
+        for side in ("bottom", "left"):
+            self.histogram.getAxis(side).enableAutoSIPrefix(False)
+        self.histogram.setMenuEnabled(False)
+        split.addWidget(self.histogram)
+        split.setSizes([300, 260])
+        layout.addWidget(split, 1)
+        self.caption = QtWidgets.QLabel("No fitted subject yet.")
+        self.caption.setWordWrap(True)
+        layout.addWidget(self.caption)
+        self.rows_combo.currentIndexChanged.connect(self._fill)
+        self.worst_button.clicked.connect(self.select_worst)
+        self.table.itemSelectionChanged.connect(self._on_row)
+        self.enlarge_button.toggled.connect(self.enlarge_toggled)
+        self.subjects: list = []
+        self.rows: list = []             # (subject, frame or -1, name, points, rmse, mae, w5)
+        self.selected = None
+        self._quiet = False
+
+    # ---- data --------------------------------------------------------------------------
+    def set_subjects(self, subjects) -> None:
+        """The session's subjects (app.session.SubjectEntry); the fitted ones are listed."""
+        self.subjects = list(subjects)
+        self._fill()
+
+    def _fill(self, *_a) -> None:
+        by_frame = self.rows_combo.currentData() == "frames"
+        self.rows = []
+        for si, s in enumerate(self.subjects):
+            if s.result is None:
+                continue
+            if by_frame:
+                for f, n, rmse, mae, w5 in frame_errors(s.result):
+                    self.rows.append((si, f, s.name, n, rmse, mae, w5))
+            else:
+                r = s.result.report
+                self.rows.append((si, -1, s.name, int(r.get("n_points", 0)),
+                                  float(r.get("rmse_mm", float("nan"))),
+                                  float(r.get("mae_mm", float("nan"))),
+                                  float(r.get("within_5mm", float("nan")))))
+        self._quiet = True
+        try:
+            self.table.setSortingEnabled(False)
+            self.table.setRowCount(len(self.rows))
+            for k, (si, f, name, n, rmse, mae, w5) in enumerate(self.rows):
+                cells = [QtWidgets.QTableWidgetItem(name),
+                         _Number(f + 1) if f >= 0 else QtWidgets.QTableWidgetItem("all"),
+                         _Number(n), _Number(rmse), _Number(mae), _Number(100.0 * w5, 1)]
+                for c, item in enumerate(cells):
+                    item.setData(SUBJECT_ROLE, si)
+                    item.setData(FRAME_ROLE, f)
+                    self.table.setItem(k, c, item)
+            self.table.setSortingEnabled(True)
+        finally:
+            self._quiet = False
+        self.worst_button.setEnabled(bool(self.rows))
+        self._mark_selected()
+        self._draw_histogram()
+
+    # ---- selection ---------------------------------------------------------------------
+    def set_selected(self, selection) -> None:
+        """(subject, frame) selected elsewhere (None: nothing)."""
+        self.selected = selection
+        self._mark_selected()
+        self._draw_histogram()
+
+    def _row_of(self, selection):
+        if selection is None:
+            return None
+        si, fi = selection
+        best = None
+        for r in range(self.table.rowCount()):
+            item = self.table.item(r, 0)
+            s, f = item.data(SUBJECT_ROLE), item.data(FRAME_ROLE)
+            if s == si and (f == fi or f == -1):
+                return r
+            if s == si and best is None:
+                best = r
+        return best
+
+    def _mark_selected(self) -> None:
+        r = self._row_of(self.selected)
+        self._quiet = True
+        try:
+            if r is None:
+                self.table.clearSelection()
+            else:
+                self.table.selectRow(r)
+                self.table.scrollToItem(self.table.item(r, 0))
+        finally:
+            self._quiet = False
+
+    def _on_row(self) -> None:
+        if self._quiet:
+            return
+        items = self.table.selectedItems()
+        if items:
+            self.frame_clicked.emit(int(items[0].data(SUBJECT_ROLE)),
+                                    int(items[0].data(FRAME_ROLE)))
+
+    def worst(self):
+        """(subject, frame) of the largest RMSE among the frames, or None."""
+        best = None
+        for s in range(len(self.subjects)):
+            res = self.subjects[s].result
+            if res is None:
+                continue
+            for f, _n, rmse, _m, _w in frame_errors(res):
+                if np.isfinite(rmse) and (best is None or rmse > best[0]):
+                    best = (rmse, s, f)
+        return None if best is None else (best[1], best[2])
+
+    def select_worst(self) -> None:
+        w = self.worst()
+        if w is not None:
+            self.frame_clicked.emit(*w)
+
+    # ---- the histogram -----------------------------------------------------------------
+    def _draw_histogram(self) -> None:
+        p = self.histogram
+        p.clear()
+        sel = self.selected
+        entry = self.subjects[sel[0]] if sel is not None and 0 <= sel[0] < len(self.subjects) \
+            else None
+        res = None if entry is None else entry.result
+        if res is None:
+            self.caption.setText("Select a fitted subject (the table, the Dataset dock or the "
+                                 "shape-space plot) for its residuals." if self.rows else
+                                 "No fitted subject yet: Fit (Ctrl+Return) or Fit all "
+                                 "subjects.")
+            return
+        fi = sel[1]
+        frames = [fi] if 0 <= fi < res.n_frames else list(range(res.n_frames))
+        d = 1000.0 * np.concatenate([np.asarray(res.distances[f], float).ravel()
+                                     for f in frames]) if frames else np.zeros(0)
+        if not len(d):
+            self.caption.setText(f"{entry.name}: no points.")
+            return
+        top = max(MARK_MM * 2, float(np.percentile(d, 99.5)))
+        edges = np.arange(0.0, top + BIN_MM, BIN_MM)
+        counts, edges = np.histogram(np.clip(d, 0, edges[-1]), bins=edges)
+        p.addItem(pg.BarGraphItem(x0=edges[:-1], x1=edges[1:], height=counts,
+                                  brush=(120, 200, 255, 200), pen=pg.mkPen(40, 42, 50)))
+        p.addItem(pg.InfiniteLine(MARK_MM, angle=90, pen=pg.mkPen((240, 190, 70), width=2,
+                                                                   style=QtCore.Qt.DashLine)))
+        p.setXRange(0, edges[-1], padding=0.02)
+        p.setYRange(0, max(1, counts.max()) * 1.08, padding=0)
+        rmse = float(np.sqrt(np.mean(d ** 2)))
+        where = f"frame {fi + 1}" if len(frames) == 1 and res.n_frames > 1 or \
+            (len(frames) == 1 and fi >= 0) else f"{len(frames)} frames"
+        self.caption.setText(f"{entry.name}, {where}: {len(d)} points, RMSE {rmse:.2f} mm, "
+                             f"MAE {np.mean(d):.2f} mm, {100 * np.mean(d <= MARK_MM):.0f}% "
+                             f"within {MARK_MM:.0f} mm (dashed line).")
