@@ -44,6 +44,13 @@ class Recorder(QtCore.QObject):
                           bar.text()))
 
 
+def outcome(window) -> str:
+    """The last job's outcome, as the status bar keeps it (its button's full text)."""
+    out = window.state.status.outcome
+    assert out is not None and window.jobs.outcome_button.toolTip().startswith(out[1])
+    return out[1]
+
+
 def open_quick(window, folder):
     assert window.files.open_folder(folder)
     combo = window.fit_panel.schedule_combo
@@ -78,7 +85,8 @@ def test_fit_all_subjects_attaches_each_result_and_writes_the_folder(window, qtb
         assert info["status"] == "done"
         assert label == (f"Fit all: subject {info['step']} of 4: {info['subject']} "
                          f"(rmse {info['rmse_mm']:.2f} mm)")
-        assert (value, maximum, bar) == (info["step"], 4, f"{info['step']} of 4 subjects")
+        assert (value, maximum, bar) == (round(1000 * info["step"] / 4), 1000,
+                                         f"{info['step']} of 4 subjects")
     assert window.fit_all.attached == [i["subject"] for i, *_ in rec.seen]
 
     # each subject's result in the session: the dock's RMSE column, the scatter
@@ -105,7 +113,7 @@ def test_fit_all_subjects_attaches_each_result_and_writes_the_folder(window, qtb
     assert window.session.modified
     assert not window.jobs.progress_bar.isVisible() and window.act_fit_all.isEnabled()
     assert window.dataset_panel.fit_all_button.isEnabled()
-    msg = window.statusBar().currentMessage()
+    msg = outcome(window)
     assert msg.startswith("Fitted 4 of 4 subjects, pooled RMSE") and SUMMARY_JSON in msg
     # the subject shown is drawn with its fitted pose
     si, fi = window.current
@@ -121,7 +129,7 @@ def test_fit_all_subjects_attaches_each_result_and_writes_the_folder(window, qtb
     assert [i["status"] for i, *_ in rec.seen] == ["resumed"] * 4
     assert rec.seen[0][1].endswith("mm, from an earlier run)")
     assert all(s.result is not None for s in window.session.subjects)
-    assert "(4 from an earlier run)" in window.statusBar().currentMessage()
+    assert "(4 from an earlier run)" in outcome(window)
 
     # and the command line resumes the window's folder (same frames, same settings)
     from handstudio.app import cli
@@ -152,7 +160,7 @@ def test_cancel_keeps_the_finished_subjects_and_the_folder_resumes(window, qtbot
         assert (out / f"{s.name}.npz").is_file() == (s.name in done)
     rows = {r["subject"]: r["status"] for r in read_summary(out)["subjects"]}
     assert rows == {n: "done" if n in done else "pending" for n in names}
-    assert window.statusBar().currentMessage().startswith(
+    assert outcome(window).startswith(
         f"Fit all cancelled: {len(done)} of {len(names)} subjects done")
     assert not window.jobs.progress_bar.isVisible() and window.act_fit_all.isEnabled()
 

@@ -101,15 +101,16 @@ def test_a_fresh_install_compiles_the_kernels_ahead_and_says_so(window, qtbot, c
                                                                  warnings):
     from handstudio.app.controllers.warmup import COMPILING
 
-    seen = []
-    window.statusBar().messageChanged.connect(seen.append)
     assert window.warmup.start_if_needed()
-    assert window.warmup.state == "running" and window.status_label.text() == COMPILING
+    assert window.state.kernels == "compiling" and window.jobs.label.text() == COMPILING
     assert not window.jobs.busy                 # not exclusive: a fit may start meanwhile
+    window.state.status.say("995 points from somewhere")   # (opening a folder meanwhile)
+    assert window.jobs.label.text() == COMPILING           # the compile is still said
     qtbot.waitUntil(lambda: window.warmup.worker is None, timeout=600_000)
-    assert window.warmup.state == "done" and window.warmup.seconds is not None
-    assert window.status_label.text() == ""
-    assert any(m.startswith("Fitting kernels compiled") for m in seen)
+    assert window.state.kernels == "ready" and window.warmup.seconds is not None
+    assert window.jobs.label.text() == "995 points from somewhere"
+    assert any(text.startswith("Fitting kernels compiled")
+               for _t, _title, text in window.state.status.log)
     assert not warnings
 
 
@@ -118,4 +119,4 @@ def test_no_compilation_when_the_kernels_are_cached(window, monkeypatch):
 
     monkeypatch.setattr(warmup, "kernels_cached", lambda: True)
     assert not window.warmup.start_if_needed()
-    assert window.warmup.state == "not needed" and window.warmup.worker is None
+    assert window.state.kernels == "cached" and window.warmup.worker is None

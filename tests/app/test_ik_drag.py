@@ -186,6 +186,6 @@ def test_a_real_mouse_drag_and_a_drag_out_of_reach(window, handles):
     theta = window.panel.theta()
     assert np.all(theta >= m.theta_min - 1e-12) and np.all(theta <= m.theta_max + 1e-12)
     assert handles.last_result.distance > 0.05 and not handles.last_result.reached
-    assert "out of reach" in window.statusBar().currentMessage()
+    assert "out of reach" in window.state.status.note == window.jobs.label.text()
     # the handle snapped back onto the tip, which ended at the nearest reachable point
     assert np.allclose(w.GetCenter(), _joints(window)[tip], atol=1e-9)

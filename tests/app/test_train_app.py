@@ -43,7 +43,8 @@ def test_train_on_dataset_makes_the_learned_model_the_sessions(window, qtbot, ti
     window.train.options_override = tiny_options(load_template())
     window.train.checkpoint_override = tmp_path / "ck.npz"
     seen = []
-    assert window.train.start(K=2)
+    window.dataset_panel.select(0, 0)
+    assert window.train.start(K=2, out=tmp_path / "learned.npz")
     window.train.worker.progress.connect(lambda d: seen.append(d))
     assert window.jobs.progress_bar.isVisible() and window.jobs.cancel_button.isVisible()
     assert not window.act_train.isEnabled() and not window.fit.start()
@@ -66,7 +67,22 @@ def test_train_on_dataset_makes_the_learned_model_the_sessions(window, qtbot, ti
     assert len(seen) >= 2 and all("stage" in d for d in seen)
     assert len(window.energy_plot.energies) >= 1
     assert not window.jobs.progress_bar.isVisible() and window.act_train.isEnabled()
-    assert "Trained K=2" in window.statusBar().currentMessage()
+    assert "Trained K=2" in window.state.status.outcome[1]
+    # the model is saved where the dialog said; the view shows the subject's trained hand on
+    # its points (the training's poses), the points without the old fit's residual colours
+    from handstudio.engine.model.hand_model import load_model
+
+    saved = load_model(tmp_path / "learned.npz")
+    assert saved.K == 2 and np.allclose(saved.V, m.V)
+    assert str(tmp_path / "learned.npz") in window.state.status.outcome[1]
+    assert window.current == (0, 0)
+    pts = window.frame.points
+    hand = window.view.layer_points("hand")
+    from scipy.spatial import cKDTree
+
+    near = cKDTree(hand).query(pts)[0]                 # points to the shown surface
+    assert np.median(near) < 0.01, np.median(near)     # (at the template's place: ~0.7 m)
+    assert window.view.layer_scalars("cloud") is None
 
 
 def test_cancel_training_keeps_the_model(window, qtbot, tiny_dataset, tmp_path, warnings):
@@ -88,7 +104,7 @@ def test_cancel_training_keeps_the_model(window, qtbot, tiny_dataset, tmp_path, 
     qtbot.waitUntil(lambda: window.train.worker is None, timeout=600000)
     assert not warnings, warnings
     assert window.model is before
-    assert "cancelled" in window.statusBar().currentMessage()
+    assert "cancelled" in window.state.status.outcome[1]
     assert (tmp_path / "ck.npz").exists()          # the checkpoint to resume from
 
 
@@ -111,7 +127,7 @@ def test_train_dialog_offers_the_registry_schedules_and_where_to_run(window, mon
         return True
 
     monkeypatch.setattr(train, "dialog_accepted", accept)
-    monkeypatch.setattr(window.train, "start", lambda K, schedule, choice:
+    monkeypatch.setattr(window.train, "start", lambda K, schedule, choice, out=None:
                         started.append((K, schedule, choice)) or True)
     window.act_train.trigger()
     schedules, first = offered[0]
@@ -147,4 +163,4 @@ def test_training_on_dask_from_the_window_equals_the_threaded(window, qtbot, tin
     assert "dask" not in threads.meta and dask.meta["dask"]["shards"] == 2
     assert dask.meta["energy"] == pytest.approx(threads.meta["energy"], rel=1e-6)
     assert np.allclose(dask.V, threads.V, rtol=0, atol=1e-6)
-    assert "on 2 local Dask workers" in window.statusBar().currentMessage()
+    assert "on 2 local Dask workers" in window.state.status.outcome[1]

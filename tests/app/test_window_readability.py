@@ -183,7 +183,8 @@ def test_screenshot_view_only_is_the_size_asked_for(tmp_path, monkeypatch):
 
 def test_scatter_component_spins_only_in_two_component_mode(window):
     sp = window.scatter_panel
-    sp.mode_combo.setCurrentIndex(0)              # principal directions: the spins do nothing
-    assert not sp.x_spin.isEnabled() and not sp.y_spin.isEnabled()
-    sp.mode_combo.setCurrentIndex(1)
+    for mode in ("pca", "matrix"):                # the spins do nothing there
+        sp.mode_combo.setCurrentIndex(sp.mode_combo.findData(mode))
+        assert not sp.x_spin.isEnabled() and not sp.y_spin.isEnabled()
+    sp.mode_combo.setCurrentIndex(sp.mode_combo.findData("pair"))
     assert sp.x_spin.isEnabled() and sp.y_spin.isEnabled()

@@ -35,7 +35,7 @@ def test_a_wall_fitted_in_the_window_is_not_a_hand(window, qtbot, tmp_path, warn
     text = window.fit_panel.report_label.text()
     assert "Warning: this does not look like a hand" in text, text
     assert "nothing was segmented" in text
-    assert "does not look like a hand" in window.statusBar().currentMessage()
+    assert "does not look like a hand" in window.state.status.outcome[1]
     assert not warnings
 
 

@@ -518,7 +518,9 @@ def test_basis_view_shows_component_with_colour_bar(window, qtbot):
     assert np.allclose(window.view.layer_points("hand"), expect, atol=1e-9)
     mag = A @ (1000 * np.linalg.norm(model.V[1], axis=1))
     assert np.allclose(window.view.layer_scalars("hand"), mag)
-    assert "|V_k| (mm)" in window.view.scalar_bars()
+    from handstudio.app.scene import BASIS_TITLE
+
+    assert BASIS_TITLE in window.view.scalar_bars()
     bp.k_spin.setValue(3)
     window.scene.update_now()
     mag3 = A @ (1000 * np.linalg.norm(model.V[2], axis=1))
@@ -526,7 +528,7 @@ def test_basis_view_shows_component_with_colour_bar(window, qtbot):
     bp.show_check.setChecked(False)
     window.scene.update_now()
     assert window.view.layer_scalars("hand") is None
-    assert "|V_k| (mm)" not in window.view.scalar_bars()
+    assert BASIS_TITLE not in window.view.scalar_bars()
 
 
 def _scatter_session(window):

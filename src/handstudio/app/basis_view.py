@@ -23,7 +23,7 @@ from pyvistaqt import QtInteractor  # noqa: E402
 
 from handstudio.app.view3d import BACKGROUND, BACKGROUND_TOP, SKIN, vertex_normals  # noqa: E402
 
-BAR_TITLE = "|V_k| (mm)"
+BAR_TITLE = "offset of V_k (mm)"   # (VTK's title font has no "|")
 
 
 class BasisGrid(QtWidgets.QWidget):
@@ -79,8 +79,17 @@ class BasisGrid(QtWidgets.QWidget):
         ren = pl.renderer
         ren.view_vector(tuple(float(x) for x in direction),
                         viewup=tuple(float(x) for x in viewup), render=False)
-        ren.reset_camera(render=False)
-        ren.camera.zoom(1.15)
+        # room under the hands for the colour bar: the bounds reach further down the screen
+        parts = [np.asarray(v, float) for v, _ in hands]
+        if labels:
+            parts.append(np.array([p for p, _ in labels], float))
+        pts = np.vstack(parts)
+        lo, hi = pts.min(0), pts.max(0)
+        down = -np.asarray(viewup, float) / np.linalg.norm(viewup)
+        extra = 0.22 * float(np.ptp(pts @ down))
+        lo2, hi2 = np.minimum(lo, lo + extra * down), np.maximum(hi, hi + extra * down)
+        ren.reset_camera(render=False, bounds=(lo2[0], hi2[0], lo2[1], hi2[1], lo2[2], hi2[2]))
+        ren.camera.zoom(1.2)
         pl.render()
 
     def screenshot(self) -> np.ndarray:

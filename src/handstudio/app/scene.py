@@ -25,7 +25,7 @@ from handstudio.app.view3d import SKELETON_SURFACE_OPACITY
 SURFACE_LEVEL = 2          # subdivision level of the displayed limit mesh (16x the triangles)
 LIVE_LEVEL = 1             # ...and the level while a fit's iterate or the tracked pose shows
 RESIDUAL_TITLE = "residual (mm)"
-BASIS_TITLE = "|V_k| (mm)"
+BASIS_TITLE = "offset of V_k (mm)"   # (VTK's title font has no "|")
 # The first view of a hand: from the palm side (the template's palm faces -x), a little from
 # the front and above; image up is -y (OpenCV camera frame: y down).
 HAND_VIEW_DIRECTION = (-1.0, -0.35, -0.75)

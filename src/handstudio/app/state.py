@@ -61,6 +61,7 @@ class JobLine:
     phase: str = ""
     fraction: float | None = 0.0
     started: float = 0.0
+    counter: str = ""            # shown on the bar instead of the percentage ("2 of 4 subjects")
 
 
 class StatusModel:
@@ -100,9 +101,9 @@ class StatusModel:
         self.changed.emit()
 
     def progress(self, text: str | None = None, fraction: float | None = None,
-                 phase: str | None = None, busy: bool = False) -> None:
-        """The job moved on: its text, fraction (kept from going back) and phase; busy=True
-        (or a phase change with no fraction known) shows the bar busy."""
+                 phase: str | None = None, busy: bool = False, counter: str | None = None) -> None:
+        """The job moved on: its text, fraction (kept from going back), phase and the bar's
+        `counter` text (None: as it was); busy=True shows the bar busy."""
         job = self.job
         if job is None:
             return
@@ -117,7 +118,7 @@ class StatusModel:
         if new_phase != job.phase:
             self._log(job.title, text or new_phase)
         self.job = replace(job, text=job.text if text is None else text, phase=new_phase,
-                           fraction=f)
+                           fraction=f, counter=job.counter if counter is None else counter)
         if f != job.fraction or not self.fractions:
             self.fractions.append(f)
         self.changed.emit()

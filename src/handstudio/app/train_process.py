@@ -33,7 +33,13 @@ def _train(job: dict, queue, cancel, result_path: str) -> None:
         d["step"], d["total"] = int(step), int(total)
         queue.put(d)
 
-    queue.put({"step": 0, "total": 0, "stage": "initialising", "iteration": 0})
+    from handstudio.engine.fit.warmup import kernels_cached
+
+    cold = kernels_cached() is False
+    queue.put({"step": 0, "total": 0, "iteration": 0, "phase": "initialising",
+               "stage": "initialising: compiling the kernels (the first run after an "
+                        "install), then aligning the template to every subject" if cold else
+                        "initialising: aligning the template to every subject"})
     try:
         model, state = train_model(job["template"], job["subjects"], job["options"],
                                    job["groups"], init=job["init"], progress=progress,

@@ -326,9 +326,11 @@ class HandView(QtWidgets.QWidget):
     def _bar_args(self, title: str, slot: int) -> dict:
         # render=False: pyvista's Plotter.add_scalar_bar renders a shown plotter by default
         # (a whole extra frame, 60+ ms in software GL, each time a colour bar appears)
-        return dict(title=title, vertical=True, position_x=0.88, position_y=0.08 + 0.45 * slot,
-                    height=0.38, width=0.06, n_labels=5, fmt="%.1f", color="white",
-                    render=False)
+        # the title is centred over the bar: at x = 0.80 it stays inside the view (at 0.88
+        # "residual (mm)" was cut at the view's right edge)
+        return dict(title=title, vertical=True, position_x=0.80, position_y=0.08 + 0.45 * slot,
+                    height=0.34, width=0.05, n_labels=5, fmt="%.1f", color="white",
+                    title_font_size=14, label_font_size=12, render=False)
 
     def _remove_bar(self, layer: str) -> None:
         title = self._bars.pop(layer, None)

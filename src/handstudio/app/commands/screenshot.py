@@ -45,6 +45,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--panel", choices=PANELS,
                    help="render only this view: the 3D view, the basis explorer, the shape "
                         "space, the fit's residuals or the energy curve (default: the window)")
+    p.add_argument("--save-project", metavar="PROJECT.hsproj",
+                   help="also save the session (after --fit / --fit-all) as a project: the "
+                        "next pictures open it instead of fitting again")
     p.add_argument("--axes", default=None, metavar="pair:I,J|pca|matrix",
                    help="the shape-space axes (default: beta_2 against beta_3)")
     p.add_argument("--schedule", default=None, help="the fit schedule (default: the window's)")
@@ -104,8 +107,9 @@ def _settle(app, window, seconds: float = 0.3) -> None:
 
 
 def _first_line(messages) -> str:
+    """The first warning's text, one line ("" when there was none)."""
     for title, text in messages:
-        return f"{title}: {(text or '').splitlines()[0] if text else ''}".rstrip(": ")
+        return (text or "").splitlines()[0] if text else title
     return ""
 
 
@@ -122,7 +126,10 @@ def run(args) -> int:
         raise HandStudioError("--fit and --fit-all need --open FILE (what to fit)")
     if args.open_path is not None and not Path(args.open_path).exists():
         raise HandStudioError(f"{args.open_path}: no such file or folder")
-    check_outputs([(args.out, {"make_parents": True, "label": "screenshot"})],
+    if args.save_project and not args.save_project.endswith(".hsproj"):
+        raise HandStudioError(f"{args.save_project}: a project is a .hsproj file")
+    check_outputs([(args.out, {"make_parents": True, "label": "screenshot"}),
+                   (args.save_project, {"make_parents": True, "label": "--save-project"})],
                   [args.model, args.open_path])
     settings = []
     for item in args.set:
@@ -203,6 +210,9 @@ def _render_in(app, window, args, panel, axes, settings, w, h, work, QtTest, QtW
         _fit_all(app, window, work)
     if axes is not None:
         window.state.set_scatter(axes)
+    if args.save_project and not window.files.save_to(args.save_project):
+        raise HandStudioError(_first_line(window.quiet_warnings)
+                              or f"{args.save_project}: could not save the project")
     for name, value in settings:
         try:
             row = window.panel.row(name)
@@ -272,11 +282,15 @@ def _save(app, window, out, panel, w, h) -> int:
         dock.show()
         dock.setFloating(True)
         dock.setGeometry(window.x(), window.y(), w, h)
+        widget = dock.widget()
         _wait(app, lambda: (dock.width(), dock.height()) == (w, h), 2.0)
+        # the picture is the panel at WxH: the dock's title bar and frame come on top
+        dw, dh = dock.width() - widget.width(), dock.height() - widget.height()
+        dock.resize(w + dw, h + dh)
+        _wait(app, lambda: (widget.width(), widget.height()) == (w, h), 2.0)
         if panel == "basis":
             window.basis.refresh(force=True)
         _wait(app, lambda: False, 0.3)
-        widget = dock.widget()
     buf = QtCore.QBuffer()
     buf.open(QtCore.QIODevice.WriteOnly)
     if not widget.grab().save(buf, "PNG"):

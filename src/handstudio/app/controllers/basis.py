@@ -52,18 +52,29 @@ class BasisController(QtCore.QObject):
         rest = operator @ pose_vertices(model, theta, model.default_beta())
         width = float(np.ptp(rest @ right)) * (1.0 + GAP)
         height = float(np.ptp(rest @ up)) * (1.0 + GAP)
-        for col, k in enumerate(range(1, model.K)):
+        # a wide view: each component's pair side by side in one row; else two rows
+        wide = self.grid.width() > 1.6 * max(self.grid.height(), 1)
+        cells = []
+        for k in range(1, model.K):
+            for n, sign in enumerate((1.0, -1.0)):
+                col, row = (2 * (k - 1) + n, 0) if wide else (k - 1, n)
+                cells.append((k, sign, col, row))
+        posed = []
+        for k, sign, col, row in cells:
+            beta = model.default_beta()
+            beta[k] = sign * t
+            S = operator @ pose_vertices(model, theta, beta)
+            S = S - S.mean(0) + col * width * right - row * height * up
+            posed.append((k, sign, row, S))
+        top = {}
+        for _k, _s, row, S in posed:
+            top[row] = max(top.get(row, -np.inf), float((S @ up).max()))
+        for k, sign, row, S in posed:
             mag = operator @ (1000.0 * np.linalg.norm(model.V[k], axis=1))
-            for row, sign in enumerate((1.0, -1.0)):
-                beta = model.default_beta()
-                beta[k] = sign * t
-                S = operator @ pose_vertices(model, theta, beta)
-                shift = col * width * right - row * height * up
-                S = S + shift
-                hands.append((S, mag))
-                top = S[np.argmax(S @ up)]
-                labels.append((top + 0.06 * height * up,
-                               f"V_1 {'+' if sign > 0 else '-'} {abs(t):.2f} V_{k + 1}"))
+            hands.append((S, mag))
+            c = S.mean(0)
+            labels.append((c + (top[row] - c @ up + 0.05 * height) * up,
+                           f"V_1 {'+' if sign > 0 else '-'} {abs(t):.2f} V_{k + 1}"))
         self.grid.show_hands(hands, faces, (0.0, basis_scale_mm(model)), labels, d, HAND_VIEW_UP)
         self.draws += 1
         return True

@@ -56,7 +56,8 @@ class FitController(JobController):
         self._live_pending = None        # the newest iterate (theta (D,), beta (K,)) not drawn
         self._steps: list = []           # the end's passes still to run, in order
         self._phase = None
-        self.shown_texts: list = []      # every progress text the status line showed
+        self.shown_texts: list = []      # every progress text the status line showed (after
+                                         # "Fitting NAME: ")
 
     def options(self, model):
         if self.options_override is not None:
@@ -142,9 +143,9 @@ class FitController(JobController):
         if info is not None:
             phase, fraction = fit_phase(info)
             self._phase = phase
-            text = f"{self._name()}: {describe(info)}"
-            self.shown_texts.append(text)
-            self.status.progress(text, fraction, phase=phase,
+            self.shown_texts.append(describe(info))
+            self.status.progress(f"{self._name()}: {self.shown_texts[-1]}", fraction,
+                                 phase=phase,
                                  busy=fraction is None and phase == "compiling")
         self.energy_plot.flush()
         if self._live_pending is None:

@@ -135,8 +135,9 @@ class FitAllController(JobController):
         else:
             what = f"rmse {rmse:.2f} mm" + (", from an earlier run" if status == "resumed" else "")
         step, total = info.get("step", 0), info.get("total", 0)
-        self.status.progress(f"Fit all: subject {step} of {total} done: {name} ({what})",
-                             step / total if total else None, phase="fitting subjects")
+        self.status.progress(f"Fit all: subject {step} of {total}: {name} ({what})",
+                             step / total if total else None, phase="fitting subjects",
+                             counter=f"{step} of {total} subjects")
         if status == "failed":
             self.failed.append((name, str(info.get("error", ""))))
         res = info.get("result")

@@ -90,6 +90,7 @@ class JobStatus(QtCore.QObject):
             else:
                 self.progress_bar.setRange(0, BAR_STEPS)
                 self.progress_bar.setValue(int(round(BAR_STEPS * job.fraction)))
+            self.progress_bar.setFormat(job.counter or "%p%")
         if st.outcome is not None:
             title, out, ok = st.outcome
             short = out if len(out) <= 90 else out[:87] + "..."
@@ -179,7 +180,8 @@ class JobController(QtCore.QObject):
         w.finished.connect(self.on_finished)
         if self.exclusive:
             text, steps = self.status_text()
-            self.status.begin(self.title, text, 0.0 if steps else None)
+            self.status.begin(self.title, text, 0.0 if steps else None,
+                              phase="starting" if self.ready() else "waiting")
             self.jobs.begin(self, text, steps)
         self.on_started()
         if self.ready():

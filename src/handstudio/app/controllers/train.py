@@ -163,9 +163,9 @@ class TrainController(JobController):
         stage = str(info.get("stage", ""))
         if info.get("phase") == "initialising" or (not total and stage.startswith("init")):
             n = len(self.subjects)
-            self.status.progress(f"Training K={self.K}: {stage or 'initialising'} "
-                                 f"({n} subjects: the template aligned to each one's "
-                                 f"frames)", busy=True, phase="initialising")
+            self.status.progress(f"Training K={self.K} on {n} subjects: "
+                                 f"{stage or 'initialising'}", busy=True,
+                                 phase="initialising")
             return
         self.status.progress(f"Training K={self.K}: {stage}  iteration "
                              f"{info.get('iteration', step)}"

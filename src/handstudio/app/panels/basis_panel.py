@@ -22,7 +22,6 @@ class BasisPanel(QtWidgets.QWidget):
         super().__init__(parent)
         layout = QtWidgets.QVBoxLayout(self)
         layout.setContentsMargins(4, 4, 4, 4)
-        form = QtWidgets.QFormLayout()
         top = QtWidgets.QHBoxLayout()
         self.show_check = QtWidgets.QCheckBox("Show component k in the 3D view")
         self.enlarge_button = QtWidgets.QToolButton()
@@ -34,6 +33,7 @@ class BasisPanel(QtWidgets.QWidget):
         top.addWidget(self.enlarge_button)
         self.k_spin = QtWidgets.QSpinBox()
         self.k_spin.setPrefix("k = ")
+        self.k_spin.setToolTip("The component shown in the 3D view (with the box above)")
         self.t_slider = QtWidgets.QSlider(QtCore.Qt.Horizontal)
         self.t_slider.setRange(-300, 300)
         self.t_slider.setValue(150)
@@ -42,12 +42,15 @@ class BasisPanel(QtWidgets.QWidget):
         self.info = QtWidgets.QLabel()
         self.info.setWordWrap(True)
         layout.addLayout(top)
-        form.addRow("Component (3D view)", self.k_spin)
+        self.k_spin.setMaximumWidth(90)
         row = QtWidgets.QHBoxLayout()
+        row.addWidget(QtWidgets.QLabel("k"))
+        row.addWidget(self.k_spin)
+        row.addSpacing(12)
+        row.addWidget(QtWidgets.QLabel("t"))
         row.addWidget(self.t_slider, 1)
         row.addWidget(self.t_label)
-        form.addRow("t", row)
-        layout.addLayout(form)
+        layout.addLayout(row)
         layout.addWidget(self.info)
         self.grid_box = QtWidgets.QVBoxLayout()
         layout.addLayout(self.grid_box, 1)
@@ -79,9 +82,9 @@ class BasisPanel(QtWidgets.QWidget):
         for w, b in zip((self.k_spin, self.show_check), blocked):
             w.blockSignals(b)
         self.info.setText(
-            "Each hand is V_1 + t V_k (top row) and V_1 - t V_k (bottom row), coloured by "
-            "the offset |V_k| per vertex on one shared scale; t in units of the subjects' "
-            "beta_k spread." if self.K >= 2 else
+            "Each component k as V_1 + t V_k and V_1 - t V_k, coloured by its offset |V_k| "
+            "per vertex, all on one scale; t in units of the subjects' beta_k spread."
+            if self.K >= 2 else
             "This model has one shape component (K = 1): open or train a learned model to "
             "see its basis.")
         if self.grid is not None:

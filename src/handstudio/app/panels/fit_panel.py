@@ -206,11 +206,23 @@ class EnergyPlot(pg.PlotWidget):
         self.iterations: list = []
         self.energies: list = []
         self._drawn = 0
+        self._titled = None
+        self._title()
+
+    EMPTY = "No fit yet: the energy of each accepted LM iteration shows here"
+
+    def _title(self) -> None:
+        """A plot with no points says what it will show (not an empty log axis)."""
+        empty = not self.energies
+        if empty != self._titled:
+            self._titled = empty
+            self.setTitle(self.EMPTY if empty else None, color="#bbbbbb", size="10pt")
 
     def clear_curve(self) -> None:
         self.iterations, self.energies = [], []
         self._drawn = 0
         self.curve.setData([], [])
+        self._title()
 
     def add_point(self, iteration: int, energy: float, draw: bool = True) -> None:
         if not np.isfinite(energy) or energy <= 0:
@@ -229,3 +241,4 @@ class EnergyPlot(pg.PlotWidget):
         if self.pending():
             self._drawn = len(self.energies)
             self.curve.setData(np.array(self.iterations, float), np.array(self.energies))
+            self._title()

@@ -15,7 +15,7 @@ import numpy as np
 import pyqtgraph as pg
 from PySide6 import QtCore, QtWidgets
 
-COLUMNS = ("Subject", "Frame", "Points", "RMSE (mm)", "MAE (mm)", "Within 5 mm (%)")
+COLUMNS = ("Subject", "Frame", "Points", "RMSE\n(mm)", "MAE\n(mm)", "Within\n5 mm (%)")
 SUBJECT_ROLE = QtCore.Qt.UserRole
 FRAME_ROLE = QtCore.Qt.UserRole + 1
 BIN_MM = 0.5
@@ -79,17 +79,31 @@ class InspectPanel(QtWidgets.QWidget):
         self.table.setSelectionMode(QtWidgets.QAbstractItemView.SingleSelection)
         self.table.setEditTriggers(QtWidgets.QAbstractItemView.NoEditTriggers)
         self.table.setSortingEnabled(True)
+        # every number column as wide as its header, the name takes the rest (elided, its
+        # full text the tooltip), so the errors show at the dock's width
         header = self.table.horizontalHeader()
+        header.setMinimumSectionSize(36)
         header.setSectionResizeMode(0, QtWidgets.QHeaderView.Stretch)
         for c in range(1, len(COLUMNS)):
             header.setSectionResizeMode(c, QtWidgets.QHeaderView.ResizeToContents)
+        self.table.setHorizontalScrollBarPolicy(QtCore.Qt.ScrollBarAlwaysOff)
+        self.table.setTextElideMode(QtCore.Qt.ElideMiddle)
+        self.table.setWordWrap(False)
         split.addWidget(self.table)
+        from PySide6 import QtGui
+
         self.histogram = pg.PlotWidget(background=(40, 42, 50))
-        self.histogram.setLabel("bottom", "residual (mm)")
-        self.histogram.setLabel("left", "points")
+        style = {"color": "#dddddd", "font-size": "12pt"}
+        self.histogram.setLabel("bottom", "residual: point to surface (mm)", **style)
+        self.histogram.setLabel("left", "points", **style)
         self.histogram.showGrid(x=True, y=True, alpha=0.25)
+        font = QtGui.QFont()
+        font.setPointSize(10)
         for side in ("bottom", "left"):
-            self.histogram.getAxis(side).enableAutoSIPrefix(False)
+            ax = self.histogram.getAxis(side)
+            ax.enableAutoSIPrefix(False)
+            ax.setStyle(tickFont=font)
+            ax.setTextPen("#cccccc")
         self.histogram.setMenuEnabled(False)
         split.addWidget(self.histogram)
         split.setSizes([300, 260])
@@ -105,6 +119,12 @@ class InspectPanel(QtWidgets.QWidget):
         self.rows: list = []             # (subject, frame or -1, name, points, rmse, mae, w5)
         self.selected = None
         self._quiet = False
+
+    def set_enlarged(self, on: bool) -> None:
+        blocked = self.enlarge_button.blockSignals(True)
+        self.enlarge_button.setChecked(bool(on))
+        self.enlarge_button.setText("Back to the dock" if on else "Enlarge")
+        self.enlarge_button.blockSignals(blocked)
 
     # ---- data --------------------------------------------------------------------------
     def set_subjects(self, subjects) -> None:
@@ -132,7 +152,9 @@ class InspectPanel(QtWidgets.QWidget):
             self.table.setSortingEnabled(False)
             self.table.setRowCount(len(self.rows))
             for k, (si, f, name, n, rmse, mae, w5) in enumerate(self.rows):
-                cells = [QtWidgets.QTableWidgetItem(name),
+                label = QtWidgets.QTableWidgetItem(name)
+                label.setToolTip(name)
+                cells = [label,
                          _Number(f + 1) if f >= 0 else QtWidgets.QTableWidgetItem("all"),
                          _Number(n), _Number(rmse), _Number(mae), _Number(100.0 * w5, 1)]
                 for c, item in enumerate(cells):
@@ -235,8 +257,10 @@ class InspectPanel(QtWidgets.QWidget):
         p.setXRange(0, edges[-1], padding=0.02)
         p.setYRange(0, max(1, counts.max()) * 1.08, padding=0)
         rmse = float(np.sqrt(np.mean(d ** 2)))
+        over = int(np.sum(d >= edges[-2]))
         where = f"frame {fi + 1}" if len(frames) == 1 and res.n_frames > 1 or \
             (len(frames) == 1 and fi >= 0) else f"{len(frames)} frames"
         self.caption.setText(f"{entry.name}, {where}: {len(d)} points, RMSE {rmse:.2f} mm, "
                              f"MAE {np.mean(d):.2f} mm, {100 * np.mean(d <= MARK_MM):.0f}% "
-                             f"within {MARK_MM:.0f} mm (dashed line).")
+                             f"within {MARK_MM:.0f} mm (dashed line); the last bar holds "
+                             f"the {over} points at {edges[-2]:.1f} mm or more.")

@@ -31,6 +31,8 @@ MATRIX = "scatter matrix (K <= 5)"
 MODES = {"pair": PAIR, "pca": PCA, "matrix": MATRIX}
 MATRIX_MAX_K = 5
 NO_GROUP = "no group"
+NAMES_UP_TO = 15           # subjects named beside their markers (more: the hover names them)
+AXIS_STYLE = {"color": "#dddddd", "font-size": "12pt"}
 
 
 def principal_axes(B: np.ndarray) -> np.ndarray:
@@ -188,13 +190,20 @@ class ScatterPanel(QtWidgets.QWidget):
 
     # ---- drawing ----------------------------------------------------------------------
     def _new_plot(self, row: int, col: int, xlabel: str, ylabel: str):
+        from PySide6 import QtGui
+
         p = self.graphics.addPlot(row=row, col=col)
         p.showGrid(x=True, y=True, alpha=0.25)
+        font = QtGui.QFont()
+        font.setPointSize(10)
         for side in ("bottom", "left"):     # beta is unitless: no "(x0.001)" rescaling
-            p.getAxis(side).enableAutoSIPrefix(False)
-        p.setLabel("bottom", xlabel)
-        p.setLabel("left", ylabel)
-        p.getAxis("left").setWidth(58)
+            ax = p.getAxis(side)
+            ax.enableAutoSIPrefix(False)
+            ax.setStyle(tickFont=font)
+            ax.setTextPen("#cccccc")
+        p.setLabel("bottom", xlabel, **AXIS_STYLE)
+        p.setLabel("left", ylabel, **AXIS_STYLE)
+        p.getAxis("left").setWidth(64)
         p.setMenuEnabled(False)
         self.plots.append(p)
         return p
@@ -275,12 +284,21 @@ class ScatterPanel(QtWidgets.QWidget):
             item.sigClicked.connect(self._on_click)
             plot.addItem(item)
             self.items.append(item)
+        if len(self.subjects) <= NAMES_UP_TO:
+            mid = 0.5 * (float(xy[:, 0].min()) + float(xy[:, 0].max()))
+            for k, name in enumerate(self.names):
+                # to the right of its marker, or to the left in the plot's right half (so
+                # no name runs out of the plot)
+                anchor = (1.15, 1.1) if xy[k, 0] > mid else (-0.15, 1.1)
+                t = pg.TextItem(name, color=(225, 225, 225), anchor=anchor)
+                t.setPos(float(xy[k, 0]), float(xy[k, 1]))
+                plot.addItem(t)
         ring = pg.ScatterPlotItem(size=30, symbol="o", pen=pg.mkPen(255, 255, 255, width=2.5),
                                   brush=None)
         ring.setZValue(-1)
         plot.addItem(ring)
         self._rings.append((ring, xy))
-        pad = np.maximum(0.08 * np.ptp(xy, axis=0), 0.05)
+        pad = np.maximum(0.12 * np.ptp(xy, axis=0), 0.05)        # room for the names
         lo, hi = xy.min(0) - pad, xy.max(0) + pad
         plot.setXRange(lo[0], hi[0], padding=0)
         plot.setYRange(lo[1], hi[1], padding=0)
