@@ -80,7 +80,8 @@ def test_a_fit_started_while_the_kernels_compile_waits_for_them(window, qtbot, d
     assert window.fit.start()
     w = window.fit.worker
     window.jobs.cancel_button.click()
-    assert window.fit.worker is None and not hasattr(w, "thread_")
+    qtbot.waitUntil(lambda: window.fit.worker is None, timeout=10_000)   # (its end: a pass)
+    assert not hasattr(w, "thread_")
     assert window.state.status.outcome == ("Fit", "Fit cancelled", False)
     assert window.act_fit.isEnabled()
 

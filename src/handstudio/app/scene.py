@@ -31,6 +31,7 @@ BASIS_TITLE = "offset of V_k (mm)"   # (VTK's title font has no "|")
 HAND_VIEW_DIRECTION = (-1.0, -0.35, -0.75)
 HAND_VIEW_UP = (0.0, -1.0, 0.0)
 CAMERA_VIEW = ((0.0, 0.0, -1.0), (0.0, -1.0, 0.0))   # from the depth camera: direction, up
+GALLERY_VIEW = ((-1.0, 0.0, -0.25), (0.0, -1.0, 0.0))  # the gallery: the palms, nearly frontal
 
 
 @functools.lru_cache(maxsize=4)
@@ -47,6 +48,14 @@ def limit_operator(model, level: int):
     """(operator (N, M) csr, faces (F, 3)) of `model`'s limit mesh at `level`."""
     return _limit_operator(np.ascontiguousarray(model.faces, np.int64).tobytes(),
                            model.n_vertices, level)
+
+
+def _color_name(rgb) -> str:
+    """A colour's everyday name (the gallery's key), from app.panels.scatter_panel's set."""
+    names = {(230, 90, 90): "red", (90, 160, 240): "blue", (120, 210, 120): "green",
+             (240, 190, 70): "yellow", (190, 120, 230): "purple", (90, 210, 210): "cyan",
+             (240, 140, 190): "pink", (180, 180, 180): "grey", (150, 150, 150): "grey"}
+    return names.get(tuple(rgb), "rgb" + str(tuple(rgb)))
 
 
 def basis_scale_mm(model) -> float:
@@ -260,16 +269,18 @@ class Scene:
         idx = [i for i, s in enumerate(st.subjects)
                if s.fitted_beta is not None and len(s.fitted_beta) == model.K]
         colors = group_colors([st.subjects[i].group for i in idx])
-        d = np.asarray(HAND_VIEW_DIRECTION, float) / np.linalg.norm(HAND_VIEW_DIRECTION)
-        up = np.asarray(HAND_VIEW_UP, float) - d * (np.asarray(HAND_VIEW_UP) @ d)
+        direction, view_up = GALLERY_VIEW
+        d = np.asarray(direction, float) / np.linalg.norm(direction)
+        up = np.asarray(view_up, float) - d * (np.asarray(view_up) @ d)
         up /= np.linalg.norm(up)
         right = np.cross(up, d)
         cols = max(1, int(np.ceil(np.sqrt(len(idx)))))
         hands, labels, theta = [], [], model.zero_pose()
         for n, i in enumerate(idx):
             S = operator @ pose_vertices(model, theta, np.asarray(st.subjects[i].fitted_beta))
-            w, h = 1.3 * float(np.ptp(S @ right)), 1.3 * float(np.ptp(S @ up))
-            S = S + (n % cols) * w * right - (n // cols) * h * up
+            if n == 0:                      # one cell size for all: the first hand's, roomy
+                w, h = 1.6 * float(np.ptp(S @ right)), 1.35 * float(np.ptp(S @ up))
+            S = S - S.mean(0) + (n % cols) * w * right - (n // cols) * h * up
             g = st.subjects[i].group
             hands.append((S, colors[NO_GROUP if g in (None, "") else str(g)]))
             labels.append((S[np.argmax(S @ up)] + 0.05 * h * up, st.subjects[i].name))
@@ -280,10 +291,16 @@ class Scene:
         if not idx:
             self.view.plotter.add_text("No subject has a shape yet: fit or train first.",
                                        name="gallery-empty", font_size=12, color="white")
+        else:
+            key = ", ".join(f"{g}: {_color_name(c)}" for g, c in colors.items())
+            self.view.plotter.add_text(f"Shapes at the rest pose. {key}; selected: the "
+                                       f"yellow name. Click a hand to select it.",
+                                       name="gallery-key", font_size=11, color="white",
+                                       position="upper_left")
         if frame and hands:
-            pts = np.vstack([S for S, _ in hands])
+            pts = np.vstack([S for S, _ in hands] + [p[None] for p, _ in labels])
             lo, hi = pts.min(0), pts.max(0)
-            self.view.view_from(HAND_VIEW_DIRECTION, HAND_VIEW_UP,
+            self.view.view_from(direction, view_up,
                                 bounds=(lo[0], hi[0], lo[1], hi[1], lo[2], hi[2]), render=False)
         self.view.render()
 

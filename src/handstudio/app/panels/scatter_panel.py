@@ -252,7 +252,7 @@ class ScatterPanel(QtWidgets.QWidget):
                 for i in range(j):
                     p = self._new_plot(j - 1, i, f"beta_{i + 1}" if j == K - 1 else "",
                                        f"beta_{j + 1}" if i == 0 else "")
-                    self._scatter(p, self.betas[:, [i, j]])
+                    self._scatter(p, self.betas[:, [i, j]], names=False)
         else:
             if mode == "matrix":
                 self.note.setText(f"A scatter matrix shows K <= {MATRIX_MAX_K} components "
@@ -270,7 +270,7 @@ class ScatterPanel(QtWidgets.QWidget):
             return np.full(len(b1), 13.0)
         return 8.0 + 14.0 * (b1 - b1.min()) / span
 
-    def _scatter(self, plot, xy) -> None:
+    def _scatter(self, plot, xy, names: bool = True) -> None:
         sizes = self._sizes()
         colors = group_colors(self.groups)
         labels = [NO_GROUP if g in (None, "") else str(g) for g in self.groups]
@@ -284,7 +284,7 @@ class ScatterPanel(QtWidgets.QWidget):
             item.sigClicked.connect(self._on_click)
             plot.addItem(item)
             self.items.append(item)
-        if len(self.subjects) <= NAMES_UP_TO:
+        if names and len(self.subjects) <= NAMES_UP_TO:
             mid = 0.5 * (float(xy[:, 0].min()) + float(xy[:, 0].max()))
             for k, name in enumerate(self.names):
                 # to the right of its marker, or to the left in the plot's right half (so
