@@ -133,6 +133,9 @@ def test_train_dialog_offers_the_registry_schedules_and_where_to_run(window, mon
     schedules, first = offered[0]
     assert schedules == list(TRAIN_SCHEDULES)
     assert first["choice"] == ClusterChoice("threads", 2)          # as before: threads
+    # where the model goes and the checkpoint it resumes from: shown, and the user's to pick
+    assert first["out"].endswith("trained-model.npz")
+    assert first["checkpoint"] == first["out"] + ".checkpoint.npz"
     assert started == [(4, list(TRAIN_SCHEDULES)[-1], ClusterChoice("local", 3))]
     window.act_train.trigger()
     assert offered[1][1]["choice"] == ClusterChoice("local", 3)    # kept

@@ -5,8 +5,9 @@ from concurrent sources are never joined; the last job's outcome stays and the j
 reopens it. Orders and values are checked, never times."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
-import pytest
 
 from tests.app.test_workflow import dataset, open_subject, quick_options  # noqa: F401
 
@@ -97,7 +98,8 @@ def test_status_texts_from_concurrent_sources_are_never_joined(window, qtbot, da
     st.changed.connect(lambda: shown.append(label.text()))
     open_subject(window, dataset)
     note = st.note
-    assert note.endswith("points from " + window.frame.source) and label.text() == note
+    assert note == f"{len(window.frame.points)} points from {Path(window.frame.source).name}"
+    assert label.text() == note
     st.set_background("compile", COMPILING)
     window.dataset.select_frame(1, 0)              # a note while the compile runs
     assert label.text() == COMPILING
@@ -110,7 +112,8 @@ def test_status_texts_from_concurrent_sources_are_never_joined(window, qtbot, da
     window.dataset.select_frame(0, 1)
     assert label.text() == st.note
     sources = {COMPILING, "Fit all: subject 2 of 3: subject-001 (rmse 1.20 mm)", ""}
-    notes = {f"{len(s.frames[f].load().points)} points from {s.frames[f].load().source}"
+    notes = {f"{len(s.frames[f].load().points)} points from "
+             f"{Path(s.frames[f].load().source).name}"
              for s in window.session.subjects for f in range(len(s.frames))}
     assert shown and all(t in sources | notes for t in shown), shown
     assert window.statusBar().currentMessage() == ""        # no second text beside it

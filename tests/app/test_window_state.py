@@ -117,8 +117,8 @@ def test_the_fit_table_sorts_by_error_and_finds_the_worst_frame(window, grouped,
     subjects = open_fitted(window, grouped, results)
     table = window.inspect_panel.table
     assert table.rowCount() == sum(len(s.frames) for s in subjects)
-    table.sortItems(3, QtCore.Qt.DescendingOrder)          # RMSE, worst first
-    rmse = [float(table.item(r, 3).text()) for r in range(table.rowCount())]
+    table.sortItems(2, QtCore.Qt.DescendingOrder)          # RMSE, worst first
+    rmse = [float(table.item(r, 2).text()) for r in range(table.rowCount())]
     assert rmse == sorted(rmse, reverse=True)
     window.inspect_panel.worst_button.click()
     si, fi = window.state.selection
@@ -128,7 +128,7 @@ def test_the_fit_table_sorts_by_error_and_finds_the_worst_frame(window, grouped,
                 for s in range(len(subjects)) for f in range(len(subjects[s].frames)))
     got = error_stats([subjects[si].result.distances[fi]])["rmse_mm"]
     assert got == pytest.approx(worst)
-    assert abs(float(table.item(0, 3).text()) - worst) < 0.006
+    assert abs(float(table.item(0, 2).text()) - worst) < 0.006
     # the histogram counts every point of the frame
     bars = [it for it in window.inspect_panel.histogram.getPlotItem().items
             if hasattr(it, "opts") and "height" in it.opts]

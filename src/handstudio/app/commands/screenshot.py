@@ -45,6 +45,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--panel", choices=PANELS,
                    help="render only this view: the 3D view, the basis explorer, the shape "
                         "space, the fit's residuals or the energy curve (default: the window)")
+    p.add_argument("--results", metavar="DIR",
+                   help="--fit-all: the results folder (default: a temporary one)")
     p.add_argument("--save-project", metavar="PROJECT.hsproj",
                    help="also save the session (after --fit / --fit-all) as a project: the "
                         "next pictures open it instead of fitting again")
@@ -207,12 +209,14 @@ def _render_in(app, window, args, panel, axes, settings, w, h, work, QtTest, QtW
     if args.fit:
         _fit(app, window)
     elif args.fit_all:
-        _fit_all(app, window, work)
+        _fit_all(app, window, Path(args.results) if args.results else work / "results")
     if axes is not None:
         window.state.set_scatter(axes)
-    if args.save_project and not window.files.save_to(args.save_project):
-        raise HandStudioError(_first_line(window.quiet_warnings)
-                              or f"{args.save_project}: could not save the project")
+    if args.save_project:
+        if not window.files.save_to(args.save_project):
+            raise HandStudioError(_first_line(window.quiet_warnings)
+                                  or f"{args.save_project}: could not save the project")
+        window.state.status.say("")           # (the picture is not about saving it)
     for name, value in settings:
         try:
             row = window.panel.row(name)
@@ -242,10 +246,10 @@ def _fit(app, window) -> None:
                                                or "no result"))
 
 
-def _fit_all(app, window, work: Path) -> None:
+def _fit_all(app, window, results: Path) -> None:
     from handstudio.app.session import ClusterChoice
 
-    if not window.fit_all.start(work / "results", ClusterChoice("local", 2)):
+    if not window.fit_all.start(results, ClusterChoice("local", 2)):
         raise HandStudioError("--fit-all: " + (_first_line(window.quiet_warnings)
                                                 or "nothing to fit"))
     if not _wait(app, lambda: not window.fit_all.running, FIT_TIMEOUT_S):

@@ -117,7 +117,7 @@ class DatasetController(QtCore.QObject):
             pts = fr.points if fitted or hand is None else np.vstack([fr.points, hand])
             self.scene.frame_on_points(render=False, points=pts)
         self.scene.update_now()
-        st.status.say(f"{len(fr.points)} points from {fr.source}")
+        st.status.say(f"{len(fr.points)} points from {Path(str(fr.source)).name or fr.source}")
         return True
 
     def select_subject(self, subject: int) -> bool:
@@ -136,6 +136,7 @@ class DatasetController(QtCore.QObject):
         if beta is not None and len(beta) == self.state.model.K:
             theta = entry.result.thetas[0] if entry.result is not None else self.pose.theta()
             self.edits.apply(theta, beta)
+        self.state.show_frame(None)              # (not another subject's points)
         self.state.select(subject, -1)
         self.scene.update_now()
         return True

@@ -209,7 +209,7 @@ class EnergyPlot(pg.PlotWidget):
         self._titled = None
         self._title()
 
-    EMPTY = "No fit yet: the energy of each accepted LM iteration shows here"
+    EMPTY = "The energy of each accepted LM iteration of a Fit (Ctrl+Return) shows here"
 
     def _title(self) -> None:
         """A plot with no points says what it will show (not an empty log axis)."""
@@ -217,6 +217,8 @@ class EnergyPlot(pg.PlotWidget):
         if empty != self._titled:
             self._titled = empty
             self.setTitle(self.EMPTY if empty else None, color="#bbbbbb", size="10pt")
+            for side in ("left", "bottom"):       # (an empty log axis shows stray labels)
+                self.getPlotItem().showAxis(side, not empty)
 
     def clear_curve(self) -> None:
         self.iterations, self.energies = [], []

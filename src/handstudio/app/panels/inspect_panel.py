@@ -2,7 +2,8 @@
 residual histogram of the selection.
 
 The table has a row per frame (or, with "Rows: subjects", per subject) of every fitted
-subject: RMSE, MAE and the share of points within 5 mm (engine.fit.result.error_stats over
+subject: RMSE, MAE and the share of points within 5 mm (the point count in the name's
+tooltip and the histogram's caption) (engine.fit.result.error_stats over
 the frame's point-to-surface distances, as the fit's report). Clicking a column header
 sorts by it; "Worst frame" selects the frame with the largest RMSE. Clicking a row emits
 `frame_clicked(subject, frame)` (frame -1: the subject's row), the window's linked
@@ -15,7 +16,9 @@ import numpy as np
 import pyqtgraph as pg
 from PySide6 import QtCore, QtWidgets
 
-COLUMNS = ("Subject", "Frame", "Points", "RMSE\n(mm)", "MAE\n(mm)", "Within\n5 mm (%)")
+COLUMNS = ("Subject", "Frame", "RMSE\nmm", "MAE\nmm", "< 5 mm\n%")
+COLUMN_TIPS = ("", "", "root mean square point-to-surface distance (mm)",
+               "mean point-to-surface distance (mm)", "share of points within 5 mm (%)")
 SUBJECT_ROLE = QtCore.Qt.UserRole
 FRAME_ROLE = QtCore.Qt.UserRole + 1
 BIN_MM = 0.5
@@ -74,6 +77,9 @@ class InspectPanel(QtWidgets.QWidget):
         split = QtWidgets.QSplitter(QtCore.Qt.Vertical)
         self.table = QtWidgets.QTableWidget(0, len(COLUMNS))
         self.table.setHorizontalHeaderLabels(COLUMNS)
+        for c, tip in enumerate(COLUMN_TIPS):
+            if tip:
+                self.table.horizontalHeaderItem(c).setToolTip(tip)
         self.table.verticalHeader().setVisible(False)
         self.table.setSelectionBehavior(QtWidgets.QAbstractItemView.SelectRows)
         self.table.setSelectionMode(QtWidgets.QAbstractItemView.SingleSelection)
@@ -153,10 +159,10 @@ class InspectPanel(QtWidgets.QWidget):
             self.table.setRowCount(len(self.rows))
             for k, (si, f, name, n, rmse, mae, w5) in enumerate(self.rows):
                 label = QtWidgets.QTableWidgetItem(name)
-                label.setToolTip(name)
+                label.setToolTip(f"{name}: {n} points")
                 cells = [label,
                          _Number(f + 1) if f >= 0 else QtWidgets.QTableWidgetItem("all"),
-                         _Number(n), _Number(rmse), _Number(mae), _Number(100.0 * w5, 1)]
+                         _Number(rmse), _Number(mae), _Number(100.0 * w5, 1)]
                 for c, item in enumerate(cells):
                     item.setData(SUBJECT_ROLE, si)
                     item.setData(FRAME_ROLE, f)

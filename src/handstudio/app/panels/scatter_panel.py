@@ -286,7 +286,8 @@ class ScatterPanel(QtWidgets.QWidget):
             self.items.append(item)
         if names and len(self.subjects) <= NAMES_UP_TO:
             mid = 0.5 * (float(xy[:, 0].min()) + float(xy[:, 0].max()))
-            for k, name in enumerate(self.names):
+            for k in self._nameable(xy):
+                name = self.names[k]
                 # to the right of its marker, or to the left in the plot's right half (so
                 # no name runs out of the plot)
                 anchor = (1.15, 1.1) if xy[k, 0] > mid else (-0.15, 1.1)
@@ -302,6 +303,32 @@ class ScatterPanel(QtWidgets.QWidget):
         lo, hi = xy.min(0) - pad, xy.max(0) + pad
         plot.setXRange(lo[0], hi[0], padding=0)
         plot.setYRange(lo[1], hi[1], padding=0)
+
+    def _nameable(self, xy) -> list:
+        """The markers whose names fit beside them at the plot's size: greedily, the
+        selected one first, each name where no name placed before is within a label's
+        width and height (the others are named by the hover)."""
+        span = np.maximum(np.ptp(xy, axis=0), 1e-12) * 1.24        # the plot's range, padded
+        w_px = max(self.graphics.width() - 90, 100)
+        h_px = max(self.graphics.height() - 60, 80)
+        u = xy / span * np.array([w_px, h_px])                     # pixels, roughly
+        order = sorted(range(len(xy)), key=lambda k: self.subjects[k] != self.selected)
+        placed = []
+        for k in order:
+            if all(abs(u[k, 0] - u[j, 0]) > 110 or abs(u[k, 1] - u[j, 1]) > 20
+                   for j in placed):
+                placed.append(k)
+        return placed
+
+    def resizeEvent(self, event) -> None:
+        super().resizeEvent(event)
+        if self.subjects and not getattr(self, "_resize_pending", False):
+            self._resize_pending = True          # the names that fit change with the size
+            QtCore.QTimer.singleShot(0, self._redraw_after_resize)
+
+    def _redraw_after_resize(self) -> None:
+        self._resize_pending = False
+        self._redraw()
 
     def _draw_selection(self) -> None:
         k = self.subjects.index(self.selected) if self.selected in self.subjects else None
