@@ -59,6 +59,8 @@ def add_parser(subparsers) -> None:
                    help="only the 3D view, not the window (= --panel view)")
     p.add_argument("--control-mesh", action="store_true", help="show the control mesh")
     p.add_argument("--skeleton", action="store_true", help="show the skeleton")
+    p.add_argument("--finger-handles", action="store_true",
+                   help="show the finger handles (drag a tip or joint)")
     p.add_argument("--set", action="append", default=[], metavar="DOF=DEG",
                    help="set a joint angle in degrees (or beta_k=value), repeatable")
     p.set_defaults(run=run)
@@ -226,6 +228,7 @@ def _render_in(app, window, args, panel, axes, settings, w, h, work, QtTest, QtW
         row.set_value(value if name.startswith("beta_") else math.radians(value))
     window.act_control_mesh.setChecked(args.control_mesh)
     window.act_skeleton.setChecked(args.skeleton)
+    window.panel.handles_check.setChecked(args.finger_handles)
     if panel == "basis" and window.model.K < 2:
         raise HandStudioError("--panel basis: the model has one shape component (K = 1); "
                               "give a learned model (--model) or a project with one")
