@@ -115,6 +115,7 @@ def test_clicking_a_hand_in_the_3d_view_shows_everywhere(window, qtbot, grouped,
 
 def test_the_fit_table_sorts_by_error_and_finds_the_worst_frame(window, grouped, results):
     subjects = open_fitted(window, grouped, results)
+    window.inspect_dock.raise_()                           # (its histogram: drawn when seen)
     table = window.inspect_panel.table
     assert table.rowCount() == sum(len(s.frames) for s in subjects)
     table.sortItems(2, QtCore.Qt.DescendingOrder)          # RMSE, worst first

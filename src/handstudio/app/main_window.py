@@ -371,6 +371,9 @@ class MainWindow(QtWidgets.QMainWindow):
         self.files.title_changed.connect(self._set_title)
         self.files.report_opened.connect(self.show_report)
         self.basis_dock.visibilityChanged.connect(lambda on: on and self.basis.schedule())
+        for dock, panel in ((self.scatter_dock, self.scatter_panel),
+                            (self.inspect_dock, self.inspect_panel)):
+            dock.visibilityChanged.connect(lambda on, p=panel: on and p.shown())
         self.state.subjects_changed.connect(
             lambda: self.act_close_subject.setEnabled(bool(self.state.subjects)))
 

@@ -125,6 +125,8 @@ class InspectPanel(QtWidgets.QWidget):
         self.rows: list = []             # (subject, frame or -1, name, points, rmse, mae, w5)
         self.selected = None
         self._quiet = False
+        self._errors: dict = {}          # id(result) -> (result, frame_errors(result))
+        self._drawn = None               # what the histogram shows: (selection, id(result))
 
     def set_enlarged(self, on: bool) -> None:
         blocked = self.enlarge_button.blockSignals(True)
@@ -138,14 +140,23 @@ class InspectPanel(QtWidgets.QWidget):
         self.subjects = list(subjects)
         self._fill()
 
+    def _frame_errors(self, result) -> list:
+        """frame_errors(result), computed once per result."""
+        hit = self._errors.get(id(result))
+        if hit is None or hit[0] is not result:
+            hit = self._errors[id(result)] = (result, frame_errors(result))
+        return hit[1]
+
     def _fill(self, *_a) -> None:
         by_frame = self.rows_combo.currentData() == "frames"
         self.rows = []
+        live = {id(s.result) for s in self.subjects if s.result is not None}
+        self._errors = {k: v for k, v in self._errors.items() if k in live}
         for si, s in enumerate(self.subjects):
             if s.result is None:
                 continue
             if by_frame:
-                for f, n, rmse, mae, w5 in frame_errors(s.result):
+                for f, n, rmse, mae, w5 in self._frame_errors(s.result):
                     self.rows.append((si, f, s.name, n, rmse, mae, w5))
             else:
                 r = s.result.report
@@ -154,8 +165,12 @@ class InspectPanel(QtWidgets.QWidget):
                                   float(r.get("mae_mm", float("nan"))),
                                   float(r.get("within_5mm", float("nan")))))
         self._quiet = True
+        header = self.table.horizontalHeader()
         try:
             self.table.setSortingEnabled(False)
+            # (a column sized to its contents re-measures at every cell set: sized once)
+            for c in range(1, len(COLUMNS)):
+                header.setSectionResizeMode(c, QtWidgets.QHeaderView.Interactive)
             self.table.setRowCount(len(self.rows))
             for k, (si, f, name, n, rmse, mae, w5) in enumerate(self.rows):
                 label = QtWidgets.QTableWidgetItem(name)
@@ -169,9 +184,12 @@ class InspectPanel(QtWidgets.QWidget):
                     self.table.setItem(k, c, item)
             self.table.setSortingEnabled(True)
         finally:
+            for c in range(1, len(COLUMNS)):
+                header.setSectionResizeMode(c, QtWidgets.QHeaderView.ResizeToContents)
             self._quiet = False
         self.worst_button.setEnabled(bool(self.rows))
         self._mark_selected()
+        self._drawn = None                              # (a result may have changed)
         self._draw_histogram()
 
     # ---- selection ---------------------------------------------------------------------
@@ -222,7 +240,7 @@ class InspectPanel(QtWidgets.QWidget):
             res = self.subjects[s].result
             if res is None:
                 continue
-            for f, _n, rmse, _m, _w in frame_errors(res):
+            for f, _n, rmse, _m, _w in self._frame_errors(res):
                 if np.isfinite(rmse) and (best is None or rmse > best[0]):
                     best = (rmse, s, f)
         return None if best is None else (best[1], best[2])
@@ -233,13 +251,25 @@ class InspectPanel(QtWidgets.QWidget):
             self.frame_clicked.emit(*w)
 
     # ---- the histogram -----------------------------------------------------------------
+    def showEvent(self, event) -> None:
+        super().showEvent(event)
+        self._draw_histogram()              # (not drawn while hidden)
+
+    def shown(self) -> None:
+        """Its dock came to the front (a tab behind another is not hidden, only covered)."""
+        QtCore.QTimer.singleShot(0, self._draw_histogram)
+
     def _draw_histogram(self) -> None:
-        p = self.histogram
-        p.clear()
         sel = self.selected
         entry = self.subjects[sel[0]] if sel is not None and 0 <= sel[0] < len(self.subjects) \
             else None
         res = None if entry is None else entry.result
+        key = (sel, id(res), len(self.rows))
+        if key == self._drawn or not self.isVisible() or self.visibleRegion().isEmpty():
+            return                          # drawn already, or drawn when shown
+        self._drawn = key
+        p = self.histogram
+        p.clear()
         if res is None:
             self.caption.setText("Select a fitted subject (the table, the Dataset dock or the "
                                  "shape-space plot) for its residuals." if self.rows else

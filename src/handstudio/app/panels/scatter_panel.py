@@ -103,19 +103,57 @@ class ScatterPanel(QtWidgets.QWidget):
         self.x_spin.valueChanged.connect(self._controls_changed)
         self.y_spin.valueChanged.connect(self._controls_changed)
         self.enlarge_button.toggled.connect(self.enlarge_toggled)
-        self.items: list = []                 # the ScatterPlotItems (one per group and cell)
-        self.plots: list = []                 # the PlotItems (one, or the matrix's cells)
+        self._items: list = []                # the ScatterPlotItems (one per group and cell)
+        self._plots: list = []                # the PlotItems (one, or the matrix's cells)
         self.subjects: list = []
         self.names: list = []
         self.betas = np.zeros((0, 1))
         self.groups: list = []
-        self.coords = np.zeros((0, 2))
+        self._coords = np.zeros((0, 2))
+        self._stale = False                   # data changed while hidden: drawn when shown
         self.selected = None
         self._axes = ScatterAxes()
         self._K = 1
         self._quiet = False
         self._sync_controls()
         self._redraw()
+
+    # ---- drawn when seen ---------------------------------------------------------------
+    # (a hidden panel, a tab behind another, is redrawn when it shows: a fit's end or a
+    # Fit all subject would otherwise rebuild plots nobody sees, tens of ms each time)
+    def _ensure(self) -> None:
+        if self._stale:
+            self._redraw()
+
+    def _request(self) -> None:
+        if self.isVisible() and not self.visibleRegion().isEmpty():
+            self._redraw()
+        else:
+            self._stale = True
+
+    def showEvent(self, event) -> None:
+        super().showEvent(event)
+        self._ensure()
+
+    def shown(self) -> None:
+        """Its dock came to the front (a tab behind another is not hidden, only covered)."""
+        QtCore.QTimer.singleShot(0, self._ensure)
+
+    @property
+    def items(self) -> list:
+        self._ensure()
+        return self._items
+
+    @property
+    def plots(self) -> list:
+        self._ensure()
+        return self._plots
+
+    @property
+    def coords(self) -> np.ndarray:
+        """(n, 2) the subjects' places in the (first) plot."""
+        self._ensure()
+        return self._coords
 
     # ---- data and choices --------------------------------------------------------------
     @property
@@ -135,13 +173,13 @@ class ScatterPanel(QtWidgets.QWidget):
                                                           for s in self.subjects]
         self._K = self.betas.shape[1] if n else max(self.betas.shape[1], 1)
         self._sync_controls()
-        self._redraw()
+        self._request()
 
     def set_axes(self, axes: ScatterAxes) -> None:
         """Show `axes` (a project's, or the state's) without emitting axes_changed."""
         self._axes = axes
         self._sync_controls()
-        self._redraw()
+        self._request()
 
     def axes(self):
         """(x, y) of the plot: component numbers (1-based), or PCA for both."""
@@ -185,7 +223,7 @@ class ScatterPanel(QtWidgets.QWidget):
             y = x % self._K + 1
         self._axes = ScatterAxes(mode, x, y)
         self._sync_controls()
-        self._redraw()
+        self._request()
         self.axes_changed.emit(self._axes)
 
     # ---- drawing ----------------------------------------------------------------------
@@ -205,7 +243,7 @@ class ScatterPanel(QtWidgets.QWidget):
         p.setLabel("left", ylabel, **AXIS_STYLE)
         p.getAxis("left").setWidth(64)
         p.setMenuEnabled(False)
-        self.plots.append(p)
+        self._plots.append(p)
         return p
 
     def _message(self, text: str) -> None:
@@ -220,34 +258,35 @@ class ScatterPanel(QtWidgets.QWidget):
         p.setYRange(-1, 1)
 
     def _redraw(self) -> None:
+        self._stale = False
         self.graphics.clear()
-        self.items, self.plots = [], []
+        self._items, self._plots = [], []
         self._rings = []
         n, K, mode = len(self.subjects), self._K, self._axes.mode
         self.note.setText("")
         self._legend()
         if n == 0:
-            self.coords = np.zeros((0, 2))
+            self._coords = np.zeros((0, 2))
             self._message("No subject has a shape yet.\nFit subjects (Fit all subjects) or "
                           "train a model:\neach subject's beta shows here.")
             return
         if K < 2:
-            self.coords = np.zeros((0, 2))
+            self._coords = np.zeros((0, 2))
             self._message("This model has one shape coefficient (K = 1, beta_1: the size)."
                           "\nOpen or train a model with K >= 2 to compare shapes.")
             return
         if mode == "pca":
             if n < 2:
-                self.coords = np.zeros((0, 2))
+                self._coords = np.zeros((0, 2))
                 self._message("Principal directions need two or more subjects.")
                 return
-            self.coords = principal_axes(self.betas)
+            self._coords = principal_axes(self.betas)
             p = self._new_plot(0, 0, "principal direction 1 of beta",
                                "principal direction 2 of beta")
-            self._scatter(p, self.coords)
+            self._scatter(p, self._coords)
             self.note.setText("Principal directions of the subjects' betas (centred).")
         elif mode == "matrix" and K <= MATRIX_MAX_K:
-            self.coords = self.betas[:, [0, 1]]
+            self._coords = self.betas[:, [0, 1]]
             for j in range(1, K):
                 for i in range(j):
                     p = self._new_plot(j - 1, i, f"beta_{i + 1}" if j == K - 1 else "",
@@ -258,9 +297,9 @@ class ScatterPanel(QtWidgets.QWidget):
                 self.note.setText(f"A scatter matrix shows K <= {MATRIX_MAX_K} components "
                                   f"(this model has K = {K}): two of them instead.")
             i, j = self.x_spin.value() - 1, self.y_spin.value() - 1
-            self.coords = self.betas[:, [i, j]]
+            self._coords = self.betas[:, [i, j]]
             p = self._new_plot(0, 0, f"beta_{i + 1}", f"beta_{j + 1}")
-            self._scatter(p, self.coords)
+            self._scatter(p, self._coords)
         self._draw_selection()
 
     def _sizes(self) -> np.ndarray:
@@ -283,7 +322,7 @@ class ScatterPanel(QtWidgets.QWidget):
                 hoverPen=pg.mkPen(255, 255, 255, 255, width=2))
             item.sigClicked.connect(self._on_click)
             plot.addItem(item)
-            self.items.append(item)
+            self._items.append(item)
         if names and len(self.subjects) <= NAMES_UP_TO:
             mid = 0.5 * (float(xy[:, 0].min()) + float(xy[:, 0].max()))
             for k in self._nameable(xy):
@@ -322,7 +361,8 @@ class ScatterPanel(QtWidgets.QWidget):
 
     def resizeEvent(self, event) -> None:
         super().resizeEvent(event)
-        if self.subjects and not getattr(self, "_resize_pending", False):
+        if self.subjects and self.isVisible() and not self.visibleRegion().isEmpty() and \
+                not getattr(self, "_resize_pending", False):
             self._resize_pending = True          # the names that fit change with the size
             QtCore.QTimer.singleShot(0, self._redraw_after_resize)
 
