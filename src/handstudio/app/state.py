@@ -356,8 +356,11 @@ class AppState:
         self.project_changed.emit()
 
     def set_scatter(self, axes: ScatterAxes) -> None:
+        """The shape-space axes (saved with a project: a change is unsaved)."""
         if axes != self.scatter:
             self.scatter = axes
+            if self.subjects:
+                self.set_modified()
             self.view_changed.emit()
 
     def set_kernels(self, kernels: str) -> None:

@@ -177,6 +177,8 @@ class ScatterPanel(QtWidgets.QWidget):
 
     def set_axes(self, axes: ScatterAxes) -> None:
         """Show `axes` (a project's, or the state's) without emitting axes_changed."""
+        if axes == self._axes:
+            return
         self._axes = axes
         self._sync_controls()
         self._request()
