@@ -134,10 +134,11 @@ class LiveController(QtCore.QObject):
     newest tracked answer (`shown_track`, an engine.fit.tracking.TrackedFrame) is what
     is drawn, its points and its fitted hand together."""
 
-    def __init__(self, window):
-        super().__init__(window)
-        self.window = window
-        self.panel = window.live_panel
+    def __init__(self, state, *, panel, scene, view, dataset, warn, parent=None):
+        super().__init__(parent)
+        self.state, self.panel, self.scene, self.view = state, panel, scene, view
+        self.dataset, self.warn = dataset, warn
+        self.parent_widget = parent
         self.source = None
         self.recorder = None
         self.tracker = None
@@ -171,7 +172,7 @@ class LiveController(QtCore.QObject):
         "Record to" set, record it there while it runs."""
         self.stop()
         try:
-            src = make_source(key, path, self.window, serial=self.panel.selected_serial())
+            src = make_source(key, path, self.parent_widget, serial=self.panel.selected_serial())
             if src is None:
                 return False
             target = self.panel.record_path()
@@ -179,7 +180,7 @@ class LiveController(QtCore.QObject):
             src.start()
         except HandStudioError as exc:
             self.recorder = None
-            self.window.warn("Could not start the live source", str(exc))
+            self.warn("Could not start the live source", str(exc))
             self.panel.set_status(str(exc))
             return False
         self.source, self.last_frame = src, None
@@ -197,26 +198,29 @@ class LiveController(QtCore.QObject):
     def stop(self) -> None:
         self.poll_timer.stop()
         self._stop_tracker()
-        if self.source is not None:
-            self.source.stop()
+        src = self.source
+        if src is not None:
+            src.stop()
             self.source = None
+            # the panel said "NAME: N points, R fps shown": not true any more
+            self.panel.set_status(f"Stopped {src.name} ({self.frames_shown} frames shown)")
         rec, self.recorder = self.recorder, None
         if rec is not None:
             rec.close()                  # what was recorded is kept, whatever stopped it
             where = getattr(rec, "path", None) or getattr(rec, "folder", "")
-            self.window.statusBar().showMessage(f"Recorded {len(rec)} frames to {where}", 8000)
+            self.state.status.say(f"Recorded {len(rec)} frames to {where}")
         self.panel.set_running(False)
-        self.window.scene.clear_override("track")
+        self.scene.clear_override("track")
 
     def _poll(self) -> None:
-        src, w = self.source, self.window
+        src = self.source
         if src is None:
             return
         if src.error:
             msg = src.error
             self.stop()
             self.panel.set_status(f"Stopped: {msg}")
-            w.warn("Live source stopped", msg)
+            self.warn("Live source stopped", msg)
             return
         fr = src.latest()
         fresh = fr is not None and fr is not self.last_frame
@@ -234,47 +238,43 @@ class LiveController(QtCore.QObject):
         if self.frames_shown == 1:
             # the source's first frame: look at it from the camera (the view was on the
             # template at the origin; the live cloud, 0.5 m or more away, was out of it)
-            self.window.scene.frame_on_points(points=points)
+            self.scene.frame_on_points(points=points)
 
     def _draw_frame(self, fr) -> None:
         """The source's newest frame alone (not tracking, or no answer yet)."""
-        w = self.window
         self.frames_shown += 1
-        w.frame, w.current = fr, None
-        w.view.show_cloud(fr.points, render=False)
-        w.view.show_segments("correspondences", None, None, render=False)
+        self.state.show_frame(fr, live=True)
+        self.view.show_cloud(fr.points, render=False)
+        self.view.show_segments("correspondences", None, None, render=False)
         self._look_first(fr.points)
-        w.view.render()
+        self.view.render()
 
     def _draw_tracked(self, tf) -> None:
         """A tracked answer: its frame's points and its fitted hand, drawn in one update."""
-        w = self.window
         t0 = time.perf_counter()
         self.frames_shown += 1
         self.shown_track = tf
-        w.frame, w.current = tf.frame, None
-        w.view.show_segments("correspondences", None, None, render=False)
+        self.state.show_frame(tf.frame, live=True)
+        self.view.show_segments("correspondences", None, None, render=False)
         self._look_first(tf.frame.points)
-        w.scene.set_override("track", np.asarray(tf.state.theta), np.asarray(tf.state.beta))
+        self.scene.set_override("track", np.asarray(tf.state.theta), np.asarray(tf.state.beta))
         t1 = time.perf_counter()
         self._next_draw = t1 + (t1 - t0) * (1.0 / DRAW_DUTY - 1.0)
 
     def capture(self) -> bool:
         """Add the newest live frame to the current subject (or "Live capture")."""
-        w = self.window
+        st = self.state
         if self.source is None or self.last_frame is None:
             return False
-        si = w.dataset.current_subject()
+        si = self.dataset.current_subject()
         if si is None:
-            si = w.session.subject_named(sess.LIVE_SUBJECT)
-        entry = w.session.subjects[si]
+            si = st.add_subjects([sess.SubjectEntry(sess.LIVE_SUBJECT, [])])[0]
+        entry = st.subjects[si]
         entry.frames.append(sess.FrameRef(f"capture {len(entry.frames) + 1}",
                                           frame=self.last_frame))
-        w.session.modified = True
-        w.dataset_panel.refresh()
-        w.dataset_panel.select(si, len(entry.frames) - 1, emit=False)
-        w.statusBar().showMessage(f"Captured a frame into {entry.name} "
-                                  f"({len(entry.frames)} frames)", 5000)
+        st.frames_added(si)
+        st.select(si, len(entry.frames) - 1)           # (the live frame stays shown)
+        st.status.say(f"Captured a frame into {entry.name} ({len(entry.frames)} frames)")
         return True
 
     # ---- the dock's numbers ------------------------------------------------------------
@@ -315,10 +315,9 @@ class LiveController(QtCore.QObject):
     def _start_tracker(self) -> None:
         if self.tracker is not None:
             return
-        w = self.window
-        si = w.dataset.current_subject()
-        beta = None if si is None else w.session.subjects[si].fitted_beta
-        t = workers.TrackWorker(w.model, self.source, beta)
+        si = self.dataset.current_subject()
+        beta = None if si is None else self.state.subjects[si].fitted_beta
+        t = workers.TrackWorker(self.state.model, self.source, beta)
         t.progress.connect(self._on_tracked)
         t.errored.connect(self._on_track_failed)
         self.tracker, self.tracked_count = t, 0
@@ -332,7 +331,7 @@ class LiveController(QtCore.QObject):
             self.tracker = None
         self.newest_track = self.shown_track = None
         self.panel.set_track_status("")
-        self.window.scene.clear_override("track")          # the full level again
+        self.scene.clear_override("track")                 # the full level again
 
     def _on_tracked(self, tf) -> None:
         """A tracked answer (TrackedFrame) from the worker: kept; the poll draws the newest."""

@@ -125,6 +125,12 @@ class FitPanel(QtWidgets.QWidget):
             if key in choices:
                 self._choice_boxes[key].setChecked(bool(choices[key]))
 
+    def reset_subject_choices(self) -> None:
+        """Another subject is selected: the pose set by hand was for the one before, so
+        the fit starts from the automatic alignment again."""
+        self.use_pose_check.setChecked(False)
+        self.every_frame_check.setChecked(False)
+
     def use_this_pose(self) -> None:
         """The pose was set by hand (a handle, auto align): the fit starts from it."""
         self.use_pose_check.setChecked(True)
@@ -200,11 +206,25 @@ class EnergyPlot(pg.PlotWidget):
         self.iterations: list = []
         self.energies: list = []
         self._drawn = 0
+        self._titled = None
+        self._title()
+
+    EMPTY = "The energy of each accepted LM iteration of a Fit (Ctrl+Return) shows here"
+
+    def _title(self) -> None:
+        """A plot with no points says what it will show (not an empty log axis)."""
+        empty = not self.energies
+        if empty != self._titled:
+            self._titled = empty
+            self.setTitle(self.EMPTY if empty else None, color="#bbbbbb", size="10pt")
+            for side in ("left", "bottom"):       # (an empty log axis shows stray labels)
+                self.getPlotItem().showAxis(side, not empty)
 
     def clear_curve(self) -> None:
         self.iterations, self.energies = [], []
         self._drawn = 0
         self.curve.setData([], [])
+        self._title()
 
     def add_point(self, iteration: int, energy: float, draw: bool = True) -> None:
         if not np.isfinite(energy) or energy <= 0:
@@ -223,3 +243,4 @@ class EnergyPlot(pg.PlotWidget):
         if self.pending():
             self._drawn = len(self.energies)
             self.curve.setData(np.array(self.iterations, float), np.array(self.energies))
+            self._title()
