@@ -351,10 +351,10 @@ def test_help_lists_the_shortcuts_and_long_tooltips_wrap(window):
 def test_the_live_dock_says_stopped_after_stop(window, qtbot, warnings):
     assert window.live.start("synthetic")
     qtbot.waitUntil(lambda: window.live.frames_shown >= 1, timeout=60_000)
-    qtbot.waitUntil(lambda: "fps shown" in window.live_panel.status.text(), timeout=60_000)
+    qtbot.waitUntil(lambda: "shown/s" in window.live_panel.status.text(), timeout=60_000)
     window.live_panel.stop_button.click()
     text = window.live_panel.status.text()
-    assert "fps shown" not in text and text.startswith("Stopped")
+    assert "shown/s" not in text and text.startswith("Stopped")
     assert not warnings
 
 
