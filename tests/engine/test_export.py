@@ -125,6 +125,97 @@ def test_top_k_renormalisation():
     assert list(j[0]) == [0, 1, 2, 3] and np.allclose(w[0], [0.5, 0.3, 0.1, 0.1])
 
 
+def _skin_reference(A, weights, n=4, parents=None, groups=None):
+    """baked_skin_weights step by step in numpy arrays (the reference the compiled
+    row-by-row reduction must reproduce)."""
+    Wb = np.clip(np.asarray(A @ np.asarray(weights, float)), 0.0, None)
+    N, B = Wb.shape
+    if groups is not None:
+        G = np.zeros((B, B))
+        G[np.arange(B), np.asarray(groups)] = 1.0
+        Wb = Wb @ G
+    n_keep = min(n, B)
+    top = np.argsort(-Wb, axis=1, kind="stable")[:, :n_keep]
+    w = np.take_along_axis(Wb, top, axis=1)
+    if parents is not None and n_keep < B:
+        kept = np.zeros((N, B), bool)
+        np.put_along_axis(kept, top, w > 0, axis=1)
+        dropped = Wb * ~kept
+        for b in range(B - 1, -1, -1):
+            p = parents[b]
+            if p < 0:
+                continue
+            move = dropped[:, b] > 0
+            to_kept = move & kept[:, p]
+            slot = np.argmax(top == p, axis=1)
+            w[to_kept, slot[to_kept]] += dropped[to_kept, b]
+            up = move & ~kept[:, p]
+            dropped[up, p] += dropped[up, b]
+            dropped[move, b] = 0.0
+        order = np.argsort(-w, axis=1, kind="stable")
+        top = np.take_along_axis(top, order, axis=1)
+        w = np.take_along_axis(w, order, axis=1)
+    w = w / w.sum(1, keepdims=True)
+    joints = np.where(w > 0, top, 0)
+    if n_keep < n:
+        joints = np.pad(joints, ((0, 0), (0, n - n_keep)))
+        w = np.pad(w, ((0, 0), (0, n - n_keep)))
+    return joints, w
+
+
+def test_skin_reduction_matches_the_array_reference():
+    """The compiled reduction against the numpy reference on weights full of ties (values
+    from a small set), zeros and tiny negatives, with and without chains and groups."""
+    import scipy.sparse as sp
+    rng = np.random.default_rng(4)
+    B = 9
+    parents = np.array([-1, 0, 1, 2, 0, 4, 5, 0, 7])
+    groups = np.array([0, 1, 2, 2, 4, 5, 5, 7, 7])
+    W = rng.choice([0.0, 0.0, 0.1, 0.2, 0.25, 0.5], size=(400, B))
+    W[rng.random(W.shape) < 0.05] = -1e-17
+    W[W.sum(1) <= 0, 0] = 1.0
+    I = sp.identity(len(W), format="csr")
+    for kw in ({}, {"parents": parents}, {"groups": groups},
+               {"parents": parents, "groups": groups}, {"n": 12, "parents": parents}):
+        j, w = baked_skin_weights(I, W, **kw)
+        rj, rw = _skin_reference(I, W, **kw)
+        assert np.array_equal(j, rj), kw
+        assert np.allclose(w, rw, rtol=0, atol=1e-15), kw
+    with pytest.raises(HandStudioError, match="no skin weight"):
+        baked_skin_weights(I, np.zeros((len(W), B)))
+
+
+@pytest.mark.parametrize("level", [0, 1, 3])
+def test_bake_matches_the_limit_operator(level):
+    """bake_hand's one-stencil-per-vertex kernel gives what the (N, M) limit operator A
+    defines: A V, the surface's own normals at each vertex's coordinate, and
+    baked_skin_weights(A, alpha) (the shipped model: K = 3, learned weights)."""
+    from handstudio.engine.model.store import default_model
+    model = default_model()
+    beta = model.default_beta() + 0.05
+    bk = bake_hand(model, beta, level=level)
+    surf = surface_for(model.faces, model.n_vertices)
+    A, F, f0, b0 = surf.limit_mesh_operator(level)
+    assert (bk.operator != A).nnz == 0
+    V = shape_mesh(model, beta)
+    assert np.array_equal(bk.faces, F)
+    assert np.allclose(bk.vertices, A @ V, rtol=0, atol=1e-15)
+    assert np.allclose(bk.normals, surf.evaluate(f0, b0, V).normals, rtol=0, atol=1e-15)
+    j, w = _skin_reference(A, model.weights, parents=model.parents, groups=rigid_groups(model))
+    assert np.array_equal(bk.joints, j)
+    assert np.allclose(bk.weights, w, rtol=0, atol=1e-12)
+
+
+def test_glb_file_is_framed_as_pygltflib_frames_it(tmp_path, result, model):
+    """The streamed GLB is byte for byte the file pygltflib writes for the same document
+    (its save_to_bytes after loading it), and write_glb writes exactly glb_bytes."""
+    from handstudio.engine.files.export import write_glb
+    data = glb_bytes(model, result.beta, result.thetas[0], level=1, name="hand")
+    assert b"".join(pygltflib.GLTF2.load_from_bytes(data).save_to_bytes()) == data
+    out = write_glb(tmp_path / "hand.glb", model, result.beta, result.thetas[0], level=1)
+    assert out.read_bytes() == data
+
+
 # ---- GLB read back -----------------------------------------------------------------------
 def test_glb_reads_back_with_pygltflib(glb, result, model):
     doc = pygltflib.GLTF2.load_from_bytes(glb)
@@ -442,9 +533,10 @@ def test_cli_keeps_existing_output_when_export_fails(tmp_path, result_file, monk
     out.write_bytes(b"old")
     import handstudio.engine.files.export as ex
 
-    def boom(*a, **k):
+    def boom(*a, **k):            # fails half-way through writing the (streamed) file
+        yield b"glTF partial"
         raise HandStudioError("simulated failure")
-    monkeypatch.setattr(ex, "glb_bytes", boom)
+    monkeypatch.setattr(ex, "_glb_pieces", boom)
     assert _cli(result_file, "--out", out) == 2
     assert out.read_bytes() == b"old"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["fit.npz", "hand.glb"]

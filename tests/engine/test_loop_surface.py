@@ -264,3 +264,37 @@ def test_vertex_normals_of_a_sphere_point_outwards():
     # a vertex whose only face is degenerate gets a zero normal, not NaN
     X = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0.0]])
     assert np.array_equal(vertex_normals(X, np.array([[0, 1, 2]])), np.zeros((3, 3)))
+
+
+def _limit_mesh_by_subdivision(surf, level):
+    """The limit mesh's faces and vertex coordinates the way they are defined: `level`
+    rounds of topology.subdivide (its 1-to-4 split and numbering), every vertex at the
+    fine_corners of its lowest (face, corner) slot."""
+    from handstudio.engine.surface.topology import subdivide
+
+    F, M = surf.faces, surf.n_vertices
+    for _ in range(level):
+        sd = subdivide(F, M)
+        F, M = sd.faces, sd.S.shape[0]
+    first = np.full(M, -1, dtype=np.int64)
+    order = np.arange(F.size)[::-1]
+    first[F.ravel()[order]] = order
+    f0 = np.repeat(np.arange(len(surf.faces)), len(F) // len(surf.faces))[first // 3]
+    return F, f0, surf.fine_corners(level)[first // 3, first % 3]
+
+
+@pytest.mark.parametrize("level", [0, 1, 2, 3])
+def test_limit_mesh_topology_is_that_of_repeated_subdivision(hand, level):
+    """limit_mesh_faces / slot_coordinates (no subdivision matrices) number the faces and
+    vertices as repeated subdivide + fine_corners do, exactly; limit_mesh_size counts them."""
+    _, _, surf = hand
+    F, f0, b0 = _limit_mesh_by_subdivision(surf, level)
+    G, slot = surf.limit_mesh_faces(level)
+    assert G.dtype == np.int64 and np.array_equal(G, F)
+    g0, c0 = surf.slot_coordinates(slot, level)
+    assert np.array_equal(g0, f0) and np.array_equal(c0, b0)
+    assert surf.limit_mesh_size(level) == (len(slot), len(F))
+    G32, slot32 = surf.limit_mesh_faces(level, dtype=np.uint32)
+    assert G32.dtype == np.uint32 and np.array_equal(G32, F) and np.array_equal(slot32, slot)
+    _, Fo, fo, bo = surf.limit_mesh_operator(level)
+    assert np.array_equal(Fo, F) and np.array_equal(fo, f0) and np.array_equal(bo, b0)

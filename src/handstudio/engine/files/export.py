@@ -42,19 +42,21 @@ import csv
 import io
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
 
-from handstudio.engine.core.atomic_file import atomic_write_bytes
+from handstudio.engine.core.atomic_file import atomic_write, atomic_write_bytes
 from handstudio.engine.core.errors import HandStudioError
+from handstudio.engine.core.memory import release_free_memory
 from handstudio.engine.files.source import ExportSource, source_from_result
 from handstudio.engine.fit.result import error_stats
 from handstudio.engine.model.hand_model import HandModel, save_model
 from handstudio.engine.model.kinematics import (forward_kinematics, pose_vertices, rest_transforms,
                                                 shape_mesh)
-from handstudio.engine.surface.loop import surface_for
+from handstudio.engine.surface.loop import split_faces, surface_for
 
 __all__ = [
     "DEFAULT_LEVEL", "MAX_LEVEL", "N_INFLUENCES", "GLTF_FROM_ENGINE", "FORMATS",
@@ -88,8 +90,9 @@ class BakedHand:
     faces    : (F, 3) int64   counter-clockwise seen from outside
     joints   : (N, 4) int64   bone indices of the 4 largest baked weights (0 where unused)
     weights  : (N, 4) float   their weights, descending, rows sum to 1
-    operator : (N, M) scipy.sparse   A
     level    : int            subdivision level
+    operator : (N, M) scipy.sparse   A, built on first use (the bake itself never forms it:
+                              at level 5 it holds ~30 M nonzeros)
     """
 
     vertices: np.ndarray
@@ -97,8 +100,13 @@ class BakedHand:
     faces: np.ndarray
     joints: np.ndarray
     weights: np.ndarray
-    operator: object
     level: int
+    control_faces: np.ndarray = field(default=None, repr=False)
+    n_control: int = 0
+
+    @cached_property
+    def operator(self):
+        return surface_for(self.control_faces, self.n_control).limit_mesh_operator(self.level)[0]
 
 
 def _check_level(level) -> int:
@@ -144,44 +152,25 @@ def baked_skin_weights(A, weights: np.ndarray, n: int = N_INFLUENCES, parents=No
     nearest kept ancestor when `parents` is given and one is kept (a bone's motion is its
     parent's plus its own joint), the rest is spread by renormalising.
     Returns (joints (N, n) int64, w (N, n) float), decreasing weight, rows sum to 1;
-    unused slots have joint 0 and weight 0.
+    unused slots have joint 0 and weight 0. (The reduction, row by row:
+    engine.files.bake_kernels.skin_top_kernel.)
     """
-    Wb = np.clip(np.asarray(A @ np.asarray(weights, float)), 0.0, None)
+    Wb = np.ascontiguousarray(np.asarray(A @ np.asarray(weights, float)), dtype=float)
+    return _reduce_skin(Wb, n, parents, groups)
+
+
+def _reduce_skin(Wb: np.ndarray, n: int, parents, groups):
+    """baked_skin_weights' steps 2-4 on limit weights Wb (N, B) (skin_top_kernel)."""
+    from handstudio.engine.files.bake_kernels import skin_top_kernel
+
     N, B = Wb.shape
-    if groups is not None:
-        G = np.zeros((B, B))
-        G[np.arange(B), np.asarray(groups)] = 1.0
-        Wb = Wb @ G
+    g = np.arange(B, dtype=np.int64) if groups is None else np.asarray(groups, np.int64)
+    par = np.zeros(0, np.int64) if parents is None else np.asarray(parents, np.int64)
     n_keep = min(n, B)
-    top = np.argsort(-Wb, axis=1, kind="stable")[:, :n_keep]
-    w = np.take_along_axis(Wb, top, axis=1)
-    if parents is not None and n_keep < B:
-        parents = np.asarray(parents)
-        kept = np.zeros((N, B), bool)
-        np.put_along_axis(kept, top, w > 0, axis=1)
-        dropped = Wb * ~kept
-        # walk each dropped weight up the chain (children have larger indices than parents)
-        for b in range(B - 1, -1, -1):
-            p = parents[b]
-            if p < 0:
-                continue
-            move = dropped[:, b] > 0
-            if not move.any():
-                continue
-            to_kept = move & kept[:, p]
-            slot = np.argmax(top == p, axis=1)
-            w[to_kept, slot[to_kept]] += dropped[to_kept, b]
-            up = move & ~kept[:, p]
-            dropped[up, p] += dropped[up, b]
-            dropped[move, b] = 0.0
-        order = np.argsort(-w, axis=1, kind="stable")
-        top = np.take_along_axis(top, order, axis=1)
-        w = np.take_along_axis(w, order, axis=1)
-    s = w.sum(1, keepdims=True)
-    if np.any(s <= 0):
+    joints = np.empty((N, n_keep), np.int64)
+    w = np.empty((N, n_keep))
+    if skin_top_kernel(Wb, g, par, n_keep, joints, w):
         raise HandStudioError("a baked vertex has no skin weight (the model's weights are empty)")
-    w = w / s
-    joints = np.where(w > 0, top, 0).astype(np.int64)
     if n_keep < n:
         pad = n - n_keep
         joints = np.pad(joints, ((0, 0), (0, pad)))
@@ -189,16 +178,86 @@ def baked_skin_weights(A, weights: np.ndarray, n: int = N_INFLUENCES, parents=No
     return joints, w
 
 
+BAKE_CHUNK = 1 << 14          # vertices per call of the bake kernels (bounded temporaries)
+BAKE_THREADS = 2              # at most this many threads bake chunks side by side
+
+
+def _cpus() -> int:
+    """CPUs this process may run on."""
+    import os
+
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def _bake(model: HandModel, beta, level: int, out: dict, faces_dtype=np.int64, chunk=BAKE_CHUNK):
+    """Bake V(beta)'s limit surface at `level` a chunk of vertices at a time.
+
+    Per chunk: the vertices' surface coordinates (LoopSurface.slot_coordinates), their
+    limit points, unit normals and limit skin weights from one stencil each
+    (bake_kernels.bake_points_kernel: A V and A alpha without A), the weights reduced as
+    baked_skin_weights; then out["store"](a, b, X, normals, joints, w) puts the rows
+    a..b where the caller wants them (float64 arrays, or glTF-ready float32 ones).
+    Returns (coarse, mid) of LoopSurface.limit_mesh_parts (the faces are
+    split_faces(coarse, mid); level 0: the control faces and None), in `faces_dtype`.
+    """
+    from handstudio.engine.files.bake_kernels import bake_points_kernel
+
+    surf = surface_for(model.faces, model.n_vertices)
+    level = _check_level(level)
+    V1 = np.ascontiguousarray(surf.refine(shape_mesh(model, beta)), dtype=float)
+    W1 = np.ascontiguousarray(surf.refine(np.asarray(model.weights, float)), dtype=float)
+    args = surf._kernel_args()
+    groups, parents = rigid_groups(model), np.asarray(model.parents)
+    # the kernels loaded (a call on no points: numba's first load is ~50 MB) and the
+    # topology's temporaries handed back before the outputs are filled
+    bake_points_kernel(np.zeros(0, np.int64), level, *args, V1, W1, np.zeros((0, 3)),
+                       np.zeros((0, 3)), np.zeros((0, W1.shape[1])))
+    _reduce_skin(np.zeros((0, W1.shape[1])), N_INFLUENCES, parents, groups)
+    coarse, mid, slot = surf.limit_mesh_parts(level, dtype=faces_dtype)
+    release_free_memory()         # the topology's temporaries (~60 MB at level 5)
+    N = len(slot)
+    out["allocate"](N)
+
+    def work(a):
+        b = min(N, a + chunk)
+        X, nrm, Wb = np.empty((b - a, 3)), np.empty((b - a, 3)), np.empty((b - a, W1.shape[1]))
+        bake_points_kernel(slot[a:b], level, *args, V1, W1, X, nrm, Wb)
+        joints, w = _reduce_skin(Wb, N_INFLUENCES, parents, groups)
+        out["store"](a, b, X, nrm, joints, w)
+
+    starts = range(0, N, chunk)
+    threads = min(BAKE_THREADS, _cpus(), len(starts))
+    if threads > 1:       # the kernels release the GIL; the chunks' rows are disjoint
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(threads, thread_name_prefix="bake") as pool:
+            for _ in pool.map(work, starts):
+                pass
+    else:
+        for a in starts:
+            work(a)
+    return coarse, mid
+
+
 def bake_hand(model: HandModel, beta=None, level: int = DEFAULT_LEVEL) -> BakedHand:
     """Bake the limit surface of V(beta) (rest pose) to a level-`level` LBS mesh."""
-    surf, A, F, f0, b0 = _limit_operator(model, level)
-    V = shape_mesh(model, beta)
-    X = np.asarray(A @ V)
-    normals = surf.evaluate(f0, b0, V).normals
-    joints, w = baked_skin_weights(A, model.weights, parents=model.parents,
-                                   groups=rigid_groups(model))
-    return BakedHand(vertices=X, normals=normals, faces=np.asarray(F, np.int64), joints=joints,
-                     weights=w, operator=A, level=int(level))
+    arr = {}
+
+    def allocate(N):
+        arr.update(X=np.empty((N, 3)), n=np.empty((N, 3)),
+                   j=np.empty((N, N_INFLUENCES), np.int64), w=np.empty((N, N_INFLUENCES)))
+
+    def store(a, b, X, nrm, joints, w):
+        arr["X"][a:b], arr["n"][a:b], arr["j"][a:b], arr["w"][a:b] = X, nrm, joints, w
+
+    coarse, mid = _bake(model, beta, level, {"allocate": allocate, "store": store})
+    F = np.asarray(coarse, np.int64) if mid is None else split_faces(coarse, mid)
+    return BakedHand(vertices=arr["X"], normals=arr["n"], faces=F,
+                     joints=arr["j"], weights=arr["w"], level=int(level),
+                     control_faces=np.asarray(model.faces), n_control=int(model.n_vertices))
 
 
 def posed_limit_mesh(model: HandModel, theta, beta=None, level: int = DEFAULT_LEVEL):
@@ -289,7 +348,8 @@ def _local_transforms(model: HandModel, theta, beta):
 
 
 class _Blob:
-    """The GLB binary chunk: buffer views appended with 4-byte alignment."""
+    """The GLB binary chunk: buffer views appended with 4-byte alignment. It keeps the
+    arrays themselves (no byte copies); `pieces` yields them for writing."""
 
     def __init__(self):
         self.parts, self.size, self.views, self.accessors = [], 0, [], []
@@ -297,16 +357,16 @@ class _Blob:
     def add(self, arr: np.ndarray, ctype: int, atype: str, target=None, minmax=False) -> int:
         import pygltflib as g
 
-        arr = np.ascontiguousarray(arr)
-        data = arr.tobytes()
+        if not isinstance(arr, _SplitFaces):
+            arr = np.ascontiguousarray(arr)
         pad = (-self.size) % 4
         if pad:
             self.parts.append(b"\0" * pad)
             self.size += pad
-        self.views.append(g.BufferView(buffer=0, byteOffset=self.size, byteLength=len(data),
+        self.views.append(g.BufferView(buffer=0, byteOffset=self.size, byteLength=arr.nbytes,
                                        target=target))
-        self.parts.append(data)
-        self.size += len(data)
+        self.parts.append(arr)
+        self.size += arr.nbytes
         count = arr.shape[0]
         acc = g.Accessor(bufferView=len(self.views) - 1, byteOffset=0, componentType=ctype,
                          count=int(count), type=atype)
@@ -317,31 +377,114 @@ class _Blob:
         self.accessors.append(acc)
         return len(self.accessors) - 1
 
-    def bytes(self) -> bytes:
+    @property
+    def padded_size(self) -> int:
+        return self.size + (-self.size) % 4
+
+    def pieces(self):
+        """The chunk's bytes, piece by piece (bytes or memoryviews of the arrays)."""
+        for p in self.parts:
+            if isinstance(p, bytes):
+                yield p
+            elif isinstance(p, _SplitFaces):
+                for c in p.chunks():
+                    yield memoryview(c).cast("B")
+            else:
+                yield memoryview(p.reshape(-1)).cast("B")
         pad = (-self.size) % 4
-        return b"".join(self.parts) + b"\0" * pad
+        if pad:
+            yield b"\0" * pad
+
+    def bytes(self) -> bytes:
+        return b"".join(self.pieces())
+
+
+def _glb_pieces(doc, blob: _Blob):
+    """A GLB file piece by piece (as pygltflib's GLTF2.save_to_bytes frames it: the JSON
+    chunk padded with spaces to 4 bytes, then the BIN chunk), without joining the arrays."""
+    import struct
+
+    json_blob = doc.gltf_to_json(separators=(",", ":"), indent=None).encode("utf-8")
+    json_blob += b" " * (-(12 + len(json_blob)) % 4)
+    n_bin = blob.padded_size
+    yield b"glTF" + struct.pack("<III", 2, 12 + 8 + len(json_blob) + 8 + n_bin, len(json_blob))
+    yield b"JSON"
+    yield json_blob
+    yield struct.pack("<I", n_bin) + b"BIN\0"
+    yield from blob.pieces()
+
+
+def _baked_gltf_arrays(model: HandModel, beta, level: int) -> dict:
+    """The baked hand's vertex arrays as the GLB holds them (glTF axes, float32, uint16
+    joints, uint16/uint32 indices), filled a chunk of vertices at a time from _bake: no
+    full-size float64 array is made."""
+    Fm = GLTF_FROM_ENGINE
+    arr = {}
+
+    def allocate(N):
+        arr.update(pos=np.empty((N, 3), np.float32), nrm=np.empty((N, 3), np.float32),
+                   jnt=np.empty((N, N_INFLUENCES), np.uint16),
+                   wgt=np.empty((N, N_INFLUENCES), np.float32))
+
+    def store(a, b, X, normals, joints, w):
+        arr["pos"][a:b] = X @ Fm.T
+        nrm = normals @ Fm.T
+        arr["nrm"][a:b] = nrm / np.linalg.norm(nrm, axis=1, keepdims=True)
+        w32 = w.astype(np.float32)
+        w32[:, 0] += np.float32(1.0) - w32.sum(1, dtype=np.float32)   # exact float32 sums
+        arr["wgt"][a:b] = w32
+        arr["jnt"][a:b] = joints
+
+    coarse, mid = _bake(model, beta, level, {"allocate": allocate, "store": store},
+                        faces_dtype=np.uint32)
+    if mid is None or len(arr["pos"]) < 65535:
+        F = coarse if mid is None else split_faces(coarse, mid)
+        small = len(arr["pos"]) < 65535
+        arr["tri"] = F.astype(np.uint16 if small else np.uint32).reshape(-1)
+        arr["idx_ctype"] = _USHORT if small else _UINT
+    else:
+        arr["tri"], arr["idx_ctype"] = _SplitFaces(coarse, mid), _UINT
+    return arr
+
+
+class _SplitFaces:
+    """The flat uint32 index array split_faces(coarse, mid).ravel() of a big mesh, made a
+    block of coarse faces at a time while it is written (never held whole: 28 MB at
+    level 5)."""
+
+    BLOCK = 1 << 15
+
+    def __init__(self, coarse, mid):
+        self.coarse, self.mid = coarse, mid
+        self.shape = (12 * len(coarse),)
+        self.dtype = np.dtype(np.uint32)
+        self.nbytes = self.shape[0] * self.dtype.itemsize
+
+    def chunks(self):
+        for a in range(0, len(self.coarse), self.BLOCK):
+            b = a + self.BLOCK
+            yield split_faces(self.coarse[a:b], self.mid[a:b]).astype(self.dtype,
+                                                                       copy=False).reshape(-1)
 
 
 def _gltf_document(model: HandModel, beta=None, theta=None, level: int = DEFAULT_LEVEL,
-                   pose_as: str = "animation", name: str = "hand", extras: dict | None = None):
+                   pose_as: str = "animation", name: str = "hand", extras: dict | None = None,
+                   baked: dict | None = None):
+    """(pygltflib GLTF2 without its binary blob, the _Blob of its one buffer). `baked`:
+    _baked_gltf_arrays' dict made elsewhere (benchmarks.export's previous bake)."""
     import pygltflib as g
 
     if pose_as not in ("animation", "nodes"):
         raise HandStudioError(f"pose_as must be 'animation' or 'nodes', got {pose_as!r}")
     beta = model.default_beta() if beta is None else np.asarray(beta, float)
-    baked = bake_hand(model, beta, level)
     B = model.n_bones
     if B > 65535:
         raise HandStudioError(f"the model has {B} bones; glTF JOINTS_0 holds at most 65535")
     Fm = GLTF_FROM_ENGINE
-    pos = (baked.vertices @ Fm.T).astype(np.float32)
-    nrm = baked.normals @ Fm.T
-    nrm = (nrm / np.linalg.norm(nrm, axis=1, keepdims=True)).astype(np.float32)
-    w32 = baked.weights.astype(np.float32)
-    w32[:, 0] += np.float32(1.0) - w32.sum(1, dtype=np.float32)   # exact float32 sums
-    jnt = baked.joints.astype(np.uint16)
-    idx_dtype, idx_ctype = ((np.uint16, _USHORT) if len(pos) < 65535 else (np.uint32, _UINT))
-    tri = baked.faces.astype(idx_dtype).reshape(-1)
+    if baked is None:
+        baked = _baked_gltf_arrays(model, beta, level)
+    pos, nrm, jnt, w32 = baked["pos"], baked["nrm"], baked["jnt"], baked["wgt"]
+    tri, idx_ctype = baked["tri"], baked["idx_ctype"]
 
     # rest transforms: world of bone b in glTF = F H_b; inverse bind = (F H_b)^{-1}
     H, T = rest_transforms(model, beta)
@@ -404,7 +547,6 @@ def _gltf_document(model: HandModel, beta=None, theta=None, level: int = DEFAULT
     prim = g.Primitive(attributes=g.Attributes(POSITION=a_pos, NORMAL=a_nrm, JOINTS_0=a_jnt,
                                                WEIGHTS_0=a_wgt),
                        indices=a_idx, material=0, mode=4)
-    data = blob.bytes()
     info = {"generator": "HandStudio", "units": "m",
             "axes": "glTF +Y up; engine camera frame (OpenCV x right, y down, z forward) "
                     "rotated 180 deg about x (node camera_to_gltf)",
@@ -420,10 +562,9 @@ def _gltf_document(model: HandModel, beta=None, theta=None, level: int = DEFAULT
         skins=[g.Skin(name="skeleton", inverseBindMatrices=a_ibm,
                       joints=[BONE0 + b for b in range(B)], skeleton=GLOBAL)],
         materials=[material], accessors=blob.accessors, bufferViews=blob.views,
-        buffers=[g.Buffer(byteLength=len(data))], animations=animations or [],
+        buffers=[g.Buffer(byteLength=blob.padded_size)], animations=animations or [],
         extras={"handstudio": info})
-    doc.set_binary_blob(data)
-    return doc
+    return doc, blob
 
 
 def glb_bytes(model: HandModel, beta=None, theta=None, level: int = DEFAULT_LEVEL,
@@ -433,15 +574,22 @@ def glb_bytes(model: HandModel, beta=None, theta=None, level: int = DEFAULT_LEVE
     beta (K,) (default the mean shape); theta (D,) a pose to include (None: rest only);
     level: subdivision level of the baked mesh; pose_as "animation" | "nodes".
     """
-    doc = _gltf_document(model, beta, theta, level, pose_as, name, extras)
-    return b"".join(doc.save_to_bytes())
+    doc, blob = _gltf_document(model, beta, theta, level, pose_as, name, extras)
+    return b"".join(_glb_pieces(doc, blob))
 
 
 def write_glb(path, model: HandModel, beta=None, theta=None, level: int = DEFAULT_LEVEL,
               pose_as: str = "animation", extras: dict | None = None) -> Path:
-    """Write the rigged hand as .glb atomically. Returns the path."""
-    data = glb_bytes(model, beta, theta, level, pose_as, Path(path).stem or "hand", extras)
-    atomic_write_bytes(path, data)
+    """Write the rigged hand as .glb atomically (streamed: the arrays are written as they
+    are, never joined into one bytes object). Returns the path."""
+    doc, blob = _gltf_document(model, beta, theta, level, pose_as, Path(path).stem or "hand",
+                               extras)
+
+    def write(fh):
+        for piece in _glb_pieces(doc, blob):
+            fh.write(piece)
+
+    atomic_write(path, write)
     return Path(path)
 
 

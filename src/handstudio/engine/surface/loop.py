@@ -220,25 +220,82 @@ class LoopSurface:
         exactly on the limit surface: verts = A @ V. face0/bary0 are each vertex's surface
         coordinate. Faces are ordered hierarchically: fine face f lies in face f // 4**level.
         """
-        if level < 0 or level > 6:
-            raise HandStudioError(f"limit mesh level must be in 0..6, got {level}")
-        F, M, T = self.faces, self.n_vertices, len(self.faces)
-        for _ in range(level):
-            sd = subdivide(F, M)
-            F, M = sd.faces, sd.S.shape[0]
-        corners = self.fine_corners(level)
-        nf = len(F)
-        face0 = np.repeat(np.arange(T), nf // T)
-        first = np.full(M, -1, dtype=np.int64)
-        flat = F.ravel()
-        order = np.arange(len(flat))[::-1]
-        first[flat[order]] = order          # the lowest (face, corner) slot of each vertex
-        vf, vc = first // 3, first % 3
-        f0 = face0[vf]
-        b0 = corners[vf, vc]
+        F, slot = self.limit_mesh_faces(level)
+        f0, b0 = self.slot_coordinates(slot, level)
         st = self.stencils(f0, b0, order=1)
         A = self.stencil_matrix(st)
         return A, F, f0, b0
+
+    def limit_mesh_faces(self, level: int, dtype=np.int64):
+        """(faces (F, 3) `dtype`, slot (N,) int64) of the control mesh subdivided `level`
+        times, without the subdivision matrices (engine.surface.topology.subdivide's 1-to-4
+        split and vertex numbering: old vertices first, then one per edge in the order of
+        its sorted (min, max) vertex pair).
+
+        slot[v] = 3 f + c is the lowest (fine face, corner) slot where vertex v appears;
+        slot_coordinates turns it into v's surface coordinate. It is carried from level to
+        level: children of face t are 4t..4t+3 with the corners of subdivide's split, so an
+        old vertex at corner k of t first appears at slot 12 t + 4 k, and the vertex on the
+        edge opposite corner i of t (t the lowest face of that edge) at 12 t + (5, 2, 1)[i].
+        """
+        F, mid, slot = self.limit_mesh_parts(level, dtype)
+        return (F.astype(dtype, copy=False) if mid is None else split_faces(F, mid)), slot
+
+    def limit_mesh_size(self, level: int) -> tuple:
+        """(vertices, faces) of the mesh limit_mesh_faces(level) makes, from the control
+        mesh's counts alone (each split adds one vertex per edge; E' = 2 E + 3 T)."""
+        N, E, T = self.n_vertices, len(self.topology.edges), len(self.faces)
+        for _ in range(level):
+            N, E, T = N + E, 2 * E + 3 * T, 4 * T
+        return N, T
+
+    def limit_mesh_parts(self, level: int, dtype=np.int64):
+        """(coarse (T', 3), mid (T', 3) or None, slot (N,) int64): limit_mesh_faces without
+        its last 1-to-4 split, whose faces are split_faces(coarse, mid) (level 0: the
+        control faces and None). Lets a caller use the slots before it holds the faces."""
+        if level < 0 or level > 6:
+            raise HandStudioError(f"limit mesh level must be in 0..6, got {level}")
+        F, M = self.faces, self.n_vertices
+        flat = F.ravel()
+        slot = np.full(M, -1, dtype=np.int64)
+        order = np.arange(len(flat) - 1, -1, -1)
+        slot[flat[order]] = order                 # later writes win: the lowest slot
+        mid = None
+        for _ in range(level):
+            if mid is not None:
+                F = split_faces(F, mid)
+            mid, first = _edge_vertices(F, M, dtype)
+            t, i = np.divmod(first, 3)
+            slot = np.concatenate([12 * (slot // 3) + 4 * (slot % 3),
+                                   12 * t + np.array([5, 2, 1])[i]])
+            M += len(first)
+            del t, i, first
+        return F, mid, slot
+
+    # the corners of child k of a triangle in its barycentrics, doubled (integers):
+    # children (p0, m01, m20), (m01, p1, m12), (m20, m12, p2), (m01, m12, m20) as subdivide
+    # (engine.files.bake_kernels._slot_uv does the same per vertex, compiled)
+    CHILD_CORNERS2 = np.array([[[2, 0, 0], [1, 1, 0], [1, 0, 1]],
+                               [[1, 1, 0], [0, 2, 0], [0, 1, 1]],
+                               [[1, 0, 1], [0, 1, 1], [0, 0, 2]],
+                               [[1, 1, 0], [0, 1, 1], [1, 0, 1]]], dtype=np.int64)
+
+    @classmethod
+    def slot_coordinates(cls, slot, level: int):
+        """Surface coordinates (face0 (n,), bary0 (n, 2)) of limit-mesh vertices from their
+        slots (limit_mesh_faces): corner c of fine face f lies in control face
+        f // 4**level at fine_corners(level)[f, c] (the same dyadic numbers, exactly)."""
+        slot = np.asarray(slot, dtype=np.int64)
+        f, c = np.divmod(slot, 3)
+        lam = np.zeros((len(slot), 3), dtype=np.int64)
+        lam[np.arange(len(slot)), c] = 1
+        C2 = cls.CHILD_CORNERS2
+        for l in range(level):                   # finest split first, up to the control face
+            k = (f >> (2 * l)) & 3
+            lam = (lam[:, 0, None] * C2[k, 0] + lam[:, 1, None] * C2[k, 1]
+                   + lam[:, 2, None] * C2[k, 2])
+        bary = lam[:, 1:] / float(2 ** level)
+        return f >> (2 * level), bary
 
     def limit_mesh(self, V: np.ndarray, level: int = 3):
         """Vertices on the limit surface and faces of the `level`-times subdivided mesh."""
@@ -335,6 +392,45 @@ class FixedSurface:
         evaluate_poly_kernel(face, bary, self.coef, MAX_EXP, *self.surface._kernel_args()[:4],
                              MAX_EXP, *self.surface._kernel_args()[5:], self.V1, P, dS, N)
         return SurfacePoints(P, dS, N)
+
+
+def _edge_vertices(F, M: int, dtype):
+    """(mid (T, 3) `dtype`, first (E,) int64) for faces F (T, 3) over M vertices: mid[t, i]
+    = M + the index of the edge opposite corner i (edges numbered by sorted (min, max)
+    vertex pair, as engine.surface.topology.build_topology numbers them), first[e] = the
+    lowest half-edge slot 3 t + i of edge e. (np.unique's ranks, with fewer temporaries.)"""
+    T = len(F)
+    key = np.minimum(F[:, [1, 2, 0]], F[:, [2, 0, 1]]).astype(np.int64).ravel()
+    key *= M
+    key += np.maximum(F[:, [1, 2, 0]], F[:, [2, 0, 1]]).ravel()
+    order = np.argsort(key, kind="stable")
+    sk = key[order]
+    del key
+    new = np.empty(len(sk), bool)
+    new[0] = True
+    np.not_equal(sk[1:], sk[:-1], out=new[1:])
+    del sk
+    first = order[new]
+    rank = np.cumsum(new, dtype=np.int64)
+    rank += M - 1
+    mid = np.empty(3 * T, dtype=dtype)
+    mid[order] = rank
+    return mid.reshape(T, 3), first
+
+
+def split_faces(F, mid) -> np.ndarray:
+    """The 1-to-4 split of faces F (T, 3) with edge vertices mid (T, 3) (mid[t, i] on the
+    edge opposite corner i): children of face t = (a, b, c) are rows 4t .. 4t+3, (a, m_ab,
+    m_ca), (m_ab, b, m_bc), (m_ca, m_bc, c), (m_ab, m_bc, m_ca), in mid's dtype."""
+    T = len(F)
+    out = np.empty((T, 4, 3), dtype=mid.dtype)
+    a, b, c = F[:, 0], F[:, 1], F[:, 2]
+    m_bc, m_ca, m_ab = mid[:, 0], mid[:, 1], mid[:, 2]
+    out[:, 0, 0], out[:, 0, 1], out[:, 0, 2] = a, m_ab, m_ca
+    out[:, 1, 0], out[:, 1, 1], out[:, 1, 2] = m_ab, b, m_bc
+    out[:, 2, 0], out[:, 2, 1], out[:, 2, 2] = m_ca, m_bc, c
+    out[:, 3, 0], out[:, 3, 1], out[:, 3, 2] = m_ab, m_bc, m_ca
+    return out.reshape(-1, 3)
 
 
 _BUILD_LOCK = threading.Lock()
