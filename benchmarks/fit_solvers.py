@@ -1,7 +1,7 @@
 """One personalisation problem, three solvers: ours vs scipy least_squares vs pyceres (issue 4).
 
     python -m benchmarks.fit_solvers [--frames 3] [--points 700] [--scipy-budget 120]
-                                     [--no-scipy-fd] [--no-ceres] [--repeat 5]
+                                     [--no-scipy-fd] [--no-ceres] [--repeat 3]
 
 The problem (identical for every solver): F 2.5D synthetic frames (engine.data.synth, a 'man'
 subject seen by a Kinect v2, gestures open/relaxed/pinch/..., --points points each) fitted
@@ -51,13 +51,24 @@ External solvers keep each u's face fixed (they cannot walk across edges), so th
 slightly more constrained problem than "ours"; "ours-fixed" is the like-for-like row.
 
 Measure: every solver's energy trace (time, E) (ours: progress callback per accepted
-iteration; scipy: every residual evaluation, running minimum; Ceres: IterationCallback),
-the time to reach E_ref (1 + 0.1 %) with E_ref = ours' final energy, and, since a solver
-that keeps u in its face does not get there, the time to reach the worse of the two final
-energies (1 + 0.1 %) for both ("common target"); ratio = its time / ours'. The same against
-ours-fixed ("like for like": both solve the fixed-face problem). Goals (evaluated on ours):
->= 10x faster than scipy (the better of its two variants), no slower than pyceres
-(SPARSE_NORMAL_CHOLESKY).
+iteration; scipy: every residual evaluation, running minimum; Ceres: IterationCallback).
+The headline is LIKE FOR LIKE: ours-fixed against each external solver on the problem they
+all solve (every u kept in its starting face), the time each takes to reach the worse of
+the two final energies (1 + 0.1 %); ratio = its time / ours-fixed's. Goals (evaluated like
+for like): >= 10x faster than scipy (the better of its variants), no slower than pyceres
+(SPARSE_NORMAL_CHOLESKY). Secondary, labelled as such: ours with u walking across faces
+(the engine's solver, a less constrained problem, so a lower final energy) against the
+same runs: the time to E_ref (1 + 0.1 %), E_ref = ours' final energy, or, for a solver
+that does not get there, to the worse of the two final energies.
+
+The solver's floor (issue 26, "How"): one scipy.sparse factorisation and solve
+(scipy.sparse.linalg.splu, MMD on A^T + A) of the same damped normal equations
+J^T J + mu D, u included (D = diag(J^T J), mu = FIT_MU0; J the analytic Jacobian above at
+the start), and the J^T J product on its own, each the best of --repeat; printed with the
+ratio of one LM iteration (ours-fixed's, and ours', seconds / iterations) to it. The
+reduced system ours solves (u eliminated by 2 x 2 Schur complements: F x 27 pose DOFs plus
+K) is dense and tiny, so the full sparse system's factorisation is the cost a general
+sparse LM (Ceres' SPARSE_NORMAL_CHOLESKY, scipy with a direct solver) pays per iteration.
 
 Robust kernels (not used in the timed comparison): our Cauchy is rho(s) = sigma^2
 log(1 + s / sigma^2) on the squared norm s of a point's whole 3-vector; scipy's
@@ -67,13 +78,14 @@ kernel); Ceres' CauchyLoss(a) is rho(s) = a^2 log(1 + s / a^2) on a residual *bl
 squared norm (cost 0.5 rho), so CauchyLoss(sigma) on a point's 3-residual data block and
 CauchyLoss(sqrt(l_normal) sigma_n) on its normal block reproduce E/2 exactly.
 
-Timing: ours, ours-fixed and scipy-jac run --repeat (5) times, the slower ones once. The
-traces are deterministic (every run does the same computation), so each time to a target
-is the least over a solver's runs: the run least disturbed up to that point (on a shared
-machine a 15 ms stretch is hit by other work as often as a 1 s one is, so picking one run by
-its total time mismeasures the short times). The ratios with only the run of least total
-time kept (the rule before) are printed and emitted too (kept_run_*). One core (pinned),
-one thread per pool, Ceres num_threads = 1. Prints one JSON line at the end.
+Timing: every solver (ours, ours-fixed, scipy-jac, scipy-jac-x1, scipy-fd, each Ceres
+linear solver) runs --repeat (3) times. The traces are deterministic (every run does the
+same computation), so each time to a target is the least over a solver's runs: the run
+least disturbed up to that point (on a shared machine a 15 ms stretch is hit by other work
+as often as a 1 s one is, so picking one run by its total time mismeasures the short
+times). The ratios with only the run of least total time kept are printed and emitted too
+(kept_run_*). One core (pinned), one thread per pool, Ceres num_threads = 1. Prints one
+JSON line at the end.
 """
 import argparse  # noqa: E402
 import time  # noqa: E402
@@ -475,6 +487,32 @@ def run_ceres(prob: Problem, solver_type: str, max_iterations=200):
             "ceres_total_s": summary.total_time_in_seconds}
 
 
+def factorisation_floor(prob: Problem, repeat: int) -> dict:
+    """Best-of-`repeat` seconds of one sparse factorisation + solve of the damped normal
+    equations (J^T J + mu D) dx = -J^T r with u included, and of forming J^T J, at x0."""
+    from scipy.sparse.linalg import splu
+
+    x = prob.x0()
+    J = prob.jacobian(x)
+    r = prob.residuals(x)
+    t_jtj, t_fac = [], []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        H = (J.T @ J).tocsc()
+        t_jtj.append(time.perf_counter() - t)
+    d = H.diagonal()
+    Hd = (H + sp.diags(FIT_MU0 * np.maximum(d, 1e-12 * d.max()))).tocsc()
+    g = J.T @ r
+    for _ in range(repeat):
+        t = time.perf_counter()
+        lu = splu(Hd, permc_spec="MMD_AT_PLUS_A")
+        dx = lu.solve(-g)
+        t_fac.append(time.perf_counter() - t)
+    return {"unknowns": int(H.shape[0]), "nnz": int(Hd.nnz), "factor_nnz": int(lu.L.nnz + lu.U.nnz),
+            "factor_solve_s": min(t_fac), "jtj_s": min(t_jtj),
+            "step_norm": float(np.linalg.norm(dx))}
+
+
 def time_to(trace, target):
     for t, e in trace:
         if e <= target:
@@ -517,8 +555,8 @@ def main(argv=None):
     ap.add_argument("--points", type=int, default=700)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--iterations", type=int, default=50)
-    ap.add_argument("--repeat", type=int, default=5,
-                    help="runs of ours, ours-fixed and scipy-jac (the least disturbed is kept)")
+    ap.add_argument("--repeat", type=int, default=3,
+                    help="runs of every solver (each time to a target: the least over them)")
     ap.add_argument("--scipy-budget", type=float, default=120.0, help="seconds per scipy run")
     ap.add_argument("--no-scipy-fd", action="store_true")
     ap.add_argument("--no-ceres", action="store_true")
@@ -535,53 +573,66 @@ def main(argv=None):
           f"{prob.n_r} residuals; start energy {E0:.6e} (x0 check {prob.energy(prob.x0()):.6e})")
     r0 = prob.residuals(prob.x0())
     print(f"residual check: sum r^2 = {r0 @ r0:.6e} (= E)")
-    # warm-up (numba, operators), then the timed runs
+    # warm-up (numba, operators), then the timed runs: every solver --repeat times
     run_ours(pz, data, st0, 2)
     run_ours(pzf, data, st0, 2)
     prob.jacobian(prob.x0())
-    results = {}
-    for name, p in (("ours", pz), ("ours-fixed", pzf)):
-        runs = [run_ours(p, data, st0, args.iterations) for _ in range(args.repeat)]
-        best = min(runs, key=lambda r: r["seconds"])
-        best["seconds_all"] = [round(r["seconds"], 4) for r in runs]
-        best["traces"] = [r["trace"] for r in runs]
-        results[name] = best
-        print(f"{name}: E {best['energy']:.6e} after {best['iterations']} it ({best['reason']}), "
-              f"{best['seconds']:.3f} s (runs: {best['seconds_all']})")
-    E_ref = results["ours"]["energy"]
-    print(f"E_ref = ours' final energy {E_ref:.6e}; target within 0.1 %: {E_ref * (1 + REL):.6e}")
-    for name, xs, rep in (("scipy-jac", "jac", args.repeat), ("scipy-jac-x1", 1.0, 1)):
-        runs = [run_scipy(prob, args.scipy_budget, fd=False, x_scale=xs) for _ in range(rep)]
+    rep = args.repeat
+
+    def keep(name, runs, line):
         r = min(runs, key=lambda q: q["seconds"])
         r["seconds_all"] = [round(q["seconds"], 4) for q in runs]
         r["traces"] = [q["trace"] for q in runs]
         results[name] = r
-        print(f"scipy trf, analytic sparse jac (lsmr), x_scale={xs!r}: E {r['energy']:.6e}, "
-              f"{r['seconds']:.2f} s (runs: {r['seconds_all']}), nfev {r['nfev']}, {r['reason']}")
+        print(line(r), flush=True)
+
+    results = {}
+    for name, p in (("ours", pz), ("ours-fixed", pzf)):
+        keep(name, [run_ours(p, data, st0, args.iterations) for _ in range(rep)],
+             lambda r, name=name: f"{name}: E {r['energy']:.6e} after {r['iterations']} it "
+                                  f"({r['reason']}), {r['seconds']:.3f} s (runs: {r['seconds_all']})")
+    E_ref = results["ours"]["energy"]
+    E_fix = results["ours-fixed"]["energy"]
+    print(f"E_ref = ours' final energy {E_ref:.6e}; ours-fixed's (u kept in its face, the "
+          f"external solvers' problem) {E_fix:.6e}")
+    for name, xs in (("scipy-jac", "jac"), ("scipy-jac-x1", 1.0)):
+        keep(name, [run_scipy(prob, args.scipy_budget, fd=False, x_scale=xs) for _ in range(rep)],
+             lambda r, xs=xs: f"scipy trf, analytic sparse jac (lsmr), x_scale={xs!r}: E "
+                              f"{r['energy']:.6e}, {r['seconds']:.2f} s (runs: {r['seconds_all']}), "
+                              f"nfev {r['nfev']}, {r['reason']}")
     if not args.no_scipy_fd:
-        results["scipy-fd"] = run_scipy(prob, args.scipy_budget, fd=True)
-        r = results["scipy-fd"]
-        print(f"scipy trf, 2-point FD with jac_sparsity (lsmr): E {r['energy']:.6e}, "
-              f"{r['seconds']:.2f} s, nfev {r['nfev']}, {r['reason']}")
+        keep("scipy-fd", [run_scipy(prob, args.scipy_budget, fd=True) for _ in range(rep)],
+             lambda r: f"scipy trf, 2-point FD with jac_sparsity (lsmr): E {r['energy']:.6e}, "
+                       f"{r['seconds']:.2f} s (runs: {r['seconds_all']}), nfev {r['nfev']}, "
+                       f"{r['reason']}")
     if not args.no_ceres:
         kinds = ["SPARSE_NORMAL_CHOLESKY"] + (["SPARSE_SCHUR", "DENSE_SCHUR"] if args.ceres_schur else [])
         for kind in kinds:
             try:
-                res = run_ceres(prob, kind)
+                runs = [run_ceres(prob, kind) for _ in range(rep)]
             except Exception as exc:  # noqa: BLE001 - report and go on
                 print(f"ceres {kind}: failed: {exc!r}")
                 continue
-            results[f"ceres-{kind}"] = res
-            print(f"ceres {kind}: E {res['energy']:.6e} (recomputed {res['energy_recomputed']:.6e}), "
-                  f"{res['seconds']:.2f} s ({res['iterations']} it, {res['reason']}; setup "
-                  f"{res['build_s']:.2f} s; inside Ceres: linear solver "
-                  f"{res['ceres_linear_solver_s']:.3f} s, residual eval "
-                  f"{res['ceres_residual_eval_s']:.3f} s, jacobian eval "
-                  f"{res['ceres_jacobian_eval_s']:.3f} s)")
-    # time to the reference energy, and to the common targets; every time is the least
-    # over a solver's repeated runs (time_to_best); the same with only the run of least
-    # total time (time_to_kept, this benchmark's rule before) is reported alongside
-    E_fix = results["ours-fixed"]["energy"]
+            keep(f"ceres-{kind}", runs,
+                 lambda r, kind=kind: f"ceres {kind}: E {r['energy']:.6e} (recomputed "
+                 f"{r['energy_recomputed']:.6e}), {r['seconds']:.2f} s (runs: {r['seconds_all']}; "
+                 f"{r['iterations']} it, {r['reason']}; setup {r['build_s']:.2f} s; inside Ceres: "
+                 f"linear solver {r['ceres_linear_solver_s']:.3f} s, residual eval "
+                 f"{r['ceres_residual_eval_s']:.3f} s, jacobian eval "
+                 f"{r['ceres_jacobian_eval_s']:.3f} s)")
+    # the factorisation floor
+    floor = factorisation_floor(prob, rep)
+    it_fixed = results["ours-fixed"]["seconds"] / max(results["ours-fixed"]["iterations"], 1)
+    it_ours = results["ours"]["seconds"] / max(results["ours"]["iterations"], 1)
+    floor["ours_fixed_s_per_iteration"] = it_fixed
+    floor["ours_s_per_iteration"] = it_ours
+    floor["ratio_iteration_over_factorisation"] = round(it_fixed / floor["factor_solve_s"], 2)
+    floor["ratio_ours_iteration_over_factorisation"] = round(it_ours / floor["factor_solve_s"], 2)
+    print(f"floor: one sparse factorisation + solve of the damped normal equations "
+          f"({floor['unknowns']} unknowns, {floor['nnz']} nonzeros, factors {floor['factor_nnz']}): "
+          f"{1e3 * floor['factor_solve_s']:.2f} ms (J^T J alone {1e3 * floor['jtj_s']:.2f} ms); one "
+          f"LM iteration: ours-fixed {1e3 * it_fixed:.2f} ms = x{floor['ratio_iteration_over_factorisation']}"
+          f" of it, ours {1e3 * it_ours:.2f} ms = x{floor['ratio_ours_iteration_over_factorisation']}")
 
     def make_table(tt, show):
         t_ours = tt(results["ours"], E_ref * (1 + REL))
@@ -595,17 +646,21 @@ def main(argv=None):
             t_f = tt(r, common_f)
             t_f_ours = tt(results["ours-fixed"], common_f)
             row = {"final_energy": r["energy"], "final_over_ref": r["energy"] / E_ref,
+                   "final_over_fixed": r["energy"] / E_fix,
                    "seconds": round(r["seconds"], 4),
-                   "t_to_ref_s": None if t_ref is None else round(t_ref, 4),
-                   "ratio_to_ref": None if (t_ref is None or not t_ours) else round(t_ref / t_ours, 2),
-                   "common_target": common, "t_to_common_s": None if t_c is None else round(t_c, 4),
-                   "ours_t_to_common_s": None if t_c_ours is None else round(t_c_ours, 4),
-                   "ratio_common": None if (t_c is None or not t_c_ours) else round(t_c / t_c_ours, 2),
                    "fixed_target": common_f,
                    "t_to_fixed_target_s": None if t_f is None else round(t_f, 4),
                    "ours_fixed_t_to_fixed_target_s": None if t_f_ours is None else round(t_f_ours, 4),
                    "ratio_like_for_like": (None if (t_f is None or not t_f_ours)
-                                           else round(t_f / t_f_ours, 2))}
+                                           else round(t_f / t_f_ours, 2)),
+                   "walking_t_to_ref_s": None if t_ref is None else round(t_ref, 4),
+                   "walking_ratio_to_ref": (None if (t_ref is None or not t_ours)
+                                            else round(t_ref / t_ours, 2)),
+                   "walking_common_target": common,
+                   "walking_t_to_common_s": None if t_c is None else round(t_c, 4),
+                   "walking_ours_t_to_common_s": None if t_c_ours is None else round(t_c_ours, 4),
+                   "walking_ratio_common": (None if (t_c is None or not t_c_ours)
+                                            else round(t_c / t_c_ours, 2))}
             for k in ("iterations", "nfev", "reason", "build_s", "ceres_linear_solver_s",
                       "ceres_residual_eval_s", "ceres_jacobian_eval_s", "energy_recomputed",
                       "seconds_all"):
@@ -613,59 +668,63 @@ def main(argv=None):
                     row[k] = r[k]
             table[name] = row
             if show:
-                print(f"  {name:28s} final E/E_ref {row['final_over_ref']:.4f}; to E_ref: "
-                      f"{row['t_to_ref_s']} s; to max(E_ref, own final): {row['t_to_common_s']} s "
-                      f"vs ours {row['ours_t_to_common_s']} s (x{row['ratio_common']}); to "
-                      f"max(E_fixed, own final): {row['t_to_fixed_target_s']} s vs ours-fixed "
-                      f"{row['ours_fixed_t_to_fixed_target_s']} s (x{row['ratio_like_for_like']})")
+                print(f"  {name:28s} final E / ours-fixed's {row['final_over_fixed']:.4f}: to "
+                      f"max(E_fixed, own final) {row['t_to_fixed_target_s']} s vs ours-fixed "
+                      f"{row['ours_fixed_t_to_fixed_target_s']} s (like for like x"
+                      f"{row['ratio_like_for_like']}) | secondary, vs ours with u walking: "
+                      f"E/E_ref {row['final_over_ref']:.4f}, to max(E_ref, own final) "
+                      f"{row['walking_t_to_common_s']} s vs {row['walking_ours_t_to_common_s']} s "
+                      f"(x{row['walking_ratio_common']})")
         return table
 
     def summary(table):
-        def ratio(name):
+        def walking(name):
             row = table.get(name)
             if row is None:
                 return None
-            return row["ratio_to_ref"] if row["ratio_to_ref"] is not None else row["ratio_common"]
+            return (row["walking_ratio_to_ref"] if row["walking_ratio_to_ref"] is not None
+                    else row["walking_ratio_common"])
 
         def lfl(name):
             row = table.get(name)
             return None if row is None else row["ratio_like_for_like"]
 
-        r_scipy = [x for x in (ratio("scipy-jac"), ratio("scipy-jac-x1"), ratio("scipy-fd"))
-                   if x is not None]
-        l_scipy = [x for x in (lfl("scipy-jac"), lfl("scipy-jac-x1"), lfl("scipy-fd"))
-                   if x is not None]
-        return (min(r_scipy) if r_scipy else None, ratio("ceres-SPARSE_NORMAL_CHOLESKY"),
-                min(l_scipy) if l_scipy else None, lfl("ceres-SPARSE_NORMAL_CHOLESKY"))
+        names = ("scipy-jac", "scipy-jac-x1", "scipy-fd")
+        l_scipy = [x for x in (lfl(n) for n in names) if x is not None]
+        w_scipy = [x for x in (walking(n) for n in names) if x is not None]
+        return (min(l_scipy) if l_scipy else None, lfl("ceres-SPARSE_NORMAL_CHOLESKY"),
+                min(w_scipy) if w_scipy else None, walking("ceres-SPARSE_NORMAL_CHOLESKY"))
 
     table = make_table(time_to_best, True)
-    scipy_best, r_ceres, l_scipy_best, l_ceres = summary(table)
-    kept_scipy, kept_ceres, kept_l_scipy, kept_l_ceres = summary(make_table(time_to_kept, False))
-    met_scipy = bool(scipy_best is not None and scipy_best >= GOAL_SCIPY)
-    met_ceres = bool(r_ceres is not None and r_ceres >= GOAL_CERES)
-    print(f"goal: >= {GOAL_SCIPY}x faster than scipy: best scipy ratio {scipy_best} -> "
-          f"{'met' if met_scipy else 'NOT met'}; no slower than pyceres (SPARSE_NORMAL_CHOLESKY): "
-          f"ratio {r_ceres} -> {'met' if met_ceres else 'NOT met'}")
-    print(f"like for like (u kept in its face, ours-fixed): scipy x{l_scipy_best}, "
-          f"pyceres x{l_ceres}")
-    print(f"with the times of the one run kept per solver (least total time): scipy x{kept_scipy}, "
-          f"pyceres x{kept_ceres}; like for like scipy x{kept_l_scipy}, pyceres x{kept_l_ceres}")
+    l_scipy, l_ceres, w_scipy, w_ceres = summary(table)
+    k_l_scipy, k_l_ceres, k_w_scipy, k_w_ceres = summary(make_table(time_to_kept, False))
+    met_scipy = bool(l_scipy is not None and l_scipy >= GOAL_SCIPY)
+    met_ceres = bool(l_ceres is not None and l_ceres >= GOAL_CERES)
+    print(f"HEADLINE, like for like (every solver keeps each u in its starting face; ours-fixed, "
+          f"{rep} runs each): {l_scipy}x scipy (goal >= {GOAL_SCIPY}x: "
+          f"{'met' if met_scipy else 'NOT met'}), {l_ceres}x pyceres SPARSE_NORMAL_CHOLESKY "
+          f"(goal >= {GOAL_CERES}x: {'met' if met_ceres else 'NOT met'})")
+    print(f"secondary, NOT like for like (ours' u walks across faces, a less constrained "
+          f"problem than the external solvers'): {w_scipy}x scipy, {w_ceres}x pyceres")
+    print(f"with the times of the one run kept per solver (least total time): like for like "
+          f"scipy x{k_l_scipy}, pyceres x{k_l_ceres}; walking scipy x{k_w_scipy}, pyceres "
+          f"x{k_w_ceres}")
     load1 = load_report()
     print(f"load average after: {load1['loadavg']}")
     emit({"benchmark": "fit_solvers", "frames": prob.F, "points": prob.Ns, "unknowns": prob.n_x,
           "residuals": prob.n_r, "kernel": "l2", "start_energy": E0, "ref_energy": E_ref,
+          "fixed_energy": E_fix, "repeat": rep,
           "pinned_cpu": pin["pinned_cpu"], "loadavg_before": load0["loadavg"],
           "loadavg_after": load1["loadavg"],
-          "ours_s": table["ours"]["seconds"], "ours_t_to_ref_s": table["ours"]["t_to_ref_s"],
-          "ratio_scipy_over_ours": scipy_best, "ratio_ceres_over_ours": r_ceres,
+          "ours_s": table["ours"]["seconds"], "ours_fixed_s": table["ours-fixed"]["seconds"],
+          "like_for_like_ratio_scipy": l_scipy, "like_for_like_ratio_ceres": l_ceres,
           "goal_scipy_10x_met": met_scipy, "goal_ceres_met": met_ceres,
           "goal_met": bool(met_scipy and met_ceres),
-          "like_for_like_ratio_scipy": l_scipy_best, "like_for_like_ratio_ceres": l_ceres,
-          "kept_run_ratio_scipy_over_ours": kept_scipy, "kept_run_ratio_ceres_over_ours": kept_ceres,
-          "kept_run_like_for_like_ratio_scipy": kept_l_scipy,
-          "goal_met_like_for_like": bool(l_scipy_best is not None and l_scipy_best >= GOAL_SCIPY
-                                         and l_ceres is not None and l_ceres >= GOAL_CERES),
-          "solvers": table})
+          "walking_ratio_scipy_over_ours": w_scipy, "walking_ratio_ceres_over_ours": w_ceres,
+          "kept_run_like_for_like_ratio_scipy": k_l_scipy,
+          "kept_run_like_for_like_ratio_ceres": k_l_ceres,
+          "kept_run_walking_ratio_scipy": k_w_scipy, "kept_run_walking_ratio_ceres": k_w_ceres,
+          "floor": floor, "solvers": table})
 
 
 if __name__ == "__main__":

@@ -22,10 +22,12 @@ then LocalOpt(4) Geman-McClure with NonLinear(25) next. Per schedule:
   auto       fit_subject(init="auto"): automatic initialisation (engine.fit.fast_init) + the
              fit; init and total. With the default schedule also today's initialisation
              beside it in the same run (auto_search="thorough":
-             engine.fit.auto_init.search_initial_pose; one repeat).
+             engine.fit.auto_init.search_initial_pose), with the same number of runs
+             (--repeat - 1, at least 1; the best kept) as the new one.
   real       the eight SR305 frames (examples/ and the held-out benchmarks/data/
              sr305-unseen; depth pipeline, auto segmentation, DepthOptions(max_points=
-             --points)) with fit_subject(init="auto"), and today's beside it as for auto.
+             --points)) with fit_subject(init="auto"), and today's beside it as for auto
+             (the same number of runs each).
 Goal (issue 4: "one frame ... beta and theta from a rough initialisation: converged in
 under 0.5 s"): from the "rough" start, what the tool runs for one (rough+search: the
 articulation search, then the fit, timed together) with the default schedule, converged in
@@ -230,15 +232,15 @@ def main(argv=None):
                         true_model)
         auto_today, real_today = [], []
         if name == default_name and not args.no_today:
-            auto_today = run_auto(model, opts, frames, name + " auto, today's", 1, thetas,
-                                  true_model, search="thorough")
+            auto_today = run_auto(model, opts, frames, name + " auto, today's",
+                                  max(1, args.repeat - 1), thetas, true_model, search="thorough")
         real = []
         if rf:
             print(f" real SR305 frames ({len(rf)}, auto segmentation, max_points={args.points}):")
             real = run_auto(model, opts, rf, name + " real", max(1, args.repeat - 1))
             if name == default_name and not args.no_today:
-                real_today = run_auto(model, opts, rf, name + " real, today's", 1,
-                                      search="thorough")
+                real_today = run_auto(model, opts, rf, name + " real, today's",
+                                      max(1, args.repeat - 1), search="thorough")
         out_sched[name] = {
             "rough_median_s": _med(rough, "best_s"), "rough_median_rmse_mm": _med(rough, "rmse_mm"),
             "rough_median_joint_err_mm": _med(rough, "joint_err_mm"),

@@ -9,8 +9,9 @@ sr305-right-open-hand (30, 70, 110, 150) and benchmarks/data/sr305-unseen (50, 9
 segmentation, DepthOptions(max_points=--points)), fitted one at a time with the shipped
 model by engine.fit.subject.fit_subject(init="auto"): auto_search "fast"
 (engine.fit.fast_init) and "thorough" (engine.fit.auto_init.search_initial_pose, today's).
-Per frame: the report's init_seconds and the rest of seconds (the LM fit), the wall total
-(best of --repeat), MAE, RMSE and the fraction of points within 5 mm.
+Per frame: the report's init_seconds and the rest of seconds (the LM fit), the wall total,
+MAE, RMSE and the fraction of points within 5 mm, from the best of --repeat runs of each
+frame; both searches get the same --repeat runs.
 
 Goals: the initialisation no longer than the fit after it (median over frames of init /
 fit <= 1), initialisation + fit under 1 s wall median (aim 0.3 s), MAE no worse than
@@ -104,7 +105,7 @@ def main(argv=None):
     frames = real_frames(args.points)
     print(f"{len(frames)} real SR305 frames, shipped model K = {model.K}")
     fast = run(model, frames, "fast", args.repeat)
-    thorough = [] if args.no_thorough else run(model, frames, "thorough", 1)
+    thorough = [] if args.no_thorough else run(model, frames, "thorough", args.repeat)
     out = {"benchmark": "real_init", "points": args.points, "repeat": args.repeat,
            "pinned_cpu": pin["pinned_cpu"], "loadavg_before": load0["loadavg"],
            "fast": summary(fast), "frames_fast": fast}

@@ -28,8 +28,11 @@ the tracker's own RMSE/MAE to the data, the mean joint-position error against th
                the re-initialising frame's time, fps over the sequence. Beside it in the same
                run, the same sequence with today's re-initialisation (Tracker(reinit=
                "rigid"): the rigid alignment of the open hand, engine.fit.auto_init).
-fps = 1 / (median and mean per-frame time after the first frame; the first one is the
-automatic initialisation). Baseline in the same run: per frame a full Personalizer.fit with
+Speed, per run: throughput = frames over the wall time of stepping through them (after the
+first frame, the automatic initialisation; also of all frames; nothing but step() runs in
+that loop: the errors against the truth are computed afterwards), and 1 / the median and
+mean per-frame step time after the first frame. The pose-only run is made twice; both
+runs' throughputs are reported, the median-based fps of the better one. Baseline in the same run: per frame a full Personalizer.fit with
 the default schedule warm-started from the previous frame's pose (pose and shape free),
 on --baseline-frames frames.
 
@@ -53,27 +56,49 @@ from handstudio.engine.model.template import load_template  # noqa: E402  (the t
 GOAL_FPS = 30.0
 
 
+def track(tr, frames):
+    """Step through the frames: (per-frame step times, states, wall seconds from the end of
+    the first frame to the end of the last, wall seconds of all frames). Nothing else runs
+    in the loop (the errors against the truth are computed afterwards)."""
+    times, states = [], []
+    t_start = time.perf_counter()
+    t_first = None
+    for fr in frames:
+        t = time.perf_counter()
+        states.append(tr.step(fr))
+        times.append(time.perf_counter() - t)
+        if t_first is None:
+            t_first = time.perf_counter()
+    t_end = time.perf_counter()
+    return times, states, t_end - t_first, t_end - t_start
+
+
+def throughput(n_frames: int, wall_after_first: float, wall_all: float) -> dict:
+    """Frames over wall time: after the first frame (the automatic initialisation), and of
+    all frames."""
+    return {"throughput_fps": round((n_frames - 1) / max(wall_after_first, 1e-12), 1),
+            "throughput_fps_all_frames": round(n_frames / max(wall_all, 1e-12), 1)}
+
+
 def run_tracker(model, frames, thetas, true_model, refine_beta: bool, label: str, beta=None):
     tr = Tracker(model, beta=beta, refine_beta=refine_beta)
-    times, rmse, mae, jerr, reinit, iters, bver = [], [], [], [], 0, [], []
     try:
-        for i, fr in enumerate(frames):
-            t = time.perf_counter()
-            s = tr.step(fr)
-            times.append(time.perf_counter() - t)
-            rmse.append(s.rmse_mm)
-            mae.append(s.mae_mm)
-            iters.append(s.iterations)
-            bver.append(s.beta_version)
-            reinit += int(s.reinitialised and i > 0)
-            jerr.append(joint_error_mm(model, s.theta, s.beta, true_model, thetas[i]))
+        times, states, wall1, wall = track(tr, frames)
         final_beta = [round(float(b), 4) for b in tr.beta]
     finally:
         tr.close()
+    rmse = [s.rmse_mm for s in states]
+    mae = [s.mae_mm for s in states]
+    iters = [s.iterations for s in states]
+    bver = [s.beta_version for s in states]
+    reinit = sum(int(s.reinitialised and i > 0) for i, s in enumerate(states))
+    jerr = [joint_error_mm(model, s.theta, s.beta, true_model, thetas[i])
+            for i, s in enumerate(states)]
     after = times[1:]
     med, mean = statistics.median(after), statistics.mean(after)
     out = {
         "frames": len(frames), "first_frame_s": round(times[0], 3),
+        **throughput(len(frames), wall1, wall),
         "median_ms": round(1e3 * med, 2), "mean_ms": round(1e3 * mean, 2),
         "p90_ms": round(1e3 * float(np.percentile(after, 90)), 2),
         "max_ms": round(1e3 * max(after), 2),
@@ -87,7 +112,9 @@ def run_tracker(model, frames, thetas, true_model, refine_beta: bool, label: str
         "reinitialisations": reinit, "iterations_median": statistics.median(iters[1:]),
         "beta_updates": bver[-1], "final_beta": final_beta,
     }
-    print(f"  {label}: median {out['median_ms']} ms ({out['fps_median']} fps), mean "
+    print(f"  {label}: throughput {out['throughput_fps']} frames/s (frames over wall time after "
+          f"the first; {out['throughput_fps_all_frames']} with it); 1 / median frame time "
+          f"{out['fps_median']} fps; median {out['median_ms']} ms, mean "
           f"{out['mean_ms']} ms ({out['fps_mean']} fps), p90 {out['p90_ms']} ms, max "
           f"{out['max_ms']} ms; first frame {out['first_frame_s']} s; RMSE median "
           f"{out['rmse_mm_median']} mm (max {out['rmse_mm_max']}), joints median "
@@ -119,17 +146,14 @@ def lost_sequence(true_model, n: int, points: int, seed: int, fps: float, noise_
 def run_lost(model, frames, thetas, true_model, cut: int, reinit: str, label: str):
     """Track the lost-hand sequence; frames from the cut until recovered."""
     tr = Tracker(model, reinit=reinit)
-    times, mae, jerr, flags = [], [], [], []
     try:
-        for i, fr in enumerate(frames):
-            t = time.perf_counter()
-            st = tr.step(fr)
-            times.append(time.perf_counter() - t)
-            mae.append(st.mae_mm)
-            jerr.append(joint_error_mm(model, st.theta, st.beta, true_model, thetas[i]))
-            flags.append(st.reinitialised)
+        times, states, wall1, wall = track(tr, frames)
     finally:
         tr.close()
+    mae = [st.mae_mm for st in states]
+    jerr = [joint_error_mm(model, st.theta, st.beta, true_model, thetas[i])
+            for i, st in enumerate(states)]
+    flags = [st.reinitialised for st in states]
     mae_ok = 2.0 * statistics.median(mae[1:cut])
     j_ok = 2.0 * statistics.median(jerr[1:cut])
     back = next((k for k in range(cut, len(frames)) if mae[k] <= mae_ok and jerr[k] <= j_ok),
@@ -143,14 +167,16 @@ def run_lost(model, frames, thetas, true_model, cut: int, reinit: str, label: st
            "mae_mm_at_cut": round(mae[cut], 2), "joint_err_mm_at_cut": round(jerr[cut], 2),
            "mae_mm_ok": round(mae_ok, 2), "joint_err_mm_ok": round(j_ok, 2),
            "joint_err_mm_after_cut_median": round(statistics.median(jerr[cut:]), 2),
+           **throughput(len(frames), wall1, wall),
            "fps_median": round(1.0 / statistics.median(after), 1),
            "fps_mean": round(1.0 / statistics.mean(after), 1)}
     print(f"  {label}: cut at frame {cut}: recovered after {out['frames_to_recover']} frame(s) "
           f"(re-initialised at {out['reinitialised_frames']}), cut frame {out['cut_frame_ms']} "
           f"ms, MAE there {out['mae_mm_at_cut']} mm, joints {out['joint_err_mm_at_cut']} mm "
           f"(back: <= {out['mae_mm_ok']} / {out['joint_err_mm_ok']} mm); joints after the cut "
-          f"median {out['joint_err_mm_after_cut_median']} mm; {out['fps_median']} fps median, "
-          f"{out['fps_mean']} mean")
+          f"median {out['joint_err_mm_after_cut_median']} mm; throughput "
+          f"{out['throughput_fps']} frames/s; 1 / median frame time {out['fps_median']} fps, "
+          f"1 / mean {out['fps_mean']}")
     return out
 
 
@@ -237,9 +263,13 @@ def main(argv=None):
                                  "today's re-initialisation (rigid, open hand)")
     base = run_baseline(model, frames, thetas, true_model, args.baseline_frames)
     best = max(runs["pose-only"]["fps_median"], runs["pose-only-repeat"]["fps_median"])
+    thr = [runs["pose-only"]["throughput_fps"], runs["pose-only-repeat"]["throughput_fps"]]
     met = best >= GOAL_FPS
-    print(f"goal: pose-only tracking >= {GOAL_FPS} fps at {args.points} points: median-based "
-          f"{best} fps -> {'met' if met else 'NOT met'} (mean-based "
+    print(f"pose-only at {args.points} points: throughput (frames / wall time) {thr[0]} and "
+          f"{thr[1]} frames/s in the two runs; 1 / median frame time {best} fps (the better run)")
+    print(f"goal: pose-only tracking >= {GOAL_FPS} fps: 1 / median frame time {best} fps -> "
+          f"{'met' if met else 'NOT met'}; throughput {min(thr)}-{max(thr)} frames/s -> "
+          f"{'met' if min(thr) >= GOAL_FPS else 'NOT met'} (mean-based "
           f"{max(runs['pose-only']['fps_mean'], runs['pose-only-repeat']['fps_mean'])} fps)")
     if lost:
         lf_ = lost["fast"]
@@ -256,6 +286,10 @@ def main(argv=None):
           "loadavg_before": load0["loadavg"], "loadavg_after": load1["loadavg"],
           "fps_median": best, "fps_mean": max(runs["pose-only"]["fps_mean"],
                                              runs["pose-only-repeat"]["fps_mean"]),
+          "throughput_fps": thr, "throughput_fps_min": min(thr),
+          "goal_throughput_met": bool(min(thr) >= GOAL_FPS),
+          "throughput_refine_1core_fps": runs["refine-1core"]["throughput_fps"],
+          "throughput_refine_2core_fps": runs.get("refine-2core", {}).get("throughput_fps"),
           "fps_refine_1core_median": runs["refine-1core"]["fps_median"],
           "fps_refine_2core_median": runs.get("refine-2core", {}).get("fps_median"),
           "fps_true_shape_median": runs["pose-only-true-shape"]["fps_median"],

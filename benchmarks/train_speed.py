@@ -2,8 +2,9 @@
 
     python -m benchmarks.train_speed [--scales 2x2x300,3x3x500] [--K 5] [--iterations 3]
                                      [--paper | --no-paper] [--no-paper-scipy]
-                                     [--algorithm1 SxFxN]
+                                     [--algorithm1 SxFxN] [--algorithm1-poses both]
                                      [--threads 2] [--scipy-max-gib 14]
+                                     [--lsmr-maxiter 20] [--lsmr-tol 1e-3] [--lsmr-default]
 
 The problem (identical for both solvers; engine.learn.trainer.Trainer's joint stage with the model
 free, Stage(1, n, "l2", ("theta", "beta", "model"))): S synthetic subjects (engine.data.synth:
@@ -35,10 +36,11 @@ linear solve(s) and the trial evaluations until a step is accepted.
          solve and the trials until a step is accepted (trf retries a rejected step in its
          2-D subspace with a smaller radius, without a new lsmr solve). The Jacobian, trial
          and lsmr + trf parts are reported, and seconds per trial (the figure versions
-         before 2026-12-13 reported as scipy's iteration, against ours per attempt; kept as
+         before reported as scipy's iteration, against ours per attempt; kept as
          ratio_per_trial).
-  Ratio = scipy per iteration / ours per accepted step at each scale where scipy was run
-  (goal_10x_met: at the paper's scale). Also: the time scipy takes to
+  Ratio = scipy per iteration / ours per accepted step at each scale where scipy was run,
+  like for like: ours on one thread, scipy's lsmr capped as ours' PCG (goal_10x_met: at the
+  paper's scale). Also: the time scipy takes to
   reach the energy ours has after --iterations (or not within --target-budget seconds);
   scipy solves the slightly more constrained fixed-face problem, so part of that gap is
   the correspondences that cannot walk, not the solver.
@@ -51,24 +53,31 @@ into one CSR matrix (stack_rows) so that one copy is held while it is built; trf
 configured above would still hold ~5.5 of them (~30 GiB), so at that scale it gets the
 same matrix as a LinearOperator (time_scipy's `lean`: ~2.7 Jacobians, measured ~12 GiB).
 
---lsmr-maxiter N caps scipy's lsmr at N iterations (each one J and one J^T product, as one
-of ours' PCG products; ours uses at most 20) instead of scipy's default (to atol = btol =
-1e-6, several hundred products here): a cheaper, less exact scipy iteration, the
-sensitivity of the ratio to that setting.
+scipy's linear solve is capped as ours is: lsmr at most --lsmr-maxiter iterations (each
+one J and one J^T product, as one of ours' PCG products; default TrainOptions.pcg_iterations,
+ours' cap, 20) with atol = btol = --lsmr-tol (default TrainOptions.pcg_tol, ours' relative
+tolerance, 1e-3; lsmr measures its residual against |J| |r|, PCG against the right-hand
+side, so the two stopping rules are alike, not identical). --lsmr-default gives scipy its
+own settings instead (to 1e-6, uncapped: several hundred products an iteration); at the
+--scales scales that run is also made as a secondary line (--no-uncapped skips it).
 
 --algorithm1 SxFxN (e.g. 30x15x1000) also runs the whole Algorithm 1 (engine.fit.schedules.ALGORITHM_1,
-K = 5, from the same initial state) in a child process and reports the time and energy
-after every LocalOpt, total wall and CPU seconds and peak RSS (goal at the paper's scale:
-20 minutes, 8 GiB; the data synthesis and the initial discrete update are timed apart).
+K = 5) in a child process per starting point (--algorithm1-poses): from the TRUE synthetic
+poses the frames were rendered from (the same initial state as above), and from poses
+ESTIMATED by the automatic initialisation of each frame (Trainer.initial_state("auto"),
+engine.fit.fast_init from the template: what `handstudio train` does with real data; its
+seconds reported apart as init_s). Each reports the time and energy after every LocalOpt,
+total wall and CPU seconds, peak RSS and the joint angles' mean error against the truth
+at the start and the end (goal at the paper's scale: 20 minutes, 8 GiB; the data synthesis
+and the initial discrete update are timed apart).
 
-Threads: the goal is "on this 2-core machine", so --threads (default 2) is what ours may use
-(engine.learn.trainer.TrainOptions.threads: the per-frame loops on a thread pool; the compiled
-kernels release the GIL). The process is pinned to that many of the least busy CPUs and
-the BLAS/OpenMP/numba pools stay at one thread (benchmarks._common). At each --scales scale
-ours is timed with 1 thread and with --threads threads, and scipy runs in the same process
-with the same CPUs: its trf + lsmr work is scipy.sparse matrix-vector products and numpy
-vector operations, which are single-threaded whatever the BLAS setting, so both ratios are
-reported (ratio_1thread: ours on one thread, ratio: ours on --threads). scipy is skipped at
+Threads: scipy's trf + lsmr work is scipy.sparse matrix-vector products and numpy vector
+operations, single-threaded whatever the BLAS setting, so the headline ratio
+(ratio_like_for_like) is against ours on ONE thread; ours on --threads (default 2,
+engine.learn.trainer.TrainOptions.threads: the per-frame loops on a thread pool; the
+compiled kernels release the GIL) is the secondary ratio. The process is pinned to
+--threads of the least busy CPUs and the BLAS/OpenMP/numba pools stay at one thread
+(benchmarks._common); scipy runs in the same process on the same CPUs. scipy is skipped at
 a --scales scale whose Jacobian would exceed --scipy-max-gib as CSR (its peak is ~5.5x that,
 see time_scipy).
 At the paper scale ours is timed with 1 and with --threads threads in the child. Prints
@@ -144,9 +153,11 @@ def pin_cores(n: int) -> dict:
 
 
 # ---- the problem --------------------------------------------------------------------------
-def build(S: int, F: int, N: int, K: int, seed: int = 5, threads: int = 1):
-    """(trainer, state): S subjects x F 2.5D frames x N points, initial state as documented
-    (`threads`: TrainOptions.threads of the trainer)."""
+def build(S: int, F: int, N: int, K: int, seed: int = 5, threads: int = 1,
+          with_truth: bool = False):
+    """(trainer, state): S subjects x F 2.5D frames x N points, initial state as documented:
+    the poses are the frames' TRUE synthetic ones (`threads`: TrainOptions.threads of the
+    trainer; with_truth: also the true poses, a list of (F, D) arrays)."""
     template = load_template()
     cam = camera_preset("kinect2")
     groups = synth.group_assignment(S)
@@ -165,7 +176,7 @@ def build(S: int, F: int, N: int, K: int, seed: int = 5, threads: int = 1):
                         schedule=sched, threads=threads)
     tr = Trainer(template, subjects, opts, groups)
     st = tr.initial_state(thetas=thetas)
-    return tr, st
+    return (tr, st, thetas) if with_truth else (tr, st)
 
 
 def time_ours(tr: Trainer, st, iterations: int, threads: int | None = None) -> dict:
@@ -397,7 +408,8 @@ class _Enough(Exception):
     pass
 
 
-def scipy_time_to(prob: ScipyProblem, target: float, budget_s: float) -> dict:
+def scipy_time_to(prob: ScipyProblem, target: float, budget_s: float,
+                  tr_options: dict | None = None) -> dict:
     """Wall and CPU seconds scipy (same settings) takes to reach energy <= target (1 + 0.1 %),
     or None after budget_s."""
     best = [np.inf]
@@ -416,7 +428,7 @@ def scipy_time_to(prob: ScipyProblem, target: float, budget_s: float) -> dict:
 
     try:
         least_squares(fun, prob.x0(), jac=prob.jacobian, method="trf", tr_solver="lsmr",
-                      x_scale="jac", verbose=0)
+                      x_scale="jac", verbose=0, tr_options=tr_options or {})
     except _Enough:
         pass
     return {"wall_s": hit.get("wall"), "cpu_s": hit.get("cpu"), "best_E": best[0],
@@ -437,8 +449,18 @@ def sparse_operator(J: sp.csr_matrix, count: list | None = None) -> LinearOperat
                           matmat=lambda X: J @ X, rmatmat=lambda X: J.T @ X)
 
 
+def lsmr_options(lsmr_maxiter: int | None, lsmr_tol: float | None) -> dict:
+    """trf's tr_options for lsmr: maxiter and atol = btol (None: scipy's own default)."""
+    out = {}
+    if lsmr_maxiter is not None:
+        out["maxiter"] = int(lsmr_maxiter)
+    if lsmr_tol is not None:
+        out["atol"] = out["btol"] = float(lsmr_tol)
+    return out
+
+
 def time_scipy(prob: ScipyProblem, iterations: int, budget_s: float, lean: bool = False,
-               lsmr_maxiter: int | None = None) -> dict:
+               lsmr_maxiter: int | None = None, lsmr_tol: float | None = None) -> dict:
     """Seconds per trf iteration, as scipy counts them (its verbose output prints one line
     per Jacobian): one iteration = one Jacobian, one lsmr solve of the 2-D trust-region
     subspace, and the trial residual evaluations until a step is accepted (trf retries a
@@ -450,9 +472,9 @@ def time_scipy(prob: ScipyProblem, iterations: int, budget_s: float, lean: bool 
     evaluations in it), where the time goes (jac_s, fun_s, and the rest: lsmr and trf's own
     work), each iteration's seconds and trials ("intervals"), and (lean) lsmr's products.
 
-    lsmr_maxiter: tr_options={"maxiter": n} (None: scipy's default, min(m, n) iterations to
-    atol = btol = 1e-6); one lsmr iteration is one J and one J^T product, as one of ours'
-    PCG products.
+    lsmr_maxiter, lsmr_tol: tr_options={"maxiter": n, "atol": tol, "btol": tol} (None:
+    scipy's default, min(m, n) iterations to atol = btol = 1e-6); one lsmr iteration is one
+    J and one J^T product, as one of ours' PCG products.
 
     lean: the same Jacobian (CSR) handed to trf wrapped as a LinearOperator
     (sparse_operator), with x_scale the column norms of the first Jacobian: what
@@ -511,8 +533,7 @@ def time_scipy(prob: ScipyProblem, iterations: int, budget_s: float, lean: bool 
 
     try:
         least_squares(fun, x0, jac=jac, method="trf", tr_solver="lsmr", x_scale=x_scale,
-                      verbose=0, tr_options={} if lsmr_maxiter is None
-                      else {"maxiter": int(lsmr_maxiter)})
+                      verbose=0, tr_options=lsmr_options(lsmr_maxiter, lsmr_tol))
     except _Enough:
         pass
     total = time.perf_counter() - t0
@@ -532,7 +553,7 @@ def time_scipy(prob: ScipyProblem, iterations: int, budget_s: float, lean: bool 
             "jac_s_per_iter": in_jac / per, "fun_s_per_trial": in_fun / max(n_trials, 1),
             "lsmr_and_trf_s_per_iter": (span - in_jac - in_fun) / per,
             "lsmr_products": products[0] if lean else None,      # J^T products (lean only)
-            "lsmr_maxiter": lsmr_maxiter,
+            "lsmr_maxiter": lsmr_maxiter, "lsmr_tol": lsmr_tol,
             "first_jacobian_s": stamps[0] - t0 if stamps else float("nan"),
             "total_s": total, "njev": len(stamps), "E0": E0, "E": best[0],
             "E_at_jac": E_at_jac, "lean": lean,
@@ -588,13 +609,14 @@ def mem_available_mib() -> float:
 
 
 def child_scipy(scale: str, iterations: int, budget_s: float, lean: bool,
-                lsmr_maxiter: int | None = None) -> dict:
+                lsmr_maxiter: int | None = None, lsmr_tol: float | None = None) -> dict:
     """scipy's trf iterations (time_scipy) at scale SxFxN, K = 5, in this (child) process,
     with its peak RSS (the parent picks `lean` and runs it only when the estimate fits)."""
     S, F, N = (int(v) for v in scale.lower().split("x"))
     tr, st = build(S, F, N, 5, threads=1)
     prob = ScipyProblem(tr, st)
-    r = time_scipy(prob, iterations, budget_s, lean=lean, lsmr_maxiter=lsmr_maxiter)
+    r = time_scipy(prob, iterations, budget_s, lean=lean, lsmr_maxiter=lsmr_maxiter,
+                   lsmr_tol=lsmr_tol)
     r["peak_rss_mib"] = peak_rss_mib()
     return r
 
@@ -606,15 +628,32 @@ def scipy_peak_estimate_mib(csr_bytes: int, lean: bool) -> float:
     return (2.7 if lean else 5.5) * csr_bytes / 2 ** 20 + 1024.0
 
 
-def child_algorithm1(scale: str, threads: int = 1) -> dict:
-    """The whole Algorithm 1 (engine.fit.schedules.ALGORITHM_1, K = 5) at scale SxFxN in this (child)
-    process: time and energy after every LocalOpt, total CPU and wall time, peak RSS."""
+def pose_error_deg(model, thetas, truth) -> float:
+    """Mean |difference| (degrees) of the joint DOFs (not the global pose) over all frames."""
+    j = np.asarray(model.dof_bone) >= 0
+    return float(np.degrees(np.mean(np.abs(np.concatenate(
+        [np.asarray(a)[:, j] - np.asarray(b)[:, j] for a, b in zip(thetas, truth)])))))
+
+
+def child_algorithm1(scale: str, threads: int = 1, poses: str = "true") -> dict:
+    """The whole Algorithm 1 (engine.fit.schedules.ALGORITHM_1, K = 5) at scale SxFxN in this
+    (child) process: time and energy after every LocalOpt, total CPU and wall time, peak RSS.
+    poses "true": every frame starts from its TRUE synthetic pose (what the data were
+    rendered from); "estimated": from the automatic initialisation of each frame
+    (Trainer.initial_state(init="auto"): engine.fit.fast_init from the template, no ground
+    truth), timed apart (init_s). The pose error against the truth at the start and end."""
     from handstudio.engine.fit.schedules import ALGORITHM_1
 
     S, F, N = (int(v) for v in scale.lower().split("x"))
     t = time.perf_counter()
-    tr, st = build(S, F, N, 5, threads=threads)
+    tr, st, truth = build(S, F, N, 5, threads=threads, with_truth=True)
     build_s = time.perf_counter() - t
+    init_s = 0.0
+    if poses == "estimated":
+        t = time.perf_counter()
+        st = tr.initial_state(init="auto")
+        init_s = time.perf_counter() - t
+    err0 = pose_error_deg(tr.template, st.thetas, truth)
     tr.opt = replace(tr.opt, schedule=ALGORITHM_1, fit=replace(tr.opt.fit, schedule=ALGORITHM_1))
     marks, calls = [], [0]
     c0, t0 = time.process_time(), time.perf_counter()
@@ -628,8 +667,10 @@ def child_algorithm1(scale: str, threads: int = 1) -> dict:
                       "cpu_s": round(time.process_time() - c0, 2),
                       "wall_s": round(time.perf_counter() - t0, 2), "progress_calls": calls[0]})
 
-    tr.run(st, progress, None, checkpoint)
-    return {"scale": scale, "threads": tr.n_threads, "build_s": build_s,
+    final = tr.run(st, progress, None, checkpoint)
+    return {"scale": scale, "poses": poses, "threads": tr.n_threads, "build_s": build_s,
+            "init_s": init_s, "pose_error_deg_start": err0,
+            "pose_error_deg_end": pose_error_deg(tr.template, final.thetas, truth),
             "total_cpu_s": time.process_time() - c0,
             "total_wall_s": time.perf_counter() - t0, "peak_rss_mib": peak_rss_mib(),
             "localopts": marks}
@@ -638,11 +679,15 @@ def child_algorithm1(scale: str, threads: int = 1) -> dict:
 def scipy_figures(sci: dict, ours: dict, ours1: dict) -> dict:
     """The comparison figures of one scale from time_scipy's and time_ours' results.
 
-    ratio: scipy's seconds per iteration (trf's own count: a Jacobian, an lsmr solve and the
-    trials until a step is accepted) over ours' seconds per accepted step (a linearisation,
-    PCG solve(s) and trials until a step is accepted): the same unit of work on both sides.
+    ratio_like_for_like (the headline): scipy's seconds per iteration (trf's own count: a
+    Jacobian, an lsmr solve and the trials until a step is accepted) over ours' seconds per
+    accepted step (a linearisation, PCG solve(s) and trials until a step is accepted) with
+    ours on ONE thread, as scipy (its sparse products and vector work are single-threaded):
+    the same unit of work, the same thread count; with lsmr capped as ours' PCG is (the
+    run's lsmr settings are in scipy_lsmr_maxiter / scipy_lsmr_tol).
+    ratio (secondary): the same over ours on --threads threads.
     ratio_per_trial: scipy's seconds per trial (its retries inside the 2-D subspace count as
-    iterations; the figure earlier versions reported) over ours' seconds per attempt."""
+    iterations) over ours' seconds per attempt (1 thread)."""
     return {"scipy_s_per_iter": round(sci["s_per_iter"], 3),
             "scipy_s_per_trial": round(sci["s_per_trial"], 3),
             "scipy_trials": sci["trials"], "scipy_accepted": sci["accepted"],
@@ -650,25 +695,39 @@ def scipy_figures(sci: dict, ours: dict, ours1: dict) -> dict:
             "scipy_fun_s_per_trial": round(sci["fun_s_per_trial"], 3),
             "scipy_lsmr_and_trf_s_per_iter": round(sci["lsmr_and_trf_s_per_iter"], 3),
             "scipy_lsmr_products": sci["lsmr_products"], "scipy_lsmr_maxiter": sci["lsmr_maxiter"],
+            "scipy_lsmr_tol": sci.get("lsmr_tol"),
             "scipy_intervals": sci["intervals"], "scipy_lean": sci["lean"],
             "scipy_stopped_itself": sci["stopped_itself"],
             "scipy_cpu_s_per_iter": round(sci["cpu_s_per_iter"], 3),
+            "ratio_like_for_like": round(sci["s_per_iter"] / ours1["s_per_step"], 2),
             "ratio": round(sci["s_per_iter"] / ours["s_per_step"], 2),
             "ratio_1thread": round(sci["s_per_iter"] / ours1["s_per_step"], 2),
             "ratio_cpu": round(sci["cpu_s_per_iter"] / ours["cpu_s_per_step"], 2),
-            "ratio_per_trial": round(sci["s_per_trial"] / ours["s_per_iter"], 2),
+            "ratio_per_trial": round(sci["s_per_trial"] / ours1["s_per_iter"], 2),
             "scipy_E": [sci["E0"], sci["E"]],
             "scipy_first_jacobian_s": round(sci["first_jacobian_s"], 3)}
 
 
-def print_ratio(row: dict, threads: int) -> None:
-    print(f"{row['scale']}: ours {row.get('ours_s_per_step', row.get('s_per_step')):.3f} s per "
-          f"accepted step ({threads} threads); scipy {row['scipy_s_per_iter']:.3f} s per trf "
-          f"iteration (Jacobian {row['scipy_jac_s_per_iter']:.3f} s, lsmr + trf "
+def _lsmr_text(row: dict) -> str:
+    if row.get("scipy_lsmr_maxiter") is None and row.get("scipy_lsmr_tol") is None:
+        return "lsmr to scipy's default tolerance (1e-6, uncapped)"
+    return (f"lsmr capped as ours' PCG: at most {row.get('scipy_lsmr_maxiter')} iterations, "
+            f"atol = btol = {row.get('scipy_lsmr_tol')}")
+
+
+def print_ratio(row: dict, threads: int, label: str = "") -> None:
+    one = row.get("ours_1thread_s_per_step", row.get("one_thread", {}).get("s_per_step"))
+    many = row.get("ours_s_per_step", row.get("s_per_step"))
+    print(f"{row['scale']}{label}: scipy {row['scipy_s_per_iter']:.3f} s per trf iteration "
+          f"({_lsmr_text(row)}; Jacobian {row['scipy_jac_s_per_iter']:.3f} s, lsmr + trf "
           f"{row['scipy_lsmr_and_trf_s_per_iter']:.3f} s, {row['scipy_trials']} trials of "
-          f"{row['scipy_fun_s_per_trial']:.3f} s in {row['scipy_accepted']} iterations) -> "
-          f"{row['ratio']}x ({row['ratio_1thread']}x vs 1 thread; CPU {row['ratio_cpu']}x; per "
-          f"trial vs per attempt {row['ratio_per_trial']}x)", flush=True)
+          f"{row['scipy_fun_s_per_trial']:.3f} s in {row['scipy_accepted']} iterations); ours "
+          f"{one:.3f} s per accepted step on 1 thread -> "
+          + ("like for like (the same threads, lsmr capped as PCG) "
+             if row.get("scipy_lsmr_maxiter") is not None else "")
+          + f"{row['ratio_1thread']}x | secondary: ours on {threads} threads "
+          f"{many:.3f} s -> {row['ratio']}x; CPU {row['ratio_cpu']}x; per trial vs per "
+          f"attempt {row['ratio_per_trial']}x", flush=True)
 
 
 def main(argv=None):
@@ -697,27 +756,44 @@ def main(argv=None):
     ap.add_argument("--no-paper-scipy", dest="paper_scipy", action="store_false")
     ap.add_argument("--paper-scipy-iterations", type=int, default=1,
                     help="trf iterations timed at the paper's scale (1; each takes minutes)")
-    ap.add_argument("--lsmr-maxiter", type=int, default=None,
-                    help="cap scipy's lsmr iterations (default: scipy's own, to 1e-6)")
+    ap.add_argument("--lsmr-maxiter", type=int, default=TrainOptions().pcg_iterations,
+                    help="cap scipy's lsmr iterations (default: ours' PCG cap, "
+                         "TrainOptions.pcg_iterations)")
+    ap.add_argument("--lsmr-tol", type=float, default=TrainOptions().pcg_tol,
+                    help="lsmr's atol = btol (default: ours' PCG tolerance, TrainOptions.pcg_tol)")
+    ap.add_argument("--lsmr-default", action="store_true",
+                    help="scipy's own lsmr settings instead (to 1e-6, uncapped: several hundred "
+                         "products an iteration)")
+    ap.add_argument("--no-uncapped", dest="uncapped", action="store_false", default=True,
+                    help="at --scales, skip the secondary scipy run with its own lsmr settings")
+    ap.add_argument("--algorithm1-poses", choices=("both", "true", "estimated"), default="both",
+                    help="Algorithm 1 from the true synthetic poses, from poses estimated by "
+                         "the automatic initialisation (fast_init, per frame), or both (default)")
     ap.add_argument("--child-paper", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--child-scipy", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--lean-scipy", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--child-algorithm1", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.lsmr_default:
+        args.lsmr_maxiter = args.lsmr_tol = None
     pin = pin_cores(args.threads)
     if args.child_paper:
         print(json.dumps(child_paper(args)), flush=True)
         return 0
     if args.child_algorithm1:
-        print(json.dumps(child_algorithm1(args.child_algorithm1, args.threads)), flush=True)
+        print(json.dumps(child_algorithm1(args.child_algorithm1, args.threads,
+                                          args.algorithm1_poses)), flush=True)
         return 0
     if args.child_scipy:
         print(json.dumps(child_scipy(args.child_scipy, args.paper_iterations, 3600.0,
-                                     args.lean_scipy, args.lsmr_maxiter)), flush=True)
+                                     args.lean_scipy, args.lsmr_maxiter, args.lsmr_tol)),
+              flush=True)
         return 0
     header("train_speed", pin)
-    print(f"ours: {args.threads} worker thread(s) on CPUs {pin['pinned_cpu']} (and 1 thread "
-          "for comparison); scipy on the same CPUs", flush=True)
+    print(f"ours: 1 thread (like for like with scipy, whose work is single-threaded) and "
+          f"{args.threads} worker thread(s) on CPUs {pin['pinned_cpu']}; scipy on the same CPUs; "
+          f"scipy's {_lsmr_text({'scipy_lsmr_maxiter': args.lsmr_maxiter, 'scipy_lsmr_tol': args.lsmr_tol})}",
+          flush=True)
     out = {"benchmark": "train_speed", "K": args.K, "threads": args.threads,
            "pinned_cpus": pin["pinned_cpu"], "load": load_report(), "scales": []}
     warm_up(args.threads)
@@ -746,13 +822,22 @@ def main(argv=None):
                   f"{row['scipy_not_run']}", flush=True)
             out["scales"].append(row)
             continue
-        sci = time_scipy(prob, args.iterations, 600, lsmr_maxiter=args.lsmr_maxiter)
+        sci = time_scipy(prob, args.iterations, 600, lsmr_maxiter=args.lsmr_maxiter,
+                         lsmr_tol=args.lsmr_tol)
         row.update(scipy_figures(sci, ours, ours1))
         row["peak_rss_mib_so_far"] = round(peak_rss_mib(), 1)
         print(f"{row['scale']}: {row['points']} points, {row['unknowns']} unknowns, J nnz "
               f"{row['jacobian_nnz']} ({row['jacobian_mib']} MiB)", flush=True)
         print_ratio(row, args.threads)
-        tt = scipy_time_to(prob, ours["E"], args.target_budget)
+        if args.uncapped and (args.lsmr_maxiter is not None or args.lsmr_tol is not None):
+            unc = scipy_figures(time_scipy(prob, args.iterations, 600), ours, ours1)
+            unc.pop("ratio_like_for_like")       # not like for like: lsmr runs far longer
+            row["scipy_uncapped"] = unc
+            print_ratio(dict(unc, scale=row["scale"], ours_1thread_s_per_step=ours1["s_per_step"],
+                             ours_s_per_step=ours["s_per_step"]), args.threads,
+                        " (secondary: scipy with its own lsmr settings)")
+        tt = scipy_time_to(prob, ours["E"], args.target_budget,
+                           lsmr_options(args.lsmr_maxiter, args.lsmr_tol))
         ours_total = ours["s_per_iter"] * ours["iterations"]
         row["scipy_to_ours_E"] = tt
         row["ours_s_to_its_E"] = round(ours_total, 3)
@@ -805,8 +890,10 @@ def main(argv=None):
                                      "--child-scipy", "30x15x1000", "--paper-iterations",
                                      str(args.paper_scipy_iterations), "--threads", "1"]
                                     + (["--lean-scipy"] if lean else [])
-                                    + ([] if args.lsmr_maxiter is None
-                                       else ["--lsmr-maxiter", str(args.lsmr_maxiter)]),
+                                    + (["--lsmr-default"] if args.lsmr_maxiter is None
+                                       and args.lsmr_tol is None else
+                                       ["--lsmr-maxiter", str(args.lsmr_maxiter),
+                                        "--lsmr-tol", str(args.lsmr_tol)]),
                                     capture_output=True, text=True)
                 p["scipy_config"] = how
                 if cs.returncode != 0:
@@ -822,26 +909,36 @@ def main(argv=None):
             if "scipy_not_run" in p:
                 print(f"paper scale: scipy not run: {p['scipy_not_run']}", flush=True)
     if args.algorithm1:
-        print(f"Algorithm 1 at {args.algorithm1} (K = 5) in a child process...", flush=True)
-        cp = subprocess.run([sys.executable, "-m", "benchmarks.train_speed",
-                             "--child-algorithm1", args.algorithm1, "--threads", str(args.threads)],
-                            capture_output=True, text=True)
-        if cp.returncode != 0:
-            out["algorithm1"] = {"error": cp.stderr[-2000:]}
-        else:
+        kinds = ("true", "estimated") if args.algorithm1_poses == "both" else (args.algorithm1_poses,)
+        out["algorithm1"] = {}
+        for poses in kinds:
+            print(f"Algorithm 1 at {args.algorithm1} (K = 5) from {poses} poses in a child "
+                  "process...", flush=True)
+            cp = subprocess.run([sys.executable, "-m", "benchmarks.train_speed",
+                                 "--child-algorithm1", args.algorithm1, "--threads",
+                                 str(args.threads), "--algorithm1-poses", poses],
+                                capture_output=True, text=True)
+            if cp.returncode != 0:
+                out["algorithm1"][poses] = {"error": cp.stderr[-2000:]}
+                continue
             a = json.loads(cp.stdout.strip().splitlines()[-1])
-            out["algorithm1"] = a
-            out["algorithm1_goal_20min_8gib"] = bool(a["total_wall_s"] <= 1200
-                                                     and a["peak_rss_mib"] <= 8192)
-            print(f"Algorithm 1 at {a['scale']} ({a['threads']} threads): {a['total_wall_s']:.0f} s wall, "
-                  f"{a['total_cpu_s']:.0f} s CPU, peak RSS {a['peak_rss_mib']:.0f} MiB", flush=True)
+            a["goal_20min_8gib"] = bool(a["total_wall_s"] <= 1200 and a["peak_rss_mib"] <= 8192)
+            out["algorithm1"][poses] = a
+            print(f"Algorithm 1 at {a['scale']} from {poses} poses ({a['threads']} threads): "
+                  f"{a['total_wall_s']:.0f} s wall, {a['total_cpu_s']:.0f} s CPU, peak RSS "
+                  f"{a['peak_rss_mib']:.0f} MiB; starting poses {a['init_s']:.1f} s (not in the "
+                  f"wall time); final energy {a['localopts'][-1]['energy'] if a['localopts'] else None}; "
+                  f"pose error (joint DOFs, mean |deg|) {a['pose_error_deg_start']:.2f} at the "
+                  f"start, {a['pose_error_deg_end']:.2f} at the end", flush=True)
     ran = [r for r in out["scales"] + [out.get("paper", {})] if "ratio" in r]
     if ran:
+        out["ratio_like_for_like_min"] = min(r["ratio_like_for_like"] for r in ran)
         out["ratio_min"] = min(r["ratio"] for r in ran)
         out["ratio_1thread_min"] = min(r["ratio_1thread"] for r in ran)
         out["ratio_per_trial_min"] = min(r["ratio_per_trial"] for r in ran)
-    if np.isfinite(out.get("paper", {}).get("ratio", np.nan)):
-        out["goal_10x_met"] = bool(out["paper"]["ratio"] >= 10)
+    out["scipy_lsmr_maxiter"], out["scipy_lsmr_tol"] = args.lsmr_maxiter, args.lsmr_tol
+    if np.isfinite(out.get("paper", {}).get("ratio_like_for_like", np.nan)):
+        out["goal_10x_met"] = bool(out["paper"]["ratio_like_for_like"] >= 10)
     else:
         out["goal_10x_met"] = None        # not measured at the paper's scale
     emit(out)
