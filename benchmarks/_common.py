@@ -1,15 +1,14 @@
 """Shared helpers for the benchmarks: one-core pinning, timing, load report, JSON line.
 
-Import this module *before* numpy/scipy/numba (benchmarks do `from benchmarks._common
-import ...` first): it sets NUMBA_NUM_THREADS, OMP_NUM_THREADS, OPENBLAS_NUM_THREADS and
-MKL_NUM_THREADS to 1 at import time, so the thread pools start single-threaded.
+The thread pools start single-threaded: the package (benchmarks/__init__.py) sets
+NUMBA_NUM_THREADS, OMP_NUM_THREADS, OPENBLAS_NUM_THREADS and MKL_NUM_THREADS to 1 before
+any benchmark module imports numpy, scipy or numba.
 """
 from __future__ import annotations
 
 import os
 
-for _var in ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ[_var] = "1"
+import benchmarks  # noqa: F401  (the thread variables; already imported by `-m benchmarks.X`)
 
 import json  # noqa: E402
 import statistics  # noqa: E402

@@ -27,8 +27,9 @@ Both GLBs are read back (read_glb_arrays) and compared: positions, normals, indi
 joints and the inverse bind matrices equal, weights equal to float32 rounding; the
 numbers of differing rows are printed. Kernels are compiled (or loaded) before any timed
 run by one untimed export in each child. The machine's load average is printed before and
-after; the children are not pinned (the bake uses up to engine.files.export.BAKE_THREADS
-threads; the CPUs this process may use are printed). Prints one JSON line at the end.
+after; the children are not pinned and run with the thread variables as the user had
+them (benchmarks.user_env; the bake uses up to engine.files.export.BAKE_THREADS threads;
+the CPUs this process may use are printed). Prints one JSON line at the end.
 """
 from __future__ import annotations
 
@@ -40,6 +41,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+from benchmarks import user_env
 
 GOAL_S = 3.0
 GOAL_MB = 300.0                 # 10^6 bytes; RSS figures below are MiB (2^20 bytes)
@@ -156,6 +159,8 @@ def previous_write_glb(path, model, beta, theta, level: int, extras: dict) -> No
 # children
 # ---------------------------------------------------------------------------------------
 def child(kind: str, inp: str, out: str, level: int, threads: int | None) -> dict:
+    os.environ.clear()                       # the thread variables as the user had them
+    os.environ.update(user_env())
     from handstudio.engine.files import export as ex
 
     if threads is not None:
@@ -180,7 +185,7 @@ def run_child(kind, inp, out, level, threads=None) -> dict:
            "--child-out", str(out), "--levels", str(level)]
     if threads is not None:
         cmd += ["--child-threads", str(threads)]
-    cp = subprocess.run(cmd, capture_output=True, text=True)
+    cp = subprocess.run(cmd, capture_output=True, text=True, env=user_env())
     if cp.returncode != 0:
         raise RuntimeError(f"{kind} child failed: {cp.stderr[-2000:]}")
     return json.loads(cp.stdout.strip().splitlines()[-1])
@@ -194,7 +199,7 @@ def run_cli(inp, out, level) -> dict:
                                              "sys.exit(main())"])
     t = time.perf_counter()
     p = subprocess.Popen(cmd + ["export", str(inp), "--out", str(out), "--level", str(level)],
-                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=user_env())
     _, status, ru = os.wait4(p.pid, 0)
     wall = time.perf_counter() - t
     p.returncode = os.waitstatus_to_exitcode(status)

@@ -55,10 +55,20 @@ GOAL_WINDOW_OVER_CLI_S = 10.0
 
 
 def _env(cache: Path, extra: dict | None = None) -> dict:
-    env = dict(os.environ)
-    env["NUMBA_CACHE_DIR"] = str(cache)
-    env.update(extra or {})
-    return env
+    """The user's environment (the thread variables as they were before the benchmarks
+    package set them) with NUMBA_CACHE_DIR = cache."""
+    from benchmarks import user_env
+
+    return user_env(dict(extra or {}, NUMBA_CACHE_DIR=str(cache)))
+
+
+def _restore_user_threads() -> None:
+    """In a child run as `python -m benchmarks.first_run`: the thread variables back as
+    the user had them (the package set them to 1), before numpy or numba is imported."""
+    from benchmarks import user_env
+
+    os.environ.clear()
+    os.environ.update(user_env())
 
 
 def _handstudio() -> list:
@@ -99,6 +109,7 @@ def run_cli(cache: Path, work: Path, tag: str) -> dict:
 # per-kernel compile times (child)
 # ---------------------------------------------------------------------------------------
 def child_kernels() -> dict:
+    _restore_user_threads()
     import numba.core.event as ev
 
     spans = []                   # (name, start, end, depth)
@@ -147,6 +158,7 @@ def run_kernels(cache: Path) -> dict:
 # the window (child, under a display)
 # ---------------------------------------------------------------------------------------
 def child_window(timeout_s: float) -> dict:
+    _restore_user_threads()
     t_created = time.perf_counter()
     from PySide6 import QtCore, QtWidgets
 

@@ -6,9 +6,13 @@
 
 py-spy (a sampling profiler; `py-spy record --format raw`) samples the benchmark's Python
 stacks (--subprocesses: its child processes too, e.g. Dask workers; --native: the C/C++
-frames as well) and this prints, over all samples: the functions with the largest share
+frames as well; numba's compiled code has no symbols and is shown as such) and this
+prints, over all samples: the functions with the largest share
 of the samples in which they are on the stack (inclusive) and at its top (self), each as
-`function (file)` with line numbers merged, and the share by file. Time inside a compiled
+`function (file)` with line numbers merged, the share by file, and by the innermost Python
+line (with --native, the Python line under the C frames: the numba kernel or numpy call
+the time is in; use --native for lines, the Python-only samples of Python 3.11 can name a
+neighbouring line of the frame). Time inside a compiled
 numba kernel is seen as the Python line that called it (without --native), which is the
 view wanted here: which kernel or numpy call the time is in. --only keeps the stacks
 passing through a frame whose `function (file)` text contains TEXT (e.g. the timed part). The
@@ -30,6 +34,19 @@ from pathlib import Path
 _FRAME = re.compile(r"^(?P<func>.*?) \((?P<file>[^()]*?)(?::(?P<line>\d+))?\)$")
 
 
+def _source_line(file: str, line: int) -> str:
+    """The text of file:line, the file looked up under the repository, its src/ and
+    sys.path (py-spy names files relative to those)."""
+    import linecache
+
+    roots = [Path(__file__).resolve().parents[1] / "src", Path(__file__).resolve().parents[1]]
+    for root in roots + [Path(p) for p in sys.path if p]:
+        f = root / file
+        if f.is_file():
+            return linecache.getline(str(f), line).strip()
+    return ""
+
+
 def _split(frame: str) -> tuple[str, str]:
     m = _FRAME.match(frame.strip())
     if not m:
@@ -45,6 +62,7 @@ def _split(frame: str) -> tuple[str, str]:
 
 def summarise(raw: str, top: int, only: str | None = None) -> str:
     incl, self_, files = collections.Counter(), collections.Counter(), collections.Counter()
+    lines = collections.Counter()
     total = 0
     for line in raw.splitlines():
         stack, _, count = line.rpartition(" ")
@@ -59,8 +77,16 @@ def summarise(raw: str, top: int, only: str | None = None) -> str:
         for k in keys:
             incl[k] += n
         fn, fl = frames[-1]
+        if fl == "?" and fn.startswith("0x"):       # --native: JIT code without symbols
+            fn = "(compiled code without symbols: numba's kernels)"
         self_[f"{fn} ({fl})"] += n
         files[fl] += n
+        # the innermost Python frame and its line (with --native, under the C frames)
+        for raw_frame in reversed(stack.split(";")):
+            m = _FRAME.match(raw_frame.strip())
+            if m and m.group("line") and m.group("file").endswith(".py"):
+                lines[(m.group("func"), m.group("file"), int(m.group("line")))] += n
+                break
     if not total:
         return "no samples"
     out = [f"{total} samples" + (f" (stacks through {only!r})" if only else "")]
@@ -69,6 +95,11 @@ def summarise(raw: str, top: int, only: str | None = None) -> str:
         out.append(f"-- {title}:")
         for k, n in c.most_common(top):
             out.append(f"  {100.0 * n / total:5.1f} %  {k}")
+    out.append("-- by the innermost Python line (time in the kernel or library it calls "
+               "is counted there):")
+    for (fn, fl, ln), n in lines.most_common(top):
+        out.append(f"  {100.0 * n / total:5.1f} %  {_split(f'{fn} ({fl})')[1]}:{ln} {fn}: "
+                   f"{_source_line(fl, ln)[:90]}")
     return "\n".join(out)
 
 

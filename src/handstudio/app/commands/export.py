@@ -67,6 +67,22 @@ def _check_out(out: Path, inp: Path, mkdir: bool) -> None:
 
 
 def run(args) -> int:
+    import gc
+
+    import handstudio.engine.files.export  # noqa: F401  (the imports, before the freeze)
+
+    # the ~120k objects the imports made (numba, scipy, pygltflib) outlive the command:
+    # frozen while it runs, the collector's full passes during a big export (~0.1-0.4 s
+    # each) do not walk them; unfrozen after, as they were (the command may run in a
+    # longer process)
+    gc.freeze()
+    try:
+        return _run(args)
+    finally:
+        gc.unfreeze()
+
+
+def _run(args) -> int:
     from handstudio.engine.core.errors import HandStudioError
     from handstudio.engine.files.export import MAX_LEVEL, export, load_export_source
 
