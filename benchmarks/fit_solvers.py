@@ -62,10 +62,12 @@ same runs: the time to E_ref (1 + 0.1 %), E_ref = ours' final energy, or, for a 
 that does not get there, to the worse of the two final energies.
 
 The solver's floor (issue 26, "How"): one scipy.sparse factorisation and solve
-(scipy.sparse.linalg.splu, MMD on A^T + A) of the same damped normal equations
-J^T J + mu D, u included (D = diag(J^T J), mu = FIT_MU0; J the analytic Jacobian above at
-the start), and the J^T J product on its own, each the best of --repeat; printed with the
-ratio of one LM iteration (ours-fixed's, and ours', seconds / iterations) to it. The
+(scipy.sparse.linalg.splu) of the same damped normal equations J^T J + mu D, u included
+(D = diag(J^T J), mu = FIT_MU0; J the analytic Jacobian above at the start), in SuperLU's
+minimum-degree order and in the u-first order (the least fill: each point's 2 x 2 block,
+then the poses and beta), the faster of the two, and the J^T J product on its own, each
+the best of --repeat; printed with the ratio of one LM iteration (ours-fixed's, and ours',
+seconds / iterations) to it. The
 reduced system ours solves (u eliminated by 2 x 2 Schur complements: F x 27 pose DOFs plus
 K) is dense and tiny, so the full sparse system's factorisation is the cost a general
 sparse LM (Ceres' SPARSE_NORMAL_CHOLESKY, scipy with a direct solver) pays per iteration.
@@ -489,13 +491,17 @@ def run_ceres(prob: Problem, solver_type: str, max_iterations=200):
 
 def factorisation_floor(prob: Problem, repeat: int) -> dict:
     """Best-of-`repeat` seconds of one sparse factorisation + solve of the damped normal
-    equations (J^T J + mu D) dx = -J^T r with u included, and of forming J^T J, at x0."""
+    equations (J^T J + mu D) dx = -J^T r with u included, and of forming J^T J, at x0.
+    Two orderings (SuperLU, scipy.sparse.linalg.splu): its minimum-degree one (MMD on
+    A^T + A) and the u-first elimination order (every point's 2 x 2 block first, then the
+    poses and beta, the order a Schur complement eliminates in: the least fill); the floor
+    is the faster."""
     from scipy.sparse.linalg import splu
 
     x = prob.x0()
     J = prob.jacobian(x)
     r = prob.residuals(x)
-    t_jtj, t_fac = [], []
+    t_jtj = []
     for _ in range(repeat):
         t = time.perf_counter()
         H = (J.T @ J).tocsc()
@@ -503,14 +509,28 @@ def factorisation_floor(prob: Problem, repeat: int) -> dict:
     d = H.diagonal()
     Hd = (H + sp.diags(FIT_MU0 * np.maximum(d, 1e-12 * d.max()))).tocsc()
     g = J.T @ r
-    for _ in range(repeat):
-        t = time.perf_counter()
-        lu = splu(Hd, permc_spec="MMD_AT_PLUS_A")
-        dx = lu.solve(-g)
-        t_fac.append(time.perf_counter() - t)
-    return {"unknowns": int(H.shape[0]), "nnz": int(Hd.nnz), "factor_nnz": int(lu.L.nnz + lu.U.nnz),
-            "factor_solve_s": min(t_fac), "jtj_s": min(t_jtj),
-            "step_norm": float(np.linalg.norm(dx))}
+    n_x = Hd.shape[0]
+    n_g = prob.F * prob.Df + prob.K
+    u_first = np.concatenate([np.arange(n_g, n_x), np.arange(n_g)])
+    Hp = Hd[u_first][:, u_first].tocsc()
+    out = {"unknowns": int(n_x), "nnz": int(Hd.nnz), "jtj_s": min(t_jtj)}
+    steps = []
+    for name, A, kw in (("mmd", Hd, {"permc_spec": "MMD_AT_PLUS_A"}),
+                        ("u_first", Hp, {"permc_spec": "NATURAL", "diag_pivot_thresh": 0.0,
+                                         "options": {"SymmetricMode": True}})):
+        ts = []
+        for _ in range(repeat):
+            t = time.perf_counter()
+            lu = splu(A, **kw)
+            dx = lu.solve(-(g if name == "mmd" else g[u_first]))
+            ts.append(time.perf_counter() - t)
+        out[f"{name}_factor_solve_s"] = min(ts)
+        out[f"{name}_factor_nnz"] = int(lu.L.nnz + lu.U.nnz)
+        steps.append(dx if name == "mmd" else dx[np.argsort(u_first)])
+    out["orderings_agree"] = bool(np.allclose(steps[0], steps[1], rtol=1e-6,
+                                              atol=1e-9 * np.abs(steps[0]).max()))
+    out["factor_solve_s"] = min(out["mmd_factor_solve_s"], out["u_first_factor_solve_s"])
+    return out
 
 
 def time_to(trace, target):
@@ -629,10 +649,13 @@ def main(argv=None):
     floor["ratio_iteration_over_factorisation"] = round(it_fixed / floor["factor_solve_s"], 2)
     floor["ratio_ours_iteration_over_factorisation"] = round(it_ours / floor["factor_solve_s"], 2)
     print(f"floor: one sparse factorisation + solve of the damped normal equations "
-          f"({floor['unknowns']} unknowns, {floor['nnz']} nonzeros, factors {floor['factor_nnz']}): "
-          f"{1e3 * floor['factor_solve_s']:.2f} ms (J^T J alone {1e3 * floor['jtj_s']:.2f} ms); one "
-          f"LM iteration: ours-fixed {1e3 * it_fixed:.2f} ms = x{floor['ratio_iteration_over_factorisation']}"
-          f" of it, ours {1e3 * it_ours:.2f} ms = x{floor['ratio_ours_iteration_over_factorisation']}")
+          f"({floor['unknowns']} unknowns, {floor['nnz']} nonzeros): u-first order "
+          f"{1e3 * floor['u_first_factor_solve_s']:.2f} ms ({floor['u_first_factor_nnz']} in the "
+          f"factors), SuperLU's MMD {1e3 * floor['mmd_factor_solve_s']:.2f} ms "
+          f"({floor['mmd_factor_nnz']}); J^T J alone {1e3 * floor['jtj_s']:.2f} ms; one LM "
+          f"iteration: ours-fixed {1e3 * it_fixed:.2f} ms = x"
+          f"{floor['ratio_iteration_over_factorisation']} the faster factorisation, ours "
+          f"{1e3 * it_ours:.2f} ms = x{floor['ratio_ours_iteration_over_factorisation']}")
 
     def make_table(tt, show):
         t_ours = tt(results["ours"], E_ref * (1 + REL))
