@@ -10,9 +10,10 @@ pose; the points only go into the parameters formats).
 
 Runs, each in a child process of its own (so its peak resident size, VmHWM, is its own),
 --repeat times each, at every --levels level:
-  cli        `handstudio export INPUT --out X.glb --level L`: wall time of the whole command
-             (interpreter start, imports, numba's kernels loaded from its cache) and its peak
-             RSS: the figures the goal is about;
+  cli        `handstudio export INPUT --out X.glb --level L` (the console script's main()
+             in a fresh interpreter): wall time of the whole command (interpreter start,
+             imports, numba's kernels loaded from its cache) and its own peak RSS (VmHWM at
+             its exit): the figures the goal is about;
   new        engine.files.export.export(...) in a warm process: the call's time, its peak
              RSS and the RSS before it; also with one bake thread (new-1thread);
   previous   the implementation before issue 26, kept below as the baseline: the limit
@@ -191,23 +192,28 @@ def run_child(kind, inp, out, level, threads=None) -> dict:
     return json.loads(cp.stdout.strip().splitlines()[-1])
 
 
+_CLI = ("import atexit, sys\n"
+        "from handstudio.app.cli import main\n"
+        "atexit.register(lambda: print('VmHWM', [l for l in open('/proc/self/status')\n"
+        "                                        if l.startswith('VmHWM')][0].split()[1],\n"
+        "                              file=sys.stderr))\n"
+        "sys.argv[0] = 'handstudio'\n"
+        "sys.exit(main())\n")
+
+
 def run_cli(inp, out, level) -> dict:
-    """`handstudio export` as a user runs it: wall time and the child's own peak RSS."""
-    exe = Path(sys.executable).with_name("handstudio")
-    cmd = ([str(exe)] if exe.exists() else [sys.executable, "-c",
-                                             "import sys; from handstudio.app.cli import main; "
-                                             "sys.exit(main())"])
+    """`handstudio export` as a user runs it (the console script's main() in a fresh
+    interpreter): wall time, and the process's own peak RSS (its VmHWM, printed at exit;
+    the rusage of a child would include this process's size at the fork)."""
     t = time.perf_counter()
-    p = subprocess.Popen(cmd + ["export", str(inp), "--out", str(out), "--level", str(level)],
-                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=user_env())
-    _, status, ru = os.wait4(p.pid, 0)
+    cp = subprocess.run([sys.executable, "-c", _CLI, "export", str(inp), "--out", str(out),
+                         "--level", str(level)], capture_output=True, text=True,
+                        env=user_env())
     wall = time.perf_counter() - t
-    p.returncode = os.waitstatus_to_exitcode(status)
-    err = p.stderr.read().decode(errors="replace")
-    p.stderr.close()
-    if p.returncode != 0:
-        raise RuntimeError(f"handstudio export failed: {err[-2000:]}")
-    return {"seconds": wall, "peak_rss_mib": ru.ru_maxrss / 1024.0}
+    if cp.returncode != 0:
+        raise RuntimeError(f"handstudio export failed: {cp.stderr[-2000:]}")
+    hwm = [ln for ln in cp.stderr.splitlines() if ln.startswith("VmHWM")]
+    return {"seconds": wall, "peak_rss_mib": int(hwm[-1].split()[1]) / 1024.0}
 
 
 def make_input(path: Path) -> None:
