@@ -59,6 +59,14 @@ VALID = _valid_files()
 POINT_SUFFIXES = [".ply", ".pcd", ".xyz", ".npy", ".obj"]
 
 
+def check_message(exc, name) -> None:
+    """The project's error for a bad file: one line that names the file ("FILE: what is
+    wrong")."""
+    text = str(exc)
+    assert "\n" not in text, text
+    assert str(name) in text, f"the message does not name {name}: {text}"
+
+
 def _load(kind, suffix, data):
     fd, name = tempfile.mkstemp(suffix=suffix)
     try:
@@ -72,7 +80,7 @@ def _load(kind, suffix, data):
                 z = load_depth_image(name, SMALL_CAM)
                 assert z.shape == SMALL_CAM.shape
         except HandStudioError as e:
-            assert Path(name).name in str(e) or str(e)    # the message names the file
+            check_message(e, name)
     finally:
         os.unlink(name)
 
@@ -129,5 +137,5 @@ def test_random_recording_metadata(tmp_path, text):
     (tmp_path / "camera.json").write_text(text)
     try:
         read_recording(tmp_path)
-    except HandStudioError:
-        pass
+    except HandStudioError as e:
+        check_message(e, tmp_path / "camera.json")
