@@ -4,12 +4,37 @@ Engine tests need no display and import no Qt. GUI tests (anything using the `qt
 `qapp` fixtures) need an X display: run them under Xvfb with QT_QPA_PLATFORM=xcb (see the
 README's test command); without a display they are skipped with that reason instead of
 letting Qt abort the whole run. tests/app/conftest.py sets QT_QPA_PLATFORM=xcb when unset.
+
+Hypothesis runs under one profile, "handstudio" (loaded here, so it is the default of every
+`@settings(...)` in the suite, and of tests/engine/fuzz_targets.py's child processes):
+derandomized (the same examples on every run and machine: a failure in CI reproduces
+locally), no example database, and a per-example deadline of HYPOTHESIS_DEADLINE_S, far
+above any example's time on a slow machine and below pytest's timeout (pyproject's
+[tool.pytest.ini_options] timeout), so a pathologically slow example is reported with its
+input before pytest-timeout stops the test. HANDSTUDIO_FUZZ_EXAMPLES (more examples, for a
+long fuzzing run by hand) switches derandomisation off in the fuzz tests.
 """
 from __future__ import annotations
 
+import datetime
 import os
 
 import pytest
+from hypothesis import settings as hypothesis_settings
+
+PYTEST_TIMEOUT_S = 600           # pyproject.toml [tool.pytest.ini_options] timeout
+HYPOTHESIS_DEADLINE_S = 120      # per example; below PYTEST_TIMEOUT_S
+hypothesis_settings.register_profile(
+    "handstudio", derandomize=True, database=None,
+    deadline=datetime.timedelta(seconds=HYPOTHESIS_DEADLINE_S))
+hypothesis_settings.load_profile("handstudio")
+
+
+def pytest_configure(config):
+    timeout = config.getini("timeout")
+    if timeout and float(timeout) != PYTEST_TIMEOUT_S:
+        raise pytest.UsageError(f"tests/conftest.py: PYTEST_TIMEOUT_S is {PYTEST_TIMEOUT_S}, "
+                                f"pyproject.toml's pytest timeout {timeout}: keep them equal")
 
 GUI_FIXTURES = {"qtbot", "qapp", "window"}
 

@@ -4,8 +4,9 @@ child process under a memory cap (tests/hostile.py). Each loop mutates valid fil
 bytes, and single zip members behind an intact zip structure, so the .npy headers and
 JSON are reached) and requires: it loads, or raises HandStudioError naming the file.
 
-Seeded and bounded: derandomize=True, max_examples from HANDSTUDIO_FUZZ_EXAMPLES (default
-40), deadline None.
+Seeded and bounded: the suite's Hypothesis profile (tests/conftest.py: derandomized, a
+deadline per example below pytest's timeout), max_examples from HANDSTUDIO_FUZZ_EXAMPLES
+(default 40).
 """
 from __future__ import annotations
 
@@ -21,10 +22,10 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from handstudio.engine.core.errors import HandStudioError
+from tests.conftest import HYPOTHESIS_DEADLINE_S  # noqa: F401 - loads the suite's profile
 
 EXAMPLES = int(os.environ.get("HANDSTUDIO_FUZZ_EXAMPLES", 40))
-SETTINGS = settings(max_examples=EXAMPLES, deadline=None, derandomize=True, database=None,
-                    suppress_health_check=list(HealthCheck))
+SETTINGS = settings(max_examples=EXAMPLES, suppress_health_check=list(HealthCheck))
 
 
 def _valid(kind: str, d: Path) -> bytes:

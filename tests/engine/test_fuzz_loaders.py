@@ -18,7 +18,8 @@ from handstudio.engine.data.pointclouds import load_points, save_points
 from handstudio.engine.data.recording import read_recording
 from tests.engine.pcd_helpers import write_pcd, write_ply_variant
 
-SETTINGS = settings(max_examples=int(os.environ.get("HANDSTUDIO_FUZZ_EXAMPLES", 60)), deadline=None,
+# the "handstudio" profile (tests/conftest.py): derandomized, a deadline below pytest's timeout
+SETTINGS = settings(max_examples=int(os.environ.get("HANDSTUDIO_FUZZ_EXAMPLES", 60)),
                     derandomize=not os.environ.get("HANDSTUDIO_FUZZ_EXAMPLES"),
                     suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
 SMALL_CAM = Camera(16, 12, 10.0, 10.0, 8.0, 6.0, None, 1e-3, "tiny")

@@ -448,7 +448,7 @@ def test_fuzz_mutated_projects_load_or_raise_handstudio_error(tmp_path_factory):
     good = (root / "ok.hsproj").read_bytes()
     target = root / "m.hsproj"
 
-    @settings(max_examples=150, deadline=None, suppress_health_check=list(HealthCheck))
+    @settings(max_examples=150, suppress_health_check=list(HealthCheck))
     @given(st.lists(st.tuples(st.integers(0, len(good) - 1), st.integers(0, 255)), max_size=8),
            st.integers(1, len(good)))
     def check(edits, cut):
@@ -500,7 +500,7 @@ def test_fuzz_manifest_values(tmp_path_factory, model):
         max_leaves=6)
     target = root / "m.hsproj"
 
-    @settings(max_examples=200, deadline=None, suppress_health_check=list(HealthCheck))
+    @settings(max_examples=200, suppress_health_check=list(HealthCheck))
     @given(st.lists(st.tuples(st.sampled_from(all_paths), json_values), min_size=1, max_size=3))
     def check(edits):
         doc = json.loads(members["project.json"])
