@@ -1,11 +1,13 @@
-"""SIGKILL during every write the project makes leaves either the old or the new file, and
-no stray temp file after the next save (issue 15).
+"""SIGKILL during every write the project makes leaves the old file, and no stray temp file
+after the next save (issue 15).
 
-A child process writes one target in a loop, alternating two versions ("A", "B"); the
-parent kills it with SIGKILL at a random moment once it has written a few times. The
-target must then load and be one of the two versions, and one more save (in this
-process) must leave no ".NAME.*.tmp" beside it. The outcome is checked whatever the
-moment of the kill: no assertion depends on timing.
+A child process writes version "A" of one target, then version "B" with the atomic
+writer's test hook set (engine.core.atomic_file.STOP_HOOK) to stop it when half of the
+file's bytes (half of A's size) are in the temp file: the child says so and blocks, and
+the parent kills it there with SIGKILL. The kill lands half way through the write on
+every run, whatever the machine's speed: the target must then load and be "A", the
+killed write's temp file must be left beside it, and one more save (in this process)
+must remove it and leave the new version.
 """
 from __future__ import annotations
 
@@ -13,7 +15,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -23,14 +24,19 @@ KINDS = ["project", "autosave", "result", "model", "glb", "obj", "points", "reco
          "depth_png", "checkpoint"]
 
 _CHILD = r"""
-import sys
-from tests.engine.test_kill_during_save import write
+import sys, threading
+from pathlib import Path
+from handstudio.engine.core import atomic_file
+from tests.engine.test_kill_during_save import _written, write
 kind, path = sys.argv[1], sys.argv[2]
-i = 0
-while True:
-    write(kind, path, "AB"[i % 2])
-    i += 1
-    print(i, flush=True)
+write(kind, path, "A")
+size = _written(kind, Path(path)).stat().st_size
+def pause(tmp):
+    print("stopped", size // 2, tmp, flush=True)
+    threading.Event().wait()            # until the parent's SIGKILL
+atomic_file.STOP_HOOK = (size // 2, pause)
+write(kind, path, "B")
+print("not stopped: the write did not go through engine.core.atomic_file", flush=True)
 """
 
 
@@ -44,7 +50,7 @@ def _project(version):
     from handstudio.engine.files.project import FrameEntry, Project, SubjectEntry
 
     rng = np.random.default_rng(0)
-    fr = Frame(points=rng.normal(size=(200_000, 3)), source=version)   # ~5 MB: a slow write
+    fr = Frame(points=rng.normal(size=(20_000, 3)), source=version)
     return Project(model=_model(), subjects=(SubjectEntry(version, frames=(FrameEntry(frame=fr),)),))
 
 
@@ -52,7 +58,7 @@ def _result(version):
     from handstudio.engine.fit.result import FitResult
 
     m = _model()
-    n = 100_000
+    n = 10_000
     rng = np.random.default_rng(1)
     return FitResult(model=m, beta=m.default_beta(), thetas=np.zeros((1, m.n_dofs)),
                      init_thetas=np.zeros((1, m.n_dofs)), init_method=version,
@@ -79,24 +85,24 @@ def write(kind, path, version):
         save_model(m.with_basis(m.V, m.L, meta={"v": version}), path)
     elif kind == "glb":
         from handstudio.engine.files.export import write_glb
-        write_glb(path, _model(), level=3, extras={"v": version})
+        write_glb(path, _model(), level=2, extras={"v": version})
     elif kind == "obj":
         from handstudio.engine.files.export import write_posed_mesh
-        write_posed_mesh(path, _model(), level=3, comment=version)
+        write_posed_mesh(path, _model(), level=2, comment=version)
     elif kind == "points":
         from handstudio.engine.data.pointclouds import save_points
-        save_points(path, np.full((300_000, 3), 0.5 if version == "A" else 0.25))
+        save_points(path, np.full((30_000, 3), 0.5 if version == "A" else 0.25))
     elif kind == "recording":
         from handstudio.engine.data.recording import write_recording_meta
-        write_recording_meta(path.parent, "points", None, frames=[version] * 200_000)
+        write_recording_meta(path.parent, "points", None, frames=[version] * 20_000)
     elif kind == "depth_png":
         from handstudio.engine.data.depth import save_depth_png
-        save_depth_png(path, np.full((1024, 1024), 0.5 if version == "A" else 0.25), 1e-3)
+        save_depth_png(path, np.full((256, 256), 0.5 if version == "A" else 0.25), 1e-3)
     elif kind == "checkpoint":
         from handstudio.engine.core.npz import write_npz_atomic
         write_npz_atomic(path, {"kind": np.array("handstudio-train-checkpoint"),
                                 "v": np.array(version),
-                                "x": np.random.default_rng(0).normal(size=1_000_000)})
+                                "x": np.random.default_rng(0).normal(size=100_000)})
 
 
 def version_of(kind, path) -> str:
@@ -130,7 +136,7 @@ def version_of(kind, path) -> str:
     if kind == "recording":
         import json
         frames = json.loads((path.parent / "camera.json").read_text())["frames"]
-        assert len(frames) == 200_000
+        assert len(frames) == 20_000
         return frames[0]
     if kind == "depth_png":
         from handstudio.engine.data.depth import read_png16
@@ -138,7 +144,7 @@ def version_of(kind, path) -> str:
     if kind == "checkpoint":
         from handstudio.engine.core import guard
         d = guard.load_npz(path, guard.CHECKPOINT_LIMITS)
-        assert d["x"].shape == (1_000_000,)
+        assert d["x"].shape == (100_000,)
         return str(d["v"])
     raise AssertionError(kind)
 
@@ -165,23 +171,26 @@ def _temps(path):
 def test_sigkill_mid_write_leaves_old_or_new_and_no_stray_temp(tmp_path, kind):
     target = _target(tmp_path, kind)
     root = Path(__file__).resolve().parents[2]
-    rng = np.random.default_rng(KINDS.index(kind))
     proc = subprocess.Popen([sys.executable, "-c", _CHILD, kind, str(target)], cwd=root,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        for _ in range(2):                       # it has written both versions at least once
-            line = proc.stdout.readline()
-            assert line, proc.stderr.read()
-        time.sleep(float(rng.uniform(0.0, 0.2)))  # a random moment (the checks hold for any)
+        line = proc.stdout.readline()            # blocks until the child is half way
+        assert line.startswith("stopped "), (line, proc.stderr.read() if not line else "")
+        _, half, tmp = line.split(maxsplit=2)
+        tmp = Path(tmp.strip())
+        assert tmp.is_file() and tmp.stat().st_size >= 1
         os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
     finally:
         proc.kill()
         proc.wait()
+    assert proc.returncode == -signal.SIGKILL
     written = _written(kind, target)
-    assert version_of(kind, target) in ("A", "B")
-    print(f"{kind}: left by the kill: {_temps(written) or 'nothing'}")
-    write(kind, target, "A")                     # the next save cleans what the kill left
-    assert _temps(written) == [] and version_of(kind, target) == "A"
+    assert version_of(kind, target) == "A"       # the old file, intact
+    assert _temps(written) == [tmp.name]         # the killed write's half file
+    print(f"{kind}: killed after {half} bytes of the temp file; left {tmp.name}")
+    write(kind, target, "B")                     # the next save cleans what the kill left
+    assert _temps(written) == [] and version_of(kind, target) == "B"
 
 
 def test_a_live_writers_temp_file_is_left_alone(tmp_path):

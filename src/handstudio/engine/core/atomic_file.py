@@ -9,10 +9,16 @@ removes every such file whose process is gone (stale_temps), so kills never pile
 check_outputs(outputs, inputs) is what a command calls before any work: each output is
 writable (a temp file is made and removed in its folder) and is none of the command's
 inputs (compared by resolved path and by inode, so links and other spellings count).
+
+STOP_HOOK (tests only; None in use): (n_bytes, pause). While it is set, every atomic_write
+passes write() a handle that, once n_bytes have gone to the temp file, flushes them to the
+OS and calls pause(temp_path) before writing on; tests/engine/test_kill_during_save.py's
+child process blocks in pause, so its SIGKILL lands half way through a write every time.
 """
 from __future__ import annotations
 
 import glob
+import io
 import os
 import re
 import stat
@@ -55,7 +61,8 @@ def atomic_write(path, write, make_parents: bool = False) -> Path:
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)
         with os.fdopen(fd, "wb") as fh:
-            write(fh)
+            hook = STOP_HOOK
+            write(fh if hook is None else _StoppingFile(fh, hook[0], hook[1], tmp))
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
@@ -83,6 +90,38 @@ def atomic_write(path, write, make_parents: bool = False) -> Path:
 
 _LOCK = threading.Lock()
 _ACTIVE: set = set()          # this process's temp files being written (absolute paths)
+STOP_HOOK = None              # tests only: (n_bytes, pause(temp_path)); module docstring
+
+
+class _StoppingFile:
+    """The temp file's handle under STOP_HOOK: writes go through; the one that crosses
+    n_bytes writes up to it, flushes, calls pause(tmp), then writes the rest. No fileno(),
+    so writers that would write to the descriptor directly (Pillow) go through write()."""
+
+    def __init__(self, fh, n_bytes: int, pause, tmp: str):
+        self._fh, self._left, self._pause, self._tmp = fh, int(n_bytes), pause, tmp
+
+    def write(self, data) -> int:
+        b = memoryview(data)
+        if b.ndim != 1 or b.itemsize != 1:
+            b = b.cast("B")
+        n = b.nbytes
+        if self._left is None or n < self._left:
+            if self._left is not None:
+                self._left -= n
+            return self._fh.write(b)
+        k, self._left = self._left, None
+        self._fh.write(b[:k])
+        self._fh.flush()
+        self._pause(self._tmp)
+        self._fh.write(b[k:])
+        return n
+
+    def fileno(self):
+        raise io.UnsupportedOperation("fileno")
+
+    def __getattr__(self, name):
+        return getattr(self._fh, name)
 
 
 def _pid_alive(pid: int) -> bool:
