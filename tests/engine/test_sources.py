@@ -20,12 +20,21 @@ EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "sr305-right-open-h
 FAST = DepthOptions(max_points=200)
 
 
-def _collect(src, n_max=100, timeout=10.0):
+def _collect(src):
+    """Every sample of a source that ends by itself (the thread is awaited, not raced
+    against a time limit: a hang is pytest's timeout)."""
     got = []
     src.add_listener(lambda s: got.append(s))
     src.start()
-    src._thread.join(timeout)
+    src._thread.join()
     return got
+
+
+def _wait_frames(src, n):
+    """Block until the source has delivered n frames or stopped (no time limit)."""
+    while src.frame_count < n and src.is_running:
+        src.wait_for_frame(timeout=1.0, after=src.frame_count)
+    return src.frame_count
 
 
 def test_replay_delivers_every_frame_in_order_and_finishes():
@@ -42,10 +51,7 @@ def test_replay_delivers_every_frame_in_order_and_finishes():
 def test_replay_loops_and_stops_on_request():
     src = ReplaySource(EXAMPLE, options=FAST, loop=True, speed=0)
     src.start()
-    deadline = 0
-    while src.frame_count < 6 and deadline < 400:
-        src.wait_for_frame(timeout=0.05)
-        deadline += 1
+    _wait_frames(src, 6)
     src.stop()
     assert not src.is_running and src.error is None and not src.finished
     assert src.frame_count >= 6
@@ -126,7 +132,7 @@ def test_missing_pylibfreenect2_gives_a_clear_message(monkeypatch):
     assert msg and "pylibfreenect2" in msg and "libfreenect2" in msg and "handstudio[kinect]" in msg
     src = Kinect2Source()
     src.start()
-    src._thread.join(5)
+    src._thread.join()
     assert not src.is_running and "pylibfreenect2" in src.error
 
 
@@ -217,8 +223,7 @@ def test_kinect_adapter_streams_and_closes():
     lib, calls = _fake_freenect()
     src = Kinect2Source(module=lib, options=FAST)
     src.start()
-    for _ in range(3):
-        src.wait_for_frame(timeout=2.0)
+    _wait_frames(src, 3)
     src.stop()
     assert src.error is None and src.frame_count >= 3
     fr = src.latest()
@@ -233,12 +238,12 @@ def test_kinect_without_device_or_dying_midstream():
     lib, _ = _fake_freenect(n_devices=0)
     src = Kinect2Source(module=lib)
     src.start()
-    src._thread.join(5)
+    src._thread.join()
     assert "no Kinect v2 found" in src.error
     lib, calls = _fake_freenect(stop_after=2)
     src = Kinect2Source(module=lib, options=FAST, timeout_s=0.2, undistort=False)
     src.start()
-    src._thread.join(10)
+    src._thread.join()
     assert not src.is_running and "stopped sending" in src.error and src.frame_count == 2
     assert src.latest().camera.distortion is not None                    # raw depth + device distortion
     assert calls[-2:] == [("stop",), ("close",)]
