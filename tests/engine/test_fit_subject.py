@@ -160,9 +160,12 @@ def test_result_file_round_trip_and_corrupt_file(model, tmp_path):
 
 
 def test_tracker_follows_a_moving_hand_and_refines_beta(model):
+    """Each background refinement is awaited before the next frame (its thread joined, no
+    time limit), so which keyframes it used and when its beta is adopted do not depend on
+    the machine's scheduling: the same run on every machine."""
     cam = camera_preset("kinect2")
     tr = Tracker(model, refine_beta=True, keyframe_every=3, max_keyframes=4)
-    errs = []
+    errs, versions = [], []
     try:
         for i in range(18):
             th = model.zero_pose()
@@ -172,10 +175,15 @@ def test_tracker_follows_a_moving_hand_and_refines_beta(model):
                 th[model.dof_names.index(name)] = 0.4 + 0.3 * np.sin(0.25 * i)
             s = tr.step(_synthetic_frame(model, th, beta=1.05, n=500, seed=i, camera=cam))
             errs.append(s.rmse_mm)
-            if i == 12:  # give the background refinement time to finish once
-                tr._worker is None or tr._worker.join(timeout=30)
+            versions.append(s.beta_version)
+            if tr._worker is not None:
+                tr._worker.join()           # the refinement this frame started, if any
         assert np.median(errs[-5:]) < 1.0
-        assert tr.beta_version >= 1 and abs(tr.beta[0] - 1.05) < 0.02
+        assert tr.refine_error is None
+        # keyframes at frames 3, 6, 9, ...: the first refinement needs two, so the first
+        # new beta is adopted at the step after frame 6, then one after every keyframe
+        assert versions[6] == 1 and versions[-1] == 4, versions
+        assert abs(tr.beta[0] - 1.05) < 0.02
     finally:
         tr.close()
 
