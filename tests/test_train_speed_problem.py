@@ -1,11 +1,45 @@
 """The scipy side of benchmarks.train_speed solves the same problem as ours: its analytic
 sparse Jacobian matches finite differences of its residuals, its residuals are ours (the
 trainer's l2 energy), and the memory-lean row stacking equals scipy's vstack."""
+import importlib
+import os
+
 import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from benchmarks.train_speed import ScipyProblem, build, stack_rows
+import numba
+
+import handstudio.engine.learn.trainer  # noqa: F401 - numba and the BLAS load with the session's settings
+
+# benchmarks._common sets NUMBA/OMP/OPENBLAS/MKL_NUM_THREADS to 1 when imported (a benchmark
+# process runs on one core); imported here for the scipy problem only, it must not leave the
+# rest of the test session, and the processes it starts, single-threaded: the variables are
+# put back as they were right after the import.
+THREAD_VARS = ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+SESSION_THREADS = {k: os.environ.get(k) for k in THREAD_VARS}
+SESSION_NUMBA_THREADS = numba.config.NUMBA_NUM_THREADS
+
+
+def _import_benchmark(name: str):
+    try:
+        return importlib.import_module(name)
+    finally:
+        for k, v in SESSION_THREADS.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+_bench = _import_benchmark("benchmarks.train_speed")
+ScipyProblem, build, stack_rows = _bench.ScipyProblem, _bench.build, _bench.stack_rows
+
+
+def test_importing_the_benchmark_leaves_the_sessions_thread_settings():
+    assert {k: os.environ.get(k) for k in THREAD_VARS} == SESSION_THREADS
+    numba.core.config.reload_config()        # what numba does before each compilation
+    assert numba.config.NUMBA_NUM_THREADS == SESSION_NUMBA_THREADS
 
 
 @pytest.fixture(scope="module")
