@@ -171,11 +171,10 @@ def one_line(exc, path):
     return text
 
 
-def test_msra_bad_depth_files(tmp_path, written):
-    fmt, root, _, _ = written
-    if fmt != "msra":
-        pytest.skip("msra only")
-    good = root / "TIP" / "000000_depth.bin"
+def test_msra_bad_depth_files(tmp_path, subject):
+    depths, joints = synthetic_frames(subject, msra.CAMERA, n=1)
+    msra.write_msra(tmp_path / "P0" / "TIP", depths, joints)
+    good = tmp_path / "P0" / "TIP" / "000000_depth.bin"
     data = good.read_bytes()
     cases = {"truncated": data[:-10], "header": data[:10],
              "wrong size": struct.pack("<6I", 640, 480, 0, 0, 10, 10) + data[24:],
