@@ -30,6 +30,25 @@ hypothesis_settings.register_profile(
 hypothesis_settings.load_profile("handstudio")
 
 
+def pytest_sessionfinish(session, exitstatus):
+    """Under .ci/run (HANDSTUDIO_CI_NO_SKIPS=1) a skipped test fails the run: CI installs
+    everything the tests need, so a skip there is a missing install step, not a pass."""
+    if os.environ.get("HANDSTUDIO_CI_NO_SKIPS") != "1":
+        return
+    reporter = session.config.pluginmanager.get_plugin("terminalreporter")
+    skipped = reporter.stats.get("skipped", []) if reporter is not None else []
+    if skipped and session.exitstatus == 0:
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED
+
+
+def pytest_terminal_summary(terminalreporter):
+    skipped = terminalreporter.stats.get("skipped", [])
+    if os.environ.get("HANDSTUDIO_CI_NO_SKIPS") == "1" and skipped:
+        terminalreporter.write_line(
+            f"HANDSTUDIO_CI_NO_SKIPS=1: {len(skipped)} test(s) skipped in CI (reasons above): "
+            f"the run fails", red=True)
+
+
 def pytest_configure(config):
     timeout = config.getini("timeout")
     if timeout and float(timeout) != PYTEST_TIMEOUT_S:

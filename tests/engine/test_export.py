@@ -9,6 +9,7 @@ import json
 import os
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -211,43 +212,87 @@ def test_left_hand_glb_skins_correctly():
 _VALIDATE_JS = r"""
 const fs = require('fs');
 const v = require(process.argv[2]);
-const data = new Uint8Array(fs.readFileSync(process.argv[3]));
-v.validateBytes(data, {maxIssues: 200}).then(r => {
-  console.log(JSON.stringify(r));
-}).catch(e => { console.error(String(e)); process.exit(3); });
+const files = process.argv.slice(3);
+(async () => {
+  const out = [];
+  for (const f of files) {
+    out.push(await v.validateBytes(new Uint8Array(fs.readFileSync(f)), {maxIssues: 200}));
+  }
+  console.log(JSON.stringify(out));
+})().catch(e => { console.error(String(e)); process.exit(3); });
 """
 
 
-def _validator_module():
-    cand = [os.environ.get("HANDSTUDIO_GLTF_VALIDATOR", ""),
-            str(Path.home() / ".cache/handstudio/gltf-validator/node_modules/gltf-validator")]
+# Where the npm packages are looked for, in order: the environment variable, the venv's npm
+# folder (.ci/run: npm install --prefix .venv/npm gltf-validator@2.0.0-dev.3.10
+# three@0.187.0), and the per-user folders docs/project-format.md names.
+NPM_PACKAGES = {"gltf-validator": ("HANDSTUDIO_GLTF_VALIDATOR", "gltf-validator", "package.json"),
+                "three": ("HANDSTUDIO_THREEJS", "threejs", "examples/jsm/loaders/GLTFLoader.js")}
+
+
+def _npm_package(name: str) -> str | None:
+    env, cache, marker = NPM_PACKAGES[name]
+    cand = [os.environ.get(env, ""), str(Path(sys.prefix) / "npm" / "node_modules" / name),
+            str(Path.home() / f".cache/handstudio/{cache}/node_modules/{name}")]
     for c in cand:
-        if c and (Path(c) / "package.json").is_file():
+        if c and (Path(c) / marker).is_file():
             return c
     return None
 
 
-def validate_glb(path) -> dict:
-    node, mod = shutil.which("node"), _validator_module()
-    if node is None or mod is None:
-        pytest.skip("node or the npm package gltf-validator is not installed "
-                    "(npm install --prefix ~/.cache/handstudio/gltf-validator gltf-validator)")
-    js = Path(path).with_suffix(".validate.js")
+def _node_and(name: str) -> tuple:
+    """(node, package folder), or a skip naming what is missing."""
+    node, mod = shutil.which("node"), _npm_package(name)
+    if node is None:
+        pytest.skip(f"node is not on PATH (the {name} test runs it; .ci/run installs Debian's nodejs)")
+    if mod is None:
+        pytest.skip(f"the npm package {name} is not installed (npm install --prefix "
+                    f"{Path(sys.prefix) / 'npm'} {name}; or set {NPM_PACKAGES[name][0]})")
+    return node, mod
+
+
+def validate_glbs(paths) -> list:
+    """The Khronos validator's report of each file (one node process for all)."""
+    node, mod = _node_and("gltf-validator")
+    js = Path(paths[0]).parent / "validate.js"
     js.write_text(_VALIDATE_JS)
-    out = subprocess.run([node, str(js), mod, str(path)], capture_output=True, text=True, timeout=120)
+    out = subprocess.run([node, str(js), mod, *map(str, paths)], capture_output=True, text=True,
+                         timeout=300)
     assert out.returncode == 0, out.stderr
     return json.loads(out.stdout)
 
 
-@pytest.mark.parametrize("pose", ["animation", "nodes", "rest"])
-def test_khronos_validator_accepts_glb(tmp_path, result, pose):
-    out = tmp_path / "hand.glb"
-    export(source_from_result(result), "glb", out, frame=1, level=2, rest=(pose == "rest"),
-           pose_as="animation" if pose == "rest" else pose)
-    rep = validate_glb(out)
+HANDS, LEVELS, POSES = ("right", "left"), (0, 1, 2, 3), ("animation", "nodes", "rest")
+
+
+@pytest.fixture(scope="module")
+def validator_reports(tmp_path_factory, result):
+    """The validator's report of every variant (posed by an animation, by the nodes, the
+    rest pose) at every level 0-3, of the right hand and the mirrored left hand."""
+    _node_and("gltf-validator")
+    folder = tmp_path_factory.mktemp("validator")
+    left = make_result(mirror_model(load_template()))
+    files = {}
+    for hand, res in zip(HANDS, (result, left)):
+        for level in LEVELS:
+            for pose in POSES:
+                out = folder / f"{hand}-{level}-{pose}.glb"
+                export(source_from_result(res), "glb", out, frame=1, level=level,
+                       rest=(pose == "rest"), pose_as="animation" if pose == "rest" else pose)
+                files[hand, level, pose] = out
+    return dict(zip(files, validate_glbs(list(files.values()))))
+
+
+@pytest.mark.parametrize("pose", POSES)
+@pytest.mark.parametrize("level", LEVELS)
+@pytest.mark.parametrize("hand", HANDS)
+def test_khronos_validator_accepts_glb(validator_reports, hand, level, pose):
+    """docs/project-format.md: 0 errors, warnings, infos and hints, for every variant, at
+    levels 0 to 3, for both hands."""
+    rep = validator_reports[hand, level, pose]
     issues = rep["issues"]
-    assert issues["numErrors"] == 0, issues["messages"]
-    assert issues["numWarnings"] == 0, issues["messages"]
+    counts = {k: issues[k] for k in ("numErrors", "numWarnings", "numInfos", "numHints")}
+    assert counts == dict.fromkeys(counts, 0), issues["messages"]
     assert rep["info"]["hasSkins"] and rep["info"]["maxInfluences"] == 4
     assert rep["info"]["animationCount"] == (1 if pose == "animation" else 0)
 
@@ -287,21 +332,10 @@ new GLTFLoader().parse(ab, '', (gltf) => {
 """
 
 
-def _three_module():
-    for c in (os.environ.get("HANDSTUDIO_THREEJS", ""),
-              str(Path.home() / ".cache/handstudio/threejs/node_modules/three")):
-        if c and (Path(c) / "examples/jsm/loaders/GLTFLoader.js").is_file():
-            return c
-    return None
-
-
 def test_threejs_loads_and_skins_the_glb(tmp_path, result, model):
     """three.js's GLTFLoader + AnimationMixer + SkinnedMesh.applyBoneTransform (run in node)
     put the vertices where the engine's posed limit mesh is."""
-    node, mod = shutil.which("node"), _three_module()
-    if node is None or mod is None:
-        pytest.skip("node or the npm package three is not installed "
-                    "(npm install --prefix ~/.cache/handstudio/threejs three)")
+    node, mod = _node_and("three")
     out = tmp_path / "hand.glb"
     export(source_from_result(result), "glb", out, frame=0, level=1)
     js = tmp_path / "load.mjs"
