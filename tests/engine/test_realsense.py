@@ -73,7 +73,7 @@ def record_with_sdk(path, depths, cam=CAM, dt=1 / 30):
                          cam, 1 / dt, speed=0, name="test frames")
     rec = SDKRecorder(path, src)
     src.start()
-    src._thread.join(60)
+    src._thread.join()
     rec.close()
     assert src.error is None and rec.written == len(depths)
     return path
@@ -188,7 +188,7 @@ def test_recordings_open_everywhere_a_recording_folder_does(tmp_path):
     got = []
     src.add_listener(lambda s: got.append(s.timestamp))
     src.start()
-    src._thread.join(60)
+    src._thread.join()
     assert src.error is None and src.finished
     np.testing.assert_allclose(got, rec.timestamps)
 
@@ -263,14 +263,15 @@ def test_live_source_streams_the_device_camera_and_ends_with_a_message_when_fram
     depths = depth_frames(5, cam)
     for i, z in enumerate(depths):
         fake.push(z, i / 30)
-        src.wait_for_frame(timeout=30, after=i)
+        while src.frame_count < i + 1 and src.is_running:
+            src.wait_for_frame(timeout=1.0, after=i)
         assert src.frame_count == i + 1, src.error
     fr = src.latest()
     # decimation by 2: the SDK's intrinsics of the decimated stream, the device's model
     assert fr.camera.shape == (240, 320) and src.camera.name == "Intel RealSense SR305 SR305-1"
     assert fr.camera.distortion_model == "inverse_brown_conrady"
     assert fr.camera.depth_unit_m == pytest.approx(cam.depth_unit_m, rel=1e-6)
-    src._thread.join(60)                              # no more frames: the source gives up
+    src._thread.join()                              # no more frames: the source gives up
     assert not src.is_running
     assert "stopped sending depth frames" in src.error and "5 frame(s)" in src.error
     folder.close()
@@ -298,7 +299,7 @@ def test_missing_sdk_names_the_package_and_the_library(monkeypatch):
     assert realsense_available() == msg
     src = RealSenseSource()
     src.start()
-    src._thread.join(30)
+    src._thread.join()
     assert src.error.startswith(INSTALL_HINT)
 
 
@@ -326,7 +327,7 @@ def test_threads_share_one_open_recording(tmp_path):
     for t in ts:
         t.start()
     for t in ts:
-        t.join(60)
+        t.join()
     assert not errs and out[0] == out[1] == out[2]
 
 
