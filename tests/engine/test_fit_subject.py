@@ -31,15 +31,117 @@ def model():
     return load_template()
 
 
-def test_real_frame_fit_meets_the_accuracy_goal(model):
-    """Issue 4: MAE at most 4 mm, at least 75 % of the segmented points within 5 mm."""
-    frames = load_frames([REAL / "110.png"], camera_preset("sr305"), DepthOptions(max_points=1000))
-    res = fit_subject(model, frames)
+# ---- accuracy: what docs/benchmarks.md reports, with a margin ---------------------------------
+# Accuracy does not depend on the machine's speed (the automatic initialisation has no time
+# budget, and the articulation search is run here without its wall-time budget), so these
+# bounds hold on a slow, busy machine as on a quiet one.
+UNSEEN = ROOT / "benchmarks" / "data" / "sr305-unseen"
+REAL_MAE_MM = 2.5            # docs: MAE 1.82-2.21 mm on the eight real frames (1,000 points)
+REAL_WITHIN_5MM = 0.85       # docs: >= 91 % of the segmented hand points within 5 mm
+# the initialisation alone (initial_poses, before the closing LM fit) against the fitted
+# pose, on the unseen frames (measured: mean vertex distance 2.1-4.9 mm, rotation 2.5-5.4
+# deg, translation 1.4-3.4 mm)
+INIT_MEAN_VERTEX_MM, INIT_ROTATION_DEG, INIT_TRANSLATION_MM = 8.0, 10.0, 8.0
+
+
+def _rotation_deg(a, b) -> float:
+    return float(np.degrees((Rotation.from_rotvec(a[:3]).inv() * Rotation.from_rotvec(b[:3])).magnitude()))
+
+
+@pytest.fixture(scope="module")
+def shipped():
+    from handstudio.engine.model.store import default_model
+    return default_model()
+
+
+@pytest.mark.parametrize("name", ["50.png", "90.png", "130.png", "170.png"])
+def test_real_unseen_frames_meet_the_documented_accuracy(shipped, name):
+    """The held-out SR305 frames (never used for tuning), each fitted alone with the shipped
+    model from the automatic initialisation, as benchmarks.fit_accuracy does: MAE <= 2.5 mm
+    and >= 85 % of the points within 5 mm; the initialisation alone is within the stated
+    distance of the final pose."""
+    frames = load_frames([UNSEEN / name], camera_preset("sr305"), DepthOptions(max_points=1000))
+    res = fit_subject(shipped, frames)
     r = res.report
-    assert r["mae_mm"] <= 4.0, r["mae_mm"]
-    assert r["within_5mm"] >= 0.75, r["within_5mm"]
-    assert r["init"] == "auto"
+    assert r["init"] == "auto" and r["stopped"] != "cancelled"
+    assert r["mae_mm"] <= REAL_MAE_MM, r["mae_mm"]
+    assert r["within_5mm"] >= REAL_WITHIN_5MM, r["within_5mm"]
     assert 0.85 < res.beta[0] < 1.25
+    init, final = res.init_thetas[0], res.thetas[0]
+    d = np.linalg.norm(pose_vertices(shipped, init, res.beta) - pose_vertices(shipped, final, res.beta),
+                       axis=1) * 1000
+    assert d.mean() < INIT_MEAN_VERTEX_MM, d.mean()
+    assert _rotation_deg(init, final) < INIT_ROTATION_DEG
+    assert 1000 * np.linalg.norm(init[3:6] - final[3:6]) < INIT_TRANSLATION_MM
+
+
+def _open_hand_frame(points: int):
+    """A noise-free 2.5D frame (engine.data.synth.render_depth, a virtual Kinect v2, through
+    the depth pipeline) of a synthetic subject's open hand, and (true model, true pose). Every
+    finger is in view (the seed is one where none hides behind the palm: 2.5D data cannot tell
+    a hidden finger's angles), and the two wrist DOFs are 0, since the fit holds them fixed
+    (with no forearm they turn the same rigid palm as the global rotation)."""
+    from handstudio.engine.data.depth import depth_to_frame
+    from handstudio.engine.data.synth import make_subject, render_depth, sample_pose
+
+    _, true = make_subject(load_template(), 0, 0, "man")
+    theta = sample_pose(true, 0, gesture="open")
+    for n in ("wrist-dev", "wrist-flex"):
+        theta[true.dof_names.index(n)] = 0.0
+    cam = camera_preset("kinect2")
+    frame = depth_to_frame(render_depth(true, theta, cam).depth, cam, DepthOptions(max_points=points))
+    return frame, true, theta
+
+
+def test_noise_free_fit_with_the_true_shape_finds_the_pose():
+    """docs/benchmarks.md (fit_accuracy): noise-free frames fitted with the true shape from
+    the automatic initialisation, RMSE about 0.1 mm. Here: RMSE < 0.1 mm, every joint angle
+    within 1 deg, the 21 hand joints within 1 mm, the global pose within 0.5 deg and 0.5 mm,
+    the size within 0.2 % (measured: 0.002 mm, 0.09 deg, 0.01 mm, 0.00 deg, 0.00 mm); and
+    the initialisation alone within 10 mm of the fitted joints (measured: 5.5 mm)."""
+    from handstudio.engine.fit.joints import hand_joints
+
+    frame, true, theta = _open_hand_frame(400)
+    res = fit_subject(true, [frame])
+    fit = res.thetas[0]
+    assert res.report["rmse_mm"] < 0.1, res.report["rmse_mm"]
+    assert np.degrees(np.abs(fit[6:] - theta[6:])).max() < 1.0
+    joints = np.linalg.norm(hand_joints(true, fit) - hand_joints(true, theta), axis=1)
+    assert 1000 * joints.max() < 1.0
+    assert _rotation_deg(fit, theta) < 0.5 and 1000 * np.linalg.norm(fit[3:6] - theta[3:6]) < 0.5
+    assert abs(res.beta[0] - 1.0) < 2e-3
+    init = np.linalg.norm(hand_joints(true, res.init_thetas[0]) - hand_joints(true, fit), axis=1)
+    assert 1000 * init.max() < 10.0, 1000 * init.max()
+
+
+def test_the_articulation_search_finds_the_pose_from_joints_at_zero(tmp_path):
+    """The --search path (fit_subject(search_articulation=True), the window's "Search the
+    fingers from this pose"): a noise-free frame of `handstudio synth` (seed 4: every finger
+    in view, the wrist near 0), the true shape, a start with the true global pose and every
+    joint at 0. With the search the pose is found (RMSE < 0.1 mm, finger joint angles within
+    1 deg; measured 0.003 mm, 0.2 deg); the plain fit from that start is not (RMSE 1.9 mm).
+    The search runs without its wall-time budget (search_budget_s=None), so how far it gets
+    does not depend on the machine's speed."""
+    from handstudio.engine.data.recording import read_recording
+    from handstudio.engine.data.synth import generate_dataset
+    from handstudio.engine.model.hand_model import load_model
+
+    generate_dataset(tmp_path, 1, 1, kind="2.5d", noise_mm=0.0, seed=4, write_true_models=True)
+    sub = tmp_path / "subject-000"
+    true = load_model(sub / "true_model.npz")
+    frame = read_recording(sub / "recording").frame(0, DepthOptions(max_points=500))
+    with np.load(sub / "truth" / "000000.npz", allow_pickle=False) as z:
+        theta = np.array(z["theta"], float)
+    rough = theta.copy()
+    rough[6:] = 0.0
+    wrist = [true.dof_names.index(n) for n in ("wrist-dev", "wrist-flex")]
+    fingers = [i for i in range(6, true.n_dofs) if i not in wrist]
+    res = fit_subject(true, [frame], init=rough, search_articulation=True, search_budget_s=None)
+    assert res.report["init"] == "user+search"
+    assert res.report["rmse_mm"] < 0.1, res.report["rmse_mm"]
+    assert np.degrees(np.abs(res.thetas[0][fingers] - theta[fingers])).max() < 1.0
+    plain = fit_subject(true, [frame], init=rough)
+    assert plain.report["rmse_mm"] > 1.0          # the search is what finds it
 
 
 def test_fit_command_writes_a_result_and_report(tmp_path, capsys):
@@ -73,17 +175,36 @@ def test_fit_command_refuses_depth_without_camera(tmp_path, capsys):
 
 
 def test_synthetic_fit_is_scored_against_ground_truth(tmp_path):
+    """`handstudio fit --model TRUE` of a noise-free synthetic frame: the fit meets the
+    documented accuracy (RMSE < 0.1 mm; measured 0.03 mm) and the report's ground-truth
+    scores are those of its pose: the joint error recomputed here from the truth file is
+    the reported one, and the true pose scores 0."""
+    from dataclasses import replace
+
+    from handstudio.engine.fit.truth import score_result
+
     data = tmp_path / "syn"
     assert main(["synth", str(data), "--subjects", "1", "--frames", "1", "--kind", "2.5d",
-                 "--noise", "0", "--seed", "11", "--write-true-models", "--quiet"]) == 0
+                 "--noise", "0", "--seed", "5", "--write-true-models", "--quiet"]) == 0
     rec = data / "subject-000" / "recording"
     out = tmp_path / "fit.npz"
     assert main(["fit", str(rec), "--model", str(data / "subject-000" / "true_model.npz"),
-                 "--out", str(out), "--quiet"]) == 0
-    gt = load_result(out).report["ground_truth"]
+                 "--points", "500", "--out", str(out), "--quiet"]) == 0
+    res = load_result(out)
+    assert res.report["rmse_mm"] < 0.1, res.report["rmse_mm"]
+    gt = res.report["ground_truth"]
     assert gt["frames_scored"] == 1
-    for k in ("surface_rmse_mm", "mesh_rmse_mm", "joint_mae_deg"):
-        assert np.isfinite(gt[k]) and gt[k] >= 0
+    with np.load(data / "subject-000" / "truth" / "000000.npz", allow_pickle=False) as z:
+        theta = np.array(z["theta"], float)
+    joints = res.model.dof_bone >= 0
+    assert gt["joint_mae_deg"] == pytest.approx(
+        np.degrees(np.abs(res.thetas[0][joints] - theta[joints])).mean(), rel=1e-9)
+    assert gt["joint_mae_deg"] > 0 and gt["mesh_rmse_mm"] > 0
+    exact = score_result(replace(res, thetas=theta[None], beta=res.model.default_beta()))
+    for k in ("mesh_rmse_mm", "mesh_max_mm", "joint_mae_deg"):
+        assert exact[k] < 1e-6, (k, exact[k])
+    # the true surface points against the level-3 limit mesh: its flat triangles (~0.01 mm)
+    assert exact["surface_rmse_mm"] < 0.05
 
 
 def test_fit_command_searches_a_rough_pose_files_articulation(tmp_path, capsys):
