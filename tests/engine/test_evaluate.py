@@ -18,6 +18,14 @@ distributed = pytest.importorskip("distributed")
 REAL = Path(__file__).resolve().parents[2] / "examples" / "sr305-right-open-hand"
 TINY = EvalOptions(points=120, iterations=2, repeats=1, init="rigid", noise_sweep=(0.0, 3.0),
                    noise_K=2, pcg_iterations=10)
+# The TINY evaluation's figures (deterministic: seeded data, split and fits; measured
+# RMSE / MAE, mm): synthetic test subjects ours 5.67 / 2.87 (K=1), 5.46 / 2.62 (K=2),
+# baseline 5.63 / 2.84, 5.50 / 2.74; the real recordings 5.80-5.87 / 3.05-3.11. A fit with
+# two LM iterations from a rigid start is rough; the bounds keep a margin of ~1.3x and fail
+# when a stage stops doing its work (the test fits left at their start: synthetic RMSE 11.0
+# mm, real MAE 4.7 mm).
+SYNTH_RMSE_MM, SYNTH_MAE_MM = 7.0, 3.5
+REAL_RMSE_MM, REAL_MAE_MM = 7.5, 4.0
 
 
 @pytest.fixture(scope="module")
@@ -135,8 +143,11 @@ def test_report_has_both_methods_for_every_k(evaluation):
     for K in (1, 2):
         for method in ("ours", "baseline"):
             r = rep[method][str(K)]
-            assert 0 < r["mae_mm"] <= r["rmse_mm"] < 50
+            assert 0 < r["mae_mm"] <= r["rmse_mm"]
+            assert r["rmse_mm"] < SYNTH_RMSE_MM and r["mae_mm"] < SYNTH_MAE_MM, (method, K, r)
             assert r["n_points"] == 2 * 2 * 120             # 2 test subjects x 2 frames
+    # a second component helps ours on the test subjects (5.46 vs 5.67 mm)
+    assert rep["ours"]["2"]["rmse_mm"] < rep["ours"]["1"]["rmse_mm"]
     assert rep["dataset"]["synthetic"] == {"kind": "3d", "noise_mm": 0.0}
     assert 1 <= rep["baseline"]["90%"]["K"] <= 3
     assert rep["baseline"]["90%"]["explained_variance"] >= 0.9
@@ -166,7 +177,8 @@ def test_real_recordings_are_extra_test_subjects_reported_apart(evaluation):
     for K in (1, 2):
         for method in ("ours", "baseline"):
             r = real[method][str(K)]
-            assert 0 < r["mae_mm"] <= r["rmse_mm"] < 50 and r["n_points"] == 480
+            assert 0 < r["mae_mm"] <= r["rmse_mm"] and r["n_points"] == 480
+            assert r["rmse_mm"] < REAL_RMSE_MM and r["mae_mm"] < REAL_MAE_MM, (method, K, r)
         e = ev.errors_mm[f"real ours K={K}"]
         assert np.sqrt(np.mean(e ** 2)) == pytest.approx(real["ours"][str(K)]["rmse_mm"])
         # the synthetic test errors do not include the real points

@@ -12,7 +12,7 @@ from handstudio.engine.fit.schedules import Stage
 from handstudio.engine.fit.subject import default_options
 from handstudio.engine.learn.trainer import (Trainer, TrainOptions, initial_model, load_checkpoint,
                                              save_checkpoint, train_model)
-from handstudio.engine.model.kinematics import pose_vertices
+from handstudio.engine.model.kinematics import pose_jacobians, pose_vertices
 from handstudio.engine.model.template import load_template
 from handstudio.engine.surface.loop import surface_for
 
@@ -84,14 +84,56 @@ def test_model_jacobian_operator_matches_finite_differences(template):
     assert np.isclose(np.sum(z * J), np.sum(gV * pV) + np.sum(gL * pL), rtol=1e-9)
 
 
-def test_training_lowers_the_energy_and_learns_an_offset(template):
-    subjects = _subjects(template)
+def _planted_population(template, coef, n=300, seed=0):
+    """One frame per subject of a population made from a known K = 2 basis: subject s is the
+    template plus coef[s] x D, D a planted offset (palm and fingers 8 % wider, along the
+    template's z; at most 3.6 mm per unit), posed (global rotation, index flexion) and
+    sampled all over its limit surface. Returns (subjects, D (M, 3))."""
+    surf = surface_for(template.faces, template.n_vertices)
+    V0 = template.V[0]
+    D = np.zeros_like(V0)
+    D[:, 2] = 0.08 * (V0[:, 2] - V0[:, 2].mean())
+    rng = np.random.default_rng(seed)
+    subjects = []
+    for c in coef:
+        m = template.with_basis((V0 + c * D)[None], template.L[:1].copy())
+        th = template.zero_pose()
+        th[0:3] = [np.pi + rng.normal(scale=0.2), rng.normal(scale=0.2), rng.normal(scale=0.3)]
+        th[3:6] = [0, 0, 0.5]
+        th[template.dof_names.index("index-mcp-flex")] = rng.uniform(0, 0.6)
+        P = pose_vertices(m, th, np.array([1.0]))
+        ev = surf.evaluate(*surf.sample(P, n, int(rng.integers(1 << 30))), P)
+        subjects.append([Frame(ev.points, ev.normals)])
+    return subjects, D
+
+
+def _angle_modulo_pose_deg(model, a, b) -> float:
+    """The angle between two offsets of the model's rest vertices (M, 3) once what a pose
+    change can do (the columns of dP/dtheta at the rest pose: the hand moved, turned, its
+    joints bent) and a change of size (V_1) are projected out: the part of an offset the
+    data can tell from pose and size."""
+    J = np.asarray(pose_jacobians(model, model.zero_pose(), wrt=("theta",)).dP_dtheta)
+    Q, _ = np.linalg.qr(np.column_stack([J.reshape(a.size, -1), model.V[0].ravel()]))
+    a, b = (x.ravel() - Q @ (Q.T @ x.ravel()) for x in (a, b))
+    return float(np.degrees(np.arccos(min(abs(a @ b) / np.linalg.norm(a) / np.linalg.norm(b), 1.0))))
+
+
+def test_training_recovers_a_planted_shape_basis(template):
+    """A population made from a known basis (the template and a planted offset D): the
+    learned K = 2 model's offset V_2 spans D (angle modulo pose and size < 25 deg; measured
+    14-17 deg with the shortened schedules, 90 deg for any offset unrelated to D) and the
+    subjects' learned beta_2 follow their planted coefficients (|correlation| > 0.99)."""
+    coef = np.linspace(-1.0, 1.0, 4)
+    subjects, D = _planted_population(template, coef)
     model, state = train_model(template, subjects, _options(template), init="rigid")
     energies = [h["energy"] for h in state.history]
     assert energies[-1] < energies[0]
-    assert np.abs(model.V[1]).max() > 1e-5            # the offset basis moved off zero
     assert model.meta["trained"] and model.K == 2
     assert np.all(np.isfinite(model.V)) and np.all(np.isfinite(model.L))
+    angle = _angle_modulo_pose_deg(template, model.V[1], D)
+    assert angle < 25.0, angle
+    r = np.corrcoef(state.betas[:, 1], coef)[0, 1]
+    assert abs(r) > 0.99, state.betas
 
 
 def test_interrupted_training_resumes_from_its_checkpoint(template, tmp_path):
