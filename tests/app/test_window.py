@@ -79,9 +79,10 @@ def test_global_translation_slider_moves_hand(window, qtbot):
     qtbot.waitUntil(lambda: not np.allclose(window.view.layer_points("hand"), before),
                     timeout=3000)
     d = window.view.layer_points("hand") - before
-    w = np.asarray(window.model.weights).sum(1)         # rows of skin weights sum to 1
-    if np.allclose(w, 1.0):
-        assert np.allclose(d, [0.05, 0.0, 0.0], atol=1e-6)
+    # the model's skin weights sum to 1 in every row, so a global translation moves every
+    # vertex, and every limit-surface point, by the same vector
+    assert np.allclose(np.asarray(window.model.weights).sum(1), 1.0)
+    assert np.allclose(d, [0.05, 0.0, 0.0], atol=1e-6)
 
 
 def test_toggle_control_mesh_and_skeleton(window, qtbot):
