@@ -138,6 +138,29 @@ def test_fit_can_be_cancelled_and_returns_a_state(model):
     assert rep.energy < rep.history[0][1]
 
 
+def test_a_token_set_at_a_known_iteration_stops_the_fit_there(model):
+    """Cancellation by step, not by time: the token is set when the third accepted
+    iteration is reported; the fit checks it before the next one, so it returns that
+    iterate, cancelled, after exactly three iterations, however fast the machine is."""
+    from handstudio.engine.core.cancel import CancelToken
+
+    th = _pose(model)
+    _, pts, nrm, _, _ = _frame(model, th, np.ones(1), n=300)
+    token, seen = CancelToken(), []
+
+    def progress(i, n, info):
+        seen.append((info["iteration"], info["energy"]))
+        if len(seen) == 3:
+            token.cancel()
+
+    start = np.zeros(model.n_dofs)
+    start[5] = 0.5
+    rep = Personalizer(model).fit([(pts, nrm, False)], start, cancel=token, progress=progress)
+    assert rep.reason == "cancelled" and len(seen) == 3
+    assert rep.iterations == seen[-1][0]
+    assert rep.energy == pytest.approx(seen[-1][1], rel=1e-9)
+
+
 def test_bad_frames_are_refused(model):
     pz = Personalizer(model)
     with pytest.raises(HandStudioError):
