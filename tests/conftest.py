@@ -12,7 +12,7 @@ locally), no example database, and a per-example deadline of HYPOTHESIS_DEADLINE
 above any example's time on a slow machine and below pytest's timeout (pyproject's
 [tool.pytest.ini_options] timeout), so a pathologically slow example is reported with its
 input before pytest-timeout stops the test. HANDSTUDIO_FUZZ_EXAMPLES (more examples, for a
-long fuzzing run by hand) switches derandomisation off in the fuzz tests.
+long fuzzing run by hand) also switches derandomisation off in tests/engine/test_fuzz_loaders.py.
 """
 from __future__ import annotations
 
@@ -54,6 +54,7 @@ def pytest_configure(config):
     if timeout and float(timeout) != PYTEST_TIMEOUT_S:
         raise pytest.UsageError(f"tests/conftest.py: PYTEST_TIMEOUT_S is {PYTEST_TIMEOUT_S}, "
                                 f"pyproject.toml's pytest timeout {timeout}: keep them equal")
+
 
 GUI_FIXTURES = {"qtbot", "qapp", "window"}
 

@@ -10,7 +10,8 @@ import scipy.sparse as sp
 
 import numba
 
-import handstudio.engine.learn.trainer  # noqa: F401 - numba and the BLAS load with the session's settings
+# numba and the BLAS load here, with the session's thread settings
+import handstudio.engine.learn.trainer  # noqa: F401
 
 # benchmarks._common sets NUMBA/OMP/OPENBLAS/MKL_NUM_THREADS to 1 when imported (a benchmark
 # process runs on one core); imported here for the scipy problem only, it must not leave the

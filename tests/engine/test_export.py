@@ -244,7 +244,8 @@ def _node_and(name: str) -> tuple:
     """(node, package folder), or a skip naming what is missing."""
     node, mod = shutil.which("node"), _npm_package(name)
     if node is None:
-        pytest.skip(f"node is not on PATH (the {name} test runs it; .ci/run installs Debian's nodejs)")
+        pytest.skip(f"node is not on PATH (the {name} test runs it; .ci/run installs "
+                    f"Debian's nodejs)")
     if mod is None:
         pytest.skip(f"the npm package {name} is not installed (npm install --prefix "
                     f"{Path(sys.prefix) / 'npm'} {name}; or set {NPM_PACKAGES[name][0]})")

@@ -45,7 +45,8 @@ INIT_MEAN_VERTEX_MM, INIT_ROTATION_DEG, INIT_TRANSLATION_MM = 8.0, 10.0, 8.0
 
 
 def _rotation_deg(a, b) -> float:
-    return float(np.degrees((Rotation.from_rotvec(a[:3]).inv() * Rotation.from_rotvec(b[:3])).magnitude()))
+    turn = Rotation.from_rotvec(a[:3]).inv() * Rotation.from_rotvec(b[:3])
+    return float(np.degrees(turn.magnitude()))
 
 
 @pytest.fixture(scope="module")
@@ -68,8 +69,8 @@ def test_real_unseen_frames_meet_the_documented_accuracy(shipped, name):
     assert r["within_5mm"] >= REAL_WITHIN_5MM, r["within_5mm"]
     assert 0.85 < res.beta[0] < 1.25
     init, final = res.init_thetas[0], res.thetas[0]
-    d = np.linalg.norm(pose_vertices(shipped, init, res.beta) - pose_vertices(shipped, final, res.beta),
-                       axis=1) * 1000
+    d = 1000 * np.linalg.norm(pose_vertices(shipped, init, res.beta)
+                              - pose_vertices(shipped, final, res.beta), axis=1)
     assert d.mean() < INIT_MEAN_VERTEX_MM, d.mean()
     assert _rotation_deg(init, final) < INIT_ROTATION_DEG
     assert 1000 * np.linalg.norm(init[3:6] - final[3:6]) < INIT_TRANSLATION_MM
@@ -89,7 +90,8 @@ def _open_hand_frame(points: int):
     for n in ("wrist-dev", "wrist-flex"):
         theta[true.dof_names.index(n)] = 0.0
     cam = camera_preset("kinect2")
-    frame = depth_to_frame(render_depth(true, theta, cam).depth, cam, DepthOptions(max_points=points))
+    depth = render_depth(true, theta, cam).depth
+    frame = depth_to_frame(depth, cam, DepthOptions(max_points=points))
     return frame, true, theta
 
 
