@@ -16,31 +16,37 @@ import handstudio.engine.learn.trainer  # noqa: F401
 # benchmarks._common sets NUMBA/OMP/OPENBLAS/MKL_NUM_THREADS to 1 when imported (a benchmark
 # process runs on one core); imported here for the scipy problem only, it must not leave the
 # rest of the test session, and the processes it starts, single-threaded: the variables are
-# put back as they were right after the import.
+# put back as they were right after the import. (Other tests may change them later: Dask's
+# nanny sets OMP/OPENBLAS/MKL_NUM_THREADS=1 in its parent when it starts a worker process;
+# the check below compares the moments just before and after this import.)
 THREAD_VARS = ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
-SESSION_THREADS = {k: os.environ.get(k) for k in THREAD_VARS}
-SESSION_NUMBA_THREADS = numba.config.NUMBA_NUM_THREADS
+
+
+def _threads() -> dict:
+    numba.core.config.reload_config()        # what numba does before each compilation
+    return {**{k: os.environ.get(k) for k in THREAD_VARS}, "numba": numba.config.NUMBA_NUM_THREADS}
 
 
 def _import_benchmark(name: str):
+    before = {k: os.environ.get(k) for k in THREAD_VARS}
     try:
         return importlib.import_module(name)
     finally:
-        for k, v in SESSION_THREADS.items():
+        for k, v in before.items():
             if v is None:
                 os.environ.pop(k, None)
             else:
                 os.environ[k] = v
 
 
+BEFORE_IMPORT = _threads()
 _bench = _import_benchmark("benchmarks.train_speed")
+AFTER_IMPORT = _threads()
 ScipyProblem, build, stack_rows = _bench.ScipyProblem, _bench.build, _bench.stack_rows
 
 
 def test_importing_the_benchmark_leaves_the_sessions_thread_settings():
-    assert {k: os.environ.get(k) for k in THREAD_VARS} == SESSION_THREADS
-    numba.core.config.reload_config()        # what numba does before each compilation
-    assert numba.config.NUMBA_NUM_THREADS == SESSION_NUMBA_THREADS
+    assert AFTER_IMPORT == BEFORE_IMPORT
 
 
 @pytest.fixture(scope="module")
