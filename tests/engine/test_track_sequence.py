@@ -296,12 +296,14 @@ def test_rotation_keys_turn_the_short_way(model):
 
 
 def test_the_khronos_validator_accepts_the_animated_glb(tracked, tmp_path):
-    from tests.engine.test_export import validate_glb
+    from tests.engine.test_export import validate_glbs
 
     out = anim.write_animated_glb(tmp_path / "hand.glb", tracked, level=1)
-    rep = validate_glb(out)
+    rep = validate_glbs([out])[0]
     assert rep["issues"]["numErrors"] == 0, rep["issues"]["messages"]
     assert rep["issues"]["numWarnings"] == 0, rep["issues"]["messages"]
+    assert rep["issues"]["numInfos"] == 0 and rep["issues"]["numHints"] == 0, \
+        rep["issues"]["messages"]
     assert rep["info"]["animationCount"] == 1 and rep["info"]["hasSkins"]
 
 
