@@ -433,8 +433,10 @@ class MainWindow(QtWidgets.QMainWindow):
         if state is None or not self.restoreState(state, 2):
             # first start: the 3D view in the middle, the right column wide enough for the
             # shape-space plot and the fit table, the energy a strip under the view
-            self.resizeDocks([self.energy_dock], [200], QtCore.Qt.Vertical)
-            self.resizeDocks([self.dataset_dock, self.fit_dock], [400, 420], QtCore.Qt.Vertical)
+            # (the fit dock tall enough for its report under the Fit button: at 900 px the
+            # report was cut off behind the dock's scroll bar)
+            self.resizeDocks([self.energy_dock], [160], QtCore.Qt.Vertical)
+            self.resizeDocks([self.dataset_dock, self.fit_dock], [230, 470], QtCore.Qt.Vertical)
             self.resizeDocks([self.dataset_dock, self.dock], [330, 470], QtCore.Qt.Horizontal)
 
     def closeEvent(self, event: QtGui.QCloseEvent) -> None:
