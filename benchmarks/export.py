@@ -24,7 +24,7 @@ Runs, each in a child process of its own (so its peak resident size, VmHWM, is i
              arrays cast to float32, then the GLB joined into bytes by pygltflib
              (set_binary_blob, save_to_bytes: two more copies) and written. The document
              (nodes, skin, animation) is assembled by the same code for both.
-Both GLBs are read back (read_glb_arrays) and compared: positions, normals, indices,
+Both GLBs are read back (tests.glb_reader.read_glb_arrays) and compared: positions, normals, indices,
 joints and the inverse bind matrices equal, weights equal to float32 rounding; the
 numbers of differing rows are printed. Kernels are compiled (or loaded) before any timed
 run by one untimed export in each child. The machine's load average is printed before and
@@ -247,7 +247,7 @@ def make_input(path: Path) -> None:
 def compare(a_path, b_path) -> dict:
     import numpy as np
 
-    from handstudio.engine.files.export import read_glb_arrays
+    from tests.glb_reader import read_glb_arrays
 
     a, b = read_glb_arrays(Path(a_path).read_bytes()), read_glb_arrays(Path(b_path).read_bytes())
     out = {}

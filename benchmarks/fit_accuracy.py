@@ -33,9 +33,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def synthetic(n_subjects: int, n_frames: int, seed: int, search: str = "fast") -> dict:
     from handstudio.engine.data.depth import DepthOptions
-    from handstudio.engine.data.recording import read_recording
     from handstudio.engine.data.synth import generate_dataset
     from handstudio.engine.fit.subject import fit_subject
+    from handstudio.engine.formats.recording import read_recording
     from handstudio.engine.model.hand_model import load_model
 
     rows, dists = [], []

@@ -34,13 +34,13 @@ from pathlib import Path  # noqa: E402
 
 from benchmarks._common import emit, load_report  # first: thread env
 from handstudio.engine.data.depth import DepthOptions  # noqa: E402
-from handstudio.engine.data.recording import read_dataset  # noqa: E402
 from handstudio.engine.fit.dataset import fit_dataset  # noqa: E402
 from handstudio.engine.fit.result import save_result  # noqa: E402
 from handstudio.engine.fit.schedules import fit_schedule  # noqa: E402
 from handstudio.engine.fit.subject import default_options, fit_subject  # noqa: E402
 from handstudio.engine.fit.truth import score_result  # noqa: E402
 from handstudio.engine.fit.warmup import compile_kernels  # noqa: E402
+from handstudio.engine.formats.recording import read_dataset  # noqa: E402
 from handstudio.engine.model.store import default_model  # noqa: E402
 
 

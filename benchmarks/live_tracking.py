@@ -206,8 +206,8 @@ def prepare(spec, options) -> list:
     recording), rendered / decoded beforehand in a child process."""
     from dataclasses import replace
 
-    from handstudio.engine.data.recording import open_recording
     from handstudio.engine.data.sources import ProcessSource
+    from handstudio.engine.formats.recording import open_recording
 
     args = dict(spec.args, loop=False, speed=0.0) if spec.kind == "replay" else dict(spec.args)
     if spec.kind == "synthetic":
@@ -335,8 +335,8 @@ def main(argv=None):
     args = ap.parse_args(argv)
     from benchmarks._fitdata import synthetic_subject
     from handstudio.engine.data.depth import DepthOptions
-    from handstudio.engine.data.recording import open_recording
     from handstudio.engine.fit.tracking import subsample
+    from handstudio.engine.formats.recording import open_recording
     from handstudio.engine.model.template import load_template
 
     allowed = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []

@@ -16,7 +16,7 @@ machine stretches wall-clock time; CPU time is what the reader itself spent). Go
 under 20 for every format, no input over 10 s.
 
 Baselines in the same process: the pure-Python references of the two compiled loops
-(engine.data.cloud_kernels: PLY list skipping, LZF) on the issue's slow files, and trimesh
+(engine.formats.cloud_kernels: PLY list skipping, LZF) on the issue's slow files, and trimesh
 (trimesh.load) on the same PLY and OBJ files as the own readers.
 
 Issue 20's cases (`issue20`, also alone with --cases): every case of the second hostile
@@ -65,7 +65,7 @@ MiB = 1 << 20
 READERS = {
     "icvl-first2": "benchmarks.robustness:_load_icvl_first2",     # read_in_child only
     "icvl-all": "benchmarks.robustness:_load_icvl_all",
-    "points": "handstudio.engine.data.pointclouds:load_points",
+    "points": "handstudio.engine.formats.clouds:load_points",
     "depth": "benchmarks.robustness:_load_depth",
     "model": "handstudio.engine.model.hand_model:load_model",
     "result": "handstudio.engine.fit.result:load_result",
@@ -78,7 +78,7 @@ READERS = {
 
 def _load_depth(path):
     from handstudio.engine.data.camera import Camera
-    from handstudio.engine.data.depth import load_depth_image
+    from handstudio.engine.formats.depth_image import load_depth_image
     return load_depth_image(path, Camera(640, 480, 500.0, 500.0, 320.0, 240.0, None, 1e-3))
 
 
@@ -88,17 +88,17 @@ def _load_pose(path):
 
 
 def _load_camera(path):
-    from handstudio.engine.data.recording import read_recording
+    from handstudio.engine.formats.recording import read_recording
     return read_recording(Path(path).parent)
 
 
 def _load_icvl_first2(path):
-    from handstudio.engine.data.datasets import open_dataset
+    from handstudio.engine.formats.datasets import open_dataset
     return open_dataset(path, "icvl", select=slice(0, 2))
 
 
 def _load_icvl_all(path):
-    from handstudio.engine.data.datasets import open_dataset
+    from handstudio.engine.formats.datasets import open_dataset
     return open_dataset(path, "icvl")
 
 
@@ -209,13 +209,14 @@ def _zip(members: dict, bombs: dict = ()) -> bytes:
 def valid_files(d: Path) -> dict:
     """{format: (reader, [(name, bytes)])} of valid files, 1-4 MB each where the format
     allows."""
-    from handstudio.engine.data.pointclouds import save_points
-    from handstudio.engine.files.export import obj_text, ply_bytes
+    from handstudio.engine.data.frame import Frame
     from handstudio.engine.files.project import FrameEntry, Project, SubjectEntry, save_project
     from handstudio.engine.fit.result import FitResult, save_result
+    from handstudio.engine.formats.clouds import save_points
+    from handstudio.engine.formats.obj import obj_text
+    from handstudio.engine.formats.ply import ply_bytes
     from handstudio.engine.model.hand_model import save_model
     from handstudio.engine.model.template import load_template
-    from handstudio.engine.data.frame import Frame
     from PIL import Image
     from tests.engine.pcd_helpers import write_pcd
 
@@ -376,7 +377,7 @@ def _mutate(data: bytes, rng) -> bytes:
 # baselines of the compiled loops
 # ---------------------------------------------------------------------------------------
 def slow_loop_baselines() -> dict:
-    from handstudio.engine.data import cloud_kernels as ck
+    from handstudio.engine.formats import cloud_kernels as ck
 
     nf = 1_000_000                                        # a 17 MB face element
     face = np.zeros(nf, dtype=[("n", "u1"), ("i", "<i4", (3,))])
@@ -416,7 +417,7 @@ def _warm_files(d: Path, made: bool = False) -> list:
     """Files the reader worker reads first (imports, numba kernels), not timed; made=True:
     valid_files(d) made the first five already."""
     if not made:
-        from handstudio.engine.data.pointclouds import save_points
+        from handstudio.engine.formats.clouds import save_points
         p = np.random.default_rng(0).normal(size=(200, 3)) * 0.05 + [0, 0, 0.6]
         for name in ("b.ply", "c.xyz"):
             save_points(d / name, p)
@@ -436,7 +437,7 @@ def _valid_speed(d: Path) -> dict:
 
     import trimesh
 
-    from handstudio.engine.data.pointclouds import load_points
+    from handstudio.engine.formats.clouds import load_points
 
     out = {}
     for name in ("tm.ply", "tb.ply", "tm.obj"):
@@ -467,8 +468,8 @@ def _timed(fn) -> float:
 # issue 20: the second hostile pass, as the commands a user runs
 # ---------------------------------------------------------------------------------------
 PRELOAD = ("numpy", "scipy.io", "scipy.sparse", "scipy.spatial", "PIL.Image", "distributed",
-           "rosbags.typesys", "handstudio.app.cli", "handstudio.engine.data.recording",
-           "handstudio.engine.data.datasets", "handstudio.engine.data.rsbag",
+           "rosbags.typesys", "handstudio.app.cli", "handstudio.engine.formats.recording",
+           "handstudio.engine.formats.datasets", "handstudio.engine.formats.rsbag",
            "handstudio.engine.fit.subject", "handstudio.engine.fit.dataset",
            "handstudio.engine.fit.plausibility", "handstudio.engine.learn.trainer",
            "handstudio.engine.evaluate.protocol", "handstudio.engine.evaluate.joints",
@@ -665,9 +666,9 @@ def issue20_cases(d: Path) -> list:
     import shutil
 
     from handstudio.engine.core.folder_lock import LOCK_NAME
-    from handstudio.engine.data.datasets import bighand, icvl, msra, nyu
-    from handstudio.engine.data.pointclouds import save_points
     from handstudio.engine.data.synth import make_subject, sample_3d, sample_pose
+    from handstudio.engine.formats.clouds import save_points
+    from handstudio.engine.formats.datasets import bighand, icvl, msra, nyu
     from handstudio.engine.model.store import default_model
     from handstudio.engine.model.template import load_template
 
@@ -923,7 +924,7 @@ def _rewrite_manifest(src: Path, dst: Path, **change) -> None:
 def icvl_big(f: Path, subj, lines: int = 300_001) -> Path:
     """An ICVL labels.txt of `lines` lines (about 35 MB) of which only the first two frames'
     depth images exist (rendered hands: the fit of frames 0:2 is a real one)."""
-    from handstudio.engine.data.datasets import icvl
+    from handstudio.engine.formats.datasets import icvl
     depth, joints = _annotated(subj, icvl.CAMERA, 2)
     icvl.write_icvl(f, depth, joints)
     lf = f / "labels.txt"
@@ -944,12 +945,12 @@ def lost_worker_cases(d: Path) -> dict:
 
     from handstudio.engine.core.cancel import Cancelled
     from handstudio.engine.core.cluster import Cluster
-    from handstudio.engine.data.datasets import msra, open_dataset
     from handstudio.engine.data.synth import make_subject
     from handstudio.engine.evaluate.joints import JointEvalOptions, evaluate_joints
     from handstudio.engine.evaluate.protocol import UNITS, EvalOptions, evaluate
     from handstudio.engine.fit.dataset import fit_dataset
     from handstudio.engine.fit.result import load_result
+    from handstudio.engine.formats.datasets import msra, open_dataset
     from handstudio.engine.model.template import load_template
 
     ds = _synth_dataset(d / "lost-ds", 3)
@@ -1023,9 +1024,9 @@ def lost_worker_cases(d: Path) -> dict:
 def nyu_center_shift(d: Path) -> dict:
     """The points of one NYU frame under both principal-point conventions: mean shift in
     pixels (1 in x and in y) and millimetres."""
-    from handstudio.engine.data.datasets import nyu, open_dataset
     from handstudio.engine.data.depth import DepthOptions
     from handstudio.engine.data.synth import make_subject
+    from handstudio.engine.formats.datasets import nyu, open_dataset
     from handstudio.engine.model.template import load_template
 
     _, subj = make_subject(load_template(), 3, 0, "man")

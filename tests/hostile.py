@@ -2,7 +2,7 @@
 (resource.setrlimit), so that a blow-up fails the test instead of the machine, and a hang
 is ended by a generous timeout instead of stalling the suite.
 
-    outcome = run_capped("handstudio.engine.data.pointclouds:load_points", path)
+    outcome = run_capped("handstudio.engine.formats.clouds:load_points", path)
     outcome.kind   "ok" | "error" (a HandStudioError; .message) | "crash" (any other
                    exception or signal; .message has the traceback) | "hang"
     outcome.peak_mb   the child's peak resident memory (MB), for the benchmark

@@ -46,6 +46,12 @@ def test_import_contracts_are_kept():
      "handstudio.app.controllers is not allowed to import handstudio.app.main_window"),
     ("app/session.py", "from PySide6 import QtCore",
      "handstudio.app.session is not allowed to import PySide6"),
+    ("engine/formats/ply.py", "from handstudio.engine.fit import result",
+     "handstudio.engine.formats is not allowed to import handstudio.engine.fit"),
+    ("engine/formats/recording.py", "from handstudio.engine.data import sources",
+     "handstudio.engine.formats.recording -> handstudio.engine.data.sources"),
+    ("engine/data/frame.py", "from handstudio.engine.formats import clouds",
+     "handstudio.engine.data.frame is not allowed to import handstudio.engine.formats"),
 ])
 def test_contracts_catch_an_upward_import(tmp_path, where, line, says):
     """The contracts are not vacuous: a copy of the tree with one upward import (inside a

@@ -8,8 +8,8 @@ import pytest
 
 from handstudio.engine.data.camera import Camera
 from handstudio.engine.data.realsense import SDKRecorder, realsense_available
-from handstudio.engine.data.recording import open_recording
 from handstudio.engine.data.sources import ReplaySource
+from handstudio.engine.formats.recording import open_recording
 
 NO_SDK = realsense_available()
 needs_sdk = pytest.mark.skipif(NO_SDK is not None, reason=f"pyrealsense2 not usable: {NO_SDK}")
@@ -56,7 +56,7 @@ def test_live_dock_replays_an_sdk_recording_and_records_it_again(window, qtbot, 
 
 
 def test_bag_and_db3_files_open_as_subjects(window, warnings, tmp_path):
-    from handstudio.engine.data.rsbag import write_bag
+    from handstudio.engine.formats.rsbag import write_bag
     cam = Camera(64, 48, 50.0, 50.0, 31.5, 23.5, None, 1e-3, "c")
     v, u = np.mgrid[0:48, 0:64]
     write_bag(tmp_path / "take.bag", cam, [0.4 + 0.001 * u + 0.002 * i * (v > 20) for i in range(3)])

@@ -58,7 +58,7 @@ def test_the_energy_of_a_fit_made_for_the_picture(grouped, tmp_path):  # noqa: F
 
 def test_a_fit_that_fails_exits_with_one_line(tmp_path, capsys):
     from handstudio.app import cli
-    from handstudio.engine.data.pointclouds import save_points
+    from handstudio.engine.formats.clouds import save_points
 
     tiny = tmp_path / "tiny.ply"
     save_points(tiny, np.random.default_rng(0).normal([0, 0, 0.5], 0.02, (6, 3)))

@@ -91,9 +91,9 @@ def test_eval_joints_on_synthetic_data_from_the_true_shape(tmp_path, capsys):
     subject's true model held fixed: under 2 mm mean joint error; the PNG is drawn."""
     from PIL import Image
 
-    from handstudio.engine.data.datasets import bighand
     from handstudio.engine.data.synth import make_subject, render_depth, sample_pose
     from handstudio.engine.fit.joints import hand_joints
+    from handstudio.engine.formats.datasets import bighand
     from handstudio.engine.model.hand_model import save_model
     from handstudio.engine.model.template import load_template
     _, model = make_subject(load_template(), 7, 0, "man")
@@ -148,7 +148,7 @@ def test_devices_says_what_it_sees(capsys):
 
 @needs_sdk
 def test_record_a_replay_to_the_sdk_format_and_to_a_folder(synth_recording, tmp_path, capsys):
-    from handstudio.engine.data.recording import open_recording
+    from handstudio.engine.formats.recording import open_recording
     folder, _ = synth_recording
     for out in (tmp_path / "copy.db3", tmp_path / "copy"):
         assert cli.main(["record", "--source", str(folder), "--out", str(out), "--quiet"]) == 0
@@ -167,10 +167,10 @@ def test_train_and_eval_read_datasets_whose_subjects_are_recordings(tmp_path, ca
     """The same synthetic subjects as recording folders and as .bag files give the same
     frames to `train` and `eval` (engine.evaluate.protocol.load_subjects); `train` runs."""
     from handstudio.engine.data.depth import DepthOptions
-    from handstudio.engine.data.recording import read_dataset, read_recording
-    from handstudio.engine.data.rsbag import write_bag
     from handstudio.engine.data.synth import generate_dataset
     from handstudio.engine.evaluate.protocol import EvalOptions, load_subjects
+    from handstudio.engine.formats.recording import read_dataset, read_recording
+    from handstudio.engine.formats.rsbag import write_bag
     generate_dataset(tmp_path / "folders", 2, 2, kind="2.5d", seed=1, camera="sr305", depth_format="png")
     bags = tmp_path / "bags"
     bags.mkdir()

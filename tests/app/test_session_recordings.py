@@ -6,10 +6,10 @@ import numpy as np
 
 from handstudio.app import session as sess
 from handstudio.engine.data.camera import Camera
-from handstudio.engine.data.datasets import msra
 from handstudio.engine.data.depth import DepthOptions
-from handstudio.engine.data.recording import load_frame
-from handstudio.engine.data.rsbag import write_bag
+from handstudio.engine.data.inputs import load_frame
+from handstudio.engine.formats.datasets import msra
+from handstudio.engine.formats.rsbag import write_bag
 
 OPTS = DepthOptions(segmentation="none", max_points=200)
 

@@ -180,7 +180,7 @@ def test_settings_keep_window_geometry(qtbot, tmp_path, monkeypatch):
 def test_open_point_cloud(window, tmp_path, monkeypatch):
     from PySide6 import QtWidgets
 
-    from handstudio.engine.data.pointclouds import save_points
+    from handstudio.engine.formats.clouds import save_points
 
     monkeypatch.setattr(QtWidgets.QMessageBox, "warning", lambda *a, **k: QtWidgets.QMessageBox.Ok)
     rng = np.random.default_rng(0)
@@ -201,7 +201,7 @@ def test_cli_without_arguments_opens_the_window(qtbot, tmp_path, monkeypatch):
 
     from handstudio.app import cli
     from handstudio.app.main_window import MainWindow
-    from handstudio.engine.data.pointclouds import save_points
+    from handstudio.engine.formats.clouds import save_points
 
     seen = []
 
@@ -264,7 +264,7 @@ def test_slider_edits_are_undoable_and_a_drag_is_one_step(window, qtbot):
 
 
 def test_recent_files(window, tmp_path, monkeypatch):
-    from handstudio.engine.data.pointclouds import save_points
+    from handstudio.engine.formats.clouds import save_points
 
     monkeypatch.setenv("HANDSTUDIO_SETTINGS", str(tmp_path / "recent.ini"))
     window.files.clear_recent()

@@ -21,7 +21,7 @@ def _quick(model):
 
 
 def test_a_wall_fitted_in_the_window_is_not_a_hand(window, qtbot, tmp_path, warnings):
-    from handstudio.engine.data.pointclouds import save_points
+    from handstudio.engine.formats.clouds import save_points
 
     rng = np.random.default_rng(0)
     xy = rng.uniform(-0.4, 0.4, size=(600, 2))
@@ -92,8 +92,8 @@ def test_a_broken_project_offers_its_newer_autosave(window, qtbot, tmp_path, ans
 
 
 def test_a_left_hand_fitted_in_the_window_names_the_side(window, qtbot, tmp_path, warnings):
-    from handstudio.engine.data.pointclouds import save_points
     from handstudio.engine.data.synth import sample_3d, sample_pose
+    from handstudio.engine.formats.clouds import save_points
     from handstudio.engine.model.template import mirror_model
 
     left = mirror_model(window.model)

@@ -168,7 +168,7 @@ def test_bad_folder_and_file_leave_the_session_unchanged(window, tmp_path, datas
 def test_drop_a_folder_and_a_cloud(window, dataset, tmp_path, warnings):
     from PySide6 import QtGui
 
-    from handstudio.engine.data.pointclouds import save_points
+    from handstudio.engine.formats.clouds import save_points
 
     cloud = tmp_path / "c.ply"
     save_points(cloud, np.random.default_rng(0).normal([0, 0, 0.5], 0.03, (300, 3)))
@@ -597,7 +597,7 @@ def test_project_save_reopen_and_corrupt_project(window, qtbot, dataset, tmp_pat
 
 
 def test_export_glb_of_the_fitted_subject(window, qtbot, dataset, tmp_path, warnings):
-    from handstudio.engine.files.export import read_glb_arrays
+    from tests.glb_reader import read_glb_arrays
 
     entry = open_subject(window, dataset)
     window.fit.options_override = quick_options(window.model, iterations=4)

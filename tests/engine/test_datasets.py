@@ -1,4 +1,4 @@
-"""Public datasets as they ship (engine.data.datasets): files written in each format from
+"""Public datasets as they ship (engine.formats.datasets): files written in each format from
 synthetic depth and joints read back to the same points and joints; bad files get one-line
 errors naming the file."""
 from __future__ import annotations
@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 
 from handstudio.engine.core.errors import HandStudioError
-from handstudio.engine.data.datasets import (FORMATS, detect_format, group_by_subject,
-                                             load_dataset_frame, open_dataset)
-from handstudio.engine.data.datasets import bighand, icvl, msra, nyu
 from handstudio.engine.data.depth import DepthOptions, depth_to_frame
-from handstudio.engine.data.recording import load_frame
+from handstudio.engine.data.inputs import load_frame
 from handstudio.engine.data.synth import make_subject, render_depth, sample_pose
 from handstudio.engine.fit.joints import hand_joints
+from handstudio.engine.formats.datasets import (FORMATS, detect_format, group_by_subject,
+                                                load_dataset_frame, open_dataset)
+from handstudio.engine.formats.datasets import bighand, icvl, msra, nyu
 from handstudio.engine.model.joint_layout import JOINT_NAMES, N_JOINTS
 from handstudio.engine.model.template import load_template
 

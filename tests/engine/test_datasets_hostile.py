@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from handstudio.engine.core.errors import HandStudioError
-from handstudio.engine.data.datasets import bighand, icvl, msra, nyu, open_dataset
 from handstudio.engine.data.depth import DepthOptions
 from handstudio.engine.data.synth import make_subject, render_depth, sample_pose
 from handstudio.engine.fit.joints import hand_joints
+from handstudio.engine.formats.datasets import bighand, icvl, msra, nyu, open_dataset
 from handstudio.engine.model.template import load_template
 
 
@@ -175,7 +175,7 @@ def _loose_copy(src, dst, **topic_1):
                                                  ("name", 7, "an integer")])
 def test_db3_rows_of_the_wrong_type_are_one_line(tmp_path, column, value, word):
     from handstudio.engine.data.realsense import realsense_available
-    from handstudio.engine.data.rsbag import read_realsense
+    from handstudio.engine.formats.rsbag import read_realsense
 
     if realsense_available() is not None:
         pytest.skip("pyrealsense2 not usable: no SDK recording to damage")

@@ -8,8 +8,9 @@ from PIL import Image
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data.camera import PRESETS, Camera, camera_preset, parse_intrinsics
 from handstudio.engine.data.depth import (DepthOptions, box_around, depth_to_frame,
-                                          depth_to_points, load_depth_image, save_depth_png,
-                                          segment_mask, surface_mask, surface_mask_reference)
+                                          depth_to_points, segment_mask, surface_mask,
+                                          surface_mask_reference)
+from handstudio.engine.formats.depth_image import load_depth_image, save_depth_png
 
 EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "sr305-right-open-hand"
 FRAMES = ["30", "70", "110", "150"]

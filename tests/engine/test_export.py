@@ -20,13 +20,14 @@ import trimesh
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.files.export import (GLTF_FROM_ENGINE, bake_hand, baked_skin_weights,
                                             export, glb_bytes, load_export_source, parameters_csv,
-                                            parameters_dict, posed_limit_mesh, read_glb_arrays,
-                                            rigid_groups, skin_glb_vertices, source_from_result)
+                                            parameters_dict, posed_limit_mesh, rigid_groups,
+                                            source_from_result)
 from handstudio.engine.fit.result import FitResult, save_result
 from handstudio.engine.model.hand_model import load_model
 from handstudio.engine.model.kinematics import forward_kinematics, pose_vertices, shape_mesh
 from handstudio.engine.model.template import load_template, mirror_model, mirror_pose
 from handstudio.engine.surface.loop import surface_for
+from tests.glb_reader import read_glb_arrays, skin_glb_vertices, world_matrices
 
 BETA = [1.04]
 
@@ -237,8 +238,7 @@ def test_glb_reads_back_with_pygltflib(glb, result, model):
     par = arr["node_parent"]
     for b, p in enumerate(model.parents):
         assert par[jn[b]] == (jn[p] if p >= 0 else doc.skins[0].skeleton)
-    from handstudio.engine.files.export import _world
-    W = _world(par, arr["node_local"])
+    W = world_matrices(par, arr["node_local"])
     prod = W[jn] @ arr["inverse_bind"]
     assert np.abs(prod - np.eye(4)).max() < 1e-5
     # the mesh node is a scene root without a transform (the validator's recommendation)

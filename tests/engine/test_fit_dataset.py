@@ -13,9 +13,9 @@ from handstudio.app import cli
 from handstudio.engine.core.cancel import Cancelled
 from handstudio.engine.core.cluster import Cluster
 from handstudio.engine.core.errors import HandStudioError
-from handstudio.engine.data.inputs import is_dataset_folder
 from handstudio.engine.fit.dataset import SUMMARY_CSV, SUMMARY_JSON, fit_dataset, read_summary
 from handstudio.engine.fit.result import load_result
+from handstudio.engine.formats.recording import is_dataset_folder
 
 POINTS = 120
 
@@ -209,7 +209,7 @@ def test_subjects_held_in_memory_are_fitted_as_from_their_folder(dataset, fitted
     """A Dataset without a folder, its subject's frames in memory (the window's "Fit all
     subjects"): the same result as the folder's subject."""
     from handstudio.engine.data.depth import DepthOptions
-    from handstudio.engine.data.recording import Dataset, read_subject
+    from handstudio.engine.formats.recording import Dataset, read_subject
 
     frames = list(read_subject(dataset / "subject-001").frames(DepthOptions(max_points=POINTS)))
     ds = Dataset(None, (_HeldSubject("subject-001", frames),))
@@ -224,7 +224,7 @@ def test_subjects_held_in_memory_are_fitted_as_from_their_folder(dataset, fitted
 
 @pytest.mark.parametrize("name", ["../up", "a/b", "a\\b", ".hidden", "", " "])
 def test_a_subject_name_that_cannot_name_a_file_is_refused(name, tmp_path):
-    from handstudio.engine.data.recording import Dataset
+    from handstudio.engine.formats.recording import Dataset
 
     ds = Dataset(None, (_HeldSubject(name, []),))
     with pytest.raises(HandStudioError, match="cannot name a result file"):

@@ -124,8 +124,8 @@ def test_the_articulation_search_finds_the_pose_from_joints_at_zero(tmp_path):
     1 deg; measured 0.003 mm, 0.2 deg); the plain fit from that start is not (RMSE 1.9 mm).
     The search runs without its wall-time budget (search_budget_s=None), so how far it gets
     does not depend on the machine's speed."""
-    from handstudio.engine.data.recording import read_recording
     from handstudio.engine.data.synth import generate_dataset
+    from handstudio.engine.formats.recording import read_recording
     from handstudio.engine.model.hand_model import load_model
 
     generate_dataset(tmp_path, 1, 1, kind="2.5d", noise_mm=0.0, seed=4, write_true_models=True)

@@ -13,9 +13,9 @@ from PIL import Image
 
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data.camera import Camera
-from handstudio.engine.data.depth import load_depth_image
-from handstudio.engine.data.pointclouds import load_points, save_points
-from handstudio.engine.data.recording import read_recording
+from handstudio.engine.formats.clouds import load_points, save_points
+from handstudio.engine.formats.depth_image import load_depth_image
+from handstudio.engine.formats.recording import read_recording
 from tests.engine.pcd_helpers import write_pcd, write_ply_variant
 
 # the "handstudio" profile (tests/conftest.py): derandomized, a deadline below pytest's timeout

@@ -20,7 +20,7 @@ from handstudio.engine.model.hand_model import FORMAT_VERSION, load_model, model
 from handstudio.engine.model.template import load_template
 from tests.hostile import run_capped
 
-LOAD_POINTS = "handstudio.engine.data.pointclouds:load_points"
+LOAD_POINTS = "handstudio.engine.formats.clouds:load_points"
 LOAD_PROJECT = "handstudio.engine.files.project:load_project"
 LOAD_MODEL = "handstudio.engine.model.hand_model:load_model"
 LOAD_RESULT = "handstudio.engine.fit.result:load_result"
@@ -90,7 +90,7 @@ def _one_line_naming(outcome, path):
 # ---------------------------------------------------------------------------------------
 def test_fit_refuses_out_that_is_its_input_cloud(tmp_path):
     from handstudio.app.cli import main
-    from handstudio.engine.data.pointclouds import save_points
+    from handstudio.engine.formats.clouds import save_points
 
     cloud = tmp_path / "in.npz"
     np.savez(cloud, points=np.random.default_rng(0).normal(size=(50, 3)) * 0.03 + [0, 0, 0.5])
@@ -167,7 +167,7 @@ def test_cloud_npz_declaring_a_huge_zero_array(tmp_path):
 
 def test_memory_error_becomes_one_line(tmp_path, monkeypatch):
     from handstudio.engine.core import guard
-    from handstudio.engine.data.pointclouds import load_points, save_points
+    from handstudio.engine.formats.clouds import load_points, save_points
 
     f = tmp_path / "a.npy"
     save_points(f, np.zeros((10, 3)) + [0, 0, 0.5])
@@ -193,15 +193,15 @@ def test_ply_with_a_huge_face_element_before_the_vertices(tmp_path):
     f.write_bytes(head + face.tobytes() + verts.tobytes())
     out = run_capped(LOAD_POINTS, f)
     assert out.kind == "ok", out
-    from handstudio.engine.data.pointclouds import load_points
+    from handstudio.engine.formats.clouds import load_points
     assert np.allclose(load_points(f).points, verts, atol=1e-7)
 
 
 def test_pcd_lzf_of_overlapping_back_references(tmp_path):
     """A tiny LZF block of back references declaring far more data than LZF's ratio bound
     is refused from its header; a legal overlapping one decompresses like the reference."""
-    from handstudio.engine.data import cloud_kernels as ck
-    from handstudio.engine.data.pointclouds import lzf_decompress
+    from handstudio.engine.formats import cloud_kernels as ck
+    from handstudio.engine.formats.pcd import lzf_decompress
 
     refs = bytes([0x00, 0x41]) + bytes([0xE0, 0xFF, 0x00]) * 200_000    # 'A' then 264-byte copies
     usize = 1 + 264 * 200_000
@@ -531,7 +531,7 @@ def test_fit_needs_ten_points_names_the_frame():
 
 
 def test_camera_json_errors_name_the_file(tmp_path):
-    from handstudio.engine.data.recording import read_recording
+    from handstudio.engine.formats.recording import read_recording
 
     (tmp_path / "camera.json").write_text(json.dumps(
         {"kind": "depth", "camera": {"width": 64, "height": 48, "fx": -1, "fy": 50, "cx": 3, "cy": 3}}))

@@ -90,13 +90,13 @@ def write(kind, path, version):
         from handstudio.engine.files.export import write_posed_mesh
         write_posed_mesh(path, _model(), level=2, comment=version)
     elif kind == "points":
-        from handstudio.engine.data.pointclouds import save_points
+        from handstudio.engine.formats.clouds import save_points
         save_points(path, np.full((30_000, 3), 0.5 if version == "A" else 0.25))
     elif kind == "recording":
-        from handstudio.engine.data.recording import write_recording_meta
+        from handstudio.engine.formats.recording import write_recording_meta
         write_recording_meta(path.parent, "points", None, frames=[version] * 20_000)
     elif kind == "depth_png":
-        from handstudio.engine.data.depth import save_depth_png
+        from handstudio.engine.formats.depth_image import save_depth_png
         save_depth_png(path, np.full((256, 256), 0.5 if version == "A" else 0.25), 1e-3)
     elif kind == "checkpoint":
         from handstudio.engine.core.npz import write_npz_atomic
@@ -119,18 +119,18 @@ def version_of(kind, path) -> str:
         from handstudio.engine.model.hand_model import load_model
         return load_model(path).meta["v"]
     if kind == "glb":
-        from handstudio.engine.files.export import read_glb_arrays
+        from tests.glb_reader import read_glb_arrays
         arrays = read_glb_arrays(path.read_bytes())        # the whole file parses
         assert len(arrays["indices"]) > 0
         return arrays["extras"]["handstudio"]["v"]
     if kind == "obj":
-        from handstudio.engine.data.pointclouds import load_points
+        from handstudio.engine.formats.clouds import load_points
         lines = path.read_text().splitlines()
         assert lines[-1].startswith("f ")                  # complete to its last face
         load_points(path)
         return lines[0][2:]
     if kind == "points":
-        from handstudio.engine.data.pointclouds import load_points
+        from handstudio.engine.formats.clouds import load_points
         z = load_points(path).points[0, 0]
         return "A" if z == 0.5 else "B"
     if kind == "recording":
@@ -139,7 +139,7 @@ def version_of(kind, path) -> str:
         assert len(frames) == 20_000
         return frames[0]
     if kind == "depth_png":
-        from handstudio.engine.data.depth import read_png16
+        from handstudio.engine.formats.depth_image import read_png16
         return "A" if read_png16(path)[0, 0] == 500 else "B"
     if kind == "checkpoint":
         from handstudio.engine.core import guard

@@ -135,10 +135,10 @@ def test_units_of_other_settings_are_refused(dataset, client, tmp_path):
 
 
 def test_a_joint_evaluation_survives_a_killed_worker(client, tmp_path):
-    from handstudio.engine.data.datasets import msra, open_dataset
     from handstudio.engine.data.synth import make_subject, render_depth, sample_pose
     from handstudio.engine.evaluate.joints import JointEvalOptions, evaluate_joints
     from handstudio.engine.fit.joints import hand_joints
+    from handstudio.engine.formats.datasets import msra, open_dataset
     from handstudio.engine.model.template import load_template
 
     t = load_template()

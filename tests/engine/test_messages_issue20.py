@@ -10,9 +10,9 @@ import pytest
 
 from handstudio.app.cli import main
 from handstudio.engine.core.errors import HandStudioError
-from handstudio.engine.data.pointclouds import load_points, save_points
 from handstudio.engine.data.synth import sample_3d, sample_pose
 from handstudio.engine.files.project import Project, load_project, save_project
+from handstudio.engine.formats.clouds import load_points, save_points
 from handstudio.engine.model.store import default_model
 
 

@@ -10,8 +10,8 @@ import numpy as np
 
 from handstudio.app.cli import main
 from handstudio.engine.data.frame import Frame
-from handstudio.engine.data.pointclouds import save_points
 from handstudio.engine.fit.plausibility import check_fit
+from handstudio.engine.formats.clouds import save_points
 from handstudio.engine.model.store import default_model
 from handstudio.engine.model.template import mirror_model
 

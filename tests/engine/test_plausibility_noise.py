@@ -6,9 +6,9 @@ import json
 import numpy as np
 
 from handstudio.app.cli import main
-from handstudio.engine.data.pointclouds import save_points
 from handstudio.engine.data.synth import sample_3d, sample_pose
 from handstudio.engine.fit.plausibility import SURFACE_MAX, surface_score
+from handstudio.engine.formats.clouds import save_points
 from handstudio.engine.model.store import default_model
 
 

@@ -5,7 +5,8 @@ import trimesh
 
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data.frame import Frame
-from handstudio.engine.data.pointclouds import load_points, lzf_decompress, save_points
+from handstudio.engine.formats.clouds import load_points, save_points
+from handstudio.engine.formats.pcd import lzf_decompress
 from tests.engine.pcd_helpers import lzf_compress, write_pcd, write_ply_variant
 
 

@@ -9,9 +9,9 @@ from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data.camera import camera_preset
 from handstudio.engine.data.depth import DepthOptions
 from handstudio.engine.data.frame import Frame
-from handstudio.engine.data.recording import (RecordingWriter, natural_key, read_dataset,
-                                              read_recording, read_subject, write_recording_meta,
-                                              write_subject_meta)
+from handstudio.engine.formats.recording import (RecordingWriter, natural_key, read_dataset,
+                                                 read_recording, read_subject,
+                                                 write_recording_meta, write_subject_meta)
 
 EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "sr305-right-open-hand"
 
@@ -136,7 +136,7 @@ def test_bad_recordings(tmp_path):
 
 
 def test_load_frame_dispatches_and_uses_the_folder_camera(tmp_path):
-    from handstudio.engine.data.recording import load_frame
+    from handstudio.engine.data.inputs import load_frame
     fr = load_frame(EXAMPLE / "70.png")                       # camera.json beside it: SR305
     assert fr.camera.name == "sr305" and 1000 < fr.n_points <= 2000
     cam = camera_preset("kinect2")

@@ -12,9 +12,9 @@ import pytest
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data.camera import camera_preset
 from handstudio.engine.data.depth import DepthOptions
-from handstudio.engine.data.recording import RecordingWriter, read_recording
 from handstudio.engine.data.sources import (Kinect2Source, Recorder, ReplaySource, Sample,
                                             ThreadedSource, kinect_available)
+from handstudio.engine.formats.recording import RecordingWriter, read_recording
 
 EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "sr305-right-open-hand"
 FAST = DepthOptions(max_points=200)

@@ -11,7 +11,7 @@ from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data import synth
 from handstudio.engine.data.camera import Camera, camera_preset
 from handstudio.engine.data.rasterize import zbuffer
-from handstudio.engine.data.recording import read_dataset
+from handstudio.engine.formats.recording import read_dataset
 from handstudio.engine.model.hand_model import load_model
 from handstudio.engine.model.kinematics import pose_vertices
 from handstudio.engine.model.template import load_template

@@ -15,9 +15,9 @@ from handstudio.engine.core.cancel import CancelToken
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data.depth import DepthOptions
 from handstudio.engine.data.frame import Frame
-from handstudio.engine.data.recording import open_recording
 from handstudio.engine.files import animation as anim
 from handstudio.engine.fit.tracking import Tracker, track_recording
+from handstudio.engine.formats.recording import open_recording
 from handstudio.engine.model.template import load_template
 
 N_FRAMES = 16
@@ -236,11 +236,11 @@ def test_a_fit_result_or_garbage_is_not_a_pose_file(tmp_path):
 def _animation(data: bytes):
     import pygltflib as g
 
-    from handstudio.engine.files.export import _accessor_array
+    from tests.glb_reader import accessor_array
 
     doc = g.GLTF2.load_from_bytes(data)
     blob = doc.binary_blob()
-    return doc, (lambda i: _accessor_array(doc, blob, i))
+    return doc, (lambda i: accessor_array(doc, blob, i))
 
 
 def test_the_animated_glb_has_one_key_per_tracked_frame_at_its_timestamp(tracked):
@@ -262,8 +262,8 @@ def test_the_animated_glb_has_one_key_per_tracked_frame_at_its_timestamp(tracked
 def test_the_animated_glb_plays_each_frames_tracked_pose(tracked):
     """Skinning the GLB's own arrays at key k puts the vertices on the engine's posed limit
     mesh of frame k (tracked theta_k, final beta)."""
-    from handstudio.engine.files.export import (GLTF_FROM_ENGINE, posed_limit_mesh,
-                                                read_glb_arrays, skin_glb_vertices)
+    from handstudio.engine.files.export import GLTF_FROM_ENGINE, posed_limit_mesh
+    from tests.glb_reader import read_glb_arrays, skin_glb_vertices
 
     data = anim.animated_glb_bytes(tracked, level=1)
     doc, acc = _animation(data)
@@ -296,10 +296,10 @@ def test_rotation_keys_turn_the_short_way(model):
 
 
 def test_the_khronos_validator_accepts_the_animated_glb(tracked, tmp_path):
-    from tests.engine.test_export import validate_glb
+    from tests.engine.test_export import validate_glbs
 
     out = anim.write_animated_glb(tmp_path / "hand.glb", tracked, level=1)
-    rep = validate_glb(out)
+    rep = validate_glbs([out])[0]
     assert rep["issues"]["numErrors"] == 0, rep["issues"]["messages"]
     assert rep["issues"]["numWarnings"] == 0, rep["issues"]["messages"]
     assert rep["info"]["animationCount"] == 1 and rep["info"]["hasSkins"]

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 from handstudio.engine.core.cancel import CancelToken
-from handstudio.engine.data.recording import open_recording
 from handstudio.engine.data.sources import (ProcessSource, ReplaySource, Sample,
                                             SequenceSource, SourceSpec, build_source)
 from handstudio.engine.fit.tracking import LiveTracking, Tracker
+from handstudio.engine.formats.recording import open_recording
 from handstudio.engine.model.template import load_template
 from tests.engine.test_track_sequence import OPTS, make_recording
 

@@ -26,8 +26,8 @@ def child_main(job: dict, queue, cancel, result_path: str) -> None:
 def _fit_all(job: dict, queue, cancel) -> None:
     from handstudio.app.session import HeldSubject
     from handstudio.engine.core.cancel import Cancelled
-    from handstudio.engine.data.recording import Dataset
     from handstudio.engine.fit.dataset import fit_dataset
+    from handstudio.engine.formats.recording import Dataset
 
     def progress(step, total, info):
         d = dict(info)

@@ -4,11 +4,12 @@ A `SubjectEntry` is one subject: a name, a group, its frames (`FrameRef`s that l
 first use and then keep the engine Frame) and, once fitted, its engine FitResult. The
 dataset panel lists a `Session`'s subjects; the fit worker takes a subject's frames.
 
-Loading goes through engine.data.recording (recording folders, dataset folders, any single
-frame file) and engine.fit.result (fit result files); every reader raises
-HandStudioError naming the file, and a failed load leaves the session unchanged (each
-reader builds its entries first and only then are they added). `read_file(path)` says what
-a file is (by suffix, and an .npz by its kind tag) and reads it.
+Loading dispatches on the format table (engine.files.catalog: recording folders and
+RealSense files, subject and dataset folders, the public datasets, any single frame file,
+models, fit results, projects); every reader raises HandStudioError naming the file, and a
+failed load leaves the session unchanged (each reader builds its entries first and only
+then are they added). `read_file(path)` says what a file is (the table's row for it: by
+suffix, an .npz by its kind tag) and reads it.
 
 Projects (engine.files.project): `session_to_project` makes a Project of a session, the
 model, the pose shown and the fit panel's `FitChoices`; `session_from_project` gives back
@@ -36,10 +37,16 @@ from handstudio.engine.fit.schedules import WINDOW_FIT
 DEFAULT_DEPTH_OPTIONS = DepthOptions(max_points=1000)
 LOOSE_SUBJECT = "Opened files"
 LIVE_SUBJECT = "Live capture"
-CLOUD_SUFFIXES = (".ply", ".xyz", ".txt", ".csv", ".pts", ".npy", ".obj", ".pcd")
-DEPTH_SUFFIXES = (".png",)
-PROJECT_SUFFIX = ".hsproj"
-OPENED_SUFFIXES = (".npz", PROJECT_SUFFIX) + CLOUD_SUFFIXES + DEPTH_SUFFIXES
+# what read_file opens: the format table's kinds (a folder or a recording file opens as
+# subjects: entries_for_folder)
+OPENED_KINDS = ("project", "model", "result", "cloud", "depth")
+SUBJECT_KINDS = ("recording", "dataset")
+
+
+def format_table():
+    """The format table with every format registered (engine.files.catalog)."""
+    from handstudio.engine.files.catalog import TABLE
+    return TABLE
 
 
 class FrameRef:
@@ -115,7 +122,7 @@ class Session:
 
 def _absolute_ref(ref: str) -> str:
     """A frame reference with its file made absolute ("FILE.db3#i" keeps its "#i")."""
-    from handstudio.engine.data.rsbag import FRAME_SEP, SUFFIXES
+    from handstudio.engine.formats.rsbag import FRAME_SEP, SUFFIXES
     head, sep, tail = str(ref).rpartition(FRAME_SEP)
     if sep and Path(head).suffix.lower() in SUFFIXES and tail.isdigit():
         return f"{Path(head).resolve()}{FRAME_SEP}{tail}"
@@ -131,19 +138,17 @@ def _recording_refs(rec, options):
 
 def is_recording_file(path) -> bool:
     """A RealSense recording (.bag, .db3): opens as a subject, like a recording folder."""
-    from handstudio.engine.data.rsbag import is_realsense_file
-    return is_realsense_file(path)
+    from handstudio.engine.formats.recording import is_recording_file as is_file
+    return is_file(path)
 
 
 def opens_as_subjects(path) -> bool:
-    """Files that open like folders (entries_for_folder): RealSense recordings and public
-    datasets' annotation files (NYU joint_data.mat, MSRA joint.txt, ICVL labels, HANDS2017
-    annotations). A dataset's single frame file opens as one frame."""
-    from handstudio.engine.data.datasets import detect_format
+    """Files that open like folders (entries_for_folder): the table's recording files
+    (RealSense .bag/.db3) and public datasets' annotation files (NYU joint_data.mat, MSRA
+    joint.txt, ICVL labels, HANDS2017 annotations). A dataset's single frame file opens as
+    one frame."""
     p = Path(path)
-    if is_recording_file(p):
-        return True
-    return p.is_file() and p.suffix.lower() in (".mat", ".txt") and detect_format(p) is not None
+    return p.is_file() and format_table().find(p, SUBJECT_KINDS) is not None
 
 
 def entries_for_folder(path, options: DepthOptions | None = None) -> list:
@@ -151,21 +156,23 @@ def entries_for_folder(path, options: DepthOptions | None = None) -> list:
     subject), a dataset folder (one per subject), or a public dataset's file or folder
     (NYU, ICVL, MSRA15, HANDS2017: one per subject it names). HandStudioError (naming the
     path) if it is none of these."""
-    from handstudio.engine.data.datasets import detect_format, group_by_subject, open_dataset
-    from handstudio.engine.data.recording import (is_recording, open_recording, read_dataset,
-                                                  read_recording, read_subject)
+    from handstudio.engine.formats.datasets import group_by_subject
+    from handstudio.engine.formats.recording import (SUBJECT_NAME, is_recording, read_dataset,
+                                                     read_recording, read_subject)
 
+    table = format_table()
     options = options or DEFAULT_DEPTH_OPTIONS
     path = Path(path)
     if is_recording_file(path):
-        rec = open_recording(path)
+        rec = table.find(path, "recording").read(path)
         return [SubjectEntry(path.stem, _recording_refs(rec, options), rec.group, str(path))]
-    if not path.is_dir() and detect_format(path) is None:
+    public = table.find(path, "dataset")
+    if not path.is_dir() and public is None:
         raise HandStudioError(f"{path}: not a folder")
-    if not path.is_dir() or (not is_recording(path) and not (path / "subject.json").is_file()
-                             and detect_format(path)):
+    if not path.is_dir() or (not is_recording(path) and not (path / SUBJECT_NAME).is_file()
+                             and public is not None):
         out = []
-        for name, seqs in group_by_subject(open_dataset(path)):
+        for name, seqs in group_by_subject(public.read(path)):
             refs = []
             for seq in seqs:
                 for r in _recording_refs(seq, options):
@@ -177,7 +184,7 @@ def entries_for_folder(path, options: DepthOptions | None = None) -> list:
     if is_recording(path):
         rec = read_recording(path)
         return [SubjectEntry(path.name, _recording_refs(rec, options), rec.group, str(path))]
-    if (path / "subject.json").is_file():
+    if (path / SUBJECT_NAME).is_file():
         subjects = [read_subject(path)]
     else:
         subjects = read_dataset(path).subjects
@@ -196,7 +203,7 @@ def entries_for_folder(path, options: DepthOptions | None = None) -> list:
 
 def frame_ref_for_file(path, options: DepthOptions | None = None) -> FrameRef:
     """A FrameRef for one cloud or depth-image file, loaded now (so errors show now)."""
-    from handstudio.engine.data.recording import load_frame
+    from handstudio.engine.data.inputs import load_frame
 
     path = Path(path)
     frame = load_frame(path, options=options or DEFAULT_DEPTH_OPTIONS)
@@ -219,38 +226,36 @@ def entry_for_result(path) -> tuple:
 
 
 def read_file(path) -> tuple:
-    """(kind, what) for a file the window opens, by its suffix (an .npz by its kind tag):
-    ("model", HandModel), ("result", SubjectEntry), ("project", Project) or ("frame",
-    FrameRef) for a point cloud or depth image. HandStudioError naming the file when it
-    is missing, of a suffix HandStudio does not open, or unreadable."""
+    """(kind, what) for a file the window opens, by its row of the format table (its
+    suffix; an .npz by its kind tag): ("model", HandModel), ("result", SubjectEntry),
+    ("project", Project) or ("frame", FrameRef) for a point cloud or depth image.
+    HandStudioError naming the file when it is missing, of a suffix HandStudio does not
+    open, or unreadable."""
+    table = format_table()
     path = Path(path)
-    suffix = path.suffix.lower()
-    if suffix not in OPENED_SUFFIXES:
+    opened = table.suffixes(OPENED_KINDS)
+    if path.suffix.lower() not in opened:
         raise HandStudioError(f"{path}: HandStudio cannot open '{path.suffix}' files "
-                              f"(it opens: {', '.join(sorted(set(OPENED_SUFFIXES)))} and folders)")
+                              f"(it opens: {', '.join(sorted(set(opened)))} and folders)")
     if not path.exists():
         raise HandStudioError(f"{path}: no such file")
     from handstudio.engine.core import guard
 
     guard.regular_file(path, "file HandStudio opens")
-    if suffix == PROJECT_SUFFIX:
-        from handstudio.engine.files.project import load_project
-
-        return "project", load_project(path)
-    if suffix == ".npz":
-        kind = _npz_kind(path)
-        if kind == "handstudio-model":
-            from handstudio.engine.model.hand_model import load_model
-
-            return "model", load_model(path)
-        if kind == "handstudio-fit":
-            return "result", entry_for_result(path)[0]
+    if path.suffix.lower() == ".npz":
+        _npz_kind(path)                  # an archive that does not open says so
+    row = table.find(path, OPENED_KINDS)
+    if row.kind in ("project", "model"):
+        return row.kind, row.read(path)
+    if row.kind == "result":
+        return "result", entry_for_result(path)[0]
     return "frame", frame_ref_for_file(path)
 
 
 def _npz_kind(path: Path) -> str:
     """The kind tag of an .npz ("" when it has none: a point cloud), read through
-    engine.core.guard (a FIFO or device is refused; only the tag is read)."""
+    engine.core.guard (a FIFO or device is refused; only the tag is read); HandStudioError
+    naming the file when it is no readable archive."""
     from handstudio.engine.core import guard
     from handstudio.engine.core.npz import open_npz
 
@@ -323,7 +328,7 @@ def session_to_project(session: Session, model, theta, beta, choices: FitChoices
 
 def _project_frame_ref(fe) -> FrameRef:
     if fe.path is not None:
-        from handstudio.engine.data.recording import load_frame
+        from handstudio.engine.data.inputs import load_frame
 
         return FrameRef(Path(fe.path).name, path=fe.path,
                         loader=lambda p=fe.path: load_frame(p, options=DEFAULT_DEPTH_OPTIONS))
@@ -430,9 +435,9 @@ def common_folder(paths):
 
 
 def held_dataset(entries):
-    """An engine.data.recording.Dataset of SubjectEntries (each one's frames loaded here:
+    """An engine.formats.recording.Dataset of SubjectEntries (each one's frames loaded here:
     HandStudioError from a frame that does not load), its path their common folder."""
-    from handstudio.engine.data.recording import Dataset
+    from handstudio.engine.formats.recording import Dataset
 
     subjects = tuple(HeldSubject(e.name, e.path, tuple(r.load() for r in e.frames))
                      for e in entries)

@@ -51,3 +51,22 @@ def check_finite(args, names, positive=(), nonnegative=()) -> None:
             raise HandStudioError(f"{flag} must be positive, got {v:g}")
         if name in nonnegative and v < 0:
             raise HandStudioError(f"{flag} must be at least 0, got {v:g}")
+
+
+class TableNames:
+    """argparse `choices` that are the names of the format table's rows of `kinds`
+    (engine.files.catalog), looked up when first asked: building the parser does not
+    import the table (give the argument a metavar, so its help does not list them)."""
+
+    def __init__(self, *kinds):
+        self.kinds = kinds
+
+    def names(self) -> tuple:
+        from handstudio.engine.files.catalog import TABLE
+        return TABLE.names(self.kinds)
+
+    def __contains__(self, name) -> bool:
+        return name in self.names()
+
+    def __iter__(self):
+        return iter(self.names())

@@ -63,8 +63,6 @@ def run(args) -> int:
     from handstudio.engine.core.cancel import Cancelled, CancelToken
     from handstudio.engine.core.errors import HandStudioError
     from handstudio.engine.core.folder_lock import folder_lock
-    from handstudio.engine.data.datasets import open_dataset
-    from handstudio.engine.data.inputs import parse_frame_selection
     from handstudio.engine.evaluate.joints import (
         ARRAYS,
         FIGURE,
@@ -74,6 +72,8 @@ def run(args) -> int:
         save_joint_evaluation,
     )
     from handstudio.engine.evaluate.protocol import UNITS, check_report_folder
+    from handstudio.engine.formats.datasets import open_dataset
+    from handstudio.engine.formats.sequence import parse_frame_selection
     from handstudio.engine.model.store import default_model, load_any_model
     from handstudio.engine.model.template import mirror_model
 

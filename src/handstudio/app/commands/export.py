@@ -1,14 +1,16 @@
 """`handstudio export INPUT --format glb|obj|ply|json|csv|model --out FILE`: write a fitted
 hand, a posed mesh, the fitted parameters or the model from a fit result or a project;
 from a pose sequence (POSES.npz, `handstudio track`): glb = the personalised hand with the
-tracked poses as a glTF animation (engine.files.animation), csv = the poses per frame."""
+tracked poses as a glTF animation (engine.files.animation), csv = the poses per frame.
+The formats are the format table's (engine.files.catalog): kind "export" from a fit,
+"poses-export" from a pose sequence."""
 from __future__ import annotations
 
 from pathlib import Path
 
-FORMATS = ("glb", "obj", "ply", "json", "csv", "model")
-_SUFFIX_FORMAT = {".glb": "glb", ".obj": "obj", ".ply": "ply", ".json": "json", ".csv": "csv",
-                  ".npz": "model"}
+from handstudio.app.commands import TableNames
+
+FORMATS = TableNames("export")
 
 
 def add_parser(subparsers) -> None:
@@ -26,8 +28,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("input", metavar="PROJECT_OR_RESULT",
                    help="fit result (.npz), project (.hsproj), model file, or a pose sequence "
                         "(POSES.npz from `handstudio track`: --format glb or csv)")
-    p.add_argument("--format", choices=FORMATS,
-                   help="output format (default: from the --out suffix: .glb .obj .ply .json .csv, .npz = model)")
+    p.add_argument("--format", choices=FORMATS, metavar="FORMAT",
+                   help="output format: glb, obj, ply, json, csv or model (default: from the --out "
+                        "suffix: .glb .obj .ply .json .csv, .npz = model)")
     p.add_argument("--out", required=True, metavar="FILE", help="file to write")
     p.add_argument("--frame", type=int, default=0, metavar="I",
                    help="frame whose fitted pose glb/obj/ply show (default 0)")
@@ -70,32 +73,29 @@ def _check_out(out: Path, inp: Path, mkdir: bool) -> None:
         raise HandStudioError(f"{out}: {parent} is not a folder")
 
 
-POSE_FORMATS = ("glb", "csv")
-
-
 def run_poses(args, out: Path, inp: Path, fmt: str) -> int:
     """A pose sequence (POSES.npz): glb = the animated hand, csv = the poses per frame."""
     from handstudio.engine.core.errors import HandStudioError
-    from handstudio.engine.files.animation import load_poses, write_animated_glb, write_poses_csv
+    from handstudio.engine.files.catalog import TABLE
 
-    if fmt not in POSE_FORMATS:
-        raise HandStudioError(f"{inp}: a pose sequence exports as {' or '.join(POSE_FORMATS)}, "
-                              f"not {fmt}")
+    row = TABLE.named(fmt, "poses-export")
+    if row is None:
+        raise HandStudioError(f"{inp}: a pose sequence exports as "
+                              f"{' or '.join(TABLE.names('poses-export'))}, not {fmt}")
     for flag, given in (("--frame", args.frame != 0), ("--rest", args.rest),
                         ("--pose-as", args.pose_as != "animation"), ("--subject", args.subject)):
         if given:
             raise HandStudioError(f"{flag} is not for a pose sequence (it exports every "
                                   f"tracked frame)")
-    seq = load_poses(inp)
+    seq = TABLE.named("poses", "poses").read(inp)
     if seq.n_frames == 0:
         raise HandStudioError(f"{inp}: the pose sequence has no tracked frames")
     _check_out(out, inp, args.mkdir)
+    row.write(out, seq, args.level)
     if fmt == "glb":
-        write_animated_glb(out, seq, args.level)
         span = float(seq.timestamps[-1] - seq.timestamps[0])
         print(f"wrote the animated hand: {seq.n_frames} keys over {span:.2f} s: {out}")
     else:
-        write_poses_csv(out, seq)
         print(f"wrote the poses of {seq.n_frames} frames: {out}")
     return 0
 
@@ -118,19 +118,20 @@ def run(args) -> int:
 
 def _run(args) -> int:
     from handstudio.engine.core.errors import HandStudioError
-    from handstudio.engine.files.animation import is_pose_file
+    from handstudio.engine.files.catalog import TABLE
     from handstudio.engine.files.export import MAX_LEVEL, export, load_export_source
 
     out, inp = Path(args.out), Path(args.input)
     if out.is_dir():
         raise HandStudioError(f"{out}: is a folder; --out must name a file")
-    fmt = args.format or _SUFFIX_FORMAT.get(out.suffix.lower())
+    by_suffix = TABLE.find(out, "export", write=True)
+    fmt = args.format or (by_suffix.name if by_suffix is not None else None)
     if fmt is None:
         raise HandStudioError(f"{out}: cannot tell the format from the suffix {out.suffix!r}; "
-                              f"give --format ({', '.join(FORMATS)})")
+                              f"give --format ({', '.join(TABLE.names('export'))})")
     if not 0 <= args.level <= MAX_LEVEL:
         raise HandStudioError(f"--level must be in 0..{MAX_LEVEL}, got {args.level}")
-    if is_pose_file(inp):
+    if TABLE.find(inp, "poses") is not None:                 # a pose sequence (its kind tag)
         return run_poses(args, out, inp, fmt)
     src = load_export_source(inp, subject=args.subject, allow_outside=True if args.allow_outside else None)
     if fmt in ("glb", "obj", "ply") and not args.rest and src.n_frames == 0:

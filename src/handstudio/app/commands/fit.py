@@ -183,8 +183,9 @@ def run(args) -> int:
     from handstudio.engine.core.errors import HandStudioError
     from handstudio.engine.data.depth import DepthOptions
     from handstudio.engine.data.frame import limit_points
-    from handstudio.engine.data.inputs import is_dataset_folder, load_frames
+    from handstudio.engine.data.inputs import load_frames
     from handstudio.engine.fit.plausibility import SIDE_CHECK_ABOVE_MM, assess_fit
+    from handstudio.engine.formats.recording import is_dataset_folder
 
     check_finite(args, ("depth_unit",), positive=("depth_unit",))
     if len(args.frames) == 1 and is_dataset_folder(args.frames[0]):
@@ -213,7 +214,7 @@ def run(args) -> int:
     cam = _camera(args)
     say = (lambda text: None) if args.quiet else (lambda text: print(text, file=sys.stderr,
                                                                       flush=True))
-    from handstudio.engine.data.inputs import parse_frame_selection
+    from handstudio.engine.formats.sequence import parse_frame_selection
     if args.every is not None and args.select:
         raise HandStudioError("give either --frames or --every, not both")
     if args.every is not None and args.every < 1:

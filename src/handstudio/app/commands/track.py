@@ -114,10 +114,10 @@ def run(args) -> int:
     from handstudio.engine.core.cancel import CancelToken
     from handstudio.engine.core.errors import HandStudioError
     from handstudio.engine.data.depth import DepthOptions
-    from handstudio.engine.data.inputs import parse_frame_selection, select_indices
-    from handstudio.engine.data.recording import is_recording_path, open_recording
     from handstudio.engine.files.animation import save_poses
     from handstudio.engine.fit.tracking import TRACK_POINTS, track_recording
+    from handstudio.engine.formats.recording import is_recording_path, open_recording
+    from handstudio.engine.formats.sequence import parse_frame_selection, select_indices
     from handstudio.engine.model.store import default_model, load_any_model
     from handstudio.engine.model.template import mirror_model
 

@@ -62,9 +62,9 @@ def run(args) -> int:
     from handstudio.engine.core.errors import HandStudioError
     from handstudio.engine.data.depth import DepthOptions
     from handstudio.engine.data.frame import limit_points
-    from handstudio.engine.data.recording import read_dataset
     from handstudio.engine.fit.schedules import algorithm1
     from handstudio.engine.fit.subject import default_options
+    from handstudio.engine.formats.recording import read_dataset
     from handstudio.engine.learn.trainer import TrainOptions
     from handstudio.engine.learn.training import train_model
     from handstudio.engine.model.hand_model import save_model

@@ -1,5 +1,5 @@
-"""Files: open (by suffix, app.session.read_file; folders as recordings, datasets or
-evaluation reports), projects (save, save as, autosave, recovery; the conversion is
+"""Files: open (by the format table, app.session.read_file; folders as recordings, datasets
+or evaluation reports), projects (save, save as, autosave, recovery; the conversion is
 app.session's), recent files (QSettings), export (engine.files.export) and the
 unsaved-changes question. Every failure shows a message naming the file and changes
 nothing."""
@@ -12,22 +12,41 @@ from PySide6 import QtCore, QtWidgets
 from handstudio.app import session as sess
 from handstudio.app.settings import settings
 from handstudio.engine.core.errors import HandStudioError
+from handstudio.engine.files.project import SUFFIX as PROJECT_SUFFIX
 
 MAX_RECENT = 10
 AUTOSAVE_MS = 60_000       # a saved project with unsaved changes is autosaved this often
-OPEN_FILTER = ("HandStudio files (*.hsproj *.npz *.png *.bag *.db3 "
-               + " ".join(f"*{s}" for s in sess.CLOUD_SUFFIXES) + ");;"
-               "RealSense recordings (*.bag *.db3);;"
-               "Dataset annotations (joint_data.mat joint.txt labels.txt test_seq_*.txt "
-               "*Annotation*.txt);;"
-               "HandStudio project (*.hsproj);;"
-               "HandStudio model or fit result (*.npz);;"
-               "Point clouds (" + " ".join(f"*{s}" for s in sess.CLOUD_SUFFIXES + (".npz",))
-               + ");;Depth images (*.png *.npy)")
-EXPORT_FILTER = ("Rigged hand glTF (*.glb);;Posed mesh OBJ (*.obj);;Posed mesh PLY (*.ply);;"
-                 "Parameters JSON (*.json);;Parameters CSV (*.csv);;Model file (*.npz)")
-EXPORT_FORMATS = {".glb": "glb", ".obj": "obj", ".ply": "ply", ".json": "json", ".csv": "csv",
-                  ".npz": "model"}
+
+
+def _filter(title: str, patterns) -> str:
+    return f"{title} ({' '.join(patterns)})"
+
+
+def open_filter() -> str:
+    """The open dialog's filters, from the format table (what app.session.read_file opens,
+    RealSense files and the public datasets' annotation files)."""
+    t = sess.format_table()
+    recordings = tuple(f"*{x}" for x in t.suffixes("recording"))      # .bag, .db3
+    datasets = tuple(q for r in t.rows("dataset") for q in r.patterns)
+    return ";;".join([
+        _filter("HandStudio files", dict.fromkeys(t.patterns(sess.OPENED_KINDS) + recordings)),
+        _filter("RealSense recordings", recordings),
+        _filter("Dataset annotations", datasets),
+        _filter("HandStudio project", t.patterns("project")),
+        _filter("HandStudio model or fit result", t.patterns(("model", "result"))),
+        _filter("Point clouds", t.patterns("cloud")),
+        _filter("Depth images", t.patterns("depth"))])
+
+
+def export_formats() -> dict:
+    """{suffix: export format name} of the format table's exports (engine.files.export)."""
+    return {s: r.name for r in sess.format_table().rows("export") for s in r.suffixes}
+
+
+def export_filter() -> str:
+    """The export dialog's filters: one per export of the format table."""
+    return ";;".join(_filter(r.title, [f"*{x}" for x in r.suffixes])
+                     for r in sess.format_table().rows("export"))
 
 
 class FilesController(QtCore.QObject):
@@ -90,7 +109,7 @@ class FilesController(QtCore.QObject):
     # ---- opening ---------------------------------------------------------------------
     def open_dialog(self) -> None:
         path, _ = QtWidgets.QFileDialog.getOpenFileName(self.parent_widget, "Open",
-                                                        self.last_dir(), OPEN_FILTER)
+                                                        self.last_dir(), open_filter())
         if path:
             self.open_path(path)
 
@@ -132,7 +151,7 @@ class FilesController(QtCore.QObject):
             else:
                 self.dataset.add_file_frame(what)
         except HandStudioError as exc:
-            if not (path.suffix.lower() == sess.PROJECT_SUFFIX and self._recover(path, exc)):
+            if not (path.suffix.lower() == PROJECT_SUFFIX and self._recover(path, exc)):
                 self.warn("Could not open file", str(exc))
                 return False
         self.add_recent(path)
@@ -316,8 +335,8 @@ class FilesController(QtCore.QObject):
             self.parent_widget, "Save project", start, "HandStudio project (*.hsproj)")
         if not path:
             return False
-        if not path.endswith(sess.PROJECT_SUFFIX):
-            path += sess.PROJECT_SUFFIX
+        if not path.endswith(PROJECT_SUFFIX):
+            path += PROJECT_SUFFIX
         return self.save_to(path)
 
     def save_to(self, path) -> bool:
@@ -383,7 +402,7 @@ class FilesController(QtCore.QObject):
         from handstudio.engine.files.export import export
 
         path = Path(path)
-        fmt = fmt or EXPORT_FORMATS.get(path.suffix.lower())
+        fmt = fmt or export_formats().get(path.suffix.lower())
         sel = self.state.selection
         if frame is None:
             frame = sel[1] if sel is not None and sel[1] >= 0 else 0
@@ -400,7 +419,7 @@ class FilesController(QtCore.QObject):
     def export_dialog(self) -> None:
         path, _ = QtWidgets.QFileDialog.getSaveFileName(
             self.parent_widget, "Export", str(Path(self.last_dir()) / "hand.glb"),
-            EXPORT_FILTER)
+            export_filter())
         if path:
             self.export_to(path)
 

@@ -64,7 +64,7 @@ def make_source(key: str, path=None, parent=None, serial=None, in_process=None):
             raise HandStudioError(missing)
         spec, name = SourceSpec("realsense", {"serial": serial}), "realsense"
     elif key == "replay":
-        from handstudio.engine.data.recording import open_recording
+        from handstudio.engine.formats.recording import open_recording
 
         if path is None:
             path, _ = QtWidgets.QFileDialog.getOpenFileName(parent, "Recording to replay", "",

@@ -117,3 +117,19 @@ def check_kind(z, want: str, where) -> int:
             raise HandStudioError(f"{where}: format_version must be an integer, got {v!r}")
         version = v
     return version
+
+
+def kind_tag(path) -> str | None:
+    """The kind tag of a HandStudio .npz ("handstudio-model", "handstudio-fit", ...; "" for
+    an archive without one, e.g. a point cloud), or None when `path` is no readable zip
+    archive. Reads the tag alone, through guard (a FIFO or device is never opened for
+    reading); never raises (the format table's detection)."""
+    try:
+        if not guard.is_zip(path):
+            return None
+        with guard.NpzArchive(path, guard.Limits(guard.PROJECT_LIMITS.max_file, 1 << 20,
+                                                 1 << 40, 1 << 42), "HandStudio file",
+                              strict_names=False) as z:
+            return z.string("kind", 4096, "kind tag") if "kind" in z else ""
+    except HandStudioError:
+        return None

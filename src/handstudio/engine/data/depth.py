@@ -1,5 +1,6 @@
-"""From a depth image to a hand: loading, back-projection, flying-pixel removal, hand
-segmentation, subsampling to a point budget, and normals from the depth image.
+"""From a depth image to a hand: depth counts to metres, back-projection, flying-pixel
+removal, hand segmentation, subsampling to a point budget, and normals from the depth
+image. (Depth image files, 16-bit PNG and NPY: engine.formats.depth_image.)
 
 Everything is vectorised over pixels; the only full-image work is a handful of
 elementwise operations and one connected-component labelling (scipy.ndimage.label; the
@@ -34,61 +35,24 @@ Pipeline of `depth_to_frame(depth_m, camera, options)`:
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from pathlib import Path
 
 import numpy as np
 from scipy import ndimage
 
-from handstudio.engine.core import guard
 from handstudio.engine.core.errors import HandStudioError
-from handstudio.engine.data.camera import PRESETS, Camera
+from handstudio.engine.data.camera import Camera
 from handstudio.engine.data.frame import Frame
 
 PLAUSIBLE_DEPTH_M = (0.05, 12.0)   # median valid depth outside this: wrong depth unit
 
 
 # ---------------------------------------------------------------------------------------
-# loading
+# depth counts
 # ---------------------------------------------------------------------------------------
-def load_depth_image(path, camera: Camera | None = None, depth_unit_m: float | None = None) -> np.ndarray:
-    """Read a depth image and convert it to metres.
-
-    path         : a 16-bit PNG (pixel value = depth in camera units, 0 = no reading) or an
-                   NPY holding a 2-D integer or float array in the same units (NaN = no
-                   reading).
-    camera       : its size must match the image; its depth_unit_m converts counts to
-                   metres. None: the Kinect v2 preset if the image is 512 x 424, else error.
-    depth_unit_m : overrides camera.depth_unit_m (e.g. 1.0 for an NPY already in metres).
-    Returns (H, W) float32 metres, 0 where there is no reading.
-    Raises HandStudioError naming the file for unreadable, empty, non-2-D, negative,
-    wrong-size or implausibly scaled images.
-    """
-    path = Path(path)
-    with guard.memory_guard(path):
-        raw = _read_raw_depth(path, None if camera is None else camera.shape)
-        return _depth_from_raw(raw, path, camera, depth_unit_m)
-
-
-def _depth_from_raw(raw, path, camera, depth_unit_m):
-    if raw.ndim != 2 or raw.size == 0:
-        raise HandStudioError(f"{path}: a depth image must be a non-empty 2-D array, got shape {raw.shape}")
-    if camera is None:
-        if raw.shape == PRESETS["kinect2"].shape:
-            camera = PRESETS["kinect2"]
-        else:
-            raise HandStudioError(
-                f"{path}: image is {raw.shape[1]} x {raw.shape[0]}; give the camera intrinsics "
-                "(a preset or fx,fy,cx,cy) for anything but a 512 x 424 Kinect v2 frame")
-    if raw.shape != camera.shape:
-        raise HandStudioError(
-            f"{path}: image is {raw.shape[1]} x {raw.shape[0]} pixels but camera {camera.name} is "
-            f"{camera.width} x {camera.height}")
-    unit = camera.depth_unit_m if depth_unit_m is None else float(depth_unit_m)
-    return depth_counts_to_metres(raw, unit, where=str(path))
-
-
 def depth_counts_to_metres(raw: np.ndarray, unit_m: float, where: str = "depth image") -> np.ndarray:
-    """(H, W) counts -> (H, W) float32 metres with the plausibility checks of load_depth_image."""
+    """(H, W) counts -> (H, W) float32 metres, checked: integer or float counts, finite
+    (NaN: no reading), non-negative, and a median depth that is plausible for the unit
+    (engine.formats.depth_image.load_depth_image reads files through this)."""
     if not (np.issubdtype(raw.dtype, np.integer) or np.issubdtype(raw.dtype, np.floating)) \
             or raw.dtype == np.bool_:
         raise HandStudioError(f"{where}: depth must be integer or float, got dtype {raw.dtype}")
@@ -123,102 +87,6 @@ def depth_counts_to_metres(raw: np.ndarray, unit_m: float, where: str = "depth i
             f"{where}: median depth {med:.4g} m is implausibly large for a depth unit of {unit_m:g} m per "
             "count; is the image stored in finer units (e.g. 0.125 mm or 0.1 mm) than the depth unit given?")
     return z
-
-
-MAX_DEPTH_SIDE = 16384          # as Camera: width and height in 1..16384
-
-
-def _read_raw_depth(path: Path, shape=None) -> np.ndarray:
-    """The stored counts of a depth image; `shape` (H, W), if known, is checked from the
-    file's header before its pixels are read."""
-    st = guard.regular_file(path, "depth image")
-    if st.st_size == 0:
-        raise HandStudioError(f"{path}: file is empty")
-    if st.st_size > guard.MAX_DEPTH_BYTES:
-        raise HandStudioError(f"{path}: is {st.st_size >> 20} MiB; a depth image over "
-                              f"{guard.MAX_DEPTH_BYTES >> 20} MiB is not read")
-    suffix = path.suffix.lower()
-    if suffix == ".npy":
-        hshape, dtype = guard.npy_info(path, guard.MAX_DEPTH_BYTES)
-        if len(hshape) != 2 or 0 in hshape:
-            raise HandStudioError(f"{path}: a depth image must be a non-empty 2-D array, got shape {hshape}")
-        _check_depth_shape(hshape, shape, path)
-        if dtype.kind not in "iuf":
-            raise HandStudioError(f"{path}: depth must be integer or float, got dtype {dtype}")
-        return guard.read_npy(path, guard.MAX_DEPTH_BYTES, "depth image")
-    if suffix == ".png":
-        return read_png16(path, shape)
-    raise HandStudioError(f"{path}: unsupported depth image type {suffix!r} (use a 16-bit .png or .npy)")
-
-
-def _check_depth_shape(hshape, shape, path):
-    h, w = hshape
-    if not (1 <= h <= MAX_DEPTH_SIDE and 1 <= w <= MAX_DEPTH_SIDE):
-        raise HandStudioError(f"{path}: image is {w} x {h} pixels; a depth image is at most "
-                              f"{MAX_DEPTH_SIDE} pixels a side")
-    if shape is not None and tuple(hshape) != tuple(shape):
-        raise HandStudioError(f"{path}: image is {w} x {h} pixels but the camera is "
-                              f"{shape[1]} x {shape[0]}")
-
-
-def png_size(path):
-    """(H, W) of a PNG from its header (reads no pixels)."""
-    from PIL import Image
-    path = Path(path)
-    fh, _ = guard.open_regular(path, "depth image", guard.MAX_DEPTH_BYTES)
-    try:
-        with fh, Image.open(fh) as im:
-            if im.format != "PNG":
-                raise HandStudioError(f"{path}: not a PNG file (format {im.format})")
-            return (im.size[1], im.size[0])
-    except HandStudioError:
-        raise
-    except Exception as e:  # noqa: BLE001 - Pillow raises many types on corrupt files
-        raise HandStudioError(f"{path}: not a readable PNG image ({type(e).__name__}: {e})") from None
-
-
-def read_png16(path, shape=None) -> np.ndarray:
-    """A single-channel 16-bit PNG as an (H, W) uint16 array (Pillow). Its size, from the
-    header, is checked (against `shape` (H, W) if given) before the pixels are decoded."""
-    from PIL import Image
-    path = Path(path)
-    fh, _ = guard.open_regular(path, "depth image", guard.MAX_DEPTH_BYTES)
-    try:
-        with fh, guard.memory_guard(path), Image.open(fh) as im:
-            if im.format != "PNG":
-                raise HandStudioError(f"{path}: not a PNG file (format {im.format})")
-            _check_depth_shape((im.size[1], im.size[0]), shape, path)
-            mode = im.mode
-            if mode in ("I;16", "I;16B", "I;16L", "I"):
-                im.load()
-                a = np.array(im)
-            else:
-                raise HandStudioError(
-                    f"{path}: PNG mode {mode!r} is not a 16-bit single-channel depth image")
-    except HandStudioError:
-        raise
-    except Exception as e:  # noqa: BLE001 - Pillow raises many types on corrupt files
-        raise HandStudioError(f"{path}: not a readable PNG image ({type(e).__name__}: {e})") from None
-    if a.ndim != 2:
-        raise HandStudioError(f"{path}: expected a single-channel image, got shape {a.shape}")
-    if a.dtype != np.uint16:
-        if a.size and (a.min() < 0 or a.max() > 65535):
-            raise HandStudioError(f"{path}: pixel values outside the 16-bit range")
-        a = a.astype(np.uint16)
-    return a
-
-
-def save_depth_png(path, depth_m: np.ndarray, depth_unit_m: float) -> None:
-    """Write (H, W) metres as a 16-bit PNG of counts (depth / depth_unit_m, 0 = no reading)."""
-    from PIL import Image
-    z = np.asarray(depth_m, dtype=np.float64)
-    z = np.where(np.isfinite(z) & (z > 0), z, 0.0)
-    counts = np.rint(z / depth_unit_m)
-    if counts.max(initial=0) > 65535:
-        raise HandStudioError(f"{path}: depth {float(z.max()):.3f} m does not fit 16 bits at {depth_unit_m} m per count")
-    from handstudio.engine.core.atomic_file import atomic_write
-    im = Image.fromarray(counts.astype(np.uint16))
-    atomic_write(Path(path), lambda fh: im.save(fh, format="PNG"))
 
 
 # ---------------------------------------------------------------------------------------
@@ -307,7 +175,7 @@ def _check_depth(depth_m, camera, where):
         raise HandStudioError(f"{where}: depth image has shape {z.shape}, camera {camera.name} expects {camera.shape}")
     if not np.issubdtype(z.dtype, np.floating):
         raise HandStudioError(f"{where}: depth must be float metres, got {z.dtype} "
-                              "(convert counts with load_depth_image or depth_counts_to_metres)")
+                              "(convert counts with depth_counts_to_metres)")
     return z.astype(np.float32, copy=False)
 
 

@@ -1,59 +1,50 @@
-"""Turn what a user names on the command line into engine Frames.
+"""Turn what a user names on the command line (and a project's frame references) into
+engine Frames, dispatching on the format table (engine.formats.table).
 
-A path may be a recording folder (camera.json), a RealSense recording (.bag, .db3), a
-public dataset's file or folder (NYU, ICVL, MSRA15, HANDS2017; engine.data.datasets), a
-depth image (16-bit PNG, or a 2-D NPY), or a point cloud (any format
-engine.data.pointclouds reads; an NPY of shape (N, 3) or (N, 6)). `--frames` picks frames
-of each recording (parse_frame_selection: START:STOP:STEP or indices).
+A path may be a recording (kind "recording": a folder with camera.json, a RealSense .bag or
+.db3), a public dataset's file or folder (kind "dataset": NYU, ICVL, MSRA15, HANDS2017), a
+frame file of one (kind "frame"), a depth image (kind "depth": a 16-bit PNG, or a 2-D NPY),
+or a point cloud (kind "cloud": any format engine.formats.clouds.load_points reads; an NPY
+of shape (N, 3) or (N, 6)). `--frames` picks frames of each recording
+(engine.formats.sequence.parse_frame_selection: START:STOP:STEP or indices).
 Depth images need a camera: `--camera PRESET` or `--intrinsics fx,fy,cx,cy` with
 `--depth-unit MM_PER_UNIT`; a recording folder carries its own, and so does a frame file
 named inside one (unless a camera is given). A subject folder (subject.json and/or
 recording sub-folders) gives its recordings' frames; a dataset folder is refused here (a
 fit is of one subject; engine.fit.dataset fits a dataset subject by subject, and
-is_dataset_folder tells the command line which it was given).
+engine.formats.recording.is_dataset_folder tells the command line which it was given).
+
+    load_frames(paths, camera, options, select, format, units)   the command line's FRAMES
+    load_frame(ref, camera, options, units)                      one file, or "FILE.db3#i"
 """
 from __future__ import annotations
 
 from dataclasses import replace
 from pathlib import Path
 
-
 from handstudio.engine.core import guard
 from handstudio.engine.core.errors import HandStudioError
-from handstudio.engine.data.camera import Camera
-from handstudio.engine.data.depth import DepthOptions, depth_to_frame, load_depth_image
-from handstudio.engine.data.pointclouds import load_points
-from handstudio.engine.data.recording import (SUBJECT_NAME, is_recording, natural_key,
-                                              open_recording, read_recording, read_subject)
+from handstudio.engine.data.camera import PRESETS, Camera
+from handstudio.engine.data.depth import DepthOptions, depth_to_frame
+from handstudio.engine.data.frame import Frame
+from handstudio.engine.formats.clouds import load_points
+from handstudio.engine.formats.datasets import format_name, group_by_subject, open_dataset
+from handstudio.engine.formats.depth_image import load_depth_image, png_size
+from handstudio.engine.formats.recording import (META_NAME, is_recording, is_subject_folder,
+                                                 read_recording, read_subject)
+from handstudio.engine.formats.rsbag import frame_in_recording
+from handstudio.engine.formats.sequence import natural_key, select_indices
+from handstudio.engine.formats.table import TABLE
 
 
 def _is_depth_file(path: Path) -> bool:
-    if path.suffix.lower() == ".png":
-        return True
-    if path.suffix.lower() == ".npy":
-        try:
-            shape, _ = guard.npy_info(path)
-        except HandStudioError:
-            return False  # let the cloud loader report what is wrong
-        return len(shape) == 2 and shape[1] not in (3, 6)
-    return False
+    return TABLE.find(path, "depth") is not None
 
 
-def _is_subject(folder: Path) -> bool:
-    return (folder / SUBJECT_NAME).is_file() or any(
-        q.is_dir() and is_recording(q) for q in folder.iterdir())
-
-
-def is_dataset_folder(path) -> bool:
-    """True for a dataset folder: not a recording or a subject itself, with sub-folders
-    that are subjects or recordings (what `handstudio fit DATASET` fits subject by subject)."""
-    folder = Path(path)
-    if not folder.is_dir() or is_recording(folder) or (folder / SUBJECT_NAME).is_file():
-        return False
-    subs = [q for q in folder.iterdir() if q.is_dir() and not q.name.startswith(".")]
-    if any(is_recording(q) for q in subs):
-        return False                      # a subject folder (its recordings)
-    return any(_is_subject(q) for q in subs)
+def _dataset_frame(path, options) -> Frame | None:
+    """The Frame of a public dataset's frame file (kind "frame": its camera), else None."""
+    row = TABLE.find(path, "frame")
+    return None if row is None else row.read(path, options)
 
 
 def _subject_recordings(folder: Path) -> list:
@@ -61,9 +52,9 @@ def _subject_recordings(folder: Path) -> list:
     if it is not one; a dataset folder (sub-folders that are subjects) is refused."""
     subs = sorted((q for q in folder.iterdir() if q.is_dir() and not q.name.startswith(".")),
                   key=lambda q: natural_key(q.name))
-    if (folder / SUBJECT_NAME).is_file() or any(is_recording(q) for q in subs):
+    if is_subject_folder(folder):
         return list(read_subject(folder).recordings)
-    subjects = [q.name for q in subs if _is_subject(q) or is_recording(q)]
+    subjects = [q.name for q in subs if is_subject_folder(q) or is_recording(q)]
     if subjects:
         raise HandStudioError(
             f"{folder}: a dataset folder ({len(subjects)} subjects): fit it on its own "
@@ -90,56 +81,13 @@ def _in_recording(path: Path):
     return None, -1
 
 
-def parse_frame_selection(text) -> object:
-    """`--frames` text -> a slice or a list of indices: "0:300:10", "::5", "7", "1,4,9".
-    None/"" -> None (every frame)."""
-    if text is None or (isinstance(text, str) and not text.strip()):
-        return None
-    t = str(text).strip()
-    try:
-        if ":" in t:
-            parts = t.split(":")
-            if len(parts) > 3:
-                raise ValueError
-            nums = [int(x) if x.strip() else None for x in parts] + [None] * (3 - len(parts))
-            if nums[2] is not None and nums[2] <= 0:
-                raise HandStudioError(f"--frames {text!r}: the step must be positive")
-            if any(n is not None and n < 0 for n in nums[:2]):
-                raise HandStudioError(f"--frames {text!r}: start and stop count from 0")
-            return slice(*nums)
-        out = [int(x) for x in t.split(",") if x.strip()]
-    except ValueError:
-        raise HandStudioError(f"--frames {text!r}: expected START:STOP:STEP (e.g. 0:300:10, ::5) or "
-                              f"indices 1,4,9") from None
-    if not out or min(out) < 0:
-        raise HandStudioError(f"--frames {text!r}: indices count from 0")
-    return out
-
-
-def select_indices(n: int, select, where: str = "recording") -> list:
-    """The frame indices of `select` (None, a slice or a list) among n frames."""
-    if select is None:
-        return list(range(n))
-    if isinstance(select, slice):
-        idx = list(range(n))[select]
-    else:
-        idx = [int(i) for i in select]
-        bad = [i for i in idx if not 0 <= i < n]
-        if bad:
-            raise HandStudioError(f"{where}: has {n} frames, no frame {bad[0]}")
-    if not idx:
-        raise HandStudioError(f"{where}: the frame selection picks none of its {n} frames")
-    return idx
-
-
 def _select(rec, select):
     return rec if select is None else rec.subset(select_indices(len(rec), select, str(rec.path)))
 
 
 def _dataset_frames(p: Path, fmt, options, select, nyu_center="matlab") -> list:
     """Frames of a public dataset file or folder (one subject only: a fit is of one); only
-    the selected frames are read (engine.data.datasets.open_dataset)."""
-    from handstudio.engine.data.datasets import group_by_subject, open_dataset
+    the selected frames are read (engine.formats.datasets.open_dataset)."""
     seqs = open_dataset(p, fmt, select=select, nyu_center=nyu_center)
     subjects = group_by_subject(seqs)
     if len(subjects) > 1 and any(s.subject for s in seqs):
@@ -159,31 +107,30 @@ def load_frames(paths, camera: Camera | None = None, options: DepthOptions | Non
     order).
 
     paths  : point clouds, depth images, recording folders, RealSense .bag/.db3 files,
-             subject folders, public dataset files or folders (engine.data.datasets)
-    select : None, a slice or indices (parse_frame_selection): which frames of each
-             recording or dataset sequence (and of each folder of loose files) to use
+             subject folders, public dataset files or folders (engine.formats.datasets)
+    select : None, a slice or indices (engine.formats.sequence.parse_frame_selection):
+             which frames of each recording or dataset sequence (and of each folder of
+             loose files) to use
     format : a public dataset format to read the paths as (None: recognised from their
              layout)
     units  : the unit of point-cloud files' coordinates ("m", "mm", "cm", "auto";
-             engine.data.pointclouds.load_points)
-    nyu_center : NYU's principal-point convention (engine.data.datasets.nyu.camera_for)
+             engine.formats.clouds.load_points)
+    nyu_center : NYU's principal-point convention (engine.formats.datasets.nyu.camera_for)
     """
-    from handstudio.engine.data.datasets import detect_format, format_name
-    from handstudio.engine.data.rsbag import is_realsense_file
     fmt = format_name(format) if format else None
     frames = []
     for p in paths:
         p = Path(p)
-        if is_realsense_file(p):
-            frames.extend(_select(open_recording(p), select).frames(options))
+        rec_row = TABLE.find(p, "recording")
+        if rec_row is not None and not p.is_dir():            # a RealSense file
+            frames.extend(_select(rec_row.read(p), select).frames(options))
             continue
-        if fmt is not None or (p.is_dir() and not is_recording(p) and detect_format(p)) \
-                or (p.is_file() and p.suffix.lower() in (".mat", ".txt") and detect_format(p)):
+        if fmt is not None or (rec_row is None and TABLE.find(p, "dataset") is not None):
             frames.extend(_dataset_frames(p, fmt, options, select, nyu_center))
             continue
         if p.is_dir():
-            if is_recording(p):
-                frames.extend(_select(read_recording(p), select).frames(options))
+            if rec_row is not None:                            # a recording folder
+                frames.extend(_select(rec_row.read(p), select).frames(options))
                 continue
             subject = _subject_recordings(p)
             if subject:                       # a subject folder: its recordings
@@ -192,7 +139,7 @@ def load_frames(paths, camera: Camera | None = None, options: DepthOptions | Non
                 continue
             files = sorted((q for q in p.iterdir() if q.is_file()), key=lambda q: natural_key(q.name))
             if not files:
-                raise HandStudioError(f"{p}: an empty folder (and no camera.json)")
+                raise HandStudioError(f"{p}: an empty folder (and no {META_NAME})")
             files = [files[i] for i in select_indices(len(files), select, str(p))]
             frames.extend(load_frames(files, camera, options, units=units))
             continue
@@ -203,8 +150,7 @@ def load_frames(paths, camera: Camera | None = None, options: DepthOptions | Non
             if rec is not None:               # a frame of a recording: its camera.json
                 frames.append(rec.frame(i, options))
                 continue
-            from handstudio.engine.data.datasets import load_dataset_frame
-            fr = load_dataset_frame(p, options)
+            fr = _dataset_frame(p, options)
             if fr is not None:                # a frame of a public dataset: its camera
                 frames.append(fr)
                 continue
@@ -214,7 +160,6 @@ def load_frames(paths, camera: Camera | None = None, options: DepthOptions | Non
                                       "(e.g. kinect2, sr305) or --intrinsics and --depth-unit")
             cam = camera
             if cam.name == "custom":   # --intrinsics: the image itself says its size
-                from handstudio.engine.data.depth import png_size
                 shape = (png_size(p) if p.suffix.lower() == ".png" else guard.npy_info(p)[0])
                 cam = replace(cam, width=int(shape[1]), height=int(shape[0]))
             depth = load_depth_image(p, cam)
@@ -225,3 +170,37 @@ def load_frames(paths, camera: Camera | None = None, options: DepthOptions | Non
     if not frames:
         raise HandStudioError("no frames given")
     return frames
+
+
+def load_frame(path, camera: Camera | None = None, options: DepthOptions | None = None,
+               units: str = "m") -> Frame:
+    """Any single input file -> Frame.
+
+    A frame of a RealSense recording ("FILE.db3#i") or of a public dataset (an NYU, ICVL,
+    MSRA15 or BigHand frame file, recognised by its layout) loads with that recording's
+    camera and encoding.
+
+    Depth images (.png, 2-D .npy) go through depth_to_frame(options) with `camera`, or
+    when it is None the camera of a camera.json beside the file (so a frame of a recording
+    loads with its own parameters), else the Kinect v2 preset for 512 x 424 images.
+    Point clouds (any engine.formats.clouds format, incl. (N, 3)/(N, 6) .npy) load as stored.
+    """
+    rec, i = frame_in_recording(path)
+    if rec is not None:
+        return rec.frame(i, options)
+    if camera is None:
+        fr = _dataset_frame(path, options)
+        if fr is not None:
+            return fr
+    path = Path(path)
+    if not _is_depth_file(path):
+        return load_points(path, units=units)
+    if camera is None and (path.parent / META_NAME).is_file():
+        try:
+            rec = read_recording(path.parent)
+            camera = rec.camera if rec.kind == "depth" else None
+        except HandStudioError:
+            camera = None
+    z = load_depth_image(path, camera)
+    cam = camera if camera is not None else PRESETS["kinect2"]   # load_depth_image checked the size
+    return depth_to_frame(z, cam, options, source=str(path))

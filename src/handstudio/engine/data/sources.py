@@ -42,7 +42,8 @@ from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data.camera import Camera
 from handstudio.engine.data.depth import DepthOptions, depth_to_frame
 from handstudio.engine.data.frame import Frame
-from handstudio.engine.data.recording import Recording, RecordingWriter, open_recording
+from handstudio.engine.formats.recording import RecordingWriter, open_recording
+from handstudio.engine.formats.sequence import FrameSequence
 
 KINECT_INSTALL_HINT = (
     "Kinect v2 support needs the libfreenect2 driver and its Python binding pylibfreenect2: "
@@ -328,8 +329,9 @@ class ThreadedSource(FrameSource):
 class ReplaySource(ThreadedSource):
     """Replays a recording at its own timestamps, optionally looping.
 
-    recording : a recording folder or RealSense .bag/.db3 path, or any recording object
-                (engine.data.recording: Recording, RealSenseRecording, a dataset sequence)
+    recording : a recording folder or RealSense .bag/.db3 path (opened by
+                engine.formats.recording.open_recording), or any FrameSequence
+                (engine.formats.sequence: a recording, a RealSense file, a dataset sequence)
     speed     : 2.0 plays twice as fast; 0 or inf plays as fast as frames load
     loop      : start over at the end (else the source finishes: finished == True)
     indices   : the frames to play (in that order; default all); Sample.index is the frame's
@@ -340,11 +342,11 @@ class ReplaySource(ThreadedSource):
     def __init__(self, recording, options: DepthOptions | None = None, loop: bool = False,
                  speed: float = 1.0, indices=None, queue_size: int = 0):
         self._recording_arg = recording
-        name = Path(recording if isinstance(recording, (str, Path)) else recording.path).name
+        name = Path(recording).name if isinstance(recording, (str, Path)) else recording.name
         super().__init__(f"replay {name}", options, queue_size=queue_size)
         self.loop, self.speed = loop, float(speed)
         self.indices = None if indices is None else [int(i) for i in indices]
-        self.recording: Recording | None = None
+        self.recording: FrameSequence | None = None
 
     def _open(self):
         r = self._recording_arg

@@ -1,5 +1,6 @@
 """Synthetic hands: the paper's datasets (i) synthetic 3D and (ii) synthetic 2.5D
-(docs/method.md section 5), written in the dataset layout of engine.data.recording plus ground truth.
+(docs/method.md section 5), written in the dataset layout of engine.formats.recording plus
+ground truth.
 
 1. Hidden ground-truth shape space (NOT the model's linear basis)
 -----------------------------------------------------------------
@@ -627,8 +628,9 @@ def generate_dataset(out, n_subjects: int, n_frames: int, kind: str = "3d", nois
     stops between frames (the folder then holds the finished subjects, and the summary says
     "cancelled": true). Returns the summary dict that is also written to out/synth.json.
     """
-    from handstudio.engine.data.pointclouds import save_points
-    from handstudio.engine.data.recording import write_recording_meta, write_subject_meta
+    from handstudio.engine.formats.clouds import save_points
+    from handstudio.engine.formats.depth_image import save_depth_image
+    from handstudio.engine.formats.recording import write_recording_meta, write_subject_meta
     from handstudio.engine.model.template import load_template
 
     if kind not in ("3d", "2.5d"):
@@ -701,7 +703,7 @@ def generate_dataset(out, n_subjects: int, n_frames: int, kind: str = "3d", nois
             if kind == "3d":
                 save_points(rdir / name, fr["points"], fr["normals"])
             else:
-                _save_depth(rdir / name, fr["depth"], cam, depth_format)
+                save_depth_image(rdir / name, fr["depth"], cam.depth_unit_m)   # .png / .npy
             names.append(name)
             truth = {k: v for k, v in fr.items() if k != "depth"}
             write_npz_deterministic(tdir / f"{f:06d}.npz", truth)
@@ -719,19 +721,6 @@ def generate_dataset(out, n_subjects: int, n_frames: int, kind: str = "3d", nois
     meta.pop("seconds")            # keep synth.json byte-identical across runs
     _write_json(out / DATASET_META, meta)
     return summary
-
-
-def _save_depth(path: Path, depth_m: np.ndarray, cam: Camera, depth_format: str) -> None:
-    from handstudio.engine.core.atomic_file import atomic_write_bytes
-    from handstudio.engine.data.depth import save_depth_png
-    if depth_format == "png":
-        save_depth_png(path, depth_m, cam.depth_unit_m)
-        return
-    import io
-    counts = np.where(np.isfinite(depth_m) & (depth_m > 0), depth_m, 0.0) / cam.depth_unit_m
-    buf = io.BytesIO()
-    np.save(buf, counts.astype(np.float32), allow_pickle=False)
-    atomic_write_bytes(path, buf.getvalue())
 
 
 def load_truth_frame(path) -> dict:

@@ -140,7 +140,7 @@ def summarise(errors_mm: np.ndarray, thresholds=THRESHOLDS_MM) -> dict:
 def evaluate_joints(seqs, model, options: JointEvalOptions = JointEvalOptions(), scheduler=None,
                     progress=None, cancel=None, dataset: str = "", out=None,
                     notice=None) -> JointEvaluation:
-    """Fit every frame of `seqs` (annotated sequences, engine.data.datasets) with `model` and
+    """Fit every frame of `seqs` (annotated sequences, engine.formats.datasets) with `model` and
     score the joints (module docstring). progress(step, total, info) after each chunk;
     raises Cancelled when cancelled, HandStudioError for bad input or a failed task.
 

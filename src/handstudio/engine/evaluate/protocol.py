@@ -371,7 +371,7 @@ def _read_subjects(subs, options: EvalOptions, rng) -> tuple:
 
 def load_subjects(dataset_path, options: EvalOptions, seed: int = 0) -> tuple:
     """(names, groups, frames per subject) of a dataset folder, subsampled to the options."""
-    from handstudio.engine.data.recording import read_dataset
+    from handstudio.engine.formats.recording import read_dataset
 
     path = Path(dataset_path)
     if not path.exists():
@@ -384,10 +384,10 @@ def load_real(paths, options: EvalOptions, seed: int = 0) -> tuple:
     subjects. Each path is a recording folder (camera.json) or file (.bag, .db3) or a subject folder
     (subject.json, or recordings in its sub-folders: one subject), else a dataset folder (every
     sub-folder a subject). Names are made unique by their folder when they clash."""
-    from handstudio.engine.data.recording import (SUBJECT_NAME, is_recording, read_dataset,
-                                                  read_subject)
+    from handstudio.engine.formats.recording import (SUBJECT_NAME, is_recording, read_dataset,
+                                                     read_subject)
 
-    from handstudio.engine.data.rsbag import is_realsense_file
+    from handstudio.engine.formats.rsbag import is_realsense_file
 
     subs = []
     for p in paths:

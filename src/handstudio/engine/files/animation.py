@@ -20,6 +20,10 @@ The animated glTF is the rigged personalised hand of engine.files.export (glb_by
 baked limit surface, skeleton and skin, in the rest pose) with one animation, "tracked":
 per tracked frame one key (LINEAR) at its timestamp, for the global node's translation and
 rotation and every bone's rotation, the same local transforms as export's one-key pose.
+
+Rows of the format table (engine.formats.table): kind "poses" (POSES.npz, told from other
+.npz files by its kind tag), and kind "poses-export", what `handstudio export POSES.npz`
+writes: glb (the animated hand) and csv.
 """
 from __future__ import annotations
 
@@ -37,6 +41,7 @@ from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.core.guard import parse_json
 from handstudio.engine.core.npz import check_kind, open_npz, write_npz_atomic
 from handstudio.engine.fit.tracking import TrackedSequence
+from handstudio.engine.formats.table import Format, register
 from handstudio.engine.model.hand_model import model_arrays, model_from_arrays, read_model_arrays
 from handstudio.engine.model.kinematics import forward_kinematics
 
@@ -320,3 +325,12 @@ def write_poses_csv(path, seq: TrackedSequence) -> Path:
         raise HandStudioError("the pose sequence has no tracked frames to write")
     atomic_write_bytes(path, poses_csv(seq).encode("utf-8"))
     return Path(path)
+
+
+register(Format("poses", "poses", "Tracked pose sequence", (".npz",), read=load_poses,
+                write=lambda path, seq: save_poses(seq, path),
+                detect=is_pose_file))
+register(Format("glb", "poses-export", "Animated hand glTF", (".glb",),
+                write=lambda path, seq, level=None: write_animated_glb(path, seq, level)))
+register(Format("csv", "poses-export", "Poses CSV", (".csv",),
+                write=lambda path, seq, level=None: write_poses_csv(path, seq)))

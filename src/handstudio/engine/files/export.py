@@ -32,7 +32,12 @@ translation (pose_as="animation", the default), or set directly as the nodes' TR
 
 OBJ / PLY posed meshes stay in the engine's camera frame (metres, OpenCV axes) so they
 overlay the frames' point clouds: the posed limit mesh A P(theta, beta) with P the posed
-control vertices of eq. (7), and the exact limit normals of the posed surface.
+control vertices of eq. (7), and the exact limit normals of the posed surface, written by
+the one OBJ and PLY writers (engine.formats.obj, engine.formats.ply).
+
+What `handstudio export` writes from a fit result, a project subject or a model (an
+ExportSource) are rows of the format table (engine.formats.table), kind "export": glb,
+obj, ply, json, csv, model; export(src, fmt, out) dispatches on them.
 
 All writers are atomic: a temp file beside the target, fsync, os.replace.
 """
@@ -53,6 +58,7 @@ from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.core.memory import release_free_memory
 from handstudio.engine.files.source import ExportSource, source_from_result
 from handstudio.engine.fit.result import error_stats
+from handstudio.engine.formats.table import TABLE, Format, register
 from handstudio.engine.model.hand_model import HandModel, save_model
 from handstudio.engine.model.kinematics import (forward_kinematics, pose_vertices, rest_transforms,
                                                 shape_mesh)
@@ -62,8 +68,7 @@ __all__ = [
     "DEFAULT_LEVEL", "MAX_LEVEL", "N_INFLUENCES", "GLTF_FROM_ENGINE", "FORMATS",
     "BakedHand", "bake_hand", "baked_skin_weights", "rigid_groups", "posed_limit_mesh",
     "ExportSource", "source_from_result", "load_export_source",
-    "glb_bytes", "write_glb", "read_glb_arrays", "skin_glb_vertices",
-    "obj_text", "ply_bytes", "write_posed_mesh", "parameters_dict", "parameters_csv",
+    "glb_bytes", "write_glb", "write_posed_mesh", "parameters_dict", "parameters_csv",
     "write_parameters_json", "write_parameters_csv", "export",
 ]
 
@@ -71,7 +76,6 @@ DEFAULT_LEVEL = 2
 MAX_LEVEL = 5
 N_INFLUENCES = 4
 GLTF_FROM_ENGINE = np.diag([1.0, -1.0, -1.0])     # 180 deg about x: OpenCV camera -> glTF
-FORMATS = ("glb", "obj", "ply", "json", "csv", "model")
 
 _ARRAY_BUFFER = 34962
 _ELEMENT_ARRAY_BUFFER = 34963
@@ -593,163 +597,21 @@ def write_glb(path, model: HandModel, beta=None, theta=None, level: int = DEFAUL
     return Path(path)
 
 
-def _accessor_array(doc, data: bytes, i: int) -> np.ndarray:
-    acc = doc.accessors[i]
-    view = doc.bufferViews[acc.bufferView]
-    dt = {_FLOAT: np.float32, _USHORT: np.uint16, _UINT: np.uint32, 5121: np.uint8}[acc.componentType]
-    ncomp = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT4": 16}[acc.type]
-    start = (view.byteOffset or 0) + (acc.byteOffset or 0)
-    a = np.frombuffer(data, dt, count=acc.count * ncomp, offset=start)
-    return a.reshape(acc.count, ncomp) if ncomp > 1 else a
-
-
-def read_glb_arrays(data: bytes) -> dict:
-    """Read back what write_glb wrote (for checks and the app): plain numpy arrays.
-
-    Returns positions (N, 3), normals (N, 3), joints (N, 4), weights (N, 4), indices
-    (F, 3), inverse_bind (J, 4, 4) (row-major), joint_nodes (J,), node_parent (n_nodes,)
-    (-1 for roots), node_local (n_nodes, 4, 4) rest TRS, animation {node: {path: values}}
-    (first keyframe of the first animation), extras.
-    """
-    import pygltflib as g
-
-    try:
-        doc = g.GLTF2.load_from_bytes(data)
-        blob = doc.binary_blob()
-        prim = doc.meshes[0].primitives[0]
-        skin = doc.skins[0]
-    except Exception as exc:  # noqa: BLE001
-        raise HandStudioError(f"not a readable GLB ({exc})") from None
-    out = {
-        "positions": _accessor_array(doc, blob, prim.attributes.POSITION).astype(float),
-        "normals": _accessor_array(doc, blob, prim.attributes.NORMAL).astype(float),
-        "joints": _accessor_array(doc, blob, prim.attributes.JOINTS_0).astype(np.int64),
-        "weights": _accessor_array(doc, blob, prim.attributes.WEIGHTS_0).astype(float),
-        "indices": _accessor_array(doc, blob, prim.indices).astype(np.int64).reshape(-1, 3),
-        "inverse_bind": np.transpose(
-            _accessor_array(doc, blob, skin.inverseBindMatrices).astype(float).reshape(-1, 4, 4),
-            (0, 2, 1)),
-        "joint_nodes": np.array(skin.joints, np.int64),
-        "extras": doc.extras or {},
-    }
-    n = len(doc.nodes)
-    parent = -np.ones(n, np.int64)
-    local = np.tile(np.eye(4), (n, 1, 1))
-    for i, node in enumerate(doc.nodes):
-        for c in node.children or []:
-            parent[c] = i
-        local[i] = _trs_matrix(node.translation, node.rotation, node.scale, node.matrix)
-    out["node_parent"], out["node_local"] = parent, local
-    anim = {}
-    if doc.animations:
-        a = doc.animations[0]
-        for ch in a.channels:
-            vals = _accessor_array(doc, blob, a.samplers[ch.sampler].output).astype(float)
-            anim.setdefault(ch.target.node, {})[ch.target.path] = vals.reshape(-1)[:4 if ch.target.path == "rotation" else 3]
-    out["animation"] = anim
-    return out
-
-
-def _trs_matrix(t=None, r=None, s=None, matrix=None) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    if matrix is not None:
-        return np.array(matrix, float).reshape(4, 4).T
-    M = np.eye(4)
-    if r is not None:
-        M[:3, :3] = Rotation.from_quat(np.asarray(r, float)).as_matrix()
-    if s is not None:
-        M[:3, :3] = M[:3, :3] * np.asarray(s, float)[None]
-    if t is not None:
-        M[:3, 3] = t
-    return M
-
-
-def _world(parent: np.ndarray, local: np.ndarray) -> np.ndarray:
-    n = len(parent)
-    W = np.zeros_like(local)
-    done = np.zeros(n, bool)
-
-    def get(i):
-        if not done[i]:
-            W[i] = local[i] if parent[i] < 0 else get(parent[i]) @ local[i]
-            done[i] = True
-        return W[i]
-
-    for i in range(n):
-        get(i)
-    return W
-
-
-def skin_glb_vertices(arrays: dict, animated: bool = True) -> np.ndarray:
-    """Linear blend skinning computed from a GLB's own arrays (read_glb_arrays):
-    p = sum_j w_j W_j IBM_j x with W_j the joints' world matrices (after the first keyframe
-    of the animation when `animated`). Returns (N, 3) in glTF axes."""
-    local = arrays["node_local"].copy()
-    if animated:
-        for node, ch in arrays["animation"].items():
-            local[node] = _trs_matrix(ch.get("translation", local[node][:3, 3]),
-                                      ch.get("rotation", _quat(local[node][:3, :3])))
-    W = _world(arrays["node_parent"], local)
-    Jm = W[arrays["joint_nodes"]] @ arrays["inverse_bind"]          # (J, 4, 4)
-    X = np.c_[arrays["positions"], np.ones(len(arrays["positions"]))]
-    out = np.zeros((len(X), 3))
-    for k in range(arrays["joints"].shape[1]):
-        Mk = Jm[arrays["joints"][:, k]]                              # (N, 4, 4)
-        out += arrays["weights"][:, k, None] * np.einsum("nij,nj->ni", Mk[:, :3, :], X)
-    return out
-
-
 # ---------------------------------------------------------------------------------------
 # OBJ / PLY
 # ---------------------------------------------------------------------------------------
-def obj_text(vertices, faces, normals=None, comment: str = "") -> str:
-    """Wavefront OBJ text: v, vn (if normals), f (1-based, v//vn)."""
-    V = np.asarray(vertices, float)
-    F = np.asarray(faces, np.int64) + 1
-    buf = io.StringIO()
-    for line in (comment or "").splitlines():
-        buf.write(f"# {line}\n")
-    np.savetxt(buf, V, fmt="v %.9g %.9g %.9g")
-    if normals is not None:
-        np.savetxt(buf, np.asarray(normals, float), fmt="vn %.7g %.7g %.7g")
-        np.savetxt(buf, np.repeat(F, 2, axis=1), fmt="f %d//%d %d//%d %d//%d")
-    else:
-        np.savetxt(buf, F, fmt="f %d %d %d")
-    return buf.getvalue()
-
-
-def ply_bytes(vertices, faces, normals=None, comment: str = "") -> bytes:
-    """Binary little-endian PLY: float x y z [nx ny nz], faces as uchar-count int lists."""
-    V = np.asarray(vertices, np.float32)
-    F = np.asarray(faces, np.int32)
-    props = ["x", "y", "z"] + (["nx", "ny", "nz"] if normals is not None else [])
-    head = ["ply", "format binary_little_endian 1.0"]
-    head += [f"comment {c}" for c in (comment or "").splitlines()]
-    head += [f"element vertex {len(V)}"] + [f"property float {p}" for p in props]
-    head += [f"element face {len(F)}", "property list uchar int vertex_indices", "end_header"]
-    vt = np.dtype([(p, "<f4") for p in props])
-    va = np.empty(len(V), vt)
-    cols = np.c_[V, np.asarray(normals, np.float32)] if normals is not None else V
-    for i, p in enumerate(props):
-        va[p] = cols[:, i]
-    ft = np.dtype([("n", "u1"), ("i", "<i4", (3,))])
-    fa = np.empty(len(F), ft)
-    fa["n"] = 3
-    fa["i"] = F
-    return ("\n".join(head) + "\n").encode("ascii") + va.tobytes() + fa.tobytes()
-
-
 def write_posed_mesh(path, model: HandModel, beta=None, theta=None, level: int = DEFAULT_LEVEL,
                      fmt: str | None = None, comment: str = "") -> Path:
-    """Write the posed limit mesh (theta None = rest pose) as OBJ or PLY, atomically."""
+    """Write the posed limit mesh (theta None = rest pose) as OBJ or PLY (the format
+    table's mesh writers: engine.formats.obj, engine.formats.ply), atomically."""
     path = Path(path)
     fmt = (fmt or path.suffix.lstrip(".")).lower()
-    if fmt not in ("obj", "ply"):
-        raise HandStudioError(f"{path}: posed meshes are written as obj or ply, not {fmt!r}")
+    row = TABLE.named(fmt, "mesh")
+    if row is None:
+        raise HandStudioError(f"{path}: posed meshes are written as "
+                              f"{' or '.join(TABLE.names('mesh', writes=True))}, not {fmt!r}")
     X, N, F = posed_limit_mesh(model, theta, beta, level)
-    data = obj_text(X, F, N, comment).encode("utf-8") if fmt == "obj" else ply_bytes(X, F, N, comment)
-    atomic_write_bytes(path, data)
+    row.write(path, X, F, N, comment)
     return path
 
 
@@ -834,36 +696,65 @@ def write_parameters_csv(path, src: ExportSource) -> Path:
 # ---------------------------------------------------------------------------------------
 def export(src: ExportSource, fmt: str, out, frame: int | None = 0, level: int = DEFAULT_LEVEL,
            rest: bool = False, pose_as: str = "animation") -> Path:
-    """Write `src` as `fmt` (one of FORMATS) to `out`.
+    """Write `src` as `fmt` (one of FORMATS: the format table's kind "export") to `out`.
 
     glb: the baked rigged hand; with rest=False and fitted poses, frame `frame`'s pose as a
     one-keyframe animation. obj/ply: the posed limit mesh of frame `frame` (rest pose if
     rest or no poses). json/csv: all frames' parameters. model: the model file.
     """
     fmt = str(fmt).lower()
-    if fmt not in FORMATS:
-        raise HandStudioError(f"unknown export format {fmt!r}; choose from {', '.join(FORMATS)}")
+    row = TABLE.named(fmt, "export")
+    if row is None:
+        raise HandStudioError(f"unknown export format {fmt!r}; choose from "
+                              f"{', '.join(TABLE.names('export'))}")
     level = _check_level(level)
-    theta = None
-    if fmt in ("glb", "obj", "ply") and not rest and src.n_frames > 0:
-        theta = src.theta(0 if frame is None else frame)
-    elif fmt in ("glb", "obj", "ply") and not rest and frame not in (None, 0):
+    return row.write(out, src, frame=frame, level=level, rest=rest, pose_as=pose_as)
+
+
+def _pose(src: ExportSource, frame, rest: bool):
+    """The pose an export shows: frame `frame`'s fitted pose (D,), or None for the rest
+    pose (rest, or no poses); a frame that does not exist raises."""
+    if rest:
+        return None
+    if src.n_frames > 0:
+        return src.theta(0 if frame is None else frame)
+    if frame not in (None, 0):
         src.theta(frame)                       # raises: no poses
-    if fmt == "glb":
-        extras = {"frame": None if theta is None else int(frame or 0),
-                  "frame_source": (src.sources[int(frame or 0)]
-                                   if theta is not None and int(frame or 0) < len(src.sources) else None)}
-        return write_glb(out, src.model, src.beta, theta, level, pose_as, extras)
-    if fmt in ("obj", "ply"):
+    return None
+
+
+def _export_glb(out, src: ExportSource, frame=0, level=DEFAULT_LEVEL, rest=False,
+                pose_as="animation") -> Path:
+    theta = _pose(src, frame, rest)
+    extras = {"frame": None if theta is None else int(frame or 0),
+              "frame_source": (src.sources[int(frame or 0)]
+                               if theta is not None and int(frame or 0) < len(src.sources) else None)}
+    return write_glb(out, src.model, src.beta, theta, level, pose_as, extras)
+
+
+def _export_mesh(fmt: str):
+    def write(out, src: ExportSource, frame=0, level=DEFAULT_LEVEL, rest=False, pose_as=None) -> Path:
+        theta = _pose(src, frame, rest)
         note = (f"HandStudio posed limit mesh, level {level}, metres, camera frame (OpenCV: "
                 f"x right, y down, z forward); "
                 + ("rest pose" if theta is None else f"frame {int(frame or 0)}"))
         return write_posed_mesh(out, src.model, src.beta, theta, level, fmt, note)
-    if fmt == "json":
-        return write_parameters_json(out, src)
-    if fmt == "csv":
-        return write_parameters_csv(out, src)
+    return write
+
+
+def _export_model(out, src: ExportSource, **_) -> Path:
     out = Path(out)
     save_model(src.model, out)
     return out
 
+
+for _row in (Format("glb", "export", "Rigged hand glTF", (".glb",), write=_export_glb),
+             Format("obj", "export", "Posed mesh OBJ", (".obj",), write=_export_mesh("obj")),
+             Format("ply", "export", "Posed mesh PLY", (".ply",), write=_export_mesh("ply")),
+             Format("json", "export", "Parameters JSON", (".json",),
+                    write=lambda out, src, **_: write_parameters_json(out, src)),
+             Format("csv", "export", "Parameters CSV", (".csv",),
+                    write=lambda out, src, **_: write_parameters_csv(out, src)),
+             Format("model", "export", "Model file", (".npz",), write=_export_model)):
+    register(_row)
+FORMATS = TABLE.names("export")

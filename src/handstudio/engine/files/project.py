@@ -17,7 +17,7 @@ Saving is atomic (temp file in the same folder, fsync, os.replace): a crash mid-
 leaves the last good file. Autosave: `autosave_path(p)` is a hidden sibling
 ".NAME.autosave" in the same folder (so relative paths resolve the same); `find_autosave`
 returns it when it is newer than the project (or the project is gone), `recover_project`
-loads it.
+loads it. Its row of the format table (engine.formats.table): kind "project".
 """
 from __future__ import annotations
 
@@ -41,6 +41,7 @@ from handstudio.engine.data.camera import Camera
 from handstudio.engine.data.frame import Frame
 from handstudio.engine.files.source import ExportSource, source_from_result
 from handstudio.engine.fit.result import FitResult
+from handstudio.engine.formats.table import Format, register
 from handstudio.engine.model.hand_model import ARRAY_FIELDS, HandModel, validate_model
 
 __all__ = [
@@ -643,8 +644,8 @@ def project_model(project: Project) -> HandModel | None:
 
 def subject_frames(subject: SubjectEntry, camera=None, options=None) -> list:
     """The subject's frames as engine Frames (references loaded with
-    engine.data.recording.load_frame; a missing file raises HandStudioError naming it)."""
-    from handstudio.engine.data.recording import load_frame
+    engine.data.inputs.load_frame; a missing file raises HandStudioError naming it)."""
+    from handstudio.engine.data.inputs import load_frame
 
     return [fe.frame if fe.frame is not None else load_frame(fe.path, camera, options)
             for fe in subject.frames]
@@ -725,3 +726,6 @@ def discard_autosave(project_path) -> None:
     except FileNotFoundError:
         pass
 
+
+register(Format("project", "project", "HandStudio project", (SUFFIX,), read=load_project,
+                write=lambda path, project: save_project(path, project)))

@@ -2,7 +2,7 @@
 
     summary = fit_dataset("data/lab", "results", workers=2)    # or scheduler="tcp://host:8786"
 
-Every subject of the dataset folder (engine.data.recording.read_dataset) is fitted exactly as
+Every subject of the dataset folder (engine.formats.recording.read_dataset) is fitted exactly as
 `handstudio fit SUBJECT_FOLDER` fits it (its recordings' frames subsampled to `points`,
 engine.fit.subject.fit_subject with the automatic initialisation and the named schedule),
 on a Dask cluster (engine.core.cluster: a LocalCluster of `workers` processes, a scheduler
@@ -238,7 +238,7 @@ def fit_dataset(dataset, out, model=None, schedule: str | None = None, points: i
                 notice=None) -> dict:
     """Fit every subject of `dataset` into results folder `out` (module docstring).
 
-    dataset   : a dataset folder, or an engine.data.recording.Dataset; of its subjects
+    dataset   : a dataset folder, or an engine.formats.recording.Dataset; of its subjects
                 only `name` (the result file's name: plain_name), `path` (a folder, or
                 None) and `frames(options)` are used, so the window passes the frames it
                 holds (its path None when the subjects have no common folder)
@@ -257,9 +257,9 @@ def fit_dataset(dataset, out, model=None, schedule: str | None = None, points: i
     """
     from handstudio.engine.core.atomic_file import check_writable
     from handstudio.engine.core.folder_lock import folder_lock
-    from handstudio.engine.data.recording import Dataset, read_dataset
     from handstudio.engine.fit.schedules import DEFAULT_FIT, fit_schedule
     from handstudio.engine.fit.subject import default_options
+    from handstudio.engine.formats.recording import Dataset, read_dataset
 
     t0 = time.perf_counter()
     schedule = schedule or DEFAULT_FIT

@@ -13,6 +13,7 @@ and the translation (theta[3:6]) within +-MAX_TRANSLATION_M (1e300 or 1e6 rad is
 degrees given as radians show here). Every problem is a one-line HandStudioError naming
 the file, the frame and the DOF. clamp_to_limits then brings joint angles beyond the
 model's limits (engine.model.joint_limits) to them, and says how many it moved.
+Its row of the format table (engine.formats.table): kind "pose".
 """
 from __future__ import annotations
 
@@ -22,6 +23,7 @@ import numpy as np
 
 from handstudio.engine.core import guard
 from handstudio.engine.core.errors import HandStudioError
+from handstudio.engine.formats.table import Format, register
 
 MAX_POSE_BYTES = 16 << 20
 MAX_POSE_FRAMES = 100_000
@@ -106,3 +108,7 @@ def _numbers(doc, path) -> np.ndarray:
         return np.array(doc, dtype=np.float64)
     raise HandStudioError(f"{path}: 'theta' must hold numbers only (one list of D numbers, or "
                           "one such list per frame)")
+
+
+register(Format("pose", "pose", "Pose file (theta per frame)", (".json", ".npy"),
+                read=load_pose_file))

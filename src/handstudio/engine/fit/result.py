@@ -8,7 +8,8 @@ turn it into glTF / OBJ / PLY / JSON.
 
 File: .npz of plain arrays (loaded with allow_pickle=False), kind "handstudio-fit",
 format_version 1; the model's arrays are stored under a "model." prefix (same fields as a
-model file), the report as a JSON string.
+model file), the report as a JSON string. Its row of the format table (engine.formats.
+table): kind "result", told from other .npz files by its kind tag.
 """
 from __future__ import annotations
 
@@ -21,7 +22,8 @@ import numpy as np
 from handstudio.engine.core import guard
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.core.guard import parse_json
-from handstudio.engine.core.npz import check_kind, open_npz, write_npz_atomic
+from handstudio.engine.core.npz import check_kind, kind_tag, open_npz, write_npz_atomic
+from handstudio.engine.formats.table import Format, register
 from handstudio.engine.model.hand_model import (HandModel, model_arrays, model_from_arrays,
                                                 read_model_arrays)
 
@@ -159,3 +161,8 @@ def _result_from_archive(z, model, path) -> FitResult:
         points=[pts[s] for s in sl], normals=[nrm[s] if hn[i] else None for i, s in enumerate(sl)],
         faces=[faces[s] for s in sl], barys=[barys[s] for s in sl],
         distances=[dist[s] for s in sl], sources=sources, report=report)
+
+
+register(Format("result", "result", "HandStudio fit result", (".npz",), read=load_result,
+                write=lambda path, res: save_result(res, path),
+                detect=lambda p: kind_tag(p) == KIND))

@@ -510,8 +510,8 @@ def _track_recording(model, recording, indices, options, realtime, refine_beta, 
     from pathlib import Path
 
     from handstudio.engine.data.depth import DepthOptions
-    from handstudio.engine.data.recording import open_recording
     from handstudio.engine.data.sources import ProcessSource, ReplaySource, SourceSpec
+    from handstudio.engine.formats.recording import open_recording
 
     rec = open_recording(recording) if isinstance(recording, (str, Path)) else recording
     n_rec = len(rec)

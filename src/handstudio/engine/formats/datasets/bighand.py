@@ -21,9 +21,10 @@ import numpy as np
 
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data.camera import Camera
-from handstudio.engine.data.datasets.base import (AnnotatedSequence, annotation_index,
-                                                  annotation_numbers, chosen, counts_of,
-                                                  decode_png16, layout_from_names, save_png16)
+from handstudio.engine.formats.datasets.base import (AnnotatedSequence, annotation_index,
+                                                     annotation_numbers, chosen, counts_of,
+                                                     decode_png16, layout_from_names)
+from handstudio.engine.formats.depth_image import save_png16
 
 CAMERA = Camera(640, 480, 475.065948, 475.065857, 315.944855, 245.287079, None, 1e-3, "sr300-hands2017")
 JOINT_NAMES = ("Wrist", "TMCP", "IMCP", "MMCP", "RMCP", "PMCP", "TPIP", "TDIP", "TTIP", "IPIP", "IDIP",
@@ -65,7 +66,7 @@ def is_frame_file(path) -> bool:
 
 def read_bighand(path, select=None) -> list:
     """[AnnotatedSequence] of an annotation file, or of the annotation files in a folder.
-    select (None, a slice or indices: engine.data.inputs.parse_frame_selection): the frames
+    select (None, a slice or indices: engine.formats.sequence.parse_frame_selection): the frames
     of each file to read; only their annotations are parsed and checked, only their images
     must be present."""
     path = Path(path)

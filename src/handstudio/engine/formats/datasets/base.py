@@ -1,5 +1,5 @@
-"""What every public-dataset reader returns: an annotated depth sequence with the interface
-of a recording (engine.data.recording) plus its joint annotations.
+"""What every public-dataset reader returns: an annotated depth sequence, a FrameSequence
+(engine.formats.sequence) like a recording, plus its joint annotations.
 
 Joints are metres in the camera frame (OpenCV axes: x right, y down, z forward), whatever
 the dataset's own convention; `joints21(i)` gives them in the 21-point layout of
@@ -7,7 +7,6 @@ engine.model.joint_layout (NaN rows for points the dataset does not annotate).
 """
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -15,18 +14,13 @@ import numpy as np
 
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data.camera import Camera
-from handstudio.engine.data.depth import DepthOptions, depth_counts_to_metres, depth_to_frame
-from handstudio.engine.data.frame import Frame
+from handstudio.engine.data.depth import depth_counts_to_metres
+from handstudio.engine.formats.sequence import FrameSequence, select_indices
 from handstudio.engine.model.joint_layout import JOINT_NAMES, N_JOINTS
 
 MAX_TEXT_BYTES = 4 << 30            # an annotation text file larger than this is refused
                                     # (BigHand's training annotation is about 0.7 GB)
 MAX_MAT_BYTES = 2 << 30             # joint_data.mat
-
-
-def natural_key(name: str):
-    """Sort key: "2.png" < "10.png"."""
-    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", str(name))]
 
 
 def layout_from_names(names, mapping: dict) -> tuple:
@@ -37,7 +31,7 @@ def layout_from_names(names, mapping: dict) -> tuple:
 
 
 @dataclass(frozen=True, eq=False)
-class AnnotatedSequence:
+class AnnotatedSequence(FrameSequence):
     """A dataset's depth sequence.
 
     path        : the sequence's folder
@@ -90,19 +84,8 @@ class AnnotatedSequence:
         f = self.files[i]
         return depth_counts_to_metres(self.decode(f, self.camera), self.camera.depth_unit_m, where=str(f))
 
-    def frame(self, i: int, options: DepthOptions | None = None) -> Frame:
-        return depth_to_frame(self.depth(i), self.camera, options, timestamp=float(self.timestamps[i]),
-                              source=str(self.files[i]))
-
-    def frames(self, options: DepthOptions | None = None):
-        for i in range(len(self)):
-            yield self.frame(i, options)
-
     def frame_ref(self, i: int) -> str:
         return str(self.files[i])
-
-    def frame_label(self, i: int) -> str:
-        return Path(self.files[i]).name
 
     def joints(self, i: int) -> np.ndarray:
         """(J, 3) metres: frame i's annotation in the dataset's own joints."""
@@ -119,10 +102,7 @@ class AnnotatedSequence:
                 out[k] = j[src]
         return out
 
-    def subset(self, indices) -> "AnnotatedSequence":
-        idx = np.asarray(indices, dtype=np.int64).reshape(-1)
-        if idx.size and (idx.min() < -len(self) or idx.max() >= len(self)):
-            raise HandStudioError(f"{self.path}: frame selection outside 0..{len(self) - 1}")
+    def _take(self, idx) -> "AnnotatedSequence":
         return replace(self, files=tuple(self.files[int(k)] for k in idx),
                        joints_m=None if self.joints_m is None else self.joints_m[idx])
 
@@ -276,9 +256,8 @@ def annotation_numbers(path: Path, what: str, wanted, n_numbers: int,
 
 
 def chosen(n: int, select, where: str) -> list:
-    """The indices `select` (None, a slice or a list: engine.data.inputs.
+    """The indices `select` (None, a slice or a list: engine.formats.sequence.
     parse_frame_selection) picks among n frames (HandStudioError naming `where`)."""
-    from handstudio.engine.data.inputs import select_indices
     return select_indices(n, select, where)
 
 
@@ -313,11 +292,6 @@ def decode_png16(path, camera: Camera) -> np.ndarray:
             raise HandStudioError(f"{path}: pixel values outside the 16-bit range")
         a = a.astype(np.uint16)
     return a
-
-
-def save_png16(path, counts: np.ndarray) -> None:
-    from PIL import Image
-    Image.fromarray(np.asarray(counts, dtype=np.uint16)).save(str(path), format="PNG")
 
 
 def counts_of(depth_m: np.ndarray, unit_m: float, where: str) -> np.ndarray:

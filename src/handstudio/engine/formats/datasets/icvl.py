@@ -25,10 +25,11 @@ import numpy as np
 
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data.camera import Camera
-from handstudio.engine.data.datasets.base import (AnnotatedSequence, annotation_index,
-                                                  annotation_numbers, chosen, counts_of,
-                                                  decode_png16, layout_from_names, natural_key,
-                                                  save_png16)
+from handstudio.engine.formats.datasets.base import (AnnotatedSequence, annotation_index,
+                                                     annotation_numbers, chosen, counts_of,
+                                                     decode_png16, layout_from_names)
+from handstudio.engine.formats.depth_image import save_png16
+from handstudio.engine.formats.sequence import natural_key
 
 CAMERA = Camera(320, 240, 241.42, 241.42, 160.0, 120.0, None, 1e-3, "icvl")
 FINGERS = ("Thumb", "Index", "Middle", "Ring", "Pinky")
@@ -73,7 +74,7 @@ def is_frame_file(path) -> bool:
 def read_icvl(path, select=None) -> list:
     """[AnnotatedSequence], one per sequence folder named in the labels (a labels file, or a
     folder holding labels.txt / test_seq_N.txt). select (None, a slice or indices: engine.
-    data.inputs.parse_frame_selection): the frames of each sequence to read; only their
+    formats.sequence.parse_frame_selection): the frames of each sequence to read; only their
     labels are parsed and checked, only their depth files must be present."""
     path = Path(path)
     files = [path] if path.is_file() else labels_files(path)

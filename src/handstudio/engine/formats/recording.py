@@ -13,11 +13,11 @@ A *recording* is a folder of frames plus `camera.json`:
                                    file in the folder, in natural order),
                          "timestamps": [0.0, ...]       (optional, seconds; default i / frame_rate)}
         000000.png ...  depth frames: 16-bit PNG or 2-D NPY in camera depth units
-        000000.ply ...  or point clouds: any format engine.data.pointclouds reads
+        000000.ply ...  or point clouds: any format engine.formats.clouds.load_points reads
 
-A RealSense recording file (`.bag`, `.db3`; engine.data.rsbag) is a recording too: wherever
-a recording folder opens (`open_recording`, subjects, datasets, `load_frame` with
-"FILE.db3#i" for its frame i), so does it.
+A RealSense recording file (`.bag`, `.db3`; engine.formats.rsbag) is a recording too:
+wherever a recording folder opens (`open_recording`, subjects, datasets,
+engine.data.inputs.load_frame with "FILE.db3#i" for its frame i), so does it.
 
 A *dataset* is a folder of subjects; a subject is a folder holding recordings (sub-folders
 with camera.json, RealSense files) or frames directly (the subject folder is itself a
@@ -26,28 +26,33 @@ directly in the dataset folder is a subject of its own (named by the file's stem
 files (e.g. the ground truth that `handstudio synth` writes beside its frames) are left
 alone by these readers.
 
-Every recording offers len(), depth(i), frame(i, options), frames(options), subset(indices),
-frame_ref(i) (the file a project names frame i by), frame_label(i), camera, frame_rate,
-timestamps (seconds), side, group, kind ("depth" or "points").
+A recording is a FrameSequence (engine.formats.sequence): len(), depth(i), frame(i,
+options), iteration, frames(options), subset(indices), frame_ref(i) (the file a project
+names frame i by), frame_label(i), name, camera, frame_rate, timestamps (seconds), side,
+group, kind ("depth" or "points").
+
+Rows of the format table: "recording" (a recording folder; kind recording), "subject" (a
+subject folder) and "dataset-folder" (a folder of subjects).
 """
 from __future__ import annotations
 
 import json
-import re
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
-from handstudio.engine.core.atomic_file import atomic_write_bytes
 from handstudio.engine.core import guard
+from handstudio.engine.core.atomic_file import atomic_write_bytes
 from handstudio.engine.core.errors import HandStudioError
-from handstudio.engine.data.camera import PRESETS, Camera
-from handstudio.engine.data.depth import (DepthOptions, depth_to_frame, load_depth_image,
-                                          save_depth_png)
+from handstudio.engine.data.camera import Camera
+from handstudio.engine.data.depth import DepthOptions
 from handstudio.engine.data.frame import Frame
-from handstudio.engine.data.pointclouds import SUFFIXES as CLOUD_SUFFIXES
-from handstudio.engine.data.pointclouds import load_points, save_points
+from handstudio.engine.formats.clouds import cloud_suffixes, load_points, save_points
+from handstudio.engine.formats.depth_image import (load_depth_image, save_depth_npy,
+                                                   save_depth_png)
+from handstudio.engine.formats.sequence import FrameSequence, natural_key
+from handstudio.engine.formats.table import TABLE, Format, register
 
 META_NAME = "camera.json"
 SUBJECT_NAME = "subject.json"
@@ -57,13 +62,8 @@ DEPTH_SUFFIXES = (".png", ".npy")
 MAX_FRAMES = 100_000          # frames of one recording (an hour at 30 fps is 108,000)
 
 
-def natural_key(name: str):
-    """Sort key: "2.png" < "10.png"."""
-    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
-
-
 @dataclass(frozen=True)
-class Recording:
+class Recording(FrameSequence):
     """A recorded sequence (see module docstring).
 
     path       : Path of the folder
@@ -87,6 +87,10 @@ class Recording:
     timestamps: np.ndarray = field(repr=False)
     meta: dict = field(default_factory=dict, repr=False)
 
+    @property
+    def name(self) -> str:
+        return self.path.name
+
     def __len__(self) -> int:
         return len(self.files)
 
@@ -98,30 +102,17 @@ class Recording:
 
     def frame(self, i: int, options: DepthOptions | None = None) -> Frame:
         """Frame i: a depth frame through depth_to_frame(options), or the point cloud as stored."""
-        f = self.files[i]
-        ts = float(self.timestamps[i])
         if self.kind == "depth":
-            return depth_to_frame(self.depth(i), self.camera, options, timestamp=ts, source=str(f))
+            return super().frame(i, options)
+        f = self.files[i]
         fr = load_points(f)
-        return fr.with_(camera=self.camera, timestamp=ts, source=str(f))
-
-    def frames(self, options: DepthOptions | None = None):
-        """Iterate over all frames (see frame())."""
-        for i in range(len(self)):
-            yield self.frame(i, options)
+        return fr.with_(camera=self.camera, timestamp=float(self.timestamps[i]), source=str(f))
 
     def frame_ref(self, i: int) -> str:
         """The file of frame i (what projects and results name it by)."""
         return str(self.files[i])
 
-    def frame_label(self, i: int) -> str:
-        return Path(self.files[i]).name
-
-    def subset(self, indices) -> "Recording":
-        """The frames `indices` (in that order), e.g. every 10th: subset(range(0, len(r), 10))."""
-        idx = np.asarray(indices, dtype=np.int64).reshape(-1)
-        if idx.size and (idx.min() < -len(self) or idx.max() >= len(self)):
-            raise HandStudioError(f"{self.path}: frame selection outside 0..{len(self) - 1}")
+    def _take(self, idx) -> "Recording":
         return replace(self, files=tuple(self.files[int(i)] for i in idx),
                        timestamps=np.asarray(self.timestamps)[idx])
 
@@ -132,19 +123,17 @@ def is_recording(folder) -> bool:
 
 
 def is_recording_path(path) -> bool:
-    """True for a recording folder or a RealSense recording file (.bag, .db3)."""
-    from handstudio.engine.data.rsbag import is_realsense_file
-    return is_recording(path) or is_realsense_file(path)
+    """True for a recording folder or a RealSense recording file (.bag, .db3): a path the
+    format table reads as kind "recording"."""
+    return TABLE.find(path, "recording") is not None
 
 
-def open_recording(path):
-    """A recording folder (read_recording) or a RealSense .bag/.db3 file
-    (engine.data.rsbag.read_realsense); HandStudioError if `path` is neither."""
-    from handstudio.engine.data.rsbag import SUFFIXES, read_realsense
-    path = Path(path)
-    if path.suffix.lower() in SUFFIXES and not path.is_dir():
-        return read_realsense(path)
-    return read_recording(path)
+def open_recording(path) -> FrameSequence:
+    """The recording at `path` by the format table (kind "recording"): a recording folder
+    (read_recording) or a RealSense .bag/.db3 file (engine.formats.rsbag.read_realsense);
+    a path that is neither is read as a folder (read_recording says what is wrong)."""
+    fmt = TABLE.find(path, "recording", fallback=True)
+    return read_recording(path) if fmt is None else fmt.read(path)
 
 
 def read_recording(folder) -> Recording:
@@ -178,7 +167,7 @@ def read_recording(folder) -> Recording:
     group = meta.get("group")
     if group is not None and not isinstance(group, str):
         raise HandStudioError(f"{meta_path}: group must be a string or null, got {group!r}")
-    suffixes = DEPTH_SUFFIXES if kind == "depth" else CLOUD_SUFFIXES
+    suffixes = DEPTH_SUFFIXES if kind == "depth" else cloud_suffixes()
     if "frames" in meta:
         names = meta["frames"]
         if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
@@ -274,14 +263,8 @@ class RecordingWriter:
             raise HandStudioError(f"depth frame {depth_m.shape} does not match camera {self.camera.shape}")
         name = f"{len(self.names):06d}.{self.depth_format}"
         path = self.folder / name
-        if self.depth_format == "png":
-            save_depth_png(path, depth_m, self.camera.depth_unit_m)
-        else:
-            import io
-            counts = np.where(np.isfinite(depth_m) & (depth_m > 0), depth_m, 0) / self.camera.depth_unit_m
-            buf = io.BytesIO()
-            np.save(buf, counts.astype(np.float32), allow_pickle=False)
-            atomic_write_bytes(path, buf.getvalue())
+        write = save_depth_png if self.depth_format == "png" else save_depth_npy
+        write(path, depth_m, self.camera.depth_unit_m)
         return self._added(name, timestamp)
 
     def add_points(self, frame: Frame, timestamp: float | None = None) -> Path:
@@ -358,20 +341,24 @@ class Dataset:
         return out
 
 
+def is_recording_file(path) -> bool:
+    """A file (not a folder) the format table reads as a recording: a RealSense .bag/.db3."""
+    p = Path(path)
+    return not p.is_dir() and TABLE.find(p, "recording") is not None
+
+
 def _recording_entries(folder: Path) -> list:
     """The recordings in a folder: sub-folders with camera.json and RealSense files, in
     natural order."""
-    from handstudio.engine.data.rsbag import is_realsense_file
     return [p for p in sorted(folder.iterdir(), key=lambda p: natural_key(p.name))
-            if not p.name.startswith(".") and ((p.is_dir() and is_recording(p)) or is_realsense_file(p))]
+            if not p.name.startswith(".") and ((p.is_dir() and is_recording(p)) or is_recording_file(p))]
 
 
 def read_subject(folder) -> Subject:
     """A subject: a recording folder, a folder of recordings (sub-folders, RealSense files),
     or one RealSense file (a subject named by its stem)."""
-    from handstudio.engine.data.rsbag import is_realsense_file
     folder = Path(folder)
-    if is_realsense_file(folder):
+    if is_recording_file(folder):
         rec = open_recording(folder)
         return Subject(folder.stem, folder, None, (rec,), {})
     meta = {}
@@ -402,7 +389,6 @@ def read_dataset(folder, unreadable=None) -> Dataset:
     folder = Path(folder)
     if not folder.is_dir():
         raise HandStudioError(f"{folder}: not a folder")
-    from handstudio.engine.data.rsbag import is_realsense_file
 
     def read(p):
         if unreadable is None:
@@ -416,7 +402,7 @@ def read_dataset(folder, unreadable=None) -> Dataset:
     for p in sorted(folder.iterdir(), key=lambda p: natural_key(p.name)):
         if p.name.startswith("."):
             continue
-        if is_realsense_file(p):
+        if is_recording_file(p):
             subs.append(read(p))
         elif p.is_dir() and (is_recording(p) or (p / SUBJECT_NAME).is_file() or _recording_entries(p)):
             subs.append(read(p))
@@ -440,59 +426,29 @@ def _read_json(path: Path) -> dict:
     return meta
 
 
-def frame_in_recording(ref) -> tuple:
-    """(recording, index) for a frame reference "FILE.bag#i" / "FILE.db3#i" of a RealSense
-    recording, else (None, -1)."""
-    from handstudio.engine.data.rsbag import FRAME_SEP, SUFFIXES, read_realsense_cached
-    text = str(ref)
-    head, sep, tail = text.rpartition(FRAME_SEP)
-    if sep and Path(head).suffix.lower() in SUFFIXES and tail.isdigit():
-        rec = read_realsense_cached(head)
-        i = int(tail)
-        if i >= len(rec):
-            raise HandStudioError(f"{head}: has {len(rec)} frames, no frame {i}")
-        return rec, i
-    return None, -1
+def is_subject_folder(folder) -> bool:
+    """A subject folder: subject.json, or sub-folders that are recordings."""
+    folder = Path(folder)
+    return (folder / SUBJECT_NAME).is_file() or any(
+        q.is_dir() and is_recording(q) for q in folder.iterdir())
 
 
-def load_frame(path, camera: Camera | None = None, options: DepthOptions | None = None,
-               units: str = "m") -> Frame:
-    """Any single input file -> Frame.
+def is_dataset_folder(path) -> bool:
+    """True for a dataset folder: not a recording or a subject itself, with sub-folders
+    that are subjects or recordings (what `handstudio fit DATASET` fits subject by subject)."""
+    folder = Path(path)
+    if not folder.is_dir() or is_recording(folder) or (folder / SUBJECT_NAME).is_file():
+        return False
+    subs = [q for q in folder.iterdir() if q.is_dir() and not q.name.startswith(".")]
+    if any(is_recording(q) for q in subs):
+        return False                      # a subject folder (its recordings)
+    return any(is_subject_folder(q) for q in subs)
 
-    A frame of a RealSense recording ("FILE.db3#i") or of a public dataset (an NYU, ICVL,
-    MSRA15 or BigHand frame file, recognised by its layout) loads with that recording's
-    camera and encoding.
 
-    Depth images (.png, 2-D .npy) go through depth_to_frame(options) with `camera`, or
-    when it is None the camera of a camera.json beside the file (so a frame of a recording
-    loads with its own parameters), else the Kinect v2 preset for 512 x 424 images.
-    Point clouds (any engine.data.pointclouds format, incl. (N, 3)/(N, 6) .npy) load as stored.
-    """
-    rec, i = frame_in_recording(path)
-    if rec is not None:
-        return rec.frame(i, options)
-    if camera is None:
-        from handstudio.engine.data.datasets import load_dataset_frame
-        fr = load_dataset_frame(path, options)
-        if fr is not None:
-            return fr
-    path = Path(path)
-    suffix = path.suffix.lower()
-    is_depth = suffix == ".png"
-    if suffix == ".npy" and path.is_file():
-        try:
-            shape, _ = guard.npy_info(path)
-            is_depth = len(shape) == 2 and shape[1] not in (3, 6)
-        except HandStudioError:  # let the real loader produce the message
-            is_depth = False
-    if not is_depth:
-        return load_points(path, units=units)
-    if camera is None and (path.parent / META_NAME).is_file():
-        try:
-            rec = read_recording(path.parent)
-            camera = rec.camera if rec.kind == "depth" else None
-        except HandStudioError:
-            camera = None
-    z = load_depth_image(path, camera)
-    cam = camera if camera is not None else PRESETS["kinect2"]   # load_depth_image checked the size
-    return depth_to_frame(z, cam, options, source=str(path))
+register(Format("recording", "recording", "HandStudio recording folder (camera.json)",
+                folder=True, detect=is_recording, read=read_recording, patterns=(META_NAME,)))
+register(Format("subject", "subject", "HandStudio subject folder (subject.json)", folder=True,
+                detect=lambda p: p.is_dir() and not is_recording(p) and is_subject_folder(p),
+                read=read_subject, patterns=(SUBJECT_NAME,)))
+register(Format("dataset", "subjects", "HandStudio dataset folder (a folder of subjects)",
+                folder=True, detect=is_dataset_folder, read=read_dataset))

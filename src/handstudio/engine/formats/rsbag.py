@@ -1,7 +1,7 @@
 """RealSense recordings read without the SDK: `.bag` (ROS1, what RealSense Viewer and the
 SDK wrote until 2.55) and `.db3` (ROS2 SQLite, what SDK 2.56+ writes).
 
-    rec = read_realsense("capture.db3")       # a Recording-like: len, depth(i), frame(i)
+    rec = read_realsense("capture.db3")       # a FrameSequence: len, depth(i), frame(i)
     rec.camera                                # the depth stream's intrinsics, model, unit
     frames = [rec.frame(i) for i in range(0, len(rec), 10)]
 
@@ -54,8 +54,9 @@ import numpy as np
 
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data.camera import Camera
-from handstudio.engine.data.depth import DepthOptions, depth_counts_to_metres, depth_to_frame
-from handstudio.engine.data.frame import Frame
+from handstudio.engine.data.depth import depth_counts_to_metres
+from handstudio.engine.formats.sequence import FrameSequence
+from handstudio.engine.formats.table import Format, register
 
 SUFFIXES = (".bag", ".db3")
 MAX_CHUNK_BYTES = 256 << 20        # a ROS1 chunk larger than this decompressed is refused
@@ -112,9 +113,9 @@ def _kv(text: str) -> dict:
 
 
 @dataclass(frozen=True, eq=False)
-class RealSenseRecording:
-    """A RealSense recording (module docstring), with the interface of
-    engine.data.recording.Recording for depth recordings.
+class RealSenseRecording(FrameSequence):
+    """A RealSense recording (module docstring): a FrameSequence (engine.formats.sequence)
+    of depth frames.
 
     path       : Path of the .bag / .db3 file
     camera     : Camera of the depth stream (intrinsics, distortion model, depth unit)
@@ -137,15 +138,16 @@ class RealSenseRecording:
     _refs: tuple = field(default=(), repr=False)           # per frame: where its message is
     _io: object = field(default=None, repr=False)          # the shared open file
 
+    @property
+    def name(self) -> str:
+        return self.path.name
+
     def __len__(self) -> int:
         return len(self._refs)
 
     def frame_ref(self, i: int) -> str:
         """"FILE#i": how projects and results name frame i."""
         return f"{self.path}{FRAME_SEP}{self.meta.get('indices', range(len(self)))[i]}"
-
-    def frame_label(self, i: int) -> str:
-        return f"{self.path.name}{FRAME_SEP}{self.meta.get('indices', range(len(self)))[i]}"
 
     def depth(self, i: int) -> np.ndarray:
         """(H, W) float32 metres of depth frame i."""
@@ -154,20 +156,7 @@ class RealSenseRecording:
         raw = self._io.read_depth(self._refs[i], self.camera, self.frame_label(i))
         return depth_counts_to_metres(raw, self.camera.depth_unit_m, where=self.frame_label(i))
 
-    def frame(self, i: int, options: DepthOptions | None = None) -> Frame:
-        return depth_to_frame(self.depth(i), self.camera, options, timestamp=float(self.timestamps[i]),
-                              source=self.frame_ref(i))
-
-    def frames(self, options: DepthOptions | None = None):
-        for i in range(len(self)):
-            yield self.frame(i, options)
-
-    def subset(self, indices) -> "RealSenseRecording":
-        """The frames `indices` (in that order) of this recording; frame_ref keeps naming
-        them by their index in the file."""
-        idx = np.asarray(indices, dtype=np.int64).reshape(-1)
-        if idx.size and (idx.min() < -len(self) or idx.max() >= len(self)):
-            raise HandStudioError(f"{self.path}: frame selection outside 0..{len(self) - 1}")
+    def _take(self, idx) -> "RealSenseRecording":
         base = np.asarray(self.meta.get("indices", np.arange(len(self))))
         meta = dict(self.meta, indices=[int(x) for x in base[idx]])
         return replace(self, timestamps=np.asarray(self.timestamps)[idx],
@@ -219,6 +208,20 @@ def read_realsense_cached(path) -> RealSenseRecording:
                 _CACHE.pop(next(iter(_CACHE)))
             _CACHE[key] = rec
     return rec
+
+
+def frame_in_recording(ref) -> tuple:
+    """(recording, index) for a frame reference "FILE.bag#i" / "FILE.db3#i" of a RealSense
+    recording, else (None, -1)."""
+    text = str(ref)
+    head, sep, tail = text.rpartition(FRAME_SEP)
+    if sep and Path(head).suffix.lower() in SUFFIXES and tail.isdigit():
+        rec = read_realsense_cached(head)
+        i = int(tail)
+        if i >= len(rec):
+            raise HandStudioError(f"{head}: has {len(rec)} frames, no frame {i}")
+        return rec, i
+    return None, -1
 
 
 def _typestore(ros1: bool):
@@ -748,3 +751,7 @@ def write_bag(path, camera: Camera, depths, timestamps=None, device_name: str = 
             put("/device_0/sensor_0/Depth_0/image/metadata", "diagnostic_msgs/msg/KeyValue", t_ns,
                 KV(key="timestamp_domain", value="System Time"))
     return path
+
+
+register(Format("realsense", "recording", "RealSense recording", SUFFIXES,
+                read=read_realsense, detect=is_realsense_file))

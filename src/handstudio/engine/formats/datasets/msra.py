@@ -27,9 +27,9 @@ import numpy as np
 
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data.camera import Camera
-from handstudio.engine.data.datasets.base import (AnnotatedSequence, check_file, chosen,
-                                                  layout_from_names, natural_key, numbers,
-                                                  read_text)
+from handstudio.engine.formats.datasets.base import (AnnotatedSequence, check_file, chosen,
+                                                     layout_from_names, numbers, read_text)
+from handstudio.engine.formats.sequence import natural_key
 
 CAMERA = Camera(320, 240, 241.42, 241.42, 160.0, 120.0, None, 1e-3, "msra15")
 GESTURES = ("1", "2", "3", "4", "5", "6", "7", "8", "9", "I", "IP", "L", "MP", "RP", "T", "TIP", "Y")
@@ -113,7 +113,7 @@ def _gesture(folder: Path, subject: str, select=None) -> AnnotatedSequence:
 def read_msra(path, select=None) -> list:
     """[AnnotatedSequence] of a gesture folder, a subject folder (P0 ... P8: its gestures) or
     the dataset folder (every subject), in natural order. select (None, a slice or indices:
-    engine.data.inputs.parse_frame_selection): the frames of each gesture to read (only
+    engine.formats.sequence.parse_frame_selection): the frames of each gesture to read (only
     their depth files must be present)."""
     path = Path(path)
     if path.is_file():

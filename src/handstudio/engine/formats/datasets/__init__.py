@@ -4,17 +4,22 @@
     seqs = open_dataset("nyu/test", format="nyu")
     for s in seqs: s.frame(0), s.joints21(0)                     # Frame; (21, 3) metres
 
-Each reader gives AnnotatedSequence objects (engine.data.datasets.base): recordings with
-the dataset's camera and depth encoding, and its joints in metres in the camera frame.
-The formats, their cameras and encodings are described in each module.
+Each reader gives AnnotatedSequence objects (engine.formats.datasets.base): FrameSequences
+(engine.formats.sequence) with the dataset's camera and depth encoding, and its joints in
+metres in the camera frame. The formats, their cameras and encodings are described in each
+module. Rows of the format table: per dataset, kind "dataset" (its annotation file or
+folder: open_dataset) and kind "frame" (one of its frame files, read with its camera).
 """
 from __future__ import annotations
 
+from functools import partial
 from pathlib import Path
 
 from handstudio.engine.core.errors import HandStudioError
-from handstudio.engine.data.datasets import bighand, icvl, msra, nyu
-from handstudio.engine.data.datasets.base import AnnotatedSequence, natural_key
+from handstudio.engine.data.depth import depth_counts_to_metres, depth_to_frame
+from handstudio.engine.formats.datasets import bighand, icvl, msra, nyu
+from handstudio.engine.formats.datasets.base import AnnotatedSequence
+from handstudio.engine.formats.table import TABLE, Format, register
 
 FORMATS = {"nyu": nyu, "icvl": icvl, "msra": msra, "bighand": bighand}
 ALIASES = {"msra15": "msra", "hands2017": "bighand", "bighand2.2m": "bighand"}
@@ -70,11 +75,11 @@ def open_dataset(path, format: str | None = None, select=None,
     """[AnnotatedSequence] of a dataset file or folder in `format` (None: recognised from
     the layout; HandStudioError if it is not one of the formats).
 
-    select     : None (every frame), or a slice or indices (engine.data.inputs.
+    select     : None (every frame), or a slice or indices (engine.formats.sequence.
                  parse_frame_selection): the frames of each sequence to read; the readers
                  stream their annotation files and parse and check only these frames
     nyu_center : NYU's principal-point convention, "matlab" (319, 239; default) or
-                 "python" (320, 240; engine.data.datasets.nyu.camera_for)"""
+                 "python" (320, 240; engine.formats.datasets.nyu.camera_for)"""
     p = Path(path)
     if not p.exists():
         raise HandStudioError(f"{p}: no such file or folder")
@@ -99,21 +104,38 @@ def group_by_subject(seqs) -> list:
 def frame_format(path) -> str | None:
     """The format of a single dataset frame file (recognised from its name and the
     annotation beside it), else None. Cheap: no annotation is read."""
-    p = Path(path)
-    for name in ("nyu", "msra", "bighand", "icvl"):
-        if FORMATS[name].is_frame_file(p):
-            return name
-    return None
+    row = TABLE.find(path, "frame")
+    return None if row is None else row.name
 
 
 def load_dataset_frame(path, options=None):
     """The Frame of one dataset frame file with its dataset's camera and encoding, or None
     if `path` is not a recognised dataset frame."""
-    from handstudio.engine.data.datasets.base import depth_counts_to_metres, depth_to_frame
-    fmt = frame_format(path)
-    if fmt is None:
-        return None
-    mod = FORMATS[fmt]
+    row = TABLE.find(path, "frame")
+    return None if row is None else row.read(path, options)
+
+
+def read_frame(mod, path, options=None):
+    """Frame file `path` of the dataset `mod` (its camera and encoding)."""
     cam = mod.CAMERA
     z = depth_counts_to_metres(mod.decode(Path(path), cam), cam.depth_unit_m, where=str(path))
     return depth_to_frame(z, cam, options, source=str(path))
+
+
+def _detects(name, path) -> bool:
+    return detect_format(path) == name
+
+
+_TITLES = {"nyu": ("NYU hand pose dataset", (".mat",), (nyu.MAT_NAME,)),
+           "msra": ("MSRA15 hand gesture dataset", (".txt",), (msra.JOINT_FILE,)),
+           "icvl": ("ICVL hand posture dataset", (".txt",), ("labels.txt", "test_seq_*.txt")),
+           "bighand": ("HANDS2017 / BigHand2.2M", (".txt",), ("*Annotation*.txt",))}
+_FRAME_SUFFIXES = {"nyu": (".png",), "msra": (".bin",), "bighand": (".png",), "icvl": (".png",)}
+
+for _name, (_title, _suffixes, _patterns) in _TITLES.items():
+    register(Format(_name, "dataset", _title, _suffixes, folder=True,
+                    read=partial(open_dataset, format=_name), detect=partial(_detects, _name),
+                    patterns=_patterns))
+for _name in ("nyu", "msra", "bighand", "icvl"):          # frame_format's order
+    register(Format(_name, "frame", f"{_TITLES[_name][0]} frame", _FRAME_SUFFIXES[_name],
+                    read=partial(read_frame, FORMATS[_name]), detect=FORMATS[_name].is_frame_file))

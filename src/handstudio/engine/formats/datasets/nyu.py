@@ -41,9 +41,9 @@ import numpy as np
 
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data.camera import Camera
-from handstudio.engine.data.datasets.base import (MAX_ANNOTATION, MAX_MAT_BYTES,
-                                                  AnnotatedSequence, check_file, chosen,
-                                                  layout_from_names, read_png)
+from handstudio.engine.formats.datasets.base import (MAX_ANNOTATION, MAX_MAT_BYTES,
+                                                     AnnotatedSequence, check_file, chosen,
+                                                     layout_from_names, read_png)
 
 CAMERA = Camera(640, 480, 640 / 1.08836710, 480 / 0.817612648, 319.0, 239.0, None, 1e-3, "nyu")
 CAMERA_PYTHON = Camera(640, 480, 640 / 1.08836710, 480 / 0.817612648, 320.0, 240.0, None, 1e-3,
@@ -114,7 +114,7 @@ def camera_for(center: str = "matlab") -> Camera:
 
 def read_nyu(folder, kinect: int = 1, select=None, center: str = "matlab") -> list:
     """[AnnotatedSequence] of one NYU folder (train/ or test/) for camera `kinect`: its
-    annotated frames, in order (select: which of them, None for all; engine.data.inputs.
+    annotated frames, in order (select: which of them, None for all; engine.formats.sequence.
     parse_frame_selection). center: the principal-point convention (camera_for)."""
     camera = camera_for(center)
     folder = Path(folder)
