@@ -5,7 +5,7 @@ A row (`Format`) says what a file of that format holds (`kind`), how it is named
 suffix (`detect`: a cheap look, no data read), and which function reads it and which
 writes it. Readers and writers live in one module per format (engine.formats.ply, ...);
 each module registers its rows here when it is imported (TABLE.register). The
-data-level formats are engine.formats' own modules (engine/formats/__init__.py imports
+data-level formats are engine.formats' own modules (importing engine.formats imports
 them all); the formats of objects made higher in the engine register from there: fit
 results and pose files (engine.fit.result, engine.fit.pose_file), pose sequences,
 projects and the exports (engine.files.animation, engine.files.project,
