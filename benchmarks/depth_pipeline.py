@@ -9,7 +9,7 @@ z-buffer - the geometry a Kinect v2 at the same place would see (hand, forearm, 
 and (c) re-rendered the same way into a RealSense D435's 848 x 480 depth stream (1 mm
 units) and written to a RealSense recording: a .db3 by the SDK's own recorder (through a
 software_device) when pyrealsense2 is installed, else a RealSense-Viewer-layout .bag; (c)
-is timed from the recording - reading and decoding each frame (engine.formats.rsbag) through
+is timed from the recording - reading and decoding each frame (engine.formats.realsense_file) through
 to the segmented cloud.
 The measured pipeline is engine.data.depth.depth_to_frame with default options (automatic
 segmentation, 2000 points, normals). Baseline in the same run: the same pipeline with
@@ -48,7 +48,7 @@ def realsense_recording(depths, cam, folder):
         src._thread.join(120)
         rec.close()
         return path, "db3 (pyrealsense2 SDK recorder)"
-    from handstudio.engine.formats.rsbag import write_bag
+    from handstudio.engine.formats.realsense_file import write_bag
     return write_bag(Path(folder) / "d435.bag", cam, depths), "bag (rosbags, RealSense Viewer layout)"
 
 
@@ -136,7 +136,7 @@ def main(argv=None):
     fps_nb, _ = rate(native, sr, base, args.seconds)
     import tempfile
 
-    from handstudio.engine.formats.rsbag import read_realsense
+    from handstudio.engine.formats.realsense_file import read_realsense
     d435 = [rerender(z, sr, D435_848) for z in native]
     with tempfile.TemporaryDirectory() as tmp:
         rec_path, written = realsense_recording(d435, D435_848, tmp)

@@ -469,7 +469,7 @@ def _timed(fn) -> float:
 # ---------------------------------------------------------------------------------------
 PRELOAD = ("numpy", "scipy.io", "scipy.sparse", "scipy.spatial", "PIL.Image", "distributed",
            "rosbags.typesys", "handstudio.app.cli", "handstudio.engine.formats.recording",
-           "handstudio.engine.formats.datasets", "handstudio.engine.formats.rsbag",
+           "handstudio.engine.formats.datasets", "handstudio.engine.formats.realsense_file",
            "handstudio.engine.fit.subject", "handstudio.engine.fit.dataset",
            "handstudio.engine.fit.plausibility", "handstudio.engine.learn.trainer",
            "handstudio.engine.evaluate.protocol", "handstudio.engine.evaluate.joints",

@@ -120,7 +120,7 @@ def test_wheel_contents(tmp_path):
     for needed in ("handstudio/app/cli.py", "handstudio/app/view3d.py",
                    "handstudio/engine/model/hand_model.py", "handstudio/engine/surface/loop.py",
                    "handstudio/resources/__init__.py", "handstudio/resources/template_right.npz",
-                   "handstudio/engine/formats/datasets/nyu.py", "handstudio/engine/formats/rsbag.py"):
+                   "handstudio/engine/formats/datasets/nyu.py", "handstudio/engine/formats/realsense_file.py"):
         assert needed in names, needed
     assert any(re.match(r"handstudio/resources/LICENSE", n) for n in names)
     for py in (ROOT / "src").rglob("*.py"):      # every module of the tree is in the wheel

@@ -56,7 +56,7 @@ def test_live_dock_replays_an_sdk_recording_and_records_it_again(window, qtbot, 
 
 
 def test_bag_and_db3_files_open_as_subjects(window, warnings, tmp_path):
-    from handstudio.engine.formats.rsbag import write_bag
+    from handstudio.engine.formats.realsense_file import write_bag
     cam = Camera(64, 48, 50.0, 50.0, 31.5, 23.5, None, 1e-3, "c")
     v, u = np.mgrid[0:48, 0:64]
     write_bag(tmp_path / "take.bag", cam, [0.4 + 0.001 * u + 0.002 * i * (v > 20) for i in range(3)])

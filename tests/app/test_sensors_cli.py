@@ -169,8 +169,8 @@ def test_train_and_eval_read_datasets_whose_subjects_are_recordings(tmp_path, ca
     from handstudio.engine.data.depth import DepthOptions
     from handstudio.engine.data.synth import generate_dataset
     from handstudio.engine.evaluate.protocol import EvalOptions, load_subjects
+    from handstudio.engine.formats.realsense_file import write_bag
     from handstudio.engine.formats.recording import read_dataset, read_recording
-    from handstudio.engine.formats.rsbag import write_bag
     generate_dataset(tmp_path / "folders", 2, 2, kind="2.5d", seed=1, camera="sr305", depth_format="png")
     bags = tmp_path / "bags"
     bags.mkdir()

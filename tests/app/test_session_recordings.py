@@ -9,7 +9,7 @@ from handstudio.engine.data.camera import Camera
 from handstudio.engine.data.depth import DepthOptions
 from handstudio.engine.data.inputs import load_frame
 from handstudio.engine.formats.datasets import msra
-from handstudio.engine.formats.rsbag import write_bag
+from handstudio.engine.formats.realsense_file import write_bag
 
 OPTS = DepthOptions(segmentation="none", max_points=200)
 

@@ -175,7 +175,7 @@ def _loose_copy(src, dst, **topic_1):
                                                  ("name", 7, "an integer")])
 def test_db3_rows_of_the_wrong_type_are_one_line(tmp_path, column, value, word):
     from handstudio.engine.data.realsense import realsense_available
-    from handstudio.engine.formats.rsbag import read_realsense
+    from handstudio.engine.formats.realsense_file import read_realsense
 
     if realsense_available() is not None:
         pytest.skip("pyrealsense2 not usable: no SDK recording to damage")

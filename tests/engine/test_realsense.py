@@ -1,5 +1,5 @@
 """RealSense without a camera: the SDK's software_device and recorder make the frames, the
-SDK's playback checks what HandStudio reads (engine.formats.rsbag, engine.data.realsense)."""
+SDK's playback checks what HandStudio reads (engine.formats.realsense_file, engine.data.realsense)."""
 from __future__ import annotations
 
 import sqlite3
@@ -16,8 +16,8 @@ from handstudio.engine.data.realsense import (INSTALL_HINT, RealSenseSource, SDK
                                               SoftwareCamera, import_pyrealsense2, list_devices,
                                               realsense_available)
 from handstudio.engine.data.sources import CallbackSource, Recorder, ReplaySource
+from handstudio.engine.formats.realsense_file import read_realsense, write_bag
 from handstudio.engine.formats.recording import open_recording, read_dataset, read_subject
-from handstudio.engine.formats.rsbag import read_realsense, write_bag
 
 NO_SDK = realsense_available()
 needs_sdk = pytest.mark.skipif(NO_SDK is not None, reason=f"pyrealsense2 not usable: {NO_SDK}")
@@ -159,7 +159,7 @@ def test_compressed_bag_reads_like_the_uncompressed_one(tmp_path, compression):
 
 
 def test_a_chunk_that_decompresses_too_far_is_refused(tmp_path, monkeypatch):
-    import handstudio.engine.formats.rsbag as rsbag
+    import handstudio.engine.formats.realsense_file as rsbag
     path = write_bag(tmp_path / "z.bag", CAM, depth_frames(2), compression="bz2")
     monkeypatch.setattr(rsbag, "MAX_CHUNK_BYTES", 1000)
     with pytest.raises(HandStudioError, match="decompresses to more than") as e:
@@ -339,7 +339,7 @@ def test_compressed_depth_png_from_another_encoder_decodes_the_same():
 
     from PIL import Image
 
-    from handstudio.engine.formats.rsbag import _decode_compressed
+    from handstudio.engine.formats.realsense_file import _decode_compressed
     cam = CAM
     counts16 = counts(depth_frames(1)[0], cam.depth_unit_m)
     buf = io.BytesIO()

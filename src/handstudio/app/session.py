@@ -122,7 +122,7 @@ class Session:
 
 def _absolute_ref(ref: str) -> str:
     """A frame reference with its file made absolute ("FILE.db3#i" keeps its "#i")."""
-    from handstudio.engine.formats.rsbag import FRAME_SEP, SUFFIXES
+    from handstudio.engine.formats.realsense_file import FRAME_SEP, SUFFIXES
     head, sep, tail = str(ref).rpartition(FRAME_SEP)
     if sep and Path(head).suffix.lower() in SUFFIXES and tail.isdigit():
         return f"{Path(head).resolve()}{FRAME_SEP}{tail}"

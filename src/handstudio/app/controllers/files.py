@@ -387,8 +387,8 @@ class FilesController(QtCore.QObject):
 
     # ---- export ----------------------------------------------------------------------
     def export_source(self):
-        """engine.files.source.ExportSource of the current subject's fit, else the shown hand."""
-        from handstudio.engine.files.source import ExportSource, source_from_result
+        """engine.files.export_source.ExportSource of the current subject's fit, else the shown hand."""
+        from handstudio.engine.files.export_source import ExportSource, source_from_result
 
         st = self.state
         si = self.dataset.current_subject()

@@ -30,9 +30,9 @@ from handstudio.engine.data.frame import Frame
 from handstudio.engine.formats.clouds import load_points
 from handstudio.engine.formats.datasets import format_name, group_by_subject, open_dataset
 from handstudio.engine.formats.depth_image import load_depth_image, png_size
+from handstudio.engine.formats.realsense_file import frame_in_recording
 from handstudio.engine.formats.recording import (META_NAME, is_recording, is_subject_folder,
                                                  read_recording, read_subject)
-from handstudio.engine.formats.rsbag import frame_in_recording
 from handstudio.engine.formats.sequence import natural_key, select_indices
 from handstudio.engine.formats.table import TABLE
 

@@ -17,7 +17,7 @@ delivered (and recorded, by any Recorder attached) are kept.
 Needs `pip install pyrealsense2` (or handstudio[realsense]) and, on Linux, the libusb
 runtime (Debian/Ubuntu: `sudo apt-get install libusb-1.0-0`); without them every entry point
 raises a HandStudioError saying so (`realsense_available()` returns that message).
-Recordings (.bag, .db3) are read without the SDK: engine.formats.rsbag.
+Recordings (.bag, .db3) are read without the SDK: engine.formats.realsense_file.
 """
 from __future__ import annotations
 
@@ -31,7 +31,7 @@ from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data.camera import Camera
 from handstudio.engine.data.depth import DepthOptions
 from handstudio.engine.data.sources import Sample, ThreadedSource
-from handstudio.engine.formats.rsbag import realsense_camera
+from handstudio.engine.formats.realsense_file import realsense_camera
 
 INSTALL_HINT = ("RealSense cameras need Intel's SDK for Python, pyrealsense2: `pip install "
                 "pyrealsense2` (or `pip install handstudio[realsense]`), and on Linux the libusb "

@@ -387,7 +387,7 @@ def load_real(paths, options: EvalOptions, seed: int = 0) -> tuple:
     from handstudio.engine.formats.recording import (SUBJECT_NAME, is_recording, read_dataset,
                                                      read_subject)
 
-    from handstudio.engine.formats.rsbag import is_realsense_file
+    from handstudio.engine.formats.realsense_file import is_realsense_file
 
     subs = []
     for p in paths:

@@ -56,7 +56,7 @@ import numpy as np
 from handstudio.engine.core.atomic_file import atomic_write, atomic_write_bytes
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.core.memory import release_free_memory
-from handstudio.engine.files.source import ExportSource, source_from_result
+from handstudio.engine.files.export_source import ExportSource, source_from_result
 from handstudio.engine.fit.result import error_stats
 from handstudio.engine.formats.table import TABLE, Format, register
 from handstudio.engine.model.hand_model import HandModel, save_model

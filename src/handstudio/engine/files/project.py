@@ -39,7 +39,7 @@ from handstudio.engine.core.atomic_file import atomic_write, atomic_write_bytes
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data.camera import Camera
 from handstudio.engine.data.frame import Frame
-from handstudio.engine.files.source import ExportSource, source_from_result
+from handstudio.engine.files.export_source import ExportSource, source_from_result
 from handstudio.engine.fit.result import FitResult
 from handstudio.engine.formats.table import Format, register
 from handstudio.engine.model.hand_model import ARRAY_FIELDS, HandModel, validate_model
@@ -652,7 +652,7 @@ def subject_frames(subject: SubjectEntry, camera=None, options=None) -> list:
 
 
 def project_subject_source(project: Project, subject: str | None = None, name: str = ""):
-    """An engine.files.source.ExportSource for one subject: its fit result if it has one, else
+    """An engine.files.export_source.ExportSource for one subject: its fit result if it has one, else
     its shape and poses with the project's model. subject=None picks the only subject
     (or the only one with a result)."""
     where = name or "project"

@@ -17,7 +17,8 @@ docs/data-layout.md):
     depth_image.py    depth images: 16-bit PNG, 2-D NPY
     recording.py      recording folders (camera.json), subject and dataset folders, the
                       recording writer
-    rsbag.py          RealSense recordings (.bag ROS1, .db3 ROS2), without the SDK
+    realsense_file.py RealSense recordings (.bag ROS1, .db3 ROS2), read without
+                      the SDK
     datasets/         the public datasets as they ship: NYU, ICVL, MSRA15, BigHand
     model_file.py     the model file's row (its reader and writer are
                       engine.model.hand_model's: the model layer reads its own files)
@@ -50,4 +51,4 @@ from __future__ import annotations
 from handstudio.engine.formats import table, sequence  # noqa: F401,I001
 from handstudio.engine.formats import ply, text, numpy_cloud, obj, pcd  # noqa: F401,I001
 from handstudio.engine.formats import clouds, depth_image  # noqa: F401,I001
-from handstudio.engine.formats import recording, rsbag, datasets, model_file  # noqa: F401,I001
+from handstudio.engine.formats import recording, realsense_file, datasets, model_file  # noqa: F401,I001

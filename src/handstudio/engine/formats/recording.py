@@ -15,7 +15,7 @@ A *recording* is a folder of frames plus `camera.json`:
         000000.png ...  depth frames: 16-bit PNG or 2-D NPY in camera depth units
         000000.ply ...  or point clouds: any format engine.formats.clouds.load_points reads
 
-A RealSense recording file (`.bag`, `.db3`; engine.formats.rsbag) is a recording too:
+A RealSense recording file (`.bag`, `.db3`; engine.formats.realsense_file) is a recording too:
 wherever a recording folder opens (`open_recording`, subjects, datasets,
 engine.data.inputs.load_frame with "FILE.db3#i" for its frame i), so does it.
 
@@ -130,7 +130,7 @@ def is_recording_path(path) -> bool:
 
 def open_recording(path) -> FrameSequence:
     """The recording at `path` by the format table (kind "recording"): a recording folder
-    (read_recording) or a RealSense .bag/.db3 file (engine.formats.rsbag.read_realsense);
+    (read_recording) or a RealSense .bag/.db3 file (engine.formats.realsense_file.read_realsense);
     a path that is neither is read as a folder (read_recording says what is wrong)."""
     fmt = TABLE.find(path, "recording", fallback=True)
     return read_recording(path) if fmt is None else fmt.read(path)

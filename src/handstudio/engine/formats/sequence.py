@@ -1,5 +1,5 @@
 """The frame-source protocol of recorded data: what a recording folder
-(engine.formats.recording.Recording), a RealSense file (engine.formats.rsbag.
+(engine.formats.recording.Recording), a RealSense file (engine.formats.realsense_file.
 RealSenseRecording) and every public dataset's sequence (engine.formats.datasets.base.
 AnnotatedSequence) offer, and what their consumers use (tracking: engine.fit.tracking.
 track_recording; fitting: engine.data.inputs.load_frames; the joint evaluation; the
