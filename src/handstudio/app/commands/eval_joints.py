@@ -74,7 +74,8 @@ def run(args) -> int:
     from handstudio.engine.evaluate.protocol import UNITS, check_report_folder
     from handstudio.engine.formats.datasets import open_dataset
     from handstudio.engine.formats.sequence import parse_frame_selection
-    from handstudio.engine.model.store import default_model, load_any_model
+    from handstudio.engine.model.hand_model import load_model
+    from handstudio.engine.model.store import default_model
     from handstudio.engine.model.template import mirror_model
 
     for name, v, lo in (("--points", args.points, 10), ("--chunk", args.chunk, 1),
@@ -86,7 +87,7 @@ def run(args) -> int:
     check_report_folder(args.out, KIND, names=[FIGURE, ARRAYS])
     select = parse_frame_selection(args.frames)
     seqs = open_dataset(args.dataset, args.format, select=select, nyu_center=args.nyu_center)
-    model = load_any_model(args.model) if args.model else default_model()
+    model = load_model(args.model) if args.model else default_model()
     if args.left and model.side == "right":
         model = mirror_model(model)
     options = JointEvalOptions(points=args.points, schedule=args.schedule, shape=args.shape,

@@ -196,10 +196,11 @@ def run(args) -> int:
     from handstudio.engine.fit.result import save_result
     from handstudio.engine.fit.schedules import fit_schedule
     from handstudio.engine.fit.subject import default_options, fit_subject, init_threads
-    from handstudio.engine.model.store import default_model, load_any_model
+    from handstudio.engine.model.hand_model import load_model
+    from handstudio.engine.model.store import default_model
     from handstudio.engine.model.template import mirror_model
 
-    model = load_any_model(args.model) if args.model else default_model()
+    model = load_model(args.model) if args.model else default_model()
     if args.left and model.side == "right":
         model = mirror_model(model)
     automatic = args.init in ("auto", "thorough")
@@ -273,7 +274,8 @@ def run_dataset(args) -> int:
     from handstudio.engine.core.cancel import Cancelled, CancelToken
     from handstudio.engine.core.errors import HandStudioError
     from handstudio.engine.fit.dataset import SUMMARY_JSON, fit_dataset
-    from handstudio.engine.model.store import default_model, load_any_model
+    from handstudio.engine.model.hand_model import load_model
+    from handstudio.engine.model.store import default_model
     from handstudio.engine.model.template import mirror_model
 
     dataset = args.frames[0]
@@ -299,7 +301,7 @@ def run_dataset(args) -> int:
     if out.suffix.lower() == ".npz":
         raise HandStudioError(f"{out}: a dataset's results are a folder (one result file per "
                               f"subject and a summary); give a folder name")
-    model = load_any_model(args.model) if args.model else default_model()
+    model = load_model(args.model) if args.model else default_model()
     if args.left and model.side == "right":
         model = mirror_model(model)
     cancel = CancelToken()

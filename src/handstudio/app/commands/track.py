@@ -118,7 +118,8 @@ def run(args) -> int:
     from handstudio.engine.fit.tracking import TRACK_POINTS, track_recording
     from handstudio.engine.formats.recording import is_recording_path, open_recording
     from handstudio.engine.formats.sequence import parse_frame_selection, select_indices
-    from handstudio.engine.model.store import default_model, load_any_model
+    from handstudio.engine.model.hand_model import load_model
+    from handstudio.engine.model.store import default_model
     from handstudio.engine.model.template import mirror_model
 
     points = TRACK_POINTS if args.points is None else args.points
@@ -133,7 +134,7 @@ def run(args) -> int:
     if not indices:
         raise HandStudioError(f"{args.recording}: --frames {args.select!r} selects no frames "
                               f"(the recording has {len(rec)})")
-    model = load_any_model(args.model) if args.model else default_model()
+    model = load_model(args.model) if args.model else default_model()
     if args.left and model.side == "right":
         model = mirror_model(model)
     say = (lambda text: None) if args.quiet else (lambda text: print(text, file=sys.stderr,

@@ -384,15 +384,14 @@ def load_real(paths, options: EvalOptions, seed: int = 0) -> tuple:
     subjects. Each path is a recording folder (camera.json) or file (.bag, .db3) or a subject folder
     (subject.json, or recordings in its sub-folders: one subject), else a dataset folder (every
     sub-folder a subject). Names are made unique by their folder when they clash."""
-    from handstudio.engine.formats.recording import (SUBJECT_NAME, is_recording, read_dataset,
+    from handstudio.engine.formats.recording import (SUBJECT_NAME, is_recording,
+                                                     is_recording_file, read_dataset,
                                                      read_subject)
-
-    from handstudio.engine.formats.realsense_file import is_realsense_file
 
     subs = []
     for p in paths:
         p = Path(p)
-        if is_realsense_file(p):                 # a RealSense .bag / .db3: one subject
+        if is_recording_file(p):                 # a RealSense .bag / .db3: one subject
             subs.append(read_subject(p))
             continue
         if not p.is_dir():

@@ -142,21 +142,23 @@ def read_png16(path, shape=None) -> np.ndarray:
         a = a.astype(np.uint16)
     return a
 
-def save_depth_png(path, depth_m: np.ndarray, depth_unit_m: float) -> None:
-    """Write (H, W) metres as a 16-bit PNG of counts (depth / depth_unit_m, 0 = no reading),
-    atomically."""
+def depth_counts16(depth_m: np.ndarray, depth_unit_m: float, where) -> np.ndarray:
+    """(H, W) metres -> (H, W) uint16 counts: depth / depth_unit_m rounded, 0 where there
+    is no reading (NaN, 0, negative); HandStudioError naming `where` for a depth that 16
+    bits do not hold. (Every 16-bit depth file HandStudio writes goes through this.)"""
     z = np.asarray(depth_m, dtype=np.float64)
     z = np.where(np.isfinite(z) & (z > 0), z, 0.0)
     counts = np.rint(z / depth_unit_m)
     if counts.max(initial=0) > 65535:
-        raise HandStudioError(f"{path}: depth {float(z.max()):.3f} m does not fit 16 bits at {depth_unit_m} m per count")
-    save_png16(path, counts)
+        raise HandStudioError(f"{where}: depth {float(z.max()):.3f} m does not fit 16 bits at {depth_unit_m} m per count")
+    return counts.astype(np.uint16)
 
 
-def save_png16(path, counts: np.ndarray) -> None:
-    """Write (H, W) integer counts (0..65535) as a single-channel 16-bit PNG, atomically."""
+def save_depth_png(path, depth_m: np.ndarray, depth_unit_m: float) -> None:
+    """Write (H, W) metres as a 16-bit PNG of counts (depth / depth_unit_m, 0 = no reading),
+    atomically."""
     from PIL import Image
-    im = Image.fromarray(np.asarray(counts).astype(np.uint16))
+    im = Image.fromarray(depth_counts16(depth_m, depth_unit_m, path))
     atomic_write(Path(path), lambda fh: im.save(fh, format="PNG"))
 
 

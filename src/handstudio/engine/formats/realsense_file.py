@@ -55,6 +55,7 @@ import numpy as np
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data.camera import Camera
 from handstudio.engine.data.depth import depth_counts_to_metres
+from handstudio.engine.formats.depth_image import depth_counts16
 from handstudio.engine.formats.sequence import FrameSequence
 from handstudio.engine.formats.table import Format, register
 
@@ -736,10 +737,7 @@ def write_bag(path, camera: Camera, depths, timestamps=None, device_name: str = 
             z = np.asarray(z, dtype=np.float64)
             if z.shape != camera.shape:
                 raise HandStudioError(f"{path}: frame {i} is {z.shape}, the camera {camera.shape}")
-            counts = np.rint(np.where(np.isfinite(z) & (z > 0), z, 0) / camera.depth_unit_m)
-            if counts.max(initial=0) > 65535:
-                raise HandStudioError(f"{path}: frame {i} does not fit 16 bits")
-            data = counts.astype("<u2").tobytes()
+            data = depth_counts16(z, camera.depth_unit_m, f"{path}: frame {i}").astype("<u2").tobytes()
             t_ns = 1_000_000 + int(round(float(t) * 1e9))
             ms = 1000.0 * float(t)
             stamp = Time(sec=int(ms // 1000), nanosec=int(round((ms / 1000.0 - int(ms // 1000)) * 1e9)) % 10**9)

@@ -31,8 +31,8 @@ options), iteration, frames(options), subset(indices), frame_ref(i) (the file a 
 names frame i by), frame_label(i), name, camera, frame_rate, timestamps (seconds), side,
 group, kind ("depth" or "points").
 
-Rows of the format table: "recording" (a recording folder; kind recording), "subject" (a
-subject folder) and "dataset-folder" (a folder of subjects).
+Its row of the format table: "recording" (a recording folder, kind recording). Subject and
+dataset folders are folders of recordings, read by read_subject and read_dataset.
 """
 from __future__ import annotations
 
@@ -447,8 +447,3 @@ def is_dataset_folder(path) -> bool:
 
 register(Format("recording", "recording", "HandStudio recording folder (camera.json)",
                 folder=True, detect=is_recording, read=read_recording, patterns=(META_NAME,)))
-register(Format("subject", "subject", "HandStudio subject folder (subject.json)", folder=True,
-                detect=lambda p: p.is_dir() and not is_recording(p) and is_subject_folder(p),
-                read=read_subject, patterns=(SUBJECT_NAME,)))
-register(Format("dataset", "subjects", "HandStudio dataset folder (a folder of subjects)",
-                folder=True, detect=is_dataset_folder, read=read_dataset))

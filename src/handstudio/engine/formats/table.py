@@ -23,8 +23,6 @@ Kinds (what a reader returns / a writer takes):
                  with the dataset's camera: Frame
     recording    a recorded sequence: FrameSequence           read(path)
                  (engine.formats.sequence)
-    subject      a subject folder: Subject                    read(path)
-    subjects     a folder of subjects: Dataset                read(path, unreadable=None)
     dataset      a public dataset's file or folder:           read(path, select=None,
                  [FrameSequence] with joint annotations            nyu_center="matlab")
     model        a hand model: HandModel                      read(path); write(path, model)

@@ -1,4 +1,4 @@
-"""Which model a command uses when none is named, and loading any model file."""
+"""Which model a command uses when none is named (a named one: hand_model.load_model)."""
 from __future__ import annotations
 
 from importlib import resources
@@ -25,8 +25,3 @@ def default_model(side: str = "right") -> HandModel:
         from handstudio.engine.model.template import mirror_model
         m = mirror_model(m)
     return m
-
-
-def load_any_model(path) -> HandModel:
-    """A model file (HandStudio .npz); HandStudioError if it is not one."""
-    return load_model(path)

@@ -15,6 +15,7 @@ import numpy as np
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data.camera import Camera
 from handstudio.engine.data.depth import depth_counts_to_metres
+from handstudio.engine.formats.depth_image import read_png16
 from handstudio.engine.formats.sequence import FrameSequence, select_indices
 from handstudio.engine.model.joint_layout import JOINT_NAMES, N_JOINTS
 
@@ -262,7 +263,7 @@ def chosen(n: int, select, where: str) -> list:
 
 
 def read_png(path: Path, expect_shape: tuple, modes: tuple, what: str):
-    """A PNG's pixels as an array, after checking (before decoding) that it is a PNG of
+    """A PNG's pixels as an array (NYU's 8-bit RGB depth), after checking (before decoding) that it is a PNG of
     `expect_shape` (H, W) in one of `modes` (Pillow mode names)."""
     from PIL import Image
     check_file(path, 256 << 20, what)
@@ -285,19 +286,6 @@ def read_png(path: Path, expect_shape: tuple, modes: tuple, what: str):
 
 
 def decode_png16(path, camera: Camera) -> np.ndarray:
-    """A 16-bit single-channel PNG of depth counts (ICVL, BigHand)."""
-    a = read_png(Path(path), camera.shape, ("I;16", "I;16B", "I;16L", "I"), "16-bit depth image")
-    if a.dtype != np.uint16:
-        if a.size and (a.min() < 0 or a.max() > 65535):
-            raise HandStudioError(f"{path}: pixel values outside the 16-bit range")
-        a = a.astype(np.uint16)
-    return a
-
-
-def counts_of(depth_m: np.ndarray, unit_m: float, where: str) -> np.ndarray:
-    """(H, W) metres -> integer counts (0 = no reading), refusing what 16 bits cannot hold."""
-    z = np.asarray(depth_m, dtype=np.float64)
-    c = np.rint(np.where(np.isfinite(z) & (z > 0), z, 0.0) / unit_m)
-    if c.max(initial=0) > 65535:
-        raise HandStudioError(f"{where}: depth does not fit 16 bits")
-    return c.astype(np.uint16)
+    """A 16-bit single-channel PNG of depth counts (ICVL, BigHand): the one 16-bit PNG
+    reader, engine.formats.depth_image.read_png16, at the camera's size."""
+    return read_png16(Path(path), camera.shape)

@@ -22,9 +22,9 @@ import numpy as np
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data.camera import Camera
 from handstudio.engine.formats.datasets.base import (AnnotatedSequence, annotation_index,
-                                                     annotation_numbers, chosen, counts_of,
+                                                     annotation_numbers, chosen,
                                                      decode_png16, layout_from_names)
-from handstudio.engine.formats.depth_image import save_png16
+from handstudio.engine.formats.depth_image import save_depth_png
 
 CAMERA = Camera(640, 480, 475.065948, 475.065857, 315.944855, 245.287079, None, 1e-3, "sr300-hands2017")
 JOINT_NAMES = ("Wrist", "TMCP", "IMCP", "MMCP", "RMCP", "PMCP", "TPIP", "TDIP", "TTIP", "IPIP", "IDIP",
@@ -109,7 +109,7 @@ def write_bighand(folder, depths_m, joints21_m, annotation: str = "Training_Anno
     lines = []
     for i, z in enumerate(depths_m):
         name = f"image_D{i + 1:08d}.png"
-        save_png16(folder / "images" / name, counts_of(z, CAMERA.depth_unit_m, f"BigHand frame {i}"))
+        save_depth_png(folder / "images" / name, z, CAMERA.depth_unit_m)
         j = np.empty((len(JOINT_NAMES), 3))
         for k, src in enumerate(LAYOUT):
             j[src] = j21[i, k]

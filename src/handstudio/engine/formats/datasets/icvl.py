@@ -26,9 +26,9 @@ import numpy as np
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data.camera import Camera
 from handstudio.engine.formats.datasets.base import (AnnotatedSequence, annotation_index,
-                                                     annotation_numbers, chosen, counts_of,
+                                                     annotation_numbers, chosen,
                                                      decode_png16, layout_from_names)
-from handstudio.engine.formats.depth_image import save_png16
+from handstudio.engine.formats.depth_image import save_depth_png
 from handstudio.engine.formats.sequence import natural_key
 
 CAMERA = Camera(320, 240, 241.42, 241.42, 160.0, 120.0, None, 1e-3, "icvl")
@@ -147,7 +147,7 @@ def write_icvl(folder, depths_m, joints21_m, sequence: str = "seq01", labels: st
     j21 = np.asarray(joints21_m, dtype=np.float64)
     lines = []
     for i, z in enumerate(depths_m):
-        save_png16(d / f"image_{i:04d}.png", counts_of(z, CAMERA.depth_unit_m, f"ICVL frame {i}"))
+        save_depth_png(d / f"image_{i:04d}.png", z, CAMERA.depth_unit_m)
         j = np.empty((len(JOINT_NAMES), 3))
         j[0] = 0.5 * (j21[i, L.index("wrist")] + j21[i, L.index("middle_mcp")])
         for k, src in enumerate(LAYOUT):

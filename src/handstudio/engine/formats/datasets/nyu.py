@@ -44,6 +44,7 @@ from handstudio.engine.data.camera import Camera
 from handstudio.engine.formats.datasets.base import (MAX_ANNOTATION, MAX_MAT_BYTES,
                                                      AnnotatedSequence, check_file, chosen,
                                                      layout_from_names, read_png)
+from handstudio.engine.formats.depth_image import depth_counts16
 
 CAMERA = Camera(640, 480, 640 / 1.08836710, 480 / 0.817612648, 319.0, 239.0, None, 1e-3, "nyu")
 CAMERA_PYTHON = Camera(640, 480, 640 / 1.08836710, 480 / 0.817612648, 320.0, 240.0, None, 1e-3,
@@ -204,10 +205,7 @@ def write_nyu(folder, depths_m, joints21_m, kinect: int = 1, kinects: int = 1) -
         z = np.asarray(z, dtype=np.float64)
         if z.shape != CAMERA.shape:
             raise HandStudioError(f"NYU frame {i}: depth is {z.shape}, NYU frames are {CAMERA.shape}")
-        c = np.rint(np.where(np.isfinite(z) & (z > 0), z, 0) * 1e3)
-        if c.max(initial=0) > 65535:
-            raise HandStudioError(f"NYU frame {i}: depth does not fit 16 bits")
-        c = c.astype(np.uint16)
+        c = depth_counts16(z, 1e-3, f"NYU frame {i}")
         rgb = np.zeros(z.shape + (3,), np.uint8)
         rgb[..., 1] = (c >> 8).astype(np.uint8)
         rgb[..., 2] = (c & 0xFF).astype(np.uint8)
