@@ -114,6 +114,10 @@ class FormatTable:
         self._rows.append(fmt)
         return fmt
 
+    def unregister(self, fmt: Format) -> None:
+        """Remove the row `fmt` (a format added for a while, e.g. by a test)."""
+        self._rows = [r for r in self._rows if r is not fmt]
+
     def rows(self, kinds=None, reads: bool | None = None, writes: bool | None = None) -> list:
         """The rows of `kinds` (None: all), optionally only those with a reader / writer."""
         ks = _as_kinds(kinds)

@@ -61,6 +61,7 @@ class AnnotatedSequence(FrameSequence):
     group: str | None = None
     kind: str = "depth"
     meta: dict = field(default_factory=dict, repr=False)
+    frame_times: np.ndarray | None = field(default=None, repr=False)   # None: i / frame_rate
 
     def __post_init__(self):
         if self.joints_m is not None:
@@ -75,6 +76,9 @@ class AnnotatedSequence(FrameSequence):
 
     @property
     def timestamps(self) -> np.ndarray:
+        """(F,) seconds: frame i at i / frame_rate as read (a subset keeps its frames')."""
+        if self.frame_times is not None:
+            return np.asarray(self.frame_times, float)
         return np.arange(len(self.files)) / float(self.frame_rate)
 
     def __len__(self) -> int:
@@ -105,7 +109,8 @@ class AnnotatedSequence(FrameSequence):
 
     def _take(self, idx) -> "AnnotatedSequence":
         return replace(self, files=tuple(self.files[int(k)] for k in idx),
-                       joints_m=None if self.joints_m is None else self.joints_m[idx])
+                       joints_m=None if self.joints_m is None else self.joints_m[idx],
+                       frame_times=self.timestamps[idx])
 
 
 def check_file(path: Path, limit: int, what: str) -> int:
