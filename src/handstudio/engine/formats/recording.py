@@ -58,7 +58,6 @@ META_NAME = "camera.json"
 SUBJECT_NAME = "subject.json"
 FORMAT = "handstudio-recording"
 VERSION = 1
-DEPTH_SUFFIXES = (".png", ".npy")
 MAX_FRAMES = 100_000          # frames of one recording (an hour at 30 fps is 108,000)
 
 
@@ -167,7 +166,7 @@ def read_recording(folder) -> Recording:
     group = meta.get("group")
     if group is not None and not isinstance(group, str):
         raise HandStudioError(f"{meta_path}: group must be a string or null, got {group!r}")
-    suffixes = DEPTH_SUFFIXES if kind == "depth" else cloud_suffixes()
+    suffixes = TABLE.suffixes("depth") if kind == "depth" else cloud_suffixes()
     if "frames" in meta:
         names = meta["frames"]
         if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
