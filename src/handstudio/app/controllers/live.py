@@ -36,7 +36,14 @@ DRAW_DUTY = 0.5            # while tracking, drawing takes at most this share of
 STATUS_EVERY_S = 0.25      # the dock's text is rewritten at most this often
 
 
-REPLAY_FILTER = "Recordings (*.bag *.db3 camera.json);;RealSense recordings (*.bag *.db3)"
+def replay_filter() -> str:
+    """The replay dialog's filters: the format table's recordings (a folder by its
+    camera.json, RealSense files)."""
+    from handstudio.engine.formats.table import TABLE
+
+    files = " ".join(f"*{x}" for x in TABLE.suffixes("recording"))
+    return (f"Recordings ({' '.join(TABLE.patterns('recording'))});;"
+            f"RealSense recordings ({files})")
 
 
 def make_source(key: str, path=None, parent=None, serial=None, in_process=None):
@@ -68,7 +75,7 @@ def make_source(key: str, path=None, parent=None, serial=None, in_process=None):
 
         if path is None:
             path, _ = QtWidgets.QFileDialog.getOpenFileName(parent, "Recording to replay", "",
-                                                            REPLAY_FILTER)
+                                                            replay_filter())
             if not path:
                 return None
         p = Path(path)
