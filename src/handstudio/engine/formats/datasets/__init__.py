@@ -115,7 +115,7 @@ def load_dataset_frame(path, options=None):
     return None if row is None else row.read(path, options)
 
 
-def read_frame(mod, path, options=None):
+def _read_frame(mod, path, options=None):
     """Frame file `path` of the dataset `mod` (its camera and encoding)."""
     cam = mod.CAMERA
     z = depth_counts_to_metres(mod.decode(Path(path), cam), cam.depth_unit_m, where=str(path))
@@ -138,4 +138,4 @@ for _name, (_title, _suffixes, _patterns) in _TITLES.items():
                     patterns=_patterns))
 for _name in ("nyu", "msra", "bighand", "icvl"):          # frame_format's order
     register(Format(_name, "frame", f"{_TITLES[_name][0]} frame", _FRAME_SUFFIXES[_name],
-                    read=partial(read_frame, FORMATS[_name]), detect=FORMATS[_name].is_frame_file))
+                    read=partial(_read_frame, FORMATS[_name]), detect=FORMATS[_name].is_frame_file))
