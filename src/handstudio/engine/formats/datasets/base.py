@@ -1,5 +1,5 @@
-"""What every public-dataset reader returns: an annotated depth sequence with the interface
-of a recording (engine.data.recording) plus its joint annotations.
+"""What every public-dataset reader returns: an annotated depth sequence, a FrameSequence
+(engine.formats.sequence) like a recording, plus its joint annotations.
 
 Joints are metres in the camera frame (OpenCV axes: x right, y down, z forward), whatever
 the dataset's own convention; `joints21(i)` gives them in the 21-point layout of
@@ -7,7 +7,6 @@ engine.model.joint_layout (NaN rows for points the dataset does not annotate).
 """
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -15,18 +14,14 @@ import numpy as np
 
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data.camera import Camera
-from handstudio.engine.data.depth import DepthOptions, depth_counts_to_metres, depth_to_frame
-from handstudio.engine.data.frame import Frame
+from handstudio.engine.data.depth import depth_counts_to_metres
+from handstudio.engine.formats.depth_image import read_png16
+from handstudio.engine.formats.sequence import FrameSequence, select_indices
 from handstudio.engine.model.joint_layout import JOINT_NAMES, N_JOINTS
 
 MAX_TEXT_BYTES = 4 << 30            # an annotation text file larger than this is refused
                                     # (BigHand's training annotation is about 0.7 GB)
 MAX_MAT_BYTES = 2 << 30             # joint_data.mat
-
-
-def natural_key(name: str):
-    """Sort key: "2.png" < "10.png"."""
-    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", str(name))]
 
 
 def layout_from_names(names, mapping: dict) -> tuple:
@@ -37,7 +32,7 @@ def layout_from_names(names, mapping: dict) -> tuple:
 
 
 @dataclass(frozen=True, eq=False)
-class AnnotatedSequence:
+class AnnotatedSequence(FrameSequence):
     """A dataset's depth sequence.
 
     path        : the sequence's folder
@@ -66,6 +61,7 @@ class AnnotatedSequence:
     group: str | None = None
     kind: str = "depth"
     meta: dict = field(default_factory=dict, repr=False)
+    frame_times: np.ndarray | None = field(default=None, repr=False)   # None: i / frame_rate
 
     def __post_init__(self):
         if self.joints_m is not None:
@@ -80,6 +76,9 @@ class AnnotatedSequence:
 
     @property
     def timestamps(self) -> np.ndarray:
+        """(F,) seconds: frame i at i / frame_rate as read (a subset keeps its frames')."""
+        if self.frame_times is not None:
+            return np.asarray(self.frame_times, float)
         return np.arange(len(self.files)) / float(self.frame_rate)
 
     def __len__(self) -> int:
@@ -90,19 +89,8 @@ class AnnotatedSequence:
         f = self.files[i]
         return depth_counts_to_metres(self.decode(f, self.camera), self.camera.depth_unit_m, where=str(f))
 
-    def frame(self, i: int, options: DepthOptions | None = None) -> Frame:
-        return depth_to_frame(self.depth(i), self.camera, options, timestamp=float(self.timestamps[i]),
-                              source=str(self.files[i]))
-
-    def frames(self, options: DepthOptions | None = None):
-        for i in range(len(self)):
-            yield self.frame(i, options)
-
     def frame_ref(self, i: int) -> str:
         return str(self.files[i])
-
-    def frame_label(self, i: int) -> str:
-        return Path(self.files[i]).name
 
     def joints(self, i: int) -> np.ndarray:
         """(J, 3) metres: frame i's annotation in the dataset's own joints."""
@@ -119,12 +107,10 @@ class AnnotatedSequence:
                 out[k] = j[src]
         return out
 
-    def subset(self, indices) -> "AnnotatedSequence":
-        idx = np.asarray(indices, dtype=np.int64).reshape(-1)
-        if idx.size and (idx.min() < -len(self) or idx.max() >= len(self)):
-            raise HandStudioError(f"{self.path}: frame selection outside 0..{len(self) - 1}")
+    def _take(self, idx) -> "AnnotatedSequence":
         return replace(self, files=tuple(self.files[int(k)] for k in idx),
-                       joints_m=None if self.joints_m is None else self.joints_m[idx])
+                       joints_m=None if self.joints_m is None else self.joints_m[idx],
+                       frame_times=self.timestamps[idx])
 
 
 def check_file(path: Path, limit: int, what: str) -> int:
@@ -276,14 +262,13 @@ def annotation_numbers(path: Path, what: str, wanted, n_numbers: int,
 
 
 def chosen(n: int, select, where: str) -> list:
-    """The indices `select` (None, a slice or a list: engine.data.inputs.
+    """The indices `select` (None, a slice or a list: engine.formats.sequence.
     parse_frame_selection) picks among n frames (HandStudioError naming `where`)."""
-    from handstudio.engine.data.inputs import select_indices
     return select_indices(n, select, where)
 
 
 def read_png(path: Path, expect_shape: tuple, modes: tuple, what: str):
-    """A PNG's pixels as an array, after checking (before decoding) that it is a PNG of
+    """A PNG's pixels as an array (NYU's 8-bit RGB depth), after checking (before decoding) that it is a PNG of
     `expect_shape` (H, W) in one of `modes` (Pillow mode names)."""
     from PIL import Image
     check_file(path, 256 << 20, what)
@@ -306,24 +291,6 @@ def read_png(path: Path, expect_shape: tuple, modes: tuple, what: str):
 
 
 def decode_png16(path, camera: Camera) -> np.ndarray:
-    """A 16-bit single-channel PNG of depth counts (ICVL, BigHand)."""
-    a = read_png(Path(path), camera.shape, ("I;16", "I;16B", "I;16L", "I"), "16-bit depth image")
-    if a.dtype != np.uint16:
-        if a.size and (a.min() < 0 or a.max() > 65535):
-            raise HandStudioError(f"{path}: pixel values outside the 16-bit range")
-        a = a.astype(np.uint16)
-    return a
-
-
-def save_png16(path, counts: np.ndarray) -> None:
-    from PIL import Image
-    Image.fromarray(np.asarray(counts, dtype=np.uint16)).save(str(path), format="PNG")
-
-
-def counts_of(depth_m: np.ndarray, unit_m: float, where: str) -> np.ndarray:
-    """(H, W) metres -> integer counts (0 = no reading), refusing what 16 bits cannot hold."""
-    z = np.asarray(depth_m, dtype=np.float64)
-    c = np.rint(np.where(np.isfinite(z) & (z > 0), z, 0.0) / unit_m)
-    if c.max(initial=0) > 65535:
-        raise HandStudioError(f"{where}: depth does not fit 16 bits")
-    return c.astype(np.uint16)
+    """A 16-bit single-channel PNG of depth counts (ICVL, BigHand): the one 16-bit PNG
+    reader, engine.formats.depth_image.read_png16, at the camera's size."""
+    return read_png16(Path(path), camera.shape)
