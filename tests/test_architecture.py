@@ -52,6 +52,8 @@ def test_import_contracts_are_kept():
      "handstudio.engine.formats.recording -> handstudio.engine.data.sources"),
     ("engine/data/frame.py", "from handstudio.engine.formats import clouds",
      "handstudio.engine.data.frame is not allowed to import handstudio.engine.formats"),
+    ("app/panels/scatter_panel.py", "import pyvista",
+     "handstudio.app.panels.scatter_panel -> pyvista"),
 ])
 def test_contracts_catch_an_upward_import(tmp_path, where, line, says):
     """The contracts are not vacuous: a copy of the tree with one upward import (inside a
