@@ -26,10 +26,11 @@ def test_compile_kernels_once_and_from_threads():
     assert core_warmup.state("fit") == "done"
 
 
-def test_the_warm_up_compiles_the_listed_fit_kernels_and_the_cache_check_sees_them(tmp_path):
-    """In a fresh process with an empty numba cache: kernels_cached() says False, the
-    warm-up compiles exactly FIT_KERNELS (of their modules' cached kernels, the ones a fit
-    uses), and afterwards kernels_cached() says True."""
+def test_the_signature_table_is_what_a_fit_compiles_and_the_cache_check_sees_it(tmp_path):
+    """In a fresh process with an empty numba cache: kernels_cached() says False; a tiny
+    fit's calls (warmup.exercise) compile exactly the kernels and argument types of
+    FIT_SIGNATURES (of the cached kernels of their modules and of engine.fit.energy), and
+    afterwards kernels_cached() says True."""
     import os
     import subprocess
     import sys
@@ -40,16 +41,17 @@ from numba.core.caching import FunctionCache
 from numba.core.registry import CPUDispatcher
 from handstudio.engine.fit import warmup
 print("before", warmup.kernels_cached())
-warmup.compile_kernels()
-listed = {(m, k) for m, ks in warmup.FIT_KERNELS.items() for k in ks}
-compiled = set()
-for m in warmup.FIT_KERNELS:
+warmup.exercise()
+table = {(m, k): sorted(warmup.signature_text(warmup.parse_signature(s)) for s in sigs)
+         for m, k, _, sigs in warmup.FIT_SIGNATURES}
+seen = {}
+for m in sorted({m for m, *_ in warmup.FIT_SIGNATURES} | {"handstudio.engine.fit.energy"}):
     for k, obj in vars(importlib.import_module(m)).items():
         if (isinstance(obj, CPUDispatcher) and obj.__module__ == m and obj.signatures
                 and isinstance(getattr(obj, "_cache", None), FunctionCache)):
-            compiled.add((m, k))
-print("missing", sorted(compiled - listed))
-print("unused", sorted(listed - compiled))
+            seen[(m, k)] = sorted(warmup.signature_text(s) for s in obj.signatures)
+print("differ", sorted((f"{m}.{k}", seen.get((m, k))) for m, k in set(table) | set(seen)
+                       if table.get((m, k)) != seen.get((m, k))))
 print("after", warmup.kernels_cached())
 """
     env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path))
@@ -58,5 +60,59 @@ print("after", warmup.kernels_cached())
     assert out.returncode == 0, out.stderr
     lines = dict(line.split(" ", 1) for line in out.stdout.strip().splitlines())
     assert lines["before"] == "False"
-    assert lines["missing"] == "[]" and lines["unused"] == "[]", out.stdout
+    assert lines["differ"] == "[]", lines["differ"]       # (kernel, the types it compiled)
     assert lines["after"] == "True"
+
+
+def test_two_processes_compile_every_kernel_once_into_the_cache(tmp_path):
+    """compile_kernels_in_parallel in a fresh process with an empty cache: the child and
+    this process share the kernels (each compiled by one of them: numba's compile events
+    here name only this process's share, a part of the table), and afterwards every
+    signature of the table is loaded here and in the cache."""
+    import os
+    import subprocess
+    import sys
+
+    code = """
+import numba.core.event as ev
+from handstudio.engine.fit import warmup
+
+compiled = []
+
+class Listener(ev.Listener):
+    def on_start(self, event):
+        d = event.data["dispatcher"]
+        if d.py_func.__module__.startswith("handstudio."):
+            compiled.append(d.py_func.__name__)
+
+    def on_end(self, event):
+        pass
+
+if __name__ == "__main__":
+    ev.register("numba:compile", Listener())
+    warmup.compile_kernels_in_parallel()
+    table = [k for _, k, _, _ in warmup.FIT_SIGNATURES]
+    print("here", len(set(compiled)), len(compiled), len(table), set(compiled) <= set(table))
+    print("loaded", all(len(warmup.dispatcher(m, k).signatures) == len(sigs)
+                        for m, k, _, sigs in warmup.FIT_SIGNATURES))
+    print("cached", warmup.kernels_cached())
+"""
+    script = tmp_path / "two.py"
+    script.write_text(code)
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "cache"))
+    out = subprocess.run([sys.executable, str(script)], env=env, capture_output=True,
+                         text=True, timeout=1500)
+    assert out.returncode == 0, out.stderr
+    lines = dict(line.split(" ", 1) for line in out.stdout.strip().splitlines())
+    here, events, total, subset = lines["here"].split()
+    assert subset == "True" and here == events        # nothing compiled twice here
+    assert 0 < int(here) < int(total), lines["here"]   # the child compiled the others
+    assert lines["loaded"] == "True" and lines["cached"] == "True"
+
+
+def test_signature_text_round_trips():
+    from handstudio.engine.fit.warmup import parse_signature, signature_text
+
+    sig = parse_signature("ro i8:2C, f8:2C*2, b, f4, i4:1A")
+    assert signature_text(sig) == "ro i8:2C, f8:2C, f8:2C, b, f4, i4:1A"
+    assert not sig[0].mutable and sig[1].layout == "C" and sig[5].layout == "A"

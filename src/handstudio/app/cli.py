@@ -64,6 +64,9 @@ def _command_names(parser: argparse.ArgumentParser) -> set:
 
 def main(argv=None) -> int:
     """Entry point of the `handstudio` script; returns the process exit status."""
+    from handstudio.engine.core.threads import limit_blas_threads
+
+    limit_blas_threads()      # one BLAS thread here and in every process started from here
     argv = list(sys.argv[1:] if argv is None else argv)
     modules = _load_commands()
     parser = build_parser(modules)

@@ -41,10 +41,15 @@ CHILD_NICE = 10
 
 
 def child_setup() -> None:
-    """First thing in a child: lower its priority (nice CHILD_NICE) and turn SIGTERM (the
+    """First thing in a child: one BLAS thread (engine.core.threads, the setting of every
+    HandStudio process), lower its priority (nice CHILD_NICE) and turn SIGTERM (the
     parent stopping it after a cancel) into SystemExit, so finally blocks run and atomic
     writes remove their temporary files."""
     import signal
+
+    from handstudio.engine.core.threads import limit_blas_threads
+
+    limit_blas_threads()
 
     try:
         os.nice(CHILD_NICE)
@@ -106,14 +111,14 @@ def child_main(job: dict, queue, cancel, result_path: str) -> None:
 
 def warmup_main(job: dict, queue, cancel, result_path: str) -> None:
     """Entry point of the kernel warm-up child (app.controllers.warmup): compile the fit's
-    kernels into numba's on-disk cache (engine.fit.warmup.compile_kernels_in_parallel),
-    then send
+    kernels into numba's on-disk cache (engine.fit.warmup.compile_kernels_in_parallel;
+    not loaded here: this process ends), then send
     {"compiled": True, "seconds": s} and {"done": True}."""
     def work():
         from handstudio.engine.fit.warmup import compile_kernels_in_parallel
 
         t0 = time.perf_counter()
-        compile_kernels_in_parallel()
+        compile_kernels_in_parallel(load=False)
         queue.put({"compiled": True, "seconds": time.perf_counter() - t0})
         queue.put({"done": True})
 

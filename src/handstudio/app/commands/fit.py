@@ -165,17 +165,27 @@ class ProgressBar:
         self.phase = None
 
 
-def _announce_compilation(say):
-    """When numba's cache lacks the fit's kernels (a fresh install), say that they are
-    compiled now and return the start time (the caller compiles them and reports the
-    time); else None."""
-    from handstudio.engine.fit.warmup import kernels_cached
+def _start_compilation():
+    """When numba's cache lacks the fit's kernels (a fresh install): start compiling them
+    on two processes (engine.fit.warmup.Compilation) and return (it, the start time), else
+    None."""
+    from handstudio.engine.fit.warmup import Compilation, kernels_cached
 
     if kernels_cached() is not False:
         return None
+    return Compilation(), time.perf_counter()
+
+
+def _finish_compilation(compiling, say) -> None:
+    """Say that the kernels are compiled now, finish `compiling` (_start_compilation's;
+    None: nothing to do) and say how long it took."""
+    if compiling is None:
+        return
+    job, t_cold = compiling
     say("handstudio: compiling the numerical kernels (the first run after an install; "
         "they are cached for the next ones)...")
-    return time.perf_counter()
+    job.finish()
+    say(f"handstudio: kernels compiled in {time.perf_counter() - t_cold:.0f} s")
 
 
 def run(args) -> int:
@@ -220,16 +230,21 @@ def run(args) -> int:
         raise HandStudioError(f"--every must be at least 1, got {args.every}")
     select = slice(None, None, args.every) if args.every else parse_frame_selection(args.select)
     init = "auto" if automatic else load_pose_file(args.init, model)   # a bad one fails first
-    frames = load_frames(args.frames, cam, DepthOptions(max_points=args.points), select=select,
-                         format=args.format, units=args.cloud_units, nyu_center=args.nyu_center)
-    frames, notes = limit_points(frames, args.cloud_points)
+    # a fresh install compiles the kernels on two processes; the child starts now, while
+    # this process reads the input (and compiles the depth pipeline's kernels for it)
+    compiling = _start_compilation()
+    try:
+        frames = load_frames(args.frames, cam, DepthOptions(max_points=args.points),
+                             select=select, format=args.format, units=args.cloud_units,
+                             nyu_center=args.nyu_center)
+        frames, notes = limit_points(frames, args.cloud_points)
+    except BaseException:
+        if compiling is not None:
+            compiling[0].cancel()
+        raise
     for note in notes:
         print(f"note: {note}", file=sys.stderr)
-    cold = _announce_compilation(say)     # after the input is read: bad input fails first
-    if cold is not None:
-        from handstudio.engine.fit.warmup import compile_kernels_in_parallel
-        compile_kernels_in_parallel()
-        say(f"handstudio: kernels compiled in {time.perf_counter() - cold:.0f} s")
+    _finish_compilation(compiling, say)   # said after the input is read: bad input fails first
     if not isinstance(init, str) and init.ndim == 2 and len(init) != len(frames):
         raise HandStudioError(f"{args.init}: has {len(init)} poses for {len(frames)} frames "
                               f"(give one pose, or one per frame)")

@@ -109,7 +109,7 @@ def _check_outputs(args) -> None:
 
 def run(args) -> int:
     from handstudio.app.commands import cancel_on_sigint
-    from handstudio.app.commands.fit import _announce_compilation
+    from handstudio.app.commands.fit import _finish_compilation, _start_compilation
     from handstudio.engine.core.atomic_file import atomic_write_bytes
     from handstudio.engine.core.cancel import CancelToken
     from handstudio.engine.core.errors import HandStudioError
@@ -138,11 +138,7 @@ def run(args) -> int:
         model = mirror_model(model)
     say = (lambda text: None) if args.quiet else (lambda text: print(text, file=sys.stderr,
                                                                       flush=True))
-    cold = _announce_compilation(say)
-    if cold is not None:
-        from handstudio.engine.fit.warmup import compile_kernels_in_parallel
-        compile_kernels_in_parallel()
-        say(f"handstudio: kernels compiled in {time.perf_counter() - cold:.0f} s")
+    _finish_compilation(_start_compilation(), say)
     bar = TrackProgress(sys.stderr, enabled=not args.quiet)
     cancel = CancelToken()
     try:

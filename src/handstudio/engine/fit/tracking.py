@@ -41,6 +41,7 @@ import numpy as np
 
 from handstudio.engine.core.cancel import is_cancelled
 from handstudio.engine.core.errors import HandStudioError
+from handstudio.engine.core.threads import one_blas_thread  # the one BLAS setting
 from handstudio.engine.fit.energy import frame_terms
 from handstudio.engine.fit.fast_init import FastInitOptions, fast_initial_pose
 from handstudio.engine.fit.personalize import FitState, Personalizer, make_frames
@@ -50,7 +51,6 @@ from handstudio.engine.model.hand_model import HandModel
 from handstudio.engine.model.kinematics import pose_vertices
 
 TRACK_POINTS = 500        # points a tracked frame is subsampled to (live and `handstudio track`)
-BLAS_THREADS = 1          # BLAS threads while tracking (see one_blas_thread)
 MIN_POINTS = 10           # a frame with fewer points is not tracked (no hand in view)
 
 
@@ -78,17 +78,6 @@ class TrackState:
     lost: bool = False
     found_after: int | None = None
     index: int = -1
-
-
-def one_blas_thread():
-    """A context in which BLAS (OpenBLAS, MKL) runs on BLAS_THREADS thread(s)
-    (threadpoolctl; process-wide while it lasts). The tracker's products are small (a few
-    thousand rows by the 29 DOFs); with a second BLAS thread each one waits for a core,
-    and on a busy 2-core machine a frame was measured 10-20 times slower (38 ms with one
-    thread, 350-690 ms with two), the re-initialisation ~15 times."""
-    from threadpoolctl import threadpool_limits
-
-    return threadpool_limits(limits=BLAS_THREADS, user_api="blas")
 
 
 def data_frames(data):

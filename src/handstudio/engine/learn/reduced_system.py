@@ -33,7 +33,7 @@ import scipy.sparse as sp
 
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.fit.personalize import damped_inverse
-from handstudio.engine.learn.kernels import frame_adjoint, frame_forward, schur_project
+from handstudio.engine.learn.kernels import frame_adjoint, frame_forward, frame_product
 from handstudio.engine.solve.lm import marquardt_damping
 from handstudio.engine.solve.priors import DiagonalPrior
 
@@ -418,18 +418,25 @@ def frames_product(lin: Linearization, p: np.ndarray, skin: SkinSupport, pool) -
     into their own vectors, added in chunk order)."""
     lay, frames, invs = lin.layout, lin.frames, lin.invs
     out = np.zeros(lay.n)
+    p = np.ascontiguousarray(p, float)
     pV, pL, pw = lay.split(p)
+    pV, pL, pw = (NONE3 if pV is None else pV), (NONE3 if pL is None else pL), \
+        (NONE1 if pw is None else pw)
 
     def chunk(c, lo, hi):
         o = out if c == 0 else np.zeros(lay.n)
         gV, gL, gw = lay.model_views(o)      # J^T z's model and skin parts, in place
+        if lo == hi:
+            return o
+        M, X = frames[lo]["blend"].shape[0], frames[lo]["Jx2"].shape[1]
+        dP, dPa, gx = np.empty((M, 3)), np.empty((M, 3)), np.empty(X)   # scratch
         for i in range(lo, hi):
+            # forward, Schur projection and adjoint in one compiled pass (the same numbers
+            # as forward_product, schur_project and adjoint_into one after another)
             fr = frames[i]
-            y = forward_product(fr, pV, pL, frame_px(fr, p), pw, skin)
-            schur_project(y, fr["Ju"], invs[i])
-            gx = adjoint_into(fr, y, gV, gL, gw, lay.model_free, lay.skin_free, skin)
-            o[fr["th_slice"]] += gx[:lay.Df]
-            o[fr["b_slice"]] += gx[lay.Df:]
+            frame_product(p, fr["th_slice"].start, fr["b_slice"].start, lay.Df, pV, pL, pw,
+                          fr["beta"], *fr["k"], skin.m, lay.model_free, lay.skin_free,
+                          fr["Ju"], invs[i], dP, dPa, gx, o, gV, gL, gw)
         return o
 
     for o in pool.map_chunks(chunk, len(frames))[1:]:
