@@ -154,10 +154,11 @@ def pin_cores(n: int) -> dict:
 
 # ---- the problem --------------------------------------------------------------------------
 def build(S: int, F: int, N: int, K: int, seed: int = 5, threads: int = 1,
-          with_truth: bool = False):
+          with_truth: bool = False, with_subjects: bool = False):
     """(trainer, state): S subjects x F 2.5D frames x N points, initial state as documented:
     the poses are the frames' TRUE synthetic ones (`threads`: TrainOptions.threads of the
-    trainer; with_truth: also the true poses, a list of (F, D) arrays)."""
+    trainer; with_truth: also the true poses, a list of (F, D) arrays; with_subjects: also
+    the frames, a list (S) of lists of Frames, last)."""
     template = load_template()
     cam = camera_preset("kinect2")
     groups = synth.group_assignment(S)
@@ -176,7 +177,8 @@ def build(S: int, F: int, N: int, K: int, seed: int = 5, threads: int = 1,
                         schedule=sched, threads=threads)
     tr = Trainer(template, subjects, opts, groups)
     st = tr.initial_state(thetas=thetas)
-    return (tr, st, thetas) if with_truth else (tr, st)
+    out = (tr, st) + ((thetas,) if with_truth else ()) + ((subjects,) if with_subjects else ())
+    return out
 
 
 def time_ours(tr: Trainer, st, iterations: int, threads: int | None = None) -> dict:
@@ -635,45 +637,93 @@ def pose_error_deg(model, thetas, truth) -> float:
         [np.asarray(a)[:, j] - np.asarray(b)[:, j] for a, b in zip(thetas, truth)])))))
 
 
-def child_algorithm1(scale: str, threads: int = 1, poses: str = "true") -> dict:
+def child_algorithm1(scale: str, threads: int = 1, poses: str = "true",
+                     on: str = "threads") -> dict:
     """The whole Algorithm 1 (engine.fit.schedules.ALGORITHM_1, K = 5) at scale SxFxN in this
     (child) process: time and energy after every LocalOpt, total CPU and wall time, peak RSS.
     poses "true": every frame starts from its TRUE synthetic pose (what the data were
     rendered from); "estimated": from the automatic initialisation of each frame
     (Trainer.initial_state(init="auto"): engine.fit.fast_init from the template, no ground
-    truth), timed apart (init_s). The pose error against the truth at the start and end."""
+    truth), timed apart (init_s). The pose error against the truth at the start and end.
+    on "threads": the Trainer on `threads` threads of this process (`handstudio train
+    --threads`); "processes": the DaskTrainer on a local cluster of `threads` worker
+    processes (`handstudio train --workers`; engine.learn.distributed), this process its
+    driver, the workers' CPU seconds and peak memory added (their cluster's start not in
+    the wall time)."""
     from handstudio.engine.fit.schedules import ALGORITHM_1
 
     S, F, N = (int(v) for v in scale.lower().split("x"))
     t = time.perf_counter()
-    tr, st, truth = build(S, F, N, 5, threads=threads, with_truth=True)
+    tr, st, truth, subjects = build(S, F, N, 5, threads=threads, with_truth=True,
+                                    with_subjects=True)
     build_s = time.perf_counter() - t
-    init_s = 0.0
-    if poses == "estimated":
-        t = time.perf_counter()
-        st = tr.initial_state(init="auto")
-        init_s = time.perf_counter() - t
-    err0 = pose_error_deg(tr.template, st.thetas, truth)
-    tr.opt = replace(tr.opt, schedule=ALGORITHM_1, fit=replace(tr.opt.fit, schedule=ALGORITHM_1))
-    marks, calls = [], [0]
-    c0, t0 = time.process_time(), time.perf_counter()
+    opts = replace(tr.opt, schedule=ALGORITHM_1, fit=replace(tr.opt.fit, schedule=ALGORITHM_1))
+    extra, cluster = {}, None
+    if on == "processes":
+        from handstudio.engine.core.cluster import Cluster
+        from handstudio.engine.learn.distributed import DaskTrainer
+        from handstudio.engine.learn.trainer import compile_training_kernels
 
-    def progress(step, total, info):
-        calls[0] += 1
+        compile_training_kernels()       # as train_model does before the workers start
+        cluster = Cluster(None, threads, what="the benchmark")
+        client = cluster.__enter__()
+        tr = DaskTrainer(tr.template, subjects, opts, tr.groups, client=client)
+        if poses == "true":
+            st = tr.initial_state(thetas=truth)
+    else:
+        tr.opt = opts
+    try:
+        init_s = 0.0
+        if poses == "estimated":
+            t = time.perf_counter()
+            st = tr.initial_state(init="auto")
+            init_s = time.perf_counter() - t
+        err0 = pose_error_deg(tr.template, st.thetas, truth)
+        marks, calls = [], [0]
+        c0, t0 = time.process_time(), time.perf_counter()
+        w0 = _workers_cpu(cluster)
 
-    def checkpoint(state):
-        h = state.history[-1]
-        marks.append({"name": h["name"], "energy": h["energy"],
-                      "cpu_s": round(time.process_time() - c0, 2),
-                      "wall_s": round(time.perf_counter() - t0, 2), "progress_calls": calls[0]})
+        def progress(step, total, info):
+            calls[0] += 1
 
-    final = tr.run(st, progress, None, checkpoint)
-    return {"scale": scale, "poses": poses, "threads": tr.n_threads, "build_s": build_s,
+        def checkpoint(state):
+            h = state.history[-1]
+            marks.append({"name": h["name"], "energy": h["energy"],
+                          "cpu_s": round(time.process_time() - c0 + _workers_cpu(cluster) - w0,
+                                         2),
+                          "wall_s": round(time.perf_counter() - t0, 2),
+                          "progress_calls": calls[0]})
+
+        final = tr.run(st, progress, None, checkpoint)
+        wall = time.perf_counter() - t0
+        cpu = time.process_time() - c0 + _workers_cpu(cluster) - w0
+        if cluster is not None:
+            mem = [m["peak_rss"] / 2 ** 20 for m in tr.memory()]
+            extra = {"workers": len(mem), "worker_peak_rss_mib": mem,
+                     "driver_peak_rss_mib": peak_rss_mib(),
+                     "sum_peak_rss_mib": peak_rss_mib() + sum(mem)}
+            tr.close()
+    finally:
+        if cluster is not None:
+            cluster.__exit__(None, None, None)
+    return {"scale": scale, "poses": poses, "on": on, "threads": threads, "build_s": build_s,
             "init_s": init_s, "pose_error_deg_start": err0,
             "pose_error_deg_end": pose_error_deg(tr.template, final.thetas, truth),
-            "total_cpu_s": time.process_time() - c0,
-            "total_wall_s": time.perf_counter() - t0, "peak_rss_mib": peak_rss_mib(),
-            "localopts": marks}
+            "total_cpu_s": cpu, "total_wall_s": wall,
+            "peak_rss_mib": extra.get("sum_peak_rss_mib", peak_rss_mib()),
+            "localopts": marks, **extra}
+
+
+def _workers_cpu(cluster) -> float:
+    """CPU seconds the cluster's worker processes have used so far (0 without one)."""
+    if cluster is None or cluster.client is None:
+        return 0.0
+    return float(sum(cluster.client.run(_rusage_cpu).values()))
+
+
+def _rusage_cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
 
 
 def scipy_figures(sci: dict, ours: dict, ours1: dict) -> dict:
@@ -766,6 +816,9 @@ def main(argv=None):
                          "products an iteration)")
     ap.add_argument("--no-uncapped", dest="uncapped", action="store_false", default=True,
                     help="at --scales, skip the secondary scipy run with its own lsmr settings")
+    ap.add_argument("--algorithm1-on", default="threads,processes",
+                    help="Algorithm 1 on the threads of one process and/or on a local "
+                         "cluster of --threads worker processes (comma-separated)")
     ap.add_argument("--algorithm1-poses", choices=("both", "true", "estimated"), default="both",
                     help="Algorithm 1 from the true synthetic poses, from poses estimated by "
                          "the automatic initialisation (fast_init, per frame), or both (default)")
@@ -782,7 +835,8 @@ def main(argv=None):
         return 0
     if args.child_algorithm1:
         print(json.dumps(child_algorithm1(args.child_algorithm1, args.threads,
-                                          args.algorithm1_poses)), flush=True)
+                                          args.algorithm1_poses, args.algorithm1_on)),
+              flush=True)
         return 0
     if args.child_scipy:
         print(json.dumps(child_scipy(args.child_scipy, args.paper_iterations, 3600.0,
@@ -910,26 +964,38 @@ def main(argv=None):
                 print(f"paper scale: scipy not run: {p['scipy_not_run']}", flush=True)
     if args.algorithm1:
         kinds = ("true", "estimated") if args.algorithm1_poses == "both" else (args.algorithm1_poses,)
+        where = [w.strip() for w in args.algorithm1_on.split(",") if w.strip()]
         out["algorithm1"] = {}
         for poses in kinds:
-            print(f"Algorithm 1 at {args.algorithm1} (K = 5) from {poses} poses in a child "
-                  "process...", flush=True)
-            cp = subprocess.run([sys.executable, "-m", "benchmarks.train_speed",
-                                 "--child-algorithm1", args.algorithm1, "--threads",
-                                 str(args.threads), "--algorithm1-poses", poses],
-                                capture_output=True, text=True)
-            if cp.returncode != 0:
-                out["algorithm1"][poses] = {"error": cp.stderr[-2000:]}
-                continue
-            a = json.loads(cp.stdout.strip().splitlines()[-1])
-            a["goal_20min_8gib"] = bool(a["total_wall_s"] <= 1200 and a["peak_rss_mib"] <= 8192)
-            out["algorithm1"][poses] = a
-            print(f"Algorithm 1 at {a['scale']} from {poses} poses ({a['threads']} threads): "
-                  f"{a['total_wall_s']:.0f} s wall, {a['total_cpu_s']:.0f} s CPU, peak RSS "
-                  f"{a['peak_rss_mib']:.0f} MiB; starting poses {a['init_s']:.1f} s (not in the "
-                  f"wall time); final energy {a['localopts'][-1]['energy'] if a['localopts'] else None}; "
-                  f"pose error (joint DOFs, mean |deg|) {a['pose_error_deg_start']:.2f} at the "
-                  f"start, {a['pose_error_deg_end']:.2f} at the end", flush=True)
+            for on in where:
+                key = poses if on == "threads" else f"{poses}_{on}"
+                print(f"Algorithm 1 at {args.algorithm1} (K = 5) from {poses} poses on {on} "
+                      "in a child process...", flush=True)
+                cp = subprocess.run([sys.executable, "-m", "benchmarks.train_speed",
+                                     "--child-algorithm1", args.algorithm1, "--threads",
+                                     str(args.threads), "--algorithm1-poses", poses,
+                                     "--algorithm1-on", on],
+                                    capture_output=True, text=True)
+                if cp.returncode != 0:
+                    out["algorithm1"][key] = {"error": cp.stderr[-2000:]}
+                    continue
+                a = json.loads(cp.stdout.strip().splitlines()[-1])
+                a["goal_20min_8gib"] = bool(a["total_wall_s"] <= 1200
+                                            and a["peak_rss_mib"] <= 8192)
+                a["goal_5min_2gib"] = bool(a["total_wall_s"] <= 300
+                                           and a["peak_rss_mib"] <= 2048)
+                out["algorithm1"][key] = a
+                mem = (f"peak RSS {a['peak_rss_mib']:.0f} MiB" if on == "threads" else
+                       f"peak RSS {a['peak_rss_mib']:.0f} MiB summed (driver "
+                       f"{a['driver_peak_rss_mib']:.0f}, workers "
+                       f"{', '.join(f'{m:.0f}' for m in a['worker_peak_rss_mib'])})")
+                print(f"Algorithm 1 at {a['scale']} from {poses} poses on {on} "
+                      f"({a['threads']}): {a['total_wall_s']:.0f} s wall, "
+                      f"{a['total_cpu_s']:.0f} s CPU, {mem}; starting poses "
+                      f"{a['init_s']:.1f} s (not in the wall time); final energy "
+                      f"{a['localopts'][-1]['energy'] if a['localopts'] else None}; pose error "
+                      f"(joint DOFs, mean |deg|) {a['pose_error_deg_start']:.2f} at the start, "
+                      f"{a['pose_error_deg_end']:.2f} at the end", flush=True)
     ran = [r for r in out["scales"] + [out.get("paper", {})] if "ratio" in r]
     if ran:
         out["ratio_like_for_like_min"] = min(r["ratio_like_for_like"] for r in ran)

@@ -297,7 +297,7 @@ def _fit_locked(ds, out, model, schedule, points, scheduler, workers, progress, 
     from handstudio.engine.data.depth import DepthOptions
     from handstudio.engine.fit.result import save_result
     from handstudio.engine.fit.truth import load_truths
-    from handstudio.engine.fit.warmup import compile_kernels
+    from handstudio.engine.fit.warmup import compile_kernels_in_parallel, kernels_cached
 
     old = read_summary(out)
     if old is not None and old.get("fingerprint") != fp:
@@ -350,7 +350,10 @@ def _fit_locked(ds, out, model, schedule, points, scheduler, workers, progress, 
         return summary
 
     depth = DepthOptions(max_points=points)
-    compile_kernels()            # numba's disk cache filled once, before the workers load it
+    if kernels_cached() is not True:
+        # a fresh install: numba's disk cache filled once (on two processes), before the
+        # workers load the kernels from it; this process loads only what reading needs
+        compile_kernels_in_parallel(load=False)
     event_name = f"handstudio-fit-dataset-cancel-{uuid.uuid4().hex}"
     cluster = Cluster(scheduler, workers, what="the dataset fit")
     if cluster.note and notice is not None:
