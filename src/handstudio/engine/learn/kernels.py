@@ -423,19 +423,26 @@ def stencil_rows(idx, w, dw, s_ptr, s_idx, s_val, M):  # pragma: no cover - comp
     return ptr, cols, vals
 
 
+def _index(a: np.ndarray) -> np.ndarray:
+    """A CSR index array as the kernels take it (int32, scipy's own for these sizes: the
+    same memory, not a copy)."""
+    return np.ascontiguousarray(a, np.int32)
+
+
 def frame_arrays(fr: dict) -> tuple:
     """The kernel arguments of one linearised frame (engine.learn.trainer.Trainer.linearize's
-    frame dict)."""
+    frame dict). The CSR index arrays are the matrices' own (int32), not int64 copies:
+    those were 0.5 MB a frame, 0.2 GB at the paper's scale."""
     C9, W = fr["C9"], fr["W"]
     M = fr["blend"].shape[0]
     if W is None:
-        w_ptr, w_idx, w_val = np.zeros(M + 1, np.int64), np.zeros(0, np.int64), np.zeros(0)
+        w_ptr, w_idx, w_val = np.zeros(M + 1, np.int32), np.zeros(0, np.int32), np.zeros(0)
         Rd = np.zeros((0, 3, 3))
     else:
-        w_ptr, w_idx, w_val = (W.indptr.astype(np.int64), W.indices.astype(np.int64), W.data)
+        w_ptr, w_idx, w_val = _index(W.indptr), _index(W.indices), W.data
         Rd = np.ascontiguousarray(fr["Rd"])
     Xw = fr["Xw"] if fr["Xw"] is not None else np.zeros((0, 3))
     return (np.ascontiguousarray(fr["Jx2"]), np.ascontiguousarray(fr["G9"]),
-            C9.indptr.astype(np.int64), C9.indices.astype(np.int64), C9.data,
+            _index(C9.indptr), _index(C9.indices), C9.data,
             np.ascontiguousarray(fr["blend"]), w_ptr, w_idx, w_val, Rd,
             np.ascontiguousarray(Xw))
