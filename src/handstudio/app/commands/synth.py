@@ -2,7 +2,8 @@
 
     handstudio synth OUT --subjects 50 --frames 15 --kind 3d|2.5d --noise MM --seed S
                      [--points N] [--camera kinect2] [--groups woman:17,man:31,child:2]
-                     [--write-true-models] [--depth-format npy|png] [--quiet] [--json]
+                     [--write-true-models] [--depth-format npy|png] [--gestures LIST]
+                     [--quiet] [--json]
 
 Layout and ground truth: docs/synthetic-data.md (engine.data.synth.generate_dataset).
 """
@@ -45,6 +46,11 @@ def add_parser(subparsers) -> None:
                    help="also write each subject's true shape as a K = 1 model file (true_model.npz)")
     p.add_argument("--depth-format", choices=("npy", "png"), default="npy",
                    help="2.5d depth frames: npy (float32 camera units, exact) or png (16-bit)")
+    p.add_argument("--gestures", default=None, metavar="LIST",
+                   help="a labelled gesture set instead of random poses: all, or some of "
+                        "open,fist,pinch,grip,point,thumbs-up,crossed; frame f shows the "
+                        "(f mod n)-th (grip holds a cylinder, seen in the depth); the labels "
+                        "are in the truth files and synth.json")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.set_defaults(run=run)
@@ -85,7 +91,8 @@ def run(args) -> int:
                                noise_mm=args.noise, seed=args.seed, n_points=args.points,
                                camera=camera, groups=args.groups,
                                write_true_models=args.write_true_models,
-                               depth_format=args.depth_format, progress=progress)
+                               depth_format=args.depth_format, progress=progress,
+                               gestures=args.gestures)
     if args.json:
         print(json.dumps(summary, sort_keys=True))
     else:

@@ -92,7 +92,7 @@ from handstudio.engine.surface.loop import surface_for
 __all__ = [
     "GROUPS", "PAPER_MIX", "FINGERS", "ShapeParams", "group_assignment", "parse_groups",
     "sample_shape", "deform_template", "subject_model", "sample_pose", "sample_3d",
-    "render_depth", "DepthRender", "generate_dataset", "SyntheticLiveSource",
+    "render_depth", "DepthRender", "sensor_noise", "generate_dataset", "SyntheticLiveSource",
     "SHAPE_NAMES",
 ]
 
@@ -477,6 +477,35 @@ def _onto_rays(surf, P, face, bary, ray, iterations: int = 4, tol: float = 1e-13
     return face, bary, type(ev)(pts, dS, nrm)
 
 
+def sensor_noise(depth: np.ndarray, seen: np.ndarray, z_far: float, camera: Camera,
+                 noise_mm: float, rng) -> tuple:
+    """The depth camera's noise model (module docstring, 3) applied to a clean depth image.
+
+    depth (H, W) metres on the pixels `seen` (H, W) bool (elsewhere ignored); z_far: the
+    farthest seen depth (the wall is drawn 0.3-0.6 m behind it). A tilted wall fills every
+    other pixel, every pixel gets N(0, (noise_mm (z / 1 m)^2)^2) along its ray, and pixels at
+    a depth discontinuity (a 4-neighbour more than FLYING_JUMP_M away) become, with
+    probability FLYING_PROB, flying pixels mixing their depth with that neighbour's.
+    Returns (noisy depth (H, W), flying (H, W) bool)."""
+    z_wall = z_far + 0.3 + 0.3 * rng.random()
+    tilt = 0.05 * rng.standard_normal(2)
+    ray = camera.rays()
+    # a plane through (0, 0, z_wall) tilted by `tilt`: z = z_wall / (1 - tilt . (xn, yn))
+    wall = z_wall / np.clip(1.0 - ray[..., 0] * tilt[0] - ray[..., 1] * tilt[1], 0.5, 2.0)
+    z = np.where(seen, depth, wall)
+    sigma = noise_mm * 1e-3 * z ** 2
+    z = z + sigma * rng.standard_normal(z.shape)
+    # flying pixels at discontinuities: mix with the farthest-off 4-neighbour
+    zp = np.pad(z, 1, mode="edge")
+    nb = np.stack([zp[:-2, 1:-1], zp[2:, 1:-1], zp[1:-1, :-2], zp[1:-1, 2:]])
+    diff = nb - z[None]
+    k = np.argmax(np.abs(diff), axis=0)
+    jump = np.take_along_axis(diff, k[None], 0)[0]
+    fly = (np.abs(jump) > FLYING_JUMP_M) & (rng.random(z.shape) < FLYING_PROB)
+    a = 0.1 + 0.8 * rng.random(z.shape)
+    return np.where(fly, z + (1 - a) * jump, z), fly
+
+
 def render_depth(model: HandModel, theta, camera: Camera, noise_mm: float = 0.0, rng=None,
                  level: int = LIMIT_LEVEL) -> DepthRender:
     """Dataset (ii): the posed limit surface z-buffered in `camera` (module docstring, 3)."""
@@ -506,23 +535,7 @@ def render_depth(model: HandModel, theta, camera: Camera, noise_mm: float = 0.0,
     if noise_mm > 0 and len(pts):
         hand = np.zeros(camera.shape, bool)
         hand[vv, uu] = True
-        z_wall = float(pts[:, 2].max()) + 0.3 + 0.3 * rng.random()
-        tilt = 0.05 * rng.standard_normal(2)
-        ray = camera.rays()
-        # a plane through (0, 0, z_wall) tilted by `tilt`: z = z_wall / (1 - tilt . (xn, yn))
-        wall = z_wall / np.clip(1.0 - ray[..., 0] * tilt[0] - ray[..., 1] * tilt[1], 0.5, 2.0)
-        z = np.where(hand, depth, wall)
-        sigma = noise_mm * 1e-3 * z ** 2
-        z = z + sigma * rng.standard_normal(z.shape)
-        # flying pixels at discontinuities: mix with the farthest-off 4-neighbour
-        zp = np.pad(z, 1, mode="edge")
-        nb = np.stack([zp[:-2, 1:-1], zp[2:, 1:-1], zp[1:-1, :-2], zp[1:-1, 2:]])
-        diff = nb - z[None]
-        k = np.argmax(np.abs(diff), axis=0)
-        jump = np.take_along_axis(diff, k[None], 0)[0]
-        fly = (np.abs(jump) > FLYING_JUMP_M) & (rng.random(z.shape) < FLYING_PROB)
-        a = 0.1 + 0.8 * rng.random(z.shape)
-        z = np.where(fly, z + (1 - a) * jump, z)
+        z, fly = sensor_noise(depth, hand, float(pts[:, 2].max()), camera, noise_mm, rng)
         depth = z
         # the observed points: hand pixels along their rays at the noisy depth, and the
         # flying pixels on the background side of the silhouette (off the hand)
@@ -584,20 +597,39 @@ def make_subject(template: HandModel, seed: int, s: int, group: str) -> tuple[Sh
 
 
 def make_frame(model: HandModel, kind: str, seed: int, s: int, f: int, camera: Camera,
-               noise_mm: float = 0.0, n_points: int | None = None) -> dict:
+               noise_mm: float = 0.0, n_points: int | None = None,
+               gesture: str | None = None) -> dict:
     """Frame f of subject s: {"theta", "points", "normals", "face", "bary"} and for 2.5D also
-    "pixels", "outlier", "depth" (H, W). Deterministic in (seed, s, f)."""
+    "pixels", "outlier", "depth" (H, W). Deterministic in (seed, s, f). gesture: one of
+    engine.data.gestures.GESTURES (its pose and held objects, the depth image showing them;
+    the frame then also has "gesture", "objects" (n, 12) and for 2.5D "label" (H, W) uint8),
+    or None (sample_pose's random gestures)."""
     rng = _frame_rng(seed, s, f)
-    theta = sample_pose(model, rng)
+    extra = {}
+    if gesture is None:
+        theta = sample_pose(model, rng)
+    else:
+        from handstudio.engine.data.gestures import gesture_pose
+
+        theta, objects = gesture_pose(model, gesture, rng)
+        extra = {"gesture": np.array(gesture, dtype="U16"),
+                 "objects": np.array([o.to_array() for o in objects]).reshape(-1, 12)}
     if kind == "3d":
         out = sample_3d(model, theta, n_points or 1500, rng)
         if noise_mm > 0:     # isotropic 3D Gaussian noise (the paper's noise experiment)
             out["points"] = out["points"] + noise_mm * 1e-3 * rng.standard_normal(out["points"].shape)
         out["theta"] = theta
+        out.update(extra)
         return out
     if kind != "2.5d":
         raise HandStudioError(f"synthetic kind must be '3d' or '2.5d', got {kind!r}")
-    r = render_depth(model, theta, camera, noise_mm, rng)
+    if gesture is None:
+        r = render_depth(model, theta, camera, noise_mm, rng)
+    else:
+        from handstudio.engine.data.gestures import render_gesture
+
+        r = render_gesture(model, theta, camera, objects, noise_mm, rng)
+        extra["label"] = r.label
     if len(r.points) == 0:
         raise HandStudioError(f"synthetic subject {s} frame {f}: the hand is not in view")
     keep = np.arange(len(r.points))
@@ -605,7 +637,7 @@ def make_frame(model: HandModel, kind: str, seed: int, s: int, f: int, camera: C
         keep = np.sort(rng.choice(len(keep), size=int(n_points), replace=False))
     return {"theta": theta, "points": r.points[keep], "normals": r.normals[keep],
             "face": r.face[keep], "bary": r.bary[keep], "pixels": r.pixels[keep],
-            "outlier": r.outlier[keep], "depth": r.depth}
+            "outlier": r.outlier[keep], "depth": r.depth, **extra}
 
 
 MAX_SYNTH_POINTS = 1_000_000      # points per synthetic frame
@@ -615,14 +647,18 @@ MAX_SYNTH_FRAMES = 1_000_000      # subjects x frames of one synthetic dataset
 def generate_dataset(out, n_subjects: int, n_frames: int, kind: str = "3d", noise_mm: float = 0.0,
                      seed: int = 0, n_points: int | None = None, camera="kinect2", groups=None,
                      write_true_models: bool = False, depth_format: str = "npy",
-                     template: HandModel | None = None, progress=None, cancel=None) -> dict:
+                     template: HandModel | None = None, progress=None, cancel=None,
+                     gestures=None) -> dict:
     """Write a synthetic dataset to folder `out` (layout: docs/synthetic-data.md).
 
     kind "3d" (dataset i) or "2.5d" (dataset ii); noise_mm: 2.5D depth noise std at 1 m
     (plus flying pixels), 3D isotropic Gaussian std; n_points: points per frame (3D default
     1500; 2.5D default every visible pixel); camera: a Camera or preset name; groups: a
     {group: weight} mix, a "woman:17,man:31" string or a list of n_subjects group names
-    (default the paper's mix); depth_format "npy" (float mm, exact) or "png" (16-bit mm).
+    (default the paper's mix); depth_format "npy" (float mm, exact) or "png" (16-bit mm);
+    gestures: a labelled gesture set (engine.data.gestures.GESTURES, a list or a
+    "fist,grip" / "all" string): frame f of every subject is gestures[f % len(gestures)]
+    (default None: sample_pose's random gestures).
     progress(step, total, info) is called after every frame; cancel (.cancelled or callable)
     stops between frames (the folder then holds the finished subjects, and the summary says
     "cancelled": true). Returns the summary dict that is also written to out/synth.json.
@@ -646,6 +682,7 @@ def generate_dataset(out, n_subjects: int, n_frames: int, kind: str = "3d", nois
     if depth_format not in ("npy", "png"):
         raise HandStudioError(f"depth format must be 'npy' or 'png', got {depth_format!r}")
     cam = camera if isinstance(camera, Camera) else camera_preset(camera)
+    gesture_list = parse_gestures(gestures)
     template = template or load_template("right")
     if isinstance(groups, (list, tuple)):
         assign = [str(g) for g in groups]
@@ -669,6 +706,9 @@ def generate_dataset(out, n_subjects: int, n_frames: int, kind: str = "3d", nois
         "limit_level": LIMIT_LEVEL, "side": "right", "cancelled": False,
         "generator": "handstudio synth (engine.data.synth.generate_dataset)",
     }
+    if gesture_list is not None:
+        summary["gestures"] = list(gesture_list)
+        summary["frame_gestures"] = [gesture_list[f % len(gesture_list)] for f in range(n_frames)]
     total = n_subjects * n_frames
     step = 0
     t_start = time.perf_counter()
@@ -696,7 +736,8 @@ def generate_dataset(out, n_subjects: int, n_frames: int, kind: str = "3d", nois
             if is_cancelled(cancel):
                 summary["cancelled"] = True
                 break
-            fr = make_frame(model, kind, seed, s, f, cam, noise_mm, n_points)
+            fr = make_frame(model, kind, seed, s, f, cam, noise_mm, n_points,
+                            None if gesture_list is None else gesture_list[f % len(gesture_list)])
             name = f"{f:06d}.npy" if (kind == "3d" or depth_format == "npy") else f"{f:06d}.png"
             if kind == "3d":
                 save_points(rdir / name, fr["points"], fr["normals"])
@@ -719,6 +760,25 @@ def generate_dataset(out, n_subjects: int, n_frames: int, kind: str = "3d", nois
     meta.pop("seconds")            # keep synth.json byte-identical across runs
     _write_json(out / DATASET_META, meta)
     return summary
+
+
+def parse_gestures(gestures) -> tuple | None:
+    """A gesture set: None, "all", "fist,grip" or a list of names of
+    engine.data.gestures.GESTURES -> a tuple of names (None: no gesture set)."""
+    from handstudio.engine.data.gestures import GESTURES
+
+    if gestures is None:
+        return None
+    if isinstance(gestures, str):
+        names = list(GESTURES) if gestures.strip() == "all" else [
+            g.strip() for g in gestures.split(",") if g.strip()]
+    else:
+        names = [str(g) for g in gestures]
+    bad = [g for g in names if g not in GESTURES]
+    if bad or not names:
+        raise HandStudioError(f"gestures: unknown {', '.join(bad) or 'none given'} (known: "
+                              f"{', '.join(GESTURES)}, or all)")
+    return tuple(names)
 
 
 def _save_depth(path: Path, depth_m: np.ndarray, cam: Camera, depth_format: str) -> None:
