@@ -15,6 +15,7 @@ from handstudio.engine.data.depth import DepthOptions
 from handstudio.engine.data.frame import Frame
 from handstudio.engine.data.inputs import load_frames
 from handstudio.engine.fit.auto_init import auto_initialize
+from handstudio.engine.fit.closest import closest_points
 from handstudio.engine.fit.result import load_result, save_result
 from handstudio.engine.fit.subject import fit_subject
 from handstudio.engine.fit.tracking import Tracker
@@ -54,11 +55,19 @@ def test_fit_command_writes_a_result_and_report(tmp_path, capsys):
         assert key in report
     assert res.n_frames == 1 and len(res.points[0]) == report["n_points"]
     assert np.allclose(res.thetas, np.array(report["theta"]))
-    # the stored correspondences reproduce the stored distances
+    # the stored distances are to the closest surface point; the stored correspondences
+    # are never closer and end within a small margin of them (the final global update)
     surf = surface_for(res.model.faces, res.model.n_vertices)
     P = pose_vertices(res.model, res.thetas[0], res.beta)
     S = surf.evaluate(res.faces[0], res.barys[0], P).points
-    assert np.allclose(np.linalg.norm(res.points[0] - S, axis=1), res.distances[0], atol=1e-9)
+    lifted = np.linalg.norm(res.points[0] - S, axis=1)
+    near = closest_points(surf, P, res.points[0])[2]
+    assert np.all(res.distances[0] <= near + 1e-9)
+    assert np.mean(near - res.distances[0]) < 1e-6
+    assert np.all(lifted >= res.distances[0] - 1e-9)
+    assert np.median(lifted - res.distances[0]) < 1e-5
+    assert report["lifted_excess_mm"]["mean"] == pytest.approx(
+        1e3 * np.mean(lifted - res.distances[0]), abs=1e-6)
     assert "rmse" in capsys.readouterr().out
 
 

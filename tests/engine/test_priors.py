@@ -116,3 +116,38 @@ def test_skin_prior_residuals_and_jacobian():
 def test_prior_weight_is_per_point_per_square_millimetre():
     assert priors.prior_weight(2.0, 500) == pytest.approx(2.0 * 500 * 1e-6)
     assert priors.MM2 == 1e-6
+
+
+def test_collision_prior_residuals_and_jacobians(model):
+    """Overlapping collision spheres (sample_pose's fist puts the thumb into the ring
+    finger): residuals against the energy and the overlaps, the theta and beta Jacobians
+    against finite differences of the residuals (the same active pairs)."""
+    from handstudio.engine.data.synth import sample_pose
+    from handstudio.engine.model.kinematics import pose_jacobians, posed_joints
+    from handstudio.engine.model.spheres import collision_spheres
+
+    sph = collision_spheres(model)
+    th = sample_pose(model, np.random.default_rng(0), gesture="fist")
+    beta = np.array([1.03])
+    w = 0.7
+    jac = pose_jacobians(model, th, beta, wrt=("theta", "beta"))
+    c = priors.collision_prior(sph, jac.J, beta, w, jac.dJ_dtheta, jac.dJ_dbeta)
+    assert len(c.pairs) > 3 and c.depth.max() > 5e-3
+    assert c.energy == pytest.approx(float(c.r @ c.r), rel=1e-12)
+    assert c.energy == pytest.approx(w * np.sum((c.depth / 1e-3) ** 2), rel=1e-12)
+    np.testing.assert_allclose(c.depth, sph.penetrations(jac.J, beta)[c.pairs], rtol=1e-12)
+
+    def res_theta(t):
+        return priors.collision_prior(sph, posed_joints(model, t, beta), beta, w).r
+
+    def res_beta(b):
+        r = np.sqrt(w) / 1e-3 * sph.penetrations(posed_joints(model, th, b), b)
+        return r[c.pairs]
+
+    Jt = _fd(res_theta, th)
+    assert np.abs(Jt - c.J).max() <= 1e-5 * np.abs(c.J).max()
+    Jb = _fd(res_beta, beta)
+    assert np.abs(Jb - c.Jb).max() <= 1e-5 * np.abs(c.Jb).max()
+    # apart: no residuals, no energy
+    open_hand = priors.collision_prior(sph, posed_joints(model, model.zero_pose(), beta), beta, w)
+    assert open_hand.energy == 0.0 and len(open_hand.r) == 0

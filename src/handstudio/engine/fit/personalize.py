@@ -55,8 +55,10 @@ from handstudio.engine.model.hand_model import HandModel
 from handstudio.engine.model.kinematics import pose_jacobians, pose_vertices
 from handstudio.engine.solve.lm import (DAMPING_FLOOR, LMProblem, LMStage, levenberg_marquardt,
                                         marquardt_damping)
-from handstudio.engine.solve.priors import (MM2, joint_limits, pose_prior, prior_weight,
-                                            shape_prior)
+from handstudio.engine.model.kinematics import forward_kinematics
+from handstudio.engine.model.spheres import collision_spheres
+from handstudio.engine.solve.priors import (MM2, collision_prior, joint_limits, pose_prior,
+                                            prior_weight, shape_prior)
 from handstudio.engine.surface.loop import LoopSurface, surface_for, vertex_normals
 
 __all__ = ["MM2", "DEFAULT_SCHEDULE", "FitOptions", "FitState", "FitFrames", "FitReport",
@@ -76,6 +78,8 @@ class FitOptions:
     zeta_camera: float = 0.5      # zeta used for frames that have a camera (ray known)
     l_shape: float = 0.05         # shape prior (17), per point per mm^2
     l_pose: float = 1000.0        # joint-limit barrier (18), per point per mm^2
+    l_collision: float = 0.0      # interpenetration of the collision spheres, per point
+                                  # per mm^2 of overlap (engine.solve.priors.collision_prior)
     schedule: tuple = DEFAULT_SCHEDULE
     fixed_dofs: tuple = ()        # indices of theta held fixed (e.g. the wrist)
     tol: float = 1e-6             # relative energy decrease that ends a NonLinear stage
@@ -83,6 +87,10 @@ class FitOptions:
     sample_level: int = 1         # U_samp: the limit-mesh vertices of this level
     use_normals: bool = True
     u_steps: int = 1              # per-point Gauss-Newton steps on u after each LM step
+    final_iterations: int = 5     # the last NonLinear after the global discrete update
+                                  # (Personalizer.fit(final=True))
+    final_zeta: float = 1.0       # zeta of that last step: the plain distance, the one a fit
+                                  # reports (the lifted u then end at the closest points)
 
 
 @dataclass
@@ -126,6 +134,9 @@ class FitReport:
     seconds: float
     reason: str
     converged: bool
+    closest: list | None = None   # per frame (N_f,) distance to the closest point of the
+                                  # posed limit surface (m), with fit(final=True)
+    global_changed: int = 0       # correspondences the global discrete update moved
 
 
 def make_frames(frames, zeta: float) -> FitFrames:
@@ -237,6 +248,7 @@ class Personalizer:
         # exactly on a control vertex (where u-derivatives degenerate)
         self._samp_f, self._samp_b = f0, b0 * (1.0 - 3e-3) + 1e-3
         self.lo, self.hi = joint_limits(model)
+        self.spheres = collision_spheres(model) if options.l_collision > 0 else None
         free = np.ones(model.n_dofs, bool)
         free[list(options.fixed_dofs)] = False
         self.free_theta = free
@@ -269,12 +281,30 @@ class Personalizer:
         return total, terms, dists
 
     def _with_priors(self, state: FitState, data: FitFrames, e_data: float):
-        """(total energy, terms) from the data energy: adds the shape (17) and pose (18) priors."""
+        """(total energy, terms) from the data energy: adds the shape (17) and pose (18)
+        priors and, with FitOptions.l_collision > 0, the collision prior."""
         ls, lp = self.prior_weights(data)
         e_shape = shape_prior(state.beta, ls).energy
         e_pose = sum(pose_prior(state.thetas[f], self.lo, self.hi, lp[f]).energy
                      for f in range(len(data.points)))
-        return e_data + e_shape + e_pose, {"data": e_data, "shape": e_shape, "pose": e_pose}
+        terms = {"data": e_data, "shape": e_shape, "pose": e_pose}
+        total = e_data + e_shape + e_pose
+        if self.spheres is not None:
+            e_coll = sum(self.collision(state.thetas[f], state.beta, len(data.points[f])).energy
+                         for f in range(len(data.points)))
+            terms["collision"] = e_coll
+            total += e_coll
+        return total, terms
+
+    def collision(self, theta, beta, n_points: int, jac=None):
+        """The collision prior (engine.solve.priors.collision_prior) of pose theta (D,) with
+        shape beta for a frame of n_points points (weight prior_weight(l_collision,
+        n_points)); jac: a PoseJacobians at (theta, beta) for the Jacobians."""
+        w = prior_weight(self.opt.l_collision, max(int(n_points), 1))
+        if jac is None:
+            J = forward_kinematics(self.model, theta, beta).joints
+            return collision_prior(self.spheres, J, beta, w)
+        return collision_prior(self.spheres, jac.J, beta, w, jac.dJ_dtheta, jac.dJ_dbeta)
 
     # ---- discrete update (24) ------------------------------------------------------------
     def discrete_update(self, state: FitState, data: FitFrames, kernel: str,
@@ -314,6 +344,55 @@ class Personalizer:
             changed += int(better.sum())
         return changed
 
+    def global_update(self, state: FitState, data: FitFrames, kernel: str,
+                      distances: list | None = None) -> int:
+        """Eq. (24) over the whole surface: every u <- the better (in its point's data term
+        under `kernel`, the point distance of eq. 11 without the normal term) of itself and
+        the closest point of the posed limit surface (engine.fit.closest.closest_points).
+        The normal term, which ranks candidates during the fit, is left out here so that
+        the correspondences end at the closest points the fit reports. In place; returns
+        how many changed. With a list `distances`, each frame's closest-point distances
+        (N_f,) (m) are appended to it (the same pass: the data-to-model distances at this
+        state)."""
+        from handstudio.engine.fit.closest import closest_points
+
+        changed = 0
+        for f in range(len(data.points)):
+            P = pose_vertices(self.model, state.thetas[f], state.beta)
+            P1 = self.surf.refine(P)
+            fc, bc, dc = closest_points(self.surf, P, data.points[f], P1=P1)
+            tw = self.term_weights(kernel, data.has_camera[f])
+            args = (data.points[f], data.normals[f], data.rays[f], tw)
+            e_new = frame_terms(self.surf, P, fc, bc, *args, use_normals=False).energy
+            cur = frame_terms(self.surf, P, state.faces[f], state.barys[f], *args,
+                              use_normals=False)
+            if distances is not None:
+                # a lifted u that is nearer still (the search ended in a local minimum
+                # there) is the nearer surface point
+                distances.append(np.minimum(dc, cur.dist))
+            e_cur = cur.energy
+            better = e_new < e_cur - 1e-15
+            state.faces[f] = np.where(better, fc, state.faces[f])
+            state.barys[f] = np.where(better[:, None], bc, state.barys[f])
+            changed += int(better.sum())
+        return changed
+
+    def closest_distances(self, state: FitState, data: FitFrames) -> list:
+        """Per frame (N_f,) the data-to-model distance of every point: to the closest point
+        of the posed limit surface (engine.fit.closest.closest_points, or the point's own
+        correspondence u where that is nearer), in metres."""
+        from handstudio.engine.fit.closest import closest_points
+
+        out = []
+        for f in range(len(data.points)):
+            P = pose_vertices(self.model, state.thetas[f], state.beta)
+            d = closest_points(self.surf, P, data.points[f])[2]
+            if state.faces[f] is not None and len(state.faces[f]) == len(d):
+                lifted = self.surf.evaluate(state.faces[f], state.barys[f], P).points
+                d = np.minimum(d, np.linalg.norm(data.points[f] - lifted, axis=1))
+            out.append(d)
+        return out
+
     def _samples(self, P):
         """U_samp's posed points (exact limit positions) and their normals (S, 3) each.
 
@@ -351,7 +430,7 @@ class Personalizer:
 
     # ---- the schedule --------------------------------------------------------------------
     def fit(self, frames, thetas0, beta0=None, state0: FitState | None = None,
-            progress=None, cancel=None, schedule=None) -> FitReport:
+            progress=None, cancel=None, schedule=None, final: bool = False) -> FitReport:
         """Personalise: fit per-frame poses, the shape and correspondences to `frames`.
 
         frames: list of engine.data.frame.Frame (or (points, normals, has_camera) tuples);
@@ -359,6 +438,13 @@ class Personalizer:
         progress(step, total, info) is called after every accepted iteration; `cancel`
         (object with .cancelled or a callable) is checked every iteration. A cancelled fit
         returns its best state so far with reason "cancelled".
+
+        final: end with the global discrete update (`global_update`: eq. 24 with every
+        point's closest surface point as its candidate) and a last NonLinear of
+        FitOptions.final_iterations from it (the last stage's kernel and free groups), and
+        report every point's distance to the closest point of the fitted surface
+        (FitReport.closest; engine.fit.subject.fit_subject's figures). The short fits of the
+        initialisation and the tracker's per-frame fits leave it off.
         """
         t0 = time.perf_counter()
         data = make_frames(frames, self.opt.zeta_camera)
@@ -380,6 +466,10 @@ class Personalizer:
             self.discrete_update(state, data, schedule[0].kernel, only_samples=True)
         history: list = []
         total = sum(s.repeats * s.iterations for s in schedule)
+        if final:
+            total += int(self.opt.final_iterations)
+        g_changed = 0
+        closest = None
         it_total = 0
         reason, converged = "finished", False
         best = state.copy()
@@ -403,6 +493,25 @@ class Personalizer:
                     reason, converged = why, why.startswith("converged")
                     if converged and changed == 0:
                         break  # the remaining LocalOpt repeats of this stage would be no-ops
+            if final:
+                if self.opt.final_zeta != self.opt.zeta_camera:
+                    data = make_frames(frames, self.opt.final_zeta)
+                g_changed = self.global_update(state, data, kernel)
+                last = Stage(1, int(self.opt.final_iterations), kernel, schedule[-1].free,
+                             schedule[-1].mu0)
+                if last.iterations > 0:
+                    state, E, n_it, why = self.nonlinear(
+                        state, data, last, it_total, history, progress, cancel, total,
+                        stage_name=f"final ({kernel}): global discrete update")
+                    it_total += n_it
+                    best = state.copy()
+                    if not why.startswith("diverged"):
+                        reason, converged = why, why.startswith("converged") or converged
+                # the same update once more at the final pose: its closest points are the
+                # reported distances, and every u ends at the better of the two
+                closest = []
+                g_changed += self.global_update(state, data, kernel, closest)
+                best = state.copy()
         except Cancelled as exc:
             # the running LocalOpt's newest accepted iterate: LM only accepts decreases and
             # the discrete updates never increase E, so it is the best state under its kernel
@@ -412,8 +521,10 @@ class Personalizer:
         except StopIteration:
             state = best
         E, terms, dists = self.energy(state, data, kernel)
+        if final and (closest is None or len(closest) != len(dists)):
+            closest = self.closest_distances(state, data)      # cancelled or stopped early
         return FitReport(state, E, terms, history, dists, it_total,
-                         time.perf_counter() - t0, reason, converged)
+                         time.perf_counter() - t0, reason, converged, closest, g_changed)
 
 
 class PersonalizationProblem(LMProblem):
@@ -457,6 +568,15 @@ class PersonalizationProblem(LMProblem):
             e, blk = frame_blocks(pz.surf, jac.P, state.faces[f], state.barys[f],
                                   data.points[f], data.normals[f], data.rays[f], self.tw[f],
                                   dP, use_normals=pz.opt.use_normals)
+            if pz.spheres is not None:
+                # the collision prior joins the frame's (pose, shape) block: dense in them
+                cp = pz.collision(state.thetas[f], state.beta, len(data.points[f]), jac)
+                if len(cp.r):
+                    Jc = cp.J[:, pz.free_theta]
+                    if self.free_beta:
+                        Jc = np.concatenate([Jc, cp.Jb], axis=1)
+                    blk["Hxx"] = blk["Hxx"] + Jc.T @ Jc
+                    blk["gx"] = blk["gx"] + Jc.T @ cp.r
             blocks.append(blk)
             if energies is not None:
                 energies.append(float(e.sum()))

@@ -278,24 +278,33 @@ def fit_subject(model: HandModel, frames, init="auto", beta=None, options: FitOp
         method = init_label
     t_init = time.perf_counter() - t0
     pz = Personalizer(model, opts)
-    rep = pz.fit(frames, thetas0, beta0, progress=progress, cancel=cancel)
+    rep = pz.fit(frames, thetas0, beta0, progress=progress, cancel=cancel, final=True)
     st = rep.state
-    report = error_stats(rep.distances)
+    # the figures: every point's distance to the closest point of the fitted surface; the
+    # lifted correspondences' own distances beside them, and how far above they are
+    dist = rep.closest if rep.closest is not None else rep.distances
+    report = error_stats(dist)
+    excess = np.concatenate([a - b for a, b in zip(rep.distances, dist)]) * 1e3
     report.update({
+        "distance": "closest point of the posed limit surface",
+        "lifted": error_stats(rep.distances),
+        "lifted_excess_mm": {"mean": float(excess.mean()) if len(excess) else 0.0,
+                             "max": float(excess.max()) if len(excess) else 0.0},
+        "global_update_changed": int(rep.global_changed),
         "beta": [float(x) for x in st.beta], "theta": st.thetas.tolist(),
         "dof_names": list(model.dof_names), "iterations": int(rep.iterations),
         "seconds": float(time.perf_counter() - t0), "init_seconds": float(t_init),
         "init": method, "energy": float(rep.energy),
         "terms": {k: float(v) for k, v in rep.terms.items()},
         "stopped": rep.reason, "converged": bool(rep.converged), "frames": len(frames),
-        "per_frame": [error_stats([d]) for d in rep.distances],
+        "per_frame": [error_stats([d]) for d in dist],
     })
     res = FitResult(model=model, beta=st.beta.copy(), thetas=st.thetas.copy(),
                      init_thetas=thetas0, init_method=method,
                      points=[np.asarray(f.points) for f in frames],
                      normals=[None if f.normals is None else np.asarray(f.normals) for f in frames],
                      faces=[np.asarray(x) for x in st.faces], barys=[np.asarray(x) for x in st.barys],
-                     distances=list(rep.distances), sources=tuple(f.source for f in frames),
+                     distances=list(dist), sources=tuple(f.source for f in frames),
                      report=report)
     if score_truth:
         from handstudio.engine.fit.truth import score_result

@@ -16,6 +16,14 @@ value means the same thing for any number of points N.
                           weights alpha = exp(a) on their support
                           r_m = sqrt(w) (sum_b alpha_bm - 1),  dr_m/da_bm = sqrt(w) alpha_bm
 
+* collision prior            E_coll = w sum_pairs (max(p_ij, 0) / 1 mm)^2 over the pairs of the
+  (interpenetration)      hand's collision spheres (engine.model.spheres), p_ij = r_i + r_j
+                          - |c_i - c_j| their overlap; c = (1 - s) J_a + s J_b on the posed
+                          joints J(theta, beta), r = beta_1 r0
+                          r = sqrt(w) p / 1 mm on the overlapping pairs,
+                          dr/dtheta = -sqrt(w) / 1 mm n . (dc_i - dc_j), n = (c_i - c_j)/|..|,
+                          dr/dbeta = sqrt(w) / 1 mm [(r0_i + r0_j) e_1 - n . (dc_i - dc_j)/dbeta]
+
 The first two have a diagonal Jacobian (each residual depends on one unknown), so they come
 as a `DiagonalPrior`: energy, r, the Jacobian's diagonal J, and what an LM loop adds to its
 normal equations, the gradient g = J r and the Gauss-Newton curvature h = J^2 (for the shape
@@ -30,6 +38,7 @@ import numpy as np
 import scipy.sparse as sp
 
 MM2 = 1e-6  # (1 mm)^2 in m^2: the unit of the priors' weights
+MM = 1e-3   # 1 mm in m: the unit of the collision prior's overlaps
 
 
 @dataclass(frozen=True, eq=False)
@@ -122,3 +131,61 @@ def skin_prior(alpha: np.ndarray, rows, weight: float) -> tuple:
     r = sw * (rows @ alpha - 1.0)
     J = sp.csr_matrix(rows).multiply(sw * alpha[None, :]).tocsr()
     return r, J
+
+
+@dataclass(frozen=True, eq=False)
+class CollisionPrior:
+    """The collision prior (interpenetration of the collision spheres) at one pose.
+
+    energy : float, w sum (max(p, 0) / 1 mm)^2
+    pairs  : (A,) int64, the overlapping pairs (indices into spheres.pairs)
+    depth  : (A,) their overlaps p (m, > 0)
+    r      : (A,) residuals sqrt(w) p / 1 mm
+    J      : (A, D) dr/dtheta, or None (energy only)
+    Jb     : (A, K) dr/dbeta, or None
+    """
+
+    energy: float
+    pairs: np.ndarray
+    depth: np.ndarray
+    r: np.ndarray
+    J: np.ndarray | None = None
+    Jb: np.ndarray | None = None
+
+
+def collision_prior(spheres, joints: np.ndarray, beta, weight: float,
+                    dJ_dtheta: np.ndarray | None = None,
+                    dJ_dbeta: np.ndarray | None = None) -> CollisionPrior:
+    """The collision prior of one pose (module docstring): spheres an
+    engine.model.spheres.CollisionSpheres, joints (B, 3) the posed joints J(theta, beta),
+    beta (K,), weight w. With dJ_dtheta (B, 3, D) (and dJ_dbeta (B, 3, K)) also the
+    Jacobians of the residuals (engine.model.kinematics.pose_jacobians' dJ_dtheta,
+    dJ_dbeta)."""
+    c = spheres.centres(joints)
+    rad = spheres.radii(beta)
+    i, j = spheres.pairs[:, 0], spheres.pairs[:, 1]
+    diff = c[i] - c[j]
+    dist = np.linalg.norm(diff, axis=1)
+    pen = rad[i] + rad[j] - dist
+    act = np.flatnonzero(pen > 0)
+    sw = np.sqrt(float(weight)) / MM
+    r = sw * pen[act]
+    energy = float(r @ r)
+    J = Jb = None
+    if dJ_dtheta is not None or dJ_dbeta is not None:
+        ia, ja = i[act], j[act]
+        n = diff[act] / np.maximum(dist[act], 1e-12)[:, None]            # (A, 3)
+        s = spheres.s
+
+        def dcentre(dJ, k):
+            return ((1.0 - s[k])[:, None, None] * dJ[spheres.joint_a[k]]
+                    + s[k][:, None, None] * dJ[spheres.joint_b[k]])       # (A, 3, X)
+
+        if dJ_dtheta is not None:
+            dd = dcentre(dJ_dtheta, ia) - dcentre(dJ_dtheta, ja)
+            J = -sw * np.einsum("ai,aix->ax", n, dd)
+        if dJ_dbeta is not None:
+            dd = dcentre(dJ_dbeta, ia) - dcentre(dJ_dbeta, ja)
+            Jb = -sw * np.einsum("ai,aix->ax", n, dd)
+            Jb[:, 0] += sw * (spheres.radius0[ia] + spheres.radius0[ja])
+    return CollisionPrior(energy, act.astype(np.int64), pen[act], r, J, Jb)
