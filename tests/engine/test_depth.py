@@ -318,3 +318,24 @@ def test_dilate3_is_a_3x3_binary_dilation():
     for shape, p in (((7, 9), 0.1), ((30, 41), 0.02), ((1, 5), 0.3), ((12, 12), 0.5)):
         m = rng.random(shape) < p
         np.testing.assert_array_equal(_dilate3(m), ndimage.binary_dilation(m, np.ones((3, 3), bool)))
+
+
+def test_auto_segmentation_keeps_a_finger_cut_off_by_a_depth_step(sr305_depths):
+    """A finger curled in front of the palm is cut off it by the edge removal (a depth step
+    of a few cm): the auto segmentation joins the piece back (merge_gap_m,
+    merge_piece_gap_m); without the join the finger is lost. A large surface as far in
+    front stays out (the mug of the test above; an arm and a body)."""
+    cam, depths = sr305_depths
+    z = depths["110"].copy()
+    hand = segment_mask(z, cam, DepthOptions(max_points=None))
+    v, u = np.nonzero(hand)
+    c = np.array([u.mean(), v.mean()])
+    far = np.argsort(-np.hypot(u - c[0], v - c[1]))[:250]     # a fingertip's pixels
+    z[v[far], u[far]] -= 0.04
+    piece = np.zeros_like(hand)
+    piece[v[far], u[far]] = True
+    joined = segment_mask(z, cam, DepthOptions(max_points=None))
+    apart = segment_mask(z, cam, DepthOptions(max_points=None, merge_gap_m=0.0))
+    assert (joined & piece).sum() > 0.5 * piece.sum()
+    assert (apart & piece).sum() < 0.1 * piece.sum()
+    assert (joined & hand & ~piece).sum() >= 0.95 * (apart & hand & ~piece).sum()

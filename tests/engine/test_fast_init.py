@@ -74,9 +74,10 @@ def test_posed_samples_are_the_limit_surface_and_their_jacobian_matches_differen
         np.testing.assert_allclose(dY[:, :, d], num, atol=1e-7, err_msg=model.dof_names[d])
 
 
-def test_scores_kernel_matches_the_numpy_reference(model, relaxed):
+@pytest.mark.parametrize("vis_cloud", [True, False])
+def test_scores_kernel_matches_the_numpy_reference(model, relaxed, vis_cloud):
     frame, th = relaxed
-    o = fi.FastInitOptions(fine_points=60)
+    o = fi.FastInitOptions(fine_points=60, vis_cloud=vis_cloud)
     data = fi._Data(frame, o)
     ps = fi.PosedSamples(model, model.default_beta(), 80)
     art = th.copy()
@@ -90,8 +91,13 @@ def test_scores_kernel_matches_the_numpy_reference(model, relaxed):
     got = data.scores(Rs, ts, np.zeros(3), Y[None], NY[None])
     ref = scores_reference(Rs, ts, np.zeros(3, int), Y[None], NY[None], X, NX, True, o.sigma,
                            o.cap, o.w_normal, frame.camera, data.depth, data.u0, data.v0,
-                           o.depth_tol, o.w_free)
+                           o.depth_tol, o.w_free, vis_cloud)
     np.testing.assert_allclose(got, ref, rtol=1e-12)
+    if vis_cloud:      # the wrong placements show the cloud hidden samples: scored apart
+        other = scores_reference(Rs, ts, np.zeros(3, int), Y[None], NY[None], X, NX, True,
+                                 o.sigma, o.cap, o.w_normal, frame.camera, data.depth, data.u0,
+                                 data.v0, o.depth_tol, o.w_free, False)
+        assert np.any(np.abs(other - ref) > 1e-9)
     assert got[0] < got[1] < got[2]          # the true placement scores best
 
 
@@ -107,10 +113,11 @@ def test_icp_kernel_recovers_a_rigid_motion(model):
     np.testing.assert_allclose(to, t, atol=1e-6)
 
 
-@pytest.mark.parametrize("normals", [True, False])
-def test_icp_system_kernel_matches_the_numpy_reference(model, relaxed, normals):
+@pytest.mark.parametrize("normals,vis_cloud", [(True, True), (False, True), (True, False)])
+def test_icp_system_kernel_matches_the_numpy_reference(model, relaxed, normals, vis_cloud):
     """The articulated ICP's normal equations, compiled, against the numpy original, with
-    and without the cloud's normals, some samples hidden and some DOFs held."""
+    and without the cloud's normals, some samples hidden (and with vis_cloud not matched by
+    cloud points) and some DOFs held."""
     frame, th = relaxed
     data = fi._Data(frame, fi.FastInitOptions(fine_points=90))
     X, NX = data.fine
@@ -124,9 +131,14 @@ def test_icp_system_kernel_matches_the_numpy_reference(model, relaxed, normals):
     assert 0 < vis.sum() < len(vis)
     fi_ = np.flatnonzero(np.arange(model.n_dofs) % 5 != 4).astype(np.int64)
     H, g = np.empty((len(fi_), len(fi_))), np.empty(len(fi_))
-    icp_system_kernel(X, NX, normals, Y, NY, dY, fi_, vis, 0.01 ** 2, 0.7, H, g)
-    H_ref, g_ref = fi._icp_system_reference(X, NX, normals, Y, NY, dY, fi_, vis, 0.01 ** 2, 0.7)
+    icp_system_kernel(X, NX, normals, Y, NY, dY, fi_, vis, 0.01 ** 2, 0.7, vis_cloud, H, g)
+    H_ref, g_ref = fi._icp_system_reference(X, NX, normals, Y, NY, dY, fi_, vis, 0.01 ** 2, 0.7,
+                                            vis_cloud)
     scale = np.abs(H_ref).max()
+    if vis_cloud:      # the hidden samples matter here: some points' nearest is one of them
+        H_all, _ = fi._icp_system_reference(X, NX, normals, Y, NY, dY, fi_, vis, 0.01 ** 2,
+                                            0.7, False)
+        assert np.abs(H_all - H_ref).max() > 1e-6 * scale
     np.testing.assert_allclose(H, H_ref, rtol=1e-10, atol=1e-13 * scale)
     np.testing.assert_allclose(g, g_ref, rtol=1e-10, atol=1e-13 * np.abs(g_ref).max())
     assert np.abs(g).max() > 0

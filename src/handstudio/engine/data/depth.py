@@ -15,7 +15,12 @@ Pipeline of `depth_to_frame(depth_m, camera, options)`:
                  also cuts the image into depth-continuous surfaces.
     3. labels  = 4-connected components of valid & ~edges.
     4. segment (options.segmentation):
-       "auto"  the nearest component whose physical area can hold a hand; if it is
+       "auto"  components that come within merge_gap_m of each other in 3D are joined
+               first, and a small piece within merge_piece_gap_m of a larger component (a
+               finger curled in front of the palm or pointing at the camera, the pieces of
+               a hand around a held object: the edge removal of step 2 cuts them apart);
+               then the
+               nearest component whose physical area can hold a hand; if it is
                longer than a hand (hand + forearm, or arm + body), its principal axis is
                found and the end whose cross-section is wider (spread fingers, palm) is
                kept up to `hand_length_m` along the axis.
@@ -239,7 +244,11 @@ class DepthOptions:
     box_min: tuple | None = None      # (3,) metres
     box_max: tuple | None = None
     hand_length_m: float = 0.20       # auto: kept length along the arm from the hand's end
-    min_hand_area_m2: float = 0.003   # auto: smallest component (one-sided area) considered
+    min_hand_area_m2: float = 0.002   # auto: smallest component (one-sided area) considered
+    merge_gap_m: float = 0.03         # auto: components this close in 3D are one surface
+                                      # (0: off) ...
+    merge_piece_gap_m: float = 0.05   # ... and a piece (a quarter of the other's pixels or
+                                      # less: a finger) this close
     max_points: int | None = 2000
     subsample: str = "random"         # "random" | "voxel"
     rng_seed: int = 0
@@ -370,8 +379,91 @@ def segment_mask(z: np.ndarray, camera: Camera, o: DepthOptions, valid=None, kee
     if mode == "seed":
         return _segment_seed(z, camera, o, labels, where)
     if mode == "auto":
+        if o.merge_gap_m > 0:
+            labels, n, stats = merge_near_components(labels, n, z, camera, o.merge_gap_m,
+                                                     stats, o.merge_piece_gap_m)
         return _segment_auto(z, camera, o, labels, n, where, stats)
     raise HandStudioError(f"unknown segmentation mode {mode!r} (auto, seed, box, none)")
+
+
+MERGE_MIN_PIXELS = 20        # components smaller than this (specks) are left as they are
+MERGE_SAMPLES = 400          # points per component in the proximity test
+MERGE_NEAREST = 12           # components considered, nearest (mean depth) first
+
+
+MERGE_PIECE = 0.25           # a piece: at most this share of the other component's pixels
+
+
+def merge_near_components(labels: np.ndarray, n: int, z: np.ndarray, camera: Camera,
+                          gap_m: float, stats=None, piece_gap_m: float = 0.0) -> tuple:
+    """Join the components of `labels` (H, W) int (1..n, 0 none) that come within gap_m of
+    each other in 3D: among the MERGE_NEAREST nearest components of at least
+    MERGE_MIN_PIXELS pixels, two whose (up to MERGE_SAMPLES evenly taken) points have a
+    pair closer than gap_m are one component (union-find, so chains join too), and so are
+    two of which the smaller has at most MERGE_PIECE of the larger's pixels and a pair
+    closer than piece_gap_m (a finger cut off its hand; two large surfaces, an arm and a
+    body, need the smaller gap). stats: the
+    components' (count, sum z, sum z^2) if known. Returns (labels (H, W) renumbered 1..n'
+    in raster order of first pixel, n', (count, sum z, sum z^2) per label 0..n'; the inputs
+    themselves when nothing joins)."""
+    from scipy.spatial import cKDTree
+
+    lab = labels.ravel()
+    zf = z.ravel().astype(np.float64)
+    if stats is None:
+        count = np.bincount(lab, minlength=n + 1)
+        sz = np.bincount(lab, weights=zf, minlength=n + 1)
+    else:
+        count, sz = np.asarray(stats[0]), np.asarray(stats[1])
+    big = np.flatnonzero(count >= MERGE_MIN_PIXELS)
+    big = big[big > 0]
+    parent = np.arange(n + 1)
+
+    def root(a):
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    if len(big) > 1:
+        big = big[np.argsort(sz[big] / count[big])][:MERGE_NEAREST]
+        order = np.argsort(lab, kind="stable")
+        start = np.searchsorted(lab[order], big)
+        pts, trees, lo, hi = {}, {}, {}, {}
+        for k, s0 in zip(big, start):
+            flat = order[s0:s0 + count[k]]
+            flat = flat[np.linspace(0, len(flat) - 1, min(len(flat), MERGE_SAMPLES)).astype(int)]
+            v, u = np.divmod(flat, camera.width)
+            p = camera.back_project_pixels(u, v, zf[flat])
+            reach = max(gap_m, piece_gap_m)
+            pts[k], lo[k], hi[k] = p, p.min(0) - reach, p.max(0) + reach
+            trees[k] = cKDTree(p)
+        for a_i, a in enumerate(big):
+            for b in big[a_i + 1:]:
+                if root(a) == root(b) or np.any(hi[a] < lo[b]) or np.any(hi[b] < lo[a]):
+                    continue
+                piece = min(count[a], count[b]) <= MERGE_PIECE * max(count[a], count[b])
+                gap = max(gap_m, piece_gap_m) if piece else gap_m
+                d, _ = trees[a].query(pts[b], k=1, distance_upper_bound=gap)
+                if np.isfinite(d).any():
+                    ra, rb = root(a), root(b)
+                    parent[max(ra, rb)] = min(ra, rb)
+    roots = np.array([root(k) for k in range(n + 1)])
+    if np.array_equal(roots, np.arange(n + 1)):
+        if stats is None:
+            stats = (count, sz, np.bincount(lab, weights=zf * zf, minlength=n + 1))
+        return labels, n, stats
+    # renumber 1..n' in raster order of each merged component's first pixel
+    keep_ids = np.unique(roots[1:])
+    new = np.zeros(n + 1, np.int64)
+    new[keep_ids] = np.arange(1, len(keep_ids) + 1)
+    new = new[roots]
+    out = new[lab].reshape(labels.shape).astype(np.int32)
+    m = int(new.max())
+    o = out.ravel()
+    return (out, m, (np.bincount(o, minlength=m + 1),
+                     np.bincount(o, weights=zf, minlength=m + 1),
+                     np.bincount(o, weights=zf * zf, minlength=m + 1)))
 
 
 def _segment_box(z, camera, o, keep, where):

@@ -210,7 +210,21 @@ _PRESETS = {"open": {}, "relaxed": {"mcp-flex": 0.5, "pip-flex": 0.7, "dip-flex"
             "fist": {**_CURLED, **_THUMB_TUCKED},
             "fist-thumb-out": dict(_CURLED),
             "point": {**_CURLED, **_THUMB_TUCKED,
-                      "index-mcp-flex": 0.0, "index-pip-flex": 0.0, "index-dip-flex": 0.0}}
+                      "index-mcp-flex": 0.0, "index-pip-flex": 0.0, "index-dip-flex": 0.0},
+            # the V sign, index and middle straight (also the start for crossed fingers)
+            "peace": {**_CURLED, **_THUMB_TUCKED,
+                      "index-mcp-flex": 0.0, "index-pip-flex": 0.0, "index-dip-flex": 0.0,
+                      "middle-mcp-flex": 0.0, "middle-pip-flex": 0.0, "middle-dip-flex": 0.0},
+            # grasps (engine.fit.fast_init's presets): a pinch (thumb and index tips meeting,
+            # the other fingers loosely curled) and a power grip (the fingers half closed
+            # around a handle, the thumb across)
+            "pinch": {"mcp-flex": 0.5, "pip-flex": 0.7, "dip-flex": 0.4,
+                      "index-mcp-flex": 0.7, "index-pip-flex": 0.8, "index-dip-flex": 0.4,
+                      "thumb-cmc-abd": -0.6, "thumb-cmc-flex": 0.3, "thumb-mcp-flex": 0.3,
+                      "thumb-ip-flex": 0.3},
+            "grip": {"mcp-flex": 1.0, "pip-flex": 1.3, "dip-flex": 0.8,
+                     "thumb-cmc-abd": -0.8, "thumb-cmc-flex": 0.45, "thumb-mcp-flex": 0.45,
+                     "thumb-ip-flex": 0.5}}
 
 
 def preset_pose(model: HandModel, base: np.ndarray, preset: str) -> np.ndarray:

@@ -40,14 +40,15 @@ from scipy.spatial.transform import Rotation
 from handstudio.engine.core.cancel import is_cancelled, report
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.fit.auto_init import FINGERS, preset_pose
-from handstudio.engine.fit.init_kernels import (icp_kernel, icp_system_kernel, nearest_kernel,
-                                                posed_samples_kernel, scores_kernel)
+from handstudio.engine.fit.init_kernels import (icp_batch_kernel, icp_kernel, icp_system_kernel,
+                                                nearest_kernel, posed_samples_kernel,
+                                                scores_kernel)
 from handstudio.engine.model.hand_model import N_GLOBAL, HandModel
 from handstudio.engine.model.kinematics import (_chain, _fk_kernel, rodrigues,
                                                rodrigues_derivative, shape_mesh, shape_skeleton)
 from handstudio.engine.surface.loop import surface_for
 
-PRESETS = ("open", "relaxed", "fist", "fist-thumb-out", "point")
+PRESETS = ("open", "relaxed", "fist", "fist-thumb-out", "point", "pinch", "grip")
 STAGES = ("orienting", "articulating", "refining")
 
 
@@ -61,8 +62,10 @@ class FastInitOptions:
     coarse_samples: int = 96     # ... of which the first this many score the orientations
     coarse_points: int = 64      # cloud points scoring the orientations
     fine_points: int = 200       # cloud points of the ICPs and the finer scores
-    icp_per_preset: int = 8      # orientations per preset refined by rigid ICP
+    icp_per_preset: int = 8      # orientations per preset refined by rigid ICP ...
+    icp_apart_deg: float = 35.0  # ... the best that are this far apart (not one basin 8 times)
     icp_iters: int = 6
+    coarse_icp_iters: int = 3    # rigid ICP steps of every candidate before its coarse score
     articulate: int = 8          # distinct hypotheses refined by articulated ICP
     articulate_iters: int = 10
     icp_w_model: float = 1.0     # weight of the samples -> points side in articulated ICP
@@ -80,6 +83,7 @@ class FastInitOptions:
     dilate_px: int = 4           # the observed hand: its pixels dilated by this
     depth_tol: float = 0.015     # a sample this far behind / in front of the observed depth
                                  # is occluded / in free space
+    vis_cloud: bool = True       # cloud points match only samples the camera could see
     seed: int = 0
 
 
@@ -278,7 +282,7 @@ class _Data:
                       np.ascontiguousarray(NY, float), X, NX, self.use_nx, self.rays,
                       o.sigma ** 2, o.cap ** 2, o.w_normal if self.use_nx else 0.0,
                       *self.K, self.depth, self.u0, self.v0, o.depth_tol, self.use_depth,
-                      o.w_free, out)
+                      o.w_free, bool(o.vis_cloud), out)
         return out
 
     def score_posed(self, Y, NY) -> float:
@@ -303,6 +307,16 @@ class _Data:
         seen = np.zeros(len(Y))
         seen[inside] = self.depth[v[inside], u[inside]]
         return ok & ~((seen > 0) & (Y[:, 2] > seen + self.opts.depth_tol))
+
+    def icp_all(self, R, t, Y, NY, iters: int) -> tuple:
+        """Rigid ICP (init_kernels.icp_batch_kernel) of the coarse subset onto samples Y, NY
+        from every start R (C, 3, 3), t (C, 3): (R (C, 3, 3), t (C, 3))."""
+        X, NX = self.coarse
+        Ro, to = np.empty_like(R), np.empty_like(t)
+        icp_batch_kernel(np.ascontiguousarray(R, float), np.ascontiguousarray(t, float),
+                         np.ascontiguousarray(Y), np.ascontiguousarray(NY), X, NX,
+                         self.use_nx, int(iters), self.opts.sigma ** 2, Ro, to)
+        return Ro, to
 
     def icp(self, R, t, Y, NY) -> tuple:
         """Rigid ICP (init_kernels.icp_kernel) of the fine subset onto samples Y, NY."""
@@ -345,7 +359,8 @@ def articulated_icp(samples: PosedSamples, data: "_Data", theta, free, iters: in
     for _ in range(int(iters)):
         Y, NY, dY = samples(th, jac=True)
         vis = data.visible(Y, NY)
-        icp_system_kernel(X, NX, use_nx, Y, NY, dY, fi, vis, s2, float(w_model), H, g)
+        icp_system_kernel(X, NX, use_nx, Y, NY, dY, fi, vis, s2, float(w_model),
+                          bool(data.opts.vis_cloud), H, g)
         if score is None:
             score = data.score_posed(Y, NY)
         dg = np.maximum(np.diag(H), 1e-6 * max(float(np.max(np.diag(H))), 1e-30))
@@ -365,11 +380,16 @@ def articulated_icp(samples: PosedSamples, data: "_Data", theta, free, iters: in
     return th, (data.score_posed(*samples(th)[:2]) if score is None else score)
 
 
-def _icp_system_reference(X, NX, use_nx, Y, NY, dY, fi, vis, s2, w_model):
+def _icp_system_reference(X, NX, use_nx, Y, NY, dY, fi, vis, s2, w_model, vis_cloud=False):
     """numpy reference of init_kernels.icp_system_kernel: (H (Df, Df), g (Df,))."""
     N = len(X)
     j, d2 = np.empty(N, np.int64), np.empty(N)
-    nearest_kernel(X, Y, j, d2)
+    if vis_cloud and np.any(vis):
+        seen = np.flatnonzero(vis)
+        nearest_kernel(X, np.ascontiguousarray(Y[seen]), j, d2)
+        j = seen[j]
+    else:
+        nearest_kernel(X, Y, j, d2)
     w1 = 1.0 / (1.0 + d2 / s2)
     if use_nx:
         w1 = w1 * (np.einsum("ni,ni->n", NX, NY[j]) > -0.2)
@@ -431,6 +451,37 @@ def _rotation(theta):
 
 def _apart(R1, R2, deg: float = 30.0) -> bool:
     return bool(np.degrees(Rotation.from_matrix(R1.T @ R2).magnitude()) > deg)
+
+
+def _distinct_rotations(R: np.ndarray, order: np.ndarray, n: int, apart_deg: float) -> list:
+    """Up to n indices of `order` (candidates best first) whose rotations R[c] (C, 3, 3) are
+    pairwise more than apart_deg apart: the best, then the best of those far enough from
+    every one taken, and so on (a greedy non-maximum suppression on SO(3)); fewer than n
+    only when the candidates run out."""
+    cos_min = np.cos(np.radians(apart_deg))
+    taken = []
+    for c in order:
+        if len(taken) >= n:
+            break
+        if taken:
+            # cos of the angle between R_c and each taken rotation: (tr(R_t^T R_c) - 1) / 2
+            tr = np.einsum("tij,ij->t", R[taken], R[c])
+            if np.any((tr - 1.0) / 2.0 > cos_min):
+                continue
+        taken.append(int(c))
+    return taken
+
+
+def _diverse(hyps, n: int) -> list:
+    """The best n of hyps [(score, preset, theta)] (sorted, best first) that are distinct:
+    of another preset, or turned more than 30 degrees from every one taken."""
+    out = []
+    for h in hyps:
+        if len(out) >= n:
+            break
+        if all(h[1] != p[1] or _apart(_rotation(h[2]), _rotation(p[2])) for p in out):
+            out.append(h)
+    return out
 
 
 def fast_initial_pose(model: HandModel, frame, beta=None, options=None,
@@ -498,9 +549,14 @@ def fast_initial_pose(model: HandModel, frame, beta=None, options=None,
         R = candidate_rotations(ax_data, ax_model, rnd)
         Yc, NYc = Y[:o.coarse_samples], NY[:o.coarse_samples]
         t = _centre(R, Yc, NYc, c_data, data.rays)
+        if o.coarse_icp_iters > 0:
+            # every candidate a few rigid ICP steps on the coarse subsets first, so that
+            # basins are ranked at their local optimum, not at where a candidate happened
+            # to start (a rotation 30 degrees off the true one scores worse than a flip)
+            R, t = data.icp_all(R, t, Yc, NYc, o.coarse_icp_iters)
         sc = data.scores(R, t, np.zeros(len(R)), Yc[None], NYc[None], fine=False)
         tried += len(R)
-        for c in np.argsort(sc)[:o.icp_per_preset]:
+        for c in _distinct_rotations(R, np.argsort(sc), o.icp_per_preset, o.icp_apart_deg):
             Ri, ti = data.icp(R[c], t[c], Y, NY)
             s = data.scores(Ri[None], ti[None], np.zeros(1), Y[None], NY[None])[0]
             hyps.append((float(s), preset, _with_global(art, Ri, ti)))
@@ -569,7 +625,7 @@ def fast_initial_pose(model: HandModel, frame, beta=None, options=None,
                     else farthest_points(frame.points, o.fit_points))
             sub = frame.subset(np.sort(pick))
         sched = (Stage(int(o.fit_stage[0]), int(o.fit_stage[1]), "cauchy", ("theta",)),)
-        for score, preset, theta in arts[:o.refine]:
+        for score, preset, theta in _diverse(arts, o.refine):
             if stop():
                 break
             rep = pz.fit([sub], theta, beta, schedule=sched, cancel=cancel)

@@ -30,7 +30,7 @@ from numba import njit
 
 @njit(cache=True, nogil=True)
 def _score_one(R, t, Y, NY, X, NX, use_nx, rays, sigma2, cap2, w_normal, fx, fy, cx, cy,
-               depth, u0, v0, tol, use_depth, w_free, Yw, Nw, seen, best_s):
+               depth, u0, v0, tol, use_depth, w_free, vis_cloud, Yw, Nw, seen, best_s):
     S = Y.shape[0]
     N = X.shape[0]
     for s in range(S):
@@ -62,6 +62,7 @@ def _score_one(R, t, Y, NY, X, NX, use_nx, rays, sigma2, cap2, w_normal, fx, fy,
     # one pass over all pairs: every point's nearest sample (cloud -> model) and every
     # seen sample's nearest point (model -> cloud)
     e1 = 0.0
+    only_seen = vis_cloud and nvis > 0
     for n in range(N):
         best = 1e300
         arg = 0
@@ -70,7 +71,7 @@ def _score_one(R, t, Y, NY, X, NX, use_nx, rays, sigma2, cap2, w_normal, fx, fy,
             d1 = X[n, 1] - Yw[s, 1]
             d2 = X[n, 2] - Yw[s, 2]
             d = d0 * d0 + d1 * d1 + d2 * d2
-            if d < best:
+            if d < best and (seen[s] or not only_seen):
                 best = d
                 arg = s
             if d < best_s[s]:
@@ -94,9 +95,10 @@ def _score_one(R, t, Y, NY, X, NX, use_nx, rays, sigma2, cap2, w_normal, fx, fy,
 
 @njit(cache=True, nogil=True)
 def scores_kernel(R, t, group, Y, NY, X, NX, use_nx, rays, sigma2, cap2, w_normal,
-                  fx, fy, cx, cy, depth, u0, v0, tol, use_depth, w_free, out):
+                  fx, fy, cx, cy, depth, u0, v0, tol, use_depth, w_free, vis_cloud, out):
     """out[c] = the score of hypothesis c: samples Y[group[c]], NY[group[c]] (G, S, 3)
-    placed by R[c] (C, 3, 3), t[c] (C, 3) against the cloud X (N, 3), NX (N, 3)."""
+    placed by R[c] (C, 3, 3), t[c] (C, 3) against the cloud X (N, 3), NX (N, 3); with
+    vis_cloud the cloud term's nearest samples are among those the camera sees only."""
     S = Y.shape[1]
     Yw = np.empty((S, 3))
     Nw = np.empty((S, 3))
@@ -106,11 +108,11 @@ def scores_kernel(R, t, group, Y, NY, X, NX, use_nx, rays, sigma2, cap2, w_norma
         g = group[c]
         out[c] = _score_one(R[c], t[c], Y[g], NY[g], X, NX, use_nx, rays, sigma2, cap2,
                             w_normal, fx, fy, cx, cy, depth, u0, v0, tol, use_depth,
-                            w_free, Yw, Nw, seen, best_s)
+                            w_free, vis_cloud, Yw, Nw, seen, best_s)
 
 
 def scores_reference(R, t, group, Y, NY, X, NX, rays, sigma, cap, w_normal, camera=None,
-                     depth=None, u0=0, v0=0, tol=0.015, w_free=0.0):
+                     depth=None, u0=0, v0=0, tol=0.015, w_free=0.0, vis_cloud=False):
     """numpy reference of scores_kernel (the same score, one hypothesis at a time).
     NX None: no normals; depth None: no free-space / occlusion test."""
     out = np.empty(len(R))
@@ -119,10 +121,6 @@ def scores_reference(R, t, group, Y, NY, X, NX, rays, sigma, cap, w_normal, came
         Yw = Y[group[c]] @ R[c].T + t[c]
         Nw = NY[group[c]] @ R[c].T
         d = np.linalg.norm(X[:, None, :] - Yw[None], axis=2)            # (N, S)
-        j = np.argmin(d, axis=1)
-        e1 = cost(d[np.arange(len(X)), j])
-        if NX is not None:
-            e1 = e1 + w_normal * (1.0 - np.einsum("ni,ni->n", NX, Nw[j]))
         use = np.einsum("si,si->s", Nw, Yw) < 0 if rays else np.ones(len(Yw), bool)
         free = np.zeros(len(Yw), bool)
         if depth is not None:
@@ -136,6 +134,11 @@ def scores_reference(R, t, group, Y, NY, X, NX, rays, sigma, cap, w_normal, came
             seen[inside] = depth[v[inside], u[inside]]
             use &= ~((seen > 0) & (z > seen + tol))
             free = (seen == 0) | (z < seen - tol)
+        dc = np.where(use[None], d, np.inf) if (vis_cloud and use.any()) else d
+        j = np.argmin(dc, axis=1)
+        e1 = cost(d[np.arange(len(X)), j])
+        if NX is not None:
+            e1 = e1 + w_normal * (1.0 - np.einsum("ni,ni->n", NX, Nw[j]))
         if not use.any():
             out[c] = e1.mean() + np.log1p(cap ** 2 / sigma ** 2) + w_free
             continue
@@ -268,6 +271,13 @@ def icp_kernel(R, t, Y, NY, X, NX, use_nx, iters, sigma2, Rout, tout):
 
 
 @njit(cache=True, nogil=True)
+def icp_batch_kernel(R, t, Y, NY, X, NX, use_nx, iters, sigma2, Rout, tout):
+    """icp_kernel from every start R[c] (C, 3, 3), t[c] (C, 3): Rout (C, 3, 3), tout (C, 3)."""
+    for c in range(R.shape[0]):
+        icp_kernel(R[c], t[c], Y, NY, X, NX, use_nx, iters, sigma2, Rout[c], tout[c])
+
+
+@njit(cache=True, nogil=True)
 def posed_samples_kernel(ptr, bone, Z, Zu, Zv, A, parents, joint_dofs, joint_bone, w_ax, o,
                          Om, tg, want_jac, Y, N, dY):
     """Posed surface samples, their unit normals and (want_jac) dY/dtheta, eq. (7)-(8).
@@ -392,13 +402,33 @@ def _nearest_to(P, i, Q):
     return best, arg
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _nearest_masked(P, i, Q, mask):
+    """_nearest_to among the points of Q whose mask is set."""
+    best = 1e300
+    arg = 0
+    for s in range(Q.shape[0]):
+        if not mask[s]:
+            continue
+        d0 = P[i, 0] - Q[s, 0]
+        d1 = P[i, 1] - Q[s, 1]
+        d2 = P[i, 2] - Q[s, 2]
+        d = d0 * d0 + d1 * d1 + d2 * d2
+        if d < best:
+            best = d
+            arg = s
+    return best, arg
+
+
 @njit(cache=True, nogil=True)
-def icp_system_kernel(X, NX, use_nx, Y, NY, dY, fi, vis, s2, w_model, H, g):
+def icp_system_kernel(X, NX, use_nx, Y, NY, dY, fi, vis, s2, w_model, vis_cloud, H, g):
     """The normal equations H (Df, Df), g (Df,) of one articulated-ICP iteration
     (engine.fit.fast_init.articulated_icp, whose docstring states the two sides; its
     `_icp_system_reference` is the numpy original): cloud X (N, 3), NX (N, 3) (use_nx:
     whether NX holds normals); posed samples Y (S, 3), NY (S, 3) with dY/dtheta dY (S, 3, D);
-    fi (Df,) the free DOFs; vis (S,) bool the samples the camera sees; s2 = sigma^2."""
+    fi (Df,) the free DOFs; vis (S,) bool the samples the camera sees; s2 = sigma^2;
+    vis_cloud: every point matched to its nearest sample among those the camera sees (a
+    point cannot be the image of a finger hidden behind the palm), else among all."""
     N = X.shape[0]
     S = Y.shape[0]
     Df = fi.shape[0]
@@ -408,8 +438,16 @@ def icp_system_kernel(X, NX, use_nx, Y, NY, dY, fi, vis, s2, w_model, H, g):
             H[a, b] = 0.0
     J = np.empty(Df)
     wn = 1.0 / max(N, 1)
+    nvis = 0
+    for s in range(S):
+        if vis[s]:
+            nvis += 1
+    only_seen = vis_cloud and nvis > 0
     for n in range(N):                              # cloud -> model (point to plane)
-        best, j = _nearest_to(X, n, Y)
+        if only_seen:
+            best, j = _nearest_masked(X, n, Y, vis)
+        else:
+            best, j = _nearest_to(X, n, Y)
         w = 1.0 / (1.0 + best / s2)
         if use_nx and (NX[n, 0] * NY[j, 0] + NX[n, 1] * NY[j, 1] + NX[n, 2] * NY[j, 2]) <= -0.2:
             w = 0.0
@@ -420,10 +458,6 @@ def icp_system_kernel(X, NX, use_nx, Y, NY, dY, fi, vis, s2, w_model, H, g):
             c = fi[a]
             J[a] = -(NY[j, 0] * dY[j, 0, c] + NY[j, 1] * dY[j, 1, c] + NY[j, 2] * dY[j, 2, c])
         _accumulate(H, g, J, w, r)
-    nvis = 0
-    for s in range(S):
-        if vis[s]:
-            nvis += 1
     wv = w_model / max(nvis, 1)
     for s in range(S):                              # visible model -> cloud
         if not vis[s]:
