@@ -9,9 +9,10 @@ behaves on closed hands of hands like its synthetic ones, not how it does on rea
 
 Hands: --subjects synthetic subjects (engine.data.synth.make_subject: a man and a woman of
 the paper's mix, their shapes hidden from the fit). Views: per subject and sensor, --views
-frames of each of open, fist and grip (engine.data.gestures.gesture_pose; the grip's
-cylinder stays in the depth image as clutter, as a real held object would), each with the
-forearm in view (engine.data.gestures.forearm), rendered by engine.data.gestures.
+frames of each of open, fist and grip (engine.data.gestures.gesture_pose; "grip": the held
+cylinder segmented away by its label, "grip+object": the same views with the cylinder left
+in the depth image as clutter, as a real held object is unless a mask removes it), each
+with the forearm in view (engine.data.gestures.forearm), rendered by engine.data.gestures.
 render_gesture with the sensor's noise (Kinect v2 at 0.6-0.8 m, 1.5 mm at 1 m; SR305 at
 0.45-0.6 m, 3 mm at 1 m; both: depth noise growing with z^2, flying pixels, a wall behind),
 the SR305's depth quantised to its 0.125 mm unit, and turned into a frame by the depth
@@ -39,7 +40,7 @@ import numpy as np  # noqa: E402
 from benchmarks._common import emit, header, load_report, pin_one_core  # first: thread env
 from benchmarks._fitdata import joint_error_mm  # noqa: E402
 
-GESTURES = ("open", "fist", "grip")
+GESTURES = ("open", "fist", "grip", "grip+object")   # grip: the held object segmented away
 SENSORS = {"kinect2": ((0.6, 0.8), 1.5), "sr305": ((0.45, 0.6), 3.0)}
 GOAL_RATIO = 1.5
 GOAL_WITHIN = 0.93
@@ -67,7 +68,7 @@ def views(n_views: int, n_subjects: int, sensors, seed: int):
     from handstudio.engine.data import synth
     from handstudio.engine.data.camera import camera_preset
     from handstudio.engine.data.depth import DepthOptions, depth_to_frame
-    from handstudio.engine.data.gestures import forearm, gesture_pose, render_gesture
+    from handstudio.engine.data.gestures import LABELS, forearm, gesture_pose, render_gesture
     from handstudio.engine.model.template import load_template
 
     tpl = load_template("right")
@@ -80,11 +81,15 @@ def views(n_views: int, n_subjects: int, sensors, seed: int):
         for s, model in enumerate(subjects):
             for gi, g in enumerate(GESTURES):
                 for k in range(n_views):
-                    rng = np.random.default_rng([seed, 31, s, gi, k, len(sensor)])
-                    theta, objects = gesture_pose(model, g, rng, target_depth=depth_range)
+                    gesture = g.split("+")[0]
+                    gi0 = GESTURES.index(gesture)       # grip and grip+object: the same views
+                    rng = np.random.default_rng([seed, 31, s, gi0, k, len(sensor)])
+                    theta, objects = gesture_pose(model, gesture, rng, target_depth=depth_range)
                     r = render_gesture(model, theta, cam, list(objects) + [forearm(model, theta)],
                                        noise, rng)
-                    depth = r.depth
+                    depth = r.depth.copy()
+                    if g == "grip":                     # the object segmented away
+                        depth[r.label == LABELS["object"]] = 0.0
                     if cam.depth_unit_m > 0:
                         depth = np.round(depth / cam.depth_unit_m) * cam.depth_unit_m
                     fr = depth_to_frame(depth, cam, DepthOptions(max_points=1000),
@@ -119,6 +124,8 @@ def fit_views(model, vs, options, label):
                "overlap_mm": round(float(max(pen.max(), 0.0)) * 1e3, 2),
                "regions": {q: [float(d[reg == q].sum()), int((reg == q).sum())]
                            for q in ("palm", "thumb", "proximal", "middle", "distal")},
+               "at_limits": int(np.sum((res.thetas[0][6:] <= model.theta_min[6:] + 1e-3)
+                                       | (res.thetas[0][6:] >= model.theta_max[6:] - 1e-3))),
                "seconds": round(wall, 3)}
         rows.append(row)
         print(f"  [{label}] {sensor} subject {s} {g} {k}: MAE {row['mae_mm']} mm, within 5 mm "
@@ -147,8 +154,9 @@ def summary(rows, sensors):
                       "joint_err_mm": round(statistics.median(r["joint_err_mm"] for r in q), 2),
                       "overlap_mm_median": round(statistics.median(r["overlap_mm"] for r in q), 2),
                       "overlap_mm_max": round(max(r["overlap_mm"] for r in q), 2),
+                      "dofs_at_limits": round(statistics.mean(r["at_limits"] for r in q), 2),
                       "region_mae_mm": reg}
-        for g in ("fist", "grip"):
+        for g in GESTURES[1:]:
             if g in per and "open" in per:
                 per[g]["mae_over_open"] = round(per[g]["mae_mm"] / per["open"]["mae_mm"], 3)
         out[sensor] = per
@@ -162,6 +170,11 @@ def main(argv=None):
     ap.add_argument("--sensors", default="kinect2,sr305")
     ap.add_argument("--l-collision", type=float, default=None,
                     help="the collision prior's weight (default: the fit's default)")
+    ap.add_argument("--l-pose", type=float, default=None,
+                    help="the joint-limit prior's weight (default: the fit's default)")
+    ap.add_argument("--skin", choices=("model", "template"), default="model",
+                    help="template: the shipped model with the template's skin weights "
+                         "instead of its learned ones")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     sensors = tuple(args.sensors.split(","))
@@ -174,9 +187,15 @@ def main(argv=None):
 
     compile_kernels()
     model = default_model()
+    if args.skin == "template":
+        from handstudio.engine.model.template import load_template
+
+        model = replace(model, weights=load_template(model.side).weights.copy())
     opts = default_options(model)
     if args.l_collision is not None:
         opts = replace(opts, l_collision=float(args.l_collision))
+    if args.l_pose is not None:
+        opts = replace(opts, l_pose=float(args.l_pose))
     vs = views(args.views, args.subjects, sensors, args.seed)
     print(f"{len(vs)} synthetic views (a proxy: no real closed-hand scans), shipped model "
           f"K = {model.K}, l_collision {opts.l_collision}")
@@ -184,7 +203,7 @@ def main(argv=None):
     summ = summary(rows, sensors)
     goals = {}
     for sensor, per in summ.items():
-        for g in ("fist", "grip"):
+        for g in GESTURES[1:]:
             if g in per:
                 ok = (per[g]["mae_over_open"] <= GOAL_RATIO
                       and per[g]["within_5mm"] >= GOAL_WITHIN)
@@ -199,6 +218,7 @@ def main(argv=None):
     print(f"load average after: {load1['loadavg']}")
     emit({"benchmark": "closed_hands", "proxy": "synthetic", "views": args.views,
           "subjects": args.subjects, "sensors": list(sensors), "l_collision": opts.l_collision,
+          "l_pose": opts.l_pose, "skin": args.skin,
           "model_K": model.K, "pinned_cpu": pin["pinned_cpu"],
           "loadavg_before": load0["loadavg"], "loadavg_after": load1["loadavg"],
           "summary": summ, "goals_met": goals, "goal_met": bool(goals and all(goals.values())),

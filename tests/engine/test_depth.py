@@ -339,3 +339,30 @@ def test_auto_segmentation_keeps_a_finger_cut_off_by_a_depth_step(sr305_depths):
     assert (joined & piece).sum() > 0.5 * piece.sum()
     assert (apart & piece).sum() < 0.1 * piece.sum()
     assert (joined & hand & ~piece).sum() >= 0.95 * (apart & hand & ~piece).sum()
+
+
+def test_auto_segmentation_cuts_a_fist_at_its_wrist(monkeypatch):
+    """A fist is half as long as an open hand: with the forearm in view the segmentation
+    cuts at the wrist (where the width falls to the forearm's), not a hand's length from
+    the knuckles (that would keep ~10 cm of forearm)."""
+    from handstudio.engine.data import depth as depth_mod
+    from handstudio.engine.data import synth
+    from handstudio.engine.data.gestures import LABELS, forearm, gesture_pose, render_gesture
+    from handstudio.engine.model.template import load_template
+
+    cam = camera_preset("kinect2")
+    model = synth.make_subject(load_template(), 0, 0, "man")[1]
+    th, _ = gesture_pose(model, "fist", np.random.default_rng(3), target_depth=(0.6, 0.7))
+    r = render_gesture(model, th, cam, [forearm(model, th)], 0.0, 0)
+    hand = r.label == LABELS["hand"]
+    arm = r.label == LABELS["forearm"]
+
+    def shares():
+        m = segment_mask(r.depth, cam, DepthOptions(max_points=None))
+        return (m & hand).sum() / hand.sum(), (m & arm).sum() / max(m.sum(), 1)
+
+    kept, arm_share = shares()
+    assert kept > 0.85 and arm_share < 0.08, (kept, arm_share)
+    monkeypatch.setattr(depth_mod, "_wrist_cut", lambda d, s, hand_length, span: hand_length)
+    _, arm_share_fixed = shares()
+    assert arm_share_fixed > 2 * arm_share + 0.1, arm_share_fixed

@@ -723,10 +723,50 @@ def _hand_end(p: np.ndarray, hand_length: float) -> np.ndarray:
 
     w_lo = width(t < t_lo + slab)
     w_hi = width(t > t_hi - slab)
-    t = (p - c) @ axis
+    # distance from the hand's end along the axis (statistics samples, then every point)
     if w_lo >= w_hi:
-        return t < t_lo + hand_length
-    return t > t_hi - hand_length
+        d_s, d = t - t_lo, (p - c) @ axis - t_lo
+    else:
+        d_s, d = t_hi - t, t_hi - (p - c) @ axis
+    return d < _wrist_cut(d_s, s, hand_length, t_hi - t_lo)
+
+
+WRIST_BIN_M = 0.01           # _wrist_cut's bins along the arm
+WRIST_MIN_M = 0.06           # the hand is at least this long (a fist seen end on: shorter)
+WRIST_ARM_M = (0.22, 0.30)   # where along the arm its width is read
+WRIST_MARGIN = 1.15          # the wrist: the first bin no wider than this x the arm
+
+
+def _wrist_cut(d, s, hand_length: float, span: float) -> float:
+    """How far from the hand's end to cut an arm-like cloud: at the wrist, the first 1 cm
+    bin past WRIST_MIN_M whose width across the arm (s, 3-97 percentiles) has fallen to
+    the forearm's (the median width of the bins WRIST_ARM_M from the end, x WRIST_MARGIN),
+    one bin into it; hand_length when the arm is not seen far enough, is not clearly
+    narrower than the hand (an arm joined to the body), or no bin qualifies. A closed hand
+    is half as long as an open one: a fixed length keeps ~10 cm of forearm with a fist.
+    d (n,) distances from the hand's end, s (n,) the coordinates across the axis."""
+    if span < WRIST_ARM_M[1]:
+        return hand_length
+    n_bins = int(WRIST_ARM_M[1] / WRIST_BIN_M)
+    b = np.floor(d / WRIST_BIN_M).astype(np.int64)
+    widths = np.full(n_bins, np.nan)
+    for k in range(n_bins):
+        sel = b == k
+        if sel.sum() >= 10:
+            lo, hi = np.percentile(s[sel], [3, 97])
+            widths[k] = hi - lo
+    a0, a1 = int(WRIST_ARM_M[0] / WRIST_BIN_M), n_bins
+    arm = widths[a0:a1]
+    if np.isnan(arm).all():
+        return hand_length
+    w_arm = float(np.nanmedian(arm))
+    w_hand = float(np.nanmax(widths[:int(WRIST_MIN_M / WRIST_BIN_M) + 6]))
+    if not (np.isfinite(w_hand) and w_arm < 0.75 * w_hand):
+        return hand_length
+    for k in range(int(WRIST_MIN_M / WRIST_BIN_M), int(hand_length / WRIST_BIN_M)):
+        if np.isfinite(widths[k]) and widths[k] <= WRIST_MARGIN * w_arm:
+            return (k + 1) * WRIST_BIN_M
+    return hand_length
 
 
 def _subsample(flat, z, camera, o):

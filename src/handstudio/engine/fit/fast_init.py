@@ -48,7 +48,7 @@ from handstudio.engine.model.kinematics import (_chain, _fk_kernel, rodrigues,
                                                rodrigues_derivative, shape_mesh, shape_skeleton)
 from handstudio.engine.surface.loop import surface_for
 
-PRESETS = ("open", "relaxed", "fist", "fist-thumb-out", "point", "pinch", "grip")
+PRESETS = ("open", "relaxed", "fist", "fist-thumb-out", "point", "peace", "pinch", "grip")
 STAGES = ("orienting", "articulating", "refining")
 
 
@@ -57,15 +57,16 @@ class FastInitOptions:
     """Sizes and weights of the coarse-to-fine search (lengths in metres, angles in rad)."""
 
     presets: tuple = PRESETS
-    n_random: int = 150          # seeded random rotations per preset, besides the 48 PCA ones
+    n_random: int = 100          # seeded random rotations per preset, besides the 48 PCA ones
     samples: int = 256           # posed surface samples (farthest-point spread at rest)
     coarse_samples: int = 96     # ... of which the first this many score the orientations
     coarse_points: int = 64      # cloud points scoring the orientations
     fine_points: int = 200       # cloud points of the ICPs and the finer scores
-    icp_per_preset: int = 8      # orientations per preset refined by rigid ICP ...
-    icp_apart_deg: float = 35.0  # ... the best that are this far apart (not one basin 8 times)
+    icp_per_preset: int = 8      # orientations per preset refined by rigid ICP
     icp_iters: int = 6
-    coarse_icp_iters: int = 3    # rigid ICP steps of every candidate before its coarse score
+    coarse_icp_iters: int = 3    # rigid ICP steps of every candidate before its coarse score,
+    coarse_icp_points: int = 48  # with this many cloud points ...
+    coarse_icp_samples: int = 64  # ... and samples
     articulate: int = 8          # distinct hypotheses refined by articulated ICP
     articulate_iters: int = 10
     icp_w_model: float = 1.0     # weight of the samples -> points side in articulated ICP
@@ -73,9 +74,10 @@ class FastInitOptions:
     flex_deltas: tuple = (0.8,)  # finger flexion moves, whole chain (rad)
     abd_deltas: tuple = (0.3,)   # finger abduction moves (rad)
     move_iters: int = 2          # articulated ICP iterations after each finger move
-    refine: int = 1              # hypotheses that get the short LM fit
+    refine: int = 3              # distinct hypotheses that get the short LM fit
+    refine_energy: bool = True   # their verdict adds the fit's own mean point error
     fit_points: int = 200        # points of the short LM fit
-    fit_stage: tuple = (2, 5)    # (LocalOpt repeats, NonLinear iterations) of that fit
+    fit_stage: tuple = (1, 6)    # (LocalOpt repeats, NonLinear iterations) of that fit
     sigma: float = 0.01          # the scores' distance scale
     cap: float = 0.03            # a distance counts at most this much
     w_normal: float = 0.5
@@ -308,10 +310,11 @@ class _Data:
         seen[inside] = self.depth[v[inside], u[inside]]
         return ok & ~((seen > 0) & (Y[:, 2] > seen + self.opts.depth_tol))
 
-    def icp_all(self, R, t, Y, NY, iters: int) -> tuple:
-        """Rigid ICP (init_kernels.icp_batch_kernel) of the coarse subset onto samples Y, NY
-        from every start R (C, 3, 3), t (C, 3): (R (C, 3, 3), t (C, 3))."""
-        X, NX = self.coarse
+    def icp_all(self, R, t, Y, NY, iters: int, n_points: int) -> tuple:
+        """Rigid ICP (init_kernels.icp_batch_kernel) of the first n_points of the coarse
+        subset (an even spread: a farthest-point prefix) onto samples Y, NY from every start
+        R (C, 3, 3), t (C, 3): (R (C, 3, 3), t (C, 3))."""
+        X, NX = (np.ascontiguousarray(a[:n_points]) for a in self.coarse)
         Ro, to = np.empty_like(R), np.empty_like(t)
         icp_batch_kernel(np.ascontiguousarray(R, float), np.ascontiguousarray(t, float),
                          np.ascontiguousarray(Y), np.ascontiguousarray(NY), X, NX,
@@ -453,25 +456,6 @@ def _apart(R1, R2, deg: float = 30.0) -> bool:
     return bool(np.degrees(Rotation.from_matrix(R1.T @ R2).magnitude()) > deg)
 
 
-def _distinct_rotations(R: np.ndarray, order: np.ndarray, n: int, apart_deg: float) -> list:
-    """Up to n indices of `order` (candidates best first) whose rotations R[c] (C, 3, 3) are
-    pairwise more than apart_deg apart: the best, then the best of those far enough from
-    every one taken, and so on (a greedy non-maximum suppression on SO(3)); fewer than n
-    only when the candidates run out."""
-    cos_min = np.cos(np.radians(apart_deg))
-    taken = []
-    for c in order:
-        if len(taken) >= n:
-            break
-        if taken:
-            # cos of the angle between R_c and each taken rotation: (tr(R_t^T R_c) - 1) / 2
-            tr = np.einsum("tij,ij->t", R[taken], R[c])
-            if np.any((tr - 1.0) / 2.0 > cos_min):
-                continue
-        taken.append(int(c))
-    return taken
-
-
 def _diverse(hyps, n: int) -> list:
     """The best n of hyps [(score, preset, theta)] (sorted, best first) that are distinct:
     of another preset, or turned more than 30 degrees from every one taken."""
@@ -553,10 +537,11 @@ def fast_initial_pose(model: HandModel, frame, beta=None, options=None,
             # every candidate a few rigid ICP steps on the coarse subsets first, so that
             # basins are ranked at their local optimum, not at where a candidate happened
             # to start (a rotation 30 degrees off the true one scores worse than a flip)
-            R, t = data.icp_all(R, t, Yc, NYc, o.coarse_icp_iters)
+            R, t = data.icp_all(R, t, Yc[:o.coarse_icp_samples], NYc[:o.coarse_icp_samples],
+                                o.coarse_icp_iters, o.coarse_icp_points)
         sc = data.scores(R, t, np.zeros(len(R)), Yc[None], NYc[None], fine=False)
         tried += len(R)
-        for c in _distinct_rotations(R, np.argsort(sc), o.icp_per_preset, o.icp_apart_deg):
+        for c in np.argsort(sc)[:o.icp_per_preset]:
             Ri, ti = data.icp(R[c], t[c], Y, NY)
             s = data.scores(Ri[None], ti[None], np.zeros(1), Y[None], NY[None])[0]
             hyps.append((float(s), preset, _with_global(art, Ri, ti)))
@@ -614,6 +599,7 @@ def fast_initial_pose(model: HandModel, frame, beta=None, options=None,
     t0, c0 = time.perf_counter(), time.thread_time()
     best = arts[0]
     if o.refine > 0 and not stop():
+        best = (np.inf,) + tuple(arts[0][1:])
         from handstudio.engine.fit.personalize import Personalizer
         from handstudio.engine.fit.schedules import Stage
 
@@ -631,6 +617,10 @@ def fast_initial_pose(model: HandModel, frame, beta=None, options=None,
             rep = pz.fit([sub], theta, beta, schedule=sched, cancel=cancel)
             th = rep.state.thetas[0].copy()
             s = data.score_posed(*samples(th)[:2])
+            if o.refine_energy:
+                # the short fit's own verdict: its mean robust point error in units of its
+                # kernel's sigma^2 (sharper than the score's), with the score's free space
+                s += rep.terms["data"] / max(sub.n_points, 1) / fit_opts.terms.sigma ** 2
             tried += 1
             if s < best[0]:
                 best = (s, preset, th)
@@ -638,6 +628,8 @@ def fast_initial_pose(model: HandModel, frame, beta=None, options=None,
             if rep.reason == "cancelled":
                 stopped = "cancelled"
                 break
+        if not np.isfinite(best[0]):
+            best = arts[0]                  # cancelled before any short fit
     clock("refining", t0, c0)
     info = {"preset": best[1], "score": float(best[0]), "hypotheses": tried,
             "seconds": time.perf_counter() - t_start, "stage_seconds": seconds,

@@ -441,10 +441,13 @@ class Personalizer:
 
         final: end with the global discrete update (`global_update`: eq. 24 with every
         point's closest surface point as its candidate) and a last NonLinear of
-        FitOptions.final_iterations from it (the last stage's kernel and free groups), and
-        report every point's distance to the closest point of the fitted surface
-        (FitReport.closest; engine.fit.subject.fit_subject's figures). The short fits of the
-        initialisation and the tracker's per-frame fits leave it off.
+        FitOptions.final_iterations from it (the last stage's kernel and free groups, the
+        plain data term: zeta FitOptions.final_zeta), then the update once more, and report
+        every point's distance to the closest point of the fitted surface
+        (FitReport.closest; engine.fit.subject.fit_subject's figures). The final step takes
+        the place of the last LocalOpt of the schedule's last stage when that has two or
+        more. The short fits of the initialisation and the tracker's per-frame fits leave
+        it off.
         """
         t0 = time.perf_counter()
         data = make_frames(frames, self.opt.zeta_camera)
@@ -459,6 +462,9 @@ class Personalizer:
             raise HandStudioError("initial poses contain NaN or infinite values")
         beta = self.model.default_beta() if beta0 is None else np.array(beta0, float).reshape(K)
         schedule = tuple(schedule or self.opt.schedule)
+        if final and schedule and schedule[-1].repeats >= 2:
+            # the final step stands in for the last LocalOpt of the last stage
+            schedule = schedule[:-1] + (replace(schedule[-1], repeats=schedule[-1].repeats - 1),)
         if state0 is not None:
             state = state0.copy()
         else:
