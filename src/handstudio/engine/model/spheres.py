@@ -19,9 +19,10 @@ the hand's overall size; beta_1 = 1 at the mean):
 
 A pair of spheres is tested when they lie on different segments that are neither the same
 rigid part (no joint DOF between them: the four palm metacarpals and the wrist) nor parent
-and child (they share a joint), and that do not already overlap in the rest pose (the open
-hand: fingers side by side at the knuckles, the thenar against the palm). Its penetration
-is p = r_i + r_j - |c_i - c_j| (> 0: overlapping).
+and child (they share a joint), that are not the thumb's metacarpal and the palm (the
+thenar is soft tissue pressed against the palm, which spheres cannot tell apart), and that
+do not already overlap in the rest pose (the open hand: fingers side by side at the
+knuckles). Its penetration is p = r_i + r_j - |c_i - c_j| (> 0: overlapping).
 """
 from __future__ import annotations
 
@@ -161,6 +162,14 @@ def _build(model: HandModel) -> CollisionSpheres:
     si, sj = seg[i], seg[j]
     keep = (si != sj) & (part[si] != part[sj])
     keep &= (parents[si] != sj) & (parents[sj] != si)
+    # the thenar (the thumb's metacarpal) is flesh against the palm: spheres do not tell
+    # it from the palm's, and open hands fitted to real frames press them 2-5 mm together
+    palm = part[0]
+    thumb_base = [b for b in range(model.n_bones)
+                  if part[b] != palm and part[parents[b]] == palm and parents[b] >= 0
+                  and str(model.bone_names[b]).startswith("thumb")]
+    for tb in thumb_base:
+        keep &= ~(((si == tb) & (part[sj] == palm)) | ((sj == tb) & (part[si] == palm)))
     gap = np.linalg.norm(c0[i] - c0[j], axis=1) - r0[i] - r0[j]
     keep &= gap > REST_MARGIN_M
     pairs = np.stack([i[keep], j[keep]], axis=1).astype(np.int64)
