@@ -319,3 +319,51 @@ def test_dilate3_is_a_3x3_binary_dilation():
     for shape, p in (((7, 9), 0.1), ((30, 41), 0.02), ((1, 5), 0.3), ((12, 12), 0.5)):
         m = rng.random(shape) < p
         np.testing.assert_array_equal(_dilate3(m), ndimage.binary_dilation(m, np.ones((3, 3), bool)))
+
+
+def test_auto_segmentation_keeps_a_finger_cut_off_by_a_depth_step(sr305_depths):
+    """A finger curled in front of the palm is cut off it by the edge removal (a depth step
+    of a few cm): the auto segmentation joins the piece back (merge_gap_m,
+    merge_piece_gap_m); without the join the finger is lost. A large surface as far in
+    front stays out (the mug of the test above; an arm and a body)."""
+    cam, depths = sr305_depths
+    z = depths["110"].copy()
+    hand = segment_mask(z, cam, DepthOptions(max_points=None))
+    v, u = np.nonzero(hand)
+    c = np.array([u.mean(), v.mean()])
+    far = np.argsort(-np.hypot(u - c[0], v - c[1]))[:250]     # a fingertip's pixels
+    z[v[far], u[far]] -= 0.04
+    piece = np.zeros_like(hand)
+    piece[v[far], u[far]] = True
+    joined = segment_mask(z, cam, DepthOptions(max_points=None))
+    apart = segment_mask(z, cam, DepthOptions(max_points=None, merge_gap_m=0.0))
+    assert (joined & piece).sum() > 0.5 * piece.sum()
+    assert (apart & piece).sum() < 0.1 * piece.sum()
+    assert (joined & hand & ~piece).sum() >= 0.95 * (apart & hand & ~piece).sum()
+
+
+def test_auto_segmentation_cuts_a_fist_at_its_wrist(monkeypatch):
+    """A fist is half as long as an open hand: with the forearm in view the segmentation
+    cuts at the wrist (where the width falls to the forearm's), not a hand's length from
+    the knuckles (that would keep ~10 cm of forearm)."""
+    from handstudio.engine.data import depth as depth_mod
+    from handstudio.engine.data import synth
+    from handstudio.engine.data.gestures import LABELS, forearm, gesture_pose, render_gesture
+    from handstudio.engine.model.template import load_template
+
+    cam = camera_preset("kinect2")
+    model = synth.make_subject(load_template(), 0, 0, "man")[1]
+    th, _ = gesture_pose(model, "fist", np.random.default_rng(3), target_depth=(0.6, 0.7))
+    r = render_gesture(model, th, cam, [forearm(model, th)], 0.0, 0)
+    hand = r.label == LABELS["hand"]
+    arm = r.label == LABELS["forearm"]
+
+    def shares():
+        m = segment_mask(r.depth, cam, DepthOptions(max_points=None))
+        return (m & hand).sum() / hand.sum(), (m & arm).sum() / max(m.sum(), 1)
+
+    kept, arm_share = shares()
+    assert kept > 0.85 and arm_share < 0.08, (kept, arm_share)
+    monkeypatch.setattr(depth_mod, "_wrist_cut", lambda d, s, hand_length, span: hand_length)
+    _, arm_share_fixed = shares()
+    assert arm_share_fixed > 2 * arm_share + 0.1, arm_share_fixed

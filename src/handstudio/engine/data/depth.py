@@ -16,7 +16,12 @@ Pipeline of `depth_to_frame(depth_m, camera, options)`:
                  also cuts the image into depth-continuous surfaces.
     3. labels  = 4-connected components of valid & ~edges.
     4. segment (options.segmentation):
-       "auto"  the nearest component whose physical area can hold a hand; if it is
+       "auto"  components that come within merge_gap_m of each other in 3D are joined
+               first, and a small piece within merge_piece_gap_m of a larger component (a
+               finger curled in front of the palm or pointing at the camera, the pieces of
+               a hand around a held object: the edge removal of step 2 cuts them apart);
+               then the
+               nearest component whose physical area can hold a hand; if it is
                longer than a hand (hand + forearm, or arm + body), its principal axis is
                found and the end whose cross-section is wider (spread fingers, palm) is
                kept up to `hand_length_m` along the axis.
@@ -107,7 +112,11 @@ class DepthOptions:
     box_min: tuple | None = None      # (3,) metres
     box_max: tuple | None = None
     hand_length_m: float = 0.20       # auto: kept length along the arm from the hand's end
-    min_hand_area_m2: float = 0.003   # auto: smallest component (one-sided area) considered
+    min_hand_area_m2: float = 0.002   # auto: smallest component (one-sided area) considered
+    merge_gap_m: float = 0.03         # auto: components this close in 3D are one surface
+                                      # (0: off) ...
+    merge_piece_gap_m: float = 0.05   # ... and a piece (a quarter of the other's pixels or
+                                      # less: a finger) this close
     max_points: int | None = 2000
     subsample: str = "random"         # "random" | "voxel"
     rng_seed: int = 0
@@ -238,8 +247,91 @@ def segment_mask(z: np.ndarray, camera: Camera, o: DepthOptions, valid=None, kee
     if mode == "seed":
         return _segment_seed(z, camera, o, labels, where)
     if mode == "auto":
+        if o.merge_gap_m > 0:
+            labels, n, stats = merge_near_components(labels, n, z, camera, o.merge_gap_m,
+                                                     stats, o.merge_piece_gap_m)
         return _segment_auto(z, camera, o, labels, n, where, stats)
     raise HandStudioError(f"unknown segmentation mode {mode!r} (auto, seed, box, none)")
+
+
+MERGE_MIN_PIXELS = 20        # components smaller than this (specks) are left as they are
+MERGE_SAMPLES = 400          # points per component in the proximity test
+MERGE_NEAREST = 12           # components considered, nearest (mean depth) first
+
+
+MERGE_PIECE = 0.25           # a piece: at most this share of the other component's pixels
+
+
+def merge_near_components(labels: np.ndarray, n: int, z: np.ndarray, camera: Camera,
+                          gap_m: float, stats=None, piece_gap_m: float = 0.0) -> tuple:
+    """Join the components of `labels` (H, W) int (1..n, 0 none) that come within gap_m of
+    each other in 3D: among the MERGE_NEAREST nearest components of at least
+    MERGE_MIN_PIXELS pixels, two whose (up to MERGE_SAMPLES evenly taken) points have a
+    pair closer than gap_m are one component (union-find, so chains join too), and so are
+    two of which the smaller has at most MERGE_PIECE of the larger's pixels and a pair
+    closer than piece_gap_m (a finger cut off its hand; two large surfaces, an arm and a
+    body, need the smaller gap). stats: the
+    components' (count, sum z, sum z^2) if known. Returns (labels (H, W) renumbered 1..n'
+    in raster order of first pixel, n', (count, sum z, sum z^2) per label 0..n'; the inputs
+    themselves when nothing joins)."""
+    from scipy.spatial import cKDTree
+
+    lab = labels.ravel()
+    zf = z.ravel().astype(np.float64)
+    if stats is None:
+        count = np.bincount(lab, minlength=n + 1)
+        sz = np.bincount(lab, weights=zf, minlength=n + 1)
+    else:
+        count, sz = np.asarray(stats[0]), np.asarray(stats[1])
+    big = np.flatnonzero(count >= MERGE_MIN_PIXELS)
+    big = big[big > 0]
+    parent = np.arange(n + 1)
+
+    def root(a):
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    if len(big) > 1:
+        big = big[np.argsort(sz[big] / count[big])][:MERGE_NEAREST]
+        order = np.argsort(lab, kind="stable")
+        start = np.searchsorted(lab[order], big)
+        pts, trees, lo, hi = {}, {}, {}, {}
+        for k, s0 in zip(big, start):
+            flat = order[s0:s0 + count[k]]
+            flat = flat[np.linspace(0, len(flat) - 1, min(len(flat), MERGE_SAMPLES)).astype(int)]
+            v, u = np.divmod(flat, camera.width)
+            p = camera.back_project_pixels(u, v, zf[flat])
+            reach = max(gap_m, piece_gap_m)
+            pts[k], lo[k], hi[k] = p, p.min(0) - reach, p.max(0) + reach
+            trees[k] = cKDTree(p)
+        for a_i, a in enumerate(big):
+            for b in big[a_i + 1:]:
+                if root(a) == root(b) or np.any(hi[a] < lo[b]) or np.any(hi[b] < lo[a]):
+                    continue
+                piece = min(count[a], count[b]) <= MERGE_PIECE * max(count[a], count[b])
+                gap = max(gap_m, piece_gap_m) if piece else gap_m
+                d, _ = trees[a].query(pts[b], k=1, distance_upper_bound=gap)
+                if np.isfinite(d).any():
+                    ra, rb = root(a), root(b)
+                    parent[max(ra, rb)] = min(ra, rb)
+    roots = np.array([root(k) for k in range(n + 1)])
+    if np.array_equal(roots, np.arange(n + 1)):
+        if stats is None:
+            stats = (count, sz, np.bincount(lab, weights=zf * zf, minlength=n + 1))
+        return labels, n, stats
+    # renumber 1..n' in raster order of each merged component's first pixel
+    keep_ids = np.unique(roots[1:])
+    new = np.zeros(n + 1, np.int64)
+    new[keep_ids] = np.arange(1, len(keep_ids) + 1)
+    new = new[roots]
+    out = new[lab].reshape(labels.shape).astype(np.int32)
+    m = int(new.max())
+    o = out.ravel()
+    return (out, m, (np.bincount(o, minlength=m + 1),
+                     np.bincount(o, weights=zf, minlength=m + 1),
+                     np.bincount(o, weights=zf * zf, minlength=m + 1)))
 
 
 def _segment_box(z, camera, o, keep, where):
@@ -499,10 +591,50 @@ def _hand_end(p: np.ndarray, hand_length: float) -> np.ndarray:
 
     w_lo = width(t < t_lo + slab)
     w_hi = width(t > t_hi - slab)
-    t = (p - c) @ axis
+    # distance from the hand's end along the axis (statistics samples, then every point)
     if w_lo >= w_hi:
-        return t < t_lo + hand_length
-    return t > t_hi - hand_length
+        d_s, d = t - t_lo, (p - c) @ axis - t_lo
+    else:
+        d_s, d = t_hi - t, t_hi - (p - c) @ axis
+    return d < _wrist_cut(d_s, s, hand_length, t_hi - t_lo)
+
+
+WRIST_BIN_M = 0.01           # _wrist_cut's bins along the arm
+WRIST_MIN_M = 0.06           # the hand is at least this long (a fist seen end on: shorter)
+WRIST_ARM_M = (0.22, 0.30)   # where along the arm its width is read
+WRIST_MARGIN = 1.15          # the wrist: the first bin no wider than this x the arm
+
+
+def _wrist_cut(d, s, hand_length: float, span: float) -> float:
+    """How far from the hand's end to cut an arm-like cloud: at the wrist, the first 1 cm
+    bin past WRIST_MIN_M whose width across the arm (s, 3-97 percentiles) has fallen to
+    the forearm's (the median width of the bins WRIST_ARM_M from the end, x WRIST_MARGIN),
+    one bin into it; hand_length when the arm is not seen far enough, is not clearly
+    narrower than the hand (an arm joined to the body), or no bin qualifies. A closed hand
+    is half as long as an open one: a fixed length keeps ~10 cm of forearm with a fist.
+    d (n,) distances from the hand's end, s (n,) the coordinates across the axis."""
+    if span < WRIST_ARM_M[1]:
+        return hand_length
+    n_bins = int(WRIST_ARM_M[1] / WRIST_BIN_M)
+    b = np.floor(d / WRIST_BIN_M).astype(np.int64)
+    widths = np.full(n_bins, np.nan)
+    for k in range(n_bins):
+        sel = b == k
+        if sel.sum() >= 10:
+            lo, hi = np.percentile(s[sel], [3, 97])
+            widths[k] = hi - lo
+    a0, a1 = int(WRIST_ARM_M[0] / WRIST_BIN_M), n_bins
+    arm = widths[a0:a1]
+    if np.isnan(arm).all():
+        return hand_length
+    w_arm = float(np.nanmedian(arm))
+    w_hand = float(np.nanmax(widths[:int(WRIST_MIN_M / WRIST_BIN_M) + 6]))
+    if not (np.isfinite(w_hand) and w_arm < 0.75 * w_hand):
+        return hand_length
+    for k in range(int(WRIST_MIN_M / WRIST_BIN_M), int(hand_length / WRIST_BIN_M)):
+        if np.isfinite(widths[k]) and widths[k] <= WRIST_MARGIN * w_arm:
+            return (k + 1) * WRIST_BIN_M
+    return hand_length
 
 
 def _subsample(flat, z, camera, o):
