@@ -32,8 +32,6 @@ def frame_forward(px, pV, pL, pw, beta, Jx2, G9, c_ptr, c_idx, c_val, blend, w_p
     """y (N, R) = J p for one frame (see the module docstring). dP (M, 3) is scratch."""
     N, R = y.shape[0], y.shape[1]
     X = Jx2.shape[1]
-    M = dP.shape[0]
-    K = beta.shape[0]
     for i in range(N * R):
         acc = 0.0
         for x in range(X):
@@ -41,45 +39,8 @@ def frame_forward(px, pV, pL, pw, beta, Jx2, G9, c_ptr, c_idx, c_val, blend, w_p
         y[i // R, i % R] = acc
     if not (do_model or do_skin):
         return
-    for m in range(M):
-        dP[m, 0] = 0.0
-        dP[m, 1] = 0.0
-        dP[m, 2] = 0.0
-    if do_model:
-        B = Rd.shape[0]
-        q = np.zeros((B, 3))
-        for c in range(B):
-            d0 = 0.0
-            d1 = 0.0
-            d2 = 0.0
-            for k in range(K):
-                d0 += beta[k] * pL[k, c, 0]
-                d1 += beta[k] * pL[k, c, 1]
-                d2 += beta[k] * pL[k, c, 2]
-            for i in range(3):
-                q[c, i] = Rd[c, i, 0] * d0 + Rd[c, i, 1] * d1 + Rd[c, i, 2] * d2
-        for m in range(M):
-            d0 = 0.0
-            d1 = 0.0
-            d2 = 0.0
-            for k in range(K):
-                d0 += beta[k] * pV[k, m, 0]
-                d1 += beta[k] * pV[k, m, 1]
-                d2 += beta[k] * pV[k, m, 2]
-            for i in range(3):
-                dP[m, i] += blend[m, i, 0] * d0 + blend[m, i, 1] * d1 + blend[m, i, 2] * d2
-            for e in range(w_ptr[m], w_ptr[m + 1]):
-                c = w_idx[e]
-                wv = w_val[e]
-                dP[m, 0] += wv * q[c, 0]
-                dP[m, 1] += wv * q[c, 1]
-                dP[m, 2] += wv * q[c, 2]
-    if do_skin:
-        for i in range(sup_m.shape[0]):
-            m = sup_m[i]
-            dP[m, 0] += Xw[i, 0] * pw[i]
-            dP[m, 1] += Xw[i, 1] * pw[i]
-            dP[m, 2] += Xw[i, 2] * pw[i]
+    _model_dP(pV, pL, pw, beta, blend, w_ptr, w_idx, w_val, Rd, Xw, sup_m, do_model,
+              do_skin, dP)
     s9 = np.zeros(9)
     for n in range(N):
         for t in range(3):
@@ -111,7 +72,6 @@ def frame_adjoint(z, beta, Jx2, G9, c_ptr, c_idx, c_val, blend, w_ptr, w_idx, w_
     N, R = z.shape[0], z.shape[1]
     X = Jx2.shape[1]
     M = dPa.shape[0]
-    K = beta.shape[0]
     for i in range(N * R):
         zi = z[i // R, i % R]
         if zi != 0.0:
@@ -141,6 +101,17 @@ def frame_adjoint(z, beta, Jx2, G9, c_ptr, c_idx, c_val, blend, w_ptr, w_idx, w_
                 dPa[m, 0] += cv * a0
                 dPa[m, 1] += cv * a1
                 dPa[m, 2] += cv * a2
+    _model_adjoint(dPa, beta, blend, w_ptr, w_idx, w_val, Rd, Xw, sup_m, do_model, do_skin,
+                   gV, gL, gw)
+
+
+@njit(cache=True, nogil=True)
+def _model_adjoint(dPa, beta, blend, w_ptr, w_idx, w_val, Rd, Xw, sup_m, do_model, do_skin,
+                   gV, gL, gw):  # pragma: no cover - compiled
+    """gV, gL, gw += the model and skin parts of J^T z from dPa (M, 3), the adjoint at the
+    control vertices (_model_dP's adjoint; frame_adjoint's and frame_product's last part)."""
+    M = dPa.shape[0]
+    K = beta.shape[0]
     if do_model:
         B = Rd.shape[0]
         wa = np.zeros((B, 3))
@@ -227,7 +198,6 @@ def frame_product(p, th0, b0, Df, pV, pL, pw, beta, Jx2, G9, c_ptr, c_idx, c_val
     N, R = G9.shape[0], G9.shape[1]
     X = Jx2.shape[1]
     M = dPa.shape[0]
-    K = beta.shape[0]
     for x in range(X):
         gx[x] = 0.0
     px = np.empty(X)
@@ -326,30 +296,8 @@ def frame_product(p, th0, b0, Df, pV, pL, pw, beta, Jx2, G9, c_ptr, c_idx, c_val
                 dPa[m, 0] = ((dPa[m, 0] + cv0 * s9[0]) + cv1 * s9[3]) + cv2 * s9[6]
                 dPa[m, 1] = ((dPa[m, 1] + cv0 * s9[1]) + cv1 * s9[4]) + cv2 * s9[7]
                 dPa[m, 2] = ((dPa[m, 2] + cv0 * s9[2]) + cv1 * s9[5]) + cv2 * s9[8]
-    if do_model:
-        B = Rd.shape[0]
-        wa = np.zeros((B, 3))
-        for m in range(M):
-            a0, a1, a2 = dPa[m, 0], dPa[m, 1], dPa[m, 2]
-            for j in range(3):
-                v = blend[m, 0, j] * a0 + blend[m, 1, j] * a1 + blend[m, 2, j] * a2
-                for k in range(K):
-                    gV[k, m, j] += beta[k] * v
-            for e in range(w_ptr[m], w_ptr[m + 1]):
-                c = w_idx[e]
-                wv = w_val[e]
-                wa[c, 0] += wv * a0
-                wa[c, 1] += wv * a1
-                wa[c, 2] += wv * a2
-        for c in range(B):
-            for j in range(3):
-                v = Rd[c, 0, j] * wa[c, 0] + Rd[c, 1, j] * wa[c, 1] + Rd[c, 2, j] * wa[c, 2]
-                for k in range(K):
-                    gL[k, c, j] += beta[k] * v
-    if do_skin:
-        for i in range(sup_m.shape[0]):
-            m = sup_m[i]
-            gw[i] += Xw[i, 0] * dPa[m, 0] + Xw[i, 1] * dPa[m, 1] + Xw[i, 2] * dPa[m, 2]
+    _model_adjoint(dPa, beta, blend, w_ptr, w_idx, w_val, Rd, Xw, sup_m, do_model, do_skin,
+                   gV, gL, gw)
     for x in range(Df):
         out[th0 + x] += gx[x]
     for x in range(Df, X):
