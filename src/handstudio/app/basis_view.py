@@ -19,9 +19,8 @@ os.environ.setdefault("QT_API", "pyside6")
 import numpy as np  # noqa: E402
 import pyvista as pv  # noqa: E402
 from PySide6 import QtWidgets  # noqa: E402
-from pyvistaqt import QtInteractor  # noqa: E402
 
-from handstudio.app.view3d import BACKGROUND, BACKGROUND_TOP, SKIN, vertex_normals  # noqa: E402
+from handstudio.app.view3d import SKIN, embedded_plotter, vertex_normals  # noqa: E402
 
 BAR_TITLE = "offset of V_k (mm)"   # (VTK's title font has no "|")
 
@@ -31,11 +30,7 @@ class BasisGrid(QtWidgets.QWidget):
 
     def __init__(self, parent=None):
         super().__init__(parent)
-        layout = QtWidgets.QVBoxLayout(self)
-        layout.setContentsMargins(0, 0, 0, 0)
-        self.plotter = QtInteractor(self, auto_update=False)
-        layout.addWidget(self.plotter.interactor)
-        self.plotter.set_background(BACKGROUND, top=BACKGROUND_TOP)
+        self.plotter = embedded_plotter(self)
         self.shown = []             # the meshes' names
         self.clim = None
 

@@ -55,18 +55,24 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray, incidence=None) -> n
     return n / np.where(length > 0, length, 1.0)
 
 
+def embedded_plotter(widget: QtWidgets.QWidget) -> QtInteractor:
+    """A VTK view filling `widget` (its only child), on the app's background. auto_update
+    is off: no 5 Hz re-render timer; the views render once per change (software OpenGL
+    under Xvfb takes tens of ms per frame, so idle re-renders would block the loop)."""
+    layout = QtWidgets.QVBoxLayout(widget)
+    layout.setContentsMargins(0, 0, 0, 0)
+    plotter = QtInteractor(widget, auto_update=False)
+    layout.addWidget(plotter.interactor)
+    plotter.set_background(BACKGROUND, top=BACKGROUND_TOP)
+    return plotter
+
+
 class HandView(QtWidgets.QWidget):
     """A pyvistaqt view of the hand surface, control mesh, skeleton and point clouds."""
 
     def __init__(self, parent=None):
         super().__init__(parent)
-        layout = QtWidgets.QVBoxLayout(self)
-        layout.setContentsMargins(0, 0, 0, 0)
-        # auto_update=False: no 5 Hz re-render timer; we render once per change (software
-        # OpenGL under Xvfb takes tens of ms per frame, so idle re-renders block the loop).
-        self.plotter = QtInteractor(self, auto_update=False)
-        layout.addWidget(self.plotter.interactor)
-        self.plotter.set_background(BACKGROUND, top=BACKGROUND_TOP)
+        self.plotter = embedded_plotter(self)
         self.plotter.add_axes()
         self._meshes: dict[str, pv.PolyData] = {}
         self._hand_incidence = None
