@@ -204,6 +204,21 @@ def annotation_index(path: Path, what: str, n_numbers: int) -> tuple:
     return lines, names
 
 
+def first_line_fields(path, n_fields: int) -> bool:
+    """Whether `path` is a regular .txt file whose first line (read up to 64 KiB) has
+    n_fields whitespace-separated fields: how the ICVL and BigHand readers recognise their
+    annotation files without parsing them."""
+    p = Path(path)
+    if not p.is_file() or p.suffix.lower() != ".txt":
+        return False
+    try:
+        with open(p, encoding="utf-8", errors="replace") as fh:
+            line = fh.readline(1 << 16)
+    except OSError:
+        return False
+    return len(line.split()) == n_fields
+
+
 def plain_frame_name(name: str) -> str:
     """A frame name of an annotation line without empty or "." parts ("./a//b" -> "a/b")."""
     return "/".join(q for q in name.split("/") if q not in ("", "."))

@@ -22,7 +22,7 @@ import numpy as np
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data.camera import Camera
 from handstudio.engine.formats.datasets.base import (AnnotatedSequence, annotation_index,
-                                                     annotation_numbers, chosen,
+                                                     annotation_numbers, chosen, first_line_fields,
                                                      decode_png16, layout_from_names)
 from handstudio.engine.formats.depth_image import save_depth_png
 
@@ -43,15 +43,7 @@ def annotation_files(folder: Path) -> list:
 
 
 def is_annotation_file(path) -> bool:
-    p = Path(path)
-    if not p.is_file() or p.suffix.lower() != ".txt":
-        return False
-    try:
-        with open(p, encoding="utf-8", errors="replace") as fh:
-            line = fh.readline(1 << 16)
-    except OSError:
-        return False
-    return len(line.split()) == 1 + 3 * len(JOINT_NAMES)
+    return first_line_fields(path, 1 + 3 * len(JOINT_NAMES))
 
 
 def is_frame_file(path) -> bool:

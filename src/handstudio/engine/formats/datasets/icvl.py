@@ -26,7 +26,7 @@ import numpy as np
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data.camera import Camera
 from handstudio.engine.formats.datasets.base import (AnnotatedSequence, annotation_index,
-                                                     annotation_numbers, chosen,
+                                                     annotation_numbers, chosen, first_line_fields,
                                                      decode_png16, layout_from_names)
 from handstudio.engine.formats.depth_image import save_depth_png
 from handstudio.engine.formats.sequence import natural_key
@@ -44,15 +44,7 @@ decode = decode_png16
 
 
 def is_labels_file(path) -> bool:
-    p = Path(path)
-    if not p.is_file() or p.suffix.lower() != ".txt":
-        return False
-    try:
-        with open(p, encoding="utf-8", errors="replace") as fh:
-            line = fh.readline(1 << 16)
-    except OSError:
-        return False
-    return len(line.split()) == 1 + 3 * len(JOINT_NAMES)
+    return first_line_fields(path, 1 + 3 * len(JOINT_NAMES))
 
 
 def labels_files(folder: Path) -> list:
