@@ -182,7 +182,7 @@ def main(argv=None):
     header("closed_hands", pin)
     load0 = load_report()
     from handstudio.engine.fit.subject import default_options
-    from handstudio.engine.fit.warmup import compile_kernels
+    from handstudio.engine.fit.kernel_warmup import compile_kernels
     from handstudio.engine.model.store import default_model
 
     compile_kernels()

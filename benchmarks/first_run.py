@@ -24,7 +24,7 @@ the user's (Python's own bytecode cache is warm either way).
             session, and from the window's creation; cold (an empty cache of its own) and
             warm. Settings go to a temporary XDG_CONFIG_HOME.
   kernels   each kernel's compile time: a fresh process with an empty cache runs the fit's
-            warm-up (engine.fit.warmup.compile_kernels: a tiny automatic initialisation and
+            warm-up (engine.fit.kernel_warmup.compile_kernels: a tiny automatic initialisation and
             fit, one process) with a listener on numba's "numba:compile" events; per
             dispatcher the time inside its compilation (inclusive, and exclusive of the
             kernels it compiles inside it, e.g. inlined helpers compiled for a caller) and
@@ -126,7 +126,7 @@ def child_kernels() -> dict:
             spans.append((name, t0, time.perf_counter(), len(stack)))
 
     ev.register("numba:compile", Listener())
-    from handstudio.engine.fit.warmup import compile_kernels
+    from handstudio.engine.fit.kernel_warmup import compile_kernels
 
     t = time.perf_counter()
     compile_kernels()
@@ -324,7 +324,7 @@ def main(argv=None) -> int:
                               "ratio_cold_over_warm": round(cold["warmup_s"]
                                                             / max(warm["warmup_s"], 1e-9), 2),
                               "per_kernel": rows}
-            print(f"kernels (engine.fit.warmup.compile_kernels, one process): cold "
+            print(f"kernels (engine.fit.kernel_warmup.compile_kernels, one process): cold "
                   f"{cold['warmup_s']} s ({cold['in_compilation_s']} s inside numba's "
                   f"compilation), warm (from the cache) {warm['warmup_s']} s; per kernel, "
                   f"cold: compile seconds exclusive of the kernels compiled inside it "

@@ -6,13 +6,13 @@
 
 Data: a `handstudio synth` dataset (engine.data.synth.generate_dataset, 3D, seed 0,
 --subjects x --frames, the default points per frame), made once into --cache.
-Both sides do the same work per subject, what engine.fit.dataset does: read its frames,
+Both sides do the same work per subject, what engine.jobs.dataset_fit does: read its frames,
 fit_subject with the automatic initialisation and the --schedule, score the ground truth,
 write the result file.
   one after another  in this process, subject by subject (the strictest baseline: no
                      process start or kernel loading per subject, as 20 separate
                      `handstudio fit SUBJECT` runs would pay)
-  dask               engine.fit.dataset.fit_dataset with a LocalCluster of --workers
+  dask               engine.jobs.dataset_fit.fit_dataset with a LocalCluster of --workers
                      processes, timed from the call (the cluster's start included) and,
                      apart, the part after the cluster started
 Each side runs --repeat times, in the order dask, one after another, one after another,
@@ -34,12 +34,12 @@ from pathlib import Path  # noqa: E402
 
 from benchmarks._common import emit, load_report  # first: thread env
 from handstudio.engine.data.depth import DepthOptions  # noqa: E402
-from handstudio.engine.fit.dataset import fit_dataset  # noqa: E402
+from handstudio.engine.jobs.dataset_fit import fit_dataset  # noqa: E402
 from handstudio.engine.fit.result import save_result  # noqa: E402
 from handstudio.engine.fit.schedules import fit_schedule  # noqa: E402
 from handstudio.engine.fit.subject import default_options, fit_subject  # noqa: E402
-from handstudio.engine.fit.truth import score_result  # noqa: E402
-from handstudio.engine.fit.warmup import compile_kernels  # noqa: E402
+from handstudio.engine.data.ground_truth import score_result  # noqa: E402
+from handstudio.engine.fit.kernel_warmup import compile_kernels  # noqa: E402
 from handstudio.engine.formats.recording import read_dataset  # noqa: E402
 from handstudio.engine.model.store import default_model  # noqa: E402
 

@@ -45,7 +45,7 @@ Solvers:
               u_n; 4 residuals), one per frame for the pose prior, one for the shape prior;
               Levenberg-Marquardt with SPARSE_NORMAL_CHOLESKY; also SPARSE_SCHUR and
               DENSE_SCHUR (the u blocks eliminated first). The per-point Evaluate calls the
-              same compiled kernel (engine.fit.kernels.terms_kernel) on its one point with
+              same compiled kernel (engine.fit.data_term_kernels.terms_kernel) on its one point with
               the frame's level-1 control points and their derivatives cached per pose.
 External solvers keep each u's face fixed (they cannot walk across edges), so they solve a
 slightly more constrained problem than "ours"; "ours-fixed" is the like-for-like row.
@@ -99,7 +99,7 @@ from scipy.optimize import least_squares  # noqa: E402
 from benchmarks._common import emit, header, load_report, pin_one_core  # first: thread env
 from benchmarks._fitdata import perturbed_init, synthetic_frame, synthetic_subject, true_pose  # noqa: E402
 from handstudio.engine.fit.energy import frame_terms  # noqa: E402
-from handstudio.engine.fit.kernels import KERNEL_ID, terms_kernel  # noqa: E402
+from handstudio.engine.fit.data_term_kernels import KERNEL_ID, terms_kernel  # noqa: E402
 from handstudio.engine.fit.personalize import FitState, Personalizer, make_frames  # noqa: E402
 from handstudio.engine.fit.schedules import FIT_MU0, Stage
 from handstudio.engine.fit.subject import default_options  # noqa: E402

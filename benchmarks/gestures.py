@@ -161,7 +161,7 @@ def main(argv=None):
     pin = pin_one_core()
     header("gestures", pin)
     load0 = load_report()
-    from handstudio.engine.fit.warmup import compile_kernels
+    from handstudio.engine.fit.kernel_warmup import compile_kernels
 
     compile_kernels()
     frames = gesture_frames(gestures, args.frames, args.kind, args.noise, args.points,

@@ -97,7 +97,7 @@ def main(argv=None):
     pin = pin_one_core()
     header("real_init", pin)
     load0 = load_report()
-    from handstudio.engine.fit.warmup import compile_kernels
+    from handstudio.engine.fit.kernel_warmup import compile_kernels
     from handstudio.engine.model.store import default_model
 
     compile_kernels()

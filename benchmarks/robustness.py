@@ -470,10 +470,10 @@ def _timed(fn) -> float:
 PRELOAD = ("numpy", "scipy.io", "scipy.sparse", "scipy.spatial", "PIL.Image", "distributed",
            "rosbags.typesys", "handstudio.app.cli", "handstudio.engine.formats.recording",
            "handstudio.engine.formats.datasets", "handstudio.engine.formats.realsense_file",
-           "handstudio.engine.fit.subject", "handstudio.engine.fit.dataset",
+           "handstudio.engine.fit.subject", "handstudio.engine.jobs.dataset_fit",
            "handstudio.engine.fit.plausibility", "handstudio.engine.learn.trainer",
            "handstudio.engine.evaluate.protocol", "handstudio.engine.evaluate.joints",
-           "handstudio.engine.evaluate.units", "handstudio.engine.files.project",
+           "handstudio.engine.jobs.units", "handstudio.engine.files.project",
            "handstudio.engine.files.export", "handstudio.engine.model.store")
 
 _CLI_CHILD = r"""
@@ -644,7 +644,7 @@ def _synth_dataset(folder: Path, subjects: int, points: int = 60) -> Path:
 
 def _annotated(model, camera, n, seed=1):
     from handstudio.engine.data.synth import render_depth, sample_pose
-    from handstudio.engine.fit.joints import hand_joints
+    from handstudio.engine.model.hand_joints import hand_joints
     depths, joints = [], []
     for f in range(n):
         th = sample_pose(model, np.random.default_rng([seed, f]), gesture="open")
@@ -698,7 +698,7 @@ def issue20_cases(d: Path) -> list:
     cam.write_text('{"format": "handstudio-recording", "frames": [')
 
     def two_fitted(err, out=f / "out"):
-        from handstudio.engine.fit.dataset import read_summary
+        from handstudio.engine.jobs.dataset_fit import read_summary
         s = read_summary(out) or {}
         done = (s.get("done"), s.get("failed"))
         return None if done == (2, 1) else f"summary: {done} done, failed"
@@ -946,9 +946,11 @@ def lost_worker_cases(d: Path) -> dict:
     from handstudio.engine.core.cancel import Cancelled
     from handstudio.engine.core.cluster import Cluster
     from handstudio.engine.data.synth import make_subject
-    from handstudio.engine.evaluate.joints import JointEvalOptions, evaluate_joints
-    from handstudio.engine.evaluate.protocol import UNITS, EvalOptions, evaluate
-    from handstudio.engine.fit.dataset import fit_dataset
+    from handstudio.engine.evaluate.joints import JointEvalOptions
+    from handstudio.engine.evaluate.protocol import EvalOptions
+    from handstudio.engine.jobs.evaluation import UNITS, evaluate
+    from handstudio.engine.jobs.joint_evaluation import evaluate_joints
+    from handstudio.engine.jobs.dataset_fit import fit_dataset
     from handstudio.engine.fit.result import load_result
     from handstudio.engine.formats.datasets import msra, open_dataset
     from handstudio.engine.model.template import load_template

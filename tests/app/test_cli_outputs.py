@@ -24,7 +24,7 @@ def _one_line_error(r):
 def never_fit(monkeypatch):
     """Any fit / evaluation / training started fails the test: the output check must come
     first."""
-    import handstudio.engine.evaluate.protocol
+    import handstudio.engine.jobs.evaluation
     import handstudio.engine.fit.subject
     import handstudio.engine.learn.training
 
@@ -32,7 +32,7 @@ def never_fit(monkeypatch):
         raise AssertionError("the work started before the output path was checked")
 
     monkeypatch.setattr(handstudio.engine.fit.subject, "fit_subject", boom)
-    monkeypatch.setattr(handstudio.engine.evaluate.protocol, "evaluate", boom)
+    monkeypatch.setattr(handstudio.engine.jobs.evaluation, "evaluate", boom)
     monkeypatch.setattr(handstudio.engine.learn.training, "train_model", boom)
 
 

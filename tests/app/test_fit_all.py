@@ -1,5 +1,5 @@
 """The Dataset dock's "Fit all subjects" (app.controllers.fit_all): every subject fitted by
-engine.fit.dataset.fit_dataset on a LocalCluster of 2 worker processes, from a child
+engine.jobs.dataset_fit.fit_dataset on a LocalCluster of 2 worker processes, from a child
 process; per-subject progress in the status bar, each result attached to the session's
 subject as it ends (the dock's RMSE, the shape scatter) and written to the results folder;
 Cancel keeps what finished, and the same folder resumes the rest."""
@@ -10,7 +10,7 @@ import pytest
 from PySide6 import QtCore
 
 from handstudio.app.session import ClusterChoice
-from handstudio.engine.fit.dataset import SUMMARY_JSON, read_summary
+from handstudio.engine.jobs.dataset_fit import SUMMARY_JSON, read_summary
 from handstudio.engine.fit.result import load_result
 
 N_POINTS = 150

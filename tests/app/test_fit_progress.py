@@ -90,16 +90,16 @@ def test_cancel_during_the_initialisation_stops_the_child(window, qtbot, dataset
 
 @pytest.fixture
 def cold_cache(monkeypatch):
-    """engine.fit.warmup.kernels_cached says False (as on a fresh install); the child still
+    """engine.fit.kernel_warmup.kernels_cached says False (as on a fresh install); the child still
     finds numba's cache, so its compilation is quick."""
-    from handstudio.engine.fit import warmup
+    from handstudio.engine.fit import kernel_warmup as warmup
 
     monkeypatch.setattr(warmup, "kernels_cached", lambda: False)
 
 
 def test_a_fresh_install_compiles_the_kernels_ahead_and_says_so(window, qtbot, cold_cache,
                                                                  warnings):
-    from handstudio.app.controllers.warmup import COMPILING
+    from handstudio.app.controllers.background_compile import COMPILING
 
     assert window.warmup.start_if_needed()
     assert window.state.kernels == "compiling" and window.jobs.label.text() == COMPILING
@@ -115,7 +115,7 @@ def test_a_fresh_install_compiles_the_kernels_ahead_and_says_so(window, qtbot, c
 
 
 def test_no_compilation_when_the_kernels_are_cached(window, monkeypatch):
-    from handstudio.engine.fit import warmup
+    from handstudio.engine.fit import kernel_warmup as warmup
 
     monkeypatch.setattr(warmup, "kernels_cached", lambda: True)
     assert not window.warmup.start_if_needed()

@@ -1,4 +1,4 @@
-"""Dragging a fingertip or a joint handle in the 3D view (app.align.FingerHandles over
+"""Dragging a fingertip or a joint handle in the 3D view (app.handle_drags.FingerHandles over
 engine.fit.ik): the handles sit on the joints, a drag bends only that finger so the tip follows
 the handle, the sliders show the new angles, one drag is one undo step (undo / redo), and a
 real mouse drag through the VTK interactor does the same."""

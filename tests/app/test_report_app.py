@@ -1,5 +1,5 @@
 """File > Open evaluation report: a folder written by `handstudio eval --out` (a real tiny
-evaluation: engine.evaluate.protocol.evaluate on 4 synthetic subjects, save_evaluation) shown in a
+evaluation: engine.jobs.evaluation.evaluate on 4 synthetic subjects, save_evaluation) shown in a
 dock with the RMSE/MAE table, the claims and the figures; bad folders name themselves."""
 from __future__ import annotations
 
@@ -16,7 +16,8 @@ pytest.importorskip("distributed")
 def report(tmp_path_factory):
     from handstudio.engine.data.synth import generate_dataset
     from handstudio.engine.core.cluster import Cluster
-    from handstudio.engine.evaluate.protocol import EvalOptions, evaluate, save_evaluation
+    from handstudio.engine.evaluate.protocol import EvalOptions, save_evaluation
+    from handstudio.engine.jobs.evaluation import evaluate
 
     root = tmp_path_factory.mktemp("report")
     generate_dataset(root / "ds", 4, 1, kind="3d", n_points=150, seed=1)

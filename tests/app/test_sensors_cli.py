@@ -92,7 +92,7 @@ def test_eval_joints_on_synthetic_data_from_the_true_shape(tmp_path, capsys):
     from PIL import Image
 
     from handstudio.engine.data.synth import make_subject, render_depth, sample_pose
-    from handstudio.engine.fit.joints import hand_joints
+    from handstudio.engine.model.hand_joints import hand_joints
     from handstudio.engine.formats.datasets import bighand
     from handstudio.engine.model.hand_model import save_model
     from handstudio.engine.model.template import load_template

@@ -113,7 +113,7 @@ def test_train_dialog_offers_the_registry_schedules_and_where_to_run(window, mon
     """Fit > Train model on dataset...: K, a schedule of engine.fit.schedules'
     TRAIN_SCHEDULES and where to run (threads by default; a local Dask cluster or a
     scheduler); the choice starts the training with them and is the next default."""
-    from handstudio.app.controllers import train
+    from handstudio.app.controllers import train_model as train
     from handstudio.app.session import ClusterChoice
     from handstudio.engine.fit.schedules import TRAIN_SCHEDULES
 

@@ -91,7 +91,7 @@ def test_status_texts_from_concurrent_sources_are_never_joined(window, qtbot, da
     """The background compile, a job and passing notes (a frame selected during Fit all:
     "997 points from dsFit all: subject 2 of 3 ...") each own the one status line in turn;
     the line is always exactly one source's text."""
-    from handstudio.app.controllers.warmup import COMPILING
+    from handstudio.app.controllers.background_compile import COMPILING
 
     st, label = window.state.status, window.jobs.label
     shown = []

@@ -411,7 +411,7 @@ def test_align_handle_drag_moves_the_hand_as_one_undo_step(window, qtbot):
 def test_rigid_handle_transform_composes_with_the_pose():
     from scipy.spatial.transform import Rotation
 
-    from handstudio.app.align import apply_rigid
+    from handstudio.app.handle_drags import apply_rigid
     from handstudio.engine.model.kinematics import pose_vertices
     from handstudio.engine.model.template import load_template
 

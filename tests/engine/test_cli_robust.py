@@ -119,7 +119,7 @@ def test_an_unreadable_subject_fails_alone_and_workers_are_capped(dataset, tmp_p
     assert f"note: --workers 1000 capped to {usable_cores()}" in cap.err
     last = cap.err.strip().splitlines()[-1]
     assert last.startswith("handstudio: error: 1 of 2 subjects failed") and "camera.json" in last
-    from handstudio.engine.fit.dataset import read_summary
+    from handstudio.engine.jobs.dataset_fit import read_summary
     rows = {r["subject"]: r for r in read_summary(out)["subjects"]}
     assert rows["subject-000"]["status"] == "done" and (out / "subject-000.npz").is_file()
     assert rows["subject-001"]["status"] == "failed" and "camera.json" in rows["subject-001"]["error"]

@@ -12,7 +12,7 @@ from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data.depth import DepthOptions, depth_to_frame
 from handstudio.engine.data.inputs import load_frame
 from handstudio.engine.data.synth import make_subject, render_depth, sample_pose
-from handstudio.engine.fit.joints import hand_joints
+from handstudio.engine.model.hand_joints import hand_joints
 from handstudio.engine.formats.datasets import (FORMATS, detect_format, group_by_subject,
                                                 load_dataset_frame, open_dataset)
 from handstudio.engine.formats.datasets import bighand, icvl, msra, nyu

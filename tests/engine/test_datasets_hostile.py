@@ -11,7 +11,7 @@ import pytest
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data.depth import DepthOptions
 from handstudio.engine.data.synth import make_subject, render_depth, sample_pose
-from handstudio.engine.fit.joints import hand_joints
+from handstudio.engine.model.hand_joints import hand_joints
 from handstudio.engine.formats.datasets import bighand, icvl, msra, nyu, open_dataset
 from handstudio.engine.model.template import load_template
 

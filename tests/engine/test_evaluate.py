@@ -9,9 +9,9 @@ from handstudio.engine.core.cancel import Cancelled
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.core.cluster import Cluster
 from handstudio.engine.evaluate.protocol import (FIGURES, EvalOptions, frames_to_wire,
-                                                 wait_all, evaluate, parse_components,
-                                                 parse_floats, saturation, save_evaluation,
-                                                 split_subjects, task_fit)
+                                                 parse_components, parse_floats, saturation,
+                                                 save_evaluation, split_subjects)
+from handstudio.engine.jobs.evaluation import evaluate, task_fit, wait_all
 
 distributed = pytest.importorskip("distributed")
 
@@ -232,7 +232,7 @@ def test_figures_exist_and_are_not_blank(evaluation, tmp_path):
 
 
 def test_cli_prints_the_table(evaluation, tmp_path, monkeypatch, capsys):
-    import handstudio.engine.evaluate.protocol as E
+    import handstudio.engine.jobs.evaluation as E
     from handstudio.app.cli import main
     monkeypatch.setattr(E, "evaluate", lambda *a, **k: evaluation[0])
     assert main(["eval", "anything", "--components", "1,2", "--out", str(tmp_path / "r"),

@@ -1,4 +1,4 @@
-"""`handstudio fit DATASET` (engine.fit.dataset) on a LocalCluster of 2 worker processes:
+"""`handstudio fit DATASET` (engine.jobs.dataset_fit) on a LocalCluster of 2 worker processes:
 each subject's result equals the one-subject command's, an interrupted run keeps what
 finished and the same call fits only the rest, a results folder of other settings is
 refused, summary.json / summary.csv, the command line."""
@@ -13,7 +13,7 @@ from handstudio.app import cli
 from handstudio.engine.core.cancel import Cancelled
 from handstudio.engine.core.cluster import Cluster
 from handstudio.engine.core.errors import HandStudioError
-from handstudio.engine.fit.dataset import SUMMARY_CSV, SUMMARY_JSON, fit_dataset, read_summary
+from handstudio.engine.jobs.dataset_fit import SUMMARY_CSV, SUMMARY_JSON, fit_dataset, read_summary
 from handstudio.engine.fit.result import load_result
 from handstudio.engine.formats.recording import is_dataset_folder
 
@@ -181,7 +181,7 @@ def test_command_line_refuses_options_that_do_not_apply(dataset, tmp_path, capsy
 
 
 def test_warnings_name_what_needs_a_look():
-    from handstudio.engine.fit.dataset import subject_warnings
+    from handstudio.engine.jobs.dataset_fit import subject_warnings
     good = {"converged": True, "within_5mm": 0.99,
             "per_frame": [{"rmse_mm": 1.0}, {"rmse_mm": 1.2}, {"rmse_mm": 1.1}]}
     assert subject_warnings(good) == []

@@ -102,7 +102,7 @@ def test_noise_free_fit_with_the_true_shape_finds_the_pose():
     within 1 deg, the 21 hand joints within 1 mm, the global pose within 0.5 deg and 0.5 mm,
     the size within 0.2 % (measured: 0.002 mm, 0.09 deg, 0.01 mm, 0.00 deg, 0.00 mm); and
     the initialisation alone within 10 mm of the fitted joints (measured: 5.5 mm)."""
-    from handstudio.engine.fit.joints import hand_joints
+    from handstudio.engine.model.hand_joints import hand_joints
 
     frame, true, theta = _open_hand_frame(400)
     res = fit_subject(true, [frame])
@@ -192,7 +192,7 @@ def test_synthetic_fit_is_scored_against_ground_truth(tmp_path):
     the reported one, and the true pose scores 0."""
     from dataclasses import replace
 
-    from handstudio.engine.fit.truth import score_result
+    from handstudio.engine.data.ground_truth import score_result
 
     data = tmp_path / "syn"
     assert main(["synth", str(data), "--subjects", "1", "--frames", "1", "--kind", "2.5d",

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from handstudio.engine.fit.result import FitResult
-from handstudio.engine.fit.truth import score_result
+from handstudio.engine.data.ground_truth import score_result
 from handstudio.engine.model.hand_model import load_model
 
 

@@ -1,4 +1,4 @@
-"""The fitted hand's joints in the 21-point layout (engine.fit.joints) and the joint-error
+"""The fitted hand's joints in the 21-point layout (engine.model.hand_joints) and the joint-error
 summary and figure (engine.evaluate.joints)."""
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import pytest
 
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.evaluate.joints import THRESHOLDS_MM, joint_errors, summarise
-from handstudio.engine.fit.joints import hand_joints, joints_of_frames, tip_coordinates
+from handstudio.engine.model.hand_joints import hand_joints, joints_of_frames, tip_coordinates
 from handstudio.engine.model.joint_layout import JOINT_NAMES, TIPS, joint_bones
 from handstudio.engine.model.kinematics import pose_vertices, posed_joints
 from handstudio.engine.model.template import load_template

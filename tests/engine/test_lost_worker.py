@@ -12,7 +12,8 @@ import pytest
 
 from handstudio.engine.core.cancel import Cancelled
 from handstudio.engine.core.cluster import Cluster
-from handstudio.engine.evaluate.protocol import UNITS, EvalOptions, evaluate
+from handstudio.engine.evaluate.protocol import EvalOptions
+from handstudio.engine.jobs.evaluation import UNITS, evaluate
 
 POINTS = 60
 EVAL = EvalOptions(points=POINTS, iterations=1, repeats=1, init="rigid", pcg_iterations=4)
@@ -54,7 +55,7 @@ class KillOnFirst:
 
 
 def test_a_dataset_fit_survives_a_killed_worker(dataset, client, tmp_path):
-    from handstudio.engine.fit.dataset import fit_dataset
+    from handstudio.engine.jobs.dataset_fit import fit_dataset
     from handstudio.engine.fit.result import load_result
 
     plain = fit_dataset(dataset, tmp_path / "plain", schedule="quick", points=POINTS,
@@ -136,8 +137,9 @@ def test_units_of_other_settings_are_refused(dataset, client, tmp_path):
 
 def test_a_joint_evaluation_survives_a_killed_worker(client, tmp_path):
     from handstudio.engine.data.synth import make_subject, render_depth, sample_pose
-    from handstudio.engine.evaluate.joints import JointEvalOptions, evaluate_joints
-    from handstudio.engine.fit.joints import hand_joints
+    from handstudio.engine.evaluate.joints import JointEvalOptions
+    from handstudio.engine.jobs.joint_evaluation import evaluate_joints
+    from handstudio.engine.model.hand_joints import hand_joints
     from handstudio.engine.formats.datasets import msra, open_dataset
     from handstudio.engine.model.template import load_template
 

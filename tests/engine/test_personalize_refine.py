@@ -5,7 +5,7 @@ import pytest
 
 from handstudio.engine.fit.energy import (TermWeights, frame_blocks, frame_terms, ray_matrices,
                                           refine_correspondences)
-from handstudio.engine.fit.kernels import KERNEL_ID, _u_terms
+from handstudio.engine.fit.data_term_kernels import KERNEL_ID, _u_terms
 from handstudio.engine.fit.personalize import FitOptions, FitState, Personalizer, make_frames, point_blocks
 from handstudio.engine.fit.schedules import Stage
 from handstudio.engine.model.kinematics import pose_jacobians, pose_vertices
@@ -166,7 +166,7 @@ def test_nonlinear_energy_decreases_monotonically_and_reaches_the_pose(model):
 
 
 def test_schur_point_kernel_matches_damped_inverse():
-    from handstudio.engine.fit.kernels import schur_point_kernel
+    from handstudio.engine.fit.data_term_kernels import schur_point_kernel
     from handstudio.engine.fit.personalize import damped_inverse
     from handstudio.engine.solve.lm import DAMPING_FLOOR
     rng = np.random.default_rng(4)

@@ -1,5 +1,5 @@
 """The joint LM's reduced product (engine.learn.reduced_system.frames_product): one compiled
-pass per frame (engine.learn.kernels.frame_product) that equals forward_product,
+pass per frame (engine.learn.reduced_kernels.frame_product) that equals forward_product,
 schur_project and adjoint_into one after another, to the last bit, for every free set and
 thread count."""
 from dataclasses import replace
@@ -11,7 +11,7 @@ from handstudio.engine.data import synth
 from handstudio.engine.data.frame import Frame
 from handstudio.engine.fit.schedules import Stage
 from handstudio.engine.fit.subject import default_options
-from handstudio.engine.learn.kernels import schur_project
+from handstudio.engine.learn.reduced_kernels import schur_project
 from handstudio.engine.learn.reduced_system import adjoint_into, forward_product, frame_px
 from handstudio.engine.learn.trainer import Trainer, TrainOptions
 from handstudio.engine.model.template import load_template

@@ -242,7 +242,7 @@ def test_interrupted_skin_training_resumes_to_the_same_weights(template, tmp_pat
 
 
 def test_compiled_frame_products_match_the_array_code(template):
-    """engine.learn.kernels (forward, adjoint, Schur projection) against the numpy version."""
+    """engine.learn.reduced_kernels (forward, adjoint, Schur projection) against the numpy version."""
     subjects, thetas = _dataset(template, S=1, F=1, n=120, seed=2)
     sched = (Stage(1, 2, "gm", ("theta", "beta", "model", "skin")),)
     tr = Trainer(template, subjects, _options(template, sched, K=3))
@@ -267,7 +267,7 @@ def test_compiled_frame_products_match_the_array_code(template):
             if a is not None:
                 assert np.allclose(a, b, rtol=1e-10, atol=1e-12 * np.abs(b).max())
     from handstudio.engine.fit.personalize import damped_inverse
-    from handstudio.engine.learn.kernels import schur_project
+    from handstudio.engine.learn.reduced_kernels import schur_project
 
     inv = np.ascontiguousarray(damped_inverse(fr["blocks"]["Huu"], 1e-2)[0])
     ref = project_out_u(fr, z, inv)

@@ -1,8 +1,8 @@
-"""engine.fit.warmup / engine.core.warmup: the kernels' first calls in one thread, once per process."""
+"""engine.fit.kernel_warmup / engine.core.compile_once: the kernels' first calls in one thread, once per process."""
 import threading
 
-from handstudio.engine.core import warmup as core_warmup
-from handstudio.engine.fit import warmup
+from handstudio.engine.core import compile_once as core_warmup
+from handstudio.engine.fit import kernel_warmup as warmup
 
 
 def test_compile_kernels_once_and_from_threads():
@@ -39,7 +39,7 @@ def test_the_signature_table_is_what_a_fit_compiles_and_the_cache_check_sees_it(
 import importlib
 from numba.core.caching import FunctionCache
 from numba.core.registry import CPUDispatcher
-from handstudio.engine.fit import warmup
+from handstudio.engine.fit import kernel_warmup as warmup
 print("before", warmup.kernels_cached())
 warmup.exercise()
 table = {(m, k): sorted(warmup.signature_text(warmup.parse_signature(s)) for s in sigs)
@@ -75,7 +75,7 @@ def test_two_processes_compile_every_kernel_once_into_the_cache(tmp_path):
 
     code = """
 import numba.core.event as ev
-from handstudio.engine.fit import warmup
+from handstudio.engine.fit import kernel_warmup as warmup
 
 compiled = []
 
@@ -113,7 +113,7 @@ if __name__ == "__main__":
 
 
 def test_signature_text_round_trips():
-    from handstudio.engine.fit.warmup import parse_signature, signature_text
+    from handstudio.engine.fit.kernel_warmup import parse_signature, signature_text
 
     sig = parse_signature("ro i8:2C, f8:2C*2, b, f4, i4:1A")
     assert signature_text(sig) == "ro i8:2C, f8:2C, f8:2C, b, f4, i4:1A"

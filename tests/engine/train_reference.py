@@ -1,12 +1,12 @@
 """Array-code references of the training's compiled per-frame products (tests only): the
-kernels of engine.learn.kernels (via engine.learn.reduced_system.forward_product and
+kernels of engine.learn.reduced_kernels (via engine.learn.reduced_system.forward_product and
 adjoint_product, and the stencil rows of Trainer.linearize) are checked against these."""
 import numpy as np
 import scipy.sparse as sp
 
 
 def stencil_matrix_numpy(surf, stc):
-    """C9 (3N, M) by scipy.sparse, W1 @ S1 (what engine.learn.kernels.stencil_rows builds):
+    """C9 (3N, M) by scipy.sparse, W1 @ S1 (what engine.learn.reduced_kernels.stencil_rows builds):
     row 3 n + t is point n's stencil for S (t = 0), dS/dv, dS/dw over the level-0 control
     vertices."""
     N, width = stc.idx.shape

@@ -1,4 +1,4 @@
-"""Run engine.fit.dataset.fit_dataset (Fit all subjects) in a spawned child process, like
+"""Run engine.jobs.dataset_fit.fit_dataset (Fit all subjects) in a spawned child process, like
 app.fit_process.
 
 The child is not daemonic: it starts the local Dask cluster's worker processes (Python
@@ -26,7 +26,7 @@ def child_main(job: dict, queue, cancel, result_path: str) -> None:
 def _fit_all(job: dict, queue, cancel) -> None:
     from handstudio.app.session import HeldSubject
     from handstudio.engine.core.cancel import Cancelled
-    from handstudio.engine.fit.dataset import fit_dataset
+    from handstudio.engine.jobs.dataset_fit import fit_dataset
     from handstudio.engine.formats.recording import Dataset
 
     def progress(step, total, info):

@@ -1,5 +1,5 @@
 """The Dataset dock's Fit all subjects off the GUI thread: FitAllWorker, a ProcessWorker
-(app.workers' life cycle) driving engine.fit.dataset.fit_dataset in a child process
+(app.workers' life cycle) driving engine.jobs.dataset_fit.fit_dataset in a child process
 (app.dataset_process)."""
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from handstudio.engine.core.errors import HandStudioError
 
 
 class FitAllWorker(ProcessWorker):
-    """Fit every subject given (engine.fit.dataset.fit_dataset, each a Dask task) into the
+    """Fit every subject given (engine.jobs.dataset_fit.fit_dataset, each a Dask task) into the
     results folder `out`. subjects: SubjectEntries (name, path, frames; the frames are
     loaded on this thread); choice: app.session.ClusterChoice (where the tasks run).
 
@@ -71,7 +71,7 @@ class FitAllWorker(ProcessWorker):
         self.progress.emit(self._with_result(d))
 
     def _summary(self, cancelled: bool) -> dict:
-        from handstudio.engine.fit.dataset import read_summary
+        from handstudio.engine.jobs.dataset_fit import read_summary
 
         summary = read_summary(self.out) or {"done": 0, "failed": 0, "subjects": [],
                                              "total": len(self.entries)}
@@ -81,7 +81,7 @@ class FitAllWorker(ProcessWorker):
     def work(self):
         from handstudio.app.session import held_dataset
         from handstudio.engine.core.cancel import Cancelled
-        from handstudio.engine.fit.dataset import fit_dataset
+        from handstudio.engine.jobs.dataset_fit import fit_dataset
 
         ds = held_dataset(self.entries)
         kw = self.choice.kwargs()

@@ -110,12 +110,12 @@ def child_main(job: dict, queue, cancel, result_path: str) -> None:
 
 
 def warmup_main(job: dict, queue, cancel, result_path: str) -> None:
-    """Entry point of the kernel warm-up child (app.controllers.warmup): compile the fit's
-    kernels into numba's on-disk cache (engine.fit.warmup.compile_kernels_in_parallel;
+    """Entry point of the kernel warm-up child (app.controllers.background_compile): compile the fit's
+    kernels into numba's on-disk cache (engine.fit.kernel_warmup.compile_kernels_in_parallel;
     not loaded here: this process ends), then send
     {"compiled": True, "seconds": s} and {"done": True}."""
     def work():
-        from handstudio.engine.fit.warmup import compile_kernels_in_parallel
+        from handstudio.engine.fit.kernel_warmup import compile_kernels_in_parallel
 
         t0 = time.perf_counter()
         compile_kernels_in_parallel(load=False)
@@ -144,7 +144,7 @@ def _fit(job: dict, queue, cancel, result_path: str) -> None:
     F = len(frames)
     queue.put({"step": 0, "total": 0, "phase": "initialising", "stage": "starting",
                "frame": 1, "frames": F, "iteration": 0})
-    from handstudio.engine.fit.warmup import compile_kernels_in_parallel, kernels_cached
+    from handstudio.engine.fit.kernel_warmup import compile_kernels_in_parallel, kernels_cached
 
     if kernels_cached() is False:
         queue.put({"step": 0, "total": 0, "phase": "compiling", "stage": "compiling the "
@@ -180,7 +180,7 @@ def _fit(job: dict, queue, cancel, result_path: str) -> None:
                 res = alt
     else:
         from handstudio.engine.fit.plausibility import assess_fit
-        from handstudio.engine.fit.truth import score_result
+        from handstudio.engine.data.ground_truth import score_result
 
         gt = score_result(res)
         if gt is not None:

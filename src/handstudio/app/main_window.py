@@ -8,14 +8,15 @@ evaluation report), the menus and the status bar, and hands each part what it us
     dataset   app.controllers.dataset.DatasetController the model, subject and frame shown;
                                                        linked selection
     files     app.controllers.files.FilesController    new, open, save, autosave, recent, export
-    fit       app.controllers.fit.FitController        Fit (a job)
+    fit       app.controllers.fit_selected.FitController Fit the selected subject (a job)
     fit_all   app.controllers.fit_all.FitAllController Fit all subjects on Dask (a job)
-    train     app.controllers.train.TrainController    Train model on dataset (a job)
+    train     app.controllers.train_model.TrainController Train model on dataset (a job)
     align     app.controllers.align.AlignController    auto align (a job), handles
     live      app.controllers.live.LiveController      live sources and tracking
     basis     app.controllers.basis.BasisController    the basis explorer's small multiples
     jobs      app.controllers.jobs.JobStatus           the status bar drawn from state.status
-    warmup    app.controllers.warmup.KernelWarmup      compiling the fit's kernels ahead
+    warmup    app.controllers.background_compile.KernelWarmup
+                                                       compiling the fit's kernels ahead
 
 No controller is handed the window: each gets the state and the panels and parts it uses.
 """
@@ -31,13 +32,13 @@ from handstudio.app.controllers.align import AlignController
 from handstudio.app.controllers.basis import BasisController
 from handstudio.app.controllers.dataset import DatasetController
 from handstudio.app.controllers.files import FilesController
-from handstudio.app.controllers.fit import FitController
+from handstudio.app.controllers.fit_selected import FitController
 from handstudio.app.controllers.fit_all import FitAllController
 from handstudio.app.controllers.jobs import JobStatus
 from handstudio.app.controllers.live import LiveController
 from handstudio.app.controllers.pose import PoseEdits
-from handstudio.app.controllers.train import TrainController
-from handstudio.app.controllers.warmup import KernelWarmup
+from handstudio.app.controllers.train_model import TrainController
+from handstudio.app.controllers.background_compile import KernelWarmup
 from handstudio.app.panels import wrap_tooltips
 from handstudio.app.panels.basis_panel import BasisPanel
 from handstudio.app.panels.dataset_panel import DatasetPanel

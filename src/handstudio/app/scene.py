@@ -19,7 +19,7 @@ import time
 import numpy as np
 from PySide6 import QtCore
 
-from handstudio.app.align import HANDLES_SURFACE_OPACITY
+from handstudio.app.handle_drags import HANDLES_SURFACE_OPACITY
 from handstudio.app.view3d import SKELETON_SURFACE_OPACITY
 
 SURFACE_LEVEL = 2          # subdivision level of the displayed limit mesh (16x the triangles)
@@ -69,7 +69,7 @@ def basis_scale_mm(model) -> float:
 class Scene:
     """The view's content: the model (app.state.AppState), the pose panel's theta/beta, the
     basis panel's component, the shown frame and the selected subject's fit result.
-    `handles` (app.align.FingerHandles, set by the align controller) follow each draw;
+    `handles` (app.handle_drags.FingerHandles, set by the align controller) follow each draw;
     `on_info(text)` gets the draw's figures (vertices, triangles, milliseconds)."""
 
     def __init__(self, state, view, pose_panel, basis_panel, level: int = SURFACE_LEVEL):

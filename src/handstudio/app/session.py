@@ -16,7 +16,7 @@ model, the pose shown and the fit panel's `FitChoices`; `session_from_project` g
 what the window needs to show a loaded one (`ProjectState`).
 
 Dataset jobs: `held_dataset(entries)` is the subjects as an engine Dataset of
-`HeldSubject`s (the frames the window holds) for engine.fit.dataset.fit_dataset (Fit all
+`HeldSubject`s (the frames the window holds) for engine.jobs.dataset_fit.fit_dataset (Fit all
 subjects); `ClusterChoice` is where that fit or a training runs (threads, a local Dask
 cluster of N workers, a scheduler's address) as fit_dataset's and train_model's
 `scheduler=` / `workers=`.
@@ -406,7 +406,7 @@ class ClusterChoice:
 
 @dataclass(frozen=True)
 class HeldSubject:
-    """A subject as the window holds it, for engine.fit.dataset.fit_dataset: its name, its
+    """A subject as the window holds it, for engine.jobs.dataset_fit.fit_dataset: its name, its
     folder (or None) and its frames, already loaded (engine Frames, read with
     DEFAULT_DEPTH_OPTIONS): what Fit subject would fit."""
 

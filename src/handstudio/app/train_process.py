@@ -33,7 +33,7 @@ def _train(job: dict, queue, cancel, result_path: str) -> None:
         d["step"], d["total"] = int(step), int(total)
         queue.put(d)
 
-    from handstudio.engine.fit.warmup import kernels_cached
+    from handstudio.engine.fit.kernel_warmup import kernels_cached
 
     cold = kernels_cached() is False
     queue.put({"step": 0, "total": 0, "iteration": 0, "phase": "initialising",

@@ -22,7 +22,7 @@ show); cancel() sets `token` (engine.core.cancel.CancelToken) that work() hands 
     TrainWorker(template, subject_refs, options, ...)    engine.learn.training.train_model (in a child
                                                          process, app.train_process; threads
                                                          or Dask)
-    app.dataset_worker.FitAllWorker                      engine.fit.dataset.fit_dataset (Fit all
+    app.dataset_worker.FitAllWorker                      engine.jobs.dataset_fit.fit_dataset (Fit all
                                                          subjects, in a child process,
                                                          app.dataset_process)
     CallWorker(function)                                 any one engine call (auto align)

@@ -9,7 +9,7 @@ REPORT is a folder: report.json, errors.npz and the figures fig3_error_vs_k.png,
 fig4_threshold.png, fig4_noise.png (with --noise-sweep), fig6_beta_scatter.png,
 fig7_offsets.png (K >= 2), fig3_error_vs_k_real.png (with --real), and units/: every unit
 of the work as it finishes, so an interrupted run continues when the same command is run
-again. See docs/evaluation.md; engine.evaluate.protocol does the work.
+again. See docs/evaluation.md; engine.jobs.evaluation does the work.
 """
 from __future__ import annotations
 
@@ -90,11 +90,11 @@ def run(args) -> int:
     from handstudio.engine.evaluate.protocol import (
         EvalOptions,
         claims_text,
-        evaluate,
         parse_components,
         parse_floats,
         save_evaluation,
     )
+    from handstudio.engine.jobs.evaluation import evaluate
 
     components = parse_components(args.components)
     noise = parse_floats(args.noise_sweep)
@@ -111,7 +111,8 @@ def run(args) -> int:
                  nonnegative=("l_offset", "l_arap"))
     from handstudio.engine.core.atomic_file import check_outputs
     from handstudio.engine.core.folder_lock import folder_lock
-    from handstudio.engine.evaluate.protocol import UNITS, check_report_folder
+    from handstudio.engine.evaluate.protocol import check_report_folder
+    from handstudio.engine.jobs.evaluation import UNITS
 
     check_outputs([(args.out, {"folder": True, "label": "--out"})],      # before the evaluation runs
                   [args.dataset, *args.real])

@@ -68,10 +68,11 @@ def run(args) -> int:
         FIGURE,
         KIND,
         JointEvalOptions,
-        evaluate_joints,
         save_joint_evaluation,
     )
-    from handstudio.engine.evaluate.protocol import UNITS, check_report_folder
+    from handstudio.engine.evaluate.protocol import check_report_folder
+    from handstudio.engine.jobs.evaluation import UNITS
+    from handstudio.engine.jobs.joint_evaluation import evaluate_joints
     from handstudio.engine.formats.datasets import open_dataset
     from handstudio.engine.formats.sequence import parse_frame_selection
     from handstudio.engine.model.hand_model import load_model

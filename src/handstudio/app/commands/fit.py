@@ -1,7 +1,7 @@
 """`handstudio fit FRAMES... --out RESULT`: personalise a hand model to one subject's frames.
 
 `handstudio fit DATASET --out RESULTS_DIR [--workers N | --scheduler ADDRESS]`: every
-subject of a dataset folder, each as a Dask task (engine.fit.dataset): a result file per
+subject of a dataset folder, each as a Dask task (engine.jobs.dataset_fit): a result file per
 subject as it finishes, summary.json and summary.csv; Ctrl-C keeps what finished and the
 same command fits the rest.
 """
@@ -167,9 +167,9 @@ class ProgressBar:
 
 def _start_compilation():
     """When numba's cache lacks the fit's kernels (a fresh install): start compiling them
-    on two processes (engine.fit.warmup.Compilation) and return (it, the start time), else
+    on two processes (engine.fit.kernel_warmup.Compilation) and return (it, the start time), else
     None."""
-    from handstudio.engine.fit.warmup import Compilation, kernels_cached
+    from handstudio.engine.fit.kernel_warmup import Compilation, kernels_cached
 
     if kernels_cached() is not False:
         return None
@@ -283,12 +283,12 @@ def run(args) -> int:
 
 
 def run_dataset(args) -> int:
-    """`handstudio fit DATASET --out RESULTS_DIR`: every subject on Dask (engine.fit.dataset)."""
+    """`handstudio fit DATASET --out RESULTS_DIR`: every subject on Dask (engine.jobs.dataset_fit)."""
     from handstudio.app.commands import cancel_on_sigint
     from handstudio.engine.core.atomic_file import check_writable
     from handstudio.engine.core.cancel import Cancelled, CancelToken
     from handstudio.engine.core.errors import HandStudioError
-    from handstudio.engine.fit.dataset import SUMMARY_JSON, fit_dataset
+    from handstudio.engine.jobs.dataset_fit import SUMMARY_JSON, fit_dataset
     from handstudio.engine.model.hand_model import load_model
     from handstudio.engine.model.store import default_model
     from handstudio.engine.model.template import mirror_model
@@ -340,7 +340,7 @@ def run_dataset(args) -> int:
                                   notice=lambda text: print(f"note: {text}", file=sys.stderr,
                                                             flush=True))
     except Cancelled:
-        from handstudio.engine.fit.dataset import read_summary
+        from handstudio.engine.jobs.dataset_fit import read_summary
         done = (read_summary(out) or {}).get("done", 0)
         print(f"\ninterrupted: {done} subject(s) done, kept in {out}; run the same command "
               f"again to fit the rest", file=sys.stderr)

@@ -1,13 +1,13 @@
 """Aligning the template to the points: automatically (engine.fit.auto_init on a worker),
 by the move/rotate handle around the hand, and by dragging fingertips and joints
-(app.align.FingerHandles). Each is one undoable pose edit, and each makes the pose the
+(app.handle_drags.FingerHandles). Each is one undoable pose edit, and each makes the pose the
 fit's start (the fit panel's "Start the fit from this pose")."""
 from __future__ import annotations
 
 from PySide6 import QtCore
 
 from handstudio.app import workers
-from handstudio.app.align import FingerHandles, apply_rigid
+from handstudio.app.handle_drags import FingerHandles, apply_rigid
 from handstudio.app.controllers.jobs import JobController
 
 ALIGNING = "Aligning the template to the points..."

@@ -1,5 +1,5 @@
 """Dataset > Fit all subjects: every subject with frames personalised by
-engine.fit.dataset.fit_dataset, each subject a Dask task (`handstudio fit DATASET` in the
+engine.jobs.dataset_fit.fit_dataset, each subject a Dask task (`handstudio fit DATASET` in the
 window), on app.dataset_worker.FitAllWorker.
 
 The dialog asks for a results folder and where to run (a local Dask cluster of N worker
@@ -87,7 +87,7 @@ class FitAllController(JobController):
         return super().start()
 
     def make_worker(self):
-        from handstudio.engine.fit.dataset import plain_name
+        from handstudio.engine.jobs.dataset_fit import plain_name
 
         subjects = self.candidates()
         if not subjects:

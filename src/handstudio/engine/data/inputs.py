@@ -11,7 +11,7 @@ Depth images need a camera: `--camera PRESET` or `--intrinsics fx,fy,cx,cy` with
 `--depth-unit MM_PER_UNIT`; a recording folder carries its own, and so does a frame file
 named inside one (unless a camera is given). A subject folder (subject.json and/or
 recording sub-folders) gives its recordings' frames; a dataset folder is refused here (a
-fit is of one subject; engine.fit.dataset fits a dataset subject by subject, and
+fit is of one subject; engine.jobs.dataset_fit fits a dataset subject by subject, and
 engine.formats.recording.is_dataset_folder tells the command line which it was given).
 
     load_frames(paths, camera, options, select, format, units)   the command line's FRAMES

@@ -2,7 +2,7 @@
 
 * `bake_points_kernel`: for Q surface coordinates, the limit-surface point, its unit normal
   and the limit of a per-vertex attribute (the skin weights), from ONE stencil per point
-  (engine.surface.kernels._point_weights): the same numbers as
+  (engine.surface.limit_kernels._point_weights): the same numbers as
   LoopSurface.evaluate(...).points / .normals and as the stencil applied to the attribute,
   without the (Q, M) limit operator or a (Q, S) stencil array in memory.
 * `skin_top_kernel`: baked_skin_weights' reduction of each row of limit weights to n
@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from handstudio.engine.surface.kernels import _gather, _point_weights
+from handstudio.engine.surface.limit_kernels import _gather, _point_weights
 from handstudio.engine.surface.loop import LoopSurface
 
 _CC2 = LoopSurface.CHILD_CORNERS2

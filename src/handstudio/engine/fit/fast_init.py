@@ -483,7 +483,7 @@ def fast_initial_pose(model: HandModel, frame, beta=None, options=None,
     Returns (theta (D,), beta (K,), info: preset, score, hypotheses, seconds, stage_seconds,
     stage_cpu_seconds, stopped).
     """
-    from handstudio.engine.fit.subject import default_options
+    from handstudio.engine.fit.personalize import default_options
 
     t_start = time.perf_counter()
     o = config or FastInitOptions()

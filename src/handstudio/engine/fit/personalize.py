@@ -48,9 +48,9 @@ from handstudio.engine.core.cancel import Cancelled
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.fit.energy import (TermWeights, frame_blocks, frame_terms, ray_matrices,
                                           refine_correspondences)
-from handstudio.engine.fit.kernels import schur_point_kernel
+from handstudio.engine.fit.data_term_kernels import schur_point_kernel
 from handstudio.engine.fit.robust import rho
-from handstudio.engine.fit.schedules import PAPER_SCHEDULE, Stage
+from handstudio.engine.fit.schedules import DEFAULT_FIT, PAPER_SCHEDULE, Stage, fit_schedule
 from handstudio.engine.model.hand_model import HandModel
 from handstudio.engine.model.kinematics import pose_jacobians, pose_vertices
 from handstudio.engine.solve.lm import (DAMPING_FLOOR, LMProblem, LMStage, levenberg_marquardt,
@@ -91,6 +91,19 @@ class FitOptions:
                                   # (Personalizer.fit(final=True))
     final_zeta: float = 1.0       # zeta of that last step: the plain distance, the one a fit
                                   # reports (the lifted u then end at the closest points)
+
+
+WRIST_DOFS = ("wrist-dev", "wrist-flex")
+
+
+def default_options(model: HandModel, **changes) -> FitOptions:
+    """FitOptions for fitting a subject: the fast test-time schedule, and the wrist DOFs
+    held fixed (the template has no forearm, so the two wrist rotations act on the same
+    rigid palm as the global rotation: a null space)."""
+    fixed = tuple(i for i, n in enumerate(model.dof_names) if n in WRIST_DOFS)
+    base = FitOptions(fixed_dofs=fixed, schedule=fit_schedule(DEFAULT_FIT), tol=1e-4)
+    from dataclasses import replace
+    return replace(base, **changes)
 
 
 @dataclass

@@ -30,12 +30,10 @@ from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.fit.auto_init import (ARTICULATION_BUDGET_S, articulation_search,
                                              search_initial_pose)
 from handstudio.engine.fit.fast_init import fast_initial_pose
-from handstudio.engine.fit.personalize import FitOptions, Personalizer
-from handstudio.engine.fit.schedules import DEFAULT_FIT, fit_schedule
+from handstudio.engine.fit.personalize import FitOptions, Personalizer, default_options
 from handstudio.engine.fit.result import FitResult, error_stats
 from handstudio.engine.model.hand_model import HandModel
 
-WRIST_DOFS = ("wrist-dev", "wrist-flex")
 MIN_FRAME_POINTS = 10
 AUTO_SEARCHES = ("fast", "thorough")    # initial_poses' auto_search: fast_init / auto_init
 INIT_STEPS = 100                        # progress steps per initialised frame
@@ -51,16 +49,6 @@ def init_threads() -> int:
     except (AttributeError, OSError):       # not on Linux
         cores = os.cpu_count() or 1
     return max(1, min(cores, MAX_INIT_THREADS))
-
-
-def default_options(model: HandModel, **changes) -> FitOptions:
-    """FitOptions for fitting a subject: the fast test-time schedule, and the wrist DOFs
-    held fixed (the template has no forearm, so the two wrist rotations act on the same
-    rigid palm as the global rotation: a null space)."""
-    fixed = tuple(i for i, n in enumerate(model.dof_names) if n in WRIST_DOFS)
-    base = FitOptions(fixed_dofs=fixed, schedule=fit_schedule(DEFAULT_FIT), tol=1e-4)
-    from dataclasses import replace
-    return replace(base, **changes)
 
 
 def check_frame_sizes(frames) -> None:
@@ -264,7 +252,7 @@ def fit_subject(model: HandModel, frames, init="auto", beta=None, options: FitOp
     report["seconds"].
 
     When the frames come from `handstudio synth` (ground truth beside them) the report also
-    holds report["ground_truth"] (engine.fit.truth.score_result).
+    holds report["ground_truth"] (engine.data.ground_truth.score_result).
     """
     if not frames:
         raise HandStudioError("no frames to fit")
@@ -307,7 +295,7 @@ def fit_subject(model: HandModel, frames, init="auto", beta=None, options: FitOp
                      distances=list(dist), sources=tuple(f.source for f in frames),
                      report=report)
     if score_truth:
-        from handstudio.engine.fit.truth import score_result
+        from handstudio.engine.data.ground_truth import score_result
         gt = score_result(res)
         if gt is not None:
             report["ground_truth"] = gt

@@ -383,7 +383,7 @@ def read_dataset(folder, unreadable=None) -> Dataset:
     """All subjects (sub-folders holding recordings) of a dataset folder, in natural order.
 
     unreadable: None (a subject that cannot be read raises), or unreadable(path, error)
-    returning what stands in the subject's place (engine.fit.dataset: a subject whose
+    returning what stands in the subject's place (engine.jobs.dataset_fit: a subject whose
     frames() raises that error, so it becomes a failed row and the others are fitted)."""
     folder = Path(folder)
     if not folder.is_dir():

@@ -1,7 +1,7 @@
 """The training's worker threads (TrainOptions.threads): a thread pool for the per-frame loops
 of the joint LM and the per-subject loops (engine.learn.trainer, engine.learn.reduced_system).
 
-The compiled kernels (engine.learn.kernels) and most numpy work release the GIL, so threads
+The compiled kernels (engine.learn.reduced_kernels) and most numpy work release the GIL, so threads
 give real parallelism here. Independent items (`map`) come back in order, the same results
 for any thread count; sums over frames are split into `threads` fixed contiguous chunks
 (`chunks`, `map_chunks`), each with its own accumulators, which the caller adds in chunk

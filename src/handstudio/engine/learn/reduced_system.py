@@ -5,7 +5,7 @@ system over every frame's pose, every subject's shape and the model (V, L and th
 weights while they are free), solved by preconditioned conjugate gradients, matrix-free
 (Ceres' ITERATIVE_SCHUR): the Jacobian of the data and normal residuals w.r.t. the model is
 applied through its structure, never formed (`forward_product`, `adjoint_product`: the
-compiled kernels of engine.learn.kernels over a linearised frame).
+compiled kernels of engine.learn.reduced_kernels over a linearised frame).
 
 This module holds it as data and plain functions:
   Layout          where each unknown sits in the reduced vector
@@ -33,7 +33,7 @@ import scipy.sparse as sp
 
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.fit.personalize import damped_inverse
-from handstudio.engine.learn.kernels import frame_adjoint, frame_forward, frame_product
+from handstudio.engine.learn.reduced_kernels import frame_adjoint, frame_forward, frame_product
 from handstudio.engine.solve.lm import marquardt_damping
 from handstudio.engine.solve.priors import DiagonalPrior
 
@@ -286,7 +286,7 @@ def frame_px(fr: dict, p: np.ndarray) -> np.ndarray:
 def forward_product(fr: dict, pV, pL, px, pw, skin: SkinSupport) -> np.ndarray:
     """J_x p for one linearised frame's residuals (N, R); pV, pL (K, M/B, 3) or None (model
     fixed), px (Df + K,) pose and shape, pw (n_w,) log skin weights or None (compiled
-    kernel, engine.learn.kernels.frame_forward)."""
+    kernel, engine.learn.reduced_kernels.frame_forward)."""
     N, R = fr["r"].shape
     y = np.empty((N, R))
     frame_forward(np.ascontiguousarray(px, float), NONE3 if pV is None else pV,
@@ -309,7 +309,7 @@ def adjoint_into(fr: dict, z, gV, gL, gw, model: bool, skin_free: bool,
 def adjoint_product(fr: dict, z, n_bones: int, skin: SkinSupport, model: bool = True,
                     skin_free: bool = False) -> tuple:
     """J_x^T z for one frame -> (gV (K, M, 3) | None, gL (K, B, 3) | None, gx (X,),
-    gw (n_w,) | None) (compiled kernel, engine.learn.kernels.frame_adjoint)."""
+    gw (n_w,) | None) (compiled kernel, engine.learn.reduced_kernels.frame_adjoint)."""
     K, M = len(fr["beta"]), fr["blend"].shape[0]
     gV = np.zeros((K, M, 3)) if model else NONE3
     gL = np.zeros((K, n_bones, 3)) if model else NONE3
@@ -320,7 +320,7 @@ def adjoint_product(fr: dict, z, n_bones: int, skin: SkinSupport, model: bool = 
 
 def project_out_u(fr: dict, y: np.ndarray, inv: np.ndarray) -> np.ndarray:
     """y - J_u (J_u^T J_u + D)^-1 J_u^T y per point (the Schur projection; inv (3, N) the
-    damped u-block inverses; engine.learn.kernels.schur_project does it in place)."""
+    damped u-block inverses; engine.learn.reduced_kernels.schur_project does it in place)."""
     Ju = fr["Ju"]
     a = np.einsum("nra,nr->na", Ju, y)
     b = np.stack([inv[0] * a[:, 0] + inv[1] * a[:, 1], inv[1] * a[:, 0] + inv[2] * a[:, 1]], 1)

@@ -33,7 +33,7 @@ preconditioned conjugate gradients, matrix-free (Ceres' ITERATIVE_SCHUR): the Ja
 the data and normal residuals w.r.t. the model is applied through its structure, never
 formed: d r = G . (C dP), dP_m = R_m sum_k beta_k dV_km + sum_c W_mc (N_pi(c) - N_c)
 sum_k beta_k dL_kc + dP/dtheta dtheta + dP/dbeta dbeta, where C are the limit-surface
-stencils over the control vertices, G = d r / d(S, S_v, S_w) per point (engine.fit.kernels)
+stencils over the control vertices, G = d r / d(S, S_v, S_w) per point (engine.fit.data_term_kernels)
 and R_m, W, N from engine.model.kinematics. The preconditioner is block Jacobi (exact per-frame
 pose blocks, per-subject shape blocks, a diagonal for V and L, per-vertex blocks for the
 log skin weights).
@@ -71,14 +71,14 @@ import scipy.sparse as sp
 
 from handstudio.engine.core.cancel import Cancelled, is_cancelled
 from handstudio.engine.core.errors import HandStudioError
-from handstudio.engine.core.warmup import once
+from handstudio.engine.core.compile_once import once
 from handstudio.engine.fit.energy import frame_terms
 from handstudio.engine.fit.personalize import (FitOptions, FitState, Personalizer, make_frames,
                                                 point_blocks)
 from handstudio.engine.fit.schedules import ALGORITHM_1, Stage
-from handstudio.engine.fit.warmup import compile_kernels, tiny_frame, warm_pose
+from handstudio.engine.fit.kernel_warmup import compile_kernels, tiny_frame, warm_pose
 from handstudio.engine.learn.executor import ThreadPool, thread_count
-from handstudio.engine.learn.kernels import frame_arrays, stencil_rows
+from handstudio.engine.learn.reduced_kernels import frame_arrays, stencil_rows
 from handstudio.engine.learn.reduced_system import (Layout, Linearization, frame_sums,
                                                     frames_product, frames_u_steps, joint_step,
                                                     skin_support)
@@ -515,7 +515,7 @@ class Trainer:
         stc = self.surf.stencils(state.faces[s][f], state.barys[s][f])
         # C9 (3N, M): row 3 n + t is point n's stencil for S (t = 0), dS/dv, dS/dw over
         # the level-0 control vertices (as LoopSurface.stencil_matrix, in one product)
-        # (compiled: engine.learn.kernels.stencil_rows; tests/engine/train_reference.py has
+        # (compiled: engine.learn.reduced_kernels.stencil_rows; tests/engine/train_reference.py has
         # the scipy.sparse product it equals)
         ptr, cols, vals = stencil_rows(stc.idx, np.ascontiguousarray(stc.w),
                                        np.ascontiguousarray(stc.dw), *self._s1,
@@ -696,7 +696,7 @@ class JointProblem(LMProblem):
 # ---- checkpoints: an interrupted run restarts from its last finished LocalOpt --------------
 def compile_training_kernels() -> None:
     """Run the fit's kernels and a tiny training (every stage kind of Algorithm 1, one LM
-    iteration each) once per process, in the calling thread (engine.core.warmup)."""
+    iteration each) once per process, in the calling thread (engine.core.compile_once)."""
     compile_kernels()
     once("train", _exercise_training)
 

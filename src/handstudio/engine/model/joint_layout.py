@@ -14,7 +14,7 @@ proximal and distal phalanx. The datasets' four thumb points (MSRA's thumb_mcp/p
 HANDS2017's TMCP/TPIP/TDIP/TTIP) are the same four, root to tip, under other names.
 
 Tips are on the skin, not at a bone's head: the template's "*-tip" bones end about 10 mm
-inside the fingertip (annotated tips are the end of the finger). engine.fit.joints places
+inside the fingertip (annotated tips are the end of the finger). engine.model.hand_joints places
 each tip on the limit surface (module docstring there).
 """
 from __future__ import annotations

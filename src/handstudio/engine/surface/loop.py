@@ -28,7 +28,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from handstudio.engine.core.errors import HandStudioError
-from handstudio.engine.surface.kernels import (evaluate_kernel, evaluate_poly_kernel,
+from handstudio.engine.surface.limit_kernels import (evaluate_kernel, evaluate_poly_kernel,
                                                poly_coeffs_kernel, stencil_kernel, walk_kernel)
 from handstudio.engine.surface.patches import (MAX_EXP, MAX_LEVEL, box_spline_coefficients,
                                                extraordinary_patch, extraordinary_tables,

@@ -11,7 +11,7 @@ compilation out of the threads.
 
 `once(name, work)` runs `work()` under one process-wide lock, at most once per name: other
 threads wait for it; calls made while it runs, from the warm-up itself, return at once. The
-fit's kernels are warmed by engine.fit.warmup, the training's by engine.learn.trainer.
+fit's kernels are warmed by engine.fit.kernel_warmup, the training's by engine.learn.trainer.
 """
 from __future__ import annotations
 

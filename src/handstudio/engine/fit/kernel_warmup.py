@@ -1,4 +1,4 @@
-"""Compile the fitting's numba kernels once per process, in one thread (engine.core.warmup
+"""Compile the fitting's numba kernels once per process, in one thread (engine.core.compile_once
 says why), and tell whether numba's on-disk cache already holds them.
 engine.learn.trainer.compile_training_kernels does the same for the training.
 
@@ -20,7 +20,7 @@ import time
 
 import numpy as np
 
-from handstudio.engine.core.warmup import once
+from handstudio.engine.core.compile_once import once
 
 # The compiled kernels a fit of depth frames calls (depth pipeline, automatic
 # initialisation, LM), each with the argument types of its calls, in the order
@@ -31,30 +31,30 @@ from handstudio.engine.core.warmup import once
 # "f8:2C" (dtype, ndim, layout), "ro f8:2C" a read-only one, "T*n" n of them in a row.
 # (module, kernel, calls, signatures)
 FIT_SIGNATURES = (
-    ("handstudio.engine.surface.kernels", "_point_weights", (), (
+    ("handstudio.engine.surface.limit_kernels", "_point_weights", (), (
         "i8, f8, f8, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, i8, i8, i8:1C, f8:1C, "
         "f8:2C*2, f8:1C*12",)),
     ("handstudio.engine.model.kinematics", "_fk_kernel", (), (
         "f8:3C, f8:2C, i8:1C, f8:1C, i8:1C*4, f8:2C, f8:1C, f8:3C*4, f8:2C*2",)),
     ("handstudio.engine.model.kinematics", "_dtheta_kernel", (), (
         "f8:2C, f8:2C, f8:3C, i8:1C*3, f8:2C*2, f8:3C, f8:1C, f8:2C, f8:1C, f8:3C",)),
-    ("handstudio.engine.surface.kernels", "walk_kernel", (), (
+    ("handstudio.engine.surface.limit_kernels", "walk_kernel", (), (
         "ro i8:2C, i8:2C, i8:1C, f8:2C*2, i8",)),
     ("handstudio.engine.fit.init_kernels", "_score_one", (), (
         "f8:2C, f8:1C, f8:2C*4, b, b, f8*7, f8:2C, i8, i8, f8, b, f8, b, f8:2C*2, b:1C, f8:1C",)),
     ("handstudio.engine.fit.init_kernels", "_rotvec_matrix", (), ("f8:1C, f8:2C",)),
     ("handstudio.engine.fit.init_kernels", "_solve_spd", (), ("f8:2C, f8:1C, f8:1C",)),
-    ("handstudio.engine.fit.kernels", "terms_kernel", ("_point_weights",), (
+    ("handstudio.engine.fit.data_term_kernels", "terms_kernel", ("_point_weights",), (
         "i8:1C, f8:2C, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, i8, f8:2C, f8:3C, "
         "ro f8:2C*2, f8:3C, i8, f8*3, b, b, f8:1C*2, f8:2C, f8:3C*2, b, f8:4C",
         "i8:1C, f8:2C, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, i8, f8:2C, f8:3C, "
         "ro f8:2C, f8:2C, f8:3C, i8, f8*3, b, b, f8:1C*2, f8:2C, f8:3C*2, b, f8:4C")),
-    ("handstudio.engine.fit.kernels", "_u_terms", ("_point_weights",), (
+    ("handstudio.engine.fit.data_term_kernels", "_u_terms", ("_point_weights",), (
         "i8, f8, f8, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, i8, f8:2C, i8, "
         "ro f8:2C*2, f8:3C, i8, f8*3, b, b, f8:1C, f8:2C, i8:1C, f8:1C, f8:2C*2, f8:1C*12",
         "i8, f8, f8, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, i8, f8:2C, i8, "
         "ro f8:2C, f8:2C, f8:3C, i8, f8*3, b, b, f8:1C, f8:2C, i8:1C, f8:1C, f8:2C*2, f8:1C*12")),
-    ("handstudio.engine.fit.kernels", "refine_u_kernel", ("_u_terms", "walk_kernel"), (
+    ("handstudio.engine.fit.data_term_kernels", "refine_u_kernel", ("_u_terms", "walk_kernel"), (
         "ro i8:2C, i8:2C, b, i8:1C, f8:2C, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, "
         "i8, f8:2C, ro f8:2C*2, f8:3C, i8, f8*3, b, i8, f8, f8:1C",
         "ro i8:2C, i8:2C, b, i8:1C, f8:2C, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, "
@@ -63,20 +63,20 @@ FIT_SIGNATURES = (
         "f8:2C, f8:1C, f8:2C*4, b, i8, f8, f8:2C, f8:1C",)),
     ("handstudio.engine.fit.init_kernels", "icp_batch_kernel", ("icp_kernel",), (
         "f8:3C, f8:2C*5, b, i8, f8, f8:3C, f8:2C",)),
-    ("handstudio.engine.fit.kernels", "linearize_kernel", (), (
+    ("handstudio.engine.fit.data_term_kernels", "linearize_kernel", (), (
         "i8:1C, f8:2C, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, i8, f8:2C, f8:3C, "
         "ro f8:2C*2, f8:3C, i8, f8*3, b, f8:1C*2, f8:2C, f8:3C*2, f8:2C, f8:3C, f8:2C",)),
     ("handstudio.engine.fit.init_kernels", "icp_system_kernel", (), (
         "f8:2C*2, b, f8:2C*2, f8:3C, i8:1C, b:1C, f8, f8, b, f8:2C, f8:1C",)),
     ("handstudio.engine.fit.init_kernels", "posed_samples_kernel", (), (
         "i8:1C*2, f8:2C*3, f8:3C, i8:1C*3, f8:2C*2, f8:3C, f8:1C, b, f8:2C*2, f8:3C",)),
-    ("handstudio.engine.surface.kernels", "evaluate_kernel", ("_point_weights",), (
+    ("handstudio.engine.surface.limit_kernels", "evaluate_kernel", ("_point_weights",), (
         "i8:1C, f8:2C, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, i8, f8:2C*2, f8:3C, "
         "f8:2C",)),
-    ("handstudio.engine.surface.kernels", "stencil_kernel", ("_point_weights",), (
+    ("handstudio.engine.surface.limit_kernels", "stencil_kernel", ("_point_weights",), (
         "i8:1C, f8:2C, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, i8, i8, i8:2C, f8:2C, "
         "f8:3C*2",)),
-    ("handstudio.engine.fit.kernels", "schur_point_kernel", (), (
+    ("handstudio.engine.fit.data_term_kernels", "schur_point_kernel", (), (
         "f8:2C, f8:3C, f8:2C, f8*3, f8:2C*2, f8:1C",)),
     ("handstudio.engine.fit.init_kernels", "scores_kernel", ("_score_one",), (
         "f8:3C, f8:2C, i8:1C, f8:3C*2, f8:2C*2, b, b, f8*7, f8:2C, i8, i8, f8, b, f8, b, "
@@ -171,7 +171,7 @@ def compile_one(i: int) -> float:
 
 def compile_kernels() -> None:
     """Compile (or load) every kernel of FIT_SIGNATURES in this process, in their order,
-    once (idempotent, thread-safe; engine.core.warmup.once)."""
+    once (idempotent, thread-safe; engine.core.compile_once.once)."""
     once("fit", lambda: [compile_one(i) for i in range(len(FIT_SIGNATURES))])
 
 

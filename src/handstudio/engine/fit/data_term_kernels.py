@@ -1,6 +1,6 @@
 """Compiled per-point kernel of the data and normal terms (eq. 11) with their Jacobians.
 
-One pass per point: limit-surface stencil (engine.surface.kernels._point_weights), the surface
+One pass per point: limit-surface stencil (engine.surface.limit_kernels._point_weights), the surface
 point, its tangents (and their u-derivatives for the normal term), the derivative of the
 surface point and tangents w.r.t. the frame's global parameters x from the level-1 control
 point derivatives dP1 (M1, 3, X), the ray-weighted residual, the robust IRLS weights, and
@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from handstudio.engine.surface.kernels import _point_weights, walk_kernel
+from handstudio.engine.surface.limit_kernels import _point_weights, walk_kernel
 
 KERNEL_ID = {"l2": 0, "cauchy": 1, "gm": 2}
 

@@ -1,10 +1,10 @@
 """Compiling the fit's numba kernels ahead, on a fresh install: when the window opens and
-numba's on-disk cache lacks them (engine.fit.warmup.kernels_cached), a low-priority child
+numba's on-disk cache lacks them (engine.fit.kernel_warmup.kernels_cached), a low-priority child
 process compiles them (app.workers.WarmupWorker) while the status bar says so, so the first
 fit does not sit in a silent compilation.
 
 The app state's `kernels` says where it is ("compiling", "ready", "failed"). A fit started
-while it compiles waits for it and says so (app.controllers.fit), instead of compiling the
+while it compiles waits for it and says so (app.controllers.fit_selected), instead of compiling the
 same kernels a second time beside it: two compilations of the same kernels at once on a
 2-core machine made the window's cold first fit several times slower than the command
 line's. A fit started after a failed compilation compiles what it needs itself
@@ -31,7 +31,7 @@ class KernelWarmup(JobController):
     def start_if_needed(self) -> bool:
         """Start it when the kernels are not in the cache (False: not needed or cannot
         tell)."""
-        from handstudio.engine.fit.warmup import kernels_cached
+        from handstudio.engine.fit.kernel_warmup import kernels_cached
 
         if self.running:
             return False

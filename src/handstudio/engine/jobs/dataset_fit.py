@@ -97,11 +97,11 @@ def plain_name(name: str) -> bool:
 
 def task_fit_subject(model, frames, options, event=None, truths=None) -> object:
     """One subject's fit on a worker (engine.fit.subject.fit_subject, automatic start) and,
-    given its frames' ground truth (engine.fit.truth.load_truths: read by fit_dataset, where
+    given its frames' ground truth (engine.data.ground_truth.load_truths: read by fit_dataset, where
     the data is), its scores in the report's "ground_truth"."""
     from handstudio.engine.core.cluster import event_token
     from handstudio.engine.fit.subject import fit_subject
-    from handstudio.engine.fit.truth import score_result
+    from handstudio.engine.data.ground_truth import score_result
 
     res = fit_subject(model, frames, init="auto", options=options,
                       cancel=event_token(event), score_truth=False)
@@ -296,8 +296,8 @@ def _fit_locked(ds, out, model, schedule, points, scheduler, workers, progress, 
     from handstudio.engine.core.cluster import Cluster, as_finished, hold, task_error
     from handstudio.engine.data.depth import DepthOptions
     from handstudio.engine.fit.result import save_result
-    from handstudio.engine.fit.truth import load_truths
-    from handstudio.engine.fit.warmup import compile_kernels_in_parallel, kernels_cached
+    from handstudio.engine.data.ground_truth import load_truths
+    from handstudio.engine.fit.kernel_warmup import compile_kernels_in_parallel, kernels_cached
 
     old = read_summary(out)
     if old is not None and old.get("fingerprint") != fp:
