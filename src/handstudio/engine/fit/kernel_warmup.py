@@ -66,6 +66,8 @@ FIT_SIGNATURES = (
     ("handstudio.engine.fit.data_term_kernels", "linearize_kernel", (), (
         "i8:1C, f8:2C, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, i8, f8:2C, f8:3C, "
         "ro f8:2C*2, f8:3C, i8, f8*3, b, f8:1C*2, f8:2C, f8:3C*2, f8:2C, f8:3C, f8:2C",)),
+    ("handstudio.engine.fit.init_kernels", "icp_batch_kernel", ("icp_kernel",), (
+        "f8:3C, f8:2C*5, b, i8, f8, f8:3C, f8:2C",)),
     ("handstudio.engine.fit.init_kernels", "icp_system_kernel", (), (
         "f8:2C*2, b, f8:2C*2, f8:3C, i8:1C, b:1C, f8, f8, b, f8:2C, f8:1C",)),
     ("handstudio.engine.fit.init_kernels", "posed_samples_kernel", (), (
