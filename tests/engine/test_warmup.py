@@ -1,4 +1,5 @@
-"""engine.fit.kernel_warmup / engine.core.compile_once: the kernels' first calls in one thread, once per process."""
+"""engine.fit.kernel_warmup / engine.core.compile_once: the kernels' first calls in one thread,
+once per process."""
 import threading
 
 from handstudio.engine.core import compile_once as core_warmup
@@ -83,7 +84,7 @@ class Listener(ev.Listener):
     def on_start(self, event):
         d = event.data["dispatcher"]
         if d.py_func.__module__.startswith("handstudio."):
-            compiled.append((d.py_func.__name__, str(event.data["args"])))
+            compiled.append(d.py_func.__name__)
 
     def on_end(self, event):
         pass
@@ -92,9 +93,7 @@ if __name__ == "__main__":
     ev.register("numba:compile", Listener())
     warmup.compile_kernels_in_parallel()
     table = [k for _, k, _, _ in warmup.FIT_SIGNATURES]
-    kernels = {k for k, _ in compiled}
-    print("here", len(kernels), len(set(compiled)), len(compiled), len(table),
-          kernels <= set(table))
+    print("here", len(set(compiled)), len(compiled), len(table), set(compiled) <= set(table))
     print("loaded", all(len(warmup.dispatcher(m, k).signatures) == len(sigs)
                         for m, k, _, sigs in warmup.FIT_SIGNATURES))
     print("cached", warmup.kernels_cached())
@@ -106,8 +105,8 @@ if __name__ == "__main__":
                          text=True, timeout=1500)
     assert out.returncode == 0, out.stderr
     lines = dict(line.split(" ", 1) for line in out.stdout.strip().splitlines())
-    here, signatures, events, total, subset = lines["here"].split()
-    assert subset == "True" and signatures == events  # no signature compiled twice here
+    here, events, total, subset = lines["here"].split()
+    assert subset == "True" and here == events        # nothing compiled twice here
     assert 0 < int(here) < int(total), lines["here"]   # the child compiled the others
     assert lines["loaded"] == "True" and lines["cached"] == "True"
 

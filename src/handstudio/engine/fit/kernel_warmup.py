@@ -46,23 +46,15 @@ FIT_SIGNATURES = (
     ("handstudio.engine.fit.init_kernels", "_solve_spd", (), ("f8:2C, f8:1C, f8:1C",)),
     ("handstudio.engine.fit.data_term_kernels", "terms_kernel", ("_point_weights",), (
         "i8:1C, f8:2C, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, i8, f8:2C, f8:3C, "
-        "ro f8:2C*2, f8:3C, i8, f8*3, b, b, f8:1C*2, f8:2C, f8:3C*2, b, f8:4C",
-        "i8:1C, f8:2C, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, i8, f8:2C, f8:3C, "
-        "ro f8:2C, f8:2C, f8:3C, i8, f8*3, b, b, f8:1C*2, f8:2C, f8:3C*2, b, f8:4C")),
+        "ro f8:2C*2, f8:3C, i8, f8*3, b, b, f8:1C*2, f8:2C, f8:3C*2, b, f8:4C",)),
     ("handstudio.engine.fit.data_term_kernels", "_u_terms", ("_point_weights",), (
         "i8, f8, f8, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, i8, f8:2C, i8, "
-        "ro f8:2C*2, f8:3C, i8, f8*3, b, b, f8:1C, f8:2C, i8:1C, f8:1C, f8:2C*2, f8:1C*12",
-        "i8, f8, f8, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, i8, f8:2C, i8, "
-        "ro f8:2C, f8:2C, f8:3C, i8, f8*3, b, b, f8:1C, f8:2C, i8:1C, f8:1C, f8:2C*2, f8:1C*12")),
+        "ro f8:2C*2, f8:3C, i8, f8*3, b, b, f8:1C, f8:2C, i8:1C, f8:1C, f8:2C*2, f8:1C*12",)),
     ("handstudio.engine.fit.data_term_kernels", "refine_u_kernel", ("_u_terms", "walk_kernel"), (
         "ro i8:2C, i8:2C, b, i8:1C, f8:2C, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, "
-        "i8, f8:2C, ro f8:2C*2, f8:3C, i8, f8*3, b, i8, f8, f8:1C",
-        "ro i8:2C, i8:2C, b, i8:1C, f8:2C, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, "
-        "i8, f8:2C, ro f8:2C, f8:2C, f8:3C, i8, f8*3, b, i8, f8, f8:1C")),
+        "i8, f8:2C, ro f8:2C*2, f8:3C, i8, f8*3, b, i8, f8, f8:1C",)),
     ("handstudio.engine.fit.init_kernels", "icp_kernel", ("_rotvec_matrix", "_solve_spd"), (
         "f8:2C, f8:1C, f8:2C*4, b, i8, f8, f8:2C, f8:1C",)),
-    ("handstudio.engine.fit.init_kernels", "icp_batch_kernel", ("icp_kernel",), (
-        "f8:3C, f8:2C*5, b, i8, f8, f8:3C, f8:2C",)),
     ("handstudio.engine.fit.data_term_kernels", "linearize_kernel", (), (
         "i8:1C, f8:2C, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, i8, f8:2C, f8:3C, "
         "ro f8:2C*2, f8:3C, i8, f8*3, b, f8:1C*2, f8:2C, f8:3C*2, f8:2C, f8:3C, f8:2C",)),
