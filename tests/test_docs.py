@@ -203,8 +203,8 @@ def test_dotted_module_names_in_docs_resolve(doc):
     bad = sorted({d for d in found if not _resolve_dotted(d)})
     assert not bad, f"{_rel(doc)} names modules or functions that do not exist: {bad}"
     # the bare form (engine.fit.x) is not importable since the package is `handstudio`
-    bare = sorted(set(re.findall(r"(?<![\w./])engine\.(?:core|model|surface|data|fit|learn|"
-                                 r"evaluate|files)\.\w+", _text(doc))))
+    bare = sorted(set(re.findall(r"(?<![\w./])engine\.(?:core|model|surface|data|formats|solve|"
+                                 r"fit|learn|evaluate|files|jobs)\.\w+", _text(doc))))
     assert not bare, f"{_rel(doc)}: write handstudio.{bare[0]} (not importable as written): {bare}"
 
 
