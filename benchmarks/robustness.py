@@ -83,7 +83,7 @@ def _load_depth(path):
 
 
 def _load_pose(path):
-    from handstudio.engine.fit.pose_file import load_pose_file
+    from handstudio.engine.formats.pose_file import load_pose_file
     return load_pose_file(path, 29)
 
 

@@ -110,7 +110,7 @@ def _member_mutated(draw, data: bytes):
 def _load(kind: str, path: Path):
     from handstudio.engine.files.export import load_export_source
     from handstudio.engine.files.project import file_kind, load_project
-    from handstudio.engine.fit.pose_file import load_pose_file
+    from handstudio.engine.formats.pose_file import load_pose_file
     from handstudio.engine.fit.result import load_result
     from handstudio.engine.formats.recording import read_recording
     from handstudio.engine.model.hand_model import load_model

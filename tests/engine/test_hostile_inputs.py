@@ -429,7 +429,7 @@ def test_bad_fit_results_give_one_line_and_export_refuses_them(tmp_path, result_
     ("[" + "[]," * 20000 + "[]]", "arrays/objects"),
 ])
 def test_pose_files_are_parsed_with_care(tmp_path, template, content, words):
-    from handstudio.engine.fit.pose_file import load_pose_file
+    from handstudio.engine.formats.pose_file import load_pose_file
 
     f = tmp_path / ("p.npy" if content == "NPZ" else "p.json")
     if content == "NPZ":

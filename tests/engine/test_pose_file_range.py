@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from handstudio.engine.core.errors import HandStudioError
-from handstudio.engine.fit.pose_file import clamp_to_limits, load_pose_file
+from handstudio.engine.formats.pose_file import clamp_to_limits, load_pose_file
 from handstudio.engine.model.template import load_template
 
 

@@ -103,10 +103,10 @@ def _camera(args, width=None, height=None):
 
 
 def load_pose_file(path, model):
-    """The --init pose file's poses for `model` (engine.fit.pose_file), joint angles beyond
+    """The --init pose file's poses for `model` (engine.formats.pose_file), joint angles beyond
     the model's limits brought to them (said on stderr)."""
-    from handstudio.engine.fit.pose_file import clamp_to_limits
-    from handstudio.engine.fit.pose_file import load_pose_file as load
+    from handstudio.engine.formats.pose_file import clamp_to_limits
+    from handstudio.engine.formats.pose_file import load_pose_file as load
 
     th, moved = clamp_to_limits(load(path, model.n_dofs, model.dof_names), model)
     if moved:

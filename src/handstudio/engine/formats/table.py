@@ -7,7 +7,7 @@ writes it. Readers and writers live in one module per format (engine.formats.ply
 each module registers its rows here when it is imported (TABLE.register). The
 data-level formats are engine.formats' own modules (importing engine.formats imports
 them all); the formats of objects made higher in the engine register from there: fit
-results and pose files (engine.fit.result, engine.fit.pose_file), pose sequences,
+results and pose files (engine.fit.result, engine.formats.pose_file), pose sequences,
 projects and the exports (engine.files.animation, engine.files.project,
 engine.files.export). engine.files.catalog imports all of those, so whoever dispatches
 on the whole table (the command line, the window's open and export dialogs) imports it.
