@@ -110,9 +110,10 @@ def child_main(job: dict, queue, cancel, result_path: str) -> None:
 
 
 def warmup_main(job: dict, queue, cancel, result_path: str) -> None:
-    """Entry point of the kernel warm-up child (app.controllers.background_compile): compile the fit's
-    kernels into numba's on-disk cache (engine.fit.kernel_warmup.compile_kernels_in_parallel;
-    not loaded here: this process ends), then send
+    """Entry point of the kernel warm-up child (app.controllers.background_compile): compile
+    the fit's kernels into numba's on-disk cache
+    (engine.fit.kernel_warmup.compile_kernels_in_parallel; not loaded here: this process
+    ends), then send
     {"compiled": True, "seconds": s} and {"done": True}."""
     def work():
         from handstudio.engine.fit.kernel_warmup import compile_kernels_in_parallel

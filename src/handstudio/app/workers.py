@@ -22,8 +22,8 @@ show); cancel() sets `token` (engine.core.cancel.CancelToken) that work() hands 
     TrainWorker(template, subject_refs, options, ...)    engine.learn.training.train_model (in a child
                                                          process, app.train_process; threads
                                                          or Dask)
-    app.dataset_worker.FitAllWorker                      engine.jobs.dataset_fit.fit_dataset (Fit all
-                                                         subjects, in a child process,
+    app.dataset_worker.FitAllWorker                      engine.jobs.dataset_fit.fit_dataset
+                                                         (Fit all subjects, in a child process,
                                                          app.dataset_process)
     CallWorker(function)                                 any one engine call (auto align)
     TrackWorker(model, source, beta)                     engine.fit.tracking.LiveTracking: the

@@ -283,7 +283,8 @@ def run(args) -> int:
 
 
 def run_dataset(args) -> int:
-    """`handstudio fit DATASET --out RESULTS_DIR`: every subject on Dask (engine.jobs.dataset_fit)."""
+    """`handstudio fit DATASET --out RESULTS_DIR`: every subject on Dask
+    (engine.jobs.dataset_fit)."""
     from handstudio.app.commands import cancel_on_sigint
     from handstudio.engine.core.atomic_file import check_writable
     from handstudio.engine.core.cancel import Cancelled, CancelToken

@@ -139,8 +139,9 @@ class JobController(QtCore.QObject):
 
     title = "Job"
     exclusive = True
-    # held while the fit's kernels compile in the background (app.controllers.background_compile): it
-    # would compile the same kernels a second time beside them
+    # held while the fit's kernels compile in the background
+    # (app.controllers.background_compile): it would compile the same kernels a second time
+    # beside them
     waits_for_kernels = False
     WAITING = ("waiting for the fitting kernels compiled in the background (the first run "
                "after an install)")

@@ -22,7 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from handstudio.engine.fit.data_term_kernels import KERNEL_ID, linearize_kernel, refine_u_kernel, terms_kernel
+from handstudio.engine.fit.data_term_kernels import (KERNEL_ID, linearize_kernel, refine_u_kernel,
+                                                     terms_kernel)
 from handstudio.engine.surface.loop import LoopSurface
 
 

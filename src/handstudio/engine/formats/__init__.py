@@ -35,11 +35,11 @@ part imports nothing above data: not solve, fit, learn, evaluate or files.
 Where the table lives, and why there. The table (engine.formats.table.TABLE) is here, low,
 so that every format can register its row without an upward import: a data-level format
 here, and a format of an object made higher up from the module that makes it, when that
-module is imported: fit results (engine.fit.result), pose sequences and the animated export (engine.files.animation), projects
-(engine.files.project) and the exports (engine.files.export). Importing this package
-registers every data-level format but the pose files (engine.formats.pose_file, registered
-after them, where engine.files.catalog imports it); importing engine.files.catalog registers every format
-there is, which is what the command line and the window do before they dispatch on the
+module is imported: fit results (engine.fit.result), pose sequences and the animated
+export (engine.files.animation), projects (engine.files.project) and the exports
+(engine.files.export). Importing this package registers every data-level format but the
+pose files (engine.formats.pose_file, registered after them, where engine.files.catalog
+imports it); importing engine.files.catalog registers every format there is, which is what the command line and the window do before they dispatch on the
 whole table (a file to open, an export to write). A table in a part above all readers
 would have left the data's own consumers (recordings in the sources, datasets in the
 fit) without it.

@@ -33,8 +33,8 @@ preconditioned conjugate gradients, matrix-free (Ceres' ITERATIVE_SCHUR): the Ja
 the data and normal residuals w.r.t. the model is applied through its structure, never
 formed: d r = G . (C dP), dP_m = R_m sum_k beta_k dV_km + sum_c W_mc (N_pi(c) - N_c)
 sum_k beta_k dL_kc + dP/dtheta dtheta + dP/dbeta dbeta, where C are the limit-surface
-stencils over the control vertices, G = d r / d(S, S_v, S_w) per point (engine.fit.data_term_kernels)
-and R_m, W, N from engine.model.kinematics. The preconditioner is block Jacobi (exact per-frame
+stencils over the control vertices, G = d r / d(S, S_v, S_w) per point
+(engine.fit.data_term_kernels) and R_m, W, N from engine.model.kinematics. The preconditioner is block Jacobi (exact per-frame
 pose blocks, per-subject shape blocks, a diagonal for V and L, per-vertex blocks for the
 log skin weights).
 The joint stages are engine.solve.lm's Levenberg-Marquardt loop over a JointProblem: its
