@@ -71,6 +71,9 @@ def test_ctrl_c_keeps_a_valid_partial_sequence(recording, tmp_path, monkeypatch,
             os.kill(os.getpid(), signal.SIGINT)
 
     monkeypatch.setattr(track_cmd.TrackProgress, "__call__", progress)
+    # Ctrl-C as a terminal gives it (an earlier test in the same process may have left
+    # SIGINT ignored; the command must restore whatever it found)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     out = tmp_path / "part.npz"
     rc = cli.main(["track", str(recording), "--out", str(out), "--model", TEMPLATE,
                    "--points", "300"])
