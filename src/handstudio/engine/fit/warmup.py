@@ -41,25 +41,35 @@ FIT_SIGNATURES = (
     ("handstudio.engine.surface.kernels", "walk_kernel", (), (
         "ro i8:2C, i8:2C, i8:1C, f8:2C*2, i8",)),
     ("handstudio.engine.fit.init_kernels", "_score_one", (), (
-        "f8:2C, f8:1C, f8:2C*4, b, b, f8*7, f8:2C, i8, i8, f8, b, f8, f8:2C*2, b:1C, f8:1C",)),
+        "f8:2C, f8:1C, f8:2C*4, b, b, f8*7, f8:2C, i8, i8, f8, b, f8, b, f8:2C*2, b:1C, "
+        "f8:1C",)),
     ("handstudio.engine.fit.init_kernels", "_rotvec_matrix", (), ("f8:1C, f8:2C",)),
     ("handstudio.engine.fit.init_kernels", "_solve_spd", (), ("f8:2C, f8:1C, f8:1C",)),
     ("handstudio.engine.fit.kernels", "terms_kernel", ("_point_weights",), (
         "i8:1C, f8:2C, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, i8, f8:2C, f8:3C, "
-        "ro f8:2C*2, f8:3C, i8, f8*3, b, b, f8:1C*2, f8:2C, f8:3C*2, b, f8:4C",)),
+        "ro f8:2C*2, f8:3C, i8, f8*3, b, b, f8:1C*2, f8:2C, f8:3C*2, b, f8:4C",
+        "i8:1C, f8:2C, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, i8, f8:2C, f8:3C, "
+        "ro f8:2C, f8:2C, f8:3C, i8, f8*3, b, b, f8:1C*2, f8:2C, f8:3C*2, b, f8:4C")),
     ("handstudio.engine.fit.kernels", "_u_terms", ("_point_weights",), (
         "i8, f8, f8, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, i8, f8:2C, i8, "
-        "ro f8:2C*2, f8:3C, i8, f8*3, b, b, f8:1C, f8:2C, i8:1C, f8:1C, f8:2C*2, f8:1C*12",)),
+        "ro f8:2C*2, f8:3C, i8, f8*3, b, b, f8:1C, f8:2C, i8:1C, f8:1C, f8:2C*2, f8:1C*12",
+        "i8, f8, f8, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, i8, f8:2C, i8, "
+        "ro f8:2C, f8:2C, f8:3C, i8, f8*3, b, b, f8:1C, f8:2C, i8:1C, f8:1C, f8:2C*2, "
+        "f8:1C*12")),
     ("handstudio.engine.fit.kernels", "refine_u_kernel", ("_u_terms", "walk_kernel"), (
         "ro i8:2C, i8:2C, b, i8:1C, f8:2C, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, "
-        "i8, f8:2C, ro f8:2C*2, f8:3C, i8, f8*3, b, i8, f8, f8:1C",)),
+        "i8, f8:2C, ro f8:2C*2, f8:3C, i8, f8*3, b, i8, f8, f8:1C",
+        "ro i8:2C, i8:2C, b, i8:1C, f8:2C, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, "
+        "i8, f8:2C, ro f8:2C, f8:2C, f8:3C, i8, f8*3, b, i8, f8, f8:1C")),
     ("handstudio.engine.fit.init_kernels", "icp_kernel", ("_rotvec_matrix", "_solve_spd"), (
         "f8:2C, f8:1C, f8:2C*4, b, i8, f8, f8:2C, f8:1C",)),
+    ("handstudio.engine.fit.init_kernels", "icp_batch_kernel", ("icp_kernel",), (
+        "f8:3C, f8:2C*5, b, i8, f8, f8:3C, f8:2C",)),
     ("handstudio.engine.fit.kernels", "linearize_kernel", (), (
         "i8:1C, f8:2C, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, i8, f8:2C, f8:3C, "
         "ro f8:2C*2, f8:3C, i8, f8*3, b, f8:1C*2, f8:2C, f8:3C*2, f8:2C, f8:3C, f8:2C",)),
     ("handstudio.engine.fit.init_kernels", "icp_system_kernel", (), (
-        "f8:2C*2, b, f8:2C*2, f8:3C, i8:1C, b:1C, f8, f8, f8:2C, f8:1C",)),
+        "f8:2C*2, b, f8:2C*2, f8:3C, i8:1C, b:1C, f8, f8, b, f8:2C, f8:1C",)),
     ("handstudio.engine.fit.init_kernels", "posed_samples_kernel", (), (
         "i8:1C*2, f8:2C*3, f8:3C, i8:1C*3, f8:2C*2, f8:3C, f8:1C, b, f8:2C*2, f8:3C",)),
     ("handstudio.engine.surface.kernels", "evaluate_kernel", ("_point_weights",), (
@@ -72,7 +82,7 @@ FIT_SIGNATURES = (
         "f8:2C, f8:3C, f8:2C, f8*3, f8:2C*2, f8:1C",)),
     ("handstudio.engine.fit.init_kernels", "scores_kernel", ("_score_one",), (
         "f8:3C, f8:2C, i8:1C, f8:3C*2, f8:2C*2, b, b, f8*7, f8:2C, i8, i8, f8, b, f8, "
-        "f8:1C",)),
+        "b, f8:1C",)),
     ("handstudio.engine.data.depth_kernels", "surface_mask_nb", (), ("f4:2C, f4*4",)),
     ("handstudio.engine.data.depth_kernels", "_root", (), ("i4:1C, i8",)),
     ("handstudio.engine.data.depth_kernels", "label_stats_nb", ("_root",), ("b:2C, f4:2C",)),
