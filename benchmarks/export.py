@@ -131,7 +131,7 @@ def previous_write_glb(path, model, beta, theta, level: int, extras: dict) -> No
     from handstudio.engine.surface.loop import surface_for
 
     beta = np.asarray(beta, float)
-    surf = surface_for(model.faces, model.n_vertices)
+    surf = surface_for(model)
     A, F, f0, b0 = previous_limit_mesh_operator(surf, level)
     V = shape_mesh(model, beta)
     X = np.asarray(A @ V)
@@ -233,7 +233,7 @@ def make_input(path: Path) -> None:
     th[6:] = 0.4 * rng.uniform(model.theta_min[6:], model.theta_max[6:])
     th[0:3] = [0.3, -0.2, 2.9]
     th[3:6] = [0.02, -0.01, 0.5]
-    surf = surface_for(model.faces, model.n_vertices)
+    surf = surface_for(model)
     P = pose_vertices(model, th, beta)
     f, b = surf.sample(P, 200, rng)
     ev = surf.evaluate(f, b, P)

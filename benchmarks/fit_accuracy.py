@@ -116,7 +116,7 @@ def picture(res, out: Path) -> None:
     from handstudio.engine.surface.loop import surface_for
 
     m = res.model
-    surf = surface_for(m.faces, m.n_vertices)
+    surf = surface_for(m)
     P = pose_vertices(m, res.thetas[0], res.beta)
     X, F = surf.limit_mesh(P, 3)
     S = surf.evaluate(res.faces[0], res.barys[0], P).points

@@ -59,7 +59,7 @@ def gesture_frames(gestures, n_frames: int, kind: str, noise_mm: float, n_points
     groups = synth.group_assignment(n_subjects)
     subjects = [synth.make_subject(tpl, seed, s, g)[1] for s, g in enumerate(groups)]
     cam = camera_preset("kinect2")
-    surf = surface_for(tpl.faces, tpl.n_vertices)
+    surf = surface_for(tpl)
     out = []
     for gi, g in enumerate(gestures):
         for i in range(n_frames):
@@ -92,7 +92,7 @@ def pose_rmse_mm(model, theta, beta, clean) -> float:
     from handstudio.engine.model.kinematics import pose_vertices
     from handstudio.engine.surface.loop import surface_for
 
-    surf = surface_for(model.faces, model.n_vertices)
+    surf = surface_for(model)
     d = closest_points(surf, pose_vertices(model, theta, beta), clean)[2]
     return float(1e3 * np.sqrt(np.mean(d ** 2)))
 

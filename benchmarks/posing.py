@@ -79,7 +79,7 @@ def main(argv=None):
 
     model = load_template()
     F = model.faces
-    surf = surface_for(F, model.n_vertices)
+    surf = surface_for(model)
     thetas = random_poses(model, args.poses, args.seed)
     R = args.repeat
     print(f"template: {model.n_vertices} control vertices, {len(F)} triangles, "

@@ -104,7 +104,7 @@ def main(argv=None):
     model = load_template()
     V = np.ascontiguousarray(model.V[0], dtype=float)
     F = model.faces
-    surf = surface_for(F, model.n_vertices)
+    surf = surface_for(model)
     Q, R = args.points, args.repeat
     face, bary = random_u(len(F), Q, args.seed)
     child = np.where(bary[:, 0] >= 0.5, 1, np.where(bary[:, 1] >= 0.5, 2,

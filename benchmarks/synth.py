@@ -27,7 +27,7 @@ from handstudio.engine.surface.loop import surface_for
 
 def splat_baseline(model, theta, cam, level=4):
     P = pose_vertices(model, theta)
-    A, _, _, _ = surface_for(model.faces, model.n_vertices).limit_mesh_operator(level)
+    A, _, _, _ = surface_for(model).limit_mesh_operator(level)
     X = np.asarray(A @ P)
     uv = np.rint(cam.project(X)).astype(np.int64)
     ok = (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)

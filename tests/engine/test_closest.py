@@ -26,7 +26,7 @@ def model():
 
 
 def test_closest_points_match_libigl_loop_and_point_mesh_distance(model):
-    surf = surface_for(model.faces, model.n_vertices)
+    surf = surface_for(model)
     th = sample_pose(model, np.random.default_rng(4), gesture="fist")
     P = pose_vertices(model, th)
     rng = np.random.default_rng(1)

@@ -45,7 +45,7 @@ def _pose(model, seed, scale=0.6):
 def make_result(model=None, n_frames=2, n_points=150, seed=0) -> FitResult:
     """A FitResult built directly (no fitting): points sampled on the posed limit surface."""
     model = model or load_template()
-    surf = surface_for(model.faces, model.n_vertices)
+    surf = surface_for(model)
     rng = np.random.default_rng(seed)
     thetas = np.array([_pose(model, seed + i) for i in range(n_frames)])
     pts, nrm, fcs, bys, dst = [], [], [], [], []
@@ -196,7 +196,7 @@ def test_bake_matches_the_limit_operator(level):
     model = default_model()
     beta = model.default_beta() + 0.05
     bk = bake_hand(model, beta, level=level)
-    surf = surface_for(model.faces, model.n_vertices)
+    surf = surface_for(model)
     A, F, f0, b0 = surf.limit_mesh_operator(level)
     assert (bk.operator != A).nnz == 0
     V = shape_mesh(model, beta)
@@ -455,7 +455,7 @@ def test_posed_mesh_files(tmp_path, result, model, fmt):
     assert np.allclose(tm.vertex_normals, N, atol=1e-5)
     assert tm.is_watertight and tm.volume > 0
     # the posed limit mesh is the limit surface of the posed control mesh
-    surf = surface_for(model.faces, model.n_vertices)
+    surf = surface_for(model)
     _, _, f0, b0 = surf.limit_mesh_operator(1)
     ev = surf.evaluate(f0[:50], b0[:50], pose_vertices(model, result.thetas[1], result.beta))
     assert np.allclose(X[:50], ev.points, atol=1e-12)
@@ -592,7 +592,7 @@ def test_fit_then_export(tmp_path, model):
     from handstudio.engine.data.frame import Frame
     from handstudio.engine.fit.subject import fit_subject
 
-    surf = surface_for(model.faces, model.n_vertices)
+    surf = surface_for(model)
     th = _pose(model, 0, 0.3)
     P = pose_vertices(model, th, [1.05])
     f, b = surf.sample(P, 300, 0)

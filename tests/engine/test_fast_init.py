@@ -52,15 +52,14 @@ def test_posed_samples_are_the_limit_surface_and_their_jacobian_matches_differen
     th = sample_pose(model, rng, gesture="relaxed")
     th[3:6] = [0.02, -0.01, 0.5]
     Y, N, dY = ps(th, jac=True)
-    W, Wu, Wv = fi._stencils(np.ascontiguousarray(model.faces, np.int64).tobytes(),
-                             model.n_vertices, np.ascontiguousarray(model.V[0]).tobytes(), 128)
+    W, Wu, Wv = fi._stencils(model, 128)
     P = pose_vertices(model, th, beta)
     np.testing.assert_allclose(Y, W @ P, atol=1e-12)
     n_ref = np.cross(Wu @ P, Wv @ P)
     n_ref /= np.linalg.norm(n_ref, axis=1, keepdims=True)
     np.testing.assert_allclose(N, n_ref, atol=1e-10)
     # outward, as the limit mesh's vertex normals (each sample sits at a limit vertex)
-    surf = surface_for(model.faces, model.n_vertices)
+    surf = surface_for(model)
     A0, F0, _, _ = surf.limit_mesh_operator(0)
     X0 = A0 @ P
     j = np.argmin(np.linalg.norm(Y[:, None] - X0[None], axis=2), axis=1)

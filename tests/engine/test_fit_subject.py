@@ -161,7 +161,7 @@ def test_fit_command_writes_a_result_and_report(tmp_path, capsys):
     assert np.allclose(res.thetas, np.array(report["theta"]))
     # the stored distances are to the closest surface point; the stored correspondences
     # are never closer and end within a small margin of them (the final global update)
-    surf = surface_for(res.model.faces, res.model.n_vertices)
+    surf = surface_for(res.model)
     P = pose_vertices(res.model, res.thetas[0], res.beta)
     S = surf.evaluate(res.faces[0], res.barys[0], P).points
     lifted = np.linalg.norm(res.points[0] - S, axis=1)
@@ -242,7 +242,7 @@ def test_fit_command_searches_a_rough_pose_files_articulation(tmp_path, capsys):
 
 
 def _synthetic_frame(model, theta, beta=1.0, n=800, seed=0, camera=None):
-    surf = surface_for(model.faces, model.n_vertices)
+    surf = surface_for(model)
     P = pose_vertices(model, theta, np.array([beta]))
     f, b = surf.sample(P, 3 * n, seed)
     ev = surf.evaluate(f, b, P)

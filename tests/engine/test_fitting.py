@@ -26,7 +26,7 @@ def _pose(model):
 
 
 def _frame(model, th, beta, n=600, seed=1):
-    surf = surface_for(model.faces, model.n_vertices)
+    surf = surface_for(model)
     P = pose_vertices(model, th, beta)
     f, b = surf.sample(P, n, seed)
     ev = surf.evaluate(f, b, P)

@@ -39,7 +39,7 @@ def test_joints_are_bone_heads_and_tips_on_the_skin(template):
     for k, b in enumerate(joint_bones()):
         if k not in TIPS:
             np.testing.assert_allclose(J[k], G[names.index(b)], atol=1e-12)
-    surf = surface_for(template.faces, template.n_vertices)
+    surf = surface_for(template)
     A, F, _, _ = surf.limit_mesh_operator(3)
     X = np.asarray(A @ pose_vertices(template, th))
     d2, _, _ = igl.point_mesh_squared_distance(J[list(TIPS)], X, F)

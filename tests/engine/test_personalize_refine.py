@@ -14,7 +14,7 @@ from tests.engine.test_fitting import _pose, model  # noqa: F401  (the same temp
 
 
 def _noisy_frame(model, th, beta, n, seed=1, noise=0.002):
-    surf = surface_for(model.faces, model.n_vertices)
+    surf = surface_for(model)
     P = pose_vertices(model, th, beta)
     f, b = surf.sample(P, n, seed)
     ev = surf.evaluate(f, b, P)
@@ -137,7 +137,7 @@ def test_nonlinear_energy_decreases_monotonically_and_reaches_the_pose(model):
     th[1][[14, 15]] = [0.2, 0.1]
     frames = []
     for k in range(2):
-        surf = surface_for(model.faces, model.n_vertices)
+        surf = surface_for(model)
         P = pose_vertices(model, th[k], beta)
         fc, bc = surf.sample(P, 500, 10 + k)
         ev = surf.evaluate(fc, bc, P)

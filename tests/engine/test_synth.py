@@ -47,7 +47,7 @@ def _files(root: Path) -> dict:
 
 def _pose_surface(model, theta):
     P = pose_vertices(model, theta)
-    return P, surface_for(model.faces, model.n_vertices)
+    return P, surface_for(model)
 
 
 # ---- determinism --------------------------------------------------------------------
@@ -406,7 +406,7 @@ def test_synthetic_live_source_moves_and_finishes(template):
 def test_fine_face_corners_match_the_limit_mesh(template):
     """render_depth's assumption: fine face f of limit_mesh_operator(3) lies in control face
     f // 64 and its corners have the domain coordinates fine_corners(3)[f]."""
-    surf = surface_for(template.faces, template.n_vertices)
+    surf = surface_for(template)
     A, F, _, _ = surf.limit_mesh_operator(synth.LIMIT_LEVEL)
     X = np.asarray(A @ template.V[0])
     rng = np.random.default_rng(0)

@@ -248,7 +248,7 @@ def test_left_hand_is_the_mirror_image(right, left):
     assert np.array_equal(left.theta_max, right.theta_max)
     # the mirrored limit surface also has outward normals
     from handstudio.engine.surface.loop import surface_for
-    LV, LF = surface_for(left.faces, left.n_vertices).limit_mesh(left.V[0], level=1)
+    LV, LF = surface_for(left).limit_mesh(left.V[0], level=1)
     assert signed_volume(LV, LF) > 0
 
 

@@ -26,7 +26,7 @@ def template():
 
 def _subjects(template, S=3, F=2, n=200, seed=0):
     """Visible-side samples of scaled, posed templates (a tiny dataset)."""
-    surf = surface_for(template.faces, template.n_vertices)
+    surf = surface_for(template)
     rng = np.random.default_rng(seed)
     out = []
     for s in range(S):
@@ -91,7 +91,7 @@ def _planted_population(template, coef, n=300, seed=0):
     template plus coef[s] x D, D a planted offset (palm and fingers 8 % wider, along the
     template's z; at most 3.6 mm per unit), posed (global rotation, index flexion) and
     sampled all over its limit surface. Returns (subjects, D (M, 3))."""
-    surf = surface_for(template.faces, template.n_vertices)
+    surf = surface_for(template)
     V0 = template.V[0]
     D = np.zeros_like(V0)
     D[:, 2] = 0.08 * (V0[:, 2] - V0[:, 2].mean())

@@ -13,7 +13,6 @@ colours) is held here, in `layers`; the View menu and the panels' check boxes mi
 """
 from __future__ import annotations
 
-import functools
 import time
 
 import numpy as np
@@ -34,20 +33,13 @@ CAMERA_VIEW = ((0.0, 0.0, -1.0), (0.0, -1.0, 0.0))   # from the depth camera: di
 GALLERY_VIEW = ((-1.0, 0.0, -0.25), (0.0, -1.0, 0.0))  # the gallery: the palms, nearly frontal
 
 
-@functools.lru_cache(maxsize=4)
-def _limit_operator(faces_bytes: bytes, n_vertices: int, level: int):
-    """The engine's limit-mesh operator (N, M) csr and faces (F, 3), cached per topology."""
+def limit_operator(model, level: int):
+    """(operator (N, M) csr, faces (F, 3)) of `model`'s limit mesh at `level` (the
+    model's limit surface keeps them: built once per level)."""
     from handstudio.engine.surface.loop import surface_for
 
-    faces = np.frombuffer(faces_bytes, np.int64).reshape(-1, 3)
-    operator, fine_faces = surface_for(faces, n_vertices).limit_mesh_operator(level)[:2]
-    return operator.tocsr(), np.asarray(fine_faces, np.int64)
-
-
-def limit_operator(model, level: int):
-    """(operator (N, M) csr, faces (F, 3)) of `model`'s limit mesh at `level`."""
-    return _limit_operator(np.ascontiguousarray(model.faces, np.int64).tobytes(),
-                           model.n_vertices, level)
+    operator, fine_faces = surface_for(model).limit_mesh_operator(level)[:2]
+    return operator, fine_faces
 
 
 def _color_name(rgb) -> str:
@@ -233,7 +225,7 @@ class Scene:
         if fitted and self.layers["correspondences"]:
             from handstudio.engine.surface.loop import surface_for
 
-            surf = surface_for(state.model.faces, state.model.n_vertices)
+            surf = surface_for(state.model)
             on_surface = surf.evaluate(res.faces[fi], res.barys[fi], P).points
             view.show_segments("correspondences", pts, on_surface, render=False)
         else:

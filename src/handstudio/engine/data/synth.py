@@ -406,7 +406,7 @@ def sample_3d(model: HandModel, theta, n: int, rng) -> dict:
     "bary" (n, 2)}; points are exactly S(u; P(theta)) at u = (face, bary).
     """
     P = pose_vertices(model, theta)
-    surf = surface_for(model.faces, model.n_vertices)
+    surf = surface_for(model)
     face, bary = surf.sample(P, int(n), np.random.default_rng(rng), level=LIMIT_LEVEL)
     ev = surf.evaluate(face, bary, P)
     return {"points": ev.points, "normals": ev.normals, "face": face.astype(np.int64), "bary": bary}
@@ -512,7 +512,7 @@ def render_depth(model: HandModel, theta, camera: Camera, noise_mm: float = 0.0,
     """Dataset (ii): the posed limit surface z-buffered in `camera` (module docstring, 3)."""
     rng = np.random.default_rng(rng)
     P = pose_vertices(model, theta)
-    surf = surface_for(model.faces, model.n_vertices)
+    surf = surface_for(model)
     A, Ff, _, _ = surf.limit_mesh_operator(level)
     X = np.asarray(A @ P)
     uv = camera.project(X)

@@ -896,7 +896,7 @@ def claims_text(report: dict) -> list:
 # ---- writing the report ----------------------------------------------------------------------
 def _offset_items(model, level: int = 2):
     from handstudio.engine.surface.loop import surface_for
-    surf = surface_for(model.faces, model.n_vertices)
+    surf = surface_for(model)
     A, F, _, _ = surf.limit_mesh_operator(level)
     mean = np.asarray(A @ model.V[0])
     items, titles = [], []

@@ -62,7 +62,7 @@ from handstudio.engine.formats.table import TABLE, Format, register
 from handstudio.engine.model.hand_model import HandModel, save_model
 from handstudio.engine.model.kinematics import (forward_kinematics, pose_vertices, rest_transforms,
                                                 shape_mesh)
-from handstudio.engine.surface.loop import split_faces, surface_for
+from handstudio.engine.surface.loop import LoopSurface, split_faces, surface_for
 
 __all__ = [
     "DEFAULT_LEVEL", "MAX_LEVEL", "N_INFLUENCES", "GLTF_FROM_ENGINE", "FORMATS",
@@ -105,12 +105,11 @@ class BakedHand:
     joints: np.ndarray
     weights: np.ndarray
     level: int
-    control_faces: np.ndarray = field(default=None, repr=False)
-    n_control: int = 0
+    surface: LoopSurface = field(default=None, repr=False)   # the model's limit surface
 
     @cached_property
     def operator(self):
-        return surface_for(self.control_faces, self.n_control).limit_mesh_operator(self.level)[0]
+        return self.surface.limit_mesh_operator(self.level)[0]
 
 
 def _check_level(level) -> int:
@@ -124,7 +123,7 @@ def _check_level(level) -> int:
 
 
 def _limit_operator(model: HandModel, level: int):
-    surf = surface_for(model.faces, model.n_vertices)
+    surf = surface_for(model)
     A, F, f0, b0 = surf.limit_mesh_operator(_check_level(level))
     return surf, A, F, f0, b0
 
@@ -209,7 +208,7 @@ def _bake(model: HandModel, beta, level: int, out: dict, faces_dtype=np.int64, c
     """
     from handstudio.engine.files.bake_kernels import bake_points_kernel
 
-    surf = surface_for(model.faces, model.n_vertices)
+    surf = surface_for(model)
     level = _check_level(level)
     V1 = np.ascontiguousarray(surf.refine(shape_mesh(model, beta)), dtype=float)
     W1 = np.ascontiguousarray(surf.refine(np.asarray(model.weights, float)), dtype=float)
@@ -261,7 +260,7 @@ def bake_hand(model: HandModel, beta=None, level: int = DEFAULT_LEVEL) -> BakedH
     F = np.asarray(coarse, np.int64) if mid is None else split_faces(coarse, mid)
     return BakedHand(vertices=arr["X"], normals=arr["n"], faces=F,
                      joints=arr["j"], weights=arr["w"], level=int(level),
-                     control_faces=np.asarray(model.faces), n_control=int(model.n_vertices))
+                     surface=surface_for(model))
 
 
 def posed_limit_mesh(model: HandModel, theta, beta=None, level: int = DEFAULT_LEVEL):

@@ -114,7 +114,7 @@ def auto_initialize(model: HandModel, points: np.ndarray, normals: np.ndarray | 
     else:
         X, Nx = points, None if normals is None else np.asarray(normals, float)
     beta = model.default_beta() if beta is None else np.array(beta, float)
-    surf = surface_for(model.faces, model.n_vertices)
+    surf = surface_for(model)
     A, _, f0, b0 = surf.limit_mesh_operator(1)
     if articulation is None:
         rest = shape_mesh(model, model.default_beta())
@@ -274,7 +274,7 @@ def _posed_limit_mesh(model, theta, beta, level=1):
     """(vertices (V, 3), faces (T, 3)) of the posed limit mesh at `level`."""
     from handstudio.engine.model.kinematics import pose_vertices
 
-    surf = surface_for(model.faces, model.n_vertices)
+    surf = surface_for(model)
     A, F, _, _ = surf.limit_mesh_operator(level)
     return np.asarray(A @ pose_vertices(model, theta, beta)), F
 

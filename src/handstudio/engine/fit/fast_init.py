@@ -29,10 +29,8 @@ is engine.fit.auto_init.search_initial_pose ("thorough").
 """
 from __future__ import annotations
 
-import threading
 import time
 from dataclasses import dataclass
-from functools import lru_cache
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -105,19 +103,20 @@ def farthest_points(X: np.ndarray, n: int, start: int = 0) -> np.ndarray:
     return out
 
 
-_STENCIL_LOCK = threading.Lock()
-
-
-@lru_cache(maxsize=8)
-def _stencils(faces: bytes, n_vertices: int, mean: bytes, n: int):
+def _stencils(model: HandModel, n: int):
     """(W, Wu, Wv) sparse (n, M): limit-surface stencils of n samples (and of their two
     u-derivatives) over the control vertices. The samples sit at the level-0 limit vertices
     (nudged into their faces, where the u-derivatives are regular), the first n of a
-    farthest-point ordering of them on the mean mesh `mean` (M, 3)."""
-    F = np.frombuffer(faces, np.int64).reshape(-1, 3)
-    surf = surface_for(F, n_vertices)
+    farthest-point ordering of them on the mean mesh V_1 (M, 3). Built once per model and
+    n (the model's basis cache: frames searched on threads, one builds, the others wait)."""
+    return model.cache.basis.get(("fast_init.stencils", int(n)),
+                                 lambda: _build_stencils(model, int(n)))
+
+
+def _build_stencils(model: HandModel, n: int):
+    surf = surface_for(model)
     A0, _, f0, b0 = surf.limit_mesh_operator(0)
-    rest = np.asarray(A0 @ np.frombuffer(mean, float).reshape(-1, 3))
+    rest = np.asarray(A0 @ np.asarray(model.V[0], float))
     idx = farthest_points(rest, n)
     st = surf.stencils(f0[idx], b0[idx] * (1.0 - 3e-3) + 1e-3, order=1)
     return (surf.stencil_matrix(st, "w"), surf.stencil_matrix(st, "dw", 0),
@@ -139,10 +138,7 @@ class PosedSamples:
         self.model = model
         self.beta = np.array(beta, float)
         V = shape_mesh(model, self.beta)
-        with _STENCIL_LOCK:     # frames searched on threads: one computes, the others wait
-            W, Wu, Wv = _stencils(np.ascontiguousarray(model.faces, np.int64).tobytes(),
-                                  model.n_vertices,
-                                  np.ascontiguousarray(model.V[0], float).tobytes(), int(n))
+        W, Wu, Wv = _stencils(model, n)
         M, B = model.weights.shape
         Vh = np.concatenate([V, np.ones((M, 1))], axis=1)
         AV = (model.weights[:, :, None] * Vh[:, None, :]).reshape(M, B * 4)

@@ -41,7 +41,6 @@ about 10 % and 20 % of that over the loop the IK had of its own).
 """
 from __future__ import annotations
 
-import functools
 import math
 from dataclasses import dataclass
 
@@ -85,10 +84,9 @@ class IKResult:
     dofs: np.ndarray
 
 
-@functools.lru_cache(maxsize=64)
-def _chain_cached(parents_b: bytes, dof_bone_b: bytes, joint: int) -> tuple:
-    parents = np.frombuffer(parents_b, np.int64)
-    dof_bone = np.frombuffer(dof_bone_b, np.int64)
+def _build_chain_dofs(model: HandModel, joint: int) -> tuple:
+    parents = np.asarray(model.parents, np.int64)
+    dof_bone = np.asarray(model.dof_bone, np.int64)
     bones = []
     a = int(parents[joint])
     while a >= 0 and parents[a] >= 0:        # strict ancestors below the root
@@ -110,10 +108,13 @@ def chain_dofs(model: HandModel, joint: int) -> np.ndarray:
     """Indices into theta (ascending) of the DOFs that move joint `joint` within its finger:
     the joint DOFs of its strict ancestors except the root bone's. (n,) int64, maybe empty
     (the wrist, the metacarpal joints)."""
-    j = _check_joint(model, joint)
-    return np.array(_chain_cached(np.ascontiguousarray(model.parents, np.int64).tobytes(),
-                                  np.ascontiguousarray(model.dof_bone, np.int64).tobytes(), j),
-                    np.int64)
+    return np.array(_chain_dofs(model, _check_joint(model, joint)), np.int64)
+
+
+def _chain_dofs(model: HandModel, joint: int) -> tuple:
+    """chain_dofs as a tuple, built once per model and joint (its topology cache)."""
+    return model.cache.topology.get(("ik.chain_dofs", joint),
+                                    lambda: _build_chain_dofs(model, joint))
 
 
 def fingertips(model: HandModel) -> np.ndarray:
@@ -163,12 +164,11 @@ class _Path:
     axis: np.ndarray
 
 
-@functools.lru_cache(maxsize=64)
-def _path_cached(parents_b: bytes, dof_bone_b: bytes, dof_axis_b: bytes, joint: int) -> _Path:
-    parents = np.frombuffer(parents_b, np.int64)
-    dof_bone = np.frombuffer(dof_bone_b, np.int64)
-    dof_axis = np.frombuffer(dof_axis_b, np.int64)
-    chain = set(_chain_cached(parents_b, dof_bone_b, joint))
+def _build_path(model: HandModel, joint: int) -> _Path:
+    parents = np.asarray(model.parents, np.int64)
+    dof_bone = np.asarray(model.dof_bone, np.int64)
+    dof_axis = np.asarray(model.dof_axis, np.int64)
+    chain = set(_chain_dofs(model, joint))
     up = []                                   # the joint and its ancestors, joint first
     a = joint
     while a >= 0:
@@ -187,9 +187,9 @@ def _path_cached(parents_b: bytes, dof_bone_b: bytes, dof_axis_b: bytes, joint: 
 
 
 def _path(model: HandModel, joint: int) -> _Path:
-    return _path_cached(np.ascontiguousarray(model.parents, np.int64).tobytes(),
-                        np.ascontiguousarray(model.dof_bone, np.int64).tobytes(),
-                        np.ascontiguousarray(model.dof_axis, np.int64).tobytes(), joint)
+    """The joint's finger chain, built once per model and joint (its topology cache)."""
+    return model.cache.topology.get(("ik.path", int(joint)),
+                                    lambda: _build_path(model, int(joint)))
 
 
 @njit(cache=True, nogil=True)

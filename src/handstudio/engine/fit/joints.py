@@ -17,14 +17,13 @@ and a synthetic subject's true model name the same point of the hand.
 """
 from __future__ import annotations
 
-from functools import lru_cache
-
 import numpy as np
 
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.model.hand_model import HandModel
 from handstudio.engine.model.joint_layout import FINGERS, JOINT_NAMES, TIPS, joint_bones
 from handstudio.engine.model.kinematics import pose_vertices, posed_joints
+from handstudio.engine.model.template import load_template
 from handstudio.engine.surface.loop import surface_for
 
 TIP_LEVEL = 3
@@ -50,11 +49,12 @@ def _ray_exit(origin, direction, X, F):
     return int(k), (float(u[k]), float(v[k]))
 
 
-def _tip_coordinates(faces: np.ndarray, n_vertices: int, V: np.ndarray, L: np.ndarray,
-                     bones: tuple, parents: np.ndarray) -> tuple:
-    surf = surface_for(faces, n_vertices)
+def _tip_coordinates(model: HandModel) -> tuple:
+    """u_tip of `model` from its own mean shape V_1, L_1 (module docstring)."""
+    surf = surface_for(model)
+    L, bones, parents = model.L[0], model.bone_names, model.parents
     A, Ff, _, _ = surf.limit_mesh_operator(TIP_LEVEL)
-    X = np.asarray(A @ V)
+    X = np.asarray(A @ model.V[0])
     corners = surf.fine_corners(TIP_LEVEL)
     face = np.zeros(len(FINGERS), dtype=np.int64)
     bary = np.zeros((len(FINGERS), 2))
@@ -73,26 +73,22 @@ def _tip_coordinates(faces: np.ndarray, n_vertices: int, V: np.ndarray, L: np.nd
     return face, bary
 
 
-@lru_cache(maxsize=8)
-def _tips_for(faces_key: bytes, n_vertices: int, side: str, fallback_key: int):
-    from handstudio.engine.model.template import load_template
-    t = load_template(side=side)
-    faces = np.frombuffer(faces_key, dtype=np.int64).reshape(-1, 3)
-    if t.n_vertices == n_vertices and np.array_equal(t.faces, faces):
-        return _tip_coordinates(t.faces, t.n_vertices, t.V[0], t.L[0], t.bone_names, t.parents)
+def _template_tips(model: HandModel):
+    """The template's u_tip when `model` has the topology of its side's template, else None."""
+    t = load_template(side=model.side)
+    if t.n_vertices == model.n_vertices and np.array_equal(t.faces, model.faces):
+        return t.cache.basis.get("tip_coordinates", lambda: _tip_coordinates(t))
     return None
 
 
 def tip_coordinates(model: HandModel) -> tuple:
     """(face (5,), bary (5, 2)): the fingertips' surface coordinates u_tip (module
     docstring), thumb to pinky; from the template of the model's side when the model has
-    its topology, else from the model's own mean shape."""
-    faces = np.ascontiguousarray(model.faces, dtype=np.int64)
-    got = _tips_for(faces.tobytes(), model.n_vertices, model.side, 0)
+    its topology, else from the model's own mean shape. Kept in the model's cache."""
+    got = model.cache.topology.get("template_tip_coordinates", lambda: _template_tips(model))
     if got is not None:
         return got
-    return _tip_coordinates(faces, model.n_vertices, model.V[0], model.L[0], model.bone_names,
-                            model.parents)
+    return model.cache.basis.get("tip_coordinates", lambda: _tip_coordinates(model))
 
 
 def _bone_indices(model: HandModel) -> np.ndarray:
@@ -110,7 +106,7 @@ def hand_joints(model: HandModel, theta, beta=None) -> np.ndarray:
     out = np.asarray(G, dtype=np.float64)[bones].copy()
     face, bary = tip_coordinates(model)
     P = pose_vertices(model, theta, beta)
-    out[list(TIPS)] = surface_for(model.faces, model.n_vertices).evaluate(face, bary, P).points
+    out[list(TIPS)] = surface_for(model).evaluate(face, bary, P).points
     return out
 
 

@@ -241,7 +241,7 @@ class Personalizer:
     def __init__(self, model: HandModel, options: FitOptions = FitOptions()):
         self.model = model
         self.opt = options
-        self.surf: LoopSurface = surface_for(model.faces, model.n_vertices)
+        self.surf: LoopSurface = surface_for(model)
         A, Fs, f0, b0 = self.surf.limit_mesh_operator(options.sample_level)
         self._samp_A, self._samp_F = A, Fs
         # U_samp: limit-mesh vertices, nudged 1e-3 into their faces so that none sits

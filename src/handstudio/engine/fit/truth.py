@@ -89,7 +89,7 @@ def score_result(result, level: int = 3, truths=None) -> dict | None:
         truths = load_truths(result.sources, model)
     if not any(t is not None for t in truths):
         return None
-    surf = surface_for(model.faces, model.n_vertices)
+    surf = surface_for(model)
     A, F, _, _ = surf.limit_mesh_operator(level)
     per = []
     for f, tr in enumerate(truths):
@@ -106,7 +106,7 @@ def score_result(result, level: int = 3, truths=None) -> dict | None:
         hand = face_t >= 0
         if not hand.any():
             continue
-        pts_t = surface_for(true.faces, true.n_vertices).evaluate(face_t[hand], bary_t[hand], Pt).points
+        pts_t = surface_for(true).evaluate(face_t[hand], bary_t[hand], Pt).points
         d2, _, _ = igl.point_mesh_squared_distance(pts_t, Xf, F)
         ds = np.sqrt(d2) * 1000.0
         dv = np.linalg.norm(Xf - Xt, axis=1) * 1000.0

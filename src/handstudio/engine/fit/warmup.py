@@ -290,7 +290,7 @@ def tiny_frame(model, theta):
     from handstudio.engine.model.kinematics import pose_vertices
     from handstudio.engine.surface.loop import surface_for
 
-    surf = surface_for(model.faces, model.n_vertices)
+    surf = surface_for(model)
     P = pose_vertices(model, theta, model.default_beta())
     faces, barys = surf.sample(P, 200, 0)
     ev = surf.evaluate(faces, barys, P)
@@ -322,7 +322,7 @@ def exercise() -> None:
     theta = warm_pose(model)
     _exercise_depth()
     frame = tiny_frame(model, theta)
-    surf = surface_for(model.faces, model.n_vertices)
+    surf = surface_for(model)
     P = pose_vertices(model, theta, model.default_beta())
     face, bary = surf.sample(P, len(frame.points), 1)
     Mn = np.tile(np.eye(3), (len(frame.points), 1, 1))     # (N, 3, 3) ray metrics

@@ -178,7 +178,7 @@ class Trainer:
         self.opt = options
         self.counts = [list(map(int, c)) for c in counts]
         self.groups = list(groups) if groups is not None else [""] * len(self.counts)
-        self.surf = surface_for(template.faces, template.n_vertices)
+        self.surf = surface_for(template)
         if not isinstance(options.K, (int, np.integer)) or not 1 <= options.K <= MAX_K:
             raise HandStudioError(f"K must be an integer 1..{MAX_K}, got {options.K!r}")
         self.K = int(options.K)

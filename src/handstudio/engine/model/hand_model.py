@@ -21,6 +21,11 @@ Pose vector theta, (D,) float, D = 6 + number of joint DOFs:
                 R~_b = R_{axis_i}(theta_i) R_{axis_j}(theta_j) ... , eq. (4).
     The first six rows of the DOF table describe the global DOFs (dof_bone = -1).
 
+What is derived from a model and costly to build (its Loop limit surface, kinematic
+chain, finger paths, sample stencils) it holds in `HandModel.cache` (a `ModelCache`),
+built on first use by the module that knows how (engine.surface.loop.surface_for,
+engine.model.kinematics, engine.fit.ik, engine.fit.fast_init): no process-wide cache.
+
 The file format (.npz, numeric arrays only, loaded with allow_pickle=False) is versioned by
 `format_version`; strings are stored as fixed-width unicode arrays, metadata as a JSON
 string. See docs/project-format.md, "The model file".
@@ -35,10 +40,36 @@ import numpy as np
 
 from handstudio.engine.core import guard
 from handstudio.engine.core.errors import HandStudioError
+from handstudio.engine.core.memo import Memo
 from handstudio.engine.core.npz import check_kind, open_npz, write_npz_atomic
 
 FORMAT_VERSION = 1
 N_GLOBAL = 6
+
+
+class ModelCache:
+    """What one HandModel derives from itself, built on first use (engine.core.memo.Memo):
+
+    topology : entries that depend only on the control mesh (faces, M), the skeleton's
+               tree (parents), the DOF table's bones and axes and the side: the limit
+               surface, the kinematic chain, the IK's finger paths, the fingertips'
+               surface coordinates. Shared with the copies `HandModel.with_basis` makes
+               (they keep all of these).
+    basis    : entries that depend on the basis (V, L, weights) too; this model's own.
+
+    A model made any other way (dataclasses.replace, a load, a pickle) starts empty."""
+
+    __slots__ = ("topology", "basis")
+
+    def __init__(self, topology: Memo | None = None):
+        self.topology = Memo() if topology is None else topology
+        self.basis = Memo()
+
+    def __reduce__(self):
+        return (ModelCache, ())
+
+    def __repr__(self) -> str:
+        return f"ModelCache(topology={len(self.topology)}, basis={len(self.basis)})"
 
 
 @dataclass(frozen=True, eq=False)
@@ -61,6 +92,8 @@ class HandModel:
     ring_offsets: np.ndarray   # (B + 1,) int64: C_b = ring_index[ring_offsets[b]:ring_offsets[b+1]]
     side: str = "right"
     meta: dict = field(default_factory=dict)
+    cache: ModelCache = field(default_factory=ModelCache, init=False, repr=False,
+                              compare=False)
 
     # ---- derived sizes -------------------------------------------------------------
     @property
@@ -95,10 +128,14 @@ class HandModel:
 
     def with_basis(self, V: np.ndarray, L: np.ndarray, weights: np.ndarray | None = None,
                    meta: dict | None = None) -> "HandModel":
-        """A copy with new Upsilon = (V, L, weights)."""
-        return replace(self, V=np.asarray(V, float), L=np.asarray(L, float),
-                       weights=self.weights if weights is None else np.asarray(weights, float),
-                       meta=dict(self.meta if meta is None else meta))
+        """A copy with new Upsilon = (V, L, weights); it shares this model's topology
+        cache (ModelCache) when it has as many vertices and bones."""
+        new = replace(self, V=np.asarray(V, float), L=np.asarray(L, float),
+                      weights=self.weights if weights is None else np.asarray(weights, float),
+                      meta=dict(self.meta if meta is None else meta))
+        if new.V.shape[1:] == self.V.shape[1:] and new.L.shape[1:] == self.L.shape[1:]:
+            object.__setattr__(new, "cache", ModelCache(self.cache.topology))
+        return new
 
 
 ARRAY_FIELDS = ("faces", "V", "L", "weights", "parents", "Q", "dof_bone", "dof_axis",

@@ -39,7 +39,6 @@ the equivalent array code, kept as references the tests compare against.
 """
 from __future__ import annotations
 
-import functools
 import math
 from dataclasses import dataclass
 
@@ -213,7 +212,7 @@ def rest_transforms(model: HandModel, beta=None) -> tuple[np.ndarray, np.ndarray
 
 
 # ---------------------------------------------------------------------------------------
-# structure of the kinematic chain (cached per topology)
+# structure of the kinematic chain (built once per model: its topology cache)
 # ---------------------------------------------------------------------------------------
 @dataclass(frozen=True, eq=False)
 class _Chain:
@@ -227,11 +226,10 @@ class _Chain:
     ancestor_parent: np.ndarray  # (B,) parents + 1 (index into the extended array, 0 = global)
 
 
-@functools.lru_cache(maxsize=32)
-def _chain_cached(parents_b: bytes, dof_bone_b: bytes, dof_axis_b: bytes) -> _Chain:
-    parents = np.frombuffer(parents_b, np.int64)
-    dof_bone = np.frombuffer(dof_bone_b, np.int64)
-    dof_axis = np.frombuffer(dof_axis_b, np.int64)
+def _build_chain(model: HandModel) -> _Chain:
+    parents = np.ascontiguousarray(model.parents, np.int64)
+    dof_bone = np.ascontiguousarray(model.dof_bone, np.int64)
+    dof_axis = np.ascontiguousarray(model.dof_axis, np.int64)
     B = parents.shape[0]
     depth = np.zeros(B, np.int64)
     for b in range(B):
@@ -267,9 +265,9 @@ def _chain_cached(parents_b: bytes, dof_bone_b: bytes, dof_axis_b: bytes) -> _Ch
 
 
 def _chain(model: HandModel) -> _Chain:
-    return _chain_cached(np.ascontiguousarray(model.parents, np.int64).tobytes(),
-                         np.ascontiguousarray(model.dof_bone, np.int64).tobytes(),
-                         np.ascontiguousarray(model.dof_axis, np.int64).tobytes())
+    """The model's kinematic chain (levels, descendants, DOF slots), built on first use and
+    kept in its topology cache (it depends on parents and the DOF table only)."""
+    return model.cache.topology.get("kinematic_chain", lambda: _build_chain(model))
 
 
 def _theta(model: HandModel, theta) -> np.ndarray:

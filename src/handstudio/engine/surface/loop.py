@@ -14,20 +14,19 @@ derivatives in (v, w); surface points, dS/du, normals and the Jacobian dS/dV are
 and small products of it for any V.
 
 Quick use:
-    surf = surface_for(faces, n_vertices)
+    surf = surface_for(model)                 # the HandModel's own, built once (its cache)
     sp_ = surf.evaluate(face, bary, V)        # .points (Q,3) .dS_du (Q,3,2) .normals (Q,3)
     verts, tris = surf.limit_mesh(V, level=3) # a dense mesh lying on the limit surface
 """
 from __future__ import annotations
 
-import threading
-from dataclasses import dataclass
-from functools import lru_cache
+from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
 
 from handstudio.engine.core.errors import HandStudioError
+from handstudio.engine.core.memo import Memo
 from handstudio.engine.surface.kernels import (evaluate_kernel, evaluate_poly_kernel,
                                                poly_coeffs_kernel, stencil_kernel, walk_kernel)
 from handstudio.engine.surface.patches import (MAX_EXP, MAX_LEVEL, box_spline_coefficients,
@@ -76,6 +75,8 @@ class LoopSurface:
     patch_rot: np.ndarray        # (4T,) corner of the extraordinary vertex (0 if regular)
     ev_tables: np.ndarray        # flat B_k A^j tables of every valence present
     ev_offsets: np.ndarray       # (Nmax + 1,) start of valence N's table in ev_tables
+    memo: Memo = field(default_factory=Memo, init=False, repr=False, compare=False)
+    # (the limit-mesh operators and fine corners of each level, built on first use)
 
     @staticmethod
     def build(faces, n_vertices: int) -> "LoopSurface":
@@ -212,14 +213,18 @@ class LoopSurface:
         return FixedSurface(self, V1, coef)
 
     # ---- dense meshes on the limit surface --------------------------------------------
-    @lru_cache(maxsize=8)
     def limit_mesh_operator(self, level: int = 3):
         """(A (N, M) sparse, faces (F, 3), face0 (N,), bary0 (N, 2)).
 
         The control mesh subdivided `level` times (1-to-4 splits), with every vertex placed
         exactly on the limit surface: verts = A @ V. face0/bary0 are each vertex's surface
         coordinate. Faces are ordered hierarchically: fine face f lies in face f // 4**level.
+        Built once per level (this surface's memo).
         """
+        return self.memo.get(("limit_mesh_operator", int(level)),
+                             lambda: self._build_limit_mesh_operator(int(level)))
+
+    def _build_limit_mesh_operator(self, level: int):
         F, slot = self.limit_mesh_faces(level)
         f0, b0 = self.slot_coordinates(slot, level)
         st = self.stencils(f0, b0, order=1)
@@ -355,11 +360,15 @@ class LoopSurface:
             have += int(accept.sum())
         return np.concatenate(out_f)[:n], np.concatenate(out_b)[:n]
 
-    @lru_cache(maxsize=4)
     def fine_corners(self, level: int) -> np.ndarray:
         """Domain barycentrics (F_level, 3, 2) of the corners of the level-`level` faces
         (limit_mesh's faces): fine face f lies in control face f // 4**level, and its corner
-        c has the surface coordinate u = (f // 4**level, fine_corners(level)[f, c])."""
+        c has the surface coordinate u = (f // 4**level, fine_corners(level)[f, c]).
+        Built once per level (this surface's memo)."""
+        return self.memo.get(("fine_corners", int(level)),
+                             lambda: self._build_fine_corners(int(level)))
+
+    def _build_fine_corners(self, level: int) -> np.ndarray:
         T = len(self.faces)
         corners = np.zeros((T, 3, 2))
         corners[:, 1] = (1.0, 0.0)
@@ -433,15 +442,6 @@ def split_faces(F, mid) -> np.ndarray:
     return out.reshape(-1, 3)
 
 
-_BUILD_LOCK = threading.Lock()
-
-
-@lru_cache(maxsize=8)
-def _surface_cached(key: bytes, n_vertices: int, shape) -> LoopSurface:
-    faces = np.frombuffer(key, dtype=np.int64).reshape(shape)
-    return LoopSurface.build(faces, n_vertices)
-
-
 def vertex_normals(X: np.ndarray, F: np.ndarray) -> np.ndarray:
     """Unit area-weighted vertex normals (V, 3) of a triangle mesh X (V, 3), F (T, 3) (the
     sum of the adjacent faces' cross products, normalised); a vertex whose faces are all
@@ -459,10 +459,15 @@ def vertex_normals(X: np.ndarray, F: np.ndarray) -> np.ndarray:
     return np.divide(N, n, out=np.zeros_like(N), where=n > 0)
 
 
-def surface_for(faces, n_vertices: int) -> LoopSurface:
-    """The (cached) LoopSurface of a control-mesh topology. Thread-safe: threads asking at
-    once for one not built yet wait for one build (lru_cache alone would let each build it,
-    each holding the GIL)."""
-    f = np.ascontiguousarray(np.asarray(faces, dtype=np.int64))
-    with _BUILD_LOCK:
-        return _surface_cached(f.tobytes(), int(n_vertices), f.shape)
+def surface_for(model, n_vertices: int | None = None) -> LoopSurface:
+    """The LoopSurface of a HandModel's control mesh, the model's own: built on first use
+    and kept in its topology cache (engine.model.hand_model.ModelCache; so copies made by
+    with_basis share it). Thread-safe: threads asking at once for one not built yet wait
+    for one build (engine.core.memo.Memo).
+
+    surface_for(faces (T, 3), n_vertices) builds a new one for a bare mesh each time
+    (LoopSurface.build): keep it rather than ask again."""
+    if n_vertices is not None:
+        return LoopSurface.build(faces=model, n_vertices=int(n_vertices))
+    return model.cache.topology.get(
+        "loop_surface", lambda: LoopSurface.build(model.faces, model.n_vertices))
