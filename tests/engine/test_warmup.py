@@ -29,7 +29,8 @@ def test_compile_kernels_once_and_from_threads():
 def test_the_signature_table_is_what_a_fit_compiles_and_the_cache_check_sees_it(tmp_path):
     """In a fresh process with an empty numba cache: kernels_cached() says False; a tiny
     fit's calls (warmup.exercise) compile exactly the kernels and argument types of
-    FIT_SIGNATURES (of the cached kernels of their modules and of engine.fit.energy), and
+    FIT_SIGNATURES (the WARMUP_KERNELS lists of the modules of WARMUP_MODULES; of the
+    cached kernels of those modules and of engine.fit.energy), and
     afterwards kernels_cached() says True."""
     import os
     import subprocess
@@ -42,10 +43,11 @@ from numba.core.registry import CPUDispatcher
 from handstudio.engine.fit import warmup
 print("before", warmup.kernels_cached())
 warmup.exercise()
-table = {(m, k): sorted(warmup.signature_text(warmup.parse_signature(s)) for s in sigs)
-         for m, k, _, sigs in warmup.FIT_SIGNATURES}
+table = {(k.py_func.__module__, k.py_func.__name__):
+         sorted(warmup.signature_text(warmup.parse_signature(s)) for s in sigs)
+         for k, _, sigs in warmup.FIT_SIGNATURES}
 seen = {}
-for m in sorted({m for m, *_ in warmup.FIT_SIGNATURES} | {"handstudio.engine.fit.energy"}):
+for m in sorted({m.__name__ for m in warmup.WARMUP_MODULES} | {"handstudio.engine.fit.energy"}):
     for k, obj in vars(importlib.import_module(m)).items():
         if (isinstance(obj, CPUDispatcher) and obj.__module__ == m and obj.signatures
                 and isinstance(getattr(obj, "_cache", None), FunctionCache)):
@@ -91,10 +93,9 @@ class Listener(ev.Listener):
 if __name__ == "__main__":
     ev.register("numba:compile", Listener())
     warmup.compile_kernels_in_parallel()
-    table = [k for _, k, _, _ in warmup.FIT_SIGNATURES]
+    table = [k.py_func.__name__ for k, _, _ in warmup.FIT_SIGNATURES]
     print("here", len(set(compiled)), len(compiled), len(table), set(compiled) <= set(table))
-    print("loaded", all(len(warmup.dispatcher(m, k).signatures) == len(sigs)
-                        for m, k, _, sigs in warmup.FIT_SIGNATURES))
+    print("loaded", all(len(k.signatures) == len(sigs) for k, _, sigs in warmup.FIT_SIGNATURES))
     print("cached", warmup.kernels_cached())
 """
     script = tmp_path / "two.py"
@@ -116,3 +117,22 @@ def test_signature_text_round_trips():
     sig = parse_signature("ro i8:2C, f8:2C*2, b, f4, i4:1A")
     assert signature_text(sig) == "ro i8:2C, f8:2C, f8:2C, b, f4, i4:1A"
     assert not sig[0].mutable and sig[1].layout == "C" and sig[5].layout == "A"
+
+
+def test_each_kernels_module_lists_its_own_kernels_and_every_call_is_in_the_table():
+    """FIT_SIGNATURES is the modules' WARMUP_KERNELS lists, nothing named by a string: every
+    kernel is a numba dispatcher of the module listing it, each once, after its callees."""
+    from numba.core.registry import CPUDispatcher
+
+    seen = []
+    for mod in warmup.WARMUP_MODULES:
+        for k, calls, sigs in mod.WARMUP_KERNELS:
+            assert isinstance(k, CPUDispatcher) and k.py_func.__module__ == mod.__name__
+            assert sigs and all(isinstance(s, str) for s in sigs)
+            seen.append(k)
+    order = [k for k, _, _ in warmup.FIT_SIGNATURES]
+    assert len(order) == len(set(map(id, order))) == len(seen)
+    assert {id(k) for k in order} == {id(k) for k in seen}
+    for i, (k, calls, _) in enumerate(warmup.FIT_SIGNATURES):
+        for c in calls:
+            assert any(c is x for x in order[:i]), (warmup.kernel_name(k), warmup.kernel_name(c))

@@ -208,3 +208,15 @@ def label_stats_nb(keep, z):
             sz[f] += d
             szz[f] += d * d
     return lab, n, count[:n + 1], sz[:n + 1], szz[:n + 1]
+
+
+# The warm-up's list (the depth pipeline's kernels a fit of depth images calls): (kernel, the kernels it calls,
+# the argument types of every call a fit makes) in the notation of
+# engine.fit.warmup.parse_signature; engine.fit.warmup compiles them by these types.
+WARMUP_KERNELS = (
+    (surface_mask_nb, (), ("f4:2C, f4*4",)),
+    (_root, (), ("i4:1C, i8",)),
+    (label_stats_nb, (_root,), ("b:2C, f4:2C",)),
+    (grid_dijkstra_nb, (), (
+        "i8:2C, i8:1A, i8:1A, f8:2C, f8:1C, i8:1C, f8*4",)),
+)

@@ -492,3 +492,26 @@ def _accumulate(H, g, J, w, r):
             H[a, b] += v
             if b != a:
                 H[b, a] += v
+
+
+# The warm-up's list (the automatic initialisation's kernels): (kernel, the kernels it calls,
+# the argument types of every call a fit makes) in the notation of
+# engine.fit.warmup.parse_signature; engine.fit.warmup compiles them by these types.
+WARMUP_KERNELS = (
+    (_score_one, (), (
+        "f8:2C, f8:1C, f8:2C*4, b, b, f8*7, f8:2C, i8, i8, f8, b, f8, b, f8:2C*2, b:1C, "
+        "f8:1C",)),
+    (_rotvec_matrix, (), ("f8:1C, f8:2C",)),
+    (_solve_spd, (), ("f8:2C, f8:1C, f8:1C",)),
+    (icp_kernel, (_rotvec_matrix, _solve_spd), (
+        "f8:2C, f8:1C, f8:2C*4, b, i8, f8, f8:2C, f8:1C",)),
+    (icp_batch_kernel, (icp_kernel,), (
+        "f8:3C, f8:2C*5, b, i8, f8, f8:3C, f8:2C",)),
+    (icp_system_kernel, (), (
+        "f8:2C*2, b, f8:2C*2, f8:3C, i8:1C, b:1C, f8, f8, b, f8:2C, f8:1C",)),
+    (posed_samples_kernel, (), (
+        "i8:1C*2, f8:2C*3, f8:3C, i8:1C*3, f8:2C*2, f8:3C, f8:1C, b, f8:2C*2, f8:3C",)),
+    (scores_kernel, (_score_one,), (
+        "f8:3C, f8:2C, i8:1C, f8:3C*2, f8:2C*2, b, b, f8*7, f8:2C, i8, i8, f8, b, f8, "
+        "b, f8:1C",)),
+)

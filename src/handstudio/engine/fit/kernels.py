@@ -343,3 +343,31 @@ def schur_point_kernel(Huu, Hux, gu, mu, med_floor, diag_floor, inv, Y, z):
             Y[2 * n + 1, x] = L11 * Hux[n, 1, x]
         z[2 * n] = L00 * gu[n, 0] + L10 * gu[n, 1]
         z[2 * n + 1] = L11 * gu[n, 1]
+
+
+# The warm-up's list (the fit's LM and correspondence kernels): (kernel, the kernels it calls,
+# the argument types of every call a fit makes) in the notation of
+# engine.fit.warmup.parse_signature; engine.fit.warmup compiles them by these types.
+WARMUP_KERNELS = (
+    (terms_kernel, (_point_weights,), (
+        "i8:1C, f8:2C, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, i8, f8:2C, f8:3C, "
+        "ro f8:2C*2, f8:3C, i8, f8*3, b, b, f8:1C*2, f8:2C, f8:3C*2, b, f8:4C",
+        "i8:1C, f8:2C, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, i8, f8:2C, f8:3C, "
+        "ro f8:2C, f8:2C, f8:3C, i8, f8*3, b, b, f8:1C*2, f8:2C, f8:3C*2, b, f8:4C")),
+    (_u_terms, (_point_weights,), (
+        "i8, f8, f8, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, i8, f8:2C, i8, "
+        "ro f8:2C*2, f8:3C, i8, f8*3, b, b, f8:1C, f8:2C, i8:1C, f8:1C, f8:2C*2, f8:1C*12",
+        "i8, f8, f8, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, i8, f8:2C, i8, "
+        "ro f8:2C, f8:2C, f8:3C, i8, f8*3, b, b, f8:1C, f8:2C, i8:1C, f8:1C, f8:2C*2, "
+        "f8:1C*12")),
+    (refine_u_kernel, (_u_terms, walk_kernel), (
+        "ro i8:2C, i8:2C, b, i8:1C, f8:2C, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, "
+        "i8, f8:2C, ro f8:2C*2, f8:3C, i8, f8*3, b, i8, f8, f8:1C",
+        "ro i8:2C, i8:2C, b, i8:1C, f8:2C, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, "
+        "i8, f8:2C, ro f8:2C, f8:2C, f8:3C, i8, f8*3, b, i8, f8, f8:1C")),
+    (linearize_kernel, (), (
+        "i8:1C, f8:2C, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, i8, f8:2C, f8:3C, "
+        "ro f8:2C*2, f8:3C, i8, f8*3, b, f8:1C*2, f8:2C, f8:3C*2, f8:2C, f8:3C, f8:2C",)),
+    (schur_point_kernel, (), (
+        "f8:2C, f8:3C, f8:2C, f8*3, f8:2C*2, f8:1C",)),
+)

@@ -15,86 +15,51 @@ the window a status message).
 """
 from __future__ import annotations
 
-import importlib
 import time
 
 import numpy as np
 
 from handstudio.engine.core.warmup import once
+from handstudio.engine.data import depth_kernels
+from handstudio.engine.fit import init_kernels
+from handstudio.engine.fit import kernels as fit_kernels
+from handstudio.engine.model import kinematics
+from handstudio.engine.surface import kernels as surface_kernels
 
-# The compiled kernels a fit of depth frames calls (depth pipeline, automatic
-# initialisation, LM), each with the argument types of its calls, in the order
-# compile_kernels compiles them: a kernel after the kernels it calls (`calls`), the costly
-# and the much-called ones first (what two processes share best), the depth pipeline's
-# last (a command reading depth images compiles them itself meanwhile: Compilation). A
-# type is "f8", "f4", "i8", "i4", "b" (float64, float32, int64, int32, bool), an array
-# "f8:2C" (dtype, ndim, layout), "ro f8:2C" a read-only one, "T*n" n of them in a row.
-# (module, kernel, calls, signatures)
-FIT_SIGNATURES = (
-    ("handstudio.engine.surface.kernels", "_point_weights", (), (
-        "i8, f8, f8, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, i8, i8, i8:1C, f8:1C, "
-        "f8:2C*2, f8:1C*12",)),
-    ("handstudio.engine.model.kinematics", "_fk_kernel", (), (
-        "f8:3C, f8:2C, i8:1C, f8:1C, i8:1C*4, f8:2C, f8:1C, f8:3C*4, f8:2C*2",)),
-    ("handstudio.engine.model.kinematics", "_dtheta_kernel", (), (
-        "f8:2C, f8:2C, f8:3C, i8:1C*3, f8:2C*2, f8:3C, f8:1C, f8:2C, f8:1C, f8:3C",)),
-    ("handstudio.engine.surface.kernels", "walk_kernel", (), (
-        "ro i8:2C, i8:2C, i8:1C, f8:2C*2, i8",)),
-    ("handstudio.engine.fit.init_kernels", "_score_one", (), (
-        "f8:2C, f8:1C, f8:2C*4, b, b, f8*7, f8:2C, i8, i8, f8, b, f8, b, f8:2C*2, b:1C, "
-        "f8:1C",)),
-    ("handstudio.engine.fit.init_kernels", "_rotvec_matrix", (), ("f8:1C, f8:2C",)),
-    ("handstudio.engine.fit.init_kernels", "_solve_spd", (), ("f8:2C, f8:1C, f8:1C",)),
-    ("handstudio.engine.fit.kernels", "terms_kernel", ("_point_weights",), (
-        "i8:1C, f8:2C, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, i8, f8:2C, f8:3C, "
-        "ro f8:2C*2, f8:3C, i8, f8*3, b, b, f8:1C*2, f8:2C, f8:3C*2, b, f8:4C",
-        "i8:1C, f8:2C, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, i8, f8:2C, f8:3C, "
-        "ro f8:2C, f8:2C, f8:3C, i8, f8*3, b, b, f8:1C*2, f8:2C, f8:3C*2, b, f8:4C")),
-    ("handstudio.engine.fit.kernels", "_u_terms", ("_point_weights",), (
-        "i8, f8, f8, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, i8, f8:2C, i8, "
-        "ro f8:2C*2, f8:3C, i8, f8*3, b, b, f8:1C, f8:2C, i8:1C, f8:1C, f8:2C*2, f8:1C*12",
-        "i8, f8, f8, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, i8, f8:2C, i8, "
-        "ro f8:2C, f8:2C, f8:3C, i8, f8*3, b, b, f8:1C, f8:2C, i8:1C, f8:1C, f8:2C*2, "
-        "f8:1C*12")),
-    ("handstudio.engine.fit.kernels", "refine_u_kernel", ("_u_terms", "walk_kernel"), (
-        "ro i8:2C, i8:2C, b, i8:1C, f8:2C, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, "
-        "i8, f8:2C, ro f8:2C*2, f8:3C, i8, f8*3, b, i8, f8, f8:1C",
-        "ro i8:2C, i8:2C, b, i8:1C, f8:2C, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, "
-        "i8, f8:2C, ro f8:2C, f8:2C, f8:3C, i8, f8*3, b, i8, f8, f8:1C")),
-    ("handstudio.engine.fit.init_kernels", "icp_kernel", ("_rotvec_matrix", "_solve_spd"), (
-        "f8:2C, f8:1C, f8:2C*4, b, i8, f8, f8:2C, f8:1C",)),
-    ("handstudio.engine.fit.init_kernels", "icp_batch_kernel", ("icp_kernel",), (
-        "f8:3C, f8:2C*5, b, i8, f8, f8:3C, f8:2C",)),
-    ("handstudio.engine.fit.kernels", "linearize_kernel", (), (
-        "i8:1C, f8:2C, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, i8, f8:2C, f8:3C, "
-        "ro f8:2C*2, f8:3C, i8, f8*3, b, f8:1C*2, f8:2C, f8:3C*2, f8:2C, f8:3C, f8:2C",)),
-    ("handstudio.engine.fit.init_kernels", "icp_system_kernel", (), (
-        "f8:2C*2, b, f8:2C*2, f8:3C, i8:1C, b:1C, f8, f8, b, f8:2C, f8:1C",)),
-    ("handstudio.engine.fit.init_kernels", "posed_samples_kernel", (), (
-        "i8:1C*2, f8:2C*3, f8:3C, i8:1C*3, f8:2C*2, f8:3C, f8:1C, b, f8:2C*2, f8:3C",)),
-    ("handstudio.engine.surface.kernels", "evaluate_kernel", ("_point_weights",), (
-        "i8:1C, f8:2C, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, i8, f8:2C*2, f8:3C, "
-        "f8:2C",)),
-    ("handstudio.engine.surface.kernels", "stencil_kernel", ("_point_weights",), (
-        "i8:1C, f8:2C, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, i8, i8, i8:2C, f8:2C, "
-        "f8:3C*2",)),
-    ("handstudio.engine.fit.kernels", "schur_point_kernel", (), (
-        "f8:2C, f8:3C, f8:2C, f8*3, f8:2C*2, f8:1C",)),
-    ("handstudio.engine.fit.init_kernels", "scores_kernel", ("_score_one",), (
-        "f8:3C, f8:2C, i8:1C, f8:3C*2, f8:2C*2, b, b, f8*7, f8:2C, i8, i8, f8, b, f8, "
-        "b, f8:1C",)),
-    ("handstudio.engine.data.depth_kernels", "surface_mask_nb", (), ("f4:2C, f4*4",)),
-    ("handstudio.engine.data.depth_kernels", "_root", (), ("i4:1C, i8",)),
-    ("handstudio.engine.data.depth_kernels", "label_stats_nb", ("_root",), ("b:2C, f4:2C",)),
-    ("handstudio.engine.data.depth_kernels", "grid_dijkstra_nb", (), (
-        "i8:2C, i8:1A, i8:1A, f8:2C, f8:1C, i8:1C, f8*4",)),
-)
-# module -> its kernels of FIT_SIGNATURES
-FIT_KERNELS = {}
-for _m, _k, _c, _s in FIT_SIGNATURES:
-    FIT_KERNELS.setdefault(_m, ())
-    FIT_KERNELS[_m] += (_k,)
-del _m, _k, _c, _s
+# The compiled kernels a fit calls (depth pipeline, automatic initialisation, LM): each
+# kernels module lists its own, with the argument types of its calls, in WARMUP_KERNELS
+# ((kernel, calls, signatures)). compile_kernels takes the modules in WARMUP_MODULES'
+# order, each module's kernels in its list's order, a kernel after the kernels it calls
+# (`calls`): the limit surface's and the posing's much-called kernels first, the depth
+# pipeline's last (a command reading depth images compiles them itself meanwhile:
+# Compilation). A type is "f8", "f4", "i8", "i4", "b" (float64, float32, int64, int32,
+# bool), an array "f8:2C" (dtype, ndim, layout), "ro f8:2C" a read-only one, "T*n" n of
+# them in a row.
+WARMUP_MODULES = (surface_kernels, kinematics, fit_kernels, init_kernels, depth_kernels)
+
+
+def _in_call_order(rows) -> tuple:
+    """rows [(kernel, calls, signatures)] with every kernel moved after those it calls."""
+    out, placed, todo = [], set(), list(rows)
+    while todo:
+        for i, (k, calls, _) in enumerate(todo):
+            if all(c in placed or not any(c is r[0] for r in rows) for c in calls):
+                out.append(todo.pop(i))
+                placed.add(k)
+                break
+        else:
+            raise RuntimeError("engine.fit.warmup: the kernels' calls form a circle")
+    return tuple(out)
+
+
+# (kernel, calls, signatures) of every module of WARMUP_MODULES, in compile order
+FIT_SIGNATURES = _in_call_order([row for mod in WARMUP_MODULES for row in mod.WARMUP_KERNELS])
+
+
+def kernel_name(kernel) -> str:
+    """"module.name" of a kernel of FIT_SIGNATURES (for messages and tests)."""
+    return f"{kernel.py_func.__module__}.{kernel.py_func.__name__}"
+
 
 _DTYPES = {"f8": "float64", "f4": "float32", "i8": "int64", "i4": "int32", "b": "bool"}
 
@@ -136,23 +101,13 @@ def signature_text(types_: tuple) -> str:
     return ", ".join(out)
 
 
-def dispatcher(module: str, kernel: str):
-    """The numba dispatcher `kernel` of `module`."""
-    return getattr(importlib.import_module(module), kernel)
-
-
-def _dispatchers():
-    """The numba dispatchers of FIT_SIGNATURES."""
-    return [dispatcher(m, k) for m, k, _, _ in FIT_SIGNATURES]
-
-
 def kernels_cached() -> bool | None:
     """True when numba's on-disk cache holds a compiled version of every kernel of
     FIT_SIGNATURES for their current source (the first fit then loads them in about a
     second), False when one is missing (a fresh install: the first fit compiles them), None
     when it cannot tell (numba's cache layout is its own; this reads its index files)."""
     try:
-        found = _dispatchers()
+        found = [k for k, _, _ in FIT_SIGNATURES]
         if not found:
             return None
         return all(bool(d._cache._cache_file._load_index()) for d in found)
@@ -163,11 +118,10 @@ def kernels_cached() -> bool | None:
 def compile_one(i: int) -> float:
     """Compile (or load from numba's disk cache) FIT_SIGNATURES[i] in this process, every
     signature of it; returns the seconds it took."""
-    module, kernel, _, sigs = FIT_SIGNATURES[i]
-    d = dispatcher(module, kernel)
+    kernel, _, sigs = FIT_SIGNATURES[i]
     t = time.perf_counter()
     for text in sigs:
-        d.compile(parse_signature(text))
+        kernel.compile(parse_signature(text))
     return time.perf_counter() - t
 
 
@@ -186,12 +140,13 @@ def _next_task(board, force: bool) -> int | None:
     """Take the first kernel still to do whose callees are done (force: the first to do, or
     one another process took and never finished) -> its index, or None when none is ready;
     -1 when every kernel is done."""
-    index = {k: i for i, (_, k, _, _) in enumerate(FIT_SIGNATURES)}
+    index = {id(k): i for i, (k, _, _) in enumerate(FIT_SIGNATURES)}
     with board.get_lock():
         if all(s == DONE for s in board[:len(FIT_SIGNATURES)]):
             return -1
-        for i, (_, _, calls, _) in enumerate(FIT_SIGNATURES):
-            if board[i] == TODO and all(board[index[c]] == DONE for c in calls):
+        for i, (_, calls, _) in enumerate(FIT_SIGNATURES):
+            if board[i] == TODO and all(board[index[id(c)]] == DONE for c in calls
+                                        if id(c) in index):
                 board[i] = TAKEN
                 return i
         if force:

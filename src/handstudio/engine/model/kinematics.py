@@ -762,3 +762,14 @@ def _fk_kernel(Q, Ls, parents, theta, dof_axis, joint_dofs, bone_ptr, bone_pos, 
                 A[b, i, k] = nik
                 tr -= nik * Ls[b, k]
             A[b, i, 3] = tr
+
+
+# The warm-up's list (the forward kinematics' kernels a fit calls): (kernel, the kernels it calls,
+# the argument types of every call a fit makes) in the notation of
+# engine.fit.warmup.parse_signature; engine.fit.warmup compiles them by these types.
+WARMUP_KERNELS = (
+    (_fk_kernel, (), (
+        "f8:3C, f8:2C, i8:1C, f8:1C, i8:1C*4, f8:2C, f8:1C, f8:3C*4, f8:2C*2",)),
+    (_dtheta_kernel, (), (
+        "f8:2C, f8:2C, f8:3C, i8:1C*3, f8:2C*2, f8:3C, f8:1C, f8:2C, f8:1C, f8:3C",)),
+)

@@ -352,3 +352,21 @@ def walk_kernel(faces, face_adj, face, lam, dl, max_crossings):
             s += lam[q, k]
         for k in range(3):
             lam[q, k] /= s
+
+
+# The warm-up's list (the limit surface's kernels a fit calls): (kernel, the kernels it calls,
+# the argument types of every call a fit makes) in the notation of
+# engine.fit.warmup.parse_signature; engine.fit.warmup compiles them by these types.
+WARMUP_KERNELS = (
+    (_point_weights, (), (
+        "i8, f8, f8, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, i8, i8, i8:1C, f8:1C, "
+        "f8:2C*2, f8:1C*12",)),
+    (walk_kernel, (), (
+        "ro i8:2C, i8:2C, i8:1C, f8:2C*2, i8",)),
+    (evaluate_kernel, (_point_weights,), (
+        "i8:1C, f8:2C, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, i8, f8:2C*2, f8:3C, "
+        "f8:2C",)),
+    (stencil_kernel, (_point_weights,), (
+        "i8:1C, f8:2C, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, i8, i8, i8:2C, f8:2C, "
+        "f8:3C*2",)),
+)
