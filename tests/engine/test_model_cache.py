@@ -31,6 +31,7 @@ def model(tmp_path):
 def test_the_surface_is_built_once_per_model_and_shared_by_basis_copies(model, tmp_path):
     surf = surface_for(model)
     assert isinstance(surf, LoopSurface) and surface_for(model) is surf
+    assert not surf.faces.flags.writeable and not np.shares_memory(surf.faces, model.faces)
     copy_ = model.with_basis(model.V * 1.1, model.L * 1.1)
     assert surface_for(copy_) is surf                       # same faces: the same surface
     mirrored = mirror_model(model)                          # faces reversed: its own

@@ -20,9 +20,14 @@ most as many workers as this process may use cores (`local_workers`).
 """
 from __future__ import annotations
 
+import logging
+import os
+import signal
+import threading
+import uuid
+
 from handstudio.engine.core.cancel import Cancelled, PolledToken, is_cancelled
 from handstudio.engine.core.errors import HandStudioError
-
 
 ENVIRON = "distributed.nanny.pre-spawn-environ"
 # a worker samples its threads' stacks every 10 ms for the dashboard's profile (none is
@@ -45,7 +50,6 @@ def worker_environ() -> dict:
 
 def usable_cores() -> int:
     """The cores this process may run on (its CPU affinity, else os.cpu_count())."""
-    import os
     try:
         return max(1, len(os.sched_getaffinity(0)))
     except (AttributeError, OSError):
@@ -75,7 +79,6 @@ def hold(client, value, name: str = "input"):
     a task returning it (pure=False, a key of its own), so the scheduler runs it again on
     another worker when needed, which `client.scatter` cannot (module docstring). The
     value travels in the task, so the scheduler keeps a copy as long as the future lives."""
-    import uuid
     return client.submit(_value, value, key=f"{name}-{uuid.uuid4().hex}", pure=False)
 
 
@@ -86,14 +89,11 @@ class sigint_ignored:
         self.active, self.old = active, None
 
     def __enter__(self):
-        import signal
-        import threading
         if self.active and threading.current_thread() is threading.main_thread():
             self.old = signal.signal(signal.SIGINT, signal.SIG_IGN)
         return self
 
     def __exit__(self, *exc):
-        import signal
         if self.old is not None:
             signal.signal(signal.SIGINT, self.old)
 
@@ -158,7 +158,6 @@ class Cluster:
 
     def __exit__(self, *exc):
         if self.owned:
-            import logging
             # a worker process on a busy machine can take longer than the nanny's 4 s to
             # exit once told to; the nanny then kills it, which is what closing asks for,
             # and warns on stderr: not worth a user's attention here

@@ -8,11 +8,12 @@ topology's sort keys, then the vertex arrays) calls `release_free_memory()` in b
 """
 from __future__ import annotations
 
+import ctypes
+
 
 def release_free_memory() -> bool:
     """glibc's malloc_trim(0): free heap pages go back to the system. Returns whether it
     ran (False where there is no glibc, e.g. macOS, Windows, musl)."""
-    import ctypes
 
     try:
         ctypes.CDLL(None).malloc_trim(0)

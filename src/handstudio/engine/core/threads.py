@@ -24,6 +24,9 @@ settings unless they call it.
 from __future__ import annotations
 
 import os
+import sys
+
+from threadpoolctl import threadpool_limits
 
 BLAS_THREADS = 1       # BLAS / OpenMP threads per HandStudio process (module docstring)
 THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
@@ -34,13 +37,10 @@ def limit_blas_threads() -> None:
     starts from now on: THREAD_VARS in os.environ (a BLAS reads them when it is loaded:
     numpy's and scipy's, here if they are not loaded yet, and in every spawned child),
     and, when numpy is already loaded, its pools set by threadpoolctl."""
-    import sys
 
     for var in THREAD_VARS:
         os.environ[var] = str(BLAS_THREADS)
     if "numpy" in sys.modules or "scipy" in sys.modules:
-        from threadpoolctl import threadpool_limits
-
         threadpool_limits(limits=BLAS_THREADS)
 
 
@@ -48,6 +48,5 @@ def one_blas_thread():
     """A context in which BLAS (OpenBLAS, MKL) runs on BLAS_THREADS thread(s)
     (threadpoolctl; process-wide while it lasts), for code that may run in a process
     limit_blas_threads has not set (the tracker called from a user's script)."""
-    from threadpoolctl import threadpool_limits
 
     return threadpool_limits(limits=BLAS_THREADS, user_api="blas")

@@ -43,6 +43,9 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy import ndimage
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import dijkstra
+from scipy.spatial import cKDTree
 
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data.camera import Camera
@@ -274,7 +277,6 @@ def merge_near_components(labels: np.ndarray, n: int, z: np.ndarray, camera: Cam
     components' (count, sum z, sum z^2) if known. Returns (labels (H, W) renumbered 1..n'
     in raster order of first pixel, n', (count, sum z, sum z^2) per label 0..n'; the inputs
     themselves when nothing joins)."""
-    from scipy.spatial import cKDTree
 
     lab = labels.ravel()
     zf = z.ravel().astype(np.float64)
@@ -537,8 +539,6 @@ def _dilate3(m: np.ndarray) -> np.ndarray:
 
 def _scipy_geodesic(node_id, vv, uu, pts, zs, o, s):
     """The reference geodesic: the same node graph as grid_dijkstra_nb, solved by scipy."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import dijkstra
 
     hs, ws = node_id.shape
     n_nodes = pts.shape[0]

@@ -35,6 +35,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
 
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data.camera import Camera
@@ -99,8 +101,6 @@ def _local(theta: np.ndarray) -> np.ndarray:
 
 
 def _global(theta: np.ndarray) -> tuple:
-    from scipy.spatial.transform import Rotation
-
     return Rotation.from_rotvec(theta[0:3]).as_matrix(), np.array(theta[3:6], float)
 
 
@@ -140,7 +140,6 @@ def settle(model: HandModel, theta, free, targets=None, cylinders=(), stay: floa
     (theta_local, J, centres, radii) -> residuals (n,) (m) met as well as possible and each
     DOF kept near its start (module docstring). The global DOFs are held; computed with the
     global pose at zero (cylinders in that frame). Returns the new theta."""
-    from scipy.optimize import least_squares
 
     sph = collision_spheres(model)
     beta = model.default_beta()

@@ -30,7 +30,9 @@ periodic source live for one period and from memory after that.
 """
 from __future__ import annotations
 
+import multiprocessing as mp
 import queue
+import signal
 import threading
 import time
 from dataclasses import dataclass, field
@@ -641,7 +643,6 @@ def source_child_main(spec: SourceSpec, options, data, control, send_depth: bool
     ("error", message) or `control` says ("stop",); ("options", DepthOptions) replaces the
     depth options. The first message is ("ready", camera dict or None, name) or ("error",
     message). Ctrl-C is ignored here (the parent decides); SIGTERM ends the child."""
-    import signal
 
     def on_term(_signum, _frame):
         raise SystemExit(143)
@@ -752,8 +753,6 @@ class ProcessSource(ThreadedSource):
                 pass
 
     def _open(self):
-        import multiprocessing as mp
-
         ctx = mp.get_context("spawn")
         data_r, data_w = ctx.Pipe(duplex=False)
         ctl_r, ctl_w = ctx.Pipe(duplex=False)

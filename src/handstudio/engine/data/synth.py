@@ -80,14 +80,21 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
 
+from handstudio.engine.core import guard
+from handstudio.engine.core.atomic_file import atomic_write_bytes
 from handstudio.engine.core.cancel import is_cancelled
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.core.npz import write_npz_atomic
 from handstudio.engine.data.camera import Camera, camera_preset
 from handstudio.engine.data.rasterize import zbuffer
+from handstudio.engine.formats.clouds import save_points
+from handstudio.engine.formats.depth_image import save_depth_image
+from handstudio.engine.formats.recording import write_recording_meta, write_subject_meta
 from handstudio.engine.model.hand_model import N_GLOBAL, HandModel, save_model
 from handstudio.engine.model.kinematics import blend_transforms, pose_vertices
+from handstudio.engine.model.template import load_template
 from handstudio.engine.surface.loop import surface_for
 
 __all__ = [
@@ -315,7 +322,6 @@ def _rot_z(a):
 
 
 def _rotvec(R: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
     return Rotation.from_matrix(R).as_rotvec()
 
 
@@ -574,7 +580,6 @@ write_npz_deterministic = write_npz_atomic
 
 
 def _write_json(path, obj) -> None:
-    from handstudio.engine.core.atomic_file import atomic_write_bytes
     atomic_write_bytes(Path(path), (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
 
 
@@ -664,10 +669,6 @@ def generate_dataset(out, n_subjects: int, n_frames: int, kind: str = "3d", nois
     stops between frames (the folder then holds the finished subjects, and the summary says
     "cancelled": true). Returns the summary dict that is also written to out/synth.json.
     """
-    from handstudio.engine.formats.clouds import save_points
-    from handstudio.engine.formats.depth_image import save_depth_image
-    from handstudio.engine.formats.recording import write_recording_meta, write_subject_meta
-    from handstudio.engine.model.template import load_template
 
     if kind not in ("3d", "2.5d"):
         raise HandStudioError(f"synthetic kind must be '3d' or '2.5d', got {kind!r}")
@@ -786,7 +787,6 @@ def parse_gestures(gestures) -> tuple | None:
 def load_truth_frame(path) -> dict:
     """Read one ground-truth frame file (truth/NNNNNN.npz) -> dict of arrays."""
     path = Path(path)
-    from handstudio.engine.core import guard
 
     return guard.load_npz(path, guard.TRUTH_LIMITS, "ground-truth file")
 
@@ -802,7 +802,6 @@ def _smoothstep(x: float) -> float:
 def interpolate_pose(theta_a: np.ndarray, theta_b: np.ndarray, t: float) -> np.ndarray:
     """Pose between two poses at t in [0, 1]: joint angles and translation linearly, the
     global rotation along the shortest arc (slerp). -> (D,)"""
-    from scipy.spatial.transform import Rotation, Slerp
     out = (1.0 - t) * theta_a + t * theta_b
     rots = Rotation.from_rotvec(np.stack([theta_a[:3], theta_b[:3]]))
     out[:3] = Slerp([0.0, 1.0], rots)([t]).as_rotvec()[0]
@@ -850,7 +849,6 @@ class SyntheticLiveSource(_ThreadedSource):
         self.frame_rate, self.noise_mm = float(frame_rate), float(noise_mm)
         self.key_seconds, self.n_frames, self.seed = float(key_seconds), n_frames, int(seed)
         if template is None:
-            from handstudio.engine.model.template import load_template
             template = load_template("right")
         self.params = params or sample_shape(group, _subject_rng(seed, 0))
         self.model = subject_model(template, self.params, "live")

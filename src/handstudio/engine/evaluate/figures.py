@@ -13,8 +13,12 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 
+from handstudio.engine.core.atomic_file import atomic_write
 from handstudio.engine.core.errors import HandStudioError
+from handstudio.engine.surface.topology import subdivide
 
 DPI = 110
 # paper's reading: ours vs baseline; groups of subjects in Fig. 6 (men blue as in the paper)
@@ -34,8 +38,6 @@ def _figure(width: float, height: float):
 
 
 def _save(fig, out) -> Path:
-    from handstudio.engine.core.atomic_file import atomic_write
-
     out = Path(out)
     atomic_write(out, lambda fh: fig.savefig(fh, format="png", dpi=DPI), make_parents=True)
     return out
@@ -296,8 +298,6 @@ def plot_beta_scatter(betas, groups, out, axes=None, title: str | None = None) -
 
 def _pieces(faces: np.ndarray, sel: np.ndarray) -> int:
     """Number of connected pieces of the mesh restricted to the selected vertices."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
     idx = np.flatnonzero(sel)
     if idx.size == 0:
         return 0
@@ -449,7 +449,6 @@ def offset_items(model, ks=(1, 2), levels: int = 1) -> tuple:
     mapped by the subdivision matrix) so the picture looks like the smooth surface.
     Returns (items, titles) for `plot_offset_components`.
     """
-    from handstudio.engine.surface.topology import subdivide
     ks = [int(k) for k in ks]
     if not ks or min(ks) < 1 or max(ks) >= model.K:
         raise HandStudioError(f"offset_items: components {ks} are not offsets of a K = "

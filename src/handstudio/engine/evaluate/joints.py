@@ -24,6 +24,7 @@ within X mm for X = 0, 1, ..., 80 (the curve hand-tracking papers report, e.g. T
 from __future__ import annotations
 
 import hashlib
+import json
 import time
 import uuid
 from dataclasses import asdict, dataclass, replace
@@ -31,7 +32,23 @@ from pathlib import Path
 
 import numpy as np
 
+from handstudio.engine.core.cluster import Cluster, event_token
 from handstudio.engine.core.errors import HandStudioError
+from handstudio.engine.core.folder_lock import folder_lock
+from handstudio.engine.core.npz import write_npz_atomic
+from handstudio.engine.data.depth import DepthOptions
+from handstudio.engine.evaluate.figures import plot_joint_errors
+from handstudio.engine.evaluate.protocol import (
+    UNITS,
+    check_report_folder,
+    frames_from_wire,
+    frames_to_wire,
+)
+from handstudio.engine.evaluate.units import Data, Unit, UnitStore, run_units
+from handstudio.engine.fit.joints import joints_of_frames
+from handstudio.engine.fit.schedules import fit_schedule
+from handstudio.engine.fit.subject import default_options, fit_subject
+from handstudio.engine.model.hand_model import model_arrays
 from handstudio.engine.model.joint_layout import FINGERS, JOINT_NAMES, N_JOINTS
 
 THRESHOLDS_MM = np.arange(0, 81, 1.0)
@@ -75,11 +92,6 @@ class JointEvaluation:
 def task_fit_joints(model, wire, schedule_name: str, shape: str, event=None) -> dict:
     """Fit one chunk of frames (a wire of engine.evaluate.protocol) and return the fitted
     joints (F, 21, 3) m, beta, the fit's rmse/mae (mm) and seconds."""
-    from handstudio.engine.core.cluster import event_token
-    from handstudio.engine.evaluate.protocol import frames_from_wire
-    from handstudio.engine.fit.joints import joints_of_frames
-    from handstudio.engine.fit.schedules import fit_schedule
-    from handstudio.engine.fit.subject import default_options, fit_subject
 
     t0 = time.perf_counter()
     frames = frames_from_wire(wire)
@@ -150,10 +162,6 @@ def evaluate_joints(seqs, model, options: JointEvalOptions = JointEvalOptions(),
     over, local workers capped by the cores). A lost worker is survived: each chunk's
     frames go to the cluster with engine.core.cluster.hold, and Dask fits the lost chunks
     again, with the same results."""
-    from handstudio.engine.data.depth import DepthOptions
-    from handstudio.engine.evaluate.protocol import frames_to_wire
-    from handstudio.engine.evaluate.units import Data, Unit
-    from handstudio.engine.fit.schedules import fit_schedule
 
     t_start = time.perf_counter()
     seqs = list(seqs)
@@ -221,11 +229,6 @@ def evaluate_joints(seqs, model, options: JointEvalOptions = JointEvalOptions(),
 
 
 def _fingerprint(model, settings) -> str:
-    import hashlib
-    import json
-
-    from handstudio.engine.model.hand_model import model_arrays
-
     h = hashlib.sha256()
     for k, v in sorted(model_arrays(model).items()):
         h.update(k.encode())
@@ -244,9 +247,6 @@ def _check_chunk(key, value) -> None:
 
 
 def _store(out, model, settings):
-    from handstudio.engine.evaluate.protocol import UNITS, check_report_folder
-    from handstudio.engine.evaluate.units import UnitStore
-
     check_report_folder(out, KIND, names=[FIGURE, ARRAYS])
     return UnitStore(Path(out) / UNITS, _fingerprint(model, settings), "the joint evaluation",
                      _check_chunk, settings)
@@ -256,13 +256,10 @@ def _run_chunks(units, store, scheduler, options, progress, cancel, event_name, 
                 notice, out):
     """The chunks' results (engine.evaluate.units.run_units), out locked when given; no
     cluster at all when the store holds every chunk."""
-    from handstudio.engine.core.cluster import Cluster
-    from handstudio.engine.evaluate.units import run_units
 
     if store is None:
         return _on_cluster(units, None, scheduler, options, progress, cancel, event_name,
                            t_start, notice)
-    from handstudio.engine.core.folder_lock import folder_lock
 
     with folder_lock(out, "handstudio eval-joints") as lock:
         if lock.note and notice is not None:
@@ -278,9 +275,6 @@ def _run_chunks(units, store, scheduler, options, progress, cancel, event_name, 
 
 def _on_cluster(units, store, scheduler, options, progress, cancel, event_name, t_start,
                 notice):
-    from handstudio.engine.core.cluster import Cluster
-    from handstudio.engine.evaluate.units import run_units
-
     cluster = Cluster(scheduler, options.n_workers, options.processes, "the joint evaluation")
     if cluster.note and notice is not None:
         notice(cluster.note)
@@ -297,8 +291,6 @@ def save_joint_evaluation(ev: JointEvaluation, out) -> dict:
     joint_errors.png. Returns {"report", "figure", "arrays"} paths. A folder holding files
     of these names that are not an earlier joint report's is refused
     (engine.evaluate.protocol.check_report_folder)."""
-    from handstudio.engine.core.folder_lock import folder_lock
-    from handstudio.engine.evaluate.protocol import check_report_folder
 
     check_report_folder(out, KIND, names=[FIGURE, ARRAYS])
     with folder_lock(out, "handstudio eval-joints"):
@@ -306,11 +298,6 @@ def save_joint_evaluation(ev: JointEvaluation, out) -> dict:
 
 
 def _save(ev: JointEvaluation, out: Path) -> dict:
-    import json
-
-    from handstudio.engine.core.npz import write_npz_atomic
-    from handstudio.engine.evaluate.figures import plot_joint_errors
-
     out.mkdir(parents=True, exist_ok=True)
     rep = ev.report
     title = (f"{rep['format'].upper()} {rep['dataset'] or ''}: {rep['frames']} frames, mean joint "

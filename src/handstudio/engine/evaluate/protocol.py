@@ -65,6 +65,8 @@ raises engine.fit.personalize.Cancelled after stopping the cluster's work.
 """
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 import time
 import uuid
@@ -73,8 +75,33 @@ from pathlib import Path
 
 import numpy as np
 
+from handstudio.engine.core.atomic_file import atomic_write_bytes
+from handstudio.engine.core.cancel import Cancelled, is_cancelled
 from handstudio.engine.core.cluster import Cluster, as_finished, event_token, task_error
 from handstudio.engine.core.errors import HandStudioError
+from handstudio.engine.core.folder_lock import folder_lock
+from handstudio.engine.core.npz import write_npz_atomic
+from handstudio.engine.data.depth import DepthOptions
+from handstudio.engine.data.frame import Frame
+from handstudio.engine.evaluate import figures as fg
+from handstudio.engine.evaluate.units import Data, Ref, Unit, UnitStore, run_units
+from handstudio.engine.fit.auto_init import auto_initialize, search_initial_pose
+from handstudio.engine.fit.fast_init import fast_initial_pose
+from handstudio.engine.fit.result import error_stats
+from handstudio.engine.fit.schedules import algorithm1
+from handstudio.engine.fit.subject import default_options, fit_subject
+from handstudio.engine.formats.recording import (
+    SUBJECT_NAME,
+    is_recording,
+    is_recording_file,
+    read_dataset,
+    read_subject,
+)
+from handstudio.engine.learn.baseline import pca_model
+from handstudio.engine.learn.trainer import Trainer, TrainOptions, compile_training_kernels
+from handstudio.engine.model.hand_model import HandModel, model_arrays, save_model
+from handstudio.engine.model.template import load_template
+from handstudio.engine.surface.loop import surface_for
 
 PAPER_TRAIN_FRACTION = 30 / 50
 SATURATION_GAIN = 0.05          # "saturated" once K -> K + 1 improves RMSE by < 5 %
@@ -215,15 +242,12 @@ def frames_to_wire(frames) -> list:
 
 def frames_from_wire(wire) -> list:
     """The frames of frames_to_wire's tuples."""
-    from handstudio.engine.data.frame import Frame
     return [Frame(p, n, camera=c, source=s, pixels=x) for p, n, c, s, x in wire]
 
 
 # ---- tasks (module level, so workers import them by name) ------------------------------------
 def task_initial_poses(template, wire, mode: str, fit_options) -> tuple:
     """(thetas (F, D), sizes (F,), seconds) of one subject's frames from the template alone."""
-    from handstudio.engine.fit.auto_init import auto_initialize, search_initial_pose
-    from handstudio.engine.fit.fast_init import fast_initial_pose
 
     t0 = time.perf_counter()
     th, sizes = [], []
@@ -247,8 +271,6 @@ def task_train(template, wires, options, thetas, groups, noise_mm: float = 0.0,
     isotropic Gaussian noise of that std to every training point first (the normals are
     kept). Returns {"model", "betas",
     "thetas", "train_error", "seconds", "history"}."""
-    from handstudio.engine.fit.result import error_stats
-    from handstudio.engine.learn.trainer import Trainer
 
     t0 = time.perf_counter()
     subjects = [frames_from_wire(w) for w in wires]
@@ -273,7 +295,6 @@ def task_train(template, wires, options, thetas, groups, noise_mm: float = 0.0,
 
 def task_pca(template, personalised: list, K, variance: float) -> dict:
     """The baseline model (eq. 25-26) from per-subject K = 1 results: {"model", "info"}."""
-    from handstudio.engine.learn.baseline import pca_model
 
     Vs = np.stack([r["model"].V[0] for r in personalised])
     Ls = np.stack([r["model"].L[0] for r in personalised])
@@ -287,7 +308,6 @@ def task_fit(model, wire, thetas, size, fit_options, event=None) -> dict:
     (F, D) and beta_1 = `size` (or, for either, the subject's task_initial_poses result: its
     poses, its frames' median size). Returns the numbers the report needs: per-frame
     distances (m), beta, rmse/mae, seconds."""
-    from handstudio.engine.fit.subject import fit_subject
 
     if isinstance(model, dict):        # a task_train / task_pca result
         model = model["model"]
@@ -307,7 +327,6 @@ def task_fit(model, wire, thetas, size, fit_options, event=None) -> dict:
 # ---- the cluster (engine.core.cluster) -----------------------------------------------------
 def wait_all(client, futures: dict, progress, cancel, event, t0) -> dict:
     """Wait for every future {key: (future, info)}; progress after each; raise on failure."""
-    from handstudio.engine.core.cancel import Cancelled, is_cancelled
 
     key_of = {f: key for key, (f, _) in futures.items()}
     results, total = {}, len(futures)
@@ -343,14 +362,12 @@ def _median_size(r) -> float:
 
 # ---- the protocol ----------------------------------------------------------------------------
 def _stages(options: EvalOptions):
-    from handstudio.engine.fit.schedules import algorithm1
     return algorithm1(options.repeats, options.iterations)
 
 
 def _read_subjects(subs, options: EvalOptions, rng) -> tuple:
     """(names, groups, frames per subject) of recording.Subject objects, subsampled to the
     options; subjects left with no points are dropped."""
-    from handstudio.engine.data.depth import DepthOptions
 
     dopts = options.depth or DepthOptions(max_points=options.points)
     names, groups, subjects = [], [], []
@@ -371,7 +388,6 @@ def _read_subjects(subs, options: EvalOptions, rng) -> tuple:
 
 def load_subjects(dataset_path, options: EvalOptions, seed: int = 0) -> tuple:
     """(names, groups, frames per subject) of a dataset folder, subsampled to the options."""
-    from handstudio.engine.formats.recording import read_dataset
 
     path = Path(dataset_path)
     if not path.exists():
@@ -384,9 +400,6 @@ def load_real(paths, options: EvalOptions, seed: int = 0) -> tuple:
     subjects. Each path is a recording folder (camera.json) or file (.bag, .db3) or a subject folder
     (subject.json, or recordings in its sub-folders: one subject), else a dataset folder (every
     sub-folder a subject). Names are made unique by their folder when they clash."""
-    from handstudio.engine.formats.recording import (SUBJECT_NAME, is_recording,
-                                                     is_recording_file, read_dataset,
-                                                     read_subject)
 
     subs = []
     for p in paths:
@@ -437,9 +450,6 @@ def evaluate(dataset_path, components=(1, 2, 3, 4, 5), train_fraction: float = P
     Returns an Evaluation (report dict + per-point errors + the Fig. 6/7 model).
     Raises HandStudioError for bad input or a failed task, Cancelled when cancelled.
     """
-    from handstudio.engine.fit.subject import default_options
-    from handstudio.engine.learn.trainer import TrainOptions
-    from handstudio.engine.model.template import load_template
 
     t_start = time.perf_counter()
     components = parse_components(components)
@@ -493,9 +503,6 @@ def evaluate(dataset_path, components=(1, 2, 3, 4, 5), train_fraction: float = P
         results = _run(units, None, scheduler, options, progress, cancel, event_name, t_start,
                        notice)
     else:
-        from handstudio.engine.core.folder_lock import folder_lock
-        from handstudio.engine.evaluate.units import UnitStore
-
         check_report_folder(out)
         with folder_lock(out, "handstudio eval") as lock:
             if lock.note and notice is not None:
@@ -522,7 +529,6 @@ def _units(template, wires, all_names, names, groups, train_idx, test_idx, real_
     """The evaluation's units {key: Unit} in an order that puts every unit after those it
     refers to (engine.evaluate.units): the whole graph, so a test fit waits only for its
     own model and the workers stay busy."""
-    from handstudio.engine.evaluate.units import Data, Ref, Unit
 
     data = [Data(w, f"frames-{s}") for s, w in enumerate(wires)]
     units = {}
@@ -584,7 +590,6 @@ def _units(template, wires, all_names, names, groups, train_idx, test_idx, real_
 def _run(units, store, scheduler, options, progress, cancel, event_name, t_start, notice):
     """The units' results on the cluster (engine.evaluate.units.run_units); no cluster at
     all when the store holds every one."""
-    from handstudio.engine.evaluate.units import run_units
 
     if store is not None:
         done = store.count(units)
@@ -595,7 +600,6 @@ def _run(units, store, scheduler, options, progress, cancel, event_name, t_start
             return run_units(None, units, store, progress, cancel, None, t_start)
     # the kernels' first calls here, in one thread: in-process (thread) workers would make
     # them at once (engine.fit.warmup); worker processes then load them from the disk cache
-    from handstudio.engine.learn.trainer import compile_training_kernels
     compile_training_kernels()
     cluster = Cluster(scheduler, options.n_workers, options.processes, "the evaluation")
     if cluster.note and notice is not None:
@@ -611,10 +615,7 @@ def _run(units, store, scheduler, options, progress, cancel, event_name, t_start
 def _fingerprint(template, wires, all_names, groups, settings, depth) -> str:
     """A hash of what the evaluation's results depend on: the data as read (every frame's
     points and normals), the subjects' names and groups, the template and the settings."""
-    import hashlib
-    import json
 
-    from handstudio.engine.model.hand_model import model_arrays
 
     h = hashlib.sha256()
     for k, v in sorted(model_arrays(template).items()):
@@ -632,7 +633,6 @@ def _fingerprint(template, wires, all_names, groups, settings, depth) -> str:
 
 def _check_unit(key, value) -> None:
     """A finished unit read back has the form its kind gives (raises otherwise)."""
-    from handstudio.engine.model.hand_model import HandModel
 
     kind = key[0]
     if kind == "init":
@@ -692,7 +692,6 @@ def saturation(Ks, rmse, gain: float = SATURATION_GAIN) -> dict:
 
 def _synthetic_summary(dataset_path):
     """{"kind", "noise_mm"} from a `handstudio synth` dataset's synth.json, else None."""
-    import json
     if dataset_path is None:
         return None
     p = Path(dataset_path) / "synth.json"
@@ -895,7 +894,6 @@ def claims_text(report: dict) -> list:
 
 # ---- writing the report ----------------------------------------------------------------------
 def _offset_items(model, level: int = 2):
-    from handstudio.engine.surface.loop import surface_for
     surf = surface_for(model)
     A, F, _, _ = surf.limit_mesh_operator(level)
     mean = np.asarray(A @ model.V[0])
@@ -920,7 +918,6 @@ def check_report_folder(out, kind: str = REPORT_KIND, names=None) -> None:
     earlier report's: its report.json of `kind`, or none of them at all (a figure, a
     table or a model of someone else's is never replaced). names: the report's other files
     (default: the evaluation's, errors.npz, the figures, model_ours_K*.npz)."""
-    import json
 
     out = Path(out)
     if out.exists() and not out.is_dir():
@@ -957,7 +954,6 @@ def save_evaluation(ev: Evaluation, out, surface_level: int = 2) -> dict:
     plain arrays) and the figures FIGURES (Fig. 7 on the limit mesh of `surface_level`).
     Returns {figure: path} (also in report.json, by file name). A folder holding files of
     these names that are not an earlier report's is refused (check_report_folder)."""
-    from handstudio.engine.core.folder_lock import folder_lock
 
     check_report_folder(out)
     with folder_lock(out, "handstudio eval"):
@@ -965,11 +961,6 @@ def save_evaluation(ev: Evaluation, out, surface_level: int = 2) -> dict:
 
 
 def _save_evaluation(ev: Evaluation, out: Path, surface_level: int) -> dict:
-    import json
-
-    from handstudio.engine.core.npz import write_npz_atomic
-    from handstudio.engine.evaluate import figures as fg
-
     out.mkdir(parents=True, exist_ok=True)
     rep = ev.report
     Ks = rep["components"]
@@ -1019,13 +1010,11 @@ def _save_evaluation(ev: Evaluation, out: Path, surface_level: int) -> dict:
     figs = {k: str(Path(v)) for k, v in figs.items()}
     rep = dict(rep, figures={k: Path(v).name for k, v in figs.items()})
     if ev.model is not None:
-        from handstudio.engine.model.hand_model import save_model
         name = f"model_ours_K{ev.model.K}.npz"
         save_model(ev.model, out / name)
         rep["model"] = name
     write_npz_atomic(out / "errors.npz", {k.replace(" ", "_"): np.asarray(v, float)
                                           for k, v in ev.errors_mm.items()})
-    from handstudio.engine.core.atomic_file import atomic_write_bytes
 
     atomic_write_bytes(out / "report.json", json.dumps(rep, indent=2, default=float).encode())
     return figs

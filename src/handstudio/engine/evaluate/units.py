@@ -34,7 +34,17 @@ from pathlib import Path
 import numpy as np
 
 from handstudio.engine.core import guard
+from handstudio.engine.core.atomic_file import atomic_write_bytes
+from handstudio.engine.core.cancel import Cancelled, is_cancelled
+from handstudio.engine.core.cluster import as_finished, hold, task_error
 from handstudio.engine.core.errors import HandStudioError
+from handstudio.engine.core.npz import check_kind, open_npz, write_npz_atomic
+from handstudio.engine.model.hand_model import (
+    HandModel,
+    model_arrays,
+    model_from_arrays,
+    read_model_arrays,
+)
 
 KIND = "handstudio-eval-unit"
 VERSION = 1
@@ -46,7 +56,6 @@ UNIT_LIMITS = guard.Limits(max_file=1 * guard.GiB, max_members=4096, max_member=
 # ---- values as arrays and JSON ----------------------------------------------------------
 def encode(value) -> tuple:
     """(JSON-able tree, {name: array}) of a value (module docstring)."""
-    from handstudio.engine.model.hand_model import HandModel, model_arrays
 
     arrays = {}
 
@@ -85,7 +94,6 @@ def encode(value) -> tuple:
 
 def decode(tree, z, where):
     """The value of encode's tree, its arrays read from the open archive `z`."""
-    from handstudio.engine.model.hand_model import model_from_arrays, read_model_arrays
 
     def bad(what):
         raise HandStudioError(f"{where}: not an evaluation unit ({what})")
@@ -160,8 +168,6 @@ class UnitStore:
         return sum(self.has(k) for k in keys)
 
     def _start(self) -> None:
-        from handstudio.engine.core.atomic_file import atomic_write_bytes
-
         run = self.folder / RUN_FILE
         if not run.is_file():
             self.folder.mkdir(parents=True, exist_ok=True)
@@ -171,7 +177,6 @@ class UnitStore:
 
     def save(self, key, value) -> None:
         """The unit's value, atomically (engine.core.npz.write_npz_atomic)."""
-        from handstudio.engine.core.npz import write_npz_atomic
 
         self._start()
         tree, arrays = encode(value)
@@ -182,7 +187,6 @@ class UnitStore:
 
     def load(self, key):
         """The unit's value (HandStudioError naming the file if it is not this run's)."""
-        from handstudio.engine.core.npz import check_kind, open_npz
 
         p = self.path(key)
         with guard.memory_guard(p), open_npz(p, UNIT_LIMITS, "evaluation unit") as z:
@@ -244,8 +248,6 @@ def run_units(client, units: dict, store=None, progress=None, cancel=None, event
     each finishes (module docstring). progress(done, total, info) after each finished unit;
     a failed unit raises HandStudioError naming its task (what finished is kept), a cancel
     raises Cancelled."""
-    from handstudio.engine.core.cancel import Cancelled, is_cancelled
-    from handstudio.engine.core.cluster import as_finished, hold, task_error
 
     results = {}
     if store is not None:

@@ -34,12 +34,14 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from handstudio.engine.core import guard
 from handstudio.engine.core.atomic_file import atomic_write_bytes
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.core.guard import parse_json
 from handstudio.engine.core.npz import check_kind, open_npz, write_npz_atomic
+from handstudio.engine.files.export import DEFAULT_LEVEL, glb_bytes
 from handstudio.engine.fit.tracking import TrackedSequence
 from handstudio.engine.formats.table import Format, register
 from handstudio.engine.model.hand_model import model_arrays, model_from_arrays, read_model_arrays
@@ -189,7 +191,6 @@ def _sequence_from_archive(z, model, path) -> TrackedSequence:
 # ---------------------------------------------------------------------------------------
 def _quats(R: np.ndarray) -> np.ndarray:
     """Unit quaternions [x, y, z, w] of rotation matrices (..., 3, 3)."""
-    from scipy.spatial.transform import Rotation
 
     shp = R.shape[:-2]
     q = Rotation.from_matrix(R.reshape(-1, 3, 3)).as_quat()
@@ -235,7 +236,6 @@ def animated_glb_bytes(seq: TrackedSequence, level: int | None = None, name: str
     animation: one LINEAR key per tracked frame at its timestamp (seconds from the first)."""
     import pygltflib as g
 
-    from handstudio.engine.files.export import DEFAULT_LEVEL, glb_bytes
 
     check_sequence(seq)
     F = seq.n_frames

@@ -47,21 +47,33 @@ import csv
 import io
 import json
 import math
+import os
+import struct
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
+from handstudio.engine.core import guard
 from handstudio.engine.core.atomic_file import atomic_write, atomic_write_bytes
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.core.memory import release_free_memory
+from handstudio.engine.files.bake_kernels import bake_points_kernel, skin_top_kernel
 from handstudio.engine.files.export_source import ExportSource, source_from_result
-from handstudio.engine.fit.result import error_stats
+from handstudio.engine.files.project import file_kind, load_project, project_subject_source
+from handstudio.engine.fit.result import error_stats, load_result
 from handstudio.engine.formats.table import TABLE, Format, register
-from handstudio.engine.model.hand_model import HandModel, save_model
-from handstudio.engine.model.kinematics import (forward_kinematics, pose_vertices, rest_transforms,
-                                                shape_mesh)
+from handstudio.engine.model.hand_model import HandModel, load_model, save_model
+from handstudio.engine.model.kinematics import (
+    forward_kinematics,
+    pose_vertices,
+    rest_transforms,
+    rodrigues,
+    shape_mesh,
+)
 from handstudio.engine.surface.loop import LoopSurface, split_faces, surface_for
 
 __all__ = [
@@ -164,7 +176,6 @@ def baked_skin_weights(A, weights: np.ndarray, n: int = N_INFLUENCES, parents=No
 
 def _reduce_skin(Wb: np.ndarray, n: int, parents, groups):
     """baked_skin_weights' steps 2-4 on limit weights Wb (N, B) (skin_top_kernel)."""
-    from handstudio.engine.files.bake_kernels import skin_top_kernel
 
     N, B = Wb.shape
     g = np.arange(B, dtype=np.int64) if groups is None else np.asarray(groups, np.int64)
@@ -187,7 +198,6 @@ BAKE_THREADS = 2              # at most this many threads bake chunks side by si
 
 def _cpus() -> int:
     """CPUs this process may run on."""
-    import os
 
     try:
         return len(os.sched_getaffinity(0))
@@ -206,7 +216,6 @@ def _bake(model: HandModel, beta, level: int, out: dict, faces_dtype=np.int64, c
     Returns (coarse, mid) of LoopSurface.limit_mesh_parts (the faces are
     split_faces(coarse, mid); level 0: the control faces and None), in `faces_dtype`.
     """
-    from handstudio.engine.files.bake_kernels import bake_points_kernel
 
     surf = surface_for(model)
     level = _check_level(level)
@@ -234,7 +243,6 @@ def _bake(model: HandModel, beta, level: int, out: dict, faces_dtype=np.int64, c
     starts = range(0, N, chunk)
     threads = min(BAKE_THREADS, _cpus(), len(starts))
     if threads > 1:       # the kernels release the GIL; the chunks' rows are disjoint
-        from concurrent.futures import ThreadPoolExecutor
 
         with ThreadPoolExecutor(threads, thread_name_prefix="bake") as pool:
             for _ in pool.map(work, starts):
@@ -288,10 +296,6 @@ def load_export_source(path, subject: str | None = None, allow_outside: bool | N
     its mean shape in the rest pose. The file is looked at through engine.core.guard (a
     FIFO or device is refused, not read).
     """
-    from handstudio.engine.core import guard
-    from handstudio.engine.files.project import file_kind, load_project, project_subject_source
-    from handstudio.engine.fit.result import load_result
-    from handstudio.engine.model.hand_model import load_model
 
     path = Path(path)
     if path.is_dir():
@@ -315,7 +319,6 @@ def load_export_source(path, subject: str | None = None, allow_outside: bool | N
 # ---------------------------------------------------------------------------------------
 def _quat(R: np.ndarray) -> list:
     """Unit quaternion [x, y, z, w] (glTF order, w >= 0) of a rotation matrix (3, 3)."""
-    from scipy.spatial.transform import Rotation
 
     q = Rotation.from_matrix(np.asarray(R, float)).as_quat()
     if q[3] < 0:
@@ -326,7 +329,6 @@ def _quat(R: np.ndarray) -> list:
 
 def _global_matrix(theta) -> np.ndarray:
     """[[R(theta[0:3]), theta[3:6]], [0, 1]], the root's virtual parent of eq. (5)."""
-    from handstudio.engine.model.kinematics import rodrigues
 
     M = np.eye(4)
     if theta is not None:
@@ -405,7 +407,6 @@ class _Blob:
 def _glb_pieces(doc, blob: _Blob):
     """A GLB file piece by piece (as pygltflib's GLTF2.save_to_bytes frames it: the JSON
     chunk padded with spaces to 4 bytes, then the BIN chunk), without joining the arrays."""
-    import struct
 
     json_blob = doc.gltf_to_json(separators=(",", ":"), indent=None).encode("utf-8")
     json_blob += b" " * (-(12 + len(json_blob)) % 4)

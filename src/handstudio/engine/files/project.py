@@ -29,7 +29,7 @@ import re
 import time
 import zipfile
 import zlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -39,10 +39,11 @@ from handstudio.engine.core.atomic_file import atomic_write, atomic_write_bytes
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data.camera import Camera
 from handstudio.engine.data.frame import Frame
+from handstudio.engine.data.inputs import load_frame
 from handstudio.engine.files.export_source import ExportSource, source_from_result
 from handstudio.engine.fit.result import FitResult
 from handstudio.engine.formats.table import Format, register
-from handstudio.engine.model.hand_model import ARRAY_FIELDS, HandModel, validate_model
+from handstudio.engine.model.hand_model import ARRAY_FIELDS, HandModel, load_model, validate_model
 
 __all__ = [
     "SCHEMA_VERSION", "KIND", "SUFFIX", "MANIFEST", "FrameEntry", "SubjectEntry", "Project",
@@ -546,7 +547,6 @@ def load_project(path, allow_outside: bool | None = None) -> Project:
 
 def _limits() -> guard.Limits:
     """guard.PROJECT_LIMITS with this module's MAX_* (read at call time)."""
-    from dataclasses import replace
 
     return replace(guard.PROJECT_LIMITS, max_members=MAX_MEMBERS, max_member=MAX_MEMBER_BYTES,
                    max_total=MAX_TOTAL_BYTES)
@@ -637,7 +637,6 @@ def project_model(project: Project) -> HandModel | None:
     if project.model is not None:
         return project.model
     if project.model_path is not None:
-        from handstudio.engine.model.hand_model import load_model
         return load_model(project.model_path)
     return None
 
@@ -645,7 +644,6 @@ def project_model(project: Project) -> HandModel | None:
 def subject_frames(subject: SubjectEntry, camera=None, options=None) -> list:
     """The subject's frames as engine Frames (references loaded with
     engine.data.inputs.load_frame; a missing file raises HandStudioError naming it)."""
-    from handstudio.engine.data.inputs import load_frame
 
     return [fe.frame if fe.frame is not None else load_frame(fe.path, camera, options)
             for fe in subject.frames]

@@ -22,15 +22,20 @@ It returns a full pose vector (global rotation vector and translation set; joint
 """
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.ndimage import binary_dilation
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from handstudio.engine.core.cancel import is_cancelled
 from handstudio.engine.core.errors import HandStudioError
+from handstudio.engine.fit.personalize import FitOptions, Personalizer
+from handstudio.engine.fit.schedules import Stage
 from handstudio.engine.model.hand_model import HandModel
-from handstudio.engine.model.kinematics import shape_mesh
+from handstudio.engine.model.kinematics import pose_vertices, shape_mesh
 from handstudio.engine.surface.loop import surface_for, vertex_normals
 
 
@@ -119,7 +124,6 @@ def auto_initialize(model: HandModel, points: np.ndarray, normals: np.ndarray | 
     if articulation is None:
         rest = shape_mesh(model, model.default_beta())
     else:  # the model's shape with these joint angles, no global transform
-        from handstudio.engine.model.kinematics import pose_vertices
         art = np.array(articulation, float)
         art[:6] = 0.0
         rest = pose_vertices(model, art, model.default_beta())
@@ -171,7 +175,6 @@ def auto_initialize(model: HandModel, points: np.ndarray, normals: np.ndarray | 
     cands = _candidates(Rd, Rm, n_random, seed)
     coarse = sorted(((score_of(R, centre(R)), i) for i, R in enumerate(cands)))
     found = []
-    from handstudio.engine.core.cancel import is_cancelled
 
     for _, i in coarse[:n_icp]:
         if found and is_cancelled(cancel):
@@ -244,7 +247,6 @@ def preset_pose(model: HandModel, base: np.ndarray, preset: str) -> np.ndarray:
 def free_space_mask(frame, dilate_px: int = 4):
     """(height, width) bool: the frame's hand pixels dilated by dilate_px (None without a
     camera or pixels). free_space_fraction's per-frame part, reusable across hypotheses."""
-    from scipy.ndimage import binary_dilation
 
     cam, pix = frame.camera, frame.pixels
     if cam is None or pix is None or len(pix) == 0:
@@ -272,7 +274,6 @@ def free_space_fraction(model: HandModel, theta, beta, frame, dilate_px: int = 4
 
 def _posed_limit_mesh(model, theta, beta, level=1):
     """(vertices (V, 3), faces (T, 3)) of the posed limit mesh at `level`."""
-    from handstudio.engine.model.kinematics import pose_vertices
 
     surf = surface_for(model)
     A, F, _, _ = surf.limit_mesh_operator(level)
@@ -322,9 +323,6 @@ class _Scorer:
 
     def __init__(self, model, frame, beta, options, score_frame=None, stage=None,
                  cloud_score: bool = False):
-        from handstudio.engine.fit.personalize import FitOptions, Personalizer
-        from handstudio.engine.fit.schedules import Stage
-
         opts = options or FitOptions()
         self.model, self.frame, self.beta = model, frame, beta
         self.pz = Personalizer(model, opts)
@@ -397,9 +395,7 @@ def _refine_fingers(model, scorer, score, theta, moves, cancel=None, deadline=No
     tried (it would go back to about where the finger was). Stops at a cancel or at
     `deadline` (a time.perf_counter() value). Returns (score, theta, finished: every move
     tried)."""
-    import time
 
-    from handstudio.engine.core.cancel import is_cancelled
 
     kept = set()
     for finger, idx, delta in moves:
@@ -435,7 +431,6 @@ def search_initial_pose(model: HandModel, frame, beta=None, n_rigid: int = 3,
     where the score improves. A `cancel` token (checked between hypotheses) ends the search
     early with the best hypothesis so far. Returns (theta (D,), beta (K,), info dict).
     """
-    from handstudio.engine.core.cancel import is_cancelled
 
     best = None
     n_rigid_total = 0
@@ -493,9 +488,7 @@ def articulation_search(model: HandModel, frame, theta0, beta=None, options=None
     (info["beta"]; `beta` itself when not run).
     Returns (theta (D,), info dict: hypotheses, score, preset, seconds, stopped, beta (K,)).
     """
-    import time
 
-    from handstudio.engine.core.cancel import is_cancelled
 
     t0 = time.perf_counter()
     deadline = None if budget_s is None else t0 + float(budget_s)
@@ -509,7 +502,6 @@ def articulation_search(model: HandModel, frame, theta0, beta=None, options=None
     if max_points and frame.n_points > max_points:
         rng = np.random.default_rng(seed)
         sub = frame.subset(np.sort(rng.choice(frame.n_points, int(max_points), replace=False)))
-    from handstudio.engine.fit.schedules import Stage
 
     scorer = _Scorer(model, sub, beta, options, score_frame=frame,
                      stage=Stage(int(short_fit[0]), int(short_fit[1]), "cauchy", ("theta",)),

@@ -42,8 +42,19 @@ from pathlib import Path
 
 import numpy as np
 
+from handstudio.engine.core.atomic_file import atomic_write_bytes, check_writable
 from handstudio.engine.core.cancel import Cancelled, is_cancelled
+from handstudio.engine.core.cluster import Cluster, as_finished, event_token, hold, task_error
 from handstudio.engine.core.errors import HandStudioError
+from handstudio.engine.core.folder_lock import folder_lock
+from handstudio.engine.data.depth import DepthOptions
+from handstudio.engine.fit.result import load_result, save_result
+from handstudio.engine.fit.schedules import DEFAULT_FIT, fit_schedule
+from handstudio.engine.fit.subject import default_options, fit_subject
+from handstudio.engine.fit.warmup import compile_kernels_in_parallel, kernels_cached
+from handstudio.engine.formats.recording import Dataset, read_dataset
+from handstudio.engine.model.hand_model import model_arrays
+from handstudio.engine.model.store import default_model
 
 SUMMARY_JSON = "summary.json"
 SUMMARY_CSV = "summary.csv"
@@ -57,7 +68,6 @@ CSV_COLUMNS = ("subject", "status", "frames", "points", "rmse_mm", "mae_mm", "wi
 
 def settings_fingerprint(model, schedule: str, points: int) -> tuple:
     """(settings dict, hash) of what a subject's result depends on besides its data."""
-    from handstudio.engine.model.hand_model import model_arrays
 
     h = hashlib.sha256()
     for k, v in sorted(model_arrays(model).items()):
@@ -99,8 +109,6 @@ def task_fit_subject(model, frames, options, event=None, truths=None) -> object:
     """One subject's fit on a worker (engine.fit.subject.fit_subject, automatic start) and,
     given its frames' ground truth (engine.fit.truth.load_truths: read by fit_dataset, where
     the data is), its scores in the report's "ground_truth"."""
-    from handstudio.engine.core.cluster import event_token
-    from handstudio.engine.fit.subject import fit_subject
     from handstudio.engine.fit.truth import score_result
 
     res = fit_subject(model, frames, init="auto", options=options,
@@ -156,7 +164,6 @@ def _pooled(rows) -> dict:
 
 def write_summary(out: Path, summary: dict) -> None:
     """summary.json and summary.csv, atomically."""
-    from handstudio.engine.core.atomic_file import atomic_write_bytes
 
     atomic_write_bytes(out / SUMMARY_JSON, json.dumps(summary, indent=1, default=float).encode())
     atomic_write_bytes(out / SUMMARY_CSV, _csv_text(summary["subjects"]).encode())
@@ -220,7 +227,6 @@ class UnreadableSubject:
 def _finished(out: Path, name: str, fp: str) -> dict | None:
     """The report of subject `name`'s result in `out` if it is from this run's settings,
     None if there is none; a result of other settings raises."""
-    from handstudio.engine.fit.result import load_result
 
     p = out / f"{name}.npz"
     if not p.exists():
@@ -255,18 +261,12 @@ def fit_dataset(dataset, out, model=None, schedule: str | None = None, points: i
     Returns the summary (also in out/summary.json). Raises Cancelled when cancelled (the
     finished subjects are written), HandStudioError for a bad dataset or results folder.
     """
-    from handstudio.engine.core.atomic_file import check_writable
-    from handstudio.engine.core.folder_lock import folder_lock
-    from handstudio.engine.fit.schedules import DEFAULT_FIT, fit_schedule
-    from handstudio.engine.fit.subject import default_options
-    from handstudio.engine.formats.recording import Dataset, read_dataset
 
     t0 = time.perf_counter()
     schedule = schedule or DEFAULT_FIT
     if points < 10:
         raise HandStudioError(f"points per frame must be at least 10, got {points}")
     if model is None:
-        from handstudio.engine.model.store import default_model
         model = default_model()
     options = default_options(model, schedule=fit_schedule(schedule))
     ds = dataset if isinstance(dataset, Dataset) else read_dataset(dataset, UnreadableSubject)
@@ -293,11 +293,7 @@ def fit_dataset(dataset, out, model=None, schedule: str | None = None, points: i
 def _fit_locked(ds, out, model, schedule, points, scheduler, workers, progress, cancel,
                 notice, options, settings, fp, t0) -> dict:
     """fit_dataset's work once the results folder is locked."""
-    from handstudio.engine.core.cluster import Cluster, as_finished, hold, task_error
-    from handstudio.engine.data.depth import DepthOptions
-    from handstudio.engine.fit.result import save_result
     from handstudio.engine.fit.truth import load_truths
-    from handstudio.engine.fit.warmup import compile_kernels_in_parallel, kernels_cached
 
     old = read_summary(out)
     if old is not None and old.get("fingerprint") != fp:

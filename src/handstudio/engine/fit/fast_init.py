@@ -33,17 +33,31 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.ndimage import distance_transform_edt
 from scipy.spatial.transform import Rotation
 
 from handstudio.engine.core.cancel import is_cancelled, report
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.fit.auto_init import FINGERS, preset_pose
-from handstudio.engine.fit.init_kernels import (icp_batch_kernel, icp_kernel, icp_system_kernel,
-                                                nearest_kernel, posed_samples_kernel,
-                                                scores_kernel)
+from handstudio.engine.fit.init_kernels import (
+    icp_batch_kernel,
+    icp_kernel,
+    icp_system_kernel,
+    nearest_kernel,
+    posed_samples_kernel,
+    scores_kernel,
+)
+from handstudio.engine.fit.personalize import Personalizer
+from handstudio.engine.fit.schedules import Stage
 from handstudio.engine.model.hand_model import N_GLOBAL, HandModel
-from handstudio.engine.model.kinematics import (_chain, _fk_kernel, rodrigues,
-                                               rodrigues_derivative, shape_mesh, shape_skeleton)
+from handstudio.engine.model.kinematics import (
+    _chain,
+    _fk_kernel,
+    rodrigues,
+    rodrigues_derivative,
+    shape_mesh,
+    shape_skeleton,
+)
 from handstudio.engine.surface.loop import surface_for
 
 PRESETS = ("open", "relaxed", "fist", "fist-thumb-out", "point", "peace", "pinch", "grip")
@@ -226,7 +240,6 @@ def observed_depth(frame, dilate_px: int = 4):
     box of its pixels grown by dilate_px + 1 (image column u0 + i, row v0 + j), each pixel
     within dilate_px of a hand pixel holding the depth of the nearest one; None without a
     camera or pixels."""
-    from scipy.ndimage import distance_transform_edt
 
     cam, pix = frame.camera, frame.pixels
     if cam is None or pix is None or len(pix) == 0:
@@ -596,8 +609,6 @@ def fast_initial_pose(model: HandModel, frame, beta=None, options=None,
     best = arts[0]
     if o.refine > 0 and not stop():
         best = (np.inf,) + tuple(arts[0][1:])
-        from handstudio.engine.fit.personalize import Personalizer
-        from handstudio.engine.fit.schedules import Stage
 
         pz = Personalizer(model, fit_opts)
         sub = frame

@@ -31,8 +31,13 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
+from scipy.spatial import cKDTree
 
+from handstudio.engine.core.cancel import is_cancelled
+from handstudio.engine.fit.schedules import fit_schedule
+from handstudio.engine.fit.subject import default_options, fit_subject
 from handstudio.engine.model.kinematics import pose_vertices, shape_mesh
+from handstudio.engine.model.template import mirror_model
 
 POOR_RMSE_MM = 6.0             # real SR305 fits: 2.6-3.3 mm; synthetic: 0.3-2.3 mm
 POOR_WITHIN_10MM = 0.8
@@ -76,7 +81,6 @@ def surface_score(points, k: int = SURFACE_NEIGHBOURS, max_points: int = 2000) -
     the smallest eigenvalue's share of their k nearest neighbours' covariance (0 on a
     plane or any smooth surface sampled densely; about 0.15 for points scattered in a
     volume). A seeded subsample of max_points is used."""
-    from scipy.spatial import cKDTree
 
     p = np.asarray(points, float)
     if len(p) > max_points:
@@ -173,9 +177,6 @@ def side_check(model, frames, result, options=None, max_points: int = 400, cance
     """Fit the mirrored model to the frame with the most points (subsampled to max_points,
     automatic initialisation, the "quick" schedule) and compare with the result's RMSE on
     that frame. Returns (warning dict or None, facts dict with both RMSEs, mm)."""
-    from handstudio.engine.fit.schedules import fit_schedule
-    from handstudio.engine.fit.subject import default_options, fit_subject
-    from handstudio.engine.model.template import mirror_model
 
     i = int(np.argmax([len(f.points) for f in frames]))
     fr = frames[i]
@@ -210,7 +211,6 @@ def assess_fit(model, frames, result, options=None, side: bool = True, cancel=No
     SIDE_CHECK_ABOVE_MM), side_check; the warnings (and the side check's facts) are also
     stored in result.report["warnings"] / ["side_check"]. A cancel during the side check
     drops it."""
-    from handstudio.engine.core.cancel import is_cancelled
 
     warnings = check_fit(result, frames)
     rep = result.report

@@ -23,16 +23,22 @@ from __future__ import annotations
 import os
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import replace
 
 import numpy as np
 
+from handstudio.engine.core.cancel import is_cancelled
 from handstudio.engine.core.errors import HandStudioError
-from handstudio.engine.fit.auto_init import (ARTICULATION_BUDGET_S, articulation_search,
-                                             search_initial_pose)
+from handstudio.engine.fit.auto_init import (
+    ARTICULATION_BUDGET_S,
+    articulation_search,
+    search_initial_pose,
+)
 from handstudio.engine.fit.fast_init import fast_initial_pose
 from handstudio.engine.fit.personalize import FitOptions, Personalizer
-from handstudio.engine.fit.schedules import DEFAULT_FIT, fit_schedule
 from handstudio.engine.fit.result import FitResult, error_stats
+from handstudio.engine.fit.schedules import DEFAULT_FIT, fit_schedule
 from handstudio.engine.model.hand_model import HandModel
 
 WRIST_DOFS = ("wrist-dev", "wrist-flex")
@@ -59,7 +65,6 @@ def default_options(model: HandModel, **changes) -> FitOptions:
     rigid palm as the global rotation: a null space)."""
     fixed = tuple(i for i, n in enumerate(model.dof_names) if n in WRIST_DOFS)
     base = FitOptions(fixed_dofs=fixed, schedule=fit_schedule(DEFAULT_FIT), tol=1e-4)
-    from dataclasses import replace
     return replace(base, **changes)
 
 
@@ -110,7 +115,6 @@ def initial_poses(model: HandModel, frames, init="auto", beta=None, options=None
     dataset and evaluation runs keep 1, their workers already fill the cores). The poses
     found do not depend on it.
     """
-    from handstudio.engine.core.cancel import is_cancelled
 
     check_frame_sizes(frames)
 
@@ -198,7 +202,6 @@ def initial_poses(model: HandModel, frames, init="auto", beta=None, options=None
     else:
         # frames are independent: searched side by side (the compiled kernels release the
         # GIL); the results do not depend on the number of threads
-        from concurrent.futures import ThreadPoolExecutor
 
         with ThreadPoolExecutor(n_threads, thread_name_prefix="handstudio-init") as pool:
             list(pool.map(search, range(len(auto)), auto))

@@ -36,17 +36,23 @@ from __future__ import annotations
 import threading
 import time
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 
 import numpy as np
 
 from handstudio.engine.core.cancel import is_cancelled
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.core.threads import one_blas_thread  # the one BLAS setting
+from handstudio.engine.data.depth import DepthOptions
+from handstudio.engine.data.sources import ProcessSource, ReplaySource, SourceSpec
+from handstudio.engine.fit.auto_init import auto_initialize
 from handstudio.engine.fit.energy import frame_terms
 from handstudio.engine.fit.fast_init import FastInitOptions, fast_initial_pose
 from handstudio.engine.fit.personalize import FitState, Personalizer, make_frames
 from handstudio.engine.fit.result import error_stats
 from handstudio.engine.fit.schedules import Stage
+from handstudio.engine.fit.subject import default_options
+from handstudio.engine.formats.recording import open_recording
 from handstudio.engine.model.hand_model import HandModel
 from handstudio.engine.model.kinematics import pose_vertices
 
@@ -105,8 +111,6 @@ class Tracker:
                  refine_beta: bool = False, keyframe_every: int = 10, max_keyframes: int = 8,
                  options=None, init_options: FastInitOptions | None = None,
                  reinit: str = "fast", max_points: int | None = None):
-        from handstudio.engine.fit.subject import default_options
-
         self.model = model
         self.beta = model.default_beta() if beta is None else np.array(beta, float)
         if self.beta.shape != (model.K,) or not np.all(np.isfinite(self.beta)):
@@ -206,7 +210,6 @@ class Tracker:
         older rigid alignment of the open hand (engine.fit.auto_init.auto_initialize)."""
         self.reinit_count += 1
         if self.reinit == "rigid":
-            from handstudio.engine.fit.auto_init import auto_initialize
             return auto_initialize(self.model, frame.points, frame.normals, self.beta).theta
         return fast_initial_pose(self.model, frame, self.beta, options=self._opts,
                                  config=self._init_opts)[0]
@@ -496,12 +499,6 @@ def track_recording(model: HandModel, recording, indices=None, options=None,
 
 def _track_recording(model, recording, indices, options, realtime, refine_beta, beta,
                      max_points, progress, cancel, prefetch, queue_size, tracker_options):
-    from pathlib import Path
-
-    from handstudio.engine.data.depth import DepthOptions
-    from handstudio.engine.data.sources import ProcessSource, ReplaySource, SourceSpec
-    from handstudio.engine.formats.recording import open_recording
-
     rec = open_recording(recording) if isinstance(recording, (str, Path)) else recording
     n_rec = len(rec)
     order = list(range(n_rec)) if indices is None else [int(i) for i in indices]

@@ -15,16 +15,24 @@ the window a status message).
 """
 from __future__ import annotations
 
+import multiprocessing as mp
 import time
 
 import numpy as np
 
+from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.core.warmup import once
 from handstudio.engine.data import depth_kernels
+from handstudio.engine.data.camera import Camera
+from handstudio.engine.data.depth import DepthOptions, depth_to_frame
+from handstudio.engine.data.frame import Frame
 from handstudio.engine.fit import init_kernels
 from handstudio.engine.fit import kernels as fit_kernels
 from handstudio.engine.model import kinematics
+from handstudio.engine.model.kinematics import pose_vertices
+from handstudio.engine.model.template import load_template
 from handstudio.engine.surface import kernels as surface_kernels
+from handstudio.engine.surface.loop import surface_for
 
 # The compiled kernels a fit calls (depth pipeline, automatic initialisation, LM): each
 # kernels module lists its own, with the argument types of its calls, in WARMUP_KERNELS
@@ -197,8 +205,6 @@ class Compilation:
     children) finish() compiles them all here."""
 
     def __init__(self):
-        import multiprocessing as mp
-
         self.child = None
         if mp.current_process().daemon:     # a daemonic process may not have children
             return
@@ -241,9 +247,6 @@ def compile_kernels_in_parallel(load: bool = True) -> None:
 # ---- the reference: what a fit compiles ------------------------------------------------------
 def tiny_frame(model, theta):
     """A 60-point frame of the model's front side in pose theta (D,), for warm-ups."""
-    from handstudio.engine.data.frame import Frame
-    from handstudio.engine.model.kinematics import pose_vertices
-    from handstudio.engine.surface.loop import surface_for
 
     surf = surface_for(model)
     P = pose_vertices(model, theta, model.default_beta())
@@ -269,9 +272,6 @@ def exercise() -> None:
     from handstudio.engine.fit.energy import TermWeights, refine_correspondences
     from handstudio.engine.fit.fast_init import fast_initial_pose
     from handstudio.engine.fit.subject import fit_subject
-    from handstudio.engine.model.kinematics import pose_vertices
-    from handstudio.engine.model.template import load_template
-    from handstudio.engine.surface.loop import surface_for
 
     model = load_template()
     theta = warm_pose(model)
@@ -291,9 +291,6 @@ def _exercise_depth() -> None:
     """The depth pipeline's kernels (segmentation, normals) on a small synthetic image: an
     arm-sized slab 0.5 m away in front of a wall, cut by the image border (so the automatic
     segmentation searches its end geodesically, as for a hand with its forearm)."""
-    from handstudio.engine.core.errors import HandStudioError
-    from handstudio.engine.data.camera import Camera
-    from handstudio.engine.data.depth import DepthOptions, depth_to_frame
 
     cam = Camera(width=96, height=96, fx=120.0, fy=120.0, cx=48.0, cy=48.0, name="warm-up")
     z = np.full((96, 96), 1.2, np.float32)

@@ -15,6 +15,7 @@ import io
 from pathlib import Path
 
 import numpy as np
+from PIL import Image
 
 from handstudio.engine.core import guard
 from handstudio.engine.core.atomic_file import atomic_write, atomic_write_bytes
@@ -22,6 +23,7 @@ from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data.camera import PRESETS, Camera
 from handstudio.engine.data.depth import depth_counts_to_metres
 from handstudio.engine.formats.table import TABLE, Format, register
+
 
 def load_depth_image(path, camera: Camera | None = None, depth_unit_m: float | None = None) -> np.ndarray:
     """Read a depth image and convert it to metres.
@@ -98,7 +100,6 @@ def _check_depth_shape(hshape, shape, path):
 
 def png_size(path):
     """(H, W) of a PNG from its header (reads no pixels)."""
-    from PIL import Image
     path = Path(path)
     fh, _ = guard.open_regular(path, "depth image", guard.MAX_DEPTH_BYTES)
     try:
@@ -115,7 +116,6 @@ def png_size(path):
 def read_png16(path, shape=None) -> np.ndarray:
     """A single-channel 16-bit PNG as an (H, W) uint16 array (Pillow). Its size, from the
     header, is checked (against `shape` (H, W) if given) before the pixels are decoded."""
-    from PIL import Image
     path = Path(path)
     fh, _ = guard.open_regular(path, "depth image", guard.MAX_DEPTH_BYTES)
     try:
@@ -157,7 +157,6 @@ def depth_counts16(depth_m: np.ndarray, depth_unit_m: float, where) -> np.ndarra
 def save_depth_png(path, depth_m: np.ndarray, depth_unit_m: float) -> None:
     """Write (H, W) metres as a 16-bit PNG of counts (depth / depth_unit_m, 0 = no reading),
     atomically."""
-    from PIL import Image
     im = Image.fromarray(depth_counts16(depth_m, depth_unit_m, path))
     atomic_write(Path(path), lambda fh: im.save(fh, format="PNG"))
 

@@ -42,6 +42,8 @@ every failure is a HandStudioError naming the file.
 """
 from __future__ import annotations
 
+import bz2
+import io
 import re
 import sqlite3
 import struct
@@ -51,7 +53,9 @@ from pathlib import Path
 from urllib.parse import quote
 
 import numpy as np
+from PIL import Image
 
+from handstudio.engine.core import guard
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data.camera import Camera
 from handstudio.engine.data.depth import depth_counts_to_metres
@@ -170,7 +174,6 @@ class RealSenseRecording(FrameSequence):
 def read_realsense(path) -> RealSenseRecording:
     """Open a RealSense .bag or .db3 recording (module docstring); HandStudioError if the
     file is not one or holds no depth stream."""
-    from handstudio.engine.core import guard
     path = Path(path)
     fh, size = guard.open_regular(path, "RealSense recording")   # regular files only
     with fh:
@@ -277,7 +280,7 @@ def _decode_compressed(msg, camera: Camera, where: str) -> np.ndarray:
     n = camera.width * camera.height
     if "; zstd" in fmt:
         try:
-            from backports import zstd        # Python < 3.14 (a dependency of rosbags)
+            from backports import zstd  # Python < 3.14 (a dependency of rosbags)
         except ImportError:                   # pragma: no cover - Python 3.14
             from compression import zstd
         try:
@@ -298,9 +301,7 @@ def _decode_compressed(msg, camera: Camera, where: str) -> np.ndarray:
     fast = _png16_unfiltered(data, camera)
     if fast is not None:
         return fast
-    import io
 
-    from PIL import Image
     try:
         with Image.open(io.BytesIO(bytes(data))) as im:
             im.load()
@@ -631,7 +632,6 @@ class _Ros1:
 
 def _bounded(decompress, path):
     """A chunk decompressor that refuses output beyond MAX_CHUNK_BYTES."""
-    import bz2
 
     def run(data: bytes) -> bytes:
         if decompress is bz2.decompress:

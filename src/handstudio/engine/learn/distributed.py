@@ -39,6 +39,7 @@ stops the run within one LM iteration (per-subject stages poll a distributed Eve
 from __future__ import annotations
 
 import functools
+import os
 import time
 import uuid
 from dataclasses import replace
@@ -46,6 +47,7 @@ from dataclasses import replace
 import numpy as np
 
 from handstudio.engine.core.cancel import Cancelled, is_cancelled
+from handstudio.engine.core.cluster import event_token
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.fit.personalize import Personalizer, make_frames
 from handstudio.engine.learn.reduced_system import FrameSums, Layout, Linearization
@@ -109,7 +111,6 @@ def _nbytes(obj) -> int:
 
 def _memory() -> dict:
     """This process's peak and current resident memory (bytes; /proc, Linux)."""
-    import os
     out = {"pid": os.getpid(), "peak_rss": None, "rss": None}
     try:
         with open("/proc/self/status") as fh:
@@ -181,7 +182,6 @@ class TrainShard:
     @_timed
     def personalize(self, s: int, stage, it0: int, total: int, name: str, event=None) -> tuple:
         """The block's subject s personalised with the model fixed -> (thetas, beta, E)."""
-        from handstudio.engine.core.cluster import event_token
 
         st = self.state
         pz = Personalizer(self.tr.model_of(st), self.tr.opt.fit)

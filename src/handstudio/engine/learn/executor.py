@@ -16,7 +16,7 @@ from __future__ import annotations
 import os
 import threading
 import weakref
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 
 
 def available_cpus() -> int:
@@ -87,7 +87,6 @@ class ThreadPool:
     def submit(self, fn, *args):
         ex = self._executor()
         if ex is None:
-            from concurrent.futures import Future
             fut = Future()
             try:
                 fut.set_result(fn(*args))

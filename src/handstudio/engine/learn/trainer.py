@@ -63,30 +63,64 @@ is a joint LM stage, any other a per-subject personalisation.
 from __future__ import annotations
 
 import collections
+import hashlib
+import json
 import threading
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 
 import numpy as np
 import scipy.sparse as sp
 
+from handstudio.engine.core import guard
 from handstudio.engine.core.cancel import Cancelled, is_cancelled
 from handstudio.engine.core.errors import HandStudioError
+from handstudio.engine.core.npz import write_npz_atomic
 from handstudio.engine.core.warmup import once
+from handstudio.engine.data.frame import Frame
+from handstudio.engine.fit.auto_init import auto_initialize, search_initial_pose
 from handstudio.engine.fit.energy import frame_terms
-from handstudio.engine.fit.personalize import (FitOptions, FitState, Personalizer, make_frames,
-                                                point_blocks)
+from handstudio.engine.fit.fast_init import fast_initial_pose
+from handstudio.engine.fit.personalize import (
+    FitOptions,
+    FitState,
+    Personalizer,
+    make_frames,
+    point_blocks,
+)
 from handstudio.engine.fit.schedules import ALGORITHM_1, Stage
+from handstudio.engine.fit.subject import default_options
 from handstudio.engine.fit.warmup import compile_kernels, tiny_frame, warm_pose
+from handstudio.engine.learn.arap import (
+    arap_energy,
+    arap_operator_for_model,
+    arap_residual_jacobian,
+    arap_rotations,
+)
 from handstudio.engine.learn.executor import ThreadPool, thread_count
 from handstudio.engine.learn.kernels import frame_arrays, stencil_rows
-from handstudio.engine.learn.reduced_system import (Layout, Linearization, frame_sums,
-                                                    frames_product, frames_u_steps, joint_step,
-                                                    skin_support)
+from handstudio.engine.learn.reduced_system import (
+    Layout,
+    Linearization,
+    frame_sums,
+    frames_product,
+    frames_u_steps,
+    joint_step,
+    skin_support,
+)
 from handstudio.engine.model.hand_model import HandModel
 from handstudio.engine.model.kinematics import pose_jacobians
+from handstudio.engine.model.template import load_template
 from handstudio.engine.solve.lm import LMProblem, LMStage, levenberg_marquardt
-from handstudio.engine.solve.priors import (DiagonalPrior, joint_limits, pose_prior, prior_weight,
-                                            shape_prior, skin_prior, skin_prior_energy)
+from handstudio.engine.solve.priors import (
+    DiagonalPrior,
+    joint_limits,
+    pose_prior,
+    prior_weight,
+    shape_prior,
+    skin_prior,
+    skin_prior_energy,
+)
 from handstudio.engine.surface.loop import surface_for
 
 SKIN_LENGTH2 = 1.0   # (1 m)^2: turns the skin prior's row sums into m^2 (module docstring)
@@ -172,7 +206,6 @@ class Trainer:
     def _setup(self, template: HandModel, counts, options: TrainOptions, groups) -> None:
         """Everything but the frames: counts[s][f] is the number of points of subject s's
         frame f (the layout, the priors' weights and the ARAP scale need only these)."""
-        from handstudio.engine.learn.arap import arap_operator_for_model
 
         self.template = template
         self.opt = options
@@ -248,7 +281,6 @@ class Trainer:
 
     # ---- energy --------------------------------------------------------------------------
     def arap_energy(self, state: TrainState) -> float:
-        from handstudio.engine.learn.arap import arap_energy
         return float(arap_energy(self.arap, state.V, state.L, state.Rv, state.Rb))
 
     def energy(self, state: TrainState, kernel: str, dists: bool = True) -> tuple:
@@ -321,9 +353,6 @@ class Trainer:
     def _initial_thetas(self, init: str) -> list:
         """Every frame's starting pose from the template (initial_state's "auto" / "thorough"
         / "rigid"): a list (S) of (F_s, D) arrays."""
-        from handstudio.engine.data.frame import Frame
-        from handstudio.engine.fit.auto_init import auto_initialize, search_initial_pose
-        from handstudio.engine.fit.fast_init import fast_initial_pose
 
         model = initial_model(self.template, self.K)
         th_all = []
@@ -479,7 +508,6 @@ class Trainer:
         """The joint LM's Linearization at `state`: every frame's (on the worker threads, in
         (subject, frame) order; see `_linearize_frame`), the ARAP residuals and Jacobian when
         the model is free, the skin prior's when the skin weights are."""
-        from handstudio.engine.learn.arap import arap_residual_jacobian
 
         lay = self.layout() if lay is None else lay
         lin = Linearization(self._linearize_frames(state, kernel, lay), lay,
@@ -682,8 +710,6 @@ class JointProblem(LMProblem):
         return TrainIterate(self.tr._trial(it.train, x, dus, lin))
 
     def accept(self, it: TrainIterate, trial: TrainIterate) -> tuple:
-        from handstudio.engine.learn.arap import arap_rotations
-
         self.tr._accept(trial.train)
         if not self.lay.model_free:
             return trial, False
@@ -702,9 +728,6 @@ def compile_training_kernels() -> None:
 
 
 def _exercise_training() -> None:
-    from handstudio.engine.fit.subject import default_options
-    from handstudio.engine.model.template import load_template
-
     model = load_template()
     theta = warm_pose(model)
     sched = (Stage(1, 1, "cauchy", ("theta", "beta")),
@@ -718,9 +741,7 @@ def _exercise_training() -> None:
 
 def save_checkpoint(state: TrainState, path, fingerprint: str) -> None:
     """The whole TrainState as plain arrays (atomic write)."""
-    import json
 
-    from handstudio.engine.core.npz import write_npz_atomic
 
     arrays = {"kind": np.array("handstudio-train-checkpoint"), "fingerprint": np.array(fingerprint),
               "betas": state.betas, "V": state.V, "L": state.L, "Rv": state.Rv, "Rb": state.Rb,
@@ -744,12 +765,10 @@ def load_checkpoint(path, fingerprint: str, expect: dict | None = None) -> Train
     fingerprint whose arrays disagree with them, or are not finite, or whose stage or
     history is not one of the run's, raises HandStudioError naming the file (a damaged or
     edited file never trains on, nor writes a model)."""
-    from pathlib import Path
 
     path = Path(path)
     if not path.is_file():
         return None
-    from handstudio.engine.core import guard
 
     try:
         d = guard.load_npz(path, guard.CHECKPOINT_LIMITS, "training checkpoint")
@@ -844,7 +863,6 @@ def checkpoint_sizes(trainer, options: TrainOptions) -> dict:
 
 def fingerprint(subjects, options: TrainOptions) -> str:
     """A hash of the data and settings, so a checkpoint resumes only the same run."""
-    import hashlib
 
     h = hashlib.sha256()
     for frames in subjects:

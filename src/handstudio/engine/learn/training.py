@@ -14,11 +14,18 @@ import time
 
 import numpy as np
 
+from handstudio.engine.core.cluster import Cluster
 from handstudio.engine.fit.result import error_stats
 from handstudio.engine.learn.distributed import DaskTrainer
-from handstudio.engine.learn.trainer import (Trainer, TrainOptions, compile_training_kernels,
-                                             checkpoint_sizes, fingerprint, load_checkpoint,
-                                             save_checkpoint)
+from handstudio.engine.learn.trainer import (
+    Trainer,
+    TrainOptions,
+    checkpoint_sizes,
+    compile_training_kernels,
+    fingerprint,
+    load_checkpoint,
+    save_checkpoint,
+)
 from handstudio.engine.model.hand_model import HandModel
 
 
@@ -39,7 +46,6 @@ def train_model(template: HandModel, subjects, options: TrainOptions = TrainOpti
     if scheduler is None and workers is None:
         return _train(Trainer(template, subjects, options, groups), template, subjects,
                       options, init, progress, cancel, checkpoint_path, names, notice)
-    from handstudio.engine.core.cluster import Cluster
 
     # the kernels' first calls here: the worker processes load them from numba's disk cache
     compile_training_kernels()

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from handstudio.engine.model.hand_model import HandModel
+from handstudio.engine.model.kinematics import posed_joints
 
 SPHERES_PER_SEGMENT = 3
 PALM_SPHERES = 4          # spheres along each metacarpal (the palm is longer than a phalanx)
@@ -113,8 +114,6 @@ def collision_spheres(model: HandModel) -> CollisionSpheres:
 
 
 def _build(model: HandModel) -> CollisionSpheres:
-    from handstudio.engine.model.kinematics import posed_joints
-
     V, L, W = model.V[0], model.L[0], model.weights
     parents = np.asarray(model.parents)
     children = [np.flatnonzero(parents == b) for b in range(model.n_bones)]

@@ -4,7 +4,7 @@ from __future__ import annotations
 from importlib import resources
 
 from handstudio.engine.model.hand_model import HandModel, load_model
-from handstudio.engine.model.template import load_template
+from handstudio.engine.model.template import load_template, mirror_model
 
 SHIPPED_MODEL = "model_synthetic.npz"
 
@@ -22,6 +22,5 @@ def default_model(side: str = "right") -> HandModel:
         return load_template(side)
     m = load_model(p)
     if side != m.side:
-        from handstudio.engine.model.template import mirror_model
         m = mirror_model(m)
     return m

@@ -80,7 +80,8 @@ class LoopSurface:
 
     @staticmethod
     def build(faces, n_vertices: int) -> "LoopSurface":
-        faces = np.asarray(faces, dtype=np.int64)
+        faces = np.array(faces, dtype=np.int64, order="C")   # its own, read-only copy
+        faces.setflags(write=False)
         topo = build_topology(faces, n_vertices)
         if not topo.closed:
             raise HandStudioError("the Loop limit surface needs a closed control mesh "

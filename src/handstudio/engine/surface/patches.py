@@ -29,7 +29,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from handstudio.engine.surface.topology import one_rings, ring_from, subdivide
+from handstudio.engine.surface.topology import limit_matrix, one_rings, ring_from, subdivide
 
 # monomials v^i w^j, i + j <= 4, in this order
 MONO_EXP = np.array([(i, d - i) for d in range(5) for i in range(d, -1, -1)], dtype=np.int64)
@@ -100,7 +100,6 @@ def box_spline_coefficients() -> np.ndarray:
     on a planar lattice, then the limit mask, sampled at the 15 points (i/4, j/4) of the
     degree-4 principal lattice, which determine a bivariate quartic uniquely.
     """
-    from handstudio.engine.surface.topology import limit_matrix
 
     coords, faces, idx = _lattice_mesh(6)
     M = len(coords)

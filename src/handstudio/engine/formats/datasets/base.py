@@ -7,11 +7,14 @@ engine.model.joint_layout (NaN rows for points the dataset does not annotate).
 """
 from __future__ import annotations
 
+import io
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
+from PIL import Image
 
+from handstudio.engine.core import guard
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data.camera import Camera
 from handstudio.engine.data.depth import depth_counts_to_metres
@@ -116,7 +119,6 @@ class AnnotatedSequence(FrameSequence):
 def check_file(path: Path, limit: int, what: str) -> int:
     """The size of a regular file (engine.core.guard: HandStudioError naming it if it is
     missing, a folder, FIFO, device or socket, empty or over `limit` bytes)."""
-    from handstudio.engine.core import guard
     path = Path(path)
     size = guard.regular_file(path, what).st_size
     if size == 0:
@@ -134,9 +136,7 @@ def read_text(path: Path, what: str) -> str:
 def text_lines(path: Path, what: str):
     """The lines of an annotation text file, read as they come (a large file is never held
     whole); HandStudioError naming the file if it is not readable UTF-8 text."""
-    import io
 
-    from handstudio.engine.core import guard
     check_file(path, MAX_TEXT_BYTES, what)
     raw, _ = guard.open_regular(path, what, MAX_TEXT_BYTES)
     try:
@@ -270,7 +270,6 @@ def chosen(n: int, select, where: str) -> list:
 def read_png(path: Path, expect_shape: tuple, modes: tuple, what: str):
     """A PNG's pixels as an array (NYU's 8-bit RGB depth), after checking (before decoding) that it is a PNG of
     `expect_shape` (H, W) in one of `modes` (Pillow mode names)."""
-    from PIL import Image
     check_file(path, 256 << 20, what)
     try:
         with Image.open(path) as im:

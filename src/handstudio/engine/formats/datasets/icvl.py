@@ -25,11 +25,17 @@ import numpy as np
 
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data.camera import Camera
-from handstudio.engine.formats.datasets.base import (AnnotatedSequence, annotation_index,
-                                                     annotation_numbers, chosen,
-                                                     decode_png16, layout_from_names)
+from handstudio.engine.formats.datasets.base import (
+    AnnotatedSequence,
+    annotation_index,
+    annotation_numbers,
+    chosen,
+    decode_png16,
+    layout_from_names,
+)
 from handstudio.engine.formats.depth_image import save_depth_png
 from handstudio.engine.formats.sequence import natural_key
+from handstudio.engine.model.joint_layout import JOINT_NAMES as L
 
 CAMERA = Camera(320, 240, 241.42, 241.42, 160.0, 120.0, None, 1e-3, "icvl")
 FINGERS = ("Thumb", "Index", "Middle", "Ring", "Pinky")
@@ -140,7 +146,6 @@ def write_icvl(folder, depths_m, joints21_m, sequence: str = "seq01", labels: st
     """Write frames in the ICVL layout (FOLDER/labels.txt, FOLDER/Depth/SEQUENCE/image_NNNN.png)
     from (F, 21, 3) metres; the palm is written as the mean of the wrist and the middle MCP.
     Appends to an existing labels file. For tests and for converting data."""
-    from handstudio.engine.model.joint_layout import JOINT_NAMES as L
     folder = Path(folder)
     d = folder / "Depth" / sequence
     d.mkdir(parents=True, exist_ok=True)

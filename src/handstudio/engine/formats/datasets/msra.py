@@ -25,10 +25,17 @@ from pathlib import Path
 
 import numpy as np
 
+from handstudio.engine.core import guard
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data.camera import Camera
-from handstudio.engine.formats.datasets.base import (AnnotatedSequence, check_file, chosen,
-                                                     layout_from_names, numbers, read_text)
+from handstudio.engine.formats.datasets.base import (
+    AnnotatedSequence,
+    check_file,
+    chosen,
+    layout_from_names,
+    numbers,
+    read_text,
+)
 from handstudio.engine.formats.sequence import natural_key
 
 CAMERA = Camera(320, 240, 241.42, 241.42, 160.0, 120.0, None, 1e-3, "msra15")
@@ -52,7 +59,6 @@ def decode(path, camera: Camera = CAMERA) -> np.ndarray:
     size = check_file(path, 64 << 20, "MSRA depth file")
     if size < HEADER.size:
         raise HandStudioError(f"{path}: truncated: {size} bytes, the header alone is {HEADER.size}")
-    from handstudio.engine.core import guard
     raw, _ = guard.open_regular(path, "MSRA depth file", 64 << 20)
     with raw as fh, guard.memory_guard(path):
         w, h, left, top, right, bottom = HEADER.unpack(fh.read(HEADER.size))

@@ -38,13 +38,22 @@ import re
 from pathlib import Path
 
 import numpy as np
+import scipy.io as sio
+from PIL import Image
 
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data.camera import Camera
-from handstudio.engine.formats.datasets.base import (MAX_ANNOTATION, MAX_MAT_BYTES,
-                                                     AnnotatedSequence, check_file, chosen,
-                                                     layout_from_names, read_png)
+from handstudio.engine.formats.datasets.base import (
+    MAX_ANNOTATION,
+    MAX_MAT_BYTES,
+    AnnotatedSequence,
+    check_file,
+    chosen,
+    layout_from_names,
+    read_png,
+)
 from handstudio.engine.formats.depth_image import depth_counts16
+from handstudio.engine.model.joint_layout import JOINT_NAMES as LAYOUT_NAMES
 
 CAMERA = Camera(640, 480, 640 / 1.08836710, 480 / 0.817612648, 319.0, 239.0, None, 1e-3, "nyu")
 CAMERA_PYTHON = Camera(640, 480, 640 / 1.08836710, 480 / 0.817612648, 320.0, 240.0, None, 1e-3,
@@ -76,7 +85,6 @@ def is_frame_file(path) -> bool:
 
 def _load_joints(mat: Path, kinect: int) -> np.ndarray:
     """(F, 36, 3) metres, camera frame (y down), of kinect `kinect` (1-based)."""
-    import scipy.io as sio
     check_file(mat, MAX_MAT_BYTES, "joint_data.mat")
     try:
         info = {name: shape for name, shape, _ in sio.whosmat(str(mat))}
@@ -171,10 +179,7 @@ def write_nyu(folder, depths_m, joints21_m, kinect: int = 1, kinects: int = 1) -
     joint_data.mat. joints21_m: (F, 21, 3) metres, camera frame; the 36 NYU joints get the
     mapped ones, the in-between points (KNU1_A, KNU2_A) halfway along, and PALM_* the
     wrist (NaN rows if the wrist is NaN). For tests and for converting data."""
-    import scipy.io as sio
-    from PIL import Image
 
-    from handstudio.engine.model.joint_layout import JOINT_NAMES as LAYOUT_NAMES
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     j21 = np.asarray(joints21_m, dtype=np.float64)
