@@ -378,6 +378,7 @@ def _mutate(data: bytes, rng) -> bytes:
 # ---------------------------------------------------------------------------------------
 def slow_loop_baselines() -> dict:
     from handstudio.engine.formats import cloud_kernels as ck
+    from tests.engine.reference_numpy import lzf_reference, skip_list_element_reference
 
     nf = 1_000_000                                        # a 17 MB face element
     face = np.zeros(nf, dtype=[("n", "u1"), ("i", "<i4", (3,))])
@@ -390,7 +391,7 @@ def slow_loop_baselines() -> dict:
     pos_fast = ck.skip_list_element(arr, *args)
     fast = time.perf_counter() - t
     t = time.perf_counter()
-    pos_ref = ck.skip_list_element_reference(data, *args)
+    pos_ref = skip_list_element_reference(data, *args)
     ref = time.perf_counter() - t
     assert pos_fast == pos_ref == len(data)
     refs = bytes([0x00, 0x41]) + bytes([0xE0, 0xFF, 0x00]) * 200_000      # 0.6 MB -> 53 MB
@@ -401,7 +402,7 @@ def slow_loop_baselines() -> dict:
     ck.lzf_kernel(np.frombuffer(refs, np.uint8), out)
     lfast = time.perf_counter() - t
     t = time.perf_counter()
-    status, raw = ck.lzf_reference(refs, usize)
+    status, raw = lzf_reference(refs, usize)
     lref = time.perf_counter() - t
     assert status == ck.LZF_OK and raw == out.tobytes()
     return {"ply_list_skip_1M_faces_s": round(fast, 4), "ply_list_skip_python_s": round(ref, 3),

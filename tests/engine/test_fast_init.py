@@ -10,13 +10,14 @@ from handstudio.engine.data.camera import camera_preset
 from handstudio.engine.data.frame import Frame
 from handstudio.engine.data.synth import render_depth, sample_pose
 from handstudio.engine.fit import fast_init as fi
-from handstudio.engine.fit.init_kernels import icp_kernel, icp_system_kernel, scores_reference
+from handstudio.engine.fit.init_kernels import icp_kernel, icp_system_kernel
 from handstudio.engine.fit.personalize import Personalizer
 from handstudio.engine.fit.result import error_stats
 from handstudio.engine.fit.subject import default_options, initial_poses
 from handstudio.engine.model.kinematics import pose_vertices
 from handstudio.engine.model.template import load_template
 from handstudio.engine.surface.loop import surface_for, vertex_normals
+from tests.engine.reference_numpy import icp_system_reference, scores_reference
 
 
 @pytest.fixture(scope="module")
@@ -131,11 +132,11 @@ def test_icp_system_kernel_matches_the_numpy_reference(model, relaxed, normals, 
     fi_ = np.flatnonzero(np.arange(model.n_dofs) % 5 != 4).astype(np.int64)
     H, g = np.empty((len(fi_), len(fi_))), np.empty(len(fi_))
     icp_system_kernel(X, NX, normals, Y, NY, dY, fi_, vis, 0.01 ** 2, 0.7, vis_cloud, H, g)
-    H_ref, g_ref = fi._icp_system_reference(X, NX, normals, Y, NY, dY, fi_, vis, 0.01 ** 2, 0.7,
+    H_ref, g_ref = icp_system_reference(X, NX, normals, Y, NY, dY, fi_, vis, 0.01 ** 2, 0.7,
                                             vis_cloud)
     scale = np.abs(H_ref).max()
     if vis_cloud:      # the hidden samples matter here: some points' nearest is one of them
-        H_all, _ = fi._icp_system_reference(X, NX, normals, Y, NY, dY, fi_, vis, 0.01 ** 2,
+        H_all, _ = icp_system_reference(X, NX, normals, Y, NY, dY, fi_, vis, 0.01 ** 2,
                                             0.7, False)
         assert np.abs(H_all - H_ref).max() > 1e-6 * scale
     np.testing.assert_allclose(H, H_ref, rtol=1e-10, atol=1e-13 * scale)

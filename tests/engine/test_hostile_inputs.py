@@ -202,6 +202,7 @@ def test_pcd_lzf_of_overlapping_back_references(tmp_path):
     is refused from its header; a legal overlapping one decompresses like the reference."""
     from handstudio.engine.formats import cloud_kernels as ck
     from handstudio.engine.formats.pcd import lzf_decompress
+    from tests.engine.reference_numpy import lzf_reference
 
     refs = bytes([0x00, 0x41]) + bytes([0xE0, 0xFF, 0x00]) * 200_000    # 'A' then 264-byte copies
     usize = 1 + 264 * 200_000
@@ -215,7 +216,7 @@ def test_pcd_lzf_of_overlapping_back_references(tmp_path):
     _one_line_naming(out, f)
     assert "refusing" in out.message or "decompresses" in out.message
     data = lzf_decompress(refs[:2 + 3 * 1000], 1 + 264 * 1000)
-    status, ref = ck.lzf_reference(refs[:2 + 3 * 1000], 1 + 264 * 1000)
+    status, ref = lzf_reference(refs[:2 + 3 * 1000], 1 + 264 * 1000)
     assert status == ck.LZF_OK and bytes(data) == ref == b"A" * (1 + 264 * 1000)
 
 

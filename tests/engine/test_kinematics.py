@@ -8,6 +8,7 @@ import pytest
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.model import kinematics as kin
 from handstudio.engine.model.hand_model import HandModel
+from tests.engine import reference_numpy
 
 FD_STEP = 1e-6
 FD_TOL = 1e-6       # relative error (max abs difference / max abs value of the FD block)
@@ -494,7 +495,7 @@ def test_dtheta_kernel_matches_array_reference(model, rot):
     rng = np.random.default_rng(18)
     th, be = _theta(model, rng, rot=ROTATIONS[rot]), _beta(model, rng)
     jac = kin.pose_jacobians(model, th, be, wrt=("theta",))
-    ref = kin._dP_dtheta_dense(model, jac.pose, kin.shape_mesh(model, be))
+    ref = reference_numpy.dP_dtheta_dense(model, jac.pose, kin.shape_mesh(model, be))
     np.testing.assert_allclose(jac.dP_dtheta, ref, atol=1e-14)
     np.testing.assert_allclose(jac.P, kin.pose_vertices(model, th, be), atol=1e-15)
 
@@ -504,7 +505,7 @@ def test_fk_kernel_matches_array_reference(model, rot):
     rng = np.random.default_rng(19)
     th, be = _theta(model, rng, rot=ROTATIONS[rot]), _beta(model, rng)
     Ls = kin.shape_skeleton(model, be)
-    a, b = kin._forward(model, th, Ls), kin._forward_numpy(model, th, Ls)
+    a, b = kin._forward(model, th, Ls), reference_numpy.forward_numpy(model, th, Ls)
     for name in ("G", "A", "joints", "H", "T", "R_global", "dR_global", "t_global",
                  "dof_axes", "dof_origins"):
         np.testing.assert_allclose(getattr(a, name), getattr(b, name), atol=1e-14, err_msg=name)

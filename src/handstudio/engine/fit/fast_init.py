@@ -392,38 +392,6 @@ def articulated_icp(samples: PosedSamples, data: "_Data", theta, free, iters: in
     return th, (data.score_posed(*samples(th)[:2]) if score is None else score)
 
 
-def _icp_system_reference(X, NX, use_nx, Y, NY, dY, fi, vis, s2, w_model, vis_cloud=False):
-    """numpy reference of init_kernels.icp_system_kernel: (H (Df, Df), g (Df,))."""
-    N = len(X)
-    j, d2 = np.empty(N, np.int64), np.empty(N)
-    if vis_cloud and np.any(vis):
-        seen = np.flatnonzero(vis)
-        nearest_kernel(X, np.ascontiguousarray(Y[seen]), j, d2)
-        j = seen[j]
-    else:
-        nearest_kernel(X, Y, j, d2)
-    w1 = 1.0 / (1.0 + d2 / s2)
-    if use_nx:
-        w1 = w1 * (np.einsum("ni,ni->n", NX, NY[j]) > -0.2)
-    w1 /= max(N, 1)
-    vis = np.flatnonzero(vis)
-    k, e2 = np.empty(len(vis), np.int64), np.empty(len(vis))
-    nearest_kernel(np.ascontiguousarray(Y[vis]), X, k, e2)
-    w2 = w_model / (1.0 + e2 / s2) / max(len(vis), 1)
-    r1 = np.einsum("ni,ni->n", NY[j], X - Y[j])
-    J1 = -np.einsum("ni,nid->nd", NY[j], dY[j][:, :, fi])
-    if use_nx:
-        r2 = np.einsum("ni,ni->n", NX[k], Y[vis] - X[k])
-        J2 = np.einsum("ni,nid->nd", NX[k], dY[vis][:, :, fi])
-    else:
-        r2 = np.linalg.norm(Y[vis] - X[k], axis=1)
-        u = (Y[vis] - X[k]) / np.maximum(r2, 1e-12)[:, None]
-        J2 = np.einsum("ni,nid->nd", u, dY[vis][:, :, fi])
-    H = J1.T @ (w1[:, None] * J1) + J2.T @ (w2[:, None] * J2)
-    g = J1.T @ (w1 * r1) + J2.T @ (w2 * r2)
-    return H, g
-
-
 def _centre(R, Y, NY, target, rays: bool):
     """(C, 3) translations putting each rotated sample set's camera-facing centroid
     (all samples without a camera) on `target`."""

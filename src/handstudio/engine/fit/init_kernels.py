@@ -111,43 +111,6 @@ def scores_kernel(R, t, group, Y, NY, X, NX, use_nx, rays, sigma2, cap2, w_norma
                             w_free, vis_cloud, Yw, Nw, seen, best_s)
 
 
-def scores_reference(R, t, group, Y, NY, X, NX, rays, sigma, cap, w_normal, camera=None,
-                     depth=None, u0=0, v0=0, tol=0.015, w_free=0.0, vis_cloud=False):
-    """numpy reference of scores_kernel (the same score, one hypothesis at a time).
-    NX None: no normals; depth None: no free-space / occlusion test."""
-    out = np.empty(len(R))
-    cost = lambda dd: np.log1p(np.minimum(dd, cap) ** 2 / sigma ** 2)  # noqa: E731
-    for c in range(len(R)):
-        Yw = Y[group[c]] @ R[c].T + t[c]
-        Nw = NY[group[c]] @ R[c].T
-        d = np.linalg.norm(X[:, None, :] - Yw[None], axis=2)            # (N, S)
-        use = np.einsum("si,si->s", Nw, Yw) < 0 if rays else np.ones(len(Yw), bool)
-        free = np.zeros(len(Yw), bool)
-        if depth is not None:
-            seen = np.zeros(len(Yw))
-            z = Yw[:, 2]
-            ok = z > 1e-3
-            zs = np.where(ok, z, 1.0)
-            u = np.floor(camera.fx * Yw[:, 0] / zs + camera.cx + 0.5).astype(int) - u0
-            v = np.floor(camera.fy * Yw[:, 1] / zs + camera.cy + 0.5).astype(int) - v0
-            inside = ok & (u >= 0) & (v >= 0) & (u < depth.shape[1]) & (v < depth.shape[0])
-            seen[inside] = depth[v[inside], u[inside]]
-            use &= ~((seen > 0) & (z > seen + tol))
-            free = (seen == 0) | (z < seen - tol)
-        dc = np.where(use[None], d, np.inf) if (vis_cloud and use.any()) else d
-        j = np.argmin(dc, axis=1)
-        e1 = cost(d[np.arange(len(X)), j])
-        if NX is not None:
-            e1 = e1 + w_normal * (1.0 - np.einsum("ni,ni->n", NX, Nw[j]))
-        if not use.any():
-            out[c] = e1.mean() + np.log1p(cap ** 2 / sigma ** 2) + w_free
-            continue
-        e2 = cost(d[:, use].min(axis=0))
-        fs = free[use].mean() if depth is not None else 0.0
-        out[c] = e1.mean() + e2.mean() + w_free * fs
-    return out
-
-
 @njit(cache=True, nogil=True)
 def _rotvec_matrix(w, out):
     """out (3, 3) = the rotation of rotation vector w (3,) (Rodrigues), in plain loops (no
@@ -423,8 +386,8 @@ def _nearest_masked(P, i, Q, mask):
 @njit(cache=True, nogil=True)
 def icp_system_kernel(X, NX, use_nx, Y, NY, dY, fi, vis, s2, w_model, vis_cloud, H, g):
     """The normal equations H (Df, Df), g (Df,) of one articulated-ICP iteration
-    (engine.fit.fast_init.articulated_icp, whose docstring states the two sides; its
-    `_icp_system_reference` is the numpy original): cloud X (N, 3), NX (N, 3) (use_nx:
+    (engine.fit.fast_init.articulated_icp, whose docstring states the two sides; the
+    numpy original is tests/engine/reference_numpy.py's `icp_system_reference`): cloud X (N, 3), NX (N, 3) (use_nx:
     whether NX holds normals); posed samples Y (S, 3), NY (S, 3) with dY/dtheta dY (S, 3, D);
     fi (Df,) the free DOFs; vis (S,) bool the samples the camera sees; s2 = sigma^2;
     vis_cloud: every point matched to its nearest sample among those the camera sees (a

@@ -1,14 +1,14 @@
-"""Compiled (numba) kernels of the point-cloud readers, with plain-Python references.
+"""Compiled (numba) kernels of the point-cloud readers (their plain-Python references are
+tests/engine/reference_numpy.py's `lzf_reference` and `skip_list_element_reference`).
 
 Two loops of engine.data.pointclouds cannot be vectorised, because each step's position
 depends on the previous step's data, and were pure Python (a 10 MB PLY with a face element
 before its vertices took 42 s; a 2.3 MB LZF block 27-37 s):
 
 * `lzf_kernel`: LZF (liblzf) decompression into a preallocated buffer, as PCD's
-  binary_compressed mode stores each field block; `lzf_reference` is the same in Python.
+  binary_compressed mode stores each field block.
 * `skip_list_element`: the byte offset after `count` items of a binary PLY element with
-  list properties (each list's length is read from its count field);
-  `skip_list_element_reference` is the same in Python.
+  list properties (each list's length is read from its count field).
 
 Both return negative codes instead of raising (numba), which the callers turn into
 HandStudioError naming the file.
@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-# lzf_kernel / lzf_reference status codes
+# lzf_kernel's status codes
 LZF_OK = 0
 LZF_LITERAL_PAST_END = -1
 LZF_TRUNCATED = -2
@@ -69,44 +69,6 @@ def lzf_kernel(src, out):
     return LZF_OK, op
 
 
-def lzf_reference(src: bytes, expected: int):
-    """Plain-Python LZF decompression (the reference lzf_kernel is tested against):
-    (status, bytes) with the same status codes."""
-    out = bytearray()
-    ip, n = 0, len(src)
-    while ip < n:
-        ctrl = src[ip]
-        ip += 1
-        if ctrl < 32:
-            length = ctrl + 1
-            if ip + length > n:
-                return LZF_LITERAL_PAST_END, bytes(out)
-            if len(out) + length > expected:
-                return LZF_OUTPUT_OVERFLOW, bytes(out)
-            out += src[ip:ip + length]
-            ip += length
-        else:
-            length = ctrl >> 5
-            if length == 7:
-                if ip >= n:
-                    return LZF_TRUNCATED, bytes(out)
-                length += src[ip]
-                ip += 1
-            if ip >= n:
-                return LZF_TRUNCATED, bytes(out)
-            ref = len(out) - ((ctrl & 0x1F) << 8) - 1 - src[ip]
-            ip += 1
-            length += 2
-            if ref < 0:
-                return LZF_BAD_REFERENCE, bytes(out)
-            if len(out) + length > expected:
-                return LZF_OUTPUT_OVERFLOW, bytes(out)
-            for _ in range(length):
-                out.append(out[ref])
-                ref += 1
-    return LZF_OK, bytes(out)
-
-
 @njit(cache=True, nogil=True, inline="always")
 def _uint_at(data, pos, size, big):
     v = 0
@@ -146,22 +108,3 @@ def skip_list_element(data, pos, count, item_sizes, count_sizes, count_signed, b
     return pos
 
 
-def skip_list_element_reference(data: bytes, pos, count, item_sizes, count_sizes,
-                                count_signed, big):
-    """Plain-Python skip_list_element (the reference it is tested against)."""
-    n = len(data)
-    order = "big" if big else "little"
-    for _ in range(count):
-        for size, cs, signed in zip(item_sizes, count_sizes, count_signed):
-            if cs == 0:
-                pos += size
-            else:
-                if pos + cs > n:
-                    return -1
-                k = int.from_bytes(data[pos:pos + cs], order, signed=bool(signed))
-                if k < 0:
-                    return -2
-                pos += cs + k * size
-            if pos > n:
-                return -1
-    return pos

@@ -34,8 +34,8 @@ Derivatives used below (all exact, no finite differences):
   * Log skin weights alpha = exp(alpha~): dp_m/dalpha~_bm = alpha_bm A_b [v_m; 1].
 
 Speed: the chain recursion and the per-vertex Jacobian pass are numba kernels
-(`_fk_kernel`, `_dtheta_kernel`, cache=True); `_forward_numpy` and `_dP_dtheta_dense` are
-the equivalent array code, kept as references the tests compare against.
+(`_fk_kernel`, `_dtheta_kernel`, cache=True); tests/engine/reference_numpy.py holds the
+equivalent array code (`forward_numpy`, `dP_dtheta_dense`) the tests compare them with.
 """
 from __future__ import annotations
 
@@ -329,50 +329,6 @@ def _forward(model: HandModel, theta: np.ndarray, Ls: np.ndarray) -> Pose:
                 t_global=tg, dof_axes=dof_axes, dof_origins=dof_origins)
 
 
-def _forward_numpy(model: HandModel, theta: np.ndarray, Ls: np.ndarray) -> Pose:
-    """Array-code version of `_forward` (level by level), the kernel's reference."""
-    ch = _chain(model)
-    B = Ls.shape[0]
-    H, T = _rest_from_skeleton(model.Q, model.parents, Ls)
-    Rg, dRg = rodrigues_derivative(theta[0:3])
-    tg = theta[3:6].copy()
-
-    # 1. local joint rotations R~_b, composed in table order (eq. 4); the prefix product
-    #    before DOF j gives its axis in the frame of G_{pi_c} T_c: u_j = P_j e_{a_j}.
-    Rloc = np.broadcast_to(np.eye(3), (B, 3, 3)).copy()
-    u = np.zeros((len(ch.joint_dofs), 3))
-    for bones, dofs, axes, pos in ch.slots:
-        Rb = Rloc[bones]
-        u[pos] = Rb[np.arange(len(bones)), :, axes]
-        Rloc[bones] = Rb @ _axis_rotations(axes, theta[dofs])
-
-    # 2. G over the chain, one depth level at a time; index 0 of Gx is R(theta) (eq. 5)
-    Gx = np.zeros((B + 1, 4, 4))
-    Gx[0, :3, :3] = Rg
-    Gx[0, :3, 3] = tg
-    Gx[0, 3, 3] = 1.0
-    GT = np.zeros((B, 4, 4))        # G_{pi_b} T_b, the joint frame before its own rotation
-    for bones, px in ch.levels:
-        GT[bones] = Gx[px] @ T[bones]
-        Gb = GT[bones].copy()
-        Gb[:, :3, :3] = Gb[:, :3, :3] @ Rloc[bones]          # G_b = G_pi T_b R_b, eq. (6)
-        Gx[bones + 1] = Gb
-    G = Gx[1:]
-
-    # 3. skinning transforms A_b = G_b H_b^{-1}: rotation N_b = Rot(G_b) Q_b^T,
-    #    translation g_b - N_b l_b
-    N = G[:, :3, :3] @ np.swapaxes(model.Q, 1, 2)
-    A = np.empty((B, 3, 4))
-    A[:, :, :3] = N
-    A[:, :, 3] = G[:, :3, 3] - np.einsum("bij,bj->bi", N, Ls)
-
-    jb = ch.joint_bone
-    dof_axes = np.einsum("jik,jk->ji", GT[jb, :3, :3], u)
-    dof_origins = G[jb, :3, 3].copy()
-    return Pose(G=G, A=A, joints=G[:, :3, 3].copy(), H=H, T=T, R_global=Rg, dR_global=dRg,
-                t_global=tg, dof_axes=dof_axes, dof_origins=dof_origins)
-
-
 def forward_kinematics(model: HandModel, theta, beta=None) -> Pose:
     """Forward kinematics, eq. (3)-(6), for pose theta (D,) and shape beta (K,)."""
     return _forward(model, _theta(model, theta), shape_skeleton(model, beta))
@@ -484,8 +440,8 @@ def pose_jacobians(model: HandModel, theta, beta=None, wrt=("theta", "beta"), V=
     V (M, 3): mesh used instead of V(beta); it is then taken as independent of beta, so
     dP_dbeta holds only the skeleton path (add beta-chain terms via `blend` yourself).
     Shapes: see PoseJacobians.  P and dP/dtheta come from one compiled pass over the
-    vertices that skips zero skin weights (`_dtheta_kernel`; `_dP_dtheta_dense` is the
-    array-code reference); the forward kinematics is one compiled pass over the bones.
+    vertices that skips zero skin weights (`_dtheta_kernel`; tests/engine/reference_numpy.py's
+    `dP_dtheta_dense` is the array-code reference); the forward kinematics is one compiled pass over the bones.
     Measured on the template (M = 1159, B = 25, D = 29, one core): ~0.03 ms FK, ~0.1 ms
     pose_vertices, ~0.23 ms for wrt=("theta",), ~0.4 ms for ("theta", "beta").
     """
@@ -640,37 +596,6 @@ def _dtheta_kernel(V, alpha, A, parents, joint_dofs, joint_bone, w_ax, o, Om, tg
             Z[c, 1] = 0.0
             Z[c, 2] = 0.0
             Wc[c] = 0.0
-
-
-def _dP_dtheta_dense(model: HandModel, pose: Pose, V: np.ndarray) -> np.ndarray:
-    """Array-code reference for dP/dtheta (M, 3, D), used to cross-check the kernel.
-
-    Every column is a world twist S_j = [[w_j]x, -w_j x o_j] (3x4) applied to the
-    homogeneous contributions Yh[m, :, b] = alpha_bm [A_b [v_m; 1]; 1] of the bones it
-    moves, so dP/dtheta = Yh (M, 4B) @ Kt (4B, 3D), Kt[k, b, i, j] = [j moves b] S_j[i, k].
-    """
-    ch = _chain(model)
-    alpha = model.weights
-    M, B = alpha.shape
-    D = model.n_dofs
-    Ah = np.zeros((B, 4, 4))
-    Ah[:, :3] = pose.A
-    Ah[:, 3, 3] = 1.0
-    Vh = np.concatenate([V, np.ones((M, 1))], axis=1)
-    # Yh[m, k, b] = alpha_bm sum_j Ah[b, k, j] Vh[m, j]
-    Yh = np.einsum("bkj,mj->mkb", Ah, Vh) * alpha[:, None, :]
-    Kt = np.zeros((4, B, 3, D))
-    Om = pose.dR_global @ pose.R_global.T
-    Kt[:3, :, :, 0:3] = Om.transpose(2, 1, 0)[:, None]
-    Kt[3, :, :, 0:3] = -(Om @ pose.t_global).T[None]
-    for i in range(3):
-        Kt[3, :, i, 3 + i] = 1.0
-    jd, jb = ch.joint_dofs, ch.joint_bone
-    if len(jd):
-        Dsel = ch.desc[jb]
-        Kt[:3, :, :, jd] = np.einsum("jb,jik->kbij", Dsel, _hat(pose.dof_axes))
-        Kt[3][:, :, jd] = -np.einsum("jb,ji->bij", Dsel, np.cross(pose.dof_axes, pose.dof_origins))
-    return (Yh.reshape(M, 4 * B) @ Kt.reshape(4 * B, 3 * D)).reshape(M, 3, D)
 
 
 @njit(cache=True, nogil=True)
