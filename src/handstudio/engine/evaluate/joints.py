@@ -38,12 +38,8 @@ from handstudio.engine.core.folder_lock import folder_lock
 from handstudio.engine.core.npz import write_npz_atomic
 from handstudio.engine.data.depth import DepthOptions
 from handstudio.engine.evaluate.figures import plot_joint_errors
-from handstudio.engine.evaluate.protocol import (
-    UNITS,
-    check_report_folder,
-    frames_from_wire,
-    frames_to_wire,
-)
+from handstudio.engine.evaluate.protocol import (UNITS, check_report_folder, frames_from_wire,
+                                                 frames_to_wire)
 from handstudio.engine.evaluate.units import Data, Unit, UnitStore, run_units
 from handstudio.engine.fit.joints import joints_of_frames
 from handstudio.engine.fit.schedules import fit_schedule

@@ -90,13 +90,8 @@ from handstudio.engine.fit.fast_init import fast_initial_pose
 from handstudio.engine.fit.result import error_stats
 from handstudio.engine.fit.schedules import algorithm1
 from handstudio.engine.fit.subject import default_options, fit_subject
-from handstudio.engine.formats.recording import (
-    SUBJECT_NAME,
-    is_recording,
-    is_recording_file,
-    read_dataset,
-    read_subject,
-)
+from handstudio.engine.formats.recording import (SUBJECT_NAME, is_recording, is_recording_file,
+                                                 read_dataset, read_subject)
 from handstudio.engine.learn.baseline import pca_model
 from handstudio.engine.learn.trainer import Trainer, TrainOptions, compile_training_kernels
 from handstudio.engine.model.hand_model import HandModel, model_arrays, save_model

@@ -39,12 +39,8 @@ from handstudio.engine.core.cancel import Cancelled, is_cancelled
 from handstudio.engine.core.cluster import as_finished, hold, task_error
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.core.npz import check_kind, open_npz, write_npz_atomic
-from handstudio.engine.model.hand_model import (
-    HandModel,
-    model_arrays,
-    model_from_arrays,
-    read_model_arrays,
-)
+from handstudio.engine.model.hand_model import (HandModel, model_arrays, model_from_arrays,
+                                                read_model_arrays)
 
 KIND = "handstudio-eval-unit"
 VERSION = 1

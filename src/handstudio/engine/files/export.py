@@ -67,13 +67,8 @@ from handstudio.engine.files.project import file_kind, load_project, project_sub
 from handstudio.engine.fit.result import error_stats, load_result
 from handstudio.engine.formats.table import TABLE, Format, register
 from handstudio.engine.model.hand_model import HandModel, load_model, save_model
-from handstudio.engine.model.kinematics import (
-    forward_kinematics,
-    pose_vertices,
-    rest_transforms,
-    rodrigues,
-    shape_mesh,
-)
+from handstudio.engine.model.kinematics import (forward_kinematics, pose_vertices, rest_transforms,
+                                                rodrigues, shape_mesh)
 from handstudio.engine.surface.loop import LoopSurface, split_faces, surface_for
 
 __all__ = [

@@ -39,25 +39,13 @@ from scipy.spatial.transform import Rotation
 from handstudio.engine.core.cancel import is_cancelled, report
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.fit.auto_init import FINGERS, preset_pose
-from handstudio.engine.fit.init_kernels import (
-    icp_batch_kernel,
-    icp_kernel,
-    icp_system_kernel,
-    nearest_kernel,
-    posed_samples_kernel,
-    scores_kernel,
-)
+from handstudio.engine.fit.init_kernels import (icp_batch_kernel, icp_kernel, icp_system_kernel,
+                                                posed_samples_kernel, scores_kernel)
 from handstudio.engine.fit.personalize import Personalizer
 from handstudio.engine.fit.schedules import Stage
 from handstudio.engine.model.hand_model import N_GLOBAL, HandModel
-from handstudio.engine.model.kinematics import (
-    _chain,
-    _fk_kernel,
-    rodrigues,
-    rodrigues_derivative,
-    shape_mesh,
-    shape_skeleton,
-)
+from handstudio.engine.model.kinematics import (_chain, _fk_kernel, rodrigues,
+                                               rodrigues_derivative, shape_mesh, shape_skeleton)
 from handstudio.engine.surface.loop import surface_for
 
 PRESETS = ("open", "relaxed", "fist", "fist-thumb-out", "point", "peace", "pinch", "grip")

@@ -47,34 +47,18 @@ from scipy.spatial import cKDTree
 from handstudio.engine.core.cancel import Cancelled
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.fit.closest import closest_points
-from handstudio.engine.fit.energy import (
-    TermWeights,
-    frame_blocks,
-    frame_terms,
-    ray_matrices,
-    refine_correspondences,
-)
+from handstudio.engine.fit.energy import (TermWeights, frame_blocks, frame_terms, ray_matrices,
+                                          refine_correspondences)
 from handstudio.engine.fit.kernels import schur_point_kernel
 from handstudio.engine.fit.robust import rho
 from handstudio.engine.fit.schedules import PAPER_SCHEDULE, Stage
 from handstudio.engine.model.hand_model import HandModel
 from handstudio.engine.model.kinematics import forward_kinematics, pose_jacobians, pose_vertices
 from handstudio.engine.model.spheres import collision_spheres
-from handstudio.engine.solve.lm import (
-    DAMPING_FLOOR,
-    LMProblem,
-    LMStage,
-    levenberg_marquardt,
-    marquardt_damping,
-)
-from handstudio.engine.solve.priors import (
-    MM2,
-    collision_prior,
-    joint_limits,
-    pose_prior,
-    prior_weight,
-    shape_prior,
-)
+from handstudio.engine.solve.lm import (DAMPING_FLOOR, LMProblem, LMStage, levenberg_marquardt,
+                                        marquardt_damping)
+from handstudio.engine.solve.priors import (MM2, collision_prior, joint_limits, pose_prior,
+                                            prior_weight, shape_prior)
 from handstudio.engine.surface.loop import LoopSurface, surface_for, vertex_normals
 
 __all__ = ["MM2", "DEFAULT_SCHEDULE", "FitOptions", "FitState", "FitFrames", "FitReport",

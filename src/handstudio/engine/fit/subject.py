@@ -30,11 +30,8 @@ import numpy as np
 
 from handstudio.engine.core.cancel import is_cancelled
 from handstudio.engine.core.errors import HandStudioError
-from handstudio.engine.fit.auto_init import (
-    ARTICULATION_BUDGET_S,
-    articulation_search,
-    search_initial_pose,
-)
+from handstudio.engine.fit.auto_init import (ARTICULATION_BUDGET_S, articulation_search,
+                                             search_initial_pose)
 from handstudio.engine.fit.fast_init import fast_initial_pose
 from handstudio.engine.fit.personalize import FitOptions, Personalizer
 from handstudio.engine.fit.result import FitResult, error_stats

@@ -81,46 +81,24 @@ from handstudio.engine.data.frame import Frame
 from handstudio.engine.fit.auto_init import auto_initialize, search_initial_pose
 from handstudio.engine.fit.energy import frame_terms
 from handstudio.engine.fit.fast_init import fast_initial_pose
-from handstudio.engine.fit.personalize import (
-    FitOptions,
-    FitState,
-    Personalizer,
-    make_frames,
-    point_blocks,
-)
+from handstudio.engine.fit.personalize import (FitOptions, FitState, Personalizer, make_frames,
+                                                point_blocks)
 from handstudio.engine.fit.schedules import ALGORITHM_1, Stage
 from handstudio.engine.fit.subject import default_options
 from handstudio.engine.fit.warmup import compile_kernels, tiny_frame, warm_pose
-from handstudio.engine.learn.arap import (
-    arap_energy,
-    arap_operator_for_model,
-    arap_residual_jacobian,
-    arap_rotations,
-)
+from handstudio.engine.learn.arap import (arap_energy, arap_operator_for_model,
+                                          arap_residual_jacobian, arap_rotations)
 from handstudio.engine.learn.executor import ThreadPool, thread_count
 from handstudio.engine.learn.kernels import frame_arrays, stencil_rows
-from handstudio.engine.learn.reduced_system import (
-    Layout,
-    Linearization,
-    frame_sums,
-    frames_product,
-    frames_u_steps,
-    joint_step,
-    skin_support,
-)
+from handstudio.engine.learn.reduced_system import (Layout, Linearization, frame_sums,
+                                                    frames_product, frames_u_steps, joint_step,
+                                                    skin_support)
 from handstudio.engine.model.hand_model import HandModel
 from handstudio.engine.model.kinematics import pose_jacobians
 from handstudio.engine.model.template import load_template
 from handstudio.engine.solve.lm import LMProblem, LMStage, levenberg_marquardt
-from handstudio.engine.solve.priors import (
-    DiagonalPrior,
-    joint_limits,
-    pose_prior,
-    prior_weight,
-    shape_prior,
-    skin_prior,
-    skin_prior_energy,
-)
+from handstudio.engine.solve.priors import (DiagonalPrior, joint_limits, pose_prior, prior_weight,
+                                            shape_prior, skin_prior, skin_prior_energy)
 from handstudio.engine.surface.loop import surface_for
 
 SKIN_LENGTH2 = 1.0   # (1 m)^2: turns the skin prior's row sums into m^2 (module docstring)

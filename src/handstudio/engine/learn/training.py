@@ -17,15 +17,9 @@ import numpy as np
 from handstudio.engine.core.cluster import Cluster
 from handstudio.engine.fit.result import error_stats
 from handstudio.engine.learn.distributed import DaskTrainer
-from handstudio.engine.learn.trainer import (
-    Trainer,
-    TrainOptions,
-    checkpoint_sizes,
-    compile_training_kernels,
-    fingerprint,
-    load_checkpoint,
-    save_checkpoint,
-)
+from handstudio.engine.learn.trainer import (Trainer, TrainOptions, checkpoint_sizes,
+                                             compile_training_kernels, fingerprint, load_checkpoint,
+                                             save_checkpoint)
 from handstudio.engine.model.hand_model import HandModel
 
 

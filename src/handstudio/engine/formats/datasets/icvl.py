@@ -25,14 +25,9 @@ import numpy as np
 
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data.camera import Camera
-from handstudio.engine.formats.datasets.base import (
-    AnnotatedSequence,
-    annotation_index,
-    annotation_numbers,
-    chosen,
-    decode_png16,
-    layout_from_names,
-)
+from handstudio.engine.formats.datasets.base import (AnnotatedSequence, annotation_index,
+                                                     annotation_numbers, chosen,
+                                                     decode_png16, layout_from_names)
 from handstudio.engine.formats.depth_image import save_depth_png
 from handstudio.engine.formats.sequence import natural_key
 from handstudio.engine.model.joint_layout import JOINT_NAMES as L

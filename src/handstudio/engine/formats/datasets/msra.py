@@ -28,14 +28,8 @@ import numpy as np
 from handstudio.engine.core import guard
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data.camera import Camera
-from handstudio.engine.formats.datasets.base import (
-    AnnotatedSequence,
-    check_file,
-    chosen,
-    layout_from_names,
-    numbers,
-    read_text,
-)
+from handstudio.engine.formats.datasets.base import (AnnotatedSequence, check_file, chosen,
+                                                     layout_from_names, numbers, read_text)
 from handstudio.engine.formats.sequence import natural_key
 
 CAMERA = Camera(320, 240, 241.42, 241.42, 160.0, 120.0, None, 1e-3, "msra15")

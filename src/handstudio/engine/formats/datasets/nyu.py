@@ -43,15 +43,9 @@ from PIL import Image
 
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data.camera import Camera
-from handstudio.engine.formats.datasets.base import (
-    MAX_ANNOTATION,
-    MAX_MAT_BYTES,
-    AnnotatedSequence,
-    check_file,
-    chosen,
-    layout_from_names,
-    read_png,
-)
+from handstudio.engine.formats.datasets.base import (MAX_ANNOTATION, MAX_MAT_BYTES,
+                                                     AnnotatedSequence, check_file, chosen,
+                                                     layout_from_names, read_png)
 from handstudio.engine.formats.depth_image import depth_counts16
 from handstudio.engine.model.joint_layout import JOINT_NAMES as LAYOUT_NAMES
 
