@@ -23,14 +23,31 @@ from handstudio.engine.formats.cloud_kernels import (
     LZF_TRUNCATED,
 )
 from handstudio.engine.model.hand_model import HandModel
-from handstudio.engine.model.kinematics import (
-    Pose,
-    _axis_rotations,
-    _chain,
-    _hat,
-    _rest_from_skeleton,
-    rodrigues_derivative,
-)
+from handstudio.engine.model.kinematics import Pose, _chain, axis_rotation, rodrigues_derivative
+
+
+def hat(v: np.ndarray) -> np.ndarray:
+    """Cross-product matrices [v]x (..., 3, 3) of v (..., 3)."""
+    v = np.asarray(v, float)
+    out = np.zeros(v.shape[:-1] + (3, 3))
+    out[..., 0, 1], out[..., 0, 2], out[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+    out[..., 1, 0], out[..., 2, 0], out[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
+    return out
+
+
+def rest_from_skeleton(Q: np.ndarray, parents: np.ndarray, Ls: np.ndarray):
+    """H_b = [[Q_b, l_b], [0, 1]] (eq. 3) and T_b = H_{pi_b}^{-1} H_b (T_root = H_root),
+    (B, 4, 4) each, from the shaped skeleton Ls (B, 3), bone by bone."""
+    B = Ls.shape[0]
+    H = np.zeros((B, 4, 4))
+    H[:, :3, :3], H[:, :3, 3], H[:, 3, 3] = Q, Ls, 1.0
+    T = H.copy()
+    for b in range(B):
+        p = parents[b]
+        if p >= 0:
+            T[b, :3, :3] = Q[p].T @ Q[b]
+            T[b, :3, 3] = Q[p].T @ (Ls[b] - Ls[p])
+    return H, T
 
 
 # ---- forward kinematics and its Jacobian (engine.model.kinematics) ----------------------
@@ -39,7 +56,7 @@ def forward_numpy(model: HandModel, theta: np.ndarray, Ls: np.ndarray) -> Pose:
     reference."""
     ch = _chain(model)
     B = Ls.shape[0]
-    H, T = _rest_from_skeleton(model.Q, model.parents, Ls)
+    H, T = rest_from_skeleton(model.Q, model.parents, Ls)
     Rg, dRg = rodrigues_derivative(theta[0:3])
     tg = theta[3:6].copy()
 
@@ -50,7 +67,7 @@ def forward_numpy(model: HandModel, theta: np.ndarray, Ls: np.ndarray) -> Pose:
     for bones, dofs, axes, pos in ch.slots:
         Rb = Rloc[bones]
         u[pos] = Rb[np.arange(len(bones)), :, axes]
-        Rloc[bones] = Rb @ _axis_rotations(axes, theta[dofs])
+        Rloc[bones] = Rb @ np.array([axis_rotation(int(a), t) for a, t in zip(axes, theta[dofs])])
 
     # 2. G over the chain, one depth level at a time; index 0 of Gx is R(theta) (eq. 5)
     Gx = np.zeros((B + 1, 4, 4))
@@ -105,7 +122,7 @@ def dP_dtheta_dense(model: HandModel, pose: Pose, V: np.ndarray) -> np.ndarray:
     jd, jb = ch.joint_dofs, ch.joint_bone
     if len(jd):
         Dsel = ch.desc[jb]
-        Kt[:3, :, :, jd] = np.einsum("jb,jik->kbij", Dsel, _hat(pose.dof_axes))
+        Kt[:3, :, :, jd] = np.einsum("jb,jik->kbij", Dsel, hat(pose.dof_axes))
         Kt[3][:, :, jd] = -np.einsum("jb,ji->bij", Dsel, np.cross(pose.dof_axes, pose.dof_origins))
     return (Yh.reshape(M, 4 * B) @ Kt.reshape(4 * B, 3 * D)).reshape(M, 3, D)
 

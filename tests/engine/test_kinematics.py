@@ -505,7 +505,7 @@ def test_fk_kernel_matches_array_reference(model, rot):
     rng = np.random.default_rng(19)
     th, be = _theta(model, rng, rot=ROTATIONS[rot]), _beta(model, rng)
     Ls = kin.shape_skeleton(model, be)
-    a, b = kin._forward(model, th, Ls), reference_numpy.forward_numpy(model, th, Ls)
+    a, b = kin.forward_kinematics(model, th, be), reference_numpy.forward_numpy(model, th, Ls)
     for name in ("G", "A", "joints", "H", "T", "R_global", "dR_global", "t_global",
                  "dof_axes", "dof_origins"):
         np.testing.assert_allclose(getattr(a, name), getattr(b, name), atol=1e-14, err_msg=name)

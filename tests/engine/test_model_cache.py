@@ -41,16 +41,27 @@ def test_the_surface_is_built_once_per_model_and_shared_by_basis_copies(model, t
     assert surface_for(load_model(tmp_path / "again.npz")) is not surf   # no global cache
 
 
-def test_the_basis_cache_is_not_shared_by_copies_with_another_shape(model):
-    W = fi._stencils(model, 64)[0]
-    assert fi._stencils(model, 64)[0] is W
+def _cached_stencils(model, n):
+    return model.cache.basis.get(("fast_init.stencils", n), lambda: pytest.fail("not cached"))
+
+
+def test_the_basis_cache_is_not_shared_by_copies_with_another_shape(model, tmp_path):
+    fi.PosedSamples(model, model.default_beta(), 64)
+    W = _cached_stencils(model, 64)[0]
+    fi.PosedSamples(model, model.default_beta(), 64)
+    assert _cached_stencils(model, 64)[0] is W                # built once
     moved = model.V.copy()
     moved[0] += 0.01 * np.sin(np.arange(moved[0].size)).reshape(moved[0].shape)
     other = model.with_basis(moved, model.L)
-    W2 = fi._stencils(other, 64)[0]
+    assert ("fast_init.stencils", 64) not in other.cache.basis
+    fi.PosedSamples(other, other.default_beta(), 64)
+    W2 = _cached_stencils(other, 64)[0]
     assert W2 is not W
-    fresh = fi._build_stencils(other, 64)[0]                 # what other's mean shape gives
-    assert abs(W2 - fresh).max() == 0.0
+    save_model(other, tmp_path / "other.npz")                # the same hand, its own cache
+    same = load_model(tmp_path / "other.npz")
+    fi.PosedSamples(same, same.default_beta(), 64)
+    assert abs(W2 - _cached_stencils(same, 64)[0]).max() == 0.0   # other's own mean shape
+    assert abs(W2 - W).max() > 0.0
 
 
 def test_the_chain_and_finger_paths_live_in_the_topology_cache(model):
