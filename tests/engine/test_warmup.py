@@ -69,7 +69,8 @@ print("after", warmup.kernels_cached())
 def test_two_processes_compile_every_kernel_once_into_the_cache(tmp_path):
     """compile_kernels_in_parallel in a fresh process with an empty cache: the child and
     this process share the kernels (each compiled by one of them: numba's compile events
-    here name only this process's share, a part of the table), and afterwards every
+    here, one a signature, name only this process's share, a part of the table), and
+    afterwards every
     signature of the table is loaded here and in the cache."""
     import os
     import subprocess
@@ -94,7 +95,10 @@ if __name__ == "__main__":
     ev.register("numba:compile", Listener())
     warmup.compile_kernels_in_parallel()
     table = [k.py_func.__name__ for k, _, _ in warmup.FIT_SIGNATURES]
-    print("here", len(set(compiled)), len(compiled), len(table), set(compiled) <= set(table))
+    n_sigs = {k.py_func.__name__: len(sigs) for k, _, sigs in warmup.FIT_SIGNATURES}
+    twice = sorted(n for n in set(compiled) if compiled.count(n) > n_sigs.get(n, 0))
+    print("here", len(set(compiled)), len(table), set(compiled) <= set(table))
+    print("twice", twice)
     print("loaded", all(len(k.signatures) == len(sigs) for k, _, sigs in warmup.FIT_SIGNATURES))
     print("cached", warmup.kernels_cached())
 """
@@ -105,8 +109,9 @@ if __name__ == "__main__":
                          text=True, timeout=1500)
     assert out.returncode == 0, out.stderr
     lines = dict(line.split(" ", 1) for line in out.stdout.strip().splitlines())
-    here, events, total, subset = lines["here"].split()
-    assert subset == "True" and here == events        # nothing compiled twice here
+    here, total, subset = lines["here"].split()
+    assert subset == "True"
+    assert lines["twice"] == "[]"         # nothing compiled twice here (one event a signature)
     assert 0 < int(here) < int(total), lines["here"]   # the child compiled the others
     assert lines["loaded"] == "True" and lines["cached"] == "True"
 
