@@ -25,6 +25,7 @@ import os
 import signal
 import threading
 import uuid
+import warnings
 
 from handstudio.engine.core.cancel import Cancelled, PolledToken, is_cancelled
 from handstudio.engine.core.errors import HandStudioError
@@ -127,8 +128,6 @@ class Cluster:
                 # worker processes inherit an ignored SIGINT (CPython installs its
                 # KeyboardInterrupt handler only where SIGINT is at its default), so a Ctrl-C
                 # in the terminal reaches only this process, which cancels cleanly
-                import warnings
-
                 import dask
                 with sigint_ignored(self.processes), warnings.catch_warnings(), \
                         dask.config.set({ENVIRON: worker_environ(), PROFILE: False}):
