@@ -15,12 +15,17 @@ within X mm for X = 0, 1, ..., 80 (the curve hand-tracking papers report, e.g. T
 """
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from handstudio.engine.core.errors import HandStudioError
+from handstudio.engine.core.folder_lock import folder_lock
+from handstudio.engine.core.npz import write_npz_atomic
+from handstudio.engine.evaluate.figures import plot_joint_errors
+from handstudio.engine.evaluate.protocol import check_report_folder
 from handstudio.engine.model.joint_layout import FINGERS, JOINT_NAMES, N_JOINTS
 
 THRESHOLDS_MM = np.arange(0, 81, 1.0)
@@ -98,8 +103,6 @@ def save_joint_evaluation(ev: JointEvaluation, out) -> dict:
     joint_errors.png. Returns {"report", "figure", "arrays"} paths. A folder holding files
     of these names that are not an earlier joint report's is refused
     (engine.evaluate.protocol.check_report_folder)."""
-    from handstudio.engine.core.folder_lock import folder_lock
-    from handstudio.engine.evaluate.protocol import check_report_folder
 
     check_report_folder(out, KIND, names=[FIGURE, ARRAYS])
     with folder_lock(out, "handstudio eval-joints"):
@@ -107,11 +110,6 @@ def save_joint_evaluation(ev: JointEvaluation, out) -> dict:
 
 
 def _save(ev: JointEvaluation, out: Path) -> dict:
-    import json
-
-    from handstudio.engine.core.npz import write_npz_atomic
-    from handstudio.engine.evaluate.figures import plot_joint_errors
-
     out.mkdir(parents=True, exist_ok=True)
     rep = ev.report
     title = (f"{rep['format'].upper()} {rep['dataset'] or ''}: {rep['frames']} frames, mean joint "

@@ -54,13 +54,25 @@ numbers and claims, and saving it.
 """
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from handstudio.engine.core.atomic_file import atomic_write_bytes
 from handstudio.engine.core.errors import HandStudioError
+from handstudio.engine.core.folder_lock import folder_lock
+from handstudio.engine.core.npz import write_npz_atomic
+from handstudio.engine.data.depth import DepthOptions
+from handstudio.engine.data.frame import Frame
+from handstudio.engine.evaluate import figures as fg
+from handstudio.engine.fit.schedules import algorithm1
+from handstudio.engine.formats.recording import (SUBJECT_NAME, is_recording, is_recording_file,
+                                                 read_dataset, read_subject)
+from handstudio.engine.model.hand_model import save_model
+from handstudio.engine.surface.loop import surface_for
 
 PAPER_TRAIN_FRACTION = 30 / 50
 SATURATION_GAIN = 0.05          # "saturated" once K -> K + 1 improves RMSE by < 5 %
@@ -201,20 +213,17 @@ def frames_to_wire(frames) -> list:
 
 def frames_from_wire(wire) -> list:
     """The frames of frames_to_wire's tuples."""
-    from handstudio.engine.data.frame import Frame
     return [Frame(p, n, camera=c, source=s, pixels=x) for p, n, c, s, x in wire]
 
 
 # ---- the protocol ----------------------------------------------------------------------------
 def _stages(options: EvalOptions):
-    from handstudio.engine.fit.schedules import algorithm1
     return algorithm1(options.repeats, options.iterations)
 
 
 def _read_subjects(subs, options: EvalOptions, rng) -> tuple:
     """(names, groups, frames per subject) of recording.Subject objects, subsampled to the
     options; subjects left with no points are dropped."""
-    from handstudio.engine.data.depth import DepthOptions
 
     dopts = options.depth or DepthOptions(max_points=options.points)
     names, groups, subjects = [], [], []
@@ -235,7 +244,6 @@ def _read_subjects(subs, options: EvalOptions, rng) -> tuple:
 
 def load_subjects(dataset_path, options: EvalOptions, seed: int = 0) -> tuple:
     """(names, groups, frames per subject) of a dataset folder, subsampled to the options."""
-    from handstudio.engine.formats.recording import read_dataset
 
     path = Path(dataset_path)
     if not path.exists():
@@ -248,9 +256,6 @@ def load_real(paths, options: EvalOptions, seed: int = 0) -> tuple:
     subjects. Each path is a recording folder (camera.json) or file (.bag, .db3) or a subject folder
     (subject.json, or recordings in its sub-folders: one subject), else a dataset folder (every
     sub-folder a subject). Names are made unique by their folder when they clash."""
-    from handstudio.engine.formats.recording import (SUBJECT_NAME, is_recording,
-                                                     is_recording_file, read_dataset,
-                                                     read_subject)
 
     subs = []
     for p in paths:
@@ -308,7 +313,6 @@ def saturation(Ks, rmse, gain: float = SATURATION_GAIN) -> dict:
 
 def _synthetic_summary(dataset_path):
     """{"kind", "noise_mm"} from a `handstudio synth` dataset's synth.json, else None."""
-    import json
     if dataset_path is None:
         return None
     p = Path(dataset_path) / "synth.json"
@@ -511,8 +515,7 @@ def claims_text(report: dict) -> list:
 
 # ---- writing the report ----------------------------------------------------------------------
 def _offset_items(model, level: int = 2):
-    from handstudio.engine.surface.loop import surface_for
-    surf = surface_for(model.faces, model.n_vertices)
+    surf = surface_for(model)
     A, F, _, _ = surf.limit_mesh_operator(level)
     mean = np.asarray(A @ model.V[0])
     items, titles = [], []
@@ -536,7 +539,6 @@ def check_report_folder(out, kind: str = REPORT_KIND, names=None) -> None:
     earlier report's: its report.json of `kind`, or none of them at all (a figure, a
     table or a model of someone else's is never replaced). names: the report's other files
     (default: the evaluation's, errors.npz, the figures, model_ours_K*.npz)."""
-    import json
 
     out = Path(out)
     if out.exists() and not out.is_dir():
@@ -573,7 +575,6 @@ def save_evaluation(ev: Evaluation, out, surface_level: int = 2) -> dict:
     plain arrays) and the figures FIGURES (Fig. 7 on the limit mesh of `surface_level`).
     Returns {figure: path} (also in report.json, by file name). A folder holding files of
     these names that are not an earlier report's is refused (check_report_folder)."""
-    from handstudio.engine.core.folder_lock import folder_lock
 
     check_report_folder(out)
     with folder_lock(out, "handstudio eval"):
@@ -581,11 +582,6 @@ def save_evaluation(ev: Evaluation, out, surface_level: int = 2) -> dict:
 
 
 def _save_evaluation(ev: Evaluation, out: Path, surface_level: int) -> dict:
-    import json
-
-    from handstudio.engine.core.npz import write_npz_atomic
-    from handstudio.engine.evaluate import figures as fg
-
     out.mkdir(parents=True, exist_ok=True)
     rep = ev.report
     Ks = rep["components"]
@@ -635,13 +631,11 @@ def _save_evaluation(ev: Evaluation, out: Path, surface_level: int) -> dict:
     figs = {k: str(Path(v)) for k, v in figs.items()}
     rep = dict(rep, figures={k: Path(v).name for k, v in figs.items()})
     if ev.model is not None:
-        from handstudio.engine.model.hand_model import save_model
         name = f"model_ours_K{ev.model.K}.npz"
         save_model(ev.model, out / name)
         rep["model"] = name
     write_npz_atomic(out / "errors.npz", {k.replace(" ", "_"): np.asarray(v, float)
                                           for k, v in ev.errors_mm.items()})
-    from handstudio.engine.core.atomic_file import atomic_write_bytes
 
     atomic_write_bytes(out / "report.json", json.dumps(rep, indent=2, default=float).encode())
     return figs

@@ -47,22 +47,29 @@ import csv
 import io
 import json
 import math
+import os
+import struct
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
+from handstudio.engine.core import guard
 from handstudio.engine.core.atomic_file import atomic_write, atomic_write_bytes
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.core.memory import release_free_memory
+from handstudio.engine.files.bake_kernels import bake_points_kernel, skin_top_kernel
 from handstudio.engine.files.export_source import ExportSource, source_from_result
-from handstudio.engine.fit.result import error_stats
+from handstudio.engine.files.project import file_kind, load_project, project_subject_source
+from handstudio.engine.fit.result import error_stats, load_result
 from handstudio.engine.formats.table import TABLE, Format, register
-from handstudio.engine.model.hand_model import HandModel, save_model
+from handstudio.engine.model.hand_model import HandModel, load_model, save_model
 from handstudio.engine.model.kinematics import (forward_kinematics, pose_vertices, rest_transforms,
-                                                shape_mesh)
-from handstudio.engine.surface.loop import split_faces, surface_for
+                                                rodrigues, shape_mesh)
+from handstudio.engine.surface.loop import LoopSurface, split_faces, surface_for
 
 __all__ = [
     "DEFAULT_LEVEL", "MAX_LEVEL", "N_INFLUENCES", "GLTF_FROM_ENGINE", "FORMATS",
@@ -105,12 +112,11 @@ class BakedHand:
     joints: np.ndarray
     weights: np.ndarray
     level: int
-    control_faces: np.ndarray = field(default=None, repr=False)
-    n_control: int = 0
+    surface: LoopSurface = field(default=None, repr=False)   # the model's limit surface
 
     @cached_property
     def operator(self):
-        return surface_for(self.control_faces, self.n_control).limit_mesh_operator(self.level)[0]
+        return self.surface.limit_mesh_operator(self.level)[0]
 
 
 def _check_level(level) -> int:
@@ -124,7 +130,7 @@ def _check_level(level) -> int:
 
 
 def _limit_operator(model: HandModel, level: int):
-    surf = surface_for(model.faces, model.n_vertices)
+    surf = surface_for(model)
     A, F, f0, b0 = surf.limit_mesh_operator(_check_level(level))
     return surf, A, F, f0, b0
 
@@ -165,7 +171,6 @@ def baked_skin_weights(A, weights: np.ndarray, n: int = N_INFLUENCES, parents=No
 
 def _reduce_skin(Wb: np.ndarray, n: int, parents, groups):
     """baked_skin_weights' steps 2-4 on limit weights Wb (N, B) (skin_top_kernel)."""
-    from handstudio.engine.files.bake_kernels import skin_top_kernel
 
     N, B = Wb.shape
     g = np.arange(B, dtype=np.int64) if groups is None else np.asarray(groups, np.int64)
@@ -188,7 +193,6 @@ BAKE_THREADS = 2              # at most this many threads bake chunks side by si
 
 def _cpus() -> int:
     """CPUs this process may run on."""
-    import os
 
     try:
         return len(os.sched_getaffinity(0))
@@ -207,9 +211,8 @@ def _bake(model: HandModel, beta, level: int, out: dict, faces_dtype=np.int64, c
     Returns (coarse, mid) of LoopSurface.limit_mesh_parts (the faces are
     split_faces(coarse, mid); level 0: the control faces and None), in `faces_dtype`.
     """
-    from handstudio.engine.files.bake_kernels import bake_points_kernel
 
-    surf = surface_for(model.faces, model.n_vertices)
+    surf = surface_for(model)
     level = _check_level(level)
     V1 = np.ascontiguousarray(surf.refine(shape_mesh(model, beta)), dtype=float)
     W1 = np.ascontiguousarray(surf.refine(np.asarray(model.weights, float)), dtype=float)
@@ -235,7 +238,6 @@ def _bake(model: HandModel, beta, level: int, out: dict, faces_dtype=np.int64, c
     starts = range(0, N, chunk)
     threads = min(BAKE_THREADS, _cpus(), len(starts))
     if threads > 1:       # the kernels release the GIL; the chunks' rows are disjoint
-        from concurrent.futures import ThreadPoolExecutor
 
         with ThreadPoolExecutor(threads, thread_name_prefix="bake") as pool:
             for _ in pool.map(work, starts):
@@ -261,7 +263,7 @@ def bake_hand(model: HandModel, beta=None, level: int = DEFAULT_LEVEL) -> BakedH
     F = np.asarray(coarse, np.int64) if mid is None else split_faces(coarse, mid)
     return BakedHand(vertices=arr["X"], normals=arr["n"], faces=F,
                      joints=arr["j"], weights=arr["w"], level=int(level),
-                     control_faces=np.asarray(model.faces), n_control=int(model.n_vertices))
+                     surface=surface_for(model))
 
 
 def posed_limit_mesh(model: HandModel, theta, beta=None, level: int = DEFAULT_LEVEL):
@@ -289,10 +291,6 @@ def load_export_source(path, subject: str | None = None, allow_outside: bool | N
     its mean shape in the rest pose. The file is looked at through engine.core.guard (a
     FIFO or device is refused, not read).
     """
-    from handstudio.engine.core import guard
-    from handstudio.engine.files.project import file_kind, load_project, project_subject_source
-    from handstudio.engine.fit.result import load_result
-    from handstudio.engine.model.hand_model import load_model
 
     path = Path(path)
     if path.is_dir():
@@ -316,7 +314,6 @@ def load_export_source(path, subject: str | None = None, allow_outside: bool | N
 # ---------------------------------------------------------------------------------------
 def _quat(R: np.ndarray) -> list:
     """Unit quaternion [x, y, z, w] (glTF order, w >= 0) of a rotation matrix (3, 3)."""
-    from scipy.spatial.transform import Rotation
 
     q = Rotation.from_matrix(np.asarray(R, float)).as_quat()
     if q[3] < 0:
@@ -327,7 +324,6 @@ def _quat(R: np.ndarray) -> list:
 
 def _global_matrix(theta) -> np.ndarray:
     """[[R(theta[0:3]), theta[3:6]], [0, 1]], the root's virtual parent of eq. (5)."""
-    from handstudio.engine.model.kinematics import rodrigues
 
     M = np.eye(4)
     if theta is not None:
@@ -406,7 +402,6 @@ class _Blob:
 def _glb_pieces(doc, blob: _Blob):
     """A GLB file piece by piece (as pygltflib's GLTF2.save_to_bytes frames it: the JSON
     chunk padded with spaces to 4 bytes, then the BIN chunk), without joining the arrays."""
-    import struct
 
     json_blob = doc.gltf_to_json(separators=(",", ":"), indent=None).encode("utf-8")
     json_blob += b" " * (-(12 + len(json_blob)) % 4)

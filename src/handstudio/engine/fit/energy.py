@@ -66,7 +66,7 @@ class FrameTerms:
     G: np.ndarray | None = None
 
 # the kernels' normals when none are used: read-only like the frames' own normals, so that
-# every call has the same argument types (one compiled signature; engine.fit.warmup)
+# every call has the same argument types (one compiled signature; engine.fit.kernel_warmup)
 _NO_NORMALS = np.zeros((1, 3))
 _NO_NORMALS.setflags(write=False)
 

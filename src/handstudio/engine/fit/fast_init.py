@@ -29,20 +29,20 @@ is engine.fit.auto_init.search_initial_pose ("thorough").
 """
 from __future__ import annotations
 
-import threading
 import time
 from dataclasses import dataclass
-from functools import lru_cache
 
 import numpy as np
+from scipy.ndimage import distance_transform_edt
 from scipy.spatial.transform import Rotation
 
 from handstudio.engine.core.cancel import is_cancelled, report
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.fit.auto_init import FINGERS, preset_pose
 from handstudio.engine.fit.init_kernels import (icp_batch_kernel, icp_kernel, icp_system_kernel,
-                                                nearest_kernel, posed_samples_kernel,
-                                                scores_kernel)
+                                                posed_samples_kernel, scores_kernel)
+from handstudio.engine.fit.personalize import Personalizer
+from handstudio.engine.fit.schedules import Stage
 from handstudio.engine.model.hand_model import N_GLOBAL, HandModel
 from handstudio.engine.model.kinematics import (_chain, _fk_kernel, rodrigues,
                                                rodrigues_derivative, shape_mesh, shape_skeleton)
@@ -105,19 +105,20 @@ def farthest_points(X: np.ndarray, n: int, start: int = 0) -> np.ndarray:
     return out
 
 
-_STENCIL_LOCK = threading.Lock()
-
-
-@lru_cache(maxsize=8)
-def _stencils(faces: bytes, n_vertices: int, mean: bytes, n: int):
+def _stencils(model: HandModel, n: int):
     """(W, Wu, Wv) sparse (n, M): limit-surface stencils of n samples (and of their two
     u-derivatives) over the control vertices. The samples sit at the level-0 limit vertices
     (nudged into their faces, where the u-derivatives are regular), the first n of a
-    farthest-point ordering of them on the mean mesh `mean` (M, 3)."""
-    F = np.frombuffer(faces, np.int64).reshape(-1, 3)
-    surf = surface_for(F, n_vertices)
+    farthest-point ordering of them on the mean mesh V_1 (M, 3). Built once per model and
+    n (the model's basis cache: frames searched on threads, one builds, the others wait)."""
+    return model.cache.basis.get(("fast_init.stencils", int(n)),
+                                 lambda: _build_stencils(model, int(n)))
+
+
+def _build_stencils(model: HandModel, n: int):
+    surf = surface_for(model)
     A0, _, f0, b0 = surf.limit_mesh_operator(0)
-    rest = np.asarray(A0 @ np.frombuffer(mean, float).reshape(-1, 3))
+    rest = np.asarray(A0 @ np.asarray(model.V[0], float))
     idx = farthest_points(rest, n)
     st = surf.stencils(f0[idx], b0[idx] * (1.0 - 3e-3) + 1e-3, order=1)
     return (surf.stencil_matrix(st, "w"), surf.stencil_matrix(st, "dw", 0),
@@ -139,10 +140,7 @@ class PosedSamples:
         self.model = model
         self.beta = np.array(beta, float)
         V = shape_mesh(model, self.beta)
-        with _STENCIL_LOCK:     # frames searched on threads: one computes, the others wait
-            W, Wu, Wv = _stencils(np.ascontiguousarray(model.faces, np.int64).tobytes(),
-                                  model.n_vertices,
-                                  np.ascontiguousarray(model.V[0], float).tobytes(), int(n))
+        W, Wu, Wv = _stencils(model, n)
         M, B = model.weights.shape
         Vh = np.concatenate([V, np.ones((M, 1))], axis=1)
         AV = (model.weights[:, :, None] * Vh[:, None, :]).reshape(M, B * 4)
@@ -230,7 +228,6 @@ def observed_depth(frame, dilate_px: int = 4):
     box of its pixels grown by dilate_px + 1 (image column u0 + i, row v0 + j), each pixel
     within dilate_px of a hand pixel holding the depth of the nearest one; None without a
     camera or pixels."""
-    from scipy.ndimage import distance_transform_edt
 
     cam, pix = frame.camera, frame.pixels
     if cam is None or pix is None or len(pix) == 0:
@@ -381,38 +378,6 @@ def articulated_icp(samples: PosedSamples, data: "_Data", theta, free, iters: in
         else:
             break
     return th, (data.score_posed(*samples(th)[:2]) if score is None else score)
-
-
-def _icp_system_reference(X, NX, use_nx, Y, NY, dY, fi, vis, s2, w_model, vis_cloud=False):
-    """numpy reference of init_kernels.icp_system_kernel: (H (Df, Df), g (Df,))."""
-    N = len(X)
-    j, d2 = np.empty(N, np.int64), np.empty(N)
-    if vis_cloud and np.any(vis):
-        seen = np.flatnonzero(vis)
-        nearest_kernel(X, np.ascontiguousarray(Y[seen]), j, d2)
-        j = seen[j]
-    else:
-        nearest_kernel(X, Y, j, d2)
-    w1 = 1.0 / (1.0 + d2 / s2)
-    if use_nx:
-        w1 = w1 * (np.einsum("ni,ni->n", NX, NY[j]) > -0.2)
-    w1 /= max(N, 1)
-    vis = np.flatnonzero(vis)
-    k, e2 = np.empty(len(vis), np.int64), np.empty(len(vis))
-    nearest_kernel(np.ascontiguousarray(Y[vis]), X, k, e2)
-    w2 = w_model / (1.0 + e2 / s2) / max(len(vis), 1)
-    r1 = np.einsum("ni,ni->n", NY[j], X - Y[j])
-    J1 = -np.einsum("ni,nid->nd", NY[j], dY[j][:, :, fi])
-    if use_nx:
-        r2 = np.einsum("ni,ni->n", NX[k], Y[vis] - X[k])
-        J2 = np.einsum("ni,nid->nd", NX[k], dY[vis][:, :, fi])
-    else:
-        r2 = np.linalg.norm(Y[vis] - X[k], axis=1)
-        u = (Y[vis] - X[k]) / np.maximum(r2, 1e-12)[:, None]
-        J2 = np.einsum("ni,nid->nd", u, dY[vis][:, :, fi])
-    H = J1.T @ (w1[:, None] * J1) + J2.T @ (w2[:, None] * J2)
-    g = J1.T @ (w1 * r1) + J2.T @ (w2 * r2)
-    return H, g
 
 
 def _centre(R, Y, NY, target, rays: bool):
@@ -600,8 +565,6 @@ def fast_initial_pose(model: HandModel, frame, beta=None, options=None,
     best = arts[0]
     if o.refine > 0 and not stop():
         best = (np.inf,) + tuple(arts[0][1:])
-        from handstudio.engine.fit.personalize import Personalizer
-        from handstudio.engine.fit.schedules import Stage
 
         pz = Personalizer(model, fit_opts)
         sub = frame

@@ -15,78 +15,59 @@ the window a status message).
 """
 from __future__ import annotations
 
-import importlib
+import multiprocessing as mp
 import time
 
 import numpy as np
 
+from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.core.compile_once import once
+from handstudio.engine.data import depth_kernels
+from handstudio.engine.data.camera import Camera
+from handstudio.engine.data.depth import DepthOptions, depth_to_frame
+from handstudio.engine.data.frame import Frame
+from handstudio.engine.fit import data_term_kernels as fit_kernels
+from handstudio.engine.fit import init_kernels
+from handstudio.engine.model import kinematics
+from handstudio.engine.model.kinematics import pose_vertices
+from handstudio.engine.model.template import load_template
+from handstudio.engine.surface import limit_kernels as surface_kernels
+from handstudio.engine.surface.loop import surface_for
 
-# The compiled kernels a fit of depth frames calls (depth pipeline, automatic
-# initialisation, LM), each with the argument types of its calls, in the order
-# compile_kernels compiles them: a kernel after the kernels it calls (`calls`), the costly
-# and the much-called ones first (what two processes share best), the depth pipeline's
-# last (a command reading depth images compiles them itself meanwhile: Compilation). A
-# type is "f8", "f4", "i8", "i4", "b" (float64, float32, int64, int32, bool), an array
-# "f8:2C" (dtype, ndim, layout), "ro f8:2C" a read-only one, "T*n" n of them in a row.
-# (module, kernel, calls, signatures)
-FIT_SIGNATURES = (
-    ("handstudio.engine.surface.limit_kernels", "_point_weights", (), (
-        "i8, f8, f8, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, i8, i8, i8:1C, f8:1C, "
-        "f8:2C*2, f8:1C*12",)),
-    ("handstudio.engine.model.kinematics", "_fk_kernel", (), (
-        "f8:3C, f8:2C, i8:1C, f8:1C, i8:1C*4, f8:2C, f8:1C, f8:3C*4, f8:2C*2",)),
-    ("handstudio.engine.model.kinematics", "_dtheta_kernel", (), (
-        "f8:2C, f8:2C, f8:3C, i8:1C*3, f8:2C*2, f8:3C, f8:1C, f8:2C, f8:1C, f8:3C",)),
-    ("handstudio.engine.surface.limit_kernels", "walk_kernel", (), (
-        "ro i8:2C, i8:2C, i8:1C, f8:2C*2, i8",)),
-    ("handstudio.engine.fit.init_kernels", "_score_one", (), (
-        "f8:2C, f8:1C, f8:2C*4, b, b, f8*7, f8:2C, i8, i8, f8, b, f8, b, f8:2C*2, b:1C, f8:1C",)),
-    ("handstudio.engine.fit.init_kernels", "_rotvec_matrix", (), ("f8:1C, f8:2C",)),
-    ("handstudio.engine.fit.init_kernels", "_solve_spd", (), ("f8:2C, f8:1C, f8:1C",)),
-    ("handstudio.engine.fit.data_term_kernels", "terms_kernel", ("_point_weights",), (
-        "i8:1C, f8:2C, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, i8, f8:2C, f8:3C, "
-        "ro f8:2C*2, f8:3C, i8, f8*3, b, b, f8:1C*2, f8:2C, f8:3C*2, b, f8:4C",)),
-    ("handstudio.engine.fit.data_term_kernels", "_u_terms", ("_point_weights",), (
-        "i8, f8, f8, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, i8, f8:2C, i8, "
-        "ro f8:2C*2, f8:3C, i8, f8*3, b, b, f8:1C, f8:2C, i8:1C, f8:1C, f8:2C*2, f8:1C*12",)),
-    ("handstudio.engine.fit.data_term_kernels", "refine_u_kernel", ("_u_terms", "walk_kernel"), (
-        "ro i8:2C, i8:2C, b, i8:1C, f8:2C, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, "
-        "i8, f8:2C, ro f8:2C*2, f8:3C, i8, f8*3, b, i8, f8, f8:1C",)),
-    ("handstudio.engine.fit.init_kernels", "icp_kernel", ("_rotvec_matrix", "_solve_spd"), (
-        "f8:2C, f8:1C, f8:2C*4, b, i8, f8, f8:2C, f8:1C",)),
-    ("handstudio.engine.fit.data_term_kernels", "linearize_kernel", (), (
-        "i8:1C, f8:2C, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, i8, f8:2C, f8:3C, "
-        "ro f8:2C*2, f8:3C, i8, f8*3, b, f8:1C*2, f8:2C, f8:3C*2, f8:2C, f8:3C, f8:2C",)),
-    ("handstudio.engine.fit.init_kernels", "icp_batch_kernel", ("icp_kernel",), (
-        "f8:3C, f8:2C*5, b, i8, f8, f8:3C, f8:2C",)),
-    ("handstudio.engine.fit.init_kernels", "icp_system_kernel", (), (
-        "f8:2C*2, b, f8:2C*2, f8:3C, i8:1C, b:1C, f8, f8, b, f8:2C, f8:1C",)),
-    ("handstudio.engine.fit.init_kernels", "posed_samples_kernel", (), (
-        "i8:1C*2, f8:2C*3, f8:3C, i8:1C*3, f8:2C*2, f8:3C, f8:1C, b, f8:2C*2, f8:3C",)),
-    ("handstudio.engine.surface.limit_kernels", "evaluate_kernel", ("_point_weights",), (
-        "i8:1C, f8:2C, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, i8, f8:2C*2, f8:3C, "
-        "f8:2C",)),
-    ("handstudio.engine.surface.limit_kernels", "stencil_kernel", ("_point_weights",), (
-        "i8:1C, f8:2C, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, i8, i8, i8:2C, f8:2C, "
-        "f8:3C*2",)),
-    ("handstudio.engine.fit.data_term_kernels", "schur_point_kernel", (), (
-        "f8:2C, f8:3C, f8:2C, f8*3, f8:2C*2, f8:1C",)),
-    ("handstudio.engine.fit.init_kernels", "scores_kernel", ("_score_one",), (
-        "f8:3C, f8:2C, i8:1C, f8:3C*2, f8:2C*2, b, b, f8*7, f8:2C, i8, i8, f8, b, f8, b, "
-        "f8:1C",)),
-    ("handstudio.engine.data.depth_kernels", "surface_mask_nb", (), ("f4:2C, f4*4",)),
-    ("handstudio.engine.data.depth_kernels", "_root", (), ("i4:1C, i8",)),
-    ("handstudio.engine.data.depth_kernels", "label_stats_nb", ("_root",), ("b:2C, f4:2C",)),
-    ("handstudio.engine.data.depth_kernels", "grid_dijkstra_nb", (), (
-        "i8:2C, i8:1A, i8:1A, f8:2C, f8:1C, i8:1C, f8*4",)),
-)
-# module -> its kernels of FIT_SIGNATURES
-FIT_KERNELS = {}
-for _m, _k, _c, _s in FIT_SIGNATURES:
-    FIT_KERNELS.setdefault(_m, ())
-    FIT_KERNELS[_m] += (_k,)
-del _m, _k, _c, _s
+# The compiled kernels a fit calls (depth pipeline, automatic initialisation, LM): each
+# kernels module lists its own, with the argument types of its calls, in WARMUP_KERNELS
+# ((kernel, calls, signatures)). compile_kernels takes the modules in WARMUP_MODULES'
+# order, each module's kernels in its list's order, a kernel after the kernels it calls
+# (`calls`): the limit surface's and the posing's much-called kernels first, the depth
+# pipeline's last (a command reading depth images compiles them itself meanwhile:
+# Compilation). A type is "f8", "f4", "i8", "i4", "b" (float64, float32, int64, int32,
+# bool), an array "f8:2C" (dtype, ndim, layout), "ro f8:2C" a read-only one, "T*n" n of
+# them in a row.
+WARMUP_MODULES = (surface_kernels, kinematics, fit_kernels, init_kernels, depth_kernels)
+
+
+def _in_call_order(rows) -> tuple:
+    """rows [(kernel, calls, signatures)] with every kernel moved after those it calls."""
+    out, placed, todo = [], set(), list(rows)
+    while todo:
+        for i, (k, calls, _) in enumerate(todo):
+            if all(c in placed or not any(c is r[0] for r in rows) for c in calls):
+                out.append(todo.pop(i))
+                placed.add(k)
+                break
+        else:
+            raise RuntimeError("engine.fit.kernel_warmup: the kernels' calls form a circle")
+    return tuple(out)
+
+
+# (kernel, calls, signatures) of every module of WARMUP_MODULES, in compile order
+FIT_SIGNATURES = _in_call_order([row for mod in WARMUP_MODULES for row in mod.WARMUP_KERNELS])
+
+
+def kernel_name(kernel) -> str:
+    """"module.name" of a kernel of FIT_SIGNATURES (for messages and tests)."""
+    return f"{kernel.py_func.__module__}.{kernel.py_func.__name__}"
+
 
 _DTYPES = {"f8": "float64", "f4": "float32", "i8": "int64", "i4": "int32", "b": "bool"}
 
@@ -128,23 +109,13 @@ def signature_text(types_: tuple) -> str:
     return ", ".join(out)
 
 
-def dispatcher(module: str, kernel: str):
-    """The numba dispatcher `kernel` of `module`."""
-    return getattr(importlib.import_module(module), kernel)
-
-
-def _dispatchers():
-    """The numba dispatchers of FIT_SIGNATURES."""
-    return [dispatcher(m, k) for m, k, _, _ in FIT_SIGNATURES]
-
-
 def kernels_cached() -> bool | None:
     """True when numba's on-disk cache holds a compiled version of every kernel of
     FIT_SIGNATURES for their current source (the first fit then loads them in about a
     second), False when one is missing (a fresh install: the first fit compiles them), None
     when it cannot tell (numba's cache layout is its own; this reads its index files)."""
     try:
-        found = _dispatchers()
+        found = [k for k, _, _ in FIT_SIGNATURES]
         if not found:
             return None
         return all(bool(d._cache._cache_file._load_index()) for d in found)
@@ -155,11 +126,10 @@ def kernels_cached() -> bool | None:
 def compile_one(i: int) -> float:
     """Compile (or load from numba's disk cache) FIT_SIGNATURES[i] in this process, every
     signature of it; returns the seconds it took."""
-    module, kernel, _, sigs = FIT_SIGNATURES[i]
-    d = dispatcher(module, kernel)
+    kernel, _, sigs = FIT_SIGNATURES[i]
     t = time.perf_counter()
     for text in sigs:
-        d.compile(parse_signature(text))
+        kernel.compile(parse_signature(text))
     return time.perf_counter() - t
 
 
@@ -178,12 +148,13 @@ def _next_task(board, force: bool) -> int | None:
     """Take the first kernel still to do whose callees are done (force: the first to do, or
     one another process took and never finished) -> its index, or None when none is ready;
     -1 when every kernel is done."""
-    index = {k: i for i, (_, k, _, _) in enumerate(FIT_SIGNATURES)}
+    index = {id(k): i for i, (k, _, _) in enumerate(FIT_SIGNATURES)}
     with board.get_lock():
         if all(s == DONE for s in board[:len(FIT_SIGNATURES)]):
             return -1
-        for i, (_, _, calls, _) in enumerate(FIT_SIGNATURES):
-            if board[i] == TODO and all(board[index[c]] == DONE for c in calls):
+        for i, (_, calls, _) in enumerate(FIT_SIGNATURES):
+            if board[i] == TODO and all(board[index[id(c)]] == DONE for c in calls
+                                        if id(c) in index):
                 board[i] = TAKEN
                 return i
         if force:
@@ -234,8 +205,6 @@ class Compilation:
     children) finish() compiles them all here."""
 
     def __init__(self):
-        import multiprocessing as mp
-
         self.child = None
         if mp.current_process().daemon:     # a daemonic process may not have children
             return
@@ -278,11 +247,8 @@ def compile_kernels_in_parallel(load: bool = True) -> None:
 # ---- the reference: what a fit compiles ------------------------------------------------------
 def tiny_frame(model, theta):
     """A 60-point frame of the model's front side in pose theta (D,), for warm-ups."""
-    from handstudio.engine.data.frame import Frame
-    from handstudio.engine.model.kinematics import pose_vertices
-    from handstudio.engine.surface.loop import surface_for
 
-    surf = surface_for(model.faces, model.n_vertices)
+    surf = surface_for(model)
     P = pose_vertices(model, theta, model.default_beta())
     faces, barys = surf.sample(P, 200, 0)
     ev = surf.evaluate(faces, barys, P)
@@ -306,15 +272,12 @@ def exercise() -> None:
     from handstudio.engine.fit.energy import TermWeights, refine_correspondences
     from handstudio.engine.fit.fast_init import fast_initial_pose
     from handstudio.engine.fit.subject import fit_subject
-    from handstudio.engine.model.kinematics import pose_vertices
-    from handstudio.engine.model.template import load_template
-    from handstudio.engine.surface.loop import surface_for
 
     model = load_template()
     theta = warm_pose(model)
     _exercise_depth()
     frame = tiny_frame(model, theta)
-    surf = surface_for(model.faces, model.n_vertices)
+    surf = surface_for(model)
     P = pose_vertices(model, theta, model.default_beta())
     face, bary = surf.sample(P, len(frame.points), 1)
     Mn = np.tile(np.eye(3), (len(frame.points), 1, 1))     # (N, 3, 3) ray metrics
@@ -328,9 +291,6 @@ def _exercise_depth() -> None:
     """The depth pipeline's kernels (segmentation, normals) on a small synthetic image: an
     arm-sized slab 0.5 m away in front of a wall, cut by the image border (so the automatic
     segmentation searches its end geodesically, as for a hand with its forearm)."""
-    from handstudio.engine.core.errors import HandStudioError
-    from handstudio.engine.data.camera import Camera
-    from handstudio.engine.data.depth import DepthOptions, depth_to_frame
 
     cam = Camera(width=96, height=96, fx=120.0, fy=120.0, cx=48.0, cy=48.0, name="warm-up")
     z = np.full((96, 96), 1.2, np.float32)

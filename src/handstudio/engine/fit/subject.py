@@ -23,15 +23,19 @@ from __future__ import annotations
 import os
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import replace
 
 import numpy as np
 
+from handstudio.engine.core.cancel import is_cancelled
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.fit.auto_init import (ARTICULATION_BUDGET_S, articulation_search,
                                              search_initial_pose)
 from handstudio.engine.fit.fast_init import fast_initial_pose
 from handstudio.engine.fit.personalize import FitOptions, Personalizer, default_options
 from handstudio.engine.fit.result import FitResult, error_stats
+from handstudio.engine.fit.schedules import DEFAULT_FIT, fit_schedule
 from handstudio.engine.model.hand_model import HandModel
 
 MIN_FRAME_POINTS = 10
@@ -98,7 +102,6 @@ def initial_poses(model: HandModel, frames, init="auto", beta=None, options=None
     dataset and evaluation runs keep 1, their workers already fill the cores). The poses
     found do not depend on it.
     """
-    from handstudio.engine.core.cancel import is_cancelled
 
     check_frame_sizes(frames)
 
@@ -186,7 +189,6 @@ def initial_poses(model: HandModel, frames, init="auto", beta=None, options=None
     else:
         # frames are independent: searched side by side (the compiled kernels release the
         # GIL); the results do not depend on the number of threads
-        from concurrent.futures import ThreadPoolExecutor
 
         with ThreadPoolExecutor(n_threads, thread_name_prefix="handstudio-init") as pool:
             list(pool.map(search, range(len(auto)), auto))

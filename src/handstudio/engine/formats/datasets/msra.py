@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from handstudio.engine.core import guard
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.data.camera import Camera
 from handstudio.engine.formats.datasets.base import (AnnotatedSequence, check_file, chosen,
@@ -52,7 +53,6 @@ def decode(path, camera: Camera = CAMERA) -> np.ndarray:
     size = check_file(path, 64 << 20, "MSRA depth file")
     if size < HEADER.size:
         raise HandStudioError(f"{path}: truncated: {size} bytes, the header alone is {HEADER.size}")
-    from handstudio.engine.core import guard
     raw, _ = guard.open_regular(path, "MSRA depth file", 64 << 20)
     with raw as fh, guard.memory_guard(path):
         w, h, left, top, right, bottom = HEADER.unpack(fh.read(HEADER.size))
