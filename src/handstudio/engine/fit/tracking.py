@@ -16,8 +16,13 @@ is kept (at most `max_keyframes`); with `refine_beta=True` a background thread p
 personalises beta on those keyframes (engine.fit.personalize with the tracked poses as start)
 and the tracker adopts the new beta at its next step.
 
-The warm-started solve is engine.fit.personalize.Personalizer.nonlinear over theta alone
-(the engine's one Levenberg-Marquardt, engine.solve.lm), with beta fixed.
+The warm-started solve is the personalisation's LM problem (engine.fit.personalize.
+PersonalizationProblem) over theta alone, beta fixed, in the engine's one
+Levenberg-Marquardt (engine.solve.lm), with the tracker's own convergence test (TRACK_TOL,
+TRACK_REJECTIONS; tol=None keeps the fit's and every iteration: the step before that test).
+
+Two cores: `SearchAhead` runs the next frame's preparation and correspondence search
+(Tracker.search) on a second thread while this frame solves.
 
 Lost and found: a re-initialisation is recorded in `Tracker.events` (frame, cause) and
 counts the frames until the hand is found again (a frame whose MAE is within `lost_mm`);
@@ -42,16 +47,30 @@ import numpy as np
 from handstudio.engine.core.cancel import is_cancelled
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.core.threads import one_blas_thread  # the one BLAS setting
-from handstudio.engine.fit.energy import frame_terms
+from handstudio.engine.fit.energy import frame_terms, refine_correspondences
 from handstudio.engine.fit.fast_init import FastInitOptions, fast_initial_pose
-from handstudio.engine.fit.personalize import FitState, Personalizer, make_frames
+from handstudio.engine.fit.personalize import (FitIterate, FitState, PersonalizationProblem,
+                                               Personalizer, make_frames)
 from handstudio.engine.fit.result import error_stats
 from handstudio.engine.fit.schedules import Stage
 from handstudio.engine.model.hand_model import HandModel
 from handstudio.engine.model.kinematics import pose_vertices
+from handstudio.engine.solve.lm import LMStage, levenberg_marquardt
 
 TRACK_POINTS = 500        # points a tracked frame is subsampled to (live and `handstudio track`)
 MIN_POINTS = 10           # a frame with fewer points is not tracked (no hand in view)
+# The warm-started step ends when an accepted step lowers the energy by less than TRACK_TOL
+# (relative) or after TRACK_REJECTIONS rejected trial: from a warm start the first two or
+# three accepted steps take the decrease; after them the trials were mostly rejected (the
+# linear model no longer predicts the energy) until the six iterations ran out
+# (docs/benchmarks.md, tracking: where a frame's time goes).
+TRACK_TOL = 0.01
+TRACK_REJECTIONS = 1
+# Correspondences found by Tracker.search against an earlier pose (SearchAhead: one frame
+# older than the warm start) first take this many per-point Gauss-Newton steps with the
+# warm start's pose (engine.fit.energy.refine_correspondences); without them the
+# benchmark's motion left the pipelined tracker in a local minimum after its hard stretch
+SEARCH_STEPS = 3
 
 
 @dataclass(frozen=True)
@@ -95,16 +114,32 @@ def subsample(frame, max_points: int | None):
     return frame.subset(idx)
 
 
+@dataclass(frozen=True, eq=False)
+class SearchedFrame:
+    """A frame made ready for Tracker.step by Tracker.search: the frame subsampled, its
+    FitFrames, the correspondences (faces (N,), barys (N, 2); None without a pose to
+    search against) and the beta_version they were found with."""
+
+    frame: object
+    data: object
+    faces: np.ndarray | None
+    barys: np.ndarray | None
+    beta_version: int
+
+
 class Tracker:
     """Frame-by-frame pose tracking with optional background shape refinement.
 
     max_points : frames with more points are subsampled to this many (subsample), None: all
+    tol, max_rejections : the warm-started step's convergence test (TRACK_TOL,
+                 TRACK_REJECTIONS); tol=None: FitOptions.tol and all `iterations` trials
     """
 
     def __init__(self, model: HandModel, beta=None, iterations: int = 6, lost_mm: float = 12.0,
                  refine_beta: bool = False, keyframe_every: int = 10, max_keyframes: int = 8,
                  options=None, init_options: FastInitOptions | None = None,
-                 reinit: str = "fast", max_points: int | None = None):
+                 reinit: str = "fast", max_points: int | None = None,
+                 tol: float | None = TRACK_TOL, max_rejections: int | None = TRACK_REJECTIONS):
         from handstudio.engine.fit.subject import default_options
 
         self.model = model
@@ -114,6 +149,12 @@ class Tracker:
         self._opts = options or default_options(model)
         self._pz = Personalizer(model, self._opts)
         self._stage = Stage(repeats=1, iterations=iterations, kernel="gm", free=("theta",))
+        # the warm-started step's convergence test (tol=None: the fit's own, FitOptions.tol,
+        # and no limit on rejected trials: the step before the test, kept as the baseline)
+        self._lm = LMStage(iterations, self._opts.mu0,
+                           self._opts.tol if tol is None else float(tol),
+                           None if tol is None else max_rejections)
+        self.search_steps = SEARCH_STEPS
         self.lost_mm = lost_mm
         # the re-initialisation: no LM stage of its own (the full solve below is one)
         self._init_opts = init_options or FastInitOptions(refine=0)
@@ -141,18 +182,48 @@ class Tracker:
         """The frame as step() tracks it (subsampled to max_points)."""
         return subsample(frame, self.max_points)
 
-    def step(self, frame, theta0=None, index: int | None = None) -> TrackState:
-        """Track one frame (engine.data.frame.Frame). theta0 overrides the warm start;
-        index names the frame in events and the state (default: the step's number)."""
-        t0 = time.perf_counter()
+    def search(self, frame, theta=None, beta=None, beta_version: int | None = None
+               ) -> "SearchedFrame":
+        """The part of a step that does not need the previous frame's answer: the frame
+        subsampled (`prepare`), its fit data (make_frames) and, given a pose theta (D,) (the
+        newest pose known: the frame before the one being solved), the discrete
+        correspondence update (24) of its points against the model posed at theta with the
+        tracker's beta (or `beta`, found at `beta_version`). Reads only what the tracker's
+        constructor fixed and its arguments, so it may run on another thread while `step`
+        solves the frame before (`SearchAhead`).
+        """
         frame = self.prepare(frame)
-        index = self.frame_count if index is None else int(index)
+        data = make_frames([frame], self._opts.zeta_camera)
+        faces = barys = None
+        if beta is None:
+            beta, beta_version = self.beta.copy(), self.beta_version
+        if theta is not None:
+            st = FitState(np.array(theta, float)[None].copy(), beta, [None], [None])
+            self._pz.discrete_update(st, data, self._stage.kernel, only_samples=True)
+            faces, barys = st.faces[0], st.barys[0]
+        return SearchedFrame(frame, data, faces, barys, int(beta_version))
+
+    def step(self, frame, theta0=None, index: int | None = None) -> TrackState:
+        """Track one frame (engine.data.frame.Frame, or a SearchedFrame from `search`: its
+        correspondences found against an earlier pose are then the LM's start, unless beta
+        changed since). theta0 overrides the warm start; index names the frame in events
+        and the state (default: the step's number)."""
+        t0 = time.perf_counter()
+        searched = frame if isinstance(frame, SearchedFrame) else None
         with self._lock:
             if self._pending_beta is not None:
                 self.beta = self._pending_beta
                 self._pending_beta = None
                 self.beta_version += 1
-        data = make_frames([frame], self._opts.zeta_camera)
+        if searched is None:
+            frame = self.prepare(frame)
+            data = make_frames([frame], self._opts.zeta_camera)
+            u0 = None
+        else:
+            frame, data = searched.frame, searched.data
+            u0 = (None if searched.faces is None or searched.beta_version != self.beta_version
+                  else (searched.faces, searched.barys))
+        index = self.frame_count if index is None else int(index)
         reinit, cause = False, None
         if theta0 is not None:
             theta = np.array(theta0, float)
@@ -160,7 +231,7 @@ class Tracker:
             theta, reinit, cause = self._auto(frame), True, "first frame"
         else:
             theta = self.theta
-        state, it = self._solve(theta, data, full=reinit)
+        state, it = self._solve(theta, data, full=reinit, u0=None if reinit else u0)
         stats = error_stats(self._dists(state, data))
         if stats["mae_mm"] > self.lost_mm and not reinit:
             cause = f"lost: MAE {stats['mae_mm']:.1f} mm > {self.lost_mm:g} mm"
@@ -211,14 +282,26 @@ class Tracker:
         return fast_initial_pose(self.model, frame, self.beta, options=self._opts,
                                  config=self._init_opts)[0]
 
-    def _solve(self, theta, data, full: bool = False):
+    def _solve(self, theta, data, full: bool = False, u0=None):
         """Pose-only LM from theta; `full` (first frame, re-initialisation) runs a short
-        schedule with discrete updates in between instead of a few warm-started steps."""
+        schedule with discrete updates in between instead of a few warm-started steps.
+        u0: (faces, barys) found by `search` (against an earlier pose), else the discrete
+        update against theta here."""
         st = FitState(theta[None].copy(), self.beta.copy(), [None], [None])
-        self._pz.discrete_update(st, data, self._stage.kernel, only_samples=True)
+        if u0 is None:
+            self._pz.discrete_update(st, data, self._stage.kernel, only_samples=True)
+        else:
+            # found against an earlier pose: first slid downhill with this pose
+            P1 = self._pz.surf.refine(pose_vertices(self.model, st.thetas[0], st.beta))
+            st.faces[0], st.barys[0], _ = refine_correspondences(
+                self._pz.surf, P1, u0[0], u0[1], data.points[0], data.normals[0],
+                data.rays[0], self._pz.term_weights(self._stage.kernel, data.has_camera[0]),
+                steps=self.search_steps, walk=self._pz.walk_u,
+                use_normals=self._opts.use_normals)
         if not full:
-            st, _, it, _ = self._pz.nonlinear(st, data, self._stage, 0, [])
-            return st, it
+            problem = PersonalizationProblem(self._pz, data, self._stage.kernel, False)
+            res = levenberg_marquardt(problem, FitIterate(st), self._lm)
+            return res.state.fit, res.iterations
         sched = (Stage(3, 10, "cauchy", ("theta",)), Stage(1, 10, "gm", ("theta",)))
         rep = self._pz.fit(data_frames(data), st.thetas, st.beta, state0=st, schedule=sched)
         return rep.state, rep.iterations
@@ -281,6 +364,70 @@ class Tracker:
         self._stop.set()
         if self._worker is not None:
             self._worker.join(timeout=5.0)
+
+
+class SearchAhead:
+    """Two frames in flight on two cores: while `Tracker.step` solves frame t on the calling
+    thread, `Tracker.search` of frame t+1 (subsampling, the fit data, the correspondence
+    search against the newest pose known, frame t-1's) runs on a second thread. The
+    compiled kernels of both release the interpreter lock (numba nogil, scipy's k-d tree),
+    so the two overlap on two cores instead of taking turns.
+
+        ahead = SearchAhead(tracker)
+        for index, state in ahead.track(frames):      # (index, frame) pairs or frames
+            ...                                       # every frame, in order
+
+    or by hand: h = ahead.submit(frame) for the next frame, then ahead.step(h_before) for
+    the frame submitted before it. With enabled=False, submit only keeps the frame and
+    step() is Tracker.step (the serial tracker, for comparison).
+    """
+
+    def __init__(self, tracker: Tracker, enabled: bool = True):
+        from concurrent.futures import ThreadPoolExecutor
+
+        self.tracker = tracker
+        self.enabled = bool(enabled)
+        self._pool = (ThreadPoolExecutor(1, thread_name_prefix="track-search")
+                      if self.enabled else None)
+
+    def submit(self, frame):
+        """Start the search of `frame` against the tracker's newest pose; returns a handle
+        for `step`."""
+        tr = self.tracker
+        if self._pool is None:
+            return frame
+        theta = None if tr.theta is None else tr.theta.copy()
+        return self._pool.submit(tr.search, frame, theta, tr.beta.copy(), tr.beta_version)
+
+    def step(self, handle, index: int | None = None) -> TrackState:
+        """Track the frame of `handle` (waits for its search); Tracker.step's errors pass
+        through."""
+        if self._pool is None:
+            return self.tracker.step(handle, index=index)
+        return self.tracker.step(handle.result(), index=index)
+
+    def track(self, frames):
+        """Yield (index, TrackState) for every frame of `frames` (frames, or (index, frame)
+        pairs), in order, each frame's search overlapping the solve of the frame before."""
+        pending = None
+        for k, item in enumerate(frames):
+            index, frame = item if isinstance(item, tuple) else (k, item)
+            h = self.submit(frame)
+            if pending is not None:
+                yield pending[0], self.step(pending[1], index=pending[0])
+            pending = (index, h)
+        if pending is not None:
+            yield pending[0], self.step(pending[1], index=pending[0])
+
+    def close(self):
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
 
 
 # ---------------------------------------------------------------------------------------

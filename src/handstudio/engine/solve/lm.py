@@ -36,7 +36,9 @@ energy taken; a decrease is accepted and the damping follows Nielsen's update of
 ratio rho = (E - E_trial) / predicted (`nielsen`), else the damping grows by nu (2, 4, 8,
 ... times) and the same linearisation is solved again. A step that is not finite counts
 as a rejected trial. The loop ends after `stage.iterations` trials, when an accepted step
-lowers E by less than `stage.tol` relative (or `accept` says stop: "converged"), or when the
+lowers E by less than `stage.tol` relative (or `accept` says stop: "converged"), after
+`stage.max_rejections` rejected trials in a row when it is set ("converged (no further
+decrease)": the model of the last linearisation no longer predicts the energy), or when the
 damping passes MU_MAX ("converged (no further decrease)"; after a step that was not finite
 "diverged (non-finite step)").
 
@@ -65,11 +67,13 @@ MU_MAX = 1e8      # mu above this after a rejected step: no step lowers E any mo
 class LMStage:
     """One NonLinear(N): at most `iterations` trial steps from the damping mu0 (relative to
     the curvature for Marquardt damping); an accepted step that lowers E by less than `tol`
-    (relative) ends it."""
+    (relative) ends it; with `max_rejections`, that many rejected trials in a row end it
+    too (None: only MU_MAX does)."""
 
     iterations: int
     mu0: float = 1e-2
     tol: float = 1e-6
+    max_rejections: int | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -138,6 +142,8 @@ def levenberg_marquardt(problem: LMProblem, state, stage: LMStage, cancel=None,
         raise HandStudioError("the starting state has a non-finite energy")
     mu, nu = float(stage.mu0), 2.0
     it = 0
+    rejected = 0                     # rejected trials in a row
+    max_rej = stage.max_rejections
     reason = "iterations"
     while it < n_iter:
         if is_cancelled(cancel):
@@ -160,6 +166,7 @@ def levenberg_marquardt(problem: LMProblem, state, stage: LMStage, cancel=None,
         trial = problem.apply(state, step)
         Et = float(problem.energy(trial))
         if Et < E and math.isfinite(Et):
+            rejected = 0
             gain = (E - Et) / max(predicted, 1e-300)
             rel = (E - Et) / max(E, 1e-300)
             # the old linearisation and step go before the next linearisation is built
@@ -178,7 +185,8 @@ def levenberg_marquardt(problem: LMProblem, state, stage: LMStage, cancel=None,
             trial = None
             mu *= nu
             nu *= 2.0
-            if mu > MU_MAX:
+            rejected += 1
+            if mu > MU_MAX or (max_rej is not None and rejected >= max_rej):
                 reason = "converged (no further decrease)"
                 break
     return LMResult(state, E, it, reason, mu)
