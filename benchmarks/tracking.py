@@ -50,27 +50,38 @@ from benchmarks._fitdata import joint_error_mm, smooth_motion, synthetic_frame, 
 from handstudio.engine.fit.personalize import Personalizer  # noqa: E402
 from handstudio.engine.fit.result import error_stats  # noqa: E402
 from handstudio.engine.fit.subject import default_options  # noqa: E402
-from handstudio.engine.fit.tracking import Tracker  # noqa: E402
+from handstudio.engine.fit.tracking import SearchAhead, Tracker  # noqa: E402
 from handstudio.engine.model.template import load_template  # noqa: E402  (the template, K = 1: what these measure is the solver)
 
-GOAL_FPS = 30.0
+GOAL_FPS = 30.0           # issue 4: pose-only on one core
+GOAL_FPS_2CORE = 60.0     # issue 26: pose-only on two cores
+GOAL_REFINE_FPS = 30.0    # issue 26: with shape refinement (and 2 cores faster than 1)
 
 
-def track(tr, frames):
+def track(tr, frames, pipeline: bool = False):
     """Step through the frames: (per-frame step times, states, wall seconds from the end of
-    the first frame to the end of the last, wall seconds of all frames). Nothing else runs
-    in the loop (the errors against the truth are computed afterwards)."""
+    the first frame to the end of the last, wall seconds of all frames, CPU seconds of the
+    process and of this thread after the first frame). Nothing else runs in the loop (the
+    errors against the truth are computed afterwards). With `pipeline`, the frames go
+    through engine.fit.tracking.SearchAhead (each frame's search on a second thread while
+    the frame before solves); a frame's time is then the time between two answers."""
     times, states = [], []
     t_start = time.perf_counter()
-    t_first = None
-    for fr in frames:
+    t_first = cpu0 = th0 = None
+    with SearchAhead(tr, enabled=pipeline) as ahead:
         t = time.perf_counter()
-        states.append(tr.step(fr))
-        times.append(time.perf_counter() - t)
-        if t_first is None:
-            t_first = time.perf_counter()
+        for _, st in ahead.track(frames):
+            states.append(st)
+            now = time.perf_counter()
+            times.append(now - t)
+            t = now
+            if t_first is None:
+                t_first = time.perf_counter()
+                cpu0, th0 = time.process_time(), time.thread_time()
     t_end = time.perf_counter()
-    return times, states, t_end - t_first, t_end - t_start
+    cpu = time.process_time() - cpu0
+    th = time.thread_time() - th0
+    return times, states, t_end - t_first, t_end - t_start, cpu, th
 
 
 def throughput(n_frames: int, wall_after_first: float, wall_all: float) -> dict:
@@ -80,10 +91,14 @@ def throughput(n_frames: int, wall_after_first: float, wall_all: float) -> dict:
             "throughput_fps_all_frames": round(n_frames / max(wall_all, 1e-12), 1)}
 
 
-def run_tracker(model, frames, thetas, true_model, refine_beta: bool, label: str, beta=None):
-    tr = Tracker(model, beta=beta, refine_beta=refine_beta)
+def run_tracker(model, frames, thetas, true_model, refine_beta: bool, label: str, beta=None,
+                pipeline: bool = False, **tracker_kw):
+    tr = Tracker(model, beta=beta, refine_beta=refine_beta, **tracker_kw)
+    t = time.perf_counter()
+    tr.refinement_ready()          # a refinement process has started (before the timing)
+    start_s = time.perf_counter() - t
     try:
-        times, states, wall1, wall = track(tr, frames)
+        times, states, wall1, wall, cpu, cpu_main = track(tr, frames, pipeline)
         final_beta = [round(float(b), 4) for b in tr.beta]
     finally:
         tr.close()
@@ -111,6 +126,14 @@ def run_tracker(model, frames, thetas, true_model, refine_beta: bool, label: str
         "joint_err_mm_last10": round(statistics.mean(jerr[-10:]), 2),
         "reinitialisations": reinit, "iterations_median": statistics.median(iters[1:]),
         "beta_updates": bver[-1], "final_beta": final_beta,
+        "pipelined": bool(pipeline), "loadavg": load_report()["loadavg"],
+        "refine_in": tr.refine_in if refine_beta else None,
+        "refine_start_s": round(start_s, 2) if refine_beta else None,
+        # CPU seconds per frame after the first: the whole process (every thread) and the
+        # tracking thread alone (with the pipeline: the solve; the rest is the search and
+        # any beta refinement on other threads)
+        "cpu_ms_per_frame": round(1e3 * cpu / max(len(frames) - 1, 1), 2),
+        "cpu_ms_per_frame_main_thread": round(1e3 * cpu_main / max(len(frames) - 1, 1), 2),
     }
     print(f"  {label}: throughput {out['throughput_fps']} frames/s (frames over wall time after "
           f"the first; {out['throughput_fps_all_frames']} with it); 1 / median frame time "
@@ -119,8 +142,10 @@ def run_tracker(model, frames, thetas, true_model, refine_beta: bool, label: str
           f"{out['max_ms']} ms; first frame {out['first_frame_s']} s; RMSE median "
           f"{out['rmse_mm_median']} mm (max {out['rmse_mm_max']}), joints median "
           f"{out['joint_err_mm_median']} mm (max {out['joint_err_mm_max']}, last 10 "
-          f"{out['joint_err_mm_last10']}); {reinit} re-inits; beta updates {bver[-1]}, "
-          f"beta {final_beta}")
+          f"{out['joint_err_mm_last10']}); MAE median {out['mae_mm_median']} mm; {reinit} "
+          f"re-inits; beta updates {bver[-1]}, beta {final_beta}; CPU per frame "
+          f"{out['cpu_ms_per_frame']} ms ({out['cpu_ms_per_frame_main_thread']} ms on the "
+          f"tracking thread); load {out['loadavg']}")
     return out
 
 
@@ -147,7 +172,7 @@ def run_lost(model, frames, thetas, true_model, cut: int, reinit: str, label: st
     """Track the lost-hand sequence; frames from the cut until recovered."""
     tr = Tracker(model, reinit=reinit)
     try:
-        times, states, wall1, wall = track(tr, frames)
+        times, states, wall1, wall, _, _ = track(tr, frames)
     finally:
         tr.close()
     mae = [st.mae_mm for st in states]
@@ -236,16 +261,47 @@ def main(argv=None):
         w.step(fr)
     w.close()
     runs = {}
+    two = len(allowed) > 1
+
+    def both_cores():
+        os.sched_setaffinity(0, set(allowed))
+
+    def one_core():
+        os.sched_setaffinity(0, {pin["pinned_cpu"]})
+
     runs["pose-only"] = run_tracker(model, frames, thetas, true_model, False, "pose-only (1 core)")
+    runs["pose-only-old-step"] = run_tracker(
+        model, frames, thetas, true_model, False,
+        "pose-only, the step before its convergence test (tol=None: all 6 trials; 1 core)",
+        tol=None)
     runs["pose-only-repeat"] = run_tracker(model, frames, thetas, true_model, False,
                                            "pose-only (1 core, again)")
+    if two:
+        both_cores()
+        runs["pose-only-2core"] = run_tracker(
+            model, frames, thetas, true_model, False,
+            f"pose-only, pipelined (SearchAhead, {len(allowed)} cores)", pipeline=True)
+        runs["pose-only-2core-serial"] = run_tracker(
+            model, frames, thetas, true_model, False,
+            f"pose-only, not pipelined ({len(allowed)} cores allowed)")
+        one_core()
     runs["refine-1core"] = run_tracker(model, frames, thetas, true_model, True,
-                                       "refine_beta=True (1 core)")
-    if len(allowed) > 1:
-        os.sched_setaffinity(0, set(allowed))
-        runs["refine-2core"] = run_tracker(model, frames, thetas, true_model, True,
-                                           f"refine_beta=True ({len(allowed)} cores)")
-        os.sched_setaffinity(0, {pin["pinned_cpu"]})
+                                       "refine_beta=True (1 core: refinement on a thread)")
+    if two:
+        both_cores()
+        runs["refine-2core"] = run_tracker(
+            model, frames, thetas, true_model, True,
+            f"refine_beta=True ({len(allowed)} cores: refinement in a process)",
+            refine_in="process")
+        runs["refine-2core-thread"] = run_tracker(
+            model, frames, thetas, true_model, True,
+            f"refine_beta=True ({len(allowed)} cores, refinement on a thread: before)",
+            refine_in="thread")
+        runs["refine-2core-pipelined"] = run_tracker(
+            model, frames, thetas, true_model, True,
+            f"refine_beta=True ({len(allowed)} cores, refinement in a process, SearchAhead)",
+            refine_in="process", pipeline=True)
+        one_core()
     runs["pose-only-true-shape"] = run_tracker(true_model, frames, thetas, true_model, False,
                                                "pose-only, the subject's true shape as the model")
     floor = statistics.median(joint_error_mm(model, th, np.array([s_fit]), true_model, th)
@@ -279,8 +335,28 @@ def main(argv=None):
               f"{lf_['frames_to_recover']} frame(s), {lf_['fps_median']} fps -> "
               f"{'met' if met_lost else 'NOT met'} (today's: "
               f"{lost['rigid']['frames_to_recover']} frame(s))")
+    old, new = runs["pose-only-old-step"], runs["pose-only"]
+    cpu_ratio = round(old["cpu_ms_per_frame"] / max(new["cpu_ms_per_frame"], 1e-9), 2)
+    print(f"the step's convergence test: CPU per frame {new['cpu_ms_per_frame']} ms against "
+          f"{old['cpu_ms_per_frame']} ms before it ({cpu_ratio}x less CPU); MAE median "
+          f"{new['mae_mm_median']} vs {old['mae_mm_median']} mm, joints median "
+          f"{new['joint_err_mm_median']} vs {old['joint_err_mm_median']} mm, trials per frame "
+          f"median {new['iterations_median']} vs {old['iterations_median']}")
+    r2, r1 = runs.get("refine-2core"), runs["refine-1core"]
+    p2 = runs.get("pose-only-2core")
+    if p2 is not None:
+        print(f"goal: pose-only >= {GOAL_FPS_2CORE} fps on 2 cores: throughput "
+              f"{p2['throughput_fps']} frames/s pipelined, 1 / median {p2['fps_median']} fps "
+              f"-> {'met' if p2['throughput_fps'] >= GOAL_FPS_2CORE else 'NOT met'}")
+    if r2 is not None:
+        print(f"goal: with shape refinement >= {GOAL_REFINE_FPS} fps and 2 cores faster than 1: "
+              f"{r2['throughput_fps']} frames/s on 2 cores (pipelined), {r1['throughput_fps']} "
+              f"on 1 -> {'met' if r2['throughput_fps'] >= GOAL_REFINE_FPS and r2['throughput_fps'] > r1['throughput_fps'] else 'NOT met'}"
+              f" (refinement on a thread on 2 cores: {runs['refine-2core-thread']['throughput_fps']};"
+              f" in a process with SearchAhead: {runs['refine-2core-pipelined']['throughput_fps']})")
     load1 = load_report()
-    print(f"load average after: {load1['loadavg']}")
+    print(f"load average after: {load1['loadavg']} (wall-clock figures on a loaded machine are "
+          "not trustworthy; the CPU per frame is)")
     emit({"benchmark": "tracking", "frames": args.frames, "points": args.points,
           "noise_mm": args.noise_mm, "model_K": model.K, "pinned_cpu": pin["pinned_cpu"],
           "loadavg_before": load0["loadavg"], "loadavg_after": load1["loadavg"],
@@ -299,6 +375,21 @@ def main(argv=None):
           "baseline_fps_median": base["fps_median"],
           "ratio_over_baseline": round(best / base["fps_median"], 2),
           "goal_fps": GOAL_FPS, "goal_met": bool(met),
+          "cpu_ms_per_frame": new["cpu_ms_per_frame"],
+          "cpu_ms_per_frame_old_step": old["cpu_ms_per_frame"],
+          "cpu_ratio_old_over_new": cpu_ratio,
+          "mae_mm_median": new["mae_mm_median"], "mae_mm_median_old_step": old["mae_mm_median"],
+          "joint_err_mm_median_old_step": old["joint_err_mm_median"],
+          "throughput_2core_pipelined_fps": p2["throughput_fps"] if p2 else None,
+          "cpu_ms_per_frame_2core_main_thread": (p2["cpu_ms_per_frame_main_thread"]
+                                                  if p2 else None),
+          "goal_fps_2core": GOAL_FPS_2CORE,
+          "goal_2core_met": bool(p2 and p2["throughput_fps"] >= GOAL_FPS_2CORE),
+          "throughput_refine_2core_thread_fps": (runs["refine-2core-thread"]["throughput_fps"]
+                                                 if r2 else None),
+          "goal_refine_fps": GOAL_REFINE_FPS,
+          "goal_refine_met": bool(r2 and r2["throughput_fps"] >= GOAL_REFINE_FPS
+                                  and r2["throughput_fps"] > r1["throughput_fps"]),
           "lost_frames_to_recover": lost.get("fast", {}).get("frames_to_recover"),
           "lost_frames_to_recover_today": lost.get("rigid", {}).get("frames_to_recover"),
           "lost_cut_frame_ms": lost.get("fast", {}).get("cut_frame_ms"),

@@ -151,3 +151,25 @@ def test_nielsen_update_and_marquardt_floor():
     assert damp == pytest.approx(0.5 * np.array([4.0, DAMPING_FLOOR * 4, DAMPING_FLOOR * 4, 2.0])
                                  + 1e-12)
     assert marquardt_damping(d, 0.5, scale=100.0)[1] == pytest.approx(0.5 * DAMPING_FLOOR * 100)
+
+
+def test_max_rejections_ends_the_loop_after_that_many_rejected_trials_in_a_row():
+    # planted defect seen failing: the rejection counter not reset by an accepted step
+    x0 = np.array([1.0, -0.2, 0.0])
+    res = levenberg_marquardt(Uphill(), x0, LMStage(1000, max_rejections=3))
+    assert res.reason == "converged (no further decrease)" and res.iterations == 3
+    assert np.array_equal(res.state, x0)
+
+    class Bumpy(Curve):
+        """Every other trial is rejected (a worse point), the others are plain steps."""
+
+        def __init__(self):
+            super().__init__()
+            self.trials = 0
+
+        def apply(self, x, step):
+            self.trials += 1
+            return x + step if self.trials % 2 == 0 else x - 10 * step
+
+    res = levenberg_marquardt(Bumpy(), x0, LMStage(8, tol=0.0, max_rejections=2))
+    assert res.iterations == 8 and res.reason == "iterations"   # never two in a row

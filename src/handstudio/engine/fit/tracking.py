@@ -127,19 +127,34 @@ class SearchedFrame:
     beta_version: int
 
 
+def _cpus_allowed() -> int:
+    """How many CPUs this process may run on."""
+    import os
+
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
 class Tracker:
     """Frame-by-frame pose tracking with optional background shape refinement.
 
     max_points : frames with more points are subsampled to this many (subsample), None: all
     tol, max_rejections : the warm-started step's convergence test (TRACK_TOL,
                  TRACK_REJECTIONS); tol=None: FitOptions.tol and all `iterations` trials
+    refine_in  : where the background refinement runs: "thread" (beside the tracker, sharing
+                 its interpreter lock), "process" (engine.fit.refine_process: a child with
+                 an interpreter of its own), "auto" (a process when this process may use
+                 more than one CPU, else a thread)
     """
 
     def __init__(self, model: HandModel, beta=None, iterations: int = 6, lost_mm: float = 12.0,
                  refine_beta: bool = False, keyframe_every: int = 10, max_keyframes: int = 8,
                  options=None, init_options: FastInitOptions | None = None,
                  reinit: str = "fast", max_points: int | None = None,
-                 tol: float | None = TRACK_TOL, max_rejections: int | None = TRACK_REJECTIONS):
+                 tol: float | None = TRACK_TOL, max_rejections: int | None = TRACK_REJECTIONS,
+                 refine_in: str = "auto"):
         from handstudio.engine.fit.subject import default_options
 
         self.model = model
@@ -163,6 +178,7 @@ class Tracker:
         self.reinit, self.max_points = reinit, max_points
         self.reinit_count = 0
         self.theta = None
+        self.theta_before = None             # the pose of the frame before (None after a re-init)
         self.frame_count = 0
         self.beta_version = 0
         self.events: list = []               # {"frame", "cause", "found_after"} per loss
@@ -176,6 +192,16 @@ class Tracker:
         self._worker = None
         self._stop = threading.Event()
         self.refine_error: str | None = None
+        if refine_in not in ("auto", "thread", "process"):
+            raise HandStudioError(f"Tracker: refine_in must be 'auto', 'thread' or 'process', "
+                                  f"got {refine_in!r}")
+        if refine_in == "auto":
+            refine_in = "process" if _cpus_allowed() > 1 else "thread"
+        self.refine_in = refine_in
+        self._remote = None
+        if refine_beta and refine_in == "process":
+            from handstudio.engine.fit.refine_process import RefineProcess
+            self._remote = RefineProcess(model, self._opts)     # starts while tracking begins
 
     # ---- per frame --------------------------------------------------------------------
     def prepare(self, frame):
@@ -243,6 +269,7 @@ class Tracker:
             it += it2
         lost = not stats["mae_mm"] <= self.lost_mm
         found_after = self._note_loss(index, cause, lost)
+        self.theta_before = None if reinit else self.theta
         self.theta = state.thetas[0].copy()
         self.frame_count += 1
         if (self.refine_beta and stats["mae_mm"] < 0.5 * self.lost_mm
@@ -333,14 +360,26 @@ class Tracker:
                 beta = self.beta.copy()
             if len(kf) < 2:
                 return
-            pz = Personalizer(self.model, replace(self._opts, schedule=(Stage(1, 10, "gm"),)))
-            rep = pz.fit([f for f, _ in kf], np.array([t for _, t in kf]), beta,
-                         cancel=self._stop.is_set)
-            if rep.reason != "cancelled" and np.all(np.isfinite(rep.state.beta)):
+            thetas = np.array([t for _, t in kf])
+            if self._remote is not None:
+                new = self._remote.fit([(f.points, f.normals, f.camera is not None)
+                                        for f, _ in kf], thetas, beta,
+                                       cancel=self._stop.is_set)
+            else:
+                pz = Personalizer(self.model,
+                                  replace(self._opts, schedule=(Stage(1, 10, "gm"),)))
+                rep = pz.fit([f for f, _ in kf], thetas, beta, cancel=self._stop.is_set)
+                new = None if rep.reason == "cancelled" else rep.state.beta
+            if new is not None and np.all(np.isfinite(new)):
                 with self._lock:
-                    self._pending_beta = rep.state.beta.copy()
+                    self._pending_beta = np.array(new, float)
         except HandStudioError as exc:
             self.refine_error = str(exc)
+
+    def refinement_ready(self, timeout: float = 120.0) -> bool:
+        """With refine_in="process": wait until the refinement process has started (True
+        when it has); True at once otherwise."""
+        return True if self._remote is None else self._remote.wait_ready(timeout)
 
     def finish_refinement(self, timeout: float = 60.0) -> np.ndarray:
         """With refine_beta: wait for the running background refinement, refine once more
@@ -364,6 +403,8 @@ class Tracker:
         self._stop.set()
         if self._worker is not None:
             self._worker.join(timeout=5.0)
+        if self._remote is not None:
+            self._remote.close()
 
 
 class SearchAhead:
@@ -382,9 +423,10 @@ class SearchAhead:
     step() is Tracker.step (the serial tracker, for comparison).
     """
 
-    def __init__(self, tracker: Tracker, enabled: bool = True):
+    def __init__(self, tracker: Tracker, enabled: bool = True, predict: bool = False):
         from concurrent.futures import ThreadPoolExecutor
 
+        self.predict = predict
         self.tracker = tracker
         self.enabled = bool(enabled)
         self._pool = (ThreadPoolExecutor(1, thread_name_prefix="track-search")
@@ -397,6 +439,8 @@ class SearchAhead:
         if self._pool is None:
             return frame
         theta = None if tr.theta is None else tr.theta.copy()
+        if theta is not None and self.predict and tr.theta_before is not None:
+            theta = theta + 2.0 * (theta - tr.theta_before)
         return self._pool.submit(tr.search, frame, theta, tr.beta.copy(), tr.beta_version)
 
     def step(self, handle, index: int | None = None) -> TrackState:
@@ -614,7 +658,8 @@ def track_recording(model: HandModel, recording, indices=None, options=None,
                     realtime: bool = False, refine_beta: bool = False, beta=None,
                     max_points: int | None = TRACK_POINTS, progress=None, cancel=None,
                     prefetch: str = "process", queue_size: int = 8,
-                    tracker_options: dict | None = None) -> TrackedSequence:
+                    tracker_options: dict | None = None,
+                    pipeline: bool = True) -> TrackedSequence:
     """Track a recording frame by frame into a TrackedSequence.
 
     recording : a recording path (folder, .bag, .db3), decoded by a ReplaySource
@@ -628,6 +673,8 @@ def track_recording(model: HandModel, recording, indices=None, options=None,
     prefetch  : "process" (frames decoded and segmented in a child process: the tracker
                 keeps this interpreter), "thread" (a thread here), or "none" (each frame
                 decoded on this thread when its turn comes)
+    pipeline  : without realtime, each frame's correspondence search runs on a second thread
+                while the frame before is solved (SearchAhead); False: one frame at a time
     progress(step, total, info) after every frame (info: frame, tracked, dropped, rmse_mm,
     mae_mm, reinitialised, fps); cancel (CancelToken or callable): stop and return what was
     tracked (complete=False, report "stopped": "cancelled"). A frame that cannot be read
@@ -638,11 +685,12 @@ def track_recording(model: HandModel, recording, indices=None, options=None,
     with one_blas_thread():
         return _track_recording(model, recording, indices, options, realtime, refine_beta,
                                 beta, max_points, progress, cancel, prefetch, queue_size,
-                                tracker_options)
+                                tracker_options, pipeline)
 
 
 def _track_recording(model, recording, indices, options, realtime, refine_beta, beta,
-                     max_points, progress, cancel, prefetch, queue_size, tracker_options):
+                     max_points, progress, cancel, prefetch, queue_size, tracker_options,
+                     pipeline):
     from pathlib import Path
 
     from handstudio.engine.data.depth import DepthOptions
@@ -712,6 +760,37 @@ def _track_recording(model, recording, indices, options, realtime, refine_beta, 
         finally:
             src.stop()
 
+    def finish(k, i, t_i, handle):
+        """Track the frame of `handle` (searched ahead) and record it."""
+        nonlocal no_hand
+        try:
+            st = ahead.step(handle, index=i)
+        except HandStudioError:
+            no_hand += 1
+            return
+        rows["theta"].append(st.theta)
+        rows["beta"].append(st.beta)
+        rows["index"].append(i)
+        rows["ts"].append(t_i)
+        rows["rmse"].append(st.rmse_mm)
+        rows["mae"].append(st.mae_mm)
+        rows["it"].append(st.iterations)
+        rows["sec"].append(st.seconds)
+        rows["re"].append(st.reinitialised)
+        rows["cause"].append(st.reinit_cause or "")
+        if progress is not None:
+            wall = time.perf_counter() - t_wall0
+            progress(k + 1, total, {"phase": "tracking", "frame": i,
+                                    "tracked": len(rows["theta"]), "dropped": dropped,
+                                    "no_hand": no_hand, "rmse_mm": st.rmse_mm,
+                                    "mae_mm": st.mae_mm, "reinitialised": st.reinitialised,
+                                    "reinit_cause": st.reinit_cause, "lost": st.lost,
+                                    "fps": len(rows["theta"]) / wall if wall > 0 else 0.0})
+
+    # at the recording's timestamps a frame is tracked when its turn comes (or dropped): the
+    # search runs ahead only when every frame is tracked
+    ahead = SearchAhead(tracker, enabled=pipeline and not realtime)
+    pending = None
     done = 0
     t_start = time.perf_counter()
     stream = samples()
@@ -737,36 +816,25 @@ def _track_recording(model, recording, indices, options, realtime, refine_beta, 
             if fr is None or len(fr.points) < MIN_POINTS:
                 no_hand += 1
                 continue
-            try:
-                st = tracker.step(fr, index=i)
-            except HandStudioError:
-                no_hand += 1
+            handle = ahead.submit(fr)
+            if not ahead.enabled:
+                finish(k, i, t_i, handle)
                 continue
-            rows["theta"].append(st.theta)
-            rows["beta"].append(st.beta)
-            rows["index"].append(i)
-            rows["ts"].append(t_i)
-            rows["rmse"].append(st.rmse_mm)
-            rows["mae"].append(st.mae_mm)
-            rows["it"].append(st.iterations)
-            rows["sec"].append(st.seconds)
-            rows["re"].append(st.reinitialised)
-            rows["cause"].append(st.reinit_cause or "")
-            if progress is not None:
-                wall = time.perf_counter() - t_wall0
-                progress(k + 1, total, {"phase": "tracking", "frame": i,
-                                        "tracked": len(rows["theta"]), "dropped": dropped,
-                                        "no_hand": no_hand, "rmse_mm": st.rmse_mm,
-                                        "mae_mm": st.mae_mm, "reinitialised": st.reinitialised,
-                                        "reinit_cause": st.reinit_cause, "lost": st.lost,
-                                        "fps": len(rows["theta"]) / wall if wall > 0 else 0.0})
-        else:
+            # the pipeline: this frame's search has started; now the frame before is solved
+            if pending is not None:
+                finish(*pending)
+            pending = (k, i, t_i, handle)
+        if pending is not None:          # the last frame searched (also when stopped)
+            finish(*pending)
+            pending = None
+        if stopped == "finished":
             if failure:
                 stopped = f"source failed: {failure[0]}"
             elif done < total:
                 stopped = "source ended"
     finally:
         stream.close()                # stops the prefetching source
+        ahead.close()
     wall_s = 0.0 if t_wall0 is None else time.perf_counter() - t_wall0
     try:
         final_beta = (tracker.finish_refinement() if refine_beta and stopped == "finished"
@@ -790,6 +858,7 @@ def _track_recording(model, recording, indices, options, realtime, refine_beta, 
     rep["realtime"] = bool(realtime)
     rep["refine_beta"] = bool(refine_beta)
     rep["prefetch"] = prefetch
+    rep["pipeline"] = bool(ahead.enabled)
     if notes:
         rep["notes"] = notes
     if tracker.refine_error:
