@@ -15,9 +15,19 @@ beta starts at the default) steps through the frames; per frame: wall time of st
 the tracker's own RMSE/MAE to the data, the mean joint-position error against the true pose
 (includes the template-vs-subject shape difference), re-initialisations. Runs:
   pose-only     refine_beta=False, process pinned to one core         (the goal: >= 30 fps)
+  pose-only-old-step  the same with Tracker(tol=None): the warm-started step before its
+                convergence test (all 6 LM trials per frame), the step's baseline
+  pose-only-2core  both cores, SearchAhead: each frame's search (subsampling, fit data,
+                correspondence search) on a second thread while the frame before solves
+                (issue 26: >= 60 fps on 2 cores); -2core-serial: both cores allowed, one
+                frame at a time
   refine-1core  refine_beta=True, pinned to one core (the background beta refinement
-                competes with tracking for it)
-  refine-2core  refine_beta=True, allowed both cores
+                competes with tracking for it; on a thread)
+  refine-2core  refine_beta=True, allowed both cores, the refinement in a child process
+                (Tracker(refine_in="process"); issue 26: >= 30 fps and faster than on one
+                core); -2core-thread: on a thread (the tracker before), -2core-pipelined:
+                in a process and SearchAhead. The process is started before the timing
+                (refine_start_s).
   true-shape    refine_beta=False with the subject's true K = 1 model: the joint error is
                 then the pose error alone
   lost hand    (issue 14) --lost-frames frames of one motion, then --lost-frames of another
@@ -34,7 +44,9 @@ that loop: the errors against the truth are computed afterwards), and 1 / the me
 mean per-frame step time after the first frame. The pose-only run is made twice; both
 runs' throughputs are reported, the median-based fps of the better one. Baseline in the same run: per frame a full Personalizer.fit with
 the default schedule warm-started from the previous frame's pose (pose and shape free),
-on --baseline-frames frames.
+on --baseline-frames frames. CPU per frame (the machine is shared: wall-clock rates are
+unreliable under load): process CPU time over the frames after the first, and the tracking
+thread's own (time.thread_time), per run; the ratio of the old step's to the new step's.
 
 Prints one JSON line at the end.
 """

@@ -659,7 +659,7 @@ def track_recording(model: HandModel, recording, indices=None, options=None,
                     max_points: int | None = TRACK_POINTS, progress=None, cancel=None,
                     prefetch: str = "process", queue_size: int = 8,
                     tracker_options: dict | None = None,
-                    pipeline: bool = True) -> TrackedSequence:
+                    pipeline: bool = False) -> TrackedSequence:
     """Track a recording frame by frame into a TrackedSequence.
 
     recording : a recording path (folder, .bag, .db3), decoded by a ReplaySource
@@ -674,7 +674,9 @@ def track_recording(model: HandModel, recording, indices=None, options=None,
                 keeps this interpreter), "thread" (a thread here), or "none" (each frame
                 decoded on this thread when its turn comes)
     pipeline  : without realtime, each frame's correspondence search runs on a second thread
-                while the frame before is solved (SearchAhead); False: one frame at a time
+                while the frame before is solved (SearchAhead); False (the default: on
+                benchmarks.tracking it saved no CPU on the tracking thread and tracked the
+                hard stretch of its motion worse, docs/benchmarks.md): one frame at a time
     progress(step, total, info) after every frame (info: frame, tracked, dropped, rmse_mm,
     mae_mm, reinitialised, fps); cancel (CancelToken or callable): stop and return what was
     tracked (complete=False, report "stopped": "cancelled"). A frame that cannot be read
@@ -824,9 +826,9 @@ def _track_recording(model, recording, indices, options, realtime, refine_beta, 
             if pending is not None:
                 finish(*pending)
             pending = (k, i, t_i, handle)
-        if pending is not None:          # the last frame searched (also when stopped)
-            finish(*pending)
-            pending = None
+        if pending is not None and stopped != "cancelled":   # the last frame searched
+            finish(*pending)          # (cancelled: the search ahead is dropped untracked)
+        pending = None
         if stopped == "finished":
             if failure:
                 stopped = f"source failed: {failure[0]}"
