@@ -22,7 +22,10 @@ Levenberg-Marquardt (engine.solve.lm), with the tracker's own convergence test (
 TRACK_REJECTIONS; tol=None keeps the fit's and every iteration: the step before that test).
 
 Two cores: `SearchAhead` runs the next frame's preparation and correspondence search
-(Tracker.search) on a second thread while this frame solves.
+(Tracker.search) on a second thread while this frame solves (measured not to pay on
+benchmarks.tracking: off by default in track_recording); with refine_beta, the background
+refinement runs in a child process when more than one CPU may be used (refine_in,
+engine.fit.refine_process), so it does not share the tracker's interpreter lock.
 
 Lost and found: a re-initialisation is recorded in `Tracker.events` (frame, cause) and
 counts the frames until the hand is found again (a frame whose MAE is within `lost_mm`);
@@ -178,7 +181,6 @@ class Tracker:
         self.reinit, self.max_points = reinit, max_points
         self.reinit_count = 0
         self.theta = None
-        self.theta_before = None             # the pose of the frame before (None after a re-init)
         self.frame_count = 0
         self.beta_version = 0
         self.events: list = []               # {"frame", "cause", "found_after"} per loss
@@ -269,7 +271,6 @@ class Tracker:
             it += it2
         lost = not stats["mae_mm"] <= self.lost_mm
         found_after = self._note_loss(index, cause, lost)
-        self.theta_before = None if reinit else self.theta
         self.theta = state.thetas[0].copy()
         self.frame_count += 1
         if (self.refine_beta and stats["mae_mm"] < 0.5 * self.lost_mm
@@ -423,10 +424,9 @@ class SearchAhead:
     step() is Tracker.step (the serial tracker, for comparison).
     """
 
-    def __init__(self, tracker: Tracker, enabled: bool = True, predict: bool = False):
+    def __init__(self, tracker: Tracker, enabled: bool = True):
         from concurrent.futures import ThreadPoolExecutor
 
-        self.predict = predict
         self.tracker = tracker
         self.enabled = bool(enabled)
         self._pool = (ThreadPoolExecutor(1, thread_name_prefix="track-search")
@@ -439,8 +439,6 @@ class SearchAhead:
         if self._pool is None:
             return frame
         theta = None if tr.theta is None else tr.theta.copy()
-        if theta is not None and self.predict and tr.theta_before is not None:
-            theta = theta + 2.0 * (theta - tr.theta_before)
         return self._pool.submit(tr.search, frame, theta, tr.beta.copy(), tr.beta_version)
 
     def step(self, handle, index: int | None = None) -> TrackState:
