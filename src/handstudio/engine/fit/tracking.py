@@ -62,13 +62,17 @@ from handstudio.engine.solve.lm import LMStage, levenberg_marquardt
 
 TRACK_POINTS = 500        # points a tracked frame is subsampled to (live and `handstudio track`)
 MIN_POINTS = 10           # a frame with fewer points is not tracked (no hand in view)
-# The warm-started step ends when an accepted step lowers the energy by less than TRACK_TOL
-# (relative) or after TRACK_REJECTIONS rejected trial: from a warm start the first two or
-# three accepted steps take the decrease; after them the trials were mostly rejected (the
-# linear model no longer predicts the energy) until the six iterations ran out
-# (docs/benchmarks.md, tracking: where a frame's time goes).
-TRACK_TOL = 0.01
-TRACK_REJECTIONS = 1
+# The warm-started step ends after TRACK_REJECTIONS rejected trials in a row (or when an
+# accepted step lowers the energy by less than TRACK_TOL, relative): from a warm start the
+# first two or three accepted steps take the decrease; after them the trials were mostly
+# rejected one after another (the linear model no longer predicts the energy) until the
+# six iterations ran out (docs/benchmarks.md, tracking: where a frame's time goes). Over
+# eight synthetic motions this kept the step's accuracy (mean MAE 1.095 against 1.113 mm,
+# mean joint error 6.90 mm both) with 5.1-5.4 trials a frame instead of 6; stopping at a
+# 1 % decrease or at the first rejection saved more (3.4-4.5 trials) but tracked those
+# motions 5-8 % worse.
+TRACK_TOL = 1e-6
+TRACK_REJECTIONS = 2
 # Correspondences found by Tracker.search against an earlier pose (SearchAhead: one frame
 # older than the warm start) first take this many per-point Gauss-Newton steps with the
 # warm start's pose (engine.fit.energy.refine_correspondences); without them the
