@@ -62,7 +62,7 @@ def new_step(model, frames):
 def test_the_convergence_test_keeps_the_old_steps_poses_with_fewer_trials(model, old_step,
                                                                           new_step):
     # planted defects seen failing: TRACK_TOL = 0.95 (the step stops after its first trial:
-    # joints 3.5 mm off) and the test ignored (tol not passed on: no fewer trials)
+    # joints 3.5 mm off) and max_rejections not passed on to the LM (no fewer trials)
     assert [s.iterations for s in old_step[1:]] == [6] * (N - 1)    # every trial, as before
     assert sum(s.iterations for s in new_step[1:]) < sum(s.iterations for s in old_step[1:])
     for a, b in zip(old_step[1:], new_step[1:]):
