@@ -362,8 +362,8 @@ def main(argv=None):
               f"-> {'met' if p2['throughput_fps'] >= GOAL_FPS_2CORE else 'NOT met'}")
     if r2 is not None:
         print(f"goal: with shape refinement >= {GOAL_REFINE_FPS} fps and 2 cores faster than 1: "
-              f"{r2['throughput_fps']} frames/s on 2 cores (pipelined), {r1['throughput_fps']} "
-              f"on 1 -> {'met' if r2['throughput_fps'] >= GOAL_REFINE_FPS and r2['throughput_fps'] > r1['throughput_fps'] else 'NOT met'}"
+              f"{r2['throughput_fps']} frames/s on 2 cores (refinement in a process), "
+              f"{r1['throughput_fps']} on 1 -> {'met' if r2['throughput_fps'] >= GOAL_REFINE_FPS and r2['throughput_fps'] > r1['throughput_fps'] else 'NOT met'}"
               f" (refinement on a thread on 2 cores: {runs['refine-2core-thread']['throughput_fps']};"
               f" in a process with SearchAhead: {runs['refine-2core-pipelined']['throughput_fps']})")
     load1 = load_report()
