@@ -16,8 +16,16 @@ is kept (at most `max_keyframes`); with `refine_beta=True` a background thread p
 personalises beta on those keyframes (engine.fit.personalize with the tracked poses as start)
 and the tracker adopts the new beta at its next step.
 
-The warm-started solve is engine.fit.personalize.Personalizer.nonlinear over theta alone
-(the engine's one Levenberg-Marquardt, engine.solve.lm), with beta fixed.
+The warm-started solve is the personalisation's LM problem (engine.fit.personalize.
+PersonalizationProblem) over theta alone, beta fixed, in the engine's one
+Levenberg-Marquardt (engine.solve.lm), with the tracker's own convergence test (TRACK_TOL,
+TRACK_REJECTIONS; tol=None keeps the fit's and every iteration: the step before that test).
+
+Two cores: `SearchAhead` runs the next frame's preparation and correspondence search
+(Tracker.search) on a second thread while this frame solves (measured not to pay on
+benchmarks.tracking: off by default in track_recording); with refine_beta, the background
+refinement runs in a child process when more than one CPU may be used (refine_in,
+engine.fit.refine_process), so it does not share the tracker's interpreter lock.
 
 Lost and found: a re-initialisation is recorded in `Tracker.events` (frame, cause) and
 counts the frames until the hand is found again (a frame whose MAE is within `lost_mm`);
@@ -46,18 +54,36 @@ from handstudio.engine.core.threads import one_blas_thread  # the one BLAS setti
 from handstudio.engine.data.depth import DepthOptions
 from handstudio.engine.data.sources import ProcessSource, ReplaySource, SourceSpec
 from handstudio.engine.fit.auto_init import auto_initialize
-from handstudio.engine.fit.energy import frame_terms
+from handstudio.engine.fit.energy import frame_terms, refine_correspondences
 from handstudio.engine.fit.fast_init import FastInitOptions, fast_initial_pose
-from handstudio.engine.fit.personalize import FitState, Personalizer, make_frames
+from handstudio.engine.fit.personalize import (FitIterate, FitState, PersonalizationProblem,
+                                               Personalizer, make_frames)
 from handstudio.engine.fit.result import error_stats
 from handstudio.engine.fit.schedules import Stage
 from handstudio.engine.fit.subject import default_options
 from handstudio.engine.formats.recording import open_recording
 from handstudio.engine.model.hand_model import HandModel
 from handstudio.engine.model.kinematics import pose_vertices
+from handstudio.engine.solve.lm import LMStage, levenberg_marquardt
 
 TRACK_POINTS = 500        # points a tracked frame is subsampled to (live and `handstudio track`)
 MIN_POINTS = 10           # a frame with fewer points is not tracked (no hand in view)
+# The warm-started step ends after TRACK_REJECTIONS rejected trials in a row (or when an
+# accepted step lowers the energy by less than TRACK_TOL, relative): from a warm start the
+# first two or three accepted steps take the decrease; after them the trials were mostly
+# rejected one after another (the linear model no longer predicts the energy) until the
+# six iterations ran out (docs/benchmarks.md, tracking: where a frame's time goes). Over
+# eight synthetic motions this kept the step's accuracy (mean MAE 1.095 against 1.113 mm,
+# mean joint error 6.90 mm both) with 5.1-5.4 trials a frame instead of 6; stopping at a
+# 1 % decrease or at the first rejection saved more (3.4-4.5 trials) but tracked those
+# motions 5-8 % worse.
+TRACK_TOL = 1e-6
+TRACK_REJECTIONS = 2
+# Correspondences found by Tracker.search against an earlier pose (SearchAhead: one frame
+# older than the warm start) first take this many per-point Gauss-Newton steps with the
+# warm start's pose (engine.fit.energy.refine_correspondences); without them the
+# benchmark's motion left the pipelined tracker in a local minimum after its hard stretch
+SEARCH_STEPS = 3
 
 
 @dataclass(frozen=True)
@@ -101,16 +127,47 @@ def subsample(frame, max_points: int | None):
     return frame.subset(idx)
 
 
+@dataclass(frozen=True, eq=False)
+class SearchedFrame:
+    """A frame made ready for Tracker.step by Tracker.search: the frame subsampled, its
+    FitFrames, the correspondences (faces (N,), barys (N, 2); None without a pose to
+    search against) and the beta_version they were found with."""
+
+    frame: object
+    data: object
+    faces: np.ndarray | None
+    barys: np.ndarray | None
+    beta_version: int
+
+
+def _cpus_allowed() -> int:
+    """How many CPUs this process may run on."""
+    import os
+
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
 class Tracker:
     """Frame-by-frame pose tracking with optional background shape refinement.
 
     max_points : frames with more points are subsampled to this many (subsample), None: all
+    tol, max_rejections : the warm-started step's convergence test (TRACK_TOL,
+                 TRACK_REJECTIONS); tol=None: FitOptions.tol and all `iterations` trials
+    refine_in  : where the background refinement runs: "thread" (beside the tracker, sharing
+                 its interpreter lock), "process" (engine.fit.refine_process: a child with
+                 an interpreter of its own), "auto" (a process when this process may use
+                 more than one CPU, else a thread)
     """
 
     def __init__(self, model: HandModel, beta=None, iterations: int = 6, lost_mm: float = 12.0,
                  refine_beta: bool = False, keyframe_every: int = 10, max_keyframes: int = 8,
                  options=None, init_options: FastInitOptions | None = None,
-                 reinit: str = "fast", max_points: int | None = None):
+                 reinit: str = "fast", max_points: int | None = None,
+                 tol: float | None = TRACK_TOL, max_rejections: int | None = TRACK_REJECTIONS,
+                 refine_in: str = "auto"):
         self.model = model
         self.beta = model.default_beta() if beta is None else np.array(beta, float)
         if self.beta.shape != (model.K,) or not np.all(np.isfinite(self.beta)):
@@ -118,6 +175,12 @@ class Tracker:
         self._opts = options or default_options(model)
         self._pz = Personalizer(model, self._opts)
         self._stage = Stage(repeats=1, iterations=iterations, kernel="gm", free=("theta",))
+        # the warm-started step's convergence test (tol=None: the fit's own, FitOptions.tol,
+        # and no limit on rejected trials: the step before the test, kept as the baseline)
+        self._lm = LMStage(iterations, self._opts.mu0,
+                           self._opts.tol if tol is None else float(tol),
+                           None if tol is None else max_rejections)
+        self.search_steps = SEARCH_STEPS
         self.lost_mm = lost_mm
         # the re-initialisation: no LM stage of its own (the full solve below is one)
         self._init_opts = init_options or FastInitOptions(refine=0)
@@ -139,24 +202,64 @@ class Tracker:
         self._worker = None
         self._stop = threading.Event()
         self.refine_error: str | None = None
+        if refine_in not in ("auto", "thread", "process"):
+            raise HandStudioError(f"Tracker: refine_in must be 'auto', 'thread' or 'process', "
+                                  f"got {refine_in!r}")
+        if refine_in == "auto":
+            refine_in = "process" if _cpus_allowed() > 1 else "thread"
+        self.refine_in = refine_in
+        self._remote = None
+        if refine_beta and refine_in == "process":
+            from handstudio.engine.fit.refine_process import RefineProcess
+            self._remote = RefineProcess(model, self._opts)     # starts while tracking begins
 
     # ---- per frame --------------------------------------------------------------------
     def prepare(self, frame):
         """The frame as step() tracks it (subsampled to max_points)."""
         return subsample(frame, self.max_points)
 
-    def step(self, frame, theta0=None, index: int | None = None) -> TrackState:
-        """Track one frame (engine.data.frame.Frame). theta0 overrides the warm start;
-        index names the frame in events and the state (default: the step's number)."""
-        t0 = time.perf_counter()
+    def search(self, frame, theta=None, beta=None, beta_version: int | None = None
+               ) -> "SearchedFrame":
+        """The part of a step that does not need the previous frame's answer: the frame
+        subsampled (`prepare`), its fit data (make_frames) and, given a pose theta (D,) (the
+        newest pose known: the frame before the one being solved), the discrete
+        correspondence update (24) of its points against the model posed at theta with the
+        tracker's beta (or `beta`, found at `beta_version`). Reads only what the tracker's
+        constructor fixed and its arguments, so it may run on another thread while `step`
+        solves the frame before (`SearchAhead`).
+        """
         frame = self.prepare(frame)
-        index = self.frame_count if index is None else int(index)
+        data = make_frames([frame], self._opts.zeta_camera)
+        faces = barys = None
+        if beta is None:
+            beta, beta_version = self.beta.copy(), self.beta_version
+        if theta is not None:
+            st = FitState(np.array(theta, float)[None].copy(), beta, [None], [None])
+            self._pz.discrete_update(st, data, self._stage.kernel, only_samples=True)
+            faces, barys = st.faces[0], st.barys[0]
+        return SearchedFrame(frame, data, faces, barys, int(beta_version))
+
+    def step(self, frame, theta0=None, index: int | None = None) -> TrackState:
+        """Track one frame (engine.data.frame.Frame, or a SearchedFrame from `search`: its
+        correspondences found against an earlier pose are then the LM's start, unless beta
+        changed since). theta0 overrides the warm start; index names the frame in events
+        and the state (default: the step's number)."""
+        t0 = time.perf_counter()
+        searched = frame if isinstance(frame, SearchedFrame) else None
         with self._lock:
             if self._pending_beta is not None:
                 self.beta = self._pending_beta
                 self._pending_beta = None
                 self.beta_version += 1
-        data = make_frames([frame], self._opts.zeta_camera)
+        if searched is None:
+            frame = self.prepare(frame)
+            data = make_frames([frame], self._opts.zeta_camera)
+            u0 = None
+        else:
+            frame, data = searched.frame, searched.data
+            u0 = (None if searched.faces is None or searched.beta_version != self.beta_version
+                  else (searched.faces, searched.barys))
+        index = self.frame_count if index is None else int(index)
         reinit, cause = False, None
         if theta0 is not None:
             theta = np.array(theta0, float)
@@ -164,7 +267,7 @@ class Tracker:
             theta, reinit, cause = self._auto(frame), True, "first frame"
         else:
             theta = self.theta
-        state, it = self._solve(theta, data, full=reinit)
+        state, it = self._solve(theta, data, full=reinit, u0=None if reinit else u0)
         stats = error_stats(self._dists(state, data))
         if stats["mae_mm"] > self.lost_mm and not reinit:
             cause = f"lost: MAE {stats['mae_mm']:.1f} mm > {self.lost_mm:g} mm"
@@ -214,14 +317,26 @@ class Tracker:
         return fast_initial_pose(self.model, frame, self.beta, options=self._opts,
                                  config=self._init_opts)[0]
 
-    def _solve(self, theta, data, full: bool = False):
+    def _solve(self, theta, data, full: bool = False, u0=None):
         """Pose-only LM from theta; `full` (first frame, re-initialisation) runs a short
-        schedule with discrete updates in between instead of a few warm-started steps."""
+        schedule with discrete updates in between instead of a few warm-started steps.
+        u0: (faces, barys) found by `search` (against an earlier pose), else the discrete
+        update against theta here."""
         st = FitState(theta[None].copy(), self.beta.copy(), [None], [None])
-        self._pz.discrete_update(st, data, self._stage.kernel, only_samples=True)
+        if u0 is None:
+            self._pz.discrete_update(st, data, self._stage.kernel, only_samples=True)
+        else:
+            # found against an earlier pose: first slid downhill with this pose
+            P1 = self._pz.surf.refine(pose_vertices(self.model, st.thetas[0], st.beta))
+            st.faces[0], st.barys[0], _ = refine_correspondences(
+                self._pz.surf, P1, u0[0], u0[1], data.points[0], data.normals[0],
+                data.rays[0], self._pz.term_weights(self._stage.kernel, data.has_camera[0]),
+                steps=self.search_steps, walk=self._pz.walk_u,
+                use_normals=self._opts.use_normals)
         if not full:
-            st, _, it, _ = self._pz.nonlinear(st, data, self._stage, 0, [])
-            return st, it
+            problem = PersonalizationProblem(self._pz, data, self._stage.kernel, False)
+            res = levenberg_marquardt(problem, FitIterate(st), self._lm)
+            return res.state.fit, res.iterations
         sched = (Stage(3, 10, "cauchy", ("theta",)), Stage(1, 10, "gm", ("theta",)))
         rep = self._pz.fit(data_frames(data), st.thetas, st.beta, state0=st, schedule=sched)
         return rep.state, rep.iterations
@@ -253,14 +368,26 @@ class Tracker:
                 beta = self.beta.copy()
             if len(kf) < 2:
                 return
-            pz = Personalizer(self.model, replace(self._opts, schedule=(Stage(1, 10, "gm"),)))
-            rep = pz.fit([f for f, _ in kf], np.array([t for _, t in kf]), beta,
-                         cancel=self._stop.is_set)
-            if rep.reason != "cancelled" and np.all(np.isfinite(rep.state.beta)):
+            thetas = np.array([t for _, t in kf])
+            if self._remote is not None:
+                new = self._remote.fit([(f.points, f.normals, f.camera is not None)
+                                        for f, _ in kf], thetas, beta,
+                                       cancel=self._stop.is_set)
+            else:
+                pz = Personalizer(self.model,
+                                  replace(self._opts, schedule=(Stage(1, 10, "gm"),)))
+                rep = pz.fit([f for f, _ in kf], thetas, beta, cancel=self._stop.is_set)
+                new = None if rep.reason == "cancelled" else rep.state.beta
+            if new is not None and np.all(np.isfinite(new)):
                 with self._lock:
-                    self._pending_beta = rep.state.beta.copy()
+                    self._pending_beta = np.array(new, float)
         except HandStudioError as exc:
             self.refine_error = str(exc)
+
+    def refinement_ready(self, timeout: float = 120.0) -> bool:
+        """With refine_in="process": wait until the refinement process has started (True
+        when it has); True at once otherwise."""
+        return True if self._remote is None else self._remote.wait_ready(timeout)
 
     def finish_refinement(self, timeout: float = 60.0) -> np.ndarray:
         """With refine_beta: wait for the running background refinement, refine once more
@@ -284,6 +411,72 @@ class Tracker:
         self._stop.set()
         if self._worker is not None:
             self._worker.join(timeout=5.0)
+        if self._remote is not None:
+            self._remote.close()
+
+
+class SearchAhead:
+    """Two frames in flight on two cores: while `Tracker.step` solves frame t on the calling
+    thread, `Tracker.search` of frame t+1 (subsampling, the fit data, the correspondence
+    search against the newest pose known, frame t-1's) runs on a second thread. The
+    compiled kernels of both release the interpreter lock (numba nogil, scipy's k-d tree),
+    so the two overlap on two cores instead of taking turns.
+
+        ahead = SearchAhead(tracker)
+        for index, state in ahead.track(frames):      # (index, frame) pairs or frames
+            ...                                       # every frame, in order
+
+    or by hand: h = ahead.submit(frame) for the next frame, then ahead.step(h_before) for
+    the frame submitted before it. With enabled=False, submit only keeps the frame and
+    step() is Tracker.step (the serial tracker, for comparison).
+    """
+
+    def __init__(self, tracker: Tracker, enabled: bool = True):
+        from concurrent.futures import ThreadPoolExecutor
+
+        self.tracker = tracker
+        self.enabled = bool(enabled)
+        self._pool = (ThreadPoolExecutor(1, thread_name_prefix="track-search")
+                      if self.enabled else None)
+
+    def submit(self, frame):
+        """Start the search of `frame` against the tracker's newest pose; returns a handle
+        for `step`."""
+        tr = self.tracker
+        if self._pool is None:
+            return frame
+        theta = None if tr.theta is None else tr.theta.copy()
+        return self._pool.submit(tr.search, frame, theta, tr.beta.copy(), tr.beta_version)
+
+    def step(self, handle, index: int | None = None) -> TrackState:
+        """Track the frame of `handle` (waits for its search); Tracker.step's errors pass
+        through."""
+        if self._pool is None:
+            return self.tracker.step(handle, index=index)
+        return self.tracker.step(handle.result(), index=index)
+
+    def track(self, frames):
+        """Yield (index, TrackState) for every frame of `frames` (frames, or (index, frame)
+        pairs), in order, each frame's search overlapping the solve of the frame before."""
+        pending = None
+        for k, item in enumerate(frames):
+            index, frame = item if isinstance(item, tuple) else (k, item)
+            h = self.submit(frame)
+            if pending is not None:
+                yield pending[0], self.step(pending[1], index=pending[0])
+            pending = (index, h)
+        if pending is not None:
+            yield pending[0], self.step(pending[1], index=pending[0])
+
+    def close(self):
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
 
 
 # ---------------------------------------------------------------------------------------
@@ -470,7 +663,8 @@ def track_recording(model: HandModel, recording, indices=None, options=None,
                     realtime: bool = False, refine_beta: bool = False, beta=None,
                     max_points: int | None = TRACK_POINTS, progress=None, cancel=None,
                     prefetch: str = "process", queue_size: int = 8,
-                    tracker_options: dict | None = None) -> TrackedSequence:
+                    tracker_options: dict | None = None,
+                    pipeline: bool = False) -> TrackedSequence:
     """Track a recording frame by frame into a TrackedSequence.
 
     recording : a recording path (folder, .bag, .db3), decoded by a ReplaySource
@@ -484,6 +678,10 @@ def track_recording(model: HandModel, recording, indices=None, options=None,
     prefetch  : "process" (frames decoded and segmented in a child process: the tracker
                 keeps this interpreter), "thread" (a thread here), or "none" (each frame
                 decoded on this thread when its turn comes)
+    pipeline  : without realtime, each frame's correspondence search runs on a second thread
+                while the frame before is solved (SearchAhead); False (the default: on
+                benchmarks.tracking it saved no CPU on the tracking thread and tracked the
+                hard stretch of its motion worse, docs/benchmarks.md): one frame at a time
     progress(step, total, info) after every frame (info: frame, tracked, dropped, rmse_mm,
     mae_mm, reinitialised, fps); cancel (CancelToken or callable): stop and return what was
     tracked (complete=False, report "stopped": "cancelled"). A frame that cannot be read
@@ -494,11 +692,12 @@ def track_recording(model: HandModel, recording, indices=None, options=None,
     with one_blas_thread():
         return _track_recording(model, recording, indices, options, realtime, refine_beta,
                                 beta, max_points, progress, cancel, prefetch, queue_size,
-                                tracker_options)
+                                tracker_options, pipeline)
 
 
 def _track_recording(model, recording, indices, options, realtime, refine_beta, beta,
-                     max_points, progress, cancel, prefetch, queue_size, tracker_options):
+                     max_points, progress, cancel, prefetch, queue_size, tracker_options,
+                     pipeline):
     rec = open_recording(recording) if isinstance(recording, (str, Path)) else recording
     n_rec = len(rec)
     order = list(range(n_rec)) if indices is None else [int(i) for i in indices]
@@ -562,6 +761,37 @@ def _track_recording(model, recording, indices, options, realtime, refine_beta, 
         finally:
             src.stop()
 
+    def finish(k, i, t_i, handle):
+        """Track the frame of `handle` (searched ahead) and record it."""
+        nonlocal no_hand
+        try:
+            st = ahead.step(handle, index=i)
+        except HandStudioError:
+            no_hand += 1
+            return
+        rows["theta"].append(st.theta)
+        rows["beta"].append(st.beta)
+        rows["index"].append(i)
+        rows["ts"].append(t_i)
+        rows["rmse"].append(st.rmse_mm)
+        rows["mae"].append(st.mae_mm)
+        rows["it"].append(st.iterations)
+        rows["sec"].append(st.seconds)
+        rows["re"].append(st.reinitialised)
+        rows["cause"].append(st.reinit_cause or "")
+        if progress is not None:
+            wall = time.perf_counter() - t_wall0
+            progress(k + 1, total, {"phase": "tracking", "frame": i,
+                                    "tracked": len(rows["theta"]), "dropped": dropped,
+                                    "no_hand": no_hand, "rmse_mm": st.rmse_mm,
+                                    "mae_mm": st.mae_mm, "reinitialised": st.reinitialised,
+                                    "reinit_cause": st.reinit_cause, "lost": st.lost,
+                                    "fps": len(rows["theta"]) / wall if wall > 0 else 0.0})
+
+    # at the recording's timestamps a frame is tracked when its turn comes (or dropped): the
+    # search runs ahead only when every frame is tracked
+    ahead = SearchAhead(tracker, enabled=pipeline and not realtime)
+    pending = None
     done = 0
     t_start = time.perf_counter()
     stream = samples()
@@ -587,36 +817,25 @@ def _track_recording(model, recording, indices, options, realtime, refine_beta, 
             if fr is None or len(fr.points) < MIN_POINTS:
                 no_hand += 1
                 continue
-            try:
-                st = tracker.step(fr, index=i)
-            except HandStudioError:
-                no_hand += 1
+            handle = ahead.submit(fr)
+            if not ahead.enabled:
+                finish(k, i, t_i, handle)
                 continue
-            rows["theta"].append(st.theta)
-            rows["beta"].append(st.beta)
-            rows["index"].append(i)
-            rows["ts"].append(t_i)
-            rows["rmse"].append(st.rmse_mm)
-            rows["mae"].append(st.mae_mm)
-            rows["it"].append(st.iterations)
-            rows["sec"].append(st.seconds)
-            rows["re"].append(st.reinitialised)
-            rows["cause"].append(st.reinit_cause or "")
-            if progress is not None:
-                wall = time.perf_counter() - t_wall0
-                progress(k + 1, total, {"phase": "tracking", "frame": i,
-                                        "tracked": len(rows["theta"]), "dropped": dropped,
-                                        "no_hand": no_hand, "rmse_mm": st.rmse_mm,
-                                        "mae_mm": st.mae_mm, "reinitialised": st.reinitialised,
-                                        "reinit_cause": st.reinit_cause, "lost": st.lost,
-                                        "fps": len(rows["theta"]) / wall if wall > 0 else 0.0})
-        else:
+            # the pipeline: this frame's search has started; now the frame before is solved
+            if pending is not None:
+                finish(*pending)
+            pending = (k, i, t_i, handle)
+        if pending is not None and stopped != "cancelled":   # the last frame searched
+            finish(*pending)          # (cancelled: the search ahead is dropped untracked)
+        pending = None
+        if stopped == "finished":
             if failure:
                 stopped = f"source failed: {failure[0]}"
             elif done < total:
                 stopped = "source ended"
     finally:
         stream.close()                # stops the prefetching source
+        ahead.close()
     wall_s = 0.0 if t_wall0 is None else time.perf_counter() - t_wall0
     try:
         final_beta = (tracker.finish_refinement() if refine_beta and stopped == "finished"
@@ -640,6 +859,7 @@ def _track_recording(model, recording, indices, options, realtime, refine_beta, 
     rep["realtime"] = bool(realtime)
     rep["refine_beta"] = bool(refine_beta)
     rep["prefetch"] = prefetch
+    rep["pipeline"] = bool(ahead.enabled)
     if notes:
         rep["notes"] = notes
     if tracker.refine_error:
