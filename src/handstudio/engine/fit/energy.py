@@ -25,6 +25,11 @@ import numpy as np
 from handstudio.engine.fit.kernels import KERNEL_ID, linearize_kernel, refine_u_kernel, terms_kernel
 from handstudio.engine.surface.loop import LoopSurface
 
+# the kernels' normals when a frame's are not used: read-only like a frame's own arrays, so
+# the kernels see one argument type (engine.fit.warmup.FIT_SIGNATURES)
+_NO_NORMALS = np.zeros((1, 3))
+_NO_NORMALS.setflags(write=False)
+
 
 @dataclass(frozen=True)
 class TermWeights:
@@ -111,7 +116,7 @@ def frame_terms(surf: LoopSurface, P: np.ndarray, face: np.ndarray, bary: np.nda
     energy, dist, r = np.empty(N), np.empty(N), np.zeros((N, R))
     Ju = np.zeros((N, R, 2)) if want_jac else np.zeros((1, R, 2))
     Jx = np.zeros((N, R, X)) if want_jac else np.zeros((1, R, 0))
-    nrm = np.ascontiguousarray(normals, float) if with_n else np.zeros((1, 3))
+    nrm = np.ascontiguousarray(normals, float) if with_n else _NO_NORMALS
     want_g = bool(want_local and want_jac)
     G = np.zeros((N, R, 3, 3)) if want_g else np.zeros((1, R, 3, 3))
     terms_kernel(face, bary, *surf._kernel_args(), np.ascontiguousarray(P1),
@@ -144,7 +149,7 @@ def refine_correspondences(surf: LoopSurface, P1: np.ndarray, face: np.ndarray,
     face, bary = surf._check_u(face, bary)
     face, bary = face.copy(), bary.copy()
     energy = np.empty(len(face))
-    nrm = np.ascontiguousarray(normals, float) if with_n else np.zeros((1, 3))
+    nrm = np.ascontiguousarray(normals, float) if with_n else _NO_NORMALS
     refine_u_kernel(surf.faces, surf.topology.face_adj, bool(walk), face, bary,
                     *surf._kernel_args(), np.ascontiguousarray(P1, float),
                     np.ascontiguousarray(points, float), nrm, np.ascontiguousarray(Mn, float),
@@ -173,7 +178,7 @@ def frame_blocks(surf: LoopSurface, P: np.ndarray, face: np.ndarray, bary: np.nd
     energy, dist, r = np.empty(N), np.empty(N), np.empty((N, R))
     Ju, Jx = np.empty((N, R, 2)), np.empty((N, R, X))  # all written
     Huu, Hux, gu = np.empty((N, 3)), np.empty((N, 2, X)), np.empty((N, 2))
-    nrm = np.ascontiguousarray(normals, float) if with_n else np.zeros((1, 3))
+    nrm = np.ascontiguousarray(normals, float) if with_n else _NO_NORMALS
     linearize_kernel(face, bary, *surf._kernel_args(), P1, dP1,
                      np.ascontiguousarray(points, float), nrm, np.ascontiguousarray(Mn, float),
                      KERNEL_ID[tw.kernel], float(tw.sigma), float(tw.sigma_n),

@@ -41,7 +41,8 @@ FIT_SIGNATURES = (
     ("handstudio.engine.surface.kernels", "walk_kernel", (), (
         "ro i8:2C, i8:2C, i8:1C, f8:2C*2, i8",)),
     ("handstudio.engine.fit.init_kernels", "_score_one", (), (
-        "f8:2C, f8:1C, f8:2C*4, b, b, f8*7, f8:2C, i8, i8, f8, b, f8, f8:2C*2, b:1C, f8:1C",)),
+        "f8:2C, f8:1C, f8:2C*4, b, b, f8*7, f8:2C, i8, i8, f8, b, f8, b, f8:2C*2, b:1C, "
+        "f8:1C",)),
     ("handstudio.engine.fit.init_kernels", "_rotvec_matrix", (), ("f8:1C, f8:2C",)),
     ("handstudio.engine.fit.init_kernels", "_solve_spd", (), ("f8:2C, f8:1C, f8:1C",)),
     ("handstudio.engine.fit.kernels", "terms_kernel", ("_point_weights",), (
@@ -55,11 +56,13 @@ FIT_SIGNATURES = (
         "i8, f8:2C, ro f8:2C*2, f8:3C, i8, f8*3, b, i8, f8, f8:1C",)),
     ("handstudio.engine.fit.init_kernels", "icp_kernel", ("_rotvec_matrix", "_solve_spd"), (
         "f8:2C, f8:1C, f8:2C*4, b, i8, f8, f8:2C, f8:1C",)),
+    ("handstudio.engine.fit.init_kernels", "icp_batch_kernel", ("icp_kernel",), (
+        "f8:3C, f8:2C*5, b, i8, f8, f8:3C, f8:2C",)),
     ("handstudio.engine.fit.kernels", "linearize_kernel", (), (
         "i8:1C, f8:2C, i8:2C, i8:1C, i8:1C, f8:2F, i8:2C, f8:1C, i8:1C, i8, f8:2C, f8:3C, "
         "ro f8:2C*2, f8:3C, i8, f8*3, b, f8:1C*2, f8:2C, f8:3C*2, f8:2C, f8:3C, f8:2C",)),
     ("handstudio.engine.fit.init_kernels", "icp_system_kernel", (), (
-        "f8:2C*2, b, f8:2C*2, f8:3C, i8:1C, b:1C, f8, f8, f8:2C, f8:1C",)),
+        "f8:2C*2, b, f8:2C*2, f8:3C, i8:1C, b:1C, f8, f8, b, f8:2C, f8:1C",)),
     ("handstudio.engine.fit.init_kernels", "posed_samples_kernel", (), (
         "i8:1C*2, f8:2C*3, f8:3C, i8:1C*3, f8:2C*2, f8:3C, f8:1C, b, f8:2C*2, f8:3C",)),
     ("handstudio.engine.surface.kernels", "evaluate_kernel", ("_point_weights",), (
@@ -71,7 +74,7 @@ FIT_SIGNATURES = (
     ("handstudio.engine.fit.kernels", "schur_point_kernel", (), (
         "f8:2C, f8:3C, f8:2C, f8*3, f8:2C*2, f8:1C",)),
     ("handstudio.engine.fit.init_kernels", "scores_kernel", ("_score_one",), (
-        "f8:3C, f8:2C, i8:1C, f8:3C*2, f8:2C*2, b, b, f8*7, f8:2C, i8, i8, f8, b, f8, "
+        "f8:3C, f8:2C, i8:1C, f8:3C*2, f8:2C*2, b, b, f8*7, f8:2C, i8, i8, f8, b, f8, b, "
         "f8:1C",)),
     ("handstudio.engine.data.depth_kernels", "surface_mask_nb", (), ("f4:2C, f4*4",)),
     ("handstudio.engine.data.depth_kernels", "_root", (), ("i4:1C, i8",)),
