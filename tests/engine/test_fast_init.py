@@ -164,6 +164,28 @@ def test_the_search_finds_the_pose(model, gesture, seed):
     assert error_stats(rep.distances)["rmse_mm"] < 1.0, info
 
 
+def test_several_hypotheses_are_kept_to_the_end_and_the_best_scored_wins(model):
+    """A closed hand: the search keeps FastInitOptions.refine distinct hypotheses (another
+    preset, or turned more than 30 degrees from every other) through to their short fits,
+    scores each, and returns the one with the lowest score; more kept when asked."""
+    frame, _ = _frame(model, "fist", 3, rot=[0.4, -0.6, 1.2])
+    for n in (3, 5):
+        cfg = fi.FastInitOptions(refine=n)
+        theta, _, info = fi.fast_initial_pose(model, frame, config=cfg)
+        kept = info["refined"]
+        assert len(kept) == n
+        assert all(np.isfinite(h["score"]) for h in kept)
+        for a in range(n):
+            for b in range(a):
+                assert (kept[a]["preset"] != kept[b]["preset"]
+                        or fi._apart(fi._rotation(kept[a]["start"]),
+                                     fi._rotation(kept[b]["start"])))
+        win = min(range(n), key=lambda k: kept[k]["score"])
+        np.testing.assert_array_equal(theta, kept[win]["theta"])
+        assert info["preset"] == kept[win]["preset"]
+        assert info["score"] == kept[win]["score"]
+
+
 def test_a_hand_turned_away_is_not_preferred(model, relaxed):
     """The true pose scores better than the same hand flipped (its back shown where the
     sensor saw the palm, and the other way round)."""

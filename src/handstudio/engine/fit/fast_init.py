@@ -481,7 +481,9 @@ def fast_initial_pose(model: HandModel, frame, beta=None, options=None,
     still tells which side of the model faces the sensor).
 
     Returns (theta (D,), beta (K,), info: preset, score, hypotheses, seconds, stage_seconds,
-    stage_cpu_seconds, stopped).
+    stage_cpu_seconds, stopped, refined). `refined` lists the distinct hypotheses kept to
+    the end and decided by their short fits, in the order tried: per hypothesis its preset,
+    its verdict (score; the lowest wins), its start pose and its fitted pose (D,).
     """
     from handstudio.engine.fit.subject import default_options
 
@@ -598,6 +600,7 @@ def fast_initial_pose(model: HandModel, frame, beta=None, options=None,
     # ---- 3. refining ------------------------------------------------------------------
     t0, c0 = time.perf_counter(), time.thread_time()
     best = arts[0]
+    refined, starts = [], []
     if o.refine > 0 and not stop():
         best = (np.inf,) + tuple(arts[0][1:])
         from handstudio.engine.fit.personalize import Personalizer
@@ -614,6 +617,7 @@ def fast_initial_pose(model: HandModel, frame, beta=None, options=None,
         for score, preset, theta in _diverse(arts, o.refine):
             if stop():
                 break
+            starts.append(theta.copy())
             rep = pz.fit([sub], theta, beta, schedule=sched, cancel=cancel)
             th = rep.state.thetas[0].copy()
             s = data.score_posed(*samples(th)[:2])
@@ -622,6 +626,8 @@ def fast_initial_pose(model: HandModel, frame, beta=None, options=None,
                 # kernel's sigma^2 (sharper than the score's), with the score's free space
                 s += rep.terms["data"] / max(sub.n_points, 1) / fit_opts.terms.sigma ** 2
             tried += 1
+            refined.append({"preset": preset, "score": float(s), "start": starts[-1],
+                            "theta": th})
             if s < best[0]:
                 best = (s, preset, th)
             tick("refining", preset=preset)
@@ -633,5 +639,5 @@ def fast_initial_pose(model: HandModel, frame, beta=None, options=None,
     clock("refining", t0, c0)
     info = {"preset": best[1], "score": float(best[0]), "hypotheses": tried,
             "seconds": time.perf_counter() - t_start, "stage_seconds": seconds,
-            "stage_cpu_seconds": cpu, "stopped": stopped}
+            "stage_cpu_seconds": cpu, "stopped": stopped, "refined": refined}
     return best[2], beta, info
