@@ -367,3 +367,30 @@ def test_auto_segmentation_cuts_a_fist_at_its_wrist(monkeypatch):
     monkeypatch.setattr(depth_mod, "_wrist_cut", lambda d, s, hand_length, span: hand_length)
     _, arm_share_fixed = shares()
     assert arm_share_fixed > 2 * arm_share + 0.1, arm_share_fixed
+
+
+@pytest.mark.parametrize("sensor,subject,k", [("sr305", 0, 1), ("kinect2", 1, 1), ("sr305", 1, 0)])
+def test_auto_segmentation_cuts_a_grip_at_its_wrist(sensor, subject, k):
+    """A hand gripping a cylinder, the cylinder masked away (benchmarks.closed_hands'
+    "grip" views), with the forearm in view: what is left of the hand is short (6-10 cm)
+    and small, and the arm is seen less than 30 cm; the segmentation still keeps the hand
+    and cuts the arm at the wrist. (Before: the wrist-cut hand was refused as too short or
+    too small, or the arm too short to be measured, and about half the points were
+    forearm.)"""
+    from handstudio.engine.data import synth
+    from handstudio.engine.data.gestures import LABELS, forearm, gesture_pose, render_gesture
+    from handstudio.engine.model.template import load_template
+
+    cam = camera_preset(sensor)
+    depth_range, noise = {"kinect2": ((0.6, 0.8), 1.5), "sr305": ((0.45, 0.6), 3.0)}[sensor]
+    model = synth.make_subject(load_template(), 0, subject, ("man", "woman")[subject])[1]
+    rng = np.random.default_rng([0, 31, subject, 2, k, len(sensor)])
+    th, objects = gesture_pose(model, "grip", rng, target_depth=depth_range)
+    r = render_gesture(model, th, cam, list(objects) + [forearm(model, th)], noise, rng)
+    z = r.depth.copy()
+    z[r.label == LABELS["object"]] = 0.0
+    m = segment_mask(z, cam, DepthOptions(max_points=None))
+    hand = r.label == LABELS["hand"]
+    arm = r.label == LABELS["forearm"]
+    assert (m & arm).sum() < 0.05 * m.sum(), ((m & arm).sum(), m.sum())
+    assert (m & hand).sum() > 0.6 * hand.sum(), ((m & hand).sum(), hand.sum())

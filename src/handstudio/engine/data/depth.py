@@ -419,7 +419,8 @@ def _segment_auto(z, camera, o, labels, n, where, stats=None):
         v, u = np.divmod(flat, camera.width)
         p = camera.back_project_pixels(u, v, zf[flat].astype(np.float64))
         keep = _hand_end(p, o.hand_length_m)
-        if _plausible_hand(p[keep], u[keep], v[keep], camera):
+        if _plausible_hand(p[keep], u[keep], v[keep], camera, min_length=CLOSED_HAND_MIN_M,
+                           min_area=min(o.min_hand_area_m2, HAND_AREA_M2[0])):
             return _to_mask(flat[keep], z.shape)
         if first is None:
             first = flat[keep]
@@ -445,17 +446,28 @@ def _extents(p):
     return hi - lo
 
 
-def _plausible_hand(p, u, v, camera, border_px=2, pixel_stride=1):
+HAND_LENGTH_M = (0.10, 0.26)  # a whole hand's extent along its longest axis ...
+HAND_AREA_M2 = (0.003, 0.025)  # ... and its one-sided area
+CLOSED_HAND_MIN_M = 0.06      # a closed hand's extent (a fist or a grip: 6-10 cm) and area
+                              # (DepthOptions.min_hand_area_m2: a held object hides part of
+                              # it), accepted where the arm was cut at its wrist (_hand_end)
+
+
+def _plausible_hand(p, u, v, camera, border_px=2, pixel_stride=1, min_length=HAND_LENGTH_M[0],
+                    min_area=HAND_AREA_M2[0]):
     """Does this region look like a whole hand: hand-sized, not cut by the image border.
 
-    p (N, 3) points of pixels (u, v), sampled every pixel_stride pixels."""
+    p (N, 3) points of pixels (u, v), sampled every pixel_stride pixels; min_length the
+    shortest extent along its longest axis that passes (m), min_area the smallest one-sided
+    area (m^2)."""
     if p.shape[0] < 50 / pixel_stride ** 2:
         return False
     e = _extents(p)
     area = float(np.sum(p[:, 2] ** 2)) * pixel_stride ** 2 / (camera.fx * camera.fy)
     touches = (u.min() < border_px or v.min() < border_px or u.max() >= camera.width - border_px
                or v.max() >= camera.height - border_px)
-    return (not touches) and 0.10 <= e[0] <= 0.26 and 0.035 <= e[1] <= 0.24 and 0.003 <= area <= 0.025
+    return ((not touches) and min_length <= e[0] <= HAND_LENGTH_M[1] and 0.035 <= e[1] <= 0.24
+            and min_area <= area <= HAND_AREA_M2[1])
 
 
 def _hand_by_geodesic(z, camera, o, comp, u, v, p):
@@ -608,12 +620,13 @@ WRIST_MARGIN = 1.15          # the wrist: the first bin no wider than this x the
 def _wrist_cut(d, s, hand_length: float, span: float) -> float:
     """How far from the hand's end to cut an arm-like cloud: at the wrist, the first 1 cm
     bin past WRIST_MIN_M whose width across the arm (s, 3-97 percentiles) has fallen to
-    the forearm's (the median width of the bins WRIST_ARM_M from the end, x WRIST_MARGIN),
+    the forearm's (the median width of the bins WRIST_ARM_M from the end, as far as the
+    arm is seen, at least 2 cm of it, x WRIST_MARGIN),
     one bin into it; hand_length when the arm is not seen far enough, is not clearly
     narrower than the hand (an arm joined to the body), or no bin qualifies. A closed hand
     is half as long as an open one: a fixed length keeps ~10 cm of forearm with a fist.
     d (n,) distances from the hand's end, s (n,) the coordinates across the axis."""
-    if span < WRIST_ARM_M[1]:
+    if span < WRIST_ARM_M[0] + 2 * WRIST_BIN_M:
         return hand_length
     n_bins = int(WRIST_ARM_M[1] / WRIST_BIN_M)
     b = np.floor(d / WRIST_BIN_M).astype(np.int64)
