@@ -10,8 +10,9 @@ segmentation, DepthOptions(max_points=--points)), fitted one at a time with the 
 model by engine.fit.subject.fit_subject(init="auto"): auto_search "fast"
 (engine.fit.fast_init) and "thorough" (engine.fit.auto_init.search_initial_pose, today's).
 Per frame: the report's init_seconds and the rest of seconds (the LM fit), the wall total,
-MAE, RMSE and the fraction of points within 5 mm, from the best of --repeat runs of each
-frame; both searches get the same --repeat runs.
+MAE, RMSE and the fraction of points within 5 mm (to the closest point of the fitted
+surface), and how far the lifted correspondences' distances were above those (mean, max),
+from the best of --repeat runs of each frame; both searches get the same --repeat runs.
 
 Goals: the initialisation no longer than the fit after it (median over frames of init /
 fit <= 1), initialisation + fit under 1 s wall median (aim 0.3 s), MAE no worse than
@@ -65,11 +66,17 @@ def run(model, frames, search: str, repeat: int) -> list:
                "init_s": round(init, 3), "fit_s": round(fit, 3),
                "init_over_fit": round(init / max(fit, 1e-9), 2),
                "mae_mm": round(r["mae_mm"], 3), "rmse_mm": round(r["rmse_mm"], 3),
-               "within_5mm": round(r["within_5mm"], 3)}
+               "within_5mm": round(r["within_5mm"], 3),
+               # the lifted correspondences' distances above the closest point's (issue 25)
+               "lifted_excess_mean_mm": round(r["lifted_excess_mm"]["mean"], 3),
+               "lifted_excess_max_mm": round(r["lifted_excess_mm"]["max"], 3),
+               "global_update_changed": r["global_update_changed"]}
         rows.append(row)
         print(f"  [{search}] {label} {name}.png ({fr.n_points} pts): total {wall:.3f} s = init "
               f"{init:.3f} s + fit {fit:.3f} s; MAE {row['mae_mm']} mm, RMSE {row['rmse_mm']} "
-              f"mm, within 5 mm {row['within_5mm']}", flush=True)
+              f"mm, within 5 mm {row['within_5mm']}; lifted u above the closest point by "
+              f"{row['lifted_excess_mean_mm']} mm mean, {row['lifted_excess_max_mm']} mm max",
+              flush=True)
     return rows
 
 
@@ -79,7 +86,10 @@ def summary(rows: list) -> dict:
            "median_fit_s": med("fit_s"), "median_init_over_fit": med("init_over_fit"),
            "max_init_over_fit": max(r["init_over_fit"] for r in rows),
            "mean_mae_mm": round(statistics.mean(r["mae_mm"] for r in rows), 3),
-           "max_mae_mm": max(r["mae_mm"] for r in rows)}
+           "max_mae_mm": max(r["mae_mm"] for r in rows),
+           "mean_lifted_excess_mm": round(statistics.mean(r["lifted_excess_mean_mm"]
+                                                          for r in rows), 3),
+           "max_lifted_excess_mm": max(r["lifted_excess_max_mm"] for r in rows)}
     for s in ("example", "unseen"):
         part = [r for r in rows if r["set"] == s]
         if part:
