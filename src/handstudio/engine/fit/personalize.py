@@ -79,7 +79,11 @@ class FitOptions:
     l_shape: float = 0.05         # shape prior (17), per point per mm^2
     l_pose: float = 1000.0        # joint-limit barrier (18), per point per mm^2
     l_collision: float = 0.0      # interpenetration of the collision spheres, per point
-                                  # per mm^2 of overlap (engine.solve.priors.collision_prior)
+                                  # per mm^2 of overlap (engine.solve.priors.collision_prior);
+                                  # off by default, from measurement (docs/closed-hands.md):
+                                  # 0.003 cuts fitted fists' overlap ~9 -> ~1.5 mm at about
+                                  # the same MAE, but costs the synthetic evaluation 12 %
+                                  # test RMSE (its poses interpenetrate) and finds no more poses
     schedule: tuple = DEFAULT_SCHEDULE
     fixed_dofs: tuple = ()        # indices of theta held fixed (e.g. the wrist)
     tol: float = 1e-6             # relative energy decrease that ends a NonLinear stage
