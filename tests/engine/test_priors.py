@@ -151,3 +151,38 @@ def test_collision_prior_residuals_and_jacobians(model):
     # apart: no residuals, no energy
     open_hand = priors.collision_prior(sph, posed_joints(model, model.zero_pose(), beta), beta, w)
     assert open_hand.energy == 0.0 and len(open_hand.r) == 0
+
+
+def test_a_fit_with_the_collision_prior_takes_touching_fingers_apart(model):
+    """Data of a pose whose thumb is inside the ring finger (sample_pose's fist), fitted
+    from that pose: without the prior the fit keeps the overlap the data show; with it
+    (FitOptions.l_collision, through the fit's normal equations and its energy) the
+    fitted pose's largest overlap falls to well under half, and the energy reports it."""
+    from dataclasses import replace
+
+    from handstudio.engine.data.frame import Frame
+    from handstudio.engine.data.synth import sample_3d, sample_pose
+    from handstudio.engine.fit.personalize import Personalizer
+    from handstudio.engine.fit.subject import default_options
+    from handstudio.engine.model.kinematics import posed_joints
+    from handstudio.engine.model.spheres import collision_spheres
+
+    rng = np.random.default_rng(0)
+    th = sample_pose(model, rng, gesture="fist")
+    o = sample_3d(model, th, 400, rng)
+    frame = Frame(points=o["points"], normals=o["normals"], source="touching fingers")
+    sph = collision_spheres(model)
+    beta = model.default_beta()
+
+    def overlap(opts):
+        rep = Personalizer(model, opts).fit([frame], th, beta)
+        st = rep.state
+        return max(sph.penetrations(posed_joints(model, st.thetas[0], st.beta),
+                                    st.beta).max(), 0.0), rep
+
+    base = default_options(model)
+    off, rep_off = overlap(base)
+    on, rep_on = overlap(replace(base, l_collision=1.0))
+    assert off > 5e-3, off
+    assert on < 0.4 * off, (on, off)
+    assert "collision" not in rep_off.terms and rep_on.terms["collision"] > 0
