@@ -173,18 +173,23 @@ def test_real_recordings_are_extra_test_subjects_reported_apart(evaluation):
     real = rep["real"]
     assert real["subjects"] == [REAL.name] and real["frames"] == 4
     assert REAL.name not in rep["split"]["train"] + rep["split"]["test"]   # never trained on
-    assert real["points"] == 4 * 120
+    # the frames as the evaluation reads them: 120 points each, less the odd sampled pixel
+    # without depth neighbours for a normal (engine.data.depth.depth_to_frame drops it)
+    from handstudio.engine.evaluate.protocol import load_real
+
+    n_real = sum(f.n_points for f in load_real([REAL], TINY)[1][0])
+    assert 4 * 115 <= n_real <= 4 * 120 and real["points"] == n_real
     for K in (1, 2):
         for method in ("ours", "baseline"):
             r = real[method][str(K)]
-            assert 0 < r["mae_mm"] <= r["rmse_mm"] and r["n_points"] == 480
+            assert 0 < r["mae_mm"] <= r["rmse_mm"] and r["n_points"] == n_real
             assert r["rmse_mm"] < REAL_RMSE_MM and r["mae_mm"] < REAL_MAE_MM, (method, K, r)
         e = ev.errors_mm[f"real ours K={K}"]
         assert np.sqrt(np.mean(e ** 2)) == pytest.approx(real["ours"][str(K)]["rmse_mm"])
         # the synthetic test errors do not include the real points
         assert ev.errors_mm[f"ours K={K}"].size == 2 * 2 * 120
     b = real["baseline"]["90%"]
-    assert ev.errors_mm[f"real baseline K={b['K']}"].size == 480
+    assert ev.errors_mm[f"real baseline K={b['K']}"].size == n_real
     claim = [c for c in rep["claims"] if c["claim"].startswith("on the real recordings")]
     assert len(claim) == 1 and claim[0]["holds"] == (claim[0]["ours_rmse_mm"] <
                                                      claim[0]["baseline_rmse_mm"])
