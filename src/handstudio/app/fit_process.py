@@ -77,7 +77,10 @@ def result_from_iterate(model, frames, thetas, beta, options, kernel: str, init_
     from handstudio.engine.fit.subject import default_options, fit_subject
 
     opts = options or default_options(model)
-    zero = replace(opts, schedule=(Stage(repeats=1, iterations=0, kernel=kernel),))
+    # no LM iteration, and none after the final global update either: the pose stays the
+    # iterate's, the correspondences end at its closest points
+    zero = replace(opts, schedule=(Stage(repeats=1, iterations=0, kernel=kernel),),
+                   final_iterations=0)
     res = fit_subject(model, frames, init=np.asarray(thetas, float), beta=np.asarray(beta, float),
                       options=zero, init_label=init_method, score_truth=False)
     report = dict(res.report)
