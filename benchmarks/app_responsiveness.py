@@ -65,6 +65,7 @@ output); the idle baseline is measured in the same run.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import gc
 import json
 import os
@@ -433,7 +434,10 @@ def main(argv=None) -> dict:
     latencies, engine_ms, terminated = [], [], 0
     for i in range(args.cancels):
         window.dataset_panel.select(i % len(window.session.subjects), 0)
-        window.fit.options_override = quick_options(window.model, 300)
+        # no convergence test (tol 0): the fit is still running when Cancel is clicked,
+        # however fast the machine
+        window.fit.options_override = dataclasses.replace(quick_options(window.model, 300),
+                                                          tol=0.0)
         start_near_points(window)
         settle(0.3)
         assert window.fit.start()

@@ -67,8 +67,9 @@ def _restore_user_threads() -> None:
     the user had them (the package set them to 1), before numpy or numba is imported."""
     from benchmarks import user_env
 
+    env = user_env()              # read before the clear: it starts from os.environ
     os.environ.clear()
-    os.environ.update(user_env())
+    os.environ.update(env)
 
 
 def _handstudio() -> list:

@@ -385,8 +385,14 @@ def main(argv=None):
     if win:
         fps = win["tracked_per_s"]
         goals["window_fps"] = {"value": fps, "goal": GOAL_WINDOW_FPS, "met": fps >= GOAL_WINDOW_FPS}
-        ratio = base_fps / fps if fps > 0 else float("inf")
-        goals["window_vs_headless"] = {"headless_fps": base_fps, "window_fps": fps,
+        # the window tracks at the replayed recording's rate (source_per_s, ~30 frames/s),
+        # so its own speed is its capacity, 1 / its median step time, beside the headless
+        # tracker's frames/s
+        cap = win["capacity_fps"]
+        ratio = base_fps / cap if cap > 0 else float("inf")
+        goals["window_vs_headless"] = {"headless_fps": base_fps, "window_capacity_fps": cap,
+                                       "window_tracked_per_s": fps,
+                                       "source_per_s": win["source_per_s"],
                                        "ratio": round(ratio, 2), "goal": GOAL_WINDOW_RATIO,
                                        "met": ratio <= GOAL_WINDOW_RATIO}
     goals["command_fps"] = {"value": cmd["throughput_fps"], "goal": GOAL_COMMAND_FPS,
