@@ -48,10 +48,10 @@ from handstudio.engine.core.cluster import Cluster, as_finished, event_token, ho
 from handstudio.engine.core.errors import HandStudioError
 from handstudio.engine.core.folder_lock import folder_lock
 from handstudio.engine.data.depth import DepthOptions
+from handstudio.engine.fit.kernel_warmup import compile_kernels_in_parallel, kernels_cached
 from handstudio.engine.fit.result import load_result, save_result
 from handstudio.engine.fit.schedules import DEFAULT_FIT, fit_schedule
 from handstudio.engine.fit.subject import default_options, fit_subject
-from handstudio.engine.fit.kernel_warmup import compile_kernels_in_parallel, kernels_cached
 from handstudio.engine.formats.recording import Dataset, read_dataset
 from handstudio.engine.model.hand_model import model_arrays
 from handstudio.engine.model.store import default_model

@@ -25,6 +25,8 @@ raises engine.fit.personalize.Cancelled after stopping the cluster's work.
 """
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 import time
 import uuid
@@ -33,21 +35,29 @@ from pathlib import Path
 
 import numpy as np
 
-from handstudio.engine.core.cluster import Cluster, as_finished, event_token, task_error
+from handstudio.engine.core.cancel import Cancelled, is_cancelled
+from handstudio.engine.core.cluster import as_finished, event_token, task_error
 from handstudio.engine.core.errors import HandStudioError
-from handstudio.engine.evaluate.protocol import (PAPER_TRAIN_FRACTION, EvalOptions, Evaluation,
-                                                 _add_real, _assemble, _stages,
-                                                 check_report_folder, frames_from_wire,
-                                                 frames_to_wire, load_real, load_subjects,
-                                                 parse_components, parse_floats,
+from handstudio.engine.core.folder_lock import folder_lock
+from handstudio.engine.evaluate.protocol import (EvalOptions, Evaluation, PAPER_TRAIN_FRACTION,
+                                                 _add_real, _assemble, _stages, check_report_folder,
+                                                 frames_from_wire, frames_to_wire, load_real,
+                                                 load_subjects, parse_components, parse_floats,
                                                  split_subjects)
+from handstudio.engine.fit.auto_init import auto_initialize, search_initial_pose
+from handstudio.engine.fit.fast_init import fast_initial_pose
+from handstudio.engine.fit.result import error_stats
+from handstudio.engine.fit.subject import default_options, fit_subject
+from handstudio.engine.jobs.units import Data, Ref, Unit, UnitStore, run_on_cluster, run_units
+from handstudio.engine.learn.baseline import pca_model
+from handstudio.engine.learn.trainer import TrainOptions, Trainer, compile_training_kernels
+from handstudio.engine.model.hand_model import HandModel, model_arrays
+from handstudio.engine.model.template import load_template
 
 
 # ---- tasks (module level, so workers import them by name) ------------------------------------
 def task_initial_poses(template, wire, mode: str, fit_options) -> tuple:
     """(thetas (F, D), sizes (F,), seconds) of one subject's frames from the template alone."""
-    from handstudio.engine.fit.auto_init import auto_initialize, search_initial_pose
-    from handstudio.engine.fit.fast_init import fast_initial_pose
 
     t0 = time.perf_counter()
     th, sizes = [], []
@@ -71,8 +81,6 @@ def task_train(template, wires, options, thetas, groups, noise_mm: float = 0.0,
     isotropic Gaussian noise of that std to every training point first (the normals are
     kept). Returns {"model", "betas",
     "thetas", "train_error", "seconds", "history"}."""
-    from handstudio.engine.fit.result import error_stats
-    from handstudio.engine.learn.trainer import Trainer
 
     t0 = time.perf_counter()
     subjects = [frames_from_wire(w) for w in wires]
@@ -97,7 +105,6 @@ def task_train(template, wires, options, thetas, groups, noise_mm: float = 0.0,
 
 def task_pca(template, personalised: list, K, variance: float) -> dict:
     """The baseline model (eq. 25-26) from per-subject K = 1 results: {"model", "info"}."""
-    from handstudio.engine.learn.baseline import pca_model
 
     Vs = np.stack([r["model"].V[0] for r in personalised])
     Ls = np.stack([r["model"].L[0] for r in personalised])
@@ -111,7 +118,6 @@ def task_fit(model, wire, thetas, size, fit_options, event=None) -> dict:
     (F, D) and beta_1 = `size` (or, for either, the subject's task_initial_poses result: its
     poses, its frames' median size). Returns the numbers the report needs: per-frame
     distances (m), beta, rmse/mae, seconds."""
-    from handstudio.engine.fit.subject import fit_subject
 
     if isinstance(model, dict):        # a task_train / task_pca result
         model = model["model"]
@@ -131,7 +137,6 @@ def task_fit(model, wire, thetas, size, fit_options, event=None) -> dict:
 # ---- the cluster (engine.core.cluster) -----------------------------------------------------
 def wait_all(client, futures: dict, progress, cancel, event, t0) -> dict:
     """Wait for every future {key: (future, info)}; progress after each; raise on failure."""
-    from handstudio.engine.core.cancel import Cancelled, is_cancelled
 
     key_of = {f: key for key, (f, _) in futures.items()}
     results, total = {}, len(futures)
@@ -190,9 +195,6 @@ def evaluate(dataset_path, components=(1, 2, 3, 4, 5), train_fraction: float = P
     Returns an Evaluation (report dict + per-point errors + the Fig. 6/7 model).
     Raises HandStudioError for bad input or a failed task, Cancelled when cancelled.
     """
-    from handstudio.engine.fit.subject import default_options
-    from handstudio.engine.learn.trainer import TrainOptions
-    from handstudio.engine.model.template import load_template
 
     t_start = time.perf_counter()
     components = parse_components(components)
@@ -246,8 +248,6 @@ def evaluate(dataset_path, components=(1, 2, 3, 4, 5), train_fraction: float = P
         results = _run(units, None, scheduler, options, progress, cancel, event_name, t_start,
                        notice)
     else:
-        from handstudio.engine.core.folder_lock import folder_lock
-        from handstudio.engine.jobs.units import UnitStore
 
         check_report_folder(out)
         with folder_lock(out, "handstudio eval") as lock:
@@ -275,7 +275,6 @@ def _units(template, wires, all_names, names, groups, train_idx, test_idx, real_
     """The evaluation's units {key: Unit} in an order that puts every unit after those it
     refers to (engine.jobs.units): the whole graph, so a test fit waits only for its
     own model and the workers stay busy."""
-    from handstudio.engine.jobs.units import Data, Ref, Unit
 
     data = [Data(w, f"frames-{s}") for s, w in enumerate(wires)]
     units = {}
@@ -337,7 +336,6 @@ def _units(template, wires, all_names, names, groups, train_idx, test_idx, real_
 def _run(units, store, scheduler, options, progress, cancel, event_name, t_start, notice):
     """The units' results on the cluster (engine.jobs.units.run_units); no cluster at
     all when the store holds every one."""
-    from handstudio.engine.jobs.units import run_units
 
     if store is not None:
         done = store.count(units)
@@ -348,26 +346,14 @@ def _run(units, store, scheduler, options, progress, cancel, event_name, t_start
             return run_units(None, units, store, progress, cancel, None, t_start)
     # the kernels' first calls here, in one thread: in-process (thread) workers would make
     # them at once (engine.fit.kernel_warmup); worker processes then load them from the disk cache
-    from handstudio.engine.learn.trainer import compile_training_kernels
     compile_training_kernels()
-    cluster = Cluster(scheduler, options.n_workers, options.processes, "the evaluation")
-    if cluster.note and notice is not None:
-        notice(cluster.note)
-    with cluster as client:
-        from distributed import Event
-        event = Event(event_name, client=client)
-        results = run_units(client, units, store, progress, cancel, event, t_start)
-        del event
-    return results
+    return run_on_cluster(units, store, scheduler, options.n_workers, options.processes,
+                          "the evaluation", progress, cancel, event_name, t_start, notice)
 
 
 def _fingerprint(template, wires, all_names, groups, settings, depth) -> str:
     """A hash of what the evaluation's results depend on: the data as read (every frame's
     points and normals), the subjects' names and groups, the template and the settings."""
-    import hashlib
-    import json
-
-    from handstudio.engine.model.hand_model import model_arrays
 
     h = hashlib.sha256()
     for k, v in sorted(model_arrays(template).items()):
@@ -385,7 +371,6 @@ def _fingerprint(template, wires, all_names, groups, settings, depth) -> str:
 
 def _check_unit(key, value) -> None:
     """A finished unit read back has the form its kind gives (raises otherwise)."""
-    from handstudio.engine.model.hand_model import HandModel
 
     kind = key[0]
     if kind == "init":

@@ -19,6 +19,7 @@ call continues an interrupted run.
 from __future__ import annotations
 
 import hashlib
+import json
 import time
 import uuid
 from dataclasses import asdict, replace
@@ -26,20 +27,26 @@ from pathlib import Path
 
 import numpy as np
 
+from handstudio.engine.core.cluster import event_token
 from handstudio.engine.core.errors import HandStudioError
-from handstudio.engine.evaluate.joints import (ARRAYS, FIGURE, KIND, JointEvalOptions,
-                                               JointEvaluation, joint_errors, summarise)
+from handstudio.engine.core.folder_lock import folder_lock
+from handstudio.engine.data.depth import DepthOptions
+from handstudio.engine.evaluate.joints import (ARRAYS, FIGURE, JointEvalOptions, JointEvaluation,
+                                               KIND, joint_errors, summarise)
+from handstudio.engine.evaluate.protocol import (check_report_folder, frames_from_wire,
+                                                 frames_to_wire)
+from handstudio.engine.fit.schedules import fit_schedule
+from handstudio.engine.fit.subject import default_options, fit_subject
+from handstudio.engine.jobs.evaluation import UNITS
+from handstudio.engine.jobs.units import Data, Unit, UnitStore, run_on_cluster, run_units
+from handstudio.engine.model.hand_joints import joints_of_frames
+from handstudio.engine.model.hand_model import model_arrays
 from handstudio.engine.model.joint_layout import JOINT_NAMES, N_JOINTS
 
 
 def task_fit_joints(model, wire, schedule_name: str, shape: str, event=None) -> dict:
     """Fit one chunk of frames (a wire of engine.evaluate.protocol) and return the fitted
     joints (F, 21, 3) m, beta, the fit's rmse/mae (mm) and seconds."""
-    from handstudio.engine.core.cluster import event_token
-    from handstudio.engine.evaluate.protocol import frames_from_wire
-    from handstudio.engine.model.hand_joints import joints_of_frames
-    from handstudio.engine.fit.schedules import fit_schedule
-    from handstudio.engine.fit.subject import default_options, fit_subject
 
     t0 = time.perf_counter()
     frames = frames_from_wire(wire)
@@ -78,10 +85,6 @@ def evaluate_joints(seqs, model, options: JointEvalOptions = JointEvalOptions(),
     over, local workers capped by the cores). A lost worker is survived: each chunk's
     frames go to the cluster with engine.core.cluster.hold, and Dask fits the lost chunks
     again, with the same results."""
-    from handstudio.engine.data.depth import DepthOptions
-    from handstudio.engine.evaluate.protocol import frames_to_wire
-    from handstudio.engine.jobs.units import Data, Unit
-    from handstudio.engine.fit.schedules import fit_schedule
 
     t_start = time.perf_counter()
     seqs = list(seqs)
@@ -149,11 +152,6 @@ def evaluate_joints(seqs, model, options: JointEvalOptions = JointEvalOptions(),
 
 
 def _fingerprint(model, settings) -> str:
-    import hashlib
-    import json
-
-    from handstudio.engine.model.hand_model import model_arrays
-
     h = hashlib.sha256()
     for k, v in sorted(model_arrays(model).items()):
         h.update(k.encode())
@@ -172,10 +170,6 @@ def _check_chunk(key, value) -> None:
 
 
 def _store(out, model, settings):
-    from handstudio.engine.evaluate.protocol import check_report_folder
-    from handstudio.engine.jobs.evaluation import UNITS
-    from handstudio.engine.jobs.units import UnitStore
-
     check_report_folder(out, KIND, names=[FIGURE, ARRAYS])
     return UnitStore(Path(out) / UNITS, _fingerprint(model, settings), "the joint evaluation",
                      _check_chunk, settings)
@@ -185,13 +179,10 @@ def _run_chunks(units, store, scheduler, options, progress, cancel, event_name, 
                 notice, out):
     """The chunks' results (engine.jobs.units.run_units), out locked when given; no
     cluster at all when the store holds every chunk."""
-    from handstudio.engine.core.cluster import Cluster
-    from handstudio.engine.jobs.units import run_units
 
     if store is None:
         return _on_cluster(units, None, scheduler, options, progress, cancel, event_name,
                            t_start, notice)
-    from handstudio.engine.core.folder_lock import folder_lock
 
     with folder_lock(out, "handstudio eval-joints") as lock:
         if lock.note and notice is not None:
@@ -207,15 +198,7 @@ def _run_chunks(units, store, scheduler, options, progress, cancel, event_name, 
 
 def _on_cluster(units, store, scheduler, options, progress, cancel, event_name, t_start,
                 notice):
-    from handstudio.engine.core.cluster import Cluster
-    from handstudio.engine.jobs.units import run_units
 
-    cluster = Cluster(scheduler, options.n_workers, options.processes, "the joint evaluation")
-    if cluster.note and notice is not None:
-        notice(cluster.note)
-    with cluster as client:
-        from distributed import Event
-        event = Event(event_name, client=client)
-        results = run_units(client, units, store, progress, cancel, event, t_start)
-        del event
-    return results
+    return run_on_cluster(units, store, scheduler, options.n_workers, options.processes,
+                          "the joint evaluation", progress, cancel, event_name, t_start,
+                          notice)

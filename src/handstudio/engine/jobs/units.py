@@ -237,6 +237,25 @@ class Unit:
     name: str = field(default="unit")
 
 
+def run_on_cluster(units: dict, store, scheduler, n_workers: int, processes: bool, what: str,
+                   progress, cancel, event_name: str, t_start: float, notice=None) -> dict:
+    """run_units on a Cluster (engine.core.cluster: `scheduler`'s, or a local one of
+    n_workers, capped by the cores, notice(text) told so) with a distributed.Event named
+    event_name for the workers' cancellation; `what` names the work in its messages."""
+    from distributed import Event
+
+    from handstudio.engine.core.cluster import Cluster
+
+    cluster = Cluster(scheduler, n_workers, processes, what)
+    if cluster.note and notice is not None:
+        notice(cluster.note)
+    with cluster as client:
+        event = Event(event_name, client=client)
+        results = run_units(client, units, store, progress, cancel, event, t_start)
+        del event
+    return results
+
+
 def run_units(client, units: dict, store=None, progress=None, cancel=None, event=None,
               t0: float = 0.0) -> dict:
     """Every unit's result {key: value}: those of `store` read, the rest computed on the
