@@ -109,6 +109,34 @@ def test_plot_axes_have_no_si_prefix_scaling(window, qtbot):
                 (side, ax.labelString())
 
 
+def test_energy_curve_breaks_where_the_energy_changes_definition(qtbot):
+    """A fit's stages minimise different energies (Cauchy, Geman-McClure, the final step's
+    plain distance): the Energy dock does not join them into one line (a jump up at the
+    final step read as the fit getting worse) and names each part."""
+    from handstudio.app.controllers.fit_selected import energy_measure
+    from handstudio.app.panels.fit_panel import EnergyPlot
+
+    plot = EnergyPlot()
+    qtbot.addWidget(plot)
+    reports = [{"stage": "stage 1/2 (cauchy) LocalOpt 1/2", "kernel": "cauchy", "energy": e}
+               for e in (0.010, 0.008, 0.007)]
+    reports += [{"stage": "final (cauchy): global discrete update", "kernel": "cauchy",
+                 "energy": e} for e in (0.012, 0.011)]
+    for i, d in enumerate(reports):
+        plot.add_point(i + 1, d["energy"], draw=False, measure=energy_measure(d))
+    plot.flush()
+    y = plot.curve.yData
+    assert np.isfinite(y).sum() == 5 and np.isnan(y).sum() == 1      # one gap, no join
+    assert np.isnan(y[3]) and np.isclose(y[4], 0.012)
+    assert [p[0] for p in plot.parts()] == ["Cauchy", "final step: plain distance"]
+    assert [lab.toPlainText() for lab in plot._labels] == ["Cauchy", "final step: plain distance"]
+    plot.clear_curve()
+    assert plot._labels == [] and plot.parts() == []
+    for i, e in enumerate((0.02, 0.01)):            # one measure: one part, no label
+        plot.add_point(i + 1, e, measure="cauchy")
+    assert plot._labels == [] and not np.isnan(plot.curve.yData).any()
+
+
 def test_energy_axis_labels_only_1_2_5_per_decade(qtbot):
     """A log axis labels every 1..9 multiple; in the Energy dock's height the labels between
     0.03 and 0.09 were drawn over each other. Only 1, 2 and 5 per decade keep a label."""

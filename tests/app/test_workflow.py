@@ -114,7 +114,7 @@ def test_fit_in_a_child_draws_the_live_curve_and_hand(window, qtbot, dataset, wa
     assert len(E) >= 2 and E[-1] < E[0] and np.all(np.diff(E) <= 1e-12 * E[0])
     its = [d for d in seen if "energy" in d]
     assert len(its) == len(E)
-    assert len(window.energy_plot.curve.yData) == len(E)      # all drawn by the end
+    assert np.isfinite(window.energy_plot.curve.yData).sum() == len(E)   # all drawn by the end
     assert all(d["stage"] for d in its)
     # the hand moved on screen while fitting (state in the progress info)
     assert window.fit.live_draws >= 1

@@ -30,6 +30,18 @@ from handstudio.app.progress_text import describe, fit_phase
 LIVE_MS = 100              # a running fit's hand is redrawn at most this often (10 per second)
 
 
+# the robust kernels (engine.fit.robust) as the Energy dock names them
+KERNEL_NAMES = {"cauchy": "Cauchy", "gm": "Geman-McClure", "l2": "squared distance"}
+
+
+def energy_measure(info: dict) -> str | None:
+    """What a progress report's energy is of, for the Energy dock: the stage's robust kernel,
+    or the fit's final step (the plain distance after the global discrete update)."""
+    stage, kernel = str(info.get("stage", "")), info.get("kernel")
+    if stage.startswith("final"):
+        return "final step: plain distance"
+    return KERNEL_NAMES.get(kernel, str(kernel)) if kernel else None
+
 class FitController(JobController):
     """Fit > Fit subject. `options_override` (tests, scripts): the FitOptions to use;
     `in_process`: fit in a child process (app.fit_process), else on the worker thread.
@@ -129,7 +141,7 @@ class FitController(JobController):
         self._info = info
         if "energy" in info:
             self.energy_plot.add_point(info.get("iteration", info.get("step", 0)),
-                                       info["energy"], draw=False)
+                                       info["energy"], draw=False, measure=energy_measure(info))
         th, beta = info.get("theta"), info.get("beta")
         if th is not None and beta is not None:
             th = np.asarray(th, float)

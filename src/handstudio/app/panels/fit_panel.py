@@ -187,6 +187,11 @@ class _LogAxis(pg.AxisItem):
 class EnergyPlot(pg.PlotWidget):
     """Energy per accepted LM iteration (log scale), one curve per fit.
 
+    Points carry the energy they are of (`measure`: the robust kernel, or the fit's final
+    step with the plain distance): where it changes the curve breaks and the new part is
+    labelled, so that a jump between two energies of different definitions is not read as
+    the fit getting worse.
+
     add_point(..., draw=False) only records the point; flush() then draws every recorded
     point at once. The main window flushes on its live-draw timer, so the plot repaints
     with the 3D view (one window composition per tick: with a QOpenGLWidget in the window
@@ -205,6 +210,8 @@ class EnergyPlot(pg.PlotWidget):
                                symbolSize=4, symbolBrush=(120, 200, 255))
         self.iterations: list = []
         self.energies: list = []
+        self.measures: list = []        # what each point's energy is of (None: unnamed)
+        self._labels: list = []         # the pg.TextItems naming the curve's parts
         self._drawn = 0
         self._titled = None
         self._title()
@@ -221,18 +228,37 @@ class EnergyPlot(pg.PlotWidget):
                 self.getPlotItem().showAxis(side, not empty)
 
     def clear_curve(self) -> None:
-        self.iterations, self.energies = [], []
+        self.iterations, self.energies, self.measures = [], [], []
         self._drawn = 0
         self.curve.setData([], [])
+        self._clear_labels()
         self._title()
 
-    def add_point(self, iteration: int, energy: float, draw: bool = True) -> None:
+    def _clear_labels(self) -> None:
+        for item in self._labels:
+            self.removeItem(item)
+        self._labels = []
+
+    def add_point(self, iteration: int, energy: float, draw: bool = True,
+                  measure: str | None = None) -> None:
         if not np.isfinite(energy) or energy <= 0:
             return
         self.iterations.append(int(iteration))
         self.energies.append(float(energy))
+        self.measures.append(measure)
         if draw:
             self.flush()
+
+    def parts(self) -> list:
+        """[(measure, first index, end index)] of the recorded points, one per stretch of
+        the same measure."""
+        out = []
+        for i, m in enumerate(self.measures):
+            if out and out[-1][0] == m:
+                out[-1] = (m, out[-1][1], i + 1)
+            else:
+                out.append((m, i, i + 1))
+        return out
 
     def pending(self) -> bool:
         """Are there recorded points not drawn yet?"""
@@ -242,5 +268,23 @@ class EnergyPlot(pg.PlotWidget):
         """Draw the recorded points (if any are new)."""
         if self.pending():
             self._drawn = len(self.energies)
-            self.curve.setData(np.array(self.iterations, float), np.array(self.energies))
+            parts = self.parts()
+            x, y = [], []
+            for k, (_, a, b) in enumerate(parts):
+                if k:                           # a gap: the parts are not joined
+                    x.append(np.nan)
+                    y.append(np.nan)
+                x += self.iterations[a:b]
+                y += self.energies[a:b]
+            self.curve.setData(np.array(x, float), np.array(y, float), connect="finite")
+            self._clear_labels()
+            if len(parts) > 1:
+                for m, _, b in parts:
+                    if m:
+                        # below and left of the part's last point, where a falling curve
+                        # is not (the view of a log axis holds log10 of the values)
+                        label = pg.TextItem(m, color=(200, 200, 200), anchor=(1, 0))
+                        self.addItem(label)
+                        label.setPos(self.iterations[b - 1], np.log10(self.energies[b - 1]))
+                        self._labels.append(label)
             self._title()
