@@ -18,19 +18,17 @@ os.environ.setdefault("QT_API", "pyside6")
 
 import numpy as np  # noqa: E402
 import pyvista as pv  # noqa: E402
-from PySide6 import QtWidgets  # noqa: E402
 
-from handstudio.app.view3d import SKIN, embedded_plotter, vertex_normals  # noqa: E402
+from handstudio.app.view3d import SKIN, VtkView, vertex_normals  # noqa: E402
 
 BAR_TITLE = "offset of V_k (mm)"   # (VTK's title font has no "|")
 
 
-class BasisGrid(QtWidgets.QWidget):
+class BasisGrid(VtkView):
     """A VTK view of several hand surfaces at once (the basis components)."""
 
     def __init__(self, parent=None):
         super().__init__(parent)
-        self.plotter = embedded_plotter(self)
         self.shown = []             # the meshes' names
         self.clim = None
 
@@ -87,14 +85,6 @@ class BasisGrid(QtWidgets.QWidget):
         ren.camera.zoom(1.2)
         pl.render()
 
-    def screenshot(self) -> np.ndarray:
-        self.plotter.render()
-        return np.asarray(self.plotter.screenshot(return_img=True))
-
-    def close_view(self) -> None:
-        if not getattr(self, "_closed", False):
-            self._closed = True
-            self.plotter.close()
 
 
 # ---------------------------------------------------------------------------------------

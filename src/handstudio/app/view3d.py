@@ -55,24 +55,41 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray, incidence=None) -> n
     return n / np.where(length > 0, length, 1.0)
 
 
-def embedded_plotter(widget: QtWidgets.QWidget) -> QtInteractor:
-    """A VTK view filling `widget` (its only child), on the app's background. auto_update
-    is off: no 5 Hz re-render timer; the views render once per change (software OpenGL
-    under Xvfb takes tens of ms per frame, so idle re-renders would block the loop)."""
-    layout = QtWidgets.QVBoxLayout(widget)
-    layout.setContentsMargins(0, 0, 0, 0)
-    plotter = QtInteractor(widget, auto_update=False)
-    layout.addWidget(plotter.interactor)
-    plotter.set_background(BACKGROUND, top=BACKGROUND_TOP)
-    return plotter
+class VtkView(QtWidgets.QWidget):
+    """A widget holding one VTK view (self.plotter) on the app's background: the base of
+    the main view and the basis grid. auto_update is off: no 5 Hz re-render timer; the
+    views render once per change (software OpenGL under Xvfb takes tens of ms per frame,
+    so idle re-renders would block the loop)."""
+
+    def __init__(self, parent=None):
+        super().__init__(parent)
+        layout = QtWidgets.QVBoxLayout(self)
+        layout.setContentsMargins(0, 0, 0, 0)
+        self.plotter = QtInteractor(self, auto_update=False)
+        layout.addWidget(self.plotter.interactor)
+        self.plotter.set_background(BACKGROUND, top=BACKGROUND_TOP)
+
+    def screenshot(self) -> np.ndarray:
+        """The rendered view as an (H, W, 3) uint8 RGB image."""
+        self.plotter.render()
+        return np.asarray(self.plotter.screenshot(return_img=True))
+
+    def _before_close(self) -> None:
+        """What a view releases before its render window closes (nothing here)."""
+
+    def close_view(self) -> None:
+        """Release the VTK render window (call before the widget is destroyed); idempotent."""
+        if not getattr(self, "_closed", False):
+            self._closed = True
+            self._before_close()
+            self.plotter.close()
 
 
-class HandView(QtWidgets.QWidget):
+class HandView(VtkView):
     """A pyvistaqt view of the hand surface, control mesh, skeleton and point clouds."""
 
     def __init__(self, parent=None):
         super().__init__(parent)
-        self.plotter = embedded_plotter(self)
         self.plotter.add_axes()
         self._meshes: dict[str, pv.PolyData] = {}
         self._hand_incidence = None
@@ -526,15 +543,6 @@ class HandView(QtWidgets.QWidget):
         self.plotter.renderer.reset_camera(render=False)
         self.render()
 
-    def screenshot(self) -> np.ndarray:
-        """The rendered view as an (H, W, 3) uint8 RGB image."""
-        self.plotter.render()
-        return np.asarray(self.plotter.screenshot(return_img=True))
-
-    def close_view(self) -> None:
-        """Release the VTK render window (call before the widget is destroyed); idempotent."""
-        if not getattr(self, "_closed", False):
-            self._closed = True
-            self.hide_gizmo()
-            self.hide_point_handles(render=False)
-            self.plotter.close()
+    def _before_close(self) -> None:
+        self.hide_gizmo()
+        self.hide_point_handles(render=False)
