@@ -182,3 +182,25 @@ def test_bad_frames_are_refused(model):
         pz.fit([(bad, None, False)], model.zero_pose())
     with pytest.raises(HandStudioError):
         pz.fit([(np.ones((10, 3)), None, False)], np.zeros(3))
+
+
+def test_the_kernels_see_one_argument_type_whoever_made_the_frame(model):
+    """A frame's points and normals reach the compiled kernels read-only whether the frame's
+    arrays are (a file reader's) or not (the window's): the same results and no second
+    compiled signature beside the one the first-run warm-up compiles (a writable variant
+    made the window's first fit compile four kernels again)."""
+    from handstudio.engine.fit.data_term_kernels import terms_kernel
+
+    th = _pose(model)
+    surf, pts, nrm, f, b = _frame(model, th, np.array([1.0]), n=100)
+    tw = TermWeights(kernel="cauchy", l_normal=3e-6, zeta=0.5)
+    Mn = ray_matrices(pts, True, tw.zeta)
+    P = pose_vertices(model, th, np.array([1.0]))
+    writable = frame_terms(surf, P, f, b, pts.copy(), nrm.copy(), Mn, tw)
+    ro_pts, ro_nrm = pts.copy(), nrm.copy()
+    ro_pts.setflags(write=False)
+    ro_nrm.setflags(write=False)
+    ro = frame_terms(surf, P, f, b, ro_pts, ro_nrm, Mn, tw)
+    assert np.array_equal(writable.energy, ro.energy)
+    for sig in terms_kernel.signatures:                    # points, normals: args 12, 13
+        assert not sig[12].mutable and not sig[13].mutable, sig[12:14]

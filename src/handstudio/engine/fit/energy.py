@@ -71,6 +71,16 @@ _NO_NORMALS = np.zeros((1, 3))
 _NO_NORMALS.setflags(write=False)
 
 
+def _read_only(a) -> np.ndarray:
+    """a as the kernels take a frame's points or normals: float64, C-contiguous and
+    read-only (a view, no copy when a already is float64 and contiguous), whoever made the
+    frame (a file reader's read-only arrays, the window's writable ones): one compiled
+    signature per kernel, the one engine.fit.kernel_warmup compiles."""
+    v = np.ascontiguousarray(a, float).view()
+    v.setflags(write=False)
+    return v
+
+
 def ray_matrices(points: np.ndarray, has_camera: bool, zeta: float) -> np.ndarray:
     """M_n = I + (zeta - 1) d d^T for rays d from the camera centre (origin). (N, 3, 3)."""
     N = len(points)
@@ -117,11 +127,11 @@ def frame_terms(surf: LoopSurface, P: np.ndarray, face: np.ndarray, bary: np.nda
     energy, dist, r = np.empty(N), np.empty(N), np.zeros((N, R))
     Ju = np.zeros((N, R, 2)) if want_jac else np.zeros((1, R, 2))
     Jx = np.zeros((N, R, X)) if want_jac else np.zeros((1, R, 0))
-    nrm = np.ascontiguousarray(normals, float) if with_n else _NO_NORMALS
+    nrm = _read_only(normals) if with_n else _NO_NORMALS
     want_g = bool(want_local and want_jac)
     G = np.zeros((N, R, 3, 3)) if want_g else np.zeros((1, R, 3, 3))
     terms_kernel(face, bary, *surf._kernel_args(), np.ascontiguousarray(P1),
-                 np.ascontiguousarray(dP1), np.ascontiguousarray(points, float), nrm,
+                 np.ascontiguousarray(dP1), _read_only(points), nrm,
                  np.ascontiguousarray(Mn, float), KERNEL_ID[tw.kernel], float(tw.sigma),
                  float(tw.sigma_n), float(tw.l_normal), with_n, want_jac, energy, dist, r, Ju, Jx,
                  want_g, G)
@@ -150,10 +160,10 @@ def refine_correspondences(surf: LoopSurface, P1: np.ndarray, face: np.ndarray,
     face, bary = surf._check_u(face, bary)
     face, bary = face.copy(), bary.copy()
     energy = np.empty(len(face))
-    nrm = np.ascontiguousarray(normals, float) if with_n else _NO_NORMALS
+    nrm = _read_only(normals) if with_n else _NO_NORMALS
     refine_u_kernel(surf.faces, surf.topology.face_adj, bool(walk), face, bary,
                     *surf._kernel_args(), np.ascontiguousarray(P1, float),
-                    np.ascontiguousarray(points, float), nrm, np.ascontiguousarray(Mn, float),
+                    _read_only(points), nrm, np.ascontiguousarray(Mn, float),
                     KERNEL_ID[tw.kernel], float(tw.sigma), float(tw.sigma_n),
                     float(tw.l_normal), with_n, int(steps), float(min_gain), energy)
     return face, bary, energy
@@ -179,9 +189,9 @@ def frame_blocks(surf: LoopSurface, P: np.ndarray, face: np.ndarray, bary: np.nd
     energy, dist, r = np.empty(N), np.empty(N), np.empty((N, R))
     Ju, Jx = np.empty((N, R, 2)), np.empty((N, R, X))  # all written
     Huu, Hux, gu = np.empty((N, 3)), np.empty((N, 2, X)), np.empty((N, 2))
-    nrm = np.ascontiguousarray(normals, float) if with_n else _NO_NORMALS
+    nrm = _read_only(normals) if with_n else _NO_NORMALS
     linearize_kernel(face, bary, *surf._kernel_args(), P1, dP1,
-                     np.ascontiguousarray(points, float), nrm, np.ascontiguousarray(Mn, float),
+                     _read_only(points), nrm, np.ascontiguousarray(Mn, float),
                      KERNEL_ID[tw.kernel], float(tw.sigma), float(tw.sigma_n),
                      float(tw.l_normal), with_n, energy, dist, r, Ju, Jx, Huu, Hux, gu)
     Jf = Jx.reshape(-1, X)
