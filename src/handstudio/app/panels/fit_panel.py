@@ -279,11 +279,15 @@ class EnergyPlot(pg.PlotWidget):
             self.curve.setData(np.array(x, float), np.array(y, float), connect="finite")
             self._clear_labels()
             if len(parts) > 1:
+                lowest = min(self.energies)
                 for m, _, b in parts:
                     if m:
-                        # below and left of the part's last point, where a falling curve
-                        # is not (the view of a log axis holds log10 of the values)
-                        label = pg.TextItem(m, color=(200, 200, 200), anchor=(1, 0))
+                        # left of the part's last point, where a falling curve is not:
+                        # below it, or above it for the lowest part (the plot's bottom
+                        # edge would cut it); the view of a log axis holds log10 values
+                        below = self.energies[b - 1] > lowest
+                        label = pg.TextItem(m, color=(200, 200, 200),
+                                            anchor=(1, 0) if below else (1, 1))
                         self.addItem(label)
                         label.setPos(self.iterations[b - 1], np.log10(self.energies[b - 1]))
                         self._labels.append(label)
